@@ -1,0 +1,201 @@
+// Field query at points (SPEC §2), in two passes. CPU twin: `src/cpu/fuse.rs`.
+//
+// `geometry`: one thread per point. Projects the point into every view, reads the nearest depth,
+// forms r, visibility, weight and the truncated difference, and writes the fused distance, the
+// validity, and for each view a tap record (u, v, coefficient) where the coefficient is
+// v_i·w_i / (Σ v + eps) (or / (Σ v w + eps), the normalised variant), 0 when not visible.
+//
+// `attributes_f32` / `attributes_f16`: one thread per (point, channel pair), flattened so that
+// consecutive threads write consecutive output pairs and read consecutive map channels. Each
+// thread sums the coefficient-weighted bilinear taps of its pair over the views in
+// [view_begin, view_end), adding to the output when `accumulate` is set (view chunking).
+
+// Host mirror: `gpu::layout::GeometryParams`.
+struct GeometryParams {
+    n_points: u32,
+    n_views: u32,
+    mu: f32,
+    eps: f32,
+    far: f32,
+    normalized: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+// Host mirror: `gpu::layout::AttributeParams`.
+struct AttributeParams {
+    n_points: u32,
+    n_views: u32,
+    // Channel pairs per map cell (and per output row).
+    pairs: u32,
+    view_begin: u32,
+    view_end: u32,
+    accumulate: u32,
+    // Threads per dispatch row: workgroups in x times the workgroup size.
+    row_threads: u32,
+    _pad0: u32,
+}
+
+// One view's map in an attribute buffer. Host mirror: `gpu::layout::MapMeta`.
+struct MapMeta {
+    width: u32,
+    height: u32,
+    // Offset of the map's first pair in the attribute buffer.
+    offset: u32,
+    _pad0: u32,
+}
+
+@group(0) @binding(0) var<uniform> gparams: GeometryParams;
+@group(0) @binding(1) var<storage, read> cameras: array<Camera>;
+@group(0) @binding(2) var<storage, read> depth: array<f32>;
+@group(0) @binding(3) var<storage, read> points: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> taps: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> dist: array<f32>;
+@group(0) @binding(6) var<storage, read_write> valid: array<u32>;
+
+@compute @workgroup_size(64)
+fn geometry(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n = gid.x;
+    if n >= gparams.n_points {
+        return;
+    }
+    let x = points[n].xyz;
+    let mu = gparams.mu;
+    var sum_v = 0.0;
+    var sum_vw = 0.0;
+    var sum_vd = 0.0;
+    // First pass over the views: visibility, weight and truncated difference. The weight is
+    // parked in the tap record and turned into a coefficient once the sums are known.
+    for (var i = 0u; i < gparams.n_views; i++) {
+        let cam = cameras[i];
+        let p = to_camera(cam, x);
+        var record = vec4<f32>(0.0);
+        if p.z > MIN_DEPTH {
+            let uv = to_pixel(cam, p);
+            let idx = nearest_index(uv, cam.size.x, cam.size.y);
+            var d = 0.0;
+            if idx >= 0 {
+                d = depth[cam.size.z + u32(idx)];
+            }
+            let r = d - p.z;
+            if d > 0.0 && r > -mu {
+                let w = exp(min(mu - abs(r), 0.0) / mu);
+                sum_v += 1.0;
+                sum_vw += w;
+                sum_vd += clamp(r, -mu, mu);
+                record = vec4<f32>(uv, w, 1.0);
+            }
+        }
+        taps[n * gparams.n_views + i] = record;
+    }
+    if sum_v == 0.0 {
+        dist[n] = gparams.far;
+        valid[n] = 0u;
+        return;
+    }
+    dist[n] = sum_vd / (sum_v + gparams.eps);
+    valid[n] = 1u;
+    var denom = sum_v + gparams.eps;
+    if gparams.normalized != 0u {
+        denom = sum_vw + gparams.eps;
+    }
+    for (var i = 0u; i < gparams.n_views; i++) {
+        let k = n * gparams.n_views + i;
+        let record = taps[k];
+        taps[k] = vec4<f32>(record.xy, record.z / denom, record.w);
+    }
+}
+
+@group(0) @binding(0) var<uniform> aparams: AttributeParams;
+@group(0) @binding(1) var<storage, read> acameras: array<Camera>;
+@group(0) @binding(2) var<storage, read> maps_meta: array<MapMeta>;
+@group(0) @binding(3) var<storage, read> atap: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> out: array<vec2<f32>>;
+@group(0) @binding(5) var<storage, read> maps_f32: array<vec2<f32>>;
+@group(0) @binding(6) var<storage, read> maps_f16: array<u32>;
+
+// The (point, pair) of a flattened thread, or n_points when past the end.
+fn attribute_thread(gid: vec3<u32>) -> vec2<u32> {
+    let flat = gid.y * aparams.row_threads + gid.x;
+    let n = flat / aparams.pairs;
+    return vec2<u32>(n, flat - n * aparams.pairs);
+}
+
+// Bilinear taps of one view for this thread: corner indices (in pairs, -1 when outside the map)
+// and weights, already scaled by the view's coefficient.
+struct Taps {
+    index: vec4<i32>,
+    weight: vec4<f32>,
+}
+
+fn view_taps(n: u32, i: u32, pair: u32) -> Taps {
+    var t: Taps;
+    t.index = vec4<i32>(-1);
+    t.weight = vec4<f32>(0.0);
+    let record = atap[n * aparams.n_views + i];
+    if record.z == 0.0 {
+        return t;
+    }
+    let m = maps_meta[i];
+    let cam = acameras[i];
+    let c = map_coord(record.xy, cam.size.xy, vec2<u32>(m.width, m.height));
+    let c0 = floor(c);
+    let f = c - c0;
+    let x0 = i32(c0.x);
+    let y0 = i32(c0.y);
+    let xs = vec4<i32>(x0, x0 + 1, x0, x0 + 1);
+    let ys = vec4<i32>(y0, y0, y0 + 1, y0 + 1);
+    let ws = vec4<f32>((1.0 - f.x) * (1.0 - f.y), f.x * (1.0 - f.y), (1.0 - f.x) * f.y, f.x * f.y);
+    for (var k = 0; k < 4; k++) {
+        if xs[k] >= 0 && ys[k] >= 0 && xs[k] < i32(m.width) && ys[k] < i32(m.height) {
+            let cell = u32(ys[k]) * m.width + u32(xs[k]);
+            t.index[k] = i32(m.offset + cell * aparams.pairs + pair);
+            t.weight[k] = record.z * ws[k];
+        }
+    }
+    return t;
+}
+
+@compute @workgroup_size(64)
+fn attributes_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let np = attribute_thread(gid);
+    if np.x >= aparams.n_points {
+        return;
+    }
+    let o = np.x * aparams.pairs + np.y;
+    var acc = vec2<f32>(0.0);
+    if aparams.accumulate != 0u {
+        acc = out[o];
+    }
+    for (var i = aparams.view_begin; i < aparams.view_end; i++) {
+        let t = view_taps(np.x, i, np.y);
+        for (var k = 0; k < 4; k++) {
+            if t.index[k] >= 0 {
+                acc += t.weight[k] * maps_f32[u32(t.index[k])];
+            }
+        }
+    }
+    out[o] = acc;
+}
+
+@compute @workgroup_size(64)
+fn attributes_f16(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let np = attribute_thread(gid);
+    if np.x >= aparams.n_points {
+        return;
+    }
+    let o = np.x * aparams.pairs + np.y;
+    var acc = vec2<f32>(0.0);
+    if aparams.accumulate != 0u {
+        acc = out[o];
+    }
+    for (var i = aparams.view_begin; i < aparams.view_end; i++) {
+        let t = view_taps(np.x, i, np.y);
+        for (var k = 0; k < 4; k++) {
+            if t.index[k] >= 0 {
+                acc += t.weight[k] * unpack2x16float(maps_f16[u32(t.index[k])]);
+            }
+        }
+    }
+    out[o] = acc;
+}

@@ -1,0 +1,355 @@
+//! The `d3fields` command line: parsing and printing only; the work is in the library.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Args, Parser, Subcommand};
+use glam::Vec3;
+
+use d3fields::demo::{self, DemoOptions};
+use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, VoxelGrid};
+use d3fields::gpu::adapter;
+use d3fields::scene::npy::NpyArray;
+use d3fields::{output, Scene, SceneError};
+
+#[derive(Parser)]
+#[command(
+    name = "d3fields",
+    version,
+    about = "D³Fields: fuse multi-view RGB-D, descriptors and masks into a 3D field"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the GPU adapters found, the one chosen and its limits.
+    Info,
+    /// Evaluate the field at points from an (N, 3) float32 .npy file.
+    Query {
+        /// The scene folder.
+        scene: PathBuf,
+        /// Query points, (N, 3) float32 (or float64) world coordinates.
+        #[arg(long)]
+        points: PathBuf,
+        #[command(flatten)]
+        common: Common,
+        /// Print one JSON line of timings.
+        #[arg(long)]
+        timings: bool,
+    },
+    /// Evaluate the field on a voxel grid (cell-centred, x-major).
+    Grid {
+        /// The scene folder.
+        scene: PathBuf,
+        /// Lower corner x,y,z.
+        #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+        lower: Vec3,
+        /// Upper corner x,y,z.
+        #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+        upper: Vec3,
+        /// Cell size in metres.
+        #[arg(long)]
+        step: f32,
+        #[command(flatten)]
+        common: Common,
+        /// Print one JSON line of timings.
+        #[arg(long)]
+        timings: bool,
+    },
+    /// The main job on the bundled scene: fuse, grid, surface point clouds.
+    Demo {
+        /// The scene folder.
+        #[arg(long, default_value = "data/tabletop")]
+        scene: PathBuf,
+        /// The frame.
+        #[arg(long, default_value_t = 0)]
+        frame: usize,
+        /// Output folder.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Grid step in metres.
+        #[arg(long, default_value_t = 0.004)]
+        step: f32,
+        /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
+        #[arg(long)]
+        backend: Option<BackendChoice>,
+    },
+}
+
+#[derive(Args)]
+struct Common {
+    /// The frame number.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
+    #[arg(long)]
+    backend: Option<BackendChoice>,
+    /// Truncation in metres (default: the scene's, else 0.02).
+    #[arg(long)]
+    mu: Option<f32>,
+    /// Divide attributes by Σ v·w instead of Σ v.
+    #[arg(long)]
+    weighted: bool,
+    /// Store maps as float16 on the GPU.
+    #[arg(long)]
+    f16: bool,
+    /// Comma-separated outputs among dist,valid,features,instance,color (default: all the
+    /// scene has).
+    #[arg(long)]
+    outputs: Option<String>,
+}
+
+fn parse_vec3(s: &str) -> Result<Vec3, String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}")))
+        .collect::<Result<_, _>>()?;
+    match v[..] {
+        [x, y, z] => Ok(Vec3::new(x, y, z)),
+        _ => Err(format!("expected x,y,z, got '{s}'")),
+    }
+}
+
+fn parse_outputs(s: Option<&str>) -> Result<Outputs, String> {
+    let Some(s) = s else { return Ok(Outputs::ALL) };
+    let mut o = Outputs::default();
+    for name in s.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+        match name {
+            "dist" => o.dist = true,
+            "valid" => o.valid = true,
+            "features" => o.features = true,
+            "instance" => o.instance = true,
+            "color" => o.color = true,
+            other => {
+                return Err(format!(
+                    "unknown output '{other}' (expected dist, valid, features, instance, color)"
+                ))
+            }
+        }
+    }
+    Ok(o)
+}
+
+type AnyResult<T> = Result<T, Box<dyn std::error::Error + Send + Sync>>;
+
+fn backend_choice(flag: Option<BackendChoice>) -> AnyResult<BackendChoice> {
+    Ok(match flag {
+        Some(b) => b,
+        None => BackendChoice::from_env()?.unwrap_or_default(),
+    })
+}
+
+/// Opens the scene and frame and a field with the common options; returns the load time too.
+fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Field, f64)> {
+    let t = Instant::now();
+    let scene = Scene::open(scene)?;
+    let frame = scene.frame(common.frame)?;
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    let params = FieldParams {
+        mu: common
+            .mu
+            .or(scene.config().mu)
+            .unwrap_or(d3fields::field::DEFAULT_MU),
+        normalization: if common.weighted {
+            Normalization::Weighted
+        } else {
+            Normalization::Visible
+        },
+        store_f16: common.f16,
+        ..Default::default()
+    };
+    let field = Field::new(backend_choice(common.backend)?, params)?;
+    if let Some(note) = field.note() {
+        eprintln!("warning: {note}");
+    }
+    Ok((scene, frame, field, load_ms))
+}
+
+fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
+    let a = NpyArray::read(path)?;
+    if a.shape.len() != 2 || a.shape[1] != 3 {
+        return Err(SceneError::Format {
+            path: path.into(),
+            problem: format!("points must have shape (N, 3), found {:?}", a.shape),
+        }
+        .into());
+    }
+    if !matches!(
+        a.dtype,
+        d3fields::scene::npy::DType::F32 | d3fields::scene::npy::DType::F64
+    ) {
+        return Err(SceneError::Format {
+            path: path.into(),
+            problem: format!("points must be float32 or float64, found {:?}", a.dtype),
+        }
+        .into());
+    }
+    let v = a.to_f32();
+    let points: Vec<Vec3> = v.chunks_exact(3).map(Vec3::from_slice).collect();
+    if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+        return Err(SceneError::Format {
+            path: path.into(),
+            problem: format!("point {i} is {} (not finite)", points[i]),
+        }
+        .into());
+    }
+    Ok(points)
+}
+
+fn print_timings(load_ms: f64, upload_ms: f64, out: &d3fields::FieldOutput) {
+    println!(
+        "{{\"load_ms\": {:.3}, \"upload_ms\": {:.3}, \"fuse_ms\": {:.3}, \"readback_ms\": {:.3}}}",
+        load_ms,
+        upload_ms,
+        out.timings.fuse.as_secs_f64() * 1e3,
+        out.timings.readback.as_secs_f64() * 1e3
+    );
+}
+
+fn info() -> AnyResult<()> {
+    let instance = adapter::instance();
+    let adapters = adapter::enumerate(&instance);
+    println!("adapters found: {}", adapters.len());
+    for a in &adapters {
+        println!("  {}", adapter::describe(&a.get_info()));
+    }
+    let field = Field::new(backend_choice(None)?, FieldParams::default())?;
+    println!("auto backend:   {}", field.describe());
+    if let Some(note) = field.note() {
+        println!("note:           {note}");
+    }
+    match d3fields::gpu::GpuContext::new(d3fields::gpu::AdapterPreference::from_env_or_default()) {
+        Ok(ctx) => {
+            let l = &ctx.limits;
+            println!("gpu backend:    {}", adapter::describe(&ctx.info));
+            println!(
+                "  max_storage_buffer_binding_size      {}",
+                l.max_storage_buffer_binding_size
+            );
+            println!(
+                "  max_buffer_size                      {}",
+                l.max_buffer_size
+            );
+            println!(
+                "  max_compute_workgroups_per_dimension {}",
+                l.max_compute_workgroups_per_dimension
+            );
+            println!(
+                "  max_compute_invocations_per_workgroup {}",
+                l.max_compute_invocations_per_workgroup
+            );
+            println!(
+                "  float16 map storage                  {}",
+                if ctx.f16_maps { "yes" } else { "no" }
+            );
+        }
+        Err(e) => println!("gpu backend:    unavailable: {e}"),
+    }
+    Ok(())
+}
+
+fn run(cli: Cli) -> AnyResult<()> {
+    match cli.command {
+        Command::Info => info(),
+        Command::Query {
+            scene,
+            points,
+            common,
+            timings,
+        } => {
+            let want = parse_outputs(common.outputs.as_deref())?;
+            let points = read_points(&points)?;
+            let (_, frame, mut field, load_ms) = open(&scene, &common)?;
+            let up = field.upload(&frame)?.upload.as_secs_f64() * 1e3;
+            let want = want.available_in(field.info().expect("uploaded"));
+            let out = field.query(&points, want)?;
+            output::write_outputs(&common.out, &out, &[points.len()])?;
+            if timings {
+                print_timings(load_ms, up, &out);
+            }
+            Ok(())
+        }
+        Command::Grid {
+            scene,
+            lower,
+            upper,
+            step,
+            common,
+            timings,
+        } => {
+            let want = parse_outputs(common.outputs.as_deref())?;
+            let grid = VoxelGrid::new(lower, upper, step)?;
+            let (_, frame, mut field, load_ms) = open(&scene, &common)?;
+            let up = field.upload(&frame)?.upload.as_secs_f64() * 1e3;
+            let want = want.available_in(field.info().expect("uploaded"));
+            let bar = indicatif::ProgressBar::new(grid.len() as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cells {eta}")
+                    .expect("valid template"),
+            );
+            if grid.len() <= d3fields::field::GRID_SLAB_POINTS {
+                bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+            }
+            let out = field.query_grid(&grid, want, |done, _| bar.set_position(done as u64))?;
+            bar.finish_and_clear();
+            let shape = grid.shape();
+            output::write_outputs(&common.out, &out, &shape)?;
+            let meta = serde_json::json!({ "lower": lower.to_array(), "upper": upper.to_array(), "step": step, "shape": shape, "order": "x-major: index ix*ny*nz + iy*nz + iz, cell centres lower + step/2 + k*step" });
+            d3fields::scene::npy::write_atomic(
+                &common.out.join("grid.json"),
+                serde_json::to_string_pretty(&meta)?.as_bytes(),
+            )?;
+            if timings {
+                print_timings(load_ms, up, &out);
+            }
+            Ok(())
+        }
+        Command::Demo {
+            scene,
+            frame,
+            out,
+            step,
+            backend,
+        } => {
+            let options = DemoOptions {
+                scene,
+                frame,
+                out,
+                step,
+                backend: backend_choice(backend)?,
+            };
+            let report = demo::run(&options)?;
+            if let Some(note) = &report.note {
+                eprintln!("warning: {note}");
+            }
+            print!("{report}");
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let mut msg = format!("error: {e}");
+            let mut source = e.source();
+            while let Some(s) = source {
+                let text = s.to_string();
+                if !msg.contains(&text) {
+                    msg.push_str(&format!(": {text}"));
+                }
+                source = s.source();
+            }
+            eprintln!("{msg}");
+            ExitCode::FAILURE
+        }
+    }
+}

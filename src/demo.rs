@@ -1,0 +1,225 @@
+//! The main job on a scene (by default the bundled `data/tabletop`): fuse a frame, evaluate a
+//! grid over the workspace, extract the surface points, and write them as PLY point clouds
+//! coloured by fused RGB and by a PCA projection of the fused descriptors.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use glam::Vec3;
+
+use crate::field::{BackendChoice, Field, FieldParams, Outputs, Projection, VoxelGrid};
+use crate::output;
+use crate::scene::{Scene, Workspace};
+
+/// Demo settings.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// The scene folder.
+    pub scene: PathBuf,
+    /// The frame.
+    pub frame: usize,
+    /// Where the files go.
+    pub out: PathBuf,
+    /// The backend.
+    pub backend: BackendChoice,
+    /// Grid step in metres.
+    pub step: f32,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        Self {
+            scene: PathBuf::from("data/tabletop"),
+            frame: 0,
+            out: PathBuf::from("out/demo"),
+            backend: BackendChoice::Auto,
+            step: 0.004,
+        }
+    }
+}
+
+/// What the demo did.
+#[derive(Debug, Clone)]
+pub struct DemoReport {
+    /// Backend and adapter.
+    pub backend: String,
+    /// Why the backend differs from the one asked for, if it does.
+    pub note: Option<String>,
+    /// Views and descriptor width.
+    pub views: usize,
+    /// Descriptor channels (0 when none).
+    pub feature_channels: usize,
+    /// Grid shape.
+    pub grid: [usize; 3],
+    /// Surface points found.
+    pub surface_points: usize,
+    /// Time to read the frame.
+    pub load: Duration,
+    /// Time to upload it.
+    pub upload: Duration,
+    /// Time to evaluate the grid.
+    pub grid_time: Duration,
+    /// Time to query descriptors at the surface.
+    pub surface_time: Duration,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+}
+
+impl std::fmt::Display for DemoReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        writeln!(f, "backend   {}", self.backend)?;
+        writeln!(
+            f,
+            "frame     {} views, {} descriptor channels",
+            self.views, self.feature_channels
+        )?;
+        let cells: usize = self.grid.iter().product();
+        writeln!(
+            f,
+            "grid      {}×{}×{} = {} cells in {:.1} ms ({:.2} M points/s)",
+            self.grid[0],
+            self.grid[1],
+            self.grid[2],
+            cells,
+            ms(self.grid_time),
+            cells as f64 / self.grid_time.as_secs_f64() / 1e6
+        )?;
+        writeln!(
+            f,
+            "surface   {} points, descriptors fused in {:.1} ms",
+            self.surface_points,
+            ms(self.surface_time)
+        )?;
+        writeln!(
+            f,
+            "times     load {:.1} ms, upload {:.1} ms",
+            ms(self.load),
+            ms(self.upload)
+        )?;
+        for file in &self.files {
+            writeln!(f, "wrote     {}", file.display())?;
+        }
+        Ok(())
+    }
+}
+
+/// Errors of the demo: any layer's.
+pub type DemoError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Runs the demo.
+pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
+    let t = Instant::now();
+    let scene = Scene::open(&options.scene)?;
+    let frame = scene.frame(options.frame)?;
+    let load = t.elapsed();
+    let workspace = scene.config().workspace.unwrap_or(Workspace {
+        min: Vec3::new(-0.35, -0.35, -0.02),
+        max: Vec3::new(0.35, 0.35, 0.25),
+    });
+    let params = FieldParams {
+        mu: scene.config().mu.unwrap_or(crate::field::DEFAULT_MU),
+        ..Default::default()
+    };
+    let mut field = Field::new(options.backend, params)?;
+    let upload = field.upload(&frame)?.upload;
+
+    let grid = VoxelGrid::new(workspace.min, workspace.max, options.step)?;
+    let want = Outputs {
+        color: frame.has_color(),
+        ..Outputs::GEOMETRY
+    };
+    let t = Instant::now();
+    let g = field.query_grid(&grid, want, |_, _| {})?;
+    let grid_time = t.elapsed();
+    let (dist, valid) = (
+        g.dist.as_ref().expect("asked"),
+        g.valid.as_ref().expect("asked"),
+    );
+    // A cell centre is on the surface when the zero level passes within half a cell of it.
+    let threshold = 0.5 * options.step;
+    let surface: Vec<usize> = (0..grid.len())
+        .filter(|&i| valid[i] && dist[i].abs() < threshold)
+        .collect();
+    let points: Vec<Vec3> = surface.iter().map(|&i| grid.point(i)).collect();
+
+    std::fs::create_dir_all(&options.out)
+        .map_err(|e| crate::scene::SceneError::io(&options.out, e))?;
+    let mut files = Vec::new();
+    let mut write = |name: &str, colors: Vec<[u8; 3]>| -> Result<(), DemoError> {
+        let path = options.out.join(name);
+        output::write_ply(&path, &points, &colors)?;
+        files.push(path);
+        Ok(())
+    };
+    if let Some(c) = &g.color {
+        write(
+            "surface_rgb.ply",
+            surface
+                .iter()
+                .map(|&i| output::to_rgb8(&c[i * 3..i * 3 + 3]))
+                .collect(),
+        )?;
+    }
+    let mut surface_time = Duration::ZERO;
+    let mut feature_channels = 0;
+    if let Some(c) = frame.feature_channels() {
+        feature_channels = c;
+        // Fuse the descriptors projected to 3 PCA components (exact by linearity), then min-max
+        // normalise each component over the surface.
+        let pca = Projection::pca(&frame, 3)?;
+        field.upload_projected(&frame, Some(&pca))?;
+        let t = Instant::now();
+        let f = field.query(
+            &points,
+            Outputs {
+                features: true,
+                ..Default::default()
+            },
+        )?;
+        surface_time = t.elapsed();
+        let f = f.features.expect("asked");
+        write("surface_pca.ply", pca_colors(&f, 3))?;
+    }
+    Ok(DemoReport {
+        backend: field.describe(),
+        note: field.note().map(str::to_string),
+        views: frame.views().len(),
+        feature_channels,
+        grid: grid.shape(),
+        surface_points: points.len(),
+        load,
+        upload,
+        grid_time,
+        surface_time,
+        files,
+    })
+}
+
+/// Min-max normalises each of the first three components over all rows into RGB bytes.
+pub fn pca_colors(values: &[f32], channels: usize) -> Vec<[u8; 3]> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for row in values.chunks_exact(channels) {
+        for k in 0..3.min(channels) {
+            lo[k] = lo[k].min(row[k]);
+            hi[k] = hi[k].max(row[k]);
+        }
+    }
+    values
+        .chunks_exact(channels)
+        .map(|row| {
+            [0, 1, 2].map(|k| {
+                if k >= channels || hi[k] <= lo[k] {
+                    return 128;
+                }
+                ((row[k] - lo[k]) / (hi[k] - lo[k]) * 255.0).round() as u8
+            })
+        })
+        .collect()
+}
+
+/// The default scene path relative to the current folder, for messages.
+pub fn default_scene() -> &'static Path {
+    Path::new("data/tabletop")
+}

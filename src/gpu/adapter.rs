@@ -1,0 +1,98 @@
+//! Adapter choice: an explicit preference with an environment override (`D3F_ADAPTER`), and an
+//! error that lists every adapter found when none matches.
+
+use super::GpuError;
+
+/// Which adapters the GPU backend accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AdapterPreference {
+    /// A discrete or integrated GPU only.
+    Hardware,
+    /// A software (CPU) adapter only, such as Mesa's lavapipe.
+    Software,
+    /// A hardware GPU when present, else a software adapter.
+    Any,
+}
+
+impl AdapterPreference {
+    /// `D3F_ADAPTER` (`hardware`, `software` or `any`), else `Any`.
+    pub fn from_env_or_default() -> Self {
+        match std::env::var("D3F_ADAPTER")
+            .unwrap_or_default()
+            .to_ascii_lowercase()
+            .as_str()
+        {
+            "hardware" | "gpu" => Self::Hardware,
+            "software" | "cpu" => Self::Software,
+            _ => Self::Any,
+        }
+    }
+}
+
+/// One line per adapter: name, type, backend, driver.
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.device_type, info.backend, info.driver, info.driver_info
+    )
+}
+
+/// A new instance over every native backend (the `WGPU_BACKEND` variable narrows it).
+pub fn instance() -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+/// Every adapter the instance can see.
+pub fn enumerate(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+}
+
+fn is_hardware(info: &wgpu::AdapterInfo) -> bool {
+    matches!(
+        info.device_type,
+        wgpu::DeviceType::DiscreteGpu
+            | wgpu::DeviceType::IntegratedGpu
+            | wgpu::DeviceType::VirtualGpu
+    )
+}
+
+/// The best adapter for `preference`: discrete before integrated before virtual, Vulkan or the
+/// platform's native backend before others.
+pub fn choose(
+    instance: &wgpu::Instance,
+    preference: AdapterPreference,
+) -> Result<wgpu::Adapter, GpuError> {
+    let adapters = enumerate(instance);
+    let rank = |a: &wgpu::Adapter| {
+        let info = a.get_info();
+        let kind = match info.device_type {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu => 2,
+            wgpu::DeviceType::Cpu => 3,
+            wgpu::DeviceType::Other => 4,
+        };
+        let backend = if matches!(
+            info.backend,
+            wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12
+        ) {
+            0
+        } else {
+            1
+        };
+        (kind, backend)
+    };
+    let found: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
+    adapters
+        .into_iter()
+        .filter(|a| {
+            let info = a.get_info();
+            match preference {
+                AdapterPreference::Hardware => is_hardware(&info),
+                AdapterPreference::Software => info.device_type == wgpu::DeviceType::Cpu,
+                AdapterPreference::Any => true,
+            }
+        })
+        .min_by_key(rank)
+        .ok_or(GpuError::NoAdapter { preference, found })
+}

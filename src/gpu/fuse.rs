@@ -1,0 +1,746 @@
+//! Host side of `shaders/fuse.wgsl`: the frame's device buffers, chunking by the adapter's
+//! limits, and one recording and one submission per chunk.
+
+use std::ops::Range;
+use std::time::Instant;
+
+use glam::Vec3;
+use wgpu::util::DeviceExt;
+
+use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta};
+use super::project_maps::ProjectKernel;
+use super::shaders::FUSE;
+use super::{GpuContext, GpuError};
+use crate::field::{
+    FieldParams, FrameInfo, Normalization, OutputSlices, Projection, QueryTimings, EPS,
+};
+use crate::frame::{AttributeMap, Frame};
+
+/// Most points in one chunk whatever the limits allow: bounds staging memory per submission.
+const MAX_CHUNK_POINTS: usize = 1 << 20;
+
+/// Which attribute set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SetKind {
+    Features,
+    Instance,
+    Color,
+}
+
+/// Which output a staging buffer holds.
+#[derive(Debug, Clone, Copy)]
+enum Read {
+    Dist,
+    Valid,
+    Set(usize),
+}
+
+impl SetKind {
+    fn label(self, what: &str) -> &'static str {
+        match (self, what) {
+            (SetKind::Features, "out") => "features out",
+            (SetKind::Instance, "out") => "instance out",
+            (SetKind::Color, "out") => "color out",
+            (SetKind::Features, _) => "features staging",
+            (SetKind::Instance, _) => "instance staging",
+            (SetKind::Color, _) => "color staging",
+        }
+    }
+}
+
+/// Views `[begin, end)` whose maps share one buffer (one storage binding).
+#[derive(Debug)]
+struct MapGroup {
+    views: Range<u32>,
+    maps: wgpu::Buffer,
+    meta: wgpu::Buffer,
+    params: wgpu::Buffer,
+}
+
+/// One attribute set (descriptors, instance one-hot or colour) on the device, pair-packed.
+#[derive(Debug)]
+struct GpuAttrSet {
+    kind: SetKind,
+    channels: usize,
+    pairs: u32,
+    f16: bool,
+    groups: Vec<MapGroup>,
+}
+
+/// A frame on the device.
+#[derive(Debug)]
+pub struct GpuFrame {
+    n_views: u32,
+    cameras: wgpu::Buffer,
+    depth: wgpu::Buffer,
+    sets: Vec<GpuAttrSet>,
+    info: FrameInfo,
+}
+
+/// Per-query options.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct QueryOptions {
+    /// Cap on points per chunk.
+    pub max_chunk_points: Option<usize>,
+    /// Fill device outputs with NaN before each chunk.
+    pub sentinel_prefill: bool,
+}
+
+/// Buffers reused across queries, grown on demand.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    buffers: Vec<(&'static str, wgpu::Buffer)>,
+}
+
+impl Scratch {
+    fn get(
+        &mut self,
+        ctx: &GpuContext,
+        label: &'static str,
+        size: u64,
+        usage: wgpu::BufferUsages,
+    ) -> wgpu::Buffer {
+        let size = size.max(16).next_multiple_of(16);
+        if let Some((_, b)) = self
+            .buffers
+            .iter()
+            .find(|(l, b)| *l == label && b.size() >= size)
+        {
+            return b.clone();
+        }
+        self.buffers.retain(|(l, _)| *l != label);
+        let b = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage,
+            mapped_at_creation: false,
+        });
+        self.buffers.push((label, b.clone()));
+        b
+    }
+}
+
+/// Workgroups `(x, y)` covering `threads` threads in groups of `wg`, with x at most `max_dim`.
+pub fn dispatch_2d(threads: u64, wg: u64, max_dim: u64) -> (u64, u64) {
+    let groups = threads.div_ceil(wg).max(1);
+    let x = groups.min(max_dim);
+    (x, groups.div_ceil(x))
+}
+
+/// Points per chunk so that every binding fits the adapter's largest storage binding and every
+/// dispatch its workgroup limits.
+pub fn chunk_points(
+    limits: &wgpu::Limits,
+    n_views: u32,
+    max_pairs: u32,
+    wg: u32,
+    cap: Option<usize>,
+) -> usize {
+    let binding = limits
+        .max_storage_buffer_binding_size
+        .min(limits.max_buffer_size);
+    let per_point = (n_views as u64 * 16).max(max_pairs as u64 * 8).max(16);
+    let max_dim = limits.max_compute_workgroups_per_dimension as u64;
+    let by_binding = binding / per_point;
+    let by_geometry = max_dim * wg as u64;
+    let by_attributes = max_dim * max_dim * wg as u64 / max_pairs.max(1) as u64;
+    let m = by_binding
+        .min(by_geometry)
+        .min(by_attributes)
+        .min(MAX_CHUNK_POINTS as u64) as usize;
+    m.min(cap.unwrap_or(usize::MAX)).max(1)
+}
+
+fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
+    wgpu::BindGroupEntry {
+        binding,
+        resource: buffer.as_entire_binding(),
+    }
+}
+
+/// The geometry and attribute pipelines.
+#[derive(Debug)]
+pub struct FuseKernel {
+    geometry: wgpu::ComputePipeline,
+    attributes_f32: wgpu::ComputePipeline,
+    attributes_f16: wgpu::ComputePipeline,
+    geometry_params: wgpu::Buffer,
+}
+
+fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgpu::Buffer {
+    ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: size as u64,
+        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
+}
+
+/// Pair-packs one map: float32 pairs (8 bytes) or float16 pairs in a u32 (4 bytes), the last
+/// pair zero-padded when the channel count is odd.
+fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
+    let c = map.channels;
+    let pairs = c.div_ceil(2);
+    for cell in map.data.chunks_exact(c) {
+        for p in 0..pairs {
+            let a = cell[2 * p];
+            let b = if 2 * p + 1 < c { cell[2 * p + 1] } else { 0.0 };
+            if f16 {
+                let lo = half::f16::from_f32(a).to_bits() as u32;
+                let hi = half::f16::from_f32(b).to_bits() as u32;
+                out.extend_from_slice(&(lo | (hi << 16)).to_le_bytes());
+            } else {
+                out.extend_from_slice(&a.to_le_bytes());
+                out.extend_from_slice(&b.to_le_bytes());
+            }
+        }
+    }
+}
+
+impl FuseKernel {
+    /// Builds the pipelines.
+    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let mut p = FUSE.pipelines(
+            &ctx.device,
+            &["geometry", "attributes_f32", "attributes_f16"],
+        )?;
+        let attributes_f16 = p.pop().expect("three pipelines");
+        let attributes_f32 = p.pop().expect("three pipelines");
+        let geometry = p.pop().expect("three pipelines");
+        Ok(Self {
+            geometry,
+            attributes_f32,
+            attributes_f16,
+            geometry_params: uniform(
+                ctx,
+                "geometry params",
+                std::mem::size_of::<GeometryParams>(),
+            ),
+        })
+    }
+
+    /// Uploads a frame: cameras, depth, and each attribute set pair-packed (descriptors
+    /// projected on the device when a projection is given).
+    pub fn upload(
+        &self,
+        ctx: &GpuContext,
+        project: &ProjectKernel,
+        frame: &Frame,
+        projection: Option<&Projection>,
+        store_f16: bool,
+    ) -> Result<GpuFrame, GpuError> {
+        ctx.scoped("uploading the frame", || {
+            let views = frame.views();
+            let mut cameras = Vec::with_capacity(views.len());
+            let mut depth: Vec<f32> = Vec::new();
+            for v in views {
+                cameras.push(GpuCamera::new(&v.camera, depth.len() as u32));
+                depth.extend_from_slice(&v.depth.data);
+            }
+            let init = |label, contents: &[u8]| {
+                ctx.device
+                    .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                        label: Some(label),
+                        contents,
+                        usage: wgpu::BufferUsages::STORAGE,
+                    })
+            };
+            if depth.len() as u64 * 4 > ctx.max_binding() {
+                return Err(GpuError::MapTooLarge {
+                    view: 0,
+                    what: "depth images (all views)",
+                    bytes: depth.len() as u64 * 4,
+                    limit: ctx.max_binding(),
+                });
+            }
+            let cameras_buf = init("cameras", bytemuck::cast_slice(&cameras));
+            let depth_buf = init("depth", bytemuck::cast_slice(&depth));
+            let mut sets = Vec::new();
+            if let Some(c) = frame.feature_channels() {
+                let maps: Vec<&AttributeMap> = views
+                    .iter()
+                    .map(|v| v.features.as_ref().expect("validated frame"))
+                    .collect();
+                sets.push(match projection {
+                    None => self.upload_set(ctx, SetKind::Features, &maps, c, store_f16)?,
+                    Some(p) => self.upload_projected(ctx, project, &maps, p)?,
+                });
+            }
+            if let Some(m) = frame.instance_channels() {
+                let one_hot: Vec<AttributeMap> = views
+                    .iter()
+                    .map(|v| v.mask.as_ref().expect("validated frame").one_hot(m))
+                    .collect();
+                sets.push(self.upload_set(
+                    ctx,
+                    SetKind::Instance,
+                    &one_hot.iter().collect::<Vec<_>>(),
+                    m,
+                    store_f16,
+                )?);
+            }
+            if frame.has_color() {
+                let maps: Vec<&AttributeMap> = views
+                    .iter()
+                    .map(|v| v.color.as_ref().expect("validated frame"))
+                    .collect();
+                sets.push(self.upload_set(ctx, SetKind::Color, &maps, 3, store_f16)?);
+            }
+            ctx.wait("uploading the frame")?;
+            Ok(GpuFrame {
+                n_views: views.len() as u32,
+                cameras: cameras_buf,
+                depth: depth_buf,
+                sets,
+                info: FrameInfo::of(frame, projection),
+            })
+        })
+    }
+
+    /// Groups views so each group's maps fit one binding.
+    fn group_views(
+        ctx: &GpuContext,
+        what: &'static str,
+        bytes: &[u64],
+    ) -> Result<Vec<Range<u32>>, GpuError> {
+        let limit = ctx.max_binding();
+        let mut groups = Vec::new();
+        let (mut begin, mut size) = (0u32, 0u64);
+        for (i, &b) in bytes.iter().enumerate() {
+            if b > limit {
+                return Err(GpuError::MapTooLarge {
+                    view: i,
+                    what,
+                    bytes: b,
+                    limit,
+                });
+            }
+            if size + b > limit {
+                groups.push(begin..i as u32);
+                (begin, size) = (i as u32, 0);
+            }
+            size += b;
+        }
+        groups.push(begin..bytes.len() as u32);
+        Ok(groups)
+    }
+
+    fn group(
+        &self,
+        ctx: &GpuContext,
+        views: Range<u32>,
+        maps: wgpu::Buffer,
+        meta: &[MapMeta],
+    ) -> MapGroup {
+        let meta = ctx
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("map meta"),
+                contents: bytemuck::cast_slice(meta),
+                usage: wgpu::BufferUsages::STORAGE,
+            });
+        MapGroup {
+            views,
+            maps,
+            meta,
+            params: uniform(
+                ctx,
+                "attribute params",
+                std::mem::size_of::<AttributeParams>(),
+            ),
+        }
+    }
+
+    fn upload_set(
+        &self,
+        ctx: &GpuContext,
+        kind: SetKind,
+        maps: &[&AttributeMap],
+        channels: usize,
+        f16: bool,
+    ) -> Result<GpuAttrSet, GpuError> {
+        let pairs = channels.div_ceil(2);
+        let pair_bytes = if f16 { 4 } else { 8 };
+        let bytes: Vec<u64> = maps
+            .iter()
+            .map(|m| (m.width as u64 * m.height as u64) * (pairs * pair_bytes) as u64)
+            .collect();
+        let what = match kind {
+            SetKind::Features => "descriptor map",
+            SetKind::Instance => "instance one-hot map",
+            SetKind::Color => "colour image",
+        };
+        let mut groups = Vec::new();
+        for range in Self::group_views(ctx, what, &bytes)? {
+            let mut data = Vec::new();
+            let mut meta = vec![
+                MapMeta {
+                    width: 0,
+                    height: 0,
+                    offset: 0,
+                    pad: 0
+                };
+                maps.len()
+            ];
+            for i in range.clone() {
+                let m = maps[i as usize];
+                meta[i as usize] = MapMeta {
+                    width: m.width,
+                    height: m.height,
+                    offset: (data.len() / pair_bytes) as u32,
+                    pad: 0,
+                };
+                pack(m, f16, &mut data);
+            }
+            let buffer = ctx
+                .device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(what),
+                    contents: &data,
+                    usage: wgpu::BufferUsages::STORAGE,
+                });
+            groups.push(self.group(ctx, range, buffer, &meta));
+        }
+        Ok(GpuAttrSet {
+            kind,
+            channels,
+            pairs: pairs as u32,
+            f16,
+            groups,
+        })
+    }
+
+    fn upload_projected(
+        &self,
+        ctx: &GpuContext,
+        project: &ProjectKernel,
+        maps: &[&AttributeMap],
+        p: &Projection,
+    ) -> Result<GpuAttrSet, GpuError> {
+        let k = p.out_channels();
+        let pairs = k.div_ceil(2);
+        let bytes: Vec<u64> = maps
+            .iter()
+            .map(|m| (m.width as u64 * m.height as u64) * (pairs * 8) as u64)
+            .collect();
+        let mut groups = Vec::new();
+        for range in Self::group_views(ctx, "projected descriptor map", &bytes)? {
+            let total: u64 = range.clone().map(|i| bytes[i as usize]).sum();
+            let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("projected descriptor maps"),
+                size: total.max(16),
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let mut meta = vec![
+                MapMeta {
+                    width: 0,
+                    height: 0,
+                    offset: 0,
+                    pad: 0
+                };
+                maps.len()
+            ];
+            let mut offset = 0u64;
+            for i in range.clone() {
+                let m = maps[i as usize];
+                meta[i as usize] = MapMeta {
+                    width: m.width,
+                    height: m.height,
+                    offset: (offset / 8) as u32,
+                    pad: 0,
+                };
+                project.project_into(ctx, &m.data, p, &buffer, offset)?;
+                offset += bytes[i as usize];
+            }
+            groups.push(self.group(ctx, range, buffer, &meta));
+        }
+        Ok(GpuAttrSet {
+            kind: SetKind::Features,
+            channels: k,
+            pairs: pairs as u32,
+            f16: false,
+            groups,
+        })
+    }
+
+    /// Fuses `points` into `out`, chunk by chunk.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the backend's state, split so each part is borrowed on its own"
+    )]
+    pub fn query(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        points: &[Vec3],
+        params: &FieldParams,
+        mut out: OutputSlices<'_>,
+        options: QueryOptions,
+    ) -> Result<QueryTimings, GpuError> {
+        let mut timings = QueryTimings::default();
+        let wanted: Vec<&GpuAttrSet> = frame
+            .sets
+            .iter()
+            .filter(|s| match s.kind {
+                SetKind::Features => out.features.is_some(),
+                SetKind::Instance => out.instance.is_some(),
+                SetKind::Color => out.color.is_some(),
+            })
+            .collect();
+        let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
+        let wg = FUSE.workgroup_width("geometry");
+        let chunk = chunk_points(
+            &ctx.limits,
+            frame.n_views,
+            max_pairs,
+            wg,
+            options.max_chunk_points,
+        );
+        let mut start = 0;
+        while start < points.len() {
+            let m = chunk.min(points.len() - start);
+            let slices = out.split_rows(m, &frame.info);
+            timings += ctx.scoped("fusing points", || {
+                self.run_chunk(
+                    ctx,
+                    frame,
+                    scratch,
+                    &points[start..start + m],
+                    params,
+                    &wanted,
+                    slices,
+                    options,
+                )
+            })?;
+            start += m;
+        }
+        Ok(timings)
+    }
+
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "one chunk of `query`, with its state passed through"
+    )]
+    fn run_chunk(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        points: &[Vec3],
+        params: &FieldParams,
+        wanted: &[&GpuAttrSet],
+        mut out: OutputSlices<'_>,
+        options: QueryOptions,
+    ) -> Result<QueryTimings, GpuError> {
+        use wgpu::BufferUsages as U;
+        let start = Instant::now();
+        let m = points.len() as u64;
+        let nv = frame.n_views as u64;
+        let wg = FUSE.workgroup_width("attributes_f32") as u64;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
+        let staging_usage = U::MAP_READ | U::COPY_DST;
+
+        let points_buf = scratch.get(ctx, "points", m * 16, U::STORAGE | U::COPY_DST);
+        let taps = scratch.get(ctx, "taps", m * nv * 16, U::STORAGE);
+        let dist = scratch.get(ctx, "dist", m * 4, storage);
+        let valid = scratch.get(ctx, "valid", m * 4, storage);
+        let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
+        ctx.queue
+            .write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
+        let gp = GeometryParams {
+            n_points: m as u32,
+            n_views: nv as u32,
+            mu: params.mu,
+            eps: EPS,
+            far: params.far,
+            normalized: (params.normalization == Normalization::Weighted) as u32,
+            pad: [0; 2],
+        };
+        ctx.queue
+            .write_buffer(&self.geometry_params, 0, bytemuck::bytes_of(&gp));
+        let sentinel = |buf: &wgpu::Buffer, bytes: u64| {
+            if options.sentinel_prefill {
+                ctx.queue
+                    .write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
+            }
+        };
+        sentinel(&dist, m * 4);
+        sentinel(&valid, m * 4);
+
+        let geometry_bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("geometry"),
+            layout: &self.geometry.get_bind_group_layout(0),
+            entries: &[
+                entry(0, &self.geometry_params),
+                entry(1, &frame.cameras),
+                entry(2, &frame.depth),
+                entry(3, &points_buf),
+                entry(4, &taps),
+                entry(5, &dist),
+                entry(6, &valid),
+            ],
+        });
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.geometry);
+            pass.set_bind_group(0, &geometry_bind, &[]);
+            pass.dispatch_workgroups(
+                m.div_ceil(FUSE.workgroup_width("geometry") as u64) as u32,
+                1,
+                1,
+            );
+        }
+        let outs: Vec<wgpu::Buffer> = wanted
+            .iter()
+            .map(|set| {
+                scratch.get(
+                    ctx,
+                    set.kind.label("out"),
+                    m * set.pairs as u64 * 8,
+                    storage,
+                )
+            })
+            .collect();
+        for (set, out_buf) in wanted.iter().zip(&outs) {
+            sentinel(out_buf, m * set.pairs as u64 * 8);
+            let threads = m * set.pairs as u64;
+            let (x, y) = dispatch_2d(threads, wg, max_dim);
+            let pipeline = if set.f16 {
+                &self.attributes_f16
+            } else {
+                &self.attributes_f32
+            };
+            for (g, group) in set.groups.iter().enumerate() {
+                let ap = AttributeParams {
+                    n_points: m as u32,
+                    n_views: nv as u32,
+                    pairs: set.pairs,
+                    view_begin: group.views.start,
+                    view_end: group.views.end,
+                    accumulate: (g > 0) as u32,
+                    row_threads: (x * wg) as u32,
+                    pad: 0,
+                };
+                ctx.queue
+                    .write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("attributes"),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &group.params),
+                        entry(1, &frame.cameras),
+                        entry(2, &group.meta),
+                        entry(3, &taps),
+                        entry(4, out_buf),
+                        entry(if set.f16 { 6 } else { 5 }, &group.maps),
+                    ],
+                });
+                let mut pass = encoder.begin_compute_pass(&Default::default());
+                pass.set_pipeline(pipeline);
+                pass.set_bind_group(0, &bind, &[]);
+                pass.dispatch_workgroups(x as u32, y as u32, 1);
+            }
+        }
+        // What to read back: (which output, staging buffer, bytes).
+        let mut reads: Vec<(Read, wgpu::Buffer, u64)> = Vec::new();
+        let mut copy = |what: Read, label: &'static str, src: &wgpu::Buffer, bytes: u64| {
+            let staging = scratch.get(ctx, label, bytes, staging_usage);
+            encoder.copy_buffer_to_buffer(src, 0, &staging, 0, Some(bytes));
+            reads.push((what, staging, bytes));
+        };
+        if out.dist.is_some() {
+            copy(Read::Dist, "dist staging", &dist, m * 4);
+        }
+        if out.valid.is_some() {
+            copy(Read::Valid, "valid staging", &valid, m * 4);
+        }
+        for (i, (set, out_buf)) in wanted.iter().zip(&outs).enumerate() {
+            copy(
+                Read::Set(i),
+                set.kind.label("staging"),
+                out_buf,
+                m * set.pairs as u64 * 8,
+            );
+        }
+        ctx.queue.submit([encoder.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        for (i, (_, staging, bytes)) in reads.iter().enumerate() {
+            let tx = tx.clone();
+            staging.map_async(wgpu::MapMode::Read, 0..*bytes, move |r| {
+                let _ = tx.send((i, r));
+            });
+        }
+        ctx.wait("waiting for the fusion kernels")?;
+        for _ in 0..reads.len() {
+            let (_, r) = rx.recv().map_err(|e| GpuError::Operation {
+                during: "mapping results",
+                message: e.to_string(),
+            })?;
+            r.map_err(|e| GpuError::Operation {
+                during: "mapping results",
+                message: e.to_string(),
+            })?;
+        }
+        let fused = start.elapsed();
+
+        let readback_start = Instant::now();
+        for (what, staging, bytes) in &reads {
+            let view = staging
+                .get_mapped_range(0..*bytes)
+                .map_err(|e| GpuError::Operation {
+                    during: "reading results",
+                    message: e.to_string(),
+                })?;
+            match *what {
+                Read::Dist => out
+                    .dist
+                    .as_deref_mut()
+                    .expect("asked")
+                    .copy_from_slice(bytemuck::cast_slice(&view)),
+                Read::Valid => {
+                    let flags: &[u32] = bytemuck::cast_slice(&view);
+                    if let Some(bad) = flags.iter().position(|&f| f > 1) {
+                        return Err(GpuError::Operation {
+                            during: "reading results",
+                            message: format!("the geometry kernel left valid[{bad}] unwritten"),
+                        });
+                    }
+                    out.valid
+                        .as_deref_mut()
+                        .expect("asked")
+                        .iter_mut()
+                        .zip(flags)
+                        .for_each(|(o, &f)| *o = f == 1);
+                }
+                Read::Set(i) => {
+                    let set = wanted[i];
+                    let dest = match set.kind {
+                        SetKind::Features => out.features.as_deref_mut(),
+                        SetKind::Instance => out.instance.as_deref_mut(),
+                        SetKind::Color => out.color.as_deref_mut(),
+                    }
+                    .expect("asked");
+                    let values: &[f32] = bytemuck::cast_slice(&view);
+                    let (c, stride) = (set.channels, set.pairs as usize * 2);
+                    if c == stride {
+                        dest.copy_from_slice(values);
+                    } else {
+                        dest.chunks_exact_mut(c)
+                            .zip(values.chunks_exact(stride))
+                            .for_each(|(d, s)| d.copy_from_slice(&s[..c]));
+                    }
+                }
+            }
+            drop(view);
+            staging.unmap();
+        }
+        Ok(QueryTimings {
+            fuse: fused,
+            readback: readback_start.elapsed(),
+        })
+    }
+}

@@ -1,0 +1,135 @@
+//! Host mirrors of the WGSL structs. Each must match its shader struct field for field; the
+//! test below checks size and alignment against naga's own layout of the shaders.
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::camera::Camera;
+
+/// Must match `Camera` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GpuCamera {
+    /// Rows of `[R | t]`.
+    pub rows: [[f32; 4]; 3],
+    /// `[fx, fy, cx, cy]`.
+    pub intrinsics: [f32; 4],
+    /// Image width, height, offset of the view's depth in the depth buffer, unused.
+    pub size: [u32; 4],
+}
+
+impl GpuCamera {
+    /// The mirror of `camera`, its depth starting at `depth_offset`.
+    pub fn new(camera: &Camera, depth_offset: u32) -> Self {
+        Self {
+            rows: camera.rows().map(|r| r.to_array()),
+            intrinsics: camera.intrinsics().to_array(),
+            size: [camera.width(), camera.height(), depth_offset, 0],
+        }
+    }
+}
+
+/// Must match `GeometryParams` in `shaders/fuse.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GeometryParams {
+    /// Points in this chunk.
+    pub n_points: u32,
+    /// Views.
+    pub n_views: u32,
+    /// Truncation.
+    pub mu: f32,
+    /// Denominator epsilon.
+    pub eps: f32,
+    /// Distance of unseen points.
+    pub far: f32,
+    /// 1 for the `Σ v w` denominator.
+    pub normalized: u32,
+    /// Padding.
+    pub pad: [u32; 2],
+}
+
+/// Must match `AttributeParams` in `shaders/fuse.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct AttributeParams {
+    /// Points in this chunk.
+    pub n_points: u32,
+    /// Views (the tap record stride).
+    pub n_views: u32,
+    /// Channel pairs per cell.
+    pub pairs: u32,
+    /// First view of this map group.
+    pub view_begin: u32,
+    /// One past its last view.
+    pub view_end: u32,
+    /// 1 to add to the output (every group after the first).
+    pub accumulate: u32,
+    /// Threads per dispatch row.
+    pub row_threads: u32,
+    /// Padding.
+    pub pad: u32,
+}
+
+/// Must match `MapMeta` in `shaders/fuse.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct MapMeta {
+    /// Cells per row.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// First pair of the map in its group buffer.
+    pub offset: u32,
+    /// Padding.
+    pub pad: u32,
+}
+
+/// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct ProjectParams {
+    /// Cells in this chunk.
+    pub n_cells: u32,
+    /// C.
+    pub in_channels: u32,
+    /// k.
+    pub out_channels: u32,
+    /// k rounded up to even.
+    pub out_stride: u32,
+    /// Threads per dispatch row.
+    pub row_threads: u32,
+    /// Padding.
+    pub pad: [u32; 3],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::shaders::STRUCT_LAYOUTS;
+
+    fn check<T>(shader: &str, name: &str) {
+        let layout = STRUCT_LAYOUTS
+            .iter()
+            .find(|l| l.shader == shader && l.name == name)
+            .unwrap_or_else(|| panic!("shaders/{shader}.wgsl declares no struct {name}"));
+        assert_eq!(
+            std::mem::size_of::<T>(),
+            layout.size as usize,
+            "size of {name} differs from shaders/{shader}.wgsl"
+        );
+        assert!(
+            layout.align as usize % std::mem::align_of::<T>() == 0,
+            "alignment of {name}"
+        );
+    }
+
+    #[test]
+    fn host_mirrors_match_shader_layouts() {
+        check::<GpuCamera>("fuse", "Camera");
+        check::<GpuCamera>("project_maps", "Camera");
+        check::<GeometryParams>("fuse", "GeometryParams");
+        check::<AttributeParams>("fuse", "AttributeParams");
+        check::<MapMeta>("fuse", "MapMeta");
+        check::<ProjectParams>("project_maps", "ProjectParams");
+    }
+}

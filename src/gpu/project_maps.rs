@@ -1,0 +1,134 @@
+//! Host side of `shaders/project_maps.wgsl`: projects each view's descriptor map C → k on the
+//! device, writing straight into the frame's pair-packed attribute buffer.
+
+use wgpu::util::DeviceExt;
+
+use super::layout::ProjectParams;
+use super::shaders::PROJECT_MAPS;
+use super::{GpuContext, GpuError};
+use crate::field::Projection;
+
+/// The projection pipeline.
+#[derive(Debug)]
+pub struct ProjectKernel {
+    pipeline: wgpu::ComputePipeline,
+    params: wgpu::Buffer,
+}
+
+impl ProjectKernel {
+    /// Builds the pipeline.
+    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let pipeline = PROJECT_MAPS.pipelines(&ctx.device, &["project"])?.remove(0);
+        let params = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("project params"),
+            size: std::mem::size_of::<ProjectParams>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(Self { pipeline, params })
+    }
+
+    /// Projects `cells` (row-major `n × C`) and writes `n × stride` floats (k rounded up to even,
+    /// padding zero) into `dest` at byte offset `dest_offset`. Splits the cells into chunks that
+    /// fit one binding and one dispatch; each chunk is one submission.
+    pub fn project_into(
+        &self,
+        ctx: &GpuContext,
+        cells: &[f32],
+        projection: &Projection,
+        dest: &wgpu::Buffer,
+        dest_offset: u64,
+    ) -> Result<(), GpuError> {
+        let (c, k) = (projection.in_channels(), projection.out_channels());
+        let stride = k.next_multiple_of(2);
+        let n = cells.len() / c;
+        let wg = PROJECT_MAPS.workgroup_width("project") as u64;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let binding = ctx.max_binding();
+        let per_chunk = (binding / (c.max(stride) as u64 * 4))
+            .min(max_dim * max_dim * wg / stride as u64)
+            .min(1 << 20)
+            .max(1) as usize;
+        let matrix = ctx
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("projection matrix"),
+                contents: bytemuck::cast_slice(projection.matrix()),
+                usage: wgpu::BufferUsages::STORAGE,
+            });
+        let chunk_cells = per_chunk.min(n);
+        let input = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("projection input"),
+            size: (chunk_cells * c * 4).max(16) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let output = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("projection output"),
+            size: (chunk_cells * stride * 4).max(16) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("project"),
+            layout: &self.pipeline.get_bind_group_layout(0),
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: self.params.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: input.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: matrix.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 3,
+                    resource: output.as_entire_binding(),
+                },
+            ],
+        });
+        let mut start = 0;
+        while start < n {
+            let m = chunk_cells.min(n - start);
+            let threads = (m * stride) as u64;
+            let (x, y) = super::fuse::dispatch_2d(threads, wg, max_dim);
+            let p = ProjectParams {
+                n_cells: m as u32,
+                in_channels: c as u32,
+                out_channels: k as u32,
+                out_stride: stride as u32,
+                row_threads: (x * wg) as u32,
+                pad: [0; 3],
+            };
+            ctx.queue
+                .write_buffer(&self.params, 0, bytemuck::bytes_of(&p));
+            ctx.queue.write_buffer(
+                &input,
+                0,
+                bytemuck::cast_slice(&cells[start * c..(start + m) * c]),
+            );
+            let mut encoder = ctx.device.create_command_encoder(&Default::default());
+            {
+                let mut pass = encoder.begin_compute_pass(&Default::default());
+                pass.set_pipeline(&self.pipeline);
+                pass.set_bind_group(0, &bind, &[]);
+                pass.dispatch_workgroups(x as u32, y as u32, 1);
+            }
+            encoder.copy_buffer_to_buffer(
+                &output,
+                0,
+                dest,
+                dest_offset + (start * stride * 4) as u64,
+                Some(threads * 4),
+            );
+            ctx.queue.submit([encoder.finish()]);
+            ctx.wait("projecting descriptor maps")?;
+            start += m;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,517 @@
+//! Scenes on disk (SPEC §7): the public pipeline's layout (camera parameters, extrinsics,
+//! colour, depth) plus the extensions (descriptor maps, instance masks). Loading validates
+//! everything and every error names the file and the problem.
+//!
+//! ```text
+//! SCENE/scene.json                          optional: workspace, mu, queries, depth_unit_m
+//! SCENE/camera_{i}/camera_params.npy        [fx, fy, cx, cy]
+//! SCENE/camera_{i}/camera_extrinsics.npy    4×4 world → camera
+//! SCENE/camera_{i}/color/{t}.png            8-bit colour
+//! SCENE/camera_{i}/depth/{t}.png            16-bit, millimetres, 0 = no reading
+//! SCENE/camera_{i}/features/{t}.npy         (h, w, C) float16 or float32
+//! SCENE/camera_{i}/masks/{t}.png + {t}.json instance labels and their detections
+//! ```
+//! Anything else in the folder (a `goal/`, `truth.json`) is ignored.
+
+pub mod npy;
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use serde::Deserialize;
+
+use crate::camera::{Camera, GeometryError, Intrinsics};
+use crate::frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
+use npy::NpyArray;
+
+/// Why a scene could not be loaded; each variant names the file.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SceneError {
+    /// The file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file's content is malformed.
+    #[error("{}: {problem}", path.display())]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+    /// A camera description is invalid.
+    #[error("{}: {source}", path.display())]
+    Geometry {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        source: GeometryError,
+    },
+    /// The views are inconsistent with each other.
+    #[error("{}: {source}", path.display())]
+    Frame {
+        /// The file of the offending view.
+        path: PathBuf,
+        /// What is wrong.
+        source: FrameError,
+    },
+    /// The folder has no `camera_0`.
+    #[error("{}: no camera_0/ folder: a scene needs at least one camera", path.display())]
+    NoCameras {
+        /// The scene folder.
+        path: PathBuf,
+    },
+    /// The requested frame is not in every camera.
+    #[error("{}: frame {t} has no depth image in every camera (frames found: {available:?})", path.display())]
+    NoFrame {
+        /// The scene folder.
+        path: PathBuf,
+        /// The requested frame.
+        t: usize,
+        /// Frames present in every camera.
+        available: Vec<usize>,
+    },
+}
+
+impl SceneError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn format(path: &Path, problem: impl Into<String>) -> Self {
+        Self::Format {
+            path: path.to_path_buf(),
+            problem: problem.into(),
+        }
+    }
+}
+
+/// The workspace box, in world coordinates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Workspace {
+    /// Lower corner.
+    pub min: Vec3,
+    /// Upper corner.
+    pub max: Vec3,
+}
+
+/// The optional `scene.json`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneConfig {
+    /// The workspace box.
+    pub workspace: Option<Workspace>,
+    /// Truncation distance suggested for this scene.
+    pub mu: Option<f32>,
+    /// Text queries (object labels) in their preferred order.
+    pub queries: Vec<String>,
+    /// Metres per depth unit (default 0.001: millimetres).
+    pub depth_unit_m: f32,
+}
+
+#[derive(Deserialize)]
+struct RawConfig {
+    workspace: Option<RawWorkspace>,
+    mu: Option<f32>,
+    #[serde(default)]
+    queries: Vec<String>,
+    depth_unit_m: Option<f32>,
+}
+
+#[derive(Deserialize)]
+struct RawWorkspace {
+    min: [f32; 3],
+    max: [f32; 3],
+}
+
+#[derive(Deserialize)]
+struct RawMaskJson {
+    instances: Vec<RawInstance>,
+}
+
+#[derive(Deserialize)]
+struct RawInstance {
+    id: u32,
+    label: String,
+    confidence: f32,
+}
+
+/// A scene folder: its cameras and the frames present in all of them. Images are read per
+/// frame by [`Scene::frame`].
+#[derive(Debug, Clone)]
+pub struct Scene {
+    root: PathBuf,
+    config: SceneConfig,
+    cameras: Vec<(Intrinsics, [[f64; 4]; 4])>,
+    frames: Vec<usize>,
+}
+
+impl Scene {
+    /// Opens a scene folder: reads `scene.json` if present and every camera's parameters, and
+    /// lists the frames that every camera has a depth image for.
+    pub fn open(root: impl AsRef<Path>) -> Result<Self, SceneError> {
+        let root = root.as_ref().to_path_buf();
+        if !root.is_dir() {
+            return Err(SceneError::io(
+                &root,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "scene folder not found"),
+            ));
+        }
+        let config = read_config(&root.join("scene.json"))?;
+        let mut cameras = Vec::new();
+        while root.join(format!("camera_{}", cameras.len())).is_dir() {
+            let dir = root.join(format!("camera_{}", cameras.len()));
+            let params_path = dir.join("camera_params.npy");
+            let params = read_array(&params_path, &[4])?;
+            let intr = Intrinsics::new([params[0], params[1], params[2], params[3]]).map_err(
+                |source| SceneError::Geometry {
+                    path: params_path.clone(),
+                    source,
+                },
+            )?;
+            let extr_path = dir.join("camera_extrinsics.npy");
+            let e = read_array(&extr_path, &[4, 4])?;
+            let extr = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| e[r * 4 + c]));
+            // Validate the pose now (the image size is checked per frame).
+            Camera::new(intr, extr, 1, 1).map_err(|source| SceneError::Geometry {
+                path: extr_path,
+                source,
+            })?;
+            cameras.push((intr, extr));
+        }
+        if cameras.is_empty() {
+            return Err(SceneError::NoCameras { path: root });
+        }
+        let mut frames: Option<Vec<usize>> = None;
+        for i in 0..cameras.len() {
+            let dir = root.join(format!("camera_{i}/depth"));
+            let mut ts: Vec<usize> = match std::fs::read_dir(&dir) {
+                Ok(entries) => entries
+                    .filter_map(|e| e.ok())
+                    .filter_map(|e| e.file_name().to_str()?.strip_suffix(".png")?.parse().ok())
+                    .collect(),
+                Err(e) => return Err(SceneError::io(&dir, e)),
+            };
+            ts.sort_unstable();
+            frames = Some(match frames {
+                None => ts,
+                Some(prev) => prev
+                    .into_iter()
+                    .filter(|t| ts.binary_search(t).is_ok())
+                    .collect(),
+            });
+        }
+        Ok(Self {
+            root,
+            config,
+            cameras,
+            frames: frames.unwrap_or_default(),
+        })
+    }
+
+    /// The scene folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The `scene.json` settings (defaults when absent).
+    pub fn config(&self) -> &SceneConfig {
+        &self.config
+    }
+
+    /// Number of cameras.
+    pub fn camera_count(&self) -> usize {
+        self.cameras.len()
+    }
+
+    /// Frames present in every camera, ascending.
+    pub fn frames(&self) -> &[usize] {
+        &self.frames
+    }
+
+    /// Loads frame `t` of every camera. Colour, descriptors and masks are read when present;
+    /// they must be present in every camera or in none.
+    pub fn frame(&self, t: usize) -> Result<Frame, SceneError> {
+        if self.frames.binary_search(&t).is_err() {
+            return Err(SceneError::NoFrame {
+                path: self.root.clone(),
+                t,
+                available: self.frames.clone(),
+            });
+        }
+        let views = (0..self.cameras.len())
+            .map(|i| self.load_view(i, t))
+            .collect::<Result<Vec<_>, _>>()?;
+        Frame::new(views).map_err(|source| {
+            let path = match &source {
+                FrameError::FeatureWidthMismatch { view, .. } => {
+                    self.file(*view, "features", t, "npy")
+                }
+                FrameError::MissingLayer { view, what, .. } => match *what {
+                    "a colour image" => self.file(*view, "color", t, "png"),
+                    "a descriptor map" => self.file(*view, "features", t, "npy"),
+                    _ => self.file(*view, "masks", t, "png"),
+                },
+                FrameError::SizeMismatch { view, what, .. }
+                | FrameError::BadMap { view, what, .. }
+                | FrameError::BadLength { view, what, .. }
+                | FrameError::NonFinite { view, what, .. } => match *what {
+                    "colour image" => self.file(*view, "color", t, "png"),
+                    "descriptor map" => self.file(*view, "features", t, "npy"),
+                    "instance mask" => self.file(*view, "masks", t, "png"),
+                    _ => self.file(*view, "depth", t, "png"),
+                },
+                _ => self.root.clone(),
+            };
+            SceneError::Frame { path, source }
+        })
+    }
+
+    fn file(&self, view: usize, kind: &str, t: usize, ext: &str) -> PathBuf {
+        self.root.join(format!("camera_{view}/{kind}/{t}.{ext}"))
+    }
+
+    fn load_view(&self, i: usize, t: usize) -> Result<View, SceneError> {
+        let depth_path = self.file(i, "depth", t, "png");
+        let depth = read_depth(&depth_path, self.config.depth_unit_m)?;
+        let (intr, extr) = self.cameras[i];
+        let extr_path = self.root.join(format!("camera_{i}/camera_extrinsics.npy"));
+        let camera = Camera::new(intr, extr, depth.width, depth.height).map_err(|source| {
+            SceneError::Geometry {
+                path: extr_path,
+                source,
+            }
+        })?;
+        let color_path = self.file(i, "color", t, "png");
+        let color = color_path
+            .exists()
+            .then(|| read_color(&color_path))
+            .transpose()?;
+        let features_path = self.file(i, "features", t, "npy");
+        let features = features_path
+            .exists()
+            .then(|| read_features(&features_path))
+            .transpose()?;
+        let mask_path = self.file(i, "masks", t, "png");
+        let mask = mask_path
+            .exists()
+            .then(|| read_mask(&mask_path, &self.file(i, "masks", t, "json")))
+            .transpose()?;
+        Ok(View {
+            camera,
+            depth,
+            color,
+            features,
+            mask,
+        })
+    }
+}
+
+fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
+    let mut config = SceneConfig {
+        workspace: None,
+        mu: None,
+        queries: Vec::new(),
+        depth_unit_m: 0.001,
+    };
+    if !path.exists() {
+        return Ok(config);
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| SceneError::io(path, e))?;
+    let raw: RawConfig =
+        serde_json::from_str(&text).map_err(|e| SceneError::format(path, e.to_string()))?;
+    if let Some(w) = raw.workspace {
+        let (min, max) = (Vec3::from(w.min), Vec3::from(w.max));
+        if !(min.is_finite() && max.is_finite() && min.cmplt(max).all()) {
+            return Err(SceneError::format(
+                path,
+                format!("workspace min {min} must be below max {max} on every axis"),
+            ));
+        }
+        config.workspace = Some(Workspace { min, max });
+    }
+    if let Some(mu) = raw.mu {
+        if !(mu.is_finite() && mu > 0.0) {
+            return Err(SceneError::format(
+                path,
+                format!("mu = {mu} must be positive"),
+            ));
+        }
+        config.mu = Some(mu);
+    }
+    if let Some(unit) = raw.depth_unit_m {
+        if !(unit.is_finite() && unit > 0.0) {
+            return Err(SceneError::format(
+                path,
+                format!("depth_unit_m = {unit} must be positive"),
+            ));
+        }
+        config.depth_unit_m = unit;
+    }
+    config.queries = raw.queries;
+    Ok(config)
+}
+
+/// Reads a float `.npy` of exactly `shape`, all values finite.
+fn read_array(path: &Path, shape: &[usize]) -> Result<Vec<f64>, SceneError> {
+    let a = NpyArray::read(path)?;
+    if a.shape != shape {
+        return Err(SceneError::format(
+            path,
+            format!("shape {:?}, expected {:?}", a.shape, shape),
+        ));
+    }
+    Ok(a.to_f64())
+}
+
+fn open_image(path: &Path) -> Result<image::DynamicImage, SceneError> {
+    let reader = image::ImageReader::open(path).map_err(|e| SceneError::io(path, e))?;
+    reader
+        .decode()
+        .map_err(|e| SceneError::format(path, format!("cannot decode image: {e}")))
+}
+
+fn read_depth(path: &Path, unit: f32) -> Result<DepthImage, SceneError> {
+    let img = open_image(path)?;
+    let image::DynamicImage::ImageLuma16(img) = img else {
+        return Err(SceneError::format(
+            path,
+            format!(
+                "depth must be a 16-bit grayscale PNG, found {:?}",
+                img.color()
+            ),
+        ));
+    };
+    let (w, h) = img.dimensions();
+    let data = img
+        .into_raw()
+        .into_iter()
+        .map(|d| d as f32 * unit)
+        .collect();
+    Ok(DepthImage::new(w, h, data))
+}
+
+fn read_color(path: &Path) -> Result<AttributeMap, SceneError> {
+    let img = open_image(path)?;
+    if img.color().has_alpha() && !matches!(img, image::DynamicImage::ImageRgba8(_))
+        || img.color().bits_per_pixel() > 32
+    {
+        return Err(SceneError::format(
+            path,
+            format!(
+                "colour must be an 8-bit RGB or RGBA PNG, found {:?}",
+                img.color()
+            ),
+        ));
+    }
+    let rgb = img.to_rgb8();
+    let (w, h) = rgb.dimensions();
+    let data = rgb
+        .into_raw()
+        .into_iter()
+        .map(|c| c as f32 / 255.0)
+        .collect();
+    Ok(AttributeMap {
+        width: w,
+        height: h,
+        channels: 3,
+        data,
+    })
+}
+
+fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
+    let a = NpyArray::read(path)?;
+    if a.shape.len() != 3 {
+        return Err(SceneError::format(
+            path,
+            format!("descriptor map shape {:?}, expected (h, w, C)", a.shape),
+        ));
+    }
+    if !matches!(a.dtype, npy::DType::F16 | npy::DType::F32) {
+        return Err(SceneError::format(
+            path,
+            format!(
+                "descriptor map dtype {:?}, expected float16 or float32",
+                a.dtype
+            ),
+        ));
+    }
+    let (h, w, c) = (a.shape[0], a.shape[1], a.shape[2]);
+    if h == 0 || w == 0 || c == 0 || h > u32::MAX as usize || w > u32::MAX as usize {
+        return Err(SceneError::format(
+            path,
+            format!("descriptor map shape {:?} is empty or too large", a.shape),
+        ));
+    }
+    Ok(AttributeMap {
+        width: w as u32,
+        height: h as u32,
+        channels: c,
+        data: a.to_f32(),
+    })
+}
+
+fn read_mask(png: &Path, json: &Path) -> Result<InstanceMask, SceneError> {
+    let img = open_image(png)?;
+    let image::DynamicImage::ImageLuma8(img) = img else {
+        return Err(SceneError::format(
+            png,
+            format!(
+                "instance mask must be an 8-bit grayscale PNG, found {:?}",
+                img.color()
+            ),
+        ));
+    };
+    let (width, height) = img.dimensions();
+    let text = std::fs::read_to_string(json).map_err(|e| SceneError::io(json, e))?;
+    let raw: RawMaskJson =
+        serde_json::from_str(&text).map_err(|e| SceneError::format(json, e.to_string()))?;
+    let mut instances = Vec::with_capacity(raw.instances.len());
+    for inst in raw.instances {
+        if inst.id == 0 || inst.id > 255 {
+            return Err(SceneError::format(
+                json,
+                format!(
+                    "instance id {} must be in 1..=255 (0 is background)",
+                    inst.id
+                ),
+            ));
+        }
+        if !(0.0..=1.0).contains(&inst.confidence) {
+            return Err(SceneError::format(
+                json,
+                format!(
+                    "instance {} has confidence {} outside [0, 1]",
+                    inst.id, inst.confidence
+                ),
+            ));
+        }
+        if instances
+            .iter()
+            .any(|i: &MaskInstance| i.id as u32 == inst.id)
+        {
+            return Err(SceneError::format(
+                json,
+                format!("instance id {} is listed twice", inst.id),
+            ));
+        }
+        instances.push(MaskInstance {
+            id: inst.id as u8,
+            label: inst.label,
+            confidence: inst.confidence,
+        });
+    }
+    Ok(InstanceMask {
+        width,
+        height,
+        labels: img.into_raw(),
+        instances,
+    })
+}
