@@ -12,8 +12,7 @@ use std::path::Path;
 fn main() {
     let dir = Path::new("shaders");
     println!("cargo:rerun-if-changed=shaders");
-    let common =
-        std::fs::read_to_string(dir.join("common.wgsl")).expect("read shaders/common.wgsl");
+    let common = std::fs::read_to_string(dir.join("common.wgsl")).expect("read shaders/common.wgsl");
     let mut names: Vec<String> = std::fs::read_dir(dir)
         .expect("read shaders/")
         .filter_map(|e| e.ok())
@@ -32,10 +31,7 @@ fn main() {
         let source = format!("{common}\n{kernel}");
         let module = match naga::front::wgsl::parse_str(&source) {
             Ok(m) => m,
-            Err(e) => panic!(
-                "\n{}",
-                e.emit_to_string_with_path(&source, path.to_str().unwrap())
-            ),
+            Err(e) => panic!("\n{}", e.emit_to_string_with_path(&source, path.to_str().unwrap())),
         };
         let mut validator = naga::valid::Validator::new(
             naga::valid::ValidationFlags::all(),
@@ -44,22 +40,14 @@ fn main() {
             naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32,
         );
         if let Err(e) = validator.validate(&module) {
-            panic!(
-                "\n{}",
-                e.emit_to_string_with_path(&source, path.to_str().unwrap())
-            );
+            panic!("\n{}", e.emit_to_string_with_path(&source, path.to_str().unwrap()));
         }
         let stem = name.trim_end_matches(".wgsl");
         let ident = stem.to_uppercase();
         let mut entries = String::new();
         for ep in &module.entry_points {
             let [x, y, z] = ep.workgroup_size;
-            write!(
-                entries,
-                "EntryPoint {{ name: {:?}, workgroup_size: [{x}, {y}, {z}] }}, ",
-                ep.name
-            )
-            .unwrap();
+            write!(entries, "EntryPoint {{ name: {:?}, workgroup_size: [{x}, {y}, {z}] }}, ", ep.name).unwrap();
         }
         let mut layouter = naga::proc::Layouter::default();
         layouter.update(module.to_ctx()).expect("layout");

@@ -20,9 +20,7 @@ pub const RIGIDITY_TOLERANCE: f32 = 1e-3;
 #[non_exhaustive]
 pub enum GeometryError {
     /// fx or fy is not a positive finite number, or cx, cy are not finite.
-    #[error(
-        "intrinsics [fx, fy, cx, cy] = {0:?}: focal lengths must be positive and all values finite"
-    )]
+    #[error("intrinsics [fx, fy, cx, cy] = {0:?}: focal lengths must be positive and all values finite")]
     BadIntrinsics([f64; 4]),
     /// The extrinsic contains NaN or infinity.
     #[error("extrinsic matrix has non-finite entries")]
@@ -69,12 +67,7 @@ impl Intrinsics {
         if !ok {
             return Err(GeometryError::BadIntrinsics(params));
         }
-        Ok(Self {
-            fx: fx as f32,
-            fy: fy as f32,
-            cx: cx as f32,
-            cy: cy as f32,
-        })
+        Ok(Self { fx: fx as f32, fy: fy as f32, cx: cx as f32, cy: cy as f32 })
     }
 
     /// `[fx, fy, cx, cy]`.
@@ -119,25 +112,11 @@ impl Camera {
         let translation = col(3);
         let det = rotation.determinant();
         let gram = rotation.transpose() * rotation - Mat3::IDENTITY;
-        let orthogonality_error = gram
-            .to_cols_array()
-            .iter()
-            .fold(0.0f32, |a, v| a.max(v.abs()));
-        if !(orthogonality_error <= RIGIDITY_TOLERANCE
-            && (det - 1.0).abs() <= 3.0 * RIGIDITY_TOLERANCE)
-        {
-            return Err(GeometryError::NotRigid {
-                det,
-                orthogonality_error,
-            });
+        let orthogonality_error = gram.to_cols_array().iter().fold(0.0f32, |a, v| a.max(v.abs()));
+        if !(orthogonality_error <= RIGIDITY_TOLERANCE && (det - 1.0).abs() <= 3.0 * RIGIDITY_TOLERANCE) {
+            return Err(GeometryError::NotRigid { det, orthogonality_error });
         }
-        Ok(Self {
-            intrinsics,
-            rotation,
-            translation,
-            width,
-            height,
-        })
+        Ok(Self { intrinsics, rotation, translation, width, height })
     }
 
     /// A camera at `eye` looking at `target` (OpenCV axes: x right, y down, z forward), with
@@ -154,10 +133,7 @@ impl Camera {
         let x = z.cross(-up).normalize_or_zero();
         let y = z.cross(x);
         if z == Vec3::ZERO || x == Vec3::ZERO {
-            return Err(GeometryError::NotRigid {
-                det: 0.0,
-                orthogonality_error: 1.0,
-            });
+            return Err(GeometryError::NotRigid { det: 0.0, orthogonality_error: 1.0 });
         }
         // Rows of R are the camera axes in world coordinates.
         let r = Mat3::from_cols(x, y, z).transpose();
@@ -166,12 +142,7 @@ impl Camera {
             let v = r.row(i);
             [v.x as f64, v.y as f64, v.z as f64, t[i] as f64]
         };
-        Self::new(
-            intrinsics,
-            [row(0), row(1), row(2), [0.0, 0.0, 0.0, 1.0]],
-            width,
-            height,
-        )
+        Self::new(intrinsics, [row(0), row(1), row(2), [0.0, 0.0, 0.0, 1.0]], width, height)
     }
 
     /// The intrinsics.
@@ -207,11 +178,7 @@ impl Camera {
     /// Rows of `[R | t]`, the form the kernels use (`p_i = row_i · (x, 1)`).
     pub fn rows(&self) -> [Vec4; 3] {
         let r = self.rotation.transpose();
-        [
-            r.x_axis.extend(self.translation.x),
-            r.y_axis.extend(self.translation.y),
-            r.z_axis.extend(self.translation.z),
-        ]
+        [r.x_axis.extend(self.translation.x), r.y_axis.extend(self.translation.y), r.z_axis.extend(self.translation.z)]
     }
 
     /// Camera coordinates `R x + t` of a world point.
@@ -226,10 +193,7 @@ impl Camera {
             return None;
         }
         let k = self.intrinsics;
-        Some((
-            Vec2::new(k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy),
-            p.z,
-        ))
+        Some((Vec2::new(k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy), p.z))
     }
 
     /// The world point seen at pixel `(u, v)` with camera depth `z`.
@@ -250,15 +214,7 @@ mod tests {
 
     #[test]
     fn project_back_project_round_trip() {
-        let cam = Camera::look_at(
-            Vec3::new(0.5, -0.4, 0.8),
-            Vec3::ZERO,
-            Vec3::Z,
-            intr(),
-            100,
-            80,
-        )
-        .unwrap();
+        let cam = Camera::look_at(Vec3::new(0.5, -0.4, 0.8), Vec3::ZERO, Vec3::Z, intr(), 100, 80).unwrap();
         let x = Vec3::new(0.05, 0.02, 0.03);
         let (uv, z) = cam.project(x).unwrap();
         assert!((cam.back_project(uv, z) - x).length() < 1e-5);
@@ -270,45 +226,23 @@ mod tests {
 
     #[test]
     fn behind_camera_is_not_observed() {
-        let cam = Camera::look_at(
-            Vec3::new(0.0, 0.0, 1.0),
-            Vec3::ZERO,
-            Vec3::Y,
-            intr(),
-            100,
-            80,
-        )
-        .unwrap();
+        let cam = Camera::look_at(Vec3::new(0.0, 0.0, 1.0), Vec3::ZERO, Vec3::Y, intr(), 100, 80).unwrap();
         assert!(cam.project(Vec3::new(0.0, 0.0, 2.0)).is_none());
     }
 
     #[test]
     fn rejects_bad_extrinsics_and_intrinsics() {
-        let id = [
-            [1.0, 0.0, 0.0, 0.0],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ];
+        let id = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
         assert!(Camera::new(intr(), id, 10, 10).is_ok());
         let mut singular = id;
         singular[2][2] = 0.0;
-        assert!(matches!(
-            Camera::new(intr(), singular, 10, 10),
-            Err(GeometryError::NotRigid { .. })
-        ));
+        assert!(matches!(Camera::new(intr(), singular, 10, 10), Err(GeometryError::NotRigid { .. })));
         let mut nan = id;
         nan[0][3] = f64::NAN;
-        assert_eq!(
-            Camera::new(intr(), nan, 10, 10),
-            Err(GeometryError::NonFiniteExtrinsic)
-        );
+        assert_eq!(Camera::new(intr(), nan, 10, 10), Err(GeometryError::NonFiniteExtrinsic));
         let mut proj = id;
         proj[3][2] = 1.0;
-        assert!(matches!(
-            Camera::new(intr(), proj, 10, 10),
-            Err(GeometryError::NotHomogeneous(_))
-        ));
+        assert!(matches!(Camera::new(intr(), proj, 10, 10), Err(GeometryError::NotHomogeneous(_))));
         assert!(Intrinsics::new([0.0, 1.0, 0.0, 0.0]).is_err());
         assert!(Intrinsics::new([1.0, 1.0, f64::INFINITY, 0.0]).is_err());
         assert!(Camera::new(intr(), id, 0, 10).is_err());

@@ -69,11 +69,7 @@ impl std::fmt::Display for DemoReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         writeln!(f, "backend   {}", self.backend)?;
-        writeln!(
-            f,
-            "frame     {} views, {} descriptor channels",
-            self.views, self.feature_channels
-        )?;
+        writeln!(f, "frame     {} views, {} descriptor channels", self.views, self.feature_channels)?;
         let cells: usize = self.grid.iter().product();
         writeln!(
             f,
@@ -85,18 +81,8 @@ impl std::fmt::Display for DemoReport {
             ms(self.grid_time),
             cells as f64 / self.grid_time.as_secs_f64() / 1e6
         )?;
-        writeln!(
-            f,
-            "surface   {} points, descriptors fused in {:.1} ms",
-            self.surface_points,
-            ms(self.surface_time)
-        )?;
-        writeln!(
-            f,
-            "times     load {:.1} ms, upload {:.1} ms",
-            ms(self.load),
-            ms(self.upload)
-        )?;
+        writeln!(f, "surface   {} points, descriptors fused in {:.1} ms", self.surface_points, ms(self.surface_time))?;
+        writeln!(f, "times     load {:.1} ms, upload {:.1} ms", ms(self.load), ms(self.upload))?;
         for file in &self.files {
             writeln!(f, "wrote     {}", file.display())?;
         }
@@ -113,38 +99,26 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
     let scene = Scene::open(&options.scene)?;
     let frame = scene.frame(options.frame)?;
     let load = t.elapsed();
-    let workspace = scene.config().workspace.unwrap_or(Workspace {
-        min: Vec3::new(-0.35, -0.35, -0.02),
-        max: Vec3::new(0.35, 0.35, 0.25),
-    });
-    let params = FieldParams {
-        mu: scene.config().mu.unwrap_or(crate::field::DEFAULT_MU),
-        ..Default::default()
-    };
+    let workspace = scene
+        .config()
+        .workspace
+        .unwrap_or(Workspace { min: Vec3::new(-0.35, -0.35, -0.02), max: Vec3::new(0.35, 0.35, 0.25) });
+    let params = FieldParams { mu: scene.config().mu.unwrap_or(crate::field::DEFAULT_MU), ..Default::default() };
     let mut field = Field::new(options.backend, params)?;
     let upload = field.upload(&frame)?.upload;
 
     let grid = VoxelGrid::new(workspace.min, workspace.max, options.step)?;
-    let want = Outputs {
-        color: frame.has_color(),
-        ..Outputs::GEOMETRY
-    };
+    let want = Outputs { color: frame.has_color(), ..Outputs::GEOMETRY };
     let t = Instant::now();
     let g = field.query_grid(&grid, want, |_, _| {})?;
     let grid_time = t.elapsed();
-    let (dist, valid) = (
-        g.dist.as_ref().expect("asked"),
-        g.valid.as_ref().expect("asked"),
-    );
+    let (dist, valid) = (g.dist.as_ref().expect("asked"), g.valid.as_ref().expect("asked"));
     // A cell centre is on the surface when the zero level passes within half a cell of it.
     let threshold = 0.5 * options.step;
-    let surface: Vec<usize> = (0..grid.len())
-        .filter(|&i| valid[i] && dist[i].abs() < threshold)
-        .collect();
+    let surface: Vec<usize> = (0..grid.len()).filter(|&i| valid[i] && dist[i].abs() < threshold).collect();
     let points: Vec<Vec3> = surface.iter().map(|&i| grid.point(i)).collect();
 
-    std::fs::create_dir_all(&options.out)
-        .map_err(|e| crate::scene::SceneError::io(&options.out, e))?;
+    std::fs::create_dir_all(&options.out).map_err(|e| crate::scene::SceneError::io(&options.out, e))?;
     let mut files = Vec::new();
     let mut write = |name: &str, colors: Vec<[u8; 3]>| -> Result<(), DemoError> {
         let path = options.out.join(name);
@@ -153,13 +127,7 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         Ok(())
     };
     if let Some(c) = &g.color {
-        write(
-            "surface_rgb.ply",
-            surface
-                .iter()
-                .map(|&i| output::to_rgb8(&c[i * 3..i * 3 + 3]))
-                .collect(),
-        )?;
+        write("surface_rgb.ply", surface.iter().map(|&i| output::to_rgb8(&c[i * 3..i * 3 + 3])).collect())?;
     }
     let mut surface_time = Duration::ZERO;
     let mut feature_channels = 0;
@@ -170,13 +138,7 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         let pca = Projection::pca(&frame, 3)?;
         field.upload_projected(&frame, Some(&pca))?;
         let t = Instant::now();
-        let f = field.query(
-            &points,
-            Outputs {
-                features: true,
-                ..Default::default()
-            },
-        )?;
+        let f = field.query(&points, Outputs { features: true, ..Default::default() })?;
         surface_time = t.elapsed();
         let f = f.features.expect("asked");
         write("surface_pca.ply", pca_colors(&f, 3))?;

@@ -106,11 +106,7 @@ impl DepthImage {
                 *d = 0.0;
             }
         }
-        Self {
-            width,
-            height,
-            data,
-        }
+        Self { width, height, data }
     }
 
     /// The depth at integer pixel (u, v), 0 outside.
@@ -146,12 +142,7 @@ impl AttributeMap {
     fn check(&self, view: usize, what: &'static str, image: (u32, u32)) -> Result<(), FrameError> {
         let expected = self.width as usize * self.height as usize * self.channels;
         if self.data.len() != expected {
-            return Err(FrameError::BadLength {
-                view,
-                what,
-                expected,
-                found: self.data.len(),
-            });
+            return Err(FrameError::BadLength { view, what, expected, found: self.data.len() });
         }
         if expected == 0 || self.width > image.0 || self.height > image.1 {
             return Err(FrameError::BadMap {
@@ -199,19 +190,10 @@ impl InstanceMask {
     pub fn one_hot(&self, channels: usize) -> AttributeMap {
         let mut data = vec![0.0f32; self.labels.len() * channels];
         for (cell, &l) in self.labels.iter().enumerate() {
-            let c = if (l as usize) < channels {
-                l as usize
-            } else {
-                0
-            };
+            let c = if (l as usize) < channels { l as usize } else { 0 };
             data[cell * channels + c] = 1.0;
         }
-        AttributeMap {
-            width: self.width,
-            height: self.height,
-            channels,
-            data,
-        }
+        AttributeMap { width: self.width, height: self.height, channels, data }
     }
 }
 
@@ -241,11 +223,7 @@ impl Frame {
     /// channels; every optional layer in all views or none; one descriptor width.
     pub fn new(views: Vec<View>) -> Result<Self, FrameError> {
         let first = views.first().ok_or(FrameError::NoViews)?;
-        let layers = (
-            first.color.is_some(),
-            first.features.is_some(),
-            first.mask.is_some(),
-        );
+        let layers = (first.color.is_some(), first.features.is_some(), first.mask.is_some());
         let width0 = first.features.as_ref().map(|f| f.channels);
         for (i, v) in views.iter().enumerate() {
             let size = (v.camera.width(), v.camera.height());
@@ -276,17 +254,8 @@ impl Frame {
                 ("an instance mask", these.2, layers.2),
             ] {
                 if a != b {
-                    let (has, has_not) = if a {
-                        ("has", "lacks it")
-                    } else {
-                        ("lacks", "has it")
-                    };
-                    return Err(FrameError::MissingLayer {
-                        view: i,
-                        what,
-                        has,
-                        has_not,
-                    });
+                    let (has, has_not) = if a { ("has", "lacks it") } else { ("lacks", "has it") };
+                    return Err(FrameError::MissingLayer { view: i, what, has, has_not });
                 }
             }
             if let Some(c) = &v.color {
@@ -308,11 +277,7 @@ impl Frame {
                 f.check(i, "descriptor map", size)?;
                 let expected = width0.unwrap_or(f.channels);
                 if f.channels != expected {
-                    return Err(FrameError::FeatureWidthMismatch {
-                        view: i,
-                        expected,
-                        found: f.channels,
-                    });
+                    return Err(FrameError::FeatureWidthMismatch { view: i, expected, found: f.channels });
                 }
             }
             if let Some(m) = &v.mask {
@@ -355,12 +320,7 @@ impl Frame {
             .views
             .iter()
             .filter_map(|v| v.mask.as_ref())
-            .flat_map(|m| {
-                m.labels
-                    .iter()
-                    .copied()
-                    .chain(m.instances.iter().map(|i| i.id))
-            })
+            .flat_map(|m| m.labels.iter().copied().chain(m.instances.iter().map(|i| i.id)))
             .max()
             .unwrap_or(0);
         Some(max as usize + 1)

@@ -39,8 +39,8 @@ pub mod scene;
 
 pub use camera::{Camera, GeometryError, Intrinsics};
 pub use field::{
-    Backend, BackendChoice, Field, FieldError, FieldOutput, FieldParams, FrameInfo, Normalization,
-    Outputs, Projection, VoxelGrid, FAR,
+    Backend, BackendChoice, Field, FieldError, FieldOutput, FieldParams, FrameInfo, Normalization, Outputs, Projection,
+    VoxelGrid, FAR,
 };
 pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
 pub use gpu::GpuError;

@@ -11,26 +11,15 @@ use crate::scene::{npy, SceneError};
 /// Writes the outputs present in `out` to `dir` as `dist.npy`, `valid.npy`, `features.npy`,
 /// `instance.npy` and `color.npy`, each with `shape` as the leading dimensions (`[N]` for
 /// points, `[nx, ny, nz]` for a grid). Returns the files written.
-pub fn write_outputs(
-    dir: &Path,
-    out: &FieldOutput,
-    shape: &[usize],
-) -> Result<Vec<String>, SceneError> {
+pub fn write_outputs(dir: &Path, out: &FieldOutput, shape: &[usize]) -> Result<Vec<String>, SceneError> {
     std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))?;
-    let with = |c: usize| {
-        shape
-            .iter()
-            .copied()
-            .chain(std::iter::once(c))
-            .collect::<Vec<_>>()
-    };
+    let with = |c: usize| shape.iter().copied().chain(std::iter::once(c)).collect::<Vec<_>>();
     let mut written = Vec::new();
-    let mut put =
-        |name: &str, f: &dyn Fn(&Path) -> Result<(), SceneError>| -> Result<(), SceneError> {
-            f(&dir.join(name))?;
-            written.push(name.to_string());
-            Ok(())
-        };
+    let mut put = |name: &str, f: &dyn Fn(&Path) -> Result<(), SceneError>| -> Result<(), SceneError> {
+        f(&dir.join(name))?;
+        written.push(name.to_string());
+        Ok(())
+    };
     if let Some(d) = &out.dist {
         put("dist.npy", &|p| npy::write(p, shape, d))?;
     }
@@ -38,14 +27,10 @@ pub fn write_outputs(
         put("valid.npy", &|p| npy::write(p, shape, v))?;
     }
     if let Some(f) = &out.features {
-        put("features.npy", &|p| {
-            npy::write(p, &with(out.feature_channels), f)
-        })?;
+        put("features.npy", &|p| npy::write(p, &with(out.feature_channels), f))?;
     }
     if let Some(i) = &out.instance {
-        put("instance.npy", &|p| {
-            npy::write(p, &with(out.instance_channels), i)
-        })?;
+        put("instance.npy", &|p| npy::write(p, &with(out.instance_channels), i))?;
     }
     if let Some(c) = &out.color {
         put("color.npy", &|p| npy::write(p, &with(3), c))?;

@@ -14,11 +14,7 @@ use d3fields::scene::npy::NpyArray;
 use d3fields::{output, Scene, SceneError};
 
 #[derive(Parser)]
-#[command(
-    name = "d3fields",
-    version,
-    about = "D³Fields: fuse multi-view RGB-D, descriptors and masks into a 3D field"
-)]
+#[command(name = "d3fields", version, about = "D³Fields: fuse multi-view RGB-D, descriptors and masks into a 3D field")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -107,10 +103,8 @@ struct Common {
 }
 
 fn parse_vec3(s: &str) -> Result<Vec3, String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}")))
-        .collect::<Result<_, _>>()?;
+    let v: Vec<f32> =
+        s.split(',').map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}"))).collect::<Result<_, _>>()?;
     match v[..] {
         [x, y, z] => Ok(Vec3::new(x, y, z)),
         _ => Err(format!("expected x,y,z, got '{s}'")),
@@ -127,11 +121,7 @@ fn parse_outputs(s: Option<&str>) -> Result<Outputs, String> {
             "features" => o.features = true,
             "instance" => o.instance = true,
             "color" => o.color = true,
-            other => {
-                return Err(format!(
-                    "unknown output '{other}' (expected dist, valid, features, instance, color)"
-                ))
-            }
+            other => return Err(format!("unknown output '{other}' (expected dist, valid, features, instance, color)")),
         }
     }
     Ok(o)
@@ -153,15 +143,8 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Fie
     let frame = scene.frame(common.frame)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     let params = FieldParams {
-        mu: common
-            .mu
-            .or(scene.config().mu)
-            .unwrap_or(d3fields::field::DEFAULT_MU),
-        normalization: if common.weighted {
-            Normalization::Weighted
-        } else {
-            Normalization::Visible
-        },
+        mu: common.mu.or(scene.config().mu).unwrap_or(d3fields::field::DEFAULT_MU),
+        normalization: if common.weighted { Normalization::Weighted } else { Normalization::Visible },
         store_f16: common.f16,
         ..Default::default()
     };
@@ -181,10 +164,7 @@ fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
         }
         .into());
     }
-    if !matches!(
-        a.dtype,
-        d3fields::scene::npy::DType::F32 | d3fields::scene::npy::DType::F64
-    ) {
+    if !matches!(a.dtype, d3fields::scene::npy::DType::F32 | d3fields::scene::npy::DType::F64) {
         return Err(SceneError::Format {
             path: path.into(),
             problem: format!("points must be float32 or float64, found {:?}", a.dtype),
@@ -229,26 +209,11 @@ fn info() -> AnyResult<()> {
         Ok(ctx) => {
             let l = &ctx.limits;
             println!("gpu backend:    {}", adapter::describe(&ctx.info));
-            println!(
-                "  max_storage_buffer_binding_size      {}",
-                l.max_storage_buffer_binding_size
-            );
-            println!(
-                "  max_buffer_size                      {}",
-                l.max_buffer_size
-            );
-            println!(
-                "  max_compute_workgroups_per_dimension {}",
-                l.max_compute_workgroups_per_dimension
-            );
-            println!(
-                "  max_compute_invocations_per_workgroup {}",
-                l.max_compute_invocations_per_workgroup
-            );
-            println!(
-                "  float16 map storage                  {}",
-                if ctx.f16_maps { "yes" } else { "no" }
-            );
+            println!("  max_storage_buffer_binding_size      {}", l.max_storage_buffer_binding_size);
+            println!("  max_buffer_size                      {}", l.max_buffer_size);
+            println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
+            println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
+            println!("  float16 map storage                  {}", if ctx.f16_maps { "yes" } else { "no" });
         }
         Err(e) => println!("gpu backend:    unavailable: {e}"),
     }
@@ -258,12 +223,7 @@ fn info() -> AnyResult<()> {
 fn run(cli: Cli) -> AnyResult<()> {
     match cli.command {
         Command::Info => info(),
-        Command::Query {
-            scene,
-            points,
-            common,
-            timings,
-        } => {
+        Command::Query { scene, points, common, timings } => {
             let want = parse_outputs(common.outputs.as_deref())?;
             let points = read_points(&points)?;
             let (_, frame, mut field, load_ms) = open(&scene, &common)?;
@@ -276,14 +236,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             Ok(())
         }
-        Command::Grid {
-            scene,
-            lower,
-            upper,
-            step,
-            common,
-            timings,
-        } => {
+        Command::Grid { scene, lower, upper, step, common, timings } => {
             let want = parse_outputs(common.outputs.as_deref())?;
             let grid = VoxelGrid::new(lower, upper, step)?;
             let (_, frame, mut field, load_ms) = open(&scene, &common)?;
@@ -291,8 +244,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             let want = want.available_in(field.info().expect("uploaded"));
             let bar = indicatif::ProgressBar::new(grid.len() as u64);
             bar.set_style(
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cells {eta}")
-                    .expect("valid template"),
+                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cells {eta}").expect("valid template"),
             );
             if grid.len() <= d3fields::field::GRID_SLAB_POINTS {
                 bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
@@ -311,20 +263,8 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             Ok(())
         }
-        Command::Demo {
-            scene,
-            frame,
-            out,
-            step,
-            backend,
-        } => {
-            let options = DemoOptions {
-                scene,
-                frame,
-                out,
-                step,
-                backend: backend_choice(backend)?,
-            };
+        Command::Demo { scene, frame, out, step, backend } => {
+            let options = DemoOptions { scene, frame, out, step, backend: backend_choice(backend)? };
             let report = demo::run(&options)?;
             if let Some(note) = &report.note {
                 eprintln!("warning: {note}");

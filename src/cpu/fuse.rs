@@ -47,12 +47,7 @@ pub struct TapRecord {
 }
 
 /// Distance and validity of `x`, filling one tap record per view.
-pub fn geometry(
-    x: Vec3,
-    views: &[ViewData],
-    params: &FieldParams,
-    taps: &mut [TapRecord],
-) -> (f32, bool) {
+pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [TapRecord]) -> (f32, bool) {
     let mu = params.mu;
     let (mut sum_v, mut sum_vw, mut sum_vd) = (0.0f32, 0.0f32, 0.0f32);
     for (view, record) in views.iter().zip(taps.iter_mut()) {
@@ -86,21 +81,12 @@ pub fn geometry(
 /// by the view's coefficient.
 #[inline]
 pub fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option<usize>, f32); 4] {
-    let c = map_coord(
-        record.uv,
-        (view.width, view.height),
-        (map.width, map.height),
-    );
+    let c = map_coord(record.uv, (view.width, view.height), (map.width, map.height));
     let c0 = c.floor();
     let f = c - c0;
     let (x0, y0) = (c0.x as i64, c0.y as i64);
     let corners = [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)];
-    let weights = [
-        (1.0 - f.x) * (1.0 - f.y),
-        f.x * (1.0 - f.y),
-        (1.0 - f.x) * f.y,
-        f.x * f.y,
-    ];
+    let weights = [(1.0 - f.x) * (1.0 - f.y), f.x * (1.0 - f.y), (1.0 - f.x) * f.y, f.x * f.y];
     let (w, h) = (map.width as i64, map.height as i64);
     let mut out = [(None, 0.0); 4];
     for (k, &(x, y)) in corners.iter().enumerate() {
@@ -139,8 +125,7 @@ pub fn accumulate(taps: &[TapRecord], views: &[ViewData], maps: &[MapData], row:
 fn axpy4(y: &mut [f32], w: [f32; 4], x: [&[f32]; 4]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             unsafe { axpy4_avx2(y, w, x) };
             return;
@@ -190,9 +175,7 @@ pub fn near_discontinuity(
             return true;
         }
         match nearest_index(uv, view.width, view.height) {
-            Some(i) if view.depth[i] > 0.0 => {
-                ((view.depth[i] - p.z) + params.mu).abs() < metric_margin
-            }
+            Some(i) if view.depth[i] > 0.0 => ((view.depth[i] - p.z) + params.mu).abs() < metric_margin,
             _ => false,
         }
     })

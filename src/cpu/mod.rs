@@ -11,9 +11,7 @@ use std::time::Instant;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::field::{
-    Backend, FieldError, FieldParams, FrameInfo, OutputSlices, Projection, QueryTimings,
-};
+use crate::field::{Backend, FieldError, FieldParams, FrameInfo, OutputSlices, Projection, QueryTimings};
 use crate::frame::{AttributeMap, Frame};
 use fuse::{MapData, TapRecord, ViewData};
 
@@ -50,11 +48,7 @@ impl CpuFrame {
                 depth: v.depth.data.clone(),
             })
             .collect();
-        let to_map = |m: &AttributeMap| MapData {
-            width: m.width,
-            height: m.height,
-            data: m.data.clone(),
-        };
+        let to_map = |m: &AttributeMap| MapData { width: m.width, height: m.height, data: m.data.clone() };
         let features = frame.feature_channels().map(|_| {
             frame
                 .views()
@@ -62,46 +56,25 @@ impl CpuFrame {
                 .map(|v| {
                     let m = v.features.as_ref().expect("validated frame");
                     match projection {
-                        Some(p) => MapData {
-                            width: m.width,
-                            height: m.height,
-                            data: project_maps::project(&m.data, p),
-                        },
+                        Some(p) => {
+                            MapData { width: m.width, height: m.height, data: project_maps::project(&m.data, p) }
+                        }
                         None => to_map(m),
                     }
                 })
                 .collect()
         });
         let instance = frame.instance_channels().map(|m| {
-            frame
-                .views()
-                .iter()
-                .map(|v| to_map(&v.mask.as_ref().expect("validated frame").one_hot(m)))
-                .collect()
+            frame.views().iter().map(|v| to_map(&v.mask.as_ref().expect("validated frame").one_hot(m))).collect()
         });
-        let color = frame.has_color().then(|| {
-            frame
-                .views()
-                .iter()
-                .map(|v| to_map(v.color.as_ref().expect("validated frame")))
-                .collect()
-        });
-        Self {
-            views,
-            features,
-            instance,
-            color,
-            info: Some(FrameInfo::of(frame, projection)),
-        }
+        let color = frame
+            .has_color()
+            .then(|| frame.views().iter().map(|v| to_map(v.color.as_ref().expect("validated frame"))).collect());
+        Self { views, features, instance, color, info: Some(FrameInfo::of(frame, projection)) }
     }
 
     /// Fuses `points` into `out`.
-    pub fn query(
-        &self,
-        points: &[Vec3],
-        params: &FieldParams,
-        mut out: OutputSlices<'_>,
-    ) -> Result<(), FieldError> {
+    pub fn query(&self, points: &[Vec3], params: &FieldParams, mut out: OutputSlices<'_>) -> Result<(), FieldError> {
         let info = self.info.ok_or(FieldError::NoFrame)?;
         let mut tasks = Vec::with_capacity(points.len().div_ceil(POINTS_PER_TASK));
         for chunk in points.chunks(POINTS_PER_TASK) {
@@ -111,22 +84,11 @@ impl CpuFrame {
             || vec![TapRecord::default(); self.views.len()],
             |taps, (chunk, mut slices)| {
                 let sets = [
-                    (
-                        self.features.as_deref(),
-                        slices.features.take(),
-                        info.feature_channels.unwrap_or(0),
-                    ),
-                    (
-                        self.instance.as_deref(),
-                        slices.instance.take(),
-                        info.instance_channels.unwrap_or(0),
-                    ),
+                    (self.features.as_deref(), slices.features.take(), info.feature_channels.unwrap_or(0)),
+                    (self.instance.as_deref(), slices.instance.take(), info.instance_channels.unwrap_or(0)),
                     (self.color.as_deref(), slices.color.take(), 3),
                 ];
-                let mut sets: Vec<_> = sets
-                    .into_iter()
-                    .filter_map(|(maps, out, c)| Some((maps?, out?, c)))
-                    .collect();
+                let mut sets: Vec<_> = sets.into_iter().filter_map(|(maps, out, c)| Some((maps?, out?, c))).collect();
                 for (n, &x) in chunk.iter().enumerate() {
                     let (d, valid) = fuse::geometry(x, &self.views, params, taps);
                     if let Some(o) = slices.dist.as_deref_mut() {
@@ -186,9 +148,6 @@ impl Backend for CpuBackend {
     ) -> Result<QueryTimings, FieldError> {
         let start = Instant::now();
         self.frame.query(points, params, out)?;
-        Ok(QueryTimings {
-            fuse: start.elapsed(),
-            readback: Default::default(),
-        })
+        Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
     }
 }

@@ -8,18 +8,16 @@ use crate::field::Projection;
 pub fn project(map: &[f32], projection: &Projection) -> Vec<f32> {
     let (c, k) = (projection.in_channels(), projection.out_channels());
     let mut out = vec![0.0f32; map.len() / c * k];
-    out.par_chunks_mut(k * 64)
-        .zip(map.par_chunks(c * 64))
-        .for_each(|(out, cells)| {
-            for (o, cell) in out.chunks_exact_mut(k).zip(cells.chunks_exact(c)) {
-                for (v, row) in o.iter_mut().zip(projection.matrix().chunks_exact(c)) {
-                    let mut acc = 0.0f32;
-                    for i in 0..c {
-                        acc += cell[i] * row[i];
-                    }
-                    *v = acc;
+    out.par_chunks_mut(k * 64).zip(map.par_chunks(c * 64)).for_each(|(out, cells)| {
+        for (o, cell) in out.chunks_exact_mut(k).zip(cells.chunks_exact(c)) {
+            for (v, row) in o.iter_mut().zip(projection.matrix().chunks_exact(c)) {
+                let mut acc = 0.0f32;
+                for i in 0..c {
+                    acc += cell[i] * row[i];
                 }
+                *v = acc;
             }
-        });
+        }
+    });
     out
 }

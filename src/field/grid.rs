@@ -24,26 +24,18 @@ impl VoxelGrid {
             )));
         }
         if !lower.cmplt(upper).all() {
-            return Err(FieldError::BadGrid(format!(
-                "lower {lower} must be below upper {upper} on every axis"
-            )));
+            return Err(FieldError::BadGrid(format!("lower {lower} must be below upper {upper} on every axis")));
         }
         let extent = (upper - lower) / step;
         let mut shape = [0usize; 3];
         for (s, e) in shape.iter_mut().zip(extent.to_array()) {
             let n = (e - 1e-4).ceil().max(1.0);
             if n > 1e9 {
-                return Err(FieldError::BadGrid(format!(
-                    "{e} cells along one axis is beyond any memory"
-                )));
+                return Err(FieldError::BadGrid(format!("{e} cells along one axis is beyond any memory")));
             }
             *s = n as usize;
         }
-        if shape
-            .iter()
-            .try_fold(1usize, |a, &n| a.checked_mul(n))
-            .is_none()
-        {
+        if shape.iter().try_fold(1usize, |a, &n| a.checked_mul(n)).is_none() {
             return Err(FieldError::BadGrid("cell count overflows".into()));
         }
         Ok(Self { lower, step, shape })

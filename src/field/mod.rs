@@ -115,16 +115,10 @@ impl Default for FieldParams {
 impl FieldParams {
     fn check(&self) -> Result<(), FieldError> {
         if !(self.mu.is_finite() && self.mu > 0.0) {
-            return Err(FieldError::BadParams(format!(
-                "mu = {} must be positive",
-                self.mu
-            )));
+            return Err(FieldError::BadParams(format!("mu = {} must be positive", self.mu)));
         }
         if !self.far.is_finite() {
-            return Err(FieldError::BadParams(format!(
-                "far = {} must be finite",
-                self.far
-            )));
+            return Err(FieldError::BadParams(format!("far = {} must be finite", self.far)));
         }
         Ok(())
     }
@@ -147,21 +141,9 @@ pub struct Outputs {
 
 impl Outputs {
     /// Every output.
-    pub const ALL: Self = Self {
-        dist: true,
-        valid: true,
-        features: true,
-        instance: true,
-        color: true,
-    };
+    pub const ALL: Self = Self { dist: true, valid: true, features: true, instance: true, color: true };
     /// Distance and validity only.
-    pub const GEOMETRY: Self = Self {
-        dist: true,
-        valid: true,
-        features: false,
-        instance: false,
-        color: false,
-    };
+    pub const GEOMETRY: Self = Self { dist: true, valid: true, features: false, instance: false, color: false };
 
     /// These outputs, without those the frame cannot give.
     pub fn available_in(self, info: &FrameInfo) -> Self {
@@ -192,9 +174,7 @@ impl FrameInfo {
     pub fn of(frame: &Frame, projection: Option<&Projection>) -> Self {
         Self {
             views: frame.views().len(),
-            feature_channels: frame
-                .feature_channels()
-                .map(|c| projection.map_or(c, |p| p.out_channels())),
+            feature_channels: frame.feature_channels().map(|c| projection.map_or(c, |p| p.out_channels())),
             instance_channels: frame.instance_channels(),
             has_color: frame.has_color(),
         }
@@ -229,14 +209,8 @@ impl<'a> OutputSlices<'a> {
         OutputSlices {
             dist: cut(&mut self.dist, points),
             valid: cut(&mut self.valid, points),
-            features: cut(
-                &mut self.features,
-                points * info.feature_channels.unwrap_or(0),
-            ),
-            instance: cut(
-                &mut self.instance,
-                points * info.instance_channels.unwrap_or(0),
-            ),
+            features: cut(&mut self.features, points * info.feature_channels.unwrap_or(0)),
+            instance: cut(&mut self.instance, points * info.instance_channels.unwrap_or(0)),
             color: cut(&mut self.color, points * 3),
         }
     }
@@ -299,9 +273,7 @@ impl std::str::FromStr for BackendChoice {
             "auto" => Ok(Self::Auto),
             "gpu" => Ok(Self::Gpu),
             "cpu" => Ok(Self::Cpu),
-            other => Err(format!(
-                "unknown backend '{other}' (expected auto, gpu or cpu)"
-            )),
+            other => Err(format!("unknown backend '{other}' (expected auto, gpu or cpu)")),
         }
     }
 }
@@ -348,40 +320,21 @@ impl Field {
         params.check()?;
         let (backend, note): (Box<dyn Backend>, Option<String>) = match choice {
             BackendChoice::Cpu => (Box::new(CpuBackend::new()), None),
-            BackendChoice::Gpu => (
-                Box::new(GpuBackend::new(
-                    crate::gpu::AdapterPreference::from_env_or_default(),
-                )?),
-                None,
-            ),
+            BackendChoice::Gpu => {
+                (Box::new(GpuBackend::new(crate::gpu::AdapterPreference::from_env_or_default())?), None)
+            }
             BackendChoice::Auto => match GpuBackend::new(crate::gpu::AdapterPreference::Hardware) {
                 Ok(gpu) => (Box::new(gpu), None),
-                Err(e) => (
-                    Box::new(CpuBackend::new()),
-                    Some(format!("no hardware GPU ({e}); using the CPU backend")),
-                ),
+                Err(e) => (Box::new(CpuBackend::new()), Some(format!("no hardware GPU ({e}); using the CPU backend"))),
             },
         };
-        Ok(Self {
-            backend,
-            params,
-            info: None,
-            note,
-        })
+        Ok(Self { backend, params, info: None, note })
     }
 
     /// A field on a given backend.
-    pub fn with_backend(
-        backend: Box<dyn Backend>,
-        params: FieldParams,
-    ) -> Result<Self, FieldError> {
+    pub fn with_backend(backend: Box<dyn Backend>, params: FieldParams) -> Result<Self, FieldError> {
         params.check()?;
-        Ok(Self {
-            backend,
-            params,
-            info: None,
-            note: None,
-        })
+        Ok(Self { backend, params, info: None, note: None })
     }
 
     /// Why the backend is not the one asked for, if it is not.
@@ -435,18 +388,13 @@ impl Field {
         self.info = None;
         self.backend.upload(frame, projection, &self.params)?;
         self.info = Some(FrameInfo::of(frame, projection));
-        Ok(UploadTimings {
-            upload: start.elapsed(),
-        })
+        Ok(UploadTimings { upload: start.elapsed() })
     }
 
     /// Fuses the field at `points`.
     pub fn query(&mut self, points: &[Vec3], want: Outputs) -> Result<FieldOutput, FieldError> {
         if let Some(index) = points.iter().position(|p| !p.is_finite()) {
-            return Err(FieldError::BadPoint {
-                index,
-                point: points[index],
-            });
+            return Err(FieldError::BadPoint { index, point: points[index] });
         }
         let info = self.checked(want, points.len())?;
         let mut output = FieldOutput::allocate(points.len(), want, &info);
@@ -472,9 +420,7 @@ impl Field {
             while done < total {
                 let n = GRID_SLAB_POINTS.min(total - done);
                 let points = grid.points(done..done + n);
-                timings += self
-                    .backend
-                    .query(&points, &self.params, rest.split_rows(n, &info))?;
+                timings += self.backend.query(&points, &self.params, rest.split_rows(n, &info))?;
                 done += n;
                 progress(done, total);
             }
@@ -486,22 +432,13 @@ impl Field {
     fn checked(&self, want: Outputs, points: usize) -> Result<FrameInfo, FieldError> {
         let info = self.info.ok_or(FieldError::NoFrame)?;
         if want.features && info.feature_channels.is_none() {
-            return Err(FieldError::Unavailable(
-                "features",
-                "the frame has no descriptor maps",
-            ));
+            return Err(FieldError::Unavailable("features", "the frame has no descriptor maps"));
         }
         if want.instance && info.instance_channels.is_none() {
-            return Err(FieldError::Unavailable(
-                "instance",
-                "the frame has no instance masks",
-            ));
+            return Err(FieldError::Unavailable("instance", "the frame has no instance masks"));
         }
         if want.color && !info.has_color {
-            return Err(FieldError::Unavailable(
-                "color",
-                "the frame has no colour images",
-            ));
+            return Err(FieldError::Unavailable("color", "the frame has no colour images"));
         }
         let per_point = 4 * want.dist as u64
             + want.valid as u64
@@ -509,16 +446,9 @@ impl Field {
                 + want.instance as u64 * info.instance_channels.unwrap_or(0) as u64
                 + want.color as u64 * 3);
         let bytes = per_point * points as u64;
-        let limit = self
-            .params
-            .max_output_bytes
-            .unwrap_or_else(default_output_limit);
+        let limit = self.params.max_output_bytes.unwrap_or_else(default_output_limit);
         if bytes > limit {
-            return Err(FieldError::OutputTooLarge {
-                points,
-                bytes,
-                limit,
-            });
+            return Err(FieldError::OutputTooLarge { points, bytes, limit });
         }
         Ok(info)
     }
@@ -595,13 +525,8 @@ impl FieldOutput {
                 .chunks_exact(m.max(1))
                 .map(|row| {
                     let sum: f32 = row.iter().sum();
-                    let (best, p) = row.iter().enumerate().fold((0, f32::MIN), |a, (i, &p)| {
-                        if p > a.1 {
-                            (i, p)
-                        } else {
-                            a
-                        }
-                    });
+                    let (best, p) =
+                        row.iter().enumerate().fold((0, f32::MIN), |a, (i, &p)| if p > a.1 { (i, p) } else { a });
                     if sum > 0.0 {
                         (best, p / sum)
                     } else {

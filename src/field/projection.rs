@@ -28,11 +28,7 @@ pub struct Projection {
 
 impl Projection {
     /// A user-given `k × C` row-major matrix.
-    pub fn new(
-        out_channels: usize,
-        in_channels: usize,
-        matrix: Vec<f32>,
-    ) -> Result<Self, FieldError> {
+    pub fn new(out_channels: usize, in_channels: usize, matrix: Vec<f32>) -> Result<Self, FieldError> {
         if out_channels == 0 || in_channels == 0 || matrix.len() != out_channels * in_channels {
             return Err(FieldError::BadProjection(format!(
                 "a {out_channels}×{in_channels} projection needs {} values, got {}",
@@ -41,15 +37,9 @@ impl Projection {
             )));
         }
         if matrix.iter().any(|v| !v.is_finite()) {
-            return Err(FieldError::BadProjection(
-                "projection matrix has non-finite values".into(),
-            ));
+            return Err(FieldError::BadProjection("projection matrix has non-finite values".into()));
         }
-        Ok(Self {
-            out_channels,
-            in_channels,
-            matrix,
-        })
+        Ok(Self { out_channels, in_channels, matrix })
     }
 
     /// Output channels k.
@@ -69,10 +59,7 @@ impl Projection {
 
     /// `P·f` for one descriptor.
     pub fn apply(&self, f: &[f32]) -> Vec<f32> {
-        self.matrix
-            .chunks_exact(self.in_channels)
-            .map(|row| dot(row, f))
-            .collect()
+        self.matrix.chunks_exact(self.in_channels).map(|row| dot(row, f)).collect()
     }
 
     /// The first `k` principal directions of the frame's descriptor cells (a deterministic
@@ -81,15 +68,9 @@ impl Projection {
     pub fn pca(frame: &Frame, k: usize) -> Result<Self, FieldError> {
         let c = frame.feature_channels().ok_or(FieldError::NoFeatures)?;
         if k == 0 || k > c {
-            return Err(FieldError::BadProjection(format!(
-                "PCA to {k} components of {c}-channel descriptors"
-            )));
+            return Err(FieldError::BadProjection(format!("PCA to {k} components of {c}-channel descriptors")));
         }
-        let maps: Vec<_> = frame
-            .views()
-            .iter()
-            .filter_map(|v| v.features.as_ref())
-            .collect();
+        let maps: Vec<_> = frame.views().iter().filter_map(|v| v.features.as_ref()).collect();
         let total: usize = maps.iter().map(|m| m.data.len() / c).sum();
         let stride = total.div_ceil(PCA_SAMPLE_CELLS).max(1);
         let mut rows: Vec<f32> = Vec::with_capacity(PCA_SAMPLE_CELLS * c);
@@ -107,8 +88,7 @@ impl Projection {
         for r in rows.chunks_exact(c) {
             axpy(&mut mean, 1.0 / n as f32, r);
         }
-        rows.par_chunks_exact_mut(c)
-            .for_each(|r| r.iter_mut().zip(&mean).for_each(|(v, m)| *v -= m));
+        rows.par_chunks_exact_mut(c).for_each(|r| r.iter_mut().zip(&mean).for_each(|(v, m)| *v -= m));
 
         // Block power iteration on XᵀX, then Rayleigh–Ritz to order and separate the directions.
         let mut q: Vec<f32> = (0..k * c)
@@ -138,10 +118,7 @@ impl Projection {
             for j in 0..k {
                 axpy(row, vectors[j * k + e] as f32, &q[j * c..(j + 1) * c]);
             }
-            let big = row
-                .iter()
-                .copied()
-                .fold(0.0f32, |a, v| if v.abs() > a.abs() { v } else { a });
+            let big = row.iter().copied().fold(0.0f32, |a, v| if v.abs() > a.abs() { v } else { a });
             if big < 0.0 {
                 row.iter_mut().for_each(|v| *v = -*v);
             }
@@ -198,9 +175,7 @@ fn orthonormalize(q: &mut [f32], c: usize) {
         } else {
             // A degenerate direction (rank below k): replace by a unit axis, re-orthogonalised
             // on the next pass.
-            v.iter_mut()
-                .enumerate()
-                .for_each(|(t, x)| *x = if t == i % c { 1.0 } else { 0.0 });
+            v.iter_mut().enumerate().for_each(|(t, x)| *x = if t == i % c { 1.0 } else { 0.0 });
         }
     }
 }

@@ -17,11 +17,7 @@ pub enum AdapterPreference {
 impl AdapterPreference {
     /// `D3F_ADAPTER` (`hardware`, `software` or `any`), else `Any`.
     pub fn from_env_or_default() -> Self {
-        match std::env::var("D3F_ADAPTER")
-            .unwrap_or_default()
-            .to_ascii_lowercase()
-            .as_str()
-        {
+        match std::env::var("D3F_ADAPTER").unwrap_or_default().to_ascii_lowercase().as_str() {
             "hardware" | "gpu" => Self::Hardware,
             "software" | "cpu" => Self::Software,
             _ => Self::Any,
@@ -31,10 +27,7 @@ impl AdapterPreference {
 
 /// One line per adapter: name, type, backend, driver.
 pub fn describe(info: &wgpu::AdapterInfo) -> String {
-    format!(
-        "{} ({:?}, {:?}, driver {} {})",
-        info.name, info.device_type, info.backend, info.driver, info.driver_info
-    )
+    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.device_type, info.backend, info.driver, info.driver_info)
 }
 
 /// A new instance over every native backend (the `WGPU_BACKEND` variable narrows it).
@@ -50,18 +43,13 @@ pub fn enumerate(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
 fn is_hardware(info: &wgpu::AdapterInfo) -> bool {
     matches!(
         info.device_type,
-        wgpu::DeviceType::DiscreteGpu
-            | wgpu::DeviceType::IntegratedGpu
-            | wgpu::DeviceType::VirtualGpu
+        wgpu::DeviceType::DiscreteGpu | wgpu::DeviceType::IntegratedGpu | wgpu::DeviceType::VirtualGpu
     )
 }
 
 /// The best adapter for `preference`: discrete before integrated before virtual, Vulkan or the
 /// platform's native backend before others.
-pub fn choose(
-    instance: &wgpu::Instance,
-    preference: AdapterPreference,
-) -> Result<wgpu::Adapter, GpuError> {
+pub fn choose(instance: &wgpu::Instance, preference: AdapterPreference) -> Result<wgpu::Adapter, GpuError> {
     let adapters = enumerate(instance);
     let rank = |a: &wgpu::Adapter| {
         let info = a.get_info();
@@ -72,10 +60,7 @@ pub fn choose(
             wgpu::DeviceType::Cpu => 3,
             wgpu::DeviceType::Other => 4,
         };
-        let backend = if matches!(
-            info.backend,
-            wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12
-        ) {
+        let backend = if matches!(info.backend, wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12) {
             0
         } else {
             1

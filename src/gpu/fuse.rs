@@ -11,9 +11,7 @@ use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta};
 use super::project_maps::ProjectKernel;
 use super::shaders::FUSE;
 use super::{GpuContext, GpuError};
-use crate::field::{
-    FieldParams, FrameInfo, Normalization, OutputSlices, Projection, QueryTimings, EPS,
-};
+use crate::field::{FieldParams, FrameInfo, Normalization, OutputSlices, Projection, QueryTimings, EPS};
 use crate::frame::{AttributeMap, Frame};
 
 /// Most points in one chunk whatever the limits allow: bounds staging memory per submission.
@@ -93,19 +91,9 @@ pub struct Scratch {
 }
 
 impl Scratch {
-    fn get(
-        &mut self,
-        ctx: &GpuContext,
-        label: &'static str,
-        size: u64,
-        usage: wgpu::BufferUsages,
-    ) -> wgpu::Buffer {
+    fn get(&mut self, ctx: &GpuContext, label: &'static str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
         let size = size.max(16).next_multiple_of(16);
-        if let Some((_, b)) = self
-            .buffers
-            .iter()
-            .find(|(l, b)| *l == label && b.size() >= size)
-        {
+        if let Some((_, b)) = self.buffers.iter().find(|(l, b)| *l == label && b.size() >= size) {
             return b.clone();
         }
         self.buffers.retain(|(l, _)| *l != label);
@@ -127,35 +115,21 @@ pub fn dispatch_2d(threads: u64, wg: u64, max_dim: u64) -> (u64, u64) {
     (x, groups.div_ceil(x))
 }
 
-/// Points per chunk so that every binding fits the adapter's largest storage binding and every
-/// dispatch its workgroup limits.
-pub fn chunk_points(
-    limits: &wgpu::Limits,
-    n_views: u32,
-    max_pairs: u32,
-    wg: u32,
-    cap: Option<usize>,
-) -> usize {
-    let binding = limits
-        .max_storage_buffer_binding_size
-        .min(limits.max_buffer_size);
+/// Points per chunk so that every binding fits `binding` bytes (the adapter's largest storage
+/// binding) and every dispatch the adapter's workgroup limits.
+pub fn chunk_points(limits: &wgpu::Limits, n_views: u32, max_pairs: u32, wg: u32, cap: Option<usize>) -> usize {
+    let binding = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
     let per_point = (n_views as u64 * 16).max(max_pairs as u64 * 8).max(16);
     let max_dim = limits.max_compute_workgroups_per_dimension as u64;
     let by_binding = binding / per_point;
     let by_geometry = max_dim * wg as u64;
     let by_attributes = max_dim * max_dim * wg as u64 / max_pairs.max(1) as u64;
-    let m = by_binding
-        .min(by_geometry)
-        .min(by_attributes)
-        .min(MAX_CHUNK_POINTS as u64) as usize;
+    let m = by_binding.min(by_geometry).min(by_attributes).min(MAX_CHUNK_POINTS as u64) as usize;
     m.min(cap.unwrap_or(usize::MAX)).max(1)
 }
 
 fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
-    wgpu::BindGroupEntry {
-        binding,
-        resource: buffer.as_entire_binding(),
-    }
+    wgpu::BindGroupEntry { binding, resource: buffer.as_entire_binding() }
 }
 
 /// The geometry and attribute pipelines.
@@ -200,10 +174,7 @@ fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
 impl FuseKernel {
     /// Builds the pipelines.
     pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let mut p = FUSE.pipelines(
-            &ctx.device,
-            &["geometry", "attributes_f32", "attributes_f16"],
-        )?;
+        let mut p = FUSE.pipelines(&ctx.device, &["geometry", "attributes_f32", "attributes_f16"])?;
         let attributes_f16 = p.pop().expect("three pipelines");
         let attributes_f32 = p.pop().expect("three pipelines");
         let geometry = p.pop().expect("three pipelines");
@@ -211,11 +182,7 @@ impl FuseKernel {
             geometry,
             attributes_f32,
             attributes_f16,
-            geometry_params: uniform(
-                ctx,
-                "geometry params",
-                std::mem::size_of::<GeometryParams>(),
-            ),
+            geometry_params: uniform(ctx, "geometry params", std::mem::size_of::<GeometryParams>()),
         })
     }
 
@@ -238,12 +205,11 @@ impl FuseKernel {
                 depth.extend_from_slice(&v.depth.data);
             }
             let init = |label, contents: &[u8]| {
-                ctx.device
-                    .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                        label: Some(label),
-                        contents,
-                        usage: wgpu::BufferUsages::STORAGE,
-                    })
+                ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(label),
+                    contents,
+                    usage: wgpu::BufferUsages::STORAGE,
+                })
             };
             if depth.len() as u64 * 4 > ctx.max_binding() {
                 return Err(GpuError::MapTooLarge {
@@ -257,20 +223,16 @@ impl FuseKernel {
             let depth_buf = init("depth", bytemuck::cast_slice(&depth));
             let mut sets = Vec::new();
             if let Some(c) = frame.feature_channels() {
-                let maps: Vec<&AttributeMap> = views
-                    .iter()
-                    .map(|v| v.features.as_ref().expect("validated frame"))
-                    .collect();
+                let maps: Vec<&AttributeMap> =
+                    views.iter().map(|v| v.features.as_ref().expect("validated frame")).collect();
                 sets.push(match projection {
                     None => self.upload_set(ctx, SetKind::Features, &maps, c, store_f16)?,
                     Some(p) => self.upload_projected(ctx, project, &maps, p)?,
                 });
             }
             if let Some(m) = frame.instance_channels() {
-                let one_hot: Vec<AttributeMap> = views
-                    .iter()
-                    .map(|v| v.mask.as_ref().expect("validated frame").one_hot(m))
-                    .collect();
+                let one_hot: Vec<AttributeMap> =
+                    views.iter().map(|v| v.mask.as_ref().expect("validated frame").one_hot(m)).collect();
                 sets.push(self.upload_set(
                     ctx,
                     SetKind::Instance,
@@ -280,10 +242,8 @@ impl FuseKernel {
                 )?);
             }
             if frame.has_color() {
-                let maps: Vec<&AttributeMap> = views
-                    .iter()
-                    .map(|v| v.color.as_ref().expect("validated frame"))
-                    .collect();
+                let maps: Vec<&AttributeMap> =
+                    views.iter().map(|v| v.color.as_ref().expect("validated frame")).collect();
                 sets.push(self.upload_set(ctx, SetKind::Color, &maps, 3, store_f16)?);
             }
             ctx.wait("uploading the frame")?;
@@ -298,22 +258,13 @@ impl FuseKernel {
     }
 
     /// Groups views so each group's maps fit one binding.
-    fn group_views(
-        ctx: &GpuContext,
-        what: &'static str,
-        bytes: &[u64],
-    ) -> Result<Vec<Range<u32>>, GpuError> {
+    fn group_views(ctx: &GpuContext, what: &'static str, bytes: &[u64]) -> Result<Vec<Range<u32>>, GpuError> {
         let limit = ctx.max_binding();
         let mut groups = Vec::new();
         let (mut begin, mut size) = (0u32, 0u64);
         for (i, &b) in bytes.iter().enumerate() {
             if b > limit {
-                return Err(GpuError::MapTooLarge {
-                    view: i,
-                    what,
-                    bytes: b,
-                    limit,
-                });
+                return Err(GpuError::MapTooLarge { view: i, what, bytes: b, limit });
             }
             if size + b > limit {
                 groups.push(begin..i as u32);
@@ -325,30 +276,13 @@ impl FuseKernel {
         Ok(groups)
     }
 
-    fn group(
-        &self,
-        ctx: &GpuContext,
-        views: Range<u32>,
-        maps: wgpu::Buffer,
-        meta: &[MapMeta],
-    ) -> MapGroup {
-        let meta = ctx
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("map meta"),
-                contents: bytemuck::cast_slice(meta),
-                usage: wgpu::BufferUsages::STORAGE,
-            });
-        MapGroup {
-            views,
-            maps,
-            meta,
-            params: uniform(
-                ctx,
-                "attribute params",
-                std::mem::size_of::<AttributeParams>(),
-            ),
-        }
+    fn group(&self, ctx: &GpuContext, views: Range<u32>, maps: wgpu::Buffer, meta: &[MapMeta]) -> MapGroup {
+        let meta = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("map meta"),
+            contents: bytemuck::cast_slice(meta),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
+        MapGroup { views, maps, meta, params: uniform(ctx, "attribute params", std::mem::size_of::<AttributeParams>()) }
     }
 
     fn upload_set(
@@ -361,10 +295,8 @@ impl FuseKernel {
     ) -> Result<GpuAttrSet, GpuError> {
         let pairs = channels.div_ceil(2);
         let pair_bytes = if f16 { 4 } else { 8 };
-        let bytes: Vec<u64> = maps
-            .iter()
-            .map(|m| (m.width as u64 * m.height as u64) * (pairs * pair_bytes) as u64)
-            .collect();
+        let bytes: Vec<u64> =
+            maps.iter().map(|m| (m.width as u64 * m.height as u64) * (pairs * pair_bytes) as u64).collect();
         let what = match kind {
             SetKind::Features => "descriptor map",
             SetKind::Instance => "instance one-hot map",
@@ -373,41 +305,21 @@ impl FuseKernel {
         let mut groups = Vec::new();
         for range in Self::group_views(ctx, what, &bytes)? {
             let mut data = Vec::new();
-            let mut meta = vec![
-                MapMeta {
-                    width: 0,
-                    height: 0,
-                    offset: 0,
-                    pad: 0
-                };
-                maps.len()
-            ];
+            let mut meta = vec![MapMeta { width: 0, height: 0, offset: 0, pad: 0 }; maps.len()];
             for i in range.clone() {
                 let m = maps[i as usize];
-                meta[i as usize] = MapMeta {
-                    width: m.width,
-                    height: m.height,
-                    offset: (data.len() / pair_bytes) as u32,
-                    pad: 0,
-                };
+                meta[i as usize] =
+                    MapMeta { width: m.width, height: m.height, offset: (data.len() / pair_bytes) as u32, pad: 0 };
                 pack(m, f16, &mut data);
             }
-            let buffer = ctx
-                .device
-                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some(what),
-                    contents: &data,
-                    usage: wgpu::BufferUsages::STORAGE,
-                });
+            let buffer = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(what),
+                contents: &data,
+                usage: wgpu::BufferUsages::STORAGE,
+            });
             groups.push(self.group(ctx, range, buffer, &meta));
         }
-        Ok(GpuAttrSet {
-            kind,
-            channels,
-            pairs: pairs as u32,
-            f16,
-            groups,
-        })
+        Ok(GpuAttrSet { kind, channels, pairs: pairs as u32, f16, groups })
     }
 
     fn upload_projected(
@@ -419,10 +331,7 @@ impl FuseKernel {
     ) -> Result<GpuAttrSet, GpuError> {
         let k = p.out_channels();
         let pairs = k.div_ceil(2);
-        let bytes: Vec<u64> = maps
-            .iter()
-            .map(|m| (m.width as u64 * m.height as u64) * (pairs * 8) as u64)
-            .collect();
+        let bytes: Vec<u64> = maps.iter().map(|m| (m.width as u64 * m.height as u64) * (pairs * 8) as u64).collect();
         let mut groups = Vec::new();
         for range in Self::group_views(ctx, "projected descriptor map", &bytes)? {
             let total: u64 = range.clone().map(|i| bytes[i as usize]).sum();
@@ -432,43 +341,21 @@ impl FuseKernel {
                 usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            let mut meta = vec![
-                MapMeta {
-                    width: 0,
-                    height: 0,
-                    offset: 0,
-                    pad: 0
-                };
-                maps.len()
-            ];
+            let mut meta = vec![MapMeta { width: 0, height: 0, offset: 0, pad: 0 }; maps.len()];
             let mut offset = 0u64;
             for i in range.clone() {
                 let m = maps[i as usize];
-                meta[i as usize] = MapMeta {
-                    width: m.width,
-                    height: m.height,
-                    offset: (offset / 8) as u32,
-                    pad: 0,
-                };
+                meta[i as usize] = MapMeta { width: m.width, height: m.height, offset: (offset / 8) as u32, pad: 0 };
                 project.project_into(ctx, &m.data, p, &buffer, offset)?;
                 offset += bytes[i as usize];
             }
             groups.push(self.group(ctx, range, buffer, &meta));
         }
-        Ok(GpuAttrSet {
-            kind: SetKind::Features,
-            channels: k,
-            pairs: pairs as u32,
-            f16: false,
-            groups,
-        })
+        Ok(GpuAttrSet { kind: SetKind::Features, channels: k, pairs: pairs as u32, f16: false, groups })
     }
 
     /// Fuses `points` into `out`, chunk by chunk.
-    #[allow(
-        clippy::too_many_arguments,
-        reason = "the backend's state, split so each part is borrowed on its own"
-    )]
+    #[allow(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
     pub fn query(
         &self,
         ctx: &GpuContext,
@@ -491,38 +378,20 @@ impl FuseKernel {
             .collect();
         let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
         let wg = FUSE.workgroup_width("geometry");
-        let chunk = chunk_points(
-            &ctx.limits,
-            frame.n_views,
-            max_pairs,
-            wg,
-            options.max_chunk_points,
-        );
+        let chunk = chunk_points(&ctx.limits, frame.n_views, max_pairs, wg, options.max_chunk_points);
         let mut start = 0;
         while start < points.len() {
             let m = chunk.min(points.len() - start);
             let slices = out.split_rows(m, &frame.info);
             timings += ctx.scoped("fusing points", || {
-                self.run_chunk(
-                    ctx,
-                    frame,
-                    scratch,
-                    &points[start..start + m],
-                    params,
-                    &wanted,
-                    slices,
-                    options,
-                )
+                self.run_chunk(ctx, frame, scratch, &points[start..start + m], params, &wanted, slices, options)
             })?;
             start += m;
         }
         Ok(timings)
     }
 
-    #[allow(
-        clippy::too_many_arguments,
-        reason = "one chunk of `query`, with its state passed through"
-    )]
+    #[allow(clippy::too_many_arguments, reason = "one chunk of `query`, with its state passed through")]
     fn run_chunk(
         &self,
         ctx: &GpuContext,
@@ -548,8 +417,7 @@ impl FuseKernel {
         let dist = scratch.get(ctx, "dist", m * 4, storage);
         let valid = scratch.get(ctx, "valid", m * 4, storage);
         let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
-        ctx.queue
-            .write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
+        ctx.queue.write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
         let gp = GeometryParams {
             n_points: m as u32,
             n_views: nv as u32,
@@ -559,12 +427,10 @@ impl FuseKernel {
             normalized: (params.normalization == Normalization::Weighted) as u32,
             pad: [0; 2],
         };
-        ctx.queue
-            .write_buffer(&self.geometry_params, 0, bytemuck::bytes_of(&gp));
+        ctx.queue.write_buffer(&self.geometry_params, 0, bytemuck::bytes_of(&gp));
         let sentinel = |buf: &wgpu::Buffer, bytes: u64| {
             if options.sentinel_prefill {
-                ctx.queue
-                    .write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
+                ctx.queue.write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
             }
         };
         sentinel(&dist, m * 4);
@@ -588,32 +454,17 @@ impl FuseKernel {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.geometry);
             pass.set_bind_group(0, &geometry_bind, &[]);
-            pass.dispatch_workgroups(
-                m.div_ceil(FUSE.workgroup_width("geometry") as u64) as u32,
-                1,
-                1,
-            );
+            pass.dispatch_workgroups(m.div_ceil(FUSE.workgroup_width("geometry") as u64) as u32, 1, 1);
         }
         let outs: Vec<wgpu::Buffer> = wanted
             .iter()
-            .map(|set| {
-                scratch.get(
-                    ctx,
-                    set.kind.label("out"),
-                    m * set.pairs as u64 * 8,
-                    storage,
-                )
-            })
+            .map(|set| scratch.get(ctx, set.kind.label("out"), m * set.pairs as u64 * 8, storage))
             .collect();
         for (set, out_buf) in wanted.iter().zip(&outs) {
             sentinel(out_buf, m * set.pairs as u64 * 8);
             let threads = m * set.pairs as u64;
             let (x, y) = dispatch_2d(threads, wg, max_dim);
-            let pipeline = if set.f16 {
-                &self.attributes_f16
-            } else {
-                &self.attributes_f32
-            };
+            let pipeline = if set.f16 { &self.attributes_f16 } else { &self.attributes_f32 };
             for (g, group) in set.groups.iter().enumerate() {
                 let ap = AttributeParams {
                     n_points: m as u32,
@@ -625,8 +476,7 @@ impl FuseKernel {
                     row_threads: (x * wg) as u32,
                     pad: 0,
                 };
-                ctx.queue
-                    .write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("attributes"),
                     layout: &pipeline.get_bind_group_layout(0),
@@ -659,12 +509,7 @@ impl FuseKernel {
             copy(Read::Valid, "valid staging", &valid, m * 4);
         }
         for (i, (set, out_buf)) in wanted.iter().zip(&outs).enumerate() {
-            copy(
-                Read::Set(i),
-                set.kind.label("staging"),
-                out_buf,
-                m * set.pairs as u64 * 8,
-            );
+            copy(Read::Set(i), set.kind.label("staging"), out_buf, m * set.pairs as u64 * 8);
         }
         ctx.queue.submit([encoder.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -676,14 +521,9 @@ impl FuseKernel {
         }
         ctx.wait("waiting for the fusion kernels")?;
         for _ in 0..reads.len() {
-            let (_, r) = rx.recv().map_err(|e| GpuError::Operation {
-                during: "mapping results",
-                message: e.to_string(),
-            })?;
-            r.map_err(|e| GpuError::Operation {
-                during: "mapping results",
-                message: e.to_string(),
-            })?;
+            let (_, r) =
+                rx.recv().map_err(|e| GpuError::Operation { during: "mapping results", message: e.to_string() })?;
+            r.map_err(|e| GpuError::Operation { during: "mapping results", message: e.to_string() })?;
         }
         let fused = start.elapsed();
 
@@ -691,16 +531,9 @@ impl FuseKernel {
         for (what, staging, bytes) in &reads {
             let view = staging
                 .get_mapped_range(0..*bytes)
-                .map_err(|e| GpuError::Operation {
-                    during: "reading results",
-                    message: e.to_string(),
-                })?;
+                .map_err(|e| GpuError::Operation { during: "reading results", message: e.to_string() })?;
             match *what {
-                Read::Dist => out
-                    .dist
-                    .as_deref_mut()
-                    .expect("asked")
-                    .copy_from_slice(bytemuck::cast_slice(&view)),
+                Read::Dist => out.dist.as_deref_mut().expect("asked").copy_from_slice(bytemuck::cast_slice(&view)),
                 Read::Valid => {
                     let flags: &[u32] = bytemuck::cast_slice(&view);
                     if let Some(bad) = flags.iter().position(|&f| f > 1) {
@@ -709,12 +542,7 @@ impl FuseKernel {
                             message: format!("the geometry kernel left valid[{bad}] unwritten"),
                         });
                     }
-                    out.valid
-                        .as_deref_mut()
-                        .expect("asked")
-                        .iter_mut()
-                        .zip(flags)
-                        .for_each(|(o, &f)| *o = f == 1);
+                    out.valid.as_deref_mut().expect("asked").iter_mut().zip(flags).for_each(|(o, &f)| *o = f == 1);
                 }
                 Read::Set(i) => {
                     let set = wanted[i];
@@ -738,9 +566,26 @@ impl FuseKernel {
             drop(view);
             staging.unmap();
         }
-        Ok(QueryTimings {
-            fuse: fused,
-            readback: readback_start.elapsed(),
-        })
+        Ok(QueryTimings { fuse: fused, readback: readback_start.elapsed() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_respect_binding_and_dispatch_limits() {
+        let limits = wgpu::Limits::downlevel_defaults();
+        let binding = 128 << 20;
+        // 1024 channels = 512 pairs = 4 KiB per point: 32768 points per 128 MiB binding.
+        assert_eq!(chunk_points(binding, &limits, 4, 512, 64, None), 32768);
+        // Few channels: the geometry dispatch (65535 workgroups of 64) binds first.
+        let l = wgpu::Limits { max_compute_workgroups_per_dimension: 1000, ..limits.clone() };
+        assert_eq!(chunk_points(binding, &l, 4, 2, 64, None), 64_000);
+        assert_eq!(chunk_points(binding, &limits, 4, 2, 64, Some(500)), 500);
+        assert_eq!(chunk_points(16, &limits, 4, 512, 64, None), 1);
+        let (x, y) = dispatch_2d(10_000_000, 64, 65535);
+        assert!(x <= 65535 && x * y * 64 >= 10_000_000);
     }
 }

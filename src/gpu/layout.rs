@@ -112,15 +112,8 @@ mod tests {
             .iter()
             .find(|l| l.shader == shader && l.name == name)
             .unwrap_or_else(|| panic!("shaders/{shader}.wgsl declares no struct {name}"));
-        assert_eq!(
-            std::mem::size_of::<T>(),
-            layout.size as usize,
-            "size of {name} differs from shaders/{shader}.wgsl"
-        );
-        assert!(
-            layout.align as usize % std::mem::align_of::<T>() == 0,
-            "alignment of {name}"
-        );
+        assert_eq!(std::mem::size_of::<T>(), layout.size as usize, "size of {name} differs from shaders/{shader}.wgsl");
+        assert!(layout.align as usize % std::mem::align_of::<T>() == 0, "alignment of {name}");
     }
 
     #[test]

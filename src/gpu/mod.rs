@@ -83,6 +83,9 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     /// Whether `unpack2x16float` is available (float16 map storage).
     pub f16_maps: bool,
+    /// A cap on the storage binding size below the adapter's (tests use it to force chunks
+    /// and view groups at small sizes).
+    pub binding_cap: Option<u64>,
 }
 
 impl GpuContext {
@@ -92,34 +95,20 @@ impl GpuContext {
         let adapter = adapter::choose(&instance, preference)?;
         let info = adapter.get_info();
         let limits = adapter.limits();
-        let f16_maps = adapter
-            .get_downlevel_capabilities()
-            .flags
-            .contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);
+        let f16_maps = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("d3fields"),
             required_features: wgpu::Features::empty(),
             required_limits: limits.clone(),
             ..Default::default()
         }))
-        .map_err(|e| GpuError::Device {
-            adapter: adapter::describe(&info),
-            message: e.to_string(),
-        })?;
-        Ok(Self {
-            device,
-            queue,
-            info,
-            limits,
-            f16_maps,
-        })
+        .map_err(|e| GpuError::Device { adapter: adapter::describe(&info), message: e.to_string() })?;
+        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None })
     }
 
     /// The largest buffer a storage binding may cover.
     pub fn max_binding(&self) -> u64 {
-        self.limits
-            .max_storage_buffer_binding_size
-            .min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 
     /// Waits for all submitted work, turning a poll failure into a typed error.
@@ -127,28 +116,18 @@ impl GpuContext {
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())
-            .map_err(|e| GpuError::Operation {
-                during,
-                message: e.to_string(),
-            })
+            .map_err(|e| GpuError::Operation { during, message: e.to_string() })
     }
 
     /// Runs `f` inside out-of-memory and validation error scopes.
-    pub fn scoped<T>(
-        &self,
-        during: &'static str,
-        f: impl FnOnce() -> Result<T, GpuError>,
-    ) -> Result<T, GpuError> {
+    pub fn scoped<T>(&self, during: &'static str, f: impl FnOnce() -> Result<T, GpuError>) -> Result<T, GpuError> {
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let result = f();
         let v = pollster::block_on(validation.pop());
         let o = pollster::block_on(oom.pop());
         match (v.or(o), result) {
-            (Some(e), _) => Err(GpuError::Operation {
-                during,
-                message: e.to_string(),
-            }),
+            (Some(e), _) => Err(GpuError::Operation { during, message: e.to_string() }),
             (None, r) => r,
         }
     }
@@ -193,6 +172,13 @@ impl GpuBackend {
         self.max_chunk_points = cap;
     }
 
+    /// Caps the storage binding size below the adapter's limit, as if the adapter were
+    /// smaller: large maps then split into view groups and queries into more chunks. Takes
+    /// effect at the next upload.
+    pub fn set_binding_limit(&mut self, cap: Option<u64>) {
+        self.ctx.binding_cap = cap;
+    }
+
     /// Fills the device output buffers with a NaN sentinel before every dispatch, so that an
     /// element a kernel fails to write shows up in the results (tests only: it costs a write).
     pub fn set_sentinel_prefill(&mut self, on: bool) {
@@ -213,11 +199,7 @@ impl Backend for GpuBackend {
     ) -> Result<(), FieldError> {
         self.frame = None;
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
-        self.frame =
-            Some(
-                self.fuse
-                    .upload(&self.ctx, &self.project, frame, projection, store_f16)?,
-            );
+        self.frame = Some(self.fuse.upload(&self.ctx, &self.project, frame, projection, store_f16)?);
         Ok(())
     }
 
@@ -228,18 +210,8 @@ impl Backend for GpuBackend {
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError> {
         let frame = self.frame.as_ref().ok_or(FieldError::NoFrame)?;
-        let options = fuse::QueryOptions {
-            max_chunk_points: self.max_chunk_points,
-            sentinel_prefill: self.sentinel_prefill,
-        };
-        Ok(self.fuse.query(
-            &self.ctx,
-            frame,
-            &mut self.scratch,
-            points,
-            params,
-            out,
-            options,
-        )?)
+        let options =
+            fuse::QueryOptions { max_chunk_points: self.max_chunk_points, sentinel_prefill: self.sentinel_prefill };
+        Ok(self.fuse.query(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
     }
 }

@@ -45,17 +45,14 @@ impl ProjectKernel {
         let wg = PROJECT_MAPS.workgroup_width("project") as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         let binding = ctx.max_binding();
-        let per_chunk = (binding / (c.max(stride) as u64 * 4))
-            .min(max_dim * max_dim * wg / stride as u64)
-            .min(1 << 20)
-            .max(1) as usize;
-        let matrix = ctx
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("projection matrix"),
-                contents: bytemuck::cast_slice(projection.matrix()),
-                usage: wgpu::BufferUsages::STORAGE,
-            });
+        let per_chunk =
+            (binding / (c.max(stride) as u64 * 4)).min(max_dim * max_dim * wg / stride as u64).min(1 << 20).max(1)
+                as usize;
+        let matrix = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("projection matrix"),
+            contents: bytemuck::cast_slice(projection.matrix()),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
         let chunk_cells = per_chunk.min(n);
         let input = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("projection input"),
@@ -73,22 +70,10 @@ impl ProjectKernel {
             label: Some("project"),
             layout: &self.pipeline.get_bind_group_layout(0),
             entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: self.params.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: input.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: matrix.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: output.as_entire_binding(),
-                },
+                wgpu::BindGroupEntry { binding: 0, resource: self.params.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 1, resource: input.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 2, resource: matrix.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 3, resource: output.as_entire_binding() },
             ],
         });
         let mut start = 0;
@@ -104,13 +89,8 @@ impl ProjectKernel {
                 row_threads: (x * wg) as u32,
                 pad: [0; 3],
             };
-            ctx.queue
-                .write_buffer(&self.params, 0, bytemuck::bytes_of(&p));
-            ctx.queue.write_buffer(
-                &input,
-                0,
-                bytemuck::cast_slice(&cells[start * c..(start + m) * c]),
-            );
+            ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&p));
+            ctx.queue.write_buffer(&input, 0, bytemuck::cast_slice(&cells[start * c..(start + m) * c]));
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());

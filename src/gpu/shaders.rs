@@ -39,10 +39,7 @@ include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 impl Shader {
     /// The workgroup width of an entry point (every kernel here is one-dimensional).
     pub fn workgroup_width(&self, entry: &str) -> u32 {
-        self.entry_points
-            .iter()
-            .find(|e| e.name == entry)
-            .map_or(64, |e| e.workgroup_size[0])
+        self.entry_points.iter().find(|e| e.name == entry).map_or(64, |e| e.workgroup_size[0])
     }
 
     /// Compiles the kernel and one pipeline per named entry point, inside a validation error
@@ -71,10 +68,7 @@ impl Shader {
             })
             .collect();
         match pollster::block_on(scope.pop()) {
-            Some(e) => Err(super::GpuError::Shader {
-                shader: self.name,
-                message: e.to_string(),
-            }),
+            Some(e) => Err(super::GpuError::Shader { shader: self.name, message: e.to_string() }),
             None => Ok(pipelines),
         }
     }

@@ -80,17 +80,11 @@ pub enum SceneError {
 
 impl SceneError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io {
-            path: path.to_path_buf(),
-            source,
-        }
+        Self::Io { path: path.to_path_buf(), source }
     }
 
     pub(crate) fn format(path: &Path, problem: impl Into<String>) -> Self {
-        Self::Format {
-            path: path.to_path_buf(),
-            problem: problem.into(),
-        }
+        Self::Format { path: path.to_path_buf(), problem: problem.into() }
     }
 }
 
@@ -170,20 +164,13 @@ impl Scene {
             let dir = root.join(format!("camera_{}", cameras.len()));
             let params_path = dir.join("camera_params.npy");
             let params = read_array(&params_path, &[4])?;
-            let intr = Intrinsics::new([params[0], params[1], params[2], params[3]]).map_err(
-                |source| SceneError::Geometry {
-                    path: params_path.clone(),
-                    source,
-                },
-            )?;
+            let intr = Intrinsics::new([params[0], params[1], params[2], params[3]])
+                .map_err(|source| SceneError::Geometry { path: params_path.clone(), source })?;
             let extr_path = dir.join("camera_extrinsics.npy");
             let e = read_array(&extr_path, &[4, 4])?;
             let extr = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| e[r * 4 + c]));
             // Validate the pose now (the image size is checked per frame).
-            Camera::new(intr, extr, 1, 1).map_err(|source| SceneError::Geometry {
-                path: extr_path,
-                source,
-            })?;
+            Camera::new(intr, extr, 1, 1).map_err(|source| SceneError::Geometry { path: extr_path, source })?;
             cameras.push((intr, extr));
         }
         if cameras.is_empty() {
@@ -202,18 +189,10 @@ impl Scene {
             ts.sort_unstable();
             frames = Some(match frames {
                 None => ts,
-                Some(prev) => prev
-                    .into_iter()
-                    .filter(|t| ts.binary_search(t).is_ok())
-                    .collect(),
+                Some(prev) => prev.into_iter().filter(|t| ts.binary_search(t).is_ok()).collect(),
             });
         }
-        Ok(Self {
-            root,
-            config,
-            cameras,
-            frames: frames.unwrap_or_default(),
-        })
+        Ok(Self { root, config, cameras, frames: frames.unwrap_or_default() })
     }
 
     /// The scene folder.
@@ -240,20 +219,12 @@ impl Scene {
     /// they must be present in every camera or in none.
     pub fn frame(&self, t: usize) -> Result<Frame, SceneError> {
         if self.frames.binary_search(&t).is_err() {
-            return Err(SceneError::NoFrame {
-                path: self.root.clone(),
-                t,
-                available: self.frames.clone(),
-            });
+            return Err(SceneError::NoFrame { path: self.root.clone(), t, available: self.frames.clone() });
         }
-        let views = (0..self.cameras.len())
-            .map(|i| self.load_view(i, t))
-            .collect::<Result<Vec<_>, _>>()?;
+        let views = (0..self.cameras.len()).map(|i| self.load_view(i, t)).collect::<Result<Vec<_>, _>>()?;
         Frame::new(views).map_err(|source| {
             let path = match &source {
-                FrameError::FeatureWidthMismatch { view, .. } => {
-                    self.file(*view, "features", t, "npy")
-                }
+                FrameError::FeatureWidthMismatch { view, .. } => self.file(*view, "features", t, "npy"),
                 FrameError::MissingLayer { view, what, .. } => match *what {
                     "a colour image" => self.file(*view, "color", t, "png"),
                     "a descriptor map" => self.file(*view, "features", t, "npy"),
@@ -283,75 +254,41 @@ impl Scene {
         let depth = read_depth(&depth_path, self.config.depth_unit_m)?;
         let (intr, extr) = self.cameras[i];
         let extr_path = self.root.join(format!("camera_{i}/camera_extrinsics.npy"));
-        let camera = Camera::new(intr, extr, depth.width, depth.height).map_err(|source| {
-            SceneError::Geometry {
-                path: extr_path,
-                source,
-            }
-        })?;
+        let camera = Camera::new(intr, extr, depth.width, depth.height)
+            .map_err(|source| SceneError::Geometry { path: extr_path, source })?;
         let color_path = self.file(i, "color", t, "png");
-        let color = color_path
-            .exists()
-            .then(|| read_color(&color_path))
-            .transpose()?;
+        let color = color_path.exists().then(|| read_color(&color_path)).transpose()?;
         let features_path = self.file(i, "features", t, "npy");
-        let features = features_path
-            .exists()
-            .then(|| read_features(&features_path))
-            .transpose()?;
+        let features = features_path.exists().then(|| read_features(&features_path)).transpose()?;
         let mask_path = self.file(i, "masks", t, "png");
-        let mask = mask_path
-            .exists()
-            .then(|| read_mask(&mask_path, &self.file(i, "masks", t, "json")))
-            .transpose()?;
-        Ok(View {
-            camera,
-            depth,
-            color,
-            features,
-            mask,
-        })
+        let mask = mask_path.exists().then(|| read_mask(&mask_path, &self.file(i, "masks", t, "json"))).transpose()?;
+        Ok(View { camera, depth, color, features, mask })
     }
 }
 
 fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
-    let mut config = SceneConfig {
-        workspace: None,
-        mu: None,
-        queries: Vec::new(),
-        depth_unit_m: 0.001,
-    };
+    let mut config = SceneConfig { workspace: None, mu: None, queries: Vec::new(), depth_unit_m: 0.001 };
     if !path.exists() {
         return Ok(config);
     }
     let text = std::fs::read_to_string(path).map_err(|e| SceneError::io(path, e))?;
-    let raw: RawConfig =
-        serde_json::from_str(&text).map_err(|e| SceneError::format(path, e.to_string()))?;
+    let raw: RawConfig = serde_json::from_str(&text).map_err(|e| SceneError::format(path, e.to_string()))?;
     if let Some(w) = raw.workspace {
         let (min, max) = (Vec3::from(w.min), Vec3::from(w.max));
         if !(min.is_finite() && max.is_finite() && min.cmplt(max).all()) {
-            return Err(SceneError::format(
-                path,
-                format!("workspace min {min} must be below max {max} on every axis"),
-            ));
+            return Err(SceneError::format(path, format!("workspace min {min} must be below max {max} on every axis")));
         }
         config.workspace = Some(Workspace { min, max });
     }
     if let Some(mu) = raw.mu {
         if !(mu.is_finite() && mu > 0.0) {
-            return Err(SceneError::format(
-                path,
-                format!("mu = {mu} must be positive"),
-            ));
+            return Err(SceneError::format(path, format!("mu = {mu} must be positive")));
         }
         config.mu = Some(mu);
     }
     if let Some(unit) = raw.depth_unit_m {
         if !(unit.is_finite() && unit > 0.0) {
-            return Err(SceneError::format(
-                path,
-                format!("depth_unit_m = {unit} must be positive"),
-            ));
+            return Err(SceneError::format(path, format!("depth_unit_m = {unit} must be positive")));
         }
         config.depth_unit_m = unit;
     }
@@ -363,38 +300,23 @@ fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
 fn read_array(path: &Path, shape: &[usize]) -> Result<Vec<f64>, SceneError> {
     let a = NpyArray::read(path)?;
     if a.shape != shape {
-        return Err(SceneError::format(
-            path,
-            format!("shape {:?}, expected {:?}", a.shape, shape),
-        ));
+        return Err(SceneError::format(path, format!("shape {:?}, expected {:?}", a.shape, shape)));
     }
     Ok(a.to_f64())
 }
 
 fn open_image(path: &Path) -> Result<image::DynamicImage, SceneError> {
     let reader = image::ImageReader::open(path).map_err(|e| SceneError::io(path, e))?;
-    reader
-        .decode()
-        .map_err(|e| SceneError::format(path, format!("cannot decode image: {e}")))
+    reader.decode().map_err(|e| SceneError::format(path, format!("cannot decode image: {e}")))
 }
 
 fn read_depth(path: &Path, unit: f32) -> Result<DepthImage, SceneError> {
     let img = open_image(path)?;
     let image::DynamicImage::ImageLuma16(img) = img else {
-        return Err(SceneError::format(
-            path,
-            format!(
-                "depth must be a 16-bit grayscale PNG, found {:?}",
-                img.color()
-            ),
-        ));
+        return Err(SceneError::format(path, format!("depth must be a 16-bit grayscale PNG, found {:?}", img.color())));
     };
     let (w, h) = img.dimensions();
-    let data = img
-        .into_raw()
-        .into_iter()
-        .map(|d| d as f32 * unit)
-        .collect();
+    let data = img.into_raw().into_iter().map(|d| d as f32 * unit).collect();
     Ok(DepthImage::new(w, h, data))
 }
 
@@ -405,57 +327,31 @@ fn read_color(path: &Path) -> Result<AttributeMap, SceneError> {
     {
         return Err(SceneError::format(
             path,
-            format!(
-                "colour must be an 8-bit RGB or RGBA PNG, found {:?}",
-                img.color()
-            ),
+            format!("colour must be an 8-bit RGB or RGBA PNG, found {:?}", img.color()),
         ));
     }
     let rgb = img.to_rgb8();
     let (w, h) = rgb.dimensions();
-    let data = rgb
-        .into_raw()
-        .into_iter()
-        .map(|c| c as f32 / 255.0)
-        .collect();
-    Ok(AttributeMap {
-        width: w,
-        height: h,
-        channels: 3,
-        data,
-    })
+    let data = rgb.into_raw().into_iter().map(|c| c as f32 / 255.0).collect();
+    Ok(AttributeMap { width: w, height: h, channels: 3, data })
 }
 
 fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
     let a = NpyArray::read(path)?;
     if a.shape.len() != 3 {
-        return Err(SceneError::format(
-            path,
-            format!("descriptor map shape {:?}, expected (h, w, C)", a.shape),
-        ));
+        return Err(SceneError::format(path, format!("descriptor map shape {:?}, expected (h, w, C)", a.shape)));
     }
     if !matches!(a.dtype, npy::DType::F16 | npy::DType::F32) {
         return Err(SceneError::format(
             path,
-            format!(
-                "descriptor map dtype {:?}, expected float16 or float32",
-                a.dtype
-            ),
+            format!("descriptor map dtype {:?}, expected float16 or float32", a.dtype),
         ));
     }
     let (h, w, c) = (a.shape[0], a.shape[1], a.shape[2]);
     if h == 0 || w == 0 || c == 0 || h > u32::MAX as usize || w > u32::MAX as usize {
-        return Err(SceneError::format(
-            path,
-            format!("descriptor map shape {:?} is empty or too large", a.shape),
-        ));
+        return Err(SceneError::format(path, format!("descriptor map shape {:?} is empty or too large", a.shape)));
     }
-    Ok(AttributeMap {
-        width: w as u32,
-        height: h as u32,
-        channels: c,
-        data: a.to_f32(),
-    })
+    Ok(AttributeMap { width: w as u32, height: h as u32, channels: c, data: a.to_f32() })
 }
 
 fn read_mask(png: &Path, json: &Path) -> Result<InstanceMask, SceneError> {
@@ -463,55 +359,30 @@ fn read_mask(png: &Path, json: &Path) -> Result<InstanceMask, SceneError> {
     let image::DynamicImage::ImageLuma8(img) = img else {
         return Err(SceneError::format(
             png,
-            format!(
-                "instance mask must be an 8-bit grayscale PNG, found {:?}",
-                img.color()
-            ),
+            format!("instance mask must be an 8-bit grayscale PNG, found {:?}", img.color()),
         ));
     };
     let (width, height) = img.dimensions();
     let text = std::fs::read_to_string(json).map_err(|e| SceneError::io(json, e))?;
-    let raw: RawMaskJson =
-        serde_json::from_str(&text).map_err(|e| SceneError::format(json, e.to_string()))?;
+    let raw: RawMaskJson = serde_json::from_str(&text).map_err(|e| SceneError::format(json, e.to_string()))?;
     let mut instances = Vec::with_capacity(raw.instances.len());
     for inst in raw.instances {
         if inst.id == 0 || inst.id > 255 {
             return Err(SceneError::format(
                 json,
-                format!(
-                    "instance id {} must be in 1..=255 (0 is background)",
-                    inst.id
-                ),
+                format!("instance id {} must be in 1..=255 (0 is background)", inst.id),
             ));
         }
         if !(0.0..=1.0).contains(&inst.confidence) {
             return Err(SceneError::format(
                 json,
-                format!(
-                    "instance {} has confidence {} outside [0, 1]",
-                    inst.id, inst.confidence
-                ),
+                format!("instance {} has confidence {} outside [0, 1]", inst.id, inst.confidence),
             ));
         }
-        if instances
-            .iter()
-            .any(|i: &MaskInstance| i.id as u32 == inst.id)
-        {
-            return Err(SceneError::format(
-                json,
-                format!("instance id {} is listed twice", inst.id),
-            ));
+        if instances.iter().any(|i: &MaskInstance| i.id as u32 == inst.id) {
+            return Err(SceneError::format(json, format!("instance id {} is listed twice", inst.id)));
         }
-        instances.push(MaskInstance {
-            id: inst.id as u8,
-            label: inst.label,
-            confidence: inst.confidence,
-        });
+        instances.push(MaskInstance { id: inst.id as u8, label: inst.label, confidence: inst.confidence });
     }
-    Ok(InstanceMask {
-        width,
-        height,
-        labels: img.into_raw(),
-        instances,
-    })
+    Ok(InstanceMask { width, height, labels: img.into_raw(), instances })
 }

@@ -77,20 +77,13 @@ impl NpyArray {
         let major = bytes[6];
         let (header_len, start) = match major {
             1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-            2 | 3 if bytes.len() >= 12 => (
-                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-                12,
-            ),
+            2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
             _ => return Err(format!("unsupported .npy version {major}")),
         };
-        let header = bytes
-            .get(start..start + header_len)
-            .ok_or("truncated .npy header")?;
+        let header = bytes.get(start..start + header_len).ok_or("truncated .npy header")?;
         let header = std::str::from_utf8(header).map_err(|_| "header is not text")?;
         let field = |key: &str| -> Result<&str, String> {
-            let at = header
-                .find(&format!("'{key}'"))
-                .ok_or(format!("header has no '{key}'"))?;
+            let at = header.find(&format!("'{key}'")).ok_or(format!("header has no '{key}'"))?;
             let rest = &header[at + key.len() + 2..];
             let colon = rest.find(':').ok_or("malformed header")?;
             Ok(rest[colon + 1..].trim_start())
@@ -98,9 +91,8 @@ impl NpyArray {
         let descr = field("descr")?;
         let descr = descr.trim_start_matches(['\'', '"']);
         let descr = &descr[..descr.find(['\'', '"']).ok_or("malformed descr")?];
-        let dtype = DType::parse(descr).ok_or(format!(
-            "dtype '{descr}' is not supported (expected float16, float32, float64, uint8 or bool)"
-        ))?;
+        let dtype = DType::parse(descr)
+            .ok_or(format!("dtype '{descr}' is not supported (expected float16, float32, float64, uint8 or bool)"))?;
         if field("fortran_order")?.starts_with("True") {
             return Err("Fortran-ordered arrays are not supported; save with C order".into());
         }
@@ -111,16 +103,9 @@ impl NpyArray {
             .split(',')
             .map(str::trim)
             .filter(|s| !s.is_empty())
-            .map(|s| {
-                s.trim_end_matches('L')
-                    .parse::<usize>()
-                    .map_err(|_| format!("bad shape entry '{s}'"))
-            })
+            .map(|s| s.trim_end_matches('L').parse::<usize>().map_err(|_| format!("bad shape entry '{s}'")))
             .collect::<Result<Vec<_>, _>>()?;
-        let count = shape
-            .iter()
-            .try_fold(1usize, |a, &d| a.checked_mul(d))
-            .ok_or("shape overflows")?;
+        let count = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or("shape overflows")?;
         let data_len = count.checked_mul(dtype.size()).ok_or("shape overflows")?;
         let data_start = start + header_len;
         if bytes.len() - data_start < data_len {
@@ -134,11 +119,7 @@ impl NpyArray {
         }
         bytes.drain(..data_start);
         bytes.truncate(data_len);
-        Ok(Self {
-            shape,
-            dtype,
-            bytes,
-        })
+        Ok(Self { shape, dtype, bytes })
     }
 
     /// Number of elements.
@@ -155,18 +136,9 @@ impl NpyArray {
     pub fn to_f32(&self) -> Vec<f32> {
         let b = &self.bytes;
         match self.dtype {
-            DType::F16 => b
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            DType::F32 => b
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-            DType::F64 => b
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
+            DType::F16 => b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            DType::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
+            DType::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
             DType::U8 | DType::Bool => b.iter().map(|&v| v as f32).collect(),
         }
     }
@@ -174,11 +146,7 @@ impl NpyArray {
     /// The values as `f64`.
     pub fn to_f64(&self) -> Vec<f64> {
         match self.dtype {
-            DType::F64 => self
-                .bytes
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
+            DType::F64 => self.bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
             _ => self.to_f32().into_iter().map(f64::from).collect(),
         }
     }
@@ -215,21 +183,13 @@ impl NpyElement for bool {
 
 /// Encodes `data` with `shape` as a version 1 `.npy` file.
 pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Vec<u8> {
-    assert_eq!(
-        shape.iter().product::<usize>(),
-        data.len(),
-        "npy shape does not match data"
-    );
+    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match data");
     let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
     let shape_text = match dims.len() {
         1 => format!("({},)", dims[0]),
         _ => format!("({})", dims.join(", ")),
     };
-    let mut header = format!(
-        "{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}",
-        T::DTYPE.descr(),
-        shape_text
-    );
+    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", T::DTYPE.descr(), shape_text);
     // Pad so that the data starts on a 64-byte boundary, the header ending in '\n'.
     let total = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - total % 64) % 64));
@@ -286,8 +246,6 @@ mod tests {
         assert!(NpyArray::parse(b"PK\x03\x04 not npy".to_vec()).is_err());
         let text = encode(&[1], &[1.0f32]);
         let s = String::from_utf8_lossy(&text).replace("<f4", "<i4");
-        assert!(NpyArray::parse(s.into_bytes())
-            .unwrap_err()
-            .contains("not supported"));
+        assert!(NpyArray::parse(s.into_bytes()).unwrap_err().contains("not supported"));
     }
 }

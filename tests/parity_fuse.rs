@@ -1,0 +1,250 @@
+//! GPU (`shaders/fuse.wgsl`, `shaders/project_maps.wgsl`) against their CPU twins on fresh
+//! random scenes, at sizes spanning many workgroups, several chunks and several view groups,
+//! with every output pre-filled with a NaN sentinel on both sides.
+
+mod common;
+
+use common::{assert_close, gpu_backend, random_frame, random_points, seed, Rng, SceneSpec};
+use d3fields::cpu::{fuse::near_discontinuity, CpuFrame};
+use d3fields::field::{Backend, FieldParams, FrameInfo, Normalization, OutputSlices, Projection};
+use d3fields::Frame;
+use glam::Vec3;
+
+/// Distance: both backends evaluate the same f32 expressions in the same order; they differ
+/// only by FMA contraction and by the device's `exp` (≤ 3 + 2|x| ulp in Vulkan), which moves
+/// a truncated difference of at most mu = 0.02 m by a few 1e-9 m. 1e-6 m leaves margin.
+const DIST_TOLERANCE: f32 = 1e-6;
+/// Attributes with float32 maps: same order of summation; the weight `exp` differs by a few
+/// ulp, so a value built from ≤ 16 taps of |A| ≤ 1 differs by ~1e-6 relative.
+const F32_ABS: f32 = 2e-5;
+const F32_REL: f32 = 1e-4;
+/// Attributes with float16 maps: each tap value is rounded to 11 significant bits (|error| ≤
+/// 2⁻¹² for |A| ≤ 1), and the coefficients of one point sum to at most 1.
+const F16_ABS: f32 = 3e-4;
+/// A point within this many pixels of a nearest-pixel rounding edge, or within this many
+/// metres of the visibility edge r = −mu or the depth edge z = 1e-4, may be classified
+/// differently by two correct implementations whose projections differ by one ulp.
+const PIXEL_MARGIN: f32 = 1e-4;
+const METRIC_MARGIN: f32 = 1e-6;
+/// Ambiguous points must stay rare, or the comparison would be vacuous.
+const MAX_AMBIGUOUS_FRACTION: f64 = 0.01;
+
+/// Outputs of one query, each pre-filled with the NaN sentinel (`valid` with `true`).
+struct Filled {
+    dist: Vec<f32>,
+    valid: Vec<bool>,
+    features: Vec<f32>,
+    instance: Vec<f32>,
+    color: Vec<f32>,
+}
+
+impl Filled {
+    fn new(n: usize, info: &FrameInfo) -> Self {
+        Self {
+            dist: vec![f32::NAN; n],
+            valid: vec![true; n],
+            features: vec![f32::NAN; n * info.feature_channels.unwrap_or(0)],
+            instance: vec![f32::NAN; n * info.instance_channels.unwrap_or(0)],
+            color: vec![f32::NAN; n * if info.has_color { 3 } else { 0 }],
+        }
+    }
+    fn slices(&mut self, info: &FrameInfo) -> OutputSlices<'_> {
+        OutputSlices {
+            dist: Some(&mut self.dist),
+            valid: Some(&mut self.valid),
+            features: info.feature_channels.map(|_| &mut self.features[..]),
+            instance: info.instance_channels.map(|_| &mut self.instance[..]),
+            color: info.has_color.then_some(&mut self.color[..]),
+        }
+    }
+}
+
+fn cpu_query(frame: &Frame, projection: Option<&Projection>, params: &FieldParams, points: &[Vec3]) -> Filled {
+    let cpu = CpuFrame::new(frame, projection);
+    let info = cpu.info.unwrap();
+    let mut out = Filled::new(points.len(), &info);
+    cpu.query(points, params, out.slices(&info)).unwrap();
+    out
+}
+
+fn gpu_query(
+    gpu: &mut dyn Backend,
+    frame: &Frame,
+    projection: Option<&Projection>,
+    params: &FieldParams,
+    points: &[Vec3],
+) -> Filled {
+    gpu.upload(frame, projection, params).unwrap();
+    let info = FrameInfo::of(frame, projection);
+    let mut out = Filled::new(points.len(), &info);
+    gpu.query(points, params, out.slices(&info)).unwrap();
+    out
+}
+
+fn compare(
+    label: &str,
+    frame: &Frame,
+    params: &FieldParams,
+    points: &[Vec3],
+    got: &Filled,
+    want: &Filled,
+    abs: f32,
+    rel: f32,
+) {
+    let cpu = CpuFrame::new(frame, None);
+    let skip: Vec<bool> =
+        points.iter().map(|&x| near_discontinuity(x, &cpu.views, params, PIXEL_MARGIN, METRIC_MARGIN)).collect();
+    let ambiguous = skip.iter().filter(|&&s| s).count();
+    assert!(
+        (ambiguous as f64) <= MAX_AMBIGUOUS_FRACTION * points.len() as f64,
+        "{label}: {ambiguous} of {} points are ambiguous",
+        points.len()
+    );
+    for (name, v) in
+        [("dist", &got.dist), ("features", &got.features), ("instance", &got.instance), ("color", &got.color)]
+    {
+        assert!(v.iter().all(|x| !x.is_nan()), "{label}: GPU left {name} elements unwritten (NaN sentinel)");
+    }
+    for (name, v) in
+        [("dist", &want.dist), ("features", &want.features), ("instance", &want.instance), ("color", &want.color)]
+    {
+        assert!(v.iter().all(|x| !x.is_nan()), "{label}: CPU left {name} elements unwritten (NaN sentinel)");
+    }
+    let mismatched_valid: Vec<usize> =
+        (0..points.len()).filter(|&i| !skip[i] && got.valid[i] != want.valid[i]).take(5).collect();
+    assert!(mismatched_valid.is_empty(), "{label}: valid differs at points {mismatched_valid:?}");
+    let n = points.len();
+    assert_close(&format!("{label} dist"), &got.dist, &want.dist, 1, &skip, DIST_TOLERANCE, 0.0);
+    if !want.features.is_empty() {
+        assert_close(
+            &format!("{label} features"),
+            &got.features,
+            &want.features,
+            want.features.len() / n,
+            &skip,
+            abs,
+            rel,
+        );
+    }
+    if !want.instance.is_empty() {
+        assert_close(
+            &format!("{label} instance"),
+            &got.instance,
+            &want.instance,
+            want.instance.len() / n,
+            &skip,
+            abs,
+            rel,
+        );
+    }
+    if !want.color.is_empty() {
+        assert_close(&format!("{label} color"), &got.color, &want.color, 3, &skip, abs, rel);
+    }
+    // The cases must exercise every branch: seen and unseen points both present.
+    let seen = want.valid.iter().filter(|&&v| v).count();
+    assert!(seen > n / 10 && seen < n, "{label}: {seen} of {n} points seen; the test data lost its edge cases");
+}
+
+#[test]
+fn gpu_matches_cpu_on_random_scenes() {
+    let Some(mut gpu) = gpu_backend() else { return };
+    gpu.set_sentinel_prefill(true);
+    let mut rng = Rng::new(seed("gpu_matches_cpu_on_random_scenes"));
+    let cases = [
+        // views, image, descriptor map (w, h, C), masks+colour, points, chunk cap, binding cap
+        (4, (96, 72), Some((64, 36, 1024)), true, 3000, None, Some(12u64 << 20)),
+        (4, (96, 72), Some((64, 48, 384)), true, 5000, Some(1500), None),
+        (3, (64, 48), Some((7, 5, 17)), true, 9000, Some(4096), None),
+        (1, (40, 30), Some((40, 30, 3)), false, 2000, None, None),
+        (2, (80, 60), None, true, 3000, None, None),
+        (4, (64, 48), Some((36, 64 * 48 / 64 / 2, 128)), false, 3000, Some(999), None),
+    ];
+    for (case, &(views, (w, h), features, extras, n, chunk_cap, binding_cap)) in cases.iter().enumerate() {
+        let features = features.map(|(fw, fh, c): (u32, u32, usize)| (fw.min(w), fh.min(h), c));
+        let spec = SceneSpec { views, width: w, height: h, features, masks: extras, color: extras };
+        let frame = random_frame(&mut rng, spec);
+        let points = random_points(&mut rng, &frame, n);
+        gpu.set_max_chunk_points(chunk_cap);
+        gpu.set_binding_limit(binding_cap);
+        for f16 in [false, true] {
+            let params = FieldParams {
+                mu: rng.range(0.01, 0.03),
+                normalization: if rng.below(2) == 0 { Normalization::Visible } else { Normalization::Weighted },
+                store_f16: f16,
+                ..Default::default()
+            };
+            let want = cpu_query(&frame, None, &params, &points);
+            let got = gpu_query(&mut gpu, &frame, None, &params, &points);
+            let (abs, rel) = if f16 { (F16_ABS, F32_REL) } else { (F32_ABS, F32_REL) };
+            compare(
+                &format!("case {case} (f16 {f16}, {:?})", params.normalization),
+                &frame,
+                &params,
+                &points,
+                &got,
+                &want,
+                abs,
+                rel,
+            );
+        }
+    }
+}
+
+#[test]
+fn projection_commutes_with_fusion_on_both_backends() {
+    let mut rng = Rng::new(seed("projection_commutes_with_fusion_on_both_backends"));
+    let spec = SceneSpec { views: 4, width: 96, height: 72, features: Some((64, 36, 256)), masks: false, color: false };
+    let frame = random_frame(&mut rng, spec);
+    let points = random_points(&mut rng, &frame, 3000);
+    let params = FieldParams::default();
+    let k = 64;
+    let user = Projection::new(k, 256, (0..k * 256).map(|_| rng.range(-0.1, 0.1)).collect()).unwrap();
+    let pca = Projection::pca(&frame, 3).unwrap();
+    let full = cpu_query(&frame, None, &params, &points);
+    for p in [&user, &pca] {
+        let projected = cpu_query(&frame, Some(p), &params, &points);
+        let after: Vec<f32> = full.features.chunks_exact(256).flat_map(|f| p.apply(f)).collect();
+        // Both orders sum the same products in a different order: f32 rounding over 256 terms.
+        assert_close("fuse(P·A) vs P·fuse(A)", &projected.features, &after, p.out_channels(), &[], 1e-4, 1e-3);
+        if let Some(mut gpu) = gpu_backend() {
+            gpu.set_sentinel_prefill(true);
+            let got = gpu_query(&mut gpu, &frame, Some(p), &params, &points);
+            compare("projected on the GPU", &frame, &params, &points, &got, &projected, 1e-4, 1e-3);
+        }
+    }
+    // PCA directions are orthonormal and ordered by variance.
+    let m = pca.matrix();
+    for i in 0..3 {
+        for j in 0..3 {
+            let d: f32 = m[i * 256..(i + 1) * 256].iter().zip(&m[j * 256..(j + 1) * 256]).map(|(a, b)| a * b).sum();
+            assert!((d - if i == j { 1.0 } else { 0.0 }).abs() < 1e-3, "PCA rows {i},{j}: dot {d}");
+        }
+    }
+}
+
+#[test]
+fn unseen_and_behind_points_are_far_and_empty_on_both_backends() {
+    let mut rng = Rng::new(seed("unseen_and_behind_points"));
+    let spec = SceneSpec { views: 3, width: 64, height: 48, features: Some((16, 12, 33)), masks: true, color: true };
+    let frame = random_frame(&mut rng, spec);
+    let mut points: Vec<Vec3> = frame.views().iter().map(|v| v.camera.center() * 1.5).collect(); // behind
+    points.push(Vec3::splat(50.0)); // seen by none
+    points.extend(frame.views().iter().map(|v| v.camera.center())); // at the camera: z = 0
+    let params = FieldParams::default();
+    let mut outputs = vec![cpu_query(&frame, None, &params, &points)];
+    if let Some(mut gpu) = gpu_backend() {
+        gpu.set_sentinel_prefill(true);
+        outputs.push(gpu_query(&mut gpu, &frame, None, &params, &points));
+    }
+    for out in &outputs {
+        for i in 0..points.len() {
+            if out.valid[i] {
+                continue; // a point behind one camera may be seen by another
+            }
+            assert_eq!(out.dist[i], d3fields::FAR);
+            assert!(out.features[i * 33..(i + 1) * 33].iter().all(|&f| f == 0.0));
+            assert!(out.color[i * 3..(i + 1) * 3].iter().all(|&f| f == 0.0));
+        }
+        assert!(!out.valid[points.len() / 2], "a point far outside every frustum is unseen");
+    }
+}
