@@ -1,6 +1,7 @@
 //! Shared test helpers: a seeded RNG, random scenes, the GPU backend (which must exist when
 //! `D3F_REQUIRE_GPU=1`), and float comparisons that report what differed.
 #![allow(dead_code, reason = "each test file uses its own subset of the helpers")]
+#![allow(unreachable_pub, reason = "helpers shared by test crates, public within each")]
 
 use d3fields::gpu::{AdapterPreference, GpuBackend};
 use d3fields::{AttributeMap, Camera, DepthImage, Frame, InstanceMask, Intrinsics, MaskInstance, View};
@@ -213,4 +214,55 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], row: usize, skip: &[b
             shown.join(", ")
         );
     }
+}
+
+/// The bundled scene.
+pub fn bundled_scene() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/tabletop")
+}
+
+/// A temporary folder removed on drop.
+pub struct TempDir(pub std::path::PathBuf);
+
+impl TempDir {
+    pub fn new(name: &str) -> Self {
+        let n = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+        let p = std::env::temp_dir().join(format!("d3fields-{name}-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&p).unwrap();
+        Self(p)
+    }
+    pub fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Copies frame 0 of the bundled scene (all layers, or only the public pipeline's four) to a
+/// fresh folder.
+pub fn copy_frame0(name: &str, extensions: bool) -> TempDir {
+    let dst = TempDir::new(name);
+    let src = bundled_scene();
+    std::fs::copy(src.join("scene.json"), dst.path().join("scene.json")).unwrap();
+    for i in 0..4 {
+        let (s, d) = (src.join(format!("camera_{i}")), dst.path().join(format!("camera_{i}")));
+        let mut files = vec!["camera_params.npy", "camera_extrinsics.npy", "color/0.png", "depth/0.png"];
+        if extensions {
+            files.extend(["features/0.npy", "masks/0.png", "masks/0.json"]);
+        }
+        for f in files {
+            let target = d.join(f);
+            std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+            std::fs::copy(s.join(f), &target).unwrap();
+            let mut perm = std::fs::metadata(&target).unwrap().permissions();
+            #[allow(clippy::permissions_set_readonly_false, reason = "test copies of read-only data must be editable")]
+            perm.set_readonly(false);
+            std::fs::set_permissions(&target, perm).unwrap();
+        }
+    }
+    dst
 }

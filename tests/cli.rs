@@ -1,0 +1,145 @@
+//! The command line: each subcommand runs and writes what it promises; bad input exits
+//! non-zero with a message naming the file.
+
+mod common;
+
+use std::process::Command;
+
+use common::{bundled_scene, TempDir};
+use d3fields::scene::npy::{self, NpyArray};
+
+fn d3fields() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_d3fields"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{cmd:?} failed: {stderr}");
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn query_writes_every_output_and_timings() {
+    let dir = TempDir::new("cli-query");
+    let points = dir.path().join("p.npy");
+    let pts: Vec<f32> = (0..50).flat_map(|i| [i as f32 * 0.01 - 0.25, 0.0, 0.02]).collect();
+    npy::write(&points, &[50, 3], &pts).unwrap();
+    let out = dir.path().join("out");
+    for backend in ["cpu", "auto"] {
+        let stdout = run_ok(
+            d3fields()
+                .args(["query"])
+                .arg(bundled_scene())
+                .args(["--frame", "2", "--points"])
+                .arg(&points)
+                .arg("--out")
+                .arg(&out)
+                .args(["--backend", backend, "--timings"]),
+        );
+        let line = stdout.lines().last().unwrap();
+        let t: serde_json::Value = serde_json::from_str(line).unwrap();
+        for key in ["load_ms", "upload_ms", "fuse_ms", "readback_ms"] {
+            assert!(t[key].as_f64().unwrap() >= 0.0, "{key} in {line}");
+        }
+        let shape = |f: &str| NpyArray::read(&out.join(f)).unwrap().shape;
+        assert_eq!(shape("dist.npy"), vec![50]);
+        assert_eq!(shape("valid.npy"), vec![50]);
+        assert_eq!(shape("features.npy"), vec![50, 128]);
+        assert_eq!(shape("color.npy"), vec![50, 3]);
+        assert_eq!(shape("instance.npy")[0], 50);
+        let colour = NpyArray::read(&out.join("color.npy")).unwrap().to_f32();
+        assert!(colour.iter().all(|c| (0.0..=1.0).contains(c)));
+    }
+}
+
+#[test]
+fn grid_writes_shaped_outputs() {
+    let dir = TempDir::new("cli-grid");
+    let out = dir.path().join("g");
+    run_ok(
+        d3fields()
+            .arg("grid")
+            .arg(bundled_scene())
+            .args([
+                "--lower",
+                "-0.1,-0.1,0",
+                "--upper",
+                "0.1,0.1,0.05",
+                "--step",
+                "0.01",
+                "--outputs",
+                "dist,valid,color",
+                "--backend",
+                "cpu",
+                "--out",
+            ])
+            .arg(&out),
+    );
+    assert_eq!(NpyArray::read(&out.join("dist.npy")).unwrap().shape, vec![20, 20, 5]);
+    assert_eq!(NpyArray::read(&out.join("color.npy")).unwrap().shape, vec![20, 20, 5, 3]);
+    assert!(!out.join("features.npy").exists());
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("grid.json")).unwrap()).unwrap();
+    assert_eq!(meta["shape"], serde_json::json!([20, 20, 5]));
+}
+
+#[test]
+fn demo_writes_point_clouds() {
+    let dir = TempDir::new("cli-demo");
+    let stdout = run_ok(
+        d3fields()
+            .args(["demo", "--backend", "cpu", "--step", "0.01", "--scene"])
+            .arg(bundled_scene())
+            .arg("--out")
+            .arg(dir.path()),
+    );
+    assert!(stdout.contains("surface"), "{stdout}");
+    for f in ["surface_rgb.ply", "surface_pca.ply"] {
+        let bytes = std::fs::read(dir.path().join(f)).unwrap();
+        let text = String::from_utf8_lossy(&bytes[..200.min(bytes.len())]).to_string();
+        assert!(text.starts_with("ply\nformat binary_little_endian 1.0"), "{f}");
+        let n: usize = text.lines().find_map(|l| l.strip_prefix("element vertex ")).unwrap().trim().parse().unwrap();
+        assert!(n > 500, "{f}: only {n} surface points");
+        let header_end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+        assert_eq!(bytes.len() - header_end, n * 15, "{f}: body size");
+    }
+}
+
+#[test]
+fn info_lists_adapters() {
+    let stdout = run_ok(d3fields().arg("info"));
+    assert!(stdout.contains("adapters found") && stdout.contains("auto backend"), "{stdout}");
+}
+
+#[test]
+fn bad_input_exits_nonzero_naming_the_file() {
+    let dir = TempDir::new("cli-bad");
+    let points = dir.path().join("bad.npy");
+    npy::write(&points, &[4, 2], &[0.0f32; 8]).unwrap();
+    let out = d3fields()
+        .arg("query")
+        .arg(bundled_scene())
+        .arg("--points")
+        .arg(&points)
+        .arg("--out")
+        .arg(dir.path().join("o"))
+        .args(["--backend", "cpu"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.npy") && err.contains("(N, 3)"), "{err}");
+    assert!(!dir.path().join("o").exists(), "nothing written on error");
+    let good = dir.path().join("good.npy");
+    npy::write(&good, &[1, 3], &[0.0f32; 3]).unwrap();
+    let out = d3fields()
+        .args(["query", "no/such/scene", "--points"])
+        .arg(&good)
+        .arg("--out")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no/such/scene"));
+}
