@@ -36,6 +36,7 @@ pub mod frame;
 pub mod gpu;
 pub mod output;
 pub mod scene;
+pub mod synthetic;
 
 pub use camera::{Camera, GeometryError, Intrinsics};
 pub use field::{

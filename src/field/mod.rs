@@ -396,10 +396,21 @@ impl Field {
         if let Some(index) = points.iter().position(|p| !p.is_finite()) {
             return Err(FieldError::BadPoint { index, point: points[index] });
         }
-        let info = self.checked(want, points.len())?;
-        let mut output = FieldOutput::allocate(points.len(), want, &info);
-        output.timings = self.backend.query(points, &self.params, output.slices())?;
+        let mut output = FieldOutput::default();
+        self.query_into(points, want, &mut output)?;
         Ok(output)
+    }
+
+    /// Fuses the field at `points` into `output`, reusing its buffers: a caller that queries
+    /// every frame allocates (and page-faults) its outputs once.
+    pub fn query_into(&mut self, points: &[Vec3], want: Outputs, output: &mut FieldOutput) -> Result<(), FieldError> {
+        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
+            return Err(FieldError::BadPoint { index, point: points[index] });
+        }
+        let info = self.checked(want, points.len())?;
+        output.reshape(points.len(), want, &info);
+        output.timings = self.backend.query(points, &self.params, output.slices())?;
+        Ok(())
     }
 
     /// Fuses the field at the cell centres of `grid`, in slabs of `GRID_SLAB_POINTS`, calling
@@ -489,19 +500,29 @@ pub struct FieldOutput {
 
 impl FieldOutput {
     fn allocate(len: usize, want: Outputs, info: &FrameInfo) -> Self {
-        let fc = info.feature_channels.unwrap_or(0);
-        let ic = info.instance_channels.unwrap_or(0);
-        Self {
-            len,
-            dist: want.dist.then(|| vec![0.0; len]),
-            valid: want.valid.then(|| vec![false; len]),
-            features: want.features.then(|| vec![0.0; len * fc]),
-            feature_channels: fc,
-            instance: want.instance.then(|| vec![0.0; len * ic]),
-            instance_channels: ic,
-            color: want.color.then(|| vec![0.0; len * 3]),
-            timings: QueryTimings::default(),
+        let mut out = Self::default();
+        out.reshape(len, want, info);
+        out
+    }
+
+    /// Sizes each output for `len` points (keeping existing capacity), dropping those not wanted.
+    fn reshape(&mut self, len: usize, want: Outputs, info: &FrameInfo) {
+        fn fit<T: Clone + Default>(v: &mut Option<Vec<T>>, wanted: bool, n: usize) {
+            match (wanted, v.as_mut()) {
+                (false, _) => *v = None,
+                (true, Some(v)) => v.resize(n, T::default()),
+                (true, None) => *v = Some(vec![T::default(); n]),
+            }
         }
+        self.len = len;
+        self.feature_channels = info.feature_channels.unwrap_or(0);
+        self.instance_channels = info.instance_channels.unwrap_or(0);
+        fit(&mut self.dist, want.dist, len);
+        fit(&mut self.valid, want.valid, len);
+        fit(&mut self.features, want.features, len * self.feature_channels);
+        fit(&mut self.instance, want.instance, len * self.instance_channels);
+        fit(&mut self.color, want.color, len * 3);
+        self.timings = QueryTimings::default();
     }
 
     /// Mutable slices over every output present.

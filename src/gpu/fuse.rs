@@ -117,8 +117,14 @@ pub fn dispatch_2d(threads: u64, wg: u64, max_dim: u64) -> (u64, u64) {
 
 /// Points per chunk so that every binding fits `binding` bytes (the adapter's largest storage
 /// binding) and every dispatch the adapter's workgroup limits.
-pub fn chunk_points(limits: &wgpu::Limits, n_views: u32, max_pairs: u32, wg: u32, cap: Option<usize>) -> usize {
-    let binding = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
+pub fn chunk_points(
+    binding: u64,
+    limits: &wgpu::Limits,
+    n_views: u32,
+    max_pairs: u32,
+    wg: u32,
+    cap: Option<usize>,
+) -> usize {
     let per_point = (n_views as u64 * 16).max(max_pairs as u64 * 8).max(16);
     let max_dim = limits.max_compute_workgroups_per_dimension as u64;
     let by_binding = binding / per_point;
@@ -378,7 +384,8 @@ impl FuseKernel {
             .collect();
         let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
         let wg = FUSE.workgroup_width("geometry");
-        let chunk = chunk_points(&ctx.limits, frame.n_views, max_pairs, wg, options.max_chunk_points);
+        let chunk =
+            chunk_points(ctx.max_binding(), &ctx.limits, frame.n_views, max_pairs, wg, options.max_chunk_points);
         let mut start = 0;
         while start < points.len() {
             let m = chunk.min(points.len() - start);

@@ -244,8 +244,9 @@ mod tests {
         bytes.truncate(bytes.len() - 4);
         assert!(NpyArray::parse(bytes).unwrap_err().contains("needs 16"));
         assert!(NpyArray::parse(b"PK\x03\x04 not npy".to_vec()).is_err());
-        let text = encode(&[1], &[1.0f32]);
-        let s = String::from_utf8_lossy(&text).replace("<f4", "<i4");
-        assert!(NpyArray::parse(s.into_bytes()).unwrap_err().contains("not supported"));
+        let mut bytes = encode(&[1], &[1.0f32]);
+        let at = bytes.windows(3).position(|w| w == b"<f4").unwrap();
+        bytes[at + 1] = b'i';
+        assert!(NpyArray::parse(bytes).unwrap_err().contains("not supported"));
     }
 }
