@@ -1,1 +1,147 @@
-fn main() {}
+//! Field-query throughput on the CPU backend and the GPU backend (whatever adapter exists),
+//! against the output-write floor measured in the same run.
+//!
+//! `cargo bench --bench fusion` runs the default matrix; `D3F_BENCH_FULL=1` adds every
+//! combination of the matrix (N = 10⁴…10⁶, maps 36×64 and 48×64, C = 128, 384, 1024,
+//! float32 and float16) on both backends; `D3F_BENCH_GPU=0` skips the GPU. Scenes are synthetic
+//! (4 views, 640×360 images, a bumpy tabletop) and queries hit the workspace.
+
+#![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
+
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use d3fields::field::{Backend, BackendChoice, Field, FieldOutput, FieldParams, Outputs, Projection};
+use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::Frame;
+use glam::Vec3;
+
+fn frame(map: (u32, u32), channels: usize) -> Frame {
+    let mut rng = Rng::new(7);
+    random_frame(
+        &mut rng,
+        SceneSpec {
+            views: 4,
+            width: 640,
+            height: 360,
+            features: Some((map.0, map.1, channels)),
+            masks: false,
+            color: false,
+        },
+    )
+}
+
+/// Points near the surface, where most views see them (the demanding case: every view
+/// contributes four taps).
+fn points(n: usize) -> Vec<Vec3> {
+    let mut rng = Rng::new(11);
+    (0..n).map(|_| rng.vec3(WORKSPACE_LO, Vec3::new(WORKSPACE_HI.x, WORKSPACE_HI.y, 0.04))).collect()
+}
+
+fn gpu_enabled() -> bool {
+    std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0")
+}
+
+fn field(gpu: bool, store_f16: bool) -> Option<Field> {
+    let params = FieldParams { store_f16, ..Default::default() };
+    if gpu {
+        let backend: Box<dyn Backend> = Box::new(GpuBackend::new(AdapterPreference::Any).ok()?);
+        Field::with_backend(backend, params).ok()
+    } else {
+        Field::new(BackendChoice::Cpu, params).ok()
+    }
+}
+
+const FEATURES: Outputs = Outputs { dist: false, valid: false, features: true, instance: false, color: false };
+
+struct Case {
+    n: usize,
+    map: (u32, u32),
+    channels: usize,
+    f16: bool,
+    project: Option<usize>,
+}
+
+fn cases() -> Vec<Case> {
+    let full = std::env::var("D3F_BENCH_FULL").as_deref() == Ok("1");
+    let mut v = Vec::new();
+    if full {
+        for n in [10_000, 100_000, 1_000_000] {
+            for map in [(64, 36), (64, 48)] {
+                for channels in [128, 384, 1024] {
+                    for f16 in [false, true] {
+                        v.push(Case { n, map, channels, f16, project: None });
+                    }
+                }
+            }
+        }
+    } else {
+        for n in [10_000, 100_000, 1_000_000] {
+            v.push(Case { n, map: (64, 36), channels: 1024, f16: false, project: None });
+        }
+        for channels in [128, 384] {
+            v.push(Case { n: 100_000, map: (64, 36), channels, f16: false, project: None });
+        }
+        v.push(Case { n: 100_000, map: (64, 48), channels: 1024, f16: false, project: None });
+        v.push(Case { n: 100_000, map: (64, 36), channels: 1024, f16: true, project: None });
+    }
+    v.push(Case { n: 100_000, map: (64, 36), channels: 1024, f16: false, project: Some(64) });
+    v
+}
+
+fn bench_fusion(c: &mut Criterion) {
+    let mut group = c.benchmark_group("fuse");
+    group.sample_size(10).measurement_time(Duration::from_secs(4)).warm_up_time(Duration::from_secs(1));
+    for case in cases() {
+        let f = frame(case.map, case.channels);
+        let pts = points(case.n);
+        let k = case.project.unwrap_or(case.channels);
+        let projection = case.project.map(|k| Projection::pca(&f, k).expect("pca"));
+        group.throughput(Throughput::Elements(case.n as u64));
+
+        // The output-write floor: writing N·k floats to memory, measured here.
+        let mut floor = vec![0.0f32; case.n * k];
+        let label = format!(
+            "n{}_map{}x{}_c{}{}{}",
+            case.n,
+            case.map.1,
+            case.map.0,
+            case.channels,
+            if case.f16 { "_f16" } else { "" },
+            case.project.map_or(String::new(), |k| format!("_proj{k}"))
+        );
+        group.bench_function(BenchmarkId::new("write_floor", &label), |b| {
+            b.iter(|| {
+                floor.fill(1.0);
+                criterion::black_box(&floor);
+            })
+        });
+        drop(floor);
+
+        for gpu in [false, true] {
+            if gpu && !gpu_enabled() {
+                continue;
+            }
+            if !gpu && case.f16 {
+                continue; // float16 storage is a GPU option
+            }
+            // Software GPU adapters need minutes for 10⁶ × 1024: keep those to real GPUs.
+            let Some(mut field) = field(gpu, case.f16) else { continue };
+            if gpu && field.describe().contains("llvmpipe") && case.n * k > 100_000 * 1024 {
+                continue;
+            }
+            field.upload_projected(&f, projection.as_ref()).expect("upload");
+            let mut out = FieldOutput::default();
+            field.query_into(&pts, FEATURES, &mut out).expect("warm-up query");
+            let name = if gpu { "gpu" } else { "cpu" };
+            group.bench_function(BenchmarkId::new(name, &label), |b| {
+                b.iter(|| field.query_into(&pts, FEATURES, &mut out).expect("query"))
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_fusion);
+criterion_main!(benches);

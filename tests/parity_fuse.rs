@@ -81,6 +81,7 @@ fn gpu_query(
     out
 }
 
+#[expect(clippy::too_many_arguments, reason = "a comparison names every input it compares")]
 fn compare(
     label: &str,
     frame: &Frame,

@@ -103,10 +103,13 @@ fn write_f32(path: &std::path::Path, shape: &[usize], data: &[f32]) {
     npy::write(path, shape, data).unwrap();
 }
 
+/// Damage done to a copy of the scene.
+type Damage = Box<dyn FnOnce(&std::path::Path)>;
+
 #[test]
 fn bad_inputs_give_errors_that_name_the_file() {
     let id: Vec<f32> = vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.5, 0.0, 0.0, 0.0, 1.0];
-    let cases: Vec<(&str, Box<dyn FnOnce(&std::path::Path)>, &[&str])> = vec![
+    let cases: Vec<(&str, Damage, &[&str])> = vec![
         (
             "missing",
             Box::new(|p| std::fs::remove_file(p.join("camera_1/camera_params.npy")).unwrap()),

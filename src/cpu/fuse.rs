@@ -3,7 +3,7 @@
 //! [`geometry`] is the shader's `geometry` entry point (distance, validity and per-view tap
 //! records); [`accumulate`] is `attributes_*` for one point's whole row. The channel loop is
 //! contiguous so it vectorises; on x86-64 with AVX2 and FMA it is compiled for them and chosen at
-//! run time.
+//! run time (without FMA contraction, so the sums round like the shader's).
 
 use glam::{Vec2, Vec3, Vec4};
 
@@ -98,55 +98,76 @@ pub fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option
 }
 
 /// The fused attribute row of one point: `row = Σ_i Σ_taps coef·w·A_i[tap]`, zero where no view
-/// sees it. `row` is `channels` long.
-pub fn accumulate(taps: &[TapRecord], views: &[ViewData], maps: &[MapData], row: &mut [f32]) {
-    row.fill(0.0);
+/// sees it. `row` is `channels` long; `scratch` holds the tap list between calls.
+///
+/// All taps of all views are summed in one pass over the channels, in the shader's order (view
+/// by view, tap by tap), so the row is written once.
+pub fn accumulate<'m>(
+    taps: &[TapRecord],
+    views: &[ViewData],
+    maps: &'m [MapData],
+    row: &mut [f32],
+    scratch: &mut Vec<(f32, &'m [f32])>,
+) {
     let c = row.len();
+    scratch.clear();
     for ((record, view), map) in taps.iter().zip(views).zip(maps) {
         if record.coef == 0.0 {
             continue;
         }
-        let t = view_taps(record, view, map);
-        if let [(Some(a), wa), (Some(b), wb), (Some(cc), wc), (Some(d), wd)] = t {
-            let cell = |i: usize| &map.data[i * c..(i + 1) * c];
-            axpy4(row, [wa, wb, wc, wd], [cell(a), cell(b), cell(cc), cell(d)]);
-        } else {
-            for (index, w) in t {
-                if let Some(i) = index {
-                    axpy4(row, [w, 0.0, 0.0, 0.0], [&map.data[i * c..(i + 1) * c]; 4]);
-                }
+        for (index, w) in view_taps(record, view, map) {
+            if let Some(i) = index {
+                scratch.push((w, &map.data[i * c..(i + 1) * c]));
             }
         }
     }
+    weighted_sum(row, scratch);
 }
 
-/// `y += w0·x0 + w1·x1 + w2·x2 + w3·x3`, summed left to right like the shader's sequential taps.
+/// Channels per block of [`weighted_sum`]: eight AVX registers of accumulators.
+const BLOCK: usize = 64;
+
+/// `out[c] = Σ_k w_k · rows_k[c]`, summed left to right.
 #[inline]
-fn axpy4(y: &mut [f32], w: [f32; 4], x: [&[f32]; 4]) {
+fn weighted_sum(out: &mut [f32], rows: &[(f32, &[f32])]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-            unsafe { axpy4_avx2(y, w, x) };
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { weighted_sum_avx2(out, rows) };
             return;
         }
     }
-    axpy4_portable(y, w, x);
+    weighted_sum_portable(out, rows);
 }
 
 #[inline(always)]
-fn axpy4_portable(y: &mut [f32], w: [f32; 4], x: [&[f32]; 4]) {
-    let n = y.len();
-    let (x0, x1, x2, x3) = (&x[0][..n], &x[1][..n], &x[2][..n], &x[3][..n]);
-    for i in 0..n {
-        y[i] = y[i] + w[0] * x0[i] + w[1] * x1[i] + w[2] * x2[i] + w[3] * x3[i];
+fn weighted_sum_portable(out: &mut [f32], rows: &[(f32, &[f32])]) {
+    for (b, o) in out.chunks_mut(BLOCK).enumerate() {
+        let base = b * BLOCK;
+        let mut acc = [0.0f32; BLOCK];
+        if o.len() == BLOCK {
+            for &(w, row) in rows {
+                let r: &[f32; BLOCK] = row[base..base + BLOCK].try_into().expect("block");
+                for k in 0..BLOCK {
+                    acc[k] += w * r[k];
+                }
+            }
+        } else {
+            for &(w, row) in rows {
+                for (a, &x) in acc.iter_mut().zip(&row[base..base + o.len()]) {
+                    *a += w * x;
+                }
+            }
+        }
+        o.copy_from_slice(&acc[..o.len()]);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn axpy4_avx2(y: &mut [f32], w: [f32; 4], x: [&[f32]; 4]) {
-    axpy4_portable(y, w, x)
+#[target_feature(enable = "avx2")]
+unsafe fn weighted_sum_avx2(out: &mut [f32], rows: &[(f32, &[f32])]) {
+    weighted_sum_portable(out, rows)
 }
 
 /// Whether `x` lies within `margin` of a discontinuity of the fusion rule in some view: a

@@ -74,36 +74,109 @@ impl CpuFrame {
     }
 
     /// Fuses `points` into `out`.
-    pub fn query(&self, points: &[Vec3], params: &FieldParams, mut out: OutputSlices<'_>) -> Result<(), FieldError> {
+    ///
+    /// When descriptor-sized rows are asked for, points are visited in a spatially coherent
+    /// order (a Morton order of their positions) so that neighbouring points reuse the same map
+    /// cells from cache; each result still lands in its own row.
+    pub fn query(&self, points: &[Vec3], params: &FieldParams, out: OutputSlices<'_>) -> Result<(), FieldError> {
         let info = self.info.ok_or(FieldError::NoFrame)?;
-        let mut tasks = Vec::with_capacity(points.len().div_ceil(POINTS_PER_TASK));
-        for chunk in points.chunks(POINTS_PER_TASK) {
-            tasks.push((chunk, out.split_rows(chunk.len(), &info)));
-        }
-        tasks.into_par_iter().for_each_init(
-            || vec![TapRecord::default(); self.views.len()],
-            |taps, (chunk, mut slices)| {
-                let sets = [
-                    (self.features.as_deref(), slices.features.take(), info.feature_channels.unwrap_or(0)),
-                    (self.instance.as_deref(), slices.instance.take(), info.instance_channels.unwrap_or(0)),
-                    (self.color.as_deref(), slices.color.take(), 3),
-                ];
-                let mut sets: Vec<_> = sets.into_iter().filter_map(|(maps, out, c)| Some((maps?, out?, c))).collect();
-                for (n, &x) in chunk.iter().enumerate() {
-                    let (d, valid) = fuse::geometry(x, &self.views, params, taps);
-                    if let Some(o) = slices.dist.as_deref_mut() {
-                        o[n] = d;
+        let sets: Vec<(&[MapData], ScatterRows<'_, f32>)> = [
+            (self.features.as_deref(), out.features, info.feature_channels.unwrap_or(0)),
+            (self.instance.as_deref(), out.instance, info.instance_channels.unwrap_or(0)),
+            (self.color.as_deref(), out.color, 3),
+        ]
+        .into_iter()
+        .filter_map(|(maps, out, c)| Some((maps?, ScatterRows::new(out?, c))))
+        .collect();
+        let dist = out.dist.map(|d| ScatterRows::new(d, 1));
+        let valid = out.valid.map(|v| ScatterRows::new(v, 1));
+        let channels: usize = sets.iter().map(|(_, rows)| rows.width).sum();
+        let order: Vec<u32> = if channels >= SORT_MIN_CHANNELS && points.len() > 2 * POINTS_PER_TASK {
+            spatial_order(points)
+        } else {
+            (0..points.len() as u32).collect()
+        };
+        order.par_chunks(POINTS_PER_TASK).for_each_init(
+            || (vec![TapRecord::default(); self.views.len()], Vec::with_capacity(4 * self.views.len())),
+            |(taps, scratch), indices| {
+                for &i in indices {
+                    let i = i as usize;
+                    let (d, seen) = fuse::geometry(points[i], &self.views, params, taps);
+                    // SAFETY (all `row` calls): `order` is a permutation of 0..points.len(), so
+                    // row i of each output is borrowed by this iteration alone.
+                    if let Some(o) = &dist {
+                        (unsafe { o.row(i) })[0] = d;
                     }
-                    if let Some(o) = slices.valid.as_deref_mut() {
-                        o[n] = valid;
+                    if let Some(o) = &valid {
+                        (unsafe { o.row(i) })[0] = seen;
                     }
-                    for (maps, out, c) in &mut sets {
-                        fuse::accumulate(taps, &self.views, maps, &mut out[n * *c..(n + 1) * *c]);
+                    for (maps, rows) in &sets {
+                        fuse::accumulate(taps, &self.views, maps, unsafe { rows.row(i) }, scratch);
                     }
                 }
             },
         );
         Ok(())
+    }
+}
+
+/// Channels of attribute output per point above which points are visited in Morton order:
+/// below it the map reads are few and the sort would cost more than it saves.
+const SORT_MIN_CHANNELS: usize = 16;
+
+/// Indices of `points` in Morton (Z-curve) order over their bounding box, 10 bits per axis.
+fn spatial_order(points: &[Vec3]) -> Vec<u32> {
+    let (lo, hi) = points
+        .iter()
+        .fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    let scale = 1023.0 / (hi - lo).max_element().max(1e-12);
+    let spread = |v: u32| {
+        let mut x = v as u64 & 0x3ff;
+        x = (x | (x << 16)) & 0x0300_00ff;
+        x = (x | (x << 8)) & 0x0300_f00f;
+        x = (x | (x << 4)) & 0x030c_30c3;
+        (x | (x << 2)) & 0x0924_9249
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let q = ((p - lo) * scale).as_uvec3();
+            (spread(q.x) | (spread(q.y) << 1) | (spread(q.z) << 2), i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+/// Rows of a row-major output that tasks write in any order, each row from one task only.
+struct ScatterRows<'a, T> {
+    ptr: *mut T,
+    rows: usize,
+    width: usize,
+    _borrow: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: the rows are disjoint and `row`'s contract keeps each borrowed by one thread at a time.
+unsafe impl<T: Send> Send for ScatterRows<'_, T> {}
+// SAFETY: as above: shared access hands out disjoint rows only.
+unsafe impl<T: Send> Sync for ScatterRows<'_, T> {}
+
+impl<'a, T> ScatterRows<'a, T> {
+    fn new(data: &'a mut [T], width: usize) -> Self {
+        let rows = data.len().checked_div(width).unwrap_or(0);
+        Self { ptr: data.as_mut_ptr(), rows, width, _borrow: std::marker::PhantomData }
+    }
+
+    /// Row `i`.
+    ///
+    /// # Safety
+    /// No other borrow of row `i` may be alive while the returned one is.
+    #[expect(clippy::mut_from_ref, reason = "disjoint rows of one exclusive borrow, handed out one per task")]
+    unsafe fn row(&self, i: usize) -> &mut [T] {
+        assert!(i < self.rows, "row {i} of {}", self.rows);
+        // SAFETY: in bounds (checked above); exclusive per the caller's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(i * self.width), self.width) }
     }
 }
 

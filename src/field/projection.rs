@@ -77,7 +77,7 @@ impl Projection {
         let mut index = 0usize;
         for m in &maps {
             for cell in m.data.chunks_exact(c) {
-                if index % stride == 0 {
+                if index.is_multiple_of(stride) {
                     rows.extend_from_slice(cell);
                 }
                 index += 1;

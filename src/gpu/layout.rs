@@ -113,7 +113,7 @@ mod tests {
             .find(|l| l.shader == shader && l.name == name)
             .unwrap_or_else(|| panic!("shaders/{shader}.wgsl declares no struct {name}"));
         assert_eq!(std::mem::size_of::<T>(), layout.size as usize, "size of {name} differs from shaders/{shader}.wgsl");
-        assert!(layout.align as usize % std::mem::align_of::<T>() == 0, "alignment of {name}");
+        assert!((layout.align as usize).is_multiple_of(std::mem::align_of::<T>()), "alignment of {name}");
     }
 
     #[test]

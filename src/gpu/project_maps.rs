@@ -45,9 +45,9 @@ impl ProjectKernel {
         let wg = PROJECT_MAPS.workgroup_width("project") as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         let binding = ctx.max_binding();
-        let per_chunk =
-            (binding / (c.max(stride) as u64 * 4)).min(max_dim * max_dim * wg / stride as u64).min(1 << 20).max(1)
-                as usize;
+        let per_chunk = (binding / (c.max(stride) as u64 * 4))
+            .min(max_dim * max_dim * wg / stride as u64)
+            .clamp(1, 1 << 20) as usize;
         let matrix = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("projection matrix"),
             contents: bytemuck::cast_slice(projection.matrix()),

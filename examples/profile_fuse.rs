@@ -1,0 +1,22 @@
+//! Runs the 10⁵ × 1024 CPU field query in a loop, for profilers (`perf record`).
+use d3fields::field::{BackendChoice, Field, FieldOutput, FieldParams, Outputs};
+use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use glam::Vec3;
+
+fn main() {
+    let mut rng = Rng::new(7);
+    let spec =
+        SceneSpec { views: 4, width: 640, height: 360, features: Some((64, 36, 1024)), masks: false, color: false };
+    let frame = random_frame(&mut rng, spec);
+    let pts: Vec<Vec3> =
+        (0..100_000).map(|_| rng.vec3(WORKSPACE_LO, Vec3::new(WORKSPACE_HI.x, WORKSPACE_HI.y, 0.04))).collect();
+    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu field");
+    field.upload(&frame).expect("upload");
+    let mut out = FieldOutput::default();
+    let want = Outputs { features: true, ..Default::default() };
+    for _ in 0..10 {
+        let t = std::time::Instant::now();
+        field.query_into(&pts, want, &mut out).expect("query");
+        println!("{:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+    }
+}
