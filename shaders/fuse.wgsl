@@ -5,10 +5,15 @@
 // validity, and for each view a tap record (u, v, coefficient) where the coefficient is
 // v_i·w_i / (Σ v + eps) (or / (Σ v w + eps), the normalised variant), 0 when not visible.
 //
+// `taps`: one thread per (point, view) and attribute set. Turns the record into the four
+// bilinear taps of the set's map (cell offsets and coefficient-scaled weights), once, so the
+// attribute threads of that point do not each recompute them.
+//
 // `attributes_f32` / `attributes_f16`: one thread per (point, channel pair), flattened so that
 // consecutive threads write consecutive output pairs and read consecutive map channels. Each
-// thread sums the coefficient-weighted bilinear taps of its pair over the views in
-// [view_begin, view_end), adding to the output when `accumulate` is set (view chunking).
+// thread sums the weighted taps of its pair over the views in [view_begin, view_end) (view by
+// view, tap by tap: the CPU twin's order), adding to the output when `accumulate` is set (maps
+// split over several buffers).
 
 // Host mirror: `gpu::layout::GeometryParams`.
 struct GeometryParams {
@@ -49,7 +54,7 @@ struct MapMeta {
 @group(0) @binding(1) var<storage, read> cameras: array<Camera>;
 @group(0) @binding(2) var<storage, read> depth: array<f32>;
 @group(0) @binding(3) var<storage, read> points: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> taps: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> view_records: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> dist: array<f32>;
 @group(0) @binding(6) var<storage, read_write> valid: array<u32>;
 
@@ -86,7 +91,7 @@ fn geometry(@builtin(global_invocation_id) gid: vec3<u32>) {
                 record = vec4<f32>(uv, w, 1.0);
             }
         }
-        taps[n * gparams.n_views + i] = record;
+        view_records[n * gparams.n_views + i] = record;
     }
     if sum_v == 0.0 {
         dist[n] = gparams.far;
@@ -101,15 +106,65 @@ fn geometry(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     for (var i = 0u; i < gparams.n_views; i++) {
         let k = n * gparams.n_views + i;
-        let record = taps[k];
-        taps[k] = vec4<f32>(record.xy, record.z / denom, record.w);
+        let record = view_records[k];
+        view_records[k] = vec4<f32>(record.xy, record.z / denom, record.w);
     }
 }
 
-@group(0) @binding(0) var<uniform> aparams: AttributeParams;
-@group(0) @binding(1) var<storage, read> acameras: array<Camera>;
+// The bilinear taps of one view for one attribute set: four cell offsets (in pairs, within the
+// set's map buffer; 0 where the tap is outside the map) and their weights, already scaled by the
+// view's coefficient (0 outside the map or when the view does not see the point).
+// Host mirror: `gpu::layout::TapSet`.
+struct TapSet {
+    index: vec4<u32>,
+    weight: vec4<f32>,
+}
+
+@group(0) @binding(0) var<uniform> tparams: AttributeParams;
+@group(0) @binding(1) var<storage, read> tcameras: array<Camera>;
 @group(0) @binding(2) var<storage, read> maps_meta: array<MapMeta>;
-@group(0) @binding(3) var<storage, read> atap: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> records: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> tap_sets: array<TapSet>;
+
+// One thread per (point, view): the four corner-aligned bilinear taps of the view's map.
+@compute @workgroup_size(64)
+fn taps(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let k = gid.y * tparams.row_threads + gid.x;
+    if k >= tparams.n_points * tparams.n_views {
+        return;
+    }
+    let i = k % tparams.n_views;
+    // Views of other map groups are left to their own pass.
+    if i < tparams.view_begin || i >= tparams.view_end {
+        return;
+    }
+    var t: TapSet;
+    t.index = vec4<u32>(0u);
+    t.weight = vec4<f32>(0.0);
+    let record = records[k];
+    if record.z != 0.0 {
+        let m = maps_meta[i];
+        let c = map_coord(record.xy, tcameras[i].size.xy, vec2<u32>(m.width, m.height));
+        let c0 = floor(c);
+        let f = c - c0;
+        let x0 = i32(c0.x);
+        let y0 = i32(c0.y);
+        let xs = vec4<i32>(x0, x0 + 1, x0, x0 + 1);
+        let ys = vec4<i32>(y0, y0, y0 + 1, y0 + 1);
+        let ws = vec4<f32>((1.0 - f.x) * (1.0 - f.y), f.x * (1.0 - f.y), (1.0 - f.x) * f.y, f.x * f.y);
+        for (var j = 0; j < 4; j++) {
+            if xs[j] >= 0 && ys[j] >= 0 && xs[j] < i32(m.width) && ys[j] < i32(m.height) {
+                let cell = u32(ys[j]) * m.width + u32(xs[j]);
+                t.index[j] = m.offset + cell * tparams.pairs;
+                t.weight[j] = record.z * ws[j];
+            }
+        }
+    }
+    tap_sets[k] = t;
+}
+
+@group(0) @binding(0) var<uniform> aparams: AttributeParams;
+@group(0) @binding(3) var<storage, read> atap: array<TapSet>;
 @group(0) @binding(4) var<storage, read_write> out: array<vec2<f32>>;
 @group(0) @binding(5) var<storage, read> maps_f32: array<vec2<f32>>;
 @group(0) @binding(6) var<storage, read> maps_f16: array<u32>;
@@ -119,41 +174,6 @@ fn attribute_thread(gid: vec3<u32>) -> vec2<u32> {
     let flat = gid.y * aparams.row_threads + gid.x;
     let n = flat / aparams.pairs;
     return vec2<u32>(n, flat - n * aparams.pairs);
-}
-
-// Bilinear taps of one view for this thread: corner indices (in pairs, -1 when outside the map)
-// and weights, already scaled by the view's coefficient.
-struct Taps {
-    index: vec4<i32>,
-    weight: vec4<f32>,
-}
-
-fn view_taps(n: u32, i: u32, pair: u32) -> Taps {
-    var t: Taps;
-    t.index = vec4<i32>(-1);
-    t.weight = vec4<f32>(0.0);
-    let record = atap[n * aparams.n_views + i];
-    if record.z == 0.0 {
-        return t;
-    }
-    let m = maps_meta[i];
-    let cam = acameras[i];
-    let c = map_coord(record.xy, cam.size.xy, vec2<u32>(m.width, m.height));
-    let c0 = floor(c);
-    let f = c - c0;
-    let x0 = i32(c0.x);
-    let y0 = i32(c0.y);
-    let xs = vec4<i32>(x0, x0 + 1, x0, x0 + 1);
-    let ys = vec4<i32>(y0, y0, y0 + 1, y0 + 1);
-    let ws = vec4<f32>((1.0 - f.x) * (1.0 - f.y), f.x * (1.0 - f.y), (1.0 - f.x) * f.y, f.x * f.y);
-    for (var k = 0; k < 4; k++) {
-        if xs[k] >= 0 && ys[k] >= 0 && xs[k] < i32(m.width) && ys[k] < i32(m.height) {
-            let cell = u32(ys[k]) * m.width + u32(xs[k]);
-            t.index[k] = i32(m.offset + cell * aparams.pairs + pair);
-            t.weight[k] = record.z * ws[k];
-        }
-    }
-    return t;
 }
 
 @compute @workgroup_size(64)
@@ -168,11 +188,13 @@ fn attributes_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc = out[o];
     }
     for (var i = aparams.view_begin; i < aparams.view_end; i++) {
-        let t = view_taps(np.x, i, np.y);
-        for (var k = 0; k < 4; k++) {
-            if t.index[k] >= 0 {
-                acc += t.weight[k] * maps_f32[u32(t.index[k])];
-            }
+        let t = atap[np.x * aparams.n_views + i];
+        if any(t.weight != vec4<f32>(0.0)) {
+            let idx = t.index + vec4<u32>(np.y);
+            acc += t.weight.x * maps_f32[idx.x];
+            acc += t.weight.y * maps_f32[idx.y];
+            acc += t.weight.z * maps_f32[idx.z];
+            acc += t.weight.w * maps_f32[idx.w];
         }
     }
     out[o] = acc;
@@ -190,11 +212,13 @@ fn attributes_f16(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc = out[o];
     }
     for (var i = aparams.view_begin; i < aparams.view_end; i++) {
-        let t = view_taps(np.x, i, np.y);
-        for (var k = 0; k < 4; k++) {
-            if t.index[k] >= 0 {
-                acc += t.weight[k] * unpack2x16float(maps_f16[u32(t.index[k])]);
-            }
+        let t = atap[np.x * aparams.n_views + i];
+        if any(t.weight != vec4<f32>(0.0)) {
+            let idx = t.index + vec4<u32>(np.y);
+            acc += t.weight.x * unpack2x16float(maps_f16[idx.x]);
+            acc += t.weight.y * unpack2x16float(maps_f16[idx.y]);
+            acc += t.weight.z * unpack2x16float(maps_f16[idx.z]);
+            acc += t.weight.w * unpack2x16float(maps_f16[idx.w]);
         }
     }
     out[o] = acc;

@@ -1,12 +1,14 @@
 //! The main job on a scene (by default the bundled `data/tabletop`): fuse a frame, evaluate a
 //! grid over the workspace, extract the surface points, and write them as PLY point clouds
-//! coloured by fused RGB and by a PCA projection of the fused descriptors.
+//! coloured by fused RGB, by consistent instance (after association across views) and by a PCA
+//! projection of the fused descriptors.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use glam::Vec3;
 
+use crate::association::{self, AssociationParams};
 use crate::field::{BackendChoice, Field, FieldParams, Outputs, Projection, VoxelGrid};
 use crate::output;
 use crate::scene::{Scene, Workspace};
@@ -53,6 +55,10 @@ pub struct DemoReport {
     pub grid: [usize; 3],
     /// Surface points found.
     pub surface_points: usize,
+    /// The consistent instances, one line each.
+    pub instances: Vec<String>,
+    /// Time to associate the instance masks.
+    pub association: Duration,
     /// Time to read the frame.
     pub load: Duration,
     /// Time to upload it.
@@ -82,6 +88,15 @@ impl std::fmt::Display for DemoReport {
             cells as f64 / self.grid_time.as_secs_f64() / 1e6
         )?;
         writeln!(f, "surface   {} points, descriptors fused in {:.1} ms", self.surface_points, ms(self.surface_time))?;
+        if !self.instances.is_empty() {
+            writeln!(
+                f,
+                "instances {} in {:.1} ms: {}",
+                self.instances.len(),
+                ms(self.association),
+                self.instances.join(", ")
+            )?;
+        }
         writeln!(f, "times     load {:.1} ms, upload {:.1} ms", ms(self.load), ms(self.upload))?;
         for file in &self.files {
             writeln!(f, "wrote     {}", file.display())?;
@@ -105,10 +120,21 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         .unwrap_or(Workspace { min: Vec3::new(-0.35, -0.35, -0.02), max: Vec3::new(0.35, 0.35, 0.25) });
     let params = FieldParams { mu: scene.config().mu.unwrap_or(crate::field::DEFAULT_MU), ..Default::default() };
     let mut field = Field::new(options.backend, params)?;
+    // Consistent instance ids across views, so the instance field has one channel per object.
+    let t = Instant::now();
+    let association = match frame.instance_channels() {
+        Some(_) => {
+            let aparams = AssociationParams { workspace, ..Default::default() };
+            Some(association::associate(&frame, &association::query_labels(&scene, &frame), &aparams)?)
+        }
+        None => None,
+    };
+    let association_time = t.elapsed();
+    let frame = association.as_ref().map_or(frame.clone(), |a| a.apply(&frame));
     let upload = field.upload(&frame)?.upload;
 
     let grid = VoxelGrid::new(workspace.min, workspace.max, options.step)?;
-    let want = Outputs { color: frame.has_color(), ..Outputs::GEOMETRY };
+    let want = Outputs { color: frame.has_color(), instance: association.is_some(), ..Outputs::GEOMETRY };
     let t = Instant::now();
     let g = field.query_grid(&grid, want, |_, _| {})?;
     let grid_time = t.elapsed();
@@ -128,6 +154,9 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
     };
     if let Some(c) = &g.color {
         write("surface_rgb.ply", surface.iter().map(|&i| output::to_rgb8(&c[i * 3..i * 3 + 3])).collect())?;
+    }
+    if let Some(argmax) = g.instance_argmax() {
+        write("surface_instance.ply", surface.iter().map(|&i| output::instance_color(argmax[i].0)).collect())?;
     }
     let mut surface_time = Duration::ZERO;
     let mut feature_channels = 0;
@@ -150,6 +179,10 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         feature_channels,
         grid: grid.shape(),
         surface_points: points.len(),
+        instances: association
+            .map(|a| a.instances.iter().map(|i| format!("{} {} ({} views)", i.id, i.label, i.views.len())).collect())
+            .unwrap_or_default(),
+        association: association_time,
         load,
         upload,
         grid_time,

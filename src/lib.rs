@@ -28,6 +28,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod association;
 pub mod camera;
 pub mod cpu;
 pub mod demo;

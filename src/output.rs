@@ -65,3 +65,38 @@ pub fn write_ply(path: &Path, points: &[Vec3], colors: &[[u8; 3]]) -> Result<(),
 pub fn to_rgb8(c: &[f32]) -> [u8; 3] {
     [0, 1, 2].map(|i| (c[i].clamp(0.0, 1.0) * 255.0).round() as u8)
 }
+
+/// Writes an 8-bit label image as PNG (through a temporary file).
+pub fn write_label_png(path: &Path, width: u32, height: u32, labels: &[u8]) -> Result<(), SceneError> {
+    let mut bytes = Vec::new();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut bytes),
+        labels,
+        width,
+        height,
+        image::ExtendedColorType::L8,
+    )
+    .map_err(|e| SceneError::format(path, format!("cannot encode PNG: {e}")))?;
+    npy::write_atomic(path, &bytes)
+}
+
+/// A distinct colour per instance id (0, background, is grey).
+pub fn instance_color(id: usize) -> [u8; 3] {
+    const PALETTE: [[u8; 3]; 10] = [
+        [230, 25, 75],
+        [60, 180, 75],
+        [0, 130, 200],
+        [245, 130, 48],
+        [145, 30, 180],
+        [70, 240, 240],
+        [240, 50, 230],
+        [210, 245, 60],
+        [250, 190, 212],
+        [0, 128, 128],
+    ];
+    if id == 0 {
+        [128, 128, 128]
+    } else {
+        PALETTE[(id - 1) % PALETTE.len()]
+    }
+}

@@ -95,7 +95,7 @@ fn demo_writes_point_clouds() {
             .arg(dir.path()),
     );
     assert!(stdout.contains("surface"), "{stdout}");
-    for f in ["surface_rgb.ply", "surface_pca.ply"] {
+    for f in ["surface_rgb.ply", "surface_instance.ply", "surface_pca.ply"] {
         let bytes = std::fs::read(dir.path().join(f)).unwrap();
         let text = String::from_utf8_lossy(&bytes[..200.min(bytes.len())]).to_string();
         assert!(text.starts_with("ply\nformat binary_little_endian 1.0"), "{f}");
@@ -104,6 +104,47 @@ fn demo_writes_point_clouds() {
         let header_end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
         assert_eq!(bytes.len() - header_end, n * 15, "{f}: body size");
     }
+}
+
+#[test]
+fn associate_writes_instances_and_label_images() {
+    let dir = TempDir::new("cli-assoc");
+    run_ok(d3fields().arg("associate").arg(bundled_scene()).args(["--frame", "1", "--out"]).arg(dir.path()));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("instances.json")).unwrap()).unwrap();
+    let instances = json["instances"].as_array().unwrap();
+    assert_eq!(instances.len(), 3);
+    for (k, inst) in instances.iter().enumerate() {
+        assert_eq!(inst["id"], serde_json::json!(k + 1));
+        assert!(inst["label"].is_string() && inst["voxels"].as_u64().unwrap() >= 10);
+        assert!(inst["views"].as_object().unwrap().len() >= 2);
+        assert!((0.0..=1.0).contains(&inst["confidence"].as_f64().unwrap()));
+    }
+    for i in 0..4 {
+        let img = image::open(dir.path().join(format!("camera_{i}.png"))).unwrap().to_luma8();
+        assert_eq!(img.dimensions(), (640, 360));
+        assert!(img.pixels().all(|p| p.0[0] <= 3), "consistent ids only");
+        assert!(img.pixels().any(|p| p.0[0] > 0));
+    }
+}
+
+#[test]
+fn query_writes_consistent_instance_channels() {
+    let dir = TempDir::new("cli-inst");
+    let points = dir.path().join("p.npy");
+    npy::write(&points, &[2, 3], &[0.0f32, 0.0, 0.02, 0.1, -0.1, 0.05]).unwrap();
+    run_ok(
+        d3fields()
+            .arg("query")
+            .arg(bundled_scene())
+            .arg("--points")
+            .arg(&points)
+            .arg("--out")
+            .arg(dir.path())
+            .args(["--backend", "cpu"]),
+    );
+    // Background plus three consistent instances, whatever the detectors' per-view ids were.
+    assert_eq!(NpyArray::read(&dir.path().join("instance.npy")).unwrap().shape, vec![2, 4]);
 }
 
 #[test]

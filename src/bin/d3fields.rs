@@ -7,6 +7,7 @@ use std::time::Instant;
 use clap::{Args, Parser, Subcommand};
 use glam::Vec3;
 
+use d3fields::association::{self, Association, AssociationParams};
 use d3fields::demo::{self, DemoOptions};
 use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, VoxelGrid};
 use d3fields::gpu::adapter;
@@ -55,6 +56,17 @@ enum Command {
         /// Print one JSON line of timings.
         #[arg(long)]
         timings: bool,
+    },
+    /// Associate instance masks across views: one consistent id per object.
+    Associate {
+        /// The scene folder.
+        scene: PathBuf,
+        /// The frame number.
+        #[arg(long, default_value_t = 0)]
+        frame: usize,
+        /// Output folder: instances.json and camera_{i}.png.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// The main job on the bundled scene: fuse, grid, surface point clouds.
     Demo {
@@ -142,6 +154,11 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Fie
     let scene = Scene::open(scene)?;
     let frame = scene.frame(common.frame)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    // With masks, the instance field uses consistent ids across views.
+    let frame = match frame.instance_channels() {
+        Some(_) => associate(&scene, &frame)?.apply(&frame),
+        None => frame,
+    };
     let params = FieldParams {
         mu: common.mu.or(scene.config().mu).unwrap_or(d3fields::field::DEFAULT_MU),
         normalization: if common.weighted { Normalization::Weighted } else { Normalization::Visible },
@@ -153,6 +170,14 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Fie
         eprintln!("warning: {note}");
     }
     Ok((scene, frame, field, load_ms))
+}
+
+fn associate(scene: &Scene, frame: &d3fields::Frame) -> AnyResult<Association> {
+    let mut params = AssociationParams::default();
+    if let Some(w) = scene.config().workspace {
+        params.workspace = w;
+    }
+    Ok(association::associate(frame, &association::query_labels(scene, frame), &params)?)
 }
 
 fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
@@ -260,6 +285,30 @@ fn run(cli: Cli) -> AnyResult<()> {
             )?;
             if timings {
                 print_timings(load_ms, up, &out);
+            }
+            Ok(())
+        }
+        Command::Associate { scene, frame, out } => {
+            let scene = Scene::open(&scene)?;
+            let frame = scene.frame(frame)?;
+            let a = associate(&scene, &frame)?;
+            std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
+            let instances: Vec<serde_json::Value> = a
+                .instances
+                .iter()
+                .map(|i| {
+                    let views: serde_json::Map<String, serde_json::Value> =
+                        i.views.iter().map(|(v, s)| (v.to_string(), serde_json::json!(s))).collect();
+                    serde_json::json!({ "id": i.id, "label": i.label, "views": views, "voxels": i.voxels, "confidence": i.confidence })
+                })
+                .collect();
+            let json = serde_json::to_string_pretty(&serde_json::json!({ "instances": instances }))?;
+            d3fields::scene::npy::write_atomic(&out.join("instances.json"), json.as_bytes())?;
+            for (i, m) in a.masks.iter().enumerate() {
+                output::write_label_png(&out.join(format!("camera_{i}.png")), m.width, m.height, &m.labels)?;
+            }
+            for i in &a.instances {
+                println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
             }
             Ok(())
         }

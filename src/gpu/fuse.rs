@@ -7,7 +7,7 @@ use std::time::Instant;
 use glam::Vec3;
 use wgpu::util::DeviceExt;
 
-use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta};
+use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta, TapSet};
 use super::project_maps::ProjectKernel;
 use super::shaders::FUSE;
 use super::{GpuContext, GpuError};
@@ -52,6 +52,9 @@ struct MapGroup {
     views: Range<u32>,
     maps: wgpu::Buffer,
     meta: wgpu::Buffer,
+    /// Parameters of this group's `taps` pass.
+    tap_params: wgpu::Buffer,
+    /// Parameters of this group's attribute pass.
     params: wgpu::Buffer,
 }
 
@@ -125,7 +128,7 @@ pub fn chunk_points(
     wg: u32,
     cap: Option<usize>,
 ) -> usize {
-    let per_point = (n_views as u64 * 16).max(max_pairs as u64 * 8).max(16);
+    let per_point = (n_views as u64 * std::mem::size_of::<TapSet>() as u64).max(max_pairs as u64 * 8).max(16);
     let max_dim = limits.max_compute_workgroups_per_dimension as u64;
     let by_binding = binding / per_point;
     let by_geometry = max_dim * wg as u64;
@@ -142,6 +145,7 @@ fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
 #[derive(Debug)]
 pub struct FuseKernel {
     geometry: wgpu::ComputePipeline,
+    taps: wgpu::ComputePipeline,
     attributes_f32: wgpu::ComputePipeline,
     attributes_f16: wgpu::ComputePipeline,
     geometry_params: wgpu::Buffer,
@@ -180,12 +184,14 @@ fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
 impl FuseKernel {
     /// Builds the pipelines.
     pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let mut p = FUSE.pipelines(&ctx.device, &["geometry", "attributes_f32", "attributes_f16"])?;
-        let attributes_f16 = p.pop().expect("three pipelines");
-        let attributes_f32 = p.pop().expect("three pipelines");
-        let geometry = p.pop().expect("three pipelines");
+        let mut p = FUSE.pipelines(&ctx.device, &["geometry", "taps", "attributes_f32", "attributes_f16"])?;
+        let attributes_f16 = p.pop().expect("four pipelines");
+        let attributes_f32 = p.pop().expect("four pipelines");
+        let taps = p.pop().expect("four pipelines");
+        let geometry = p.pop().expect("four pipelines");
         Ok(Self {
             geometry,
+            taps,
             attributes_f32,
             attributes_f16,
             geometry_params: uniform(ctx, "geometry params", std::mem::size_of::<GeometryParams>()),
@@ -288,7 +294,14 @@ impl FuseKernel {
             contents: bytemuck::cast_slice(meta),
             usage: wgpu::BufferUsages::STORAGE,
         });
-        MapGroup { views, maps, meta, params: uniform(ctx, "attribute params", std::mem::size_of::<AttributeParams>()) }
+        let size = std::mem::size_of::<AttributeParams>();
+        MapGroup {
+            views,
+            maps,
+            meta,
+            tap_params: uniform(ctx, "tap params", size),
+            params: uniform(ctx, "attribute params", size),
+        }
     }
 
     fn upload_set(
@@ -467,12 +480,44 @@ impl FuseKernel {
             .iter()
             .map(|set| scratch.get(ctx, set.kind.label("out"), m * set.pairs as u64 * 8, storage))
             .collect();
+        let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
+        let (tx, ty) = dispatch_2d(m * nv, wg, max_dim);
         for (set, out_buf) in wanted.iter().zip(&outs) {
             sentinel(out_buf, m * set.pairs as u64 * 8);
             let threads = m * set.pairs as u64;
             let (x, y) = dispatch_2d(threads, wg, max_dim);
             let pipeline = if set.f16 { &self.attributes_f16 } else { &self.attributes_f32 };
             for (g, group) in set.groups.iter().enumerate() {
+                // Taps of this group's views for this set's maps, then the weighted sums; the
+                // tap buffer is reused by every set and group (passes run in order).
+                let tp = AttributeParams {
+                    n_points: m as u32,
+                    n_views: nv as u32,
+                    pairs: set.pairs,
+                    view_begin: group.views.start,
+                    view_end: group.views.end,
+                    accumulate: 0,
+                    row_threads: (tx * wg) as u32,
+                    pad: 0,
+                };
+                ctx.queue.write_buffer(&group.tap_params, 0, bytemuck::bytes_of(&tp));
+                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("taps"),
+                    layout: &self.taps.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &group.tap_params),
+                        entry(1, &frame.cameras),
+                        entry(2, &group.meta),
+                        entry(3, &taps),
+                        entry(4, &tap_sets),
+                    ],
+                });
+                {
+                    let mut pass = encoder.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(&self.taps);
+                    pass.set_bind_group(0, &bind, &[]);
+                    pass.dispatch_workgroups(tx as u32, ty as u32, 1);
+                }
                 let ap = AttributeParams {
                     n_points: m as u32,
                     n_views: nv as u32,
@@ -489,9 +534,7 @@ impl FuseKernel {
                     layout: &pipeline.get_bind_group_layout(0),
                     entries: &[
                         entry(0, &group.params),
-                        entry(1, &frame.cameras),
-                        entry(2, &group.meta),
-                        entry(3, &taps),
+                        entry(3, &tap_sets),
                         entry(4, out_buf),
                         entry(if set.f16 { 6 } else { 5 }, &group.maps),
                     ],

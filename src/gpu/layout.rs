@@ -84,6 +84,17 @@ pub struct MapMeta {
     pub pad: u32,
 }
 
+/// Must match `TapSet` in `shaders/fuse.wgsl` (written and read by the device only; mirrored for
+/// its size).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct TapSet {
+    /// Cell offsets in pairs.
+    pub index: [u32; 4],
+    /// Coefficient-scaled bilinear weights.
+    pub weight: [f32; 4],
+}
+
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -123,6 +134,7 @@ mod tests {
         check::<GeometryParams>("fuse", "GeometryParams");
         check::<AttributeParams>("fuse", "AttributeParams");
         check::<MapMeta>("fuse", "MapMeta");
+        check::<TapSet>("fuse", "TapSet");
         check::<ProjectParams>("project_maps", "ProjectParams");
     }
 }

@@ -261,7 +261,10 @@ impl Scene {
         let features_path = self.file(i, "features", t, "npy");
         let features = features_path.exists().then(|| read_features(&features_path)).transpose()?;
         let mask_path = self.file(i, "masks", t, "png");
-        let mask = mask_path.exists().then(|| read_mask(&mask_path, &self.file(i, "masks", t, "json"))).transpose()?;
+        let mask = mask_path
+            .exists()
+            .then(|| read_mask(&mask_path, &self.file(i, "masks", t, "json"), (depth.width, depth.height)))
+            .transpose()?;
         Ok(View { camera, depth, color, features, mask })
     }
 }
@@ -354,7 +357,7 @@ fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
     Ok(AttributeMap { width: w as u32, height: h as u32, channels: c, data: a.to_f32() })
 }
 
-fn read_mask(png: &Path, json: &Path) -> Result<InstanceMask, SceneError> {
+fn read_mask(png: &Path, json: &Path, depth_size: (u32, u32)) -> Result<InstanceMask, SceneError> {
     let img = open_image(png)?;
     let image::DynamicImage::ImageLuma8(img) = img else {
         return Err(SceneError::format(
@@ -363,6 +366,12 @@ fn read_mask(png: &Path, json: &Path) -> Result<InstanceMask, SceneError> {
         ));
     };
     let (width, height) = img.dimensions();
+    if (width, height) != depth_size {
+        return Err(SceneError::format(
+            png,
+            format!("instance mask is {width}×{height} but the depth image is {}×{}", depth_size.0, depth_size.1),
+        ));
+    }
     let text = std::fs::read_to_string(json).map_err(|e| SceneError::io(json, e))?;
     let raw: RawMaskJson = serde_json::from_str(&text).map_err(|e| SceneError::format(json, e.to_string()))?;
     let mut instances = Vec::with_capacity(raw.instances.len());
@@ -384,5 +393,13 @@ fn read_mask(png: &Path, json: &Path) -> Result<InstanceMask, SceneError> {
         }
         instances.push(MaskInstance { id: inst.id as u8, label: inst.label, confidence: inst.confidence });
     }
-    Ok(InstanceMask { width, height, labels: img.into_raw(), instances })
+    let mask = InstanceMask { width, height, labels: img.into_raw(), instances };
+    crate::association::check_mask(0, &mask).map_err(|e| {
+        let text = e.to_string();
+        SceneError::format(
+            json,
+            text.strip_prefix("view 0: ").unwrap_or(&text).replace("the mask image", &format!("{}", png.display())),
+        )
+    })?;
+    Ok(mask)
 }
