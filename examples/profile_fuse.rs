@@ -1,4 +1,5 @@
-//! Runs the 10⁵ × 1024 CPU field query in a loop, for profilers (`perf record`).
+//! Runs a 10⁵-point CPU field query in a loop, for profilers (`perf record`). `D3F_PROFILE_K`
+//! projects the 1024-channel descriptors to k channels first.
 use d3fields::field::{BackendChoice, Field, FieldOutput, FieldParams, Outputs};
 use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
 use glam::Vec3;
@@ -11,10 +12,15 @@ fn main() {
     let pts: Vec<Vec3> =
         (0..100_000).map(|_| rng.vec3(WORKSPACE_LO, Vec3::new(WORKSPACE_HI.x, WORKSPACE_HI.y, 0.04))).collect();
     let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu field");
-    field.upload(&frame).expect("upload");
+    let projection = std::env::var("D3F_PROFILE_K")
+        .ok()
+        .and_then(|k| k.parse().ok())
+        .map(|k| d3fields::Projection::pca(&frame, k).expect("pca"));
+    field.upload_projected(&frame, projection.as_ref()).expect("upload");
     let mut out = FieldOutput::default();
     let want = Outputs { features: true, ..Default::default() };
-    for _ in 0..10 {
+    let iterations = std::env::var("D3F_PROFILE_ITERS").ok().and_then(|n| n.parse().ok()).unwrap_or(10);
+    for _ in 0..iterations {
         let t = std::time::Instant::now();
         field.query_into(&pts, want, &mut out).expect("query");
         println!("{:.1} ms", t.elapsed().as_secs_f64() * 1e3);

@@ -47,6 +47,7 @@ pub struct TapRecord {
 }
 
 /// Distance and validity of `x`, filling one tap record per view.
+#[inline]
 pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [TapRecord]) -> (f32, bool) {
     let mu = params.mu;
     let (mut sum_v, mut sum_vw, mut sum_vd) = (0.0f32, 0.0f32, 0.0f32);
@@ -102,6 +103,7 @@ pub fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option
 ///
 /// All taps of all views are summed in one pass over the channels, in the shader's order (view
 /// by view, tap by tap), so the row is written once.
+#[inline]
 pub fn accumulate<'m>(
     taps: &[TapRecord],
     views: &[ViewData],

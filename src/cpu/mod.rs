@@ -91,32 +91,68 @@ impl CpuFrame {
         let dist = out.dist.map(|d| ScatterRows::new(d, 1));
         let valid = out.valid.map(|v| ScatterRows::new(v, 1));
         let channels: usize = sets.iter().map(|(_, rows)| rows.width).sum();
-        let order: Vec<u32> = if channels >= SORT_MIN_CHANNELS && points.len() > 2 * POINTS_PER_TASK {
+        // (row, point) pairs in visiting order, the points copied so that they are read in order.
+        let order: Vec<(u32, Vec3)> = if channels >= SORT_MIN_CHANNELS && points.len() > 2 * POINTS_PER_TASK {
             spatial_order(points)
         } else {
-            (0..points.len() as u32).collect()
+            points.iter().enumerate().map(|(i, &p)| (i as u32, p)).collect()
         };
+        let task = Task { views: &self.views, params, dist: dist.as_ref(), valid: valid.as_ref(), sets: &sets };
         order.par_chunks(POINTS_PER_TASK).for_each_init(
             || (vec![TapRecord::default(); self.views.len()], Vec::with_capacity(4 * self.views.len())),
-            |(taps, scratch), indices| {
-                for &i in indices {
-                    let i = i as usize;
-                    let (d, seen) = fuse::geometry(points[i], &self.views, params, taps);
-                    // SAFETY (all `row` calls): `order` is a permutation of 0..points.len(), so
-                    // row i of each output is borrowed by this iteration alone.
-                    if let Some(o) = &dist {
-                        (unsafe { o.row(i) })[0] = d;
-                    }
-                    if let Some(o) = &valid {
-                        (unsafe { o.row(i) })[0] = seen;
-                    }
-                    for (maps, rows) in &sets {
-                        fuse::accumulate(taps, &self.views, maps, unsafe { rows.row(i) }, scratch);
-                    }
-                }
-            },
+            |(taps, scratch), points| task.run(points, taps, scratch),
         );
         Ok(())
+    }
+}
+
+/// What every task of one query shares.
+struct Task<'a, 'o> {
+    views: &'a [ViewData],
+    params: &'a FieldParams,
+    dist: Option<&'a ScatterRows<'o, f32>>,
+    valid: Option<&'a ScatterRows<'o, bool>>,
+    sets: &'a [(&'a [MapData], ScatterRows<'o, f32>)],
+}
+
+impl<'a> Task<'a, '_> {
+    /// Fuses a run of `(row, point)` pairs, compiled for AVX2 where the CPU has it (the
+    /// projection's floors and the tap sums then vectorise; no FMA contraction is implied).
+    fn run(&self, points: &[(u32, Vec3)], taps: &mut [TapRecord], scratch: &mut Vec<(f32, &'a [f32])>) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2, checked just above.
+                unsafe { self.run_avx2(points, taps, scratch) };
+                return;
+            }
+        }
+        self.run_portable(points, taps, scratch);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, points: &[(u32, Vec3)], taps: &mut [TapRecord], scratch: &mut Vec<(f32, &'a [f32])>) {
+        self.run_portable(points, taps, scratch)
+    }
+
+    #[inline(always)]
+    fn run_portable(&self, points: &[(u32, Vec3)], taps: &mut [TapRecord], scratch: &mut Vec<(f32, &'a [f32])>) {
+        for &(i, x) in points {
+            let i = i as usize;
+            let (d, seen) = fuse::geometry(x, self.views, self.params, taps);
+            // SAFETY (all `row` calls): the rows of a query's visiting order are a permutation
+            // of its points, so row i of each output is borrowed by this iteration alone.
+            if let Some(o) = self.dist {
+                (unsafe { o.row(i) })[0] = d;
+            }
+            if let Some(o) = self.valid {
+                (unsafe { o.row(i) })[0] = seen;
+            }
+            for (maps, rows) in self.sets {
+                fuse::accumulate(taps, self.views, maps, unsafe { rows.row(i) }, scratch);
+            }
+        }
     }
 }
 
@@ -124,8 +160,9 @@ impl CpuFrame {
 /// below it the map reads are few and the sort would cost more than it saves.
 const SORT_MIN_CHANNELS: usize = 16;
 
-/// Indices of `points` in Morton (Z-curve) order over their bounding box, 10 bits per axis.
-fn spatial_order(points: &[Vec3]) -> Vec<u32> {
+/// `(index, point)` of `points` in Morton (Z-curve) order over their bounding box, 10 bits per
+/// axis.
+fn spatial_order(points: &[Vec3]) -> Vec<(u32, Vec3)> {
     let (lo, hi) = points
         .iter()
         .fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(lo, hi), &p| (lo.min(p), hi.max(p)));
@@ -145,8 +182,8 @@ fn spatial_order(points: &[Vec3]) -> Vec<u32> {
             (spread(q.x) | (spread(q.y) << 1) | (spread(q.z) << 2), i as u32)
         })
         .collect();
-    keyed.par_sort_unstable();
-    keyed.into_iter().map(|(_, i)| i).collect()
+    keyed.par_sort_unstable_by_key(|&(key, _)| key);
+    keyed.into_iter().map(|(_, i)| (i, points[i as usize])).collect()
 }
 
 /// Rows of a row-major output that tasks write in any order, each row from one task only.
