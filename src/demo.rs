@@ -10,6 +10,7 @@ use glam::Vec3;
 
 use crate::association::{self, AssociationParams};
 use crate::field::{BackendChoice, Field, FieldParams, Outputs, Projection, VoxelGrid};
+use crate::mesh::{self, ColorMode};
 use crate::output;
 use crate::scene::{Scene, Workspace};
 
@@ -55,6 +56,10 @@ pub struct DemoReport {
     pub grid: [usize; 3],
     /// Surface points found.
     pub surface_points: usize,
+    /// Mesh vertices and triangles.
+    pub mesh: (usize, usize),
+    /// Time for marching cubes.
+    pub mesh_time: Duration,
     /// The consistent instances, one line each.
     pub instances: Vec<String>,
     /// Time to associate the instance masks.
@@ -88,6 +93,13 @@ impl std::fmt::Display for DemoReport {
             cells as f64 / self.grid_time.as_secs_f64() / 1e6
         )?;
         writeln!(f, "surface   {} points, descriptors fused in {:.1} ms", self.surface_points, ms(self.surface_time))?;
+        writeln!(
+            f,
+            "mesh      {} vertices, {} triangles, marching cubes in {:.1} ms",
+            self.mesh.0,
+            self.mesh.1,
+            ms(self.mesh_time)
+        )?;
         if !self.instances.is_empty() {
             writeln!(
                 f,
@@ -146,31 +158,63 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
 
     std::fs::create_dir_all(&options.out).map_err(|e| crate::scene::SceneError::io(&options.out, e))?;
     let mut files = Vec::new();
-    let mut write = |name: &str, colors: Vec<[u8; 3]>| -> Result<(), DemoError> {
+    let write = |files: &mut Vec<PathBuf>, name: &str, colors: Vec<[u8; 3]>| -> Result<(), DemoError> {
         let path = options.out.join(name);
         output::write_ply(&path, &points, &colors)?;
         files.push(path);
         Ok(())
     };
     if let Some(c) = &g.color {
-        write("surface_rgb.ply", surface.iter().map(|&i| output::to_rgb8(&c[i * 3..i * 3 + 3])).collect())?;
+        write(&mut files, "surface_rgb.ply", surface.iter().map(|&i| output::to_rgb8(&c[i * 3..i * 3 + 3])).collect())?;
     }
     if let Some(argmax) = g.instance_argmax() {
-        write("surface_instance.ply", surface.iter().map(|&i| output::instance_color(argmax[i].0)).collect())?;
+        write(
+            &mut files,
+            "surface_instance.ply",
+            surface.iter().map(|&i| output::instance_color(argmax[i].0)).collect(),
+        )?;
+    }
+    // The mesh from the same grid: no second evaluation.
+    let t = Instant::now();
+    let mesh = mesh::from_grid(&grid, &g, field.params().mu);
+    let mesh_time = t.elapsed();
+    let goal = scene.goal_camera()?;
+    let render = |files: &mut Vec<PathBuf>, name: &str, colors: &[[u8; 3]]| -> Result<(), DemoError> {
+        let path = options.out.join(format!("{name}.ply"));
+        mesh::write_ply(&path, &mesh, colors)?;
+        files.push(path);
+        let cameras = frame.views().iter().map(|v| ("camera_0", v.camera)).take(1).chain(goal.map(|g| ("goal", g)));
+        for (cam_name, cam) in cameras {
+            let path = options.out.join(format!("{name}_{cam_name}.png"));
+            mesh::write_png(&path, &mesh::render::render_mesh(&mesh, colors, &cam))?;
+            files.push(path);
+        }
+        Ok(())
+    };
+    if frame.has_color() {
+        render(&mut files, "mesh_rgb", &mesh::vertex_colors(&mut field, &mesh.positions, ColorMode::Rgb, None)?)?;
+    }
+    if association.is_some() {
+        render(
+            &mut files,
+            "mesh_instance",
+            &mesh::vertex_colors(&mut field, &mesh.positions, ColorMode::Instance, None)?,
+        )?;
     }
     let mut surface_time = Duration::ZERO;
     let mut feature_channels = 0;
     if let Some(c) = frame.feature_channels() {
         feature_channels = c;
         // Fuse the descriptors projected to 3 PCA components (exact by linearity), then min-max
-        // normalise each component over the surface.
+        // normalise each component, over the surface points and over the mesh vertices.
         let pca = Projection::pca(&frame, 3)?;
         field.upload_projected(&frame, Some(&pca))?;
         let t = Instant::now();
         let f = field.query(&points, Outputs { features: true, ..Default::default() })?;
         surface_time = t.elapsed();
-        let f = f.features.expect("asked");
-        write("surface_pca.ply", pca_colors(&f, 3))?;
+        write(&mut files, "surface_pca.ply", pca_colors(&f.features.expect("asked"), 3))?;
+        let v = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
+        render(&mut files, "mesh_pca", &pca_colors(&v.features.expect("asked"), 3))?;
     }
     Ok(DemoReport {
         backend: field.describe(),
@@ -179,6 +223,8 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         feature_channels,
         grid: grid.shape(),
         surface_points: points.len(),
+        mesh: (mesh.positions.len(), mesh.triangles.len()),
+        mesh_time,
         instances: association
             .map(|a| a.instances.iter().map(|i| format!("{} {} ({} views)", i.id, i.label, i.views.len())).collect())
             .unwrap_or_default(),

@@ -30,11 +30,13 @@
 
 pub mod association;
 pub mod camera;
+pub mod correspond;
 pub mod cpu;
 pub mod demo;
 pub mod field;
 pub mod frame;
 pub mod gpu;
+pub mod mesh;
 pub mod output;
 pub mod scene;
 pub mod synthetic;

@@ -95,6 +95,9 @@ fn demo_writes_point_clouds() {
             .arg(dir.path()),
     );
     assert!(stdout.contains("surface"), "{stdout}");
+    for f in ["mesh_rgb_camera_0.png", "mesh_instance_goal.png", "mesh_pca_camera_0.png"] {
+        assert!(dir.path().join(f).exists(), "{f}");
+    }
     for f in ["surface_rgb.ply", "surface_instance.ply", "surface_pca.ply"] {
         let bytes = std::fs::read(dir.path().join(f)).unwrap();
         let text = String::from_utf8_lossy(&bytes[..200.min(bytes.len())]).to_string();
@@ -145,6 +148,88 @@ fn query_writes_consistent_instance_channels() {
     );
     // Background plus three consistent instances, whatever the detectors' per-view ids were.
     assert_eq!(NpyArray::read(&dir.path().join("instance.npy")).unwrap().shape, vec![2, 4]);
+}
+
+#[test]
+fn mesh_correspond_and_pr_write_their_files() {
+    let dir = TempDir::new("cli-mesh");
+    let ply = dir.path().join("m.ply");
+    let pca = dir.path().join("pca.npy");
+    for _ in 0..2 {
+        // The first run fits and saves the PCA, the second loads it.
+        run_ok(
+            d3fields()
+                .arg("mesh")
+                .arg(bundled_scene())
+                .args(["--step", "0.01", "--color", "pca", "--backend", "cpu", "--pca"])
+                .arg(&pca)
+                .arg("--out")
+                .arg(&ply),
+        );
+    }
+    assert_eq!(NpyArray::read(&pca).unwrap().shape, vec![3, 128]);
+    let bytes = std::fs::read(&ply).unwrap();
+    let head = String::from_utf8_lossy(&bytes[..400]).to_string();
+    assert!(head.contains("element face") && head.contains("property float nx"), "{head}");
+    for i in 0..4 {
+        assert!(dir.path().join(format!("m_camera_{i}.png")).exists());
+    }
+    assert!(dir.path().join("m_goal.png").exists());
+
+    let out = dir.path().join("c");
+    let stdout = run_ok(
+        d3fields()
+            .arg("correspond")
+            .arg(bundled_scene())
+            .args(["--step", "0.01", "--view", "1", "--pixel", "320,200", "--backend", "cpu", "--out"])
+            .arg(&out),
+    );
+    assert!(stdout.contains("similarity"));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("matches.json")).unwrap()).unwrap();
+    assert_eq!(m["matches"].as_array().unwrap().len(), 10);
+    assert!(out.join("heat.ply").exists() && out.join("heat_camera_1.png").exists());
+
+    let targets = dir.path().join("t.npy");
+    npy::write(&targets, &[1, 3], &[-0.12f32, -0.08, 0.05]).unwrap();
+    let out = dir.path().join("pr");
+    let stdout = run_ok(
+        d3fields()
+            .arg("pr")
+            .arg(bundled_scene())
+            .args([
+                "--step",
+                "0.01",
+                "--view",
+                "goal",
+                "--pixels",
+                "320,180;300,200",
+                "--radius",
+                "0.05",
+                "--backend",
+                "cpu",
+                "--targets",
+            ])
+            .arg(&targets)
+            .arg("--out")
+            .arg(&out),
+    );
+    let r: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert!((0.0..=1.0).contains(&r["auc"].as_f64().unwrap()));
+    let csv = std::fs::read_to_string(out.join("pr.csv")).unwrap();
+    assert!(csv.starts_with("threshold,precision,recall\n") && csv.lines().count() == 202);
+    assert!(out.join("pr.png").exists());
+
+    let bad = d3fields().arg("mesh").arg(bundled_scene()).args(["--step", "0", "--out"]).arg(&ply).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("step"));
+    let bad = d3fields()
+        .arg("correspond")
+        .arg(bundled_scene())
+        .args(["--view", "0", "--pixel", "900,5", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("outside"));
 }
 
 #[test]

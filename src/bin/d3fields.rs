@@ -5,12 +5,14 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Args, Parser, Subcommand};
-use glam::Vec3;
+use glam::{Vec2, Vec3};
 
 use d3fields::association::{self, Association, AssociationParams};
+use d3fields::correspond::{self, Source};
 use d3fields::demo::{self, DemoOptions};
-use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, VoxelGrid};
+use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, Projection, VoxelGrid};
 use d3fields::gpu::adapter;
+use d3fields::mesh::{self, ColorMode};
 use d3fields::scene::npy::NpyArray;
 use d3fields::{output, Scene, SceneError};
 
@@ -68,6 +70,64 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Extract a coloured mesh (marching cubes at level 0) and render it from every camera.
+    Mesh {
+        /// The scene folder.
+        scene: PathBuf,
+        #[command(flatten)]
+        surface: SurfaceArgs,
+        /// rgb | instance | pca.
+        #[arg(long, default_value = "rgb")]
+        color: ColorMode,
+        /// PCA for --color pca: loaded from this (k, C) .npy when it exists, else fitted on
+        /// the frame and saved there.
+        #[arg(long)]
+        pca: Option<PathBuf>,
+        /// The PLY to write; renderings go beside it as <stem>_camera_<i>.png (and _goal.png).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Cosine similarity of a source pixel's descriptor to the field at mesh vertices.
+    Correspond {
+        /// The scene folder.
+        scene: PathBuf,
+        #[command(flatten)]
+        surface: SurfaceArgs,
+        /// Source view index, or 'goal'.
+        #[arg(long)]
+        view: Source,
+        /// Source pixel u,v.
+        #[arg(long, value_parser = parse_vec2)]
+        pixel: Vec2,
+        /// Matches to list (kept 2 cm apart).
+        #[arg(long, default_value_t = 10)]
+        top: usize,
+        /// Output folder: heat.ply, heat_camera_<i>.png, matches.json.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Precision/recall of correspondences (supplement Eq. 3) over similarity thresholds.
+    Pr {
+        /// The scene folder.
+        scene: PathBuf,
+        #[command(flatten)]
+        surface: SurfaceArgs,
+        /// Source view index, or 'goal'.
+        #[arg(long)]
+        view: Source,
+        /// Source pixels "u,v;u,v;..." (a point's similarity is its best over them).
+        #[arg(long)]
+        pixels: String,
+        /// Target points, (M, 3) float32 .npy.
+        #[arg(long)]
+        targets: PathBuf,
+        /// Points within this distance of a target are positives.
+        #[arg(long, default_value_t = 0.01)]
+        radius: f32,
+        /// Output folder: pr.csv and pr.png.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The main job on the bundled scene: fuse, grid, surface point clouds.
     Demo {
         /// The scene folder.
@@ -86,6 +146,19 @@ enum Command {
         #[arg(long)]
         backend: Option<BackendChoice>,
     },
+}
+
+#[derive(Args)]
+struct SurfaceArgs {
+    /// The frame number.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+    /// Grid step of the mesh in metres.
+    #[arg(long, default_value_t = 0.004)]
+    step: f32,
+    /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
+    #[arg(long)]
+    backend: Option<BackendChoice>,
 }
 
 #[derive(Args)]
@@ -120,6 +193,15 @@ fn parse_vec3(s: &str) -> Result<Vec3, String> {
     match v[..] {
         [x, y, z] => Ok(Vec3::new(x, y, z)),
         _ => Err(format!("expected x,y,z, got '{s}'")),
+    }
+}
+
+fn parse_vec2(s: &str) -> Result<Vec2, String> {
+    let v: Vec<f32> =
+        s.split(',').map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}"))).collect::<Result<_, _>>()?;
+    match v[..] {
+        [x, y] => Ok(Vec2::new(x, y)),
+        _ => Err(format!("expected u,v, got '{s}'")),
     }
 }
 
@@ -170,6 +252,53 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Fie
         eprintln!("warning: {note}");
     }
     Ok((scene, frame, field, load_ms))
+}
+
+/// Opens a scene's frame (associated when it has masks) in a field for surface work.
+fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::Frame, Field)> {
+    let scene = Scene::open(path)?;
+    let frame = scene.frame(args.frame)?;
+    let frame = match frame.instance_channels() {
+        Some(_) => associate(&scene, &frame)?.apply(&frame),
+        None => frame,
+    };
+    let params = FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
+    let mut field = Field::new(backend_choice(args.backend)?, params)?;
+    if let Some(note) = field.note() {
+        eprintln!("warning: {note}");
+    }
+    field.upload(&frame)?;
+    Ok((scene, frame, field))
+}
+
+fn build_mesh(scene: &Scene, field: &mut Field, args: &SurfaceArgs) -> AnyResult<mesh::Mesh> {
+    let w = scene.config().workspace.unwrap_or(AssociationParams::default().workspace);
+    let grid = VoxelGrid::new(w.min, w.max, args.step)?;
+    Ok(mesh::extract(field, &grid, |_, _| {})?)
+}
+
+/// Renders the mesh from every camera (and the goal camera) beside `ply`.
+fn render_all(
+    scene: &Scene,
+    frame: &d3fields::Frame,
+    m: &mesh::Mesh,
+    colors: &[[u8; 3]],
+    ply: &Path,
+) -> AnyResult<Vec<PathBuf>> {
+    let stem = ply.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
+    let dir = ply.parent().unwrap_or(Path::new("."));
+    let mut cameras: Vec<(String, d3fields::Camera)> =
+        frame.views().iter().enumerate().map(|(i, v)| (format!("camera_{i}"), v.camera)).collect();
+    if let Some(goal) = scene.goal_camera()? {
+        cameras.push(("goal".into(), goal));
+    }
+    let mut files = Vec::new();
+    for (name, cam) in cameras {
+        let path = dir.join(format!("{stem}_{name}.png"));
+        mesh::write_png(&path, &mesh::render::render_mesh(m, colors, &cam))?;
+        files.push(path);
+    }
+    Ok(files)
 }
 
 fn associate(scene: &Scene, frame: &d3fields::Frame) -> AnyResult<Association> {
@@ -310,6 +439,91 @@ fn run(cli: Cli) -> AnyResult<()> {
             for i in &a.instances {
                 println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
             }
+            Ok(())
+        }
+        Command::Mesh { scene, surface, color, pca, out } => {
+            let (scene, frame, mut field) = open_surface(&scene, &surface)?;
+            let mesh = build_mesh(&scene, &mut field, &surface)?;
+            let projection = match (color, &pca) {
+                (ColorMode::Pca, Some(path)) if path.exists() => {
+                    Some(Projection::load(path, frame.feature_channels().ok_or(d3fields::FieldError::NoFeatures)?)?)
+                }
+                (ColorMode::Pca, path) => {
+                    let p = Projection::pca(&frame, 3)?;
+                    if let Some(path) = path {
+                        p.save(path)?;
+                    }
+                    Some(p)
+                }
+                _ => None,
+            };
+            let colors = mesh::vertex_colors(&mut field, &mesh.positions, color, projection.as_ref())?;
+            mesh::write_ply(&out, &mesh, &colors)?;
+            let files = render_all(&scene, &frame, &mesh, &colors, &out)?;
+            println!("{} vertices, {} triangles -> {}", mesh.positions.len(), mesh.triangles.len(), out.display());
+            for f in files {
+                println!("rendered {}", f.display());
+            }
+            Ok(())
+        }
+        Command::Correspond { scene, surface, view, pixel, top, out } => {
+            let (scene, frame, mut field) = open_surface(&scene, &surface)?;
+            let query = correspond::source_descriptor(&scene, &frame, view, pixel)?;
+            let mesh = build_mesh(&scene, &mut field, &surface)?;
+            let f = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
+            let sim = correspond::cosine_similarity(&query, f.features.as_deref().expect("asked"), f.feature_channels);
+            std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
+            let colors: Vec<[u8; 3]> = sim.iter().map(|&s| correspond::heat_color(s)).collect();
+            mesh::write_ply(&out.join("heat.ply"), &mesh, &colors)?;
+            render_all(&scene, &frame, &mesh, &colors, &out.join("heat.ply"))?;
+            let matches: Vec<serde_json::Value> = correspond::top_matches(&mesh.positions, &sim, top, 0.02)
+                .into_iter()
+                .map(|(i, s)| serde_json::json!({ "position": mesh.positions[i].to_array(), "similarity": s }))
+                .collect();
+            for m in &matches {
+                println!("{m}");
+            }
+            let json = serde_json::to_string_pretty(&serde_json::json!({ "matches": matches }))?;
+            d3fields::scene::npy::write_atomic(&out.join("matches.json"), json.as_bytes())?;
+            Ok(())
+        }
+        Command::Pr { scene, surface, view, pixels, targets, radius, out } => {
+            let (scene, frame, mut field) = open_surface(&scene, &surface)?;
+            let pixels: Vec<Vec2> =
+                pixels.split(';').filter(|p| !p.trim().is_empty()).map(parse_vec2).collect::<Result<_, _>>()?;
+            if pixels.is_empty() {
+                return Err("--pixels names no pixel".into());
+            }
+            let targets = read_points(&targets)?;
+            let queries: Vec<Vec<f32>> = pixels
+                .iter()
+                .map(|&p| correspond::source_descriptor(&scene, &frame, view, p))
+                .collect::<Result<_, _>>()?;
+            let mesh = build_mesh(&scene, &mut field, &surface)?;
+            let f = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
+            let descriptors = f.features.as_deref().expect("asked");
+            let mut sim = vec![f32::NEG_INFINITY; mesh.positions.len()];
+            for q in &queries {
+                for (s, v) in sim.iter_mut().zip(correspond::cosine_similarity(q, descriptors, f.feature_channels)) {
+                    *s = s.max(v);
+                }
+            }
+            let positive: Vec<bool> =
+                mesh.positions.iter().map(|p| targets.iter().any(|t| t.distance(*p) <= radius)).collect();
+            let curve = correspond::precision_recall(&sim, &positive, &correspond::default_thresholds());
+            std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
+            let mut csv = String::from("threshold,precision,recall\n");
+            for (t, p, r) in &curve.points {
+                csv.push_str(&format!("{t:.3},{p:.5},{r:.5}\n"));
+            }
+            d3fields::scene::npy::write_atomic(&out.join("pr.csv"), csv.as_bytes())?;
+            mesh::write_png(&out.join("pr.png"), &correspond::plot_pr(&curve, 400))?;
+            println!(
+                "{{\"auc\": {:.4}, \"positives\": {}, \"points\": {}}}",
+                curve.auc,
+                positive.iter().filter(|&&p| p).count(),
+                positive.len()
+            );
             Ok(())
         }
         Command::Demo { scene, frame, out, step, backend } => {

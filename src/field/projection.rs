@@ -57,6 +57,25 @@ impl Projection {
         &self.matrix
     }
 
+    /// Saves the matrix as a `(k, C)` float32 `.npy`, so colours stay consistent across frames
+    /// and scenes.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), crate::scene::SceneError> {
+        crate::scene::npy::write(path, &[self.out_channels, self.in_channels], &self.matrix)
+    }
+
+    /// Loads a `(k, C)` `.npy` matrix; `channels` is the descriptor width it must take.
+    pub fn load(path: &std::path::Path, channels: usize) -> Result<Self, crate::scene::SceneError> {
+        let a = crate::scene::npy::NpyArray::read(path)?;
+        let bad = |problem: String| crate::scene::SceneError::format(path, problem);
+        if a.shape.len() != 2 {
+            return Err(bad(format!("a projection has shape (k, C), found {:?}", a.shape)));
+        }
+        if a.shape[1] != channels {
+            return Err(bad(format!("projection takes {} channels but the descriptors have {channels}", a.shape[1])));
+        }
+        Self::new(a.shape[0], a.shape[1], a.to_f32()).map_err(|e| bad(e.to_string()))
+    }
+
     /// `P·f` for one descriptor.
     pub fn apply(&self, f: &[f32]) -> Vec<f32> {
         self.matrix.chunks_exact(self.in_channels).map(|row| dot(row, f)).collect()

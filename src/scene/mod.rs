@@ -245,6 +245,31 @@ impl Scene {
         })
     }
 
+    /// The goal's reference camera (`goal/camera_params.npy`, `goal/camera_extrinsics.npy`,
+    /// sized by `goal/color/0.png`), when the scene has one.
+    pub fn goal_camera(&self) -> Result<Option<Camera>, SceneError> {
+        let dir = self.root.join("goal");
+        let params_path = dir.join("camera_params.npy");
+        if !params_path.exists() {
+            return Ok(None);
+        }
+        let p = read_array(&params_path, &[4])?;
+        let intr = Intrinsics::new([p[0], p[1], p[2], p[3]])
+            .map_err(|source| SceneError::Geometry { path: params_path, source })?;
+        let extr_path = dir.join("camera_extrinsics.npy");
+        let e = read_array(&extr_path, &[4, 4])?;
+        let extr = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| e[r * 4 + c]));
+        let color = dir.join("color/0.png");
+        let (w, h) = image::image_dimensions(&color).map_err(|e| SceneError::format(&color, e.to_string()))?;
+        Camera::new(intr, extr, w, h).map(Some).map_err(|source| SceneError::Geometry { path: extr_path, source })
+    }
+
+    /// The goal image's descriptor map (`goal/features/0.npy`), when the scene has one.
+    pub fn goal_features(&self) -> Result<Option<AttributeMap>, SceneError> {
+        let path = self.root.join("goal/features/0.npy");
+        path.exists().then(|| read_features(&path)).transpose()
+    }
+
     fn file(&self, view: usize, kind: &str, t: usize, ext: &str) -> PathBuf {
         self.root.join(format!("camera_{view}/{kind}/{t}.{ext}"))
     }

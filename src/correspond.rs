@@ -1,0 +1,236 @@
+//! Correspondence queries and their evaluation (SPEC §6, supplement Eq. 3).
+//!
+//! A pixel in a source image gives a descriptor (bilinear in its descriptor map, the fusion
+//! convention); the field gives descriptors at mesh vertices or points; cosine similarity gives
+//! a heat map. Matches are multimodal: two mugs' handles both match a handle pixel, so the top
+//! matches are kept apart by a minimum separation instead of all landing on one peak.
+
+use glam::{Vec2, Vec3};
+
+use crate::frame::AttributeMap;
+
+/// Why a correspondence query is rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum CorrespondError {
+    /// The pixel lies outside the image.
+    #[error("pixel ({u}, {v}) is outside the {width}×{height} image")]
+    PixelOutside {
+        /// Column.
+        u: f32,
+        /// Row.
+        v: f32,
+        /// Image width.
+        width: u32,
+        /// Image height.
+        height: u32,
+    },
+    /// The view index does not exist or the view has no descriptors.
+    #[error("{0}")]
+    BadSource(String),
+}
+
+/// The descriptor at image pixel `uv` of a map belonging to an image of `image` size: bilinear,
+/// corner-aligned, zero-padded (the fusion's own sampling).
+pub fn pixel_descriptor(map: &AttributeMap, image: (u32, u32), uv: Vec2) -> Result<Vec<f32>, CorrespondError> {
+    if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x <= image.0 as f32 - 1.0 && uv.y <= image.1 as f32 - 1.0) {
+        return Err(CorrespondError::PixelOutside { u: uv.x, v: uv.y, width: image.0, height: image.1 });
+    }
+    let c = crate::cpu::common::map_coord(uv, image, (map.width, map.height));
+    let c0 = c.floor();
+    let f = c - c0;
+    let mut out = vec![0.0f32; map.channels];
+    for (dx, dy, w) in
+        [(0, 0, (1.0 - f.x) * (1.0 - f.y)), (1, 0, f.x * (1.0 - f.y)), (0, 1, (1.0 - f.x) * f.y), (1, 1, f.x * f.y)]
+    {
+        let (x, y) = (c0.x as i64 + dx, c0.y as i64 + dy);
+        if x >= 0 && y >= 0 && x < map.width as i64 && y < map.height as i64 && w != 0.0 {
+            out.iter_mut().zip(map.cell(x as usize, y as usize)).for_each(|(o, &v)| *o += w * v);
+        }
+    }
+    Ok(out)
+}
+
+/// Where a source pixel is taken from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// A view of the frame.
+    View(usize),
+    /// The goal image (SPEC §7's `goal/`), seen by its reference camera.
+    Goal,
+}
+
+impl std::str::FromStr for Source {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "goal" {
+            return Ok(Self::Goal);
+        }
+        s.parse().map(Self::View).map_err(|_| format!("'{s}' is neither a view index nor 'goal'"))
+    }
+}
+
+/// The descriptor at pixel `uv` of a source image of `scene`'s frame `frame`.
+pub fn source_descriptor(
+    scene: &crate::scene::Scene,
+    frame: &crate::frame::Frame,
+    source: Source,
+    uv: Vec2,
+) -> Result<Vec<f32>, Box<dyn std::error::Error + Send + Sync>> {
+    match source {
+        Source::View(i) => {
+            let view = frame.views().get(i).ok_or_else(|| {
+                CorrespondError::BadSource(format!("view {i} does not exist (the frame has {})", frame.views().len()))
+            })?;
+            let map = view
+                .features
+                .as_ref()
+                .ok_or_else(|| CorrespondError::BadSource(format!("view {i} has no descriptors")))?;
+            Ok(pixel_descriptor(map, (view.camera.width(), view.camera.height()), uv)?)
+        }
+        Source::Goal => {
+            let camera =
+                scene.goal_camera()?.ok_or_else(|| CorrespondError::BadSource("the scene has no goal/".into()))?;
+            let map = scene
+                .goal_features()?
+                .ok_or_else(|| CorrespondError::BadSource("the goal has no descriptors".into()))?;
+            Ok(pixel_descriptor(&map, (camera.width(), camera.height()), uv)?)
+        }
+    }
+}
+
+/// Cosine similarity of `query` with each row of `descriptors` (`channels` wide); 0 where either
+/// has zero norm (unseen points have all-zero descriptors).
+pub fn cosine_similarity(query: &[f32], descriptors: &[f32], channels: usize) -> Vec<f32> {
+    let qn = query.iter().map(|v| v * v).sum::<f32>().sqrt();
+    descriptors
+        .chunks_exact(channels)
+        .map(|row| {
+            let (dot, n) = row.iter().zip(query).fold((0.0f32, 0.0f32), |(d, n), (&r, &q)| (d + r * q, n + r * r));
+            let denom = qn * n.sqrt();
+            if denom > 1e-12 {
+                dot / denom
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// The `k` best points by similarity, each at least `separation` from every better one.
+pub fn top_matches(points: &[Vec3], similarity: &[f32], k: usize, separation: f32) -> Vec<(usize, f32)> {
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| similarity[b].total_cmp(&similarity[a]));
+    let mut picked: Vec<(usize, f32)> = Vec::new();
+    for i in order {
+        if picked.len() == k {
+            break;
+        }
+        if picked.iter().all(|&(j, _)| points[j].distance(points[i]) >= separation) {
+            picked.push((i, similarity[i]));
+        }
+    }
+    picked
+}
+
+/// A heat-map colour for a similarity in [-1, 1]: dark blue through cyan and yellow to red.
+pub fn heat_color(s: f32) -> [u8; 3] {
+    let t = ((s + 1.0) * 0.5).clamp(0.0, 1.0);
+    let stops = [[20.0, 20.0, 90.0], [0.0, 160.0, 220.0], [250.0, 220.0, 40.0], [220.0, 30.0, 20.0]];
+    let x = t * 3.0;
+    let i = (x.floor() as usize).min(2);
+    let f = x - i as f32;
+    let (a, b) = (stops[i], stops[i + 1]);
+    [0, 1, 2].map(|c| (a[c] + (b[c] - a[c]) * f).round() as u8)
+}
+
+/// A precision/recall curve over similarity thresholds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrCurve {
+    /// `(threshold, precision, recall)`, thresholds ascending.
+    pub points: Vec<(f32, f32, f32)>,
+    /// Area under precision as a function of recall (trapezoids, recall ascending).
+    pub auc: f32,
+}
+
+/// Precision and recall (supplement Eq. 3) at each threshold τ: `F_τ` = points with similarity
+/// above τ, `G` = the positive points; `P = |F_τ ∩ G| / |F_τ|` (1 when `F_τ` is empty),
+/// `R = |F_τ ∩ G| / |G|`.
+pub fn precision_recall(similarity: &[f32], positive: &[bool], thresholds: &[f32]) -> PrCurve {
+    let g = positive.iter().filter(|&&p| p).count().max(1) as f32;
+    let mut points: Vec<(f32, f32, f32)> = thresholds
+        .iter()
+        .map(|&tau| {
+            let (mut f, mut tp) = (0usize, 0usize);
+            for (&s, &p) in similarity.iter().zip(positive) {
+                if s > tau {
+                    f += 1;
+                    tp += p as usize;
+                }
+            }
+            let precision = if f == 0 { 1.0 } else { tp as f32 / f as f32 };
+            (tau, precision, tp as f32 / g)
+        })
+        .collect();
+    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut by_recall: Vec<(f32, f32)> = points.iter().map(|&(_, p, r)| (r, p)).collect();
+    by_recall.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+    let auc = by_recall.windows(2).map(|w| (w[1].0 - w[0].0) * (w[1].1 + w[0].1) * 0.5).sum();
+    PrCurve { points, auc }
+}
+
+/// A plot of the curve (precision against recall) as an RGB image.
+pub fn plot_pr(curve: &PrCurve, size: u32) -> crate::mesh::render::Image {
+    let mut img = crate::mesh::render::Image::filled(size, size, [255, 255, 255]);
+    let m = size as f32 * 0.1;
+    let span = size as f32 - 2.0 * m;
+    let at = |r: f32, p: f32| Vec2::new(m + r * span, size as f32 - m - p * span);
+    let axis = [90, 90, 90];
+    img.line(at(0.0, 0.0), at(1.0, 0.0), axis);
+    img.line(at(0.0, 0.0), at(0.0, 1.0), axis);
+    for k in 1..=4 {
+        let t = k as f32 / 4.0;
+        img.line(at(t, 0.0), at(t, -0.02), axis);
+        img.line(at(0.0, t), at(-0.02, t), axis);
+    }
+    let mut pts: Vec<(f32, f32)> = curve.points.iter().map(|&(_, p, r)| (r, p)).collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+    for w in pts.windows(2) {
+        img.line(at(w[0].0, w[0].1), at(w[1].0, w[1].1), [200, 30, 30]);
+    }
+    img
+}
+
+/// Evenly spaced thresholds over [-1, 1].
+pub fn default_thresholds() -> Vec<f32> {
+    (0..=200).map(|i| -1.0 + i as f32 * 0.01).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn perfect_and_random_descriptors() {
+        let positive: Vec<bool> = (0..1000).map(|i| i % 10 == 0).collect();
+        let perfect: Vec<f32> = positive.iter().map(|&p| if p { 0.9 } else { -0.5 }).collect();
+        let c = precision_recall(&perfect, &positive, &default_thresholds());
+        assert!((c.auc - 1.0).abs() < 1e-3, "perfect AUC {}", c.auc);
+        // Pseudo-random similarities: precision stays near the base rate 0.1.
+        let random: Vec<f32> =
+            (0..1000u64).map(|i| ((i.wrapping_mul(2654435761) % 1000) as f32 / 500.0) - 1.0).collect();
+        let c = precision_recall(&random, &positive, &default_thresholds());
+        assert!(c.auc < 0.25, "random AUC {}", c.auc);
+        let mid = c.points.iter().find(|p| (p.0 - 0.0).abs() < 1e-6).unwrap();
+        assert!((mid.1 - 0.1).abs() < 0.05, "precision at τ = 0: {}", mid.1);
+    }
+
+    #[test]
+    fn cosine_and_top_matches() {
+        let s = cosine_similarity(&[1.0, 0.0], &[2.0, 0.0, 0.0, 3.0, 0.0, 0.0, -1.0, 0.0], 2);
+        assert_eq!(s, vec![1.0, 0.0, 0.0, -1.0]);
+        let pts = [Vec3::ZERO, Vec3::new(0.001, 0.0, 0.0), Vec3::X];
+        let top = top_matches(&pts, &[1.0, 0.99, 0.5], 2, 0.01);
+        assert_eq!(top.iter().map(|t| t.0).collect::<Vec<_>>(), vec![0, 2]);
+    }
+}

@@ -1,0 +1,195 @@
+//! Marching cubes on analytic distance fields, and meshes of the bundled scene.
+
+mod common;
+
+use common::bundled_scene;
+use d3fields::association::{associate, query_labels, AssociationParams};
+use d3fields::field::{BackendChoice, Field, FieldParams, VoxelGrid};
+use d3fields::mesh::{self, marching_cubes, ColorMode, Mesh};
+use d3fields::Scene;
+use glam::{Vec2, Vec3};
+
+/// Samples `f` on an n³ lattice over [-1, 1]³.
+fn sample(f: impl Fn(Vec3) -> f32, n: usize) -> (Vec<Option<f32>>, [usize; 3], Vec3, f32) {
+    let step = 2.0 / (n - 1) as f32;
+    let origin = Vec3::splat(-1.0);
+    let mut v = Vec::with_capacity(n * n * n);
+    for i in 0..n {
+        for j in 0..n {
+            for k in 0..n {
+                v.push(Some(f(origin + step * Vec3::new(i as f32, j as f32, k as f32))));
+            }
+        }
+    }
+    (v, [n, n, n], origin, step)
+}
+
+fn check_orientation(mesh: &Mesh, sdf: impl Fn(Vec3) -> f32) {
+    // Normals point to positive distance: the field grows along them.
+    let mut good = 0;
+    for (p, n) in mesh.positions.iter().zip(&mesh.normals) {
+        if sdf(*p + *n * 0.01) > sdf(*p - *n * 0.01) {
+            good += 1;
+        }
+    }
+    assert!(
+        good as f32 > 0.999 * mesh.positions.len() as f32,
+        "{good} of {} normals face free space",
+        mesh.positions.len()
+    );
+    for t in &mesh.triangles {
+        let c = (mesh.positions[t[0] as usize] + mesh.positions[t[1] as usize] + mesh.positions[t[2] as usize]) / 3.0;
+        let n = mesh.face_normal(t).normalize_or_zero();
+        assert!(sdf(c + n * 0.02) > sdf(c - n * 0.02), "triangle {t:?} faces inwards");
+    }
+}
+
+#[test]
+fn sphere_is_closed_accurate_and_outward() {
+    let r = 0.6;
+    let sdf = |p: Vec3| p.length() - r;
+    let (v, shape, origin, step) = sample(sdf, 41);
+    let mesh = marching_cubes(&v, shape, origin, step, 1.0);
+    assert_eq!(mesh.boundary_edges(), 0, "a sphere inside the grid is watertight");
+    let worst = mesh.positions.iter().map(|p| sdf(*p).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 0.1 * step, "vertex off the surface by {worst} (step {step})");
+    let area = 4.0 * std::f32::consts::PI * r * r;
+    let volume = 4.0 / 3.0 * std::f32::consts::PI * r * r * r;
+    assert!((mesh.area() - area).abs() / area < 0.02, "area {} vs {area}", mesh.area());
+    assert!((mesh.volume() - volume).abs() / volume < 0.02, "volume {} vs {volume}", mesh.volume());
+    check_orientation(&mesh, sdf);
+    // Indexed: each vertex is shared by several triangles.
+    assert!(mesh.triangles.len() as f32 > 1.8 * mesh.positions.len() as f32);
+}
+
+#[test]
+fn box_and_plane() {
+    let half = Vec3::new(0.5, 0.3, 0.4);
+    let sdf = |p: Vec3| {
+        let q = p.abs() - half;
+        q.max(Vec3::ZERO).length() + q.max_element().min(0.0)
+    };
+    let (v, shape, origin, step) = sample(sdf, 33);
+    let mesh = marching_cubes(&v, shape, origin, step, 1.0);
+    assert_eq!(mesh.boundary_edges(), 0);
+    let volume = 8.0 * half.x * half.y * half.z;
+    assert!((mesh.volume() - volume).abs() / volume < 0.05, "volume {} vs {volume}", mesh.volume());
+    check_orientation(&mesh, sdf);
+
+    // A plane z = 0.1 crossing the whole grid: open at the grid's sides, flat, area 4.
+    let plane = |p: Vec3| p.z - 0.1;
+    let (v, shape, origin, step) = sample(plane, 21);
+    let mesh = marching_cubes(&v, shape, origin, step, 1.0);
+    assert!(mesh.positions.iter().all(|p| (p.z - 0.1).abs() < 1e-5));
+    assert!((mesh.area() - 4.0).abs() < 1e-3, "plane area {}", mesh.area());
+    assert!(mesh.normals.iter().all(|n| n.z > 0.999), "plane normals point up, to free space");
+    assert!(mesh.boundary_edges() > 0);
+}
+
+#[test]
+fn unseen_samples_count_as_outside() {
+    let sdf = |p: Vec3| p.length() - 0.5;
+    let (mut v, shape, origin, step) = sample(sdf, 21);
+    // Hide the upper half: the sphere is cut open there, nothing is invented.
+    for (i, s) in v.iter_mut().enumerate() {
+        if i % 21 > 12 {
+            *s = None;
+        }
+    }
+    let mesh = marching_cubes(&v, shape, origin, step, 0.02);
+    // Seen samples end at z = 0.2; a vertex lies at most one cell beyond the last seen sample.
+    assert!(mesh.positions.iter().all(|p| p.z <= 0.2 + step), "no surface where nothing was seen");
+    assert!(!mesh.triangles.is_empty());
+}
+
+#[test]
+fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let frame = scene.frame(0).unwrap();
+    let w = scene.config().workspace.unwrap();
+    let a = associate(&frame, &query_labels(&scene, &frame), &AssociationParams { workspace: w, ..Default::default() })
+        .unwrap();
+    let frame = a.apply(&frame);
+    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    field.upload(&frame).unwrap();
+    let grid = VoxelGrid::new(w.min, w.max, 0.006).unwrap();
+    let m = mesh::extract(&mut field, &grid, |_, _| {}).unwrap();
+    assert!(m.triangles.len() > 10_000, "{} triangles", m.triangles.len());
+    // Each vertex is within a few millimetres of a back-projected depth point of some view.
+    let cell = 0.01f32;
+    let key = |p: Vec3| (p / cell).floor().as_ivec3();
+    let mut cloud: std::collections::HashMap<glam::IVec3, Vec<Vec3>> = std::collections::HashMap::new();
+    for v in frame.views() {
+        let w = v.camera.width() as usize;
+        for (i, &d) in v.depth.data.iter().enumerate() {
+            if d > 0.0 {
+                let p = v.camera.back_project(Vec2::new((i % w) as f32, (i / w) as f32), d);
+                cloud.entry(key(p)).or_default().push(p);
+            }
+        }
+    }
+    let nearest = |p: Vec3| {
+        let k = key(p);
+        let mut best = f32::INFINITY;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    for q in cloud.get(&(k + glam::IVec3::new(dx, dy, dz))).map(Vec::as_slice).unwrap_or(&[]) {
+                        best = best.min(q.distance(p));
+                    }
+                }
+            }
+        }
+        best
+    };
+    // Unseen space counts as outside, so the table is closed about mu below its top, where no
+    // camera sees: those underside vertices are left out of the comparison.
+    let mut d: Vec<f32> = m.positions.iter().filter(|p| p.z > -0.005).map(|&p| nearest(p)).collect();
+    if std::env::var("D3F_DEBUG_MESH").is_ok() {
+        for (p, dd) in m.positions.iter().filter(|p| p.z > -0.005).zip(&d).filter(|(_, &dd)| dd > 0.008).step_by(97) {
+            eprintln!("far vertex {p} at {dd}");
+        }
+    }
+    d.sort_by(f32::total_cmp);
+    // The rest that are farther lie on surfaces no camera sees directly (inside the mugs).
+    let (median, p90) = (d[d.len() / 2], d[d.len() * 90 / 100]);
+    eprintln!("vertex to observed depth: median {median} m, 90th percentile {p90} m");
+    assert!(median < 0.002 && p90 < 0.004, "median {median}, 90th percentile {p90}");
+    // Instance colours: vertices near each object's centre (from truth) share one colour.
+    let colors = mesh::vertex_colors(&mut field, &m.positions, ColorMode::Instance, None).unwrap();
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bundled_scene().join("truth.json")).unwrap()).unwrap();
+    let mut seen = Vec::new();
+    for o in truth["frames"][0].as_array().unwrap() {
+        let c = Vec3::new(o["position"][0].as_f64().unwrap() as f32, o["position"][1].as_f64().unwrap() as f32, 0.0);
+        let near: Vec<[u8; 3]> = m
+            .positions
+            .iter()
+            .zip(&colors)
+            .filter(|(p, _)| Vec2::new(p.x - c.x, p.y - c.y).length() < 0.05 && p.z > 0.015)
+            .map(|(_, c)| *c)
+            .collect();
+        assert!(near.len() > 100, "object at {c} has {} vertices", near.len());
+        // The majority colour (the object's walls; its unobserved inside may be background).
+        let mut counts: std::collections::HashMap<[u8; 3], usize> = std::collections::HashMap::new();
+        near.iter().for_each(|c| *counts.entry(*c).or_default() += 1);
+        let (&first, &same) = counts.iter().max_by_key(|(_, &n)| n).unwrap();
+        assert!(same as f32 > 0.6 * near.len() as f32, "object at {c}: mixed colours {counts:?}");
+        assert_ne!(first, d3fields::output::instance_color(0), "object at {c} is background");
+        seen.push(first);
+    }
+    seen.sort_unstable();
+    seen.dedup();
+    assert_eq!(seen.len(), 3, "one colour per object");
+}
+
+#[test]
+fn pca_file_of_wrong_width_is_an_error() {
+    let dir = common::TempDir::new("pca");
+    let p = d3fields::Projection::new(3, 64, vec![0.1; 192]).unwrap();
+    let path = dir.path().join("pca.npy");
+    p.save(&path).unwrap();
+    let err = d3fields::Projection::load(&path, 128).unwrap_err().to_string();
+    assert!(err.contains("pca.npy") && err.contains("128"), "{err}");
+    assert_eq!(d3fields::Projection::load(&path, 64).unwrap(), p);
+}
