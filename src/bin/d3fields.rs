@@ -86,6 +86,9 @@ enum Command {
         /// The PLY to write; renderings go beside it as <stem>_camera_<i>.png (and _goal.png).
         #[arg(long)]
         out: PathBuf,
+        /// Print one JSON line of per-stage times.
+        #[arg(long)]
+        timings: bool,
     },
     /// Cosine similarity of a source pixel's descriptor to the field at mesh vertices.
     Correspond {
@@ -441,9 +444,20 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             Ok(())
         }
-        Command::Mesh { scene, surface, color, pca, out } => {
+        Command::Mesh { scene, surface, color, pca, out, timings } => {
+            let t = Instant::now();
             let (scene, frame, mut field) = open_surface(&scene, &surface)?;
-            let mesh = build_mesh(&scene, &mut field, &surface)?;
+            let load_upload_ms = t.elapsed().as_secs_f64() * 1e3;
+            let w = scene.config().workspace.unwrap_or(AssociationParams::default().workspace);
+            let grid = VoxelGrid::new(w.min, w.max, surface.step)?;
+            let t = Instant::now();
+            let g = field.query_grid(&grid, Outputs::GEOMETRY, |_, _| {})?;
+            let grid_ms = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
+            let mesh = mesh::from_grid(&grid, &g, field.params().mu);
+            drop(g);
+            let marching_ms = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
             let projection = match (color, &pca) {
                 (ColorMode::Pca, Some(path)) if path.exists() => {
                     Some(Projection::load(path, frame.feature_channels().ok_or(d3fields::FieldError::NoFeatures)?)?)
@@ -458,11 +472,22 @@ fn run(cli: Cli) -> AnyResult<()> {
                 _ => None,
             };
             let colors = mesh::vertex_colors(&mut field, &mesh.positions, color, projection.as_ref())?;
+            let colors_ms = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
             mesh::write_ply(&out, &mesh, &colors)?;
+            let write_ms = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
             let files = render_all(&scene, &frame, &mesh, &colors, &out)?;
+            let render_ms = t.elapsed().as_secs_f64() * 1e3;
             println!("{} vertices, {} triangles -> {}", mesh.positions.len(), mesh.triangles.len(), out.display());
             for f in files {
                 println!("rendered {}", f.display());
+            }
+            if timings {
+                println!(
+                    "{}",
+                    serde_json::json!({ "backend": field.describe(), "cells": grid.len(), "load_upload_ms": load_upload_ms, "grid_ms": grid_ms, "marching_ms": marching_ms, "colors_ms": colors_ms, "write_ms": write_ms, "render_ms": render_ms })
+                );
             }
             Ok(())
         }
