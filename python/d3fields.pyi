@@ -1,0 +1,93 @@
+"""D³Fields engine: fuse multi-view RGB-D, descriptors and masks into a 3D field (numpy in, numpy out)."""
+
+from typing import Dict, List, Optional, Sequence, Tuple, TypedDict, Union
+
+import numpy as np
+import numpy.typing as npt
+
+FAR: float
+"""Distance reported for points no view sees."""
+
+Vec3 = Union[Tuple[float, float, float], Sequence[float]]
+
+class Adapter(TypedDict):
+    name: str
+    kind: str
+    note: Optional[str]
+
+class Instance(TypedDict):
+    id: int
+    label: str
+    views: Dict[int, int]
+    voxels: int
+    confidence: float
+
+class Engine:
+    """A backend: "auto" (hardware GPU, else CPU), "gpu" (hardware, else the software adapter) or "cpu"."""
+
+    def __init__(self, backend: str = "auto") -> None: ...
+    @property
+    def adapter(self) -> Adapter: ...
+    def fuse(
+        self,
+        frame: Frame,
+        mu: float = 0.02,
+        projection: Optional[npt.NDArray[np.float32]] = None,
+        weighted: bool = False,
+        f16: bool = False,
+    ) -> Field:
+        """Uploads a frame; a later fuse on the same engine replaces the returned field."""
+
+class Field:
+    """A frame uploaded to an engine."""
+
+    def query(
+        self, points: npt.NDArray[np.float32], outputs: Optional[List[str]] = None
+    ) -> Dict[str, np.ndarray]:
+        """(N, 3) float32 points -> {"dist" (N,), "valid" (N,), "features" (N, C), "instance" (N, M), "color" (N, 3)}."""
+    @property
+    def last_timings(self) -> Dict[str, float]:
+        """The engine's own time for the last query: {"fuse_ms", "readback_ms"}."""
+    def grid(
+        self, lower: Vec3, upper: Vec3, step: float, outputs: Optional[List[str]] = None
+    ) -> Dict[str, np.ndarray]:
+        """The outputs on the cell centres of a grid, shaped (nx, ny, nz[, C])."""
+    def mesh(self, lower: Vec3, upper: Vec3, step: float = 0.004, color: str = "rgb") -> Dict[str, np.ndarray]:
+        """Marching cubes at level 0: {"positions", "normals", "triangles" (uint32), "colors" (uint8)}."""
+    def similarity(self, descriptor: npt.NDArray[np.float32], points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Cosine similarity of a (C,) descriptor to the fused descriptors at (N, 3) points."""
+
+class Frame:
+    """All views of one time step."""
+
+    @staticmethod
+    def from_arrays(views: List[Dict[str, object]]) -> Frame:
+        """Per view: depth (H, W) float32 m, K (3, 3) or [fx, fy, cx, cy], world_to_camera (4, 4),
+        optional color (H, W, 3) uint8, features (h, w, C) float16/32, masks (H, W) uint8 with
+        instances [{"id", "label", "confidence"}]."""
+    @property
+    def views(self) -> int: ...
+    @property
+    def feature_channels(self) -> Optional[int]: ...
+    def pixel_descriptor(self, view: int, u: float, v: float) -> npt.NDArray[np.float32]: ...
+
+class Scene:
+    """A scene folder in the on-disk layout."""
+
+    @staticmethod
+    def load(path: str) -> Scene: ...
+    @property
+    def frames(self) -> List[int]: ...
+    @property
+    def workspace(self) -> Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]]: ...
+    @property
+    def queries(self) -> List[str]: ...
+    def frame(self, t: int) -> Frame: ...
+
+def associate(
+    frame: Frame,
+    labels: List[str],
+    workspace: Optional[Tuple[Vec3, Vec3]] = None,
+    voxel: float = 0.03,
+) -> Tuple[List[Instance], Frame]:
+    """Consistent instance ids across views: the instances and the relabelled frame."""

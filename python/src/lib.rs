@@ -1,0 +1,595 @@
+//! Python bindings of the d3fields engine: numpy in, numpy out.
+//!
+//! The classes mirror the Rust API: `Engine` (a backend), `Scene` and `Frame` (host data),
+//! `Field` (a frame uploaded to the engine, queried at points or on grids), and the capabilities
+//! built on it (`associate`, meshes, correspondence). Arrays are checked for dtype, shape and
+//! contiguity and rejected with `TypeError`/`ValueError`; results are handed to numpy without a
+//! copy; the GIL is released while the engine works.
+
+use std::sync::{Arc, Mutex};
+
+use d3fields::association::{self, AssociationParams};
+use d3fields::field::{BackendChoice, Field as RustField, FieldParams, Normalization, Outputs, Projection, VoxelGrid};
+use d3fields::scene::Workspace;
+use d3fields::{AttributeMap, Camera, DepthImage, Frame as RustFrame, InstanceMask, Intrinsics, MaskInstance, View};
+use glam::{Vec2, Vec3};
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+fn value_error(e: impl std::fmt::Display) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+fn runtime_error(e: impl std::fmt::Display) -> PyErr {
+    PyRuntimeError::new_err(e.to_string())
+}
+
+/// A contiguous slice of a readonly array, or a ValueError naming the argument.
+fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &'a numpy::PyReadonlyArray<'_, T, D>,
+    name: &str,
+) -> PyResult<&'a [T]> {
+    a.as_slice()
+        .map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous (use numpy.ascontiguousarray)")))
+}
+
+/// A numpy array of `shape` owning `data` (no copy).
+fn to_numpy<'py, T: numpy::Element>(py: Python<'py>, data: Vec<T>, shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
+    let a = PyArray1::from_vec(py, data);
+    Ok(a.reshape(shape.to_vec())?.into_any())
+}
+
+/// Which engine backs the fields: "auto" (a hardware GPU, else the CPU), "gpu" (hardware,
+/// else the software adapter) or "cpu" (the reference).
+#[pyclass(module = "d3fields")]
+struct Engine {
+    field: Arc<Mutex<RustField>>,
+    generation: Arc<Mutex<u64>>,
+    note: Option<String>,
+}
+
+#[pymethods]
+impl Engine {
+    #[new]
+    #[pyo3(signature = (backend = "auto"))]
+    fn new(py: Python<'_>, backend: &str) -> PyResult<Self> {
+        let choice: BackendChoice = backend.parse().map_err(value_error)?;
+        let field = py.detach(|| RustField::new(choice, FieldParams::default())).map_err(runtime_error)?;
+        let note = field.note().map(str::to_string);
+        Ok(Self { field: Arc::new(Mutex::new(field)), generation: Arc::new(Mutex::new(0)), note })
+    }
+
+    /// The backend and adapter: {"name": ..., "kind": "cpu" | "gpu", "note": ...}.
+    #[getter]
+    fn adapter<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let name = self.field.lock().map_err(runtime_error)?.describe();
+        d.set_item("kind", if name.starts_with("gpu") { "gpu" } else { "cpu" })?;
+        d.set_item("name", name)?;
+        d.set_item("note", self.note.clone())?;
+        Ok(d)
+    }
+
+    /// Uploads a frame and returns its field. A later `fuse` on the same engine replaces it.
+    #[pyo3(signature = (frame, mu = 0.02, projection = None, weighted = false, f16 = false))]
+    fn fuse(
+        &self,
+        py: Python<'_>,
+        frame: &Frame,
+        mu: f32,
+        projection: Option<PyReadonlyArray2<'_, f32>>,
+        weighted: bool,
+        f16: bool,
+    ) -> PyResult<Field> {
+        let projection = match projection {
+            Some(p) => {
+                let shape = p.shape().to_vec();
+                Some(Projection::new(shape[0], shape[1], contiguous(&p, "projection")?.to_vec()).map_err(value_error)?)
+            }
+            None => None,
+        };
+        let params = FieldParams {
+            mu,
+            normalization: if weighted { Normalization::Weighted } else { Normalization::Visible },
+            store_f16: f16,
+            ..Default::default()
+        };
+        let inner = frame.inner.clone();
+        let field = self.field.clone();
+        py.detach(move || -> Result<(), String> {
+            let mut f = field.lock().map_err(|e| e.to_string())?;
+            f.set_params(params).map_err(|e| e.to_string())?;
+            f.upload_projected(&inner, projection.as_ref()).map_err(|e| e.to_string())?;
+            Ok(())
+        })
+        .map_err(value_error)?;
+        let mut g = self.generation.lock().map_err(runtime_error)?;
+        *g += 1;
+        Ok(Field { field: self.field.clone(), generation: self.generation.clone(), mine: *g, last: Mutex::default() })
+    }
+}
+
+const OUTPUT_NAMES: [&str; 5] = ["dist", "valid", "features", "instance", "color"];
+
+/// The requested output names, checked.
+fn outputs_list(outputs: Option<Vec<String>>) -> PyResult<Option<Vec<String>>> {
+    if let Some(names) = &outputs {
+        if let Some(bad) = names.iter().find(|n| !OUTPUT_NAMES.contains(&n.as_str())) {
+            return Err(PyValueError::new_err(format!("unknown output '{bad}', expected one of {OUTPUT_NAMES:?}")));
+        }
+    }
+    Ok(outputs)
+}
+
+/// The outputs named (all the frame has when none are).
+fn outputs_of(names: Option<&[String]>, info: &d3fields::FrameInfo) -> Outputs {
+    let Some(names) = names else { return Outputs::ALL.available_in(info) };
+    let has = |n: &str| names.iter().any(|x| x == n);
+    Outputs {
+        dist: has("dist"),
+        valid: has("valid"),
+        features: has("features"),
+        instance: has("instance"),
+        color: has("color"),
+    }
+}
+
+/// A frame uploaded to an engine: query it at points or on a grid.
+#[pyclass(module = "d3fields")]
+struct Field {
+    field: Arc<Mutex<RustField>>,
+    generation: Arc<Mutex<u64>>,
+    mine: u64,
+    last: Mutex<d3fields::field::QueryTimings>,
+}
+
+impl Field {
+    /// Runs `f` on the engine's field with the GIL released, if this field is still current.
+    fn with<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut RustField) -> Result<T, String> + Send) -> PyResult<T> {
+        if *self.generation.lock().map_err(runtime_error)? != self.mine {
+            return Err(PyRuntimeError::new_err(
+                "this field was replaced by a later Engine.fuse; fuse the frame again",
+            ));
+        }
+        let field = self.field.clone();
+        py.detach(move || {
+            let mut guard = field.lock().map_err(|e| e.to_string())?;
+            f(&mut guard)
+        })
+        .map_err(value_error)
+    }
+}
+
+fn output_dict<'py>(py: Python<'py>, out: d3fields::FieldOutput, lead: &[usize]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let with = |c: usize| lead.iter().copied().chain([c]).collect::<Vec<_>>();
+    if let Some(v) = out.dist {
+        d.set_item("dist", to_numpy(py, v, lead)?)?;
+    }
+    if let Some(v) = out.valid {
+        d.set_item("valid", to_numpy(py, v, lead)?)?;
+    }
+    if let Some(v) = out.features {
+        d.set_item("features", to_numpy(py, v, &with(out.feature_channels))?)?;
+    }
+    if let Some(v) = out.instance {
+        d.set_item("instance", to_numpy(py, v, &with(out.instance_channels))?)?;
+    }
+    if let Some(v) = out.color {
+        d.set_item("color", to_numpy(py, v, &with(3))?)?;
+    }
+    Ok(d)
+}
+
+fn points_of(points: &Bound<'_, PyAny>) -> PyResult<Vec<Vec3>> {
+    let points: PyReadonlyArray2<'_, f32> =
+        points.extract().map_err(|_| PyTypeError::new_err("points must be a float32 array of shape (N, 3)"))?;
+    if points.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!("points must have shape (N, 3), got {:?}", points.shape())));
+    }
+    Ok(contiguous(&points, "points")?.chunks_exact(3).map(Vec3::from_slice).collect())
+}
+
+#[pymethods]
+impl Field {
+    /// Fuses the field at (N, 3) float32 points. `outputs` is a list among "dist", "valid",
+    /// "features", "instance", "color" (default: all the frame has). Returns a dict of arrays.
+    #[pyo3(signature = (points, outputs = None))]
+    fn query<'py>(
+        &self,
+        py: Python<'py>,
+        points: &Bound<'py, PyAny>,
+        outputs: Option<Vec<String>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let pts = points_of(points)?;
+        let names = outputs_list(outputs)?;
+        let out = self.with(py, |f| {
+            let want = outputs_of(names.as_deref(), f.info().ok_or("no frame")?);
+            f.query(&pts, want).map_err(|e| e.to_string())
+        })?;
+        *self.last.lock().map_err(runtime_error)? = out.timings;
+        output_dict(py, out, &[pts.len()])
+    }
+
+    /// The engine's own time for the last `query` ({"fuse_ms", "readback_ms"}), to tell the
+    /// Python layer's overhead from the fusion.
+    #[getter]
+    fn last_timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = *self.last.lock().map_err(runtime_error)?;
+        let d = PyDict::new(py);
+        d.set_item("fuse_ms", t.fuse.as_secs_f64() * 1e3)?;
+        d.set_item("readback_ms", t.readback.as_secs_f64() * 1e3)?;
+        Ok(d)
+    }
+
+    /// Fuses the field on the cell centres of a grid over [lower, upper] with cells of `step`;
+    /// arrays are shaped (nx, ny, nz[, C]).
+    #[pyo3(signature = (lower, upper, step, outputs = None))]
+    fn grid<'py>(
+        &self,
+        py: Python<'py>,
+        lower: [f32; 3],
+        upper: [f32; 3],
+        step: f32,
+        outputs: Option<Vec<String>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
+        let names = outputs_list(outputs)?;
+        let out = self.with(py, |f| {
+            let want = outputs_of(names.as_deref(), f.info().ok_or("no frame")?);
+            f.query_grid(&grid, want, |_, _| {}).map_err(|e| e.to_string())
+        })?;
+        output_dict(py, out, &grid.shape())
+    }
+
+    /// Marching cubes at level 0 over a grid; returns {"positions" (V, 3), "normals" (V, 3),
+    /// "triangles" (F, 3) uint32, "colors" (V, 3) uint8}. `color` is "rgb", "instance" or "pca".
+    #[pyo3(signature = (lower, upper, step = 0.004, color = "rgb"))]
+    fn mesh<'py>(
+        &self,
+        py: Python<'py>,
+        lower: [f32; 3],
+        upper: [f32; 3],
+        step: f32,
+        color: &str,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mode: d3fields::mesh::ColorMode = color.parse().map_err(value_error)?;
+        let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
+        let (m, colors) = self.with(py, |f| {
+            let m = d3fields::mesh::extract(f, &grid, |_, _| {}).map_err(|e| e.to_string())?;
+            let colors = match mode {
+                d3fields::mesh::ColorMode::Pca => {
+                    // Fit on the mesh's own fused descriptors.
+                    let out = f
+                        .query(&m.positions, Outputs { features: true, ..Default::default() })
+                        .map_err(|e| e.to_string())?;
+                    let c = out.feature_channels;
+                    let feats = out.features.expect("asked");
+                    let pca = pca_of_rows(&feats, c).map_err(|e| e.to_string())?;
+                    let projected: Vec<f32> = feats.chunks_exact(c).flat_map(|r| pca.apply(r)).collect();
+                    d3fields::demo::pca_colors(&projected, 3)
+                }
+                _ => d3fields::mesh::vertex_colors(f, &m.positions, mode, None).map_err(|e| e.to_string())?,
+            };
+            Ok((m, colors))
+        })?;
+        let d = PyDict::new(py);
+        let v = m.positions.len();
+        d.set_item(
+            "positions",
+            to_numpy(py, m.positions.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v, 3])?,
+        )?;
+        d.set_item(
+            "normals",
+            to_numpy(py, m.normals.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v, 3])?,
+        )?;
+        d.set_item(
+            "triangles",
+            to_numpy(py, m.triangles.iter().flatten().copied().collect::<Vec<u32>>(), &[m.triangles.len(), 3])?,
+        )?;
+        d.set_item("colors", to_numpy(py, colors.into_iter().flatten().collect::<Vec<u8>>(), &[v, 3])?)?;
+        Ok(d)
+    }
+
+    /// Cosine similarity of a descriptor (C,) to the fused descriptors at (N, 3) points.
+    fn similarity<'py>(
+        &self,
+        py: Python<'py>,
+        descriptor: PyReadonlyArray1<'py, f32>,
+        points: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let pts = points_of(points)?;
+        let q = contiguous(&descriptor, "descriptor")?.to_vec();
+        let out = self
+            .with(py, |f| f.query(&pts, Outputs { features: true, ..Default::default() }).map_err(|e| e.to_string()))?;
+        if q.len() != out.feature_channels {
+            return Err(PyValueError::new_err(format!(
+                "descriptor has {} channels, the field {}",
+                q.len(),
+                out.feature_channels
+            )));
+        }
+        let s =
+            d3fields::correspond::cosine_similarity(&q, out.features.as_deref().unwrap_or(&[]), out.feature_channels);
+        to_numpy(py, s, &[pts.len()])
+    }
+}
+
+/// A PCA of descriptor rows, via a one-view frame holding them (the engine's own fit).
+fn pca_of_rows(rows: &[f32], c: usize) -> Result<Projection, Box<dyn std::error::Error>> {
+    let n = (rows.len() / c) as u32;
+    let intr = Intrinsics::new([1.0, 1.0, 0.0, 0.0])?;
+    let id = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let camera = Camera::new(intr, id, n.max(1), 1)?;
+    let features = AttributeMap { width: n.max(1), height: 1, channels: c, data: rows.to_vec() };
+    let frame = RustFrame::new(vec![View {
+        camera,
+        depth: DepthImage::new(n.max(1), 1, vec![0.0; n.max(1) as usize]),
+        color: None,
+        features: Some(features),
+        mask: None,
+    }])?;
+    Ok(Projection::pca(&frame, 3.min(c))?)
+}
+
+/// All views of one time step.
+#[pyclass(module = "d3fields")]
+#[derive(Clone)]
+struct Frame {
+    inner: RustFrame,
+}
+
+fn intrinsics_of(k: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
+    let values: Vec<f64> = if let Ok(a) = k.extract::<PyReadonlyArray2<'_, f64>>() {
+        if a.shape() != [3, 3] {
+            return Err(PyValueError::new_err(format!("K must be (3, 3), got {:?}", a.shape())));
+        }
+        let m = a.as_array();
+        vec![m[[0, 0]], m[[1, 1]], m[[0, 2]], m[[1, 2]]]
+    } else if let Ok(a) = k.extract::<PyReadonlyArray2<'_, f32>>() {
+        if a.shape() != [3, 3] {
+            return Err(PyValueError::new_err(format!("K must be (3, 3), got {:?}", a.shape())));
+        }
+        let m = a.as_array();
+        vec![m[[0, 0]] as f64, m[[1, 1]] as f64, m[[0, 2]] as f64, m[[1, 2]] as f64]
+    } else {
+        k.extract::<Vec<f64>>().map_err(|_| PyTypeError::new_err("K must be a (3, 3) array or [fx, fy, cx, cy]"))?
+    };
+    let v: [f64; 4] = values
+        .try_into()
+        .map_err(|v: Vec<f64>| PyValueError::new_err(format!("[fx, fy, cx, cy] has 4 values, got {}", v.len())))?;
+    Intrinsics::new(v).map_err(value_error)
+}
+
+fn matrix4_of(m: &Bound<'_, PyAny>) -> PyResult<[[f64; 4]; 4]> {
+    let a: PyReadonlyArray2<'_, f64> = match m.extract::<PyReadonlyArray2<'_, f64>>() {
+        Ok(a) => a,
+        Err(_) => {
+            let a32 = m
+                .extract::<PyReadonlyArray2<'_, f32>>()
+                .map_err(|_| PyTypeError::new_err("world_to_camera must be a (4, 4) float array"))?;
+            let v = a32.as_array().mapv(f64::from);
+            return to4(v.shape(), v.iter().copied().collect());
+        }
+    };
+    to4(a.shape(), a.as_array().iter().copied().collect())
+}
+
+fn to4(shape: &[usize], v: Vec<f64>) -> PyResult<[[f64; 4]; 4]> {
+    if shape != [4, 4] {
+        return Err(PyValueError::new_err(format!("world_to_camera must be (4, 4), got {shape:?}")));
+    }
+    Ok([0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| v[r * 4 + c])))
+}
+
+fn features_of(f: &Bound<'_, PyAny>) -> PyResult<AttributeMap> {
+    let (shape, data) = if let Ok(a) = f.extract::<PyReadonlyArray3<'_, f32>>() {
+        (a.shape().to_vec(), contiguous(&a, "features")?.to_vec())
+    } else if let Ok(a) = f.extract::<PyReadonlyArray3<'_, half::f16>>() {
+        (a.shape().to_vec(), contiguous(&a, "features")?.iter().map(|v| v.to_f32()).collect())
+    } else {
+        return Err(PyTypeError::new_err("features must be an (h, w, C) float16 or float32 array"));
+    };
+    Ok(AttributeMap { width: shape[1] as u32, height: shape[0] as u32, channels: shape[2], data })
+}
+
+fn view_of(d: &Bound<'_, PyDict>, i: usize) -> PyResult<View> {
+    let get = |k: &str| d.get_item(k);
+    let depth_obj = get("depth")?.ok_or_else(|| PyValueError::new_err(format!("view {i}: 'depth' is required")))?;
+    let depth: PyReadonlyArray2<'_, f32> = depth_obj
+        .extract()
+        .map_err(|_| PyTypeError::new_err(format!("view {i}: depth must be an (H, W) float32 array in metres")))?;
+    let (h, w) = (depth.shape()[0] as u32, depth.shape()[1] as u32);
+    let k =
+        get("K")?.or(get("intrinsics")?).ok_or_else(|| PyValueError::new_err(format!("view {i}: 'K' is required")))?;
+    let e = get("world_to_camera")?
+        .ok_or_else(|| PyValueError::new_err(format!("view {i}: 'world_to_camera' is required")))?;
+    let camera = Camera::new(intrinsics_of(&k)?, matrix4_of(&e)?, w, h)
+        .map_err(|err| PyValueError::new_err(format!("view {i}: {err}")))?;
+    let depth = DepthImage::new(w, h, contiguous(&depth, "depth")?.to_vec());
+    let color = match get("color")? {
+        Some(c) => {
+            let a: PyReadonlyArray3<'_, u8> = c
+                .extract()
+                .map_err(|_| PyTypeError::new_err(format!("view {i}: color must be an (H, W, 3) uint8 array")))?;
+            if a.shape()[2] != 3 {
+                return Err(PyValueError::new_err(format!(
+                    "view {i}: color must have 3 channels, got {:?}",
+                    a.shape()
+                )));
+            }
+            Some(AttributeMap {
+                width: a.shape()[1] as u32,
+                height: a.shape()[0] as u32,
+                channels: 3,
+                data: contiguous(&a, "color")?.iter().map(|&v| v as f32 / 255.0).collect(),
+            })
+        }
+        None => None,
+    };
+    let features = get("features")?.map(|f| features_of(&f)).transpose()?;
+    let mask = match get("masks")? {
+        Some(m) => {
+            let a: PyReadonlyArray2<'_, u8> = m
+                .extract()
+                .map_err(|_| PyTypeError::new_err(format!("view {i}: masks must be an (H, W) uint8 array")))?;
+            let instances = match get("instances")? {
+                Some(list) => list
+                    .extract::<Vec<Bound<'_, PyDict>>>()?
+                    .iter()
+                    .map(|inst| -> PyResult<MaskInstance> {
+                        Ok(MaskInstance {
+                            id: inst
+                                .get_item("id")?
+                                .ok_or_else(|| PyValueError::new_err("instance needs 'id'"))?
+                                .extract()?,
+                            label: inst
+                                .get_item("label")?
+                                .ok_or_else(|| PyValueError::new_err("instance needs 'label'"))?
+                                .extract()?,
+                            confidence: inst.get_item("confidence")?.map(|c| c.extract()).transpose()?.unwrap_or(1.0),
+                        })
+                    })
+                    .collect::<PyResult<_>>()?,
+                None => Vec::new(),
+            };
+            Some(InstanceMask {
+                width: a.shape()[1] as u32,
+                height: a.shape()[0] as u32,
+                labels: contiguous(&a, "masks")?.to_vec(),
+                instances,
+            })
+        }
+        None => None,
+    };
+    Ok(View { camera, depth, color, features, mask })
+}
+
+#[pymethods]
+impl Frame {
+    /// A frame from a list of per-view dicts: depth (H, W) float32 metres; K (3, 3) or
+    /// [fx, fy, cx, cy]; world_to_camera (4, 4); optional color (H, W, 3) uint8, features
+    /// (h, w, C) float16/float32, masks (H, W) uint8 with instances [{"id", "label",
+    /// "confidence"}].
+    #[staticmethod]
+    fn from_arrays(views: &Bound<'_, PyList>) -> PyResult<Self> {
+        let views = views
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                view_of(v.cast::<PyDict>().map_err(|_| PyTypeError::new_err(format!("view {i} must be a dict")))?, i)
+            })
+            .collect::<PyResult<Vec<_>>>()?;
+        Ok(Self { inner: RustFrame::new(views).map_err(value_error)? })
+    }
+
+    /// Number of views.
+    #[getter]
+    fn views(&self) -> usize {
+        self.inner.views().len()
+    }
+
+    /// Descriptor channels, or None.
+    #[getter]
+    fn feature_channels(&self) -> Option<usize> {
+        self.inner.feature_channels()
+    }
+
+    /// The descriptor at pixel (u, v) of view `view` (bilinear in its descriptor map).
+    fn pixel_descriptor<'py>(&self, py: Python<'py>, view: usize, u: f32, v: f32) -> PyResult<Bound<'py, PyAny>> {
+        let vw =
+            self.inner.views().get(view).ok_or_else(|| PyValueError::new_err(format!("view {view} does not exist")))?;
+        let map =
+            vw.features.as_ref().ok_or_else(|| PyValueError::new_err(format!("view {view} has no descriptors")))?;
+        let d = d3fields::correspond::pixel_descriptor(map, (vw.camera.width(), vw.camera.height()), Vec2::new(u, v))
+            .map_err(value_error)?;
+        let n = d.len();
+        to_numpy(py, d, &[n])
+    }
+}
+
+/// A scene folder in the on-disk layout.
+#[pyclass(module = "d3fields")]
+struct Scene {
+    inner: d3fields::Scene,
+}
+
+#[pymethods]
+impl Scene {
+    /// Opens a scene folder.
+    #[staticmethod]
+    fn load(path: std::path::PathBuf) -> PyResult<Self> {
+        Ok(Self { inner: d3fields::Scene::open(path).map_err(value_error)? })
+    }
+
+    /// Frames present in every camera.
+    #[getter]
+    fn frames(&self) -> Vec<usize> {
+        self.inner.frames().to_vec()
+    }
+
+    /// The workspace box ((min), (max)), or None.
+    #[getter]
+    fn workspace(&self) -> Option<([f32; 3], [f32; 3])> {
+        self.inner.config().workspace.map(|w| (w.min.to_array(), w.max.to_array()))
+    }
+
+    /// The query labels of scene.json.
+    #[getter]
+    fn queries(&self) -> Vec<String> {
+        self.inner.config().queries.clone()
+    }
+
+    /// Loads frame `t`.
+    fn frame(&self, py: Python<'_>, t: usize) -> PyResult<Frame> {
+        Ok(Frame { inner: py.detach(|| self.inner.frame(t)).map_err(value_error)? })
+    }
+}
+
+/// Associates a frame's instance masks across views. Returns (instances, frame): a list of
+/// {"id", "label", "views": {view: source id}, "voxels", "confidence"} and the frame with
+/// consistent masks.
+#[pyfunction]
+#[pyo3(signature = (frame, labels, workspace = None, voxel = 0.03))]
+fn associate<'py>(
+    py: Python<'py>,
+    frame: &Frame,
+    labels: Vec<String>,
+    workspace: Option<([f32; 3], [f32; 3])>,
+    voxel: f32,
+) -> PyResult<(Bound<'py, PyList>, Frame)> {
+    let mut params = AssociationParams { voxel, ..Default::default() };
+    if let Some((lo, hi)) = workspace {
+        params.workspace = Workspace { min: Vec3::from(lo), max: Vec3::from(hi) };
+    }
+    let a = py.detach(|| association::associate(&frame.inner, &labels, &params)).map_err(value_error)?;
+    let list = PyList::empty(py);
+    for inst in &a.instances {
+        let d = PyDict::new(py);
+        d.set_item("id", inst.id)?;
+        d.set_item("label", &inst.label)?;
+        d.set_item(
+            "views",
+            inst.views.iter().map(|(&v, &s)| (v, s)).collect::<std::collections::BTreeMap<usize, u8>>(),
+        )?;
+        d.set_item("voxels", inst.voxels)?;
+        d.set_item("confidence", inst.confidence)?;
+        list.append(d)?;
+    }
+    Ok((list, Frame { inner: a.apply(&frame.inner) }))
+}
+
+/// The d3fields engine.
+#[pymodule]
+#[pyo3(name = "d3fields")]
+fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Engine>()?;
+    m.add_class::<Field>()?;
+    m.add_class::<Frame>()?;
+    m.add_class::<Scene>()?;
+    m.add_function(wrap_pyfunction!(associate, m)?)?;
+    m.add("FAR", d3fields::FAR)?;
+    Ok(())
+}

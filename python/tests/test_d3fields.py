@@ -1,0 +1,140 @@
+"""The Python package against the Rust CLI on the bundled scene, array round trips and errors."""
+
+import os
+import pathlib
+import subprocess
+import tempfile
+
+import numpy as np
+import pytest
+
+import d3fields
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+SCENE = str(ROOT / "data" / "tabletop")
+
+
+def cli():
+    exe = os.environ.get("D3F_CLI") or str(ROOT / "target" / "debug" / "d3fields")
+    if not os.path.exists(exe):
+        subprocess.run(["cargo", "build", "--quiet"], cwd=ROOT, check=True)
+    return exe
+
+
+def read_npy(path):
+    return np.load(path)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return d3fields.Scene.load(SCENE)
+
+
+@pytest.fixture(scope="module")
+def points():
+    rng = np.random.default_rng(3)
+    return rng.uniform([-0.3, -0.3, 0.0], [0.3, 0.3, 0.15], size=(500, 3)).astype(np.float32)
+
+
+def test_python_equals_the_cli(scene, points):
+    frame = scene.frame(1)
+    _, frame = d3fields.associate(frame, scene.queries, scene.workspace)
+    field = d3fields.Engine("cpu").fuse(frame)
+    out = field.query(points)
+    with tempfile.TemporaryDirectory() as d:
+        np.save(os.path.join(d, "p.npy"), points)
+        subprocess.run(
+            [cli(), "query", SCENE, "--frame", "1", "--points", os.path.join(d, "p.npy"), "--out", d, "--backend", "cpu"],
+            check=True,
+            capture_output=True,
+        )
+        for name in ["dist", "valid", "features", "instance", "color"]:
+            want = read_npy(os.path.join(d, f"{name}.npy"))
+            assert out[name].shape == want.shape, name
+            np.testing.assert_array_equal(out[name], want, err_msg=name)
+
+
+def test_frame_from_arrays_round_trip(scene, points):
+    h, w = 48, 64
+    yy, xx = np.mgrid[0:h, 0:w]
+    depth = np.full((h, w), 0.8, np.float32)
+    color = np.zeros((h, w, 3), np.uint8)
+    color[..., 0] = 255
+    feats = np.random.default_rng(1).normal(size=(6, 8, 16)).astype(np.float16)
+    masks = ((xx > 20) & (xx < 40)).astype(np.uint8)
+    view = {
+        "depth": depth,
+        "K": np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]]),
+        "world_to_camera": np.eye(4),
+        "color": color,
+        "features": feats,
+        "masks": masks,
+        "instances": [{"id": 1, "label": "box", "confidence": 0.9}],
+    }
+    frame = d3fields.Frame.from_arrays([view])
+    assert frame.views == 1 and frame.feature_channels == 16
+    field = d3fields.Engine("cpu").fuse(frame)
+    pts = np.array([[0.0, 0.0, 0.8], [0.0, 0.0, 0.5], [0.0, 0.0, -1.0]], np.float32)
+    out = field.query(pts)
+    assert out["valid"].tolist() == [True, True, False]
+    assert abs(out["dist"][0]) < 1e-5 and abs(out["dist"][1] - 0.02) < 1e-5 and out["dist"][2] == d3fields.FAR
+    np.testing.assert_allclose(out["color"][0], [1.0, 0.0, 0.0], atol=1e-5)
+    assert out["features"].dtype == np.float32 and out["features"].shape == (3, 16)
+    assert out["instance"].shape == (3, 2) and out["instance"][0, 1] > 0.99
+    g = field.grid((-0.1, -0.1, 0.7), (0.1, 0.1, 0.9), 0.05, outputs=["dist"])
+    assert list(g) == ["dist"] and g["dist"].shape == (4, 4, 4)
+    d = frame.pixel_descriptor(0, 31.5, 23.5)
+    s = field.similarity(d, pts[:1])
+    assert s.shape == (1,) and s[0] > 0.9
+
+
+def test_errors_are_raised_as_documented(scene):
+    field = d3fields.Engine("cpu").fuse(scene.frame(0))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        field.query(np.zeros((4, 2), np.float32))
+    with pytest.raises(TypeError, match="float32"):
+        field.query(np.zeros((4, 3), np.float64))
+    with pytest.raises(ValueError, match="contiguous"):
+        field.query(np.zeros((3, 6), np.float32)[:, ::2])
+    with pytest.raises(ValueError, match="unknown output"):
+        field.query(np.zeros((1, 3), np.float32), outputs=["normals"])
+    with pytest.raises(ValueError, match="step"):
+        field.grid((0, 0, 0), (1, 1, 1), 0.0)
+    with pytest.raises(ValueError, match="frame 9"):
+        scene.frame(9)
+    with pytest.raises(ValueError, match="not found"):
+        d3fields.Scene.load("/no/such/scene")
+    with pytest.raises(ValueError, match="backend"):
+        d3fields.Engine("tpu")
+    with pytest.raises(ValueError, match="depth"):
+        d3fields.Frame.from_arrays([{"K": [1, 1, 0, 0], "world_to_camera": np.eye(4)}])
+    bad = np.eye(4)
+    bad[2, 2] = 0.0
+    with pytest.raises(ValueError, match="rotation"):
+        d3fields.Frame.from_arrays([{"depth": np.ones((4, 4), np.float32), "K": [1, 1, 0, 0], "world_to_camera": bad}])
+    engine = d3fields.Engine("cpu")
+    first = engine.fuse(scene.frame(0))
+    engine.fuse(scene.frame(1))
+    with pytest.raises(RuntimeError, match="replaced"):
+        first.query(np.zeros((1, 3), np.float32))
+
+
+def test_mesh_and_association(scene):
+    frame = scene.frame(0)
+    instances, frame = d3fields.associate(frame, scene.queries, scene.workspace)
+    assert [i["label"] for i in instances] == ["duck", "mug", "mug"]
+    field = d3fields.Engine().fuse(frame)
+    m = field.mesh(*scene.workspace, step=0.01, color="instance")
+    assert m["triangles"].dtype == np.uint32 and m["triangles"].max() < len(m["positions"])
+    assert m["colors"].shape == m["positions"].shape and m["colors"].dtype == np.uint8
+
+
+def test_readme_example_runs():
+    readme = (ROOT / "README.md").read_text()
+    code = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        exec(compile(code, "README example", "exec"), {"__name__": "readme"})
+    finally:
+        os.chdir(cwd)
