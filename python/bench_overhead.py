@@ -2,8 +2,9 @@
 
 Run: python python/bench_overhead.py   (after `pip install .`)
 Prints, for 10^4 and 10^6 points on the bundled scene (CPU backend, dist + valid + 128-channel
-descriptors), the wall time of `field.query` from Python, the engine's own fuse + readback time
-of the same call, and their difference (argument checks, conversion, handing arrays to numpy).
+descriptors), the wall time of `field.query` from Python, the wall time of the Rust
+`Field::query` inside it, and their difference (argument checks, copying the points in, handing
+the result buffers to numpy).
 """
 
 import pathlib
@@ -28,12 +29,13 @@ def main():
         walls, engines = [], []
         for _ in range(7 if n <= 10_000 else 3):
             t = time.perf_counter()
-            field.query(pts, outputs=["dist", "valid", "features"])
+            out = field.query(pts, outputs=["dist", "valid", "features"])
             walls.append((time.perf_counter() - t) * 1e3)
+            del out  # freeing the result is not part of the call
             lt = field.last_timings
-            engines.append(lt["fuse_ms"] + lt["readback_ms"])
+            engines.append(lt["rust_ms"])
         w, e = statistics.median(walls), statistics.median(engines)
-        print(f"N={n:>8}: python {w:9.2f} ms, engine {e:9.2f} ms, overhead {w - e:7.2f} ms ({(w - e) / w * 100:4.1f}%)")
+        print(f"N={n:>8}: python {w:9.2f} ms, rust {e:9.2f} ms, overhead {w - e:7.2f} ms ({(w - e) / w * 100:4.1f}%)")
 
 
 if __name__ == "__main__":

@@ -47,7 +47,7 @@ class Field:
         """(N, 3) float32 points -> {"dist" (N,), "valid" (N,), "features" (N, C), "instance" (N, M), "color" (N, 3)}."""
     @property
     def last_timings(self) -> Dict[str, float]:
-        """The engine's own time for the last query: {"fuse_ms", "readback_ms"}."""
+        """The engine's time for the last query: {"fuse_ms", "readback_ms", "rust_ms"}."""
     def grid(
         self, lower: Vec3, upper: Vec3, step: float, outputs: Optional[List[str]] = None
     ) -> Dict[str, np.ndarray]:

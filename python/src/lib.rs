@@ -142,7 +142,8 @@ struct Field {
     field: Arc<Mutex<RustField>>,
     generation: Arc<Mutex<u64>>,
     mine: u64,
-    last: Mutex<d3fields::field::QueryTimings>,
+    /// The engine's timings of the last query and the wall time of the whole Rust call.
+    last: Mutex<(d3fields::field::QueryTimings, std::time::Duration)>,
 }
 
 impl Field {
@@ -205,22 +206,26 @@ impl Field {
     ) -> PyResult<Bound<'py, PyDict>> {
         let pts = points_of(points)?;
         let names = outputs_list(outputs)?;
-        let out = self.with(py, |f| {
+        let (out, wall) = self.with(py, |f| {
             let want = outputs_of(names.as_deref(), f.info().ok_or("no frame")?);
-            f.query(&pts, want).map_err(|e| e.to_string())
+            let start = std::time::Instant::now();
+            let out = f.query(&pts, want).map_err(|e| e.to_string())?;
+            Ok((out, start.elapsed()))
         })?;
-        *self.last.lock().map_err(runtime_error)? = out.timings;
+        *self.last.lock().map_err(runtime_error)? = (out.timings, wall);
         output_dict(py, out, &[pts.len()])
     }
 
-    /// The engine's own time for the last `query` ({"fuse_ms", "readback_ms"}), to tell the
-    /// Python layer's overhead from the fusion.
+    /// The engine's own time for the last `query`: {"fuse_ms", "readback_ms"} and "rust_ms",
+    /// the whole Rust `Field::query` call (output allocation included), to tell the Python
+    /// layer's overhead from the engine's work.
     #[getter]
     fn last_timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let t = *self.last.lock().map_err(runtime_error)?;
+        let (t, wall) = *self.last.lock().map_err(runtime_error)?;
         let d = PyDict::new(py);
         d.set_item("fuse_ms", t.fuse.as_secs_f64() * 1e3)?;
         d.set_item("readback_ms", t.readback.as_secs_f64() * 1e3)?;
+        d.set_item("rust_ms", wall.as_secs_f64() * 1e3)?;
         Ok(d)
     }
 
