@@ -3,6 +3,7 @@
 //! on machines without a hardware GPU.
 
 pub mod common;
+pub mod fps;
 pub mod fuse;
 pub mod project_maps;
 

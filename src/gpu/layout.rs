@@ -95,6 +95,20 @@ pub struct TapSet {
     pub weight: [f32; 4],
 }
 
+/// Must match `FpsParams` in `shaders/fps.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct FpsParams {
+    /// Candidates.
+    pub n: u32,
+    /// Picks.
+    pub k: u32,
+    /// First pick.
+    pub start: u32,
+    /// Padding.
+    pub pad: u32,
+}
+
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -136,5 +150,6 @@ mod tests {
         check::<MapMeta>("fuse", "MapMeta");
         check::<TapSet>("fuse", "TapSet");
         check::<ProjectParams>("project_maps", "ProjectParams");
+        check::<FpsParams>("fps", "FpsParams");
     }
 }

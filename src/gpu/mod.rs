@@ -8,6 +8,7 @@
 //! views whose contributions are accumulated.
 
 pub mod adapter;
+pub mod fps;
 pub mod fuse;
 pub mod layout;
 pub mod project_maps;
@@ -139,6 +140,7 @@ pub struct GpuBackend {
     ctx: GpuContext,
     fuse: fuse::FuseKernel,
     project: project_maps::ProjectKernel,
+    fps: fps::FpsKernel,
     frame: Option<fuse::GpuFrame>,
     scratch: fuse::Scratch,
     max_chunk_points: Option<usize>,
@@ -151,10 +153,12 @@ impl GpuBackend {
         let ctx = GpuContext::new(preference)?;
         let fuse = fuse::FuseKernel::new(&ctx)?;
         let project = project_maps::ProjectKernel::new(&ctx)?;
+        let fps = fps::FpsKernel::new(&ctx)?;
         Ok(Self {
             ctx,
             fuse,
             project,
+            fps,
             frame: None,
             scratch: fuse::Scratch::default(),
             max_chunk_points: None,
@@ -165,6 +169,12 @@ impl GpuBackend {
     /// The device.
     pub fn context(&self) -> &GpuContext {
         &self.ctx
+    }
+
+    /// Farthest point sampling of `k` of `points` from `start`, in one dispatch
+    /// (`shaders/fps.wgsl`; CPU twin `cpu::fps::farthest_point_sampling`).
+    pub fn farthest_point_sampling(&self, points: &[Vec3], k: usize, start: usize) -> Result<Vec<usize>, GpuError> {
+        self.fps.run(&self.ctx, points, k, start)
     }
 
     /// Caps the points per chunk below what the limits allow (tests use it to span chunks).
