@@ -36,6 +36,7 @@ pub mod demo;
 pub mod field;
 pub mod frame;
 pub mod gpu;
+pub mod keypoints;
 pub mod mesh;
 pub mod output;
 pub mod scene;

@@ -1,0 +1,249 @@
+//! Keypoint initialisation (SPEC §4): candidates near an instance's surface, found coarse to
+//! fine, then farthest point sampling; their fused descriptors are the references a tracker
+//! compares against. (Tracking itself is not implemented yet.)
+//!
+//! A candidate is a cell centre of a fine grid (default 1 mm) that is `valid`, has
+//! `|d| < surface` (5 mm) and whose normalised probability of the wanted instance exceeds
+//! `min_probability` (0.6). The public pipeline evaluates the dense fine grid (~100 M queries
+//! over the workspace). Here the fine grid is split into blocks of `refine³` cells and only
+//! blocks that can hold a candidate are evaluated. The test is conservative by construction,
+//! not by a smoothness assumption (the fused distance jumps where a view's visibility changes):
+//! a candidate has `|d| < surface <= mu`, so some view sees it with `|r_i| < mu`, which puts it
+//! within `R = mu·ray_factor + half a pixel's footprint` of that view's back-projected depth
+//! pixel. Blocks whose centre is farther than `R + h` (`h` the block's half-diagonal) from every
+//! back-projected depth point are skipped.
+
+use glam::{IVec3, Vec2, Vec3};
+
+use crate::cpu::fps::farthest_point_sampling;
+use crate::field::{Field, FieldError, FieldOutput, Outputs, VoxelGrid};
+use crate::frame::Frame;
+
+/// Keypoint parameters; defaults are the SPEC's, the block size is this engine's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeypointParams {
+    /// Candidates have |d| below this (metres); at most the field's `mu`.
+    pub surface: f32,
+    /// ...and a normalised instance probability above this.
+    pub min_probability: f32,
+    /// The fine grid step (metres).
+    pub step: f32,
+    /// Fine cells per block along each axis.
+    pub refine: usize,
+    /// Keypoints per instance.
+    pub count: usize,
+}
+
+impl Default for KeypointParams {
+    fn default() -> Self {
+        Self { surface: 0.005, min_probability: 0.6, step: 0.001, refine: 8, count: 100 }
+    }
+}
+
+/// The instance point `i` of a query output is a candidate of, if any (min_probability > 0.5
+/// makes it unique).
+fn candidate_of(out: &FieldOutput, i: usize, params: &KeypointParams) -> Option<usize> {
+    let (d, v) = (out.dist.as_ref().expect("asked")[i], out.valid.as_ref().expect("asked")[i]);
+    if !v || d.abs() >= params.surface {
+        return None;
+    }
+    let m = out.instance_channels;
+    let row = &out.instance.as_ref().expect("asked")[i * m..(i + 1) * m];
+    let sum: f32 = row.iter().sum();
+    (1..m).find(|&k| sum > 0.0 && row[k] / sum > params.min_probability)
+}
+
+fn wanted() -> Outputs {
+    Outputs { dist: true, valid: true, instance: true, ..Default::default() }
+}
+
+/// Candidates of every instance on the full fine grid over [lower, upper]: the dense
+/// reference. Entry `k` lists the fine-grid indices of consistent instance `k` (entry 0,
+/// background, is empty).
+pub fn candidates_dense(
+    field: &mut Field,
+    lower: Vec3,
+    upper: Vec3,
+    params: &KeypointParams,
+) -> Result<Vec<Vec<usize>>, FieldError> {
+    check(field, params)?;
+    let grid = VoxelGrid::new(lower, upper, params.step)?;
+    let out = field.query_grid(&grid, wanted(), |_, _| {})?;
+    let mut lists = vec![Vec::new(); out.instance_channels.max(1)];
+    for i in 0..grid.len() {
+        if let Some(k) = candidate_of(&out, i, params) {
+            lists[k].push(i);
+        }
+    }
+    Ok(lists)
+}
+
+fn check(field: &Field, params: &KeypointParams) -> Result<(), FieldError> {
+    let mu = field.params().mu;
+    if params.refine == 0 || !(params.surface > 0.0 && params.surface <= mu) || params.min_probability < 0.5 {
+        return Err(FieldError::BadParams(format!(
+            "keypoints need refine >= 1, 0 < surface <= mu and min_probability >= 0.5 (refine {}, surface {}, mu {mu}, min_probability {})",
+            params.refine, params.surface, params.min_probability
+        )));
+    }
+    Ok(())
+}
+
+/// The farthest a candidate can lie from a back-projected depth pixel of a view that sees it
+/// with `|r| < mu`: `mu` along the longest pixel ray (camera z to ray length) plus the footprint
+/// of half a pixel diagonal at the deepest reading.
+fn reach(frame: &Frame, mu: f32) -> f32 {
+    frame
+        .views()
+        .iter()
+        .map(|v| {
+            let k = v.camera.intrinsics();
+            let (w, h) = (v.camera.width() as f32, v.camera.height() as f32);
+            let corner = |u: f32, y: f32| Vec2::new((u - k.cx) / k.fx, (y - k.cy) / k.fy).length_squared();
+            let ray = (1.0
+                + [corner(0.0, 0.0), corner(w, 0.0), corner(0.0, h), corner(w, h)].into_iter().fold(0.0, f32::max))
+            .sqrt();
+            let deepest = v.depth.data.iter().copied().fold(0.0f32, f32::max);
+            mu * ray + deepest * 0.5 * std::f32::consts::SQRT_2 / k.fx.min(k.fy)
+        })
+        .fold(0.0, f32::max)
+        * 1.01
+}
+
+/// The same candidates as [`candidates_dense`], coarse to fine (see the module doc); `frame`
+/// is the one the field holds. Also returns the fraction of fine cells evaluated.
+pub fn candidates(
+    field: &mut Field,
+    frame: &Frame,
+    lower: Vec3,
+    upper: Vec3,
+    params: &KeypointParams,
+) -> Result<(Vec<Vec<usize>>, f32), FieldError> {
+    check(field, params)?;
+    let mu = field.params().mu;
+    let fine = VoxelGrid::new(lower, upper, params.step)?;
+    let [nx, ny, nz] = fine.shape();
+    let r = params.refine;
+    let block = params.step * r as f32;
+    let h = 0.5 * 3f32.sqrt() * block;
+    // Occupancy of back-projected depth pixels on a grid of block-sized voxels, dilated (as a
+    // cube, a superset of the ball) by the reach plus the block half-diagonal.
+    let voxel = block;
+    let dims = IVec3::new(nx.div_ceil(r) as i32, ny.div_ceil(r) as i32, nz.div_ceil(r) as i32);
+    let radius = ((reach(frame, mu) + h) / voxel).ceil() as i32 + 1;
+    let index = |c: IVec3| ((c.x * dims.y + c.y) * dims.z + c.z) as usize;
+    let mut occupied = vec![false; (dims.x * dims.y * dims.z) as usize];
+    let pad = (radius as f32) * voxel;
+    for v in frame.views() {
+        let w = v.camera.width() as usize;
+        for (i, &d) in v.depth.data.iter().enumerate() {
+            if d <= 0.0 {
+                continue;
+            }
+            let p = v.camera.back_project(Vec2::new((i % w) as f32, (i / w) as f32), d);
+            if !(p.cmpge(lower - pad).all() && p.cmple(upper + pad).all()) {
+                continue;
+            }
+            // Mark the voxel, clamped into the grid: dilation below covers what lies outside.
+            let c = ((p - lower) / voxel).floor().as_ivec3();
+            let clamped = c.clamp(IVec3::ZERO, dims - 1);
+            if (c - clamped).abs().max_element() <= radius {
+                occupied[index(clamped)] = true;
+            }
+        }
+    }
+    let dilate = |src: &[bool], axis: usize| -> Vec<bool> {
+        let mut out = vec![false; src.len()];
+        for x in 0..dims.x {
+            for y in 0..dims.y {
+                for z in 0..dims.z {
+                    let c = IVec3::new(x, y, z);
+                    if !src[index(c)] {
+                        continue;
+                    }
+                    for o in -radius..=radius {
+                        let mut q = c;
+                        q[axis] += o;
+                        if q[axis] >= 0 && q[axis] < dims[axis] {
+                            out[index(q)] = true;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    };
+    let near = dilate(&dilate(&dilate(&occupied, 0), 1), 2);
+
+    let mut fine_ids = Vec::new();
+    for bx in 0..dims.x as usize {
+        for by in 0..dims.y as usize {
+            for bz in 0..dims.z as usize {
+                if !near[index(IVec3::new(bx as i32, by as i32, bz as i32))] {
+                    continue;
+                }
+                for ix in bx * r..((bx + 1) * r).min(nx) {
+                    for iy in by * r..((by + 1) * r).min(ny) {
+                        for iz in bz * r..((bz + 1) * r).min(nz) {
+                            fine_ids.push((ix * ny + iy) * nz + iz);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let fraction = fine_ids.len() as f32 / fine.len() as f32;
+    let mut lists: Vec<Vec<usize>> = Vec::new();
+    for chunk in fine_ids.chunks(crate::field::GRID_SLAB_POINTS) {
+        let pts: Vec<Vec3> = chunk.iter().map(|&i| fine.point(i)).collect();
+        let out = field.query(&pts, wanted())?;
+        lists.resize(out.instance_channels.max(1), Vec::new());
+        for (j, &i) in chunk.iter().enumerate() {
+            if let Some(k) = candidate_of(&out, j, params) {
+                lists[k].push(i);
+            }
+        }
+    }
+    if lists.is_empty() {
+        lists.resize(field.info().and_then(|i| i.instance_channels).unwrap_or(1), Vec::new());
+    }
+    lists.iter_mut().for_each(|l| l.sort_unstable());
+    Ok((lists, fraction))
+}
+
+/// An instance's keypoints and their reference descriptors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Keypoints {
+    /// The consistent instance id.
+    pub instance: usize,
+    /// Keypoint positions.
+    pub points: Vec<Vec3>,
+    /// Their fused descriptors, `points × channels`.
+    pub descriptors: Vec<f32>,
+    /// Descriptor width.
+    pub channels: usize,
+}
+
+/// Initialises `params.count` keypoints of `instance`: coarse-to-fine candidates over the box,
+/// farthest point sampling from the first candidate, and their fused descriptors. Fewer
+/// candidates than `count` give that many keypoints; none is an error.
+pub fn initialize(
+    field: &mut Field,
+    frame: &Frame,
+    lower: Vec3,
+    upper: Vec3,
+    instance: usize,
+    params: &KeypointParams,
+) -> Result<Keypoints, FieldError> {
+    let fine = VoxelGrid::new(lower, upper, params.step)?;
+    let (lists, _) = candidates(field, frame, lower, upper, params)?;
+    let ids = lists.get(instance).cloned().unwrap_or_default();
+    if ids.is_empty() {
+        return Err(FieldError::BadParams(format!("instance {instance} has no surface candidates in the box")));
+    }
+    let pts: Vec<Vec3> = ids.iter().map(|&i| fine.point(i)).collect();
+    let picks = farthest_point_sampling(&pts, params.count, 0);
+    let points: Vec<Vec3> = picks.iter().map(|&i| pts[i]).collect();
+    let out = field.query(&points, Outputs { features: true, ..Default::default() })?;
+    Ok(Keypoints { instance, channels: out.feature_channels, descriptors: out.features.expect("asked"), points })
+}

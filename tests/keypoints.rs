@@ -1,0 +1,55 @@
+//! Keypoint initialisation: coarse to fine equals dense on the bundled scene, and the keypoints
+//! are spread over the wanted instance's surface.
+
+mod common;
+
+use common::bundled_scene;
+use d3fields::association::{associate, query_labels, AssociationParams};
+use d3fields::field::{BackendChoice, Field, FieldParams, Outputs};
+use d3fields::keypoints::{candidates, candidates_dense, initialize, KeypointParams};
+use d3fields::Scene;
+use glam::Vec3;
+
+#[test]
+fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let frame = scene.frame(0).unwrap();
+    let ws = scene.config().workspace.unwrap();
+    let a =
+        associate(&frame, &query_labels(&scene, &frame), &AssociationParams { workspace: ws, ..Default::default() })
+            .unwrap();
+    let frame = a.apply(&frame);
+    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    field.upload(&frame).unwrap();
+    // A sub-box around mug 0 (truth: at (-0.12, -0.08)) reaching into the table and free space.
+    let (lo, hi) = (Vec3::new(-0.19, -0.15, -0.01), Vec3::new(-0.05, -0.01, 0.25));
+    let params = KeypointParams::default();
+    let dense = candidates_dense(&mut field, lo, hi, &params).unwrap();
+    let (fast, fraction) = candidates(&mut field, &frame, lo, hi, &params).unwrap();
+    eprintln!(
+        "{:.1} % of the fine cells evaluated; candidates per instance {:?}",
+        fraction * 100.0,
+        dense.iter().map(Vec::len).collect::<Vec<_>>()
+    );
+    assert_eq!(fast.len(), dense.len());
+    for (inst, (f, d)) in fast.iter().zip(&dense).enumerate() {
+        assert!(f == d, "instance {inst}: {} coarse-to-fine vs {} dense candidates", f.len(), d.len());
+    }
+    assert!(fraction < 0.8, "the coarse pass skips part of the box ({fraction})");
+    let total: usize = dense.iter().map(Vec::len).sum();
+    assert!(total > 1000, "the box holds a surface ({total} candidates)");
+
+    // Keypoints of the instance with the most candidates there: spread, on its surface.
+    let inst = (1..dense.len()).max_by_key(|&i| dense[i].len()).unwrap();
+    let k = initialize(&mut field, &frame, lo, hi, inst, &params).unwrap();
+    assert_eq!(k.points.len(), 100);
+    assert_eq!(k.descriptors.len(), 100 * k.channels);
+    let out =
+        field.query(&k.points, Outputs { dist: true, valid: true, instance: true, ..Default::default() }).unwrap();
+    assert!(out.dist.as_ref().unwrap().iter().all(|d| d.abs() < 0.005));
+    let arg = out.instance_argmax().unwrap();
+    assert!(arg.iter().all(|&(id, p)| id == inst && p > 0.6));
+    let picks: Vec<usize> = (0..k.points.len()).collect();
+    let spread = d3fields::cpu::fps::min_pairwise_distance(&k.points, &picks);
+    assert!(spread > 0.004, "keypoints are spread out (closest pair {spread} m)");
+}
