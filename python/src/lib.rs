@@ -272,7 +272,7 @@ impl Field {
                         .map_err(|e| e.to_string())?;
                     let c = out.feature_channels;
                     let feats = out.features.expect("asked");
-                    let pca = pca_of_rows(&feats, c).map_err(|e| e.to_string())?;
+                    let pca = Projection::pca_of_rows(feats.clone(), c, 3.min(c)).map_err(|e| e.to_string())?;
                     let projected: Vec<f32> = feats.chunks_exact(c).flat_map(|r| pca.apply(r)).collect();
                     d3fields::demo::pca_colors(&projected, 3)
                 }
@@ -320,23 +320,6 @@ impl Field {
             d3fields::correspond::cosine_similarity(&q, out.features.as_deref().unwrap_or(&[]), out.feature_channels);
         to_numpy(py, s, &[pts.len()])
     }
-}
-
-/// A PCA of descriptor rows, via a one-view frame holding them (the engine's own fit).
-fn pca_of_rows(rows: &[f32], c: usize) -> Result<Projection, Box<dyn std::error::Error>> {
-    let n = (rows.len() / c) as u32;
-    let intr = Intrinsics::new([1.0, 1.0, 0.0, 0.0])?;
-    let id = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
-    let camera = Camera::new(intr, id, n.max(1), 1)?;
-    let features = AttributeMap { width: n.max(1), height: 1, channels: c, data: rows.to_vec() };
-    let frame = RustFrame::new(vec![View {
-        camera,
-        depth: DepthImage::new(n.max(1), 1, vec![0.0; n.max(1) as usize]),
-        color: None,
-        features: Some(features),
-        mask: None,
-    }])?;
-    Ok(Projection::pca(&frame, 3.min(c))?)
 }
 
 /// All views of one time step.

@@ -102,6 +102,18 @@ impl Projection {
                 index += 1;
             }
         }
+        Self::pca_of_rows(rows, c, k)
+    }
+
+    /// The first `k` principal directions of descriptor rows (`rows` is `n × c`, row-major),
+    /// strongest first, each signed so that its largest entry is positive.
+    pub fn pca_of_rows(mut rows: Vec<f32>, c: usize, k: usize) -> Result<Self, FieldError> {
+        if c == 0 || k == 0 || k > c || rows.len() < c || !rows.len().is_multiple_of(c) {
+            return Err(FieldError::BadProjection(format!(
+                "PCA to {k} components of {} values in rows of {c}",
+                rows.len()
+            )));
+        }
         let n = rows.len() / c;
         let mut mean = vec![0.0f32; c];
         for r in rows.chunks_exact(c) {

@@ -74,14 +74,7 @@ impl FpsKernel {
             }
             encoder.copy_buffer_to_buffer(&picks, 0, &staging, 0, Some(k as u64 * 4));
             ctx.queue.submit([encoder.finish()]);
-            let (tx, rx) = std::sync::mpsc::channel();
-            staging.map_async(wgpu::MapMode::Read, 0..k as u64 * 4, move |r| {
-                let _ = tx.send(r);
-            });
-            ctx.wait("farthest point sampling")?;
-            rx.recv()
-                .map_err(|e| GpuError::Operation { during: "mapping FPS picks", message: e.to_string() })?
-                .map_err(|e| GpuError::Operation { during: "mapping FPS picks", message: e.to_string() })?;
+            ctx.map_read(&[(&staging, k as u64 * 4)], "farthest point sampling")?;
             let view = staging
                 .get_mapped_range(0..k as u64 * 4)
                 .map_err(|e| GpuError::Operation { during: "reading FPS picks", message: e.to_string() })?;

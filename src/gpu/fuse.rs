@@ -563,19 +563,8 @@ impl FuseKernel {
             copy(Read::Set(i), set.kind.label("staging"), out_buf, m * set.pairs as u64 * 8);
         }
         ctx.queue.submit([encoder.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        for (i, (_, staging, bytes)) in reads.iter().enumerate() {
-            let tx = tx.clone();
-            staging.map_async(wgpu::MapMode::Read, 0..*bytes, move |r| {
-                let _ = tx.send((i, r));
-            });
-        }
-        ctx.wait("waiting for the fusion kernels")?;
-        for _ in 0..reads.len() {
-            let (_, r) =
-                rx.recv().map_err(|e| GpuError::Operation { during: "mapping results", message: e.to_string() })?;
-            r.map_err(|e| GpuError::Operation { during: "mapping results", message: e.to_string() })?;
-        }
+        let mapped: Vec<(&wgpu::Buffer, u64)> = reads.iter().map(|(_, b, n)| (b, *n)).collect();
+        ctx.map_read(&mapped, "waiting for the fusion kernels")?;
         let fused = start.elapsed();
 
         let readback_start = Instant::now();

@@ -120,6 +120,24 @@ impl GpuContext {
             .map_err(|e| GpuError::Operation { during, message: e.to_string() })
     }
 
+    /// Maps `buffers` (each with its byte length) for reading after the submitted work, waits
+    /// once, and checks every mapping succeeded.
+    pub fn map_read(&self, buffers: &[(&wgpu::Buffer, u64)], during: &'static str) -> Result<(), GpuError> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        for (buffer, bytes) in buffers {
+            let tx = tx.clone();
+            buffer.map_async(wgpu::MapMode::Read, 0..*bytes, move |r| {
+                let _ = tx.send(r);
+            });
+        }
+        self.wait(during)?;
+        for _ in buffers {
+            let r = rx.recv().map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
+            r.map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
+        }
+        Ok(())
+    }
+
     /// Runs `f` inside out-of-memory and validation error scopes.
     pub fn scoped<T>(&self, during: &'static str, f: impl FnOnce() -> Result<T, GpuError>) -> Result<T, GpuError> {
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);

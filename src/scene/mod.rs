@@ -161,17 +161,7 @@ impl Scene {
         let config = read_config(&root.join("scene.json"))?;
         let mut cameras = Vec::new();
         while root.join(format!("camera_{}", cameras.len())).is_dir() {
-            let dir = root.join(format!("camera_{}", cameras.len()));
-            let params_path = dir.join("camera_params.npy");
-            let params = read_array(&params_path, &[4])?;
-            let intr = Intrinsics::new([params[0], params[1], params[2], params[3]])
-                .map_err(|source| SceneError::Geometry { path: params_path.clone(), source })?;
-            let extr_path = dir.join("camera_extrinsics.npy");
-            let e = read_array(&extr_path, &[4, 4])?;
-            let extr = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| e[r * 4 + c]));
-            // Validate the pose now (the image size is checked per frame).
-            Camera::new(intr, extr, 1, 1).map_err(|source| SceneError::Geometry { path: extr_path, source })?;
-            cameras.push((intr, extr));
+            cameras.push(read_camera(&root.join(format!("camera_{}", cameras.len())))?);
         }
         if cameras.is_empty() {
             return Err(SceneError::NoCameras { path: root });
@@ -249,16 +239,11 @@ impl Scene {
     /// sized by `goal/color/0.png`), when the scene has one.
     pub fn goal_camera(&self) -> Result<Option<Camera>, SceneError> {
         let dir = self.root.join("goal");
-        let params_path = dir.join("camera_params.npy");
-        if !params_path.exists() {
+        if !dir.join("camera_params.npy").exists() {
             return Ok(None);
         }
-        let p = read_array(&params_path, &[4])?;
-        let intr = Intrinsics::new([p[0], p[1], p[2], p[3]])
-            .map_err(|source| SceneError::Geometry { path: params_path, source })?;
+        let (intr, extr) = read_camera(&dir)?;
         let extr_path = dir.join("camera_extrinsics.npy");
-        let e = read_array(&extr_path, &[4, 4])?;
-        let extr = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| e[r * 4 + c]));
         let color = dir.join("color/0.png");
         let (w, h) = image::image_dimensions(&color).map_err(|e| SceneError::format(&color, e.to_string()))?;
         Camera::new(intr, extr, w, h).map(Some).map_err(|source| SceneError::Geometry { path: extr_path, source })
@@ -322,6 +307,20 @@ fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
     }
     config.queries = raw.queries;
     Ok(config)
+}
+
+/// Reads and validates `dir/camera_params.npy` and `dir/camera_extrinsics.npy` (the pose is
+/// checked now; the image size per frame).
+fn read_camera(dir: &Path) -> Result<(Intrinsics, [[f64; 4]; 4]), SceneError> {
+    let params_path = dir.join("camera_params.npy");
+    let p = read_array(&params_path, &[4])?;
+    let intr = Intrinsics::new([p[0], p[1], p[2], p[3]])
+        .map_err(|source| SceneError::Geometry { path: params_path, source })?;
+    let extr_path = dir.join("camera_extrinsics.npy");
+    let e = read_array(&extr_path, &[4, 4])?;
+    let extr = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| e[r * 4 + c]));
+    Camera::new(intr, extr, 1, 1).map_err(|source| SceneError::Geometry { path: extr_path, source })?;
+    Ok((intr, extr))
 }
 
 /// Reads a float `.npy` of exactly `shape`, all values finite.
