@@ -1,6 +1,6 @@
 //! Keypoint initialisation (SPEC §4): candidates near an instance's surface, found coarse to
 //! fine, then farthest point sampling; their fused descriptors are the references a tracker
-//! compares against. (Tracking itself is not implemented yet.)
+//! compares against (tracking: [`crate::tracking`]).
 //!
 //! A candidate is a cell centre of a fine grid (default 1 mm) that is `valid`, has
 //! `|d| < surface` (5 mm) and whose normalised probability of the wanted instance exceeds
@@ -224,9 +224,89 @@ pub struct Keypoints {
     pub channels: usize,
 }
 
-/// Initialises `params.count` keypoints of `instance`: coarse-to-fine candidates over the box,
-/// farthest point sampling from the first candidate, and their fused descriptors. Fewer
-/// candidates than `count` give that many keypoints; none is an error.
+/// Where candidates come from (SPEC §4, supplement §1.3).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CandidateSource {
+    /// Cell centres of the fine grid over a box, found coarse to fine ([`candidates`]).
+    Grid {
+        /// Lower corner.
+        lower: Vec3,
+        /// Upper corner.
+        upper: Vec3,
+    },
+    /// The instance's observed point cloud: every view's depth pixels whose (consistent) mask
+    /// label is the instance, back-projected ([`cloud_candidates`]).
+    Cloud,
+}
+
+/// Candidates of `instance` from its observed point cloud: the back-projected masked depth of
+/// every view, kept when the field passes the same test as grid candidates. `frame` is the one
+/// the field holds, with consistent mask ids (see [`crate::association::Association::apply`]).
+pub fn cloud_candidates(
+    field: &mut Field,
+    frame: &Frame,
+    instance: usize,
+    params: &KeypointParams,
+) -> Result<Vec<Vec3>, FieldError> {
+    check(field, params)?;
+    let mut points = Vec::new();
+    for v in frame.views() {
+        let Some(mask) = &v.mask else { continue };
+        let w = v.camera.width() as usize;
+        for (i, (&d, &label)) in v.depth.data.iter().zip(&mask.labels).enumerate() {
+            if d > 0.0 && label as usize == instance {
+                points.push(v.camera.back_project(Vec2::new((i % w) as f32, (i / w) as f32), d));
+            }
+        }
+    }
+    let mut kept = Vec::new();
+    for chunk in points.chunks(crate::field::GRID_SLAB_POINTS) {
+        let out = field.query(chunk, wanted())?;
+        kept.extend((0..chunk.len()).filter(|&j| candidate_of(&out, j, params) == Some(instance)).map(|j| chunk[j]));
+    }
+    Ok(kept)
+}
+
+/// Keypoints of each of `instances` (consistent ids) on the frame the field holds: candidates
+/// from `source` (the grid's computed once for all), farthest point sampling to
+/// `params.count` from the first candidate (fewer candidates give that many keypoints: a
+/// stated clamp), and their fused descriptors as references. An instance without candidates
+/// is an error naming it.
+pub fn initialize_instances(
+    field: &mut Field,
+    frame: &Frame,
+    source: CandidateSource,
+    instances: &[usize],
+    params: &KeypointParams,
+) -> Result<Vec<Keypoints>, FieldError> {
+    let grid = match source {
+        CandidateSource::Grid { lower, upper } => {
+            let fine = VoxelGrid::new(lower, upper, params.step)?;
+            Some((candidates(field, frame, lower, upper, params)?.0, fine))
+        }
+        CandidateSource::Cloud => None,
+    };
+    let mut out = Vec::with_capacity(instances.len());
+    for &instance in instances {
+        let pts: Vec<Vec3> = match &grid {
+            Some((lists, fine)) => {
+                lists.get(instance).map(|ids| ids.iter().map(|&i| fine.point(i)).collect()).unwrap_or_default()
+            }
+            None => cloud_candidates(field, frame, instance, params)?,
+        };
+        if pts.is_empty() {
+            return Err(FieldError::BadParams(format!("instance {instance} has no surface candidates ({source:?})")));
+        }
+        let picks = farthest_point_sampling(&pts, params.count, 0);
+        let points: Vec<Vec3> = picks.iter().map(|&i| pts[i]).collect();
+        let f = field.query(&points, Outputs { features: true, ..Default::default() })?;
+        out.push(Keypoints { instance, channels: f.feature_channels, descriptors: f.features.expect("asked"), points });
+    }
+    Ok(out)
+}
+
+/// Initialises `params.count` keypoints of `instance` from grid candidates over the box (see
+/// [`initialize_instances`]).
 pub fn initialize(
     field: &mut Field,
     frame: &Frame,
@@ -235,15 +315,6 @@ pub fn initialize(
     instance: usize,
     params: &KeypointParams,
 ) -> Result<Keypoints, FieldError> {
-    let fine = VoxelGrid::new(lower, upper, params.step)?;
-    let (lists, _) = candidates(field, frame, lower, upper, params)?;
-    let ids = lists.get(instance).cloned().unwrap_or_default();
-    if ids.is_empty() {
-        return Err(FieldError::BadParams(format!("instance {instance} has no surface candidates in the box")));
-    }
-    let pts: Vec<Vec3> = ids.iter().map(|&i| fine.point(i)).collect();
-    let picks = farthest_point_sampling(&pts, params.count, 0);
-    let points: Vec<Vec3> = picks.iter().map(|&i| pts[i]).collect();
-    let out = field.query(&points, Outputs { features: true, ..Default::default() })?;
-    Ok(Keypoints { instance, channels: out.feature_channels, descriptors: out.features.expect("asked"), points })
+    let source = CandidateSource::Grid { lower, upper };
+    Ok(initialize_instances(field, frame, source, &[instance], params)?.remove(0))
 }

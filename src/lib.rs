@@ -41,6 +41,7 @@ pub mod mesh;
 pub mod output;
 pub mod scene;
 pub mod synthetic;
+pub mod tracking;
 
 pub use camera::{Camera, GeometryError, Intrinsics};
 pub use field::{

@@ -6,6 +6,7 @@ pub mod common;
 pub mod fps;
 pub mod fuse;
 pub mod project_maps;
+pub mod track;
 
 use std::time::Instant;
 
@@ -14,6 +15,7 @@ use rayon::prelude::*;
 
 use crate::field::{Backend, FieldError, FieldParams, FrameInfo, OutputSlices, Projection, QueryTimings};
 use crate::frame::{AttributeMap, Frame};
+use crate::tracking::{TrackProblem, TrackSolution};
 use fuse::{MapData, TapRecord, ViewData};
 
 /// Points per rayon task: large enough to amortise scheduling, small enough to balance two to
@@ -260,5 +262,10 @@ impl Backend for CpuBackend {
         let start = Instant::now();
         self.frame.query(points, params, out)?;
         Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
+    }
+
+    fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError> {
+        let maps = self.frame.features.as_deref().ok_or(FieldError::NoFeatures)?;
+        Ok(track::solve(problem, &self.frame.views, maps, params))
     }
 }

@@ -15,6 +15,7 @@ use glam::Vec3;
 use crate::cpu::CpuBackend;
 use crate::frame::Frame;
 use crate::gpu::{GpuBackend, GpuError};
+use crate::tracking::{TrackProblem, TrackSolution};
 pub use grid::VoxelGrid;
 pub use projection::Projection;
 
@@ -250,6 +251,9 @@ pub trait Backend: Send {
         params: &FieldParams,
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError>;
+    /// Runs one frame's tracking optimisation against the uploaded frame (SPEC §4; the problem
+    /// has been checked against the frame).
+    fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError>;
 }
 
 /// Which backend to use.
@@ -411,6 +415,17 @@ impl Field {
         output.reshape(points.len(), want, &info);
         output.timings = self.backend.query(points, &self.params, output.slices())?;
         Ok(())
+    }
+
+    /// Runs one frame's keypoint tracking optimisation (SPEC §4) against the uploaded frame:
+    /// all iterations for all instances, on the backend.
+    pub fn track(&mut self, problem: &TrackProblem<'_>) -> Result<TrackSolution, FieldError> {
+        let info = self.info.ok_or(FieldError::NoFrame)?;
+        crate::tracking::check_problem(problem, info.feature_channels, info.views)?;
+        if problem.points.is_empty() {
+            return Ok(TrackSolution::default());
+        }
+        self.backend.track(problem, &self.params)
     }
 
     /// Fuses the field at the cell centres of `grid`, in slabs of `GRID_SLAB_POINTS`, calling

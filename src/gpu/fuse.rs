@@ -78,6 +78,58 @@ pub struct GpuFrame {
     info: FrameInfo,
 }
 
+/// A frame's descriptor maps as a kernel that reads every view at once binds them.
+#[derive(Debug, Clone, Copy)]
+pub struct FeatureBinding<'a> {
+    /// Views.
+    pub n_views: u32,
+    /// Cameras (`Camera` of `common.wgsl`).
+    pub cameras: &'a wgpu::Buffer,
+    /// Depth of every view.
+    pub depth: &'a wgpu::Buffer,
+    /// Per-view `MapMeta`.
+    pub meta: &'a wgpu::Buffer,
+    /// The pair-packed maps.
+    pub maps: &'a wgpu::Buffer,
+    /// Channel pairs per cell.
+    pub pairs: u32,
+    /// Channels.
+    pub channels: usize,
+    /// Whether pairs are float16.
+    pub f16: bool,
+}
+
+impl GpuFrame {
+    /// The descriptor maps in one binding, or why they are not.
+    pub fn feature_binding(&self) -> Result<FeatureBinding<'_>, GpuError> {
+        let set = self
+            .sets
+            .iter()
+            .find(|s| s.kind == SetKind::Features)
+            .ok_or(GpuError::Unsupported { what: "tracking", message: "the frame has no descriptor maps".into() })?;
+        if set.groups.len() != 1 {
+            return Err(GpuError::Unsupported {
+                what: "tracking",
+                message: format!(
+                    "the descriptor maps span {} storage bindings and the tracker reads every view in one; project them to fewer channels or store them as float16",
+                    set.groups.len()
+                ),
+            });
+        }
+        let g = &set.groups[0];
+        Ok(FeatureBinding {
+            n_views: self.n_views,
+            cameras: &self.cameras,
+            depth: &self.depth,
+            meta: &g.meta,
+            maps: &g.maps,
+            pairs: set.pairs,
+            channels: set.channels,
+            f16: set.f16,
+        })
+    }
+}
+
 /// Per-query options.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct QueryOptions {

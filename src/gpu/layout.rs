@@ -127,6 +127,96 @@ pub struct ProjectParams {
     pub pad: [u32; 3],
 }
 
+/// Must match `TrackParams` in `shaders/track.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct TrackParams {
+    /// Keypoints.
+    pub n_points: u32,
+    /// Views.
+    pub n_views: u32,
+    /// Instances.
+    pub n_instances: u32,
+    /// Channel pairs per cell and reference row.
+    pub pairs: u32,
+    /// Truncation.
+    pub mu: f32,
+    /// Denominator epsilon.
+    pub eps: f32,
+    /// Distance of unseen points.
+    pub far: f32,
+    /// 1 for the `Σ v w` denominator.
+    pub normalized: u32,
+    /// 1 when the maps are float16 pairs.
+    pub f16_maps: u32,
+    /// Workgroups per dispatch row of `keypoint_terms`.
+    pub row_groups: u32,
+    /// Free-space weight.
+    pub free_weight: f32,
+    /// Regulariser weight.
+    pub regularizer: f32,
+    /// Adam learning rate.
+    pub learning_rate: f32,
+    /// Adam β₁.
+    pub beta1: f32,
+    /// Adam β₂.
+    pub beta2: f32,
+    /// Adam ε.
+    pub epsilon: f32,
+}
+
+/// Must match `Span` in `shaders/track.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GpuSpan {
+    /// First keypoint.
+    pub begin: u32,
+    /// One past the last.
+    pub end: u32,
+    /// Padding.
+    pub pad: [u32; 2],
+    /// Rotation centre (w unused).
+    pub pivot: [f32; 4],
+}
+
+/// Must match `MotionState` in `shaders/track.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GpuMotion {
+    /// Translation.
+    pub t: [f32; 4],
+    /// Rotation vector.
+    pub omega: [f32; 4],
+    /// Best translation so far; `w` is its loss.
+    pub best_t: [f32; 4],
+    /// Best rotation so far.
+    pub best_omega: [f32; 4],
+    /// First moment of t; `w` counts steps.
+    pub m_t: [f32; 4],
+    /// First moment of ω.
+    pub m_omega: [f32; 4],
+    /// Second moment of t.
+    pub v_t: [f32; 4],
+    /// Second moment of ω.
+    pub v_omega: [f32; 4],
+}
+
+/// Must match `Term` in `shaders/track.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GpuTerm {
+    /// Moved point, descriptor distance.
+    pub point_desc: [f32; 4],
+    /// ∂/∂t, free-space term.
+    pub grad_t_free: [f32; 4],
+    /// ∂/∂ω, cosine.
+    pub grad_omega_cosine: [f32; 4],
+    /// Views that see the point.
+    pub views: u32,
+    /// Padding.
+    pub pad: [u32; 3],
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -151,5 +241,11 @@ mod tests {
         check::<TapSet>("fuse", "TapSet");
         check::<ProjectParams>("project_maps", "ProjectParams");
         check::<FpsParams>("fps", "FpsParams");
+        check::<GpuCamera>("track", "Camera");
+        check::<MapMeta>("track", "MapMeta");
+        check::<TrackParams>("track", "TrackParams");
+        check::<GpuSpan>("track", "Span");
+        check::<GpuMotion>("track", "MotionState");
+        check::<GpuTerm>("track", "Term");
     }
 }

@@ -13,6 +13,7 @@ pub mod fuse;
 pub mod layout;
 pub mod project_maps;
 pub mod shaders;
+pub mod track;
 
 use glam::Vec3;
 
@@ -20,6 +21,7 @@ pub use adapter::AdapterPreference;
 
 use crate::field::{Backend, FieldError, FieldParams, OutputSlices, Projection, QueryTimings};
 use crate::frame::Frame;
+use crate::tracking::{TrackProblem, TrackSolution};
 
 /// Why the GPU backend failed.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -60,6 +62,14 @@ pub enum GpuError {
         bytes: u64,
         /// The binding limit.
         limit: u64,
+    },
+    /// Work this backend cannot do with the uploaded data.
+    #[error("{what} on the GPU: {message}")]
+    Unsupported {
+        /// What was asked.
+        what: &'static str,
+        /// Why not.
+        message: String,
     },
     /// A device operation failed (out of memory, validation, lost device, mapping).
     #[error("GPU operation failed while {during}: {message}")]
@@ -159,6 +169,7 @@ pub struct GpuBackend {
     fuse: fuse::FuseKernel,
     project: project_maps::ProjectKernel,
     fps: fps::FpsKernel,
+    track: track::TrackKernel,
     frame: Option<fuse::GpuFrame>,
     scratch: fuse::Scratch,
     max_chunk_points: Option<usize>,
@@ -172,11 +183,13 @@ impl GpuBackend {
         let fuse = fuse::FuseKernel::new(&ctx)?;
         let project = project_maps::ProjectKernel::new(&ctx)?;
         let fps = fps::FpsKernel::new(&ctx)?;
+        let track = track::TrackKernel::new(&ctx)?;
         Ok(Self {
             ctx,
             fuse,
             project,
             fps,
+            track,
             frame: None,
             scratch: fuse::Scratch::default(),
             max_chunk_points: None,
@@ -241,5 +254,10 @@ impl Backend for GpuBackend {
         let options =
             fuse::QueryOptions { max_chunk_points: self.max_chunk_points, sentinel_prefill: self.sentinel_prefill };
         Ok(self.fuse.query(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
+    }
+
+    fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError> {
+        let frame = self.frame.as_ref().ok_or(FieldError::NoFrame)?;
+        Ok(self.track.run(&self.ctx, frame.feature_binding()?, problem, params)?)
     }
 }

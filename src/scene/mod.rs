@@ -14,6 +14,7 @@
 //! Anything else in the folder (a `goal/`, `truth.json`) is ignored.
 
 pub mod npy;
+pub mod truth;
 
 use std::path::{Path, PathBuf};
 

@@ -1,0 +1,389 @@
+//! CPU twin of `shaders/track.wgsl`: the tracking loss of SPEC §4 at one keypoint with its
+//! analytic gradient, the rigid motion and its Jacobian, and the per-instance Adam step.
+//!
+//! The gradient follows everything the forward pass computes except the nearest-pixel depth
+//! reading (piecewise constant): the projection, the bilinear descriptor taps, the view weights
+//! `w_i(r_i)` and their normalisation, and the truncated distance. A point crossing a depth
+//! pixel edge or a view's visibility edge jumps; there the gradient is one-sided, as in the
+//! autograd of the public pipeline.
+
+use glam::{Mat3, Vec2, Vec3};
+use rayon::prelude::*;
+
+use super::common::{map_coord, nearest_index, to_camera, to_pixel, MIN_DEPTH};
+use super::fuse::{MapData, ViewData};
+use crate::field::{FieldParams, Normalization, EPS};
+use crate::tracking::{InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSettings, TrackSolution};
+
+/// Most views a tracking problem may have: the shader keeps each keypoint's taps (four per
+/// view) in a workgroup table of `4 · MAX_VIEWS` entries.
+pub const MAX_VIEWS: usize = 16;
+
+/// Below this rotation angle (radians) the Rodrigues coefficients come from their series:
+/// the closed forms cancel catastrophically in float32 there.
+const SMALL_ANGLE: f32 = 0.1;
+
+/// `(a, b, α, β)` of Rodrigues' formula `R(φ) y = y + a (φ × y) + b φ × (φ × y)`, with
+/// `a = sin θ / θ`, `b = (1 − cos θ) / θ²`, `α = a'(θ) / θ` and `β = b'(θ) / θ`.
+#[inline]
+fn rodrigues_coefficients(theta2: f32) -> (f32, f32, f32, f32) {
+    if theta2 < SMALL_ANGLE * SMALL_ANGLE {
+        let t4 = theta2 * theta2;
+        (
+            1.0 - theta2 / 6.0 + t4 / 120.0,
+            0.5 - theta2 / 24.0 + t4 / 720.0,
+            -1.0 / 3.0 + theta2 / 30.0 - t4 / 840.0,
+            -1.0 / 12.0 + theta2 / 180.0 - t4 / 6720.0,
+        )
+    } else {
+        let theta = theta2.sqrt();
+        let (s, c) = theta.sin_cos();
+        let half = (0.5 * theta).sin();
+        let one_minus_cos = 2.0 * half * half;
+        (
+            s / theta,
+            one_minus_cos / theta2,
+            (theta * c - s) / (theta2 * theta),
+            (theta * s - 2.0 * one_minus_cos) / (theta2 * theta2),
+        )
+    }
+}
+
+/// `R(φ) y` for the axis-angle vector `φ`.
+#[inline]
+pub fn rotate(phi: Vec3, y: Vec3) -> Vec3 {
+    let (a, b, _, _) = rodrigues_coefficients(phi.length_squared());
+    let c = phi.cross(y);
+    y + a * c + b * phi.cross(c)
+}
+
+/// `∂(R(φ) y) / ∂φ` (columns: derivatives along φ's components).
+#[inline]
+pub fn rotate_jacobian(phi: Vec3, y: Vec3) -> Mat3 {
+    let (a, b, alpha, beta) = rodrigues_coefficients(phi.length_squared());
+    let c = phi.cross(y);
+    let cc = phi.cross(c);
+    let outer = |u: Vec3, v: Vec3| Mat3::from_cols(u * v.x, u * v.y, u * v.z);
+    // ∂(φ × y)/∂φ = −[y]×, whose columns are e_k × y.
+    let minus_skew_y = Mat3::from_cols(Vec3::X.cross(y), Vec3::Y.cross(y), Vec3::Z.cross(y));
+    let d_cc = Mat3::from_diagonal(Vec3::splat(phi.dot(y))) + outer(phi, y) - outer(y, phi) * 2.0;
+    minus_skew_y * a + outer(c, phi) * alpha + d_cc * b + outer(cc, phi) * beta
+}
+
+/// The moved keypoint `x' = R(ω)ᵀ (x − c) + c + t` (SPEC §4 with the pivot `c`; `c = 0` is
+/// the world-origin form) and `∂x'/∂ω`.
+#[inline]
+pub fn apply_motion(motion: &Motion, pivot: Vec3, x: Vec3) -> (Vec3, Mat3) {
+    let y = x - pivot;
+    // R(ω)ᵀ = R(−ω), so ∂x'/∂ω = −(∂R(φ)y/∂φ at φ = −ω).
+    (rotate(-motion.omega, y) + pivot + motion.t, rotate_jacobian(-motion.omega, y) * -1.0)
+}
+
+/// One bilinear tap of a keypoint: a cell of one view's map, its weight (view coefficient
+/// times bilinear weight) and the weight's gradient with respect to the point.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Tap {
+    /// The view.
+    pub view: u32,
+    /// The cell (row · width + column) in that view's map.
+    pub cell: u32,
+    /// Its weight.
+    pub weight: f32,
+    /// `∂weight / ∂x`.
+    pub grad: Vec3,
+}
+
+/// The differentiable geometry of a point: fused distance and its gradient, the number of
+/// views that see it, and its taps (pushed to `taps`, view by view, corner by corner).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TapGeometry {
+    /// Fused truncated distance (`far` when unseen).
+    pub dist: f32,
+    /// `∂dist / ∂x`.
+    pub dist_grad: Vec3,
+    /// Views that see the point.
+    pub views: u32,
+}
+
+/// One view's part of [`tap_geometry`] before normalisation.
+#[derive(Clone, Copy, Default)]
+struct ViewPart {
+    seen: bool,
+    uv: Vec2,
+    duv: [Vec3; 2],
+    w: f32,
+    dw: Vec3,
+}
+
+/// The fusion rule's geometry at `x` with derivatives (SPEC §2), the taps of `maps`.
+pub fn tap_geometry(
+    x: Vec3,
+    views: &[ViewData],
+    maps: &[MapData],
+    params: &FieldParams,
+    taps: &mut Vec<Tap>,
+) -> TapGeometry {
+    taps.clear();
+    let mu = params.mu;
+    let mut parts = [ViewPart::default(); MAX_VIEWS];
+    let (mut sum_v, mut sum_vw, mut sum_vd) = (0.0f32, 0.0f32, 0.0f32);
+    let (mut d_sum_vw, mut d_sum_vd) = (Vec3::ZERO, Vec3::ZERO);
+    for (view, part) in views.iter().zip(parts.iter_mut()) {
+        let p = to_camera(&view.rows, x);
+        if p.z <= MIN_DEPTH {
+            continue;
+        }
+        let uv = to_pixel(view.intrinsics, p);
+        let d = nearest_index(uv, view.width, view.height).map_or(0.0, |i| view.depth[i]);
+        let r = d - p.z;
+        if !(d > 0.0 && r > -mu) {
+            continue;
+        }
+        let dz = view.rows[2].truncate();
+        let w = ((mu - r.abs()).min(0.0) / mu).exp();
+        // w depends on r only beyond mu (r > mu here, as r > −mu): ∂w/∂x = (w/mu)·∂z/∂x.
+        let dw = if mu - r.abs() < 0.0 { dz * (w / mu) } else { Vec3::ZERO };
+        sum_v += 1.0;
+        sum_vw += w;
+        sum_vd += r.clamp(-mu, mu);
+        if r.abs() < mu {
+            d_sum_vd -= dz;
+        }
+        d_sum_vw += dw;
+        let [fx, fy, _, _] = view.intrinsics;
+        let iz = 1.0 / p.z;
+        let du = (view.rows[0].truncate() - dz * (p.x * iz)) * (fx * iz);
+        let dv = (view.rows[1].truncate() - dz * (p.y * iz)) * (fy * iz);
+        *part = ViewPart { seen: true, uv, duv: [du, dv], w, dw };
+    }
+    if sum_v == 0.0 {
+        return TapGeometry { dist: params.far, dist_grad: Vec3::ZERO, views: 0 };
+    }
+    let dist = sum_vd / (sum_v + EPS);
+    let dist_grad = d_sum_vd / (sum_v + EPS);
+    let weighted = params.normalization == Normalization::Weighted;
+    let denom = if weighted { sum_vw + EPS } else { sum_v + EPS };
+    for (i, ((part, view), map)) in parts.iter().zip(views).zip(maps).enumerate() {
+        if !part.seen {
+            continue;
+        }
+        let coef = part.w / denom;
+        let mut d_coef = part.dw / denom;
+        if weighted {
+            d_coef -= d_sum_vw * (part.w / (denom * denom));
+        }
+        let c = map_coord(part.uv, (view.width, view.height), (map.width, map.height));
+        let scale = map_coord(Vec2::ONE, (view.width, view.height), (map.width, map.height));
+        let (dcx, dcy) = (part.duv[0] * scale.x, part.duv[1] * scale.y);
+        let c0 = c.floor();
+        let (a, b) = (c.x - c0.x, c.y - c0.y);
+        let (x0, y0) = (c0.x as i64, c0.y as i64);
+        let corners = [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)];
+        let weights = [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b];
+        let grads = [
+            -dcx * (1.0 - b) - dcy * (1.0 - a),
+            dcx * (1.0 - b) - dcy * a,
+            -dcx * b + dcy * (1.0 - a),
+            dcx * b + dcy * a,
+        ];
+        let (w, h) = (map.width as i64, map.height as i64);
+        for k in 0..4 {
+            let (cx, cy) = corners[k];
+            if cx >= 0 && cy >= 0 && cx < w && cy < h {
+                taps.push(Tap {
+                    view: i as u32,
+                    cell: (cy * w + cx) as u32,
+                    weight: coef * weights[k],
+                    grad: d_coef * weights[k] + grads[k] * coef,
+                });
+            }
+        }
+    }
+    TapGeometry { dist, dist_grad, views: sum_v as u32 }
+}
+
+/// The tracking terms of one keypoint at its moved position `x` (SPEC §4): the descriptor
+/// distance `‖f(x) − f⁰‖`, the free-space term `max(valid · d(x), 0)`, and the gradient of
+/// `desc + free_weight · free` with respect to `x`. `taps` and `row` are scratch.
+///
+/// An unseen point's fused descriptor is zero (SPEC §2), so its descriptor term is `‖f⁰‖`, with
+/// no gradient. (SPEC §4 writes `valid · ‖f − f⁰‖`, which makes an unseen keypoint free: pushing
+/// keypoints behind a surface and out of every view is then the cheapest motion, and on the
+/// bundled scene the optimiser finds it. Costing them the reference's norm removes that.)
+pub fn keypoint_term(
+    x: Vec3,
+    reference: &[f32],
+    views: &[ViewData],
+    maps: &[MapData],
+    params: &FieldParams,
+    free_weight: f32,
+    taps: &mut Vec<Tap>,
+    row: &mut Vec<f32>,
+) -> KeypointTerm {
+    let geo = tap_geometry(x, views, maps, params, taps);
+    let c = reference.len();
+    row.clear();
+    row.resize(c, 0.0);
+    for tap in taps.iter() {
+        let cell = &maps[tap.view as usize].data[tap.cell as usize * c..][..c];
+        for (o, &a) in row.iter_mut().zip(cell) {
+            *o += tap.weight * a;
+        }
+    }
+    let (mut dd, mut fr, mut ff, mut rr) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    for (f, &r) in row.iter_mut().zip(reference) {
+        let diff = *f - r;
+        dd += diff * diff;
+        fr += *f * r;
+        ff += *f * *f;
+        rr += r * r;
+        *f = diff;
+    }
+    // ∂‖f − f⁰‖/∂x = Σ_taps ∂weight · ((f − f⁰) · A_tap) / ‖f − f⁰‖.
+    let mut g = Vec3::ZERO;
+    for tap in taps.iter() {
+        let cell = &maps[tap.view as usize].data[tap.cell as usize * c..][..c];
+        let s: f32 = row.iter().zip(cell).map(|(&d, &a)| d * a).sum();
+        g += tap.grad * s;
+    }
+    let desc = dd.sqrt();
+    let mut grad = if desc > 0.0 { g / desc } else { Vec3::ZERO };
+    let seen = geo.views > 0;
+    let free = if seen { geo.dist.max(0.0) } else { 0.0 };
+    if seen && geo.dist > 0.0 {
+        grad += geo.dist_grad * free_weight;
+    }
+    let norms = (ff * rr).sqrt();
+    KeypointTerm {
+        point: x,
+        desc,
+        free,
+        grad_x: grad,
+        views: geo.views,
+        cosine: if norms > 0.0 { fr / norms } else { 0.0 },
+        ..Default::default()
+    }
+}
+
+/// Adam moments and step count of one instance's motion.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AdamState {
+    /// First moments of (t, ω).
+    pub m: [Vec3; 2],
+    /// Second moments of (t, ω).
+    pub v: [Vec3; 2],
+    /// Steps taken.
+    pub step: u32,
+}
+
+/// An instance's loss (SPEC §4, per instance) and its gradient with respect to (t, ω), from
+/// its keypoints' terms: `mean(desc) + free_weight · mean(free) + reg · (‖t‖ + ‖ω‖)`.
+pub fn instance_loss(terms: &[KeypointTerm], motion: &Motion, settings: &TrackSettings) -> (f32, [Vec3; 2]) {
+    let n = terms.len().max(1) as f32;
+    let (mut desc, mut free, mut gt, mut gw) = (0.0f32, 0.0f32, Vec3::ZERO, Vec3::ZERO);
+    for t in terms {
+        desc += t.desc;
+        free += t.free;
+        gt += t.grad_t;
+        gw += t.grad_omega;
+    }
+    let reg = settings.regularizer;
+    let (nt, nw) = (motion.t.length(), motion.omega.length());
+    let loss = desc / n + settings.free_weight * free / n + reg * (nt + nw);
+    let unit = |v: Vec3, len: f32| if len > 0.0 { v / len } else { Vec3::ZERO };
+    (loss, [gt / n + unit(motion.t, nt) * reg, gw / n + unit(motion.omega, nw) * reg])
+}
+
+/// One Adam step (PyTorch's form: bias-corrected moments, `eps` added to `√v̂`).
+pub fn adam_step(motion: &mut Motion, state: &mut AdamState, grad: [Vec3; 2], settings: &TrackSettings) {
+    state.step += 1;
+    let (b1, b2) = (settings.beta1, settings.beta2);
+    let c1 = 1.0 - b1.powf(state.step as f32);
+    let c2 = 1.0 - b2.powf(state.step as f32);
+    let params = [&mut motion.t, &mut motion.omega];
+    for (k, p) in params.into_iter().enumerate() {
+        state.m[k] = state.m[k] * b1 + grad[k] * (1.0 - b1);
+        state.v[k] = state.v[k] * b2 + grad[k] * grad[k] * (1.0 - b2);
+        let m_hat = state.m[k] / c1;
+        let v_hat = state.v[k] / c2;
+        *p -= m_hat * settings.learning_rate / (v_hat.map(f32::sqrt) + settings.epsilon);
+    }
+}
+
+/// The terms of every keypoint of `span` at `motion`, with the gradient chained to (t, ω).
+fn span_terms(
+    problem: &TrackProblem<'_>,
+    span: &InstanceSpan,
+    motion: &Motion,
+    views: &[ViewData],
+    maps: &[MapData],
+    params: &FieldParams,
+    out: &mut [KeypointTerm],
+) {
+    let c = problem.channels;
+    let begin = span.begin as usize;
+    out.par_iter_mut().enumerate().with_min_len(16).for_each_init(
+        || (Vec::with_capacity(4 * views.len()), Vec::with_capacity(c)),
+        |(taps, row), (j, term)| {
+            let k = begin + j;
+            let (x, jac) = apply_motion(motion, span.pivot, problem.points[k]);
+            let reference = &problem.references[k * c..(k + 1) * c];
+            *term = keypoint_term(x, reference, views, maps, params, problem.settings.free_weight, taps, row);
+            term.grad_t = term.grad_x;
+            term.grad_omega = jac.transpose() * term.grad_x;
+        },
+    );
+}
+
+/// The whole optimisation of SPEC §4 for every instance of `problem` (the shader's host loop:
+/// `iterations` × (terms, Adam step), the loss after the last step, and the terms at each
+/// instance's best motion, the one of lowest loss among all iterates).
+pub fn solve(problem: &TrackProblem<'_>, views: &[ViewData], maps: &[MapData], params: &FieldParams) -> TrackSolution {
+    let n = problem.spans.len();
+    let mut motions = problem.start.to_vec();
+    let mut best: Vec<(f32, Motion)> = vec![(f32::INFINITY, Motion::default()); n];
+    let mut states = vec![AdamState::default(); n];
+    let mut terms = vec![KeypointTerm::default(); problem.points.len()];
+    let iterations = problem.settings.iterations as usize;
+    let mut loss = vec![0.0f32; (iterations + 1) * n];
+    for (s, span) in problem.spans.iter().enumerate() {
+        let range = span.begin as usize..span.end as usize;
+        for it in 0..=iterations {
+            span_terms(problem, span, &motions[s], views, maps, params, &mut terms[range.clone()]);
+            let (l, grad) = instance_loss(&terms[range.clone()], &motions[s], &problem.settings);
+            loss[it * n + s] = l;
+            if it == 0 || l < best[s].0 {
+                best[s] = (l, motions[s]);
+            }
+            if it < iterations {
+                adam_step(&mut motions[s], &mut states[s], grad, &problem.settings);
+            }
+        }
+        motions[s] = best[s].1;
+        span_terms(problem, span, &motions[s], views, maps, params, &mut terms[range]);
+    }
+    TrackSolution { motions, terms, loss }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_matches_an_axis_rotation_and_its_jacobian_matches_differences() {
+        let phi = Vec3::new(0.0, 0.0, 0.5);
+        let y = Vec3::new(1.0, 0.0, 0.3);
+        let r = rotate(phi, y);
+        assert!((r - Vec3::new(0.5f32.cos(), 0.5f32.sin(), 0.3)).length() < 1e-6, "{r}");
+        for phi in [Vec3::ZERO, Vec3::new(0.01, -0.02, 0.03), Vec3::new(0.05, 0.06, -0.04), Vec3::new(0.4, -0.9, 1.3)] {
+            let j = rotate_jacobian(phi, y);
+            let h = 1e-3;
+            for k in 0..3 {
+                let mut e = Vec3::ZERO;
+                e[k] = h;
+                let fd = (rotate(phi + e, y) - rotate(phi - e, y)) / (2.0 * h);
+                assert!((fd - j.col(k)).length() < 2e-3, "phi {phi} axis {k}: fd {fd} vs {}", j.col(k));
+            }
+        }
+    }
+}
