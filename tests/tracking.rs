@@ -100,10 +100,10 @@ fn bundled_sequence_on_the_gpu_path() {
     check_bundled(&track_bundled(&mut field));
 }
 
-use d3fields::cpu::track::{apply_motion, instance_loss, keypoint_term};
+use d3fields::cpu::track::keypoint_term;
 use d3fields::cpu::CpuFrame;
 use d3fields::field::Normalization;
-use d3fields::tracking::{InstanceSpan, KeypointTerm, Motion, TrackSettings};
+use d3fields::tracking::{InstanceSpan, Motion, TrackSettings};
 use glam::Vec3;
 
 /// Finite-difference step (metres): small against a pixel's footprint (~1 cm here), large
@@ -181,4 +181,426 @@ fn keypoint_gradients_match_finite_differences() {
         checked > 100 && checked * 10 > total * 7,
         "most points are differentiable at this scale ({checked} of {total})"
     );
+}
+
+/// A frame of `spec` whose descriptor maps are smooth functions of the surface point each
+/// cell sees (like the bundled stand-ins), so the descriptor loss has a basin around the truth.
+fn smooth_frame(rng: &mut common::Rng, spec: common::SceneSpec, channels: usize) -> d3fields::Frame {
+    let frame = common::random_frame(rng, common::SceneSpec { features: None, ..spec });
+    let waves: Vec<(Vec3, f32)> =
+        (0..channels).map(|_| (rng.vec3(Vec3::splat(-25.0), Vec3::splat(25.0)), rng.range(0.0, 6.3))).collect();
+    let views = frame
+        .views()
+        .iter()
+        .map(|v| {
+            let mut v = v.clone();
+            let (w, h) = (v.camera.width() / 2, v.camera.height() / 2);
+            let mut data = Vec::with_capacity((w * h) as usize * channels);
+            for y in 0..h {
+                for x in 0..w {
+                    // The image pixel of this cell (corner-aligned), its depth, its surface point.
+                    let u = x as f32 * (v.camera.width() - 1) as f32 / (w - 1) as f32;
+                    let vv = y as f32 * (v.camera.height() - 1) as f32 / (h - 1) as f32;
+                    let d = v.depth.at(u.round() as i64, vv.round() as i64);
+                    let p = v.camera.back_project(glam::Vec2::new(u, vv), if d > 0.0 { d } else { 1.0 });
+                    data.extend(waves.iter().map(|&(k, phase)| (k.dot(p) + phase).sin()));
+                }
+            }
+            v.features = Some(d3fields::AttributeMap { width: w, height: h, channels, data });
+            v
+        })
+        .collect();
+    d3fields::Frame::new(views).unwrap()
+}
+
+/// The frame as seen after the whole world moved by `x ↦ R x + t`: the same images, each camera
+/// composed with the inverse motion.
+fn moved_world(frame: &d3fields::Frame, r: glam::Quat, t: Vec3) -> d3fields::Frame {
+    let views = frame
+        .views()
+        .iter()
+        .map(|v| {
+            let mut v = v.clone();
+            let m = v.camera.world_to_camera() * glam::Mat4::from_rotation_translation(r, t).inverse();
+            let rows = m.transpose().to_cols_array_2d().map(|row| row.map(f64::from));
+            v.camera = d3fields::Camera::new(v.camera.intrinsics(), rows, v.camera.width(), v.camera.height()).unwrap();
+            v
+        })
+        .collect();
+    d3fields::Frame::new(views).unwrap()
+}
+
+/// Surface points of `frame` seen by at least two views, with their descriptors.
+fn surface_keypoints(
+    field: &mut Field,
+    frame: &d3fields::Frame,
+    rng: &mut common::Rng,
+    n: usize,
+) -> (Vec<Vec3>, Vec<f32>) {
+    let view = &frame.views()[0];
+    let (w, h) = (view.camera.width() as usize, view.camera.height() as usize);
+    let mut points = Vec::new();
+    while points.len() < n {
+        let (u, v) = (w / 4 + rng.below(w / 2), h / 4 + rng.below(h / 2));
+        let d = view.depth.data[v * w + u];
+        if d.is_finite() && d > 0.0 {
+            let p = view.camera.back_project(glam::Vec2::new(u as f32, v as f32), d);
+            let out = field.query(&[p], d3fields::Outputs::GEOMETRY).unwrap();
+            if out.valid.unwrap()[0] && out.dist.unwrap()[0].abs() < 0.005 {
+                points.push(p);
+            }
+        }
+    }
+    let f = field.query(&points, d3fields::Outputs { features: true, ..Default::default() }).unwrap();
+    (points, f.features.unwrap())
+}
+
+#[test]
+fn a_known_rigid_motion_is_recovered() {
+    let mut rng = common::Rng::new(common::seed("a_known_rigid_motion_is_recovered"));
+    let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
+    let frame = smooth_frame(&mut rng, spec, 16);
+    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    field.upload(&frame).unwrap();
+    let (points, references) = surface_keypoints(&mut field, &frame, &mut rng, 100);
+    let (r, t) = (
+        glam::Quat::from_axis_angle(rng.vec3(Vec3::splat(-1.0), Vec3::ONE).normalize(), 0.08),
+        Vec3::new(0.012, -0.008, 0.004),
+    );
+    field.upload(&moved_world(&frame, r, t)).unwrap();
+    let pivot = points.iter().copied().sum::<Vec3>() / points.len() as f32;
+    let spans = [InstanceSpan { begin: 0, end: 100, pivot }];
+    let problem = d3fields::tracking::TrackProblem {
+        points: &points,
+        references: &references,
+        channels: 16,
+        spans: &spans,
+        start: &[Motion::default()],
+        settings: TrackSettings { iterations: 200, ..Default::default() },
+    };
+    let solution = field.track(&problem).unwrap();
+    let errs: Vec<f32> =
+        points.iter().zip(&solution.terms).map(|(&x, term)| (r * x + t - term.point).length()).collect();
+    let mean = errs.iter().sum::<f32>() / errs.len() as f32;
+    eprintln!(
+        "recovered motion {:?}; keypoint error mean {:.2} mm, worst {:.2} mm",
+        solution.motions[0],
+        mean * 1e3,
+        errs.iter().copied().fold(0.0, f32::max) * 1e3
+    );
+    assert!(mean < 0.002, "mean error {mean} m after a 1.5 cm, 4.6° motion");
+}
+
+#[test]
+fn an_object_that_leaves_is_flagged_lost_and_stays_put() {
+    let mut rng = common::Rng::new(common::seed("an_object_that_leaves_is_flagged_lost_and_stays_put"));
+    let spec = common::SceneSpec { views: 3, width: 120, height: 90, features: None, masks: false, color: false };
+    let frame = smooth_frame(&mut rng, spec, 16);
+    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    field.upload(&frame).unwrap();
+    let (points, descriptors) = surface_keypoints(&mut field, &frame, &mut rng, 50);
+    let kp = d3fields::keypoints::Keypoints { instance: 1, points: points.clone(), descriptors, channels: 16 };
+    let mut tracker = Tracker::new(&frame, vec![kp], TrackParams::default()).unwrap();
+    // Still there: held.
+    let step = tracker.step(&mut field, &frame).unwrap().remove(0);
+    assert!(!step.lost && step.held > 0.9, "a still object is held ({})", step.held);
+    // Gone: the surface left the workspace (no depth readings where it was, other content).
+    let views = frame
+        .views()
+        .iter()
+        .map(|v| {
+            let mut v = v.clone();
+            v.depth.data.iter_mut().for_each(|d| *d = 0.0);
+            v
+        })
+        .collect();
+    let gone = d3fields::Frame::new(views).unwrap();
+    let before = tracker.positions()[0].clone();
+    let step = tracker.step(&mut field, &gone).unwrap().remove(0);
+    assert!(step.lost, "an object that left is lost (held {})", step.held);
+    assert!(step.confidence.iter().all(|&c| c == 0.0));
+    assert_eq!(step.points, before, "a lost instance keeps last frame's keypoints");
+    // Its surface replaced by another (another frame's content under the same cameras): lost.
+    let other = smooth_frame(&mut common::Rng::new(rng.next_u64()), spec, 16);
+    let views = frame
+        .views()
+        .iter()
+        .zip(other.views())
+        .map(|(v, o)| d3fields::View {
+            camera: v.camera,
+            depth: v.depth.clone(),
+            features: o.features.clone(),
+            color: None,
+            mask: None,
+        })
+        .collect();
+    let step = tracker.step(&mut field, &d3fields::Frame::new(views).unwrap()).unwrap().remove(0);
+    assert!(step.lost, "different content is not the object (held {})", step.held);
+}
+
+#[test]
+fn tracking_input_errors_are_typed() {
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let frame = scene.frame(0).unwrap();
+    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    field.upload(&frame).unwrap();
+    let kp = d3fields::keypoints::Keypoints {
+        instance: 1,
+        points: vec![Vec3::new(0.0, 0.0, 0.05)],
+        descriptors: vec![0.0; 128],
+        channels: 128,
+    };
+    assert!(matches!(Tracker::new(&frame, vec![], TrackParams::default()), Err(d3fields::tracking::TrackError::Empty)));
+    let mut tracker = Tracker::new(&frame, vec![kp.clone()], TrackParams::default()).unwrap();
+    // A frame whose camera moved.
+    let moved = moved_world(&frame, glam::Quat::IDENTITY, Vec3::new(0.01, 0.0, 0.0));
+    let e = tracker.step(&mut field, &moved).unwrap_err();
+    assert!(matches!(e, d3fields::tracking::TrackError::CamerasChanged { view: 0 }), "{e}");
+    // A frame with fewer views.
+    let fewer = d3fields::Frame::new(frame.views()[..2].to_vec()).unwrap();
+    assert!(matches!(
+        tracker.step(&mut field, &fewer),
+        Err(d3fields::tracking::TrackError::ViewCount { expected: 4, got: 2 })
+    ));
+    // References of the wrong width, spans that do not cover, NaN points, bad settings.
+    let pts = [Vec3::ZERO, Vec3::X * 0.01];
+    let refs = vec![0.0f32; 2 * 128];
+    let spans = [InstanceSpan { begin: 0, end: 2, pivot: Vec3::ZERO }];
+    let ok = d3fields::tracking::TrackProblem {
+        points: &pts,
+        references: &refs,
+        channels: 128,
+        spans: &spans,
+        start: &[Motion::default()],
+        settings: TrackSettings::default(),
+    };
+    assert!(field.track(&ok).is_ok());
+    let short = [InstanceSpan { begin: 0, end: 1, pivot: Vec3::ZERO }];
+    let nan = [Vec3::NAN, Vec3::ZERO];
+    for (what, p) in [
+        ("width", d3fields::tracking::TrackProblem { channels: 64, references: &refs[..128], ..ok }),
+        ("spans", d3fields::tracking::TrackProblem { spans: &short, ..ok }),
+        ("start", d3fields::tracking::TrackProblem { start: &[], ..ok }),
+        ("nan", d3fields::tracking::TrackProblem { points: &nan, ..ok }),
+        (
+            "lr",
+            d3fields::tracking::TrackProblem {
+                settings: TrackSettings { learning_rate: -1.0, ..Default::default() },
+                ..ok
+            },
+        ),
+    ] {
+        let e = field.track(&p).unwrap_err();
+        eprintln!("{what}: {e}");
+    }
+    // No descriptors in the frame.
+    let bare =
+        d3fields::Frame::new(frame.views().iter().map(|v| d3fields::View { features: None, ..v.clone() }).collect())
+            .unwrap();
+    field.upload(&bare).unwrap();
+    assert!(matches!(field.track(&ok), Err(d3fields::FieldError::NoFeatures)));
+}
+
+/// Keypoint terms on the GPU against the CPU twin: both evaluate the same float32 expressions;
+/// they differ by the device's `exp`/`sin`/`cos` (a few ulp), FMA contraction and the order of
+/// the channel sums (a tree of 64 partial sums against a running sum), so values built from
+/// ≤ 16 taps and ≤ 384 channels agree to ~1e-5 relative. Gradients divide by ‖f − f⁰‖ and
+/// carry 1/z² factors: 1e-3 relative, 1e-4 absolute.
+const TERM_REL: f32 = 1e-3;
+const TERM_ABS: f32 = 1e-4;
+/// Keypoints within this many pixels of a rounding edge (or metres of a visibility edge) may
+/// be classified differently by two correct implementations.
+const PIXEL_MARGIN: f32 = 1e-4;
+const METRIC_MARGIN: f32 = 1e-6;
+
+#[test]
+fn gpu_terms_and_optimisation_match_the_cpu_twin() {
+    let Some(gpu) = common::gpu_backend() else { return };
+    let mut rng = common::Rng::new(common::seed("gpu_terms_and_optimisation_match_the_cpu_twin"));
+    let mut gpu = Field::with_backend(Box::new(gpu), FieldParams::default()).unwrap();
+    let mut cpu = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    // views, image, map (w, h, C), keypoints
+    let cases = [(4, (96, 72), (48, 36, 128), 3000), (3, (64, 48), (7, 5, 17), 700), (1, (40, 30), (40, 30, 384), 300)];
+    for (case, &(views, (w, h), (fw, fh, c), n)) in cases.iter().enumerate() {
+        for f16 in [false, true] {
+            let spec = common::SceneSpec {
+                views,
+                width: w,
+                height: h,
+                features: Some((fw, fh, c)),
+                masks: false,
+                color: false,
+            };
+            let mut frame = common::random_frame(&mut rng, spec);
+            if f16 {
+                // Both sides read the same float16-rounded values.
+                let views = frame
+                    .views()
+                    .iter()
+                    .map(|v| {
+                        let mut v = v.clone();
+                        let f = v.features.as_mut().unwrap();
+                        f.data.iter_mut().for_each(|x| *x = half::f16::from_f32(*x).to_f32());
+                        v
+                    })
+                    .collect();
+                frame = d3fields::Frame::new(views).unwrap();
+            }
+            let params = FieldParams {
+                mu: rng.range(0.01, 0.03),
+                normalization: if rng.below(2) == 0 { Normalization::Visible } else { Normalization::Weighted },
+                store_f16: f16,
+                ..Default::default()
+            };
+            gpu.set_params(params).unwrap();
+            cpu.set_params(params).unwrap();
+            gpu.upload(&frame).unwrap();
+            cpu.upload(&frame).unwrap();
+            let points = common::random_points(&mut rng, &frame, n);
+            let references: Vec<f32> = (0..n * c).map(|_| rng.range(-1.0, 1.0)).collect();
+            // Three instances with random non-zero start motions and pivots.
+            let cuts = [0, n / 5, n / 2, n];
+            let spans: Vec<InstanceSpan> = cuts
+                .windows(2)
+                .map(|w| InstanceSpan {
+                    begin: w[0] as u32,
+                    end: w[1] as u32,
+                    pivot: rng.vec3(Vec3::splat(-0.1), Vec3::splat(0.1)),
+                })
+                .collect();
+            let start: Vec<Motion> = (0..3)
+                .map(|_| Motion {
+                    t: rng.vec3(Vec3::splat(-0.01), Vec3::splat(0.01)),
+                    omega: rng.vec3(Vec3::splat(-0.2), Vec3::splat(0.2)),
+                })
+                .collect();
+            let problem = d3fields::tracking::TrackProblem {
+                points: &points,
+                references: &references,
+                channels: c,
+                spans: &spans,
+                start: &start,
+                settings: TrackSettings { iterations: 0, ..Default::default() },
+            };
+            let (g, w) = (gpu.track(&problem).unwrap(), cpu.track(&problem).unwrap());
+            let cpu_frame = CpuFrame::new(&frame, None);
+            let mut ambiguous = 0;
+            let what = format!("case {case} (f16 {f16}, {:?})", params.normalization);
+            for (k, (a, b)) in g.terms.iter().zip(&w.terms).enumerate() {
+                if d3fields::cpu::fuse::near_discontinuity(
+                    b.point,
+                    &cpu_frame.views,
+                    &params,
+                    PIXEL_MARGIN,
+                    METRIC_MARGIN,
+                ) {
+                    ambiguous += 1;
+                    continue;
+                }
+                let close = |x: f32, y: f32| (x - y).abs() <= TERM_ABS + TERM_REL * y.abs();
+                let close3 = |x: Vec3, y: Vec3| (x - y).length() <= TERM_ABS + TERM_REL * y.length();
+                assert!(
+                    close3(a.point, b.point)
+                        && close(a.desc, b.desc)
+                        && close(a.free, b.free)
+                        && close(a.cosine, b.cosine)
+                        && a.views == b.views
+                        && close3(a.grad_t, b.grad_t)
+                        && close3(a.grad_omega, b.grad_omega),
+                    "{what}: keypoint {k}: gpu {a:?} vs cpu {b:?}"
+                );
+            }
+            assert!(ambiguous * 100 <= n, "{what}: {ambiguous} of {n} keypoints ambiguous");
+            for (a, b) in g.loss.iter().zip(&w.loss) {
+                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{what}: loss {a} vs {b}");
+            }
+        }
+    }
+}
+
+/// Motions after an Adam step: a step moves by ~lr, so a wrong moment, bias correction or
+/// sign shows as ~1e-2; float differences in the gradients move it by ~1e-6. (Later steps
+/// are not compared: Adam divides by √v̂, so a component whose gradient changes sign between
+/// steps, or a landscape with depth-pixel jumps, amplifies float noise into whole steps.)
+const MOTION_TOLERANCE: f32 = 1e-4;
+
+#[test]
+fn gpu_optimisation_matches_the_cpu_twin() {
+    let Some(gpu) = common::gpu_backend() else { return };
+    let mut rng = common::Rng::new(common::seed("gpu_optimisation_matches_the_cpu_twin"));
+    let mut gpu = Field::with_backend(Box::new(gpu), FieldParams::default()).unwrap();
+    let mut cpu = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
+    let frame = smooth_frame(&mut rng, spec, 24);
+    cpu.upload(&frame).unwrap();
+    let (points, references) = surface_keypoints(&mut cpu, &frame, &mut rng, 200);
+    let moved = moved_world(&frame, glam::Quat::from_rotation_z(0.05), Vec3::new(0.01, 0.005, 0.0));
+    cpu.upload(&moved).unwrap();
+    gpu.upload(&moved).unwrap();
+    let spans = [
+        InstanceSpan { begin: 0, end: 120, pivot: points[0] },
+        InstanceSpan { begin: 120, end: 200, pivot: Vec3::ZERO },
+    ];
+    let start = [Motion::default(); 2];
+    let problem = d3fields::tracking::TrackProblem {
+        points: &points,
+        references: &references,
+        channels: 24,
+        spans: &spans,
+        start: &start,
+        settings: TrackSettings { iterations: 1, ..Default::default() },
+    };
+    let (g, w) = (gpu.track(&problem).unwrap(), cpu.track(&problem).unwrap());
+    let n = spans.len();
+    // Adam's first step is lr·sign(g) per component: a component within float noise of zero
+    // may step either way on two correct implementations. Such instances are not compared.
+    let at_start = cpu
+        .track(&d3fields::tracking::TrackProblem {
+            settings: TrackSettings { iterations: 0, ..problem.settings },
+            ..problem
+        })
+        .unwrap();
+    let decisive: Vec<bool> = spans
+        .iter()
+        .zip(&start)
+        .map(|(span, m)| {
+            let (_, [gt, gw]) = d3fields::cpu::track::instance_loss(
+                &at_start.terms[span.begin as usize..span.end as usize],
+                m,
+                &problem.settings,
+            );
+            let all = [gt.to_array(), gw.to_array()].concat();
+            let largest = all.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+            all.iter().all(|v| v.abs() > 1e-3 * largest)
+        })
+        .collect();
+    assert!(decisive.iter().any(|&d| d), "some instance has a decisive gradient");
+    for (s, (a, b)) in g.motions.iter().zip(&w.motions).enumerate() {
+        if !decisive[s] {
+            continue;
+        }
+        // Each side returns its lowest-loss iterate; a near tie may pick different ones.
+        let best = |loss: &[f32]| (0..=1).min_by(|&i, &j| loss[i * n + s].total_cmp(&loss[j * n + s])).unwrap();
+        let (bg, bc) = (best(&g.loss), best(&w.loss));
+        if bg != bc {
+            let (x, y) = (w.loss[bg * n + s], w.loss[bc * n + s]);
+            assert!(
+                (x - y).abs() <= 1e-3 * (1.0 + y.abs()),
+                "instance {s}: best iterates {bg} vs {bc} are no tie ({x} vs {y})"
+            );
+            continue;
+        }
+        assert!(
+            (a.t - b.t).length() < MOTION_TOLERANCE && (a.omega - b.omega).length() < MOTION_TOLERANCE,
+            "motion {a:?} vs {b:?}"
+        );
+    }
+    for (i, (a, b)) in g.loss.iter().zip(&w.loss).enumerate() {
+        if !decisive[i % n] {
+            continue;
+        }
+        // After the step, one of the ~100 keypoints landing within float noise of a depth
+        // pixel edge on one side only moves the mean by up to ~0.5 %.
+        assert!((a - b).abs() <= 1e-2 * (1.0 + b.abs()), "loss {i}: {a} vs {b}");
+    }
 }
