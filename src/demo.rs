@@ -74,6 +74,9 @@ pub struct DemoReport {
     pub surface_time: Duration,
     /// Files written.
     pub files: Vec<PathBuf>,
+    /// Keypoint tracking over the scene's frames, one line per frame and instance (with the
+    /// error against `truth.json` when the scene has one).
+    pub tracking: Vec<String>,
 }
 
 impl std::fmt::Display for DemoReport {
@@ -108,6 +111,9 @@ impl std::fmt::Display for DemoReport {
                 ms(self.association),
                 self.instances.join(", ")
             )?;
+        }
+        for line in &self.tracking {
+            writeln!(f, "tracking  {line}")?;
         }
         writeln!(f, "times     load {:.1} ms, upload {:.1} ms", ms(self.load), ms(self.upload))?;
         for file in &self.files {
@@ -216,7 +222,13 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         let v = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
         render(&mut files, "mesh_pca", &pca_colors(&v.features.expect("asked"), 3))?;
     }
+    let tracking = if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
+        track_sequence(&scene, &mut field, &options.out.join("tracking"), &mut files)?
+    } else {
+        Vec::new()
+    };
     Ok(DemoReport {
+        tracking,
         backend: field.describe(),
         note: field.note().map(str::to_string),
         views: frame.views().len(),
@@ -235,6 +247,70 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         surface_time,
         files,
     })
+}
+
+/// Tracks every instance over all frames (SPEC §4), writes the results under `dir`, and
+/// reports per frame and instance the held fraction and, against `truth.json`, the keypoint
+/// error (true pose change applied to the first frame's keypoints).
+fn track_sequence(
+    scene: &Scene,
+    field: &mut Field,
+    dir: &Path,
+    files: &mut Vec<PathBuf>,
+) -> Result<Vec<String>, DemoError> {
+    let all = scene.frames();
+    let options = crate::sequence::SequenceOptions {
+        frames: (all[0], all[all.len() - 1]),
+        instances: Vec::new(),
+        keypoints: crate::keypoints::KeypointParams::default(),
+        source: crate::keypoints::CandidateSource::Cloud,
+        track: crate::tracking::TrackParams::default(),
+    };
+    let seq = crate::sequence::track(scene, field, &options)?;
+    files.extend(crate::sequence::write(scene, &seq, dir)?);
+    let truth = crate::scene::truth::Truth::load(scene.root())?;
+    let mut lines = vec![format!(
+        "{} instances × {} keypoints, initialised in {:.1} ms; per frame {:?} ms",
+        seq.instances.len(),
+        options.keypoints.count,
+        seq.init_time.as_secs_f64() * 1e3,
+        seq.frame_times.iter().map(|t| (t.as_secs_f64() * 1e4).round() / 10.0).collect::<Vec<_>>()
+    )];
+    for (f, &t) in seq.frames.iter().enumerate().skip(1) {
+        for inst in &seq.instances {
+            let step = &inst.steps[f];
+            let mut line = format!(
+                "frame {t} {} {}: held {:.2}{}",
+                inst.id,
+                inst.label,
+                step.held,
+                if step.lost { " LOST" } else { "" }
+            );
+            if let Some(truth) = &truth {
+                if let Some(o) = truth.object_of(seq.frames[0], &inst.views) {
+                    let (p0, pt) = (truth.poses[seq.frames[0]][o], truth.poses[t][o]);
+                    let errs: Vec<f32> = inst
+                        .keypoints
+                        .points
+                        .iter()
+                        .zip(&step.points)
+                        .map(|(&x0, &x)| (p0.carry(&pt, x0) - x).length())
+                        .collect();
+                    let mean = errs.iter().sum::<f32>() / errs.len() as f32;
+                    let worst = errs.iter().copied().fold(0.0, f32::max);
+                    let moved = (pt.position - p0.position).length();
+                    line.push_str(&format!(
+                        ", moved {:.1} mm, keypoint error vs truth mean {:.2} mm, worst {:.2} mm",
+                        moved * 1e3,
+                        mean * 1e3,
+                        worst * 1e3
+                    ));
+                }
+            }
+            lines.push(line);
+        }
+    }
+    Ok(lines)
 }
 
 /// Min-max normalises each of the first three components over all rows into RGB bytes.

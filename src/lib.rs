@@ -40,6 +40,7 @@ pub mod keypoints;
 pub mod mesh;
 pub mod output;
 pub mod scene;
+pub mod sequence;
 pub mod synthetic;
 pub mod tracking;
 

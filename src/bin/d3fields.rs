@@ -12,8 +12,11 @@ use d3fields::correspond::{self, Source};
 use d3fields::demo::{self, DemoOptions};
 use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, Projection, VoxelGrid};
 use d3fields::gpu::adapter;
+use d3fields::keypoints::{CandidateSource, KeypointParams};
 use d3fields::mesh::{self, ColorMode};
 use d3fields::scene::npy::NpyArray;
+use d3fields::sequence::{self, SequenceOptions};
+use d3fields::tracking::{Pivot, TrackParams};
 use d3fields::{output, Scene, SceneError};
 
 #[derive(Parser)]
@@ -67,6 +70,40 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         frame: usize,
         /// Output folder: instances.json and camera_{i}.png.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Track keypoints of instances over frames (initialised on the first): writes
+    /// keypoints.json and, per frame, each camera image with the keypoints drawn.
+    Track {
+        /// The scene folder.
+        scene: PathBuf,
+        /// Frames A..B (inclusive; default: all).
+        #[arg(long)]
+        frames: Option<String>,
+        /// Comma-separated labels or consistent ids (default: every instance).
+        #[arg(long)]
+        instances: Option<String>,
+        /// Keypoints per instance (fewer when an instance has fewer candidates).
+        #[arg(long, default_value_t = 100)]
+        keypoints: usize,
+        /// Candidates from: cloud (the instance's back-projected masked depth) or grid (the
+        /// workspace at --step, coarse to fine).
+        #[arg(long, default_value = "cloud")]
+        candidates: String,
+        /// Fine grid step for --candidates grid (metres).
+        #[arg(long, default_value_t = 0.001)]
+        step: f32,
+        /// Adam iterations per frame.
+        #[arg(long, default_value_t = 100)]
+        iterations: u32,
+        /// Rotate about: centroid or origin.
+        #[arg(long, default_value = "centroid")]
+        pivot: String,
+        /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
+        #[arg(long)]
+        backend: Option<BackendChoice>,
+        /// Output folder.
         #[arg(long)]
         out: PathBuf,
     },
@@ -442,6 +479,78 @@ fn run(cli: Cli) -> AnyResult<()> {
             for i in &a.instances {
                 println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
             }
+            Ok(())
+        }
+        Command::Track { scene, frames, instances, keypoints, candidates, step, iterations, pivot, backend, out } => {
+            let scene = Scene::open(&scene)?;
+            let all = scene.frames();
+            let frames = match frames {
+                Some(f) => sequence::parse_frames(&f)?,
+                None => (all.first().copied().unwrap_or(0), all.last().copied().unwrap_or(0)),
+            };
+            let source = match candidates.as_str() {
+                "cloud" => CandidateSource::Cloud,
+                "grid" => {
+                    let w = scene.config().workspace.ok_or("--candidates grid needs a workspace in scene.json")?;
+                    CandidateSource::Grid { lower: w.min, upper: w.max }
+                }
+                other => return Err(format!("unknown --candidates '{other}' (expected cloud or grid)").into()),
+            };
+            let pivot = match pivot.as_str() {
+                "centroid" => Pivot::Centroid,
+                "origin" => Pivot::Origin,
+                other => return Err(format!("unknown --pivot '{other}' (expected centroid or origin)").into()),
+            };
+            if keypoints == 0 {
+                return Err("--keypoints must be at least 1".into());
+            }
+            let mut track = TrackParams { pivot, ..Default::default() };
+            track.settings.iterations = iterations;
+            let options = SequenceOptions {
+                frames,
+                instances: instances
+                    .map(|s| s.split(',').map(|x| x.trim().to_string()).filter(|x| !x.is_empty()).collect())
+                    .unwrap_or_default(),
+                keypoints: KeypointParams { count: keypoints, step, ..Default::default() },
+                source,
+                track,
+            };
+            let params =
+                FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
+            let mut field = Field::new(backend_choice(backend)?, params)?;
+            if let Some(note) = field.note() {
+                eprintln!("warning: {note}");
+            }
+            let seq = sequence::track(&scene, &mut field, &options)?;
+            for i in &seq.instances {
+                if i.keypoints.points.len() < keypoints {
+                    eprintln!(
+                        "warning: instance {} ({}) has {} candidates: tracking that many keypoints",
+                        i.id,
+                        i.label,
+                        i.keypoints.points.len()
+                    );
+                }
+            }
+            let files = sequence::write(&scene, &seq, &out)?;
+            println!("backend {}; initialised in {:.1} ms", field.describe(), seq.init_time.as_secs_f64() * 1e3);
+            for (f, t) in seq.frames.iter().enumerate() {
+                let time = if f == 0 {
+                    String::new()
+                } else {
+                    format!(" in {:.1} ms", seq.frame_times[f - 1].as_secs_f64() * 1e3)
+                };
+                let states: Vec<String> = seq
+                    .instances
+                    .iter()
+                    .map(|i| {
+                        let s = &i.steps[f];
+                        format!("{} {}: held {:.2}{}", i.id, i.label, s.held, if s.lost { " LOST" } else { "" })
+                    })
+                    .collect();
+                println!("frame {t}{time}: {}", states.join("; "));
+            }
+            println!("wrote {} files to {}", files.len(), out.display());
             Ok(())
         }
         Command::Mesh { scene, surface, color, pca, out, timings } => {
