@@ -1,5 +1,7 @@
-//! Farthest point sampling of 10⁵ candidates to 100 and to 4096 points: the CPU twin and the
-//! one-dispatch GPU kernel on whatever adapter exists. `D3F_BENCH_GPU=0` skips the GPU.
+//! Farthest point sampling of 10⁵ candidates to 100 and to 4096 points, and one tracking frame
+//! of the bundled scene (3 instances × 100 keypoints × 100 Adam iterations, frame 0 → 1:
+//! upload and optimisation): the CPU twins and the GPU kernels on whatever adapter exists.
+//! `D3F_BENCH_GPU=0` skips the GPU.
 #![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
@@ -33,5 +35,39 @@ fn bench_fps(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_fps);
+fn bench_tracking(c: &mut Criterion) {
+    use d3fields::association::{associate, query_labels, AssociationParams};
+    use d3fields::field::{Field, FieldParams};
+    use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
+    use d3fields::tracking::{TrackParams, Tracker};
+    let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
+    let frame0 = scene.frame(0).expect("frame 0");
+    let ws = scene.config().workspace.expect("workspace");
+    let a =
+        associate(&frame0, &query_labels(&scene, &frame0), &AssociationParams { workspace: ws, ..Default::default() })
+            .expect("association");
+    let frame0 = a.apply(&frame0);
+    let frame1 = scene.frame(1).expect("frame 1");
+    let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
+    let mut fields = vec![("cpu", Field::new(d3fields::BackendChoice::Cpu, FieldParams::default()).expect("cpu"))];
+    if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
+        if let Ok(g) = GpuBackend::new(AdapterPreference::Any) {
+            fields.push(("gpu", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+        }
+    }
+    let mut group = c.benchmark_group("track_frame");
+    group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
+    for (name, field) in &mut fields {
+        field.upload(&frame0).expect("upload");
+        let kps = initialize_instances(field, &frame0, CandidateSource::Cloud, &ids, &KeypointParams::default())
+            .expect("keypoints");
+        let tracker = Tracker::new(&frame0, kps, TrackParams::default()).expect("tracker");
+        group.bench_function(BenchmarkId::new(*name, "3x100x100"), |b| {
+            b.iter(|| tracker.clone().step(field, &frame1).expect("step"))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_fps, bench_tracking);
 criterion_main!(benches);

@@ -269,3 +269,61 @@ fn bad_input_exits_nonzero_naming_the_file() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such/scene"));
 }
+
+/// Runs a command that must fail; returns its stderr.
+fn run_fail(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(!out.status.success(), "{cmd:?} should have failed");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn track_writes_keypoints_and_images_and_rejects_bad_input() {
+    let dir = TempDir::new("cli-track");
+    let out = dir.path().join("track");
+    let stdout = run_ok(
+        d3fields()
+            .arg("track")
+            .arg(bundled_scene())
+            .args(["--frames", "0..2", "--instances", "mug", "--keypoints", "40", "--backend", "cpu", "--out"])
+            .arg(&out),
+    );
+    assert!(stdout.contains("frame 2"), "{stdout}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("keypoints.json")).unwrap()).unwrap();
+    let instances = json["instances"].as_array().unwrap();
+    assert_eq!(instances.len(), 2, "both mugs");
+    for i in instances {
+        assert_eq!(i["label"], "mug");
+        let frames = i["frames"].as_array().unwrap();
+        assert_eq!(frames.len(), 3);
+        assert!(frames.iter().all(|f| f.as_array().unwrap().len() == 40));
+        assert_eq!(i["confidence"].as_array().unwrap().len(), 3);
+    }
+    for t in 0..3 {
+        for c in 0..4 {
+            assert!(out.join(format!("frame_{t}_camera_{c}.png")).exists());
+        }
+    }
+    for (args, says) in [
+        (vec!["--frames", "0..9"], "not in the scene"),
+        (vec!["--instances", "teapot"], "no instance 'teapot'"),
+        (vec!["--keypoints", "0"], "at least 1"),
+        (vec!["--pivot", "elbow"], "unknown --pivot"),
+    ] {
+        let stderr =
+            run_fail(d3fields().arg("track").arg(bundled_scene()).args(&args).arg("--out").arg(dir.path().join("bad")));
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+    }
+    // More keypoints than candidates: a stated clamp.
+    let out2 = dir.path().join("many");
+    let o = d3fields()
+        .arg("track")
+        .arg(bundled_scene())
+        .args(["--frames", "0..1", "--instances", "duck", "--keypoints", "100000", "--backend", "cpu", "--out"])
+        .arg(&out2)
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("candidates: tracking that many keypoints"));
+}
