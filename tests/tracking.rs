@@ -100,7 +100,7 @@ fn bundled_sequence_on_the_gpu_path() {
     check_bundled(&track_bundled(&mut field));
 }
 
-use d3fields::cpu::track::keypoint_term;
+use d3fields::cpu::track::{keypoint_term, TermScratch};
 use d3fields::cpu::CpuFrame;
 use d3fields::field::Normalization;
 use d3fields::tracking::{InstanceSpan, Motion, TrackSettings};
@@ -138,16 +138,12 @@ fn keypoint_gradients_match_finite_differences() {
         let points = common::random_points(&mut rng, &frame, 400);
         for x in points {
             let reference: Vec<f32> = (0..8).map(|_| rng.range(-1.0, 1.0)).collect();
-            let (mut taps, mut row) = (Vec::new(), Vec::new());
-            let mut eval =
-                |x: Vec3| keypoint_term(x, &reference, &cpu.views, maps, &params, 100.0, &mut taps, &mut row);
-            let t = eval(x);
+            let t = keypoint_term(x, &reference, &cpu.views, maps, &params, 100.0, &mut TermScratch::default());
             if t.views == 0 {
                 continue;
             }
             let loss = |p: Vec3| {
-                let u =
-                    keypoint_term(p, &reference, &cpu.views, maps, &params, 100.0, &mut Vec::new(), &mut Vec::new());
+                let u = keypoint_term(p, &reference, &cpu.views, maps, &params, 100.0, &mut TermScratch::default());
                 u.desc + 100.0 * u.free
             };
             // Where the loss is not differentiable within reach of the step (a depth pixel
@@ -155,7 +151,7 @@ fn keypoint_gradients_match_finite_differences() {
             // disagree: such points are skipped, and must be a minority.
             // (A kink, e.g. |r| = mu or a bilinear cell edge, shows as one-sided differences
             // that disagree.)
-            let (fd, fine) = (fd_grad(&loss, x, FD_STEP), fd_grad(&loss, x, FD_STEP / 4.0));
+            let (fd, fine) = (fd_grad(loss, x, FD_STEP), fd_grad(loss, x, FD_STEP / 4.0));
             let l0 = loss(x);
             let one_sided = |s: f32| {
                 let h = s * FD_STEP / 4.0;

@@ -79,6 +79,13 @@ pub fn apply_motion(motion: &Motion, pivot: Vec3, x: Vec3) -> (Vec3, Mat3) {
     (rotate(-motion.omega, y) + pivot + motion.t, rotate_jacobian(-motion.omega, y) * -1.0)
 }
 
+/// Buffers [`keypoint_term`] reuses between calls.
+#[derive(Debug, Clone, Default)]
+pub struct TermScratch {
+    taps: Vec<Tap>,
+    row: Vec<f32>,
+}
+
 /// One bilinear tap of a keypoint: a cell of one view's map, its weight (view coefficient
 /// times bilinear weight) and the weight's gradient with respect to the point.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -204,7 +211,7 @@ pub fn tap_geometry(
 
 /// The tracking terms of one keypoint at its moved position `x` (SPEC §4): the descriptor
 /// distance `‖f(x) − f⁰‖`, the free-space term `max(valid · d(x), 0)`, and the gradient of
-/// `desc + free_weight · free` with respect to `x`. `taps` and `row` are scratch.
+/// `desc + free_weight · free` with respect to `x`.
 ///
 /// An unseen point's fused descriptor is zero (SPEC §2), so its descriptor term is `‖f⁰‖`, with
 /// no gradient. (SPEC §4 writes `valid · ‖f − f⁰‖`, which makes an unseen keypoint free: pushing
@@ -217,9 +224,9 @@ pub fn keypoint_term(
     maps: &[MapData],
     params: &FieldParams,
     free_weight: f32,
-    taps: &mut Vec<Tap>,
-    row: &mut Vec<f32>,
+    scratch: &mut TermScratch,
 ) -> KeypointTerm {
+    let TermScratch { taps, row } = scratch;
     let geo = tap_geometry(x, views, maps, params, taps);
     let c = reference.len();
     row.clear();
@@ -322,17 +329,14 @@ fn span_terms(
 ) {
     let c = problem.channels;
     let begin = span.begin as usize;
-    out.par_iter_mut().enumerate().with_min_len(16).for_each_init(
-        || (Vec::with_capacity(4 * views.len()), Vec::with_capacity(c)),
-        |(taps, row), (j, term)| {
-            let k = begin + j;
-            let (x, jac) = apply_motion(motion, span.pivot, problem.points[k]);
-            let reference = &problem.references[k * c..(k + 1) * c];
-            *term = keypoint_term(x, reference, views, maps, params, problem.settings.free_weight, taps, row);
-            term.grad_t = term.grad_x;
-            term.grad_omega = jac.transpose() * term.grad_x;
-        },
-    );
+    out.par_iter_mut().enumerate().with_min_len(16).for_each_init(TermScratch::default, |scratch, (j, term)| {
+        let k = begin + j;
+        let (x, jac) = apply_motion(motion, span.pivot, problem.points[k]);
+        let reference = &problem.references[k * c..(k + 1) * c];
+        *term = keypoint_term(x, reference, views, maps, params, problem.settings.free_weight, scratch);
+        term.grad_t = term.grad_x;
+        term.grad_omega = jac.transpose() * term.grad_x;
+    });
 }
 
 /// The whole optimisation of SPEC §4 for every instance of `problem` (the shader's host loop:
