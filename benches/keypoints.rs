@@ -36,16 +36,13 @@ fn bench_fps(c: &mut Criterion) {
 }
 
 fn bench_tracking(c: &mut Criterion) {
-    use d3fields::association::{associate, query_labels, AssociationParams};
+    use d3fields::association::associate_in_scene;
     use d3fields::field::{Field, FieldParams};
     use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
     use d3fields::tracking::{TrackParams, Tracker};
     let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
     let frame0 = scene.frame(0).expect("frame 0");
-    let ws = scene.config().workspace.expect("workspace");
-    let a =
-        associate(&frame0, &query_labels(&scene, &frame0), &AssociationParams { workspace: ws, ..Default::default() })
-            .expect("association");
+    let a = associate_in_scene(&scene, &frame0).expect("association");
     let frame0 = a.apply(&frame0);
     let frame1 = scene.frame(1).expect("frame 1");
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();

@@ -1,4 +1,5 @@
-// Shared helpers for every kernel: the camera model and pixel conventions of SPEC §1–2.
+// Shared helpers for every kernel: the camera model and pixel conventions of SPEC §1–2, and
+// the layout of a pair-packed map.
 // The build script prepends this file to each kernel; its CPU twin is `src/cpu/common.rs`.
 
 // One camera. Host mirror: `gpu::layout::GpuCamera` (must match field for field).
@@ -11,6 +12,15 @@ struct Camera {
     intrinsics: vec4<f32>,
     // Image width, image height, offset of this view's depth in the depth buffer, unused.
     size: vec4<u32>,
+}
+
+// One view's map in a pair-packed attribute buffer. Host mirror: `gpu::layout::MapMeta`.
+struct MapMeta {
+    width: u32,
+    height: u32,
+    // Offset of the map's first pair in the attribute buffer.
+    offset: u32,
+    _pad0: u32,
 }
 
 // A point with camera depth at or below this is not observed (SPEC §1).

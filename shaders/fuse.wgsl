@@ -41,15 +41,6 @@ struct AttributeParams {
     _pad0: u32,
 }
 
-// One view's map in an attribute buffer. Host mirror: `gpu::layout::MapMeta`.
-struct MapMeta {
-    width: u32,
-    height: u32,
-    // Offset of the map's first pair in the attribute buffer.
-    offset: u32,
-    _pad0: u32,
-}
-
 @group(0) @binding(0) var<uniform> gparams: GeometryParams;
 @group(0) @binding(1) var<storage, read> cameras: array<Camera>;
 @group(0) @binding(2) var<storage, read> depth: array<f32>;

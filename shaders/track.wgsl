@@ -94,14 +94,6 @@ struct Term {
 @group(0) @binding(11) var<storage, read_write> terms: array<Term>;
 @group(0) @binding(12) var<storage, read_write> losses: array<f32>;
 
-// One view's map in the map buffer (as in fuse.wgsl).
-struct MapMeta {
-    width: u32,
-    height: u32,
-    offset: u32,
-    _pad0: u32,
-}
-
 fn load_pair(i: u32) -> vec2<f32> {
     if params.f16_maps != 0u {
         return unpack2x16float(maps_f16[i]);
@@ -176,6 +168,33 @@ struct Geometry {
     views: f32,
 }
 
+// What view i reads for x when it sees it (the CPU twin's `fuse::reading`): camera point,
+// pixel, r = d − z, and whether the view sees x at all.
+struct Reading {
+    p: vec3<f32>,
+    uv: vec2<f32>,
+    r: f32,
+    seen: bool,
+}
+
+fn reading(cam: Camera, x: vec3<f32>) -> Reading {
+    var out: Reading;
+    out.p = to_camera(cam, x);
+    out.seen = false;
+    if out.p.z <= MIN_DEPTH {
+        return out;
+    }
+    out.uv = to_pixel(cam, out.p);
+    let idx = nearest_index(out.uv, cam.size.x, cam.size.y);
+    var d = 0.0;
+    if idx >= 0 {
+        d = depth[cam.size.z + u32(idx)];
+    }
+    out.r = d - out.p.z;
+    out.seen = d > 0.0 && out.r > -params.mu;
+    return out;
+}
+
 // Thread 0: moves keypoint k and fills the tap table (the CPU twin's `apply_motion` then
 // `tap_geometry`, in the same order).
 fn keypoint_geometry(k: u32) -> Geometry {
@@ -198,19 +217,11 @@ fn keypoint_geometry(k: u32) -> Geometry {
     // First pass: sums over the views that see x'.
     for (var i = 0u; i < params.n_views; i++) {
         let cam = cameras[i];
-        let p = to_camera(cam, g.x);
-        if p.z <= MIN_DEPTH {
+        let rd = reading(cam, g.x);
+        if !rd.seen {
             continue;
         }
-        let idx = nearest_index(to_pixel(cam, p), cam.size.x, cam.size.y);
-        var d = 0.0;
-        if idx >= 0 {
-            d = depth[cam.size.z + u32(idx)];
-        }
-        let r = d - p.z;
-        if !(d > 0.0 && r > -mu) {
-            continue;
-        }
+        let r = rd.r;
         let dz = cam.row2.xyz;
         let w = exp(min(mu - abs(r), 0.0) / mu);
         sum_v += 1.0;
@@ -238,20 +249,13 @@ fn keypoint_geometry(k: u32) -> Geometry {
     var n = 0u;
     for (var i = 0u; i < params.n_views; i++) {
         let cam = cameras[i];
-        let p = to_camera(cam, g.x);
-        if p.z <= MIN_DEPTH {
+        let rd = reading(cam, g.x);
+        if !rd.seen {
             continue;
         }
-        let uv = to_pixel(cam, p);
-        let idx = nearest_index(uv, cam.size.x, cam.size.y);
-        var d = 0.0;
-        if idx >= 0 {
-            d = depth[cam.size.z + u32(idx)];
-        }
-        let r = d - p.z;
-        if !(d > 0.0 && r > -mu) {
-            continue;
-        }
+        let p = rd.p;
+        let uv = rd.uv;
+        let r = rd.r;
         let dz = cam.row2.xyz;
         let w = exp(min(mu - abs(r), 0.0) / mu);
         var dw = vec3<f32>(0.0);

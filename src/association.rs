@@ -49,7 +49,7 @@ impl Default for AssociationParams {
             min_voxels: 10,
             min_views: 1,
             background_labels: vec!["table".into()],
-            workspace: Workspace { min: Vec3::new(-0.35, -0.35, -0.02), max: Vec3::new(0.35, 0.35, 0.25) },
+            workspace: crate::scene::DEFAULT_WORKSPACE,
         }
     }
 }
@@ -110,6 +110,15 @@ pub fn query_labels(scene: &crate::scene::Scene, frame: &Frame) -> Vec<String> {
     labels.sort();
     labels.dedup();
     labels
+}
+
+/// Associates `frame`'s masks with the scene's settings: its query labels and its workspace.
+pub fn associate_in_scene(scene: &crate::scene::Scene, frame: &Frame) -> Result<Association, AssociationError> {
+    associate(
+        frame,
+        &query_labels(scene, frame),
+        &AssociationParams { workspace: scene.workspace(), ..Default::default() },
+    )
 }
 
 /// Checks a view's mask against its instance list: every id used is listed, every listed id

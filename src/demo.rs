@@ -8,11 +8,11 @@ use std::time::{Duration, Instant};
 
 use glam::Vec3;
 
-use crate::association::{self, AssociationParams};
+use crate::association;
 use crate::field::{BackendChoice, Field, FieldParams, Outputs, Projection, VoxelGrid};
 use crate::mesh::{self, ColorMode};
 use crate::output;
-use crate::scene::{Scene, Workspace};
+use crate::scene::Scene;
 
 /// Demo settings.
 #[derive(Debug, Clone)]
@@ -132,19 +132,13 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
     let scene = Scene::open(&options.scene)?;
     let frame = scene.frame(options.frame)?;
     let load = t.elapsed();
-    let workspace = scene
-        .config()
-        .workspace
-        .unwrap_or(Workspace { min: Vec3::new(-0.35, -0.35, -0.02), max: Vec3::new(0.35, 0.35, 0.25) });
+    let workspace = scene.workspace();
     let params = FieldParams { mu: scene.config().mu.unwrap_or(crate::field::DEFAULT_MU), ..Default::default() };
     let mut field = Field::new(options.backend, params)?;
     // Consistent instance ids across views, so the instance field has one channel per object.
     let t = Instant::now();
     let association = match frame.instance_channels() {
-        Some(_) => {
-            let aparams = AssociationParams { workspace, ..Default::default() };
-            Some(association::associate(&frame, &association::query_labels(&scene, &frame), &aparams)?)
-        }
+        Some(_) => Some(association::associate_in_scene(&scene, &frame)?),
         None => None,
     };
     let association_time = t.elapsed();
@@ -289,15 +283,7 @@ fn track_sequence(
             if let Some(truth) = &truth {
                 if let Some(o) = truth.object_of(seq.frames[0], &inst.views) {
                     let (p0, pt) = (truth.poses[seq.frames[0]][o], truth.poses[t][o]);
-                    let errs: Vec<f32> = inst
-                        .keypoints
-                        .points
-                        .iter()
-                        .zip(&step.points)
-                        .map(|(&x0, &x)| (p0.carry(&pt, x0) - x).length())
-                        .collect();
-                    let mean = errs.iter().sum::<f32>() / errs.len() as f32;
-                    let worst = errs.iter().copied().fold(0.0, f32::max);
+                    let (mean, worst) = truth.keypoint_error(o, seq.frames[0], t, &inst.keypoints.points, &step.points);
                     let moved = (pt.position - p0.position).length();
                     line.push_str(&format!(
                         ", moved {:.1} mm, keypoint error vs truth mean {:.2} mm, worst {:.2} mm",

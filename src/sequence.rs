@@ -5,11 +5,11 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use crate::association::{self, AssociationParams};
+use crate::association;
 use crate::field::Field;
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams, Keypoints};
 use crate::mesh::render::Image;
-use crate::output::instance_color;
+use crate::output::{instance_color, to_rgb8};
 use crate::scene::{Scene, SceneError};
 use crate::tracking::{InstanceStep, TrackParams, Tracker};
 
@@ -90,11 +90,7 @@ pub fn track(scene: &Scene, field: &mut Field, options: &SequenceOptions) -> Res
         )
         .into());
     }
-    let mut aparams = AssociationParams::default();
-    if let Some(w) = scene.config().workspace {
-        aparams.workspace = w;
-    }
-    let a = association::associate(&frame, &association::query_labels(scene, &frame), &aparams)?;
+    let a = association::associate_in_scene(scene, &frame)?;
     let frame = a.apply(&frame);
     field.upload(&frame)?;
     let mut chosen = Vec::new();
@@ -178,11 +174,9 @@ pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, 
         for (v, view) in frame.views().iter().enumerate() {
             let (w, h) = (view.camera.width(), view.camera.height());
             let mut image = match &view.color {
-                Some(c) if c.width == w && c.height == h => Image {
-                    width: w,
-                    height: h,
-                    rgb: c.data.iter().map(|&x| (x.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
-                },
+                Some(c) if c.width == w && c.height == h => {
+                    Image { width: w, height: h, rgb: c.data.chunks_exact(3).flat_map(to_rgb8).collect() }
+                }
                 _ => Image::filled(w, h, [128, 128, 128]),
             };
             for inst in &seq.instances {

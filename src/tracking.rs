@@ -126,10 +126,9 @@ pub struct KeypointTerm {
     pub desc: f32,
     /// `max(valid · d(x'), 0)`.
     pub free: f32,
-    /// Gradient of `desc + free_weight · free` with respect to the position.
+    /// Gradient of `desc + free_weight · free` with respect to the position, which is also
+    /// the gradient with respect to the instance's translation.
     pub grad_x: Vec3,
-    /// ...with respect to the instance's translation.
-    pub grad_t: Vec3,
     /// ...with respect to its rotation vector.
     pub grad_omega: Vec3,
     /// Views that see the point (0: not valid).
@@ -300,6 +299,17 @@ impl Tracker {
         if instances.is_empty() || instances.iter().any(|k| k.points.is_empty()) {
             return Err(TrackError::Empty);
         }
+        let c = instances[0].channels;
+        if let Some(k) = instances.iter().find(|k| k.channels != c || k.descriptors.len() != k.points.len() * c) {
+            return Err(FieldError::BadParams(format!(
+                "instance {} has {} reference values of width {} for {} keypoints; every instance needs width {c}",
+                k.instance,
+                k.descriptors.len(),
+                k.channels,
+                k.points.len()
+            ))
+            .into());
+        }
         let current = instances.iter().map(|k| k.points.clone()).collect();
         Ok(Self { params, instances, current, cameras: frame.views().iter().map(|v| v.camera).collect() })
     }
@@ -336,17 +346,22 @@ impl Tracker {
     pub fn step(&mut self, field: &mut Field, frame: &Frame) -> Result<Vec<InstanceStep>, TrackError> {
         self.check_frame(frame)?;
         field.upload(frame)?;
-        self.solve(field, self.params.settings)
+        let steps = self.solve(field, self.params.settings)?;
+        for (current, step) in self.current.iter_mut().zip(&steps) {
+            current.clone_from(&step.points);
+        }
+        Ok(steps)
     }
 
     /// The terms at the current positions in the field's frame without moving (zero iterations):
     /// the confidence of the initialisation frame, say.
     pub fn evaluate(&self, field: &mut Field) -> Result<Vec<InstanceStep>, TrackError> {
-        let mut copy = self.clone();
-        copy.solve(field, TrackSettings { iterations: 0, ..self.params.settings })
+        self.solve(field, TrackSettings { iterations: 0, ..self.params.settings })
     }
 
-    fn solve(&mut self, field: &mut Field, settings: TrackSettings) -> Result<Vec<InstanceStep>, TrackError> {
+    /// One optimisation from the current positions; the steps carry the new positions (the
+    /// current ones for a lost instance).
+    fn solve(&self, field: &mut Field, settings: TrackSettings) -> Result<Vec<InstanceStep>, TrackError> {
         let channels = self.instances[0].channels;
         let mut points = Vec::new();
         let mut references = Vec::new();
@@ -361,9 +376,6 @@ impl Tracker {
             };
             spans.push(InstanceSpan { begin, end: points.len() as u32, pivot });
         }
-        if references.len() != points.len() * channels {
-            return Err(FieldError::BadParams("instances have references of different widths".into()).into());
-        }
         let start = vec![Motion::default(); spans.len()];
         let problem =
             TrackProblem { points: &points, references: &references, channels, spans: &spans, start: &start, settings };
@@ -377,12 +389,9 @@ impl Tracker {
             let held = terms.iter().filter(|t| t.views > 0 && t.cosine >= self.params.min_confidence).count() as f32
                 / terms.len() as f32;
             let lost = held < self.params.min_held;
-            if !lost {
-                self.current[s] = terms.iter().map(|t| t.point).collect();
-            }
             steps.push(InstanceStep {
                 instance: self.instances[s].instance,
-                points: self.current[s].clone(),
+                points: if lost { self.current[s].clone() } else { terms.iter().map(|t| t.point).collect() },
                 confidence,
                 views: terms.iter().map(|t| t.views).collect(),
                 held,

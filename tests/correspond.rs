@@ -3,7 +3,7 @@
 mod common;
 
 use common::bundled_scene;
-use d3fields::association::{associate, query_labels, AssociationParams};
+use d3fields::association::associate_in_scene;
 use d3fields::correspond::{self, CorrespondError, Source};
 use d3fields::field::{BackendChoice, Field, FieldParams, Outputs, VoxelGrid};
 use d3fields::{mesh, Scene};
@@ -63,12 +63,7 @@ fn a_handle_pixel_matches_both_handles_and_not_the_duck() {
     let local = poses[0].1.inverse() * (handle - poses[0].0) / scale(0);
     let other = poses[1].0 + poses[1].1 * (local * scale(1));
 
-    let a = associate(
-        &frame,
-        &query_labels(&scene, &frame),
-        &AssociationParams { workspace: scene.config().workspace.unwrap(), ..Default::default() },
-    )
-    .unwrap();
+    let a = associate_in_scene(&scene, &frame).unwrap();
     let frame = a.apply(&frame);
     let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();

@@ -4,7 +4,7 @@
 mod common;
 
 use common::bundled_scene;
-use d3fields::association::{associate, query_labels, AssociationParams};
+use d3fields::association::associate_in_scene;
 use d3fields::field::{BackendChoice, Field, FieldParams, Outputs};
 use d3fields::keypoints::{candidates, candidates_dense, initialize, KeypointParams};
 use d3fields::Scene;
@@ -14,10 +14,7 @@ use glam::Vec3;
 fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
-    let ws = scene.config().workspace.unwrap();
-    let a =
-        associate(&frame, &query_labels(&scene, &frame), &AssociationParams { workspace: ws, ..Default::default() })
-            .unwrap();
+    let a = associate_in_scene(&scene, &frame).unwrap();
     let frame = a.apply(&frame);
     let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();

@@ -3,7 +3,7 @@
 mod common;
 
 use common::bundled_scene;
-use d3fields::association::{associate, query_labels, AssociationParams};
+use d3fields::association::associate_in_scene;
 use d3fields::field::{BackendChoice, Field, FieldParams, VoxelGrid};
 use d3fields::mesh::{self, marching_cubes, ColorMode, Mesh};
 use d3fields::Scene;
@@ -107,8 +107,7 @@ fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
     let w = scene.config().workspace.unwrap();
-    let a = associate(&frame, &query_labels(&scene, &frame), &AssociationParams { workspace: w, ..Default::default() })
-        .unwrap();
+    let a = associate_in_scene(&scene, &frame).unwrap();
     let frame = a.apply(&frame);
     let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();

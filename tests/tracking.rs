@@ -5,7 +5,7 @@
 mod common;
 
 use common::bundled_scene;
-use d3fields::association::{associate, query_labels, AssociationParams};
+use d3fields::association::associate_in_scene;
 use d3fields::field::{BackendChoice, Field, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::scene::truth::Truth;
@@ -25,10 +25,7 @@ fn track_bundled(field: &mut Field) -> Vec<Vec<(f32, f32, bool, bool)>> {
     let scene = Scene::open(bundled_scene()).unwrap();
     let truth = Truth::load(scene.root()).unwrap().unwrap();
     let frame0 = scene.frame(0).unwrap();
-    let ws = scene.config().workspace.unwrap();
-    let a =
-        associate(&frame0, &query_labels(&scene, &frame0), &AssociationParams { workspace: ws, ..Default::default() })
-            .unwrap();
+    let a = associate_in_scene(&scene, &frame0).unwrap();
     let frame0 = a.apply(&frame0);
     field.upload(&frame0).unwrap();
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
@@ -41,14 +38,7 @@ fn track_bundled(field: &mut Field) -> Vec<Vec<(f32, f32, bool, bool)>> {
         let mut row = Vec::new();
         for (s, step) in steps.iter().enumerate() {
             let o = objects[s];
-            let errs: Vec<f32> = kps[s]
-                .points
-                .iter()
-                .zip(&step.points)
-                .map(|(&x0, &x)| (truth.poses[0][o].carry(&truth.poses[t][o], x0) - x).length())
-                .collect();
-            let mean = errs.iter().sum::<f32>() / errs.len() as f32;
-            let worst = errs.iter().copied().fold(0.0, f32::max);
+            let (mean, worst) = truth.keypoint_error(o, 0, t, &kps[s].points, &step.points);
             let moving = (truth.poses[t][o].position - truth.poses[0][o].position).length() > 0.01;
             eprintln!(
                 "frame {t} instance {} ({}{}): error mean {:.2} mm, worst {:.2} mm; held {:.2}, lost {}",
@@ -179,51 +169,52 @@ fn keypoint_gradients_match_finite_differences() {
     );
 }
 
-/// A frame of `spec` whose descriptor maps are smooth functions of the surface point each
-/// cell sees (like the bundled stand-ins), so the descriptor loss has a basin around the truth.
-fn smooth_frame(rng: &mut common::Rng, spec: common::SceneSpec, channels: usize) -> d3fields::Frame {
-    let frame = common::random_frame(rng, common::SceneSpec { features: None, ..spec });
-    let waves: Vec<(Vec3, f32)> =
-        (0..channels).map(|_| (rng.vec3(Vec3::splat(-25.0), Vec3::splat(25.0)), rng.range(0.0, 6.3))).collect();
+/// `frame` with each view changed by `change` (given the view's index).
+fn edit_views(frame: &d3fields::Frame, mut change: impl FnMut(usize, &mut d3fields::View)) -> d3fields::Frame {
     let views = frame
         .views()
         .iter()
-        .map(|v| {
+        .enumerate()
+        .map(|(i, v)| {
             let mut v = v.clone();
-            let (w, h) = (v.camera.width() / 2, v.camera.height() / 2);
-            let mut data = Vec::with_capacity((w * h) as usize * channels);
-            for y in 0..h {
-                for x in 0..w {
-                    // The image pixel of this cell (corner-aligned), its depth, its surface point.
-                    let u = x as f32 * (v.camera.width() - 1) as f32 / (w - 1) as f32;
-                    let vv = y as f32 * (v.camera.height() - 1) as f32 / (h - 1) as f32;
-                    let d = v.depth.at(u.round() as i64, vv.round() as i64);
-                    let p = v.camera.back_project(glam::Vec2::new(u, vv), if d > 0.0 { d } else { 1.0 });
-                    data.extend(waves.iter().map(|&(k, phase)| (k.dot(p) + phase).sin()));
-                }
-            }
-            v.features = Some(d3fields::AttributeMap { width: w, height: h, channels, data });
+            change(i, &mut v);
             v
         })
         .collect();
     d3fields::Frame::new(views).unwrap()
 }
 
+/// A frame of `spec` whose descriptor maps are smooth functions of the surface point each
+/// cell sees (like the bundled stand-ins), so the descriptor loss has a basin around the truth.
+fn smooth_frame(rng: &mut common::Rng, spec: common::SceneSpec, channels: usize) -> d3fields::Frame {
+    let frame = common::random_frame(rng, common::SceneSpec { features: None, ..spec });
+    let waves: Vec<(Vec3, f32)> =
+        (0..channels).map(|_| (rng.vec3(Vec3::splat(-25.0), Vec3::splat(25.0)), rng.range(0.0, 6.3))).collect();
+    edit_views(&frame, |_, v| {
+        let (w, h) = (v.camera.width() / 2, v.camera.height() / 2);
+        let mut data = Vec::with_capacity((w * h) as usize * channels);
+        for y in 0..h {
+            for x in 0..w {
+                // The image pixel of this cell (corner-aligned), its depth, its surface point.
+                let u = x as f32 * (v.camera.width() - 1) as f32 / (w - 1) as f32;
+                let vv = y as f32 * (v.camera.height() - 1) as f32 / (h - 1) as f32;
+                let d = v.depth.at(u.round() as i64, vv.round() as i64);
+                let p = v.camera.back_project(glam::Vec2::new(u, vv), if d > 0.0 { d } else { 1.0 });
+                data.extend(waves.iter().map(|&(k, phase)| (k.dot(p) + phase).sin()));
+            }
+        }
+        v.features = Some(d3fields::AttributeMap { width: w, height: h, channels, data });
+    })
+}
+
 /// The frame as seen after the whole world moved by `x ↦ R x + t`: the same images, each camera
 /// composed with the inverse motion.
 fn moved_world(frame: &d3fields::Frame, r: glam::Quat, t: Vec3) -> d3fields::Frame {
-    let views = frame
-        .views()
-        .iter()
-        .map(|v| {
-            let mut v = v.clone();
-            let m = v.camera.world_to_camera() * glam::Mat4::from_rotation_translation(r, t).inverse();
-            let rows = m.transpose().to_cols_array_2d().map(|row| row.map(f64::from));
-            v.camera = d3fields::Camera::new(v.camera.intrinsics(), rows, v.camera.width(), v.camera.height()).unwrap();
-            v
-        })
-        .collect();
-    d3fields::Frame::new(views).unwrap()
+    edit_views(frame, |_, v| {
+        let m = v.camera.world_to_camera() * glam::Mat4::from_rotation_translation(r, t).inverse();
+        let rows = m.transpose().to_cols_array_2d().map(|row| row.map(f64::from));
+        v.camera = d3fields::Camera::new(v.camera.intrinsics(), rows, v.camera.width(), v.camera.height()).unwrap();
+    })
 }
 
 /// Surface points of `frame` seen by at least two views, with their descriptors.
@@ -301,16 +292,7 @@ fn an_object_that_leaves_is_flagged_lost_and_stays_put() {
     let step = tracker.step(&mut field, &frame).unwrap().remove(0);
     assert!(!step.lost && step.held > 0.9, "a still object is held ({})", step.held);
     // Gone: the surface left the workspace (no depth readings where it was, other content).
-    let views = frame
-        .views()
-        .iter()
-        .map(|v| {
-            let mut v = v.clone();
-            v.depth.data.iter_mut().for_each(|d| *d = 0.0);
-            v
-        })
-        .collect();
-    let gone = d3fields::Frame::new(views).unwrap();
+    let gone = edit_views(&frame, |_, v| v.depth.data.iter_mut().for_each(|d| *d = 0.0));
     let before = tracker.positions()[0].clone();
     let step = tracker.step(&mut field, &gone).unwrap().remove(0);
     assert!(step.lost, "an object that left is lost (held {})", step.held);
@@ -318,19 +300,11 @@ fn an_object_that_leaves_is_flagged_lost_and_stays_put() {
     assert_eq!(step.points, before, "a lost instance keeps last frame's keypoints");
     // Its surface replaced by another (another frame's content under the same cameras): lost.
     let other = smooth_frame(&mut common::Rng::new(rng.next_u64()), spec, 16);
-    let views = frame
-        .views()
-        .iter()
-        .zip(other.views())
-        .map(|(v, o)| d3fields::View {
-            camera: v.camera,
-            depth: v.depth.clone(),
-            features: o.features.clone(),
-            color: None,
-            mask: None,
-        })
-        .collect();
-    let step = tracker.step(&mut field, &d3fields::Frame::new(views).unwrap()).unwrap().remove(0);
+    let replaced = edit_views(&frame, |i, v| {
+        v.features.clone_from(&other.views()[i].features);
+        (v.color, v.mask) = (None, None);
+    });
+    let step = tracker.step(&mut field, &replaced).unwrap().remove(0);
     assert!(step.lost, "different content is not the object (held {})", step.held);
 }
 
@@ -390,9 +364,7 @@ fn tracking_input_errors_are_typed() {
         eprintln!("{what}: {e}");
     }
     // No descriptors in the frame.
-    let bare =
-        d3fields::Frame::new(frame.views().iter().map(|v| d3fields::View { features: None, ..v.clone() }).collect())
-            .unwrap();
+    let bare = edit_views(&frame, |_, v| v.features = None);
     field.upload(&bare).unwrap();
     assert!(matches!(field.track(&ok), Err(d3fields::FieldError::NoFeatures)));
 }
@@ -430,17 +402,10 @@ fn gpu_terms_and_optimisation_match_the_cpu_twin() {
             let mut frame = common::random_frame(&mut rng, spec);
             if f16 {
                 // Both sides read the same float16-rounded values.
-                let views = frame
-                    .views()
-                    .iter()
-                    .map(|v| {
-                        let mut v = v.clone();
-                        let f = v.features.as_mut().unwrap();
-                        f.data.iter_mut().for_each(|x| *x = half::f16::from_f32(*x).to_f32());
-                        v
-                    })
-                    .collect();
-                frame = d3fields::Frame::new(views).unwrap();
+                frame = edit_views(&frame, |_, v| {
+                    let f = v.features.as_mut().unwrap();
+                    f.data.iter_mut().for_each(|x| *x = half::f16::from_f32(*x).to_f32());
+                });
             }
             let params = FieldParams {
                 mu: rng.range(0.01, 0.03),
@@ -501,7 +466,7 @@ fn gpu_terms_and_optimisation_match_the_cpu_twin() {
                         && close(a.free, b.free)
                         && close(a.cosine, b.cosine)
                         && a.views == b.views
-                        && close3(a.grad_t, b.grad_t)
+                        && close3(a.grad_x, b.grad_x)
                         && close3(a.grad_omega, b.grad_omega),
                     "{what}: keypoint {k}: gpu {a:?} vs cpu {b:?}"
                 );

@@ -7,7 +7,7 @@ use std::time::Instant;
 use clap::{Args, Parser, Subcommand};
 use glam::{Vec2, Vec3};
 
-use d3fields::association::{self, Association, AssociationParams};
+use d3fields::association;
 use d3fields::correspond::{self, Source};
 use d3fields::demo::{self, DemoOptions};
 use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, Projection, VoxelGrid};
@@ -278,7 +278,7 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Fie
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     // With masks, the instance field uses consistent ids across views.
     let frame = match frame.instance_channels() {
-        Some(_) => associate(&scene, &frame)?.apply(&frame),
+        Some(_) => association::associate_in_scene(&scene, &frame)?.apply(&frame),
         None => frame,
     };
     let params = FieldParams {
@@ -299,7 +299,7 @@ fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::
     let scene = Scene::open(path)?;
     let frame = scene.frame(args.frame)?;
     let frame = match frame.instance_channels() {
-        Some(_) => associate(&scene, &frame)?.apply(&frame),
+        Some(_) => association::associate_in_scene(&scene, &frame)?.apply(&frame),
         None => frame,
     };
     let params = FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
@@ -312,7 +312,7 @@ fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::
 }
 
 fn build_mesh(scene: &Scene, field: &mut Field, args: &SurfaceArgs) -> AnyResult<mesh::Mesh> {
-    let w = scene.config().workspace.unwrap_or(AssociationParams::default().workspace);
+    let w = scene.workspace();
     let grid = VoxelGrid::new(w.min, w.max, args.step)?;
     Ok(mesh::extract(field, &grid, |_, _| {})?)
 }
@@ -339,14 +339,6 @@ fn render_all(
         files.push(path);
     }
     Ok(files)
-}
-
-fn associate(scene: &Scene, frame: &d3fields::Frame) -> AnyResult<Association> {
-    let mut params = AssociationParams::default();
-    if let Some(w) = scene.config().workspace {
-        params.workspace = w;
-    }
-    Ok(association::associate(frame, &association::query_labels(scene, frame), &params)?)
 }
 
 fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
@@ -460,7 +452,7 @@ fn run(cli: Cli) -> AnyResult<()> {
         Command::Associate { scene, frame, out } => {
             let scene = Scene::open(&scene)?;
             let frame = scene.frame(frame)?;
-            let a = associate(&scene, &frame)?;
+            let a = association::associate_in_scene(&scene, &frame)?;
             std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
             let instances: Vec<serde_json::Value> = a
                 .instances
@@ -557,7 +549,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             let t = Instant::now();
             let (scene, frame, mut field) = open_surface(&scene, &surface)?;
             let load_upload_ms = t.elapsed().as_secs_f64() * 1e3;
-            let w = scene.config().workspace.unwrap_or(AssociationParams::default().workspace);
+            let w = scene.workspace();
             let grid = VoxelGrid::new(w.min, w.max, surface.step)?;
             let t = Instant::now();
             let g = field.query_grid(&grid, Outputs::GEOMETRY, |_, _| {})?;

@@ -46,6 +46,20 @@ pub struct TapRecord {
     pub coef: f32,
 }
 
+/// What `view` reads for `x` when it sees it (SPEC §2: camera depth above `MIN_DEPTH`, a
+/// positive nearest-pixel depth `d`, `r = d − z > −mu`): the camera point, the pixel and `r`.
+#[inline]
+pub fn reading(view: &ViewData, x: Vec3, mu: f32) -> Option<(Vec3, Vec2, f32)> {
+    let p = to_camera(&view.rows, x);
+    if p.z <= MIN_DEPTH {
+        return None;
+    }
+    let uv = to_pixel(view.intrinsics, p);
+    let d = nearest_index(uv, view.width, view.height).map_or(0.0, |i| view.depth[i]);
+    let r = d - p.z;
+    (d > 0.0 && r > -mu).then_some((p, uv, r))
+}
+
 /// Distance and validity of `x`, filling one tap record per view.
 #[inline]
 pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [TapRecord]) -> (f32, bool) {
@@ -53,18 +67,12 @@ pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [T
     let (mut sum_v, mut sum_vw, mut sum_vd) = (0.0f32, 0.0f32, 0.0f32);
     for (view, record) in views.iter().zip(taps.iter_mut()) {
         *record = TapRecord::default();
-        let p = to_camera(&view.rows, x);
-        if p.z > MIN_DEPTH {
-            let uv = to_pixel(view.intrinsics, p);
-            let d = nearest_index(uv, view.width, view.height).map_or(0.0, |i| view.depth[i]);
-            let r = d - p.z;
-            if d > 0.0 && r > -mu {
-                let w = ((mu - r.abs()).min(0.0) / mu).exp();
-                sum_v += 1.0;
-                sum_vw += w;
-                sum_vd += r.clamp(-mu, mu);
-                *record = TapRecord { uv, coef: w };
-            }
+        if let Some((_, uv, r)) = reading(view, x, mu) {
+            let w = ((mu - r.abs()).min(0.0) / mu).exp();
+            sum_v += 1.0;
+            sum_vw += w;
+            sum_vd += r.clamp(-mu, mu);
+            *record = TapRecord { uv, coef: w };
         }
     }
     if sum_v == 0.0 {

@@ -10,8 +10,8 @@
 use glam::{Mat3, Vec2, Vec3};
 use rayon::prelude::*;
 
-use super::common::{map_coord, nearest_index, to_camera, to_pixel, MIN_DEPTH};
-use super::fuse::{MapData, ViewData};
+use super::common::map_coord;
+use super::fuse::{reading, MapData, ViewData};
 use crate::field::{FieldParams, Normalization, EPS};
 use crate::tracking::{InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSettings, TrackSolution};
 
@@ -136,16 +136,7 @@ pub fn tap_geometry(
     let (mut sum_v, mut sum_vw, mut sum_vd) = (0.0f32, 0.0f32, 0.0f32);
     let (mut d_sum_vw, mut d_sum_vd) = (Vec3::ZERO, Vec3::ZERO);
     for (view, part) in views.iter().zip(parts.iter_mut()) {
-        let p = to_camera(&view.rows, x);
-        if p.z <= MIN_DEPTH {
-            continue;
-        }
-        let uv = to_pixel(view.intrinsics, p);
-        let d = nearest_index(uv, view.width, view.height).map_or(0.0, |i| view.depth[i]);
-        let r = d - p.z;
-        if !(d > 0.0 && r > -mu) {
-            continue;
-        }
+        let Some((p, uv, r)) = reading(view, x, mu) else { continue };
         let dz = view.rows[2].truncate();
         let w = ((mu - r.abs()).min(0.0) / mu).exp();
         // w depends on r only beyond mu (r > mu here, as r > −mu): ∂w/∂x = (w/mu)·∂z/∂x.
@@ -291,7 +282,7 @@ pub fn instance_loss(terms: &[KeypointTerm], motion: &Motion, settings: &TrackSe
     for t in terms {
         desc += t.desc;
         free += t.free;
-        gt += t.grad_t;
+        gt += t.grad_x;
         gw += t.grad_omega;
     }
     let reg = settings.regularizer;
@@ -334,7 +325,6 @@ fn span_terms(
         let (x, jac) = apply_motion(motion, span.pivot, problem.points[k]);
         let reference = &problem.references[k * c..(k + 1) * c];
         *term = keypoint_term(x, reference, views, maps, params, problem.settings.free_weight, scratch);
-        term.grad_t = term.grad_x;
         term.grad_omega = jac.transpose() * term.grad_x;
     });
 }

@@ -26,14 +26,7 @@ impl FpsKernel {
         if k == 0 {
             return Ok(Vec::new());
         }
-        if points.len() as u64 * 16 > ctx.max_binding() {
-            return Err(GpuError::MapTooLarge {
-                view: 0,
-                what: "FPS candidates",
-                bytes: points.len() as u64 * 16,
-                limit: ctx.max_binding(),
-            });
-        }
+        ctx.check_binding("FPS candidates", points.len() as u64 * 16)?;
         ctx.scoped("farthest point sampling", || {
             let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
             let init = |label, contents: &[u8], usage| {
@@ -74,14 +67,8 @@ impl FpsKernel {
             }
             encoder.copy_buffer_to_buffer(&picks, 0, &staging, 0, Some(k as u64 * 4));
             ctx.queue.submit([encoder.finish()]);
-            ctx.map_read(&[(&staging, k as u64 * 4)], "farthest point sampling")?;
-            let view = staging
-                .get_mapped_range(0..k as u64 * 4)
-                .map_err(|e| GpuError::Operation { during: "reading FPS picks", message: e.to_string() })?;
-            let out = bytemuck::cast_slice::<u8, u32>(&view).iter().map(|&i| i as usize).collect();
-            drop(view);
-            staging.unmap();
-            Ok(out)
+            let picks = ctx.read_back(&[(&staging, k as u64 * 4)], "farthest point sampling")?;
+            Ok(bytemuck::pod_collect_to_vec::<u8, u32>(&picks[0]).into_iter().map(|i| i as usize).collect())
         })
     }
 }

@@ -146,7 +146,9 @@ pub struct Scratch {
 }
 
 impl Scratch {
-    fn get(&mut self, ctx: &GpuContext, label: &'static str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
+    /// A buffer labelled `label` of at least `size` bytes with `usage`, reused when one is
+    /// already there.
+    pub fn get(&mut self, ctx: &GpuContext, label: &'static str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
         let size = size.max(16).next_multiple_of(16);
         if let Some((_, b)) = self.buffers.iter().find(|(l, b)| *l == label && b.size() >= size) {
             return b.clone();
@@ -204,7 +206,8 @@ pub struct FuseKernel {
     geometry_params: wgpu::Buffer,
 }
 
-fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgpu::Buffer {
+/// A uniform buffer of `size` bytes, written with `write_buffer`.
+pub(crate) fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgpu::Buffer {
     ctx.device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
         size: size as u64,
@@ -276,14 +279,7 @@ impl FuseKernel {
                     usage: wgpu::BufferUsages::STORAGE,
                 })
             };
-            if depth.len() as u64 * 4 > ctx.max_binding() {
-                return Err(GpuError::MapTooLarge {
-                    view: 0,
-                    what: "depth images (all views)",
-                    bytes: depth.len() as u64 * 4,
-                    limit: ctx.max_binding(),
-                });
-            }
+            ctx.check_binding("depth images (all views)", depth.len() as u64 * 4)?;
             let cameras_buf = init("cameras", bytemuck::cast_slice(&cameras));
             let depth_buf = init("depth", bytemuck::cast_slice(&depth));
             let mut sets = Vec::new();

@@ -70,7 +70,7 @@ pub struct AttributeParams {
     pub pad: u32,
 }
 
-/// Must match `MapMeta` in `shaders/fuse.wgsl`.
+/// Must match `MapMeta` in `shaders/common.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
 pub struct MapMeta {

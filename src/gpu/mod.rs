@@ -63,6 +63,16 @@ pub enum GpuError {
         /// The binding limit.
         limit: u64,
     },
+    /// A buffer other than one view's map does not fit one storage binding.
+    #[error("the {what} need {bytes} bytes, more than the adapter's largest storage binding ({limit} bytes)")]
+    BufferTooLarge {
+        /// Which buffer.
+        what: &'static str,
+        /// Bytes needed.
+        bytes: u64,
+        /// The binding limit.
+        limit: u64,
+    },
     /// Work this backend cannot do with the uploaded data.
     #[error("{what} on the GPU: {message}")]
     Unsupported {
@@ -146,6 +156,33 @@ impl GpuContext {
             r.map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
         }
         Ok(())
+    }
+
+    /// Checks that a buffer of `bytes` fits one storage binding.
+    pub fn check_binding(&self, what: &'static str, bytes: u64) -> Result<(), GpuError> {
+        let limit = self.max_binding();
+        if bytes > limit {
+            return Err(GpuError::BufferTooLarge { what, bytes, limit });
+        }
+        Ok(())
+    }
+
+    /// [`Self::map_read`], then the mapped bytes of each buffer copied out; every buffer is
+    /// unmapped again, so staging buffers can be reused.
+    pub fn read_back(&self, buffers: &[(&wgpu::Buffer, u64)], during: &'static str) -> Result<Vec<Vec<u8>>, GpuError> {
+        self.map_read(buffers, during)?;
+        let out: Vec<Result<Vec<u8>, GpuError>> = buffers
+            .iter()
+            .map(|(buffer, bytes)| {
+                let bytes = buffer
+                    .get_mapped_range(0..*bytes)
+                    .map(|view| view.to_vec())
+                    .map_err(|e| GpuError::Operation { during, message: e.to_string() });
+                buffer.unmap();
+                bytes
+            })
+            .collect();
+        out.into_iter().collect()
     }
 
     /// Runs `f` inside out-of-memory and validation error scopes.
@@ -258,6 +295,6 @@ impl Backend for GpuBackend {
 
     fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError> {
         let frame = self.frame.as_ref().ok_or(FieldError::NoFrame)?;
-        Ok(self.track.run(&self.ctx, frame.feature_binding()?, problem, params)?)
+        Ok(self.track.run(&self.ctx, frame.feature_binding()?, &mut self.scratch, problem, params)?)
     }
 }

@@ -98,6 +98,11 @@ pub struct Workspace {
     pub max: Vec3,
 }
 
+/// The workspace of a scene whose `scene.json` gives none: a 0.7 m tabletop square from just
+/// below the table to 25 cm above it.
+pub const DEFAULT_WORKSPACE: Workspace =
+    Workspace { min: Vec3::new(-0.35, -0.35, -0.02), max: Vec3::new(0.35, 0.35, 0.25) };
+
 /// The optional `scene.json`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneConfig {
@@ -194,6 +199,11 @@ impl Scene {
     /// The `scene.json` settings (defaults when absent).
     pub fn config(&self) -> &SceneConfig {
         &self.config
+    }
+
+    /// The workspace: `scene.json`'s, else [`DEFAULT_WORKSPACE`].
+    pub fn workspace(&self) -> Workspace {
+        self.config.workspace.unwrap_or(DEFAULT_WORKSPACE)
     }
 
     /// Number of cameras.

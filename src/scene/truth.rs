@@ -138,6 +138,22 @@ impl Truth {
         }))
     }
 
+    /// How far `tracked` (keypoints at frame `to`) lie from where the object's true pose change
+    /// from frame `from` carries `initial` (the same keypoints at `from`): (mean, worst) in metres.
+    pub fn keypoint_error(
+        &self,
+        object: usize,
+        from: usize,
+        to: usize,
+        initial: &[Vec3],
+        tracked: &[Vec3],
+    ) -> (f32, f32) {
+        let (a, b) = (self.poses[from][object], self.poses[to][object]);
+        let errs: Vec<f32> = initial.iter().zip(tracked).map(|(&x0, &x)| (a.carry(&b, x0) - x).length()).collect();
+        let mean = errs.iter().sum::<f32>() / errs.len().max(1) as f32;
+        (mean, errs.iter().copied().fold(0.0, f32::max))
+    }
+
     /// The object a consistent instance of frame `t` shows: the truth of the first view that
     /// has it (`sources`: view → mask id, as in an association).
     pub fn object_of(&self, t: usize, sources: &BTreeMap<usize, u8>) -> Option<usize> {
