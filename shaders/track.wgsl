@@ -21,6 +21,9 @@
 const WG: u32 = 64u;
 // Most taps of one keypoint: four per view, at most 16 views (`cpu::track::MAX_VIEWS`).
 const MAX_TAPS: u32 = 64u;
+// A fused descriptor shorter than this fraction of its reference has cosine 0
+// (`cpu::track::VANISHING`).
+const VANISHING: f32 = 1e-6;
 // Below this angle the Rodrigues coefficients come from their series.
 const SMALL_ANGLE: f32 = 0.1;
 
@@ -360,9 +363,10 @@ fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
         if g.dist > 0.0 {
             gx += g.dist_grad * params.free_weight;
         }
+        // A descriptor below VANISHING of its reference's norm has no direction (CPU twin).
         let norms = sqrt(sums.z * sums.w);
         var cosine = 0.0;
-        if norms > 0.0 {
+        if sums.z > VANISHING * VANISHING * sums.w {
             cosine = sums.y / norms;
         }
         t.grad_t_free = vec4<f32>(gx, free);

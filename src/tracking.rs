@@ -133,7 +133,8 @@ pub struct KeypointTerm {
     pub grad_omega: Vec3,
     /// Views that see the point (0: not valid).
     pub views: u32,
-    /// Cosine similarity of `f(x')` and `f⁰` (0 when unseen).
+    /// Cosine similarity of `f(x')` and `f⁰` (0 when unseen or when `f(x')` vanishes, shorter
+    /// than `cpu::track::VANISHING` of `f⁰`).
     pub cosine: f32,
 }
 

@@ -19,6 +19,9 @@ use crate::tracking::{InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSet
 /// view) in a workgroup table of `4 · MAX_VIEWS` entries.
 pub const MAX_VIEWS: usize = 16;
 
+/// A fused descriptor shorter than this fraction of its reference has cosine 0.
+pub const VANISHING: f32 = 1e-6;
+
 /// Below this rotation angle (radians) the Rodrigues coefficients come from their series:
 /// the closed forms cancel catastrophically in float32 there.
 const SMALL_ANGLE: f32 = 0.1;
@@ -251,7 +254,9 @@ pub fn keypoint_term(
     if seen && geo.dist > 0.0 {
         grad += geo.dist_grad * free_weight;
     }
-    let norms = (ff * rr).sqrt();
+    // A fused descriptor below 1e-6 of its reference's norm (a view whose weight underflowed,
+    // r ≫ mu) has no meaningful direction: its squares are float32 subnormals.
+    let norms = if ff > VANISHING * VANISHING * rr { (ff * rr).sqrt() } else { 0.0 };
     KeypointTerm {
         point: x,
         desc,
