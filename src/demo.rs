@@ -77,6 +77,9 @@ pub struct DemoReport {
     /// Keypoint tracking over the scene's frames, one line per frame and instance (with the
     /// error against `truth.json` when the scene has one).
     pub tracking: Vec<String>,
+    /// Planning towards the goal image, one line per instance (with the error against the
+    /// goal pose in `truth.json` when the scene has one).
+    pub planning: Vec<String>,
 }
 
 impl std::fmt::Display for DemoReport {
@@ -114,6 +117,9 @@ impl std::fmt::Display for DemoReport {
         }
         for line in &self.tracking {
             writeln!(f, "tracking  {line}")?;
+        }
+        for line in &self.planning {
+            writeln!(f, "planning  {line}")?;
         }
         writeln!(f, "times     load {:.1} ms, upload {:.1} ms", ms(self.load), ms(self.upload))?;
         for file in &self.files {
@@ -216,13 +222,20 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         let v = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
         render(&mut files, "mesh_pca", &pca_colors(&v.features.expect("asked"), 3))?;
     }
-    let tracking = if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
-        track_sequence(&scene, &mut field, &options.out.join("tracking"), &mut files)?
-    } else {
-        Vec::new()
-    };
+    let (tracking, planning) =
+        if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
+            let (lines, seq) = track_sequence(&scene, &mut field, &options.out.join("tracking"), &mut files)?;
+            let planning = match scene.goal()? {
+                Some(goal) => plan_goal(&scene, &mut field, &seq, goal, &options.out.join("plan"), &mut files)?,
+                None => Vec::new(),
+            };
+            (lines, planning)
+        } else {
+            (Vec::new(), Vec::new())
+        };
     Ok(DemoReport {
         tracking,
+        planning,
         backend: field.describe(),
         note: field.note().map(str::to_string),
         views: frame.views().len(),
@@ -251,7 +264,7 @@ fn track_sequence(
     field: &mut Field,
     dir: &Path,
     files: &mut Vec<PathBuf>,
-) -> Result<Vec<String>, DemoError> {
+) -> Result<(Vec<String>, crate::sequence::Sequence), DemoError> {
     let all = scene.frames();
     let options = crate::sequence::SequenceOptions {
         frames: (all[0], all[all.len() - 1]),
@@ -295,6 +308,78 @@ fn track_sequence(
             }
             lines.push(line);
         }
+    }
+    Ok((lines, seq))
+}
+
+/// Plans a pick-and-place for every tracked instance from its keypoints at the last frame
+/// towards the goal image (SPEC §5) and writes each plan under `dir/instance_{id}`; reports
+/// per instance the planned motion and, against `truth.json`, how far the plan leaves the
+/// object from its goal pose (objects the goal does not move should stay where they are).
+fn plan_goal(
+    scene: &Scene,
+    field: &mut Field,
+    seq: &crate::sequence::Sequence,
+    goal: crate::scene::Goal,
+    dir: &Path,
+    files: &mut Vec<PathBuf>,
+) -> Result<Vec<String>, DemoError> {
+    use crate::plan::{self, dynamics::PickPlace, job::ScenePlan, PlanInstance};
+    let last = seq.frames.len() - 1;
+    let t = seq.frames[last];
+    let instances: Vec<PlanInstance> = seq
+        .instances
+        .iter()
+        .map(|i| PlanInstance {
+            id: i.id,
+            label: i.label.clone(),
+            points: i.steps[last].points.clone(),
+            descriptors: i.keypoints.descriptors.clone(),
+            channels: i.keypoints.channels,
+        })
+        .collect();
+    let truth = crate::scene::truth::Truth::load(scene.root())?;
+    let settings = plan::PlanSettings::default();
+    let mut lines = Vec::new();
+    for (o, inst) in instances.iter().enumerate() {
+        let camera = goal.camera;
+        let p = match plan::plan(field, &goal, &camera, &instances, o, &PickPlace, &scene.workspace(), &settings) {
+            Ok(p) => p,
+            Err(e) => {
+                lines.push(format!("{} {}: no plan: {e}", inst.id, inst.label));
+                continue;
+            }
+        };
+        let mut line = format!(
+            "{} {} (pick-place, frame {t}): task loss {:.1} → {:.1} px², moves {:.1} mm, turns {:.1}°, {:.1} ms",
+            inst.id,
+            inst.label,
+            p.initial_cost,
+            p.cost.last().copied().unwrap_or(f32::NAN),
+            p.pose.t.length() * 1e3,
+            p.pose.yaw.to_degrees(),
+            p.timings.total.as_secs_f64() * 1e3
+        );
+        if let Some(truth) = &truth {
+            if let Some(object) = truth.object_of(seq.frames[0], &seq.instances[o].views) {
+                let target = match &truth.goal {
+                    Some(g) if g.object == object => Some(g.pose),
+                    Some(_) => Some(truth.poses[t][object]),
+                    None => None,
+                };
+                if let Some(target) = target {
+                    let (dp, da) = truth.pose_error(object, t, p.transform, &target);
+                    line.push_str(&format!(
+                        "; vs truth goal pose: {:.1} mm, {:.1}°",
+                        dp * 1e3,
+                        da.to_degrees()
+                    ));
+                }
+            }
+        }
+        lines.push(line);
+        let result = ScenePlan { frame: t, goal: goal.clone(), camera, instances: instances.clone(), plan: p };
+        files.extend(plan::job::write(&result, &dir.join(format!("instance_{}", inst.id)))?);
     }
     Ok(lines)
 }

@@ -39,6 +39,7 @@ pub mod gpu;
 pub mod keypoints;
 pub mod mesh;
 pub mod output;
+pub mod plan;
 pub mod scene;
 pub mod sequence;
 pub mod synthetic;
@@ -51,4 +52,4 @@ pub use field::{
 };
 pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
 pub use gpu::GpuError;
-pub use scene::{Scene, SceneError};
+pub use scene::{Goal, Scene, SceneError};

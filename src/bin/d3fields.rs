@@ -107,6 +107,48 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Plan actions that bring an object to its pose in a goal image (sampling MPC).
+    Plan {
+        /// The scene folder.
+        scene: PathBuf,
+        /// The frame to plan from (default: the last).
+        #[arg(long)]
+        frame: Option<usize>,
+        /// The goal folder (default: SCENE/goal).
+        #[arg(long)]
+        goal: Option<PathBuf>,
+        /// A folder with camera_params.npy and camera_extrinsics.npy: the reference camera
+        /// (default: the goal's).
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// The object to move: a consistent id, or a label only one instance has.
+        #[arg(long)]
+        object: String,
+        /// pick-place | push.
+        #[arg(long, default_value = "pick-place")]
+        task: d3fields::plan::job::Task,
+        /// Action sequences per iteration, M.
+        #[arg(long, default_value_t = 1024)]
+        samples: usize,
+        /// Steps per sequence, T (default: 1 for pick-place, 3 for push).
+        #[arg(long)]
+        horizon: Option<usize>,
+        /// MPC iterations, N.
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
+        /// Random seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Keypoints per instance.
+        #[arg(long, default_value_t = 100)]
+        keypoints: usize,
+        /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
+        #[arg(long)]
+        backend: Option<BackendChoice>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Extract a coloured mesh (marching cubes at level 0) and render it from every camera.
     Mesh {
         /// The scene folder.
@@ -470,6 +512,76 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             for i in &a.instances {
                 println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
+            }
+            Ok(())
+        }
+        Command::Plan {
+            scene,
+            frame,
+            goal,
+            reference,
+            object,
+            task,
+            samples,
+            horizon,
+            iters,
+            seed,
+            keypoints,
+            backend,
+            out,
+        } => {
+            use d3fields::plan::{self, job};
+            let scene = Scene::open(&scene)?;
+            if keypoints == 0 {
+                return Err("--keypoints must be at least 1".into());
+            }
+            let horizon = horizon.unwrap_or(if task == job::Task::Push { 3 } else { 1 });
+            let mpc = plan::mpc::MpcSettings { samples, horizon, iterations: iters, seed, ..Default::default() };
+            let job = job::PlanJob {
+                frame,
+                goal,
+                reference,
+                object,
+                task,
+                keypoints: KeypointParams { count: keypoints, ..Default::default() },
+                settings: plan::PlanSettings { mpc, ..Default::default() },
+            };
+            let params =
+                FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
+            let mut field = Field::new(backend_choice(backend)?, params)?;
+            if let Some(note) = field.note() {
+                eprintln!("warning: {note}");
+            }
+            let result = job::run(&scene, &mut field, &job)?;
+            let files = job::write(&result, &out)?;
+            let p = &result.plan;
+            let inst = &result.instances[p.object];
+            let t = &p.timings;
+            println!("backend {}; frame {}, object {} {}", field.describe(), result.frame, inst.id, inst.label);
+            println!(
+                "{}: task loss {:.1} px² → {:.1} px² over {} iterations; moves {:.1} mm, turns {:.1}°",
+                p.task,
+                p.initial_cost,
+                p.cost.last().copied().unwrap_or(f32::NAN),
+                p.cost.len(),
+                p.pose.t.length() * 1e3,
+                p.pose.yaw.to_degrees()
+            );
+            for (i, a) in p.actions.iter().enumerate() {
+                println!("action {i}: {a:?}");
+            }
+            println!(
+                "time {:.1} ms: matching {:.1}, sampling {:.1}, upload {:.1}, rollouts {:.1}, readback {:.1}, update {:.1}",
+                t.total.as_secs_f64() * 1e3,
+                t.matching.as_secs_f64() * 1e3,
+                t.mpc.sampling.as_secs_f64() * 1e3,
+                t.mpc.rollout.upload.as_secs_f64() * 1e3,
+                t.mpc.rollout.compute.as_secs_f64() * 1e3,
+                t.mpc.rollout.readback.as_secs_f64() * 1e3,
+                t.mpc.update.as_secs_f64() * 1e3
+            );
+            for f in files {
+                println!("wrote {}", f.display());
             }
             Ok(())
         }

@@ -5,7 +5,9 @@
 pub mod common;
 pub mod fps;
 pub mod fuse;
+pub mod goal_match;
 pub mod project_maps;
+pub mod rollout;
 pub mod track;
 
 use std::time::Instant;
@@ -15,6 +17,8 @@ use rayon::prelude::*;
 
 use crate::field::{Backend, FieldError, FieldParams, FrameInfo, OutputSlices, Projection, QueryTimings};
 use crate::frame::{AttributeMap, Frame};
+use crate::plan::goal::{GoalMatch, GoalMatchProblem};
+use crate::plan::{RolloutProblem, RolloutTimings};
 use crate::tracking::{TrackProblem, TrackSolution};
 use fuse::{MapData, TapRecord, ViewData};
 
@@ -267,5 +271,22 @@ impl Backend for CpuBackend {
     fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError> {
         let maps = self.frame.features.as_deref().ok_or(FieldError::NoFeatures)?;
         Ok(track::solve(problem, &self.frame.views, maps, params))
+    }
+
+    fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {
+        let query_inv = goal_match::inverse_norms(problem.queries, problem.channels);
+        let cell_inv = goal_match::inverse_norms(&problem.map.data, problem.channels);
+        Ok(goal_match::goal_match(problem, &query_inv, &cell_inv))
+    }
+
+    fn rollout(
+        &mut self,
+        problem: &RolloutProblem<'_>,
+        actions: &[f32],
+        _samples: usize,
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        let t0 = std::time::Instant::now();
+        let costs = rollout::rollout_costs(problem, actions);
+        Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
     }
 }

@@ -15,6 +15,8 @@ use glam::Vec3;
 use crate::cpu::CpuBackend;
 use crate::frame::Frame;
 use crate::gpu::{GpuBackend, GpuError};
+use crate::plan::goal::{GoalMatch, GoalMatchProblem};
+use crate::plan::{RolloutProblem, RolloutTimings};
 use crate::tracking::{TrackProblem, TrackSolution};
 pub use grid::VoxelGrid;
 pub use projection::Projection;
@@ -254,6 +256,17 @@ pub trait Backend: Send {
     /// Runs one frame's tracking optimisation against the uploaded frame (SPEC §4; the problem
     /// has been checked against the frame).
     fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError>;
+    /// Matches keypoint descriptors against a goal descriptor map, per goal instance (SPEC §5;
+    /// the problem is checked and has keypoints). Needs no uploaded frame.
+    fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError>;
+    /// Rolls out and costs a batch of `samples` action sequences (SPEC §5; checked). Needs no
+    /// uploaded frame.
+    fn rollout(
+        &mut self,
+        problem: &RolloutProblem<'_>,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError>;
 }
 
 /// Which backend to use.
@@ -426,6 +439,30 @@ impl Field {
             return Ok(TrackSolution::default());
         }
         self.backend.track(problem, &self.params)
+    }
+
+    /// Goal correspondences (SPEC §5): each keypoint descriptor's best match per goal instance,
+    /// `matches[k * groups + g]`, on the backend in one batch.
+    pub fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {
+        problem.check()?;
+        if problem.queries.is_empty() || problem.groups == 0 {
+            return Ok(Vec::new());
+        }
+        self.backend.goal_match(problem)
+    }
+
+    /// Rolls out and costs a batch of MPC action sequences (`samples × horizon × action_dim`
+    /// numbers) on the backend: one cost per sample and where the time went.
+    pub fn rollout(
+        &mut self,
+        problem: &RolloutProblem<'_>,
+        actions: &[f32],
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        let samples = problem.check(actions)?;
+        if samples == 0 {
+            return Ok((Vec::new(), RolloutTimings::default()));
+        }
+        self.backend.rollout(problem, actions, samples)
     }
 
     /// Fuses the field at the cell centres of `grid`, in slabs of `GRID_SLAB_POINTS`, calling

@@ -217,6 +217,74 @@ pub struct GpuTerm {
     pub pad: [u32; 3],
 }
 
+/// Must match `RolloutParams` in `shaders/rollout.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct RolloutParams {
+    /// Keypoints.
+    pub n_points: u32,
+    /// Action sequences.
+    pub n_samples: u32,
+    /// Steps per sequence.
+    pub horizon: u32,
+    /// Numbers per action.
+    pub action_dim: u32,
+    /// 0 pick-and-place, 1 push.
+    pub model: u32,
+    /// Workgroups per dispatch row.
+    pub row_groups: u32,
+    /// Longest push.
+    pub max_length: f32,
+    /// Half the pusher's width.
+    pub half_width: f32,
+    /// Pivot xyz, `1 / Σ weights` in w.
+    pub pivot: [f32; 4],
+    /// The reference camera.
+    pub camera: GpuCamera,
+}
+
+/// Must match `MatchParams` in `shaders/goal_match.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct MatchParams {
+    /// Keypoint descriptors.
+    pub n_queries: u32,
+    /// Goal instances.
+    pub n_groups: u32,
+    /// Channels.
+    pub channels: u32,
+    /// Map cells.
+    pub n_cells: u32,
+    /// Map width.
+    pub map_width: u32,
+    /// Map height.
+    pub map_height: u32,
+    /// Goal image width.
+    pub image_width: u32,
+    /// Goal image height.
+    pub image_height: u32,
+    /// Soft-argmax window radius, cells.
+    pub radius: u32,
+    /// Soft-argmax temperature.
+    pub temperature: f32,
+    /// Workgroups per dispatch row.
+    pub row_groups: u32,
+    /// Padding.
+    pub pad: u32,
+}
+
+/// Must match `Match` in `shaders/goal_match.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct GpuMatch {
+    /// Best cosine.
+    pub cosine: f32,
+    /// Its cell.
+    pub cell: u32,
+    /// Refined pixel.
+    pub pixel: [f32; 2],
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,5 +315,9 @@ mod tests {
         check::<GpuSpan>("track", "Span");
         check::<GpuMotion>("track", "MotionState");
         check::<GpuTerm>("track", "Term");
+        check::<GpuCamera>("rollout", "Camera");
+        check::<RolloutParams>("rollout", "RolloutParams");
+        check::<MatchParams>("goal_match", "MatchParams");
+        check::<GpuMatch>("goal_match", "Match");
     }
 }

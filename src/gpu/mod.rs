@@ -10,8 +10,10 @@
 pub mod adapter;
 pub mod fps;
 pub mod fuse;
+pub mod goal_match;
 pub mod layout;
 pub mod project_maps;
+pub mod rollout;
 pub mod shaders;
 pub mod track;
 
@@ -21,6 +23,8 @@ pub use adapter::AdapterPreference;
 
 use crate::field::{Backend, FieldError, FieldParams, OutputSlices, Projection, QueryTimings};
 use crate::frame::Frame;
+use crate::plan::goal::{GoalMatch, GoalMatchProblem};
+use crate::plan::{RolloutProblem, RolloutTimings};
 use crate::tracking::{TrackProblem, TrackSolution};
 
 /// Why the GPU backend failed.
@@ -207,6 +211,8 @@ pub struct GpuBackend {
     project: project_maps::ProjectKernel,
     fps: fps::FpsKernel,
     track: track::TrackKernel,
+    goal_match: goal_match::GoalMatchKernel,
+    rollout: rollout::RolloutKernel,
     frame: Option<fuse::GpuFrame>,
     scratch: fuse::Scratch,
     max_chunk_points: Option<usize>,
@@ -221,12 +227,16 @@ impl GpuBackend {
         let project = project_maps::ProjectKernel::new(&ctx)?;
         let fps = fps::FpsKernel::new(&ctx)?;
         let track = track::TrackKernel::new(&ctx)?;
+        let goal_match = goal_match::GoalMatchKernel::new(&ctx)?;
+        let rollout = rollout::RolloutKernel::new(&ctx)?;
         Ok(Self {
             ctx,
             fuse,
             project,
             fps,
             track,
+            goal_match,
+            rollout,
             frame: None,
             scratch: fuse::Scratch::default(),
             max_chunk_points: None,
@@ -296,5 +306,18 @@ impl Backend for GpuBackend {
     fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError> {
         let frame = self.frame.as_ref().ok_or(FieldError::NoFrame)?;
         Ok(self.track.run(&self.ctx, frame.feature_binding()?, &mut self.scratch, problem, params)?)
+    }
+
+    fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {
+        Ok(self.goal_match.run(&self.ctx, &mut self.scratch, problem)?)
+    }
+
+    fn rollout(
+        &mut self,
+        problem: &RolloutProblem<'_>,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        Ok(self.rollout.run(&self.ctx, &mut self.scratch, problem, actions, samples)?)
     }
 }

@@ -11,7 +11,7 @@
 //! SCENE/camera_{i}/features/{t}.npy         (h, w, C) float16 or float32
 //! SCENE/camera_{i}/masks/{t}.png + {t}.json instance labels and their detections
 //! ```
-//! Anything else in the folder (a `goal/`, `truth.json`) is ignored.
+//! `SCENE/goal/` is read by [`Scene::goal`] ([`Goal`]); `truth.json` by [`truth::Truth`].
 
 pub mod npy;
 pub mod truth;
@@ -253,17 +253,19 @@ impl Scene {
         if !dir.join("camera_params.npy").exists() {
             return Ok(None);
         }
-        let (intr, extr) = read_camera(&dir)?;
-        let extr_path = dir.join("camera_extrinsics.npy");
-        let color = dir.join("color/0.png");
-        let (w, h) = image::image_dimensions(&color).map_err(|e| SceneError::format(&color, e.to_string()))?;
-        Camera::new(intr, extr, w, h).map(Some).map_err(|source| SceneError::Geometry { path: extr_path, source })
+        read_goal_camera(&dir).map(Some)
     }
 
     /// The goal image's descriptor map (`goal/features/0.npy`), when the scene has one.
     pub fn goal_features(&self) -> Result<Option<AttributeMap>, SceneError> {
         let path = self.root.join("goal/features/0.npy");
         path.exists().then(|| read_features(&path)).transpose()
+    }
+
+    /// The scene's goal folder (`SCENE/goal`), when it has one.
+    pub fn goal(&self) -> Result<Option<Goal>, SceneError> {
+        let dir = self.root.join("goal");
+        dir.is_dir().then(|| Goal::open(&dir)).transpose()
     }
 
     fn file(&self, view: usize, kind: &str, t: usize, ext: &str) -> PathBuf {
@@ -288,6 +290,72 @@ impl Scene {
             .transpose()?;
         Ok(View { camera, depth, color, features, mask })
     }
+}
+
+/// A goal folder: the goal image as its reference camera sees it (SPEC §5, §7).
+///
+/// ```text
+/// GOAL/camera_params.npy, GOAL/camera_extrinsics.npy   the reference camera
+/// GOAL/color/0.png                                     the goal image (sets the camera's size)
+/// GOAL/features/0.npy                                  its descriptor map (h, w, C)
+/// GOAL/masks/0.png + 0.json                            optional instance masks
+/// ```
+#[derive(Debug, Clone)]
+pub struct Goal {
+    /// The folder.
+    pub dir: PathBuf,
+    /// The reference camera.
+    pub camera: Camera,
+    /// The goal image (RGB in [0, 1]).
+    pub color: AttributeMap,
+    /// Its descriptor map.
+    pub features: AttributeMap,
+    /// Its instance masks, when given.
+    pub mask: Option<InstanceMask>,
+}
+
+impl Goal {
+    /// Reads and validates a goal folder.
+    pub fn open(dir: &Path) -> Result<Self, SceneError> {
+        if !dir.is_dir() {
+            return Err(SceneError::io(
+                dir,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "goal folder not found"),
+            ));
+        }
+        let camera = read_goal_camera(dir)?;
+        let color = read_color(&dir.join("color/0.png"))?;
+        let features_path = dir.join("features/0.npy");
+        if !features_path.exists() {
+            return Err(SceneError::io(
+                &features_path,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "the goal needs a descriptor map"),
+            ));
+        }
+        let features = read_features(&features_path)?;
+        let mask_path = dir.join("masks/0.png");
+        let mask = mask_path
+            .exists()
+            .then(|| read_mask(&mask_path, &dir.join("masks/0.json"), (camera.width(), camera.height())))
+            .transpose()?;
+        Ok(Self { dir: dir.to_path_buf(), camera, color, features, mask })
+    }
+}
+
+/// A goal folder's camera, sized by its `color/0.png`.
+fn read_goal_camera(dir: &Path) -> Result<Camera, SceneError> {
+    let (intr, extr) = read_camera(dir)?;
+    let color = dir.join("color/0.png");
+    let (w, h) = image::image_dimensions(&color).map_err(|e| SceneError::format(&color, e.to_string()))?;
+    Camera::new(intr, extr, w, h).map_err(|source| SceneError::Geometry { path: dir.join("camera_extrinsics.npy"), source })
+}
+
+/// Reads a reference camera from `dir` (`camera_params.npy`, `camera_extrinsics.npy`) with the
+/// given image size: a user-given camera for planning.
+pub fn read_reference_camera(dir: &Path, size: (u32, u32)) -> Result<Camera, SceneError> {
+    let (intr, extr) = read_camera(dir)?;
+    Camera::new(intr, extr, size.0, size.1)
+        .map_err(|source| SceneError::Geometry { path: dir.join("camera_extrinsics.npy"), source })
 }
 
 fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {

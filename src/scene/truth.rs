@@ -154,6 +154,18 @@ impl Truth {
         (mean, errs.iter().copied().fold(0.0, f32::max))
     }
 
+    /// How far a planned rigid world transform (current → planned, as in `plan.json`) leaves
+    /// `object` from `target`, starting from its pose at frame `t`: (position error in metres,
+    /// rotation error in radians).
+    pub fn pose_error(&self, object: usize, t: usize, transform: glam::Mat4, target: &Pose) -> (f32, f32) {
+        let now = self.poses[t][object];
+        let (_, r, _) = transform.to_scale_rotation_translation();
+        let planned = Pose { position: transform.transform_point3(now.position), rotation: r * now.rotation };
+        let angle = (target.rotation.inverse() * planned.rotation).normalize().to_axis_angle().1;
+        let angle = if angle > std::f32::consts::PI { std::f32::consts::TAU - angle } else { angle };
+        ((planned.position - target.position).length(), angle)
+    }
+
     /// The object a consistent instance of frame `t` shows: the truth of the first view that
     /// has it (`sources`: view → mask id, as in an association).
     pub fn object_of(&self, t: usize, sources: &BTreeMap<usize, u8>) -> Option<usize> {

@@ -1,0 +1,134 @@
+// Goal correspondences (SPEC §5): each keypoint descriptor against every cell of the goal
+// image's descriptor map, per goal instance. CPU twin: `src/cpu/goal_match.rs`.
+//
+// One workgroup per (keypoint, group); a group is one goal instance's mask cells (or the whole
+// map when the goal has no masks). The threads take the group's cells lid, lid + 64, ...,
+// compute the cosine (the host supplies the inverse norms of the keypoint and of every cell),
+// and a tree reduction finds the best (ties: the lowest cell). Then the cells of the group in
+// a (2r + 1)² window around the best one, one per thread, give a soft-argmax pixel:
+// Σ exp((s − s_best) / τ) · pixel / Σ exp((s − s_best) / τ).
+
+const WG: u32 = 64u;
+// `plan::goal::NO_GROUP`, `plan::goal::NO_CELL`, `plan::goal::NO_MATCH_COSINE`.
+const NO_GROUP: u32 = 0xffffffffu;
+const NO_CELL: u32 = 0xffffffffu;
+const NO_MATCH_COSINE: f32 = -2.0;
+
+// Host mirror: `gpu::layout::MatchParams`.
+struct MatchParams {
+    n_queries: u32,
+    n_groups: u32,
+    channels: u32,
+    n_cells: u32,
+    map_width: u32,
+    map_height: u32,
+    image_width: u32,
+    image_height: u32,
+    radius: u32,
+    temperature: f32,
+    // Workgroups per dispatch row (x) for the keypoint index.
+    row_groups: u32,
+    _pad0: u32,
+}
+
+// Host mirror: `gpu::layout::GpuMatch`.
+struct Match {
+    cosine: f32,
+    cell: u32,
+    pixel: vec2<f32>,
+}
+
+@group(0) @binding(0) var<uniform> params: MatchParams;
+@group(0) @binding(1) var<storage, read> map: array<f32>;
+@group(0) @binding(2) var<storage, read> cell_inv: array<f32>;
+@group(0) @binding(3) var<storage, read> cell_group: array<u32>;
+@group(0) @binding(4) var<storage, read> queries: array<f32>;
+@group(0) @binding(5) var<storage, read> query_inv: array<f32>;
+@group(0) @binding(6) var<storage, read_write> matches: array<Match>;
+
+var<workgroup> best_s: array<f32, WG>;
+var<workgroup> best_c: array<u32, WG>;
+var<workgroup> acc: array<vec4<f32>, WG>;
+
+fn cosine(k: u32, cell: u32) -> f32 {
+    let c = params.channels;
+    var d = 0.0;
+    for (var i = 0u; i < c; i++) {
+        d += queries[k * c + i] * map[cell * c + i];
+    }
+    return d * query_inv[k] * cell_inv[cell];
+}
+
+// Image pixel of map cell (x, y): the inverse of `map_coord`.
+fn cell_pixel(x: u32, y: u32) -> vec2<f32> {
+    let num = vec2<f32>(f32(params.image_width), f32(params.image_height)) - vec2<f32>(1.0);
+    let den = max(vec2<f32>(f32(params.map_width), f32(params.map_height)) - vec2<f32>(1.0), vec2<f32>(1.0));
+    return vec2<f32>(f32(x), f32(y)) * num / den;
+}
+
+@compute @workgroup_size(64)
+fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let k = wid.z * params.row_groups + wid.x;
+    let g = wid.y;
+    if k >= params.n_queries {
+        return;
+    }
+    var bs = NO_MATCH_COSINE;
+    var bc = NO_CELL;
+    for (var cell = lid; cell < params.n_cells; cell += WG) {
+        if cell_group[cell] == g {
+            let s = cosine(k, cell);
+            if s > bs {
+                bs = s;
+                bc = cell;
+            }
+        }
+    }
+    best_s[lid] = bs;
+    best_c[lid] = bc;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            let os = best_s[lid + s];
+            let oc = best_c[lid + s];
+            if os > best_s[lid] || (os == best_s[lid] && oc < best_c[lid]) {
+                best_s[lid] = os;
+                best_c[lid] = oc;
+            }
+        }
+        workgroupBarrier();
+    }
+    let top_s = best_s[0];
+    let top_c = best_c[0];
+    // Soft-argmax over the window; one cell per thread (the host keeps (2r + 1)² ≤ 64).
+    var a = vec4<f32>(0.0);
+    let side = 2u * params.radius + 1u;
+    if top_c != NO_CELL && lid < side * side {
+        let bx = i32(top_c % params.map_width);
+        let by = i32(top_c / params.map_width);
+        let x = bx + i32(lid % side) - i32(params.radius);
+        let y = by + i32(lid / side) - i32(params.radius);
+        if x >= 0 && y >= 0 && x < i32(params.map_width) && y < i32(params.map_height) {
+            let n = u32(y) * params.map_width + u32(x);
+            if cell_group[n] == g {
+                let w = exp((cosine(k, n) - top_s) / params.temperature);
+                a = vec4<f32>(w * cell_pixel(u32(x), u32(y)), w, 0.0);
+            }
+        }
+    }
+    acc[lid] = a;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            acc[lid] = acc[lid] + acc[lid + s];
+        }
+        workgroupBarrier();
+    }
+    if lid == 0u {
+        var pixel = vec2<f32>(0.0);
+        if top_c != NO_CELL {
+            pixel = acc[0].xy / acc[0].z;
+        }
+        matches[k * params.n_groups + g] = Match(top_s, top_c, pixel);
+    }
+}

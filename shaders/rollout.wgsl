@@ -1,0 +1,136 @@
+// Batched MPC rollouts and their task costs (SPEC §5). CPU twin: `src/cpu/rollout.rs`.
+//
+// One workgroup per action sequence (sample). The object's state is a planar pose (t, yaw)
+// about the pivot, applied to the keypoints at the start of the plan. Each step applies the
+// sample's action: pick-and-place sets the pose to the target; a push needs the contact, the
+// swept keypoint nearest along the push, which the threads find over their keypoints and a
+// tree reduction combines, after which every thread advances the same pose. At the horizon
+// the threads project their keypoints into the reference camera and a second reduction sums
+// the confidence-weighted squared pixel distances; thread 0 writes the sample's cost.
+
+const WG: u32 = 64u;
+const MODEL_PICK_PLACE: u32 = 0u;
+const MODEL_PUSH: u32 = 1u;
+// `cpu::rollout::BEHIND_PENALTY`, `cpu::rollout::MIN_PUSH`.
+const BEHIND_PENALTY: f32 = 1e8;
+const MIN_PUSH: f32 = 1e-6;
+const INF: f32 = 3.4e38;
+
+// Host mirror: `gpu::layout::RolloutParams`.
+struct RolloutParams {
+    n_points: u32,
+    n_samples: u32,
+    horizon: u32,
+    action_dim: u32,
+    model: u32,
+    // Workgroups per dispatch row.
+    row_groups: u32,
+    max_length: f32,
+    half_width: f32,
+    // xyz; w = 1 / Σ weights.
+    pivot: vec4<f32>,
+    camera: Camera,
+}
+
+@group(0) @binding(0) var<uniform> params: RolloutParams;
+// xyz at the start of the plan, w = the keypoint's confidence.
+@group(0) @binding(1) var<storage, read> points: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> targets: array<vec2<f32>>;
+@group(0) @binding(3) var<storage, read> actions: array<f32>;
+@group(0) @binding(4) var<storage, read_write> costs: array<f32>;
+
+var<workgroup> partial: array<f32, WG>;
+
+struct Pose {
+    t: vec2<f32>,
+    yaw: f32,
+}
+
+fn apply(pose: Pose, x: vec3<f32>) -> vec3<f32> {
+    let s = sin(pose.yaw);
+    let c = cos(pose.yaw);
+    let d = x - params.pivot.xyz;
+    return vec3<f32>(
+        c * d.x - s * d.y + params.pivot.x + pose.t.x,
+        s * d.x + c * d.y + params.pivot.y + pose.t.y,
+        x.z,
+    );
+}
+
+// How far along the push the pusher meets x; INF when it does not sweep it.
+fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
+    let r = x.xy - start;
+    let along = r.x * dir.x + r.y * dir.y;
+    let across = r.x * dir.y - r.y * dir.x;
+    if along >= 0.0 && abs(across) <= params.half_width {
+        return along;
+    }
+    return INF;
+}
+
+// Tree reduction of `partial`; every thread gets the result. op 0: minimum, 1: sum.
+fn reduce(lid: u32, value: f32, op: u32) -> f32 {
+    partial[lid] = value;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            if op == 0u {
+                partial[lid] = min(partial[lid], partial[lid + s]);
+            } else {
+                partial[lid] = partial[lid] + partial[lid + s];
+            }
+        }
+        workgroupBarrier();
+    }
+    let r = partial[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(64)
+fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let m = wid.y * params.row_groups + wid.x;
+    // Uniform per workgroup: the whole group returns together, before any barrier.
+    if m >= params.n_samples {
+        return;
+    }
+    var pose = Pose(vec2<f32>(0.0), 0.0);
+    for (var step = 0u; step < params.horizon; step++) {
+        let a = (m * params.horizon + step) * params.action_dim;
+        if params.model == MODEL_PICK_PLACE {
+            pose = Pose(vec2<f32>(actions[a] - params.pivot.x, actions[a + 1u] - params.pivot.y), actions[a + 2u]);
+        } else {
+            let start = vec2<f32>(actions[a], actions[a + 1u]);
+            let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
+            let len = length(d);
+            // Uniform: every thread reads the same action.
+            if len > MIN_PUSH {
+                let dir = d / len;
+                var contact = INF;
+                for (var k = lid; k < params.n_points; k += WG) {
+                    contact = min(contact, sweep(apply(pose, points[k].xyz), start, dir));
+                }
+                contact = reduce(lid, contact, 0u);
+                let advance = min(len, params.max_length) - contact;
+                if advance > 0.0 {
+                    pose.t = pose.t + dir * advance;
+                }
+            }
+        }
+    }
+    var sum = 0.0;
+    for (var k = lid; k < params.n_points; k += WG) {
+        let p = points[k];
+        let c = to_camera(params.camera, apply(pose, p.xyz));
+        var d2 = BEHIND_PENALTY;
+        if c.z > MIN_DEPTH {
+            let e = to_pixel(params.camera, c) - targets[k];
+            d2 = dot(e, e);
+        }
+        sum += p.w * d2;
+    }
+    sum = reduce(lid, sum, 1u);
+    if lid == 0u {
+        costs[m] = sum * params.pivot.w;
+    }
+}

@@ -1,0 +1,180 @@
+//! Dynamics models for planning (SPEC §5): how an action moves the grasped or pushed object's
+//! keypoints. Both built-in models keep the object rigid and on the table, so a rollout's state
+//! is one planar pose per step ([`PlanarPose`]) applied to the keypoints at the start of the
+//! plan; the batched kernel (`shaders/rollout.wgsl`, CPU twin [`crate::cpu::rollout`]) knows
+//! them by [`RolloutModel`]. A new model implements [`Dynamics`]; one without a kernel model
+//! ([`Dynamics::model`] = `None`) is rolled out on the CPU through [`Dynamics::step`].
+
+use glam::{Vec2, Vec3};
+
+use crate::scene::Workspace;
+
+/// A rigid planar motion of the object relative to where it is when the plan starts: rotation
+/// `yaw` about the vertical axis through the pivot (the keypoints' centroid), then translation
+/// `t` on the table plane.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlanarPose {
+    /// Translation on the table (x, y), metres.
+    pub t: Vec2,
+    /// Rotation about +z, radians.
+    pub yaw: f32,
+}
+
+impl PlanarPose {
+    /// Where this pose puts the start point `x`.
+    #[inline]
+    pub fn apply(&self, pivot: Vec3, x: Vec3) -> Vec3 {
+        let (s, c) = self.yaw.sin_cos();
+        let d = x - pivot;
+        Vec3::new(c * d.x - s * d.y + pivot.x + self.t.x, s * d.x + c * d.y + pivot.y + self.t.y, x.z)
+    }
+
+    /// The world transform (column-major 4×4) from the start pose to this one.
+    pub fn matrix(&self, pivot: Vec3) -> glam::Mat4 {
+        glam::Mat4::from_translation(pivot + self.t.extend(0.0))
+            * glam::Mat4::from_rotation_z(self.yaw)
+            * glam::Mat4::from_translation(-pivot)
+    }
+}
+
+/// The models `shaders/rollout.wgsl` implements.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RolloutModel {
+    /// Action `[x, y, yaw]`: the object's target pose (see [`PickPlace`]).
+    PickPlace,
+    /// Action `[x_start, y_start, x_end, y_end]` (see [`Push`]).
+    Push {
+        /// Longest push, metres.
+        max_length: f32,
+        /// Half the pusher's width, metres.
+        half_width: f32,
+    },
+}
+
+impl RolloutModel {
+    /// Action dimensions.
+    pub fn action_dim(self) -> usize {
+        match self {
+            Self::PickPlace => 3,
+            Self::Push { .. } => 4,
+        }
+    }
+}
+
+/// A dynamics model `s_{t+1} = f(s_t, a_t)` over planar object poses.
+pub trait Dynamics: Send + Sync {
+    /// A short name (`plan.json`'s `task`).
+    fn name(&self) -> &'static str;
+    /// Numbers per action.
+    fn action_dim(&self) -> usize;
+    /// Lower and upper bound of each action dimension in `workspace`, for an object whose
+    /// keypoints' centroid is `pivot`.
+    fn bounds(&self, workspace: &Workspace, pivot: Vec3) -> (Vec<f32>, Vec<f32>);
+    /// The sampling noise (standard deviation) of each action dimension.
+    fn noise(&self) -> Vec<f32>;
+    /// The action the optimiser starts from, for an object at rest at `pivot`.
+    fn initial(&self, pivot: Vec3) -> Vec<f32>;
+    /// The next pose after `action`, from `pose`; `points` are the keypoints at the start.
+    fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose;
+    /// The batched kernel's model for this dynamics, `None` to roll out on the CPU.
+    fn model(&self) -> Option<RolloutModel>;
+}
+
+/// Pick-and-place: the object is grasped and moves rigidly with the end-effector, which places
+/// it at a target planar pose. An action `[x, y, yaw]` puts the keypoints' centroid at (x, y)
+/// on the table and turns the object by `yaw` from its orientation when the plan starts.
+/// Assumptions: the grasp does not slip, the object is set down at its current height and
+/// stays upright (SE(2); lifting and tilting are not modelled), and each action is a complete
+/// place, so a sequence's outcome is its last action's pose (a horizon of 1 is enough).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PickPlace;
+
+impl Dynamics for PickPlace {
+    fn name(&self) -> &'static str {
+        "pick-place"
+    }
+    fn action_dim(&self) -> usize {
+        3
+    }
+    fn bounds(&self, workspace: &Workspace, _pivot: Vec3) -> (Vec<f32>, Vec<f32>) {
+        let pi = std::f32::consts::PI;
+        (vec![workspace.min.x, workspace.min.y, -pi], vec![workspace.max.x, workspace.max.y, pi])
+    }
+    fn noise(&self) -> Vec<f32> {
+        vec![0.05, 0.05, 0.5]
+    }
+    fn initial(&self, pivot: Vec3) -> Vec<f32> {
+        vec![pivot.x, pivot.y, 0.0]
+    }
+    fn step(&self, _points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
+        crate::cpu::rollout::pick_place_step(pivot, pose, action)
+    }
+    fn model(&self) -> Option<RolloutModel> {
+        Some(RolloutModel::PickPlace)
+    }
+}
+
+/// Pushing with a flat pusher swept over the table, a kinematic particle model. An action
+/// `[x_start, y_start, x_end, y_end]` moves the pusher in a straight line from start to end,
+/// shortened to `max_length`. The pusher is lowered at the start point and is
+/// `2 · half_width` wide across the push direction. The keypoints it sweeps are those within
+/// `half_width` of the push line and ahead of the start point; the first of them it meets
+/// (the nearest along the push) is the contact, and from there the pusher carries everything
+/// it sweeps to its final position: the object translates along the push by the remaining
+/// length. The object stays rigid, so every keypoint moves with the swept ones.
+/// Assumptions: quasi-static pushing without friction against the pusher, so no rotation (an
+/// off-centre push translates the object as a centred one would); keypoints behind the start
+/// point are not touched (a pusher lowered onto the object does not move it); the object does
+/// not topple, and other objects are not in the way.
+#[derive(Debug, Clone, Copy)]
+pub struct Push {
+    /// Longest push, metres (default 0.2).
+    pub max_length: f32,
+    /// Half the pusher's width, metres (default 0.015).
+    pub half_width: f32,
+}
+
+impl Default for Push {
+    fn default() -> Self {
+        Self { max_length: 0.2, half_width: 0.015 }
+    }
+}
+
+impl Dynamics for Push {
+    fn name(&self) -> &'static str {
+        "push"
+    }
+    fn action_dim(&self) -> usize {
+        4
+    }
+    fn bounds(&self, workspace: &Workspace, _pivot: Vec3) -> (Vec<f32>, Vec<f32>) {
+        let (lo, hi) = (workspace.min, workspace.max);
+        (vec![lo.x, lo.y, lo.x, lo.y], vec![hi.x, hi.y, hi.x, hi.y])
+    }
+    fn noise(&self) -> Vec<f32> {
+        vec![0.04; 4]
+    }
+    fn initial(&self, pivot: Vec3) -> Vec<f32> {
+        vec![pivot.x, pivot.y, pivot.x, pivot.y]
+    }
+    fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
+        crate::cpu::rollout::push_step(points, pivot, pose, action, self.max_length, self.half_width)
+    }
+    fn model(&self) -> Option<RolloutModel> {
+        Some(RolloutModel::Push { max_length: self.max_length, half_width: self.half_width })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_matrix_matches_apply() {
+        let pose = PlanarPose { t: Vec2::new(0.1, -0.05), yaw: 0.7 };
+        let pivot = Vec3::new(0.02, 0.03, 0.01);
+        let x = Vec3::new(-0.04, 0.08, 0.05);
+        let m = pose.matrix(pivot);
+        assert!((m.transform_point3(x) - pose.apply(pivot, x)).length() < 1e-6);
+    }
+}

@@ -1,0 +1,335 @@
+//! Sampling MPC (SPEC §5, supplement Algorithm 2). Each iteration samples `M` action sequences
+//! of horizon `T` around the current one: sample 0 is the current sequence itself, the others
+//! add Gaussian noise that is smoothed over time (an AR(1) process with unit marginal variance,
+//! `ε_t = β ε_{t−1} + √(1 − β²) n_t`), scaled per action dimension, shrunk by `noise_decay`
+//! each iteration, and clipped to the action bounds. All samples are rolled out and costed in
+//! one batch (on the backend), and the sequence is updated by MPPI (the softmax-weighted mean
+//! with temperature `λ` on costs normalised to [0, 1] by their range in the batch, so one
+//! temperature serves tasks whose losses differ by orders of magnitude) or by keeping the best
+//! sample. The result is the best sequence evaluated. Receding-horizon use: execute the first
+//! action, [`Mpc::shift`], plan again from the new state (warm start).
+//! A seeded SplitMix64 generator makes every run reproducible.
+
+use std::time::{Duration, Instant};
+
+use super::PlanError;
+
+/// How the sequence is updated from a batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Optimizer {
+    /// Softmax-weighted mean, weights `exp(−ĉ / λ)` on range-normalised costs ĉ.
+    Mppi {
+        /// λ.
+        temperature: f32,
+    },
+    /// The lowest-cost sample.
+    Best,
+}
+
+/// MPC settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcSettings {
+    /// Samples per iteration, M.
+    pub samples: usize,
+    /// Steps per sequence, T.
+    pub horizon: usize,
+    /// Iterations, N.
+    pub iterations: usize,
+    /// Temporal smoothing β of the noise.
+    pub smoothing: f32,
+    /// Noise scale per action dimension; `None`: the dynamics' own.
+    pub noise: Option<Vec<f32>>,
+    /// Factor on the noise per iteration.
+    pub noise_decay: f32,
+    /// The update rule.
+    pub optimizer: Optimizer,
+    /// Random seed.
+    pub seed: u64,
+}
+
+impl Default for MpcSettings {
+    /// M = 1024, T = 1, N = 20, β = 0.7 (the public planner's), noise × 0.85 per iteration,
+    /// MPPI at λ = 0.02. On the bundled goal these bring the pick-and-place plan to its
+    /// optimum within the 20 iterations; λ = 0.02 weights the best percent of a batch.
+    fn default() -> Self {
+        Self {
+            samples: 1024,
+            horizon: 1,
+            iterations: 20,
+            smoothing: 0.7,
+            noise: None,
+            noise_decay: 0.85,
+            optimizer: Optimizer::Mppi { temperature: 0.02 },
+            seed: 0,
+        }
+    }
+}
+
+/// Where an optimisation's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MpcTimings {
+    /// Sampling the batches.
+    pub sampling: Duration,
+    /// Rolling out and costing (the backend's share, see [`super::RolloutTimings`]).
+    pub rollout: super::RolloutTimings,
+    /// Updating the sequence.
+    pub update: Duration,
+}
+
+/// One optimisation's result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcResult {
+    /// The best sequence, `horizon × action_dim`.
+    pub actions: Vec<f32>,
+    /// Its cost.
+    pub cost: f32,
+    /// The best cost after each iteration (non-increasing).
+    pub history: Vec<f32>,
+    /// Time.
+    pub timings: MpcTimings,
+}
+
+/// SplitMix64 with Box–Muller normals.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    /// A generator from `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+    /// 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    /// Uniform in (0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+    /// Standard normal.
+    pub fn normal(&mut self) -> f32 {
+        let (u, v) = (self.uniform(), self.uniform());
+        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+    }
+}
+
+/// The optimiser's state: the current sequence, bounds and generator.
+#[derive(Debug, Clone)]
+pub struct Mpc {
+    settings: MpcSettings,
+    lower: Vec<f32>,
+    upper: Vec<f32>,
+    noise: Vec<f32>,
+    nominal: Vec<f32>,
+    rng: Rng,
+}
+
+impl Mpc {
+    /// An optimiser for actions of `lower.len()` numbers starting from `initial` (one action,
+    /// repeated over the horizon).
+    pub fn new(
+        settings: MpcSettings,
+        lower: Vec<f32>,
+        upper: Vec<f32>,
+        default_noise: Vec<f32>,
+        initial: &[f32],
+    ) -> Result<Self, PlanError> {
+        let a = lower.len();
+        let bad = |m: String| Err(PlanError::Settings(m));
+        if settings.samples == 0 {
+            return bad("zero samples: MPC needs at least one action sequence per iteration".into());
+        }
+        if settings.horizon == 0 {
+            return bad("horizon 0: a plan needs at least one action".into());
+        }
+        if settings.iterations == 0 {
+            return bad("zero iterations".into());
+        }
+        if settings.samples.saturating_mul(settings.horizon).saturating_mul(a) > 1 << 28 {
+            return bad(format!("{} samples × horizon {} is too large a batch", settings.samples, settings.horizon));
+        }
+        if !(0.0..1.0).contains(&settings.smoothing) || !(settings.noise_decay > 0.0 && settings.noise_decay <= 1.0) {
+            return bad(format!(
+                "smoothing {} must be in [0, 1) and noise decay {} in (0, 1]",
+                settings.smoothing, settings.noise_decay
+            ));
+        }
+        if let Optimizer::Mppi { temperature } = settings.optimizer {
+            if !(temperature > 0.0 && temperature.is_finite()) {
+                return bad(format!("MPPI temperature {temperature} must be positive"));
+            }
+        }
+        let noise = settings.noise.clone().unwrap_or(default_noise);
+        if noise.len() != a || upper.len() != a || initial.len() != a {
+            return bad(format!("noise, bounds and initial action need {a} numbers each"));
+        }
+        if noise.iter().any(|n| !(n.is_finite() && *n >= 0.0))
+            || lower.iter().zip(&upper).any(|(l, u)| !(l.is_finite() && u.is_finite() && l <= u))
+        {
+            return bad("noise must be finite and non-negative, bounds finite and ordered".into());
+        }
+        let mut nominal: Vec<f32> = initial.repeat(settings.horizon);
+        clip(&mut nominal, &lower, &upper);
+        let rng = Rng::new(settings.seed);
+        Ok(Self { settings, lower, upper, noise, nominal, rng })
+    }
+
+    /// The current sequence, `horizon × action_dim`.
+    pub fn nominal(&self) -> &[f32] {
+        &self.nominal
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &MpcSettings {
+        &self.settings
+    }
+
+    /// A batch of `samples` sequences around the current one (sample 0 is the current one),
+    /// with noise scaled by `scale`.
+    pub fn sample(&mut self, scale: f32) -> Vec<f32> {
+        let (t_len, a) = (self.settings.horizon, self.lower.len());
+        let beta = self.settings.smoothing;
+        let fresh = (1.0 - beta * beta).sqrt();
+        let mut out = Vec::with_capacity(self.settings.samples * t_len * a);
+        out.extend_from_slice(&self.nominal);
+        let mut eps = vec![0.0f32; a];
+        for _ in 1..self.settings.samples {
+            for t in 0..t_len {
+                for d in 0..a {
+                    let n = self.rng.normal();
+                    eps[d] = if t == 0 { n } else { beta * eps[d] + fresh * n };
+                    let v = self.nominal[t * a + d] + scale * self.noise[d] * eps[d];
+                    out.push(v.clamp(self.lower[d], self.upper[d]));
+                }
+            }
+        }
+        out
+    }
+
+    /// Updates the current sequence from a batch and its costs.
+    pub fn update(&mut self, batch: &[f32], costs: &[f32]) {
+        let per = self.nominal.len();
+        let (best, _) = best_of(costs);
+        match self.settings.optimizer {
+            Optimizer::Best => self.nominal.copy_from_slice(&batch[best * per..(best + 1) * per]),
+            Optimizer::Mppi { temperature } => {
+                let (lo, hi) = costs
+                    .iter()
+                    .filter(|c| c.is_finite())
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &c| (l.min(c), h.max(c)));
+                let range = (hi - lo).max(f32::MIN_POSITIVE);
+                let mut mean = vec![0.0f64; per];
+                let mut total = 0.0f64;
+                for (seq, &c) in batch.chunks_exact(per).zip(costs) {
+                    if !c.is_finite() {
+                        continue;
+                    }
+                    let w = (-(((c - lo) / range) as f64) / temperature as f64).exp();
+                    total += w;
+                    mean.iter_mut().zip(seq).for_each(|(m, &v)| *m += w * v as f64);
+                }
+                self.nominal.iter_mut().zip(&mean).for_each(|(n, m)| *n = (m / total) as f32);
+                clip(&mut self.nominal, &self.lower, &self.upper);
+            }
+        }
+    }
+
+    /// Runs the iterations; `evaluate` costs a batch (`samples × horizon × action_dim`) and
+    /// says how long the backend took. Afterwards the current sequence is the best one found.
+    pub fn optimize(
+        &mut self,
+        mut evaluate: impl FnMut(&[f32]) -> Result<(Vec<f32>, super::RolloutTimings), PlanError>,
+    ) -> Result<MpcResult, PlanError> {
+        let mut timings = MpcTimings::default();
+        let mut best_actions = self.nominal.clone();
+        let mut best_cost = f32::INFINITY;
+        let mut history = Vec::with_capacity(self.settings.iterations);
+        let mut scale = 1.0f32;
+        for _ in 0..self.settings.iterations {
+            let t0 = Instant::now();
+            let batch = self.sample(scale);
+            timings.sampling += t0.elapsed();
+            let (costs, rollout) = evaluate(&batch)?;
+            timings.rollout += rollout;
+            let t0 = Instant::now();
+            let (i, c) = best_of(&costs);
+            if c < best_cost {
+                best_cost = c;
+                best_actions.copy_from_slice(&batch[i * self.nominal.len()..(i + 1) * self.nominal.len()]);
+            }
+            self.update(&batch, &costs);
+            history.push(best_cost);
+            scale *= self.settings.noise_decay;
+            timings.update += t0.elapsed();
+        }
+        if !best_cost.is_finite() {
+            return Err(PlanError::NoFiniteCost);
+        }
+        self.nominal.copy_from_slice(&best_actions);
+        Ok(MpcResult { actions: best_actions, cost: best_cost, history, timings })
+    }
+
+    /// Receding horizon: drops the first action (executed) and repeats the last.
+    pub fn shift(&mut self) {
+        let a = self.lower.len();
+        self.nominal.rotate_left(a);
+        let n = self.nominal.len();
+        if n >= 2 * a {
+            let (head, tail) = self.nominal.split_at_mut(n - a);
+            tail.copy_from_slice(&head[n - 2 * a..]);
+        }
+    }
+}
+
+fn clip(seq: &mut [f32], lower: &[f32], upper: &[f32]) {
+    let a = lower.len();
+    for (i, v) in seq.iter_mut().enumerate() {
+        *v = v.clamp(lower[i % a], upper[i % a]);
+    }
+}
+
+/// The lowest finite cost and its index (the first on ties); `(0, ∞)` when none is finite.
+fn best_of(costs: &[f32]) -> (usize, f32) {
+    costs.iter().enumerate().fold((0, f32::INFINITY), |b, (i, &c)| if c < b.1 { (i, c) } else { b })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quadratic(batch: &[f32]) -> Result<(Vec<f32>, super::super::RolloutTimings), PlanError> {
+        Ok((batch.chunks_exact(2).map(|a| (a[0] - 0.3).powi(2) + (a[1] + 0.2).powi(2)).collect(), Default::default()))
+    }
+
+    #[test]
+    fn finds_a_quadratic_minimum_reproducibly() {
+        for optimizer in [Optimizer::Mppi { temperature: 0.02 }, Optimizer::Best] {
+            let settings = MpcSettings { samples: 256, optimizer, ..Default::default() };
+            let run = || {
+                let mut mpc = Mpc::new(settings.clone(), vec![-1.0; 2], vec![1.0; 2], vec![0.2; 2], &[0.0, 0.0]).unwrap();
+                mpc.optimize(quadratic).unwrap()
+            };
+            let (a, b) = (run(), run());
+            assert_eq!(a, b, "same seed, same result");
+            assert!(a.cost < 1e-4, "{optimizer:?}: cost {}", a.cost);
+            assert!(a.history.windows(2).all(|w| w[1] <= w[0]));
+        }
+    }
+
+    #[test]
+    fn samples_stay_in_bounds_and_shift_repeats_the_last_action() {
+        let settings = MpcSettings { samples: 64, horizon: 3, ..Default::default() };
+        let mut mpc = Mpc::new(settings, vec![0.0], vec![1.0], vec![5.0], &[0.5]).unwrap();
+        let batch = mpc.sample(1.0);
+        assert_eq!(batch.len(), 64 * 3);
+        assert!(batch.iter().all(|v| (0.0..=1.0).contains(v)));
+        assert_eq!(&batch[..3], &[0.5; 3]);
+        mpc.nominal = vec![0.1, 0.2, 0.3];
+        mpc.shift();
+        assert_eq!(mpc.nominal(), &[0.2, 0.3, 0.3]);
+    }
+}
