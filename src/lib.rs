@@ -40,6 +40,7 @@ pub mod keypoints;
 pub mod mesh;
 pub mod output;
 pub mod plan;
+pub mod rng;
 pub mod scene;
 pub mod sequence;
 pub mod synthetic;

@@ -8,11 +8,12 @@
 //! temperature serves tasks whose losses differ by orders of magnitude) or by keeping the best
 //! sample. The result is the best sequence evaluated. Receding-horizon use: execute the first
 //! action, [`Mpc::shift`], plan again from the new state (warm start).
-//! A seeded SplitMix64 generator makes every run reproducible.
+//! A seeded generator ([`crate::rng::Rng`]) makes every run reproducible.
 
 use std::time::{Duration, Instant};
 
 use super::PlanError;
+use crate::rng::Rng;
 
 /// How the sequence is updated from a batch.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -87,34 +88,6 @@ pub struct MpcResult {
     pub history: Vec<f32>,
     /// Time.
     pub timings: MpcTimings,
-}
-
-/// SplitMix64 with Box–Muller normals.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    /// A generator from `seed`.
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-    /// 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in (0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-    /// Standard normal.
-    pub fn normal(&mut self) -> f32 {
-        let (u, v) = (self.uniform(), self.uniform());
-        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
-    }
 }
 
 /// The optimiser's state: the current sequence, bounds and generator.
@@ -314,7 +287,7 @@ mod tests {
                 mpc.optimize(quadratic).unwrap()
             };
             let (a, b) = (run(), run());
-            assert_eq!(a, b, "same seed, same result");
+            assert_eq!((&a.actions, &a.history), (&b.actions, &b.history), "same seed, same result");
             assert!(a.cost < 1e-4, "{optimizer:?}: cost {}", a.cost);
             assert!(a.history.windows(2).all(|w| w[1] <= w[0]));
         }

@@ -1,0 +1,418 @@
+//! Planning (SPEC §5): GPU/CPU parity of the batched rollout costs and of goal matching, the
+//! bundled goal planned within tolerance of its true pose on both backends, a push task whose
+//! loss falls at every MPC step, and clear errors for degenerate inputs.
+
+mod common;
+
+use common::{bundled_scene, gpu_backend, seed, Rng, TempDir};
+use d3fields::camera::{Camera, Intrinsics};
+use d3fields::field::{Field, FieldParams};
+use d3fields::frame::{AttributeMap, InstanceMask, MaskInstance};
+use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
+use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
+use d3fields::plan::job::{self, PlanJob, Task};
+use d3fields::plan::mpc::{Mpc, MpcSettings};
+use d3fields::plan::{self, PlanError, PlanSettings, RolloutProblem, TaskCost};
+use d3fields::scene::truth::Truth;
+use d3fields::{BackendChoice, Goal, Scene};
+use glam::{Vec2, Vec3};
+
+/// Rollout costs: each is a sum of K float32 products w·d² accumulated in a different order on
+/// the two sides (a tree on the GPU), with d² up to ~10⁶ px²; a relative 1e-4 covers that.
+const COST_REL: f32 = 1e-4;
+/// Absolute slack for costs near zero (px²).
+const COST_ABS: f32 = 1e-3;
+/// Pushes decide contact by `|across| ≤ half_width` and `along ≥ 0`; a keypoint within float
+/// rounding of either edge can be swept on one side and not the other, which changes that
+/// sample's cost. At most this fraction of push samples may differ so.
+const PUSH_AMBIGUOUS: f64 = 0.01;
+/// A keypoint whose camera depth ends up in (0, NEAR_PLANE) metres projects to pixels that
+/// amplify float rounding by f·|x|/z² (a grazing point off a camera's plane); such samples are
+/// ill-conditioned on both sides and compared at `NEAR_REL` instead (the random cameras and the
+/// keypoints placed behind them, swung across the camera plane by the sampled turns, make this
+/// common).
+const NEAR_PLANE: f32 = 0.05;
+const NEAR_REL: f32 = 1e-2;
+/// Goal matching cosines are the same dot product in the same order on both sides, up to
+/// fused multiply-adds.
+const COSINE_ABS: f32 = 2e-5;
+/// Soft-argmax pixels: a weighted mean of ≤ 49 cell pixels (hundreds of px) summed in a tree.
+const PIXEL_ABS: f32 = 2e-2;
+
+fn cpu_field() -> Field {
+    Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap()
+}
+
+fn gpu_field() -> Option<Field> {
+    gpu_backend().map(|g| Field::with_backend(Box::new(g), FieldParams::default()).unwrap())
+}
+
+fn random_camera(rng: &mut Rng) -> Camera {
+    let eye = Vec3::new(rng.range(-0.4, 0.4), rng.range(-0.4, 0.4), rng.range(0.4, 1.0));
+    let target = Vec3::new(rng.range(-0.1, 0.1), rng.range(-0.1, 0.1), 0.0);
+    let f = rng.range(300.0, 600.0) as f64;
+    Camera::look_at(eye, target, Vec3::Y, Intrinsics::new([f, f, 319.5, 179.5]).unwrap(), 640, 360).unwrap()
+}
+
+struct RandomTask {
+    points: Vec<Vec3>,
+    targets: Vec<Vec2>,
+    weights: Vec<f32>,
+    camera: Camera,
+}
+
+/// Keypoints of an object on the table, a few lifted above the camera (behind it), random goal
+/// pixels, weights with zeros.
+fn random_task(rng: &mut Rng, k: usize) -> RandomTask {
+    let camera = random_camera(rng);
+    let centre = Vec3::new(rng.range(-0.15, 0.15), rng.range(-0.15, 0.15), 0.0);
+    let points = (0..k)
+        .map(|i| {
+            let p = centre + Vec3::new(rng.range(-0.05, 0.05), rng.range(-0.05, 0.05), rng.range(0.0, 0.08));
+            if i % 97 == 5 {
+                camera.center() + (camera.center() - p).normalize() * 0.05
+            } else {
+                p
+            }
+        })
+        .collect();
+    let targets = (0..k).map(|_| Vec2::new(rng.range(-50.0, 700.0), rng.range(-50.0, 400.0))).collect();
+    let weights = (0..k).map(|i| if i % 7 == 3 { 0.0 } else { rng.range(0.0, 1.0) }).collect();
+    RandomTask { points, targets, weights, camera }
+}
+
+fn random_actions(rng: &mut Rng, model: RolloutModel, pivot: Vec3, n: usize) -> Vec<f32> {
+    (0..n)
+        .flat_map(|i| match model {
+            RolloutModel::PickPlace => {
+                vec![pivot.x + rng.range(-0.2, 0.2), pivot.y + rng.range(-0.2, 0.2), rng.range(-3.5, 3.5)]
+            }
+            RolloutModel::Push { .. } => {
+                let s = Vec2::new(pivot.x, pivot.y) + Vec2::new(rng.range(-0.12, 0.12), rng.range(-0.12, 0.12));
+                // Some pushes of zero length, some past the cap.
+                let e = if i % 50 == 7 { s } else { s + Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)) };
+                vec![s.x, s.y, e.x, e.y]
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn rollout_costs_match_on_gpu_and_cpu() {
+    let Some(mut gpu) = gpu_field() else { return };
+    let mut cpu = cpu_field();
+    let mut rng = Rng::new(seed("rollout_costs_match_on_gpu_and_cpu"));
+    let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
+    // (samples, horizon, keypoints): one sample and one keypoint, many workgroups, more
+    // keypoints than threads, and more samples than one dispatch row holds.
+    let cases = [
+        (1, 1, 1, RolloutModel::PickPlace),
+        (3000, 1, 300, RolloutModel::PickPlace),
+        (700, 4, 67, RolloutModel::PickPlace),
+        (1, 1, 1, push),
+        (2000, 1, 300, push),
+        (500, 5, 130, push),
+        (70_000, 1, 3, RolloutModel::PickPlace),
+    ];
+    for (m, t, k, model) in cases {
+        let task = random_task(&mut rng, k);
+        let mut weights = task.weights.clone();
+        weights[0] = 1.0;
+        let pivot = plan::centroid(&task.points);
+        let cost =
+            TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
+        let problem = RolloutProblem { cost, model, horizon: t };
+        let actions = random_actions(&mut rng, model, pivot, m * t);
+        let (want, _) = cpu.rollout(&problem, &actions).unwrap();
+        let (got, _) = gpu.rollout(&problem, &actions).unwrap();
+        assert_eq!(got.len(), m);
+        let per = t * model.action_dim();
+        let near: Vec<bool> = actions
+            .chunks_exact(per)
+            .map(|seq| {
+                let pose = d3fields::cpu::rollout::roll_out(&problem, seq);
+                task.points.iter().any(|&p| {
+                    let z = task.camera.to_camera(pose.apply(pivot, p)).z;
+                    z > 0.0 && z < NEAR_PLANE
+                })
+            })
+            .collect();
+        let bad: Vec<(usize, f32, f32)> = got
+            .iter()
+            .zip(&want)
+            .enumerate()
+            .filter(|(i, (g, w))| {
+                let rel = if near[*i] { NEAR_REL } else { COST_REL };
+                !((*g - *w).abs() <= COST_ABS + rel * w.abs())
+            })
+            .map(|(i, (g, w))| (i, *g, *w))
+            .collect();
+        let allowed = if matches!(model, RolloutModel::Push { .. }) { (PUSH_AMBIGUOUS * m as f64) as usize } else { 0 };
+        assert!(
+            bad.len() <= allowed,
+            "M={m} T={t} K={k} {model:?}: {} of {m} costs differ (allowed {allowed}): {:?}",
+            bad.len(),
+            &bad[..bad.len().min(6)]
+        );
+        assert!(want.iter().all(|c| c.is_finite()));
+    }
+}
+
+#[test]
+fn goal_matches_agree_on_gpu_and_cpu() {
+    let Some(mut gpu) = gpu_field() else { return };
+    let mut cpu = cpu_field();
+    let mut rng = Rng::new(seed("goal_matches_agree_on_gpu_and_cpu"));
+    for (w, h, c, k, groups, radius) in [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)] {
+        let map = AttributeMap {
+            width: w,
+            height: h,
+            channels: c,
+            data: (0..w as usize * h as usize * c)
+                .map(|i| if (i / c) % 11 == 4 { 0.0 } else { rng.range(-1.0, 1.0) })
+                .collect(),
+        };
+        // Blobs of groups with background between; the last group empty.
+        let cell_groups: Vec<u32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let g = (x * (groups - 1).max(1) / w.max(1)) as u32;
+                if (x + y) % 5 == 0 || groups == 1 { NO_GROUP } else { g }
+            })
+            .collect();
+        // Queries: random, and some copies of cells (exact matches, cosine 1).
+        let mut copied = Vec::new();
+        let queries: Vec<f32> = (0..k)
+            .flat_map(|q| {
+                if q % 4 == 0 {
+                    let cell = rng.below((w * h) as usize);
+                    copied.push((q, cell));
+                    map.data[cell * c..(cell + 1) * c].to_vec()
+                } else {
+                    (0..c).map(|_| rng.range(-1.0, 1.0)).collect()
+                }
+            })
+            .collect();
+        let problem = GoalMatchProblem {
+            queries: &queries,
+            channels: c,
+            map: &map,
+            image: (640, 360),
+            cell_groups: &cell_groups,
+            groups,
+            settings: MatchSettings { radius, temperature: 0.05 },
+        };
+        let want = cpu.goal_match(&problem).unwrap();
+        let got = gpu.goal_match(&problem).unwrap();
+        assert_eq!(want.len(), k * groups as usize);
+        for (i, (g, w_)) in got.iter().zip(&want).enumerate() {
+            let what = format!("{w}×{h}×{c}, keypoint {} group {}", i / groups as usize, i % groups as usize);
+            assert!((g.cosine - w_.cosine).abs() <= COSINE_ABS, "{what}: cosine {} vs {}", g.cosine, w_.cosine);
+            if w_.cell == NO_CELL || g.cell == NO_CELL {
+                assert_eq!(g.cell, w_.cell, "{what}: empty group on one side only");
+                continue;
+            }
+            if g.cell == w_.cell {
+                assert!((g.pixel - w_.pixel).length() <= PIXEL_ABS, "{what}: pixel {} vs {}", g.pixel, w_.pixel);
+            }
+            // A different best cell only for a near tie.
+        }
+        // Known answers: a copy of a (non-zero) cell matches it in its group with cosine 1.
+        for (q, cell) in copied {
+            let g = cell_groups[cell];
+            if g != NO_GROUP && map.data[cell * c..(cell + 1) * c].iter().any(|&v| v != 0.0) {
+                let m = want[q * groups as usize + g as usize];
+                assert!(m.cosine > 1.0 - 1e-5, "a copy of cell {cell} matched with cosine {}", m.cosine);
+            }
+        }
+    }
+}
+
+/// The bundled scene's moved object and its consistent instance id at `frame`.
+fn moved_object(scene: &Scene, field: &mut Field, frame: usize) -> (usize, Vec<plan::PlanInstance>, Truth) {
+    let truth = Truth::load(scene.root()).unwrap().expect("the bundled scene has truth.json");
+    let object = truth.goal.as_ref().expect("and a goal").object;
+    let f = scene.frame(frame).unwrap();
+    let a = d3fields::association::associate_in_scene(scene, &f).unwrap();
+    let inst = a.instances.iter().find(|i| truth.object_of(frame, &i.views) == Some(object)).unwrap();
+    let instances =
+        job::instances_at(scene, field, frame, &d3fields::keypoints::KeypointParams::default()).unwrap();
+    (inst.id as usize, instances, truth)
+}
+
+fn check_bundled_plan(field: &mut Field) {
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let t = 3;
+    let (id, instances, truth) = moved_object(&scene, field, t);
+    let goal = scene.goal().unwrap().unwrap();
+    let o = instances.iter().position(|i| i.id == id).unwrap();
+    let p = plan::plan(field, &goal, &goal.camera, &instances, o, &PickPlace, &scene.workspace(), &PlanSettings::default())
+        .unwrap();
+    let target = truth.goal.as_ref().unwrap().pose;
+    let (dp, da) = truth.pose_error(truth.goal.as_ref().unwrap().object, t, p.transform, &target);
+    eprintln!("{}: planned pose off by {:.1} mm, {:.1}°", field.describe(), dp * 1e3, da.to_degrees());
+    assert!(dp < 0.015 && da < 10f32.to_radians(), "off by {:.1} mm and {:.1}°", dp * 1e3, da.to_degrees());
+    assert!(p.cost.windows(2).all(|w| w[1] <= w[0]), "best cost never rises: {:?}", p.cost);
+    // The other mug is already at a goal mug and kept it; the moved one took the other.
+    let corr = &p.correspondences;
+    let other = instances.iter().position(|i| i.label == "mug" && i.id != id).unwrap();
+    assert!(corr.already_there[other] && !corr.already_there[o]);
+    assert_ne!(corr.assignment[other], corr.assignment[o]);
+    assert_eq!(p.predicted.len(), instances[o].points.len());
+}
+
+#[test]
+fn bundled_goal_is_planned_within_tolerance_on_cpu() {
+    check_bundled_plan(&mut cpu_field());
+}
+
+#[test]
+fn bundled_goal_is_planned_within_tolerance_on_gpu() {
+    if let Some(mut field) = gpu_field() {
+        check_bundled_plan(&mut field);
+    }
+}
+
+/// A flat square object of keypoints seen from above; the goal is the same object 15 cm away.
+fn push_world() -> (Camera, Vec<Vec3>, Vec<Vec2>) {
+    let camera = Camera::look_at(
+        Vec3::new(0.0, 0.0, 0.9),
+        Vec3::ZERO,
+        Vec3::Y,
+        Intrinsics::new([470.0, 470.0, 319.5, 179.5]).unwrap(),
+        640,
+        360,
+    )
+    .unwrap();
+    let points: Vec<Vec3> = (0..100)
+        .map(|i| Vec3::new(-0.1 + (i % 10) as f32 * 0.006, -0.03 + (i / 10) as f32 * 0.006, 0.02))
+        .collect();
+    let shift = Vec3::new(0.12, 0.09, 0.0);
+    let targets = points.iter().map(|&p| camera.project(p + shift).unwrap().0).collect();
+    (camera, points, targets)
+}
+
+#[test]
+fn push_plans_reduce_the_task_loss_at_every_mpc_step() {
+    let (camera, mut points, targets) = push_world();
+    let weights = vec![1.0; points.len()];
+    let dynamics = Push::default();
+    let workspace = d3fields::scene::DEFAULT_WORKSPACE;
+    let mut field = cpu_field();
+    let settings = MpcSettings { samples: 256, horizon: 3, iterations: 10, seed: 7, ..Default::default() };
+    let pivot = plan::centroid(&points);
+    let (lo, hi) = dynamics.bounds(&workspace, pivot);
+    let mut mpc = Mpc::new(settings.clone(), lo, hi, dynamics.noise(), &dynamics.initial(pivot)).unwrap();
+    let loss = |points: &[Vec3]| {
+        let cost = TaskCost { points, targets: &targets, weights: &weights, camera: &camera, pivot: plan::centroid(points) };
+        d3fields::cpu::rollout::task_cost(&cost, PlanarPose::default())
+    };
+    let mut losses = vec![loss(&points)];
+    for _ in 0..6 {
+        let pivot = plan::centroid(&points);
+        let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot };
+        let r = mpc.optimize(|batch| plan::evaluate(&mut field, &cost, &dynamics, settings.horizon, batch)).unwrap();
+        // Execute the first action on the (simulated) object, then plan again from there.
+        let pose = dynamics.step(&points, pivot, PlanarPose::default(), &r.actions[..4]);
+        points = points.iter().map(|&p| pose.apply(pivot, p)).collect();
+        mpc.shift();
+        losses.push(loss(&points));
+    }
+    eprintln!("push task loss per MPC step: {losses:?}");
+    assert!(losses.windows(2).all(|w| w[1] <= w[0]), "the loss rose: {losses:?}");
+    assert!(losses.last().unwrap() < &(0.05 * losses[0]), "the push did not get close: {losses:?}");
+}
+
+#[test]
+fn degenerate_inputs_give_clear_errors() {
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let mut field = cpu_field();
+    let (id, instances, _) = moved_object(&scene, &mut field, 3);
+    let o = instances.iter().position(|i| i.id == id).unwrap();
+    let goal = scene.goal().unwrap().unwrap();
+    let ws = scene.workspace();
+    let run = |field: &mut Field, goal: &Goal, camera: &Camera, settings: &PlanSettings| {
+        plan::plan(field, goal, camera, &instances, o, &PickPlace, &ws, settings).unwrap_err()
+    };
+    let default = PlanSettings::default();
+    // A goal whose masks show no mug.
+    let mut no_mug = goal.clone();
+    let mask = no_mug.mask.as_mut().unwrap();
+    for inst in &mut mask.instances {
+        if inst.label == "mug" {
+            inst.label = "bowl".into();
+        }
+    }
+    let e = run(&mut field, &no_mug, &goal.camera, &default);
+    assert!(matches!(e, PlanError::GoalMissing { .. }), "{e}");
+    assert!(e.to_string().contains("'mug'"), "{e}");
+    // A goal with masks but no pixels of either goal mug: zero confidence.
+    let mut empty = goal.clone();
+    let m = empty.mask.as_mut().unwrap();
+    *m = InstanceMask {
+        labels: vec![0; m.labels.len()],
+        instances: vec![
+            MaskInstance { id: 8, label: "mug".into(), confidence: 1.0 },
+            MaskInstance { id: 9, label: "mug".into(), confidence: 1.0 },
+        ],
+        ..m.clone()
+    };
+    let e = run(&mut field, &empty, &goal.camera, &default);
+    assert!(matches!(e, PlanError::NoConfidence { .. }), "{e}");
+    // A reference camera that looks away from the table sees no keypoint.
+    let away = Camera::look_at(
+        Vec3::new(0.0, 0.0, 0.9),
+        Vec3::new(0.0, 0.0, 2.0),
+        Vec3::Y,
+        goal.camera.intrinsics(),
+        goal.camera.width(),
+        goal.camera.height(),
+    )
+    .unwrap();
+    let mut unmasked = goal.clone();
+    unmasked.mask = None;
+    let e = run(&mut field, &unmasked, &away, &default);
+    assert!(matches!(e, PlanError::Unseen { .. }), "{e}");
+    // Zero samples, horizon 0.
+    for (samples, horizon, what) in [(0, 1, "zero samples"), (16, 0, "horizon 0")] {
+        let s = PlanSettings { mpc: MpcSettings { samples, horizon, ..Default::default() }, ..Default::default() };
+        let e = run(&mut field, &goal, &goal.camera, &s);
+        assert!(matches!(e, PlanError::Settings(_)) && e.to_string().contains(what), "{e}");
+    }
+    // A NaN in a user-given reference camera: the file is named.
+    let dir = TempDir::new("plan-nan-camera");
+    let mut extr = [1.0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    extr[3] = f32::NAN;
+    d3fields::scene::npy::write(&dir.path().join("camera_extrinsics.npy"), &[4, 4], &extr).unwrap();
+    d3fields::scene::npy::write(&dir.path().join("camera_params.npy"), &[4], &[400.0, 400.0, 320.0, 180.0]).unwrap();
+    let job = PlanJob {
+        frame: Some(3),
+        goal: None,
+        reference: Some(dir.path().to_path_buf()),
+        object: id.to_string(),
+        task: Task::PickPlace,
+        keypoints: Default::default(),
+        settings: PlanSettings::default(),
+    };
+    let e = job::run(&scene, &mut field, &job).unwrap_err().to_string();
+    assert!(e.contains("camera_extrinsics.npy") || e.contains("camera_params.npy"), "{e}");
+    // The label 'mug' names two instances.
+    let e = job::find_object(&instances, "mug").unwrap_err().to_string();
+    assert!(e.contains("name one by id"), "{e}");
+    // Rollout problems with bad shapes.
+    let weights = vec![0.0; instances[o].points.len()];
+    let targets = vec![Vec2::ZERO; instances[o].points.len()];
+    let cost = TaskCost {
+        points: &instances[o].points,
+        targets: &targets,
+        weights: &weights,
+        camera: &goal.camera,
+        pivot: Vec3::ZERO,
+    };
+    let problem = RolloutProblem { cost, model: RolloutModel::PickPlace, horizon: 1 };
+    assert!(field.rollout(&problem, &[0.0; 3]).unwrap_err().to_string().contains("not all zero"));
+    let ones = vec![1.0; weights.len()];
+    let problem = RolloutProblem { cost: TaskCost { weights: &ones, ..cost }, ..problem };
+    assert!(field.rollout(&problem, &[0.0; 4]).unwrap_err().to_string().contains("4 action values"));
+    assert!(field.rollout(&problem, &[f32::NAN; 3]).unwrap_err().to_string().contains("finite"));
+}
