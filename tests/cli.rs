@@ -327,3 +327,48 @@ fn track_writes_keypoints_and_images_and_rejects_bad_input() {
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("candidates: tracking that many keypoints"));
 }
+
+#[test]
+fn plan_writes_the_plan_and_rejects_bad_input() {
+    let dir = TempDir::new("cli-plan");
+    let out = dir.path().join("plan");
+    // Instance 3 is the moved mug of the bundled goal (ids are deterministic).
+    let stdout = run_ok(
+        d3fields()
+            .arg("plan")
+            .arg(bundled_scene())
+            .args(["--object", "3", "--samples", "256", "--iters", "10", "--backend", "cpu", "--out"])
+            .arg(&out),
+    );
+    assert!(stdout.contains("pick-place: task loss"), "{stdout}");
+    let plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("plan.json")).unwrap()).unwrap();
+    assert_eq!(plan["task"], "pick-place");
+    assert_eq!(plan["object"]["label"], "mug");
+    assert_eq!(plan["actions"].as_array().unwrap().len(), 1);
+    assert_eq!(plan["cost"].as_array().unwrap().len(), 10);
+    let m = plan["object_transform"].as_array().unwrap();
+    assert_eq!(m.len(), 4);
+    assert_eq!(m[3], serde_json::json!([0.0, 0.0, 0.0, 1.0]));
+    let kp = plan["predicted_keypoints"].as_array().unwrap();
+    assert_eq!(kp.len(), plan["keypoints"].as_array().unwrap().len());
+    assert!(out.join("plan.png").exists());
+    // A push plan runs too.
+    run_ok(
+        d3fields()
+            .arg("plan")
+            .arg(bundled_scene())
+            .args(["--object", "3", "--task", "push", "--samples", "64", "--iters", "3", "--backend", "cpu", "--out"])
+            .arg(dir.path().join("push")),
+    );
+    let bad = |args: &[&str]| {
+        run_fail(d3fields().arg("plan").arg(bundled_scene()).args(args).arg("--out").arg(dir.path().join("bad")))
+    };
+    assert!(bad(&["--object", "mug"]).contains("name one by id"));
+    assert!(bad(&["--object", "9"]).contains("no instance 9"));
+    assert!(bad(&["--object", "3", "--samples", "0"]).contains("zero samples"));
+    assert!(bad(&["--object", "3", "--horizon", "0"]).contains("horizon 0"));
+    assert!(bad(&["--object", "3", "--task", "throw"]).contains("unknown task"));
+    assert!(bad(&["--object", "3", "--goal", "/nonexistent-goal"]).contains("nonexistent-goal"));
+    assert!(!dir.path().join("bad").exists(), "nothing written for a failed plan");
+}

@@ -1,0 +1,112 @@
+//! Planning: the batched rollout costs (push dynamics, whose per-step contact search makes the
+//! horizon matter) for M = 256, 1024, 4096 samples × T = 1, 10, 20 steps × K = 100, 300
+//! keypoints, throughput in rollout-steps (M·T) per second; and one full MPC solve on the
+//! bundled goal (M = 1024, T = 10, N = 20, goal matching included), with its time breakdown
+//! printed once. The CPU twin and the GPU kernel on whatever adapter exists;
+//! `D3F_BENCH_GPU=0` skips the GPU.
+#![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
+
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use d3fields::camera::{Camera, Intrinsics};
+use d3fields::field::{Field, FieldParams};
+use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::plan::dynamics::{Push, RolloutModel};
+use d3fields::plan::mpc::MpcSettings;
+use d3fields::plan::{self, job, PlanSettings, RolloutProblem, TaskCost};
+use d3fields::synthetic::Rng;
+use d3fields::BackendChoice;
+use glam::{Vec2, Vec3};
+
+fn fields() -> Vec<(&'static str, Field)> {
+    let mut fields = vec![("cpu", Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu"))];
+    if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
+        if let Ok(g) = GpuBackend::new(AdapterPreference::Any) {
+            fields.push(("gpu", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+        }
+    }
+    fields
+}
+
+fn bench_rollout(c: &mut Criterion) {
+    let camera = Camera::look_at(
+        Vec3::new(0.0, 0.05, 0.9),
+        Vec3::ZERO,
+        Vec3::Y,
+        Intrinsics::new([470.0, 470.0, 319.5, 179.5]).expect("intrinsics"),
+        640,
+        360,
+    )
+    .expect("camera");
+    let mut rng = Rng::new(11);
+    let mut fields = fields();
+    let mut group = c.benchmark_group("rollout_costs");
+    group.sample_size(10).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(500));
+    for k in [100usize, 300] {
+        let points: Vec<Vec3> = (0..k).map(|_| rng.vec3(Vec3::new(-0.05, -0.05, 0.0), Vec3::splat(0.05))).collect();
+        let targets: Vec<Vec2> = (0..k).map(|_| Vec2::new(rng.range(200.0, 400.0), rng.range(100.0, 250.0))).collect();
+        let weights = vec![1.0; k];
+        let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot: Vec3::ZERO };
+        for t in [1usize, 10, 20] {
+            for m in [256usize, 1024, 4096] {
+                let actions: Vec<f32> = (0..m * t)
+                    .flat_map(|_| {
+                        let s = Vec2::new(rng.range(-0.15, 0.15), rng.range(-0.15, 0.15));
+                        let e = s + Vec2::new(rng.range(-0.2, 0.2), rng.range(-0.2, 0.2));
+                        [s.x, s.y, e.x, e.y]
+                    })
+                    .collect();
+                let problem = RolloutProblem {
+                    cost,
+                    model: RolloutModel::Push { max_length: 0.2, half_width: 0.015 },
+                    horizon: t,
+                };
+                group.throughput(Throughput::Elements((m * t) as u64));
+                for (name, field) in &mut fields {
+                    group.bench_function(BenchmarkId::new(*name, format!("M{m}_T{t}_K{k}")), |b| {
+                        b.iter(|| field.rollout(&problem, &actions).expect("rollout"))
+                    });
+                }
+            }
+        }
+    }
+    group.finish();
+}
+
+fn bench_solve(c: &mut Criterion) {
+    let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
+    let goal = scene.goal().expect("goal").expect("the bundled scene has a goal");
+    let mut group = c.benchmark_group("mpc_solve");
+    group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
+    let settings = PlanSettings {
+        mpc: MpcSettings { samples: 1024, horizon: 10, iterations: 20, ..Default::default() },
+        ..Default::default()
+    };
+    for (name, mut field) in fields() {
+        let instances = job::instances_at(&scene, &mut field, 3, &Default::default()).expect("instances");
+        let object = job::find_object(&instances, "3").expect("the moved mug");
+        let solve = |field: &mut Field| {
+            plan::plan(field, &goal, &goal.camera, &instances, object, &Push::default(), &scene.workspace(), &settings)
+                .expect("plan")
+        };
+        let p = solve(&mut field);
+        let t = p.timings;
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        eprintln!(
+            "mpc_solve/{name}: total {:.1} ms = matching {:.1} + sampling {:.1} + upload {:.1} + rollouts {:.1} + readback {:.1} + update {:.1} (+ checks)",
+            ms(t.total),
+            ms(t.matching),
+            ms(t.mpc.sampling),
+            ms(t.mpc.rollout.upload),
+            ms(t.mpc.rollout.compute),
+            ms(t.mpc.rollout.readback),
+            ms(t.mpc.update)
+        );
+        group.bench_function(BenchmarkId::new(name, "push_M1024_T10_N20"), |b| b.iter(|| solve(&mut field)));
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_rollout, bench_solve);
+criterion_main!(benches);
