@@ -47,7 +47,8 @@ fn bench_rollout(c: &mut Criterion) {
         let points: Vec<Vec3> = (0..k).map(|_| rng.vec3(Vec3::new(-0.05, -0.05, 0.0), Vec3::splat(0.05))).collect();
         let targets: Vec<Vec2> = (0..k).map(|_| Vec2::new(rng.range(200.0, 400.0), rng.range(100.0, 250.0))).collect();
         let weights = vec![1.0; k];
-        let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot: Vec3::ZERO };
+        let cost =
+            TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot: Vec3::ZERO };
         for t in [1usize, 10, 20] {
             for m in [256usize, 1024, 4096] {
                 let actions: Vec<f32> = (0..m * t)

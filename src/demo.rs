@@ -369,11 +369,7 @@ fn plan_goal(
                 };
                 if let Some(target) = target {
                     let (dp, da) = truth.pose_error(object, t, p.transform, &target);
-                    line.push_str(&format!(
-                        "; vs truth goal pose: {:.1} mm, {:.1}°",
-                        dp * 1e3,
-                        da.to_degrees()
-                    ));
+                    line.push_str(&format!("; vs truth goal pose: {:.1} mm, {:.1}°", dp * 1e3, da.to_degrees()));
                 }
             }
         }

@@ -4,12 +4,12 @@ use glam::Vec3;
 
 /// SplitMix64: small, seedable, good enough for test data and MPC sampling.
 #[derive(Debug, Clone)]
-pub struct Rng(u64);
+pub struct Rng(u64, Option<f32>);
 
 impl Rng {
     /// A generator from a seed.
     pub fn new(seed: u64) -> Self {
-        Self(seed ^ 0x5DEE_CE66_D1CE_4E5B)
+        Self(seed ^ 0x5DEE_CE66_D1CE_4E5B, None)
     }
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
@@ -35,10 +35,16 @@ impl Rng {
     pub fn vec3(&mut self, lo: Vec3, hi: Vec3) -> Vec3 {
         Vec3::new(self.range(lo.x, hi.x), self.range(lo.y, hi.y), self.range(lo.z, hi.z))
     }
-    /// Standard normal (Box–Muller).
+    /// Standard normal (Box–Muller; each pair of uniforms gives two).
     pub fn normal(&mut self) -> f32 {
+        if let Some(n) = self.1.take() {
+            return n;
+        }
         let u = ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
         let v = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+        let r = (-2.0 * u.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * v).sin_cos();
+        self.1 = Some((r * s) as f32);
+        (r * c) as f32
     }
 }

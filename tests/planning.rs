@@ -143,7 +143,8 @@ fn rollout_costs_match_on_gpu_and_cpu() {
             .enumerate()
             .filter(|(i, (g, w))| {
                 let rel = if near[*i] { NEAR_REL } else { COST_REL };
-                !((*g - *w).abs() <= COST_ABS + rel * w.abs())
+                let close = (*g - *w).abs() <= COST_ABS + rel * w.abs();
+                !close
             })
             .map(|(i, (g, w))| (i, *g, *w))
             .collect();
@@ -163,7 +164,9 @@ fn goal_matches_agree_on_gpu_and_cpu() {
     let Some(mut gpu) = gpu_field() else { return };
     let mut cpu = cpu_field();
     let mut rng = Rng::new(seed("goal_matches_agree_on_gpu_and_cpu"));
-    for (w, h, c, k, groups, radius) in [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)] {
+    for (w, h, c, k, groups, radius) in
+        [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)]
+    {
         let map = AttributeMap {
             width: w,
             height: h,
@@ -176,8 +179,12 @@ fn goal_matches_agree_on_gpu_and_cpu() {
         let cell_groups: Vec<u32> = (0..w * h)
             .map(|i| {
                 let (x, y) = (i % w, i / w);
-                let g = (x * (groups - 1).max(1) / w.max(1)) as u32;
-                if (x + y) % 5 == 0 || groups == 1 { NO_GROUP } else { g }
+                let g = x * (groups - 1).max(1) / w.max(1);
+                if (x + y) % 5 == 0 || groups == 1 {
+                    NO_GROUP
+                } else {
+                    g
+                }
             })
             .collect();
         // Queries: random, and some copies of cells (exact matches, cosine 1).
@@ -235,8 +242,7 @@ fn moved_object(scene: &Scene, field: &mut Field, frame: usize) -> (usize, Vec<p
     let f = scene.frame(frame).unwrap();
     let a = d3fields::association::associate_in_scene(scene, &f).unwrap();
     let inst = a.instances.iter().find(|i| truth.object_of(frame, &i.views) == Some(object)).unwrap();
-    let instances =
-        job::instances_at(scene, field, frame, &d3fields::keypoints::KeypointParams::default()).unwrap();
+    let instances = job::instances_at(scene, field, frame, &d3fields::keypoints::KeypointParams::default()).unwrap();
     (inst.id as usize, instances, truth)
 }
 
@@ -246,8 +252,9 @@ fn check_bundled_plan(field: &mut Field) {
     let (id, instances, truth) = moved_object(&scene, field, t);
     let goal = scene.goal().unwrap().unwrap();
     let o = instances.iter().position(|i| i.id == id).unwrap();
-    let p = plan::plan(field, &goal, &goal.camera, &instances, o, &PickPlace, &scene.workspace(), &PlanSettings::default())
-        .unwrap();
+    let p =
+        plan::plan(field, &goal, &goal.camera, &instances, o, &PickPlace, &scene.workspace(), &PlanSettings::default())
+            .unwrap();
     let target = truth.goal.as_ref().unwrap().pose;
     let (dp, da) = truth.pose_error(truth.goal.as_ref().unwrap().object, t, p.transform, &target);
     eprintln!("{}: planned pose off by {:.1} mm, {:.1}°", field.describe(), dp * 1e3, da.to_degrees());
@@ -284,9 +291,8 @@ fn push_world() -> (Camera, Vec<Vec3>, Vec<Vec2>) {
         360,
     )
     .unwrap();
-    let points: Vec<Vec3> = (0..100)
-        .map(|i| Vec3::new(-0.1 + (i % 10) as f32 * 0.006, -0.03 + (i / 10) as f32 * 0.006, 0.02))
-        .collect();
+    let points: Vec<Vec3> =
+        (0..100).map(|i| Vec3::new(-0.1 + (i % 10) as f32 * 0.006, -0.03 + (i / 10) as f32 * 0.006, 0.02)).collect();
     let shift = Vec3::new(0.12, 0.09, 0.0);
     let targets = points.iter().map(|&p| camera.project(p + shift).unwrap().0).collect();
     (camera, points, targets)
@@ -304,7 +310,8 @@ fn push_plans_reduce_the_task_loss_at_every_mpc_step() {
     let (lo, hi) = dynamics.bounds(&workspace, pivot);
     let mut mpc = Mpc::new(settings.clone(), lo, hi, dynamics.noise(), &dynamics.initial(pivot)).unwrap();
     let loss = |points: &[Vec3]| {
-        let cost = TaskCost { points, targets: &targets, weights: &weights, camera: &camera, pivot: plan::centroid(points) };
+        let cost =
+            TaskCost { points, targets: &targets, weights: &weights, camera: &camera, pivot: plan::centroid(points) };
         d3fields::cpu::rollout::task_cost(&cost, PlanarPose::default())
     };
     let mut losses = vec![loss(&points)];

@@ -30,10 +30,8 @@ pub fn push_geometry(action: &[f32], max_length: f32) -> Option<(Vec2, Vec2, f32
     let start = Vec2::new(action[0], action[1]);
     let d = Vec2::new(action[2], action[3]) - start;
     let len = d.length();
-    if !(len > MIN_PUSH) {
-        return None;
-    }
-    Some((start, d / len, len.min(max_length)))
+    // NaN lengths fail the test too.
+    (len > MIN_PUSH).then(|| (start, d / len, len.min(max_length)))
 }
 
 /// Pushing (see [`crate::plan::dynamics::Push`]): the contact is the swept keypoint nearest
@@ -76,9 +74,7 @@ pub fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
 pub fn model_step(model: RolloutModel, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
     match model {
         RolloutModel::PickPlace => pick_place_step(pivot, pose, action),
-        RolloutModel::Push { max_length, half_width } => {
-            push_step(points, pivot, pose, action, max_length, half_width)
-        }
+        RolloutModel::Push { max_length, half_width } => push_step(points, pivot, pose, action, max_length, half_width),
     }
 }
 

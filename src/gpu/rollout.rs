@@ -78,7 +78,13 @@ impl RolloutKernel {
             let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("rollout"),
                 layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[entry(0, &self.params), entry(1, &points), entry(2, &targets), entry(3, &actions), entry(4, &costs)],
+                entries: &[
+                    entry(0, &self.params),
+                    entry(1, &points),
+                    entry(2, &targets),
+                    entry(3, &actions),
+                    entry(4, &costs),
+                ],
             });
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {

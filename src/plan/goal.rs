@@ -83,7 +83,7 @@ impl GoalMatchProblem<'_> {
                 self.channels, self.map.channels
             ));
         }
-        if self.queries.len() % self.channels != 0 || self.cell_groups.len() != cells {
+        if !self.queries.len().is_multiple_of(self.channels) || self.cell_groups.len() != cells {
             return bad(format!(
                 "{} descriptor values for {} channels, {} cell groups for {cells} cells",
                 self.queries.len(),
@@ -96,7 +96,10 @@ impl GoalMatchProblem<'_> {
         }
         let s = self.settings;
         if s.radius > MAX_RADIUS || !(s.temperature > 0.0 && s.temperature.is_finite()) {
-            return bad(format!("soft-argmax radius {} (at most {MAX_RADIUS}) and temperature {} (> 0)", s.radius, s.temperature));
+            return bad(format!(
+                "soft-argmax radius {} (at most {MAX_RADIUS}) and temperature {} (> 0)",
+                s.radius, s.temperature
+            ));
         }
         if self.queries.iter().any(|v| !v.is_finite()) {
             return bad("keypoint descriptors must be finite".into());
@@ -325,7 +328,17 @@ fn assign(
                 if compatible(i, g) && !taken.contains(&g) {
                     taken.insert(g);
                     current[d] = Some(g);
-                    search(d + 1, free, g_count, costs, compatible, taken, current, (score.0 + 1, score.1 + costs[i][g]), best);
+                    search(
+                        d + 1,
+                        free,
+                        g_count,
+                        costs,
+                        compatible,
+                        taken,
+                        current,
+                        (score.0 + 1, score.1 + costs[i][g]),
+                        best,
+                    );
                     taken.remove(&g);
                 }
             }
@@ -337,8 +350,10 @@ fn assign(
             assignment[i] = best.2[d];
         }
     } else {
-        let mut pairs: Vec<(f32, usize, usize)> =
-            free.iter().flat_map(|&i| (0..g_count).filter(move |&g| compatible(i, g)).map(move |g| (costs[i][g], i, g))).collect();
+        let mut pairs: Vec<(f32, usize, usize)> = free
+            .iter()
+            .flat_map(|&i| (0..g_count).filter(move |&g| compatible(i, g)).map(move |g| (costs[i][g], i, g)))
+            .collect();
         pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
         for (_, i, g) in pairs {
             if assignment[i].is_none() && !taken.contains(&g) {

@@ -130,8 +130,11 @@ pub fn instances_at(
 ) -> Result<Vec<PlanInstance>, JobError> {
     let frame = scene.frame(t)?;
     if frame.instance_channels().is_none() || frame.feature_channels().is_none() {
-        return Err(format!("frame {t} of {} needs instance masks and descriptor maps to plan", scene.root().display())
-            .into());
+        return Err(format!(
+            "frame {t} of {} needs instance masks and descriptor maps to plan",
+            scene.root().display()
+        )
+        .into());
     }
     let a = association::associate_in_scene(scene, &frame)?;
     let frame = a.apply(&frame);

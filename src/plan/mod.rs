@@ -81,7 +81,7 @@ impl RolloutProblem<'_> {
             }
         }
         let per = self.horizon * self.model.action_dim();
-        if self.horizon == 0 || actions.len() % per != 0 {
+        if self.horizon == 0 || !actions.len().is_multiple_of(per) {
             return bad(format!(
                 "{} action values for horizon {} × {} per action",
                 actions.len(),
@@ -170,7 +170,9 @@ pub enum PlanError {
         id: usize,
     },
     /// The reference camera sees none of the object's keypoints.
-    #[error("the reference camera sees none of object {id}'s {keypoints} keypoints: the goal cannot be compared with it")]
+    #[error(
+        "the reference camera sees none of object {id}'s {keypoints} keypoints: the goal cannot be compared with it"
+    )]
     Unseen {
         /// The object's id.
         id: usize,
@@ -304,13 +306,7 @@ pub fn plan(
         return Err(PlanError::Unseen { id: inst.id, keypoints: inst.points.len() });
     }
     let pivot = centroid(&inst.points);
-    let cost = TaskCost {
-        points: &inst.points,
-        targets: &correspondences.pixels[object],
-        weights,
-        camera,
-        pivot,
-    };
+    let cost = TaskCost { points: &inst.points, targets: &correspondences.pixels[object], weights, camera, pivot };
     let (lower, upper) = dynamics.bounds(workspace, pivot);
     let mut mpc = Mpc::new(settings.mpc.clone(), lower, upper, dynamics.noise(), &dynamics.initial(pivot))?;
     let horizon = settings.mpc.horizon;

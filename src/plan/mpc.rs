@@ -125,7 +125,8 @@ impl Mpc {
         if settings.samples.saturating_mul(settings.horizon).saturating_mul(a) > 1 << 28 {
             return bad(format!("{} samples × horizon {} is too large a batch", settings.samples, settings.horizon));
         }
-        if !(0.0..1.0).contains(&settings.smoothing) || !(settings.noise_decay > 0.0 && settings.noise_decay <= 1.0) {
+        let decay_ok = settings.noise_decay > 0.0 && settings.noise_decay <= 1.0;
+        if !(0.0..1.0).contains(&settings.smoothing) || !decay_ok {
             return bad(format!(
                 "smoothing {} must be in [0, 1) and noise decay {} in (0, 1]",
                 settings.smoothing, settings.noise_decay
@@ -172,10 +173,10 @@ impl Mpc {
         let mut eps = vec![0.0f32; a];
         for _ in 1..self.settings.samples {
             for t in 0..t_len {
-                for d in 0..a {
+                for (d, e) in eps.iter_mut().enumerate() {
                     let n = self.rng.normal();
-                    eps[d] = if t == 0 { n } else { beta * eps[d] + fresh * n };
-                    let v = self.nominal[t * a + d] + scale * self.noise[d] * eps[d];
+                    *e = if t == 0 { n } else { beta * *e + fresh * n };
+                    let v = self.nominal[t * a + d] + scale * self.noise[d] * *e;
                     out.push(v.clamp(self.lower[d], self.upper[d]));
                 }
             }
@@ -283,7 +284,8 @@ mod tests {
         for optimizer in [Optimizer::Mppi { temperature: 0.02 }, Optimizer::Best] {
             let settings = MpcSettings { samples: 256, optimizer, ..Default::default() };
             let run = || {
-                let mut mpc = Mpc::new(settings.clone(), vec![-1.0; 2], vec![1.0; 2], vec![0.2; 2], &[0.0, 0.0]).unwrap();
+                let mut mpc =
+                    Mpc::new(settings.clone(), vec![-1.0; 2], vec![1.0; 2], vec![0.2; 2], &[0.0, 0.0]).unwrap();
                 mpc.optimize(quadratic).unwrap()
             };
             let (a, b) = (run(), run());

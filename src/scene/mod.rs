@@ -347,7 +347,8 @@ fn read_goal_camera(dir: &Path) -> Result<Camera, SceneError> {
     let (intr, extr) = read_camera(dir)?;
     let color = dir.join("color/0.png");
     let (w, h) = image::image_dimensions(&color).map_err(|e| SceneError::format(&color, e.to_string()))?;
-    Camera::new(intr, extr, w, h).map_err(|source| SceneError::Geometry { path: dir.join("camera_extrinsics.npy"), source })
+    Camera::new(intr, extr, w, h)
+        .map_err(|source| SceneError::Geometry { path: dir.join("camera_extrinsics.npy"), source })
 }
 
 /// Reads a reference camera from `dir` (`camera_params.npy`, `camera_extrinsics.npy`) with the
