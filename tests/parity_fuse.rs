@@ -176,6 +176,10 @@ fn gpu_matches_cpu_on_random_scenes() {
             };
             let want = cpu_query(&frame, None, &params, &points);
             let got = gpu_query(&mut gpu, &frame, None, &params, &points);
+            if binding_cap.is_some() && !f16 {
+                let groups = gpu.descriptor_bindings().unwrap_or(0);
+                assert!(groups > 1, "case {case}: the binding cap left the maps in {groups} binding(s)");
+            }
             let (abs, rel) = if f16 { (F16_ABS, F32_REL) } else { (F32_ABS, F32_REL) };
             compare(
                 &format!("case {case} (f16 {f16}, {:?})", params.normalization),

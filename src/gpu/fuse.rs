@@ -100,6 +100,11 @@ pub struct FeatureBinding<'a> {
 }
 
 impl GpuFrame {
+    /// How many storage bindings (view groups) the descriptor maps span, `None` without maps.
+    pub fn descriptor_bindings(&self) -> Option<usize> {
+        self.sets.iter().find(|s| s.kind == SetKind::Features).map(|s| s.groups.len())
+    }
+
     /// The descriptor maps in one binding, or why they are not.
     pub fn feature_binding(&self) -> Result<FeatureBinding<'_>, GpuError> {
         let set = self

@@ -131,9 +131,11 @@ impl GpuContext {
         Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None })
     }
 
-    /// The largest buffer a storage binding may cover.
+    /// The largest buffer a storage binding may cover: the adapter's limit, or the test cap
+    /// below it ([`GpuBackend::set_binding_limit`]).
     pub fn max_binding(&self) -> u64 {
-        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+        let limit = self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size);
+        self.binding_cap.map_or(limit, |cap| cap.min(limit))
     }
 
     /// Waits for all submitted work, turning a poll failure into a typed error.
@@ -265,6 +267,12 @@ impl GpuBackend {
     /// effect at the next upload.
     pub fn set_binding_limit(&mut self, cap: Option<u64>) {
         self.ctx.binding_cap = cap;
+    }
+
+    /// How many storage bindings the uploaded frame's descriptor maps span (tests check that a
+    /// binding cap splits them).
+    pub fn descriptor_bindings(&self) -> Option<usize> {
+        self.frame.as_ref()?.descriptor_bindings()
     }
 
     /// Fills the device output buffers with a NaN sentinel before every dispatch, so that an
