@@ -1,7 +1,7 @@
 // Goal correspondences (SPEC §5): each keypoint descriptor against every cell of the goal
 // image's descriptor map, per goal instance. CPU twin: `src/cpu/goal_match.rs`.
 //
-// One workgroup per (keypoint, group); a group is one goal instance's mask cells (or the whole
+// One workgroup per (keypoint, group) of this dispatch's keypoints; a group is one goal instance's mask cells (or the whole
 // map when the goal has no masks). The threads take the group's cells lid, lid + 64, ...,
 // compute the cosine (the host supplies the inverse norms of the keypoint and of every cell),
 // and a tree reduction finds the best (ties: the lowest cell). Then the cells of the group in
@@ -14,13 +14,16 @@ const NO_GROUP: u32 = 0xffffffffu;
 const NO_CELL: u32 = 0xffffffffu;
 const NO_MATCH_COSINE: f32 = -2.0;
 
-// Host mirror: `gpu::layout::MatchParams`.
+// Host mirror: `gpu::layout::MatchParams`. A map too large for one binding is bound a band of
+// rows at a time: rows [row_offset, row_offset + bound_rows) are bound, the cells
+// [cell_begin, cell_end) of the band (indices within it) are the ones this dispatch owns, and
+// the rows around them are there for the soft-argmax window.
 struct MatchParams {
     n_queries: u32,
     n_groups: u32,
     channels: u32,
-    n_cells: u32,
     map_width: u32,
+    // The whole map's height (the pixel scale).
     map_height: u32,
     image_width: u32,
     image_height: u32,
@@ -28,7 +31,12 @@ struct MatchParams {
     temperature: f32,
     // Workgroups per dispatch row (x) for the keypoint index.
     row_groups: u32,
+    row_offset: u32,
+    bound_rows: u32,
+    cell_begin: u32,
+    cell_end: u32,
     _pad0: u32,
+    _pad1: u32,
 }
 
 // Host mirror: `gpu::layout::GpuMatch`.
@@ -75,7 +83,7 @@ fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     }
     var bs = NO_MATCH_COSINE;
     var bc = NO_CELL;
-    for (var cell = lid; cell < params.n_cells; cell += WG) {
+    for (var cell = params.cell_begin + lid; cell < params.cell_end; cell += WG) {
         if cell_group[cell] == g {
             let s = cosine(k, cell);
             if s > bs {
@@ -108,11 +116,11 @@ fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
         let by = i32(top_c / params.map_width);
         let x = bx + i32(lid % side) - i32(params.radius);
         let y = by + i32(lid / side) - i32(params.radius);
-        if x >= 0 && y >= 0 && x < i32(params.map_width) && y < i32(params.map_height) {
+        if x >= 0 && y >= 0 && x < i32(params.map_width) && y < i32(params.bound_rows) {
             let n = u32(y) * params.map_width + u32(x);
             if cell_group[n] == g {
                 let w = exp((cosine(k, n) - top_s) / params.temperature);
-                a = vec4<f32>(w * cell_pixel(u32(x), u32(y)), w, 0.0);
+                a = vec4<f32>(w * cell_pixel(u32(x), u32(y) + params.row_offset), w, 0.0);
             }
         }
     }
@@ -126,9 +134,11 @@ fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     }
     if lid == 0u {
         var pixel = vec2<f32>(0.0);
+        var cell = NO_CELL;
         if top_c != NO_CELL {
             pixel = acc[0].xy / acc[0].z;
+            cell = top_c + params.row_offset * params.map_width;
         }
-        matches[k * params.n_groups + g] = Match(top_s, top_c, pixel);
+        matches[k * params.n_groups + g] = Match(top_s, cell, pixel);
     }
 }

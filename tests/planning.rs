@@ -44,7 +44,15 @@ fn cpu_field() -> Field {
 }
 
 fn gpu_field() -> Option<Field> {
-    gpu_backend().map(|g| Field::with_backend(Box::new(g), FieldParams::default()).unwrap())
+    capped_gpu_field(None)
+}
+
+/// The GPU backend with its storage bindings capped (to force bands and chunks).
+fn capped_gpu_field(cap: Option<u64>) -> Option<Field> {
+    gpu_backend().map(|mut g| {
+        g.set_binding_limit(cap);
+        Field::with_backend(Box::new(g), FieldParams::default()).unwrap()
+    })
 }
 
 fn random_camera(rng: &mut Rng) -> Camera {
@@ -100,6 +108,8 @@ fn random_actions(rng: &mut Rng, model: RolloutModel, pivot: Vec3, n: usize) -> 
 #[test]
 fn rollout_costs_match_on_gpu_and_cpu() {
     let Some(mut gpu) = gpu_field() else { return };
+    // Actions capped at 10 kB per binding: the larger batches run in several chunks.
+    let mut chunked = capped_gpu_field(Some(10 << 10)).unwrap();
     let mut cpu = cpu_field();
     let mut rng = Rng::new(seed("rollout_costs_match_on_gpu_and_cpu"));
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
@@ -126,6 +136,10 @@ fn rollout_costs_match_on_gpu_and_cpu() {
         let (want, _) = cpu.rollout(&problem, &actions).unwrap();
         let (got, _) = gpu.rollout(&problem, &actions).unwrap();
         assert_eq!(got.len(), m);
+        if m * t * model.action_dim() * 4 > 10 << 10 && m < 10_000 {
+            let (chunks, _) = chunked.rollout(&problem, &actions).unwrap();
+            assert_eq!(chunks, got, "M={m} T={t} K={k}: chunked batches differ from one dispatch");
+        }
         let per = t * model.action_dim();
         let near: Vec<bool> = actions
             .chunks_exact(per)

@@ -1,5 +1,6 @@
 //! Host side of `shaders/goal_match.wgsl`: every keypoint against every goal instance's cells
-//! in one dispatch (one workgroup per keypoint and goal instance).
+//! in one dispatch (one workgroup per keypoint and goal instance); maps and keypoint sets
+//! beyond one storage binding in bands and chunks.
 
 use glam::Vec2;
 
@@ -26,7 +27,11 @@ impl GoalMatchKernel {
         })
     }
 
-    /// Runs a checked problem with at least one keypoint.
+    /// Runs a checked problem with at least one keypoint. Normally one dispatch; a map larger
+    /// than one storage binding is bound in bands of rows (each with `radius` rows of context
+    /// either side for the soft-argmax), keypoints in chunks when their descriptors or results
+    /// would not fit, and the bands' best matches merged here (first band wins ties, which
+    /// keeps the lowest cell as on the CPU).
     pub fn run(
         &self,
         ctx: &GpuContext,
@@ -38,70 +43,112 @@ impl GoalMatchKernel {
         let k = problem.queries.len() / c;
         let g = problem.groups as usize;
         let map = problem.map;
-        let out_bytes = (k * g * std::mem::size_of::<GpuMatch>()) as u64;
-        ctx.check_binding("goal descriptor map", map.data.len() as u64 * 4)?;
-        ctx.check_binding("keypoint descriptors", problem.queries.len() as u64 * 4)?;
-        ctx.check_binding("goal matches", out_bytes)?;
+        let (w, h) = (map.width as usize, map.height as usize);
+        let r = problem.settings.radius as usize;
         if g == 0 {
             return Ok(Vec::new());
         }
-        ctx.scoped("goal matching", || {
-            let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
-            let row_groups = k.clamp(1, max_dim);
-            let params = MatchParams {
-                n_queries: k as u32,
-                n_groups: g as u32,
-                channels: c as u32,
-                n_cells: map.width * map.height,
-                map_width: map.width,
-                map_height: map.height,
-                image_width: problem.image.0,
-                image_height: problem.image.1,
-                radius: problem.settings.radius,
-                temperature: problem.settings.temperature,
-                row_groups: row_groups as u32,
-                pad: 0,
-            };
-            ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
-            let mut upload = |label, contents: &[u8]| {
-                let b = scratch.get(ctx, label, contents.len() as u64, U::STORAGE | U::COPY_DST);
-                ctx.queue.write_buffer(&b, 0, contents);
-                b
-            };
-            let map_buf = upload("goal map", bytemuck::cast_slice(&map.data));
-            let cell_inv = upload("goal cell norms", bytemuck::cast_slice(&inverse_norms(&map.data, c)));
-            let groups = upload("goal cell groups", bytemuck::cast_slice(problem.cell_groups));
-            let queries = upload("goal queries", bytemuck::cast_slice(problem.queries));
-            let query_inv = upload("goal query norms", bytemuck::cast_slice(&inverse_norms(problem.queries, c)));
-            let matches = scratch.get(ctx, "goal matches", out_bytes, U::STORAGE | U::COPY_SRC);
-            let staging = scratch.get(ctx, "goal matches staging", out_bytes, U::MAP_READ | U::COPY_DST);
-            let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("goal match"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[
-                    entry(0, &self.params),
-                    entry(1, &map_buf),
-                    entry(2, &cell_inv),
-                    entry(3, &groups),
-                    entry(4, &queries),
-                    entry(5, &query_inv),
-                    entry(6, &matches),
-                ],
+        let limit = ctx.max_binding();
+        let row_bytes = (w * c * 4) as u64;
+        let band = (limit / row_bytes) as usize;
+        if band <= 2 * r {
+            return Err(GpuError::BufferTooLarge {
+                what: "goal descriptor map rows",
+                bytes: row_bytes * (2 * r as u64 + 1),
+                limit,
             });
-            let mut encoder = ctx.device.create_command_encoder(&Default::default());
-            {
-                let mut pass = encoder.begin_compute_pass(&Default::default());
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(row_groups as u32, g as u32, k.div_ceil(row_groups) as u32);
+        }
+        let band = (band - 2 * r).min(h);
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
+        let per_query = ((c * 4) as u64).max((g * std::mem::size_of::<GpuMatch>()) as u64);
+        let kc = ((limit / per_query) as usize).clamp(1, max_dim * max_dim).min(k);
+        if (kc as u64) * per_query > limit {
+            return Err(GpuError::BufferTooLarge { what: "keypoint descriptors", bytes: per_query, limit });
+        }
+        let query_inv = inverse_norms(problem.queries, c);
+        let cell_inv = inverse_norms(&map.data, c);
+        let mut out = vec![
+            GoalMatch {
+                cosine: crate::plan::goal::NO_MATCH_COSINE,
+                cell: crate::plan::goal::NO_CELL,
+                pixel: Vec2::ZERO
+            };
+            k * g
+        ];
+        ctx.scoped("goal matching", || {
+            for r0 in (0..h).step_by(band) {
+                let r1 = (r0 + band).min(h);
+                let (h0, h1) = (r0.saturating_sub(r), (r1 + r).min(h));
+                let mut upload = |label, contents: &[u8]| {
+                    let b = scratch.get(ctx, label, contents.len() as u64, U::STORAGE | U::COPY_DST);
+                    ctx.queue.write_buffer(&b, 0, contents);
+                    b
+                };
+                let map_buf = upload("goal map", bytemuck::cast_slice(&map.data[h0 * w * c..h1 * w * c]));
+                let inv_buf = upload("goal cell norms", bytemuck::cast_slice(&cell_inv[h0 * w..h1 * w]));
+                let groups = upload("goal cell groups", bytemuck::cast_slice(&problem.cell_groups[h0 * w..h1 * w]));
+                for q0 in (0..k).step_by(kc) {
+                    let n = kc.min(k - q0);
+                    let row_groups = n.clamp(1, max_dim);
+                    let params = MatchParams {
+                        n_queries: n as u32,
+                        n_groups: g as u32,
+                        channels: c as u32,
+                        map_width: map.width,
+                        map_height: map.height,
+                        image_width: problem.image.0,
+                        image_height: problem.image.1,
+                        radius: problem.settings.radius,
+                        temperature: problem.settings.temperature,
+                        row_groups: row_groups as u32,
+                        row_offset: h0 as u32,
+                        bound_rows: (h1 - h0) as u32,
+                        cell_begin: ((r0 - h0) * w) as u32,
+                        cell_end: ((r1 - h0) * w) as u32,
+                        pad: [0; 2],
+                    };
+                    ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+                    let queries = scratch.get(ctx, "goal queries", (n * c * 4) as u64, U::STORAGE | U::COPY_DST);
+                    ctx.queue.write_buffer(&queries, 0, bytemuck::cast_slice(&problem.queries[q0 * c..(q0 + n) * c]));
+                    let qinv = scratch.get(ctx, "goal query norms", (n * 4) as u64, U::STORAGE | U::COPY_DST);
+                    ctx.queue.write_buffer(&qinv, 0, bytemuck::cast_slice(&query_inv[q0..q0 + n]));
+                    let out_bytes = (n * g * std::mem::size_of::<GpuMatch>()) as u64;
+                    let matches = scratch.get(ctx, "goal matches", out_bytes, U::STORAGE | U::COPY_SRC);
+                    let staging = scratch.get(ctx, "goal matches staging", out_bytes, U::MAP_READ | U::COPY_DST);
+                    let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some("goal match"),
+                        layout: &self.pipeline.get_bind_group_layout(0),
+                        entries: &[
+                            entry(0, &self.params),
+                            entry(1, &map_buf),
+                            entry(2, &inv_buf),
+                            entry(3, &groups),
+                            entry(4, &queries),
+                            entry(5, &qinv),
+                            entry(6, &matches),
+                        ],
+                    });
+                    let mut encoder = ctx.device.create_command_encoder(&Default::default());
+                    {
+                        let mut pass = encoder.begin_compute_pass(&Default::default());
+                        pass.set_pipeline(&self.pipeline);
+                        pass.set_bind_group(0, &bind, &[]);
+                        pass.dispatch_workgroups(row_groups as u32, g as u32, n.div_ceil(row_groups) as u32);
+                    }
+                    encoder.copy_buffer_to_buffer(&matches, 0, &staging, 0, Some(out_bytes));
+                    ctx.queue.submit([encoder.finish()]);
+                    let bytes = ctx.read_back(&[(&staging, out_bytes)], "goal matching")?;
+                    for (i, m) in bytemuck::pod_collect_to_vec::<u8, GpuMatch>(&bytes[0]).into_iter().enumerate() {
+                        let best = &mut out[q0 * g + i];
+                        if m.cell != crate::plan::goal::NO_CELL
+                            && (best.cell == crate::plan::goal::NO_CELL || m.cosine > best.cosine)
+                        {
+                            *best = GoalMatch { cosine: m.cosine, cell: m.cell, pixel: Vec2::from(m.pixel) };
+                        }
+                    }
+                }
             }
-            encoder.copy_buffer_to_buffer(&matches, 0, &staging, 0, Some(out_bytes));
-            ctx.queue.submit([encoder.finish()]);
-            let bytes = ctx.read_back(&[(&staging, out_bytes)], "goal matching")?;
-            Ok(bytemuck::pod_collect_to_vec::<u8, GpuMatch>(&bytes[0])
-                .into_iter()
-                .map(|m| GoalMatch { cosine: m.cosine, cell: m.cell, pixel: Vec2::from(m.pixel) })
-                .collect())
+            Ok(out)
         })
     }
 }

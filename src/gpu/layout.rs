@@ -247,17 +247,15 @@ pub struct RolloutParams {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
 pub struct MatchParams {
-    /// Keypoint descriptors.
+    /// Keypoint descriptors in this dispatch.
     pub n_queries: u32,
     /// Goal instances.
     pub n_groups: u32,
     /// Channels.
     pub channels: u32,
-    /// Map cells.
-    pub n_cells: u32,
     /// Map width.
     pub map_width: u32,
-    /// Map height.
+    /// The whole map's height.
     pub map_height: u32,
     /// Goal image width.
     pub image_width: u32,
@@ -269,8 +267,16 @@ pub struct MatchParams {
     pub temperature: f32,
     /// Workgroups per dispatch row.
     pub row_groups: u32,
+    /// First bound map row.
+    pub row_offset: u32,
+    /// Bound rows.
+    pub bound_rows: u32,
+    /// First owned cell, within the bound rows.
+    pub cell_begin: u32,
+    /// One past the last owned cell.
+    pub cell_end: u32,
     /// Padding.
-    pub pad: u32,
+    pub pad: [u32; 2],
 }
 
 /// Must match `Match` in `shaders/goal_match.wgsl`.

@@ -1,5 +1,6 @@
 //! Host side of `shaders/rollout.wgsl`: one batch of MPC rollouts and their costs in one
-//! dispatch (one workgroup per sample), one readback of the costs.
+//! dispatch (one workgroup per sample), one readback of the costs; a batch larger than one
+//! storage binding runs in chunks of samples.
 
 use std::time::Instant;
 
@@ -27,6 +28,8 @@ impl RolloutKernel {
     }
 
     /// Costs `samples` action sequences (checked by the caller); buffers come from `scratch`.
+    /// A batch whose actions exceed one storage binding runs in chunks of samples, one dispatch
+    /// each (normally there is one).
     pub fn run(
         &self,
         ctx: &GpuContext,
@@ -38,30 +41,19 @@ impl RolloutKernel {
         use wgpu::BufferUsages as U;
         let c = &problem.cost;
         let k = c.points.len();
-        ctx.check_binding("rollout actions", actions.len() as u64 * 4)?;
+        let per_sample = actions.len() / samples;
         ctx.check_binding("rollout keypoints", k as u64 * 16)?;
+        ctx.check_binding("rollout actions", per_sample as u64 * 4)?;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let chunk = (ctx.max_binding() / (per_sample as u64 * 4)).min(max_dim * max_dim).max(1) as usize;
         ctx.scoped("planning rollouts", || {
+            let mut timings = RolloutTimings::default();
             let t0 = Instant::now();
-            let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
-            let row_groups = samples.clamp(1, max_dim);
             let (model, max_length, half_width) = match problem.model {
                 RolloutModel::PickPlace => (0, 0.0, 0.0),
                 RolloutModel::Push { max_length, half_width } => (1, max_length, half_width),
             };
             let total: f32 = c.weights.iter().sum();
-            let params = RolloutParams {
-                n_points: k as u32,
-                n_samples: samples as u32,
-                horizon: problem.horizon as u32,
-                action_dim: problem.model.action_dim() as u32,
-                model,
-                row_groups: row_groups as u32,
-                max_length,
-                half_width,
-                pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
-                camera: GpuCamera::new(c.camera, 0),
-            };
-            ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
             let mut upload = |label, contents: &[u8]| {
                 let b = scratch.get(ctx, label, contents.len() as u64, U::STORAGE | U::COPY_DST);
                 ctx.queue.write_buffer(&b, 0, contents);
@@ -71,38 +63,61 @@ impl RolloutKernel {
             let points = upload("rollout keypoints", bytemuck::cast_slice(&points));
             let targets: Vec<[f32; 2]> = c.targets.iter().map(|t| t.to_array()).collect();
             let targets = upload("rollout targets", bytemuck::cast_slice(&targets));
-            let actions = upload("rollout actions", bytemuck::cast_slice(actions));
-            let cost_bytes = samples as u64 * 4;
-            let costs = scratch.get(ctx, "rollout costs", cost_bytes, U::STORAGE | U::COPY_SRC);
-            let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
-            let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("rollout"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[
-                    entry(0, &self.params),
-                    entry(1, &points),
-                    entry(2, &targets),
-                    entry(3, &actions),
-                    entry(4, &costs),
-                ],
-            });
-            let mut encoder = ctx.device.create_command_encoder(&Default::default());
-            {
-                let mut pass = encoder.begin_compute_pass(&Default::default());
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(row_groups as u32, samples.div_ceil(row_groups) as u32, 1);
+            timings.upload += t0.elapsed();
+            let mut costs_out = Vec::with_capacity(samples);
+            for first in (0..samples).step_by(chunk) {
+                let t0 = Instant::now();
+                let n = chunk.min(samples - first);
+                let row_groups = n.clamp(1, max_dim as usize);
+                let params = RolloutParams {
+                    n_points: k as u32,
+                    n_samples: n as u32,
+                    horizon: problem.horizon as u32,
+                    action_dim: problem.model.action_dim() as u32,
+                    model,
+                    row_groups: row_groups as u32,
+                    max_length,
+                    half_width,
+                    pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
+                    camera: GpuCamera::new(c.camera, 0),
+                };
+                ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+                let slice = &actions[first * per_sample..(first + n) * per_sample];
+                let actions = scratch.get(ctx, "rollout actions", slice.len() as u64 * 4, U::STORAGE | U::COPY_DST);
+                ctx.queue.write_buffer(&actions, 0, bytemuck::cast_slice(slice));
+                let cost_bytes = n as u64 * 4;
+                let costs = scratch.get(ctx, "rollout costs", cost_bytes, U::STORAGE | U::COPY_SRC);
+                let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
+                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("rollout"),
+                    layout: &self.pipeline.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &self.params),
+                        entry(1, &points),
+                        entry(2, &targets),
+                        entry(3, &actions),
+                        entry(4, &costs),
+                    ],
+                });
+                let mut encoder = ctx.device.create_command_encoder(&Default::default());
+                {
+                    let mut pass = encoder.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(&self.pipeline);
+                    pass.set_bind_group(0, &bind, &[]);
+                    pass.dispatch_workgroups(row_groups as u32, n.div_ceil(row_groups) as u32, 1);
+                }
+                encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(cost_bytes));
+                timings.upload += t0.elapsed();
+                let t1 = Instant::now();
+                ctx.queue.submit([encoder.finish()]);
+                ctx.wait("planning rollouts")?;
+                timings.compute += t1.elapsed();
+                let t2 = Instant::now();
+                let bytes = ctx.read_back(&[(&staging, cost_bytes)], "planning rollouts")?;
+                costs_out.extend(bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[0]));
+                timings.readback += t2.elapsed();
             }
-            encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(cost_bytes));
-            let upload_time = t0.elapsed();
-            let t1 = Instant::now();
-            ctx.queue.submit([encoder.finish()]);
-            ctx.wait("planning rollouts")?;
-            let compute = t1.elapsed();
-            let t2 = Instant::now();
-            let bytes = ctx.read_back(&[(&staging, cost_bytes)], "planning rollouts")?;
-            let costs = bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[0]);
-            Ok((costs, RolloutTimings { upload: upload_time, compute, readback: t2.elapsed() }))
+            Ok((costs_out, timings))
         })
     }
 }
