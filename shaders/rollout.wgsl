@@ -3,8 +3,9 @@
 // One workgroup per action sequence (sample). The object's state is a planar pose (t, yaw)
 // about the pivot, applied to the keypoints at the start of the plan. Each step applies the
 // sample's action: pick-and-place sets the pose to the target; a push needs the contact, the
-// swept keypoint nearest along the push, which the threads find over their keypoints and a
-// tree reduction combines, after which every thread advances the same pose. At the horizon
+// swept keypoint nearest along the push (lowest index on ties), which the threads find over
+// their keypoints and a tree reduction combines; every thread then advances the same pose by
+// the push's translation and turn (see `plan::dynamics::Push`). At the horizon
 // the threads project their keypoints into the reference camera and a second reduction sums
 // the confidence-weighted squared pixel distances; thread 0 writes the sample's cost.
 
@@ -14,6 +15,8 @@ const MODEL_PUSH: u32 = 1u;
 // `cpu::rollout::BEHIND_PENALTY`, `cpu::rollout::MIN_PUSH`.
 const BEHIND_PENALTY: f32 = 1e8;
 const MIN_PUSH: f32 = 1e-6;
+// `cpu::rollout::MIN_GYRATION`.
+const MIN_GYRATION: f32 = 1e-6;
 const INF: f32 = 3.4e38;
 
 // Host mirror: `gpu::layout::RolloutParams`.
@@ -27,6 +30,11 @@ struct RolloutParams {
     row_groups: u32,
     max_length: f32,
     half_width: f32,
+    // Squared radius of gyration of the keypoints about the pivot (`cpu::rollout::gyration`).
+    gyration: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
     // xyz; w = 1 / Σ weights.
     pivot: vec4<f32>,
     camera: Camera,
@@ -40,6 +48,7 @@ struct RolloutParams {
 @group(0) @binding(4) var<storage, read_write> costs: array<f32>;
 
 var<workgroup> partial: array<f32, WG>;
+var<workgroup> partial_index: array<u32, WG>;
 
 struct Pose {
     t: vec2<f32>,
@@ -57,6 +66,12 @@ fn apply(pose: Pose, x: vec3<f32>) -> vec3<f32> {
     );
 }
 
+// Offset of x across the push line (positive to its right).
+fn across(x: vec2<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
+    let r = x - start;
+    return r.x * dir.y - r.y * dir.x;
+}
+
 // How far along the push the pusher meets x; INF when it does not sweep it.
 fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
     let r = x.xy - start;
@@ -68,21 +83,39 @@ fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
     return INF;
 }
 
-// Tree reduction of `partial`; every thread gets the result. op 0: minimum, 1: sum.
-fn reduce(lid: u32, value: f32, op: u32) -> f32 {
+// Tree sum of every thread's value; every thread gets the result.
+fn reduce_sum(lid: u32, value: f32) -> f32 {
     partial[lid] = value;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s >>= 1u) {
         if lid < s {
-            if op == 0u {
-                partial[lid] = min(partial[lid], partial[lid + s]);
-            } else {
-                partial[lid] = partial[lid] + partial[lid + s];
-            }
+            partial[lid] = partial[lid] + partial[lid + s];
         }
         workgroupBarrier();
     }
     let r = partial[0];
+    workgroupBarrier();
+    return r;
+}
+
+// Tree argmin of every thread's (value, index), ties to the lower index; every thread gets the
+// index.
+fn reduce_argmin(lid: u32, value: f32, index: u32) -> u32 {
+    partial[lid] = value;
+    partial_index[lid] = index;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            let ov = partial[lid + s];
+            let oi = partial_index[lid + s];
+            if ov < partial[lid] || (ov == partial[lid] && oi < partial_index[lid]) {
+                partial[lid] = ov;
+                partial_index[lid] = oi;
+            }
+        }
+        workgroupBarrier();
+    }
+    let r = partial_index[0];
     workgroupBarrier();
     return r;
 }
@@ -107,13 +140,24 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             if len > MIN_PUSH {
                 let dir = d / len;
                 var contact = INF;
+                var index = 0u;
                 for (var k = lid; k < params.n_points; k += WG) {
-                    contact = min(contact, sweep(apply(pose, points[k].xyz), start, dir));
+                    let a = sweep(apply(pose, points[k].xyz), start, dir);
+                    if a < contact {
+                        contact = a;
+                        index = k;
+                    }
                 }
-                contact = reduce(lid, contact, 0u);
-                let advance = min(len, params.max_length) - contact;
+                index = reduce_argmin(lid, contact, index);
+                let hit = apply(pose, points[index].xyz);
+                let advance = min(len, params.max_length) - sweep(hit, start, dir);
                 if advance > 0.0 {
-                    pose.t = pose.t + dir * advance;
+                    let centre = params.pivot.xy + pose.t;
+                    let b = across(hit.xy, start, dir) - across(centre, start, dir);
+                    let rho2 = max(params.gyration, MIN_GYRATION);
+                    let denom = rho2 + b * b;
+                    pose.t = pose.t + dir * (advance * rho2 / denom);
+                    pose.yaw = pose.yaw + advance * b / denom;
                 }
             }
         }
@@ -129,7 +173,7 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
         }
         sum += p.w * d2;
     }
-    sum = reduce(lid, sum, 1u);
+    sum = reduce_sum(lid, sum);
     if lid == 0u {
         costs[m] = sum * params.pivot.w;
     }

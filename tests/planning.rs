@@ -294,8 +294,9 @@ fn bundled_goal_is_planned_within_tolerance_on_gpu() {
     }
 }
 
-/// A flat square object of keypoints seen from above; the goal is the same object 15 cm away.
-fn push_world() -> (Camera, Vec<Vec3>, Vec<Vec2>) {
+/// A flat square object of keypoints seen from above; the goal is the same object moved by
+/// `shift` and turned by `turn` about its centre.
+fn push_world(shift: Vec3, turn: f32) -> (Camera, Vec<Vec3>, Vec<Vec2>) {
     let camera = Camera::look_at(
         Vec3::new(0.0, 0.0, 0.9),
         Vec3::ZERO,
@@ -307,14 +308,15 @@ fn push_world() -> (Camera, Vec<Vec3>, Vec<Vec2>) {
     .unwrap();
     let points: Vec<Vec3> =
         (0..100).map(|i| Vec3::new(-0.1 + (i % 10) as f32 * 0.006, -0.03 + (i / 10) as f32 * 0.006, 0.02)).collect();
-    let shift = Vec3::new(0.12, 0.09, 0.0);
-    let targets = points.iter().map(|&p| camera.project(p + shift).unwrap().0).collect();
+    let goal = PlanarPose { t: Vec2::new(shift.x, shift.y), yaw: turn };
+    let pivot = plan::centroid(&points);
+    let targets = points.iter().map(|&p| camera.project(goal.apply(pivot, p)).unwrap().0).collect();
     (camera, points, targets)
 }
 
-#[test]
-fn push_plans_reduce_the_task_loss_at_every_mpc_step() {
-    let (camera, mut points, targets) = push_world();
+/// Receding-horizon push MPC on [`push_world`]: the task loss after each executed push.
+fn push_losses(shift: Vec3, turn: f32, steps: usize) -> Vec<f32> {
+    let (camera, mut points, targets) = push_world(shift, turn);
     let weights = vec![1.0; points.len()];
     let dynamics = Push::default();
     let workspace = d3fields::scene::DEFAULT_WORKSPACE;
@@ -329,7 +331,7 @@ fn push_plans_reduce_the_task_loss_at_every_mpc_step() {
         d3fields::cpu::rollout::task_cost(&cost, PlanarPose::default())
     };
     let mut losses = vec![loss(&points)];
-    for _ in 0..6 {
+    for _ in 0..steps {
         let pivot = plan::centroid(&points);
         let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot };
         let r = mpc.optimize(|batch| plan::evaluate(&mut field, &cost, &dynamics, settings.horizon, batch)).unwrap();
@@ -339,9 +341,18 @@ fn push_plans_reduce_the_task_loss_at_every_mpc_step() {
         mpc.shift();
         losses.push(loss(&points));
     }
-    eprintln!("push task loss per MPC step: {losses:?}");
-    assert!(losses.windows(2).all(|w| w[1] <= w[0]), "the loss rose: {losses:?}");
-    assert!(losses.last().unwrap() < &(0.05 * losses[0]), "the push did not get close: {losses:?}");
+    losses
+}
+
+#[test]
+fn push_plans_reduce_the_task_loss_at_every_mpc_step() {
+    // 15 cm straight, then 10 cm with a 30° turn (off-centre pushes).
+    for (shift, turn, end) in [(Vec3::new(0.12, 0.09, 0.0), 0.0, 0.01), (Vec3::new(0.08, 0.06, 0.0), 0.52, 0.01)] {
+        let losses = push_losses(shift, turn, 6);
+        eprintln!("push to {shift} turned {turn}: task loss per MPC step {losses:?}");
+        assert!(losses.windows(2).all(|w| w[1] <= w[0]), "the loss rose: {losses:?}");
+        assert!(losses.last().unwrap() < &(end * losses[0]), "the pushes did not get close: {losses:?}");
+    }
 }
 
 #[test]

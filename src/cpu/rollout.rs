@@ -2,6 +2,8 @@
 //! of MPC samples (SPEC §5). Each sample's actions are applied step by step to a planar pose
 //! of the object; the cost is the confidence-weighted mean squared pixel distance between the
 //! final keypoints, projected into the reference camera, and their goal pixels.
+//! Rotations are about the pivot of the problem, which the planner sets to the keypoints'
+//! centroid; the push model's gyration is taken about it too.
 
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;
@@ -34,26 +36,55 @@ pub fn push_geometry(action: &[f32], max_length: f32) -> Option<(Vec2, Vec2, f32
     (len > MIN_PUSH).then(|| (start, d / len, len.min(max_length)))
 }
 
+/// Squared radius of gyration of the keypoints about `pivot` on the table plane:
+/// `mean((x − c.x)² + (y − c.y)²)` (0 for a single point).
+pub fn gyration(points: &[Vec3], pivot: Vec3) -> f32 {
+    let sum: f32 = points.iter().map(|p| (p.x - pivot.x).powi(2) + (p.y - pivot.y).powi(2)).sum();
+    sum / points.len().max(1) as f32
+}
+
+/// The smallest gyration used, m² (a 1 mm object), so a point-like object still moves.
+pub const MIN_GYRATION: f32 = 1e-6;
+
 /// Pushing (see [`crate::plan::dynamics::Push`]): the contact is the swept keypoint nearest
-/// along the push; the object translates by the push length left after it.
-pub fn push_step(
-    points: &[Vec3],
-    pivot: Vec3,
-    pose: PlanarPose,
-    action: &[f32],
-    max_length: f32,
-    half_width: f32,
-) -> PlanarPose {
-    let Some((start, dir, length)) = push_geometry(action, max_length) else {
+/// along the push (the first in order on ties); with `δ` the push length left after it and `b`
+/// its offset across the push from the object's centroid, the object translates by
+/// `δ·ρ²/(ρ² + b²)` along the push and turns by `δ·b/(ρ² + b²)` about its centroid (`ρ²` =
+/// `gyration`, at least [`MIN_GYRATION`]).
+pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32], push: PushParams) -> PlanarPose {
+    let Some((start, dir, length)) = push_geometry(action, push.max_length) else {
         return pose;
     };
-    let contact = points.iter().fold(f32::INFINITY, |m, &p| m.min(sweep(pose.apply(pivot, p), start, dir, half_width)));
+    let (contact, index) = points.iter().enumerate().fold((f32::INFINITY, 0usize), |best, (i, &p)| {
+        let a = sweep(pose.apply(pivot, p), start, dir, push.half_width);
+        if a < best.0 {
+            (a, i)
+        } else {
+            best
+        }
+    });
     let advance = length - contact;
-    if advance > 0.0 {
-        PlanarPose { t: pose.t + dir * advance, yaw: pose.yaw }
-    } else {
-        pose
+    if advance.is_nan() || advance <= 0.0 {
+        return pose;
     }
+    let across = |x: Vec2| (x.x - start.x) * dir.y - (x.y - start.y) * dir.x;
+    let hit = pose.apply(pivot, points[index]);
+    let centre = Vec2::new(pivot.x, pivot.y) + pose.t;
+    let b = across(Vec2::new(hit.x, hit.y)) - across(centre);
+    let rho2 = push.gyration.max(MIN_GYRATION);
+    let denom = rho2 + b * b;
+    PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom }
+}
+
+/// The push model's constants for one object.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PushParams {
+    /// Longest push, metres.
+    pub max_length: f32,
+    /// Half the pusher's width, metres.
+    pub half_width: f32,
+    /// The object's [`gyration`].
+    pub gyration: f32,
 }
 
 /// How far along the push the pusher meets `x`; infinite when it does not sweep it.
@@ -71,10 +102,20 @@ pub fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
 
 /// One step of a built-in model.
 #[inline]
-pub fn model_step(model: RolloutModel, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
+/// One step of a built-in model; `gyration` is the keypoints' [`gyration`] about `pivot`.
+pub fn model_step(
+    model: RolloutModel,
+    points: &[Vec3],
+    pivot: Vec3,
+    gyration: f32,
+    pose: PlanarPose,
+    action: &[f32],
+) -> PlanarPose {
     match model {
         RolloutModel::PickPlace => pick_place_step(pivot, pose, action),
-        RolloutModel::Push { max_length, half_width } => push_step(points, pivot, pose, action, max_length, half_width),
+        RolloutModel::Push { max_length, half_width } => {
+            push_step(points, pivot, pose, action, PushParams { max_length, half_width, gyration })
+        }
     }
 }
 
@@ -95,9 +136,13 @@ pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
 
 /// The final pose of one sample's action sequence (`horizon × action_dim` numbers).
 pub fn roll_out(problem: &RolloutProblem<'_>, actions: &[f32]) -> PlanarPose {
-    let a = problem.model.action_dim();
+    roll_out_with(problem, gyration(problem.cost.points, problem.cost.pivot), actions)
+}
+
+fn roll_out_with(problem: &RolloutProblem<'_>, gyration: f32, actions: &[f32]) -> PlanarPose {
+    let (c, a) = (&problem.cost, problem.model.action_dim());
     actions.chunks_exact(a).take(problem.horizon).fold(PlanarPose::default(), |pose, action| {
-        model_step(problem.model, problem.cost.points, problem.cost.pivot, pose, action)
+        model_step(problem.model, c.points, c.pivot, gyration, pose, action)
     })
 }
 
@@ -105,5 +150,43 @@ pub fn roll_out(problem: &RolloutProblem<'_>, actions: &[f32]) -> PlanarPose {
 /// caller).
 pub fn rollout_costs(problem: &RolloutProblem<'_>, actions: &[f32]) -> Vec<f32> {
     let per_sample = problem.horizon * problem.model.action_dim();
-    actions.par_chunks_exact(per_sample).map(|seq| task_cost(&problem.cost, roll_out(problem, seq))).collect()
+    let g = gyration(problem.cost.points, problem.cost.pivot);
+    actions.par_chunks_exact(per_sample).map(|seq| task_cost(&problem.cost, roll_out_with(problem, g, seq))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4 × 4 cm square of keypoints centred at the origin.
+    fn square() -> Vec<Vec3> {
+        (0..25).map(|i| Vec3::new(-0.02 + (i % 5) as f32 * 0.01, -0.02 + (i / 5) as f32 * 0.01, 0.0)).collect()
+    }
+
+    fn push(points: &[Vec3], action: [f32; 4]) -> PlanarPose {
+        let params = PushParams { max_length: 0.2, half_width: 0.005, gyration: gyration(points, Vec3::ZERO) };
+        push_step(points, Vec3::ZERO, PlanarPose::default(), &action, params)
+    }
+
+    #[test]
+    fn push_known_answers() {
+        let pts = square();
+        // Centred along +x from 6 cm behind the object's edge, 10 cm long: 4 cm left after
+        // the contact at x = −0.02.
+        let p = push(&pts, [-0.08, 0.0, 0.02, 0.0]);
+        assert!((p.t - Vec2::new(0.04, 0.0)).length() < 1e-6 && p.yaw.abs() < 1e-6, "{p:?}");
+        // Capped at 0.2 m.
+        let p = push(&pts, [-0.08, 0.0, 0.5, 0.0]);
+        assert!((p.t.x - 0.14).abs() < 1e-6, "{p:?}");
+        // Off-centre on the right side (−y for a push along +x): less translation, a positive
+        // (counter-clockwise) turn.
+        let p = push(&pts, [-0.08, -0.02, 0.02, -0.02]);
+        assert!(p.t.x > 0.0 && p.t.x < 0.04 && p.t.y.abs() < 1e-6 && p.yaw > 0.1, "{p:?}");
+        let q = push(&pts, [-0.08, 0.02, 0.02, 0.02]);
+        assert!((q.yaw + p.yaw).abs() < 1e-6, "mirror image: {q:?} vs {p:?}");
+        // Missing the object, too short to reach it, starting past it, zero length.
+        for a in [[-0.08, 0.05, 0.02, 0.05], [-0.08, 0.0, -0.03, 0.0], [0.03, 0.0, 0.1, 0.0], [0.0, 0.0, 0.0, 0.0]] {
+            assert_eq!(push(&pts, a), PlanarPose::default(), "{a:?}");
+        }
+    }
 }

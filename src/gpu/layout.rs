@@ -237,6 +237,10 @@ pub struct RolloutParams {
     pub max_length: f32,
     /// Half the pusher's width.
     pub half_width: f32,
+    /// Squared radius of gyration about the pivot.
+    pub gyration: f32,
+    /// Padding.
+    pub pad: [u32; 3],
     /// Pivot xyz, `1 / Σ weights` in w.
     pub pivot: [f32; 4],
     /// The reference camera.

@@ -54,6 +54,7 @@ impl RolloutKernel {
                 RolloutModel::Push { max_length, half_width } => (1, max_length, half_width),
             };
             let total: f32 = c.weights.iter().sum();
+            let gyration = crate::cpu::rollout::gyration(c.points, c.pivot);
             let mut upload = |label, contents: &[u8]| {
                 let b = scratch.get(ctx, label, contents.len() as u64, U::STORAGE | U::COPY_DST);
                 ctx.queue.write_buffer(&b, 0, contents);
@@ -78,6 +79,8 @@ impl RolloutKernel {
                     row_groups: row_groups as u32,
                     max_length,
                     half_width,
+                    gyration,
+                    pad: [0; 3],
                     pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
                     camera: GpuCamera::new(c.camera, 0),
                 };

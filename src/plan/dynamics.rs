@@ -118,14 +118,19 @@ impl Dynamics for PickPlace {
 /// `[x_start, y_start, x_end, y_end]` moves the pusher in a straight line from start to end,
 /// shortened to `max_length`. The pusher is lowered at the start point and is
 /// `2 · half_width` wide across the push direction. The keypoints it sweeps are those within
-/// `half_width` of the push line and ahead of the start point; the first of them it meets
-/// (the nearest along the push) is the contact, and from there the pusher carries everything
-/// it sweeps to its final position: the object translates along the push by the remaining
-/// length. The object stays rigid, so every keypoint moves with the swept ones.
-/// Assumptions: quasi-static pushing without friction against the pusher, so no rotation (an
-/// off-centre push translates the object as a centred one would); keypoints behind the start
-/// point are not touched (a pusher lowered onto the object does not move it); the object does
-/// not topple, and other objects are not in the way.
+/// `half_width` of the push line and ahead of the start point; the first of them it meets (the
+/// nearest along the push) is the contact, and `δ` is the push length left after it. The object
+/// moves rigidly, as a quasi-static push through one contact moves a body whose limit surface is
+/// an ellipse (the usual approximation of Lynch and Mason's pushing mechanics): with `b` the
+/// contact's offset across the push from the object's centroid and `ρ` the keypoints' radius
+/// of gyration about it on the table, the object translates by `δ·ρ²/(ρ² + b²)` along the push
+/// and turns by `δ·b/(ρ² + b²)` about its centroid, so a centred push translates it by `δ` and
+/// an off-centre one also turns it, the pushed side leading.
+/// Assumptions: the contact found at the start of a push holds for the whole push (large turns
+/// within one push are approximated), the pusher slides along the object without friction,
+/// the object's mass is spread like its keypoints, it does not topple, keypoints behind the
+/// start point are not touched (a pusher lowered onto the object does not move it), and other
+/// objects are not in the way.
 #[derive(Debug, Clone, Copy)]
 pub struct Push {
     /// Longest push, metres (default 0.2).
@@ -158,7 +163,10 @@ impl Dynamics for Push {
         vec![pivot.x, pivot.y, pivot.x, pivot.y]
     }
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
-        crate::cpu::rollout::push_step(points, pivot, pose, action, self.max_length, self.half_width)
+        let gyration = crate::cpu::rollout::gyration(points, pivot);
+        let params =
+            crate::cpu::rollout::PushParams { max_length: self.max_length, half_width: self.half_width, gyration };
+        crate::cpu::rollout::push_step(points, pivot, pose, action, params)
     }
     fn model(&self) -> Option<RolloutModel> {
         Some(RolloutModel::Push { max_length: self.max_length, half_width: self.half_width })
