@@ -55,9 +55,10 @@ struct Pose {
     yaw: f32,
 }
 
-fn apply(pose: Pose, x: vec3<f32>) -> vec3<f32> {
-    let s = sin(pose.yaw);
-    let c = cos(pose.yaw);
+// `sc` = (sin, cos) of the pose's yaw, computed once per step.
+fn apply(pose: Pose, sc: vec2<f32>, x: vec3<f32>) -> vec3<f32> {
+    let s = sc.x;
+    let c = sc.y;
     let d = x - params.pivot.xyz;
     return vec3<f32>(
         c * d.x - s * d.y + params.pivot.x + pose.t.x,
@@ -141,15 +142,16 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
                 let dir = d / len;
                 var contact = INF;
                 var index = 0u;
+                let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
                 for (var k = lid; k < params.n_points; k += WG) {
-                    let a = sweep(apply(pose, points[k].xyz), start, dir);
+                    let a = sweep(apply(pose, sc, points[k].xyz), start, dir);
                     if a < contact {
                         contact = a;
                         index = k;
                     }
                 }
                 index = reduce_argmin(lid, contact, index);
-                let hit = apply(pose, points[index].xyz);
+                let hit = apply(pose, sc, points[index].xyz);
                 let advance = min(len, params.max_length) - sweep(hit, start, dir);
                 if advance > 0.0 {
                     let centre = params.pivot.xy + pose.t;
@@ -163,9 +165,10 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
         }
     }
     var sum = 0.0;
+    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
     for (var k = lid; k < params.n_points; k += WG) {
         let p = points[k];
-        let c = to_camera(params.camera, apply(pose, p.xyz));
+        let c = to_camera(params.camera, apply(pose, sc, p.xyz));
         var d2 = BEHIND_PENALTY;
         if c.z > MIN_DEPTH {
             let e = to_pixel(params.camera, c) - targets[k];

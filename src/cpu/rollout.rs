@@ -55,8 +55,9 @@ pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32],
     let Some((start, dir, length)) = push_geometry(action, push.max_length) else {
         return pose;
     };
+    let map = pose.mapping(pivot);
     let (contact, index) = points.iter().enumerate().fold((f32::INFINITY, 0usize), |best, (i, &p)| {
-        let a = sweep(pose.apply(pivot, p), start, dir, push.half_width);
+        let a = sweep(map(p), start, dir, push.half_width);
         if a < best.0 {
             (a, i)
         } else {
@@ -68,7 +69,7 @@ pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32],
         return pose;
     }
     let across = |x: Vec2| (x.x - start.x) * dir.y - (x.y - start.y) * dir.x;
-    let hit = pose.apply(pivot, points[index]);
+    let hit = map(points[index]);
     let centre = Vec2::new(pivot.x, pivot.y) + pose.t;
     let b = across(Vec2::new(hit.x, hit.y)) - across(centre);
     let rho2 = push.gyration.max(MIN_GYRATION);
@@ -125,8 +126,9 @@ pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
     let intrinsics = problem.camera.intrinsics().to_array();
     let mut sum = 0.0f32;
     let mut weight = 0.0f32;
+    let map = pose.mapping(problem.pivot);
     for ((&p, &target), &w) in problem.points.iter().zip(problem.targets).zip(problem.weights) {
-        let c = to_camera(&rows, pose.apply(problem.pivot, p));
+        let c = to_camera(&rows, map(p));
         let d2 = if c.z > MIN_DEPTH { (to_pixel(intrinsics, c) - target).length_squared() } else { BEHIND_PENALTY };
         sum += w * d2;
         weight += w;

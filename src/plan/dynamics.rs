@@ -24,9 +24,18 @@ impl PlanarPose {
     /// Where this pose puts the start point `x`.
     #[inline]
     pub fn apply(&self, pivot: Vec3, x: Vec3) -> Vec3 {
+        self.mapping(pivot)(x)
+    }
+
+    /// [`Self::apply`] for many points: the rotation's sine and cosine computed once.
+    #[inline]
+    pub fn mapping(&self, pivot: Vec3) -> impl Fn(Vec3) -> Vec3 + Copy {
         let (s, c) = self.yaw.sin_cos();
-        let d = x - pivot;
-        Vec3::new(c * d.x - s * d.y + pivot.x + self.t.x, s * d.x + c * d.y + pivot.y + self.t.y, x.z)
+        let t = self.t;
+        move |x: Vec3| {
+            let d = x - pivot;
+            Vec3::new(c * d.x - s * d.y + pivot.x + t.x, s * d.x + c * d.y + pivot.y + t.y, x.z)
+        }
     }
 
     /// The world transform (column-major 4×4) from the start pose to this one.

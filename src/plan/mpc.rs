@@ -165,22 +165,28 @@ impl Mpc {
     /// A batch of `samples` sequences around the current one (sample 0 is the current one),
     /// with noise scaled by `scale`.
     pub fn sample(&mut self, scale: f32) -> Vec<f32> {
+        use rayon::prelude::*;
         let (t_len, a) = (self.settings.horizon, self.lower.len());
+        let per = t_len * a;
         let beta = self.settings.smoothing;
         let fresh = (1.0 - beta * beta).sqrt();
-        let mut out = Vec::with_capacity(self.settings.samples * t_len * a);
-        out.extend_from_slice(&self.nominal);
-        let mut eps = vec![0.0f32; a];
-        for _ in 1..self.settings.samples {
+        let mut out = vec![0.0f32; self.settings.samples * per];
+        out[..per].copy_from_slice(&self.nominal);
+        // One draw per batch from the optimiser's generator seeds every sample's own stream, so
+        // samples are drawn in parallel and the batch does not depend on the thread count.
+        let base = self.rng.next_u64();
+        out[per..].par_chunks_mut(per).enumerate().for_each(|(m, seq)| {
+            let mut rng = Rng::new(base ^ (m as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut eps = vec![0.0f32; a];
             for t in 0..t_len {
                 for (d, e) in eps.iter_mut().enumerate() {
-                    let n = self.rng.normal();
+                    let n = rng.normal();
                     *e = if t == 0 { n } else { beta * *e + fresh * n };
                     let v = self.nominal[t * a + d] + scale * self.noise[d] * *e;
-                    out.push(v.clamp(self.lower[d], self.upper[d]));
+                    seq[t * a + d] = v.clamp(self.lower[d], self.upper[d]);
                 }
             }
-        }
+        });
         out
     }
 
