@@ -1,6 +1,7 @@
 // Batched MPC rollouts and their task costs (SPEC §5). CPU twin: `src/cpu/rollout.rs`.
 //
-// One workgroup per action sequence (sample). The object's state is a planar pose (t, yaw)
+// `rollout`: one workgroup per action sequence (sample); `rollout_per_thread`: one thread per
+// sample, for CPU adapters (see there). The object's state is a planar pose (t, yaw)
 // about the pivot, applied to the keypoints at the start of the plan. Each step applies the
 // sample's action: pick-and-place sets the pose to the target; a push needs the contact, the
 // swept keypoint nearest along the push (lowest index on ties), which the threads find over
@@ -121,6 +122,39 @@ fn reduce_argmin(lid: u32, value: f32, index: u32) -> u32 {
     return r;
 }
 
+// The pose a pick-and-place action at `a` sets.
+fn place(a: u32) -> Pose {
+    return Pose(vec2<f32>(actions[a] - params.pivot.x, actions[a + 1u] - params.pivot.y), actions[a + 2u]);
+}
+
+// The pose after a push of `len` (> MIN_PUSH) along `dir` from `start` whose contact candidate
+// is keypoint `index` (`cpu::rollout::push_step`).
+fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, index: u32) -> Pose {
+    let hit = apply(pose, sc, points[index].xyz);
+    let advance = min(len, params.max_length) - sweep(hit, start, dir);
+    if !(advance > 0.0) {
+        return pose;
+    }
+    let centre = params.pivot.xy + pose.t;
+    let b = across(hit.xy, start, dir) - across(centre, start, dir);
+    let rho2 = max(params.gyration, MIN_GYRATION);
+    let denom = rho2 + b * b;
+    return Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom);
+}
+
+// Keypoint k's weighted squared pixel distance at `pose`.
+fn keypoint_cost(pose: Pose, sc: vec2<f32>, k: u32) -> f32 {
+    let p = points[k];
+    let c = to_camera(params.camera, apply(pose, sc, p.xyz));
+    var d2 = BEHIND_PENALTY;
+    if c.z > MIN_DEPTH {
+        let e = to_pixel(params.camera, c) - targets[k];
+        d2 = dot(e, e);
+    }
+    return p.w * d2;
+}
+
+// A workgroup per sample, the keypoints spread over its threads (hardware GPUs).
 @compute @workgroup_size(64)
 fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let m = wid.y * params.row_groups + wid.x;
@@ -132,7 +166,7 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
     for (var step = 0u; step < params.horizon; step++) {
         let a = (m * params.horizon + step) * params.action_dim;
         if params.model == MODEL_PICK_PLACE {
-            pose = Pose(vec2<f32>(actions[a] - params.pivot.x, actions[a + 1u] - params.pivot.y), actions[a + 2u]);
+            pose = place(a);
         } else {
             let start = vec2<f32>(actions[a], actions[a + 1u]);
             let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
@@ -151,33 +185,58 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
                     }
                 }
                 index = reduce_argmin(lid, contact, index);
-                let hit = apply(pose, sc, points[index].xyz);
-                let advance = min(len, params.max_length) - sweep(hit, start, dir);
-                if advance > 0.0 {
-                    let centre = params.pivot.xy + pose.t;
-                    let b = across(hit.xy, start, dir) - across(centre, start, dir);
-                    let rho2 = max(params.gyration, MIN_GYRATION);
-                    let denom = rho2 + b * b;
-                    pose.t = pose.t + dir * (advance * rho2 / denom);
-                    pose.yaw = pose.yaw + advance * b / denom;
-                }
+                pose = pushed(pose, sc, start, dir, len, index);
             }
         }
     }
     var sum = 0.0;
     let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
     for (var k = lid; k < params.n_points; k += WG) {
-        let p = points[k];
-        let c = to_camera(params.camera, apply(pose, sc, p.xyz));
-        var d2 = BEHIND_PENALTY;
-        if c.z > MIN_DEPTH {
-            let e = to_pixel(params.camera, c) - targets[k];
-            d2 = dot(e, e);
-        }
-        sum += p.w * d2;
+        sum += keypoint_cost(pose, sc, k);
     }
     sum = reduce_sum(lid, sum);
     if lid == 0u {
         costs[m] = sum * params.pivot.w;
     }
+}
+
+// A thread per sample, no barriers (CPU adapters, where a workgroup's barriers are expensive
+// and its threads are SIMD lanes anyway). Same arithmetic; `row_groups` counts workgroups.
+@compute @workgroup_size(64)
+fn rollout_per_thread(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let m = (wid.y * params.row_groups + wid.x) * WG + lid;
+    if m >= params.n_samples {
+        return;
+    }
+    var pose = Pose(vec2<f32>(0.0), 0.0);
+    for (var step = 0u; step < params.horizon; step++) {
+        let a = (m * params.horizon + step) * params.action_dim;
+        if params.model == MODEL_PICK_PLACE {
+            pose = place(a);
+        } else {
+            let start = vec2<f32>(actions[a], actions[a + 1u]);
+            let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
+            let len = length(d);
+            if len > MIN_PUSH {
+                let dir = d / len;
+                var contact = INF;
+                var index = 0u;
+                let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+                for (var k = 0u; k < params.n_points; k++) {
+                    let a = sweep(apply(pose, sc, points[k].xyz), start, dir);
+                    if a < contact {
+                        contact = a;
+                        index = k;
+                    }
+                }
+                pose = pushed(pose, sc, start, dir, len, index);
+            }
+        }
+    }
+    var sum = 0.0;
+    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+    for (var k = 0u; k < params.n_points; k++) {
+        sum += keypoint_cost(pose, sc, k);
+    }
+    costs[m] = sum * params.pivot.w;
 }

@@ -8,6 +8,7 @@ use common::{bundled_scene, gpu_backend, seed, Rng, TempDir};
 use d3fields::camera::{Camera, Intrinsics};
 use d3fields::field::{Field, FieldParams};
 use d3fields::frame::{AttributeMap, InstanceMask, MaskInstance};
+use d3fields::gpu::rollout::RolloutLayout;
 use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
 use d3fields::plan::job::{self, PlanJob, Task};
@@ -49,8 +50,14 @@ fn gpu_field() -> Option<Field> {
 
 /// The GPU backend with its storage bindings capped (to force bands and chunks).
 fn capped_gpu_field(cap: Option<u64>) -> Option<Field> {
+    layout_gpu_field(cap, None)
+}
+
+/// The GPU backend with a binding cap and a rollout layout (`None`: the adapter's).
+fn layout_gpu_field(cap: Option<u64>, layout: Option<RolloutLayout>) -> Option<Field> {
     gpu_backend().map(|mut g| {
         g.set_binding_limit(cap);
+        g.set_rollout_layout(layout);
         Field::with_backend(Box::new(g), FieldParams::default()).unwrap()
     })
 }
@@ -107,9 +114,11 @@ fn random_actions(rng: &mut Rng, model: RolloutModel, pivot: Vec3, n: usize) -> 
 
 #[test]
 fn rollout_costs_match_on_gpu_and_cpu() {
-    let Some(mut gpu) = gpu_field() else { return };
+    // Both layouts (a workgroup per sample, a thread per sample), whatever the adapter.
+    let Some(mut gpu) = layout_gpu_field(None, Some(RolloutLayout::Workgroup)) else { return };
+    let mut per_thread = layout_gpu_field(None, Some(RolloutLayout::Thread)).unwrap();
     // Actions capped at 10 kB per binding: the larger batches run in several chunks.
-    let mut chunked = capped_gpu_field(Some(10 << 10)).unwrap();
+    let mut chunked = layout_gpu_field(Some(10 << 10), Some(RolloutLayout::Workgroup)).unwrap();
     let mut cpu = cpu_field();
     let mut rng = Rng::new(seed("rollout_costs_match_on_gpu_and_cpu"));
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
@@ -134,11 +143,11 @@ fn rollout_costs_match_on_gpu_and_cpu() {
         let problem = RolloutProblem { cost, model, horizon: t };
         let actions = random_actions(&mut rng, model, pivot, m * t);
         let (want, _) = cpu.rollout(&problem, &actions).unwrap();
-        let (got, _) = gpu.rollout(&problem, &actions).unwrap();
-        assert_eq!(got.len(), m);
+        let (got_wg, _) = gpu.rollout(&problem, &actions).unwrap();
+        let (got_thread, _) = per_thread.rollout(&problem, &actions).unwrap();
         if m * t * model.action_dim() * 4 > 10 << 10 && m < 10_000 {
             let (chunks, _) = chunked.rollout(&problem, &actions).unwrap();
-            assert_eq!(chunks, got, "M={m} T={t} K={k}: chunked batches differ from one dispatch");
+            assert_eq!(chunks, got_wg, "M={m} T={t} K={k}: chunked batches differ from one dispatch");
         }
         let per = t * model.action_dim();
         let near: Vec<bool> = actions
@@ -151,25 +160,29 @@ fn rollout_costs_match_on_gpu_and_cpu() {
                 })
             })
             .collect();
-        let bad: Vec<(usize, f32, f32)> = got
-            .iter()
-            .zip(&want)
-            .enumerate()
-            .filter(|(i, (g, w))| {
-                let rel = if near[*i] { NEAR_REL } else { COST_REL };
-                let close = (*g - *w).abs() <= COST_ABS + rel * w.abs();
-                !close
-            })
-            .map(|(i, (g, w))| (i, *g, *w))
-            .collect();
-        let allowed = if matches!(model, RolloutModel::Push { .. }) { (PUSH_AMBIGUOUS * m as f64) as usize } else { 0 };
-        assert!(
-            bad.len() <= allowed,
-            "M={m} T={t} K={k} {model:?}: {} of {m} costs differ (allowed {allowed}): {:?}",
-            bad.len(),
-            &bad[..bad.len().min(6)]
-        );
-        assert!(want.iter().all(|c| c.is_finite()));
+        for (layout, got) in [("workgroup", &got_wg), ("thread", &got_thread)] {
+            assert_eq!(got.len(), m);
+            let bad: Vec<(usize, f32, f32)> = got
+                .iter()
+                .zip(&want)
+                .enumerate()
+                .filter(|(i, (g, w))| {
+                    let rel = if near[*i] { NEAR_REL } else { COST_REL };
+                    let close = (*g - *w).abs() <= COST_ABS + rel * w.abs();
+                    !close
+                })
+                .map(|(i, (g, w))| (i, *g, *w))
+                .collect();
+            let allowed =
+                if matches!(model, RolloutModel::Push { .. }) { (PUSH_AMBIGUOUS * m as f64) as usize } else { 0 };
+            assert!(
+                bad.len() <= allowed,
+                "{layout} layout, M={m} T={t} K={k} {model:?}: {} of {m} costs differ (allowed {allowed}): {:?}",
+                bad.len(),
+                &bad[..bad.len().min(6)]
+            );
+            assert!(want.iter().all(|c| c.is_finite()));
+        }
     }
 }
 

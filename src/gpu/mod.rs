@@ -269,6 +269,11 @@ impl GpuBackend {
         self.ctx.binding_cap = cap;
     }
 
+    /// Overrides how rollouts map onto the device (`None`: by adapter type). Tests run both.
+    pub fn set_rollout_layout(&mut self, layout: Option<rollout::RolloutLayout>) {
+        self.rollout.layout = layout.unwrap_or(rollout::RolloutLayout::for_adapter(&self.ctx.info));
+    }
+
     /// How many storage bindings the uploaded frame's descriptor maps span (tests check that a
     /// binding cap splits them).
     pub fn descriptor_bindings(&self) -> Option<usize> {

@@ -1,5 +1,6 @@
 //! Host side of `shaders/rollout.wgsl`: one batch of MPC rollouts and their costs in one
-//! dispatch (one workgroup per sample), one readback of the costs; a batch larger than one
+//! dispatch (a workgroup per sample, or a thread per sample on CPU adapters), one readback of
+//! the costs; a batch larger than one
 //! storage binding runs in chunks of samples.
 
 use std::time::Instant;
@@ -11,19 +12,48 @@ use super::{GpuContext, GpuError};
 use crate::plan::dynamics::RolloutModel;
 use crate::plan::{RolloutProblem, RolloutTimings};
 
-/// The rollout pipeline and its parameter buffer.
+/// How samples map onto the device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RolloutLayout {
+    /// A workgroup per sample, keypoints over its threads, reductions in workgroup memory
+    /// (`rollout`): what a hardware GPU wants.
+    Workgroup,
+    /// A thread per sample, no barriers (`rollout_per_thread`): what a CPU adapter runs fastest.
+    Thread,
+}
+
+impl RolloutLayout {
+    /// The faster layout for an adapter: [`Self::Thread`] on CPU adapters.
+    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        if info.device_type == wgpu::DeviceType::Cpu {
+            Self::Thread
+        } else {
+            Self::Workgroup
+        }
+    }
+}
+
+/// The rollout pipelines and their parameter buffer.
 #[derive(Debug)]
 pub struct RolloutKernel {
-    pipeline: wgpu::ComputePipeline,
+    workgroup: wgpu::ComputePipeline,
+    thread: wgpu::ComputePipeline,
     params: wgpu::Buffer,
+    /// The layout in use: by adapter type unless set.
+    pub layout: RolloutLayout,
 }
 
 impl RolloutKernel {
-    /// Builds the pipeline.
+    /// Builds the pipelines; CPU adapters get [`RolloutLayout::Thread`].
     pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let mut p = ROLLOUT.pipelines(&ctx.device, &["rollout", "rollout_per_thread"])?;
+        let thread = p.pop().expect("two pipelines");
+        let layout = RolloutLayout::for_adapter(&ctx.info);
         Ok(Self {
-            pipeline: ROLLOUT.pipelines(&ctx.device, &["rollout"])?.remove(0),
+            workgroup: p.pop().expect("two pipelines"),
+            thread,
             params: uniform(ctx, "rollout params", std::mem::size_of::<RolloutParams>()),
+            layout,
         })
     }
 
@@ -69,7 +99,13 @@ impl RolloutKernel {
             for first in (0..samples).step_by(chunk) {
                 let t0 = Instant::now();
                 let n = chunk.min(samples - first);
-                let row_groups = n.clamp(1, max_dim as usize);
+                let (pipeline, groups) = match self.layout {
+                    RolloutLayout::Workgroup => (&self.workgroup, n),
+                    RolloutLayout::Thread => {
+                        (&self.thread, n.div_ceil(ROLLOUT.workgroup_width("rollout_per_thread") as usize))
+                    }
+                };
+                let row_groups = groups.clamp(1, max_dim as usize);
                 let params = RolloutParams {
                     n_points: k as u32,
                     n_samples: n as u32,
@@ -93,7 +129,7 @@ impl RolloutKernel {
                 let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("rollout"),
-                    layout: &self.pipeline.get_bind_group_layout(0),
+                    layout: &pipeline.get_bind_group_layout(0),
                     entries: &[
                         entry(0, &self.params),
                         entry(1, &points),
@@ -105,9 +141,9 @@ impl RolloutKernel {
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {
                     let mut pass = encoder.begin_compute_pass(&Default::default());
-                    pass.set_pipeline(&self.pipeline);
+                    pass.set_pipeline(pipeline);
                     pass.set_bind_group(0, &bind, &[]);
-                    pass.dispatch_workgroups(row_groups as u32, n.div_ceil(row_groups) as u32, 1);
+                    pass.dispatch_workgroups(row_groups as u32, groups.div_ceil(row_groups) as u32, 1);
                 }
                 encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(cost_bytes));
                 timings.upload += t0.elapsed();
