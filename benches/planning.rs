@@ -11,6 +11,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use d3fields::camera::{Camera, Intrinsics};
 use d3fields::field::{Field, FieldParams};
+use d3fields::gpu::rollout::RolloutLayout;
 use d3fields::gpu::{AdapterPreference, GpuBackend};
 use d3fields::plan::dynamics::{Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
@@ -19,11 +20,19 @@ use d3fields::synthetic::Rng;
 use d3fields::BackendChoice;
 use glam::{Vec2, Vec3};
 
-fn fields() -> Vec<(&'static str, Field)> {
+/// The CPU backend, the GPU backend with its adapter's rollout layout, and on a CPU adapter
+/// also the workgroup layout a hardware GPU would use (`gpu_workgroup`), for comparison.
+fn fields(both_layouts: bool) -> Vec<(&'static str, Field)> {
     let mut fields = vec![("cpu", Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu"))];
     if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
         if let Ok(g) = GpuBackend::new(AdapterPreference::Any) {
+            let software = RolloutLayout::for_adapter(&g.context().info) == RolloutLayout::Thread;
             fields.push(("gpu", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+            if software && both_layouts {
+                let mut g = GpuBackend::new(AdapterPreference::Any).expect("gpu");
+                g.set_rollout_layout(Some(RolloutLayout::Workgroup));
+                fields.push(("gpu_workgroup", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+            }
         }
     }
     fields
@@ -40,7 +49,7 @@ fn bench_rollout(c: &mut Criterion) {
     )
     .expect("camera");
     let mut rng = Rng::new(11);
-    let mut fields = fields();
+    let mut fields = fields(true);
     let mut group = c.benchmark_group("rollout_costs");
     group.sample_size(10).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(500));
     for k in [100usize, 300] {
@@ -84,7 +93,7 @@ fn bench_solve(c: &mut Criterion) {
         mpc: MpcSettings { samples: 1024, horizon: 10, iterations: 20, ..Default::default() },
         ..Default::default()
     };
-    for (name, mut field) in fields() {
+    for (name, mut field) in fields(false) {
         let instances = job::instances_at(&scene, &mut field, 3, &Default::default()).expect("instances");
         let object = job::find_object(&instances, "3").expect("the moved mug");
         let solve = |field: &mut Field| {
