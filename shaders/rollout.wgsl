@@ -142,6 +142,34 @@ fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32,
     return Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom);
 }
 
+// The swept keypoint nearest along the push among k = first, first + stride, ... (the lowest
+// index on ties); `along` is INF when none is swept.
+struct Contact {
+    along: f32,
+    index: u32,
+}
+
+fn nearest_swept(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, first: u32, stride: u32) -> Contact {
+    var best = Contact(INF, 0u);
+    for (var k = first; k < params.n_points; k += stride) {
+        let a = sweep(apply(pose, sc, points[k].xyz), start, dir);
+        if a < best.along {
+            best = Contact(a, k);
+        }
+    }
+    return best;
+}
+
+// Σ of the weighted squared pixel distances of keypoints first, first + stride, ... at `pose`.
+fn cost_sum(pose: Pose, first: u32, stride: u32) -> f32 {
+    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+    var sum = 0.0;
+    for (var k = first; k < params.n_points; k += stride) {
+        sum += keypoint_cost(pose, sc, k);
+    }
+    return sum;
+}
+
 // Keypoint k's weighted squared pixel distance at `pose`.
 fn keypoint_cost(pose: Pose, sc: vec2<f32>, k: u32) -> f32 {
     let p = points[k];
@@ -174,27 +202,13 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             // Uniform: every thread reads the same action.
             if len > MIN_PUSH {
                 let dir = d / len;
-                var contact = INF;
-                var index = 0u;
                 let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                for (var k = lid; k < params.n_points; k += WG) {
-                    let a = sweep(apply(pose, sc, points[k].xyz), start, dir);
-                    if a < contact {
-                        contact = a;
-                        index = k;
-                    }
-                }
-                index = reduce_argmin(lid, contact, index);
-                pose = pushed(pose, sc, start, dir, len, index);
+                let mine = nearest_swept(pose, sc, start, dir, lid, WG);
+                pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index));
             }
         }
     }
-    var sum = 0.0;
-    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-    for (var k = lid; k < params.n_points; k += WG) {
-        sum += keypoint_cost(pose, sc, k);
-    }
-    sum = reduce_sum(lid, sum);
+    let sum = reduce_sum(lid, cost_sum(pose, lid, WG));
     if lid == 0u {
         costs[m] = sum * params.pivot.w;
     }
@@ -219,24 +233,10 @@ fn rollout_per_thread(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
             let len = length(d);
             if len > MIN_PUSH {
                 let dir = d / len;
-                var contact = INF;
-                var index = 0u;
                 let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                for (var k = 0u; k < params.n_points; k++) {
-                    let a = sweep(apply(pose, sc, points[k].xyz), start, dir);
-                    if a < contact {
-                        contact = a;
-                        index = k;
-                    }
-                }
-                pose = pushed(pose, sc, start, dir, len, index);
+                pose = pushed(pose, sc, start, dir, len, nearest_swept(pose, sc, start, dir, 0u, 1u).index);
             }
         }
     }
-    var sum = 0.0;
-    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-    for (var k = 0u; k < params.n_points; k++) {
-        sum += keypoint_cost(pose, sc, k);
-    }
-    costs[m] = sum * params.pivot.w;
+    costs[m] = cost_sum(pose, 0u, 1u) * params.pivot.w;
 }
