@@ -74,8 +74,9 @@ fn bench_rollout(c: &mut Criterion) {
                 };
                 group.throughput(Throughput::Elements((m * t) as u64));
                 for (name, field) in &mut fields {
+                    field.prepare_rollouts(&problem).expect("prepare");
                     group.bench_function(BenchmarkId::new(*name, format!("M{m}_T{t}_K{k}")), |b| {
-                        b.iter(|| field.rollout(&problem, &actions).expect("rollout"))
+                        b.iter(|| field.rollout_prepared(&actions).expect("rollout"))
                     });
                 }
             }

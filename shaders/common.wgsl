@@ -57,3 +57,10 @@ fn map_coord(uv: vec2<f32>, image_size: vec2<u32>, map_size: vec2<u32>) -> vec2<
     let den = max(vec2<f32>(image_size) - vec2<f32>(1.0), vec2<f32>(1.0));
     return uv * num / den;
 }
+
+// Image pixel of map cell `cell`: the inverse of `map_coord`.
+fn map_pixel(cell: vec2<f32>, image_size: vec2<u32>, map_size: vec2<u32>) -> vec2<f32> {
+    let num = vec2<f32>(image_size) - vec2<f32>(1.0);
+    let den = max(vec2<f32>(map_size) - vec2<f32>(1.0), vec2<f32>(1.0));
+    return cell * num / den;
+}

@@ -67,12 +67,6 @@ fn cosine(k: u32, cell: u32) -> f32 {
     return d * query_inv[k] * cell_inv[cell];
 }
 
-// Image pixel of map cell (x, y): the inverse of `map_coord`.
-fn cell_pixel(x: u32, y: u32) -> vec2<f32> {
-    let num = vec2<f32>(f32(params.image_width), f32(params.image_height)) - vec2<f32>(1.0);
-    let den = max(vec2<f32>(f32(params.map_width), f32(params.map_height)) - vec2<f32>(1.0), vec2<f32>(1.0));
-    return vec2<f32>(f32(x), f32(y)) * num / den;
-}
 
 @compute @workgroup_size(64)
 fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -120,7 +114,12 @@ fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
             let n = u32(y) * params.map_width + u32(x);
             if cell_group[n] == g {
                 let w = exp((cosine(k, n) - top_s) / params.temperature);
-                a = vec4<f32>(w * cell_pixel(u32(x), u32(y) + params.row_offset), w, 0.0);
+                let pixel = map_pixel(
+                    vec2<f32>(f32(x), f32(u32(y) + params.row_offset)),
+                    vec2<u32>(params.image_width, params.image_height),
+                    vec2<u32>(params.map_width, params.map_height),
+                );
+                a = vec4<f32>(w * pixel, w, 0.0);
             }
         }
     }

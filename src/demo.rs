@@ -340,10 +340,14 @@ fn plan_goal(
         .collect();
     let truth = crate::scene::truth::Truth::load(scene.root())?;
     let settings = plan::PlanSettings::default();
+    let camera = goal.camera;
+    // One goal matching for every instance's plan.
+    let correspondences = plan::goal::correspond(field, &goal, &camera, &instances, settings.matching)?;
     let mut lines = Vec::new();
     for (o, inst) in instances.iter().enumerate() {
-        let camera = goal.camera;
-        let p = match plan::plan(field, &goal, &camera, &instances, o, &PickPlace, &scene.workspace(), &settings) {
+        let corr = correspondences.clone();
+        let p = match plan::plan_matched(field, corr, &camera, &instances, o, &PickPlace, &scene.workspace(), &settings)
+        {
             Ok(p) => p,
             Err(e) => {
                 lines.push(format!("{} {}: no plan: {e}", inst.id, inst.label));

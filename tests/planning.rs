@@ -347,7 +347,7 @@ fn push_losses(shift: Vec3, turn: f32, steps: usize) -> Vec<f32> {
     for _ in 0..steps {
         let pivot = plan::centroid(&points);
         let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot };
-        let r = mpc.optimize(|batch| plan::evaluate(&mut field, &cost, &dynamics, settings.horizon, batch)).unwrap();
+        let r = mpc.optimize(plan::evaluator(&mut field, &cost, &dynamics, settings.horizon).unwrap()).unwrap();
         // Execute the first action on the (simulated) object, then plan again from there.
         let pose = dynamics.step(&points, pivot, PlanarPose::default(), &r.actions[..4]);
         points = points.iter().map(|&p| pose.apply(pivot, p)).collect();

@@ -39,6 +39,14 @@ pub fn map_coord(uv: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
     uv * num / den
 }
 
+/// Image pixel of map cell `cell`: the inverse of [`map_coord`].
+#[inline]
+pub fn map_pixel(cell: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
+    let num = Vec2::new(image.0 as f32 - 1.0, image.1 as f32 - 1.0);
+    let den = Vec2::new(map.0 as f32 - 1.0, map.1 as f32 - 1.0).max(Vec2::ONE);
+    cell * num / den
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

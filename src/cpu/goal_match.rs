@@ -5,6 +5,7 @@
 use glam::Vec2;
 use rayon::prelude::*;
 
+use super::common::map_pixel;
 use crate::plan::goal::{GoalMatch, GoalMatchProblem, NO_CELL, NO_GROUP, NO_MATCH_COSINE};
 
 /// `1 / ‖row‖` of each `channels`-wide row, 0 for a zero row (its cosine is then 0).
@@ -19,14 +20,6 @@ pub fn inverse_norms(rows: &[f32], channels: usize) -> Vec<f32> {
             }
         })
         .collect()
-}
-
-/// Image pixel of goal map cell (x, y): the inverse of the corner-aligned `map_coord`.
-#[inline]
-pub fn cell_pixel(x: u32, y: u32, image: (u32, u32), map: (u32, u32)) -> Vec2 {
-    let num = Vec2::new(image.0 as f32 - 1.0, image.1 as f32 - 1.0);
-    let den = Vec2::new(map.0 as f32 - 1.0, map.1 as f32 - 1.0).max(Vec2::ONE);
-    Vec2::new(x as f32, y as f32) * num / den
 }
 
 #[inline]
@@ -77,7 +70,7 @@ pub fn goal_match(problem: &GoalMatchProblem<'_>, query_inv: &[f32], cell_inv: &
                         }
                         let wt = ((cosine(q, qi, n) - s) / problem.settings.temperature).exp();
                         sum_w += wt;
-                        sum_p += wt * cell_pixel(x as u32, y as u32, problem.image, (w, h));
+                        sum_p += wt * map_pixel(Vec2::new(x as f32, y as f32), problem.image, (w, h));
                     }
                 }
                 GoalMatch { cosine: s, cell, pixel: sum_p / sum_w }

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use crate::field::{Backend, FieldError, FieldParams, FrameInfo, OutputSlices, Projection, QueryTimings};
 use crate::frame::{AttributeMap, Frame};
 use crate::plan::goal::{GoalMatch, GoalMatchProblem};
-use crate::plan::{RolloutProblem, RolloutTimings};
+use crate::plan::{RolloutData, RolloutProblem, RolloutTimings};
 use crate::tracking::{TrackProblem, TrackSolution};
 use fuse::{MapData, TapRecord, ViewData};
 
@@ -228,6 +228,7 @@ impl<'a, T> ScatterRows<'a, T> {
 #[derive(Debug, Default)]
 pub struct CpuBackend {
     frame: CpuFrame,
+    rollouts: Option<RolloutData>,
 }
 
 impl CpuBackend {
@@ -279,14 +280,15 @@ impl Backend for CpuBackend {
         Ok(goal_match::goal_match(problem, &query_inv, &cell_inv))
     }
 
-    fn rollout(
-        &mut self,
-        problem: &RolloutProblem<'_>,
-        actions: &[f32],
-        _samples: usize,
-    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+    fn prepare_rollouts(&mut self, problem: &RolloutProblem<'_>) -> Result<(), FieldError> {
+        self.rollouts = Some(RolloutData::of(problem));
+        Ok(())
+    }
+
+    fn rollout(&mut self, actions: &[f32], _samples: usize) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        let data = self.rollouts.as_ref().ok_or_else(|| FieldError::BadParams("no rollout problem prepared".into()))?;
         let t0 = std::time::Instant::now();
-        let costs = rollout::rollout_costs(problem, actions);
+        let costs = rollout::rollout_costs(&data.problem(), actions);
         Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
     }
 }

@@ -259,14 +259,12 @@ pub trait Backend: Send {
     /// Matches keypoint descriptors against a goal descriptor map, per goal instance (SPEC §5;
     /// the problem is checked and has keypoints). Needs no uploaded frame.
     fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError>;
-    /// Rolls out and costs a batch of `samples` action sequences (SPEC §5; checked). Needs no
-    /// uploaded frame.
-    fn rollout(
-        &mut self,
-        problem: &RolloutProblem<'_>,
-        actions: &[f32],
-        samples: usize,
-    ) -> Result<(Vec<f32>, RolloutTimings), FieldError>;
+    /// Keeps a (checked) rollout problem for the batches that follow: its keypoints, goal
+    /// pixels and weights are uploaded once. Needs no uploaded frame.
+    fn prepare_rollouts(&mut self, problem: &RolloutProblem<'_>) -> Result<(), FieldError>;
+    /// Rolls out and costs a batch of `samples` action sequences against the prepared problem
+    /// (SPEC §5; checked).
+    fn rollout(&mut self, actions: &[f32], samples: usize) -> Result<(Vec<f32>, RolloutTimings), FieldError>;
 }
 
 /// Which backend to use.
@@ -318,6 +316,8 @@ pub struct Field {
     params: FieldParams,
     info: Option<FrameInfo>,
     note: Option<String>,
+    /// The prepared rollout problem's model and horizon (its data is on the backend).
+    rollout_shape: Option<(crate::plan::dynamics::RolloutModel, usize)>,
 }
 
 impl std::fmt::Debug for Field {
@@ -345,13 +345,13 @@ impl Field {
                 Err(e) => (Box::new(CpuBackend::new()), Some(format!("no hardware GPU ({e}); using the CPU backend"))),
             },
         };
-        Ok(Self { backend, params, info: None, note })
+        Ok(Self { backend, params, info: None, note, rollout_shape: None })
     }
 
     /// A field on a given backend.
     pub fn with_backend(backend: Box<dyn Backend>, params: FieldParams) -> Result<Self, FieldError> {
         params.check()?;
-        Ok(Self { backend, params, info: None, note: None })
+        Ok(Self { backend, params, info: None, note: None, rollout_shape: None })
     }
 
     /// Why the backend is not the one asked for, if it is not.
@@ -453,16 +453,36 @@ impl Field {
 
     /// Rolls out and costs a batch of MPC action sequences (`samples × horizon × action_dim`
     /// numbers) on the backend: one cost per sample and where the time went.
+    /// [`Self::prepare_rollouts`] then [`Self::rollout_prepared`].
     pub fn rollout(
         &mut self,
         problem: &RolloutProblem<'_>,
         actions: &[f32],
     ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
-        let samples = problem.check(actions)?;
+        self.prepare_rollouts(problem)?;
+        self.rollout_prepared(actions)
+    }
+
+    /// Checks `problem` and keeps it on the backend for the batches of
+    /// [`Self::rollout_prepared`] (an MPC solve prepares once and costs a batch per iteration).
+    pub fn prepare_rollouts(&mut self, problem: &RolloutProblem<'_>) -> Result<(), FieldError> {
+        self.rollout_shape = None;
+        problem.check()?;
+        self.backend.prepare_rollouts(problem)?;
+        self.rollout_shape = Some((problem.model, problem.horizon));
+        Ok(())
+    }
+
+    /// Costs a batch against the prepared problem.
+    pub fn rollout_prepared(&mut self, actions: &[f32]) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        let (model, horizon) = self
+            .rollout_shape
+            .ok_or_else(|| FieldError::BadParams("no rollout problem prepared: call prepare_rollouts first".into()))?;
+        let samples = RolloutProblem::check_actions_for(model, horizon, actions)?;
         if samples == 0 {
             return Ok((Vec::new(), RolloutTimings::default()));
         }
-        self.backend.rollout(problem, actions, samples)
+        self.backend.rollout(actions, samples)
     }
 
     /// Fuses the field at the cell centres of `grid`, in slabs of `GRID_SLAB_POINTS`, calling

@@ -325,12 +325,11 @@ impl Backend for GpuBackend {
         Ok(self.goal_match.run(&self.ctx, &mut self.scratch, problem)?)
     }
 
-    fn rollout(
-        &mut self,
-        problem: &RolloutProblem<'_>,
-        actions: &[f32],
-        samples: usize,
-    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
-        Ok(self.rollout.run(&self.ctx, &mut self.scratch, problem, actions, samples)?)
+    fn prepare_rollouts(&mut self, problem: &RolloutProblem<'_>) -> Result<(), FieldError> {
+        Ok(self.rollout.prepare(&self.ctx, problem)?)
+    }
+
+    fn rollout(&mut self, actions: &[f32], samples: usize) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        Ok(self.rollout.run(&self.ctx, &mut self.scratch, actions, samples)?)
     }
 }

@@ -33,12 +33,22 @@ impl RolloutLayout {
     }
 }
 
-/// The rollout pipelines and their parameter buffer.
+/// A prepared problem on the device.
+#[derive(Debug)]
+struct Prepared {
+    points: wgpu::Buffer,
+    targets: wgpu::Buffer,
+    /// Everything but the batch's sample count and dispatch shape.
+    params: RolloutParams,
+}
+
+/// The rollout pipelines, their parameter buffer and the prepared problem.
 #[derive(Debug)]
 pub struct RolloutKernel {
     workgroup: wgpu::ComputePipeline,
     thread: wgpu::ComputePipeline,
     params: wgpu::Buffer,
+    prepared: Option<Prepared>,
     /// The layout in use: by adapter type unless set.
     pub layout: RolloutLayout,
 }
@@ -53,48 +63,84 @@ impl RolloutKernel {
             workgroup: p.pop().expect("two pipelines"),
             thread,
             params: uniform(ctx, "rollout params", std::mem::size_of::<RolloutParams>()),
+            prepared: None,
             layout,
         })
     }
 
-    /// Costs `samples` action sequences (checked by the caller); buffers come from `scratch`.
-    /// A batch whose actions exceed one storage binding runs in chunks of samples, one dispatch
-    /// each (normally there is one).
-    pub fn run(
-        &self,
-        ctx: &GpuContext,
-        scratch: &mut Scratch,
-        problem: &RolloutProblem<'_>,
-        actions: &[f32],
-        samples: usize,
-    ) -> Result<(Vec<f32>, RolloutTimings), GpuError> {
+    /// Uploads a checked problem's keypoints (with their weights) and goal pixels for the
+    /// batches that follow, reusing the previous problem's buffers when they are large enough.
+    pub fn prepare(&mut self, ctx: &GpuContext, problem: &RolloutProblem<'_>) -> Result<(), GpuError> {
         use wgpu::BufferUsages as U;
         let c = &problem.cost;
         let k = c.points.len();
-        let per_sample = actions.len() / samples;
         ctx.check_binding("rollout keypoints", k as u64 * 16)?;
-        ctx.check_binding("rollout actions", per_sample as u64 * 4)?;
-        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
-        let chunk = (ctx.max_binding() / (per_sample as u64 * 4)).min(max_dim * max_dim).max(1) as usize;
-        ctx.scoped("planning rollouts", || {
-            let mut timings = RolloutTimings::default();
-            let t0 = Instant::now();
+        let old = self.prepared.take();
+        ctx.scoped("preparing rollouts", || {
+            let buffer = |old: Option<wgpu::Buffer>, label, contents: &[u8]| {
+                let b = match old {
+                    Some(b) if b.size() >= contents.len() as u64 => b,
+                    _ => ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some(label),
+                        size: (contents.len() as u64).next_multiple_of(16),
+                        usage: U::STORAGE | U::COPY_DST,
+                        mapped_at_creation: false,
+                    }),
+                };
+                ctx.queue.write_buffer(&b, 0, contents);
+                b
+            };
+            let (old_points, old_targets) = old.map_or((None, None), |p| (Some(p.points), Some(p.targets)));
+            let points: Vec<[f32; 4]> = c.points.iter().zip(c.weights).map(|(p, &w)| [p.x, p.y, p.z, w]).collect();
+            let targets: Vec<[f32; 2]> = c.targets.iter().map(|t| t.to_array()).collect();
             let (model, max_length, half_width) = match problem.model {
                 RolloutModel::PickPlace => (0, 0.0, 0.0),
                 RolloutModel::Push { max_length, half_width } => (1, max_length, half_width),
             };
             let total: f32 = c.weights.iter().sum();
-            let gyration = crate::cpu::rollout::gyration(c.points, c.pivot);
-            let mut upload = |label, contents: &[u8]| {
-                let b = scratch.get(ctx, label, contents.len() as u64, U::STORAGE | U::COPY_DST);
-                ctx.queue.write_buffer(&b, 0, contents);
-                b
-            };
-            let points: Vec<[f32; 4]> = c.points.iter().zip(c.weights).map(|(p, &w)| [p.x, p.y, p.z, w]).collect();
-            let points = upload("rollout keypoints", bytemuck::cast_slice(&points));
-            let targets: Vec<[f32; 2]> = c.targets.iter().map(|t| t.to_array()).collect();
-            let targets = upload("rollout targets", bytemuck::cast_slice(&targets));
-            timings.upload += t0.elapsed();
+            self.prepared = Some(Prepared {
+                points: buffer(old_points, "rollout keypoints", bytemuck::cast_slice(&points)),
+                targets: buffer(old_targets, "rollout targets", bytemuck::cast_slice(&targets)),
+                params: RolloutParams {
+                    n_points: k as u32,
+                    n_samples: 0,
+                    horizon: problem.horizon as u32,
+                    action_dim: problem.model.action_dim() as u32,
+                    model,
+                    row_groups: 0,
+                    max_length,
+                    half_width,
+                    gyration: crate::cpu::rollout::gyration(c.points, c.pivot),
+                    pad: [0; 3],
+                    pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
+                    camera: GpuCamera::new(c.camera, 0),
+                },
+            });
+            Ok(())
+        })
+    }
+
+    /// Costs `samples` action sequences (checked by the caller) against the prepared problem;
+    /// the batch's buffers come from `scratch`. A batch whose actions exceed one storage
+    /// binding runs in chunks of samples, one dispatch each (normally there is one).
+    pub fn run(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<(Vec<f32>, RolloutTimings), GpuError> {
+        use wgpu::BufferUsages as U;
+        let prepared = self
+            .prepared
+            .as_ref()
+            .ok_or(GpuError::Unsupported { what: "rollouts", message: "no rollout problem prepared".into() })?;
+        let per_sample = actions.len() / samples;
+        ctx.check_binding("rollout actions", per_sample as u64 * 4)?;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let chunk = (ctx.max_binding() / (per_sample as u64 * 4)).min(max_dim * max_dim).max(1) as usize;
+        ctx.scoped("planning rollouts", || {
+            let mut timings = RolloutTimings::default();
             let mut costs_out = Vec::with_capacity(samples);
             for first in (0..samples).step_by(chunk) {
                 let t0 = Instant::now();
@@ -106,20 +152,7 @@ impl RolloutKernel {
                     }
                 };
                 let row_groups = groups.clamp(1, max_dim as usize);
-                let params = RolloutParams {
-                    n_points: k as u32,
-                    n_samples: n as u32,
-                    horizon: problem.horizon as u32,
-                    action_dim: problem.model.action_dim() as u32,
-                    model,
-                    row_groups: row_groups as u32,
-                    max_length,
-                    half_width,
-                    gyration,
-                    pad: [0; 3],
-                    pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
-                    camera: GpuCamera::new(c.camera, 0),
-                };
+                let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };
                 ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
                 let slice = &actions[first * per_sample..(first + n) * per_sample];
                 let actions = scratch.get(ctx, "rollout actions", slice.len() as u64 * 4, U::STORAGE | U::COPY_DST);
@@ -132,8 +165,8 @@ impl RolloutKernel {
                     layout: &pipeline.get_bind_group_layout(0),
                     entries: &[
                         entry(0, &self.params),
-                        entry(1, &points),
-                        entry(2, &targets),
+                        entry(1, &prepared.points),
+                        entry(2, &prepared.targets),
                         entry(3, &actions),
                         entry(4, &costs),
                     ],

@@ -17,7 +17,7 @@ use glam::{Vec2, Vec3};
 
 use super::{PlanError, PlanInstance};
 use crate::camera::Camera;
-use crate::cpu::common::{nearest_index, to_camera, to_pixel, MIN_DEPTH};
+use crate::cpu::common::nearest_index;
 use crate::field::Field;
 use crate::frame::AttributeMap;
 use crate::scene::Goal;
@@ -153,7 +153,7 @@ impl GoalGroups {
         let mut cell_groups = Vec::with_capacity(map.width as usize * map.height as usize);
         for y in 0..map.height {
             for x in 0..map.width {
-                let px = crate::cpu::goal_match::cell_pixel(x, y, image, (map.width, map.height));
+                let px = crate::cpu::common::map_pixel(Vec2::new(x as f32, y as f32), image, (map.width, map.height));
                 let g = nearest_index(px, mask.width, mask.height)
                     .and_then(|i| mask.instances.iter().position(|m| m.id == mask.labels[i]))
                     .map_or(NO_GROUP, |g| g as u32);
@@ -235,21 +235,24 @@ pub fn correspond(
     let (assignment, already_there) = match &goal.mask {
         None => (vec![Some(0); instances.len()], vec![false; instances.len()]),
         Some(mask) => {
-            let rows = camera.rows();
-            let intr = camera.intrinsics().to_array();
+            // Each instance's keypoints projected once: the goal mask id under each (0: none).
+            let under: Vec<Vec<u8>> = instances
+                .iter()
+                .map(|inst| {
+                    inst.points
+                        .iter()
+                        .map(|&x| {
+                            camera
+                                .project(x)
+                                .and_then(|(uv, _)| nearest_index(uv, mask.width, mask.height))
+                                .map_or(0, |p| mask.labels[p])
+                        })
+                        .collect()
+                })
+                .collect();
             let on = |i: usize, g: usize| {
                 let id = groups.instances[g].id;
-                let hits = instances[i]
-                    .points
-                    .iter()
-                    .filter(|&&x| {
-                        let c = to_camera(&rows, x);
-                        c.z > MIN_DEPTH
-                            && nearest_index(to_pixel(intr, c), mask.width, mask.height)
-                                .is_some_and(|p| Some(mask.labels[p]) == id)
-                    })
-                    .count();
-                hits as f32 / instances[i].points.len().max(1) as f32
+                under[i].iter().filter(|&&m| m != 0 && Some(m) == id).count() as f32 / under[i].len().max(1) as f32
             };
             assign(instances.len(), g_count, &costs, &compatible, &on)
         }
@@ -367,13 +370,10 @@ fn assign(
 
 /// Keypoints of `points` that the camera sees inside its image.
 pub fn visible(camera: &Camera, points: &[Vec3]) -> usize {
-    let rows = camera.rows();
-    let intr = camera.intrinsics().to_array();
     points
         .iter()
         .filter(|&&x| {
-            let c = to_camera(&rows, x);
-            c.z > MIN_DEPTH && nearest_index(to_pixel(intr, c), camera.width(), camera.height()).is_some()
+            camera.project(x).is_some_and(|(uv, _)| nearest_index(uv, camera.width(), camera.height()).is_some())
         })
         .count()
 }

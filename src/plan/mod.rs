@@ -53,8 +53,8 @@ pub struct RolloutProblem<'a> {
 }
 
 impl RolloutProblem<'_> {
-    /// Checks the problem and a batch of actions; the number of samples.
-    pub(crate) fn check(&self, actions: &[f32]) -> Result<usize, FieldError> {
+    /// Checks the problem (not yet a batch: [`Self::check_actions_for`]).
+    pub(crate) fn check(&self) -> Result<(), FieldError> {
         let bad = |m: String| Err(FieldError::BadParams(m));
         let c = &self.cost;
         let k = c.points.len();
@@ -80,19 +80,70 @@ impl RolloutProblem<'_> {
                 return bad(format!("push length {max_length} and pusher half-width {half_width} must be positive"));
             }
         }
-        let per = self.horizon * self.model.action_dim();
-        if self.horizon == 0 || !actions.len().is_multiple_of(per) {
+        if self.horizon == 0 {
+            return bad("horizon 0: a rollout needs at least one step".into());
+        }
+        Ok(())
+    }
+
+    /// Checks a batch of actions for a model and horizon; the number of samples.
+    pub(crate) fn check_actions_for(model: RolloutModel, horizon: usize, actions: &[f32]) -> Result<usize, FieldError> {
+        let bad = |m: String| Err(FieldError::BadParams(m));
+        let per = horizon * model.action_dim();
+        if !actions.len().is_multiple_of(per) {
             return bad(format!(
-                "{} action values for horizon {} × {} per action",
+                "{} action values for horizon {horizon} × {} per action",
                 actions.len(),
-                self.horizon,
-                self.model.action_dim()
+                model.action_dim()
             ));
         }
         if actions.iter().any(|a| !a.is_finite()) {
             return bad("actions must be finite".into());
         }
         Ok(actions.len() / per)
+    }
+}
+
+/// A [`RolloutProblem`] a backend keeps between batches (the CPU backend's copy of it).
+#[derive(Debug, Clone)]
+pub struct RolloutData {
+    points: Vec<Vec3>,
+    targets: Vec<Vec2>,
+    weights: Vec<f32>,
+    camera: Camera,
+    pivot: Vec3,
+    model: RolloutModel,
+    horizon: usize,
+}
+
+impl RolloutData {
+    /// An owned copy of `problem`.
+    pub fn of(problem: &RolloutProblem<'_>) -> Self {
+        let c = &problem.cost;
+        Self {
+            points: c.points.to_vec(),
+            targets: c.targets.to_vec(),
+            weights: c.weights.to_vec(),
+            camera: *c.camera,
+            pivot: c.pivot,
+            model: problem.model,
+            horizon: problem.horizon,
+        }
+    }
+
+    /// The problem it holds.
+    pub fn problem(&self) -> RolloutProblem<'_> {
+        RolloutProblem {
+            cost: TaskCost {
+                points: &self.points,
+                targets: &self.targets,
+                weights: &self.weights,
+                camera: &self.camera,
+                pivot: self.pivot,
+            },
+            model: self.model,
+            horizon: self.horizon,
+        }
     }
 }
 
@@ -234,17 +285,24 @@ pub fn centroid(points: &[Vec3]) -> Vec3 {
     points.iter().copied().sum::<Vec3>() / points.len().max(1) as f32
 }
 
-/// Costs a batch for `dynamics`: on the backend when the kernel has its model, else on the CPU
-/// through [`Dynamics::step`].
-pub fn evaluate(
-    field: &mut Field,
-    cost: &TaskCost<'_>,
-    dynamics: &dyn Dynamics,
+/// One batch's costs and where the backend's time went.
+pub type BatchCosts = Result<(Vec<f32>, RolloutTimings), PlanError>;
+
+/// A batch evaluator for `dynamics` (for [`mpc::Mpc::optimize`]): on the backend when the
+/// kernel has its model (the problem is prepared on it once, each batch then uploads only its
+/// actions), else on the CPU through [`Dynamics::step`].
+pub fn evaluator<'a>(
+    field: &'a mut Field,
+    cost: &'a TaskCost<'a>,
+    dynamics: &'a dyn Dynamics,
     horizon: usize,
-    batch: &[f32],
-) -> Result<(Vec<f32>, RolloutTimings), PlanError> {
-    match dynamics.model() {
-        Some(model) => Ok(field.rollout(&RolloutProblem { cost: *cost, model, horizon }, batch)?),
+) -> Result<impl FnMut(&[f32]) -> BatchCosts + 'a, PlanError> {
+    let model = dynamics.model();
+    if let Some(model) = model {
+        field.prepare_rollouts(&RolloutProblem { cost: *cost, model, horizon })?;
+    }
+    Ok(move |batch: &[f32]| match model {
+        Some(_) => Ok(field.rollout_prepared(batch)?),
         None => {
             let t0 = Instant::now();
             let a = dynamics.action_dim();
@@ -254,7 +312,7 @@ pub fn evaluate(
                 .collect();
             Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
         }
-    }
+    })
 }
 
 /// The pose a sequence of actions leaves the object in.
@@ -278,14 +336,47 @@ pub fn plan(
     settings: &PlanSettings,
 ) -> Result<Plan, PlanError> {
     let start = Instant::now();
+    check_object(instances, object)?;
+    let correspondences = goal::correspond(field, goal, camera, instances, settings.matching)?;
+    let matching = start.elapsed();
+    let mut plan = plan_matched(field, correspondences, camera, instances, object, dynamics, workspace, settings)?;
+    plan.timings.matching = matching;
+    plan.timings.total = start.elapsed();
+    Ok(plan)
+}
+
+fn check_object(instances: &[PlanInstance], object: usize) -> Result<&PlanInstance, PlanError> {
     let inst = instances.get(object).ok_or_else(|| {
         PlanError::BadObject(format!("object index {object}, but there are {} instances", instances.len()))
     })?;
     if inst.points.is_empty() {
         return Err(PlanError::BadObject(format!("object {} has no keypoints", inst.id)));
     }
-    let correspondences = goal::correspond(field, goal, camera, instances, settings.matching)?;
-    let matching = start.elapsed();
+    Ok(inst)
+}
+
+/// [`plan`] from goal correspondences already found for `instances` by [`goal::correspond`]
+/// (to plan several objects towards one goal without matching it again).
+#[allow(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
+pub fn plan_matched(
+    field: &mut Field,
+    correspondences: Correspondences,
+    camera: &Camera,
+    instances: &[PlanInstance],
+    object: usize,
+    dynamics: &dyn Dynamics,
+    workspace: &Workspace,
+    settings: &PlanSettings,
+) -> Result<Plan, PlanError> {
+    let start = Instant::now();
+    let inst = check_object(instances, object)?;
+    if correspondences.pixels.len() != instances.len() {
+        return Err(PlanError::BadObject(format!(
+            "correspondences for {} instances, {} instances given",
+            correspondences.pixels.len(),
+            instances.len()
+        )));
+    }
     if correspondences.assignment[object].is_none() {
         let available: Vec<String> = correspondences
             .goal_instances
@@ -310,7 +401,7 @@ pub fn plan(
     let (lower, upper) = dynamics.bounds(workspace, pivot);
     let mut mpc = Mpc::new(settings.mpc.clone(), lower, upper, dynamics.noise(), &dynamics.initial(pivot))?;
     let horizon = settings.mpc.horizon;
-    let result = mpc.optimize(|batch| evaluate(field, &cost, dynamics, horizon, batch))?;
+    let result = mpc.optimize(evaluator(field, &cost, dynamics, horizon)?)?;
     let pose = final_pose(dynamics, &cost, &result.actions);
     let predicted = inst.points.iter().map(|&p| pose.apply(pivot, p)).collect();
     let initial_cost = crate::cpu::rollout::task_cost(&cost, PlanarPose::default());
@@ -324,6 +415,6 @@ pub fn plan(
         transform: pose.matrix(pivot),
         predicted,
         correspondences,
-        timings: PlanTimings { matching, mpc: result.timings, total: start.elapsed() },
+        timings: PlanTimings { matching: Duration::ZERO, mpc: result.timings, total: start.elapsed() },
     })
 }

@@ -220,10 +220,7 @@ impl Mpc {
 
     /// Runs the iterations; `evaluate` costs a batch (`samples × horizon × action_dim`) and
     /// says how long the backend took. Afterwards the current sequence is the best one found.
-    pub fn optimize(
-        &mut self,
-        mut evaluate: impl FnMut(&[f32]) -> Result<(Vec<f32>, super::RolloutTimings), PlanError>,
-    ) -> Result<MpcResult, PlanError> {
+    pub fn optimize(&mut self, mut evaluate: impl FnMut(&[f32]) -> super::BatchCosts) -> Result<MpcResult, PlanError> {
         let mut timings = MpcTimings::default();
         let mut best_actions = self.nominal.clone();
         let mut best_cost = f32::INFINITY;
