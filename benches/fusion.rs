@@ -11,7 +11,7 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use d3fields::field::{Backend, BackendChoice, Field, FieldOutput, FieldParams, Outputs, Projection};
+use d3fields::field::{Backend, Field, FieldOutput, FieldParams, Outputs, Projection};
 use d3fields::gpu::{AdapterPreference, GpuBackend};
 use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
 use d3fields::Frame;
@@ -47,9 +47,9 @@ fn field(gpu: bool, store_f16: bool) -> Option<Field> {
     let params = FieldParams { store_f16, ..Default::default() };
     if gpu {
         let backend: Box<dyn Backend> = Box::new(GpuBackend::new(AdapterPreference::Any).ok()?);
-        Field::with_backend(backend, params).ok()
+        Field::new(&d3fields::Engine::with_backend(backend), params).ok()
     } else {
-        Field::new(BackendChoice::Cpu, params).ok()
+        Field::new(&d3fields::Engine::cpu(), params).ok()
     }
 }
 

@@ -9,13 +9,15 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use d3fields::cpu::fps::farthest_point_sampling;
 use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::kernel::FpsProblem;
 use d3fields::synthetic::Rng;
+use d3fields::Backend;
 use glam::Vec3;
 
 fn bench_fps(c: &mut Criterion) {
     let mut rng = Rng::new(5);
     let pts: Vec<Vec3> = (0..100_000).map(|_| rng.vec3(Vec3::splat(-0.3), Vec3::splat(0.3))).collect();
-    let gpu = if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
+    let mut gpu = if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
         GpuBackend::new(AdapterPreference::Any).ok()
     } else {
         None
@@ -24,11 +26,11 @@ fn bench_fps(c: &mut Criterion) {
     group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
     for k in [100usize, 4096] {
         group.bench_function(BenchmarkId::new("cpu", format!("1e5_to_{k}")), |b| {
-            b.iter(|| farthest_point_sampling(&pts, k, 0))
+            b.iter(|| farthest_point_sampling(&FpsProblem { points: &pts, k, start: 0 }).expect("fps"))
         });
-        if let Some(gpu) = &gpu {
+        if let Some(gpu) = &mut gpu {
             group.bench_function(BenchmarkId::new("gpu", format!("1e5_to_{k}")), |b| {
-                b.iter(|| gpu.farthest_point_sampling(&pts, k, 0).expect("fps"))
+                b.iter(|| gpu.farthest_point_sampling(&FpsProblem { points: &pts, k, start: 0 }).expect("fps"))
             });
         }
     }
@@ -43,13 +45,16 @@ fn bench_tracking(c: &mut Criterion) {
     let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
     let frame0 = scene.frame(0).expect("frame 0");
     let a = associate_in_scene(&scene, &frame0).expect("association");
-    let frame0 = a.apply(&frame0);
+    let frame0 = a.apply(&frame0).unwrap();
     let frame1 = scene.frame(1).expect("frame 1");
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
-    let mut fields = vec![("cpu", Field::new(d3fields::BackendChoice::Cpu, FieldParams::default()).expect("cpu"))];
+    let mut fields = vec![("cpu", Field::new(&d3fields::Engine::cpu(), FieldParams::default()).expect("cpu"))];
     if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
         if let Ok(g) = GpuBackend::new(AdapterPreference::Any) {
-            fields.push(("gpu", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+            fields.push((
+                "gpu",
+                Field::new(&d3fields::Engine::with_backend(Box::new(g)), FieldParams::default()).expect("gpu"),
+            ));
         }
     }
     let mut group = c.benchmark_group("track_frame");

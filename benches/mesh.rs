@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use d3fields::field::{Backend, BackendChoice, Field, FieldParams, Outputs, VoxelGrid};
+use d3fields::field::{Backend, Field, FieldParams, Outputs, VoxelGrid};
 use d3fields::gpu::{AdapterPreference, GpuBackend};
 use d3fields::mesh::{self, ColorMode};
 use d3fields::Scene;
@@ -20,11 +20,14 @@ fn bench_mesh(c: &mut Criterion) {
     for step in [0.004f32, 0.002] {
         let grid = VoxelGrid::new(w.min, w.max, step).expect("grid");
         let label = format!("{}mm", step * 1000.0);
-        let mut fields = vec![("cpu", Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu"))];
+        let mut fields = vec![("cpu", Field::new(&d3fields::Engine::cpu(), FieldParams::default()).expect("cpu"))];
         if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
             if let Ok(gpu) = GpuBackend::new(AdapterPreference::Any) {
                 let b: Box<dyn Backend> = Box::new(gpu);
-                fields.push(("gpu", Field::with_backend(b, FieldParams::default()).expect("gpu")));
+                fields.push((
+                    "gpu",
+                    Field::new(&d3fields::Engine::with_backend(b), FieldParams::default()).expect("gpu"),
+                ));
             }
         }
         for (name, field) in &mut fields {
@@ -38,7 +41,7 @@ fn bench_mesh(c: &mut Criterion) {
         group.bench_function(BenchmarkId::new("marching_cubes", &label), |b| {
             b.iter(|| mesh::from_grid(&grid, &g, 0.02))
         });
-        let m = mesh::from_grid(&grid, &g, 0.02);
+        let m = mesh::from_grid(&grid, &g, 0.02).expect("mesh");
         group.bench_function(BenchmarkId::new("colors_rgb_cpu", &label), |b| {
             b.iter(|| mesh::vertex_colors(cpu, &m.positions, ColorMode::Rgb, None).expect("colours"))
         });

@@ -9,33 +9,32 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use d3fields::app::scene_plan as job;
 use d3fields::camera::{Camera, Intrinsics};
-use d3fields::field::{Field, FieldParams};
-use d3fields::gpu::rollout::RolloutLayout;
-use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::gpu::{AdapterPreference, GpuBackend, GpuOptions, RolloutLayout};
 use d3fields::plan::dynamics::{Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
-use d3fields::plan::{self, job, PlanSettings, RolloutProblem, TaskCost};
+use d3fields::plan::{self, PlanSettings, RolloutProblem, TaskCost};
 use d3fields::synthetic::Rng;
-use d3fields::BackendChoice;
+use d3fields::Engine;
 use glam::{Vec2, Vec3};
 
 /// The CPU backend, the GPU backend with its adapter's rollout layout, and on a CPU adapter
 /// also the workgroup layout a hardware GPU would use (`gpu_workgroup`), for comparison.
-fn fields(both_layouts: bool) -> Vec<(&'static str, Field)> {
-    let mut fields = vec![("cpu", Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu"))];
+fn engines(both_layouts: bool) -> Vec<(&'static str, Engine)> {
+    let mut engines = vec![("cpu", Engine::cpu())];
     if std::env::var("D3F_BENCH_GPU").as_deref() != Ok("0") {
         if let Ok(g) = GpuBackend::new(AdapterPreference::Any) {
-            let software = RolloutLayout::for_adapter(&g.context().info) == RolloutLayout::Thread;
-            fields.push(("gpu", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+            let software = RolloutLayout::for_adapter(g.adapter_info()) == RolloutLayout::Thread;
+            engines.push(("gpu", Engine::with_backend(Box::new(g))));
             if software && both_layouts {
                 let mut g = GpuBackend::new(AdapterPreference::Any).expect("gpu");
-                g.set_rollout_layout(Some(RolloutLayout::Workgroup));
-                fields.push(("gpu_workgroup", Field::with_backend(Box::new(g), FieldParams::default()).expect("gpu")));
+                g.set_options(GpuOptions { rollout_layout: Some(RolloutLayout::Workgroup), ..GpuOptions::default() });
+                engines.push(("gpu_workgroup", Engine::with_backend(Box::new(g))));
             }
         }
     }
-    fields
+    engines
 }
 
 fn bench_rollout(c: &mut Criterion) {
@@ -49,7 +48,7 @@ fn bench_rollout(c: &mut Criterion) {
     )
     .expect("camera");
     let mut rng = Rng::new(11);
-    let mut fields = fields(true);
+    let engines = engines(true);
     let mut group = c.benchmark_group("rollout_costs");
     group.sample_size(10).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(500));
     for k in [100usize, 300] {
@@ -73,10 +72,10 @@ fn bench_rollout(c: &mut Criterion) {
                     horizon: t,
                 };
                 group.throughput(Throughput::Elements((m * t) as u64));
-                for (name, field) in &mut fields {
-                    field.prepare_rollouts(&problem).expect("prepare");
+                for (name, engine) in &engines {
+                    let rollouts = engine.prepare_rollouts(&problem).expect("prepare");
                     group.bench_function(BenchmarkId::new(*name, format!("M{m}_T{t}_K{k}")), |b| {
-                        b.iter(|| field.rollout_prepared(&actions).expect("rollout"))
+                        b.iter(|| rollouts.costs(&actions).expect("rollout"))
                     });
                 }
             }
@@ -94,14 +93,14 @@ fn bench_solve(c: &mut Criterion) {
         mpc: MpcSettings { samples: 1024, horizon: 10, iterations: 20, ..Default::default() },
         ..Default::default()
     };
-    for (name, mut field) in fields(false) {
-        let instances = job::instances_at(&scene, &mut field, 3, &Default::default()).expect("instances");
+    for (name, engine) in engines(false) {
+        let instances = job::instances_at(&scene, &engine, 3, &Default::default()).expect("instances");
         let object = job::find_object(&instances, "3").expect("the moved mug");
-        let solve = |field: &mut Field| {
-            plan::plan(field, &goal, &goal.camera, &instances, object, &Push::default(), &scene.workspace(), &settings)
+        let solve = |engine: &Engine| {
+            plan::plan(engine, &goal, &goal.camera, &instances, object, &Push::default(), &scene.workspace(), &settings)
                 .expect("plan")
         };
-        let p = solve(&mut field);
+        let p = solve(&engine);
         let t = p.timings;
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         eprintln!(
@@ -114,7 +113,7 @@ fn bench_solve(c: &mut Criterion) {
             ms(t.mpc.rollout.readback),
             ms(t.mpc.update)
         );
-        group.bench_function(BenchmarkId::new(name, "push_M1024_T10_N20"), |b| b.iter(|| solve(&mut field)));
+        group.bench_function(BenchmarkId::new(name, "push_M1024_T10_N20"), |b| b.iter(|| solve(&engine)));
     }
     group.finish();
 }

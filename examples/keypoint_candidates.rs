@@ -13,8 +13,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let ws = scene.config().workspace.ok_or("no workspace")?;
     let a =
         associate(&frame, &query_labels(&scene, &frame), &AssociationParams { workspace: ws, ..Default::default() })?;
-    let frame = a.apply(&frame);
-    let mut field = Field::new(BackendChoice::Auto, FieldParams::default())?;
+    let frame = a.apply(&frame).unwrap();
+    let mut field = Field::new(&d3fields::Engine::new(BackendChoice::Auto).expect("engine"), FieldParams::default())?;
     field.upload(&frame)?;
     let params = KeypointParams::default();
     let t = Instant::now();

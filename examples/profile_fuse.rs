@@ -1,6 +1,6 @@
 //! Runs a 10⁵-point CPU field query in a loop, for profilers (`perf record`). `D3F_PROFILE_K`
 //! projects the 1024-channel descriptors to k channels first.
-use d3fields::field::{BackendChoice, Field, FieldOutput, FieldParams, Outputs};
+use d3fields::field::{Field, FieldOutput, FieldParams, Outputs};
 use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
 use glam::Vec3;
 
@@ -11,7 +11,7 @@ fn main() {
     let frame = random_frame(&mut rng, spec);
     let pts: Vec<Vec3> =
         (0..100_000).map(|_| rng.vec3(WORKSPACE_LO, Vec3::new(WORKSPACE_HI.x, WORKSPACE_HI.y, 0.04))).collect();
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).expect("cpu field");
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).expect("cpu field");
     let projection = std::env::var("D3F_PROFILE_K")
         .ok()
         .and_then(|k| k.parse().ok())

@@ -9,13 +9,16 @@
 //!
 //! Unlike the public implementation, a merge adds the new mask's voxels to the instance, and an
 //! unmatched mask always starts its own instance.
+//!
+//! **May import:** `frame`, `scene` (the workspace and query labels of a scene). A capability on
+//! host data: it needs no backend.
 
 use std::collections::BTreeMap;
 
 use glam::{IVec3, Vec2, Vec3};
 use rayon::prelude::*;
 
-use crate::frame::{Frame, InstanceMask, MaskInstance, View};
+use crate::frame::{Frame, InstanceMask, MaskError, MaskInstance, View};
 use crate::scene::Workspace;
 
 /// Association parameters; every default is the SPEC's.
@@ -93,6 +96,22 @@ pub enum AssociationError {
     /// Bad parameters.
     #[error("bad association parameters: {0}")]
     BadParams(String),
+    /// A frame that is not the one associated (another view count or image size).
+    #[error("the association was made for {masks} views of other sizes; this frame has {views} views")]
+    FrameMismatch {
+        /// The frame's views.
+        views: usize,
+        /// The association's masks.
+        masks: usize,
+    },
+    /// An instance asked for by label or id that the association does not have.
+    #[error("no instance '{want}'; the instances are: {known}")]
+    UnknownInstance {
+        /// What was asked for.
+        want: String,
+        /// The instances, "id label" each.
+        known: String,
+    },
 }
 
 /// The labels to order instances by: the scene's queries, else every label its masks use,
@@ -121,27 +140,29 @@ pub fn associate_in_scene(scene: &crate::scene::Scene, frame: &Frame) -> Result<
     )
 }
 
-/// Checks a view's mask against its instance list: every id used is listed, every listed id
-/// is used, confidences in [0, 1].
+/// A scene's frame with consistent instance ids across views: associated with the scene's
+/// settings when it has masks ([`associate_in_scene`], then [`Association::apply`]), as it is
+/// otherwise. The fused instance field then has one channel per object plus background.
+pub fn consistent_frame(
+    scene: &crate::scene::Scene,
+    frame: &Frame,
+) -> Result<(Option<Association>, Frame), AssociationError> {
+    if frame.instance_channels().is_none() {
+        return Ok((None, frame.clone()));
+    }
+    let a = associate_in_scene(scene, frame)?;
+    let consistent = a.apply(frame)?;
+    Ok((Some(a), consistent))
+}
+
+/// Checks a view's mask against its instance list ([`InstanceMask::check`]), the error naming
+/// the view.
 pub fn check_mask(view: usize, mask: &InstanceMask) -> Result<(), AssociationError> {
-    let mut used = [false; 256];
-    for &l in &mask.labels {
-        used[l as usize] = true;
-    }
-    for inst in &mask.instances {
-        if !(0.0..=1.0).contains(&inst.confidence) {
-            return Err(AssociationError::BadConfidence { view, id: inst.id, confidence: inst.confidence });
-        }
-        if !used[inst.id as usize] {
-            return Err(AssociationError::UnusedId { view, id: inst.id });
-        }
-    }
-    for id in 1..=255u8 {
-        if used[id as usize] && !mask.instances.iter().any(|i| i.id == id) {
-            return Err(AssociationError::UnlistedId { view, id });
-        }
-    }
-    Ok(())
+    mask.check().map_err(|e| match e {
+        MaskError::UnlistedId { id } => AssociationError::UnlistedId { view, id },
+        MaskError::UnusedId { id } => AssociationError::UnusedId { view, id },
+        MaskError::BadConfidence { id, confidence } => AssociationError::BadConfidence { view, id, confidence },
+    })
 }
 
 /// One consistent instance.
@@ -172,10 +193,58 @@ pub struct Association {
 impl Association {
     /// The frame with its masks replaced by the consistent ones, so that the fused instance
     /// field has one channel per consistent instance plus background.
-    pub fn apply(&self, frame: &Frame) -> Frame {
+    /// An error when `frame` is not the one associated.
+    pub fn apply(&self, frame: &Frame) -> Result<Frame, AssociationError> {
+        let mismatch = AssociationError::FrameMismatch { views: frame.views().len(), masks: self.masks.len() };
+        if frame.views().len() != self.masks.len() {
+            return Err(mismatch);
+        }
         let views: Vec<View> =
             frame.views().iter().zip(&self.masks).map(|(v, m)| View { mask: Some(m.clone()), ..v.clone() }).collect();
-        Frame::new(views).expect("same sizes as a validated frame")
+        Frame::new(views).map_err(|_| mismatch)
+    }
+
+    /// The instances named by `wants` (labels or consistent ids; a label names every instance
+    /// it has), in the order named, each once; every instance when `wants` is empty. An error
+    /// names a want that matches nothing, with the instances there are.
+    pub fn select(&self, wants: &[String]) -> Result<Vec<&AssociatedInstance>, AssociationError> {
+        if wants.is_empty() {
+            return Ok(self.instances.iter().collect());
+        }
+        let mut chosen: Vec<&AssociatedInstance> = Vec::new();
+        for want in wants {
+            let hits: Vec<_> =
+                self.instances.iter().filter(|i| i.label == *want || want.parse::<u8>().ok() == Some(i.id)).collect();
+            if hits.is_empty() {
+                return Err(AssociationError::UnknownInstance { want: want.clone(), known: self.listing() });
+            }
+            for h in hits {
+                if !chosen.iter().any(|c| c.id == h.id) {
+                    chosen.push(h);
+                }
+            }
+        }
+        Ok(chosen)
+    }
+
+    /// The instances as "id label" joined by commas (for messages).
+    pub fn listing(&self) -> String {
+        self.instances.iter().map(|i| format!("{} {}", i.id, i.label)).collect::<Vec<_>>().join(", ")
+    }
+
+    /// The `instances.json` document: `{"instances": [{"id", "label", "views": {view: source
+    /// id}, "voxels", "confidence"}]}`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let instances: Vec<serde_json::Value> = self
+            .instances
+            .iter()
+            .map(|i| {
+                let views: serde_json::Map<String, serde_json::Value> =
+                    i.views.iter().map(|(v, s)| (v.to_string(), serde_json::json!(s))).collect();
+                serde_json::json!({ "id": i.id, "label": i.label, "views": views, "voxels": i.voxels, "confidence": i.confidence })
+            })
+            .collect();
+        serde_json::json!({ "instances": instances })
     }
 
     /// The consistent id view `view`'s source id `source` maps to, if any.

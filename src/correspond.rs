@@ -5,12 +5,19 @@
 //! a heat map. Matches are multimodal: two mugs' handles both match a handle pixel, so the top
 //! matches are kept apart by a minimum separation instead of all landing on one peak.
 
+//!
+//! **May import:** `kernel::common` (the sampling convention), `frame`, `scene` (the goal's
+//! descriptor map), `output` (pictures).
+
 use glam::{Vec2, Vec3};
 
-use crate::frame::AttributeMap;
+use crate::frame::{AttributeMap, Frame};
+use crate::kernel::common::{bilinear_taps, map_coord};
+use crate::output::Image;
+use crate::scene::{Scene, SceneError};
 
 /// Why a correspondence query is rejected.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum CorrespondError {
     /// The pixel lies outside the image.
@@ -25,9 +32,23 @@ pub enum CorrespondError {
         /// Image height.
         height: u32,
     },
-    /// The view index does not exist or the view has no descriptors.
-    #[error("{0}")]
-    BadSource(String),
+    /// The view index does not exist.
+    #[error("view {view} does not exist (the frame has {views})")]
+    NoView {
+        /// The index asked for.
+        view: usize,
+        /// Views in the frame.
+        views: usize,
+    },
+    /// The source image has no descriptor map.
+    #[error("{0} has no descriptors")]
+    NoDescriptors(String),
+    /// The scene has no goal folder.
+    #[error("the scene has no goal/")]
+    NoGoal,
+    /// Reading the goal failed.
+    #[error(transparent)]
+    Scene(#[from] SceneError),
 }
 
 /// The descriptor at image pixel `uv` of a map belonging to an image of `image` size: bilinear,
@@ -36,16 +57,12 @@ pub fn pixel_descriptor(map: &AttributeMap, image: (u32, u32), uv: Vec2) -> Resu
     if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x <= image.0 as f32 - 1.0 && uv.y <= image.1 as f32 - 1.0) {
         return Err(CorrespondError::PixelOutside { u: uv.x, v: uv.y, width: image.0, height: image.1 });
     }
-    let c = crate::cpu::common::map_coord(uv, image, (map.width, map.height));
-    let c0 = c.floor();
-    let f = c - c0;
+    let c = map_coord(uv, image, (map.width, map.height));
     let mut out = vec![0.0f32; map.channels];
-    for (dx, dy, w) in
-        [(0, 0, (1.0 - f.x) * (1.0 - f.y)), (1, 0, f.x * (1.0 - f.y)), (0, 1, (1.0 - f.x) * f.y), (1, 1, f.x * f.y)]
-    {
-        let (x, y) = (c0.x as i64 + dx, c0.y as i64 + dy);
-        if x >= 0 && y >= 0 && x < map.width as i64 && y < map.height as i64 && w != 0.0 {
-            out.iter_mut().zip(map.cell(x as usize, y as usize)).for_each(|(o, &v)| *o += w * v);
+    for (cell, w) in bilinear_taps(c, map.width, map.height) {
+        if let (Some(i), true) = (cell, w != 0.0) {
+            let row = &map.data[i * map.channels..(i + 1) * map.channels];
+            out.iter_mut().zip(row).for_each(|(o, &v)| *o += w * v);
         }
     }
     Ok(out)
@@ -71,37 +88,45 @@ impl std::str::FromStr for Source {
 }
 
 /// The descriptor at pixel `uv` of a source image of `scene`'s frame `frame`.
-pub fn source_descriptor(
-    scene: &crate::scene::Scene,
-    frame: &crate::frame::Frame,
-    source: Source,
-    uv: Vec2,
-) -> Result<Vec<f32>, Box<dyn std::error::Error + Send + Sync>> {
+pub fn source_descriptor(scene: &Scene, frame: &Frame, source: Source, uv: Vec2) -> Result<Vec<f32>, CorrespondError> {
     match source {
         Source::View(i) => {
-            let view = frame.views().get(i).ok_or_else(|| {
-                CorrespondError::BadSource(format!("view {i} does not exist (the frame has {})", frame.views().len()))
-            })?;
-            let map = view
-                .features
-                .as_ref()
-                .ok_or_else(|| CorrespondError::BadSource(format!("view {i} has no descriptors")))?;
-            Ok(pixel_descriptor(map, (view.camera.width(), view.camera.height()), uv)?)
+            let view = frame.views().get(i).ok_or(CorrespondError::NoView { view: i, views: frame.views().len() })?;
+            let map = view.features.as_ref().ok_or_else(|| CorrespondError::NoDescriptors(format!("view {i}")))?;
+            pixel_descriptor(map, (view.camera.width(), view.camera.height()), uv)
         }
         Source::Goal => {
-            let camera =
-                scene.goal_camera()?.ok_or_else(|| CorrespondError::BadSource("the scene has no goal/".into()))?;
-            let map = scene
-                .goal_features()?
-                .ok_or_else(|| CorrespondError::BadSource("the goal has no descriptors".into()))?;
-            Ok(pixel_descriptor(&map, (camera.width(), camera.height()), uv)?)
+            let camera = scene.goal_camera()?.ok_or(CorrespondError::NoGoal)?;
+            let map = scene.goal_features()?.ok_or_else(|| CorrespondError::NoDescriptors("the goal".into()))?;
+            pixel_descriptor(&map, (camera.width(), camera.height()), uv)
         }
     }
+}
+
+/// Per row of `descriptors`, its best cosine similarity over `queries` (the similarity of a
+/// point to several source pixels).
+pub fn best_similarity(queries: &[Vec<f32>], descriptors: &[f32], channels: usize) -> Vec<f32> {
+    let mut best = vec![f32::NEG_INFINITY; descriptors.len().checked_div(channels).unwrap_or(0)];
+    for q in queries {
+        for (s, v) in best.iter_mut().zip(cosine_similarity(q, descriptors, channels)) {
+            *s = s.max(v);
+        }
+    }
+    best
+}
+
+/// The positives of a precision/recall evaluation: the points within `radius` of a labelled
+/// target point (`G` of supplement Eq. 3).
+pub fn positives(points: &[Vec3], targets: &[Vec3], radius: f32) -> Vec<bool> {
+    points.iter().map(|p| targets.iter().any(|t| t.distance(*p) <= radius)).collect()
 }
 
 /// Cosine similarity of `query` with each row of `descriptors` (`channels` wide); 0 where either
 /// has zero norm (unseen points have all-zero descriptors).
 pub fn cosine_similarity(query: &[f32], descriptors: &[f32], channels: usize) -> Vec<f32> {
+    if channels == 0 {
+        return Vec::new();
+    }
     let qn = query.iter().map(|v| v * v).sum::<f32>().sqrt();
     descriptors
         .chunks_exact(channels)
@@ -131,17 +156,6 @@ pub fn top_matches(points: &[Vec3], similarity: &[f32], k: usize, separation: f3
         }
     }
     picked
-}
-
-/// A heat-map colour for a similarity in [-1, 1]: dark blue through cyan and yellow to red.
-pub fn heat_color(s: f32) -> [u8; 3] {
-    let t = ((s + 1.0) * 0.5).clamp(0.0, 1.0);
-    let stops = [[20.0, 20.0, 90.0], [0.0, 160.0, 220.0], [250.0, 220.0, 40.0], [220.0, 30.0, 20.0]];
-    let x = t * 3.0;
-    let i = (x.floor() as usize).min(2);
-    let f = x - i as f32;
-    let (a, b) = (stops[i], stops[i + 1]);
-    [0, 1, 2].map(|c| (a[c] + (b[c] - a[c]) * f).round() as u8)
 }
 
 /// A precision/recall curve over similarity thresholds.
@@ -180,8 +194,8 @@ pub fn precision_recall(similarity: &[f32], positive: &[bool], thresholds: &[f32
 }
 
 /// A plot of the curve (precision against recall) as an RGB image.
-pub fn plot_pr(curve: &PrCurve, size: u32) -> crate::mesh::render::Image {
-    let mut img = crate::mesh::render::Image::filled(size, size, [255, 255, 255]);
+pub fn plot_pr(curve: &PrCurve, size: u32) -> Image {
+    let mut img = Image::filled(size, size, [255, 255, 255]);
     let m = size as f32 * 0.1;
     let span = size as f32 - 2.0 * m;
     let at = |r: f32, p: f32| Vec2::new(m + r * span, size as f32 - m - p * span);

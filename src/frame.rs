@@ -184,7 +184,56 @@ pub struct InstanceMask {
     pub instances: Vec<MaskInstance>,
 }
 
+/// Why an instance mask disagrees with its instance list.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum MaskError {
+    /// A label image uses an id its instance list lacks.
+    #[error("the mask image uses id {id}, which its instance list does not name")]
+    UnlistedId {
+        /// The id.
+        id: u8,
+    },
+    /// An instance list names an id the image never uses.
+    #[error("instance {id} is listed but no pixel of the mask image has it")]
+    UnusedId {
+        /// The id.
+        id: u8,
+    },
+    /// A confidence outside [0, 1].
+    #[error("instance {id} has confidence {confidence}, outside [0, 1]")]
+    BadConfidence {
+        /// The id.
+        id: u8,
+        /// The value.
+        confidence: f32,
+    },
+}
+
 impl InstanceMask {
+    /// Checks the labels against the instance list: every id used is listed, every listed id
+    /// is used, confidences in [0, 1].
+    pub fn check(&self) -> Result<(), MaskError> {
+        let mut used = [false; 256];
+        for &l in &self.labels {
+            used[l as usize] = true;
+        }
+        for inst in &self.instances {
+            if !(0.0..=1.0).contains(&inst.confidence) {
+                return Err(MaskError::BadConfidence { id: inst.id, confidence: inst.confidence });
+            }
+            if !used[inst.id as usize] {
+                return Err(MaskError::UnusedId { id: inst.id });
+            }
+        }
+        for id in 1..=255u8 {
+            if used[id as usize] && !self.instances.iter().any(|i| i.id == id) {
+                return Err(MaskError::UnlistedId { id });
+            }
+        }
+        Ok(())
+    }
+
     /// The one-hot map of the labels with `channels` channels (channel 0 is background); labels
     /// at or above `channels` count as background.
     pub fn one_hot(&self, channels: usize) -> AttributeMap {

@@ -13,11 +13,45 @@
 //! pixel. Blocks whose centre is farther than `R + h` (`h` the block's half-diagonal) from every
 //! back-projected depth point are skipped.
 
+//!
+//! **May import:** `field` (queries, and its engine's farthest point sampling), `frame`.
+
 use glam::{IVec3, Vec2, Vec3};
 
-use crate::cpu::fps::farthest_point_sampling;
-use crate::field::{Field, FieldError, FieldOutput, Outputs, VoxelGrid};
+use crate::field::{Field, FieldError, FieldOutput, Outputs, VoxelGrid, GRID_SLAB_POINTS};
 use crate::frame::Frame;
+
+/// Why keypoints could not be initialised.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum KeypointError {
+    /// The field failed.
+    #[error(transparent)]
+    Field(#[from] FieldError),
+    /// Parameters out of range.
+    #[error("keypoints need refine >= 1, 0 < surface <= mu and min_probability >= 0.5 (refine {refine}, surface {surface}, mu {mu}, min_probability {min_probability})")]
+    Params {
+        /// Fine cells per block.
+        refine: usize,
+        /// The surface band.
+        surface: f32,
+        /// The field's truncation.
+        mu: f32,
+        /// The instance threshold.
+        min_probability: f32,
+    },
+    /// Zero keypoints per instance asked for.
+    #[error("keypoints per instance must be at least 1 (got {0})")]
+    Count(usize),
+    /// An instance with no candidate.
+    #[error("instance {instance} has no surface candidates ({source_kind})")]
+    NoCandidates {
+        /// The instance.
+        instance: usize,
+        /// Where candidates came from.
+        source_kind: &'static str,
+    },
+}
 
 /// Keypoint parameters; defaults are the SPEC's, the block size is this engine's.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,12 +77,12 @@ impl Default for KeypointParams {
 /// The instance point `i` of a query output is a candidate of, if any (min_probability > 0.5
 /// makes it unique).
 fn candidate_of(out: &FieldOutput, i: usize, params: &KeypointParams) -> Option<usize> {
-    let (d, v) = (out.dist.as_ref().expect("asked")[i], out.valid.as_ref().expect("asked")[i]);
+    let (d, v) = (*out.dist.as_ref()?.get(i)?, *out.valid.as_ref()?.get(i)?);
     if !v || d.abs() >= params.surface {
         return None;
     }
     let m = out.instance_channels;
-    let row = &out.instance.as_ref().expect("asked")[i * m..(i + 1) * m];
+    let row = out.instance.as_ref()?.get(i * m..(i + 1) * m)?;
     let sum: f32 = row.iter().sum();
     (1..m).find(|&k| sum > 0.0 && row[k] / sum > params.min_probability)
 }
@@ -61,11 +95,11 @@ fn wanted() -> Outputs {
 /// reference. Entry `k` lists the fine-grid indices of consistent instance `k` (entry 0,
 /// background, is empty).
 pub fn candidates_dense(
-    field: &mut Field,
+    field: &Field,
     lower: Vec3,
     upper: Vec3,
     params: &KeypointParams,
-) -> Result<Vec<Vec<usize>>, FieldError> {
+) -> Result<Vec<Vec<usize>>, KeypointError> {
     check(field, params)?;
     let grid = VoxelGrid::new(lower, upper, params.step)?;
     let out = field.query_grid(&grid, wanted(), |_, _| {})?;
@@ -78,13 +112,18 @@ pub fn candidates_dense(
     Ok(lists)
 }
 
-fn check(field: &Field, params: &KeypointParams) -> Result<(), FieldError> {
+fn check(field: &Field, params: &KeypointParams) -> Result<(), KeypointError> {
+    if params.count == 0 {
+        return Err(KeypointError::Count(params.count));
+    }
     let mu = field.params().mu;
-    if params.refine == 0 || !(params.surface > 0.0 && params.surface <= mu) || params.min_probability < 0.5 {
-        return Err(FieldError::BadParams(format!(
-            "keypoints need refine >= 1, 0 < surface <= mu and min_probability >= 0.5 (refine {}, surface {}, mu {mu}, min_probability {})",
-            params.refine, params.surface, params.min_probability
-        )));
+    if params.refine == 0 || !(params.surface > 0.0 && params.surface <= mu) || !(params.min_probability >= 0.5) {
+        return Err(KeypointError::Params {
+            refine: params.refine,
+            surface: params.surface,
+            mu,
+            min_probability: params.min_probability,
+        });
     }
     Ok(())
 }
@@ -113,12 +152,12 @@ fn reach(frame: &Frame, mu: f32) -> f32 {
 /// The same candidates as [`candidates_dense`], coarse to fine (see the module doc); `frame`
 /// is the one the field holds. Also returns the fraction of fine cells evaluated.
 pub fn candidates(
-    field: &mut Field,
+    field: &Field,
     frame: &Frame,
     lower: Vec3,
     upper: Vec3,
     params: &KeypointParams,
-) -> Result<(Vec<Vec<usize>>, f32), FieldError> {
+) -> Result<(Vec<Vec<usize>>, f32), KeypointError> {
     check(field, params)?;
     let mu = field.params().mu;
     let fine = VoxelGrid::new(lower, upper, params.step)?;
@@ -194,7 +233,7 @@ pub fn candidates(
     }
     let fraction = fine_ids.len() as f32 / fine.len() as f32;
     let mut lists: Vec<Vec<usize>> = Vec::new();
-    for chunk in fine_ids.chunks(crate::field::GRID_SLAB_POINTS) {
+    for chunk in fine_ids.chunks(GRID_SLAB_POINTS) {
         let pts: Vec<Vec3> = chunk.iter().map(|&i| fine.point(i)).collect();
         let out = field.query(&pts, wanted())?;
         lists.resize(out.instance_channels.max(1), Vec::new());
@@ -243,11 +282,11 @@ pub enum CandidateSource {
 /// every view, kept when the field passes the same test as grid candidates. `frame` is the one
 /// the field holds, with consistent mask ids (see [`crate::association::Association::apply`]).
 pub fn cloud_candidates(
-    field: &mut Field,
+    field: &Field,
     frame: &Frame,
     instance: usize,
     params: &KeypointParams,
-) -> Result<Vec<Vec3>, FieldError> {
+) -> Result<Vec<Vec3>, KeypointError> {
     check(field, params)?;
     let mut points = Vec::new();
     for v in frame.views() {
@@ -260,7 +299,7 @@ pub fn cloud_candidates(
         }
     }
     let mut kept = Vec::new();
-    for chunk in points.chunks(crate::field::GRID_SLAB_POINTS) {
+    for chunk in points.chunks(GRID_SLAB_POINTS) {
         let out = field.query(chunk, wanted())?;
         kept.extend((0..chunk.len()).filter(|&j| candidate_of(&out, j, params) == Some(instance)).map(|j| chunk[j]));
     }
@@ -273,12 +312,12 @@ pub fn cloud_candidates(
 /// stated clamp), and their fused descriptors as references. An instance without candidates
 /// is an error naming it.
 pub fn initialize_instances(
-    field: &mut Field,
+    field: &Field,
     frame: &Frame,
     source: CandidateSource,
     instances: &[usize],
     params: &KeypointParams,
-) -> Result<Vec<Keypoints>, FieldError> {
+) -> Result<Vec<Keypoints>, KeypointError> {
     let grid = match source {
         CandidateSource::Grid { lower, upper } => {
             let fine = VoxelGrid::new(lower, upper, params.step)?;
@@ -295,12 +334,21 @@ pub fn initialize_instances(
             None => cloud_candidates(field, frame, instance, params)?,
         };
         if pts.is_empty() {
-            return Err(FieldError::BadParams(format!("instance {instance} has no surface candidates ({source:?})")));
+            let source_kind = match source {
+                CandidateSource::Grid { .. } => "grid",
+                CandidateSource::Cloud => "observed cloud",
+            };
+            return Err(KeypointError::NoCandidates { instance, source_kind });
         }
-        let picks = farthest_point_sampling(&pts, params.count, 0);
+        let picks = field.engine().farthest_point_sampling(&pts, params.count, 0)?;
         let points: Vec<Vec3> = picks.iter().map(|&i| pts[i]).collect();
-        let f = field.query(&points, Outputs { features: true, ..Default::default() })?;
-        out.push(Keypoints { instance, channels: f.feature_channels, descriptors: f.features.expect("asked"), points });
+        let f = field.query(&points, Outputs::FEATURES)?;
+        out.push(Keypoints {
+            instance,
+            channels: f.feature_channels,
+            descriptors: f.features.unwrap_or_default(),
+            points,
+        });
     }
     Ok(out)
 }
@@ -308,13 +356,14 @@ pub fn initialize_instances(
 /// Initialises `params.count` keypoints of `instance` from grid candidates over the box (see
 /// [`initialize_instances`]).
 pub fn initialize(
-    field: &mut Field,
+    field: &Field,
     frame: &Frame,
     lower: Vec3,
     upper: Vec3,
     instance: usize,
     params: &KeypointParams,
-) -> Result<Keypoints, FieldError> {
+) -> Result<Keypoints, KeypointError> {
     let source = CandidateSource::Grid { lower, upper };
-    Ok(initialize_instances(field, frame, source, &[instance], params)?.remove(0))
+    let mut all = initialize_instances(field, frame, source, &[instance], params)?;
+    all.pop().ok_or(KeypointError::NoCandidates { instance, source_kind: "grid" })
 }

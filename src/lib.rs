@@ -7,50 +7,63 @@
 //! or on a voxel grid: truncated distance to the surface, validity, fused descriptors, instance
 //! probabilities and colour (SPEC §2).
 //!
-//! Fusion runs as WGSL compute shaders on wgpu ([`gpu`]); a CPU reference ([`cpu`]) implements
-//! the same formulas, file for file, and tests hold the two equal. Without a hardware GPU the
-//! default backend is the CPU one, which on a few cores is faster than a software adapter.
+//! The layers, bottom to top (each imports only those below it):
+//! - host data: [`camera`], [`frame`];
+//! - [`kernel`]: the contract of each compute kernel (problem, settings, solution, checks, the
+//!   math both backends share) and the [`Backend`] trait;
+//! - [`scene`] (files → frames) and [`output`] (results → files);
+//! - the backends: [`cpu`] (the CPU twin of every shader) and [`gpu`] (wgpu);
+//! - the façade: [`engine`] (a backend and the frame-free kernels) and [`field`] (one uploaded
+//!   frame: queries, grids, tracking);
+//! - capabilities built on it: [`association`], [`keypoints`], [`tracking`], [`mesh`],
+//!   [`correspond`], [`plan`];
+//! - [`app`]: the end-to-end runs the command line and the bindings share.
 //!
-//! Data flows one way: files ([`scene`]) → a [`Frame`] of views → uploaded to a backend
-//! ([`Field::upload`]) → queried ([`Field::query`], [`Field::query_grid`]) → outputs
-//! ([`FieldOutput`]) → files ([`output`]).
+//! Without a hardware GPU the default backend is the CPU one, which on a few cores is faster
+//! than a software adapter.
 //!
 //! ```no_run
-//! use d3fields::{BackendChoice, Field, FieldParams, Outputs, Scene};
+//! use d3fields::{BackendChoice, Engine, Field, Outputs, Scene};
 //! use glam::Vec3;
 //!
 //! let scene = Scene::open("data/tabletop")?;
 //! let frame = scene.frame(0)?;
-//! let mut field = Field::new(BackendChoice::Auto, FieldParams::default())?;
-//! field.upload(&frame)?;
+//! let engine = Engine::new(BackendChoice::Auto)?;
+//! let field = Field::fuse(&engine, &frame, scene.field_params())?;
 //! let out = field.query(&[Vec3::new(0.0, 0.0, 0.05)], Outputs::ALL)?;
 //! println!("d = {:?}, valid = {:?}", out.dist, out.valid);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod app;
 pub mod association;
 pub mod camera;
 pub mod correspond;
 pub mod cpu;
-pub mod demo;
+pub mod engine;
 pub mod field;
 pub mod frame;
 pub mod gpu;
+pub mod kernel;
 pub mod keypoints;
 pub mod mesh;
 pub mod output;
 pub mod plan;
 pub mod rng;
 pub mod scene;
-pub mod sequence;
 pub mod synthetic;
 pub mod tracking;
 
+/// The wgpu this crate is built on (devices and buffers shared with it must come from this one).
+pub use wgpu;
+
 pub use camera::{Camera, GeometryError, Intrinsics};
-pub use field::{
-    Backend, BackendChoice, Field, FieldError, FieldOutput, FieldParams, FrameInfo, Normalization, Outputs, Projection,
-    VoxelGrid, FAR,
+pub use engine::{Engine, Rollouts};
+pub use field::VoxelGrid;
+pub use field::{Field, GRID_SLAB_POINTS};
+pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, View};
+pub use kernel::{
+    AdapterPreference, Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, GpuError,
+    Normalization, Outputs, Projection, FAR,
 };
-pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
-pub use gpu::GpuError;
 pub use scene::{Goal, Scene, SceneError};

@@ -14,67 +14,19 @@
 //!   tracked; for one instance it is exactly SPEC §4's loss;
 //! - rotation is about the keypoints' **centroid** by default ([`Pivot`]).
 
+//!
+//! **May import:** `field` (uploads and the tracking kernel), `kernel::track` (the problem's
+//! types, re-exported here), `keypoints`, `frame`, `camera`.
+
 use glam::Vec3;
 
 use crate::camera::Camera;
-use crate::cpu::track::MAX_VIEWS;
 use crate::field::{Field, FieldError};
 use crate::frame::Frame;
+pub use crate::kernel::track::{
+    InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackProblemError, TrackSettings, TrackSolution,
+};
 use crate::keypoints::Keypoints;
-
-/// Optimiser settings. Adam's are SPEC §4's; the two weights are not (SPEC §4 has 100 and 1)
-/// because those do not track the bundled sequence: a free-space weight of 100 makes sinking
-/// the keypoints into the surface cheaper than matching descriptors (every instance sank
-/// 2–10 cm), and a regulariser of 1 costs a 12° turn (0.21) more than the descriptor match
-/// gains from it (0.06), so rotation was never found. With 1 and 0.01 the moving mug is
-/// followed within 1–2 mm mean (tests/tracking.rs).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TrackSettings {
-    /// Adam iterations per frame.
-    pub iterations: u32,
-    /// Adam learning rate (metres and radians per step, roughly).
-    pub learning_rate: f32,
-    /// Adam β₁.
-    pub beta1: f32,
-    /// Adam β₂.
-    pub beta2: f32,
-    /// Adam ε.
-    pub epsilon: f32,
-    /// Weight of the free-space penalty `mean(max(valid·d, 0))` (SPEC: 100).
-    pub free_weight: f32,
-    /// Weight of the motion regulariser `‖t‖ + ‖ω‖` (SPEC: 1).
-    pub regularizer: f32,
-}
-
-impl Default for TrackSettings {
-    fn default() -> Self {
-        Self {
-            iterations: 100,
-            learning_rate: 0.01,
-            beta1: 0.9,
-            beta2: 0.999,
-            epsilon: 1e-8,
-            free_weight: 1.0,
-            regularizer: 0.01,
-        }
-    }
-}
-
-/// A rigid motion: `x' = R(ω)ᵀ (x − c) + c + t` about a pivot `c`.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Motion {
-    /// Translation (metres).
-    pub t: Vec3,
-    /// Axis-angle rotation (radians).
-    pub omega: Vec3,
-}
-
-impl Motion {
-    /// The moved point.
-    pub fn apply(&self, pivot: Vec3, x: Vec3) -> Vec3 {
-        crate::cpu::track::apply_motion(self, pivot, x).0
-    }
-}
 
 /// Where an instance's rotation is centred.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -87,125 +39,6 @@ pub enum Pivot {
     Centroid,
     /// The world origin: SPEC §4's form.
     Origin,
-}
-
-/// One instance's keypoints in a [`TrackProblem`]: `points[begin..end]`, rotated about `pivot`.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct InstanceSpan {
-    /// First keypoint.
-    pub begin: u32,
-    /// One past the last.
-    pub end: u32,
-    /// Rotation centre.
-    pub pivot: Vec3,
-}
-
-/// One frame's tracking problem for every instance, against the field's current frame.
-#[derive(Debug, Clone, Copy)]
-pub struct TrackProblem<'a> {
-    /// Last frame's keypoints, instance after instance.
-    pub points: &'a [Vec3],
-    /// Their reference descriptors, `points × channels`.
-    pub references: &'a [f32],
-    /// Descriptor width (the field's feature channels).
-    pub channels: usize,
-    /// The instances, covering `points` in order.
-    pub spans: &'a [InstanceSpan],
-    /// Starting motion of each instance (zero in SPEC §4).
-    pub start: &'a [Motion],
-    /// Optimiser settings.
-    pub settings: TrackSettings,
-}
-
-/// The loss terms of one keypoint at its moved position.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct KeypointTerm {
-    /// The moved position.
-    pub point: Vec3,
-    /// `valid · ‖f(x') − f⁰‖`.
-    pub desc: f32,
-    /// `max(valid · d(x'), 0)`.
-    pub free: f32,
-    /// Gradient of `desc + free_weight · free` with respect to the position, which is also
-    /// the gradient with respect to the instance's translation.
-    pub grad_x: Vec3,
-    /// ...with respect to its rotation vector.
-    pub grad_omega: Vec3,
-    /// Views that see the point (0: not valid).
-    pub views: u32,
-    /// Cosine similarity of `f(x')` and `f⁰` (0 when unseen or when `f(x')` vanishes, shorter
-    /// than `cpu::track::VANISHING` of `f⁰`).
-    pub cosine: f32,
-}
-
-/// What a backend's tracking run gives.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct TrackSolution {
-    /// Final motion of each instance.
-    pub motions: Vec<Motion>,
-    /// Each keypoint's terms at the final motion.
-    pub terms: Vec<KeypointTerm>,
-    /// Loss of each instance before each step and after the last: `(iterations + 1) × instances`.
-    pub loss: Vec<f32>,
-}
-
-/// Checks a problem against the field's frame.
-pub(crate) fn check_problem(
-    problem: &TrackProblem<'_>,
-    feature_channels: Option<usize>,
-    views: usize,
-) -> Result<(), FieldError> {
-    let c = feature_channels.ok_or(FieldError::NoFeatures)?;
-    let bad = |m: String| Err(FieldError::BadParams(m));
-    if problem.channels != c {
-        return bad(format!("references have {} channels, the field's descriptors {c}", problem.channels));
-    }
-    if views > MAX_VIEWS {
-        return bad(format!("tracking supports at most {MAX_VIEWS} views, the frame has {views}"));
-    }
-    if problem.references.len() != problem.points.len() * c {
-        return bad(format!(
-            "{} reference values for {} keypoints of {c} channels",
-            problem.references.len(),
-            problem.points.len()
-        ));
-    }
-    if problem.start.len() != problem.spans.len() {
-        return bad(format!("{} start motions for {} instances", problem.start.len(), problem.spans.len()));
-    }
-    let mut next = 0u32;
-    for (i, s) in problem.spans.iter().enumerate() {
-        if s.begin != next || s.end <= s.begin || !s.pivot.is_finite() {
-            return bad(format!("instance {i} spans keypoints {}..{} (pivot {}): spans must be non-empty, in order and cover every keypoint", s.begin, s.end, s.pivot));
-        }
-        next = s.end;
-    }
-    if next as usize != problem.points.len() {
-        return bad(format!("the instances cover {next} of {} keypoints", problem.points.len()));
-    }
-    if let Some(i) = problem.points.iter().position(|p| !p.is_finite()) {
-        return Err(FieldError::BadPoint { index: i, point: problem.points[i] });
-    }
-    if problem.references.iter().any(|r| !r.is_finite())
-        || problem.start.iter().any(|m| !(m.t.is_finite() && m.omega.is_finite()))
-    {
-        return bad("references and start motions must be finite".into());
-    }
-    let s = &problem.settings;
-    let ok = s.iterations <= 100_000
-        && s.learning_rate > 0.0
-        && s.learning_rate.is_finite()
-        && (0.0..1.0).contains(&s.beta1)
-        && (0.0..1.0).contains(&s.beta2)
-        && s.epsilon > 0.0
-        && s.free_weight >= 0.0
-        && s.regularizer >= 0.0
-        && s.free_weight.is_finite()
-        && s.regularizer.is_finite();
-    if !ok {
-        return bad(format!("bad optimiser settings {s:?}"));
-    }
-    Ok(())
 }
 
 /// Why tracking could not go on.
@@ -232,6 +65,20 @@ pub enum TrackError {
     /// Nothing to track.
     #[error("no keypoints to track")]
     Empty,
+    /// An instance whose references are not as wide as the first instance's.
+    #[error("instance {instance} has {values} reference values of width {channels} for {keypoints} keypoints; every instance needs width {expected}")]
+    ReferenceWidth {
+        /// The instance.
+        instance: usize,
+        /// Its reference values.
+        values: usize,
+        /// Its width.
+        channels: usize,
+        /// Its keypoints.
+        keypoints: usize,
+        /// The first instance's width.
+        expected: usize,
+    },
 }
 
 /// When a keypoint counts as held and an instance as lost.
@@ -302,14 +149,13 @@ impl Tracker {
         }
         let c = instances[0].channels;
         if let Some(k) = instances.iter().find(|k| k.channels != c || k.descriptors.len() != k.points.len() * c) {
-            return Err(FieldError::BadParams(format!(
-                "instance {} has {} reference values of width {} for {} keypoints; every instance needs width {c}",
-                k.instance,
-                k.descriptors.len(),
-                k.channels,
-                k.points.len()
-            ))
-            .into());
+            return Err(TrackError::ReferenceWidth {
+                instance: k.instance,
+                values: k.descriptors.len(),
+                channels: k.channels,
+                keypoints: k.points.len(),
+                expected: c,
+            });
         }
         let current = instances.iter().map(|k| k.points.clone()).collect();
         Ok(Self { params, instances, current, cameras: frame.views().iter().map(|v| v.camera).collect() })
@@ -356,13 +202,13 @@ impl Tracker {
 
     /// The terms at the current positions in the field's frame without moving (zero iterations):
     /// the confidence of the initialisation frame, say.
-    pub fn evaluate(&self, field: &mut Field) -> Result<Vec<InstanceStep>, TrackError> {
+    pub fn evaluate(&self, field: &Field) -> Result<Vec<InstanceStep>, TrackError> {
         self.solve(field, TrackSettings { iterations: 0, ..self.params.settings })
     }
 
     /// One optimisation from the current positions; the steps carry the new positions (the
     /// current ones for a lost instance).
-    fn solve(&self, field: &mut Field, settings: TrackSettings) -> Result<Vec<InstanceStep>, TrackError> {
+    fn solve(&self, field: &Field, settings: TrackSettings) -> Result<Vec<InstanceStep>, TrackError> {
         let channels = self.instances[0].channels;
         let mut points = Vec::new();
         let mut references = Vec::new();

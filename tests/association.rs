@@ -60,7 +60,7 @@ fn bundled_scene_matches_ground_truth_in_every_frame() {
         sorted.sort_by_key(|l| scene.config().queries.iter().position(|q| q == l));
         assert_eq!(order, sorted, "frame {t}: ids follow the query order");
         // The relabelled masks use the consistent ids, and fusion gets one channel per instance.
-        let fused = assoc.apply(&frame);
+        let fused = assoc.apply(&frame).unwrap();
         assert_eq!(fused.instance_channels(), Some(assoc.instances.len() + 1));
         for (v, m) in assoc.masks.iter().enumerate() {
             let orig = frame.views()[v].mask.as_ref().unwrap();

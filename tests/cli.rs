@@ -6,7 +6,8 @@ mod common;
 use std::process::Command;
 
 use common::{bundled_scene, TempDir};
-use d3fields::scene::npy::{self, NpyArray};
+use d3fields::output::npy;
+use d3fields::scene::npy::NpyArray;
 
 fn d3fields() -> Command {
     Command::new(env!("CARGO_BIN_EXE_d3fields"))

@@ -5,7 +5,7 @@ mod common;
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
 use d3fields::correspond::{self, CorrespondError, Source};
-use d3fields::field::{BackendChoice, Field, FieldParams, Outputs, VoxelGrid};
+use d3fields::field::{Field, FieldParams, Outputs, VoxelGrid};
 use d3fields::{mesh, Scene};
 use glam::{Quat, Vec2, Vec3};
 
@@ -64,8 +64,8 @@ fn a_handle_pixel_matches_both_handles_and_not_the_duck() {
     let other = poses[1].0 + poses[1].1 * (local * scale(1));
 
     let a = associate_in_scene(&scene, &frame).unwrap();
-    let frame = a.apply(&frame);
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let frame = a.apply(&frame).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let ws = scene.config().workspace.unwrap();
     let m = mesh::extract(&mut field, &VoxelGrid::new(ws.min, ws.max, 0.005).unwrap(), |_, _| {}).unwrap();
@@ -90,7 +90,8 @@ fn a_handle_pixel_matches_both_handles_and_not_the_duck() {
 fn pixel_outside_the_image_is_an_error() {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
-    let err = correspond::source_descriptor(&scene, &frame, Source::View(0), Vec2::new(700.0, 10.0)).unwrap_err();
+    let err: Box<dyn std::error::Error> =
+        correspond::source_descriptor(&scene, &frame, Source::View(0), Vec2::new(700.0, 10.0)).unwrap_err().into();
     assert!(
         err.downcast_ref::<CorrespondError>().is_some_and(|e| matches!(e, CorrespondError::PixelOutside { .. })),
         "{err}"

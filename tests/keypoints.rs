@@ -5,7 +5,7 @@ mod common;
 
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
-use d3fields::field::{BackendChoice, Field, FieldParams, Outputs};
+use d3fields::field::{Field, FieldParams, Outputs};
 use d3fields::keypoints::{candidates, candidates_dense, initialize, KeypointParams};
 use d3fields::Scene;
 use glam::Vec3;
@@ -15,8 +15,8 @@ fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
     let a = associate_in_scene(&scene, &frame).unwrap();
-    let frame = a.apply(&frame);
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let frame = a.apply(&frame).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     // A sub-box around mug 0 (truth: at (-0.12, -0.08)) reaching into the table and free space.
     let (lo, hi) = (Vec3::new(-0.19, -0.15, -0.01), Vec3::new(-0.05, -0.01, 0.25));
@@ -47,6 +47,6 @@ fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
     let arg = out.instance_argmax().unwrap();
     assert!(arg.iter().all(|&(id, p)| id == inst && p > 0.6));
     let picks: Vec<usize> = (0..k.points.len()).collect();
-    let spread = d3fields::cpu::fps::min_pairwise_distance(&k.points, &picks);
+    let spread = d3fields::kernel::fps::min_pairwise_distance(&k.points, &picks);
     assert!(spread > 0.004, "keypoints are spread out (closest pair {spread} m)");
 }

@@ -4,7 +4,7 @@ mod common;
 
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
-use d3fields::field::{BackendChoice, Field, FieldParams, VoxelGrid};
+use d3fields::field::{Field, FieldParams, VoxelGrid};
 use d3fields::mesh::{self, marching_cubes, ColorMode, Mesh};
 use d3fields::Scene;
 use glam::{Vec2, Vec3};
@@ -49,7 +49,7 @@ fn sphere_is_closed_accurate_and_outward() {
     let r = 0.6;
     let sdf = |p: Vec3| p.length() - r;
     let (v, shape, origin, step) = sample(sdf, 41);
-    let mesh = marching_cubes(&v, shape, origin, step, 1.0);
+    let mesh = marching_cubes(&v, shape, origin, step, 1.0).unwrap();
     assert_eq!(mesh.boundary_edges(), 0, "a sphere inside the grid is watertight");
     let worst = mesh.positions.iter().map(|p| sdf(*p).abs()).fold(0.0f32, f32::max);
     assert!(worst < 0.1 * step, "vertex off the surface by {worst} (step {step})");
@@ -70,7 +70,7 @@ fn box_and_plane() {
         q.max(Vec3::ZERO).length() + q.max_element().min(0.0)
     };
     let (v, shape, origin, step) = sample(sdf, 33);
-    let mesh = marching_cubes(&v, shape, origin, step, 1.0);
+    let mesh = marching_cubes(&v, shape, origin, step, 1.0).unwrap();
     assert_eq!(mesh.boundary_edges(), 0);
     let volume = 8.0 * half.x * half.y * half.z;
     assert!((mesh.volume() - volume).abs() / volume < 0.05, "volume {} vs {volume}", mesh.volume());
@@ -79,7 +79,7 @@ fn box_and_plane() {
     // A plane z = 0.1 crossing the whole grid: open at the grid's sides, flat, area 4.
     let plane = |p: Vec3| p.z - 0.1;
     let (v, shape, origin, step) = sample(plane, 21);
-    let mesh = marching_cubes(&v, shape, origin, step, 1.0);
+    let mesh = marching_cubes(&v, shape, origin, step, 1.0).unwrap();
     assert!(mesh.positions.iter().all(|p| (p.z - 0.1).abs() < 1e-5));
     assert!((mesh.area() - 4.0).abs() < 1e-3, "plane area {}", mesh.area());
     assert!(mesh.normals.iter().all(|n| n.z > 0.999), "plane normals point up, to free space");
@@ -96,7 +96,7 @@ fn unseen_samples_count_as_outside() {
             *s = None;
         }
     }
-    let mesh = marching_cubes(&v, shape, origin, step, 0.02);
+    let mesh = marching_cubes(&v, shape, origin, step, 0.02).unwrap();
     // Seen samples end at z = 0.2; a vertex lies at most one cell beyond the last seen sample.
     assert!(mesh.positions.iter().all(|p| p.z <= 0.2 + step), "no surface where nothing was seen");
     assert!(!mesh.triangles.is_empty());
@@ -108,8 +108,8 @@ fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
     let frame = scene.frame(0).unwrap();
     let w = scene.config().workspace.unwrap();
     let a = associate_in_scene(&scene, &frame).unwrap();
-    let frame = a.apply(&frame);
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let frame = a.apply(&frame).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let grid = VoxelGrid::new(w.min, w.max, 0.006).unwrap();
     let m = mesh::extract(&mut field, &grid, |_, _| {}).unwrap();

@@ -4,8 +4,14 @@
 mod common;
 
 use common::{gpu_backend, seed, Rng};
-use d3fields::cpu::fps::{farthest_point_sampling, min_pairwise_distance};
+use d3fields::kernel::fps::{min_pairwise_distance, FpsError, FpsProblem};
+use d3fields::{Backend, Engine, FieldError};
 use glam::Vec3;
+
+/// The CPU twin on an unchecked problem (it checks, and these are valid).
+fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<usize> {
+    d3fields::cpu::fps::farthest_point_sampling(&FpsProblem { points, k, start }).expect("a valid problem")
+}
 
 /// Squared distances are summed in f32 on both sides; the device may contract them into FMAs,
 /// so two candidates closer than this (relative) are a tie either may pick.
@@ -14,12 +20,12 @@ const TIE_TOLERANCE: f32 = 1e-5;
 #[test]
 fn gpu_picks_are_farthest_points_and_match_exhaustive_fps() {
     let mut rng = Rng::new(seed("fps parity"));
-    let Some(gpu) = gpu_backend() else { return };
+    let Some(mut gpu) = gpu_backend() else { return };
     for &(n, k) in &[(1usize, 1usize), (7, 7), (1000, 50), (20_000, 100), (5_000, 700)] {
         let pts: Vec<Vec3> = (0..n).map(|_| rng.vec3(Vec3::splat(-0.3), Vec3::splat(0.3))).collect();
         let start = rng.below(n);
         let cpu = farthest_point_sampling(&pts, k, start);
-        let got = gpu.farthest_point_sampling(&pts, k, start).unwrap();
+        let got = gpu.farthest_point_sampling(&FpsProblem { points: &pts, k, start }).unwrap();
         assert_eq!(got.len(), k.min(n));
         assert_eq!(got[0], start);
         // Replay the GPU's picks on the CPU: each must be (within a tie) the farthest candidate.
@@ -54,4 +60,26 @@ fn fps_spreads_points_and_clamps_k() {
     assert_eq!(corners, vec![100, 101, 102, 103]);
     assert_eq!(farthest_point_sampling(&pts, 1000, 3).len(), pts.len(), "k is clamped to the candidates");
     assert!(farthest_point_sampling(&[], 5, 0).is_empty());
+}
+
+/// A start index past the candidates is a typed error on both backends and through the engine
+/// (it was an index panic on the CPU and an out-of-range read on the GPU).
+#[test]
+fn a_start_past_the_candidates_is_an_error() {
+    let pts = [Vec3::ZERO, Vec3::X, Vec3::Y];
+    let bad = FpsProblem { points: &pts, k: 2, start: 3 };
+    assert_eq!(
+        d3fields::cpu::fps::farthest_point_sampling(&bad),
+        Err(FpsError::StartOutOfRange { start: 3, points: 3 })
+    );
+    let e = Engine::cpu().farthest_point_sampling(&pts, 2, 7).unwrap_err();
+    assert!(matches!(e, FieldError::Fps(FpsError::StartOutOfRange { start: 7, points: 3 })), "{e}");
+    let nan = [Vec3::ZERO, Vec3::NAN];
+    assert!(matches!(
+        d3fields::cpu::fps::farthest_point_sampling(&FpsProblem { points: &nan, k: 2, start: 0 }),
+        Err(FpsError::NonFinite { index: 1, .. })
+    ));
+    if let Some(mut gpu) = gpu_backend() {
+        assert!(matches!(gpu.farthest_point_sampling(&bad), Err(FieldError::Fps(FpsError::StartOutOfRange { .. }))));
+    }
 }

@@ -7,7 +7,17 @@ mod common;
 use common::{assert_close, gpu_backend, random_frame, random_points, seed, Rng, SceneSpec};
 use d3fields::cpu::{fuse::near_discontinuity, CpuFrame};
 use d3fields::field::{Backend, FieldParams, FrameInfo, Normalization, OutputSlices, Projection};
+use d3fields::gpu::{GpuBackend, GpuOptions};
+use d3fields::kernel::FrameKey;
 use d3fields::Frame;
+
+/// The one frame key these tests upload under.
+const KEY: FrameKey = FrameKey(1);
+
+/// Turns the NaN sentinel prefill on (and sets the chunk and binding caps).
+fn configure(gpu: &mut GpuBackend, max_chunk_points: Option<usize>, binding_limit: Option<u64>) {
+    gpu.set_options(GpuOptions { sentinel_prefill: true, max_chunk_points, binding_limit, ..GpuOptions::default() });
+}
 use glam::Vec3;
 
 /// Distance: both backends evaluate the same f32 expressions in the same order; they differ
@@ -61,9 +71,9 @@ impl Filled {
 
 fn cpu_query(frame: &Frame, projection: Option<&Projection>, params: &FieldParams, points: &[Vec3]) -> Filled {
     let cpu = CpuFrame::new(frame, projection);
-    let info = cpu.info.unwrap();
+    let info = cpu.info;
     let mut out = Filled::new(points.len(), &info);
-    cpu.query(points, params, out.slices(&info)).unwrap();
+    cpu.query(points, params, out.slices(&info));
     out
 }
 
@@ -74,10 +84,10 @@ fn gpu_query(
     params: &FieldParams,
     points: &[Vec3],
 ) -> Filled {
-    gpu.upload(frame, projection, params).unwrap();
+    gpu.upload(KEY, frame, projection, params).unwrap();
     let info = FrameInfo::of(frame, projection);
     let mut out = Filled::new(points.len(), &info);
-    gpu.query(points, params, out.slices(&info)).unwrap();
+    gpu.query(KEY, points, params, out.slices(&info)).unwrap();
     out
 }
 
@@ -149,7 +159,7 @@ fn compare(
 #[test]
 fn gpu_matches_cpu_on_random_scenes() {
     let Some(mut gpu) = gpu_backend() else { return };
-    gpu.set_sentinel_prefill(true);
+    configure(&mut gpu, None, None);
     let mut rng = Rng::new(seed("gpu_matches_cpu_on_random_scenes"));
     let cases = [
         // views, image, descriptor map (w, h, C), masks+colour, points, chunk cap, binding cap
@@ -165,8 +175,7 @@ fn gpu_matches_cpu_on_random_scenes() {
         let spec = SceneSpec { views, width: w, height: h, features, masks: extras, color: extras };
         let frame = random_frame(&mut rng, spec);
         let points = random_points(&mut rng, &frame, n);
-        gpu.set_max_chunk_points(chunk_cap);
-        gpu.set_binding_limit(binding_cap);
+        configure(&mut gpu, chunk_cap, binding_cap);
         for f16 in [false, true] {
             let params = FieldParams {
                 mu: rng.range(0.01, 0.03),
@@ -177,7 +186,7 @@ fn gpu_matches_cpu_on_random_scenes() {
             let want = cpu_query(&frame, None, &params, &points);
             let got = gpu_query(&mut gpu, &frame, None, &params, &points);
             if binding_cap.is_some() && !f16 {
-                let groups = gpu.descriptor_bindings().unwrap_or(0);
+                let groups = gpu.storage(KEY).and_then(|s| s.descriptor_bindings).unwrap_or(0);
                 assert!(groups > 1, "case {case}: the binding cap left the maps in {groups} binding(s)");
             }
             let (abs, rel) = if f16 { (F16_ABS, F32_REL) } else { (F32_ABS, F32_REL) };
@@ -208,11 +217,11 @@ fn projection_commutes_with_fusion_on_both_backends() {
     let full = cpu_query(&frame, None, &params, &points);
     for p in [&user, &pca] {
         let projected = cpu_query(&frame, Some(p), &params, &points);
-        let after: Vec<f32> = full.features.chunks_exact(256).flat_map(|f| p.apply(f)).collect();
+        let after: Vec<f32> = full.features.chunks_exact(256).flat_map(|f| p.apply(f).unwrap()).collect();
         // Both orders sum the same products in a different order: f32 rounding over 256 terms.
         assert_close("fuse(P·A) vs P·fuse(A)", &projected.features, &after, p.out_channels(), &[], 1e-4, 1e-3);
         if let Some(mut gpu) = gpu_backend() {
-            gpu.set_sentinel_prefill(true);
+            configure(&mut gpu, None, None);
             let got = gpu_query(&mut gpu, &frame, Some(p), &params, &points);
             compare("projected on the GPU", &frame, &params, &points, &got, &projected, 1e-4, 1e-3);
         }
@@ -238,7 +247,7 @@ fn unseen_and_behind_points_are_far_and_empty_on_both_backends() {
     let params = FieldParams::default();
     let mut outputs = vec![cpu_query(&frame, None, &params, &points)];
     if let Some(mut gpu) = gpu_backend() {
-        gpu.set_sentinel_prefill(true);
+        configure(&mut gpu, None, None);
         outputs.push(gpu_query(&mut gpu, &frame, None, &params, &points));
     }
     for out in &outputs {

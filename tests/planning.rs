@@ -5,17 +5,17 @@
 mod common;
 
 use common::{bundled_scene, gpu_backend, seed, Rng, TempDir};
+use d3fields::app::scene_plan::{self as job, PlanJob, Task};
 use d3fields::camera::{Camera, Intrinsics};
 use d3fields::field::{Field, FieldParams};
 use d3fields::frame::{AttributeMap, InstanceMask, MaskInstance};
-use d3fields::gpu::rollout::RolloutLayout;
+use d3fields::gpu::{GpuOptions, RolloutLayout};
 use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
-use d3fields::plan::job::{self, PlanJob, Task};
 use d3fields::plan::mpc::{Mpc, MpcSettings};
 use d3fields::plan::{self, PlanError, PlanSettings, RolloutProblem, TaskCost};
 use d3fields::scene::truth::Truth;
-use d3fields::{BackendChoice, Goal, Scene};
+use d3fields::{Goal, Scene};
 use glam::{Vec2, Vec3};
 
 /// Rollout costs: each is a sum of K float32 products w·d² accumulated in a different order on
@@ -41,7 +41,7 @@ const COSINE_ABS: f32 = 2e-5;
 const PIXEL_ABS: f32 = 2e-2;
 
 fn cpu_field() -> Field {
-    Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap()
+    Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap()
 }
 
 fn gpu_field() -> Option<Field> {
@@ -56,9 +56,8 @@ fn capped_gpu_field(cap: Option<u64>) -> Option<Field> {
 /// The GPU backend with a binding cap and a rollout layout (`None`: the adapter's).
 fn layout_gpu_field(cap: Option<u64>, layout: Option<RolloutLayout>) -> Option<Field> {
     gpu_backend().map(|mut g| {
-        g.set_binding_limit(cap);
-        g.set_rollout_layout(layout);
-        Field::with_backend(Box::new(g), FieldParams::default()).unwrap()
+        g.set_options(GpuOptions { binding_limit: cap, rollout_layout: layout, ..GpuOptions::default() });
+        Field::new(&d3fields::Engine::with_backend(Box::new(g)), FieldParams::default()).unwrap()
     })
 }
 
@@ -115,11 +114,11 @@ fn random_actions(rng: &mut Rng, model: RolloutModel, pivot: Vec3, n: usize) -> 
 #[test]
 fn rollout_costs_match_on_gpu_and_cpu() {
     // Both layouts (a workgroup per sample, a thread per sample), whatever the adapter.
-    let Some(mut gpu) = layout_gpu_field(None, Some(RolloutLayout::Workgroup)) else { return };
-    let mut per_thread = layout_gpu_field(None, Some(RolloutLayout::Thread)).unwrap();
+    let Some(gpu) = layout_gpu_field(None, Some(RolloutLayout::Workgroup)) else { return };
+    let per_thread = layout_gpu_field(None, Some(RolloutLayout::Thread)).unwrap();
     // Actions capped at 10 kB per binding: the larger batches run in several chunks.
-    let mut chunked = layout_gpu_field(Some(10 << 10), Some(RolloutLayout::Workgroup)).unwrap();
-    let mut cpu = cpu_field();
+    let chunked = layout_gpu_field(Some(10 << 10), Some(RolloutLayout::Workgroup)).unwrap();
+    let cpu = cpu_field();
     let mut rng = Rng::new(seed("rollout_costs_match_on_gpu_and_cpu"));
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
     // (samples, horizon, keypoints): one sample and one keypoint, many workgroups, more
@@ -142,18 +141,22 @@ fn rollout_costs_match_on_gpu_and_cpu() {
             TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
         let problem = RolloutProblem { cost, model, horizon: t };
         let actions = random_actions(&mut rng, model, pivot, m * t);
-        let (want, _) = cpu.rollout(&problem, &actions).unwrap();
-        let (got_wg, _) = gpu.rollout(&problem, &actions).unwrap();
-        let (got_thread, _) = per_thread.rollout(&problem, &actions).unwrap();
+        let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
+        let (got_wg, _) = gpu.engine().rollout(&problem, &actions).unwrap();
+        let (got_thread, _) = per_thread.engine().rollout(&problem, &actions).unwrap();
         if m * t * model.action_dim() * 4 > 10 << 10 && m < 10_000 {
-            let (chunks, _) = chunked.rollout(&problem, &actions).unwrap();
+            let (chunks, _) = chunked.engine().rollout(&problem, &actions).unwrap();
             assert_eq!(chunks, got_wg, "M={m} T={t} K={k}: chunked batches differ from one dispatch");
         }
         let per = t * model.action_dim();
         let near: Vec<bool> = actions
             .chunks_exact(per)
             .map(|seq| {
-                let pose = d3fields::cpu::rollout::roll_out(&problem, seq);
+                let pose = d3fields::kernel::rollout::roll_out(
+                    &problem,
+                    d3fields::kernel::rollout::gyration(problem.cost.points, problem.cost.pivot),
+                    seq,
+                );
                 task.points.iter().any(|&p| {
                     let z = task.camera.to_camera(pose.apply(pivot, p)).z;
                     z > 0.0 && z < NEAR_PLANE
@@ -188,8 +191,8 @@ fn rollout_costs_match_on_gpu_and_cpu() {
 
 #[test]
 fn goal_matches_agree_on_gpu_and_cpu() {
-    let Some(mut gpu) = gpu_field() else { return };
-    let mut cpu = cpu_field();
+    let Some(gpu) = gpu_field() else { return };
+    let cpu = cpu_field();
     let mut rng = Rng::new(seed("goal_matches_agree_on_gpu_and_cpu"));
     for (w, h, c, k, groups, radius) in
         [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)]
@@ -236,8 +239,8 @@ fn goal_matches_agree_on_gpu_and_cpu() {
             groups,
             settings: MatchSettings { radius, temperature: 0.05 },
         };
-        let want = cpu.goal_match(&problem).unwrap();
-        let got = gpu.goal_match(&problem).unwrap();
+        let want = cpu.engine().goal_match(&problem).unwrap();
+        let got = gpu.engine().goal_match(&problem).unwrap();
         assert_eq!(want.len(), k * groups as usize);
         for (i, (g, w_)) in got.iter().zip(&want).enumerate() {
             let what = format!("{w}×{h}×{c}, keypoint {} group {}", i / groups as usize, i % groups as usize);
@@ -269,7 +272,8 @@ fn moved_object(scene: &Scene, field: &mut Field, frame: usize) -> (usize, Vec<p
     let f = scene.frame(frame).unwrap();
     let a = d3fields::association::associate_in_scene(scene, &f).unwrap();
     let inst = a.instances.iter().find(|i| truth.object_of(frame, &i.views) == Some(object)).unwrap();
-    let instances = job::instances_at(scene, field, frame, &d3fields::keypoints::KeypointParams::default()).unwrap();
+    let instances =
+        job::instances_at(scene, field.engine(), frame, &d3fields::keypoints::KeypointParams::default()).unwrap();
     (inst.id as usize, instances, truth)
 }
 
@@ -279,9 +283,17 @@ fn check_bundled_plan(field: &mut Field) {
     let (id, instances, truth) = moved_object(&scene, field, t);
     let goal = scene.goal().unwrap().unwrap();
     let o = instances.iter().position(|i| i.id == id).unwrap();
-    let p =
-        plan::plan(field, &goal, &goal.camera, &instances, o, &PickPlace, &scene.workspace(), &PlanSettings::default())
-            .unwrap();
+    let p = plan::plan(
+        field.engine(),
+        &goal,
+        &goal.camera,
+        &instances,
+        o,
+        &PickPlace,
+        &scene.workspace(),
+        &PlanSettings::default(),
+    )
+    .unwrap();
     let target = truth.goal.as_ref().unwrap().pose;
     let (dp, da) = truth.pose_error(truth.goal.as_ref().unwrap().object, t, p.transform, &target);
     eprintln!("{}: planned pose off by {:.1} mm, {:.1}°", field.describe(), dp * 1e3, da.to_degrees());
@@ -333,7 +345,7 @@ fn push_losses(shift: Vec3, turn: f32, steps: usize) -> Vec<f32> {
     let weights = vec![1.0; points.len()];
     let dynamics = Push::default();
     let workspace = d3fields::scene::DEFAULT_WORKSPACE;
-    let mut field = cpu_field();
+    let field = cpu_field();
     let settings = MpcSettings { samples: 256, horizon: 3, iterations: 10, seed: 7, ..Default::default() };
     let pivot = plan::centroid(&points);
     let (lo, hi) = dynamics.bounds(&workspace, pivot);
@@ -341,13 +353,13 @@ fn push_losses(shift: Vec3, turn: f32, steps: usize) -> Vec<f32> {
     let loss = |points: &[Vec3]| {
         let cost =
             TaskCost { points, targets: &targets, weights: &weights, camera: &camera, pivot: plan::centroid(points) };
-        d3fields::cpu::rollout::task_cost(&cost, PlanarPose::default())
+        d3fields::kernel::rollout::task_cost(&cost, PlanarPose::default())
     };
     let mut losses = vec![loss(&points)];
     for _ in 0..steps {
         let pivot = plan::centroid(&points);
         let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot };
-        let r = mpc.optimize(plan::evaluator(&mut field, &cost, &dynamics, settings.horizon).unwrap()).unwrap();
+        let r = mpc.optimize(plan::evaluator(field.engine(), &cost, &dynamics, settings.horizon).unwrap()).unwrap();
         // Execute the first action on the (simulated) object, then plan again from there.
         let pose = dynamics.step(&points, pivot, PlanarPose::default(), &r.actions[..4]);
         points = points.iter().map(|&p| pose.apply(pivot, p)).collect();
@@ -377,7 +389,7 @@ fn degenerate_inputs_give_clear_errors() {
     let goal = scene.goal().unwrap().unwrap();
     let ws = scene.workspace();
     let run = |field: &mut Field, goal: &Goal, camera: &Camera, settings: &PlanSettings| {
-        plan::plan(field, goal, camera, &instances, o, &PickPlace, &ws, settings).unwrap_err()
+        plan::plan(field.engine(), goal, camera, &instances, o, &PickPlace, &ws, settings).unwrap_err()
     };
     let default = PlanSettings::default();
     // A goal whose masks show no mug.
@@ -428,8 +440,8 @@ fn degenerate_inputs_give_clear_errors() {
     let dir = TempDir::new("plan-nan-camera");
     let mut extr = [1.0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0];
     extr[3] = f32::NAN;
-    d3fields::scene::npy::write(&dir.path().join("camera_extrinsics.npy"), &[4, 4], &extr).unwrap();
-    d3fields::scene::npy::write(&dir.path().join("camera_params.npy"), &[4], &[400.0, 400.0, 320.0, 180.0]).unwrap();
+    d3fields::output::npy::write(&dir.path().join("camera_extrinsics.npy"), &[4, 4], &extr).unwrap();
+    d3fields::output::npy::write(&dir.path().join("camera_params.npy"), &[4], &[400.0, 400.0, 320.0, 180.0]).unwrap();
     let job = PlanJob {
         frame: Some(3),
         goal: None,
@@ -439,7 +451,7 @@ fn degenerate_inputs_give_clear_errors() {
         keypoints: Default::default(),
         settings: PlanSettings::default(),
     };
-    let e = job::run(&scene, &mut field, &job).unwrap_err().to_string();
+    let e = job::run(&scene, field.engine(), &job, |_| {}).unwrap_err().to_string();
     assert!(e.contains("camera_extrinsics.npy") || e.contains("camera_params.npy"), "{e}");
     // The label 'mug' names two instances.
     let e = job::find_object(&instances, "mug").unwrap_err().to_string();
@@ -455,9 +467,9 @@ fn degenerate_inputs_give_clear_errors() {
         pivot: Vec3::ZERO,
     };
     let problem = RolloutProblem { cost, model: RolloutModel::PickPlace, horizon: 1 };
-    assert!(field.rollout(&problem, &[0.0; 3]).unwrap_err().to_string().contains("not all zero"));
+    assert!(field.engine().rollout(&problem, &[0.0; 3]).unwrap_err().to_string().contains("not all zero"));
     let ones = vec![1.0; weights.len()];
     let problem = RolloutProblem { cost: TaskCost { weights: &ones, ..cost }, ..problem };
-    assert!(field.rollout(&problem, &[0.0; 4]).unwrap_err().to_string().contains("4 action values"));
-    assert!(field.rollout(&problem, &[f32::NAN; 3]).unwrap_err().to_string().contains("finite"));
+    assert!(field.engine().rollout(&problem, &[0.0; 4]).unwrap_err().to_string().contains("4 action values"));
+    assert!(field.engine().rollout(&problem, &[f32::NAN; 3]).unwrap_err().to_string().contains("finite"));
 }

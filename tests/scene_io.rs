@@ -4,13 +4,13 @@
 mod common;
 
 use common::{bundled_scene, copy_frame0, TempDir};
-use d3fields::field::{BackendChoice, Field, FieldError, FieldParams, Outputs, VoxelGrid};
-use d3fields::scene::npy;
+use d3fields::field::{Field, FieldError, FieldParams, Outputs, VoxelGrid};
+use d3fields::output::npy;
 use d3fields::{DepthImage, Frame, FrameError, Scene};
 use glam::{Vec2, Vec3};
 
 fn cpu_field() -> Field {
-    Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap()
+    Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap()
 }
 
 fn median(mut v: Vec<f32>) -> f32 {

@@ -6,7 +6,7 @@ mod common;
 
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
-use d3fields::field::{BackendChoice, Field, FieldParams};
+use d3fields::field::{Field, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::scene::truth::Truth;
 use d3fields::tracking::{TrackParams, Tracker};
@@ -26,7 +26,7 @@ fn track_bundled(field: &mut Field) -> Vec<Vec<(f32, f32, bool, bool)>> {
     let truth = Truth::load(scene.root()).unwrap().unwrap();
     let frame0 = scene.frame(0).unwrap();
     let a = associate_in_scene(&scene, &frame0).unwrap();
-    let frame0 = a.apply(&frame0);
+    let frame0 = a.apply(&frame0).unwrap();
     field.upload(&frame0).unwrap();
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
     let objects: Vec<usize> = a.instances.iter().map(|i| truth.object_of(0, &i.views).unwrap()).collect();
@@ -79,14 +79,14 @@ fn check_bundled(result: &[Vec<(f32, f32, bool, bool)>]) {
 
 #[test]
 fn bundled_sequence_follows_the_true_motion() {
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     check_bundled(&track_bundled(&mut field));
 }
 
 #[test]
 fn bundled_sequence_on_the_gpu_path() {
     let Some(gpu) = common::gpu_backend() else { return };
-    let mut field = Field::with_backend(Box::new(gpu), FieldParams::default()).unwrap();
+    let mut field = Field::new(&d3fields::Engine::with_backend(Box::new(gpu)), FieldParams::default()).unwrap();
     check_bundled(&track_bundled(&mut field));
 }
 
@@ -247,7 +247,7 @@ fn a_known_rigid_motion_is_recovered() {
     let mut rng = common::Rng::new(common::seed("a_known_rigid_motion_is_recovered"));
     let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
     let frame = smooth_frame(&mut rng, spec, 16);
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let (points, references) = surface_keypoints(&mut field, &frame, &mut rng, 100);
     let (r, t) = (
@@ -283,7 +283,7 @@ fn an_object_that_leaves_is_flagged_lost_and_stays_put() {
     let mut rng = common::Rng::new(common::seed("an_object_that_leaves_is_flagged_lost_and_stays_put"));
     let spec = common::SceneSpec { views: 3, width: 120, height: 90, features: None, masks: false, color: false };
     let frame = smooth_frame(&mut rng, spec, 16);
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let (points, descriptors) = surface_keypoints(&mut field, &frame, &mut rng, 50);
     let kp = d3fields::keypoints::Keypoints { instance: 1, points: points.clone(), descriptors, channels: 16 };
@@ -312,7 +312,7 @@ fn an_object_that_leaves_is_flagged_lost_and_stays_put() {
 fn tracking_input_errors_are_typed() {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
-    let mut field = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let kp = d3fields::keypoints::Keypoints {
         instance: 1,
@@ -385,8 +385,8 @@ const METRIC_MARGIN: f32 = 1e-6;
 fn gpu_terms_and_optimisation_match_the_cpu_twin() {
     let Some(gpu) = common::gpu_backend() else { return };
     let mut rng = common::Rng::new(common::seed("gpu_terms_and_optimisation_match_the_cpu_twin"));
-    let mut gpu = Field::with_backend(Box::new(gpu), FieldParams::default()).unwrap();
-    let mut cpu = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let mut gpu = Field::new(&d3fields::Engine::with_backend(Box::new(gpu)), FieldParams::default()).unwrap();
+    let mut cpu = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     // views, image, map (w, h, C), keypoints
     let cases = [(4, (96, 72), (48, 36, 128), 3000), (3, (64, 48), (7, 5, 17), 700), (1, (40, 30), (40, 30, 384), 300)];
     for (case, &(views, (w, h), (fw, fh, c), n)) in cases.iter().enumerate() {
@@ -489,8 +489,8 @@ const MOTION_TOLERANCE: f32 = 1e-4;
 fn gpu_optimisation_matches_the_cpu_twin() {
     let Some(gpu) = common::gpu_backend() else { return };
     let mut rng = common::Rng::new(common::seed("gpu_optimisation_matches_the_cpu_twin"));
-    let mut gpu = Field::with_backend(Box::new(gpu), FieldParams::default()).unwrap();
-    let mut cpu = Field::new(BackendChoice::Cpu, FieldParams::default()).unwrap();
+    let mut gpu = Field::new(&d3fields::Engine::with_backend(Box::new(gpu)), FieldParams::default()).unwrap();
+    let mut cpu = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
     let frame = smooth_frame(&mut rng, spec, 24);
     cpu.upload(&frame).unwrap();

@@ -4,26 +4,136 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use glam::{Vec2, Vec3};
 
+use d3fields::app::demo::{self, DemoOptions};
+use d3fields::app::scene_plan::{self, PlanJob, Task};
+use d3fields::app::sequence::{self, SequenceOptions};
 use d3fields::association;
 use d3fields::correspond::{self, Source};
-use d3fields::demo::{self, DemoOptions};
-use d3fields::field::{BackendChoice, Field, FieldParams, Normalization, Outputs, Projection, VoxelGrid};
-use d3fields::gpu::adapter;
+use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Normalization, Outputs, VoxelGrid};
+use d3fields::gpu::{adapter, AdapterPreference, GpuBackend};
 use d3fields::keypoints::{CandidateSource, KeypointParams};
 use d3fields::mesh::{self, ColorMode};
-use d3fields::scene::npy::NpyArray;
-use d3fields::sequence::{self, SequenceOptions};
+use d3fields::output;
+use d3fields::scene::npy::{DType, NpyArray};
 use d3fields::tracking::{Pivot, TrackParams};
-use d3fields::{output, Scene, SceneError};
+use d3fields::{Scene, SceneError};
 
 #[derive(Parser)]
 #[command(name = "d3fields", version, about = "D³Fields: fuse multi-view RGB-D, descriptors and masks into a 3D field")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
+}
+
+/// `--backend`: which engine runs the work (default: `$D3F_BACKEND`, else auto).
+#[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    /// A hardware GPU when one is found, else the CPU backend.
+    Auto,
+    /// The GPU backend (a hardware GPU, else the software adapter).
+    Gpu,
+    /// The CPU reference backend.
+    Cpu,
+}
+
+/// `--color`: how mesh vertices are coloured.
+#[derive(Clone, Copy, ValueEnum)]
+enum ColorArg {
+    /// Fused RGB.
+    Rgb,
+    /// Most probable consistent instance.
+    Instance,
+    /// Descriptors projected to 3 PCA components.
+    Pca,
+}
+
+/// `--candidates`: where keypoint candidates come from.
+#[derive(Clone, Copy, ValueEnum)]
+enum CandidatesArg {
+    /// The instance's back-projected masked depth.
+    Cloud,
+    /// The workspace grid at --step, coarse to fine.
+    Grid,
+}
+
+/// `--pivot`: the centre of each instance's rotation.
+#[derive(Clone, Copy, ValueEnum)]
+enum PivotArg {
+    /// The keypoints' centroid.
+    Centroid,
+    /// The world origin (SPEC §4's form).
+    Origin,
+}
+
+/// `--task`: the dynamics to plan with.
+#[derive(Clone, Copy, ValueEnum)]
+enum TaskArg {
+    /// Pick-and-place: `[x, y, yaw]` per action.
+    PickPlace,
+    /// Pushing: `[x_start, y_start, x_end, y_end]` per action.
+    Push,
+}
+
+/// `--outputs`: one field output.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum OutputArg {
+    /// Truncated distance.
+    Dist,
+    /// Seen by a view.
+    Valid,
+    /// Fused descriptors.
+    Features,
+    /// Instance probabilities.
+    Instance,
+    /// RGB colour.
+    Color,
+}
+
+/// A value parser for a closed set of values (clap's `ValueEnum`, so `--help` lists them) whose
+/// error says "unknown <noun> '<value>' (expected a, b or c)".
+#[derive(Clone)]
+struct Closed<E: ValueEnum + Clone + Send + Sync + 'static> {
+    noun: &'static str,
+    _enum: std::marker::PhantomData<E>,
+}
+
+fn closed<E: ValueEnum + Clone + Send + Sync + 'static>(noun: &'static str) -> Closed<E> {
+    Closed { noun, _enum: std::marker::PhantomData }
+}
+
+impl<E: ValueEnum + Clone + Send + Sync + 'static> clap::builder::TypedValueParser for Closed<E> {
+    type Value = E;
+
+    fn parse_ref(
+        &self,
+        _cmd: &clap::Command,
+        _arg: Option<&clap::Arg>,
+        value: &std::ffi::OsStr,
+    ) -> Result<E, clap::Error> {
+        let text = value.to_string_lossy();
+        E::from_str(&text, true).map_err(|_| {
+            let names: Vec<String> = E::value_variants()
+                .iter()
+                .filter_map(|v| v.to_possible_value())
+                .map(|p| p.get_name().to_string())
+                .collect();
+            let expected = match names.split_last() {
+                Some((last, rest)) if !rest.is_empty() => format!("{} or {last}", rest.join(", ")),
+                _ => names.join(""),
+            };
+            clap::Error::raw(
+                clap::error::ErrorKind::InvalidValue,
+                format!("unknown {} '{text}' (expected {expected})\n", self.noun),
+            )
+        })
+    }
+
+    fn possible_values(&self) -> Option<Box<dyn Iterator<Item = clap::builder::PossibleValue> + '_>> {
+        Some(Box::new(E::value_variants().iter().filter_map(|v| v.to_possible_value())))
+    }
 }
 
 #[derive(Subcommand)]
@@ -87,22 +197,21 @@ enum Command {
         /// Keypoints per instance (fewer when an instance has fewer candidates).
         #[arg(long, default_value_t = 100)]
         keypoints: usize,
-        /// Candidates from: cloud (the instance's back-projected masked depth) or grid (the
-        /// workspace at --step, coarse to fine).
-        #[arg(long, default_value = "cloud")]
-        candidates: String,
+        /// Where keypoint candidates come from.
+        #[arg(long, default_value = "cloud", value_parser = closed::<CandidatesArg>("--candidates"))]
+        candidates: CandidatesArg,
         /// Fine grid step for --candidates grid (metres).
         #[arg(long, default_value_t = 0.001)]
         step: f32,
         /// Adam iterations per frame.
         #[arg(long, default_value_t = 100)]
         iterations: u32,
-        /// Rotate about: centroid or origin.
-        #[arg(long, default_value = "centroid")]
-        pivot: String,
-        /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
-        #[arg(long)]
-        backend: Option<BackendChoice>,
+        /// The centre of each instance's rotation.
+        #[arg(long, default_value = "centroid", value_parser = closed::<PivotArg>("--pivot"))]
+        pivot: PivotArg,
+        /// Which engine runs the work (default: $D3F_BACKEND, else auto).
+        #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+        backend: Option<BackendArg>,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -124,9 +233,9 @@ enum Command {
         /// The object to move: a consistent id, or a label only one instance has.
         #[arg(long)]
         object: String,
-        /// pick-place | push.
-        #[arg(long, default_value = "pick-place")]
-        task: d3fields::plan::job::Task,
+        /// The dynamics to plan with.
+        #[arg(long, default_value = "pick-place", value_parser = closed::<TaskArg>("task"))]
+        task: TaskArg,
         /// Action sequences per iteration, M.
         #[arg(long, default_value_t = 1024)]
         samples: usize,
@@ -142,9 +251,9 @@ enum Command {
         /// Keypoints per instance.
         #[arg(long, default_value_t = 100)]
         keypoints: usize,
-        /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
-        #[arg(long)]
-        backend: Option<BackendChoice>,
+        /// Which engine runs the work (default: $D3F_BACKEND, else auto).
+        #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+        backend: Option<BackendArg>,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -155,9 +264,9 @@ enum Command {
         scene: PathBuf,
         #[command(flatten)]
         surface: SurfaceArgs,
-        /// rgb | instance | pca.
-        #[arg(long, default_value = "rgb")]
-        color: ColorMode,
+        /// How vertices are coloured.
+        #[arg(long, default_value = "rgb", value_parser = closed::<ColorArg>("--color"))]
+        color: ColorArg,
         /// PCA for --color pca: loaded from this (k, C) .npy when it exists, else fitted on
         /// the frame and saved there.
         #[arg(long)]
@@ -210,7 +319,8 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// The main job on the bundled scene: fuse, grid, surface point clouds.
+    /// The main job on the bundled scene: fuse, grid, surface point clouds, meshes, tracking,
+    /// planning.
     Demo {
         /// The scene folder.
         #[arg(long, default_value = "data/tabletop")]
@@ -224,9 +334,9 @@ enum Command {
         /// Grid step in metres.
         #[arg(long, default_value_t = 0.004)]
         step: f32,
-        /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
-        #[arg(long)]
-        backend: Option<BackendChoice>,
+        /// Which engine runs the work (default: $D3F_BACKEND, else auto).
+        #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+        backend: Option<BackendArg>,
     },
 }
 
@@ -238,9 +348,9 @@ struct SurfaceArgs {
     /// Grid step of the mesh in metres.
     #[arg(long, default_value_t = 0.004)]
     step: f32,
-    /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
-    #[arg(long)]
-    backend: Option<BackendChoice>,
+    /// Which engine runs the work (default: $D3F_BACKEND, else auto).
+    #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+    backend: Option<BackendArg>,
 }
 
 #[derive(Args)]
@@ -251,9 +361,9 @@ struct Common {
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
-    /// auto | gpu | cpu (default: $D3F_BACKEND, else auto).
-    #[arg(long)]
-    backend: Option<BackendChoice>,
+    /// Which engine runs the work (default: $D3F_BACKEND, else auto).
+    #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+    backend: Option<BackendArg>,
     /// Truncation in metres (default: the scene's, else 0.02).
     #[arg(long)]
     mu: Option<f32>,
@@ -263,100 +373,100 @@ struct Common {
     /// Store maps as float16 on the GPU.
     #[arg(long)]
     f16: bool,
-    /// Comma-separated outputs among dist,valid,features,instance,color (default: all the
-    /// scene has).
-    #[arg(long)]
-    outputs: Option<String>,
+    /// Comma-separated outputs (default: all the scene has).
+    #[arg(long, value_delimiter = ',', value_parser = closed::<OutputArg>("output"))]
+    outputs: Option<Vec<OutputArg>>,
+}
+
+fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f32; N], String> {
+    let v: Vec<f32> =
+        s.split(',').map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}"))).collect::<Result<_, _>>()?;
+    v.try_into().map_err(|_| format!("expected {what}, got '{s}'"))
 }
 
 fn parse_vec3(s: &str) -> Result<Vec3, String> {
-    let v: Vec<f32> =
-        s.split(',').map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}"))).collect::<Result<_, _>>()?;
-    match v[..] {
-        [x, y, z] => Ok(Vec3::new(x, y, z)),
-        _ => Err(format!("expected x,y,z, got '{s}'")),
-    }
+    parse_floats::<3>(s, "x,y,z").map(Vec3::from)
 }
 
 fn parse_vec2(s: &str) -> Result<Vec2, String> {
-    let v: Vec<f32> =
-        s.split(',').map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}"))).collect::<Result<_, _>>()?;
-    match v[..] {
-        [x, y] => Ok(Vec2::new(x, y)),
-        _ => Err(format!("expected u,v, got '{s}'")),
-    }
+    parse_floats::<2>(s, "u,v").map(Vec2::from)
 }
 
-fn parse_outputs(s: Option<&str>) -> Result<Outputs, String> {
-    let Some(s) = s else { return Ok(Outputs::ALL) };
-    let mut o = Outputs::default();
-    for name in s.split(',').map(str::trim).filter(|n| !n.is_empty()) {
-        match name {
-            "dist" => o.dist = true,
-            "valid" => o.valid = true,
-            "features" => o.features = true,
-            "instance" => o.instance = true,
-            "color" => o.color = true,
-            other => return Err(format!("unknown output '{other}' (expected dist, valid, features, instance, color)")),
-        }
+fn outputs_of(list: Option<&[OutputArg]>) -> Outputs {
+    let Some(list) = list else { return Outputs::ALL };
+    let has = |o: OutputArg| list.contains(&o);
+    Outputs {
+        dist: has(OutputArg::Dist),
+        valid: has(OutputArg::Valid),
+        features: has(OutputArg::Features),
+        instance: has(OutputArg::Instance),
+        color: has(OutputArg::Color),
     }
-    Ok(o)
 }
 
 type AnyResult<T> = Result<T, Box<dyn std::error::Error + Send + Sync>>;
 
-fn backend_choice(flag: Option<BackendChoice>) -> AnyResult<BackendChoice> {
-    Ok(match flag {
-        Some(b) => b,
+/// The engine for `--backend` (else `$D3F_BACKEND`, else auto), warning when it is not the one
+/// asked for.
+fn engine(flag: Option<BackendArg>) -> AnyResult<Engine> {
+    let choice = match flag {
+        Some(BackendArg::Auto) => BackendChoice::Auto,
+        Some(BackendArg::Gpu) => BackendChoice::Gpu,
+        Some(BackendArg::Cpu) => BackendChoice::Cpu,
         None => BackendChoice::from_env()?.unwrap_or_default(),
-    })
+    };
+    let engine = Engine::new(choice)?;
+    if let Some(note) = engine.note() {
+        eprintln!("warning: {note}");
+    }
+    Ok(engine)
 }
 
-/// Opens the scene and frame and a field with the common options; returns the load time too.
-fn open(scene: &Path, common: &Common) -> AnyResult<(Scene, d3fields::Frame, Field, f64)> {
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+fn progress(total: usize, unit: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {unit} {{eta}}"))
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// Opens the scene and its frame with consistent instance ids, and a field with the common
+/// options; returns the load time too.
+fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64)> {
     let t = Instant::now();
     let scene = Scene::open(scene)?;
     let frame = scene.frame(common.frame)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
-    // With masks, the instance field uses consistent ids across views.
-    let frame = match frame.instance_channels() {
-        Some(_) => association::associate_in_scene(&scene, &frame)?.apply(&frame),
-        None => frame,
-    };
+    let (_, frame) = association::consistent_frame(&scene, &frame)?;
+    let defaults = scene.field_params();
     let params = FieldParams {
-        mu: common.mu.or(scene.config().mu).unwrap_or(d3fields::field::DEFAULT_MU),
+        mu: common.mu.unwrap_or(defaults.mu),
         normalization: if common.weighted { Normalization::Weighted } else { Normalization::Visible },
         store_f16: common.f16,
-        ..Default::default()
+        ..defaults
     };
-    let field = Field::new(backend_choice(common.backend)?, params)?;
-    if let Some(note) = field.note() {
-        eprintln!("warning: {note}");
-    }
-    Ok((scene, frame, field, load_ms))
+    let field = Field::new(&engine(common.backend)?, params)?;
+    Ok((frame, field, load_ms))
 }
 
-/// Opens a scene's frame (associated when it has masks) in a field for surface work.
+/// Opens a scene's frame (consistent ids) in a field for surface work.
 fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::Frame, Field)> {
     let scene = Scene::open(path)?;
     let frame = scene.frame(args.frame)?;
-    let frame = match frame.instance_channels() {
-        Some(_) => association::associate_in_scene(&scene, &frame)?.apply(&frame),
-        None => frame,
-    };
-    let params = FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
-    let mut field = Field::new(backend_choice(args.backend)?, params)?;
-    if let Some(note) = field.note() {
-        eprintln!("warning: {note}");
-    }
-    field.upload(&frame)?;
+    let (_, frame) = association::consistent_frame(&scene, &frame)?;
+    let field = Field::fuse(&engine(args.backend)?, &frame, scene.field_params())?;
     Ok((scene, frame, field))
 }
 
-fn build_mesh(scene: &Scene, field: &mut Field, args: &SurfaceArgs) -> AnyResult<mesh::Mesh> {
+fn build_mesh(scene: &Scene, field: &Field, step: f32) -> AnyResult<mesh::Mesh> {
     let w = scene.workspace();
-    let grid = VoxelGrid::new(w.min, w.max, args.step)?;
-    Ok(mesh::extract(field, &grid, |_, _| {})?)
+    let grid = VoxelGrid::new(w.min, w.max, step)?;
+    let bar = progress(grid.len(), "cells");
+    let m = mesh::extract(field, &grid, |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    Ok(m)
 }
 
 /// Renders the mesh from every camera (and the goal camera) beside `ply`.
@@ -377,7 +487,7 @@ fn render_all(
     let mut files = Vec::new();
     for (name, cam) in cameras {
         let path = dir.join(format!("{stem}_{name}.png"));
-        mesh::write_png(&path, &mesh::render::render_mesh(m, colors, &cam))?;
+        mesh::render::render_mesh(m, colors, &cam).write_png(&path)?;
         files.push(path);
     }
     Ok(files)
@@ -386,27 +496,14 @@ fn render_all(
 fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
     let a = NpyArray::read(path)?;
     if a.shape.len() != 2 || a.shape[1] != 3 {
-        return Err(SceneError::Format {
-            path: path.into(),
-            problem: format!("points must have shape (N, 3), found {:?}", a.shape),
-        }
-        .into());
+        return Err(SceneError::format(path, format!("points must have shape (N, 3), found {:?}", a.shape)).into());
     }
-    if !matches!(a.dtype, d3fields::scene::npy::DType::F32 | d3fields::scene::npy::DType::F64) {
-        return Err(SceneError::Format {
-            path: path.into(),
-            problem: format!("points must be float32 or float64, found {:?}", a.dtype),
-        }
-        .into());
+    if !matches!(a.dtype, DType::F32 | DType::F64) {
+        return Err(SceneError::format(path, format!("points must be float32 or float64, found {:?}", a.dtype)).into());
     }
-    let v = a.to_f32();
-    let points: Vec<Vec3> = v.chunks_exact(3).map(Vec3::from_slice).collect();
+    let points: Vec<Vec3> = a.to_f32().chunks_exact(3).map(Vec3::from_slice).collect();
     if let Some(i) = points.iter().position(|p| !p.is_finite()) {
-        return Err(SceneError::Format {
-            path: path.into(),
-            problem: format!("point {i} is {} (not finite)", points[i]),
-        }
-        .into());
+        return Err(SceneError::format(path, format!("point {i} is {} (not finite)", points[i])).into());
     }
     Ok(points)
 }
@@ -428,20 +525,20 @@ fn info() -> AnyResult<()> {
     for a in &adapters {
         println!("  {}", adapter::describe(&a.get_info()));
     }
-    let field = Field::new(backend_choice(None)?, FieldParams::default())?;
-    println!("auto backend:   {}", field.describe());
-    if let Some(note) = field.note() {
+    let auto = engine(None)?;
+    println!("auto backend:   {}", auto.describe());
+    if let Some(note) = auto.note() {
         println!("note:           {note}");
     }
-    match d3fields::gpu::GpuContext::new(d3fields::gpu::AdapterPreference::from_env_or_default()) {
-        Ok(ctx) => {
-            let l = &ctx.limits;
-            println!("gpu backend:    {}", adapter::describe(&ctx.info));
+    match AdapterPreference::from_env().and_then(GpuBackend::new) {
+        Ok(gpu) => {
+            let l = gpu.limits();
+            println!("gpu backend:    {}", adapter::describe(gpu.adapter_info()));
             println!("  max_storage_buffer_binding_size      {}", l.max_storage_buffer_binding_size);
             println!("  max_buffer_size                      {}", l.max_buffer_size);
             println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
             println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
-            println!("  float16 map storage                  {}", if ctx.f16_maps { "yes" } else { "no" });
+            println!("  float16 map storage                  {}", if gpu.f16_maps() { "yes" } else { "no" });
         }
         Err(e) => println!("gpu backend:    unavailable: {e}"),
     }
@@ -452,11 +549,11 @@ fn run(cli: Cli) -> AnyResult<()> {
     match cli.command {
         Command::Info => info(),
         Command::Query { scene, points, common, timings } => {
-            let want = parse_outputs(common.outputs.as_deref())?;
+            let want = outputs_of(common.outputs.as_deref());
             let points = read_points(&points)?;
-            let (_, frame, mut field, load_ms) = open(&scene, &common)?;
+            let (frame, mut field, load_ms) = open(&scene, &common)?;
             let up = field.upload(&frame)?.upload.as_secs_f64() * 1e3;
-            let want = want.available_in(field.info().expect("uploaded"));
+            let want = field.info().map_or(want, |i| want.available_in(i));
             let out = field.query(&points, want)?;
             output::write_outputs(&common.out, &out, &[points.len()])?;
             if timings {
@@ -465,27 +562,18 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Grid { scene, lower, upper, step, common, timings } => {
-            let want = parse_outputs(common.outputs.as_deref())?;
+            let want = outputs_of(common.outputs.as_deref());
             let grid = VoxelGrid::new(lower, upper, step)?;
-            let (_, frame, mut field, load_ms) = open(&scene, &common)?;
+            let (frame, mut field, load_ms) = open(&scene, &common)?;
             let up = field.upload(&frame)?.upload.as_secs_f64() * 1e3;
-            let want = want.available_in(field.info().expect("uploaded"));
-            let bar = indicatif::ProgressBar::new(grid.len() as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cells {eta}").expect("valid template"),
-            );
-            if grid.len() <= d3fields::field::GRID_SLAB_POINTS {
-                bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-            }
+            let want = field.info().map_or(want, |i| want.available_in(i));
+            let bar = progress(grid.len(), "cells");
             let out = field.query_grid(&grid, want, |done, _| bar.set_position(done as u64))?;
             bar.finish_and_clear();
             let shape = grid.shape();
             output::write_outputs(&common.out, &out, &shape)?;
             let meta = serde_json::json!({ "lower": lower.to_array(), "upper": upper.to_array(), "step": step, "shape": shape, "order": "x-major: index ix*ny*nz + iy*nz + iz, cell centres lower + step/2 + k*step" });
-            d3fields::scene::npy::write_atomic(
-                &common.out.join("grid.json"),
-                serde_json::to_string_pretty(&meta)?.as_bytes(),
-            )?;
+            output::write_json(&common.out.join("grid.json"), &meta)?;
             if timings {
                 print_timings(load_ms, up, &out);
             }
@@ -495,20 +583,10 @@ fn run(cli: Cli) -> AnyResult<()> {
             let scene = Scene::open(&scene)?;
             let frame = scene.frame(frame)?;
             let a = association::associate_in_scene(&scene, &frame)?;
-            std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
-            let instances: Vec<serde_json::Value> = a
-                .instances
-                .iter()
-                .map(|i| {
-                    let views: serde_json::Map<String, serde_json::Value> =
-                        i.views.iter().map(|(v, s)| (v.to_string(), serde_json::json!(s))).collect();
-                    serde_json::json!({ "id": i.id, "label": i.label, "views": views, "voxels": i.voxels, "confidence": i.confidence })
-                })
-                .collect();
-            let json = serde_json::to_string_pretty(&serde_json::json!({ "instances": instances }))?;
-            d3fields::scene::npy::write_atomic(&out.join("instances.json"), json.as_bytes())?;
+            output::create_dir(&out)?;
+            output::write_json(&out.join("instances.json"), &a.to_json())?;
             for (i, m) in a.masks.iter().enumerate() {
-                output::write_label_png(&out.join(format!("camera_{i}.png")), m.width, m.height, &m.labels)?;
+                output::image::write_label_png(&out.join(format!("camera_{i}.png")), m.width, m.height, &m.labels)?;
             }
             for i in &a.instances {
                 println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
@@ -530,14 +608,15 @@ fn run(cli: Cli) -> AnyResult<()> {
             backend,
             out,
         } => {
-            use d3fields::plan::{self, job};
+            use d3fields::plan;
             let scene = Scene::open(&scene)?;
-            if keypoints == 0 {
-                return Err("--keypoints must be at least 1".into());
-            }
-            let horizon = horizon.unwrap_or(if task == job::Task::Push { 3 } else { 1 });
+            let task = match task {
+                TaskArg::PickPlace => Task::PickPlace,
+                TaskArg::Push => Task::Push,
+            };
+            let horizon = horizon.unwrap_or(if task == Task::Push { 3 } else { 1 });
             let mpc = plan::mpc::MpcSettings { samples, horizon, iterations: iters, seed, ..Default::default() };
-            let job = job::PlanJob {
+            let job = PlanJob {
                 frame,
                 goal,
                 reference,
@@ -546,18 +625,15 @@ fn run(cli: Cli) -> AnyResult<()> {
                 keypoints: KeypointParams { count: keypoints, ..Default::default() },
                 settings: plan::PlanSettings { mpc, ..Default::default() },
             };
-            let params =
-                FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
-            let mut field = Field::new(backend_choice(backend)?, params)?;
-            if let Some(note) = field.note() {
-                eprintln!("warning: {note}");
-            }
-            let result = job::run(&scene, &mut field, &job)?;
-            let files = job::write(&result, &out)?;
+            let engine = engine(backend)?;
+            let bar = progress(scene_plan::STAGES, "stages");
+            let result = scene_plan::run(&scene, &engine, &job, |done| bar.set_position(done as u64))?;
+            bar.finish_and_clear();
+            let files = scene_plan::write(&result, &out)?;
             let p = &result.plan;
             let inst = &result.instances[p.object];
             let t = &p.timings;
-            println!("backend {}; frame {}, object {} {}", field.describe(), result.frame, inst.id, inst.label);
+            println!("backend {}; frame {}, object {} {}", engine.describe(), result.frame, inst.id, inst.label);
             println!(
                 "{}: task loss {:.1} px² → {:.1} px² over {} iterations; moves {:.1} mm, turns {:.1}°",
                 p.task,
@@ -592,22 +668,17 @@ fn run(cli: Cli) -> AnyResult<()> {
                 Some(f) => sequence::parse_frames(&f)?,
                 None => (all.first().copied().unwrap_or(0), all.last().copied().unwrap_or(0)),
             };
-            let source = match candidates.as_str() {
-                "cloud" => CandidateSource::Cloud,
-                "grid" => {
+            let source = match candidates {
+                CandidatesArg::Cloud => CandidateSource::Cloud,
+                CandidatesArg::Grid => {
                     let w = scene.config().workspace.ok_or("--candidates grid needs a workspace in scene.json")?;
                     CandidateSource::Grid { lower: w.min, upper: w.max }
                 }
-                other => return Err(format!("unknown --candidates '{other}' (expected cloud or grid)").into()),
             };
-            let pivot = match pivot.as_str() {
-                "centroid" => Pivot::Centroid,
-                "origin" => Pivot::Origin,
-                other => return Err(format!("unknown --pivot '{other}' (expected centroid or origin)").into()),
+            let pivot = match pivot {
+                PivotArg::Centroid => Pivot::Centroid,
+                PivotArg::Origin => Pivot::Origin,
             };
-            if keypoints == 0 {
-                return Err("--keypoints must be at least 1".into());
-            }
             let mut track = TrackParams { pivot, ..Default::default() };
             track.settings.iterations = iterations;
             let options = SequenceOptions {
@@ -619,13 +690,13 @@ fn run(cli: Cli) -> AnyResult<()> {
                 source,
                 track,
             };
-            let params =
-                FieldParams { mu: scene.config().mu.unwrap_or(d3fields::field::DEFAULT_MU), ..Default::default() };
-            let mut field = Field::new(backend_choice(backend)?, params)?;
-            if let Some(note) = field.note() {
-                eprintln!("warning: {note}");
-            }
-            let seq = sequence::track(&scene, &mut field, &options)?;
+            let engine = engine(backend)?;
+            let bar = progress(0, "frames");
+            let seq = sequence::track(&scene, &engine, &options, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
             for i in &seq.instances {
                 if i.keypoints.points.len() < keypoints {
                     eprintln!(
@@ -637,12 +708,11 @@ fn run(cli: Cli) -> AnyResult<()> {
                 }
             }
             let files = sequence::write(&scene, &seq, &out)?;
-            println!("backend {}; initialised in {:.1} ms", field.describe(), seq.init_time.as_secs_f64() * 1e3);
+            println!("backend {}; initialised in {:.1} ms", engine.describe(), seq.init_time.as_secs_f64() * 1e3);
             for (f, t) in seq.frames.iter().enumerate() {
-                let time = if f == 0 {
-                    String::new()
-                } else {
-                    format!(" in {:.1} ms", seq.frame_times[f - 1].as_secs_f64() * 1e3)
+                let time = match f.checked_sub(1).and_then(|i| seq.frame_times.get(i)) {
+                    Some(d) => format!(" in {:.1} ms", d.as_secs_f64() * 1e3),
+                    None => String::new(),
                 };
                 let states: Vec<String> = seq
                     .instances
@@ -659,35 +729,29 @@ fn run(cli: Cli) -> AnyResult<()> {
         }
         Command::Mesh { scene, surface, color, pca, out, timings } => {
             let t = Instant::now();
-            let (scene, frame, mut field) = open_surface(&scene, &surface)?;
+            let (scene, frame, field) = open_surface(&scene, &surface)?;
             let load_upload_ms = t.elapsed().as_secs_f64() * 1e3;
             let w = scene.workspace();
             let grid = VoxelGrid::new(w.min, w.max, surface.step)?;
             let t = Instant::now();
-            let g = field.query_grid(&grid, Outputs::GEOMETRY, |_, _| {})?;
+            let bar = progress(grid.len(), "cells");
+            let g = field.query_grid(&grid, Outputs::GEOMETRY, |done, _| bar.set_position(done as u64))?;
+            bar.finish_and_clear();
             let grid_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
-            let mesh = mesh::from_grid(&grid, &g, field.params().mu);
+            let mesh = mesh::from_grid(&grid, &g, field.params().mu)?;
             drop(g);
             let marching_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
-            let projection = match (color, &pca) {
-                (ColorMode::Pca, Some(path)) if path.exists() => {
-                    Some(Projection::load(path, frame.feature_channels().ok_or(d3fields::FieldError::NoFeatures)?)?)
-                }
-                (ColorMode::Pca, path) => {
-                    let p = Projection::pca(&frame, 3)?;
-                    if let Some(path) = path {
-                        p.save(path)?;
-                    }
-                    Some(p)
-                }
-                _ => None,
+            let (mode, projection) = match color {
+                ColorArg::Rgb => (ColorMode::Rgb, None),
+                ColorArg::Instance => (ColorMode::Instance, None),
+                ColorArg::Pca => (ColorMode::Pca, Some(mesh::pca_projection(&frame, pca.as_deref())?)),
             };
-            let colors = mesh::vertex_colors(&mut field, &mesh.positions, color, projection.as_ref())?;
+            let colors = mesh::vertex_colors(&field, &mesh.positions, mode, projection.as_ref())?;
             let colors_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
-            mesh::write_ply(&out, &mesh, &colors)?;
+            mesh.write_ply(&out, &colors)?;
             let write_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             let files = render_all(&scene, &frame, &mesh, &colors, &out)?;
@@ -705,14 +769,15 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Correspond { scene, surface, view, pixel, top, out } => {
-            let (scene, frame, mut field) = open_surface(&scene, &surface)?;
+            let (scene, frame, field) = open_surface(&scene, &surface)?;
             let query = correspond::source_descriptor(&scene, &frame, view, pixel)?;
-            let mesh = build_mesh(&scene, &mut field, &surface)?;
-            let f = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
-            let sim = correspond::cosine_similarity(&query, f.features.as_deref().expect("asked"), f.feature_channels);
-            std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
-            let colors: Vec<[u8; 3]> = sim.iter().map(|&s| correspond::heat_color(s)).collect();
-            mesh::write_ply(&out.join("heat.ply"), &mesh, &colors)?;
+            let mesh = build_mesh(&scene, &field, surface.step)?;
+            let f = field.query(&mesh.positions, Outputs::FEATURES)?;
+            let sim =
+                correspond::cosine_similarity(&query, f.features.as_deref().unwrap_or_default(), f.feature_channels);
+            output::create_dir(&out)?;
+            let colors: Vec<[u8; 3]> = sim.iter().map(|&s| output::heat_color(s)).collect();
+            mesh.write_ply(&out.join("heat.ply"), &colors)?;
             render_all(&scene, &frame, &mesh, &colors, &out.join("heat.ply"))?;
             let matches: Vec<serde_json::Value> = correspond::top_matches(&mesh.positions, &sim, top, 0.02)
                 .into_iter()
@@ -721,12 +786,11 @@ fn run(cli: Cli) -> AnyResult<()> {
             for m in &matches {
                 println!("{m}");
             }
-            let json = serde_json::to_string_pretty(&serde_json::json!({ "matches": matches }))?;
-            d3fields::scene::npy::write_atomic(&out.join("matches.json"), json.as_bytes())?;
+            output::write_json(&out.join("matches.json"), &serde_json::json!({ "matches": matches }))?;
             Ok(())
         }
         Command::Pr { scene, surface, view, pixels, targets, radius, out } => {
-            let (scene, frame, mut field) = open_surface(&scene, &surface)?;
+            let (scene, frame, field) = open_surface(&scene, &surface)?;
             let pixels: Vec<Vec2> =
                 pixels.split(';').filter(|p| !p.trim().is_empty()).map(parse_vec2).collect::<Result<_, _>>()?;
             if pixels.is_empty() {
@@ -737,25 +801,19 @@ fn run(cli: Cli) -> AnyResult<()> {
                 .iter()
                 .map(|&p| correspond::source_descriptor(&scene, &frame, view, p))
                 .collect::<Result<_, _>>()?;
-            let mesh = build_mesh(&scene, &mut field, &surface)?;
-            let f = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
-            let descriptors = f.features.as_deref().expect("asked");
-            let mut sim = vec![f32::NEG_INFINITY; mesh.positions.len()];
-            for q in &queries {
-                for (s, v) in sim.iter_mut().zip(correspond::cosine_similarity(q, descriptors, f.feature_channels)) {
-                    *s = s.max(v);
-                }
-            }
-            let positive: Vec<bool> =
-                mesh.positions.iter().map(|p| targets.iter().any(|t| t.distance(*p) <= radius)).collect();
+            let mesh = build_mesh(&scene, &field, surface.step)?;
+            let f = field.query(&mesh.positions, Outputs::FEATURES)?;
+            let sim =
+                correspond::best_similarity(&queries, f.features.as_deref().unwrap_or_default(), f.feature_channels);
+            let positive = correspond::positives(&mesh.positions, &targets, radius);
             let curve = correspond::precision_recall(&sim, &positive, &correspond::default_thresholds());
-            std::fs::create_dir_all(&out).map_err(|e| SceneError::Io { path: out.clone(), source: e })?;
+            output::create_dir(&out)?;
             let mut csv = String::from("threshold,precision,recall\n");
             for (t, p, r) in &curve.points {
                 csv.push_str(&format!("{t:.3},{p:.5},{r:.5}\n"));
             }
-            d3fields::scene::npy::write_atomic(&out.join("pr.csv"), csv.as_bytes())?;
-            mesh::write_png(&out.join("pr.png"), &correspond::plot_pr(&curve, 400))?;
+            output::write_atomic(&out.join("pr.csv"), csv.as_bytes())?;
+            correspond::plot_pr(&curve, 400).write_png(&out.join("pr.png"))?;
             println!(
                 "{{\"auc\": {:.4}, \"positives\": {}, \"points\": {}}}",
                 curve.auc,
@@ -765,7 +823,13 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Demo { scene, frame, out, step, backend } => {
-            let options = DemoOptions { scene, frame, out, step, backend: backend_choice(backend)? };
+            let choice = match backend {
+                Some(BackendArg::Auto) => BackendChoice::Auto,
+                Some(BackendArg::Gpu) => BackendChoice::Gpu,
+                Some(BackendArg::Cpu) => BackendChoice::Cpu,
+                None => BackendChoice::from_env()?.unwrap_or_default(),
+            };
+            let options = DemoOptions { scene, frame, out, step, backend: choice };
             let report = demo::run(&options)?;
             if let Some(note) = &report.note {
                 eprintln!("warning: {note}");
@@ -776,7 +840,19 @@ fn run(cli: Cli) -> AnyResult<()> {
     }
 }
 
+/// Mesa's device-select layer (an implicit Vulkan layer of `mesa-vulkan-drivers`) connects to
+/// a display to rank GPUs and prints "error: XDG_RUNTIME_DIR is invalid or not set" where there
+/// is none. The engine chooses its adapter itself and needs no display, so the layer is turned
+/// off (its own switch, `NODEVICE_SELECT=1`) unless the user set that variable. Called first
+/// thing in `main`, before any thread exists.
+fn quiet_device_select() {
+    if std::env::var_os("NODEVICE_SELECT").is_none() {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 fn main() -> ExitCode {
+    quiet_device_select();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

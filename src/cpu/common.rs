@@ -1,65 +1,47 @@
-//! CPU twin of `shaders/common.wgsl`: projection and pixel conventions (SPEC §1–2), written to
-//! be read side by side with the shader.
+//! CPU side of `shaders/common.wgsl`: a view and an attribute map as the CPU loops read them,
+//! and what one view reads for a point (SPEC §2). The conventions themselves (projection,
+//! nearest pixel, map coordinates) are the kernel contract's, `kernel::common`.
 
 use glam::{Vec2, Vec3, Vec4};
 
-pub use crate::camera::MIN_DEPTH;
+use crate::kernel::common::{nearest_index, to_camera, to_pixel, MIN_DEPTH};
 
-/// Camera coordinates of a world point: `p_i = row_i · (x, 1)`.
-#[inline]
-pub fn to_camera(rows: &[Vec4; 3], x: Vec3) -> Vec3 {
-    let h = x.extend(1.0);
-    Vec3::new(rows[0].dot(h), rows[1].dot(h), rows[2].dot(h))
+/// One view as the fusion loops read it.
+#[derive(Debug, Clone)]
+pub struct ViewData {
+    /// Rows of `[R | t]`.
+    pub rows: [Vec4; 3],
+    /// `[fx, fy, cx, cy]`.
+    pub intrinsics: [f32; 4],
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// Depth in metres, 0 = no reading.
+    pub depth: Vec<f32>,
 }
 
-/// Pixel (u, v) of a camera-space point with `z > MIN_DEPTH`; `intrinsics` is `[fx, fy, cx, cy]`.
-#[inline]
-pub fn to_pixel(intrinsics: [f32; 4], p: Vec3) -> Vec2 {
-    let [fx, fy, cx, cy] = intrinsics;
-    Vec2::new(fx * p.x / p.z + cx, fy * p.y / p.z + cy)
+/// One view's map of an attribute set.
+#[derive(Debug, Clone)]
+pub struct MapData {
+    /// Cells per row.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// `(row · width + column) · channels + channel`.
+    pub data: Vec<f32>,
 }
 
-/// Nearest pixel index of (u, v) in a `width × height` image, `None` outside. Rounds half up
-/// (`floor(u + 0.5)`), the same as the shader.
+/// What `view` reads for `x` when it sees it (SPEC §2: camera depth above `MIN_DEPTH`, a
+/// positive nearest-pixel depth `d`, `r = d − z > −mu`): the camera point, the pixel and `r`.
 #[inline]
-pub fn nearest_index(uv: Vec2, width: u32, height: u32) -> Option<usize> {
-    let c = (uv + 0.5).floor();
-    if !(c.x >= 0.0 && c.y >= 0.0 && c.x < width as f32 && c.y < height as f32) {
+pub fn reading(view: &ViewData, x: Vec3, mu: f32) -> Option<(Vec3, Vec2, f32)> {
+    let p = to_camera(&view.rows, x);
+    if p.z <= MIN_DEPTH {
         return None;
     }
-    Some(c.y as usize * width as usize + c.x as usize)
-}
-
-/// Corner-aligned map coordinate of image pixel (u, v): pixel 0 ↔ cell 0, pixel W−1 ↔ cell
-/// W_m−1.
-#[inline]
-pub fn map_coord(uv: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
-    let num = Vec2::new(map.0 as f32 - 1.0, map.1 as f32 - 1.0);
-    let den = Vec2::new(image.0 as f32 - 1.0, image.1 as f32 - 1.0).max(Vec2::ONE);
-    uv * num / den
-}
-
-/// Image pixel of map cell `cell`: the inverse of [`map_coord`].
-#[inline]
-pub fn map_pixel(cell: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
-    let num = Vec2::new(image.0 as f32 - 1.0, image.1 as f32 - 1.0);
-    let den = Vec2::new(map.0 as f32 - 1.0, map.1 as f32 - 1.0).max(Vec2::ONE);
-    cell * num / den
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn rounding_and_borders() {
-        assert_eq!(nearest_index(Vec2::new(-0.5, 0.0), 4, 3), Some(0));
-        assert_eq!(nearest_index(Vec2::new(-0.51, 0.0), 4, 3), None);
-        assert_eq!(nearest_index(Vec2::new(3.49, 2.49), 4, 3), Some(11));
-        assert_eq!(nearest_index(Vec2::new(3.5, 0.0), 4, 3), None);
-        assert_eq!(nearest_index(Vec2::new(1.5, 0.5), 4, 3), Some(4 + 2));
-        assert_eq!(nearest_index(Vec2::new(f32::NAN, 0.0), 4, 3), None);
-        let c = map_coord(Vec2::new(639.0, 359.0), (640, 360), (64, 36));
-        assert!((c - Vec2::new(63.0, 35.0)).length() < 1e-4);
-    }
+    let uv = to_pixel(view.intrinsics, p);
+    let d = nearest_index(uv, view.width, view.height).map_or(0.0, |i| view.depth[i]);
+    let r = d - p.z;
+    (d > 0.0 && r > -mu).then_some((p, uv, r))
 }

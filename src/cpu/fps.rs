@@ -1,22 +1,23 @@
-//! CPU twin of `shaders/fps.wgsl`: farthest point sampling (SPEC §4).
+//! CPU twin of `shaders/fps.wgsl`: farthest point sampling (SPEC §4; contract:
+//! `kernel::fps`).
 //!
 //! Keeps each candidate's squared distance to its nearest pick; each round the candidate
-//! farthest from all picks (ties: the lowest index) is picked next. Exhaustive and deterministic
-//! for a given start.
+//! farthest from all picks (ties: the lowest index) is picked next.
 
-use glam::Vec3;
+use crate::kernel::fps::{FpsError, FpsProblem};
 
-/// Picks `k` of `points` starting from index `start`; returns the picked indices in order.
-/// `k` is clamped to the number of points.
-pub fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<usize> {
-    let k = k.min(points.len());
+/// Picks `problem.picks()` candidates starting from `problem.start`; returns the picked indices
+/// in order, or why the problem is rejected.
+pub fn farthest_point_sampling(problem: &FpsProblem<'_>) -> Result<Vec<usize>, FpsError> {
+    problem.check()?;
+    let (points, k) = (problem.points, problem.picks());
     if k == 0 {
-        return Vec::new();
+        return Ok(Vec::new());
     }
     let mut nearest = vec![f32::MAX; points.len()];
     let mut picks = Vec::with_capacity(k);
-    picks.push(start);
-    let mut last = start;
+    picks.push(problem.start);
+    let mut last = problem.start;
     for _ in 1..k {
         let p = points[last];
         let (mut bd, mut bi) = (-1.0f32, 0usize);
@@ -30,16 +31,5 @@ pub fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<u
         picks.push(bi);
         last = bi;
     }
-    picks
-}
-
-/// The smallest distance between two picked points (the quantity FPS greedily maximises).
-pub fn min_pairwise_distance(points: &[Vec3], picks: &[usize]) -> f32 {
-    let mut best = f32::INFINITY;
-    for (a, &i) in picks.iter().enumerate() {
-        for &j in &picks[a + 1..] {
-            best = best.min(points[i].distance(points[j]));
-        }
-    }
-    best
+    Ok(picks)
 }

@@ -2,39 +2,14 @@
 //!
 //! [`geometry`] is the shader's `geometry` entry point (distance, validity and per-view tap
 //! records); [`accumulate`] is `attributes_*` for one point's whole row. The channel loop is
-//! contiguous so it vectorises; on x86-64 with AVX2 and FMA it is compiled for them and chosen at
-//! run time (without FMA contraction, so the sums round like the shader's).
+//! contiguous so it vectorises; on x86-64 with AVX2 it is compiled for AVX2 and chosen at run
+//! time (FMA is not enabled: the sums round as separate multiplies and adds).
 
-use glam::{Vec2, Vec3, Vec4};
+use glam::{Vec2, Vec3};
 
-use super::common::{map_coord, nearest_index, to_camera, to_pixel, MIN_DEPTH};
-use crate::field::{FieldParams, Normalization, EPS};
-
-/// One view as the fusion loops read it.
-#[derive(Debug, Clone)]
-pub struct ViewData {
-    /// Rows of `[R | t]`.
-    pub rows: [Vec4; 3],
-    /// `[fx, fy, cx, cy]`.
-    pub intrinsics: [f32; 4],
-    /// Image width.
-    pub width: u32,
-    /// Image height.
-    pub height: u32,
-    /// Depth in metres, 0 = no reading.
-    pub depth: Vec<f32>,
-}
-
-/// One view's map of an attribute set.
-#[derive(Debug, Clone)]
-pub struct MapData {
-    /// Cells per row.
-    pub width: u32,
-    /// Rows.
-    pub height: u32,
-    /// `(row · width + column) · channels + channel`.
-    pub data: Vec<f32>,
-}
+use super::common::{reading, MapData, ViewData};
+use crate::kernel::common::{bilinear_taps, map_coord, nearest_index, to_camera, to_pixel, MIN_DEPTH};
+use crate::kernel::fuse::{FieldParams, Normalization, EPS};
 
 /// The per-view record `geometry` leaves for the attribute pass: the pixel and the coefficient
 /// `v_i·w_i / denominator` (0 when the view does not see the point).
@@ -44,20 +19,6 @@ pub struct TapRecord {
     pub uv: Vec2,
     /// Weight of this view's attributes.
     pub coef: f32,
-}
-
-/// What `view` reads for `x` when it sees it (SPEC §2: camera depth above `MIN_DEPTH`, a
-/// positive nearest-pixel depth `d`, `r = d − z > −mu`): the camera point, the pixel and `r`.
-#[inline]
-pub fn reading(view: &ViewData, x: Vec3, mu: f32) -> Option<(Vec3, Vec2, f32)> {
-    let p = to_camera(&view.rows, x);
-    if p.z <= MIN_DEPTH {
-        return None;
-    }
-    let uv = to_pixel(view.intrinsics, p);
-    let d = nearest_index(uv, view.width, view.height).map_or(0.0, |i| view.depth[i]);
-    let r = d - p.z;
-    (d > 0.0 && r > -mu).then_some((p, uv, r))
 }
 
 /// Distance and validity of `x`, filling one tap record per view.
@@ -91,19 +52,10 @@ pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [T
 #[inline]
 pub fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option<usize>, f32); 4] {
     let c = map_coord(record.uv, (view.width, view.height), (map.width, map.height));
-    let c0 = c.floor();
-    let f = c - c0;
-    let (x0, y0) = (c0.x as i64, c0.y as i64);
-    let corners = [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)];
-    let weights = [(1.0 - f.x) * (1.0 - f.y), f.x * (1.0 - f.y), (1.0 - f.x) * f.y, f.x * f.y];
-    let (w, h) = (map.width as i64, map.height as i64);
-    let mut out = [(None, 0.0); 4];
-    for (k, &(x, y)) in corners.iter().enumerate() {
-        if x >= 0 && y >= 0 && x < w && y < h {
-            out[k] = (Some((y * w + x) as usize), record.coef * weights[k]);
-        }
-    }
-    out
+    bilinear_taps(c, map.width, map.height).map(|(index, w)| match index {
+        Some(i) => (Some(i), record.coef * w),
+        None => (None, 0.0),
+    })
 }
 
 /// The fused attribute row of one point: `row = Σ_i Σ_taps coef·w·A_i[tap]`, zero where no view

@@ -5,22 +5,8 @@
 use glam::Vec2;
 use rayon::prelude::*;
 
-use super::common::map_pixel;
-use crate::plan::goal::{GoalMatch, GoalMatchProblem, NO_CELL, NO_GROUP, NO_MATCH_COSINE};
-
-/// `1 / ‖row‖` of each `channels`-wide row, 0 for a zero row (its cosine is then 0).
-pub fn inverse_norms(rows: &[f32], channels: usize) -> Vec<f32> {
-    rows.par_chunks_exact(channels)
-        .map(|r| {
-            let n = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-            if n > 0.0 {
-                1.0 / n
-            } else {
-                0.0
-            }
-        })
-        .collect()
-}
+use crate::kernel::common::map_pixel;
+use crate::kernel::goal_match::{GoalMatch, GoalMatchProblem, NO_CELL, NO_GROUP, NO_MATCH_COSINE};
 
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
@@ -28,7 +14,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Every keypoint's match in every group, `matches[k * groups + g]`. `query_inv` and
-/// `cell_inv` are [`inverse_norms`] of the queries and of the map's cells.
+/// `cell_inv` are `kernel::goal_match::inverse_norms` of the queries and of the map's cells.
 pub fn goal_match(problem: &GoalMatchProblem<'_>, query_inv: &[f32], cell_inv: &[f32]) -> Vec<GoalMatch> {
     let c = problem.channels;
     let g_count = problem.groups as usize;

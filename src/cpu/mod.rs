@@ -1,6 +1,9 @@
 //! The CPU reference backend: the CPU twin of each shader (same file names as `shaders/`), run
 //! over points with rayon. It is the oracle the GPU backend is tested against, and the fast path
 //! on machines without a hardware GPU.
+//!
+//! **May import:** `kernel` (the contracts it implements), `frame` and `camera`. Never `gpu`,
+//! never a capability.
 
 pub mod common;
 pub mod fps;
@@ -10,24 +13,28 @@ pub mod project_maps;
 pub mod rollout;
 pub mod track;
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::field::{Backend, FieldError, FieldParams, FrameInfo, OutputSlices, Projection, QueryTimings};
 use crate::frame::{AttributeMap, Frame};
-use crate::plan::goal::{GoalMatch, GoalMatchProblem};
-use crate::plan::{RolloutData, RolloutProblem, RolloutTimings};
-use crate::tracking::{TrackProblem, TrackSolution};
-use fuse::{MapData, TapRecord, ViewData};
+use crate::kernel::goal_match::inverse_norms;
+use crate::kernel::{
+    Backend, FieldError, FieldParams, FpsProblem, FrameInfo, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem,
+    OutputSlices, Projection, QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution,
+};
+use common::{MapData, ViewData};
+use fuse::TapRecord;
+use rollout::RolloutData;
 
 /// Points per rayon task: large enough to amortise scheduling, small enough to balance two to
 /// sixteen cores on 10⁴ points.
 const POINTS_PER_TASK: usize = 128;
 
 /// The CPU backend's copy of a frame.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct CpuFrame {
     /// The views.
     pub views: Vec<ViewData>,
@@ -38,7 +45,7 @@ pub struct CpuFrame {
     /// Colour maps.
     pub color: Option<Vec<MapData>>,
     /// What the frame offers.
-    pub info: Option<FrameInfo>,
+    pub info: FrameInfo,
 }
 
 impl CpuFrame {
@@ -77,7 +84,16 @@ impl CpuFrame {
         let color = frame
             .has_color()
             .then(|| frame.views().iter().map(|v| to_map(v.color.as_ref().expect("validated frame"))).collect());
-        Self { views, features, instance, color, info: Some(FrameInfo::of(frame, projection)) }
+        Self { views, features, instance, color, info: FrameInfo::of(frame, projection) }
+    }
+
+    /// Bytes the frame occupies.
+    pub fn bytes(&self) -> u64 {
+        let maps = |m: &Option<Vec<MapData>>| m.iter().flatten().map(|m| m.data.len() as u64 * 4).sum::<u64>();
+        self.views.iter().map(|v| v.depth.len() as u64 * 4).sum::<u64>()
+            + maps(&self.features)
+            + maps(&self.instance)
+            + maps(&self.color)
     }
 
     /// Fuses `points` into `out`.
@@ -85,8 +101,8 @@ impl CpuFrame {
     /// When descriptor-sized rows are asked for, points are visited in a spatially coherent
     /// order (a Morton order of their positions) so that neighbouring points reuse the same map
     /// cells from cache; each result still lands in its own row.
-    pub fn query(&self, points: &[Vec3], params: &FieldParams, out: OutputSlices<'_>) -> Result<(), FieldError> {
-        let info = self.info.ok_or(FieldError::NoFrame)?;
+    pub fn query(&self, points: &[Vec3], params: &FieldParams, out: OutputSlices<'_>) {
+        let info = self.info;
         let sets: Vec<(&[MapData], ScatterRows<'_, f32>)> = [
             (self.features.as_deref(), out.features, info.feature_channels.unwrap_or(0)),
             (self.instance.as_deref(), out.instance, info.instance_channels.unwrap_or(0)),
@@ -109,7 +125,6 @@ impl CpuFrame {
             || (vec![TapRecord::default(); self.views.len()], Vec::with_capacity(4 * self.views.len())),
             |(taps, scratch), points| task.run(points, taps, scratch),
         );
-        Ok(())
     }
 }
 
@@ -224,11 +239,11 @@ impl<'a, T> ScatterRows<'a, T> {
     }
 }
 
-/// The CPU reference backend.
+/// The CPU reference backend: frames and rollout problems by key.
 #[derive(Debug, Default)]
 pub struct CpuBackend {
-    frame: CpuFrame,
-    rollouts: Option<RolloutData>,
+    frames: BTreeMap<FrameKey, CpuFrame>,
+    rollouts: BTreeMap<RolloutKey, RolloutData>,
 }
 
 impl CpuBackend {
@@ -237,9 +252,13 @@ impl CpuBackend {
         Self::default()
     }
 
-    /// The uploaded frame.
-    pub fn frame(&self) -> &CpuFrame {
-        &self.frame
+    /// The frame under `key`.
+    pub fn frame(&self, key: FrameKey) -> Option<&CpuFrame> {
+        self.frames.get(&key)
+    }
+
+    fn get(&self, key: FrameKey) -> Result<&CpuFrame, FieldError> {
+        self.frames.get(&key).ok_or(FieldError::NoFrame)
     }
 }
 
@@ -250,45 +269,76 @@ impl Backend for CpuBackend {
 
     fn upload(
         &mut self,
+        key: FrameKey,
         frame: &Frame,
         projection: Option<&Projection>,
         _params: &FieldParams,
     ) -> Result<(), FieldError> {
-        self.frame = CpuFrame::new(frame, projection);
+        self.frames.remove(&key);
+        self.frames.insert(key, CpuFrame::new(frame, projection));
         Ok(())
+    }
+
+    fn release(&mut self, key: FrameKey) {
+        self.frames.remove(&key);
+    }
+
+    fn storage(&self, key: FrameKey) -> Option<FrameStorage> {
+        let f = self.frames.get(&key)?;
+        Some(FrameStorage { bytes: f.bytes(), descriptor_bindings: f.features.as_ref().map(|_| 1) })
     }
 
     fn query(
         &mut self,
+        key: FrameKey,
         points: &[Vec3],
         params: &FieldParams,
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError> {
         let start = Instant::now();
-        self.frame.query(points, params, out)?;
+        self.get(key)?.query(points, params, out);
         Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
     }
 
-    fn track(&mut self, problem: &TrackProblem<'_>, params: &FieldParams) -> Result<TrackSolution, FieldError> {
-        let maps = self.frame.features.as_deref().ok_or(FieldError::NoFeatures)?;
-        Ok(track::solve(problem, &self.frame.views, maps, params))
+    fn track(
+        &mut self,
+        key: FrameKey,
+        problem: &TrackProblem<'_>,
+        params: &FieldParams,
+    ) -> Result<TrackSolution, FieldError> {
+        let frame = self.get(key)?;
+        let maps = frame.features.as_deref().ok_or(FieldError::NoFeatures)?;
+        Ok(track::solve(problem, &frame.views, maps, params))
     }
 
     fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {
-        let query_inv = goal_match::inverse_norms(problem.queries, problem.channels);
-        let cell_inv = goal_match::inverse_norms(&problem.map.data, problem.channels);
+        let query_inv = inverse_norms(problem.queries, problem.channels);
+        let cell_inv = inverse_norms(&problem.map.data, problem.channels);
         Ok(goal_match::goal_match(problem, &query_inv, &cell_inv))
     }
 
-    fn prepare_rollouts(&mut self, problem: &RolloutProblem<'_>) -> Result<(), FieldError> {
-        self.rollouts = Some(RolloutData::of(problem));
+    fn prepare_rollouts(&mut self, key: RolloutKey, problem: &RolloutProblem<'_>) -> Result<(), FieldError> {
+        self.rollouts.insert(key, RolloutData::of(problem));
         Ok(())
     }
 
-    fn rollout(&mut self, actions: &[f32], _samples: usize) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
-        let data = self.rollouts.as_ref().ok_or_else(|| FieldError::BadParams("no rollout problem prepared".into()))?;
-        let t0 = std::time::Instant::now();
-        let costs = rollout::rollout_costs(&data.problem(), actions);
+    fn rollout(
+        &mut self,
+        key: RolloutKey,
+        actions: &[f32],
+        _samples: usize,
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        let data = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
+        let t0 = Instant::now();
+        let costs = data.costs(actions);
         Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
+    }
+
+    fn release_rollouts(&mut self, key: RolloutKey) {
+        self.rollouts.remove(&key);
+    }
+
+    fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError> {
+        Ok(fps::farthest_point_sampling(problem)?)
     }
 }

@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use crate::field::Projection;
+use crate::kernel::project_maps::Projection;
 
 /// Projects a row-major `cells × C` map to `cells × k`.
 pub fn project(map: &[f32], projection: &Projection) -> Vec<f32> {

@@ -1,5 +1,6 @@
 //! CPU twin of `shaders/track.wgsl`: the tracking loss of SPEC §4 at one keypoint with its
-//! analytic gradient, the rigid motion and its Jacobian, and the per-instance Adam step.
+//! analytic gradient and the per-instance Adam step (the rigid motion and its Jacobian are the
+//! kernel contract's, `kernel::track`).
 //!
 //! The gradient follows everything the forward pass computes except the nearest-pixel depth
 //! reading (piecewise constant): the projection, the bilinear descriptor taps, the view weights
@@ -7,80 +8,15 @@
 //! pixel edge or a view's visibility edge jumps; there the gradient is one-sided, as in the
 //! autograd of the public pipeline.
 
-use glam::{Mat3, Vec2, Vec3};
+use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
-use super::common::map_coord;
-use super::fuse::{reading, MapData, ViewData};
-use crate::field::{FieldParams, Normalization, EPS};
-use crate::tracking::{InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSettings, TrackSolution};
-
-/// Most views a tracking problem may have: the shader keeps each keypoint's taps (four per
-/// view) in a workgroup table of `4 · MAX_VIEWS` entries.
-pub const MAX_VIEWS: usize = 16;
-
-/// A fused descriptor shorter than this fraction of its reference has cosine 0.
-pub const VANISHING: f32 = 1e-6;
-
-/// Below this rotation angle (radians) the Rodrigues coefficients come from their series:
-/// the closed forms cancel catastrophically in float32 there.
-const SMALL_ANGLE: f32 = 0.1;
-
-/// `(a, b, α, β)` of Rodrigues' formula `R(φ) y = y + a (φ × y) + b φ × (φ × y)`, with
-/// `a = sin θ / θ`, `b = (1 − cos θ) / θ²`, `α = a'(θ) / θ` and `β = b'(θ) / θ`.
-#[inline]
-fn rodrigues_coefficients(theta2: f32) -> (f32, f32, f32, f32) {
-    if theta2 < SMALL_ANGLE * SMALL_ANGLE {
-        let t4 = theta2 * theta2;
-        (
-            1.0 - theta2 / 6.0 + t4 / 120.0,
-            0.5 - theta2 / 24.0 + t4 / 720.0,
-            -1.0 / 3.0 + theta2 / 30.0 - t4 / 840.0,
-            -1.0 / 12.0 + theta2 / 180.0 - t4 / 6720.0,
-        )
-    } else {
-        let theta = theta2.sqrt();
-        let (s, c) = theta.sin_cos();
-        let half = (0.5 * theta).sin();
-        let one_minus_cos = 2.0 * half * half;
-        (
-            s / theta,
-            one_minus_cos / theta2,
-            (theta * c - s) / (theta2 * theta),
-            (theta * s - 2.0 * one_minus_cos) / (theta2 * theta2),
-        )
-    }
-}
-
-/// `R(φ) y` for the axis-angle vector `φ`.
-#[inline]
-pub fn rotate(phi: Vec3, y: Vec3) -> Vec3 {
-    let (a, b, _, _) = rodrigues_coefficients(phi.length_squared());
-    let c = phi.cross(y);
-    y + a * c + b * phi.cross(c)
-}
-
-/// `∂(R(φ) y) / ∂φ` (columns: derivatives along φ's components).
-#[inline]
-pub fn rotate_jacobian(phi: Vec3, y: Vec3) -> Mat3 {
-    let (a, b, alpha, beta) = rodrigues_coefficients(phi.length_squared());
-    let c = phi.cross(y);
-    let cc = phi.cross(c);
-    let outer = |u: Vec3, v: Vec3| Mat3::from_cols(u * v.x, u * v.y, u * v.z);
-    // ∂(φ × y)/∂φ = −[y]×, whose columns are e_k × y.
-    let minus_skew_y = Mat3::from_cols(Vec3::X.cross(y), Vec3::Y.cross(y), Vec3::Z.cross(y));
-    let d_cc = Mat3::from_diagonal(Vec3::splat(phi.dot(y))) + outer(phi, y) - outer(y, phi) * 2.0;
-    minus_skew_y * a + outer(c, phi) * alpha + d_cc * b + outer(cc, phi) * beta
-}
-
-/// The moved keypoint `x' = R(ω)ᵀ (x − c) + c + t` (SPEC §4 with the pivot `c`; `c = 0` is
-/// the world-origin form) and `∂x'/∂ω`.
-#[inline]
-pub fn apply_motion(motion: &Motion, pivot: Vec3, x: Vec3) -> (Vec3, Mat3) {
-    let y = x - pivot;
-    // R(ω)ᵀ = R(−ω), so ∂x'/∂ω = −(∂R(φ)y/∂φ at φ = −ω).
-    (rotate(-motion.omega, y) + pivot + motion.t, rotate_jacobian(-motion.omega, y) * -1.0)
-}
+use super::common::{reading, MapData, ViewData};
+use crate::kernel::common::map_coord;
+use crate::kernel::fuse::{FieldParams, Normalization, EPS};
+use crate::kernel::track::{
+    apply_motion, InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSettings, TrackSolution, MAX_VIEWS, VANISHING,
+};
 
 /// Buffers [`keypoint_term`] reuses between calls.
 #[derive(Debug, Clone, Default)]
@@ -362,27 +298,4 @@ pub fn solve(problem: &TrackProblem<'_>, views: &[ViewData], maps: &[MapData], p
         span_terms(problem, span, &motions[s], views, maps, params, &mut terms[range]);
     }
     TrackSolution { motions, terms, loss }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn rotation_matches_an_axis_rotation_and_its_jacobian_matches_differences() {
-        let phi = Vec3::new(0.0, 0.0, 0.5);
-        let y = Vec3::new(1.0, 0.0, 0.3);
-        let r = rotate(phi, y);
-        assert!((r - Vec3::new(0.5f32.cos(), 0.5f32.sin(), 0.3)).length() < 1e-6, "{r}");
-        for phi in [Vec3::ZERO, Vec3::new(0.01, -0.02, 0.03), Vec3::new(0.05, 0.06, -0.04), Vec3::new(0.4, -0.9, 1.3)] {
-            let j = rotate_jacobian(phi, y);
-            let h = 1e-3;
-            for k in 0..3 {
-                let mut e = Vec3::ZERO;
-                e[k] = h;
-                let fd = (rotate(phi + e, y) - rotate(phi - e, y)) / (2.0 * h);
-                assert!((fd - j.col(k)).length() < 2e-3, "phi {phi} axis {k}: fd {fd} vs {}", j.col(k));
-            }
-        }
-    }
 }

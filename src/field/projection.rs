@@ -1,15 +1,15 @@
-//! Linear projection of descriptors, C → k, applied to the descriptor maps before fusion.
-//!
-//! Fusion is linear in the attribute maps (SPEC §2, step 8), so fusing `P·A_i` equals `P`
-//! applied to the fused descriptors: a caller who needs 3 or 64 channels does not pay for 1024.
-//! The map is purely linear (no offset): an offset would not commute with fusion, whose weights
-//! do not sum to one. [`Projection::pca`] fits the principal directions of a frame's descriptor
-//! cells (centred for the fit only).
+//! Fitting, saving and loading descriptor projections (the type and its contract are
+//! `kernel::project_maps`): [`Projection::pca`] fits the principal directions of a frame's
+//! descriptor cells (centred for the fit only); a projection round-trips through a `(k, C)`
+//! float32 `.npy`, so colours stay consistent across frames and scenes.
+
+use std::path::Path;
 
 use rayon::prelude::*;
 
-use super::FieldError;
 use crate::frame::Frame;
+use crate::kernel::{FieldError, Projection};
+use crate::scene::SceneError;
 
 /// Descriptor cells sampled from a frame for a PCA fit: enough for stable leading directions,
 /// few enough that the fit costs about one field query.
@@ -18,55 +18,17 @@ const PCA_SAMPLE_CELLS: usize = 4096;
 /// separated, and more iterations changed the demo's colouring by less than 1e-4.
 const PCA_ITERATIONS: usize = 12;
 
-/// A `k × C` row-major matrix applied to every descriptor.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Projection {
-    out_channels: usize,
-    in_channels: usize,
-    matrix: Vec<f32>,
-}
-
 impl Projection {
-    /// A user-given `k × C` row-major matrix.
-    pub fn new(out_channels: usize, in_channels: usize, matrix: Vec<f32>) -> Result<Self, FieldError> {
-        if out_channels == 0 || in_channels == 0 || matrix.len() != out_channels * in_channels {
-            return Err(FieldError::BadProjection(format!(
-                "a {out_channels}×{in_channels} projection needs {} values, got {}",
-                out_channels * in_channels,
-                matrix.len()
-            )));
-        }
-        if matrix.iter().any(|v| !v.is_finite()) {
-            return Err(FieldError::BadProjection("projection matrix has non-finite values".into()));
-        }
-        Ok(Self { out_channels, in_channels, matrix })
-    }
-
-    /// Output channels k.
-    pub fn out_channels(&self) -> usize {
-        self.out_channels
-    }
-
-    /// Input channels C.
-    pub fn in_channels(&self) -> usize {
-        self.in_channels
-    }
-
-    /// The row-major `k × C` matrix.
-    pub fn matrix(&self) -> &[f32] {
-        &self.matrix
-    }
-
     /// Saves the matrix as a `(k, C)` float32 `.npy`, so colours stay consistent across frames
     /// and scenes.
-    pub fn save(&self, path: &std::path::Path) -> Result<(), crate::scene::SceneError> {
-        crate::scene::npy::write(path, &[self.out_channels, self.in_channels], &self.matrix)
+    pub fn save(&self, path: &Path) -> Result<(), SceneError> {
+        crate::output::npy::write(path, &[self.out_channels(), self.in_channels()], self.matrix())
     }
 
     /// Loads a `(k, C)` `.npy` matrix; `channels` is the descriptor width it must take.
-    pub fn load(path: &std::path::Path, channels: usize) -> Result<Self, crate::scene::SceneError> {
+    pub fn load(path: &Path, channels: usize) -> Result<Self, SceneError> {
         let a = crate::scene::npy::NpyArray::read(path)?;
-        let bad = |problem: String| crate::scene::SceneError::format(path, problem);
+        let bad = |problem: String| SceneError::format(path, problem);
         if a.shape.len() != 2 {
             return Err(bad(format!("a projection has shape (k, C), found {:?}", a.shape)));
         }
@@ -74,11 +36,6 @@ impl Projection {
             return Err(bad(format!("projection takes {} channels but the descriptors have {channels}", a.shape[1])));
         }
         Self::new(a.shape[0], a.shape[1], a.to_f32()).map_err(|e| bad(e.to_string()))
-    }
-
-    /// `P·f` for one descriptor.
-    pub fn apply(&self, f: &[f32]) -> Vec<f32> {
-        self.matrix.chunks_exact(self.in_channels).map(|row| dot(row, f)).collect()
     }
 
     /// The first `k` principal directions of the frame's descriptor cells (a deterministic

@@ -1,29 +1,7 @@
-//! Adapter choice: an explicit preference with an environment override (`D3F_ADAPTER`), and an
-//! error that lists every adapter found when none matches.
+//! Adapter choice: an explicit preference ([`AdapterPreference`], with the `D3F_ADAPTER`
+//! override), and an error that lists every adapter found when none matches.
 
-use super::GpuError;
-
-/// Which adapters the GPU backend accepts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum AdapterPreference {
-    /// A discrete or integrated GPU only.
-    Hardware,
-    /// A software (CPU) adapter only, such as Mesa's lavapipe.
-    Software,
-    /// A hardware GPU when present, else a software adapter.
-    Any,
-}
-
-impl AdapterPreference {
-    /// `D3F_ADAPTER` (`hardware`, `software` or `any`), else `Any`.
-    pub fn from_env_or_default() -> Self {
-        match std::env::var("D3F_ADAPTER").unwrap_or_default().to_ascii_lowercase().as_str() {
-            "hardware" | "gpu" => Self::Hardware,
-            "software" | "cpu" => Self::Software,
-            _ => Self::Any,
-        }
-    }
-}
+use crate::kernel::{AdapterPreference, GpuError};
 
 /// One line per adapter: name, type, backend, driver.
 pub fn describe(info: &wgpu::AdapterInfo) -> String {

@@ -1,62 +1,52 @@
-//! Host side of `shaders/fps.wgsl`: farthest point sampling in one dispatch.
+//! Host side of `shaders/fps.wgsl`: farthest point sampling in one dispatch (contract:
+//! `kernel::fps`).
 
-use glam::Vec3;
-use wgpu::util::DeviceExt;
-
-use super::fuse::entry;
+use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::FpsParams;
-use super::shaders::FPS;
-use super::{GpuContext, GpuError};
+use super::shaders::{Pipeline, FPS};
+use crate::kernel::fps::FpsProblem;
+use crate::kernel::GpuError;
 
-/// The FPS pipeline.
+/// The FPS pipeline and its parameter buffer.
 #[derive(Debug)]
-pub struct FpsKernel {
-    pipeline: wgpu::ComputePipeline,
+pub(crate) struct FpsKernel {
+    pipeline: Pipeline,
+    params: wgpu::Buffer,
 }
 
 impl FpsKernel {
     /// Builds the pipeline.
-    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        Ok(Self { pipeline: FPS.pipelines(&ctx.device, &["fps"])?.remove(0) })
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [pipeline] = FPS.pipelines(&ctx.device, ["fps"])?;
+        Ok(Self { pipeline, params: uniform(ctx, "fps params", std::mem::size_of::<FpsParams>()) })
     }
 
-    /// Picks `k` of `points` from `start` (k clamped to the point count).
-    pub fn run(&self, ctx: &GpuContext, points: &[Vec3], k: usize, start: usize) -> Result<Vec<usize>, GpuError> {
-        let k = k.min(points.len());
+    /// Runs a checked problem; the buffers come from `scratch`.
+    pub(crate) fn run(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        problem: &FpsProblem<'_>,
+    ) -> Result<Vec<usize>, GpuError> {
+        use wgpu::BufferUsages as U;
+        let (points, k) = (problem.points, problem.picks());
         if k == 0 {
             return Ok(Vec::new());
         }
         ctx.check_binding("FPS candidates", points.len() as u64 * 16)?;
         ctx.scoped("farthest point sampling", || {
             let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
-            let init = |label, contents: &[u8], usage| {
-                ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents, usage })
-            };
-            let params = FpsParams { n: points.len() as u32, k: k as u32, start: start as u32, pad: 0 };
-            let params = init("fps params", bytemuck::bytes_of(&params), wgpu::BufferUsages::UNIFORM);
-            let candidates = init("fps candidates", bytemuck::cast_slice(&padded), wgpu::BufferUsages::STORAGE);
-            let nearest = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("fps nearest"),
-                size: (points.len() * 4).max(16) as u64,
-                usage: wgpu::BufferUsages::STORAGE,
-                mapped_at_creation: false,
-            });
-            let picks = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("fps picks"),
-                size: (k * 4).max(16) as u64,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            });
-            let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("fps staging"),
-                size: (k * 4).max(16) as u64,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
+            let params = FpsParams { n: points.len() as u32, k: k as u32, start: problem.start as u32, _pad0: 0 };
+            ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+            let candidates = scratch.get(ctx, "fps candidates", padded.len() as u64 * 16, U::STORAGE | U::COPY_DST);
+            ctx.queue.write_buffer(&candidates, 0, bytemuck::cast_slice(&padded));
+            let nearest = scratch.get(ctx, "fps nearest", points.len() as u64 * 4, U::STORAGE);
+            let picks = scratch.get(ctx, "fps picks", k as u64 * 4, U::STORAGE | U::COPY_SRC);
+            let staging = scratch.get(ctx, "fps staging", k as u64 * 4, U::MAP_READ | U::COPY_DST);
             let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("fps"),
                 layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[entry(0, &params), entry(1, &candidates), entry(2, &nearest), entry(3, &picks)],
+                entries: &[entry(0, &self.params), entry(1, &candidates), entry(2, &nearest), entry(3, &picks)],
             });
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {

@@ -4,15 +4,16 @@
 use std::ops::Range;
 use std::time::Instant;
 
+use bytemuck::Zeroable;
 use glam::Vec3;
 use wgpu::util::DeviceExt;
 
+use super::common::{dispatch_2d, entry, uniform, GpuContext, Scratch};
 use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta, TapSet};
 use super::project_maps::ProjectKernel;
-use super::shaders::FUSE;
-use super::{GpuContext, GpuError};
-use crate::field::{FieldParams, FrameInfo, Normalization, OutputSlices, Projection, QueryTimings, EPS};
+use super::shaders::{Pipeline, FUSE};
 use crate::frame::{AttributeMap, Frame};
+use crate::kernel::{FieldParams, FrameInfo, GpuError, Normalization, OutputSlices, Projection, QueryTimings, EPS};
 
 /// Most points in one chunk whatever the limits allow: bounds staging memory per submission.
 const MAX_CHUNK_POINTS: usize = 1 << 20;
@@ -70,7 +71,7 @@ struct GpuAttrSet {
 
 /// A frame on the device.
 #[derive(Debug)]
-pub struct GpuFrame {
+pub(crate) struct GpuFrame {
     n_views: u32,
     cameras: wgpu::Buffer,
     depth: wgpu::Buffer,
@@ -80,33 +81,37 @@ pub struct GpuFrame {
 
 /// A frame's descriptor maps as a kernel that reads every view at once binds them.
 #[derive(Debug, Clone, Copy)]
-pub struct FeatureBinding<'a> {
+pub(crate) struct FeatureBinding<'a> {
     /// Views.
-    pub n_views: u32,
+    pub(crate) n_views: u32,
     /// Cameras (`Camera` of `common.wgsl`).
-    pub cameras: &'a wgpu::Buffer,
+    pub(crate) cameras: &'a wgpu::Buffer,
     /// Depth of every view.
-    pub depth: &'a wgpu::Buffer,
+    pub(crate) depth: &'a wgpu::Buffer,
     /// Per-view `MapMeta`.
-    pub meta: &'a wgpu::Buffer,
+    pub(crate) meta: &'a wgpu::Buffer,
     /// The pair-packed maps.
-    pub maps: &'a wgpu::Buffer,
+    pub(crate) maps: &'a wgpu::Buffer,
     /// Channel pairs per cell.
-    pub pairs: u32,
-    /// Channels.
-    pub channels: usize,
+    pub(crate) pairs: u32,
     /// Whether pairs are float16.
-    pub f16: bool,
+    pub(crate) f16: bool,
 }
 
 impl GpuFrame {
+    /// Bytes of device memory the frame occupies.
+    pub(crate) fn bytes(&self) -> u64 {
+        let maps: u64 = self.sets.iter().flat_map(|s| &s.groups).map(|g| g.maps.size() + g.meta.size()).sum();
+        self.cameras.size() + self.depth.size() + maps
+    }
+
     /// How many storage bindings (view groups) the descriptor maps span, `None` without maps.
-    pub fn descriptor_bindings(&self) -> Option<usize> {
+    pub(crate) fn descriptor_bindings(&self) -> Option<usize> {
         self.sets.iter().find(|s| s.kind == SetKind::Features).map(|s| s.groups.len())
     }
 
     /// The descriptor maps in one binding, or why they are not.
-    pub fn feature_binding(&self) -> Result<FeatureBinding<'_>, GpuError> {
+    pub(crate) fn feature_binding(&self) -> Result<FeatureBinding<'_>, GpuError> {
         let set = self
             .sets
             .iter()
@@ -129,7 +134,6 @@ impl GpuFrame {
             meta: &g.meta,
             maps: &g.maps,
             pairs: set.pairs,
-            channels: set.channels,
             f16: set.f16,
         })
     }
@@ -137,49 +141,16 @@ impl GpuFrame {
 
 /// Per-query options.
 #[derive(Debug, Clone, Copy, Default)]
-pub struct QueryOptions {
+pub(crate) struct QueryOptions {
     /// Cap on points per chunk.
-    pub max_chunk_points: Option<usize>,
+    pub(crate) max_chunk_points: Option<usize>,
     /// Fill device outputs with NaN before each chunk.
-    pub sentinel_prefill: bool,
-}
-
-/// Buffers reused across queries, grown on demand.
-#[derive(Debug, Default)]
-pub struct Scratch {
-    buffers: Vec<(&'static str, wgpu::Buffer)>,
-}
-
-impl Scratch {
-    /// A buffer labelled `label` of at least `size` bytes with `usage`, reused when one is
-    /// already there.
-    pub fn get(&mut self, ctx: &GpuContext, label: &'static str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
-        let size = size.max(16).next_multiple_of(16);
-        if let Some((_, b)) = self.buffers.iter().find(|(l, b)| *l == label && b.size() >= size) {
-            return b.clone();
-        }
-        self.buffers.retain(|(l, _)| *l != label);
-        let b = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(label),
-            size,
-            usage,
-            mapped_at_creation: false,
-        });
-        self.buffers.push((label, b.clone()));
-        b
-    }
-}
-
-/// Workgroups `(x, y)` covering `threads` threads in groups of `wg`, with x at most `max_dim`.
-pub fn dispatch_2d(threads: u64, wg: u64, max_dim: u64) -> (u64, u64) {
-    let groups = threads.div_ceil(wg).max(1);
-    let x = groups.min(max_dim);
-    (x, groups.div_ceil(x))
+    pub(crate) sentinel_prefill: bool,
 }
 
 /// Points per chunk so that every binding fits `binding` bytes (the adapter's largest storage
 /// binding) and every dispatch the adapter's workgroup limits.
-pub fn chunk_points(
+pub(crate) fn chunk_points(
     binding: u64,
     limits: &wgpu::Limits,
     n_views: u32,
@@ -196,29 +167,14 @@ pub fn chunk_points(
     m.min(cap.unwrap_or(usize::MAX)).max(1)
 }
 
-/// A bind group entry covering a whole buffer.
-pub(crate) fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
-    wgpu::BindGroupEntry { binding, resource: buffer.as_entire_binding() }
-}
-
 /// The geometry and attribute pipelines.
 #[derive(Debug)]
-pub struct FuseKernel {
-    geometry: wgpu::ComputePipeline,
-    taps: wgpu::ComputePipeline,
-    attributes_f32: wgpu::ComputePipeline,
-    attributes_f16: wgpu::ComputePipeline,
+pub(crate) struct FuseKernel {
+    geometry: Pipeline,
+    taps: Pipeline,
+    attributes_f32: Pipeline,
+    attributes_f16: Pipeline,
     geometry_params: wgpu::Buffer,
-}
-
-/// A uniform buffer of `size` bytes, written with `write_buffer`.
-pub(crate) fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgpu::Buffer {
-    ctx.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some(label),
-        size: size as u64,
-        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    })
 }
 
 /// Pair-packs one map: float32 pairs (8 bytes) or float16 pairs in a u32 (4 bytes), the last
@@ -244,12 +200,9 @@ fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
 
 impl FuseKernel {
     /// Builds the pipelines.
-    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let mut p = FUSE.pipelines(&ctx.device, &["geometry", "taps", "attributes_f32", "attributes_f16"])?;
-        let attributes_f16 = p.pop().expect("four pipelines");
-        let attributes_f32 = p.pop().expect("four pipelines");
-        let taps = p.pop().expect("four pipelines");
-        let geometry = p.pop().expect("four pipelines");
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [geometry, taps, attributes_f32, attributes_f16] =
+            FUSE.pipelines(&ctx.device, ["geometry", "taps", "attributes_f32", "attributes_f16"])?;
         Ok(Self {
             geometry,
             taps,
@@ -261,7 +214,7 @@ impl FuseKernel {
 
     /// Uploads a frame: cameras, depth, and each attribute set pair-packed (descriptors
     /// projected on the device when a projection is given).
-    pub fn upload(
+    pub(crate) fn upload(
         &self,
         ctx: &GpuContext,
         project: &ProjectKernel,
@@ -378,11 +331,11 @@ impl FuseKernel {
         let mut groups = Vec::new();
         for range in Self::group_views(ctx, what, &bytes)? {
             let mut data = Vec::new();
-            let mut meta = vec![MapMeta { width: 0, height: 0, offset: 0, pad: 0 }; maps.len()];
+            let mut meta = vec![MapMeta::zeroed(); maps.len()];
             for i in range.clone() {
                 let m = maps[i as usize];
                 meta[i as usize] =
-                    MapMeta { width: m.width, height: m.height, offset: (data.len() / pair_bytes) as u32, pad: 0 };
+                    MapMeta { width: m.width, height: m.height, offset: (data.len() / pair_bytes) as u32, _pad0: 0 };
                 pack(m, f16, &mut data);
             }
             let buffer = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -414,11 +367,11 @@ impl FuseKernel {
                 usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            let mut meta = vec![MapMeta { width: 0, height: 0, offset: 0, pad: 0 }; maps.len()];
+            let mut meta = vec![MapMeta::zeroed(); maps.len()];
             let mut offset = 0u64;
             for i in range.clone() {
                 let m = maps[i as usize];
-                meta[i as usize] = MapMeta { width: m.width, height: m.height, offset: (offset / 8) as u32, pad: 0 };
+                meta[i as usize] = MapMeta { width: m.width, height: m.height, offset: (offset / 8) as u32, _pad0: 0 };
                 project.project_into(ctx, &m.data, p, &buffer, offset)?;
                 offset += bytes[i as usize];
             }
@@ -429,7 +382,7 @@ impl FuseKernel {
 
     /// Fuses `points` into `out`, chunk by chunk.
     #[allow(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
-    pub fn query(
+    pub(crate) fn query(
         &self,
         ctx: &GpuContext,
         frame: &GpuFrame,
@@ -450,7 +403,7 @@ impl FuseKernel {
             })
             .collect();
         let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
-        let wg = FUSE.workgroup_width("geometry");
+        let wg = self.geometry.width;
         let chunk =
             chunk_points(ctx.max_binding(), &ctx.limits, frame.n_views, max_pairs, wg, options.max_chunk_points);
         let mut start = 0;
@@ -481,7 +434,7 @@ impl FuseKernel {
         let start = Instant::now();
         let m = points.len() as u64;
         let nv = frame.n_views as u64;
-        let wg = FUSE.workgroup_width("attributes_f32") as u64;
+        let wg = self.attributes_f32.width as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
         let staging_usage = U::MAP_READ | U::COPY_DST;
@@ -499,7 +452,8 @@ impl FuseKernel {
             eps: EPS,
             far: params.far,
             normalized: (params.normalization == Normalization::Weighted) as u32,
-            pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
         };
         ctx.queue.write_buffer(&self.geometry_params, 0, bytemuck::bytes_of(&gp));
         let sentinel = |buf: &wgpu::Buffer, bytes: u64| {
@@ -528,7 +482,7 @@ impl FuseKernel {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.geometry);
             pass.set_bind_group(0, &geometry_bind, &[]);
-            pass.dispatch_workgroups(m.div_ceil(FUSE.workgroup_width("geometry") as u64) as u32, 1, 1);
+            pass.dispatch_workgroups(m.div_ceil(self.geometry.width as u64) as u32, 1, 1);
         }
         let outs: Vec<wgpu::Buffer> = wanted
             .iter()
@@ -552,7 +506,7 @@ impl FuseKernel {
                     view_end: group.views.end,
                     accumulate: 0,
                     row_threads: (tx * wg) as u32,
-                    pad: 0,
+                    _pad0: 0,
                 };
                 ctx.queue.write_buffer(&group.tap_params, 0, bytemuck::bytes_of(&tp));
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -580,7 +534,7 @@ impl FuseKernel {
                     view_end: group.views.end,
                     accumulate: (g > 0) as u32,
                     row_threads: (x * wg) as u32,
-                    pad: 0,
+                    _pad0: 0,
                 };
                 ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {

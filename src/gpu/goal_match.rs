@@ -4,25 +4,27 @@
 
 use glam::Vec2;
 
-use super::fuse::{entry, uniform, Scratch};
+use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::{GpuMatch, MatchParams};
-use super::shaders::GOAL_MATCH;
-use super::{GpuContext, GpuError};
-use crate::cpu::goal_match::inverse_norms;
-use crate::plan::goal::{GoalMatch, GoalMatchProblem};
+use super::shaders::{Pipeline, GOAL_MATCH};
+use crate::kernel::goal_match::{inverse_norms, GoalMatch, GoalMatchProblem, NO_CELL};
+use crate::kernel::GpuError;
 
 /// The matching pipeline and its parameter buffer.
 #[derive(Debug)]
-pub struct GoalMatchKernel {
-    pipeline: wgpu::ComputePipeline,
+pub(crate) struct GoalMatchKernel {
+    pipeline: Pipeline,
     params: wgpu::Buffer,
 }
 
 impl GoalMatchKernel {
     /// Builds the pipeline.
-    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
         Ok(Self {
-            pipeline: GOAL_MATCH.pipelines(&ctx.device, &["goal_match"])?.remove(0),
+            pipeline: {
+                let [p] = GOAL_MATCH.pipelines(&ctx.device, ["goal_match"])?;
+                p
+            },
             params: uniform(ctx, "goal match params", std::mem::size_of::<MatchParams>()),
         })
     }
@@ -32,7 +34,7 @@ impl GoalMatchKernel {
     /// either side for the soft-argmax), keypoints in chunks when their descriptors or results
     /// would not fit, and the bands' best matches merged here (first band wins ties, which
     /// keeps the lowest cell as on the CPU).
-    pub fn run(
+    pub(crate) fn run(
         &self,
         ctx: &GpuContext,
         scratch: &mut Scratch,
@@ -67,14 +69,7 @@ impl GoalMatchKernel {
         }
         let query_inv = inverse_norms(problem.queries, c);
         let cell_inv = inverse_norms(&map.data, c);
-        let mut out = vec![
-            GoalMatch {
-                cosine: crate::plan::goal::NO_MATCH_COSINE,
-                cell: crate::plan::goal::NO_CELL,
-                pixel: Vec2::ZERO
-            };
-            k * g
-        ];
+        let mut out = vec![GoalMatch::NONE; k * g];
         ctx.scoped("goal matching", || {
             for r0 in (0..h).step_by(band) {
                 let r1 = (r0 + band).min(h);
@@ -105,7 +100,8 @@ impl GoalMatchKernel {
                         bound_rows: (h1 - h0) as u32,
                         cell_begin: ((r0 - h0) * w) as u32,
                         cell_end: ((r1 - h0) * w) as u32,
-                        pad: [0; 2],
+                        _pad0: 0,
+                        _pad1: 0,
                     };
                     ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
                     let queries = scratch.get(ctx, "goal queries", (n * c * 4) as u64, U::STORAGE | U::COPY_DST);
@@ -140,9 +136,7 @@ impl GoalMatchKernel {
                     let bytes = ctx.read_back(&[(&staging, out_bytes)], "goal matching")?;
                     for (i, m) in bytemuck::pod_collect_to_vec::<u8, GpuMatch>(&bytes[0]).into_iter().enumerate() {
                         let best = &mut out[q0 * g + i];
-                        if m.cell != crate::plan::goal::NO_CELL
-                            && (best.cell == crate::plan::goal::NO_CELL || m.cosine > best.cosine)
-                        {
+                        if m.cell != NO_CELL && (best.cell == NO_CELL || m.cosine > best.cosine) {
                             *best = GoalMatch { cosine: m.cosine, cell: m.cell, pixel: Vec2::from(m.pixel) };
                         }
                     }

@@ -1,5 +1,6 @@
-//! Host mirrors of the WGSL structs. Each must match its shader struct field for field; the
-//! test below checks size and alignment against naga's own layout of the shaders.
+//! Host mirrors of the WGSL structs. Each must match its shader struct member for member (same
+//! names, same offsets and sizes); the test below checks every member against naga's own layout
+//! of the shaders.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -8,20 +9,27 @@ use crate::camera::Camera;
 /// Must match `Camera` in `shaders/common.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct GpuCamera {
-    /// Rows of `[R | t]`.
-    pub rows: [[f32; 4]; 3],
+pub(crate) struct GpuCamera {
+    /// Row 0 of `[R | t]`.
+    pub(crate) row0: [f32; 4],
+    /// Row 1 of `[R | t]`.
+    pub(crate) row1: [f32; 4],
+    /// Row 2 of `[R | t]`.
+    pub(crate) row2: [f32; 4],
     /// `[fx, fy, cx, cy]`.
-    pub intrinsics: [f32; 4],
+    pub(crate) intrinsics: [f32; 4],
     /// Image width, height, offset of the view's depth in the depth buffer, unused.
-    pub size: [u32; 4],
+    pub(crate) size: [u32; 4],
 }
 
 impl GpuCamera {
     /// The mirror of `camera`, its depth starting at `depth_offset`.
-    pub fn new(camera: &Camera, depth_offset: u32) -> Self {
+    pub(crate) fn new(camera: &Camera, depth_offset: u32) -> Self {
+        let [row0, row1, row2] = camera.rows().map(|r| r.to_array());
         Self {
-            rows: camera.rows().map(|r| r.to_array()),
+            row0,
+            row1,
+            row2,
             intrinsics: camera.intrinsics().to_array(),
             size: [camera.width(), camera.height(), depth_offset, 0],
         }
@@ -31,268 +39,286 @@ impl GpuCamera {
 /// Must match `GeometryParams` in `shaders/fuse.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct GeometryParams {
+pub(crate) struct GeometryParams {
     /// Points in this chunk.
-    pub n_points: u32,
+    pub(crate) n_points: u32,
     /// Views.
-    pub n_views: u32,
+    pub(crate) n_views: u32,
     /// Truncation.
-    pub mu: f32,
+    pub(crate) mu: f32,
     /// Denominator epsilon.
-    pub eps: f32,
+    pub(crate) eps: f32,
     /// Distance of unseen points.
-    pub far: f32,
+    pub(crate) far: f32,
     /// 1 for the `Σ v w` denominator.
-    pub normalized: u32,
+    pub(crate) normalized: u32,
     /// Padding.
-    pub pad: [u32; 2],
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
 }
 
 /// Must match `AttributeParams` in `shaders/fuse.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct AttributeParams {
+pub(crate) struct AttributeParams {
     /// Points in this chunk.
-    pub n_points: u32,
+    pub(crate) n_points: u32,
     /// Views (the tap record stride).
-    pub n_views: u32,
+    pub(crate) n_views: u32,
     /// Channel pairs per cell.
-    pub pairs: u32,
+    pub(crate) pairs: u32,
     /// First view of this map group.
-    pub view_begin: u32,
+    pub(crate) view_begin: u32,
     /// One past its last view.
-    pub view_end: u32,
+    pub(crate) view_end: u32,
     /// 1 to add to the output (every group after the first).
-    pub accumulate: u32,
+    pub(crate) accumulate: u32,
     /// Threads per dispatch row.
-    pub row_threads: u32,
+    pub(crate) row_threads: u32,
     /// Padding.
-    pub pad: u32,
+    pub(crate) _pad0: u32,
 }
 
 /// Must match `MapMeta` in `shaders/common.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct MapMeta {
+pub(crate) struct MapMeta {
     /// Cells per row.
-    pub width: u32,
+    pub(crate) width: u32,
     /// Rows.
-    pub height: u32,
+    pub(crate) height: u32,
     /// First pair of the map in its group buffer.
-    pub offset: u32,
+    pub(crate) offset: u32,
     /// Padding.
-    pub pad: u32,
+    pub(crate) _pad0: u32,
 }
 
 /// Must match `TapSet` in `shaders/fuse.wgsl` (written and read by the device only; mirrored for
 /// its size).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct TapSet {
+pub(crate) struct TapSet {
     /// Cell offsets in pairs.
-    pub index: [u32; 4],
+    pub(crate) index: [u32; 4],
     /// Coefficient-scaled bilinear weights.
-    pub weight: [f32; 4],
+    pub(crate) weight: [f32; 4],
 }
 
 /// Must match `FpsParams` in `shaders/fps.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct FpsParams {
+pub(crate) struct FpsParams {
     /// Candidates.
-    pub n: u32,
+    pub(crate) n: u32,
     /// Picks.
-    pub k: u32,
+    pub(crate) k: u32,
     /// First pick.
-    pub start: u32,
+    pub(crate) start: u32,
     /// Padding.
-    pub pad: u32,
+    pub(crate) _pad0: u32,
 }
 
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct ProjectParams {
+pub(crate) struct ProjectParams {
     /// Cells in this chunk.
-    pub n_cells: u32,
+    pub(crate) n_cells: u32,
     /// C.
-    pub in_channels: u32,
+    pub(crate) in_channels: u32,
     /// k.
-    pub out_channels: u32,
+    pub(crate) out_channels: u32,
     /// k rounded up to even.
-    pub out_stride: u32,
+    pub(crate) out_stride: u32,
     /// Threads per dispatch row.
-    pub row_threads: u32,
+    pub(crate) row_threads: u32,
     /// Padding.
-    pub pad: [u32; 3],
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
+    /// Padding.
+    pub(crate) _pad2: u32,
 }
 
 /// Must match `TrackParams` in `shaders/track.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct TrackParams {
+pub(crate) struct TrackParams {
     /// Keypoints.
-    pub n_points: u32,
+    pub(crate) n_points: u32,
     /// Views.
-    pub n_views: u32,
+    pub(crate) n_views: u32,
     /// Instances.
-    pub n_instances: u32,
+    pub(crate) n_instances: u32,
     /// Channel pairs per cell and reference row.
-    pub pairs: u32,
+    pub(crate) pairs: u32,
     /// Truncation.
-    pub mu: f32,
+    pub(crate) mu: f32,
     /// Denominator epsilon.
-    pub eps: f32,
+    pub(crate) eps: f32,
     /// Distance of unseen points.
-    pub far: f32,
+    pub(crate) far: f32,
     /// 1 for the `Σ v w` denominator.
-    pub normalized: u32,
+    pub(crate) normalized: u32,
     /// 1 when the maps are float16 pairs.
-    pub f16_maps: u32,
+    pub(crate) f16_maps: u32,
     /// Workgroups per dispatch row of `keypoint_terms`.
-    pub row_groups: u32,
+    pub(crate) row_groups: u32,
     /// Free-space weight.
-    pub free_weight: f32,
+    pub(crate) free_weight: f32,
     /// Regulariser weight.
-    pub regularizer: f32,
+    pub(crate) regularizer: f32,
     /// Adam learning rate.
-    pub learning_rate: f32,
+    pub(crate) learning_rate: f32,
     /// Adam β₁.
-    pub beta1: f32,
+    pub(crate) beta1: f32,
     /// Adam β₂.
-    pub beta2: f32,
+    pub(crate) beta2: f32,
     /// Adam ε.
-    pub epsilon: f32,
+    pub(crate) epsilon: f32,
 }
 
 /// Must match `Span` in `shaders/track.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct GpuSpan {
+pub(crate) struct GpuSpan {
     /// First keypoint.
-    pub begin: u32,
+    pub(crate) begin: u32,
     /// One past the last.
-    pub end: u32,
+    pub(crate) end: u32,
     /// Padding.
-    pub pad: [u32; 2],
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
     /// Rotation centre (w unused).
-    pub pivot: [f32; 4],
+    pub(crate) pivot: [f32; 4],
 }
 
 /// Must match `MotionState` in `shaders/track.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct GpuMotion {
+pub(crate) struct GpuMotion {
     /// Translation.
-    pub t: [f32; 4],
+    pub(crate) t: [f32; 4],
     /// Rotation vector.
-    pub omega: [f32; 4],
+    pub(crate) omega: [f32; 4],
     /// Best translation so far; `w` is its loss.
-    pub best_t: [f32; 4],
+    pub(crate) best_t: [f32; 4],
     /// Best rotation so far.
-    pub best_omega: [f32; 4],
+    pub(crate) best_omega: [f32; 4],
     /// First moment of t; `w` counts steps.
-    pub m_t: [f32; 4],
+    pub(crate) m_t: [f32; 4],
     /// First moment of ω.
-    pub m_omega: [f32; 4],
+    pub(crate) m_omega: [f32; 4],
     /// Second moment of t.
-    pub v_t: [f32; 4],
+    pub(crate) v_t: [f32; 4],
     /// Second moment of ω.
-    pub v_omega: [f32; 4],
+    pub(crate) v_omega: [f32; 4],
 }
 
 /// Must match `Term` in `shaders/track.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct GpuTerm {
+pub(crate) struct GpuTerm {
     /// Moved point, descriptor distance.
-    pub point_desc: [f32; 4],
+    pub(crate) point_desc: [f32; 4],
     /// ∂/∂t, free-space term.
-    pub grad_t_free: [f32; 4],
+    pub(crate) grad_t_free: [f32; 4],
     /// ∂/∂ω, cosine.
-    pub grad_omega_cosine: [f32; 4],
+    pub(crate) grad_omega_cosine: [f32; 4],
     /// Views that see the point.
-    pub views: u32,
+    pub(crate) views: u32,
     /// Padding.
-    pub pad: [u32; 3],
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
+    /// Padding.
+    pub(crate) _pad2: u32,
 }
 
 /// Must match `RolloutParams` in `shaders/rollout.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct RolloutParams {
+pub(crate) struct RolloutParams {
     /// Keypoints.
-    pub n_points: u32,
+    pub(crate) n_points: u32,
     /// Action sequences.
-    pub n_samples: u32,
+    pub(crate) n_samples: u32,
     /// Steps per sequence.
-    pub horizon: u32,
+    pub(crate) horizon: u32,
     /// Numbers per action.
-    pub action_dim: u32,
+    pub(crate) action_dim: u32,
     /// 0 pick-and-place, 1 push.
-    pub model: u32,
+    pub(crate) model: u32,
     /// Workgroups per dispatch row.
-    pub row_groups: u32,
+    pub(crate) row_groups: u32,
     /// Longest push.
-    pub max_length: f32,
+    pub(crate) max_length: f32,
     /// Half the pusher's width.
-    pub half_width: f32,
+    pub(crate) half_width: f32,
     /// Squared radius of gyration about the pivot.
-    pub gyration: f32,
+    pub(crate) gyration: f32,
     /// Padding.
-    pub pad: [u32; 3],
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
+    /// Padding.
+    pub(crate) _pad2: u32,
     /// Pivot xyz, `1 / Σ weights` in w.
-    pub pivot: [f32; 4],
+    pub(crate) pivot: [f32; 4],
     /// The reference camera.
-    pub camera: GpuCamera,
+    pub(crate) camera: GpuCamera,
 }
 
 /// Must match `MatchParams` in `shaders/goal_match.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct MatchParams {
+pub(crate) struct MatchParams {
     /// Keypoint descriptors in this dispatch.
-    pub n_queries: u32,
+    pub(crate) n_queries: u32,
     /// Goal instances.
-    pub n_groups: u32,
+    pub(crate) n_groups: u32,
     /// Channels.
-    pub channels: u32,
+    pub(crate) channels: u32,
     /// Map width.
-    pub map_width: u32,
+    pub(crate) map_width: u32,
     /// The whole map's height.
-    pub map_height: u32,
+    pub(crate) map_height: u32,
     /// Goal image width.
-    pub image_width: u32,
+    pub(crate) image_width: u32,
     /// Goal image height.
-    pub image_height: u32,
+    pub(crate) image_height: u32,
     /// Soft-argmax window radius, cells.
-    pub radius: u32,
+    pub(crate) radius: u32,
     /// Soft-argmax temperature.
-    pub temperature: f32,
+    pub(crate) temperature: f32,
     /// Workgroups per dispatch row.
-    pub row_groups: u32,
+    pub(crate) row_groups: u32,
     /// First bound map row.
-    pub row_offset: u32,
+    pub(crate) row_offset: u32,
     /// Bound rows.
-    pub bound_rows: u32,
+    pub(crate) bound_rows: u32,
     /// First owned cell, within the bound rows.
-    pub cell_begin: u32,
+    pub(crate) cell_begin: u32,
     /// One past the last owned cell.
-    pub cell_end: u32,
+    pub(crate) cell_end: u32,
     /// Padding.
-    pub pad: [u32; 2],
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
 }
 
 /// Must match `Match` in `shaders/goal_match.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
-pub struct GpuMatch {
+pub(crate) struct GpuMatch {
     /// Best cosine.
-    pub cosine: f32,
+    pub(crate) cosine: f32,
     /// Its cell.
-    pub cell: u32,
+    pub(crate) cell: u32,
     /// Refined pixel.
-    pub pixel: [f32; 2],
+    pub(crate) pixel: [f32; 2],
 }
 
 #[cfg(test)]
@@ -300,34 +326,193 @@ mod tests {
     use super::*;
     use crate::gpu::shaders::STRUCT_LAYOUTS;
 
-    fn check<T>(shader: &str, name: &str) {
+    /// A host struct's members: name, offset and size.
+    macro_rules! members {
+        ($t:ty { $($f:ident),* $(,)? }) => {
+            vec![$((stringify!($f), std::mem::offset_of!($t, $f), size_of_member(|s: &$t| &s.$f))),*]
+        };
+    }
+
+    fn size_of_member<T, F>(_: impl Fn(&T) -> &F) -> usize {
+        std::mem::size_of::<F>()
+    }
+
+    /// Checks a host mirror against the struct `name` of `shaders/{shader}.wgsl`: the same
+    /// size, and every shader member present on the host under its name at its offset with its
+    /// size, and nothing else.
+    fn check<T>(shader: &str, name: &str, host: &[(&str, usize, usize)]) -> Result<(), String> {
         let layout = STRUCT_LAYOUTS
             .iter()
             .find(|l| l.shader == shader && l.name == name)
-            .unwrap_or_else(|| panic!("shaders/{shader}.wgsl declares no struct {name}"));
-        assert_eq!(std::mem::size_of::<T>(), layout.size as usize, "size of {name} differs from shaders/{shader}.wgsl");
-        assert!((layout.align as usize).is_multiple_of(std::mem::align_of::<T>()), "alignment of {name}");
+            .ok_or_else(|| format!("shaders/{shader}.wgsl declares no struct {name}"))?;
+        if std::mem::size_of::<T>() != layout.size as usize {
+            return Err(format!("{name}: host size {} != shader size {}", std::mem::size_of::<T>(), layout.size));
+        }
+        if host.len() != layout.members.len() {
+            return Err(format!("{name}: {} host members, {} in the shader", host.len(), layout.members.len()));
+        }
+        for m in layout.members {
+            let &(_, offset, size) = host
+                .iter()
+                .find(|(n, _, _)| *n == m.name)
+                .ok_or_else(|| format!("{name}.{}: no host member of that name", m.name))?;
+            if (offset, size) != (m.offset as usize, m.size as usize) {
+                return Err(format!(
+                    "{name}.{}: host offset {offset} size {size}, shader offset {} size {}",
+                    m.name, m.offset, m.size
+                ));
+            }
+        }
+        Ok(())
     }
 
     #[test]
-    fn host_mirrors_match_shader_layouts() {
-        check::<GpuCamera>("fuse", "Camera");
-        check::<GpuCamera>("project_maps", "Camera");
-        check::<GeometryParams>("fuse", "GeometryParams");
-        check::<AttributeParams>("fuse", "AttributeParams");
-        check::<MapMeta>("fuse", "MapMeta");
-        check::<TapSet>("fuse", "TapSet");
-        check::<ProjectParams>("project_maps", "ProjectParams");
-        check::<FpsParams>("fps", "FpsParams");
-        check::<GpuCamera>("track", "Camera");
-        check::<MapMeta>("track", "MapMeta");
-        check::<TrackParams>("track", "TrackParams");
-        check::<GpuSpan>("track", "Span");
-        check::<GpuMotion>("track", "MotionState");
-        check::<GpuTerm>("track", "Term");
-        check::<GpuCamera>("rollout", "Camera");
-        check::<RolloutParams>("rollout", "RolloutParams");
-        check::<MatchParams>("goal_match", "MatchParams");
-        check::<GpuMatch>("goal_match", "Match");
+    fn host_mirrors_match_shader_layouts_member_by_member() {
+        let camera = members!(GpuCamera { row0, row1, row2, intrinsics, size });
+        let map_meta = members!(MapMeta { width, height, offset, _pad0 });
+        let results = [
+            check::<GpuCamera>("common", "Camera", &camera),
+            check::<GpuCamera>("fuse", "Camera", &camera),
+            check::<GpuCamera>("track", "Camera", &camera),
+            check::<GpuCamera>("rollout", "Camera", &camera),
+            check::<MapMeta>("common", "MapMeta", &map_meta),
+            check::<MapMeta>("track", "MapMeta", &map_meta),
+            check::<GeometryParams>(
+                "fuse",
+                "GeometryParams",
+                &members!(GeometryParams { n_points, n_views, mu, eps, far, normalized, _pad0, _pad1 }),
+            ),
+            check::<AttributeParams>(
+                "fuse",
+                "AttributeParams",
+                &members!(AttributeParams {
+                    n_points,
+                    n_views,
+                    pairs,
+                    view_begin,
+                    view_end,
+                    accumulate,
+                    row_threads,
+                    _pad0
+                }),
+            ),
+            check::<TapSet>("fuse", "TapSet", &members!(TapSet { index, weight })),
+            check::<ProjectParams>(
+                "project_maps",
+                "ProjectParams",
+                &members!(ProjectParams {
+                    n_cells,
+                    in_channels,
+                    out_channels,
+                    out_stride,
+                    row_threads,
+                    _pad0,
+                    _pad1,
+                    _pad2
+                }),
+            ),
+            check::<FpsParams>("fps", "FpsParams", &members!(FpsParams { n, k, start, _pad0 })),
+            check::<TrackParams>(
+                "track",
+                "TrackParams",
+                &members!(TrackParams {
+                    n_points,
+                    n_views,
+                    n_instances,
+                    pairs,
+                    mu,
+                    eps,
+                    far,
+                    normalized,
+                    f16_maps,
+                    row_groups,
+                    free_weight,
+                    regularizer,
+                    learning_rate,
+                    beta1,
+                    beta2,
+                    epsilon
+                }),
+            ),
+            check::<GpuSpan>("track", "Span", &members!(GpuSpan { begin, end, _pad0, _pad1, pivot })),
+            check::<GpuMotion>(
+                "track",
+                "MotionState",
+                &members!(GpuMotion { t, omega, best_t, best_omega, m_t, m_omega, v_t, v_omega }),
+            ),
+            check::<GpuTerm>(
+                "track",
+                "Term",
+                &members!(GpuTerm { point_desc, grad_t_free, grad_omega_cosine, views, _pad0, _pad1, _pad2 }),
+            ),
+            check::<RolloutParams>(
+                "rollout",
+                "RolloutParams",
+                &members!(RolloutParams {
+                    n_points,
+                    n_samples,
+                    horizon,
+                    action_dim,
+                    model,
+                    row_groups,
+                    max_length,
+                    half_width,
+                    gyration,
+                    _pad0,
+                    _pad1,
+                    _pad2,
+                    pivot,
+                    camera
+                }),
+            ),
+            check::<MatchParams>(
+                "goal_match",
+                "MatchParams",
+                &members!(MatchParams {
+                    n_queries,
+                    n_groups,
+                    channels,
+                    map_width,
+                    map_height,
+                    image_width,
+                    image_height,
+                    radius,
+                    temperature,
+                    row_groups,
+                    row_offset,
+                    bound_rows,
+                    cell_begin,
+                    cell_end,
+                    _pad0,
+                    _pad1
+                }),
+            ),
+            check::<GpuMatch>("goal_match", "Match", &members!(GpuMatch { cosine, cell, pixel })),
+        ];
+        let failures: Vec<String> = results.into_iter().filter_map(Result::err).collect();
+        assert!(failures.is_empty(), "host mirrors differ from the shaders:\n{}", failures.join("\n"));
+    }
+
+    /// Two same-typed members swapped on the host: same size and alignment, so only a member
+    /// check catches it.
+    #[test]
+    fn a_swapped_mirror_fails_the_check() {
+        #[repr(C)]
+        struct Swapped {
+            height: u32,
+            width: u32,
+            offset: u32,
+            _pad0: u32,
+        }
+        let e = check::<Swapped>("common", "MapMeta", &members!(Swapped { height, width, offset, _pad0 })).unwrap_err();
+        assert!(e.contains("MapMeta.width"), "{e}");
+        #[repr(C)]
+        struct Renamed {
+            width: u32,
+            height: u32,
+            first: u32,
+            _pad0: u32,
+        }
+        assert!(check::<Renamed>("common", "MapMeta", &members!(Renamed { width, height, first, _pad0 })).is_err());
     }
 }

@@ -3,22 +3,22 @@
 
 use wgpu::util::DeviceExt;
 
+use super::common::{dispatch_2d, entry, GpuContext};
 use super::layout::ProjectParams;
-use super::shaders::PROJECT_MAPS;
-use super::{GpuContext, GpuError};
-use crate::field::Projection;
+use super::shaders::{Pipeline, PROJECT_MAPS};
+use crate::kernel::{GpuError, Projection};
 
 /// The projection pipeline.
 #[derive(Debug)]
-pub struct ProjectKernel {
-    pipeline: wgpu::ComputePipeline,
+pub(crate) struct ProjectKernel {
+    pipeline: Pipeline,
     params: wgpu::Buffer,
 }
 
 impl ProjectKernel {
     /// Builds the pipeline.
-    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let pipeline = PROJECT_MAPS.pipelines(&ctx.device, &["project"])?.remove(0);
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [pipeline] = PROJECT_MAPS.pipelines(&ctx.device, ["project"])?;
         let params = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("project params"),
             size: std::mem::size_of::<ProjectParams>() as u64,
@@ -31,7 +31,7 @@ impl ProjectKernel {
     /// Projects `cells` (row-major `n × C`) and writes `n × stride` floats (k rounded up to even,
     /// padding zero) into `dest` at byte offset `dest_offset`. Splits the cells into chunks that
     /// fit one binding and one dispatch; each chunk is one submission.
-    pub fn project_into(
+    pub(crate) fn project_into(
         &self,
         ctx: &GpuContext,
         cells: &[f32],
@@ -42,7 +42,7 @@ impl ProjectKernel {
         let (c, k) = (projection.in_channels(), projection.out_channels());
         let stride = k.next_multiple_of(2);
         let n = cells.len() / c;
-        let wg = PROJECT_MAPS.workgroup_width("project") as u64;
+        let wg = self.pipeline.width as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         let binding = ctx.max_binding();
         let per_chunk = (binding / (c.max(stride) as u64 * 4))
@@ -69,25 +69,22 @@ impl ProjectKernel {
         let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("project"),
             layout: &self.pipeline.get_bind_group_layout(0),
-            entries: &[
-                wgpu::BindGroupEntry { binding: 0, resource: self.params.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 1, resource: input.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 2, resource: matrix.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 3, resource: output.as_entire_binding() },
-            ],
+            entries: &[entry(0, &self.params), entry(1, &input), entry(2, &matrix), entry(3, &output)],
         });
         let mut start = 0;
         while start < n {
             let m = chunk_cells.min(n - start);
             let threads = (m * stride) as u64;
-            let (x, y) = super::fuse::dispatch_2d(threads, wg, max_dim);
+            let (x, y) = dispatch_2d(threads, wg, max_dim);
             let p = ProjectParams {
                 n_cells: m as u32,
                 in_channels: c as u32,
                 out_channels: k as u32,
                 out_stride: stride as u32,
                 row_threads: (x * wg) as u32,
-                pad: [0; 3],
+                _pad0: 0,
+                _pad1: 0,
+                _pad2: 0,
             };
             ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&p));
             ctx.queue.write_buffer(&input, 0, bytemuck::cast_slice(&cells[start * c..(start + m) * c]));

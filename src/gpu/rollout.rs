@@ -1,16 +1,14 @@
 //! Host side of `shaders/rollout.wgsl`: one batch of MPC rollouts and their costs in one
 //! dispatch (a workgroup per sample, or a thread per sample on CPU adapters), one readback of
-//! the costs; a batch larger than one
-//! storage binding runs in chunks of samples.
+//! the costs; a batch larger than one storage binding runs in chunks of samples.
 
 use std::time::Instant;
 
-use super::fuse::{entry, uniform, Scratch};
+use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::{GpuCamera, RolloutParams};
-use super::shaders::ROLLOUT;
-use super::{GpuContext, GpuError};
-use crate::plan::dynamics::RolloutModel;
-use crate::plan::{RolloutProblem, RolloutTimings};
+use super::shaders::{Pipeline, ROLLOUT};
+use crate::kernel::rollout::{gyration, RolloutModel, RolloutProblem, RolloutTimings};
+use crate::kernel::GpuError;
 
 /// How samples map onto the device.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -35,47 +33,47 @@ impl RolloutLayout {
 
 /// A prepared problem on the device.
 #[derive(Debug)]
-struct Prepared {
+pub(crate) struct Prepared {
     points: wgpu::Buffer,
     targets: wgpu::Buffer,
     /// Everything but the batch's sample count and dispatch shape.
     params: RolloutParams,
 }
 
-/// The rollout pipelines, their parameter buffer and the prepared problem.
+/// The rollout pipelines and their parameter buffer.
 #[derive(Debug)]
-pub struct RolloutKernel {
-    workgroup: wgpu::ComputePipeline,
-    thread: wgpu::ComputePipeline,
+pub(crate) struct RolloutKernel {
+    workgroup: Pipeline,
+    thread: Pipeline,
     params: wgpu::Buffer,
-    prepared: Option<Prepared>,
     /// The layout in use: by adapter type unless set.
-    pub layout: RolloutLayout,
+    pub(crate) layout: RolloutLayout,
 }
 
 impl RolloutKernel {
     /// Builds the pipelines; CPU adapters get [`RolloutLayout::Thread`].
-    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let mut p = ROLLOUT.pipelines(&ctx.device, &["rollout", "rollout_per_thread"])?;
-        let thread = p.pop().expect("two pipelines");
-        let layout = RolloutLayout::for_adapter(&ctx.info);
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [workgroup, thread] = ROLLOUT.pipelines(&ctx.device, ["rollout", "rollout_per_thread"])?;
         Ok(Self {
-            workgroup: p.pop().expect("two pipelines"),
+            workgroup,
             thread,
             params: uniform(ctx, "rollout params", std::mem::size_of::<RolloutParams>()),
-            prepared: None,
-            layout,
+            layout: RolloutLayout::for_adapter(&ctx.info),
         })
     }
 
     /// Uploads a checked problem's keypoints (with their weights) and goal pixels for the
-    /// batches that follow, reusing the previous problem's buffers when they are large enough.
-    pub fn prepare(&mut self, ctx: &GpuContext, problem: &RolloutProblem<'_>) -> Result<(), GpuError> {
+    /// batches that follow, reusing `old`'s buffers when they are large enough.
+    pub(crate) fn prepare(
+        &self,
+        ctx: &GpuContext,
+        problem: &RolloutProblem<'_>,
+        old: Option<Prepared>,
+    ) -> Result<Prepared, GpuError> {
         use wgpu::BufferUsages as U;
         let c = &problem.cost;
         let k = c.points.len();
         ctx.check_binding("rollout keypoints", k as u64 * 16)?;
-        let old = self.prepared.take();
         ctx.scoped("preparing rollouts", || {
             let buffer = |old: Option<wgpu::Buffer>, label, contents: &[u8]| {
                 let b = match old {
@@ -98,7 +96,7 @@ impl RolloutKernel {
                 RolloutModel::Push { max_length, half_width } => (1, max_length, half_width),
             };
             let total: f32 = c.weights.iter().sum();
-            self.prepared = Some(Prepared {
+            Ok(Prepared {
                 points: buffer(old_points, "rollout keypoints", bytemuck::cast_slice(&points)),
                 targets: buffer(old_targets, "rollout targets", bytemuck::cast_slice(&targets)),
                 params: RolloutParams {
@@ -110,31 +108,29 @@ impl RolloutKernel {
                     row_groups: 0,
                     max_length,
                     half_width,
-                    gyration: crate::cpu::rollout::gyration(c.points, c.pivot),
-                    pad: [0; 3],
+                    gyration: gyration(c.points, c.pivot),
+                    _pad0: 0,
+                    _pad1: 0,
+                    _pad2: 0,
                     pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
                     camera: GpuCamera::new(c.camera, 0),
                 },
-            });
-            Ok(())
+            })
         })
     }
 
     /// Costs `samples` action sequences (checked by the caller) against the prepared problem;
     /// the batch's buffers come from `scratch`. A batch whose actions exceed one storage
     /// binding runs in chunks of samples, one dispatch each (normally there is one).
-    pub fn run(
+    pub(crate) fn run(
         &self,
         ctx: &GpuContext,
         scratch: &mut Scratch,
+        prepared: &Prepared,
         actions: &[f32],
         samples: usize,
     ) -> Result<(Vec<f32>, RolloutTimings), GpuError> {
         use wgpu::BufferUsages as U;
-        let prepared = self
-            .prepared
-            .as_ref()
-            .ok_or(GpuError::Unsupported { what: "rollouts", message: "no rollout problem prepared".into() })?;
         let per_sample = actions.len() / samples;
         ctx.check_binding("rollout actions", per_sample as u64 * 4)?;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
@@ -147,9 +143,7 @@ impl RolloutKernel {
                 let n = chunk.min(samples - first);
                 let (pipeline, groups) = match self.layout {
                     RolloutLayout::Workgroup => (&self.workgroup, n),
-                    RolloutLayout::Thread => {
-                        (&self.thread, n.div_ceil(ROLLOUT.workgroup_width("rollout_per_thread") as usize))
-                    }
+                    RolloutLayout::Thread => (&self.thread, n.div_ceil(self.thread.width as usize)),
                 };
                 let row_groups = groups.clamp(1, max_dim as usize);
                 let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };

@@ -3,73 +3,128 @@
 
 /// An entry point of a kernel.
 #[derive(Debug, Clone, Copy)]
-pub struct EntryPoint {
+pub(crate) struct EntryPoint {
     /// Its name.
-    pub name: &'static str,
+    pub(crate) name: &'static str,
     /// `@workgroup_size`.
-    pub workgroup_size: [u32; 3],
+    pub(crate) workgroup_size: [u32; 3],
 }
 
 /// A composed, validated kernel.
 #[derive(Debug, Clone, Copy)]
-pub struct Shader {
+pub(crate) struct Shader {
     /// File stem in `shaders/`.
-    pub name: &'static str,
-    /// `common.wgsl` followed by the kernel.
-    pub source: &'static str,
+    pub(crate) name: &'static str,
+    /// The kernel followed by `common.wgsl`.
+    pub(crate) source: &'static str,
     /// Its entry points.
-    pub entry_points: &'static [EntryPoint],
+    pub(crate) entry_points: &'static [EntryPoint],
 }
 
-/// Size and alignment of a struct as naga lays it out.
+/// One member of a struct as naga lays it out.
 #[derive(Debug, Clone, Copy)]
-pub struct StructLayout {
-    /// File stem.
-    pub shader: &'static str,
+#[cfg_attr(not(test), expect(dead_code, reason = "read by the host-mirror tests only"))]
+pub(crate) struct MemberLayout {
+    /// Its name.
+    pub(crate) name: &'static str,
+    /// Byte offset in the struct.
+    pub(crate) offset: u32,
+    /// Byte size of its type.
+    pub(crate) size: u32,
+}
+
+/// Size and members of a struct as naga lays it out.
+#[derive(Debug, Clone, Copy)]
+#[cfg_attr(not(test), expect(dead_code, reason = "read by the host-mirror tests only"))]
+pub(crate) struct StructLayout {
+    /// File stem (`common` for `common.wgsl`).
+    pub(crate) shader: &'static str,
     /// Struct name.
-    pub name: &'static str,
+    pub(crate) name: &'static str,
     /// Size in bytes.
-    pub size: u32,
-    /// Alignment in bytes.
-    pub align: u32,
+    pub(crate) size: u32,
+    /// Its members in order.
+    pub(crate) members: &'static [MemberLayout],
 }
 
 include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 
+/// A compute pipeline with the workgroup width of its entry point (every kernel here is
+/// one-dimensional in its workgroup).
+#[derive(Debug)]
+pub(crate) struct Pipeline {
+    /// The pipeline.
+    pub(crate) pipeline: wgpu::ComputePipeline,
+    /// `@workgroup_size` x of its entry point.
+    pub(crate) width: u32,
+}
+
+impl std::ops::Deref for Pipeline {
+    type Target = wgpu::ComputePipeline;
+    fn deref(&self) -> &wgpu::ComputePipeline {
+        &self.pipeline
+    }
+}
+
 impl Shader {
-    /// The workgroup width of an entry point (every kernel here is one-dimensional).
-    pub fn workgroup_width(&self, entry: &str) -> u32 {
-        self.entry_points.iter().find(|e| e.name == entry).map_or(64, |e| e.workgroup_size[0])
+    /// The entry point named `entry`, or an error naming the kernel and the entry points it has.
+    pub(crate) fn entry(&self, entry: &str) -> Result<EntryPoint, super::GpuError> {
+        self.entry_points.iter().find(|e| e.name == entry).copied().ok_or_else(|| super::GpuError::Shader {
+            shader: self.name,
+            message: format!(
+                "no entry point '{entry}' (it has {})",
+                self.entry_points.iter().map(|e| e.name).collect::<Vec<_>>().join(", ")
+            ),
+        })
     }
 
     /// Compiles the kernel and one pipeline per named entry point, inside a validation error
-    /// scope so that a driver's rejection comes back as [`super::GpuError::Shader`].
-    pub fn pipelines(
+    /// scope so that a driver's rejection comes back as [`super::GpuError::Shader`]; an entry
+    /// point the kernel lacks is the same error, before anything is compiled.
+    pub(crate) fn pipelines<const N: usize>(
         &self,
         device: &wgpu::Device,
-        entries: &[&str],
-    ) -> Result<Vec<wgpu::ComputePipeline>, super::GpuError> {
+        entries: [&str; N],
+    ) -> Result<[Pipeline; N], super::GpuError> {
+        let points = entries.map(|e| self.entry(e));
+        let points: Vec<EntryPoint> = points.into_iter().collect::<Result<_, _>>()?;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(self.name),
             source: wgpu::ShaderSource::Wgsl(self.source.into()),
         });
-        let pipelines = entries
+        let pipelines: Vec<Pipeline> = points
             .iter()
-            .map(|entry| {
-                device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(entry),
+            .map(|ep| Pipeline {
+                pipeline: device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(ep.name),
                     layout: None,
                     module: &module,
-                    entry_point: Some(entry),
+                    entry_point: Some(ep.name),
                     compilation_options: Default::default(),
                     cache: None,
-                })
+                }),
+                width: ep.workgroup_size[0],
             })
             .collect();
         match pollster::block_on(scope.pop()) {
             Some(e) => Err(super::GpuError::Shader { shader: self.name, message: e.to_string() }),
-            None => Ok(pipelines),
+            None => pipelines.try_into().map_err(|_| super::GpuError::Shader {
+                shader: self.name,
+                message: "the device returned fewer pipelines than entry points".into(),
+            }),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_entry_points_are_errors() {
+        assert_eq!(FUSE.entry("geometry").unwrap().workgroup_size[0], 64);
+        let e = FUSE.entry("no_such_entry").unwrap_err().to_string();
+        assert!(e.contains("no_such_entry") && e.contains("geometry"), "{e}");
     }
 }

@@ -3,21 +3,23 @@
 //! keypoints and one `adam_step` dispatch over all instances) and submitted once; the best
 //! motions, their terms and the loss history come back in one readback.
 
-use super::fuse::{entry, uniform, FeatureBinding, Scratch};
-use super::layout::{GpuMotion, GpuSpan, GpuTerm, TrackParams};
-use super::shaders::TRACK;
-use super::{GpuContext, GpuError};
-use crate::field::{FieldParams, Normalization, EPS};
-use crate::tracking::{KeypointTerm, Motion, TrackProblem, TrackSolution};
 use glam::Vec3;
+
+use super::common::{entry, uniform, GpuContext, Scratch};
+use super::fuse::FeatureBinding;
+use super::layout::{GpuMotion, GpuSpan, GpuTerm, TrackParams};
+use super::shaders::{Pipeline, TRACK};
+use crate::kernel::fuse::{FieldParams, Normalization, EPS};
+use crate::kernel::track::{KeypointTerm, Motion, TrackProblem, TrackSolution};
+use crate::kernel::GpuError;
 
 /// The tracking pipelines, their parameter buffer and the stand-in for the maps binding a run
 /// does not read.
 #[derive(Debug)]
-pub struct TrackKernel {
-    terms: wgpu::ComputePipeline,
-    adam: wgpu::ComputePipeline,
-    final_loss: wgpu::ComputePipeline,
+pub(crate) struct TrackKernel {
+    terms: Pipeline,
+    adam: Pipeline,
+    final_loss: Pipeline,
     params: wgpu::Buffer,
     unused_maps: wgpu::Buffer,
 }
@@ -28,12 +30,10 @@ fn vec4(v: Vec3) -> [f32; 4] {
 
 impl TrackKernel {
     /// Builds the pipelines.
-    pub fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let mut p = TRACK.pipelines(&ctx.device, &["keypoint_terms", "adam_step", "final_loss"])?;
-        let final_loss = p.pop().expect("three pipelines");
-        let adam = p.pop().expect("three pipelines");
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [terms, adam, final_loss] = TRACK.pipelines(&ctx.device, ["keypoint_terms", "adam_step", "final_loss"])?;
         Ok(Self {
-            terms: p.pop().expect("three pipelines"),
+            terms,
             adam,
             final_loss,
             params: uniform(ctx, "track params", std::mem::size_of::<TrackParams>()),
@@ -48,7 +48,7 @@ impl TrackKernel {
 
     /// Runs `problem` against the frame's maps; the per-problem buffers come from `scratch`
     /// and are reused from frame to frame.
-    pub fn run(
+    pub(crate) fn run(
         &self,
         ctx: &GpuContext,
         maps: FeatureBinding<'_>,
@@ -111,7 +111,7 @@ impl TrackKernel {
             let spans: Vec<GpuSpan> = problem
                 .spans
                 .iter()
-                .map(|s| GpuSpan { begin: s.begin, end: s.end, pad: [0; 2], pivot: vec4(s.pivot) })
+                .map(|s| GpuSpan { begin: s.begin, end: s.end, _pad0: 0, _pad1: 0, pivot: vec4(s.pivot) })
                 .collect();
             let spans = upload("track spans", bytemuck::cast_slice(&spans), U::STORAGE);
             let motions: Vec<GpuMotion> = problem
@@ -142,7 +142,7 @@ impl TrackKernel {
                     entry(11, &terms),
                 ],
             });
-            let reduce_group = |pipeline: &wgpu::ComputePipeline| {
+            let reduce_group = |pipeline: &Pipeline| {
                 ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("instance loss"),
                     layout: &pipeline.get_bind_group_layout(0),
@@ -158,7 +158,7 @@ impl TrackKernel {
             let adam_group = reduce_group(&self.adam);
             let final_group = reduce_group(&self.final_loss);
             let (gx, gy) = (row_groups as u32, k.div_ceil(row_groups) as u32);
-            let instance_groups = n.div_ceil(TRACK.workgroup_width("adam_step") as usize) as u32;
+            let instance_groups = n.div_ceil(self.adam.width as usize) as u32;
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());

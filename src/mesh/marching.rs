@@ -156,10 +156,20 @@ fn build_table() -> Table {
 
 /// Marching cubes over samples `values` at the points `origin + step·(i, j, k)` of a
 /// `shape = [nx, ny, nz]` lattice (x-major: `i·ny·nz + j·nz + k`). A sample is inside where its
-/// value is below 0. `None` samples (unseen) count as outside at distance `outside`.
-pub fn marching_cubes(values: &[Option<f32>], shape: [usize; 3], origin: Vec3, step: f32, outside: f32) -> Mesh {
+/// value is below 0. `None` samples (unseen) count as outside at distance `outside`. An error
+/// when `values` does not hold one sample per lattice point.
+pub fn marching_cubes(
+    values: &[Option<f32>],
+    shape: [usize; 3],
+    origin: Vec3,
+    step: f32,
+    outside: f32,
+) -> Result<Mesh, LatticeError> {
     let [nx, ny, nz] = shape;
-    assert_eq!(values.len(), nx * ny * nz, "one sample per lattice point");
+    let points = nx.checked_mul(ny).and_then(|n| n.checked_mul(nz));
+    if points != Some(values.len()) {
+        return Err(LatticeError { shape, samples: values.len() });
+    }
     let value = |i: usize, j: usize, k: usize| values[(i * ny + j) * nz + k].unwrap_or(outside);
     let cube_edges = edges();
     let table = table();
@@ -219,5 +229,15 @@ pub fn marching_cubes(values: &[Option<f32>], shape: [usize; 3], origin: Vec3, s
         }
     }
     mesh.normals = normals.into_iter().map(|n| n.normalize_or_zero()).collect();
-    mesh
+    Ok(mesh)
+}
+
+/// A lattice whose sample count is not its shape's.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("marching cubes over a {shape:?} lattice needs one sample per point, got {samples}")]
+pub struct LatticeError {
+    /// The lattice shape.
+    pub shape: [usize; 3],
+    /// Samples given.
+    pub samples: usize,
 }

@@ -5,53 +5,7 @@ use glam::{Vec2, Vec3};
 
 use super::Mesh;
 use crate::camera::Camera;
-
-/// An RGB8 image.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Image {
-    /// Width.
-    pub width: u32,
-    /// Height.
-    pub height: u32,
-    /// Row-major RGB.
-    pub rgb: Vec<u8>,
-}
-
-impl Image {
-    /// A uniform image.
-    pub fn filled(width: u32, height: u32, color: [u8; 3]) -> Self {
-        Self { width, height, rgb: color.repeat((width * height) as usize) }
-    }
-
-    /// Sets a pixel if it is inside.
-    pub fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as u32) < self.width && (y as u32) < self.height {
-            let i = (y as usize * self.width as usize + x as usize) * 3;
-            self.rgb[i..i + 3].copy_from_slice(&c);
-        }
-    }
-
-    /// A straight line.
-    pub fn line(&mut self, a: Vec2, b: Vec2, c: [u8; 3]) {
-        let n = (b - a).abs().max_element().ceil().max(1.0) as usize;
-        for s in 0..=n {
-            let p = a + (b - a) * (s as f32 / n as f32);
-            self.put(p.x.round() as i64, p.y.round() as i64, c);
-        }
-    }
-
-    /// A filled disc.
-    pub fn disc(&mut self, centre: Vec2, radius: f32, c: [u8; 3]) {
-        let r = radius.ceil() as i64;
-        for dy in -r..=r {
-            for dx in -r..=r {
-                if ((dx * dx + dy * dy) as f32) <= radius * radius {
-                    self.put(centre.x.round() as i64 + dx, centre.y.round() as i64 + dy, c);
-                }
-            }
-        }
-    }
-}
+use crate::output::Image;
 
 /// Renders `mesh` with per-vertex `colors` as seen by `camera`, over a dark background.
 pub fn render_mesh(mesh: &Mesh, colors: &[[u8; 3]], camera: &Camera) -> Image {

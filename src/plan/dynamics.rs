@@ -1,74 +1,16 @@
 //! Dynamics models for planning (SPEC §5): how an action moves the grasped or pushed object's
 //! keypoints. Both built-in models keep the object rigid and on the table, so a rollout's state
 //! is one planar pose per step ([`PlanarPose`]) applied to the keypoints at the start of the
-//! plan; the batched kernel (`shaders/rollout.wgsl`, CPU twin [`crate::cpu::rollout`]) knows
+//! plan; the batched kernel (`shaders/rollout.wgsl`, CPU twin `cpu::rollout`) knows
 //! them by [`RolloutModel`]. A new model implements [`Dynamics`]; one without a kernel model
-//! ([`Dynamics::model`] = `None`) is rolled out on the CPU through [`Dynamics::step`].
+//! ([`Dynamics::model`] = `None`) is rolled out on the CPU through [`Dynamics::step`]. The
+//! steps themselves are the kernel contract's (`kernel::rollout`), which both backends share.
 
-use glam::{Vec2, Vec3};
+use glam::Vec3;
 
+use crate::kernel::rollout::{gyration, pick_place_step, push_step, PushParams};
+pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
 use crate::scene::Workspace;
-
-/// A rigid planar motion of the object relative to where it is when the plan starts: rotation
-/// `yaw` about the vertical axis through the pivot (the keypoints' centroid), then translation
-/// `t` on the table plane.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct PlanarPose {
-    /// Translation on the table (x, y), metres.
-    pub t: Vec2,
-    /// Rotation about +z, radians.
-    pub yaw: f32,
-}
-
-impl PlanarPose {
-    /// Where this pose puts the start point `x`.
-    #[inline]
-    pub fn apply(&self, pivot: Vec3, x: Vec3) -> Vec3 {
-        self.mapping(pivot)(x)
-    }
-
-    /// [`Self::apply`] for many points: the rotation's sine and cosine computed once.
-    #[inline]
-    pub fn mapping(&self, pivot: Vec3) -> impl Fn(Vec3) -> Vec3 + Copy {
-        let (s, c) = self.yaw.sin_cos();
-        let t = self.t;
-        move |x: Vec3| {
-            let d = x - pivot;
-            Vec3::new(c * d.x - s * d.y + pivot.x + t.x, s * d.x + c * d.y + pivot.y + t.y, x.z)
-        }
-    }
-
-    /// The world transform (column-major 4×4) from the start pose to this one.
-    pub fn matrix(&self, pivot: Vec3) -> glam::Mat4 {
-        glam::Mat4::from_translation(pivot + self.t.extend(0.0))
-            * glam::Mat4::from_rotation_z(self.yaw)
-            * glam::Mat4::from_translation(-pivot)
-    }
-}
-
-/// The models `shaders/rollout.wgsl` implements.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum RolloutModel {
-    /// Action `[x, y, yaw]`: the object's target pose (see [`PickPlace`]).
-    PickPlace,
-    /// Action `[x_start, y_start, x_end, y_end]` (see [`Push`]).
-    Push {
-        /// Longest push, metres.
-        max_length: f32,
-        /// Half the pusher's width, metres.
-        half_width: f32,
-    },
-}
-
-impl RolloutModel {
-    /// Action dimensions.
-    pub fn action_dim(self) -> usize {
-        match self {
-            Self::PickPlace => 3,
-            Self::Push { .. } => 4,
-        }
-    }
-}
 
 /// A dynamics model `s_{t+1} = f(s_t, a_t)` over planar object poses.
 pub trait Dynamics: Send + Sync {
@@ -116,7 +58,7 @@ impl Dynamics for PickPlace {
         vec![pivot.x, pivot.y, 0.0]
     }
     fn step(&self, _points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
-        crate::cpu::rollout::pick_place_step(pivot, pose, action)
+        pick_place_step(pivot, pose, action)
     }
     fn model(&self) -> Option<RolloutModel> {
         Some(RolloutModel::PickPlace)
@@ -172,26 +114,11 @@ impl Dynamics for Push {
         vec![pivot.x, pivot.y, pivot.x, pivot.y]
     }
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
-        let gyration = crate::cpu::rollout::gyration(points, pivot);
         let params =
-            crate::cpu::rollout::PushParams { max_length: self.max_length, half_width: self.half_width, gyration };
-        crate::cpu::rollout::push_step(points, pivot, pose, action, params)
+            PushParams { max_length: self.max_length, half_width: self.half_width, gyration: gyration(points, pivot) };
+        push_step(points, pivot, pose, action, params)
     }
     fn model(&self) -> Option<RolloutModel> {
         Some(RolloutModel::Push { max_length: self.max_length, half_width: self.half_width })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn pose_matrix_matches_apply() {
-        let pose = PlanarPose { t: Vec2::new(0.1, -0.05), yaw: 0.7 };
-        let pivot = Vec3::new(0.02, 0.03, 0.01);
-        let x = Vec3::new(-0.04, 0.08, 0.05);
-        let m = pose.matrix(pivot);
-        assert!((m.transform_point3(x) - pose.apply(pivot, x)).length() < 1e-6);
     }
 }

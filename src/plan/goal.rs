@@ -11,113 +11,20 @@
 //! matching cost. A keypoint's goal pixel is its match in its instance's goal instance; its
 //! confidence is that cosine (clamped at 0), 0 when the instance got no goal instance.
 
-use std::collections::BTreeSet;
-
 use glam::{Vec2, Vec3};
 
 use super::{PlanError, PlanInstance};
 use crate::camera::Camera;
-use crate::cpu::common::nearest_index;
-use crate::field::Field;
-use crate::frame::AttributeMap;
+use crate::engine::Engine;
+use crate::kernel::common::{map_pixel, nearest_index};
+pub use crate::kernel::goal_match::{
+    GoalMatch, GoalMatchProblem, MatchSettings, MAX_RADIUS, NO_CELL, NO_GROUP, NO_MATCH_COSINE,
+};
 use crate::scene::Goal;
 
-/// A map cell in no group (background in the goal mask).
-pub const NO_GROUP: u32 = u32::MAX;
-/// No cell: the group is empty.
-pub const NO_CELL: u32 = u32::MAX;
-/// The cosine reported for an empty group (below any real cosine).
-pub const NO_MATCH_COSINE: f32 = -2.0;
-/// Largest soft-argmax radius: the kernel takes the (2r + 1)² window one cell per thread of 64.
-pub const MAX_RADIUS: u32 = 3;
 /// Fraction of an instance's keypoints on a goal instance's mask for it to count as already
 /// there.
 pub const ALREADY_THERE: f32 = 0.5;
-/// Instances beyond this are assigned greedily instead of exactly.
-pub const EXACT_ASSIGNMENT: usize = 8;
-
-/// Matching settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MatchSettings {
-    /// Soft-argmax window radius in map cells (0: the best cell's pixel).
-    pub radius: u32,
-    /// Soft-argmax temperature on the cosine.
-    pub temperature: f32,
-}
-
-impl Default for MatchSettings {
-    /// A 3 × 3 window at τ = 0.02: on the bundled goal (10 px cells) neighbours 0.05 below the
-    /// best weigh 8 %, enough to move the pixel within the cell, not to drift to a second peak.
-    fn default() -> Self {
-        Self { radius: 1, temperature: 0.02 }
-    }
-}
-
-/// One batched matching problem: `queries` (K × C) against the goal map's cells grouped by
-/// `cell_groups`.
-#[derive(Debug, Clone, Copy)]
-pub struct GoalMatchProblem<'a> {
-    /// Keypoint descriptors, K × `channels`.
-    pub queries: &'a [f32],
-    /// Channels.
-    pub channels: usize,
-    /// The goal descriptor map.
-    pub map: &'a AttributeMap,
-    /// The goal image's size (pixels of the result).
-    pub image: (u32, u32),
-    /// Per map cell: its group, or [`NO_GROUP`].
-    pub cell_groups: &'a [u32],
-    /// Groups.
-    pub groups: u32,
-    /// Settings.
-    pub settings: MatchSettings,
-}
-
-impl GoalMatchProblem<'_> {
-    pub(crate) fn check(&self) -> Result<(), crate::FieldError> {
-        let bad = |m: String| Err(crate::FieldError::BadParams(m));
-        let cells = self.map.width as usize * self.map.height as usize;
-        if self.channels == 0 || self.map.channels != self.channels {
-            return bad(format!(
-                "keypoint descriptors have {} channels, the goal descriptor map {}",
-                self.channels, self.map.channels
-            ));
-        }
-        if !self.queries.len().is_multiple_of(self.channels) || self.cell_groups.len() != cells {
-            return bad(format!(
-                "{} descriptor values for {} channels, {} cell groups for {cells} cells",
-                self.queries.len(),
-                self.channels,
-                self.cell_groups.len()
-            ));
-        }
-        if self.cell_groups.iter().any(|&g| g != NO_GROUP && g >= self.groups) || self.groups > 255 {
-            return bad(format!("cell groups must be below {} (at most 255) or NO_GROUP", self.groups));
-        }
-        let s = self.settings;
-        if s.radius > MAX_RADIUS || !(s.temperature > 0.0 && s.temperature.is_finite()) {
-            return bad(format!(
-                "soft-argmax radius {} (at most {MAX_RADIUS}) and temperature {} (> 0)",
-                s.radius, s.temperature
-            ));
-        }
-        if self.queries.iter().any(|v| !v.is_finite()) {
-            return bad("keypoint descriptors must be finite".into());
-        }
-        Ok(())
-    }
-}
-
-/// One keypoint's best match in one group.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GoalMatch {
-    /// Cosine similarity ([`NO_MATCH_COSINE`] for an empty group).
-    pub cosine: f32,
-    /// The best cell (row-major), [`NO_CELL`] for an empty group.
-    pub cell: u32,
-    /// The soft-argmax pixel in the goal image.
-    pub pixel: Vec2,
-}
 
 /// A goal instance: a mask instance of the goal, or the whole goal image.
 #[derive(Debug, Clone, PartialEq)]
@@ -153,7 +60,7 @@ impl GoalGroups {
         let mut cell_groups = Vec::with_capacity(map.width as usize * map.height as usize);
         for y in 0..map.height {
             for x in 0..map.width {
-                let px = crate::cpu::common::map_pixel(Vec2::new(x as f32, y as f32), image, (map.width, map.height));
+                let px = map_pixel(Vec2::new(x as f32, y as f32), image, (map.width, map.height));
                 let g = nearest_index(px, mask.width, mask.height)
                     .and_then(|i| mask.instances.iter().position(|m| m.id == mask.labels[i]))
                     .map_or(NO_GROUP, |g| g as u32);
@@ -185,7 +92,7 @@ pub struct Correspondences {
 /// Matches every instance's keypoints in the goal and assigns goal instances (module doc).
 /// `camera` is the reference camera the goal image is seen by.
 pub fn correspond(
-    field: &mut Field,
+    engine: &Engine,
     goal: &Goal,
     camera: &Camera,
     instances: &[PlanInstance],
@@ -208,7 +115,7 @@ pub fn correspond(
         groups: groups.instances.len() as u32,
         settings,
     };
-    let matches = field.goal_match(&problem)?;
+    let matches = engine.goal_match(&problem)?;
     let g_count = groups.instances.len();
     let mut offset = 0;
     let mut per_instance = Vec::new();
@@ -275,8 +182,8 @@ pub fn correspond(
 
 /// Joint assignment: instances already on a goal instance keep it (the one with the larger
 /// share when several are), the rest take free compatible goal instances, as many as can be
-/// assigned at the lowest total cost (exact up to [`EXACT_ASSIGNMENT`] instances, greedy
-/// beyond).
+/// assigned at the lowest total cost: an optimal assignment (Hungarian method) in
+/// O(n² (n + g)) for n free instances and g goal instances, whatever their counts.
 fn assign(
     n: usize,
     g_count: usize,
@@ -286,7 +193,7 @@ fn assign(
 ) -> (Vec<Option<usize>>, Vec<bool>) {
     let mut assignment = vec![None; n];
     let mut there = vec![false; n];
-    let mut taken = BTreeSet::new();
+    let mut taken = vec![false; g_count];
     let mut pins: Vec<(f32, usize, usize)> = Vec::new();
     for i in 0..n {
         for g in 0..g_count {
@@ -298,74 +205,98 @@ fn assign(
     }
     pins.sort_by(|a, b| b.0.total_cmp(&a.0));
     for (_, i, g) in pins {
-        if assignment[i].is_none() && !taken.contains(&g) {
+        if assignment[i].is_none() && !taken[g] {
             assignment[i] = Some(g);
             there[i] = true;
-            taken.insert(g);
+            taken[g] = true;
         }
     }
     let free: Vec<usize> = (0..n).filter(|&i| assignment[i].is_none()).collect();
-    if free.len() <= EXACT_ASSIGNMENT {
-        let mut best: (usize, f32, Vec<Option<usize>>) = (0, f32::INFINITY, vec![None; free.len()]);
-        let mut current = vec![None; free.len()];
-        #[allow(clippy::too_many_arguments, reason = "a local recursive search")]
-        fn search(
-            d: usize,
-            free: &[usize],
-            g_count: usize,
-            costs: &[Vec<f32>],
-            compatible: &dyn Fn(usize, usize) -> bool,
-            taken: &mut BTreeSet<usize>,
-            current: &mut Vec<Option<usize>>,
-            score: (usize, f32),
-            best: &mut (usize, f32, Vec<Option<usize>>),
-        ) {
-            if d == free.len() {
-                if score.0 > best.0 || (score.0 == best.0 && score.1 < best.1) {
-                    *best = (score.0, score.1, current.clone());
-                }
-                return;
-            }
-            let i = free[d];
-            for g in 0..g_count {
-                if compatible(i, g) && !taken.contains(&g) {
-                    taken.insert(g);
-                    current[d] = Some(g);
-                    search(
-                        d + 1,
-                        free,
-                        g_count,
-                        costs,
-                        compatible,
-                        taken,
-                        current,
-                        (score.0 + 1, score.1 + costs[i][g]),
-                        best,
-                    );
-                    taken.remove(&g);
-                }
-            }
-            current[d] = None;
-            search(d + 1, free, g_count, costs, compatible, taken, current, score, best);
+    let goals: Vec<usize> = (0..g_count).filter(|&g| !taken[g]).collect();
+    // Rows: free instances; columns: free goal instances, then one "unassigned" column per row.
+    // An unassigned row costs more than any total of real costs (each at most 1), so more
+    // assignments always win; an incompatible pair costs more still and is never chosen, as an
+    // unassigned column is always free.
+    let rows = free.len();
+    let unassigned = rows as f64 + 1.0;
+    let forbidden = 2.0 * unassigned;
+    let cost = |r: usize, c: usize| -> f64 {
+        match goals.get(c) {
+            Some(&g) if compatible(free[r], g) => costs[free[r]][g].clamp(0.0, 1.0) as f64,
+            Some(_) => forbidden,
+            None => unassigned,
         }
-        search(0, &free, g_count, costs, compatible, &mut taken, &mut current, (0, 0.0), &mut best);
-        for (d, &i) in free.iter().enumerate() {
-            assignment[i] = best.2[d];
-        }
-    } else {
-        let mut pairs: Vec<(f32, usize, usize)> = free
-            .iter()
-            .flat_map(|&i| (0..g_count).filter(move |&g| compatible(i, g)).map(move |g| (costs[i][g], i, g)))
-            .collect();
-        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-        for (_, i, g) in pairs {
-            if assignment[i].is_none() && !taken.contains(&g) {
-                assignment[i] = Some(g);
-                taken.insert(g);
+    };
+    for (r, c) in hungarian(rows, goals.len() + rows, cost).into_iter().enumerate() {
+        if let Some(&g) = goals.get(c) {
+            if compatible(free[r], g) {
+                assignment[free[r]] = Some(g);
             }
         }
     }
     (assignment, there)
+}
+
+/// A minimum-cost assignment of `rows` rows to distinct columns of `cols ≥ rows` (the
+/// Hungarian method with potentials, O(rows² · cols)): the column of each row.
+fn hungarian(rows: usize, cols: usize, cost: impl Fn(usize, usize) -> f64) -> Vec<usize> {
+    // 1-based potentials and matching, column 0 a sentinel.
+    let mut u = vec![0.0f64; rows + 1];
+    let mut v = vec![0.0f64; cols + 1];
+    let mut row_of = vec![0usize; cols + 1];
+    let mut way = vec![0usize; cols + 1];
+    for r in 1..=rows {
+        row_of[0] = r;
+        let mut c0 = 0usize;
+        let mut min = vec![f64::INFINITY; cols + 1];
+        let mut used = vec![false; cols + 1];
+        loop {
+            used[c0] = true;
+            let r0 = row_of[c0];
+            let (mut delta, mut c1) = (f64::INFINITY, 0usize);
+            for c in 1..=cols {
+                if used[c] {
+                    continue;
+                }
+                let reduced = cost(r0 - 1, c - 1) - u[r0] - v[c];
+                if reduced < min[c] {
+                    min[c] = reduced;
+                    way[c] = c0;
+                }
+                if min[c] < delta {
+                    delta = min[c];
+                    c1 = c;
+                }
+            }
+            for c in 0..=cols {
+                if used[c] {
+                    u[row_of[c]] += delta;
+                    v[c] -= delta;
+                } else {
+                    min[c] -= delta;
+                }
+            }
+            c0 = c1;
+            if row_of[c0] == 0 {
+                break;
+            }
+        }
+        loop {
+            let c1 = way[c0];
+            row_of[c0] = row_of[c1];
+            c0 = c1;
+            if c0 == 0 {
+                break;
+            }
+        }
+    }
+    let mut col_of = vec![0usize; rows];
+    for c in 1..=cols {
+        if row_of[c] > 0 {
+            col_of[row_of[c] - 1] = c - 1;
+        }
+    }
+    col_of
 }
 
 /// Keypoints of `points` that the camera sees inside its image.
@@ -397,5 +328,67 @@ mod tests {
         // A label with no goal instance stays unassigned.
         let (a, _) = assign(2, 2, &costs, &|i, _| i == 0, &|_, _| 0.0);
         assert_eq!(a, vec![Some(0), None]);
+    }
+
+    /// The best (count, then total cost) over every assignment, by exhaustive search.
+    fn brute(n: usize, g: usize, costs: &[Vec<f32>], ok: &dyn Fn(usize, usize) -> bool) -> (usize, f32) {
+        fn go(
+            i: usize,
+            n: usize,
+            g: usize,
+            c: &[Vec<f32>],
+            ok: &dyn Fn(usize, usize) -> bool,
+            used: &mut [bool],
+        ) -> (usize, f32) {
+            if i == n {
+                return (0, 0.0);
+            }
+            let mut best = go(i + 1, n, g, c, ok, used);
+            for j in 0..g {
+                if !used[j] && ok(i, j) {
+                    used[j] = true;
+                    let (k, s) = go(i + 1, n, g, c, ok, used);
+                    used[j] = false;
+                    let cand = (k + 1, s + c[i][j]);
+                    if cand.0 > best.0 || (cand.0 == best.0 && cand.1 < best.1) {
+                        best = cand;
+                    }
+                }
+            }
+            best
+        }
+        go(0, n, g, costs, ok, &mut vec![false; g])
+    }
+
+    #[test]
+    fn assignment_is_optimal_and_its_work_is_bounded_by_the_problem_not_a_count() {
+        let mut rng = crate::rng::Rng::new(5);
+        for _ in 0..200 {
+            let (n, g) = (1 + rng.below(5), 1 + rng.below(6));
+            let costs: Vec<Vec<f32>> = (0..n).map(|_| (0..g).map(|_| rng.f32()).collect()).collect();
+            let mask: Vec<Vec<bool>> = (0..n).map(|_| (0..g).map(|_| rng.f32() < 0.7).collect()).collect();
+            let ok = |i: usize, j: usize| mask[i][j];
+            let (a, _) = assign(n, g, &costs, &ok, &|_, _| 0.0);
+            let count = a.iter().flatten().count();
+            let total: f32 = a.iter().enumerate().filter_map(|(i, j)| j.map(|j| costs[i][j])).sum();
+            let mut seen = vec![false; g];
+            for (i, j) in a.iter().enumerate() {
+                if let Some(j) = *j {
+                    assert!(ok(i, j) && !seen[j], "{a:?}");
+                    seen[j] = true;
+                }
+            }
+            let (bk, bs) = brute(n, g, &costs, &ok);
+            assert_eq!(count, bk, "{costs:?} {mask:?} {a:?}");
+            assert!((total - bs).abs() < 1e-5, "{total} vs {bs}: {costs:?} {a:?}");
+        }
+        // Eight same-label objects against 30 goal masks: ~10¹¹ leaves for an exhaustive search,
+        // a few thousand steps here.
+        let costs: Vec<Vec<f32>> =
+            (0..8).map(|i| (0..30).map(|j| ((i * 7 + j * 3) % 11) as f32 / 11.0).collect()).collect();
+        let (a, _) = assign(8, 30, &costs, &|_, _| true, &|_, _| 0.0);
+        assert_eq!(a.iter().flatten().count(), 8);
+        let picked: Vec<f32> = a.iter().enumerate().map(|(i, j)| costs[i][j.unwrap()]).collect();
+        assert!(picked.iter().all(|&c| c == 0.0), "every object has a zero-cost goal of its own: {picked:?}");
     }
 }

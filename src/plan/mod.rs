@@ -7,164 +7,30 @@
 //! action sequences and keeps the one whose predicted keypoints, projected into the reference
 //! camera, land closest to their goal pixels (the task loss: confidence-weighted mean squared
 //! pixel distance). Rolling out and costing a whole batch of samples is one backend call
-//! ([`Field::rollout`]: `shaders/rollout.wgsl`, CPU twin [`crate::cpu::rollout`]).
+//! ([`Engine::prepare_rollouts`], then [`Rollouts::costs`]: `shaders/rollout.wgsl`, CPU twin
+//! `cpu::rollout`).
+
+//!
+//! **May import:** `engine` (goal matching and rollouts on the backend), `kernel` (the rollout
+//! and matching contracts, re-exported here), `scene` (goals, workspaces), `camera`, `rng`.
 
 pub mod dynamics;
 pub mod goal;
-pub mod job;
 pub mod mpc;
 
 use std::time::{Duration, Instant};
 
-use glam::{Mat4, Vec2, Vec3};
+use glam::{Mat4, Vec3};
 
 use crate::camera::Camera;
-use crate::field::{Field, FieldError};
+use crate::engine::{Engine, Rollouts};
+use crate::kernel::rollout::task_cost;
+pub use crate::kernel::rollout::{RolloutProblem, RolloutTimings, TaskCost};
+use crate::kernel::FieldError;
 use crate::scene::{Goal, Workspace};
-use dynamics::{Dynamics, PlanarPose, RolloutModel};
+use dynamics::{Dynamics, PlanarPose};
 use goal::{Correspondences, MatchSettings};
 use mpc::{Mpc, MpcSettings, MpcTimings};
-
-/// The data of the task cost: an object's keypoints at the start of the plan, their goal
-/// pixels and confidences, the reference camera and the rotation pivot.
-#[derive(Debug, Clone, Copy)]
-pub struct TaskCost<'a> {
-    /// Keypoints at the start.
-    pub points: &'a [Vec3],
-    /// Their goal pixels in the reference camera.
-    pub targets: &'a [Vec2],
-    /// Their confidences (weights), non-negative with a positive sum.
-    pub weights: &'a [f32],
-    /// The reference camera.
-    pub camera: &'a Camera,
-    /// The pivot of planar poses (the keypoints' centroid).
-    pub pivot: Vec3,
-}
-
-/// A batch of rollouts for the backend: the cost data, the model and the horizon.
-#[derive(Debug, Clone, Copy)]
-pub struct RolloutProblem<'a> {
-    /// The cost.
-    pub cost: TaskCost<'a>,
-    /// The dynamics.
-    pub model: RolloutModel,
-    /// Steps per sequence.
-    pub horizon: usize,
-}
-
-impl RolloutProblem<'_> {
-    /// Checks the problem (not yet a batch: [`Self::check_actions_for`]).
-    pub(crate) fn check(&self) -> Result<(), FieldError> {
-        let bad = |m: String| Err(FieldError::BadParams(m));
-        let c = &self.cost;
-        let k = c.points.len();
-        if k == 0 || c.targets.len() != k || c.weights.len() != k {
-            return bad(format!(
-                "{k} keypoints, {} targets and {} weights: a rollout needs keypoints and one target and weight each",
-                c.targets.len(),
-                c.weights.len()
-            ));
-        }
-        if let Some(i) = c.points.iter().position(|p| !p.is_finite()) {
-            return Err(FieldError::BadPoint { index: i, point: c.points[i] });
-        }
-        let total: f32 = c.weights.iter().sum();
-        if c.weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) || !(total > 0.0 && total.is_finite()) {
-            return bad("keypoint weights must be finite, non-negative and not all zero".into());
-        }
-        if c.targets.iter().any(|t| !t.is_finite()) || !c.pivot.is_finite() {
-            return bad("goal pixels and the pivot must be finite".into());
-        }
-        if let RolloutModel::Push { max_length, half_width } = self.model {
-            if !(max_length > 0.0 && max_length.is_finite() && half_width > 0.0 && half_width.is_finite()) {
-                return bad(format!("push length {max_length} and pusher half-width {half_width} must be positive"));
-            }
-        }
-        if self.horizon == 0 {
-            return bad("horizon 0: a rollout needs at least one step".into());
-        }
-        Ok(())
-    }
-
-    /// Checks a batch of actions for a model and horizon; the number of samples.
-    pub(crate) fn check_actions_for(model: RolloutModel, horizon: usize, actions: &[f32]) -> Result<usize, FieldError> {
-        let bad = |m: String| Err(FieldError::BadParams(m));
-        let per = horizon * model.action_dim();
-        if !actions.len().is_multiple_of(per) {
-            return bad(format!(
-                "{} action values for horizon {horizon} × {} per action",
-                actions.len(),
-                model.action_dim()
-            ));
-        }
-        if actions.iter().any(|a| !a.is_finite()) {
-            return bad("actions must be finite".into());
-        }
-        Ok(actions.len() / per)
-    }
-}
-
-/// A [`RolloutProblem`] a backend keeps between batches (the CPU backend's copy of it).
-#[derive(Debug, Clone)]
-pub struct RolloutData {
-    points: Vec<Vec3>,
-    targets: Vec<Vec2>,
-    weights: Vec<f32>,
-    camera: Camera,
-    pivot: Vec3,
-    model: RolloutModel,
-    horizon: usize,
-}
-
-impl RolloutData {
-    /// An owned copy of `problem`.
-    pub fn of(problem: &RolloutProblem<'_>) -> Self {
-        let c = &problem.cost;
-        Self {
-            points: c.points.to_vec(),
-            targets: c.targets.to_vec(),
-            weights: c.weights.to_vec(),
-            camera: *c.camera,
-            pivot: c.pivot,
-            model: problem.model,
-            horizon: problem.horizon,
-        }
-    }
-
-    /// The problem it holds.
-    pub fn problem(&self) -> RolloutProblem<'_> {
-        RolloutProblem {
-            cost: TaskCost {
-                points: &self.points,
-                targets: &self.targets,
-                weights: &self.weights,
-                camera: &self.camera,
-                pivot: self.pivot,
-            },
-            model: self.model,
-            horizon: self.horizon,
-        }
-    }
-}
-
-/// Where a batch's time went on the backend.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct RolloutTimings {
-    /// Writing the batch (and problem) to the device.
-    pub upload: Duration,
-    /// Rolling out and costing (the dispatch until its completion).
-    pub compute: Duration,
-    /// Reading the costs back.
-    pub readback: Duration,
-}
-
-impl std::ops::AddAssign for RolloutTimings {
-    fn add_assign(&mut self, o: Self) {
-        self.upload += o.upload;
-        self.compute += o.compute;
-        self.readback += o.readback;
-    }
-}
 
 /// An object the planner knows: its keypoints now and their reference descriptors.
 #[derive(Debug, Clone)]
@@ -191,9 +57,31 @@ pub enum PlanError {
     /// Bad optimiser settings.
     #[error("bad planner settings: {0}")]
     Settings(String),
-    /// The object index is out of range or it has no keypoints.
+    /// The object index is past the instances.
+    #[error("object index {index}, but there are {count} instances")]
+    ObjectIndex {
+        /// The index.
+        index: usize,
+        /// Instances.
+        count: usize,
+    },
+    /// The object has no keypoints.
+    #[error("object {id} has no keypoints")]
+    NoKeypoints {
+        /// The object's id.
+        id: usize,
+    },
+    /// Correspondences found for another set of instances.
+    #[error("correspondences for {found} instances, {instances} instances given")]
+    Correspondences {
+        /// Instances the correspondences cover.
+        found: usize,
+        /// Instances given.
+        instances: usize,
+    },
+    /// No instance is the object named (by id, or by a label only one instance has).
     #[error("{0}")]
-    BadObject(String),
+    NoSuchObject(#[from] ObjectError),
     /// An instance's descriptors are not as wide as the goal's.
     #[error("instance {instance} has {got}-channel descriptors, the goal descriptor map {goal}")]
     Widths {
@@ -292,24 +180,29 @@ pub type BatchCosts = Result<(Vec<f32>, RolloutTimings), PlanError>;
 /// kernel has its model (the problem is prepared on it once, each batch then uploads only its
 /// actions), else on the CPU through [`Dynamics::step`].
 pub fn evaluator<'a>(
-    field: &'a mut Field,
+    engine: &Engine,
     cost: &'a TaskCost<'a>,
     dynamics: &'a dyn Dynamics,
     horizon: usize,
 ) -> Result<impl FnMut(&[f32]) -> BatchCosts + 'a, PlanError> {
-    let model = dynamics.model();
-    if let Some(model) = model {
-        field.prepare_rollouts(&RolloutProblem { cost: *cost, model, horizon })?;
-    }
-    Ok(move |batch: &[f32]| match model {
-        Some(_) => Ok(field.rollout_prepared(batch)?),
+    let prepared: Option<Rollouts> = match dynamics.model() {
+        Some(model) => Some(engine.prepare_rollouts(&RolloutProblem { cost: *cost, model, horizon })?),
+        None => None,
+    };
+    Ok(move |batch: &[f32]| match &prepared {
+        Some(rollouts) => Ok(rollouts.costs(batch)?),
         None => {
             let t0 = Instant::now();
-            let a = dynamics.action_dim();
-            let costs = batch
-                .chunks_exact(horizon * a)
-                .map(|seq| crate::cpu::rollout::task_cost(cost, final_pose(dynamics, cost, seq)))
-                .collect();
+            let per = horizon * dynamics.action_dim();
+            if per == 0 || !batch.len().is_multiple_of(per) {
+                return Err(FieldError::from(crate::kernel::rollout::RolloutError::Actions {
+                    values: batch.len(),
+                    horizon,
+                    per_action: dynamics.action_dim(),
+                })
+                .into());
+            }
+            let costs = batch.chunks_exact(per).map(|seq| task_cost(cost, final_pose(dynamics, cost, seq))).collect();
             Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
         }
     })
@@ -326,7 +219,7 @@ pub fn final_pose(dynamics: &dyn Dynamics, cost: &TaskCost<'_>, actions: &[f32])
 /// reference camera (usually `goal.camera`); `workspace` bounds the actions.
 #[allow(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
 pub fn plan(
-    field: &mut Field,
+    engine: &Engine,
     goal: &Goal,
     camera: &Camera,
     instances: &[PlanInstance],
@@ -337,29 +230,73 @@ pub fn plan(
 ) -> Result<Plan, PlanError> {
     let start = Instant::now();
     check_object(instances, object)?;
-    let correspondences = goal::correspond(field, goal, camera, instances, settings.matching)?;
+    let correspondences = goal::correspond(engine, goal, camera, instances, settings.matching)?;
     let matching = start.elapsed();
-    let mut plan = plan_matched(field, correspondences, camera, instances, object, dynamics, workspace, settings)?;
+    let mut plan = plan_matched(engine, correspondences, camera, instances, object, dynamics, workspace, settings)?;
     plan.timings.matching = matching;
     plan.timings.total = start.elapsed();
     Ok(plan)
 }
 
 fn check_object(instances: &[PlanInstance], object: usize) -> Result<&PlanInstance, PlanError> {
-    let inst = instances.get(object).ok_or_else(|| {
-        PlanError::BadObject(format!("object index {object}, but there are {} instances", instances.len()))
-    })?;
+    let inst = instances.get(object).ok_or(PlanError::ObjectIndex { index: object, count: instances.len() })?;
     if inst.points.is_empty() {
-        return Err(PlanError::BadObject(format!("object {} has no keypoints", inst.id)));
+        return Err(PlanError::NoKeypoints { id: inst.id });
     }
     Ok(inst)
+}
+
+/// Why a name picks no single object.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ObjectError {
+    /// No instance has that id.
+    #[error("no instance {id}; the instances are: {listing}")]
+    NoId {
+        /// The id.
+        id: usize,
+        /// "id label" of each instance.
+        listing: String,
+    },
+    /// No instance has that label.
+    #[error("no instance labelled '{label}'; the instances are: {listing}")]
+    NoLabel {
+        /// The label.
+        label: String,
+        /// "id label" of each instance.
+        listing: String,
+    },
+    /// Several instances have that label.
+    #[error("{count} instances are labelled '{label}'; name one by id: {listing}")]
+    Ambiguous {
+        /// The label.
+        label: String,
+        /// How many have it.
+        count: usize,
+        /// "id label" of each instance.
+        listing: String,
+    },
+}
+
+/// The index of the instance `want` names: a consistent id, or a label only one instance has.
+pub fn find_object(instances: &[PlanInstance], want: &str) -> Result<usize, ObjectError> {
+    let listing = || instances.iter().map(|i| format!("{} {}", i.id, i.label)).collect::<Vec<_>>().join(", ");
+    if let Ok(id) = want.parse::<usize>() {
+        return instances.iter().position(|i| i.id == id).ok_or_else(|| ObjectError::NoId { id, listing: listing() });
+    }
+    let hits: Vec<usize> = (0..instances.len()).filter(|&i| instances[i].label == want).collect();
+    match hits.as_slice() {
+        [i] => Ok(*i),
+        [] => Err(ObjectError::NoLabel { label: want.to_string(), listing: listing() }),
+        _ => Err(ObjectError::Ambiguous { label: want.to_string(), count: hits.len(), listing: listing() }),
+    }
 }
 
 /// [`plan`] from goal correspondences already found for `instances` by [`goal::correspond`]
 /// (to plan several objects towards one goal without matching it again).
 #[allow(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
 pub fn plan_matched(
-    field: &mut Field,
+    engine: &Engine,
     correspondences: Correspondences,
     camera: &Camera,
     instances: &[PlanInstance],
@@ -371,11 +308,7 @@ pub fn plan_matched(
     let start = Instant::now();
     let inst = check_object(instances, object)?;
     if correspondences.pixels.len() != instances.len() {
-        return Err(PlanError::BadObject(format!(
-            "correspondences for {} instances, {} instances given",
-            correspondences.pixels.len(),
-            instances.len()
-        )));
+        return Err(PlanError::Correspondences { found: correspondences.pixels.len(), instances: instances.len() });
     }
     if correspondences.assignment[object].is_none() {
         let available: Vec<String> = correspondences
@@ -401,10 +334,10 @@ pub fn plan_matched(
     let (lower, upper) = dynamics.bounds(workspace, pivot);
     let mut mpc = Mpc::new(settings.mpc.clone(), lower, upper, dynamics.noise(), &dynamics.initial(pivot))?;
     let horizon = settings.mpc.horizon;
-    let result = mpc.optimize(evaluator(field, &cost, dynamics, horizon)?)?;
+    let result = mpc.optimize(evaluator(engine, &cost, dynamics, horizon)?)?;
     let pose = final_pose(dynamics, &cost, &result.actions);
     let predicted = inst.points.iter().map(|&p| pose.apply(pivot, p)).collect();
-    let initial_cost = crate::cpu::rollout::task_cost(&cost, PlanarPose::default());
+    let initial_cost = task_cost(&cost, PlanarPose::default());
     Ok(Plan {
         task: dynamics.name(),
         object,

@@ -12,6 +12,8 @@
 //! SCENE/camera_{i}/masks/{t}.png + {t}.json instance labels and their detections
 //! ```
 //! `SCENE/goal/` is read by [`Scene::goal`] ([`Goal`]); `truth.json` by [`truth::Truth`].
+//!
+//! **May import:** `camera`, `frame` (what it builds) and `kernel` (fusion parameters).
 
 pub mod npy;
 pub mod truth;
@@ -23,6 +25,7 @@ use serde::Deserialize;
 
 use crate::camera::{Camera, GeometryError, Intrinsics};
 use crate::frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
+use crate::kernel::fuse::{FieldParams, DEFAULT_MU};
 use npy::NpyArray;
 
 /// Why a scene could not be loaded; each variant names the file.
@@ -80,11 +83,13 @@ pub enum SceneError {
 }
 
 impl SceneError {
-    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+    /// An I/O error on `path`.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
         Self::Io { path: path.to_path_buf(), source }
     }
 
-    pub(crate) fn format(path: &Path, problem: impl Into<String>) -> Self {
+    /// A content error in `path`.
+    pub fn format(path: &Path, problem: impl Into<String>) -> Self {
         Self::Format { path: path.to_path_buf(), problem: problem.into() }
     }
 }
@@ -199,6 +204,31 @@ impl Scene {
     /// The `scene.json` settings (defaults when absent).
     pub fn config(&self) -> &SceneConfig {
         &self.config
+    }
+
+    /// Fusion parameters for this scene: the defaults with `scene.json`'s `mu` when it gives one
+    /// (the one rule every command, the demo and the bindings use).
+    pub fn field_params(&self) -> FieldParams {
+        FieldParams { mu: self.config.mu.unwrap_or(DEFAULT_MU), ..FieldParams::default() }
+    }
+
+    /// The scene's goal folder (`SCENE/goal`), or an error naming it when there is none.
+    pub fn require_goal(&self) -> Result<Goal, SceneError> {
+        self.goal()?.ok_or_else(|| {
+            SceneError::io(
+                &self.root.join("goal"),
+                std::io::Error::new(std::io::ErrorKind::NotFound, "the scene has no goal folder"),
+            )
+        })
+    }
+
+    /// The last frame, or an error when the scene has none.
+    pub fn last_frame(&self) -> Result<usize, SceneError> {
+        self.frames.last().copied().ok_or_else(|| SceneError::NoFrame {
+            path: self.root.clone(),
+            t: 0,
+            available: Vec::new(),
+        })
     }
 
     /// The workspace: `scene.json`'s, else [`DEFAULT_WORKSPACE`].
@@ -498,12 +528,6 @@ fn read_mask(png: &Path, json: &Path, depth_size: (u32, u32)) -> Result<Instance
         instances.push(MaskInstance { id: inst.id as u8, label: inst.label, confidence: inst.confidence });
     }
     let mask = InstanceMask { width, height, labels: img.into_raw(), instances };
-    crate::association::check_mask(0, &mask).map_err(|e| {
-        let text = e.to_string();
-        SceneError::format(
-            json,
-            text.strip_prefix("view 0: ").unwrap_or(&text).replace("the mask image", &format!("{}", png.display())),
-        )
-    })?;
+    mask.check().map_err(|e| SceneError::format(json, format!("{e} ({})", png.display())))?;
     Ok(mask)
 }

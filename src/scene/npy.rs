@@ -1,7 +1,6 @@
-//! A small reader and writer for NumPy `.npy` files (format versions 1–3, C order,
-//! little-endian): the dtypes the scene layout and the command line use.
+//! A small reader for NumPy `.npy` files (format versions 1–3, C order, little-endian): the
+//! dtypes the scene layout and the command line use. Writing is `output::npy`.
 
-use std::io::Write;
 use std::path::Path;
 
 use super::SceneError;
@@ -33,7 +32,8 @@ impl DType {
         })
     }
 
-    fn size(self) -> usize {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
         match self {
             Self::F16 => 2,
             Self::F32 => 4,
@@ -42,7 +42,8 @@ impl DType {
         }
     }
 
-    fn descr(self) -> &'static str {
+    /// The `descr` string of the header.
+    pub fn descr(self) -> &'static str {
         match self {
             Self::F16 => "<f2",
             Self::F32 => "<f4",
@@ -70,7 +71,7 @@ impl NpyArray {
         Self::parse(bytes).map_err(|problem| SceneError::format(path, problem))
     }
 
-    fn parse(mut bytes: Vec<u8>) -> Result<Self, String> {
+    pub(crate) fn parse(mut bytes: Vec<u8>) -> Result<Self, String> {
         if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
             return Err("not a .npy file (bad magic)".into());
         }
@@ -149,104 +150,5 @@ impl NpyArray {
             DType::F64 => self.bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
             _ => self.to_f32().into_iter().map(f64::from).collect(),
         }
-    }
-}
-
-/// Element types that can be written to `.npy`.
-pub trait NpyElement: Copy {
-    /// Its dtype.
-    const DTYPE: DType;
-    /// Appends its little-endian bytes.
-    fn put(self, out: &mut Vec<u8>);
-}
-
-impl NpyElement for f32 {
-    const DTYPE: DType = DType::F32;
-    fn put(self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_le_bytes());
-    }
-}
-
-impl NpyElement for u8 {
-    const DTYPE: DType = DType::U8;
-    fn put(self, out: &mut Vec<u8>) {
-        out.push(self);
-    }
-}
-
-impl NpyElement for bool {
-    const DTYPE: DType = DType::Bool;
-    fn put(self, out: &mut Vec<u8>) {
-        out.push(self as u8);
-    }
-}
-
-/// Encodes `data` with `shape` as a version 1 `.npy` file.
-pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Vec<u8> {
-    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match data");
-    let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
-    let shape_text = match dims.len() {
-        1 => format!("({},)", dims[0]),
-        _ => format!("({})", dims.join(", ")),
-    };
-    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", T::DTYPE.descr(), shape_text);
-    // Pad so that the data starts on a 64-byte boundary, the header ending in '\n'.
-    let total = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - total % 64) % 64));
-    header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + data.len() * T::DTYPE.size());
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for &v in data {
-        v.put(&mut out);
-    }
-    out
-}
-
-/// Writes `data` with `shape` to `path` (through a temporary file, so a failed write leaves no
-/// half-written file behind).
-pub fn write<T: NpyElement>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), SceneError> {
-    write_atomic(path, &encode(shape, data))
-}
-
-/// Writes bytes to `path` through a temporary sibling and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SceneError> {
-    let tmp = path.with_extension("partial");
-    let result = std::fs::File::create(&tmp)
-        .and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all()))
-        .and_then(|_| std::fs::rename(&tmp, path));
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        SceneError::io(path, e)
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn round_trip_f32() {
-        let data = [1.0f32, -2.5, 3.25, 0.0, 7.0, 8.0];
-        let arr = NpyArray::parse(encode(&[2, 3], &data)).unwrap();
-        assert_eq!(arr.shape, vec![2, 3]);
-        assert_eq!(arr.dtype, DType::F32);
-        assert_eq!(arr.to_f32(), data);
-        let one = NpyArray::parse(encode(&[3], &[1u8, 2, 3])).unwrap();
-        assert_eq!(one.shape, vec![3]);
-        assert_eq!(one.to_f32(), vec![1.0, 2.0, 3.0]);
-    }
-
-    #[test]
-    fn rejects_truncated_and_foreign() {
-        let mut bytes = encode(&[4], &[1.0f32, 2.0, 3.0, 4.0]);
-        bytes.truncate(bytes.len() - 4);
-        assert!(NpyArray::parse(bytes).unwrap_err().contains("needs 16"));
-        assert!(NpyArray::parse(b"PK\x03\x04 not npy".to_vec()).is_err());
-        let mut bytes = encode(&[1], &[1.0f32]);
-        let at = bytes.windows(3).position(|w| w == b"<f4").unwrap();
-        bytes[at + 1] = b'i';
-        assert!(NpyArray::parse(bytes).unwrap_err().contains("not supported"));
     }
 }

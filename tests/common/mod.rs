@@ -20,7 +20,7 @@ pub fn seed(test: &str) -> u64 {
 /// The GPU backend on whatever adapter exists. Fails the test when `D3F_REQUIRE_GPU=1` and none
 /// exists; otherwise returns None so the test skips its GPU half, saying why.
 pub fn gpu_backend() -> Option<GpuBackend> {
-    match GpuBackend::new(AdapterPreference::from_env_or_default()) {
+    match GpuBackend::new(AdapterPreference::from_env().expect("D3F_ADAPTER")) {
         Ok(b) => Some(b),
         Err(e) if std::env::var("D3F_REQUIRE_GPU").as_deref() == Ok("1") => {
             panic!("D3F_REQUIRE_GPU=1 but the GPU backend could not start: {e}")

@@ -5,16 +5,13 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use super::AppError;
 use crate::association;
-use crate::field::Field;
+use crate::field::{Engine, Field};
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams, Keypoints};
-use crate::mesh::render::Image;
-use crate::output::{instance_color, to_rgb8};
-use crate::scene::{Scene, SceneError};
+use crate::output::{self, instance_color, Image};
+use crate::scene::Scene;
 use crate::tracking::{InstanceStep, TrackParams, Tracker};
-
-/// Errors of a sequence run: any layer's.
-pub type SequenceError = Box<dyn std::error::Error + Send + Sync>;
 
 /// What to track.
 #[derive(Debug, Clone, PartialEq)]
@@ -68,57 +65,38 @@ pub fn parse_frames(s: &str) -> Result<(usize, usize), String> {
     }
 }
 
-/// Tracks `scene` on `field`.
-pub fn track(scene: &Scene, field: &mut Field, options: &SequenceOptions) -> Result<Sequence, SequenceError> {
+/// Tracks `scene` on `engine` (one field, the scene's fusion parameters), calling
+/// `progress(done, total)` after each frame.
+pub fn track(
+    scene: &Scene,
+    engine: &Engine,
+    options: &SequenceOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Sequence, AppError> {
     let (first, last) = options.frames;
     let available = scene.frames();
     let frames: Vec<usize> = available.iter().copied().filter(|&t| t >= first && t <= last).collect();
     if first > last || !available.contains(&first) || !available.contains(&last) {
-        return Err(format!(
-            "frames {first}..{last} are not in the scene {} (it has frames {:?})",
-            scene.root().display(),
-            available
-        )
-        .into());
+        return Err(AppError::Frames { scene: scene.root().to_path_buf(), first, last, available: available.to_vec() });
     }
     let t0 = Instant::now();
     let frame = scene.frame(first)?;
+    let missing = |problem| AppError::Missing { scene: scene.root().to_path_buf(), frame: first, problem };
     if frame.instance_channels().is_none() {
-        return Err(format!(
-            "frame {first} of {} has no instance masks to initialise keypoints from",
-            scene.root().display()
-        )
-        .into());
+        return Err(missing("has no instance masks to initialise keypoints from"));
     }
     let a = association::associate_in_scene(scene, &frame)?;
-    let frame = a.apply(&frame);
-    field.upload(&frame)?;
-    let mut chosen = Vec::new();
-    for want in &options.instances {
-        let hits: Vec<_> =
-            a.instances.iter().filter(|i| i.label == *want || want.parse::<u8>().ok() == Some(i.id)).collect();
-        if hits.is_empty() {
-            let known: Vec<String> = a.instances.iter().map(|i| format!("{} {}", i.id, i.label)).collect();
-            return Err(
-                format!("no instance '{want}' on frame {first}; the instances are: {}", known.join(", ")).into()
-            );
-        }
-        for h in hits {
-            if !chosen.iter().any(|c: &&association::AssociatedInstance| c.id == h.id) {
-                chosen.push(h);
-            }
-        }
-    }
-    if options.instances.is_empty() {
-        chosen = a.instances.iter().collect();
-    }
+    let frame = a.apply(&frame)?;
+    let mut field = Field::fuse(engine, &frame, scene.field_params())?;
+    let chosen = a.select(&options.instances)?;
     if chosen.is_empty() {
-        return Err(format!("frame {first} has no instances to track").into());
+        return Err(missing("has no instances to track"));
     }
     let ids: Vec<usize> = chosen.iter().map(|i| i.id as usize).collect();
-    let kps = initialize_instances(field, &frame, options.source, &ids, &options.keypoints)?;
+    let kps = initialize_instances(&field, &frame, options.source, &ids, &options.keypoints)?;
     let mut tracker = Tracker::new(&frame, kps.clone(), options.track)?;
-    let first_steps = tracker.evaluate(field)?;
+    let first_steps = tracker.evaluate(&field)?;
+    progress(1, frames.len());
     let init_time = t0.elapsed();
     let mut instances: Vec<TrackedInstance> = chosen
         .iter()
@@ -133,14 +111,16 @@ pub fn track(scene: &Scene, field: &mut Field, options: &SequenceOptions) -> Res
         })
         .collect();
     let mut frame_times = Vec::new();
-    for &t in &frames[1..] {
+    for (done, &t) in frames.iter().enumerate().skip(1) {
         let next = scene.frame(t)?;
         let start = Instant::now();
-        let steps = tracker.step(field, &next).map_err(|e| format!("frame {t}: {e}"))?;
+        let steps =
+            tracker.step(&mut field, &next).map_err(|e| AppError::AtFrame { frame: t, source: Box::new(e.into()) })?;
         frame_times.push(start.elapsed());
         for (inst, step) in instances.iter_mut().zip(steps) {
             inst.steps.push(step);
         }
+        progress(done + 1, frames.len());
     }
     Ok(Sequence { frames, instances, init_time, frame_times })
 }
@@ -149,8 +129,8 @@ pub fn track(scene: &Scene, field: &mut Field, options: &SequenceOptions) -> Res
 /// ...], "confidence": [[...], ...], "lost": [...]}], "frames": [...]}`) and, per frame and
 /// camera, `dir/frame_{t}_camera_{i}.png`: the colour image (grey without one) with each
 /// instance's keypoints as discs in its colour (hollow when lost). Returns the files.
-pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, SequenceError> {
-    std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))?;
+pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
+    output::create_dir(dir)?;
     let round = |v: f32| (v as f64 * 1e6).round() / 1e6;
     let instances: Vec<serde_json::Value> = seq
         .instances
@@ -167,17 +147,15 @@ pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, 
         .collect();
     let json = serde_json::json!({ "frames": seq.frames, "instances": instances });
     let path = dir.join("keypoints.json");
-    crate::scene::npy::write_atomic(&path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    output::write_json(&path, &json)?;
     let mut files = vec![path];
     for (f, &t) in seq.frames.iter().enumerate() {
         let frame = scene.frame(t)?;
         for (v, view) in frame.views().iter().enumerate() {
             let (w, h) = (view.camera.width(), view.camera.height());
             let mut image = match &view.color {
-                Some(c) if c.width == w && c.height == h => {
-                    Image { width: w, height: h, rgb: c.data.chunks_exact(3).flat_map(to_rgb8).collect() }
-                }
-                _ => Image::filled(w, h, [128, 128, 128]),
+                Some(c) => Image::from_unit_rgb(w, h, &c.data),
+                None => Image::filled(w, h, [128, 128, 128]),
             };
             for inst in &seq.instances {
                 let step = &inst.steps[f];
@@ -190,7 +168,7 @@ pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, 
                 }
             }
             let path = dir.join(format!("frame_{t}_camera_{v}.png"));
-            crate::mesh::write_png(&path, &image)?;
+            image.write_png(&path)?;
             files.push(path);
         }
     }

@@ -8,8 +8,9 @@ use std::time::{Duration, Instant};
 
 use glam::Vec3;
 
+use super::AppError;
 use crate::association;
-use crate::field::{BackendChoice, Field, FieldParams, Outputs, Projection, VoxelGrid};
+use crate::field::{BackendChoice, Engine, Field, Outputs, VoxelGrid};
 use crate::mesh::{self, ColorMode};
 use crate::output;
 use crate::scene::Scene;
@@ -129,26 +130,19 @@ impl std::fmt::Display for DemoReport {
     }
 }
 
-/// Errors of the demo: any layer's.
-pub type DemoError = Box<dyn std::error::Error + Send + Sync>;
-
 /// Runs the demo.
-pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
+pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let scene = Scene::open(&options.scene)?;
     let frame = scene.frame(options.frame)?;
     let load = t.elapsed();
     let workspace = scene.workspace();
-    let params = FieldParams { mu: scene.config().mu.unwrap_or(crate::field::DEFAULT_MU), ..Default::default() };
-    let mut field = Field::new(options.backend, params)?;
+    let engine = Engine::new(options.backend)?;
     // Consistent instance ids across views, so the instance field has one channel per object.
     let t = Instant::now();
-    let association = match frame.instance_channels() {
-        Some(_) => Some(association::associate_in_scene(&scene, &frame)?),
-        None => None,
-    };
+    let (association, frame) = association::consistent_frame(&scene, &frame)?;
     let association_time = t.elapsed();
-    let frame = association.as_ref().map_or(frame.clone(), |a| a.apply(&frame));
+    let mut field = Field::new(&engine, scene.field_params())?;
     let upload = field.upload(&frame)?.upload;
 
     let grid = VoxelGrid::new(workspace.min, workspace.max, options.step)?;
@@ -156,17 +150,17 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
     let t = Instant::now();
     let g = field.query_grid(&grid, want, |_, _| {})?;
     let grid_time = t.elapsed();
-    let (dist, valid) = (g.dist.as_ref().expect("asked"), g.valid.as_ref().expect("asked"));
+    let (dist, valid) = (g.dist.as_deref().unwrap_or_default(), g.valid.as_deref().unwrap_or_default());
     // A cell centre is on the surface when the zero level passes within half a cell of it.
     let threshold = 0.5 * options.step;
     let surface: Vec<usize> = (0..grid.len()).filter(|&i| valid[i] && dist[i].abs() < threshold).collect();
     let points: Vec<Vec3> = surface.iter().map(|&i| grid.point(i)).collect();
 
-    std::fs::create_dir_all(&options.out).map_err(|e| crate::scene::SceneError::io(&options.out, e))?;
+    output::create_dir(&options.out)?;
     let mut files = Vec::new();
-    let write = |files: &mut Vec<PathBuf>, name: &str, colors: Vec<[u8; 3]>| -> Result<(), DemoError> {
+    let write = |files: &mut Vec<PathBuf>, name: &str, colors: Vec<[u8; 3]>| -> Result<(), AppError> {
         let path = options.out.join(name);
-        output::write_ply(&path, &points, &colors)?;
+        output::ply::write_points(&path, &points, &colors)?;
         files.push(path);
         Ok(())
     };
@@ -182,30 +176,26 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
     }
     // The mesh from the same grid: no second evaluation.
     let t = Instant::now();
-    let mesh = mesh::from_grid(&grid, &g, field.params().mu);
+    let mesh = mesh::from_grid(&grid, &g, field.params().mu)?;
     let mesh_time = t.elapsed();
     let goal = scene.goal_camera()?;
-    let render = |files: &mut Vec<PathBuf>, name: &str, colors: &[[u8; 3]]| -> Result<(), DemoError> {
+    let render = |files: &mut Vec<PathBuf>, name: &str, colors: &[[u8; 3]]| -> Result<(), AppError> {
         let path = options.out.join(format!("{name}.ply"));
-        mesh::write_ply(&path, &mesh, colors)?;
+        mesh.write_ply(&path, colors)?;
         files.push(path);
         let cameras = frame.views().iter().map(|v| ("camera_0", v.camera)).take(1).chain(goal.map(|g| ("goal", g)));
         for (cam_name, cam) in cameras {
             let path = options.out.join(format!("{name}_{cam_name}.png"));
-            mesh::write_png(&path, &mesh::render::render_mesh(&mesh, colors, &cam))?;
+            mesh::render::render_mesh(&mesh, colors, &cam).write_png(&path)?;
             files.push(path);
         }
         Ok(())
     };
     if frame.has_color() {
-        render(&mut files, "mesh_rgb", &mesh::vertex_colors(&mut field, &mesh.positions, ColorMode::Rgb, None)?)?;
+        render(&mut files, "mesh_rgb", &mesh::vertex_colors(&field, &mesh.positions, ColorMode::Rgb, None)?)?;
     }
     if association.is_some() {
-        render(
-            &mut files,
-            "mesh_instance",
-            &mesh::vertex_colors(&mut field, &mesh.positions, ColorMode::Instance, None)?,
-        )?;
+        render(&mut files, "mesh_instance", &mesh::vertex_colors(&field, &mesh.positions, ColorMode::Instance, None)?)?;
     }
     let mut surface_time = Duration::ZERO;
     let mut feature_channels = 0;
@@ -213,20 +203,21 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
         feature_channels = c;
         // Fuse the descriptors projected to 3 PCA components (exact by linearity), then min-max
         // normalise each component, over the surface points and over the mesh vertices.
-        let pca = Projection::pca(&frame, 3)?;
+        let pca = mesh::pca_projection(&frame, None)?;
         field.upload_projected(&frame, Some(&pca))?;
         let t = Instant::now();
-        let f = field.query(&points, Outputs { features: true, ..Default::default() })?;
+        let f = field.query(&points, Outputs::FEATURES)?;
         surface_time = t.elapsed();
-        write(&mut files, "surface_pca.ply", pca_colors(&f.features.expect("asked"), 3))?;
-        let v = field.query(&mesh.positions, Outputs { features: true, ..Default::default() })?;
-        render(&mut files, "mesh_pca", &pca_colors(&v.features.expect("asked"), 3))?;
+        write(&mut files, "surface_pca.ply", output::pca_colors(&f.features.unwrap_or_default(), 3))?;
+        let v = field.query(&mesh.positions, Outputs::FEATURES)?;
+        render(&mut files, "mesh_pca", &output::pca_colors(&v.features.unwrap_or_default(), 3))?;
     }
+    drop(field);
     let (tracking, planning) =
         if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
-            let (lines, seq) = track_sequence(&scene, &mut field, &options.out.join("tracking"), &mut files)?;
+            let (lines, seq) = track_sequence(&scene, &engine, &options.out.join("tracking"), &mut files)?;
             let planning = match scene.goal()? {
-                Some(goal) => plan_goal(&scene, &mut field, &seq, goal, &options.out.join("plan"), &mut files)?,
+                Some(goal) => plan_goal(&scene, &engine, &seq, goal, &options.out.join("plan"), &mut files)?,
                 None => Vec::new(),
             };
             (lines, planning)
@@ -236,8 +227,8 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
     Ok(DemoReport {
         tracking,
         planning,
-        backend: field.describe(),
-        note: field.note().map(str::to_string),
+        backend: engine.describe().to_string(),
+        note: engine.note().map(str::to_string),
         views: frame.views().len(),
         feature_channels,
         grid: grid.shape(),
@@ -261,20 +252,20 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, DemoError> {
 /// error (true pose change applied to the first frame's keypoints).
 fn track_sequence(
     scene: &Scene,
-    field: &mut Field,
+    engine: &Engine,
     dir: &Path,
     files: &mut Vec<PathBuf>,
-) -> Result<(Vec<String>, crate::sequence::Sequence), DemoError> {
+) -> Result<(Vec<String>, super::sequence::Sequence), AppError> {
     let all = scene.frames();
-    let options = crate::sequence::SequenceOptions {
+    let options = super::sequence::SequenceOptions {
         frames: (all[0], all[all.len() - 1]),
         instances: Vec::new(),
         keypoints: crate::keypoints::KeypointParams::default(),
         source: crate::keypoints::CandidateSource::Cloud,
         track: crate::tracking::TrackParams::default(),
     };
-    let seq = crate::sequence::track(scene, field, &options)?;
-    files.extend(crate::sequence::write(scene, &seq, dir)?);
+    let seq = super::sequence::track(scene, engine, &options, |_, _| {})?;
+    files.extend(super::sequence::write(scene, &seq, dir)?);
     let truth = crate::scene::truth::Truth::load(scene.root())?;
     let mut lines = vec![format!(
         "{} instances × {} keypoints, initialised in {:.1} ms; per frame {:?} ms",
@@ -318,13 +309,14 @@ fn track_sequence(
 /// object from its goal pose (objects the goal does not move should stay where they are).
 fn plan_goal(
     scene: &Scene,
-    field: &mut Field,
-    seq: &crate::sequence::Sequence,
+    engine: &Engine,
+    seq: &super::sequence::Sequence,
     goal: crate::scene::Goal,
     dir: &Path,
     files: &mut Vec<PathBuf>,
-) -> Result<Vec<String>, DemoError> {
-    use crate::plan::{self, dynamics::PickPlace, job::ScenePlan, PlanInstance};
+) -> Result<Vec<String>, AppError> {
+    use super::scene_plan::ScenePlan;
+    use crate::plan::{self, dynamics::PickPlace, PlanInstance};
     let last = seq.frames.len() - 1;
     let t = seq.frames[last];
     let instances: Vec<PlanInstance> = seq
@@ -342,18 +334,18 @@ fn plan_goal(
     let settings = plan::PlanSettings::default();
     let camera = goal.camera;
     // One goal matching for every instance's plan.
-    let correspondences = plan::goal::correspond(field, &goal, &camera, &instances, settings.matching)?;
+    let correspondences = plan::goal::correspond(engine, &goal, &camera, &instances, settings.matching)?;
     let mut lines = Vec::new();
     for (o, inst) in instances.iter().enumerate() {
         let corr = correspondences.clone();
-        let p = match plan::plan_matched(field, corr, &camera, &instances, o, &PickPlace, &scene.workspace(), &settings)
-        {
-            Ok(p) => p,
-            Err(e) => {
-                lines.push(format!("{} {}: no plan: {e}", inst.id, inst.label));
-                continue;
-            }
-        };
+        let p =
+            match plan::plan_matched(engine, corr, &camera, &instances, o, &PickPlace, &scene.workspace(), &settings) {
+                Ok(p) => p,
+                Err(e) => {
+                    lines.push(format!("{} {}: no plan: {e}", inst.id, inst.label));
+                    continue;
+                }
+            };
         let mut line = format!(
             "{} {} (pick-place, frame {t}): task loss {:.1} → {:.1} px², moves {:.1} mm, turns {:.1}°, {:.1} ms",
             inst.id,
@@ -379,35 +371,7 @@ fn plan_goal(
         }
         lines.push(line);
         let result = ScenePlan { frame: t, goal: goal.clone(), camera, instances: instances.clone(), plan: p };
-        files.extend(plan::job::write(&result, &dir.join(format!("instance_{}", inst.id)))?);
+        files.extend(super::scene_plan::write(&result, &dir.join(format!("instance_{}", inst.id)))?);
     }
     Ok(lines)
-}
-
-/// Min-max normalises each of the first three components over all rows into RGB bytes.
-pub fn pca_colors(values: &[f32], channels: usize) -> Vec<[u8; 3]> {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for row in values.chunks_exact(channels) {
-        for k in 0..3.min(channels) {
-            lo[k] = lo[k].min(row[k]);
-            hi[k] = hi[k].max(row[k]);
-        }
-    }
-    values
-        .chunks_exact(channels)
-        .map(|row| {
-            [0, 1, 2].map(|k| {
-                if k >= channels || hi[k] <= lo[k] {
-                    return 128;
-                }
-                ((row[k] - lo[k]) / (hi[k] - lo[k]) * 255.0).round() as u8
-            })
-        })
-        .collect()
-}
-
-/// The default scene path relative to the current folder, for messages.
-pub fn default_scene() -> &'static Path {
-    Path::new("data/tabletop")
 }

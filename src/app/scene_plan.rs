@@ -6,18 +6,15 @@ use std::path::{Path, PathBuf};
 
 use glam::Vec3;
 
-use super::dynamics::{Dynamics, PickPlace, Push};
-use super::{Plan, PlanInstance, PlanSettings};
+use super::AppError;
 use crate::association;
 use crate::camera::Camera;
-use crate::field::Field;
+use crate::field::{Engine, Field};
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams};
-use crate::mesh::render::Image;
-use crate::output::{instance_color, to_rgb8};
-use crate::scene::{Goal, Scene, SceneError};
-
-/// Errors of a planning job (each names its file or input).
-pub type JobError = Box<dyn std::error::Error + Send + Sync>;
+use crate::output::{self, instance_color, Image};
+use crate::plan::dynamics::{Dynamics, PickPlace, Push};
+use crate::plan::{self, Plan, PlanInstance, PlanSettings};
+use crate::scene::{Goal, Scene};
 
 /// The built-in tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -85,33 +82,13 @@ pub struct ScenePlan {
     pub plan: Plan,
 }
 
-/// Picks the instance `want` names (an id, or a label only one instance has).
-pub fn find_object(instances: &[PlanInstance], want: &str) -> Result<usize, JobError> {
-    let listing = || instances.iter().map(|i| format!("{} {}", i.id, i.label)).collect::<Vec<_>>().join(", ");
-    if let Ok(id) = want.parse::<usize>() {
-        return instances
-            .iter()
-            .position(|i| i.id == id)
-            .ok_or_else(|| format!("no instance {id}; the instances are: {}", listing()).into());
-    }
-    let hits: Vec<usize> = (0..instances.len()).filter(|&i| instances[i].label == want).collect();
-    match hits.as_slice() {
-        [i] => Ok(*i),
-        [] => Err(format!("no instance labelled '{want}'; the instances are: {}", listing()).into()),
-        _ => Err(format!("{} instances are labelled '{want}'; name one by id: {}", hits.len(), listing()).into()),
-    }
-}
+pub use crate::plan::find_object;
 
 /// Loads the goal and the reference camera of a job.
-pub fn goal_and_camera(scene: &Scene, job: &PlanJob) -> Result<(Goal, Camera), JobError> {
+pub fn goal_and_camera(scene: &Scene, job: &PlanJob) -> Result<(Goal, Camera), AppError> {
     let goal = match &job.goal {
         Some(dir) => Goal::open(dir)?,
-        None => scene.goal()?.ok_or_else(|| {
-            SceneError::io(
-                &scene.root().join("goal"),
-                std::io::Error::new(std::io::ErrorKind::NotFound, "the scene has no goal folder; pass --goal"),
-            )
-        })?,
+        None => scene.require_goal()?,
     };
     let camera = match &job.reference {
         Some(dir) => crate::scene::read_reference_camera(dir, (goal.camera.width(), goal.camera.height()))?,
@@ -120,27 +97,27 @@ pub fn goal_and_camera(scene: &Scene, job: &PlanJob) -> Result<(Goal, Camera), J
     Ok((goal, camera))
 }
 
-/// The instances of frame `t` with keypoints initialised on `field` (association, observed
-/// cloud candidates, farthest point sampling; SPEC §3–4).
+/// The instances of frame `t` with keypoints initialised on a field of `engine` (association,
+/// observed cloud candidates, farthest point sampling; SPEC §3–4).
 pub fn instances_at(
     scene: &Scene,
-    field: &mut Field,
+    engine: &Engine,
     t: usize,
     keypoints: &KeypointParams,
-) -> Result<Vec<PlanInstance>, JobError> {
+) -> Result<Vec<PlanInstance>, AppError> {
     let frame = scene.frame(t)?;
     if frame.instance_channels().is_none() || frame.feature_channels().is_none() {
-        return Err(format!(
-            "frame {t} of {} needs instance masks and descriptor maps to plan",
-            scene.root().display()
-        )
-        .into());
+        return Err(AppError::Missing {
+            scene: scene.root().to_path_buf(),
+            frame: t,
+            problem: "needs instance masks and descriptor maps to plan",
+        });
     }
     let a = association::associate_in_scene(scene, &frame)?;
-    let frame = a.apply(&frame);
-    field.upload(&frame)?;
+    let frame = a.apply(&frame)?;
+    let field = Field::fuse(engine, &frame, scene.field_params())?;
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
-    let kps = initialize_instances(field, &frame, CandidateSource::Cloud, &ids, keypoints)?;
+    let kps = initialize_instances(&field, &frame, CandidateSource::Cloud, &ids, keypoints)?;
     Ok(a.instances
         .iter()
         .zip(kps)
@@ -154,26 +131,39 @@ pub fn instances_at(
         .collect())
 }
 
-/// Runs a job on a scene.
-pub fn run(scene: &Scene, field: &mut Field, job: &PlanJob) -> Result<ScenePlan, JobError> {
+/// The stages [`run`] reports progress through: the goal, the instances and their keypoints,
+/// the object, the plan.
+pub const STAGES: usize = 4;
+
+/// Runs a job on a scene, calling `progress(stages done)` after each of the [`STAGES`].
+pub fn run(
+    scene: &Scene,
+    engine: &Engine,
+    job: &PlanJob,
+    mut progress: impl FnMut(usize),
+) -> Result<ScenePlan, AppError> {
     let t = match job.frame {
         Some(t) => t,
-        None => *scene.frames().last().ok_or_else(|| format!("{} has no frames", scene.root().display()))?,
+        None => scene.last_frame()?,
     };
     let (goal, camera) = goal_and_camera(scene, job)?;
-    let instances = instances_at(scene, field, t, &job.keypoints)?;
-    let object = find_object(&instances, &job.object)?;
+    progress(1);
+    let instances = instances_at(scene, engine, t, &job.keypoints)?;
+    progress(2);
+    let object = find_object(&instances, &job.object).map_err(plan::PlanError::from)?;
+    progress(3);
     let dynamics = job.task.dynamics();
     let plan =
-        super::plan(field, &goal, &camera, &instances, object, dynamics.as_ref(), &scene.workspace(), &job.settings)?;
+        plan::plan(engine, &goal, &camera, &instances, object, dynamics.as_ref(), &scene.workspace(), &job.settings)?;
+    progress(STAGES);
     Ok(ScenePlan { frame: t, goal, camera, instances, plan })
 }
 
 /// Writes `dir/plan.json` and `dir/plan.png` (the goal image with the object's goal
 /// correspondences as discs, brighter the more confident, and its predicted keypoints as
 /// crosses in its colour). Returns the files.
-pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, JobError> {
-    std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))?;
+pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
+    output::create_dir(dir)?;
     let plan = &result.plan;
     let inst = &result.instances[plan.object];
     let round = |v: f32| (v as f64 * 1e6).round() / 1e6;
@@ -213,8 +203,8 @@ pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, JobError> {
     let image = plan_image(result);
     let json_path = dir.join("plan.json");
     let png_path = dir.join("plan.png");
-    crate::scene::npy::write_atomic(&json_path, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    crate::mesh::write_png(&png_path, &image)?;
+    output::write_json(&json_path, &json)?;
+    image.write_png(&png_path)?;
     Ok(vec![json_path, png_path])
 }
 
@@ -222,11 +212,7 @@ pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, JobError> {
 pub fn plan_image(result: &ScenePlan) -> Image {
     let goal = &result.goal;
     let (w, h) = (goal.camera.width(), goal.camera.height());
-    let mut image = if goal.color.width == w && goal.color.height == h {
-        Image { width: w, height: h, rgb: goal.color.data.chunks_exact(3).flat_map(to_rgb8).collect() }
-    } else {
-        Image::filled(w, h, [128, 128, 128])
-    };
+    let mut image = Image::from_unit_rgb(w, h, &goal.color.data);
     let plan = &result.plan;
     let corr = &plan.correspondences;
     for (p, &c) in corr.pixels[plan.object].iter().zip(&corr.confidence[plan.object]) {
@@ -239,9 +225,7 @@ pub fn plan_image(result: &ScenePlan) -> Image {
     let color = instance_color(result.instances[plan.object].id);
     for x in &plan.predicted {
         if let Some((uv, _)) = result.camera.project(*x) {
-            for d in [glam::Vec2::new(3.0, 3.0), glam::Vec2::new(3.0, -3.0)] {
-                image.line(uv - d, uv + d, color);
-            }
+            image.cross(uv, 3.0, color);
         }
     }
     image

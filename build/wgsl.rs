@@ -1,0 +1,122 @@
+//! Checking WGSL kernels with naga, shared by `build.rs` (which fails the build on an error) and
+//! `tests/shader_build.rs` (which checks that the diagnostics point at the right file and line).
+//!
+//! A kernel is composed as the kernel's own text followed by `shaders/common.wgsl` (WGSL
+//! module-scope declarations may come in any order), so a diagnostic inside the kernel carries
+//! the kernel file's own line numbers. `common.wgsl` is checked on its own first, so an error in
+//! it is reported against it, not against whichever kernel is compiled; an error that only the
+//! composition shows (a name defined in both) is reported in the file its span falls in.
+
+#![allow(
+    unreachable_pub,
+    dead_code,
+    reason = "included by build.rs and by tests/shader_build.rs, each of which uses part of it"
+)]
+
+use naga::valid::{Capabilities, ValidationFlags, Validator};
+
+/// Validation capabilities every kernel may use: `unpack2x16float` needs
+/// `SHADER_FLOAT16_IN_FLOAT32`; the GPU backend checks the adapter has it (wgpu's downlevel flag
+/// `SHADER_F16_IN_F32`) before using the float16 path.
+pub fn capabilities() -> Capabilities {
+    Capabilities::SHADER_FLOAT16_IN_FLOAT32
+}
+
+/// The composed source of a kernel: its own text, then `common`.
+pub fn compose(kernel: &str, common: &str) -> String {
+    format!("{kernel}\n{common}")
+}
+
+/// A diagnostic for an error at byte `offset` of `composed` (the kernel's text, a newline, then
+/// common's): rendered by `emit` against the file the offset falls in, with that file's own line
+/// numbers.
+fn blame(
+    composed: &str,
+    kernel: (&str, &str),
+    common_path: &str,
+    offset: Option<usize>,
+    emit: impl Fn(&str, &str) -> String,
+) -> String {
+    let (kernel_path, kernel_text) = kernel;
+    match offset {
+        Some(at) if at > kernel_text.len() => {
+            // The same bytes with the kernel's part blanked to spaces (no newlines): offsets stay
+            // valid and line numbers become common.wgsl's own.
+            let blanked = format!("{}{}", " ".repeat(kernel_text.len() + 1), &composed[kernel_text.len() + 1..]);
+            format!("in {common_path} as composed into {kernel_path}:\n{}", emit(&blanked, common_path))
+        }
+        _ => emit(composed, kernel_path),
+    }
+}
+
+/// Parses and validates `source` (a whole module) labelled `path`.
+fn check_module(source: &str, path: &str) -> Result<naga::Module, String> {
+    let module = naga::front::wgsl::parse_str(source).map_err(|e| e.emit_to_string_with_path(source, path))?;
+    Validator::new(ValidationFlags::all(), capabilities())
+        .validate(&module)
+        .map_err(|e| e.emit_to_string_with_path(source, path))?;
+    Ok(module)
+}
+
+/// Checks `common.wgsl` on its own.
+pub fn check_common(path: &str, common: &str) -> Result<naga::Module, String> {
+    check_module(common, path)
+}
+
+/// Checks a kernel composed with `common`; the composed source and its module, or a
+/// diagnostic that names the file and line the error is in.
+pub fn check_kernel(
+    kernel_path: &str,
+    kernel: &str,
+    common_path: &str,
+    common: &str,
+) -> Result<(String, naga::Module), String> {
+    check_common(common_path, common)?;
+    let source = compose(kernel, common);
+    let module = match naga::front::wgsl::parse_str(&source) {
+        Ok(m) => m,
+        Err(e) => {
+            let at = e.location(&source).map(|l| l.offset as usize);
+            return Err(blame(&source, (kernel_path, kernel), common_path, at, |s, p| {
+                e.emit_to_string_with_path(s, p)
+            }));
+        }
+    };
+    if let Err(e) = Validator::new(ValidationFlags::all(), capabilities()).validate(&module) {
+        let at = e.location(&source).map(|l| l.offset as usize);
+        return Err(blame(&source, (kernel_path, kernel), common_path, at, |s, p| e.emit_to_string_with_path(s, p)));
+    }
+    Ok((source, module))
+}
+
+/// One member of a struct as naga lays it out.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MemberLayout {
+    /// Its name.
+    pub name: String,
+    /// Byte offset.
+    pub offset: u32,
+    /// Byte size of its type.
+    pub size: u32,
+}
+
+/// Every named struct of a module: name, size and members.
+pub fn struct_layouts(module: &naga::Module) -> Result<Vec<(String, u32, Vec<MemberLayout>)>, String> {
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).map_err(|e| format!("layout: {e}"))?;
+    let mut out = Vec::new();
+    for (handle, ty) in module.types.iter() {
+        if let (Some(name), naga::TypeInner::Struct { members, .. }) = (&ty.name, &ty.inner) {
+            let members = members
+                .iter()
+                .map(|m| MemberLayout {
+                    name: m.name.clone().unwrap_or_default(),
+                    offset: m.offset,
+                    size: layouter[m.ty].size,
+                })
+                .collect();
+            out.push((name.clone(), layouter[handle].size, members));
+        }
+    }
+    Ok(out)
+}

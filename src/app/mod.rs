@@ -1,0 +1,82 @@
+//! Applications: the end-to-end runs on a scene folder that the command line, the demo and the
+//! Python package share: [`demo`] (the main job), [`sequence`] (tracking a scene's frames,
+//! `d3fields track`), [`scene_plan`] (planning from a scene and its goal, `d3fields plan`).
+//! They compose library calls and write files; logic a library user would need lives below.
+//!
+//! **May import:** anything in the library. Nothing imports this but the binaries and bindings.
+
+pub mod demo;
+pub mod scene_plan;
+pub mod sequence;
+
+use std::path::PathBuf;
+
+use crate::association::AssociationError;
+use crate::correspond::CorrespondError;
+use crate::field::FieldError;
+use crate::keypoints::KeypointError;
+use crate::mesh::PcaError;
+use crate::plan::PlanError;
+use crate::scene::SceneError;
+use crate::tracking::TrackError;
+
+/// Why an application run failed: any layer's typed error, or a problem with what the run was
+/// asked to do.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum AppError {
+    /// Reading or writing a file.
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+    /// The engine or a field.
+    #[error(transparent)]
+    Field(#[from] FieldError),
+    /// Instance association.
+    #[error(transparent)]
+    Association(#[from] AssociationError),
+    /// Keypoint initialisation.
+    #[error(transparent)]
+    Keypoints(#[from] KeypointError),
+    /// Tracking.
+    #[error(transparent)]
+    Track(#[from] TrackError),
+    /// Planning.
+    #[error(transparent)]
+    Plan(#[from] PlanError),
+    /// A correspondence query.
+    #[error(transparent)]
+    Correspond(#[from] CorrespondError),
+    /// A mesh colouring PCA.
+    #[error(transparent)]
+    Pca(#[from] PcaError),
+    /// Frames asked for that the scene does not have.
+    #[error("frames {first}..{last} are not in the scene {} (it has frames {available:?})", scene.display())]
+    Frames {
+        /// The scene folder.
+        scene: PathBuf,
+        /// First frame asked for.
+        first: usize,
+        /// Last frame asked for.
+        last: usize,
+        /// Frames the scene has.
+        available: Vec<usize>,
+    },
+    /// A frame without a layer the run needs.
+    #[error("frame {frame} of {} {problem}", scene.display())]
+    Missing {
+        /// The scene folder.
+        scene: PathBuf,
+        /// The frame.
+        frame: usize,
+        /// What is missing, as a phrase ("has no instance masks to initialise keypoints from").
+        problem: &'static str,
+    },
+    /// A frame failed mid-sequence.
+    #[error("frame {frame}: {source}")]
+    AtFrame {
+        /// The frame.
+        frame: usize,
+        /// What failed.
+        source: Box<AppError>,
+    },
+}

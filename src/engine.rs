@@ -1,0 +1,187 @@
+//! The engine: a backend (the CPU pool, or a GPU device with its pipelines and scratch memory)
+//! shared by every field made on it, and the kernels that need no frame: goal matching,
+//! rollouts (a prepared problem is a [`Rollouts`] handle), farthest point sampling.
+//!
+//! An [`Engine`] is a cheap handle (clone it freely); calls from several threads on one engine
+//! are serialised (one device queue, one CPU pool), separate engines run in parallel. A call
+//! that panicked inside the backend leaves the engine unusable ([`FieldError::Unusable`]); a new
+//! one can be made.
+//!
+//! **May import:** `kernel`, `cpu`, `gpu`, `frame`. Capabilities reach a backend only through
+//! this façade and `field`.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use glam::Vec3;
+
+use crate::cpu::CpuBackend;
+use crate::gpu::GpuBackend;
+use crate::kernel::rollout::check_actions;
+use crate::kernel::{
+    AdapterPreference, Backend, BackendChoice, FieldError, FpsProblem, FrameKey, GoalMatch, GoalMatchProblem,
+    RolloutKey, RolloutModel, RolloutProblem, RolloutTimings,
+};
+
+struct Inner {
+    backend: Mutex<Box<dyn Backend>>,
+    describe: String,
+    note: Option<String>,
+    next_key: AtomicU64,
+}
+
+/// A backend and the frame-free kernels; fields are made on it (`Field::new`).
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine").field("backend", &self.inner.describe).finish()
+    }
+}
+
+impl Engine {
+    /// An engine on the chosen backend. With [`BackendChoice::Auto`] a missing hardware GPU is
+    /// not an error: the CPU backend is used and [`Engine::note`] says why. An unknown
+    /// `D3F_ADAPTER` value is an error for [`BackendChoice::Gpu`].
+    pub fn new(choice: BackendChoice) -> Result<Self, FieldError> {
+        let (backend, note): (Box<dyn Backend>, Option<String>) = match choice {
+            BackendChoice::Cpu => (Box::new(CpuBackend::new()), None),
+            BackendChoice::Gpu => (Box::new(GpuBackend::new(AdapterPreference::from_env()?)?), None),
+            BackendChoice::Auto => match GpuBackend::new(AdapterPreference::Hardware) {
+                Ok(gpu) => (Box::new(gpu), None),
+                Err(e) => (Box::new(CpuBackend::new()), Some(format!("no hardware GPU ({e}); using the CPU backend"))),
+            },
+        };
+        Ok(Self::build(backend, note))
+    }
+
+    /// An engine on the CPU reference backend.
+    pub fn cpu() -> Self {
+        Self::build(Box::new(CpuBackend::new()), None)
+    }
+
+    /// An engine on a given backend (a configured [`GpuBackend`], say).
+    pub fn with_backend(backend: Box<dyn Backend>) -> Self {
+        Self::build(backend, None)
+    }
+
+    fn build(backend: Box<dyn Backend>, note: Option<String>) -> Self {
+        let describe = backend.describe();
+        Self { inner: Arc::new(Inner { backend: Mutex::new(backend), describe, note, next_key: AtomicU64::new(1) }) }
+    }
+
+    /// Why the backend is not the one asked for, if it is not.
+    pub fn note(&self) -> Option<&str> {
+        self.inner.note.as_deref()
+    }
+
+    /// The backend and adapter, one line.
+    pub fn describe(&self) -> &str {
+        &self.inner.describe
+    }
+
+    /// Whether the backend is the GPU one.
+    pub fn is_gpu(&self) -> bool {
+        self.inner.describe.starts_with("gpu")
+    }
+
+    /// The backend, locked for one call.
+    pub(crate) fn backend(&self) -> Result<MutexGuard<'_, Box<dyn Backend>>, FieldError> {
+        self.inner.backend.lock().map_err(|_| FieldError::Unusable("a call on this engine panicked".into()))
+    }
+
+    /// A fresh frame key.
+    pub(crate) fn frame_key(&self) -> FrameKey {
+        FrameKey(self.inner.next_key.fetch_add(1, Ordering::Relaxed))
+    }
+
+    /// Frees a frame (from a field's drop: a poisoned engine has nothing left to free).
+    pub(crate) fn release(&self, key: FrameKey) {
+        if let Ok(mut b) = self.inner.backend.lock() {
+            b.release(key);
+        }
+    }
+
+    /// Goal correspondences (SPEC §5): each keypoint descriptor's best match per goal instance,
+    /// `matches[k * groups + g]`, on the backend in one batch.
+    pub fn goal_match(&self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {
+        problem.check()?;
+        if problem.queries.is_empty() || problem.groups == 0 {
+            return Ok(Vec::new());
+        }
+        self.backend()?.goal_match(problem)
+    }
+
+    /// Checks `problem` and keeps it on the backend for the batches of [`Rollouts::costs`]:
+    /// an MPC solve prepares once and costs a batch per iteration.
+    pub fn prepare_rollouts(&self, problem: &RolloutProblem<'_>) -> Result<Rollouts, FieldError> {
+        problem.check()?;
+        let key = RolloutKey(self.inner.next_key.fetch_add(1, Ordering::Relaxed));
+        self.backend()?.prepare_rollouts(key, problem)?;
+        Ok(Rollouts { engine: self.clone(), key, model: problem.model, horizon: problem.horizon })
+    }
+
+    /// Rolls out and costs one batch of MPC action sequences (`samples × horizon × action_dim`
+    /// numbers): [`Self::prepare_rollouts`] then [`Rollouts::costs`].
+    pub fn rollout(
+        &self,
+        problem: &RolloutProblem<'_>,
+        actions: &[f32],
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        self.prepare_rollouts(problem)?.costs(actions)
+    }
+
+    /// Farthest point sampling (SPEC §4) of `k` of `points` from index `start` on the backend:
+    /// the picked indices in order (`k` clamped to the point count).
+    pub fn farthest_point_sampling(&self, points: &[Vec3], k: usize, start: usize) -> Result<Vec<usize>, FieldError> {
+        let problem = FpsProblem { points, k, start };
+        problem.check()?;
+        if problem.picks() == 0 {
+            return Ok(Vec::new());
+        }
+        self.backend()?.farthest_point_sampling(&problem)
+    }
+}
+
+/// A rollout problem prepared on an engine's backend: its keypoints, goal pixels and weights
+/// stay there until the handle is dropped; each batch uploads only its actions.
+#[derive(Debug)]
+pub struct Rollouts {
+    engine: Engine,
+    key: RolloutKey,
+    model: RolloutModel,
+    horizon: usize,
+}
+
+impl Rollouts {
+    /// The model.
+    pub fn model(&self) -> RolloutModel {
+        self.model
+    }
+
+    /// Steps per sequence.
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// Costs a batch (`samples × horizon × action_dim` numbers): one cost per sample and where
+    /// the backend's time went.
+    pub fn costs(&self, actions: &[f32]) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
+        let samples = check_actions(self.model, self.horizon, actions)?;
+        if samples == 0 {
+            return Ok((Vec::new(), RolloutTimings::default()));
+        }
+        self.engine.backend()?.rollout(self.key, actions, samples)
+    }
+}
+
+impl Drop for Rollouts {
+    fn drop(&mut self) {
+        if let Ok(mut b) = self.engine.inner.backend.lock() {
+            b.release_rollouts(self.key);
+        }
+    }
+}

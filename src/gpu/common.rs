@@ -1,0 +1,178 @@
+//! Host side of `shaders/common.wgsl` and what every kernel's host code shares: the open device
+//! ([`GpuContext`]) with its waits, mappings and error scopes, reusable scratch buffers, bind
+//! group and uniform helpers, and dispatch shapes within the adapter's limits.
+
+use super::adapter;
+use crate::kernel::{AdapterPreference, GpuError};
+
+/// An open device on a chosen adapter.
+#[derive(Debug)]
+pub(crate) struct GpuContext {
+    /// The device.
+    pub(crate) device: wgpu::Device,
+    /// Its queue.
+    pub(crate) queue: wgpu::Queue,
+    /// The adapter's description.
+    pub(crate) info: wgpu::AdapterInfo,
+    /// The limits the device was opened with (the adapter's own).
+    pub(crate) limits: wgpu::Limits,
+    /// Whether `unpack2x16float` is available (float16 map storage).
+    pub(crate) f16_maps: bool,
+    /// A cap on the storage binding size below the adapter's (tests use it to force chunks
+    /// and view groups at small sizes).
+    pub(crate) binding_cap: Option<u64>,
+}
+
+impl GpuContext {
+    /// Opens a device on the best adapter for `preference`, with the adapter's full limits.
+    pub(crate) fn new(preference: AdapterPreference) -> Result<Self, GpuError> {
+        let instance = adapter::instance();
+        let adapter = adapter::choose(&instance, preference)?;
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let f16_maps = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("d3fields"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError::Device { adapter: adapter::describe(&info), message: e.to_string() })?;
+        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None })
+    }
+
+    /// The largest buffer a storage binding may cover: the adapter's limit, or the test cap
+    /// below it (`GpuOptions::binding_limit`).
+    pub(crate) fn max_binding(&self) -> u64 {
+        let limit = self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size);
+        self.binding_cap.map_or(limit, |cap| cap.min(limit))
+    }
+
+    /// Waits for all submitted work, turning a poll failure into a typed error.
+    pub(crate) fn wait(&self, during: &'static str) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| GpuError::Operation { during, message: e.to_string() })
+    }
+
+    /// Maps `buffers` (each with its byte length) for reading after the submitted work, waits
+    /// once, and checks every mapping succeeded.
+    pub(crate) fn map_read(&self, buffers: &[(&wgpu::Buffer, u64)], during: &'static str) -> Result<(), GpuError> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        for (buffer, bytes) in buffers {
+            let tx = tx.clone();
+            buffer.map_async(wgpu::MapMode::Read, 0..*bytes, move |r| {
+                let _ = tx.send(r);
+            });
+        }
+        self.wait(during)?;
+        for _ in buffers {
+            let r = rx.recv().map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
+            r.map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
+        }
+        Ok(())
+    }
+
+    /// Checks that a buffer of `bytes` fits one storage binding.
+    pub(crate) fn check_binding(&self, what: &'static str, bytes: u64) -> Result<(), GpuError> {
+        let limit = self.max_binding();
+        if bytes > limit {
+            return Err(GpuError::BufferTooLarge { what, bytes, limit });
+        }
+        Ok(())
+    }
+
+    /// [`Self::map_read`], then the mapped bytes of each buffer copied out; every buffer is
+    /// unmapped again, so staging buffers can be reused.
+    pub(crate) fn read_back(
+        &self,
+        buffers: &[(&wgpu::Buffer, u64)],
+        during: &'static str,
+    ) -> Result<Vec<Vec<u8>>, GpuError> {
+        self.map_read(buffers, during)?;
+        let out: Vec<Result<Vec<u8>, GpuError>> = buffers
+            .iter()
+            .map(|(buffer, bytes)| {
+                let bytes = buffer
+                    .get_mapped_range(0..*bytes)
+                    .map(|view| view.to_vec())
+                    .map_err(|e| GpuError::Operation { during, message: e.to_string() });
+                buffer.unmap();
+                bytes
+            })
+            .collect();
+        out.into_iter().collect()
+    }
+
+    /// Runs `f` inside out-of-memory and validation error scopes.
+    pub(crate) fn scoped<T>(
+        &self,
+        during: &'static str,
+        f: impl FnOnce() -> Result<T, GpuError>,
+    ) -> Result<T, GpuError> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let result = f();
+        let v = pollster::block_on(validation.pop());
+        let o = pollster::block_on(oom.pop());
+        match (v.or(o), result) {
+            (Some(e), _) => Err(GpuError::Operation { during, message: e.to_string() }),
+            (None, r) => r,
+        }
+    }
+}
+
+/// Buffers reused across queries, grown on demand.
+#[derive(Debug, Default)]
+pub(crate) struct Scratch {
+    buffers: Vec<(&'static str, wgpu::Buffer)>,
+}
+
+impl Scratch {
+    /// A buffer labelled `label` of at least `size` bytes with `usage`, reused when one is
+    /// already there.
+    pub(crate) fn get(
+        &mut self,
+        ctx: &GpuContext,
+        label: &'static str,
+        size: u64,
+        usage: wgpu::BufferUsages,
+    ) -> wgpu::Buffer {
+        let size = size.max(16).next_multiple_of(16);
+        if let Some((_, b)) = self.buffers.iter().find(|(l, b)| *l == label && b.size() >= size) {
+            return b.clone();
+        }
+        self.buffers.retain(|(l, _)| *l != label);
+        let b = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage,
+            mapped_at_creation: false,
+        });
+        self.buffers.push((label, b.clone()));
+        b
+    }
+}
+
+/// Workgroups `(x, y)` covering `threads` threads in groups of `wg`, with x at most `max_dim`.
+pub(crate) fn dispatch_2d(threads: u64, wg: u64, max_dim: u64) -> (u64, u64) {
+    let groups = threads.div_ceil(wg).max(1);
+    let x = groups.min(max_dim);
+    (x, groups.div_ceil(x))
+}
+
+/// A bind group entry covering a whole buffer.
+pub(crate) fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
+    wgpu::BindGroupEntry { binding, resource: buffer.as_entire_binding() }
+}
+
+/// A uniform buffer of `size` bytes, written with `write_buffer`.
+pub(crate) fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgpu::Buffer {
+    ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: size as u64,
+        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
+}

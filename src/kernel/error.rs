@@ -1,0 +1,151 @@
+//! The errors of the kernel contracts: [`FieldError`], what a field query or any backend call
+//! can fail with, and [`GpuError`], what the GPU backend's device can fail with.
+
+use glam::Vec3;
+
+use super::fps::FpsError;
+use super::goal_match::GoalMatchError;
+use super::rollout::RolloutError;
+use super::track::TrackProblemError;
+use super::AdapterPreference;
+
+/// Why a query or a backend call could not be answered.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum FieldError {
+    /// A query before any frame was uploaded.
+    #[error("no frame uploaded: call upload first")]
+    NoFrame,
+    /// An output the frame cannot give.
+    #[error("output '{0}' is unavailable: {1}")]
+    Unavailable(&'static str, &'static str),
+    /// A batch of rollouts with no problem prepared under its key.
+    #[error("no rollout problem prepared: call prepare_rollouts first")]
+    NoRollouts,
+    /// Descriptors were needed but the frame has none.
+    #[error("the frame has no descriptor maps")]
+    NoFeatures,
+    /// A bad grid description.
+    #[error("bad grid: {0}")]
+    BadGrid(String),
+    /// A bad projection.
+    #[error("bad projection: {0}")]
+    BadProjection(String),
+    /// A bad query point.
+    #[error("query point {index} is {point}: points must be finite")]
+    BadPoint {
+        /// Its index.
+        index: usize,
+        /// Its value.
+        point: Vec3,
+    },
+    /// A fusion parameter out of range.
+    #[error("bad parameter {name} = {value}: it {requirement}")]
+    BadParameter {
+        /// The parameter.
+        name: &'static str,
+        /// Its value.
+        value: f32,
+        /// What it must be.
+        requirement: &'static str,
+    },
+    /// The outputs would not fit in memory.
+    #[error("{points} points with the requested outputs need {bytes} bytes, more than the {limit} bytes allowed (FieldParams::max_output_bytes); ask for fewer outputs or a coarser grid, or project the descriptors")]
+    OutputTooLarge {
+        /// Query points.
+        points: usize,
+        /// Bytes the outputs need.
+        bytes: u64,
+        /// The limit.
+        limit: u64,
+    },
+    /// A tracking problem the kernel rejects.
+    #[error(transparent)]
+    Track(#[from] TrackProblemError),
+    /// A goal-matching problem the kernel rejects.
+    #[error(transparent)]
+    GoalMatch(#[from] GoalMatchError),
+    /// A rollout problem or batch the kernel rejects.
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
+    /// A sampling problem the kernel rejects.
+    #[error(transparent)]
+    Fps(#[from] FpsError),
+    /// The GPU backend failed.
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+    /// The engine cannot be used any more (a call panicked while holding it).
+    #[error("the engine is unusable: {0}; make a new one")]
+    Unusable(String),
+}
+
+/// Why the GPU backend failed.
+#[derive(Debug, Clone, thiserror::Error)]
+#[non_exhaustive]
+pub enum GpuError {
+    /// No adapter matched the preference.
+    #[error("no {preference:?} GPU adapter found; adapters present: {}", if found.is_empty() { "none (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers for the software adapter)".to_string() } else { found.join("; ") })]
+    NoAdapter {
+        /// What was asked for.
+        preference: AdapterPreference,
+        /// Every adapter found.
+        found: Vec<String>,
+    },
+    /// An unknown `D3F_ADAPTER` value.
+    #[error("D3F_ADAPTER = '{0}': expected hardware, software or any")]
+    BadPreference(String),
+    /// The adapter refused a device.
+    #[error("could not open a device on {adapter}: {message}")]
+    Device {
+        /// The adapter.
+        adapter: String,
+        /// The driver's message.
+        message: String,
+    },
+    /// A shader or pipeline was rejected, or an entry point does not exist.
+    #[error("shader {shader} rejected by the device: {message}")]
+    Shader {
+        /// File stem.
+        shader: &'static str,
+        /// The message.
+        message: String,
+    },
+    /// A single view's map does not fit one storage binding.
+    #[error("view {view}'s {what} needs {bytes} bytes, more than the adapter's largest storage binding ({limit} bytes); project the descriptors to fewer channels or store them as float16")]
+    MapTooLarge {
+        /// View index.
+        view: usize,
+        /// Which map.
+        what: &'static str,
+        /// Bytes needed.
+        bytes: u64,
+        /// The binding limit.
+        limit: u64,
+    },
+    /// A buffer other than one view's map does not fit one storage binding.
+    #[error("the {what} need {bytes} bytes, more than the adapter's largest storage binding ({limit} bytes)")]
+    BufferTooLarge {
+        /// Which buffer.
+        what: &'static str,
+        /// Bytes needed.
+        bytes: u64,
+        /// The binding limit.
+        limit: u64,
+    },
+    /// Work this backend cannot do with the uploaded data.
+    #[error("{what} on the GPU: {message}")]
+    Unsupported {
+        /// What was asked.
+        what: &'static str,
+        /// Why not.
+        message: String,
+    },
+    /// A device operation failed (out of memory, validation, lost device, mapping).
+    #[error("GPU operation failed while {during}: {message}")]
+    Operation {
+        /// What was being done.
+        during: &'static str,
+        /// The error.
+        message: String,
+    },
+}

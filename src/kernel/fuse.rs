@@ -1,0 +1,284 @@
+//! Contract of `shaders/fuse.wgsl`: the fusion rule's parameters (SPEC §2), which outputs a
+//! query computes, what an uploaded frame offers, and where a backend writes the results.
+
+use std::time::Duration;
+
+use super::error::FieldError;
+use super::project_maps::Projection;
+use crate::frame::Frame;
+
+/// Distance reported for a point no view sees (SPEC §2, step 9).
+pub const FAR: f32 = 1000.0;
+/// Default truncation distance in metres.
+pub const DEFAULT_MU: f32 = 0.02;
+/// The `eps` of the fusion denominators.
+pub const EPS: f32 = 1e-6;
+
+/// The denominator of the attribute average (SPEC §2, step 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Normalization {
+    /// `Σ v_i` (the default): attributes of points well in front of a surface shrink to zero.
+    #[default]
+    Visible,
+    /// `Σ v_i w_i`: a weighted mean.
+    Weighted,
+}
+
+/// Fusion parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldParams {
+    /// Truncation distance `mu` in metres.
+    pub mu: f32,
+    /// Distance of unseen points.
+    pub far: f32,
+    /// The attribute denominator.
+    pub normalization: Normalization,
+    /// Store descriptor maps as float16 on the GPU: halves memory and bandwidth, at float16's
+    /// rounding of the map values (the parity tests allow 2e-3 relative). Ignored by the CPU
+    /// backend.
+    pub store_f16: bool,
+    /// Largest total size of the outputs of one query; `None` takes half the memory the OS
+    /// reports available (or 4 GiB where it reports nothing).
+    pub max_output_bytes: Option<u64>,
+}
+
+impl Default for FieldParams {
+    fn default() -> Self {
+        Self {
+            mu: DEFAULT_MU,
+            far: FAR,
+            normalization: Normalization::Visible,
+            store_f16: false,
+            max_output_bytes: None,
+        }
+    }
+}
+
+impl FieldParams {
+    /// Checks the parameters: `mu` positive and finite, `far` finite.
+    pub fn check(&self) -> Result<(), FieldError> {
+        if !(self.mu.is_finite() && self.mu > 0.0) {
+            return Err(FieldError::BadParameter { name: "mu", value: self.mu, requirement: "must be positive" });
+        }
+        if !self.far.is_finite() {
+            return Err(FieldError::BadParameter { name: "far", value: self.far, requirement: "must be finite" });
+        }
+        Ok(())
+    }
+}
+
+/// Which outputs a query computes and reads back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Outputs {
+    /// Truncated distance.
+    pub dist: bool,
+    /// Seen by at least one view.
+    pub valid: bool,
+    /// Fused descriptors.
+    pub features: bool,
+    /// Instance probabilities.
+    pub instance: bool,
+    /// RGB colour.
+    pub color: bool,
+}
+
+impl Outputs {
+    /// Every output.
+    pub const ALL: Self = Self { dist: true, valid: true, features: true, instance: true, color: true };
+    /// Distance and validity only.
+    pub const GEOMETRY: Self = Self { dist: true, valid: true, features: false, instance: false, color: false };
+    /// Fused descriptors only.
+    pub const FEATURES: Self = Self { dist: false, valid: false, features: true, instance: false, color: false };
+    /// Instance probabilities only.
+    pub const INSTANCE: Self = Self { dist: false, valid: false, features: false, instance: true, color: false };
+    /// Colour only.
+    pub const COLOR: Self = Self { dist: false, valid: false, features: false, instance: false, color: true };
+
+    /// These outputs, without those the frame cannot give.
+    pub fn available_in(self, info: &FrameInfo) -> Self {
+        Self {
+            features: self.features && info.feature_channels.is_some(),
+            instance: self.instance && info.instance_channels.is_some(),
+            color: self.color && info.has_color,
+            ..self
+        }
+    }
+
+    /// Bytes per point these outputs take for a frame that offers `info`.
+    pub fn bytes_per_point(self, info: &FrameInfo) -> u64 {
+        4 * self.dist as u64
+            + self.valid as u64
+            + 4 * (self.features as u64 * info.feature_channels.unwrap_or(0) as u64
+                + self.instance as u64 * info.instance_channels.unwrap_or(0) as u64
+                + self.color as u64 * 3)
+    }
+}
+
+/// What an uploaded frame offers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameInfo {
+    /// Number of views.
+    pub views: usize,
+    /// Descriptor channels as fused (after any projection).
+    pub feature_channels: Option<usize>,
+    /// Instance channels, background included.
+    pub instance_channels: Option<usize>,
+    /// Whether colour is available.
+    pub has_color: bool,
+}
+
+impl FrameInfo {
+    /// The info of a frame fused with an optional projection.
+    pub fn of(frame: &Frame, projection: Option<&Projection>) -> Self {
+        Self {
+            views: frame.views().len(),
+            feature_channels: frame.feature_channels().map(|c| projection.map_or(c, |p| p.out_channels())),
+            instance_channels: frame.instance_channels(),
+            has_color: frame.has_color(),
+        }
+    }
+}
+
+/// Where a backend writes one query's outputs: one slice per requested output, `None` for the
+/// others; row-major `points × channels`.
+#[derive(Debug, Default)]
+pub struct OutputSlices<'a> {
+    /// `points` distances.
+    pub dist: Option<&'a mut [f32]>,
+    /// `points` flags.
+    pub valid: Option<&'a mut [bool]>,
+    /// `points × feature_channels`.
+    pub features: Option<&'a mut [f32]>,
+    /// `points × instance_channels`.
+    pub instance: Option<&'a mut [f32]>,
+    /// `points × 3`.
+    pub color: Option<&'a mut [f32]>,
+}
+
+impl<'a> OutputSlices<'a> {
+    /// Splits off the first `points` rows, leaving the rest in `self`.
+    pub fn split_rows(&mut self, points: usize, info: &FrameInfo) -> OutputSlices<'a> {
+        fn cut<'a, T>(s: &mut Option<&'a mut [T]>, n: usize) -> Option<&'a mut [T]> {
+            let whole = s.take()?;
+            let (head, tail) = whole.split_at_mut(n.min(whole.len()));
+            *s = Some(tail);
+            Some(head)
+        }
+        OutputSlices {
+            dist: cut(&mut self.dist, points),
+            valid: cut(&mut self.valid, points),
+            features: cut(&mut self.features, points * info.feature_channels.unwrap_or(0)),
+            instance: cut(&mut self.instance, points * info.instance_channels.unwrap_or(0)),
+            color: cut(&mut self.color, points * 3),
+        }
+    }
+}
+
+/// Time spent answering a query.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct QueryTimings {
+    /// Fusing: the kernels (or the CPU loops), including the wait for the device.
+    pub fuse: Duration,
+    /// Copying results into host memory.
+    pub readback: Duration,
+}
+
+impl std::ops::AddAssign for QueryTimings {
+    fn add_assign(&mut self, o: Self) {
+        self.fuse += o.fuse;
+        self.readback += o.readback;
+    }
+}
+
+/// Time spent taking a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UploadTimings {
+    /// Upload (and projection) of the frame.
+    pub upload: Duration,
+}
+
+/// The outputs of one query, row-major `len × channels`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FieldOutput {
+    /// Number of query points.
+    pub len: usize,
+    /// Truncated distance, `FAR` where unseen.
+    pub dist: Option<Vec<f32>>,
+    /// Seen by at least one view.
+    pub valid: Option<Vec<bool>>,
+    /// Fused descriptors, `len × feature_channels`.
+    pub features: Option<Vec<f32>>,
+    /// Descriptor width.
+    pub feature_channels: usize,
+    /// Instance probabilities (channel 0 background), `len × instance_channels`; rows are not
+    /// renormalised.
+    pub instance: Option<Vec<f32>>,
+    /// Instance channels.
+    pub instance_channels: usize,
+    /// RGB in [0, 1], `len × 3`.
+    pub color: Option<Vec<f32>>,
+    /// Time spent.
+    pub timings: QueryTimings,
+}
+
+impl FieldOutput {
+    /// Outputs sized for `len` points.
+    pub fn allocate(len: usize, want: Outputs, info: &FrameInfo) -> Self {
+        let mut out = Self::default();
+        out.reshape(len, want, info);
+        out
+    }
+
+    /// Sizes each output for `len` points (keeping existing capacity), dropping those not wanted.
+    pub fn reshape(&mut self, len: usize, want: Outputs, info: &FrameInfo) {
+        fn fit<T: Clone + Default>(v: &mut Option<Vec<T>>, wanted: bool, n: usize) {
+            match (wanted, v.as_mut()) {
+                (false, _) => *v = None,
+                (true, Some(v)) => v.resize(n, T::default()),
+                (true, None) => *v = Some(vec![T::default(); n]),
+            }
+        }
+        self.len = len;
+        self.feature_channels = info.feature_channels.unwrap_or(0);
+        self.instance_channels = info.instance_channels.unwrap_or(0);
+        fit(&mut self.dist, want.dist, len);
+        fit(&mut self.valid, want.valid, len);
+        fit(&mut self.features, want.features, len * self.feature_channels);
+        fit(&mut self.instance, want.instance, len * self.instance_channels);
+        fit(&mut self.color, want.color, len * 3);
+        self.timings = QueryTimings::default();
+    }
+
+    /// Mutable slices over every output present.
+    pub fn slices(&mut self) -> OutputSlices<'_> {
+        OutputSlices {
+            dist: self.dist.as_deref_mut(),
+            valid: self.valid.as_deref_mut(),
+            features: self.features.as_deref_mut(),
+            instance: self.instance.as_deref_mut(),
+            color: self.color.as_deref_mut(),
+        }
+    }
+
+    /// Per point, the most probable instance and its probability normalised by the row sum
+    /// (0 with probability 0 where the row is all zero); `None` without instance output.
+    pub fn instance_argmax(&self) -> Option<Vec<(usize, f32)>> {
+        let m = self.instance_channels;
+        let probs = self.instance.as_ref()?;
+        Some(
+            probs
+                .chunks_exact(m.max(1))
+                .map(|row| {
+                    let sum: f32 = row.iter().sum();
+                    let (best, p) =
+                        row.iter().enumerate().fold((0, f32::MIN), |a, (i, &p)| if p > a.1 { (i, p) } else { a });
+                    if sum > 0.0 {
+                        (best, p / sum)
+                    } else {
+                        (0, 0.0)
+                    }
+                })
+                .collect(),
+        )
+    }
+}

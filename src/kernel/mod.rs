@@ -1,0 +1,177 @@
+//! Kernel contracts: the bottom layer. One file per compute kernel, named after its shader
+//! (`shaders/X.wgsl` ↔ `kernel/X.rs` ↔ `cpu/X.rs` ↔ `gpu/X.rs`), each holding what the kernel
+//! takes and gives (problem, settings, solution), how a problem is checked, and the pure
+//! per-element math both backends share (camera-to-pixel conventions, map coordinates, rigid
+//! motions, pick and push steps, gyration, inverse norms); and here the [`Backend`] trait the
+//! CPU and GPU backends implement.
+//!
+//! **May import:** `camera` and `frame` (host data) only. Backends import this layer (and host
+//! data), never each other and never a capability; everything above reaches a backend through
+//! the engine and field façade (`engine`, `field`).
+
+pub mod common;
+pub mod error;
+pub mod fps;
+pub mod fuse;
+pub mod goal_match;
+pub mod project_maps;
+pub mod rollout;
+pub mod track;
+
+use glam::Vec3;
+
+pub use error::{FieldError, GpuError};
+pub use fps::FpsProblem;
+pub use fuse::{
+    FieldOutput, FieldParams, FrameInfo, Normalization, OutputSlices, Outputs, QueryTimings, UploadTimings, DEFAULT_MU,
+    EPS, FAR,
+};
+pub use goal_match::{GoalMatch, GoalMatchProblem, MatchSettings};
+pub use project_maps::Projection;
+pub use rollout::{RolloutModel, RolloutProblem, RolloutTimings};
+pub use track::{TrackProblem, TrackSolution};
+
+use crate::frame::Frame;
+
+/// Which frame on a backend a call is about: a backend holds any number of uploaded frames,
+/// one per field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct FrameKey(pub u64);
+
+/// Which prepared rollout problem a batch is costed against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RolloutKey(pub u64);
+
+/// How an uploaded frame is stored on a backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameStorage {
+    /// Bytes the frame occupies (depth, maps, one-hot masks, colour).
+    pub bytes: u64,
+    /// Storage bindings (groups of views) the descriptor maps span; `None` without maps.
+    pub descriptor_bindings: Option<usize>,
+}
+
+/// The contract both backends implement. Every problem passed in has been checked by the
+/// façade (its kernel file's `check`); a backend still answers a bad key with an error.
+pub trait Backend: Send {
+    /// A one-line description (backend and adapter).
+    fn describe(&self) -> String;
+    /// Takes a frame under `key` (and an optional descriptor projection, applied on this
+    /// backend), replacing what `key` held.
+    fn upload(
+        &mut self,
+        key: FrameKey,
+        frame: &Frame,
+        projection: Option<&Projection>,
+        params: &FieldParams,
+    ) -> Result<(), FieldError>;
+    /// Frees the frame under `key` (nothing when there is none).
+    fn release(&mut self, key: FrameKey);
+    /// How the frame under `key` is stored.
+    fn storage(&self, key: FrameKey) -> Option<FrameStorage>;
+    /// Fuses `points` against the frame under `key` into the given slices (sized for `points`).
+    fn query(
+        &mut self,
+        key: FrameKey,
+        points: &[Vec3],
+        params: &FieldParams,
+        out: OutputSlices<'_>,
+    ) -> Result<QueryTimings, FieldError>;
+    /// Runs one frame's tracking optimisation against the frame under `key` (SPEC §4).
+    fn track(
+        &mut self,
+        key: FrameKey,
+        problem: &TrackProblem<'_>,
+        params: &FieldParams,
+    ) -> Result<TrackSolution, FieldError>;
+    /// Matches keypoint descriptors against a goal descriptor map, per goal instance (SPEC §5;
+    /// the problem has keypoints and groups). Needs no frame.
+    fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError>;
+    /// Keeps a rollout problem under `key` for the batches that follow: its keypoints, goal
+    /// pixels and weights are uploaded once. Needs no frame.
+    fn prepare_rollouts(&mut self, key: RolloutKey, problem: &RolloutProblem<'_>) -> Result<(), FieldError>;
+    /// Rolls out and costs a batch of `samples` action sequences against the problem under
+    /// `key` (SPEC §5): one cost per sample.
+    fn rollout(
+        &mut self,
+        key: RolloutKey,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<(Vec<f32>, RolloutTimings), FieldError>;
+    /// Frees the rollout problem under `key`.
+    fn release_rollouts(&mut self, key: RolloutKey);
+    /// Farthest point sampling (SPEC §4): the picked indices in order (the problem has at least
+    /// one pick).
+    fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError>;
+}
+
+/// Which backend to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BackendChoice {
+    /// A hardware GPU when one is found, else the CPU backend (faster than a software
+    /// rasteriser on the same cores).
+    #[default]
+    Auto,
+    /// The GPU backend on a hardware GPU, else on the software adapter; an error when there is
+    /// no adapter at all.
+    Gpu,
+    /// The CPU reference backend.
+    Cpu,
+}
+
+impl std::str::FromStr for BackendChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "gpu" => Ok(Self::Gpu),
+            "cpu" => Ok(Self::Cpu),
+            other => Err(format!("unknown backend '{other}' (expected auto, gpu or cpu)")),
+        }
+    }
+}
+
+impl BackendChoice {
+    /// The `D3F_BACKEND` environment variable, when set.
+    pub fn from_env() -> Result<Option<Self>, String> {
+        match std::env::var("D3F_BACKEND") {
+            Ok(v) if !v.is_empty() => v.parse().map(Some),
+            _ => Ok(None),
+        }
+    }
+}
+
+/// Which adapters the GPU backend accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AdapterPreference {
+    /// A discrete or integrated GPU only.
+    Hardware,
+    /// A software (CPU) adapter only, such as Mesa's lavapipe.
+    Software,
+    /// A hardware GPU when present, else a software adapter.
+    #[default]
+    Any,
+}
+
+impl std::str::FromStr for AdapterPreference {
+    type Err = GpuError;
+    fn from_str(s: &str) -> Result<Self, GpuError> {
+        match s.to_ascii_lowercase().as_str() {
+            "hardware" | "gpu" => Ok(Self::Hardware),
+            "software" | "cpu" => Ok(Self::Software),
+            "any" => Ok(Self::Any),
+            _ => Err(GpuError::BadPreference(s.to_string())),
+        }
+    }
+}
+
+impl AdapterPreference {
+    /// `D3F_ADAPTER` (`hardware`, `software` or `any`), `Any` when unset or empty; an unknown
+    /// value is an error.
+    pub fn from_env() -> Result<Self, GpuError> {
+        match std::env::var("D3F_ADAPTER") {
+            Ok(v) if !v.is_empty() => v.parse(),
+            _ => Ok(Self::Any),
+        }
+    }
+}

@@ -1,0 +1,413 @@
+//! Contract of `shaders/rollout.wgsl`: a batch of MPC action sequences rolled out by a built-in
+//! dynamics model and costed against goal pixels (SPEC §5), and the per-sample math both
+//! backends and the planner share: the planar pose of an object, the pick-and-place and push
+//! steps, the radius of gyration, the task cost.
+//!
+//! Each sample's actions are applied step by step to a planar pose of the object; the cost is
+//! the confidence-weighted mean squared pixel distance between the final keypoints, projected
+//! into the reference camera, and their goal pixels. Rotations are about the pivot of the
+//! problem, which the planner sets to the keypoints' centroid; the push model's gyration is
+//! taken about it too.
+
+use std::time::Duration;
+
+use glam::{Vec2, Vec3};
+
+use super::common::{to_camera, to_pixel, MIN_DEPTH};
+use crate::camera::Camera;
+
+/// Squared pixel distance charged for a keypoint at or behind the reference camera's plane: it
+/// has no pixel, and a plan that puts it there is as bad as one 10⁴ px off.
+pub const BEHIND_PENALTY: f32 = 1e8;
+
+/// Pushes shorter than this (metres) do not move anything (no direction).
+pub const MIN_PUSH: f32 = 1e-6;
+
+/// The smallest gyration used, m² (a 1 mm object), so a point-like object still moves.
+pub const MIN_GYRATION: f32 = 1e-6;
+
+/// A rigid planar motion of the object relative to where it is when the plan starts: rotation
+/// `yaw` about the vertical axis through the pivot (the keypoints' centroid), then translation
+/// `t` on the table plane.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlanarPose {
+    /// Translation on the table (x, y), metres.
+    pub t: Vec2,
+    /// Rotation about +z, radians.
+    pub yaw: f32,
+}
+
+impl PlanarPose {
+    /// Where this pose puts the start point `x`.
+    #[inline]
+    pub fn apply(&self, pivot: Vec3, x: Vec3) -> Vec3 {
+        self.mapping(pivot)(x)
+    }
+
+    /// [`Self::apply`] for many points: the rotation's sine and cosine computed once.
+    #[inline]
+    pub fn mapping(&self, pivot: Vec3) -> impl Fn(Vec3) -> Vec3 + Copy {
+        let (s, c) = self.yaw.sin_cos();
+        let t = self.t;
+        move |x: Vec3| {
+            let d = x - pivot;
+            Vec3::new(c * d.x - s * d.y + pivot.x + t.x, s * d.x + c * d.y + pivot.y + t.y, x.z)
+        }
+    }
+
+    /// The world transform (column-major 4×4) from the start pose to this one.
+    pub fn matrix(&self, pivot: Vec3) -> glam::Mat4 {
+        glam::Mat4::from_translation(pivot + self.t.extend(0.0))
+            * glam::Mat4::from_rotation_z(self.yaw)
+            * glam::Mat4::from_translation(-pivot)
+    }
+}
+
+/// The models `shaders/rollout.wgsl` implements.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RolloutModel {
+    /// Action `[x, y, yaw]`: the object's target pose ([`pick_place_step`]).
+    PickPlace,
+    /// Action `[x_start, y_start, x_end, y_end]` ([`push_step`]).
+    Push {
+        /// Longest push, metres.
+        max_length: f32,
+        /// Half the pusher's width, metres.
+        half_width: f32,
+    },
+}
+
+impl RolloutModel {
+    /// Action dimensions.
+    pub fn action_dim(self) -> usize {
+        match self {
+            Self::PickPlace => 3,
+            Self::Push { .. } => 4,
+        }
+    }
+}
+
+/// The data of the task cost: an object's keypoints at the start of the plan, their goal
+/// pixels and confidences, the reference camera and the rotation pivot.
+#[derive(Debug, Clone, Copy)]
+pub struct TaskCost<'a> {
+    /// Keypoints at the start.
+    pub points: &'a [Vec3],
+    /// Their goal pixels in the reference camera.
+    pub targets: &'a [Vec2],
+    /// Their confidences (weights), non-negative with a positive sum.
+    pub weights: &'a [f32],
+    /// The reference camera.
+    pub camera: &'a Camera,
+    /// The pivot of planar poses (the keypoints' centroid).
+    pub pivot: Vec3,
+}
+
+/// A batch of rollouts for a backend: the cost data, the model and the horizon.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutProblem<'a> {
+    /// The cost.
+    pub cost: TaskCost<'a>,
+    /// The dynamics.
+    pub model: RolloutModel,
+    /// Steps per sequence.
+    pub horizon: usize,
+}
+
+/// Why a rollout problem or batch is rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RolloutError {
+    /// No keypoints, or not one target and weight per keypoint.
+    #[error("{keypoints} keypoints, {targets} targets and {weights} weights: a rollout needs keypoints and one target and weight each")]
+    Keypoints {
+        /// Keypoints.
+        keypoints: usize,
+        /// Targets.
+        targets: usize,
+        /// Weights.
+        weights: usize,
+    },
+    /// A keypoint is NaN or infinite.
+    #[error("rollout keypoint {index} is {point}: keypoints must be finite")]
+    Point {
+        /// Its index.
+        index: usize,
+        /// Its value.
+        point: Vec3,
+    },
+    /// Weights that are negative, non-finite or all zero.
+    #[error("keypoint weights must be finite, non-negative and not all zero")]
+    Weights,
+    /// A goal pixel or the pivot is NaN or infinite.
+    #[error("goal pixels and the pivot must be finite")]
+    Targets,
+    /// A push model with a non-positive length or width.
+    #[error("push length {max_length} and pusher half-width {half_width} must be positive")]
+    Push {
+        /// Longest push.
+        max_length: f32,
+        /// Half the pusher's width.
+        half_width: f32,
+    },
+    /// Horizon 0.
+    #[error("horizon 0: a rollout needs at least one step")]
+    Horizon,
+    /// More keypoints or samples than the kernel indexes.
+    #[error("{what} = {count} is more than a rollout indexes (2³² − 1)")]
+    TooLarge {
+        /// Which count.
+        what: &'static str,
+        /// Its value.
+        count: usize,
+    },
+    /// A batch that is not whole sequences.
+    #[error("{values} action values for horizon {horizon} × {per_action} per action")]
+    Actions {
+        /// Values given.
+        values: usize,
+        /// The horizon.
+        horizon: usize,
+        /// Values per action.
+        per_action: usize,
+    },
+    /// A NaN or infinite action.
+    #[error("actions must be finite")]
+    NonFiniteActions,
+}
+
+impl RolloutProblem<'_> {
+    /// Checks the problem (not yet a batch: [`check_actions`]).
+    pub fn check(&self) -> Result<(), RolloutError> {
+        let c = &self.cost;
+        let k = c.points.len();
+        if k == 0 || c.targets.len() != k || c.weights.len() != k {
+            return Err(RolloutError::Keypoints { keypoints: k, targets: c.targets.len(), weights: c.weights.len() });
+        }
+        if k >= u32::MAX as usize {
+            return Err(RolloutError::TooLarge { what: "keypoints", count: k });
+        }
+        if let Some(index) = c.points.iter().position(|p| !p.is_finite()) {
+            return Err(RolloutError::Point { index, point: c.points[index] });
+        }
+        let total: f32 = c.weights.iter().sum();
+        if c.weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) || !(total > 0.0 && total.is_finite()) {
+            return Err(RolloutError::Weights);
+        }
+        if c.targets.iter().any(|t| !t.is_finite()) || !c.pivot.is_finite() {
+            return Err(RolloutError::Targets);
+        }
+        if let RolloutModel::Push { max_length, half_width } = self.model {
+            if !(max_length > 0.0 && max_length.is_finite() && half_width > 0.0 && half_width.is_finite()) {
+                return Err(RolloutError::Push { max_length, half_width });
+            }
+        }
+        if self.horizon == 0 {
+            return Err(RolloutError::Horizon);
+        }
+        Ok(())
+    }
+}
+
+/// Checks a batch of actions for a model and horizon; the number of samples.
+pub fn check_actions(model: RolloutModel, horizon: usize, actions: &[f32]) -> Result<usize, RolloutError> {
+    let per = horizon.saturating_mul(model.action_dim()).max(1);
+    if !actions.len().is_multiple_of(per) {
+        return Err(RolloutError::Actions { values: actions.len(), horizon, per_action: model.action_dim() });
+    }
+    if actions.iter().any(|a| !a.is_finite()) {
+        return Err(RolloutError::NonFiniteActions);
+    }
+    let samples = actions.len() / per;
+    if samples >= u32::MAX as usize {
+        return Err(RolloutError::TooLarge { what: "samples", count: samples });
+    }
+    Ok(samples)
+}
+
+/// Where a batch's time went on the backend.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RolloutTimings {
+    /// Writing the batch (and problem) to the device.
+    pub upload: Duration,
+    /// Rolling out and costing (the dispatch until its completion).
+    pub compute: Duration,
+    /// Reading the costs back.
+    pub readback: Duration,
+}
+
+impl std::ops::AddAssign for RolloutTimings {
+    fn add_assign(&mut self, o: Self) {
+        self.upload += o.upload;
+        self.compute += o.compute;
+        self.readback += o.readback;
+    }
+}
+
+/// Pick-and-place (`plan::dynamics::PickPlace`): the target pose `[x, y, yaw]` (the keypoints'
+/// centroid placed at (x, y), turned by yaw), whatever the pose before.
+#[inline]
+pub fn pick_place_step(pivot: Vec3, _pose: PlanarPose, action: &[f32]) -> PlanarPose {
+    PlanarPose { t: Vec2::new(action[0] - pivot.x, action[1] - pivot.y), yaw: action[2] }
+}
+
+/// The push's start, unit direction and length (capped), `None` for a push too short to move.
+#[inline]
+pub fn push_geometry(action: &[f32], max_length: f32) -> Option<(Vec2, Vec2, f32)> {
+    let start = Vec2::new(action[0], action[1]);
+    let d = Vec2::new(action[2], action[3]) - start;
+    let len = d.length();
+    // NaN lengths fail the test too.
+    (len > MIN_PUSH).then(|| (start, d / len, len.min(max_length)))
+}
+
+/// Squared radius of gyration of the keypoints about `pivot` on the table plane:
+/// `mean((x − c.x)² + (y − c.y)²)` (0 for a single point).
+pub fn gyration(points: &[Vec3], pivot: Vec3) -> f32 {
+    let sum: f32 = points.iter().map(|p| (p.x - pivot.x).powi(2) + (p.y - pivot.y).powi(2)).sum();
+    sum / points.len().max(1) as f32
+}
+
+/// The push model's constants for one object.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PushParams {
+    /// Longest push, metres.
+    pub max_length: f32,
+    /// Half the pusher's width, metres.
+    pub half_width: f32,
+    /// The object's [`gyration`].
+    pub gyration: f32,
+}
+
+/// How far along the push the pusher meets `x`; infinite when it does not sweep it.
+#[inline]
+pub fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
+    let r = Vec2::new(x.x, x.y) - start;
+    let along = r.x * dir.x + r.y * dir.y;
+    let across = r.x * dir.y - r.y * dir.x;
+    if along >= 0.0 && across.abs() <= half_width {
+        along
+    } else {
+        f32::INFINITY
+    }
+}
+
+/// Pushing (`plan::dynamics::Push`): the contact is the swept keypoint nearest along the push
+/// (the first in order on ties); with `δ` the push length left after it and `b` its offset
+/// across the push from the object's centroid, the object translates by `δ·ρ²/(ρ² + b²)` along
+/// the push and turns by `δ·b/(ρ² + b²)` about its centroid (`ρ²` = `gyration`, at least
+/// [`MIN_GYRATION`]).
+pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32], push: PushParams) -> PlanarPose {
+    let Some((start, dir, length)) = push_geometry(action, push.max_length) else {
+        return pose;
+    };
+    let map = pose.mapping(pivot);
+    let (contact, index) = points.iter().enumerate().fold((f32::INFINITY, 0usize), |best, (i, &p)| {
+        let a = sweep(map(p), start, dir, push.half_width);
+        if a < best.0 {
+            (a, i)
+        } else {
+            best
+        }
+    });
+    let advance = length - contact;
+    if advance.is_nan() || advance <= 0.0 {
+        return pose;
+    }
+    let across = |x: Vec2| (x.x - start.x) * dir.y - (x.y - start.y) * dir.x;
+    let hit = map(points[index]);
+    let centre = Vec2::new(pivot.x, pivot.y) + pose.t;
+    let b = across(Vec2::new(hit.x, hit.y)) - across(centre);
+    let rho2 = push.gyration.max(MIN_GYRATION);
+    let denom = rho2 + b * b;
+    PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom }
+}
+
+/// One step of a built-in model; `gyration` is the keypoints' [`gyration`] about `pivot`.
+#[inline]
+pub fn model_step(
+    model: RolloutModel,
+    points: &[Vec3],
+    pivot: Vec3,
+    gyration: f32,
+    pose: PlanarPose,
+    action: &[f32],
+) -> PlanarPose {
+    match model {
+        RolloutModel::PickPlace => pick_place_step(pivot, pose, action),
+        RolloutModel::Push { max_length, half_width } => {
+            push_step(points, pivot, pose, action, PushParams { max_length, half_width, gyration })
+        }
+    }
+}
+
+/// The task cost of the object at `pose`: Σ w_k ‖π(x_k) − u*_k‖² / Σ w_k.
+pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
+    let rows = problem.camera.rows();
+    let intrinsics = problem.camera.intrinsics().to_array();
+    let mut sum = 0.0f32;
+    let mut weight = 0.0f32;
+    let map = pose.mapping(problem.pivot);
+    for ((&p, &target), &w) in problem.points.iter().zip(problem.targets).zip(problem.weights) {
+        let c = to_camera(&rows, map(p));
+        let d2 = if c.z > MIN_DEPTH { (to_pixel(intrinsics, c) - target).length_squared() } else { BEHIND_PENALTY };
+        sum += w * d2;
+        weight += w;
+    }
+    sum / weight
+}
+
+/// The final pose of one sample's action sequence (`horizon × action_dim` numbers); `gyration`
+/// is the keypoints' [`gyration`] about the pivot.
+pub fn roll_out(problem: &RolloutProblem<'_>, gyration: f32, actions: &[f32]) -> PlanarPose {
+    let (c, a) = (&problem.cost, problem.model.action_dim());
+    actions.chunks_exact(a).take(problem.horizon).fold(PlanarPose::default(), |pose, action| {
+        model_step(problem.model, c.points, c.pivot, gyration, pose, action)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4 × 4 cm square of keypoints centred at the origin.
+    fn square() -> Vec<Vec3> {
+        (0..25).map(|i| Vec3::new(-0.02 + (i % 5) as f32 * 0.01, -0.02 + (i / 5) as f32 * 0.01, 0.0)).collect()
+    }
+
+    fn push(points: &[Vec3], action: [f32; 4]) -> PlanarPose {
+        let params = PushParams { max_length: 0.2, half_width: 0.005, gyration: gyration(points, Vec3::ZERO) };
+        push_step(points, Vec3::ZERO, PlanarPose::default(), &action, params)
+    }
+
+    #[test]
+    fn push_known_answers() {
+        let pts = square();
+        // Centred along +x from 6 cm behind the object's edge, 10 cm long: 4 cm left after
+        // the contact at x = −0.02.
+        let p = push(&pts, [-0.08, 0.0, 0.02, 0.0]);
+        assert!((p.t - Vec2::new(0.04, 0.0)).length() < 1e-6 && p.yaw.abs() < 1e-6, "{p:?}");
+        // Capped at 0.2 m.
+        let p = push(&pts, [-0.08, 0.0, 0.5, 0.0]);
+        assert!((p.t.x - 0.14).abs() < 1e-6, "{p:?}");
+        // Off-centre on the right side (−y for a push along +x): less translation, a positive
+        // (counter-clockwise) turn.
+        let p = push(&pts, [-0.08, -0.02, 0.02, -0.02]);
+        assert!(p.t.x > 0.0 && p.t.x < 0.04 && p.t.y.abs() < 1e-6 && p.yaw > 0.1, "{p:?}");
+        let q = push(&pts, [-0.08, 0.02, 0.02, 0.02]);
+        assert!((q.yaw + p.yaw).abs() < 1e-6, "mirror image: {q:?} vs {p:?}");
+        // Missing the object, too short to reach it, starting past it, zero length.
+        for a in [[-0.08, 0.05, 0.02, 0.05], [-0.08, 0.0, -0.03, 0.0], [0.03, 0.0, 0.1, 0.0], [0.0, 0.0, 0.0, 0.0]] {
+            assert_eq!(push(&pts, a), PlanarPose::default(), "{a:?}");
+        }
+    }
+
+    #[test]
+    fn pose_matrix_matches_apply() {
+        let pose = PlanarPose { t: Vec2::new(0.1, -0.05), yaw: 0.7 };
+        let pivot = Vec3::new(0.02, 0.03, 0.01);
+        let x = Vec3::new(-0.04, 0.08, 0.05);
+        let m = pose.matrix(pivot);
+        assert!((m.transform_point3(x) - pose.apply(pivot, x)).length() < 1e-6);
+    }
+}
