@@ -9,7 +9,9 @@
 use std::sync::{Arc, Mutex};
 
 use d3fields::association::{self, AssociationParams};
-use d3fields::field::{BackendChoice, Field as RustField, FieldParams, Normalization, Outputs, Projection, VoxelGrid};
+use d3fields::field::{
+    BackendChoice, Engine as RustEngine, Field as RustField, FieldParams, Normalization, Outputs, Projection, VoxelGrid,
+};
 use d3fields::scene::Workspace;
 use d3fields::{AttributeMap, Camera, DepthImage, Frame as RustFrame, InstanceMask, Intrinsics, MaskInstance, View};
 use glam::{Vec2, Vec3};
@@ -45,9 +47,10 @@ fn to_numpy<'py, T: numpy::Element>(py: Python<'py>, data: Vec<T>, shape: &[usiz
 /// else the software adapter) or "cpu" (the reference).
 #[pyclass(module = "d3fields")]
 struct Engine {
+    engine: RustEngine,
+    /// The engine's field: a later `fuse` replaces the earlier one's frame.
     field: Arc<Mutex<RustField>>,
     generation: Arc<Mutex<u64>>,
-    note: Option<String>,
 }
 
 #[pymethods]
@@ -56,19 +59,18 @@ impl Engine {
     #[pyo3(signature = (backend = "auto"))]
     fn new(py: Python<'_>, backend: &str) -> PyResult<Self> {
         let choice: BackendChoice = backend.parse().map_err(value_error)?;
-        let field = py.detach(|| RustField::new(choice, FieldParams::default())).map_err(runtime_error)?;
-        let note = field.note().map(str::to_string);
-        Ok(Self { field: Arc::new(Mutex::new(field)), generation: Arc::new(Mutex::new(0)), note })
+        let engine = py.detach(|| RustEngine::new(choice)).map_err(runtime_error)?;
+        let field = RustField::new(&engine, FieldParams::default()).map_err(runtime_error)?;
+        Ok(Self { engine, field: Arc::new(Mutex::new(field)), generation: Arc::new(Mutex::new(0)) })
     }
 
     /// The backend and adapter: {"name": ..., "kind": "cpu" | "gpu", "note": ...}.
     #[getter]
     fn adapter<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        let name = self.field.lock().map_err(runtime_error)?.describe();
-        d.set_item("kind", if name.starts_with("gpu") { "gpu" } else { "cpu" })?;
-        d.set_item("name", name)?;
-        d.set_item("note", self.note.clone())?;
+        d.set_item("kind", if self.engine.is_gpu() { "gpu" } else { "cpu" })?;
+        d.set_item("name", self.engine.describe())?;
+        d.set_item("note", self.engine.note())?;
         Ok(d)
     }
 
@@ -107,7 +109,13 @@ impl Engine {
         .map_err(value_error)?;
         let mut g = self.generation.lock().map_err(runtime_error)?;
         *g += 1;
-        Ok(Field { field: self.field.clone(), generation: self.generation.clone(), mine: *g, last: Mutex::default() })
+        Ok(Field {
+            field: self.field.clone(),
+            frame: frame.inner.clone(),
+            generation: self.generation.clone(),
+            mine: *g,
+            last: Mutex::default(),
+        })
     }
 }
 
@@ -140,6 +148,8 @@ fn outputs_of(names: Option<&[String]>, info: &d3fields::FrameInfo) -> Outputs {
 #[pyclass(module = "d3fields")]
 struct Field {
     field: Arc<Mutex<RustField>>,
+    /// The frame it fused (the mesh PCA is fitted on it, as everywhere else).
+    frame: Arc<RustFrame>,
     generation: Arc<Mutex<u64>>,
     mine: u64,
     /// The engine's timings of the last query and the wall time of the whole Rust call.
@@ -262,22 +272,18 @@ impl Field {
     ) -> PyResult<Bound<'py, PyDict>> {
         let mode: d3fields::mesh::ColorMode = color.parse().map_err(value_error)?;
         let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
-        let (m, colors) = self.with(py, |f| {
+        let frame = self.frame.clone();
+        let (m, colors) = self.with(py, move |f| {
             let m = d3fields::mesh::extract(f, &grid, |_, _| {}).map_err(|e| e.to_string())?;
-            let colors = match mode {
+            // The colouring PCA is fitted on the frame, as by the command line and the demo.
+            let pca = match mode {
                 d3fields::mesh::ColorMode::Pca => {
-                    // Fit on the mesh's own fused descriptors.
-                    let out = f
-                        .query(&m.positions, Outputs { features: true, ..Default::default() })
-                        .map_err(|e| e.to_string())?;
-                    let c = out.feature_channels;
-                    let feats = out.features.expect("asked");
-                    let pca = Projection::pca_of_rows(feats.clone(), c, 3.min(c)).map_err(|e| e.to_string())?;
-                    let projected: Vec<f32> = feats.chunks_exact(c).flat_map(|r| pca.apply(r)).collect();
-                    d3fields::demo::pca_colors(&projected, 3)
+                    Some(d3fields::mesh::pca_projection(&frame, None).map_err(|e| e.to_string())?)
                 }
-                _ => d3fields::mesh::vertex_colors(f, &m.positions, mode, None).map_err(|e| e.to_string())?,
+                _ => None,
             };
+            let colors =
+                d3fields::mesh::vertex_colors(f, &m.positions, mode, pca.as_ref()).map_err(|e| e.to_string())?;
             Ok((m, colors))
         })?;
         let d = PyDict::new(py);
@@ -307,8 +313,7 @@ impl Field {
     ) -> PyResult<Bound<'py, PyAny>> {
         let pts = points_of(points)?;
         let q = contiguous(&descriptor, "descriptor")?.to_vec();
-        let out = self
-            .with(py, |f| f.query(&pts, Outputs { features: true, ..Default::default() }).map_err(|e| e.to_string()))?;
+        let out = self.with(py, |f| f.query(&pts, Outputs::FEATURES).map_err(|e| e.to_string()))?;
         if q.len() != out.feature_channels {
             return Err(PyValueError::new_err(format!(
                 "descriptor has {} channels, the field {}",
@@ -326,7 +331,7 @@ impl Field {
 #[pyclass(module = "d3fields")]
 #[derive(Clone)]
 struct Frame {
-    inner: RustFrame,
+    inner: Arc<RustFrame>,
 }
 
 fn intrinsics_of(k: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
@@ -470,7 +475,7 @@ impl Frame {
                 view_of(v.cast::<PyDict>().map_err(|_| PyTypeError::new_err(format!("view {i} must be a dict")))?, i)
             })
             .collect::<PyResult<Vec<_>>>()?;
-        Ok(Self { inner: RustFrame::new(views).map_err(value_error)? })
+        Ok(Self { inner: Arc::new(RustFrame::new(views).map_err(value_error)?) })
     }
 
     /// Number of views.
@@ -532,7 +537,7 @@ impl Scene {
 
     /// Loads frame `t`.
     fn frame(&self, py: Python<'_>, t: usize) -> PyResult<Frame> {
-        Ok(Frame { inner: py.detach(|| self.inner.frame(t)).map_err(value_error)? })
+        Ok(Frame { inner: Arc::new(py.detach(|| self.inner.frame(t)).map_err(value_error)?) })
     }
 }
 
@@ -566,7 +571,7 @@ fn associate<'py>(
         d.set_item("confidence", inst.confidence)?;
         list.append(d)?;
     }
-    Ok((list, Frame { inner: a.apply(&frame.inner) }))
+    Ok((list, Frame { inner: Arc::new(a.apply(&frame.inner).map_err(value_error)?) }))
 }
 
 /// The d3fields engine.
