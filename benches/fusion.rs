@@ -6,7 +6,7 @@
 //! float32 and float16) on both backends; `D3F_BENCH_GPU=0` skips the GPU. Scenes are synthetic
 //! (4 views, 640×360 images, a bumpy tabletop) and queries hit the workspace.
 
-#![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
+#![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
 

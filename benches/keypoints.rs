@@ -2,7 +2,7 @@
 //! of the bundled scene (3 instances × 100 keypoints × 100 Adam iterations, frame 0 → 1:
 //! upload and optimisation): the CPU twins and the GPU kernels on whatever adapter exists.
 //! `D3F_BENCH_GPU=0` skips the GPU.
-#![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
+#![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
 

@@ -1,7 +1,7 @@
 //! From a loaded frame to a coloured mesh on the bundled scene, stage by stage: the distance
 //! grid (CPU backend and GPU backend on whatever adapter exists), marching cubes, and the vertex
 //! colour query. `cargo bench --bench mesh`; `D3F_BENCH_GPU=0` skips the GPU.
-#![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
+#![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
 

@@ -4,7 +4,7 @@
 //! bundled goal (M = 1024, T = 10, N = 20, goal matching included), with its time breakdown
 //! printed once. The CPU twin and the GPU kernel on whatever adapter exists;
 //! `D3F_BENCH_GPU=0` skips the GPU.
-#![allow(missing_docs, reason = "criterion's macros generate undocumented functions")]
+#![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
 

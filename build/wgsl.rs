@@ -5,7 +5,8 @@
 //! module-scope declarations may come in any order), so a diagnostic inside the kernel carries
 //! the kernel file's own line numbers. `common.wgsl` is checked on its own first, so an error in
 //! it is reported against it, not against whichever kernel is compiled; an error that only the
-//! composition shows (a name defined in both) is reported in the file its span falls in.
+//! composition shows (a name defined in both) is reported with the composed lines mapped back
+//! to the two files.
 
 #![allow(
     unreachable_pub,
@@ -28,8 +29,9 @@ pub fn compose(kernel: &str, common: &str) -> String {
 }
 
 /// A diagnostic for an error at byte `offset` of `composed` (the kernel's text, a newline, then
-/// common's): rendered by `emit` against the file the offset falls in, with that file's own line
-/// numbers.
+/// common's), rendered by `emit`. Inside the kernel it carries the kernel's own line numbers;
+/// past it (an error only the composition has, such as a name both files define) the lines
+/// are mapped back to `common.wgsl` in a note.
 fn blame(
     composed: &str,
     kernel: (&str, &str),
@@ -40,10 +42,13 @@ fn blame(
     let (kernel_path, kernel_text) = kernel;
     match offset {
         Some(at) if at > kernel_text.len() => {
-            // The same bytes with the kernel's part blanked to spaces (no newlines): offsets stay
-            // valid and line numbers become common.wgsl's own.
-            let blanked = format!("{}{}", " ".repeat(kernel_text.len() + 1), &composed[kernel_text.len() + 1..]);
-            format!("in {common_path} as composed into {kernel_path}:\n{}", emit(&blanked, common_path))
+            let k = kernel_text.lines().count();
+            format!(
+                "{kernel_path} composed with {common_path}: lines 1–{k} are {kernel_path}'s, line L > {} is line L − {} of {common_path}\n{}",
+                k + 1,
+                k + 1,
+                emit(composed, &format!("{kernel_path}+{common_path}"))
+            )
         }
         _ => emit(composed, kernel_path),
     }

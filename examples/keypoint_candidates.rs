@@ -18,12 +18,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     field.upload(&frame)?;
     let params = KeypointParams::default();
     let t = Instant::now();
-    let (fast, fraction) = candidates(&mut field, &frame, ws.min, ws.max, &params)?;
+    let (fast, fraction) = candidates(&field, &frame, ws.min, ws.max, &params)?;
     let coarse = t.elapsed();
     println!("coarse to fine: {:.2} s, {:.1} % of the fine cells evaluated", coarse.as_secs_f64(), fraction * 100.0);
     if std::env::args().any(|a| a == "--dense") {
         let t = Instant::now();
-        let dense = candidates_dense(&mut field, ws.min, ws.max, &params)?;
+        let dense = candidates_dense(&field, ws.min, ws.max, &params)?;
         let d = t.elapsed();
         println!(
             "dense: {:.2} s; speed-up {:.1}x; equal: {}",

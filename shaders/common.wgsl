@@ -1,6 +1,8 @@
 // Shared helpers for every kernel: the camera model and pixel conventions of SPEC §1–2, and
 // the layout of a pair-packed map.
-// The build script prepends this file to each kernel; its CPU twin is `src/cpu/common.rs`.
+// The build script appends this file to each kernel (declarations may come in any order, so the
+// kernel keeps its own line numbers); its contract and CPU side are `src/kernel/common.rs` and
+// `src/cpu/common.rs`, its GPU host side `src/gpu/common.rs`.
 
 // One camera. Host mirror: `gpu::layout::GpuCamera` (must match field for field).
 struct Camera {

@@ -117,7 +117,11 @@ fn check(field: &Field, params: &KeypointParams) -> Result<(), KeypointError> {
         return Err(KeypointError::Count(params.count));
     }
     let mu = field.params().mu;
-    if params.refine == 0 || !(params.surface > 0.0 && params.surface <= mu) || !(params.min_probability >= 0.5) {
+    if params.refine == 0
+        || !(params.surface > 0.0 && params.surface <= mu)
+        || params.min_probability.is_nan()
+        || params.min_probability < 0.5
+    {
         return Err(KeypointError::Params {
             refine: params.refine,
             surface: params.surface,

@@ -239,6 +239,47 @@ fn info_lists_adapters() {
     assert!(stdout.contains("adapters found") && stdout.contains("auto backend"), "{stdout}");
 }
 
+/// A successful run prints no "error:" line, even where Mesa's device-select layer has no
+/// display to ask (it printed "error: XDG_RUNTIME_DIR is invalid or not set" twice per engine).
+#[test]
+fn a_run_without_a_display_prints_no_error_lines() {
+    let out = d3fields()
+        .arg("info")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("NODEVICE_SELECT")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("error"), "stderr of a successful run: {stderr}");
+}
+
+/// `D3F_ADAPTER` names one of hardware, software or any; anything else is an error (it was
+/// silently "any").
+#[test]
+fn an_unknown_adapter_preference_is_an_error() {
+    let stdout = run_ok(d3fields().arg("info").env("D3F_ADAPTER", "quantum"));
+    assert!(stdout.contains("gpu backend:    unavailable: D3F_ADAPTER = 'quantum'"), "{stdout}");
+    let dir = TempDir::new("cli-adapter");
+    let points = dir.path().join("p.npy");
+    npy::write(&points, &[1, 3], &[0.0f32; 3]).unwrap();
+    let out = d3fields()
+        .arg("query")
+        .arg(bundled_scene())
+        .arg("--points")
+        .arg(&points)
+        .arg("--out")
+        .arg(dir.path().join("o"))
+        .args(["--backend", "gpu"])
+        .env("D3F_ADAPTER", "quantum")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected hardware, software or any"));
+}
+
 #[test]
 fn bad_input_exits_nonzero_naming_the_file() {
     let dir = TempDir::new("cli-bad");

@@ -21,8 +21,8 @@ fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
     // A sub-box around mug 0 (truth: at (-0.12, -0.08)) reaching into the table and free space.
     let (lo, hi) = (Vec3::new(-0.19, -0.15, -0.01), Vec3::new(-0.05, -0.01, 0.25));
     let params = KeypointParams::default();
-    let dense = candidates_dense(&mut field, lo, hi, &params).unwrap();
-    let (fast, fraction) = candidates(&mut field, &frame, lo, hi, &params).unwrap();
+    let dense = candidates_dense(&field, lo, hi, &params).unwrap();
+    let (fast, fraction) = candidates(&field, &frame, lo, hi, &params).unwrap();
     eprintln!(
         "{:.1} % of the fine cells evaluated; candidates per instance {:?}",
         fraction * 100.0,
@@ -38,7 +38,7 @@ fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
 
     // Keypoints of the instance with the most candidates there: spread, on its surface.
     let inst = (1..dense.len()).max_by_key(|&i| dense[i].len()).unwrap();
-    let k = initialize(&mut field, &frame, lo, hi, inst, &params).unwrap();
+    let k = initialize(&field, &frame, lo, hi, inst, &params).unwrap();
     assert_eq!(k.points.len(), 100);
     assert_eq!(k.descriptors.len(), 100 * k.channels);
     let out =

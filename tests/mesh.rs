@@ -112,7 +112,7 @@ fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
     let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let grid = VoxelGrid::new(w.min, w.max, 0.006).unwrap();
-    let m = mesh::extract(&mut field, &grid, |_, _| {}).unwrap();
+    let m = mesh::extract(&field, &grid, |_, _| {}).unwrap();
     assert!(m.triangles.len() > 10_000, "{} triangles", m.triangles.len());
     // Each vertex is within a few millimetres of a back-projected depth point of some view.
     let cell = 0.01f32;
@@ -155,7 +155,7 @@ fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
     eprintln!("vertex to observed depth: median {median} m, 90th percentile {p90} m");
     assert!(median < 0.002 && p90 < 0.004, "median {median}, 90th percentile {p90}");
     // Instance colours: vertices near each object's centre (from truth) share one colour.
-    let colors = mesh::vertex_colors(&mut field, &m.positions, ColorMode::Instance, None).unwrap();
+    let colors = mesh::vertex_colors(&field, &m.positions, ColorMode::Instance, None).unwrap();
     let truth: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(bundled_scene().join("truth.json")).unwrap()).unwrap();
     let mut seen = Vec::new();
@@ -191,4 +191,16 @@ fn pca_file_of_wrong_width_is_an_error() {
     let err = d3fields::Projection::load(&path, 128).unwrap_err().to_string();
     assert!(err.contains("pca.npy") && err.contains("128"), "{err}");
     assert_eq!(d3fields::Projection::load(&path, 64).unwrap(), p);
+}
+
+/// Meshing a grid query that lacks distance or validity, or was made on another grid, is an
+/// error, not a panic; so is a lattice whose sample count is not its shape's.
+#[test]
+fn meshing_mismatched_inputs_is_an_error() {
+    let grid = VoxelGrid::new(Vec3::ZERO, Vec3::splat(0.1), 0.05).unwrap();
+    assert!(mesh::from_grid(&grid, &d3fields::FieldOutput::default(), 0.02).is_err());
+    let other =
+        d3fields::FieldOutput { len: 3, dist: Some(vec![0.0; 3]), valid: Some(vec![true; 3]), ..Default::default() };
+    assert!(mesh::from_grid(&grid, &other, 0.02).is_err());
+    assert!(marching_cubes(&[Some(0.0); 7], [2, 2, 2], Vec3::ZERO, 0.1, 1.0).is_err());
 }

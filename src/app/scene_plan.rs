@@ -36,17 +36,6 @@ impl Task {
     }
 }
 
-impl std::str::FromStr for Task {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "pick-place" => Ok(Self::PickPlace),
-            "push" => Ok(Self::Push),
-            _ => Err(format!("unknown task '{s}': use pick-place or push")),
-        }
-    }
-}
-
 /// What to plan.
 #[derive(Debug, Clone)]
 pub struct PlanJob {

@@ -62,9 +62,3 @@ impl RolloutData {
             .collect()
     }
 }
-
-/// Every sample's cost for a (checked) problem; `actions` holds `M × horizon × action_dim`
-/// numbers.
-pub fn rollout_costs(problem: &RolloutProblem<'_>, actions: &[f32]) -> Vec<f32> {
-    RolloutData::of(problem).costs(actions)
-}

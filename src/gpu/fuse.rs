@@ -381,7 +381,7 @@ impl FuseKernel {
     }
 
     /// Fuses `points` into `out`, chunk by chunk.
-    #[allow(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
+    #[expect(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
     pub(crate) fn query(
         &self,
         ctx: &GpuContext,
@@ -418,7 +418,7 @@ impl FuseKernel {
         Ok(timings)
     }
 
-    #[allow(clippy::too_many_arguments, reason = "one chunk of `query`, with its state passed through")]
+    #[expect(clippy::too_many_arguments, reason = "one chunk of `query`, with its state passed through")]
     fn run_chunk(
         &self,
         ctx: &GpuContext,

@@ -329,7 +329,7 @@ mod tests {
     /// A host struct's members: name, offset and size.
     macro_rules! members {
         ($t:ty { $($f:ident),* $(,)? }) => {
-            vec![$((stringify!($f), std::mem::offset_of!($t, $f), size_of_member(|s: &$t| &s.$f))),*]
+            [$((stringify!($f), std::mem::offset_of!($t, $f), size_of_member(|s: &$t| &s.$f))),*]
         };
     }
 

@@ -2,9 +2,10 @@
 //! settings, solution and checks, and the rigid-motion math both backends share.
 //!
 //! Per instance a rigid motion `x' = R(ω)ᵀ (x − c) + c + t` about a pivot `c` is applied to last
-//! frame's keypoints and found by Adam on `mean(‖f(x') − f⁰‖) + w_free·mean(max(valid·d(x'), 0))
-//! + w_reg(‖t‖ + ‖ω‖)`; the loss is per instance (each instance's means over its own keypoints
-//! and its own regulariser), so tracking an object does not depend on which others are tracked.
+//! frame's keypoints and found by Adam on
+//! `mean(‖f(x') − f⁰‖) + w_free·mean(max(valid·d(x'), 0)) + w_reg(‖t‖ + ‖ω‖)`; the loss is per
+//! instance (each instance's means over its own keypoints and its own regulariser), so tracking
+//! an object does not depend on which others are tracked.
 
 use glam::{Mat3, Vec3};
 

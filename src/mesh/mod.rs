@@ -131,11 +131,6 @@ pub fn vertex_colors(
 }
 
 impl Mesh {
-    /// Encodes the mesh with per-vertex `colors` as binary PLY.
-    pub fn to_ply(&self, colors: &[[u8; 3]]) -> Result<Vec<u8>, output::ply::PlyError> {
-        output::ply::encode_mesh(&self.positions, &self.normals, colors, &self.triangles)
-    }
-
     /// Writes the mesh with per-vertex `colors` as binary PLY (atomically).
     pub fn write_ply(&self, path: &Path, colors: &[[u8; 3]]) -> Result<(), SceneError> {
         output::ply::write_mesh(path, &self.positions, &self.normals, colors, &self.triangles)

@@ -217,7 +217,7 @@ pub fn final_pose(dynamics: &dyn Dynamics, cost: &TaskCost<'_>, actions: &[f32])
 
 /// Plans actions that bring `instances[object]` to its goal (module doc). `camera` is the
 /// reference camera (usually `goal.camera`); `workspace` bounds the actions.
-#[allow(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
+#[expect(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
 pub fn plan(
     engine: &Engine,
     goal: &Goal,
@@ -294,7 +294,7 @@ pub fn find_object(instances: &[PlanInstance], want: &str) -> Result<usize, Obje
 
 /// [`plan`] from goal correspondences already found for `instances` by [`goal::correspond`]
 /// (to plan several objects towards one goal without matching it again).
-#[allow(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
+#[expect(clippy::too_many_arguments, reason = "each is a separate input of the planning problem")]
 pub fn plan_matched(
     engine: &Engine,
     correspondences: Correspondences,

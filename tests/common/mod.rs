@@ -104,7 +104,10 @@ pub fn copy_frame0(name: &str, extensions: bool) -> TempDir {
             std::fs::create_dir_all(target.parent().unwrap()).unwrap();
             std::fs::copy(s.join(f), &target).unwrap();
             let mut perm = std::fs::metadata(&target).unwrap().permissions();
-            #[allow(clippy::permissions_set_readonly_false, reason = "test copies of read-only data must be editable")]
+            #[expect(
+                clippy::permissions_set_readonly_false,
+                reason = "test copies of read-only data must be editable"
+            )]
             perm.set_readonly(false);
             std::fs::set_permissions(&target, perm).unwrap();
         }
