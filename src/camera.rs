@@ -4,6 +4,8 @@
 //! A world point `x` maps to `p = R x + t`; its depth is `p.z` and its pixel is
 //! `(fx·p.x/z + cx, fy·p.y/z + cy)`, with pixel centres at integer coordinates. Points with
 //! `z <= MIN_DEPTH` are not observed by the camera.
+//!
+//! **May import:** nothing of the crate (the bottom).
 
 use glam::{Mat3, Mat4, Vec2, Vec3, Vec4};
 

@@ -1,6 +1,8 @@
 //! The views of one time step as host data: per camera a depth image, and optionally a colour
 //! image, a descriptor map and an instance label image. A [`Frame`] is validated once when it is
 //! built, so backends can rely on consistent sizes and channel counts.
+//!
+//! **May import:** `camera` only (host data, the bottom of the crate).
 
 use crate::camera::Camera;
 

@@ -1,4 +1,6 @@
 //! The crate's seeded random numbers: synthetic scenes and MPC sampling draw from it.
+//!
+//! **May import:** nothing of the crate (host-level, beside `camera` and `frame`).
 
 use glam::Vec3;
 

@@ -2,10 +2,13 @@
 //! workspace, depth of a bumpy surface with holes and invalid readings, random descriptor maps,
 //! and query points that cover the cases that matter (near surfaces, behind cameras, unseen,
 //! close to image borders).
+//!
+//! **May import:** host data (`camera`, `frame`, `rng`) only.
 
 use glam::{Vec2, Vec3};
 
-use crate::{AttributeMap, Camera, DepthImage, Frame, InstanceMask, Intrinsics, MaskInstance, View};
+use crate::camera::{Camera, Intrinsics};
+use crate::frame::{AttributeMap, DepthImage, Frame, InstanceMask, MaskInstance, View};
 
 pub use crate::rng::Rng;
 

@@ -140,8 +140,15 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let engine = Engine::new(options.backend)?;
     // Consistent instance ids across views, so the instance field has one channel per object.
     let t = Instant::now();
-    let (association, frame) = association::consistent_frame(&scene, &frame)?;
+    let association = match frame.instance_channels() {
+        Some(_) => Some(association::associate_in_scene(&scene, &frame)?),
+        None => None,
+    };
     let association_time = t.elapsed();
+    let frame = match &association {
+        Some(a) => a.apply(&frame)?,
+        None => frame,
+    };
     let mut field = Field::new(&engine, scene.field_params())?;
     let upload = field.upload(&frame)?.upload;
 
