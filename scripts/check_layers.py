@@ -37,7 +37,7 @@ ALLOWED = {
     "correspond": HOST | {"kernel", "scene", "output"},
     "plan": HOST | {"kernel", "engine", "field", "scene"},
     # test and bench data
-    "synthetic": HOST,
+    "synthetic": HOST | {"kernel"},
 }
 TOP = "app"  # applications may import anything; nothing may import them
 

@@ -1,4 +1,4 @@
-// Keypoint tracking (SPEC §4). CPU twin: `src/cpu/track.rs`.
+// Keypoint tracking (SPEC §4). Contract: `src/kernel/track.rs`; CPU twin: `src/cpu/track/`.
 //
 // The host records every iteration of one frame's optimisation in one pass and submits it
 // once: per iteration `keypoint_terms` (all keypoints of all instances) then `adam_step` (all
@@ -14,8 +14,11 @@
 // writes the keypoint's terms, the gradient chained to (t, ω).
 //
 // `adam_step`: one thread per instance: the mean of its keypoints' terms plus the regulariser
-// ‖t‖ + ‖ω‖, the loss recorded, the best motion so far kept, one Adam step. `final_loss`: the
-// loss after the last step, then the best motion becomes the result (a last `keypoint_terms`
+// ‖t‖ + ‖ω‖, the loss recorded, the best motion so far kept, one Adam step. An instance whose
+// loss has not improved by more than `tolerance` of its best for `patience` steps stops: its
+// motion stays, `keypoint_terms` skips its keypoints, and its loss is recorded unchanged
+// (CPU twin: `cpu::track::Convergence`). `final_loss`: the loss after the last step, then the
+// best motion becomes the result and every instance runs again (a last `keypoint_terms`
 // evaluates the keypoints there).
 
 const WG: u32 = 64u;
@@ -47,6 +50,11 @@ struct TrackParams {
     beta1: f32,
     beta2: f32,
     epsilon: f32,
+    // Early stop: relative improvement that counts, and steps without one before stopping.
+    tolerance: f32,
+    patience: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 // One instance's keypoints [begin, end) and rotation centre. Host mirror: `gpu::layout::GpuSpan`.
@@ -59,7 +67,9 @@ struct Span {
 }
 
 // An instance's motion, Adam moments and the best motion seen; `m_t.w` counts the steps
-// taken, `best_t.w` is the best loss. Host mirror: `gpu::layout::GpuMotion`.
+// taken, `best_t.w` is the best loss, `v_t.w` the steps since the loss last improved by more
+// than the tolerance, `v_omega.w` is 1 once the instance has stopped. Host mirror:
+// `gpu::layout::GpuMotion`.
 struct MotionState {
     t: vec4<f32>,
     omega: vec4<f32>,
@@ -159,6 +169,8 @@ var<workgroup> tap_index: array<u32, MAX_TAPS>;
 var<workgroup> tap_weight: array<f32, MAX_TAPS>;
 var<workgroup> tap_grad: array<vec4<f32>, MAX_TAPS>;
 var<workgroup> tap_count: u32;
+// 1 when the keypoint's instance has stopped (`keypoint_terms` skips it).
+var<workgroup> skip: u32;
 var<workgroup> red_a: array<vec4<f32>, WG>;
 var<workgroup> red_b: array<vec4<f32>, WG>;
 
@@ -313,6 +325,13 @@ fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
     if k >= params.n_points {
         return;
     }
+    // A stopped instance's keypoints keep their terms.
+    if lid == 0u {
+        skip = u32(motions[owner[k]].v_omega.w > 0.5);
+    }
+    if workgroupUniformLoad(&skip) == 1u {
+        return;
+    }
     var g: Geometry;
     if lid == 0u {
         g = keypoint_geometry(k);
@@ -423,9 +442,26 @@ fn adam_step(@builtin(global_invocation_id) gid: vec3<u32>) {
     let lg = instance_loss(s, m);
     let step = u32(m.m_t.w);
     losses[step * params.n_instances + s] = lg.loss;
+    if m.v_omega.w > 0.5 {
+        // Stopped: the motion stays, the step count goes on.
+        m.m_t.w = f32(step + 1u);
+        motions[s] = m;
+        return;
+    }
+    var stall = m.v_t.w + 1.0;
+    if step == 0u || lg.loss < m.best_t.w * (1.0 - params.tolerance) {
+        stall = 0.0;
+    }
     if step == 0u || lg.loss < m.best_t.w {
         m.best_t = vec4<f32>(m.t.xyz, lg.loss);
         m.best_omega = m.omega;
+    }
+    if params.patience > 0u && stall >= f32(params.patience) {
+        m.m_t.w = f32(step + 1u);
+        m.v_t.w = stall;
+        m.v_omega.w = 1.0;
+        motions[s] = m;
+        return;
     }
     let n = f32(step + 1u);
     let c1 = 1.0 - pow(params.beta1, n);
@@ -434,7 +470,7 @@ fn adam_step(@builtin(global_invocation_id) gid: vec3<u32>) {
     let b2 = params.beta2;
     m.m_t = vec4<f32>(m.m_t.xyz * b1 + lg.g_t * (1.0 - b1), n);
     m.m_omega = vec4<f32>(m.m_omega.xyz * b1 + lg.g_omega * (1.0 - b1), 0.0);
-    m.v_t = vec4<f32>(m.v_t.xyz * b2 + lg.g_t * lg.g_t * (1.0 - b2), 0.0);
+    m.v_t = vec4<f32>(m.v_t.xyz * b2 + lg.g_t * lg.g_t * (1.0 - b2), stall);
     m.v_omega = vec4<f32>(m.v_omega.xyz * b2 + lg.g_omega * lg.g_omega * (1.0 - b2), 0.0);
     let lr = params.learning_rate;
     m.t = vec4<f32>(m.t.xyz - (m.m_t.xyz / c1) * lr / (sqrt(m.v_t.xyz / c2) + params.epsilon), 0.0);
@@ -458,5 +494,7 @@ fn final_loss(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     m.t = vec4<f32>(m.best_t.xyz, 0.0);
     m.omega = m.best_omega;
+    // Every instance is evaluated at its result.
+    m.v_omega.w = 0.0;
     motions[s] = m;
 }

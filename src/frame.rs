@@ -89,6 +89,57 @@ pub enum FrameError {
     },
 }
 
+/// A buffer of host data shared, not copied, by whoever holds it: a frame, its clones and the
+/// CPU backend's copy of it all point at one allocation (an upload to the CPU backend copies
+/// no image). Reads go through `Deref` to a slice; a write copies the buffer first when it is
+/// shared (`DerefMut` is copy-on-write), so holders never see each other's edits.
+#[derive(Clone, PartialEq, Default)]
+pub struct Shared<T>(std::sync::Arc<Vec<T>>);
+
+impl<T> Shared<T> {
+    /// Whether two handles share one allocation.
+    pub fn ptr_eq(a: &Self, b: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&a.0, &b.0)
+    }
+}
+
+impl<T> From<Vec<T>> for Shared<T> {
+    fn from(v: Vec<T>) -> Self {
+        Self(std::sync::Arc::new(v))
+    }
+}
+
+impl<T: PartialEq> PartialEq<Vec<T>> for Shared<T> {
+    fn eq(&self, other: &Vec<T>) -> bool {
+        self.0.as_slice() == other.as_slice()
+    }
+}
+
+impl<T> FromIterator<T> for Shared<T> {
+    fn from_iter<I: IntoIterator<Item = T>>(iter: I) -> Self {
+        Self::from(iter.into_iter().collect::<Vec<T>>())
+    }
+}
+
+impl<T> std::ops::Deref for Shared<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.0
+    }
+}
+
+impl<T: Clone> std::ops::DerefMut for Shared<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        std::sync::Arc::<Vec<T>>::make_mut(&mut self.0).as_mut_slice()
+    }
+}
+
+impl<T: std::fmt::Debug> std::fmt::Debug for Shared<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Shared({} values)", self.0.len())
+    }
+}
+
 /// A depth image in metres; 0 means no reading.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthImage {
@@ -97,7 +148,7 @@ pub struct DepthImage {
     /// Height in pixels.
     pub height: u32,
     /// Row-major depths.
-    pub data: Vec<f32>,
+    pub data: Shared<f32>,
 }
 
 impl DepthImage {
@@ -108,7 +159,7 @@ impl DepthImage {
                 *d = 0.0;
             }
         }
-        Self { width, height, data }
+        Self { width, height, data: data.into() }
     }
 
     /// The depth at integer pixel (u, v), 0 outside.
@@ -131,10 +182,15 @@ pub struct AttributeMap {
     /// Channels per cell.
     pub channels: usize,
     /// Values, `(row · width + column) · channels + channel`.
-    pub data: Vec<f32>,
+    pub data: Shared<f32>,
 }
 
 impl AttributeMap {
+    /// A map of `width × height` cells of `channels` values (checked when a frame is built).
+    pub fn new(width: u32, height: u32, channels: usize, data: Vec<f32>) -> Self {
+        Self { width, height, channels, data: data.into() }
+    }
+
     /// The channels of cell (x, y).
     pub fn cell(&self, x: usize, y: usize) -> &[f32] {
         let i = (y * self.width as usize + x) * self.channels;
@@ -244,7 +300,7 @@ impl InstanceMask {
             let c = if (l as usize) < channels { l as usize } else { 0 };
             data[cell * channels + c] = 1.0;
         }
-        AttributeMap { width: self.width, height: self.height, channels, data }
+        AttributeMap::new(self.width, self.height, channels, data)
     }
 }
 

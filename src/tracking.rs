@@ -21,10 +21,10 @@
 use glam::Vec3;
 
 use crate::camera::Camera;
-use crate::field::{Field, FieldError};
+use crate::field::{Field, FieldError, Layers, Projection, Upload};
 use crate::frame::Frame;
 pub use crate::kernel::track::{
-    InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackProblemError, TrackSettings, TrackSolution,
+    InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackProblemError, TrackSettings, TrackSolution, TrackTimings,
 };
 use crate::keypoints::Keypoints;
 
@@ -94,11 +94,20 @@ pub struct TrackParams {
     /// An instance is lost when fewer than this fraction of its keypoints are held; its
     /// keypoints then keep last frame's positions instead of following a drifting optimum.
     pub min_held: f32,
+    /// Start each frame's optimisation from the instance's last motion (a constant-velocity
+    /// prediction) instead of from rest; a lost instance starts from rest.
+    pub warm_start: bool,
 }
 
 impl Default for TrackParams {
     fn default() -> Self {
-        Self { settings: TrackSettings::default(), pivot: Pivot::Centroid, min_confidence: 0.5, min_held: 0.5 }
+        Self {
+            settings: TrackSettings::default(),
+            pivot: Pivot::Centroid,
+            min_confidence: 0.5,
+            min_held: 0.5,
+            warm_start: false,
+        }
     }
 }
 
@@ -130,6 +139,22 @@ pub struct Tracker {
     instances: Vec<Keypoints>,
     current: Vec<Vec<Vec3>>,
     cameras: Vec<Camera>,
+    /// Each instance's motion in the last frame (the warm start's prediction).
+    velocity: Vec<Motion>,
+    /// The projection descriptors are tracked in (the references' space), if any.
+    projection: Option<Projection>,
+    timings: StepTimings,
+}
+
+/// Where the last [`Tracker::step`]'s time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepTimings {
+    /// Uploading the frame to the field.
+    pub upload: std::time::Duration,
+    /// The backend's optimisation, with its own breakdown.
+    pub solve: TrackTimings,
+    /// The whole step, checks and bookkeeping included.
+    pub total: std::time::Duration,
 }
 
 /// Whether two cameras are the same calibration (to float32 rounding of a re-read file).
@@ -158,7 +183,16 @@ impl Tracker {
             });
         }
         let current = instances.iter().map(|k| k.points.clone()).collect();
-        Ok(Self { params, instances, current, cameras: frame.views().iter().map(|v| v.camera).collect() })
+        let n = instances.len();
+        Ok(Self {
+            params,
+            instances,
+            current,
+            cameras: frame.views().iter().map(|v| v.camera).collect(),
+            velocity: vec![Motion::default(); n],
+            projection: None,
+            timings: StepTimings::default(),
+        })
     }
 
     /// The tracked instances with their references.
@@ -191,24 +225,44 @@ impl Tracker {
     /// Tracks into `frame`: uploads it to `field`, optimises every instance's motion from zero
     /// and moves the keypoints (unless the instance is lost).
     pub fn step(&mut self, field: &mut Field, frame: &Frame) -> Result<Vec<InstanceStep>, TrackError> {
+        let start = std::time::Instant::now();
         self.check_frame(frame)?;
-        field.upload(frame)?;
-        let steps = self.solve(field, self.params.settings)?;
-        for (current, step) in self.current.iter_mut().zip(&steps) {
+        // Tracking reads the descriptor maps only: the masks and colour stay on the host.
+        let upload = field
+            .upload_with(frame, &Upload { projection: self.projection.as_ref(), layers: Layers::FEATURES })?
+            .upload;
+        let (steps, solve) = self.solve(field, self.params.settings)?;
+        for ((current, velocity), step) in self.current.iter_mut().zip(&mut self.velocity).zip(&steps) {
             current.clone_from(&step.points);
+            *velocity = if step.lost { Motion::default() } else { step.motion };
         }
+        self.timings = StepTimings { upload, solve, total: start.elapsed() };
         Ok(steps)
+    }
+
+    /// Tracks in a projected descriptor space: each frame's maps are projected by `projection`
+    /// (C → k) on upload, so the references must be descriptors of that space (initialise the
+    /// keypoints on a field uploaded with the same projection). Fusion is linear, so the fused
+    /// field in that space is exact; the loss is the distance in it.
+    pub fn with_projection(mut self, projection: Projection) -> Self {
+        self.projection = Some(projection);
+        self
+    }
+
+    /// Where the last step's time went.
+    pub fn timings(&self) -> &StepTimings {
+        &self.timings
     }
 
     /// The terms at the current positions in the field's frame without moving (zero iterations):
     /// the confidence of the initialisation frame, say.
     pub fn evaluate(&self, field: &Field) -> Result<Vec<InstanceStep>, TrackError> {
-        self.solve(field, TrackSettings { iterations: 0, ..self.params.settings })
+        Ok(self.solve(field, TrackSettings { iterations: 0, ..self.params.settings })?.0)
     }
 
     /// One optimisation from the current positions; the steps carry the new positions (the
     /// current ones for a lost instance).
-    fn solve(&self, field: &Field, settings: TrackSettings) -> Result<Vec<InstanceStep>, TrackError> {
+    fn solve(&self, field: &Field, settings: TrackSettings) -> Result<(Vec<InstanceStep>, TrackTimings), TrackError> {
         let channels = self.instances[0].channels;
         let mut points = Vec::new();
         let mut references = Vec::new();
@@ -223,7 +277,7 @@ impl Tracker {
             };
             spans.push(InstanceSpan { begin, end: points.len() as u32, pivot });
         }
-        let start = vec![Motion::default(); spans.len()];
+        let start = if self.params.warm_start { self.velocity.clone() } else { vec![Motion::default(); spans.len()] };
         let problem =
             TrackProblem { points: &points, references: &references, channels, spans: &spans, start: &start, settings };
         let solution = field.track(&problem)?;
@@ -247,6 +301,6 @@ impl Tracker {
                 loss: (0..=settings.iterations as usize).map(|i| solution.loss[i * n + s]).collect(),
             });
         }
-        Ok(steps)
+        Ok((steps, solution.timings))
     }
 }

@@ -20,8 +20,8 @@ fn wall_view(depth: f32) -> View {
     View {
         camera,
         depth: DepthImage::new(5, 5, vec![depth; 25]),
-        color: Some(AttributeMap { width: 5, height: 5, channels: 3, data: [0.2, 0.4, 0.6].repeat(25) }),
-        features: Some(AttributeMap { width: 2, height: 2, channels: 1, data: vec![1.0, 2.0, 3.0, 4.0] }),
+        color: Some(AttributeMap { width: 5, height: 5, channels: 3, data: [0.2, 0.4, 0.6].repeat(25).into() }),
+        features: Some(AttributeMap { width: 2, height: 2, channels: 1, data: vec![1.0, 2.0, 3.0, 4.0].into() }),
         mask: None,
     }
 }
@@ -96,7 +96,7 @@ fn two_cameras_average_and_normalisation_variants() {
     // Both views see the point on the axis; the first on its surface (r = 0, weight 1), the
     // second 4 cm in front of its surface (r = 0.04: truncated to mu, weight e^-1).
     let mut far_view = wall_view(1.04); // r = 0.04 there: weight e^-1, truncated to mu
-    far_view.features = Some(AttributeMap { width: 2, height: 2, channels: 1, data: vec![10.0; 4] });
+    far_view.features = Some(AttributeMap { width: 2, height: 2, channels: 1, data: vec![10.0; 4].into() });
     let frame = Frame::new(vec![wall_view(1.0), far_view]).unwrap();
     let x = [Vec3::new(0.0, 0.0, 1.0)];
     let w = ((0.02f32 - 0.04) / 0.02).exp();

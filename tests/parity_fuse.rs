@@ -6,7 +6,7 @@ mod common;
 
 use common::{assert_close, gpu_backend, random_frame, random_points, seed, Rng, SceneSpec};
 use d3fields::cpu::{fuse::near_discontinuity, CpuFrame};
-use d3fields::field::{Backend, FieldParams, FrameInfo, Normalization, OutputSlices, Projection};
+use d3fields::field::{Backend, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Projection, Upload};
 use d3fields::gpu::{GpuBackend, GpuOptions};
 use d3fields::kernel::FrameKey;
 use d3fields::Frame;
@@ -70,7 +70,7 @@ impl Filled {
 }
 
 fn cpu_query(frame: &Frame, projection: Option<&Projection>, params: &FieldParams, points: &[Vec3]) -> Filled {
-    let cpu = CpuFrame::new(frame, projection);
+    let cpu = CpuFrame::new(frame, &Upload { projection, layers: Layers::ALL });
     let info = cpu.info;
     let mut out = Filled::new(points.len(), &info);
     cpu.query(points, params, out.slices(&info));
@@ -84,8 +84,8 @@ fn gpu_query(
     params: &FieldParams,
     points: &[Vec3],
 ) -> Filled {
-    gpu.upload(KEY, frame, projection, params).unwrap();
-    let info = FrameInfo::of(frame, projection);
+    gpu.upload(KEY, frame, &Upload { projection, layers: Layers::ALL }, params).unwrap();
+    let info = FrameInfo::of(frame, &Upload { projection, layers: Layers::ALL });
     let mut out = Filled::new(points.len(), &info);
     gpu.query(KEY, points, params, out.slices(&info)).unwrap();
     out
@@ -102,7 +102,7 @@ fn compare(
     abs: f32,
     rel: f32,
 ) {
-    let cpu = CpuFrame::new(frame, None);
+    let cpu = CpuFrame::new(frame, &Upload::ALL);
     let skip: Vec<bool> =
         points.iter().map(|&x| near_discontinuity(x, &cpu.views, params, PIXEL_MARGIN, METRIC_MARGIN)).collect();
     let ambiguous = skip.iter().filter(|&&s| s).count();

@@ -120,7 +120,7 @@ fn keypoint_gradients_match_finite_differences() {
     let spec =
         common::SceneSpec { views: 3, width: 80, height: 60, features: Some((16, 12, 8)), masks: false, color: false };
     let frame = common::random_frame(&mut rng, spec);
-    let cpu = CpuFrame::new(&frame, None);
+    let cpu = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
     let maps = cpu.features.as_ref().unwrap();
     let (mut checked, mut total) = (0, 0);
     for normalization in [Normalization::Visible, Normalization::Weighted] {
@@ -203,7 +203,7 @@ fn smooth_frame(rng: &mut common::Rng, spec: common::SceneSpec, channels: usize)
                 data.extend(waves.iter().map(|&(k, phase)| (k.dot(p) + phase).sin()));
             }
         }
-        v.features = Some(d3fields::AttributeMap { width: w, height: h, channels, data });
+        v.features = Some(d3fields::AttributeMap { width: w, height: h, channels, data: data.into() });
     })
 }
 
@@ -444,7 +444,7 @@ fn gpu_terms_and_optimisation_match_the_cpu_twin() {
                 settings: TrackSettings { iterations: 0, ..Default::default() },
             };
             let (g, w) = (gpu.track(&problem).unwrap(), cpu.track(&problem).unwrap());
-            let cpu_frame = CpuFrame::new(&frame, None);
+            let cpu_frame = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
             let mut ambiguous = 0;
             let what = format!("case {case} (f16 {f16}, {:?})", params.normalization);
             for (k, (a, b)) in g.terms.iter().zip(&w.terms).enumerate() {
@@ -564,4 +564,155 @@ fn gpu_optimisation_matches_the_cpu_twin() {
         // pixel edge on one side only moves the mean by up to ~0.5 %.
         assert!((a - b).abs() <= 1e-2 * (1.0 + b.abs()), "loss {i}: {a} vs {b}");
     }
+}
+
+/// Cached and direct term evaluation (`cpu::track::TermMethod`) on the CPU: the same terms,
+/// to float32 rounding of the direct sums over the channels (the cached one accumulates exact
+/// products in float64): 1e-4 relative for values, 1e-3 for gradients (they divide by ‖f − f⁰‖).
+const CACHED_REL: f32 = 1e-4;
+const CACHED_GRAD_REL: f32 = 1e-3;
+
+#[test]
+fn cached_terms_equal_the_direct_evaluation() {
+    use d3fields::cpu::track::{solve, TermMethod};
+    let mut rng = common::Rng::new(common::seed("cached_terms_equal_the_direct_evaluation"));
+    for (case, (views, map, c, n, spread)) in
+        [(4, (48, 36), 256, 400, false), (3, (16, 12), 33, 900, false), (4, (64, 48), 64, 3000, true)]
+            .into_iter()
+            .enumerate()
+    {
+        let spec = common::SceneSpec { views, width: 128, height: 96, features: None, masks: false, color: false };
+        let frame = if spread {
+            // Random maps and keypoints all over the scene: more cells than one instance caches.
+            common::random_frame(&mut rng, common::SceneSpec { features: Some((map.0, map.1, c)), ..spec })
+        } else {
+            smooth_frame(&mut rng, common::SceneSpec { features: None, ..spec }, c)
+        };
+        let cpu = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
+        let maps = cpu.features.as_ref().unwrap();
+        let points = common::random_points(&mut rng, &frame, n);
+        let references: Vec<f32> = (0..n * c).map(|_| rng.range(-1.0, 1.0)).collect();
+        let spans = [
+            InstanceSpan { begin: 0, end: (n / 3) as u32, pivot: Vec3::ZERO },
+            InstanceSpan { begin: (n / 3) as u32, end: n as u32, pivot: points[0] },
+        ];
+        let start =
+            [Motion::default(), Motion { t: Vec3::new(0.003, -0.002, 0.001), omega: Vec3::new(0.0, 0.0, 0.05) }];
+        for normalization in [Normalization::Visible, Normalization::Weighted] {
+            let params = FieldParams { normalization, ..Default::default() };
+            // Terms at given motions (the start motions): after Adam steps the two would compare
+            // Adam's amplification of float noise, not the terms.
+            let iterations = 0;
+            {
+                let problem = d3fields::tracking::TrackProblem {
+                    points: &points,
+                    references: &references,
+                    channels: c,
+                    spans: &spans,
+                    start: &start,
+                    settings: TrackSettings { iterations, ..Default::default() },
+                };
+                let a = solve(&problem, &cpu.views, maps, &params, TermMethod::Cached);
+                let b = solve(&problem, &cpu.views, maps, &params, TermMethod::Direct);
+                let what = format!("case {case}, {normalization:?}, {iterations} iterations");
+                let close = |x: f32, y: f32, rel: f32| (x - y).abs() <= 1e-6 + rel * y.abs().max(1e-3);
+                for (k, (s, t)) in a.terms.iter().zip(&b.terms).enumerate() {
+                    assert!(
+                        s.views == t.views
+                            && (s.point - t.point).length() <= 1e-6
+                            && close(s.desc, t.desc, CACHED_REL)
+                            && close(s.free, t.free, CACHED_REL)
+                            && close(s.cosine, t.cosine, CACHED_REL)
+                            && (s.grad_x - t.grad_x).length() <= 1e-5 + CACHED_GRAD_REL * t.grad_x.length()
+                            && (s.grad_omega - t.grad_omega).length() <= 1e-5 + CACHED_GRAD_REL * t.grad_omega.length(),
+                        "{what}: keypoint {k}: cached {s:?} vs direct {t:?}"
+                    );
+                }
+                for (x, y) in a.loss.iter().zip(&b.loss) {
+                    assert!(close(*x, *y, CACHED_REL), "{what}: loss {x} vs {y}");
+                }
+            }
+        }
+    }
+}
+
+/// With `patience`, an instance whose loss stops improving stops: its motion stays, its loss
+/// is recorded unchanged for the remaining iterations, on both backends alike. A tolerance of 1
+/// counts no iteration as an improvement, so both stop after exactly `patience` iterations.
+#[test]
+fn an_instance_stops_early_the_same_way_on_both_backends() {
+    let mut rng = common::Rng::new(common::seed("an_instance_stops_early"));
+    let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
+    let frame = smooth_frame(&mut rng, spec, 24);
+    let mut cpu = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
+    cpu.upload(&frame).unwrap();
+    let (points, references) = surface_keypoints(&mut cpu, &frame, &mut rng, 120);
+    let moved = moved_world(&frame, glam::Quat::from_rotation_z(0.05), Vec3::new(0.01, 0.005, 0.0));
+    let mut fields = vec![("cpu", cpu)];
+    if let Some(gpu) = common::gpu_backend() {
+        fields
+            .push(("gpu", Field::new(&d3fields::Engine::with_backend(Box::new(gpu)), FieldParams::default()).unwrap()));
+    }
+    let spans = [InstanceSpan { begin: 0, end: 120, pivot: points[0] }];
+    let iterations = 12;
+    let mut first_losses = Vec::new();
+    for (name, field) in &mut fields {
+        field.upload(&moved).unwrap();
+        let run = |patience: u32| {
+            let settings = TrackSettings { iterations, tolerance: 1.0, patience, ..Default::default() };
+            let problem = d3fields::tracking::TrackProblem {
+                points: &points,
+                references: &references,
+                channels: 24,
+                spans: &spans,
+                start: &[Motion::default()],
+                settings,
+            };
+            field.track(&problem).unwrap()
+        };
+        let stopped = run(2);
+        assert_eq!(stopped.loss.len(), iterations as usize + 1);
+        assert!(
+            stopped.loss[2..].iter().all(|&l| l == stopped.loss[2]),
+            "{name}: loss after the stop {:?}",
+            stopped.loss
+        );
+        let full = run(0);
+        assert!(full.loss[2..].iter().any(|&l| l != full.loss[2]), "{name}: without patience every step moves");
+        first_losses.push(stopped.loss[..3].to_vec());
+    }
+    if let [a, b] = &first_losses[..] {
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() <= 1e-2 * (1.0 + y.abs()), "the first losses agree: {a:?} vs {b:?}");
+        }
+    }
+}
+
+/// The tracker starts each frame from the last motion with `warm_start` (on a steady motion
+/// the first loss of a frame is then lower than from rest), and uploads only descriptors.
+#[test]
+fn warm_start_predicts_a_steady_motion_and_tracking_uploads_descriptors_only() {
+    use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
+    let spec = TabletopSpec { image: (320, 180), map: (32, 18), ..TabletopSpec::four_objects(32) };
+    let table = Tabletop::new(spec);
+    let start = TabletopSpec::four_poses();
+    let poses = |t: usize| {
+        let mut p = start.clone();
+        p[0].xy += glam::Vec2::new(0.015, 0.0) * t as f32;
+        p
+    };
+    let frames: Vec<_> = (0..3).map(|t| table.render(&poses(t))).collect();
+    let mut first_loss = Vec::new();
+    for warm_start in [false, true] {
+        let mut field = Field::fuse(&d3fields::Engine::cpu(), &frames[0], FieldParams::default()).unwrap();
+        let kps =
+            initialize_instances(&field, &frames[0], CandidateSource::Cloud, &[1], &KeypointParams::default()).unwrap();
+        let mut tracker = Tracker::new(&frames[0], kps, TrackParams { warm_start, ..Default::default() }).unwrap();
+        tracker.step(&mut field, &frames[1]).unwrap();
+        let info = *field.info().unwrap();
+        assert!(info.feature_channels == Some(32) && info.instance_channels.is_none() && !info.has_color);
+        let step = tracker.step(&mut field, &frames[2]).unwrap().remove(0);
+        first_loss.push(step.loss[0]);
+    }
+    assert!(first_loss[1] < first_loss[0], "warm start's first loss {} vs from rest {}", first_loss[1], first_loss[0]);
 }

@@ -385,7 +385,7 @@ fn features_of(f: &Bound<'_, PyAny>) -> PyResult<AttributeMap> {
     } else {
         return Err(PyTypeError::new_err("features must be an (h, w, C) float16 or float32 array"));
     };
-    Ok(AttributeMap { width: shape[1] as u32, height: shape[0] as u32, channels: shape[2], data })
+    Ok(AttributeMap::new(shape[1] as u32, shape[0] as u32, shape[2], data))
 }
 
 fn view_of(d: &Bound<'_, PyDict>, i: usize) -> PyResult<View> {

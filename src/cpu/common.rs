@@ -4,6 +4,7 @@
 
 use glam::{Vec2, Vec3, Vec4};
 
+use crate::frame::Shared;
 use crate::kernel::common::{nearest_index, to_camera, to_pixel, MIN_DEPTH};
 
 /// One view as the fusion loops read it.
@@ -17,8 +18,8 @@ pub struct ViewData {
     pub width: u32,
     /// Image height.
     pub height: u32,
-    /// Depth in metres, 0 = no reading.
-    pub depth: Vec<f32>,
+    /// Depth in metres, 0 = no reading (the frame's own buffer, shared).
+    pub depth: Shared<f32>,
 }
 
 /// One view's map of an attribute set.
@@ -28,8 +29,8 @@ pub struct MapData {
     pub width: u32,
     /// Rows.
     pub height: u32,
-    /// `(row · width + column) · channels + channel`.
-    pub data: Vec<f32>,
+    /// `(row · width + column) · channels + channel` (the frame's own buffer when unprojected).
+    pub data: Shared<f32>,
 }
 
 /// What `view` reads for `x` when it sees it (SPEC §2: camera depth above `MIN_DEPTH`, a

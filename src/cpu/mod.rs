@@ -23,7 +23,7 @@ use crate::frame::{AttributeMap, Frame};
 use crate::kernel::goal_match::inverse_norms;
 use crate::kernel::{
     Backend, FieldError, FieldParams, FpsProblem, FrameInfo, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem,
-    OutputSlices, Projection, QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution,
+    OutputSlices, QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload,
 };
 use common::{MapData, ViewData};
 use fuse::TapRecord;
@@ -49,8 +49,11 @@ pub struct CpuFrame {
 }
 
 impl CpuFrame {
-    /// The frame as the CPU loops read it.
-    pub fn new(frame: &Frame, projection: Option<&Projection>) -> Self {
+    /// The frame as the CPU loops read it: depth and unprojected maps are the frame's own
+    /// buffers (shared, not copied).
+    pub fn new(frame: &Frame, upload: &Upload<'_>) -> Self {
+        let projection = upload.projection;
+        let info = FrameInfo::of(frame, upload);
         let views = frame
             .views()
             .iter()
@@ -63,7 +66,7 @@ impl CpuFrame {
             })
             .collect();
         let to_map = |m: &AttributeMap| MapData { width: m.width, height: m.height, data: m.data.clone() };
-        let features = frame.feature_channels().map(|_| {
+        let features = info.feature_channels.map(|_| {
             frame
                 .views()
                 .iter()
@@ -71,20 +74,20 @@ impl CpuFrame {
                     let m = v.features.as_ref().expect("validated frame");
                     match projection {
                         Some(p) => {
-                            MapData { width: m.width, height: m.height, data: project_maps::project(&m.data, p) }
+                            MapData { width: m.width, height: m.height, data: project_maps::project(&m.data, p).into() }
                         }
                         None => to_map(m),
                     }
                 })
                 .collect()
         });
-        let instance = frame.instance_channels().map(|m| {
+        let instance = info.instance_channels.map(|m| {
             frame.views().iter().map(|v| to_map(&v.mask.as_ref().expect("validated frame").one_hot(m))).collect()
         });
-        let color = frame
-            .has_color()
+        let color = info
+            .has_color
             .then(|| frame.views().iter().map(|v| to_map(v.color.as_ref().expect("validated frame"))).collect());
-        Self { views, features, instance, color, info: FrameInfo::of(frame, projection) }
+        Self { views, features, instance, color, info }
     }
 
     /// Bytes the frame occupies.
@@ -244,12 +247,20 @@ impl<'a, T> ScatterRows<'a, T> {
 pub struct CpuBackend {
     frames: BTreeMap<FrameKey, CpuFrame>,
     rollouts: BTreeMap<RolloutKey, RolloutData>,
+    terms: track::TermMethod,
 }
 
 impl CpuBackend {
     /// A CPU backend with no frame.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// A CPU backend that evaluates tracking terms by `method` (the default is the cached
+    /// evaluation; the direct one reads every channel at every iteration, as the shader does,
+    /// to compare or bisect against).
+    pub fn with_term_method(method: track::TermMethod) -> Self {
+        Self { terms: method, ..Self::default() }
     }
 
     /// The frame under `key`.
@@ -271,11 +282,11 @@ impl Backend for CpuBackend {
         &mut self,
         key: FrameKey,
         frame: &Frame,
-        projection: Option<&Projection>,
+        upload: &Upload<'_>,
         _params: &FieldParams,
     ) -> Result<(), FieldError> {
         self.frames.remove(&key);
-        self.frames.insert(key, CpuFrame::new(frame, projection));
+        self.frames.insert(key, CpuFrame::new(frame, upload));
         Ok(())
     }
 
@@ -308,7 +319,7 @@ impl Backend for CpuBackend {
     ) -> Result<TrackSolution, FieldError> {
         let frame = self.get(key)?;
         let maps = frame.features.as_deref().ok_or(FieldError::NoFeatures)?;
-        Ok(track::solve(problem, &frame.views, maps, params))
+        Ok(track::solve(problem, &frame.views, maps, params, self.terms))
     }
 
     fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {

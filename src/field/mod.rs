@@ -17,8 +17,8 @@ use glam::Vec3;
 
 pub use crate::engine::{Engine, Rollouts};
 pub use crate::kernel::{
-    Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, FrameStorage, Normalization, OutputSlices,
-    Outputs, Projection, QueryTimings, UploadTimings, DEFAULT_MU, EPS, FAR,
+    Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, FrameStorage, Layers, Normalization,
+    OutputSlices, Outputs, Projection, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS, FAR,
 };
 pub use grid::VoxelGrid;
 
@@ -115,6 +115,13 @@ impl Field {
         frame: &Frame,
         projection: Option<&Projection>,
     ) -> Result<UploadTimings, FieldError> {
+        self.upload_with(frame, &Upload { projection, layers: Layers::ALL })
+    }
+
+    /// Takes the layers of a frame `upload` names (projected when it has a projection): outputs
+    /// of layers left out are then unavailable.
+    pub fn upload_with(&mut self, frame: &Frame, upload: &Upload<'_>) -> Result<UploadTimings, FieldError> {
+        let projection = upload.projection.filter(|_| upload.layers.features);
         if let Some(p) = projection {
             let c = frame.feature_channels().ok_or(FieldError::NoFeatures)?;
             if p.in_channels() != c {
@@ -128,8 +135,9 @@ impl Field {
         self.info = None;
         let mut backend = self.engine.backend()?;
         backend.release(self.key);
-        backend.upload(self.key, frame, projection, &self.params)?;
-        self.info = Some(FrameInfo::of(frame, projection));
+        let upload = Upload { projection, layers: upload.layers };
+        backend.upload(self.key, frame, &upload, &self.params)?;
+        self.info = Some(FrameInfo::of(frame, &upload));
         Ok(UploadTimings { upload: start.elapsed() })
     }
 

@@ -91,6 +91,14 @@ impl GpuContext {
         during: &'static str,
     ) -> Result<Vec<Vec<u8>>, GpuError> {
         self.map_read(buffers, during)?;
+        Self::copy_mapped(buffers, during)
+    }
+
+    /// The bytes of buffers mapped by [`Self::map_read`], each unmapped again.
+    pub(crate) fn copy_mapped(
+        buffers: &[(&wgpu::Buffer, u64)],
+        during: &'static str,
+    ) -> Result<Vec<Vec<u8>>, GpuError> {
         let out: Vec<Result<Vec<u8>, GpuError>> = buffers
             .iter()
             .map(|(buffer, bytes)| {

@@ -13,7 +13,9 @@ use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta, TapSet}
 use super::project_maps::ProjectKernel;
 use super::shaders::{Pipeline, FUSE};
 use crate::frame::{AttributeMap, Frame};
-use crate::kernel::{FieldParams, FrameInfo, GpuError, Normalization, OutputSlices, Projection, QueryTimings, EPS};
+use crate::kernel::{
+    FieldParams, FrameInfo, GpuError, Normalization, OutputSlices, Projection, QueryTimings, Upload, EPS,
+};
 
 /// Most points in one chunk whatever the limits allow: bounds staging memory per submission.
 const MAX_CHUNK_POINTS: usize = 1 << 20;
@@ -219,9 +221,11 @@ impl FuseKernel {
         ctx: &GpuContext,
         project: &ProjectKernel,
         frame: &Frame,
-        projection: Option<&Projection>,
+        upload: &Upload<'_>,
         store_f16: bool,
     ) -> Result<GpuFrame, GpuError> {
+        let info = FrameInfo::of(frame, upload);
+        let projection = upload.projection;
         ctx.scoped("uploading the frame", || {
             let views = frame.views();
             let mut cameras = Vec::with_capacity(views.len());
@@ -241,7 +245,7 @@ impl FuseKernel {
             let cameras_buf = init("cameras", bytemuck::cast_slice(&cameras));
             let depth_buf = init("depth", bytemuck::cast_slice(&depth));
             let mut sets = Vec::new();
-            if let Some(c) = frame.feature_channels() {
+            if let Some(c) = frame.feature_channels().filter(|_| upload.layers.features) {
                 let maps: Vec<&AttributeMap> =
                     views.iter().map(|v| v.features.as_ref().expect("validated frame")).collect();
                 sets.push(match projection {
@@ -249,7 +253,7 @@ impl FuseKernel {
                     Some(p) => self.upload_projected(ctx, project, &maps, p)?,
                 });
             }
-            if let Some(m) = frame.instance_channels() {
+            if let Some(m) = info.instance_channels {
                 let one_hot: Vec<AttributeMap> =
                     views.iter().map(|v| v.mask.as_ref().expect("validated frame").one_hot(m)).collect();
                 sets.push(self.upload_set(
@@ -260,19 +264,13 @@ impl FuseKernel {
                     store_f16,
                 )?);
             }
-            if frame.has_color() {
+            if info.has_color {
                 let maps: Vec<&AttributeMap> =
                     views.iter().map(|v| v.color.as_ref().expect("validated frame")).collect();
                 sets.push(self.upload_set(ctx, SetKind::Color, &maps, 3, store_f16)?);
             }
             ctx.wait("uploading the frame")?;
-            Ok(GpuFrame {
-                n_views: views.len() as u32,
-                cameras: cameras_buf,
-                depth: depth_buf,
-                sets,
-                info: FrameInfo::of(frame, projection),
-            })
+            Ok(GpuFrame { n_views: views.len() as u32, cameras: cameras_buf, depth: depth_buf, sets, info })
         })
     }
 

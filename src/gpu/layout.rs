@@ -177,6 +177,14 @@ pub(crate) struct TrackParams {
     pub(crate) beta2: f32,
     /// Adam ε.
     pub(crate) epsilon: f32,
+    /// Early-stop tolerance.
+    pub(crate) tolerance: f32,
+    /// Early-stop patience (0: never).
+    pub(crate) patience: u32,
+    /// Padding.
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
 }
 
 /// Must match `Span` in `shaders/track.wgsl`.
@@ -431,7 +439,11 @@ mod tests {
                     learning_rate,
                     beta1,
                     beta2,
-                    epsilon
+                    epsilon,
+                    tolerance,
+                    patience,
+                    _pad0,
+                    _pad1
                 }),
             ),
             check::<GpuSpan>("track", "Span", &members!(GpuSpan { begin, end, _pad0, _pad1, pivot })),

@@ -31,7 +31,7 @@ pub use rollout::RolloutLayout;
 use crate::frame::Frame;
 use crate::kernel::{
     Backend, FieldError, FieldParams, FpsProblem, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem, OutputSlices,
-    Projection, QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution,
+    QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload,
 };
 use common::{GpuContext, Scratch};
 
@@ -129,13 +129,13 @@ impl Backend for GpuBackend {
         &mut self,
         key: FrameKey,
         frame: &Frame,
-        projection: Option<&Projection>,
+        upload: &Upload<'_>,
         params: &FieldParams,
     ) -> Result<(), FieldError> {
         // The old frame's memory goes before the new one is allocated.
         self.frames.remove(&key);
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
-        let uploaded = self.fuse.upload(&self.ctx, &self.project, frame, projection, store_f16)?;
+        let uploaded = self.fuse.upload(&self.ctx, &self.project, frame, upload, store_f16)?;
         self.frames.insert(key, uploaded);
         Ok(())
     }

@@ -67,6 +67,7 @@ impl TrackKernel {
         ctx.check_binding("reference descriptors", (k * pairs * 8) as u64)?;
         ctx.check_binding("keypoint terms", term_bytes)?;
         ctx.scoped("tracking keypoints", || {
+            let t0 = std::time::Instant::now();
             let mut upload = |label, contents: &[u8], usage| {
                 let b = scratch.get(ctx, label, contents.len() as u64, usage | U::COPY_DST);
                 ctx.queue.write_buffer(&b, 0, contents);
@@ -92,6 +93,10 @@ impl TrackKernel {
                 beta1: s.beta1,
                 beta2: s.beta2,
                 epsilon: s.epsilon,
+                tolerance: s.tolerance,
+                patience: s.patience,
+                _pad0: 0,
+                _pad1: 0,
             };
             ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&uniform));
             let points: Vec<[f32; 4]> = problem.points.iter().map(|&p| vec4(p)).collect();
@@ -186,9 +191,14 @@ impl TrackKernel {
             for (dst, src, bytes) in &reads {
                 encoder.copy_buffer_to_buffer(src, 0, dst, 0, Some(*bytes));
             }
+            let upload_time = t0.elapsed();
+            let t1 = std::time::Instant::now();
             ctx.queue.submit([encoder.finish()]);
             let mapped: Vec<(&wgpu::Buffer, u64)> = reads.iter().map(|(b, _, bytes)| (b, *bytes)).collect();
-            let bytes = ctx.read_back(&mapped, "tracking keypoints")?;
+            ctx.map_read(&mapped, "tracking keypoints")?;
+            let compute = t1.elapsed();
+            let t2 = std::time::Instant::now();
+            let bytes = GpuContext::copy_mapped(&mapped, "tracking keypoints")?;
             let motions: Vec<Motion> = bytemuck::pod_collect_to_vec::<u8, GpuMotion>(&bytes[0])
                 .iter()
                 .map(|m| Motion { t: Vec3::from_slice(&m.t[..3]), omega: Vec3::from_slice(&m.omega[..3]) })
@@ -206,7 +216,13 @@ impl TrackKernel {
                 })
                 .collect();
             let loss = bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[2]);
-            Ok(TrackSolution { motions, terms, loss })
+            let timings = crate::kernel::track::TrackTimings {
+                upload: upload_time,
+                compute,
+                readback: t2.elapsed(),
+                ..Default::default()
+            };
+            Ok(TrackSolution { motions, terms, loss, timings })
         })
     }
 }

@@ -114,6 +114,48 @@ impl Outputs {
     }
 }
 
+/// Which attribute layers of a frame an upload takes (depth and cameras always): a caller that
+/// only tracks descriptors, or only meshes distance and colour, uploads nothing else.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layers {
+    /// Descriptor maps.
+    pub features: bool,
+    /// Instance masks (as one-hot maps).
+    pub instance: bool,
+    /// Colour images.
+    pub color: bool,
+}
+
+impl Layers {
+    /// Every layer the frame has.
+    pub const ALL: Self = Self { features: true, instance: true, color: true };
+    /// Descriptor maps only (tracking).
+    pub const FEATURES: Self = Self { features: true, instance: false, color: false };
+    /// No attribute layer: distance and validity only.
+    pub const GEOMETRY: Self = Self { features: false, instance: false, color: false };
+}
+
+impl Default for Layers {
+    fn default() -> Self {
+        Self::ALL
+    }
+}
+
+/// How a frame is uploaded: which layers, and an optional projection of its descriptors
+/// (C → k, applied on the backend).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Upload<'a> {
+    /// The descriptor projection.
+    pub projection: Option<&'a Projection>,
+    /// The layers.
+    pub layers: Layers,
+}
+
+impl<'a> Upload<'a> {
+    /// Every layer, unprojected.
+    pub const ALL: Upload<'static> = Upload { projection: None, layers: Layers::ALL };
+}
+
 /// What an uploaded frame offers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameInfo {
@@ -128,13 +170,17 @@ pub struct FrameInfo {
 }
 
 impl FrameInfo {
-    /// The info of a frame fused with an optional projection.
-    pub fn of(frame: &Frame, projection: Option<&Projection>) -> Self {
+    /// What a frame uploaded as `upload` offers.
+    pub fn of(frame: &Frame, upload: &Upload<'_>) -> Self {
+        let l = upload.layers;
         Self {
             views: frame.views().len(),
-            feature_channels: frame.feature_channels().map(|c| projection.map_or(c, |p| p.out_channels())),
-            instance_channels: frame.instance_channels(),
-            has_color: frame.has_color(),
+            feature_channels: frame
+                .feature_channels()
+                .filter(|_| l.features)
+                .map(|c| upload.projection.map_or(c, |p| p.out_channels())),
+            instance_channels: frame.instance_channels().filter(|_| l.instance),
+            has_color: frame.has_color() && l.color,
         }
     }
 }

@@ -23,8 +23,8 @@ use glam::Vec3;
 pub use error::{FieldError, GpuError};
 pub use fps::FpsProblem;
 pub use fuse::{
-    FieldOutput, FieldParams, FrameInfo, Normalization, OutputSlices, Outputs, QueryTimings, UploadTimings, DEFAULT_MU,
-    EPS, FAR,
+    FieldOutput, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Outputs, QueryTimings, Upload,
+    UploadTimings, DEFAULT_MU, EPS, FAR,
 };
 pub use goal_match::{GoalMatch, GoalMatchProblem, MatchSettings};
 pub use project_maps::Projection;
@@ -56,13 +56,13 @@ pub struct FrameStorage {
 pub trait Backend: Send {
     /// A one-line description (backend and adapter).
     fn describe(&self) -> String;
-    /// Takes a frame under `key` (and an optional descriptor projection, applied on this
-    /// backend), replacing what `key` held.
+    /// Takes the layers of a frame that `upload` names under `key` (its descriptors projected on
+    /// this backend when `upload` has a projection), replacing what `key` held.
     fn upload(
         &mut self,
         key: FrameKey,
         frame: &Frame,
-        projection: Option<&Projection>,
+        upload: &Upload<'_>,
         params: &FieldParams,
     ) -> Result<(), FieldError>;
     /// Frees the frame under `key` (nothing when there is none).

@@ -45,6 +45,11 @@ pub struct TrackSettings {
     pub free_weight: f32,
     /// Weight of the motion regulariser `‖t‖ + ‖ω‖` (SPEC: 1).
     pub regularizer: f32,
+    /// Early stop: an instance stops when its loss has not improved by more than this fraction
+    /// of its best for [`Self::patience`] iterations.
+    pub tolerance: f32,
+    /// Iterations without such an improvement before an instance stops (0: run every iteration).
+    pub patience: u32,
 }
 
 impl Default for TrackSettings {
@@ -57,6 +62,8 @@ impl Default for TrackSettings {
             epsilon: 1e-8,
             free_weight: 1.0,
             regularizer: 0.01,
+            tolerance: 0.0,
+            patience: 0,
         }
     }
 }
@@ -248,7 +255,9 @@ impl TrackSettings {
         if !(self.epsilon > 0.0 && self.epsilon.is_finite()) {
             return bad("epsilon", self.epsilon, "must be positive and finite");
         }
-        for (name, v) in [("free_weight", self.free_weight), ("regularizer", self.regularizer)] {
+        for (name, v) in
+            [("free_weight", self.free_weight), ("regularizer", self.regularizer), ("tolerance", self.tolerance)]
+        {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(name, v, "must be non-negative and finite");
             }
@@ -279,7 +288,7 @@ pub struct KeypointTerm {
 }
 
 /// What a backend's tracking run gives.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct TrackSolution {
     /// Final motion of each instance: the iterate of lowest loss.
     pub motions: Vec<Motion>,
@@ -287,6 +296,33 @@ pub struct TrackSolution {
     pub terms: Vec<KeypointTerm>,
     /// Loss of each instance before each step and after the last: `(iterations + 1) × instances`.
     pub loss: Vec<f32>,
+    /// Where the time went.
+    pub timings: TrackTimings,
+}
+
+/// Solutions are equal when their motions, terms and losses are (not their timings).
+impl PartialEq for TrackSolution {
+    fn eq(&self, o: &Self) -> bool {
+        (&self.motions, &self.terms, &self.loss) == (&o.motions, &o.terms, &o.loss)
+    }
+}
+
+/// Where a tracking run's time went. Fields a backend cannot separate stay zero.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TrackTimings {
+    /// Writing the problem to the device (GPU).
+    pub upload: std::time::Duration,
+    /// The whole optimisation: every iteration's terms and Adam steps (on the GPU, the
+    /// submission until its completion).
+    pub compute: std::time::Duration,
+    /// Of `compute`, on the CPU: evaluating keypoint terms.
+    pub terms: std::time::Duration,
+    /// Of `compute`, on the CPU: dot products of newly tapped map cells (cached evaluation).
+    pub cache: std::time::Duration,
+    /// Of `compute`, on the CPU: instance losses and Adam steps.
+    pub adam: std::time::Duration,
+    /// Reading the solution back (GPU).
+    pub readback: std::time::Duration,
 }
 
 /// `(a, b, α, β)` of Rodrigues' formula `R(φ) y = y + a (φ × y) + b φ × (φ × y)`, with

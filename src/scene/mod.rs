@@ -488,7 +488,7 @@ fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
     if h == 0 || w == 0 || c == 0 || h > u32::MAX as usize || w > u32::MAX as usize {
         return Err(SceneError::format(path, format!("descriptor map shape {:?} is empty or too large", a.shape)));
     }
-    Ok(AttributeMap { width: w as u32, height: h as u32, channels: c, data: a.to_f32() })
+    Ok(AttributeMap { width: w as u32, height: h as u32, channels: c, data: a.to_f32().into() })
 }
 
 fn read_mask(png: &Path, json: &Path, depth_size: (u32, u32)) -> Result<InstanceMask, SceneError> {

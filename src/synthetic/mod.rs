@@ -3,7 +3,12 @@
 //! and query points that cover the cases that matter (near surfaces, behind cameras, unseen,
 //! close to image borders).
 //!
-//! **May import:** host data (`camera`, `frame`, `rng`) only.
+//! [`tabletop`] renders a table with objects for tracking tests, benchmarks and soak runs.
+//!
+//! **May import:** host data (`camera`, `frame`, `rng`) and `kernel::common` (the map
+//! convention) only.
+
+pub mod tabletop;
 
 use glam::{Vec2, Vec3};
 

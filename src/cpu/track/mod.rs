@@ -8,6 +8,8 @@
 //! pixel edge or a view's visibility edge jumps; there the gradient is one-sided, as in the
 //! autograd of the public pipeline.
 
+pub mod gram;
+
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
@@ -15,7 +17,8 @@ use super::common::{reading, MapData, ViewData};
 use crate::kernel::common::map_coord;
 use crate::kernel::fuse::{FieldParams, Normalization, EPS};
 use crate::kernel::track::{
-    apply_motion, InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSettings, TrackSolution, MAX_VIEWS, VANISHING,
+    apply_motion, InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackSettings, TrackSolution, TrackTimings,
+    MAX_VIEWS, VANISHING,
 };
 
 /// Buffers [`keypoint_term`] reuses between calls.
@@ -158,6 +161,20 @@ pub fn keypoint_term(
 ) -> KeypointTerm {
     let TermScratch { taps, row } = scratch;
     let geo = tap_geometry(x, views, maps, params, taps);
+    direct_term(x, &geo, taps, reference, maps, free_weight, row)
+}
+
+/// [`keypoint_term`] from the keypoint's geometry and taps: the fused descriptor summed over the
+/// channels (`row` holds it between calls).
+pub fn direct_term(
+    x: Vec3,
+    geo: &TapGeometry,
+    taps: &[Tap],
+    reference: &[f32],
+    maps: &[MapData],
+    free_weight: f32,
+    row: &mut Vec<f32>,
+) -> KeypointTerm {
     let c = reference.len();
     row.clear();
     row.resize(c, 0.0);
@@ -183,6 +200,22 @@ pub fn keypoint_term(
         let s: f32 = row.iter().zip(cell).map(|(&d, &a)| d * a).sum();
         g += tap.grad * s;
     }
+    finish_term(x, geo, dd, g, ff, fr, rr, free_weight)
+}
+
+/// A keypoint's term from `dd = ‖f − f⁰‖²`, `g = Σ_taps ∂weight · ((f − f⁰)·A_tap)`,
+/// `ff = ‖f‖²`, `fr = f·f⁰`, `rr = ‖f⁰‖²` and its geometry (both evaluations end here).
+#[expect(clippy::too_many_arguments, reason = "the sums a term is made of, named as in the doc")]
+pub(crate) fn finish_term(
+    x: Vec3,
+    geo: &TapGeometry,
+    dd: f32,
+    g: Vec3,
+    ff: f32,
+    fr: f32,
+    rr: f32,
+    free_weight: f32,
+) -> KeypointTerm {
     let desc = dd.sqrt();
     let mut grad = if desc > 0.0 { g / desc } else { Vec3::ZERO };
     let seen = geo.views > 0;
@@ -270,32 +303,210 @@ fn span_terms(
     });
 }
 
+/// How the CPU backend evaluates the keypoint terms; both give the same terms (to float
+/// rounding, the cached one more accurately).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TermMethod {
+    /// Dot products of the tapped cells cached per instance for the frame ([`gram`]): the
+    /// channels are read once per cell, not once per iteration.
+    #[default]
+    Cached,
+    /// [`keypoint_term`] at every iteration: the shader's own evaluation, side by side.
+    Direct,
+}
+
 /// The whole optimisation of SPEC §4 for every instance of `problem` (the shader's host loop:
 /// `iterations` × (terms, Adam step), the loss after the last step, and the terms at each
-/// instance's best motion, the one of lowest loss among all iterates).
-pub fn solve(problem: &TrackProblem<'_>, views: &[ViewData], maps: &[MapData], params: &FieldParams) -> TrackSolution {
+/// instance's best motion, the one of lowest loss among all iterates), with the terms evaluated
+/// by `method`.
+pub fn solve(
+    problem: &TrackProblem<'_>,
+    views: &[ViewData],
+    maps: &[MapData],
+    params: &FieldParams,
+    method: TermMethod,
+) -> TrackSolution {
+    let start = std::time::Instant::now();
     let n = problem.spans.len();
-    let mut motions = problem.start.to_vec();
-    let mut best: Vec<(f32, Motion)> = vec![(f32::INFINITY, Motion::default()); n];
-    let mut states = vec![AdamState::default(); n];
-    let mut terms = vec![KeypointTerm::default(); problem.points.len()];
     let iterations = problem.settings.iterations as usize;
-    let mut loss = vec![0.0f32; (iterations + 1) * n];
-    for (s, span) in problem.spans.iter().enumerate() {
-        let range = span.begin as usize..span.end as usize;
-        for it in 0..=iterations {
-            span_terms(problem, span, &motions[s], views, maps, params, &mut terms[range.clone()]);
-            let (l, grad) = instance_loss(&terms[range.clone()], &motions[s], &problem.settings);
-            loss[it * n + s] = l;
-            if it == 0 || l < best[s].0 {
-                best[s] = (l, motions[s]);
-            }
-            if it < iterations {
-                adam_step(&mut motions[s], &mut states[s], grad, &problem.settings);
-            }
+    // Instances are independent: with at least as many as threads each runs on its own (no
+    // synchronisation inside its 100 iterations), else each spreads its keypoints over the threads.
+    let solve_span = |s: usize| solve_span(problem, s, views, maps, params, method);
+    let spans: Vec<SpanSolution> = if n >= rayon::current_num_threads() {
+        (0..n).into_par_iter().map(solve_span).collect()
+    } else {
+        (0..n).map(solve_span).collect()
+    };
+    let mut solution = TrackSolution {
+        motions: Vec::with_capacity(n),
+        terms: Vec::with_capacity(problem.points.len()),
+        loss: vec![0.0f32; (iterations + 1) * n],
+        timings: TrackTimings::default(),
+    };
+    for (s, span) in spans.into_iter().enumerate() {
+        solution.motions.push(span.motion);
+        solution.terms.extend(span.terms);
+        for (it, l) in span.loss.into_iter().enumerate() {
+            solution.loss[it * n + s] = l;
         }
-        motions[s] = best[s].1;
-        span_terms(problem, span, &motions[s], views, maps, params, &mut terms[range]);
+        let t = &mut solution.timings;
+        (t.terms, t.cache, t.adam) =
+            (t.terms + span.timings.terms, t.cache + span.timings.cache, t.adam + span.timings.adam);
     }
-    TrackSolution { motions, terms, loss }
+    solution.timings.compute = start.elapsed();
+    solution
+}
+
+/// One instance's share of a [`solve`].
+struct SpanSolution {
+    motion: Motion,
+    terms: Vec<KeypointTerm>,
+    loss: Vec<f32>,
+    timings: TrackTimings,
+}
+
+/// Whether an instance stops early: its loss has not improved by more than `tolerance` of its
+/// best for `patience` iterations (`patience` 0: never). Both backends apply this rule.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Convergence {
+    best: f32,
+    stall: u32,
+}
+
+impl Convergence {
+    /// Records the loss of iteration `it`; whether the instance has converged.
+    pub fn record(&mut self, it: usize, loss: f32, settings: &TrackSettings) -> bool {
+        if it == 0 || loss < self.best * (1.0 - settings.tolerance) {
+            self.stall = 0;
+        } else {
+            self.stall += 1;
+        }
+        if it == 0 || loss < self.best {
+            self.best = loss;
+        }
+        settings.patience > 0 && self.stall >= settings.patience
+    }
+}
+
+fn solve_span(
+    problem: &TrackProblem<'_>,
+    s: usize,
+    views: &[ViewData],
+    maps: &[MapData],
+    params: &FieldParams,
+    method: TermMethod,
+) -> SpanSolution {
+    let span = &problem.spans[s];
+    let k = (span.end - span.begin) as usize;
+    let iterations = problem.settings.iterations as usize;
+    let mut motion = problem.start[s];
+    let mut best = (f32::INFINITY, motion);
+    let mut state = AdamState::default();
+    let mut convergence = Convergence::default();
+    let mut terms = vec![KeypointTerm::default(); k];
+    let mut loss = Vec::with_capacity(iterations + 1);
+    let mut timings = TrackTimings::default();
+    let mut cached = match method {
+        TermMethod::Cached => Some(CachedSpan::new(problem, span, maps)),
+        TermMethod::Direct => None,
+    };
+    let mut evaluate = |motion: &Motion, out: &mut [KeypointTerm], timings: &mut TrackTimings| match cached
+        .as_mut()
+        .filter(|c| !c.cache.overflowed())
+    {
+        Some(cs) => cs.terms(problem, span, motion, views, maps, params, out, timings),
+        None => {
+            let t0 = std::time::Instant::now();
+            span_terms(problem, span, motion, views, maps, params, out);
+            timings.terms += t0.elapsed();
+        }
+    };
+    for it in 0..=iterations {
+        evaluate(&motion, &mut terms, &mut timings);
+        let t0 = std::time::Instant::now();
+        let (l, grad) = instance_loss(&terms, &motion, &problem.settings);
+        loss.push(l);
+        if it == 0 || l < best.0 {
+            best = (l, motion);
+        }
+        let converged = convergence.record(it, l, &problem.settings);
+        if it < iterations && !converged {
+            adam_step(&mut motion, &mut state, grad, &problem.settings);
+        }
+        timings.adam += t0.elapsed();
+        if converged {
+            // The loss stays where it stopped for the iterations not run.
+            loss.resize(iterations + 1, l);
+            break;
+        }
+    }
+    motion = best.1;
+    evaluate(&motion, &mut terms, &mut timings);
+    SpanSolution { motion, terms, loss, timings }
+}
+
+/// One span's state for [`TermMethod::Cached`]: the cache, each keypoint's reference dots,
+/// and reused tap buffers.
+struct CachedSpan {
+    cache: gram::SpanCache,
+    refs: Vec<(Vec<f64>, f64)>,
+    taps: Vec<Vec<Tap>>,
+    positions: Vec<Vec3>,
+    jacobians: Vec<glam::Mat3>,
+}
+
+impl CachedSpan {
+    fn new(problem: &TrackProblem<'_>, span: &InstanceSpan, maps: &[MapData]) -> Self {
+        let c = problem.channels;
+        let k = (span.end - span.begin) as usize;
+        let refs = &problem.references[span.begin as usize * c..span.end as usize * c];
+        Self {
+            cache: gram::SpanCache::new(maps),
+            refs: gram::reference_norms(refs, c),
+            taps: vec![Vec::new(); k],
+            positions: vec![Vec3::ZERO; k],
+            jacobians: vec![glam::Mat3::ZERO; k],
+        }
+    }
+
+    #[expect(clippy::too_many_arguments, reason = "the span's inputs, as span_terms takes them")]
+    fn terms(
+        &mut self,
+        problem: &TrackProblem<'_>,
+        span: &InstanceSpan,
+        motion: &Motion,
+        views: &[ViewData],
+        maps: &[MapData],
+        params: &FieldParams,
+        out: &mut [KeypointTerm],
+        timings: &mut TrackTimings,
+    ) {
+        let c = problem.channels;
+        let begin = span.begin as usize;
+        let t0 = std::time::Instant::now();
+        let points = &problem.points[begin..span.end as usize];
+        self.positions.par_iter_mut().zip(self.jacobians.par_iter_mut()).zip(points).for_each(|((x, j), &p)| {
+            (*x, *j) = apply_motion(motion, span.pivot, p);
+        });
+        let geos = gram::geometries(&self.positions, views, maps, params, &mut self.taps);
+        timings.terms += t0.elapsed();
+        let t1 = std::time::Instant::now();
+        self.cache.add_cells(&self.taps, maps, c);
+        timings.cache += t1.elapsed();
+        let t2 = std::time::Instant::now();
+        if self.cache.overflowed() {
+            span_terms(problem, span, motion, views, maps, params, out);
+        } else {
+            let cache = &self.cache;
+            out.par_iter_mut().zip(self.refs.par_iter_mut()).enumerate().with_min_len(16).for_each(
+                |(j, (term, refs))| {
+                    let reference = &problem.references[(begin + j) * c..(begin + j + 1) * c];
+                    let x = self.positions[j];
+                    *term = cache.term(refs, x, &self.taps[j], &geos[j], reference, maps, problem.settings.free_weight);
+                    term.grad_omega = self.jacobians[j].transpose() * term.grad_x;
+                },
+            );
+        }
+        timings.terms += t2.elapsed();
+    }
 }
