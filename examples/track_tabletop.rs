@@ -70,7 +70,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     .map(|(&x0, &x)| (pt.to_world(p0.to_local(x0)) - x).length())
                     .sum::<f32>()
                     / step.points.len() as f32;
-                format!("{:.2}{}", err * 1e3, if step.lost { "L" } else { "" })
+                let best = step.loss.iter().copied().fold(f32::INFINITY, f32::min);
+                format!("{:.2}{} (loss {:.4} → {best:.4})", err * 1e3, if step.lost { "L" } else { "" }, step.loss[0])
             })
             .collect();
         let tm = tracker.timings();

@@ -255,3 +255,25 @@ fn grid_query_matches_point_query() {
     assert_eq!(g.features, p.features);
     assert_eq!(g.instance, p.instance);
 }
+
+/// The CPU backend's copy of a frame shares the frame's depth and descriptor buffers (an upload
+/// copies nothing) and takes only the layers asked for; an edit of the frame does not reach it.
+#[test]
+fn an_upload_shares_the_frames_buffers_and_takes_only_its_layers() {
+    use d3fields::cpu::CpuFrame;
+    use d3fields::field::{Layers, Upload};
+    use d3fields::frame::Shared;
+    use d3fields::synthetic::{random_frame, Rng, SceneSpec};
+    let spec = SceneSpec { views: 2, width: 32, height: 24, features: Some((8, 6, 5)), masks: true, color: true };
+    let frame = random_frame(&mut Rng::new(3), spec);
+    let cpu = CpuFrame::new(&frame, &Upload { projection: None, layers: Layers::FEATURES });
+    for (v, view) in frame.views().iter().zip(&cpu.views) {
+        assert!(Shared::ptr_eq(&v.depth.data, &view.depth), "depth is shared, not copied");
+    }
+    let maps = cpu.features.as_ref().unwrap();
+    assert!(Shared::ptr_eq(&frame.views()[0].features.as_ref().unwrap().data, &maps[0].data));
+    assert!(cpu.instance.is_none() && cpu.color.is_none() && !cpu.info.has_color);
+    let mut edited = frame.views()[0].clone();
+    edited.depth.data[0] = 42.0;
+    assert_ne!(cpu.views[0].depth[0], 42.0);
+}

@@ -11,7 +11,8 @@ view weights, corner-aligned zero-padded bilinear descriptor taps via grid_sampl
     cargo run --release --example export_tracking
     python benches/torch/track_autograd.py out/tracking_problem
 
-Prints the time per frame (100 iterations, all instances) and the final loss per instance.
+Prints the time per frame (100 iterations, all instances) and per instance the loss at rest
+(iteration 0, which the engine's must equal) and the best loss reached.
 """
 
 import pathlib
@@ -101,6 +102,8 @@ def main():
     pivots = [points[b:e].mean(0) for b, e in spans]
     opt = torch.optim.Adam([p for m in motions for p in m], lr=LR)
     start = time.perf_counter()
+    first = None
+    best = [float("inf")] * len(spans)
     for _ in range(ITERATIONS):
         opt.zero_grad()
         moved = []
@@ -116,12 +119,14 @@ def main():
             li = desc[b:e].mean() + FREE_WEIGHT * free[b:e].mean() + REG * (torch.sqrt((t * t).sum() + 1e-24) + torch.sqrt((w * w).sum() + 1e-24))
             losses.append(li.item())
             loss = loss + li
+        first = first or list(losses)
+        best = [min(b, l) for b, l in zip(best, losses)]
         loss.backward()
         opt.step()
     ms = (time.perf_counter() - start) * 1e3
     print(f"torch {torch.__version__} on {torch.get_num_threads()} threads: {len(points)} keypoints of {len(spans)} instances, "
           f"{refs.shape[1]} channels, {len(views)} views: {ms:.0f} ms per frame ({ITERATIONS} iterations); "
-          f"final losses {[round(l, 4) for l in losses]}")
+          f"losses at rest {[round(v, 4) for v in first]}, best {[round(v, 4) for v in best]}")
 
 
 if __name__ == "__main__":
