@@ -39,9 +39,9 @@ fn bench_mesh(c: &mut Criterion) {
         let (_, cpu) = &mut fields[0];
         let g = cpu.query_grid(&grid, Outputs::GEOMETRY, |_, _| {}).expect("grid");
         group.bench_function(BenchmarkId::new("marching_cubes", &label), |b| {
-            b.iter(|| mesh::from_grid(&grid, &g, 0.02))
+            b.iter(|| mesh::from_grid(&grid, &g, mesh::Unseen::Skip))
         });
-        let m = mesh::from_grid(&grid, &g, 0.02).expect("mesh");
+        let m = mesh::from_grid(&grid, &g, mesh::Unseen::Skip).expect("mesh");
         group.bench_function(BenchmarkId::new("colors_rgb_cpu", &label), |b| {
             b.iter(|| mesh::vertex_colors(cpu, &m.positions, ColorMode::Rgb, None).expect("colours"))
         });

@@ -414,3 +414,29 @@ fn plan_writes_the_plan_and_rejects_bad_input() {
     assert!(bad(&["--object", "3", "--goal", "/nonexistent-goal"]).contains("nonexistent-goal"));
     assert!(!dir.path().join("bad").exists(), "nothing written for a failed plan");
 }
+
+/// `mesh` meshes observed surfaces by default, `--closed` the watertight variant; `--instances`
+/// writes one PLY per consistent instance and the background; `--evaluate` prints the scores.
+#[test]
+fn mesh_writes_instances_and_scores() {
+    let dir = TempDir::new("cli-mesh-instances");
+    let ply = dir.path().join("m.ply");
+    let score = |closed: bool| -> serde_json::Value {
+        let mut cmd = d3fields();
+        cmd.arg("mesh").arg(bundled_scene()).args(["--step", "0.008", "--backend", "cpu", "--instances", "--evaluate"]);
+        cmd.arg(bundled_scene()).arg("--out").arg(&ply);
+        if closed {
+            cmd.arg("--closed");
+        }
+        let stdout = run_ok(&mut cmd);
+        let line = stdout.lines().find(|l| l.contains("accuracy_p90_m")).expect("a score line");
+        serde_json::from_str(line).unwrap()
+    };
+    let (observed, closed) = (score(false), score(true));
+    for f in ["m_background.ply", "m_instance_1_duck.ply", "m_instance_2_mug.ply", "m_instance_3_mug.ply"] {
+        assert!(dir.path().join(f).exists(), "{f}");
+    }
+    let p90 = |v: &serde_json::Value| v["accuracy_p90_m"].as_f64().unwrap();
+    assert!(p90(&observed) < 0.005 && p90(&closed) > 2.0 * p90(&observed), "{observed} vs {closed}");
+    assert!(observed["completeness"].as_f64().unwrap() > 0.9, "{observed}");
+}

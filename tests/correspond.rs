@@ -68,7 +68,8 @@ fn a_handle_pixel_matches_both_handles_and_not_the_duck() {
     let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let ws = scene.config().workspace.unwrap();
-    let m = mesh::extract(&field, &VoxelGrid::new(ws.min, ws.max, 0.005).unwrap(), |_, _| {}).unwrap();
+    let grid = VoxelGrid::new(ws.min, ws.max, 0.005).unwrap();
+    let m = mesh::extract(&field, &grid, mesh::Surface::Observed, |_, _| {}).unwrap();
     let f = field.query(&m.positions, Outputs { features: true, ..Default::default() }).unwrap();
     let q = correspond::source_descriptor(&scene, &frame, Source::View(best_view), pixel).unwrap();
     let sim = correspond::cosine_similarity(&q, f.features.as_ref().unwrap(), f.feature_channels);

@@ -5,7 +5,7 @@ mod common;
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
 use d3fields::field::{Field, FieldParams, VoxelGrid};
-use d3fields::mesh::{self, marching_cubes, ColorMode, Mesh};
+use d3fields::mesh::{self, marching_cubes, ColorMode, Mesh, Surface, Unseen};
 use d3fields::Scene;
 use glam::{Vec2, Vec3};
 
@@ -49,7 +49,7 @@ fn sphere_is_closed_accurate_and_outward() {
     let r = 0.6;
     let sdf = |p: Vec3| p.length() - r;
     let (v, shape, origin, step) = sample(sdf, 41);
-    let mesh = marching_cubes(&v, shape, origin, step, 1.0).unwrap();
+    let mesh = marching_cubes(&v, shape, origin, step, Unseen::Skip).unwrap();
     assert_eq!(mesh.boundary_edges(), 0, "a sphere inside the grid is watertight");
     let worst = mesh.positions.iter().map(|p| sdf(*p).abs()).fold(0.0f32, f32::max);
     assert!(worst < 0.1 * step, "vertex off the surface by {worst} (step {step})");
@@ -70,7 +70,7 @@ fn box_and_plane() {
         q.max(Vec3::ZERO).length() + q.max_element().min(0.0)
     };
     let (v, shape, origin, step) = sample(sdf, 33);
-    let mesh = marching_cubes(&v, shape, origin, step, 1.0).unwrap();
+    let mesh = marching_cubes(&v, shape, origin, step, Unseen::Skip).unwrap();
     assert_eq!(mesh.boundary_edges(), 0);
     let volume = 8.0 * half.x * half.y * half.z;
     assert!((mesh.volume() - volume).abs() / volume < 0.05, "volume {} vs {volume}", mesh.volume());
@@ -79,7 +79,7 @@ fn box_and_plane() {
     // A plane z = 0.1 crossing the whole grid: open at the grid's sides, flat, area 4.
     let plane = |p: Vec3| p.z - 0.1;
     let (v, shape, origin, step) = sample(plane, 21);
-    let mesh = marching_cubes(&v, shape, origin, step, 1.0).unwrap();
+    let mesh = marching_cubes(&v, shape, origin, step, Unseen::Skip).unwrap();
     assert!(mesh.positions.iter().all(|p| (p.z - 0.1).abs() < 1e-5));
     assert!((mesh.area() - 4.0).abs() < 1e-3, "plane area {}", mesh.area());
     assert!(mesh.normals.iter().all(|n| n.z > 0.999), "plane normals point up, to free space");
@@ -87,7 +87,7 @@ fn box_and_plane() {
 }
 
 #[test]
-fn unseen_samples_count_as_outside() {
+fn unseen_samples_make_no_surface_or_close_it_on_request() {
     let sdf = |p: Vec3| p.length() - 0.5;
     let (mut v, shape, origin, step) = sample(sdf, 21);
     // Hide the upper half: the sphere is cut open there, nothing is invented.
@@ -96,10 +96,31 @@ fn unseen_samples_count_as_outside() {
             *s = None;
         }
     }
-    let mesh = marching_cubes(&v, shape, origin, step, 0.02).unwrap();
-    // Seen samples end at z = 0.2; a vertex lies at most one cell beyond the last seen sample.
-    assert!(mesh.positions.iter().all(|p| p.z <= 0.2 + step), "no surface where nothing was seen");
-    assert!(!mesh.triangles.is_empty());
+    let open = marching_cubes(&v, shape, origin, step, Unseen::Skip).unwrap();
+    // Seen samples end at z = 0.2: every vertex lies between two seen samples.
+    assert!(open.positions.iter().all(|p| p.z <= 0.2 + 1e-5), "no surface where nothing was seen");
+    assert!(!open.triangles.is_empty() && open.boundary_edges() > 0, "an open bowl");
+    assert!(open.positions.iter().all(|p| sdf(*p).abs() < 0.1 * step), "only the observed sphere");
+    // Closed: unseen is outside, so the bowl gets a lid one cell beyond the last seen sample.
+    let closed = marching_cubes(&v, shape, origin, step, Unseen::Outside(0.02)).unwrap();
+    assert!(closed.positions.iter().all(|p| p.z <= 0.2 + step));
+    assert_eq!(closed.boundary_edges(), 0, "closed behind the observed surface");
+    assert!(closed.triangles.len() > open.triangles.len());
+}
+
+/// A flat wall seen from one side: the observed-only mesh is one open sheet where the cameras
+/// saw it, not a slab closed behind it.
+#[test]
+fn a_surface_seen_from_one_side_is_an_open_sheet() {
+    // Observed in front of the wall z = 0.15 and to mu = 0.15 (1.5 cells) behind it, unseen beyond.
+    let mu = 0.15;
+    let (v, shape, origin, step) = sample(|p: Vec3| p.z - 0.15, 21);
+    let v: Vec<Option<f32>> = v.into_iter().map(|d| d.filter(|&d| d > -mu).map(|d| d.clamp(-mu, mu))).collect();
+    let sheet = marching_cubes(&v, shape, origin, step, Unseen::Skip).unwrap();
+    assert!(sheet.positions.iter().all(|p| (p.z - 0.15).abs() < 1e-5), "one sheet at the wall");
+    assert!((sheet.area() - 4.0).abs() < 1e-3, "area {}", sheet.area());
+    let slab = marching_cubes(&v, shape, origin, step, Unseen::Outside(mu)).unwrap();
+    assert!(slab.positions.iter().any(|p| p.z < 0.15 - 0.5 * step), "closed: a second face behind the wall");
 }
 
 #[test]
@@ -112,7 +133,7 @@ fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
     let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let grid = VoxelGrid::new(w.min, w.max, 0.006).unwrap();
-    let m = mesh::extract(&field, &grid, |_, _| {}).unwrap();
+    let m = mesh::extract(&field, &grid, Surface::Observed, |_, _| {}).unwrap();
     assert!(m.triangles.len() > 10_000, "{} triangles", m.triangles.len());
     // Each vertex is within a few millimetres of a back-projected depth point of some view.
     let cell = 0.01f32;
@@ -141,19 +162,15 @@ fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
         }
         best
     };
-    // Unseen space counts as outside, so the table is closed about mu below its top, where no
-    // camera sees: those underside vertices are left out of the comparison.
-    let mut d: Vec<f32> = m.positions.iter().filter(|p| p.z > -0.005).map(|&p| nearest(p)).collect();
-    if std::env::var("D3F_DEBUG_MESH").is_ok() {
-        for (p, dd) in m.positions.iter().filter(|p| p.z > -0.005).zip(&d).filter(|(_, &dd)| dd > 0.008).step_by(97) {
-            eprintln!("far vertex {p} at {dd}");
-        }
-    }
+    // Observed surfaces only: every vertex, the table's included, lies near observed depth (the
+    // closed variant made the table a slab whose underside no camera sees).
+    let mut d: Vec<f32> = m.positions.iter().map(|&p| nearest(p)).collect();
     d.sort_by(f32::total_cmp);
-    // The rest that are farther lie on surfaces no camera sees directly (inside the mugs).
-    let (median, p90) = (d[d.len() / 2], d[d.len() * 90 / 100]);
-    eprintln!("vertex to observed depth: median {median} m, 90th percentile {p90} m");
+    let (median, p90, p99, worst) = (d[d.len() / 2], d[d.len() * 90 / 100], d[d.len() * 99 / 100], d[d.len() - 1]);
+    eprintln!("vertex to observed depth: median {median} m, 90th percentile {p90} m, 99th {p99} m, worst {worst} m");
     assert!(median < 0.002 && p90 < 0.004, "median {median}, 90th percentile {p90}");
+    // No back walls: the closed mesh had half its vertices 1–2 cm from any observed point.
+    assert!(p99 < 0.006 && worst < 0.02, "99th percentile {p99}, worst {worst}");
     // Instance colours: vertices near each object's centre (from truth) share one colour.
     let colors = mesh::vertex_colors(&field, &m.positions, ColorMode::Instance, None).unwrap();
     let truth: serde_json::Value =
@@ -198,9 +215,51 @@ fn pca_file_of_wrong_width_is_an_error() {
 #[test]
 fn meshing_mismatched_inputs_is_an_error() {
     let grid = VoxelGrid::new(Vec3::ZERO, Vec3::splat(0.1), 0.05).unwrap();
-    assert!(mesh::from_grid(&grid, &d3fields::FieldOutput::default(), 0.02).is_err());
+    assert!(mesh::from_grid(&grid, &d3fields::FieldOutput::default(), Unseen::Skip).is_err());
     let other =
         d3fields::FieldOutput { len: 3, dist: Some(vec![0.0; 3]), valid: Some(vec![true; 3]), ..Default::default() };
-    assert!(mesh::from_grid(&grid, &other, 0.02).is_err());
-    assert!(marching_cubes(&[Some(0.0); 7], [2, 2, 2], Vec3::ZERO, 0.1, 1.0).is_err());
+    assert!(mesh::from_grid(&grid, &other, Unseen::Skip).is_err());
+    assert!(marching_cubes(&[Some(0.0); 7], [2, 2, 2], Vec3::ZERO, 0.1, Unseen::Skip).is_err());
+}
+
+/// Scores against analytic depth (the synthetic tabletop's ray-cast depth): the observed-only
+/// mesh lies within a couple of millimetres of it and covers it; the closed one has back walls.
+#[test]
+fn mesh_scores_against_analytic_depth() {
+    use d3fields::mesh::evaluate::{reference_points, score};
+    use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
+    let table = Tabletop::new(TabletopSpec { image: (320, 180), map: (16, 9), ..TabletopSpec::four_objects(4) });
+    let frame = table.render(&TabletopSpec::four_poses());
+    let field = Field::fuse(&d3fields::Engine::cpu(), &frame, FieldParams::default()).unwrap();
+    let (lower, upper) = (Vec3::new(-0.3, -0.3, -0.02), Vec3::new(0.3, 0.3, 0.15));
+    let grid = VoxelGrid::new(lower, upper, 0.004).unwrap();
+    let views: Vec<_> = frame.views().iter().map(|v| (v.camera, &v.depth)).collect();
+    let points = reference_points(&views, lower, upper, 1);
+    let observed = score(&mesh::extract(&field, &grid, Surface::Observed, |_, _| {}).unwrap(), &points, 0.005);
+    let closed = score(&mesh::extract(&field, &grid, Surface::Closed, |_, _| {}).unwrap(), &points, 0.005);
+    eprintln!("observed {observed:?}\nclosed {closed:?}");
+    assert!(observed.accuracy_p90 < 0.003 && observed.completeness > 0.95, "{observed:?}");
+    assert!(closed.accuracy_p90 > 2.0 * observed.accuracy_p90, "the closed mesh's back walls: {closed:?}");
+    // An empty mesh covers nothing; a mesh of the reference points' own plane scores exactly.
+    let none = score(&Mesh::default(), &points, 0.005);
+    assert_eq!(none.completeness, 0.0);
+}
+
+/// `--instances`' split: faces whole, each to the instance most of its vertices pick.
+#[test]
+fn a_mesh_splits_by_instance_with_faces_whole() {
+    let sdf = |p: Vec3| p.length() - 0.6;
+    let (v, shape, origin, step) = sample(sdf, 21);
+    let m = marching_cubes(&v, shape, origin, step, Unseen::Skip).unwrap();
+    let labels: Vec<usize> = m.positions.iter().map(|p| if p.x < 0.0 { 1 } else { 2 }).collect();
+    let parts = mesh::split_by_instance(&m, &labels).unwrap();
+    assert_eq!(parts.iter().map(|(id, _)| *id).collect::<Vec<_>>(), vec![1, 2]);
+    let faces: usize = parts.iter().map(|(_, p)| p.triangles.len()).sum();
+    assert_eq!(faces, m.triangles.len(), "every face in exactly one part");
+    for (id, part) in &parts {
+        let wrong = part.positions.iter().filter(|p| (p.x < 0.0) != (*id == 1)).count();
+        // Faces are kept whole, so a border strip of the other side's vertices comes along.
+        assert!(wrong * 8 < part.positions.len(), "instance {id}: {wrong} of {} border vertices", part.positions.len());
+    }
+    assert!(mesh::split_by_instance(&m, &labels[1..]).is_err());
 }

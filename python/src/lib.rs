@@ -260,8 +260,10 @@ impl Field {
     }
 
     /// Marching cubes at level 0 over a grid; returns {"positions" (V, 3), "normals" (V, 3),
-    /// "triangles" (F, 3) uint32, "colors" (V, 3) uint8}. `color` is "rgb", "instance" or "pca".
-    #[pyo3(signature = (lower, upper, step = 0.004, color = "rgb"))]
+    /// "triangles" (F, 3) uint32, "colors" (V, 3) uint8}. `color` is "rgb", "instance" or "pca";
+    /// only observed surfaces are meshed unless `closed` (then unseen space counts as outside and
+    /// every surface closes about mu behind itself).
+    #[pyo3(signature = (lower, upper, step = 0.004, color = "rgb", closed = false))]
     fn mesh<'py>(
         &self,
         py: Python<'py>,
@@ -269,12 +271,14 @@ impl Field {
         upper: [f32; 3],
         step: f32,
         color: &str,
+        closed: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let surface = if closed { d3fields::mesh::Surface::Closed } else { d3fields::mesh::Surface::Observed };
         let mode: d3fields::mesh::ColorMode = color.parse().map_err(value_error)?;
         let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
         let frame = self.frame.clone();
         let (m, colors) = self.with(py, move |f| {
-            let m = d3fields::mesh::extract(f, &grid, |_, _| {}).map_err(|e| e.to_string())?;
+            let m = d3fields::mesh::extract(f, &grid, surface, |_, _| {}).map_err(|e| e.to_string())?;
             // The colouring PCA is fitted on the frame, as by the command line and the demo.
             let pca = match mode {
                 d3fields::mesh::ColorMode::Pca => {

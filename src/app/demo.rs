@@ -183,7 +183,7 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     }
     // The mesh from the same grid: no second evaluation.
     let t = Instant::now();
-    let mesh = mesh::from_grid(&grid, &g, field.params().mu)?;
+    let mesh = mesh::from_grid(&grid, &g, mesh::Surface::Observed.unseen(field.params().mu))?;
     let mesh_time = t.elapsed();
     let goal = scene.goal_camera()?;
     let render = |files: &mut Vec<PathBuf>, name: &str, colors: &[[u8; 3]]| -> Result<(), AppError> {

@@ -12,7 +12,7 @@ use d3fields::app::scene_plan::{self, PlanJob, Task};
 use d3fields::app::sequence::{self, SequenceOptions};
 use d3fields::association;
 use d3fields::correspond::{self, Source};
-use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Normalization, Outputs, VoxelGrid};
+use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Layers, Normalization, Outputs, Upload, VoxelGrid};
 use d3fields::gpu::{adapter, AdapterPreference, GpuBackend};
 use d3fields::keypoints::{CandidateSource, KeypointParams};
 use d3fields::mesh::{self, ColorMode};
@@ -274,6 +274,21 @@ enum Command {
         /// The PLY to write; renderings go beside it as <stem>_camera_<i>.png (and _goal.png).
         #[arg(long)]
         out: PathBuf,
+        /// Close every surface behind itself (unseen space counts as outside, about mu behind
+        /// each observed surface: a watertight mesh with walls no camera saw). Default: observed
+        /// surfaces only.
+        #[arg(long)]
+        closed: bool,
+        /// Also write one PLY per consistent instance (<stem>_instance_<id>_<label>.ply, faces
+        /// whole, by their vertices' most probable instance) and <stem>_background.ply.
+        #[arg(long)]
+        instances: bool,
+        /// Score the mesh against the depth images of this scene folder's frame (same cameras,
+        /// e.g. noise-free depth; the scene folder itself scores against its own depth): prints
+        /// one JSON line of accuracy (vertex → nearest observed point: median, p90, mean) and
+        /// completeness (observed points within 5 mm of the mesh).
+        #[arg(long)]
+        evaluate: Option<PathBuf>,
         /// Print one JSON line of per-stage times.
         #[arg(long)]
         timings: bool,
@@ -464,7 +479,7 @@ fn build_mesh(scene: &Scene, field: &Field, step: f32) -> AnyResult<mesh::Mesh> 
     let w = scene.workspace();
     let grid = VoxelGrid::new(w.min, w.max, step)?;
     let bar = progress(grid.len(), "cells");
-    let m = mesh::extract(field, &grid, |done, _| bar.set_position(done as u64))?;
+    let m = mesh::extract(field, &grid, mesh::Surface::Observed, |done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     Ok(m)
 }
@@ -727,9 +742,19 @@ fn run(cli: Cli) -> AnyResult<()> {
             println!("wrote {} files to {}", files.len(), out.display());
             Ok(())
         }
-        Command::Mesh { scene, surface, color, pca, out, timings } => {
+        Command::Mesh { scene, surface, color, pca, out, closed, instances, evaluate, timings } => {
             let t = Instant::now();
-            let (scene, frame, field) = open_surface(&scene, &surface)?;
+            let scene = Scene::open(&scene)?;
+            let frame = scene.frame(surface.frame)?;
+            let (association, frame) = association::consistent_frame(&scene, &frame)?;
+            // Only the layers the colouring and the split need.
+            let layers = Layers {
+                features: matches!(color, ColorArg::Pca),
+                instance: instances || matches!(color, ColorArg::Instance),
+                color: matches!(color, ColorArg::Rgb),
+            };
+            let mut field = Field::new(&engine(surface.backend)?, scene.field_params())?;
+            field.upload_with(&frame, &Upload { projection: None, layers })?;
             let load_upload_ms = t.elapsed().as_secs_f64() * 1e3;
             let w = scene.workspace();
             let grid = VoxelGrid::new(w.min, w.max, surface.step)?;
@@ -739,7 +764,8 @@ fn run(cli: Cli) -> AnyResult<()> {
             bar.finish_and_clear();
             let grid_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
-            let mesh = mesh::from_grid(&grid, &g, field.params().mu)?;
+            let kind = if closed { mesh::Surface::Closed } else { mesh::Surface::Observed };
+            let mesh = mesh::from_grid(&grid, &g, kind.unseen(field.params().mu))?;
             drop(g);
             let marching_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
@@ -752,6 +778,32 @@ fn run(cli: Cli) -> AnyResult<()> {
             let colors_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             mesh.write_ply(&out, &colors)?;
+            if instances {
+                let labels = mesh::vertex_instances(&field, &mesh.positions)?;
+                let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
+                let dir = out.parent().unwrap_or(Path::new("."));
+                let label_of = |id: usize| {
+                    association
+                        .as_ref()
+                        .and_then(|a| a.instances.iter().find(|i| i.id as usize == id))
+                        .map(|i| i.label.clone())
+                };
+                for (id, part) in mesh::split_by_instance(&mesh, &labels)? {
+                    let name = match (id, label_of(id)) {
+                        (0, _) => format!("{stem}_background.ply"),
+                        (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
+                        (id, None) => format!("{stem}_instance_{id}.ply"),
+                    };
+                    let part_colors = mesh::vertex_colors(&field, &part.positions, mode, projection.as_ref())?;
+                    part.write_ply(&dir.join(&name), &part_colors)?;
+                    println!(
+                        "instance {id}: {} vertices, {} triangles -> {}",
+                        part.positions.len(),
+                        part.triangles.len(),
+                        dir.join(&name).display()
+                    );
+                }
+            }
             let write_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             let files = render_all(&scene, &frame, &mesh, &colors, &out)?;
@@ -759,6 +811,17 @@ fn run(cli: Cli) -> AnyResult<()> {
             println!("{} vertices, {} triangles -> {}", mesh.positions.len(), mesh.triangles.len(), out.display());
             for f in files {
                 println!("rendered {}", f.display());
+            }
+            if let Some(reference) = evaluate {
+                let ref_frame = Scene::open(&reference)?.frame(surface.frame)?;
+                let views: Vec<_> =
+                    frame.views().iter().zip(ref_frame.views()).map(|(v, r)| (v.camera, &r.depth)).collect();
+                let points = mesh::evaluate::reference_points(&views, w.min, w.max, 1);
+                let s = mesh::evaluate::score(&mesh, &points, 0.005);
+                println!(
+                    "{}",
+                    serde_json::json!({ "vertices": s.vertices, "reference_points": s.reference_points, "accuracy_median_m": s.accuracy_median, "accuracy_p90_m": s.accuracy_p90, "accuracy_mean_m": s.accuracy_mean, "completeness": s.completeness, "threshold_m": s.threshold })
+                );
             }
             if timings {
                 println!(

@@ -4,7 +4,10 @@
 //! Vertices sit at the interpolated zero crossing of each grid edge (not snapped to grid nodes
 //! as in the public pipeline, which also smooths a binarised field first: that moves the surface
 //! by up to half a cell). Each crossing edge yields one vertex shared by every triangle that
-//! uses it, so the mesh is indexed and watertight wherever the surface does not leave the grid.
+//! uses it, so the mesh is indexed. By default a cube with an unseen corner gives no face
+//! ([`Unseen::Skip`], SPEC §6): only observed surfaces are meshed, open where observation ends;
+//! [`Unseen::Outside`] instead closes every surface behind itself (watertight wherever the
+//! surface does not leave the grid).
 //! Ambiguous faces (two diagonal inside corners) separate the inside corners, the same choice
 //! from both cubes that share the face. Triangles are oriented so that their normals point to
 //! positive distance (free space).
@@ -13,6 +16,7 @@ use std::collections::HashMap;
 use std::sync::OnceLock;
 
 use glam::Vec3;
+use rayon::prelude::*;
 
 /// An indexed triangle mesh.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -154,69 +158,116 @@ fn build_table() -> Table {
         .collect()
 }
 
+/// What a cube with an unseen corner (a `None` sample) gives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Unseen {
+    /// No face: only observed surfaces, as TSDF meshers mesh them (SPEC §6). The default.
+    Skip,
+    /// Unseen samples count as outside at this distance: every observed surface with nothing
+    /// seen behind it closes about that far behind itself (a watertight mesh, with back walls
+    /// no camera saw).
+    Outside(f32),
+}
+
 /// Marching cubes over samples `values` at the points `origin + step·(i, j, k)` of a
 /// `shape = [nx, ny, nz]` lattice (x-major: `i·ny·nz + j·nz + k`). A sample is inside where its
-/// value is below 0. `None` samples (unseen) count as outside at distance `outside`. An error
-/// when `values` does not hold one sample per lattice point.
+/// value is below 0; `unseen` says what a `None` sample (unseen) means. An error when `values`
+/// does not hold one sample per lattice point.
+///
+/// Cubes are visited in parallel in slabs along x; vertices are then numbered in the order a
+/// sequential visit meets them (the mesh does not depend on the thread count), each crossing
+/// edge once through a dense index over the lattice's edges.
 pub fn marching_cubes(
     values: &[Option<f32>],
     shape: [usize; 3],
     origin: Vec3,
     step: f32,
-    outside: f32,
+    unseen: Unseen,
 ) -> Result<Mesh, LatticeError> {
     let [nx, ny, nz] = shape;
     let points = nx.checked_mul(ny).and_then(|n| n.checked_mul(nz));
-    if points != Some(values.len()) {
+    if points != Some(values.len()) || values.len() >= (u32::MAX / 3) as usize {
         return Err(LatticeError { shape, samples: values.len() });
     }
-    let value = |i: usize, j: usize, k: usize| values[(i * ny + j) * nz + k].unwrap_or(outside);
+    let (outside, skip) = match unseen {
+        Unseen::Skip => (0.0, true),
+        Unseen::Outside(d) => (d, false),
+    };
+    let index = |i: usize, j: usize, k: usize| (i * ny + j) * nz + k;
+    let value = |n: usize| values[n].unwrap_or(outside);
     let cube_edges = edges();
     let table = table();
-    let mut mesh = Mesh::default();
-    let mut vertex_of: HashMap<(usize, usize), u32> = HashMap::new();
-    let mut vertex = |mesh: &mut Mesh, a: [usize; 3], b: [usize; 3]| -> u32 {
-        let ia = (a[0] * ny + a[1]) * nz + a[2];
-        let axis = (0..3).find(|&d| a[d] != b[d]).expect("an edge");
-        *vertex_of.entry((ia, axis)).or_insert_with(|| {
-            let (va, vb) = (value(a[0], a[1], a[2]), value(b[0], b[1], b[2]));
-            let t = (va / (va - vb)).clamp(0.0, 1.0);
-            let pa = origin + step * Vec3::new(a[0] as f32, a[1] as f32, a[2] as f32);
-            let pb = origin + step * Vec3::new(b[0] as f32, b[1] as f32, b[2] as f32);
-            mesh.positions.push(pa + (pb - pa) * t);
-            (mesh.positions.len() - 1) as u32
-        })
-    };
-    for i in 0..nx.saturating_sub(1) {
-        for j in 0..ny.saturating_sub(1) {
-            for k in 0..nz.saturating_sub(1) {
-                let node = |c: usize| {
-                    let [dx, dy, dz] = corner(c);
-                    [i + dx, j + dy, k + dz]
-                };
-                let mut case = 0usize;
-                for c in 0..8 {
-                    let [a, b, d] = node(c);
-                    if value(a, b, d) < 0.0 {
-                        case |= 1 << c;
+    // Per slab of x: polygons as cycles of lattice edges (node · 3 + axis), flattened, and
+    // their lengths.
+    let slabs: Vec<(Vec<u32>, Vec<u8>)> = (0..nx.saturating_sub(1))
+        .into_par_iter()
+        .map(|i| {
+            let (mut keys, mut lengths) = (Vec::new(), Vec::new());
+            for j in 0..ny.saturating_sub(1) {
+                for k in 0..nz.saturating_sub(1) {
+                    let node = |c: usize| {
+                        let [dx, dy, dz] = corner(c);
+                        index(i + dx, j + dy, k + dz)
+                    };
+                    let mut case = 0usize;
+                    let mut complete = true;
+                    for c in 0..8 {
+                        match values[node(c)] {
+                            Some(v) if v < 0.0 => case |= 1 << c,
+                            Some(_) => {}
+                            None => {
+                                complete = false;
+                                if outside < 0.0 {
+                                    case |= 1 << c;
+                                }
+                            }
+                        }
                     }
-                }
-                if case == 0 || case == 255 {
-                    continue;
-                }
-                for cycle in &table[case] {
-                    let ids: Vec<u32> = cycle
-                        .iter()
-                        .map(|&e| {
+                    if case == 0 || case == 255 || (skip && !complete) {
+                        continue;
+                    }
+                    for cycle in &table[case] {
+                        for &e in cycle {
                             let (p, q) = cube_edges[e];
-                            vertex(&mut mesh, node(p), node(q))
-                        })
-                        .collect();
-                    for t in 1..ids.len() - 1 {
-                        mesh.triangles.push([ids[0], ids[t + 1], ids[t]]);
+                            let axis = (p ^ q).trailing_zeros();
+                            keys.push(node(p) as u32 * 3 + axis);
+                        }
+                        lengths.push(cycle.len() as u8);
                     }
                 }
             }
+            (keys, lengths)
+        })
+        .collect();
+    let mut mesh = Mesh::default();
+    let mut vertex_of = vec![u32::MAX; values.len() * 3];
+    let node_point = |n: usize| {
+        let (i, rest) = (n / (ny * nz), n % (ny * nz));
+        origin + step * Vec3::new(i as f32, (rest / nz) as f32, (rest % nz) as f32)
+    };
+    let stride = [ny * nz, nz, 1];
+    let mut ids: Vec<u32> = Vec::with_capacity(12);
+    for (keys, lengths) in &slabs {
+        let mut at = 0;
+        for &len in lengths {
+            ids.clear();
+            for &key in &keys[at..at + len as usize] {
+                let slot = &mut vertex_of[key as usize];
+                if *slot == u32::MAX {
+                    let (a, axis) = (key as usize / 3, key as usize % 3);
+                    let b = a + stride[axis];
+                    let (va, vb) = (value(a), value(b));
+                    let t = (va / (va - vb)).clamp(0.0, 1.0);
+                    let (pa, pb) = (node_point(a), node_point(b));
+                    mesh.positions.push(pa + (pb - pa) * t);
+                    *slot = (mesh.positions.len() - 1) as u32;
+                }
+                ids.push(*slot);
+            }
+            for t in 1..ids.len() - 1 {
+                mesh.triangles.push([ids[0], ids[t + 1], ids[t]]);
+            }
+            at += len as usize;
         }
     }
     // Drop slivers whose vertices coincide (a sample exactly at 0 shared by several edges).

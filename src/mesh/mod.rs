@@ -4,6 +4,7 @@
 //!
 //! **May import:** `field` (queries), `kernel`, `output` (PLY, colour maps), `frame`, `camera`.
 
+pub mod evaluate;
 pub mod marching;
 pub mod render;
 
@@ -11,7 +12,7 @@ use std::path::Path;
 
 use glam::Vec3;
 
-pub use marching::{marching_cubes, Mesh};
+pub use marching::{marching_cubes, LatticeError, Mesh, Unseen};
 
 use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid};
 use crate::frame::Frame;
@@ -41,16 +42,43 @@ impl std::str::FromStr for ColorMode {
     }
 }
 
-/// Evaluates the distance on `grid` and extracts the level-0 surface; unseen cells count as
-/// outside (at distance `mu`). The lattice is the grid's cell centres.
-pub fn extract(field: &Field, grid: &VoxelGrid, progress: impl FnMut(usize, usize)) -> Result<Mesh, FieldError> {
-    let g = field.query_grid(grid, Outputs::GEOMETRY, progress)?;
-    from_grid(grid, &g, field.params().mu)
+/// What a mesh does where the cameras saw nothing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Surface {
+    /// Observed surfaces only: no face from a cube with an unseen corner (SPEC §6, as TSDF
+    /// meshers do).
+    #[default]
+    Observed,
+    /// Watertight: unseen space counts as outside at distance `mu`, so each surface closes about
+    /// `mu` behind itself (the table becomes a slab, objects get back walls no camera saw).
+    Closed,
 }
 
-/// The level-0 surface of a grid query that holds `dist` and `valid` for every cell of `grid`
-/// (unseen cells outside, at distance `mu`); an error when it does not.
-pub fn from_grid(grid: &VoxelGrid, g: &FieldOutput, mu: f32) -> Result<Mesh, FieldError> {
+impl Surface {
+    /// The marching-cubes rule for a field of truncation `mu`.
+    pub fn unseen(self, mu: f32) -> Unseen {
+        match self {
+            Self::Observed => Unseen::Skip,
+            Self::Closed => Unseen::Outside(mu),
+        }
+    }
+}
+
+/// Evaluates the distance on `grid` and extracts the level-0 surface (`surface` says what
+/// happens where nothing was seen). The lattice is the grid's cell centres.
+pub fn extract(
+    field: &Field,
+    grid: &VoxelGrid,
+    surface: Surface,
+    progress: impl FnMut(usize, usize),
+) -> Result<Mesh, FieldError> {
+    let g = field.query_grid(grid, Outputs::GEOMETRY, progress)?;
+    from_grid(grid, &g, surface.unseen(field.params().mu))
+}
+
+/// The level-0 surface of a grid query that holds `dist` and `valid` for every cell of `grid`;
+/// an error when it does not.
+pub fn from_grid(grid: &VoxelGrid, g: &FieldOutput, unseen: Unseen) -> Result<Mesh, FieldError> {
     let (Some(dist), Some(valid)) = (g.dist.as_ref(), g.valid.as_ref()) else {
         return Err(FieldError::Unavailable("dist and valid", "a mesh needs a grid query with both"));
     };
@@ -62,7 +90,7 @@ pub fn from_grid(grid: &VoxelGrid, g: &FieldOutput, mu: f32) -> Result<Mesh, Fie
         )));
     }
     let values: Vec<Option<f32>> = dist.iter().zip(valid).map(|(&d, &v)| v.then_some(d)).collect();
-    marching_cubes(&values, grid.shape(), grid.point(0), grid.step(), mu)
+    marching_cubes(&values, grid.shape(), grid.point(0), grid.step(), unseen)
         .map_err(|e| FieldError::BadGrid(e.to_string()))
 }
 
@@ -128,6 +156,43 @@ pub fn vertex_colors(
             output::pca_colors(&projected, pca.out_channels())
         }
     })
+}
+
+/// Each vertex's most probable consistent instance (0: background), re-queried from the field.
+pub fn vertex_instances(field: &Field, points: &[Vec3]) -> Result<Vec<usize>, FieldError> {
+    let out = field.query(points, Outputs::INSTANCE)?;
+    Ok(out.instance_argmax().unwrap_or_default().into_iter().map(|(id, _)| id).collect())
+}
+
+/// The mesh split by instance: per instance id that owns a face (0: background, in id order), the
+/// faces most of whose vertices have that id in `labels` (a face is kept whole; when its three
+/// vertices differ it goes to its first vertex's), with their vertices re-indexed. An error
+/// when `labels` is not one per vertex.
+pub fn split_by_instance(mesh: &Mesh, labels: &[usize]) -> Result<Vec<(usize, Mesh)>, FieldError> {
+    if labels.len() != mesh.positions.len() {
+        return Err(FieldError::BadGrid(format!(
+            "{} instance labels for {} vertices",
+            labels.len(),
+            mesh.positions.len()
+        )));
+    }
+    let mut parts: std::collections::BTreeMap<usize, (Mesh, Vec<u32>)> = std::collections::BTreeMap::new();
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|v| labels[v as usize]);
+        let owner = if b == c { b } else { a };
+        let (part, map) = parts.entry(owner).or_insert_with(|| (Mesh::default(), vec![u32::MAX; labels.len()]));
+        let tri = t.map(|v| {
+            let slot = &mut map[v as usize];
+            if *slot == u32::MAX {
+                part.positions.push(mesh.positions[v as usize]);
+                part.normals.push(mesh.normals[v as usize]);
+                *slot = (part.positions.len() - 1) as u32;
+            }
+            *slot
+        });
+        part.triangles.push(tri);
+    }
+    Ok(parts.into_iter().map(|(id, (m, _))| (id, m)).collect())
 }
 
 impl Mesh {
