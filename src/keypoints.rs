@@ -16,8 +16,9 @@
 //!
 //! **May import:** `field` (queries, and its engine's farthest point sampling), `frame`.
 
-use glam::{IVec3, Vec2, Vec3};
+use glam::{Vec2, Vec3};
 
+use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, VoxelGrid, GRID_SLAB_POINTS};
 use crate::frame::Frame;
 
@@ -132,27 +133,6 @@ fn check(field: &Field, params: &KeypointParams) -> Result<(), KeypointError> {
     Ok(())
 }
 
-/// The farthest a candidate can lie from a back-projected depth pixel of a view that sees it
-/// with `|r| < mu`: `mu` along the longest pixel ray (camera z to ray length) plus the footprint
-/// of half a pixel diagonal at the deepest reading.
-fn reach(frame: &Frame, mu: f32) -> f32 {
-    frame
-        .views()
-        .iter()
-        .map(|v| {
-            let k = v.camera.intrinsics();
-            let (w, h) = (v.camera.width() as f32, v.camera.height() as f32);
-            let corner = |u: f32, y: f32| Vec2::new((u - k.cx) / k.fx, (y - k.cy) / k.fy).length_squared();
-            let ray = (1.0
-                + [corner(0.0, 0.0), corner(w, 0.0), corner(0.0, h), corner(w, h)].into_iter().fold(0.0, f32::max))
-            .sqrt();
-            let deepest = v.depth.data.iter().copied().fold(0.0f32, f32::max);
-            mu * ray + deepest * 0.5 * std::f32::consts::SQRT_2 / k.fx.min(k.fy)
-        })
-        .fold(0.0, f32::max)
-        * 1.01
-}
-
 /// The same candidates as [`candidates_dense`], coarse to fine (see the module doc); `frame`
 /// is the one the field holds. Also returns the fraction of fine cells evaluated.
 pub fn candidates(
@@ -165,76 +145,7 @@ pub fn candidates(
     check(field, params)?;
     let mu = field.params().mu;
     let fine = VoxelGrid::new(lower, upper, params.step)?;
-    let [nx, ny, nz] = fine.shape();
-    let r = params.refine;
-    let block = params.step * r as f32;
-    let h = 0.5 * 3f32.sqrt() * block;
-    // Occupancy of back-projected depth pixels on a grid of block-sized voxels, dilated (as a
-    // cube, a superset of the ball) by the reach plus the block half-diagonal.
-    let voxel = block;
-    let dims = IVec3::new(nx.div_ceil(r) as i32, ny.div_ceil(r) as i32, nz.div_ceil(r) as i32);
-    let radius = ((reach(frame, mu) + h) / voxel).ceil() as i32 + 1;
-    let index = |c: IVec3| ((c.x * dims.y + c.y) * dims.z + c.z) as usize;
-    let mut occupied = vec![false; (dims.x * dims.y * dims.z) as usize];
-    let pad = (radius as f32) * voxel;
-    for v in frame.views() {
-        let w = v.camera.width() as usize;
-        for (i, &d) in v.depth.data.iter().enumerate() {
-            if d <= 0.0 {
-                continue;
-            }
-            let p = v.camera.back_project(Vec2::new((i % w) as f32, (i / w) as f32), d);
-            if !(p.cmpge(lower - pad).all() && p.cmple(upper + pad).all()) {
-                continue;
-            }
-            // Mark the voxel, clamped into the grid: dilation below covers what lies outside.
-            let c = ((p - lower) / voxel).floor().as_ivec3();
-            let clamped = c.clamp(IVec3::ZERO, dims - 1);
-            if (c - clamped).abs().max_element() <= radius {
-                occupied[index(clamped)] = true;
-            }
-        }
-    }
-    let dilate = |src: &[bool], axis: usize| -> Vec<bool> {
-        let mut out = vec![false; src.len()];
-        for x in 0..dims.x {
-            for y in 0..dims.y {
-                for z in 0..dims.z {
-                    let c = IVec3::new(x, y, z);
-                    if !src[index(c)] {
-                        continue;
-                    }
-                    for o in -radius..=radius {
-                        let mut q = c;
-                        q[axis] += o;
-                        if q[axis] >= 0 && q[axis] < dims[axis] {
-                            out[index(q)] = true;
-                        }
-                    }
-                }
-            }
-        }
-        out
-    };
-    let near = dilate(&dilate(&dilate(&occupied, 0), 1), 2);
-
-    let mut fine_ids = Vec::new();
-    for bx in 0..dims.x as usize {
-        for by in 0..dims.y as usize {
-            for bz in 0..dims.z as usize {
-                if !near[index(IVec3::new(bx as i32, by as i32, bz as i32))] {
-                    continue;
-                }
-                for ix in bx * r..((bx + 1) * r).min(nx) {
-                    for iy in by * r..((by + 1) * r).min(ny) {
-                        for iz in bz * r..((bz + 1) * r).min(nz) {
-                            fine_ids.push((ix * ny + iy) * nz + iz);
-                        }
-                    }
-                }
-            }
-        }
-    }
+    let fine_ids = fine.cells_near_depth(frame, depth_reach(frame, mu), params.refine);
     let fraction = fine_ids.len() as f32 / fine.len() as f32;
     let mut lists: Vec<Vec<usize>> = Vec::new();
     for chunk in fine_ids.chunks(GRID_SLAB_POINTS) {

@@ -440,3 +440,37 @@ fn mesh_writes_instances_and_scores() {
     assert!(p90(&observed) < 0.005 && p90(&closed) > 2.0 * p90(&observed), "{observed} vs {closed}");
     assert!(observed["completeness"].as_f64().unwrap() > 0.9, "{observed}");
 }
+
+#[test]
+fn mesh_frames_writes_one_mesh_per_frame_and_rejects_missing_frames() {
+    let dir = TempDir::new("cli-mesh-frames");
+    let out = dir.path().join("seq");
+    let stdout = run_ok(
+        d3fields()
+            .arg("mesh")
+            .arg(bundled_scene())
+            .args(["--step", "0.01", "--backend", "cpu", "--frames", "1..2", "--timings", "--out"])
+            .arg(&out),
+    );
+    for t in [1, 2] {
+        let ply = out.join(format!("frame_{t}.ply"));
+        assert!(std::fs::metadata(&ply).unwrap().len() > 1000, "{}", ply.display());
+    }
+    assert!(!out.join("frame_0.ply").exists() && !out.join("frame_3.ply").exists());
+    let frames: Vec<u64> = stdout
+        .lines()
+        .filter(|l| l.contains("grid_ms"))
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"].as_u64().unwrap())
+        .collect();
+    assert_eq!(frames, vec![1, 2]);
+    let bad = d3fields()
+        .arg("mesh")
+        .arg(bundled_scene())
+        .args(["--step", "0.01", "--backend", "cpu", "--frames", "7..9", "--out"])
+        .arg(dir.path().join("none"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("frames 7..9"), "{stderr}");
+}

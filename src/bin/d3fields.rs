@@ -289,6 +289,10 @@ enum Command {
         /// completeness (observed points within 5 mm of the mesh).
         #[arg(long)]
         evaluate: Option<PathBuf>,
+        /// Mesh every frame of A..B (inclusive; one upload per frame, one PCA for all, so
+        /// colours stay consistent); --out is then a folder: frame_<t>.ply and its renderings.
+        #[arg(long)]
+        frames: Option<String>,
         /// Print one JSON line of per-stage times.
         #[arg(long)]
         timings: bool,
@@ -533,6 +537,109 @@ fn print_timings(load_ms: f64, upload_ms: f64, out: &d3fields::FieldOutput) {
     );
 }
 
+/// What `mesh` does for each frame.
+struct MeshJob<'a> {
+    surface: &'a SurfaceArgs,
+    color: ColorArg,
+    closed: bool,
+    instances: bool,
+    evaluate: Option<&'a Path>,
+    timings: bool,
+}
+
+/// Meshes frame `t` of `scene` on `field` (uploading only the layers the job needs), writes the
+/// PLY at `out` with its renderings (and per-instance PLYs), and prints what it did.
+fn mesh_frame(
+    scene: &Scene,
+    field: &mut Field,
+    t: usize,
+    projection: Option<&d3fields::Projection>,
+    out: &Path,
+    job: &MeshJob<'_>,
+) -> AnyResult<()> {
+    let start = Instant::now();
+    let frame = scene.frame(t)?;
+    let (association, frame) = association::consistent_frame(scene, &frame)?;
+    let layers = Layers {
+        features: matches!(job.color, ColorArg::Pca),
+        instance: job.instances || matches!(job.color, ColorArg::Instance),
+        color: matches!(job.color, ColorArg::Rgb),
+    };
+    field.upload_with(&frame, &Upload { projection: None, layers })?;
+    let load_upload_ms = start.elapsed().as_secs_f64() * 1e3;
+    let w = scene.workspace();
+    let grid = VoxelGrid::new(w.min, w.max, job.surface.step)?;
+    let t0 = Instant::now();
+    let bar = progress(grid.len(), "cells");
+    let g = field.query_grid(&grid, Outputs::GEOMETRY, |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    let grid_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = Instant::now();
+    let kind = if job.closed { mesh::Surface::Closed } else { mesh::Surface::Observed };
+    let mesh = mesh::from_grid(&grid, &g, kind.unseen(field.params().mu))?;
+    drop(g);
+    let marching_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = Instant::now();
+    let mode = match job.color {
+        ColorArg::Rgb => ColorMode::Rgb,
+        ColorArg::Instance => ColorMode::Instance,
+        ColorArg::Pca => ColorMode::Pca,
+    };
+    let colors = mesh::vertex_colors(field, &mesh.positions, mode, projection)?;
+    let colors_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = Instant::now();
+    mesh.write_ply(out, &colors)?;
+    if job.instances {
+        let labels = mesh::vertex_instances(field, &mesh.positions)?;
+        let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
+        let dir = out.parent().unwrap_or(Path::new("."));
+        let label_of = |id: usize| {
+            association.as_ref().and_then(|a| a.instances.iter().find(|i| i.id as usize == id)).map(|i| i.label.clone())
+        };
+        for (id, part) in mesh::split_by_instance(&mesh, &labels)? {
+            let name = match (id, label_of(id)) {
+                (0, _) => format!("{stem}_background.ply"),
+                (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
+                (id, None) => format!("{stem}_instance_{id}.ply"),
+            };
+            let part_colors = mesh::vertex_colors(field, &part.positions, mode, projection)?;
+            let path = dir.join(&name);
+            part.write_ply(&path, &part_colors)?;
+            println!(
+                "instance {id}: {} vertices, {} triangles -> {}",
+                part.positions.len(),
+                part.triangles.len(),
+                path.display()
+            );
+        }
+    }
+    let write_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = Instant::now();
+    let files = render_all(scene, &frame, &mesh, &colors, out)?;
+    let render_ms = t0.elapsed().as_secs_f64() * 1e3;
+    println!("{} vertices, {} triangles -> {}", mesh.positions.len(), mesh.triangles.len(), out.display());
+    for f in files {
+        println!("rendered {}", f.display());
+    }
+    if let Some(reference) = job.evaluate {
+        let ref_frame = Scene::open(reference)?.frame(t)?;
+        let views: Vec<_> = frame.views().iter().zip(ref_frame.views()).map(|(v, r)| (v.camera, &r.depth)).collect();
+        let points = mesh::evaluate::reference_points(&views, w.min, w.max, 1);
+        let s = mesh::evaluate::score(&mesh, &points, 0.005);
+        println!(
+            "{}",
+            serde_json::json!({ "frame": t, "vertices": s.vertices, "reference_points": s.reference_points, "accuracy_median_m": s.accuracy_median, "accuracy_p90_m": s.accuracy_p90, "accuracy_mean_m": s.accuracy_mean, "completeness": s.completeness, "threshold_m": s.threshold })
+        );
+    }
+    if job.timings {
+        println!(
+            "{}",
+            serde_json::json!({ "frame": t, "backend": field.describe(), "cells": grid.len(), "load_upload_ms": load_upload_ms, "grid_ms": grid_ms, "marching_ms": marching_ms, "colors_ms": colors_ms, "write_ms": write_ms, "render_ms": render_ms })
+        );
+    }
+    Ok(())
+}
+
 fn info() -> AnyResult<()> {
     let instance = adapter::instance();
     let adapters = adapter::enumerate(&instance);
@@ -742,94 +849,49 @@ fn run(cli: Cli) -> AnyResult<()> {
             println!("wrote {} files to {}", files.len(), out.display());
             Ok(())
         }
-        Command::Mesh { scene, surface, color, pca, out, closed, instances, evaluate, timings } => {
-            let t = Instant::now();
+        Command::Mesh { scene, surface, color, pca, out, closed, instances, evaluate, frames, timings } => {
             let scene = Scene::open(&scene)?;
-            let frame = scene.frame(surface.frame)?;
-            let (association, frame) = association::consistent_frame(&scene, &frame)?;
-            // Only the layers the colouring and the split need.
-            let layers = Layers {
-                features: matches!(color, ColorArg::Pca),
-                instance: instances || matches!(color, ColorArg::Instance),
-                color: matches!(color, ColorArg::Rgb),
-            };
-            let mut field = Field::new(&engine(surface.backend)?, scene.field_params())?;
-            field.upload_with(&frame, &Upload { projection: None, layers })?;
-            let load_upload_ms = t.elapsed().as_secs_f64() * 1e3;
-            let w = scene.workspace();
-            let grid = VoxelGrid::new(w.min, w.max, surface.step)?;
-            let t = Instant::now();
-            let bar = progress(grid.len(), "cells");
-            let g = field.query_grid(&grid, Outputs::GEOMETRY, |done, _| bar.set_position(done as u64))?;
-            bar.finish_and_clear();
-            let grid_ms = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            let kind = if closed { mesh::Surface::Closed } else { mesh::Surface::Observed };
-            let mesh = mesh::from_grid(&grid, &g, kind.unseen(field.params().mu))?;
-            drop(g);
-            let marching_ms = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            let (mode, projection) = match color {
-                ColorArg::Rgb => (ColorMode::Rgb, None),
-                ColorArg::Instance => (ColorMode::Instance, None),
-                ColorArg::Pca => (ColorMode::Pca, Some(mesh::pca_projection(&frame, pca.as_deref())?)),
-            };
-            let colors = mesh::vertex_colors(&field, &mesh.positions, mode, projection.as_ref())?;
-            let colors_ms = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            mesh.write_ply(&out, &colors)?;
-            if instances {
-                let labels = mesh::vertex_instances(&field, &mesh.positions)?;
-                let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
-                let dir = out.parent().unwrap_or(Path::new("."));
-                let label_of = |id: usize| {
-                    association
-                        .as_ref()
-                        .and_then(|a| a.instances.iter().find(|i| i.id as usize == id))
-                        .map(|i| i.label.clone())
-                };
-                for (id, part) in mesh::split_by_instance(&mesh, &labels)? {
-                    let name = match (id, label_of(id)) {
-                        (0, _) => format!("{stem}_background.ply"),
-                        (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
-                        (id, None) => format!("{stem}_instance_{id}.ply"),
+            let engine = engine(surface.backend)?;
+            let job = MeshJob { surface: &surface, color, closed, instances, evaluate: evaluate.as_deref(), timings };
+            match frames {
+                None => {
+                    let mut field = Field::new(&engine, scene.field_params())?;
+                    let frame = scene.frame(surface.frame)?;
+                    let projection = match color {
+                        ColorArg::Pca => Some(mesh::pca_projection(&frame, pca.as_deref())?),
+                        _ => None,
                     };
-                    let part_colors = mesh::vertex_colors(&field, &part.positions, mode, projection.as_ref())?;
-                    part.write_ply(&dir.join(&name), &part_colors)?;
-                    println!(
-                        "instance {id}: {} vertices, {} triangles -> {}",
-                        part.positions.len(),
-                        part.triangles.len(),
-                        dir.join(&name).display()
-                    );
+                    mesh_frame(&scene, &mut field, surface.frame, projection.as_ref(), &out, &job)
+                }
+                Some(range) => {
+                    let (first, last) = sequence::parse_frames(&range)?;
+                    let ts: Vec<usize> = scene.frames().iter().copied().filter(|&t| t >= first && t <= last).collect();
+                    if ts.is_empty() {
+                        return Err(format!("frames {range} are not in the scene (it has {:?})", scene.frames()).into());
+                    }
+                    output::create_dir(&out)?;
+                    // One PCA for the whole sequence: loaded, or fitted on the first frame.
+                    let projection = match color {
+                        ColorArg::Pca => Some(mesh::pca_projection(&scene.frame(ts[0])?, pca.as_deref())?),
+                        _ => None,
+                    };
+                    let mut field = Field::new(&engine, scene.field_params())?;
+                    let bar = progress(ts.len(), "frames");
+                    for (i, &t) in ts.iter().enumerate() {
+                        mesh_frame(
+                            &scene,
+                            &mut field,
+                            t,
+                            projection.as_ref(),
+                            &out.join(format!("frame_{t}.ply")),
+                            &job,
+                        )?;
+                        bar.set_position(i as u64 + 1);
+                    }
+                    bar.finish_and_clear();
+                    Ok(())
                 }
             }
-            let write_ms = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            let files = render_all(&scene, &frame, &mesh, &colors, &out)?;
-            let render_ms = t.elapsed().as_secs_f64() * 1e3;
-            println!("{} vertices, {} triangles -> {}", mesh.positions.len(), mesh.triangles.len(), out.display());
-            for f in files {
-                println!("rendered {}", f.display());
-            }
-            if let Some(reference) = evaluate {
-                let ref_frame = Scene::open(&reference)?.frame(surface.frame)?;
-                let views: Vec<_> =
-                    frame.views().iter().zip(ref_frame.views()).map(|(v, r)| (v.camera, &r.depth)).collect();
-                let points = mesh::evaluate::reference_points(&views, w.min, w.max, 1);
-                let s = mesh::evaluate::score(&mesh, &points, 0.005);
-                println!(
-                    "{}",
-                    serde_json::json!({ "vertices": s.vertices, "reference_points": s.reference_points, "accuracy_median_m": s.accuracy_median, "accuracy_p90_m": s.accuracy_p90, "accuracy_mean_m": s.accuracy_mean, "completeness": s.completeness, "threshold_m": s.threshold })
-                );
-            }
-            if timings {
-                println!(
-                    "{}",
-                    serde_json::json!({ "backend": field.describe(), "cells": grid.len(), "load_upload_ms": load_upload_ms, "grid_ms": grid_ms, "marching_ms": marching_ms, "colors_ms": colors_ms, "write_ms": write_ms, "render_ms": render_ms })
-                );
-            }
-            Ok(())
         }
         Command::Correspond { scene, surface, view, pixel, top, out } => {
             let (scene, frame, field) = open_surface(&scene, &surface)?;

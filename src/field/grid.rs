@@ -1,9 +1,31 @@
 //! Dense voxel grids (SPEC §2): cell-centred points `lower + s/2 + k·s` per axis, in x-major
 //! order (index `ix·ny·nz + iy·nz + iz`).
 
-use glam::Vec3;
+use glam::{IVec3, Vec2, Vec3};
 
 use super::FieldError;
+use crate::frame::Frame;
+
+/// The farthest a point with `|r| < mu` in some view (a point near the surface that view sees)
+/// can lie from that view's back-projected depth pixel: `mu` along the longest pixel ray
+/// (camera z to ray length) plus the footprint of half a pixel diagonal at the deepest reading.
+pub fn depth_reach(frame: &Frame, mu: f32) -> f32 {
+    frame
+        .views()
+        .iter()
+        .map(|v| {
+            let k = v.camera.intrinsics();
+            let (w, h) = (v.camera.width() as f32, v.camera.height() as f32);
+            let corner = |u: f32, y: f32| Vec2::new((u - k.cx) / k.fx, (y - k.cy) / k.fy).length_squared();
+            let ray = (1.0
+                + [corner(0.0, 0.0), corner(w, 0.0), corner(0.0, h), corner(w, h)].into_iter().fold(0.0, f32::max))
+            .sqrt();
+            let deepest = v.depth.data.iter().copied().fold(0.0f32, f32::max);
+            mu * ray + deepest * 0.5 * std::f32::consts::SQRT_2 / k.fx.min(k.fy)
+        })
+        .fold(0.0, f32::max)
+        * 1.01
+}
 
 /// A box sampled at cell centres with a uniform step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -72,6 +94,83 @@ impl VoxelGrid {
         let (ix, rest) = (i / (ny * nz), i % (ny * nz));
         let (iy, iz) = (rest / nz, rest % nz);
         self.lower + self.step * (Vec3::new(ix as f32, iy as f32, iz as f32) + 0.5)
+    }
+
+    /// The flat indices of every cell of the blocks of `refine³` cells (from the lower corner)
+    /// whose cells can lie within `distance` of a back-projected depth pixel of `frame`, in block
+    /// order: a conservative superset (blocks whose centre is farther than `distance` plus the
+    /// block's half-diagonal from every depth point are left out; the test dilates an occupancy
+    /// of depth points by a cube, a superset of the ball).
+    pub fn cells_near_depth(&self, frame: &Frame, distance: f32, refine: usize) -> Vec<usize> {
+        let [nx, ny, nz] = self.shape;
+        let r = refine.max(1);
+        let voxel = self.step * r as f32;
+        let h = 0.5 * 3f32.sqrt() * voxel;
+        let lower = self.lower;
+        let upper = lower + Vec3::new(nx as f32, ny as f32, nz as f32) * self.step;
+        let dims = IVec3::new(nx.div_ceil(r) as i32, ny.div_ceil(r) as i32, nz.div_ceil(r) as i32);
+        let radius = ((distance + h) / voxel).ceil() as i32 + 1;
+        let index = |c: IVec3| ((c.x * dims.y + c.y) * dims.z + c.z) as usize;
+        let mut occupied = vec![false; (dims.x * dims.y * dims.z) as usize];
+        let pad = (radius as f32) * voxel;
+        for v in frame.views() {
+            let w = v.camera.width() as usize;
+            for (i, &d) in v.depth.data.iter().enumerate() {
+                if d <= 0.0 {
+                    continue;
+                }
+                let p = v.camera.back_project(Vec2::new((i % w) as f32, (i / w) as f32), d);
+                if !(p.cmpge(lower - pad).all() && p.cmple(upper + pad).all()) {
+                    continue;
+                }
+                // Mark the voxel, clamped into the grid: dilation below covers what lies outside.
+                let c = ((p - lower) / voxel).floor().as_ivec3();
+                let clamped = c.clamp(IVec3::ZERO, dims - 1);
+                if (c - clamped).abs().max_element() <= radius {
+                    occupied[index(clamped)] = true;
+                }
+            }
+        }
+        let dilate = |src: &[bool], axis: usize| -> Vec<bool> {
+            let mut out = vec![false; src.len()];
+            for x in 0..dims.x {
+                for y in 0..dims.y {
+                    for z in 0..dims.z {
+                        let c = IVec3::new(x, y, z);
+                        if !src[index(c)] {
+                            continue;
+                        }
+                        for o in -radius..=radius {
+                            let mut q = c;
+                            q[axis] += o;
+                            if q[axis] >= 0 && q[axis] < dims[axis] {
+                                out[index(q)] = true;
+                            }
+                        }
+                    }
+                }
+            }
+            out
+        };
+        let near = dilate(&dilate(&dilate(&occupied, 0), 1), 2);
+        let mut cells = Vec::new();
+        for bx in 0..dims.x as usize {
+            for by in 0..dims.y as usize {
+                for bz in 0..dims.z as usize {
+                    if !near[index(IVec3::new(bx as i32, by as i32, bz as i32))] {
+                        continue;
+                    }
+                    for ix in bx * r..((bx + 1) * r).min(nx) {
+                        for iy in by * r..((by + 1) * r).min(ny) {
+                            for iz in bz * r..((bz + 1) * r).min(nz) {
+                                cells.push((ix * ny + iy) * nz + iz);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        cells
     }
 
     /// Centres of the cells with flat indices in `range`.
