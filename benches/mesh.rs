@@ -1,14 +1,16 @@
 //! From a loaded frame to a coloured mesh on the bundled scene, stage by stage: the distance
 //! grid (CPU backend and GPU backend on whatever adapter exists), marching cubes, and the vertex
-//! colour query. `cargo bench --bench mesh`; `D3F_BENCH_GPU=0` skips the GPU.
+//! colour query; and the whole extraction, dense against near-depth cells only (with the cell
+//! selection alone). `cargo bench --bench mesh`; `D3F_BENCH_GPU=0` skips the GPU.
 #![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use d3fields::field::grid::depth_reach;
 use d3fields::field::{Backend, Field, FieldParams, Outputs, VoxelGrid};
 use d3fields::gpu::{AdapterPreference, GpuBackend};
-use d3fields::mesh::{self, ColorMode};
+use d3fields::mesh::{self, ColorMode, Surface};
 use d3fields::Scene;
 
 fn bench_mesh(c: &mut Criterion) {
@@ -35,7 +37,17 @@ fn bench_mesh(c: &mut Criterion) {
             group.bench_function(BenchmarkId::new(format!("grid_{name}"), &label), |b| {
                 b.iter(|| field.query_grid(&grid, Outputs::GEOMETRY, |_, _| {}).expect("grid"))
             });
+            group.bench_function(BenchmarkId::new(format!("extract_near_depth_{name}"), &label), |b| {
+                b.iter(|| mesh::extract_near_depth(field, &frame, &grid, Surface::Observed, |_, _| {}).expect("mesh"))
+            });
         }
+        let reach = depth_reach(&frame, FieldParams::default().mu) + 3f32.sqrt() * step;
+        group.bench_function(BenchmarkId::new("select_near_cells", &label), |b| {
+            b.iter(|| grid.cells_near_depth(&frame, reach, 2))
+        });
+        group.bench_function(BenchmarkId::new("extract_dense_cpu", &label), |b| {
+            b.iter(|| mesh::extract(&fields[0].1, &grid, Surface::Observed, |_, _| {}).expect("mesh"))
+        });
         let (_, cpu) = &mut fields[0];
         let g = cpu.query_grid(&grid, Outputs::GEOMETRY, |_, _| {}).expect("grid");
         group.bench_function(BenchmarkId::new("marching_cubes", &label), |b| {

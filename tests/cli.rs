@@ -459,7 +459,7 @@ fn mesh_frames_writes_one_mesh_per_frame_and_rejects_missing_frames() {
     assert!(!out.join("frame_0.ply").exists() && !out.join("frame_3.ply").exists());
     let frames: Vec<u64> = stdout
         .lines()
-        .filter(|l| l.contains("grid_ms"))
+        .filter(|l| l.contains("mesh_ms"))
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"].as_u64().unwrap())
         .collect();
     assert_eq!(frames, vec![1, 2]);

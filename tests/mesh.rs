@@ -263,3 +263,28 @@ fn a_mesh_splits_by_instance_with_faces_whole() {
     }
     assert!(mesh::split_by_instance(&m, &labels[1..]).is_err());
 }
+
+/// Evaluating only the cells near depth gives the dense grid's mesh exactly, in both surface
+/// modes, on the bundled scene and on a synthetic tabletop whose objects stand off the table.
+#[test]
+fn near_depth_extraction_equals_the_dense_grid() {
+    use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let w = scene.config().workspace.unwrap();
+    let bundled = scene.frame(0).unwrap();
+    let table = Tabletop::new(TabletopSpec { image: (320, 180), map: (16, 9), ..TabletopSpec::four_objects(4) });
+    let synthetic = table.render(&TabletopSpec::four_poses());
+    for (frame, step) in [(&bundled, 0.006), (&synthetic, 0.005)] {
+        let field = Field::fuse(&d3fields::Engine::cpu(), frame, FieldParams::default()).unwrap();
+        let grid = VoxelGrid::new(w.min, w.max, step).unwrap();
+        for surface in [Surface::Observed, Surface::Closed] {
+            let dense = mesh::extract(&field, &grid, surface, |_, _| {}).unwrap();
+            let mut evaluated = 0;
+            let near = mesh::extract_near_depth(&field, frame, &grid, surface, |_, total| evaluated = total).unwrap();
+            assert!(dense.triangles.len() > 1000, "{surface:?}: {} triangles", dense.triangles.len());
+            assert!(evaluated < grid.len() * 3 / 4, "{surface:?}: {evaluated} of {} cells evaluated", grid.len());
+            assert_eq!(near.triangles, dense.triangles, "{surface:?}");
+            assert_eq!(near.positions, dense.positions, "{surface:?}");
+        }
+    }
+}

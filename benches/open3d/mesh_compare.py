@@ -12,7 +12,7 @@ depth (the observed points: every view's back-projected depth pixels inside the 
 Open3D: UniformTSDFVolume (its ScalableTSDFVolume returned empty meshes in 0.20 here) over the
 workspace's x-y square, voxels of STEP, truncation 2 cm (the engine's mu), RGB colour. The
 engine: `d3fields mesh --timings` on the CPU backend (observed surfaces, RGB vertex colours);
-its time is load + upload + grid + marching cubes + colours (renderings and the PLY write
+its time is load + upload + field evaluation near depth + marching cubes + colours (renderings and the PLY write
 left out).
 """
 
@@ -114,7 +114,7 @@ def engine_mesh(scene, frame, step):
             check=True, capture_output=True, text=True,
         ).stdout
         t = json.loads(out.strip().splitlines()[-1])
-        ms = t["load_upload_ms"] + t["grid_ms"] + t["marching_ms"] + t["colors_ms"]
+        ms = t["load_upload_ms"] + t["mesh_ms"] + t["colors_ms"]
         return o3d.io.read_triangle_mesh(str(ply)), ms
 
 

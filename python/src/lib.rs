@@ -278,7 +278,8 @@ impl Field {
         let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
         let frame = self.frame.clone();
         let (m, colors) = self.with(py, move |f| {
-            let m = d3fields::mesh::extract(f, &grid, surface, |_, _| {}).map_err(|e| e.to_string())?;
+            let m =
+                d3fields::mesh::extract_near_depth(f, &frame, &grid, surface, |_, _| {}).map_err(|e| e.to_string())?;
             // The colouring PCA is fitted on the frame, as by the command line and the demo.
             let pca = match mode {
                 d3fields::mesh::ColorMode::Pca => {

@@ -479,11 +479,14 @@ fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::
     Ok((scene, frame, field))
 }
 
-fn build_mesh(scene: &Scene, field: &Field, step: f32) -> AnyResult<mesh::Mesh> {
+fn build_mesh(scene: &Scene, frame: &d3fields::Frame, field: &Field, step: f32) -> AnyResult<mesh::Mesh> {
     let w = scene.workspace();
     let grid = VoxelGrid::new(w.min, w.max, step)?;
     let bar = progress(grid.len(), "cells");
-    let m = mesh::extract(field, &grid, mesh::Surface::Observed, |done, _| bar.set_position(done as u64))?;
+    let m = mesh::extract_near_depth(field, frame, &grid, mesh::Surface::Observed, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64)
+    })?;
     bar.finish_and_clear();
     Ok(m)
 }
@@ -571,14 +574,15 @@ fn mesh_frame(
     let grid = VoxelGrid::new(w.min, w.max, job.surface.step)?;
     let t0 = Instant::now();
     let bar = progress(grid.len(), "cells");
-    let g = field.query_grid(&grid, Outputs::GEOMETRY, |done, _| bar.set_position(done as u64))?;
-    bar.finish_and_clear();
-    let grid_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let t0 = Instant::now();
     let kind = if job.closed { mesh::Surface::Closed } else { mesh::Surface::Observed };
-    let mesh = mesh::from_grid(&grid, &g, kind.unseen(field.params().mu))?;
-    drop(g);
-    let marching_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mut evaluated = 0;
+    let mesh = mesh::extract_near_depth(field, &frame, &grid, kind, |done, total| {
+        evaluated = total;
+        bar.set_length(total as u64);
+        bar.set_position(done as u64)
+    })?;
+    bar.finish_and_clear();
+    let mesh_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t0 = Instant::now();
     let mode = match job.color {
         ColorArg::Rgb => ColorMode::Rgb,
@@ -634,7 +638,7 @@ fn mesh_frame(
     if job.timings {
         println!(
             "{}",
-            serde_json::json!({ "frame": t, "backend": field.describe(), "cells": grid.len(), "load_upload_ms": load_upload_ms, "grid_ms": grid_ms, "marching_ms": marching_ms, "colors_ms": colors_ms, "write_ms": write_ms, "render_ms": render_ms })
+            serde_json::json!({ "frame": t, "backend": field.describe(), "cells": grid.len(), "evaluated_cells": evaluated, "load_upload_ms": load_upload_ms, "mesh_ms": mesh_ms, "colors_ms": colors_ms, "write_ms": write_ms, "render_ms": render_ms })
         );
     }
     Ok(())
@@ -896,7 +900,7 @@ fn run(cli: Cli) -> AnyResult<()> {
         Command::Correspond { scene, surface, view, pixel, top, out } => {
             let (scene, frame, field) = open_surface(&scene, &surface)?;
             let query = correspond::source_descriptor(&scene, &frame, view, pixel)?;
-            let mesh = build_mesh(&scene, &field, surface.step)?;
+            let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
             let f = field.query(&mesh.positions, Outputs::FEATURES)?;
             let sim =
                 correspond::cosine_similarity(&query, f.features.as_deref().unwrap_or_default(), f.feature_channels);
@@ -926,7 +930,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 .iter()
                 .map(|&p| correspond::source_descriptor(&scene, &frame, view, p))
                 .collect::<Result<_, _>>()?;
-            let mesh = build_mesh(&scene, &field, surface.step)?;
+            let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
             let f = field.query(&mesh.positions, Outputs::FEATURES)?;
             let sim =
                 correspond::best_similarity(&queries, f.features.as_deref().unwrap_or_default(), f.feature_channels);

@@ -14,7 +14,8 @@ use glam::Vec3;
 
 pub use marching::{marching_cubes, LatticeError, Mesh, Unseen};
 
-use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid};
+use crate::field::grid::depth_reach;
+use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid, GRID_SLAB_POINTS};
 use crate::frame::Frame;
 use crate::output;
 use crate::scene::SceneError;
@@ -75,6 +76,46 @@ pub fn extract(
     let g = field.query_grid(grid, Outputs::GEOMETRY, progress)?;
     from_grid(grid, &g, surface.unseen(field.params().mu))
 }
+
+/// As [`extract`], evaluating the field only at the cells that can matter: cells of `grid`
+/// within [`depth_reach`] of a back-projected depth pixel of `frame` (the frame the field
+/// fused), dilated by a cube diagonal. The mesh is the same as [`extract`]'s: a face needs a
+/// corner with `d < 0`, which needs a view with `−mu < r < 0` (SPEC §2), so every corner of a
+/// cube with a face lies in the evaluated set; the others are left unseen and no cube made of
+/// them alone has a face in either [`Surface`]. `progress(done, total)` counts evaluated cells.
+pub fn extract_near_depth(
+    field: &Field,
+    frame: &Frame,
+    grid: &VoxelGrid,
+    surface: Surface,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Mesh, FieldError> {
+    let mu = field.params().mu;
+    let reach = depth_reach(frame, mu) + 3f32.sqrt() * grid.step();
+    let cells = grid.cells_near_depth(frame, reach, NEAR_BLOCK);
+    let mut values: Vec<Option<f32>> = vec![None; grid.len()];
+    let mut done = 0;
+    for chunk in cells.chunks(GRID_SLAB_POINTS) {
+        let points: Vec<Vec3> = chunk.iter().map(|&i| grid.point(i)).collect();
+        let out = field.query(&points, Outputs::GEOMETRY)?;
+        let (Some(dist), Some(valid)) = (out.dist.as_ref(), out.valid.as_ref()) else {
+            return Err(FieldError::Unavailable("dist and valid", "a mesh needs a query with both"));
+        };
+        for ((&i, &d), &v) in chunk.iter().zip(dist).zip(valid) {
+            values[i] = v.then_some(d);
+        }
+        done += chunk.len();
+        progress(done, cells.len());
+    }
+    marching_cubes(&values, grid.shape(), grid.point(0), grid.step(), surface.unseen(mu))
+        .map_err(|e| FieldError::BadGrid(e.to_string()))
+}
+
+/// Blocks of `NEAR_BLOCK³` cells decide which cells [`extract_near_depth`] evaluates: small
+/// blocks hug the surfaces (the dilation is at least a block), large ones make the selection
+/// cheaper. At 4 mm on the bundled scene 1 and 2 measured alike (1 evaluates fewer cells but
+/// selects them more slowly), 4 slower (README, meshes).
+const NEAR_BLOCK: usize = 2;
 
 /// The level-0 surface of a grid query that holds `dist` and `valid` for every cell of `grid`;
 /// an error when it does not.
