@@ -1,6 +1,6 @@
 """D³Fields engine: fuse multi-view RGB-D, descriptors and masks into a 3D field (numpy in, numpy out)."""
 
-from typing import Dict, List, Optional, Sequence, Tuple, TypedDict, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, TypedDict, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -52,8 +52,18 @@ class Field:
         self, lower: Vec3, upper: Vec3, step: float, outputs: Optional[List[str]] = None
     ) -> Dict[str, np.ndarray]:
         """The outputs on the cell centres of a grid, shaped (nx, ny, nz[, C])."""
-    def mesh(self, lower: Vec3, upper: Vec3, step: float = 0.004, color: str = "rgb") -> Dict[str, np.ndarray]:
-        """Marching cubes at level 0: {"positions", "normals", "triangles" (uint32), "colors" (uint8)}."""
+    def mesh(
+        self,
+        lower: Vec3,
+        upper: Vec3,
+        step: float = 0.004,
+        color: str = "rgb",
+        closed: bool = False,
+        instances: bool = False,
+    ) -> Dict[str, Any]:
+        """Marching cubes at level 0 over observed surfaces (watertight when `closed`):
+        {"positions", "normals", "triangles" (uint32), "colors" (uint8)}; with `instances`, also
+        "parts": one such dict per consistent instance and the background, each with its "id"."""
     def similarity(self, descriptor: npt.NDArray[np.float32], points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Cosine similarity of a (C,) descriptor to the fused descriptors at (N, 3) points."""
 

@@ -262,8 +262,12 @@ impl Field {
     /// Marching cubes at level 0 over a grid; returns {"positions" (V, 3), "normals" (V, 3),
     /// "triangles" (F, 3) uint32, "colors" (V, 3) uint8}. `color` is "rgb", "instance" or "pca";
     /// only observed surfaces are meshed unless `closed` (then unseen space counts as outside and
-    /// every surface closes about mu behind itself).
-    #[pyo3(signature = (lower, upper, step = 0.004, color = "rgb", closed = false))]
+    /// every surface closes about mu behind itself). With `instances`, the dict also holds
+    /// "parts": one mesh dict per consistent instance and the background, each with its "id"
+    /// (0 = background), faces kept whole (each to the instance most of its vertices pick, as
+    /// `d3fields mesh --instances` splits).
+    #[pyo3(signature = (lower, upper, step = 0.004, color = "rgb", closed = false, instances = false))]
+    #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn mesh<'py>(
         &self,
         py: Python<'py>,
@@ -272,12 +276,13 @@ impl Field {
         step: f32,
         color: &str,
         closed: bool,
+        instances: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let surface = if closed { d3fields::mesh::Surface::Closed } else { d3fields::mesh::Surface::Observed };
         let mode: d3fields::mesh::ColorMode = color.parse().map_err(value_error)?;
         let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
         let frame = self.frame.clone();
-        let (m, colors) = self.with(py, move |f| {
+        let ((m, colors), parts) = self.with(py, move |f| {
             let m =
                 d3fields::mesh::extract_near_depth(f, &frame, &grid, surface, |_, _| {}).map_err(|e| e.to_string())?;
             // The colouring PCA is fitted on the frame, as by the command line and the demo.
@@ -289,23 +294,27 @@ impl Field {
             };
             let colors =
                 d3fields::mesh::vertex_colors(f, &m.positions, mode, pca.as_ref()).map_err(|e| e.to_string())?;
-            Ok((m, colors))
+            let mut parts = Vec::new();
+            if instances {
+                let labels = d3fields::mesh::vertex_instances(f, &m.positions).map_err(|e| e.to_string())?;
+                for (id, part) in d3fields::mesh::split_by_instance(&m, &labels).map_err(|e| e.to_string())? {
+                    let c = d3fields::mesh::vertex_colors(f, &part.positions, mode, pca.as_ref())
+                        .map_err(|e| e.to_string())?;
+                    parts.push((id, part, c));
+                }
+            }
+            Ok(((m, colors), parts))
         })?;
-        let d = PyDict::new(py);
-        let v = m.positions.len();
-        d.set_item(
-            "positions",
-            to_numpy(py, m.positions.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v, 3])?,
-        )?;
-        d.set_item(
-            "normals",
-            to_numpy(py, m.normals.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v, 3])?,
-        )?;
-        d.set_item(
-            "triangles",
-            to_numpy(py, m.triangles.iter().flatten().copied().collect::<Vec<u32>>(), &[m.triangles.len(), 3])?,
-        )?;
-        d.set_item("colors", to_numpy(py, colors.into_iter().flatten().collect::<Vec<u8>>(), &[v, 3])?)?;
+        let d = mesh_dict(py, &m, colors)?;
+        if instances {
+            let list = pyo3::types::PyList::empty(py);
+            for (id, part, c) in parts {
+                let p = mesh_dict(py, &part, c)?;
+                p.set_item("id", id)?;
+                list.append(p)?;
+            }
+            d.set_item("parts", list)?;
+        }
         Ok(d)
     }
 
@@ -590,4 +599,21 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(associate, m)?)?;
     m.add("FAR", d3fields::FAR)?;
     Ok(())
+}
+
+/// A mesh as the dict `Field.mesh` returns: positions, normals, triangles, colours.
+fn mesh_dict<'py>(py: Python<'py>, m: &d3fields::mesh::Mesh, colors: Vec<[u8; 3]>) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let v = m.positions.len();
+    d.set_item(
+        "positions",
+        to_numpy(py, m.positions.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v, 3])?,
+    )?;
+    d.set_item("normals", to_numpy(py, m.normals.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v, 3])?)?;
+    d.set_item(
+        "triangles",
+        to_numpy(py, m.triangles.iter().flatten().copied().collect::<Vec<u32>>(), &[m.triangles.len(), 3])?,
+    )?;
+    d.set_item("colors", to_numpy(py, colors.into_iter().flatten().collect::<Vec<u8>>(), &[v, 3])?)?;
+    Ok(d)
 }

@@ -127,6 +127,16 @@ def test_mesh_and_association(scene):
     m = field.mesh(*scene.workspace, step=0.01, color="instance")
     assert m["triangles"].dtype == np.uint32 and m["triangles"].max() < len(m["positions"])
     assert m["colors"].shape == m["positions"].shape and m["colors"].dtype == np.uint8
+    split = field.mesh(*scene.workspace, step=0.01, color="rgb", instances=True)
+    parts = split["parts"]
+    assert sorted(p["id"] for p in parts) == [0, 1, 2, 3]
+    # Faces are kept whole: every face of the mesh lands in exactly one part.
+    assert sum(len(p["triangles"]) for p in parts) == len(split["triangles"])
+    for p in parts:
+        assert len(p["triangles"]) > 0 and p["triangles"].max() < len(p["positions"])
+        assert p["colors"].shape == p["positions"].shape
+    closed = field.mesh(*scene.workspace, step=0.01, closed=True)
+    assert len(closed["triangles"]) > len(split["triangles"])
 
 
 def test_readme_example_runs():
