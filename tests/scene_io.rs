@@ -277,3 +277,33 @@ fn an_upload_shares_the_frames_buffers_and_takes_only_its_layers() {
     edited.depth.data[0] = 42.0;
     assert_ne!(cpu.views[0].depth[0], 42.0);
 }
+
+/// `frame_with` reads only the layers asked for; depth and cameras are the same as a full load.
+#[test]
+fn frame_with_reads_only_the_layers_asked_for() {
+    use d3fields::field::Layers;
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let full = scene.frame(0).unwrap();
+    assert!(full.feature_channels().is_some() && full.has_color() && full.instance_channels().is_some());
+    let geometry = scene.frame_with(0, Layers::GEOMETRY).unwrap();
+    assert_eq!((geometry.feature_channels(), geometry.has_color(), geometry.instance_channels()), (None, false, None));
+    let features = scene.frame_with(0, Layers::FEATURES).unwrap();
+    assert_eq!(features.feature_channels(), full.feature_channels());
+    assert!(!features.has_color() && features.instance_channels().is_none());
+    let color = scene.frame_with(0, Layers { color: true, ..Layers::GEOMETRY }).unwrap();
+    assert!(color.has_color() && color.feature_channels().is_none());
+    for (a, b) in geometry.views().iter().zip(full.views()) {
+        assert_eq!(a.depth.data[..], b.depth.data[..]);
+        assert_eq!(a.camera, b.camera);
+    }
+    // The fused distance does not depend on which layers were read.
+    let points: Vec<Vec3> = (0..200).map(|i| Vec3::new(-0.2 + 0.002 * i as f32, 0.01, 0.02)).collect();
+    let dist = |f: &Frame| {
+        Field::fuse(&d3fields::Engine::cpu(), f, FieldParams::default())
+            .unwrap()
+            .query(&points, Outputs::GEOMETRY)
+            .unwrap()
+            .dist
+    };
+    assert_eq!(dist(&geometry), dist(&full));
+}

@@ -550,6 +550,17 @@ struct MeshJob<'a> {
     timings: bool,
 }
 
+impl MeshJob<'_> {
+    /// The frame layers the colouring and the per-instance split read.
+    fn layers(&self) -> Layers {
+        Layers {
+            features: matches!(self.color, ColorArg::Pca),
+            instance: self.instances || matches!(self.color, ColorArg::Instance),
+            color: matches!(self.color, ColorArg::Rgb),
+        }
+    }
+}
+
 /// Meshes frame `t` of `scene` on `field` (uploading only the layers the job needs), writes the
 /// PLY at `out` with its renderings (and per-instance PLYs), and prints what it did.
 fn mesh_frame(
@@ -561,13 +572,10 @@ fn mesh_frame(
     job: &MeshJob<'_>,
 ) -> AnyResult<()> {
     let start = Instant::now();
-    let frame = scene.frame(t)?;
+    // Only the layers the colouring and the split need are read and uploaded.
+    let layers = job.layers();
+    let frame = scene.frame_with(t, layers)?;
     let (association, frame) = association::consistent_frame(scene, &frame)?;
-    let layers = Layers {
-        features: matches!(job.color, ColorArg::Pca),
-        instance: job.instances || matches!(job.color, ColorArg::Instance),
-        color: matches!(job.color, ColorArg::Rgb),
-    };
     field.upload_with(&frame, &Upload { projection: None, layers })?;
     let load_upload_ms = start.elapsed().as_secs_f64() * 1e3;
     let w = scene.workspace();
@@ -860,9 +868,11 @@ fn run(cli: Cli) -> AnyResult<()> {
             match frames {
                 None => {
                     let mut field = Field::new(&engine, scene.field_params())?;
-                    let frame = scene.frame(surface.frame)?;
                     let projection = match color {
-                        ColorArg::Pca => Some(mesh::pca_projection(&frame, pca.as_deref())?),
+                        ColorArg::Pca => Some(mesh::pca_projection(
+                            &scene.frame_with(surface.frame, Layers::FEATURES)?,
+                            pca.as_deref(),
+                        )?),
                         _ => None,
                     };
                     mesh_frame(&scene, &mut field, surface.frame, projection.as_ref(), &out, &job)
@@ -876,7 +886,9 @@ fn run(cli: Cli) -> AnyResult<()> {
                     output::create_dir(&out)?;
                     // One PCA for the whole sequence: loaded, or fitted on the first frame.
                     let projection = match color {
-                        ColorArg::Pca => Some(mesh::pca_projection(&scene.frame(ts[0])?, pca.as_deref())?),
+                        ColorArg::Pca => {
+                            Some(mesh::pca_projection(&scene.frame_with(ts[0], Layers::FEATURES)?, pca.as_deref())?)
+                        }
                         _ => None,
                     };
                     let mut field = Field::new(&engine, scene.field_params())?;

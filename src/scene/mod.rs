@@ -25,7 +25,7 @@ use serde::Deserialize;
 
 use crate::camera::{Camera, GeometryError, Intrinsics};
 use crate::frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
-use crate::kernel::fuse::{FieldParams, DEFAULT_MU};
+use crate::kernel::fuse::{FieldParams, Layers, DEFAULT_MU};
 use npy::NpyArray;
 
 /// Why a scene could not be loaded; each variant names the file.
@@ -249,10 +249,17 @@ impl Scene {
     /// Loads frame `t` of every camera. Colour, descriptors and masks are read when present;
     /// they must be present in every camera or in none.
     pub fn frame(&self, t: usize) -> Result<Frame, SceneError> {
+        self.frame_with(t, Layers::ALL)
+    }
+
+    /// Loads frame `t` with depth and only the attribute `layers` asked for (the others are not
+    /// read, so an RGB mesh of a 1024-channel scene never decodes its descriptor maps). A layer
+    /// asked for but absent is absent from the frame, as with [`Scene::frame`].
+    pub fn frame_with(&self, t: usize, layers: Layers) -> Result<Frame, SceneError> {
         if self.frames.binary_search(&t).is_err() {
             return Err(SceneError::NoFrame { path: self.root.clone(), t, available: self.frames.clone() });
         }
-        let views = (0..self.cameras.len()).map(|i| self.load_view(i, t)).collect::<Result<Vec<_>, _>>()?;
+        let views = (0..self.cameras.len()).map(|i| self.load_view(i, t, layers)).collect::<Result<Vec<_>, _>>()?;
         Frame::new(views).map_err(|source| {
             let path = match &source {
                 FrameError::FeatureWidthMismatch { view, .. } => self.file(*view, "features", t, "npy"),
@@ -302,7 +309,7 @@ impl Scene {
         self.root.join(format!("camera_{view}/{kind}/{t}.{ext}"))
     }
 
-    fn load_view(&self, i: usize, t: usize) -> Result<View, SceneError> {
+    fn load_view(&self, i: usize, t: usize, layers: Layers) -> Result<View, SceneError> {
         let depth_path = self.file(i, "depth", t, "png");
         let depth = read_depth(&depth_path, self.config.depth_unit_m)?;
         let (intr, extr) = self.cameras[i];
@@ -310,12 +317,12 @@ impl Scene {
         let camera = Camera::new(intr, extr, depth.width, depth.height)
             .map_err(|source| SceneError::Geometry { path: extr_path, source })?;
         let color_path = self.file(i, "color", t, "png");
-        let color = color_path.exists().then(|| read_color(&color_path)).transpose()?;
+        let color = (layers.color && color_path.exists()).then(|| read_color(&color_path)).transpose()?;
         let features_path = self.file(i, "features", t, "npy");
-        let features = features_path.exists().then(|| read_features(&features_path)).transpose()?;
+        let features =
+            (layers.features && features_path.exists()).then(|| read_features(&features_path)).transpose()?;
         let mask_path = self.file(i, "masks", t, "png");
-        let mask = mask_path
-            .exists()
+        let mask = (layers.instance && mask_path.exists())
             .then(|| read_mask(&mask_path, &self.file(i, "masks", t, "json"), (depth.width, depth.height)))
             .transpose()?;
         Ok(View { camera, depth, color, features, mask })
