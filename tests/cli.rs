@@ -474,3 +474,66 @@ fn mesh_frames_writes_one_mesh_per_frame_and_rejects_missing_frames() {
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(stderr.contains("frames 7..9"), "{stderr}");
 }
+
+/// A `.npy` file's length matches what its header says (complete, not cut off).
+fn npy_is_complete(bytes: &[u8]) -> bool {
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return false;
+    }
+    let (header_len, start) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        _ => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
+    };
+    let Some(header) = bytes.get(start..start + header_len).and_then(|h| std::str::from_utf8(h).ok()) else {
+        return false;
+    };
+    let item: usize =
+        header.split("'descr': '").nth(1).and_then(|d| d[2..].split('\'').next()?.parse().ok()).unwrap_or(0);
+    let shape = header.split("'shape': (").nth(1).and_then(|s| s.split(')').next()).unwrap_or("");
+    let count: usize =
+        shape.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse::<usize>().unwrap()).product();
+    bytes.len() == start + header_len + count * item
+}
+
+/// A command killed by SIGTERM or SIGINT at any moment leaves only complete files (every `.npy`
+/// as long as its header says, every JSON parseable) and no temporary file, and exits with
+/// 128 + the signal.
+#[cfg(unix)]
+#[test]
+fn an_interrupted_grid_leaves_no_half_written_file() {
+    let dir = TempDir::new("cli-interrupt");
+    let mut seen_files = 0;
+    for (i, delay_ms) in [150u64, 400, 700, 900, 1100, 1300, 1600].into_iter().enumerate() {
+        let out = dir.path().join(format!("run{i}"));
+        let mut child = d3fields()
+            .arg("grid")
+            .arg(bundled_scene())
+            .args(["--lower", "-0.35,-0.35,-0.02", "--upper", "0.35,0.35,0.25", "--step", "0.006", "--backend", "cpu"])
+            .arg("--out")
+            .arg(&out)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let signal = if i % 2 == 0 { libc::SIGTERM } else { libc::SIGINT };
+        // SAFETY: sends a signal to the child we spawned (still ours: not yet waited for).
+        unsafe { libc::kill(child.id() as libc::pid_t, signal) };
+        let status = child.wait().unwrap();
+        assert!(status.success() || status.code() == Some(128 + signal), "run {i}: {status:?}");
+        for entry in std::fs::read_dir(&out).into_iter().flatten() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            assert!(!name.starts_with('.'), "run {i} (killed after {delay_ms} ms) left {name}");
+            let bytes = std::fs::read(&path).unwrap();
+            if name.ends_with(".npy") {
+                assert!(npy_is_complete(&bytes), "run {i}: {name} is incomplete ({} bytes)", bytes.len());
+            } else if name.ends_with(".json") {
+                serde_json::from_slice::<serde_json::Value>(&bytes).unwrap_or_else(|e| panic!("run {i}: {name}: {e}"));
+            }
+            seen_files += 1;
+        }
+    }
+    // Some runs were interrupted while writing: they left some files, not none.
+    assert!(seen_files > 0, "no run got as far as writing a file");
+}

@@ -6,6 +6,7 @@
 //! **May import:** anything in the library. Nothing imports this but the binaries and bindings.
 
 pub mod demo;
+pub mod interrupt;
 pub mod scene_plan;
 pub mod sequence;
 

@@ -994,6 +994,8 @@ fn quiet_device_select() {
 
 fn main() -> ExitCode {
     quiet_device_select();
+    // Before any thread exists: SIGINT/SIGTERM remove the partial outputs and exit.
+    d3fields::app::interrupt::install();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -22,13 +22,38 @@ use crate::scene::SceneError;
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SceneError> {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    partial_files().push(tmp.clone());
     let result = std::fs::File::create(&tmp)
         .and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all()))
         .and_then(|_| std::fs::rename(&tmp, path));
+    let mut partial = partial_files();
+    if let Some(i) = partial.iter().position(|p| *p == tmp) {
+        partial.swap_remove(i);
+    }
+    drop(partial);
     result.map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         SceneError::io(path, e)
     })
+}
+
+/// The temporary files [`write_atomic`] is writing right now.
+static PARTIAL: std::sync::Mutex<Vec<std::path::PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+fn partial_files() -> std::sync::MutexGuard<'static, Vec<std::path::PathBuf>> {
+    PARTIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Removes every temporary file a [`write_atomic`] in flight is writing and returns with the
+/// registry locked, so no write can start or finish (rename) until the guard is dropped: for a
+/// process about to exit on a signal (the command line's SIGINT/SIGTERM thread), which then
+/// leaves only complete files behind.
+pub fn remove_partial_files() -> std::sync::MutexGuard<'static, Vec<std::path::PathBuf>> {
+    let guard = partial_files();
+    for p in guard.iter() {
+        let _ = std::fs::remove_file(p);
+    }
+    guard
 }
 
 /// Writes a JSON value, pretty-printed, to `path` (atomically).
