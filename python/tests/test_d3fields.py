@@ -148,3 +148,25 @@ def test_readme_example_runs():
         exec(compile(code, "README example", "exec"), {"__name__": "readme"})
     finally:
         os.chdir(cwd)
+
+
+def test_concurrent_callers_get_the_serial_results(scene):
+    """Threads sharing one field serialise safely; separate engines' fields run side by side
+    (the GIL is released while the engine works). Both equal a serial run exactly."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(7)
+    lo, hi = np.array(scene.workspace[0]), np.array(scene.workspace[1])
+    batches = [(lo + (hi - lo) * rng.random((4000, 3))).astype(np.float32) for _ in range(6)]
+    fields = [d3fields.Engine("cpu").fuse(scene.frame(t)) for t in (0, 1)]
+    serial = [fields[k % 2].query(b) for k, b in enumerate(batches)]
+
+    def work(k):
+        return [fields[k % 2].query(batches[k]) for _ in range(3)]
+
+    with ThreadPoolExecutor(max_workers=6) as pool:
+        results = list(pool.map(work, range(len(batches))))
+    for k, runs in enumerate(results):
+        for r in runs:
+            for name in ("dist", "valid", "features"):
+                np.testing.assert_array_equal(r[name], serial[k][name], err_msg=f"batch {k} {name}")
