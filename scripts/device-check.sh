@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The device check (issue 13, item 8), one short script for a machine with a hardware GPU:
+# builds, runs every GPU test with D3F_REQUIRE_GPU=1 on the hardware adapter, then the fusion,
+# tracking, mesh, keypoints and planning benches at full size, and writes a short report.
+#
+#   bash scripts/device-check.sh            # report in $OUT (the device tool's folder) or
+#                                           # out/device-check/report.md
+# Each phase has its own time limit (D3F_CHECK_TEST_S, D3F_CHECK_BENCH_S seconds) so the whole
+# run fits a 10-minute device call (build 200 s, tests 120 s, 5 benches × 50 s); a phase that
+# runs out is reported as such, not hidden. The machine needs cargo and a Vulkan loader with the
+# GPU driver (libvulkan1; VK_DRIVER_FILES where the ICD is not found).
+# The similarity query the issue asks to bench does not exist yet: the report says so.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+out="${OUT:-out/device-check}"
+mkdir -p "$out"
+report="$out/report.md"
+test_s="${D3F_CHECK_TEST_S:-120}"
+bench_s="${D3F_CHECK_BENCH_S:-50}"
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime-$(id -u)}"
+mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
+export D3F_ADAPTER="${D3F_ADAPTER:-hardware}" D3F_REQUIRE_GPU=1 D3F_BENCH_FULL=1
+
+{
+  echo "# d3fields device check"
+  echo
+  echo "- date: $(date -u +%FT%TZ); commit: $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
+  echo "- host: $(nproc) cores; $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ //')"
+  command -v nvidia-smi >/dev/null && echo "- GPU: $(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
+} >"$report"
+
+if ! command -v cargo >/dev/null; then
+  echo "- **no cargo on this machine**: nothing built" >>"$report"
+  cat "$report"
+  exit 1
+fi
+
+phase() { # name, seconds, command...
+  local name="$1" seconds="$2"
+  shift 2
+  local log="$out/$name.log" start rc
+  start=$(date +%s)
+  timeout "$seconds" "$@" >"$log" 2>&1
+  rc=$?
+  local took=$(($(date +%s) - start))
+  case $rc in
+    0) echo "- $name: ok in ${took} s" >>"$report" ;;
+    124) echo "- $name: **stopped at its ${seconds} s limit**" >>"$report" ;;
+    *) echo "- $name: **failed (exit $rc) after ${took} s**; last lines:" >>"$report"
+       tail -n 15 "$log" | sed 's/^/      /' >>"$report" ;;
+  esac
+  return $rc
+}
+
+phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; }
+{
+  echo
+  echo '## Adapter'
+  echo '```'
+  ./target/release/d3fields info 2>&1 | head -20
+  echo '```'
+  echo
+  echo '## Tests (hardware adapter required)'
+} >>"$report"
+phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
+  --test planning --test keypoints --test mesh --test send_sync --test known_answers
+grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
+
+echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
+for bench in fusion tracking mesh keypoints planning; do
+  phase "bench-$bench" "$bench_s" cargo bench --bench "$bench" -- --noplot
+  awk '/^[a-z_0-9]+\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
+    "$out/bench-$bench.log" >>"$report"
+done
+echo -e '\n- similarity query (issue 13 item 5): not built yet, nothing to bench' >>"$report"
+cat "$report"
