@@ -78,6 +78,20 @@ impl Engine {
         self.inner.note.as_deref()
     }
 
+    /// `Ok` while the engine can work; once its GPU device is lost, the typed error
+    /// ([`crate::kernel::GpuError::DeviceLost`]) every call now gives: make a new engine.
+    pub fn health(&self) -> Result<(), FieldError> {
+        self.backend()?.health()
+    }
+
+    /// Loses the GPU device on purpose, as a driver reset or a removed GPU would (fault
+    /// injection for tests, or giving the GPU back before the engine is dropped). Every later
+    /// call gives [`crate::kernel::GpuError::DeviceLost`]. Nothing on the CPU backend.
+    pub fn destroy_device(&self) -> Result<(), FieldError> {
+        self.backend()?.destroy_device();
+        Ok(())
+    }
+
     /// The backend and adapter, one line.
     pub fn describe(&self) -> &str {
         &self.inner.describe

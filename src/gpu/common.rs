@@ -21,6 +21,8 @@ pub(crate) struct GpuContext {
     /// A cap on the storage binding size below the adapter's (tests use it to force chunks
     /// and view groups at small sizes).
     pub(crate) binding_cap: Option<u64>,
+    /// Why the device was lost, once it was (set by the device-lost callback).
+    lost: std::sync::Arc<std::sync::Mutex<Option<String>>>,
 }
 
 impl GpuContext {
@@ -38,7 +40,41 @@ impl GpuContext {
             ..Default::default()
         }))
         .map_err(|e| GpuError::Device { adapter: adapter::describe(&info), message: e.to_string() })?;
-        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None })
+        let lost = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let on_lost = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            let mut l = on_lost.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            l.get_or_insert(format!("{reason:?}: {message}"));
+        });
+        // Errors outside an error scope (none are expected: every operation runs in one) are
+        // kept for the next check instead of wgpu's default, which panics.
+        let on_error = lost.clone();
+        device.on_uncaptured_error(std::sync::Arc::new(move |e: wgpu::Error| {
+            if matches!(e, wgpu::Error::OutOfMemory { .. }) || e.to_string().contains("lost") {
+                let mut l = on_error.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                l.get_or_insert(e.to_string());
+            }
+        }));
+        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost })
+    }
+
+    /// An error when the device was lost: every entry point checks it first.
+    pub(crate) fn check_lost(&self) -> Result<(), GpuError> {
+        let lost = self.lost.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        match lost.as_ref() {
+            Some(reason) => {
+                Err(GpuError::DeviceLost { adapter: adapter::describe(&self.info), reason: reason.clone() })
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Destroys the device (what a driver reset or a removed GPU does to it).
+    pub(crate) fn destroy(&self) {
+        self.device.destroy();
+        let _ = self.device.poll(wgpu::PollType::Poll);
+        let mut lost = self.lost.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        lost.get_or_insert_with(|| "destroyed".into());
     }
 
     /// The largest buffer a storage binding may cover: the adapter's limit, or the test cap
@@ -50,6 +86,7 @@ impl GpuContext {
 
     /// Waits for all submitted work, turning a poll failure into a typed error.
     pub(crate) fn wait(&self, during: &'static str) -> Result<(), GpuError> {
+        self.check_lost()?;
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())
@@ -119,11 +156,13 @@ impl GpuContext {
         during: &'static str,
         f: impl FnOnce() -> Result<T, GpuError>,
     ) -> Result<T, GpuError> {
+        self.check_lost()?;
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let result = f();
         let v = pollster::block_on(validation.pop());
         let o = pollster::block_on(oom.pop());
+        self.check_lost()?;
         match (v.or(o), result) {
             (Some(e), _) => Err(GpuError::Operation { during, message: e.to_string() }),
             (None, r) => r,

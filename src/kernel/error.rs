@@ -94,6 +94,15 @@ pub enum GpuError {
     /// An unknown `D3F_ADAPTER` value.
     #[error("D3F_ADAPTER = '{0}': expected hardware, software or any")]
     BadPreference(String),
+    /// The device was lost (destroyed, a driver reset, a removed GPU): every later call on this
+    /// backend gives this error; a new engine opens a new device.
+    #[error("the GPU device on {adapter} was lost ({reason}); this engine cannot be used any more: create a new one")]
+    DeviceLost {
+        /// The adapter.
+        adapter: String,
+        /// What the driver said.
+        reason: String,
+    },
     /// The adapter refused a device.
     #[error("could not open a device on {adapter}: {message}")]
     Device {

@@ -67,6 +67,14 @@ pub trait Backend: Send {
     ) -> Result<(), FieldError>;
     /// Frees the frame under `key` (nothing when there is none).
     fn release(&mut self, key: FrameKey);
+    /// `Ok` while the backend can still work; the error every call now gives once it cannot (a
+    /// lost GPU device).
+    fn health(&self) -> Result<(), FieldError> {
+        Ok(())
+    }
+    /// Loses the backend's device on purpose, as a driver reset or a removed GPU would (fault
+    /// injection, or giving the GPU back early); nothing on a backend without one.
+    fn destroy_device(&mut self) {}
     /// How the frame under `key` is stored.
     fn storage(&self, key: FrameKey) -> Option<FrameStorage>;
     /// Fuses `points` against the frame under `key` into the given slices (sized for `points`).

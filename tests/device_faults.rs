@@ -1,0 +1,49 @@
+//! A lost GPU device (wgpu's `Device::destroy`, what a driver reset or a removed GPU does) gives
+//! a typed error from every later call, never a panic; the engine says it is unusable and a new
+//! one works.
+
+mod common;
+
+use d3fields::field::{Field, FieldError, FieldParams, Outputs};
+use d3fields::kernel::GpuError;
+use d3fields::Engine;
+
+fn is_lost<T: std::fmt::Debug>(r: Result<T, FieldError>, what: &str) {
+    match r {
+        Err(FieldError::Gpu(GpuError::DeviceLost { .. })) => {}
+        other => panic!("{what} after the device was destroyed: {other:?}"),
+    }
+}
+
+#[test]
+fn a_destroyed_device_gives_typed_errors_and_a_new_engine_works() {
+    let Some(gpu) = common::gpu_backend() else { return };
+    let mut rng = common::Rng::new(common::seed("device_faults"));
+    let spec =
+        common::SceneSpec { views: 3, width: 64, height: 48, features: Some((16, 12, 33)), masks: true, color: true };
+    let frame = common::random_frame(&mut rng, spec);
+    let points = common::random_points(&mut rng, &frame, 500);
+    let engine = Engine::with_backend(Box::new(gpu));
+    let mut field = Field::fuse(&engine, &frame, FieldParams::default()).unwrap();
+    let before = field.query(&points, Outputs::ALL).unwrap();
+    engine.health().unwrap();
+    engine.destroy_device().unwrap();
+    is_lost(engine.health(), "health");
+    is_lost(field.query(&points, Outputs::ALL), "a query");
+    let message = field.query(&points, Outputs::ALL).unwrap_err().to_string();
+    assert!(message.contains("lost") && message.contains("create a new one"), "{message}");
+    // A failed upload leaves the field without a frame, as any failed upload does.
+    is_lost(field.upload(&frame), "an upload");
+    is_lost(Field::fuse(&engine, &frame, FieldParams::default()), "a new field");
+    // Dropping the broken engine and its field is fine; a new engine gives the same results.
+    drop(field);
+    drop(engine);
+    let fresh = Engine::with_backend(Box::new(common::gpu_backend().expect("a second backend")));
+    let after = Field::fuse(&fresh, &frame, FieldParams::default()).unwrap().query(&points, Outputs::ALL).unwrap();
+    assert_eq!(before.dist, after.dist);
+    assert_eq!(before.features, after.features);
+    // The CPU backend has no device to lose.
+    let cpu = Engine::cpu();
+    cpu.destroy_device().unwrap();
+    cpu.health().unwrap();
+}
