@@ -81,7 +81,7 @@ impl Engine {
     /// `Ok` while the engine can work; once its GPU device is lost, the typed error
     /// ([`crate::kernel::GpuError::DeviceLost`]) every call now gives: make a new engine.
     pub fn health(&self) -> Result<(), FieldError> {
-        self.backend()?.health()
+        self.backend().map(drop)
     }
 
     /// Loses the GPU device on purpose, as a driver reset or a removed GPU would (fault
@@ -102,9 +102,13 @@ impl Engine {
         self.inner.describe.starts_with("gpu")
     }
 
-    /// The backend, locked for one call.
+    /// The backend, locked for one call; an error instead when it can no longer work (a lost
+    /// device), so every call through the engine meets the fault before doing anything.
     pub(crate) fn backend(&self) -> Result<MutexGuard<'_, Box<dyn Backend>>, FieldError> {
-        self.inner.backend.lock().map_err(|_| FieldError::Unusable("a call on this engine panicked".into()))
+        let backend =
+            self.inner.backend.lock().map_err(|_| FieldError::Unusable("a call on this engine panicked".into()))?;
+        backend.health()?;
+        Ok(backend)
     }
 
     /// A fresh frame key.

@@ -475,26 +475,6 @@ fn mesh_frames_writes_one_mesh_per_frame_and_rejects_missing_frames() {
     assert!(stderr.contains("frames 7..9"), "{stderr}");
 }
 
-/// A `.npy` file's length matches what its header says (complete, not cut off).
-fn npy_is_complete(bytes: &[u8]) -> bool {
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return false;
-    }
-    let (header_len, start) = match bytes[6] {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        _ => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
-    };
-    let Some(header) = bytes.get(start..start + header_len).and_then(|h| std::str::from_utf8(h).ok()) else {
-        return false;
-    };
-    let item: usize =
-        header.split("'descr': '").nth(1).and_then(|d| d[2..].split('\'').next()?.parse().ok()).unwrap_or(0);
-    let shape = header.split("'shape': (").nth(1).and_then(|s| s.split(')').next()).unwrap_or("");
-    let count: usize =
-        shape.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse::<usize>().unwrap()).product();
-    bytes.len() == start + header_len + count * item
-}
-
 /// A command killed by SIGTERM or SIGINT at any moment leaves only complete files (every `.npy`
 /// as long as its header says, every JSON parseable) and no temporary file, and exits with
 /// 128 + the signal.
@@ -535,7 +515,9 @@ fn an_interrupted_grid_leaves_no_half_written_file() {
             assert!(!name.starts_with('.'), "run {i} (killed after {delay_ms} ms) left {name}");
             let bytes = std::fs::read(&path).unwrap();
             if name.ends_with(".npy") {
-                assert!(npy_is_complete(&bytes), "run {i}: {name} is incomplete ({} bytes)", bytes.len());
+                // The project's reader refuses a file shorter than its header says.
+                let complete = d3fields::scene::npy::NpyArray::read(&path).is_ok();
+                assert!(complete, "run {i}: {name} is incomplete ({} bytes)", bytes.len());
             } else if name.ends_with(".json") {
                 serde_json::from_slice::<serde_json::Value>(&bytes).unwrap_or_else(|e| panic!("run {i}: {name}: {e}"));
             }

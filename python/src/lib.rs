@@ -294,23 +294,18 @@ impl Field {
             };
             let colors =
                 d3fields::mesh::vertex_colors(f, &m.positions, mode, pca.as_ref()).map_err(|e| e.to_string())?;
-            let mut parts = Vec::new();
-            if instances {
-                let labels = d3fields::mesh::vertex_instances(f, &m.positions).map_err(|e| e.to_string())?;
-                for (id, part) in d3fields::mesh::split_by_instance(&m, &labels).map_err(|e| e.to_string())? {
-                    let c = d3fields::mesh::vertex_colors(f, &part.positions, mode, pca.as_ref())
-                        .map_err(|e| e.to_string())?;
-                    parts.push((id, part, c));
-                }
-            }
+            let parts = match instances {
+                true => d3fields::mesh::instance_parts(f, &m, mode, pca.as_ref()).map_err(|e| e.to_string())?,
+                false => Vec::new(),
+            };
             Ok(((m, colors), parts))
         })?;
         let d = mesh_dict(py, &m, colors)?;
         if instances {
             let list = pyo3::types::PyList::empty(py);
-            for (id, part, c) in parts {
-                let p = mesh_dict(py, &part, c)?;
-                p.set_item("id", id)?;
+            for part in parts {
+                let p = mesh_dict(py, &part.mesh, part.colors)?;
+                p.set_item("id", part.id)?;
                 list.append(p)?;
             }
             d.set_item("parts", list)?;

@@ -602,19 +602,19 @@ fn mesh_frame(
     let t0 = Instant::now();
     mesh.write_ply(out, &colors)?;
     if job.instances {
-        let labels = mesh::vertex_instances(field, &mesh.positions)?;
         let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
         let dir = out.parent().unwrap_or(Path::new("."));
         let label_of = |id: usize| {
             association.as_ref().and_then(|a| a.instances.iter().find(|i| i.id as usize == id)).map(|i| i.label.clone())
         };
-        for (id, part) in mesh::split_by_instance(&mesh, &labels)? {
+        for mesh::InstancePart { id, mesh: part, colors: part_colors } in
+            mesh::instance_parts(field, &mesh, mode, projection)?
+        {
             let name = match (id, label_of(id)) {
                 (0, _) => format!("{stem}_background.ply"),
                 (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
                 (id, None) => format!("{stem}_instance_{id}.ply"),
             };
-            let part_colors = mesh::vertex_colors(field, &part.positions, mode, projection)?;
             let path = dir.join(&name);
             part.write_ply(&path, &part_colors)?;
             println!(

@@ -58,7 +58,8 @@ impl GpuContext {
         Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost })
     }
 
-    /// An error when the device was lost: every entry point checks it first.
+    /// An error when the device was lost: the waits and error scopes every operation goes
+    /// through check it, and the engine checks it before each call.
     pub(crate) fn check_lost(&self) -> Result<(), GpuError> {
         let lost = self.lost.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         match lost.as_ref() {

@@ -132,7 +132,6 @@ impl Backend for GpuBackend {
         upload: &Upload<'_>,
         params: &FieldParams,
     ) -> Result<(), FieldError> {
-        self.ctx.check_lost()?;
         // The old frame's memory goes before the new one is allocated.
         self.frames.remove(&key);
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
@@ -165,7 +164,6 @@ impl Backend for GpuBackend {
         params: &FieldParams,
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError> {
-        self.ctx.check_lost()?;
         let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
         let options = fuse::QueryOptions {
             max_chunk_points: self.options.max_chunk_points,
@@ -180,18 +178,15 @@ impl Backend for GpuBackend {
         problem: &TrackProblem<'_>,
         params: &FieldParams,
     ) -> Result<TrackSolution, FieldError> {
-        self.ctx.check_lost()?;
         let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
         Ok(self.track.run(&self.ctx, frame.feature_binding()?, &mut self.scratch, problem, params)?)
     }
 
     fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {
-        self.ctx.check_lost()?;
         Ok(self.goal_match.run(&self.ctx, &mut self.scratch, problem)?)
     }
 
     fn prepare_rollouts(&mut self, key: RolloutKey, problem: &RolloutProblem<'_>) -> Result<(), FieldError> {
-        self.ctx.check_lost()?;
         let old = self.rollouts.remove(&key);
         let prepared = self.rollout.prepare(&self.ctx, problem, old)?;
         self.rollouts.insert(key, prepared);
@@ -204,7 +199,6 @@ impl Backend for GpuBackend {
         actions: &[f32],
         samples: usize,
     ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
-        self.ctx.check_lost()?;
         let prepared = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
         Ok(self.rollout.run(&self.ctx, &mut self.scratch, prepared, actions, samples)?)
     }
@@ -214,7 +208,6 @@ impl Backend for GpuBackend {
     }
 
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError> {
-        self.ctx.check_lost()?;
         problem.check()?;
         Ok(self.fps.run(&self.ctx, &mut self.scratch, problem)?)
     }

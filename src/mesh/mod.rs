@@ -199,6 +199,37 @@ pub fn vertex_colors(
     })
 }
 
+/// One instance's part of a mesh, with its vertex colours ([`instance_parts`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct InstancePart {
+    /// The consistent instance id (0: background).
+    pub id: usize,
+    /// Its faces, with their vertices re-indexed.
+    pub mesh: Mesh,
+    /// One colour per vertex of `mesh`.
+    pub colors: Vec<[u8; 3]>,
+}
+
+/// `mesh` split into one coloured part per consistent instance and the background:
+/// [`vertex_instances`], [`split_by_instance`], then [`vertex_colors`] of each part (ids
+/// ascending, 0 the background), as `mesh --instances` and Python's `field.mesh(instances=True)`
+/// give them.
+pub fn instance_parts(
+    field: &Field,
+    mesh: &Mesh,
+    mode: ColorMode,
+    pca: Option<&Projection>,
+) -> Result<Vec<InstancePart>, FieldError> {
+    let labels = vertex_instances(field, &mesh.positions)?;
+    split_by_instance(mesh, &labels)?
+        .into_iter()
+        .map(|(id, part)| {
+            let colors = vertex_colors(field, &part.positions, mode, pca)?;
+            Ok(InstancePart { id, mesh: part, colors })
+        })
+        .collect()
+}
+
 /// Each vertex's most probable consistent instance (0: background), re-queried from the field.
 pub fn vertex_instances(field: &Field, points: &[Vec3]) -> Result<Vec<usize>, FieldError> {
     let out = field.query(points, Outputs::INSTANCE)?;
