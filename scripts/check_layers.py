@@ -10,7 +10,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from import_cycles import modules, paths  # noqa: E402
+from import_cycles import modules, paths, resolve  # noqa: E402
 
 HOST = {"camera", "frame", "rng"}
 ALLOWED = {
@@ -51,11 +51,7 @@ def main():
             continue  # lib.rs re-exports every layer
         layer = mod.split("::")[0]
         for p in paths(open(path, encoding="utf8").read()):
-            parts = [x for x in p.split("::") if x]
-            if parts[0] == "super":
-                parts = mod.split("::")[:-1] + parts[1:]
-            else:
-                parts = parts[1:]
+            parts = resolve(mod, p)
             if not parts:
                 continue
             target = parts[0]
