@@ -66,4 +66,4 @@ pub use kernel::{
     AdapterPreference, Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, GpuError,
     Normalization, Outputs, Projection, FAR,
 };
-pub use scene::{Goal, Scene, SceneError};
+pub use scene::{Goal, GoalError, Scene, SceneError};

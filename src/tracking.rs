@@ -18,7 +18,7 @@
 //! **May import:** `field` (uploads and the tracking kernel), `kernel::track` (the problem's
 //! types, re-exported here), `keypoints`, `frame`, `camera`.
 
-use glam::Vec3;
+use glam::{Mat4, Vec3};
 
 use crate::camera::Camera;
 use crate::field::{Field, FieldError, Layers, Projection, Upload};
@@ -65,6 +65,20 @@ pub enum TrackError {
     /// Nothing to track.
     #[error("no keypoints to track")]
     Empty,
+    /// An instance index past the tracked instances.
+    #[error("instance index {index}, but {count} instances are tracked")]
+    NoInstance {
+        /// The index.
+        index: usize,
+        /// Instances tracked.
+        count: usize,
+    },
+    /// A known motion that is not a finite rigid transform.
+    #[error("the motion is not a rigid transform (finite, orthonormal rotation, last row 0 0 0 1): {problem}")]
+    NotRigid {
+        /// What is wrong.
+        problem: &'static str,
+    },
     /// An instance whose references are not as wide as the first instance's.
     #[error("instance {instance} has {values} reference values of width {channels} for {keypoints} keypoints; every instance needs width {expected}")]
     ReferenceWidth {
@@ -157,6 +171,26 @@ pub struct StepTimings {
     pub total: std::time::Duration,
 }
 
+/// Rigid-motion tolerance of [`Tracker::apply_motion`]: a rotation block whose `RᵀR` is off the
+/// identity by more than this is not a rotation (float32 products of a few rotations stay
+/// within 1e-5).
+const RIGID_TOLERANCE: f32 = 1e-3;
+
+fn check_rigid(m: &Mat4) -> Result<(), TrackError> {
+    if !m.is_finite() {
+        return Err(TrackError::NotRigid { problem: "not finite" });
+    }
+    if m.row(3) != glam::Vec4::W {
+        return Err(TrackError::NotRigid { problem: "last row is not 0 0 0 1" });
+    }
+    let r = glam::Mat3::from_mat4(*m);
+    let off = (r.transpose() * r - glam::Mat3::IDENTITY).to_cols_array().iter().fold(0.0f32, |a, v| a.max(v.abs()));
+    if off > RIGID_TOLERANCE || r.determinant() <= 0.0 {
+        return Err(TrackError::NotRigid { problem: "the rotation block is not a rotation" });
+    }
+    Ok(())
+}
+
 /// Whether two cameras are the same calibration (to float32 rounding of a re-read file).
 fn same_camera(a: &Camera, b: &Camera) -> bool {
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-6 * (1.0 + x.abs().max(y.abs()));
@@ -238,6 +272,20 @@ impl Tracker {
         }
         self.timings = StepTimings { upload, solve, total: start.elapsed() };
         Ok(steps)
+    }
+
+    /// Moves instance `index`'s keypoints by a known rigid world motion (what the robot did to
+    /// it: the executed transform of a pick-and-place, say), so the next [`Tracker::step`]
+    /// starts where the object was put. Tracking optimises a small motion from the last
+    /// positions; an object carried 20 cm away would otherwise be searched for where it was.
+    /// Its velocity is reset (the motion is not a constant-velocity prediction).
+    pub fn apply_motion(&mut self, index: usize, transform: Mat4) -> Result<(), TrackError> {
+        let count = self.current.len();
+        let current = self.current.get_mut(index).ok_or(TrackError::NoInstance { index, count })?;
+        check_rigid(&transform)?;
+        current.iter_mut().for_each(|p| *p = transform.transform_point3(*p));
+        self.velocity[index] = Motion::default();
+        Ok(())
     }
 
     /// Tracks in a projected descriptor space: each frame's maps are projected by `projection`

@@ -101,3 +101,75 @@ def associate(
     voxel: float = 0.03,
 ) -> Tuple[List[Instance], Frame]:
     """Consistent instance ids across views: the instances and the relabelled frame."""
+
+class TrackedInstance(TypedDict):
+    id: int
+    label: str
+    points: npt.NDArray[np.float32]
+    confidence: npt.NDArray[np.float32]
+    held: float
+    lost: bool
+
+class GoalInstance(TypedDict):
+    id: int
+    label: str
+    goal_mask_id: Optional[int]
+    already_there: bool
+    cost: float
+    confidence: float
+
+class Goal:
+    """A goal image as a reference camera sees it, with its descriptor map and optional masks."""
+
+    @staticmethod
+    def from_arrays(
+        color: npt.NDArray[np.uint8],
+        features: np.ndarray,
+        K: Union[np.ndarray, Sequence[float]],
+        world_to_camera: np.ndarray,
+        masks: Optional[npt.NDArray[np.uint8]] = None,
+        instances: Optional[List[Dict[str, object]]] = None,
+    ) -> Goal: ...
+    @staticmethod
+    def load(path: str) -> Goal: ...
+    @property
+    def size(self) -> Tuple[int, int]: ...
+
+class Tracker:
+    """Keypoints of a frame's instances followed online (initialised on the consistent frame)."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        frame: Frame,
+        instances: List[Instance],
+        keypoints: int = 100,
+        mu: float = 0.02,
+        iterations: int = 100,
+        pivot: str = "centroid",
+        warm_start: bool = False,
+    ) -> None: ...
+    def step(self, frame: Frame) -> List[TrackedInstance]: ...
+    @property
+    def keypoints(self) -> List[TrackedInstance]: ...
+    def apply_motion(self, id: int, transform: np.ndarray) -> None:
+        """Moves an instance's keypoints by a known rigid (4, 4) world motion."""
+    @property
+    def instances(self) -> List[Dict[str, Any]]: ...
+
+def match_goal(engine: Engine, tracker: Tracker, goal: Goal) -> List[GoalInstance]:
+    """Goal correspondences and assignment of every tracked instance, with its current task loss."""
+
+def plan(
+    engine: Engine,
+    tracker: Tracker,
+    goal: Goal,
+    object: int,
+    task: str = "pick-place",
+    samples: int = 1024,
+    horizon: Optional[int] = None,
+    iterations: int = 20,
+    seed: int = 0,
+    workspace: Optional[Tuple[Vec3, Vec3]] = None,
+) -> Dict[str, Any]:
+    """Sampling-MPC plan for tracked instance `object` ("pick-place" or "push"), as plan.json."""

@@ -6,6 +6,8 @@
 //! contiguity and rejected with `TypeError`/`ValueError`; results are handed to numpy without a
 //! copy; the GIL is released while the engine works.
 
+mod planning;
+
 use std::sync::{Arc, Mutex};
 
 use d3fields::association::{self, AssociationParams};
@@ -397,6 +399,23 @@ fn features_of(f: &Bound<'_, PyAny>) -> PyResult<AttributeMap> {
     Ok(AttributeMap::new(shape[1] as u32, shape[0] as u32, shape[2], data))
 }
 
+/// A mask's instance list: [{"id", "label", "confidence" (default 1)}].
+fn instances_of(list: &Bound<'_, PyAny>) -> PyResult<Vec<MaskInstance>> {
+    list.extract::<Vec<Bound<'_, PyDict>>>()?
+        .iter()
+        .map(|inst| -> PyResult<MaskInstance> {
+            Ok(MaskInstance {
+                id: inst.get_item("id")?.ok_or_else(|| PyValueError::new_err("instance needs 'id'"))?.extract()?,
+                label: inst
+                    .get_item("label")?
+                    .ok_or_else(|| PyValueError::new_err("instance needs 'label'"))?
+                    .extract()?,
+                confidence: inst.get_item("confidence")?.map(|c| c.extract()).transpose()?.unwrap_or(1.0),
+            })
+        })
+        .collect()
+}
+
 fn view_of(d: &Bound<'_, PyDict>, i: usize) -> PyResult<View> {
     let get = |k: &str| d.get_item(k);
     let depth_obj = get("depth")?.ok_or_else(|| PyValueError::new_err(format!("view {i}: 'depth' is required")))?;
@@ -438,23 +457,7 @@ fn view_of(d: &Bound<'_, PyDict>, i: usize) -> PyResult<View> {
                 .extract()
                 .map_err(|_| PyTypeError::new_err(format!("view {i}: masks must be an (H, W) uint8 array")))?;
             let instances = match get("instances")? {
-                Some(list) => list
-                    .extract::<Vec<Bound<'_, PyDict>>>()?
-                    .iter()
-                    .map(|inst| -> PyResult<MaskInstance> {
-                        Ok(MaskInstance {
-                            id: inst
-                                .get_item("id")?
-                                .ok_or_else(|| PyValueError::new_err("instance needs 'id'"))?
-                                .extract()?,
-                            label: inst
-                                .get_item("label")?
-                                .ok_or_else(|| PyValueError::new_err("instance needs 'label'"))?
-                                .extract()?,
-                            confidence: inst.get_item("confidence")?.map(|c| c.extract()).transpose()?.unwrap_or(1.0),
-                        })
-                    })
-                    .collect::<PyResult<_>>()?,
+                Some(list) => instances_of(&list)?,
                 None => Vec::new(),
             };
             Some(InstanceMask {
@@ -592,6 +595,10 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Frame>()?;
     m.add_class::<Scene>()?;
     m.add_function(wrap_pyfunction!(associate, m)?)?;
+    m.add_class::<planning::Tracker>()?;
+    m.add_class::<planning::Goal>()?;
+    m.add_function(wrap_pyfunction!(planning::match_goal, m)?)?;
+    m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
     m.add("FAR", d3fields::FAR)?;
     Ok(())
 }
