@@ -1,0 +1,398 @@
+"""A simulated tabletop on PyBullet: objects, fixed RGB-D cameras, a top-down reference camera,
+stand-in descriptors, and the robot's two skills (pick-and-place, pushing).
+
+Everything the engine sees comes from rendered images (colour, noisy depth, segmentation turned
+into per-view detections, descriptor maps); the true poses are kept only to judge success.
+"""
+
+import math
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+import d3fields
+
+# Physics rate (PyBullet's default) and how long an object is left to settle after a place.
+HZ = 240
+SETTLE_S = 0.6
+# Image size and focal length of every camera (about a 70° horizontal field of view).
+IMAGE = (320, 240)
+FOCAL = 0.73 * IMAGE[0]
+# Descriptor map cells: 4 × 4 pixels each, as a ViT's patch tokens pool their patch.
+PATCH = 4
+NEAR, FAR = 0.05, 3.0
+# Depth noise (the usual structured-light model: σ grows with the square of the distance) and
+# the fraction of pixels that return no reading; readings are quantised to millimetres.
+DEPTH_SIGMA = (0.0012, 0.0019)
+DROPOUT = 0.01
+# Where the robot may put things (the planner's workspace) and where objects start.
+WORKSPACE = ((-0.32, -0.32, -0.02), (0.32, 0.32, 0.25))
+TABLE_HALF = 0.45
+
+
+def look_at(eye, target, up):
+    """OpenCV world -> camera (x right, y down, z forward) looking from `eye` at `target`."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.eye(4)
+    m[:3, :3] = np.stack([x, y, z])
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+class Camera:
+    """A pinhole camera: intrinsics [fx, fy, cx, cy] (pixel centres at integer coordinates) and
+    an OpenCV world -> camera matrix; renders through PyBullet's CPU renderer."""
+
+    def __init__(self, world_to_camera, size=IMAGE, focal=FOCAL):
+        self.w, self.h = size
+        self.K = [focal, focal, self.w / 2 - 0.5, self.h / 2 - 0.5]
+        self.world_to_camera = world_to_camera
+        gl = np.diag([1.0, -1.0, -1.0, 1.0]) @ world_to_camera  # OpenGL looks down -z, y up
+        self.view = gl.T.reshape(-1).tolist()
+        fov = math.degrees(2 * math.atan(self.h / (2 * focal)))
+        self.proj = pb.computeProjectionMatrixFOV(fov, self.w / self.h, NEAR, FAR)
+
+    def render(self, client):
+        """(rgb (H, W, 3) uint8, depth (H, W) metres, segmentation (H, W) body ids or -1)."""
+        _, _, rgb, depth, seg = pb.getCameraImage(
+            self.w, self.h, self.view, self.proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=client
+        )
+        rgb = np.ascontiguousarray(np.asarray(rgb, np.uint8).reshape(self.h, self.w, 4)[:, :, :3])
+        d = np.asarray(depth, np.float64).reshape(self.h, self.w)
+        z = FAR * NEAR / (FAR - (FAR - NEAR) * d)
+        seg = np.asarray(seg, np.int64).reshape(self.h, self.w)
+        z[seg < 0] = 0.0  # nothing hit
+        return rgb, z.astype(np.float32), seg
+
+    def back_project(self, depth):
+        """World points (H, W, 3) of a depth image."""
+        fx, fy, cx, cy = self.K
+        v, u = np.mgrid[0 : self.h, 0 : self.w].astype(np.float64)
+        pc = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], -1)
+        r, t = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
+        return (pc - t) @ r  # R^T (p - t)
+
+    def project(self, points):
+        """Pixels (N, 2) of world points and whether each is in front of the camera."""
+        pc = points @ self.world_to_camera[:3, :3].T + self.world_to_camera[:3, 3]
+        fx, fy, cx, cy = self.K
+        z = pc[:, 2]
+        ok = z > 1e-6
+        zs = np.where(ok, z, 1.0)
+        return np.stack([fx * pc[:, 0] / zs + cx, fy * pc[:, 1] / zs + cy], -1), ok
+
+
+def ring_cameras(n=4, radius=0.55, height=0.5):
+    """`n` cameras on a ring around the table, looking at its centre."""
+    cams = []
+    for i in range(n):
+        az = 2 * math.pi * (i + 0.125) / n
+        eye = (radius * math.cos(az), radius * math.sin(az), height)
+        cams.append(Camera(look_at(eye, (0, 0, 0.03), (0, 0, 1))))
+    return cams
+
+
+# The reference camera: top-down, 0.75 m above the table, at twice the ring cameras'
+# resolution (1 cm on the table is about 6 pixels), so that goal pixels pin poses to well under
+# the 2 cm the tasks ask for.
+REFERENCE_IMAGE = (640, 480)
+
+
+def reference_camera():
+    """The top-down reference camera the goal image is taken from."""
+    return Camera(look_at((0, 0, 0.75), (0, 0, 0), (0, 1, 0)), REFERENCE_IMAGE, 0.73 * REFERENCE_IMAGE[0])
+
+
+# The objects: PyBullet's bundled models, plus box-shaped ones built here. `symmetry` is the
+# smallest rotation about the vertical that maps the object onto itself (degrees; 360 = none),
+# used only to judge yaw errors.
+CATALOG = {
+    "mug": {"urdf": "objects/mug.urdf", "symmetry": 360, "radius": 0.065},
+    "duck": {"urdf": "duck_vhacd.urdf", "symmetry": 360, "radius": 0.065},
+    "teddy": {"urdf": "teddy_vhacd.urdf", "symmetry": 360, "radius": 0.06},
+    "lego": {"urdf": "lego/lego.urdf", "scale": 1.6, "symmetry": 90, "radius": 0.04},
+    "cube": {"urdf": "cube_small.urdf", "symmetry": 90, "radius": 0.04},
+    "shoe": {"box": (0.07, 0.03, 0.025), "mass": 0.3, "rgba": (0.25, 0.3, 0.7, 1), "symmetry": 180, "radius": 0.08},
+}
+
+
+def yaw_of(quaternion):
+    x, y, z, w = quaternion
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def wrap(angle):
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def pose_matrix(position, quaternion):
+    m = np.eye(4)
+    m[:3, :3] = np.asarray(pb.getMatrixFromQuaternion(quaternion)).reshape(3, 3)
+    m[:3, 3] = position
+    return m
+
+
+class Descriptors:
+    """Stand-in descriptors that behave like DINOv2 patch tokens: per channel a class embedding
+    plus smooth functions of the surface point in its object's own frame (`sin(k·x + φ)`, wave
+    numbers 10-80 rad/m), averaged over the 2 × 2 samples of each map cell's patch, plus noise.
+    Parts of same-class objects therefore correspond, and descriptors move with their object;
+    the table's use world coordinates. The same recipe as the bundled scene's
+    (`d3fields::synthetic::tabletop`). A real feature model plugs in through `World(features=)`:
+    a callable (rgb (H, W, 3) uint8) -> (h, w, C) float32."""
+
+    CLASS_WEIGHT, WAVE_WEIGHT, NOISE = 0.6, 0.08, 0.01
+
+    def __init__(self, labels, channels=64, seed=0):
+        rng = np.random.default_rng(seed)
+        self.channels = channels
+        self.classes = {}
+        for label in ["table", *sorted(set(labels))]:
+            e = rng.normal(size=channels)
+            self.classes[label] = e / np.linalg.norm(e) * math.sqrt(channels) * 0.05
+        d = rng.normal(size=(channels, 3))
+        self.waves = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(10, 80, size=(channels, 1))
+        self.phases = rng.uniform(0, 2 * math.pi, size=channels)
+        self.rng = np.random.default_rng(seed + 1)
+
+    def of(self, local, labels):
+        """Descriptors (S, C) of surface points at object-frame coordinates `local` (S, 3)."""
+        e = np.stack([self.classes[label] for label in labels]) if len(labels) else np.zeros((0, self.channels))
+        return self.CLASS_WEIGHT * e + self.WAVE_WEIGHT * np.sin(local @ self.waves.T + self.phases)
+
+    def map(self, camera, depth, seg, bodies):
+        """The descriptor map (H/PATCH, W/PATCH, C) of a rendered view; `bodies` maps body id ->
+        (label, world -> object 4×4)."""
+        h, w = depth.shape
+        mh, mw = h // PATCH, w // PATCH
+        world = camera.back_project(depth.astype(np.float64))
+        acc = np.zeros((mh, mw, self.channels))
+        hits = np.zeros((mh, mw, 1))
+        cy, cx = np.mgrid[0:mh, 0:mw]
+        for sy in (PATCH // 4, 3 * PATCH // 4):
+            for sx in (PATCH // 4, 3 * PATCH // 4):
+                py, px = cy * PATCH + sy, cx * PATCH + sx
+                s = seg[py, px].reshape(-1)
+                p = world[py, px].reshape(-1, 3)
+                seen = depth[py, px].reshape(-1) > 0
+                local = p.copy()
+                labels = ["table"] * len(s)
+                for body, (label, to_local) in bodies.items():
+                    sel = s == body
+                    if sel.any():
+                        local[sel] = p[sel] @ to_local[:3, :3].T + to_local[:3, 3]
+                        for i in np.flatnonzero(sel):
+                            labels[i] = label
+                f = self.of(local, labels) * seen[:, None]
+                acc += f.reshape(mh, mw, -1)
+                hits += seen.reshape(mh, mw, 1)
+        out = acc / np.maximum(hits, 1) + self.rng.normal(0, self.NOISE, size=acc.shape)
+        return out.astype(np.float32)
+
+
+class World:
+    """A PyBullet tabletop with objects, 4 RGB-D cameras and a top-down reference camera.
+
+    `objects`: labels (keys of CATALOG); `poses`: (x, y, yaw) each. `miss` and `false` are the
+    per-view probabilities that a detector misses an object or reports a false one."""
+
+    def __init__(self, objects, poses, seed=0, channels=64, miss=0.0, false=0.0, features=None):
+        self.client = pb.connect(pb.DIRECT)
+        c = self.client
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(1 / HZ, physicsClientId=c)
+        self.rng = np.random.default_rng(seed)
+        self.miss, self.false = miss, false
+        table = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01], physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01],
+                                   rgbaColor=[0.82, 0.74, 0.62, 1], physicsClientId=c)
+        self.table = pb.createMultiBody(0, table, vis, [0, 0, -0.01], physicsClientId=c)
+        pb.changeDynamics(self.table, -1, lateralFriction=0.5, physicsClientId=c)
+        self.labels = list(objects)
+        self.bodies = [self._load(label, pose) for label, pose in zip(objects, poses)]
+        self.cameras = ring_cameras()
+        self.reference = reference_camera()
+        self.descriptors = Descriptors(self.labels, channels, seed=1000 + seed)
+        self.features = features
+        self.settle()
+
+    # --- the world -----------------------------------------------------------------------
+    def _load(self, label, pose):
+        spec = CATALOG[label]
+        c = self.client
+        orn = pb.getQuaternionFromEuler([0, 0, pose[2]])
+        if "box" in spec:
+            half = spec["box"]
+            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+            vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=spec["rgba"], physicsClientId=c)
+            body = pb.createMultiBody(spec["mass"], col, vis, [pose[0], pose[1], half[2] + 0.001], orn,
+                                      physicsClientId=c)
+        else:
+            body = pb.loadURDF(spec["urdf"], [pose[0], pose[1], 0.05], orn, globalScaling=spec.get("scale", 1.0),
+                               physicsClientId=c)
+            self._rest_on_table(body, pose)
+        pb.changeDynamics(body, -1, lateralFriction=0.6, physicsClientId=c)
+        return body
+
+    def _rest_on_table(self, body, pose):
+        """Puts `body` at (x, y, yaw) with its lowest point 1 mm above the table."""
+        c = self.client
+        orn = pb.getQuaternionFromEuler([0, 0, pose[2]])
+        pb.resetBasePositionAndOrientation(body, [pose[0], pose[1], 0.2], orn, physicsClientId=c)
+        lo, _ = pb.getAABB(body, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(body, [pose[0], pose[1], 0.2 - lo[2] + 0.001], orn, physicsClientId=c)
+        pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+
+    def settle(self, seconds=SETTLE_S):
+        for _ in range(int(seconds * HZ)):
+            pb.stepSimulation(physicsClientId=self.client)
+
+    def close(self):
+        pb.disconnect(self.client)
+
+    def pose(self, i):
+        """True planar pose (x, y, yaw) of object i."""
+        pos, orn = pb.getBasePositionAndOrientation(self.bodies[i], physicsClientId=self.client)
+        return (pos[0], pos[1], yaw_of(orn))
+
+    def set_poses(self, poses):
+        for body, pose in zip(self.bodies, poses):
+            self._rest_on_table(body, pose)
+        self.settle()
+
+    # --- seeing ---------------------------------------------------------------------------
+    def _bodies(self):
+        out = {}
+        for body, label in zip(self.bodies, self.labels):
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            out[body] = (label, np.linalg.inv(pose_matrix(pos, orn)))
+        return out
+
+    def _features(self, cam, rgb, depth, seg, bodies):
+        if self.features is not None:
+            return np.asarray(self.features(rgb), np.float32)
+        return self.descriptors.map(cam, depth, seg, bodies)
+
+    def _noisy(self, z):
+        sigma = DEPTH_SIGMA[0] + DEPTH_SIGMA[1] * (z - 0.4) ** 2
+        d = z + self.rng.normal(size=z.shape) * sigma
+        d[self.rng.random(z.shape) < DROPOUT] = 0
+        gy, gx = np.gradient(z)
+        d[(np.hypot(gx, gy) > 0.02) & (self.rng.random(z.shape) < 0.5)] = 0  # edges drop out
+        d[z <= 0] = 0
+        return (np.round(d * 1000) / 1000).astype(np.float32)
+
+    def _detections(self, seg):
+        """Per-view detector output: masks with arbitrary per-view ids, a label and a confidence
+        per instance; a missed object leaves no mask, a false one is a blob on the table."""
+        ids = self.rng.permutation(len(self.bodies)) + 1
+        masks = np.zeros(seg.shape, np.uint8)
+        instances = []
+        for i, (body, label) in enumerate(zip(self.bodies, self.labels)):
+            sel = seg == body
+            if sel.sum() < 20 or self.rng.random() < self.miss:
+                continue
+            masks[sel] = ids[i]
+            instances.append({"id": int(ids[i]), "label": label, "confidence": float(self.rng.uniform(0.8, 1.0))})
+        if self.rng.random() < self.false:
+            h, w = seg.shape
+            v, u = self.rng.integers(0, h), self.rng.integers(0, w)
+            yy, xx = np.mgrid[0:h, 0:w]
+            blob = ((yy - v) ** 2 + (xx - u) ** 2 < 36) & (seg == self.table)
+            if blob.any():
+                fid = len(self.bodies) + 1
+                masks[blob] = fid
+                instances.append({"id": fid, "label": str(self.rng.choice(self.labels)), "confidence": 0.5})
+        return masks, instances
+
+    def observe(self):
+        """Renders every camera: (a d3fields.Frame, the colour images)."""
+        bodies = self._bodies()
+        views, images = [], []
+        for cam in self.cameras:
+            rgb, z, seg = cam.render(self.client)
+            masks, instances = self._detections(seg)
+            views.append({
+                "depth": self._noisy(z), "K": cam.K, "world_to_camera": cam.world_to_camera, "color": rgb,
+                "features": self._features(cam, rgb, z, seg, bodies), "masks": masks, "instances": instances,
+            })
+            images.append(rgb)
+        return d3fields.Frame.from_arrays(views), images
+
+    def render_reference(self):
+        rgb, _, _ = self.reference.render(self.client)
+        return rgb
+
+    def goal(self, poses):
+        """The goal image of the arrangement `poses`, as the reference camera sees it (the
+        objects are put there, rendered, and put back): a d3fields.Goal and its colour image."""
+        saved = [pb.getBasePositionAndOrientation(b, physicsClientId=self.client) for b in self.bodies]
+        self.set_poses(poses)
+        bodies = self._bodies()
+        cam = self.reference
+        rgb, z, seg = cam.render(self.client)
+        masks = np.zeros(seg.shape, np.uint8)
+        instances = []
+        for i, (body, label) in enumerate(zip(self.bodies, self.labels)):
+            masks[seg == body] = i + 1
+            instances.append({"id": i + 1, "label": label, "confidence": 1.0})
+        goal = d3fields.Goal.from_arrays(rgb, self._features(cam, rgb, z, seg, bodies), cam.K, cam.world_to_camera,
+                                         masks=masks, instances=instances)
+        for body, (pos, orn) in zip(self.bodies, saved):
+            pb.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
+            pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+        return goal, rgb
+
+    # --- acting ---------------------------------------------------------------------------
+    def pick_place(self, i, transform, release=0.01):
+        """Executes a planned object transform (4×4 world, current -> planned pose) as the
+        planner's dynamics assume: the object follows the end-effector rigidly (it is carried,
+        not dragged, so nothing is in its way), is released `release` m above where the
+        transform puts it, and physics lets it settle."""
+        body = self.bodies[i]
+        pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        m = np.asarray(transform, np.float64) @ pose_matrix(pos, orn)
+        yaw = math.atan2(m[1, 0], m[0, 0])
+        # The planner moves the object in SE(2): keep its tilt, turn it by the planned yaw.
+        turned = pb.multiplyTransforms([0, 0, 0], pb.getQuaternionFromEuler([0, 0, yaw - yaw_of(orn)]), [0, 0, 0], orn)[1]
+        pb.resetBasePositionAndOrientation(body, [m[0, 3], m[1, 3], pos[2] + release], turned,
+                                           physicsClientId=self.client)
+        pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+        self.settle()
+
+    def push(self, start, end, half_width=0.015, speed=0.1):
+        """Drives a kinematic flat pusher (`2 · half_width` wide across the push) from `start`
+        to `end` (x, y) a little above the table with physics stepping, then lifts it away."""
+        c = self.client
+        start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+        length = np.linalg.norm(end - start)
+        if length < 1e-4:
+            return
+        d = (end - start) / length
+        yaw = math.atan2(d[1], d[0])
+        half = [0.005, half_width, 0.03]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.2, 0.2, 0.2, 1], physicsClientId=c)
+        orn = pb.getQuaternionFromEuler([0, 0, yaw])
+        z = half[2] + 0.004
+        # Lowered at the start point from above: it sits on whatever is there, as a real one would.
+        pusher = pb.createMultiBody(1.0, col, vis, [start[0], start[1], 0.2], orn, physicsClientId=c)
+        hold = pb.createConstraint(pusher, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                                   [start[0], start[1], 0.2], childFrameOrientation=orn, physicsClientId=c)
+        path = [np.array([start[0], start[1], zz]) for zz in np.linspace(0.2, z, 40)]
+        steps = max(int(length / speed * HZ), 1)
+        path += [np.array([*(start + d * length * (k + 1) / steps), z]) for k in range(steps)]
+        path += [np.array([end[0], end[1], zz]) for zz in np.linspace(z, 0.2, 40)]
+        for p in path:
+            pb.changeConstraint(hold, p.tolist(), jointChildFrameOrientation=orn, maxForce=200, physicsClientId=c)
+            pb.stepSimulation(physicsClientId=c)
+        pb.removeConstraint(hold, physicsClientId=c)
+        pb.removeBody(pusher, physicsClientId=c)
+        self.settle()
