@@ -4,7 +4,8 @@
 // sample, for CPU adapters (see there). The object's state is a planar pose (t, yaw)
 // about the pivot, applied to the keypoints at the start of the plan. Each step applies the
 // sample's action: pick-and-place sets the pose to the target; a push needs the contact, the
-// swept keypoint nearest along the push (lowest index on ties), which the threads find over
+// keypoint in the pusher's band least far along the push (lowest index on ties; one behind the
+// start means the pusher lands on the object and nothing moves), which the threads find over
 // their keypoints and a tree reduction combines; every thread then advances the same pose by
 // the push's translation and turn (see `plan::dynamics::Push`). At the horizon
 // the threads project their keypoints into the reference camera and a second reduction sums
@@ -74,12 +75,12 @@ fn across(x: vec2<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
     return r.x * dir.y - r.y * dir.x;
 }
 
-// How far along the push the pusher meets x; INF when it does not sweep it.
+// How far along the push the pusher meets x (negative behind the start); INF outside the band.
 fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
     let r = x.xy - start;
     let along = r.x * dir.x + r.y * dir.y;
     let across = r.x * dir.y - r.y * dir.x;
-    if along >= 0.0 && abs(across) <= params.half_width {
+    if abs(across) <= params.half_width {
         return along;
     }
     return INF;
@@ -131,8 +132,10 @@ fn place(a: u32) -> Pose {
 // is keypoint `index` (`cpu::rollout::push_step`).
 fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, index: u32) -> Pose {
     let hit = apply(pose, sc, points[index].xyz);
-    let advance = min(len, params.max_length) - sweep(hit, start, dir);
-    if !(advance > 0.0) {
+    let along = sweep(hit, start, dir);
+    let advance = min(len, params.max_length) - along;
+    // A contact behind the start: the pusher is lowered onto (or behind) the object.
+    if along < 0.0 || !(advance > 0.0) {
         return pose;
     }
     let centre = params.pivot.xy + pose.t;
@@ -142,7 +145,7 @@ fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32,
     return Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom);
 }
 
-// The swept keypoint nearest along the push among k = first, first + stride, ... (the lowest
+// The keypoint in the band least far along the push among k = first, first + stride, ... (the lowest
 // index on ties); `along` is INF when none is swept.
 struct Contact {
     along: f32,

@@ -248,14 +248,18 @@ impl Tracker {
             .iter()
             .zip(state.tracker.positions())
             .zip(&state.labels)
-            .map(|((k, points), label)| PlanInstance {
-                id: k.instance,
-                label: label.clone(),
-                points: points.clone(),
-                descriptors: k.descriptors.clone(),
-                channels: k.channels,
+            .map(|((k, points), label)| {
+                Ok(PlanInstance {
+                    id: k.instance,
+                    label: label.clone(),
+                    // The tracker's field holds its last frame: the normals where the keypoints are now.
+                    normals: state.field.normals(points, planner::NORMAL_STEP).map_err(runtime_error)?,
+                    points: points.clone(),
+                    descriptors: k.descriptors.clone(),
+                    channels: k.channels,
+                })
             })
-            .collect())
+            .collect::<PyResult<_>>()?)
     }
 }
 

@@ -326,17 +326,23 @@ fn plan_goal(
     use crate::plan::{self, dynamics::PickPlace, PlanInstance};
     let last = seq.frames.len() - 1;
     let t = seq.frames[last];
+    // The last frame's field gives the keypoints' surface normals (what the goal camera sees).
+    let field = crate::field::Field::fuse(engine, &scene.frame(t)?, scene.field_params())?;
     let instances: Vec<PlanInstance> = seq
         .instances
         .iter()
-        .map(|i| PlanInstance {
-            id: i.id,
-            label: i.label.clone(),
-            points: i.steps[last].points.clone(),
-            descriptors: i.keypoints.descriptors.clone(),
-            channels: i.keypoints.channels,
+        .map(|i| {
+            let points = i.steps[last].points.clone();
+            Ok(PlanInstance {
+                id: i.id,
+                label: i.label.clone(),
+                normals: field.normals(&points, plan::NORMAL_STEP)?,
+                points,
+                descriptors: i.keypoints.descriptors.clone(),
+                channels: i.keypoints.channels,
+            })
         })
-        .collect();
+        .collect::<Result<_, AppError>>()?;
     let truth = crate::scene::truth::Truth::load(scene.root())?;
     let settings = plan::PlanSettings::default();
     let camera = goal.camera;

@@ -107,17 +107,20 @@ pub fn instances_at(
     let field = Field::fuse(engine, &frame, scene.field_params())?;
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
     let kps = initialize_instances(&field, &frame, CandidateSource::Cloud, &ids, keypoints)?;
-    Ok(a.instances
+    a.instances
         .iter()
         .zip(kps)
-        .map(|(i, k)| PlanInstance {
-            id: i.id as usize,
-            label: i.label.clone(),
-            points: k.points,
-            descriptors: k.descriptors,
-            channels: k.channels,
+        .map(|(i, k)| {
+            Ok(PlanInstance {
+                id: i.id as usize,
+                label: i.label.clone(),
+                normals: field.normals(&k.points, plan::NORMAL_STEP)?,
+                points: k.points,
+                descriptors: k.descriptors,
+                channels: k.channels,
+            })
         })
-        .collect())
+        .collect()
 }
 
 /// The stages [`run`] reports progress through: the goal, the instances and their keypoints,

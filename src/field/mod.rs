@@ -141,6 +141,27 @@ impl Field {
         Ok(UploadTimings { upload: start.elapsed() })
     }
 
+    /// Unit surface normals at `points` (pointing out of the surface, into free space): the
+    /// normalised gradient of the fused distance by central differences `± h`, one query of
+    /// `6 N` points. The projective distance of a flat surface has level sets parallel to it, so
+    /// its gradient is the surface normal. `Vec3::ZERO` where a difference point is unseen or
+    /// the gradient vanishes (no surface within `mu`).
+    pub fn normals(&self, points: &[Vec3], h: f32) -> Result<Vec<Vec3>, FieldError> {
+        let offsets = [Vec3::X, Vec3::NEG_X, Vec3::Y, Vec3::NEG_Y, Vec3::Z, Vec3::NEG_Z].map(|d| d * h);
+        let probes: Vec<Vec3> = points.iter().flat_map(|&p| offsets.map(|o| p + o)).collect();
+        let out = self.query(&probes, Outputs::GEOMETRY)?;
+        let (dist, valid) = (out.dist.unwrap_or_default(), out.valid.unwrap_or_default());
+        Ok((0..points.len())
+            .map(|i| {
+                let (d, v) = (&dist[6 * i..6 * i + 6], &valid[6 * i..6 * i + 6]);
+                if !v.iter().all(|&x| x) {
+                    return Vec3::ZERO;
+                }
+                Vec3::new(d[0] - d[1], d[2] - d[3], d[4] - d[5]).normalize_or_zero()
+            })
+            .collect())
+    }
+
     /// Fuses the field at `points`.
     pub fn query(&self, points: &[Vec3], want: Outputs) -> Result<FieldOutput, FieldError> {
         let mut output = FieldOutput::default();

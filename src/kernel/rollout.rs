@@ -279,21 +279,24 @@ pub struct PushParams {
     pub gyration: f32,
 }
 
-/// How far along the push the pusher meets `x`; infinite when it does not sweep it.
+/// How far along the push the pusher meets `x` (negative when `x` lies behind the start point
+/// on the pusher's line); infinite when `x` is outside the pusher's band.
 #[inline]
 pub fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
     let r = Vec2::new(x.x, x.y) - start;
     let along = r.x * dir.x + r.y * dir.y;
     let across = r.x * dir.y - r.y * dir.x;
-    if along >= 0.0 && across.abs() <= half_width {
+    if across.abs() <= half_width {
         along
     } else {
         f32::INFINITY
     }
 }
 
-/// Pushing (`plan::dynamics::Push`): the contact is the swept keypoint nearest along the push
-/// (the first in order on ties); with `δ` the push length left after it and `b` its offset
+/// Pushing (`plan::dynamics::Push`): the contact is the keypoint in the pusher's band least far
+/// along the push (the first in order on ties); when it lies behind the start point, the
+/// pusher is lowered onto (or behind) the object and does not move it; else, with `δ` the push
+/// length left after it and `b` its offset
 /// across the push from the object's centroid, the object translates by `δ·ρ²/(ρ² + b²)` along
 /// the push and turns by `δ·b/(ρ² + b²)` about its centroid (`ρ²` = `gyration`, at least
 /// [`MIN_GYRATION`]).
@@ -311,7 +314,7 @@ pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32],
         }
     });
     let advance = length - contact;
-    if advance.is_nan() || advance <= 0.0 {
+    if contact < 0.0 || advance.is_nan() || advance <= 0.0 {
         return pose;
     }
     let across = |x: Vec2| (x.x - start.x) * dir.y - (x.y - start.y) * dir.x;
@@ -400,6 +403,14 @@ mod tests {
         for a in [[-0.08, 0.05, 0.02, 0.05], [-0.08, 0.0, -0.03, 0.0], [0.03, 0.0, 0.1, 0.0], [0.0, 0.0, 0.0, 0.0]] {
             assert_eq!(push(&pts, a), PlanarPose::default(), "{a:?}");
         }
+        // Lowered onto the object (keypoints of its band behind and ahead of the start): it
+        // sits on the object and moves nothing, however long the push; just behind its edge it
+        // pushes.
+        for start in [-0.015, 0.0, 0.015] {
+            assert_eq!(push(&pts, [start, 0.0, start + 0.1, 0.0]), PlanarPose::default(), "start {start}");
+        }
+        let p = push(&pts, [-0.021, 0.0, 0.079, 0.0]);
+        assert!((p.t.x - 0.099).abs() < 1e-5, "{p:?}");
     }
 
     #[test]

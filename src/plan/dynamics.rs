@@ -79,9 +79,9 @@ impl Dynamics for PickPlace {
 /// an off-centre one also turns it, the pushed side leading.
 /// Assumptions: the contact found at the start of a push holds for the whole push (large turns
 /// within one push are approximated), the pusher slides along the object without friction,
-/// the object's mass is spread like its keypoints, it does not topple, keypoints behind the
-/// start point are not touched (a pusher lowered onto the object does not move it), and other
-/// objects are not in the way.
+/// the object's mass is spread like its keypoints, it does not topple, a push whose band holds a
+/// keypoint behind the start point does not move the object (the pusher is lowered onto it, or
+/// the object is behind the pusher), and other objects are not in the way.
 #[derive(Debug, Clone, Copy)]
 pub struct Push {
     /// Longest push, metres (default 0.2).

@@ -45,6 +45,40 @@ pub struct PlanInstance {
     pub descriptors: Vec<f32>,
     /// Channels.
     pub channels: usize,
+    /// Their unit surface normals now ([`crate::field::Field::normals`]), to leave out of the
+    /// task loss the keypoints the reference camera cannot see; empty (or a zero normal) when
+    /// unknown, which counts as seen.
+    pub normals: Vec<Vec3>,
+}
+
+/// The central-difference step of the keypoint normals the planner uses (metres): a few
+/// millimetres, well inside the truncation band (`mu`, 2 cm by default) and above depth noise.
+pub const NORMAL_STEP: f32 = 0.004;
+
+/// Smallest cosine between a keypoint's surface normal and its direction to the reference
+/// camera for the keypoint to count in the task loss (cos 75°). A goal image shows no surface
+/// that faces away from its camera or is seen at a grazing angle (the side walls of a box seen
+/// from above), so such a keypoint's goal match is another part's pixel: on the simulator's
+/// push task those keypoints carried most of the loss at the goal pose (README, closed loop).
+pub const MIN_FACING: f32 = 0.26;
+
+/// Per keypoint 1 when the reference `camera` can see its surface (its normal within 75° of
+/// the direction to the camera, [`MIN_FACING`]) or its normal is unknown, else 0.
+pub fn facing(camera: &Camera, instance: &PlanInstance) -> Vec<f32> {
+    let eye = camera.center();
+    (0..instance.points.len())
+        .map(|k| match instance.normals.get(k) {
+            Some(n) if *n != Vec3::ZERO => {
+                let to_eye = (eye - instance.points[k]).normalize_or_zero();
+                if n.dot(to_eye) >= MIN_FACING {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            _ => 1.0,
+        })
+        .collect()
 }
 
 /// Why a plan could not be made.
@@ -322,10 +356,12 @@ pub fn plan_matched(
             available: if available.is_empty() { "none".into() } else { available.join(", ") },
         });
     }
-    let weights = &correspondences.confidence[object];
+    let weights: Vec<f32> =
+        correspondences.confidence[object].iter().zip(facing(camera, inst)).map(|(&c, f)| c * f).collect();
     if weights.iter().all(|&w| w <= 0.0) {
         return Err(PlanError::NoConfidence { id: inst.id });
     }
+    let weights = &weights;
     if goal::visible(camera, &inst.points) == 0 {
         return Err(PlanError::Unseen { id: inst.id, keypoints: inst.points.len() });
     }

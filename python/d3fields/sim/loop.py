@@ -198,7 +198,12 @@ class Episode:
                 timings[-1] += t_plan
                 self.draw(steps, what if kind == "act" else None)
                 self.act(kind, id, what)
-                self.log.append({"step": steps, "action": kind, "instance": id})
+                entry = {"step": steps, "action": kind, "instance": id}
+                if kind == "act":
+                    moved, turned = motion_of(what["object_transform"], what["keypoints"])
+                    entry.update(planned_move_m=round(moved, 4), planned_turn_deg=round(turned, 1),
+                                 cost=round(float(self.matches[id]["cost"]), 1), planned_cost=round(float(what["cost"][-1]), 1))
+                self.log.append(entry)
                 steps += 1
                 timings.append(self.perceive())
             self.draw(steps)
