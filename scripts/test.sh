@@ -21,5 +21,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check "maturin>=1.5,<2" numpy pytest
 # Share the Rust build folder so the extension reuses compiled dependencies.
-CARGO_TARGET_DIR="$PWD/target" .venv/bin/python -m pip install -q --disable-pip-version-check .
+# With the simulator extra (PyBullet from the package registry) for the closed-loop tests.
+CARGO_TARGET_DIR="$PWD/target" .venv/bin/python -m pip install -q --disable-pip-version-check ".[sim]"
 D3F_CLI="$PWD/target/debug/d3fields" .venv/bin/python -m pytest -q python/tests

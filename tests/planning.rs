@@ -473,3 +473,60 @@ fn degenerate_inputs_give_clear_errors() {
     assert!(field.engine().rollout(&problem, &[0.0; 4]).unwrap_err().to_string().contains("4 action values"));
     assert!(field.engine().rollout(&problem, &[f32::NAN; 3]).unwrap_err().to_string().contains("finite"));
 }
+
+/// Smallest cosine between a fused normal and the true face normal of the synthetic box: the
+/// projective distance's level sets are parallel to a flat face, but depth noise is absent and
+/// the central difference spans 8 mm of a face at least 7 cm wide, so within a few degrees.
+const NORMAL_COSINE: f32 = 0.95;
+
+#[test]
+fn field_normals_point_out_of_the_faces_they_are_taken_on() {
+    use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
+    let table = Tabletop::new(TabletopSpec::four_objects(16));
+    let poses = TabletopSpec::four_poses();
+    let field = Field::fuse(&d3fields::Engine::cpu(), &table.render(&poses), FieldParams::default()).unwrap();
+    // Object 2 is a box of half extents (0.05, 0.035, 0.04) standing on the table.
+    let b = poses[2];
+    let turn = |v: Vec3| b.to_world(v) - b.to_world(Vec3::ZERO);
+    let cases = [
+        (b.to_world(Vec3::new(0.01, 0.0, 0.08)), Vec3::Z),       // its top
+        (b.to_world(Vec3::new(0.05, 0.0, 0.04)), turn(Vec3::X)), // a side
+        (b.to_world(Vec3::new(0.0, -0.035, 0.04)), turn(Vec3::NEG_Y)), // another side
+        (Vec3::new(0.0, -0.25, 0.0), Vec3::Z),                   // the table
+    ];
+    let points: Vec<Vec3> = cases.iter().map(|c| c.0).collect();
+    let normals = field.normals(&points, plan::NORMAL_STEP).unwrap();
+    for ((p, want), got) in cases.iter().zip(&normals) {
+        assert!(got.dot(*want) > NORMAL_COSINE, "at {p}: normal {got}, want {want}");
+    }
+    // Unseen space (under the table) has no normal.
+    assert_eq!(field.normals(&[Vec3::new(0.0, -0.25, -0.1)], plan::NORMAL_STEP).unwrap(), vec![Vec3::ZERO]);
+}
+
+#[test]
+fn keypoints_the_reference_camera_cannot_see_leave_the_task_loss() {
+    let f = 500.0;
+    let camera = Camera::look_at(
+        Vec3::new(0.0, 0.0, 0.75),
+        Vec3::ZERO,
+        Vec3::Y,
+        Intrinsics::new([f, f, 319.5, 239.5]).unwrap(),
+        640,
+        480,
+    )
+    .unwrap();
+    let p = Vec3::new(0.05, 0.0, 0.03);
+    let instance = plan::PlanInstance {
+        id: 1,
+        label: "box".into(),
+        points: vec![p; 5],
+        descriptors: vec![0.0; 5],
+        channels: 1,
+        // Up (seen), a side wall (grazing: 86° from the camera), facing down, unknown, and a
+        // wall tilted 30° towards the camera (seen).
+        normals: vec![Vec3::Z, Vec3::X, Vec3::NEG_Z, Vec3::ZERO, Vec3::new(-0.5, 0.0, 0.866)],
+    };
+    assert_eq!(plan::facing(&camera, &instance), vec![1.0, 0.0, 0.0, 1.0, 1.0]);
+    // Without normals every keypoint counts.
+    assert_eq!(plan::facing(&camera, &plan::PlanInstance { normals: Vec::new(), ..instance }), vec![1.0; 5]);
+}

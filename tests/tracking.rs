@@ -716,3 +716,36 @@ fn warm_start_predicts_a_steady_motion_and_tracking_uploads_descriptors_only() {
     }
     assert!(first_loss[1] < first_loss[0], "warm start's first loss {} vs from rest {}", first_loss[1], first_loss[0]);
 }
+
+#[test]
+fn a_known_motion_moves_one_instance_and_bad_motions_are_refused() {
+    use d3fields::tracking::TrackError;
+    use glam::{Mat4, Quat, Vec3};
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let frame0 = scene.frame(0).unwrap();
+    let a = associate_in_scene(&scene, &frame0).unwrap();
+    let frame0 = a.apply(&frame0).unwrap();
+    let field = Field::fuse(&d3fields::Engine::cpu(), &frame0, FieldParams::default()).unwrap();
+    let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
+    let params = KeypointParams { count: 10, ..Default::default() };
+    let kps = initialize_instances(&field, &frame0, CandidateSource::Cloud, &ids, &params).unwrap();
+    let mut tracker = Tracker::new(&frame0, kps, TrackParams::default()).unwrap();
+    let before = tracker.positions().to_vec();
+    // A place: 15 cm along x and a quarter turn about z.
+    let m = Mat4::from_rotation_translation(Quat::from_rotation_z(1.57), Vec3::new(0.15, 0.0, 0.0));
+    tracker.apply_motion(1, m).unwrap();
+    for (i, (now, was)) in tracker.positions().iter().zip(&before).enumerate() {
+        for (p, q) in now.iter().zip(was) {
+            let want = if i == 1 { m.transform_point3(*q) } else { *q };
+            assert!((*p - want).length() < 1e-6, "instance {i}: {p} vs {want}");
+        }
+    }
+    assert!(matches!(tracker.apply_motion(9, m), Err(TrackError::NoInstance { index: 9, count: 3 })));
+    for bad in [Mat4::from_scale(Vec3::new(2.0, 1.0, 1.0)), Mat4::from_scale(Vec3::new(1.0, 1.0, -1.0)), Mat4::NAN] {
+        assert!(matches!(tracker.apply_motion(0, bad), Err(TrackError::NotRigid { .. })), "{bad}");
+    }
+    let mut projective = Mat4::IDENTITY;
+    projective.w_axis.w = 2.0;
+    projective.x_axis.w = 0.1;
+    assert!(matches!(tracker.apply_motion(0, projective), Err(TrackError::NotRigid { .. })));
+}

@@ -16,14 +16,15 @@ from . import images
 from .tasks import TASKS, judge
 from .world import WORKSPACE, World
 
-# The engine counts an object as placed when the plan for it moves it less than this: the goal
-# pixels pin its pose only to about a centimetre (4-pixel descriptor cells, soft-argmax refined),
-# so a smaller move is noise.
-PLACED_M = 0.008
-PLACED_DEG = 4.0
-# A place is refused (the goal spot is taken) when another object's keypoints come within this
-# of the planned keypoints (metres, on the table).
-CLEARANCE_M = 0.02
+# The engine counts an object as placed when the plan for it moves it less than this, half the
+# success tolerances: the goal pixels pin a pose only to about a centimetre and several degrees
+# (4-pixel descriptor cells, soft-argmax refined), and every re-place risks knocking the object.
+PLACED_M = 0.01
+PLACED_DEG = 7.5
+# A place waits (the goal spot is taken) when another unplaced object's keypoints come within
+# this of the planned keypoints (metres, on the table; neighbours in a tidy row are closer than
+# 2 cm).
+CLEARANCE_M = 0.01
 
 
 def motion_of(transform, points):
@@ -84,25 +85,27 @@ class Episode:
                              workspace=WORKSPACE)
 
     def choose(self):
-        """The next action: (kind, id, transform or push, plan) or None when every object is
-        placed. Objects are tried by decreasing goal cost; an object whose plan barely moves it
-        is placed; one whose planned spot another object occupies waits; when every remaining
-        object waits, the first one's blocker is set aside to a free spot."""
-        order = sorted(self.matches.values(), key=lambda m: -m["cost"])
-        waiting = []
-        t_plan = 0.0
-        for m in order:
+        """The next action: (kind, id, plan or transform, planning ms) or None when every object
+        is placed. Every object with a goal instance is planned; one whose plan barely moves it
+        is placed. The others go by decreasing goal cost; one whose planned spot an unplaced
+        object occupies waits (a placed one never blocks: it sits on its own goal); when every
+        remaining object waits, the first one's blocker is set aside to a free spot."""
+        t0 = time.perf_counter()
+        pending = []
+        for m in sorted(self.matches.values(), key=lambda m: -m["cost"]):
             if m["goal_mask_id"] is None:
                 continue  # no goal instance for it: leave it
-            t0 = time.perf_counter()
             p = self.plan(m["id"], self.task.skill)
-            t_plan += (time.perf_counter() - t0) * 1e3
             moved, turned = motion_of(p["object_transform"], p["keypoints"])
-            if moved < PLACED_M and turned < PLACED_DEG:
-                continue
+            if moved >= PLACED_M or turned >= PLACED_DEG:
+                pending.append((m, p))
+        t_plan = (time.perf_counter() - t0) * 1e3
+        unplaced = {m["id"] for m, _ in pending}
+        waiting = []
+        for m, p in pending:
             if self.task.skill == "pick-place":
-                blockers = [s["id"] for s in self.state
-                            if s["id"] != m["id"] and footprint_overlap(p["predicted_keypoints"], s["points"])]
+                blockers = [s["id"] for s in self.state if s["id"] in unplaced and s["id"] != m["id"]
+                            and footprint_overlap(p["predicted_keypoints"], s["points"])]
                 if blockers:
                     waiting.append((m, p, blockers))
                     continue

@@ -1,0 +1,74 @@
+"""The closed loop in simulation (d3fields.sim, PyBullet): a 2-seed run of every task through
+the command line, the results file's format, success judged from the simulator's true poses,
+and the judge's symmetry and interchangeability rules."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+
+import pytest
+
+if os.environ.get("D3F_REQUIRE_PYTHON") != "1":
+    pytest.importorskip("pybullet")  # an optional extra; CI installs it and requires it
+
+from d3fields.sim import TASKS, judge  # noqa: E402
+from d3fields.sim.tasks import POSITION_TOLERANCE_M, YAW_TOLERANCE_DEG  # noqa: E402
+
+CI_SEEDS = "0..1"
+
+
+def sim(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "d3fields.sim", *args], check=True, capture_output=True, text=True, **kw)
+
+
+def test_tasks_are_listed_name_first():
+    lines = sim("tasks").stdout.strip().splitlines()
+    assert [line.split()[0] for line in lines] == list(TASKS)
+    assert len(TASKS) >= 3
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_every_task_rearranges_the_table(task):
+    with tempfile.TemporaryDirectory() as out:
+        sim("run", "--task", task, "--seeds", CI_SEEDS, "--out", out)
+        result = json.load(open(os.path.join(out, "results.json")))
+        assert result["task"] == task
+        assert [e["seed"] for e in result["episodes"]] == [0, 1]
+        for e in result["episodes"]:
+            assert 0 < e["steps"] <= TASKS[task].budget * len(e["objects"])
+            for o in e["objects"]:
+                assert set(o) >= {"label", "position_error_m", "yaw_error_deg"}
+            # Success is each object within 2 cm and 15° of its goal pose, by the simulator's truth.
+            ok = all(o["position_error_m"] <= POSITION_TOLERANCE_M and o["yaw_error_deg"] <= YAW_TOLERANCE_DEG for o in e["objects"])
+            assert e["success"] == ok
+            assert e["success"], f"{task} seed {e['seed']} failed: {e['objects']}"
+            # Each planning step (perception and plan) well under the 1 s the task allows.
+            assert e["planning_step_ms"]["max"] < 1000
+            folder = os.path.join(out, f"seed_{e['seed']}")
+            for k in range(e["steps"] + 1):
+                for kind in ("cameras", "reference"):
+                    assert os.path.getsize(os.path.join(folder, f"step_{k}_{kind}.png")) > 1000
+        assert result["success_rate"] == 1.0
+        assert not [f for f in os.listdir(out) if f.startswith(".")], "a partial file was left"
+
+
+def test_bad_seeds_are_refused():
+    with pytest.raises(subprocess.CalledProcessError) as e:
+        sim("run", "--task", "mugs", "--seeds", "3..1", "--out", "unused")
+    assert "need 0 <= A <= B" in e.value.stderr
+
+
+def test_judging_uses_symmetry_and_interchangeable_instances():
+    # Two mugs swapped are both in place: any mug may take any goal mug's spot.
+    goals = [(0.0, 0.0, 0.0), (0.2, 0.0, 0.0)]
+    out = judge(["mug", "mug"], [(0.2, 0.005, 0.1), (0.0, 0.0, 0.0)], goals)
+    assert all(o["success"] for o in out) and out[0]["position_error_m"] == pytest.approx(0.005, abs=1e-4)
+    # A mug has a handle (no symmetry): half a turn is 180° off. A cube turned by 90° is in place.
+    assert judge(["mug"], [(0.0, 0.0, math.pi)], goals[:1])[0]["yaw_error_deg"] == pytest.approx(180)
+    assert judge(["cube"], [(0.0, 0.0, math.pi / 2 + 0.05)], goals[:1])[0]["yaw_error_deg"] == pytest.approx(math.degrees(0.05), abs=0.01)
+    # A shoe-sized box is symmetric under half a turn; 2.5 cm off fails.
+    shoe = judge(["shoe"], [(0.025, 0.0, math.pi)], goals[:1])[0]
+    assert shoe["yaw_error_deg"] == pytest.approx(0, abs=1e-6) and not shoe["success"]
