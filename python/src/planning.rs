@@ -242,7 +242,7 @@ impl Tracker {
     /// The planner's view of the tracked objects: current keypoints and their references.
     fn plan_instances(&self) -> PyResult<Vec<PlanInstance>> {
         let state = self.state.lock().map_err(runtime_error)?;
-        Ok(state
+        state
             .tracker
             .instances()
             .iter()
@@ -259,7 +259,7 @@ impl Tracker {
                     channels: k.channels,
                 })
             })
-            .collect::<PyResult<_>>()?)
+            .collect()
     }
 }
 
