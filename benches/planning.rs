@@ -2,7 +2,8 @@
 //! horizon matter) for M = 256, 1024, 4096 samples × T = 1, 10, 20 steps × K = 100, 300
 //! keypoints, throughput in rollout-steps (M·T) per second; and one full MPC solve on the
 //! bundled goal (M = 1024, T = 10, N = 20, goal matching included), with its time breakdown
-//! printed once. The CPU twin and the GPU kernel on whatever adapter exists;
+//! printed once, and the same solve with the learned push model against the analytic one on 40
+//! keypoints. The CPU twin and the GPU kernel on whatever adapter exists;
 //! `D3F_BENCH_GPU=0` skips the GPU.
 #![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
@@ -12,7 +13,8 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use d3fields::app::scene_plan as job;
 use d3fields::camera::{Camera, Intrinsics};
 use d3fields::gpu::{AdapterPreference, GpuBackend, GpuOptions, RolloutLayout};
-use d3fields::plan::dynamics::{Push, RolloutModel};
+use d3fields::keypoints::KeypointParams;
+use d3fields::plan::dynamics::{Dynamics, LearnedPush, Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
 use d3fields::plan::{self, PlanSettings, RolloutProblem, TaskCost};
 use d3fields::synthetic::Rng;
@@ -70,6 +72,7 @@ fn bench_rollout(c: &mut Criterion) {
                     cost,
                     model: RolloutModel::Push { max_length: 0.2, half_width: 0.015 },
                     horizon: t,
+                    net: None,
                 };
                 group.throughput(Throughput::Elements((m * t) as u64));
                 for (name, engine) in &engines {
@@ -114,6 +117,26 @@ fn bench_solve(c: &mut Criterion) {
             ms(t.mpc.update)
         );
         group.bench_function(BenchmarkId::new(name, "push_M1024_T10_N20"), |b| b.iter(|| solve(&engine)));
+        // The learned push model (at most 64 keypoints: 40, as the closed loop uses) against
+        // the analytic rule on the same 40 keypoints.
+        let few = job::instances_at(&scene, &engine, 3, &KeypointParams { count: 40, ..Default::default() })
+            .expect("instances");
+        let learned = LearnedPush::shipped().expect("the shipped push model");
+        for (label, dynamics) in [("push_K40", &Push::default() as &dyn Dynamics), ("push_learned_K40", &learned)] {
+            let solve = |engine: &Engine| {
+                plan::plan(engine, &goal, &goal.camera, &few, object, dynamics, &scene.workspace(), &settings)
+                    .expect("plan")
+            };
+            let p = solve(&engine);
+            eprintln!(
+                "mpc_solve/{name}/{label}: total {:.1} ms, rollouts {:.1} ms",
+                ms(p.timings.total),
+                ms(p.timings.mpc.rollout.compute)
+            );
+            group.bench_function(BenchmarkId::new(name, format!("{label}_M1024_T10_N20")), |b| {
+                b.iter(|| solve(&engine))
+            });
+        }
     }
     group.finish();
 }

@@ -1,7 +1,8 @@
 // Batched MPC rollouts and their task costs (SPEC §5). CPU twin: `src/cpu/rollout.rs`.
 //
 // `rollout`: one workgroup per action sequence (sample); `rollout_per_thread`: one thread per
-// sample, for CPU adapters (see there). The object's state is a planar pose (t, yaw)
+// sample, for CPU adapters (see there), the analytic models only (the learned push model always
+// runs a workgroup per sample, a thread per keypoint). The object's state is a planar pose (t, yaw)
 // about the pivot, applied to the keypoints at the start of the plan. Each step applies the
 // sample's action: pick-and-place sets the pose to the target; a push needs the contact, the
 // keypoint in the pusher's band least far along the push (lowest index on ties; one behind the
@@ -14,6 +15,27 @@
 const WG: u32 = 64u;
 const MODEL_PICK_PLACE: u32 = 0u;
 const MODEL_PUSH: u32 = 1u;
+const MODEL_LEARNED: u32 = 2u;
+// The learned push model, `kernel::push_net`: its constants and the offsets of its tensors in
+// `net` (`push_net::offsets`, checked by a test).
+const NET_HIDDEN: u32 = 16u;
+const NET_STEPS: u32 = 2u;
+const NET_RADIUS: f32 = 0.04;
+const NET_POSITION_SCALE: f32 = 10.0;
+const NET_LENGTH_SCALE: f32 = 5.0;
+const NET_ENC1_W: u32 = 0u;
+const NET_ENC1_B: u32 = 96u;
+const NET_ENC2_W: u32 = 112u;
+const NET_ENC2_B: u32 = 368u;
+const NET_MSG_A: u32 = 384u;
+const NET_MSG_B: u32 = 640u;
+const NET_MSG_C: u32 = 672u;
+const NET_UPD_W: u32 = 688u;
+const NET_UPD_B: u32 = 1200u;
+const NET_DEC1_W: u32 = 1216u;
+const NET_DEC1_B: u32 = 1472u;
+const NET_DEC2_W: u32 = 1488u;
+const NET_DEC2_B: u32 = 1520u;
 // `cpu::rollout::BEHIND_PENALTY`, `cpu::rollout::MIN_PUSH`.
 const BEHIND_PENALTY: f32 = 1e8;
 const MIN_PUSH: f32 = 1e-6;
@@ -48,9 +70,14 @@ struct RolloutParams {
 @group(0) @binding(2) var<storage, read> targets: array<vec2<f32>>;
 @group(0) @binding(3) var<storage, read> actions: array<f32>;
 @group(0) @binding(4) var<storage, read_write> costs: array<f32>;
+// The learned push model's weights (`kernel::push_net` layout); 4 unused floats otherwise.
+@group(0) @binding(5) var<storage, read> net: array<f32>;
 
 var<workgroup> partial: array<f32, WG>;
 var<workgroup> partial_index: array<u32, WG>;
+// The learned model's per-keypoint states: hidden vectors after A (a_j), push-frame positions.
+var<workgroup> net_a: array<f32, 1024>;
+var<workgroup> net_p: array<vec2<f32>, WG>;
 
 struct Pose {
     t: vec2<f32>,
@@ -121,6 +148,123 @@ fn reduce_argmin(lid: u32, value: f32, index: u32) -> u32 {
     let r = partial_index[0];
     workgroupBarrier();
     return r;
+}
+
+// One learned push from `pose` (`kernel::push_net::learned_step`): thread `lid` carries keypoint
+// `lid` (the learned model takes at most WG keypoints) through the graph network in the push's
+// frame, then four sum-reductions give the 2D Procrustes fit of the displaced keypoints.
+fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32) -> Pose {
+    let n = params.n_points;
+    let live = lid < n;
+    let left = vec2<f32>(-dir.y, dir.x);
+    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+    var q = vec2<f32>(0.0);
+    var z = 0.0;
+    if live {
+        let x = apply(pose, sc, points[lid].xyz);
+        q = x.xy;
+        z = x.z;
+    }
+    let r = q - start;
+    let p = vec2<f32>(dot(r, dir), dot(r, left)) * NET_POSITION_SCALE;
+    var w = 0.0;
+    if live {
+        w = 1.0;
+    }
+    let count_all = f32(n);
+    let c = vec2<f32>(reduce_sum(lid, p.x * w), reduce_sum(lid, p.y * w)) / count_all;
+    var input = array<f32, 6>(
+        p.x, p.y, z * NET_POSITION_SCALE, min(len, params.max_length) * NET_LENGTH_SCALE, p.x - c.x, p.y - c.y,
+    );
+    var h: array<f32, 16>;
+    var t: array<f32, 16>;
+    var m: array<f32, 16>;
+    for (var o = 0u; o < NET_HIDDEN; o++) {
+        var s = 0.0;
+        for (var k = 0u; k < 6u; k++) {
+            s += net[NET_ENC1_W + o * 6u + k] * input[k];
+        }
+        t[o] = max(s + net[NET_ENC1_B + o], 0.0);
+    }
+    for (var o = 0u; o < NET_HIDDEN; o++) {
+        var s = 0.0;
+        for (var k = 0u; k < NET_HIDDEN; k++) {
+            s += net[NET_ENC2_W + o * NET_HIDDEN + k] * t[k];
+        }
+        h[o] = max(s + net[NET_ENC2_B + o], 0.0);
+    }
+    let r2 = (NET_RADIUS * NET_POSITION_SCALE) * (NET_RADIUS * NET_POSITION_SCALE);
+    for (var step = 0u; step < NET_STEPS; step++) {
+        if live {
+            for (var o = 0u; o < NET_HIDDEN; o++) {
+                var s = 0.0;
+                for (var k = 0u; k < NET_HIDDEN; k++) {
+                    s += net[NET_MSG_A + o * NET_HIDDEN + k] * h[k];
+                }
+                net_a[lid * NET_HIDDEN + o] = s;
+            }
+            net_p[lid] = p;
+        }
+        workgroupBarrier();
+        var count = 0u;
+        for (var o = 0u; o < NET_HIDDEN; o++) {
+            m[o] = 0.0;
+        }
+        if live {
+            for (var j = 0u; j < n; j++) {
+                let d = net_p[j] - p;
+                if j != lid && dot(d, d) < r2 {
+                    for (var o = 0u; o < NET_HIDDEN; o++) {
+                        let b = net[NET_MSG_B + 2u * o] * d.x + net[NET_MSG_B + 2u * o + 1u] * d.y;
+                        m[o] += max(net_a[j * NET_HIDDEN + o] + b + net[NET_MSG_C + o], 0.0);
+                    }
+                    count++;
+                }
+            }
+        }
+        let inv = 1.0 / f32(max(count, 1u));
+        for (var o = 0u; o < NET_HIDDEN; o++) {
+            var s = 0.0;
+            for (var k = 0u; k < NET_HIDDEN; k++) {
+                s += net[NET_UPD_W + o * 2u * NET_HIDDEN + k] * h[k];
+            }
+            for (var k = 0u; k < NET_HIDDEN; k++) {
+                s += net[NET_UPD_W + o * 2u * NET_HIDDEN + NET_HIDDEN + k] * (m[k] * inv);
+            }
+            t[o] = max(s + net[NET_UPD_B + o], 0.0);
+        }
+        for (var o = 0u; o < NET_HIDDEN; o++) {
+            h[o] += t[o];
+        }
+        // Every thread has read its neighbours before the next step overwrites them.
+        workgroupBarrier();
+    }
+    for (var o = 0u; o < NET_HIDDEN; o++) {
+        var s = 0.0;
+        for (var k = 0u; k < NET_HIDDEN; k++) {
+            s += net[NET_DEC1_W + o * NET_HIDDEN + k] * h[k];
+        }
+        t[o] = max(s + net[NET_DEC1_B + o], 0.0);
+    }
+    var dx = 0.0;
+    var dy = 0.0;
+    for (var k = 0u; k < NET_HIDDEN; k++) {
+        dx += net[NET_DEC2_W + k] * t[k];
+        dy += net[NET_DEC2_W + NET_HIDDEN + k] * t[k];
+    }
+    let disp = vec2<f32>(dx + net[NET_DEC2_B], dy + net[NET_DEC2_B + 1u]) / NET_POSITION_SCALE;
+    let moved = q + dir * disp.x + left * disp.y;
+    let cq = vec2<f32>(reduce_sum(lid, q.x * w), reduce_sum(lid, q.y * w)) / count_all;
+    let cm = vec2<f32>(reduce_sum(lid, moved.x * w), reduce_sum(lid, moved.y * w)) / count_all;
+    let u = q - cq;
+    let v = moved - cm;
+    let cross = reduce_sum(lid, (u.x * v.y - u.y * v.x) * w);
+    let along = reduce_sum(lid, (u.x * v.x + u.y * v.y) * w);
+    let theta = atan2(cross, along);
+    let rot = vec2<f32>(cos(theta), sin(theta));
+    let a = params.pivot.xy + pose.t - cq;
+    let t_new = vec2<f32>(rot.x * a.x - rot.y * a.y, rot.y * a.x + rot.x * a.y) + cm - params.pivot.xy;
+    return Pose(t_new, pose.yaw + theta);
 }
 
 // The pose a pick-and-place action at `a` sets.
@@ -205,9 +349,13 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             // Uniform: every thread reads the same action.
             if len > MIN_PUSH {
                 let dir = d / len;
-                let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                let mine = nearest_swept(pose, sc, start, dir, lid, WG);
-                pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index));
+                if params.model == MODEL_LEARNED {
+                    pose = learned_push(pose, lid, start, dir, len);
+                } else {
+                    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+                    let mine = nearest_swept(pose, sc, start, dir, lid, WG);
+                    pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index));
+                }
             }
         }
     }

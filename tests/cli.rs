@@ -412,7 +412,52 @@ fn plan_writes_the_plan_and_rejects_bad_input() {
     assert!(bad(&["--object", "3", "--horizon", "0"]).contains("horizon 0"));
     assert!(bad(&["--object", "3", "--task", "throw"]).contains("unknown task"));
     assert!(bad(&["--object", "3", "--goal", "/nonexistent-goal"]).contains("nonexistent-goal"));
+    assert!(bad(&["--object", "3", "--dynamics", "learned"]).contains("use it with --task push"));
+    assert!(bad(&["--object", "3", "--task", "push", "--dynamics", "magic"]).contains("unknown dynamics"));
+    assert!(bad(&["--object", "3", "--task", "push", "--dynamics", "learned"]).contains("at most 64"));
+    assert!(bad(&["--object", "3", "--task", "push", "--dynamics", "learned:/nonexistent.safetensors"])
+        .contains("nonexistent.safetensors"));
     assert!(!dir.path().join("bad").exists(), "nothing written for a failed plan");
+    // The learned push model (the shipped one) plans a push on 40 keypoints.
+    let learned = dir.path().join("learned");
+    run_ok(
+        d3fields()
+            .arg("plan")
+            .arg(bundled_scene())
+            .args(["--object", "3", "--task", "push", "--dynamics", "learned", "--keypoints", "40"])
+            .args(["--samples", "64", "--iters", "3", "--backend", "cpu", "--out"])
+            .arg(&learned),
+    );
+    let plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(learned.join("plan.json")).unwrap()).unwrap();
+    assert_eq!(plan["task"], "push-learned");
+    assert_eq!(plan["actions"].as_array().unwrap().len(), 3);
+}
+
+/// `dynamics eval` scores the shipped learned push model against the analytic rule on the
+/// shipped held-out episodes (seeds no training episode used): the learned model's one-push
+/// error is the lower (the target of the learned-dynamics work).
+#[test]
+fn dynamics_eval_scores_the_shipped_model_on_held_out_episodes() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/dynamics");
+    let stdout = run_ok(
+        d3fields().args(["dynamics", "eval"]).arg(root.join("push.safetensors")).arg(root.join("episodes/eval")),
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let (l, a) = (v["learned_mm"].as_f64().unwrap(), v["analytic_mm"].as_f64().unwrap());
+    assert!(v["steps"].as_u64().unwrap() > 50, "{v}");
+    assert!(l > 0.0 && l < a, "learned {l} mm vs analytic {a} mm");
+    assert!(
+        v["by_object"]["duck"]["steps"].as_u64().unwrap() > 0 && v["by_object"]["shoe"]["steps"].as_u64().unwrap() > 0
+    );
+    let dir = TempDir::new("cli-dynamics");
+    std::fs::write(dir.path().join("bad.safetensors"), b"\x10\0\0\0\0\0\0\0{not json}").unwrap();
+    let e = run_fail(
+        d3fields().args(["dynamics", "eval"]).arg(dir.path().join("bad.safetensors")).arg(root.join("episodes/eval")),
+    );
+    assert!(e.contains("bad.safetensors"), "{e}");
+    let e = run_fail(d3fields().args(["dynamics", "eval"]).arg(root.join("push.safetensors")).arg(dir.path()));
+    assert!(e.contains("no episode_"), "{e}");
 }
 
 /// `mesh` meshes observed surfaces by default, `--closed` the watertight variant; `--instances`

@@ -257,3 +257,57 @@ fn mutated_scene_files_give_errors_not_panics_or_huge_allocations() {
     // The mutations are not all harmless: most cases must have been rejected.
     assert!(errors * 2 > cases, "only {errors} of {cases} mutated scenes were rejected");
 }
+
+/// The learned push model (safetensors) and push episodes (JSON), mutated as the scene files
+/// are, plus safetensors headers whose length field is rewritten: a typed error or a valid
+/// result, never a panic or an allocation beyond the limit.
+#[test]
+fn mutated_models_and_episodes_give_errors_not_panics_or_huge_allocations() {
+    use d3fields::plan::dynamics::LearnedPush;
+    use d3fields::scene::episodes::PushEpisode;
+    let cases = std::env::var("D3F_FUZZ_CASES").ok().and_then(|s| s.parse().ok()).unwrap_or(DEFAULT_CASES);
+    let mut rng = Rng::new(seed("fuzz_models"));
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/dynamics");
+    let model = std::fs::read(root.join("push.safetensors")).unwrap();
+    let episode_path = root.join("episodes/eval/episode_000.json");
+    let episode = std::fs::read(&episode_path).unwrap();
+    let dir = TempDir::new("fuzz-models");
+    let path = dir.path().join("episode_000.json");
+    LearnedPush::from_safetensors(&model, "model").unwrap();
+    PushEpisode::read(&episode_path).unwrap();
+    let (mut failures, mut errors) = (Vec::new(), 0usize);
+    for case in 0..cases {
+        let is_model = case % 2 == 0;
+        let (mut bytes, mut what) = if is_model {
+            mutate(&mut rng, "push.safetensors", &model)
+        } else {
+            mutate(&mut rng, "episode.json", &episode)
+        };
+        if is_model && rng.below(4) == 0 && bytes.len() >= 8 {
+            let n = [0u64, 1, 7, u32::MAX as u64, u64::MAX, rng.below(1 << 20) as u64][rng.below(6)];
+            bytes[..8].copy_from_slice(&n.to_le_bytes());
+            what = format!("header length {n}");
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        LARGEST.store(0, Ordering::Relaxed);
+        let result = std::panic::catch_unwind(|| {
+            if is_model {
+                LearnedPush::from_safetensors(&bytes, "model").is_err()
+            } else {
+                PushEpisode::read(&path).is_err()
+            }
+        });
+        let largest = LARGEST.load(Ordering::Relaxed);
+        let name = if is_model { "push.safetensors" } else { "episode.json" };
+        match result {
+            Ok(failed) => errors += failed as usize,
+            Err(_) => failures.push(format!("case {case}: {name}: {what}: panicked")),
+        }
+        if largest > MAX_ALLOCATION {
+            failures.push(format!("case {case}: {name}: {what}: allocated {largest} bytes at once"));
+        }
+    }
+    eprintln!("{cases} model and episode cases, {errors} gave a typed error");
+    assert!(failures.is_empty(), "{} failures:\n{}", failures.len(), failures.join("\n"));
+    assert!(errors * 3 > cases, "only {errors} of {cases} mutated files were rejected");
+}

@@ -101,7 +101,7 @@ fn random_actions(rng: &mut Rng, model: RolloutModel, pivot: Vec3, n: usize) -> 
             RolloutModel::PickPlace => {
                 vec![pivot.x + rng.range(-0.2, 0.2), pivot.y + rng.range(-0.2, 0.2), rng.range(-3.5, 3.5)]
             }
-            RolloutModel::Push { .. } => {
+            RolloutModel::Push { .. } | RolloutModel::Learned { .. } => {
                 let s = Vec2::new(pivot.x, pivot.y) + Vec2::new(rng.range(-0.12, 0.12), rng.range(-0.12, 0.12));
                 // Some pushes of zero length, some past the cap.
                 let e = if i % 50 == 7 { s } else { s + Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)) };
@@ -139,7 +139,7 @@ fn rollout_costs_match_on_gpu_and_cpu() {
         let pivot = plan::centroid(&task.points);
         let cost =
             TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
-        let problem = RolloutProblem { cost, model, horizon: t };
+        let problem = RolloutProblem { cost, model, horizon: t, net: None };
         let actions = random_actions(&mut rng, model, pivot, m * t);
         let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
         let (got_wg, _) = gpu.engine().rollout(&problem, &actions).unwrap();
@@ -448,6 +448,7 @@ fn degenerate_inputs_give_clear_errors() {
         reference: Some(dir.path().to_path_buf()),
         object: id.to_string(),
         task: Task::PickPlace,
+        push_model: Default::default(),
         keypoints: Default::default(),
         settings: PlanSettings::default(),
     };
@@ -466,7 +467,7 @@ fn degenerate_inputs_give_clear_errors() {
         camera: &goal.camera,
         pivot: Vec3::ZERO,
     };
-    let problem = RolloutProblem { cost, model: RolloutModel::PickPlace, horizon: 1 };
+    let problem = RolloutProblem { cost, model: RolloutModel::PickPlace, horizon: 1, net: None };
     assert!(field.engine().rollout(&problem, &[0.0; 3]).unwrap_err().to_string().contains("not all zero"));
     let ones = vec![1.0; weights.len()];
     let problem = RolloutProblem { cost: TaskCost { weights: &ones, ..cost }, ..problem };
@@ -529,4 +530,85 @@ fn keypoints_the_reference_camera_cannot_see_leave_the_task_loss() {
     assert_eq!(plan::facing(&camera, &instance), vec![1.0, 0.0, 0.0, 1.0, 1.0]);
     // Without normals every keypoint counts.
     assert_eq!(plan::facing(&camera, &plan::PlanInstance { normals: Vec::new(), ..instance }), vec![1.0; 5]);
+}
+
+/// The learned push model's forward pass against PyTorch's on the same weights: float32 sums
+/// in another order through 6 layers and a mean over neighbours; displacements are metres of
+/// order 0.01–1, so 1e-5 m is far above rounding and far below any effect.
+const TORCH_ABS: f32 = 1e-5;
+
+#[test]
+fn the_learned_push_model_equals_pytorchs_forward() {
+    use d3fields::kernel::push_net::PushNet;
+    // tests/data/push_net_fixture.safetensors: `python -m d3fields.sim push-net-fixture`
+    // (random weights, random keypoints, PyTorch's outputs).
+    let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
+    let t = d3fields::scene::safetensors::read(&bytes, "fixture").unwrap();
+    let net = PushNet::from_tensors(|n| t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))).unwrap();
+    let mut cases = 0;
+    for case in 0.. {
+        let Some(points) = t.get(&format!("case{case}.points")) else { break };
+        let length = t[&format!("case{case}.length")].values[0];
+        let want = &t[&format!("case{case}.displacement")].values;
+        let pts: Vec<Vec3> = points.values.chunks_exact(3).map(Vec3::from_slice).collect();
+        let got = net.forward(&pts, length);
+        assert_eq!(got.len() * 2, want.len());
+        for (i, (g, w)) in got.iter().zip(want.chunks_exact(2)).enumerate() {
+            assert!(
+                (g.x - w[0]).abs() < TORCH_ABS && (g.y - w[1]).abs() < TORCH_ABS,
+                "case {case} keypoint {i}: {g} vs {w:?}"
+            );
+        }
+        cases += 1;
+    }
+    assert_eq!(cases, 4);
+}
+
+/// Learned rollout costs, GPU against CPU: the network's float32 sums and the Procrustes fit's
+/// reductions run in another order (a tree on the GPU), compounded over a horizon of 3.
+const LEARNED_REL: f32 = 2e-3;
+const LEARNED_ABS: f32 = 0.05;
+
+#[test]
+fn learned_rollout_costs_match_on_gpu_and_cpu() {
+    use d3fields::kernel::push_net::{PushNet, WEIGHT_COUNT};
+    // Whatever the layout asked for, the learned model runs a workgroup per sample.
+    let Some(gpu) = layout_gpu_field(None, Some(RolloutLayout::Workgroup)) else { return };
+    let per_thread = layout_gpu_field(None, Some(RolloutLayout::Thread)).unwrap();
+    let cpu = cpu_field();
+    let mut rng = Rng::new(seed("learned_rollout_costs_match_on_gpu_and_cpu"));
+    let net = PushNet::from_flat((0..WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect()).unwrap();
+    let model = RolloutModel::Learned { max_length: 0.2 };
+    let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
+    // (samples, horizon, keypoints): one of each, a full workgroup of keypoints, many samples.
+    for (m, t, k) in [(1, 1, 1), (300, 3, 20), (1000, 1, 64), (64, 2, 7)] {
+        let task = random_task(&mut rng, k);
+        let mut weights = task.weights.clone();
+        weights[0] = 1.0;
+        let pivot = plan::centroid(&task.points);
+        let cost =
+            TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
+        let problem = RolloutProblem { cost, model, horizon: t, net: Some(&net) };
+        let actions = random_actions(&mut rng, push, pivot, m * t);
+        let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
+        for (layout, f) in [("workgroup", &gpu), ("thread", &per_thread)] {
+            let (got, _) = f.engine().rollout(&problem, &actions).unwrap();
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - w).abs() <= LEARNED_ABS + LEARNED_REL * w.abs(),
+                    "{layout} M={m} T={t} K={k} sample {i}: {g} vs {w}"
+                );
+            }
+        }
+    }
+    // Too many keypoints, or no weights: typed errors.
+    let task = random_task(&mut rng, 65);
+    let pivot = plan::centroid(&task.points);
+    let cost =
+        TaskCost { points: &task.points, targets: &task.targets, weights: &[1.0; 65], camera: &task.camera, pivot };
+    let err =
+        cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(&net) }, &[0.0; 4]).unwrap_err();
+    assert!(err.to_string().contains("at most 64"), "{err}");
+    let err = cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: None }, &[0.0; 4]).unwrap_err();
+    assert!(err.to_string().contains("needs its weights"), "{err}");
 }

@@ -171,5 +171,7 @@ def plan(
     iterations: int = 20,
     seed: int = 0,
     workspace: Optional[Tuple[Vec3, Vec3]] = None,
+    dynamics: str = "analytic",
 ) -> Dict[str, Any]:
-    """Sampling-MPC plan for tracked instance `object` ("pick-place" or "push"), as plan.json."""
+    """Sampling-MPC plan for tracked instance `object` ("pick-place" or "push"), as plan.json;
+    `dynamics` "analytic", "learned" or "learned:PATH" (push only)."""

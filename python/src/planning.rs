@@ -6,7 +6,7 @@ use std::sync::Mutex;
 
 use d3fields::field::{Field as RustField, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
-use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push};
+use d3fields::plan::dynamics::{Dynamics, PlanarPose};
 use d3fields::plan::goal::correspond;
 use d3fields::plan::{self as planner, PlanInstance, PlanSettings, TaskCost};
 use d3fields::scene::Workspace;
@@ -338,13 +338,14 @@ pub(crate) fn match_goal<'py>(
 }
 
 /// Plans with sampling MPC (SPEC §5) how to bring tracked instance `object` (its id) to its
-/// goal: `task` "pick-place" (an action is a place [x, y, yaw]) or "push" ([x0, y0, x1, y1]).
+/// goal: `task` "pick-place" (an action is a place [x, y, yaw]) or "push" ([x0, y0, x1, y1]);
+/// `dynamics` "analytic", "learned" (the shipped push model) or "learned:PATH" for pushes.
 /// Returns {"task", "object", "actions", "cost" (best per iteration), "initial_cost",
 /// "object_transform" (4, 4) world transform from the current to the planned pose,
 /// "keypoints", "predicted_keypoints", "goal_pixels", "confidence", "goal_instances" (as
 /// `match_goal`), "timings_ms"}, as `d3fields plan` writes plan.json.
 #[pyfunction]
-#[pyo3(signature = (engine, tracker, goal, object, task = "pick-place", samples = 1024, horizon = None, iterations = 20, seed = 0, workspace = None))]
+#[pyo3(signature = (engine, tracker, goal, object, task = "pick-place", samples = 1024, horizon = None, iterations = 20, seed = 0, workspace = None, dynamics = "analytic"))]
 #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
 pub(crate) fn plan<'py>(
     py: Python<'py>,
@@ -358,12 +359,16 @@ pub(crate) fn plan<'py>(
     iterations: usize,
     seed: u64,
     workspace: Option<([f32; 3], [f32; 3])>,
+    dynamics: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let dynamics: Box<dyn Dynamics> = match task {
-        "pick-place" => Box::new(PickPlace),
-        "push" => Box::new(Push::default()),
+    use d3fields::app::scene_plan::{PushModel, Task};
+    let model: PushModel = dynamics.parse().map_err(PyValueError::new_err)?;
+    let kind = match task {
+        "pick-place" => Task::PickPlace,
+        "push" => Task::Push,
         other => return Err(PyValueError::new_err(format!("unknown task '{other}', expected 'pick-place' or 'push'"))),
     };
+    let dynamics: Box<dyn Dynamics> = kind.dynamics_with(&model).map_err(value_error)?;
     let horizon = horizon.unwrap_or(if task == "push" { 3 } else { 1 });
     let workspace = workspace_of(workspace)?;
     let instances = tracker.plan_instances()?;

@@ -72,6 +72,9 @@ pub enum AppError {
         /// What is missing, as a phrase ("has no instance masks to initialise keypoints from").
         problem: &'static str,
     },
+    /// Options that do not go together.
+    #[error("{0}")]
+    Usage(String),
     /// A frame failed mid-sequence.
     #[error("frame {frame}: {source}")]
     AtFrame {

@@ -12,7 +12,7 @@ use crate::camera::Camera;
 use crate::field::{Engine, Field};
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use crate::output::{self, instance_color, Image};
-use crate::plan::dynamics::{Dynamics, PickPlace, Push};
+use crate::plan::dynamics::{Dynamics, LearnedPush, PickPlace, Push};
 use crate::plan::{self, Plan, PlanInstance, PlanSettings};
 use crate::scene::{Goal, Scene};
 
@@ -27,11 +27,49 @@ pub enum Task {
 }
 
 impl Task {
-    /// Its dynamics.
+    /// Its dynamics (pushing by the closed-form rule).
     pub fn dynamics(self) -> Box<dyn Dynamics> {
         match self {
             Self::PickPlace => Box::new(PickPlace),
             Self::Push => Box::new(Push::default()),
+        }
+    }
+
+    /// Its dynamics with the push model `push` (pick-and-place has one model only).
+    pub fn dynamics_with(self, push: &PushModel) -> Result<Box<dyn Dynamics>, AppError> {
+        match (self, push) {
+            (_, PushModel::Analytic) => Ok(self.dynamics()),
+            (Self::PickPlace, PushModel::Learned(_)) => {
+                Err(AppError::Usage("--dynamics learned is a push model: use it with --task push".into()))
+            }
+            (Self::Push, PushModel::Learned(None)) => Ok(Box::new(LearnedPush::shipped()?)),
+            (Self::Push, PushModel::Learned(Some(path))) => Ok(Box::new(LearnedPush::open(path)?)),
+        }
+    }
+}
+
+/// Which push dynamics plans a push: the closed-form rule ([`Push`]) or the learned particle
+/// model ([`LearnedPush`]: the shipped one, or one from a safetensors file).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum PushModel {
+    /// [`Push`].
+    #[default]
+    Analytic,
+    /// [`LearnedPush`] from this file, or the shipped model.
+    Learned(Option<PathBuf>),
+}
+
+impl std::str::FromStr for PushModel {
+    type Err = String;
+    /// `analytic`, `learned` (the shipped model) or `learned:PATH`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "analytic" => Ok(Self::Analytic),
+            "learned" => Ok(Self::Learned(None)),
+            _ => match s.strip_prefix("learned:") {
+                Some(path) if !path.is_empty() => Ok(Self::Learned(Some(PathBuf::from(path)))),
+                _ => Err(format!("unknown dynamics '{s}', expected analytic, learned or learned:PATH")),
+            },
         }
     }
 }
@@ -50,6 +88,8 @@ pub struct PlanJob {
     pub object: String,
     /// The task.
     pub task: Task,
+    /// The push model (for [`Task::Push`]).
+    pub push_model: PushModel,
     /// Keypoints per instance.
     pub keypoints: KeypointParams,
     /// Planner settings.
@@ -144,7 +184,7 @@ pub fn run(
     progress(2);
     let object = find_object(&instances, &job.object).map_err(plan::PlanError::from)?;
     progress(3);
-    let dynamics = job.task.dynamics();
+    let dynamics = job.task.dynamics_with(&job.push_model)?;
     let plan =
         plan::plan(engine, &goal, &camera, &instances, object, dynamics.as_ref(), &scene.workspace(), &job.settings)?;
     progress(STAGES);

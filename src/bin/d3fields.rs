@@ -137,6 +137,22 @@ impl<E: ValueEnum + Clone + Send + Sync + 'static> clap::builder::TypedValuePars
 }
 
 #[derive(Subcommand)]
+enum DynamicsCommand {
+    /// Prediction errors of a learned push model and of the analytic rule on recorded push
+    /// episodes: one JSON line {"learned_mm", "analytic_mm", "steps", ...} (mean keypoint error
+    /// one push ahead, and `horizon` pushes ahead).
+    Eval {
+        /// The model (safetensors; the shipped one is data/dynamics/push.safetensors).
+        model: PathBuf,
+        /// A folder of episode_{k}.json (python -m d3fields.sim collect-push).
+        episodes: PathBuf,
+        /// Pushes ahead for the multi-step error.
+        #[arg(long, default_value_t = 5)]
+        horizon: usize,
+    },
+}
+
+#[derive(Subcommand)]
 enum Command {
     /// List the GPU adapters found, the one chosen and its limits.
     Info,
@@ -236,6 +252,10 @@ enum Command {
         /// The dynamics to plan with.
         #[arg(long, default_value = "pick-place", value_parser = closed::<TaskArg>("task"))]
         task: TaskArg,
+        /// The push model: analytic (the closed-form rule), learned (the shipped model,
+        /// data/dynamics/push.safetensors) or learned:PATH (a safetensors file).
+        #[arg(long, default_value = "analytic")]
+        dynamics: d3fields::app::scene_plan::PushModel,
         /// Action sequences per iteration, M.
         #[arg(long, default_value_t = 1024)]
         samples: usize,
@@ -337,6 +357,11 @@ enum Command {
         /// Output folder: pr.csv and pr.png.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Push dynamics models.
+    Dynamics {
+        #[command(subcommand)]
+        command: DynamicsCommand,
     },
     /// The main job on the bundled scene: fuse, grid, surface point clouds, meshes, tracking,
     /// planning.
@@ -734,6 +759,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             reference,
             object,
             task,
+            dynamics,
             samples,
             horizon,
             iters,
@@ -756,6 +782,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 reference,
                 object,
                 task,
+                push_model: dynamics,
                 keypoints: KeypointParams { count: keypoints, ..Default::default() },
                 settings: plan::PlanSettings { mpc, ..Default::default() },
             };
@@ -960,6 +987,41 @@ fn run(cli: Cli) -> AnyResult<()> {
                 curve.auc,
                 positive.iter().filter(|&&p| p).count(),
                 positive.len()
+            );
+            Ok(())
+        }
+        Command::Dynamics { command: DynamicsCommand::Eval { model, episodes, horizon } } => {
+            use d3fields::plan::dynamics::{prediction_error, LearnedPush, Push};
+            let learned = LearnedPush::open(&model)?;
+            let episodes = d3fields::scene::episodes::PushEpisode::read_dir(&episodes)?;
+            let l = prediction_error(&learned, &episodes, horizon);
+            let a = prediction_error(&Push::default(), &episodes, horizon);
+            let mm = |m: f64| (m * 1e4).round() / 10.0;
+            let mut labels: Vec<&str> = episodes.iter().map(|e| e.object.as_str()).collect();
+            labels.sort_unstable();
+            labels.dedup();
+            let by_object: serde_json::Map<String, serde_json::Value> = labels
+                .iter()
+                .map(|&label| {
+                    let mine: Vec<_> = episodes.iter().filter(|e| e.object == label).cloned().collect();
+                    let (l, a) = (prediction_error(&learned, &mine, horizon), prediction_error(&Push::default(), &mine, horizon));
+                    let v = serde_json::json!({"learned_mm": mm(l.one_step), "analytic_mm": mm(a.one_step), "steps": l.steps,
+                        "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step)});
+                    (label.to_string(), v)
+                })
+                .collect();
+            println!(
+                "{}",
+                serde_json::json!({
+                    "learned_mm": mm(l.one_step),
+                    "analytic_mm": mm(a.one_step),
+                    "steps": l.steps,
+                    "horizon": horizon,
+                    "learned_multi_mm": mm(l.multi_step),
+                    "analytic_multi_mm": mm(a.multi_step),
+                    "windows": l.windows,
+                    "by_object": by_object,
+                })
             );
             Ok(())
         }

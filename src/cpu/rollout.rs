@@ -6,6 +6,7 @@ use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
 use crate::camera::Camera;
+use crate::kernel::push_net::PushNet;
 use crate::kernel::rollout::{gyration, roll_out, task_cost, RolloutModel, RolloutProblem, TaskCost};
 
 /// A [`RolloutProblem`] the CPU backend keeps between batches.
@@ -19,6 +20,7 @@ pub struct RolloutData {
     model: RolloutModel,
     horizon: usize,
     gyration: f32,
+    net: Option<PushNet>,
 }
 
 impl RolloutData {
@@ -34,6 +36,7 @@ impl RolloutData {
             model: problem.model,
             horizon: problem.horizon,
             gyration: gyration(c.points, c.pivot),
+            net: problem.net.cloned(),
         }
     }
 
@@ -49,6 +52,7 @@ impl RolloutData {
             },
             model: self.model,
             horizon: self.horizon,
+            net: self.net.as_ref(),
         }
     }
 

@@ -257,7 +257,7 @@ pub(crate) struct RolloutParams {
     pub(crate) horizon: u32,
     /// Numbers per action.
     pub(crate) action_dim: u32,
-    /// 0 pick-and-place, 1 push.
+    /// 0 pick-and-place, 1 push, 2 learned push.
     pub(crate) model: u32,
     /// Workgroups per dispatch row.
     pub(crate) row_groups: u32,

@@ -1,6 +1,7 @@
 //! Host side of `shaders/rollout.wgsl`: one batch of MPC rollouts and their costs in one
-//! dispatch (a workgroup per sample, or a thread per sample on CPU adapters), one readback of
-//! the costs; a batch larger than one storage binding runs in chunks of samples.
+//! dispatch (a workgroup per sample, or a thread per sample on CPU adapters for the analytic
+//! models), one readback of the costs; a batch larger than one storage binding runs in chunks
+//! of samples.
 
 use std::time::Instant;
 
@@ -36,6 +37,11 @@ impl RolloutLayout {
 pub(crate) struct Prepared {
     points: wgpu::Buffer,
     targets: wgpu::Buffer,
+    /// The learned push model's weights (a placeholder of 16 bytes for the other models).
+    net: wgpu::Buffer,
+    /// Whether the model is the learned one, which runs a workgroup per sample (a thread per
+    /// keypoint, their states in workgroup memory) whatever the layout.
+    learned: bool,
     /// Everything but the batch's sample count and dispatch shape.
     params: RolloutParams,
 }
@@ -88,17 +94,23 @@ impl RolloutKernel {
                 ctx.queue.write_buffer(&b, 0, contents);
                 b
             };
-            let (old_points, old_targets) = old.map_or((None, None), |p| (Some(p.points), Some(p.targets)));
+            let (old_points, old_targets, old_net) =
+                old.map_or((None, None, None), |p| (Some(p.points), Some(p.targets), Some(p.net)));
             let points: Vec<[f32; 4]> = c.points.iter().zip(c.weights).map(|(p, &w)| [p.x, p.y, p.z, w]).collect();
             let targets: Vec<[f32; 2]> = c.targets.iter().map(|t| t.to_array()).collect();
             let (model, max_length, half_width) = match problem.model {
                 RolloutModel::PickPlace => (0, 0.0, 0.0),
                 RolloutModel::Push { max_length, half_width } => (1, max_length, half_width),
+                RolloutModel::Learned { max_length } => (2, max_length, 0.0),
             };
+            let placeholder = [0.0f32; 4];
+            let weights = problem.net.map_or(&placeholder[..], |n| n.weights());
             let total: f32 = c.weights.iter().sum();
             Ok(Prepared {
                 points: buffer(old_points, "rollout keypoints", bytemuck::cast_slice(&points)),
                 targets: buffer(old_targets, "rollout targets", bytemuck::cast_slice(&targets)),
+                net: buffer(old_net, "rollout push model", bytemuck::cast_slice(weights)),
+                learned: model == 2,
                 params: RolloutParams {
                     n_points: k as u32,
                     n_samples: 0,
@@ -141,9 +153,9 @@ impl RolloutKernel {
             for first in (0..samples).step_by(chunk) {
                 let t0 = Instant::now();
                 let n = chunk.min(samples - first);
-                let (pipeline, groups) = match self.layout {
-                    RolloutLayout::Workgroup => (&self.workgroup, n),
-                    RolloutLayout::Thread => (&self.thread, n.div_ceil(self.thread.width as usize)),
+                let (pipeline, groups) = match (self.layout, prepared.learned) {
+                    (RolloutLayout::Workgroup, _) | (_, true) => (&self.workgroup, n),
+                    (RolloutLayout::Thread, false) => (&self.thread, n.div_ceil(self.thread.width as usize)),
                 };
                 let row_groups = groups.clamp(1, max_dim as usize);
                 let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };
@@ -154,16 +166,20 @@ impl RolloutKernel {
                 let cost_bytes = n as u64 * 4;
                 let costs = scratch.get(ctx, "rollout costs", cost_bytes, U::STORAGE | U::COPY_SRC);
                 let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
+                let entries = [
+                    entry(0, &self.params),
+                    entry(1, &prepared.points),
+                    entry(2, &prepared.targets),
+                    entry(3, &actions),
+                    entry(4, &costs),
+                    entry(5, &prepared.net),
+                ];
+                // The per-thread entry point has no learned model, so its layout lacks binding 5.
+                let used = if std::ptr::eq(pipeline, &self.thread) { 5 } else { 6 };
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("rollout"),
                     layout: &pipeline.get_bind_group_layout(0),
-                    entries: &[
-                        entry(0, &self.params),
-                        entry(1, &prepared.points),
-                        entry(2, &prepared.targets),
-                        entry(3, &actions),
-                        entry(4, &costs),
-                    ],
+                    entries: &entries[..used],
                 });
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {

@@ -15,6 +15,7 @@ pub mod fps;
 pub mod fuse;
 pub mod goal_match;
 pub mod project_maps;
+pub mod push_net;
 pub mod rollout;
 pub mod track;
 

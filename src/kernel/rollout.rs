@@ -14,6 +14,7 @@ use std::time::Duration;
 use glam::{Vec2, Vec3};
 
 use super::common::{to_camera, to_pixel, MIN_DEPTH};
+use super::push_net::{procrustes, PushNet, MAX_POINTS};
 use crate::camera::Camera;
 
 /// Squared pixel distance charged for a keypoint at or behind the reference camera's plane: it
@@ -75,6 +76,12 @@ pub enum RolloutModel {
         /// Half the pusher's width, metres.
         half_width: f32,
     },
+    /// Action `[x_start, y_start, x_end, y_end]` through the learned push model
+    /// ([`learned_step`], weights in [`RolloutProblem::net`]).
+    Learned {
+        /// Longest push, metres.
+        max_length: f32,
+    },
 }
 
 impl RolloutModel {
@@ -82,7 +89,7 @@ impl RolloutModel {
     pub fn action_dim(self) -> usize {
         match self {
             Self::PickPlace => 3,
-            Self::Push { .. } => 4,
+            Self::Push { .. } | Self::Learned { .. } => 4,
         }
     }
 }
@@ -112,6 +119,8 @@ pub struct RolloutProblem<'a> {
     pub model: RolloutModel,
     /// Steps per sequence.
     pub horizon: usize,
+    /// The learned push model's weights ([`RolloutModel::Learned`] needs them).
+    pub net: Option<&'a PushNet>,
 }
 
 /// Why a rollout problem or batch is rejected.
@@ -153,6 +162,15 @@ pub enum RolloutError {
     /// Horizon 0.
     #[error("horizon 0: a rollout needs at least one step")]
     Horizon,
+    /// The learned model without weights.
+    #[error("the learned push model needs its weights")]
+    NoNet,
+    /// More keypoints than the learned model rolls out.
+    #[error("{keypoints} keypoints: the learned push model rolls out at most {MAX_POINTS}")]
+    LearnedPoints {
+        /// Keypoints.
+        keypoints: usize,
+    },
     /// More keypoints or samples than the kernel indexes.
     #[error("{what} = {count} is more than a rollout indexes (2³² − 1)")]
     TooLarge {
@@ -200,6 +218,17 @@ impl RolloutProblem<'_> {
         if let RolloutModel::Push { max_length, half_width } = self.model {
             if !(max_length > 0.0 && max_length.is_finite() && half_width > 0.0 && half_width.is_finite()) {
                 return Err(RolloutError::Push { max_length, half_width });
+            }
+        }
+        if let RolloutModel::Learned { max_length } = self.model {
+            if !(max_length > 0.0 && max_length.is_finite()) {
+                return Err(RolloutError::Push { max_length, half_width: 0.0 });
+            }
+            if self.net.is_none() {
+                return Err(RolloutError::NoNet);
+            }
+            if k > MAX_POINTS {
+                return Err(RolloutError::LearnedPoints { keypoints: k });
             }
         }
         if self.horizon == 0 {
@@ -326,10 +355,47 @@ pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32],
     PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom }
 }
 
-/// One step of a built-in model; `gyration` is the keypoints' [`gyration`] about `pivot`.
+/// One learned push from `pose`: the keypoints where `pose` puts them, in the push's frame,
+/// through the network, back to the world, projected onto a planar rigid motion (module doc).
+/// A push too short to have a direction leaves the pose.
+pub fn learned_step(
+    net: &PushNet,
+    points: &[Vec3],
+    pivot: Vec3,
+    pose: PlanarPose,
+    action: &[f32],
+    max_length: f32,
+) -> PlanarPose {
+    let Some((start, dir, length)) = push_geometry(action, max_length) else {
+        return pose;
+    };
+    let left = Vec2::new(-dir.y, dir.x);
+    let map = pose.mapping(pivot);
+    let now: Vec<Vec2> = points.iter().map(|&p| map(p).truncate()).collect();
+    let local: Vec<Vec3> = points
+        .iter()
+        .zip(&now)
+        .map(|(p, q)| {
+            let r = *q - start;
+            Vec3::new(r.dot(dir), r.dot(left), p.z)
+        })
+        .collect();
+    let moved: Vec<Vec2> =
+        net.forward(&local, length).iter().zip(&now).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
+    let (theta, c_now, c_moved) = procrustes(&now, &moved);
+    // New pose: x ↦ R(θ)(R(ψ)(x − p) + p + t − c) + c′ = R(ψ + θ)(x − p) + [R(θ)(p + t − c) + c′].
+    let p = pivot.truncate();
+    let rot = Vec2::from_angle(theta);
+    PlanarPose { t: rot.rotate(p + pose.t - c_now) + c_moved - p, yaw: pose.yaw + theta }
+}
+
+/// One step of a built-in model; `gyration` is the keypoints' [`gyration`] about `pivot`, `net`
+/// the learned model's weights (a learned step without them leaves the pose; problems are
+/// checked to have them).
 #[inline]
 pub fn model_step(
     model: RolloutModel,
+    net: Option<&PushNet>,
     points: &[Vec3],
     pivot: Vec3,
     gyration: f32,
@@ -341,6 +407,10 @@ pub fn model_step(
         RolloutModel::Push { max_length, half_width } => {
             push_step(points, pivot, pose, action, PushParams { max_length, half_width, gyration })
         }
+        RolloutModel::Learned { max_length } => match net {
+            Some(net) => learned_step(net, points, pivot, pose, action, max_length),
+            None => pose,
+        },
     }
 }
 
@@ -365,7 +435,7 @@ pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
 pub fn roll_out(problem: &RolloutProblem<'_>, gyration: f32, actions: &[f32]) -> PlanarPose {
     let (c, a) = (&problem.cost, problem.model.action_dim());
     actions.chunks_exact(a).take(problem.horizon).fold(PlanarPose::default(), |pose, action| {
-        model_step(problem.model, c.points, c.pivot, gyration, pose, action)
+        model_step(problem.model, problem.net, c.points, c.pivot, gyration, pose, action)
     })
 }
 
@@ -420,5 +490,20 @@ mod tests {
         let x = Vec3::new(-0.04, 0.08, 0.05);
         let m = pose.matrix(pivot);
         assert!((m.transform_point3(x) - pose.apply(pivot, x)).length() < 1e-6);
+    }
+    #[test]
+    fn a_net_that_predicts_a_constant_shift_translates_the_object() {
+        // Zero weights but the last bias: every keypoint moves by (1 cm along, 0.5 cm left).
+        let mut w = vec![0.0; crate::kernel::push_net::WEIGHT_COUNT];
+        w[crate::kernel::push_net::WEIGHT_COUNT - 2] = 0.01 * crate::kernel::push_net::POSITION_SCALE;
+        w[crate::kernel::push_net::WEIGHT_COUNT - 1] = 0.005 * crate::kernel::push_net::POSITION_SCALE;
+        let net = crate::kernel::push_net::PushNet::from_flat(w).unwrap();
+        let pts: Vec<Vec3> = (0..5).map(|i| Vec3::new(0.3 + 0.01 * i as f32, 0.1, 0.02)).collect();
+        let pivot = pts.iter().copied().sum::<Vec3>() / 5.0;
+        // Along +y: "along" is +y, "left" is −x.
+        let pose = learned_step(&net, &pts, pivot, PlanarPose::default(), &[0.3, 0.0, 0.3, 0.1], 0.2);
+        assert!((pose.t - Vec2::new(-0.005, 0.01)).length() < 1e-6 && pose.yaw.abs() < 1e-6, "{pose:?}");
+        // Too short: nothing.
+        assert_eq!(learned_step(&net, &pts, pivot, pose, &[0.3, 0.0, 0.3, 0.0], 0.2), pose);
     }
 }

@@ -8,7 +8,9 @@
 
 use glam::Vec3;
 
-use crate::kernel::rollout::{gyration, pick_place_step, push_step, PushParams};
+pub use crate::kernel::push_net::PushNet;
+use crate::kernel::push_net::PushNetError;
+use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, PushParams};
 pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
 use crate::scene::Workspace;
 
@@ -29,6 +31,10 @@ pub trait Dynamics: Send + Sync {
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose;
     /// The batched kernel's model for this dynamics, `None` to roll out on the CPU.
     fn model(&self) -> Option<RolloutModel>;
+    /// The learned push model's weights, for [`RolloutModel::Learned`].
+    fn net(&self) -> Option<&PushNet> {
+        None
+    }
 }
 
 /// Pick-and-place: the object is grasped and moves rigidly with the end-effector, which places
@@ -121,4 +127,128 @@ impl Dynamics for Push {
     fn model(&self) -> Option<RolloutModel> {
         Some(RolloutModel::Push { max_length: self.max_length, half_width: self.half_width })
     }
+}
+
+/// Pushing through the learned particle model ([`crate::kernel::push_net`]: a graph network over
+/// the keypoints and the pusher, trained on simulated push episodes by
+/// `python -m d3fields.sim learn-push`), with the same actions, bounds and noise as [`Push`].
+/// Its prediction is projected onto a planar rigid motion per push.
+#[derive(Debug, Clone)]
+pub struct LearnedPush {
+    /// The weights.
+    pub net: std::sync::Arc<PushNet>,
+    /// Longest push, metres (default 0.2, as [`Push`]).
+    pub max_length: f32,
+}
+
+/// The trained push model shipped with the crate (`data/dynamics/push.safetensors`).
+pub const SHIPPED_PUSH_MODEL: &[u8] = include_bytes!("../../data/dynamics/push.safetensors");
+
+impl LearnedPush {
+    /// The model in `bytes` (a safetensors file's content, tensors as [`crate::kernel::push_net`]
+    /// lists them); `source` names it in errors.
+    pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, crate::scene::SceneError> {
+        let tensors = crate::scene::safetensors::read(bytes, source)?;
+        let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
+            .map_err(|e: PushNetError| crate::scene::SceneError::format(std::path::Path::new(source), e.to_string()))?;
+        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length })
+    }
+
+    /// The shipped model ([`SHIPPED_PUSH_MODEL`]).
+    pub fn shipped() -> Result<Self, crate::scene::SceneError> {
+        Self::from_safetensors(SHIPPED_PUSH_MODEL, "data/dynamics/push.safetensors (built in)")
+    }
+
+    /// The model in a safetensors file.
+    pub fn open(path: &std::path::Path) -> Result<Self, crate::scene::SceneError> {
+        let bytes = std::fs::read(path).map_err(|e| crate::scene::SceneError::io(path, e))?;
+        Self::from_safetensors(&bytes, &path.display().to_string())
+    }
+}
+
+impl Dynamics for LearnedPush {
+    fn name(&self) -> &'static str {
+        "push-learned"
+    }
+    fn action_dim(&self) -> usize {
+        4
+    }
+    fn bounds(&self, workspace: &Workspace, pivot: Vec3) -> (Vec<f32>, Vec<f32>) {
+        Push::default().bounds(workspace, pivot)
+    }
+    fn noise(&self) -> Vec<f32> {
+        Push::default().noise()
+    }
+    fn initial(&self, pivot: Vec3) -> Vec<f32> {
+        Push::default().initial(pivot)
+    }
+    fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
+        learned_step(&self.net, points, pivot, pose, action, self.max_length)
+    }
+    fn model(&self) -> Option<RolloutModel> {
+        Some(RolloutModel::Learned { max_length: self.max_length })
+    }
+    fn net(&self) -> Option<&PushNet> {
+        Some(&self.net)
+    }
+}
+
+/// Prediction errors of a dynamics model on recorded pushes: mean per-keypoint distance between
+/// the predicted and the recorded keypoints, one push ahead and `horizon` pushes ahead (from
+/// each recorded state, applying the recorded pushes in turn). Pushes whose start or end state
+/// was lost by tracking are left out.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PredictionError {
+    /// One-push mean keypoint error, metres.
+    pub one_step: f64,
+    /// One-push predictions counted.
+    pub steps: usize,
+    /// `horizon`-push mean keypoint error, metres.
+    pub multi_step: f64,
+    /// `horizon`-push windows counted.
+    pub windows: usize,
+}
+
+/// [`PredictionError`] of `dynamics` on `episodes` (rotation about each state's centroid).
+pub fn prediction_error(
+    dynamics: &dyn Dynamics,
+    episodes: &[crate::scene::episodes::PushEpisode],
+    horizon: usize,
+) -> PredictionError {
+    let mut e = PredictionError::default();
+    let (mut one, mut multi) = (0.0f64, 0.0f64);
+    let lens: &[usize] = if horizon > 1 { &[1, horizon] } else { &[1] };
+    for ep in episodes {
+        let p = ep.actions.len();
+        for first in 0..p {
+            for &len in lens {
+                let last = first + len;
+                if last > p || (first..=last).any(|i| ep.lost[i]) {
+                    continue;
+                }
+                let start = &ep.keypoints[first];
+                let pivot = super::centroid(start);
+                let pose = ep.actions[first..last]
+                    .iter()
+                    .fold(PlanarPose::default(), |pose, a| dynamics.step(start, pivot, pose, a));
+                let err = start
+                    .iter()
+                    .zip(&ep.keypoints[last])
+                    .map(|(&x, &y)| (pose.apply(pivot, x) - y).length() as f64)
+                    .sum::<f64>()
+                    / start.len() as f64;
+                if len == 1 {
+                    one += err;
+                    e.steps += 1;
+                }
+                if len == horizon {
+                    multi += err;
+                    e.windows += 1;
+                }
+            }
+        }
+    }
+    e.one_step = one / e.steps.max(1) as f64;
+    e.multi_step = multi / e.windows.max(1) as f64;
+    e
 }

@@ -220,7 +220,9 @@ pub fn evaluator<'a>(
     horizon: usize,
 ) -> Result<impl FnMut(&[f32]) -> BatchCosts + 'a, PlanError> {
     let prepared: Option<Rollouts> = match dynamics.model() {
-        Some(model) => Some(engine.prepare_rollouts(&RolloutProblem { cost: *cost, model, horizon })?),
+        Some(model) => {
+            Some(engine.prepare_rollouts(&RolloutProblem { cost: *cost, model, horizon, net: dynamics.net() })?)
+        }
         None => None,
     };
     Ok(move |batch: &[f32]| match &prepared {

@@ -15,7 +15,9 @@
 //!
 //! **May import:** `camera`, `frame` (what it builds) and `kernel` (fusion parameters).
 
+pub mod episodes;
 pub mod npy;
+pub mod safetensors;
 pub mod truth;
 
 use std::path::{Path, PathBuf};

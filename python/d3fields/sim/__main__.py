@@ -32,7 +32,35 @@ def main(argv=None):
     r.add_argument("--samples", type=int, default=1024, help="MPC samples per iteration")
     r.add_argument("--miss", type=float, default=0.0, help="per-view probability a detector misses an object")
     r.add_argument("--false", type=float, default=0.0, help="per-view probability of a false detection")
+    r.add_argument("--dynamics", default="analytic", help="push model: analytic, learned or learned:PATH")
+    c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
+    c.add_argument("--episodes", type=int, default=20)
+    c.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")
+    c.add_argument("--out", required=True, help="folder for episode_{k}.json")
+    c.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
+    learn = sub.add_parser("learn-push", help="train the push dynamics model on collected episodes (needs PyTorch)")
+    learn.add_argument("episodes", help="folder of episode_{k}.json")
+    learn.add_argument("--out", required=True, help="the model file (safetensors)")
+    learn.add_argument("--epochs", type=int, default=3000)
+    learn.add_argument("--seed", type=int, default=0)
+    fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
+    fx.add_argument("out")
     args = parser.parse_args(argv)
+    if args.command == "learn-push":
+        from .learn import train
+
+        train(args.episodes, args.out, epochs=args.epochs, seed=args.seed)
+        return 0
+    if args.command == "push-net-fixture":
+        from .learn import fixture
+
+        fixture(args.out)
+        return 0
+    if args.command == "collect-push":
+        from .collect import collect
+
+        collect(args.episodes, args.seed, args.out, backend=args.backend)
+        return 0
     if args.command == "tasks":
         for t in TASKS.values():
             print(f"{t.name}\t{t.description}")
@@ -40,7 +68,7 @@ def main(argv=None):
     from .loop import run
 
     result = run(args.task, args.seeds, out=args.out, backend=args.backend, keypoints=args.keypoints,
-                 samples=args.samples, miss=args.miss, false=args.false)
+                 samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics)
     print(f"{args.task}: success rate {result['success_rate']:.2f} over {len(result['episodes'])} seeds; wrote {args.out}/results.json")
     return 0
 

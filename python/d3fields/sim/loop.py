@@ -51,13 +51,15 @@ def translation(dx, dy):
 class Episode:
     """One seeded episode of a task; `run()` returns its result dict."""
 
-    def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0):
+    def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
+                 dynamics="analytic"):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
         self.out = out
         self.keypoints = keypoints
         self.samples, self.iterations = samples, iterations
+        self.dynamics = dynamics
         self.labels, self.start, self.goal_poses = self.task.sample(seed)
         self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false)
         self.log = []
@@ -82,7 +84,7 @@ class Episode:
     def plan(self, id, skill):
         return d3fields.plan(self.engine, self.tracker, self.goal, id, task=skill, samples=self.samples,
                              horizon=1, iterations=self.iterations, seed=self.seed * 1000 + len(self.log),
-                             workspace=WORKSPACE)
+                             workspace=WORKSPACE, dynamics=self.dynamics if skill == "push" else "analytic")
 
     def choose(self):
         """The next action: (kind, id, plan or transform, planning ms) or None when every object

@@ -367,9 +367,11 @@ class World:
         pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
         self.settle()
 
-    def push(self, start, end, half_width=0.015, speed=0.1):
+    def push(self, start, end, half_width=0.015, speed=0.1, every=None, callback=None):
         """Drives a kinematic flat pusher (`2 · half_width` wide across the push) from `start`
-        to `end` (x, y) a little above the table with physics stepping, then lifts it away."""
+        to `end` (x, y) a little above the table with physics stepping, then lifts it away.
+        With `every` (metres) and `callback`, calls `callback()` after each `every` of travel
+        (to observe during the push) and at its end."""
         c = self.client
         start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
         length = np.linalg.norm(end - start)
@@ -386,13 +388,18 @@ class World:
         pusher = pb.createMultiBody(1.0, col, vis, [start[0], start[1], 0.2], orn, physicsClientId=c)
         hold = pb.createConstraint(pusher, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
                                    [start[0], start[1], 0.2], childFrameOrientation=orn, physicsClientId=c)
-        path = [np.array([start[0], start[1], zz]) for zz in np.linspace(0.2, z, 40)]
+        lower = [np.array([start[0], start[1], zz]) for zz in np.linspace(0.2, z, 40)]
         steps = max(int(length / speed * HZ), 1)
-        path += [np.array([*(start + d * length * (k + 1) / steps), z]) for k in range(steps)]
-        path += [np.array([end[0], end[1], zz]) for zz in np.linspace(z, 0.2, 40)]
-        for p in path:
+        travel = [np.array([*(start + d * length * (k + 1) / steps), z]) for k in range(steps)]
+        lift = [np.array([end[0], end[1], zz]) for zz in np.linspace(z, 0.2, 40)]
+        marks = set()
+        if every and callback:
+            marks = {min(int(round(steps * m * every / length)), steps) - 1 for m in range(1, int(length / every) + 1)}
+        for i, p in enumerate(lower + travel + lift):
             pb.changeConstraint(hold, p.tolist(), jointChildFrameOrientation=orn, maxForce=200, physicsClientId=c)
             pb.stepSimulation(physicsClientId=c)
+            if i - len(lower) in marks:
+                callback()
         pb.removeConstraint(hold, physicsClientId=c)
         pb.removeBody(pusher, physicsClientId=c)
         self.settle()

@@ -1,0 +1,82 @@
+"""Push episodes for learning dynamics (`python -m d3fields.sim collect-push`): random pushes
+of one object, recorded as a real robot would record them: the engine's own tracked keypoints
+before and after each push (never the simulator's truth), and the push.
+
+Format: DIR/episode_{k:03}.json, one per episode,
+`{"object": label, "seed", "keypoints": [[[x, y, z] × N] × (P + 1)], "actions": [[x0, y0, x1, y1] × P],
+"lost": [bool × (P + 1)]}`: keypoints before the first push and after each; action p moved the
+object from keypoints[p] to keypoints[p + 1]. The pusher is the simulator's (3 cm wide, lowered
+at the start point), each push at most 0.2 m (the planner's max_length).
+"""
+
+import json
+import math
+import os
+
+import numpy as np
+
+import d3fields
+
+from .world import WORKSPACE, World
+
+# The objects pushed: a shoe-sized box and an irregular one (the duck), alternating.
+OBJECTS = ["shoe", "duck"]
+# Pushes are tracked through frames this far apart (metres of pusher travel): tracking follows
+# small motions between frames, as a camera stream gives them.
+TRACK_EVERY_M = 0.03
+
+
+def random_push(rng, centroid):
+    """A push aimed near the object: from 6-12 cm away on a random side, across its centroid
+    with a random offset, 4-20 cm long."""
+    heading = rng.uniform(-math.pi, math.pi)
+    d = np.array([math.cos(heading), math.sin(heading)])
+    normal = np.array([-d[1], d[0]])
+    start = centroid[:2] - d * rng.uniform(0.06, 0.12) + normal * rng.uniform(-0.04, 0.04)
+    return np.concatenate([start, start + d * rng.uniform(0.04, 0.2)])
+
+
+def episode(engine, seed, pushes=8, keypoints=20):
+    rng = np.random.default_rng(seed)
+    label = OBJECTS[seed % len(OBJECTS)]
+    pose = (float(rng.uniform(-0.05, 0.05)), float(rng.uniform(-0.05, 0.05)), float(rng.uniform(-math.pi, math.pi)))
+    world = World([label], [pose], seed=seed)
+    try:
+        frame, _ = world.observe()
+        instances, consistent = d3fields.associate(frame, [label], workspace=WORKSPACE)
+        tracker = d3fields.Tracker(engine, consistent, instances, keypoints=keypoints)
+        state = tracker.keypoints[0]
+        record = {"object": label, "seed": seed, "keypoints": [state["points"].tolist()], "actions": [], "lost": [state["lost"]]}
+        for _ in range(pushes):
+            c = state["points"].mean(0)
+            if not (abs(c[0]) < 0.2 and abs(c[1]) < 0.2):
+                break  # pushed out of the area the cameras cover well
+            action = random_push(rng, c)
+            track = []
+
+            def follow():
+                track.append(tracker.step(world.observe()[0])[0])
+
+            world.push(action[:2], action[2:], every=TRACK_EVERY_M, callback=follow)
+            follow()  # after the pusher is lifted and the object settled
+            state = track[-1]
+            record["actions"].append(action.tolist())
+            record["keypoints"].append(state["points"].tolist())
+            record["lost"].append(state["lost"])
+        return record
+    finally:
+        world.close()
+
+
+def collect(episodes, seed, out, backend="cpu", log=print):
+    engine = d3fields.Engine(backend)
+    os.makedirs(out, exist_ok=True)
+    for k in range(episodes):
+        record = episode(engine, seed + k)
+        path = os.path.join(out, f"episode_{k:03}.json")
+        tmp = os.path.join(out, f".episode_{k:03}.json.partial-{os.getpid()}")
+        with open(tmp, "w") as f:
+            json.dump(record, f)
+        os.replace(tmp, path)
+        if log:
+            log(f"episode {k} ({record['object']}, seed {seed + k}): {len(record['actions'])} pushes, lost {sum(record['lost'])}")
