@@ -97,6 +97,7 @@ fn bench_solve(c: &mut Criterion) {
         ..Default::default()
     };
     for (name, engine) in engines(false) {
+        let software = engine.is_gpu() && engine.describe().contains("(Cpu,");
         let instances = job::instances_at(&scene, &engine, 3, &Default::default()).expect("instances");
         let object = job::find_object(&instances, "3").expect("the moved mug");
         let solve = |engine: &Engine| {
@@ -133,6 +134,11 @@ fn bench_solve(c: &mut Criterion) {
                 ms(p.timings.total),
                 ms(p.timings.mpc.rollout.compute)
             );
+            // On a software adapter the learned solve takes minutes (every workgroup barrier
+            // runs as host code): the one solve above is its figure.
+            if label == "push_learned_K40" && software {
+                continue;
+            }
             group.bench_function(BenchmarkId::new(name, format!("{label}_M1024_T10_N20")), |b| {
                 b.iter(|| solve(&engine))
             });

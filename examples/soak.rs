@@ -2,7 +2,8 @@
 //! (default 1000; the objects slide back and forth over `D3F_CYCLE` rendered poses, default 20,
 //! so the frames stay in memory once) and then makes `D3F_QUERIES` (default 10 000) upload +
 //! query calls of 1000 points, printing resident memory (`/proc/self/statm`, Linux) after
-//! setup, at the middle and at the end of each phase, and the peak. `D3F_BACKEND` cpu or gpu,
+//! setup, at the middle and at the end of each phase, and the peak, with the GPU backend's live
+//! buffers, their bytes, bind groups and pipelines (wgpu's counters). `D3F_BACKEND` cpu or gpu,
 //! `D3F_CHANNELS` (default 1024). `cargo run --release --example soak`.
 use std::time::Instant;
 
@@ -30,9 +31,23 @@ fn memory() -> (f64, f64) {
     (rss, peak)
 }
 
-fn report(what: &str, start: Instant) {
+fn report(what: &str, start: Instant, engine: &Engine) {
     let (rss, peak) = memory();
-    println!("{what:>28}: resident {rss:7.1} MiB (peak {peak:7.1}) at {:6.1} s", start.elapsed().as_secs_f64());
+    // Live GPU buffers and their bytes (wgpu's counters); none on the CPU backend.
+    let objects = match engine.device_objects() {
+        Ok(Some(o)) => format!(
+            "; GPU: {} buffers ({:.1} MiB), {} bind groups, {} pipelines",
+            o.buffers,
+            o.buffer_bytes as f64 / (1 << 20) as f64,
+            o.bind_groups,
+            o.pipelines
+        ),
+        _ => String::new(),
+    };
+    println!(
+        "{what:>28}: resident {rss:7.1} MiB (peak {peak:7.1}) at {:6.1} s{objects}",
+        start.elapsed().as_secs_f64()
+    );
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -72,16 +87,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{}: {frames} frames of 4 × 100 keypoints × {channels} channels, then {queries} queries",
         engine.describe()
     );
-    report("after setup", start);
+    report("after setup", start, &engine);
     let mut lost = 0;
     for t in 1..frames {
         let steps = tracker.step(&mut field, &rendered[pose_of(t)])?;
         lost += steps.iter().filter(|s| s.lost).count();
         if t == frames / 2 {
-            report(&format!("tracking, frame {t}"), start);
+            report(&format!("tracking, frame {t}"), start, &engine);
         }
     }
-    report(&format!("tracking, frame {}", frames - 1), start);
+    report(&format!("tracking, frame {}", frames - 1), start, &engine);
     let points: Vec<Vec3> = (0..1000).map(|i| Vec3::new(-0.2 + 0.0004 * i as f32, 0.05, 0.02)).collect();
     let mut checksum = 0.0f64;
     for q in 0..queries {
@@ -89,10 +104,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let out = field.query(&points, Outputs::ALL)?;
         checksum += out.dist.as_ref().map_or(0.0, |d| d[q % d.len()] as f64);
         if q == queries / 2 {
-            report(&format!("upload + query, call {q}"), start);
+            report(&format!("upload + query, call {q}"), start, &engine);
         }
     }
-    report(&format!("upload + query, call {queries}"), start);
+    report(&format!("upload + query, call {queries}"), start, &engine);
     println!("objects lost over the run: {lost}; query checksum {checksum:.3}");
     Ok(())
 }

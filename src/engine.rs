@@ -92,6 +92,12 @@ impl Engine {
         Ok(())
     }
 
+    /// Live GPU device objects (buffers, their bytes, bind groups, pipelines); `None` on the CPU
+    /// backend. Flat over a long run means nothing leaks.
+    pub fn device_objects(&self) -> Result<Option<crate::kernel::DeviceObjects>, FieldError> {
+        Ok(self.backend()?.device_objects())
+    }
+
     /// The backend and adapter, one line.
     pub fn describe(&self) -> &str {
         &self.inner.describe

@@ -412,7 +412,7 @@ fn plan_writes_the_plan_and_rejects_bad_input() {
     assert!(bad(&["--object", "3", "--horizon", "0"]).contains("horizon 0"));
     assert!(bad(&["--object", "3", "--task", "throw"]).contains("unknown task"));
     assert!(bad(&["--object", "3", "--goal", "/nonexistent-goal"]).contains("nonexistent-goal"));
-    assert!(bad(&["--object", "3", "--dynamics", "learned"]).contains("use it with --task push"));
+    assert!(bad(&["--object", "3", "--dynamics", "learned"]).contains("use it with the push task"));
     assert!(bad(&["--object", "3", "--task", "push", "--dynamics", "magic"]).contains("unknown dynamics"));
     assert!(bad(&["--object", "3", "--task", "push", "--dynamics", "learned"]).contains("at most 64"));
     assert!(bad(&["--object", "3", "--task", "push", "--dynamics", "learned:/nonexistent.safetensors"])

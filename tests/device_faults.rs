@@ -47,3 +47,28 @@ fn a_destroyed_device_gives_typed_errors_and_a_new_engine_works() {
     cpu.destroy_device().unwrap();
     cpu.health().unwrap();
 }
+
+/// Repeated uploads, queries, grids and rollouts leave the GPU device's live buffers and bind
+/// groups where the first calls left them (pools reused, per-call objects freed): what a soak
+/// run shows over thousands of calls, here over 30. The CPU backend has no device objects.
+#[test]
+fn device_objects_stay_flat_over_repeated_calls() {
+    assert_eq!(Engine::cpu().device_objects().unwrap(), None);
+    let Some(gpu) = common::gpu_backend() else { return };
+    let mut rng = common::Rng::new(common::seed("device_objects"));
+    let spec =
+        common::SceneSpec { views: 3, width: 64, height: 48, features: Some((16, 12, 33)), masks: true, color: true };
+    let frames: Vec<_> = (0..3).map(|_| common::random_frame(&mut rng, spec)).collect();
+    let points = common::random_points(&mut rng, &frames[0], 500);
+    let engine = Engine::with_backend(Box::new(gpu));
+    let mut field = Field::new(&engine, FieldParams::default()).unwrap();
+    let mut counts = Vec::new();
+    for call in 0..30 {
+        field.upload(&frames[call % 3]).unwrap();
+        field.query(&points, Outputs::ALL).unwrap();
+        let objects = engine.device_objects().unwrap().expect("a GPU backend counts its objects");
+        counts.push((objects.buffers, objects.bind_groups));
+    }
+    assert!(counts[5].0 > 0, "{counts:?}");
+    assert_eq!(counts[5], counts[29], "live (buffers, bind groups) grew from call 5 to call 29: {counts:?}");
+}

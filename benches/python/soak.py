@@ -34,7 +34,9 @@ def main():
         out = field.query(points)
         assert out["features"].shape == (1000, 128)
         if i in (0, n // 2, n - 1):
-            print(f"call {i + 1:6d}: resident {resident_mib():7.1f} MiB at {time.perf_counter() - start:6.1f} s", flush=True)
+            objects = engine.device_objects
+            gpu = "" if objects is None else f"; GPU: {objects['buffers']} buffers ({objects['buffer_bytes'] / 2**20:.1f} MiB)"
+            print(f"call {i + 1:6d}: resident {resident_mib():7.1f} MiB at {time.perf_counter() - start:6.1f} s{gpu}", flush=True)
     print(f"{n} fuse + query calls on {engine.adapter['name']}")
 
 

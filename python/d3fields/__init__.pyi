@@ -28,6 +28,9 @@ class Engine:
     def __init__(self, backend: str = "auto") -> None: ...
     @property
     def adapter(self) -> Adapter: ...
+    @property
+    def device_objects(self) -> Optional[Dict[str, int]]:
+        """Live GPU buffers, their bytes, bind groups and pipelines; None on the CPU backend."""
     def fuse(
         self,
         frame: Frame,

@@ -76,6 +76,19 @@ impl Engine {
         Ok(d)
     }
 
+    /// Live GPU device objects: {"buffers", "buffer_bytes", "bind_groups", "pipelines"}, or
+    /// None on the CPU backend (to show that long runs do not leak).
+    #[getter]
+    fn device_objects<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let Some(o) = self.engine.device_objects().map_err(runtime_error)? else { return Ok(None) };
+        let d = PyDict::new(py);
+        d.set_item("buffers", o.buffers)?;
+        d.set_item("buffer_bytes", o.buffer_bytes)?;
+        d.set_item("bind_groups", o.bind_groups)?;
+        d.set_item("pipelines", o.pipelines)?;
+        Ok(Some(d))
+    }
+
     /// Uploads a frame and returns its field. A later `fuse` on the same engine replaces it.
     #[pyo3(signature = (frame, mu = 0.02, projection = None, weighted = false, f16 = false))]
     fn fuse(

@@ -170,3 +170,26 @@ def test_concurrent_callers_get_the_serial_results(scene):
         for r in runs:
             for name in ("dist", "valid", "features"):
                 np.testing.assert_array_equal(r[name], serial[k][name], err_msg=f"batch {k} {name}")
+
+
+def test_an_out_of_memory_grid_is_an_error_before_any_work(scene):
+    """A grid whose outputs would not fit in memory (0.5 mm over the workspace: 270 M cells ×
+    128 channels, 140 GB) is refused at once, on every entry point: Python, the CLI, and the
+    same field still answers afterwards."""
+    import time
+
+    field = d3fields.Engine("cpu").fuse(scene.frame(0))
+    lo, hi = scene.workspace
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="bytes allowed"):
+        field.grid(lo, hi, 0.0005)
+    assert time.perf_counter() - start < 5.0, "the refusal came after work"
+    assert field.grid(lo, hi, 0.05, outputs=["dist"])["dist"].ndim == 3
+    with tempfile.TemporaryDirectory() as d:
+        r = subprocess.run(
+            [cli(), "grid", SCENE, "--lower", ",".join(map(str, lo)), "--upper", ",".join(map(str, hi)), "--step", "0.0005",
+             "--backend", "cpu", "--out", os.path.join(d, "g")],
+            capture_output=True, text=True,
+        )
+        assert r.returncode != 0 and "bytes allowed" in r.stderr, r.stderr
+        assert not os.path.exists(os.path.join(d, "g", "features.npy"))

@@ -159,3 +159,19 @@ def test_planning_errors(scene):
         d3fields.Goal.from_arrays(np.zeros((4, 4, 3), np.uint8), np.full((2, 2, 8), np.nan, np.float32), [4, 4, 2, 2], np.eye(4))
     with pytest.raises(ValueError, match="no instances"):
         d3fields.Tracker(engine, scene.frame(0), [])
+
+
+def test_plans_with_the_learned_push_model(scene):
+    engine = d3fields.Engine("cpu")
+    instances, tracker = tracker_at(engine, scene, 3, keypoints=40)
+    goal = d3fields.Goal.load(os.path.join(SCENE, "goal"))
+    mug = 3
+    p = d3fields.plan(engine, tracker, goal, mug, task="push", samples=64, iterations=3, dynamics="learned")
+    assert p["task"] == "push-learned" and p["actions"].shape == (3, 4)
+    assert p["cost"][-1] <= p["initial_cost"]
+    with pytest.raises(ValueError, match="use it with the push task"):
+        d3fields.plan(engine, tracker, goal, mug, dynamics="learned")
+    with pytest.raises(ValueError, match="nowhere.safetensors"):
+        d3fields.plan(engine, tracker, goal, mug, task="push", dynamics="learned:/nowhere.safetensors")
+    with pytest.raises(ValueError, match="unknown dynamics"):
+        d3fields.plan(engine, tracker, goal, mug, task="push", dynamics="oracle")

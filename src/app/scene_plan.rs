@@ -39,9 +39,9 @@ impl Task {
     pub fn dynamics_with(self, push: &PushModel) -> Result<Box<dyn Dynamics>, AppError> {
         match (self, push) {
             (_, PushModel::Analytic) => Ok(self.dynamics()),
-            (Self::PickPlace, PushModel::Learned(_)) => {
-                Err(AppError::Usage("--dynamics learned is a push model: use it with --task push".into()))
-            }
+            (Self::PickPlace, PushModel::Learned(_)) => Err(AppError::Usage(
+                "the learned dynamics is a push model: use it with the push task (--task push)".into(),
+            )),
             (Self::Push, PushModel::Learned(None)) => Ok(Box::new(LearnedPush::shipped()?)),
             (Self::Push, PushModel::Learned(Some(path))) => Ok(Box::new(LearnedPush::open(path)?)),
         }

@@ -148,6 +148,18 @@ impl Backend for GpuBackend {
         self.ctx.destroy();
     }
 
+    fn device_objects(&self) -> Option<crate::kernel::DeviceObjects> {
+        // wgpu's `counters` feature: live objects and allocated bytes per device.
+        let c = self.ctx.device.get_internal_counters().hal;
+        let n = |v: isize| v.max(0) as u64;
+        Some(crate::kernel::DeviceObjects {
+            buffers: n(c.buffers.read()),
+            buffer_bytes: n(c.buffer_memory.read()),
+            bind_groups: n(c.bind_groups.read()),
+            pipelines: n(c.compute_pipelines.read()),
+        })
+    }
+
     fn release(&mut self, key: FrameKey) {
         self.frames.remove(&key);
     }

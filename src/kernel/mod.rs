@@ -43,6 +43,19 @@ pub struct FrameKey(pub u64);
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct RolloutKey(pub u64);
 
+/// Live objects on a GPU device (wgpu's internal counters).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DeviceObjects {
+    /// Buffers.
+    pub buffers: u64,
+    /// Bytes of buffer memory wgpu allocated.
+    pub buffer_bytes: u64,
+    /// Bind groups.
+    pub bind_groups: u64,
+    /// Compute pipelines.
+    pub pipelines: u64,
+}
+
 /// How an uploaded frame is stored on a backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct FrameStorage {
@@ -76,6 +89,11 @@ pub trait Backend: Send {
     /// Loses the backend's device on purpose, as a driver reset or a removed GPU would (fault
     /// injection, or giving the GPU back early); nothing on a backend without one.
     fn destroy_device(&mut self) {}
+    /// Live device objects (GPU backends; `None` on the CPU), to show that long runs do not
+    /// leak them.
+    fn device_objects(&self) -> Option<DeviceObjects> {
+        None
+    }
     /// How the frame under `key` is stored.
     fn storage(&self, key: FrameKey) -> Option<FrameStorage>;
     /// Fuses `points` against the frame under `key` into the given slices (sized for `points`).

@@ -41,7 +41,7 @@ def main(argv=None):
     learn = sub.add_parser("learn-push", help="train the push dynamics model on collected episodes (needs PyTorch)")
     learn.add_argument("episodes", help="folder of episode_{k}.json")
     learn.add_argument("--out", required=True, help="the model file (safetensors)")
-    learn.add_argument("--epochs", type=int, default=3000)
+    learn.add_argument("--epochs", type=int, default=2000)
     learn.add_argument("--seed", type=int, default=0)
     fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
     fx.add_argument("out")

@@ -27,13 +27,14 @@ TRACK_EVERY_M = 0.03
 
 
 def random_push(rng, centroid):
-    """A push aimed near the object: from 6-12 cm away on a random side, across its centroid
-    with a random offset, 4-20 cm long."""
+    """A push aimed near the object, covering what a planner samples: from 0-14 cm behind its
+    centroid on a random side (some starting on the object, where the pusher lands on it), with
+    an offset across of up to 6 cm (some glancing or missing it), 2-20 cm long."""
     heading = rng.uniform(-math.pi, math.pi)
     d = np.array([math.cos(heading), math.sin(heading)])
     normal = np.array([-d[1], d[0]])
-    start = centroid[:2] - d * rng.uniform(0.06, 0.12) + normal * rng.uniform(-0.04, 0.04)
-    return np.concatenate([start, start + d * rng.uniform(0.04, 0.2)])
+    start = centroid[:2] - d * rng.uniform(0.0, 0.14) + normal * rng.uniform(-0.06, 0.06)
+    return np.concatenate([start, start + d * rng.uniform(0.02, 0.2)])
 
 
 def episode(engine, seed, pushes=8, keypoints=20):

@@ -111,7 +111,7 @@ def transitions(folder):
     return out
 
 
-def train(folder, out, epochs=3000, seed=0, weight_decay=1e-3, drop=0.3, log=print):
+def train(folder, out, epochs=2000, seed=0, weight_decay=1e-2, drop=0.3, log=print):
     import torch
 
     torch.manual_seed(seed)
