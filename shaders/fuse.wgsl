@@ -36,9 +36,11 @@ struct AttributeParams {
     view_begin: u32,
     view_end: u32,
     accumulate: u32,
-    // Threads per dispatch row: workgroups in x times the workgroup size.
+    // Threads per dispatch row: workgroups in x times the workgroup size (`similarity_*`:
+    // workgroups per row).
     row_threads: u32,
-    _pad0: u32,
+    // References of a similarity query (K).
+    n_refs: u32,
 }
 
 @group(0) @binding(0) var<uniform> gparams: GeometryParams;
@@ -213,4 +215,101 @@ fn attributes_f16(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
     out[o] = acc;
+}
+
+// Similarity query (after `geometry` and `taps`): K × pairs references, their inverse norms,
+// and the points × K cosines.
+@group(0) @binding(7) var<storage, read> refs: array<vec2<f32>>;
+@group(0) @binding(8) var<storage, read> ref_inv: array<f32>;
+@group(0) @binding(9) var<storage, read_write> sim: array<f32>;
+
+// `kernel::fuse::MAX_REFERENCES`.
+const MAX_REFS: u32 = 32u;
+const SIM_WG: u32 = 64u;
+var<workgroup> sim_partial: array<f32, SIM_WG>;
+
+// Tree sum over the workgroup; every thread gets the result.
+fn sim_sum(lid: u32, value: f32) -> f32 {
+    sim_partial[lid] = value;
+    workgroupBarrier();
+    for (var s = SIM_WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            sim_partial[lid] += sim_partial[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = sim_partial[0];
+    workgroupBarrier();
+    return r;
+}
+
+// Folds one fused pair into the running sums: [‖f‖², f·r_0, f·r_1, ...].
+fn sim_fold(acc: ptr<function, array<f32, 33>>, f: vec2<f32>, p: u32) {
+    (*acc)[0] += dot(f, f);
+    for (var j = 0u; j < aparams.n_refs; j++) {
+        (*acc)[j + 1u] += dot(f, refs[j * aparams.pairs + p]);
+    }
+}
+
+fn sim_write(lid: u32, n: u32, acc: ptr<function, array<f32, 33>>) {
+    let norm2 = sim_sum(lid, (*acc)[0]);
+    var inv = 0.0;
+    if norm2 > 0.0 {
+        inv = 1.0 / sqrt(norm2);
+    }
+    for (var j = 0u; j < aparams.n_refs; j++) {
+        let d = sim_sum(lid, (*acc)[j + 1u]);
+        if lid == 0u {
+            sim[n * aparams.n_refs + j] = d * inv * ref_inv[j];
+        }
+    }
+}
+
+@compute @workgroup_size(64)
+fn similarity_f32(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let n = wid.y * aparams.row_threads + wid.x;
+    // Uniform per workgroup: the whole group returns together, before any barrier.
+    if n >= aparams.n_points {
+        return;
+    }
+    var acc: array<f32, 33>;
+    for (var p = lid; p < aparams.pairs; p += SIM_WG) {
+        var f = vec2<f32>(0.0);
+        for (var i = aparams.view_begin; i < aparams.view_end; i++) {
+            let t = atap[n * aparams.n_views + i];
+            if any(t.weight != vec4<f32>(0.0)) {
+                let idx = t.index + vec4<u32>(p);
+                f += t.weight.x * maps_f32[idx.x];
+                f += t.weight.y * maps_f32[idx.y];
+                f += t.weight.z * maps_f32[idx.z];
+                f += t.weight.w * maps_f32[idx.w];
+            }
+        }
+        sim_fold(&acc, f, p);
+    }
+    sim_write(lid, n, &acc);
+}
+
+@compute @workgroup_size(64)
+fn similarity_f16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let n = wid.y * aparams.row_threads + wid.x;
+    if n >= aparams.n_points {
+        return;
+    }
+    var acc: array<f32, 33>;
+    for (var p = lid; p < aparams.pairs; p += SIM_WG) {
+        var f = vec2<f32>(0.0);
+        for (var i = aparams.view_begin; i < aparams.view_end; i++) {
+            let t = atap[n * aparams.n_views + i];
+            if any(t.weight != vec4<f32>(0.0)) {
+                let idx = t.index + vec4<u32>(p);
+                f += t.weight.x * unpack2x16float(maps_f16[idx.x]);
+                f += t.weight.y * unpack2x16float(maps_f16[idx.y]);
+                f += t.weight.z * unpack2x16float(maps_f16[idx.z]);
+                f += t.weight.w * unpack2x16float(maps_f16[idx.w]);
+            }
+        }
+        sim_fold(&acc, f, p);
+    }
+    sim_write(lid, n, &acc);
 }

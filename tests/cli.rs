@@ -52,6 +52,51 @@ fn query_writes_every_output_and_timings() {
         let colour = NpyArray::read(&out.join("color.npy")).unwrap().to_f32();
         assert!(colour.iter().all(|c| (0.0..=1.0).contains(c)));
     }
+    // --similarity R.npy: similarity.npy (N, K) equal to the cosine of features.npy with R, and
+    // by default only dist and valid beside it.
+    let features = NpyArray::read(&out.join("features.npy")).unwrap().to_f32();
+    let refs: Vec<f32> = features[5 * 128..6 * 128].iter().chain(&features[17 * 128..18 * 128]).copied().collect();
+    let refs_path = dir.path().join("r.npy");
+    npy::write(&refs_path, &[2, 128], &refs).unwrap();
+    let sim_out = dir.path().join("sim");
+    let stdout = run_ok(
+        d3fields()
+            .args(["query"])
+            .arg(bundled_scene())
+            .args(["--frame", "2", "--points"])
+            .arg(&points)
+            .arg("--out")
+            .arg(&sim_out)
+            .args(["--backend", "cpu", "--timings", "--similarity"])
+            .arg(&refs_path),
+    );
+    let t: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert!(t["similarity_ms"].as_f64().unwrap() >= 0.0);
+    let sim = NpyArray::read(&sim_out.join("similarity.npy")).unwrap();
+    assert_eq!(sim.shape, vec![50, 2]);
+    let sim = sim.to_f32();
+    for (i, row) in features.chunks_exact(128).enumerate() {
+        for (j, r) in refs.chunks_exact(128).enumerate() {
+            let want = d3fields::correspond::cosine_similarity(r, row, 128)[0];
+            assert!((sim[i * 2 + j] - want).abs() < 1e-5, "point {i} ref {j}: {} vs {want}", sim[i * 2 + j]);
+        }
+    }
+    assert!((sim[5 * 2] - 1.0).abs() < 1e-5, "a point's own descriptor has cosine 1");
+    assert!(sim_out.join("dist.npy").exists() && sim_out.join("valid.npy").exists());
+    assert!(!sim_out.join("features.npy").exists());
+    npy::write(&refs_path, &[2, 127], &refs[..254]).unwrap();
+    let e = run_fail(
+        d3fields()
+            .args(["query"])
+            .arg(bundled_scene())
+            .args(["--points"])
+            .arg(&points)
+            .arg("--out")
+            .arg(dir.path().join("bad"))
+            .args(["--backend", "cpu", "--similarity"])
+            .arg(&refs_path),
+    );
+    assert!(e.contains("128 descriptor channels"), "{e}");
 }
 
 #[test]

@@ -262,3 +262,101 @@ fn unseen_and_behind_points_are_far_and_empty_on_both_backends() {
         assert!(!out.valid[points.len() / 2], "a point far outside every frustum is unseen");
     }
 }
+
+/// Similarity cosines, GPU against CPU and against a feature query followed by the cosine: the
+/// fused descriptor differs by the attribute tolerances above and its norm and dot products are
+/// summed in another order (a workgroup tree on the GPU), so a cosine in [−1, 1] agrees to a
+/// few 1e-4 (float32 maps) and to the float16 rounding (float16 maps).
+const SIM_F32_ABS: f32 = 5e-4;
+const SIM_F16_ABS: f32 = 3e-3;
+/// The CPU similarity against the CPU feature query and the cosine: the same row, dot products
+/// summed in another order.
+const SIM_CPU_ABS: f32 = 1e-5;
+
+#[test]
+fn similarity_matches_on_gpu_and_cpu_and_the_feature_query() {
+    use d3fields::field::{Engine, Field, Outputs};
+    let Some(gpu) = gpu_backend() else { return };
+    let gpu = Engine::with_backend(Box::new(gpu));
+    // Maps capped at 64 kB per binding: most cases' maps span several bindings,
+    // which takes the feature-query fallback.
+    let mut capped = gpu_backend().unwrap();
+    capped.set_options(GpuOptions { binding_limit: Some(64 << 10), ..GpuOptions::default() });
+    let capped = Engine::with_backend(Box::new(capped));
+    let cpu = Engine::cpu();
+    let mut rng = Rng::new(seed("similarity_parity"));
+    // (views, map, channels, K, float16, normalisation)
+    let cases = [
+        (4, (16, 12), 33, 1, false, Normalization::Visible),
+        (4, (16, 12), 33, 3, true, Normalization::Weighted),
+        (3, (12, 9), 128, 16, false, Normalization::Weighted),
+        (2, (8, 6), 257, 32, true, Normalization::Visible),
+    ];
+    for (views, (mw, mh), c, k, f16, normalization) in cases {
+        let spec = SceneSpec { views, width: 64, height: 48, features: Some((mw, mh, c)), masks: false, color: false };
+        let frame = random_frame(&mut rng, spec);
+        let mut points = random_points(&mut rng, &frame, 2500);
+        points.push(Vec3::new(50.0, 50.0, 50.0)); // seen by no view
+        let mut refs: Vec<f32> = (0..k * c).map(|_| rng.range(-1.0, 1.0)).collect();
+        if k > 1 {
+            refs[c..2 * c].fill(0.0); // a zero reference
+        }
+        let params = FieldParams { normalization, store_f16: f16, ..Default::default() };
+        let field = |e: &Engine| Field::fuse(e, &frame, params).unwrap();
+        let (cf, gf, capf) = (field(&cpu), field(&gpu), field(&capped));
+        let want = cf.similarity(&points, &refs).unwrap();
+        assert_eq!(want.len(), points.len() * k);
+        // The CPU similarity is the cosine of the CPU feature query.
+        let features = cf.query(&points, Outputs::FEATURES).unwrap().features.unwrap();
+        let refs_checked = d3fields::kernel::References::new(refs.clone(), c).unwrap();
+        let mut row_out = vec![0.0; k];
+        for (i, row) in features.chunks_exact(c).enumerate() {
+            refs_checked.cosines(row, &mut row_out);
+            for j in 0..k {
+                assert!((want[i * k + j] - row_out[j]).abs() <= SIM_CPU_ABS, "cpu point {i} ref {j}");
+            }
+        }
+        // Unseen points and zero references give 0.
+        assert!(want[(points.len() - 1) * k..].iter().all(|&v| v == 0.0));
+        if k > 1 {
+            assert!(want.chunks_exact(k).all(|r| r[1] == 0.0));
+        }
+        let tol = if f16 { SIM_F16_ABS } else { SIM_F32_ABS };
+        let ambiguous: Vec<bool> = {
+            let cpu_frame = CpuFrame::new(&frame, &Upload::default());
+            points
+                .iter()
+                .map(|&p| near_discontinuity(p, &cpu_frame.views, &params, PIXEL_MARGIN, METRIC_MARGIN))
+                .collect()
+        };
+        for (name, f) in [("gpu", &gf), ("gpu, maps over several bindings", &capf)] {
+            let got = f.similarity(&points, &refs).unwrap();
+            for (i, (g, w)) in got.chunks_exact(k).zip(want.chunks_exact(k)).enumerate() {
+                if ambiguous[i] {
+                    continue;
+                }
+                for j in 0..k {
+                    assert!(
+                        (g[j] - w[j]).abs() <= tol,
+                        "{name}, C={c} K={k} f16={f16}: point {i} ref {j}: {} vs {}",
+                        g[j],
+                        w[j]
+                    );
+                }
+            }
+        }
+    }
+    // Bad references are typed errors.
+    let frame = random_frame(
+        &mut rng,
+        SceneSpec { views: 2, width: 32, height: 24, features: Some((8, 6, 8)), masks: false, color: false },
+    );
+    let f = Field::fuse(&cpu, &frame, FieldParams::default()).unwrap();
+    for bad in [vec![1.0; 7], vec![], vec![f32::NAN; 8], vec![1.0; 8 * 33]] {
+        assert!(
+            matches!(f.similarity(&[Vec3::ZERO], &bad), Err(d3fields::field::FieldError::BadReferences(_))),
+            "{}",
+            bad.len()
+        );
+    }
+}

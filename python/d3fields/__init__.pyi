@@ -68,7 +68,8 @@ class Field:
         {"positions", "normals", "triangles" (uint32), "colors" (uint8)}; with `instances`, also
         "parts": one such dict per consistent instance and the background, each with its "id"."""
     def similarity(self, descriptor: npt.NDArray[np.float32], points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """Cosine similarity of a (C,) descriptor to the fused descriptors at (N, 3) points."""
+        """Cosine similarity of the fused descriptors at (N, 3) points to a (C,) descriptor -> (N,),
+        or to (K, C) references -> (N, K), without materialising the descriptors."""
 
 class Frame:
     """All views of one time step."""

@@ -328,26 +328,30 @@ impl Field {
         Ok(d)
     }
 
-    /// Cosine similarity of a descriptor (C,) to the fused descriptors at (N, 3) points.
+    /// Cosine similarity of the fused descriptors at (N, 3) points to a descriptor (C,) → (N,),
+    /// or to K reference descriptors (K, C) → (N, K) (K ≤ 32), without materialising the
+    /// descriptors; 0 where no view sees a point or its descriptor is zero.
     fn similarity<'py>(
         &self,
         py: Python<'py>,
-        descriptor: PyReadonlyArray1<'py, f32>,
+        descriptor: &Bound<'py, PyAny>,
         points: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let pts = points_of(points)?;
-        let q = contiguous(&descriptor, "descriptor")?.to_vec();
-        let out = self.with(py, |f| f.query(&pts, Outputs::FEATURES).map_err(|e| e.to_string()))?;
-        if q.len() != out.feature_channels {
-            return Err(PyValueError::new_err(format!(
-                "descriptor has {} channels, the field {}",
-                q.len(),
-                out.feature_channels
-            )));
+        let (refs, k, single) = if let Ok(a) = descriptor.extract::<PyReadonlyArray1<'py, f32>>() {
+            (contiguous(&a, "descriptor")?.to_vec(), 1, true)
+        } else if let Ok(a) = descriptor.extract::<PyReadonlyArray2<'py, f32>>() {
+            let k = a.shape()[0];
+            (contiguous(&a, "descriptor")?.to_vec(), k, false)
+        } else {
+            return Err(PyTypeError::new_err("descriptor must be a float32 array of shape (C,) or (K, C)"));
+        };
+        let s = self.with(py, |f| f.similarity(&pts, &refs).map_err(|e| e.to_string()))?;
+        if single {
+            to_numpy(py, s, &[pts.len()])
+        } else {
+            to_numpy(py, s, &[pts.len(), k])
         }
-        let s =
-            d3fields::correspond::cosine_similarity(&q, out.features.as_deref().unwrap_or(&[]), out.feature_channels);
-        to_numpy(py, s, &[pts.len()])
     }
 }
 

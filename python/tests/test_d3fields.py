@@ -193,3 +193,19 @@ def test_an_out_of_memory_grid_is_an_error_before_any_work(scene):
         )
         assert r.returncode != 0 and "bytes allowed" in r.stderr, r.stderr
         assert not os.path.exists(os.path.join(d, "g", "features.npy"))
+
+
+def test_similarity_to_several_references_without_descriptors(scene, points):
+    field = d3fields.Engine("cpu").fuse(scene.frame(1))
+    feats = field.query(points, outputs=["features"])["features"]
+    refs = np.ascontiguousarray(feats[[3, 40, 77]])
+    sim = field.similarity(refs, points)
+    assert sim.shape == (len(points), 3) and sim.dtype == np.float32
+    norms = np.linalg.norm(feats, axis=1, keepdims=True) * np.linalg.norm(refs, axis=1)
+    want = np.where(norms > 0, feats @ refs.T / np.where(norms > 0, norms, 1), 0)
+    np.testing.assert_allclose(sim, want, atol=1e-5)
+    np.testing.assert_allclose(field.similarity(refs[1], points), sim[:, 1], atol=1e-6)
+    with pytest.raises(ValueError, match="descriptor channels"):
+        field.similarity(np.ones((2, 5), np.float32), points)
+    with pytest.raises(ValueError, match="at most 32"):
+        field.similarity(np.ones((33, feats.shape[1]), np.float32), points)

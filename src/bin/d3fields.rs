@@ -165,6 +165,11 @@ enum Command {
         points: PathBuf,
         #[command(flatten)]
         common: Common,
+        /// Reference descriptors, (K, C) float32 (K ≤ 32): also write similarity.npy (N, K), the
+        /// cosine of each point's fused descriptor with each, without materialising descriptors
+        /// (then only dist and valid are written unless --outputs says otherwise).
+        #[arg(long)]
+        similarity: Option<PathBuf>,
         /// Print one JSON line of timings.
         #[arg(long)]
         timings: bool,
@@ -555,6 +560,20 @@ fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
     Ok(points)
 }
 
+/// Reference descriptors for `query --similarity`: a (K, C) float32 `.npy` (or (C,)).
+fn read_references(path: &Path) -> AnyResult<(Vec<f32>, usize)> {
+    let a = NpyArray::read(path)?;
+    if !matches!(a.dtype, DType::F32) {
+        return Err(SceneError::format(path, format!("references must be float32, found {:?}", a.dtype)).into());
+    }
+    let k = match a.shape.as_slice() {
+        [_] => 1,
+        [k, _] => *k,
+        s => return Err(SceneError::format(path, format!("references must have shape (K, C), found {s:?}")).into()),
+    };
+    Ok((a.to_f32(), k))
+}
+
 fn print_timings(load_ms: f64, upload_ms: f64, out: &d3fields::FieldOutput) {
     println!(
         "{{\"load_ms\": {:.3}, \"upload_ms\": {:.3}, \"fuse_ms\": {:.3}, \"readback_ms\": {:.3}}}",
@@ -707,16 +726,38 @@ fn info() -> AnyResult<()> {
 fn run(cli: Cli) -> AnyResult<()> {
     match cli.command {
         Command::Info => info(),
-        Command::Query { scene, points, common, timings } => {
-            let want = outputs_of(common.outputs.as_deref());
+        Command::Query { scene, points, common, similarity, timings } => {
+            let refs = similarity.as_deref().map(read_references).transpose()?;
+            let want = match (&refs, common.outputs.as_deref()) {
+                (Some(_), None) => Outputs::GEOMETRY,
+                (_, names) => outputs_of(names),
+            };
             let points = read_points(&points)?;
             let (frame, mut field, load_ms) = open(&scene, &common)?;
             let up = field.upload(&frame)?.upload.as_secs_f64() * 1e3;
             let want = field.info().map_or(want, |i| want.available_in(i));
+            let sim = match &refs {
+                Some((values, k)) => {
+                    let start = std::time::Instant::now();
+                    let s = field.similarity(&points, values)?;
+                    Some((s, *k, start.elapsed().as_secs_f64() * 1e3))
+                }
+                None => None,
+            };
             let out = field.query(&points, want)?;
             output::write_outputs(&common.out, &out, &[points.len()])?;
+            if let Some((s, k, _)) = &sim {
+                output::npy::write(&common.out.join("similarity.npy"), &[points.len(), *k], s)?;
+            }
             if timings {
-                print_timings(load_ms, up, &out);
+                match &sim {
+                    Some((_, _, ms)) => println!(
+                        "{{\"load_ms\": {load_ms:.3}, \"upload_ms\": {up:.3}, \"fuse_ms\": {:.3}, \"readback_ms\": {:.3}, \"similarity_ms\": {ms:.3}}}",
+                        out.timings.fuse.as_secs_f64() * 1e3,
+                        out.timings.readback.as_secs_f64() * 1e3
+                    ),
+                    None => print_timings(load_ms, up, &out),
+                }
             }
             Ok(())
         }
@@ -940,9 +981,8 @@ fn run(cli: Cli) -> AnyResult<()> {
             let (scene, frame, field) = open_surface(&scene, &surface)?;
             let query = correspond::source_descriptor(&scene, &frame, view, pixel)?;
             let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
-            let f = field.query(&mesh.positions, Outputs::FEATURES)?;
-            let sim =
-                correspond::cosine_similarity(&query, f.features.as_deref().unwrap_or_default(), f.feature_channels);
+            // The heat map: the similarity query (descriptors fused and reduced, never written).
+            let sim = field.similarity(&mesh.positions, &query)?;
             output::create_dir(&out)?;
             let colors: Vec<[u8; 3]> = sim.iter().map(|&s| output::heat_color(s)).collect();
             mesh.write_ply(&out.join("heat.ply"), &colors)?;

@@ -23,7 +23,8 @@ use crate::frame::{AttributeMap, Frame};
 use crate::kernel::goal_match::inverse_norms;
 use crate::kernel::{
     Backend, FieldError, FieldParams, FpsProblem, FrameInfo, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem,
-    OutputSlices, QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload,
+    OutputSlices, QueryTimings, References, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution,
+    Upload,
 };
 use common::{MapData, ViewData};
 use fuse::TapRecord;
@@ -128,6 +129,44 @@ impl CpuFrame {
             || (vec![TapRecord::default(); self.views.len()], Vec::with_capacity(4 * self.views.len())),
             |(taps, scratch), points| task.run(points, taps, scratch),
         );
+    }
+}
+
+impl CpuFrame {
+    /// Per point the cosines of the fused descriptor with `refs` into `out` (`points × K`): the
+    /// descriptor is summed into a per-task row of `C` floats (cache-resident) and reduced to K
+    /// numbers at once, never written out.
+    pub fn similarity(
+        &self,
+        points: &[Vec3],
+        params: &FieldParams,
+        refs: &References,
+        out: &mut [f32],
+    ) -> Result<(), FieldError> {
+        let maps = self.features.as_deref().ok_or(FieldError::NoFeatures)?;
+        let k = refs.count();
+        let c = refs.channels;
+        out.par_chunks_mut(POINTS_PER_TASK * k).zip(points.par_chunks(POINTS_PER_TASK)).for_each_init(
+            || {
+                (
+                    vec![TapRecord::default(); self.views.len()],
+                    Vec::with_capacity(4 * self.views.len()),
+                    vec![0.0f32; c],
+                )
+            },
+            |(taps, scratch, row), (out, points)| {
+                for (&x, o) in points.iter().zip(out.chunks_exact_mut(k)) {
+                    let (_, seen) = fuse::geometry(x, &self.views, params, taps);
+                    if seen {
+                        fuse::accumulate(taps, &self.views, maps, row, scratch);
+                        refs.cosines(row, o);
+                    } else {
+                        o.fill(0.0);
+                    }
+                }
+            },
+        );
+        Ok(())
     }
 }
 
@@ -308,6 +347,19 @@ impl Backend for CpuBackend {
     ) -> Result<QueryTimings, FieldError> {
         let start = Instant::now();
         self.get(key)?.query(points, params, out);
+        Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
+    }
+
+    fn similarity(
+        &mut self,
+        key: FrameKey,
+        points: &[Vec3],
+        references: &References,
+        params: &FieldParams,
+        out: &mut [f32],
+    ) -> Result<QueryTimings, FieldError> {
+        let start = Instant::now();
+        self.get(key)?.similarity(points, params, references, out)?;
         Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
     }
 

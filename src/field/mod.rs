@@ -181,6 +181,50 @@ impl Field {
         Ok(())
     }
 
+    /// Per point the cosine similarity of the fused descriptor with each of `references`
+    /// (`K × C` row-major, C the field's descriptor width, 1 ≤ K ≤
+    /// [`crate::kernel::MAX_REFERENCES`]): `points × K` values, 0 where no view sees a point or
+    /// its fused descriptor is zero. The descriptors are summed and reduced on the backend and
+    /// never written (on the GPU a workgroup per point; on the CPU a cache-resident row per
+    /// task), so it costs a fraction of a feature query followed by the cosine. A GPU frame whose
+    /// descriptor maps span several storage bindings falls back to feature queries in slabs.
+    pub fn similarity(&self, points: &[Vec3], references: &[f32]) -> Result<Vec<f32>, FieldError> {
+        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
+            return Err(FieldError::BadPoint { index, point: points[index] });
+        }
+        let info = self.info.ok_or(FieldError::NoFrame)?;
+        let c =
+            info.feature_channels.ok_or(FieldError::Unavailable("similarity", "the frame has no descriptor maps"))?;
+        if !references.len().is_multiple_of(c) {
+            return Err(FieldError::BadReferences(format!(
+                "{} values are not whole rows of the field's {c} descriptor channels",
+                references.len()
+            )));
+        }
+        let refs = crate::kernel::References::new(references.to_vec(), c)?;
+        let k = refs.count();
+        let bytes = (points.len() as u64).saturating_mul(k as u64 * 4);
+        let limit = self.params.max_output_bytes.unwrap_or_else(default_output_limit);
+        if bytes > limit {
+            return Err(FieldError::OutputTooLarge { points: points.len(), bytes, limit });
+        }
+        let mut out = vec![0.0f32; points.len() * k];
+        let result = self.engine.backend()?.similarity(self.key, points, &refs, &self.params, &mut out);
+        match result {
+            Err(FieldError::Gpu(crate::kernel::GpuError::Unsupported { what: "similarity", .. })) => {
+                for (pts, o) in points.chunks(GRID_SLAB_POINTS).zip(out.chunks_mut(GRID_SLAB_POINTS * k)) {
+                    let f = self.query(pts, Outputs::FEATURES)?;
+                    for (row, o) in f.features.unwrap_or_default().chunks_exact(c).zip(o.chunks_exact_mut(k)) {
+                        refs.cosines(row, o);
+                    }
+                }
+                Ok(out)
+            }
+            Err(e) => Err(e),
+            Ok(_) => Ok(out),
+        }
+    }
+
     /// Runs one frame's keypoint tracking optimisation (SPEC §4) against the uploaded frame:
     /// all iterations for all instances, on the backend.
     pub fn track(&self, problem: &TrackProblem<'_>) -> Result<TrackSolution, FieldError> {

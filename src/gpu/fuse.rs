@@ -14,7 +14,7 @@ use super::project_maps::ProjectKernel;
 use super::shaders::{Pipeline, FUSE};
 use crate::frame::{AttributeMap, Frame};
 use crate::kernel::{
-    FieldParams, FrameInfo, GpuError, Normalization, OutputSlices, Projection, QueryTimings, Upload, EPS,
+    FieldParams, FrameInfo, GpuError, Normalization, OutputSlices, Projection, QueryTimings, References, Upload, EPS,
 };
 
 /// Most points in one chunk whatever the limits allow: bounds staging memory per submission.
@@ -176,6 +176,8 @@ pub(crate) struct FuseKernel {
     taps: Pipeline,
     attributes_f32: Pipeline,
     attributes_f16: Pipeline,
+    similarity_f32: Pipeline,
+    similarity_f16: Pipeline,
     geometry_params: wgpu::Buffer,
 }
 
@@ -203,13 +205,17 @@ fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
 impl FuseKernel {
     /// Builds the pipelines.
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let [geometry, taps, attributes_f32, attributes_f16] =
-            FUSE.pipelines(&ctx.device, ["geometry", "taps", "attributes_f32", "attributes_f16"])?;
+        let [geometry, taps, attributes_f32, attributes_f16, similarity_f32, similarity_f16] = FUSE.pipelines(
+            &ctx.device,
+            ["geometry", "taps", "attributes_f32", "attributes_f16", "similarity_f32", "similarity_f16"],
+        )?;
         Ok(Self {
             geometry,
             taps,
             attributes_f32,
             attributes_f16,
+            similarity_f32,
+            similarity_f16,
             geometry_params: uniform(ctx, "geometry params", std::mem::size_of::<GeometryParams>()),
         })
     }
@@ -437,57 +443,19 @@ impl FuseKernel {
         let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
         let staging_usage = U::MAP_READ | U::COPY_DST;
 
-        let points_buf = scratch.get(ctx, "points", m * 16, U::STORAGE | U::COPY_DST);
-        let taps = scratch.get(ctx, "taps", m * nv * 16, U::STORAGE);
-        let dist = scratch.get(ctx, "dist", m * 4, storage);
-        let valid = scratch.get(ctx, "valid", m * 4, storage);
-        let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
-        ctx.queue.write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
-        let gp = GeometryParams {
-            n_points: m as u32,
-            n_views: nv as u32,
-            mu: params.mu,
-            eps: EPS,
-            far: params.far,
-            normalized: (params.normalization == Normalization::Weighted) as u32,
-            _pad0: 0,
-            _pad1: 0,
-        };
-        ctx.queue.write_buffer(&self.geometry_params, 0, bytemuck::bytes_of(&gp));
         let sentinel = |buf: &wgpu::Buffer, bytes: u64| {
             if options.sentinel_prefill {
                 ctx.queue.write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
             }
         };
+        let Geometry { mut encoder, taps, dist, valid } = self.encode_geometry(ctx, frame, scratch, points, params);
         sentinel(&dist, m * 4);
         sentinel(&valid, m * 4);
-
-        let geometry_bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("geometry"),
-            layout: &self.geometry.get_bind_group_layout(0),
-            entries: &[
-                entry(0, &self.geometry_params),
-                entry(1, &frame.cameras),
-                entry(2, &frame.depth),
-                entry(3, &points_buf),
-                entry(4, &taps),
-                entry(5, &dist),
-                entry(6, &valid),
-            ],
-        });
-        let mut encoder = ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = encoder.begin_compute_pass(&Default::default());
-            pass.set_pipeline(&self.geometry);
-            pass.set_bind_group(0, &geometry_bind, &[]);
-            pass.dispatch_workgroups(m.div_ceil(self.geometry.width as u64) as u32, 1, 1);
-        }
         let outs: Vec<wgpu::Buffer> = wanted
             .iter()
             .map(|set| scratch.get(ctx, set.kind.label("out"), m * set.pairs as u64 * 8, storage))
             .collect();
         let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
-        let (tx, ty) = dispatch_2d(m * nv, wg, max_dim);
         for (set, out_buf) in wanted.iter().zip(&outs) {
             sentinel(out_buf, m * set.pairs as u64 * 8);
             let threads = m * set.pairs as u64;
@@ -496,34 +464,7 @@ impl FuseKernel {
             for (g, group) in set.groups.iter().enumerate() {
                 // Taps of this group's views for this set's maps, then the weighted sums; the
                 // tap buffer is reused by every set and group (passes run in order).
-                let tp = AttributeParams {
-                    n_points: m as u32,
-                    n_views: nv as u32,
-                    pairs: set.pairs,
-                    view_begin: group.views.start,
-                    view_end: group.views.end,
-                    accumulate: 0,
-                    row_threads: (tx * wg) as u32,
-                    _pad0: 0,
-                };
-                ctx.queue.write_buffer(&group.tap_params, 0, bytemuck::bytes_of(&tp));
-                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("taps"),
-                    layout: &self.taps.get_bind_group_layout(0),
-                    entries: &[
-                        entry(0, &group.tap_params),
-                        entry(1, &frame.cameras),
-                        entry(2, &group.meta),
-                        entry(3, &taps),
-                        entry(4, &tap_sets),
-                    ],
-                });
-                {
-                    let mut pass = encoder.begin_compute_pass(&Default::default());
-                    pass.set_pipeline(&self.taps);
-                    pass.set_bind_group(0, &bind, &[]);
-                    pass.dispatch_workgroups(tx as u32, ty as u32, 1);
-                }
+                self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
                 let ap = AttributeParams {
                     n_points: m as u32,
                     n_views: nv as u32,
@@ -532,7 +473,7 @@ impl FuseKernel {
                     view_end: group.views.end,
                     accumulate: (g > 0) as u32,
                     row_threads: (x * wg) as u32,
-                    _pad0: 0,
+                    n_refs: 0,
                 };
                 ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -612,6 +553,230 @@ impl FuseKernel {
             staging.unmap();
         }
         Ok(QueryTimings { fuse: fused, readback: readback_start.elapsed() })
+    }
+}
+
+/// The geometry pass of one chunk, encoded: its encoder and the buffers it fills.
+struct Geometry {
+    encoder: wgpu::CommandEncoder,
+    /// Per (point, view) tap records.
+    taps: wgpu::Buffer,
+    dist: wgpu::Buffer,
+    valid: wgpu::Buffer,
+}
+
+impl FuseKernel {
+    /// Uploads a chunk's points and encodes the geometry pass (distance, validity, tap records).
+    fn encode_geometry(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        points: &[Vec3],
+        params: &FieldParams,
+    ) -> Geometry {
+        use wgpu::BufferUsages as U;
+        let m = points.len() as u64;
+        let nv = frame.n_views as u64;
+        let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
+        let points_buf = scratch.get(ctx, "points", m * 16, U::STORAGE | U::COPY_DST);
+        let taps = scratch.get(ctx, "taps", m * nv * 16, U::STORAGE);
+        let dist = scratch.get(ctx, "dist", m * 4, storage);
+        let valid = scratch.get(ctx, "valid", m * 4, storage);
+        let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
+        ctx.queue.write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
+        let gp = GeometryParams {
+            n_points: m as u32,
+            n_views: nv as u32,
+            mu: params.mu,
+            eps: EPS,
+            far: params.far,
+            normalized: (params.normalization == Normalization::Weighted) as u32,
+            _pad0: 0,
+            _pad1: 0,
+        };
+        ctx.queue.write_buffer(&self.geometry_params, 0, bytemuck::bytes_of(&gp));
+
+        let geometry_bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("geometry"),
+            layout: &self.geometry.get_bind_group_layout(0),
+            entries: &[
+                entry(0, &self.geometry_params),
+                entry(1, &frame.cameras),
+                entry(2, &frame.depth),
+                entry(3, &points_buf),
+                entry(4, &taps),
+                entry(5, &dist),
+                entry(6, &valid),
+            ],
+        });
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.geometry);
+            pass.set_bind_group(0, &geometry_bind, &[]);
+            pass.dispatch_workgroups(m.div_ceil(self.geometry.width as u64) as u32, 1, 1);
+        }
+        Geometry { encoder, taps, dist, valid }
+    }
+
+    /// Encodes the taps pass of one map group: each (point, view) record of the group's views
+    /// into the four bilinear taps of `set`'s maps.
+    #[expect(clippy::too_many_arguments, reason = "one pass's buffers and shape")]
+    fn encode_taps(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        frame: &GpuFrame,
+        set: &GpuAttrSet,
+        group: &MapGroup,
+        records: &wgpu::Buffer,
+        tap_sets: &wgpu::Buffer,
+        m: u64,
+    ) {
+        let nv = frame.n_views as u64;
+        let wg = self.attributes_f32.width as u64;
+        let (tx, ty) = dispatch_2d(m * nv, wg, ctx.limits.max_compute_workgroups_per_dimension as u64);
+        let tp = AttributeParams {
+            n_points: m as u32,
+            n_views: nv as u32,
+            pairs: set.pairs,
+            view_begin: group.views.start,
+            view_end: group.views.end,
+            accumulate: 0,
+            row_threads: (tx * wg) as u32,
+            n_refs: 0,
+        };
+        ctx.queue.write_buffer(&group.tap_params, 0, bytemuck::bytes_of(&tp));
+        let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("taps"),
+            layout: &self.taps.get_bind_group_layout(0),
+            entries: &[
+                entry(0, &group.tap_params),
+                entry(1, &frame.cameras),
+                entry(2, &group.meta),
+                entry(3, records),
+                entry(4, tap_sets),
+            ],
+        });
+        let mut pass = encoder.begin_compute_pass(&Default::default());
+        pass.set_pipeline(&self.taps);
+        pass.set_bind_group(0, &bind, &[]);
+        pass.dispatch_workgroups(tx as u32, ty as u32, 1);
+    }
+}
+
+impl FuseKernel {
+    /// Per point the cosines of the fused descriptor with `refs` into `out` (`points × K`),
+    /// chunk by chunk: geometry, taps, then `similarity_*` (a workgroup per point); the
+    /// descriptors are never written. Needs the descriptor maps in one binding
+    /// ([`GpuError::Unsupported`] otherwise: the façade then falls back to a feature query).
+    #[expect(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
+    pub(crate) fn similarity(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        points: &[Vec3],
+        params: &FieldParams,
+        refs: &References,
+        out: &mut [f32],
+        options: QueryOptions,
+    ) -> Result<QueryTimings, GpuError> {
+        use wgpu::BufferUsages as U;
+        let set = frame
+            .sets
+            .iter()
+            .find(|s| s.kind == SetKind::Features)
+            .ok_or(GpuError::Unsupported { what: "similarity", message: "the frame has no descriptor maps".into() })?;
+        if set.groups.len() != 1 {
+            return Err(GpuError::Unsupported {
+                what: "similarity",
+                message: format!("the descriptor maps span {} storage bindings", set.groups.len()),
+            });
+        }
+        let group = &set.groups[0];
+        let k = refs.count() as u64;
+        let pairs = set.pairs as usize;
+        // The references pair-packed like the maps (the odd channel's partner zero).
+        let mut packed = vec![0.0f32; k as usize * pairs * 2];
+        for (dst, src) in packed.chunks_exact_mut(pairs * 2).zip(refs.values.chunks_exact(refs.channels)) {
+            dst[..src.len()].copy_from_slice(src);
+        }
+        let refs_buf = scratch.get(ctx, "similarity references", packed.len() as u64 * 4, U::STORAGE | U::COPY_DST);
+        ctx.queue.write_buffer(&refs_buf, 0, bytemuck::cast_slice(&packed));
+        let inv_buf = scratch.get(ctx, "similarity reference norms", k * 4, U::STORAGE | U::COPY_DST);
+        ctx.queue.write_buffer(&inv_buf, 0, bytemuck::cast_slice(&refs.inverse_norms));
+        let nv = frame.n_views as u64;
+        let chunk = chunk_points(
+            ctx.max_binding(),
+            &ctx.limits,
+            frame.n_views,
+            set.pairs.max(k.div_ceil(2) as u32),
+            self.geometry.width,
+            options.max_chunk_points,
+        );
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let pipeline = if set.f16 { &self.similarity_f16 } else { &self.similarity_f32 };
+        let mut timings = QueryTimings::default();
+        for (pts, out) in points.chunks(chunk).zip(out.chunks_mut(chunk * k as usize)) {
+            timings += ctx.scoped("similarity", || {
+                let start = Instant::now();
+                let m = pts.len() as u64;
+                let Geometry { mut encoder, taps, .. } = self.encode_geometry(ctx, frame, scratch, pts, params);
+                let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
+                self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
+                let row_groups = m.clamp(1, max_dim);
+                let ap = AttributeParams {
+                    n_points: m as u32,
+                    n_views: nv as u32,
+                    pairs: set.pairs,
+                    view_begin: group.views.start,
+                    view_end: group.views.end,
+                    accumulate: 0,
+                    row_threads: row_groups as u32,
+                    n_refs: k as u32,
+                };
+                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                let bytes = m * k * 4;
+                let sim = scratch.get(ctx, "similarity", bytes, U::STORAGE | U::COPY_SRC | U::COPY_DST);
+                if options.sentinel_prefill {
+                    ctx.queue.write_buffer(&sim, 0, &vec![0xFFu8; bytes as usize]);
+                }
+                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("similarity"),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &group.params),
+                        entry(3, &tap_sets),
+                        entry(if set.f16 { 6 } else { 5 }, &group.maps),
+                        entry(7, &refs_buf),
+                        entry(8, &inv_buf),
+                        entry(9, &sim),
+                    ],
+                });
+                {
+                    let mut pass = encoder.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(pipeline);
+                    pass.set_bind_group(0, &bind, &[]);
+                    pass.dispatch_workgroups(row_groups as u32, m.div_ceil(row_groups) as u32, 1);
+                }
+                let staging = scratch.get(ctx, "similarity staging", bytes, U::MAP_READ | U::COPY_DST);
+                encoder.copy_buffer_to_buffer(&sim, 0, &staging, 0, Some(bytes));
+                ctx.queue.submit([encoder.finish()]);
+                ctx.map_read(&[(&staging, bytes)], "waiting for the similarity kernel")?;
+                let fused = start.elapsed();
+                let t = Instant::now();
+                let view = staging
+                    .get_mapped_range(0..bytes)
+                    .map_err(|e| GpuError::Operation { during: "reading similarities", message: e.to_string() })?;
+                out.copy_from_slice(bytemuck::cast_slice(&view));
+                drop(view);
+                staging.unmap();
+                Ok(QueryTimings { fuse: fused, readback: t.elapsed() })
+            })?;
+        }
+        Ok(timings)
     }
 }
 

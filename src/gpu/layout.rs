@@ -74,10 +74,10 @@ pub(crate) struct AttributeParams {
     pub(crate) view_end: u32,
     /// 1 to add to the output (every group after the first).
     pub(crate) accumulate: u32,
-    /// Threads per dispatch row.
+    /// Threads per dispatch row (similarity: workgroups per row).
     pub(crate) row_threads: u32,
-    /// Padding.
-    pub(crate) _pad0: u32,
+    /// References of a similarity query.
+    pub(crate) n_refs: u32,
 }
 
 /// Must match `MapMeta` in `shaders/common.wgsl`.
@@ -401,7 +401,7 @@ mod tests {
                     view_end,
                     accumulate,
                     row_threads,
-                    _pad0
+                    n_refs
                 }),
             ),
             check::<TapSet>("fuse", "TapSet", &members!(TapSet { index, weight })),

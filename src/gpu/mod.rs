@@ -184,6 +184,22 @@ impl Backend for GpuBackend {
         Ok(self.fuse.query(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
     }
 
+    fn similarity(
+        &mut self,
+        key: FrameKey,
+        points: &[Vec3],
+        references: &crate::kernel::References,
+        params: &FieldParams,
+        out: &mut [f32],
+    ) -> Result<QueryTimings, FieldError> {
+        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
+        let options = fuse::QueryOptions {
+            max_chunk_points: self.options.max_chunk_points,
+            sentinel_prefill: self.options.sentinel_prefill,
+        };
+        Ok(self.fuse.similarity(&self.ctx, frame, &mut self.scratch, points, params, references, out, options)?)
+    }
+
     fn track(
         &mut self,
         key: FrameKey,

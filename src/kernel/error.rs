@@ -31,6 +31,9 @@ pub enum FieldError {
     /// A bad projection.
     #[error("bad projection: {0}")]
     BadProjection(String),
+    /// Similarity references that are not `K × C` finite numbers with `1 ≤ K ≤ MAX_REFERENCES`.
+    #[error("similarity references: {0}")]
+    BadReferences(String),
     /// A bad query point.
     #[error("query point {index} is {point}: points must be finite")]
     BadPoint {

@@ -328,3 +328,67 @@ impl FieldOutput {
         )
     }
 }
+
+/// Most reference descriptors one similarity query compares against (the GPU kernel keeps one
+/// running dot product per reference per thread).
+pub const MAX_REFERENCES: usize = 32;
+
+/// The similarity query's references (`K × C`, row-major) and their inverse norms (0 for a zero
+/// reference): per point, the cosine of the fused descriptor with each reference, 0 where no
+/// view sees the point or the fused descriptor is zero. Checked: finite, `1 ≤ K ≤`
+/// [`MAX_REFERENCES`], whole rows of `channels`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct References {
+    /// `K × C` values.
+    pub values: Vec<f32>,
+    /// `1 / ‖r_k‖` (0 for a zero reference).
+    pub inverse_norms: Vec<f32>,
+    /// `C`.
+    pub channels: usize,
+}
+
+impl References {
+    /// Checks `values` (K rows of `channels`) and computes the inverse norms.
+    pub fn new(values: Vec<f32>, channels: usize) -> Result<Self, super::FieldError> {
+        let bad = |m: String| super::FieldError::BadReferences(m);
+        if channels == 0 || values.is_empty() || !values.len().is_multiple_of(channels) {
+            return Err(bad(format!("{} values are not whole rows of {channels} channels", values.len())));
+        }
+        let k = values.len() / channels;
+        if k > MAX_REFERENCES {
+            return Err(bad(format!("{k} references, at most {MAX_REFERENCES} per query")));
+        }
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(bad("references must be finite".into()));
+        }
+        let inverse_norms = values
+            .chunks_exact(channels)
+            .map(|r| {
+                let n = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+                if n > 0.0 {
+                    1.0 / n
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Ok(Self { values, inverse_norms, channels })
+    }
+
+    /// K.
+    pub fn count(&self) -> usize {
+        self.inverse_norms.len()
+    }
+
+    /// The cosines of a fused descriptor `row` with every reference into `out` (K long): the
+    /// CPU twin's per-point step and the contract for the shader's (0 for a zero row).
+    #[inline]
+    pub fn cosines(&self, row: &[f32], out: &mut [f32]) {
+        let norm2: f32 = row.iter().map(|v| v * v).sum();
+        let inv = if norm2 > 0.0 { 1.0 / norm2.sqrt() } else { 0.0 };
+        for ((o, r), &ri) in out.iter_mut().zip(self.values.chunks_exact(self.channels)).zip(&self.inverse_norms) {
+            let dot: f32 = row.iter().zip(r).map(|(a, b)| a * b).sum();
+            *o = dot * inv * ri;
+        }
+    }
+}

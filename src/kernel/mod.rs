@@ -24,8 +24,8 @@ use glam::Vec3;
 pub use error::{FieldError, GpuError};
 pub use fps::FpsProblem;
 pub use fuse::{
-    FieldOutput, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Outputs, QueryTimings, Upload,
-    UploadTimings, DEFAULT_MU, EPS, FAR,
+    FieldOutput, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Outputs, QueryTimings, References,
+    Upload, UploadTimings, DEFAULT_MU, EPS, FAR, MAX_REFERENCES,
 };
 pub use goal_match::{GoalMatch, GoalMatchProblem, MatchSettings};
 pub use project_maps::Projection;
@@ -103,6 +103,16 @@ pub trait Backend: Send {
         points: &[Vec3],
         params: &FieldParams,
         out: OutputSlices<'_>,
+    ) -> Result<QueryTimings, FieldError>;
+    /// Per point the cosine similarity of the fused descriptor with each reference, written to
+    /// `out` (`points × K`), without writing the descriptors anywhere.
+    fn similarity(
+        &mut self,
+        key: FrameKey,
+        points: &[Vec3],
+        references: &fuse::References,
+        params: &FieldParams,
+        out: &mut [f32],
     ) -> Result<QueryTimings, FieldError>;
     /// Runs one frame's tracking optimisation against the frame under `key` (SPEC §4).
     fn track(
