@@ -143,5 +143,47 @@ fn bench_fusion(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_fusion);
+/// The similarity query against the full-descriptor query followed by the cosine (what a
+/// user without it does), 10⁵ points × 4 views × 1024 channels, K = 3 and 16, on each backend:
+/// `similarity/{backend}/{query_then_cosine,similarity_K}`. The software adapter runs 10⁴
+/// points (lavapipe is 10–50× slower).
+fn bench_similarity(c: &mut Criterion) {
+    let mut group = c.benchmark_group("similarity");
+    group.sample_size(10).measurement_time(Duration::from_secs(6)).warm_up_time(Duration::from_secs(1));
+    let f = frame((64, 36), 1024);
+    for gpu in [false, true] {
+        if gpu && !gpu_enabled() {
+            continue;
+        }
+        let Some(mut field) = field(gpu, false) else { continue };
+        field.upload(&f).expect("upload");
+        let software = field.engine().describe().contains("(Cpu,");
+        let n = if software { 10_000 } else { 100_000 };
+        let pts = points(n);
+        let name = if gpu { "gpu" } else { "cpu" };
+        let mut rng = Rng::new(5);
+        let refs16: Vec<f32> = (0..16 * 1024).map(|_| rng.range(-1.0, 1.0)).collect();
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function(BenchmarkId::new(name, format!("query_then_cosine_K3_N{n}")), |b| {
+            b.iter(|| {
+                let out = field.query(&pts, FEATURES).expect("query");
+                let feats = out.features.expect("features");
+                let refs = d3fields::kernel::References::new(refs16[..3 * 1024].to_vec(), 1024).expect("refs");
+                let mut sim = vec![0.0f32; n * 3];
+                // On every core, as numpy's matrix product would run it.
+                use rayon::prelude::*;
+                feats.par_chunks_exact(1024).zip(sim.par_chunks_exact_mut(3)).for_each(|(row, o)| refs.cosines(row, o));
+                sim
+            })
+        });
+        for k in [3usize, 16] {
+            group.bench_function(BenchmarkId::new(name, format!("similarity_K{k}_N{n}")), |b| {
+                b.iter(|| field.similarity(&pts, &refs16[..k * 1024]).expect("similarity"))
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_fusion, bench_similarity);
 criterion_main!(benches);

@@ -145,28 +145,90 @@ impl CpuFrame {
     ) -> Result<(), FieldError> {
         let maps = self.features.as_deref().ok_or(FieldError::NoFeatures)?;
         let k = refs.count();
-        let c = refs.channels;
-        out.par_chunks_mut(POINTS_PER_TASK * k).zip(points.par_chunks(POINTS_PER_TASK)).for_each_init(
+        // Visited in Morton order as queries are (neighbours share map cells in cache); each
+        // point's K values go to its own row of `out`.
+        let order: Vec<(u32, Vec3)> = if refs.channels >= SORT_MIN_CHANNELS && points.len() > 2 * POINTS_PER_TASK {
+            spatial_order(points)
+        } else {
+            points.iter().enumerate().map(|(i, &p)| (i as u32, p)).collect()
+        };
+        let rows = ScatterRows::new(out, k);
+        let task = SimilarityTask { views: &self.views, params, maps, refs, rows: &rows };
+        order.par_chunks(POINTS_PER_TASK).for_each_init(
             || {
                 (
                     vec![TapRecord::default(); self.views.len()],
                     Vec::with_capacity(4 * self.views.len()),
-                    vec![0.0f32; c],
+                    vec![0.0f32; refs.channels],
                 )
             },
-            |(taps, scratch, row), (out, points)| {
-                for (&x, o) in points.iter().zip(out.chunks_exact_mut(k)) {
-                    let (_, seen) = fuse::geometry(x, &self.views, params, taps);
-                    if seen {
-                        fuse::accumulate(taps, &self.views, maps, row, scratch);
-                        refs.cosines(row, o);
-                    } else {
-                        o.fill(0.0);
-                    }
-                }
-            },
+            |(taps, scratch, row), points| task.run(points, taps, scratch, row),
         );
         Ok(())
+    }
+}
+
+/// What every task of one similarity query shares.
+struct SimilarityTask<'a, 'o> {
+    views: &'a [ViewData],
+    params: &'a FieldParams,
+    maps: &'a [MapData],
+    refs: &'a References,
+    rows: &'a ScatterRows<'o, f32>,
+}
+
+impl<'a> SimilarityTask<'a, '_> {
+    /// Compiled for AVX2 where the CPU has it, as [`Task::run`].
+    fn run(
+        &self,
+        points: &[(u32, Vec3)],
+        taps: &mut [TapRecord],
+        scratch: &mut Vec<(f32, &'a [f32])>,
+        row: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2, checked just above.
+                unsafe { self.run_avx2(points, taps, scratch, row) };
+                return;
+            }
+        }
+        self.run_portable(points, taps, scratch, row);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(
+        &self,
+        points: &[(u32, Vec3)],
+        taps: &mut [TapRecord],
+        scratch: &mut Vec<(f32, &'a [f32])>,
+        row: &mut [f32],
+    ) {
+        self.run_portable(points, taps, scratch, row)
+    }
+
+    #[inline(always)]
+    fn run_portable(
+        &self,
+        points: &[(u32, Vec3)],
+        taps: &mut [TapRecord],
+        scratch: &mut Vec<(f32, &'a [f32])>,
+        row: &mut [f32],
+    ) {
+        for &(i, x) in points {
+            // SAFETY: the visiting order is a permutation of the points, so row i is borrowed
+            // by this iteration alone.
+            let out = unsafe { self.rows.row(i as usize) };
+            let (_, seen) = fuse::geometry(x, self.views, self.params, taps);
+            if seen {
+                fuse::accumulate(taps, self.views, self.maps, row, scratch);
+                self.refs.cosines(row, out);
+            } else {
+                out.fill(0.0);
+            }
+        }
     }
 }
 

@@ -382,13 +382,28 @@ impl References {
 
     /// The cosines of a fused descriptor `row` with every reference into `out` (K long): the
     /// CPU twin's per-point step and the contract for the shader's (0 for a zero row).
-    #[inline]
+    #[inline(always)]
     pub fn cosines(&self, row: &[f32], out: &mut [f32]) {
-        let norm2: f32 = row.iter().map(|v| v * v).sum();
+        let norm2 = lane_dot(row, row);
         let inv = if norm2 > 0.0 { 1.0 / norm2.sqrt() } else { 0.0 };
         for ((o, r), &ri) in out.iter_mut().zip(self.values.chunks_exact(self.channels)).zip(&self.inverse_norms) {
-            let dot: f32 = row.iter().zip(r).map(|(a, b)| a * b).sum();
-            *o = dot * inv * ri;
+            *o = lane_dot(row, r) * inv * ri;
         }
     }
+}
+
+/// `a · b` summed in 16 interleaved lanes (so that it vectorises), then across the lanes.
+#[inline(always)]
+pub fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+    const LANES: usize = 16;
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
 }
