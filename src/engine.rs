@@ -68,6 +68,12 @@ impl Engine {
         Self::build(backend, None)
     }
 
+    /// An engine on the caller's wgpu device and queue (see [`GpuBackend::from_device`]: the
+    /// limits it needs, the ordering contract). `wgpu` is re-exported as `d3fields::wgpu`.
+    pub fn from_wgpu(adapter: &wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> Result<Self, FieldError> {
+        Ok(Self::build(Box::new(GpuBackend::from_device(adapter, device, queue)?), None))
+    }
+
     fn build(backend: Box<dyn Backend>, note: Option<String>) -> Self {
         let describe = backend.describe();
         Self { inner: Arc::new(Inner { backend: Mutex::new(backend), describe, note, next_key: AtomicU64::new(1) }) }

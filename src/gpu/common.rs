@@ -5,6 +5,14 @@
 use super::adapter;
 use crate::kernel::{AdapterPreference, GpuError};
 
+/// The least a device must offer the engine's kernels: WebGPU's default limits (16 KiB of
+/// workgroup memory, 256 invocations per workgroup, 128 MiB storage bindings) with 11 storage
+/// buffers per shader stage instead of 8 (tracking's keypoint-terms kernel binds 11; desktop
+/// GPUs offer far more). A test runs the kernels on a device opened with exactly these.
+pub fn required_limits() -> wgpu::Limits {
+    wgpu::Limits { max_storage_buffers_per_shader_stage: 11, ..wgpu::Limits::default() }
+}
+
 /// An open device on a chosen adapter.
 #[derive(Debug)]
 pub(crate) struct GpuContext {
@@ -55,6 +63,36 @@ impl GpuContext {
                 l.get_or_insert(e.to_string());
             }
         }));
+        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost })
+    }
+
+    /// A caller's device and queue (`GpuBackend::from_device`): checked against
+    /// [`required_limits`], listing every limit that falls short; the caller's device-lost
+    /// callback and uncaptured-error handler are left as they are (wgpu keeps one of each per
+    /// device), so a lost shared device shows as a typed operation error from the call that
+    /// meets it rather than through [`Self::check_lost`].
+    pub(crate) fn from_device(
+        adapter: &wgpu::Adapter,
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+    ) -> Result<Self, GpuError> {
+        let info = adapter.get_info();
+        let limits = device.limits();
+        let mut missing = Vec::new();
+        required_limits().check_limits_with_fail_fn(&limits, false, |name, need, have| {
+            missing.push(format!("{name} needs {need}, the device has {have}"))
+        });
+        if !missing.is_empty() {
+            return Err(GpuError::Device {
+                adapter: adapter::describe(&info),
+                message: format!(
+                    "the device was opened with limits below what the engine needs (open it with at least d3fields::gpu::required_limits()): {}",
+                    missing.join("; ")
+                ),
+            });
+        }
+        let f16_maps = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);
+        let lost = std::sync::Arc::new(std::sync::Mutex::new(None));
         Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost })
     }
 

@@ -33,6 +33,7 @@ use crate::kernel::{
     Backend, FieldError, FieldParams, FpsProblem, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem, OutputSlices,
     QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload,
 };
+pub use common::required_limits;
 use common::{GpuContext, Scratch};
 
 /// Tuning knobs of the GPU backend; the defaults are the adapter's own limits.
@@ -72,7 +73,21 @@ pub struct GpuBackend {
 impl GpuBackend {
     /// Opens the best adapter for `preference` and builds every pipeline.
     pub fn new(preference: AdapterPreference) -> Result<Self, GpuError> {
-        let ctx = GpuContext::new(preference)?;
+        Self::with_context(GpuContext::new(preference)?)
+    }
+
+    /// A backend on the caller's device and queue (a renderer's, a policy network's), so that
+    /// fields live on it and the caller's own kernels can share it. `adapter` is the one the
+    /// device was opened on (its description and float16 support). The device must have been
+    /// opened with at least [`required_limits`] (no optional features are needed); an error
+    /// lists every limit that falls short. The engine never assumes it owns the queue: it
+    /// submits its own command buffers and waits for their completion with `Device::poll`, so
+    /// work the caller submitted before a call completes first (one queue, submission order).
+    pub fn from_device(adapter: &wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> Result<Self, GpuError> {
+        Self::with_context(GpuContext::from_device(adapter, device, queue)?)
+    }
+
+    fn with_context(ctx: GpuContext) -> Result<Self, GpuError> {
         Ok(Self {
             fuse: fuse::FuseKernel::new(&ctx)?,
             project: project_maps::ProjectKernel::new(&ctx)?,
@@ -86,6 +101,16 @@ impl GpuBackend {
             scratch: Scratch::default(),
             options: GpuOptions::default(),
         })
+    }
+
+    /// The device the engine runs on (the caller's with [`Self::from_device`]).
+    pub fn device(&self) -> &wgpu::Device {
+        &self.ctx.device
+    }
+
+    /// Its queue.
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.ctx.queue
     }
 
     /// The adapter's description.
