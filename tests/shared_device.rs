@@ -14,9 +14,11 @@ use glam::Vec3;
 const ABS: f32 = 2e-5;
 const REL: f32 = 1e-4;
 
-fn open(
-    limits: wgpu::Limits,
-) -> Option<(wgpu::Adapter, Result<(wgpu::Device, wgpu::Queue), wgpu::RequestDeviceError>)> {
+/// A device request's outcome.
+type Opened = Result<(wgpu::Device, wgpu::Queue), wgpu::RequestDeviceError>;
+
+/// The adapter and a device opened on it with `limits`, as a caller would open its own.
+fn open(limits: wgpu::Limits) -> Option<(wgpu::Adapter, Opened)> {
     let instance = adapter::instance();
     let a = match adapter::choose(&instance, AdapterPreference::from_env().expect("D3F_ADAPTER")) {
         Ok(a) => a,
