@@ -9,7 +9,7 @@
 # run fits a 10-minute device call (build 200 s, tests 120 s, 5 benches × 50 s); a phase that
 # runs out is reported as such, not hidden. The machine needs cargo and a Vulkan loader with the
 # GPU driver (libvulkan1; VK_DRIVER_FILES where the ICD is not found).
-# The similarity query the issue asks to bench does not exist yet: the report says so.
+# The fusion bench includes the similarity query (similarity/cpu, similarity/gpu rows).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-out/device-check}"
@@ -63,7 +63,8 @@ phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; 
   echo '## Tests (hardware adapter required)'
 } >>"$report"
 phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
-  --test planning --test keypoints --test mesh --test send_sync --test known_answers
+  --test planning --test keypoints --test mesh --test send_sync --test known_answers --test shared_device \
+  --test device_faults
 grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
 
 echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
@@ -72,5 +73,5 @@ for bench in fusion tracking mesh keypoints planning; do
   awk '/^[a-z_0-9]+\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
     "$out/bench-$bench.log" >>"$report"
 done
-echo -e '\n- similarity query (issue 13 item 5): not built yet, nothing to bench' >>"$report"
+echo -e '\n(the fusion bench includes the similarity group: similarity/{cpu,gpu}/...)' >>"$report"
 cat "$report"
