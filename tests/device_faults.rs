@@ -72,3 +72,45 @@ fn device_objects_stay_flat_over_repeated_calls() {
     assert!(counts[5].0 > 0, "{counts:?}");
     assert_eq!(counts[5], counts[29], "live (buffers, bind groups) grew from call 5 to call 29: {counts:?}");
 }
+
+/// A memory budget (`GpuOptions::memory_budget`) turns an upload that would take the engine's
+/// device memory past it into `GpuError::OverBudget` from that call, the injected form of a
+/// failed allocation: the engine stays usable, a frame that fits uploads and queries as before.
+#[test]
+fn an_upload_over_the_memory_budget_is_a_typed_error_and_the_engine_goes_on() {
+    use d3fields::gpu::GpuOptions;
+    let Some(probe) = common::gpu_backend() else { return };
+    let mut rng = common::Rng::new(common::seed("memory_budget"));
+    let small_spec =
+        common::SceneSpec { views: 2, width: 64, height: 48, features: Some((16, 12, 16)), masks: false, color: false };
+    let big_spec = common::SceneSpec {
+        views: 4,
+        width: 256,
+        height: 192,
+        features: Some((64, 48, 256)),
+        masks: true,
+        color: true,
+    };
+    let (small, big) = (common::random_frame(&mut rng, small_spec), common::random_frame(&mut rng, big_spec));
+    let points = common::random_points(&mut rng, &small, 200);
+    let engine = Engine::with_backend(Box::new(probe));
+    let f = Field::fuse(&engine, &small, FieldParams::default()).unwrap();
+    let want = f.query(&points, Outputs::ALL.available_in(f.info().unwrap())).unwrap();
+    drop(f);
+    let mut gpu = common::gpu_backend().unwrap();
+    // 4 MiB: the small frame and its query's scratch fit, the big frame (12 MiB of maps) does not.
+    gpu.set_options(GpuOptions { memory_budget: Some(4 << 20), ..GpuOptions::default() });
+    let engine = Engine::with_backend(Box::new(gpu));
+    let mut field = Field::fuse(&engine, &small, FieldParams::default()).unwrap();
+    match field.upload(&big) {
+        Err(FieldError::Gpu(GpuError::OverBudget { bytes, budget, .. })) => {
+            assert!(bytes > budget / 2, "{bytes} of {budget}")
+        }
+        other => panic!("the big frame should be over budget: {other:?}"),
+    }
+    engine.health().unwrap();
+    field.upload(&small).unwrap();
+    let got = field.query(&points, Outputs::ALL.available_in(field.info().unwrap())).unwrap();
+    assert_eq!(got.dist, want.dist);
+    assert_eq!(got.features, want.features);
+}

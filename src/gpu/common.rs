@@ -216,6 +216,13 @@ pub(crate) struct Scratch {
 }
 
 impl Scratch {
+    /// Bytes the pool holds.
+    pub(crate) fn bytes(&self) -> u64 {
+        self.buffers.iter().map(|(_, b)| b.size()).sum()
+    }
+}
+
+impl Scratch {
     /// A buffer labelled `label` of at least `size` bytes with `usage`, reused when one is
     /// already there.
     pub(crate) fn get(

@@ -52,6 +52,11 @@ pub struct GpuOptions {
     /// element a kernel fails to write shows up in the results (a debugging aid: it costs a
     /// write of every output).
     pub sentinel_prefill: bool,
+    /// A budget for the engine's device memory (its frames' buffers and its scratch pool): an
+    /// upload that would take it past the budget is undone and returns `GpuError::OverBudget`,
+    /// leaving the engine usable. For a GPU shared with a renderer or a policy network; `None`:
+    /// no budget.
+    pub memory_budget: Option<u64>,
 }
 
 /// The GPU backend.
@@ -161,6 +166,14 @@ impl Backend for GpuBackend {
         self.frames.remove(&key);
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
         let uploaded = self.fuse.upload(&self.ctx, &self.project, frame, upload, store_f16)?;
+        if let Some(budget) = self.options.memory_budget {
+            // The engine's own buffers: its frames and its scratch pool.
+            let live = self.frames.values().map(|f| f.bytes()).sum::<u64>() + self.scratch.bytes();
+            let bytes = uploaded.bytes();
+            if live + bytes > budget {
+                return Err(GpuError::OverBudget { bytes, live, budget }.into());
+            }
+        }
         self.frames.insert(key, uploaded);
         Ok(())
     }

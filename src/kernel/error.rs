@@ -134,6 +134,17 @@ pub enum GpuError {
         /// The binding limit.
         limit: u64,
     },
+    /// An upload would take the engine's device memory past its budget
+    /// (`GpuOptions::memory_budget`): the upload is undone.
+    #[error("the frame needs {bytes} bytes of device memory; with the engine's {live} bytes of other frames and scratch buffers that is over its budget of {budget} bytes (GpuOptions::memory_budget)")]
+    OverBudget {
+        /// The frame's bytes.
+        bytes: u64,
+        /// The engine's other frames and scratch buffers.
+        live: u64,
+        /// The budget.
+        budget: u64,
+    },
     /// A buffer other than one view's map does not fit one storage binding.
     #[error("the {what} need {bytes} bytes, more than the adapter's largest storage binding ({limit} bytes)")]
     BufferTooLarge {
