@@ -62,9 +62,38 @@ pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), SceneErr
     write_atomic(path, text.as_bytes())
 }
 
-/// Creates a folder (and its parents) for outputs.
+/// Creates a folder (and its parents) for outputs, and removes the temporary files a killed
+/// writer left there ([`remove_stale_partials`]).
 pub fn create_dir(dir: &Path) -> Result<(), SceneError> {
-    std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))
+    std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))?;
+    remove_stale_partials(dir);
+    Ok(())
+}
+
+/// Removes the `.NAME.partial-PID` files in `dir` whose writer is gone: a process killed
+/// outright (SIGKILL, a power cut) cannot remove its temporary files, so the next run that
+/// writes to the folder does. A file whose PID is alive (another writer, or a reused PID) is
+/// left alone; where the OS has no `/proc` nothing is removed. Returns the files removed.
+pub fn remove_stale_partials(dir: &Path) -> Vec<std::path::PathBuf> {
+    let proc_root = Path::new("/proc");
+    if !proc_root.join("self").exists() {
+        return Vec::new();
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut removed = Vec::new();
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let Some((_, pid)) = name.strip_prefix('.').and_then(|n| n.rsplit_once(".partial-")) else { continue };
+        let Ok(pid) = pid.parse::<u32>() else { continue };
+        if pid != std::process::id() && !proc_root.join(pid.to_string()).exists() {
+            let path = entry.path();
+            if std::fs::remove_file(&path).is_ok() {
+                removed.push(path);
+            }
+        }
+    }
+    removed
 }
 
 /// Writes the outputs present in `out` to `dir` as `dist.npy`, `valid.npy`, `features.npy`,
@@ -164,6 +193,23 @@ pub fn heat_color(s: f32) -> [u8; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stale_partial_files_of_dead_writers_are_removed() {
+        let dir = std::env::temp_dir().join(format!("d3f-stale-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // A PID above the kernel's pid_max (2²²) is never alive.
+        let dead = dir.join(".dist.npy.partial-4999999");
+        let mine = dir.join(format!(".color.npy.partial-{}", std::process::id()));
+        let other = dir.join(".notes.txt");
+        for f in [&dead, &mine, &other] {
+            std::fs::write(f, b"x").unwrap();
+        }
+        create_dir(&dir).unwrap();
+        assert!(!dead.exists(), "a dead writer's partial file stays");
+        assert!(mine.exists() && other.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn an_atomic_write_leaves_no_partial_file() {
