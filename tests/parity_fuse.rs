@@ -263,12 +263,12 @@ fn unseen_and_behind_points_are_far_and_empty_on_both_backends() {
     }
 }
 
-/// Similarity cosines, GPU against CPU and against a feature query followed by the cosine: the
-/// fused descriptor differs by the attribute tolerances above and its norm and dot products are
-/// summed in another order (a workgroup tree on the GPU), so a cosine in [−1, 1] agrees to a
-/// few 1e-4 (float32 maps) and to the float16 rounding (float16 maps).
+/// Similarity cosines, GPU against CPU (float32 maps) or against the GPU's own feature query
+/// and the cosine (float16 maps: both read the same rounded maps): the fused descriptor differs
+/// by the attribute tolerances above and its norm and dot products are summed in another order
+/// (a workgroup tree on the GPU), so a cosine in [−1, 1] agrees to a few 1e-4.
 const SIM_F32_ABS: f32 = 5e-4;
-const SIM_F16_ABS: f32 = 3e-3;
+const SIM_F16_ABS: f32 = 5e-4;
 /// The CPU similarity against the CPU feature query and the cosine: the same row, dot products
 /// summed in another order.
 const SIM_CPU_ABS: f32 = 1e-5;
@@ -329,8 +329,23 @@ fn similarity_matches_on_gpu_and_cpu_and_the_feature_query() {
                 .map(|&p| near_discontinuity(p, &cpu_frame.views, &params, PIXEL_MARGIN, METRIC_MARGIN))
                 .collect()
         };
+        // With float16 maps the GPU's descriptors are the rounded maps' (the CPU keeps float32),
+        // and a cosine's error from that rounding grows as taps cancel; the reference is then
+        // the cosine of the GPU's own feature query, which reads the same rounded maps.
+        let reference = |f: &Field| -> Vec<f32> {
+            if !f16 {
+                return want.clone();
+            }
+            let feats = f.query(&points, Outputs::FEATURES).unwrap().features.unwrap();
+            let mut r = vec![0.0; points.len() * k];
+            for (row, o) in feats.chunks_exact(c).zip(r.chunks_exact_mut(k)) {
+                refs_checked.cosines(row, o);
+            }
+            r
+        };
         for (name, f) in [("gpu", &gf), ("gpu, maps over several bindings", &capf)] {
             let got = f.similarity(&points, &refs).unwrap();
+            let want = reference(f);
             for (i, (g, w)) in got.chunks_exact(k).zip(want.chunks_exact(k)).enumerate() {
                 if ambiguous[i] {
                     continue;

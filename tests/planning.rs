@@ -591,11 +591,24 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         let problem = RolloutProblem { cost, model, horizon: t, net: Some(&net) };
         let actions = random_actions(&mut rng, push, pivot, m * t);
         let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
+        // Samples leaving a keypoint near the reference camera's plane are ill-conditioned on
+        // both sides (as in `rollout_costs_match_on_gpu_and_cpu`): compared at NEAR_REL.
+        let near: Vec<bool> = actions
+            .chunks_exact(t * 4)
+            .map(|seq| {
+                let pose = d3fields::kernel::rollout::roll_out(&problem, 0.0, seq);
+                task.points.iter().any(|&p| {
+                    let z = task.camera.to_camera(pose.apply(pivot, p)).z;
+                    z.abs() < NEAR_PLANE
+                })
+            })
+            .collect();
         for (layout, f) in [("workgroup", &gpu), ("thread", &per_thread)] {
             let (got, _) = f.engine().rollout(&problem, &actions).unwrap();
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                let rel = if near[i] { NEAR_REL } else { LEARNED_REL };
                 assert!(
-                    (g - w).abs() <= LEARNED_ABS + LEARNED_REL * w.abs(),
+                    (g - w).abs() <= LEARNED_ABS + rel * w.abs(),
                     "{layout} M={m} T={t} K={k} sample {i}: {g} vs {w}"
                 );
             }
