@@ -45,7 +45,10 @@ class Field:
     """A frame uploaded to an engine."""
 
     def query(
-        self, points: npt.NDArray[np.float32], outputs: Optional[List[str]] = None
+        self,
+        points: npt.NDArray[np.float32],
+        outputs: Optional[List[str]] = None,
+        out: Optional[Dict[str, np.ndarray]] = None,
     ) -> Dict[str, np.ndarray]:
         """(N, 3) float32 points -> {"dist" (N,), "valid" (N,), "features" (N, C), "instance" (N, M), "color" (N, 3)}."""
     @property

@@ -35,6 +35,10 @@ fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     a: &'a numpy::PyReadonlyArray<'_, T, D>,
     name: &str,
 ) -> PyResult<&'a [T]> {
+    // numpy's `as_slice` accepts Fortran order too, whose flat order is not row-major.
+    if !a.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!("{name} must be C-contiguous (use numpy.ascontiguousarray)")));
+    }
     a.as_slice()
         .map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous (use numpy.ascontiguousarray)")))
 }
@@ -222,14 +226,23 @@ fn points_of(points: &Bound<'_, PyAny>) -> PyResult<Vec<Vec3>> {
 impl Field {
     /// Fuses the field at (N, 3) float32 points. `outputs` is a list among "dist", "valid",
     /// "features", "instance", "color" (default: all the frame has). Returns a dict of arrays.
-    #[pyo3(signature = (points, outputs = None))]
+    ///
+    /// With `out` (a dict of preallocated, C-contiguous arrays: "dist" (N,) float32, "valid"
+    /// (N,) bool, "features" (N, C), "instance" (N, M), "color" (N, 3) float32), the outputs it
+    /// names are written into those arrays and `out` is returned: nothing is allocated, so a
+    /// caller that queries every frame pays for fresh memory once.
+    #[pyo3(signature = (points, outputs = None, out = None))]
     fn query<'py>(
         &self,
         py: Python<'py>,
         points: &Bound<'py, PyAny>,
         outputs: Option<Vec<String>>,
+        out: Option<Bound<'py, PyDict>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let pts = points_of(points)?;
+        if let Some(out) = out {
+            return self.query_into_arrays(py, &pts, outputs, out);
+        }
         let names = outputs_list(outputs)?;
         let (out, wall) = self.with(py, |f| {
             let want = outputs_of(names.as_deref(), f.info().ok_or("no frame")?);
@@ -352,6 +365,84 @@ impl Field {
         } else {
             to_numpy(py, s, &[pts.len(), k])
         }
+    }
+}
+
+impl Field {
+    /// `query(..., out=)`: the named outputs written into the caller's arrays.
+    fn query_into_arrays<'py>(
+        &self,
+        py: Python<'py>,
+        pts: &[Vec3],
+        outputs: Option<Vec<String>>,
+        out: Bound<'py, PyDict>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mut names: Vec<String> = out.keys().iter().map(|k| k.extract::<String>()).collect::<PyResult<_>>()?;
+        if let Some(bad) = names.iter().find(|n| !OUTPUT_NAMES.contains(&n.as_str())) {
+            return Err(PyValueError::new_err(format!(
+                "unknown output '{bad}' in out, expected one of {OUTPUT_NAMES:?}"
+            )));
+        }
+        if let Some(wanted) = outputs_list(outputs)? {
+            if let Some(missing) = wanted.iter().find(|w| !names.contains(w)) {
+                return Err(PyValueError::new_err(format!("output '{missing}' is asked for but has no array in out")));
+            }
+            names.retain(|n| wanted.contains(n));
+        }
+        let get = |name: &str| out.get_item(name).ok().flatten();
+        let float = |name: &str| -> PyResult<Option<numpy::PyReadwriteArrayDyn<'py, f32>>> {
+            if !names.iter().any(|n| n == name) {
+                return Ok(None);
+            }
+            let a = get(name).ok_or_else(|| PyValueError::new_err(format!("out['{name}'] is missing")))?;
+            let a: numpy::PyReadwriteArrayDyn<'py, f32> = a
+                .extract()
+                .map_err(|_| PyTypeError::new_err(format!("out['{name}'] must be a writeable float32 array")))?;
+            if a.shape().first() != Some(&pts.len()) {
+                return Err(PyValueError::new_err(format!(
+                    "out['{name}'] has shape {:?}, its first dimension must be {}",
+                    a.shape(),
+                    pts.len()
+                )));
+            }
+            Ok(Some(a))
+        };
+        let mut dist = float("dist")?;
+        let mut features = float("features")?;
+        let mut instance = float("instance")?;
+        let mut color = float("color")?;
+        let mut valid: Option<numpy::PyReadwriteArrayDyn<'py, bool>> = match names.iter().any(|n| n == "valid") {
+            true => {
+                let a = get("valid").ok_or_else(|| PyValueError::new_err("out['valid'] is missing"))?;
+                Some(a.extract().map_err(|_| PyTypeError::new_err("out['valid'] must be a writeable bool array"))?)
+            }
+            false => None,
+        };
+        let slices = d3fields::kernel::OutputSlices {
+            dist: slice_mut(&mut dist, "dist")?,
+            valid: slice_mut(&mut valid, "valid")?,
+            features: slice_mut(&mut features, "features")?,
+            instance: slice_mut(&mut instance, "instance")?,
+            color: slice_mut(&mut color, "color")?,
+        };
+        let wall = std::time::Instant::now();
+        let timings = self.with(py, move |f| f.query_slices(pts, slices).map_err(|e| e.to_string()))?;
+        *self.last.lock().map_err(runtime_error)? = (timings, wall.elapsed());
+        Ok(out)
+    }
+}
+
+/// The writeable, C-contiguous slice of an `out=` array.
+fn slice_mut<'a, T: numpy::Element>(
+    a: &'a mut Option<numpy::PyReadwriteArrayDyn<'_, T>>,
+    name: &str,
+) -> PyResult<Option<&'a mut [T]>> {
+    let err = || PyValueError::new_err(format!("out['{name}'] must be C-contiguous"));
+    match a {
+        // numpy's `as_slice_mut` accepts Fortran order too, whose flat order is not row-major.
+        Some(a) if !a.is_c_contiguous() => Err(err()),
+        Some(a) => a.as_slice_mut().map(Some).map_err(|_| err()),
+        None => Ok(None),
     }
 }
 

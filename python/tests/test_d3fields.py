@@ -209,3 +209,40 @@ def test_similarity_to_several_references_without_descriptors(scene, points):
         field.similarity(np.ones((2, 5), np.float32), points)
     with pytest.raises(ValueError, match="at most 32"):
         field.similarity(np.ones((33, feats.shape[1]), np.float32), points)
+
+
+def test_query_into_preallocated_arrays(scene, points):
+    """`query(points, out=...)` writes the outputs it names into the caller's arrays and returns
+    them: equal to a plain query, nothing allocated, errors for wrong arrays."""
+    field = d3fields.Engine("cpu").fuse(scene.frame(1))
+    want = field.query(points)
+    n, c = len(points), want["features"].shape[1]
+    out = {"dist": np.empty(n, np.float32), "valid": np.empty(n, bool), "features": np.empty((n, c), np.float32)}
+    got = field.query(points, out=out)
+    assert got is out
+    for k in out:
+        np.testing.assert_array_equal(out[k], want[k], err_msg=k)
+    addresses = [a.__array_interface__["data"][0] for a in out.values()]
+    field.query(points[::-1].copy(), out=out)  # reused in place
+    assert [a.__array_interface__["data"][0] for a in out.values()] == addresses
+    np.testing.assert_array_equal(out["dist"], want["dist"][::-1])
+    with pytest.raises(ValueError, match="first dimension"):
+        field.query(points, out={"dist": np.empty(n + 1, np.float32)})
+    with pytest.raises(TypeError, match="float32"):
+        field.query(points, out={"dist": np.empty(n, np.float64)})
+    with pytest.raises(ValueError, match="has .* values|needs"):
+        field.query(points, out={"features": np.empty((n, c + 1), np.float32)})
+    with pytest.raises(ValueError, match="C-contiguous"):
+        field.query(points, out={"features": np.empty((c, n), np.float32).T})
+    with pytest.raises(ValueError, match="unknown output"):
+        field.query(points, out={"normals": np.empty(n, np.float32)})
+
+
+
+def test_fortran_ordered_inputs_are_refused_not_misread(scene, points):
+    """numpy's contiguous-slice view accepts Fortran order, whose flat order is column-major:
+    such points would be read as the wrong coordinates, so they are refused."""
+    field = d3fields.Engine("cpu").fuse(scene.frame(1))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        field.query(np.asfortranarray(points))
+    np.testing.assert_array_equal(field.query(np.ascontiguousarray(points))["dist"], field.query(points)["dist"])

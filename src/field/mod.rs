@@ -225,6 +225,34 @@ impl Field {
         }
     }
 
+    /// Fuses the field at `points` into the caller's slices (`None` for an output not wanted):
+    /// each given slice must be `points × channels` long. For callers that own their output
+    /// memory (Python's `out=`, a ring of buffers reused every frame): nothing is allocated.
+    pub fn query_slices(&self, points: &[Vec3], out: OutputSlices<'_>) -> Result<QueryTimings, FieldError> {
+        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
+            return Err(FieldError::BadPoint { index, point: points[index] });
+        }
+        let want = Outputs {
+            dist: out.dist.is_some(),
+            valid: out.valid.is_some(),
+            features: out.features.is_some(),
+            instance: out.instance.is_some(),
+            color: out.color.is_some(),
+        };
+        let info = self.checked(want, 0)?;
+        let n = points.len();
+        let check = |name: &'static str, got: Option<usize>, per: usize| match got {
+            Some(len) if len != n * per => Err(FieldError::OutputSize { name, len, expected: n * per }),
+            _ => Ok(()),
+        };
+        check("dist", out.dist.as_ref().map(|s| s.len()), 1)?;
+        check("valid", out.valid.as_ref().map(|s| s.len()), 1)?;
+        check("features", out.features.as_ref().map(|s| s.len()), info.feature_channels.unwrap_or(0))?;
+        check("instance", out.instance.as_ref().map(|s| s.len()), info.instance_channels.unwrap_or(0))?;
+        check("color", out.color.as_ref().map(|s| s.len()), 3)?;
+        self.engine.backend()?.query(self.key, points, &self.params, out)
+    }
+
     /// Runs one frame's keypoint tracking optimisation (SPEC §4) against the uploaded frame:
     /// all iterations for all instances, on the backend.
     pub fn track(&self, problem: &TrackProblem<'_>) -> Result<TrackSolution, FieldError> {

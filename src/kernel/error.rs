@@ -31,6 +31,16 @@ pub enum FieldError {
     /// A bad projection.
     #[error("bad projection: {0}")]
     BadProjection(String),
+    /// A caller's output slice of the wrong length.
+    #[error("output '{name}' has {len} values, the query needs {expected}")]
+    OutputSize {
+        /// The output.
+        name: &'static str,
+        /// Its length.
+        len: usize,
+        /// The length needed.
+        expected: usize,
+    },
     /// Similarity references that are not `K × C` finite numbers with `1 ≤ K ≤ MAX_REFERENCES`.
     #[error("similarity references: {0}")]
     BadReferences(String),
