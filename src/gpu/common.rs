@@ -132,6 +132,16 @@ impl GpuContext {
             .map_err(|e| GpuError::Operation { during, message: e.to_string() })
     }
 
+    /// Waits for one submission (not the ones after it), turning a poll failure into a typed
+    /// error.
+    pub(crate) fn wait_for(&self, index: wgpu::SubmissionIndex, during: &'static str) -> Result<(), GpuError> {
+        self.check_lost()?;
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None })
+            .map(|_| ())
+            .map_err(|e| GpuError::Operation { during, message: e.to_string() })
+    }
+
     /// Maps `buffers` (each with its byte length) for reading after the submitted work, waits
     /// once, and checks every mapping succeeded.
     pub(crate) fn map_read(&self, buffers: &[(&wgpu::Buffer, u64)], during: &'static str) -> Result<(), GpuError> {

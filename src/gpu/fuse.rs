@@ -42,12 +42,27 @@ impl SetKind {
             (SetKind::Features, "out") => "features out",
             (SetKind::Instance, "out") => "instance out",
             (SetKind::Color, "out") => "color out",
+            (SetKind::Features, "staging b") => "features staging b",
+            (SetKind::Instance, "staging b") => "instance staging b",
+            (SetKind::Color, "staging b") => "color staging b",
             (SetKind::Features, _) => "features staging",
             (SetKind::Instance, _) => "instance staging",
             (SetKind::Color, _) => "color staging",
         }
     }
 }
+
+/// A submitted chunk whose results are still on the device: its staging buffers (mapping
+/// requested), the submission to wait for, and when it started.
+struct Pending {
+    reads: Vec<(Read, wgpu::Buffer, u64)>,
+    mapped: std::sync::mpsc::Receiver<Result<(), wgpu::BufferAsyncError>>,
+    index: wgpu::SubmissionIndex,
+    start: Instant,
+}
+
+/// Bytes per parallel copy task when results are copied into the caller's slices.
+const COPY_BLOCK: usize = 1 << 18;
 
 /// Views `[begin, end)` whose maps share one buffer (one storage binding).
 #[derive(Debug)]
@@ -410,20 +425,37 @@ impl FuseKernel {
         let wg = self.geometry.width;
         let chunk =
             chunk_points(ctx.max_binding(), &ctx.limits, frame.n_views, max_pairs, wg, options.max_chunk_points);
-        let mut start = 0;
+        // Chunks pipeline: chunk k + 1 is submitted before chunk k's results are copied out,
+        // so the device computes one while the host maps and copies the other (two sets of
+        // staging buffers alternate; memory stays bounded at two chunks' outputs).
+        let mut in_flight: Option<(Pending, OutputSlices<'_>)> = None;
+        let (mut start, mut k) = (0, 0);
         while start < points.len() {
             let m = chunk.min(points.len() - start);
             let slices = out.split_rows(m, &frame.info);
-            timings += ctx.scoped("fusing points", || {
-                self.run_chunk(ctx, frame, scratch, &points[start..start + m], params, &wanted, slices, options)
+            let want = (slices.dist.is_some(), slices.valid.is_some());
+            let pts = &points[start..start + m];
+            let pending = ctx.scoped("fusing points", || {
+                self.submit_chunk(ctx, frame, scratch, pts, params, &wanted, want, options, k % 2)
             })?;
+            if let Some((prev, prev_slices)) = in_flight.take() {
+                timings +=
+                    ctx.scoped("reading fused points", || Self::finish_chunk(ctx, prev, &wanted, prev_slices))?;
+            }
+            in_flight = Some((pending, slices));
             start += m;
+            k += 1;
+        }
+        if let Some((prev, prev_slices)) = in_flight {
+            timings += ctx.scoped("reading fused points", || Self::finish_chunk(ctx, prev, &wanted, prev_slices))?;
         }
         Ok(timings)
     }
 
+    /// Encodes and submits one chunk (geometry, taps, attributes, copies to the staging set
+    /// `parity`) and requests the staging buffers' mapping; `want` = (dist, valid) read back.
     #[expect(clippy::too_many_arguments, reason = "one chunk of `query`, with its state passed through")]
-    fn run_chunk(
+    fn submit_chunk(
         &self,
         ctx: &GpuContext,
         frame: &GpuFrame,
@@ -431,9 +463,10 @@ impl FuseKernel {
         points: &[Vec3],
         params: &FieldParams,
         wanted: &[&GpuAttrSet],
-        mut out: OutputSlices<'_>,
+        want: (bool, bool),
         options: QueryOptions,
-    ) -> Result<QueryTimings, GpuError> {
+        parity: usize,
+    ) -> Result<Pending, GpuError> {
         use wgpu::BufferUsages as U;
         let start = Instant::now();
         let m = points.len() as u64;
@@ -499,18 +532,43 @@ impl FuseKernel {
             encoder.copy_buffer_to_buffer(src, 0, &staging, 0, Some(bytes));
             reads.push((what, staging, bytes));
         };
-        if out.dist.is_some() {
-            copy(Read::Dist, "dist staging", &dist, m * 4);
+        let b = parity == 1;
+        if want.0 {
+            copy(Read::Dist, if b { "dist staging b" } else { "dist staging" }, &dist, m * 4);
         }
-        if out.valid.is_some() {
-            copy(Read::Valid, "valid staging", &valid, m * 4);
+        if want.1 {
+            copy(Read::Valid, if b { "valid staging b" } else { "valid staging" }, &valid, m * 4);
         }
         for (i, (set, out_buf)) in wanted.iter().zip(&outs).enumerate() {
-            copy(Read::Set(i), set.kind.label("staging"), out_buf, m * set.pairs as u64 * 8);
+            let label = set.kind.label(if b { "staging b" } else { "staging" });
+            copy(Read::Set(i), label, out_buf, m * set.pairs as u64 * 8);
         }
-        ctx.queue.submit([encoder.finish()]);
-        let mapped: Vec<(&wgpu::Buffer, u64)> = reads.iter().map(|(_, b, n)| (b, *n)).collect();
-        ctx.map_read(&mapped, "waiting for the fusion kernels")?;
+        let index = ctx.queue.submit([encoder.finish()]);
+        let (tx, mapped) = std::sync::mpsc::channel();
+        for (_, buffer, bytes) in &reads {
+            let tx = tx.clone();
+            buffer.map_async(wgpu::MapMode::Read, 0..*bytes, move |r| {
+                let _ = tx.send(r);
+            });
+        }
+        Ok(Pending { reads, mapped, index, start })
+    }
+
+    /// Waits for a submitted chunk and copies its results into `out` (in parallel blocks).
+    fn finish_chunk(
+        ctx: &GpuContext,
+        pending: Pending,
+        wanted: &[&GpuAttrSet],
+        mut out: OutputSlices<'_>,
+    ) -> Result<QueryTimings, GpuError> {
+        use rayon::prelude::*;
+        let Pending { reads, mapped, index, start } = pending;
+        ctx.wait_for(index, "waiting for the fusion kernels")?;
+        for _ in &reads {
+            let during = "waiting for the fusion kernels";
+            let r = mapped.recv().map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
+            r.map_err(|e| GpuError::Operation { during, message: e.to_string() })?;
+        }
         let fused = start.elapsed();
 
         let readback_start = Instant::now();
@@ -540,13 +598,18 @@ impl FuseKernel {
                     .expect("asked");
                     let values: &[f32] = bytemuck::cast_slice(&view);
                     let (c, stride) = (set.channels, set.pairs as usize * 2);
-                    if c == stride {
-                        dest.copy_from_slice(values);
-                    } else {
-                        dest.chunks_exact_mut(c)
-                            .zip(values.chunks_exact(stride))
-                            .for_each(|(d, s)| d.copy_from_slice(&s[..c]));
-                    }
+                    // Blocks of rows copied in parallel (the copy out of a mapped buffer is the
+                    // host's share of a large query).
+                    let rows = (COPY_BLOCK / (4 * c.max(1))).max(1);
+                    dest.par_chunks_mut(rows * c).zip(values.par_chunks(rows * stride)).for_each(|(d, s)| {
+                        if c == stride {
+                            d.copy_from_slice(&s[..d.len()]);
+                        } else {
+                            d.chunks_exact_mut(c)
+                                .zip(s.chunks_exact(stride))
+                                .for_each(|(d, s)| d.copy_from_slice(&s[..c]));
+                        }
+                    });
                 }
             }
             drop(view);
