@@ -428,6 +428,7 @@ impl FuseKernel {
         // Chunks pipeline: chunk k + 1 is submitted before chunk k's results are copied out,
         // so the device computes one while the host maps and copies the other (two sets of
         // staging buffers alternate; memory stays bounded at two chunks' outputs).
+        let wall = Instant::now();
         let mut in_flight: Option<(Pending, OutputSlices<'_>)> = None;
         let (mut start, mut k) = (0, 0);
         while start < points.len() {
@@ -449,6 +450,9 @@ impl FuseKernel {
         if let Some((prev, prev_slices)) = in_flight {
             timings += ctx.scoped("reading fused points", || Self::finish_chunk(ctx, prev, &wanted, prev_slices))?;
         }
+        // Chunks overlap, so the per-chunk compute times would count the overlap twice: the
+        // fusion time is the query's wall time less the host's copying.
+        timings.fuse = wall.elapsed().saturating_sub(timings.readback);
         Ok(timings)
     }
 
