@@ -114,3 +114,24 @@ fn an_upload_over_the_memory_budget_is_a_typed_error_and_the_engine_goes_on() {
     assert_eq!(got.dist, want.dist);
     assert_eq!(got.features, want.features);
 }
+
+/// Query timings separate the device's kernel time (GPU timestamp queries, where the device has
+/// them) from the wall-clock phases; the CPU backend has no kernel time.
+#[test]
+fn query_timings_report_kernel_time_where_the_device_has_timestamps() {
+    let mut rng = common::Rng::new(common::seed("kernel_timings"));
+    let spec =
+        common::SceneSpec { views: 3, width: 64, height: 48, features: Some((16, 12, 40)), masks: false, color: false };
+    let frame = common::random_frame(&mut rng, spec);
+    let points = common::random_points(&mut rng, &frame, 5000);
+    let cpu = Field::fuse(&Engine::cpu(), &frame, FieldParams::default()).unwrap();
+    assert_eq!(cpu.query(&points, Outputs::FEATURES).unwrap().timings.kernel, None);
+    let Some(gpu) = common::gpu_backend() else { return };
+    let has = gpu.timestamps();
+    let field = Field::fuse(&Engine::with_backend(Box::new(gpu)), &frame, FieldParams::default()).unwrap();
+    let t = field.query(&points, Outputs::FEATURES).unwrap().timings;
+    assert_eq!(t.kernel.is_some(), has, "{t:?}");
+    if let Some(k) = t.kernel {
+        assert!(k > std::time::Duration::ZERO && k < std::time::Duration::from_secs(60), "{t:?}");
+    }
+}

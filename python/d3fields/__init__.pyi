@@ -53,7 +53,8 @@ class Field:
         """(N, 3) float32 points -> {"dist" (N,), "valid" (N,), "features" (N, C), "instance" (N, M), "color" (N, 3)}."""
     @property
     def last_timings(self) -> Dict[str, float]:
-        """The engine's time for the last query: {"fuse_ms", "readback_ms", "rust_ms"}."""
+        """The engine's time for the last query: {"fuse_ms", "readback_ms", "kernel_ms" (GPU
+        timestamps, or None), "rust_ms"}."""
     def grid(
         self, lower: Vec3, upper: Vec3, step: float, outputs: Optional[List[str]] = None
     ) -> Dict[str, np.ndarray]:

@@ -263,6 +263,7 @@ impl Field {
         let d = PyDict::new(py);
         d.set_item("fuse_ms", t.fuse.as_secs_f64() * 1e3)?;
         d.set_item("readback_ms", t.readback.as_secs_f64() * 1e3)?;
+        d.set_item("kernel_ms", t.kernel.map(|k| k.as_secs_f64() * 1e3))?;
         d.set_item("rust_ms", wall.as_secs_f64() * 1e3)?;
         Ok(d)
     }

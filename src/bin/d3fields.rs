@@ -575,13 +575,24 @@ fn read_references(path: &Path) -> AnyResult<(Vec<f32>, usize)> {
 }
 
 fn print_timings(load_ms: f64, upload_ms: f64, out: &d3fields::FieldOutput) {
-    println!(
-        "{{\"load_ms\": {:.3}, \"upload_ms\": {:.3}, \"fuse_ms\": {:.3}, \"readback_ms\": {:.3}}}",
-        load_ms,
-        upload_ms,
-        out.timings.fuse.as_secs_f64() * 1e3,
-        out.timings.readback.as_secs_f64() * 1e3
-    );
+    println!("{}", timings_json(load_ms, upload_ms, &out.timings, None));
+}
+
+/// `--timings`' JSON line: wall-clock phases, the device's own kernel time where the adapter
+/// has timestamp queries (`kernel_ms`, else null) and the similarity query's time when one ran.
+fn timings_json(load_ms: f64, upload_ms: f64, t: &d3fields::field::QueryTimings, similarity_ms: Option<f64>) -> String {
+    let ms = |d: std::time::Duration| (d.as_secs_f64() * 1e6).round() / 1e3;
+    let mut v = serde_json::json!({
+        "load_ms": (load_ms * 1e3).round() / 1e3,
+        "upload_ms": (upload_ms * 1e3).round() / 1e3,
+        "fuse_ms": ms(t.fuse),
+        "readback_ms": ms(t.readback),
+        "kernel_ms": t.kernel.map(ms),
+    });
+    if let Some(s) = similarity_ms {
+        v["similarity_ms"] = serde_json::json!((s * 1e3).round() / 1e3);
+    }
+    v.to_string()
 }
 
 /// What `mesh` does for each frame.
@@ -750,14 +761,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 output::npy::write(&common.out.join("similarity.npy"), &[points.len(), *k], s)?;
             }
             if timings {
-                match &sim {
-                    Some((_, _, ms)) => println!(
-                        "{{\"load_ms\": {load_ms:.3}, \"upload_ms\": {up:.3}, \"fuse_ms\": {:.3}, \"readback_ms\": {:.3}, \"similarity_ms\": {ms:.3}}}",
-                        out.timings.fuse.as_secs_f64() * 1e3,
-                        out.timings.readback.as_secs_f64() * 1e3
-                    ),
-                    None => print_timings(load_ms, up, &out),
-                }
+                println!("{}", timings_json(load_ms, up, &out.timings, sim.as_ref().map(|s| s.2)));
             }
             Ok(())
         }

@@ -409,7 +409,7 @@ impl Backend for CpuBackend {
     ) -> Result<QueryTimings, FieldError> {
         let start = Instant::now();
         self.get(key)?.query(points, params, out);
-        Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
+        Ok(QueryTimings { fuse: start.elapsed(), ..Default::default() })
     }
 
     fn similarity(
@@ -422,7 +422,7 @@ impl Backend for CpuBackend {
     ) -> Result<QueryTimings, FieldError> {
         let start = Instant::now();
         self.get(key)?.similarity(points, params, references, out)?;
-        Ok(QueryTimings { fuse: start.elapsed(), readback: Default::default() })
+        Ok(QueryTimings { fuse: start.elapsed(), ..Default::default() })
     }
 
     fn track(

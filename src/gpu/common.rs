@@ -31,6 +31,8 @@ pub(crate) struct GpuContext {
     pub(crate) binding_cap: Option<u64>,
     /// Why the device was lost, once it was (set by the device-lost callback).
     lost: std::sync::Arc<std::sync::Mutex<Option<String>>>,
+    /// Nanoseconds per timestamp tick, when the device has `TIMESTAMP_QUERY`.
+    pub(crate) timestamp_period: Option<f32>,
 }
 
 impl GpuContext {
@@ -41,9 +43,11 @@ impl GpuContext {
         let info = adapter.get_info();
         let limits = adapter.limits();
         let f16_maps = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);
+        // Timestamp queries where the adapter has them (kernel times in `QueryTimings`).
+        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("d3fields"),
-            required_features: wgpu::Features::empty(),
+            required_features: features,
             required_limits: limits.clone(),
             ..Default::default()
         }))
@@ -63,7 +67,9 @@ impl GpuContext {
                 l.get_or_insert(e.to_string());
             }
         }));
-        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost })
+        let timestamp_period =
+            device.features().contains(wgpu::Features::TIMESTAMP_QUERY).then(|| queue.get_timestamp_period());
+        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost, timestamp_period })
     }
 
     /// A caller's device and queue (`GpuBackend::from_device`): checked against
@@ -93,7 +99,9 @@ impl GpuContext {
         }
         let f16_maps = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);
         let lost = std::sync::Arc::new(std::sync::Mutex::new(None));
-        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost })
+        let timestamp_period =
+            device.features().contains(wgpu::Features::TIMESTAMP_QUERY).then(|| queue.get_timestamp_period());
+        Ok(Self { device, queue, info, limits, f16_maps, binding_cap: None, lost, timestamp_period })
     }
 
     /// An error when the device was lost: the waits and error scopes every operation goes

@@ -34,6 +34,8 @@ enum Read {
     Dist,
     Valid,
     Set(usize),
+    /// The chunk's two kernel timestamps.
+    Timestamps,
 }
 
 impl SetKind {
@@ -194,6 +196,9 @@ pub(crate) struct FuseKernel {
     similarity_f32: Pipeline,
     similarity_f16: Pipeline,
     geometry_params: wgpu::Buffer,
+    /// Four timestamp slots (start and end of a chunk's kernels, two chunks in flight), when
+    /// the device has timestamp queries.
+    timestamps: Option<wgpu::QuerySet>,
 }
 
 /// Pair-packs one map: float32 pairs (8 bytes) or float16 pairs in a u32 (4 bytes), the last
@@ -232,6 +237,13 @@ impl FuseKernel {
             similarity_f32,
             similarity_f16,
             geometry_params: uniform(ctx, "geometry params", std::mem::size_of::<GeometryParams>()),
+            timestamps: ctx.timestamp_period.map(|_| {
+                ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("fusion timestamps"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: 4,
+                })
+            }),
         })
     }
 
@@ -485,7 +497,9 @@ impl FuseKernel {
                 ctx.queue.write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
             }
         };
-        let Geometry { mut encoder, taps, dist, valid } = self.encode_geometry(ctx, frame, scratch, points, params);
+        let slot = 2 * parity as u32;
+        let Geometry { mut encoder, taps, dist, valid } =
+            self.encode_geometry(ctx, frame, scratch, points, params, Some(slot));
         sentinel(&dist, m * 4);
         sentinel(&valid, m * 4);
         let outs: Vec<wgpu::Buffer> = wanted
@@ -529,6 +543,26 @@ impl FuseKernel {
                 pass.dispatch_workgroups(x as u32, y as u32, 1);
             }
         }
+        let b = parity == 1;
+        let resolved = match &self.timestamps {
+            Some(query_set) => {
+                // An empty pass after the last kernel writes the end timestamp; both are
+                // resolved and read back with the results.
+                drop(encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("end of fusion"),
+                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                        query_set,
+                        beginning_of_pass_write_index: None,
+                        end_of_pass_write_index: Some(slot + 1),
+                    }),
+                }));
+                let resolve =
+                    scratch.get(ctx, if b { "timestamps b" } else { "timestamps" }, 16, U::QUERY_RESOLVE | U::COPY_SRC);
+                encoder.resolve_query_set(query_set, slot..slot + 2, &resolve, 0);
+                Some(resolve)
+            }
+            None => None,
+        };
         // What to read back: (which output, staging buffer, bytes).
         let mut reads: Vec<(Read, wgpu::Buffer, u64)> = Vec::new();
         let mut copy = |what: Read, label: &'static str, src: &wgpu::Buffer, bytes: u64| {
@@ -536,7 +570,9 @@ impl FuseKernel {
             encoder.copy_buffer_to_buffer(src, 0, &staging, 0, Some(bytes));
             reads.push((what, staging, bytes));
         };
-        let b = parity == 1;
+        if let Some(resolve) = &resolved {
+            copy(Read::Timestamps, if b { "timestamps staging b" } else { "timestamps staging" }, resolve, 16);
+        }
         if want.0 {
             copy(Read::Dist, if b { "dist staging b" } else { "dist staging" }, &dist, m * 4);
         }
@@ -576,11 +612,18 @@ impl FuseKernel {
         let fused = start.elapsed();
 
         let readback_start = Instant::now();
+        let mut kernel = None;
         for (what, staging, bytes) in &reads {
             let view = staging
                 .get_mapped_range(0..*bytes)
                 .map_err(|e| GpuError::Operation { during: "reading results", message: e.to_string() })?;
             match *what {
+                Read::Timestamps => {
+                    let ticks: &[u64] = bytemuck::cast_slice(&view[..16]);
+                    let period = ctx.timestamp_period.unwrap_or(0.0) as f64;
+                    let ns = ticks[1].saturating_sub(ticks[0]) as f64 * period;
+                    kernel = Some(std::time::Duration::from_nanos(ns as u64));
+                }
                 Read::Dist => out.dist.as_deref_mut().expect("asked").copy_from_slice(bytemuck::cast_slice(&view)),
                 Read::Valid => {
                     let flags: &[u32] = bytemuck::cast_slice(&view);
@@ -619,7 +662,7 @@ impl FuseKernel {
             drop(view);
             staging.unmap();
         }
-        Ok(QueryTimings { fuse: fused, readback: readback_start.elapsed() })
+        Ok(QueryTimings { fuse: fused, readback: readback_start.elapsed(), kernel })
     }
 }
 
@@ -641,6 +684,7 @@ impl FuseKernel {
         scratch: &mut Scratch,
         points: &[Vec3],
         params: &FieldParams,
+        begin: Option<u32>,
     ) -> Geometry {
         use wgpu::BufferUsages as U;
         let m = points.len() as u64;
@@ -679,7 +723,17 @@ impl FuseKernel {
         });
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         {
-            let mut pass = encoder.begin_compute_pass(&Default::default());
+            // The first kernel of a chunk writes the start timestamp (slot `begin`).
+            let timestamp_writes = match (&self.timestamps, begin) {
+                (Some(query_set), Some(i)) => Some(wgpu::ComputePassTimestampWrites {
+                    query_set,
+                    beginning_of_pass_write_index: Some(i),
+                    end_of_pass_write_index: None,
+                }),
+                _ => None,
+            };
+            let mut pass =
+                encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("geometry"), timestamp_writes });
             pass.set_pipeline(&self.geometry);
             pass.set_bind_group(0, &geometry_bind, &[]);
             pass.dispatch_workgroups(m.div_ceil(self.geometry.width as u64) as u32, 1, 1);
@@ -790,7 +844,7 @@ impl FuseKernel {
             timings += ctx.scoped("similarity", || {
                 let start = Instant::now();
                 let m = pts.len() as u64;
-                let Geometry { mut encoder, taps, .. } = self.encode_geometry(ctx, frame, scratch, pts, params);
+                let Geometry { mut encoder, taps, .. } = self.encode_geometry(ctx, frame, scratch, pts, params, None);
                 let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
                 self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
                 let row_groups = m.clamp(1, max_dim);
@@ -840,7 +894,7 @@ impl FuseKernel {
                 out.copy_from_slice(bytemuck::cast_slice(&view));
                 drop(view);
                 staging.unmap();
-                Ok(QueryTimings { fuse: fused, readback: t.elapsed() })
+                Ok(QueryTimings { fuse: fused, readback: t.elapsed(), kernel: None })
             })?;
         }
         Ok(timings)

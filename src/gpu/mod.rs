@@ -128,6 +128,11 @@ impl GpuBackend {
         &self.ctx.limits
     }
 
+    /// Whether the device has timestamp queries (then `QueryTimings::kernel` is measured).
+    pub fn timestamps(&self) -> bool {
+        self.ctx.timestamp_period.is_some()
+    }
+
     /// Whether descriptor maps can be stored as float16 (`unpack2x16float`).
     pub fn f16_maps(&self) -> bool {
         self.ctx.f16_maps

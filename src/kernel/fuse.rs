@@ -227,12 +227,20 @@ pub struct QueryTimings {
     pub fuse: Duration,
     /// Copying results into host memory.
     pub readback: Duration,
+    /// The device's own time for the kernels (GPU timestamp queries, from the first kernel's
+    /// start to the last one's end per chunk), where the device has them; `None` otherwise
+    /// (the CPU backend, or a device without `TIMESTAMP_QUERY`).
+    pub kernel: Option<Duration>,
 }
 
 impl std::ops::AddAssign for QueryTimings {
     fn add_assign(&mut self, o: Self) {
         self.fuse += o.fuse;
         self.readback += o.readback;
+        self.kernel = match (self.kernel, o.kernel) {
+            (Some(a), Some(b)) => Some(a + b),
+            (a, b) => a.or(b),
+        };
     }
 }
 
