@@ -9,17 +9,7 @@ import numpy as np
 import pytest
 
 import d3fields
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-SCENE = str(ROOT / "data" / "tabletop")
-
-
-def cli():
-    exe = os.environ.get("D3F_CLI") or str(ROOT / "target" / "debug" / "d3fields")
-    if not os.path.exists(exe):
-        subprocess.run(["cargo", "build", "--quiet"], cwd=ROOT, check=True)
-    return exe
-
+from helpers import ROOT, SCENE, cli  # noqa: F401
 
 def read_npy(path):
     return np.load(path)

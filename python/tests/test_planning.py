@@ -12,18 +12,10 @@ import numpy as np
 import pytest
 
 import d3fields
+from helpers import ROOT, SCENE, cli  # noqa: F401
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-SCENE = str(ROOT / "data" / "tabletop")
 # The command line writes keypoints and transforms rounded to 1e-6 (plan.json, keypoints.json).
 JSON_ROUNDING = 1.5e-6
-
-
-def cli():
-    exe = os.environ.get("D3F_CLI") or str(ROOT / "target" / "debug" / "d3fields")
-    if not os.path.exists(exe):
-        subprocess.run(["cargo", "build", "--quiet"], cwd=ROOT, check=True)
-    return exe
 
 
 def read_png(path):

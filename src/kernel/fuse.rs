@@ -369,17 +369,7 @@ impl References {
         if values.iter().any(|v| !v.is_finite()) {
             return Err(bad("references must be finite".into()));
         }
-        let inverse_norms = values
-            .chunks_exact(channels)
-            .map(|r| {
-                let n = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-                if n > 0.0 {
-                    1.0 / n
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let inverse_norms = super::goal_match::inverse_norms(&values, channels);
         Ok(Self { values, inverse_norms, channels })
     }
 
