@@ -525,6 +525,16 @@ fn instances_of(list: &Bound<'_, PyAny>) -> PyResult<Vec<MaskInstance>> {
         .collect()
 }
 
+/// An instance mask from an (H, W) uint8 label array and its instance list (none: empty).
+fn mask_of(labels: &PyReadonlyArray2<'_, u8>, instances: Option<&Bound<'_, PyAny>>) -> PyResult<InstanceMask> {
+    Ok(InstanceMask {
+        width: labels.shape()[1] as u32,
+        height: labels.shape()[0] as u32,
+        labels: contiguous(labels, "masks")?.to_vec(),
+        instances: instances.map(instances_of).transpose()?.unwrap_or_default(),
+    })
+}
+
 fn view_of(d: &Bound<'_, PyDict>, i: usize) -> PyResult<View> {
     let get = |k: &str| d.get_item(k);
     let depth_obj = get("depth")?.ok_or_else(|| PyValueError::new_err(format!("view {i}: 'depth' is required")))?;
@@ -565,16 +575,7 @@ fn view_of(d: &Bound<'_, PyDict>, i: usize) -> PyResult<View> {
             let a: PyReadonlyArray2<'_, u8> = m
                 .extract()
                 .map_err(|_| PyTypeError::new_err(format!("view {i}: masks must be an (H, W) uint8 array")))?;
-            let instances = match get("instances")? {
-                Some(list) => instances_of(&list)?,
-                None => Vec::new(),
-            };
-            Some(InstanceMask {
-                width: a.shape()[1] as u32,
-                height: a.shape()[0] as u32,
-                labels: contiguous(&a, "masks")?.to_vec(),
-                instances,
-            })
+            Some(mask_of(&a, get("instances")?.as_ref())?)
         }
         None => None,
     };

@@ -11,14 +11,14 @@ use d3fields::plan::goal::correspond;
 use d3fields::plan::{self as planner, PlanInstance, PlanSettings, TaskCost};
 use d3fields::scene::Workspace;
 use d3fields::tracking::{InstanceStep, Pivot, TrackParams, Tracker as RustTracker};
-use d3fields::{AttributeMap, Camera, Goal as RustGoal, InstanceMask, MaskInstance};
+use d3fields::{AttributeMap, Camera, Goal as RustGoal};
 use glam::{Mat4, Vec3};
 use numpy::{PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use crate::{contiguous, features_of, instances_of, intrinsics_of, matrix4_of, runtime_error, to_numpy, value_error};
+use crate::{contiguous, features_of, intrinsics_of, mask_of, matrix4_of, runtime_error, to_numpy, value_error};
 use crate::{Engine, Frame};
 
 /// A goal image held in memory or read from a goal folder: the reference camera, the image
@@ -55,21 +55,7 @@ impl Goal {
             contiguous(&color, "color")?.iter().map(|&v| v as f32 / 255.0).collect(),
         );
         let features = features_of(features)?;
-        let mask = match masks {
-            Some(m) => {
-                let instances: Vec<MaskInstance> = match instances {
-                    Some(list) => instances_of(list)?,
-                    None => Vec::new(),
-                };
-                Some(InstanceMask {
-                    width: m.shape()[1] as u32,
-                    height: m.shape()[0] as u32,
-                    labels: contiguous(&m, "masks")?.to_vec(),
-                    instances,
-                })
-            }
-            None => None,
-        };
+        let mask = masks.map(|m| mask_of(&m, instances)).transpose()?;
         Ok(Self { inner: RustGoal::new(camera, color, features, mask).map_err(value_error)? })
     }
 
@@ -93,6 +79,10 @@ struct TrackerState {
     tracker: RustTracker,
     labels: Vec<String>,
     last: Vec<InstanceStep>,
+    /// The keypoints' surface normals in the field's frame, computed once per keypoint state
+    /// (a loop matches the goal and plans several objects between two steps); cleared when the
+    /// keypoints move.
+    normals: Option<Vec<Vec<Vec3>>>,
 }
 
 /// Keypoints of a frame's instances followed online, frame after frame (SPEC §4).
@@ -184,7 +174,7 @@ impl Tracker {
             })
             .map_err(value_error)?;
         let labels = chosen.into_iter().map(|c| c.1).collect();
-        Ok(Self { state: Mutex::new(TrackerState { field, tracker, labels, last }) })
+        Ok(Self { state: Mutex::new(TrackerState { field, tracker, labels, last, normals: None }) })
     }
 
     /// Tracks into `frame` (the same cameras): a list per instance of {"id", "label", "points"
@@ -195,6 +185,7 @@ impl Tracker {
         let s = &mut *state;
         let steps = py.detach(|| s.tracker.step(&mut s.field, &frame)).map_err(value_error)?;
         s.last = steps;
+        s.normals = None;
         steps_list(py, s)
     }
 
@@ -220,6 +211,7 @@ impl Tracker {
         state.tracker.apply_motion(index, t).map_err(value_error)?;
         let positions = state.tracker.positions()[index].clone();
         state.last[index].points = positions;
+        state.normals = None;
         Ok(())
     }
 
@@ -241,25 +233,35 @@ impl Tracker {
 impl Tracker {
     /// The planner's view of the tracked objects: current keypoints and their references.
     fn plan_instances(&self) -> PyResult<Vec<PlanInstance>> {
-        let state = self.state.lock().map_err(runtime_error)?;
-        state
+        let mut guard = self.state.lock().map_err(runtime_error)?;
+        let state = &mut *guard;
+        if state.normals.is_none() {
+            // The tracker's field holds its last frame: the normals where the keypoints are now.
+            let normals = state
+                .tracker
+                .positions()
+                .iter()
+                .map(|points| state.field.normals(points, planner::NORMAL_STEP).map_err(runtime_error))
+                .collect::<PyResult<Vec<_>>>()?;
+            state.normals = Some(normals);
+        }
+        let normals = state.normals.as_deref().unwrap_or_default();
+        Ok(state
             .tracker
             .instances()
             .iter()
             .zip(state.tracker.positions())
             .zip(&state.labels)
-            .map(|((k, points), label)| {
-                Ok(PlanInstance {
-                    id: k.instance,
-                    label: label.clone(),
-                    // The tracker's field holds its last frame: the normals where the keypoints are now.
-                    normals: state.field.normals(points, planner::NORMAL_STEP).map_err(runtime_error)?,
-                    points: points.clone(),
-                    descriptors: k.descriptors.clone(),
-                    channels: k.channels,
-                })
+            .zip(normals)
+            .map(|(((k, points), label), normals)| PlanInstance {
+                id: k.instance,
+                label: label.clone(),
+                normals: normals.clone(),
+                points: points.clone(),
+                descriptors: k.descriptors.clone(),
+                channels: k.channels,
             })
-            .collect()
+            .collect())
     }
 }
 

@@ -172,9 +172,7 @@ impl Field {
     /// Fuses the field at `points` into `output`, reusing its buffers: a caller that queries
     /// every frame allocates (and page-faults) its outputs once.
     pub fn query_into(&self, points: &[Vec3], want: Outputs, output: &mut FieldOutput) -> Result<(), FieldError> {
-        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
-            return Err(FieldError::BadPoint { index, point: points[index] });
-        }
+        check_points(points)?;
         let info = self.checked(want, points.len())?;
         output.reshape(points.len(), want, &info);
         output.timings = self.engine.backend()?.query(self.key, points, &self.params, output.slices())?;
@@ -187,11 +185,10 @@ impl Field {
     /// its fused descriptor is zero. The descriptors are summed and reduced on the backend and
     /// never written (on the GPU a workgroup per point; on the CPU a cache-resident row per
     /// task), so it costs a fraction of a feature query followed by the cosine. A GPU frame whose
-    /// descriptor maps span several storage bindings falls back to feature queries in slabs.
+    /// descriptor maps span several storage bindings is fused into descriptors slab by slab and
+    /// reduced on the host (the GPU backend's fallback).
     pub fn similarity(&self, points: &[Vec3], references: &[f32]) -> Result<Vec<f32>, FieldError> {
-        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
-            return Err(FieldError::BadPoint { index, point: points[index] });
-        }
+        check_points(points)?;
         let info = self.info.ok_or(FieldError::NoFrame)?;
         let c =
             info.feature_channels.ok_or(FieldError::Unavailable("similarity", "the frame has no descriptor maps"))?;
@@ -209,29 +206,15 @@ impl Field {
             return Err(FieldError::OutputTooLarge { points: points.len(), bytes, limit });
         }
         let mut out = vec![0.0f32; points.len() * k];
-        let result = self.engine.backend()?.similarity(self.key, points, &refs, &self.params, &mut out);
-        match result {
-            Err(FieldError::Gpu(crate::kernel::GpuError::Unsupported { what: "similarity", .. })) => {
-                for (pts, o) in points.chunks(GRID_SLAB_POINTS).zip(out.chunks_mut(GRID_SLAB_POINTS * k)) {
-                    let f = self.query(pts, Outputs::FEATURES)?;
-                    for (row, o) in f.features.unwrap_or_default().chunks_exact(c).zip(o.chunks_exact_mut(k)) {
-                        refs.cosines(row, o);
-                    }
-                }
-                Ok(out)
-            }
-            Err(e) => Err(e),
-            Ok(_) => Ok(out),
-        }
+        self.engine.backend()?.similarity(self.key, points, &refs, &self.params, &mut out)?;
+        Ok(out)
     }
 
     /// Fuses the field at `points` into the caller's slices (`None` for an output not wanted):
     /// each given slice must be `points × channels` long. For callers that own their output
     /// memory (Python's `out=`, a ring of buffers reused every frame): nothing is allocated.
     pub fn query_slices(&self, points: &[Vec3], out: OutputSlices<'_>) -> Result<QueryTimings, FieldError> {
-        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
-            return Err(FieldError::BadPoint { index, point: points[index] });
-        }
+        check_points(points)?;
         let want = Outputs {
             dist: out.dist.is_some(),
             valid: out.valid.is_some(),
@@ -312,6 +295,14 @@ impl Field {
             return Err(FieldError::OutputTooLarge { points, bytes, limit });
         }
         Ok(info)
+    }
+}
+
+/// `FieldError::BadPoint` for the first point that is not finite.
+fn check_points(points: &[Vec3]) -> Result<(), FieldError> {
+    match points.iter().position(|p| !p.is_finite()) {
+        Some(index) => Err(FieldError::BadPoint { index, point: points[index] }),
+        None => Ok(()),
     }
 }
 

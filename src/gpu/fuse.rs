@@ -791,7 +791,8 @@ impl FuseKernel {
     /// Per point the cosines of the fused descriptor with `refs` into `out` (`points × K`),
     /// chunk by chunk: geometry, taps, then `similarity_*` (a workgroup per point); the
     /// descriptors are never written. Needs the descriptor maps in one binding
-    /// ([`GpuError::Unsupported`] otherwise: the façade then falls back to a feature query).
+    /// ([`GpuError::Unsupported`] otherwise; the backend falls back to feature queries before
+    /// calling this).
     #[expect(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
     pub(crate) fn similarity(
         &self,

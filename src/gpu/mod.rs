@@ -59,6 +59,10 @@ pub struct GpuOptions {
     pub memory_budget: Option<u64>,
 }
 
+/// Points per slab when a similarity query falls back to fusing descriptors (maps over several
+/// bindings): 4 MiB of 1024-channel rows.
+const SIMILARITY_SLAB: usize = 1024;
+
 /// The GPU backend.
 #[derive(Debug)]
 pub struct GpuBackend {
@@ -150,6 +154,14 @@ impl GpuBackend {
         self.rollout.layout = options.rollout_layout.unwrap_or(RolloutLayout::for_adapter(&self.ctx.info));
     }
 
+    /// The per-query knobs of the options.
+    fn query_options(&self) -> fuse::QueryOptions {
+        fuse::QueryOptions {
+            max_chunk_points: self.options.max_chunk_points,
+            sentinel_prefill: self.options.sentinel_prefill,
+        }
+    }
+
     fn frame(&self, key: FrameKey) -> Result<&fuse::GpuFrame, FieldError> {
         self.frames.get(&key).ok_or(FieldError::NoFrame)
     }
@@ -219,11 +231,8 @@ impl Backend for GpuBackend {
         params: &FieldParams,
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError> {
+        let options = self.query_options();
         let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        let options = fuse::QueryOptions {
-            max_chunk_points: self.options.max_chunk_points,
-            sentinel_prefill: self.options.sentinel_prefill,
-        };
         Ok(self.fuse.query(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
     }
 
@@ -235,11 +244,24 @@ impl Backend for GpuBackend {
         params: &FieldParams,
         out: &mut [f32],
     ) -> Result<QueryTimings, FieldError> {
+        let options = self.query_options();
         let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        let options = fuse::QueryOptions {
-            max_chunk_points: self.options.max_chunk_points,
-            sentinel_prefill: self.options.sentinel_prefill,
-        };
+        if frame.descriptor_bindings().is_some_and(|b| b > 1) {
+            // The similarity kernel reads every view's maps in one binding; maps split over
+            // several are fused into descriptors slab by slab and reduced on the host.
+            let (c, k) = (references.channels, references.count());
+            let mut rows = vec![0.0f32; SIMILARITY_SLAB.min(points.len()) * c];
+            let mut timings = QueryTimings::default();
+            for (pts, out) in points.chunks(SIMILARITY_SLAB).zip(out.chunks_mut(SIMILARITY_SLAB * k)) {
+                let rows = &mut rows[..pts.len() * c];
+                let slices = OutputSlices { features: Some(&mut *rows), ..Default::default() };
+                timings += self.fuse.query(&self.ctx, frame, &mut self.scratch, pts, params, slices, options)?;
+                for (row, o) in rows.chunks_exact(c).zip(out.chunks_exact_mut(k)) {
+                    references.cosines(row, o);
+                }
+            }
+            return Ok(timings);
+        }
         Ok(self.fuse.similarity(&self.ctx, frame, &mut self.scratch, points, params, references, out, options)?)
     }
 

@@ -153,9 +153,11 @@ impl RolloutKernel {
             for first in (0..samples).step_by(chunk) {
                 let t0 = Instant::now();
                 let n = chunk.min(samples - first);
-                let (pipeline, groups) = match (self.layout, prepared.learned) {
-                    (RolloutLayout::Workgroup, _) | (_, true) => (&self.workgroup, n),
-                    (RolloutLayout::Thread, false) => (&self.thread, n.div_ceil(self.thread.width as usize)),
+                // (pipeline, workgroups, bindings): the per-thread entry point has no learned
+                // model, so its layout lacks binding 5.
+                let (pipeline, groups, bindings) = match (self.layout, prepared.learned) {
+                    (RolloutLayout::Workgroup, _) | (_, true) => (&self.workgroup, n, 6),
+                    (RolloutLayout::Thread, false) => (&self.thread, n.div_ceil(self.thread.width as usize), 5),
                 };
                 let row_groups = groups.clamp(1, max_dim as usize);
                 let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };
@@ -174,12 +176,10 @@ impl RolloutKernel {
                     entry(4, &costs),
                     entry(5, &prepared.net),
                 ];
-                // The per-thread entry point has no learned model, so its layout lacks binding 5.
-                let used = if std::ptr::eq(pipeline, &self.thread) { 5 } else { 6 };
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("rollout"),
                     layout: &pipeline.get_bind_group_layout(0),
-                    entries: &entries[..used],
+                    entries: &entries[..bindings],
                 });
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {
