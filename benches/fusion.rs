@@ -145,20 +145,34 @@ fn bench_fusion(c: &mut Criterion) {
 
 /// The similarity query against the full-descriptor query followed by the cosine (what a
 /// user without it does), 10⁵ points × 4 views × 1024 channels, K = 3 and 16, on each backend:
-/// `similarity/{backend}/{query_then_cosine,similarity_K}`. The software adapter runs 10⁴
-/// points (lavapipe is 10–50× slower).
+/// `similarity/{backend}/{query_then_cosine,similarity_K}`; on the GPU also the host-readback
+/// query into reused buffers (`host_query`) and the device-resident query into the caller's
+/// buffers, waited for (`resident_query`). The software adapter runs 10⁴ points (lavapipe is
+/// 10–50× slower); `D3F_BENCH_FULL=1` runs 10⁶ on every backend.
 fn bench_similarity(c: &mut Criterion) {
     let mut group = c.benchmark_group("similarity");
     group.sample_size(10).measurement_time(Duration::from_secs(6)).warm_up_time(Duration::from_secs(1));
     let f = frame((64, 36), 1024);
+    let full = std::env::var("D3F_BENCH_FULL").as_deref() == Ok("1");
     for gpu in [false, true] {
         if gpu && !gpu_enabled() {
             continue;
         }
-        let Some(mut field) = field(gpu, false) else { continue };
+        let (mut field, device) = if gpu {
+            let Ok(backend) = GpuBackend::new(AdapterPreference::Any) else { continue };
+            let device = (backend.device().clone(), backend.queue().clone());
+            let engine = d3fields::Engine::with_backend(Box::new(backend));
+            (Field::new(&engine, FieldParams::default()).expect("field"), Some(device))
+        } else {
+            (Field::new(&d3fields::Engine::cpu(), FieldParams::default()).expect("field"), None)
+        };
         field.upload(&f).expect("upload");
         let software = field.engine().describe().contains("(Cpu,");
-        let n = if software { 10_000 } else { 100_000 };
+        let n = match (full, software) {
+            (true, _) => 1_000_000,
+            (false, true) => 10_000,
+            (false, false) => 100_000,
+        };
         let pts = points(n);
         let name = if gpu { "gpu" } else { "cpu" };
         let mut rng = Rng::new(5);
@@ -179,6 +193,36 @@ fn bench_similarity(c: &mut Criterion) {
         for k in [3usize, 16] {
             group.bench_function(BenchmarkId::new(name, format!("similarity_K{k}_N{n}")), |b| {
                 b.iter(|| field.similarity(&pts, &refs16[..k * 1024]).expect("similarity"))
+            });
+        }
+        if let Some((device, _queue)) = &device {
+            let mut out = FieldOutput::default();
+            group.bench_function(BenchmarkId::new(name, format!("host_query_N{n}")), |b| {
+                b.iter(|| field.query_into(&pts, FEATURES, &mut out).expect("query"))
+            });
+            use d3fields::wgpu::{self, util::DeviceExt, BufferUsages as U};
+            let padded: Vec<[f32; 4]> = pts.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
+            let points_buf = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("bench points"),
+                contents: bytemuck::cast_slice(&padded),
+                usage: U::COPY_SRC,
+            });
+            let stride = field.device_layout().expect("layout").features.expect("descriptors");
+            let features = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("bench features"),
+                size: n as u64 * stride,
+                usage: U::STORAGE | U::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let query = d3fields::field::DeviceQuery {
+                features: Some(d3fields::field::DeviceSlice::new(&features)),
+                ..d3fields::field::DeviceQuery::new(&points_buf, n)
+            };
+            group.bench_function(BenchmarkId::new(name, format!("resident_query_N{n}")), |b| {
+                b.iter(|| {
+                    let index = field.query_on_device(&query).expect("resident query");
+                    device.poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None }).expect("poll");
+                })
             });
         }
     }

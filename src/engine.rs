@@ -17,6 +17,7 @@ use glam::Vec3;
 
 use crate::cpu::CpuBackend;
 use crate::gpu::GpuBackend;
+pub use crate::gpu::{DeviceLayout, DeviceQuery, DeviceSlice};
 use crate::kernel::rollout::check_actions;
 use crate::kernel::{
     AdapterPreference, Backend, BackendChoice, FieldError, FpsProblem, FrameKey, GoalMatch, GoalMatchProblem,
@@ -121,6 +122,24 @@ impl Engine {
             self.inner.backend.lock().map_err(|_| FieldError::Unusable("a call on this engine panicked".into()))?;
         backend.health()?;
         Ok(backend)
+    }
+
+    /// A device-resident query of the frame under `key` (GPU backend only; see
+    /// [`crate::gpu::resident`]).
+    pub(crate) fn query_resident(
+        &self,
+        key: FrameKey,
+        query: &DeviceQuery<'_>,
+        params: &crate::kernel::FieldParams,
+    ) -> Result<wgpu::SubmissionIndex, FieldError> {
+        let mut backend = self.backend()?;
+        let Some(gpu) = backend.as_any_mut().downcast_mut::<GpuBackend>() else {
+            return Err(FieldError::Gpu(crate::kernel::GpuError::Unsupported {
+                what: "a device-resident query",
+                message: format!("the engine runs on {}, not a GPU", self.describe()),
+            }));
+        };
+        gpu.query_resident(key, query, params)
     }
 
     /// A fresh frame key.

@@ -375,6 +375,10 @@ impl CpuBackend {
 }
 
 impl Backend for CpuBackend {
+    fn as_any_mut(&mut self) -> &mut dyn std::any::Any {
+        self
+    }
+
     fn describe(&self) -> String {
         format!("cpu ({} threads)", rayon::current_num_threads())
     }

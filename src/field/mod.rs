@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use glam::Vec3;
 
-pub use crate::engine::{Engine, Rollouts};
+pub use crate::engine::{DeviceLayout, DeviceQuery, DeviceSlice, Engine, Rollouts};
 pub use crate::kernel::{
     Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, FrameStorage, Layers, Normalization,
     OutputSlices, Outputs, Projection, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS, FAR,
@@ -177,6 +177,21 @@ impl Field {
         output.reshape(points.len(), want, &info);
         output.timings = self.engine.backend()?.query(self.key, points, &self.params, output.slices())?;
         Ok(())
+    }
+
+    /// A device-resident query (GPU backend only): points from the caller's buffer, outputs to
+    /// the caller's buffers, all on the engine's device with no host round trip. Recorded and
+    /// submitted, not waited for: the returned submission index is the last of the query's
+    /// work on the engine's queue. The layout (16 bytes per point in; per output its stride from
+    /// [`Field::device_layout`]) and the ordering contract are in [`crate::gpu::resident`].
+    pub fn query_on_device(&self, query: &DeviceQuery<'_>) -> Result<crate::wgpu::SubmissionIndex, FieldError> {
+        self.info.ok_or(FieldError::NoFrame)?;
+        self.engine.query_resident(self.key, query, &self.params)
+    }
+
+    /// Bytes per point of each output of [`Field::query_on_device`] on the uploaded frame.
+    pub fn device_layout(&self) -> Result<DeviceLayout, FieldError> {
+        Ok(DeviceLayout::of(&self.info.ok_or(FieldError::NoFrame)?))
     }
 
     /// Per point the cosine similarity of the fused descriptor with each of `references`

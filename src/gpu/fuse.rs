@@ -11,6 +11,7 @@ use wgpu::util::DeviceExt;
 use super::common::{dispatch_2d, entry, uniform, GpuContext, Scratch};
 use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta, TapSet};
 use super::project_maps::ProjectKernel;
+use super::resident::{self, DeviceLayout, DeviceQuery, DeviceSlice};
 use super::shaders::{Pipeline, FUSE};
 use crate::frame::{AttributeMap, Frame};
 use crate::kernel::{
@@ -486,63 +487,12 @@ impl FuseKernel {
         use wgpu::BufferUsages as U;
         let start = Instant::now();
         let m = points.len() as u64;
-        let nv = frame.n_views as u64;
-        let wg = self.attributes_f32.width as u64;
-        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
-        let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
         let staging_usage = U::MAP_READ | U::COPY_DST;
 
-        let sentinel = |buf: &wgpu::Buffer, bytes: u64| {
-            if options.sentinel_prefill {
-                ctx.queue.write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
-            }
-        };
         let slot = 2 * parity as u32;
         let Geometry { mut encoder, taps, dist, valid } =
-            self.encode_geometry(ctx, frame, scratch, points, params, Some(slot));
-        sentinel(&dist, m * 4);
-        sentinel(&valid, m * 4);
-        let outs: Vec<wgpu::Buffer> = wanted
-            .iter()
-            .map(|set| scratch.get(ctx, set.kind.label("out"), m * set.pairs as u64 * 8, storage))
-            .collect();
-        let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
-        for (set, out_buf) in wanted.iter().zip(&outs) {
-            sentinel(out_buf, m * set.pairs as u64 * 8);
-            let threads = m * set.pairs as u64;
-            let (x, y) = dispatch_2d(threads, wg, max_dim);
-            let pipeline = if set.f16 { &self.attributes_f16 } else { &self.attributes_f32 };
-            for (g, group) in set.groups.iter().enumerate() {
-                // Taps of this group's views for this set's maps, then the weighted sums; the
-                // tap buffer is reused by every set and group (passes run in order).
-                self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
-                let ap = AttributeParams {
-                    n_points: m as u32,
-                    n_views: nv as u32,
-                    pairs: set.pairs,
-                    view_begin: group.views.start,
-                    view_end: group.views.end,
-                    accumulate: (g > 0) as u32,
-                    row_threads: (x * wg) as u32,
-                    n_refs: 0,
-                };
-                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
-                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("attributes"),
-                    layout: &pipeline.get_bind_group_layout(0),
-                    entries: &[
-                        entry(0, &group.params),
-                        entry(3, &tap_sets),
-                        entry(4, out_buf),
-                        entry(if set.f16 { 6 } else { 5 }, &group.maps),
-                    ],
-                });
-                let mut pass = encoder.begin_compute_pass(&Default::default());
-                pass.set_pipeline(pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(x as u32, y as u32, 1);
-            }
-        }
+            self.encode_geometry(ctx, frame, scratch, Points::Host(points), params, Some(slot));
+        let outs = self.encode_attributes(ctx, &mut encoder, frame, scratch, wanted, &taps, &dist, &valid, m, options);
         let b = parity == 1;
         let resolved = match &self.timestamps {
             Some(query_set) => {
@@ -592,6 +542,167 @@ impl FuseKernel {
             });
         }
         Ok(Pending { reads, mapped, index, start })
+    }
+
+    /// Encodes the attribute passes of one chunk of `m` points after its geometry: per wanted
+    /// set and map group the taps, then the weighted sums; the output buffers, one per set.
+    #[expect(clippy::too_many_arguments, reason = "one chunk's passes, with its buffers passed through")]
+    fn encode_attributes(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        wanted: &[&GpuAttrSet],
+        taps: &wgpu::Buffer,
+        dist: &wgpu::Buffer,
+        valid: &wgpu::Buffer,
+        m: u64,
+        options: QueryOptions,
+    ) -> Vec<wgpu::Buffer> {
+        use wgpu::BufferUsages as U;
+        let nv = frame.n_views as u64;
+        let wg = self.attributes_f32.width as u64;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
+        let sentinel = |buf: &wgpu::Buffer, bytes: u64| {
+            if options.sentinel_prefill {
+                ctx.queue.write_buffer(buf, 0, &vec![0xFFu8; bytes as usize]);
+            }
+        };
+        sentinel(dist, m * 4);
+        sentinel(valid, m * 4);
+        let outs: Vec<wgpu::Buffer> = wanted
+            .iter()
+            .map(|set| scratch.get(ctx, set.kind.label("out"), m * set.pairs as u64 * 8, storage))
+            .collect();
+        let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
+        for (set, out_buf) in wanted.iter().zip(&outs) {
+            sentinel(out_buf, m * set.pairs as u64 * 8);
+            let threads = m * set.pairs as u64;
+            let (x, y) = dispatch_2d(threads, wg, max_dim);
+            let pipeline = if set.f16 { &self.attributes_f16 } else { &self.attributes_f32 };
+            for (g, group) in set.groups.iter().enumerate() {
+                // Taps of this group's views for this set's maps, then the weighted sums; the
+                // tap buffer is reused by every set and group (passes run in order).
+                self.encode_taps(ctx, encoder, frame, set, group, taps, &tap_sets, m);
+                let ap = AttributeParams {
+                    n_points: m as u32,
+                    n_views: nv as u32,
+                    pairs: set.pairs,
+                    view_begin: group.views.start,
+                    view_end: group.views.end,
+                    accumulate: (g > 0) as u32,
+                    row_threads: (x * wg) as u32,
+                    n_refs: 0,
+                };
+                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("attributes"),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &group.params),
+                        entry(3, &tap_sets),
+                        entry(4, out_buf),
+                        entry(if set.f16 { 6 } else { 5 }, &group.maps),
+                    ],
+                });
+                let mut pass = encoder.begin_compute_pass(&Default::default());
+                pass.set_pipeline(pipeline);
+                pass.set_bind_group(0, &bind, &[]);
+                pass.dispatch_workgroups(x as u32, y as u32, 1);
+            }
+        }
+        outs
+    }
+
+    /// A device-resident query (see `resident`): chunk by chunk, the caller's points are copied
+    /// into the engine's points buffer, fused, and the outputs copied into the caller's buffers,
+    /// one submission per chunk and no wait; the last submission's index.
+    pub(crate) fn query_resident(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        q: &DeviceQuery<'_>,
+        params: &FieldParams,
+        options: QueryOptions,
+    ) -> Result<wgpu::SubmissionIndex, GpuError> {
+        use wgpu::BufferUsages as U;
+        let n = q.count as u64;
+        let layout = DeviceLayout::of(&frame.info);
+        resident::check("points", &q.points, n * 16, U::COPY_SRC)?;
+        let mut outputs: Vec<(SetKind, DeviceSlice<'_>)> = Vec::new();
+        for (what, slice, kind, stride) in [
+            ("features", q.features, SetKind::Features, layout.features),
+            ("instance", q.instance, SetKind::Instance, layout.instance),
+            ("color", q.color, SetKind::Color, layout.color),
+        ] {
+            let Some(slice) = slice else { continue };
+            let Some(stride) = stride else {
+                return Err(GpuError::CallerBuffer { what, message: format!("the frame has no {what} to write") });
+            };
+            resident::check(what, &slice, n * stride, U::COPY_DST)?;
+            outputs.push((kind, slice));
+        }
+        for (what, slice) in [("dist", q.dist), ("valid", q.valid)] {
+            if let Some(slice) = slice {
+                resident::check(what, &slice, n * 4, U::COPY_DST)?;
+            }
+        }
+        let wanted: Vec<&GpuAttrSet> = outputs
+            .iter()
+            .map(|(kind, _)| frame.sets.iter().find(|s| s.kind == *kind).expect("in the layout"))
+            .collect();
+        let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
+        let chunk = chunk_points(
+            ctx.max_binding(),
+            &ctx.limits,
+            frame.n_views,
+            max_pairs,
+            self.geometry.width,
+            options.max_chunk_points,
+        ) as u64;
+        if n == 0 {
+            return Ok(ctx.queue.submit([]));
+        }
+        ctx.scoped("a device-resident query", || {
+            let mut start = 0u64;
+            let mut last = None;
+            while start < n {
+                let m = chunk.min(n - start);
+                let source = Points::Device { buffer: q.points.buffer, offset: q.points.offset + start * 16, count: m };
+                let Geometry { mut encoder, taps, dist, valid } =
+                    self.encode_geometry(ctx, frame, scratch, source, params, None);
+                let outs = self.encode_attributes(
+                    ctx,
+                    &mut encoder,
+                    frame,
+                    scratch,
+                    &wanted,
+                    &taps,
+                    &dist,
+                    &valid,
+                    m,
+                    options,
+                );
+                let mut copy = |src: &wgpu::Buffer, dst: &DeviceSlice<'_>, stride: u64| {
+                    encoder.copy_buffer_to_buffer(src, 0, dst.buffer, dst.offset + start * stride, Some(m * stride));
+                };
+                if let Some(d) = &q.dist {
+                    copy(&dist, d, 4);
+                }
+                if let Some(v) = &q.valid {
+                    copy(&valid, v, 4);
+                }
+                for ((_, dst), (set, src)) in outputs.iter().zip(wanted.iter().zip(&outs)) {
+                    copy(src, dst, set.pairs as u64 * 8);
+                }
+                last = Some(ctx.queue.submit([encoder.finish()]));
+                start += m;
+            }
+            Ok(last.expect("one submission at least"))
+        })
     }
 
     /// Waits for a submitted chunk and copies its results into `out` (in parallel blocks).
@@ -666,6 +777,25 @@ impl FuseKernel {
     }
 }
 
+/// Where a chunk's points come from.
+#[derive(Debug, Clone, Copy)]
+enum Points<'a> {
+    /// Host memory, written to the device.
+    Host(&'a [Vec3]),
+    /// `count` points of a caller's buffer from byte `offset` (`vec4<f32>` each), copied on the
+    /// device.
+    Device { buffer: &'a wgpu::Buffer, offset: u64, count: u64 },
+}
+
+impl Points<'_> {
+    fn len(&self) -> u64 {
+        match self {
+            Points::Host(p) => p.len() as u64,
+            Points::Device { count, .. } => *count,
+        }
+    }
+}
+
 /// The geometry pass of one chunk, encoded: its encoder and the buffers it fills.
 struct Geometry {
     encoder: wgpu::CommandEncoder,
@@ -682,20 +812,28 @@ impl FuseKernel {
         ctx: &GpuContext,
         frame: &GpuFrame,
         scratch: &mut Scratch,
-        points: &[Vec3],
+        points: Points<'_>,
         params: &FieldParams,
         begin: Option<u32>,
     ) -> Geometry {
         use wgpu::BufferUsages as U;
-        let m = points.len() as u64;
+        let m = points.len();
         let nv = frame.n_views as u64;
         let storage = U::STORAGE | U::COPY_SRC | U::COPY_DST;
         let points_buf = scratch.get(ctx, "points", m * 16, U::STORAGE | U::COPY_DST);
         let taps = scratch.get(ctx, "taps", m * nv * 16, U::STORAGE);
         let dist = scratch.get(ctx, "dist", m * 4, storage);
         let valid = scratch.get(ctx, "valid", m * 4, storage);
-        let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
-        ctx.queue.write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        match points {
+            Points::Host(points) => {
+                let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
+                ctx.queue.write_buffer(&points_buf, 0, bytemuck::cast_slice(&padded));
+            }
+            Points::Device { buffer, offset, count } => {
+                encoder.copy_buffer_to_buffer(buffer, offset, &points_buf, 0, Some(count * 16));
+            }
+        }
         let gp = GeometryParams {
             n_points: m as u32,
             n_views: nv as u32,
@@ -721,7 +859,6 @@ impl FuseKernel {
                 entry(6, &valid),
             ],
         });
-        let mut encoder = ctx.device.create_command_encoder(&Default::default());
         {
             // The first kernel of a chunk writes the start timestamp (slot `begin`).
             let timestamp_writes = match (&self.timestamps, begin) {
@@ -845,7 +982,8 @@ impl FuseKernel {
             timings += ctx.scoped("similarity", || {
                 let start = Instant::now();
                 let m = pts.len() as u64;
-                let Geometry { mut encoder, taps, .. } = self.encode_geometry(ctx, frame, scratch, pts, params, None);
+                let Geometry { mut encoder, taps, .. } =
+                    self.encode_geometry(ctx, frame, scratch, Points::Host(pts), params, None);
                 let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
                 self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
                 let row_groups = m.clamp(1, max_dim);

@@ -17,6 +17,7 @@ mod fuse;
 mod goal_match;
 mod layout;
 mod project_maps;
+pub mod resident;
 mod rollout;
 mod shaders;
 mod track;
@@ -26,6 +27,7 @@ use std::collections::BTreeMap;
 use glam::Vec3;
 
 pub use crate::kernel::{AdapterPreference, GpuError};
+pub use resident::{DeviceLayout, DeviceQuery, DeviceSlice};
 pub use rollout::RolloutLayout;
 
 use crate::frame::Frame;
@@ -168,6 +170,10 @@ impl GpuBackend {
 }
 
 impl Backend for GpuBackend {
+    fn as_any_mut(&mut self) -> &mut dyn std::any::Any {
+        self
+    }
+
     fn describe(&self) -> String {
         format!("gpu: {}", adapter::describe(&self.ctx.info))
     }
@@ -307,6 +313,19 @@ impl Backend for GpuBackend {
 }
 
 impl GpuBackend {
+    /// A device-resident query against the frame under `key` (see [`resident`]: layout and
+    /// ordering): submitted, not waited for; the last submission's index.
+    pub fn query_resident(
+        &mut self,
+        key: FrameKey,
+        query: &DeviceQuery<'_>,
+        params: &FieldParams,
+    ) -> Result<wgpu::SubmissionIndex, FieldError> {
+        let options = self.query_options();
+        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
+        Ok(self.fuse.query_resident(&self.ctx, frame, &mut self.scratch, query, params, options)?)
+    }
+
     /// The frame under `key`'s descriptor bindings (how many storage bindings its maps span).
     pub fn descriptor_bindings(&self, key: FrameKey) -> Option<usize> {
         self.frame(key).ok()?.descriptor_bindings()

@@ -165,6 +165,15 @@ pub enum GpuError {
         /// The binding limit.
         limit: u64,
     },
+    /// A caller's buffer handed to a device-resident query does not suit it (usage, size,
+    /// alignment).
+    #[error("the caller's {what} buffer: {message}")]
+    CallerBuffer {
+        /// Which buffer (points, dist, valid, features, instance, color).
+        what: &'static str,
+        /// What is wrong with it.
+        message: String,
+    },
     /// Work this backend cannot do with the uploaded data.
     #[error("{what} on the GPU: {message}")]
     Unsupported {

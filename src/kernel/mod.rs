@@ -67,7 +67,10 @@ pub struct FrameStorage {
 
 /// The contract both backends implement. Every problem passed in has been checked by the
 /// façade (its kernel file's `check`); a backend still answers a bad key with an error.
-pub trait Backend: Send {
+pub trait Backend: Send + 'static {
+    /// The backend as `Any`, so the façade can reach what only one backend offers (the GPU
+    /// backend's device-resident queries).
+    fn as_any_mut(&mut self) -> &mut dyn std::any::Any;
     /// A one-line description (backend and adapter).
     fn describe(&self) -> String;
     /// Takes the layers of a frame that `upload` names under `key` (its descriptors projected on
