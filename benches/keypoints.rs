@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use d3fields::cpu::fps::farthest_point_sampling;
-use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::gpu::{AdapterPreference, FpsLayout, GpuBackend, GpuOptions};
 use d3fields::kernel::FpsProblem;
 use d3fields::synthetic::Rng;
 use d3fields::Backend;
@@ -29,9 +29,22 @@ fn bench_fps(c: &mut Criterion) {
             b.iter(|| farthest_point_sampling(&FpsProblem { points: &pts, k, start: 0 }).expect("fps"))
         });
         if let Some(gpu) = &mut gpu {
-            group.bench_function(BenchmarkId::new("gpu", format!("1e5_to_{k}")), |b| {
-                b.iter(|| gpu.farthest_point_sampling(&FpsProblem { points: &pts, k, start: 0 }).expect("fps"))
-            });
+            // The adapter's own layout, then (at k = 100, or every k on a hardware GPU) the other:
+            // on lavapipe the many-workgroup layout pays milliseconds per dispatch.
+            let own = FpsLayout::for_adapter(gpu.adapter_info());
+            let software = own == FpsLayout::Workgroup;
+            for layout in [own, if software { FpsLayout::Workgroups } else { FpsLayout::Workgroup }] {
+                if layout != own && software && k > 100 {
+                    continue;
+                }
+                gpu.set_options(GpuOptions { fps_layout: Some(layout), ..GpuOptions::default() });
+                let name =
+                    format!("gpu_{}", if layout == FpsLayout::Workgroup { "one_workgroup" } else { "workgroups" });
+                group.bench_function(BenchmarkId::new(name, format!("1e5_to_{k}")), |b| {
+                    b.iter(|| gpu.farthest_point_sampling(&FpsProblem { points: &pts, k, start: 0 }).expect("fps"))
+                });
+            }
+            gpu.set_options(GpuOptions::default());
         }
     }
     group.finish();

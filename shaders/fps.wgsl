@@ -1,15 +1,24 @@
-// Farthest point sampling (SPEC §4), in one workgroup and one dispatch. CPU twin: `src/cpu/fps.rs`.
+// Farthest point sampling (SPEC §4) in one submission, two ways. CPU twin: `src/cpu/fps.rs`.
 //
-// The workgroup keeps, per candidate, its squared distance to the nearest pick so far; each
-// round folds in the last pick and reduces to the candidate farthest from all picks (ties: the
-// lowest index), which becomes the next pick. No host round trip between picks.
+// `fps` (one workgroup, one dispatch: what a CPU adapter runs fastest) keeps the loop over
+// picks inside the kernel; `fps_init`, `fps_update` and `fps_select` spread each pick over many
+// workgroups (what a hardware GPU wants: every SM, not one).
+//
+// Per candidate the squared distance to the nearest pick so far (`nearest`). Each pick is two
+// dispatches: `fps_update` (one thread per candidate, over as many workgroups as the
+// candidates fill) folds the last pick into `nearest` and leaves each workgroup's farthest
+// candidate in `partial_*`; `fps_select` (one workgroup) reduces those to the farthest
+// candidate overall (ties: the lowest index), records it as the next pick and advances `state`.
+// The host records `fps_init` and then k − 1 such pairs back to back: no host round trip
+// between picks (a two-level argmax).
 
 // Host mirror: `gpu::layout::FpsParams`.
 struct FpsParams {
     n: u32,
     k: u32,
     start: u32,
-    _pad0: u32,
+    // Workgroups of `fps_init` and `fps_update`.
+    groups: u32,
 }
 
 const WG: u32 = 256u;
@@ -18,11 +27,92 @@ const WG: u32 = 256u;
 @group(0) @binding(1) var<storage, read> candidates: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> nearest: array<f32>;
 @group(0) @binding(3) var<storage, read_write> picks: array<u32>;
+// The farthest candidate of each `fps_update` workgroup: squared distance and index.
+@group(0) @binding(4) var<storage, read_write> partial_d: array<f32>;
+@group(0) @binding(5) var<storage, read_write> partial_i: array<u32>;
+// [0]: the index of the next pick, [1]: the last pick.
+@group(0) @binding(6) var<storage, read_write> state: array<u32, 2>;
 
 var<workgroup> best_d: array<f32, WG>;
 var<workgroup> best_i: array<u32, WG>;
 var<workgroup> last_pick: u32;
 
+// Whether candidate (d, i) beats (bd, bi): farther, or as far with a lower index.
+fn better(d: f32, i: u32, bd: f32, bi: u32) -> bool {
+    return d > bd || (d == bd && i < bi);
+}
+
+// Tree reduction of the workgroup's (best_d, best_i) into slot 0.
+fn reduce(t: u32) {
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if t < s && better(best_d[t + s], best_i[t + s], best_d[t], best_i[t]) {
+            best_d[t] = best_d[t + s];
+            best_i[t] = best_i[t + s];
+        }
+        workgroupBarrier();
+    }
+}
+
+@compute @workgroup_size(256)
+fn fps_init(@builtin(global_invocation_id) gid: vec3<u32>) {
+    for (var i = gid.x; i < fparams.n; i += fparams.groups * WG) {
+        nearest[i] = 3.4e38;
+    }
+    if gid.x == 0u {
+        picks[0] = fparams.start;
+        state[0] = 1u;
+        state[1] = fparams.start;
+    }
+}
+
+@compute @workgroup_size(256)
+fn fps_update(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) g: vec3<u32>) {
+    let p = candidates[state[1]].xyz;
+    var bd = -1.0;
+    var bi = 0u;
+    // Consecutive threads read consecutive candidates; indices rise along a thread's walk, so
+    // a strict comparison keeps the lowest index of equals.
+    for (var i = g.x * WG + t; i < fparams.n; i += fparams.groups * WG) {
+        let d = candidates[i].xyz - p;
+        let m = min(nearest[i], dot(d, d));
+        nearest[i] = m;
+        if m > bd {
+            bd = m;
+            bi = i;
+        }
+    }
+    best_d[t] = bd;
+    best_i[t] = bi;
+    reduce(t);
+    if t == 0u {
+        partial_d[g.x] = best_d[0];
+        partial_i[g.x] = best_i[0];
+    }
+}
+
+@compute @workgroup_size(256)
+fn fps_select(@builtin(local_invocation_index) t: u32) {
+    var bd = -1.0;
+    var bi = 0u;
+    for (var g = t; g < fparams.groups; g += WG) {
+        if better(partial_d[g], partial_i[g], bd, bi) {
+            bd = partial_d[g];
+            bi = partial_i[g];
+        }
+    }
+    best_d[t] = bd;
+    best_i[t] = bi;
+    reduce(t);
+    if t == 0u {
+        let j = state[0];
+        picks[j] = best_i[0];
+        state[1] = best_i[0];
+        state[0] = j + 1u;
+    }
+}
+
+// All k picks in one workgroup: per pick, fold the last pick in and reduce.
 @compute @workgroup_size(256)
 fn fps(@builtin(local_invocation_index) t: u32) {
     for (var i = t; i < fparams.n; i += WG) {
@@ -48,18 +138,7 @@ fn fps(@builtin(local_invocation_index) t: u32) {
         }
         best_d[t] = bd;
         best_i[t] = bi;
-        workgroupBarrier();
-        for (var s = WG / 2u; s > 0u; s >>= 1u) {
-            if t < s {
-                let od = best_d[t + s];
-                let oi = best_i[t + s];
-                if od > best_d[t] || (od == best_d[t] && oi < best_i[t]) {
-                    best_d[t] = od;
-                    best_i[t] = oi;
-                }
-            }
-            workgroupBarrier();
-        }
+        reduce(t);
         if t == 0u {
             picks[j] = best_i[0];
             last_pick = best_i[0];

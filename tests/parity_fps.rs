@@ -4,6 +4,7 @@
 mod common;
 
 use common::{gpu_backend, seed, Rng};
+use d3fields::gpu::{FpsLayout, GpuOptions};
 use d3fields::kernel::fps::{min_pairwise_distance, FpsError, FpsProblem};
 use d3fields::{Backend, Engine, FieldError};
 use glam::Vec3;
@@ -21,26 +22,37 @@ const TIE_TOLERANCE: f32 = 1e-5;
 fn gpu_picks_are_farthest_points_and_match_exhaustive_fps() {
     let mut rng = Rng::new(seed("fps parity"));
     let Some(mut gpu) = gpu_backend() else { return };
-    for &(n, k) in &[(1usize, 1usize), (7, 7), (1000, 50), (20_000, 100), (5_000, 700)] {
-        let pts: Vec<Vec3> = (0..n).map(|_| rng.vec3(Vec3::splat(-0.3), Vec3::splat(0.3))).collect();
-        let start = rng.below(n);
-        let cpu = farthest_point_sampling(&pts, k, start);
-        let got = gpu.farthest_point_sampling(&FpsProblem { points: &pts, k, start }).unwrap();
-        assert_eq!(got.len(), k.min(n));
-        assert_eq!(got[0], start);
-        // Replay the GPU's picks on the CPU: each must be (within a tie) the farthest candidate.
-        let mut nearest = vec![f32::MAX; n];
-        for j in 1..got.len() {
-            let p = pts[got[j - 1]];
-            for (q, m) in pts.iter().zip(nearest.iter_mut()) {
-                *m = m.min((*q - p).length_squared());
+    for layout in [FpsLayout::Workgroup, FpsLayout::Workgroups] {
+        gpu.set_options(GpuOptions { fps_layout: Some(layout), ..GpuOptions::default() });
+        // One workgroup, a few, many (20 000: 79 update workgroups), and more candidates than the
+        // update's 1024 workgroups × 256 threads (each thread then walks several).
+        for &(n, k) in &[(1usize, 1usize), (7, 7), (1000, 50), (20_000, 100), (5_000, 700), (300_000, 12)] {
+            let pts: Vec<Vec3> = (0..n).map(|_| rng.vec3(Vec3::splat(-0.3), Vec3::splat(0.3))).collect();
+            let start = rng.below(n);
+            let cpu = farthest_point_sampling(&pts, k, start);
+            let got = gpu.farthest_point_sampling(&FpsProblem { points: &pts, k, start }).unwrap();
+            assert_eq!(got.len(), k.min(n));
+            assert_eq!(got[0], start);
+            // Replay the GPU's picks on the CPU: each must be (within a tie) the farthest candidate.
+            let mut nearest = vec![f32::MAX; n];
+            for j in 1..got.len() {
+                let p = pts[got[j - 1]];
+                for (q, m) in pts.iter().zip(nearest.iter_mut()) {
+                    *m = m.min((*q - p).length_squared());
+                }
+                let best = nearest.iter().copied().fold(0.0f32, f32::max);
+                let mine = nearest[got[j]];
+                assert!(
+                    mine >= best * (1.0 - TIE_TOLERANCE),
+                    "{layout:?}, n {n}, pick {j}: {mine} but the farthest is {best}"
+                );
             }
-            let best = nearest.iter().copied().fold(0.0f32, f32::max);
-            let mine = nearest[got[j]];
-            assert!(mine >= best * (1.0 - TIE_TOLERANCE), "n {n}, pick {j}: {mine} but the farthest is {best}");
+            let (a, b) = (min_pairwise_distance(&pts, &cpu), min_pairwise_distance(&pts, &got));
+            assert!(
+                a == b || (a - b).abs() <= a * 1e-4,
+                "{layout:?}, n {n}: min pairwise distance {b} vs exhaustive {a}"
+            );
         }
-        let (a, b) = (min_pairwise_distance(&pts, &cpu), min_pairwise_distance(&pts, &got));
-        assert!(a == b || (a - b).abs() <= a * 1e-4, "n {n}: min pairwise distance {b} vs exhaustive {a}");
     }
 }
 

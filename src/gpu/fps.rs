@@ -1,5 +1,5 @@
-//! Host side of `shaders/fps.wgsl`: farthest point sampling in one dispatch (contract:
-//! `kernel::fps`).
+//! Host side of `shaders/fps.wgsl`: farthest point sampling in one submission, in one
+//! workgroup or across many (contract: `kernel::fps`).
 
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::FpsParams;
@@ -7,21 +7,61 @@ use super::shaders::{Pipeline, FPS};
 use crate::kernel::fps::FpsProblem;
 use crate::kernel::GpuError;
 
-/// The FPS pipeline and its parameter buffer.
+/// Most workgroups of the update pass: the select pass's single workgroup reduces this many
+/// partials (four per thread); more candidates than 256 × this loop inside each thread.
+const MAX_GROUPS: u32 = 1024;
+
+/// How farthest point sampling maps onto the device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FpsLayout {
+    /// One workgroup loops over the picks (`fps`, one dispatch): what a CPU adapter runs
+    /// fastest (lavapipe pays milliseconds per dispatch).
+    Workgroup,
+    /// Each pick over as many workgroups as the candidates fill, then a one-workgroup select
+    /// (`fps_update`, `fps_select`; 2 k − 1 dispatches in one pass): what a hardware GPU wants.
+    Workgroups,
+}
+
+impl FpsLayout {
+    /// The faster layout for an adapter: [`Self::Workgroup`] on CPU adapters.
+    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        if info.device_type == wgpu::DeviceType::Cpu {
+            Self::Workgroup
+        } else {
+            Self::Workgroups
+        }
+    }
+}
+
+/// The FPS pipelines and their parameter buffer.
 #[derive(Debug)]
 pub(crate) struct FpsKernel {
-    pipeline: Pipeline,
+    /// The layout in use.
+    pub(crate) layout: FpsLayout,
+    single: Pipeline,
+    init: Pipeline,
+    update: Pipeline,
+    select: Pipeline,
     params: wgpu::Buffer,
 }
 
 impl FpsKernel {
-    /// Builds the pipeline.
+    /// Builds the pipelines.
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let [pipeline] = FPS.pipelines(&ctx.device, ["fps"])?;
-        Ok(Self { pipeline, params: uniform(ctx, "fps params", std::mem::size_of::<FpsParams>()) })
+        let [single, init, update, select] =
+            FPS.pipelines(&ctx.device, ["fps", "fps_init", "fps_update", "fps_select"])?;
+        Ok(Self {
+            layout: FpsLayout::for_adapter(&ctx.info),
+            single,
+            init,
+            update,
+            select,
+            params: uniform(ctx, "fps params", std::mem::size_of::<FpsParams>()),
+        })
     }
 
-    /// Runs a checked problem; the buffers come from `scratch`.
+    /// Runs a checked problem; the buffers come from `scratch`. One compute pass: `fps` alone,
+    /// or `fps_init` then per pick after the first an update over every candidate and a select.
     pub(crate) fn run(
         &self,
         ctx: &GpuContext,
@@ -34,26 +74,59 @@ impl FpsKernel {
             return Ok(Vec::new());
         }
         ctx.check_binding("FPS candidates", points.len() as u64 * 16)?;
+        let wg = self.update.width as u64;
+        let groups = match self.layout {
+            FpsLayout::Workgroup => 1,
+            FpsLayout::Workgroups => (points.len() as u64).div_ceil(wg).clamp(1, MAX_GROUPS as u64) as u32,
+        };
         ctx.scoped("farthest point sampling", || {
             let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
-            let params = FpsParams { n: points.len() as u32, k: k as u32, start: problem.start as u32, _pad0: 0 };
+            let params = FpsParams { n: points.len() as u32, k: k as u32, start: problem.start as u32, groups };
             ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
             let candidates = scratch.get(ctx, "fps candidates", padded.len() as u64 * 16, U::STORAGE | U::COPY_DST);
             ctx.queue.write_buffer(&candidates, 0, bytemuck::cast_slice(&padded));
             let nearest = scratch.get(ctx, "fps nearest", points.len() as u64 * 4, U::STORAGE);
             let picks = scratch.get(ctx, "fps picks", k as u64 * 4, U::STORAGE | U::COPY_SRC);
+            let partial_d = scratch.get(ctx, "fps partial distances", groups as u64 * 4, U::STORAGE);
+            let partial_i = scratch.get(ctx, "fps partial indices", groups as u64 * 4, U::STORAGE);
+            let state = scratch.get(ctx, "fps state", 8, U::STORAGE);
             let staging = scratch.get(ctx, "fps staging", k as u64 * 4, U::MAP_READ | U::COPY_DST);
-            let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("fps"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[entry(0, &self.params), entry(1, &candidates), entry(2, &nearest), entry(3, &picks)],
-            });
+            let bind = |pipeline: &Pipeline, bindings: &[(u32, &wgpu::Buffer)]| {
+                ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("fps"),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &bindings.iter().map(|&(i, b)| entry(i, b)).collect::<Vec<_>>(),
+                })
+            };
+            let p = &self.params;
+            let single = bind(&self.single, &[(0, p), (1, &candidates), (2, &nearest), (3, &picks)]);
+            let init = bind(&self.init, &[(0, p), (2, &nearest), (3, &picks), (6, &state)]);
+            let update = bind(
+                &self.update,
+                &[(0, p), (1, &candidates), (2, &nearest), (4, &partial_d), (5, &partial_i), (6, &state)],
+            );
+            let select = bind(&self.select, &[(0, p), (3, &picks), (4, &partial_d), (5, &partial_i), (6, &state)]);
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
+                // Dispatches in one pass run in order, each seeing the previous one's writes.
                 let mut pass = encoder.begin_compute_pass(&Default::default());
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(1, 1, 1);
+                if self.layout == FpsLayout::Workgroup {
+                    pass.set_pipeline(&self.single);
+                    pass.set_bind_group(0, &single, &[]);
+                    pass.dispatch_workgroups(1, 1, 1);
+                } else {
+                    pass.set_pipeline(&self.init);
+                    pass.set_bind_group(0, &init, &[]);
+                    pass.dispatch_workgroups(groups, 1, 1);
+                }
+                for _ in (1..k).filter(|_| self.layout == FpsLayout::Workgroups) {
+                    pass.set_pipeline(&self.update);
+                    pass.set_bind_group(0, &update, &[]);
+                    pass.dispatch_workgroups(groups, 1, 1);
+                    pass.set_pipeline(&self.select);
+                    pass.set_bind_group(0, &select, &[]);
+                    pass.dispatch_workgroups(1, 1, 1);
+                }
             }
             encoder.copy_buffer_to_buffer(&picks, 0, &staging, 0, Some(k as u64 * 4));
             ctx.queue.submit([encoder.finish()]);

@@ -115,8 +115,8 @@ pub(crate) struct FpsParams {
     pub(crate) k: u32,
     /// First pick.
     pub(crate) start: u32,
-    /// Padding.
-    pub(crate) _pad0: u32,
+    /// Workgroups of `fps_init` and `fps_update`.
+    pub(crate) groups: u32,
 }
 
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
@@ -419,7 +419,7 @@ mod tests {
                     _pad2
                 }),
             ),
-            check::<FpsParams>("fps", "FpsParams", &members!(FpsParams { n, k, start, _pad0 })),
+            check::<FpsParams>("fps", "FpsParams", &members!(FpsParams { n, k, start, groups })),
             check::<TrackParams>(
                 "track",
                 "TrackParams",

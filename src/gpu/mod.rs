@@ -12,7 +12,7 @@
 
 pub mod adapter;
 mod common;
-mod fps;
+pub mod fps;
 mod fuse;
 mod goal_match;
 mod layout;
@@ -27,6 +27,7 @@ use std::collections::BTreeMap;
 use glam::Vec3;
 
 pub use crate::kernel::{AdapterPreference, GpuError};
+pub use fps::FpsLayout;
 pub use resident::{DeviceLayout, DeviceQuery, DeviceSlice};
 pub use rollout::RolloutLayout;
 
@@ -50,6 +51,8 @@ pub struct GpuOptions {
     pub max_chunk_points: Option<usize>,
     /// How rollouts map onto the device (`None`: by adapter type).
     pub rollout_layout: Option<RolloutLayout>,
+    /// How farthest point sampling maps onto the device (`None`: by adapter type).
+    pub fps_layout: Option<FpsLayout>,
     /// Fill the device output buffers with a NaN sentinel before every dispatch, so that an
     /// element a kernel fails to write shows up in the results (a debugging aid: it costs a
     /// write of every output).
@@ -154,6 +157,7 @@ impl GpuBackend {
         self.options = options;
         self.ctx.binding_cap = options.binding_limit;
         self.rollout.layout = options.rollout_layout.unwrap_or(RolloutLayout::for_adapter(&self.ctx.info));
+        self.fps.layout = options.fps_layout.unwrap_or(FpsLayout::for_adapter(&self.ctx.info));
     }
 
     /// The per-query knobs of the options.
