@@ -229,5 +229,25 @@ fn bench_similarity(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_fusion, bench_similarity);
+/// Uploading a frame with its descriptors projected 1024 → 64 on the backend (4 views, 64 × 36
+/// maps; the PCA is fitted once, outside the loop): on the GPU the `project_maps` kernel.
+fn bench_projection(c: &mut Criterion) {
+    let mut group = c.benchmark_group("project");
+    group.sample_size(10).measurement_time(Duration::from_secs(4)).warm_up_time(Duration::from_secs(1));
+    let f = frame((64, 36), 1024);
+    let pca = Projection::pca(&f, 64).expect("pca");
+    for gpu in [false, true] {
+        if gpu && !gpu_enabled() {
+            continue;
+        }
+        let Some(mut field) = field(gpu, false) else { continue };
+        let name = if gpu { "gpu" } else { "cpu" };
+        group.bench_function(BenchmarkId::new(name, "upload_1024_to_64"), |b| {
+            b.iter(|| field.upload_projected(&f, Some(&pca)).expect("upload"))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_fusion, bench_similarity, bench_projection);
 criterion_main!(benches);

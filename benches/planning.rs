@@ -3,7 +3,7 @@
 //! keypoints, throughput in rollout-steps (M·T) per second; and one full MPC solve on the
 //! bundled goal (M = 1024, T = 10, N = 20, goal matching included), with its time breakdown
 //! printed once, and the same solve with the learned push model against the analytic one on 40
-//! keypoints. The CPU twin and the GPU kernel on whatever adapter exists;
+//! keypoints; goal matching alone (`goal_match`). The CPU twin and the GPU kernel on whatever adapter exists;
 //! `D3F_BENCH_GPU=0` skips the GPU.
 #![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
@@ -12,7 +12,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use d3fields::app::scene_plan as job;
 use d3fields::camera::{Camera, Intrinsics};
-use d3fields::gpu::{AdapterPreference, GpuBackend, GpuOptions, RolloutLayout};
+use d3fields::gpu::{AdapterPreference, GoalMapLayout, GpuBackend, GpuOptions, RolloutLayout};
 use d3fields::keypoints::KeypointParams;
 use d3fields::plan::dynamics::{Dynamics, LearnedPush, Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
@@ -147,5 +147,50 @@ fn bench_solve(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_rollout, bench_solve);
+/// Goal matching alone: 400 keypoint descriptors × 1024 channels against a 64 × 48 goal map in 4
+/// instance groups (every cell in one), 3 × 3 soft-argmax, on each backend.
+fn bench_goal_match(c: &mut Criterion) {
+    let mut rng = Rng::new(9);
+    let (w, h, ch, k) = (64u32, 48u32, 1024usize, 400usize);
+    let map = d3fields::AttributeMap::new(
+        w,
+        h,
+        ch,
+        (0..w as usize * h as usize * ch).map(|_| rng.range(-1.0, 1.0)).collect(),
+    );
+    let queries: Vec<f32> = (0..k * ch).map(|_| rng.range(-1.0, 1.0)).collect();
+    let cell_groups: Vec<u32> = (0..w * h).map(|i| (i % w) * 4 / w).collect();
+    let problem = d3fields::kernel::GoalMatchProblem {
+        queries: &queries,
+        channels: ch,
+        map: &map,
+        image: (640, 480),
+        cell_groups: &cell_groups,
+        groups: 4,
+        settings: Default::default(),
+    };
+    let mut group = c.benchmark_group("goal_match");
+    group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
+    let mut engines = engines(false);
+    // The other goal-map layout than the adapter's (on a CPU adapter the hardware GPU's).
+    if let Some(mut g) =
+        engines.iter().any(|(n, _)| *n == "gpu").then(|| GpuBackend::new(AdapterPreference::Any).ok()).flatten()
+    {
+        let other = match GoalMapLayout::for_adapter(g.adapter_info()) {
+            GoalMapLayout::RowMajor => GoalMapLayout::ChannelMajor,
+            GoalMapLayout::ChannelMajor => GoalMapLayout::RowMajor,
+        };
+        g.set_options(GpuOptions { goal_map_layout: Some(other), ..GpuOptions::default() });
+        let name = if other == GoalMapLayout::ChannelMajor { "gpu_channel_major" } else { "gpu_row_major" };
+        engines.push((name, Engine::with_backend(Box::new(g))));
+    }
+    for (name, engine) in engines {
+        group.bench_function(BenchmarkId::new(name, format!("K{k}_C{ch}_{w}x{h}_G4")), |b| {
+            b.iter(|| engine.goal_match(&problem).expect("goal match"))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_rollout, bench_solve, bench_goal_match);
 criterion_main!(benches);

@@ -7,6 +7,13 @@
 // and a tree reduction finds the best (ties: the lowest cell). Then the cells of the group in
 // a (2r + 1)² window around the best one, one per thread, give a soft-argmax pixel:
 // Σ exp((s − s_best) / τ) · pixel / Σ exp((s − s_best) / τ).
+//
+// The map arrives row-major (cells × C). For a hardware GPU `transpose_map` first lays it out
+// channel-major (C × cells, one more pass over a few MB), so that the 64 threads of a
+// workgroup, each on its own cell, read 64 consecutive floats at every channel instead of 64
+// floats C × 4 bytes apart. A CPU adapter keeps the row-major map: there each "thread" is a SIMD
+// lane that streams its own row, and the channel-major walk (a new page per channel) measured
+// 2.2× slower on lavapipe.
 
 const WG: u32 = 64u;
 // `plan::goal::NO_GROUP`, `plan::goal::NO_CELL`, `plan::goal::NO_MATCH_COSINE`.
@@ -35,7 +42,8 @@ struct MatchParams {
     bound_rows: u32,
     cell_begin: u32,
     cell_end: u32,
-    _pad0: u32,
+    // 1: read `map_t` (channel-major), 0: `map` (row-major).
+    channel_major: u32,
     _pad1: u32,
 }
 
@@ -53,6 +61,8 @@ struct Match {
 @group(0) @binding(4) var<storage, read> queries: array<f32>;
 @group(0) @binding(5) var<storage, read> query_inv: array<f32>;
 @group(0) @binding(6) var<storage, read_write> matches: array<Match>;
+// The bound band of the map, channel-major: channel i of cell n at i × cells + n.
+@group(0) @binding(7) var<storage, read_write> map_t: array<f32>;
 
 var<workgroup> best_s: array<f32, WG>;
 var<workgroup> best_c: array<u32, WG>;
@@ -61,12 +71,36 @@ var<workgroup> acc: array<vec4<f32>, WG>;
 fn cosine(k: u32, cell: u32) -> f32 {
     let c = params.channels;
     var d = 0.0;
-    for (var i = 0u; i < c; i++) {
-        d += queries[k * c + i] * map[cell * c + i];
+    if params.channel_major == 1u {
+        let cells = params.bound_rows * params.map_width;
+        for (var i = 0u; i < c; i++) {
+            d += queries[k * c + i] * map_t[i * cells + cell];
+        }
+    } else {
+        for (var i = 0u; i < c; i++) {
+            d += queries[k * c + i] * map[cell * c + i];
+        }
     }
     return d * query_inv[k] * cell_inv[cell];
 }
 
+// `map` (cells × C) into `map_t` (C × cells): a thread per cell walking its channels, so at
+// each channel the threads of a workgroup write 64 consecutive floats (coalesced); the reads
+// are C × 4 bytes apart across threads, but each thread's next channels sit in the cache line it
+// just read. No workgroup memory, no barrier, few workgroups (lavapipe pays per workgroup and
+// runs barriers as host code).
+@compute @workgroup_size(64)
+fn transpose_map(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = params.channels;
+    let cells = params.bound_rows * params.map_width;
+    let n = gid.x;
+    if n >= cells {
+        return;
+    }
+    for (var i = 0u; i < c; i++) {
+        map_t[i * cells + n] = map[n * c + i];
+    }
+}
 
 @compute @workgroup_size(64)
 fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

@@ -3,7 +3,10 @@
 //
 // One thread per (cell, output channel), flattened so that consecutive threads write
 // consecutive output channels. Output rows are `out_stride` wide (k rounded up to an even count
-// for the pair-wise attribute kernel); the padding channels are written as 0.
+// for the pair-wise attribute kernel); the padding channels are written as 0. The matrix is
+// stored transposed (C × k), so that at each input channel the threads of a cell read k
+// consecutive weights (one coalesced load) and the cell's value (one broadcast), instead of k
+// weights C × 4 bytes apart.
 
 // Host mirror: `gpu::layout::ProjectParams`.
 struct ProjectParams {
@@ -19,8 +22,8 @@ struct ProjectParams {
 
 @group(0) @binding(0) var<uniform> params: ProjectParams;
 @group(0) @binding(1) var<storage, read> cells: array<f32>;
-// Row-major k × C.
-@group(0) @binding(2) var<storage, read> matrix: array<f32>;
+// The k × C projection transposed: row i holds the k weights of input channel i.
+@group(0) @binding(2) var<storage, read> matrix_t: array<f32>;
 @group(0) @binding(3) var<storage, read_write> projected: array<f32>;
 
 @compute @workgroup_size(64)
@@ -34,8 +37,9 @@ fn project(@builtin(global_invocation_id) gid: vec3<u32>) {
     var acc = 0.0;
     if j < params.out_channels {
         let c = params.in_channels;
+        let k = params.out_channels;
         for (var i = 0u; i < c; i++) {
-            acc += cells[cell * c + i] * matrix[j * c + i];
+            acc += cells[cell * c + i] * matrix_t[i * k + j];
         }
     }
     projected[flat] = acc;

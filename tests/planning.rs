@@ -9,7 +9,7 @@ use d3fields::app::scene_plan::{self as job, PlanJob, Task};
 use d3fields::camera::{Camera, Intrinsics};
 use d3fields::field::{Field, FieldParams};
 use d3fields::frame::{AttributeMap, InstanceMask, MaskInstance};
-use d3fields::gpu::{GpuOptions, RolloutLayout};
+use d3fields::gpu::{GoalMapLayout, GpuOptions, RolloutLayout};
 use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
 use d3fields::plan::mpc::{Mpc, MpcSettings};
@@ -191,75 +191,91 @@ fn rollout_costs_match_on_gpu_and_cpu() {
 
 #[test]
 fn goal_matches_agree_on_gpu_and_cpu() {
-    let Some(gpu) = gpu_field() else { return };
-    let cpu = cpu_field();
-    let mut rng = Rng::new(seed("goal_matches_agree_on_gpu_and_cpu"));
-    for (w, h, c, k, groups, radius) in
-        [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)]
-    {
-        let map = AttributeMap {
-            width: w,
-            height: h,
-            channels: c,
-            data: (0..w as usize * h as usize * c)
-                .map(|i| if (i / c) % 11 == 4 { 0.0 } else { rng.range(-1.0, 1.0) })
-                .collect(),
-        };
-        // Blobs of groups with background between; the last group empty.
-        let cell_groups: Vec<u32> = (0..w * h)
-            .map(|i| {
-                let (x, y) = (i % w, i / w);
-                let g = x * (groups - 1).max(1) / w.max(1);
-                if (x + y) % 5 == 0 || groups == 1 {
-                    NO_GROUP
-                } else {
-                    g
-                }
-            })
-            .collect();
-        // Queries: random, and some copies of cells (exact matches, cosine 1).
-        let mut copied = Vec::new();
-        let queries: Vec<f32> = (0..k)
-            .flat_map(|q| {
-                if q % 4 == 0 {
-                    let cell = rng.below((w * h) as usize);
-                    copied.push((q, cell));
-                    map.data[cell * c..(cell + 1) * c].to_vec()
-                } else {
-                    (0..c).map(|_| rng.range(-1.0, 1.0)).collect()
-                }
-            })
-            .collect();
-        let problem = GoalMatchProblem {
-            queries: &queries,
-            channels: c,
-            map: &map,
-            image: (640, 360),
-            cell_groups: &cell_groups,
-            groups,
-            settings: MatchSettings { radius, temperature: 0.05 },
-        };
-        let want = cpu.engine().goal_match(&problem).unwrap();
-        let got = gpu.engine().goal_match(&problem).unwrap();
-        assert_eq!(want.len(), k * groups as usize);
-        for (i, (g, w_)) in got.iter().zip(&want).enumerate() {
-            let what = format!("{w}×{h}×{c}, keypoint {} group {}", i / groups as usize, i % groups as usize);
-            assert!((g.cosine - w_.cosine).abs() <= COSINE_ABS, "{what}: cosine {} vs {}", g.cosine, w_.cosine);
-            if w_.cell == NO_CELL || g.cell == NO_CELL {
-                assert_eq!(g.cell, w_.cell, "{what}: empty group on one side only");
-                continue;
-            }
-            if g.cell == w_.cell {
-                assert!((g.pixel - w_.pixel).length() <= PIXEL_ABS, "{what}: pixel {} vs {}", g.pixel, w_.pixel);
-            }
-            // A different best cell only for a near tie.
+    // Both goal-map layouts (the adapter's and the other), each also with bindings capped so
+    // the map is bound in bands of rows.
+    let mut fields = Vec::new();
+    for layout in [GoalMapLayout::RowMajor, GoalMapLayout::ChannelMajor] {
+        for cap in [None, Some(256 << 10)] {
+            let Some(mut g) = gpu_backend() else { return };
+            g.set_options(GpuOptions { goal_map_layout: Some(layout), binding_limit: cap, ..GpuOptions::default() });
+            fields.push((
+                layout,
+                cap,
+                Field::new(&d3fields::Engine::with_backend(Box::new(g)), FieldParams::default()).unwrap(),
+            ));
         }
-        // Known answers: a copy of a (non-zero) cell matches it in its group with cosine 1.
-        for (q, cell) in copied {
-            let g = cell_groups[cell];
-            if g != NO_GROUP && map.data[cell * c..(cell + 1) * c].iter().any(|&v| v != 0.0) {
-                let m = want[q * groups as usize + g as usize];
-                assert!(m.cosine > 1.0 - 1e-5, "a copy of cell {cell} matched with cosine {}", m.cosine);
+    }
+    for (layout, cap, gpu) in fields {
+        eprintln!("goal map layout {layout:?}, binding cap {cap:?}");
+        let cpu = cpu_field();
+        let mut rng = Rng::new(seed("goal_matches_agree_on_gpu_and_cpu"));
+        for (w, h, c, k, groups, radius) in
+            [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)]
+        {
+            let map = AttributeMap {
+                width: w,
+                height: h,
+                channels: c,
+                data: (0..w as usize * h as usize * c)
+                    .map(|i| if (i / c) % 11 == 4 { 0.0 } else { rng.range(-1.0, 1.0) })
+                    .collect(),
+            };
+            // Blobs of groups with background between; the last group empty.
+            let cell_groups: Vec<u32> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = (i % w, i / w);
+                    let g = x * (groups - 1).max(1) / w.max(1);
+                    if (x + y) % 5 == 0 || groups == 1 {
+                        NO_GROUP
+                    } else {
+                        g
+                    }
+                })
+                .collect();
+            // Queries: random, and some copies of cells (exact matches, cosine 1).
+            let mut copied = Vec::new();
+            let queries: Vec<f32> = (0..k)
+                .flat_map(|q| {
+                    if q % 4 == 0 {
+                        let cell = rng.below((w * h) as usize);
+                        copied.push((q, cell));
+                        map.data[cell * c..(cell + 1) * c].to_vec()
+                    } else {
+                        (0..c).map(|_| rng.range(-1.0, 1.0)).collect()
+                    }
+                })
+                .collect();
+            let problem = GoalMatchProblem {
+                queries: &queries,
+                channels: c,
+                map: &map,
+                image: (640, 360),
+                cell_groups: &cell_groups,
+                groups,
+                settings: MatchSettings { radius, temperature: 0.05 },
+            };
+            let want = cpu.engine().goal_match(&problem).unwrap();
+            let got = gpu.engine().goal_match(&problem).unwrap();
+            assert_eq!(want.len(), k * groups as usize);
+            for (i, (g, w_)) in got.iter().zip(&want).enumerate() {
+                let what = format!("{w}×{h}×{c}, keypoint {} group {}", i / groups as usize, i % groups as usize);
+                assert!((g.cosine - w_.cosine).abs() <= COSINE_ABS, "{what}: cosine {} vs {}", g.cosine, w_.cosine);
+                if w_.cell == NO_CELL || g.cell == NO_CELL {
+                    assert_eq!(g.cell, w_.cell, "{what}: empty group on one side only");
+                    continue;
+                }
+                if g.cell == w_.cell {
+                    assert!((g.pixel - w_.pixel).length() <= PIXEL_ABS, "{what}: pixel {} vs {}", g.pixel, w_.pixel);
+                }
+                // A different best cell only for a near tie.
+            }
+            // Known answers: a copy of a (non-zero) cell matches it in its group with cosine 1.
+            for (q, cell) in copied {
+                let g = cell_groups[cell];
+                if g != NO_GROUP && map.data[cell * c..(cell + 1) * c].iter().any(|&v| v != 0.0) {
+                    let m = want[q * groups as usize + g as usize];
+                    assert!(m.cosine > 1.0 - 1e-5, "a copy of cell {cell} matched with cosine {}", m.cosine);
+                }
             }
         }
     }

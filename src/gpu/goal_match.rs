@@ -10,21 +10,49 @@ use super::shaders::{Pipeline, GOAL_MATCH};
 use crate::kernel::goal_match::{inverse_norms, GoalMatch, GoalMatchProblem, NO_CELL};
 use crate::kernel::GpuError;
 
-/// The matching pipeline and its parameter buffer.
+/// How the goal map is laid out for the matching kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GoalMapLayout {
+    /// Row-major as uploaded (cells × C): each thread streams its cell's row; what a CPU
+    /// adapter runs fastest.
+    RowMajor,
+    /// Transposed on the device first (C × cells): a workgroup's threads read consecutive
+    /// cells at every channel (coalesced); what a hardware GPU wants.
+    ChannelMajor,
+}
+
+impl GoalMapLayout {
+    /// The faster layout for an adapter: [`Self::RowMajor`] on CPU adapters.
+    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        if info.device_type == wgpu::DeviceType::Cpu {
+            Self::RowMajor
+        } else {
+            Self::ChannelMajor
+        }
+    }
+}
+
+/// The matching and transposing pipelines and their parameter buffer.
 #[derive(Debug)]
 pub(crate) struct GoalMatchKernel {
+    /// The layout in use.
+    pub(crate) layout: GoalMapLayout,
     pipeline: Pipeline,
+    transpose: Pipeline,
     params: wgpu::Buffer,
 }
+
+/// Cells per workgroup of the transpose (`transpose_map`'s workgroup along x).
+const TILE: u64 = 64;
 
 impl GoalMatchKernel {
     /// Builds the pipeline.
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [pipeline, transpose] = GOAL_MATCH.pipelines(&ctx.device, ["goal_match", "transpose_map"])?;
         Ok(Self {
-            pipeline: {
-                let [p] = GOAL_MATCH.pipelines(&ctx.device, ["goal_match"])?;
-                p
-            },
+            layout: GoalMapLayout::for_adapter(&ctx.info),
+            pipeline,
+            transpose,
             params: uniform(ctx, "goal match params", std::mem::size_of::<MatchParams>()),
         })
     }
@@ -60,8 +88,17 @@ impl GoalMatchKernel {
                 limit,
             });
         }
-        let band = (band - 2 * r).min(h);
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
+        // The transpose's dispatch covers a band's cells in workgroups of 64 along x.
+        let band = band.min(max_dim * TILE as usize / w.max(1));
+        if band <= 2 * r {
+            return Err(GpuError::BufferTooLarge {
+                what: "goal descriptor map rows (for the transpose's dispatch)",
+                bytes: row_bytes * (2 * r as u64 + 1),
+                limit: (max_dim as u64 * TILE / w.max(1) as u64) * row_bytes,
+            });
+        }
+        let band = (band - 2 * r).min(h);
         let per_query = ((c * 4) as u64).max((g * std::mem::size_of::<GpuMatch>()) as u64);
         let kc = ((limit / per_query) as usize).clamp(1, max_dim * max_dim).min(k);
         if (kc as u64) * per_query > limit {
@@ -82,6 +119,15 @@ impl GoalMatchKernel {
                 let map_buf = upload("goal map", bytemuck::cast_slice(&map.data[h0 * w * c..h1 * w * c]));
                 let inv_buf = upload("goal cell norms", bytemuck::cast_slice(&cell_inv[h0 * w..h1 * w]));
                 let groups = upload("goal cell groups", bytemuck::cast_slice(&problem.cell_groups[h0 * w..h1 * w]));
+                let channel_major = self.layout == GoalMapLayout::ChannelMajor;
+                // Row-major: a placeholder stands in for the copy the kernel then does not read.
+                let map_t = scratch.get(
+                    ctx,
+                    "goal map transposed",
+                    if channel_major { map_buf.size() } else { 16 },
+                    U::STORAGE,
+                );
+                let band_cells = ((h1 - h0) * w) as u64;
                 for q0 in (0..k).step_by(kc) {
                     let n = kc.min(k - q0);
                     let row_groups = n.clamp(1, max_dim);
@@ -100,7 +146,7 @@ impl GoalMatchKernel {
                         bound_rows: (h1 - h0) as u32,
                         cell_begin: ((r0 - h0) * w) as u32,
                         cell_end: ((r1 - h0) * w) as u32,
-                        _pad0: 0,
+                        channel_major: channel_major as u32,
                         _pad1: 0,
                     };
                     ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
@@ -122,11 +168,23 @@ impl GoalMatchKernel {
                             entry(4, &queries),
                             entry(5, &qinv),
                             entry(6, &matches),
+                            entry(7, &map_t),
                         ],
                     });
                     let mut encoder = ctx.device.create_command_encoder(&Default::default());
                     {
                         let mut pass = encoder.begin_compute_pass(&Default::default());
+                        if q0 == 0 && channel_major {
+                            // The band's channel-major copy, once per band.
+                            let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                                label: Some("goal map transpose"),
+                                layout: &self.transpose.get_bind_group_layout(0),
+                                entries: &[entry(0, &self.params), entry(1, &map_buf), entry(7, &map_t)],
+                            });
+                            pass.set_pipeline(&self.transpose);
+                            pass.set_bind_group(0, &bind, &[]);
+                            pass.dispatch_workgroups(band_cells.div_ceil(TILE) as u32, 1, 1);
+                        }
                         pass.set_pipeline(&self.pipeline);
                         pass.set_bind_group(0, &bind, &[]);
                         pass.dispatch_workgroups(row_groups as u32, g as u32, n.div_ceil(row_groups) as u32);

@@ -311,8 +311,8 @@ pub(crate) struct MatchParams {
     pub(crate) cell_begin: u32,
     /// One past the last owned cell.
     pub(crate) cell_end: u32,
-    /// Padding.
-    pub(crate) _pad0: u32,
+    /// 1: the kernel reads the channel-major copy (`GoalMapLayout::ChannelMajor`).
+    pub(crate) channel_major: u32,
     /// Padding.
     pub(crate) _pad1: u32,
 }
@@ -495,7 +495,7 @@ mod tests {
                     bound_rows,
                     cell_begin,
                     cell_end,
-                    _pad0,
+                    channel_major,
                     _pad1
                 }),
             ),

@@ -14,7 +14,7 @@ pub mod adapter;
 mod common;
 pub mod fps;
 mod fuse;
-mod goal_match;
+pub mod goal_match;
 mod layout;
 mod project_maps;
 pub mod resident;
@@ -28,6 +28,7 @@ use glam::Vec3;
 
 pub use crate::kernel::{AdapterPreference, GpuError};
 pub use fps::FpsLayout;
+pub use goal_match::GoalMapLayout;
 pub use resident::{DeviceLayout, DeviceQuery, DeviceSlice};
 pub use rollout::RolloutLayout;
 
@@ -53,6 +54,8 @@ pub struct GpuOptions {
     pub rollout_layout: Option<RolloutLayout>,
     /// How farthest point sampling maps onto the device (`None`: by adapter type).
     pub fps_layout: Option<FpsLayout>,
+    /// How goal matching lays out the goal map (`None`: by adapter type).
+    pub goal_map_layout: Option<GoalMapLayout>,
     /// Fill the device output buffers with a NaN sentinel before every dispatch, so that an
     /// element a kernel fails to write shows up in the results (a debugging aid: it costs a
     /// write of every output).
@@ -158,6 +161,7 @@ impl GpuBackend {
         self.ctx.binding_cap = options.binding_limit;
         self.rollout.layout = options.rollout_layout.unwrap_or(RolloutLayout::for_adapter(&self.ctx.info));
         self.fps.layout = options.fps_layout.unwrap_or(FpsLayout::for_adapter(&self.ctx.info));
+        self.goal_match.layout = options.goal_map_layout.unwrap_or(GoalMapLayout::for_adapter(&self.ctx.info));
     }
 
     /// The per-query knobs of the options.

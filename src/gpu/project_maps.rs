@@ -48,9 +48,12 @@ impl ProjectKernel {
         let per_chunk = (binding / (c.max(stride) as u64 * 4))
             .min(max_dim * max_dim * wg / stride as u64)
             .clamp(1, 1 << 20) as usize;
+        // Transposed (C × k): the kernel's threads of one cell then read consecutive weights.
+        let m = projection.matrix();
+        let transposed: Vec<f32> = (0..c * k).map(|t| m[(t % k) * c + t / k]).collect();
         let matrix = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("projection matrix"),
-            contents: bytemuck::cast_slice(projection.matrix()),
+            label: Some("projection matrix (transposed)"),
+            contents: bytemuck::cast_slice(&transposed),
             usage: wgpu::BufferUsages::STORAGE,
         });
         let chunk_cells = per_chunk.min(n);
