@@ -13,7 +13,8 @@
 // Σ_taps ∂weight · ((f − f⁰) · A_tap); a tree reduction adds the threads' parts and thread 0
 // writes the keypoint's terms, the gradient chained to (t, ω).
 //
-// `adam_step`: one thread per instance: the mean of its keypoints' terms plus the regulariser
+// `adam_step`: one workgroup per instance: the mean of its keypoints' terms (summed by the
+// workgroup's threads and a tree reduction) plus the regulariser
 // ‖t‖ + ‖ω‖, the loss recorded, the best motion so far kept, one Adam step. An instance whose
 // loss has not improved by more than `tolerance` of its best for `patience` steps stops: its
 // motion stays, `keypoint_terms` skips its keypoints, and its loss is recorded unchanged
@@ -402,19 +403,34 @@ struct LossGrad {
     g_omega: vec3<f32>,
 }
 
-fn instance_loss(s: u32, m: MotionState) -> LossGrad {
+fn instance_loss(s: u32, m: MotionState, lid: u32) -> LossGrad {
+    // The instance's keypoint terms summed by the workgroup: thread lid takes keypoints
+    // begin + lid, begin + lid + 64, ... (consecutive threads read consecutive terms), then a
+    // tree reduction. Every thread gets the result.
     let span = spans[s];
-    var desc = 0.0;
-    var free = 0.0;
-    var gt = vec3<f32>(0.0);
-    var gw = vec3<f32>(0.0);
-    for (var k = span.begin; k < span.end; k++) {
+    var a = vec4<f32>(0.0);
+    var b = vec4<f32>(0.0);
+    for (var k = span.begin + lid; k < span.end; k += WG) {
         let t = terms[k];
-        desc += t.point_desc.w;
-        free += t.grad_t_free.w;
-        gt += t.grad_t_free.xyz;
-        gw += t.grad_omega_cosine.xyz;
+        a += vec4<f32>(t.grad_t_free.xyz, t.point_desc.w);
+        b += vec4<f32>(t.grad_omega_cosine.xyz, t.grad_t_free.w);
     }
+    red_a[lid] = a;
+    red_b[lid] = b;
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
+        if lid < stride {
+            red_a[lid] += red_a[lid + stride];
+            red_b[lid] += red_b[lid + stride];
+        }
+        workgroupBarrier();
+    }
+    let sa = red_a[0];
+    let sb = red_b[0];
+    let desc = sa.w;
+    let free = sb.w;
+    let gt = sa.xyz;
+    let gw = sb.xyz;
     let n = f32(max(span.end - span.begin, 1u));
     let reg = params.regularizer;
     let nt = length(m.t.xyz);
@@ -433,13 +449,16 @@ fn instance_loss(s: u32, m: MotionState) -> LossGrad {
 }
 
 @compute @workgroup_size(64)
-fn adam_step(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let s = gid.x;
+fn adam_step(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let s = wid.x;
     if s >= params.n_instances {
         return;
     }
     var m = motions[s];
-    let lg = instance_loss(s, m);
+    let lg = instance_loss(s, m, lid);
+    if lid != 0u {
+        return;
+    }
     let step = u32(m.m_t.w);
     losses[step * params.n_instances + s] = lg.loss;
     if m.v_omega.w > 0.5 {
@@ -479,14 +498,17 @@ fn adam_step(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 @compute @workgroup_size(64)
-fn final_loss(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let s = gid.x;
+fn final_loss(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let s = wid.x;
     if s >= params.n_instances {
         return;
     }
     var m = motions[s];
+    let loss = instance_loss(s, m, lid).loss;
+    if lid != 0u {
+        return;
+    }
     let step = u32(m.m_t.w);
-    let loss = instance_loss(s, m).loss;
     losses[step * params.n_instances + s] = loss;
     if step == 0u || loss < m.best_t.w {
         m.best_t = vec4<f32>(m.t.xyz, loss);

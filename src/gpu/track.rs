@@ -1,6 +1,6 @@
 //! Host side of `shaders/track.wgsl`: one frame's tracking optimisation for every instance,
 //! recorded as one compute pass (per iteration one `keypoint_terms` dispatch over all
-//! keypoints and one `adam_step` dispatch over all instances) and submitted once; the best
+//! keypoints and one `adam_step` dispatch, a workgroup per instance) and submitted once; the best
 //! motions, their terms and the loss history come back in one readback.
 
 use glam::Vec3;
@@ -163,7 +163,8 @@ impl TrackKernel {
             let adam_group = reduce_group(&self.adam);
             let final_group = reduce_group(&self.final_loss);
             let (gx, gy) = (row_groups as u32, k.div_ceil(row_groups) as u32);
-            let instance_groups = n.div_ceil(self.adam.width as usize) as u32;
+            // A workgroup per instance: its threads sum the instance's keypoint terms.
+            let instance_groups = n as u32;
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
