@@ -225,6 +225,25 @@ impl Rollouts {
         }
         self.engine.backend()?.rollout(self.key, actions, samples)
     }
+
+    /// A whole MPC solve over this problem on the backend (`kernel::mpc`): on the GPU every
+    /// iteration's sampling, rollouts, costs and update in one submission.
+    pub fn solve(
+        &self,
+        problem: &crate::kernel::mpc::MpcProblem<'_>,
+    ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
+        problem.check().map_err(|m| FieldError::Rollout(crate::kernel::rollout::RolloutError::Solve(m)))?;
+        if problem.horizon != self.horizon || problem.action_dim() != self.model.action_dim() {
+            return Err(FieldError::Rollout(crate::kernel::rollout::RolloutError::Solve(format!(
+                "a solve of {} steps × {} numbers on rollouts prepared for {} × {}",
+                problem.horizon,
+                problem.action_dim(),
+                self.horizon,
+                self.model.action_dim()
+            ))));
+        }
+        self.engine.backend()?.solve_mpc(self.key, problem)
+    }
 }
 
 impl Drop for Rollouts {

@@ -463,6 +463,19 @@ impl Backend for CpuBackend {
         Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
     }
 
+    fn solve_mpc(
+        &mut self,
+        key: RolloutKey,
+        problem: &crate::kernel::mpc::MpcProblem<'_>,
+    ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
+        let data = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
+        crate::kernel::mpc::solve(problem, |batch| {
+            let t0 = Instant::now();
+            let costs = data.costs(batch);
+            Ok::<_, FieldError>((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
+        })
+    }
+
     fn release_rollouts(&mut self, key: RolloutKey) {
         self.rollouts.remove(&key);
     }

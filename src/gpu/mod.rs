@@ -310,6 +310,18 @@ impl Backend for GpuBackend {
         Ok(self.rollout.run(&self.ctx, &mut self.scratch, prepared, actions, samples)?)
     }
 
+    fn solve_mpc(
+        &mut self,
+        key: RolloutKey,
+        problem: &crate::kernel::mpc::MpcProblem<'_>,
+    ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
+        let prepared = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
+        let (ctx, scratch, rollout) = (&self.ctx, &mut self.scratch, &self.rollout);
+        crate::kernel::mpc::solve(problem, |batch| {
+            Ok::<_, FieldError>(rollout.run(ctx, scratch, prepared, batch, problem.samples)?)
+        })
+    }
+
     fn release_rollouts(&mut self, key: RolloutKey) {
         self.rollouts.remove(&key);
     }

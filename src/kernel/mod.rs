@@ -14,6 +14,7 @@ pub mod error;
 pub mod fps;
 pub mod fuse;
 pub mod goal_match;
+pub mod mpc;
 pub mod project_maps;
 pub mod push_net;
 pub mod rollout;
@@ -138,6 +139,11 @@ pub trait Backend: Send + 'static {
         actions: &[f32],
         samples: usize,
     ) -> Result<(Vec<f32>, RolloutTimings), FieldError>;
+    /// Frees the rollout problem under `key`.
+    /// A whole MPC solve (`kernel::mpc`) over the rollout problem under `key`: every iteration's
+    /// sampling, rollouts, costs and update (the problem is checked and its sequences have the
+    /// prepared problem's horizon and action size).
+    fn solve_mpc(&mut self, key: RolloutKey, problem: &mpc::MpcProblem<'_>) -> Result<mpc::MpcSolution, FieldError>;
     /// Frees the rollout problem under `key`.
     fn release_rollouts(&mut self, key: RolloutKey);
     /// Farthest point sampling (SPEC §4): the picked indices in order (the problem has at least

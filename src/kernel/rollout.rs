@@ -192,6 +192,9 @@ pub enum RolloutError {
     /// A NaN or infinite action.
     #[error("actions must be finite")]
     NonFiniteActions,
+    /// An MPC solve whose parts do not agree with each other or with the prepared problem.
+    #[error("MPC solve: {0}")]
+    Solve(String),
 }
 
 impl RolloutProblem<'_> {

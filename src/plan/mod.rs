@@ -372,7 +372,14 @@ pub fn plan_matched(
     let (lower, upper) = dynamics.bounds(workspace, pivot);
     let mut mpc = Mpc::new(settings.mpc.clone(), lower, upper, dynamics.noise(), &dynamics.initial(pivot))?;
     let horizon = settings.mpc.horizon;
-    let result = mpc.optimize(evaluator(engine, &cost, dynamics, horizon)?)?;
+    let result = match dynamics.model() {
+        // The kernels know the model: the whole solve runs on the backend.
+        Some(model) => {
+            let rollouts = engine.prepare_rollouts(&RolloutProblem { cost, model, horizon, net: dynamics.net() })?;
+            mpc.optimize_prepared(&rollouts)?
+        }
+        None => mpc.optimize(evaluator(engine, &cost, dynamics, horizon)?)?,
+    };
     let pose = final_pose(dynamics, &cost, &result.actions);
     let predicted = inst.points.iter().map(|&p| pose.apply(pivot, p)).collect();
     let initial_cost = task_cost(&cost, PlanarPose::default());

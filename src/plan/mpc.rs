@@ -9,23 +9,18 @@
 //! sample. The result is the best sequence evaluated. Receding-horizon use: execute the first
 //! action, [`Mpc::shift`], plan again from the new state (warm start).
 //! A seeded generator ([`crate::rng::Rng`]) makes every run reproducible.
-
-use std::time::{Duration, Instant};
+//!
+//! The per-iteration math (streams, update, best so far) is the kernel contract's,
+//! [`crate::kernel::mpc`]. With dynamics the kernels know, [`Mpc::optimize_prepared`] hands the
+//! whole solve to the backend (on the GPU one submission for all iterations); otherwise
+//! [`Mpc::optimize`] drives it from the host around any batch evaluator.
 
 use super::PlanError;
+use crate::engine::Rollouts;
+use crate::kernel::mpc::{self as contract, MpcProblem, MpcSolution};
 use crate::rng::Rng;
 
-/// How the sequence is updated from a batch.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Optimizer {
-    /// Softmax-weighted mean, weights `exp(−ĉ / λ)` on range-normalised costs ĉ.
-    Mppi {
-        /// λ.
-        temperature: f32,
-    },
-    /// The lowest-cost sample.
-    Best,
-}
+pub use crate::kernel::mpc::{MpcTimings, Optimizer};
 
 /// MPC settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,17 +59,6 @@ impl Default for MpcSettings {
             seed: 0,
         }
     }
-}
-
-/// Where an optimisation's time went.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct MpcTimings {
-    /// Sampling the batches.
-    pub sampling: Duration,
-    /// Rolling out and costing (the backend's share, see [`super::RolloutTimings`]).
-    pub rollout: super::RolloutTimings,
-    /// Updating the sequence.
-    pub update: Duration,
 }
 
 /// One optimisation's result.
@@ -147,7 +131,7 @@ impl Mpc {
             return bad("noise must be finite and non-negative, bounds finite and ordered".into());
         }
         let mut nominal: Vec<f32> = initial.repeat(settings.horizon);
-        clip(&mut nominal, &lower, &upper);
+        contract::clip(&mut nominal, &lower, &upper);
         let rng = Rng::new(settings.seed);
         Ok(Self { settings, lower, upper, noise, nominal, rng })
     }
@@ -165,89 +149,76 @@ impl Mpc {
     /// A batch of `samples` sequences around the current one (sample 0 is the current one),
     /// with noise scaled by `scale`.
     pub fn sample(&mut self, scale: f32) -> Vec<f32> {
-        use rayon::prelude::*;
-        let (t_len, a) = (self.settings.horizon, self.lower.len());
-        let per = t_len * a;
-        let beta = self.settings.smoothing;
-        let fresh = (1.0 - beta * beta).sqrt();
-        let mut out = vec![0.0f32; self.settings.samples * per];
-        out[..per].copy_from_slice(&self.nominal);
-        // One draw per batch from the optimiser's generator seeds every sample's own stream, so
-        // samples are drawn in parallel and the batch does not depend on the thread count.
         let base = self.rng.next_u64();
-        out[per..].par_chunks_mut(per).enumerate().for_each(|(m, seq)| {
-            let mut rng = Rng::new(base ^ (m as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            let mut eps = vec![0.0f32; a];
-            for t in 0..t_len {
-                for (d, e) in eps.iter_mut().enumerate() {
-                    let n = rng.normal();
-                    *e = if t == 0 { n } else { beta * *e + fresh * n };
-                    let v = self.nominal[t * a + d] + scale * self.noise[d] * *e;
-                    seq[t * a + d] = v.clamp(self.lower[d], self.upper[d]);
-                }
-            }
-        });
-        out
+        let (bases, scales) = ([base], [scale]);
+        contract::sample_batch(&self.problem(&bases, &scales), &self.nominal, base, scale)
     }
 
     /// Updates the current sequence from a batch and its costs.
     pub fn update(&mut self, batch: &[f32], costs: &[f32]) {
-        let per = self.nominal.len();
-        let (best, _) = best_of(costs);
-        match self.settings.optimizer {
-            Optimizer::Best => self.nominal.copy_from_slice(&batch[best * per..(best + 1) * per]),
-            Optimizer::Mppi { temperature } => {
-                let (lo, hi) = costs
-                    .iter()
-                    .filter(|c| c.is_finite())
-                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &c| (l.min(c), h.max(c)));
-                let range = (hi - lo).max(f32::MIN_POSITIVE);
-                let mut mean = vec![0.0f64; per];
-                let mut total = 0.0f64;
-                for (seq, &c) in batch.chunks_exact(per).zip(costs) {
-                    if !c.is_finite() {
-                        continue;
-                    }
-                    let w = (-(((c - lo) / range) as f64) / temperature as f64).exp();
-                    total += w;
-                    mean.iter_mut().zip(seq).for_each(|(m, &v)| *m += w * v as f64);
-                }
-                self.nominal.iter_mut().zip(&mean).for_each(|(n, m)| *n = (m / total) as f32);
-                clip(&mut self.nominal, &self.lower, &self.upper);
-            }
+        contract::update(&mut self.nominal, batch, costs, &self.lower, &self.upper, self.settings.optimizer);
+    }
+
+    /// The per-iteration stream bases (one draw each from the generator, as [`Self::sample`]
+    /// makes) and noise scales of a solve.
+    fn schedule(&mut self) -> (Vec<u64>, Vec<f32>) {
+        let n = self.settings.iterations;
+        let bases = (0..n).map(|_| self.rng.next_u64()).collect();
+        let mut scale = 1.0f32;
+        let scales = (0..n)
+            .map(|_| {
+                let s = scale;
+                scale *= self.settings.noise_decay;
+                s
+            })
+            .collect();
+        (bases, scales)
+    }
+
+    fn problem<'a>(&'a self, bases: &'a [u64], scales: &'a [f32]) -> MpcProblem<'a> {
+        MpcProblem {
+            samples: self.settings.samples,
+            horizon: self.settings.horizon,
+            nominal: &self.nominal,
+            lower: &self.lower,
+            upper: &self.upper,
+            noise: &self.noise,
+            smoothing: self.settings.smoothing,
+            bases,
+            scales,
+            optimizer: self.settings.optimizer,
         }
     }
 
-    /// Runs the iterations; `evaluate` costs a batch (`samples × horizon × action_dim`) and
-    /// says how long the backend took. Afterwards the current sequence is the best one found.
-    pub fn optimize(&mut self, mut evaluate: impl FnMut(&[f32]) -> super::BatchCosts) -> Result<MpcResult, PlanError> {
-        let mut timings = MpcTimings::default();
-        let mut best_actions = self.nominal.clone();
-        let mut best_cost = f32::INFINITY;
-        let mut history = Vec::with_capacity(self.settings.iterations);
-        let mut scale = 1.0f32;
-        for _ in 0..self.settings.iterations {
-            let t0 = Instant::now();
-            let batch = self.sample(scale);
-            timings.sampling += t0.elapsed();
-            let (costs, rollout) = evaluate(&batch)?;
-            timings.rollout += rollout;
-            let t0 = Instant::now();
-            let (i, c) = best_of(&costs);
-            if c < best_cost {
-                best_cost = c;
-                best_actions.copy_from_slice(&batch[i * self.nominal.len()..(i + 1) * self.nominal.len()]);
-            }
-            self.update(&batch, &costs);
-            history.push(best_cost);
-            scale *= self.settings.noise_decay;
-            timings.update += t0.elapsed();
-        }
-        if !best_cost.is_finite() {
+    /// Runs the iterations on the host; `evaluate` costs a batch (`samples × horizon ×
+    /// action_dim`) and says how long the backend took. Afterwards the current sequence is the
+    /// best one found.
+    pub fn optimize(&mut self, evaluate: impl FnMut(&[f32]) -> super::BatchCosts) -> Result<MpcResult, PlanError> {
+        let (bases, scales) = self.schedule();
+        let solution = contract::solve(&self.problem(&bases, &scales), evaluate)?;
+        self.finish(solution)
+    }
+
+    /// Runs the whole solve on the backend that holds `rollouts` (the GPU records every
+    /// iteration in one submission; the CPU runs [`crate::kernel::mpc::solve`]), with the
+    /// same streams as [`Self::optimize`].
+    pub fn optimize_prepared(&mut self, rollouts: &Rollouts) -> Result<MpcResult, PlanError> {
+        let (bases, scales) = self.schedule();
+        let solution = rollouts.solve(&self.problem(&bases, &scales))?;
+        self.finish(solution)
+    }
+
+    fn finish(&mut self, solution: MpcSolution) -> Result<MpcResult, PlanError> {
+        if !solution.best_cost.is_finite() {
             return Err(PlanError::NoFiniteCost);
         }
-        self.nominal.copy_from_slice(&best_actions);
-        Ok(MpcResult { actions: best_actions, cost: best_cost, history, timings })
+        self.nominal.copy_from_slice(&solution.best);
+        Ok(MpcResult {
+            actions: solution.best,
+            cost: solution.best_cost,
+            history: solution.history,
+            timings: solution.timings,
+        })
     }
 
     /// Receding horizon: drops the first action (executed) and repeats the last.
@@ -260,18 +231,6 @@ impl Mpc {
             tail.copy_from_slice(&head[n - 2 * a..]);
         }
     }
-}
-
-fn clip(seq: &mut [f32], lower: &[f32], upper: &[f32]) {
-    let a = lower.len();
-    for (i, v) in seq.iter_mut().enumerate() {
-        *v = v.clamp(lower[i % a], upper[i % a]);
-    }
-}
-
-/// The lowest finite cost and its index (the first on ties); `(0, ∞)` when none is finite.
-fn best_of(costs: &[f32]) -> (usize, f32) {
-    costs.iter().enumerate().fold((0, f32::INFINITY), |b, (i, &c)| if c < b.1 { (i, c) } else { b })
 }
 
 #[cfg(test)]
