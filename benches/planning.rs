@@ -12,7 +12,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use d3fields::app::scene_plan as job;
 use d3fields::camera::{Camera, Intrinsics};
-use d3fields::gpu::{AdapterPreference, GoalMapLayout, GpuBackend, GpuOptions, RolloutLayout};
+use d3fields::gpu::{AdapterPreference, GoalMapLayout, GpuBackend, GpuOptions, MpcDriver, RolloutLayout};
 use d3fields::keypoints::KeypointParams;
 use d3fields::plan::dynamics::{Dynamics, LearnedPush, Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
@@ -96,7 +96,22 @@ fn bench_solve(c: &mut Criterion) {
         mpc: MpcSettings { samples: 1024, horizon: 10, iterations: 20, ..Default::default() },
         ..Default::default()
     };
-    for (name, engine) in engines(false) {
+    let mut engines = engines(false);
+    // The GPU solve driven by the other driver than the adapter's (host loop: one rollout
+    // submission per iteration; device: one submission per solve), for the comparison.
+    if engines.iter().any(|(n, _)| *n == "gpu") {
+        let mut g = GpuBackend::new(AdapterPreference::Any).expect("gpu");
+        let other = match MpcDriver::for_adapter(g.adapter_info()) {
+            MpcDriver::Host => MpcDriver::Device,
+            MpcDriver::Device => MpcDriver::Host,
+        };
+        g.set_options(GpuOptions { mpc_driver: Some(other), ..GpuOptions::default() });
+        engines.push((
+            if other == MpcDriver::Host { "gpu_host_loop" } else { "gpu_device_solve" },
+            Engine::with_backend(Box::new(g)),
+        ));
+    }
+    for (name, engine) in engines {
         let software = engine.is_gpu() && engine.describe().contains("(Cpu,");
         let instances = job::instances_at(&scene, &engine, 3, &Default::default()).expect("instances");
         let object = job::find_object(&instances, "3").expect("the moved mug");
@@ -108,7 +123,8 @@ fn bench_solve(c: &mut Criterion) {
         let t = p.timings;
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         eprintln!(
-            "mpc_solve/{name}: total {:.1} ms = matching {:.1} + sampling {:.1} + upload {:.1} + rollouts {:.1} + readback {:.1} + update {:.1} (+ checks)",
+            "mpc_solve/{name}: {} host round trips; total {:.1} ms = matching {:.1} + sampling {:.1} + upload {:.1} + rollouts {:.1} + readback {:.1} + update {:.1} (+ checks)",
+            t.mpc.round_trips,
             ms(t.total),
             ms(t.matching),
             ms(t.mpc.sampling),
@@ -118,6 +134,9 @@ fn bench_solve(c: &mut Criterion) {
             ms(t.mpc.update)
         );
         group.bench_function(BenchmarkId::new(name, "push_M1024_T10_N20"), |b| b.iter(|| solve(&engine)));
+        if name.starts_with("gpu_") {
+            continue;
+        }
         // The learned push model (at most 64 keypoints: 40, as the closed loop uses) against
         // the analytic rule on the same 40 keypoints.
         let few = job::instances_at(&scene, &engine, 3, &KeypointParams { count: 40, ..Default::default() })

@@ -641,3 +641,103 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
     let err = cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: None }, &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("needs its weights"), "{err}");
 }
+
+/// A device solve's first batch is the host loop's up to float32 normals (a few ulps), so its
+/// best cost agrees as the costs of one batch do.
+const FIRST_BATCH_REL: f32 = 1e-3;
+/// After several MPPI iterations the two paths' sequences drift apart by the float32-vs-float64
+/// means and ulp-level samples; both must still reach about the same cost.
+const SOLVE_REL: f32 = 0.1;
+
+#[test]
+fn mpc_solves_in_one_submission_match_the_host_loop() {
+    use d3fields::kernel::mpc::{MpcProblem, Optimizer};
+    // The device driver whatever the adapter (CPU adapters default to the host loop).
+    let Some(gpu) = gpu_backend().map(|mut g| {
+        g.set_options(GpuOptions { mpc_driver: Some(d3fields::gpu::MpcDriver::Device), ..GpuOptions::default() });
+        Field::new(&d3fields::Engine::with_backend(Box::new(g)), FieldParams::default()).unwrap()
+    }) else {
+        return;
+    };
+    let cpu = cpu_field();
+    let mut rng = Rng::new(seed("mpc_solves_in_one_submission_match_the_host_loop"));
+    let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
+    // (samples, horizon, iterations, model, optimizer): one sample, samples over several
+    // sampling workgroups and more than the update's 256 threads, horizons 1 and 3.
+    let mppi = Optimizer::Mppi { temperature: 0.02 };
+    let cases = [
+        (1, 1, 3, RolloutModel::PickPlace, mppi),
+        (700, 1, 1, RolloutModel::PickPlace, Optimizer::Best),
+        (700, 1, 8, RolloutModel::PickPlace, mppi),
+        (300, 3, 6, push, mppi),
+        (1000, 2, 5, push, Optimizer::Best),
+    ];
+    for (m, t, n, model, optimizer) in cases {
+        let task = random_task(&mut rng, 40);
+        let mut weights = task.weights.clone();
+        weights[0] = 1.0;
+        let pivot = plan::centroid(&task.points);
+        let cost =
+            TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
+        let problem = RolloutProblem { cost, model, horizon: t, net: None };
+        let (lower, upper, noise) = match model {
+            RolloutModel::PickPlace => (
+                vec![pivot.x - 0.2, pivot.y - 0.2, -3.2],
+                vec![pivot.x + 0.2, pivot.y + 0.2, 3.2],
+                vec![0.05, 0.05, 0.5],
+            ),
+            _ => (
+                vec![pivot.x - 0.15, pivot.y - 0.15, pivot.x - 0.25, pivot.y - 0.25],
+                vec![pivot.x + 0.15, pivot.y + 0.15, pivot.x + 0.25, pivot.y + 0.25],
+                vec![0.03; 4],
+            ),
+        };
+        let nominal: Vec<f32> = random_actions(&mut rng, model, pivot, t)
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v.clamp(lower[i % lower.len()], upper[i % lower.len()]))
+            .collect();
+        let bases: Vec<u64> = (0..n).map(|_| rng.next_u64()).collect();
+        let scales: Vec<f32> = (0..n).map(|i| 0.85f32.powi(i as i32)).collect();
+        let mpc = MpcProblem {
+            samples: m,
+            horizon: t,
+            nominal: &nominal,
+            lower: &lower,
+            upper: &upper,
+            noise: &noise,
+            smoothing: 0.7,
+            bases: &bases,
+            scales: &scales,
+            optimizer,
+        };
+        let what = format!("M={m} T={t} N={n} {model:?} {optimizer:?}");
+        let want = cpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap();
+        let got = gpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap();
+        assert_eq!((want.timings.round_trips, got.timings.round_trips), (n, 1), "{what}: round trips");
+        assert_eq!(got.history.len(), n);
+        assert!(got.history.windows(2).all(|w| w[1] <= w[0]), "{what}: history {:?}", got.history);
+        let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= COST_ABS + rel * b.abs();
+        assert!(
+            close(got.history[0], want.history[0], FIRST_BATCH_REL),
+            "{what}: first batch's best {} vs {}",
+            got.history[0],
+            want.history[0]
+        );
+        assert!(
+            close(got.best_cost, want.best_cost, SOLVE_REL),
+            "{what}: best {} vs {}",
+            got.best_cost,
+            want.best_cost
+        );
+        // The best sequence read back is the one that cost that much.
+        let (again, _) = cpu.engine().rollout(&problem, &got.best).unwrap();
+        assert!(
+            close(again[0], got.best_cost, COST_REL),
+            "{what}: best sequence costs {} not {}",
+            again[0],
+            got.best_cost
+        );
+        assert!(got.best.iter().enumerate().all(|(i, v)| *v >= lower[i % lower.len()] && *v <= upper[i % lower.len()]));
+    }
+}

@@ -9,6 +9,7 @@ pub mod common;
 pub mod fps;
 pub mod fuse;
 pub mod goal_match;
+pub mod mpc;
 pub mod project_maps;
 pub mod rollout;
 pub mod track;
@@ -468,12 +469,7 @@ impl Backend for CpuBackend {
         key: RolloutKey,
         problem: &crate::kernel::mpc::MpcProblem<'_>,
     ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
-        let data = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
-        crate::kernel::mpc::solve(problem, |batch| {
-            let t0 = Instant::now();
-            let costs = data.costs(batch);
-            Ok::<_, FieldError>((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
-        })
+        mpc::solve(self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?, problem)
     }
 
     fn release_rollouts(&mut self, key: RolloutKey) {

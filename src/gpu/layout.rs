@@ -245,6 +245,28 @@ pub(crate) struct GpuTerm {
     pub(crate) _pad2: u32,
 }
 
+/// Must match `MpcParams` in `shaders/mpc.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub(crate) struct MpcParams {
+    /// Samples per iteration.
+    pub(crate) samples: u32,
+    /// Numbers per sequence.
+    pub(crate) per: u32,
+    /// Numbers per action.
+    pub(crate) action_dim: u32,
+    /// Iterations.
+    pub(crate) iterations: u32,
+    /// β.
+    pub(crate) smoothing: f32,
+    /// √(1 − β²).
+    pub(crate) fresh: f32,
+    /// 1: MPPI, 0: the best sample.
+    pub(crate) mppi: u32,
+    /// λ.
+    pub(crate) temperature: f32,
+}
+
 /// Must match `RolloutParams` in `shaders/rollout.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -500,6 +522,11 @@ mod tests {
                 }),
             ),
             check::<GpuMatch>("goal_match", "Match", &members!(GpuMatch { cosine, cell, pixel })),
+            check::<MpcParams>(
+                "mpc",
+                "MpcParams",
+                &members!(MpcParams { samples, per, action_dim, iterations, smoothing, fresh, mppi, temperature }),
+            ),
         ];
         let failures: Vec<String> = results.into_iter().filter_map(Result::err).collect();
         assert!(failures.is_empty(), "host mirrors differ from the shaders:\n{}", failures.join("\n"));

@@ -16,6 +16,7 @@ pub mod fps;
 mod fuse;
 pub mod goal_match;
 mod layout;
+pub mod mpc;
 mod project_maps;
 pub mod resident;
 mod rollout;
@@ -29,6 +30,7 @@ use glam::Vec3;
 pub use crate::kernel::{AdapterPreference, GpuError};
 pub use fps::FpsLayout;
 pub use goal_match::GoalMapLayout;
+pub use mpc::MpcDriver;
 pub use resident::{DeviceLayout, DeviceQuery, DeviceSlice};
 pub use rollout::RolloutLayout;
 
@@ -56,6 +58,9 @@ pub struct GpuOptions {
     pub fps_layout: Option<FpsLayout>,
     /// How goal matching lays out the goal map (`None`: by adapter type).
     pub goal_map_layout: Option<GoalMapLayout>,
+    /// Who drives MPC solves: the host (one rollout submission and readback per iteration) or
+    /// the device (the whole solve in one submission); `None`: by adapter type.
+    pub mpc_driver: Option<MpcDriver>,
     /// Fill the device output buffers with a NaN sentinel before every dispatch, so that an
     /// element a kernel fails to write shows up in the results (a debugging aid: it costs a
     /// write of every output).
@@ -81,6 +86,7 @@ pub struct GpuBackend {
     track: track::TrackKernel,
     goal_match: goal_match::GoalMatchKernel,
     rollout: rollout::RolloutKernel,
+    mpc: mpc::MpcKernel,
     frames: BTreeMap<FrameKey, fuse::GpuFrame>,
     rollouts: BTreeMap<RolloutKey, rollout::Prepared>,
     scratch: Scratch,
@@ -112,6 +118,7 @@ impl GpuBackend {
             track: track::TrackKernel::new(&ctx)?,
             goal_match: goal_match::GoalMatchKernel::new(&ctx)?,
             rollout: rollout::RolloutKernel::new(&ctx)?,
+            mpc: mpc::MpcKernel::new(&ctx)?,
             ctx,
             frames: BTreeMap::new(),
             rollouts: BTreeMap::new(),
@@ -162,6 +169,7 @@ impl GpuBackend {
         self.rollout.layout = options.rollout_layout.unwrap_or(RolloutLayout::for_adapter(&self.ctx.info));
         self.fps.layout = options.fps_layout.unwrap_or(FpsLayout::for_adapter(&self.ctx.info));
         self.goal_match.layout = options.goal_map_layout.unwrap_or(GoalMapLayout::for_adapter(&self.ctx.info));
+        self.mpc.driver = options.mpc_driver.unwrap_or(MpcDriver::for_adapter(&self.ctx.info));
     }
 
     /// The per-query knobs of the options.
@@ -317,6 +325,11 @@ impl Backend for GpuBackend {
     ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
         let prepared = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
         let (ctx, scratch, rollout) = (&self.ctx, &mut self.scratch, &self.rollout);
+        if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, problem) {
+            return Ok(self.mpc.run(ctx, scratch, rollout, prepared, problem)?);
+        }
+        // A batch over one binding (or actions too wide for the kernel): the host drives the
+        // loop, one rollout submission per iteration.
         crate::kernel::mpc::solve(problem, |batch| {
             Ok::<_, FieldError>(rollout.run(ctx, scratch, prepared, batch, problem.samples)?)
         })

@@ -46,6 +46,23 @@ pub(crate) struct Prepared {
     params: RolloutParams,
 }
 
+/// One batch's rollout dispatch, bound.
+pub(crate) struct BatchDispatch<'a> {
+    pipeline: &'a Pipeline,
+    bind: wgpu::BindGroup,
+    x: u32,
+    y: u32,
+}
+
+impl BatchDispatch<'_> {
+    /// Records the dispatch.
+    pub(crate) fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+        pass.dispatch_workgroups(self.x, self.y, 1);
+    }
+}
+
 /// The rollout pipelines and their parameter buffer.
 #[derive(Debug)]
 pub(crate) struct RolloutKernel {
@@ -131,6 +148,42 @@ impl RolloutKernel {
         })
     }
 
+    /// The dispatch of one batch of `n` samples from `actions` into `costs` (writes the
+    /// parameter buffer: a pass may record it any number of times for batches of `n`).
+    pub(crate) fn bind_batch(
+        &self,
+        ctx: &GpuContext,
+        prepared: &Prepared,
+        actions: &wgpu::Buffer,
+        costs: &wgpu::Buffer,
+        n: usize,
+    ) -> BatchDispatch<'_> {
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
+        // (pipeline, workgroups, bindings): the per-thread entry point has no learned model, so
+        // its layout lacks binding 5.
+        let (pipeline, groups, bindings) = match (self.layout, prepared.learned) {
+            (RolloutLayout::Workgroup, _) | (_, true) => (&self.workgroup, n, 6),
+            (RolloutLayout::Thread, false) => (&self.thread, n.div_ceil(self.thread.width as usize), 5),
+        };
+        let row_groups = groups.clamp(1, max_dim);
+        let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };
+        ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+        let entries = [
+            entry(0, &self.params),
+            entry(1, &prepared.points),
+            entry(2, &prepared.targets),
+            entry(3, actions),
+            entry(4, costs),
+            entry(5, &prepared.net),
+        ];
+        let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("rollout"),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries[..bindings],
+        });
+        BatchDispatch { pipeline, bind, x: row_groups as u32, y: groups.div_ceil(row_groups) as u32 }
+    }
+
     /// Costs `samples` action sequences (checked by the caller) against the prepared problem;
     /// the batch's buffers come from `scratch`. A batch whose actions exceed one storage
     /// binding runs in chunks of samples, one dispatch each (normally there is one).
@@ -153,40 +206,17 @@ impl RolloutKernel {
             for first in (0..samples).step_by(chunk) {
                 let t0 = Instant::now();
                 let n = chunk.min(samples - first);
-                // (pipeline, workgroups, bindings): the per-thread entry point has no learned
-                // model, so its layout lacks binding 5.
-                let (pipeline, groups, bindings) = match (self.layout, prepared.learned) {
-                    (RolloutLayout::Workgroup, _) | (_, true) => (&self.workgroup, n, 6),
-                    (RolloutLayout::Thread, false) => (&self.thread, n.div_ceil(self.thread.width as usize), 5),
-                };
-                let row_groups = groups.clamp(1, max_dim as usize);
-                let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };
-                ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
                 let slice = &actions[first * per_sample..(first + n) * per_sample];
                 let actions = scratch.get(ctx, "rollout actions", slice.len() as u64 * 4, U::STORAGE | U::COPY_DST);
                 ctx.queue.write_buffer(&actions, 0, bytemuck::cast_slice(slice));
                 let cost_bytes = n as u64 * 4;
                 let costs = scratch.get(ctx, "rollout costs", cost_bytes, U::STORAGE | U::COPY_SRC);
                 let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
-                let entries = [
-                    entry(0, &self.params),
-                    entry(1, &prepared.points),
-                    entry(2, &prepared.targets),
-                    entry(3, &actions),
-                    entry(4, &costs),
-                    entry(5, &prepared.net),
-                ];
-                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("rollout"),
-                    layout: &pipeline.get_bind_group_layout(0),
-                    entries: &entries[..bindings],
-                });
+                let batch = self.bind_batch(ctx, prepared, &actions, &costs, n);
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {
                     let mut pass = encoder.begin_compute_pass(&Default::default());
-                    pass.set_pipeline(pipeline);
-                    pass.set_bind_group(0, &bind, &[]);
-                    pass.dispatch_workgroups(row_groups as u32, groups.div_ceil(row_groups) as u32, 1);
+                    batch.encode(&mut pass);
                 }
                 encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(cost_bytes));
                 timings.upload += t0.elapsed();

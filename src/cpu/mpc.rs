@@ -1,0 +1,18 @@
+//! CPU twin of `shaders/mpc.wgsl`: a whole MPC solve, the contract's host loop
+//! (`kernel::mpc::solve`: the same per-sample streams, the update, the best so far) around the
+//! CPU rollouts.
+
+use std::time::Instant;
+
+use super::rollout::RolloutData;
+use crate::kernel::mpc::{self, MpcProblem, MpcSolution};
+use crate::kernel::{FieldError, RolloutTimings};
+
+/// Solves `problem` over the prepared rollouts `data`.
+pub fn solve(data: &RolloutData, problem: &MpcProblem<'_>) -> Result<MpcSolution, FieldError> {
+    mpc::solve(problem, |batch| {
+        let t0 = Instant::now();
+        let costs = data.costs(batch);
+        Ok::<_, FieldError>((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
+    })
+}
