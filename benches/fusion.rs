@@ -135,6 +135,19 @@ fn bench_fusion(c: &mut Criterion) {
             let mut out = FieldOutput::default();
             field.query_into(&pts, FEATURES, &mut out).expect("warm-up query");
             let name = if gpu { "gpu" } else { "cpu" };
+            // Kernel, transfer and wall time apart, once (the kernels' time from GPU timestamp
+            // queries where the adapter has them).
+            let t = std::time::Instant::now();
+            field.query_into(&pts, FEATURES, &mut out).expect("query");
+            let (wall, q) = (t.elapsed(), out.timings);
+            let ms = |d: Duration| d.as_secs_f64() * 1e3;
+            eprintln!(
+                "fuse/{name}/{label}: wall {:.1} ms = fusion {:.1} (kernels {}) + copy to the host {:.1}",
+                ms(wall),
+                ms(q.fuse),
+                q.kernel.map_or("not timed".into(), |k| format!("{:.1} ms", ms(k))),
+                ms(q.readback)
+            );
             group.bench_function(BenchmarkId::new(name, &label), |b| {
                 b.iter(|| field.query_into(&pts, FEATURES, &mut out).expect("query"))
             });

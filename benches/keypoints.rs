@@ -77,6 +77,20 @@ fn bench_tracking(c: &mut Criterion) {
         let kps = initialize_instances(field, &frame0, CandidateSource::Cloud, &ids, &KeypointParams::default())
             .expect("keypoints");
         let tracker = Tracker::new(&frame0, kps, TrackParams::default()).expect("tracker");
+        // Device time apart from host time, once (GPU timestamp queries where the adapter has
+        // them).
+        let mut once = tracker.clone();
+        once.step(field, &frame1).expect("step");
+        let t = once.timings();
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        eprintln!(
+            "track_frame/{name}: wall {:.1} ms = upload {:.1} + solve {:.1} (kernels {}) + readback {:.1}",
+            ms(t.total),
+            ms(t.solve.upload),
+            ms(t.solve.compute),
+            t.solve.kernel.map_or("not timed".into(), |k| format!("{:.1} ms", ms(k))),
+            ms(t.solve.readback)
+        );
         group.bench_function(BenchmarkId::new(*name, "3x100x100"), |b| {
             b.iter(|| tracker.clone().step(field, &frame1).expect("step"))
         });

@@ -123,13 +123,14 @@ fn bench_solve(c: &mut Criterion) {
         let t = p.timings;
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         eprintln!(
-            "mpc_solve/{name}: {} host round trips; total {:.1} ms = matching {:.1} + sampling {:.1} + upload {:.1} + rollouts {:.1} + readback {:.1} + update {:.1} (+ checks)",
+            "mpc_solve/{name}: {} host round trips; total {:.1} ms = matching {:.1} + sampling {:.1} + upload {:.1} + rollouts {:.1} (kernels {}) + readback {:.1} + update {:.1} (+ checks)",
             t.mpc.round_trips,
             ms(t.total),
             ms(t.matching),
             ms(t.mpc.sampling),
             ms(t.mpc.rollout.upload),
             ms(t.mpc.rollout.compute),
+            t.mpc.rollout.kernel.map_or("not timed".into(), |k| format!("{:.1} ms", ms(k))),
             ms(t.mpc.rollout.readback),
             ms(t.mpc.update)
         );

@@ -741,3 +741,51 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         assert!(got.best.iter().enumerate().all(|(i, v)| *v >= lower[i % lower.len()] && *v <= upper[i % lower.len()]));
     }
 }
+
+/// Rollout batches and device MPC solves report the kernels' device time (GPU timestamp
+/// queries) exactly where the device has timestamps; the CPU backend never does.
+#[test]
+fn rollouts_and_solves_report_kernel_time_where_the_device_has_timestamps() {
+    use d3fields::kernel::mpc::{MpcProblem, Optimizer};
+    let mut rng = Rng::new(seed("rollout kernel timings"));
+    let task = random_task(&mut rng, 30);
+    let mut weights = task.weights.clone();
+    weights[0] = 1.0;
+    let pivot = plan::centroid(&task.points);
+    let cost =
+        TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
+    let problem = RolloutProblem { cost, model: RolloutModel::PickPlace, horizon: 1, net: None };
+    let actions = random_actions(&mut rng, RolloutModel::PickPlace, pivot, 64);
+    let nominal = actions[..3].to_vec();
+    let (lower, upper) = (vec![pivot.x - 0.2, pivot.y - 0.2, -3.2], vec![pivot.x + 0.2, pivot.y + 0.2, 3.2]);
+    let (noise, bases, scales) = (vec![0.05, 0.05, 0.5], vec![1u64, 2, 3], vec![1.0, 0.85, 0.7]);
+    let mpc = MpcProblem {
+        samples: 64,
+        horizon: 1,
+        nominal: &nominal,
+        lower: &lower,
+        upper: &upper,
+        noise: &noise,
+        smoothing: 0.7,
+        bases: &bases,
+        scales: &scales,
+        optimizer: Optimizer::Mppi { temperature: 0.02 },
+    };
+    let cpu = cpu_field();
+    assert_eq!(cpu.engine().rollout(&problem, &actions).unwrap().1.kernel, None);
+    assert_eq!(cpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap().timings.rollout.kernel, None);
+    let Some(g) = gpu_backend() else { return };
+    let has = g.timestamps();
+    for driver in [d3fields::gpu::MpcDriver::Host, d3fields::gpu::MpcDriver::Device] {
+        let mut g = gpu_backend().unwrap();
+        g.set_options(GpuOptions { mpc_driver: Some(driver), ..GpuOptions::default() });
+        let engine = d3fields::Engine::with_backend(Box::new(g));
+        let batch = engine.rollout(&problem, &actions).unwrap().1;
+        assert_eq!(batch.kernel.is_some(), has, "{batch:?}");
+        let solve = engine.prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap().timings;
+        assert_eq!(solve.rollout.kernel.is_some(), has, "{driver:?}: {solve:?}");
+        if let Some(k) = solve.rollout.kernel {
+            assert!(k > std::time::Duration::ZERO && k < std::time::Duration::from_secs(60), "{solve:?}");
+        }
+    }
+}

@@ -426,6 +426,8 @@ pub(crate) fn plan<'py>(
     t.set_item("sampling", ms(p.timings.mpc.sampling))?;
     t.set_item("rollout", ms(p.timings.mpc.rollout.compute))?;
     t.set_item("update", ms(p.timings.mpc.update))?;
+    t.set_item("kernel", p.timings.mpc.rollout.kernel.map(ms))?;
+    t.set_item("round_trips", p.timings.mpc.round_trips)?;
     t.set_item("total", ms(p.timings.total))?;
     d.set_item("timings_ms", t)?;
     Ok(d)

@@ -229,6 +229,8 @@ pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
             "rollout": plan.timings.mpc.rollout.compute.as_secs_f64() * 1e3,
             "readback": plan.timings.mpc.rollout.readback.as_secs_f64() * 1e3,
             "update": plan.timings.mpc.update.as_secs_f64() * 1e3,
+            "kernel": plan.timings.mpc.rollout.kernel.map(|k| k.as_secs_f64() * 1e3),
+            "round_trips": plan.timings.mpc.round_trips,
             "total": plan.timings.total.as_secs_f64() * 1e3,
         },
     });

@@ -853,14 +853,16 @@ fn run(cli: Cli) -> AnyResult<()> {
                 println!("action {i}: {a:?}");
             }
             println!(
-                "time {:.1} ms: matching {:.1}, sampling {:.1}, upload {:.1}, rollouts {:.1}, readback {:.1}, update {:.1}",
+                "time {:.1} ms: matching {:.1}, sampling {:.1}, upload {:.1}, rollouts {:.1}{}, readback {:.1}, update {:.1}; {} host round trips",
                 t.total.as_secs_f64() * 1e3,
                 t.matching.as_secs_f64() * 1e3,
                 t.mpc.sampling.as_secs_f64() * 1e3,
                 t.mpc.rollout.upload.as_secs_f64() * 1e3,
                 t.mpc.rollout.compute.as_secs_f64() * 1e3,
+                t.mpc.rollout.kernel.map_or(String::new(), |k| format!(" (kernels {:.1})", k.as_secs_f64() * 1e3)),
                 t.mpc.rollout.readback.as_secs_f64() * 1e3,
-                t.mpc.update.as_secs_f64() * 1e3
+                t.mpc.update.as_secs_f64() * 1e3,
+                t.mpc.round_trips
             );
             for f in files {
                 println!("wrote {}", f.display());

@@ -287,3 +287,55 @@ pub(crate) fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgp
         mapped_at_creation: false,
     })
 }
+
+/// Device timestamps at the start and end of one compute pass, where the device has
+/// `TIMESTAMP_QUERY`: the kernels' own time, apart from uploads, waits and readbacks.
+#[derive(Debug)]
+pub(crate) struct PassTimer {
+    set: wgpu::QuerySet,
+}
+
+impl PassTimer {
+    /// A timer, `None` without timestamp queries.
+    pub(crate) fn new(ctx: &GpuContext, label: &'static str) -> Option<Self> {
+        ctx.timestamp_period?;
+        let set = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some(label),
+            ty: wgpu::QueryType::Timestamp,
+            count: 2,
+        });
+        Some(Self { set })
+    }
+
+    /// The pass's timestamp writes (start and end).
+    pub(crate) fn writes(&self) -> wgpu::ComputePassTimestampWrites<'_> {
+        wgpu::ComputePassTimestampWrites {
+            query_set: &self.set,
+            beginning_of_pass_write_index: Some(0),
+            end_of_pass_write_index: Some(1),
+        }
+    }
+
+    /// Resolves the two timestamps after the pass into a mappable buffer (16 bytes) of `scratch`.
+    pub(crate) fn resolve(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        encoder: &mut wgpu::CommandEncoder,
+        label: &'static str,
+    ) -> wgpu::Buffer {
+        use wgpu::BufferUsages as U;
+        let resolved = scratch.get(ctx, "pass timestamps", 16, U::QUERY_RESOLVE | U::COPY_SRC);
+        encoder.resolve_query_set(&self.set, 0..2, &resolved, 0);
+        let staging = scratch.get(ctx, label, 16, U::MAP_READ | U::COPY_DST);
+        encoder.copy_buffer_to_buffer(&resolved, 0, &staging, 0, Some(16));
+        staging
+    }
+
+    /// The time between the two timestamps of a read-back resolve buffer.
+    pub(crate) fn elapsed(ctx: &GpuContext, bytes: &[u8]) -> std::time::Duration {
+        let ticks: &[u64] = bytemuck::cast_slice(&bytes[..16]);
+        let ns = ticks[1].saturating_sub(ticks[0]) as f64 * ctx.timestamp_period.unwrap_or(0.0) as f64;
+        std::time::Duration::from_nanos(ns as u64)
+    }
+}

@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use super::common::{entry, uniform, GpuContext, Scratch};
+use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::MpcParams;
 use super::rollout::{Prepared, RolloutKernel};
 use super::shaders::{Pipeline, MPC};
@@ -161,10 +161,14 @@ impl MpcKernel {
                 ],
             });
             let rollouts = rollout.bind_batch(ctx, prepared, &batch, &costs, m);
+            let timer = PassTimer::new(ctx, "mpc timestamps");
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 // Dispatches in one pass run in order, each seeing the previous one's writes.
-                let mut pass = encoder.begin_compute_pass(&Default::default());
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("mpc solve"),
+                    timestamp_writes: timer.as_ref().map(PassTimer::writes),
+                });
                 for _ in 0..n {
                     pass.set_pipeline(&self.sample);
                     pass.set_bind_group(0, &sample_bind, &[]);
@@ -176,17 +180,21 @@ impl MpcKernel {
                 }
             }
             encoder.copy_buffer_to_buffer(&result_buf, 0, &staging, 0, Some(result_bytes));
+            let stamps = timer.as_ref().map(|t| t.resolve(ctx, scratch, &mut encoder, "mpc timestamps staging"));
             let upload_time = t0.elapsed();
             let t1 = Instant::now();
             ctx.queue.submit([encoder.finish()]);
-            ctx.map_read(&[(&staging, result_bytes)], "an MPC solve")?;
+            let mut mapped = vec![(&staging, result_bytes)];
+            mapped.extend(stamps.as_ref().map(|b| (b, 16)));
+            ctx.map_read(&mapped, "an MPC solve")?;
             let compute = t1.elapsed();
             let t2 = Instant::now();
-            let bytes = GpuContext::copy_mapped(&[(&staging, result_bytes)], "an MPC solve")?;
+            let bytes = GpuContext::copy_mapped(&mapped, "an MPC solve")?;
+            let kernel = stamps.as_ref().map(|_| PassTimer::elapsed(ctx, &bytes[1]));
             let out: Vec<f32> = bytemuck::pod_collect_to_vec(&bytes[0]);
             let none = |c: f32| if c == f32::MAX { f32::INFINITY } else { c };
             let timings = MpcTimings {
-                rollout: RolloutTimings { upload: upload_time, compute, readback: t2.elapsed() },
+                rollout: RolloutTimings { upload: upload_time, compute, readback: t2.elapsed(), kernel },
                 round_trips: 1,
                 ..MpcTimings::default()
             };

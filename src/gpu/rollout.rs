@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use super::common::{entry, uniform, GpuContext, Scratch};
+use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::{GpuCamera, RolloutParams};
 use super::shaders::{Pipeline, ROLLOUT};
 use crate::kernel::rollout::{gyration, RolloutModel, RolloutProblem, RolloutTimings};
@@ -213,21 +213,33 @@ impl RolloutKernel {
                 let costs = scratch.get(ctx, "rollout costs", cost_bytes, U::STORAGE | U::COPY_SRC);
                 let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
                 let batch = self.bind_batch(ctx, prepared, &actions, &costs, n);
+                let timer = PassTimer::new(ctx, "rollout timestamps");
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {
-                    let mut pass = encoder.begin_compute_pass(&Default::default());
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("rollouts"),
+                        timestamp_writes: timer.as_ref().map(PassTimer::writes),
+                    });
                     batch.encode(&mut pass);
                 }
                 encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(cost_bytes));
+                let stamps =
+                    timer.as_ref().map(|t| t.resolve(ctx, scratch, &mut encoder, "rollout timestamps staging"));
                 timings.upload += t0.elapsed();
                 let t1 = Instant::now();
                 ctx.queue.submit([encoder.finish()]);
                 ctx.wait("planning rollouts")?;
                 timings.compute += t1.elapsed();
                 let t2 = Instant::now();
-                let bytes = ctx.read_back(&[(&staging, cost_bytes)], "planning rollouts")?;
+                let mut reads = vec![(&staging, cost_bytes)];
+                reads.extend(stamps.as_ref().map(|b| (b, 16)));
+                let bytes = ctx.read_back(&reads, "planning rollouts")?;
                 costs_out.extend(bytemuck::pod_collect_to_vec::<u8, f32>(&bytes[0]));
                 timings.readback += t2.elapsed();
+                timings += RolloutTimings {
+                    kernel: stamps.as_ref().map(|_| PassTimer::elapsed(ctx, &bytes[1])),
+                    ..Default::default()
+                };
             }
             Ok((costs_out, timings))
         })

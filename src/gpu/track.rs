@@ -5,7 +5,7 @@
 
 use glam::Vec3;
 
-use super::common::{entry, uniform, GpuContext, Scratch};
+use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::fuse::FeatureBinding;
 use super::layout::{GpuMotion, GpuSpan, GpuTerm, TrackParams};
 use super::shaders::{Pipeline, TRACK};
@@ -165,9 +165,13 @@ impl TrackKernel {
             let (gx, gy) = (row_groups as u32, k.div_ceil(row_groups) as u32);
             // A workgroup per instance: its threads sum the instance's keypoint terms.
             let instance_groups = n as u32;
+            let timer = PassTimer::new(ctx, "tracking timestamps");
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
-                let mut pass = encoder.begin_compute_pass(&Default::default());
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("tracking"),
+                    timestamp_writes: timer.as_ref().map(PassTimer::writes),
+                });
                 for it in 0..=iterations {
                     pass.set_pipeline(&self.terms);
                     pass.set_bind_group(0, &terms_group, &[]);
@@ -192,10 +196,12 @@ impl TrackKernel {
             for (dst, src, bytes) in &reads {
                 encoder.copy_buffer_to_buffer(src, 0, dst, 0, Some(*bytes));
             }
+            let stamps = timer.as_ref().map(|t| t.resolve(ctx, scratch, &mut encoder, "tracking timestamps staging"));
             let upload_time = t0.elapsed();
             let t1 = std::time::Instant::now();
             ctx.queue.submit([encoder.finish()]);
-            let mapped: Vec<(&wgpu::Buffer, u64)> = reads.iter().map(|(b, _, bytes)| (b, *bytes)).collect();
+            let mut mapped: Vec<(&wgpu::Buffer, u64)> = reads.iter().map(|(b, _, bytes)| (b, *bytes)).collect();
+            mapped.extend(stamps.as_ref().map(|b| (b, 16)));
             ctx.map_read(&mapped, "tracking keypoints")?;
             let compute = t1.elapsed();
             let t2 = std::time::Instant::now();
@@ -221,6 +227,7 @@ impl TrackKernel {
                 upload: upload_time,
                 compute,
                 readback: t2.elapsed(),
+                kernel: stamps.as_ref().map(|_| PassTimer::elapsed(ctx, &bytes[3])),
                 ..Default::default()
             };
             Ok(TrackSolution { motions, terms, loss, timings })

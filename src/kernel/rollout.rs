@@ -266,6 +266,9 @@ pub struct RolloutTimings {
     pub compute: Duration,
     /// Reading the costs back.
     pub readback: Duration,
+    /// The device's own time for the kernels (GPU timestamp queries), where the device has
+    /// them.
+    pub kernel: Option<Duration>,
 }
 
 impl std::ops::AddAssign for RolloutTimings {
@@ -273,6 +276,10 @@ impl std::ops::AddAssign for RolloutTimings {
         self.upload += o.upload;
         self.compute += o.compute;
         self.readback += o.readback;
+        self.kernel = match (self.kernel, o.kernel) {
+            (Some(a), Some(b)) => Some(a + b),
+            (a, b) => a.or(b),
+        };
     }
 }
 

@@ -323,6 +323,9 @@ pub struct TrackTimings {
     pub adam: std::time::Duration,
     /// Reading the solution back (GPU).
     pub readback: std::time::Duration,
+    /// The device's own time for the kernels (GPU timestamp queries), where the device has
+    /// them.
+    pub kernel: Option<std::time::Duration>,
 }
 
 /// `(a, b, α, β)` of Rodrigues' formula `R(φ) y = y + a (φ × y) + b φ × (φ × y)`, with
