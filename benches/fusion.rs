@@ -159,7 +159,8 @@ fn bench_fusion(c: &mut Criterion) {
 /// The similarity query against the full-descriptor query followed by the cosine (what a
 /// user without it does), 10⁵ points × 4 views × 1024 channels, K = 3 and 16, on each backend:
 /// `similarity/{backend}/{query_then_cosine,similarity_K}`; on the GPU also the host-readback
-/// query into reused buffers (`host_query`) and the device-resident query into the caller's
+/// query into reused buffers (`host_query`), the same with float16 descriptors
+/// (`host_query_f16`) and the device-resident query into the caller's
 /// buffers, waited for (`resident_query`). The software adapter runs 10⁴ points (lavapipe is
 /// 10–50× slower); `D3F_BENCH_FULL=1` runs 10⁶ on every backend.
 fn bench_similarity(c: &mut Criterion) {
@@ -212,6 +213,9 @@ fn bench_similarity(c: &mut Criterion) {
             let mut out = FieldOutput::default();
             group.bench_function(BenchmarkId::new(name, format!("host_query_N{n}")), |b| {
                 b.iter(|| field.query_into(&pts, FEATURES, &mut out).expect("query"))
+            });
+            group.bench_function(BenchmarkId::new(name, format!("host_query_f16_N{n}")), |b| {
+                b.iter(|| field.query_features_f16(&pts).expect("float16 query"))
             });
             use d3fields::wgpu::{self, util::DeviceExt, BufferUsages as U};
             let padded: Vec<[f32; 4]> = pts.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();

@@ -9,7 +9,8 @@
 // bilinear taps of the set's map (cell offsets and coefficient-scaled weights), once, so the
 // attribute threads of that point do not each recompute them.
 //
-// `attributes_f32` / `attributes_f16`: one thread per (point, channel pair), flattened so that
+// `attributes_f32` / `attributes_f16` (and their float16-output twins `*_out16`): one thread
+// per (point, channel pair), flattened so that
 // consecutive threads write consecutive output pairs and read consecutive map channels. Each
 // thread sums the weighted taps of its pair over the views in [view_begin, view_end) (view by
 // view, tap by tap: the CPU twin's order), adding to the output when `accumulate` is set (maps
@@ -169,6 +170,38 @@ fn attribute_thread(gid: vec3<u32>) -> vec2<u32> {
     return vec2<u32>(n, flat - n * aparams.pairs);
 }
 
+// `acc` plus the point's taps of the bound views for its channel pair, view by view and tap
+// by tap (the CPU twin's order), from float32 or float16 maps.
+fn tap_sum_f32(np: vec2<u32>, acc0: vec2<f32>) -> vec2<f32> {
+    var acc = acc0;
+    for (var i = aparams.view_begin; i < aparams.view_end; i++) {
+        let t = atap[np.x * aparams.n_views + i];
+        if any(t.weight != vec4<f32>(0.0)) {
+            let idx = t.index + vec4<u32>(np.y);
+            acc += t.weight.x * maps_f32[idx.x];
+            acc += t.weight.y * maps_f32[idx.y];
+            acc += t.weight.z * maps_f32[idx.z];
+            acc += t.weight.w * maps_f32[idx.w];
+        }
+    }
+    return acc;
+}
+
+fn tap_sum_f16(np: vec2<u32>, acc0: vec2<f32>) -> vec2<f32> {
+    var acc = acc0;
+    for (var i = aparams.view_begin; i < aparams.view_end; i++) {
+        let t = atap[np.x * aparams.n_views + i];
+        if any(t.weight != vec4<f32>(0.0)) {
+            let idx = t.index + vec4<u32>(np.y);
+            acc += t.weight.x * unpack2x16float(maps_f16[idx.x]);
+            acc += t.weight.y * unpack2x16float(maps_f16[idx.y]);
+            acc += t.weight.z * unpack2x16float(maps_f16[idx.z]);
+            acc += t.weight.w * unpack2x16float(maps_f16[idx.w]);
+        }
+    }
+    return acc;
+}
+
 @compute @workgroup_size(64)
 fn attributes_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
     let np = attribute_thread(gid);
@@ -180,17 +213,7 @@ fn attributes_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
     if aparams.accumulate != 0u {
         acc = out[o];
     }
-    for (var i = aparams.view_begin; i < aparams.view_end; i++) {
-        let t = atap[np.x * aparams.n_views + i];
-        if any(t.weight != vec4<f32>(0.0)) {
-            let idx = t.index + vec4<u32>(np.y);
-            acc += t.weight.x * maps_f32[idx.x];
-            acc += t.weight.y * maps_f32[idx.y];
-            acc += t.weight.z * maps_f32[idx.z];
-            acc += t.weight.w * maps_f32[idx.w];
-        }
-    }
-    out[o] = acc;
+    out[o] = tap_sum_f32(np, acc);
 }
 
 @compute @workgroup_size(64)
@@ -204,17 +227,29 @@ fn attributes_f16(@builtin(global_invocation_id) gid: vec3<u32>) {
     if aparams.accumulate != 0u {
         acc = out[o];
     }
-    for (var i = aparams.view_begin; i < aparams.view_end; i++) {
-        let t = atap[np.x * aparams.n_views + i];
-        if any(t.weight != vec4<f32>(0.0)) {
-            let idx = t.index + vec4<u32>(np.y);
-            acc += t.weight.x * unpack2x16float(maps_f16[idx.x]);
-            acc += t.weight.y * unpack2x16float(maps_f16[idx.y]);
-            acc += t.weight.z * unpack2x16float(maps_f16[idx.z]);
-            acc += t.weight.w * unpack2x16float(maps_f16[idx.w]);
-        }
+    out[o] = tap_sum_f16(np, acc);
+}
+
+// Float16 outputs (one map group, no accumulation): each pair summed in float32 as above, then
+// packed into one u32, so the output, its copy and its readback are half the size.
+@group(0) @binding(10) var<storage, read_write> out16: array<u32>;
+
+@compute @workgroup_size(64)
+fn attributes_f32_out16(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let np = attribute_thread(gid);
+    if np.x >= aparams.n_points {
+        return;
     }
-    out[o] = acc;
+    out16[np.x * aparams.pairs + np.y] = pack2x16float(tap_sum_f32(np, vec2<f32>(0.0)));
+}
+
+@compute @workgroup_size(64)
+fn attributes_f16_out16(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let np = attribute_thread(gid);
+    if np.x >= aparams.n_points {
+        return;
+    }
+    out16[np.x * aparams.pairs + np.y] = pack2x16float(tap_sum_f16(np, vec2<f32>(0.0)));
 }
 
 // Similarity query (after `geometry` and `taps`): K × pairs references, their inverse norms,

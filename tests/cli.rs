@@ -84,6 +84,23 @@ fn query_writes_every_output_and_timings() {
     assert!((sim[5 * 2] - 1.0).abs() < 1e-5, "a point's own descriptor has cosine 1");
     assert!(sim_out.join("dist.npy").exists() && sim_out.join("valid.npy").exists());
     assert!(!sim_out.join("features.npy").exists());
+    // --features-f16: features.npy as float16, the float32 descriptors rounded; dist beside it.
+    let half_out = dir.path().join("half");
+    run_ok(
+        d3fields()
+            .args(["query"])
+            .arg(bundled_scene())
+            .args(["--frame", "2", "--points"])
+            .arg(&points)
+            .arg("--out")
+            .arg(&half_out)
+            .args(["--backend", "cpu", "--features-f16", "--outputs", "dist,features"]),
+    );
+    let half = NpyArray::read(&half_out.join("features.npy")).unwrap();
+    assert_eq!((half.dtype, half.shape.clone()), (d3fields::scene::npy::DType::F16, vec![50, 128]));
+    let rounded: Vec<f32> = features.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+    assert_eq!(half.to_f32(), rounded);
+    assert!(half_out.join("dist.npy").exists() && !half_out.join("valid.npy").exists());
     npy::write(&refs_path, &[2, 127], &refs[..254]).unwrap();
     let e = run_fail(
         d3fields()

@@ -130,8 +130,11 @@ fn query_timings_report_kernel_time_where_the_device_has_timestamps() {
     let has = gpu.timestamps();
     let field = Field::fuse(&Engine::with_backend(Box::new(gpu)), &frame, FieldParams::default()).unwrap();
     let t = field.query(&points, Outputs::FEATURES).unwrap().timings;
-    assert_eq!(t.kernel.is_some(), has, "{t:?}");
-    if let Some(k) = t.kernel {
-        assert!(k > std::time::Duration::ZERO && k < std::time::Duration::from_secs(60), "{t:?}");
+    let (_, t16) = field.query_features_f16(&points).unwrap();
+    for t in [t, t16] {
+        assert_eq!(t.kernel.is_some(), has, "{t:?}");
+        if let Some(k) = t.kernel {
+            assert!(k > std::time::Duration::ZERO && k < std::time::Duration::from_secs(60), "{t:?}");
+        }
     }
 }

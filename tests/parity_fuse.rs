@@ -375,3 +375,61 @@ fn similarity_matches_on_gpu_and_cpu_and_the_feature_query() {
         );
     }
 }
+
+/// A float16 output holds 11 significant bits: its rounding of a value in [2⁻¹, 1) is off by at
+/// most 2⁻¹² (half an ulp of 2⁻¹¹); two values within the float32 tolerance may round to
+/// neighbouring float16s, one ulp apart (2⁻¹¹ relative).
+const F16_OUT_REL: f32 = 1.0 / 2048.0;
+
+#[test]
+fn float16_descriptors_match_the_float32_query_rounded() {
+    use d3fields::field::{Engine, Field, Outputs};
+    let Some(gpu) = gpu_backend() else { return };
+    let gpu = Engine::with_backend(Box::new(gpu));
+    // Several chunks (300 points each); maps over several bindings (the float32 fallback).
+    let mut chunked = gpu_backend().unwrap();
+    chunked.set_options(GpuOptions { max_chunk_points: Some(300), sentinel_prefill: true, ..GpuOptions::default() });
+    let chunked = Engine::with_backend(Box::new(chunked));
+    let mut capped = gpu_backend().unwrap();
+    capped.set_options(GpuOptions { binding_limit: Some(64 << 10), ..GpuOptions::default() });
+    let capped = Engine::with_backend(Box::new(capped));
+    let cpu = Engine::cpu();
+    let mut rng = Rng::new(seed("float16_descriptors"));
+    // (views, map, channels, float16 maps)
+    for (views, (mw, mh), c, f16) in [(4, (16, 12), 33, false), (3, (12, 9), 128, true), (2, (8, 6), 257, false)] {
+        let spec = SceneSpec { views, width: 64, height: 48, features: Some((mw, mh, c)), masks: false, color: false };
+        let frame = random_frame(&mut rng, spec);
+        let mut points = random_points(&mut rng, &frame, 2000);
+        points.push(Vec3::new(50.0, 50.0, 50.0)); // seen by no view: zeros
+        let params = FieldParams { store_f16: f16, ..Default::default() };
+        let want32 = Field::fuse(&cpu, &frame, params).unwrap().query(&points, Outputs::FEATURES).unwrap();
+        let want32 = want32.features.unwrap();
+        // The CPU backend's float16 descriptors are its float32 ones rounded.
+        let (cpu16, _) = Field::fuse(&cpu, &frame, params).unwrap().query_features_f16(&points).unwrap();
+        assert!(cpu16.iter().zip(&want32).all(|(h, &v)| *h == half::f16::from_f32(v)));
+        let ambiguous: Vec<bool> = {
+            let cpu_frame = CpuFrame::new(&frame, &Upload::default());
+            points
+                .iter()
+                .map(|&p| near_discontinuity(p, &cpu_frame.views, &params, PIXEL_MARGIN, METRIC_MARGIN))
+                .collect()
+        };
+        let abs = if f16 { F16_ABS } else { F32_ABS };
+        for (name, engine) in [("gpu", &gpu), ("chunked", &chunked), ("capped", &capped)] {
+            let field = Field::fuse(engine, &frame, params).unwrap();
+            let (got, _) = field.query_features_f16(&points).unwrap();
+            assert_eq!(got.len(), points.len() * c);
+            let got: Vec<f32> = got.iter().map(|h| h.to_f32()).collect();
+            assert_close(
+                &format!("{name} float16 descriptors, C = {c}"),
+                &got,
+                &want32,
+                c,
+                &ambiguous,
+                abs,
+                F16_OUT_REL + F32_REL,
+            );
+            assert!(got[(points.len() - 1) * c..].iter().all(|&v| v == 0.0), "{name}: an unseen point");
+        }
+    }
+}

@@ -71,6 +71,9 @@ class Field:
         """Marching cubes at level 0 over observed surfaces (watertight when `closed`):
         {"positions", "normals", "triangles" (uint32), "colors" (uint8)}; with `instances`, also
         "parts": one such dict per consistent instance and the background, each with its "id"."""
+    def query_features_f16(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.float16]:
+        """(N, 3) float32 points -> the fused descriptors (N, C) as float16 (half the memory and,
+        on a GPU, half the readback of query(...)["features"])."""
     def similarity(self, descriptor: npt.NDArray[np.float32], points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Cosine similarity of the fused descriptors at (N, 3) points to a (C,) descriptor -> (N,),
         or to (K, C) references -> (N, K), without materialising the descriptors."""

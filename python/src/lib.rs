@@ -342,6 +342,18 @@ impl Field {
         Ok(d)
     }
 
+    /// The fused descriptors at (N, 3) points as float16, (N, C): half the memory of the float32
+    /// `query(...)["features"]` and, on a GPU, half the device-to-host traffic (summed in
+    /// float32, rounded to nearest even).
+    fn query_features_f16<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        let pts = points_of(points)?;
+        let (values, c) = self.with(py, |f| {
+            let c = f.info().and_then(|i| i.feature_channels).unwrap_or(0);
+            f.query_features_f16(&pts).map(|(v, _)| (v, c)).map_err(|e| e.to_string())
+        })?;
+        to_numpy(py, values, &[pts.len(), c])
+    }
+
     /// Cosine similarity of the fused descriptors at (N, 3) points to a descriptor (C,) → (N,),
     /// or to K reference descriptors (K, C) → (N, K) (K ≤ 32), without materialising the
     /// descriptors; 0 where no view sees a point or its descriptor is zero.

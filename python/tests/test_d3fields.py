@@ -201,6 +201,18 @@ def test_similarity_to_several_references_without_descriptors(scene, points):
         field.similarity(np.ones((33, feats.shape[1]), np.float32), points)
 
 
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_float16_descriptors_are_the_float32_ones_rounded(scene, points, backend):
+    field = d3fields.Engine(backend).fuse(scene.frame(1))
+    want = field.query(points, outputs=["features"])["features"]
+    got = field.query_features_f16(points)
+    assert got.dtype == np.float16 and got.shape == want.shape
+    # Within one float16 rounding (2^-11 relative) of the float32 descriptors.
+    np.testing.assert_allclose(got.astype(np.float32), want, rtol=2 ** -11, atol=1e-5)
+    with pytest.raises(ValueError, match="not finite|finite"):
+        field.query_features_f16(np.full((2, 3), np.nan, np.float32))
+
+
 def test_query_into_preallocated_arrays(scene, points):
     """`query(points, out=...)` writes the outputs it names into the caller's arrays and returns
     them: equal to a plain query, nothing allocated, errors for wrong arrays."""

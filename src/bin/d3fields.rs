@@ -170,6 +170,10 @@ enum Command {
         /// (then only dist and valid are written unless --outputs says otherwise).
         #[arg(long)]
         similarity: Option<PathBuf>,
+        /// Write features.npy as float16 (N, C): half the output memory and, on a GPU, half the
+        /// device-to-host traffic (summed in float32, rounded to nearest even).
+        #[arg(long)]
+        features_f16: bool,
         /// Print one JSON line of timings.
         #[arg(long)]
         timings: bool,
@@ -737,7 +741,7 @@ fn info() -> AnyResult<()> {
 fn run(cli: Cli) -> AnyResult<()> {
     match cli.command {
         Command::Info => info(),
-        Command::Query { scene, points, common, similarity, timings } => {
+        Command::Query { scene, points, common, similarity, features_f16, timings } => {
             let refs = similarity.as_deref().map(read_references).transpose()?;
             let want = match (&refs, common.outputs.as_deref()) {
                 (Some(_), None) => Outputs::GEOMETRY,
@@ -755,8 +759,20 @@ fn run(cli: Cli) -> AnyResult<()> {
                 }
                 None => None,
             };
-            let out = field.query(&points, want)?;
+            // Float16 descriptors come from their own query; the other outputs from the usual one.
+            let half = (features_f16 && want.features).then(|| field.query_features_f16(&points)).transpose()?;
+            let rest = Outputs { features: want.features && half.is_none(), ..want };
+            let mut out = if rest == Outputs::default() {
+                d3fields::field::FieldOutput { len: points.len(), ..Default::default() }
+            } else {
+                field.query(&points, rest)?
+            };
             output::write_outputs(&common.out, &out, &[points.len()])?;
+            if let Some((h, t)) = &half {
+                let c = field.info().and_then(|i| i.feature_channels).unwrap_or(0);
+                output::npy::write(&common.out.join("features.npy"), &[points.len(), c], h)?;
+                out.timings += *t;
+            }
             if let Some((s, k, _)) = &sim {
                 output::npy::write(&common.out.join("similarity.npy"), &[points.len(), *k], s)?;
             }

@@ -225,6 +225,24 @@ impl Field {
         Ok(out)
     }
 
+    /// The fused descriptors at `points` as float16 (`points × C`, rounded to nearest even):
+    /// half the output memory of [`Field::query`]'s float32 descriptors and, on a GPU, half the
+    /// device-to-host traffic (the kernel sums in float32 and writes packed float16 pairs). The
+    /// CPU backend fuses in float32 and converts.
+    pub fn query_features_f16(&self, points: &[Vec3]) -> Result<(Vec<half::f16>, QueryTimings), FieldError> {
+        check_points(points)?;
+        let info = self.checked(Outputs::FEATURES, 0)?;
+        let c = info.feature_channels.expect("checked");
+        let bytes = (points.len() as u64).saturating_mul(c as u64 * 2);
+        let limit = self.params.max_output_bytes.unwrap_or_else(default_output_limit);
+        if bytes > limit {
+            return Err(FieldError::OutputTooLarge { points: points.len(), bytes, limit });
+        }
+        let mut bits = vec![0u16; points.len() * c];
+        let timings = self.engine.backend()?.query_features_f16(self.key, points, &self.params, c, &mut bits)?;
+        Ok((bytemuck::cast_vec(bits), timings))
+    }
+
     /// Fuses the field at `points` into the caller's slices (`None` for an output not wanted):
     /// each given slice must be `points × channels` long. For callers that own their output
     /// memory (Python's `out=`, a ring of buffers reused every frame): nothing is allocated.

@@ -8,7 +8,7 @@ use bytemuck::Zeroable;
 use glam::Vec3;
 use wgpu::util::DeviceExt;
 
-use super::common::{dispatch_2d, entry, uniform, GpuContext, Scratch};
+use super::common::{dispatch_2d, entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::{AttributeParams, GeometryParams, GpuCamera, MapMeta, TapSet};
 use super::project_maps::ProjectKernel;
 use super::resident::{self, DeviceLayout, DeviceQuery, DeviceSlice};
@@ -196,6 +196,8 @@ pub(crate) struct FuseKernel {
     attributes_f16: Pipeline,
     similarity_f32: Pipeline,
     similarity_f16: Pipeline,
+    attributes_f32_out16: Pipeline,
+    attributes_f16_out16: Pipeline,
     geometry_params: wgpu::Buffer,
     /// Four timestamp slots (start and end of a chunk's kernels, two chunks in flight), when
     /// the device has timestamp queries.
@@ -226,10 +228,20 @@ fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
 impl FuseKernel {
     /// Builds the pipelines.
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
-        let [geometry, taps, attributes_f32, attributes_f16, similarity_f32, similarity_f16] = FUSE.pipelines(
-            &ctx.device,
-            ["geometry", "taps", "attributes_f32", "attributes_f16", "similarity_f32", "similarity_f16"],
-        )?;
+        let [geometry, taps, attributes_f32, attributes_f16, similarity_f32, similarity_f16, attributes_f32_out16, attributes_f16_out16] =
+            FUSE.pipelines(
+                &ctx.device,
+                [
+                    "geometry",
+                    "taps",
+                    "attributes_f32",
+                    "attributes_f16",
+                    "similarity_f32",
+                    "similarity_f16",
+                    "attributes_f32_out16",
+                    "attributes_f16_out16",
+                ],
+            )?;
         Ok(Self {
             geometry,
             taps,
@@ -237,6 +249,8 @@ impl FuseKernel {
             attributes_f16,
             similarity_f32,
             similarity_f16,
+            attributes_f32_out16,
+            attributes_f16_out16,
             geometry_params: uniform(ctx, "geometry params", std::mem::size_of::<GeometryParams>()),
             timestamps: ctx.timestamp_period.map(|_| {
                 ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
@@ -1034,6 +1048,129 @@ impl FuseKernel {
                 drop(view);
                 staging.unmap();
                 Ok(QueryTimings { fuse: fused, readback: t.elapsed(), kernel: None })
+            })?;
+        }
+        Ok(timings)
+    }
+}
+
+impl FuseKernel {
+    /// The fused descriptors as float16 bits into `out` (`points × channels`), chunk by chunk:
+    /// geometry, taps, then `attributes_*_out16` (pairs summed in float32, written packed), so
+    /// the device output, its staging copy and the readback are half the float32 query's. Needs
+    /// the descriptor maps in one binding (the backend converts float32 queries otherwise).
+    #[expect(clippy::too_many_arguments, reason = "the backend's state, split so each part is borrowed on its own")]
+    pub(crate) fn query_f16(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        points: &[Vec3],
+        params: &FieldParams,
+        out: &mut [u16],
+        options: QueryOptions,
+    ) -> Result<QueryTimings, GpuError> {
+        use rayon::prelude::*;
+        use wgpu::BufferUsages as U;
+        let set = frame.sets.iter().find(|s| s.kind == SetKind::Features && s.groups.len() == 1).ok_or(
+            GpuError::Unsupported { what: "float16 descriptors", message: "maps over several bindings".into() },
+        )?;
+        let group = &set.groups[0];
+        let (c, pairs) = (set.channels, set.pairs as u64);
+        let nv = frame.n_views as u64;
+        let wg = self.attributes_f32.width as u64;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        let chunk =
+            chunk_points(ctx.max_binding(), &ctx.limits, frame.n_views, set.pairs, wg as u32, options.max_chunk_points);
+        let pipeline = if set.f16 { &self.attributes_f16_out16 } else { &self.attributes_f32_out16 };
+        let mut timings = QueryTimings::default();
+        for (pts, out) in points.chunks(chunk).zip(out.chunks_mut(chunk * c)) {
+            timings += ctx.scoped("fusing float16 descriptors", || {
+                let start = Instant::now();
+                let m = pts.len() as u64;
+                let Geometry { mut encoder, taps, .. } =
+                    self.encode_geometry(ctx, frame, scratch, Points::Host(pts), params, Some(0));
+                let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
+                self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
+                let (x, y) = dispatch_2d(m * pairs, wg, max_dim);
+                let ap = AttributeParams {
+                    n_points: m as u32,
+                    n_views: nv as u32,
+                    pairs: set.pairs,
+                    view_begin: group.views.start,
+                    view_end: group.views.end,
+                    accumulate: 0,
+                    row_threads: (x * wg) as u32,
+                    n_refs: 0,
+                };
+                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                let bytes = m * pairs * 4;
+                let out16 = scratch.get(ctx, "features out f16", bytes, U::STORAGE | U::COPY_SRC | U::COPY_DST);
+                if options.sentinel_prefill {
+                    ctx.queue.write_buffer(&out16, 0, &vec![0xFFu8; bytes as usize]);
+                }
+                let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("attributes f16 out"),
+                    layout: &pipeline.get_bind_group_layout(0),
+                    entries: &[
+                        entry(0, &group.params),
+                        entry(3, &tap_sets),
+                        entry(if set.f16 { 6 } else { 5 }, &group.maps),
+                        entry(10, &out16),
+                    ],
+                });
+                {
+                    let mut pass = encoder.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(pipeline);
+                    pass.set_bind_group(0, &bind, &[]);
+                    pass.dispatch_workgroups(x as u32, y as u32, 1);
+                }
+                if let Some(query_set) = &self.timestamps {
+                    // An empty pass after the last kernel writes the end timestamp (slot 1; the
+                    // geometry pass wrote slot 0).
+                    drop(encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("end of float16 fusion"),
+                        timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                            query_set,
+                            beginning_of_pass_write_index: None,
+                            end_of_pass_write_index: Some(1),
+                        }),
+                    }));
+                }
+                let staging = scratch.get(ctx, "features f16 staging", bytes, U::MAP_READ | U::COPY_DST);
+                encoder.copy_buffer_to_buffer(&out16, 0, &staging, 0, Some(bytes));
+                let stamps = self.timestamps.as_ref().map(|query_set| {
+                    let resolve = scratch.get(ctx, "timestamps", 16, U::QUERY_RESOLVE | U::COPY_SRC);
+                    encoder.resolve_query_set(query_set, 0..2, &resolve, 0);
+                    let staging = scratch.get(ctx, "timestamps staging", 16, U::MAP_READ | U::COPY_DST);
+                    encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, Some(16));
+                    staging
+                });
+                ctx.queue.submit([encoder.finish()]);
+                let mut mapped = vec![(&staging, bytes)];
+                mapped.extend(stamps.as_ref().map(|s| (s, 16)));
+                ctx.map_read(&mapped, "waiting for the float16 descriptors")?;
+                let kernel = match &stamps {
+                    Some(s) => {
+                        Some(PassTimer::elapsed(ctx, &GpuContext::copy_mapped(&[(s, 16)], "reading timestamps")?[0]))
+                    }
+                    None => None,
+                };
+                let fused = start.elapsed();
+                let t = Instant::now();
+                let view = staging.get_mapped_range(0..bytes).map_err(|e| GpuError::Operation {
+                    during: "reading float16 descriptors",
+                    message: e.to_string(),
+                })?;
+                let values: &[u16] = bytemuck::cast_slice(&view);
+                let stride = pairs as usize * 2;
+                let rows = (COPY_BLOCK / (2 * c.max(1))).max(1);
+                out.par_chunks_mut(rows * c).zip(values.par_chunks(rows * stride)).for_each(|(d, s)| {
+                    d.chunks_exact_mut(c).zip(s.chunks_exact(stride)).for_each(|(d, s)| d.copy_from_slice(&s[..c]))
+                });
+                drop(view);
+                staging.unmap();
+                Ok(QueryTimings { fuse: fused, readback: t.elapsed(), kernel })
             })?;
         }
         Ok(timings)

@@ -258,6 +258,27 @@ impl Backend for GpuBackend {
         Ok(self.fuse.query(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
     }
 
+    fn query_features_f16(
+        &mut self,
+        key: FrameKey,
+        points: &[Vec3],
+        params: &FieldParams,
+        channels: usize,
+        out: &mut [u16],
+    ) -> Result<QueryTimings, FieldError> {
+        let options = self.query_options();
+        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
+        if frame.descriptor_bindings() != Some(1) {
+            // Maps over several bindings accumulate in float32: fused as float32 and converted.
+            let (fuse, ctx, scratch) = (&self.fuse, &self.ctx, &mut self.scratch);
+            return crate::kernel::fuse::features_f16_by_slabs(points, channels, out, |pts, slices| {
+                fuse.query(ctx, frame, scratch, pts, params, slices, options)
+            })
+            .map_err(Into::into);
+        }
+        Ok(self.fuse.query_f16(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
+    }
+
     fn similarity(
         &mut self,
         key: FrameKey,

@@ -405,3 +405,32 @@ pub fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
     acc.iter().sum::<f32>() + tail
 }
+
+/// Points per slab when float16 descriptors are made from float32 ones (bounds the float32
+/// scratch: 4 MiB of 1024-channel rows).
+pub const F16_SLAB: usize = 1024;
+
+/// Float16 descriptors (`points × channels`, IEEE binary16 bits, rounded to nearest even) by
+/// float32 queries of `query` slab by slab: what a backend without a float16-output kernel does.
+pub fn features_f16_by_slabs<E>(
+    points: &[glam::Vec3],
+    channels: usize,
+    out: &mut [u16],
+    mut query: impl FnMut(&[glam::Vec3], OutputSlices<'_>) -> Result<QueryTimings, E>,
+) -> Result<QueryTimings, E> {
+    let mut rows = vec![0.0f32; F16_SLAB.min(points.len()) * channels];
+    let mut timings = QueryTimings::default();
+    for (pts, out) in points.chunks(F16_SLAB).zip(out.chunks_mut(F16_SLAB * channels)) {
+        let rows = &mut rows[..pts.len() * channels];
+        timings += query(pts, OutputSlices { features: Some(&mut *rows), ..Default::default() })?;
+        let t = std::time::Instant::now();
+        {
+            use rayon::prelude::*;
+            out.par_chunks_mut(1 << 14).zip(rows.par_chunks(1 << 14)).for_each(|(o, r)| {
+                o.iter_mut().zip(r).for_each(|(o, &v)| *o = half::f16::from_f32(v).to_bits());
+            });
+        }
+        timings.readback += t.elapsed();
+    }
+    Ok(timings)
+}

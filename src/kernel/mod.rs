@@ -108,6 +108,19 @@ pub trait Backend: Send + 'static {
         params: &FieldParams,
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError>;
+    /// The fused descriptors as float16 (IEEE binary16 bits, `points × channels`): half the
+    /// output memory and, on a GPU, half the device-to-host traffic. By default float32 queries
+    /// slab by slab, converted ([`fuse::features_f16_by_slabs`]).
+    fn query_features_f16(
+        &mut self,
+        key: FrameKey,
+        points: &[Vec3],
+        params: &FieldParams,
+        channels: usize,
+        out: &mut [u16],
+    ) -> Result<QueryTimings, FieldError> {
+        fuse::features_f16_by_slabs(points, channels, out, |pts, slices| self.query(key, pts, params, slices))
+    }
     /// Per point the cosine similarity of the fused descriptor with each reference, written to
     /// `out` (`points × K`), without writing the descriptors anywhere.
     fn similarity(

@@ -22,6 +22,13 @@ impl NpyElement for f32 {
     }
 }
 
+impl NpyElement for half::f16 {
+    const DTYPE: DType = DType::F16;
+    fn put(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
 impl NpyElement for u8 {
     const DTYPE: DType = DType::U8;
     fn put(self, out: &mut Vec<u8>) {
