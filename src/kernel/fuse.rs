@@ -289,7 +289,7 @@ impl FieldOutput {
             match (wanted, v.as_mut()) {
                 (false, _) => *v = None,
                 (true, Some(v)) => v.resize(n, T::default()),
-                (true, None) => *v = Some(vec![T::default(); n]),
+                (true, None) => *v = Some(fresh_output(n)),
             }
         }
         self.len = len;
@@ -433,4 +433,51 @@ pub fn features_f16_by_slabs<E>(
         timings.readback += t.elapsed();
     }
     Ok(timings)
+}
+
+/// Outputs at least this large ask the OS for huge pages.
+pub const HUGE_OUTPUT_BYTES: usize = 8 << 20;
+
+/// A fresh zeroed output of `n` values. Large ones come untouched from the allocator (zero
+/// pages mapped on first write) and, on Linux, are advised to use transparent huge pages
+/// (`MADV_HUGEPAGE`), so the first write into them takes one fault per 2 MiB instead of one per
+/// 4 KiB: what a one-shot query of 10⁵ × 1024 descriptors (400 MB) otherwise spends most of its
+/// cold-call overhead on.
+pub fn fresh_output<T: Clone + Default>(n: usize) -> Vec<T> {
+    let v = vec![T::default(); n];
+    #[cfg(target_os = "linux")]
+    {
+        let bytes = n * std::mem::size_of::<T>();
+        if bytes >= HUGE_OUTPUT_BYTES {
+            const PAGE: usize = 4096;
+            let start = v.as_ptr() as usize;
+            let begin = start.next_multiple_of(PAGE);
+            let end = (start + bytes) / PAGE * PAGE;
+            if end > begin {
+                // SAFETY: the range lies inside the vector's own allocation and is page
+                // aligned; MADV_HUGEPAGE is advice only (it changes neither contents nor
+                // validity), and its failure (no THP support) is harmless.
+                unsafe {
+                    libc::madvise(begin as *mut libc::c_void, end - begin, libc::MADV_HUGEPAGE);
+                }
+            }
+        }
+    }
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fresh_outputs_are_zero_whatever_their_size() {
+        for n in [0, 1, 1000, HUGE_OUTPUT_BYTES / 4 + 12345] {
+            let v: Vec<f32> = fresh_output(n);
+            assert_eq!(v.len(), n);
+            assert!(v.iter().all(|&x| x == 0.0));
+            let b: Vec<bool> = fresh_output(n);
+            assert!(b.iter().all(|&x| !x));
+        }
+    }
 }
