@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # The device check (issue 13, item 8), one short script for a machine with a hardware GPU:
-# builds, runs every GPU test with D3F_REQUIRE_GPU=1 on the hardware adapter, then the fusion,
-# tracking, mesh, keypoints and planning benches at full size, and writes a short report.
+# builds, runs every GPU test with D3F_REQUIRE_GPU=1 on the hardware adapter, the embedding
+# example (device-resident query and a caller kernel) at 10⁶ points, then the fusion, tracking,
+# mesh, keypoints and planning benches at full size, and writes a short report. On a hardware
+# GPU the benches run the hardware layouts (many-workgroup FPS, channel-major goal matching,
+# the one-submission MPC solve) and, beside them, the CPU adapters' ones for comparison.
 #
 #   bash scripts/device-check.sh            # report in $OUT (the device tool's folder) or
 #                                           # out/device-check/report.md
@@ -64,14 +67,20 @@ phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; 
 } >>"$report"
 phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
   --test planning --test keypoints --test mesh --test send_sync --test known_answers --test shared_device \
-  --test device_faults
+  --test device_faults --test embed
 grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
+
+echo -e '\n## Embedding (the caller-device example on the bundled scene)' >>"$report"
+phase embed 60 cargo run --release --example embed -- data/tabletop 1000000
+sed 's/^/    /' "$out/embed.log" | grep -v Compiling | tail -6 >>"$report"
 
 echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
 for bench in fusion tracking mesh keypoints planning; do
   phase "bench-$bench" "$bench_s" cargo bench --bench "$bench" -- --noplot
   awk '/^[a-z_0-9]+\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
     "$out/bench-$bench.log" >>"$report"
+  # The benches' one-off breakdowns: wall, kernel (timestamps), transfer, host round trips.
+  grep -E '^(fuse|track_frame|mpc_solve)/[^ ]+: ' "$out/bench-$bench.log" | sed 's/^/    /' >>"$report"
 done
 echo -e '\n(the fusion bench includes the similarity group: similarity/{cpu,gpu}/...)' >>"$report"
 cat "$report"
