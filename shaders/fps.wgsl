@@ -54,6 +54,25 @@ fn reduce(t: u32) {
     }
 }
 
+// Folds pick `p` into `nearest` for candidates first, first + stride, ... and leaves the
+// farthest of them in slot `t` of (best_d, best_i); indices rise along the walk, so a strict
+// comparison keeps the lowest index of equals.
+fn fold_pick(p: vec3<f32>, first: u32, stride: u32, t: u32) {
+    var bd = -1.0;
+    var bi = 0u;
+    for (var i = first; i < fparams.n; i += stride) {
+        let d = candidates[i].xyz - p;
+        let m = min(nearest[i], dot(d, d));
+        nearest[i] = m;
+        if m > bd {
+            bd = m;
+            bi = i;
+        }
+    }
+    best_d[t] = bd;
+    best_i[t] = bi;
+}
+
 @compute @workgroup_size(256)
 fn fps_init(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var i = gid.x; i < fparams.n; i += fparams.groups * WG) {
@@ -68,22 +87,8 @@ fn fps_init(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(256)
 fn fps_update(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) g: vec3<u32>) {
-    let p = candidates[state[1]].xyz;
-    var bd = -1.0;
-    var bi = 0u;
-    // Consecutive threads read consecutive candidates; indices rise along a thread's walk, so
-    // a strict comparison keeps the lowest index of equals.
-    for (var i = g.x * WG + t; i < fparams.n; i += fparams.groups * WG) {
-        let d = candidates[i].xyz - p;
-        let m = min(nearest[i], dot(d, d));
-        nearest[i] = m;
-        if m > bd {
-            bd = m;
-            bi = i;
-        }
-    }
-    best_d[t] = bd;
-    best_i[t] = bi;
+    // Consecutive threads read consecutive candidates.
+    fold_pick(candidates[state[1]].xyz, g.x * WG + t, fparams.groups * WG, t);
     reduce(t);
     if t == 0u {
         partial_d[g.x] = best_d[0];
@@ -124,20 +129,7 @@ fn fps(@builtin(local_invocation_index) t: u32) {
     }
     workgroupBarrier();
     for (var j = 1u; j < fparams.k; j++) {
-        let p = candidates[last_pick].xyz;
-        var bd = -1.0;
-        var bi = 0u;
-        for (var i = t; i < fparams.n; i += WG) {
-            let d = candidates[i].xyz - p;
-            let m = min(nearest[i], dot(d, d));
-            nearest[i] = m;
-            if m > bd {
-                bd = m;
-                bi = i;
-            }
-        }
-        best_d[t] = bd;
-        best_i[t] = bi;
+        fold_pick(candidates[last_pick].xyz, t, WG, t);
         reduce(t);
         if t == 0u {
             picks[j] = best_i[0];

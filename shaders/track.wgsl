@@ -320,6 +320,20 @@ fn keypoint_geometry(k: u32) -> Geometry {
     return g;
 }
 
+// The workgroup's sums of `a` and `b` into red_a[0] and red_b[0] (a tree reduction).
+fn reduce_ab(lid: u32, a: vec4<f32>, b: vec4<f32>) {
+    red_a[lid] = a;
+    red_b[lid] = b;
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
+        if lid < stride {
+            red_a[lid] += red_a[lid + stride];
+            red_b[lid] += red_b[lid + stride];
+        }
+        workgroupBarrier();
+    }
+}
+
 @compute @workgroup_size(64)
 fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let k = wid.y * params.row_groups + wid.x;
@@ -352,16 +366,7 @@ fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
             grad += tap_grad[j].xyz * dot(diff, load_pair(tap_index[j] + q));
         }
     }
-    red_a[lid] = acc;
-    red_b[lid] = vec4<f32>(grad, 0.0);
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-        if lid < stride {
-            red_a[lid] += red_a[lid + stride];
-            red_b[lid] += red_b[lid + stride];
-        }
-        workgroupBarrier();
-    }
+    reduce_ab(lid, acc, vec4<f32>(grad, 0.0));
     if lid != 0u {
         return;
     }
@@ -415,16 +420,7 @@ fn instance_loss(s: u32, m: MotionState, lid: u32) -> LossGrad {
         a += vec4<f32>(t.grad_t_free.xyz, t.point_desc.w);
         b += vec4<f32>(t.grad_omega_cosine.xyz, t.grad_t_free.w);
     }
-    red_a[lid] = a;
-    red_b[lid] = b;
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-        if lid < stride {
-            red_a[lid] += red_a[lid + stride];
-            red_b[lid] += red_b[lid + stride];
-        }
-        workgroupBarrier();
-    }
+    reduce_ab(lid, a, b);
     let sa = red_a[0];
     let sb = red_b[0];
     let desc = sa.w;

@@ -939,6 +939,80 @@ impl FuseKernel {
 }
 
 impl FuseKernel {
+    /// The frame's descriptor set when its maps sit in one binding (what the similarity and
+    /// float16 kernels read), or why not.
+    fn one_binding_features<'f>(
+        frame: &'f GpuFrame,
+        what: &'static str,
+    ) -> Result<(&'f GpuAttrSet, &'f MapGroup), GpuError> {
+        let set = frame
+            .sets
+            .iter()
+            .find(|s| s.kind == SetKind::Features)
+            .ok_or(GpuError::Unsupported { what, message: "the frame has no descriptor maps".into() })?;
+        match set.groups.as_slice() {
+            [group] => Ok((set, group)),
+            groups => Err(GpuError::Unsupported {
+                what,
+                message: format!("the descriptor maps span {} storage bindings", groups.len()),
+            }),
+        }
+    }
+
+    /// Encodes one chunk's geometry and taps for `set`'s single map group and writes the group's
+    /// attribute parameters (`row_threads`, `n_refs` as the following kernel wants): the
+    /// encoder and the tap sets.
+    #[expect(clippy::too_many_arguments, reason = "one chunk's passes, with its buffers passed through")]
+    fn encode_one_group(
+        &self,
+        ctx: &GpuContext,
+        frame: &GpuFrame,
+        scratch: &mut Scratch,
+        (set, group): (&GpuAttrSet, &MapGroup),
+        pts: &[Vec3],
+        params: &FieldParams,
+        begin: Option<u32>,
+        (row_threads, n_refs): (u32, u32),
+    ) -> (wgpu::CommandEncoder, wgpu::Buffer) {
+        let m = pts.len() as u64;
+        let nv = frame.n_views as u64;
+        let Geometry { mut encoder, taps, .. } =
+            self.encode_geometry(ctx, frame, scratch, Points::Host(pts), params, begin);
+        let tap_bytes = m * nv * std::mem::size_of::<TapSet>() as u64;
+        let tap_sets = scratch.get(ctx, "tap sets", tap_bytes, wgpu::BufferUsages::STORAGE);
+        self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
+        let ap = AttributeParams {
+            n_points: m as u32,
+            n_views: nv as u32,
+            pairs: set.pairs,
+            view_begin: group.views.start,
+            view_end: group.views.end,
+            accumulate: 0,
+            row_threads,
+            n_refs,
+        };
+        ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+        (encoder, tap_sets)
+    }
+
+    /// A kernel output buffer of `bytes` from `scratch`, NaN-filled when the options ask.
+    fn output_buffer(
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        label: &'static str,
+        bytes: u64,
+        options: QueryOptions,
+    ) -> wgpu::Buffer {
+        use wgpu::BufferUsages as U;
+        let buffer = scratch.get(ctx, label, bytes, U::STORAGE | U::COPY_SRC | U::COPY_DST);
+        if options.sentinel_prefill {
+            ctx.queue.write_buffer(&buffer, 0, &vec![0xFFu8; bytes as usize]);
+        }
+        buffer
+    }
+}
+
+impl FuseKernel {
     /// Per point the cosines of the fused descriptor with `refs` into `out` (`points × K`),
     /// chunk by chunk: geometry, taps, then `similarity_*` (a workgroup per point); the
     /// descriptors are never written. Needs the descriptor maps in one binding
@@ -957,18 +1031,7 @@ impl FuseKernel {
         options: QueryOptions,
     ) -> Result<QueryTimings, GpuError> {
         use wgpu::BufferUsages as U;
-        let set = frame
-            .sets
-            .iter()
-            .find(|s| s.kind == SetKind::Features)
-            .ok_or(GpuError::Unsupported { what: "similarity", message: "the frame has no descriptor maps".into() })?;
-        if set.groups.len() != 1 {
-            return Err(GpuError::Unsupported {
-                what: "similarity",
-                message: format!("the descriptor maps span {} storage bindings", set.groups.len()),
-            });
-        }
-        let group = &set.groups[0];
+        let (set, group) = Self::one_binding_features(frame, "similarity")?;
         let k = refs.count() as u64;
         let pairs = set.pairs as usize;
         // The references pair-packed like the maps (the odd channel's partner zero).
@@ -980,7 +1043,6 @@ impl FuseKernel {
         ctx.queue.write_buffer(&refs_buf, 0, bytemuck::cast_slice(&packed));
         let inv_buf = scratch.get(ctx, "similarity reference norms", k * 4, U::STORAGE | U::COPY_DST);
         ctx.queue.write_buffer(&inv_buf, 0, bytemuck::cast_slice(&refs.inverse_norms));
-        let nv = frame.n_views as u64;
         let chunk = chunk_points(
             ctx.max_binding(),
             &ctx.limits,
@@ -996,27 +1058,19 @@ impl FuseKernel {
             timings += ctx.scoped("similarity", || {
                 let start = Instant::now();
                 let m = pts.len() as u64;
-                let Geometry { mut encoder, taps, .. } =
-                    self.encode_geometry(ctx, frame, scratch, Points::Host(pts), params, None);
-                let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
-                self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
                 let row_groups = m.clamp(1, max_dim);
-                let ap = AttributeParams {
-                    n_points: m as u32,
-                    n_views: nv as u32,
-                    pairs: set.pairs,
-                    view_begin: group.views.start,
-                    view_end: group.views.end,
-                    accumulate: 0,
-                    row_threads: row_groups as u32,
-                    n_refs: k as u32,
-                };
-                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                let (mut encoder, tap_sets) = self.encode_one_group(
+                    ctx,
+                    frame,
+                    scratch,
+                    (set, group),
+                    pts,
+                    params,
+                    None,
+                    (row_groups as u32, k as u32),
+                );
                 let bytes = m * k * 4;
-                let sim = scratch.get(ctx, "similarity", bytes, U::STORAGE | U::COPY_SRC | U::COPY_DST);
-                if options.sentinel_prefill {
-                    ctx.queue.write_buffer(&sim, 0, &vec![0xFFu8; bytes as usize]);
-                }
+                let sim = Self::output_buffer(ctx, scratch, "similarity", bytes, options);
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("similarity"),
                     layout: &pipeline.get_bind_group_layout(0),
@@ -1072,12 +1126,8 @@ impl FuseKernel {
     ) -> Result<QueryTimings, GpuError> {
         use rayon::prelude::*;
         use wgpu::BufferUsages as U;
-        let set = frame.sets.iter().find(|s| s.kind == SetKind::Features && s.groups.len() == 1).ok_or(
-            GpuError::Unsupported { what: "float16 descriptors", message: "maps over several bindings".into() },
-        )?;
-        let group = &set.groups[0];
+        let (set, group) = Self::one_binding_features(frame, "float16 descriptors")?;
         let (c, pairs) = (set.channels, set.pairs as u64);
-        let nv = frame.n_views as u64;
         let wg = self.attributes_f32.width as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         let chunk =
@@ -1088,27 +1138,19 @@ impl FuseKernel {
             timings += ctx.scoped("fusing float16 descriptors", || {
                 let start = Instant::now();
                 let m = pts.len() as u64;
-                let Geometry { mut encoder, taps, .. } =
-                    self.encode_geometry(ctx, frame, scratch, Points::Host(pts), params, Some(0));
-                let tap_sets = scratch.get(ctx, "tap sets", m * nv * std::mem::size_of::<TapSet>() as u64, U::STORAGE);
-                self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
                 let (x, y) = dispatch_2d(m * pairs, wg, max_dim);
-                let ap = AttributeParams {
-                    n_points: m as u32,
-                    n_views: nv as u32,
-                    pairs: set.pairs,
-                    view_begin: group.views.start,
-                    view_end: group.views.end,
-                    accumulate: 0,
-                    row_threads: (x * wg) as u32,
-                    n_refs: 0,
-                };
-                ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
+                let (mut encoder, tap_sets) = self.encode_one_group(
+                    ctx,
+                    frame,
+                    scratch,
+                    (set, group),
+                    pts,
+                    params,
+                    Some(0),
+                    ((x * wg) as u32, 0),
+                );
                 let bytes = m * pairs * 4;
-                let out16 = scratch.get(ctx, "features out f16", bytes, U::STORAGE | U::COPY_SRC | U::COPY_DST);
-                if options.sentinel_prefill {
-                    ctx.queue.write_buffer(&out16, 0, &vec![0xFFu8; bytes as usize]);
-                }
+                let out16 = Self::output_buffer(ctx, scratch, "features out f16", bytes, options);
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("attributes f16 out"),
                     layout: &pipeline.get_bind_group_layout(0),
