@@ -672,6 +672,13 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         (300, 3, 6, push, mppi),
         (1000, 2, 5, push, Optimizer::Best),
     ];
+    // A small learned case too (the learned rollouts run a workgroup per sample, with binding 5).
+    let net = d3fields::kernel::push_net::PushNet::from_flat(
+        (0..d3fields::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
+    )
+    .unwrap();
+    let learned = RolloutModel::Learned { max_length: 0.2 };
+    let cases = cases.into_iter().chain([(64, 2, 2, learned, mppi)]);
     for (m, t, n, model, optimizer) in cases {
         let task = random_task(&mut rng, 40);
         let mut weights = task.weights.clone();
@@ -679,7 +686,8 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         let pivot = plan::centroid(&task.points);
         let cost =
             TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
-        let problem = RolloutProblem { cost, model, horizon: t, net: None };
+        let net = matches!(model, RolloutModel::Learned { .. }).then_some(&net);
+        let problem = RolloutProblem { cost, model, horizon: t, net };
         let (lower, upper, noise) = match model {
             RolloutModel::PickPlace => (
                 vec![pivot.x - 0.2, pivot.y - 0.2, -3.2],
