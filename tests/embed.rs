@@ -141,6 +141,31 @@ fn later_submissions_may_overwrite_the_points_and_outputs_land_at_their_offsets(
     }
     // No points: nothing to do, still a submission index.
     field.query_on_device(&DeviceQuery::new(&points, 0)).unwrap();
+    // Non-finite points are not checked on this path: they must not disturb the others (the
+    // kernels' reads stay in bounds) and get a written flag (unseen on lavapipe; WGSL lets a
+    // device assume no NaN, so only 0 or 1 is promised).
+    let mut odd = padded(&a[..8]);
+    odd[1] = [f32::NAN, 0.0, 0.0, 0.0];
+    odd[4] = [f32::INFINITY, f32::NEG_INFINITY, 1.0, 0.0];
+    queue.write_buffer(&points, 0, bytemuck::cast_slice(&odd));
+    let valid = device.create_buffer(&wgpu::BufferDescriptor {
+        label: None,
+        size: 32,
+        usage: U::COPY_DST | U::COPY_SRC,
+        mapped_at_creation: false,
+    });
+    let q = DeviceQuery {
+        valid: Some(DeviceSlice::new(&valid)),
+        dist: Some(at(&dist, 0, 4)),
+        ..DeviceQuery::new(&points, 8)
+    };
+    field.query_on_device(&q).unwrap();
+    let flags: Vec<u32> = bytemuck::pod_collect_to_vec(&read(&device, &queue, &valid));
+    let host = field.query(&a[..8], Outputs::GEOMETRY).unwrap();
+    for i in [0, 2, 3, 5, 6, 7] {
+        assert_eq!(flags[i] == 1, host.valid.as_ref().unwrap()[i], "point {i}");
+    }
+    assert!(flags[1] <= 1 && flags[4] <= 1, "non-finite points' flags {} and {}", flags[1], flags[4]);
 }
 
 #[test]
