@@ -25,7 +25,7 @@
 //!
 //! **The step.** The displaced keypoints are projected onto the nearest planar rigid motion
 //! (2D Procrustes: the centroid's translation and the rotation maximising alignment), so the
-//! rollout state stays one [`PlanarPose`] per sample, as for the analytic models, and the
+//! rollout state stays one [`super::rollout::PlanarPose`] per sample, as for the analytic models, and the
 //! planner's outputs (an object transform) keep their meaning. The objects pushed here are
 //! rigid; the network still learns where contact happens and how much an object slides and turns.
 //!
