@@ -215,12 +215,8 @@ impl Field {
         }
         let refs = crate::kernel::References::new(references.to_vec(), c)?;
         let k = refs.count();
-        let bytes = (points.len() as u64).saturating_mul(k as u64 * 4);
-        let limit = self.params.max_output_bytes.unwrap_or_else(default_output_limit);
-        if bytes > limit {
-            return Err(FieldError::OutputTooLarge { points: points.len(), bytes, limit });
-        }
-        let mut out = vec![0.0f32; points.len() * k];
+        self.check_output_bytes(points.len(), k as u64 * 4)?;
+        let mut out = crate::kernel::fuse::fresh_output(points.len() * k);
         self.engine.backend()?.similarity(self.key, points, &refs, &self.params, &mut out)?;
         Ok(out)
     }
@@ -233,12 +229,8 @@ impl Field {
         check_points(points)?;
         let info = self.checked(Outputs::FEATURES, 0)?;
         let c = info.feature_channels.expect("checked");
-        let bytes = (points.len() as u64).saturating_mul(c as u64 * 2);
-        let limit = self.params.max_output_bytes.unwrap_or_else(default_output_limit);
-        if bytes > limit {
-            return Err(FieldError::OutputTooLarge { points: points.len(), bytes, limit });
-        }
-        let mut bits = vec![0u16; points.len() * c];
+        self.check_output_bytes(points.len(), c as u64 * 2)?;
+        let mut bits = crate::kernel::fuse::fresh_output(points.len() * c);
         let timings = self.engine.backend()?.query_features_f16(self.key, points, &self.params, c, &mut bits)?;
         Ok((bytemuck::cast_vec(bits), timings))
     }
@@ -322,12 +314,18 @@ impl Field {
         if want.color && !info.has_color {
             return Err(FieldError::Unavailable("color", "the frame has no colour images"));
         }
-        let bytes = want.bytes_per_point(&info).saturating_mul(points as u64);
+        self.check_output_bytes(points, want.bytes_per_point(&info))?;
+        Ok(info)
+    }
+
+    /// `FieldError::OutputTooLarge` when `points × per_point` bytes pass the output limit.
+    fn check_output_bytes(&self, points: usize, per_point: u64) -> Result<(), FieldError> {
+        let bytes = per_point.saturating_mul(points as u64);
         let limit = self.params.max_output_bytes.unwrap_or_else(default_output_limit);
         if bytes > limit {
             return Err(FieldError::OutputTooLarge { points, bytes, limit });
         }
-        Ok(info)
+        Ok(())
     }
 }
 

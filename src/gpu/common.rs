@@ -288,51 +288,63 @@ pub(crate) fn uniform(ctx: &GpuContext, label: &'static str, size: usize) -> wgp
     })
 }
 
-/// Device timestamps at the start and end of one compute pass, where the device has
-/// `TIMESTAMP_QUERY`: the kernels' own time, apart from uploads, waits and readbacks.
+/// Device timestamps where the device has `TIMESTAMP_QUERY`: the kernels' own time, apart
+/// from uploads, waits and readbacks. A kernel owns one (made with its pipelines) with a pair of
+/// slots per submission it keeps in flight; a pair's first slot is written at the start of the
+/// first timed pass, its second at the end of the last.
 #[derive(Debug)]
 pub(crate) struct PassTimer {
     set: wgpu::QuerySet,
 }
 
 impl PassTimer {
-    /// A timer, `None` without timestamp queries.
-    pub(crate) fn new(ctx: &GpuContext, label: &'static str) -> Option<Self> {
+    /// A timer with `pairs` pairs of slots, `None` without timestamp queries.
+    pub(crate) fn new(ctx: &GpuContext, label: &'static str, pairs: u32) -> Option<Self> {
         ctx.timestamp_period?;
         let set = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
             label: Some(label),
             ty: wgpu::QueryType::Timestamp,
-            count: 2,
+            count: 2 * pairs,
         });
         Some(Self { set })
     }
 
-    /// The pass's timestamp writes (start and end).
-    pub(crate) fn writes(&self) -> wgpu::ComputePassTimestampWrites<'_> {
+    /// Timestamp writes for a pass: the start of pair `pair` when `start`, its end when `end`.
+    pub(crate) fn writes(&self, pair: u32, start: bool, end: bool) -> wgpu::ComputePassTimestampWrites<'_> {
         wgpu::ComputePassTimestampWrites {
             query_set: &self.set,
-            beginning_of_pass_write_index: Some(0),
-            end_of_pass_write_index: Some(1),
+            beginning_of_pass_write_index: start.then_some(2 * pair),
+            end_of_pass_write_index: end.then_some(2 * pair + 1),
         }
     }
 
-    /// Resolves the two timestamps after the pass into a mappable buffer (16 bytes) of `scratch`.
+    /// Records an empty pass that writes the end of pair `pair` (after passes that wrote none).
+    pub(crate) fn end(&self, encoder: &mut wgpu::CommandEncoder, pair: u32) {
+        drop(encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("end of timed passes"),
+            timestamp_writes: Some(self.writes(pair, false, true)),
+        }));
+    }
+
+    /// Resolves pair `pair` into the mappable 16-byte `staging` buffer of `scratch` (through the
+    /// resolve buffer `resolve`): labels apart for submissions in flight together.
     pub(crate) fn resolve(
         &self,
         ctx: &GpuContext,
         scratch: &mut Scratch,
         encoder: &mut wgpu::CommandEncoder,
-        label: &'static str,
+        pair: u32,
+        (resolve, staging): (&'static str, &'static str),
     ) -> wgpu::Buffer {
         use wgpu::BufferUsages as U;
-        let resolved = scratch.get(ctx, "pass timestamps", 16, U::QUERY_RESOLVE | U::COPY_SRC);
-        encoder.resolve_query_set(&self.set, 0..2, &resolved, 0);
-        let staging = scratch.get(ctx, label, 16, U::MAP_READ | U::COPY_DST);
+        let resolved = scratch.get(ctx, resolve, 16, U::QUERY_RESOLVE | U::COPY_SRC);
+        encoder.resolve_query_set(&self.set, 2 * pair..2 * pair + 2, &resolved, 0);
+        let staging = scratch.get(ctx, staging, 16, U::MAP_READ | U::COPY_DST);
         encoder.copy_buffer_to_buffer(&resolved, 0, &staging, 0, Some(16));
         staging
     }
 
-    /// The time between the two timestamps of a read-back resolve buffer.
+    /// The time between the two timestamps of a read-back pair.
     pub(crate) fn elapsed(ctx: &GpuContext, bytes: &[u8]) -> std::time::Duration {
         let ticks: &[u64] = bytemuck::cast_slice(&bytes[..16]);
         let ns = ticks[1].saturating_sub(ticks[0]) as f64 * ctx.timestamp_period.unwrap_or(0.0) as f64;

@@ -87,9 +87,6 @@ impl FpsKernel {
             ctx.queue.write_buffer(&candidates, 0, bytemuck::cast_slice(&padded));
             let nearest = scratch.get(ctx, "fps nearest", points.len() as u64 * 4, U::STORAGE);
             let picks = scratch.get(ctx, "fps picks", k as u64 * 4, U::STORAGE | U::COPY_SRC);
-            let partial_d = scratch.get(ctx, "fps partial distances", groups as u64 * 4, U::STORAGE);
-            let partial_i = scratch.get(ctx, "fps partial indices", groups as u64 * 4, U::STORAGE);
-            let state = scratch.get(ctx, "fps state", 8, U::STORAGE);
             let staging = scratch.get(ctx, "fps staging", k as u64 * 4, U::MAP_READ | U::COPY_DST);
             let bind = |pipeline: &Pipeline, bindings: &[(u32, &wgpu::Buffer)]| {
                 ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -99,33 +96,38 @@ impl FpsKernel {
                 })
             };
             let p = &self.params;
-            let single = bind(&self.single, &[(0, p), (1, &candidates), (2, &nearest), (3, &picks)]);
-            let init = bind(&self.init, &[(0, p), (2, &nearest), (3, &picks), (6, &state)]);
-            let update = bind(
-                &self.update,
-                &[(0, p), (1, &candidates), (2, &nearest), (4, &partial_d), (5, &partial_i), (6, &state)],
-            );
-            let select = bind(&self.select, &[(0, p), (3, &picks), (4, &partial_d), (5, &partial_i), (6, &state)]);
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 // Dispatches in one pass run in order, each seeing the previous one's writes.
                 let mut pass = encoder.begin_compute_pass(&Default::default());
-                if self.layout == FpsLayout::Workgroup {
-                    pass.set_pipeline(&self.single);
-                    pass.set_bind_group(0, &single, &[]);
-                    pass.dispatch_workgroups(1, 1, 1);
-                } else {
-                    pass.set_pipeline(&self.init);
-                    pass.set_bind_group(0, &init, &[]);
-                    pass.dispatch_workgroups(groups, 1, 1);
-                }
-                for _ in (1..k).filter(|_| self.layout == FpsLayout::Workgroups) {
-                    pass.set_pipeline(&self.update);
-                    pass.set_bind_group(0, &update, &[]);
-                    pass.dispatch_workgroups(groups, 1, 1);
-                    pass.set_pipeline(&self.select);
-                    pass.set_bind_group(0, &select, &[]);
-                    pass.dispatch_workgroups(1, 1, 1);
+                match self.layout {
+                    FpsLayout::Workgroup => {
+                        let single = bind(&self.single, &[(0, p), (1, &candidates), (2, &nearest), (3, &picks)]);
+                        pass.set_pipeline(&self.single);
+                        pass.set_bind_group(0, &single, &[]);
+                        pass.dispatch_workgroups(1, 1, 1);
+                    }
+                    FpsLayout::Workgroups => {
+                        let partial_d = scratch.get(ctx, "fps partial distances", groups as u64 * 4, U::STORAGE);
+                        let partial_i = scratch.get(ctx, "fps partial indices", groups as u64 * 4, U::STORAGE);
+                        let state = scratch.get(ctx, "fps state", 8, U::STORAGE);
+                        let init = bind(&self.init, &[(0, p), (2, &nearest), (3, &picks), (6, &state)]);
+                        let partials = [(4, &partial_d), (5, &partial_i), (6, &state)];
+                        let update =
+                            bind(&self.update, &[&[(0, p), (1, &candidates), (2, &nearest)][..], &partials].concat());
+                        let select = bind(&self.select, &[&[(0, p), (3, &picks)][..], &partials].concat());
+                        pass.set_pipeline(&self.init);
+                        pass.set_bind_group(0, &init, &[]);
+                        pass.dispatch_workgroups(groups, 1, 1);
+                        for _ in 1..k {
+                            pass.set_pipeline(&self.update);
+                            pass.set_bind_group(0, &update, &[]);
+                            pass.dispatch_workgroups(groups, 1, 1);
+                            pass.set_pipeline(&self.select);
+                            pass.set_bind_group(0, &select, &[]);
+                            pass.dispatch_workgroups(1, 1, 1);
+                        }
+                    }
                 }
             }
             encoder.copy_buffer_to_buffer(&picks, 0, &staging, 0, Some(k as u64 * 4));

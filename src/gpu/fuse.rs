@@ -79,6 +79,30 @@ struct MapGroup {
     params: wgpu::Buffer,
 }
 
+impl MapGroup {
+    /// The parameters of a taps or attribute pass over this group's views for `m` points.
+    fn attribute_params(
+        &self,
+        m: u64,
+        n_views: u64,
+        pairs: u32,
+        accumulate: bool,
+        row_threads: u32,
+        n_refs: u32,
+    ) -> AttributeParams {
+        AttributeParams {
+            n_points: m as u32,
+            n_views: n_views as u32,
+            pairs,
+            view_begin: self.views.start,
+            view_end: self.views.end,
+            accumulate: accumulate as u32,
+            row_threads,
+            n_refs,
+        }
+    }
+}
+
 /// One attribute set (descriptors, instance one-hot or colour) on the device, pair-packed.
 #[derive(Debug)]
 struct GpuAttrSet {
@@ -130,23 +154,29 @@ impl GpuFrame {
         self.sets.iter().find(|s| s.kind == SetKind::Features).map(|s| s.groups.len())
     }
 
-    /// The descriptor maps in one binding, or why they are not.
-    pub(crate) fn feature_binding(&self) -> Result<FeatureBinding<'_>, GpuError> {
+    /// The descriptor set and its single map group when the maps sit in one binding (what the
+    /// tracking, similarity and float16 kernels read), or why not (`what` names the work).
+    fn one_binding_features(&self, what: &'static str) -> Result<(&GpuAttrSet, &MapGroup), GpuError> {
         let set = self
             .sets
             .iter()
             .find(|s| s.kind == SetKind::Features)
-            .ok_or(GpuError::Unsupported { what: "tracking", message: "the frame has no descriptor maps".into() })?;
-        if set.groups.len() != 1 {
-            return Err(GpuError::Unsupported {
-                what: "tracking",
+            .ok_or(GpuError::Unsupported { what, message: "the frame has no descriptor maps".into() })?;
+        match set.groups.as_slice() {
+            [group] => Ok((set, group)),
+            groups => Err(GpuError::Unsupported {
+                what,
                 message: format!(
-                    "the descriptor maps span {} storage bindings and the tracker reads every view in one; project them to fewer channels or store them as float16",
-                    set.groups.len()
+                    "the descriptor maps span {} storage bindings and {what} reads every view in one; project them to fewer channels or store them as float16",
+                    groups.len()
                 ),
-            });
+            }),
         }
-        let g = &set.groups[0];
+    }
+
+    /// The descriptor maps in one binding, or why they are not.
+    pub(crate) fn feature_binding(&self) -> Result<FeatureBinding<'_>, GpuError> {
+        let (set, g) = self.one_binding_features("tracking")?;
         Ok(FeatureBinding {
             n_views: self.n_views,
             cameras: &self.cameras,
@@ -199,9 +229,9 @@ pub(crate) struct FuseKernel {
     attributes_f32_out16: Pipeline,
     attributes_f16_out16: Pipeline,
     geometry_params: wgpu::Buffer,
-    /// Four timestamp slots (start and end of a chunk's kernels, two chunks in flight), when
-    /// the device has timestamp queries.
-    timestamps: Option<wgpu::QuerySet>,
+    /// Two pairs of timestamp slots (start and end of a chunk's kernels, two chunks in
+    /// flight), when the device has timestamp queries.
+    timestamps: Option<PassTimer>,
 }
 
 /// Pair-packs one map: float32 pairs (8 bytes) or float16 pairs in a u32 (4 bytes), the last
@@ -252,13 +282,7 @@ impl FuseKernel {
             attributes_f32_out16,
             attributes_f16_out16,
             geometry_params: uniform(ctx, "geometry params", std::mem::size_of::<GeometryParams>()),
-            timestamps: ctx.timestamp_period.map(|_| {
-                ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
-                    label: Some("fusion timestamps"),
-                    ty: wgpu::QueryType::Timestamp,
-                    count: 4,
-                })
-            }),
+            timestamps: PassTimer::new(ctx, "fusion timestamps", 2),
         })
     }
 
@@ -503,40 +527,25 @@ impl FuseKernel {
         let m = points.len() as u64;
         let staging_usage = U::MAP_READ | U::COPY_DST;
 
-        let slot = 2 * parity as u32;
         let Geometry { mut encoder, taps, dist, valid } =
-            self.encode_geometry(ctx, frame, scratch, Points::Host(points), params, Some(slot));
+            self.encode_geometry(ctx, frame, scratch, Points::Host(points), params, Some(parity as u32));
         let outs = self.encode_attributes(ctx, &mut encoder, frame, scratch, wanted, &taps, &dist, &valid, m, options);
         let b = parity == 1;
-        let resolved = match &self.timestamps {
-            Some(query_set) => {
-                // An empty pass after the last kernel writes the end timestamp; both are
-                // resolved and read back with the results.
-                drop(encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("end of fusion"),
-                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
-                        query_set,
-                        beginning_of_pass_write_index: None,
-                        end_of_pass_write_index: Some(slot + 1),
-                    }),
-                }));
-                let resolve =
-                    scratch.get(ctx, if b { "timestamps b" } else { "timestamps" }, 16, U::QUERY_RESOLVE | U::COPY_SRC);
-                encoder.resolve_query_set(query_set, slot..slot + 2, &resolve, 0);
-                Some(resolve)
-            }
-            None => None,
-        };
         // What to read back: (which output, staging buffer, bytes).
         let mut reads: Vec<(Read, wgpu::Buffer, u64)> = Vec::new();
+        if let Some(timer) = &self.timestamps {
+            // An empty pass after the last kernel writes the end timestamp; both are read back
+            // with the results.
+            timer.end(&mut encoder, parity as u32);
+            let labels =
+                if b { ("timestamps b", "timestamps staging b") } else { ("timestamps", "timestamps staging") };
+            reads.push((Read::Timestamps, timer.resolve(ctx, scratch, &mut encoder, parity as u32, labels), 16));
+        }
         let mut copy = |what: Read, label: &'static str, src: &wgpu::Buffer, bytes: u64| {
             let staging = scratch.get(ctx, label, bytes, staging_usage);
             encoder.copy_buffer_to_buffer(src, 0, &staging, 0, Some(bytes));
             reads.push((what, staging, bytes));
         };
-        if let Some(resolve) = &resolved {
-            copy(Read::Timestamps, if b { "timestamps staging b" } else { "timestamps staging" }, resolve, 16);
-        }
         if want.0 {
             copy(Read::Dist, if b { "dist staging b" } else { "dist staging" }, &dist, m * 4);
         }
@@ -600,16 +609,7 @@ impl FuseKernel {
                 // Taps of this group's views for this set's maps, then the weighted sums; the
                 // tap buffer is reused by every set and group (passes run in order).
                 self.encode_taps(ctx, encoder, frame, set, group, taps, &tap_sets, m);
-                let ap = AttributeParams {
-                    n_points: m as u32,
-                    n_views: nv as u32,
-                    pairs: set.pairs,
-                    view_begin: group.views.start,
-                    view_end: group.views.end,
-                    accumulate: (g > 0) as u32,
-                    row_threads: (x * wg) as u32,
-                    n_refs: 0,
-                };
+                let ap = group.attribute_params(m, nv, set.pairs, g > 0, (x * wg) as u32, 0);
                 ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
                 let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("attributes"),
@@ -646,28 +646,27 @@ impl FuseKernel {
         let n = q.count as u64;
         let layout = DeviceLayout::of(&frame.info);
         resident::check("points", &q.points, n * 16, U::COPY_SRC)?;
-        let mut outputs: Vec<(SetKind, DeviceSlice<'_>)> = Vec::new();
+        // Each wanted attribute output: its set, the caller's slice and the row stride (the
+        // layout's, which is the set's pair-packed row).
+        let mut outputs: Vec<(&GpuAttrSet, DeviceSlice<'_>, u64)> = Vec::new();
         for (what, slice, kind, stride) in [
             ("features", q.features, SetKind::Features, layout.features),
             ("instance", q.instance, SetKind::Instance, layout.instance),
             ("color", q.color, SetKind::Color, layout.color),
         ] {
             let Some(slice) = slice else { continue };
-            let Some(stride) = stride else {
+            let (Some(stride), Some(set)) = (stride, frame.sets.iter().find(|s| s.kind == kind)) else {
                 return Err(GpuError::CallerBuffer { what, message: format!("the frame has no {what} to write") });
             };
             resident::check(what, &slice, n * stride, U::COPY_DST)?;
-            outputs.push((kind, slice));
+            outputs.push((set, slice, stride));
         }
-        for (what, slice) in [("dist", q.dist), ("valid", q.valid)] {
+        for (what, slice, stride) in [("dist", q.dist, layout.dist), ("valid", q.valid, layout.valid)] {
             if let Some(slice) = slice {
-                resident::check(what, &slice, n * 4, U::COPY_DST)?;
+                resident::check(what, &slice, n * stride, U::COPY_DST)?;
             }
         }
-        let wanted: Vec<&GpuAttrSet> = outputs
-            .iter()
-            .map(|(kind, _)| frame.sets.iter().find(|s| s.kind == *kind).expect("in the layout"))
-            .collect();
+        let wanted: Vec<&GpuAttrSet> = outputs.iter().map(|(set, _, _)| *set).collect();
         let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
         let chunk = chunk_points(
             ctx.max_binding(),
@@ -704,13 +703,13 @@ impl FuseKernel {
                     encoder.copy_buffer_to_buffer(src, 0, dst.buffer, dst.offset + start * stride, Some(m * stride));
                 };
                 if let Some(d) = &q.dist {
-                    copy(&dist, d, 4);
+                    copy(&dist, d, layout.dist);
                 }
                 if let Some(v) = &q.valid {
-                    copy(&valid, v, 4);
+                    copy(&valid, v, layout.valid);
                 }
-                for ((_, dst), (set, src)) in outputs.iter().zip(wanted.iter().zip(&outs)) {
-                    copy(src, dst, set.pairs as u64 * 8);
+                for ((_, dst, stride), src) in outputs.iter().zip(&outs) {
+                    copy(src, dst, *stride);
                 }
                 last = Some(ctx.queue.submit([encoder.finish()]));
                 start += m;
@@ -743,12 +742,7 @@ impl FuseKernel {
                 .get_mapped_range(0..*bytes)
                 .map_err(|e| GpuError::Operation { during: "reading results", message: e.to_string() })?;
             match *what {
-                Read::Timestamps => {
-                    let ticks: &[u64] = bytemuck::cast_slice(&view[..16]);
-                    let period = ctx.timestamp_period.unwrap_or(0.0) as f64;
-                    let ns = ticks[1].saturating_sub(ticks[0]) as f64 * period;
-                    kernel = Some(std::time::Duration::from_nanos(ns as u64));
-                }
+                Read::Timestamps => kernel = Some(PassTimer::elapsed(ctx, &view)),
                 Read::Dist => out.dist.as_deref_mut().expect("asked").copy_from_slice(bytemuck::cast_slice(&view)),
                 Read::Valid => {
                     let flags: &[u32] = bytemuck::cast_slice(&view);
@@ -820,7 +814,8 @@ struct Geometry {
 }
 
 impl FuseKernel {
-    /// Uploads a chunk's points and encodes the geometry pass (distance, validity, tap records).
+    /// Uploads a chunk's points and encodes the geometry pass (distance, validity, tap records);
+    /// with `begin`, the pass writes the start timestamp of that pair of slots.
     fn encode_geometry(
         &self,
         ctx: &GpuContext,
@@ -874,15 +869,8 @@ impl FuseKernel {
             ],
         });
         {
-            // The first kernel of a chunk writes the start timestamp (slot `begin`).
-            let timestamp_writes = match (&self.timestamps, begin) {
-                (Some(query_set), Some(i)) => Some(wgpu::ComputePassTimestampWrites {
-                    query_set,
-                    beginning_of_pass_write_index: Some(i),
-                    end_of_pass_write_index: None,
-                }),
-                _ => None,
-            };
+            // The first kernel of a chunk writes the start timestamp of pair `begin`.
+            let timestamp_writes = self.timestamps.as_ref().zip(begin).map(|(t, pair)| t.writes(pair, true, false));
             let mut pass =
                 encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("geometry"), timestamp_writes });
             pass.set_pipeline(&self.geometry);
@@ -909,16 +897,7 @@ impl FuseKernel {
         let nv = frame.n_views as u64;
         let wg = self.attributes_f32.width as u64;
         let (tx, ty) = dispatch_2d(m * nv, wg, ctx.limits.max_compute_workgroups_per_dimension as u64);
-        let tp = AttributeParams {
-            n_points: m as u32,
-            n_views: nv as u32,
-            pairs: set.pairs,
-            view_begin: group.views.start,
-            view_end: group.views.end,
-            accumulate: 0,
-            row_threads: (tx * wg) as u32,
-            n_refs: 0,
-        };
+        let tp = group.attribute_params(m, nv, set.pairs, false, (tx * wg) as u32, 0);
         ctx.queue.write_buffer(&group.tap_params, 0, bytemuck::bytes_of(&tp));
         let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("taps"),
@@ -939,26 +918,6 @@ impl FuseKernel {
 }
 
 impl FuseKernel {
-    /// The frame's descriptor set when its maps sit in one binding (what the similarity and
-    /// float16 kernels read), or why not.
-    fn one_binding_features<'f>(
-        frame: &'f GpuFrame,
-        what: &'static str,
-    ) -> Result<(&'f GpuAttrSet, &'f MapGroup), GpuError> {
-        let set = frame
-            .sets
-            .iter()
-            .find(|s| s.kind == SetKind::Features)
-            .ok_or(GpuError::Unsupported { what, message: "the frame has no descriptor maps".into() })?;
-        match set.groups.as_slice() {
-            [group] => Ok((set, group)),
-            groups => Err(GpuError::Unsupported {
-                what,
-                message: format!("the descriptor maps span {} storage bindings", groups.len()),
-            }),
-        }
-    }
-
     /// Encodes one chunk's geometry and taps for `set`'s single map group and writes the group's
     /// attribute parameters (`row_threads`, `n_refs` as the following kernel wants): the
     /// encoder and the tap sets.
@@ -981,16 +940,7 @@ impl FuseKernel {
         let tap_bytes = m * nv * std::mem::size_of::<TapSet>() as u64;
         let tap_sets = scratch.get(ctx, "tap sets", tap_bytes, wgpu::BufferUsages::STORAGE);
         self.encode_taps(ctx, &mut encoder, frame, set, group, &taps, &tap_sets, m);
-        let ap = AttributeParams {
-            n_points: m as u32,
-            n_views: nv as u32,
-            pairs: set.pairs,
-            view_begin: group.views.start,
-            view_end: group.views.end,
-            accumulate: 0,
-            row_threads,
-            n_refs,
-        };
+        let ap = group.attribute_params(m, nv, set.pairs, false, row_threads, n_refs);
         ctx.queue.write_buffer(&group.params, 0, bytemuck::bytes_of(&ap));
         (encoder, tap_sets)
     }
@@ -1031,7 +981,7 @@ impl FuseKernel {
         options: QueryOptions,
     ) -> Result<QueryTimings, GpuError> {
         use wgpu::BufferUsages as U;
-        let (set, group) = Self::one_binding_features(frame, "similarity")?;
+        let (set, group) = frame.one_binding_features("similarity")?;
         let k = refs.count() as u64;
         let pairs = set.pairs as usize;
         // The references pair-packed like the maps (the odd channel's partner zero).
@@ -1126,7 +1076,7 @@ impl FuseKernel {
     ) -> Result<QueryTimings, GpuError> {
         use rayon::prelude::*;
         use wgpu::BufferUsages as U;
-        let (set, group) = Self::one_binding_features(frame, "float16 descriptors")?;
+        let (set, group) = frame.one_binding_features("float16 descriptors")?;
         let (c, pairs) = (set.channels, set.pairs as u64);
         let wg = self.attributes_f32.width as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
@@ -1167,27 +1117,14 @@ impl FuseKernel {
                     pass.set_bind_group(0, &bind, &[]);
                     pass.dispatch_workgroups(x as u32, y as u32, 1);
                 }
-                if let Some(query_set) = &self.timestamps {
-                    // An empty pass after the last kernel writes the end timestamp (slot 1; the
-                    // geometry pass wrote slot 0).
-                    drop(encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some("end of float16 fusion"),
-                        timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
-                            query_set,
-                            beginning_of_pass_write_index: None,
-                            end_of_pass_write_index: Some(1),
-                        }),
-                    }));
-                }
+                // The end of the kernels' time (the geometry pass wrote its start), read back with
+                // the results.
+                let stamps = self.timestamps.as_ref().map(|timer| {
+                    timer.end(&mut encoder, 0);
+                    timer.resolve(ctx, scratch, &mut encoder, 0, ("timestamps", "timestamps staging"))
+                });
                 let staging = scratch.get(ctx, "features f16 staging", bytes, U::MAP_READ | U::COPY_DST);
                 encoder.copy_buffer_to_buffer(&out16, 0, &staging, 0, Some(bytes));
-                let stamps = self.timestamps.as_ref().map(|query_set| {
-                    let resolve = scratch.get(ctx, "timestamps", 16, U::QUERY_RESOLVE | U::COPY_SRC);
-                    encoder.resolve_query_set(query_set, 0..2, &resolve, 0);
-                    let staging = scratch.get(ctx, "timestamps staging", 16, U::MAP_READ | U::COPY_DST);
-                    encoder.copy_buffer_to_buffer(&resolve, 0, &staging, 0, Some(16));
-                    staging
-                });
                 ctx.queue.submit([encoder.finish()]);
                 let mut mapped = vec![(&staging, bytes)];
                 mapped.extend(stamps.as_ref().map(|s| (s, 16)));

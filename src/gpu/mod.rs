@@ -72,10 +72,6 @@ pub struct GpuOptions {
     pub memory_budget: Option<u64>,
 }
 
-/// Points per slab when a similarity query falls back to fusing descriptors (maps over several
-/// bindings): 4 MiB of 1024-channel rows.
-const SIMILARITY_SLAB: usize = 1024;
-
 /// The GPU backend.
 #[derive(Debug)]
 pub struct GpuBackend {
@@ -292,18 +288,16 @@ impl Backend for GpuBackend {
         if frame.descriptor_bindings().is_some_and(|b| b > 1) {
             // The similarity kernel reads every view's maps in one binding; maps split over
             // several are fused into descriptors slab by slab and reduced on the host.
-            let (c, k) = (references.channels, references.count());
-            let mut rows = vec![0.0f32; SIMILARITY_SLAB.min(points.len()) * c];
-            let mut timings = QueryTimings::default();
-            for (pts, out) in points.chunks(SIMILARITY_SLAB).zip(out.chunks_mut(SIMILARITY_SLAB * k)) {
-                let rows = &mut rows[..pts.len() * c];
-                let slices = OutputSlices { features: Some(&mut *rows), ..Default::default() };
-                timings += self.fuse.query(&self.ctx, frame, &mut self.scratch, pts, params, slices, options)?;
-                for (row, o) in rows.chunks_exact(c).zip(out.chunks_exact_mut(k)) {
-                    references.cosines(row, o);
-                }
-            }
-            return Ok(timings);
+            let (fuse, ctx, scratch) = (&self.fuse, &self.ctx, &mut self.scratch);
+            return crate::kernel::fuse::reduce_feature_slabs(
+                points,
+                references.channels,
+                out,
+                references.count(),
+                |pts, slices| fuse.query(ctx, frame, scratch, pts, params, slices, options),
+                |row, o| references.cosines(row, o),
+            )
+            .map_err(Into::into);
         }
         Ok(self.fuse.similarity(&self.ctx, frame, &mut self.scratch, points, params, references, out, options)?)
     }

@@ -45,6 +45,8 @@ pub(crate) struct MpcKernel {
     sample: Pipeline,
     update: Pipeline,
     params: wgpu::Buffer,
+    /// The solve pass's device time.
+    timer: Option<PassTimer>,
 }
 
 impl MpcKernel {
@@ -56,6 +58,7 @@ impl MpcKernel {
             sample,
             update,
             params: uniform(ctx, "mpc params", std::mem::size_of::<MpcParams>()),
+            timer: PassTimer::new(ctx, "mpc timestamps", 1),
         })
     }
 
@@ -161,13 +164,12 @@ impl MpcKernel {
                 ],
             });
             let rollouts = rollout.bind_batch(ctx, prepared, &batch, &costs, m);
-            let timer = PassTimer::new(ctx, "mpc timestamps");
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 // Dispatches in one pass run in order, each seeing the previous one's writes.
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some("mpc solve"),
-                    timestamp_writes: timer.as_ref().map(PassTimer::writes),
+                    timestamp_writes: self.timer.as_ref().map(|t| t.writes(0, true, true)),
                 });
                 for _ in 0..n {
                     pass.set_pipeline(&self.sample);
@@ -180,7 +182,10 @@ impl MpcKernel {
                 }
             }
             encoder.copy_buffer_to_buffer(&result_buf, 0, &staging, 0, Some(result_bytes));
-            let stamps = timer.as_ref().map(|t| t.resolve(ctx, scratch, &mut encoder, "mpc timestamps staging"));
+            let stamps = self
+                .timer
+                .as_ref()
+                .map(|t| t.resolve(ctx, scratch, &mut encoder, 0, ("pass timestamps", "mpc timestamps staging")));
             let upload_time = t0.elapsed();
             let t1 = Instant::now();
             ctx.queue.submit([encoder.finish()]);

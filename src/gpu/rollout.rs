@@ -71,6 +71,8 @@ pub(crate) struct RolloutKernel {
     params: wgpu::Buffer,
     /// The layout in use: by adapter type unless set.
     pub(crate) layout: RolloutLayout,
+    /// A batch pass's device time.
+    timer: Option<PassTimer>,
 }
 
 impl RolloutKernel {
@@ -81,6 +83,7 @@ impl RolloutKernel {
             workgroup,
             thread,
             params: uniform(ctx, "rollout params", std::mem::size_of::<RolloutParams>()),
+            timer: PassTimer::new(ctx, "rollout timestamps", 1),
             layout: RolloutLayout::for_adapter(&ctx.info),
         })
     }
@@ -213,18 +216,18 @@ impl RolloutKernel {
                 let costs = scratch.get(ctx, "rollout costs", cost_bytes, U::STORAGE | U::COPY_SRC);
                 let staging = scratch.get(ctx, "rollout costs staging", cost_bytes, U::MAP_READ | U::COPY_DST);
                 let batch = self.bind_batch(ctx, prepared, &actions, &costs, n);
-                let timer = PassTimer::new(ctx, "rollout timestamps");
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 {
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                         label: Some("rollouts"),
-                        timestamp_writes: timer.as_ref().map(PassTimer::writes),
+                        timestamp_writes: self.timer.as_ref().map(|t| t.writes(0, true, true)),
                     });
                     batch.encode(&mut pass);
                 }
                 encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(cost_bytes));
-                let stamps =
-                    timer.as_ref().map(|t| t.resolve(ctx, scratch, &mut encoder, "rollout timestamps staging"));
+                let stamps = self.timer.as_ref().map(|t| {
+                    t.resolve(ctx, scratch, &mut encoder, 0, ("pass timestamps", "rollout timestamps staging"))
+                });
                 timings.upload += t0.elapsed();
                 let t1 = Instant::now();
                 ctx.queue.submit([encoder.finish()]);

@@ -22,6 +22,8 @@ pub(crate) struct TrackKernel {
     final_loss: Pipeline,
     params: wgpu::Buffer,
     unused_maps: wgpu::Buffer,
+    /// The solve pass's device time.
+    timer: Option<PassTimer>,
 }
 
 fn vec4(v: Vec3) -> [f32; 4] {
@@ -37,6 +39,7 @@ impl TrackKernel {
             adam,
             final_loss,
             params: uniform(ctx, "track params", std::mem::size_of::<TrackParams>()),
+            timer: PassTimer::new(ctx, "tracking timestamps", 1),
             unused_maps: ctx.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("unused maps"),
                 size: 16,
@@ -165,12 +168,11 @@ impl TrackKernel {
             let (gx, gy) = (row_groups as u32, k.div_ceil(row_groups) as u32);
             // A workgroup per instance: its threads sum the instance's keypoint terms.
             let instance_groups = n as u32;
-            let timer = PassTimer::new(ctx, "tracking timestamps");
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some("tracking"),
-                    timestamp_writes: timer.as_ref().map(PassTimer::writes),
+                    timestamp_writes: self.timer.as_ref().map(|t| t.writes(0, true, true)),
                 });
                 for it in 0..=iterations {
                     pass.set_pipeline(&self.terms);
@@ -196,7 +198,10 @@ impl TrackKernel {
             for (dst, src, bytes) in &reads {
                 encoder.copy_buffer_to_buffer(src, 0, dst, 0, Some(*bytes));
             }
-            let stamps = timer.as_ref().map(|t| t.resolve(ctx, scratch, &mut encoder, "tracking timestamps staging"));
+            let stamps = self
+                .timer
+                .as_ref()
+                .map(|t| t.resolve(ctx, scratch, &mut encoder, 0, ("pass timestamps", "tracking timestamps staging")));
             let upload_time = t0.elapsed();
             let t1 = std::time::Instant::now();
             ctx.queue.submit([encoder.finish()]);

@@ -406,33 +406,46 @@ pub fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// Points per slab when float16 descriptors are made from float32 ones (bounds the float32
-/// scratch: 4 MiB of 1024-channel rows).
-pub const F16_SLAB: usize = 1024;
+/// Points per slab when descriptors are fused as float32 rows and reduced per point on the host
+/// (bounds the float32 scratch: 4 MiB of 1024-channel rows).
+pub const HOST_REDUCE_SLAB: usize = 1024;
+
+/// Fuses descriptors (`channels` wide) at `points` by float32 queries of `query`, slab by slab,
+/// and reduces each point's row into its `per` values of `out` with `reduce(row, out_row)`, rows
+/// in parallel; the reduction's time counts as readback. What a backend does for an output its
+/// kernels cannot make directly (float16 descriptors, similarity on maps over several bindings).
+pub fn reduce_feature_slabs<E, O: Send>(
+    points: &[glam::Vec3],
+    channels: usize,
+    out: &mut [O],
+    per: usize,
+    mut query: impl FnMut(&[glam::Vec3], OutputSlices<'_>) -> Result<QueryTimings, E>,
+    reduce: impl Fn(&[f32], &mut [O]) + Sync,
+) -> Result<QueryTimings, E> {
+    use rayon::prelude::*;
+    let mut rows = vec![0.0f32; HOST_REDUCE_SLAB.min(points.len()) * channels];
+    let mut timings = QueryTimings::default();
+    for (pts, out) in points.chunks(HOST_REDUCE_SLAB).zip(out.chunks_mut(HOST_REDUCE_SLAB * per)) {
+        let rows = &mut rows[..pts.len() * channels];
+        timings += query(pts, OutputSlices { features: Some(&mut *rows), ..Default::default() })?;
+        let t = std::time::Instant::now();
+        rows.par_chunks(channels).zip(out.par_chunks_mut(per)).for_each(|(row, o)| reduce(row, o));
+        timings.readback += t.elapsed();
+    }
+    Ok(timings)
+}
 
 /// Float16 descriptors (`points × channels`, IEEE binary16 bits, rounded to nearest even) by
-/// float32 queries of `query` slab by slab: what a backend without a float16-output kernel does.
+/// float32 queries of `query`: what a backend without a float16-output kernel does.
 pub fn features_f16_by_slabs<E>(
     points: &[glam::Vec3],
     channels: usize,
     out: &mut [u16],
-    mut query: impl FnMut(&[glam::Vec3], OutputSlices<'_>) -> Result<QueryTimings, E>,
+    query: impl FnMut(&[glam::Vec3], OutputSlices<'_>) -> Result<QueryTimings, E>,
 ) -> Result<QueryTimings, E> {
-    let mut rows = vec![0.0f32; F16_SLAB.min(points.len()) * channels];
-    let mut timings = QueryTimings::default();
-    for (pts, out) in points.chunks(F16_SLAB).zip(out.chunks_mut(F16_SLAB * channels)) {
-        let rows = &mut rows[..pts.len() * channels];
-        timings += query(pts, OutputSlices { features: Some(&mut *rows), ..Default::default() })?;
-        let t = std::time::Instant::now();
-        {
-            use rayon::prelude::*;
-            out.par_chunks_mut(1 << 14).zip(rows.par_chunks(1 << 14)).for_each(|(o, r)| {
-                o.iter_mut().zip(r).for_each(|(o, &v)| *o = half::f16::from_f32(v).to_bits());
-            });
-        }
-        timings.readback += t.elapsed();
-    }
-    Ok(timings)
+    reduce_feature_slabs(points, channels, out, channels, query, |row, o| {
+        o.iter_mut().zip(row).for_each(|(o, &v)| *o = half::f16::from_f32(v).to_bits());
+    })
 }
 
 /// Outputs at least this large ask the OS for huge pages.
