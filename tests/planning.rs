@@ -5,7 +5,7 @@
 mod common;
 
 use common::{bundled_scene, gpu_backend, seed, Rng, TempDir};
-use d3fields::app::scene_plan::{self as job, PlanJob, Task};
+use d3fields::app::scene_plan::{self as job, PlanJob};
 use d3fields::camera::{Camera, Intrinsics};
 use d3fields::field::{Field, FieldParams};
 use d3fields::frame::{AttributeMap, InstanceMask, MaskInstance};
@@ -13,6 +13,7 @@ use d3fields::gpu::{GoalMapLayout, GpuOptions, RolloutLayout};
 use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
 use d3fields::plan::mpc::{Mpc, MpcSettings};
+use d3fields::plan::Task;
 use d3fields::plan::{self, PlanError, PlanSettings, RolloutProblem, TaskCost};
 use d3fields::scene::truth::Truth;
 use d3fields::{Goal, Scene};

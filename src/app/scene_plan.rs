@@ -1,10 +1,10 @@
 //! Planning on a scene folder, end to end: the frame's instances and keypoints, the goal and
 //! its reference camera, the plan, and its files (`plan.json`, `plan.png`). The command line's
-//! `plan` and the demo call this.
+//! `plan` runs it whole ([`run`], [`write`]); the demo plans from its tracked keypoints and
+//! writes each plan with [`write`]; the planning benches and tests take their state from
+//! [`instances_at`].
 
 use std::path::{Path, PathBuf};
-
-use glam::Vec3;
 
 use super::AppError;
 use crate::association;
@@ -12,67 +12,8 @@ use crate::camera::Camera;
 use crate::field::{Engine, Field};
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use crate::output::{self, instance_color, Image};
-use crate::plan::dynamics::{Dynamics, LearnedPush, PickPlace, Push};
-use crate::plan::{self, Plan, PlanInstance, PlanSettings};
+use crate::plan::{self, Plan, PlanInstance, PlanSettings, PushModel, Task};
 use crate::scene::{Goal, Scene};
-
-/// The built-in tasks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Task {
-    /// [`PickPlace`].
-    #[default]
-    PickPlace,
-    /// [`Push`] with its defaults.
-    Push,
-}
-
-impl Task {
-    /// Its dynamics (pushing by the closed-form rule).
-    pub fn dynamics(self) -> Box<dyn Dynamics> {
-        match self {
-            Self::PickPlace => Box::new(PickPlace),
-            Self::Push => Box::new(Push::default()),
-        }
-    }
-
-    /// Its dynamics with the push model `push` (pick-and-place has one model only).
-    pub fn dynamics_with(self, push: &PushModel) -> Result<Box<dyn Dynamics>, AppError> {
-        match (self, push) {
-            (_, PushModel::Analytic) => Ok(self.dynamics()),
-            (Self::PickPlace, PushModel::Learned(_)) => Err(AppError::Usage(
-                "the learned dynamics is a push model: use it with the push task (--task push)".into(),
-            )),
-            (Self::Push, PushModel::Learned(None)) => Ok(Box::new(LearnedPush::shipped()?)),
-            (Self::Push, PushModel::Learned(Some(path))) => Ok(Box::new(LearnedPush::open(path)?)),
-        }
-    }
-}
-
-/// Which push dynamics plans a push: the closed-form rule ([`Push`]) or the learned particle
-/// model ([`LearnedPush`]: the shipped one, or one from a safetensors file).
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
-pub enum PushModel {
-    /// [`Push`].
-    #[default]
-    Analytic,
-    /// [`LearnedPush`] from this file, or the shipped model.
-    Learned(Option<PathBuf>),
-}
-
-impl std::str::FromStr for PushModel {
-    type Err = String;
-    /// `analytic`, `learned` (the shipped model) or `learned:PATH`.
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "analytic" => Ok(Self::Analytic),
-            "learned" => Ok(Self::Learned(None)),
-            _ => match s.strip_prefix("learned:") {
-                Some(path) if !path.is_empty() => Ok(Self::Learned(Some(PathBuf::from(path)))),
-                _ => Err(format!("unknown dynamics '{s}', expected analytic, learned or learned:PATH")),
-            },
-        }
-    }
-}
 
 /// What to plan.
 #[derive(Debug, Clone)]
@@ -151,14 +92,7 @@ pub fn instances_at(
         .iter()
         .zip(kps)
         .map(|(i, k)| {
-            Ok(PlanInstance {
-                id: i.id as usize,
-                label: i.label.clone(),
-                normals: field.normals(&k.points, plan::NORMAL_STEP)?,
-                points: k.points,
-                descriptors: k.descriptors,
-                channels: k.channels,
-            })
+            Ok(PlanInstance::on_field(&field, i.id as usize, i.label.clone(), k.points, k.descriptors, k.channels)?)
         })
         .collect()
 }
@@ -184,7 +118,7 @@ pub fn run(
     progress(2);
     let object = find_object(&instances, &job.object).map_err(plan::PlanError::from)?;
     progress(3);
-    let dynamics = job.task.dynamics_with(&job.push_model)?;
+    let dynamics = job.task.dynamics_with(&job.push_model).map_err(AppError::from)?;
     let plan =
         plan::plan(engine, &goal, &camera, &instances, object, dynamics.as_ref(), &scene.workspace(), &job.settings)?;
     progress(STAGES);
@@ -196,44 +130,7 @@ pub fn run(
 /// crosses in its colour). Returns the files.
 pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
     output::create_dir(dir)?;
-    let plan = &result.plan;
-    let inst = &result.instances[plan.object];
-    let round = |v: f32| (v as f64 * 1e6).round() / 1e6;
-    let v3 = |p: &Vec3| [round(p.x), round(p.y), round(p.z)];
-    let m = plan.transform.transpose().to_cols_array_2d(); // rows
-    let corr = &plan.correspondences;
-    let json = serde_json::json!({
-        "task": plan.task,
-        "object": { "id": inst.id, "label": inst.label },
-        "frame": result.frame,
-        "actions": plan.actions.iter().map(|a| a.iter().map(|&v| round(v)).collect::<Vec<_>>()).collect::<Vec<_>>(),
-        "cost": plan.cost.iter().map(|&c| round(c)).collect::<Vec<_>>(),
-        "initial_cost": round(plan.initial_cost),
-        "object_transform": m.iter().map(|r| r.iter().map(|&v| round(v)).collect::<Vec<_>>()).collect::<Vec<_>>(),
-        "keypoints": inst.points.iter().map(v3).collect::<Vec<_>>(),
-        "predicted_keypoints": plan.predicted.iter().map(v3).collect::<Vec<_>>(),
-        "goal_pixels": corr.pixels[plan.object].iter().map(|p| [round(p.x), round(p.y)]).collect::<Vec<_>>(),
-        "confidence": corr.confidence[plan.object].iter().map(|&c| round(c)).collect::<Vec<_>>(),
-        "goal_instances": result.instances.iter().zip(&corr.assignment).zip(&corr.already_there).map(|((i, g), there)| {
-            serde_json::json!({
-                "id": i.id,
-                "label": i.label,
-                "goal_mask_id": g.and_then(|g| corr.goal_instances[g].id),
-                "already_there": there,
-            })
-        }).collect::<Vec<_>>(),
-        "timings_ms": {
-            "matching": plan.timings.matching.as_secs_f64() * 1e3,
-            "sampling": plan.timings.mpc.sampling.as_secs_f64() * 1e3,
-            "upload": plan.timings.mpc.rollout.upload.as_secs_f64() * 1e3,
-            "rollout": plan.timings.mpc.rollout.compute.as_secs_f64() * 1e3,
-            "readback": plan.timings.mpc.rollout.readback.as_secs_f64() * 1e3,
-            "update": plan.timings.mpc.update.as_secs_f64() * 1e3,
-            "kernel": plan.timings.mpc.rollout.kernel.map(|k| k.as_secs_f64() * 1e3),
-            "round_trips": plan.timings.mpc.round_trips,
-            "total": plan.timings.total.as_secs_f64() * 1e3,
-        },
-    });
+    let json = plan::PlanReport::new(&result.plan, &result.instances, &result.camera, Some(result.frame)).to_json();
     let image = plan_image(result);
     let json_path = dir.join("plan.json");
     let png_path = dir.join("plan.png");

@@ -147,23 +147,41 @@ pub const SHIPPED_PUSH_MODEL: &[u8] = include_bytes!("../../data/dynamics/push.s
 impl LearnedPush {
     /// The model in `bytes` (a safetensors file's content, tensors as [`crate::kernel::push_net`]
     /// lists them); `source` names it in errors.
-    pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, crate::scene::SceneError> {
+    pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
         let tensors = crate::scene::safetensors::read(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
-            .map_err(|e: PushNetError| crate::scene::SceneError::format(std::path::Path::new(source), e.to_string()))?;
+            .map_err(|error| ModelError::Net { file: source.to_string(), error })?;
         Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length })
     }
 
     /// The shipped model ([`SHIPPED_PUSH_MODEL`]).
-    pub fn shipped() -> Result<Self, crate::scene::SceneError> {
+    pub fn shipped() -> Result<Self, ModelError> {
         Self::from_safetensors(SHIPPED_PUSH_MODEL, "data/dynamics/push.safetensors (built in)")
     }
 
     /// The model in a safetensors file.
-    pub fn open(path: &std::path::Path) -> Result<Self, crate::scene::SceneError> {
+    pub fn open(path: &std::path::Path) -> Result<Self, ModelError> {
         let bytes = std::fs::read(path).map_err(|e| crate::scene::SceneError::io(path, e))?;
         Self::from_safetensors(&bytes, &path.display().to_string())
     }
+}
+
+/// Why a learned push model could not be had.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ModelError {
+    /// The file could not be read, or is no safetensors file.
+    #[error(transparent)]
+    File(#[from] crate::scene::SceneError),
+    /// The file's tensors are not a push model's.
+    #[error("{file}: {error}")]
+    Net {
+        /// The file (or the built-in model's name).
+        file: String,
+        /// What is wrong with its tensors.
+        #[source]
+        error: PushNetError,
+    },
 }
 
 impl Dynamics for LearnedPush {

@@ -17,13 +17,17 @@
 pub mod dynamics;
 pub mod goal;
 pub mod mpc;
+pub mod report;
+pub mod task;
 
+use crate::kernel::ErrorKind;
 use std::time::{Duration, Instant};
 
 use glam::{Mat4, Vec3};
 
 use crate::camera::Camera;
 use crate::engine::{Engine, Rollouts};
+use crate::field::Field;
 use crate::kernel::rollout::task_cost;
 pub use crate::kernel::rollout::{RolloutProblem, RolloutTimings, TaskCost};
 use crate::kernel::FieldError;
@@ -31,6 +35,8 @@ use crate::scene::{Goal, Workspace};
 use dynamics::{Dynamics, PlanarPose};
 use goal::{Correspondences, MatchSettings};
 use mpc::{Mpc, MpcSettings, MpcTimings};
+pub use report::{GoalInstanceReport, PlanReport};
+pub use task::{PushModel, Task};
 
 /// An object the planner knows: its keypoints now and their reference descriptors.
 #[derive(Debug, Clone)]
@@ -49,6 +55,23 @@ pub struct PlanInstance {
     /// task loss the keypoints the reference camera cannot see; empty (or a zero normal) when
     /// unknown, which counts as seen.
     pub normals: Vec<Vec3>,
+}
+
+impl PlanInstance {
+    /// An object whose keypoints are at `points` in the frame `field` holds, with their
+    /// reference `descriptors` (`points.len() × channels`): the normals come from the field
+    /// ([`Field::normals`] at [`NORMAL_STEP`]). The one way the command line, the demo and the
+    /// bindings build the planner's state.
+    pub fn on_field(
+        field: &Field,
+        id: usize,
+        label: String,
+        points: Vec<Vec3>,
+        descriptors: Vec<f32>,
+        channels: usize,
+    ) -> Result<Self, FieldError> {
+        Ok(Self { id, label, normals: field.normals(&points, NORMAL_STEP)?, points, descriptors, channels })
+    }
 }
 
 /// The central-difference step of the keypoint normals the planner uses (metres): a few
@@ -155,6 +178,19 @@ pub enum PlanError {
     /// Every sample cost was infinite or NaN.
     #[error("no sampled action had a finite cost")]
     NoFiniteCost,
+    /// The learned push model could not be loaded.
+    #[error(transparent)]
+    Model(#[from] dynamics::ModelError),
+}
+
+impl PlanError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Field(e) => e.kind(),
+            _ => ErrorKind::Input,
+        }
+    }
 }
 
 /// Planner settings.
