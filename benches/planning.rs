@@ -12,7 +12,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use d3fields::app::scene_plan as job;
 use d3fields::camera::{Camera, Intrinsics};
-use d3fields::gpu::{AdapterPreference, GoalMapLayout, GpuBackend, GpuOptions, MpcDriver, RolloutLayout};
+use d3fields::gpu::{AdapterPreference, ByAdapter, GoalMapLayout, GpuBackend, GpuOptions, MpcDriver, RolloutLayout};
 use d3fields::keypoints::KeypointParams;
 use d3fields::plan::dynamics::{Dynamics, LearnedPush, Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
@@ -112,7 +112,7 @@ fn bench_solve(c: &mut Criterion) {
         ));
     }
     for (name, engine) in engines {
-        let software = engine.is_gpu() && engine.describe().contains("(Cpu,");
+        let software = engine.kind() == d3fields::BackendKind::SoftwareGpu;
         let instances = job::instances_at(&scene, &engine, 3, &Default::default()).expect("instances");
         let object = job::find_object(&instances, "3").expect("the moved mug");
         let solve = |engine: &Engine| {

@@ -1,16 +1,23 @@
 #!/usr/bin/env python3
 """The crate's layers import one way: each top-level module of src/ may name only the modules
 its layer allows (the rule each module's doc states under "May import"). Edges are found as
-scripts/import_cycles.py finds them (`crate::` and `super::` paths, comments skipped). Prints
-every forbidden import and exits 1 when there is any.
+scripts/import_cycles.py finds them (`crate::` and `super::` paths, comments skipped).
+
+The applications outside the library's modules (the command line in src/bin, the Python
+bindings in python/src) reach the library through `d3fields::` paths: they may name the façade,
+the capabilities, the file layers and the applications' shared runs, never the kernel contracts,
+a backend or the test data (`kernel`, `cpu`, `gpu`, `synthetic`).
+
+Prints every forbidden import and exits 1 when there is any.
 
     python3 scripts/check_layers.py [SRC_DIR]
 """
 import os
+import re
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from import_cycles import modules, paths, resolve  # noqa: E402
+from import_cycles import expand, modules, paths, resolve  # noqa: E402
 
 HOST = {"camera", "frame", "rng"}
 ALLOWED = {
@@ -33,13 +40,40 @@ ALLOWED = {
     "association": HOST | {"kernel", "scene"},
     "keypoints": HOST | {"kernel", "field", "engine"},
     "tracking": HOST | {"kernel", "field", "engine", "keypoints"},
-    "mesh": HOST | {"kernel", "field", "engine", "scene", "output"},
+    "mesh": HOST | {"kernel", "field", "engine", "scene", "output", "association"},
     "correspond": HOST | {"kernel", "scene", "output"},
     "plan": HOST | {"kernel", "engine", "field", "scene"},
     # test and bench data
     "synthetic": HOST | {"kernel"},
 }
 TOP = "app"  # applications may import anything; nothing may import them
+# What the command line and the bindings may not name (internals behind the façade).
+APP_FORBIDDEN = {"kernel", "cpu", "gpu", "synthetic"}
+APP_DIRS = ["bin"]  # under SRC_DIR
+OUTSIDE_APPS = [os.path.join("python", "src")]  # beside SRC_DIR
+
+
+def app_imports(path):
+    """The top-level library modules a binary or binding file names through `d3fields::`."""
+    text = open(path, encoding="utf8").read()
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    text = "\n".join(line.split("//")[0] for line in text.splitlines())
+    found = []
+    for m in re.finditer(r"\buse\s+(d3fields\b[^;]*);", text):
+        found += expand(m.group(1))
+    text = re.sub(r"\buse\s+d3fields\b[^;]*;", "", text)
+    found += [m.group(0) for m in re.finditer(r"\bd3fields(?:::\w+)+", text)]
+    return [(p, p.split("::")[1]) for p in found if len(p.split("::")) > 1]
+
+
+def app_files(root):
+    dirs = [os.path.join(root, d) for d in APP_DIRS]
+    dirs += [os.path.join(os.path.dirname(os.path.normpath(root)) or ".", d) for d in OUTSIDE_APPS]
+    for d in dirs:
+        for base, _, names in os.walk(d):
+            for n in sorted(names):
+                if n.endswith(".rs"):
+                    yield os.path.join(base, n)
 
 
 def main():
@@ -61,9 +95,14 @@ def main():
                 bad.append(f"{path}: {mod} imports {p} (nothing below the applications may)")
             elif layer != TOP and target not in ALLOWED.get(layer, set()):
                 bad.append(f"{path}: {mod} imports {p} ({layer} may import {sorted(ALLOWED.get(layer, set()))})")
+    apps = list(app_files(root))
+    for path in apps:
+        for p, target in app_imports(path):
+            if target in APP_FORBIDDEN:
+                bad.append(f"{path}: names {p} (applications reach the library through the façade and the capabilities, never {sorted(APP_FORBIDDEN)})")
     for b in sorted(set(bad)):
         print(b)
-    print(f"{len(files)} files, {len(set(bad))} imports against the layers")
+    print(f"{len(files)} library files, {len(apps)} application files, {len(set(bad))} imports against the layers")
     return 1 if bad else 0
 
 

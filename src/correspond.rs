@@ -167,6 +167,27 @@ pub struct PrCurve {
     pub auc: f32,
 }
 
+impl PrCurve {
+    /// The curve as CSV: a `threshold,precision,recall` header, then a row per threshold.
+    pub fn csv(&self) -> String {
+        let mut csv = String::from("threshold,precision,recall\n");
+        for (t, p, r) in &self.points {
+            csv.push_str(&format!("{t:.3},{p:.5},{r:.5}\n"));
+        }
+        csv
+    }
+
+    /// Writes `dir/pr.csv` ([`PrCurve::csv`]) and `dir/pr.png` ([`plot_pr`], 400 pixels),
+    /// creating `dir`; each file atomically. Returns the two files.
+    pub fn write(&self, dir: &std::path::Path) -> Result<[std::path::PathBuf; 2], SceneError> {
+        crate::output::create_dir(dir)?;
+        let (csv, png) = (dir.join("pr.csv"), dir.join("pr.png"));
+        crate::output::write_atomic(&csv, self.csv().as_bytes())?;
+        plot_pr(self, 400).write_png(&png)?;
+        Ok([csv, png])
+    }
+}
+
 /// Precision and recall (supplement Eq. 3) at each threshold τ: `F_τ` = points with similarity
 /// above τ, `G` = the positive points; `P = |F_τ ∩ G| / |F_τ|` (1 when `F_τ` is empty),
 /// `R = |F_τ ∩ G| / |G|`.

@@ -20,13 +20,14 @@ use crate::gpu::GpuBackend;
 pub use crate::gpu::{DeviceLayout, DeviceQuery, DeviceSlice};
 use crate::kernel::rollout::check_actions;
 use crate::kernel::{
-    AdapterPreference, Backend, BackendChoice, FieldError, FpsProblem, FrameKey, GoalMatch, GoalMatchProblem,
-    RolloutKey, RolloutModel, RolloutProblem, RolloutTimings,
+    AdapterPreference, Backend, BackendChoice, BackendKind, FieldError, FpsProblem, FrameKey, GoalMatch,
+    GoalMatchProblem, RolloutKey, RolloutModel, RolloutProblem, RolloutTimings,
 };
 
 struct Inner {
     backend: Mutex<Box<dyn Backend>>,
     describe: String,
+    kind: BackendKind,
     note: Option<String>,
     next_key: AtomicU64,
 }
@@ -76,8 +77,9 @@ impl Engine {
     }
 
     fn build(backend: Box<dyn Backend>, note: Option<String>) -> Self {
-        let describe = backend.describe();
-        Self { inner: Arc::new(Inner { backend: Mutex::new(backend), describe, note, next_key: AtomicU64::new(1) }) }
+        let (describe, kind) = (backend.describe(), backend.kind());
+        let inner = Inner { backend: Mutex::new(backend), describe, kind, note, next_key: AtomicU64::new(1) };
+        Self { inner: Arc::new(inner) }
     }
 
     /// Why the backend is not the one asked for, if it is not.
@@ -110,9 +112,14 @@ impl Engine {
         &self.inner.describe
     }
 
-    /// Whether the backend is the GPU one.
+    /// Which backend it runs on.
+    pub fn kind(&self) -> BackendKind {
+        self.inner.kind
+    }
+
+    /// Whether the backend is the GPU one (on any adapter).
     pub fn is_gpu(&self) -> bool {
-        self.inner.describe.starts_with("gpu")
+        self.kind() != BackendKind::Cpu
     }
 
     /// The backend, locked for one call; an error instead when it can no longer work (a lost
@@ -252,4 +259,51 @@ impl Drop for Rollouts {
             b.release_rollouts(self.key);
         }
     }
+}
+
+/// What `d3fields info` prints: the adapters found and what the GPU backend would open.
+#[derive(Debug, Clone)]
+pub struct DeviceReport {
+    /// Every adapter found, described.
+    pub adapters: Vec<String>,
+    /// The GPU backend under `D3F_ADAPTER`'s preference, or why there is none.
+    pub gpu: Result<GpuSummary, crate::kernel::GpuError>,
+}
+
+/// The GPU backend's adapter and the limits that bound fields on it.
+#[derive(Debug, Clone)]
+pub struct GpuSummary {
+    /// The adapter, described.
+    pub adapter: String,
+    /// Largest storage buffer binding, bytes.
+    pub max_storage_buffer_binding_size: u64,
+    /// Largest buffer, bytes.
+    pub max_buffer_size: u64,
+    /// Workgroups per dispatch dimension.
+    pub max_compute_workgroups_per_dimension: u32,
+    /// Invocations per workgroup.
+    pub max_compute_invocations_per_workgroup: u32,
+    /// Whether maps can be stored as float16.
+    pub f16_maps: bool,
+}
+
+/// The adapters present and the GPU backend that `D3F_ADAPTER` (else any adapter) would give.
+pub fn device_report() -> DeviceReport {
+    let instance = crate::gpu::adapter::instance();
+    let adapters = crate::gpu::adapter::enumerate(&instance)
+        .iter()
+        .map(|a| crate::gpu::adapter::describe(&a.get_info()))
+        .collect();
+    let gpu = AdapterPreference::from_env().and_then(GpuBackend::new).map(|gpu| {
+        let l = gpu.limits();
+        GpuSummary {
+            adapter: crate::gpu::adapter::describe(gpu.adapter_info()),
+            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size,
+            max_buffer_size: l.max_buffer_size,
+            max_compute_workgroups_per_dimension: l.max_compute_workgroups_per_dimension,
+            max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
+            f16_maps: gpu.f16_maps(),
+        }
+    });
+    DeviceReport { adapters, gpu }
 }

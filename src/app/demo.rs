@@ -185,17 +185,18 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let mesh = mesh::from_grid(&grid, &g, mesh::Surface::Observed.unseen(field.params().mu))?;
     let mesh_time = t.elapsed();
-    let goal = scene.goal_camera()?;
+    // Rendered from the first camera and the goal camera.
+    let cameras: Vec<_> = mesh::pipeline::cameras(&frame, scene.goal_camera()?)
+        .into_iter()
+        .enumerate()
+        .filter(|(i, (name, _))| *i == 0 || name == "goal")
+        .map(|(_, c)| c)
+        .collect();
     let render = |files: &mut Vec<PathBuf>, name: &str, colors: &[[u8; 3]]| -> Result<(), AppError> {
-        let path = options.out.join(format!("{name}.ply"));
-        mesh.write_ply(&path, colors)?;
-        files.push(path);
-        let cameras = frame.views().iter().map(|v| ("camera_0", v.camera)).take(1).chain(goal.map(|g| ("goal", g)));
-        for (cam_name, cam) in cameras {
-            let path = options.out.join(format!("{name}_{cam_name}.png"));
-            mesh::render::render_mesh(&mesh, colors, &cam).write_png(&path)?;
-            files.push(path);
-        }
+        let written =
+            mesh::pipeline::write_files(&options.out.join(format!("{name}.ply")), &mesh, colors, &[], &cameras)?;
+        files.push(written.ply);
+        files.extend(written.renders);
         Ok(())
     };
     if frame.has_color() {
@@ -333,14 +334,8 @@ fn plan_goal(
         .iter()
         .map(|i| {
             let points = i.steps[last].points.clone();
-            Ok(PlanInstance {
-                id: i.id,
-                label: i.label.clone(),
-                normals: field.normals(&points, plan::NORMAL_STEP)?,
-                points,
-                descriptors: i.keypoints.descriptors.clone(),
-                channels: i.keypoints.channels,
-            })
+            let (descriptors, channels) = (i.keypoints.descriptors.clone(), i.keypoints.channels);
+            Ok(PlanInstance::on_field(&field, i.id, i.label.clone(), points, descriptors, channels)?)
         })
         .collect::<Result<_, AppError>>()?;
     let truth = crate::scene::truth::Truth::load(scene.root())?;

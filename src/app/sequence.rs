@@ -57,12 +57,23 @@ pub struct Sequence {
 }
 
 /// Parses `A..B` (inclusive) or a single frame.
-pub fn parse_frames(s: &str) -> Result<(usize, usize), String> {
-    let parse = |x: &str| x.trim().parse::<usize>().map_err(|e| format!("frame '{x}': {e}"));
+pub fn parse_frames(s: &str) -> Result<(usize, usize), AppError> {
+    let parse =
+        |x: &str| x.trim().parse::<usize>().map_err(|e| AppError::Usage(format!("--frames {s}: frame '{x}': {e}")));
     match s.split_once("..") {
         Some((a, b)) => Ok((parse(a)?, parse(b)?)),
         None => parse(s).map(|a| (a, a)),
     }
+}
+
+/// The scene's frames in `first..=last`: an [`AppError::Frames`] when `first > last` or the
+/// scene lacks either end.
+pub fn frames_in(scene: &Scene, first: usize, last: usize) -> Result<Vec<usize>, AppError> {
+    let available = scene.frames();
+    if first > last || !available.contains(&first) || !available.contains(&last) {
+        return Err(AppError::Frames { scene: scene.root().to_path_buf(), first, last, available: available.to_vec() });
+    }
+    Ok(available.iter().copied().filter(|&t| t >= first && t <= last).collect())
 }
 
 /// Tracks `scene` on `engine` (one field, the scene's fusion parameters), calling
@@ -74,11 +85,7 @@ pub fn track(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Sequence, AppError> {
     let (first, last) = options.frames;
-    let available = scene.frames();
-    let frames: Vec<usize> = available.iter().copied().filter(|&t| t >= first && t <= last).collect();
-    if first > last || !available.contains(&first) || !available.contains(&last) {
-        return Err(AppError::Frames { scene: scene.root().to_path_buf(), first, last, available: available.to_vec() });
-    }
+    let frames = frames_in(scene, first, last)?;
     let t0 = Instant::now();
     let frame = scene.frame(first)?;
     let missing = |problem| AppError::Missing { scene: scene.root().to_path_buf(), frame: first, problem };

@@ -8,18 +8,18 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use glam::{Vec2, Vec3};
 
 use d3fields::app::demo::{self, DemoOptions};
-use d3fields::app::scene_plan::{self, PlanJob, Task};
+use d3fields::app::scene_plan::{self, PlanJob};
 use d3fields::app::sequence::{self, SequenceOptions};
 use d3fields::association;
 use d3fields::correspond::{self, Source};
-use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Layers, Normalization, Outputs, Upload, VoxelGrid};
-use d3fields::gpu::{adapter, AdapterPreference, GpuBackend};
+use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Layers, Normalization, Outputs, VoxelGrid};
 use d3fields::keypoints::{CandidateSource, KeypointParams};
 use d3fields::mesh::{self, ColorMode};
 use d3fields::output;
-use d3fields::scene::npy::{DType, NpyArray};
+use d3fields::plan::Task;
+use d3fields::scene::npy::{read_points, read_references};
 use d3fields::tracking::{Pivot, TrackParams};
-use d3fields::{Scene, SceneError};
+use d3fields::Scene;
 
 #[derive(Parser)]
 #[command(name = "d3fields", version, about = "D³Fields: fuse multi-view RGB-D, descriptors and masks into a 3D field")]
@@ -264,7 +264,7 @@ enum Command {
         /// The push model: analytic (the closed-form rule), learned (the shipped model,
         /// data/dynamics/push.safetensors) or learned:PATH (a safetensors file).
         #[arg(long, default_value = "analytic")]
-        dynamics: d3fields::app::scene_plan::PushModel,
+        dynamics: d3fields::plan::PushModel,
         /// Action sequences per iteration, M.
         #[arg(long, default_value_t = 1024)]
         samples: usize,
@@ -462,17 +462,40 @@ type AnyResult<T> = Result<T, Box<dyn std::error::Error + Send + Sync>>;
 /// The engine for `--backend` (else `$D3F_BACKEND`, else auto), warning when it is not the one
 /// asked for.
 fn engine(flag: Option<BackendArg>) -> AnyResult<Engine> {
-    let choice = match flag {
-        Some(BackendArg::Auto) => BackendChoice::Auto,
-        Some(BackendArg::Gpu) => BackendChoice::Gpu,
-        Some(BackendArg::Cpu) => BackendChoice::Cpu,
-        None => BackendChoice::from_env()?.unwrap_or_default(),
-    };
-    let engine = Engine::new(choice)?;
+    let engine = Engine::new(backend_choice(flag)?)?;
     if let Some(note) = engine.note() {
         eprintln!("warning: {note}");
     }
     Ok(engine)
+}
+
+/// `--backend`, else `$D3F_BACKEND`, else auto.
+fn backend_choice(flag: Option<BackendArg>) -> AnyResult<BackendChoice> {
+    Ok(match flag {
+        Some(BackendArg::Auto) => BackendChoice::Auto,
+        Some(BackendArg::Gpu) => BackendChoice::Gpu,
+        Some(BackendArg::Cpu) => BackendChoice::Cpu,
+        None => BackendChoice::from_env()?.unwrap_or_default(),
+    })
+}
+
+impl From<ColorArg> for ColorMode {
+    fn from(c: ColorArg) -> Self {
+        match c {
+            ColorArg::Rgb => Self::Rgb,
+            ColorArg::Instance => Self::Instance,
+            ColorArg::Pca => Self::Pca,
+        }
+    }
+}
+
+impl From<TaskArg> for Task {
+    fn from(t: TaskArg) -> Self {
+        match t {
+            TaskArg::PickPlace => Self::PickPlace,
+            TaskArg::Push => Self::Push,
+        }
+    }
 }
 
 /// A progress bar on stderr (hidden when stderr is not a terminal).
@@ -513,69 +536,15 @@ fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::
     Ok((scene, frame, field))
 }
 
+/// The observed surface of the scene's workspace at `step`, with a progress bar.
 fn build_mesh(scene: &Scene, frame: &d3fields::Frame, field: &Field, step: f32) -> AnyResult<mesh::Mesh> {
-    let w = scene.workspace();
-    let grid = VoxelGrid::new(w.min, w.max, step)?;
-    let bar = progress(grid.len(), "cells");
-    let m = mesh::extract_near_depth(field, frame, &grid, mesh::Surface::Observed, |done, total| {
+    let bar = progress(0, "cells");
+    let m = mesh::pipeline::extract(field, frame, &scene.workspace(), step, mesh::Surface::Observed, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64)
     })?;
     bar.finish_and_clear();
     Ok(m)
-}
-
-/// Renders the mesh from every camera (and the goal camera) beside `ply`.
-fn render_all(
-    scene: &Scene,
-    frame: &d3fields::Frame,
-    m: &mesh::Mesh,
-    colors: &[[u8; 3]],
-    ply: &Path,
-) -> AnyResult<Vec<PathBuf>> {
-    let stem = ply.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
-    let dir = ply.parent().unwrap_or(Path::new("."));
-    let mut cameras: Vec<(String, d3fields::Camera)> =
-        frame.views().iter().enumerate().map(|(i, v)| (format!("camera_{i}"), v.camera)).collect();
-    if let Some(goal) = scene.goal_camera()? {
-        cameras.push(("goal".into(), goal));
-    }
-    let mut files = Vec::new();
-    for (name, cam) in cameras {
-        let path = dir.join(format!("{stem}_{name}.png"));
-        mesh::render::render_mesh(m, colors, &cam).write_png(&path)?;
-        files.push(path);
-    }
-    Ok(files)
-}
-
-fn read_points(path: &Path) -> AnyResult<Vec<Vec3>> {
-    let a = NpyArray::read(path)?;
-    if a.shape.len() != 2 || a.shape[1] != 3 {
-        return Err(SceneError::format(path, format!("points must have shape (N, 3), found {:?}", a.shape)).into());
-    }
-    if !matches!(a.dtype, DType::F32 | DType::F64) {
-        return Err(SceneError::format(path, format!("points must be float32 or float64, found {:?}", a.dtype)).into());
-    }
-    let points: Vec<Vec3> = a.to_f32().chunks_exact(3).map(Vec3::from_slice).collect();
-    if let Some(i) = points.iter().position(|p| !p.is_finite()) {
-        return Err(SceneError::format(path, format!("point {i} is {} (not finite)", points[i])).into());
-    }
-    Ok(points)
-}
-
-/// Reference descriptors for `query --similarity`: a (K, C) float32 `.npy` (or (C,)).
-fn read_references(path: &Path) -> AnyResult<(Vec<f32>, usize)> {
-    let a = NpyArray::read(path)?;
-    if !matches!(a.dtype, DType::F32) {
-        return Err(SceneError::format(path, format!("references must be float32, found {:?}", a.dtype)).into());
-    }
-    let k = match a.shape.as_slice() {
-        [_] => 1,
-        [k, _] => *k,
-        s => return Err(SceneError::format(path, format!("references must have shape (K, C), found {s:?}")).into()),
-    };
-    Ok((a.to_f32(), k))
 }
 
 fn print_timings(load_ms: f64, upload_ms: f64, out: &d3fields::FieldOutput) {
@@ -599,29 +568,16 @@ fn timings_json(load_ms: f64, upload_ms: f64, t: &d3fields::field::QueryTimings,
     v.to_string()
 }
 
-/// What `mesh` does for each frame.
+/// What `mesh` does for each frame beyond the library's request: where the PLY goes, the
+/// reference scene to score against, whether to print timings.
 struct MeshJob<'a> {
-    surface: &'a SurfaceArgs,
-    color: ColorArg,
-    closed: bool,
-    instances: bool,
+    request: mesh::MeshRequest,
     evaluate: Option<&'a Path>,
     timings: bool,
 }
 
-impl MeshJob<'_> {
-    /// The frame layers the colouring and the per-instance split read.
-    fn layers(&self) -> Layers {
-        Layers {
-            features: matches!(self.color, ColorArg::Pca),
-            instance: self.instances || matches!(self.color, ColorArg::Instance),
-            color: matches!(self.color, ColorArg::Rgb),
-        }
-    }
-}
-
-/// Meshes frame `t` of `scene` on `field` (uploading only the layers the job needs), writes the
-/// PLY at `out` with its renderings (and per-instance PLYs), and prints what it did.
+/// Meshes frame `t` of `scene` on `field` ([`mesh::pipeline::mesh_scene_frame`]), writes the PLY
+/// at `out` with its parts and renderings, and prints what it did.
 fn mesh_frame(
     scene: &Scene,
     field: &mut Field,
@@ -631,107 +587,67 @@ fn mesh_frame(
     job: &MeshJob<'_>,
 ) -> AnyResult<()> {
     let start = Instant::now();
-    // Only the layers the colouring and the split need are read and uploaded.
-    let layers = job.layers();
-    let frame = scene.frame_with(t, layers)?;
-    let (association, frame) = association::consistent_frame(scene, &frame)?;
-    field.upload_with(&frame, &Upload { projection: None, layers })?;
-    let load_upload_ms = start.elapsed().as_secs_f64() * 1e3;
-    let w = scene.workspace();
-    let grid = VoxelGrid::new(w.min, w.max, job.surface.step)?;
-    let t0 = Instant::now();
-    let bar = progress(grid.len(), "cells");
-    let kind = if job.closed { mesh::Surface::Closed } else { mesh::Surface::Observed };
-    let mut evaluated = 0;
-    let mesh = mesh::extract_near_depth(field, &frame, &grid, kind, |done, total| {
-        evaluated = total;
+    let bar = progress(0, "cells");
+    let (frame, m) = mesh::pipeline::mesh_scene_frame(scene, field, t, &job.request, projection, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64)
     })?;
     bar.finish_and_clear();
-    let mesh_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let t0 = Instant::now();
-    let mode = match job.color {
-        ColorArg::Rgb => ColorMode::Rgb,
-        ColorArg::Instance => ColorMode::Instance,
-        ColorArg::Pca => ColorMode::Pca,
-    };
-    let colors = mesh::vertex_colors(field, &mesh.positions, mode, projection)?;
-    let colors_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let t0 = Instant::now();
-    mesh.write_ply(out, &colors)?;
-    if job.instances {
-        let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
-        let dir = out.parent().unwrap_or(Path::new("."));
-        let label_of = |id: usize| {
-            association.as_ref().and_then(|a| a.instances.iter().find(|i| i.id as usize == id)).map(|i| i.label.clone())
-        };
-        for mesh::InstancePart { id, mesh: part, colors: part_colors } in
-            mesh::instance_parts(field, &mesh, mode, projection)?
-        {
-            let name = match (id, label_of(id)) {
-                (0, _) => format!("{stem}_background.ply"),
-                (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
-                (id, None) => format!("{stem}_instance_{id}.ply"),
-            };
-            let path = dir.join(&name);
-            part.write_ply(&path, &part_colors)?;
-            println!(
-                "instance {id}: {} vertices, {} triangles -> {}",
-                part.positions.len(),
-                part.triangles.len(),
-                path.display()
-            );
-        }
+    let load_upload_ms = (start.elapsed() - m.extract_time - m.color_time).as_secs_f64() * 1e3;
+    let files = m.write(out, &mesh::pipeline::cameras(&frame, scene.goal_camera()?))?;
+    for (part, path) in m.parts.iter().zip(&files.parts) {
+        println!(
+            "instance {}: {} vertices, {} triangles -> {}",
+            part.id,
+            part.mesh.positions.len(),
+            part.mesh.triangles.len(),
+            path.display()
+        );
     }
-    let write_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let t0 = Instant::now();
-    let files = render_all(scene, &frame, &mesh, &colors, out)?;
-    let render_ms = t0.elapsed().as_secs_f64() * 1e3;
-    println!("{} vertices, {} triangles -> {}", mesh.positions.len(), mesh.triangles.len(), out.display());
-    for f in files {
+    println!("{} vertices, {} triangles -> {}", m.mesh.positions.len(), m.mesh.triangles.len(), out.display());
+    for f in &files.renders {
         println!("rendered {}", f.display());
     }
     if let Some(reference) = job.evaluate {
         let ref_frame = Scene::open(reference)?.frame(t)?;
-        let views: Vec<_> = frame.views().iter().zip(ref_frame.views()).map(|(v, r)| (v.camera, &r.depth)).collect();
-        let points = mesh::evaluate::reference_points(&views, w.min, w.max, 1);
-        let s = mesh::evaluate::score(&mesh, &points, 0.005);
+        let s = m.score(&frame, &ref_frame, &scene.workspace(), MESH_SCORE_THRESHOLD);
         println!(
             "{}",
             serde_json::json!({ "frame": t, "vertices": s.vertices, "reference_points": s.reference_points, "accuracy_median_m": s.accuracy_median, "accuracy_p90_m": s.accuracy_p90, "accuracy_mean_m": s.accuracy_mean, "completeness": s.completeness, "threshold_m": s.threshold })
         );
     }
     if job.timings {
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
         println!(
             "{}",
-            serde_json::json!({ "frame": t, "backend": field.describe(), "cells": grid.len(), "evaluated_cells": evaluated, "load_upload_ms": load_upload_ms, "mesh_ms": mesh_ms, "colors_ms": colors_ms, "write_ms": write_ms, "render_ms": render_ms })
+            serde_json::json!({ "frame": t, "backend": field.describe(), "cells": m.cells, "evaluated_cells": m.evaluated_cells, "load_upload_ms": load_upload_ms, "mesh_ms": ms(m.extract_time), "colors_ms": ms(m.color_time), "write_ms": ms(files.write_time), "render_ms": ms(files.render_time) })
         );
     }
     Ok(())
 }
 
+/// `mesh --evaluate`'s completeness threshold: observed points within 5 mm of the mesh.
+const MESH_SCORE_THRESHOLD: f32 = 0.005;
+
 fn info() -> AnyResult<()> {
-    let instance = adapter::instance();
-    let adapters = adapter::enumerate(&instance);
-    println!("adapters found: {}", adapters.len());
-    for a in &adapters {
-        println!("  {}", adapter::describe(&a.get_info()));
+    let report = d3fields::engine::device_report();
+    println!("adapters found: {}", report.adapters.len());
+    for a in &report.adapters {
+        println!("  {a}");
     }
     let auto = engine(None)?;
     println!("auto backend:   {}", auto.describe());
     if let Some(note) = auto.note() {
         println!("note:           {note}");
     }
-    match AdapterPreference::from_env().and_then(GpuBackend::new) {
-        Ok(gpu) => {
-            let l = gpu.limits();
-            println!("gpu backend:    {}", adapter::describe(gpu.adapter_info()));
-            println!("  max_storage_buffer_binding_size      {}", l.max_storage_buffer_binding_size);
-            println!("  max_buffer_size                      {}", l.max_buffer_size);
-            println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
-            println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
-            println!("  float16 map storage                  {}", if gpu.f16_maps() { "yes" } else { "no" });
+    match report.gpu {
+        Ok(g) => {
+            println!("gpu backend:    {}", g.adapter);
+            println!("  max_storage_buffer_binding_size      {}", g.max_storage_buffer_binding_size);
+            println!("  max_buffer_size                      {}", g.max_buffer_size);
+            println!("  max_compute_workgroups_per_dimension {}", g.max_compute_workgroups_per_dimension);
+            println!("  max_compute_invocations_per_workgroup {}", g.max_compute_invocations_per_workgroup);
+            println!("  float16 map storage                  {}", if g.f16_maps { "yes" } else { "no" });
         }
         Err(e) => println!("gpu backend:    unavailable: {e}"),
     }
@@ -831,11 +747,8 @@ fn run(cli: Cli) -> AnyResult<()> {
         } => {
             use d3fields::plan;
             let scene = Scene::open(&scene)?;
-            let task = match task {
-                TaskArg::PickPlace => Task::PickPlace,
-                TaskArg::Push => Task::Push,
-            };
-            let horizon = horizon.unwrap_or(if task == Task::Push { 3 } else { 1 });
+            let task = Task::from(task);
+            let horizon = horizon.unwrap_or(task.default_horizon());
             let mpc = plan::mpc::MpcSettings { samples, horizon, iterations: iters, seed, ..Default::default() };
             let job = PlanJob {
                 frame,
@@ -954,50 +867,40 @@ fn run(cli: Cli) -> AnyResult<()> {
         Command::Mesh { scene, surface, color, pca, out, closed, instances, evaluate, frames, timings } => {
             let scene = Scene::open(&scene)?;
             let engine = engine(surface.backend)?;
-            let job = MeshJob { surface: &surface, color, closed, instances, evaluate: evaluate.as_deref(), timings };
-            match frames {
-                None => {
-                    let mut field = Field::new(&engine, scene.field_params())?;
-                    let projection = match color {
-                        ColorArg::Pca => Some(mesh::pca_projection(
-                            &scene.frame_with(surface.frame, Layers::FEATURES)?,
-                            pca.as_deref(),
-                        )?),
-                        _ => None,
-                    };
-                    mesh_frame(&scene, &mut field, surface.frame, projection.as_ref(), &out, &job)
-                }
+            let request = mesh::MeshRequest {
+                step: surface.step,
+                color: color.into(),
+                surface: if closed { mesh::Surface::Closed } else { mesh::Surface::Observed },
+                instances,
+            };
+            let job = MeshJob { request, evaluate: evaluate.as_deref(), timings };
+            let ts = match &frames {
+                None => vec![surface.frame],
                 Some(range) => {
-                    let (first, last) = sequence::parse_frames(&range)?;
-                    let ts: Vec<usize> = scene.frames().iter().copied().filter(|&t| t >= first && t <= last).collect();
-                    if ts.is_empty() {
-                        return Err(format!("frames {range} are not in the scene (it has {:?})", scene.frames()).into());
-                    }
+                    let (first, last) = sequence::parse_frames(range)?;
+                    let ts = sequence::frames_in(&scene, first, last)?;
                     output::create_dir(&out)?;
-                    // One PCA for the whole sequence: loaded, or fitted on the first frame.
-                    let projection = match color {
-                        ColorArg::Pca => {
-                            Some(mesh::pca_projection(&scene.frame_with(ts[0], Layers::FEATURES)?, pca.as_deref())?)
-                        }
-                        _ => None,
-                    };
-                    let mut field = Field::new(&engine, scene.field_params())?;
-                    let bar = progress(ts.len(), "frames");
-                    for (i, &t) in ts.iter().enumerate() {
-                        mesh_frame(
-                            &scene,
-                            &mut field,
-                            t,
-                            projection.as_ref(),
-                            &out.join(format!("frame_{t}.ply")),
-                            &job,
-                        )?;
-                        bar.set_position(i as u64 + 1);
-                    }
-                    bar.finish_and_clear();
-                    Ok(())
+                    ts
                 }
+            };
+            // One PCA for the whole sequence: loaded, or fitted on the first frame.
+            let projection = match request.color {
+                ColorMode::Pca => {
+                    Some(mesh::pca_projection(&scene.frame_with(ts[0], Layers::FEATURES)?, pca.as_deref())?)
+                }
+                _ => None,
+            };
+            let mut field = Field::new(&engine, scene.field_params())?;
+            if frames.is_none() {
+                return mesh_frame(&scene, &mut field, ts[0], projection.as_ref(), &out, &job);
             }
+            let bar = progress(ts.len(), "frames");
+            for (i, &t) in ts.iter().enumerate() {
+                mesh_frame(&scene, &mut field, t, projection.as_ref(), &out.join(format!("frame_{t}.ply")), &job)?;
+                bar.set_position(i as u64 + 1);
+            }
+            bar.finish_and_clear();
+            Ok(())
         }
         Command::Correspond { scene, surface, view, pixel, top, out } => {
             let (scene, frame, field) = open_surface(&scene, &surface)?;
@@ -1007,8 +910,8 @@ fn run(cli: Cli) -> AnyResult<()> {
             let sim = field.similarity(&mesh.positions, &query)?;
             output::create_dir(&out)?;
             let colors: Vec<[u8; 3]> = sim.iter().map(|&s| output::heat_color(s)).collect();
-            mesh.write_ply(&out.join("heat.ply"), &colors)?;
-            render_all(&scene, &frame, &mesh, &colors, &out.join("heat.ply"))?;
+            let cameras = mesh::pipeline::cameras(&frame, scene.goal_camera()?);
+            mesh::pipeline::write_files(&out.join("heat.ply"), &mesh, &colors, &[], &cameras)?;
             let matches: Vec<serde_json::Value> = correspond::top_matches(&mesh.positions, &sim, top, 0.02)
                 .into_iter()
                 .map(|(i, s)| serde_json::json!({ "position": mesh.positions[i].to_array(), "similarity": s }))
@@ -1037,13 +940,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 correspond::best_similarity(&queries, f.features.as_deref().unwrap_or_default(), f.feature_channels);
             let positive = correspond::positives(&mesh.positions, &targets, radius);
             let curve = correspond::precision_recall(&sim, &positive, &correspond::default_thresholds());
-            output::create_dir(&out)?;
-            let mut csv = String::from("threshold,precision,recall\n");
-            for (t, p, r) in &curve.points {
-                csv.push_str(&format!("{t:.3},{p:.5},{r:.5}\n"));
-            }
-            output::write_atomic(&out.join("pr.csv"), csv.as_bytes())?;
-            correspond::plot_pr(&curve, 400).write_png(&out.join("pr.png"))?;
+            curve.write(&out)?;
             println!(
                 "{{\"auc\": {:.4}, \"positives\": {}, \"points\": {}}}",
                 curve.auc,
@@ -1088,12 +985,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Demo { scene, frame, out, step, backend } => {
-            let choice = match backend {
-                Some(BackendArg::Auto) => BackendChoice::Auto,
-                Some(BackendArg::Gpu) => BackendChoice::Gpu,
-                Some(BackendArg::Cpu) => BackendChoice::Cpu,
-                None => BackendChoice::from_env()?.unwrap_or_default(),
-            };
+            let choice = backend_choice(backend)?;
             let options = DemoOptions { scene, frame, out, step, backend: choice };
             let report = demo::run(&options)?;
             if let Some(note) = &report.note {

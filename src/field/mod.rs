@@ -17,8 +17,8 @@ use glam::Vec3;
 
 pub use crate::engine::{DeviceLayout, DeviceQuery, DeviceSlice, Engine, Rollouts};
 pub use crate::kernel::{
-    Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, FrameStorage, Layers, Normalization,
-    OutputSlices, Outputs, Projection, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS, FAR,
+    Backend, BackendChoice, BackendKind, FieldError, FieldOutput, FieldParams, FrameInfo, FrameStorage, Layers,
+    Normalization, OutputSlices, Outputs, Projection, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS, FAR,
 };
 pub use grid::VoxelGrid;
 

@@ -2,17 +2,25 @@
 //! re-queried from the field (fused RGB, instance, PCA of descriptors), PLY output and
 //! renderings.
 //!
-//! **May import:** `field` (queries), `kernel`, `output` (PLY, colour maps), `frame`, `camera`.
+//! [`pipeline`] is the whole job, frame to coloured (and optionally split and scored) mesh and
+//! its files, that the command line, the bindings and the demo share.
+//!
+//! **May import:** `field` (queries), `kernel`, `output` (PLY, colour maps), `scene` (the scene
+//! a frame comes from, its workspace), `association` (consistent ids before a split), `frame`,
+//! `camera`.
 
 pub mod evaluate;
 pub mod marching;
+pub mod pipeline;
 pub mod render;
 
+use crate::kernel::ErrorKind;
 use std::path::Path;
 
 use glam::Vec3;
 
 pub use marching::{marching_cubes, LatticeError, Mesh, Unseen};
+pub use pipeline::{ColoredMesh, MeshError, MeshFiles, MeshPart, MeshRequest};
 
 use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid, GRID_SLAB_POINTS};
@@ -163,6 +171,16 @@ pub enum PcaError {
     /// The file could not be read or written.
     #[error(transparent)]
     File(#[from] SceneError),
+}
+
+impl PcaError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Field(e) => e.kind(),
+            _ => ErrorKind::Input,
+        }
+    }
 }
 
 /// Per-vertex colours re-queried from the field. `pca` is used for [`ColorMode::Pca`] (see

@@ -152,3 +152,35 @@ impl NpyArray {
         }
     }
 }
+
+/// Query points from a `.npy` file: shape `(N, 3)`, float32 or float64, every point finite;
+/// anything else is an error naming the file.
+pub fn read_points(path: &Path) -> Result<Vec<glam::Vec3>, SceneError> {
+    let a = NpyArray::read(path)?;
+    if a.shape.len() != 2 || a.shape[1] != 3 {
+        return Err(SceneError::format(path, format!("points must have shape (N, 3), found {:?}", a.shape)));
+    }
+    if !matches!(a.dtype, DType::F32 | DType::F64) {
+        return Err(SceneError::format(path, format!("points must be float32 or float64, found {:?}", a.dtype)));
+    }
+    let points: Vec<glam::Vec3> = a.to_f32().chunks_exact(3).map(glam::Vec3::from_slice).collect();
+    if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+        return Err(SceneError::format(path, format!("point {i} is {} (not finite)", points[i])));
+    }
+    Ok(points)
+}
+
+/// Reference descriptors for a similarity query from a `.npy` file: `(K, C)` (or `(C,)`, one
+/// reference) float32. Returns the row-major values and K.
+pub fn read_references(path: &Path) -> Result<(Vec<f32>, usize), SceneError> {
+    let a = NpyArray::read(path)?;
+    if !matches!(a.dtype, DType::F32) {
+        return Err(SceneError::format(path, format!("references must be float32, found {:?}", a.dtype)));
+    }
+    let k = match a.shape.as_slice() {
+        [_] => 1,
+        [k, _] => *k,
+        s => return Err(SceneError::format(path, format!("references must have shape (K, C), found {s:?}"))),
+    };
+    Ok((a.to_f32(), k))
+}
