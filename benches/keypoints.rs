@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use d3fields::cpu::fps::farthest_point_sampling;
-use d3fields::gpu::{AdapterPreference, FpsLayout, GpuBackend, GpuOptions};
+use d3fields::gpu::{AdapterPreference, ByAdapter, FpsLayout, GpuBackend, GpuOptions};
 use d3fields::kernel::FpsProblem;
 use d3fields::synthetic::Rng;
 use d3fields::Backend;

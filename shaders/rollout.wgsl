@@ -36,10 +36,10 @@ const NET_DEC1_W: u32 = 1216u;
 const NET_DEC1_B: u32 = 1472u;
 const NET_DEC2_W: u32 = 1488u;
 const NET_DEC2_B: u32 = 1520u;
-// `cpu::rollout::BEHIND_PENALTY`, `cpu::rollout::MIN_PUSH`.
+// `kernel::rollout::BEHIND_PENALTY`, `kernel::rollout::MIN_PUSH`.
 const BEHIND_PENALTY: f32 = 1e8;
 const MIN_PUSH: f32 = 1e-6;
-// `cpu::rollout::MIN_GYRATION`.
+// `kernel::rollout::MIN_GYRATION`.
 const MIN_GYRATION: f32 = 1e-6;
 const INF: f32 = 3.4e38;
 
@@ -54,7 +54,7 @@ struct RolloutParams {
     row_groups: u32,
     max_length: f32,
     half_width: f32,
-    // Squared radius of gyration of the keypoints about the pivot (`cpu::rollout::gyration`).
+    // Squared radius of gyration of the keypoints about the pivot (`kernel::rollout::gyration`).
     gyration: f32,
     _pad0: u32,
     _pad1: u32,
@@ -273,7 +273,7 @@ fn place(a: u32) -> Pose {
 }
 
 // The pose after a push of `len` (> MIN_PUSH) along `dir` from `start` whose contact candidate
-// is keypoint `index` (`cpu::rollout::push_step`).
+// is keypoint `index` (`kernel::rollout::push_step`).
 fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, index: u32) -> Pose {
     let hit = apply(pose, sc, points[index].xyz);
     let along = sweep(hit, start, dir);
@@ -366,7 +366,11 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
 }
 
 // A thread per sample, no barriers (CPU adapters, where a workgroup's barriers are expensive
-// and its threads are SIMD lanes anyway). Same arithmetic; `row_groups` counts workgroups.
+// and its threads are SIMD lanes anyway), for the analytic models only. The same steps and
+// cost as `rollout`, but one thread walks every keypoint: the contact search and the cost sum
+// run serially in keypoint order instead of by tree reductions, so the float32 sums can differ
+// from `rollout`'s in the last bits (the parity tests hold both to the CPU twin). `row_groups`
+// counts workgroups.
 @compute @workgroup_size(64)
 fn rollout_per_thread(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let m = (wid.y * params.row_groups + wid.x) * WG + lid;

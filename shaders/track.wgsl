@@ -23,10 +23,10 @@
 // evaluates the keypoints there).
 
 const WG: u32 = 64u;
-// Most taps of one keypoint: four per view, at most 16 views (`cpu::track::MAX_VIEWS`).
+// Most taps of one keypoint: four per view, at most 16 views (`kernel::track::MAX_VIEWS`).
 const MAX_TAPS: u32 = 64u;
 // A fused descriptor shorter than this fraction of its reference has cosine 0
-// (`cpu::track::VANISHING`).
+// (`kernel::track::VANISHING`).
 const VANISHING: f32 = 1e-6;
 // Below this angle the Rodrigues coefficients come from their series.
 const SMALL_ANGLE: f32 = 0.1;

@@ -16,6 +16,7 @@
 //!
 //! **May import:** `field` (queries, and its engine's farthest point sampling), `frame`.
 
+use crate::kernel::ErrorKind;
 use glam::{Vec2, Vec3};
 
 use crate::field::grid::depth_reach;
@@ -52,6 +53,16 @@ pub enum KeypointError {
         /// Where candidates came from.
         source_kind: &'static str,
     },
+}
+
+impl KeypointError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Field(e) => e.kind(),
+            _ => ErrorKind::Input,
+        }
+    }
 }
 
 /// Keypoint parameters; defaults are the SPEC's, the block size is this engine's.

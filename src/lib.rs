@@ -54,6 +54,11 @@ pub mod scene;
 pub mod synthetic;
 pub mod tracking;
 
+/// The README's Rust example, compiled and run by `cargo test` so it stays true.
+#[doc = include_str!("../README.md")]
+#[cfg(doctest)]
+pub struct ReadmeDoctest;
+
 /// The wgpu this crate is built on (devices and buffers shared with it must come from this one).
 pub use wgpu;
 
@@ -63,7 +68,7 @@ pub use field::VoxelGrid;
 pub use field::{Field, GRID_SLAB_POINTS};
 pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, View};
 pub use kernel::{
-    AdapterPreference, Backend, BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, GpuError,
-    Normalization, Outputs, Projection, FAR,
+    AdapterPreference, Backend, BackendChoice, BackendKind, ErrorKind, FieldError, FieldOutput, FieldParams, FrameInfo,
+    GpuError, Normalization, Outputs, Projection, FAR,
 };
 pub use scene::{Goal, GoalError, Scene, SceneError};

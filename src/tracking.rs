@@ -18,6 +18,7 @@
 //! **May import:** `field` (uploads and the tracking kernel), `kernel::track` (the problem's
 //! types, re-exported here), `keypoints`, `frame`, `camera`.
 
+use crate::kernel::ErrorKind;
 use glam::{Mat4, Vec3};
 
 use crate::camera::Camera;
@@ -93,6 +94,16 @@ pub enum TrackError {
         /// The first instance's width.
         expected: usize,
     },
+}
+
+impl TrackError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Field(e) => e.kind(),
+            _ => ErrorKind::Input,
+        }
+    }
 }
 
 /// When a keypoint counts as held and an instance as lost.

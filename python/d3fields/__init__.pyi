@@ -5,6 +5,13 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, TypedDict, Union
 import numpy as np
 import numpy.typing as npt
 
+from .errors import DeviceError as DeviceError
+from .errors import DeviceLostError as DeviceLostError
+from .errors import Error as Error
+from .errors import InputError as InputError
+from .errors import MemoryBudgetError as MemoryBudgetError
+from .errors import UnsupportedError as UnsupportedError
+
 FAR: float
 """Distance reported for points no view sees."""
 
@@ -13,6 +20,7 @@ Vec3 = Union[Tuple[float, float, float], Sequence[float]]
 class Adapter(TypedDict):
     name: str
     kind: str
+    software: bool
     note: Optional[str]
 
 class Instance(TypedDict):
@@ -28,6 +36,8 @@ class Engine:
     def __init__(self, backend: str = "auto") -> None: ...
     @property
     def adapter(self) -> Adapter: ...
+    def destroy_device(self) -> None:
+        """Loses the GPU device on purpose (fault injection): later calls raise DeviceLostError."""
     @property
     def device_objects(self) -> Optional[Dict[str, int]]:
         """Live GPU buffers, their bytes, bind groups and pipelines; None on the CPU backend."""

@@ -22,12 +22,13 @@ use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-fn value_error(e: impl std::fmt::Display) -> PyErr {
-    PyValueError::new_err(e.to_string())
-}
+mod errors;
 
-fn runtime_error(e: impl std::fmt::Display) -> PyErr {
-    PyRuntimeError::new_err(e.to_string())
+use errors::{raise, Failure};
+
+/// A poisoned lock (a call panicked while holding it): a `d3fields.DeviceError`.
+fn lock_error(e: impl std::fmt::Display) -> PyErr {
+    Failure::device(e).into()
 }
 
 /// A contiguous slice of a readonly array, or a ValueError naming the argument.
@@ -64,9 +65,9 @@ impl Engine {
     #[new]
     #[pyo3(signature = (backend = "auto"))]
     fn new(py: Python<'_>, backend: &str) -> PyResult<Self> {
-        let choice: BackendChoice = backend.parse().map_err(value_error)?;
-        let engine = py.detach(|| RustEngine::new(choice)).map_err(runtime_error)?;
-        let field = RustField::new(&engine, FieldParams::default()).map_err(runtime_error)?;
+        let choice: BackendChoice = backend.parse().map_err(raise)?;
+        let engine = py.detach(|| RustEngine::new(choice)).map_err(raise)?;
+        let field = RustField::new(&engine, FieldParams::default()).map_err(raise)?;
         Ok(Self { engine, field: Arc::new(Mutex::new(field)), generation: Arc::new(Mutex::new(0)) })
     }
 
@@ -75,16 +76,24 @@ impl Engine {
     fn adapter<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
         d.set_item("kind", if self.engine.is_gpu() { "gpu" } else { "cpu" })?;
+        d.set_item("software", self.engine.kind() == d3fields::BackendKind::SoftwareGpu)?;
         d.set_item("name", self.engine.describe())?;
         d.set_item("note", self.engine.note())?;
         Ok(d)
+    }
+
+    /// Loses the GPU device on purpose, as a driver reset would (fault injection for tests):
+    /// every later call on this engine raises `d3fields.DeviceLostError`. Nothing on the CPU
+    /// backend.
+    fn destroy_device(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.engine.destroy_device()).map_err(raise)
     }
 
     /// Live GPU device objects: {"buffers", "buffer_bytes", "bind_groups", "pipelines"}, or
     /// None on the CPU backend (to show that long runs do not leak).
     #[getter]
     fn device_objects<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let Some(o) = self.engine.device_objects().map_err(runtime_error)? else { return Ok(None) };
+        let Some(o) = self.engine.device_objects().map_err(raise)? else { return Ok(None) };
         let d = PyDict::new(py);
         d.set_item("buffers", o.buffers)?;
         d.set_item("buffer_bytes", o.buffer_bytes)?;
@@ -107,7 +116,7 @@ impl Engine {
         let projection = match projection {
             Some(p) => {
                 let shape = p.shape().to_vec();
-                Some(Projection::new(shape[0], shape[1], contiguous(&p, "projection")?.to_vec()).map_err(value_error)?)
+                Some(Projection::new(shape[0], shape[1], contiguous(&p, "projection")?.to_vec()).map_err(raise)?)
             }
             None => None,
         };
@@ -119,14 +128,14 @@ impl Engine {
         };
         let inner = frame.inner.clone();
         let field = self.field.clone();
-        py.detach(move || -> Result<(), String> {
-            let mut f = field.lock().map_err(|e| e.to_string())?;
-            f.set_params(params).map_err(|e| e.to_string())?;
-            f.upload_projected(&inner, projection.as_ref()).map_err(|e| e.to_string())?;
+        py.detach(move || -> Result<(), Failure> {
+            let mut f = field.lock().map_err(Failure::device)?;
+            f.set_params(params)?;
+            f.upload_projected(&inner, projection.as_ref())?;
             Ok(())
         })
-        .map_err(value_error)?;
-        let mut g = self.generation.lock().map_err(runtime_error)?;
+        .map_err(PyErr::from)?;
+        let mut g = self.generation.lock().map_err(lock_error)?;
         *g += 1;
         Ok(Field {
             field: self.field.clone(),
@@ -177,18 +186,22 @@ struct Field {
 
 impl Field {
     /// Runs `f` on the engine's field with the GIL released, if this field is still current.
-    fn with<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut RustField) -> Result<T, String> + Send) -> PyResult<T> {
-        if *self.generation.lock().map_err(runtime_error)? != self.mine {
+    fn with<T: Send>(
+        &self,
+        py: Python<'_>,
+        f: impl FnOnce(&mut RustField) -> Result<T, Failure> + Send,
+    ) -> PyResult<T> {
+        if *self.generation.lock().map_err(lock_error)? != self.mine {
             return Err(PyRuntimeError::new_err(
                 "this field was replaced by a later Engine.fuse; fuse the frame again",
             ));
         }
         let field = self.field.clone();
         py.detach(move || {
-            let mut guard = field.lock().map_err(|e| e.to_string())?;
+            let mut guard = field.lock().map_err(Failure::device)?;
             f(&mut guard)
         })
-        .map_err(value_error)
+        .map_err(PyErr::from)
     }
 }
 
@@ -247,10 +260,10 @@ impl Field {
         let (out, wall) = self.with(py, |f| {
             let want = outputs_of(names.as_deref(), f.info().ok_or("no frame")?);
             let start = std::time::Instant::now();
-            let out = f.query(&pts, want).map_err(|e| e.to_string())?;
+            let out = f.query(&pts, want).map_err(Failure::from)?;
             Ok((out, start.elapsed()))
         })?;
-        *self.last.lock().map_err(runtime_error)? = (out.timings, wall);
+        *self.last.lock().map_err(lock_error)? = (out.timings, wall);
         output_dict(py, out, &[pts.len()])
     }
 
@@ -259,7 +272,7 @@ impl Field {
     /// layer's overhead from the engine's work.
     #[getter]
     fn last_timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let (t, wall) = *self.last.lock().map_err(runtime_error)?;
+        let (t, wall) = *self.last.lock().map_err(lock_error)?;
         let d = PyDict::new(py);
         d.set_item("fuse_ms", t.fuse.as_secs_f64() * 1e3)?;
         d.set_item("readback_ms", t.readback.as_secs_f64() * 1e3)?;
@@ -279,11 +292,11 @@ impl Field {
         step: f32,
         outputs: Option<Vec<String>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
+        let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(raise)?;
         let names = outputs_list(outputs)?;
         let out = self.with(py, |f| {
             let want = outputs_of(names.as_deref(), f.info().ok_or("no frame")?);
-            f.query_grid(&grid, want, |_, _| {}).map_err(|e| e.to_string())
+            f.query_grid(&grid, want, |_, _| {}).map_err(Failure::from)
         })?;
         output_dict(py, out, &grid.shape())
     }
@@ -307,28 +320,22 @@ impl Field {
         closed: bool,
         instances: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let surface = if closed { d3fields::mesh::Surface::Closed } else { d3fields::mesh::Surface::Observed };
-        let mode: d3fields::mesh::ColorMode = color.parse().map_err(value_error)?;
-        let grid = VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(value_error)?;
+        let request = d3fields::mesh::MeshRequest {
+            step,
+            color: color.parse().map_err(raise)?,
+            surface: if closed { d3fields::mesh::Surface::Closed } else { d3fields::mesh::Surface::Observed },
+            instances,
+        };
+        // Checked here so a bad box is a ValueError before any work.
+        VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(raise)?;
+        let workspace = Workspace { min: Vec3::from(lower), max: Vec3::from(upper) };
         let frame = self.frame.clone();
-        let ((m, colors), parts) = self.with(py, move |f| {
-            let m =
-                d3fields::mesh::extract_near_depth(f, &frame, &grid, surface, |_, _| {}).map_err(|e| e.to_string())?;
-            // The colouring PCA is fitted on the frame, as by the command line and the demo.
-            let pca = match mode {
-                d3fields::mesh::ColorMode::Pca => {
-                    Some(d3fields::mesh::pca_projection(&frame, None).map_err(|e| e.to_string())?)
-                }
-                _ => None,
-            };
-            let colors =
-                d3fields::mesh::vertex_colors(f, &m.positions, mode, pca.as_ref()).map_err(|e| e.to_string())?;
-            let parts = match instances {
-                true => d3fields::mesh::instance_parts(f, &m, mode, pca.as_ref()).map_err(|e| e.to_string())?,
-                false => Vec::new(),
-            };
-            Ok(((m, colors), parts))
+        // The colouring PCA is fitted on the frame, as by the command line and the demo.
+        let colored = self.with(py, move |f| {
+            d3fields::mesh::pipeline::build(f, &frame, &workspace, &request, None, &[], |_, _| {})
+                .map_err(Failure::from)
         })?;
+        let (m, colors, parts) = (colored.mesh, colored.colors, colored.parts);
         let d = mesh_dict(py, &m, colors)?;
         if instances {
             let list = pyo3::types::PyList::empty(py);
@@ -349,7 +356,7 @@ impl Field {
         let pts = points_of(points)?;
         let (values, c) = self.with(py, |f| {
             let c = f.info().and_then(|i| i.feature_channels).unwrap_or(0);
-            f.query_features_f16(&pts).map(|(v, _)| (v, c)).map_err(|e| e.to_string())
+            f.query_features_f16(&pts).map(|(v, _)| (v, c)).map_err(Failure::from)
         })?;
         to_numpy(py, values, &[pts.len(), c])
     }
@@ -372,7 +379,7 @@ impl Field {
         } else {
             return Err(PyTypeError::new_err("descriptor must be a float32 array of shape (C,) or (K, C)"));
         };
-        let s = self.with(py, |f| f.similarity(&pts, &refs).map_err(|e| e.to_string()))?;
+        let s = self.with(py, |f| f.similarity(&pts, &refs).map_err(Failure::from))?;
         if single {
             to_numpy(py, s, &[pts.len()])
         } else {
@@ -431,7 +438,7 @@ impl Field {
             }
             false => None,
         };
-        let slices = d3fields::kernel::OutputSlices {
+        let slices = d3fields::field::OutputSlices {
             dist: slice_mut(&mut dist, "dist")?,
             valid: slice_mut(&mut valid, "valid")?,
             features: slice_mut(&mut features, "features")?,
@@ -439,8 +446,8 @@ impl Field {
             color: slice_mut(&mut color, "color")?,
         };
         let wall = std::time::Instant::now();
-        let timings = self.with(py, move |f| f.query_slices(pts, slices).map_err(|e| e.to_string()))?;
-        *self.last.lock().map_err(runtime_error)? = (timings, wall.elapsed());
+        let timings = self.with(py, move |f| f.query_slices(pts, slices).map_err(Failure::from))?;
+        *self.last.lock().map_err(lock_error)? = (timings, wall.elapsed());
         Ok(out)
     }
 }
@@ -485,7 +492,7 @@ fn intrinsics_of(k: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
     let v: [f64; 4] = values
         .try_into()
         .map_err(|v: Vec<f64>| PyValueError::new_err(format!("[fx, fy, cx, cy] has 4 values, got {}", v.len())))?;
-    Intrinsics::new(v).map_err(value_error)
+    Intrinsics::new(v).map_err(raise)
 }
 
 fn matrix4_of(m: &Bound<'_, PyAny>) -> PyResult<[[f64; 4]; 4]> {
@@ -609,7 +616,7 @@ impl Frame {
                 view_of(v.cast::<PyDict>().map_err(|_| PyTypeError::new_err(format!("view {i} must be a dict")))?, i)
             })
             .collect::<PyResult<Vec<_>>>()?;
-        Ok(Self { inner: Arc::new(RustFrame::new(views).map_err(value_error)?) })
+        Ok(Self { inner: Arc::new(RustFrame::new(views).map_err(raise)?) })
     }
 
     /// Number of views.
@@ -631,7 +638,7 @@ impl Frame {
         let map =
             vw.features.as_ref().ok_or_else(|| PyValueError::new_err(format!("view {view} has no descriptors")))?;
         let d = d3fields::correspond::pixel_descriptor(map, (vw.camera.width(), vw.camera.height()), Vec2::new(u, v))
-            .map_err(value_error)?;
+            .map_err(raise)?;
         let n = d.len();
         to_numpy(py, d, &[n])
     }
@@ -648,7 +655,7 @@ impl Scene {
     /// Opens a scene folder.
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
-        Ok(Self { inner: d3fields::Scene::open(path).map_err(value_error)? })
+        Ok(Self { inner: d3fields::Scene::open(path).map_err(raise)? })
     }
 
     /// Frames present in every camera.
@@ -671,7 +678,7 @@ impl Scene {
 
     /// Loads frame `t`.
     fn frame(&self, py: Python<'_>, t: usize) -> PyResult<Frame> {
-        Ok(Frame { inner: Arc::new(py.detach(|| self.inner.frame(t)).map_err(value_error)?) })
+        Ok(Frame { inner: Arc::new(py.detach(|| self.inner.frame(t)).map_err(raise)?) })
     }
 }
 
@@ -691,7 +698,7 @@ fn associate<'py>(
     if let Some((lo, hi)) = workspace {
         params.workspace = Workspace { min: Vec3::from(lo), max: Vec3::from(hi) };
     }
-    let a = py.detach(|| association::associate(&frame.inner, &labels, &params)).map_err(value_error)?;
+    let a = py.detach(|| association::associate(&frame.inner, &labels, &params)).map_err(raise)?;
     let list = PyList::empty(py);
     for inst in &a.instances {
         let d = PyDict::new(py);
@@ -705,7 +712,7 @@ fn associate<'py>(
         d.set_item("confidence", inst.confidence)?;
         list.append(d)?;
     }
-    Ok((list, Frame { inner: Arc::new(a.apply(&frame.inner).map_err(value_error)?) }))
+    Ok((list, Frame { inner: Arc::new(a.apply(&frame.inner).map_err(raise)?) }))
 }
 
 /// The d3fields engine.

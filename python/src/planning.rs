@@ -6,9 +6,9 @@ use std::sync::Mutex;
 
 use d3fields::field::{Field as RustField, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
-use d3fields::plan::dynamics::{Dynamics, PlanarPose};
+use d3fields::plan::dynamics::Dynamics;
 use d3fields::plan::goal::correspond;
-use d3fields::plan::{self as planner, PlanInstance, PlanSettings, TaskCost};
+use d3fields::plan::{self as planner, GoalInstanceReport, PlanInstance, PlanReport, PlanSettings, PushModel, Task};
 use d3fields::scene::Workspace;
 use d3fields::tracking::{InstanceStep, Pivot, TrackParams, Tracker as RustTracker};
 use d3fields::{AttributeMap, Camera, Goal as RustGoal};
@@ -18,7 +18,8 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use crate::{contiguous, features_of, intrinsics_of, mask_of, matrix4_of, runtime_error, to_numpy, value_error};
+use crate::errors::{raise, Failure};
+use crate::{contiguous, features_of, intrinsics_of, lock_error, mask_of, matrix4_of, to_numpy};
 use crate::{Engine, Frame};
 
 /// A goal image held in memory or read from a goal folder: the reference camera, the image
@@ -56,14 +57,14 @@ impl Goal {
         );
         let features = features_of(features)?;
         let mask = masks.map(|m| mask_of(&m, instances)).transpose()?;
-        Ok(Self { inner: RustGoal::new(camera, color, features, mask).map_err(value_error)? })
+        Ok(Self { inner: RustGoal::new(camera, color, features, mask).map_err(raise)? })
     }
 
     /// Reads a goal folder (`camera_params.npy`, `camera_extrinsics.npy`, `color/0.png`,
     /// `features/0.npy`, optional `masks/0.png` + `0.json`).
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
-        Ok(Self { inner: RustGoal::open(&path).map_err(value_error)? })
+        Ok(Self { inner: RustGoal::open(&path).map_err(raise)? })
     }
 
     /// The goal image's (width, height).
@@ -79,10 +80,10 @@ struct TrackerState {
     tracker: RustTracker,
     labels: Vec<String>,
     last: Vec<InstanceStep>,
-    /// The keypoints' surface normals in the field's frame, computed once per keypoint state
-    /// (a loop matches the goal and plans several objects between two steps); cleared when the
-    /// keypoints move.
-    normals: Option<Vec<Vec<Vec3>>>,
+    /// The planner's view of the tracked objects (their normals from the field's frame),
+    /// built once per keypoint state (a loop matches the goal and plans several objects
+    /// between two steps); cleared when the keypoints move.
+    planned: Option<Vec<PlanInstance>>,
 }
 
 /// Keypoints of a frame's instances followed online, frame after frame (SPEC §4).
@@ -163,36 +164,36 @@ impl Tracker {
         let frame = frame.inner.clone();
         let ids: Vec<usize> = chosen.iter().map(|c| c.0).collect();
         let (field, tracker, last) = py
-            .detach(move || -> Result<_, String> {
+            .detach(move || -> Result<_, Failure> {
                 let field = RustField::fuse(&rust_engine, &frame, FieldParams { mu, ..Default::default() })
-                    .map_err(|e| e.to_string())?;
-                let kps = initialize_instances(&field, &frame, CandidateSource::Cloud, &ids, &kp)
-                    .map_err(|e| e.to_string())?;
-                let tracker = RustTracker::new(&frame, kps, params).map_err(|e| e.to_string())?;
-                let last = tracker.evaluate(&field).map_err(|e| e.to_string())?;
+                    .map_err(Failure::from)?;
+                let kps =
+                    initialize_instances(&field, &frame, CandidateSource::Cloud, &ids, &kp).map_err(Failure::from)?;
+                let tracker = RustTracker::new(&frame, kps, params).map_err(Failure::from)?;
+                let last = tracker.evaluate(&field).map_err(Failure::from)?;
                 Ok((field, tracker, last))
             })
-            .map_err(value_error)?;
+            .map_err(PyErr::from)?;
         let labels = chosen.into_iter().map(|c| c.1).collect();
-        Ok(Self { state: Mutex::new(TrackerState { field, tracker, labels, last, normals: None }) })
+        Ok(Self { state: Mutex::new(TrackerState { field, tracker, labels, last, planned: None }) })
     }
 
     /// Tracks into `frame` (the same cameras): a list per instance of {"id", "label", "points"
     /// (K, 3), "confidence" (K,), "held", "lost"}.
     fn step<'py>(&self, py: Python<'py>, frame: &Frame) -> PyResult<Bound<'py, PyList>> {
         let frame = frame.inner.clone();
-        let mut state = self.state.lock().map_err(runtime_error)?;
+        let mut state = self.state.lock().map_err(lock_error)?;
         let s = &mut *state;
-        let steps = py.detach(|| s.tracker.step(&mut s.field, &frame)).map_err(value_error)?;
+        let steps = py.detach(|| s.tracker.step(&mut s.field, &frame)).map_err(raise)?;
         s.last = steps;
-        s.normals = None;
+        s.planned = None;
         steps_list(py, s)
     }
 
     /// The last result (the initialisation frame's before any step), as `step` returns it.
     #[getter]
     fn keypoints<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
-        let state = self.state.lock().map_err(runtime_error)?;
+        let state = self.state.lock().map_err(lock_error)?;
         steps_list(py, &state)
     }
 
@@ -201,24 +202,24 @@ impl Tracker {
     fn apply_motion(&self, id: usize, transform: &Bound<'_, PyAny>) -> PyResult<()> {
         let m = matrix4_of(transform)?;
         let t = Mat4::from_cols_array_2d(&m.map(|r| r.map(|v| v as f32))).transpose();
-        let mut state = self.state.lock().map_err(runtime_error)?;
+        let mut state = self.state.lock().map_err(lock_error)?;
         let index = state
             .tracker
             .instances()
             .iter()
             .position(|k| k.instance == id)
             .ok_or_else(|| PyValueError::new_err(format!("instance {id} is not tracked")))?;
-        state.tracker.apply_motion(index, t).map_err(value_error)?;
+        state.tracker.apply_motion(index, t).map_err(raise)?;
         let positions = state.tracker.positions()[index].clone();
         state.last[index].points = positions;
-        state.normals = None;
+        state.planned = None;
         Ok(())
     }
 
     /// The tracked instances: [{"id", "label"}].
     #[getter]
     fn instances<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
-        let state = self.state.lock().map_err(runtime_error)?;
+        let state = self.state.lock().map_err(lock_error)?;
         let list = PyList::empty(py);
         for (k, label) in state.tracker.instances().iter().zip(&state.labels) {
             let d = PyDict::new(py);
@@ -233,35 +234,31 @@ impl Tracker {
 impl Tracker {
     /// The planner's view of the tracked objects: current keypoints and their references.
     fn plan_instances(&self) -> PyResult<Vec<PlanInstance>> {
-        let mut guard = self.state.lock().map_err(runtime_error)?;
+        let mut guard = self.state.lock().map_err(lock_error)?;
         let state = &mut *guard;
-        if state.normals.is_none() {
+        if state.planned.is_none() {
             // The tracker's field holds its last frame: the normals where the keypoints are now.
-            let normals = state
+            let planned = state
                 .tracker
-                .positions()
+                .instances()
                 .iter()
-                .map(|points| state.field.normals(points, planner::NORMAL_STEP).map_err(runtime_error))
+                .zip(state.tracker.positions())
+                .zip(&state.labels)
+                .map(|((k, points), label)| {
+                    PlanInstance::on_field(
+                        &state.field,
+                        k.instance,
+                        label.clone(),
+                        points.clone(),
+                        k.descriptors.clone(),
+                        k.channels,
+                    )
+                    .map_err(raise)
+                })
                 .collect::<PyResult<Vec<_>>>()?;
-            state.normals = Some(normals);
+            state.planned = Some(planned);
         }
-        let normals = state.normals.as_deref().unwrap_or_default();
-        Ok(state
-            .tracker
-            .instances()
-            .iter()
-            .zip(state.tracker.positions())
-            .zip(&state.labels)
-            .zip(normals)
-            .map(|(((k, points), label), normals)| PlanInstance {
-                id: k.instance,
-                label: label.clone(),
-                normals: normals.clone(),
-                points: points.clone(),
-                descriptors: k.descriptors.clone(),
-                channels: k.channels,
-            })
-            .collect())
+        Ok(state.planned.clone().unwrap_or_default())
     }
 }
 
@@ -280,42 +277,16 @@ fn workspace_of(workspace: Option<([f32; 3], [f32; 3])>) -> PyResult<Workspace> 
     }
 }
 
-/// The task loss (mean confidence-weighted squared pixel distance) of every instance at its
-/// current keypoints.
-fn current_costs(corr: &planner::goal::Correspondences, camera: &Camera, instances: &[PlanInstance]) -> Vec<f32> {
-    instances
-        .iter()
-        .enumerate()
-        .map(|(i, inst)| {
-            let cost = TaskCost {
-                points: &inst.points,
-                targets: &corr.pixels[i],
-                weights: &corr.confidence[i],
-                camera,
-                pivot: planner::centroid(&inst.points),
-            };
-            d3fields::kernel::rollout::task_cost(&cost, PlanarPose::default())
-        })
-        .collect()
-}
-
-fn goal_instances<'py>(
-    py: Python<'py>,
-    corr: &planner::goal::Correspondences,
-    camera: &Camera,
-    instances: &[PlanInstance],
-) -> PyResult<Bound<'py, PyList>> {
-    let costs = current_costs(corr, camera, instances);
+fn goal_instances<'py>(py: Python<'py>, reports: &[GoalInstanceReport]) -> PyResult<Bound<'py, PyList>> {
     let list = PyList::empty(py);
-    for (i, inst) in instances.iter().enumerate() {
+    for g in reports {
         let d = PyDict::new(py);
-        d.set_item("id", inst.id)?;
-        d.set_item("label", &inst.label)?;
-        d.set_item("goal_mask_id", corr.assignment[i].and_then(|g| corr.goal_instances[g].id))?;
-        d.set_item("already_there", corr.already_there[i])?;
-        d.set_item("cost", costs[i])?;
-        let c = &corr.confidence[i];
-        d.set_item("confidence", c.iter().sum::<f32>() / c.len().max(1) as f32)?;
+        d.set_item("id", g.id)?;
+        d.set_item("label", &g.label)?;
+        d.set_item("goal_mask_id", g.goal_mask_id)?;
+        d.set_item("already_there", g.already_there)?;
+        d.set_item("cost", g.cost)?;
+        d.set_item("confidence", g.confidence)?;
         list.append(d)?;
     }
     Ok(list)
@@ -335,8 +306,8 @@ pub(crate) fn match_goal<'py>(
     let camera = goal.inner.camera;
     let corr = py
         .detach(|| correspond(&engine.engine, &goal.inner, &camera, &instances, Default::default()))
-        .map_err(value_error)?;
-    goal_instances(py, &corr, &camera, &instances)
+        .map_err(raise)?;
+    goal_instances(py, &planner::report::goal_instances(&corr, &camera, &instances))
 }
 
 /// Plans with sampling MPC (SPEC §5) how to bring tracked instance `object` (its id) to its
@@ -363,15 +334,10 @@ pub(crate) fn plan<'py>(
     workspace: Option<([f32; 3], [f32; 3])>,
     dynamics: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
-    use d3fields::app::scene_plan::{PushModel, Task};
-    let model: PushModel = dynamics.parse().map_err(PyValueError::new_err)?;
-    let kind = match task {
-        "pick-place" => Task::PickPlace,
-        "push" => Task::Push,
-        other => return Err(PyValueError::new_err(format!("unknown task '{other}', expected 'pick-place' or 'push'"))),
-    };
-    let dynamics: Box<dyn Dynamics> = kind.dynamics_with(&model).map_err(value_error)?;
-    let horizon = horizon.unwrap_or(if task == "push" { 3 } else { 1 });
+    let model: PushModel = dynamics.parse().map_err(raise)?;
+    let kind: Task = task.parse().map_err(raise)?;
+    let dynamics: Box<dyn Dynamics> = kind.dynamics_with(&model).map_err(raise)?;
+    let horizon = horizon.unwrap_or(kind.default_horizon());
     let workspace = workspace_of(workspace)?;
     let instances = tracker.plan_instances()?;
     let index = instances
@@ -397,38 +363,36 @@ pub(crate) fn plan<'py>(
                 &settings,
             )
         })
-        .map_err(value_error)?;
+        .map_err(raise)?;
+    let r = PlanReport::new(&p, &instances, &camera, None);
     let d = PyDict::new(py);
-    d.set_item("task", p.task)?;
+    d.set_item("task", r.task)?;
     d.set_item("object", object)?;
     let dim = dynamics.action_dim();
     d.set_item(
         "actions",
-        to_numpy(py, p.actions.iter().flatten().copied().collect::<Vec<f32>>(), &[p.actions.len(), dim])?,
+        to_numpy(py, r.actions.iter().flatten().copied().collect::<Vec<f32>>(), &[r.actions.len(), dim])?,
     )?;
-    d.set_item("cost", to_numpy(py, p.cost.clone(), &[p.cost.len()])?)?;
-    d.set_item("initial_cost", p.initial_cost)?;
-    d.set_item("object_transform", to_numpy(py, p.transform.transpose().to_cols_array().to_vec(), &[4, 4])?)?;
-    let pts = |v: &[Vec3]| to_numpy(py, v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v.len(), 3]);
-    d.set_item("keypoints", pts(&instances[index].points)?)?;
-    d.set_item("predicted_keypoints", pts(&p.predicted)?)?;
-    let px = &p.correspondences.pixels[index];
+    d.set_item("cost", to_numpy(py, r.cost.clone(), &[r.cost.len()])?)?;
+    d.set_item("initial_cost", r.initial_cost)?;
     d.set_item(
-        "goal_pixels",
-        to_numpy(py, px.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[px.len(), 2])?,
+        "object_transform",
+        to_numpy(py, r.object_transform.iter().flatten().copied().collect::<Vec<f32>>(), &[4, 4])?,
     )?;
-    let c = &p.correspondences.confidence[index];
-    d.set_item("confidence", to_numpy(py, c.clone(), &[c.len()])?)?;
-    d.set_item("goal_instances", goal_instances(py, &p.correspondences, &camera, &instances)?)?;
+    let pts = |v: &[Vec3]| to_numpy(py, v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>(), &[v.len(), 3]);
+    d.set_item("keypoints", pts(&r.keypoints)?)?;
+    d.set_item("predicted_keypoints", pts(&r.predicted_keypoints)?)?;
+    let px = &r.goal_pixels;
+    d.set_item("goal_pixels", to_numpy(py, px.iter().flatten().copied().collect::<Vec<f32>>(), &[px.len(), 2])?)?;
+    d.set_item("confidence", to_numpy(py, r.confidence.clone(), &[r.confidence.len()])?)?;
+    d.set_item("goal_instances", goal_instances(py, &r.goal_instances)?)?;
     let t = PyDict::new(py);
-    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
-    t.set_item("matching", ms(p.timings.matching))?;
-    t.set_item("sampling", ms(p.timings.mpc.sampling))?;
-    t.set_item("rollout", ms(p.timings.mpc.rollout.compute))?;
-    t.set_item("update", ms(p.timings.mpc.update))?;
-    t.set_item("kernel", p.timings.mpc.rollout.kernel.map(ms))?;
-    t.set_item("round_trips", p.timings.mpc.round_trips)?;
-    t.set_item("total", ms(p.timings.total))?;
+    for (name, v) in r.timings_ms() {
+        match (name, v) {
+            ("round_trips", Some(n)) => t.set_item(name, n as u64)?,
+            (_, v) => t.set_item(name, v)?,
+        }
+    }
     d.set_item("timings_ms", t)?;
     Ok(d)
 }

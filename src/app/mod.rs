@@ -10,13 +10,14 @@ pub mod interrupt;
 pub mod scene_plan;
 pub mod sequence;
 
+use crate::kernel::ErrorKind;
 use std::path::PathBuf;
 
 use crate::association::AssociationError;
 use crate::correspond::CorrespondError;
 use crate::field::FieldError;
 use crate::keypoints::KeypointError;
-use crate::mesh::PcaError;
+use crate::mesh::{MeshError, PcaError};
 use crate::plan::PlanError;
 use crate::scene::SceneError;
 use crate::tracking::TrackError;
@@ -50,6 +51,9 @@ pub enum AppError {
     /// A mesh colouring PCA.
     #[error(transparent)]
     Pca(#[from] PcaError),
+    /// A mesh.
+    #[error(transparent)]
+    Mesh(#[from] MeshError),
     /// Frames asked for that the scene does not have.
     #[error("frames {first}..{last} are not in the scene {} (it has frames {available:?})", scene.display())]
     Frames {
@@ -83,4 +87,20 @@ pub enum AppError {
         /// What failed.
         source: Box<AppError>,
     },
+}
+
+impl AppError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Field(e) => e.kind(),
+            Self::Keypoints(e) => e.kind(),
+            Self::Track(e) => e.kind(),
+            Self::Plan(e) => e.kind(),
+            Self::Pca(e) => e.kind(),
+            Self::Mesh(e) => e.kind(),
+            Self::AtFrame { source, .. } => source.kind(),
+            _ => ErrorKind::Input,
+        }
+    }
 }

@@ -376,6 +376,10 @@ impl CpuBackend {
 }
 
 impl Backend for CpuBackend {
+    fn kind(&self) -> crate::kernel::BackendKind {
+        crate::kernel::BackendKind::Cpu
+    }
+
     fn as_any_mut(&mut self) -> &mut dyn std::any::Any {
         self
     }

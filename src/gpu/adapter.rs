@@ -59,3 +59,27 @@ pub fn choose(instance: &wgpu::Instance, preference: AdapterPreference) -> Resul
         .min_by_key(rank)
         .ok_or(GpuError::NoAdapter { preference, found })
 }
+
+/// Whether an adapter is a CPU one (a software rasteriser such as lavapipe), whose "device" is
+/// the host's cores: the one rule every kernel's layout choice follows ([`ByAdapter`]).
+pub fn is_cpu_adapter(info: &wgpu::AdapterInfo) -> bool {
+    info.device_type == wgpu::DeviceType::Cpu
+}
+
+/// A kernel's layout (or driver) chosen by adapter type: what a hardware GPU runs fastest, and
+/// what a CPU adapter does, where barriers, many dispatches or emulated 64-bit arithmetic run as
+/// host code. `GpuOptions` forces either; the parity tests run both.
+pub trait ByAdapter: Sized {
+    /// The choice for hardware GPUs.
+    const HARDWARE: Self;
+    /// The choice for CPU adapters ([`is_cpu_adapter`]).
+    const CPU_ADAPTER: Self;
+    /// The faster choice for `info`.
+    fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        if is_cpu_adapter(info) {
+            Self::CPU_ADAPTER
+        } else {
+            Self::HARDWARE
+        }
+    }
+}

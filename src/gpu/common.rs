@@ -39,7 +39,12 @@ impl GpuContext {
     /// Opens a device on the best adapter for `preference`, with the adapter's full limits.
     pub(crate) fn new(preference: AdapterPreference) -> Result<Self, GpuError> {
         let instance = adapter::instance();
-        let adapter = adapter::choose(&instance, preference)?;
+        Self::on_adapter(&adapter::choose(&instance, preference)?)
+    }
+
+    /// A device of its own on `adapter`, with the adapter's limits and timestamp queries where
+    /// it has them.
+    pub(crate) fn on_adapter(adapter: &wgpu::Adapter) -> Result<Self, GpuError> {
         let info = adapter.get_info();
         let limits = adapter.limits();
         let f16_maps = adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::SHADER_F16_IN_F32);

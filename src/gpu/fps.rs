@@ -22,15 +22,9 @@ pub enum FpsLayout {
     Workgroups,
 }
 
-impl FpsLayout {
-    /// The faster layout for an adapter: [`Self::Workgroup`] on CPU adapters.
-    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
-        if info.device_type == wgpu::DeviceType::Cpu {
-            Self::Workgroup
-        } else {
-            Self::Workgroups
-        }
-    }
+impl super::adapter::ByAdapter for FpsLayout {
+    const HARDWARE: Self = Self::Workgroups;
+    const CPU_ADAPTER: Self = Self::Workgroup;
 }
 
 /// The FPS pipelines and their parameter buffer.
@@ -51,7 +45,7 @@ impl FpsKernel {
         let [single, init, update, select] =
             FPS.pipelines(&ctx.device, ["fps", "fps_init", "fps_update", "fps_select"])?;
         Ok(Self {
-            layout: FpsLayout::for_adapter(&ctx.info),
+            layout: <FpsLayout as super::adapter::ByAdapter>::for_adapter(&ctx.info),
             single,
             init,
             update,

@@ -21,15 +21,9 @@ pub enum GoalMapLayout {
     ChannelMajor,
 }
 
-impl GoalMapLayout {
-    /// The faster layout for an adapter: [`Self::RowMajor`] on CPU adapters.
-    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
-        if info.device_type == wgpu::DeviceType::Cpu {
-            Self::RowMajor
-        } else {
-            Self::ChannelMajor
-        }
-    }
+impl super::adapter::ByAdapter for GoalMapLayout {
+    const HARDWARE: Self = Self::ChannelMajor;
+    const CPU_ADAPTER: Self = Self::RowMajor;
 }
 
 /// The matching and transposing pipelines and their parameter buffer.
@@ -50,7 +44,7 @@ impl GoalMatchKernel {
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
         let [pipeline, transpose] = GOAL_MATCH.pipelines(&ctx.device, ["goal_match", "transpose_map"])?;
         Ok(Self {
-            layout: GoalMapLayout::for_adapter(&ctx.info),
+            layout: <GoalMapLayout as super::adapter::ByAdapter>::for_adapter(&ctx.info),
             pipeline,
             transpose,
             params: uniform(ctx, "goal match params", std::mem::size_of::<MatchParams>()),

@@ -28,6 +28,7 @@ use std::collections::BTreeMap;
 use glam::Vec3;
 
 pub use crate::kernel::{AdapterPreference, GpuError};
+pub use adapter::ByAdapter;
 pub use fps::FpsLayout;
 pub use goal_match::GoalMapLayout;
 pub use mpc::MpcDriver;
@@ -66,8 +67,9 @@ pub struct GpuOptions {
     /// write of every output).
     pub sentinel_prefill: bool,
     /// A budget for the engine's device memory (its frames' buffers and its scratch pool): an
-    /// upload that would take it past the budget is undone and returns `GpuError::OverBudget`,
-    /// leaving the engine usable. For a GPU shared with a renderer or a policy network; `None`:
+    /// upload that would take it past the budget frees the new frame's buffers and returns
+    /// `GpuError::OverBudget`, leaving the engine usable (the field's previous frame was
+    /// released before the upload began, so that field holds no frame). For a GPU shared with a renderer or a policy network; `None`:
     /// no budget.
     pub memory_budget: Option<u64>,
 }
@@ -93,6 +95,12 @@ impl GpuBackend {
     /// Opens the best adapter for `preference` and builds every pipeline.
     pub fn new(preference: AdapterPreference) -> Result<Self, GpuError> {
         Self::with_context(GpuContext::new(preference)?)
+    }
+
+    /// A backend with a device of its own on `adapter` (one of [`adapter::enumerate`]'s, say, to
+    /// run on every adapter a machine has).
+    pub fn on_adapter(adapter: &wgpu::Adapter) -> Result<Self, GpuError> {
+        Self::with_context(GpuContext::on_adapter(adapter)?)
     }
 
     /// A backend on the caller's device and queue (a renderer's, a policy network's), so that
@@ -162,6 +170,7 @@ impl GpuBackend {
     pub fn set_options(&mut self, options: GpuOptions) {
         self.options = options;
         self.ctx.binding_cap = options.binding_limit;
+        use adapter::ByAdapter;
         self.rollout.layout = options.rollout_layout.unwrap_or(RolloutLayout::for_adapter(&self.ctx.info));
         self.fps.layout = options.fps_layout.unwrap_or(FpsLayout::for_adapter(&self.ctx.info));
         self.goal_match.layout = options.goal_map_layout.unwrap_or(GoalMapLayout::for_adapter(&self.ctx.info));
@@ -182,6 +191,14 @@ impl GpuBackend {
 }
 
 impl Backend for GpuBackend {
+    fn kind(&self) -> crate::kernel::BackendKind {
+        if adapter::is_cpu_adapter(&self.ctx.info) {
+            crate::kernel::BackendKind::SoftwareGpu
+        } else {
+            crate::kernel::BackendKind::Gpu
+        }
+    }
+
     fn as_any_mut(&mut self) -> &mut dyn std::any::Any {
         self
     }

@@ -26,15 +26,9 @@ pub enum MpcDriver {
     Device,
 }
 
-impl MpcDriver {
-    /// The faster driver for an adapter: [`Self::Host`] on CPU adapters.
-    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
-        if info.device_type == wgpu::DeviceType::Cpu {
-            Self::Host
-        } else {
-            Self::Device
-        }
-    }
+impl super::adapter::ByAdapter for MpcDriver {
+    const HARDWARE: Self = Self::Device;
+    const CPU_ADAPTER: Self = Self::Host;
 }
 
 /// The sampling and update pipelines and their parameter buffer.
@@ -54,7 +48,7 @@ impl MpcKernel {
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
         let [sample, update] = MPC.pipelines(&ctx.device, ["mpc_sample", "mpc_update"])?;
         Ok(Self {
-            driver: MpcDriver::for_adapter(&ctx.info),
+            driver: <MpcDriver as super::adapter::ByAdapter>::for_adapter(&ctx.info),
             sample,
             update,
             params: uniform(ctx, "mpc params", std::mem::size_of::<MpcParams>()),

@@ -21,15 +21,9 @@ pub enum RolloutLayout {
     Thread,
 }
 
-impl RolloutLayout {
-    /// The faster layout for an adapter: [`Self::Thread`] on CPU adapters.
-    pub fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
-        if info.device_type == wgpu::DeviceType::Cpu {
-            Self::Thread
-        } else {
-            Self::Workgroup
-        }
-    }
+impl super::adapter::ByAdapter for RolloutLayout {
+    const HARDWARE: Self = Self::Workgroup;
+    const CPU_ADAPTER: Self = Self::Thread;
 }
 
 /// A prepared problem on the device.
@@ -84,7 +78,7 @@ impl RolloutKernel {
             thread,
             params: uniform(ctx, "rollout params", std::mem::size_of::<RolloutParams>()),
             timer: PassTimer::new(ctx, "rollout timestamps", 1),
-            layout: RolloutLayout::for_adapter(&ctx.info),
+            layout: <RolloutLayout as super::adapter::ByAdapter>::for_adapter(&ctx.info),
         })
     }
 

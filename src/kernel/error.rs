@@ -145,7 +145,9 @@ pub enum GpuError {
         limit: u64,
     },
     /// An upload would take the engine's device memory past its budget
-    /// (`GpuOptions::memory_budget`): the upload is undone.
+    /// (`GpuOptions::memory_budget`): the new frame's buffers are freed. The field's previous
+    /// frame was released before the upload began, so the field holds no frame afterwards; the
+    /// engine and its other fields go on.
     #[error("the frame needs {bytes} bytes of device memory; with the engine's {live} bytes of other frames and scratch buffers that is over its budget of {budget} bytes (GpuOptions::memory_budget)")]
     OverBudget {
         /// The frame's bytes.
@@ -190,4 +192,66 @@ pub enum GpuError {
         /// The error.
         message: String,
     },
+}
+
+/// What kind of failure an error is, for callers that branch on it rather than on its text
+/// (Python raises a `d3fields.Error` subclass per kind). Every error type of the crate has a
+/// `kind()`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ErrorKind {
+    /// The caller's input: arguments, arrays, files, parameters, options that do not go
+    /// together. Mend the input and call again.
+    Input,
+    /// A request this backend or adapter cannot serve (the message says what would).
+    Unsupported,
+    /// The GPU device was lost: the engine cannot be used any more; a new one opens a new
+    /// device.
+    DeviceLost,
+    /// Over a memory budget (the engine's device budget, or the field's output limit): nothing
+    /// was kept of the call (a field whose upload failed holds no frame), and the engine goes on.
+    OverBudget,
+    /// The device or the engine failed otherwise: no adapter, a device refused, a shader
+    /// rejected, a failed device operation, an engine left unusable by a panic.
+    Device,
+}
+
+impl GpuError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::BadPreference(_) | Self::CallerBuffer { .. } => ErrorKind::Input,
+            Self::MapTooLarge { .. } | Self::BufferTooLarge { .. } | Self::Unsupported { .. } => ErrorKind::Unsupported,
+            Self::DeviceLost { .. } => ErrorKind::DeviceLost,
+            Self::OverBudget { .. } => ErrorKind::OverBudget,
+            Self::NoAdapter { .. } | Self::Device { .. } | Self::Shader { .. } | Self::Operation { .. } => {
+                ErrorKind::Device
+            }
+        }
+    }
+}
+
+impl FieldError {
+    /// Its [`ErrorKind`].
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Gpu(e) => e.kind(),
+            Self::OutputTooLarge { .. } => ErrorKind::OverBudget,
+            Self::Unusable(_) => ErrorKind::Device,
+            Self::NoFrame
+            | Self::Unavailable(..)
+            | Self::NoRollouts
+            | Self::NoFeatures
+            | Self::BadGrid(_)
+            | Self::BadProjection(_)
+            | Self::OutputSize { .. }
+            | Self::BadReferences(_)
+            | Self::BadPoint { .. }
+            | Self::BadParameter { .. }
+            | Self::Track(_)
+            | Self::GoalMatch(_)
+            | Self::Rollout(_)
+            | Self::Fps(_) => ErrorKind::Input,
+        }
+    }
 }

@@ -22,7 +22,7 @@ pub mod track;
 
 use glam::Vec3;
 
-pub use error::{FieldError, GpuError};
+pub use error::{ErrorKind, FieldError, GpuError};
 pub use fps::FpsProblem;
 pub use fuse::{
     FieldOutput, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Outputs, QueryTimings, References,
@@ -66,11 +66,26 @@ pub struct FrameStorage {
     pub descriptor_bindings: Option<usize>,
 }
 
+/// Which backend an engine runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum BackendKind {
+    /// The CPU reference backend.
+    Cpu,
+    /// The GPU backend on a hardware adapter.
+    Gpu,
+    /// The GPU backend on a CPU adapter (a software rasteriser such as lavapipe): correct, but
+    /// its "device" is the host's cores.
+    SoftwareGpu,
+}
+
 /// The contract both backends implement. Every problem passed in has been checked by the
 /// façade (its kernel file's `check`); a backend still answers a bad key with an error.
 pub trait Backend: Send + 'static {
-    /// The backend as `Any`, so the façade can reach what only one backend offers (the GPU
-    /// backend's device-resident queries).
+    /// Which backend this is.
+    fn kind(&self) -> BackendKind;
+    /// The backend as `Any`, so the façade can reach the one thing only the GPU backend offers
+    /// and whose types the contract cannot name (device-resident queries on wgpu buffers).
     fn as_any_mut(&mut self) -> &mut dyn std::any::Any;
     /// A one-line description (backend and adapter).
     fn describe(&self) -> String;
@@ -152,7 +167,6 @@ pub trait Backend: Send + 'static {
         actions: &[f32],
         samples: usize,
     ) -> Result<(Vec<f32>, RolloutTimings), FieldError>;
-    /// Frees the rollout problem under `key`.
     /// A whole MPC solve (`kernel::mpc`) over the rollout problem under `key`: every iteration's
     /// sampling, rollouts, costs and update (the problem is checked and its sequences have the
     /// prepared problem's horizon and action size).
