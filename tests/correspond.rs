@@ -65,13 +65,30 @@ fn a_handle_pixel_matches_both_handles_and_not_the_duck() {
 
     let a = associate_in_scene(&scene, &frame).unwrap();
     let frame = a.apply(&frame).unwrap();
-    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
-    field.upload(&frame).unwrap();
+    for (name, engine) in common::engines() {
+        eprintln!("{name}");
+        handle_matches_on(&engine, &scene, &frame, Match { pixel, best_view, handle, other, poses: &poses });
+    }
+}
+
+/// What the handle test found in the views, for each engine's run of it.
+struct Match<'a> {
+    pixel: Vec2,
+    best_view: usize,
+    handle: Vec3,
+    other: Vec3,
+    poses: &'a [(Vec3, glam::Quat)],
+}
+
+fn handle_matches_on(engine: &d3fields::Engine, scene: &Scene, frame: &d3fields::Frame, found: Match<'_>) {
+    let Match { pixel, best_view, handle, other, poses } = found;
+    let mut field = Field::new(engine, FieldParams::default()).unwrap();
+    field.upload(frame).unwrap();
     let ws = scene.config().workspace.unwrap();
     let grid = VoxelGrid::new(ws.min, ws.max, 0.005).unwrap();
     let m = mesh::extract(&field, &grid, mesh::Surface::Observed, |_, _| {}).unwrap();
     let f = field.query(&m.positions, Outputs { features: true, ..Default::default() }).unwrap();
-    let q = correspond::source_descriptor(&scene, &frame, Source::View(best_view), pixel).unwrap();
+    let q = correspond::source_descriptor(scene, frame, Source::View(best_view), pixel).unwrap();
     let sim = correspond::cosine_similarity(&q, f.features.as_ref().unwrap(), f.feature_channels);
     // Multimodal: matches kept 5 cm apart, so one object's neighbourhood does not fill the list.
     let top = correspond::top_matches(&m.positions, &sim, 8, 0.05);

@@ -12,11 +12,18 @@ use glam::Vec3;
 
 #[test]
 fn coarse_to_fine_candidates_equal_the_dense_evaluation() {
+    for (name, engine) in common::engines() {
+        eprintln!("{name}");
+        candidates_on(&engine);
+    }
+}
+
+fn candidates_on(engine: &d3fields::Engine) {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
     let a = associate_in_scene(&scene, &frame).unwrap();
     let frame = a.apply(&frame).unwrap();
-    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
+    let mut field = Field::new(engine, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     // A sub-box around mug 0 (truth: at (-0.12, -0.08)) reaching into the table and free space.
     let (lo, hi) = (Vec3::new(-0.19, -0.15, -0.01), Vec3::new(-0.05, -0.01, 0.25));

@@ -125,12 +125,19 @@ fn a_surface_seen_from_one_side_is_an_open_sheet() {
 
 #[test]
 fn bundled_scene_mesh_lies_on_observed_depth_and_instances_separate() {
+    for (name, engine) in common::engines() {
+        eprintln!("{name}");
+        mesh_on_observed_depth(&engine);
+    }
+}
+
+fn mesh_on_observed_depth(engine: &d3fields::Engine) {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
     let w = scene.config().workspace.unwrap();
     let a = associate_in_scene(&scene, &frame).unwrap();
     let frame = a.apply(&frame).unwrap();
-    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
+    let mut field = Field::new(engine, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let grid = VoxelGrid::new(w.min, w.max, 0.006).unwrap();
     let m = mesh::extract(&field, &grid, Surface::Observed, |_, _| {}).unwrap();
@@ -230,16 +237,18 @@ fn mesh_scores_against_analytic_depth() {
     use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
     let table = Tabletop::new(TabletopSpec { image: (320, 180), map: (16, 9), ..TabletopSpec::four_objects(4) });
     let frame = table.render(&TabletopSpec::four_poses());
-    let field = Field::fuse(&d3fields::Engine::cpu(), &frame, FieldParams::default()).unwrap();
     let (lower, upper) = (Vec3::new(-0.3, -0.3, -0.02), Vec3::new(0.3, 0.3, 0.15));
     let grid = VoxelGrid::new(lower, upper, 0.004).unwrap();
     let views: Vec<_> = frame.views().iter().map(|v| (v.camera, &v.depth)).collect();
     let points = reference_points(&views, lower, upper, 1);
-    let observed = score(&mesh::extract(&field, &grid, Surface::Observed, |_, _| {}).unwrap(), &points, 0.005);
-    let closed = score(&mesh::extract(&field, &grid, Surface::Closed, |_, _| {}).unwrap(), &points, 0.005);
-    eprintln!("observed {observed:?}\nclosed {closed:?}");
-    assert!(observed.accuracy_p90 < 0.003 && observed.completeness > 0.95, "{observed:?}");
-    assert!(closed.accuracy_p90 > 2.0 * observed.accuracy_p90, "the closed mesh's back walls: {closed:?}");
+    for (name, engine) in common::engines() {
+        let field = Field::fuse(&engine, &frame, FieldParams::default()).unwrap();
+        let observed = score(&mesh::extract(&field, &grid, Surface::Observed, |_, _| {}).unwrap(), &points, 0.005);
+        let closed = score(&mesh::extract(&field, &grid, Surface::Closed, |_, _| {}).unwrap(), &points, 0.005);
+        eprintln!("{name}: observed {observed:?}\nclosed {closed:?}");
+        assert!(observed.accuracy_p90 < 0.003 && observed.completeness > 0.95, "{name}: {observed:?}");
+        assert!(closed.accuracy_p90 > 2.0 * observed.accuracy_p90, "{name}: the closed mesh's back walls: {closed:?}");
+    }
     // An empty mesh covers nothing; a mesh of the reference points' own plane scores exactly.
     let none = score(&Mesh::default(), &points, 0.005);
     assert_eq!(none.completeness, 0.0);
@@ -286,5 +295,55 @@ fn near_depth_extraction_equals_the_dense_grid() {
             assert_eq!(near.triangles, dense.triangles, "{surface:?}");
             assert_eq!(near.positions, dense.positions, "{surface:?}");
         }
+    }
+}
+
+/// The pipeline the command line, Python and the demo share: frame → coloured mesh split by
+/// instance with labelled file names, written with its renderings, scored; on every engine,
+/// the backends' meshes alike.
+#[test]
+fn the_mesh_pipeline_colours_splits_names_writes_and_scores_on_every_engine() {
+    use d3fields::mesh::pipeline::{self, MeshRequest};
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let request = MeshRequest { step: 0.008, color: ColorMode::Instance, instances: true, ..Default::default() };
+    let layers = request.layers();
+    assert!(layers.instance && !layers.features && !layers.color, "only the masks are read");
+    let mut triangles = Vec::new();
+    for (name, engine) in common::engines() {
+        let mut field = Field::new(&engine, scene.field_params()).unwrap();
+        let (frame, m) = pipeline::mesh_scene_frame(&scene, &mut field, 0, &request, None, |_, _| {}).unwrap();
+        assert!(frame.feature_channels().is_none() && frame.instance_channels().is_some(), "{name}");
+        assert_eq!(m.colors.len(), m.mesh.positions.len(), "{name}");
+        assert!(m.evaluated_cells > 0 && m.evaluated_cells < m.cells, "{name}: {} of {}", m.evaluated_cells, m.cells);
+        // Parts: background first, every face in exactly one, each object named by its label.
+        let ids: Vec<usize> = m.parts.iter().map(|p| p.id).collect();
+        assert_eq!(ids, vec![0, 1, 2, 3], "{name}");
+        assert_eq!(m.parts.iter().map(|p| p.mesh.triangles.len()).sum::<usize>(), m.mesh.triangles.len(), "{name}");
+        let names: Vec<String> = m.parts.iter().map(|p| p.file_name("mesh")).collect();
+        assert_eq!(names[0], "mesh_background.ply", "{name}");
+        for (part, file) in m.parts.iter().zip(&names).skip(1) {
+            let label = part.label.as_deref().unwrap_or_else(|| panic!("{name}: part {} has no label", part.id));
+            assert_eq!(file, &format!("mesh_instance_{}_{label}.ply", part.id), "{name}");
+            assert_eq!(part.colors.len(), part.mesh.positions.len(), "{name}");
+        }
+        // The files: the mesh, its parts and a rendering per camera and the goal camera.
+        let dir = common::TempDir::new("pipeline");
+        let cameras = pipeline::cameras(&frame, scene.goal_camera().unwrap());
+        assert_eq!(cameras.last().map(|c| c.0.as_str()), Some("goal"), "{name}");
+        let files = m.write(&dir.path().join("mesh.ply"), &cameras).unwrap();
+        assert_eq!(files.parts.len(), m.parts.len(), "{name}");
+        assert_eq!(files.renders.len(), frame.views().len() + 1, "{name}");
+        for f in std::iter::once(&files.ply).chain(&files.parts).chain(&files.renders) {
+            assert!(std::fs::metadata(f).map(|m| m.len() > 0).unwrap_or(false), "{name}: {} missing", f.display());
+        }
+        // Scored against its own depth, the mesh lies on it.
+        let s = m.score(&frame, &frame, &scene.workspace(), 0.005);
+        assert!(s.accuracy_median < 0.004 && s.completeness > 0.5, "{name}: {s:?}");
+        triangles.push((name, m.mesh.triangles.len()));
+    }
+    // The backends fuse the same distances to rounding: the same mesh up to a few faces.
+    let (_, cpu) = triangles[0];
+    for (name, n) in &triangles {
+        assert!(n.abs_diff(cpu) * 100 <= cpu, "{name}: {n} triangles against the CPU's {cpu}");
     }
 }

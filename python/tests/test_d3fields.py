@@ -134,10 +134,19 @@ def test_readme_example_runs():
     code = readme.split("```python\n", 1)[1].split("```", 1)[0]
     cwd = os.getcwd()
     os.chdir(ROOT)
+    ns = {"__name__": "readme"}
     try:
-        exec(compile(code, "README example", "exec"), {"__name__": "readme"})
+        exec(compile(code, "README example", "exec"), ns)
     finally:
         os.chdir(cwd)
+    # What it printed is what the engine gives: the bundled scene's three objects, and at the
+    # point queried the same values a CPU field of the same frame gives.
+    assert len(ns["instances"]) == 3
+    out = ns["out"]
+    assert out["dist"].shape == (1,) and out["instance"].shape[0] == 1
+    reference = d3fields.Engine("cpu").fuse(ns["frame"]).query(np.array([[0.0, 0.0, 0.02]], np.float32))
+    np.testing.assert_allclose(out["dist"], reference["dist"], atol=1e-5)
+    assert out["instance"].argmax(axis=1)[0] == reference["instance"].argmax(axis=1)[0]
 
 
 def test_concurrent_callers_get_the_serial_results(scene):
@@ -171,7 +180,7 @@ def test_an_out_of_memory_grid_is_an_error_before_any_work(scene):
     field = d3fields.Engine("cpu").fuse(scene.frame(0))
     lo, hi = scene.workspace
     start = time.perf_counter()
-    with pytest.raises(ValueError, match="bytes allowed"):
+    with pytest.raises(d3fields.MemoryBudgetError, match="bytes allowed"):
         field.grid(lo, hi, 0.0005)
     assert time.perf_counter() - start < 5.0, "the refusal came after work"
     assert field.grid(lo, hi, 0.05, outputs=["dist"])["dist"].ndim == 3

@@ -44,15 +44,25 @@ def rand_instances(rng):
 
 
 def call(f):
+    """True when `f` built its object, False when it refused the input with a Python error
+    (a Rust panic would be a PanicException, which is none of these, and fail the test)."""
     try:
         f()
+        return True
     except (TypeError, ValueError, OverflowError):
-        pass
+        return False
+
+
+def check_mix(built, what):
+    """The mutations must leave both outcomes common: a checker that refused every input (or
+    accepted every one) would pass the never-panics half alone."""
+    assert 0.05 * CASES <= built <= 0.95 * CASES, f"{what}: {built} of {CASES} cases built"
 
 
 def test_frame_from_arrays_never_panics():
     rng = np.random.default_rng(int(os.environ.get("D3F_FUZZ_SEED", "0")))
     h, w = 12, 16
+    built = 0
     for _ in range(CASES):
         view = {
             "depth": rand_array(rng, (h, w), np.float32),
@@ -69,15 +79,17 @@ def test_frame_from_arrays_never_panics():
         for k in list(view):
             if rng.random() < 0.03:
                 del view[k]
-        call(lambda: d3fields.Frame.from_arrays([view] * int(rng.integers(1, 3))))
+        built += call(lambda: d3fields.Frame.from_arrays([view] * int(rng.integers(1, 3))))
+    check_mix(built, "Frame.from_arrays")
 
 
 def test_goal_from_arrays_never_panics():
     rng = np.random.default_rng(int(os.environ.get("D3F_FUZZ_SEED", "0")) + 1)
     h, w = 12, 16
+    built = 0
     for _ in range(CASES):
         masks = rand_array(rng, (h, w), np.uint8) if rng.random() < 0.5 else None
-        call(lambda: d3fields.Goal.from_arrays(
+        built += call(lambda: d3fields.Goal.from_arrays(
             rand_array(rng, (h, w, 3), np.uint8),
             rand_array(rng, (3, 4, 8), np.float32),
             [20.0, 20.0, 7.5, 5.5] if rng.random() < 0.5 else rand_array(rng, (3, 3), np.float64),
@@ -85,6 +97,7 @@ def test_goal_from_arrays_never_panics():
             masks=masks,
             instances=rand_instances(rng) if masks is not None else None,
         ))
+    check_mix(built, "Goal.from_arrays")
 
 
 def test_valid_arrays_still_build():

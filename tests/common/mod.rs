@@ -32,6 +32,29 @@ pub fn gpu_backend() -> Option<GpuBackend> {
     }
 }
 
+/// Every engine this machine can run, named: the CPU backend, then the GPU backend on each
+/// adapter found (the software one included). Capability tests run on each of them. Fails the
+/// test when `D3F_REQUIRE_GPU=1` and no adapter opens a GPU backend.
+pub fn engines() -> Vec<(String, d3fields::Engine)> {
+    let mut all = vec![("cpu".to_string(), d3fields::Engine::cpu())];
+    let instance = d3fields::gpu::adapter::instance();
+    let mut failures = Vec::new();
+    for adapter in d3fields::gpu::adapter::enumerate(&instance) {
+        let name = d3fields::gpu::adapter::describe(&adapter.get_info());
+        match GpuBackend::on_adapter(&adapter) {
+            Ok(gpu) => all.push((format!("gpu: {name}"), d3fields::Engine::with_backend(Box::new(gpu)))),
+            Err(e) => failures.push(format!("{name}: {e}")),
+        }
+    }
+    if all.len() == 1 {
+        if std::env::var("D3F_REQUIRE_GPU").as_deref() == Ok("1") {
+            panic!("D3F_REQUIRE_GPU=1 but no adapter opened a GPU backend: {failures:?}");
+        }
+        eprintln!("only the CPU backend: no GPU adapter ({failures:?}); set D3F_REQUIRE_GPU=1 to make this a failure");
+    }
+    all
+}
+
 /// Compares two float arrays elementwise with `|a − b| <= abs + rel·|b|`, skipping rows whose
 /// flag in `skip` is set; panics with the worst offenders.
 pub fn assert_close(what: &str, got: &[f32], want: &[f32], row: usize, skip: &[bool], abs: f32, rel: f32) {
