@@ -13,11 +13,10 @@ Prints every forbidden import and exits 1 when there is any.
     python3 scripts/check_layers.py [SRC_DIR]
 """
 import os
-import re
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from import_cycles import expand, modules, paths, resolve  # noqa: E402
+from import_cycles import modules, paths, resolve  # noqa: E402
 
 HOST = {"camera", "frame", "rng"}
 ALLOWED = {
@@ -55,14 +54,7 @@ OUTSIDE_APPS = [os.path.join("python", "src")]  # beside SRC_DIR
 
 def app_imports(path):
     """The top-level library modules a binary or binding file names through `d3fields::`."""
-    text = open(path, encoding="utf8").read()
-    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
-    text = "\n".join(line.split("//")[0] for line in text.splitlines())
-    found = []
-    for m in re.finditer(r"\buse\s+(d3fields\b[^;]*);", text):
-        found += expand(m.group(1))
-    text = re.sub(r"\buse\s+d3fields\b[^;]*;", "", text)
-    found += [m.group(0) for m in re.finditer(r"\bd3fields(?:::\w+)+", text)]
+    found = paths(open(path, encoding="utf8").read(), roots=("d3fields",))
     return [(p, p.split("::")[1]) for p in found if len(p.split("::")) > 1]
 
 
