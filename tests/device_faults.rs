@@ -116,7 +116,8 @@ fn an_upload_over_the_memory_budget_is_a_typed_error_and_the_engine_goes_on() {
 }
 
 /// Query timings separate the device's kernel time (GPU timestamp queries, where the device has
-/// them) from the wall-clock phases; the CPU backend has no kernel time.
+/// them) from the wall-clock phases, for the feature, float16 and similarity queries alike; the
+/// CPU backend has no kernel time.
 #[test]
 fn query_timings_report_kernel_time_where_the_device_has_timestamps() {
     let mut rng = common::Rng::new(common::seed("kernel_timings"));
@@ -131,7 +132,9 @@ fn query_timings_report_kernel_time_where_the_device_has_timestamps() {
     let field = Field::fuse(&Engine::with_backend(Box::new(gpu)), &frame, FieldParams::default()).unwrap();
     let t = field.query(&points, Outputs::FEATURES).unwrap().timings;
     let (_, t16) = field.query_features_f16(&points).unwrap();
-    for t in [t, t16] {
+    let refs: Vec<f32> = (0..3 * 40).map(|i| (i as f32 * 0.37).sin()).collect();
+    let (_, tsim) = field.similarity_timed(&points, &refs).unwrap();
+    for t in [t, t16, tsim] {
         assert_eq!(t.kernel.is_some(), has, "{t:?}");
         if let Some(k) = t.kernel {
             assert!(k > std::time::Duration::ZERO && k < std::time::Duration::from_secs(60), "{t:?}");

@@ -203,6 +203,16 @@ impl Field {
     /// descriptor maps span several storage bindings is fused into descriptors slab by slab and
     /// reduced on the host (the GPU backend's fallback).
     pub fn similarity(&self, points: &[Vec3], references: &[f32]) -> Result<Vec<f32>, FieldError> {
+        Ok(self.similarity_timed(points, references)?.0)
+    }
+
+    /// [`Field::similarity`] with where its time went (the kernels' device time where the
+    /// device has timestamps).
+    pub fn similarity_timed(
+        &self,
+        points: &[Vec3],
+        references: &[f32],
+    ) -> Result<(Vec<f32>, QueryTimings), FieldError> {
         check_points(points)?;
         let info = self.info.ok_or(FieldError::NoFrame)?;
         let c =
@@ -217,8 +227,8 @@ impl Field {
         let k = refs.count();
         self.check_output_bytes(points.len(), k as u64 * 4)?;
         let mut out = crate::kernel::fuse::fresh_output(points.len() * k);
-        self.engine.backend()?.similarity(self.key, points, &refs, &self.params, &mut out)?;
-        Ok(out)
+        let timings = self.engine.backend()?.similarity(self.key, points, &refs, &self.params, &mut out)?;
+        Ok((out, timings))
     }
 
     /// The fused descriptors at `points` as float16 (`points × C`, rounded to nearest even):

@@ -11,8 +11,10 @@
 //! never a capability. Device internals (kernels, buffers, host mirrors) stay inside this module.
 
 pub mod adapter;
+mod chunks;
 mod common;
 pub mod fps;
+mod frame;
 mod fuse;
 pub mod goal_match;
 mod layout;
@@ -85,7 +87,7 @@ pub struct GpuBackend {
     goal_match: goal_match::GoalMatchKernel,
     rollout: rollout::RolloutKernel,
     mpc: mpc::MpcKernel,
-    frames: BTreeMap<FrameKey, fuse::GpuFrame>,
+    frames: BTreeMap<FrameKey, frame::GpuFrame>,
     rollouts: BTreeMap<RolloutKey, rollout::Prepared>,
     scratch: Scratch,
     options: GpuOptions,
@@ -178,14 +180,25 @@ impl GpuBackend {
     }
 
     /// The per-query knobs of the options.
-    fn query_options(&self) -> fuse::QueryOptions {
-        fuse::QueryOptions {
+    /// The fusion kernels and what a query of the frame under `key` borrows of the backend.
+    fn query_context<'a>(
+        &'a mut self,
+        key: FrameKey,
+        params: &'a FieldParams,
+    ) -> Result<(&'a fuse::FuseKernel, chunks::QueryContext<'a>), FieldError> {
+        let options = self.query_options();
+        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
+        Ok((&self.fuse, chunks::QueryContext { ctx: &self.ctx, frame, scratch: &mut self.scratch, params, options }))
+    }
+
+    fn query_options(&self) -> chunks::QueryOptions {
+        chunks::QueryOptions {
             max_chunk_points: self.options.max_chunk_points,
             sentinel_prefill: self.options.sentinel_prefill,
         }
     }
 
-    fn frame(&self, key: FrameKey) -> Result<&fuse::GpuFrame, FieldError> {
+    fn frame(&self, key: FrameKey) -> Result<&frame::GpuFrame, FieldError> {
         self.frames.get(&key).ok_or(FieldError::NoFrame)
     }
 }
@@ -217,7 +230,7 @@ impl Backend for GpuBackend {
         // The old frame's memory goes before the new one is allocated.
         self.frames.remove(&key);
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
-        let uploaded = self.fuse.upload(&self.ctx, &self.project, frame, upload, store_f16)?;
+        let uploaded = frame::upload(&self.ctx, &self.project, frame, upload, store_f16)?;
         if let Some(budget) = self.options.memory_budget {
             // The engine's own buffers: its frames and its scratch pool.
             let live = self.frames.values().map(|f| f.bytes()).sum::<u64>() + self.scratch.bytes();
@@ -266,9 +279,8 @@ impl Backend for GpuBackend {
         params: &FieldParams,
         out: OutputSlices<'_>,
     ) -> Result<QueryTimings, FieldError> {
-        let options = self.query_options();
-        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        Ok(self.fuse.query(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
+        let (fuse, q) = self.query_context(key, params)?;
+        Ok(fuse.query(q, points, out)?)
     }
 
     fn query_features_f16(
@@ -279,17 +291,15 @@ impl Backend for GpuBackend {
         channels: usize,
         out: &mut [u16],
     ) -> Result<QueryTimings, FieldError> {
-        let options = self.query_options();
-        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        if frame.descriptor_bindings() != Some(1) {
+        let (fuse, mut q) = self.query_context(key, params)?;
+        if q.frame.descriptor_bindings() != Some(1) {
             // Maps over several bindings accumulate in float32: fused as float32 and converted.
-            let (fuse, ctx, scratch) = (&self.fuse, &self.ctx, &mut self.scratch);
             return crate::kernel::fuse::features_f16_by_slabs(points, channels, out, |pts, slices| {
-                fuse.query(ctx, frame, scratch, pts, params, slices, options)
+                fuse.query(q.reborrow(), pts, slices)
             })
             .map_err(Into::into);
         }
-        Ok(self.fuse.query_f16(&self.ctx, frame, &mut self.scratch, points, params, out, options)?)
+        Ok(fuse.query_f16(q, points, out)?)
     }
 
     fn similarity(
@@ -300,23 +310,21 @@ impl Backend for GpuBackend {
         params: &FieldParams,
         out: &mut [f32],
     ) -> Result<QueryTimings, FieldError> {
-        let options = self.query_options();
-        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        if frame.descriptor_bindings().is_some_and(|b| b > 1) {
+        let (fuse, mut q) = self.query_context(key, params)?;
+        if q.frame.descriptor_bindings().is_some_and(|b| b > 1) {
             // The similarity kernel reads every view's maps in one binding; maps split over
             // several are fused into descriptors slab by slab and reduced on the host.
-            let (fuse, ctx, scratch) = (&self.fuse, &self.ctx, &mut self.scratch);
             return crate::kernel::fuse::reduce_feature_slabs(
                 points,
                 references.channels,
                 out,
                 references.count(),
-                |pts, slices| fuse.query(ctx, frame, scratch, pts, params, slices, options),
+                |pts, slices| fuse.query(q.reborrow(), pts, slices),
                 |row, o| references.cosines(row, o),
             )
             .map_err(Into::into);
         }
-        Ok(self.fuse.similarity(&self.ctx, frame, &mut self.scratch, points, params, references, out, options)?)
+        Ok(fuse.similarity(q, points, references, out)?)
     }
 
     fn track(
@@ -386,9 +394,8 @@ impl GpuBackend {
         query: &DeviceQuery<'_>,
         params: &FieldParams,
     ) -> Result<wgpu::SubmissionIndex, FieldError> {
-        let options = self.query_options();
-        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        Ok(self.fuse.query_resident(&self.ctx, frame, &mut self.scratch, query, params, options)?)
+        let (fuse, q) = self.query_context(key, params)?;
+        Ok(fuse.query_resident(q, query)?)
     }
 
     /// The frame under `key`'s descriptor bindings (how many storage bindings its maps span).

@@ -28,6 +28,9 @@
 //! Points are not checked for finiteness here (that would need a read back): a non-finite point
 //! gives valid 0 or unspecified values, never an out-of-bounds access.
 
+use super::chunks::QueryContext;
+use super::frame::{GpuAttrSet, SetKind};
+use super::fuse::{FuseKernel, Geometry, Points};
 use crate::kernel::{FrameInfo, GpuError};
 
 /// A place in a caller's buffer.
@@ -135,4 +138,73 @@ pub(crate) fn check(
         ));
     }
     Ok(())
+}
+
+impl FuseKernel {
+    /// A device-resident query (see `resident`): chunk by chunk, the caller's points are copied
+    /// into the engine's points buffer, fused, and the outputs copied into the caller's buffers,
+    /// one submission per chunk and no wait; the last submission's index.
+    pub(crate) fn query_resident(
+        &self,
+        mut qc: QueryContext<'_>,
+        q: &DeviceQuery<'_>,
+    ) -> Result<wgpu::SubmissionIndex, GpuError> {
+        use wgpu::BufferUsages as U;
+        let (ctx, frame) = (qc.ctx, qc.frame);
+        let n = q.count as u64;
+        let layout = DeviceLayout::of(&frame.info);
+        check("points", &q.points, n * 16, U::COPY_SRC)?;
+        // Each wanted attribute output: its set, the caller's slice and the row stride (the
+        // layout's, which is the set's pair-packed row).
+        let mut outputs: Vec<(&GpuAttrSet, DeviceSlice<'_>, u64)> = Vec::new();
+        for (what, slice, kind, stride) in [
+            ("features", q.features, SetKind::Features, layout.features),
+            ("instance", q.instance, SetKind::Instance, layout.instance),
+            ("color", q.color, SetKind::Color, layout.color),
+        ] {
+            let Some(slice) = slice else { continue };
+            let (Some(stride), Some(set)) = (stride, frame.sets.iter().find(|s| s.kind == kind)) else {
+                return Err(GpuError::CallerBuffer { what, message: format!("the frame has no {what} to write") });
+            };
+            check(what, &slice, n * stride, U::COPY_DST)?;
+            outputs.push((set, slice, stride));
+        }
+        for (what, slice, stride) in [("dist", q.dist, layout.dist), ("valid", q.valid, layout.valid)] {
+            if let Some(slice) = slice {
+                check(what, &slice, n * stride, U::COPY_DST)?;
+            }
+        }
+        let wanted: Vec<&GpuAttrSet> = outputs.iter().map(|(set, _, _)| *set).collect();
+        let max_pairs = wanted.iter().map(|s| s.pairs).max().unwrap_or(1);
+        let chunk = qc.chunk(max_pairs, self.geometry.width) as u64;
+        if n == 0 {
+            return Ok(ctx.queue.submit([]));
+        }
+        ctx.scoped("a device-resident query", || {
+            let mut start = 0u64;
+            let mut last = None;
+            while start < n {
+                let m = chunk.min(n - start);
+                let source = Points::Device { buffer: q.points.buffer, offset: q.points.offset + start * 16, count: m };
+                let mut g = self.encode_geometry(&mut qc, source, None);
+                let outs = self.encode_attributes(&mut qc, &mut g, &wanted, m);
+                let Geometry { mut encoder, dist, valid, .. } = g;
+                let mut copy = |src: &wgpu::Buffer, dst: &DeviceSlice<'_>, stride: u64| {
+                    encoder.copy_buffer_to_buffer(src, 0, dst.buffer, dst.offset + start * stride, Some(m * stride));
+                };
+                if let Some(d) = &q.dist {
+                    copy(&dist, d, layout.dist);
+                }
+                if let Some(v) = &q.valid {
+                    copy(&valid, v, layout.valid);
+                }
+                for ((_, dst, stride), src) in outputs.iter().zip(&outs) {
+                    copy(src, dst, *stride);
+                }
+                last = Some(ctx.queue.submit([encoder.finish()]));
+                start += m;
+            }
+            Ok(last.expect("one submission at least"))
+        })
+    }
 }

@@ -6,7 +6,7 @@
 use glam::Vec3;
 
 use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
-use super::fuse::FeatureBinding;
+use super::frame::FeatureBinding;
 use super::layout::{GpuMotion, GpuSpan, GpuTerm, TrackParams};
 use super::shaders::{Pipeline, TRACK};
 use crate::kernel::fuse::{FieldParams, Normalization, EPS};
