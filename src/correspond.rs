@@ -78,12 +78,16 @@ pub enum Source {
 }
 
 impl std::str::FromStr for Source {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::kernel::ParseError;
+    fn from_str(s: &str) -> Result<Self, crate::kernel::ParseError> {
         if s == "goal" {
             return Ok(Self::Goal);
         }
-        s.parse().map(Self::View).map_err(|_| format!("'{s}' is neither a view index nor 'goal'"))
+        s.parse().map(Self::View).map_err(|_| crate::kernel::ParseError {
+            what: "image source",
+            value: s.to_string(),
+            expected: "a view index or goal",
+        })
     }
 }
 

@@ -239,7 +239,7 @@ impl Rollouts {
         &self,
         problem: &crate::kernel::mpc::MpcProblem<'_>,
     ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
-        problem.check().map_err(|m| FieldError::Rollout(crate::kernel::rollout::RolloutError::Solve(m)))?;
+        problem.check()?;
         if problem.horizon != self.horizon || problem.action_dim() != self.model.action_dim() {
             return Err(FieldError::Rollout(crate::kernel::rollout::RolloutError::Solve(format!(
                 "a solve of {} steps × {} numbers on rollouts prepared for {} × {}",

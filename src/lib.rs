@@ -69,6 +69,6 @@ pub use field::{Field, GRID_SLAB_POINTS};
 pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, View};
 pub use kernel::{
     AdapterPreference, Backend, BackendChoice, BackendKind, ErrorKind, FieldError, FieldOutput, FieldParams, FrameInfo,
-    GpuError, Normalization, Outputs, Projection, FAR,
+    GpuError, Normalization, Outputs, ParseError, Projection, FAR,
 };
 pub use scene::{Goal, GoalError, Scene, SceneError};

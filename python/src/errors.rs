@@ -40,7 +40,8 @@ kinded_by_method!(
     d3fields::tracking::TrackError,
     d3fields::keypoints::KeypointError,
     d3fields::mesh::MeshError,
-    d3fields::mesh::PcaError
+    d3fields::mesh::PcaError,
+    d3fields::ParseError
 );
 
 // Errors with no engine state in them: always the caller's input.

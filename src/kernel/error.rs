@@ -194,6 +194,25 @@ pub enum GpuError {
     },
 }
 
+/// A name that is not one of those a setting takes (a backend, a colour mode, an image source).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown {what} '{value}' (expected {expected})")]
+pub struct ParseError {
+    /// What was being named ("backend", "colour mode", "D3F_BACKEND", …).
+    pub what: &'static str,
+    /// The name given.
+    pub value: String,
+    /// The names it takes, as a phrase ("auto, gpu or cpu").
+    pub expected: &'static str,
+}
+
+impl ParseError {
+    /// Its [`ErrorKind`]: always the caller's input.
+    pub fn kind(&self) -> ErrorKind {
+        ErrorKind::Input
+    }
+}
+
 /// What kind of failure an error is, for callers that branch on it rather than on its text
 /// (Python raises a `d3fields.Error` subclass per kind). Every error type of the crate has a
 /// `kind()`.

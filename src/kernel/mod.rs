@@ -22,7 +22,7 @@ pub mod track;
 
 use glam::Vec3;
 
-pub use error::{ErrorKind, FieldError, GpuError};
+pub use error::{ErrorKind, FieldError, GpuError, ParseError};
 pub use fps::FpsProblem;
 pub use fuse::{
     FieldOutput, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Outputs, QueryTimings, References,
@@ -193,22 +193,24 @@ pub enum BackendChoice {
 }
 
 impl std::str::FromStr for BackendChoice {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = ParseError;
+    fn from_str(s: &str) -> Result<Self, ParseError> {
         match s.to_ascii_lowercase().as_str() {
             "auto" => Ok(Self::Auto),
             "gpu" => Ok(Self::Gpu),
             "cpu" => Ok(Self::Cpu),
-            other => Err(format!("unknown backend '{other}' (expected auto, gpu or cpu)")),
+            other => Err(ParseError { what: "backend", value: other.to_string(), expected: "auto, gpu or cpu" }),
         }
     }
 }
 
 impl BackendChoice {
     /// The `D3F_BACKEND` environment variable, when set.
-    pub fn from_env() -> Result<Option<Self>, String> {
+    pub fn from_env() -> Result<Option<Self>, ParseError> {
         match std::env::var("D3F_BACKEND") {
-            Ok(v) if !v.is_empty() => v.parse().map(Some),
+            Ok(v) if !v.is_empty() => {
+                v.parse().map(Some).map_err(|e: ParseError| ParseError { what: "D3F_BACKEND", ..e })
+            }
             _ => Ok(None),
         }
     }

@@ -92,19 +92,23 @@ impl MpcProblem<'_> {
     }
 
     /// Whether the parts agree (the planner builds them so; a backend refuses otherwise).
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), super::rollout::RolloutError> {
+        use super::rollout::RolloutError::Solve;
         let a = self.action_dim();
         if self.samples == 0 || self.horizon == 0 || a == 0 || self.bases.is_empty() {
-            return Err("an MPC solve needs samples, a horizon, action numbers and iterations".into());
+            return Err(Solve("an MPC solve needs samples, a horizon, action numbers and iterations".into()));
         }
         if self.upper.len() != a || self.noise.len() != a || self.nominal.len() != self.per_sample() {
-            return Err(format!("bounds, noise and the {}-step sequence need {a} numbers per action", self.horizon));
+            return Err(Solve(format!(
+                "bounds, noise and the {}-step sequence need {a} numbers per action",
+                self.horizon
+            )));
         }
         if self.scales.len() != self.bases.len() {
-            return Err(format!("{} noise scales for {} iterations", self.scales.len(), self.bases.len()));
+            return Err(Solve(format!("{} noise scales for {} iterations", self.scales.len(), self.bases.len())));
         }
         if !(0.0..1.0).contains(&self.smoothing) {
-            return Err(format!("smoothing {} must be in [0, 1)", self.smoothing));
+            return Err(Solve(format!("smoothing {} must be in [0, 1)", self.smoothing)));
         }
         Ok(())
     }

@@ -40,13 +40,17 @@ pub enum ColorMode {
 }
 
 impl std::str::FromStr for ColorMode {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::kernel::ParseError;
+    fn from_str(s: &str) -> Result<Self, crate::kernel::ParseError> {
         match s {
             "rgb" => Ok(Self::Rgb),
             "instance" => Ok(Self::Instance),
             "pca" => Ok(Self::Pca),
-            other => Err(format!("unknown colour mode '{other}' (expected rgb, instance or pca)")),
+            other => Err(crate::kernel::ParseError {
+                what: "colour mode",
+                value: other.to_string(),
+                expected: "rgb, instance or pca",
+            }),
         }
     }
 }

@@ -43,12 +43,22 @@ impl NpyElement for bool {
     }
 }
 
+/// An array whose shape does not hold exactly its data.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("shape {shape:?} does not hold the {values} values given")]
+pub struct ShapeError {
+    /// The shape.
+    pub shape: Vec<usize>,
+    /// The values given.
+    pub values: usize,
+}
+
 /// Encodes `data` with `shape` as a version 1 `.npy` file; an error when the shape does not
 /// hold exactly the data.
-pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Result<Vec<u8>, String> {
+pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Result<Vec<u8>, ShapeError> {
     let cells = shape.iter().try_fold(1usize, |a, &n| a.checked_mul(n));
     if cells != Some(data.len()) {
-        return Err(format!("shape {shape:?} does not hold the {} values given", data.len()));
+        return Err(ShapeError { shape: shape.to_vec(), values: data.len() });
     }
     let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
     let shape_text = match dims.len() {
@@ -72,7 +82,7 @@ pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Result<Vec<u8>, Str
 
 /// Writes `data` with `shape` to `path`, whole or not at all.
 pub fn write<T: NpyElement>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), SceneError> {
-    let bytes = encode(shape, data).map_err(|problem| SceneError::format(path, problem))?;
+    let bytes = encode(shape, data).map_err(|problem| SceneError::format(path, problem.to_string()))?;
     write_atomic(path, &bytes)
 }
 
