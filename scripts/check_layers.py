@@ -18,12 +18,14 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from import_cycles import modules, paths, resolve  # noqa: E402
 
-HOST = {"camera", "frame", "rng"}
+HOST = {"camera", "frame", "rng", "goal", "workspace"}
 ALLOWED = {
     # host data
     "camera": set(),
     "frame": {"camera"},
     "rng": set(),
+    "goal": {"camera", "frame"},
+    "workspace": set(),
     # kernel contracts
     "kernel": HOST,
     # files in, files out

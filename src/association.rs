@@ -19,7 +19,7 @@ use glam::{IVec3, Vec2, Vec3};
 use rayon::prelude::*;
 
 use crate::frame::{Frame, InstanceMask, MaskError, MaskInstance, View};
-use crate::scene::Workspace;
+use crate::workspace::Workspace;
 
 /// Association parameters; every default is the SPEC's.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,7 +52,7 @@ impl Default for AssociationParams {
             min_voxels: 10,
             min_views: 1,
             background_labels: vec!["table".into()],
-            workspace: crate::scene::DEFAULT_WORKSPACE,
+            workspace: crate::workspace::DEFAULT_WORKSPACE,
         }
     }
 }

@@ -8,7 +8,7 @@
 //! probabilities and colour (SPEC §2).
 //!
 //! The layers, bottom to top (each imports only those below it):
-//! - host data: [`camera`], [`frame`];
+//! - host data: [`camera`], [`frame`], the [`Goal`] and the [`Workspace`];
 //! - [`kernel`]: the contract of each compute kernel (problem, settings, solution, checks, the
 //!   math both backends share) and the [`Backend`] trait;
 //! - [`scene`] (files → frames) and [`output`] (results → files);
@@ -43,6 +43,7 @@ pub mod cpu;
 pub mod engine;
 pub mod field;
 pub mod frame;
+mod goal;
 pub mod gpu;
 pub mod kernel;
 pub mod keypoints;
@@ -53,6 +54,7 @@ pub mod rng;
 pub mod scene;
 pub mod synthetic;
 pub mod tracking;
+mod workspace;
 
 /// The README's Rust example, compiled and run by `cargo test` so it stays true.
 #[doc = include_str!("../README.md")]
@@ -67,8 +69,10 @@ pub use engine::{Engine, Rollouts};
 pub use field::VoxelGrid;
 pub use field::{Field, GRID_SLAB_POINTS};
 pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, View};
+pub use goal::{Goal, GoalError};
 pub use kernel::{
     AdapterPreference, Backend, BackendChoice, BackendKind, ErrorKind, FieldError, FieldOutput, FieldParams, FrameInfo,
     GpuError, Normalization, Outputs, ParseError, Projection, FAR,
 };
-pub use scene::{Goal, GoalError, Scene, SceneError};
+pub use scene::{Scene, SceneError};
+pub use workspace::{Workspace, DEFAULT_WORKSPACE};

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 
 use common::bundled_scene;
 use d3fields::association::{associate, AssociationError, AssociationParams};
-use d3fields::scene::Workspace;
+use d3fields::Workspace;
 use d3fields::{Camera, DepthImage, Frame, InstanceMask, Intrinsics, MaskInstance, Scene, View};
 use glam::{Vec2, Vec3};
 

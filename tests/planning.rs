@@ -361,7 +361,7 @@ fn push_losses(shift: Vec3, turn: f32, steps: usize) -> Vec<f32> {
     let (camera, mut points, targets) = push_world(shift, turn);
     let weights = vec![1.0; points.len()];
     let dynamics = Push::default();
-    let workspace = d3fields::scene::DEFAULT_WORKSPACE;
+    let workspace = d3fields::DEFAULT_WORKSPACE;
     let field = cpu_field();
     let settings = MpcSettings { samples: 256, horizon: 3, iterations: 10, seed: 7, ..Default::default() };
     let pivot = plan::centroid(&points);

@@ -14,7 +14,7 @@ use d3fields::association::{self, AssociationParams};
 use d3fields::field::{
     BackendChoice, Engine as RustEngine, Field as RustField, FieldParams, Normalization, Outputs, Projection, VoxelGrid,
 };
-use d3fields::scene::Workspace;
+use d3fields::Workspace;
 use d3fields::{AttributeMap, Camera, DepthImage, Frame as RustFrame, InstanceMask, Intrinsics, MaskInstance, View};
 use glam::{Vec2, Vec3};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};

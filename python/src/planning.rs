@@ -9,8 +9,8 @@ use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams}
 use d3fields::plan::dynamics::Dynamics;
 use d3fields::plan::goal::correspond;
 use d3fields::plan::{self as planner, GoalInstanceReport, PlanInstance, PlanReport, PlanSettings, PushModel, Task};
-use d3fields::scene::Workspace;
 use d3fields::tracking::{InstanceStep, Pivot, TrackParams, Tracker as RustTracker};
+use d3fields::Workspace;
 use d3fields::{AttributeMap, Camera, Goal as RustGoal};
 use glam::{Mat4, Vec3};
 use numpy::{PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
@@ -264,7 +264,7 @@ impl Tracker {
 
 fn workspace_of(workspace: Option<([f32; 3], [f32; 3])>) -> PyResult<Workspace> {
     match workspace {
-        None => Ok(d3fields::scene::DEFAULT_WORKSPACE),
+        None => Ok(d3fields::DEFAULT_WORKSPACE),
         Some((lo, hi)) => {
             let (min, max) = (Vec3::from(lo), Vec3::from(hi));
             if !(min.is_finite() && max.is_finite() && min.cmplt(max).all()) {

@@ -319,7 +319,7 @@ fn plan_goal(
     scene: &Scene,
     engine: &Engine,
     seq: &super::sequence::Sequence,
-    goal: crate::scene::Goal,
+    goal: crate::goal::Goal,
     dir: &Path,
     files: &mut Vec<PathBuf>,
 ) -> Result<Vec<String>, AppError> {

@@ -1,7 +1,7 @@
 //! Planning on a scene folder, end to end: the frame's instances and keypoints, the goal and
 //! its reference camera, the plan, and its files (`plan.json`, `plan.png`). The command line's
-//! `plan` runs it whole ([`run`], [`write`]); the demo plans from its tracked keypoints and
-//! writes each plan with [`write`]; the planning benches and tests take their state from
+//! `plan` runs it whole ([`run`], [`write()`]); the demo plans from its tracked keypoints and
+//! writes each plan with [`write()`]; the planning benches and tests take their state from
 //! [`instances_at`].
 
 use std::path::{Path, PathBuf};
@@ -10,10 +10,11 @@ use super::AppError;
 use crate::association;
 use crate::camera::Camera;
 use crate::field::{Engine, Field};
+use crate::goal::Goal;
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use crate::output::{self, instance_color, Image};
 use crate::plan::{self, Plan, PlanInstance, PlanSettings, PushModel, Task};
-use crate::scene::{Goal, Scene};
+use crate::scene::Scene;
 
 /// What to plan.
 #[derive(Debug, Clone)]

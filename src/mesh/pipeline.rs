@@ -13,7 +13,8 @@ use crate::association::{self, AssociationError};
 use crate::camera::Camera;
 use crate::field::{Field, FieldError, Layers, Projection, Upload, VoxelGrid};
 use crate::frame::Frame;
-use crate::scene::{Scene, SceneError, Workspace};
+use crate::scene::{Scene, SceneError};
+use crate::workspace::Workspace;
 
 /// What to mesh and how to colour it.
 #[derive(Debug, Clone, Copy, PartialEq)]

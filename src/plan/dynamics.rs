@@ -12,7 +12,7 @@ pub use crate::kernel::push_net::PushNet;
 use crate::kernel::push_net::PushNetError;
 use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, PushParams};
 pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
-use crate::scene::Workspace;
+use crate::workspace::Workspace;
 
 /// A dynamics model `s_{t+1} = f(s_t, a_t)` over planar object poses.
 pub trait Dynamics: Send + Sync {

@@ -16,11 +16,11 @@ use glam::{Vec2, Vec3};
 use super::{PlanError, PlanInstance};
 use crate::camera::Camera;
 use crate::engine::Engine;
+use crate::goal::Goal;
 use crate::kernel::common::{map_pixel, nearest_index};
 pub use crate::kernel::goal_match::{
     GoalMatch, GoalMatchProblem, MatchSettings, MAX_RADIUS, NO_CELL, NO_GROUP, NO_MATCH_COSINE,
 };
-use crate::scene::Goal;
 
 /// Fraction of an instance's keypoints on a goal instance's mask for it to count as already
 /// there.

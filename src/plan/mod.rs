@@ -1,7 +1,7 @@
 //! Planning towards a goal image (SPEC §5, supplement §1.4 and Algorithm 2).
 //!
 //! The state is the tracked keypoints of the objects ([`PlanInstance`]); the goal is a 2D image
-//! with its descriptor map and optional instance masks ([`crate::scene::Goal`]), seen by a
+//! with its descriptor map and optional instance masks ([`crate::Goal`]), seen by a
 //! reference camera. [`goal`] finds each keypoint's goal pixel and which goal instance each
 //! object is to become; [`dynamics`] says how an action moves an object; [`mpc`] samples
 //! action sequences and keeps the one whose predicted keypoints, projected into the reference
@@ -28,10 +28,11 @@ use glam::{Mat4, Vec3};
 use crate::camera::Camera;
 use crate::engine::{Engine, Rollouts};
 use crate::field::Field;
+use crate::goal::Goal;
 use crate::kernel::rollout::task_cost;
 pub use crate::kernel::rollout::{RolloutProblem, RolloutTimings, TaskCost};
 use crate::kernel::FieldError;
-use crate::scene::{Goal, Workspace};
+use crate::workspace::Workspace;
 use dynamics::{Dynamics, PlanarPose};
 use goal::{Correspondences, MatchSettings};
 use mpc::{Mpc, MpcSettings, MpcTimings};

@@ -26,8 +26,10 @@ use glam::Vec3;
 use serde::Deserialize;
 
 use crate::camera::{Camera, GeometryError, Intrinsics};
-use crate::frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, View};
+use crate::frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
+use crate::goal::Goal;
 use crate::kernel::fuse::{FieldParams, Layers, DEFAULT_MU};
+use crate::workspace::{Workspace, DEFAULT_WORKSPACE};
 use npy::NpyArray;
 
 /// Why a scene could not be loaded; each variant names the file.
@@ -95,20 +97,6 @@ impl SceneError {
         Self::Format { path: path.to_path_buf(), problem: problem.into() }
     }
 }
-
-/// The workspace box, in world coordinates.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Workspace {
-    /// Lower corner.
-    pub min: Vec3,
-    /// Upper corner.
-    pub max: Vec3,
-}
-
-/// The workspace of a scene whose `scene.json` gives none: a 0.7 m tabletop square from just
-/// below the table to 25 cm above it.
-pub const DEFAULT_WORKSPACE: Workspace =
-    Workspace { min: Vec3::new(-0.35, -0.35, -0.02), max: Vec3::new(0.35, 0.35, 0.25) };
 
 /// The optional `scene.json`.
 #[derive(Debug, Clone, PartialEq)]
@@ -331,126 +319,7 @@ impl Scene {
     }
 }
 
-/// A goal folder: the goal image as its reference camera sees it (SPEC §5, §7).
-///
-/// ```text
-/// GOAL/camera_params.npy, GOAL/camera_extrinsics.npy   the reference camera
-/// GOAL/color/0.png                                     the goal image (sets the camera's size)
-/// GOAL/features/0.npy                                  its descriptor map (h, w, C)
-/// GOAL/masks/0.png + 0.json                            optional instance masks
-/// ```
-#[derive(Debug, Clone)]
-pub struct Goal {
-    /// The folder (empty for a goal built in memory by [`Goal::new`]).
-    pub dir: PathBuf,
-    /// The reference camera.
-    pub camera: Camera,
-    /// The goal image (RGB in [0, 1]).
-    pub color: AttributeMap,
-    /// Its descriptor map.
-    pub features: AttributeMap,
-    /// Its instance masks, when given.
-    pub mask: Option<InstanceMask>,
-}
-
-/// Why an in-memory goal ([`Goal::new`]) is inconsistent.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[non_exhaustive]
-pub enum GoalError {
-    /// The goal image is not the reference camera's size or not RGB.
-    #[error("goal image is {width}×{height}×{channels}, the reference camera {camera_width}×{camera_height}×3")]
-    ColorSize {
-        /// Image width.
-        width: u32,
-        /// Image height.
-        height: u32,
-        /// Image channels.
-        channels: usize,
-        /// Camera width.
-        camera_width: u32,
-        /// Camera height.
-        camera_height: u32,
-    },
-    /// The descriptor map is empty, holds a non-finite value or fewer values than its shape.
-    #[error("goal descriptor map {width}×{height}×{channels}: {problem}")]
-    Features {
-        /// Map width.
-        width: u32,
-        /// Map height.
-        height: u32,
-        /// Channels.
-        channels: usize,
-        /// What is wrong.
-        problem: &'static str,
-    },
-    /// The instance mask is not the camera's size.
-    #[error("goal instance mask is {width}×{height}, the reference camera {camera_width}×{camera_height}")]
-    MaskSize {
-        /// Mask width.
-        width: u32,
-        /// Mask height.
-        height: u32,
-        /// Camera width.
-        camera_width: u32,
-        /// Camera height.
-        camera_height: u32,
-    },
-    /// The mask disagrees with its instance list.
-    #[error("goal instance mask: {0}")]
-    Mask(#[from] MaskError),
-}
-
 impl Goal {
-    /// A goal held in memory (a simulator's render, a live camera): the reference camera, the
-    /// goal image as it sees it (RGB in [0, 1], the camera's size), its descriptor map and
-    /// optional instance masks, all checked as [`Goal::open`] checks a folder.
-    pub fn new(
-        camera: Camera,
-        color: AttributeMap,
-        features: AttributeMap,
-        mask: Option<InstanceMask>,
-    ) -> Result<Self, GoalError> {
-        let (cw, ch) = (camera.width(), camera.height());
-        if (color.width, color.height, color.channels) != (cw, ch, 3)
-            || color.data.len() != cw as usize * ch as usize * 3
-        {
-            return Err(GoalError::ColorSize {
-                width: color.width,
-                height: color.height,
-                channels: color.channels,
-                camera_width: cw,
-                camera_height: ch,
-            });
-        }
-        let features_problem = |problem| GoalError::Features {
-            width: features.width,
-            height: features.height,
-            channels: features.channels,
-            problem,
-        };
-        if features.width == 0 || features.height == 0 || features.channels == 0 {
-            return Err(features_problem("empty"));
-        }
-        if features.data.len() != features.width as usize * features.height as usize * features.channels {
-            return Err(features_problem("the data is not as long as the shape says"));
-        }
-        if !features.data.iter().all(|v| v.is_finite()) {
-            return Err(features_problem("holds a non-finite value"));
-        }
-        if let Some(m) = &mask {
-            if (m.width, m.height) != (cw, ch) {
-                return Err(GoalError::MaskSize {
-                    width: m.width,
-                    height: m.height,
-                    camera_width: cw,
-                    camera_height: ch,
-                });
-            }
-            m.check()?;
-        }
-        Ok(Self { dir: PathBuf::new(), camera, color, features, mask })
-    }
-
     /// Reads and validates a goal folder.
     pub fn open(dir: &Path) -> Result<Self, SceneError> {
         if !dir.is_dir() {
