@@ -3,7 +3,7 @@
 
 mod common;
 
-use d3fields::field::{Backend, Field, FieldParams, Normalization, Outputs};
+use d3fields::field::{Field, FieldParams, Normalization, Outputs};
 use d3fields::{AttributeMap, Camera, DepthImage, Frame, Intrinsics, View};
 use glam::Vec3;
 
@@ -27,12 +27,7 @@ fn wall_view(depth: f32) -> View {
 }
 
 fn fields() -> Vec<(String, Field)> {
-    let mut f = vec![("cpu".to_string(), Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap())];
-    if let Some(gpu) = common::gpu_backend() {
-        let b: Box<dyn Backend> = Box::new(gpu);
-        f.push(("gpu".into(), Field::new(&d3fields::Engine::with_backend(b), FieldParams::default()).unwrap()));
-    }
-    f
+    common::engines().into_iter().map(|(name, e)| (name, Field::new(&e, FieldParams::default()).unwrap())).collect()
 }
 
 #[test]

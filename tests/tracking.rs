@@ -123,6 +123,7 @@ fn keypoint_gradients_match_finite_differences() {
     let cpu = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
     let maps = cpu.features.as_ref().unwrap();
     let (mut checked, mut total) = (0, 0);
+    let mut disagree = Vec::new();
     for normalization in [Normalization::Visible, Normalization::Weighted] {
         let params = FieldParams { normalization, ..Default::default() };
         let points = common::random_points(&mut rng, &frame, 400);
@@ -154,18 +155,28 @@ fn keypoint_gradients_match_finite_differences() {
             {
                 continue;
             }
-            assert!(
-                (fd - t.grad_x).length() <= FD_TOLERANCE * scale,
-                "{normalization:?} at {x}: analytic {} vs differences {fd}",
-                t.grad_x
-            );
+            if (fd - t.grad_x).length() > FD_TOLERANCE * scale {
+                disagree.push(format!("{normalization:?} at {x}: analytic {} vs differences {fd}", t.grad_x));
+            }
             checked += 1;
         }
     }
-    eprintln!("{checked} of {total} seen points compared");
+    eprintln!("{checked} of {total} seen points compared, {} disagree", disagree.len());
     assert!(
         checked > 100 && checked * 10 > total * 7,
         "most points are differentiable at this scale ({checked} of {total})"
+    );
+    // The kink tests above are heuristics: a kink a few tens of micrometres away can bend the
+    // differences without tripping them (D3F_SEED=1797543390009107411: 2.36 at FD_STEP, 2.55 at a
+    // quarter of it, 3.19 at a sixteenth, the analytic value), and a gradient near 0 meets the
+    // differences' float32 noise (D3F_SEED=1797543480894890515). Such points turned up in about
+    // one run in thirty, one point of several hundred; a wrong gradient disagrees nearly
+    // everywhere. So at most one compared point in a hundred may disagree.
+    assert!(
+        disagree.len() * 100 <= checked,
+        "{} of {checked} points disagree: {}",
+        disagree.len(),
+        disagree.iter().take(5).cloned().collect::<Vec<_>>().join("; ")
     );
 }
 
@@ -244,10 +255,17 @@ fn surface_keypoints(
 
 #[test]
 fn a_known_rigid_motion_is_recovered() {
+    for (name, engine) in common::engines() {
+        eprintln!("{name}");
+        rigid_motion_on(&engine);
+    }
+}
+
+fn rigid_motion_on(engine: &d3fields::Engine) {
     let mut rng = common::Rng::new(common::seed("a_known_rigid_motion_is_recovered"));
     let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
     let frame = smooth_frame(&mut rng, spec, 16);
-    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
+    let mut field = Field::new(engine, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let (points, references) = surface_keypoints(&mut field, &frame, &mut rng, 100);
     let (r, t) = (
@@ -280,10 +298,17 @@ fn a_known_rigid_motion_is_recovered() {
 
 #[test]
 fn an_object_that_leaves_is_flagged_lost_and_stays_put() {
+    for (name, engine) in common::engines() {
+        eprintln!("{name}");
+        lost_object_on(&engine);
+    }
+}
+
+fn lost_object_on(engine: &d3fields::Engine) {
     let mut rng = common::Rng::new(common::seed("an_object_that_leaves_is_flagged_lost_and_stays_put"));
     let spec = common::SceneSpec { views: 3, width: 120, height: 90, features: None, masks: false, color: false };
     let frame = smooth_frame(&mut rng, spec, 16);
-    let mut field = Field::new(&d3fields::Engine::cpu(), FieldParams::default()).unwrap();
+    let mut field = Field::new(engine, FieldParams::default()).unwrap();
     field.upload(&frame).unwrap();
     let (points, descriptors) = surface_keypoints(&mut field, &frame, &mut rng, 50);
     let kp = d3fields::keypoints::Keypoints { instance: 1, points: points.clone(), descriptors, channels: 16 };
