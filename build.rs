@@ -1,6 +1,7 @@
 //! Validates every WGSL kernel with naga at build time and generates the shader table.
 //!
-//! Each `shaders/<kernel>.wgsl` (all but `common.wgsl`) is composed with `common.wgsl`, parsed
+//! Each `shaders/<kernel>.wgsl` (all but `common.wgsl` and `reduce.wgsl`) is composed with
+//! `reduce.wgsl` when it declares `REDUCE_WG` and with `common.wgsl`, parsed
 //! and validated (`build/wgsl.rs`); a broken shader fails the build with naga's diagnostic,
 //! naming the file and line the error is in. The generated `shaders.rs` holds, per kernel, the
 //! composed source and its entry points with their workgroup sizes, and for every struct of
@@ -19,11 +20,13 @@ fn main() {
     println!("cargo:rerun-if-changed=build/wgsl.rs");
     let common_path = "shaders/common.wgsl";
     let common = std::fs::read_to_string(common_path).expect("read shaders/common.wgsl");
+    let reduce_path = "shaders/reduce.wgsl";
+    let reduce = std::fs::read_to_string(reduce_path).expect("read shaders/reduce.wgsl");
     let mut names: Vec<String> = std::fs::read_dir(dir)
         .expect("read shaders/")
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.ends_with(".wgsl") && n != "common.wgsl")
+        .filter(|n| n.ends_with(".wgsl") && n != "common.wgsl" && n != "reduce.wgsl")
         .collect();
     names.sort();
 
@@ -45,12 +48,14 @@ fn main() {
     };
     let common_module = wgsl::check_common(common_path, &common).unwrap_or_else(|e| panic!("\n{e}"));
     add_layouts("common", &common_module);
+    wgsl::check_reduce(reduce_path, &reduce).unwrap_or_else(|e| panic!("\n{e}"));
     for name in &names {
         let path = format!("shaders/{name}");
         println!("cargo:rerun-if-changed={path}");
         let kernel = std::fs::read_to_string(&path).expect("read kernel");
-        let (source, module) =
-            wgsl::check_kernel(&path, &kernel, common_path, &common).unwrap_or_else(|e| panic!("\n{e}"));
+        let parts = wgsl::parts_for(&kernel, (reduce_path, &reduce), (common_path, &common));
+        let (source, module) = wgsl::check_composed(&path, &kernel, &parts).unwrap_or_else(|e| panic!("\n{e}"));
+        let with: Vec<&str> = parts.iter().map(|(p, _)| *p).collect();
         let stem = name.trim_end_matches(".wgsl");
         let ident = stem.to_uppercase();
         let mut entries = String::new();
@@ -61,7 +66,8 @@ fn main() {
         add_layouts(stem, &module);
         writeln!(
             out,
-            "/// `shaders/{name}` composed with `shaders/common.wgsl`.\npub(crate) const {ident}: Shader = Shader {{ name: {stem:?}, source: {source:?}, entry_points: &[{entries}] }};\n"
+            "/// `shaders/{name}` composed with `{}`.\npub(crate) const {ident}: Shader = Shader {{ name: {stem:?}, source: {source:?}, entry_points: &[{entries}] }};\n",
+            with.join("` and `")
         )
         .unwrap();
     }

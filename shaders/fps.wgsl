@@ -22,6 +22,8 @@ struct FpsParams {
 }
 
 const WG: u32 = 256u;
+// The workgroup reductions (`reduce.wgsl`) over a workgroup of WG threads.
+const REDUCE_WG: u32 = WG;
 
 @group(0) @binding(0) var<uniform> fparams: FpsParams;
 @group(0) @binding(1) var<storage, read> candidates: array<vec4<f32>>;
@@ -33,31 +35,15 @@ const WG: u32 = 256u;
 // [0]: the index of the next pick, [1]: the last pick.
 @group(0) @binding(6) var<storage, read_write> state: array<u32, 2>;
 
-var<workgroup> best_d: array<f32, WG>;
-var<workgroup> best_i: array<u32, WG>;
-var<workgroup> last_pick: u32;
-
 // Whether candidate (d, i) beats (bd, bi): farther, or as far with a lower index.
 fn better(d: f32, i: u32, bd: f32, bi: u32) -> bool {
     return d > bd || (d == bd && i < bi);
 }
 
-// Tree reduction of the workgroup's (best_d, best_i) into slot 0.
-fn reduce(t: u32) {
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if t < s && better(best_d[t + s], best_i[t + s], best_d[t], best_i[t]) {
-            best_d[t] = best_d[t + s];
-            best_i[t] = best_i[t + s];
-        }
-        workgroupBarrier();
-    }
-}
-
-// Folds pick `p` into `nearest` for candidates first, first + stride, ... and leaves the
-// farthest of them in slot `t` of (best_d, best_i); indices rise along the walk, so a strict
+// Folds pick `p` into `nearest` for candidates first, first + stride, ... and returns the
+// farthest of them (squared distance, index); indices rise along the walk, so a strict
 // comparison keeps the lowest index of equals.
-fn fold_pick(p: vec3<f32>, first: u32, stride: u32, t: u32) {
+fn fold_pick(p: vec3<f32>, first: u32, stride: u32) -> Ranked {
     var bd = -1.0;
     var bi = 0u;
     for (var i = first; i < fparams.n; i += stride) {
@@ -69,8 +55,7 @@ fn fold_pick(p: vec3<f32>, first: u32, stride: u32, t: u32) {
             bi = i;
         }
     }
-    best_d[t] = bd;
-    best_i[t] = bi;
+    return Ranked(bd, bi);
 }
 
 @compute @workgroup_size(256)
@@ -88,11 +73,11 @@ fn fps_init(@builtin(global_invocation_id) gid: vec3<u32>) {
 @compute @workgroup_size(256)
 fn fps_update(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) g: vec3<u32>) {
     // Consecutive threads read consecutive candidates.
-    fold_pick(candidates[state[1]].xyz, g.x * WG + t, fparams.groups * WG, t);
-    reduce(t);
+    let mine = fold_pick(candidates[state[1]].xyz, g.x * WG + t, fparams.groups * WG);
+    let best = reduce_argmax(t, mine.value, mine.index);
     if t == 0u {
-        partial_d[g.x] = best_d[0];
-        partial_i[g.x] = best_i[0];
+        partial_d[g.x] = best.value;
+        partial_i[g.x] = best.index;
     }
 }
 
@@ -106,18 +91,17 @@ fn fps_select(@builtin(local_invocation_index) t: u32) {
             bi = partial_i[g];
         }
     }
-    best_d[t] = bd;
-    best_i[t] = bi;
-    reduce(t);
+    let best = reduce_argmax(t, bd, bi);
     if t == 0u {
         let j = state[0];
-        picks[j] = best_i[0];
-        state[1] = best_i[0];
+        picks[j] = best.index;
+        state[1] = best.index;
         state[0] = j + 1u;
     }
 }
 
-// All k picks in one workgroup: per pick, fold the last pick in and reduce.
+// All k picks in one workgroup: per pick, fold the last pick in and reduce; every thread gets
+// the pick from the reduction, so the next fold needs no shared variable.
 @compute @workgroup_size(256)
 fn fps(@builtin(local_invocation_index) t: u32) {
     for (var i = t; i < fparams.n; i += WG) {
@@ -125,16 +109,14 @@ fn fps(@builtin(local_invocation_index) t: u32) {
     }
     if t == 0u {
         picks[0] = fparams.start;
-        last_pick = fparams.start;
     }
-    workgroupBarrier();
+    var last = fparams.start;
     for (var j = 1u; j < fparams.k; j++) {
-        fold_pick(candidates[last_pick].xyz, t, WG, t);
-        reduce(t);
+        let mine = fold_pick(candidates[last].xyz, t, WG);
+        let best = reduce_argmax(t, mine.value, mine.index);
         if t == 0u {
-            picks[j] = best_i[0];
-            last_pick = best_i[0];
+            picks[j] = best.index;
         }
-        workgroupBarrier();
+        last = best.index;
     }
 }

@@ -261,22 +261,8 @@ fn attributes_f16_out16(@builtin(global_invocation_id) gid: vec3<u32>) {
 // `kernel::fuse::MAX_REFERENCES`.
 const MAX_REFS: u32 = 32u;
 const SIM_WG: u32 = 64u;
-var<workgroup> sim_partial: array<f32, SIM_WG>;
-
-// Tree sum over the workgroup; every thread gets the result.
-fn sim_sum(lid: u32, value: f32) -> f32 {
-    sim_partial[lid] = value;
-    workgroupBarrier();
-    for (var s = SIM_WG / 2u; s > 0u; s >>= 1u) {
-        if lid < s {
-            sim_partial[lid] += sim_partial[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let r = sim_partial[0];
-    workgroupBarrier();
-    return r;
-}
+// The workgroup reductions (`reduce.wgsl`) over the similarity kernels' SIM_WG threads.
+const REDUCE_WG: u32 = SIM_WG;
 
 // Folds one fused pair into the running sums: [‖f‖², f·r_0, f·r_1, ...].
 fn sim_fold(acc: ptr<function, array<f32, 33>>, f: vec2<f32>, p: u32) {
@@ -287,13 +273,13 @@ fn sim_fold(acc: ptr<function, array<f32, 33>>, f: vec2<f32>, p: u32) {
 }
 
 fn sim_write(lid: u32, n: u32, acc: ptr<function, array<f32, 33>>) {
-    let norm2 = sim_sum(lid, (*acc)[0]);
+    let norm2 = reduce_sum(lid, (*acc)[0]);
     var inv = 0.0;
     if norm2 > 0.0 {
         inv = 1.0 / sqrt(norm2);
     }
     for (var j = 0u; j < aparams.n_refs; j++) {
-        let d = sim_sum(lid, (*acc)[j + 1u]);
+        let d = reduce_sum(lid, (*acc)[j + 1u]);
         if lid == 0u {
             sim[n * aparams.n_refs + j] = d * inv * ref_inv[j];
         }

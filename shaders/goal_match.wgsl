@@ -16,6 +16,8 @@
 // 2.2× slower on lavapipe.
 
 const WG: u32 = 64u;
+// The workgroup reductions (`reduce.wgsl`) over a workgroup of WG threads.
+const REDUCE_WG: u32 = WG;
 // `plan::goal::NO_GROUP`, `plan::goal::NO_CELL`, `plan::goal::NO_MATCH_COSINE`.
 const NO_GROUP: u32 = 0xffffffffu;
 const NO_CELL: u32 = 0xffffffffu;
@@ -64,9 +66,6 @@ struct Match {
 // The bound band of the map, channel-major: channel i of cell n at i × cells + n.
 @group(0) @binding(7) var<storage, read_write> map_t: array<f32>;
 
-var<workgroup> best_s: array<f32, WG>;
-var<workgroup> best_c: array<u32, WG>;
-var<workgroup> acc: array<vec4<f32>, WG>;
 
 fn cosine(k: u32, cell: u32) -> f32 {
     let c = params.channels;
@@ -120,22 +119,9 @@ fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
             }
         }
     }
-    best_s[lid] = bs;
-    best_c[lid] = bc;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if lid < s {
-            let os = best_s[lid + s];
-            let oc = best_c[lid + s];
-            if os > best_s[lid] || (os == best_s[lid] && oc < best_c[lid]) {
-                best_s[lid] = os;
-                best_c[lid] = oc;
-            }
-        }
-        workgroupBarrier();
-    }
-    let top_s = best_s[0];
-    let top_c = best_c[0];
+    let top = reduce_argmax(lid, bs, bc);
+    let top_s = top.value;
+    let top_c = top.index;
     // Soft-argmax over the window; one cell per thread (the host keeps (2r + 1)² ≤ 64).
     var a = vec4<f32>(0.0);
     let side = 2u * params.radius + 1u;
@@ -157,19 +143,12 @@ fn goal_match(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
             }
         }
     }
-    acc[lid] = a;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if lid < s {
-            acc[lid] = acc[lid] + acc[lid + s];
-        }
-        workgroupBarrier();
-    }
+    let sums = reduce_sum4(lid, a);
     if lid == 0u {
         var pixel = vec2<f32>(0.0);
         var cell = NO_CELL;
         if top_c != NO_CELL {
-            pixel = acc[0].xy / acc[0].z;
+            pixel = sums.xy / sums.z;
             cell = top_c + params.row_offset * params.map_width;
         }
         matches[k * params.n_groups + g] = Match(top_s, cell, pixel);

@@ -27,6 +27,8 @@ struct MpcParams {
 }
 
 const WG: u32 = 256u;
+// The workgroup reductions (`reduce.wgsl`) over `mpc_update`'s WG threads.
+const REDUCE_WG: u32 = WG;
 // `kernel::mpc::MAX_ACTION_DIM`.
 const MAX_ACTION_DIM: u32 = 8u;
 const F32_MAX: f32 = 3.4028235e38;
@@ -158,11 +160,6 @@ fn mpc_sample(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
 }
 
-var<workgroup> red_lo: array<f32, WG>;
-var<workgroup> red_hi: array<f32, WG>;
-var<workgroup> red_best: array<f32, WG>;
-var<workgroup> red_index: array<u32, WG>;
-
 fn is_finite(c: f32) -> bool {
     return abs(c) <= F32_MAX;
 }
@@ -176,15 +173,13 @@ fn mpc_update(@builtin(local_invocation_index) lid: u32) {
     let per = params.per;
     let a = params.action_dim;
     let it = bitcast<u32>(result[0]);
-    // The finite costs' range and the lowest one (first on ties).
-    var lo = F32_MAX;
+    // The finite costs' range and the lowest one (first on ties), which is the range's low end.
     var hi = -F32_MAX;
     var best = F32_MAX;
     var index = NONE;
     for (var m = lid; m < n; m += WG) {
         let c = costs[m];
         if is_finite(c) {
-            lo = min(lo, c);
             hi = max(hi, c);
             if index == NONE || c < best {
                 best = c;
@@ -192,28 +187,11 @@ fn mpc_update(@builtin(local_invocation_index) lid: u32) {
             }
         }
     }
-    red_lo[lid] = lo;
-    red_hi[lid] = hi;
-    red_best[lid] = best;
-    red_index[lid] = index;
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride >>= 1u) {
-        if lid < stride {
-            red_lo[lid] = min(red_lo[lid], red_lo[lid + stride]);
-            red_hi[lid] = max(red_hi[lid], red_hi[lid + stride]);
-            let ob = red_best[lid + stride];
-            let oi = red_index[lid + stride];
-            if ob < red_best[lid] || (ob == red_best[lid] && oi < red_index[lid]) {
-                red_best[lid] = ob;
-                red_index[lid] = oi;
-            }
-        }
-        workgroupBarrier();
-    }
-    let batch_lo = red_lo[0];
-    let batch_hi = red_hi[0];
-    let batch_best = red_best[0];
-    let best_index = red_index[0];
+    let first_best = reduce_argmin(lid, best, index);
+    let batch_lo = first_best.value;
+    let batch_hi = reduce_max(lid, hi);
+    let batch_best = first_best.value;
+    let best_index = first_best.index;
     let finite = best_index != NONE;
     // MPPI weights and their sum (computed whatever the rule, so the barriers stay in uniform
     // control flow).
@@ -228,17 +206,9 @@ fn mpc_update(@builtin(local_invocation_index) lid: u32) {
         weights[m] = w;
         total += w;
     }
-    workgroupBarrier();
-    red_lo[lid] = total;
+    // Every thread reads every sample's weight below.
     storageBarrier();
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride >>= 1u) {
-        if lid < stride {
-            red_lo[lid] += red_lo[lid + stride];
-        }
-        workgroupBarrier();
-    }
-    let sum = red_lo[0];
+    let sum = reduce_sum(lid, total);
     // The best sequence so far (`result[1]` is F32_MAX until a finite cost is seen).
     let improved = finite && batch_best < result[1];
     let best_at = 2u + params.iterations;

@@ -13,6 +13,8 @@
 // the confidence-weighted squared pixel distances; thread 0 writes the sample's cost.
 
 const WG: u32 = 64u;
+// The workgroup reductions (`reduce.wgsl`) over a workgroup of WG threads.
+const REDUCE_WG: u32 = WG;
 const MODEL_PICK_PLACE: u32 = 0u;
 const MODEL_PUSH: u32 = 1u;
 const MODEL_LEARNED: u32 = 2u;
@@ -73,8 +75,6 @@ struct RolloutParams {
 // The learned push model's weights (`kernel::push_net` layout); 4 unused floats otherwise.
 @group(0) @binding(5) var<storage, read> net: array<f32>;
 
-var<workgroup> partial: array<f32, WG>;
-var<workgroup> partial_index: array<u32, WG>;
 // The learned model's per-keypoint states: hidden vectors after A (a_j), push-frame positions.
 var<workgroup> net_a: array<f32, 1024>;
 var<workgroup> net_p: array<vec2<f32>, WG>;
@@ -111,43 +111,6 @@ fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
         return along;
     }
     return INF;
-}
-
-// Tree sum of every thread's value; every thread gets the result.
-fn reduce_sum(lid: u32, value: f32) -> f32 {
-    partial[lid] = value;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if lid < s {
-            partial[lid] = partial[lid] + partial[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let r = partial[0];
-    workgroupBarrier();
-    return r;
-}
-
-// Tree argmin of every thread's (value, index), ties to the lower index; every thread gets the
-// index.
-fn reduce_argmin(lid: u32, value: f32, index: u32) -> u32 {
-    partial[lid] = value;
-    partial_index[lid] = index;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s >>= 1u) {
-        if lid < s {
-            let ov = partial[lid + s];
-            let oi = partial_index[lid + s];
-            if ov < partial[lid] || (ov == partial[lid] && oi < partial_index[lid]) {
-                partial[lid] = ov;
-                partial_index[lid] = oi;
-            }
-        }
-        workgroupBarrier();
-    }
-    let r = partial_index[0];
-    workgroupBarrier();
-    return r;
 }
 
 // One learned push from `pose` (`kernel::push_net::learned_step`): thread `lid` carries keypoint
@@ -354,7 +317,7 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
                 } else {
                     let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
                     let mine = nearest_swept(pose, sc, start, dir, lid, WG);
-                    pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index));
+                    pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index).index);
                 }
             }
         }

@@ -23,6 +23,8 @@
 // evaluates the keypoints there).
 
 const WG: u32 = 64u;
+// The workgroup reductions (`reduce.wgsl`) over a workgroup of WG threads.
+const REDUCE_WG: u32 = WG;
 // Most taps of one keypoint: four per view, at most 16 views (`kernel::track::MAX_VIEWS`).
 const MAX_TAPS: u32 = 64u;
 // A fused descriptor shorter than this fraction of its reference has cosine 0
@@ -172,8 +174,6 @@ var<workgroup> tap_grad: array<vec4<f32>, MAX_TAPS>;
 var<workgroup> tap_count: u32;
 // 1 when the keypoint's instance has stopped (`keypoint_terms` skips it).
 var<workgroup> skip: u32;
-var<workgroup> red_a: array<vec4<f32>, WG>;
-var<workgroup> red_b: array<vec4<f32>, WG>;
 
 // Thread 0's view of one keypoint.
 struct Geometry {
@@ -320,20 +320,6 @@ fn keypoint_geometry(k: u32) -> Geometry {
     return g;
 }
 
-// The workgroup's sums of `a` and `b` into red_a[0] and red_b[0] (a tree reduction).
-fn reduce_ab(lid: u32, a: vec4<f32>, b: vec4<f32>) {
-    red_a[lid] = a;
-    red_b[lid] = b;
-    workgroupBarrier();
-    for (var stride = WG / 2u; stride > 0u; stride /= 2u) {
-        if lid < stride {
-            red_a[lid] += red_a[lid + stride];
-            red_b[lid] += red_b[lid + stride];
-        }
-        workgroupBarrier();
-    }
-}
-
 @compute @workgroup_size(64)
 fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let k = wid.y * params.row_groups + wid.x;
@@ -366,13 +352,13 @@ fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
             grad += tap_grad[j].xyz * dot(diff, load_pair(tap_index[j] + q));
         }
     }
-    reduce_ab(lid, acc, vec4<f32>(grad, 0.0));
+    let reduced = reduce_sum4_pair(lid, acc, vec4<f32>(grad, 0.0));
     if lid != 0u {
         return;
     }
     // An unseen keypoint (no taps) fuses to zero, so its descriptor term is ‖f⁰‖ (see the CPU
     // twin's `keypoint_term`).
-    let sums = red_a[0];
+    let sums = reduced[0];
     let desc = sqrt(sums.x);
     var t: Term;
     t.point_desc = vec4<f32>(g.x, desc);
@@ -382,7 +368,7 @@ fn keypoint_terms(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
     if g.views > 0.0 {
         var gx = vec3<f32>(0.0);
         if desc > 0.0 {
-            gx = red_b[0].xyz / desc;
+            gx = reduced[1].xyz / desc;
         }
         let free = max(g.dist, 0.0);
         if g.dist > 0.0 {
@@ -420,9 +406,9 @@ fn instance_loss(s: u32, m: MotionState, lid: u32) -> LossGrad {
         a += vec4<f32>(t.grad_t_free.xyz, t.point_desc.w);
         b += vec4<f32>(t.grad_omega_cosine.xyz, t.grad_t_free.w);
     }
-    reduce_ab(lid, a, b);
-    let sa = red_a[0];
-    let sb = red_b[0];
+    let reduced = reduce_sum4_pair(lid, a, b);
+    let sa = reduced[0];
+    let sb = reduced[1];
     let desc = sa.w;
     let free = sb.w;
     let gt = sa.xyz;

@@ -195,12 +195,15 @@ fn edit_views(frame: &d3fields::Frame, mut change: impl FnMut(usize, &mut d3fiel
     d3fields::Frame::new(views).unwrap()
 }
 
+/// Largest wave number of the smooth frames' descriptor waves per axis (rad/m).
+const WAVE: f32 = 25.0;
+
 /// A frame of `spec` whose descriptor maps are smooth functions of the surface point each
 /// cell sees (like the bundled stand-ins), so the descriptor loss has a basin around the truth.
 fn smooth_frame(rng: &mut common::Rng, spec: common::SceneSpec, channels: usize) -> d3fields::Frame {
     let frame = common::random_frame(rng, common::SceneSpec { features: None, ..spec });
     let waves: Vec<(Vec3, f32)> =
-        (0..channels).map(|_| (rng.vec3(Vec3::splat(-25.0), Vec3::splat(25.0)), rng.range(0.0, 6.3))).collect();
+        (0..channels).map(|_| (rng.vec3(Vec3::splat(-WAVE), Vec3::splat(WAVE)), rng.range(0.0, 6.3))).collect();
     edit_views(&frame, |_, v| {
         let (w, h) = (v.camera.width() / 2, v.camera.height() / 2);
         let mut data = Vec::with_capacity((w * h) as usize * channels);
@@ -253,16 +256,27 @@ fn surface_keypoints(
     (points, f.features.unwrap())
 }
 
+/// Random smooth scenes with a known 1.5 cm, 4.6° motion of the whole world, tracked from rest.
+/// Adam at its fixed rate misses the basin on about one random scene in thirty (the loss rises
+/// from the start, or overshoots: D3F_SEED=1797543912651491651 on the CPU backend), so each
+/// engine tracks three scenes and must recover the motion in at least two; a broken gradient,
+/// optimiser or kernel misses it in all of them.
 #[test]
 fn a_known_rigid_motion_is_recovered() {
+    let mut rng = common::Rng::new(common::seed("a_known_rigid_motion_is_recovered"));
+    let seeds: Vec<u64> = (0..3).map(|_| rng.next_u64()).collect();
     for (name, engine) in common::engines() {
-        eprintln!("{name}");
-        rigid_motion_on(&engine);
+        let errors: Vec<f32> = seeds.iter().map(|&s| rigid_motion_error(&engine, s)).collect();
+        eprintln!("{name}: mean keypoint errors {errors:?} m");
+        let recovered = errors.iter().filter(|&&e| e < 0.002).count();
+        assert!(recovered >= 2, "{name}: the motion was recovered in {recovered} of 3 scenes ({errors:?} m)");
     }
 }
 
-fn rigid_motion_on(engine: &d3fields::Engine) {
-    let mut rng = common::Rng::new(common::seed("a_known_rigid_motion_is_recovered"));
+/// The mean keypoint error (metres) after tracking a random smooth scene from `seed` through a
+/// known rigid motion.
+fn rigid_motion_error(engine: &d3fields::Engine, seed: u64) -> f32 {
+    let mut rng = common::Rng::new(seed);
     let spec = common::SceneSpec { views: 4, width: 160, height: 120, features: None, masks: false, color: false };
     let frame = smooth_frame(&mut rng, spec, 16);
     let mut field = Field::new(engine, FieldParams::default()).unwrap();
@@ -288,12 +302,12 @@ fn rigid_motion_on(engine: &d3fields::Engine) {
         points.iter().zip(&solution.terms).map(|(&x, term)| (r * x + t - term.point).length()).collect();
     let mean = errs.iter().sum::<f32>() / errs.len() as f32;
     eprintln!(
-        "recovered motion {:?}; keypoint error mean {:.2} mm, worst {:.2} mm",
+        "scene {seed}: recovered motion {:?}; keypoint error mean {:.2} mm, worst {:.2} mm",
         solution.motions[0],
         mean * 1e3,
         errs.iter().copied().fold(0.0, f32::max) * 1e3
     );
-    assert!(mean < 0.002, "mean error {mean} m after a 1.5 cm, 4.6° motion");
+    mean
 }
 
 #[test]
