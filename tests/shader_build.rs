@@ -44,3 +44,25 @@ fn valid_kernels_compose_and_lay_out_their_structs() {
     assert_eq!(*size, 32);
     assert_eq!((members[1].name.as_str(), members[1].offset, members[1].size), ("b", 16, 16));
 }
+
+const REDUCE: &str = "// reduce\nvar<workgroup> r: array<f32, REDUCE_WG>;\n\nfn reduce_sum(lid: u32, v: f32) -> f32 {\n    r[lid] = v;\n    return r[0];\n}\n";
+
+#[test]
+fn kernels_that_declare_a_reduction_size_get_the_reductions() {
+    let plain = "@compute @workgroup_size(64)\nfn main() {}\n";
+    let reducing = "const REDUCE_WG: u32 = 64u;\n@compute @workgroup_size(64)\nfn main(@builtin(local_invocation_index) l: u32) {\n    let s = reduce_sum(l, 1.0);\n}\n";
+    let (reduce, common) = (("shaders/reduce.wgsl", REDUCE), ("shaders/common.wgsl", COMMON));
+    assert_eq!(wgsl::parts_for(plain, reduce, common), vec![common]);
+    let parts = wgsl::parts_for(reducing, reduce, common);
+    assert_eq!(parts, vec![reduce, common]);
+    wgsl::check_composed("shaders/k.wgsl", reducing, &parts).unwrap();
+    // A clash with the reductions names reduce.wgsl and maps its lines back.
+    let clash = format!("{reducing}fn reduce_sum(a: u32, b: f32) -> f32 {{\n    return b;\n}}\n");
+    let e = wgsl::check_composed("shaders/k.wgsl", &clash, &parts).unwrap_err();
+    assert!(e.contains("redefinition of `reduce_sum`") && e.contains("shaders/reduce.wgsl"), "{e}");
+    assert!(e.contains("lines 10–16 are line L − 9 of shaders/reduce.wgsl"), "{e}");
+    assert!(e.contains("line L > 17 is line L − 17 of shaders/common.wgsl"), "{e}");
+    // An error inside the reductions is reported against them, checked on their own.
+    let e = wgsl::check_reduce("shaders/reduce.wgsl", &REDUCE.replace("return r[0];", "return true;")).unwrap_err();
+    assert!(e.contains("shaders/reduce.wgsl"), "{e}");
+}
