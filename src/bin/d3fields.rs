@@ -950,23 +950,19 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Dynamics { command: DynamicsCommand::Eval { model, episodes, horizon } } => {
-            use d3fields::plan::dynamics::{prediction_error, LearnedPush, Push};
+            use d3fields::plan::dynamics::{prediction_errors_by_object, LearnedPush, Push};
             let learned = LearnedPush::open(&model)?;
             let episodes = d3fields::scene::episodes::PushEpisode::read_dir(&episodes)?;
-            let l = prediction_error(&learned, &episodes, horizon);
-            let a = prediction_error(&Push::default(), &episodes, horizon);
+            let (l, learned_by) = prediction_errors_by_object(&learned, &episodes, horizon);
+            let (a, analytic_by) = prediction_errors_by_object(&Push::default(), &episodes, horizon);
             let mm = |m: f64| (m * 1e4).round() / 10.0;
-            let mut labels: Vec<&str> = episodes.iter().map(|e| e.object.as_str()).collect();
-            labels.sort_unstable();
-            labels.dedup();
-            let by_object: serde_json::Map<String, serde_json::Value> = labels
+            let by_object: serde_json::Map<String, serde_json::Value> = learned_by
                 .iter()
-                .map(|&label| {
-                    let mine: Vec<_> = episodes.iter().filter(|e| e.object == label).cloned().collect();
-                    let (l, a) = (prediction_error(&learned, &mine, horizon), prediction_error(&Push::default(), &mine, horizon));
+                .zip(&analytic_by)
+                .map(|((label, l), (_, a))| {
                     let v = serde_json::json!({"learned_mm": mm(l.one_step), "analytic_mm": mm(a.one_step), "steps": l.steps,
                         "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step)});
-                    (label.to_string(), v)
+                    (label.clone(), v)
                 })
                 .collect();
             println!(

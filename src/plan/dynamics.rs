@@ -227,6 +227,26 @@ pub struct PredictionError {
     pub windows: usize,
 }
 
+/// [`prediction_error`] over every episode, then per object label (labels in order, each
+/// over the episodes of that object): what `d3fields dynamics eval` reports.
+pub fn prediction_errors_by_object(
+    dynamics: &dyn Dynamics,
+    episodes: &[crate::scene::episodes::PushEpisode],
+    horizon: usize,
+) -> (PredictionError, Vec<(String, PredictionError)>) {
+    let mut labels: Vec<&str> = episodes.iter().map(|e| e.object.as_str()).collect();
+    labels.sort_unstable();
+    labels.dedup();
+    let by_object = labels
+        .into_iter()
+        .map(|label| {
+            let mine: Vec<_> = episodes.iter().filter(|e| e.object == label).cloned().collect();
+            (label.to_string(), prediction_error(dynamics, &mine, horizon))
+        })
+        .collect();
+    (prediction_error(dynamics, episodes, horizon), by_object)
+}
+
 /// [`PredictionError`] of `dynamics` on `episodes` (rotation about each state's centroid).
 pub fn prediction_error(
     dynamics: &dyn Dynamics,
