@@ -16,12 +16,12 @@
 //!
 //! **May import:** `field` (queries, and its engine's farthest point sampling), `frame`.
 
-use crate::kernel::ErrorKind;
 use glam::{Vec2, Vec3};
 
 use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, VoxelGrid, GRID_SLAB_POINTS};
 use crate::frame::Frame;
+use crate::kernel::ErrorKind;
 
 /// Why keypoints could not be initialised.
 #[derive(Debug, thiserror::Error)]

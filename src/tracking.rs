@@ -18,7 +18,6 @@
 //! **May import:** `field` (uploads and the tracking kernel), `kernel::track` (the problem's
 //! types, re-exported here), `keypoints`, `frame`, `camera`.
 
-use crate::kernel::ErrorKind;
 use glam::{Mat4, Vec3};
 
 use crate::camera::Camera;
@@ -27,6 +26,7 @@ use crate::frame::Frame;
 pub use crate::kernel::track::{
     InstanceSpan, KeypointTerm, Motion, TrackProblem, TrackProblemError, TrackSettings, TrackSolution, TrackTimings,
 };
+use crate::kernel::ErrorKind;
 use crate::keypoints::Keypoints;
 
 /// Where an instance's rotation is centred.

@@ -330,7 +330,8 @@ fn the_mesh_pipeline_colours_splits_names_writes_and_scores_on_every_engine() {
         let dir = common::TempDir::new("pipeline");
         let cameras = pipeline::cameras(&frame, scene.goal_camera().unwrap());
         assert_eq!(cameras.last().map(|c| c.0.as_str()), Some("goal"), "{name}");
-        let files = m.write(&dir.path().join("mesh.ply"), &cameras).unwrap();
+        // Into a folder that does not exist yet: it is made.
+        let files = m.write(&dir.path().join("new").join("mesh.ply"), &cameras).unwrap();
         assert_eq!(files.parts.len(), m.parts.len(), "{name}");
         assert_eq!(files.renders.len(), frame.views().len() + 1, "{name}");
         for f in std::iter::once(&files.ply).chain(&files.parts).chain(&files.renders) {

@@ -10,12 +10,12 @@ pub mod interrupt;
 pub mod scene_plan;
 pub mod sequence;
 
-use crate::kernel::ErrorKind;
 use std::path::PathBuf;
 
 use crate::association::AssociationError;
 use crate::correspond::CorrespondError;
 use crate::field::FieldError;
+use crate::kernel::ErrorKind;
 use crate::keypoints::KeypointError;
 use crate::mesh::{MeshError, PcaError};
 use crate::plan::PlanError;

@@ -14,7 +14,6 @@ pub mod marching;
 pub mod pipeline;
 pub mod render;
 
-use crate::kernel::ErrorKind;
 use std::path::Path;
 
 use glam::Vec3;
@@ -25,6 +24,7 @@ pub use pipeline::{ColoredMesh, MeshError, MeshFiles, MeshPart, MeshRequest};
 use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid, GRID_SLAB_POINTS};
 use crate::frame::Frame;
+use crate::kernel::ErrorKind;
 use crate::output;
 use crate::scene::SceneError;
 

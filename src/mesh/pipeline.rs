@@ -3,7 +3,6 @@
 //! split into one part per consistent instance with its file name, the files and renderings,
 //! and the score against a reference scene's depth.
 
-use crate::kernel::ErrorKind;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -13,6 +12,7 @@ use crate::association::{self, AssociationError};
 use crate::camera::Camera;
 use crate::field::{Field, FieldError, Layers, Projection, Upload, VoxelGrid};
 use crate::frame::Frame;
+use crate::kernel::ErrorKind;
 use crate::scene::{Scene, SceneError};
 use crate::workspace::Workspace;
 
@@ -230,7 +230,8 @@ pub fn cameras(frame: &Frame, goal: Option<Camera>) -> Vec<(String, Camera)> {
 
 impl ColoredMesh {
     /// Writes the mesh at `ply`, each part beside it ([`MeshPart::file_name`]) and a rendering
-    /// from each of `cameras` beside it (`{stem}_{name}.png`), every file atomically.
+    /// from each of `cameras` beside it (`{stem}_{name}.png`), every file atomically; the folder
+    /// is created when missing.
     pub fn write(&self, ply: &Path, cameras: &[(String, Camera)]) -> Result<MeshFiles, SceneError> {
         write_files(ply, &self.mesh, &self.colors, &self.parts, cameras)
     }
@@ -255,7 +256,8 @@ pub fn write_files(
     cameras: &[(String, Camera)],
 ) -> Result<MeshFiles, SceneError> {
     let stem = ply.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
-    let dir = ply.parent().unwrap_or(Path::new("."));
+    let dir = ply.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    crate::output::create_dir(dir)?;
     let t = Instant::now();
     mesh.write_ply(ply, colors)?;
     let mut files = MeshFiles { ply: ply.to_path_buf(), ..Default::default() };

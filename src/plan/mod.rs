@@ -20,7 +20,6 @@ pub mod mpc;
 pub mod report;
 pub mod task;
 
-use crate::kernel::ErrorKind;
 use std::time::{Duration, Instant};
 
 use glam::{Mat4, Vec3};
@@ -31,7 +30,7 @@ use crate::field::Field;
 use crate::goal::Goal;
 use crate::kernel::rollout::task_cost;
 pub use crate::kernel::rollout::{RolloutProblem, RolloutTimings, TaskCost};
-use crate::kernel::FieldError;
+use crate::kernel::{ErrorKind, FieldError};
 use crate::workspace::Workspace;
 use dynamics::{Dynamics, PlanarPose};
 use goal::{Correspondences, MatchSettings};
