@@ -10,6 +10,7 @@ from .errors import DeviceLostError as DeviceLostError
 from .errors import Error as Error
 from .errors import InputError as InputError
 from .errors import MemoryBudgetError as MemoryBudgetError
+from .errors import StaleFieldError as StaleFieldError
 from .errors import UnsupportedError as UnsupportedError
 
 FAR: float

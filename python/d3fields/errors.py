@@ -12,6 +12,9 @@ Every engine error is a :class:`Error`; catch a subclass to act on one kind:
   the field's output limit; nothing of the call was kept and the engine goes on.
 - :class:`DeviceError` (also a ``RuntimeError``): the device or engine failed otherwise (no
   adapter, a rejected shader, a failed device operation, an engine left unusable).
+
+And one of the bindings' own state: :class:`StaleFieldError` (also a ``RuntimeError``), a
+``Field`` used after a later ``Engine.fuse`` on its engine replaced its frame.
 """
 
 
@@ -39,4 +42,10 @@ class DeviceError(Error, RuntimeError):
     """The device or the engine failed otherwise."""
 
 
-__all__ = ["Error", "InputError", "UnsupportedError", "DeviceLostError", "MemoryBudgetError", "DeviceError"]
+class StaleFieldError(Error, RuntimeError):
+    """A Field used after a later Engine.fuse on its engine replaced its frame; fuse again."""
+
+
+__all__ = [
+    "Error", "InputError", "UnsupportedError", "DeviceLostError", "MemoryBudgetError", "DeviceError", "StaleFieldError",
+]

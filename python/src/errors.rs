@@ -73,18 +73,29 @@ fn class_name(kind: ErrorKind) -> &'static str {
 
 impl From<Failure> for PyErr {
     fn from(f: Failure) -> Self {
-        Python::attach(|py| {
-            let made = py
-                .import("d3fields.errors")
-                .and_then(|m| m.getattr(class_name(f.kind)))
-                .and_then(|class| class.call1((f.message.clone(),)));
-            match made {
-                Ok(exception) => PyErr::from_value(exception),
-                // The package's Python half is missing (the extension imported on its own).
-                Err(_) => PyRuntimeError::new_err(f.message),
-            }
-        })
+        exception(class_name(f.kind), f.message)
     }
+}
+
+/// An instance of the `d3fields.errors` class `name` with `message`.
+fn exception(name: &str, message: String) -> PyErr {
+    Python::attach(|py| {
+        let made = py
+            .import("d3fields.errors")
+            .and_then(|m| m.getattr(name))
+            .and_then(|class| class.call1((message.clone(),)));
+        match made {
+            Ok(exception) => PyErr::from_value(exception),
+            // The package's Python half is missing (the extension imported on its own).
+            Err(_) => PyRuntimeError::new_err(message),
+        }
+    })
+}
+
+/// A `d3fields.StaleFieldError`: a field handle used after a later `Engine.fuse` replaced its
+/// frame (the bindings' own state, not an engine error kind).
+pub(crate) fn stale_field(message: &str) -> PyErr {
+    exception("StaleFieldError", message.to_string())
 }
 
 /// A Rust error raised as its kind's exception.

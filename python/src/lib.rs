@@ -18,7 +18,7 @@ use d3fields::Workspace;
 use d3fields::{AttributeMap, Camera, DepthImage, Frame as RustFrame, InstanceMask, Intrinsics, MaskInstance, View};
 use glam::{Vec2, Vec3};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
@@ -192,9 +192,7 @@ impl Field {
         f: impl FnOnce(&mut RustField) -> Result<T, Failure> + Send,
     ) -> PyResult<T> {
         if *self.generation.lock().map_err(lock_error)? != self.mine {
-            return Err(PyRuntimeError::new_err(
-                "this field was replaced by a later Engine.fuse; fuse the frame again",
-            ));
+            return Err(errors::stale_field("this field was replaced by a later Engine.fuse; fuse the frame again"));
         }
         let field = self.field.clone();
         py.detach(move || {

@@ -105,8 +105,9 @@ def test_errors_are_raised_as_documented(scene):
     engine = d3fields.Engine("cpu")
     first = engine.fuse(scene.frame(0))
     engine.fuse(scene.frame(1))
-    with pytest.raises(RuntimeError, match="replaced"):
+    with pytest.raises(d3fields.StaleFieldError, match="replaced") as e:
         first.query(np.zeros((1, 3), np.float32))
+    assert isinstance(e.value, RuntimeError) and isinstance(e.value, d3fields.Error)
 
 
 def test_mesh_and_association(scene):

@@ -43,7 +43,7 @@ def plane_view(w, h, channels, rng, masks=True):
 
 def test_the_classes_are_one_family():
     for cls in [d3fields.InputError, d3fields.UnsupportedError, d3fields.DeviceLostError,
-                d3fields.MemoryBudgetError, d3fields.DeviceError]:
+                d3fields.MemoryBudgetError, d3fields.DeviceError, d3fields.StaleFieldError]:
         assert issubclass(cls, d3fields.Error)
     assert issubclass(d3fields.InputError, ValueError)
     assert issubclass(d3fields.MemoryBudgetError, MemoryError)
