@@ -27,9 +27,12 @@ use crate::tracking::TrackError;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum AppError {
-    /// Reading or writing a file.
+    /// Reading a file.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// Writing a file.
+    #[error(transparent)]
+    Write(#[from] crate::output::WriteError),
     /// The engine or a field.
     #[error(transparent)]
     Field(#[from] FieldError),

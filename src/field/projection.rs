@@ -21,7 +21,7 @@ const PCA_ITERATIONS: usize = 12;
 impl Projection {
     /// Saves the matrix as a `(k, C)` float32 `.npy`, so colours stay consistent across frames
     /// and scenes.
-    pub fn save(&self, path: &Path) -> Result<(), SceneError> {
+    pub fn save(&self, path: &Path) -> Result<(), crate::output::WriteError> {
         crate::output::npy::write(path, &[self.out_channels(), self.in_channels()], self.matrix())
     }
 

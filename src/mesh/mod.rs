@@ -175,6 +175,9 @@ pub enum PcaError {
     /// The file could not be read or written.
     #[error(transparent)]
     File(#[from] SceneError),
+    /// The file could not be written.
+    #[error(transparent)]
+    Write(#[from] output::WriteError),
 }
 
 impl PcaError {
@@ -291,7 +294,7 @@ pub fn split_by_instance(mesh: &Mesh, labels: &[usize]) -> Result<Vec<(usize, Me
 
 impl Mesh {
     /// Writes the mesh with per-vertex `colors` as binary PLY (atomically).
-    pub fn write_ply(&self, path: &Path, colors: &[[u8; 3]]) -> Result<(), SceneError> {
+    pub fn write_ply(&self, path: &Path, colors: &[[u8; 3]]) -> Result<(), output::WriteError> {
         output::ply::write_mesh(path, &self.positions, &self.normals, colors, &self.triangles)
     }
 }

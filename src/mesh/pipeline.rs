@@ -13,6 +13,7 @@ use crate::camera::Camera;
 use crate::field::{Field, FieldError, Layers, Projection, Upload, VoxelGrid};
 use crate::frame::Frame;
 use crate::kernel::ErrorKind;
+use crate::output::WriteError;
 use crate::scene::{Scene, SceneError};
 use crate::workspace::Workspace;
 
@@ -120,6 +121,9 @@ pub enum MeshError {
     /// Reading the scene or writing a file.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// Writing a file.
+    #[error(transparent)]
+    Write(#[from] WriteError),
     /// Associating the frame's instances.
     #[error(transparent)]
     Association(#[from] AssociationError),
@@ -131,6 +135,7 @@ impl MeshError {
         match self {
             Self::Field(e) => e.kind(),
             Self::Pca(e) => e.kind(),
+            Self::Write(e) => e.kind(),
             Self::Scene(_) | Self::Association(_) => ErrorKind::Input,
         }
     }
@@ -232,7 +237,7 @@ impl ColoredMesh {
     /// Writes the mesh at `ply`, each part beside it ([`MeshPart::file_name`]) and a rendering
     /// from each of `cameras` beside it (`{stem}_{name}.png`), every file atomically; the folder
     /// is created when missing.
-    pub fn write(&self, ply: &Path, cameras: &[(String, Camera)]) -> Result<MeshFiles, SceneError> {
+    pub fn write(&self, ply: &Path, cameras: &[(String, Camera)]) -> Result<MeshFiles, WriteError> {
         write_files(ply, &self.mesh, &self.colors, &self.parts, cameras)
     }
 
@@ -254,7 +259,7 @@ pub fn write_files(
     colors: &[[u8; 3]],
     parts: &[MeshPart],
     cameras: &[(String, Camera)],
-) -> Result<MeshFiles, SceneError> {
+) -> Result<MeshFiles, WriteError> {
     let stem = ply.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
     let dir = ply.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     crate::output::create_dir(dir)?;

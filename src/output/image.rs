@@ -5,7 +5,7 @@ use std::path::Path;
 use glam::Vec2;
 
 use super::write_atomic;
-use crate::scene::SceneError;
+use super::WriteError;
 
 /// An RGB8 image.
 #[derive(Debug, Clone, PartialEq)]
@@ -76,13 +76,13 @@ impl Image {
     }
 
     /// Encodes the image as PNG and writes it (atomically).
-    pub fn write_png(&self, path: &Path) -> Result<(), SceneError> {
+    pub fn write_png(&self, path: &Path) -> Result<(), WriteError> {
         write_png(path, self.width, self.height, &self.rgb, ::image::ExtendedColorType::Rgb8)
     }
 }
 
 /// Writes an 8-bit label image as PNG (atomically).
-pub fn write_label_png(path: &Path, width: u32, height: u32, labels: &[u8]) -> Result<(), SceneError> {
+pub fn write_label_png(path: &Path, width: u32, height: u32, labels: &[u8]) -> Result<(), WriteError> {
     write_png(path, width, height, labels, ::image::ExtendedColorType::L8)
 }
 
@@ -92,9 +92,9 @@ fn write_png(
     height: u32,
     data: &[u8],
     kind: ::image::ExtendedColorType,
-) -> Result<(), SceneError> {
+) -> Result<(), WriteError> {
     let mut bytes = Vec::new();
     ::image::ImageEncoder::write_image(::image::codecs::png::PngEncoder::new(&mut bytes), data, width, height, kind)
-        .map_err(|e| SceneError::format(path, format!("cannot encode PNG: {e}")))?;
+        .map_err(|e| WriteError::content(path, format!("cannot encode PNG: {e}")))?;
     write_atomic(path, &bytes)
 }

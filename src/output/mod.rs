@@ -1,8 +1,9 @@
 //! Writing results: `.npy` arrays ([`npy`]), PLY point clouds and meshes ([`ply`]), PNG images
 //! ([`image`]), the colour maps they use, and the query outputs as files. Every file is written
-//! whole or not at all ([`write_atomic`]: a temporary sibling, then a rename).
+//! whole or not at all ([`write_atomic`]: a temporary sibling, then a rename). Every failure is
+//! a [`WriteError`] naming the file (reading files is `scene`'s, with its own `SceneError`).
 //!
-//! **May import:** `kernel` (the query outputs), `scene` (file errors and the `.npy` dtypes),
+//! **May import:** `kernel` (the query outputs, error kinds), `scene` (the `.npy` dtypes),
 //! `camera`. Capabilities and applications write through here.
 
 pub mod image;
@@ -15,11 +16,50 @@ use std::path::Path;
 pub use image::Image;
 
 use crate::kernel::FieldOutput;
-use crate::scene::SceneError;
+
+/// Why a file could not be written; each variant names the file.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum WriteError {
+    /// The file system refused (a missing folder, permissions, a full disk).
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// What was to be written cannot be encoded (an array whose shape does not hold its data,
+    /// colours not one per vertex).
+    #[error("{}: {problem}", path.display())]
+    Content {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+}
+
+impl WriteError {
+    /// An I/O error on `path`.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io { path: path.to_path_buf(), source }
+    }
+
+    /// A content error for `path`.
+    pub fn content(path: &Path, problem: impl Into<String>) -> Self {
+        Self::Content { path: path.to_path_buf(), problem: problem.into() }
+    }
+
+    /// Its [`ErrorKind`](crate::kernel::ErrorKind): the caller's input (where to write, what).
+    pub fn kind(&self) -> crate::kernel::ErrorKind {
+        crate::kernel::ErrorKind::Input
+    }
+}
 
 /// Writes bytes to `path` through a temporary sibling and a rename: the file is complete or
 /// absent, never half-written.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SceneError> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     partial_files().push(tmp.clone());
@@ -33,7 +73,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SceneError> {
     drop(partial);
     result.map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        SceneError::io(path, e)
+        WriteError::io(path, e)
     })
 }
 
@@ -57,15 +97,15 @@ pub fn remove_partial_files() -> std::sync::MutexGuard<'static, Vec<std::path::P
 }
 
 /// Writes a JSON value, pretty-printed, to `path` (atomically).
-pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), SceneError> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| SceneError::format(path, e.to_string()))?;
+pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), WriteError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| WriteError::content(path, e.to_string()))?;
     write_atomic(path, text.as_bytes())
 }
 
 /// Creates a folder (and its parents) for outputs, and removes the temporary files a killed
 /// writer left there ([`remove_stale_partials`]).
-pub fn create_dir(dir: &Path) -> Result<(), SceneError> {
-    std::fs::create_dir_all(dir).map_err(|e| SceneError::io(dir, e))?;
+pub fn create_dir(dir: &Path) -> Result<(), WriteError> {
+    std::fs::create_dir_all(dir).map_err(|e| WriteError::io(dir, e))?;
     remove_stale_partials(dir);
     Ok(())
 }
@@ -99,11 +139,11 @@ pub fn remove_stale_partials(dir: &Path) -> Vec<std::path::PathBuf> {
 /// Writes the outputs present in `out` to `dir` as `dist.npy`, `valid.npy`, `features.npy`,
 /// `instance.npy` and `color.npy`, each with `shape` as the leading dimensions (`[N]` for
 /// points, `[nx, ny, nz]` for a grid). Returns the files written.
-pub fn write_outputs(dir: &Path, out: &FieldOutput, shape: &[usize]) -> Result<Vec<String>, SceneError> {
+pub fn write_outputs(dir: &Path, out: &FieldOutput, shape: &[usize]) -> Result<Vec<String>, WriteError> {
     create_dir(dir)?;
     let with = |c: usize| shape.iter().copied().chain(std::iter::once(c)).collect::<Vec<_>>();
     let mut written = Vec::new();
-    let mut put = |name: &str, f: &dyn Fn(&Path) -> Result<(), SceneError>| -> Result<(), SceneError> {
+    let mut put = |name: &str, f: &dyn Fn(&Path) -> Result<(), WriteError>| -> Result<(), WriteError> {
         f(&dir.join(name))?;
         written.push(name.to_string());
         Ok(())

@@ -4,8 +4,8 @@
 use std::path::Path;
 
 use super::write_atomic;
+use super::WriteError;
 use crate::scene::npy::DType;
-use crate::scene::SceneError;
 
 /// Element types that can be written to `.npy`.
 pub trait NpyElement: Copy {
@@ -81,8 +81,8 @@ pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Result<Vec<u8>, Sha
 }
 
 /// Writes `data` with `shape` to `path`, whole or not at all.
-pub fn write<T: NpyElement>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), SceneError> {
-    let bytes = encode(shape, data).map_err(|problem| SceneError::format(path, problem.to_string()))?;
+pub fn write<T: NpyElement>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), WriteError> {
+    let bytes = encode(shape, data).map_err(|problem| WriteError::content(path, problem.to_string()))?;
     write_atomic(path, &bytes)
 }
 

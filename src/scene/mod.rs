@@ -36,7 +36,7 @@ use npy::NpyArray;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum SceneError {
-    /// The file could not be read or written.
+    /// The file could not be read (writing files is `output::WriteError`'s).
     #[error("{}: {source}", path.display())]
     Io {
         /// The file.
