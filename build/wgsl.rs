@@ -24,11 +24,6 @@ pub fn capabilities() -> Capabilities {
     Capabilities::SHADER_FLOAT16_IN_FLOAT32
 }
 
-/// The composed source of a kernel: its own text, then `common`.
-pub fn compose(kernel: &str, common: &str) -> String {
-    compose_parts(kernel, &[("", common)])
-}
-
 /// The composed source of a kernel: its own text, then each library part's, newline-separated.
 pub fn compose_parts(kernel: &str, parts: &[(&str, &str)]) -> String {
     let mut composed = kernel.to_string();

@@ -188,20 +188,19 @@ fn mpc_update(@builtin(local_invocation_index) lid: u32) {
         }
     }
     let first_best = reduce_argmin(lid, best, index);
-    let batch_lo = first_best.value;
     let batch_hi = reduce_max(lid, hi);
     let batch_best = first_best.value;
     let best_index = first_best.index;
     let finite = best_index != NONE;
     // MPPI weights and their sum (computed whatever the rule, so the barriers stay in uniform
     // control flow).
-    let range = max(batch_hi - batch_lo, MIN_POSITIVE);
+    let range = max(batch_hi - batch_best, MIN_POSITIVE);
     var total = 0.0;
     for (var m = lid; m < n; m += WG) {
         let c = costs[m];
         var w = 0.0;
         if is_finite(c) {
-            w = exp(-((c - batch_lo) / range) / params.temperature);
+            w = exp(-((c - batch_best) / range) / params.temperature);
         }
         weights[m] = w;
         total += w;

@@ -324,8 +324,7 @@ impl Field {
             surface: if closed { d3fields::mesh::Surface::Closed } else { d3fields::mesh::Surface::Observed },
             instances,
         };
-        // Checked here so a bad box is a ValueError before any work.
-        VoxelGrid::new(Vec3::from(lower), Vec3::from(upper), step).map_err(raise)?;
+        // A bad box is refused by `build` before any work (an InputError).
         let workspace = Workspace { min: Vec3::from(lower), max: Vec3::from(upper) };
         let frame = self.frame.clone();
         // The colouring PCA is fitted on the frame, as by the command line and the demo.

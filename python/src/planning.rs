@@ -388,11 +388,9 @@ pub(crate) fn plan<'py>(
     d.set_item("goal_instances", goal_instances(py, &r.goal_instances)?)?;
     let t = PyDict::new(py);
     for (name, v) in r.timings_ms() {
-        match (name, v) {
-            ("round_trips", Some(n)) => t.set_item(name, n as u64)?,
-            (_, v) => t.set_item(name, v)?,
-        }
+        t.set_item(name, v)?;
     }
+    t.set_item("round_trips", r.timings.mpc.round_trips)?;
     d.set_item("timings_ms", t)?;
     Ok(d)
 }

@@ -185,13 +185,9 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let mesh = mesh::from_grid(&grid, &g, mesh::Surface::Observed.unseen(field.params().mu))?;
     let mesh_time = t.elapsed();
-    // Rendered from the first camera and the goal camera.
-    let cameras: Vec<_> = mesh::pipeline::cameras(&frame, scene.goal_camera()?)
-        .into_iter()
-        .enumerate()
-        .filter(|(i, (name, _))| *i == 0 || name == "goal")
-        .map(|(_, c)| c)
-        .collect();
+    // Rendered from the first camera and the goal camera: the others' are left out.
+    let mut cameras = mesh::pipeline::cameras(&frame, scene.goal_camera()?);
+    cameras.drain(1..frame.views().len());
     let render = |files: &mut Vec<PathBuf>, name: &str, colors: &[[u8; 3]]| -> Result<(), AppError> {
         let written =
             mesh::pipeline::write_files(&options.out.join(format!("{name}.ply")), &mesh, colors, &[], &cameras)?;

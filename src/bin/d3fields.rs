@@ -593,7 +593,7 @@ fn mesh_frame(
         bar.set_position(done as u64)
     })?;
     bar.finish_and_clear();
-    let load_upload_ms = (start.elapsed() - m.extract_time - m.color_time).as_secs_f64() * 1e3;
+    let load_upload_ms = start.elapsed().saturating_sub(m.extract_time + m.color_time).as_secs_f64() * 1e3;
     let files = m.write(out, &mesh::pipeline::cameras(&frame, scene.goal_camera()?))?;
     for (part, path) in m.parts.iter().zip(&files.parts) {
         println!(

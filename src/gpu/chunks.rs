@@ -105,6 +105,15 @@ impl QueryContext<'_> {
     }
 }
 
+/// The first `n` values of `rest`, which keeps the others: how a single-output query hands each
+/// chunk its rows of the caller's slice.
+pub(crate) fn take_front<'a, T>(rest: &mut &'a mut [T], n: usize) -> &'a mut [T] {
+    let whole = std::mem::take(rest);
+    let (head, tail) = whole.split_at_mut(n.min(whole.len()));
+    *rest = tail;
+    head
+}
+
 /// Which result a staging buffer holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Read {

@@ -1,6 +1,7 @@
 //! Host side of `shaders/fps.wgsl`: farthest point sampling in one submission, in one
 //! workgroup or across many (contract: `kernel::fps`).
 
+use super::adapter::ByAdapter;
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::FpsParams;
 use super::shaders::{Pipeline, FPS};
@@ -22,7 +23,7 @@ pub enum FpsLayout {
     Workgroups,
 }
 
-impl super::adapter::ByAdapter for FpsLayout {
+impl ByAdapter for FpsLayout {
     const HARDWARE: Self = Self::Workgroups;
     const CPU_ADAPTER: Self = Self::Workgroup;
 }
@@ -45,7 +46,7 @@ impl FpsKernel {
         let [single, init, update, select] =
             FPS.pipelines(&ctx.device, ["fps", "fps_init", "fps_update", "fps_select"])?;
         Ok(Self {
-            layout: <FpsLayout as super::adapter::ByAdapter>::for_adapter(&ctx.info),
+            layout: FpsLayout::for_adapter(&ctx.info),
             single,
             init,
             update,

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use glam::Vec3;
 
-use super::chunks::{pipelined, QueryContext, Read, Readback, Steps, COPY_BLOCK};
+use super::chunks::{pipelined, take_front, QueryContext, Read, Readback, Steps, COPY_BLOCK};
 use super::common::{dispatch_2d, entry, uniform, GpuContext, PassTimer};
 use super::frame::{GpuAttrSet, GpuFrame, MapGroup, SetKind};
 use super::layout::{AttributeParams, GeometryParams, TapSet};
@@ -394,11 +394,7 @@ impl FuseKernel {
         let pipeline = if set.f16 { &self.similarity_f16 } else { &self.similarity_f32 };
         let mut rest = out;
         let steps = Steps {
-            split: |m| {
-                let (head, tail) = std::mem::take(&mut rest).split_at_mut(m * k);
-                rest = tail;
-                head
-            },
+            split: |m| take_front(&mut rest, m * k),
             submit: |q: &mut QueryContext<'_>, range: std::ops::Range<usize>, parity| {
                 let m = range.len() as u64;
                 let row_groups = m.clamp(1, max_dim);
@@ -443,11 +439,7 @@ impl FuseKernel {
         let pipeline = if set.f16 { &self.attributes_f16_out16 } else { &self.attributes_f32_out16 };
         let mut rest = out;
         let steps = Steps {
-            split: |m| {
-                let (head, tail) = std::mem::take(&mut rest).split_at_mut(m * c);
-                rest = tail;
-                head
-            },
+            split: |m| take_front(&mut rest, m * c),
             submit: |q: &mut QueryContext<'_>, range: std::ops::Range<usize>, parity| {
                 let m = range.len() as u64;
                 let (x, y) = dispatch_2d(m * pairs, wg, max_dim);

@@ -4,6 +4,7 @@
 
 use glam::Vec2;
 
+use super::adapter::ByAdapter;
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::{GpuMatch, MatchParams};
 use super::shaders::{Pipeline, GOAL_MATCH};
@@ -21,7 +22,7 @@ pub enum GoalMapLayout {
     ChannelMajor,
 }
 
-impl super::adapter::ByAdapter for GoalMapLayout {
+impl ByAdapter for GoalMapLayout {
     const HARDWARE: Self = Self::ChannelMajor;
     const CPU_ADAPTER: Self = Self::RowMajor;
 }
@@ -44,7 +45,7 @@ impl GoalMatchKernel {
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
         let [pipeline, transpose] = GOAL_MATCH.pipelines(&ctx.device, ["goal_match", "transpose_map"])?;
         Ok(Self {
-            layout: <GoalMapLayout as super::adapter::ByAdapter>::for_adapter(&ctx.info),
+            layout: GoalMapLayout::for_adapter(&ctx.info),
             pipeline,
             transpose,
             params: uniform(ctx, "goal match params", std::mem::size_of::<MatchParams>()),

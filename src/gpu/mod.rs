@@ -71,7 +71,8 @@ pub struct GpuOptions {
     /// A budget for the engine's device memory (its frames' buffers and its scratch pool): an
     /// upload that would take it past the budget frees the new frame's buffers and returns
     /// `GpuError::OverBudget`, leaving the engine usable (the field's previous frame was
-    /// released before the upload began, so that field holds no frame). For a GPU shared with a renderer or a policy network; `None`:
+    /// released before the upload began, so that field holds no frame). For a GPU shared with
+    /// a renderer or a policy network; `None`:
     /// no budget.
     pub memory_budget: Option<u64>,
 }
@@ -172,7 +173,6 @@ impl GpuBackend {
     pub fn set_options(&mut self, options: GpuOptions) {
         self.options = options;
         self.ctx.binding_cap = options.binding_limit;
-        use adapter::ByAdapter;
         self.rollout.layout = options.rollout_layout.unwrap_or(RolloutLayout::for_adapter(&self.ctx.info));
         self.fps.layout = options.fps_layout.unwrap_or(FpsLayout::for_adapter(&self.ctx.info));
         self.goal_match.layout = options.goal_map_layout.unwrap_or(GoalMapLayout::for_adapter(&self.ctx.info));

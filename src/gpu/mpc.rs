@@ -4,6 +4,7 @@
 
 use std::time::Instant;
 
+use super::adapter::ByAdapter;
 use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::MpcParams;
 use super::rollout::{Prepared, RolloutKernel};
@@ -26,7 +27,7 @@ pub enum MpcDriver {
     Device,
 }
 
-impl super::adapter::ByAdapter for MpcDriver {
+impl ByAdapter for MpcDriver {
     const HARDWARE: Self = Self::Device;
     const CPU_ADAPTER: Self = Self::Host;
 }
@@ -48,7 +49,7 @@ impl MpcKernel {
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
         let [sample, update] = MPC.pipelines(&ctx.device, ["mpc_sample", "mpc_update"])?;
         Ok(Self {
-            driver: <MpcDriver as super::adapter::ByAdapter>::for_adapter(&ctx.info),
+            driver: MpcDriver::for_adapter(&ctx.info),
             sample,
             update,
             params: uniform(ctx, "mpc params", std::mem::size_of::<MpcParams>()),

@@ -5,6 +5,7 @@
 
 use std::time::Instant;
 
+use super::adapter::ByAdapter;
 use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::{GpuCamera, RolloutParams};
 use super::shaders::{Pipeline, ROLLOUT};
@@ -21,7 +22,7 @@ pub enum RolloutLayout {
     Thread,
 }
 
-impl super::adapter::ByAdapter for RolloutLayout {
+impl ByAdapter for RolloutLayout {
     const HARDWARE: Self = Self::Workgroup;
     const CPU_ADAPTER: Self = Self::Thread;
 }
@@ -78,7 +79,7 @@ impl RolloutKernel {
             thread,
             params: uniform(ctx, "rollout params", std::mem::size_of::<RolloutParams>()),
             timer: PassTimer::new(ctx, "rollout timestamps", 1),
-            layout: <RolloutLayout as super::adapter::ByAdapter>::for_adapter(&ctx.info),
+            layout: RolloutLayout::for_adapter(&ctx.info),
         })
     }
 

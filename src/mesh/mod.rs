@@ -19,7 +19,7 @@ use std::path::Path;
 use glam::Vec3;
 
 pub use marching::{marching_cubes, LatticeError, Mesh, Unseen};
-pub use pipeline::{ColoredMesh, MeshError, MeshFiles, MeshPart, MeshRequest};
+pub use pipeline::{ColoredMesh, MeshError, MeshFiles, MeshRequest};
 
 use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid, GRID_SLAB_POINTS};
@@ -224,33 +224,49 @@ pub fn vertex_colors(
     })
 }
 
-/// One instance's part of a mesh, with its vertex colours ([`instance_parts`]).
+/// One consistent instance's part of a mesh (or the background's), coloured.
 #[derive(Debug, Clone, PartialEq)]
-pub struct InstancePart {
+pub struct MeshPart {
     /// The consistent instance id (0: background).
     pub id: usize,
+    /// Its label, when the association named it.
+    pub label: Option<String>,
     /// Its faces, with their vertices re-indexed.
     pub mesh: Mesh,
     /// One colour per vertex of `mesh`.
     pub colors: Vec<[u8; 3]>,
 }
 
+impl MeshPart {
+    /// Its file name beside a mesh whose file stem is `stem`: `{stem}_background.ply`,
+    /// `{stem}_instance_{id}_{label}.ply`, or `{stem}_instance_{id}.ply` without a label.
+    pub fn file_name(&self, stem: &str) -> String {
+        match (self.id, &self.label) {
+            (0, _) => format!("{stem}_background.ply"),
+            (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
+            (id, None) => format!("{stem}_instance_{id}.ply"),
+        }
+    }
+}
+
 /// `mesh` split into one coloured part per consistent instance and the background:
 /// [`vertex_instances`], [`split_by_instance`], then [`vertex_colors`] of each part (ids
-/// ascending, 0 the background), as `mesh --instances` and Python's `field.mesh(instances=True)`
-/// give them.
+/// ascending, 0 the background), each named by `labels` (instance id, label), as `mesh
+/// --instances` and Python's `field.mesh(instances=True)` give them.
 pub fn instance_parts(
     field: &Field,
     mesh: &Mesh,
     mode: ColorMode,
     pca: Option<&Projection>,
-) -> Result<Vec<InstancePart>, FieldError> {
-    let labels = vertex_instances(field, &mesh.positions)?;
-    split_by_instance(mesh, &labels)?
+    labels: &[(usize, String)],
+) -> Result<Vec<MeshPart>, FieldError> {
+    let owners = vertex_instances(field, &mesh.positions)?;
+    split_by_instance(mesh, &owners)?
         .into_iter()
         .map(|(id, part)| {
             let colors = vertex_colors(field, &part.positions, mode, pca)?;
-            Ok(InstancePart { id, mesh: part, colors })
+            let label = labels.iter().find(|(i, _)| *i == id).map(|(_, l)| l.clone());
+            Ok(MeshPart { id, label, mesh: part, colors })
         })
         .collect()
 }

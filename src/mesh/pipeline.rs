@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use super::evaluate::{self, MeshScore};
-use super::{extract_near_depth, instance_parts, pca_projection, vertex_colors, ColorMode, Mesh, PcaError, Surface};
+use super::{
+    extract_near_depth, instance_parts, pca_projection, vertex_colors, ColorMode, Mesh, MeshPart, PcaError, Surface,
+};
 use crate::association::{self, AssociationError};
 use crate::camera::Camera;
 use crate::field::{Field, FieldError, Layers, Projection, Upload, VoxelGrid};
@@ -45,31 +47,6 @@ impl MeshRequest {
             features: self.color == ColorMode::Pca,
             instance: self.instances || self.color == ColorMode::Instance,
             color: self.color == ColorMode::Rgb,
-        }
-    }
-}
-
-/// One consistent instance's part of a mesh (or the background's), coloured.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MeshPart {
-    /// The consistent instance id (0: background).
-    pub id: usize,
-    /// Its label, when the association named it.
-    pub label: Option<String>,
-    /// Its faces, with their vertices re-indexed.
-    pub mesh: Mesh,
-    /// One colour per vertex of `mesh`.
-    pub colors: Vec<[u8; 3]>,
-}
-
-impl MeshPart {
-    /// Its file name beside a mesh whose file stem is `stem`: `{stem}_background.ply`,
-    /// `{stem}_instance_{id}_{label}.ply`, or `{stem}_instance_{id}.ply` without a label.
-    pub fn file_name(&self, stem: &str) -> String {
-        match (self.id, &self.label) {
-            (0, _) => format!("{stem}_background.ply"),
-            (id, Some(label)) => format!("{stem}_instance_{id}_{label}.ply"),
-            (id, None) => format!("{stem}_instance_{id}.ply"),
         }
     }
 }
@@ -169,14 +146,14 @@ pub fn build(
     progress: impl FnMut(usize, usize),
 ) -> Result<ColoredMesh, MeshError> {
     let t = Instant::now();
+    let grid = VoxelGrid::new(workspace.min, workspace.max, request.step)?;
     let mut evaluated_cells = 0;
     let mut progress = progress;
-    let mesh = extract(field, frame, workspace, request.step, request.surface, |done, total| {
+    let mesh = extract_near_depth(field, frame, &grid, request.surface, |done, total| {
         evaluated_cells = total;
         progress(done, total)
     })?;
     let extract_time = t.elapsed();
-    let cells = VoxelGrid::new(workspace.min, workspace.max, request.step)?.len();
     let t = Instant::now();
     let fitted;
     let pca = match (request.color, pca) {
@@ -189,18 +166,10 @@ pub fn build(
     let colors = vertex_colors(field, &mesh.positions, request.color, pca)?;
     let parts = match request.instances {
         false => Vec::new(),
-        true => instance_parts(field, &mesh, request.color, pca)?
-            .into_iter()
-            .map(|p| MeshPart {
-                id: p.id,
-                label: labels.iter().find(|(id, _)| *id == p.id).map(|(_, l)| l.clone()),
-                mesh: p.mesh,
-                colors: p.colors,
-            })
-            .collect(),
+        true => instance_parts(field, &mesh, request.color, pca, labels)?,
     };
     let color_time = t.elapsed();
-    Ok(ColoredMesh { mesh, colors, parts, cells, evaluated_cells, extract_time, color_time })
+    Ok(ColoredMesh { mesh, colors, parts, cells: grid.len(), evaluated_cells, extract_time, color_time })
 }
 
 /// Frame `t` of `scene` meshed on `field`: only the layers the request needs are read and

@@ -124,13 +124,14 @@ impl PlanReport {
         }
     }
 
-    /// The timings in milliseconds by name, as `plan.json`'s `timings_ms` and Python's
-    /// `timings_ms` give them: matching, sampling, upload, rollout, readback, update, kernel
-    /// (`None` without device timestamps), round_trips (a count) and total.
-    pub fn timings_ms(&self) -> Vec<(&'static str, Option<f64>)> {
+    /// The durations in milliseconds by name, as `plan.json`'s `timings_ms` and Python's
+    /// `timings_ms` give them beside `round_trips` (the host round trips,
+    /// `timings.mpc.round_trips`): matching, sampling, upload, rollout, readback, update, kernel
+    /// (`None` without device timestamps) and total.
+    pub fn timings_ms(&self) -> [(&'static str, Option<f64>); 8] {
         let t = &self.timings;
         let ms = |d: std::time::Duration| Some(d.as_secs_f64() * 1e3);
-        vec![
+        [
             ("matching", ms(t.matching)),
             ("sampling", ms(t.mpc.sampling)),
             ("upload", ms(t.mpc.rollout.upload)),
@@ -138,7 +139,6 @@ impl PlanReport {
             ("readback", ms(t.mpc.rollout.readback)),
             ("update", ms(t.mpc.update)),
             ("kernel", t.mpc.rollout.kernel.and_then(ms)),
-            ("round_trips", Some(t.mpc.round_trips as f64)),
             ("total", ms(t.total)),
         ]
     }
@@ -147,14 +147,9 @@ impl PlanReport {
     pub fn to_json(&self) -> serde_json::Value {
         let round = |v: f32| (v as f64 * 1e6).round() / 1e6;
         let v3 = |p: &Vec3| [round(p.x), round(p.y), round(p.z)];
-        let mut timings = serde_json::Map::new();
-        for (name, v) in self.timings_ms() {
-            let v = match (name, v) {
-                ("round_trips", Some(n)) => serde_json::json!(n as u64),
-                (_, v) => serde_json::json!(v),
-            };
-            timings.insert(name.to_string(), v);
-        }
+        let mut timings: serde_json::Map<String, serde_json::Value> =
+            self.timings_ms().into_iter().map(|(name, v)| (name.to_string(), serde_json::json!(v))).collect();
+        timings.insert("round_trips".into(), serde_json::json!(self.timings.mpc.round_trips));
         serde_json::json!({
             "task": self.task,
             "object": { "id": self.object_id, "label": self.object_label },
