@@ -50,6 +50,7 @@ pub mod keypoints;
 pub mod mesh;
 pub mod output;
 pub mod plan;
+pub mod rearrange;
 pub mod rng;
 pub mod scene;
 pub mod synthetic;

@@ -35,6 +35,20 @@ pub trait Dynamics: Send + Sync {
     fn net(&self) -> Option<&PushNet> {
         None
     }
+    /// `action` as a robot should execute it: what the model predicts from is what is done
+    /// (a push longer than the model's longest is shortened to it, as the model does). The
+    /// one source of the execution limits.
+    fn executable(&self, action: &[f32]) -> Vec<f32> {
+        action.to_vec()
+    }
+}
+
+/// A push `[x0, y0, x1, y1]` shortened to `max_length` from its start.
+fn capped_push(action: &[f32], max_length: f32) -> Vec<f32> {
+    let (start, end) = (glam::Vec2::new(action[0], action[1]), glam::Vec2::new(action[2], action[3]));
+    let d = end - start;
+    let end = if d.length() > max_length { start + d * (max_length / d.length()) } else { end };
+    vec![start.x, start.y, end.x, end.y]
 }
 
 /// Pick-and-place: the object is grasped and moves rigidly with the end-effector, which places
@@ -127,6 +141,9 @@ impl Dynamics for Push {
     fn model(&self) -> Option<RolloutModel> {
         Some(RolloutModel::Push { max_length: self.max_length, half_width: self.half_width })
     }
+    fn executable(&self, action: &[f32]) -> Vec<f32> {
+        capped_push(action, self.max_length)
+    }
 }
 
 /// Pushing through the learned particle model ([`crate::kernel::push_net`]: a graph network over
@@ -208,6 +225,9 @@ impl Dynamics for LearnedPush {
     }
     fn net(&self) -> Option<&PushNet> {
         Some(&self.net)
+    }
+    fn executable(&self, action: &[f32]) -> Vec<f32> {
+        capped_push(action, self.max_length)
     }
 }
 

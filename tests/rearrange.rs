@@ -1,0 +1,195 @@
+//! The rearrangement session on the bundled scene: it moves the one object the goal moved and
+//! leaves the others, it is done at once when the goal is what the cameras see, and bad input
+//! is a typed error that leaves the session as it was.
+
+mod common;
+
+use d3fields::rearrange::{Action, Outcome, RearrangeError, RearrangeSettings, Rearranger, Status};
+use d3fields::scene::truth::Truth;
+use d3fields::tracking::TrackError;
+use d3fields::{Camera, Frame, Goal, Scene};
+
+fn bundled() -> Scene {
+    Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).unwrap()
+}
+
+fn settings(scene: &Scene) -> RearrangeSettings {
+    RearrangeSettings { workspace: scene.workspace(), field: scene.field_params(), ..Default::default() }
+}
+
+/// Observing the recording frame by frame, the session picks and places the mug the goal moved
+/// to within the planner's tolerance of the true goal pose, and counts the other objects placed.
+#[test]
+fn the_session_moves_the_object_the_goal_moved_and_leaves_the_others() {
+    let scene = bundled();
+    let truth = Truth::load(scene.root()).unwrap().expect("the bundled scene has truth.json");
+    let moved = truth.goal.as_ref().expect("and a goal").object;
+    let goal = scene.goal().unwrap().unwrap();
+    for (name, engine) in common::engines() {
+        let mut session = Rearranger::new(&engine, goal.clone(), settings(&scene)).unwrap();
+        let mut seen = None;
+        for &t in scene.frames() {
+            seen = Some(session.observe(&scene.frame(t).unwrap()).unwrap());
+        }
+        let seen = seen.unwrap();
+        assert_eq!(seen.objects.len(), 3, "{name}: the duck and two mugs");
+        let decision = session.next_action().unwrap();
+        let t = *scene.frames().last().unwrap();
+        let Action::PickPlace { object, transform } = decision.action else {
+            panic!("{name}: expected a pick-and-place, got {:?} ({})", decision.action, decision.reason)
+        };
+        // The chosen object is the one truth moved.
+        let frame0 = scene.frame(scene.frames()[0]).unwrap();
+        let a = d3fields::association::associate_in_scene(&scene, &frame0).unwrap();
+        let inst = a.instances.iter().find(|i| i.id as usize == object).unwrap();
+        assert_eq!(truth.object_of(scene.frames()[0], &inst.views), Some(moved), "{name}: {}", decision.reason);
+        let target = truth.goal.as_ref().unwrap().pose;
+        let (dp, da) = truth.pose_error(moved, t, transform, &target);
+        eprintln!(
+            "{name}: {} — off the true goal pose by {:.1} mm, {:.1}°",
+            decision.reason,
+            dp * 1e3,
+            da.to_degrees()
+        );
+        assert!(dp < 0.015 && da < 10f32.to_radians(), "{name}: off by {:.1} mm and {:.1}°", dp * 1e3, da.to_degrees());
+        for c in &decision.candidates {
+            let want = if c.id == object { Status::Chosen } else { Status::Placed };
+            assert_eq!(
+                c.status,
+                want,
+                "{name}: object {} {} ({:.1} cm, {:.0}°)",
+                c.id,
+                c.label,
+                c.moved_m * 1e2,
+                c.turned_deg
+            );
+        }
+        let json = decision.to_json();
+        assert_eq!(json["action"]["kind"], "pick-place");
+        assert_eq!(json["candidates"].as_array().unwrap().len(), 3);
+
+        // The recording does not move the mug: the next observation finds it off where the
+        // reported pick-and-place should have left it.
+        session.report(decision.id, Outcome::Executed).unwrap();
+        session.observe(&scene.frame(t).unwrap()).unwrap();
+        let attempt = session.attempts().last().unwrap();
+        let (dp, _) = attempt.error.expect("the observation checks the reported action");
+        assert_eq!(attempt.outcome, Outcome::Executed);
+        eprintln!("{name}: an executed place the recording did not make is {:.1} cm off", dp * 1e2);
+    }
+}
+
+/// A goal image taken by one of the cameras themselves: every object is already at its goal.
+/// From the bundled scene's oblique cameras its stand-in descriptors pin a mug's yaw to about
+/// 10° (the simulator's reference camera looks down from above), past the default placed
+/// threshold (7.5°), so the session here counts an object placed within the success
+/// tolerances, 2 cm and 15°.
+#[test]
+fn a_goal_the_cameras_already_see_is_done_at_once() {
+    use d3fields::rearrange::Policy;
+    let scene = bundled();
+    let frame = scene.frame(0).unwrap();
+    let engine = d3fields::Engine::cpu();
+    let policy = Policy { placed_m: 0.02, placed_deg: 15.0, ..Default::default() };
+    let mut tried = 0;
+    for view in frame.views() {
+        let goal =
+            Goal::new(view.camera, view.color.clone().unwrap(), view.features.clone().unwrap(), view.mask.clone())
+                .unwrap();
+        let mut session =
+            Rearranger::new(&engine, goal, RearrangeSettings { policy: policy.clone(), ..settings(&scene) }).unwrap();
+        match session.observe(&frame) {
+            // A camera that does not see the duck makes a goal without one.
+            Err(RearrangeError::GoalLacksLabel { label, .. }) if label == "duck" => continue,
+            other => other.unwrap(),
+        };
+        tried += 1;
+        let decision = session.next_action().unwrap();
+        let moves: Vec<String> = decision
+            .candidates
+            .iter()
+            .map(|c| format!("{} {:.1} cm {:.1}°", c.label, c.moved_m * 1e2, c.turned_deg))
+            .collect();
+        assert_eq!(decision.action, Action::Done, "{}: {moves:?}", decision.reason);
+        assert!(decision.candidates.iter().all(|c| c.status == Status::Placed), "{moves:?}");
+        // Done is an action too: it can be reported, and then the session wants an observation.
+        session.report(decision.id, Outcome::Executed).unwrap();
+        assert!(matches!(session.next_action(), Err(RearrangeError::Unobserved { .. })));
+    }
+    assert!(tried >= 3, "three of the four cameras see every object");
+}
+
+/// Every bad input names its problem and leaves the session as it was.
+#[test]
+fn bad_input_is_a_typed_error_that_leaves_the_session_as_it_was() {
+    let scene = bundled();
+    let engine = d3fields::Engine::cpu();
+    let goal = scene.goal().unwrap().unwrap();
+    let frame = scene.frame(0).unwrap();
+
+    // A goal without an instance of a tracked label.
+    let mut other = goal.clone();
+    for i in &mut other.mask.as_mut().unwrap().instances {
+        if i.label == "duck" {
+            i.label = "teddy".into();
+        }
+    }
+    let only = RearrangeSettings { labels: vec!["duck".into(), "mug".into()], ..settings(&scene) };
+    let mut session = Rearranger::new(&engine, other, only).unwrap();
+    let e = session.observe(&frame).unwrap_err();
+    assert!(matches!(&e, RearrangeError::GoalLacksLabel { label, .. } if label == "duck"), "{e}");
+    assert_eq!(e.kind(), d3fields::ErrorKind::Input);
+    assert!(matches!(session.next_action(), Err(RearrangeError::NotObserved)), "still nothing observed");
+
+    let mut session = Rearranger::new(&engine, goal, settings(&scene)).unwrap();
+    assert!(matches!(session.next_action(), Err(RearrangeError::NotObserved)));
+    session.observe(&frame).unwrap();
+    let first = session.next_action().unwrap();
+
+    // An outcome for an action the session did not issue, or twice.
+    let e = session.report(first.id + 7, Outcome::Executed).unwrap_err();
+    assert!(matches!(e, RearrangeError::NotIssued { pending: Some(p), .. } if p == first.id), "{e}");
+    session.report(first.id, Outcome::Failed).unwrap();
+    let e = session.report(first.id, Outcome::Failed).unwrap_err();
+    assert!(matches!(e, RearrangeError::NotIssued { pending: None, .. }), "{e}");
+    assert!(matches!(session.next_action(), Err(RearrangeError::Unobserved { id }) if id == first.id));
+    assert!("dropped".parse::<Outcome>().is_err());
+
+    // A frame from other cameras: one camera moved by 5 cm.
+    let mut views = frame.views().to_vec();
+    let c = views[1].camera;
+    let mut m = c.world_to_camera().transpose().to_cols_array_2d().map(|r| r.map(f64::from));
+    m[0][3] += 0.05;
+    views[1].camera = Camera::new(c.intrinsics(), m, c.width(), c.height()).unwrap();
+    let moved = Frame::new(views).unwrap();
+    let e = session.observe(&moved).unwrap_err();
+    assert!(matches!(e, RearrangeError::Track(TrackError::CamerasChanged { view: 1, .. })), "{e}");
+    assert!(matches!(session.next_action(), Err(RearrangeError::Unobserved { .. })), "the report still waits");
+
+    // The session goes on: the failed action's object is where it was.
+    session.observe(&frame).unwrap();
+    let attempt = session.attempts().last().unwrap();
+    let (dp, da) = attempt.error.unwrap();
+    assert!(dp < 0.01 && da < 5.0, "a failed action leaves the object: {:.1} mm, {:.1}°", dp * 1e3, da);
+    let again = session.next_action().unwrap();
+    assert_eq!(again.action.kind(), first.action.kind());
+    assert!(again.id > first.id);
+}
+
+/// The policy's geometry helpers.
+#[test]
+fn motions_and_clearances_are_measured_on_the_table() {
+    use d3fields::rearrange::{closest_on_table, motion_of, pose_error};
+    use glam::{Mat4, Vec3};
+    let points = [Vec3::new(0.1, 0.0, 0.05), Vec3::new(0.2, 0.0, 0.0), Vec3::new(0.15, 0.05, 0.1)];
+    let c = (points[0] + points[1] + points[2]) / 3.0;
+    let turn = Mat4::from_translation(c) * Mat4::from_rotation_z(0.3) * Mat4::from_translation(-c);
+    let (moved, turned) = motion_of(Mat4::from_translation(Vec3::new(0.03, 0.04, 0.5)) * turn, &points);
+    assert!((moved - 0.05).abs() < 1e-5 && (turned - 0.3f32.to_degrees()).abs() < 1e-3, "{moved} {turned}");
+    let after: Vec<Vec3> = points.iter().map(|&p| turn.transform_point3(p) + Vec3::new(0.01, 0.0, 0.0)).collect();
+    let (dp, da) = pose_error(&points, &after);
+    assert!((dp - 0.01).abs() < 1e-5 && (da - 0.3f32.to_degrees()).abs() < 1e-2, "{dp} {da}");
+    let high = [Vec3::new(0.1, 0.03, 1.0)];
+    assert!((closest_on_table(&points, &high) - 0.03).abs() < 1e-6, "heights do not count");
+    assert_eq!(closest_on_table(&points, &[]), f32::INFINITY);
+}
