@@ -496,6 +496,52 @@ fn plan_writes_the_plan_and_rejects_bad_input() {
     assert_eq!(plan["actions"].as_array().unwrap().len(), 3);
 }
 
+/// `rearrange` observes the recording and picks and places the mug the goal moved (instance 3);
+/// a push session answers a push no longer than the push model's; bad input writes nothing.
+#[test]
+fn rearrange_writes_one_decision_and_rejects_bad_input() {
+    let dir = TempDir::new("cli-rearrange");
+    let out = dir.path().join("pick");
+    let stdout = run_ok(d3fields().arg("rearrange").arg(bundled_scene()).args(["--backend", "cpu", "--out"]).arg(&out));
+    assert!(stdout.contains("action 1: pick-place object 3"), "{stdout}");
+    let action: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("action.json")).unwrap()).unwrap();
+    assert_eq!(action["action"]["kind"], "pick-place");
+    assert_eq!(action["action"]["object"], 3);
+    assert_eq!(action["frames"], serde_json::json!([0, 1, 2, 3]));
+    let statuses: Vec<&str> =
+        action["candidates"].as_array().unwrap().iter().map(|c| c["status"].as_str().unwrap()).collect();
+    assert_eq!(statuses, ["chosen", "placed", "placed"], "{action}");
+    assert!(out.join("action.png").exists());
+
+    let push = dir.path().join("push");
+    run_ok(
+        d3fields()
+            .arg("rearrange")
+            .arg(bundled_scene())
+            .args(["--task", "push", "--frames", "3..3", "--samples", "256", "--iters", "5", "--backend", "cpu"])
+            .arg("--out")
+            .arg(&push),
+    );
+    let action: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(push.join("action.json")).unwrap()).unwrap();
+    assert_eq!(action["action"]["kind"], "push", "{action}");
+    let (a, b) = (&action["action"]["start"], &action["action"]["end"]);
+    let length = ((a[0].as_f64().unwrap() - b[0].as_f64().unwrap()).powi(2)
+        + (a[1].as_f64().unwrap() - b[1].as_f64().unwrap()).powi(2))
+    .sqrt();
+    let longest = f64::from(d3fields::plan::dynamics::Push::default().max_length);
+    assert!(length <= longest + 1e-5, "a {length} m push, longer than the model's {longest} m");
+
+    let bad = |args: &[&str]| {
+        run_fail(d3fields().arg("rearrange").arg(bundled_scene()).args(args).arg("--out").arg(dir.path().join("bad")))
+    };
+    assert!(bad(&["--frames", "2..9"]).contains("frames 2..9"));
+    assert!(bad(&["--goal", "/nonexistent-goal"]).contains("nonexistent-goal"));
+    assert!(bad(&["--dynamics", "learned"]).contains("use it with the push task"));
+    assert!(!dir.path().join("bad").exists(), "nothing written for a failed run");
+}
+
 /// `dynamics eval` scores the shipped learned push model against the analytic rule on the
 /// shipped held-out episodes (seeds no training episode used): the learned model's one-push
 /// error is the lower (the target of the learned-dynamics work).

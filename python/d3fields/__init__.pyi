@@ -179,6 +179,36 @@ class Tracker:
     @property
     def instances(self) -> List[Dict[str, Any]]: ...
 
+class Rearranger:
+    """A rearrangement session: observe, next_action, execute it, report, observe again."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        goal: Goal,
+        labels: Optional[List[str]] = None,
+        task: str = "pick-place",
+        dynamics: str = "analytic",
+        keypoints: int = 40,
+        samples: int = 1024,
+        iterations: int = 20,
+        seed: int = 0,
+        workspace: Optional[Tuple[Vec3, Vec3]] = None,
+        mu: float = 0.02,
+        placed_m: Optional[float] = None,
+        placed_deg: Optional[float] = None,
+    ) -> None: ...
+    def observe(self, frame: Frame) -> Dict[str, Any]:
+        """{"objects": [{"id", "label", "points", "confidence", "held", "lost", "goal_mask_id",
+        "already_there", "cost"}], "time_ms"}; association on the first frame, tracking after."""
+    def next_action(self) -> Dict[str, Any]:
+        """{"id", "kind" ("pick-place" | "push" | "set-aside" | "done"), "object",
+        "object_transform", "start", "end", "making_room_for", "reason", "candidates", "decision_ms"}."""
+    def report(self, id: int, outcome: str) -> None:
+        """Outcome "executed" or "failed" of the latest action issued."""
+    @property
+    def attempts(self) -> List[Dict[str, Any]]: ...
+
 def match_goal(engine: Engine, tracker: Tracker, goal: Goal) -> List[GoalInstance]:
     """Goal correspondences and assignment of every tracked instance, with its current task loss."""
 

@@ -38,6 +38,7 @@ kinded_by_method!(
     d3fields::GpuError,
     d3fields::plan::PlanError,
     d3fields::tracking::TrackError,
+    d3fields::rearrange::RearrangeError,
     d3fields::keypoints::KeypointError,
     d3fields::mesh::MeshError,
     d3fields::mesh::PcaError,

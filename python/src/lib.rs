@@ -7,6 +7,7 @@
 //! copy; the GIL is released while the engine works.
 
 mod planning;
+mod rearrange;
 
 use std::sync::{Arc, Mutex};
 
@@ -723,6 +724,7 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(associate, m)?)?;
     m.add_class::<planning::Tracker>()?;
     m.add_class::<planning::Goal>()?;
+    m.add_class::<rearrange::Rearranger>()?;
     m.add_function(wrap_pyfunction!(planning::match_goal, m)?)?;
     m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
     m.add("FAR", d3fields::FAR)?;

@@ -27,7 +27,7 @@ use crate::{Engine, Frame};
 #[pyclass(module = "d3fields")]
 #[derive(Clone)]
 pub(crate) struct Goal {
-    inner: RustGoal,
+    pub(crate) inner: RustGoal,
 }
 
 #[pymethods]
@@ -262,7 +262,7 @@ impl Tracker {
     }
 }
 
-fn workspace_of(workspace: Option<([f32; 3], [f32; 3])>) -> PyResult<Workspace> {
+pub(crate) fn workspace_of(workspace: Option<([f32; 3], [f32; 3])>) -> PyResult<Workspace> {
     match workspace {
         None => Ok(d3fields::DEFAULT_WORKSPACE),
         Some((lo, hi)) => {

@@ -1,12 +1,14 @@
 //! Applications: the end-to-end runs on a scene folder that the command line, the demo and the
 //! Python package share: [`demo`] (the main job), [`sequence`] (tracking a scene's frames,
-//! `d3fields track`), [`scene_plan`] (planning from a scene and its goal, `d3fields plan`).
+//! `d3fields track`), [`scene_plan`] (planning from a scene and its goal, `d3fields plan`),
+//! [`rearrange`] (one decision of a rearrangement session on a recording, `d3fields rearrange`).
 //! They compose library calls and write files; logic a library user would need lives below.
 //!
 //! **May import:** anything in the library. Nothing imports this but the binaries and bindings.
 
 pub mod demo;
 pub mod interrupt;
+pub mod rearrange;
 pub mod scene_plan;
 pub mod sequence;
 
@@ -57,6 +59,9 @@ pub enum AppError {
     /// A mesh.
     #[error(transparent)]
     Mesh(#[from] MeshError),
+    /// A rearrangement session.
+    #[error(transparent)]
+    Rearrange(#[from] crate::rearrange::RearrangeError),
     /// Frames asked for that the scene does not have.
     #[error("frames {first}..{last} are not in the scene {} (it has frames {available:?})", scene.display())]
     Frames {
@@ -102,6 +107,7 @@ impl AppError {
             Self::Plan(e) => e.kind(),
             Self::Pca(e) => e.kind(),
             Self::Mesh(e) => e.kind(),
+            Self::Rearrange(e) => e.kind(),
             Self::AtFrame { source, .. } => source.kind(),
             _ => ErrorKind::Input,
         }

@@ -287,6 +287,43 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// One decision of a rearrangement session: observe the frames in order (association on
+    /// the first, tracking after), choose the next action towards the goal, write action.json
+    /// and action.png.
+    Rearrange {
+        /// The scene folder.
+        scene: PathBuf,
+        /// The goal folder (default: SCENE/goal).
+        #[arg(long)]
+        goal: Option<PathBuf>,
+        /// Frames A..B to observe (inclusive; default: all).
+        #[arg(long)]
+        frames: Option<String>,
+        /// The skill.
+        #[arg(long, default_value = "pick-place", value_parser = closed::<TaskArg>("task"))]
+        task: TaskArg,
+        /// The push model: analytic, learned or learned:PATH.
+        #[arg(long, default_value = "analytic")]
+        dynamics: d3fields::plan::PushModel,
+        /// Keypoints per object.
+        #[arg(long, default_value_t = 40)]
+        keypoints: usize,
+        /// Action samples per MPC iteration.
+        #[arg(long, default_value_t = 1024)]
+        samples: usize,
+        /// MPC iterations.
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
+        /// Random seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Which engine runs the work (default: $D3F_BACKEND, else auto).
+        #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+        backend: Option<BackendArg>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Extract a coloured mesh (marching cubes at level 0) and render it from every camera.
     Mesh {
         /// The scene folder.
@@ -726,6 +763,65 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             for i in &a.instances {
                 println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
+            }
+            Ok(())
+        }
+        Command::Rearrange { scene, goal, frames, task, dynamics, keypoints, samples, iters, seed, backend, out } => {
+            use d3fields::app::rearrange;
+            use d3fields::rearrange::RearrangeSettings;
+            let scene = Scene::open(&scene)?;
+            let goal = match &goal {
+                Some(dir) => d3fields::Goal::open(dir)?,
+                None => scene.require_goal()?,
+            };
+            let ts = match &frames {
+                None => scene.frames().to_vec(),
+                Some(range) => {
+                    let (first, last) = sequence::parse_frames(range)?;
+                    sequence::frames_in(&scene, first, last)?
+                }
+            };
+            let mut settings = RearrangeSettings {
+                task: task.into(),
+                push_model: dynamics,
+                workspace: scene.workspace(),
+                field: scene.field_params(),
+                ..Default::default()
+            };
+            settings.keypoints.count = keypoints;
+            settings.plan.mpc.samples = samples;
+            settings.plan.mpc.iterations = iters;
+            settings.plan.mpc.seed = seed;
+            let engine = engine(backend)?;
+            let bar = progress(ts.len(), "frames");
+            let run = rearrange::run(&scene, &engine, goal, &ts, settings, |k| bar.set_position(k as u64))?;
+            bar.finish_and_clear();
+            let files = rearrange::write(&run, &out)?;
+            let d = &run.decision;
+            println!("backend {}; observed frames {:?}", engine.describe(), run.frames);
+            for c in &d.candidates {
+                println!(
+                    "{} {}: goal cost {:.1} px², plan moves it {:.1} cm, turns it {:.0}°: {}",
+                    c.id,
+                    c.label,
+                    c.goal_cost,
+                    c.moved_m * 100.0,
+                    c.turned_deg,
+                    c.status.name()
+                );
+            }
+            println!(
+                "action {}: {}{}",
+                d.id,
+                d.action.kind(),
+                d.action.object().map_or(String::new(), |o| format!(" object {o}"))
+            );
+            println!("because {}", d.reason);
+            let observe: Vec<String> =
+                run.observe_times.iter().map(|t| format!("{:.0}", t.as_secs_f64() * 1e3)).collect();
+            println!("time: observations {} ms, decision {:.0} ms", observe.join(", "), d.time.as_secs_f64() * 1e3);
+            for f in files {
+                println!("wrote {}", f.display());
             }
             Ok(())
         }
