@@ -141,6 +141,14 @@ fn bad_input_is_a_typed_error_that_leaves_the_session_as_it_was() {
     assert_eq!(e.kind(), d3fields::ErrorKind::Input);
     assert!(matches!(session.next_action(), Err(RearrangeError::NotObserved)), "still nothing observed");
 
+    // The labels name the objects to rearrange; the others are left alone.
+    let mugs = RearrangeSettings { labels: vec!["mug".into()], ..settings(&scene) };
+    let seen = Rearranger::new(&engine, goal.clone(), mugs).unwrap().observe(&frame).unwrap();
+    assert!(seen.objects.len() == 2 && seen.objects.iter().all(|o| o.label == "mug"));
+    let teddies = RearrangeSettings { labels: vec!["teddy".into()], ..settings(&scene) };
+    let e = Rearranger::new(&engine, goal.clone(), teddies).unwrap().observe(&frame).unwrap_err();
+    assert!(matches!(e, RearrangeError::NothingFound { .. }), "{e}");
+
     let mut session = Rearranger::new(&engine, goal, settings(&scene)).unwrap();
     assert!(matches!(session.next_action(), Err(RearrangeError::NotObserved)));
     session.observe(&frame).unwrap();

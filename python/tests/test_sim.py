@@ -45,6 +45,10 @@ def test_every_task_rearranges_the_table(task):
             ok = all(o["position_error_m"] <= POSITION_TOLERANCE_M and o["yaw_error_deg"] <= YAW_TOLERANCE_DEG for o in e["objects"])
             assert e["success"] == ok
             assert e["success"], f"{task} seed {e['seed']} failed: {e['objects']}"
+            # Every action the session chose was reported, and the next observation checked it.
+            for a in e["actions"]:
+                assert a["outcome"] in ("executed", "failed") and a["reason"]
+                assert a["observed_error_m"] is not None and a["observed_error_m"] >= 0
             # Each planning step (perception and plan) well under the 1 s the task allows.
             assert e["planning_step_ms"]["max"] < 1000
             folder = os.path.join(out, f"seed_{e['seed']}")

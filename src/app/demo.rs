@@ -221,7 +221,7 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
         if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
             let (lines, seq) = track_sequence(&scene, &engine, &options.out.join("tracking"), &mut files)?;
             let planning = match scene.goal()? {
-                Some(goal) => plan_goal(&scene, &engine, &seq, goal, &options.out.join("plan"), &mut files)?,
+                Some(goal) => plan_goal(&scene, &engine, &seq, goal, &options.out.join("rearrange"), &mut files)?,
                 None => Vec::new(),
             };
             (lines, planning)
@@ -307,10 +307,10 @@ fn track_sequence(
     Ok((lines, seq))
 }
 
-/// Plans a pick-and-place for every tracked instance from its keypoints at the last frame
-/// towards the goal image (SPEC §5) and writes each plan under `dir/instance_{id}`; reports
-/// per instance the planned motion and, against `truth.json`, how far the plan leaves the
-/// object from its goal pose (objects the goal does not move should stay where they are).
+/// Runs a rearrangement session ([`crate::rearrange`]) over the scene's frames towards the goal
+/// image and writes its decision under `dir` (`action.{json,png}`); reports the action, its
+/// reason, and per object the planned motion and, against `truth.json`, how far the plan leaves
+/// it from its goal pose (objects the goal does not move should stay where they are).
 fn plan_goal(
     scene: &Scene,
     engine: &Engine,
@@ -319,49 +319,42 @@ fn plan_goal(
     dir: &Path,
     files: &mut Vec<PathBuf>,
 ) -> Result<Vec<String>, AppError> {
-    use super::scene_plan::ScenePlan;
-    use crate::plan::{self, dynamics::PickPlace, PlanInstance};
-    let last = seq.frames.len() - 1;
-    let t = seq.frames[last];
-    // The last frame's field gives the keypoints' surface normals (what the goal camera sees).
-    let field = crate::field::Field::fuse(engine, &scene.frame(t)?, scene.field_params())?;
-    let instances: Vec<PlanInstance> = seq
-        .instances
-        .iter()
-        .map(|i| {
-            let points = i.steps[last].points.clone();
-            let (descriptors, channels) = (i.keypoints.descriptors.clone(), i.keypoints.channels);
-            Ok(PlanInstance::on_field(&field, i.id, i.label.clone(), points, descriptors, channels)?)
-        })
-        .collect::<Result<_, AppError>>()?;
+    use crate::rearrange::RearrangeSettings;
+    // The keypoints the demo tracks with (100): on the bundled goal the moved mug's plan lands
+    // half as far from its true goal pose as with the session's default 40.
+    let mut settings =
+        RearrangeSettings { workspace: scene.workspace(), field: scene.field_params(), ..Default::default() };
+    settings.keypoints = crate::keypoints::KeypointParams::default();
+    let run = super::rearrange::run(scene, engine, goal, &seq.frames, settings, |_| {})?;
+    files.extend(super::rearrange::write(&run, dir)?);
+    let d = &run.decision;
+    let t = *seq.frames.last().unwrap_or(&0);
     let truth = crate::scene::truth::Truth::load(scene.root())?;
-    let settings = plan::PlanSettings::default();
-    let camera = goal.camera;
-    // One goal matching for every instance's plan.
-    let correspondences = plan::goal::correspond(engine, &goal, &camera, &instances, settings.matching)?;
-    let mut lines = Vec::new();
-    for (o, inst) in instances.iter().enumerate() {
-        let corr = correspondences.clone();
-        let p =
-            match plan::plan_matched(engine, corr, &camera, &instances, o, &PickPlace, &scene.workspace(), &settings) {
-                Ok(p) => p,
-                Err(e) => {
-                    lines.push(format!("{} {}: no plan: {e}", inst.id, inst.label));
-                    continue;
-                }
-            };
+    let mut lines = vec![format!(
+        "frame {t}: {}{} in {:.1} ms, because {}",
+        d.action.kind(),
+        d.action.object().map_or(String::new(), |o| format!(" object {o}")),
+        d.time.as_secs_f64() * 1e3,
+        d.reason
+    )];
+    for c in &d.candidates {
+        let Some(p) = &c.plan else {
+            lines.push(format!("{} {}: {}", c.id, c.label, c.status.name()));
+            continue;
+        };
         let mut line = format!(
-            "{} {} (pick-place, frame {t}): task loss {:.1} → {:.1} px², moves {:.1} mm, turns {:.1}°, {:.1} ms",
-            inst.id,
-            inst.label,
+            "{} {} ({}): task loss {:.1} → {:.1} px², moves {:.1} mm, turns {:.1}°",
+            c.id,
+            c.label,
+            c.status.name(),
             p.initial_cost,
             p.cost.last().copied().unwrap_or(f32::NAN),
-            p.pose.t.length() * 1e3,
-            p.pose.yaw.to_degrees(),
-            p.timings.total.as_secs_f64() * 1e3
+            c.moved_m * 1e3,
+            c.turned_deg
         );
-        if let Some(truth) = &truth {
-            if let Some(object) = truth.object_of(seq.frames[0], &seq.instances[o].views) {
+        let views = seq.instances.iter().find(|i| i.id == c.id).map(|i| &i.views);
+        if let (Some(truth), Some(views)) = (&truth, views) {
+            if let Some(object) = truth.object_of(seq.frames[0], views) {
                 let target = match &truth.goal {
                     Some(g) if g.object == object => Some(g.pose),
                     Some(_) => Some(truth.poses[t][object]),
@@ -374,8 +367,6 @@ fn plan_goal(
             }
         }
         lines.push(line);
-        let result = ScenePlan { frame: t, goal: goal.clone(), camera, instances: instances.clone(), plan: p };
-        files.extend(super::scene_plan::write(&result, &dir.join(format!("instance_{}", inst.id)))?);
     }
     Ok(lines)
 }

@@ -95,7 +95,8 @@ pub struct RearrangeSettings {
     pub task: Task,
     /// The push model, for [`Task::Push`].
     pub push_model: PushModel,
-    /// The labels to find on the first frame; empty: the goal's mask labels.
+    /// The labels of the objects to rearrange, found on the first frame (others are left
+    /// alone); empty: the goal's mask labels.
     pub labels: Vec<String>,
     /// The task area: association ignores points outside it, actions stay inside it.
     pub workspace: Workspace,
@@ -608,25 +609,27 @@ impl Rearranger {
         }
         let params = AssociationParams { workspace: self.settings.workspace, ..self.settings.association.clone() };
         let a = association::associate(frame, &labels, &params)?;
-        if a.instances.is_empty() {
+        // Association gives every masked object; the session tracks those of its labels.
+        let wanted: Vec<_> = a.instances.iter().filter(|i| labels.contains(&i.label)).collect();
+        if wanted.is_empty() {
             return Err(RearrangeError::NothingFound { labels: labels.join(", ") });
         }
         if let Some(mask) = &self.goal.mask {
             let goal_labels: Vec<&str> = mask.instances.iter().map(|i| i.label.as_str()).collect();
-            if let Some(i) = a.instances.iter().find(|i| !goal_labels.contains(&i.label.as_str())) {
+            if let Some(i) = wanted.iter().find(|i| !goal_labels.contains(&i.label.as_str())) {
                 return Err(RearrangeError::GoalLacksLabel {
                     label: i.label.clone(),
                     goal_labels: goal_labels.join(", "),
                 });
             }
         }
-        let frame = a.apply(frame)?;
-        let field = Field::fuse(&self.engine, &frame, self.settings.field)?;
-        let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
-        let kps = initialize_instances(&field, &frame, CandidateSource::Cloud, &ids, &self.settings.keypoints)?;
-        let tracker = Tracker::new(&frame, kps, self.settings.track)?;
+        let consistent = a.apply(frame)?;
+        let field = Field::fuse(&self.engine, &consistent, self.settings.field)?;
+        let ids: Vec<usize> = wanted.iter().map(|i| i.id as usize).collect();
+        let kps = initialize_instances(&field, &consistent, CandidateSource::Cloud, &ids, &self.settings.keypoints)?;
+        let tracker = Tracker::new(&consistent, kps, self.settings.track)?;
         let steps = tracker.evaluate(&field)?;
-        let labels = a.instances.iter().map(|i| i.label.clone()).collect();
+        let labels = wanted.iter().map(|i| i.label.clone()).collect();
         let mut tracked = Tracked {
             field,
             tracker,
