@@ -9,6 +9,7 @@ pub mod common;
 pub mod fps;
 pub mod fuse;
 pub mod goal_match;
+pub mod grasp;
 pub mod mpc;
 pub mod project_maps;
 pub mod rollout;
@@ -443,6 +444,15 @@ impl Backend for CpuBackend {
         let frame = self.get(key)?;
         let maps = frame.features.as_deref().ok_or(FieldError::NoFeatures)?;
         Ok(track::solve(problem, &frame.views, maps, params, self.terms))
+    }
+
+    fn score_grasps(
+        &mut self,
+        key: FrameKey,
+        problem: &crate::kernel::grasp::GraspProblem<'_>,
+        params: &FieldParams,
+    ) -> Result<Vec<crate::kernel::grasp::GraspScore>, FieldError> {
+        Ok(grasp::score(problem, &self.get(key)?.views, params))
     }
 
     fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {

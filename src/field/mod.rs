@@ -283,6 +283,21 @@ impl Field {
         self.engine.backend()?.track(self.key, problem, &self.params)
     }
 
+    /// Scores parallel-jaw grasp candidates against this frame's fused distance
+    /// (`kernel::grasp`: contacts on the closing line, antipodality from the field's normals,
+    /// the fingers' and palm's clearance), one score per candidate.
+    pub fn score_grasps(
+        &self,
+        problem: &crate::kernel::grasp::GraspProblem<'_>,
+    ) -> Result<Vec<crate::kernel::grasp::GraspScore>, FieldError> {
+        self.info.ok_or(FieldError::NoFrame)?;
+        problem.check()?;
+        if problem.poses.is_empty() {
+            return Ok(Vec::new());
+        }
+        self.engine.backend()?.score_grasps(self.key, problem, &self.params)
+    }
+
     /// Fuses the field at the cell centres of `grid`, in slabs of [`GRID_SLAB_POINTS`], calling
     /// `progress(done, total)` after each.
     pub fn query_grid(

@@ -351,6 +351,70 @@ pub(crate) struct GpuMatch {
     pub(crate) pixel: [f32; 2],
 }
 
+/// Must match `GraspParams` in `shaders/grasp.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub(crate) struct GraspParams {
+    /// Candidates in the dispatch.
+    pub(crate) n_candidates: u32,
+    /// Views.
+    pub(crate) n_views: u32,
+    /// Workgroups per dispatch row.
+    pub(crate) row_groups: u32,
+    /// Padding.
+    pub(crate) _pad0: u32,
+    /// Truncation.
+    pub(crate) mu: f32,
+    /// The fusion denominators' epsilon.
+    pub(crate) eps: f32,
+    /// Distance of unseen points.
+    pub(crate) far: f32,
+    /// Half the gripper's opening.
+    pub(crate) half_opening: f32,
+    /// Central-difference step of the contact normals.
+    pub(crate) normal_step: f32,
+    /// Padding.
+    pub(crate) _pad1: u32,
+    /// Padding.
+    pub(crate) _pad2: u32,
+    /// Padding.
+    pub(crate) _pad3: u32,
+}
+
+/// Must match `GraspPose` in `shaders/grasp.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub(crate) struct GpuGraspPose {
+    /// Grasp centre (xyz).
+    pub(crate) centre: [f32; 4],
+    /// Closing direction (xyz).
+    pub(crate) closing: [f32; 4],
+    /// Approach direction (xyz).
+    pub(crate) approach: [f32; 4],
+}
+
+/// Must match `GraspScore` in `shaders/grasp.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub(crate) struct GpuGraspScore {
+    /// `GraspCode`.
+    pub(crate) code: u32,
+    /// Contact on the −x side.
+    pub(crate) contact_a: f32,
+    /// Contact on the +x side.
+    pub(crate) contact_b: f32,
+    /// Antipodality at contact a.
+    pub(crate) cos_a: f32,
+    /// Antipodality at contact b.
+    pub(crate) cos_b: f32,
+    /// Smallest distance over the fingers and palm.
+    pub(crate) clearance: f32,
+    /// Padding.
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -522,6 +586,30 @@ mod tests {
                 }),
             ),
             check::<GpuMatch>("goal_match", "Match", &members!(GpuMatch { cosine, cell, pixel })),
+            check::<GraspParams>(
+                "grasp",
+                "GraspParams",
+                &members!(GraspParams {
+                    n_candidates,
+                    n_views,
+                    row_groups,
+                    _pad0,
+                    mu,
+                    eps,
+                    far,
+                    half_opening,
+                    normal_step,
+                    _pad1,
+                    _pad2,
+                    _pad3
+                }),
+            ),
+            check::<GpuGraspPose>("grasp", "GraspPose", &members!(GpuGraspPose { centre, closing, approach })),
+            check::<GpuGraspScore>(
+                "grasp",
+                "GraspScore",
+                &members!(GpuGraspScore { code, contact_a, contact_b, cos_a, cos_b, clearance, _pad0, _pad1 }),
+            ),
             check::<MpcParams>(
                 "mpc",
                 "MpcParams",

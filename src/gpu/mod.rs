@@ -17,6 +17,7 @@ pub mod fps;
 mod frame;
 mod fuse;
 pub mod goal_match;
+mod grasp;
 mod layout;
 pub mod mpc;
 mod project_maps;
@@ -86,6 +87,7 @@ pub struct GpuBackend {
     fps: fps::FpsKernel,
     track: track::TrackKernel,
     goal_match: goal_match::GoalMatchKernel,
+    grasp: grasp::GraspKernel,
     rollout: rollout::RolloutKernel,
     mpc: mpc::MpcKernel,
     frames: BTreeMap<FrameKey, frame::GpuFrame>,
@@ -124,6 +126,7 @@ impl GpuBackend {
             fps: fps::FpsKernel::new(&ctx)?,
             track: track::TrackKernel::new(&ctx)?,
             goal_match: goal_match::GoalMatchKernel::new(&ctx)?,
+            grasp: grasp::GraspKernel::new(&ctx)?,
             rollout: rollout::RolloutKernel::new(&ctx)?,
             mpc: mpc::MpcKernel::new(&ctx)?,
             ctx,
@@ -335,6 +338,16 @@ impl Backend for GpuBackend {
     ) -> Result<TrackSolution, FieldError> {
         let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
         Ok(self.track.run(&self.ctx, frame.feature_binding()?, &mut self.scratch, problem, params)?)
+    }
+
+    fn score_grasps(
+        &mut self,
+        key: FrameKey,
+        problem: &crate::kernel::grasp::GraspProblem<'_>,
+        params: &FieldParams,
+    ) -> Result<Vec<crate::kernel::grasp::GraspScore>, FieldError> {
+        let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
+        Ok(self.grasp.run(&self.ctx, frame, &mut self.scratch, problem, params)?)
     }
 
     fn goal_match(&mut self, problem: &GoalMatchProblem<'_>) -> Result<Vec<GoalMatch>, FieldError> {

@@ -5,6 +5,7 @@ use glam::Vec3;
 
 use super::fps::FpsError;
 use super::goal_match::GoalMatchError;
+use super::grasp::GraspError;
 use super::rollout::RolloutError;
 use super::track::TrackProblemError;
 use super::AdapterPreference;
@@ -81,6 +82,9 @@ pub enum FieldError {
     /// A rollout problem or batch the kernel rejects.
     #[error(transparent)]
     Rollout(#[from] RolloutError),
+    /// A grasp problem the kernel rejects.
+    #[error(transparent)]
+    Grasp(#[from] GraspError),
     /// A sampling problem the kernel rejects.
     #[error(transparent)]
     Fps(#[from] FpsError),
@@ -270,6 +274,7 @@ impl FieldError {
             | Self::Track(_)
             | Self::GoalMatch(_)
             | Self::Rollout(_)
+            | Self::Grasp(_)
             | Self::Fps(_) => ErrorKind::Input,
         }
     }

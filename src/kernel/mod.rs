@@ -14,6 +14,7 @@ pub mod error;
 pub mod fps;
 pub mod fuse;
 pub mod goal_match;
+pub mod grasp;
 pub mod mpc;
 pub mod project_maps;
 pub mod push_net;
@@ -173,6 +174,14 @@ pub trait Backend: Send + 'static {
     fn solve_mpc(&mut self, key: RolloutKey, problem: &mpc::MpcProblem<'_>) -> Result<mpc::MpcSolution, FieldError>;
     /// Frees the rollout problem under `key`.
     fn release_rollouts(&mut self, key: RolloutKey);
+    /// Scores grasp candidates against the frame under `key`'s fused distance (`kernel::grasp`;
+    /// the problem is checked and has at least one candidate).
+    fn score_grasps(
+        &mut self,
+        key: FrameKey,
+        problem: &grasp::GraspProblem<'_>,
+        params: &FieldParams,
+    ) -> Result<Vec<grasp::GraspScore>, FieldError>;
     /// Farthest point sampling (SPEC §4): the picked indices in order (the problem has at least
     /// one pick).
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError>;

@@ -1,0 +1,44 @@
+//! CPU twin of `shaders/grasp.wgsl`: each candidate's template points fused one by one
+//! ([`super::fuse::geometry`]), then the contract's reductions in the shader's order
+//! ([`crate::kernel::grasp`]). Candidates run in parallel.
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use super::common::ViewData;
+use super::fuse::{geometry, TapRecord};
+use crate::kernel::fuse::FieldParams;
+use crate::kernel::grasp::{self, GraspProblem, GraspScore, LINE, NORMAL_TAPS, TEMPLATE};
+
+/// Scores every candidate of `problem` against `views`.
+pub fn score(problem: &GraspProblem<'_>, views: &[ViewData], params: &FieldParams) -> Vec<GraspScore> {
+    let template = grasp::template(&problem.gripper);
+    let h = problem.gripper.max_opening / 2.0;
+    problem
+        .poses
+        .par_iter()
+        .map_init(
+            || vec![TapRecord::default(); views.len()],
+            |taps, pose| {
+                let mut fuse = |x: Vec3| geometry(x, views, params, taps);
+                let mut d = [0.0f32; TEMPLATE];
+                let mut valid = [false; TEMPLATE];
+                for (i, q) in template.iter().enumerate() {
+                    (d[i], valid[i]) = fuse(pose.apply(*q));
+                }
+                let clearance = grasp::clearance(&d[LINE..], &valid[LINE..]);
+                match grasp::contacts(&d[..LINE], &valid[..LINE], h) {
+                    Err(code) => grasp::failed(code, clearance),
+                    Ok(contacts) => {
+                        let mut nd = [0.0f32; NORMAL_TAPS];
+                        let mut nv = [false; NORMAL_TAPS];
+                        for (i, x) in grasp::normal_taps(pose, contacts, problem.normal_step).iter().enumerate() {
+                            (nd[i], nv[i]) = fuse(*x);
+                        }
+                        grasp::finish(pose, contacts, &nd, &nv, clearance)
+                    }
+                }
+            },
+        )
+        .collect()
+}
