@@ -35,7 +35,7 @@ fn the_session_moves_the_object_the_goal_moved_and_leaves_the_others() {
         assert_eq!(seen.objects.len(), 3, "{name}: the duck and two mugs");
         let decision = session.next_action().unwrap();
         let t = *scene.frames().last().unwrap();
-        let Action::PickPlace { object, transform } = decision.action else {
+        let Action::PickPlace { object, transform, grasp } = decision.action else {
             panic!("{name}: expected a pick-and-place, got {:?} ({})", decision.action, decision.reason)
         };
         // The chosen object is the one truth moved.
@@ -52,6 +52,18 @@ fn the_session_moves_the_object_the_goal_moved_and_leaves_the_others() {
             da.to_degrees()
         );
         assert!(dp < 0.015 && da < 10f32.to_radians(), "{name}: off by {:.1} mm and {:.1}°", dp * 1e3, da.to_degrees());
+        // The grasp: on the mug, within the Franka hand's opening, antipodal by the field's
+        // normals, clear of the table and the other objects, and carried by the plan's motion.
+        let grasp = grasp.expect("grasps are planned by default");
+        let points = &seen.objects.iter().find(|o| o.step.instance == object).unwrap().step.points;
+        let nearest =
+            points.iter().map(|p| (p.truncate() - grasp.pose.centre.truncate()).length()).fold(f32::MAX, f32::min);
+        assert!(nearest < 0.03, "{name}: the grasp centre is {nearest} m from the mug's keypoints");
+        assert!(grasp.width > 0.0 && grasp.width < 0.07, "{name}: {grasp:?}");
+        assert!(grasp.cosines.iter().all(|&c| c >= 0.5) && grasp.clearance >= 0.003, "{name}: {grasp:?}");
+        let placed = transform.transform_point3(grasp.pose.centre);
+        assert!((placed - grasp.place.centre).length() < 1e-5, "{name}: the place is the grasp moved by the plan");
+        assert!((grasp.pre_grasp() - grasp.pose.centre).length() > 0.05 && grasp.pre_grasp().z > grasp.pose.centre.z);
         for c in &decision.candidates {
             let want = if c.id == object { Status::Chosen } else { Status::Placed };
             assert_eq!(

@@ -5,7 +5,8 @@ use std::sync::Mutex;
 
 use d3fields::plan::{PlanSettings, PushModel, Task};
 use d3fields::rearrange::{
-    Action, Attempt, Decision, ObjectState, Outcome, Policy, RearrangeSettings, Rearranger as RustRearranger,
+    Action, Attempt, Decision, Grasp, GraspPose, GraspSettings, ObjectState, Outcome, Policy, Reach, RearrangeSettings,
+    Rearranger as RustRearranger,
 };
 use d3fields::FieldParams;
 use glam::{Mat4, Vec3};
@@ -61,6 +62,34 @@ fn action_dict<'py>(py: Python<'py>, id: u64, a: &Action) -> PyResult<Bound<'py,
         Action::SetAside { making_room_for, .. } => d.set_item("making_room_for", making_room_for)?,
         _ => {}
     }
+    if let Action::PickPlace { grasp: Some(g), .. } | Action::SetAside { grasp: Some(g), .. } = a {
+        d.set_item("grasp", grasp_dict(py, g)?)?;
+    }
+    Ok(d)
+}
+
+fn vec3<'py>(py: Python<'py>, v: Vec3) -> PyResult<Bound<'py, PyAny>> {
+    to_numpy(py, v.to_array().to_vec(), &[3])
+}
+
+fn pose_dict<'py>(py: Python<'py>, p: &GraspPose) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("centre", vec3(py, p.centre)?)?;
+    d.set_item("closing", vec3(py, p.closing)?)?;
+    d.set_item("approach", vec3(py, p.approach)?)?;
+    Ok(d)
+}
+
+fn grasp_dict<'py>(py: Python<'py>, g: &Grasp) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("pose", pose_dict(py, &g.pose)?)?;
+    d.set_item("place", pose_dict(py, &g.place)?)?;
+    d.set_item("pre_grasp", vec3(py, g.pre_grasp())?)?;
+    d.set_item("pre_place", vec3(py, g.pre_place())?)?;
+    d.set_item("width_m", g.width)?;
+    d.set_item("quality", g.quality)?;
+    d.set_item("antipodal", g.cosines.to_vec())?;
+    d.set_item("clearance_m", g.clearance)?;
     Ok(d)
 }
 
@@ -109,9 +138,11 @@ impl Rearranger {
     /// labels); `task` "pick-place" or "push"; `dynamics` "analytic", "learned" or
     /// "learned:PATH" (push); `keypoints` per object; `samples` and `iterations` of the MPC;
     /// `seed` (decision k plans with seed + k); `workspace` ((min), (max)) metres; `mu` the
-    /// field's truncation; `placed_m` and `placed_deg`, when an object counts as placed.
+    /// field's truncation; `placed_m` and `placed_deg`, when an object counts as placed;
+    /// `grasps`: plan a grasp for each pick from the field; `reach`: ((x, y, z), radius) of the
+    /// arm's shoulder and reach, to keep grasps and places within it.
     #[new]
-    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None))]
+    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None))]
     #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn new(
         engine: &Engine,
@@ -127,6 +158,8 @@ impl Rearranger {
         mu: f32,
         placed_m: Option<f32>,
         placed_deg: Option<f32>,
+        grasps: bool,
+        reach: Option<([f32; 3], f32)>,
     ) -> PyResult<Self> {
         let task: Task = task.parse().map_err(raise)?;
         let push_model: PushModel = dynamics.parse().map_err(raise)?;
@@ -152,6 +185,10 @@ impl Rearranger {
             ..Default::default()
         };
         settings.keypoints.count = keypoints;
+        settings.grasp = grasps.then(|| GraspSettings {
+            reach: reach.map(|(base, radius)| Reach { base: Vec3::from(base), radius }),
+            ..Default::default()
+        });
         let inner = RustRearranger::new(&engine.engine, goal.inner.clone(), settings).map_err(raise)?;
         Ok(Self { inner: Mutex::new(inner) })
     }

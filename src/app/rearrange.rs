@@ -2,7 +2,8 @@
 //! observes the scene's frames in order (association on the first, tracking after), decides the
 //! next action towards the goal, and writes `action.json` ([`Decision::to_json`]) and
 //! `action.png`: the goal image with every object's keypoints where they are now, the chosen
-//! object's goal pixels (yellow) and planned keypoints (crosses), and a push's path (white).
+//! object's goal pixels (yellow) and planned keypoints (crosses), the grasp's fingers where it
+//! grasps (green) and where it places (magenta), and a push's path (white).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -97,6 +98,18 @@ pub fn action_image(run: &RearrangeRun) -> Image {
         for p in &o.step.points {
             if let Some((uv, _)) = camera.project(t.transform_point3(*p)) {
                 image.cross(uv, 3.0, [255, 255, 255]);
+            }
+        }
+    }
+    // The grasp's closing segment, where it grasps (green) and where it places (magenta).
+    if let Action::PickPlace { grasp: Some(g), .. } | Action::SetAside { grasp: Some(g), .. } = &run.decision.action {
+        for (pose, color) in [(&g.pose, [0, 255, 0]), (&g.place, [255, 0, 255])] {
+            let half = pose.closing * (g.width / 2.0 + 0.01);
+            let ends = (camera.project(pose.centre - half), camera.project(pose.centre + half));
+            if let (Some((a, _)), Some((b, _))) = ends {
+                image.line(a, b, color);
+                image.disc(a, 3.0, color);
+                image.disc(b, 3.0, color);
             }
         }
     }

@@ -31,6 +31,8 @@
 //! **May import:** `association`, `keypoints`, `tracking`, `plan` (the capabilities it
 //! composes), `field`, `engine`, `kernel` (error kinds), host data.
 
+pub mod grasp;
+
 use std::time::{Duration, Instant};
 
 use glam::{Mat4, Vec2, Vec3};
@@ -48,6 +50,7 @@ use crate::plan::{self, centroid, GoalInstanceReport, Plan, PlanError, PlanInsta
 use crate::rng::Rng;
 use crate::tracking::{InstanceStep, TrackError, TrackParams, Tracker};
 use crate::workspace::Workspace;
+pub use grasp::{Grasp, GraspChoice, GraspPose, GraspSettings, Gripper, Reach};
 
 /// When an object counts as placed, when a spot counts as taken, and how a blocker is set
 /// aside. The defaults are the ones the simulator's closed loop was measured with
@@ -109,6 +112,9 @@ pub struct RearrangeSettings {
     pub keypoints: KeypointParams,
     /// Tracking between observations.
     pub track: TrackParams,
+    /// Grasp planning for pick-and-place (`None`: the robot grasps by itself, as the
+    /// simulator's ideal executor does).
+    pub grasp: Option<GraspSettings>,
     /// The planner. Its horizon is 1 by default for both skills: the session executes one
     /// action per decision and plans again from the next observation. Its seed is the
     /// session's: decision `k` plans with seed `seed + k`.
@@ -128,6 +134,7 @@ impl Default for RearrangeSettings {
             field: FieldParams::default(),
             keypoints: KeypointParams { count: 40, ..Default::default() },
             track: TrackParams::default(),
+            grasp: Some(GraspSettings::default()),
             plan: PlanSettings::default(),
             policy: Policy::default(),
         }
@@ -147,6 +154,8 @@ pub enum Action {
         object: usize,
         /// From its pose now to its planned pose.
         transform: Mat4,
+        /// How to grasp it, and where the grasp goes (`None` when the session plans no grasps).
+        grasp: Option<Grasp>,
     },
     /// Push object `object` with the closed fingers along the table from `start` to `end`
     /// (world x, y; metres); the model predicts it moves by `transform`.
@@ -169,6 +178,8 @@ pub enum Action {
         transform: Mat4,
         /// The object waiting for the spot.
         making_room_for: usize,
+        /// How to grasp it (`None` when the session plans no grasps).
+        grasp: Option<Grasp>,
     },
     /// Every object with a goal instance is placed.
     Done,
@@ -246,6 +257,8 @@ pub struct Candidate {
     pub goal_cost: f32,
     /// Its plan, when one was made.
     pub plan: Option<Plan>,
+    /// The grasp chosen for it (the chosen object, when grasps are planned).
+    pub grasp: Option<Grasp>,
     /// How far the plan moves its keypoints' centroid on the table (metres; 0 without a plan).
     pub moved_m: f32,
     /// How far the plan turns it (degrees, absolute; 0 without a plan).
@@ -297,6 +310,19 @@ impl Decision {
             }
             Action::SetAside { making_room_for, .. } => action["making_room_for"] = json!(making_room_for),
             _ => {}
+        }
+        if let Action::PickPlace { grasp: Some(g), .. } | Action::SetAside { grasp: Some(g), .. } = &self.action {
+            let pose = |p: &crate::kernel::grasp::GraspPose| json!({ "centre": p.centre.to_array(), "closing": p.closing.to_array(), "approach": p.approach.to_array() });
+            action["grasp"] = json!({
+                "pose": pose(&g.pose),
+                "place": pose(&g.place),
+                "pre_grasp": g.pre_grasp().to_array(),
+                "pre_place": g.pre_place().to_array(),
+                "width_m": g.width,
+                "quality": g.quality,
+                "antipodal": g.cosines,
+                "clearance_m": g.clearance,
+            });
         }
         let candidates: Vec<serde_json::Value> = self
             .candidates
@@ -446,6 +472,12 @@ pub enum RearrangeError {
     /// An outcome name that is not one.
     #[error("unknown outcome '{0}', expected 'executed' or 'failed'")]
     Outcome(String),
+    /// No blocker in the way can be grasped.
+    #[error("every unplaced object waits for its spot, and no blocker can be grasped: {objects}")]
+    NoGrasp {
+        /// Per blocker tried, why.
+        objects: String,
+    },
     /// No free spot for a set-aside.
     #[error("no free spot in the workspace to set object {object} aside in {tries} tries")]
     NoFreeSpot {
@@ -701,6 +733,7 @@ impl Rearranger {
                 label: inst.label.clone(),
                 goal_cost: state.goals[i].cost,
                 plan: None,
+                grasp: None,
                 moved_m: 0.0,
                 turned_deg: 0.0,
                 status: Status::NoGoal,
@@ -735,25 +768,34 @@ impl Rearranger {
             }
             candidates.push(c);
         }
-        // The first unplaced object whose spot is free is chosen; the others wait or come later.
+        // The first unplaced object whose spot is free (and, picked, that has a feasible grasp)
+        // is chosen; the others wait or come later.
         let unplaced: Vec<usize> = candidates.iter().filter(|c| c.status == Status::Later).map(|c| c.id).collect();
         let mut chosen = None;
         for (k, c) in candidates.iter_mut().enumerate() {
             if c.status != Status::Later || chosen.is_some() {
                 continue;
             }
+            let Some(p) = &c.plan else { continue };
+            let inst = &state.instances[p.object];
             if self.settings.task == Task::PickPlace {
-                let predicted = c.plan.as_ref().map(|p| p.predicted.as_slice()).unwrap_or_default();
                 let blockers: Vec<usize> = state
                     .instances
                     .iter()
                     .filter(|o| o.id != c.id && unplaced.contains(&o.id))
-                    .filter(|o| closest_on_table(predicted, &o.points) < policy.clearance_m)
+                    .filter(|o| closest_on_table(&p.predicted, &o.points) < policy.clearance_m)
                     .map(|o| o.id)
                     .collect();
                 if !blockers.is_empty() {
                     c.status = Status::Waiting(blockers);
                     continue;
+                }
+                match self.grasp(state, inst, self.first_motion(p, inst))? {
+                    Ok(g) => c.grasp = g,
+                    Err(why) => {
+                        c.status = Status::Unplannable(why);
+                        continue;
+                    }
                 }
             }
             c.status = Status::Chosen;
@@ -765,7 +807,7 @@ impl Rearranger {
                 let inst = &state.instances[p.object];
                 let transform = self.first_motion(p, inst);
                 let action = match self.settings.task {
-                    Task::PickPlace => Action::PickPlace { object: c.id, transform },
+                    Task::PickPlace => Action::PickPlace { object: c.id, transform, grasp: c.grasp },
                     Task::Push => {
                         let a = self.dynamics.executable(&p.actions[0]);
                         Action::Push {
@@ -787,28 +829,59 @@ impl Rearranger {
                 );
                 (action, reason)
             }
-            None => match candidates.iter().find(|c| matches!(c.status, Status::Waiting(_))) {
-                Some(c) => {
-                    let Status::Waiting(blockers) = &c.status else { unreachable!("matched Waiting") };
-                    let blocker = blockers[0];
-                    let keep_clear = c.plan.as_ref().map(|p| p.predicted.clone()).unwrap_or_default();
-                    let transform = self.free_spot(state, blocker, &keep_clear)?;
-                    let reason = format!(
-                        "every unplaced object waits for its spot; {} {}'s is taken by object {blocker}, which is set aside",
-                        c.label, c.id
-                    );
-                    (Action::SetAside { object: blocker, transform, making_room_for: c.id }, reason)
-                }
-                None => {
-                    let placed = candidates.iter().filter(|c| c.status == Status::Placed).count();
-                    (Action::Done, format!("{placed} of {} objects placed; none can be moved closer", candidates.len()))
-                }
-            },
+            None => self.set_aside(state, &candidates)?,
         };
         self.decisions += 1;
         let id = self.decisions;
         self.issued = Some(Issued { id, action: action.clone() });
         Ok(Decision { id, action, reason, candidates, time: start.elapsed() })
+    }
+
+    /// With no object free to move: the first waiting object's first blocker whose free spot
+    /// and grasp are found is set aside; with none waiting, done.
+    fn set_aside(&self, state: &Tracked, candidates: &[Candidate]) -> Result<(Action, String), RearrangeError> {
+        let mut tried = Vec::new();
+        for c in candidates {
+            let Status::Waiting(blockers) = &c.status else { continue };
+            let blocker = blockers[0];
+            let keep_clear = c.plan.as_ref().map(|p| p.predicted.clone()).unwrap_or_default();
+            let transform = self.free_spot(state, blocker, &keep_clear)?;
+            let Some(inst) = state.instances.iter().find(|i| i.id == blocker) else { continue };
+            match self.grasp(state, inst, transform)? {
+                Ok(grasp) => {
+                    let reason = format!(
+                        "every unplaced object waits for its spot; {} {}'s is taken by object {blocker}, which is set aside",
+                        c.label, c.id
+                    );
+                    return Ok((Action::SetAside { object: blocker, transform, making_room_for: c.id, grasp }, reason));
+                }
+                Err(why) => tried.push(format!("object {blocker}: {why}")),
+            }
+        }
+        if !tried.is_empty() {
+            return Err(RearrangeError::NoGrasp { objects: tried.join("; ") });
+        }
+        let placed = candidates.iter().filter(|c| c.status == Status::Placed).count();
+        Ok((Action::Done, format!("{placed} of {} objects placed; none can be moved closer", candidates.len())))
+    }
+
+    /// A grasp of `inst` whose place is `transform` away: `Ok(None)` when grasps are not
+    /// planned, `Err(why)` when none is feasible.
+    fn grasp(
+        &self,
+        state: &Tracked,
+        inst: &PlanInstance,
+        transform: Mat4,
+    ) -> Result<Result<Option<Grasp>, String>, RearrangeError> {
+        let Some(settings) = &self.settings.grasp else { return Ok(Ok(None)) };
+        Ok(match grasp::choose(&state.field, &inst.points, transform, settings)? {
+            GraspChoice::Found(g) => Ok(Some(g)),
+            GraspChoice::None(failures) => {
+                let n: usize = failures.iter().map(|f| f.1).sum();
+                let list: Vec<String> = failures.iter().map(|(why, k)| format!("{k} {why}")).collect();
+                Err(format!("no feasible grasp among {n} candidates ({})", list.join(", ")))
+            }
+        })
     }
 
     /// The object's motion over the plan's first action (what one decision executes).

@@ -1,0 +1,87 @@
+//! Grasps from the field on rendered tabletops whose shapes are known: a narrow box is grasped
+//! across its narrow side, a box wider than the hand's opening is not, and a neighbour where a
+//! finger would open rules out the grasp that would hit it. On every engine.
+
+mod common;
+
+use d3fields::rearrange::grasp::{choose, GraspChoice, GraspSettings};
+use d3fields::synthetic::tabletop::{Shape, TableObject, TablePose, Tabletop, TabletopSpec};
+use d3fields::{Field, FieldParams};
+use glam::{Mat4, Vec2, Vec3};
+
+/// The fused distance's zero level sits a few millimetres outside a box's sides (projective
+/// distances of the views that see a side at an angle, averaged), so a width measured from it
+/// is this much wider than the box at most.
+const WIDTH_TOLERANCE: f32 = 0.008;
+
+fn table(objects: &[(Vec3, TablePose)]) -> (Tabletop, Vec<TablePose>) {
+    let spec = TabletopSpec {
+        cameras: 4,
+        image: (320, 240),
+        map: (32, 24),
+        channels: 8,
+        objects: objects
+            .iter()
+            .map(|(half, _)| TableObject { label: "box".into(), shape: Shape::Box { half: *half }, color: [0.5; 3] })
+            .collect(),
+        seed: 3,
+    };
+    (Tabletop::new(spec), objects.iter().map(|o| o.1).collect())
+}
+
+/// Points on a box's top face and the middle of its sides (what keypoints of it would be).
+fn box_points(half: Vec3, pose: TablePose) -> Vec<Vec3> {
+    let mut out = Vec::new();
+    for (x, y) in [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0), (0.0, 0.0), (0.5, 0.0), (-0.5, 0.0)] {
+        out.push(pose.to_world(Vec3::new(x * half.x * 0.9, y * half.y * 0.9, 2.0 * half.z)));
+        out.push(pose.to_world(Vec3::new(x * half.x, y * half.y, half.z)));
+    }
+    out
+}
+
+fn grasp_of(objects: &[(Vec3, TablePose)], engine: &d3fields::Engine) -> GraspChoice {
+    let (t, poses) = table(objects);
+    let frame = t.render(&poses);
+    let field = Field::fuse(engine, &frame, FieldParams::default()).unwrap();
+    let (half, pose) = objects[0];
+    choose(&field, &box_points(half, pose), Mat4::IDENTITY, &GraspSettings::default()).unwrap()
+}
+
+#[test]
+fn grasps_close_across_what_fits_and_clear_what_is_near() {
+    let narrow = Vec3::new(0.06, 0.025, 0.03);
+    let pose = TablePose { xy: Vec2::new(0.02, -0.03), yaw: 0.4 };
+    let long_axis = Vec3::new(pose.yaw.cos(), pose.yaw.sin(), 0.0);
+    for (name, engine) in common::engines() {
+        // Alone: grasped across its 5 cm side (within 15°: the yaws tried are 15° apart), near
+        // its middle, its width the box's along the closing direction.
+        let GraspChoice::Found(g) = grasp_of(&[(narrow, pose)], &engine) else {
+            panic!("{name}: no grasp of the narrow box")
+        };
+        eprintln!("{name}: {g:?}");
+        let across = g.pose.closing.dot(long_axis).abs();
+        assert!(across < 15f32.to_radians().sin(), "{name}: closes along {:?}", g.pose.closing);
+        let true_width = 2.0 * narrow.y / (1.0 - across * across).sqrt();
+        assert!((g.width - true_width).abs() < WIDTH_TOLERANCE, "{name}: width {} for {true_width}", g.width);
+        assert!((g.pose.centre.truncate() - pose.xy).length() < 0.06, "{name}: {:?}", g.pose.centre);
+        assert!(g.pose.centre.z > 0.02 && g.pose.centre.z < 0.06, "{name}: between the box's base and top");
+
+        // 12 × 12 cm: wider than the 8 cm opening every way.
+        let wide = Vec3::new(0.06, 0.06, 0.03);
+        let choice = grasp_of(&[(wide, pose)], &engine);
+        let GraspChoice::None(why) = choice else { panic!("{name}: grasped a 12 cm box: {choice:?}") };
+        assert!(why.iter().any(|(w, _)| *w == "blocked"), "{name}: {why:?}");
+
+        // A neighbour 1.5 cm from a long side, where a finger opens (4 cm from the centre): the
+        // across grasps would hit it and the along ones do not fit.
+        let side = Vec3::new(-pose.yaw.sin(), pose.yaw.cos(), 0.0);
+        let near = TablePose { xy: pose.xy + (side * (0.025 + 0.015 + 0.05)).truncate(), yaw: pose.yaw };
+        let block = Vec3::new(0.08, 0.05, 0.04);
+        let choice = grasp_of(&[(narrow, pose), (block, near)], &engine);
+        let GraspChoice::None(why) = &choice else { panic!("{name}: grasped into the neighbour: {choice:?}") };
+        assert!(why.iter().any(|(w, _)| *w == "the fingers or palm collide"), "{name}: {why:?}");
+        // 6 cm away there is room for the finger again.
+        let far = TablePose { xy: pose.xy + (side * (0.025 + 0.06 + 0.05)).truncate(), yaw: pose.yaw };
+        assert!(matches!(grasp_of(&[(narrow, pose), (block, far)], &engine), GraspChoice::Found(_)), "{name}");
+    }
+}
