@@ -81,13 +81,22 @@ fn the_session_moves_the_object_the_goal_moved_and_leaves_the_others() {
         assert_eq!(json["candidates"].as_array().unwrap().len(), 3);
 
         // The recording does not move the mug: the next observation finds it off where the
-        // reported pick-and-place should have left it.
+        // reported pick-and-place should have left it, looks for it again, and tracks it where
+        // it really is.
+        let before = d3fields::plan::centroid(points);
         session.report(decision.id, Outcome::Executed).unwrap();
-        session.observe(&scene.frame(t).unwrap()).unwrap();
+        let seen = session.observe(&scene.frame(t).unwrap()).unwrap();
         let attempt = session.attempts().last().unwrap();
         let (dp, _) = attempt.error.expect("the observation checks the reported action");
         assert_eq!(attempt.outcome, Outcome::Executed);
         eprintln!("{name}: an executed place the recording did not make is {:.1} cm off", dp * 1e2);
+        assert!(dp > 0.05 && attempt.reacquired && seen.reacquired == [object], "{name}: {attempt:?}");
+        let now = &seen.objects.iter().find(|o| o.step.instance == object).unwrap().step.points;
+        let back = (d3fields::plan::centroid(now) - before).truncate().length();
+        assert!(back < 0.02, "{name}: found again {back} m from where it is");
+        // And the next decision picks it again, from there.
+        let again = session.next_action().unwrap();
+        assert_eq!(again.action.object(), Some(object), "{name}: {}", again.reason);
     }
 }
 

@@ -129,6 +129,7 @@ fn attempt_dict<'py>(py: Python<'py>, a: &Attempt) -> PyResult<Bound<'py, PyDict
     d.set_item("outcome", a.outcome.name())?;
     d.set_item("observed_error_m", a.error.map(|e| e.0))?;
     d.set_item("observed_error_deg", a.error.map(|e| e.1))?;
+    d.set_item("reacquired", a.reacquired)?;
     Ok(d)
 }
 
@@ -208,6 +209,7 @@ impl Rearranger {
             list.append(object_dict(py, o)?)?;
         }
         d.set_item("objects", list)?;
+        d.set_item("reacquired", seen.reacquired.clone())?;
         d.set_item("time_ms", seen.time.as_secs_f64() * 1e3)?;
         Ok(d)
     }

@@ -24,6 +24,13 @@
 //! ([`crate::plan::dynamics::Dynamics::executable`]). With nothing left to move the session
 //! answers [`Action::Done`].
 //!
+//! **Recovery.** Each observation after a report checks the action: where tracking finds the
+//! object against where the reported outcome should have left it ([`Attempt::error`]). An
+//! object tracking lost, or found off by more than [`Policy::lost_m`] or [`Policy::lost_deg`]
+//! (a dropped, slipped or toppled object, a push that did not go as the model predicted), is
+//! looked for again in the frame's masks and tracked afresh from there
+//! ([`Observation::reacquired`]); the next decision plans from where it really is.
+//!
 //! **Bad input** (a goal without an instance of a tracked label, a frame from other cameras,
 //! an outcome for an action the session did not issue) is a typed [`RearrangeError`] and
 //! leaves the session as it was.
@@ -43,7 +50,7 @@ use crate::field::Field;
 use crate::frame::Frame;
 use crate::goal::Goal;
 use crate::kernel::{ErrorKind, FieldError, FieldParams};
-use crate::keypoints::{initialize_instances, CandidateSource, KeypointError, KeypointParams};
+use crate::keypoints::{initialize_instances, CandidateSource, KeypointError, KeypointParams, Keypoints};
 use crate::plan::dynamics::{Dynamics, PlanarPose};
 use crate::plan::goal::{self as goal_match, Correspondences};
 use crate::plan::{self, centroid, GoalInstanceReport, Plan, PlanError, PlanInstance, PlanSettings, PushModel, Task};
@@ -76,6 +83,15 @@ pub struct Policy {
     pub aside_margin_m: f32,
     /// Random spots tried for a set-aside before giving up.
     pub aside_tries: usize,
+    /// An object is looked for again when tracking loses it or finds it farther than this
+    /// from where a reported action should have left it (metres; the success tolerance)...
+    pub lost_m: f32,
+    /// ...or turned by more than this from it (degrees; a little over the tolerance, 15°, as
+    /// the tracked yaw of a small object is noisy).
+    pub lost_deg: f32,
+    /// A mask instance whose keypoints' centroid comes within this of another tracked object's
+    /// is that object, not the one looked for (metres; two objects' centres are farther apart).
+    pub reacquire_clear_m: f32,
 }
 
 impl Default for Policy {
@@ -87,6 +103,9 @@ impl Default for Policy {
             aside_clearance_m: 0.04,
             aside_margin_m: 0.06,
             aside_tries: 500,
+            lost_m: 0.02,
+            lost_deg: 20.0,
+            reacquire_clear_m: 0.03,
         }
     }
 }
@@ -406,6 +425,8 @@ pub struct Attempt {
     /// Where the next observation tracked the object against where the outcome should have
     /// left it: (centroid distance on the table in metres, yaw in degrees); `None` until then.
     pub error: Option<(f32, f32)>,
+    /// Whether that observation found the object again ([`Policy::lost_m`]).
+    pub reacquired: bool,
 }
 
 /// One tracked object after an observation.
@@ -424,6 +445,8 @@ pub struct ObjectState {
 pub struct Observation {
     /// Every tracked object.
     pub objects: Vec<ObjectState>,
+    /// The objects found again in this frame (ids; module doc, "Recovery").
+    pub reacquired: Vec<usize>,
     /// Time to perceive (association or tracking, and the goal match).
     pub time: Duration,
 }
@@ -533,6 +556,10 @@ struct Issued {
     action: Action,
 }
 
+/// What tracking a later frame found: the last reported action's check (metres, degrees) and
+/// the ids of the objects found again.
+type Tracking = (Option<(f32, f32)>, Vec<usize>);
+
 /// Where a reported action should have left its object: its index and keypoints.
 type Expected = (usize, Vec<Vec3>);
 
@@ -605,6 +632,8 @@ impl Rearranger {
     /// is forgotten (it can no longer be reported).
     pub fn observe(&mut self, frame: &Frame) -> Result<Observation, RearrangeError> {
         let start = Instant::now();
+        let mut reacquired = Vec::new();
+        let mut checked = None;
         match self.state.take() {
             None => {
                 let tracked = self.first(frame)?;
@@ -613,14 +642,15 @@ impl Rearranger {
             Some(mut tracked) => {
                 let result = self.track(&mut tracked, frame);
                 self.state = Some(tracked);
-                result?;
+                (checked, reacquired) = result?;
             }
         }
         self.issued = None;
         let state = self.state.as_ref().ok_or(RearrangeError::NotObserved)?;
-        if let Some((_, Some((index, expected)))) = self.unchecked.take() {
+        if self.unchecked.take().is_some_and(|(_, e)| e.is_some()) {
             if let Some(last) = self.attempts.last_mut() {
-                last.error = Some(pose_error(&expected, &state.steps[index].points));
+                last.error = checked;
+                last.reacquired = reacquired.contains(&last.action.object().unwrap_or(usize::MAX));
             }
         }
         let objects = state
@@ -630,7 +660,7 @@ impl Rearranger {
             .zip(&state.goals)
             .map(|((step, label), goal)| ObjectState { step: step.clone(), label: label.clone(), goal: goal.clone() })
             .collect();
-        Ok(Observation { objects, time: start.elapsed() })
+        Ok(Observation { objects, reacquired, time: start.elapsed() })
     }
 
     /// The first frame: association, keypoints, the tracker, the goal match.
@@ -675,12 +705,94 @@ impl Rearranger {
         Ok(tracked)
     }
 
-    /// A later frame: tracking from the last pose (or the reported motion), then the goal match.
-    fn track(&self, tracked: &mut Tracked, frame: &Frame) -> Result<(), RearrangeError> {
+    /// A later frame: tracking from the last pose (or the reported motion), the check of the
+    /// last reported action (tracked against expected), re-acquisition of the objects tracking
+    /// lost or that are not where the action should have left them, then the goal match.
+    /// Returns the check and the re-acquired objects' ids.
+    fn track(&self, tracked: &mut Tracked, frame: &Frame) -> Result<Tracking, RearrangeError> {
         tracked.tracker.check_frame(frame)?;
-        let steps = tracked.tracker.step(&mut tracked.field, frame)?;
-        tracked.steps = steps;
-        self.match_goal(tracked)
+        tracked.steps = tracked.tracker.step(&mut tracked.field, frame)?;
+        let policy = &self.settings.policy;
+        let mut suspects: Vec<usize> = (0..tracked.steps.len()).filter(|&i| tracked.steps[i].lost).collect();
+        let mut checked = None;
+        if let Some((_, Some((index, expected)))) = &self.unchecked {
+            let (dp, da) = pose_error(expected, &tracked.steps[*index].points);
+            checked = Some((dp, da));
+            if (dp > policy.lost_m || da > policy.lost_deg) && !suspects.contains(index) {
+                suspects.push(*index);
+            }
+        }
+        let reacquired = if suspects.is_empty() || frame.instance_channels().is_none() {
+            Vec::new()
+        } else {
+            self.reacquire(tracked, frame, &suspects)?
+        };
+        self.match_goal(tracked)?;
+        Ok((checked, reacquired))
+    }
+
+    /// Finds the objects at `suspects` (indices) again in `frame`: the frame's masks are
+    /// associated, and each suspect takes the instance of its label nearest to where it was
+    /// tracked that no other tracked object occupies ([`Policy::reacquire_clear_m`]); its
+    /// keypoints and their descriptors are chosen afresh there, as on the first frame, and
+    /// tracking restarts from the new keypoints. Returns the ids found again.
+    fn reacquire(
+        &self,
+        tracked: &mut Tracked,
+        frame: &Frame,
+        suspects: &[usize],
+    ) -> Result<Vec<usize>, RearrangeError> {
+        let labels = self.labels()?;
+        let params = AssociationParams { workspace: self.settings.workspace, ..self.settings.association.clone() };
+        let a = association::associate(frame, &labels, &params)?;
+        let consistent = a.apply(frame)?;
+        let field = Field::fuse(&self.engine, &consistent, self.settings.field)?;
+        let mut instances: Vec<Keypoints> = tracked
+            .tracker
+            .instances()
+            .iter()
+            .zip(tracked.tracker.positions())
+            .map(|(k, p)| Keypoints { instance: k.instance, points: p.clone(), ..k.clone() })
+            .collect();
+        let others: Vec<Vec3> =
+            (0..instances.len()).filter(|i| !suspects.contains(i)).map(|i| centroid(&instances[i].points)).collect();
+        let clear = self.settings.policy.reacquire_clear_m;
+        let mut taken = Vec::new();
+        let mut found = Vec::new();
+        for &s in suspects {
+            let was = centroid(&tracked.steps[s].points);
+            let mut best: Option<(f32, u8, Keypoints)> = None;
+            for inst in a.instances.iter().filter(|i| i.label == tracked.labels[s] && !taken.contains(&i.id)) {
+                let Ok(mut kps) = initialize_instances(
+                    &field,
+                    &consistent,
+                    CandidateSource::Cloud,
+                    &[inst.id as usize],
+                    &self.settings.keypoints,
+                ) else {
+                    continue;
+                };
+                let Some(k) = kps.pop() else { continue };
+                let c = centroid(&k.points);
+                if others.iter().any(|o| (*o - c).truncate().length() < clear) {
+                    continue;
+                }
+                let d = (c - was).truncate().length();
+                if best.as_ref().is_none_or(|b| d < b.0) {
+                    best = Some((d, inst.id, k));
+                }
+            }
+            if let Some((_, id, k)) = best {
+                taken.push(id);
+                found.push(instances[s].instance);
+                instances[s] = Keypoints { instance: instances[s].instance, ..k };
+            }
+        }
+        if !found.is_empty() {
+            tracked.tracker = Tracker::new(frame, instances, self.settings.track)?;
+            tracked.steps = tracked.tracker.evaluate(&tracked.field)?;
+        }
+        Ok(found)
     }
 
     /// The planner's state and the one goal match of this observation.
@@ -946,7 +1058,7 @@ impl Rearranger {
         }
         self.unchecked = Some((id, expected));
         self.issued = None;
-        self.attempts.push(Attempt { id, action, outcome, error: None });
+        self.attempts.push(Attempt { id, action, outcome, error: None, reacquired: false });
         Ok(())
     }
 }
