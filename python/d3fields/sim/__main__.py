@@ -33,6 +33,8 @@ def main(argv=None):
     r.add_argument("--miss", type=float, default=0.0, help="per-view probability a detector misses an object")
     r.add_argument("--false", type=float, default=0.0, help="per-view probability of a false detection")
     r.add_argument("--dynamics", default="analytic", help="push model: analytic, learned or learned:PATH")
+    r.add_argument("--robot", default="panda", choices=["panda", "ideal"],
+                   help="panda: the simulated Franka arm grasps from the field; ideal: the planned motion exactly")
     c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
     c.add_argument("--episodes", type=int, default=20)
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")
@@ -68,7 +70,8 @@ def main(argv=None):
     from .loop import run
 
     result = run(args.task, args.seeds, out=args.out, backend=args.backend, keypoints=args.keypoints,
-                 samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics)
+                 samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics,
+                 robot=args.robot)
     print(f"{args.task}: success rate {result['success_rate']:.2f} over {len(result['episodes'])} seeds; wrote {args.out}/results.json")
     return 0
 

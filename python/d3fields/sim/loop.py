@@ -16,13 +16,16 @@ import d3fields
 
 from . import images
 from .tasks import TASKS, judge
+from .robot import Ideal, Panda
 from .world import WORKSPACE, World
+
+ROBOTS = {"panda": Panda, "ideal": Ideal}
 
 class Episode:
     """One seeded episode of a task; `run()` returns its result dict."""
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
-                 dynamics="analytic"):
+                 dynamics="analytic", robot="panda"):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -32,6 +35,8 @@ class Episode:
         self.dynamics = dynamics
         self.labels, self.start, self.goal_poses = self.task.sample(seed)
         self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false)
+        self.robot = ROBOTS[robot](self.world.client)
+        self.world.settle()
         self.log = []
 
     # --- perception -------------------------------------------------------------------------
@@ -54,15 +59,26 @@ class Episode:
         return i if d[i] < 0.06 else None
 
     def act(self, action):
-        """Executes a session's action in the world; returns the outcome to report."""
-        if action["kind"] == "push":
-            self.world.push(np.asarray(action["start"], np.float64), np.asarray(action["end"], np.float64))
-            return "executed"
-        body = self.grasped(action["object"])
-        if body is None:
-            return "failed"
-        self.world.pick_place(body, np.asarray(action["object_transform"], np.float64))
-        return "executed"
+        """Executes a session's action with the robot: (the outcome to report, what happened by
+        the simulator's truth)."""
+        body = None
+        if action["kind"] != "push":
+            i = self.grasped(action["object"])
+            body = None if i is None else self.world.bodies[i]
+        before = [self.world.pose(i) for i in range(len(self.labels))]
+        outcome, record = self.robot.execute(action, self.world, body)
+        if body is not None:
+            i = self.world.bodies.index(body)
+            t = np.asarray(action["object_transform"], np.float64)
+            x, y, yaw = before[i]
+            want = t @ np.array([x, y, 0.0, 1.0])
+            want_yaw = yaw + math.atan2(t[1, 0], t[0, 0])
+            now = self.world.pose(i)
+            record["place_error_m"] = round(math.hypot(now[0] - want[0], now[1] - want[1]), 4)
+            record["place_error_deg"] = round(abs(math.degrees((now[2] - want_yaw + math.pi) % (2 * math.pi) - math.pi)), 1)
+        moved = [math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(before, (self.world.pose(i) for i in range(len(self.labels))))]
+        record["others_moved_m"] = round(max([m for k, m in enumerate(moved) if body is None or self.world.bodies[k] != body] or [0.0]), 4)
+        return outcome, record
 
     # --- pictures ---------------------------------------------------------------------------
     def draw(self, step, plan=None):
@@ -101,24 +117,34 @@ class Episode:
         try:
             self.goal, self.goal_rgb = self.world.goal(self.goal_poses)
             push = self.task.skill == "push"
+            reach = self.robot.reach()
             self.session = d3fields.Rearranger(
                 self.engine, self.goal, labels=sorted(set(self.labels)), task=self.task.skill,
                 dynamics=self.dynamics if push else "analytic", keypoints=self.keypoints, samples=self.samples,
-                iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE)
+                iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE,
+                grasps=self.robot.name == "panda", reach=reach, **self.robot.placed)
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
             steps = 0
+            stuck = None
             while steps < budget:
-                action = self.session.next_action()
+                try:
+                    action = self.session.next_action()
+                except d3fields.InputError as e:  # e.g. every object waits and no blocker can be grasped
+                    stuck = str(e)
+                    break
                 if action["kind"] == "done":
                     break
                 timings[-1] += action["decision_ms"]
                 chosen = next((c for c in action["candidates"] if c["status"] == "chosen"), None)
                 self.draw(steps, chosen)
-                outcome = self.act(action)
+                outcome, record = self.act(action)
                 self.session.report(action["id"], outcome)
                 entry = {"step": steps, "action": action["kind"], "instance": action["object"], "outcome": outcome,
-                         "reason": action["reason"]}
+                         "reason": action["reason"], **record}
+                if "grasp" in action:
+                    entry["grasp_width_m"] = round(float(action["grasp"]["width_m"]), 4)
+                    entry["grasp_quality"] = round(float(action["grasp"]["quality"]), 3)
                 if chosen is not None:
                     entry.update(planned_move_m=round(chosen["planned_move_m"], 4),
                                  planned_turn_deg=round(chosen["planned_turn_deg"], 1),
@@ -132,11 +158,14 @@ class Episode:
                 err_m, err_deg = attempt["observed_error_m"], attempt["observed_error_deg"]
                 entry["observed_error_m"] = None if err_m is None else round(err_m, 4)
                 entry["observed_error_deg"] = None if err_deg is None else round(err_deg, 1)
+                entry["reacquired"] = attempt["reacquired"]
             objects = judge(self.labels, [self.world.pose(i) for i in range(len(self.labels))], self.goal_poses)
             return {
                 "seed": self.seed,
+                "robot": self.robot.name,
                 "success": all(o["success"] for o in objects),
                 "steps": steps,
+                "stuck": stuck,
                 "objects": objects,
                 "actions": self.log,
                 "planning_step_ms": {"mean": round(float(np.mean(timings)), 1), "max": round(float(np.max(timings)), 1)},

@@ -113,13 +113,17 @@ def reference_camera():
 # smallest rotation about the vertical that maps the object onto itself (degrees; 360 = none),
 # used only to judge yaw errors.
 CATALOG = {
-    "mug": {"urdf": "objects/mug.urdf", "symmetry": 360, "radius": 0.065},
+    "mug": {"mug": True, "symmetry": 360, "radius": 0.065},
     "duck": {"urdf": "duck_vhacd.urdf", "symmetry": 360, "radius": 0.065},
     "teddy": {"urdf": "teddy_vhacd.urdf", "symmetry": 360, "radius": 0.06},
     "lego": {"urdf": "lego/lego.urdf", "scale": 1.6, "symmetry": 90, "radius": 0.04},
     "cube": {"urdf": "cube_small.urdf", "symmetry": 90, "radius": 0.04},
     "shoe": {"box": (0.07, 0.03, 0.025), "mass": 0.3, "rgba": (0.25, 0.3, 0.7, 1), "symmetry": 180, "radius": 0.08},
 }
+
+
+# The mug's collision shape (metres, kilograms): the bundled mesh's 4.4 cm radius, 10 cm height.
+MUG_RADIUS, MUG_WALL, MUG_HEIGHT, MUG_MASS = 0.044, 0.006, 0.1, 0.35
 
 
 def yaw_of(quaternion):
@@ -214,7 +218,7 @@ class World:
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01],
                                    rgbaColor=[0.82, 0.74, 0.62, 1], physicsClientId=c)
         self.table = pb.createMultiBody(0, table, vis, [0, 0, -0.01], physicsClientId=c)
-        pb.changeDynamics(self.table, -1, lateralFriction=0.5, physicsClientId=c)
+        pb.changeDynamics(self.table, -1, lateralFriction=0.5, spinningFriction=0.0, physicsClientId=c)
         self.labels = list(objects)
         self.bodies = [self._load(label, pose) for label, pose in zip(objects, poses)]
         self.cameras = ring_cameras()
@@ -228,7 +232,9 @@ class World:
         spec = CATALOG[label]
         c = self.client
         orn = pb.getQuaternionFromEuler([0, 0, pose[2]])
-        if "box" in spec:
+        if "mug" in spec:
+            body = self._mug(pose)
+        elif "box" in spec:
             half = spec["box"]
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
             vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=spec["rgba"], physicsClientId=c)
@@ -240,6 +246,41 @@ class World:
             self._rest_on_table(body, pose)
         pb.changeDynamics(body, -1, lateralFriction=0.6, physicsClientId=c)
         return body
+
+    def _mug(self, pose):
+        """PyBullet's bundled mug (its visual mesh) with a hollow collision shape that matches
+        it: 16 wall segments, a base and the handle. The bundled URDF collides as a solid
+        cylinder, so fingers could not enter the cup the cameras see as open."""
+        c = self.client
+        r, wall, height, segments = MUG_RADIUS, MUG_WALL, MUG_HEIGHT, 16
+        halves, positions, orientations = [], [], []
+        chord = 2 * r * math.tan(math.pi / segments)
+        for k in range(segments):
+            a = 2 * math.pi * k / segments
+            halves.append([wall / 2, chord / 2 + 0.001, height / 2])
+            positions.append([(r - wall / 2) * math.cos(a), (r - wall / 2) * math.sin(a), height / 2])
+            orientations.append(pb.getQuaternionFromEuler([0, 0, a]))
+        halves.append([r * 0.7, r * 0.7, wall / 2])
+        positions.append([0, 0, wall / 2])
+        orientations.append([0, 0, 0, 1])
+        # The handle: a loop on +y from 2.5 to 9 cm up, 4 cm out.
+        for half, pos in [([0.006, 0.018, 0.005], [0, r + 0.016, 0.085]), ([0.006, 0.018, 0.005], [0, r + 0.016, 0.025]),
+                          ([0.006, 0.005, 0.035], [0, r + 0.034, 0.055])]:
+            halves.append(half)
+            positions.append(pos)
+            orientations.append([0, 0, 0, 1])
+        col = pb.createCollisionShapeArray([pb.GEOM_BOX] * len(halves), halfExtents=halves,
+                                           collisionFramePositions=positions,
+                                           collisionFrameOrientations=orientations, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_MESH, fileName="objects/mug.obj", rgbaColor=[1, 0.2, 0.2, 1],
+                                   visualFramePosition=[0, 0, 0.003], physicsClientId=c)
+        orn = pb.getQuaternionFromEuler([0, 0, pose[2]])
+        return pb.createMultiBody(MUG_MASS, col, vis, [pose[0], pose[1], 0.001], orn,
+                                  baseInertialFramePosition=[0, 0, 0.04], physicsClientId=c)
+
+    def height(self, body):
+        """Height of a body's base (metres)."""
+        return pb.getBasePositionAndOrientation(body, physicsClientId=self.client)[0][2]
 
     def _rest_on_table(self, body, pose):
         """Puts `body` at (x, y, yaw) with its lowest point 1 mm above the table."""
