@@ -27,7 +27,7 @@
 //! **Recovery.** Each observation after a report checks the action: where tracking finds the
 //! object against where the reported outcome should have left it ([`Attempt::error`]). An
 //! object tracking lost, or found off by more than [`Policy::lost_m`] or [`Policy::lost_deg`]
-//! (a dropped, slipped or toppled object, a push that did not go as the model predicted), is
+//! (an object thrown or knocked away, a track caught on another object), is
 //! looked for again in the frame's masks and tracked afresh from there
 //! ([`Observation::reacquired`]); the next decision plans from where it really is.
 //!
@@ -83,11 +83,15 @@ pub struct Policy {
     pub aside_margin_m: f32,
     /// Random spots tried for a set-aside before giving up.
     pub aside_tries: usize,
-    /// An object is looked for again when tracking loses it or finds it farther than this
-    /// from where a reported action should have left it (metres; the success tolerance)...
+    /// An object is looked for again when tracking loses it (its held fraction falls below
+    /// the tracker's `min_held`) or finds it farther than this from where a reported action
+    /// should have left it (metres)...
     pub lost_m: f32,
-    /// ...or turned by more than this from it (degrees; a little over the tolerance, 15°, as
-    /// the tracked yaw of a small object is noisy).
+    /// ...or turned by more than this from it (degrees). Tracking itself follows an object
+    /// that is several centimetres off (the simulator's dropped duck, 4–6 cm, was tracked to
+    /// within a few millimetres of where it fell), and keypoints chosen afresh lose the
+    /// references the first frame gave them (with 2 cm and 20° here the simulator's tidy task
+    /// fell from 20 to 16 of 20 seeds), so only a larger miss counts.
     pub lost_deg: f32,
     /// A mask instance whose keypoints' centroid comes within this of another tracked object's
     /// is that object, not the one looked for (metres; two objects' centres are farther apart).
@@ -103,8 +107,8 @@ impl Default for Policy {
             aside_clearance_m: 0.04,
             aside_margin_m: 0.06,
             aside_tries: 500,
-            lost_m: 0.02,
-            lost_deg: 20.0,
+            lost_m: 0.08,
+            lost_deg: 60.0,
             reacquire_clear_m: 0.03,
         }
     }
