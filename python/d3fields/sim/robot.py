@@ -44,6 +44,9 @@ PUSH_SPEED = 0.1
 # the place for it to settle, and lets go this high above where the plan sets the object down.
 CARRY_SPEED = 0.12
 PAUSE_S = 0.4
+# The hand's height between a pick and a place and before parking: a carried object (held up
+# to 10 cm below the hand, as tall as 10 cm) clears every object on the table.
+TRANSIT_Z = 0.32
 RELEASE = 0.003
 # A grasp holds when the fingers stop at least this far apart and the object rises with the hand
 # by at least this fraction of the lift.
@@ -51,6 +54,9 @@ MIN_HELD_WIDTH = 0.003
 MIN_RISE = 0.5
 # Where the pushing fingertips ride above the table, and where the hand waits above a push.
 PUSH_TCP_Z = 0.03
+# Half a finger's width: how far the closed fingers' front is ahead of the hand's centre along
+# the push (measured: a 17 cm push left the box 1.1 cm farther than the path's end).
+PUSH_LEAD = 0.01
 ABOVE = 0.15
 
 
@@ -156,6 +162,11 @@ class Panda:
             if np.linalg.norm(self.tcp()[0] - pos) < tolerance:
                 return
 
+    @staticmethod
+    def _transit(pos):
+        """`pos` raised to the transit height."""
+        return np.array([pos[0], pos[1], max(pos[2], TRANSIT_Z)])
+
     def _hold(self, orn, pos, seconds):
         q = self._ik(pos, orn)
         for _ in range(int(seconds * HZ)):
@@ -182,7 +193,7 @@ class Panda:
             self._command(PARK)
             return
         pos, orn = self.tcp()
-        self.move_to(pos + np.array([0.0, 0.0, ABOVE]), orn)
+        self.move_to(self._transit(pos + np.array([0.0, 0.0, 0.05])), orn)
         current = np.asarray(self._joints())
         for k in range(1, 41):
             self._command(list(current + (np.asarray(PARK) - current) * k / 40))
@@ -243,11 +254,15 @@ class Panda:
             self.park()
             return "failed", record
         record["grasp_held"] = True
+        # Carried at the transit height, clear of every other object, then down to the place.
+        self.move_to(self._transit(self.tcp()[0]), orn, speed=CARRY_SPEED)
+        self.move_to(self._transit(grasp["pre_place"]), porn, speed=CARRY_SPEED)
         self.move_to(grasp["pre_place"], porn, speed=CARRY_SPEED)
         self._hold(porn, grasp["pre_place"], PAUSE_S)  # let the object stop swinging
         self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4)
         self.grip(OPEN)
         self.move_to(grasp["pre_place"], porn, speed=SPEED / 2)
+        self.move_to(self._transit(grasp["pre_place"]), porn)
         self.park()
         world.settle()
         return "executed", record
@@ -261,6 +276,9 @@ class Panda:
         d /= np.linalg.norm(d)
         closing = np.array([-d[1], d[0], 0.0])
         orn = orientation(closing, (0.0, 0.0, -1.0))
+        # The push model's pusher is a line through the path; the fingers' leading faces are
+        # PUSH_LEAD ahead of the hand's centre, so the hand runs that much behind it.
+        start, end = start - d * PUSH_LEAD, end - d * PUSH_LEAD
         self.grip(0.0)
         self.move_to([start[0], start[1], ABOVE], orn)
         self.move_to([start[0], start[1], PUSH_TCP_Z], orn, speed=SPEED / 2)
