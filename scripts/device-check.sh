@@ -67,7 +67,8 @@ phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; 
 } >>"$report"
 phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
   --test planning --test keypoints --test mesh --test send_sync --test known_answers --test shared_device \
-  --test device_faults --test embed --test correspond --test shader_build
+  --test device_faults --test embed --test correspond --test shader_build --test parity_grasp --test grasp \
+  --test rearrange
 grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
 
 echo -e '\n## Embedding (the caller-device example on the bundled scene)' >>"$report"
@@ -75,7 +76,7 @@ phase embed 60 cargo run --release --example embed -- data/tabletop 1000000
 sed 's/^/    /' "$out/embed.log" | grep -v Compiling | tail -6 >>"$report"
 
 echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
-for bench in fusion tracking mesh keypoints planning; do
+for bench in fusion tracking mesh keypoints planning grasp; do
   phase "bench-$bench" "$bench_s" cargo bench --bench "$bench" -- --noplot
   awk '/^[a-z_0-9]+\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
     "$out/bench-$bench.log" >>"$report"

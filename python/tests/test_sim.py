@@ -1,6 +1,7 @@
 """The closed loop in simulation (d3fields.sim, PyBullet): a 2-seed run of every task through
-the command line, the results file's format, success judged from the simulator's true poses,
-and the judge's symmetry and interchangeability rules."""
+the command line with the Franka arm executing (and one with the ideal executor, the
+ablation), the results file's format, success judged from the simulator's true poses, and the
+judge's symmetry and interchangeability rules."""
 
 import json
 import math
@@ -33,7 +34,7 @@ def test_tasks_are_listed_name_first():
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_task_rearranges_the_table(task):
     with tempfile.TemporaryDirectory() as out:
-        sim("run", "--task", task, "--seeds", CI_SEEDS, "--out", out)
+        sim("run", "--task", task, "--seeds", CI_SEEDS, "--out", out)  # the arm by default
         result = json.load(open(os.path.join(out, "results.json")))
         assert result["task"] == task
         assert [e["seed"] for e in result["episodes"]] == [0, 1]
@@ -45,10 +46,15 @@ def test_every_task_rearranges_the_table(task):
             ok = all(o["position_error_m"] <= POSITION_TOLERANCE_M and o["yaw_error_deg"] <= YAW_TOLERANCE_DEG for o in e["objects"])
             assert e["success"] == ok
             assert e["success"], f"{task} seed {e['seed']} failed: {e['objects']}"
-            # Every action the session chose was reported, and the next observation checked it.
+            assert e["robot"] == "panda" and e["stuck"] is None
+            # Every action the session chose was reported, and the next observation checked it;
+            # a pick was grasped from the field and checked by the arm.
             for a in e["actions"]:
                 assert a["outcome"] in ("executed", "failed") and a["reason"]
                 assert a["observed_error_m"] is not None and a["observed_error_m"] >= 0
+                if a["action"] != "push":
+                    assert 0 < a["grasp_width_m"] < 0.08 and a["grasp_held"] == (a["outcome"] == "executed")
+                    assert a["place_error_m"] >= 0 and "others_moved_m" in a
             # Each planning step (perception and plan) well under the 1 s the task allows.
             assert e["planning_step_ms"]["max"] < 1000
             folder = os.path.join(out, f"seed_{e['seed']}")
@@ -57,6 +63,14 @@ def test_every_task_rearranges_the_table(task):
                     assert os.path.getsize(os.path.join(folder, f"step_{k}_{kind}.png")) > 1000
         assert result["success_rate"] == 1.0
         assert not [f for f in os.listdir(out) if f.startswith(".")], "a partial file was left"
+
+
+def test_the_ideal_executor_is_the_ablation():
+    with tempfile.TemporaryDirectory() as out:
+        sim("run", "--task", "mugs", "--seeds", "0", "--robot", "ideal", "--out", out)
+        [e] = json.load(open(os.path.join(out, "results.json")))["episodes"]
+        assert e["robot"] == "ideal" and e["success"]
+        assert all("grasp_width_m" not in a for a in e["actions"]), "the ideal executor needs no grasp"
 
 
 def test_bad_seeds_are_refused():
