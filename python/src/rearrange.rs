@@ -141,9 +141,10 @@ impl Rearranger {
     /// `seed` (decision k plans with seed + k); `workspace` ((min), (max)) metres; `mu` the
     /// field's truncation; `placed_m` and `placed_deg`, when an object counts as placed;
     /// `grasps`: plan a grasp for each pick from the field; `reach`: ((x, y, z), radius) of the
-    /// arm's shoulder and reach, to keep grasps and places within it.
+    /// arm's shoulder and reach, to keep grasps and places within it; `reacquire`: look for an
+    /// object again when tracking loses it.
     #[new]
-    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None))]
+    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true))]
     #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn new(
         engine: &Engine,
@@ -161,6 +162,7 @@ impl Rearranger {
         placed_deg: Option<f32>,
         grasps: bool,
         reach: Option<([f32; 3], f32)>,
+        reacquire: bool,
     ) -> PyResult<Self> {
         let task: Task = task.parse().map_err(raise)?;
         let push_model: PushModel = dynamics.parse().map_err(raise)?;
@@ -173,6 +175,7 @@ impl Rearranger {
         let policy = Policy {
             placed_m: placed_m.unwrap_or(defaults.placed_m),
             placed_deg: placed_deg.unwrap_or(defaults.placed_deg),
+            reacquire,
             ..defaults
         };
         let mut settings = RearrangeSettings {

@@ -88,11 +88,14 @@ pub struct Policy {
     /// should have left it (metres)...
     pub lost_m: f32,
     /// ...or turned by more than this from it (degrees). Tracking itself follows an object
-    /// that is several centimetres off (the simulator's dropped duck, 4–6 cm, was tracked to
-    /// within a few millimetres of where it fell), and keypoints chosen afresh lose the
-    /// references the first frame gave them (with 2 cm and 20° here the simulator's tidy task
-    /// fell from 20 to 16 of 20 seeds), so only a larger miss counts.
+    /// that is several centimetres off, and keypoints chosen afresh lose the references the
+    /// first frame gave them: with 2 cm and 20°, and again with 8 cm and 60°, the simulator's
+    /// tidy task fell from 20 to 16 of 20 seeds (a dropped duck 4 cm from its place, 6–10 cm
+    /// from where the action should have left it, was found again and then planned worse than
+    /// tracking had followed it). So only a miss beyond that counts, and a lost track.
     pub lost_deg: f32,
+    /// Whether objects are looked for again at all (module doc, "Recovery").
+    pub reacquire: bool,
     /// A mask instance whose keypoints' centroid comes within this of another tracked object's
     /// is that object, not the one looked for (metres; two objects' centres are farther apart).
     pub reacquire_clear_m: f32,
@@ -107,8 +110,9 @@ impl Default for Policy {
             aside_clearance_m: 0.04,
             aside_margin_m: 0.06,
             aside_tries: 500,
-            lost_m: 0.08,
-            lost_deg: 60.0,
+            lost_m: 0.12,
+            lost_deg: 90.0,
+            reacquire: true,
             reacquire_clear_m: 0.03,
         }
     }
@@ -726,7 +730,7 @@ impl Rearranger {
                 suspects.push(*index);
             }
         }
-        let reacquired = if suspects.is_empty() || frame.instance_channels().is_none() {
+        let reacquired = if !policy.reacquire || suspects.is_empty() || frame.instance_channels().is_none() {
             Vec::new()
         } else {
             self.reacquire(tracked, frame, &suspects)?
