@@ -25,7 +25,7 @@ class Episode:
     """One seeded episode of a task; `run()` returns its result dict."""
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
-                 dynamics="analytic", robot="panda"):
+                 dynamics="analytic", robot="panda", reacquire=True):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -33,10 +33,10 @@ class Episode:
         self.keypoints = keypoints
         self.samples, self.iterations = samples, iterations
         self.dynamics = dynamics
+        self.reacquire = reacquire
         self.labels, self.start, self.goal_poses = self.task.sample(seed)
         self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false)
         self.robot = ROBOTS[robot](self.world.client)
-        self.world.settle()
         self.log = []
 
     # --- perception -------------------------------------------------------------------------
@@ -122,7 +122,7 @@ class Episode:
                 self.engine, self.goal, labels=sorted(set(self.labels)), task=self.task.skill,
                 dynamics=self.dynamics if push else "analytic", keypoints=self.keypoints, samples=self.samples,
                 iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE,
-                grasps=self.robot.name == "panda", reach=reach, **self.robot.placed)
+                grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire, **self.robot.placed)
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
             steps = 0

@@ -218,7 +218,7 @@ class World:
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01],
                                    rgbaColor=[0.82, 0.74, 0.62, 1], physicsClientId=c)
         self.table = pb.createMultiBody(0, table, vis, [0, 0, -0.01], physicsClientId=c)
-        pb.changeDynamics(self.table, -1, lateralFriction=0.5, spinningFriction=0.0, physicsClientId=c)
+        pb.changeDynamics(self.table, -1, lateralFriction=0.5, physicsClientId=c)
         self.labels = list(objects)
         self.bodies = [self._load(label, pose) for label, pose in zip(objects, poses)]
         self.cameras = ring_cameras()
