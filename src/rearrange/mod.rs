@@ -92,6 +92,10 @@ pub struct Policy {
     /// the first frame gave the goal match. Not tuned: the simulator's figures
     /// (docs/simulator.md) are measured with these.
     pub lost_deg: f32,
+    /// ...or when fewer than this fraction of its keypoints, seen from the cameras, fall on a
+    /// mask of its label (a knocked or thrown object whose keypoints stayed behind on the
+    /// table: tracking cannot tell, as the empty table still fits them).
+    pub min_on_masks: f32,
     /// Whether objects are looked for again at all (module doc, "Recovery").
     pub reacquire: bool,
     /// A mask instance whose keypoints' centroid comes within this of another tracked object's
@@ -111,6 +115,7 @@ impl Default for Policy {
             lost_m: 0.12,
             lost_deg: 90.0,
             reacquire: true,
+            min_on_masks: 0.3,
             reacquire_clear_m: 0.03,
         }
     }
@@ -206,7 +211,8 @@ pub enum Action {
         /// How to grasp it (`None` when the session plans no grasps).
         grasp: Option<Grasp>,
     },
-    /// Every object with a goal instance is placed.
+    /// Every object with a goal instance is placed (an object that cannot be planned or
+    /// grasped makes [`Rearranger::next_action`] fail with [`RearrangeError::Stuck`] instead).
     Done,
 }
 
@@ -501,6 +507,12 @@ pub enum RearrangeError {
     /// An outcome name that is not one.
     #[error("unknown outcome '{0}', expected 'executed' or 'failed'")]
     Outcome(String),
+    /// Nothing is left to do but objects that cannot be planned or grasped remain.
+    #[error("the other objects are placed, but these cannot be moved: {objects}")]
+    Stuck {
+        /// Per object, why.
+        objects: String,
+    },
     /// No blocker in the way can be grasped.
     #[error("every unplaced object waits for its spot, and no blocker can be grasped: {objects}")]
     NoGrasp {
@@ -719,7 +731,13 @@ impl Rearranger {
         tracked.tracker.check_frame(frame)?;
         tracked.steps = tracked.tracker.step(&mut tracked.field, frame)?;
         let policy = &self.settings.policy;
-        let mut suspects: Vec<usize> = (0..tracked.steps.len()).filter(|&i| tracked.steps[i].lost).collect();
+        let mut suspects: Vec<usize> = (0..tracked.steps.len())
+            .filter(|&i| {
+                tracked.steps[i].lost
+                    || on_masks(frame, &tracked.steps[i].points, &tracked.labels[i])
+                        .is_some_and(|f| f < policy.min_on_masks)
+            })
+            .collect();
         let mut checked = None;
         if let Some((_, Some((index, expected)))) = &self.unchecked {
             let (dp, da) = pose_error(expected, &tracked.steps[*index].points);
@@ -979,6 +997,17 @@ impl Rearranger {
         if !tried.is_empty() {
             return Err(RearrangeError::NoGrasp { objects: tried.join("; ") });
         }
+        // Not done while an object the goal has a place for cannot be planned or grasped.
+        let stuck: Vec<String> = candidates
+            .iter()
+            .filter_map(|c| match &c.status {
+                Status::Unplannable(why) => Some(format!("{} {}: {why}", c.label, c.id)),
+                _ => None,
+            })
+            .collect();
+        if !stuck.is_empty() {
+            return Err(RearrangeError::Stuck { objects: stuck.join("; ") });
+        }
         let placed = candidates.iter().filter(|c| c.status == Status::Placed).count();
         Ok((Action::Done, format!("{placed} of {} objects placed; none can be moved closer", candidates.len())))
     }
@@ -1100,6 +1129,23 @@ pub fn motion_of(transform: Mat4, points: &[Vec3]) -> (f32, f32) {
 /// either is empty).
 pub fn closest_on_table(a: &[Vec3], b: &[Vec3]) -> f32 {
     a.iter().flat_map(|p| b.iter().map(move |q| (p.truncate() - q.truncate()).length())).fold(f32::INFINITY, f32::min)
+}
+
+/// The fraction of `points`' projections into `frame`'s views (those inside an image) that land
+/// on a mask pixel of an instance labelled `label`; `None` without masks or projections.
+pub fn on_masks(frame: &Frame, points: &[Vec3], label: &str) -> Option<f32> {
+    let (mut inside, mut hits) = (0usize, 0usize);
+    for view in frame.views() {
+        let mask = view.mask.as_ref()?;
+        let ids: Vec<u8> = mask.instances.iter().filter(|i| i.label == label).map(|i| i.id).collect();
+        for p in points {
+            let Some((uv, _)) = view.camera.project(*p) else { continue };
+            let Some(k) = crate::kernel::common::nearest_index(uv, mask.width, mask.height) else { continue };
+            inside += 1;
+            hits += usize::from(ids.contains(&mask.labels[k]));
+        }
+    }
+    (inside > 0).then(|| hits as f32 / inside as f32)
 }
 
 /// How far `observed` keypoints are from `expected` ones (the same keypoints): (centroid
