@@ -38,6 +38,8 @@ GRIP_FORCE = 40.0
 OPEN = 0.04  # each finger, metres
 # Cartesian paths are followed in steps of this (metres) at this speed (m/s).
 PATH_STEP = 0.01
+# ...turning the hand by at most this per step (radians: 45°/s at the carrying speed).
+TURN_STEP = 0.07
 SPEED = 0.25
 PUSH_SPEED = 0.1
 # Carrying is slower (a rim-held mug swings like a pendulum), the hand waits this long above
@@ -143,16 +145,29 @@ class Panda:
         s = pb.getLinkState(self.arm, TCP, computeForwardKinematics=True, physicsClientId=self.client)
         return np.asarray(s[4]), s[5]
 
-    def move_to(self, pos, orn, speed=SPEED):
-        """Follows the straight line from the hand's position to `pos` at `speed`."""
-        start, _ = self.tcp()
+    def move_to(self, pos, orn, speed=SPEED, until=None):
+        """Follows the straight line from the hand's position to `pos` at `speed`; with
+        `until`, stops (and holds where it is) as soon as `until()` is true."""
+        start, start_orn = self.tcp()
         pos = np.asarray(pos, np.float64)
-        n = max(int(np.linalg.norm(pos - start) / PATH_STEP), 1)
+        # The orientation turns along the path too, at most TURN_STEP per path step.
+        dot = min(abs(float(np.dot(start_orn, orn))), 1.0)
+        turn = 2 * math.acos(dot)
+        n = max(int(np.linalg.norm(pos - start) / PATH_STEP), int(turn / TURN_STEP), 1)
         per = max(int(PATH_STEP / speed * HZ), 1)
         for k in range(1, n + 1):
-            self._command(self._ik(start + (pos - start) * k / n, orn))
-            self._step(per)
+            q = pb.getQuaternionSlerp(start_orn, orn, k / n)
+            self._command(self._ik(start + (pos - start) * k / n, q))
+            for _ in range(per):
+                self._step()
+                if until is not None and until():
+                    self._command(self._joints())
+                    return
         self._settle_arm(pos, orn)
+
+    def _resting(self, body):
+        """Whether the carried `body` touches anything but the hand (the table, another object)."""
+        return any(c[2] != self.arm for c in pb.getContactPoints(bodyA=body, physicsClientId=self.client))
 
     def _settle_arm(self, pos, orn, tolerance=0.002, limit=HZ):
         q = self._ik(pos, orn)
@@ -259,7 +274,10 @@ class Panda:
         self.move_to(self._transit(grasp["pre_place"]), porn, speed=CARRY_SPEED)
         self.move_to(grasp["pre_place"], porn, speed=CARRY_SPEED)
         self._hold(porn, grasp["pre_place"], PAUSE_S)  # let the object stop swinging
-        self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4)
+        # Down to the place, stopping where the object comes to rest on something (it may have
+        # slipped in the fingers: pressing it on would drive it into the table).
+        self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4,
+                     until=lambda: self._resting(body))
         self.grip(OPEN)
         self.move_to(grasp["pre_place"], porn, speed=SPEED / 2)
         self.move_to(self._transit(grasp["pre_place"]), porn)
