@@ -222,3 +222,29 @@ fn motions_and_clearances_are_measured_on_the_table() {
     assert!((closest_on_table(&points, &high) - 0.03).abs() < 1e-6, "heights do not count");
     assert_eq!(closest_on_table(&points, &[]), f32::INFINITY);
 }
+
+/// An object's keypoints fall on its masks; the same keypoints where it is not do not.
+#[test]
+fn keypoints_left_behind_are_off_the_masks() {
+    use d3fields::rearrange::on_masks;
+    let scene = bundled();
+    let frame = scene.frame(0).unwrap();
+    let mut session =
+        Rearranger::new(&d3fields::Engine::cpu(), scene.goal().unwrap().unwrap(), settings(&scene)).unwrap();
+    let seen = session.observe(&frame).unwrap();
+    for o in &seen.objects {
+        let here = on_masks(&frame, &o.step.points, &o.label).unwrap();
+        // Moved to an empty corner of the table.
+        let shift =
+            glam::Vec3::new(0.3, 0.3, 0.0) - d3fields::plan::centroid(&o.step.points) * glam::Vec3::new(1.0, 1.0, 0.0);
+        let away: Vec<glam::Vec3> = o.step.points.iter().map(|p| *p + shift).collect();
+        let there = on_masks(&frame, &away, &o.label).unwrap_or(0.0);
+        assert!(
+            here > 0.7 && there < 0.3,
+            "{} {}: {here} on its masks, {there} in an empty corner",
+            o.label,
+            o.step.instance
+        );
+    }
+    assert_eq!(on_masks(&frame, &[], "mug"), None);
+}
