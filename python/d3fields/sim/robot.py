@@ -145,9 +145,8 @@ class Panda:
         s = pb.getLinkState(self.arm, TCP, computeForwardKinematics=True, physicsClientId=self.client)
         return np.asarray(s[4]), s[5]
 
-    def move_to(self, pos, orn, speed=SPEED, until=None):
-        """Follows the straight line from the hand's position to `pos` at `speed`; with
-        `until`, stops (and holds where it is) as soon as `until()` is true."""
+    def move_to(self, pos, orn, speed=SPEED):
+        """Follows the straight line from the hand's position to `pos` at `speed`."""
         start, start_orn = self.tcp()
         pos = np.asarray(pos, np.float64)
         # The orientation turns along the path too, at most TURN_STEP per path step.
@@ -158,16 +157,8 @@ class Panda:
         for k in range(1, n + 1):
             q = pb.getQuaternionSlerp(start_orn, orn, k / n)
             self._command(self._ik(start + (pos - start) * k / n, q))
-            for _ in range(per):
-                self._step()
-                if until is not None and until():
-                    self._command(self._joints())
-                    return
+            self._step(per)
         self._settle_arm(pos, orn)
-
-    def _resting(self, body):
-        """Whether the carried `body` touches anything but the hand (the table, another object)."""
-        return any(c[2] != self.arm for c in pb.getContactPoints(bodyA=body, physicsClientId=self.client))
 
     def _settle_arm(self, pos, orn, tolerance=0.002, limit=HZ):
         q = self._ik(pos, orn)
@@ -274,10 +265,7 @@ class Panda:
         self.move_to(self._transit(grasp["pre_place"]), porn, speed=CARRY_SPEED)
         self.move_to(grasp["pre_place"], porn, speed=CARRY_SPEED)
         self._hold(porn, grasp["pre_place"], PAUSE_S)  # let the object stop swinging
-        # Down to the place, stopping where the object comes to rest on something (it may have
-        # slipped in the fingers: pressing it on would drive it into the table).
-        self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4,
-                     until=lambda: self._resting(body))
+        self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4)
         self.grip(OPEN)
         self.move_to(grasp["pre_place"], porn, speed=SPEED / 2)
         self.move_to(self._transit(grasp["pre_place"]), porn)
