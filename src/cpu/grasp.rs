@@ -26,7 +26,7 @@ pub fn score(problem: &GraspProblem<'_>, views: &[ViewData], params: &FieldParam
                 for (i, q) in template.iter().enumerate() {
                     (d[i], valid[i]) = fuse(pose.apply(*q));
                 }
-                let clearance = grasp::clearance(&d[LINE..], &valid[LINE..]);
+                let clearance = grasp::clearance(&d[LINE..], &valid[LINE..], params.far);
                 match grasp::contacts(&d[..LINE], &valid[..LINE], h) {
                     Err(code) => grasp::failed(code, clearance),
                     Ok(contacts) => {

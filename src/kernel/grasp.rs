@@ -22,8 +22,6 @@
 
 use glam::Vec3;
 
-use super::fuse::FAR;
-
 /// Samples on the closing line.
 pub const LINE: usize = 32;
 /// Template points per candidate: the line, then 32 per finger and 32 on the palm.
@@ -196,7 +194,7 @@ pub fn contacts(d: &[f32], valid: &[bool], h: f32) -> Result<[f32; 2], GraspCode
     }
     let crossing = |from: usize, to: usize| {
         let (x0, x1) = (line_offset(h, from), line_offset(h, to));
-        // d[from] > 0 (free) and d[to] <= 0; an unseen `from` (FAR) puts the contact at `from`.
+        // d[from] > 0 (free) and d[to] <= 0; an unseen `from` (far) puts the contact at `from`.
         let d0 = if valid[from] { d[from] } else { 0.0 };
         let s = if d0 - d[to] > 0.0 { d0 / (d0 - d[to]) } else { 1.0 };
         x0 + (x1 - x0) * s
@@ -246,9 +244,10 @@ pub fn failed(code: GraspCode, clearance: f32) -> GraspScore {
     GraspScore { code, contacts: [0.0; 2], cosines: [0.0; 2], clearance }
 }
 
-/// The clearance of the collision samples' distances (unseen: free, [`FAR`]).
-pub fn clearance(d: &[f32], valid: &[bool]) -> f32 {
-    d.iter().zip(valid).filter(|(_, &v)| v).map(|(&d, _)| d).fold(FAR, f32::min)
+/// The clearance of the collision samples' distances: the smallest seen one, `far` (the field's
+/// distance of unseen points) when none is seen.
+pub fn clearance(d: &[f32], valid: &[bool], far: f32) -> f32 {
+    d.iter().zip(valid).filter(|(_, &v)| v).map(|(&d, _)| d).fold(far, f32::min)
 }
 
 /// Why a grasp problem is rejected.
