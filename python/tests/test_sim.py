@@ -84,6 +84,8 @@ def test_the_arm_executes_every_task(task):
         assert a["grasp_held"] or a["why"].startswith(("missed", "slipped"))
     if TASKS[task].skill == "push":
         assert result["success_rate"] == 1.0, result["episodes"]
+        pushes = [a for e in result["episodes"] for a in e["actions"]]
+        assert pushes and all(a["push_error_m"] >= 0 and a["push_error_deg"] >= 0 for a in pushes)
     else:
         held = sum(a["grasp_held"] for a in picks)
         # Two seeds are few attempts (3 to 6): two thirds held is far below the 85–97 % measured.

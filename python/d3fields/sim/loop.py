@@ -61,23 +61,26 @@ class Episode:
     def act(self, action):
         """Executes a session's action with the robot: (the outcome to report, what happened by
         the simulator's truth)."""
-        body = None
-        if action["kind"] != "push":
-            i = self.grasped(action["object"])
-            body = None if i is None else self.world.bodies[i]
+        # The simulated object under the session's keypoints: the one grasped, or pushed.
+        i = self.grasped(action["object"])
+        moved = None if i is None else self.world.bodies[i]
+        body = None if action["kind"] == "push" else moved
         before = [self.world.pose(i) for i in range(len(self.labels))]
         outcome, record = self.robot.execute(action, self.world, body)
-        if body is not None:
-            i = self.world.bodies.index(body)
+        if moved is not None:
+            i = self.world.bodies.index(moved)
             t = np.asarray(action["object_transform"], np.float64)
             x, y, yaw = before[i]
             want = t @ np.array([x, y, 0.0, 1.0])
             want_yaw = yaw + math.atan2(t[1, 0], t[0, 0])
             now = self.world.pose(i)
-            record["place_error_m"] = round(math.hypot(now[0] - want[0], now[1] - want[1]), 4)
-            record["place_error_deg"] = round(abs(math.degrees((now[2] - want_yaw + math.pi) % (2 * math.pi) - math.pi)), 1)
-        moved = [math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(before, (self.world.pose(i) for i in range(len(self.labels))))]
-        record["others_moved_m"] = round(max([m for k, m in enumerate(moved) if body is None or self.world.bodies[k] != body] or [0.0]), 4)
+            # Where the object ended against where the action should have put it (for a push,
+            # where the push model predicted it).
+            kind = "push" if action["kind"] == "push" else "place"
+            record[f"{kind}_error_m"] = round(math.hypot(now[0] - want[0], now[1] - want[1]), 4)
+            record[f"{kind}_error_deg"] = round(abs(math.degrees((now[2] - want_yaw + math.pi) % (2 * math.pi) - math.pi)), 1)
+        shifts = [math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(before, (self.world.pose(i) for i in range(len(self.labels))))]
+        record["others_moved_m"] = round(max([m for k, m in enumerate(shifts) if self.world.bodies[k] != moved] or [0.0]), 4)
         return outcome, record
 
     # --- pictures ---------------------------------------------------------------------------
