@@ -299,6 +299,31 @@ impl Tracker {
         Ok(())
     }
 
+    /// Restarts instance `index`'s track from fresh `keypoints` (positions and reference
+    /// descriptors chosen again, the instance found anew): its identity stays, its velocity is
+    /// reset, the other instances are untouched.
+    pub fn reinitialize(&mut self, index: usize, keypoints: Keypoints) -> Result<(), TrackError> {
+        let count = self.instances.len();
+        let old = self.instances.get(index).ok_or(TrackError::NoInstance { index, count })?;
+        if keypoints.points.is_empty() {
+            return Err(TrackError::Empty);
+        }
+        let c = old.channels;
+        if keypoints.channels != c || keypoints.descriptors.len() != keypoints.points.len() * c {
+            return Err(TrackError::ReferenceWidth {
+                instance: old.instance,
+                values: keypoints.descriptors.len(),
+                channels: keypoints.channels,
+                keypoints: keypoints.points.len(),
+                expected: c,
+            });
+        }
+        self.current[index] = keypoints.points.clone();
+        self.velocity[index] = Motion::default();
+        self.instances[index] = Keypoints { instance: old.instance, ..keypoints };
+        Ok(())
+    }
+
     /// Tracks in a projected descriptor space: each frame's maps are projected by `projection`
     /// (C → k) on upload, so the references must be descriptors of that space (initialise the
     /// keypoints on a field uploaded with the same projection). Fusion is linear, so the fused

@@ -44,7 +44,7 @@ use std::time::{Duration, Instant};
 
 use glam::{Mat4, Vec2, Vec3};
 
-use crate::association::{self, AssociationError, AssociationParams};
+use crate::association::{self, Association, AssociationError, AssociationParams};
 use crate::engine::Engine;
 use crate::field::Field;
 use crate::frame::Frame;
@@ -290,6 +290,9 @@ pub struct Candidate {
     pub plan: Option<Plan>,
     /// The grasp chosen for it (the chosen object, when grasps are planned).
     pub grasp: Option<Grasp>,
+    /// Its motion over the plan's first action, what one decision executes (identity without a
+    /// plan).
+    pub motion: Mat4,
     /// How far the plan moves its keypoints' centroid on the table (metres; 0 without a plan).
     pub moved_m: f32,
     /// How far the plan turns it (degrees, absolute; 0 without a plan).
@@ -681,14 +684,24 @@ impl Rearranger {
         Ok(Observation { objects, reacquired, time: start.elapsed() })
     }
 
+    /// The frame's masks associated across views (the session's workspace), the frame with
+    /// consistent ids, and its field: where keypoints are chosen, on the first frame and when an
+    /// object is looked for again.
+    fn detect(&self, frame: &Frame, labels: &[String]) -> Result<(Association, Frame, Field), RearrangeError> {
+        let params = AssociationParams { workspace: self.settings.workspace, ..self.settings.association.clone() };
+        let a = association::associate(frame, labels, &params)?;
+        let consistent = a.apply(frame)?;
+        let field = Field::fuse(&self.engine, &consistent, self.settings.field)?;
+        Ok((a, consistent, field))
+    }
+
     /// The first frame: association, keypoints, the tracker, the goal match.
     fn first(&self, frame: &Frame) -> Result<Tracked, RearrangeError> {
         let labels = self.labels()?;
         if frame.feature_channels().is_none() {
             return Err(RearrangeError::NoDescriptors);
         }
-        let params = AssociationParams { workspace: self.settings.workspace, ..self.settings.association.clone() };
-        let a = association::associate(frame, &labels, &params)?;
+        let (a, consistent, field) = self.detect(frame, &labels)?;
         // Association gives every masked object; the session tracks those of its labels.
         let wanted: Vec<_> = a.instances.iter().filter(|i| labels.contains(&i.label)).collect();
         if wanted.is_empty() {
@@ -703,8 +716,6 @@ impl Rearranger {
                 });
             }
         }
-        let consistent = a.apply(frame)?;
-        let field = Field::fuse(&self.engine, &consistent, self.settings.field)?;
         let ids: Vec<usize> = wanted.iter().map(|i| i.id as usize).collect();
         let kps = initialize_instances(&field, &consistent, CandidateSource::Cloud, &ids, &self.settings.keypoints)?;
         let tracker = Tracker::new(&consistent, kps, self.settings.track)?;
@@ -766,23 +777,13 @@ impl Rearranger {
         frame: &Frame,
         suspects: &[usize],
     ) -> Result<Vec<usize>, RearrangeError> {
-        let labels = self.labels()?;
-        let params = AssociationParams { workspace: self.settings.workspace, ..self.settings.association.clone() };
-        let a = association::associate(frame, &labels, &params)?;
-        let consistent = a.apply(frame)?;
-        let field = Field::fuse(&self.engine, &consistent, self.settings.field)?;
-        let mut instances: Vec<Keypoints> = tracked
-            .tracker
-            .instances()
-            .iter()
-            .zip(tracked.tracker.positions())
-            .map(|(k, p)| Keypoints { instance: k.instance, points: p.clone(), ..k.clone() })
-            .collect();
+        let (a, consistent, field) = self.detect(frame, &self.labels()?)?;
+        let positions = tracked.tracker.positions();
         let others: Vec<Vec3> =
-            (0..instances.len()).filter(|i| !suspects.contains(i)).map(|i| centroid(&instances[i].points)).collect();
+            (0..positions.len()).filter(|i| !suspects.contains(i)).map(|i| centroid(&positions[i])).collect();
         let clear = self.settings.policy.reacquire_clear_m;
         let mut taken = Vec::new();
-        let mut found = Vec::new();
+        let mut fresh = Vec::new();
         for &s in suspects {
             let was = centroid(&tracked.steps[s].points);
             let mut best: Option<(f32, u8, Keypoints)> = None;
@@ -808,12 +809,15 @@ impl Rearranger {
             }
             if let Some((_, id, k)) = best {
                 taken.push(id);
-                found.push(instances[s].instance);
-                instances[s] = Keypoints { instance: instances[s].instance, ..k };
+                fresh.push((s, k));
             }
         }
+        let mut found = Vec::with_capacity(fresh.len());
+        for (s, k) in fresh {
+            tracked.tracker.reinitialize(s, k)?;
+            found.push(tracked.tracker.instances()[s].instance);
+        }
         if !found.is_empty() {
-            tracked.tracker = Tracker::new(frame, instances, self.settings.track)?;
             tracked.steps = tracked.tracker.evaluate(&tracked.field)?;
         }
         Ok(found)
@@ -870,6 +874,7 @@ impl Rearranger {
                 goal_cost: state.goals[i].cost,
                 plan: None,
                 grasp: None,
+                motion: Mat4::IDENTITY,
                 moved_m: 0.0,
                 turned_deg: 0.0,
                 status: Status::NoGoal,
@@ -890,8 +895,8 @@ impl Rearranger {
             );
             match planned {
                 Ok(p) => {
-                    let transform = self.first_motion(&p, inst);
-                    (c.moved_m, c.turned_deg) = motion_of(transform, &inst.points);
+                    c.motion = self.first_motion(&p, inst);
+                    (c.moved_m, c.turned_deg) = motion_of(c.motion, &inst.points);
                     c.status = if c.moved_m < policy.placed_m && c.turned_deg < policy.placed_deg {
                         Status::Placed
                     } else {
@@ -926,7 +931,7 @@ impl Rearranger {
                     c.status = Status::Waiting(blockers);
                     continue;
                 }
-                match self.grasp(state, inst, self.first_motion(p, inst))? {
+                match self.grasp(state, inst, c.motion)? {
                     Ok(g) => c.grasp = g,
                     Err(why) => {
                         c.status = Status::Unplannable(why);
@@ -940,8 +945,7 @@ impl Rearranger {
         let chosen = chosen.and_then(|k| Some((&candidates[k], candidates[k].plan.as_ref()?)));
         let (action, reason) = match chosen {
             Some((c, p)) => {
-                let inst = &state.instances[p.object];
-                let transform = self.first_motion(p, inst);
+                let transform = c.motion;
                 let action = match self.settings.task {
                     Task::PickPlace => Action::PickPlace { object: c.id, transform, grasp: c.grasp },
                     Task::Push => {

@@ -35,6 +35,7 @@ PARK = [0.0, -1.6, 0.0, -2.9, 0.0, 1.9, 0.785]
 # grip force is 70 N).
 ARM_FORCE = [87.0] * 4 + [12.0] * 3
 GRIP_FORCE = 40.0
+GRIP_S = 0.4  # how long the fingers are given to open or close
 OPEN = 0.04  # each finger, metres
 # Cartesian paths are followed in steps of this (metres) at this speed (m/s).
 PATH_STEP = 0.01
@@ -173,19 +174,15 @@ class Panda:
         """`pos` raised to the transit height."""
         return np.array([pos[0], pos[1], max(pos[2], TRANSIT_Z)])
 
-    def _hold(self, orn, pos, seconds):
-        q = self._ik(pos, orn)
-        for _ in range(int(seconds * HZ)):
-            self._command(q)
-            self._step()
+    def _hold(self, q, seconds):
+        """Holds the arm at joint targets `q` (the fingers at theirs) for `seconds`."""
+        self._command(q)
+        self._step(int(seconds * HZ))
 
     def grip(self, width):
         """Opens to `width` per finger (or closes, width 0) under the force limit."""
         self.fingers = width
-        q = self._joints()
-        for _ in range(int(0.4 * HZ)):
-            self._command(q)
-            self._step()
+        self._hold(self._joints(), GRIP_S)
 
     def opening(self):
         return sum(s[0] for s in pb.getJointStates(self.arm, list(FINGERS), physicsClientId=self.client))
@@ -264,7 +261,7 @@ class Panda:
         self.move_to(self._transit(self.tcp()[0]), orn, speed=CARRY_SPEED)
         self.move_to(self._transit(grasp["pre_place"]), porn, speed=CARRY_SPEED)
         self.move_to(grasp["pre_place"], porn, speed=CARRY_SPEED)
-        self._hold(porn, grasp["pre_place"], PAUSE_S)  # let the object stop swinging
+        self._hold(self._ik(grasp["pre_place"], porn), PAUSE_S)  # let the object stop swinging
         self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4)
         self.grip(OPEN)
         self.move_to(grasp["pre_place"], porn, speed=SPEED / 2)
