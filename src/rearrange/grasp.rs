@@ -140,12 +140,6 @@ pub struct Grasp {
 }
 
 impl Grasp {
-    /// The gripper frame as a world matrix (columns: closing, side, approach, centre).
-    pub fn matrix(pose: &GraspPose) -> Mat4 {
-        let side = pose.approach.cross(pose.closing);
-        Mat4::from_cols(pose.closing.extend(0.0), side.extend(0.0), pose.approach.extend(0.0), pose.centre.extend(1.0))
-    }
-
     /// The centre before closing: backed off along the approach.
     pub fn pre_grasp(&self) -> Vec3 {
         self.pose.centre - self.pose.approach * self.approach_distance

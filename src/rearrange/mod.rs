@@ -581,6 +581,10 @@ struct Issued {
 /// the ids of the objects found again.
 type Tracking = (Option<(f32, f32)>, Vec<usize>);
 
+/// One observation's goal match: the planner's view of the objects, their goal
+/// correspondences, and each object's goal instance and cost.
+type Matched = (Vec<PlanInstance>, Correspondences, Vec<GoalInstanceReport>);
+
 /// Where a reported action should have left its object: its index and keypoints.
 type Expected = (usize, Vec<Vec3>);
 
@@ -720,18 +724,9 @@ impl Rearranger {
         let kps = initialize_instances(&field, &consistent, CandidateSource::Cloud, &ids, &self.settings.keypoints)?;
         let tracker = Tracker::new(&consistent, kps, self.settings.track)?;
         let steps = tracker.evaluate(&field)?;
-        let labels = wanted.iter().map(|i| i.label.clone()).collect();
-        let mut tracked = Tracked {
-            field,
-            tracker,
-            labels,
-            steps,
-            instances: Vec::new(),
-            correspondences: empty_correspondences(),
-            goals: Vec::new(),
-        };
-        self.match_goal(&mut tracked)?;
-        Ok(tracked)
+        let labels: Vec<String> = wanted.iter().map(|i| i.label.clone()).collect();
+        let (instances, correspondences, goals) = self.match_goal(&field, &tracker, &steps, &labels)?;
+        Ok(Tracked { field, tracker, labels, steps, instances, correspondences, goals })
     }
 
     /// A later frame: tracking from the last pose (or the reported motion), the check of the
@@ -762,7 +757,8 @@ impl Rearranger {
         } else {
             self.reacquire(tracked, frame, &suspects)?
         };
-        self.match_goal(tracked)?;
+        (tracked.instances, tracked.correspondences, tracked.goals) =
+            self.match_goal(&tracked.field, &tracked.tracker, &tracked.steps, &tracked.labels)?;
         Ok((checked, reacquired))
     }
 
@@ -824,16 +820,21 @@ impl Rearranger {
     }
 
     /// The planner's state and the one goal match of this observation.
-    fn match_goal(&self, tracked: &mut Tracked) -> Result<(), RearrangeError> {
-        let instances = tracked
-            .tracker
+    fn match_goal(
+        &self,
+        field: &Field,
+        tracker: &Tracker,
+        steps: &[InstanceStep],
+        labels: &[String],
+    ) -> Result<Matched, RearrangeError> {
+        let instances = tracker
             .instances()
             .iter()
-            .zip(&tracked.steps)
-            .zip(&tracked.labels)
+            .zip(steps)
+            .zip(labels)
             .map(|((k, step), label)| {
                 PlanInstance::on_field(
-                    &tracked.field,
+                    field,
                     k.instance,
                     label.clone(),
                     step.points.clone(),
@@ -845,10 +846,8 @@ impl Rearranger {
         let camera = self.goal.camera;
         let correspondences =
             goal_match::correspond(&self.engine, &self.goal, &camera, &instances, self.settings.plan.matching)?;
-        tracked.goals = plan::report::goal_instances(&correspondences, &camera, &instances);
-        tracked.instances = instances;
-        tracked.correspondences = correspondences;
-        Ok(())
+        let goals = plan::report::goal_instances(&correspondences, &camera, &instances);
+        Ok((instances, correspondences, goals))
     }
 
     /// Decides what the robot does next from the last observation (module doc, "The
@@ -1106,18 +1105,6 @@ impl Rearranger {
 /// or the settings' (the decision fails).
 fn object_problem(e: &PlanError) -> bool {
     !matches!(e, PlanError::Field(_) | PlanError::Settings(_)) && e.kind() == ErrorKind::Input
-}
-
-/// Correspondences for no instances (before the first match).
-fn empty_correspondences() -> Correspondences {
-    Correspondences {
-        goal_instances: Vec::new(),
-        assignment: Vec::new(),
-        already_there: Vec::new(),
-        pixels: Vec::new(),
-        confidence: Vec::new(),
-        costs: Vec::new(),
-    }
 }
 
 /// (how far `transform` moves the centroid of `points` on the table in metres, |its yaw| in
