@@ -84,6 +84,17 @@ pub enum SceneError {
         /// Frames present in every camera.
         available: Vec<usize>,
     },
+    /// Some camera lacks a frame another camera has (a recording with a view missing).
+    #[error(
+        "{}: {} (camera, frame) depth images are missing while other cameras have the frame, first camera_{}/depth/{}.png",
+        path.display(), missing.len(), missing[0].0, missing[0].1
+    )]
+    MissingViews {
+        /// The scene folder.
+        path: PathBuf,
+        /// Each (camera, frame) missing; never empty.
+        missing: Vec<(usize, usize)>,
+    },
 }
 
 impl SceneError {
@@ -146,6 +157,8 @@ pub struct Scene {
     config: SceneConfig,
     cameras: Vec<(Intrinsics, [[f64; 4]; 4])>,
     frames: Vec<usize>,
+    /// (camera, frame) pairs where another camera has the frame and this one does not.
+    missing: Vec<(usize, usize)>,
 }
 
 impl Scene {
@@ -167,7 +180,7 @@ impl Scene {
         if cameras.is_empty() {
             return Err(SceneError::NoCameras { path: root });
         }
-        let mut frames: Option<Vec<usize>> = None;
+        let mut per_camera = Vec::with_capacity(cameras.len());
         for i in 0..cameras.len() {
             let dir = root.join(format!("camera_{i}/depth"));
             let mut ts: Vec<usize> = match std::fs::read_dir(&dir) {
@@ -178,12 +191,21 @@ impl Scene {
                 Err(e) => return Err(SceneError::io(&dir, e)),
             };
             ts.sort_unstable();
-            frames = Some(match frames {
-                None => ts,
-                Some(prev) => prev.into_iter().filter(|t| ts.binary_search(t).is_ok()).collect(),
-            });
+            per_camera.push(ts);
         }
-        Ok(Self { root, config, cameras, frames: frames.unwrap_or_default() })
+        let mut all: Vec<usize> = per_camera.iter().flatten().copied().collect();
+        all.sort_unstable();
+        all.dedup();
+        let (mut frames, mut missing) = (Vec::new(), Vec::new());
+        for &t in &all {
+            let lacking: Vec<usize> = (0..cameras.len()).filter(|&i| per_camera[i].binary_search(&t).is_err()).collect();
+            if lacking.is_empty() {
+                frames.push(t);
+            }
+            missing.extend(lacking.into_iter().map(|i| (i, t)));
+        }
+        missing.sort_unstable();
+        Ok(Self { root, config, cameras, frames, missing })
     }
 
     /// The scene folder.
@@ -234,6 +256,22 @@ impl Scene {
     /// Frames present in every camera, ascending.
     pub fn frames(&self) -> &[usize] {
         &self.frames
+    }
+
+    /// The (camera, frame) depth images missing where another camera has the frame, ascending
+    /// (such frames are left out of [`Self::frames`]).
+    pub fn missing_views(&self) -> &[(usize, usize)] {
+        &self.missing
+    }
+
+    /// An error naming the missing views when any camera lacks a frame another has: for jobs
+    /// that must process every recorded frame rather than the ones all cameras share.
+    pub fn require_complete(&self) -> Result<(), SceneError> {
+        if self.missing.is_empty() {
+            Ok(())
+        } else {
+            Err(SceneError::MissingViews { path: self.root.clone(), missing: self.missing.clone() })
+        }
     }
 
     /// Loads frame `t` of every camera. Colour, descriptors and masks are read when present;
