@@ -1,8 +1,9 @@
 // Farthest point sampling (SPEC §4) in one submission, two ways. CPU twin: `src/cpu/fps.rs`.
 //
-// `fps` (one workgroup, one dispatch: what a CPU adapter runs fastest) keeps the loop over
-// picks inside the kernel; `fps_init`, `fps_update` and `fps_select` spread each pick over many
-// workgroups (what a hardware GPU wants: every SM, not one).
+// `fps` (one workgroup: what a CPU adapter runs fastest) keeps the loop over picks inside the
+// kernel, at most `per_dispatch` picks a dispatch, resuming from `state` (after `fps_init`);
+// `fps_update` and `fps_select` spread each pick over many workgroups (what a hardware GPU
+// wants: every SM, not one).
 //
 // Per candidate the squared distance to the nearest pick so far (`nearest`). Each pick is two
 // dispatches: `fps_update` (one thread per candidate, over as many workgroups as the
@@ -19,6 +20,13 @@ struct FpsParams {
     start: u32,
     // Workgroups of `fps_init` and `fps_update`.
     groups: u32,
+    // Picks per dispatch of the one-workgroup `fps`: the host bounds each thread's work per
+    // dispatch (lavapipe returned wrong picks once one invocation had walked ~65 000
+    // candidates: 46 301 candidates, pick 342).
+    per_dispatch: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 const WG: u32 = 256u;
@@ -100,23 +108,31 @@ fn fps_select(@builtin(local_invocation_index) t: u32) {
     }
 }
 
-// All k picks in one workgroup: per pick, fold the last pick in and reduce; every thread gets
-// the pick from the reduction, so the next fold needs no shared variable.
+// Up to `per_dispatch` picks in one workgroup, from the pick `state` names: per pick, fold the
+// last pick in and reduce; every thread gets the pick from the reduction, so the next fold needs
+// no shared variable. The host records `fps_init` (one workgroup) and then enough of these.
+var<workgroup> fps_from: u32;
+var<workgroup> fps_last: u32;
+
 @compute @workgroup_size(256)
 fn fps(@builtin(local_invocation_index) t: u32) {
-    for (var i = t; i < fparams.n; i += WG) {
-        nearest[i] = 3.4e38;
-    }
     if t == 0u {
-        picks[0] = fparams.start;
+        fps_from = state[0];
+        fps_last = state[1];
     }
-    var last = fparams.start;
-    for (var j = 1u; j < fparams.k; j++) {
+    let first = workgroupUniformLoad(&fps_from);
+    var last = workgroupUniformLoad(&fps_last);
+    let to = min(fparams.k, first + fparams.per_dispatch);
+    for (var j = first; j < to; j++) {
         let mine = fold_pick(candidates[last].xyz, t, WG);
         let best = reduce_argmax(t, mine.value, mine.index);
         if t == 0u {
             picks[j] = best.index;
         }
         last = best.index;
+    }
+    if t == 0u {
+        state[0] = to;
+        state[1] = last;
     }
 }

@@ -25,8 +25,12 @@ fn gpu_picks_are_farthest_points_and_match_exhaustive_fps() {
     for layout in [FpsLayout::Workgroup, FpsLayout::Workgroups] {
         gpu.set_options(GpuOptions { fps_layout: Some(layout), ..GpuOptions::default() });
         // One workgroup, a few, many (20 000: 79 update workgroups), and more candidates than the
-        // update's 1024 workgroups × 256 threads (each thread then walks several).
-        for &(n, k) in &[(1usize, 1usize), (7, 7), (1000, 50), (20_000, 100), (5_000, 700), (300_000, 12)] {
+        // update's 1024 workgroups × 256 threads (each thread then walks several); and one where
+        // a thread of the one-workgroup kernel walks 78 000 candidates in all (lavapipe went
+        // wrong past ~65 000 in one dispatch, so the host splits the picks over dispatches).
+        for &(n, k) in
+            &[(1usize, 1usize), (7, 7), (1000, 50), (20_000, 100), (5_000, 700), (300_000, 12), (50_000, 400)]
+        {
             let pts: Vec<Vec3> = (0..n).map(|_| rng.vec3(Vec3::splat(-0.3), Vec3::splat(0.3))).collect();
             let start = rng.below(n);
             let cpu = farthest_point_sampling(&pts, k, start);

@@ -12,6 +12,13 @@ use crate::kernel::GpuError;
 /// partials (four per thread); more candidates than 256 × this loop inside each thread.
 const MAX_GROUPS: u32 = 1024;
 
+/// Candidates one thread of the one-workgroup kernel walks per dispatch, at most: the picks of
+/// a dispatch are this over the candidates per thread. Lavapipe returned wrong picks once one
+/// invocation had walked about 65 000 (46 301 candidates, from pick 342), so half that; a
+/// dispatch then still runs thousands of picks for small sets and one extra dispatch costs a
+/// CPU adapter ~0.1 ms.
+const WALK_PER_DISPATCH: u64 = 32_768;
+
 /// How farthest point sampling maps onto the device.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FpsLayout {
@@ -76,7 +83,18 @@ impl FpsKernel {
         };
         ctx.scoped("farthest point sampling", || {
             let padded: Vec<[f32; 4]> = points.iter().map(|p| [p.x, p.y, p.z, 0.0]).collect();
-            let params = FpsParams { n: points.len() as u32, k: k as u32, start: problem.start as u32, groups };
+            let per_thread = (points.len() as u64).div_ceil(wg).max(1);
+            let per_dispatch = (WALK_PER_DISPATCH / per_thread).clamp(1, k as u64) as u32;
+            let params = FpsParams {
+                n: points.len() as u32,
+                k: k as u32,
+                start: problem.start as u32,
+                groups,
+                per_dispatch,
+                _pad0: 0,
+                _pad1: 0,
+                _pad2: 0,
+            };
             ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
             let candidates = scratch.get(ctx, "fps candidates", padded.len() as u64 * 16, U::STORAGE | U::COPY_DST);
             ctx.queue.write_buffer(&candidates, 0, bytemuck::cast_slice(&padded));
@@ -97,10 +115,18 @@ impl FpsKernel {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
                 match self.layout {
                     FpsLayout::Workgroup => {
-                        let single = bind(&self.single, &[(0, p), (1, &candidates), (2, &nearest), (3, &picks)]);
+                        let state = scratch.get(ctx, "fps state", 8, U::STORAGE);
+                        let init = bind(&self.init, &[(0, p), (2, &nearest), (3, &picks), (6, &state)]);
+                        let single =
+                            bind(&self.single, &[(0, p), (1, &candidates), (2, &nearest), (3, &picks), (6, &state)]);
+                        pass.set_pipeline(&self.init);
+                        pass.set_bind_group(0, &init, &[]);
+                        pass.dispatch_workgroups(1, 1, 1);
                         pass.set_pipeline(&self.single);
                         pass.set_bind_group(0, &single, &[]);
-                        pass.dispatch_workgroups(1, 1, 1);
+                        for _ in 0..(k as u32 - 1).div_ceil(per_dispatch) {
+                            pass.dispatch_workgroups(1, 1, 1);
+                        }
                     }
                     FpsLayout::Workgroups => {
                         let partial_d = scratch.get(ctx, "fps partial distances", groups as u64 * 4, U::STORAGE);

@@ -117,6 +117,11 @@ pub(crate) struct FpsParams {
     pub(crate) start: u32,
     /// Workgroups of `fps_init` and `fps_update`.
     pub(crate) groups: u32,
+    /// Picks per dispatch of the one-workgroup `fps`.
+    pub(crate) per_dispatch: u32,
+    pub(crate) _pad0: u32,
+    pub(crate) _pad1: u32,
+    pub(crate) _pad2: u32,
 }
 
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
@@ -505,7 +510,7 @@ mod tests {
                     _pad2
                 }),
             ),
-            check::<FpsParams>("fps", "FpsParams", &members!(FpsParams { n, k, start, groups })),
+            check::<FpsParams>("fps", "FpsParams", &members!(FpsParams { n, k, start, groups, per_dispatch, _pad0, _pad1, _pad2 })),
             check::<TrackParams>(
                 "track",
                 "TrackParams",
