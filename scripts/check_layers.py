@@ -44,6 +44,7 @@ ALLOWED = {
     "mesh": HOST | {"kernel", "field", "engine", "scene", "output", "association"},
     "correspond": HOST | {"kernel", "scene", "output"},
     "plan": HOST | {"kernel", "engine", "field", "scene"},
+    "semantic": HOST | {"kernel", "field", "engine"},
     # the closed loop as a session: composes the capabilities above
     "rearrange": HOST | {"kernel", "engine", "field", "association", "keypoints", "tracking", "plan"},
     # test and bench data

@@ -16,7 +16,7 @@
 //! - the façade: [`engine`] (a backend and the frame-free kernels) and [`field`] (one uploaded
 //!   frame: queries, grids, tracking);
 //! - capabilities built on it: [`association`], [`keypoints`], [`tracking`], [`mesh`],
-//!   [`correspond`], [`plan`];
+//!   [`correspond`], [`plan`], [`semantic`] (point observations for policy learning);
 //! - [`app`]: the end-to-end runs the command line and the bindings share.
 //!
 //! Without a hardware GPU the default backend is the CPU one, which on a few cores is faster
@@ -53,6 +53,7 @@ pub mod plan;
 pub mod rearrange;
 pub mod rng;
 pub mod scene;
+pub mod semantic;
 pub mod synthetic;
 pub mod tracking;
 mod workspace;
@@ -61,6 +62,9 @@ mod workspace;
 #[doc = include_str!("../README.md")]
 #[cfg(doctest)]
 pub struct ReadmeDoctest;
+
+/// This crate's version (recorded in the dataset job's manifests).
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// The wgpu this crate is built on (devices and buffers shared with it must come from this one).
 pub use wgpu;

@@ -42,6 +42,7 @@ kinded_by_method!(
     d3fields::keypoints::KeypointError,
     d3fields::mesh::MeshError,
     d3fields::mesh::PcaError,
+    d3fields::semantic::SemanticError,
     d3fields::ParseError
 );
 

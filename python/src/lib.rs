@@ -359,6 +359,84 @@ impl Field {
         to_numpy(py, values, &[pts.len(), c])
     }
 
+    /// GenDP's semantic points of the frame this field holds: every view's observed points
+    /// inside `workspace` (default: the default tabletop box), averaged per `voxel` (metres, 0:
+    /// none), `count` of them by farthest point sampling, and the field there. Returns a dict:
+    /// positions (N, 3) and the named `outputs` (default: all the frame offers) of dist (N,),
+    /// similarity (N, K) to the (K, C) `references`, instance (N, I), color (N, 3); plus
+    /// candidates (the cloud's size) and timings (seconds: cloud, fps, query, similarity).
+    #[pyo3(signature = (count = d3fields::semantic::DEFAULT_COUNT, workspace = None, voxel = d3fields::semantic::DEFAULT_VOXEL, references = None, outputs = None))]
+    fn semantic_points<'py>(
+        &self,
+        py: Python<'py>,
+        count: usize,
+        workspace: Option<([f32; 3], [f32; 3])>,
+        voxel: f32,
+        references: Option<PyReadonlyArray2<'py, f32>>,
+        outputs: Option<Vec<String>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        use d3fields::semantic::{SampleSettings, SemanticOutputs, SemanticSettings};
+        const NAMES: [&str; 4] = ["dist", "similarity", "instance", "color"];
+        if let Some(bad) = outputs.iter().flatten().find(|n| !NAMES.contains(&n.as_str())) {
+            return Err(raise(format!("unknown semantic output '{bad}', expected one of {NAMES:?}")));
+        }
+        let refs = match &references {
+            Some(r) => contiguous(r, "references")?.to_vec(),
+            None => Vec::new(),
+        };
+        let workspace = workspace
+            .map(|(lo, hi)| Workspace { min: Vec3::from(lo), max: Vec3::from(hi) })
+            .unwrap_or(d3fields::DEFAULT_WORKSPACE);
+        let frame = self.frame.clone();
+        let out = self.with(py, move |f| {
+            let info = f.info().copied().ok_or(Failure::from(d3fields::FieldError::NoFrame))?;
+            let outputs = match &outputs {
+                Some(names) => {
+                    let has = |n: &str| names.iter().any(|x| x == n);
+                    SemanticOutputs {
+                        dist: has("dist"),
+                        similarity: has("similarity"),
+                        instance: has("instance"),
+                        color: has("color"),
+                    }
+                }
+                None => SemanticOutputs {
+                    dist: true,
+                    similarity: !refs.is_empty(),
+                    instance: info.instance_channels.is_some(),
+                    color: info.has_color,
+                },
+            };
+            let settings =
+                SemanticSettings { sample: SampleSettings { count, workspace, voxel }, outputs, references: refs };
+            d3fields::semantic::semantic_points(f, &frame, &settings).map_err(Failure::from)
+        })?;
+        let n = out.positions.len();
+        let d = PyDict::new(py);
+        let flat: Vec<f32> = out.positions.iter().flat_map(|p| p.to_array()).collect();
+        d.set_item("positions", to_numpy(py, flat, &[n, 3])?)?;
+        if let Some(v) = out.dist {
+            d.set_item("dist", to_numpy(py, v, &[n])?)?;
+        }
+        if let Some(v) = out.similarity {
+            d.set_item("similarity", to_numpy(py, v, &[n, out.references])?)?;
+        }
+        if let Some(v) = out.instance {
+            d.set_item("instance", to_numpy(py, v, &[n, out.instance_channels])?)?;
+        }
+        if let Some(v) = out.color {
+            d.set_item("color", to_numpy(py, v, &[n, 3])?)?;
+        }
+        d.set_item("candidates", out.candidates)?;
+        let t = PyDict::new(py);
+        t.set_item("cloud", out.timings.cloud.as_secs_f64())?;
+        t.set_item("fps", out.timings.fps.as_secs_f64())?;
+        t.set_item("query", out.timings.query.as_secs_f64())?;
+        t.set_item("similarity", out.timings.similarity.as_secs_f64())?;
+        d.set_item("timings", t)?;
+        Ok(d)
+    }
+
     /// Cosine similarity of the fused descriptors at (N, 3) points to a descriptor (C,) → (N,),
     /// or to K reference descriptors (K, C) → (N, K) (K ≤ 32), without materialising the
     /// descriptors; 0 where no view sees a point or its descriptor is zero.
@@ -668,6 +746,23 @@ impl Scene {
         self.inner.config().workspace.map(|w| (w.min.to_array(), w.max.to_array()))
     }
 
+    /// The fusion truncation `mu` of scene.json (the engine's default when it gives none).
+    #[getter]
+    fn mu(&self) -> f32 {
+        self.inner.field_params().mu
+    }
+
+    /// The (camera, frame) depth images missing where another camera has the frame.
+    #[getter]
+    fn missing_views(&self) -> Vec<(usize, usize)> {
+        self.inner.missing_views().to_vec()
+    }
+
+    /// Raises InputError naming the missing views when a camera lacks a frame another has.
+    fn require_complete(&self) -> PyResult<()> {
+        self.inner.require_complete().map_err(raise)
+    }
+
     /// The query labels of scene.json.
     #[getter]
     fn queries(&self) -> Vec<String> {
@@ -728,6 +823,7 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(planning::match_goal, m)?)?;
     m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
     m.add("FAR", d3fields::FAR)?;
+    m.add("__version__", d3fields::VERSION)?;
     Ok(())
 }
 
