@@ -154,4 +154,8 @@ fn a_camera_missing_a_frame_is_named() {
     assert!(matches!(e, SceneError::MissingViews { .. }));
     assert!(e.to_string().contains("camera_1/depth/1.png"), "{e}");
     assert!(Scene::open(bundled_scene()).unwrap().require_complete().is_ok());
+    // scene.json declares four cameras: a missing camera folder is an error, not three views.
+    std::fs::remove_dir_all(dir.path().join("camera_3")).unwrap();
+    let e = Scene::open(dir.path()).unwrap_err();
+    assert!(e.to_string().contains("declares 4 cameras but camera_3 is missing"), "{e}");
 }

@@ -120,6 +120,9 @@ pub struct SceneConfig {
     pub queries: Vec<String>,
     /// Metres per depth unit (default 0.001: millimetres).
     pub depth_unit_m: f32,
+    /// The camera count the recording declares (`cameras`); when given, a missing
+    /// `camera_i/` folder is an error rather than a scene with fewer views.
+    pub cameras: Option<usize>,
 }
 
 #[derive(Deserialize)]
@@ -129,6 +132,7 @@ struct RawConfig {
     #[serde(default)]
     queries: Vec<String>,
     depth_unit_m: Option<f32>,
+    cameras: Option<usize>,
 }
 
 #[derive(Deserialize)]
@@ -180,6 +184,16 @@ impl Scene {
         if cameras.is_empty() {
             return Err(SceneError::NoCameras { path: root });
         }
+        if let Some(n) = config.cameras.filter(|&n| n != cameras.len()) {
+            return Err(SceneError::format(
+                &root.join("scene.json"),
+                if n > cameras.len() {
+                    format!("declares {n} cameras but camera_{} is missing", cameras.len())
+                } else {
+                    format!("declares {n} cameras but {} camera folders were found", cameras.len())
+                },
+            ));
+        }
         let mut per_camera = Vec::with_capacity(cameras.len());
         for i in 0..cameras.len() {
             let dir = root.join(format!("camera_{i}/depth"));
@@ -198,7 +212,8 @@ impl Scene {
         all.dedup();
         let (mut frames, mut missing) = (Vec::new(), Vec::new());
         for &t in &all {
-            let lacking: Vec<usize> = (0..cameras.len()).filter(|&i| per_camera[i].binary_search(&t).is_err()).collect();
+            let lacking: Vec<usize> =
+                (0..cameras.len()).filter(|&i| per_camera[i].binary_search(&t).is_err()).collect();
             if lacking.is_empty() {
                 frames.push(t);
             }
@@ -403,7 +418,7 @@ pub fn read_reference_camera(dir: &Path, size: (u32, u32)) -> Result<Camera, Sce
 }
 
 fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
-    let mut config = SceneConfig { workspace: None, mu: None, queries: Vec::new(), depth_unit_m: 0.001 };
+    let mut config = SceneConfig { workspace: None, mu: None, queries: Vec::new(), depth_unit_m: 0.001, cameras: None };
     if !path.exists() {
         return Ok(config);
     }
@@ -429,6 +444,7 @@ fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
         config.depth_unit_m = unit;
     }
     config.queries = raw.queries;
+    config.cameras = raw.cameras;
     Ok(config)
 }
 
