@@ -21,6 +21,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check "maturin>=1.5,<2" numpy pytest
 # Share the Rust build folder so the extension reuses compiled dependencies.
-# With the simulator extra (PyBullet from the package registry) for the closed-loop tests.
-CARGO_TARGET_DIR="$PWD/target" .venv/bin/python -m pip install -q --disable-pip-version-check ".[sim]"
+# With the simulator extra (PyBullet from the package registry) for the closed-loop tests and
+# the batch extra (Ray) for the dataset job's cluster tests.
+CARGO_TARGET_DIR="$PWD/target" .venv/bin/python -m pip install -q --disable-pip-version-check ".[sim,batch]"
 D3F_CLI="$PWD/target/debug/d3fields" .venv/bin/python -m pytest -q python/tests

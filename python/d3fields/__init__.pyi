@@ -14,6 +14,9 @@ from .errors import StaleFieldError as StaleFieldError
 from .errors import UnsupportedError as UnsupportedError
 
 FAR: float
+__version__: str
+DEFAULT_SEMANTIC_COUNT: int
+DEFAULT_SEMANTIC_VOXEL: float
 """Distance reported for points no view sees."""
 
 Vec3 = Union[Tuple[float, float, float], Sequence[float]]
@@ -88,6 +91,19 @@ class Field:
     def similarity(self, descriptor: npt.NDArray[np.float32], points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Cosine similarity of the fused descriptors at (N, 3) points to a (C,) descriptor -> (N,),
         or to (K, C) references -> (N, K), without materialising the descriptors."""
+    def semantic_points(
+        self,
+        count: int = ...,
+        workspace: Optional[Tuple[Vec3, Vec3]] = None,
+        voxel: float = ...,
+        references: Optional[npt.NDArray[np.float32]] = None,
+        outputs: Optional[List[str]] = None,
+    ) -> Dict[str, Any]:
+        """GenDP's semantic points of this field's frame: observed points inside the workspace,
+        averaged per voxel, `count` of them by farthest point sampling, and the field there:
+        {"positions" (N, 3), "dist" (N,), "similarity" (N, K), "instance" (N, I), "color" (N, 3),
+        "candidates", "timings"}; outputs among dist, similarity, instance, color (default all
+        the frame offers, similarity with references)."""
 
 class Frame:
     """All views of one time step."""
@@ -114,6 +130,14 @@ class Scene:
     def workspace(self) -> Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]]: ...
     @property
     def queries(self) -> List[str]: ...
+    @property
+    def mu(self) -> float:
+        """The truncation distance of scene.json (the engine's default when it gives none)."""
+    @property
+    def missing_views(self) -> List[Tuple[int, int]]:
+        """(camera, frame) depth images missing where another camera has the frame."""
+    def require_complete(self) -> None:
+        """Raises InputError naming the missing views when a camera lacks a frame another has."""
     def frame(self, t: int) -> Frame: ...
 
 def associate(

@@ -824,6 +824,9 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
     m.add("FAR", d3fields::FAR)?;
     m.add("__version__", d3fields::VERSION)?;
+    m.add("DEFAULT_SEMANTIC_COUNT", d3fields::semantic::DEFAULT_COUNT)?;
+    // As the decimal it is written as (0.005), not its float32 widened.
+    m.add("DEFAULT_SEMANTIC_VOXEL", (f64::from(d3fields::semantic::DEFAULT_VOXEL) * 1e6).round() / 1e6)?;
     Ok(())
 }
 
