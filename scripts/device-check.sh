@@ -2,14 +2,14 @@
 # The device check (issue 13, item 8), one short script for a machine with a hardware GPU:
 # builds, runs every GPU test with D3F_REQUIRE_GPU=1 on the hardware adapter, the embedding
 # example (device-resident query and a caller kernel) at 10⁶ points, then the fusion, tracking,
-# mesh, keypoints and planning benches at full size, and writes a short report. On a hardware
+# mesh, keypoints, planning, grasp and semantic benches at full size, and writes a short report. On a hardware
 # GPU the benches run the hardware layouts (many-workgroup FPS, channel-major goal matching,
 # the one-submission MPC solve) and, beside them, the CPU adapters' ones for comparison.
 #
 #   bash scripts/device-check.sh            # report in $OUT (the device tool's folder) or
 #                                           # out/device-check/report.md
 # Each phase has its own time limit (D3F_CHECK_TEST_S, D3F_CHECK_BENCH_S seconds) so the whole
-# run fits a 10-minute device call (build 200 s, tests 120 s, 5 benches × 50 s); a phase that
+# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, 7 benches × 30 s); a phase that
 # runs out is reported as such, not hidden. The machine needs cargo and a Vulkan loader with the
 # GPU driver (libvulkan1; VK_DRIVER_FILES where the ICD is not found).
 # The fusion bench includes the similarity query (similarity/cpu, similarity/gpu rows).
@@ -19,7 +19,7 @@ out="${OUT:-out/device-check}"
 mkdir -p "$out"
 report="$out/report.md"
 test_s="${D3F_CHECK_TEST_S:-120}"
-bench_s="${D3F_CHECK_BENCH_S:-50}"
+bench_s="${D3F_CHECK_BENCH_S:-30}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime-$(id -u)}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
 export D3F_ADAPTER="${D3F_ADAPTER:-hardware}" D3F_REQUIRE_GPU=1 D3F_BENCH_FULL=1
@@ -68,7 +68,7 @@ phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; 
 phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
   --test planning --test keypoints --test mesh --test send_sync --test known_answers --test shared_device \
   --test device_faults --test embed --test correspond --test shader_build --test parity_grasp --test grasp \
-  --test rearrange
+  --test rearrange --test semantic
 grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
 
 echo -e '\n## Embedding (the caller-device example on the bundled scene)' >>"$report"
@@ -76,7 +76,7 @@ phase embed 60 cargo run --release --example embed -- data/tabletop 1000000
 sed 's/^/    /' "$out/embed.log" | grep -v Compiling | tail -6 >>"$report"
 
 echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
-for bench in fusion tracking mesh keypoints planning grasp; do
+for bench in fusion tracking mesh keypoints planning grasp semantic; do
   phase "bench-$bench" "$bench_s" cargo bench --bench "$bench" -- --noplot
   awk '/^[a-z_0-9]+\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
     "$out/bench-$bench.log" >>"$report"

@@ -5,9 +5,9 @@
 //! farthest from all picks (ties: the lowest index) is picked next.
 //!
 //! The candidates are held as three coordinate arrays and each round's pass keeps
-//! [`LANES`] running maxima (each with the lowest index that reached it), so the compiler
+//! `LANES` running maxima (each with the lowest index that reached it), so the compiler
 //! vectorises the update and the arg-max together; large candidate sets split each round's
-//! pass over the rayon pool in [`CHUNK`]-candidate pieces. The squared distance is summed
+//! pass over the rayon pool in `CHUNK`-candidate pieces. The squared distance is summed
 //! `(dx² + dy²) + dz²` like `Vec3::dot`, and the picks are the plain loop's, bit for bit.
 
 use rayon::prelude::*;

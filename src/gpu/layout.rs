@@ -510,7 +510,11 @@ mod tests {
                     _pad2
                 }),
             ),
-            check::<FpsParams>("fps", "FpsParams", &members!(FpsParams { n, k, start, groups, per_dispatch, _pad0, _pad1, _pad2 })),
+            check::<FpsParams>(
+                "fps",
+                "FpsParams",
+                &members!(FpsParams { n, k, start, groups, per_dispatch, _pad0, _pad1, _pad2 }),
+            ),
             check::<TrackParams>(
                 "track",
                 "TrackParams",
