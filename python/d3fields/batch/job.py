@@ -302,6 +302,7 @@ def process_episode(
             "files": files,
             "shapes": shapes,
             "engine": d3fields.__version__,
+            "options": options.to_json(),
             "adapter": engine.adapter["name"],
             "timings": {
                 "seconds": time.perf_counter() - started,
