@@ -45,6 +45,8 @@ ALLOWED = {
     "correspond": HOST | {"kernel", "scene", "output"},
     "plan": HOST | {"kernel", "engine", "field", "scene"},
     "semantic": HOST | {"kernel", "field", "engine"},
+    # pixels in: descriptor maps from colour (host data and the safetensors reader)
+    "dinov2": HOST | {"scene"},
     # the closed loop as a session: composes the capabilities above
     "rearrange": HOST | {"kernel", "engine", "field", "association", "keypoints", "tracking", "plan"},
     # test and bench data

@@ -16,7 +16,8 @@
 //! - the façade: [`engine`] (a backend and the frame-free kernels) and [`field`] (one uploaded
 //!   frame: queries, grids, tracking);
 //! - capabilities built on it: [`association`], [`keypoints`], [`tracking`], [`mesh`],
-//!   [`correspond`], [`plan`], [`semantic`] (point observations for policy learning);
+//!   [`correspond`], [`plan`], [`semantic`] (point observations for policy learning), [`dinov2`]
+//!   (descriptor maps from colour images);
 //! - [`app`]: the end-to-end runs the command line and the bindings share.
 //!
 //! Without a hardware GPU the default backend is the CPU one, which on a few cores is faster
@@ -40,6 +41,7 @@ pub mod association;
 pub mod camera;
 pub mod correspond;
 pub mod cpu;
+pub mod dinov2;
 pub mod engine;
 pub mod field;
 pub mod frame;

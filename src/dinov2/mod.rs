@@ -1,0 +1,493 @@
+//! Pixels in: DINOv2 descriptor maps computed by the engine from colour images, as the public
+//! implementation's `fusion.py` computes them with the authors' model (torch hub
+//! `dinov2_vit{s,b,l,g}14[_reg]`, float32): each view resized to `(H // 10 · 14, W // 10 · 14)`
+//! with PIL's bilinear filter, ImageNet mean/std, the ViT's last block's patch tokens after the
+//! final LayerNorm (`x_norm_patchtokens`) as an `(H / 10) × (W / 10) × C` map.
+//!
+//! Weights are read, never downloaded, from a safetensors file in either layout: the authors'
+//! checkpoint names (`blocks.i.attn.qkv`, `ls1.gamma`; what `python -m d3fields.tools
+//! convert-dinov2 IN.pth OUT.safetensors` writes from their `.pth`) or Hugging Face's
+//! `facebook/dinov2-*` names (`encoder.layer.i.attention.attention.{query,key,value}`,
+//! `layer_scale1.lambda1`, with the `config.json` beside it giving the head count). A missing or
+//! mismatched file is a [`Dinov2Error`] naming the file, the tensor and the shapes.
+//!
+//! This module runs the model on the host (the CPU path: `matrixmultiply`'s SGEMM over the rayon
+//! pool). Running it on the engine's GPU device, with the maps fed to fusion without leaving the
+//! device, is not built yet: [`Dinov2::features`] computes on the host for every engine and the
+//! maps are uploaded with the frame as recorded maps are.
+//!
+//! **May import:** `frame`, `scene` (the safetensors reader).
+
+mod forward;
+pub mod resample;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::frame::AttributeMap;
+use crate::scene::safetensors::{self, Tensor};
+
+/// ImageNet's per-channel mean (RGB), as torchvision's `Normalize` takes it.
+pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet's per-channel standard deviation (RGB).
+pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+/// The patch size of every released model.
+pub const PATCH: usize = 14;
+/// The model input is the image's size divided by this and times [`PATCH`]: one descriptor per
+/// 10 × 10 pixels of the image.
+pub const PIXELS_PER_DESCRIPTOR: usize = 10;
+/// The LayerNorm epsilon of every block and of the final norm.
+pub const EPS: f32 = 1e-6;
+
+/// The command that converts the authors' checkpoint, named in errors.
+pub const CONVERT: &str = "python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors";
+
+/// The order of the colour channels the model is fed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ChannelOrder {
+    /// Red, green, blue: the order the model was trained on (the default).
+    #[default]
+    Rgb,
+    /// Blue, green, red: what the public implementation feeds it (its frames come from OpenCV),
+    /// normalised with the RGB mean and deviation all the same.
+    Bgr,
+}
+
+/// Why a model cannot be loaded or run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Dinov2Error {
+    /// The weights file cannot be read (missing, unreadable, not safetensors).
+    #[error("{}: {problem}; the authors' .pth converts with `{CONVERT}`", path.display())]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+    /// A tensor the model needs is absent.
+    #[error("{}: no tensor '{tensor}' ({layout} layout); the authors' .pth converts with `{CONVERT}`", path.display())]
+    MissingTensor {
+        /// The file.
+        path: PathBuf,
+        /// The tensor.
+        tensor: String,
+        /// The layout the file was read as.
+        layout: &'static str,
+    },
+    /// A tensor has another shape than the model's configuration needs.
+    #[error("{}: tensor '{tensor}' is {found:?}, expected {expected:?}", path.display())]
+    Shape {
+        /// The file.
+        path: PathBuf,
+        /// The tensor.
+        tensor: String,
+        /// Its shape.
+        found: Vec<usize>,
+        /// The shape needed.
+        expected: Vec<usize>,
+    },
+    /// The configuration cannot be found or is inconsistent.
+    #[error("{}: {problem}", path.display())]
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+    /// An image the model cannot take.
+    #[error("image: {0}")]
+    Image(String),
+}
+
+/// A model's configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Config {
+    /// Embedding width C (384, 768, 1024, 1536 for S, B, L, g).
+    pub width: usize,
+    /// Blocks.
+    pub depth: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// The MLP's hidden width.
+    pub hidden: usize,
+    /// Register tokens (0, or 4 for the `_reg` variants).
+    pub registers: usize,
+    /// The side of the trained positional-embedding grid (37 for 518-pixel training).
+    pub grid: usize,
+    /// Interpolation offset of the positional embedding (0.1 plain, 0 with registers).
+    pub interpolate_offset: f64,
+    /// Antialiased interpolation (the register variants).
+    pub interpolate_antialias: bool,
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    norm1: (Vec<f32>, Vec<f32>),
+    qkv: (Vec<f32>, Vec<f32>),
+    proj: (Vec<f32>, Vec<f32>),
+    ls1: Vec<f32>,
+    norm2: (Vec<f32>, Vec<f32>),
+    fc1: (Vec<f32>, Vec<f32>),
+    fc2: (Vec<f32>, Vec<f32>),
+    ls2: Vec<f32>,
+}
+
+/// A DINOv2 ViT/14 with its weights, ready to run.
+#[derive(Debug, Clone)]
+pub struct Dinov2 {
+    config: Config,
+    patch_w: Vec<f32>,
+    patch_b: Vec<f32>,
+    cls: Vec<f32>,
+    pos: Vec<f32>,
+    registers: Vec<f32>,
+    blocks: Vec<Block>,
+    norm: (Vec<f32>, Vec<f32>),
+}
+
+/// The heads of the released models by width (head width 64).
+fn heads_by_width(width: usize) -> Option<usize> {
+    match width {
+        384 => Some(6),
+        768 => Some(12),
+        1024 => Some(16),
+        1536 => Some(24),
+        _ => None,
+    }
+}
+
+/// The two layouts' names for each tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    Authors,
+    HuggingFace,
+}
+
+impl Layout {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Authors => "the authors'",
+            Self::HuggingFace => "Hugging Face's",
+        }
+    }
+}
+
+struct Reader<'a> {
+    path: &'a Path,
+    tensors: BTreeMap<String, Tensor>,
+    layout: Layout,
+}
+
+impl Reader<'_> {
+    fn take(&mut self, name: &str, expected: &[usize]) -> Result<Vec<f32>, Dinov2Error> {
+        let t = self.tensors.remove(name).ok_or_else(|| Dinov2Error::MissingTensor {
+            path: self.path.to_path_buf(),
+            tensor: name.to_string(),
+            layout: self.layout.name(),
+        })?;
+        // Leading 1s (a batch axis) are shape-alike: [1, 1, C] and [C] hold the same values.
+        let squeeze = |s: &[usize]| s.iter().copied().skip_while(|&d| d == 1).collect::<Vec<_>>();
+        if squeeze(&t.shape) != squeeze(expected) {
+            return Err(Dinov2Error::Shape {
+                path: self.path.to_path_buf(),
+                tensor: name.to_string(),
+                found: t.shape,
+                expected: expected.to_vec(),
+            });
+        }
+        Ok(t.values)
+    }
+
+    fn pair(&mut self, name: &str, w: &[usize], b: &[usize]) -> Result<(Vec<f32>, Vec<f32>), Dinov2Error> {
+        Ok((self.take(&format!("{name}.weight"), w)?, self.take(&format!("{name}.bias"), b)?))
+    }
+}
+
+impl Dinov2 {
+    /// Loads a model from a safetensors file in the authors' or Hugging Face's layout (see the
+    /// module doc). The configuration comes from the file's metadata (`num_heads`,
+    /// `num_register_tokens`, `interpolate_offset`, `interpolate_antialias`, which the
+    /// conversion writes), else a `config.json` beside it (Hugging Face), else the released
+    /// models' head count for the width; the rest from the tensors' shapes.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, Dinov2Error> {
+        let path = path.as_ref();
+        let file = |problem: String| Dinov2Error::File { path: path.to_path_buf(), problem };
+        let bytes = std::fs::read(path).map_err(|e| file(e.to_string()))?;
+        let (tensors, meta) =
+            safetensors::read_with_metadata(&bytes, &path.display().to_string()).map_err(|e| file(e.to_string()))?;
+        let layout = if tensors.contains_key("cls_token") {
+            Layout::Authors
+        } else if tensors.contains_key("embeddings.cls_token") {
+            Layout::HuggingFace
+        } else {
+            return Err(file(
+                "neither a DINOv2 checkpoint in the authors' layout (cls_token) nor in Hugging Face's \
+                 (embeddings.cls_token)"
+                    .into(),
+            ));
+        };
+        let config = Self::read_config(path, &tensors, &meta, layout)?;
+        let mut r = Reader { path, tensors, layout };
+        Self::from_reader(&mut r, config)
+    }
+
+    fn read_config(
+        path: &Path,
+        tensors: &BTreeMap<String, Tensor>,
+        meta: &BTreeMap<String, String>,
+        layout: Layout,
+    ) -> Result<Config, Dinov2Error> {
+        let bad = |problem: String| Dinov2Error::Config { path: path.to_path_buf(), problem };
+        let (cls, pos, fc1, block_prefix, registers) = match layout {
+            Layout::Authors => ("cls_token", "pos_embed", "blocks.0.mlp.fc1.weight", "blocks.", "register_tokens"),
+            Layout::HuggingFace => (
+                "embeddings.cls_token",
+                "embeddings.position_embeddings",
+                "encoder.layer.0.mlp.fc1.weight",
+                "encoder.layer.",
+                "embeddings.register_tokens",
+            ),
+        };
+        let width = *tensors[cls].shape.last().ok_or_else(|| bad(format!("'{cls}' has no shape")))?;
+        let depth = (0..).take_while(|i| tensors.keys().any(|k| k.starts_with(&format!("{block_prefix}{i}.")))).count();
+        if depth == 0 {
+            return Err(bad(format!("no blocks ({block_prefix}0.…)")));
+        }
+        let hidden = tensors.get(fc1).map(|t| t.shape[0]).ok_or_else(|| bad(format!("no tensor '{fc1}'")))?;
+        let tokens = tensors.get(pos).map(|t| t.shape.iter().rev().nth(1).copied().unwrap_or(0)).unwrap_or(0);
+        let grid = ((tokens.saturating_sub(1)) as f64).sqrt().round() as usize;
+        if grid * grid + 1 != tokens {
+            return Err(bad(format!("'{pos}' holds {tokens} tokens, not a square grid and a class token")));
+        }
+        let regs = tensors.get(registers).map(|t| t.shape.iter().rev().nth(1).copied().unwrap_or(0)).unwrap_or(0);
+        // Hugging Face keeps the configuration beside the weights.
+        let side: Option<serde_json::Value> = [path.with_extension("json"), path.with_file_name("config.json")]
+            .iter()
+            .find(|p| p.is_file())
+            .and_then(|p| serde_json::from_str(&std::fs::read_to_string(p).ok()?).ok());
+        let parse = |key: &str| -> Result<Option<f64>, Dinov2Error> {
+            match meta.get(key) {
+                Some(v) => match v.as_str() {
+                    "True" | "true" => Ok(Some(1.0)),
+                    "False" | "false" => Ok(Some(0.0)),
+                    v => v.parse().map(Some).map_err(|_| bad(format!("metadata {key} = {v:?} is not a number"))),
+                },
+                None => Ok(None),
+            }
+        };
+        let heads = match parse("num_heads")? {
+            Some(h) => h as usize,
+            None => match side.as_ref().and_then(|c| c.get("num_attention_heads")?.as_u64()) {
+                Some(h) => h as usize,
+                None => heads_by_width(width).ok_or_else(|| {
+                    bad(format!(
+                        "width {width} is no released model's and neither the metadata (num_heads) nor a \
+                         config.json beside it gives the head count"
+                    ))
+                })?,
+            },
+        };
+        if heads == 0 || !width.is_multiple_of(heads) {
+            return Err(bad(format!("{heads} heads do not divide the width {width}")));
+        }
+        // The hub's configurations: offset 0.1 without antialias for the plain models, offset 0
+        // with antialias for the register variants.
+        let offset = parse("interpolate_offset")?.unwrap_or(if regs > 0 { 0.0 } else { 0.1 });
+        let antialias = parse("interpolate_antialias")?.map(|v| v != 0.0).unwrap_or(regs > 0);
+        Ok(Config {
+            width,
+            depth,
+            heads,
+            hidden,
+            registers: regs,
+            grid,
+            interpolate_offset: offset,
+            interpolate_antialias: antialias,
+        })
+    }
+
+    fn from_reader(r: &mut Reader<'_>, config: Config) -> Result<Self, Dinov2Error> {
+        let (c, h) = (config.width, config.hidden);
+        let hf = r.layout == Layout::HuggingFace;
+        let n = |a: &str, b: &str| if hf { b.to_string() } else { a.to_string() };
+        let (patch_w, patch_b) =
+            r.pair(&n("patch_embed.proj", "embeddings.patch_embeddings.projection"), &[c, 3, PATCH, PATCH], &[c])?;
+        let cls = r.take(&n("cls_token", "embeddings.cls_token"), &[1, 1, c])?;
+        let pos = r.take(&n("pos_embed", "embeddings.position_embeddings"), &[1, config.grid * config.grid + 1, c])?;
+        let registers = if config.registers > 0 {
+            r.take(&n("register_tokens", "embeddings.register_tokens"), &[1, config.registers, c])?
+        } else {
+            Vec::new()
+        };
+        let mut blocks = Vec::with_capacity(config.depth);
+        for i in 0..config.depth {
+            let block = if hf {
+                let p = format!("encoder.layer.{i}.");
+                let (qw, qb) = r.pair(&format!("{p}attention.attention.query"), &[c, c], &[c])?;
+                let (kw, kb) = r.pair(&format!("{p}attention.attention.key"), &[c, c], &[c])?;
+                let (vw, vb) = r.pair(&format!("{p}attention.attention.value"), &[c, c], &[c])?;
+                Block {
+                    norm1: r.pair(&format!("{p}norm1"), &[c], &[c])?,
+                    qkv: ([qw, kw, vw].concat(), [qb, kb, vb].concat()),
+                    proj: r.pair(&format!("{p}attention.output.dense"), &[c, c], &[c])?,
+                    ls1: r.take(&format!("{p}layer_scale1.lambda1"), &[c])?,
+                    norm2: r.pair(&format!("{p}norm2"), &[c], &[c])?,
+                    fc1: r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?,
+                    fc2: r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?,
+                    ls2: r.take(&format!("{p}layer_scale2.lambda1"), &[c])?,
+                }
+            } else {
+                let p = format!("blocks.{i}.");
+                Block {
+                    norm1: r.pair(&format!("{p}norm1"), &[c], &[c])?,
+                    qkv: r.pair(&format!("{p}attn.qkv"), &[3 * c, c], &[3 * c])?,
+                    proj: r.pair(&format!("{p}attn.proj"), &[c, c], &[c])?,
+                    ls1: r.take(&format!("{p}ls1.gamma"), &[c])?,
+                    norm2: r.pair(&format!("{p}norm2"), &[c], &[c])?,
+                    fc1: r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?,
+                    fc2: r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?,
+                    ls2: r.take(&format!("{p}ls2.gamma"), &[c])?,
+                }
+            };
+            blocks.push(block);
+        }
+        let norm = r.pair(&n("norm", "layernorm"), &[c], &[c])?;
+        Ok(Self { config, patch_w, patch_b, cls, pos, registers, blocks, norm })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The model input size `(width, height)` for an image of `width × height` pixels, and the
+    /// descriptor map's `(columns, rows)`.
+    pub fn input_size(width: usize, height: usize) -> ((usize, usize), (usize, usize)) {
+        let (gw, gh) = (width / PIXELS_PER_DESCRIPTOR, height / PIXELS_PER_DESCRIPTOR);
+        ((gw * PATCH, gh * PATCH), (gw, gh))
+    }
+
+    /// The public implementation's preprocessing of an `height × width × 3` RGB image: PIL's
+    /// bilinear resize to the model input, `order` applied, `/255`, ImageNet mean and deviation;
+    /// a `3 × H' × W'` (channels first) tensor.
+    pub fn preprocess(
+        image: &[u8],
+        width: usize,
+        height: usize,
+        order: ChannelOrder,
+    ) -> Result<(Vec<f32>, usize, usize), Dinov2Error> {
+        if image.len() != width * height * 3 {
+            return Err(Dinov2Error::Image(format!("{} bytes are not a {width} × {height} RGB image", image.len())));
+        }
+        let ((iw, ih), _) = Self::input_size(width, height);
+        if iw == 0 || ih == 0 {
+            return Err(Dinov2Error::Image(format!(
+                "{width} × {height} pixels: the model needs at least {PIXELS_PER_DESCRIPTOR} a side"
+            )));
+        }
+        let resized = resample::resize_rgb8(image, width, height, iw, ih);
+        let mut out = vec![0f32; 3 * iw * ih];
+        for (i, px) in resized.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                let src = match order {
+                    ChannelOrder::Rgb => c,
+                    ChannelOrder::Bgr => 2 - c,
+                };
+                out[c * iw * ih + i] = (px[src] as f32 / 255.0 - MEAN[c]) / STD[c];
+            }
+        }
+        Ok((out, iw, ih))
+    }
+
+    /// The descriptor map of one `height × width × 3` RGB image: `(height / 10) × (width / 10)
+    /// × C`, the public implementation's.
+    pub fn features(
+        &self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        order: ChannelOrder,
+    ) -> Result<AttributeMap, Dinov2Error> {
+        let (x, iw, ih) = Self::preprocess(image, width, height, order)?;
+        let tokens = self.patch_tokens(&x, iw, ih);
+        let ((_, _), (gw, gh)) = Self::input_size(width, height);
+        Ok(AttributeMap::new(gw as u32, gh as u32, self.config.width, tokens))
+    }
+
+    /// The positional embedding of the class token and of a `rows × cols` patch grid (the
+    /// authors' `interpolate_pos_encoding`).
+    fn positions(&self, rows: usize, cols: usize) -> (Vec<f32>, Vec<f32>) {
+        let (c, m) = (self.config.width, self.config.grid);
+        let cls = self.pos[..c].to_vec();
+        let grid = &self.pos[c..];
+        if rows == m && cols == m {
+            return (cls, grid.to_vec());
+        }
+        let off = self.config.interpolate_offset;
+        let patch = if self.config.interpolate_antialias {
+            resample::bicubic_antialiased(grid, (m, m, c), (rows, cols))
+        } else if off != 0.0 {
+            let scale = ((rows as f64 + off) / m as f64, (cols as f64 + off) / m as f64);
+            resample::bicubic_scaled(grid, (m, m, c), (rows, cols), scale)
+        } else {
+            resample::bicubic_scaled(grid, (m, m, c), (rows, cols), (rows as f64 / m as f64, cols as f64 / m as f64))
+        };
+        (cls, patch)
+    }
+
+    /// `x_norm_patchtokens` of a preprocessed `3 × ih × iw` input: `(ih / 14) · (iw / 14) × C`,
+    /// row-major over the patch grid.
+    pub fn patch_tokens(&self, x: &[f32], iw: usize, ih: usize) -> Vec<f32> {
+        let cfg = &self.config;
+        let c = cfg.width;
+        let (rows, cols) = (ih / PATCH, iw / PATCH);
+        let n_patch = rows * cols;
+        // Patch embedding: the 14 × 14 stride-14 convolution as one product (channel, row,
+        // column order of the weight).
+        let k = 3 * PATCH * PATCH;
+        let mut cols_buf = vec![0f32; n_patch * k];
+        for py in 0..rows {
+            for px in 0..cols {
+                let dst = &mut cols_buf[(py * cols + px) * k..][..k];
+                for ch in 0..3 {
+                    for ky in 0..PATCH {
+                        let src = &x[ch * iw * ih + (py * PATCH + ky) * iw + px * PATCH..][..PATCH];
+                        dst[(ch * PATCH + ky) * PATCH..][..PATCH].copy_from_slice(src);
+                    }
+                }
+            }
+        }
+        let patches = forward::linear(&cols_buf, n_patch, k, &self.patch_w, c, Some(&self.patch_b));
+        let (cls_pos, pos) = self.positions(rows, cols);
+        let tokens = 1 + cfg.registers + n_patch;
+        let mut h = Vec::with_capacity(tokens * c);
+        h.extend(self.cls.iter().zip(&cls_pos).map(|(a, b)| a + b));
+        h.extend_from_slice(&self.registers);
+        h.extend(patches.iter().zip(&pos).map(|(a, b)| a + b));
+        let head_dim = c / cfg.heads;
+        for b in &self.blocks {
+            let y = forward::layer_norm(&h, c, &b.norm1.0, &b.norm1.1, EPS);
+            let qkv = forward::linear(&y, tokens, c, &b.qkv.0, 3 * c, Some(&b.qkv.1));
+            let att = forward::attention(&qkv, tokens, cfg.heads, head_dim);
+            let proj = forward::linear(&att, tokens, c, &b.proj.0, c, Some(&b.proj.1));
+            add_scaled(&mut h, &proj, &b.ls1, c);
+            let y = forward::layer_norm(&h, c, &b.norm2.0, &b.norm2.1, EPS);
+            let mut mid = forward::linear(&y, tokens, c, &b.fc1.0, cfg.hidden, Some(&b.fc1.1));
+            forward::gelu(&mut mid);
+            let out = forward::linear(&mid, tokens, cfg.hidden, &b.fc2.0, c, Some(&b.fc2.1));
+            add_scaled(&mut h, &out, &b.ls2, c);
+        }
+        let first = (1 + cfg.registers) * c;
+        forward::layer_norm(&h[first..], c, &self.norm.0, &self.norm.1, EPS)
+    }
+}
+
+/// `h += gamma ⊙ x` row by row (layer scale and the residual).
+fn add_scaled(h: &mut [f32], x: &[f32], gamma: &[f32], c: usize) {
+    for (hr, xr) in h.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+        for ((h, &x), &g) in hr.iter_mut().zip(xr).zip(gamma) {
+            *h += g * x;
+        }
+    }
+}
