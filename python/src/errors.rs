@@ -55,6 +55,7 @@ impl Kinded for d3fields::FrameError {}
 impl Kinded for d3fields::GeometryError {}
 impl Kinded for d3fields::association::AssociationError {}
 impl Kinded for d3fields::correspond::CorrespondError {}
+impl Kinded for d3fields::dinov2::Dinov2Error {}
 
 impl<E: Kinded> From<E> for Failure {
     fn from(e: E) -> Self {

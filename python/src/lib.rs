@@ -6,6 +6,7 @@
 //! contiguity and rejected with `TypeError`/`ValueError`; results are handed to numpy without a
 //! copy; the GIL is released while the engine works.
 
+mod dinov2;
 mod planning;
 mod rearrange;
 
@@ -546,7 +547,7 @@ fn slice_mut<'a, T: numpy::Element>(
 #[pyclass(module = "d3fields")]
 #[derive(Clone)]
 struct Frame {
-    inner: Arc<RustFrame>,
+    pub(crate) inner: Arc<RustFrame>,
 }
 
 fn intrinsics_of(k: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
@@ -820,6 +821,7 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<planning::Tracker>()?;
     m.add_class::<planning::Goal>()?;
     m.add_class::<rearrange::Rearranger>()?;
+    m.add_class::<dinov2::Dinov2>()?;
     m.add_function(wrap_pyfunction!(planning::match_goal, m)?)?;
     m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
     m.add("FAR", d3fields::FAR)?;

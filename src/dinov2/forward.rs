@@ -1,47 +1,36 @@
-//! The ViT's forward pass on the host: matrix products through `matrixmultiply`'s packed SGEMM
+//! The ViT's forward pass on the host: matrix products through the packed SGEMM of `gemm.rs`
 //! split over the rayon pool by rows, attention a block of query rows at a time (its scores
 //! never exceed `ROWS × tokens`), LayerNorm, exact GELU, layer scale. Float32 throughout, the
-//! operations in the authors' order.
+//! operations in the authors' order; `exp` and `erf` are branch-free polynomials (PyTorch's own
+//! vectorised CPU kernels use such) so the softmax and GELU loops vectorise instead of calling
+//! the C library per element, which was a third of the model's time.
 
 use rayon::prelude::*;
 
-/// Query rows per attention task (and output rows per SGEMM task): enough rows that each task's
-/// products run at the packed kernel's speed, few enough that a 3000-token image gives every
-/// core several tasks.
-const ROWS: usize = 64;
+use super::gemm::{matmul_packed, matmul_packed_strided, PackedWeight};
 
-/// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` an `n × k` row-major weight (PyTorch's
+/// Query rows per attention task (and rows per LayerNorm task): enough rows that each task's
+/// products run at the packed kernel's speed (each task packs its own copy of the keys), few
+/// enough that a 700-token image gives every core several tasks.
+const ROWS: usize = 128;
+
+/// Rows per task of a `Linear` (the weight is packed once at load, so tasks only pack rows of
+/// the input): [`ROWS`].
+fn linear_rows(_m: usize) -> usize {
+    ROWS
+}
+
+/// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` a packed `n × k` weight (PyTorch's
 /// `Linear` layout).
-pub(super) fn linear(a: &[f32], m: usize, k: usize, w: &[f32], n: usize, bias: Option<&[f32]>) -> Vec<f32> {
-    assert!(a.len() == m * k && w.len() == n * k, "linear: shapes disagree");
+pub(super) fn linear(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32]) -> Vec<f32> {
+    let n = bias.len();
+    assert!(a.len() == m * k, "linear: shapes disagree");
     let mut out = vec![0f32; m * n];
-    out.par_chunks_mut(ROWS * n).enumerate().for_each(|(c, o)| {
+    let task = linear_rows(m);
+    out.par_chunks_mut(task * n).enumerate().for_each(|(c, o)| {
         let rows = o.len() / n;
-        if let Some(b) = bias {
-            o.chunks_exact_mut(n).for_each(|r| r.copy_from_slice(b));
-        }
-        let a = &a[c * ROWS * k..(c * ROWS + rows) * k];
-        // SAFETY: `a` is rows × k (row stride k), `w` read as its transpose k × n (row stride 1,
-        // column stride k) and `o` rows × n (row stride n); the lengths were asserted above and
-        // the slices do not overlap.
-        unsafe {
-            matrixmultiply::sgemm(
-                rows,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                k as isize,
-                1,
-                w.as_ptr(),
-                1,
-                k as isize,
-                if bias.is_some() { 1.0 } else { 0.0 },
-                o.as_mut_ptr(),
-                n as isize,
-                1,
-            );
-        }
+        o.chunks_exact_mut(n).for_each(|r| r.copy_from_slice(bias));
+        matmul_packed(&a[c * task * k..(c * task + rows) * k], rows, w, o);
     });
     out
 }
@@ -62,76 +51,161 @@ pub(super) fn layer_norm(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32) 
     out
 }
 
-/// Exact GELU, `x/2 · (1 + erf(x/√2))` (PyTorch's default `nn.GELU`).
+/// `eˣ` without a library call, so loops over it vectorise: Cephes' `expf` (range reduction to
+/// `[−ln2/2, ln2/2]`, a degree-6 polynomial, the exponent set from bits), within 3·10⁻⁷
+/// relative on [−87, 87]; below −87.3 it returns ~2⁻¹²⁶ rather than subnormals, which softmax
+/// cannot tell apart. Its callers pass x ≤ 0 (softmax after the row maximum, GELU's e^(−x²)).
+#[inline(always)]
+pub(super) fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    // Adding and subtracting 1.5·2²³ rounds to the nearest integer without a library call.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.336_55, 88.376_26);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let z = r * r;
+    let p = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
+        * r
+        + 0.5)
+        * z
+        + r
+        + 1.0;
+    // 2ⁿ from bits: 2²³ + n + 127 holds n + 127 in its low mantissa bits (n is an integer in
+    // [−126, 127]); `as i32` would saturate and map NaN, which keeps the loop scalar.
+    let biased = (n + (127.0 + 8_388_608.0)).to_bits() - 0x4b00_0000;
+    p * f32::from_bits(biased << 23)
+}
+
+/// `erf(x)` as PyTorch's vectorised CPU kernels compute it (Abramowitz and Stegun 7.1.26,
+/// absolute error below 1.5·10⁻⁷), branch-free so it vectorises.
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (0.327_591_1 * a + 1.0);
+    let r = (((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t + 0.254_829_6;
+    (1.0 - r * t * exp(-x * x)).copysign(x)
+}
+
+/// Whether this CPU has AVX-512F: the elementwise loops are then compiled for it too (the
+/// crate's baseline is SSE2, four lanes).
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Runs `f` compiled for AVX-512 where the CPU has it (the body is inlined into each).
+macro_rules! dispatch {
+    ($body:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn wide<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[cfg(target_arch = "x86_64")]
+        if avx512() {
+            // SAFETY: AVX-512F was detected on this CPU.
+            return unsafe { wide(|| $body) };
+        }
+        $body
+    }};
+}
+
+/// Exact GELU, `x/2 · (1 + erf(x/√2))` (PyTorch's default `nn.GELU`, with its erf).
 pub(super) fn gelu(x: &mut [f32]) {
-    x.par_iter_mut().for_each(|v| *v = 0.5 * *v * (1.0 + libm::erff(*v * std::f32::consts::FRAC_1_SQRT_2)));
+    x.par_chunks_mut(1 << 14).for_each(gelu_chunk);
+}
+
+fn gelu_chunk(c: &mut [f32]) {
+    dispatch!(for v in c.iter_mut() {
+        *v = 0.5 * *v * (1.0 + erf(*v * std::f32::consts::FRAC_1_SQRT_2));
+    })
+}
+
+/// Softmax of each `tokens`-wide row of `scores` in place.
+fn softmax_rows(scores: &mut [f32], tokens: usize) {
+    dispatch!(scores.chunks_exact_mut(tokens).for_each(softmax))
+}
+
+/// Softmax of one row in place.
+#[inline(always)]
+fn softmax(row: &mut [f32]) {
+    // Sixteen running maxima and sums so both loops vectorise (float max and addition are not
+    // reassociated for us).
+    let mut maxes = [f32::NEG_INFINITY; 16];
+    let mut chunks = row.chunks_exact(16);
+    for c in &mut chunks {
+        for (m, &v) in maxes.iter_mut().zip(c) {
+            *m = if v > *m { v } else { *m };
+        }
+    }
+    let max = chunks.remainder().iter().chain(&maxes).copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sums = [0f32; 16];
+    let mut chunks = row.chunks_exact_mut(16);
+    for c in &mut chunks {
+        for (v, s) in c.iter_mut().zip(sums.iter_mut()) {
+            *v = exp(*v - max);
+            *s += *v;
+        }
+    }
+    let mut sum: f32 = sums.iter().sum();
+    for v in chunks.into_remainder() {
+        *v = exp(*v - max);
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|v| *v *= inv);
 }
 
 /// Multi-head self-attention of `tokens` rows of `qkv` (each `[q | k | v]`, `heads` heads of
 /// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written as `tokens × heads·head_dim`.
+/// Each head's scaled keys and its values are packed once (in parallel over heads) and shared
+/// by every row task.
 pub(super) fn attention(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize) -> Vec<f32> {
     let dim = heads * head_dim;
     assert_eq!(qkv.len(), tokens * 3 * dim, "attention: shapes disagree");
     let scale = (head_dim as f32).powf(-0.5);
+    let packed: Vec<(PackedWeight, PackedWeight)> = (0..heads)
+        .into_par_iter()
+        .map(|h| {
+            let keys = PackedWeight::from_strided(&qkv[dim + h * head_dim..], head_dim, tokens, 1, 3 * dim, scale);
+            let values = PackedWeight::from_strided(&qkv[2 * dim + h * head_dim..], tokens, head_dim, 3 * dim, 1, 1.0);
+            (keys, values)
+        })
+        .collect();
     let mut out = vec![0f32; tokens * dim];
     out.par_chunks_mut(ROWS * dim).enumerate().for_each(|(c, o)| {
         let rows = o.len() / dim;
         let first = c * ROWS;
         let mut scores = vec![0f32; rows * tokens];
-        for h in 0..heads {
-            // SAFETY: q is rows × head_dim at row stride 3·dim from token `first`, head `h`;
-            // k read as its transpose head_dim × tokens (row stride 1, column stride 3·dim);
-            // `scores` rows × tokens. Every index stays inside `qkv`, asserted above.
-            unsafe {
-                matrixmultiply::sgemm(
-                    rows,
-                    head_dim,
-                    tokens,
-                    scale,
-                    qkv.as_ptr().add(first * 3 * dim + h * head_dim),
-                    (3 * dim) as isize,
-                    1,
-                    qkv.as_ptr().add(dim + h * head_dim),
-                    1,
-                    (3 * dim) as isize,
-                    0.0,
-                    scores.as_mut_ptr(),
-                    tokens as isize,
-                    1,
-                );
-            }
-            for row in scores.chunks_exact_mut(tokens) {
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0.0;
-                for v in row.iter_mut() {
-                    *v = (*v - max).exp();
-                    sum += *v;
-                }
-                let inv = 1.0 / sum;
-                row.iter_mut().for_each(|v| *v *= inv);
-            }
-            // SAFETY: scores rows × tokens; v tokens × head_dim at row stride 3·dim from head
-            // `h`'s value columns; the output's rows × head_dim block of head `h` at row stride
-            // dim inside `o` (rows × dim).
-            unsafe {
-                matrixmultiply::sgemm(
-                    rows,
-                    tokens,
-                    head_dim,
-                    1.0,
-                    scores.as_ptr(),
-                    tokens as isize,
-                    1,
-                    qkv.as_ptr().add(2 * dim + h * head_dim),
-                    (3 * dim) as isize,
-                    1,
-                    0.0,
-                    o.as_mut_ptr().add(h * head_dim),
-                    dim as isize,
-                    1,
-                );
-            }
+        for (h, (keys, values)) in packed.iter().enumerate() {
+            scores.fill(0.0);
+            matmul_packed_strided(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, &mut scores, tokens);
+            softmax_rows(&mut scores, tokens);
+            matmul_packed_strided(&scores, tokens, rows, values, &mut o[h * head_dim..], dim);
         }
     });
     out
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn exp_and_gelu_match_the_library() {
+        let mut worst = 0f32;
+        for i in -1975..=1975 {
+            let x = i as f32 * 0.044;
+            let (got, want) = (super::exp(x), x.exp());
+            worst = worst.max(((got - want) / want).abs());
+        }
+        assert!(worst < 3e-7, "exp relative error {worst}");
+        for i in -800..=800 {
+            let x = i as f32 * 0.01;
+            let mut v = [x];
+            super::gelu(&mut v);
+            let want = 0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2));
+            assert!((v[0] - want).abs() < 1e-6, "gelu({x}) = {} vs {want}", v[0]);
+        }
+    }
 }

@@ -11,21 +11,24 @@
 //! `layer_scale1.lambda1`, with the `config.json` beside it giving the head count). A missing or
 //! mismatched file is a [`Dinov2Error`] naming the file, the tensor and the shapes.
 //!
-//! This module runs the model on the host (the CPU path: `matrixmultiply`'s SGEMM over the rayon
-//! pool). Running it on the engine's GPU device, with the maps fed to fusion without leaving the
+//! This module runs the model on the host (the CPU path: a packed AVX-512 SGEMM, or
+//! `matrixmultiply`'s on CPUs without it, over the rayon pool). Running it on the engine's GPU device, with the maps fed to fusion without leaving the
 //! device, is not built yet: [`Dinov2::features`] computes on the host for every engine and the
 //! maps are uploaded with the frame as recorded maps are.
 //!
 //! **May import:** `frame`, `scene` (the safetensors reader).
 
 mod forward;
+mod gemm;
 pub mod resample;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
-use crate::frame::AttributeMap;
+use crate::frame::{AttributeMap, Frame};
 use crate::scene::safetensors::{self, Tensor};
+use gemm::PackedWeight;
 
 /// ImageNet's per-channel mean (RGB), as torchvision's `Normalize` takes it.
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -121,15 +124,38 @@ pub struct Config {
     pub interpolate_antialias: bool,
 }
 
+/// A `Linear`: its weight packed for the matrix kernel, and its bias.
+#[derive(Debug, Clone)]
+struct Linear {
+    w: PackedWeight,
+    b: Vec<f32>,
+}
+
+impl Linear {
+    /// From PyTorch's `n × k` weight and `n` bias.
+    fn new((w, b): (Vec<f32>, Vec<f32>), k: usize) -> Self {
+        let n = b.len();
+        Self { w: PackedWeight::new(w, n, k), b }
+    }
+
+    fn apply(&self, x: &[f32], rows: usize, k: usize) -> Vec<f32> {
+        forward::linear(x, rows, k, &self.w, &self.b)
+    }
+
+    fn values(&self) -> usize {
+        self.w.len() + self.b.len()
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Block {
     norm1: (Vec<f32>, Vec<f32>),
-    qkv: (Vec<f32>, Vec<f32>),
-    proj: (Vec<f32>, Vec<f32>),
+    qkv: Linear,
+    proj: Linear,
     ls1: Vec<f32>,
     norm2: (Vec<f32>, Vec<f32>),
-    fc1: (Vec<f32>, Vec<f32>),
-    fc2: (Vec<f32>, Vec<f32>),
+    fc1: Linear,
+    fc2: Linear,
     ls2: Vec<f32>,
 }
 
@@ -137,8 +163,7 @@ struct Block {
 #[derive(Debug, Clone)]
 pub struct Dinov2 {
     config: Config,
-    patch_w: Vec<f32>,
-    patch_b: Vec<f32>,
+    patch: Linear,
     cls: Vec<f32>,
     pos: Vec<f32>,
     registers: Vec<f32>,
@@ -254,6 +279,9 @@ impl Dinov2 {
         if depth == 0 {
             return Err(bad(format!("no blocks ({block_prefix}0.…)")));
         }
+        if tensors.keys().any(|k| k.contains("mlp.w12")) {
+            return Err(bad("a SwiGLU MLP (ViT-g/14): only the MLP models (ViT-S, B, L/14) are run".into()));
+        }
         let hidden = tensors.get(fc1).map(|t| t.shape[0]).ok_or_else(|| bad(format!("no tensor '{fc1}'")))?;
         let tokens = tensors.get(pos).map(|t| t.shape.iter().rev().nth(1).copied().unwrap_or(0)).unwrap_or(0);
         let grid = ((tokens.saturating_sub(1)) as f64).sqrt().round() as usize;
@@ -311,8 +339,10 @@ impl Dinov2 {
         let (c, h) = (config.width, config.hidden);
         let hf = r.layout == Layout::HuggingFace;
         let n = |a: &str, b: &str| if hf { b.to_string() } else { a.to_string() };
-        let (patch_w, patch_b) =
-            r.pair(&n("patch_embed.proj", "embeddings.patch_embeddings.projection"), &[c, 3, PATCH, PATCH], &[c])?;
+        let patch = Linear::new(
+            r.pair(&n("patch_embed.proj", "embeddings.patch_embeddings.projection"), &[c, 3, PATCH, PATCH], &[c])?,
+            3 * PATCH * PATCH,
+        );
         let cls = r.take(&n("cls_token", "embeddings.cls_token"), &[1, 1, c])?;
         let pos = r.take(&n("pos_embed", "embeddings.position_embeddings"), &[1, config.grid * config.grid + 1, c])?;
         let registers = if config.registers > 0 {
@@ -329,31 +359,126 @@ impl Dinov2 {
                 let (vw, vb) = r.pair(&format!("{p}attention.attention.value"), &[c, c], &[c])?;
                 Block {
                     norm1: r.pair(&format!("{p}norm1"), &[c], &[c])?,
-                    qkv: ([qw, kw, vw].concat(), [qb, kb, vb].concat()),
-                    proj: r.pair(&format!("{p}attention.output.dense"), &[c, c], &[c])?,
+                    qkv: Linear::new(([qw, kw, vw].concat(), [qb, kb, vb].concat()), c),
+                    proj: Linear::new(r.pair(&format!("{p}attention.output.dense"), &[c, c], &[c])?, c),
                     ls1: r.take(&format!("{p}layer_scale1.lambda1"), &[c])?,
                     norm2: r.pair(&format!("{p}norm2"), &[c], &[c])?,
-                    fc1: r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?,
-                    fc2: r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?,
+                    fc1: Linear::new(r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?, c),
+                    fc2: Linear::new(r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?, h),
                     ls2: r.take(&format!("{p}layer_scale2.lambda1"), &[c])?,
                 }
             } else {
                 let p = format!("blocks.{i}.");
                 Block {
                     norm1: r.pair(&format!("{p}norm1"), &[c], &[c])?,
-                    qkv: r.pair(&format!("{p}attn.qkv"), &[3 * c, c], &[3 * c])?,
-                    proj: r.pair(&format!("{p}attn.proj"), &[c, c], &[c])?,
+                    qkv: Linear::new(r.pair(&format!("{p}attn.qkv"), &[3 * c, c], &[3 * c])?, c),
+                    proj: Linear::new(r.pair(&format!("{p}attn.proj"), &[c, c], &[c])?, c),
                     ls1: r.take(&format!("{p}ls1.gamma"), &[c])?,
                     norm2: r.pair(&format!("{p}norm2"), &[c], &[c])?,
-                    fc1: r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?,
-                    fc2: r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?,
+                    fc1: Linear::new(r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?, c),
+                    fc2: Linear::new(r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?, h),
                     ls2: r.take(&format!("{p}ls2.gamma"), &[c])?,
                 }
             };
             blocks.push(block);
         }
         let norm = r.pair(&n("norm", "layernorm"), &[c], &[c])?;
-        Ok(Self { config, patch_w, patch_b, cls, pos, registers, blocks, norm })
+        Ok(Self { config, patch, cls, pos, registers, blocks, norm })
+    }
+
+    /// A model of `config` with random weights (a seeded normal, the scale of trained ones):
+    /// for benchmarks and memory figures where no checkpoint ships.
+    pub fn random(config: Config, seed: u64) -> Self {
+        let (c, h) = (config.width, config.hidden);
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let mut v = |n: usize, std: f32| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    // xorshift64*, two uniforms → one normal (Box–Muller).
+                    let mut u = || {
+                        state ^= state >> 12;
+                        state ^= state << 25;
+                        state ^= state >> 27;
+                        ((state.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40) as f32 + 0.5) / (1u64 << 24) as f32
+                    };
+                    let (a, b) = (u(), u());
+                    (-2.0 * a.ln()).sqrt() * (std::f32::consts::TAU * b).cos() * std
+                })
+                .collect()
+        };
+        let ones = |n: usize| vec![1.0; n];
+        let s = (c as f32).powf(-0.5);
+        let blocks = (0..config.depth)
+            .map(|_| Block {
+                norm1: (ones(c), vec![0.0; c]),
+                qkv: Linear::new((v(3 * c * c, s), v(3 * c, 0.02)), c),
+                proj: Linear::new((v(c * c, s), v(c, 0.02)), c),
+                ls1: v(c, 0.1),
+                norm2: (ones(c), vec![0.0; c]),
+                fc1: Linear::new((v(h * c, s), v(h, 0.02)), c),
+                fc2: Linear::new((v(c * h, (h as f32).powf(-0.5)), v(c, 0.02)), h),
+                ls2: v(c, 0.1),
+            })
+            .collect();
+        Self {
+            patch: Linear::new((v(c * 3 * PATCH * PATCH, 0.02), v(c, 0.02)), 3 * PATCH * PATCH),
+            cls: v(c, 0.02),
+            pos: v((config.grid * config.grid + 1) * c, 0.02),
+            registers: v(config.registers * c, 0.02),
+            blocks,
+            norm: (ones(c), vec![0.0; c]),
+            config,
+        }
+    }
+
+    /// The configuration of a released model: `"vits14"`, `"vitb14"`, `"vitl14"`, each with
+    /// `_reg` for its 4-register variant (the hub's names without `dinov2_`). ViT-g/14, whose
+    /// MLP is SwiGLU, is not run by this path.
+    pub fn released(name: &str) -> Option<Config> {
+        let (base, reg) = match name.strip_suffix("_reg") {
+            Some(b) => (b, true),
+            None => (name, false),
+        };
+        let (width, depth) = match base {
+            "vits14" => (384, 12),
+            "vitb14" => (768, 12),
+            "vitl14" => (1024, 24),
+            _ => return None,
+        };
+        Some(Config {
+            width,
+            depth,
+            heads: heads_by_width(width)?,
+            hidden: 4 * width,
+            registers: if reg { 4 } else { 0 },
+            grid: 37,
+            interpolate_offset: if reg { 0.0 } else { 0.1 },
+            interpolate_antialias: reg,
+        })
+    }
+
+    /// Bytes the weights take as held (float32; matrices packed for the kernel, padding
+    /// included).
+    pub fn weight_bytes(&self) -> usize {
+        let blocks: usize = self
+            .blocks
+            .iter()
+            .map(|b| {
+                b.qkv.values()
+                    + b.proj.values()
+                    + b.fc1.values()
+                    + b.fc2.values()
+                    + 2 * (b.norm1.0.len() + b.norm2.0.len())
+                    + b.ls1.len()
+                    + b.ls2.len()
+            })
+            .sum();
+        4 * (blocks
+            + self.patch.values()
+            + self.cls.len()
+            + self.pos.len()
+            + self.registers.len()
+            + 2 * self.norm.0.len())
     }
 
     /// The configuration.
@@ -415,6 +540,46 @@ impl Dinov2 {
         Ok(AttributeMap::new(gw as u32, gh as u32, self.config.width, tokens))
     }
 
+    /// `frame` with every view's descriptor map computed from its colour image (replacing any
+    /// recorded map): the frame the public implementation fuses. Every view needs colour.
+    pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
+        let mut pixels = Vec::with_capacity(frame.views().len());
+        for (i, v) in frame.views().iter().enumerate() {
+            let color = v.color.as_ref().ok_or_else(|| {
+                Dinov2Error::Image(format!("view {i} has no colour image to compute descriptors from"))
+            })?;
+            // Colour is held as 8-bit values / 255: this recovers them exactly.
+            let px: Vec<u8> = color.data.iter().map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8).collect();
+            pixels.push((px, color.width as usize, color.height as usize));
+        }
+        // Views of one size run as one batch.
+        let mut maps: Vec<Option<AttributeMap>> = vec![None; pixels.len()];
+        let mut sizes: Vec<(usize, usize)> = pixels.iter().map(|p| (p.1, p.2)).collect();
+        sizes.dedup();
+        for (w, h) in sizes {
+            let idx: Vec<usize> = (0..pixels.len()).filter(|&i| (pixels[i].1, pixels[i].2) == (w, h)).collect();
+            if idx.iter().all(|&i| maps[i].is_some()) {
+                continue;
+            }
+            let imgs: Vec<&[u8]> = idx.iter().map(|&i| pixels[i].0.as_slice()).collect();
+            let (batch, _) = self.features_batch(&imgs, w, h, order)?;
+            for (i, m) in idx.into_iter().zip(batch) {
+                maps[i] = Some(m);
+            }
+        }
+        let views = frame
+            .views()
+            .iter()
+            .zip(maps)
+            .map(|(v, m)| {
+                let mut view = v.clone();
+                view.features = m;
+                view
+            })
+            .collect();
+        Frame::new(views).map_err(|e| Dinov2Error::Image(e.to_string()))
+    }
+
     /// The positional embedding of the class token and of a `rows × cols` patch grid (the
     /// authors' `interpolate_pos_encoding`).
     fn positions(&self, rows: usize, cols: usize) -> (Vec<f32>, Vec<f32>) {
@@ -439,48 +604,116 @@ impl Dinov2 {
     /// `x_norm_patchtokens` of a preprocessed `3 × ih × iw` input: `(ih / 14) · (iw / 14) × C`,
     /// row-major over the patch grid.
     pub fn patch_tokens(&self, x: &[f32], iw: usize, ih: usize) -> Vec<f32> {
+        self.patch_tokens_timed(x, iw, ih).0
+    }
+
+    /// [`Self::patch_tokens`] with where the time went.
+    pub fn patch_tokens_timed(&self, x: &[f32], iw: usize, ih: usize) -> (Vec<f32>, Timings) {
+        let (mut out, t) = self.batch_tokens_timed(&[x], iw, ih);
+        (out.pop().unwrap_or_default(), t)
+    }
+
+    /// [`Self::patch_tokens`] of several inputs of one size at once, as PyTorch runs a batch:
+    /// every product runs over all the views' tokens together (attention stays per view), so
+    /// the matrix kernel sees `views ×` more rows per weight it streams.
+    pub fn batch_tokens_timed(&self, xs: &[&[f32]], iw: usize, ih: usize) -> (Vec<Vec<f32>>, Timings) {
+        let mut timings = Timings::default();
+        let start = Instant::now();
         let cfg = &self.config;
         let c = cfg.width;
         let (rows, cols) = (ih / PATCH, iw / PATCH);
         let n_patch = rows * cols;
+        let tokens = 1 + cfg.registers + n_patch;
+        let views = xs.len();
         // Patch embedding: the 14 × 14 stride-14 convolution as one product (channel, row,
         // column order of the weight).
         let k = 3 * PATCH * PATCH;
-        let mut cols_buf = vec![0f32; n_patch * k];
-        for py in 0..rows {
-            for px in 0..cols {
-                let dst = &mut cols_buf[(py * cols + px) * k..][..k];
-                for ch in 0..3 {
-                    for ky in 0..PATCH {
-                        let src = &x[ch * iw * ih + (py * PATCH + ky) * iw + px * PATCH..][..PATCH];
-                        dst[(ch * PATCH + ky) * PATCH..][..PATCH].copy_from_slice(src);
+        let mut cols_buf = vec![0f32; views * n_patch * k];
+        for (v, x) in xs.iter().enumerate() {
+            for py in 0..rows {
+                for px in 0..cols {
+                    let dst = &mut cols_buf[((v * rows + py) * cols + px) * k..][..k];
+                    for ch in 0..3 {
+                        for ky in 0..PATCH {
+                            let src = &x[ch * iw * ih + (py * PATCH + ky) * iw + px * PATCH..][..PATCH];
+                            dst[(ch * PATCH + ky) * PATCH..][..PATCH].copy_from_slice(src);
+                        }
                     }
                 }
             }
         }
-        let patches = forward::linear(&cols_buf, n_patch, k, &self.patch_w, c, Some(&self.patch_b));
+        let patches = self.patch.apply(&cols_buf, views * n_patch, k);
         let (cls_pos, pos) = self.positions(rows, cols);
-        let tokens = 1 + cfg.registers + n_patch;
-        let mut h = Vec::with_capacity(tokens * c);
-        h.extend(self.cls.iter().zip(&cls_pos).map(|(a, b)| a + b));
-        h.extend_from_slice(&self.registers);
-        h.extend(patches.iter().zip(&pos).map(|(a, b)| a + b));
-        let head_dim = c / cfg.heads;
-        for b in &self.blocks {
-            let y = forward::layer_norm(&h, c, &b.norm1.0, &b.norm1.1, EPS);
-            let qkv = forward::linear(&y, tokens, c, &b.qkv.0, 3 * c, Some(&b.qkv.1));
-            let att = forward::attention(&qkv, tokens, cfg.heads, head_dim);
-            let proj = forward::linear(&att, tokens, c, &b.proj.0, c, Some(&b.proj.1));
-            add_scaled(&mut h, &proj, &b.ls1, c);
-            let y = forward::layer_norm(&h, c, &b.norm2.0, &b.norm2.1, EPS);
-            let mut mid = forward::linear(&y, tokens, c, &b.fc1.0, cfg.hidden, Some(&b.fc1.1));
-            forward::gelu(&mut mid);
-            let out = forward::linear(&mid, tokens, cfg.hidden, &b.fc2.0, c, Some(&b.fc2.1));
-            add_scaled(&mut h, &out, &b.ls2, c);
+        let mut h = Vec::with_capacity(views * tokens * c);
+        for v in 0..views {
+            h.extend(self.cls.iter().zip(&cls_pos).map(|(a, b)| a + b));
+            h.extend_from_slice(&self.registers);
+            h.extend(patches[v * n_patch * c..(v + 1) * n_patch * c].iter().zip(&pos).map(|(a, b)| a + b));
         }
-        let first = (1 + cfg.registers) * c;
-        forward::layer_norm(&h[first..], c, &self.norm.0, &self.norm.1, EPS)
+        let head_dim = c / cfg.heads;
+        let all = views * tokens;
+        timings.embed = start.elapsed();
+        for b in &self.blocks {
+            let t = Instant::now();
+            let y = forward::layer_norm(&h, c, &b.norm1.0, &b.norm1.1, EPS);
+            let qkv = b.qkv.apply(&y, all, c);
+            let att: Vec<f32> = qkv
+                .chunks_exact(tokens * 3 * c)
+                .flat_map(|q| forward::attention(q, tokens, cfg.heads, head_dim))
+                .collect();
+            let proj = b.proj.apply(&att, all, c);
+            add_scaled(&mut h, &proj, &b.ls1, c);
+            timings.attention += t.elapsed();
+            let t = Instant::now();
+            let y = forward::layer_norm(&h, c, &b.norm2.0, &b.norm2.1, EPS);
+            let mut mid = b.fc1.apply(&y, all, c);
+            forward::gelu(&mut mid);
+            let out = b.fc2.apply(&mid, all, cfg.hidden);
+            add_scaled(&mut h, &out, &b.ls2, c);
+            timings.mlp += t.elapsed();
+        }
+        let t = Instant::now();
+        let skip = 1 + cfg.registers;
+        let out = h
+            .chunks_exact(tokens * c)
+            .map(|v| forward::layer_norm(&v[skip * c..], c, &self.norm.0, &self.norm.1, EPS))
+            .collect();
+        timings.norm = t.elapsed();
+        (out, timings)
     }
+
+    /// The descriptor maps of several `height × width × 3` RGB images of one size, computed as
+    /// one batch (see [`Self::batch_tokens_timed`]).
+    pub fn features_batch(
+        &self,
+        images: &[&[u8]],
+        width: usize,
+        height: usize,
+        order: ChannelOrder,
+    ) -> Result<(Vec<AttributeMap>, Timings), Dinov2Error> {
+        let inputs =
+            images.iter().map(|img| Self::preprocess(img, width, height, order)).collect::<Result<Vec<_>, _>>()?;
+        let Some((iw, ih)) = inputs.first().map(|&(_, w, h)| (w, h)) else {
+            return Ok((Vec::new(), Timings::default()));
+        };
+        let xs: Vec<&[f32]> = inputs.iter().map(|(x, _, _)| x.as_slice()).collect();
+        let (tokens, t) = self.batch_tokens_timed(&xs, iw, ih);
+        let ((_, _), (gw, gh)) = Self::input_size(width, height);
+        Ok((tokens.into_iter().map(|m| AttributeMap::new(gw as u32, gh as u32, self.config.width, m)).collect(), t))
+    }
+}
+
+/// Where a forward pass's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timings {
+    /// Patch embedding and positional embedding (with its interpolation).
+    pub embed: Duration,
+    /// Every block's attention half (norm, qkv, attention, projection, residual).
+    pub attention: Duration,
+    /// Every block's MLP half (norm, fc1, GELU, fc2, residual).
+    pub mlp: Duration,
+    /// The final LayerNorm.
+    pub norm: Duration,
 }
 
 /// `h += gamma ⊙ x` row by row (layer scale and the residual).

@@ -1,0 +1,149 @@
+//! DINOv2 from Python: `d3fields.Dinov2`, the library's `dinov2::Dinov2` (descriptor maps from
+//! colour images on the host), numpy in and out.
+
+use std::sync::Arc;
+
+use d3fields::dinov2::{ChannelOrder, Dinov2 as RustDinov2};
+use numpy::{PyReadonlyArray3, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::errors::raise;
+use crate::{contiguous, to_numpy, Frame};
+
+/// A DINOv2 ViT/14 with its weights (see `d3fields::dinov2`).
+#[pyclass(module = "d3fields")]
+pub(crate) struct Dinov2 {
+    inner: Arc<RustDinov2>,
+}
+
+fn order(bgr: bool) -> ChannelOrder {
+    if bgr {
+        ChannelOrder::Bgr
+    } else {
+        ChannelOrder::Rgb
+    }
+}
+
+#[pymethods]
+impl Dinov2 {
+    /// Loads a safetensors file in the authors' or Hugging Face's layout.
+    #[new]
+    fn new(py: Python<'_>, path: std::path::PathBuf) -> PyResult<Self> {
+        Ok(Self { inner: Arc::new(py.detach(|| RustDinov2::load(&path)).map_err(raise)?) })
+    }
+
+    /// A released model's configuration ("vits14", "vitb14", "vitl14", "_reg" variants) with
+    /// random weights: for benchmarks where no checkpoint ships.
+    #[staticmethod]
+    #[pyo3(signature = (name, seed = 0))]
+    fn random(name: &str, seed: u64) -> PyResult<Self> {
+        let config = RustDinov2::released(name)
+            .ok_or_else(|| raise(format!("unknown model '{name}': vits14, vitb14, vitl14 (each also _reg)")))?;
+        Ok(Self { inner: Arc::new(RustDinov2::random(config, seed)) })
+    }
+
+    /// {"width", "depth", "heads", "registers", "weight_bytes"}.
+    #[getter]
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let c = self.inner.config();
+        let d = PyDict::new(py);
+        d.set_item("width", c.width)?;
+        d.set_item("depth", c.depth)?;
+        d.set_item("heads", c.heads)?;
+        d.set_item("registers", c.registers)?;
+        d.set_item("weight_bytes", self.inner.weight_bytes())?;
+        Ok(d)
+    }
+
+    /// The descriptor map (H/10, W/10, C) float32 of an (H, W, 3) uint8 RGB image (`bgr`: feed
+    /// it in BGR order, as the public implementation does). With `timings`, returns (map,
+    /// {"embed", "attention", "mlp", "norm"} seconds).
+    #[pyo3(signature = (image, bgr = false, timings = false))]
+    fn features<'py>(
+        &self,
+        py: Python<'py>,
+        image: PyReadonlyArray3<'py, u8>,
+        bgr: bool,
+        timings: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let shape = [image.shape()[0], image.shape()[1], image.shape()[2]];
+        if shape[2] != 3 {
+            return Err(raise(format!("image must be (H, W, 3) uint8, not {shape:?}")));
+        }
+        let pixels = contiguous(&image, "image")?.to_vec();
+        let model = self.inner.clone();
+        let (map, t) = py
+            .detach(move || {
+                let (x, iw, ih) = RustDinov2::preprocess(&pixels, shape[1], shape[0], order(bgr))?;
+                let (tokens, t) = model.patch_tokens_timed(&x, iw, ih);
+                Ok::<_, d3fields::dinov2::Dinov2Error>((tokens, t))
+            })
+            .map_err(raise)?;
+        let ((_, _), (gw, gh)) = RustDinov2::input_size(shape[1], shape[0]);
+        let arr = to_numpy(py, map, &[gh, gw, self.inner.config().width])?;
+        if !timings {
+            return Ok(arr);
+        }
+        let d = PyDict::new(py);
+        d.set_item("embed", t.embed.as_secs_f64())?;
+        d.set_item("attention", t.attention.as_secs_f64())?;
+        d.set_item("mlp", t.mlp.as_secs_f64())?;
+        d.set_item("norm", t.norm.as_secs_f64())?;
+        Ok((arr, d).into_pyobject(py)?.into_any())
+    }
+
+    /// The maps of several (H, W, 3) uint8 images of one size, run as one batch (faster than
+    /// one by one: every product sees all their tokens). With `timings`, (maps, timings).
+    #[pyo3(signature = (images, bgr = false, timings = false))]
+    fn features_batch<'py>(
+        &self,
+        py: Python<'py>,
+        images: Vec<PyReadonlyArray3<'py, u8>>,
+        bgr: bool,
+        timings: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let Some(first) = images.first() else { return Err(raise("features_batch needs at least one image")) };
+        let shape = [first.shape()[0], first.shape()[1], first.shape()[2]];
+        let mut pixels = Vec::with_capacity(images.len());
+        for (i, img) in images.iter().enumerate() {
+            if img.shape() != shape || shape[2] != 3 {
+                return Err(raise(format!(
+                    "image {i} is {:?}: every image must be (H, W, 3) of one size",
+                    img.shape()
+                )));
+            }
+            pixels.push(contiguous(img, "image")?.to_vec());
+        }
+        let model = self.inner.clone();
+        let (maps, t) = py
+            .detach(move || {
+                let refs: Vec<&[u8]> = pixels.iter().map(Vec::as_slice).collect();
+                model.features_batch(&refs, shape[1], shape[0], order(bgr))
+            })
+            .map_err(raise)?;
+        let list = pyo3::types::PyList::empty(py);
+        for m in maps {
+            let (h, w, c) = (m.height as usize, m.width as usize, m.channels);
+            list.append(to_numpy(py, m.data.to_vec(), &[h, w, c])?)?;
+        }
+        if !timings {
+            return Ok(list.into_any());
+        }
+        let d = PyDict::new(py);
+        d.set_item("embed", t.embed.as_secs_f64())?;
+        d.set_item("attention", t.attention.as_secs_f64())?;
+        d.set_item("mlp", t.mlp.as_secs_f64())?;
+        d.set_item("norm", t.norm.as_secs_f64())?;
+        Ok((list, d).into_pyobject(py)?.into_any())
+    }
+
+    /// `frame` with every view's descriptor map computed from its colour image.
+    #[pyo3(signature = (frame, bgr = false))]
+    fn frame(&self, py: Python<'_>, frame: &Frame, bgr: bool) -> PyResult<Frame> {
+        let inner = frame.inner.clone();
+        let model = self.inner.clone();
+        let f = py.detach(move || model.frame_features(&inner, order(bgr))).map_err(raise)?;
+        Ok(Frame { inner: Arc::new(f) })
+    }
+}

@@ -1,0 +1,330 @@
+//! Single-precision matrix products for the host forward pass: an AVX-512 kernel where the CPU
+//! has it, `matrixmultiply`'s (AVX2 at best) elsewhere.
+//!
+//! `matrixmultiply` stops at 8-wide AVX2 FMAs, half of what an AVX-512 core does per cycle; the
+//! ViT's products are nearly all of its time, so on such a CPU it ran 1.8× behind PyTorch
+//! (ViT-S/14, 4 views of 336 × 448, 2 threads). The kernel here is the classic packed layout
+//! (Goto's): B in panels of [`NR`] columns over [`KC`] rows, A in panels of [`MR`] rows, an
+//! `MR × NR` register tile of 24 zmm accumulators updated by 2·MR FMAs per step of k.
+
+/// Rows of the register tile.
+const MR: usize = 12;
+/// Columns of the register tile (two zmm registers).
+const NR: usize = 32;
+/// Depth of a packed block: a 32-column panel of it is 32 KiB, an L1's worth.
+const KC: usize = 256;
+
+/// Whether this CPU runs the AVX-512 kernel.
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The right operand of products run many times (a `Linear` weight, packed once at load; a
+/// head's keys or values, packed once per block for every row task): `k × n`, in [`KC`]-deep
+/// blocks of [`NR`]-column panels, zero-padded, for the AVX-512 kernel; on other CPUs a dense
+/// row-major copy for `matrixmultiply`.
+#[derive(Debug, Clone)]
+pub(super) struct PackedWeight {
+    k: usize,
+    n: usize,
+    panels: bool,
+    data: Vec<f32>,
+}
+
+impl PackedWeight {
+    /// Packs an `n × k` row-major weight, used as its transpose (PyTorch's `Linear`).
+    pub(super) fn new(w: Vec<f32>, n: usize, k: usize) -> Self {
+        assert_eq!(w.len(), n * k, "packed weight: shape");
+        if !avx512() {
+            let mut dense = vec![0f32; k * n];
+            for j in 0..n {
+                for p in 0..k {
+                    dense[p * n + j] = w[j * k + p];
+                }
+            }
+            return Self { k, n, panels: false, data: dense };
+        }
+        Self::pack(&w, k, n, 1, k, 1.0)
+    }
+
+    /// Packs `scale · B`, `B[p][j] = b[p·rsb + j·csb]` for `k × n`.
+    pub(super) fn from_strided(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32) -> Self {
+        assert!(k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len(), "packed operand: out of range");
+        if !avx512() {
+            let mut dense = vec![0f32; k * n];
+            for p in 0..k {
+                for j in 0..n {
+                    dense[p * n + j] = scale * b[p * rsb + j * csb];
+                }
+            }
+            return Self { k, n, panels: false, data: dense };
+        }
+        Self::pack(b, k, n, rsb, csb, scale)
+    }
+
+    fn pack(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32) -> Self {
+        let np = n.div_ceil(NR);
+        let mut data = vec![0f32; k * np * NR];
+        let mut at = 0;
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            for jp in 0..np {
+                let panel = &mut data[at..at + kc * NR];
+                for j in 0..NR.min(n - jp * NR) {
+                    let col = (jp * NR + j) * csb;
+                    for p in 0..kc {
+                        panel[p * NR + j] = scale * b[(pc + p) * rsb + col];
+                    }
+                }
+                at += kc * NR;
+            }
+        }
+        Self { k, n, panels: true, data }
+    }
+
+    /// Values held (padding included).
+    pub(super) fn len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// `c (m × n) += a (m × k, row-major) · B`.
+pub(super) fn matmul_packed(a: &[f32], m: usize, w: &PackedWeight, c: &mut [f32]) {
+    matmul_packed_strided(a, w.k, m, w, c, w.n);
+}
+
+/// `c += a · B` with `a`'s rows `rsa` apart and `c`'s rows `rsc` apart (both unit column
+/// stride): a head's queries inside the fused qkv rows, its output columns inside the block's.
+pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize) {
+    let (k, n) = (w.k, w.n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        (m - 1) * rsa + k <= a.len() && (m - 1) * rsc + n <= c.len() && k <= rsa.max(k) && n <= rsc,
+        "matmul: shapes disagree"
+    );
+    if !w.panels {
+        // SAFETY: a is m × k at row stride rsa, w.data k × n row-major, c m × n at row stride
+        // rsc; the extents were asserted above and c does not overlap the others.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa as isize,
+                1,
+                w.data.as_ptr(),
+                n as isize,
+                1,
+                1.0,
+                c.as_mut_ptr(),
+                rsc as isize,
+                1,
+            )
+        };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the panels were packed for this CPU (AVX-512F detected) and shape; a and c's
+    // extents were asserted above.
+    unsafe {
+        avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc)
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{KC, MR, NR};
+    use std::arch::x86_64::*;
+
+    thread_local! {
+        /// Each thread's packed-B scratch, kept between calls.
+        static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
+    pub(super) unsafe fn matmul_packed(
+        a: &[f32],
+        rsa: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+        packed: &[f32],
+        c: &mut [f32],
+        rsc: usize,
+    ) {
+        let np = n.div_ceil(NR);
+        let mp = m.div_ceil(MR);
+        // Goto's order: the rows' A block (mp panels of kc × MR, L2-resident) packed once per
+        // depth block, then each B panel (kc × NR, 32 KiB: L1-resident) against every A panel.
+        let mut pa = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        if pa.len() < mp * KC * MR {
+            pa.resize(mp * KC * MR, 0.0);
+        }
+        let mut at = 0;
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            for ip in 0..mp {
+                let panel = &mut pa[ip * kc * MR..(ip + 1) * kc * MR];
+                for r in 0..MR {
+                    let i = ip * MR + r;
+                    if i < m {
+                        for (p, &v) in a[i * rsa + pc..][..kc].iter().enumerate() {
+                            panel[p * MR + r] = v;
+                        }
+                    } else {
+                        (0..kc).for_each(|p| panel[p * MR + r] = 0.0);
+                    }
+                }
+            }
+            for jp in 0..np {
+                let cols = NR.min(n - jp * NR);
+                for ip in 0..mp {
+                    let rows = MR.min(m - ip * MR);
+                    // SAFETY: A panel ip is kc × MR values, B panel jp of this block kc × NR at
+                    // `at + jp·kc·NR`; the tile's real rows × cols lie in c (m × n).
+                    unsafe {
+                        kernel(
+                            kc,
+                            pa.as_ptr().add(ip * kc * MR),
+                            packed.as_ptr().add(at + jp * kc * NR),
+                            c.as_mut_ptr().add(ip * MR * rsc + jp * NR),
+                            rsc as isize,
+                            rows,
+                            cols,
+                        )
+                    };
+                }
+            }
+            at += kc * np * NR;
+        }
+        SCRATCH.with(|s| *s.borrow_mut() = pa);
+    }
+
+    /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
+    /// panels' product.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn kernel(kc: usize, pa: *const f32, pb: *const f32, c: *mut f32, rsc: isize, rows: usize, cols: usize) {
+        // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
+        // caller's C.
+        unsafe {
+            // Twenty-four named accumulators (of the 32 zmm registers; an array of them was kept
+            // in memory by the compiler).
+            let z = _mm512_setzero_ps();
+            let (mut c00, mut c01, mut c10, mut c11, mut c20, mut c21, mut c30, mut c31) = (z, z, z, z, z, z, z, z);
+            let (mut c40, mut c41, mut c50, mut c51, mut c60, mut c61, mut c70, mut c71) = (z, z, z, z, z, z, z, z);
+            let (mut c80, mut c81, mut c90, mut c91, mut ca0, mut ca1, mut cb0, mut cb1) = (z, z, z, z, z, z, z, z);
+            let (mut a, mut b) = (pa, pb);
+            for _ in 0..kc {
+                let b0 = _mm512_loadu_ps(b);
+                let b1 = _mm512_loadu_ps(b.add(16));
+                macro_rules! row {
+                    ($r:expr, $x:ident, $y:ident) => {
+                        let av = _mm512_set1_ps(*a.add($r));
+                        $x = _mm512_fmadd_ps(av, b0, $x);
+                        $y = _mm512_fmadd_ps(av, b1, $y);
+                    };
+                }
+                row!(0, c00, c01);
+                row!(1, c10, c11);
+                row!(2, c20, c21);
+                row!(3, c30, c31);
+                row!(4, c40, c41);
+                row!(5, c50, c51);
+                row!(6, c60, c61);
+                row!(7, c70, c71);
+                row!(8, c80, c81);
+                row!(9, c90, c91);
+                row!(10, ca0, ca1);
+                row!(11, cb0, cb1);
+                a = a.add(MR);
+                b = b.add(NR);
+            }
+            let acc = [
+                [c00, c01],
+                [c10, c11],
+                [c20, c21],
+                [c30, c31],
+                [c40, c41],
+                [c50, c51],
+                [c60, c61],
+                [c70, c71],
+                [c80, c81],
+                [c90, c91],
+                [ca0, ca1],
+                [cb0, cb1],
+            ];
+            if rows == MR && cols == NR {
+                for (r, row) in acc.iter().enumerate() {
+                    let dst = c.offset(r as isize * rsc);
+                    _mm512_storeu_ps(dst, _mm512_add_ps(_mm512_loadu_ps(dst), row[0]));
+                    _mm512_storeu_ps(dst.add(16), _mm512_add_ps(_mm512_loadu_ps(dst.add(16)), row[1]));
+                }
+            } else {
+                let mut tile = [0f32; MR * NR];
+                for (r, row) in acc.iter().enumerate() {
+                    _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
+                    _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR + 16), row[1]);
+                }
+                for r in 0..rows {
+                    let dst = c.offset(r as isize * rsc);
+                    for j in 0..cols {
+                        *dst.add(j) += tile[r * NR + j];
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// The kernel against a plain triple loop at edge sizes (tiles and blocks cut short),
+    /// packed weights and strided, scaled operands.
+    #[test]
+    fn equals_the_plain_product() {
+        let mut s = 1u32;
+        let mut r = || {
+            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (s >> 8) as f32 / (1 << 24) as f32 - 0.5
+        };
+        for &(m, k, n) in &[(1, 1, 1), (7, 3, 5), (8, 256, 32), (9, 257, 33), (70, 300, 1100), (3, 600, 2)] {
+            let a: Vec<f32> = (0..m * k).map(|_| r()).collect();
+            // B stored transposed (n × k), as a Linear weight.
+            let bt: Vec<f32> = (0..n * k).map(|_| r()).collect();
+            let packed = super::PackedWeight::new(bt.clone(), n, k);
+            // The same operand from a strided source (every other element of a wider buffer).
+            let wide: Vec<f32> = bt.iter().flat_map(|&v| [v, 9.0]).collect();
+            let strided = super::PackedWeight::from_strided(&wide, k, n, 2, 2 * k, 2.0);
+            let mut c2 = vec![0f32; m * (n + 3)];
+            let a2: Vec<f32> = a.chunks(k.max(1)).flat_map(|r| r.iter().copied().chain([7.0, 7.0])).collect();
+            super::matmul_packed_strided(&a2, k + 2, m, &strided, &mut c2, n + 3);
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f32 = 2.0 * (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>();
+                    let got = c2[i * (n + 3) + j];
+                    assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "strided {m}×{k}×{n} [{i},{j}]");
+                }
+                assert!(c2[i * (n + 3) + n..][..3].iter().all(|&v| v == 0.0), "beyond the row's n columns");
+            }
+            let init: Vec<f32> = (0..m * n).map(|_| r()).collect();
+            let mut c = init.clone();
+            super::matmul_packed(&a, m, &packed, &mut c);
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + init[i * n + j];
+                    let got = c[i * n + j];
+                    assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "packed {m}×{k}×{n} [{i},{j}]");
+                }
+            }
+        }
+    }
+}
