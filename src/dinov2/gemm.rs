@@ -37,8 +37,13 @@ pub(super) struct PackedWeight {
 impl PackedWeight {
     /// Packs an `n × k` row-major weight, used as its transpose (PyTorch's `Linear`).
     pub(super) fn new(w: Vec<f32>, n: usize, k: usize) -> Self {
+        Self::new_for(w, n, k, avx512())
+    }
+
+    /// [`Self::new`] for the AVX-512 kernel (`panels`) or for `matrixmultiply`.
+    fn new_for(w: Vec<f32>, n: usize, k: usize, panels: bool) -> Self {
         assert_eq!(w.len(), n * k, "packed weight: shape");
-        if !avx512() {
+        if !panels {
             let mut dense = vec![0f32; k * n];
             for j in 0..n {
                 for p in 0..k {
@@ -300,6 +305,18 @@ mod tests {
             let a: Vec<f32> = (0..m * k).map(|_| r()).collect();
             // B stored transposed (n × k), as a Linear weight.
             let bt: Vec<f32> = (0..n * k).map(|_| r()).collect();
+            // Both paths where this CPU has AVX-512 (the panels and matrixmultiply's dense copy).
+            for panels in [super::avx512(), false] {
+                let packed = super::PackedWeight::new_for(bt.clone(), n, k, panels);
+                let mut c = vec![1f32; m * n];
+                super::matmul_packed(&a, m, &packed, &mut c);
+                for i in 0..m {
+                    for j in 0..n {
+                        let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + 1.0;
+                        assert!((c[i * n + j] - want).abs() <= 1e-4 * (1.0 + want.abs()), "panels {panels}");
+                    }
+                }
+            }
             let packed = super::PackedWeight::new(bt.clone(), n, k);
             // The same operand from a strided source (every other element of a wider buffer).
             let wide: Vec<f32> = bt.iter().flat_map(|&v| [v, 9.0]).collect();
