@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import pathlib
-import struct
 import sys
 
 import numpy as np
@@ -37,20 +36,14 @@ STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
 def write_safetensors(path, tensors, metadata):
-    header, blobs, offset = {}, [], 0
-    for name, a in tensors.items():
-        a = np.ascontiguousarray(a, dtype="<f4")
-        header[name] = {"dtype": "F32", "shape": list(a.shape), "data_offsets": [offset, offset + a.nbytes]}
-        blobs.append(a.tobytes())
-        offset += a.nbytes
-    header["__metadata__"] = {k: str(v) for k, v in metadata.items()}
-    h = json.dumps(header, separators=(",", ":")).encode()
-    h += b" " * (-len(h) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(h)))
-        f.write(h)
-        for b in blobs:
-            f.write(b)
+    """The package's writer (python/d3fields/tools/convert.py), loaded by path so this script
+    runs without the package installed."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("convert", ROOT / "python" / "d3fields" / "tools" / "convert.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.write_safetensors(path, tensors, metadata)
 
 
 def hf_names(sd, depth):

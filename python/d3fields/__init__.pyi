@@ -119,6 +119,24 @@ class Frame:
     def feature_channels(self) -> Optional[int]: ...
     def pixel_descriptor(self, view: int, u: float, v: float) -> npt.NDArray[np.float32]: ...
 
+class Dinov2:
+    """A DINOv2 ViT/14 (the authors' or Hugging Face's safetensors layout; convert the authors'
+    .pth with `python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors`), run on the host."""
+
+    def __init__(self, path: str) -> None: ...
+    @staticmethod
+    def random(name: str, seed: int = 0) -> Dinov2:
+        """A released configuration ("vits14", "vitb14", "vitl14", each with "_reg") with random weights."""
+    @property
+    def config(self) -> Dict[str, int]: ...
+    def features(self, image: npt.NDArray[np.uint8], bgr: bool = False, timings: bool = False) -> Any:
+        """The (H/10, W/10, C) float32 map of an (H, W, 3) uint8 RGB image, as the public
+        implementation computes it; with `timings`, (map, {"embed", "attention", "mlp", "norm"})."""
+    def features_batch(self, images: List[npt.NDArray[np.uint8]], bgr: bool = False, timings: bool = False) -> Any:
+        """The maps of several images of one size, run as one batch."""
+    def frame(self, frame: Frame, bgr: bool = False) -> Frame:
+        """`frame` with every view's descriptor map computed from its colour image."""
+
 class Scene:
     """A scene folder in the on-disk layout."""
 

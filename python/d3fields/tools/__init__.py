@@ -1,0 +1,1 @@
+"""Command-line tools around the engine (python -m d3fields.tools ...)."""
