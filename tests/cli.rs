@@ -679,3 +679,43 @@ fn an_interrupted_grid_leaves_no_half_written_file() {
     }
     eprintln!("a whole run took {whole:?}; the interrupted runs left {seen_files} complete files");
 }
+
+#[test]
+fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
+    let dir = TempDir::new("cli-features");
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dinov2/reg_d2_w96.safetensors");
+    let out = dir.path().join("scene");
+    let text = run_ok(
+        d3fields().arg("features").arg(bundled_scene()).arg("--model").arg(&model).arg("--bgr").arg("--out").arg(&out),
+    );
+    assert!(text.contains("4 frames × 4 views: 96-channel maps"), "{text}");
+    let scene = d3fields::Scene::open(&out).unwrap();
+    assert_eq!(scene.frames(), &[0, 1, 2, 3]);
+    let frame = scene.frame(2).unwrap();
+    assert_eq!(frame.feature_channels(), Some(96));
+    // The map written is the model's map of that view's colour image.
+    let m = d3fields::dinov2::Dinov2::load(&model).unwrap();
+    let again = m
+        .frame_features(
+            &d3fields::Scene::open(bundled_scene()).unwrap().frame(2).unwrap(),
+            d3fields::dinov2::ChannelOrder::Bgr,
+        )
+        .unwrap();
+    assert_eq!(frame.views()[3].features.as_ref().unwrap().data, again.views()[3].features.as_ref().unwrap().data);
+    assert_eq!(scene.goal_features().unwrap().unwrap().channels, 96);
+    // Every other command runs on it: a query fuses the new maps.
+    let pts = dir.path().join("p.npy");
+    d3fields::output::npy::write(&pts, &[1, 3], &[0.0f32, 0.0, 0.02]).unwrap();
+    run_ok(d3fields().arg("query").arg(&out).arg("--points").arg(&pts).arg("--out").arg(dir.path().join("q")));
+    let err = run_fail(
+        d3fields()
+            .arg("features")
+            .arg(bundled_scene())
+            .arg("--model")
+            .arg("no/such.safetensors")
+            .arg("--out")
+            .arg(dir.path().join("x")),
+    );
+    assert!(err.contains("no/such.safetensors") && err.contains("convert-dinov2"), "{err}");
+    assert!(!dir.path().join("x").exists(), "nothing is written for a missing model");
+}

@@ -7,6 +7,7 @@
 //! **May import:** anything in the library. Nothing imports this but the binaries and bindings.
 
 pub mod demo;
+pub mod features;
 pub mod interrupt;
 pub mod rearrange;
 pub mod scene_plan;
@@ -62,6 +63,9 @@ pub enum AppError {
     /// A rearrangement session.
     #[error(transparent)]
     Rearrange(#[from] crate::rearrange::RearrangeError),
+    /// The DINOv2 model (its file, or an image it cannot take).
+    #[error(transparent)]
+    Dinov2(#[from] crate::dinov2::Dinov2Error),
     /// Frames asked for that the scene does not have.
     #[error("frames {first}..{last} are not in the scene {} (it has frames {available:?})", scene.display())]
     Frames {

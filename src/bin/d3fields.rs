@@ -208,6 +208,23 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Compute every frame's descriptor maps from the colour images with DINOv2 and write the
+    /// scene with them (depth, colour, masks, cameras copied; the goal image's map too).
+    Features {
+        /// The scene folder.
+        scene: PathBuf,
+        /// The model: a safetensors file in the authors' or Hugging Face's layout (convert the
+        /// authors' .pth with `python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors`).
+        #[arg(long)]
+        model: PathBuf,
+        /// Feed the images in BGR order, as the public implementation does (its frames come
+        /// from OpenCV); the default is RGB, the order the model was trained on.
+        #[arg(long)]
+        bgr: bool,
+        /// Output scene folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Track keypoints of instances over frames (initialised on the first): writes
     /// keypoints.json and, per frame, each camera image with the keypoints drawn.
     Track {
@@ -750,6 +767,21 @@ fn run(cli: Cli) -> AnyResult<()> {
             if timings {
                 print_timings(load_ms, up, &out);
             }
+            Ok(())
+        }
+        Command::Features { scene, model, bgr, out } => {
+            let model = d3fields::dinov2::Dinov2::load(&model)?;
+            let order = if bgr { d3fields::dinov2::ChannelOrder::Bgr } else { d3fields::dinov2::ChannelOrder::Rgb };
+            let run = d3fields::app::features::write_features(&scene, &model, order, &out)?;
+            println!(
+                "{} frames × {} views: {}-channel maps in {:.0} ms a frame (host){}; scene written to {}",
+                run.frames,
+                run.views,
+                run.channels,
+                run.per_frame.as_secs_f64() * 1e3,
+                if run.goal { ", and the goal image's" } else { "" },
+                out.display()
+            );
             Ok(())
         }
         Command::Associate { scene, frame, out } => {

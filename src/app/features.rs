@@ -1,0 +1,147 @@
+//! `d3fields features`: a copy of a scene whose descriptor maps are computed from its colour
+//! images by DINOv2 (the goal image's too), in the layout the engine reads, so every other
+//! command runs on it unchanged.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use crate::dinov2::{ChannelOrder, Dinov2};
+use crate::output;
+use crate::scene::{Scene, SceneError};
+
+use super::AppError;
+
+/// What a run wrote.
+#[derive(Debug, Clone)]
+pub struct FeaturesRun {
+    /// Frames processed.
+    pub frames: usize,
+    /// Views per frame.
+    pub views: usize,
+    /// Descriptor channels of the maps written.
+    pub channels: usize,
+    /// Whether the goal image's map was written too.
+    pub goal: bool,
+    /// The model's time per frame (all views).
+    pub per_frame: Duration,
+}
+
+fn copy(src: &Path, dst: &Path) -> Result<(), AppError> {
+    if let Some(dir) = dst.parent() {
+        output::create_dir(dir)?;
+    }
+    std::fs::copy(src, dst).map_err(|e| AppError::Write(output::WriteError::io(dst, e)))?;
+    Ok(())
+}
+
+/// Every file of `dir` (one level) except those under `skip` names, copied to `out`.
+fn copy_dir(dir: &Path, out: &Path, skip: &[&str]) -> Result<(), AppError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| SceneError::io(dir, e))?;
+    for e in entries {
+        let e = e.map_err(|e| SceneError::io(dir, e))?;
+        let name = e.file_name();
+        if skip.iter().any(|s| name.to_str() == Some(s)) {
+            continue;
+        }
+        let path = e.path();
+        if path.is_dir() {
+            copy_dir(&path, &out.join(&name), &[])?;
+        } else {
+            copy(&path, &out.join(&name))?;
+        }
+    }
+    Ok(())
+}
+
+fn rgb8(path: &Path) -> Result<(Vec<u8>, usize, usize), AppError> {
+    let img = image::open(path).map_err(|e| SceneError::format(path, e.to_string()))?.to_rgb8();
+    let (w, h) = img.dimensions();
+    Ok((img.into_raw(), w as usize, h as usize))
+}
+
+/// Writes to `out` the scene at `scene` with every frame's descriptor maps computed by `model`
+/// from the colour images (fed in `order`): depth, colour, masks and cameras copied,
+/// `features/T.npy` (H/10, W/10, C) float32 written, `scene.json`'s `feature_dim` set. The
+/// scene is built beside `out` and renamed into place whole (replacing an `out` there before),
+/// so a failed or interrupted run leaves no half scene.
+pub fn write_features(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> Result<FeaturesRun, AppError> {
+    let name = out.file_name().and_then(|n| n.to_str()).unwrap_or("scene");
+    let partial = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&partial);
+    let result = write_into(scene, model, order, &partial);
+    match result {
+        Ok(run) => {
+            if out.exists() {
+                std::fs::remove_dir_all(out).map_err(|e| output::WriteError::io(out, e))?;
+            }
+            std::fs::rename(&partial, out).map_err(|e| output::WriteError::io(out, e))?;
+            Ok(run)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            Err(e)
+        }
+    }
+}
+
+fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> Result<FeaturesRun, AppError> {
+    let s = Scene::open(scene)?;
+    if s.frames().is_empty() {
+        return Err(AppError::Usage(format!("{}: the scene has no frames", scene.display())));
+    }
+    output::create_dir(out)?;
+    let channels = model.config().width;
+    // scene.json, with the descriptor width the new maps have.
+    let config = scene.join("scene.json");
+    if config.is_file() {
+        let text = std::fs::read_to_string(&config).map_err(|e| SceneError::io(&config, e))?;
+        let mut v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| SceneError::format(&config, e.to_string()))?;
+        if let Some(o) = v.as_object_mut() {
+            o.insert("feature_dim".into(), channels.into());
+            o.insert("note".into(), "descriptor maps computed by `d3fields features` (DINOv2)".into());
+        }
+        output::write_json(&out.join("scene.json"), &v)?;
+    }
+    for f in ["truth.json"] {
+        if scene.join(f).is_file() {
+            copy(&scene.join(f), &out.join(f))?;
+        }
+    }
+    let mut spent = Duration::ZERO;
+    for i in 0..s.camera_count() {
+        let name = format!("camera_{i}");
+        copy_dir(&scene.join(&name), &out.join(&name), &["features"])?;
+    }
+    for &t in s.frames() {
+        let frame = s.frame(t)?;
+        let start = Instant::now();
+        let seen = model.frame_features(&frame, order)?;
+        spent += start.elapsed();
+        for (i, v) in seen.views().iter().enumerate() {
+            let m = v.features.as_ref().ok_or_else(|| AppError::Usage(format!("view {i}: no map computed")))?;
+            let path: PathBuf = out.join(format!("camera_{i}/features/{t}.npy"));
+            output::create_dir(path.parent().unwrap_or(out))?;
+            output::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
+        }
+    }
+    let goal = scene.join("goal");
+    let has_goal = goal.join("color/0.png").is_file();
+    if goal.is_dir() {
+        copy_dir(&goal, &out.join("goal"), &["features"])?;
+    }
+    if has_goal {
+        let (px, w, h) = rgb8(&goal.join("color/0.png"))?;
+        let m = model.features(&px, w, h, order)?;
+        let path = out.join("goal/features/0.npy");
+        output::create_dir(path.parent().unwrap_or(out))?;
+        output::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
+    }
+    Ok(FeaturesRun {
+        frames: s.frames().len(),
+        views: s.camera_count(),
+        channels,
+        goal: has_goal,
+        per_frame: spent / s.frames().len() as u32,
+    })
+}
