@@ -47,8 +47,12 @@ def main():
 
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    kw = {"depth": a.depth} if a.depth else {}
-    model = vits.__dict__[a.arch](patch_size=14, img_size=518, init_values=1.0, block_chunks=0, **kw).eval()
+    from functools import partial
+
+    width, depth, heads = {"vit_small": (384, 12, 6), "vit_base": (768, 12, 12), "vit_large": (1024, 24, 16)}[a.arch]
+    model = vits.DinoVisionTransformer(
+        patch_size=14, img_size=518, init_values=1.0, block_chunks=0, embed_dim=width, depth=a.depth or depth,
+        num_heads=heads, mlp_ratio=4, block_fn=partial(vits.Block, attn_class=vits.MemEffAttention)).eval()
     sd = {k: v.detach().numpy() for k, v in model.state_dict().items()}
     ih, iw = (int(v) for v in a.size.split("x"))
     h, w = ih // 14 * 10, iw // 14 * 10
