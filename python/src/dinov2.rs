@@ -17,6 +17,16 @@ pub(crate) struct Dinov2 {
     inner: Arc<RustDinov2>,
 }
 
+/// {"embed", "attention", "mlp", "norm"} in seconds.
+fn timings_dict<'py>(py: Python<'py>, t: &d3fields::dinov2::Timings) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("embed", t.embed.as_secs_f64())?;
+    d.set_item("attention", t.attention.as_secs_f64())?;
+    d.set_item("mlp", t.mlp.as_secs_f64())?;
+    d.set_item("norm", t.norm.as_secs_f64())?;
+    Ok(d)
+}
+
 fn order(bgr: bool) -> ChannelOrder {
     if bgr {
         ChannelOrder::Bgr
@@ -85,12 +95,7 @@ impl Dinov2 {
         if !timings {
             return Ok(arr);
         }
-        let d = PyDict::new(py);
-        d.set_item("embed", t.embed.as_secs_f64())?;
-        d.set_item("attention", t.attention.as_secs_f64())?;
-        d.set_item("mlp", t.mlp.as_secs_f64())?;
-        d.set_item("norm", t.norm.as_secs_f64())?;
-        Ok((arr, d).into_pyobject(py)?.into_any())
+        Ok((arr, timings_dict(py, &t)?).into_pyobject(py)?.into_any())
     }
 
     /// The maps of several (H, W, 3) uint8 images of one size, run as one batch (faster than
@@ -130,12 +135,7 @@ impl Dinov2 {
         if !timings {
             return Ok(list.into_any());
         }
-        let d = PyDict::new(py);
-        d.set_item("embed", t.embed.as_secs_f64())?;
-        d.set_item("attention", t.attention.as_secs_f64())?;
-        d.set_item("mlp", t.mlp.as_secs_f64())?;
-        d.set_item("norm", t.norm.as_secs_f64())?;
-        Ok((list, d).into_pyobject(py)?.into_any())
+        Ok((list, timings_dict(py, &t)?).into_pyobject(py)?.into_any())
     }
 
     /// `frame` with every view's descriptor map computed from its colour image.
