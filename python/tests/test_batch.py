@@ -134,8 +134,10 @@ def test_rerun_skips_finished_episodes_and_refuses_other_options(dataset, tmp_pa
     assert [e["episode"] for e in again["episodes"]] == ["ep01", "ep02", "ep03"]
     with pytest.raises(batch.JobError, match="other options \\(count\\)"):
         batch.run([str(dataset["good"] / "ep01")], str(out), batch.Options(count=COUNT + 1, group=2, backend="cpu"))
-    with pytest.raises(batch.JobError, match="not built yet"):
-        batch.run([str(dataset["good"] / "ep01")], str(tmp_path / "x"), batch.Options(features="dinov2"))
+    with pytest.raises(batch.JobError, match="no weights file"):
+        batch.run([str(dataset["good"] / "ep01")], str(tmp_path / "x"), batch.Options(features="dinov2:no/such.st"))
+    with pytest.raises(batch.JobError, match="must be one of"):
+        batch.run([str(dataset["good"] / "ep01")], str(tmp_path / "x2"), batch.Options(features="dinov3"))
     with pytest.raises(batch.JobError, match="go together"):
         batch.run([str(dataset["good"] / "ep01")], str(tmp_path / "y"),
                   batch.Options(outputs=("positions", "similarity")))
@@ -145,6 +147,24 @@ def test_rerun_skips_finished_episodes_and_refuses_other_options(dataset, tmp_pa
     p = subprocess.run([sys.executable, "-m", "d3fields.batch", "run", str(dataset["good"] / "ep01"),
                         "--out", str(out), "--count", "7"], capture_output=True, text=True)
     assert p.returncode == 2 and "other options" in p.stderr, p.stderr
+
+
+def test_descriptors_computed_from_colour(dataset, tmp_path):
+    """--features dinov2:PATH: each frame's maps come from the model, the same as the library call."""
+    model = ROOT / "tests" / "data" / "dinov2" / "reg_d2_w96.safetensors"
+    refs = np.random.default_rng(3).standard_normal((2, 96)).astype(np.float32)
+    np.save(tmp_path / "refs96.npy", refs)
+    opts = batch.Options(count=COUNT, outputs=("positions", "dist", "similarity"), group=1, backend="cpu",
+                         features=f"dinov2:{model}")
+    m = batch.run([str(dataset["good"] / "ep03")], str(tmp_path / "out"), opts, str(tmp_path / "refs96.npy"))
+    assert m["options"]["model"] and not m["failures"]
+    e = m["episodes"][0]
+    scene = d3fields.Scene.load(e["path"])
+    seen = d3fields.Dinov2(str(model)).frame(scene.frame(e["frames"][0]))
+    want = d3fields.Engine("cpu").fuse(seen, mu=scene.mu).semantic_points(
+        count=COUNT, workspace=scene.workspace, references=refs, outputs=["dist", "similarity"])
+    z = np.load(tmp_path / "out" / "ep03" / e["files"][0]["file"])
+    np.testing.assert_array_equal(z["similarity"][0], want["similarity"])
 
 
 def free_port():

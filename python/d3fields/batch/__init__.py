@@ -19,7 +19,9 @@ from .job import (  # noqa: F401
     failure,
     find_episodes,
     finished,
+    load_model,
     load_references,
+    model_digest,
     parse_frames,
     pin_options,
     process_episode,
@@ -47,6 +49,7 @@ def run(
     references, digest = load_references(similarity)
     options = dataclasses.replace(options, references=digest)
     options.check(references)
+    options = dataclasses.replace(options, model=model_digest(options.model_path()))
     episodes = find_episodes(inputs)
     out_dir = Path(out)
     pinned = pin_options(out_dir, options)
@@ -65,10 +68,11 @@ def run(
         import d3fields
 
         engine = d3fields.Engine(options.backend)
+        model = load_model(options) if todo else None
         records, failures = [], []
         for name, path in todo:
             try:
-                records.append(process_episode(engine, name, path, out_dir, options, references))
+                records.append(process_episode(engine, name, path, out_dir, options, references, model))
             except Exception as e:  # a bad episode is reported by name; the others go on
                 failures.append(failure(name, path, e))
     else:

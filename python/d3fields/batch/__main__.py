@@ -36,7 +36,8 @@ def main(argv=None) -> int:
                    "and similarity with --similarity)")
     r.add_argument("--frames", help="A..B (inclusive) or T; default every frame")
     r.add_argument("--group", type=int, default=d.group, help=f"frames per file (default {d.group})")
-    r.add_argument("--features", default=d.features, help="recording (the episodes' descriptor maps) or dinov2")
+    r.add_argument("--features", default=d.features,
+                   help="recording (the episodes' descriptor maps) or dinov2:PATH (DINOv2 weights, on colour)")
     r.add_argument("--backend", default=d.backend, help="auto, cpu or gpu (default auto)")
     r.add_argument("--workspace", type=_workspace, help="x0,y0,z0,x1,y1,z1 (default: each scene.json's)")
     r.add_argument("--workers", type=int, default=0, help="Ray workers; 0 runs in this process (default)")

@@ -17,16 +17,17 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .job import Options, failure, process_episode
+from .job import Options, failure, load_model, process_episode
 
 
 class EpisodeWorker:
-    """One Ray Data worker: an engine built once, then one episode per batch."""
+    """One Ray Data worker: an engine (and a DINOv2 model) built once, then one episode per batch."""
 
     def __init__(self, out: str, options: Options, references: Optional[np.ndarray]) -> None:
         import d3fields
 
         self.engine = d3fields.Engine(options.backend)
+        self.model = load_model(options)
         self.out, self.options, self.references = Path(out), options, references
 
     def __call__(self, batch: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
@@ -34,7 +35,7 @@ class EpisodeWorker:
         for name, path in zip(batch["name"], batch["path"]):
             name, path = str(name), Path(str(path))
             try:
-                rec = process_episode(self.engine, name, path, self.out, self.options, self.references)
+                rec = process_episode(self.engine, name, path, self.out, self.options, self.references, self.model)
                 results.append(json.dumps({"ok": rec}))
             except Exception as e:  # a bad episode is reported by name; the others go on
                 results.append(json.dumps({"failed": failure(name, path, e)}))

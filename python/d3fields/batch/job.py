@@ -45,8 +45,9 @@ import d3fields
 
 #: The outputs a job can write (``positions`` always is).
 OUTPUTS = ("positions", "dist", "similarity", "instance", "color")
-#: Descriptor sources: the recording's maps, or DINOv2 on the colour images (not built yet).
-FEATURES = ("recording", "dinov2")
+#: Descriptor sources: the recording's maps, or ``dinov2:PATH``, DINOv2 (``d3fields.Dinov2``)
+#: on each view's colour image.
+FEATURES = ("recording", "dinov2:PATH")
 #: The fixed timestamp of every zip entry (the earliest a zip can hold), for identical bytes.
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 STAGING = ".staging"
@@ -73,6 +74,9 @@ class Options:
     workspace: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
     #: The reference descriptors' digest (sha256 of shape and float32 bytes), None without.
     references: Optional[str] = None
+    #: The DINOv2 weights' digest (sha256 of the file) with ``dinov2:PATH``, None otherwise: a
+    #: run with other weights at the same path is refused like any changed option.
+    model: Optional[str] = None
 
     def check(self, references: Optional[np.ndarray]) -> None:
         """Raises :class:`JobError` for options that do not go together."""
@@ -89,15 +93,19 @@ class Options:
             raise JobError("the outputs must include positions")
         if ("similarity" in self.outputs) != (references is not None):
             raise JobError("the similarity output and --similarity R.npy go together: give both or neither")
-        if self.features not in FEATURES:
+        if self.features != "recording" and not self.features.startswith("dinov2:"):
             raise JobError(f"--features must be one of {', '.join(FEATURES)}, not {self.features!r}")
-        if self.features == "dinov2":
+        if self.features.startswith("dinov2:") and not Path(self.model_path()).is_file():
             raise JobError(
-                "--features dinov2 (descriptors computed from colour on the engine's device) is not built yet: "
-                "it waits for the DINOv2 issue; use the recording's descriptor maps (--features recording)"
+                f"--features {self.features}: no weights file {self.model_path()} (a safetensors file; convert the "
+                "authors' .pth with python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors)"
             )
         if self.frames is not None and (self.frames[0] < 0 or self.frames[1] < self.frames[0]):
             raise JobError(f"--frames {self.frames[0]}..{self.frames[1]} is not a range")
+
+    def model_path(self) -> Optional[str]:
+        """The DINOv2 weights of ``dinov2:PATH``, or None."""
+        return self.features.split(":", 1)[1] if self.features.startswith("dinov2:") else None
 
     def to_json(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -125,6 +133,25 @@ def load_references(path: Optional[str]) -> Tuple[Optional[np.ndarray], Optional
         raise JobError(f"{path}: the reference descriptors hold non-finite values")
     h = hashlib.sha256(repr(r.shape).encode() + r.tobytes()).hexdigest()
     return r, h
+
+
+def model_digest(path: Optional[str]) -> Optional[str]:
+    """sha256 of a weights file (None for None)."""
+    if path is None:
+        return None
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 22), b""):
+                h.update(block)
+    except OSError as e:
+        raise JobError(f"{path}: cannot read the DINOv2 weights: {e}") from e
+    return h.hexdigest()
+
+
+def load_model(options: "Options"):
+    """The DINOv2 model of ``--features dinov2:PATH`` (built once per worker), or None."""
+    return d3fields.Dinov2(options.model_path()) if options.model_path() else None
 
 
 def parse_frames(text: Optional[str]) -> Optional[Tuple[int, int]]:
@@ -240,6 +267,7 @@ def process_episode(
     out: Path,
     options: Options,
     references: Optional[np.ndarray],
+    model: Optional["d3fields.Dinov2"] = None,
 ) -> Dict[str, Any]:
     """Processes one episode into ``OUT/NAME/`` (built in staging, renamed whole) and returns its
     record. An episode already there is returned as it is (a retried task after a worker died
@@ -276,6 +304,8 @@ def process_episode(
                 nxt = g + i + 1
                 if nxt < len(frames):
                     pending = reader.submit(_read, scene, frames[nxt])
+                if model is not None:
+                    frame = model.frame(frame)
                 field = engine.fuse(frame, mu=scene.mu)
                 rows.append(
                     field.semantic_points(
@@ -329,6 +359,7 @@ def process_episode(
 
 
 def _read(scene: "d3fields.Scene", t: int) -> "d3fields.Frame":
+    """Frame ``t`` (the reader thread's call)."""
     return scene.frame(t)
 
 
