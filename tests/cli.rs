@@ -707,6 +707,53 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     let pts = dir.path().join("p.npy");
     d3fields::output::npy::write(&pts, &[1, 3], &[0.0f32, 0.0, 0.02]).unwrap();
     run_ok(d3fields().arg("query").arg(&out).arg("--points").arg(&pts).arg("--out").arg(dir.path().join("q")));
+    // --features dinov2:PATH on a command computes the maps on the fly (RGB): the values of the
+    // scene `features` writes without --bgr.
+    let q2 = dir.path().join("q2");
+    let model_arg = format!("dinov2:{}", model.display());
+    run_ok(
+        d3fields()
+            .arg("query")
+            .arg(bundled_scene())
+            .arg("--points")
+            .arg(&pts)
+            .arg("--features")
+            .arg(&model_arg)
+            .arg("--out")
+            .arg(&q2)
+            .arg("--outputs")
+            .arg("features"),
+    );
+    let rgb = dir.path().join("rgb");
+    run_ok(d3fields().arg("features").arg(bundled_scene()).arg("--model").arg(&model).arg("--out").arg(&rgb));
+    let q3 = dir.path().join("q3");
+    run_ok(
+        d3fields()
+            .arg("query")
+            .arg(&rgb)
+            .arg("--points")
+            .arg(&pts)
+            .arg("--out")
+            .arg(&q3)
+            .arg("--outputs")
+            .arg("features"),
+    );
+    let a = d3fields::scene::npy::NpyArray::read(&q2.join("features.npy")).unwrap();
+    let b = d3fields::scene::npy::NpyArray::read(&q3.join("features.npy")).unwrap();
+    assert_eq!(a.shape, vec![1, 96]);
+    assert_eq!(a.to_f32(), b.to_f32(), "on the fly equals the written scene");
+    let err = run_fail(
+        d3fields()
+            .arg("query")
+            .arg(bundled_scene())
+            .arg("--points")
+            .arg(&pts)
+            .arg("--features")
+            .arg("dinov3")
+            .arg("--out")
+            .arg(dir.path().join("q4")),
+    );
+    assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
     let err = run_fail(
         d3fields()
             .arg("features")

@@ -458,6 +458,26 @@ struct SurfaceArgs {
     /// Which engine runs the work (default: $D3F_BACKEND, else auto).
     #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
     backend: Option<BackendArg>,
+    /// Descriptor maps: `recording` (the scene's, the default) or `dinov2:W.safetensors`
+    /// (computed from the colour images by DINOv2 on the host; see docs/dinov2.md).
+    #[arg(long, default_value = "recording")]
+    features: String,
+}
+
+/// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
+/// the colour images (`dinov2:PATH`, RGB order).
+fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::Frame> {
+    if features == "recording" {
+        return Ok(frame);
+    }
+    let Some(path) = features.strip_prefix("dinov2:") else {
+        return Err(d3fields::app::AppError::Usage(format!(
+            "--features {features}: expected `recording` or `dinov2:W.safetensors`"
+        ))
+        .into());
+    };
+    let model = d3fields::dinov2::Dinov2::load(path)?;
+    Ok(model.frame_features(&frame, d3fields::dinov2::ChannelOrder::Rgb)?)
 }
 
 #[derive(Args)]
@@ -483,6 +503,10 @@ struct Common {
     /// Comma-separated outputs (default: all the scene has).
     #[arg(long, value_delimiter = ',', value_parser = closed::<OutputArg>("output"))]
     outputs: Option<Vec<OutputArg>>,
+    /// Descriptor maps: `recording` (the scene's, the default) or `dinov2:W.safetensors`
+    /// (computed from the colour images by DINOv2 on the host; see docs/dinov2.md).
+    #[arg(long, default_value = "recording")]
+    features: String,
 }
 
 fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f32; N], String> {
@@ -567,7 +591,7 @@ fn progress(total: usize, unit: &str) -> indicatif::ProgressBar {
 fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64)> {
     let t = Instant::now();
     let scene = Scene::open(scene)?;
-    let frame = scene.frame(common.frame)?;
+    let frame = with_features(scene.frame(common.frame)?, &common.features)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     let (_, frame) = association::consistent_frame(&scene, &frame)?;
     let defaults = scene.field_params();
@@ -584,7 +608,7 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64
 /// Opens a scene's frame (consistent ids) in a field for surface work.
 fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::Frame, Field)> {
     let scene = Scene::open(path)?;
-    let frame = scene.frame(args.frame)?;
+    let frame = with_features(scene.frame(args.frame)?, &args.features)?;
     let (_, frame) = association::consistent_frame(&scene, &frame)?;
     let field = Field::fuse(&engine(args.backend)?, &frame, scene.field_params())?;
     Ok((scene, frame, field))
