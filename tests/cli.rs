@@ -754,6 +754,31 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
             .arg(dir.path().join("q4")),
     );
     assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
+    // Commands that would mix recorded and computed maps, or ignore the flag, refuse it.
+    let err = run_fail(
+        d3fields()
+            .arg("mesh")
+            .arg(bundled_scene())
+            .arg("--features")
+            .arg(&model_arg)
+            .arg("--out")
+            .arg(dir.path().join("m.ply")),
+    );
+    assert!(err.contains("mesh does not compute --features"), "{err}");
+    let err = run_fail(
+        d3fields()
+            .arg("correspond")
+            .arg(bundled_scene())
+            .arg("--view")
+            .arg("goal")
+            .arg("--pixel")
+            .arg("10,10")
+            .arg("--features")
+            .arg(&model_arg)
+            .arg("--out")
+            .arg(dir.path().join("c")),
+    );
+    assert!(err.contains("--view goal with --features dinov2"), "{err}");
     let err = run_fail(
         d3fields()
             .arg("features")

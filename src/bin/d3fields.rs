@@ -464,6 +464,20 @@ struct SurfaceArgs {
     features: String,
 }
 
+/// `--view goal` reads the goal's recorded maps: with maps computed on the fly they would not be
+/// the same model's, so the pair is refused.
+fn refuse_goal_with_features(surface: &SurfaceArgs, view: correspond::Source) -> AnyResult<()> {
+    if surface.features != "recording" && view == correspond::Source::Goal {
+        return Err(d3fields::app::AppError::Usage(
+            "--view goal with --features dinov2 would compare the goal's recorded maps with computed ones: write the \
+             scene (goal included) with `d3fields features` first"
+                .into(),
+        )
+        .into());
+    }
+    Ok(())
+}
+
 /// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
 /// the colour images (`dinov2:PATH`, RGB order).
 fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::Frame> {
@@ -1017,6 +1031,13 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Mesh { scene, surface, color, pca, out, closed, instances, evaluate, frames, timings } => {
+            if surface.features != "recording" {
+                return Err(d3fields::app::AppError::Usage(
+                    "mesh does not compute --features on the fly yet: write the scene with `d3fields features` first"
+                        .into(),
+                )
+                .into());
+            }
             let scene = Scene::open(&scene)?;
             let engine = engine(surface.backend)?;
             let request = mesh::MeshRequest {
@@ -1055,6 +1076,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Correspond { scene, surface, view, pixel, top, out } => {
+            refuse_goal_with_features(&surface, view)?;
             let (scene, frame, field) = open_surface(&scene, &surface)?;
             let query = correspond::source_descriptor(&scene, &frame, view, pixel)?;
             let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
@@ -1075,6 +1097,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Pr { scene, surface, view, pixels, targets, radius, out } => {
+            refuse_goal_with_features(&surface, view)?;
             let (scene, frame, field) = open_surface(&scene, &surface)?;
             let pixels: Vec<Vec2> =
                 pixels.split(';').filter(|p| !p.trim().is_empty()).map(parse_vec2).collect::<Result<_, _>>()?;
