@@ -23,21 +23,33 @@ fn linear_rows(_m: usize) -> usize {
 /// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` a packed `n × k` weight (PyTorch's
 /// `Linear` layout).
 pub(super) fn linear(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; m * bias.len()];
+    linear_into(a, m, k, w, bias, &mut out);
+    out
+}
+
+/// [`linear`] into the caller's `m × n` buffer (reused across blocks: no page faults).
+pub(super) fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32], out: &mut [f32]) {
     let n = bias.len();
-    assert!(a.len() == m * k, "linear: shapes disagree");
-    let mut out = vec![0f32; m * n];
+    assert!(a.len() == m * k && out.len() == m * n, "linear: shapes disagree");
     let task = linear_rows(m);
     out.par_chunks_mut(task * n).enumerate().for_each(|(c, o)| {
         let rows = o.len() / n;
         o.chunks_exact_mut(n).for_each(|r| r.copy_from_slice(bias));
         matmul_packed(&a[c * task * k..(c * task + rows) * k], rows, w, o);
     });
-    out
 }
 
 /// LayerNorm of each `dim`-wide row (biased variance, `eps` inside the root).
 pub(super) fn layer_norm(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
+    layer_norm_into(x, dim, w, b, eps, &mut out);
+    out
+}
+
+/// [`layer_norm`] into the caller's buffer.
+pub(super) fn layer_norm_into(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    assert_eq!(x.len(), out.len(), "layer norm: shapes disagree");
     out.par_chunks_mut(dim * ROWS).zip(x.par_chunks(dim * ROWS)).for_each(|(o, x)| {
         for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
             let mean = x.iter().sum::<f32>() / dim as f32;
@@ -48,7 +60,6 @@ pub(super) fn layer_norm(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32) 
             }
         }
     });
-    out
 }
 
 /// `eˣ` without a library call, so loops over it vectorise: Cephes' `expf` (range reduction to
@@ -125,7 +136,10 @@ fn gelu_chunk(c: &mut [f32]) {
 
 /// Softmax of each `tokens`-wide row of `scores` in place.
 fn softmax_rows(scores: &mut [f32], tokens: usize) {
-    dispatch!(scores.chunks_exact_mut(tokens).for_each(softmax))
+    // A plain loop: `for_each` would leave the fold out of line, compiled without AVX-512.
+    dispatch!(for row in scores.chunks_exact_mut(tokens) {
+        softmax(row)
+    })
 }
 
 /// Softmax of one row in place.
@@ -159,12 +173,13 @@ fn softmax(row: &mut [f32]) {
 }
 
 /// Multi-head self-attention of `tokens` rows of `qkv` (each `[q | k | v]`, `heads` heads of
-/// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written as `tokens × heads·head_dim`.
-/// Each head's scaled keys and its values are packed once (in parallel over heads) and shared
-/// by every row task.
-pub(super) fn attention(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize) -> Vec<f32> {
+/// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written into `out` (`tokens ×
+/// heads·head_dim`, overwritten). Each head's scaled keys and its values are packed once (in
+/// parallel over heads) and shared by every row task.
+pub(super) fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out: &mut [f32]) {
     let dim = heads * head_dim;
-    assert_eq!(qkv.len(), tokens * 3 * dim, "attention: shapes disagree");
+    assert!(qkv.len() == tokens * 3 * dim && out.len() == tokens * dim, "attention: shapes disagree");
+    out.fill(0.0);
     let scale = (head_dim as f32).powf(-0.5);
     let packed: Vec<(PackedWeight, PackedWeight)> = (0..heads)
         .into_par_iter()
@@ -174,7 +189,6 @@ pub(super) fn attention(qkv: &[f32], tokens: usize, heads: usize, head_dim: usiz
             (keys, values)
         })
         .collect();
-    let mut out = vec![0f32; tokens * dim];
     out.par_chunks_mut(ROWS * dim).enumerate().for_each(|(c, o)| {
         let rows = o.len() / dim;
         let first = c * ROWS;
@@ -186,7 +200,6 @@ pub(super) fn attention(qkv: &[f32], tokens: usize, heads: usize, head_dim: usiz
             matmul_packed_strided(&scores, tokens, rows, values, &mut o[h * head_dim..], dim);
         }
     });
-    out
 }
 
 #[cfg(test)]

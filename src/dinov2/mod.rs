@@ -142,6 +142,10 @@ impl Linear {
         forward::linear(x, rows, k, &self.w, &self.b)
     }
 
+    fn apply_into(&self, x: &[f32], rows: usize, k: usize, out: &mut [f32]) {
+        forward::linear_into(x, rows, k, &self.w, &self.b, out)
+    }
+
     fn values(&self) -> usize {
         self.w.len() + self.b.len()
     }
@@ -653,23 +657,28 @@ impl Dinov2 {
         let head_dim = c / cfg.heads;
         let all = views * tokens;
         timings.embed = start.elapsed();
+        // One set of buffers for every block: fresh ones per block cost page faults and zeroing.
+        let mut y = vec![0f32; all * c];
+        let mut qkv = vec![0f32; all * 3 * c];
+        let mut att = vec![0f32; all * c];
+        let mut proj = vec![0f32; all * c];
+        let mut mid = vec![0f32; all * cfg.hidden];
         for b in &self.blocks {
             let t = Instant::now();
-            let y = forward::layer_norm(&h, c, &b.norm1.0, &b.norm1.1, EPS);
-            let qkv = b.qkv.apply(&y, all, c);
-            let att: Vec<f32> = qkv
-                .chunks_exact(tokens * 3 * c)
-                .flat_map(|q| forward::attention(q, tokens, cfg.heads, head_dim))
-                .collect();
-            let proj = b.proj.apply(&att, all, c);
+            forward::layer_norm_into(&h, c, &b.norm1.0, &b.norm1.1, EPS, &mut y);
+            b.qkv.apply_into(&y, all, c, &mut qkv);
+            for (q, o) in qkv.chunks_exact(tokens * 3 * c).zip(att.chunks_exact_mut(tokens * c)) {
+                forward::attention_into(q, tokens, cfg.heads, head_dim, o);
+            }
+            b.proj.apply_into(&att, all, c, &mut proj);
             add_scaled(&mut h, &proj, &b.ls1, c);
             timings.attention += t.elapsed();
             let t = Instant::now();
-            let y = forward::layer_norm(&h, c, &b.norm2.0, &b.norm2.1, EPS);
-            let mut mid = b.fc1.apply(&y, all, c);
+            forward::layer_norm_into(&h, c, &b.norm2.0, &b.norm2.1, EPS, &mut y);
+            b.fc1.apply_into(&y, all, c, &mut mid);
             forward::gelu(&mut mid);
-            let out = b.fc2.apply(&mid, all, cfg.hidden);
-            add_scaled(&mut h, &out, &b.ls2, c);
+            b.fc2.apply_into(&mid, all, cfg.hidden, &mut proj);
+            add_scaled(&mut h, &proj, &b.ls2, c);
             timings.mlp += t.elapsed();
         }
         let t = Instant::now();
