@@ -78,10 +78,19 @@ impl PackedWeight {
             let kc = KC.min(k - pc);
             for jp in 0..np {
                 let panel = &mut data[at..at + kc * NR];
-                for j in 0..NR.min(n - jp * NR) {
-                    let col = (jp * NR + j) * csb;
+                let real = NR.min(n - jp * NR);
+                if csb == 1 {
+                    // Rows of B are contiguous (a head's values): copy row pieces.
                     for p in 0..kc {
-                        panel[p * NR + j] = scale * b[(pc + p) * rsb + col];
+                        let src = &b[(pc + p) * rsb + jp * NR..][..real];
+                        panel[p * NR..p * NR + real].iter_mut().zip(src).for_each(|(o, &v)| *o = scale * v);
+                    }
+                } else {
+                    for j in 0..real {
+                        let col = (jp * NR + j) * csb;
+                        for p in 0..kc {
+                            panel[p * NR + j] = scale * b[(pc + p) * rsb + col];
+                        }
                     }
                 }
                 at += kc * NR;
@@ -179,14 +188,22 @@ mod avx512 {
             let kc = KC.min(k - pc);
             for ip in 0..mp {
                 let panel = &mut pa[ip * kc * MR..(ip + 1) * kc * MR];
-                for r in 0..MR {
-                    let i = ip * MR + r;
-                    if i < m {
-                        for (p, &v) in a[i * rsa + pc..][..kc].iter().enumerate() {
+                let rows = MR.min(m - ip * MR);
+                if rows == MR {
+                    // Twelve row streams read in step, the panel written in order (a row at a
+                    // time into its strided slots compiled to gathers and scatters).
+                    let src: [&[f32]; MR] = std::array::from_fn(|r| &a[(ip * MR + r) * rsa + pc..][..kc]);
+                    for (p, out) in panel.chunks_exact_mut(MR).enumerate() {
+                        for (o, row) in out.iter_mut().zip(&src) {
+                            *o = row[p];
+                        }
+                    }
+                } else {
+                    panel.fill(0.0);
+                    for r in 0..rows {
+                        for (p, &v) in a[(ip * MR + r) * rsa + pc..][..kc].iter().enumerate() {
                             panel[p * MR + r] = v;
                         }
-                    } else {
-                        (0..kc).for_each(|p| panel[p * MR + r] = 0.0);
                     }
                 }
             }
