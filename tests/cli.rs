@@ -754,6 +754,33 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
             .arg(dir.path().join("q4")),
     );
     assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
+    // Tracking with maps computed on the fly follows the same keypoints as on the written scene.
+    let (t1, t2) = (dir.path().join("t1"), dir.path().join("t2"));
+    run_ok(
+        d3fields()
+            .arg("track")
+            .arg(bundled_scene())
+            .arg("--frames")
+            .arg("0..1")
+            .arg("--keypoints")
+            .arg("10")
+            .arg("--features")
+            .arg(&model_arg)
+            .arg("--out")
+            .arg(&t1),
+    );
+    run_ok(
+        d3fields()
+            .arg("track")
+            .arg(&rgb)
+            .arg("--frames")
+            .arg("0..1")
+            .arg("--keypoints")
+            .arg("10")
+            .arg("--out")
+            .arg(&t2),
+    );
+    assert_eq!(std::fs::read(t1.join("keypoints.json")).unwrap(), std::fs::read(t2.join("keypoints.json")).unwrap());
     // Commands that would mix recorded and computed maps, or ignore the flag, refuse it.
     let err = run_fail(
         d3fields()

@@ -82,12 +82,31 @@ pub fn track(
     scene: &Scene,
     engine: &Engine,
     options: &SequenceOptions,
+    progress: impl FnMut(usize, usize),
+) -> Result<Sequence, AppError> {
+    track_with(scene, engine, options, None, progress)
+}
+
+/// [`track`] with every frame's descriptor maps computed from its colour images by `model`
+/// (DINOv2) instead of the recorded ones.
+pub fn track_with(
+    scene: &Scene,
+    engine: &Engine,
+    options: &SequenceOptions,
+    model: Option<&crate::dinov2::Dinov2>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Sequence, AppError> {
+    let load = |t: usize| -> Result<crate::frame::Frame, AppError> {
+        let frame = scene.frame(t)?;
+        Ok(match model {
+            Some(m) => m.frame_features(&frame, crate::dinov2::ChannelOrder::Rgb)?,
+            None => frame,
+        })
+    };
     let (first, last) = options.frames;
     let frames = frames_in(scene, first, last)?;
     let t0 = Instant::now();
-    let frame = scene.frame(first)?;
+    let frame = load(first)?;
     let missing = |problem| AppError::Missing { scene: scene.root().to_path_buf(), frame: first, problem };
     if frame.instance_channels().is_none() {
         return Err(missing("has no instance masks to initialise keypoints from"));
@@ -119,7 +138,7 @@ pub fn track(
         .collect();
     let mut frame_times = Vec::new();
     for (done, &t) in frames.iter().enumerate().skip(1) {
-        let next = scene.frame(t)?;
+        let next = load(t)?;
         let start = Instant::now();
         let steps =
             tracker.step(&mut field, &next).map_err(|e| AppError::AtFrame { frame: t, source: Box::new(e.into()) })?;

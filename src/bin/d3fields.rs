@@ -254,6 +254,10 @@ enum Command {
         /// Which engine runs the work (default: $D3F_BACKEND, else auto).
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
+        /// Descriptor maps: `recording` (the scene's, the default) or `dinov2:W.safetensors`
+        /// (every frame's computed from its colour images by DINOv2 on the host).
+        #[arg(long, default_value = "recording")]
+        features: String,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -478,11 +482,10 @@ fn refuse_goal_with_features(surface: &SurfaceArgs, view: correspond::Source) ->
     Ok(())
 }
 
-/// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
-/// the colour images (`dinov2:PATH`, RGB order).
-fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::Frame> {
+/// The model `--features` names: none for `recording`, the DINOv2 weights of `dinov2:PATH`.
+fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
     if features == "recording" {
-        return Ok(frame);
+        return Ok(None);
     }
     let Some(path) = features.strip_prefix("dinov2:") else {
         return Err(d3fields::app::AppError::Usage(format!(
@@ -490,8 +493,16 @@ fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::
         ))
         .into());
     };
-    let model = d3fields::dinov2::Dinov2::load(path)?;
-    Ok(model.frame_features(&frame, d3fields::dinov2::ChannelOrder::Rgb)?)
+    Ok(Some(d3fields::dinov2::Dinov2::load(path)?))
+}
+
+/// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
+/// the colour images (`dinov2:PATH`, RGB order).
+fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::Frame> {
+    match model_of(features)? {
+        Some(model) => Ok(model.frame_features(&frame, d3fields::dinov2::ChannelOrder::Rgb)?),
+        None => Ok(frame),
+    }
 }
 
 #[derive(Args)]
@@ -964,7 +975,20 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             Ok(())
         }
-        Command::Track { scene, frames, instances, keypoints, candidates, step, iterations, pivot, backend, out } => {
+        Command::Track {
+            scene,
+            frames,
+            instances,
+            keypoints,
+            candidates,
+            step,
+            iterations,
+            pivot,
+            backend,
+            features,
+            out,
+        } => {
+            let model = model_of(&features)?;
             let scene = Scene::open(&scene)?;
             let all = scene.frames();
             let frames = match frames {
@@ -995,7 +1019,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             };
             let engine = engine(backend)?;
             let bar = progress(0, "frames");
-            let seq = sequence::track(&scene, &engine, &options, |done, total| {
+            let seq = sequence::track_with(&scene, &engine, &options, model.as_ref(), |done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
             })?;
