@@ -781,6 +781,32 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
             .arg(&t2),
     );
     assert_eq!(std::fs::read(t1.join("keypoints.json")).unwrap(), std::fs::read(t2.join("keypoints.json")).unwrap());
+    // Planning and a rearrangement decision with the frame's and the goal image's maps computed
+    // on the fly: the same results as on the written scene (timings aside).
+    let strip = |path: std::path::PathBuf| {
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+        for k in ["timings_ms", "decision_ms", "observe_ms"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        v
+    };
+    for (cmd, file) in [("plan", "plan.json"), ("rearrange", "action.json")] {
+        let (a, b) = (dir.path().join(format!("{cmd}1")), dir.path().join(format!("{cmd}2")));
+        let args = |c: &mut Command| {
+            c.arg(cmd);
+            if cmd == "plan" {
+                c.arg("--object").arg("3");
+            }
+            c.arg("--samples").arg("64").arg("--iters").arg("3");
+        };
+        let mut c1 = d3fields();
+        args(&mut c1);
+        run_ok(c1.arg(bundled_scene()).arg("--features").arg(&model_arg).arg("--out").arg(&a));
+        let mut c2 = d3fields();
+        args(&mut c2);
+        run_ok(c2.arg(&rgb).arg("--out").arg(&b));
+        assert_eq!(strip(a.join(file)), strip(b.join(file)), "{cmd}");
+    }
     // Commands that would mix recorded and computed maps, or ignore the flag, refuse it.
     let err = run_fail(
         d3fields()

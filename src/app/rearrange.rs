@@ -38,13 +38,35 @@ pub fn run(
     goal: Goal,
     frames: &[usize],
     settings: RearrangeSettings,
+    progress: impl FnMut(usize),
+) -> Result<RearrangeRun, AppError> {
+    run_with(scene, engine, goal, frames, settings, None, progress)
+}
+
+/// [`run`] with the frames' and the goal image's descriptor maps computed by `model` (DINOv2)
+/// from their colour images.
+pub fn run_with(
+    scene: &Scene,
+    engine: &Engine,
+    goal: Goal,
+    frames: &[usize],
+    settings: RearrangeSettings,
+    model: Option<&crate::dinov2::Dinov2>,
     mut progress: impl FnMut(usize),
 ) -> Result<RearrangeRun, AppError> {
+    let order = crate::dinov2::ChannelOrder::Rgb;
+    let goal = match model {
+        Some(m) => m.goal_features(&goal, order)?,
+        None => goal,
+    };
     let mut session = Rearranger::new(engine, goal, settings)?;
     let mut observation = None;
     let mut observe_times = Vec::with_capacity(frames.len());
     for (k, &t) in frames.iter().enumerate() {
-        let frame = scene.frame(t)?;
+        let frame = match model {
+            Some(m) => m.frame_features(&scene.frame(t)?, order)?,
+            None => scene.frame(t)?,
+        };
         let seen = session.observe(&frame).map_err(|e| AppError::AtFrame { frame: t, source: Box::new(e.into()) })?;
         observe_times.push(seen.time);
         observation = Some(seen);

@@ -76,7 +76,22 @@ pub fn instances_at(
     t: usize,
     keypoints: &KeypointParams,
 ) -> Result<Vec<PlanInstance>, AppError> {
+    instances_at_with(scene, engine, t, keypoints, None)
+}
+
+/// [`instances_at`] with the frame's descriptor maps computed from its colour by `model`.
+pub fn instances_at_with(
+    scene: &Scene,
+    engine: &Engine,
+    t: usize,
+    keypoints: &KeypointParams,
+    model: Option<&crate::dinov2::Dinov2>,
+) -> Result<Vec<PlanInstance>, AppError> {
     let frame = scene.frame(t)?;
+    let frame = match model {
+        Some(m) => m.frame_features(&frame, crate::dinov2::ChannelOrder::Rgb)?,
+        None => frame,
+    };
     if frame.instance_channels().is_none() || frame.feature_channels().is_none() {
         return Err(AppError::Missing {
             scene: scene.root().to_path_buf(),
@@ -103,10 +118,17 @@ pub fn instances_at(
 pub const STAGES: usize = 4;
 
 /// Runs a job on a scene, calling `progress(stages done)` after each of the [`STAGES`].
-pub fn run(
+pub fn run(scene: &Scene, engine: &Engine, job: &PlanJob, progress: impl FnMut(usize)) -> Result<ScenePlan, AppError> {
+    run_with(scene, engine, job, None, progress)
+}
+
+/// [`run`] with the frame's and the goal image's descriptor maps computed by `model` (DINOv2)
+/// from their colour images.
+pub fn run_with(
     scene: &Scene,
     engine: &Engine,
     job: &PlanJob,
+    model: Option<&crate::dinov2::Dinov2>,
     mut progress: impl FnMut(usize),
 ) -> Result<ScenePlan, AppError> {
     let t = match job.frame {
@@ -114,8 +136,12 @@ pub fn run(
         None => scene.last_frame()?,
     };
     let (goal, camera) = goal_and_camera(scene, job)?;
+    let goal = match model {
+        Some(m) => m.goal_features(&goal, crate::dinov2::ChannelOrder::Rgb)?,
+        None => goal,
+    };
     progress(1);
-    let instances = instances_at(scene, engine, t, &job.keypoints)?;
+    let instances = instances_at_with(scene, engine, t, &job.keypoints, model)?;
     progress(2);
     let object = find_object(&instances, &job.object).map_err(plan::PlanError::from)?;
     progress(3);

@@ -304,6 +304,10 @@ enum Command {
         /// Which engine runs the work (default: $D3F_BACKEND, else auto).
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
+        /// Descriptor maps: `recording` (the scene's and the goal's, the default) or
+        /// `dinov2:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
+        #[arg(long, default_value = "recording")]
+        features: String,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -341,6 +345,10 @@ enum Command {
         /// Which engine runs the work (default: $D3F_BACKEND, else auto).
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
+        /// Descriptor maps: `recording` (the scene's and the goal's, the default) or
+        /// `dinov2:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
+        #[arg(long, default_value = "recording")]
+        features: String,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -847,7 +855,21 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             Ok(())
         }
-        Command::Rearrange { scene, goal, frames, task, dynamics, keypoints, samples, iters, seed, backend, out } => {
+        Command::Rearrange {
+            scene,
+            goal,
+            frames,
+            task,
+            dynamics,
+            keypoints,
+            samples,
+            iters,
+            seed,
+            backend,
+            features,
+            out,
+        } => {
+            let model = model_of(&features)?;
             use d3fields::app::rearrange;
             use d3fields::rearrange::RearrangeSettings;
             let scene = Scene::open(&scene)?;
@@ -875,7 +897,9 @@ fn run(cli: Cli) -> AnyResult<()> {
             settings.plan.mpc.seed = seed;
             let engine = engine(backend)?;
             let bar = progress(ts.len(), "frames");
-            let run = rearrange::run(&scene, &engine, goal, &ts, settings, |k| bar.set_position(k as u64))?;
+            let run = rearrange::run_with(&scene, &engine, goal, &ts, settings, model.as_ref(), |k| {
+                bar.set_position(k as u64)
+            })?;
             bar.finish_and_clear();
             let files = rearrange::write(&run, &out)?;
             let d = &run.decision;
@@ -920,9 +944,11 @@ fn run(cli: Cli) -> AnyResult<()> {
             seed,
             keypoints,
             backend,
+            features,
             out,
         } => {
             use d3fields::plan;
+            let model = model_of(&features)?;
             let scene = Scene::open(&scene)?;
             let task = Task::from(task);
             let horizon = horizon.unwrap_or(task.default_horizon());
@@ -939,7 +965,8 @@ fn run(cli: Cli) -> AnyResult<()> {
             };
             let engine = engine(backend)?;
             let bar = progress(scene_plan::STAGES, "stages");
-            let result = scene_plan::run(&scene, &engine, &job, |done| bar.set_position(done as u64))?;
+            let result =
+                scene_plan::run_with(&scene, &engine, &job, model.as_ref(), |done| bar.set_position(done as u64))?;
             bar.finish_and_clear();
             let files = scene_plan::write(&result, &out)?;
             let p = &result.plan;

@@ -16,7 +16,7 @@
 //! device, is not built yet: [`Dinov2::features`] computes on the host for every engine and the
 //! maps are uploaded with the frame as recorded maps are.
 //!
-//! **May import:** `frame`, `scene` (the safetensors reader).
+//! **May import:** `frame`, `goal`, `scene` (the safetensors reader).
 
 mod forward;
 mod gemm;
@@ -27,6 +27,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::frame::{AttributeMap, Frame};
+use crate::goal::Goal;
 use crate::scene::safetensors::{self, Tensor};
 use gemm::PackedWeight;
 
@@ -582,6 +583,16 @@ impl Dinov2 {
             })
             .collect();
         Frame::new(views).map_err(|e| Dinov2Error::Image(e.to_string()))
+    }
+
+    /// `goal` with its descriptor map computed from the goal image (replacing the recorded one),
+    /// so it matches frames whose maps this model computed.
+    pub fn goal_features(&self, goal: &Goal, order: ChannelOrder) -> Result<Goal, Dinov2Error> {
+        let c = &goal.color;
+        let pixels: Vec<u8> = c.data.iter().map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8).collect();
+        let mut out = goal.clone();
+        out.features = self.features(&pixels, c.width as usize, c.height as usize, order)?;
+        Ok(out)
     }
 
     /// The positional embedding of the class token and of a `rows × cols` patch grid (the
