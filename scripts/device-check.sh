@@ -9,7 +9,8 @@
 #   bash scripts/device-check.sh            # report in $OUT (the device tool's folder) or
 #                                           # out/device-check/report.md
 # Each phase has its own time limit (D3F_CHECK_TEST_S, D3F_CHECK_BENCH_S seconds) so the whole
-# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, 7 benches × 30 s); a phase that
+# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, DINOv2 40 s, 7 benches ×
+# 25 s: 595 s if every phase ran to its limit); a phase that
 # runs out is reported as such, not hidden. The machine needs cargo and a Vulkan loader with the
 # GPU driver (libvulkan1; VK_DRIVER_FILES where the ICD is not found).
 # The fusion bench includes the similarity query (similarity/cpu, similarity/gpu rows).
@@ -19,7 +20,7 @@ out="${OUT:-out/device-check}"
 mkdir -p "$out"
 report="$out/report.md"
 test_s="${D3F_CHECK_TEST_S:-120}"
-bench_s="${D3F_CHECK_BENCH_S:-30}"
+bench_s="${D3F_CHECK_BENCH_S:-25}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime-$(id -u)}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
 export D3F_ADAPTER="${D3F_ADAPTER:-hardware}" D3F_REQUIRE_GPU=1 D3F_BENCH_FULL=1
@@ -74,6 +75,10 @@ grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
 echo -e '\n## Embedding (the caller-device example on the bundled scene)' >>"$report"
 phase embed 60 cargo run --release --example embed -- data/tabletop 1000000
 sed 's/^/    /' "$out/embed.log" | grep -v Compiling | tail -6 >>"$report"
+
+echo -e '\n## DINOv2 ViT-L/14 on the host (4 views at 336 × 448; the GPU path is not built yet)' >>"$report"
+phase dinov2 40 cargo run --release --example dinov2_profile -- vitl14 4
+grep -E '^vitl14' "$out/dinov2.log" | sed 's/^/    /' >>"$report"
 
 echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
 for bench in fusion tracking mesh keypoints planning grasp semantic; do
