@@ -91,7 +91,7 @@ pub fn write(tensors: &BTreeMap<String, Tensor>) -> Vec<u8> {
     write_with_metadata(tensors, &BTreeMap::new())
 }
 
-/// [`write`] with string metadata (`__metadata__`, left out when empty).
+/// [`write()`] with string metadata (`__metadata__`, left out when empty).
 pub fn write_with_metadata(tensors: &BTreeMap<String, Tensor>, metadata: &BTreeMap<String, String>) -> Vec<u8> {
     let mut header = serde_json::Map::new();
     if !metadata.is_empty() {
