@@ -109,3 +109,33 @@ def test_judging_uses_symmetry_and_interchangeable_instances():
     # A shoe-sized box is symmetric under half a turn; 2.5 cm off fails.
     shoe = judge(["shoe"], [(0.025, 0.0, math.pi)], goals[:1])[0]
     assert shoe["yaw_error_deg"] == pytest.approx(0, abs=1e-6) and not shoe["success"]
+
+
+def test_the_world_can_see_through_dinov2():
+    """`--features dinov2:PATH`: every rendered view's and the goal image's maps come from the
+    model (the committed small one here), and an unknown source is refused."""
+    import d3fields
+    from d3fields.sim.world import World
+
+    from helpers import ROOT
+
+    model = d3fields.Dinov2(str(ROOT / "tests" / "data" / "dinov2" / "reg_d2_w96.safetensors"))
+    labels, start, goal_poses = TASKS["push"].sample(0)
+    world = World(labels, start, seed=0, features=model.features)
+    try:
+        frame, images = world.observe()
+        assert frame.feature_channels == 96
+        h, w = images[0].shape[:2]
+        assert frame.pixel_descriptor(0, 0.0, 0.0).shape == (96,)
+        np_map = model.features(images[0])
+        assert np_map.shape == (h // 10, w // 10, 96)
+        import numpy as np
+
+        assert np.abs(frame.pixel_descriptor(0, 0.0, 0.0) - np_map[0, 0]).max() < 1e-6
+        goal, rgb = world.goal(goal_poses)  # the goal image's map goes through the model as well
+        assert goal.size == (rgb.shape[1], rgb.shape[0])
+    finally:
+        world.close()
+    p = subprocess.run([sys.executable, "-m", "d3fields.sim", "run", "--task", "push", "--seeds", "0..0", "--features",
+                        "dinov3", "--out", tempfile.mkdtemp()], capture_output=True, text=True)
+    assert p.returncode == 2 and "expected standin or dinov2:PATH" in p.stderr, p.stderr

@@ -33,6 +33,9 @@ def main(argv=None):
     r.add_argument("--miss", type=float, default=0.0, help="per-view probability a detector misses an object")
     r.add_argument("--false", type=float, default=0.0, help="per-view probability of a false detection")
     r.add_argument("--dynamics", default="analytic", help="push model: analytic, learned or learned:PATH")
+    r.add_argument("--features", default="standin",
+                   help="descriptor maps: standin (the simulator's, the default: no weights ship) or dinov2:PATH "
+                        "(DINOv2 on the rendered colour images)")
     r.add_argument("--robot", default="panda", choices=["panda", "ideal"],
                    help="panda: the simulated Franka arm grasps from the field; ideal: the planned motion exactly")
     c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
@@ -69,9 +72,17 @@ def main(argv=None):
         return 0
     from .loop import run
 
+    if args.features == "standin":
+        features = None
+    elif args.features.startswith("dinov2:"):
+        import d3fields
+
+        features = d3fields.Dinov2(args.features.split(":", 1)[1]).features
+    else:
+        parser.error(f"--features {args.features}: expected standin or dinov2:PATH")
     result = run(args.task, args.seeds, out=args.out, backend=args.backend, keypoints=args.keypoints,
                  samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics,
-                 robot=args.robot)
+                 robot=args.robot, features=features)
     print(f"{args.task}: success rate {result['success_rate']:.2f} over {len(result['episodes'])} seeds; wrote {args.out}/results.json")
     return 0
 

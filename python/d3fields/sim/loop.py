@@ -25,7 +25,7 @@ class Episode:
     """One seeded episode of a task; `run()` returns its result dict."""
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
-                 dynamics="analytic", robot="panda", reacquire=True):
+                 dynamics="analytic", robot="panda", reacquire=True, features=None):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -35,7 +35,9 @@ class Episode:
         self.dynamics = dynamics
         self.reacquire = reacquire
         self.labels, self.start, self.goal_poses = self.task.sample(seed)
-        self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false)
+        # `features`: None for the stand-in descriptors, else a callable (rgb uint8) -> (h, w, C)
+        # map, such as d3fields.Dinov2(path).features (`--features dinov2:PATH`).
+        self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false, features=features)
         self.robot = ROBOTS[robot](self.world.client)
         self.log = []
 
