@@ -680,14 +680,19 @@ fn an_interrupted_grid_leaves_no_half_written_file() {
     eprintln!("a whole run took {whole:?}; the interrupted runs left {seen_files} complete files");
 }
 
+/// `d3fields ARGS...` (strings and paths alike).
+fn cli(args: &[&dyn AsRef<std::ffi::OsStr>]) -> Command {
+    let mut c = d3fields();
+    c.args(args.iter().map(|a| a.as_ref()));
+    c
+}
+
 #[test]
 fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     let dir = TempDir::new("cli-features");
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dinov2/reg_d2_w96.safetensors");
-    let out = dir.path().join("scene");
-    let text = run_ok(
-        d3fields().arg("features").arg(bundled_scene()).arg("--model").arg(&model).arg("--bgr").arg("--out").arg(&out),
-    );
+    let (scene0, out) = (bundled_scene(), dir.path().join("scene"));
+    let text = run_ok(&mut cli(&[&"features", &scene0, &"--model", &model, &"--bgr", &"--out", &out]));
     assert!(text.contains("4 frames × 4 views: 96-channel maps"), "{text}");
     let scene = d3fields::Scene::open(&out).unwrap();
     assert_eq!(scene.frames(), &[0, 1, 2, 3]);
@@ -696,90 +701,34 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     // The map written is the model's map of that view's colour image.
     let m = d3fields::dinov2::Dinov2::load(&model).unwrap();
     let again = m
-        .frame_features(
-            &d3fields::Scene::open(bundled_scene()).unwrap().frame(2).unwrap(),
-            d3fields::dinov2::ChannelOrder::Bgr,
-        )
+        .frame_features(&d3fields::Scene::open(&scene0).unwrap().frame(2).unwrap(), d3fields::dinov2::ChannelOrder::Bgr)
         .unwrap();
     assert_eq!(frame.views()[3].features.as_ref().unwrap().data, again.views()[3].features.as_ref().unwrap().data);
     assert_eq!(scene.goal_features().unwrap().unwrap().channels, 96);
     // Every other command runs on it: a query fuses the new maps.
     let pts = dir.path().join("p.npy");
     d3fields::output::npy::write(&pts, &[1, 3], &[0.0f32, 0.0, 0.02]).unwrap();
-    run_ok(d3fields().arg("query").arg(&out).arg("--points").arg(&pts).arg("--out").arg(dir.path().join("q")));
+    run_ok(&mut cli(&[&"query", &out, &"--points", &pts, &"--out", &dir.path().join("q")]));
     // --features dinov2:PATH on a command computes the maps on the fly (RGB): the values of the
     // scene `features` writes without --bgr.
-    let q2 = dir.path().join("q2");
+    let (q2, q3, rgb) = (dir.path().join("q2"), dir.path().join("q3"), dir.path().join("rgb"));
     let model_arg = format!("dinov2:{}", model.display());
-    run_ok(
-        d3fields()
-            .arg("query")
-            .arg(bundled_scene())
-            .arg("--points")
-            .arg(&pts)
-            .arg("--features")
-            .arg(&model_arg)
-            .arg("--out")
-            .arg(&q2)
-            .arg("--outputs")
-            .arg("features"),
-    );
-    let rgb = dir.path().join("rgb");
-    run_ok(d3fields().arg("features").arg(bundled_scene()).arg("--model").arg(&model).arg("--out").arg(&rgb));
-    let q3 = dir.path().join("q3");
-    run_ok(
-        d3fields()
-            .arg("query")
-            .arg(&rgb)
-            .arg("--points")
-            .arg(&pts)
-            .arg("--out")
-            .arg(&q3)
-            .arg("--outputs")
-            .arg("features"),
-    );
+    let features = ["--outputs", "features"];
+    run_ok(cli(&[&"query", &scene0, &"--points", &pts, &"--features", &model_arg, &"--out", &q2]).args(features));
+    run_ok(&mut cli(&[&"features", &scene0, &"--model", &model, &"--out", &rgb]));
+    run_ok(cli(&[&"query", &rgb, &"--points", &pts, &"--out", &q3]).args(features));
     let a = d3fields::scene::npy::NpyArray::read(&q2.join("features.npy")).unwrap();
     let b = d3fields::scene::npy::NpyArray::read(&q3.join("features.npy")).unwrap();
     assert_eq!(a.shape, vec![1, 96]);
     assert_eq!(a.to_f32(), b.to_f32(), "on the fly equals the written scene");
-    let err = run_fail(
-        d3fields()
-            .arg("query")
-            .arg(bundled_scene())
-            .arg("--points")
-            .arg(&pts)
-            .arg("--features")
-            .arg("dinov3")
-            .arg("--out")
-            .arg(dir.path().join("q4")),
-    );
+    let q4 = dir.path().join("q4");
+    let err = run_fail(&mut cli(&[&"query", &scene0, &"--points", &pts, &"--features", &"dinov3", &"--out", &q4]));
     assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
     // Tracking with maps computed on the fly follows the same keypoints as on the written scene.
     let (t1, t2) = (dir.path().join("t1"), dir.path().join("t2"));
-    run_ok(
-        d3fields()
-            .arg("track")
-            .arg(bundled_scene())
-            .arg("--frames")
-            .arg("0..1")
-            .arg("--keypoints")
-            .arg("10")
-            .arg("--features")
-            .arg(&model_arg)
-            .arg("--out")
-            .arg(&t1),
-    );
-    run_ok(
-        d3fields()
-            .arg("track")
-            .arg(&rgb)
-            .arg("--frames")
-            .arg("0..1")
-            .arg("--keypoints")
-            .arg("10")
-            .arg("--out")
-            .arg(&t2),
-    );
+    let short = ["--frames", "0..1", "--keypoints", "10"];
+    run_ok(cli(&[&"track", &scene0, &"--features", &model_arg, &"--out", &t1]).args(short));
+    run_ok(cli(&[&"track", &rgb, &"--out", &t2]).args(short));
     assert_eq!(std::fs::read(t1.join("keypoints.json")).unwrap(), std::fs::read(t2.join("keypoints.json")).unwrap());
     // Planning and a rearrangement decision with the frame's and the goal image's maps computed
     // on the fly: the same results as on the written scene (timings aside).
@@ -790,57 +739,32 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
         }
         v
     };
-    for (cmd, file) in [("plan", "plan.json"), ("rearrange", "action.json")] {
+    for (cmd, file, extra) in [("plan", "plan.json", &["--object", "3"][..]), ("rearrange", "action.json", &[][..])] {
         let (a, b) = (dir.path().join(format!("{cmd}1")), dir.path().join(format!("{cmd}2")));
-        let args = |c: &mut Command| {
-            c.arg(cmd);
-            if cmd == "plan" {
-                c.arg("--object").arg("3");
-            }
-            c.arg("--samples").arg("64").arg("--iters").arg("3");
-        };
-        let mut c1 = d3fields();
-        args(&mut c1);
-        run_ok(c1.arg(bundled_scene()).arg("--features").arg(&model_arg).arg("--out").arg(&a));
-        let mut c2 = d3fields();
-        args(&mut c2);
-        run_ok(c2.arg(&rgb).arg("--out").arg(&b));
+        let quick = ["--samples", "64", "--iters", "3"];
+        run_ok(cli(&[&cmd, &scene0, &"--features", &model_arg, &"--out", &a]).args(extra).args(quick));
+        run_ok(cli(&[&cmd, &rgb, &"--out", &b]).args(extra).args(quick));
         assert_eq!(strip(a.join(file)), strip(b.join(file)), "{cmd}");
     }
     // Commands that would mix recorded and computed maps, or ignore the flag, refuse it.
-    let err = run_fail(
-        d3fields()
-            .arg("mesh")
-            .arg(bundled_scene())
-            .arg("--features")
-            .arg(&model_arg)
-            .arg("--out")
-            .arg(dir.path().join("m.ply")),
-    );
+    let err = run_fail(&mut cli(&[&"mesh", &scene0, &"--features", &model_arg, &"--out", &dir.path().join("m.ply")]));
     assert!(err.contains("mesh does not compute --features"), "{err}");
-    let err = run_fail(
-        d3fields()
-            .arg("correspond")
-            .arg(bundled_scene())
-            .arg("--view")
-            .arg("goal")
-            .arg("--pixel")
-            .arg("10,10")
-            .arg("--features")
-            .arg(&model_arg)
-            .arg("--out")
-            .arg(dir.path().join("c")),
-    );
+    let c = dir.path().join("c");
+    let err = run_fail(&mut cli(&[
+        &"correspond",
+        &scene0,
+        &"--view",
+        &"goal",
+        &"--pixel",
+        &"10,10",
+        &"--features",
+        &model_arg,
+        &"--out",
+        &c,
+    ]));
     assert!(err.contains("--view goal with --features dinov2"), "{err}");
-    let err = run_fail(
-        d3fields()
-            .arg("features")
-            .arg(bundled_scene())
-            .arg("--model")
-            .arg("no/such.safetensors")
-            .arg("--out")
-            .arg(dir.path().join("x")),
-    );
+    let x = dir.path().join("x");
+    let err = run_fail(&mut cli(&[&"features", &scene0, &"--model", &"no/such.safetensors", &"--out", &x]));
     assert!(err.contains("no/such.safetensors") && err.contains("convert-dinov2"), "{err}");
-    assert!(!dir.path().join("x").exists(), "nothing is written for a missing model");
+    assert!(!x.exists(), "nothing is written for a missing model");
 }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use d3fields::dinov2::{ChannelOrder, Dinov2 as RustDinov2};
 use numpy::{PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyList};
 
 use crate::errors::raise;
 use crate::{contiguous, to_numpy, Frame};
@@ -32,6 +32,42 @@ fn order(bgr: bool) -> ChannelOrder {
         ChannelOrder::Bgr
     } else {
         ChannelOrder::Rgb
+    }
+}
+
+impl Dinov2 {
+    /// The maps of `images` ((H, W, 3) uint8, one size) as (h, w, C) arrays, run as one batch
+    /// with the GIL released, and where the time went.
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        images: &[PyReadonlyArray3<'py, u8>],
+        bgr: bool,
+    ) -> PyResult<(Vec<Bound<'py, PyAny>>, d3fields::dinov2::Timings)> {
+        let Some(first) = images.first() else { return Err(raise("features_batch needs at least one image")) };
+        let shape = [first.shape()[0], first.shape()[1], first.shape()[2]];
+        let mut pixels = Vec::with_capacity(images.len());
+        for (i, img) in images.iter().enumerate() {
+            if img.shape() != shape || shape[2] != 3 {
+                return Err(raise(format!(
+                    "image {i} is {:?}: every image must be (H, W, 3) of one size",
+                    img.shape()
+                )));
+            }
+            pixels.push(contiguous(img, "image")?.to_vec());
+        }
+        let model = self.inner.clone();
+        let (maps, t) = py
+            .detach(move || {
+                let refs: Vec<&[u8]> = pixels.iter().map(Vec::as_slice).collect();
+                model.features_batch(&refs, shape[1], shape[0], order(bgr))
+            })
+            .map_err(raise)?;
+        let arrays = maps
+            .into_iter()
+            .map(|m| to_numpy(py, m.data.to_vec(), &[m.height as usize, m.width as usize, m.channels]))
+            .collect::<PyResult<Vec<_>>>()?;
+        Ok((arrays, t))
     }
 }
 
@@ -77,21 +113,12 @@ impl Dinov2 {
         bgr: bool,
         timings: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let shape = [image.shape()[0], image.shape()[1], image.shape()[2]];
+        let shape = image.shape().to_vec();
         if shape[2] != 3 {
             return Err(raise(format!("image must be (H, W, 3) uint8, not {shape:?}")));
         }
-        let pixels = contiguous(&image, "image")?.to_vec();
-        let model = self.inner.clone();
-        let (map, t) = py
-            .detach(move || {
-                let (x, iw, ih) = RustDinov2::preprocess(&pixels, shape[1], shape[0], order(bgr))?;
-                let (tokens, t) = model.patch_tokens_timed(&x, iw, ih);
-                Ok::<_, d3fields::dinov2::Dinov2Error>((tokens, t))
-            })
-            .map_err(raise)?;
-        let ((_, _), (gw, gh)) = RustDinov2::input_size(shape[1], shape[0]);
-        let arr = to_numpy(py, map, &[gh, gw, self.inner.config().width])?;
+        let (mut maps, t) = self.run(py, &[image], bgr)?;
+        let arr = maps.pop().ok_or_else(|| raise("no map computed"))?;
         if !timings {
             return Ok(arr);
         }
@@ -108,30 +135,8 @@ impl Dinov2 {
         bgr: bool,
         timings: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let Some(first) = images.first() else { return Err(raise("features_batch needs at least one image")) };
-        let shape = [first.shape()[0], first.shape()[1], first.shape()[2]];
-        let mut pixels = Vec::with_capacity(images.len());
-        for (i, img) in images.iter().enumerate() {
-            if img.shape() != shape || shape[2] != 3 {
-                return Err(raise(format!(
-                    "image {i} is {:?}: every image must be (H, W, 3) of one size",
-                    img.shape()
-                )));
-            }
-            pixels.push(contiguous(img, "image")?.to_vec());
-        }
-        let model = self.inner.clone();
-        let (maps, t) = py
-            .detach(move || {
-                let refs: Vec<&[u8]> = pixels.iter().map(Vec::as_slice).collect();
-                model.features_batch(&refs, shape[1], shape[0], order(bgr))
-            })
-            .map_err(raise)?;
-        let list = pyo3::types::PyList::empty(py);
-        for m in maps {
-            let (h, w, c) = (m.height as usize, m.width as usize, m.channels);
-            list.append(to_numpy(py, m.data.to_vec(), &[h, w, c])?)?;
-        }
+        let (maps, t) = self.run(py, &images, bgr)?;
+        let list = PyList::new(py, maps)?;
         if !timings {
             return Ok(list.into_any());
         }

@@ -53,12 +53,6 @@ fn copy_dir(dir: &Path, out: &Path, skip: &[&str]) -> Result<(), AppError> {
     Ok(())
 }
 
-fn rgb8(path: &Path) -> Result<(Vec<u8>, usize, usize), AppError> {
-    let img = image::open(path).map_err(|e| SceneError::format(path, e.to_string()))?.to_rgb8();
-    let (w, h) = img.dimensions();
-    Ok((img.into_raw(), w as usize, h as usize))
-}
-
 /// Writes to `out` the scene at `scene` with every frame's descriptor maps computed by `model`
 /// from the colour images (fed in `order`): depth, colour, masks and cameras copied,
 /// `features/T.npy` (H/10, W/10, C) float32 written, `scene.json`'s `feature_dim` set. The
@@ -131,8 +125,7 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
         copy_dir(&goal, &out.join("goal"), &["features"])?;
     }
     if has_goal {
-        let (px, w, h) = rgb8(&goal.join("color/0.png"))?;
-        let m = model.features(&px, w, h, order)?;
+        let m = model.color_features(&crate::scene::read_color(&goal.join("color/0.png"))?, order)?;
         let path = out.join("goal/features/0.npy");
         output::create_dir(path.parent().unwrap_or(out))?;
         output::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;

@@ -87,11 +87,7 @@ pub fn instances_at_with(
     keypoints: &KeypointParams,
     model: Option<&crate::dinov2::Dinov2>,
 ) -> Result<Vec<PlanInstance>, AppError> {
-    let frame = scene.frame(t)?;
-    let frame = match model {
-        Some(m) => m.frame_features(&frame, crate::dinov2::ChannelOrder::Rgb)?,
-        None => frame,
-    };
+    let frame = crate::dinov2::with_maps(model, scene.frame(t)?, crate::dinov2::ChannelOrder::Rgb)?;
     if frame.instance_channels().is_none() || frame.feature_channels().is_none() {
         return Err(AppError::Missing {
             scene: scene.root().to_path_buf(),

@@ -97,11 +97,7 @@ pub fn track_with(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Sequence, AppError> {
     let load = |t: usize| -> Result<crate::frame::Frame, AppError> {
-        let frame = scene.frame(t)?;
-        Ok(match model {
-            Some(m) => m.frame_features(&frame, crate::dinov2::ChannelOrder::Rgb)?,
-            None => frame,
-        })
+        Ok(crate::dinov2::with_maps(model, scene.frame(t)?, crate::dinov2::ChannelOrder::Rgb)?)
     };
     let (first, last) = options.frames;
     let frames = frames_in(scene, first, last)?;

@@ -507,10 +507,7 @@ fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
 /// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
 /// the colour images (`dinov2:PATH`, RGB order).
 fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::Frame> {
-    match model_of(features)? {
-        Some(model) => Ok(model.frame_features(&frame, d3fields::dinov2::ChannelOrder::Rgb)?),
-        None => Ok(frame),
-    }
+    Ok(d3fields::dinov2::with_maps(model_of(features)?.as_ref(), frame, d3fields::dinov2::ChannelOrder::Rgb)?)
 }
 
 #[derive(Args)]

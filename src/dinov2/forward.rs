@@ -7,18 +7,13 @@
 
 use rayon::prelude::*;
 
-use super::gemm::{matmul_packed, matmul_packed_strided, PackedWeight};
+use super::gemm::{avx512, matmul_packed, matmul_packed_strided, PackedWeight};
 
-/// Query rows per attention task (and rows per LayerNorm task): enough rows that each task's
-/// products run at the packed kernel's speed (each task packs its own copy of the keys), few
-/// enough that a 700-token image gives every core several tasks.
+/// Rows per task of a `Linear`, of attention's queries and of a LayerNorm: enough rows that
+/// each task's products run at the packed kernel's speed (a task packs only its rows of the
+/// input; weights, keys and values are packed once for all tasks), few enough that a 700-token
+/// image gives every core several tasks.
 const ROWS: usize = 128;
-
-/// Rows per task of a `Linear` (the weight is packed once at load, so tasks only pack rows of
-/// the input): [`ROWS`].
-fn linear_rows(_m: usize) -> usize {
-    ROWS
-}
 
 /// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` a packed `n × k` weight (PyTorch's
 /// `Linear` layout).
@@ -32,11 +27,10 @@ pub(super) fn linear(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f3
 pub(super) fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32], out: &mut [f32]) {
     let n = bias.len();
     assert!(a.len() == m * k && out.len() == m * n, "linear: shapes disagree");
-    let task = linear_rows(m);
-    out.par_chunks_mut(task * n).enumerate().for_each(|(c, o)| {
+    out.par_chunks_mut(ROWS * n).enumerate().for_each(|(c, o)| {
         let rows = o.len() / n;
         o.chunks_exact_mut(n).for_each(|r| r.copy_from_slice(bias));
-        matmul_packed(&a[c * task * k..(c * task + rows) * k], rows, w, o);
+        matmul_packed(&a[c * ROWS * k..(c * ROWS + rows) * k], rows, w, o);
     });
 }
 
@@ -95,15 +89,6 @@ fn erf(x: f32) -> f32 {
     let t = 1.0 / (0.327_591_1 * a + 1.0);
     let r = (((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t + 0.254_829_6;
     (1.0 - r * t * exp(-x * x)).copysign(x)
-}
-
-/// Whether this CPU has AVX-512F: the elementwise loops are then compiled for it too (the
-/// crate's baseline is SSE2, four lanes).
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// Runs `f` compiled for AVX-512 where the CPU has it (the body is inlined into each).
@@ -189,15 +174,17 @@ pub(super) fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim:
             (keys, values)
         })
         .collect();
-    out.par_chunks_mut(ROWS * dim).enumerate().for_each(|(c, o)| {
+    // One scores buffer per rayon split, reused by its tasks, rather than one per task.
+    out.par_chunks_mut(ROWS * dim).enumerate().for_each_init(Vec::new, |scores, (c, o)| {
         let rows = o.len() / dim;
         let first = c * ROWS;
-        let mut scores = vec![0f32; rows * tokens];
+        scores.clear();
+        scores.resize(rows * tokens, 0.0);
         for (h, (keys, values)) in packed.iter().enumerate() {
             scores.fill(0.0);
-            matmul_packed_strided(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, &mut scores, tokens);
-            softmax_rows(&mut scores, tokens);
-            matmul_packed_strided(&scores, tokens, rows, values, &mut o[h * head_dim..], dim);
+            matmul_packed_strided(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, scores, tokens);
+            softmax_rows(scores, tokens);
+            matmul_packed_strided(scores, tokens, rows, values, &mut o[h * head_dim..], dim);
         }
     });
 }

@@ -14,8 +14,8 @@ const NR: usize = 32;
 /// Depth of a packed block: a 32-column panel of it is 32 KiB, an L1's worth.
 const KC: usize = 256;
 
-/// Whether this CPU runs the AVX-512 kernel.
-fn avx512() -> bool {
+/// Whether this CPU has AVX-512F (the matrix kernel and the elementwise loops' wide builds).
+pub(super) fn avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     return std::arch::is_x86_feature_detected!("avx512f");
     #[cfg(not(target_arch = "x86_64"))]

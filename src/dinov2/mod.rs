@@ -539,34 +539,26 @@ impl Dinov2 {
         height: usize,
         order: ChannelOrder,
     ) -> Result<AttributeMap, Dinov2Error> {
-        let (x, iw, ih) = Self::preprocess(image, width, height, order)?;
-        let tokens = self.patch_tokens(&x, iw, ih);
-        let ((_, _), (gw, gh)) = Self::input_size(width, height);
-        Ok(AttributeMap::new(gw as u32, gh as u32, self.config.width, tokens))
+        let (mut maps, _) = self.features_batch(&[image], width, height, order)?;
+        maps.pop().ok_or_else(|| Dinov2Error::Image("no map computed".into()))
     }
 
     /// `frame` with every view's descriptor map computed from its colour image (replacing any
     /// recorded map): the frame the public implementation fuses. Every view needs colour.
     pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
         let mut pixels = Vec::with_capacity(frame.views().len());
+        // Views of one size run as one batch.
+        let mut by_size: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
         for (i, v) in frame.views().iter().enumerate() {
             let color = v.color.as_ref().ok_or_else(|| {
                 Dinov2Error::Image(format!("view {i} has no colour image to compute descriptors from"))
             })?;
-            // Colour is held as 8-bit values / 255: this recovers them exactly.
-            let px: Vec<u8> = color.data.iter().map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8).collect();
-            pixels.push((px, color.width as usize, color.height as usize));
+            pixels.push(rgb8(color));
+            by_size.entry((color.width as usize, color.height as usize)).or_default().push(i);
         }
-        // Views of one size run as one batch.
         let mut maps: Vec<Option<AttributeMap>> = vec![None; pixels.len()];
-        let mut sizes: Vec<(usize, usize)> = pixels.iter().map(|p| (p.1, p.2)).collect();
-        sizes.dedup();
-        for (w, h) in sizes {
-            let idx: Vec<usize> = (0..pixels.len()).filter(|&i| (pixels[i].1, pixels[i].2) == (w, h)).collect();
-            if idx.iter().all(|&i| maps[i].is_some()) {
-                continue;
-            }
-            let imgs: Vec<&[u8]> = idx.iter().map(|&i| pixels[i].0.as_slice()).collect();
+        for ((w, h), idx) in by_size {
+            let imgs: Vec<&[u8]> = idx.iter().map(|&i| pixels[i].as_slice()).collect();
             let (batch, _) = self.features_batch(&imgs, w, h, order)?;
             for (i, m) in idx.into_iter().zip(batch) {
                 maps[i] = Some(m);
@@ -588,11 +580,14 @@ impl Dinov2 {
     /// `goal` with its descriptor map computed from the goal image (replacing the recorded one),
     /// so it matches frames whose maps this model computed.
     pub fn goal_features(&self, goal: &Goal, order: ChannelOrder) -> Result<Goal, Dinov2Error> {
-        let c = &goal.color;
-        let pixels: Vec<u8> = c.data.iter().map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8).collect();
         let mut out = goal.clone();
-        out.features = self.features(&pixels, c.width as usize, c.height as usize, order)?;
+        out.features = self.color_features(&goal.color, order)?;
         Ok(out)
+    }
+
+    /// The descriptor map of a colour map as frames and goals hold it (RGB in [0, 1]).
+    pub fn color_features(&self, color: &AttributeMap, order: ChannelOrder) -> Result<AttributeMap, Dinov2Error> {
+        self.features(&rgb8(color), color.width as usize, color.height as usize, order)
     }
 
     /// The positional embedding of the class token and of a `rows × cols` patch grid (the
@@ -607,30 +602,18 @@ impl Dinov2 {
         let off = self.config.interpolate_offset;
         let patch = if self.config.interpolate_antialias {
             resample::bicubic_antialiased(grid, (m, m, c), (rows, cols))
-        } else if off != 0.0 {
+        } else {
+            // The scale factor the authors pass (with offset 0 it is the plain size ratio).
             let scale = ((rows as f64 + off) / m as f64, (cols as f64 + off) / m as f64);
             resample::bicubic_scaled(grid, (m, m, c), (rows, cols), scale)
-        } else {
-            resample::bicubic_scaled(grid, (m, m, c), (rows, cols), (rows as f64 / m as f64, cols as f64 / m as f64))
         };
         (cls, patch)
     }
 
-    /// `x_norm_patchtokens` of a preprocessed `3 × ih × iw` input: `(ih / 14) · (iw / 14) × C`,
-    /// row-major over the patch grid.
-    pub fn patch_tokens(&self, x: &[f32], iw: usize, ih: usize) -> Vec<f32> {
-        self.patch_tokens_timed(x, iw, ih).0
-    }
-
-    /// [`Self::patch_tokens`] with where the time went.
-    pub fn patch_tokens_timed(&self, x: &[f32], iw: usize, ih: usize) -> (Vec<f32>, Timings) {
-        let (mut out, t) = self.batch_tokens_timed(&[x], iw, ih);
-        (out.pop().unwrap_or_default(), t)
-    }
-
-    /// [`Self::patch_tokens`] of several inputs of one size at once, as PyTorch runs a batch:
-    /// every product runs over all the views' tokens together (attention stays per view), so
-    /// the matrix kernel sees `views ×` more rows per weight it streams.
+    /// `x_norm_patchtokens` of preprocessed `3 × ih × iw` inputs of one size, each `(ih / 14) ·
+    /// (iw / 14) × C` row-major over the patch grid, with where the time went. They run as one
+    /// batch, as PyTorch runs one: every product runs over all the inputs' tokens together
+    /// (attention stays per input), so the matrix kernel sees more rows per weight it streams.
     pub fn batch_tokens_timed(&self, xs: &[&[f32]], iw: usize, ih: usize) -> (Vec<Vec<f32>>, Timings) {
         let mut timings = Timings::default();
         let start = Instant::now();
@@ -720,6 +703,20 @@ impl Dinov2 {
         let (tokens, t) = self.batch_tokens_timed(&xs, iw, ih);
         let ((_, _), (gw, gh)) = Self::input_size(width, height);
         Ok((tokens.into_iter().map(|m| AttributeMap::new(gw as u32, gh as u32, self.config.width, m)).collect(), t))
+    }
+}
+
+/// The 8-bit pixels of a colour map (held as 8-bit values / 255: this recovers them exactly).
+fn rgb8(color: &AttributeMap) -> Vec<u8> {
+    color.data.iter().map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8).collect()
+}
+
+/// `frame` with its maps computed by `model` when there is one (`--features dinov2:PATH`), as it
+/// is otherwise: the one switch the commands and runs that take an optional model share.
+pub fn with_maps(model: Option<&Dinov2>, frame: Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
+    match model {
+        Some(m) => m.frame_features(&frame, order),
+        None => Ok(frame),
     }
 }
 

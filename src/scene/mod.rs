@@ -486,7 +486,8 @@ fn read_depth(path: &Path, unit: f32) -> Result<DepthImage, SceneError> {
     Ok(DepthImage::new(w, h, data))
 }
 
-fn read_color(path: &Path) -> Result<AttributeMap, SceneError> {
+/// An 8-bit RGB (or RGBA) PNG as an RGB map in [0, 1], as every colour image of a scene is read.
+pub fn read_color(path: &Path) -> Result<AttributeMap, SceneError> {
     let img = open_image(path)?;
     if img.color().has_alpha() && !matches!(img, image::DynamicImage::ImageRgba8(_))
         || img.color().bits_per_pixel() > 32
