@@ -17,9 +17,14 @@ const CONTACT_TOLERANCE: f32 = 1e-4;
 /// about 1e-3 in the cosine.
 const COSINE_TOLERANCE: f32 = 2e-3;
 /// A line sample within rounding of the surface (d = 0) may be inside on one backend and out on
-/// the other, changing the code; such candidates are rare (none in most runs), a few per
+/// the other, changing the code, or, with the code the same, moving the crossing to a
+/// neighbouring pair of samples (the contact then moves by up to [`CROSSING_SHIFT`] sample
+/// steps, and its normal with it); such candidates are rare (none in most runs), a few per
 /// thousand at most.
 const MAX_CODE_FLIPS: f64 = 0.005;
+/// How far (in closing-line sample steps) a crossing that moved to a neighbouring pair may take
+/// the contact: one step for the sample, one for the interpolation inside the new pair.
+const CROSSING_SHIFT: f32 = 2.0;
 
 fn random_pose(rng: &mut Rng) -> GraspPose {
     let centre = rng.vec3(Vec3::new(-0.12, -0.12, -0.03), Vec3::new(0.12, 0.12, 0.08));
@@ -65,8 +70,15 @@ fn grasp_scores_match_on_gpu_and_cpu() {
             }
             if c.code == GraspCode::Contact {
                 contacts += 1;
+                let moved = (0..2).map(|k| (c.contacts[k] - g.contacts[k]).abs()).fold(0.0, f32::max);
+                if moved > CONTACT_TOLERANCE {
+                    // A sample at d = 0 on one backend: the crossing moved to the next pair.
+                    let step = Gripper::default().max_opening / (d3fields::kernel::grasp::LINE - 1) as f32;
+                    assert!(moved <= CROSSING_SHIFT * step + CONTACT_TOLERANCE, "{i}: {c:?} vs {g:?}");
+                    flips += 1;
+                    continue;
+                }
                 for k in 0..2 {
-                    assert!((c.contacts[k] - g.contacts[k]).abs() <= CONTACT_TOLERANCE, "{i}: {c:?} vs {g:?}");
                     assert!((c.cosines[k] - g.cosines[k]).abs() <= COSINE_TOLERANCE, "{i}: {c:?} vs {g:?}");
                 }
                 assert!(c.width() >= 0.0 && c.width() <= 0.08, "{c:?}");
