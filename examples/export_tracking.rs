@@ -5,8 +5,8 @@
 //! (default 1024), `D3F_KEYPOINTS` per object (default 100), output folder as the argument
 //! (default `out/tracking_problem`).
 use d3fields::field::{Engine, Field, FieldParams};
+use d3fields::io::npy;
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
-use d3fields::output::npy;
 use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
 use glam::Vec2;
 

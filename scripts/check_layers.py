@@ -28,25 +28,27 @@ ALLOWED = {
     "workspace": set(),
     # kernel contracts
     "kernel": HOST,
-    # files in, files out
-    "scene": HOST | {"kernel"},
-    "output": HOST | {"kernel", "scene"},
+    # file formats (read and written whole; the error kinds from the contracts)
+    "io": {"kernel"},
+    # files in (a scene's layout), results out (pictures, query arrays)
+    "scene": HOST | {"kernel", "io"},
+    "output": HOST | {"kernel", "io"},
     # backends: contracts and host data only, never each other
     "cpu": HOST | {"kernel"},
     "gpu": HOST | {"kernel"},
     # the façade
     "engine": HOST | {"kernel", "cpu", "gpu"},
-    "field": HOST | {"kernel", "engine", "scene", "output"},
+    "field": HOST | {"io", "kernel", "engine", "scene", "output"},
     # capabilities: through the façade, never a backend
     "association": HOST | {"kernel", "scene"},
     "keypoints": HOST | {"kernel", "field", "engine"},
     "tracking": HOST | {"kernel", "field", "engine", "keypoints"},
-    "mesh": HOST | {"kernel", "field", "engine", "scene", "output", "association"},
-    "correspond": HOST | {"kernel", "scene", "output"},
-    "plan": HOST | {"kernel", "engine", "field", "scene"},
+    "mesh": HOST | {"io", "kernel", "field", "engine", "scene", "output", "association"},
+    "correspond": HOST | {"io", "kernel", "scene", "output"},
+    "plan": HOST | {"io", "kernel", "engine", "field", "scene"},
     "semantic": HOST | {"kernel", "field", "engine"},
-    # pixels in: descriptor maps from colour (host data and the safetensors reader)
-    "dinov2": HOST | {"scene"},
+    # pixels in: descriptor maps from colour (host data, the weights file, a scene's colour)
+    "dinov2": HOST | {"io", "scene"},
     # the closed loop as a session: composes the capabilities above
     "rearrange": HOST | {"kernel", "engine", "field", "association", "keypoints", "tracking", "plan"},
     # test and bench data

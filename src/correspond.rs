@@ -183,10 +183,10 @@ impl PrCurve {
 
     /// Writes `dir/pr.csv` ([`PrCurve::csv`]) and `dir/pr.png` ([`plot_pr`], 400 pixels),
     /// creating `dir`; each file atomically. Returns the two files.
-    pub fn write(&self, dir: &std::path::Path) -> Result<[std::path::PathBuf; 2], crate::output::WriteError> {
-        crate::output::create_dir(dir)?;
+    pub fn write(&self, dir: &std::path::Path) -> Result<[std::path::PathBuf; 2], crate::io::FileError> {
+        crate::io::create_dir(dir)?;
         let (csv, png) = (dir.join("pr.csv"), dir.join("pr.png"));
-        crate::output::write_atomic(&csv, self.csv().as_bytes())?;
+        crate::io::write_atomic(&csv, self.csv().as_bytes())?;
         plot_pr(self, 400).write_png(&png)?;
         Ok([csv, png])
     }

@@ -11,7 +11,9 @@
 //! - host data: [`camera`], [`frame`], the [`Goal`] and the [`Workspace`];
 //! - [`kernel`]: the contract of each compute kernel (problem, settings, solution, checks, the
 //!   math both backends share) and the [`Backend`] trait;
-//! - [`scene`] (files → frames) and [`output`] (results → files);
+//! - [`io`]: the file formats (npy, PNG, PLY, safetensors, JSON), read and written whole, with
+//!   one error naming the file;
+//! - [`scene`] (a scene's layout → frames) and [`output`] (results → pictures and arrays);
 //! - the backends: [`cpu`] (the CPU twin of every shader) and [`gpu`] (wgpu);
 //! - the façade: [`engine`] (a backend and the frame-free kernels) and [`field`] (one uploaded
 //!   frame: queries, grids, tracking);
@@ -47,6 +49,7 @@ pub mod field;
 pub mod frame;
 mod goal;
 pub mod gpu;
+pub mod io;
 pub mod kernel;
 pub mod keypoints;
 pub mod mesh;

@@ -6,8 +6,8 @@ mod common;
 use std::process::Command;
 
 use common::{bundled_scene, TempDir};
-use d3fields::output::npy;
-use d3fields::scene::npy::NpyArray;
+use d3fields::io::npy;
+use d3fields::io::npy::NpyArray;
 
 fn d3fields() -> Command {
     Command::new(env!("CARGO_BIN_EXE_d3fields"))
@@ -97,7 +97,7 @@ fn query_writes_every_output_and_timings() {
             .args(["--backend", "cpu", "--features-f16", "--outputs", "dist,features"]),
     );
     let half = NpyArray::read(&half_out.join("features.npy")).unwrap();
-    assert_eq!((half.dtype, half.shape.clone()), (d3fields::scene::npy::DType::F16, vec![50, 128]));
+    assert_eq!((half.dtype, half.shape.clone()), (d3fields::io::npy::DType::F16, vec![50, 128]));
     let rounded: Vec<f32> = features.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
     assert_eq!(half.to_f32(), rounded);
     assert!(half_out.join("dist.npy").exists() && !half_out.join("valid.npy").exists());
@@ -669,7 +669,7 @@ fn an_interrupted_grid_leaves_no_half_written_file() {
             let bytes = std::fs::read(&path).unwrap();
             if name.ends_with(".npy") {
                 // The project's reader refuses a file shorter than its header says.
-                let complete = d3fields::scene::npy::NpyArray::read(&path).is_ok();
+                let complete = d3fields::io::npy::NpyArray::read(&path).is_ok();
                 assert!(complete, "run {i}: {name} is incomplete ({} bytes)", bytes.len());
             } else if name.ends_with(".json") {
                 serde_json::from_slice::<serde_json::Value>(&bytes).unwrap_or_else(|e| panic!("run {i}: {name}: {e}"));
@@ -707,7 +707,7 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     assert_eq!(scene.goal_features().unwrap().unwrap().channels, 96);
     // Every other command runs on it: a query fuses the new maps.
     let pts = dir.path().join("p.npy");
-    d3fields::output::npy::write(&pts, &[1, 3], &[0.0f32, 0.0, 0.02]).unwrap();
+    d3fields::io::npy::write(&pts, &[1, 3], &[0.0f32, 0.0, 0.02]).unwrap();
     run_ok(&mut cli(&[&"query", &out, &"--points", &pts, &"--out", &dir.path().join("q")]));
     // --features dinov2:PATH on a command computes the maps on the fly (RGB): the values of the
     // scene `features` writes without --bgr.
@@ -717,8 +717,8 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     run_ok(cli(&[&"query", &scene0, &"--points", &pts, &"--features", &model_arg, &"--out", &q2]).args(features));
     run_ok(&mut cli(&[&"features", &scene0, &"--model", &model, &"--out", &rgb]));
     run_ok(cli(&[&"query", &rgb, &"--points", &pts, &"--out", &q3]).args(features));
-    let a = d3fields::scene::npy::NpyArray::read(&q2.join("features.npy")).unwrap();
-    let b = d3fields::scene::npy::NpyArray::read(&q3.join("features.npy")).unwrap();
+    let a = d3fields::io::npy::NpyArray::read(&q2.join("features.npy")).unwrap();
+    let b = d3fields::io::npy::NpyArray::read(&q3.join("features.npy")).unwrap();
     assert_eq!(a.shape, vec![1, 96]);
     assert_eq!(a.to_f32(), b.to_f32(), "on the fly equals the written scene");
     let q4 = dir.path().join("q4");

@@ -10,8 +10,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use d3fields::dinov2::{ChannelOrder, Dinov2, Dinov2Error};
-use d3fields::scene::npy::NpyArray;
-use d3fields::scene::safetensors;
+use d3fields::io::npy::NpyArray;
+use d3fields::io::safetensors;
 
 /// The engine's float32 forward pass against PyTorch's, after up to 12 blocks and a LayerNorm
 /// (outputs O(1)): the products are summed in other orders (packed SGEMM against PyTorch's

@@ -457,8 +457,8 @@ fn degenerate_inputs_give_clear_errors() {
     let dir = TempDir::new("plan-nan-camera");
     let mut extr = [1.0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0];
     extr[3] = f32::NAN;
-    d3fields::output::npy::write(&dir.path().join("camera_extrinsics.npy"), &[4, 4], &extr).unwrap();
-    d3fields::output::npy::write(&dir.path().join("camera_params.npy"), &[4], &[400.0, 400.0, 320.0, 180.0]).unwrap();
+    d3fields::io::npy::write(&dir.path().join("camera_extrinsics.npy"), &[4, 4], &extr).unwrap();
+    d3fields::io::npy::write(&dir.path().join("camera_params.npy"), &[4], &[400.0, 400.0, 320.0, 180.0]).unwrap();
     let job = PlanJob {
         frame: Some(3),
         goal: None,
@@ -560,7 +560,7 @@ fn the_learned_push_model_equals_pytorchs_forward() {
     // tests/data/push_net_fixture.safetensors: `python -m d3fields.sim push-net-fixture`
     // (random weights, random keypoints, PyTorch's outputs).
     let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
-    let t = d3fields::scene::safetensors::read(&bytes, "fixture").unwrap();
+    let t = d3fields::io::safetensors::read(&bytes, "fixture").unwrap();
     let net = PushNet::from_tensors(|n| t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))).unwrap();
     let mut cases = 0;
     for case in 0.. {

@@ -5,7 +5,7 @@ mod common;
 
 use common::{bundled_scene, copy_frame0, TempDir};
 use d3fields::field::{Field, FieldError, FieldParams, Outputs, VoxelGrid};
-use d3fields::output::npy;
+use d3fields::io::npy;
 use d3fields::{DepthImage, Frame, FrameError, Scene};
 use glam::{Vec2, Vec3};
 

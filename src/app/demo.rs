@@ -11,6 +11,7 @@ use glam::Vec3;
 use super::AppError;
 use crate::association;
 use crate::field::{BackendChoice, Engine, Field, Outputs, VoxelGrid};
+use crate::io;
 use crate::mesh::{self, ColorMode};
 use crate::output;
 use crate::scene::Scene;
@@ -163,11 +164,11 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let surface: Vec<usize> = (0..grid.len()).filter(|&i| valid[i] && dist[i].abs() < threshold).collect();
     let points: Vec<Vec3> = surface.iter().map(|&i| grid.point(i)).collect();
 
-    output::create_dir(&options.out)?;
+    io::create_dir(&options.out)?;
     let mut files = Vec::new();
     let write = |files: &mut Vec<PathBuf>, name: &str, colors: Vec<[u8; 3]>| -> Result<(), AppError> {
         let path = options.out.join(name);
-        output::ply::write_points(&path, &points, &colors)?;
+        io::ply::write_points(&path, &points, &colors)?;
         files.push(path);
         Ok(())
     };

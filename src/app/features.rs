@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::dinov2::{ChannelOrder, Dinov2};
-use crate::output;
+use crate::io;
 use crate::scene::{Scene, SceneError};
 
 use super::AppError;
@@ -28,9 +28,9 @@ pub struct FeaturesRun {
 
 fn copy(src: &Path, dst: &Path) -> Result<(), AppError> {
     if let Some(dir) = dst.parent() {
-        output::create_dir(dir)?;
+        io::create_dir(dir)?;
     }
-    std::fs::copy(src, dst).map_err(|e| AppError::Write(output::WriteError::io(dst, e)))?;
+    std::fs::copy(src, dst).map_err(|e| AppError::File(io::FileError::io(dst, e)))?;
     Ok(())
 }
 
@@ -66,9 +66,9 @@ pub fn write_features(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &P
     match result {
         Ok(run) => {
             if out.exists() {
-                std::fs::remove_dir_all(out).map_err(|e| output::WriteError::io(out, e))?;
+                std::fs::remove_dir_all(out).map_err(|e| io::FileError::io(out, e))?;
             }
-            std::fs::rename(&partial, out).map_err(|e| output::WriteError::io(out, e))?;
+            std::fs::rename(&partial, out).map_err(|e| io::FileError::io(out, e))?;
             Ok(run)
         }
         Err(e) => {
@@ -83,19 +83,17 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
     if s.frames().is_empty() {
         return Err(AppError::Usage(format!("{}: the scene has no frames", scene.display())));
     }
-    output::create_dir(out)?;
+    io::create_dir(out)?;
     let channels = model.config().width;
     // scene.json, with the descriptor width the new maps have.
     let config = scene.join("scene.json");
     if config.is_file() {
-        let text = std::fs::read_to_string(&config).map_err(|e| SceneError::io(&config, e))?;
-        let mut v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| SceneError::format(&config, e.to_string()))?;
+        let mut v: serde_json::Value = io::read_json(&config)?;
         if let Some(o) = v.as_object_mut() {
             o.insert("feature_dim".into(), channels.into());
             o.insert("note".into(), "descriptor maps computed by `d3fields features` (DINOv2)".into());
         }
-        output::write_json(&out.join("scene.json"), &v)?;
+        io::write_json(&out.join("scene.json"), &v)?;
     }
     for f in ["truth.json"] {
         if scene.join(f).is_file() {
@@ -115,8 +113,8 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
         for (i, v) in seen.views().iter().enumerate() {
             let m = v.features.as_ref().ok_or_else(|| AppError::Usage(format!("view {i}: no map computed")))?;
             let path: PathBuf = out.join(format!("camera_{i}/features/{t}.npy"));
-            output::create_dir(path.parent().unwrap_or(out))?;
-            output::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
+            io::create_dir(path.parent().unwrap_or(out))?;
+            io::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
         }
     }
     let goal = scene.join("goal");
@@ -127,8 +125,8 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
     if has_goal {
         let m = model.color_features(&crate::scene::read_color(&goal.join("color/0.png"))?, order)?;
         let path = out.join("goal/features/0.npy");
-        output::create_dir(path.parent().unwrap_or(out))?;
-        output::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
+        io::create_dir(path.parent().unwrap_or(out))?;
+        io::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
     }
     Ok(FeaturesRun {
         frames: s.frames().len(),

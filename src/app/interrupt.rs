@@ -1,9 +1,9 @@
 //! Interrupted commands leave no half-written file. [`install`] blocks SIGINT and SIGTERM in the
 //! calling thread (so in every thread it spawns later, which inherit the mask) and starts one
 //! thread that waits for them with `sigwait`; on a signal it removes the temporary files of the
-//! writes in flight ([`crate::output::remove_partial_files`], which keeps new writes and renames
+//! writes in flight ([`crate::io::remove_partial_files`], which keeps new writes and renames
 //! from happening) and exits with `128 + signal`, as a shell reports a killed command. Outputs
-//! are written to a temporary name and renamed (`output::write_atomic`), so every file under
+//! are written to a temporary name and renamed (`io::write_atomic`), so every file under
 //! its final name is complete. SIGKILL cannot be caught: it can leave a `.NAME.partial-PID`
 //! file, never a partial file under the final name.
 
@@ -27,7 +27,7 @@ pub fn install() -> bool {
         let mut signal: libc::c_int = 0;
         // SAFETY: `set` is an initialised signal set and `signal` a valid out pointer.
         if unsafe { libc::sigwait(&set, &mut signal) } == 0 {
-            let _held = crate::output::remove_partial_files();
+            let _held = crate::io::remove_partial_files();
             std::process::exit(128 + signal);
         }
     });

@@ -30,12 +30,12 @@ use crate::tracking::TrackError;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum AppError {
-    /// Reading a file.
+    /// Reading a scene (its files, or views that do not fit together).
     #[error(transparent)]
     Scene(#[from] SceneError),
-    /// Writing a file.
+    /// Reading or writing a file.
     #[error(transparent)]
-    Write(#[from] crate::output::WriteError),
+    File(#[from] crate::io::FileError),
     /// The engine or a field.
     #[error(transparent)]
     Field(#[from] FieldError),

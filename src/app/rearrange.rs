@@ -11,7 +11,8 @@ use std::time::Duration;
 use super::AppError;
 use crate::engine::Engine;
 use crate::goal::Goal;
-use crate::output::{self, instance_color, Image};
+use crate::io;
+use crate::output::{instance_color, Image};
 use crate::rearrange::{Action, Decision, Observation, RearrangeSettings, Rearranger};
 use crate::scene::Scene;
 
@@ -77,13 +78,13 @@ pub fn run_with(
 
 /// Writes `dir/action.json` and `dir/action.png`; returns their paths.
 pub fn write(run: &RearrangeRun, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
-    output::create_dir(dir)?;
+    io::create_dir(dir)?;
     let mut json = run.decision.to_json();
     json["frames"] = serde_json::json!(run.frames);
     json["observe_ms"] = serde_json::json!(run.observe_times.iter().map(|t| t.as_secs_f64() * 1e3).collect::<Vec<_>>());
     let json_path = dir.join("action.json");
     let png_path = dir.join("action.png");
-    output::write_json(&json_path, &json)?;
+    io::write_json(&json_path, &json)?;
     action_image(run).write_png(&png_path)?;
     Ok(vec![json_path, png_path])
 }

@@ -11,8 +11,9 @@ use crate::association;
 use crate::camera::Camera;
 use crate::field::{Engine, Field};
 use crate::goal::Goal;
+use crate::io;
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams};
-use crate::output::{self, instance_color, Image};
+use crate::output::{instance_color, Image};
 use crate::plan::{self, Plan, PlanInstance, PlanSettings, PushModel, Task};
 use crate::scene::Scene;
 
@@ -152,12 +153,12 @@ pub fn run_with(
 /// correspondences as discs, brighter the more confident, and its predicted keypoints as
 /// crosses in its colour). Returns the files.
 pub fn write(result: &ScenePlan, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
-    output::create_dir(dir)?;
+    io::create_dir(dir)?;
     let json = plan::PlanReport::new(&result.plan, &result.instances, &result.camera, Some(result.frame)).to_json();
     let image = plan_image(result);
     let json_path = dir.join("plan.json");
     let png_path = dir.join("plan.png");
-    output::write_json(&json_path, &json)?;
+    io::write_json(&json_path, &json)?;
     image.write_png(&png_path)?;
     Ok(vec![json_path, png_path])
 }

@@ -8,8 +8,9 @@ use std::time::{Duration, Instant};
 use super::AppError;
 use crate::association;
 use crate::field::{Engine, Field};
+use crate::io;
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams, Keypoints};
-use crate::output::{self, instance_color, Image};
+use crate::output::{instance_color, Image};
 use crate::scene::Scene;
 use crate::tracking::{InstanceStep, TrackParams, Tracker};
 
@@ -152,7 +153,7 @@ pub fn track_with(
 /// camera, `dir/frame_{t}_camera_{i}.png`: the colour image (grey without one) with each
 /// instance's keypoints as discs in its colour (hollow when lost). Returns the files.
 pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, AppError> {
-    output::create_dir(dir)?;
+    io::create_dir(dir)?;
     let round = |v: f32| (v as f64 * 1e6).round() / 1e6;
     let instances: Vec<serde_json::Value> = seq
         .instances
@@ -169,7 +170,7 @@ pub fn write(scene: &Scene, seq: &Sequence, dir: &Path) -> Result<Vec<PathBuf>, 
         .collect();
     let json = serde_json::json!({ "frames": seq.frames, "instances": instances });
     let path = dir.join("keypoints.json");
-    output::write_json(&path, &json)?;
+    io::write_json(&path, &json)?;
     let mut files = vec![path];
     for (f, &t) in seq.frames.iter().enumerate() {
         let frame = scene.frame(t)?;

@@ -13,11 +13,12 @@ use d3fields::app::sequence::{self, SequenceOptions};
 use d3fields::association;
 use d3fields::correspond::{self, Source};
 use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Layers, Normalization, Outputs, VoxelGrid};
+use d3fields::io;
+use d3fields::io::npy::{read_points, read_references};
 use d3fields::keypoints::{CandidateSource, KeypointParams};
 use d3fields::mesh::{self, ColorMode};
 use d3fields::output;
 use d3fields::plan::Task;
-use d3fields::scene::npy::{read_points, read_references};
 use d3fields::tracking::{Pivot, TrackParams};
 use d3fields::Scene;
 
@@ -794,11 +795,11 @@ fn run(cli: Cli) -> AnyResult<()> {
             output::write_outputs(&common.out, &out, &[points.len()])?;
             if let Some((h, t)) = &half {
                 let c = field.info().and_then(|i| i.feature_channels).unwrap_or(0);
-                output::npy::write(&common.out.join("features.npy"), &[points.len(), c], h)?;
+                io::npy::write(&common.out.join("features.npy"), &[points.len(), c], h)?;
                 out.timings += *t;
             }
             if let Some((s, k, _)) = &sim {
-                output::npy::write(&common.out.join("similarity.npy"), &[points.len(), *k], s)?;
+                io::npy::write(&common.out.join("similarity.npy"), &[points.len(), *k], s)?;
             }
             if timings {
                 println!("{}", timings_json(load_ms, up, &out.timings, sim.as_ref().map(|s| s.2)));
@@ -817,7 +818,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             let shape = grid.shape();
             output::write_outputs(&common.out, &out, &shape)?;
             let meta = serde_json::json!({ "lower": lower.to_array(), "upper": upper.to_array(), "step": step, "shape": shape, "order": "x-major: index ix*ny*nz + iy*nz + iz, cell centres lower + step/2 + k*step" });
-            output::write_json(&common.out.join("grid.json"), &meta)?;
+            io::write_json(&common.out.join("grid.json"), &meta)?;
             if timings {
                 print_timings(load_ms, up, &out);
             }
@@ -842,10 +843,10 @@ fn run(cli: Cli) -> AnyResult<()> {
             let scene = Scene::open(&scene)?;
             let frame = scene.frame(frame)?;
             let a = association::associate_in_scene(&scene, &frame)?;
-            output::create_dir(&out)?;
-            output::write_json(&out.join("instances.json"), &a.to_json())?;
+            io::create_dir(&out)?;
+            io::write_json(&out.join("instances.json"), &a.to_json())?;
             for (i, m) in a.masks.iter().enumerate() {
-                output::image::write_label_png(&out.join(format!("camera_{i}.png")), m.width, m.height, &m.labels)?;
+                d3fields::io::png::write_gray8(&out.join(format!("camera_{i}.png")), m.width, m.height, &m.labels)?;
             }
             for i in &a.instances {
                 println!("{} {} views {:?} voxels {} confidence {:.3}", i.id, i.label, i.views, i.voxels, i.confidence);
@@ -1100,7 +1101,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 Some(range) => {
                     let (first, last) = sequence::parse_frames(range)?;
                     let ts = sequence::frames_in(&scene, first, last)?;
-                    output::create_dir(&out)?;
+                    io::create_dir(&out)?;
                     ts
                 }
             };
@@ -1130,7 +1131,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
             // The heat map: the similarity query (descriptors fused and reduced, never written).
             let sim = field.similarity(&mesh.positions, &query)?;
-            output::create_dir(&out)?;
+            io::create_dir(&out)?;
             let colors: Vec<[u8; 3]> = sim.iter().map(|&s| output::heat_color(s)).collect();
             let cameras = mesh::pipeline::cameras(&frame, scene.goal_camera()?);
             mesh::pipeline::write_files(&out.join("heat.ply"), &mesh, &colors, &[], &cameras)?;
@@ -1141,7 +1142,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             for m in &matches {
                 println!("{m}");
             }
-            output::write_json(&out.join("matches.json"), &serde_json::json!({ "matches": matches }))?;
+            io::write_json(&out.join("matches.json"), &serde_json::json!({ "matches": matches }))?;
             Ok(())
         }
         Command::Pr { scene, surface, view, pixels, targets, radius, out } => {

@@ -28,7 +28,8 @@ use std::time::{Duration, Instant};
 
 use crate::frame::{AttributeMap, Frame};
 use crate::goal::Goal;
-use crate::scene::safetensors::{self, Tensor};
+use crate::io::safetensors::{self, Tensor};
+use crate::io::FileError;
 use gemm::PackedWeight;
 
 /// ImageNet's per-channel mean (RGB), as torchvision's `Normalize` takes it.
@@ -61,14 +62,9 @@ pub enum ChannelOrder {
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Dinov2Error {
-    /// The weights file cannot be read (missing, unreadable, not safetensors).
-    #[error("{}: {problem}; the authors' .pth converts with `{CONVERT}`", path.display())]
-    File {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        problem: String,
-    },
+    /// The weights file cannot be read (missing, unreadable, not safetensors, neither layout).
+    #[error("{0}; the authors' .pth converts with `{CONVERT}`")]
+    File(FileError),
     /// A tensor the model needs is absent.
     #[error("{}: no tensor '{tensor}' ({layout} layout); the authors' .pth converts with `{CONVERT}`", path.display())]
     MissingTensor {
@@ -242,10 +238,10 @@ impl Dinov2 {
     /// models' head count for the width; the rest from the tensors' shapes.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, Dinov2Error> {
         let path = path.as_ref();
-        let file = |problem: String| Dinov2Error::File { path: path.to_path_buf(), problem };
-        let bytes = std::fs::read(path).map_err(|e| file(e.to_string()))?;
+        let file = |problem: String| Dinov2Error::File(FileError::format(path, problem));
+        let bytes = crate::io::read(path).map_err(Dinov2Error::File)?;
         let (tensors, meta) =
-            safetensors::read_with_metadata(&bytes, &path.display().to_string()).map_err(|e| file(e.to_string()))?;
+            safetensors::read_with_metadata(&bytes, &path.display().to_string()).map_err(Dinov2Error::File)?;
         let layout = if tensors.contains_key("cls_token") {
             Layout::Authors
         } else if tensors.contains_key("embeddings.cls_token") {

@@ -21,13 +21,13 @@ const PCA_ITERATIONS: usize = 12;
 impl Projection {
     /// Saves the matrix as a `(k, C)` float32 `.npy`, so colours stay consistent across frames
     /// and scenes.
-    pub fn save(&self, path: &Path) -> Result<(), crate::output::WriteError> {
-        crate::output::npy::write(path, &[self.out_channels(), self.in_channels()], self.matrix())
+    pub fn save(&self, path: &Path) -> Result<(), crate::io::FileError> {
+        crate::io::npy::write(path, &[self.out_channels(), self.in_channels()], self.matrix())
     }
 
     /// Loads a `(k, C)` `.npy` matrix; `channels` is the descriptor width it must take.
     pub fn load(path: &Path, channels: usize) -> Result<Self, SceneError> {
-        let a = crate::scene::npy::NpyArray::read(path)?;
+        let a = crate::io::npy::NpyArray::read(path)?;
         let bad = |problem: String| SceneError::format(path, problem);
         if a.shape.len() != 2 {
             return Err(bad(format!("a projection has shape (k, C), found {:?}", a.shape)));

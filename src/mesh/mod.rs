@@ -24,6 +24,7 @@ pub use pipeline::{ColoredMesh, MeshError, MeshFiles, MeshRequest};
 use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid, GRID_SLAB_POINTS};
 use crate::frame::Frame;
+use crate::io;
 use crate::kernel::ErrorKind;
 use crate::output;
 use crate::scene::SceneError;
@@ -177,7 +178,7 @@ pub enum PcaError {
     File(#[from] SceneError),
     /// The file could not be written.
     #[error(transparent)]
-    Write(#[from] output::WriteError),
+    Write(#[from] io::FileError),
 }
 
 impl PcaError {
@@ -310,7 +311,7 @@ pub fn split_by_instance(mesh: &Mesh, labels: &[usize]) -> Result<Vec<(usize, Me
 
 impl Mesh {
     /// Writes the mesh with per-vertex `colors` as binary PLY (atomically).
-    pub fn write_ply(&self, path: &Path, colors: &[[u8; 3]]) -> Result<(), output::WriteError> {
-        output::ply::write_mesh(path, &self.positions, &self.normals, colors, &self.triangles)
+    pub fn write_ply(&self, path: &Path, colors: &[[u8; 3]]) -> Result<(), io::FileError> {
+        io::ply::write_mesh(path, &self.positions, &self.normals, colors, &self.triangles)
     }
 }

@@ -14,8 +14,8 @@ use crate::association::{self, AssociationError};
 use crate::camera::Camera;
 use crate::field::{Field, FieldError, Layers, Projection, Upload, VoxelGrid};
 use crate::frame::Frame;
+use crate::io::FileError;
 use crate::kernel::ErrorKind;
-use crate::output::WriteError;
 use crate::scene::{Scene, SceneError};
 use crate::workspace::Workspace;
 
@@ -100,7 +100,7 @@ pub enum MeshError {
     Scene(#[from] SceneError),
     /// Writing a file.
     #[error(transparent)]
-    Write(#[from] WriteError),
+    Write(#[from] FileError),
     /// Associating the frame's instances.
     #[error(transparent)]
     Association(#[from] AssociationError),
@@ -206,7 +206,7 @@ impl ColoredMesh {
     /// Writes the mesh at `ply`, each part beside it ([`MeshPart::file_name`]) and a rendering
     /// from each of `cameras` beside it (`{stem}_{name}.png`), every file atomically; the folder
     /// is created when missing.
-    pub fn write(&self, ply: &Path, cameras: &[(String, Camera)]) -> Result<MeshFiles, WriteError> {
+    pub fn write(&self, ply: &Path, cameras: &[(String, Camera)]) -> Result<MeshFiles, FileError> {
         write_files(ply, &self.mesh, &self.colors, &self.parts, cameras)
     }
 
@@ -228,10 +228,10 @@ pub fn write_files(
     colors: &[[u8; 3]],
     parts: &[MeshPart],
     cameras: &[(String, Camera)],
-) -> Result<MeshFiles, WriteError> {
+) -> Result<MeshFiles, FileError> {
     let stem = ply.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
     let dir = ply.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    crate::output::create_dir(dir)?;
+    crate::io::create_dir(dir)?;
     let t = Instant::now();
     mesh.write_ply(ply, colors)?;
     let mut files = MeshFiles { ply: ply.to_path_buf(), ..Default::default() };

@@ -1,11 +1,10 @@
-//! RGB8 images to draw results on (keypoints, correspondences, plans) and PNG writing.
+//! RGB8 images to draw results on (keypoints, correspondences, plans).
 
 use std::path::Path;
 
 use glam::Vec2;
 
-use super::write_atomic;
-use super::WriteError;
+use crate::io::{png, FileError};
 
 /// An RGB8 image.
 #[derive(Debug, Clone, PartialEq)]
@@ -76,25 +75,7 @@ impl Image {
     }
 
     /// Encodes the image as PNG and writes it (atomically).
-    pub fn write_png(&self, path: &Path) -> Result<(), WriteError> {
-        write_png(path, self.width, self.height, &self.rgb, ::image::ExtendedColorType::Rgb8)
+    pub fn write_png(&self, path: &Path) -> Result<(), FileError> {
+        png::write_rgb8(path, self.width, self.height, &self.rgb)
     }
-}
-
-/// Writes an 8-bit label image as PNG (atomically).
-pub fn write_label_png(path: &Path, width: u32, height: u32, labels: &[u8]) -> Result<(), WriteError> {
-    write_png(path, width, height, labels, ::image::ExtendedColorType::L8)
-}
-
-fn write_png(
-    path: &Path,
-    width: u32,
-    height: u32,
-    data: &[u8],
-    kind: ::image::ExtendedColorType,
-) -> Result<(), WriteError> {
-    let mut bytes = Vec::new();
-    ::image::ImageEncoder::write_image(::image::codecs::png::PngEncoder::new(&mut bytes), data, width, height, kind)
-        .map_err(|e| WriteError::content(path, format!("cannot encode PNG: {e}")))?;
-    write_atomic(path, &bytes)
 }

@@ -165,7 +165,7 @@ impl LearnedPush {
     /// The model in `bytes` (a safetensors file's content, tensors as [`crate::kernel::push_net`]
     /// lists them); `source` names it in errors.
     pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
-        let tensors = crate::scene::safetensors::read(bytes, source)?;
+        let tensors = crate::io::safetensors::read(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
             .map_err(|error| ModelError::Net { file: source.to_string(), error })?;
         Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length })
@@ -178,7 +178,7 @@ impl LearnedPush {
 
     /// The model in a safetensors file.
     pub fn open(path: &std::path::Path) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(path).map_err(|e| crate::scene::SceneError::io(path, e))?;
+        let bytes = crate::io::read(path)?;
         Self::from_safetensors(&bytes, &path.display().to_string())
     }
 }
@@ -189,7 +189,7 @@ impl LearnedPush {
 pub enum ModelError {
     /// The file could not be read, or is no safetensors file.
     #[error(transparent)]
-    File(#[from] crate::scene::SceneError),
+    File(#[from] crate::io::FileError),
     /// The file's tensors are not a push model's.
     #[error("{file}: {error}")]
     Net {

@@ -43,8 +43,7 @@ struct Raw {
 impl PushEpisode {
     /// Reads and checks one episode file.
     pub fn read(path: &Path) -> Result<Self, SceneError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SceneError::io(path, e))?;
-        let raw: Raw = serde_json::from_str(&text).map_err(|e| SceneError::format(path, e.to_string()))?;
+        let raw: Raw = crate::io::read_json(path)?;
         let bad = |p: String| SceneError::format(path, p);
         let p = raw.actions.len();
         if p > MAX_PUSHES || raw.keypoints.len() != p + 1 || raw.lost.len() != p + 1 {

@@ -16,8 +16,6 @@
 //! **May import:** `camera`, `frame` (what it builds) and `kernel` (fusion parameters).
 
 pub mod episodes;
-pub mod npy;
-pub mod safetensors;
 pub mod truth;
 
 use std::path::{Path, PathBuf};
@@ -28,30 +26,18 @@ use serde::Deserialize;
 use crate::camera::{Camera, GeometryError, Intrinsics};
 use crate::frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskInstance, View};
 use crate::goal::Goal;
+use crate::io::npy::{DType, NpyArray};
+use crate::io::{png, FileError};
 use crate::kernel::fuse::{FieldParams, Layers, DEFAULT_MU};
 use crate::workspace::{Workspace, DEFAULT_WORKSPACE};
-use npy::NpyArray;
 
 /// Why a scene could not be loaded; each variant names the file.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum SceneError {
-    /// The file could not be read (writing files is `output::WriteError`'s).
-    #[error("{}: {source}", path.display())]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
-    },
-    /// The file's content is malformed.
-    #[error("{}: {problem}", path.display())]
-    Format {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        problem: String,
-    },
+    /// A file could not be read, or its content is malformed.
+    #[error(transparent)]
+    File(#[from] FileError),
     /// A camera description is invalid.
     #[error("{}: {source}", path.display())]
     Geometry {
@@ -100,12 +86,17 @@ pub enum SceneError {
 impl SceneError {
     /// An I/O error on `path`.
     pub fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io { path: path.to_path_buf(), source }
+        Self::File(FileError::io(path, source))
+    }
+
+    /// A missing file or folder, saying what it is needed for.
+    pub fn not_found(path: &Path, what: &str) -> Self {
+        Self::File(FileError::not_found(path, what))
     }
 
     /// A content error in `path`.
     pub fn format(path: &Path, problem: impl Into<String>) -> Self {
-        Self::Format { path: path.to_path_buf(), problem: problem.into() }
+        Self::File(FileError::format(path, problem))
     }
 }
 
@@ -171,10 +162,7 @@ impl Scene {
     pub fn open(root: impl AsRef<Path>) -> Result<Self, SceneError> {
         let root = root.as_ref().to_path_buf();
         if !root.is_dir() {
-            return Err(SceneError::io(
-                &root,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "scene folder not found"),
-            ));
+            return Err(SceneError::not_found(&root, "scene folder not found"));
         }
         let config = read_config(&root.join("scene.json"))?;
         let mut cameras = Vec::new();
@@ -241,12 +229,7 @@ impl Scene {
 
     /// The scene's goal folder (`SCENE/goal`), or an error naming it when there is none.
     pub fn require_goal(&self) -> Result<Goal, SceneError> {
-        self.goal()?.ok_or_else(|| {
-            SceneError::io(
-                &self.root.join("goal"),
-                std::io::Error::new(std::io::ErrorKind::NotFound, "the scene has no goal folder"),
-            )
-        })
+        self.goal()?.ok_or_else(|| SceneError::not_found(&self.root.join("goal"), "the scene has no goal folder"))
     }
 
     /// The last frame, or an error when the scene has none.
@@ -376,19 +359,13 @@ impl Goal {
     /// Reads and validates a goal folder.
     pub fn open(dir: &Path) -> Result<Self, SceneError> {
         if !dir.is_dir() {
-            return Err(SceneError::io(
-                dir,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "goal folder not found"),
-            ));
+            return Err(SceneError::not_found(dir, "goal folder not found"));
         }
         let camera = read_goal_camera(dir)?;
         let color = read_color(&dir.join("color/0.png"))?;
         let features_path = dir.join("features/0.npy");
         if !features_path.exists() {
-            return Err(SceneError::io(
-                &features_path,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "the goal needs a descriptor map"),
-            ));
+            return Err(SceneError::not_found(&features_path, "the goal needs a descriptor map"));
         }
         let features = read_features(&features_path)?;
         let mask_path = dir.join("masks/0.png");
@@ -404,7 +381,7 @@ impl Goal {
 fn read_goal_camera(dir: &Path) -> Result<Camera, SceneError> {
     let (intr, extr) = read_camera(dir)?;
     let color = dir.join("color/0.png");
-    let (w, h) = image::image_dimensions(&color).map_err(|e| SceneError::format(&color, e.to_string()))?;
+    let (w, h) = png::dimensions(&color)?;
     Camera::new(intr, extr, w, h)
         .map_err(|source| SceneError::Geometry { path: dir.join("camera_extrinsics.npy"), source })
 }
@@ -422,8 +399,7 @@ fn read_config(path: &Path) -> Result<SceneConfig, SceneError> {
     if !path.exists() {
         return Ok(config);
     }
-    let text = std::fs::read_to_string(path).map_err(|e| SceneError::io(path, e))?;
-    let raw: RawConfig = serde_json::from_str(&text).map_err(|e| SceneError::format(path, e.to_string()))?;
+    let raw: RawConfig = crate::io::read_json(path)?;
     if let Some(w) = raw.workspace {
         let (min, max) = (Vec3::from(w.min), Vec3::from(w.max));
         if !(min.is_finite() && max.is_finite() && min.cmplt(max).all()) {
@@ -471,36 +447,16 @@ fn read_array(path: &Path, shape: &[usize]) -> Result<Vec<f64>, SceneError> {
     Ok(a.to_f64())
 }
 
-fn open_image(path: &Path) -> Result<image::DynamicImage, SceneError> {
-    let reader = image::ImageReader::open(path).map_err(|e| SceneError::io(path, e))?;
-    reader.decode().map_err(|e| SceneError::format(path, format!("cannot decode image: {e}")))
-}
-
 fn read_depth(path: &Path, unit: f32) -> Result<DepthImage, SceneError> {
-    let img = open_image(path)?;
-    let image::DynamicImage::ImageLuma16(img) = img else {
-        return Err(SceneError::format(path, format!("depth must be a 16-bit grayscale PNG, found {:?}", img.color())));
-    };
-    let (w, h) = img.dimensions();
-    let data = img.into_raw().into_iter().map(|d| d as f32 * unit).collect();
-    Ok(DepthImage::new(w, h, data))
+    let img = png::read_gray16(path, "depth")?;
+    Ok(DepthImage::new(img.width, img.height, img.data.into_iter().map(|d| d as f32 * unit).collect()))
 }
 
 /// An 8-bit RGB (or RGBA) PNG as an RGB map in [0, 1], as every colour image of a scene is read.
 pub fn read_color(path: &Path) -> Result<AttributeMap, SceneError> {
-    let img = open_image(path)?;
-    if img.color().has_alpha() && !matches!(img, image::DynamicImage::ImageRgba8(_))
-        || img.color().bits_per_pixel() > 32
-    {
-        return Err(SceneError::format(
-            path,
-            format!("colour must be an 8-bit RGB or RGBA PNG, found {:?}", img.color()),
-        ));
-    }
-    let rgb = img.to_rgb8();
-    let (w, h) = rgb.dimensions();
-    let data = rgb.into_raw().into_iter().map(|c| c as f32 / 255.0).collect();
-    Ok(AttributeMap { width: w, height: h, channels: 3, data })
+    let img = png::read_rgb8(path, "colour")?;
+    let data = img.data.into_iter().map(|c| c as f32 / 255.0).collect();
+    Ok(AttributeMap { width: img.width, height: img.height, channels: 3, data })
 }
 
 fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
@@ -508,7 +464,7 @@ fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
     if a.shape.len() != 3 {
         return Err(SceneError::format(path, format!("descriptor map shape {:?}, expected (h, w, C)", a.shape)));
     }
-    if !matches!(a.dtype, npy::DType::F16 | npy::DType::F32) {
+    if !matches!(a.dtype, DType::F16 | DType::F32) {
         return Err(SceneError::format(
             path,
             format!("descriptor map dtype {:?}, expected float16 or float32", a.dtype),
@@ -522,22 +478,15 @@ fn read_features(path: &Path) -> Result<AttributeMap, SceneError> {
 }
 
 fn read_mask(png: &Path, json: &Path, depth_size: (u32, u32)) -> Result<InstanceMask, SceneError> {
-    let img = open_image(png)?;
-    let image::DynamicImage::ImageLuma8(img) = img else {
-        return Err(SceneError::format(
-            png,
-            format!("instance mask must be an 8-bit grayscale PNG, found {:?}", img.color()),
-        ));
-    };
-    let (width, height) = img.dimensions();
+    let img = png::read_gray8(png, "instance mask")?;
+    let (width, height) = (img.width, img.height);
     if (width, height) != depth_size {
         return Err(SceneError::format(
             png,
             format!("instance mask is {width}×{height} but the depth image is {}×{}", depth_size.0, depth_size.1),
         ));
     }
-    let text = std::fs::read_to_string(json).map_err(|e| SceneError::io(json, e))?;
-    let raw: RawMaskJson = serde_json::from_str(&text).map_err(|e| SceneError::format(json, e.to_string()))?;
+    let raw: RawMaskJson = crate::io::read_json(json)?;
     let mut instances = Vec::with_capacity(raw.instances.len());
     for inst in raw.instances {
         if inst.id == 0 || inst.id > 255 {
@@ -557,7 +506,7 @@ fn read_mask(png: &Path, json: &Path, depth_size: (u32, u32)) -> Result<Instance
         }
         instances.push(MaskInstance { id: inst.id as u8, label: inst.label, confidence: inst.confidence });
     }
-    let mask = InstanceMask { width, height, labels: img.into_raw(), instances };
+    let mask = InstanceMask { width, height, labels: img.data, instances };
     mask.check().map_err(|e| SceneError::format(json, format!("{e} ({})", png.display())))?;
     Ok(mask)
 }

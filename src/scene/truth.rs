@@ -91,8 +91,7 @@ impl Truth {
         if !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| SceneError::io(&path, e))?;
-        let raw: RawTruth = serde_json::from_str(&text).map_err(|e| SceneError::format(&path, e.to_string()))?;
+        let raw: RawTruth = crate::io::read_json(&path)?;
         let n = raw.objects.len();
         let bad = |m: String| SceneError::format(&path, m);
         if raw.frames.iter().any(|f| f.len() != n) {

@@ -5,8 +5,7 @@ use std::path::Path;
 
 use glam::Vec3;
 
-use super::write_atomic;
-use super::WriteError;
+use super::{write_atomic, FileError};
 
 /// Why a PLY cannot be encoded: parallel arrays of different lengths, or a face naming a
 /// vertex that does not exist.
@@ -97,8 +96,8 @@ pub fn encode_mesh(
 }
 
 /// Writes a point cloud (atomically).
-pub fn write_points(path: &Path, points: &[Vec3], colors: &[[u8; 3]]) -> Result<(), WriteError> {
-    let bytes = encode_points(points, colors).map_err(|e| WriteError::content(path, e.to_string()))?;
+pub fn write_points(path: &Path, points: &[Vec3], colors: &[[u8; 3]]) -> Result<(), FileError> {
+    let bytes = encode_points(points, colors).map_err(|e| FileError::format(path, e.to_string()))?;
     write_atomic(path, &bytes)
 }
 
@@ -109,9 +108,9 @@ pub fn write_mesh(
     normals: &[Vec3],
     colors: &[[u8; 3]],
     triangles: &[[u32; 3]],
-) -> Result<(), WriteError> {
+) -> Result<(), FileError> {
     let bytes =
-        encode_mesh(positions, normals, colors, triangles).map_err(|e| WriteError::content(path, e.to_string()))?;
+        encode_mesh(positions, normals, colors, triangles).map_err(|e| FileError::format(path, e.to_string()))?;
     write_atomic(path, &bytes)
 }
 

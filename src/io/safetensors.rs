@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::SceneError;
+use super::FileError;
 
 /// Largest header accepted (bytes): a model's header is a few kilobytes.
 pub const MAX_HEADER: u64 = 1 << 20;
@@ -28,7 +28,7 @@ struct Entry {
 }
 
 /// The tensors of a safetensors file's content; `source` names it in errors.
-pub fn read(bytes: &[u8], source: &str) -> Result<BTreeMap<String, Tensor>, SceneError> {
+pub fn read(bytes: &[u8], source: &str) -> Result<BTreeMap<String, Tensor>, FileError> {
     Ok(read_with_metadata(bytes, source)?.0)
 }
 
@@ -36,8 +36,8 @@ pub fn read(bytes: &[u8], source: &str) -> Result<BTreeMap<String, Tensor>, Scen
 pub type Metadata = BTreeMap<String, String>;
 
 /// The tensors and the string metadata (empty when absent) of a safetensors file's content.
-pub fn read_with_metadata(bytes: &[u8], source: &str) -> Result<(BTreeMap<String, Tensor>, Metadata), SceneError> {
-    let bad = |problem: String| SceneError::format(Path::new(source), problem);
+pub fn read_with_metadata(bytes: &[u8], source: &str) -> Result<(BTreeMap<String, Tensor>, Metadata), FileError> {
+    let bad = |problem: String| FileError::format(Path::new(source), problem);
     if bytes.len() < 8 {
         return Err(bad(format!("{} bytes: a safetensors file starts with an 8-byte header length", bytes.len())));
     }
