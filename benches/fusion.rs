@@ -11,10 +11,13 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use d3fields::field::{Backend, Field, FieldOutput, FieldParams, Outputs, Projection};
-use d3fields::gpu::{AdapterPreference, GpuBackend};
-use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::gpu::GpuBackend;
+use d3fields::internals::Backend;
+use d3fields::rng::Rng;
+use d3fields::synthetic::{random_frame, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::AdapterPreference;
 use d3fields::Frame;
+use d3fields::{Field, FieldOutput, FieldParams, Outputs, Projection};
 use glam::Vec3;
 
 fn frame(map: (u32, u32), channels: usize) -> Frame {
@@ -196,7 +199,8 @@ fn bench_similarity(c: &mut Criterion) {
             b.iter(|| {
                 let out = field.query(&pts, FEATURES).expect("query");
                 let feats = out.features.expect("features");
-                let refs = d3fields::kernel::References::new(refs16[..3 * 1024].to_vec(), 1024).expect("refs");
+                let refs =
+                    d3fields::internals::kernel::References::new(refs16[..3 * 1024].to_vec(), 1024).expect("refs");
                 let mut sim = vec![0.0f32; n * 3];
                 // On every core, as numpy's matrix product would run it.
                 use rayon::prelude::*;
@@ -231,9 +235,9 @@ fn bench_similarity(c: &mut Criterion) {
                 usage: U::STORAGE | U::COPY_DST,
                 mapped_at_creation: false,
             });
-            let query = d3fields::field::DeviceQuery {
-                features: Some(d3fields::field::DeviceSlice::new(&features)),
-                ..d3fields::field::DeviceQuery::new(&points_buf, n)
+            let query = d3fields::gpu::DeviceQuery {
+                features: Some(d3fields::gpu::DeviceSlice::new(&features)),
+                ..d3fields::gpu::DeviceQuery::new(&points_buf, n)
             };
             group.bench_function(BenchmarkId::new(name, format!("resident_query_N{n}")), |b| {
                 b.iter(|| {

@@ -7,10 +7,11 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use d3fields::kernel::grasp::GraspProblem;
+use d3fields::rearrange::grasp::GraspPose;
+use d3fields::rearrange::grasp::GraspProblem;
 use d3fields::rearrange::grasp::{candidates, GraspSettings};
-use d3fields::rearrange::GraspPose;
-use d3fields::{BackendChoice, Engine, Field, Scene};
+use d3fields::scene::Scene;
+use d3fields::{BackendChoice, Engine, Field};
 use glam::Vec3;
 
 fn bench_grasps(c: &mut Criterion) {

@@ -7,11 +7,13 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use d3fields::cpu::fps::farthest_point_sampling;
-use d3fields::gpu::{AdapterPreference, ByAdapter, FpsLayout, GpuBackend, GpuOptions};
-use d3fields::kernel::FpsProblem;
-use d3fields::synthetic::Rng;
-use d3fields::Backend;
+use d3fields::gpu::adapter::ByAdapter;
+use d3fields::gpu::{FpsLayout, GpuBackend, GpuOptions};
+use d3fields::internals::cpu::fps::farthest_point_sampling;
+use d3fields::internals::kernel::FpsProblem;
+use d3fields::internals::Backend;
+use d3fields::rng::Rng;
+use d3fields::AdapterPreference;
 use glam::Vec3;
 
 fn bench_fps(c: &mut Criterion) {
@@ -52,10 +54,11 @@ fn bench_fps(c: &mut Criterion) {
 
 fn bench_tracking(c: &mut Criterion) {
     use d3fields::association::associate_in_scene;
-    use d3fields::field::{Field, FieldParams};
     use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
     use d3fields::tracking::{TrackParams, Tracker};
-    let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
+    use d3fields::{Field, FieldParams};
+    let scene =
+        d3fields::scene::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
     let frame0 = scene.frame(0).expect("frame 0");
     let a = associate_in_scene(&scene, &frame0).expect("association");
     let frame0 = a.apply(&frame0).unwrap();

@@ -7,11 +7,13 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use d3fields::field::grid::depth_reach;
-use d3fields::field::{Backend, Field, FieldParams, Outputs, VoxelGrid};
-use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::depth_reach;
+use d3fields::gpu::GpuBackend;
+use d3fields::internals::Backend;
 use d3fields::mesh::{self, ColorMode, Surface};
-use d3fields::Scene;
+use d3fields::scene::Scene;
+use d3fields::AdapterPreference;
+use d3fields::{Field, FieldParams, Outputs, VoxelGrid};
 
 fn bench_mesh(c: &mut Criterion) {
     let scene = Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");

@@ -11,14 +11,16 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use d3fields::app::scene_plan as job;
-use d3fields::camera::{Camera, Intrinsics};
-use d3fields::gpu::{AdapterPreference, ByAdapter, GoalMapLayout, GpuBackend, GpuOptions, MpcDriver, RolloutLayout};
+use d3fields::gpu::adapter::ByAdapter;
+use d3fields::gpu::{GoalMapLayout, GpuBackend, GpuOptions, MpcDriver, RolloutLayout};
 use d3fields::keypoints::KeypointParams;
 use d3fields::plan::dynamics::{Dynamics, LearnedPush, Push, RolloutModel};
 use d3fields::plan::mpc::MpcSettings;
 use d3fields::plan::{self, PlanSettings, RolloutProblem, TaskCost};
-use d3fields::synthetic::Rng;
+use d3fields::rng::Rng;
+use d3fields::AdapterPreference;
 use d3fields::Engine;
+use d3fields::{Camera, Intrinsics};
 use glam::{Vec2, Vec3};
 
 /// The CPU backend, the GPU backend with its adapter's rollout layout, and on a CPU adapter
@@ -88,7 +90,8 @@ fn bench_rollout(c: &mut Criterion) {
 }
 
 fn bench_solve(c: &mut Criterion) {
-    let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
+    let scene =
+        d3fields::scene::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
     let goal = scene.goal().expect("goal").expect("the bundled scene has a goal");
     let mut group = c.benchmark_group("mpc_solve");
     group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
@@ -114,7 +117,7 @@ fn bench_solve(c: &mut Criterion) {
     for (name, engine) in engines {
         let software = engine.kind() == d3fields::BackendKind::SoftwareGpu;
         let instances = job::instances_at(&scene, &engine, 3, &Default::default()).expect("instances");
-        let object = job::find_object(&instances, "3").expect("the moved mug");
+        let object = d3fields::plan::find_object(&instances, "3").expect("the moved mug");
         let solve = |engine: &Engine| {
             plan::plan(engine, &goal, &goal.camera, &instances, object, &Push::default(), &scene.workspace(), &settings)
                 .expect("plan")
@@ -180,7 +183,7 @@ fn bench_goal_match(c: &mut Criterion) {
     );
     let queries: Vec<f32> = (0..k * ch).map(|_| rng.range(-1.0, 1.0)).collect();
     let cell_groups: Vec<u32> = (0..w * h).map(|i| (i % w) * 4 / w).collect();
-    let problem = d3fields::kernel::GoalMatchProblem {
+    let problem = d3fields::plan::goal::GoalMatchProblem {
         queries: &queries,
         channels: ch,
         map: &map,

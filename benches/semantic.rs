@@ -9,8 +9,9 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use d3fields::scene::Scene;
 use d3fields::semantic::{observed_cloud, semantic_points, SampleSettings, SemanticOutputs, SemanticSettings};
-use d3fields::{BackendChoice, Engine, Field, Scene};
+use d3fields::{BackendChoice, Engine, Field};
 
 fn bench_semantic(c: &mut Criterion) {
     let scene = Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");

@@ -10,14 +10,15 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use d3fields::cpu::track::TermMethod;
-use d3fields::cpu::CpuBackend;
-use d3fields::field::{Engine, Field, FieldParams};
-use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::gpu::GpuBackend;
+use d3fields::internals::cpu::track::TermMethod;
+use d3fields::internals::cpu::CpuBackend;
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::synthetic::tabletop::{TablePose, Tabletop, TabletopSpec};
 use d3fields::tracking::{TrackParams, Tracker};
+use d3fields::AdapterPreference;
 use d3fields::Frame;
+use d3fields::{Engine, Field, FieldParams};
 use glam::Vec2;
 
 /// Frames 0 and 1 of the tabletop with `channels`: object 0 slides 2 cm and turns 10°, object

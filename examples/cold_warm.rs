@@ -2,8 +2,9 @@
 //! call, as the CLI and a plain Python `field.query` do) against `Field::query_into` reusing
 //! its buffers, 10⁵ points × 4 views × 1024 channels on the CPU backend (`D3F_BACKEND=gpu` for
 //! the GPU). Prints the median of `D3F_ITERS` (default 7) calls of each.
-use d3fields::field::{BackendChoice, Engine, Field, FieldOutput, FieldParams, Outputs};
-use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::rng::Rng;
+use d3fields::synthetic::{random_frame, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::{BackendChoice, Engine, Field, FieldOutput, FieldParams, Outputs};
 use glam::Vec3;
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -14,10 +14,12 @@
 
 use std::error::Error;
 
-use d3fields::field::{DeviceQuery, DeviceSlice, Field, FieldParams, Outputs};
-use d3fields::gpu::{adapter, required_limits, AdapterPreference};
+use d3fields::gpu::{adapter, required_limits};
+use d3fields::gpu::{DeviceQuery, DeviceSlice};
 use d3fields::wgpu::{self, util::DeviceExt};
+use d3fields::AdapterPreference;
 use d3fields::{Engine, Frame};
+use d3fields::{Field, FieldParams, Outputs};
 use glam::Vec3;
 
 /// The caller's kernel: one thread per point over the field's outputs in their device layout.
@@ -234,7 +236,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     let mut args = std::env::args().skip(1);
     let root = args.next().unwrap_or_else(|| "data/tabletop".into());
     let count: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(100_000);
-    let scene = d3fields::Scene::open(&root)?;
+    let scene = d3fields::scene::Scene::open(&root)?;
     let frame = scene.frame(scene.frames()[0])?;
     let ws = scene.workspace();
     // A grid over the workspace, about `count` points.

@@ -4,10 +4,10 @@
 //! descriptors and instance spans initialised on frame 0 by the engine. `D3F_CHANNELS`
 //! (default 1024), `D3F_KEYPOINTS` per object (default 100), output folder as the argument
 //! (default `out/tracking_problem`).
-use d3fields::field::{Engine, Field, FieldParams};
 use d3fields::io::npy;
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::synthetic::tabletop::{Tabletop, TabletopSpec};
+use d3fields::{Engine, Field, FieldParams};
 use glam::Vec2;
 
 fn env(name: &str, default: usize) -> usize {

@@ -3,9 +3,9 @@
 use std::time::Instant;
 
 use d3fields::association::{associate, query_labels, AssociationParams};
-use d3fields::field::{BackendChoice, Field, FieldParams};
 use d3fields::keypoints::{candidates, candidates_dense, KeypointParams};
-use d3fields::Scene;
+use d3fields::scene::Scene;
+use d3fields::{BackendChoice, Field, FieldParams};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let scene = Scene::open("data/tabletop")?;

@@ -1,7 +1,8 @@
 //! Runs a 10⁵-point CPU field query in a loop, for profilers (`perf record`). `D3F_PROFILE_K`
 //! projects the 1024-channel descriptors to k channels first.
-use d3fields::field::{Field, FieldOutput, FieldParams, Outputs};
-use d3fields::synthetic::{random_frame, Rng, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::rng::Rng;
+use d3fields::synthetic::{random_frame, SceneSpec, WORKSPACE_HI, WORKSPACE_LO};
+use d3fields::{Field, FieldOutput, FieldParams, Outputs};
 use glam::Vec3;
 
 fn main() {

@@ -7,10 +7,10 @@
 //! `D3F_CHANNELS` (default 1024). `cargo run --release --example soak`.
 use std::time::Instant;
 
-use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Outputs};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::synthetic::tabletop::{TablePose, Tabletop, TabletopSpec};
 use d3fields::tracking::{TrackParams, Tracker};
+use d3fields::{BackendChoice, Engine, Field, FieldParams, Outputs};
 use glam::{Vec2, Vec3};
 
 fn env<T: std::str::FromStr>(name: &str, default: T) -> T {

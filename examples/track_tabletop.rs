@@ -4,10 +4,10 @@
 //! `D3F_BACKEND` (cpu, gpu; default cpu), `D3F_FRAMES` (default 4).
 use std::time::Instant;
 
-use d3fields::field::{BackendChoice, Engine, Field, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::synthetic::tabletop::{TablePose, Tabletop, TabletopSpec};
 use d3fields::tracking::{TrackParams, Tracker};
+use d3fields::{BackendChoice, Engine, Field, FieldParams};
 use glam::Vec2;
 
 fn env<T: std::str::FromStr>(name: &str, default: T) -> T {

@@ -53,10 +53,12 @@ ALLOWED = {
     "rearrange": HOST | {"kernel", "engine", "field", "association", "keypoints", "tracking", "plan"},
     # test and bench data
     "synthetic": HOST | {"kernel"},
+    # the internals the parity tests and benches compare (feature `internals`)
+    "internals": {"kernel", "cpu"},
 }
 TOP = "app"  # applications may import anything; nothing may import them
 # What the command line and the bindings may not name (internals behind the façade).
-APP_FORBIDDEN = {"kernel", "cpu", "gpu", "synthetic"}
+APP_FORBIDDEN = {"kernel", "cpu", "gpu", "synthetic", "internals"}
 APP_DIRS = ["bin"]  # under SRC_DIR
 OUTSIDE_APPS = [os.path.join("python", "src")]  # beside SRC_DIR
 

@@ -17,8 +17,10 @@ use glam::Vec3;
 
 use crate::cpu::CpuBackend;
 use crate::gpu::GpuBackend;
-pub use crate::gpu::{DeviceLayout, DeviceQuery, DeviceSlice};
+pub(crate) use crate::gpu::{DeviceLayout, DeviceQuery};
+pub use crate::kernel::fps::FpsError;
 use crate::kernel::rollout::check_actions;
+pub use crate::kernel::DeviceObjects;
 use crate::kernel::{
     AdapterPreference, Backend, BackendChoice, BackendKind, FieldError, FpsProblem, FrameKey, GoalMatch,
     GoalMatchProblem, RolloutKey, RolloutModel, RolloutProblem, RolloutTimings,
@@ -65,7 +67,13 @@ impl Engine {
         Self::build(Box::new(CpuBackend::new()), None)
     }
 
-    /// An engine on a given backend (a configured [`GpuBackend`], say).
+    /// An engine on a configured GPU backend (its options or adapter chosen by the caller).
+    pub fn from_gpu(gpu: GpuBackend) -> Self {
+        Self::build(Box::new(gpu), None)
+    }
+
+    /// An engine on any backend: the parity tests' configured CPU backends and probes.
+    #[cfg(feature = "internals")]
     pub fn with_backend(backend: Box<dyn Backend>) -> Self {
         Self::build(backend, None)
     }

@@ -8,15 +8,17 @@
 //! probabilities and colour (SPEC §2).
 //!
 //! The layers, bottom to top (each imports only those below it):
-//! - host data: [`camera`], [`frame`], the [`Goal`] and the [`Workspace`];
-//! - [`kernel`]: the contract of each compute kernel (problem, settings, solution, checks, the
-//!   math both backends share) and the [`Backend`] trait;
+//! - host data: `camera`, `frame`, the [`Goal`] and the [`Workspace`];
+//! - `kernel` (crate-private, like `cpu`: what users need of them is re-exported once where it
+//!   is used; the `internals` feature opens the rest to this crate's parity tests): the contract of each compute kernel (problem, settings, solution, checks, the
+//!   math both backends share) and the `Backend` trait;
 //! - [`io`]: the file formats (npy, PNG, PLY, safetensors, JSON), read and written whole, with
 //!   one error naming the file;
 //! - [`scene`] (a scene's layout → frames) and [`output`] (results → pictures and arrays);
-//! - the backends: [`cpu`] (the CPU twin of every shader) and [`gpu`] (wgpu);
-//! - the façade: [`engine`] (a backend and the frame-free kernels) and [`field`] (one uploaded
-//!   frame: queries, grids, tracking);
+//! - the backends: `cpu` (the CPU twin of every shader) and [`gpu`] (wgpu: the
+//!   backend, its options and adapters, device-resident queries);
+//! - the façade, at this crate's root: [`Engine`] (a backend and the frame-free kernels) and
+//!   [`Field`] (one uploaded frame: queries, grids, tracking), with their settings and results;
 //! - capabilities built on it: [`association`], [`keypoints`], [`tracking`], [`mesh`],
 //!   [`correspond`], [`plan`], [`semantic`] (point observations for policy learning), [`dinov2`]
 //!   (descriptor maps from colour images);
@@ -26,7 +28,8 @@
 //! than a software adapter.
 //!
 //! ```no_run
-//! use d3fields::{BackendChoice, Engine, Field, Outputs, Scene};
+//! use d3fields::scene::Scene;
+//! use d3fields::{BackendChoice, Engine, Field, Outputs};
 //! use glam::Vec3;
 //!
 //! let scene = Scene::open("data/tabletop")?;
@@ -40,17 +43,22 @@
 
 pub mod app;
 pub mod association;
-pub mod camera;
+mod camera;
 pub mod correspond;
-pub mod cpu;
+// The kernel contracts and the CPU twins are internals: what a user needs of them is
+// re-exported once where it is used (here, `tracking`, `plan`, `rearrange`, `gpu`); `internals`
+// opens the rest to this crate's own parity tests and benches.
+mod cpu;
 pub mod dinov2;
-pub mod engine;
-pub mod field;
-pub mod frame;
+mod engine;
+mod field;
+mod frame;
 mod goal;
 pub mod gpu;
+#[cfg(feature = "internals")]
+pub mod internals;
 pub mod io;
-pub mod kernel;
+mod kernel;
 pub mod keypoints;
 pub mod mesh;
 pub mod output;
@@ -74,15 +82,17 @@ pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 /// The wgpu this crate is built on (devices and buffers shared with it must come from this one).
 pub use wgpu;
 
-pub use camera::{Camera, GeometryError, Intrinsics};
-pub use engine::{Engine, Rollouts};
-pub use field::VoxelGrid;
-pub use field::{Field, GRID_SLAB_POINTS};
-pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, View};
-pub use goal::{Goal, GoalError};
-pub use kernel::{
-    AdapterPreference, Backend, BackendChoice, BackendKind, ErrorKind, FieldError, FieldOutput, FieldParams, FrameInfo,
-    GpuError, Normalization, Outputs, ParseError, Projection, FAR,
+pub use camera::{Camera, GeometryError, Intrinsics, MIN_DEPTH, RIGIDITY_TOLERANCE};
+pub use engine::{device_report, DeviceObjects, DeviceReport, Engine, FpsError, GpuSummary, Rollouts};
+pub use field::grid::VoxelGrid;
+pub use field::{
+    depth_reach, Field, FrameStorage, Layers, OutputSlices, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS,
+    GRID_SLAB_POINTS,
 };
-pub use scene::{Scene, SceneError};
+pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, Shared, View};
+pub use goal::{Goal, GoalError};
+pub use kernel::error::{ErrorKind, FieldError, GpuError, ParseError};
+pub use kernel::fuse::{FieldOutput, FieldParams, FrameInfo, Normalization, Outputs, FAR};
+pub use kernel::project_maps::Projection;
+pub use kernel::{AdapterPreference, BackendChoice, BackendKind};
 pub use workspace::{Workspace, DEFAULT_WORKSPACE};

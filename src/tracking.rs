@@ -2,7 +2,7 @@
 //! keypoints, found by Adam on the field's descriptor distance to the references plus a
 //! free-space penalty; per-keypoint confidence and a lost flag.
 //!
-//! The optimisation itself is a backend job ([`crate::Backend::track`]): the GPU backend runs
+//! The optimisation itself is a backend job (`Backend::track`): the GPU backend runs
 //! all iterations for all instances in one submission (`shaders/track.wgsl`, one dispatch of
 //! keypoint terms and one Adam step per iteration, no host round trip), the CPU backend runs
 //! its twin (`cpu::track`). This module holds the problem's types and the [`Tracker`], which

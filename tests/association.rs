@@ -7,8 +7,9 @@ use std::collections::BTreeMap;
 
 use common::bundled_scene;
 use d3fields::association::{associate, AssociationError, AssociationParams};
+use d3fields::scene::Scene;
 use d3fields::Workspace;
-use d3fields::{Camera, DepthImage, Frame, InstanceMask, Intrinsics, MaskInstance, Scene, View};
+use d3fields::{Camera, DepthImage, Frame, InstanceMask, Intrinsics, MaskInstance, View};
 use glam::{Vec2, Vec3};
 
 fn params_for(scene: &Scene) -> AssociationParams {

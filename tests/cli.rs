@@ -694,14 +694,17 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     let (scene0, out) = (bundled_scene(), dir.path().join("scene"));
     let text = run_ok(&mut cli(&[&"features", &scene0, &"--model", &model, &"--bgr", &"--out", &out]));
     assert!(text.contains("4 frames × 4 views: 96-channel maps"), "{text}");
-    let scene = d3fields::Scene::open(&out).unwrap();
+    let scene = d3fields::scene::Scene::open(&out).unwrap();
     assert_eq!(scene.frames(), &[0, 1, 2, 3]);
     let frame = scene.frame(2).unwrap();
     assert_eq!(frame.feature_channels(), Some(96));
     // The map written is the model's map of that view's colour image.
     let m = d3fields::dinov2::Dinov2::load(&model).unwrap();
     let again = m
-        .frame_features(&d3fields::Scene::open(&scene0).unwrap().frame(2).unwrap(), d3fields::dinov2::ChannelOrder::Bgr)
+        .frame_features(
+            &d3fields::scene::Scene::open(&scene0).unwrap().frame(2).unwrap(),
+            d3fields::dinov2::ChannelOrder::Bgr,
+        )
         .unwrap();
     assert_eq!(frame.views()[3].features.as_ref().unwrap().data, again.views()[3].features.as_ref().unwrap().data);
     assert_eq!(scene.goal_features().unwrap().unwrap().channels, 96);

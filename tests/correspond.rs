@@ -5,8 +5,9 @@ mod common;
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
 use d3fields::correspond::{self, CorrespondError, Source};
-use d3fields::field::{Field, FieldParams, Outputs, VoxelGrid};
-use d3fields::{mesh, Scene};
+use d3fields::mesh;
+use d3fields::scene::Scene;
+use d3fields::{Field, FieldParams, Outputs, VoxelGrid};
 use glam::{Quat, Vec2, Vec3};
 
 fn pose(o: &serde_json::Value) -> (Vec3, Quat) {

@@ -4,9 +4,9 @@
 
 mod common;
 
-use d3fields::field::{Field, FieldError, FieldParams, Outputs};
-use d3fields::kernel::GpuError;
 use d3fields::Engine;
+use d3fields::GpuError;
+use d3fields::{Field, FieldError, FieldParams, Outputs};
 
 fn is_lost<T: std::fmt::Debug>(r: Result<T, FieldError>, what: &str) {
     match r {

@@ -9,10 +9,11 @@ mod common;
 #[path = "../examples/embed.rs"]
 mod embed;
 
-use d3fields::field::{DeviceQuery, DeviceSlice, Field, FieldParams, Outputs};
-use d3fields::kernel::{FieldError, GpuError};
+use d3fields::gpu::{DeviceQuery, DeviceSlice};
 use d3fields::wgpu::{self, util::DeviceExt};
 use d3fields::Engine;
+use d3fields::{Field, FieldParams, Outputs};
+use d3fields::{FieldError, GpuError};
 use glam::Vec3;
 
 /// The caller kernel's cosine and the host's, both float32 sums over ≤ 65 channels in the same

@@ -15,8 +15,8 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use common::{bundled_scene, seed, Rng, TempDir};
-use d3fields::field::Projection;
-use d3fields::Scene;
+use d3fields::scene::Scene;
+use d3fields::Projection;
 
 /// Cases run in CI (about 10 ms each in the test profile).
 const DEFAULT_CASES: usize = 400;

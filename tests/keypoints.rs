@@ -5,9 +5,9 @@ mod common;
 
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
-use d3fields::field::{Field, FieldParams, Outputs};
 use d3fields::keypoints::{candidates, candidates_dense, initialize, KeypointParams};
-use d3fields::Scene;
+use d3fields::scene::Scene;
+use d3fields::{Field, FieldParams, Outputs};
 use glam::Vec3;
 
 #[test]
@@ -54,6 +54,6 @@ fn candidates_on(engine: &d3fields::Engine) {
     let arg = out.instance_argmax().unwrap();
     assert!(arg.iter().all(|&(id, p)| id == inst && p > 0.6));
     let picks: Vec<usize> = (0..k.points.len()).collect();
-    let spread = d3fields::kernel::fps::min_pairwise_distance(&k.points, &picks);
+    let spread = d3fields::internals::kernel::fps::min_pairwise_distance(&k.points, &picks);
     assert!(spread > 0.004, "keypoints are spread out (closest pair {spread} m)");
 }

@@ -3,8 +3,8 @@
 
 mod common;
 
-use d3fields::field::{Field, FieldParams, Normalization, Outputs};
 use d3fields::{AttributeMap, Camera, DepthImage, Frame, Intrinsics, View};
+use d3fields::{Field, FieldParams, Normalization, Outputs};
 use glam::Vec3;
 
 const EPS: f32 = 1e-6;

@@ -4,9 +4,9 @@ mod common;
 
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
-use d3fields::field::{Field, FieldParams, VoxelGrid};
 use d3fields::mesh::{self, marching_cubes, ColorMode, Mesh, Surface, Unseen};
-use d3fields::Scene;
+use d3fields::scene::Scene;
+use d3fields::{Field, FieldParams, VoxelGrid};
 use glam::{Vec2, Vec3};
 
 /// Samples `f` on an n³ lattice over [-1, 1]³.

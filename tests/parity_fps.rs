@@ -5,13 +5,16 @@ mod common;
 
 use common::{gpu_backend, seed, Rng};
 use d3fields::gpu::{FpsLayout, GpuOptions};
-use d3fields::kernel::fps::{min_pairwise_distance, FpsError, FpsProblem};
-use d3fields::{Backend, Engine, FieldError};
+use d3fields::internals::kernel::fps::min_pairwise_distance;
+use d3fields::internals::kernel::FpsProblem;
+use d3fields::internals::Backend;
+use d3fields::FpsError;
+use d3fields::{Engine, FieldError};
 use glam::Vec3;
 
 /// The CPU twin on an unchecked problem (it checks, and these are valid).
 fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<usize> {
-    d3fields::cpu::fps::farthest_point_sampling(&FpsProblem { points, k, start }).expect("a valid problem")
+    d3fields::internals::cpu::fps::farthest_point_sampling(&FpsProblem { points, k, start }).expect("a valid problem")
 }
 
 /// Squared distances are summed in f32 on both sides; the device may contract them into FMAs,
@@ -85,14 +88,14 @@ fn a_start_past_the_candidates_is_an_error() {
     let pts = [Vec3::ZERO, Vec3::X, Vec3::Y];
     let bad = FpsProblem { points: &pts, k: 2, start: 3 };
     assert_eq!(
-        d3fields::cpu::fps::farthest_point_sampling(&bad),
+        d3fields::internals::cpu::fps::farthest_point_sampling(&bad),
         Err(FpsError::StartOutOfRange { start: 3, points: 3 })
     );
     let e = Engine::cpu().farthest_point_sampling(&pts, 2, 7).unwrap_err();
     assert!(matches!(e, FieldError::Fps(FpsError::StartOutOfRange { start: 7, points: 3 })), "{e}");
     let nan = [Vec3::ZERO, Vec3::NAN];
     assert!(matches!(
-        d3fields::cpu::fps::farthest_point_sampling(&FpsProblem { points: &nan, k: 2, start: 0 }),
+        d3fields::internals::cpu::fps::farthest_point_sampling(&FpsProblem { points: &nan, k: 2, start: 0 }),
         Err(FpsError::NonFinite { index: 1, .. })
     ));
     if let Some(mut gpu) = gpu_backend() {

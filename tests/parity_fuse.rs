@@ -5,11 +5,14 @@
 mod common;
 
 use common::{assert_close, gpu_backend, random_frame, random_points, seed, Rng, SceneSpec};
-use d3fields::cpu::{fuse::near_discontinuity, CpuFrame};
-use d3fields::field::{Backend, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Projection, Upload};
 use d3fields::gpu::{GpuBackend, GpuOptions};
-use d3fields::kernel::FrameKey;
+use d3fields::internals::cpu::fuse::near_discontinuity;
+use d3fields::internals::cpu::CpuFrame;
+use d3fields::internals::kernel::FrameKey;
+use d3fields::internals::Backend;
 use d3fields::Frame;
+use d3fields::{FieldParams, FrameInfo, Normalization, Projection};
+use d3fields::{Layers, OutputSlices, Upload};
 
 /// The one frame key these tests upload under.
 const KEY: FrameKey = FrameKey(1);
@@ -275,7 +278,7 @@ const SIM_CPU_ABS: f32 = 1e-5;
 
 #[test]
 fn similarity_matches_on_gpu_and_cpu_and_the_feature_query() {
-    use d3fields::field::{Engine, Field, Outputs};
+    use d3fields::{Engine, Field, Outputs};
     let Some(gpu) = gpu_backend() else { return };
     let gpu = Engine::with_backend(Box::new(gpu));
     // Maps capped at 64 kB per binding: most cases' maps span several bindings,
@@ -308,7 +311,7 @@ fn similarity_matches_on_gpu_and_cpu_and_the_feature_query() {
         assert_eq!(want.len(), points.len() * k);
         // The CPU similarity is the cosine of the CPU feature query.
         let features = cf.query(&points, Outputs::FEATURES).unwrap().features.unwrap();
-        let refs_checked = d3fields::kernel::References::new(refs.clone(), c).unwrap();
+        let refs_checked = d3fields::internals::kernel::References::new(refs.clone(), c).unwrap();
         let mut row_out = vec![0.0; k];
         for (i, row) in features.chunks_exact(c).enumerate() {
             refs_checked.cosines(row, &mut row_out);
@@ -369,7 +372,7 @@ fn similarity_matches_on_gpu_and_cpu_and_the_feature_query() {
     let f = Field::fuse(&cpu, &frame, FieldParams::default()).unwrap();
     for bad in [vec![1.0; 7], vec![], vec![f32::NAN; 8], vec![1.0; 8 * 33]] {
         assert!(
-            matches!(f.similarity(&[Vec3::ZERO], &bad), Err(d3fields::field::FieldError::BadReferences(_))),
+            matches!(f.similarity(&[Vec3::ZERO], &bad), Err(d3fields::FieldError::BadReferences(_))),
             "{}",
             bad.len()
         );
@@ -383,7 +386,7 @@ const F16_OUT_REL: f32 = 1.0 / 2048.0;
 
 #[test]
 fn float16_descriptors_match_the_float32_query_rounded() {
-    use d3fields::field::{Engine, Field, Outputs};
+    use d3fields::{Engine, Field, Outputs};
     let Some(gpu) = gpu_backend() else { return };
     let gpu = Engine::with_backend(Box::new(gpu));
     // Several chunks (300 points each); maps over several bindings (the float32 fallback).

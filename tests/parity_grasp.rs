@@ -5,7 +5,7 @@
 mod common;
 
 use common::{gpu_backend, random_frame, seed, Rng, SceneSpec};
-use d3fields::kernel::grasp::{GraspCode, GraspError, GraspPose, GraspProblem, Gripper};
+use d3fields::rearrange::grasp::{GraspCode, GraspError, GraspPose, GraspProblem, Gripper};
 use d3fields::{Engine, Field, FieldError, FieldParams, FAR};
 use glam::Vec3;
 
@@ -73,7 +73,7 @@ fn grasp_scores_match_on_gpu_and_cpu() {
                 let moved = (0..2).map(|k| (c.contacts[k] - g.contacts[k]).abs()).fold(0.0, f32::max);
                 if moved > CONTACT_TOLERANCE {
                     // A sample at d = 0 on one backend: the crossing moved to the next pair.
-                    let step = Gripper::default().max_opening / (d3fields::kernel::grasp::LINE - 1) as f32;
+                    let step = Gripper::default().max_opening / (d3fields::internals::kernel::grasp::LINE - 1) as f32;
                     assert!(moved <= CROSSING_SHIFT * step + CONTACT_TOLERANCE, "{i}: {c:?} vs {g:?}");
                     flips += 1;
                     continue;

@@ -6,9 +6,6 @@ mod common;
 
 use common::{bundled_scene, gpu_backend, seed, Rng, TempDir};
 use d3fields::app::scene_plan::{self as job, PlanJob};
-use d3fields::camera::{Camera, Intrinsics};
-use d3fields::field::{Field, FieldParams};
-use d3fields::frame::{AttributeMap, InstanceMask, MaskInstance};
 use d3fields::gpu::{GoalMapLayout, GpuOptions, RolloutLayout};
 use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
@@ -16,7 +13,11 @@ use d3fields::plan::mpc::{Mpc, MpcSettings};
 use d3fields::plan::Task;
 use d3fields::plan::{self, PlanError, PlanSettings, RolloutProblem, TaskCost};
 use d3fields::scene::truth::Truth;
-use d3fields::{Goal, Scene};
+use d3fields::scene::Scene;
+use d3fields::Goal;
+use d3fields::{AttributeMap, InstanceMask, MaskInstance};
+use d3fields::{Camera, Intrinsics};
+use d3fields::{Field, FieldParams};
 use glam::{Vec2, Vec3};
 
 /// Rollout costs: each is a sum of K float32 products w·d² accumulated in a different order on
@@ -153,9 +154,9 @@ fn rollout_costs_match_on_gpu_and_cpu() {
         let near: Vec<bool> = actions
             .chunks_exact(per)
             .map(|seq| {
-                let pose = d3fields::kernel::rollout::roll_out(
+                let pose = d3fields::internals::kernel::rollout::roll_out(
                     &problem,
-                    d3fields::kernel::rollout::gyration(problem.cost.points, problem.cost.pivot),
+                    d3fields::internals::kernel::rollout::gyration(problem.cost.points, problem.cost.pivot),
                     seq,
                 );
                 task.points.iter().any(|&p| {
@@ -370,7 +371,7 @@ fn push_losses(shift: Vec3, turn: f32, steps: usize) -> Vec<f32> {
     let loss = |points: &[Vec3]| {
         let cost =
             TaskCost { points, targets: &targets, weights: &weights, camera: &camera, pivot: plan::centroid(points) };
-        d3fields::kernel::rollout::task_cost(&cost, PlanarPose::default())
+        d3fields::internals::kernel::rollout::task_cost(&cost, PlanarPose::default())
     };
     let mut losses = vec![loss(&points)];
     for _ in 0..steps {
@@ -472,7 +473,7 @@ fn degenerate_inputs_give_clear_errors() {
     let e = job::run(&scene, field.engine(), &job, |_| {}).unwrap_err().to_string();
     assert!(e.contains("camera_extrinsics.npy") || e.contains("camera_params.npy"), "{e}");
     // The label 'mug' names two instances.
-    let e = job::find_object(&instances, "mug").unwrap_err().to_string();
+    let e = d3fields::plan::find_object(&instances, "mug").unwrap_err().to_string();
     assert!(e.contains("name one by id"), "{e}");
     // Rollout problems with bad shapes.
     let weights = vec![0.0; instances[o].points.len()];
@@ -556,7 +557,7 @@ const TORCH_ABS: f32 = 1e-5;
 
 #[test]
 fn the_learned_push_model_equals_pytorchs_forward() {
-    use d3fields::kernel::push_net::PushNet;
+    use d3fields::plan::dynamics::PushNet;
     // tests/data/push_net_fixture.safetensors: `python -m d3fields.sim push-net-fixture`
     // (random weights, random keypoints, PyTorch's outputs).
     let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
@@ -588,7 +589,8 @@ const LEARNED_ABS: f32 = 0.05;
 
 #[test]
 fn learned_rollout_costs_match_on_gpu_and_cpu() {
-    use d3fields::kernel::push_net::{PushNet, WEIGHT_COUNT};
+    use d3fields::internals::kernel::push_net::WEIGHT_COUNT;
+    use d3fields::plan::dynamics::PushNet;
     // Whatever the layout asked for, the learned model runs a workgroup per sample.
     let Some(gpu) = layout_gpu_field(None, Some(RolloutLayout::Workgroup)) else { return };
     let per_thread = layout_gpu_field(None, Some(RolloutLayout::Thread)).unwrap();
@@ -613,7 +615,7 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         let near: Vec<bool> = actions
             .chunks_exact(t * 4)
             .map(|seq| {
-                let pose = d3fields::kernel::rollout::roll_out(&problem, 0.0, seq);
+                let pose = d3fields::internals::kernel::rollout::roll_out(&problem, 0.0, seq);
                 task.points.iter().any(|&p| {
                     let z = task.camera.to_camera(pose.apply(pivot, p)).z;
                     z.abs() < NEAR_PLANE
@@ -652,7 +654,8 @@ const SOLVE_REL: f32 = 0.1;
 
 #[test]
 fn mpc_solves_in_one_submission_match_the_host_loop() {
-    use d3fields::kernel::mpc::{MpcProblem, Optimizer};
+    use d3fields::plan::mpc::MpcProblem;
+    use d3fields::plan::mpc::Optimizer;
     // The device driver whatever the adapter (CPU adapters default to the host loop).
     let Some(gpu) = gpu_backend().map(|mut g| {
         g.set_options(GpuOptions { mpc_driver: Some(d3fields::gpu::MpcDriver::Device), ..GpuOptions::default() });
@@ -674,8 +677,8 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         (1000, 2, 5, push, Optimizer::Best),
     ];
     // A small learned case too (the learned rollouts run a workgroup per sample, with binding 5).
-    let net = d3fields::kernel::push_net::PushNet::from_flat(
-        (0..d3fields::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
+    let net = d3fields::plan::dynamics::PushNet::from_flat(
+        (0..d3fields::internals::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
     )
     .unwrap();
     let learned = RolloutModel::Learned { max_length: 0.2 };
@@ -755,7 +758,8 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
 /// queries) exactly where the device has timestamps; the CPU backend never does.
 #[test]
 fn rollouts_and_solves_report_kernel_time_where_the_device_has_timestamps() {
-    use d3fields::kernel::mpc::{MpcProblem, Optimizer};
+    use d3fields::plan::mpc::MpcProblem;
+    use d3fields::plan::mpc::Optimizer;
     let mut rng = Rng::new(seed("rollout kernel timings"));
     let task = random_task(&mut rng, 30);
     let mut weights = task.weights.clone();

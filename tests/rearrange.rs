@@ -6,8 +6,9 @@ mod common;
 
 use d3fields::rearrange::{Action, Outcome, RearrangeError, RearrangeSettings, Rearranger, Status};
 use d3fields::scene::truth::Truth;
+use d3fields::scene::Scene;
 use d3fields::tracking::TrackError;
-use d3fields::{Camera, Frame, Goal, Scene};
+use d3fields::{Camera, Frame, Goal};
 
 fn bundled() -> Scene {
     Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).unwrap()

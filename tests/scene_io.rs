@@ -4,9 +4,10 @@
 mod common;
 
 use common::{bundled_scene, copy_frame0, TempDir};
-use d3fields::field::{Field, FieldError, FieldParams, Outputs, VoxelGrid};
 use d3fields::io::npy;
-use d3fields::{DepthImage, Frame, FrameError, Scene};
+use d3fields::scene::Scene;
+use d3fields::{DepthImage, Frame, FrameError};
+use d3fields::{Field, FieldError, FieldParams, Outputs, VoxelGrid};
 use glam::{Vec2, Vec3};
 
 fn cpu_field() -> Field {
@@ -260,10 +261,11 @@ fn grid_query_matches_point_query() {
 /// copies nothing) and takes only the layers asked for; an edit of the frame does not reach it.
 #[test]
 fn an_upload_shares_the_frames_buffers_and_takes_only_its_layers() {
-    use d3fields::cpu::CpuFrame;
-    use d3fields::field::{Layers, Upload};
-    use d3fields::frame::Shared;
-    use d3fields::synthetic::{random_frame, Rng, SceneSpec};
+    use d3fields::internals::cpu::CpuFrame;
+    use d3fields::rng::Rng;
+    use d3fields::synthetic::{random_frame, SceneSpec};
+    use d3fields::Shared;
+    use d3fields::{Layers, Upload};
     let spec = SceneSpec { views: 2, width: 32, height: 24, features: Some((8, 6, 5)), masks: true, color: true };
     let frame = random_frame(&mut Rng::new(3), spec);
     let cpu = CpuFrame::new(&frame, &Upload { projection: None, layers: Layers::FEATURES });
@@ -281,7 +283,7 @@ fn an_upload_shares_the_frames_buffers_and_takes_only_its_layers() {
 /// `frame_with` reads only the layers asked for; depth and cameras are the same as a full load.
 #[test]
 fn frame_with_reads_only_the_layers_asked_for() {
-    use d3fields::field::Layers;
+    use d3fields::Layers;
     let scene = Scene::open(bundled_scene()).unwrap();
     let full = scene.frame(0).unwrap();
     assert!(full.feature_channels().is_some() && full.has_color() && full.instance_channels().is_some());

@@ -5,10 +5,11 @@
 mod common;
 
 use common::bundled_scene;
+use d3fields::scene::{Scene, SceneError};
 use d3fields::semantic::{
     observed_cloud, semantic_points, SampleSettings, SemanticError, SemanticOutputs, SemanticSettings,
 };
-use d3fields::{Field, Outputs, Scene, SceneError};
+use d3fields::{Field, Outputs};
 use glam::Vec3;
 
 /// Similarities are reduced in another order than the host cosine below (per workgroup on a
@@ -55,7 +56,8 @@ fn points_are_farthest_observed_points_with_the_fields_values() {
         assert!(out.positions.iter().all(|p| cloud.contains(p)), "picks come from the cloud");
         assert!(out.positions.iter().all(|p| p.cmpge(ws.min).all() && p.cmple(ws.max).all()));
         // Farthest point sampling spreads them: no two picks closer than the voxel.
-        let closest = d3fields::kernel::fps::min_pairwise_distance(&out.positions, &(0..700).collect::<Vec<_>>());
+        let closest =
+            d3fields::internals::kernel::fps::min_pairwise_distance(&out.positions, &(0..700).collect::<Vec<_>>());
         assert!(closest > 0.005, "closest picks {closest} m apart");
 
         let direct = field.query(&out.positions, Outputs::ALL).unwrap();
@@ -126,8 +128,7 @@ fn requests_the_frame_cannot_serve_are_typed_errors() {
         assert_eq!(e.kind(), d3fields::ErrorKind::Input);
     }
     // A frame without masks or colour cannot give them.
-    let depth_only =
-        scene.frame_with(0, d3fields::kernel::Layers { features: true, instance: false, color: false }).unwrap();
+    let depth_only = scene.frame_with(0, d3fields::Layers { features: true, instance: false, color: false }).unwrap();
     let plain = Field::fuse(&engine, &depth_only, scene.field_params()).unwrap();
     for outputs in [
         SemanticOutputs { instance: true, ..Default::default() },

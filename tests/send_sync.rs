@@ -8,9 +8,9 @@ fn send_sync<T: Send + Sync>() {}
 #[test]
 fn the_engine_and_its_fields_are_send_and_sync() {
     send_sync::<d3fields::Engine>();
-    send_sync::<d3fields::field::Field>();
+    send_sync::<d3fields::Field>();
     send_sync::<d3fields::Frame>();
-    send_sync::<d3fields::Scene>();
+    send_sync::<d3fields::scene::Scene>();
     send_sync::<d3fields::FieldOutput>();
     send_sync::<d3fields::mesh::Mesh>();
     send_sync::<d3fields::tracking::Tracker>();
@@ -20,9 +20,9 @@ fn the_engine_and_its_fields_are_send_and_sync() {
 /// serial results (the engine serialises backend calls behind its lock; each call is whole).
 #[test]
 fn concurrent_queries_equal_serial_ones() {
-    use d3fields::field::{Field, Outputs};
+    use d3fields::{Field, Outputs};
     use glam::Vec3;
-    let scene = d3fields::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).unwrap();
+    let scene = d3fields::scene::Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).unwrap();
     let frames = [scene.frame(0).unwrap(), scene.frame(1).unwrap()];
     let mut engines = vec![d3fields::Engine::cpu()];
     if let Some(gpu) = common::gpu_backend() {

@@ -5,9 +5,10 @@
 
 mod common;
 
-use d3fields::field::{Field, FieldParams, Outputs};
-use d3fields::gpu::{adapter, required_limits, AdapterPreference};
+use d3fields::gpu::{adapter, required_limits};
+use d3fields::AdapterPreference;
 use d3fields::Engine;
+use d3fields::{Field, FieldParams, Outputs};
 use glam::Vec3;
 
 /// Attribute values fused from ≤ 16 float32 taps on two backends (`tests/parity_fuse.rs`).

@@ -6,11 +6,11 @@ mod common;
 
 use common::bundled_scene;
 use d3fields::association::associate_in_scene;
-use d3fields::field::{Field, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::scene::truth::Truth;
+use d3fields::scene::Scene;
 use d3fields::tracking::{TrackParams, Tracker};
-use d3fields::Scene;
+use d3fields::{Field, FieldParams};
 
 /// Worst tolerated tracking error of the moving mug's keypoints per frame (metres): a few
 /// millimetres, against a motion of 2.5 cm and 12° per frame.
@@ -90,10 +90,10 @@ fn bundled_sequence_on_the_gpu_path() {
     check_bundled(&track_bundled(&mut field));
 }
 
-use d3fields::cpu::track::{keypoint_term, TermScratch};
-use d3fields::cpu::CpuFrame;
-use d3fields::field::Normalization;
+use d3fields::internals::cpu::track::{keypoint_term, TermScratch};
+use d3fields::internals::cpu::CpuFrame;
 use d3fields::tracking::{InstanceSpan, Motion, TrackSettings};
+use d3fields::Normalization;
 use glam::Vec3;
 
 /// Finite-difference step (metres): small against a pixel's footprint (~1 cm here), large
@@ -120,7 +120,7 @@ fn keypoint_gradients_match_finite_differences() {
     let spec =
         common::SceneSpec { views: 3, width: 80, height: 60, features: Some((16, 12, 8)), masks: false, color: false };
     let frame = common::random_frame(&mut rng, spec);
-    let cpu = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
+    let cpu = CpuFrame::new(&frame, &d3fields::Upload::ALL);
     let maps = cpu.features.as_ref().unwrap();
     let (mut checked, mut total) = (0, 0);
     let mut disagree = Vec::new();
@@ -483,11 +483,11 @@ fn gpu_terms_and_optimisation_match_the_cpu_twin() {
                 settings: TrackSettings { iterations: 0, ..Default::default() },
             };
             let (g, w) = (gpu.track(&problem).unwrap(), cpu.track(&problem).unwrap());
-            let cpu_frame = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
+            let cpu_frame = CpuFrame::new(&frame, &d3fields::Upload::ALL);
             let mut ambiguous = 0;
             let what = format!("case {case} (f16 {f16}, {:?})", params.normalization);
             for (k, (a, b)) in g.terms.iter().zip(&w.terms).enumerate() {
-                if d3fields::cpu::fuse::near_discontinuity(
+                if d3fields::internals::cpu::fuse::near_discontinuity(
                     b.point,
                     &cpu_frame.views,
                     &params,
@@ -564,7 +564,7 @@ fn gpu_optimisation_matches_the_cpu_twin() {
         .iter()
         .zip(&start)
         .map(|(span, m)| {
-            let (_, [gt, gw]) = d3fields::cpu::track::instance_loss(
+            let (_, [gt, gw]) = d3fields::internals::cpu::track::instance_loss(
                 &at_start.terms[span.begin as usize..span.end as usize],
                 m,
                 &problem.settings,
@@ -613,7 +613,7 @@ const CACHED_GRAD_REL: f32 = 1e-3;
 
 #[test]
 fn cached_terms_equal_the_direct_evaluation() {
-    use d3fields::cpu::track::{solve, TermMethod};
+    use d3fields::internals::cpu::track::{solve, TermMethod};
     let mut rng = common::Rng::new(common::seed("cached_terms_equal_the_direct_evaluation"));
     for (case, (views, map, c, n, spread)) in
         [(4, (48, 36), 256, 400, false), (3, (16, 12), 33, 900, false), (4, (64, 48), 64, 3000, true)]
@@ -627,7 +627,7 @@ fn cached_terms_equal_the_direct_evaluation() {
         } else {
             smooth_frame(&mut rng, common::SceneSpec { features: None, ..spec }, c)
         };
-        let cpu = CpuFrame::new(&frame, &d3fields::field::Upload::ALL);
+        let cpu = CpuFrame::new(&frame, &d3fields::Upload::ALL);
         let maps = cpu.features.as_ref().unwrap();
         let points = common::random_points(&mut rng, &frame, n);
         let references: Vec<f32> = (0..n * c).map(|_| rng.range(-1.0, 1.0)).collect();

@@ -40,7 +40,7 @@ kinded_by_method!(
     d3fields::tracking::TrackError,
     d3fields::rearrange::RearrangeError,
     d3fields::keypoints::KeypointError,
-    d3fields::mesh::MeshError,
+    d3fields::mesh::pipeline::MeshError,
     d3fields::mesh::PcaError,
     d3fields::semantic::SemanticError,
     d3fields::ParseError
@@ -49,7 +49,7 @@ kinded_by_method!(
 // Errors with no engine state in them: always the caller's input.
 impl Kinded for String {}
 impl Kinded for &str {}
-impl Kinded for d3fields::SceneError {}
+impl Kinded for d3fields::scene::SceneError {}
 impl Kinded for d3fields::GoalError {}
 impl Kinded for d3fields::FrameError {}
 impl Kinded for d3fields::GeometryError {}

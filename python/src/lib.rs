@@ -13,11 +13,11 @@ mod rearrange;
 use std::sync::{Arc, Mutex};
 
 use d3fields::association::{self, AssociationParams};
-use d3fields::field::{
-    BackendChoice, Engine as RustEngine, Field as RustField, FieldParams, Normalization, Outputs, Projection, VoxelGrid,
-};
 use d3fields::Workspace;
 use d3fields::{AttributeMap, Camera, DepthImage, Frame as RustFrame, InstanceMask, Intrinsics, MaskInstance, View};
+use d3fields::{
+    BackendChoice, Engine as RustEngine, Field as RustField, FieldParams, Normalization, Outputs, Projection, VoxelGrid,
+};
 use glam::{Vec2, Vec3};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -183,7 +183,7 @@ struct Field {
     generation: Arc<Mutex<u64>>,
     mine: u64,
     /// The engine's timings of the last query and the wall time of the whole Rust call.
-    last: Mutex<(d3fields::field::QueryTimings, std::time::Duration)>,
+    last: Mutex<(d3fields::QueryTimings, std::time::Duration)>,
 }
 
 impl Field {
@@ -320,7 +320,7 @@ impl Field {
         closed: bool,
         instances: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let request = d3fields::mesh::MeshRequest {
+        let request = d3fields::mesh::pipeline::MeshRequest {
             step,
             color: color.parse().map_err(raise)?,
             surface: if closed { d3fields::mesh::Surface::Closed } else { d3fields::mesh::Surface::Observed },
@@ -515,7 +515,7 @@ impl Field {
             }
             false => None,
         };
-        let slices = d3fields::field::OutputSlices {
+        let slices = d3fields::OutputSlices {
             dist: slice_mut(&mut dist, "dist")?,
             valid: slice_mut(&mut valid, "valid")?,
             features: slice_mut(&mut features, "features")?,
@@ -724,7 +724,7 @@ impl Frame {
 /// A scene folder in the on-disk layout.
 #[pyclass(module = "d3fields")]
 struct Scene {
-    inner: d3fields::Scene,
+    inner: d3fields::scene::Scene,
 }
 
 #[pymethods]
@@ -732,7 +732,7 @@ impl Scene {
     /// Opens a scene folder.
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
-        Ok(Self { inner: d3fields::Scene::open(path).map_err(raise)? })
+        Ok(Self { inner: d3fields::scene::Scene::open(path).map_err(raise)? })
     }
 
     /// Frames present in every camera.

@@ -4,7 +4,6 @@
 
 use std::sync::Mutex;
 
-use d3fields::field::{Field as RustField, FieldParams};
 use d3fields::keypoints::{initialize_instances, CandidateSource, KeypointParams};
 use d3fields::plan::dynamics::Dynamics;
 use d3fields::plan::goal::correspond;
@@ -12,6 +11,7 @@ use d3fields::plan::{self as planner, GoalInstanceReport, PlanInstance, PlanRepo
 use d3fields::tracking::{InstanceStep, Pivot, TrackParams, Tracker as RustTracker};
 use d3fields::Workspace;
 use d3fields::{AttributeMap, Camera, Goal as RustGoal};
+use d3fields::{Field as RustField, FieldParams};
 use glam::{Mat4, Vec3};
 use numpy::{PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -307,7 +307,7 @@ pub(crate) fn match_goal<'py>(
     let corr = py
         .detach(|| correspond(&engine.engine, &goal.inner, &camera, &instances, Default::default()))
         .map_err(raise)?;
-    goal_instances(py, &planner::report::goal_instances(&corr, &camera, &instances))
+    goal_instances(py, &planner::goal_instances(&corr, &camera, &instances))
 }
 
 /// Plans with sampling MPC (SPEC §5) how to bring tracked instance `object` (its id) to its

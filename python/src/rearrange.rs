@@ -4,9 +4,9 @@
 use std::sync::Mutex;
 
 use d3fields::plan::{PlanSettings, PushModel, Task};
+use d3fields::rearrange::grasp::{Grasp, GraspPose, GraspSettings, Reach};
 use d3fields::rearrange::{
-    Action, Attempt, Decision, Grasp, GraspPose, GraspSettings, ObjectState, Outcome, Policy, Reach, RearrangeSettings,
-    Rearranger as RustRearranger,
+    Action, Attempt, Decision, ObjectState, Outcome, Policy, RearrangeSettings, Rearranger as RustRearranger,
 };
 use d3fields::FieldParams;
 use glam::{Mat4, Vec3};

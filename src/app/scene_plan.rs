@@ -54,7 +54,7 @@ pub struct ScenePlan {
     pub plan: Plan,
 }
 
-pub use crate::plan::find_object;
+use crate::plan::find_object;
 
 /// Loads the goal and the reference camera of a job.
 pub fn goal_and_camera(scene: &Scene, job: &PlanJob) -> Result<(Goal, Camera), AppError> {

@@ -12,15 +12,16 @@ use d3fields::app::scene_plan::{self, PlanJob};
 use d3fields::app::sequence::{self, SequenceOptions};
 use d3fields::association;
 use d3fields::correspond::{self, Source};
-use d3fields::field::{BackendChoice, Engine, Field, FieldParams, Layers, Normalization, Outputs, VoxelGrid};
 use d3fields::io;
 use d3fields::io::npy::{read_points, read_references};
 use d3fields::keypoints::{CandidateSource, KeypointParams};
 use d3fields::mesh::{self, ColorMode};
 use d3fields::output;
 use d3fields::plan::Task;
+use d3fields::scene::Scene;
 use d3fields::tracking::{Pivot, TrackParams};
-use d3fields::Scene;
+use d3fields::Layers;
+use d3fields::{BackendChoice, Engine, Field, FieldParams, Normalization, Outputs, VoxelGrid};
 
 #[derive(Parser)]
 #[command(name = "d3fields", version, about = "D³Fields: fuse multi-view RGB-D, descriptors and masks into a 3D field")]
@@ -662,7 +663,7 @@ fn print_timings(load_ms: f64, upload_ms: f64, out: &d3fields::FieldOutput) {
 
 /// `--timings`' JSON line: wall-clock phases, the device's own kernel time where the adapter
 /// has timestamp queries (`kernel_ms`, else null) and the similarity query's time when one ran.
-fn timings_json(load_ms: f64, upload_ms: f64, t: &d3fields::field::QueryTimings, similarity_ms: Option<f64>) -> String {
+fn timings_json(load_ms: f64, upload_ms: f64, t: &d3fields::QueryTimings, similarity_ms: Option<f64>) -> String {
     let ms = |d: std::time::Duration| (d.as_secs_f64() * 1e6).round() / 1e3;
     let mut v = serde_json::json!({
         "load_ms": (load_ms * 1e3).round() / 1e3,
@@ -680,7 +681,7 @@ fn timings_json(load_ms: f64, upload_ms: f64, t: &d3fields::field::QueryTimings,
 /// What `mesh` does for each frame beyond the library's request: where the PLY goes, the
 /// reference scene to score against, whether to print timings.
 struct MeshJob<'a> {
-    request: mesh::MeshRequest,
+    request: mesh::pipeline::MeshRequest,
     evaluate: Option<&'a Path>,
     timings: bool,
 }
@@ -739,7 +740,7 @@ fn mesh_frame(
 const MESH_SCORE_THRESHOLD: f32 = 0.005;
 
 fn info() -> AnyResult<()> {
-    let report = d3fields::engine::device_report();
+    let report = d3fields::device_report();
     println!("adapters found: {}", report.adapters.len());
     for a in &report.adapters {
         println!("  {a}");
@@ -788,7 +789,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             let half = (features_f16 && want.features).then(|| field.query_features_f16(&points)).transpose()?;
             let rest = Outputs { features: want.features && half.is_none(), ..want };
             let mut out = if rest == Outputs::default() {
-                d3fields::field::FieldOutput { len: points.len(), ..Default::default() }
+                d3fields::FieldOutput { len: points.len(), ..Default::default() }
             } else {
                 field.query(&points, rest)?
             };
@@ -1089,7 +1090,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             let scene = Scene::open(&scene)?;
             let engine = engine(surface.backend)?;
-            let request = mesh::MeshRequest {
+            let request = mesh::pipeline::MeshRequest {
                 step: surface.step,
                 color: color.into(),
                 surface: if closed { mesh::Surface::Closed } else { mesh::Surface::Observed },

@@ -9,6 +9,10 @@ use crate::kernel::common::{nearest_index, to_camera, to_pixel, MIN_DEPTH};
 
 /// One view as the fusion loops read it.
 #[derive(Debug, Clone)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct ViewData {
     /// Rows of `[R | t]`.
     pub rows: [Vec4; 3],
@@ -24,6 +28,10 @@ pub struct ViewData {
 
 /// One view's map of an attribute set.
 #[derive(Debug, Clone)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct MapData {
     /// Cells per row.
     pub width: u32,
@@ -36,7 +44,7 @@ pub struct MapData {
 /// What `view` reads for `x` when it sees it (SPEC §2: camera depth above `MIN_DEPTH`, a
 /// positive nearest-pixel depth `d`, `r = d − z > −mu`): the camera point, the pixel and `r`.
 #[inline]
-pub fn reading(view: &ViewData, x: Vec3, mu: f32) -> Option<(Vec3, Vec2, f32)> {
+pub(crate) fn reading(view: &ViewData, x: Vec3, mu: f32) -> Option<(Vec3, Vec2, f32)> {
     let p = to_camera(&view.rows, x);
     if p.z <= MIN_DEPTH {
         return None;

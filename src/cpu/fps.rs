@@ -24,6 +24,10 @@ const CHUNK: usize = 32_768;
 
 /// Picks `problem.picks()` candidates starting from `problem.start`; returns the picked indices
 /// in order, or why the problem is rejected.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn farthest_point_sampling(problem: &FpsProblem<'_>) -> Result<Vec<usize>, FpsError> {
     problem.check()?;
     let (points, k) = (problem.points, problem.picks());

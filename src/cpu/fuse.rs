@@ -14,7 +14,7 @@ use crate::kernel::fuse::{FieldParams, Normalization, EPS};
 /// The per-view record `geometry` leaves for the attribute pass: the pixel and the coefficient
 /// `v_i·w_i / denominator` (0 when the view does not see the point).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TapRecord {
+pub(crate) struct TapRecord {
     /// Pixel (u, v), unrounded.
     pub uv: Vec2,
     /// Weight of this view's attributes.
@@ -23,7 +23,7 @@ pub struct TapRecord {
 
 /// Distance and validity of `x`, filling one tap record per view.
 #[inline]
-pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [TapRecord]) -> (f32, bool) {
+pub(crate) fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [TapRecord]) -> (f32, bool) {
     let mu = params.mu;
     let (mut sum_v, mut sum_vw, mut sum_vd) = (0.0f32, 0.0f32, 0.0f32);
     for (view, record) in views.iter().zip(taps.iter_mut()) {
@@ -50,7 +50,7 @@ pub fn geometry(x: Vec3, views: &[ViewData], params: &FieldParams, taps: &mut [T
 /// The four bilinear taps of one view: cell indices (`None` outside the map) and weights scaled
 /// by the view's coefficient.
 #[inline]
-pub fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option<usize>, f32); 4] {
+pub(crate) fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option<usize>, f32); 4] {
     let c = map_coord(record.uv, (view.width, view.height), (map.width, map.height));
     bilinear_taps(c, map.width, map.height).map(|(index, w)| match index {
         Some(i) => (Some(i), record.coef * w),
@@ -64,7 +64,7 @@ pub fn view_taps(record: &TapRecord, view: &ViewData, map: &MapData) -> [(Option
 /// All taps of all views are summed in one pass over the channels, in the shader's order (view
 /// by view, tap by tap), so the row is written once.
 #[inline]
-pub fn accumulate<'m>(
+pub(crate) fn accumulate<'m>(
     taps: &[TapRecord],
     views: &[ViewData],
     maps: &'m [MapData],
@@ -136,6 +136,10 @@ unsafe fn weighted_sum_avx2(out: &mut [f32], rows: &[(f32, &[f32])]) {
 /// nearest-pixel rounding edge (in pixels), the visibility edge `r = −mu` or the depth edge
 /// `z = MIN_DEPTH` (in metres). Two correct implementations may disagree there by one ulp of
 /// the projection, so parity tests compare such points separately.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(dead_code, unreachable_pub, reason = "public to the parity tests through `internals`")
+)]
 pub fn near_discontinuity(
     x: Vec3,
     views: &[ViewData],

@@ -15,7 +15,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// Every keypoint's match in every group, `matches[k * groups + g]`. `query_inv` and
 /// `cell_inv` are `kernel::goal_match::inverse_norms` of the queries and of the map's cells.
-pub fn goal_match(problem: &GoalMatchProblem<'_>, query_inv: &[f32], cell_inv: &[f32]) -> Vec<GoalMatch> {
+pub(crate) fn goal_match(problem: &GoalMatchProblem<'_>, query_inv: &[f32], cell_inv: &[f32]) -> Vec<GoalMatch> {
     let c = problem.channels;
     let g_count = problem.groups as usize;
     let map = problem.map;

@@ -11,7 +11,7 @@ use crate::kernel::fuse::FieldParams;
 use crate::kernel::grasp::{self, GraspProblem, GraspScore, LINE, NORMAL_TAPS, TEMPLATE};
 
 /// Scores every candidate of `problem` against `views`.
-pub fn score(problem: &GraspProblem<'_>, views: &[ViewData], params: &FieldParams) -> Vec<GraspScore> {
+pub(crate) fn score(problem: &GraspProblem<'_>, views: &[ViewData], params: &FieldParams) -> Vec<GraspScore> {
     let template = grasp::template(&problem.gripper);
     let h = problem.gripper.max_opening / 2.0;
     problem

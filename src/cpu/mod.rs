@@ -5,15 +5,15 @@
 //! **May import:** `kernel` (the contracts it implements), `frame` and `camera`. Never `gpu`,
 //! never a capability.
 
-pub mod common;
-pub mod fps;
-pub mod fuse;
-pub mod goal_match;
-pub mod grasp;
-pub mod mpc;
-pub mod project_maps;
-pub mod rollout;
-pub mod track;
+pub(crate) mod common;
+pub(crate) mod fps;
+pub(crate) mod fuse;
+pub(crate) mod goal_match;
+pub(crate) mod grasp;
+pub(crate) mod mpc;
+pub(crate) mod project_maps;
+pub(crate) mod rollout;
+pub(crate) mod track;
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -38,6 +38,10 @@ const POINTS_PER_TASK: usize = 128;
 
 /// The CPU backend's copy of a frame.
 #[derive(Debug, Clone)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct CpuFrame {
     /// The views.
     pub views: Vec<ViewData>,
@@ -54,6 +58,10 @@ pub struct CpuFrame {
 impl CpuFrame {
     /// The frame as the CPU loops read it: depth and unprojected maps are the frame's own
     /// buffers (shared, not copied).
+    #[cfg_attr(
+        not(feature = "internals"),
+        allow(unreachable_pub, reason = "public to the parity tests through `internals`")
+    )]
     pub fn new(frame: &Frame, upload: &Upload<'_>) -> Self {
         let projection = upload.projection;
         let info = FrameInfo::of(frame, upload);
@@ -94,7 +102,7 @@ impl CpuFrame {
     }
 
     /// Bytes the frame occupies.
-    pub fn bytes(&self) -> u64 {
+    pub(crate) fn bytes(&self) -> u64 {
         let maps = |m: &Option<Vec<MapData>>| m.iter().flatten().map(|m| m.data.len() as u64 * 4).sum::<u64>();
         self.views.iter().map(|v| v.depth.len() as u64 * 4).sum::<u64>()
             + maps(&self.features)
@@ -107,6 +115,10 @@ impl CpuFrame {
     /// When descriptor-sized rows are asked for, points are visited in a spatially coherent
     /// order (a Morton order of their positions) so that neighbouring points reuse the same map
     /// cells from cache; each result still lands in its own row.
+    #[cfg_attr(
+        not(feature = "internals"),
+        allow(unreachable_pub, reason = "public to the parity tests through `internals`")
+    )]
     pub fn query(&self, points: &[Vec3], params: &FieldParams, out: OutputSlices<'_>) {
         let info = self.info;
         let sets: Vec<(&[MapData], ScatterRows<'_, f32>)> = [
@@ -138,7 +150,7 @@ impl CpuFrame {
     /// Per point the cosines of the fused descriptor with `refs` into `out` (`points × K`): the
     /// descriptor is summed into a per-task row of `C` floats (cache-resident) and reduced to K
     /// numbers at once, never written out.
-    pub fn similarity(
+    pub(crate) fn similarity(
         &self,
         points: &[Vec3],
         params: &FieldParams,
@@ -347,6 +359,10 @@ impl<'a, T> ScatterRows<'a, T> {
 
 /// The CPU reference backend: frames and rollout problems by key.
 #[derive(Debug, Default)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct CpuBackend {
     frames: BTreeMap<FrameKey, CpuFrame>,
     rollouts: BTreeMap<RolloutKey, RolloutData>,
@@ -355,6 +371,10 @@ pub struct CpuBackend {
 
 impl CpuBackend {
     /// A CPU backend with no frame.
+    #[cfg_attr(
+        not(feature = "internals"),
+        allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+    )]
     pub fn new() -> Self {
         Self::default()
     }
@@ -362,13 +382,9 @@ impl CpuBackend {
     /// A CPU backend that evaluates tracking terms by `method` (the default is the cached
     /// evaluation; the direct one reads every channel at every iteration, as the shader does,
     /// to compare or bisect against).
+    #[cfg(feature = "internals")]
     pub fn with_term_method(method: track::TermMethod) -> Self {
         Self { terms: method, ..Self::default() }
-    }
-
-    /// The frame under `key`.
-    pub fn frame(&self, key: FrameKey) -> Option<&CpuFrame> {
-        self.frames.get(&key)
     }
 
     fn get(&self, key: FrameKey) -> Result<&CpuFrame, FieldError> {

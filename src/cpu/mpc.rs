@@ -9,7 +9,7 @@ use crate::kernel::mpc::{self, MpcProblem, MpcSolution};
 use crate::kernel::{FieldError, RolloutTimings};
 
 /// Solves `problem` over the prepared rollouts `data`.
-pub fn solve(data: &RolloutData, problem: &MpcProblem<'_>) -> Result<MpcSolution, FieldError> {
+pub(crate) fn solve(data: &RolloutData, problem: &MpcProblem<'_>) -> Result<MpcSolution, FieldError> {
     mpc::solve(problem, |batch| {
         let t0 = Instant::now();
         let costs = data.costs(batch);

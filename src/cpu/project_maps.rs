@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use crate::kernel::project_maps::Projection;
 
 /// Projects a row-major `cells × C` map to `cells × k`.
-pub fn project(map: &[f32], projection: &Projection) -> Vec<f32> {
+pub(crate) fn project(map: &[f32], projection: &Projection) -> Vec<f32> {
     let (c, k) = (projection.in_channels(), projection.out_channels());
     let mut out = vec![0.0f32; map.len() / c * k];
     out.par_chunks_mut(k * 64).zip(map.par_chunks(c * 64)).for_each(|(out, cells)| {

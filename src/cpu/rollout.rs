@@ -11,7 +11,7 @@ use crate::kernel::rollout::{gyration, roll_out, task_cost, RolloutModel, Rollou
 
 /// A [`RolloutProblem`] the CPU backend keeps between batches.
 #[derive(Debug, Clone)]
-pub struct RolloutData {
+pub(crate) struct RolloutData {
     points: Vec<Vec3>,
     targets: Vec<Vec2>,
     weights: Vec<f32>,
@@ -25,7 +25,7 @@ pub struct RolloutData {
 
 impl RolloutData {
     /// An owned copy of `problem`.
-    pub fn of(problem: &RolloutProblem<'_>) -> Self {
+    pub(crate) fn of(problem: &RolloutProblem<'_>) -> Self {
         let c = &problem.cost;
         Self {
             points: c.points.to_vec(),
@@ -41,7 +41,7 @@ impl RolloutData {
     }
 
     /// The problem it holds.
-    pub fn problem(&self) -> RolloutProblem<'_> {
+    pub(crate) fn problem(&self) -> RolloutProblem<'_> {
         RolloutProblem {
             cost: TaskCost {
                 points: &self.points,
@@ -57,7 +57,7 @@ impl RolloutData {
     }
 
     /// Every sample's cost; `actions` holds `M × horizon × action_dim` numbers (checked).
-    pub fn costs(&self, actions: &[f32]) -> Vec<f32> {
+    pub(crate) fn costs(&self, actions: &[f32]) -> Vec<f32> {
         let problem = self.problem();
         let per_sample = problem.horizon * problem.model.action_dim();
         actions

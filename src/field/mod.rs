@@ -8,19 +8,19 @@
 //! **May import:** `engine`, `kernel`, `frame`, `scene` and `output` (reading and writing
 //! projections). Capabilities build on this and `engine`.
 
-pub mod grid;
-pub mod projection;
+pub(crate) mod grid;
+mod projection;
 
 use std::time::Instant;
 
 use glam::Vec3;
 
-pub use crate::engine::{DeviceLayout, DeviceQuery, DeviceSlice, Engine, Rollouts};
-pub use crate::kernel::{
-    Backend, BackendChoice, BackendKind, FieldError, FieldOutput, FieldParams, FrameInfo, FrameStorage, Layers,
-    Normalization, OutputSlices, Outputs, Projection, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS, FAR,
-};
-pub use grid::VoxelGrid;
+pub(crate) use crate::engine::{DeviceLayout, DeviceQuery, Engine};
+pub use crate::kernel::fuse::{Layers, OutputSlices, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS};
+pub use crate::kernel::FrameStorage;
+pub(crate) use crate::kernel::{BackendChoice, FieldError, FieldOutput, FieldParams, FrameInfo, Outputs, Projection};
+pub use grid::depth_reach;
+pub(crate) use grid::VoxelGrid;
 
 use crate::frame::Frame;
 use crate::kernel::{FrameKey, TrackProblem, TrackSolution};
@@ -183,7 +183,7 @@ impl Field {
     /// the caller's buffers, all on the engine's device with no host round trip. Recorded and
     /// submitted, not waited for: the returned submission index is the last of the query's
     /// work on the engine's queue. The layout (16 bytes per point in; per output its stride from
-    /// [`Field::device_layout`]) and the ordering contract are in [`crate::gpu::resident`].
+    /// [`Field::device_layout`]) and the ordering contract are in `crate::gpu::resident`.
     pub fn query_on_device(&self, query: &DeviceQuery<'_>) -> Result<crate::wgpu::SubmissionIndex, FieldError> {
         self.info.ok_or(FieldError::NoFrame)?;
         self.engine.query_resident(self.key, query, &self.params)
@@ -196,7 +196,7 @@ impl Field {
 
     /// Per point the cosine similarity of the fused descriptor with each of `references`
     /// (`K × C` row-major, C the field's descriptor width, 1 ≤ K ≤
-    /// [`crate::kernel::MAX_REFERENCES`]): `points × K` values, 0 where no view sees a point or
+    /// `crate::kernel::MAX_REFERENCES`): `points × K` values, 0 where no view sees a point or
     /// its fused descriptor is zero. The descriptors are summed and reduced on the backend and
     /// never written (on the GPU a workgroup per point; on the CPU a cache-resident row per
     /// task), so it costs a fraction of a feature query followed by the cosine. A GPU frame whose

@@ -13,15 +13,15 @@
 pub mod adapter;
 mod chunks;
 mod common;
-pub mod fps;
+pub(crate) mod fps;
 mod frame;
 mod fuse;
-pub mod goal_match;
+pub(crate) mod goal_match;
 mod grasp;
 mod layout;
-pub mod mpc;
+pub(crate) mod mpc;
 mod project_maps;
-pub mod resident;
+pub(crate) mod resident;
 mod rollout;
 mod shaders;
 mod track;
@@ -30,8 +30,8 @@ use std::collections::BTreeMap;
 
 use glam::Vec3;
 
-pub use crate::kernel::{AdapterPreference, GpuError};
-pub use adapter::ByAdapter;
+pub(crate) use crate::kernel::{AdapterPreference, GpuError};
+use adapter::ByAdapter;
 pub use fps::FpsLayout;
 pub use goal_match::GoalMapLayout;
 pub use mpc::MpcDriver;
@@ -199,10 +199,6 @@ impl GpuBackend {
             max_chunk_points: self.options.max_chunk_points,
             sentinel_prefill: self.options.sentinel_prefill,
         }
-    }
-
-    fn frame(&self, key: FrameKey) -> Result<&frame::GpuFrame, FieldError> {
-        self.frames.get(&key).ok_or(FieldError::NoFrame)
     }
 }
 
@@ -399,9 +395,9 @@ impl Backend for GpuBackend {
 }
 
 impl GpuBackend {
-    /// A device-resident query against the frame under `key` (see [`resident`]: layout and
+    /// A device-resident query against the frame under `key` (see `resident`: layout and
     /// ordering): submitted, not waited for; the last submission's index.
-    pub fn query_resident(
+    pub(crate) fn query_resident(
         &mut self,
         key: FrameKey,
         query: &DeviceQuery<'_>,
@@ -409,10 +405,5 @@ impl GpuBackend {
     ) -> Result<wgpu::SubmissionIndex, FieldError> {
         let (fuse, q) = self.query_context(key, params)?;
         Ok(fuse.query_resident(q, query)?)
-    }
-
-    /// The frame under `key`'s descriptor bindings (how many storage bindings its maps span).
-    pub fn descriptor_bindings(&self, key: FrameKey) -> Option<usize> {
-        self.frame(key).ok()?.descriptor_bindings()
     }
 }

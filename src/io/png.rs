@@ -33,37 +33,37 @@ pub fn dimensions(path: &Path) -> Result<(u32, u32), FileError> {
 /// any other pixel type.
 pub fn read_rgb8(path: &Path, what: &str) -> Result<Pixels<u8>, FileError> {
     let img = open(path)?;
-    if img.color().has_alpha() && !matches!(img, image::DynamicImage::ImageRgba8(_))
-        || img.color().bits_per_pixel() > 32
-    {
-        return Err(FileError::format(
-            path,
-            format!("{what} must be an 8-bit RGB or RGBA PNG, found {:?}", img.color()),
-        ));
+    // Grayscale of up to 16 bits is read as grey RGB; alpha only as 8-bit RGBA.
+    let alpha_ok = !img.color().has_alpha() || matches!(img, image::DynamicImage::ImageRgba8(_));
+    if !alpha_ok || img.color().bits_per_pixel() > 32 {
+        return Err(wrong_type(path, what, "an 8-bit RGB or RGBA", &img));
     }
-    let rgb = img.to_rgb8();
-    let (width, height) = rgb.dimensions();
-    Ok(Pixels { width, height, data: rgb.into_raw() })
+    Ok(pixels(img.to_rgb8()))
 }
 
 /// A 16-bit grayscale image; `what` names it in the error for any other pixel type.
 pub fn read_gray16(path: &Path, what: &str) -> Result<Pixels<u16>, FileError> {
-    let img = open(path)?;
-    let image::DynamicImage::ImageLuma16(img) = img else {
-        return Err(FileError::format(path, format!("{what} must be a 16-bit grayscale PNG, found {:?}", img.color())));
-    };
-    let (width, height) = img.dimensions();
-    Ok(Pixels { width, height, data: img.into_raw() })
+    match open(path)? {
+        image::DynamicImage::ImageLuma16(img) => Ok(pixels(img)),
+        other => Err(wrong_type(path, what, "a 16-bit grayscale", &other)),
+    }
 }
 
 /// An 8-bit grayscale image; `what` names it in the error for any other pixel type.
 pub fn read_gray8(path: &Path, what: &str) -> Result<Pixels<u8>, FileError> {
-    let img = open(path)?;
-    let image::DynamicImage::ImageLuma8(img) = img else {
-        return Err(FileError::format(path, format!("{what} must be an 8-bit grayscale PNG, found {:?}", img.color())));
-    };
+    match open(path)? {
+        image::DynamicImage::ImageLuma8(img) => Ok(pixels(img)),
+        other => Err(wrong_type(path, what, "an 8-bit grayscale", &other)),
+    }
+}
+
+fn pixels<P: image::Pixel>(img: image::ImageBuffer<P, Vec<P::Subpixel>>) -> Pixels<P::Subpixel> {
     let (width, height) = img.dimensions();
-    Ok(Pixels { width, height, data: img.into_raw() })
+    Pixels { width, height, data: img.into_raw() }
+}
+
+fn wrong_type(path: &Path, what: &str, expected: &str, found: &image::DynamicImage) -> FileError {
+    FileError::format(path, format!("{what} must be {expected} PNG, found {:?}", found.color()))
 }
 
 /// Writes 8-bit RGB pixels (`width × height × 3` bytes) as PNG, atomically.

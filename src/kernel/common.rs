@@ -4,18 +4,18 @@
 
 use glam::{Vec2, Vec3, Vec4};
 
-pub use crate::camera::MIN_DEPTH;
+pub(crate) use crate::camera::MIN_DEPTH;
 
 /// Camera coordinates of a world point: `p_i = row_i · (x, 1)`.
 #[inline]
-pub fn to_camera(rows: &[Vec4; 3], x: Vec3) -> Vec3 {
+pub(crate) fn to_camera(rows: &[Vec4; 3], x: Vec3) -> Vec3 {
     let h = x.extend(1.0);
     Vec3::new(rows[0].dot(h), rows[1].dot(h), rows[2].dot(h))
 }
 
 /// Pixel (u, v) of a camera-space point with `z > MIN_DEPTH`; `intrinsics` is `[fx, fy, cx, cy]`.
 #[inline]
-pub fn to_pixel(intrinsics: [f32; 4], p: Vec3) -> Vec2 {
+pub(crate) fn to_pixel(intrinsics: [f32; 4], p: Vec3) -> Vec2 {
     let [fx, fy, cx, cy] = intrinsics;
     Vec2::new(fx * p.x / p.z + cx, fy * p.y / p.z + cy)
 }
@@ -23,7 +23,7 @@ pub fn to_pixel(intrinsics: [f32; 4], p: Vec3) -> Vec2 {
 /// Nearest pixel index of (u, v) in a `width × height` image, `None` outside. Rounds half up
 /// (`floor(u + 0.5)`), the same as the shader.
 #[inline]
-pub fn nearest_index(uv: Vec2, width: u32, height: u32) -> Option<usize> {
+pub(crate) fn nearest_index(uv: Vec2, width: u32, height: u32) -> Option<usize> {
     let c = (uv + 0.5).floor();
     if !(c.x >= 0.0 && c.y >= 0.0 && c.x < width as f32 && c.y < height as f32) {
         return None;
@@ -34,7 +34,7 @@ pub fn nearest_index(uv: Vec2, width: u32, height: u32) -> Option<usize> {
 /// Corner-aligned map coordinate of image pixel (u, v): pixel 0 ↔ cell 0, pixel W−1 ↔ cell
 /// W_m−1.
 #[inline]
-pub fn map_coord(uv: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
+pub(crate) fn map_coord(uv: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
     let num = Vec2::new(map.0 as f32 - 1.0, map.1 as f32 - 1.0);
     let den = Vec2::new(image.0 as f32 - 1.0, image.1 as f32 - 1.0).max(Vec2::ONE);
     uv * num / den
@@ -42,7 +42,7 @@ pub fn map_coord(uv: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
 
 /// Image pixel of map cell `cell`: the inverse of [`map_coord`].
 #[inline]
-pub fn map_pixel(cell: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
+pub(crate) fn map_pixel(cell: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
     let num = Vec2::new(image.0 as f32 - 1.0, image.1 as f32 - 1.0);
     let den = Vec2::new(map.0 as f32 - 1.0, map.1 as f32 - 1.0).max(Vec2::ONE);
     cell * num / den
@@ -52,7 +52,7 @@ pub fn map_pixel(cell: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec2 {
 /// corner (x0,y0), (x0+1,y0), (x0,y0+1), (x0+1,y0+1) its cell index (`None` outside the map)
 /// and its bilinear weight.
 #[inline]
-pub fn bilinear_taps(c: Vec2, width: u32, height: u32) -> [(Option<usize>, f32); 4] {
+pub(crate) fn bilinear_taps(c: Vec2, width: u32, height: u32) -> [(Option<usize>, f32); 4] {
     let c0 = c.floor();
     let f = c - c0;
     let (x0, y0) = (c0.x as i64, c0.y as i64);

@@ -6,6 +6,10 @@ use glam::Vec3;
 
 /// One sampling problem.
 #[derive(Debug, Clone, Copy)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct FpsProblem<'a> {
     /// Candidates.
     pub points: &'a [Vec3],
@@ -45,13 +49,13 @@ pub enum FpsError {
 
 impl FpsProblem<'_> {
     /// Picks the problem gives: `k` clamped to the candidates.
-    pub fn picks(&self) -> usize {
+    pub(crate) fn picks(&self) -> usize {
         self.k.min(self.points.len())
     }
 
     /// Checks the problem: a start among the candidates (unless nothing is picked), finite
     /// candidates.
-    pub fn check(&self) -> Result<(), FpsError> {
+    pub(crate) fn check(&self) -> Result<(), FpsError> {
         if self.points.len() >= u32::MAX as usize {
             return Err(FpsError::TooMany { points: self.points.len() });
         }
@@ -66,6 +70,10 @@ impl FpsProblem<'_> {
 }
 
 /// The smallest distance between two picked points (the quantity FPS greedily maximises).
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(dead_code, unreachable_pub, reason = "public to the parity tests through `internals`")
+)]
 pub fn min_pairwise_distance(points: &[Vec3], picks: &[usize]) -> f32 {
     let mut best = f32::INFINITY;
     for (a, &i) in picks.iter().enumerate() {

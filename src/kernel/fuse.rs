@@ -339,13 +339,17 @@ impl FieldOutput {
 
 /// Most reference descriptors one similarity query compares against (the GPU kernel keeps one
 /// running dot product per reference per thread).
-pub const MAX_REFERENCES: usize = 32;
+pub(crate) const MAX_REFERENCES: usize = 32;
 
 /// The similarity query's references (`K × C`, row-major) and their inverse norms (0 for a zero
 /// reference): per point, the cosine of the fused descriptor with each reference, 0 where no
 /// view sees the point or the fused descriptor is zero. Checked: finite, `1 ≤ K ≤`
 /// [`MAX_REFERENCES`], whole rows of `channels`.
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct References {
     /// `K × C` values.
     pub values: Vec<f32>,
@@ -357,6 +361,10 @@ pub struct References {
 
 impl References {
     /// Checks `values` (K rows of `channels`) and computes the inverse norms.
+    #[cfg_attr(
+        not(feature = "internals"),
+        allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+    )]
     pub fn new(values: Vec<f32>, channels: usize) -> Result<Self, super::FieldError> {
         let bad = |m: String| super::FieldError::BadReferences(m);
         if channels == 0 || values.is_empty() || !values.len().is_multiple_of(channels) {
@@ -374,13 +382,17 @@ impl References {
     }
 
     /// K.
-    pub fn count(&self) -> usize {
+    pub(crate) fn count(&self) -> usize {
         self.inverse_norms.len()
     }
 
     /// The cosines of a fused descriptor `row` with every reference into `out` (K long): the
     /// CPU twin's per-point step and the contract for the shader's (0 for a zero row).
     #[inline(always)]
+    #[cfg_attr(
+        not(feature = "internals"),
+        allow(unreachable_pub, reason = "public to the parity tests through `internals`")
+    )]
     pub fn cosines(&self, row: &[f32], out: &mut [f32]) {
         let norm2 = lane_dot(row, row);
         let inv = if norm2 > 0.0 { 1.0 / norm2.sqrt() } else { 0.0 };
@@ -392,7 +404,7 @@ impl References {
 
 /// `a · b` summed in 16 interleaved lanes (so that it vectorises), then across the lanes.
 #[inline(always)]
-pub fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     const LANES: usize = 16;
     let mut acc = [0.0f32; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
@@ -408,13 +420,13 @@ pub fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// Points per slab when descriptors are fused as float32 rows and reduced per point on the host
 /// (bounds the float32 scratch: 4 MiB of 1024-channel rows).
-pub const HOST_REDUCE_SLAB: usize = 1024;
+pub(crate) const HOST_REDUCE_SLAB: usize = 1024;
 
 /// Fuses descriptors (`channels` wide) at `points` by float32 queries of `query`, slab by slab,
 /// and reduces each point's row into its `per` values of `out` with `reduce(row, out_row)`, rows
 /// in parallel; the reduction's time counts as readback. What a backend does for an output its
 /// kernels cannot make directly (float16 descriptors, similarity on maps over several bindings).
-pub fn reduce_feature_slabs<E, O: Send>(
+pub(crate) fn reduce_feature_slabs<E, O: Send>(
     points: &[glam::Vec3],
     channels: usize,
     out: &mut [O],
@@ -437,7 +449,7 @@ pub fn reduce_feature_slabs<E, O: Send>(
 
 /// Float16 descriptors (`points × channels`, IEEE binary16 bits, rounded to nearest even) by
 /// float32 queries of `query`: what a backend without a float16-output kernel does.
-pub fn features_f16_by_slabs<E>(
+pub(crate) fn features_f16_by_slabs<E>(
     points: &[glam::Vec3],
     channels: usize,
     out: &mut [u16],
@@ -449,14 +461,14 @@ pub fn features_f16_by_slabs<E>(
 }
 
 /// Outputs at least this large ask the OS for huge pages.
-pub const HUGE_OUTPUT_BYTES: usize = 8 << 20;
+pub(crate) const HUGE_OUTPUT_BYTES: usize = 8 << 20;
 
 /// A fresh zeroed output of `n` values. Large ones come untouched from the allocator (zero
 /// pages mapped on first write) and, on Linux, are advised to use transparent huge pages
 /// (`MADV_HUGEPAGE`), so the first write into them takes one fault per 2 MiB instead of one per
 /// 4 KiB: what a one-shot query of 10⁵ × 1024 descriptors (400 MB) otherwise spends most of its
 /// cold-call overhead on.
-pub fn fresh_output<T: Clone + Default>(n: usize) -> Vec<T> {
+pub(crate) fn fresh_output<T: Clone + Default>(n: usize) -> Vec<T> {
     let v = vec![T::default(); n];
     #[cfg(target_os = "linux")]
     {

@@ -16,7 +16,7 @@ pub const NO_MATCH_COSINE: f32 = -2.0;
 /// Largest soft-argmax radius: the kernel takes the (2r + 1)² window one cell per thread of 64.
 pub const MAX_RADIUS: u32 = 3;
 /// Most groups (goal instances) a problem may have: one per 8-bit mask id.
-pub const MAX_GROUPS: u32 = 255;
+pub(crate) const MAX_GROUPS: u32 = 255;
 
 /// Matching settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -150,7 +150,7 @@ impl GoalMatch {
 
 /// `1 / ‖row‖` of each `channels`-wide row, 0 for a zero row (its cosine is then 0). Both
 /// backends take the cells' and queries' inverse norms from here.
-pub fn inverse_norms(rows: &[f32], channels: usize) -> Vec<f32> {
+pub(crate) fn inverse_norms(rows: &[f32], channels: usize) -> Vec<f32> {
     if channels == 0 {
         return Vec::new();
     }

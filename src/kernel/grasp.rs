@@ -23,15 +23,21 @@
 use glam::Vec3;
 
 /// Samples on the closing line.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub const LINE: usize = 32;
 /// Template points per candidate: the line, then 32 per finger and 32 on the palm.
-pub const TEMPLATE: usize = 128;
+pub(crate) const TEMPLATE: usize = 128;
 /// Points each finger's volume is sampled at.
-pub const FINGER_SAMPLES: usize = 32;
+pub(crate) const FINGER_SAMPLES: usize = 32;
 /// Points the palm is sampled at.
-pub const PALM_SAMPLES: usize = TEMPLATE - LINE - 2 * FINGER_SAMPLES;
+pub(crate) const PALM_SAMPLES: usize = TEMPLATE - LINE - 2 * FINGER_SAMPLES;
+// The template's loops below: 2 × 2 × 8 per finger, 4 × 2 × 4 on the palm.
+const _: () = assert!(FINGER_SAMPLES == 2 * 2 * 8 && PALM_SAMPLES == 4 * 2 * 4);
 /// Distance taps of the two contact normals (± a step on three axes each).
-pub const NORMAL_TAPS: usize = 12;
+pub(crate) const NORMAL_TAPS: usize = 12;
 
 /// A parallel-jaw gripper's geometry (metres), in the gripper frame of the module doc.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -68,7 +74,7 @@ impl Default for Gripper {
 /// The [`TEMPLATE`] points of `gripper` in its frame (module doc): the closing line from
 /// `−max_opening/2` to `+max_opening/2`, then the −x finger, the +x finger (2 × 2 × 8 samples
 /// each, open), then the palm (4 × 2 × 4).
-pub fn template(gripper: &Gripper) -> Vec<Vec3> {
+pub(crate) fn template(gripper: &Gripper) -> Vec<Vec3> {
     let h = gripper.max_opening / 2.0;
     let mut out = Vec::with_capacity(TEMPLATE);
     for i in 0..LINE {
@@ -105,7 +111,7 @@ pub fn template(gripper: &Gripper) -> Vec<Vec3> {
 
 /// The closing-line sample `i`'s offset along x for a half opening `h`.
 #[inline]
-pub fn line_offset(h: f32, i: usize) -> f32 {
+pub(crate) fn line_offset(h: f32, i: usize) -> f32 {
     -h + 2.0 * h * i as f32 / (LINE - 1) as f32
 }
 
@@ -187,7 +193,7 @@ impl GraspScore {
 
 /// The contacts on the closing line from its fused distances `d` and validity (module doc):
 /// `Ok([x_a, x_b])` offsets, or the code saying why not. `h` is half the opening.
-pub fn contacts(d: &[f32], valid: &[bool], h: f32) -> Result<[f32; 2], GraspCode> {
+pub(crate) fn contacts(d: &[f32], valid: &[bool], h: f32) -> Result<[f32; 2], GraspCode> {
     let inside = |i: usize| valid[i] && d[i] <= 0.0;
     if inside(0) || inside(LINE - 1) {
         return Err(GraspCode::Blocked);
@@ -209,7 +215,7 @@ pub fn contacts(d: &[f32], valid: &[bool], h: f32) -> Result<[f32; 2], GraspCode
 
 /// The world points whose fused distances give the two contact normals: for contact `j` and
 /// axis `k`, `taps[6j + 2k]` at `+step` and `taps[6j + 2k + 1]` at `−step`.
-pub fn normal_taps(pose: &GraspPose, contacts: [f32; 2], step: f32) -> [Vec3; NORMAL_TAPS] {
+pub(crate) fn normal_taps(pose: &GraspPose, contacts: [f32; 2], step: f32) -> [Vec3; NORMAL_TAPS] {
     let mut out = [Vec3::ZERO; NORMAL_TAPS];
     for (j, &x) in contacts.iter().enumerate() {
         let p = pose.centre + pose.closing * x;
@@ -224,7 +230,7 @@ pub fn normal_taps(pose: &GraspPose, contacts: [f32; 2], step: f32) -> [Vec3; NO
 
 /// The score from the contacts, the normal taps' distances (`d`, `valid`, as [`normal_taps`]
 /// orders them) and the clearance.
-pub fn finish(pose: &GraspPose, contacts: [f32; 2], d: &[f32], valid: &[bool], clearance: f32) -> GraspScore {
+pub(crate) fn finish(pose: &GraspPose, contacts: [f32; 2], d: &[f32], valid: &[bool], clearance: f32) -> GraspScore {
     let mut cosines = [0.0f32; 2];
     for (j, cos) in cosines.iter_mut().enumerate() {
         if valid[6 * j..6 * j + 6].iter().all(|&v| v) {
@@ -240,13 +246,13 @@ pub fn finish(pose: &GraspPose, contacts: [f32; 2], d: &[f32], valid: &[bool], c
 }
 
 /// The score of a candidate with no contacts.
-pub fn failed(code: GraspCode, clearance: f32) -> GraspScore {
+pub(crate) fn failed(code: GraspCode, clearance: f32) -> GraspScore {
     GraspScore { code, contacts: [0.0; 2], cosines: [0.0; 2], clearance }
 }
 
 /// The clearance of the collision samples' distances: the smallest seen one, `far` (the field's
 /// distance of unseen points) when none is seen.
-pub fn clearance(d: &[f32], valid: &[bool], far: f32) -> f32 {
+pub(crate) fn clearance(d: &[f32], valid: &[bool], far: f32) -> f32 {
     d.iter().zip(valid).filter(|(_, &v)| v).map(|(&d, _)| d).fold(far, f32::min)
 }
 
@@ -267,7 +273,7 @@ pub enum GraspError {
 
 /// How far from unit length and perpendicular a pose's directions may be (float32 rounding of
 /// normalised vectors is about 1e-7; 1e-4 leaves room for directions built by rotations).
-pub const POSE_TOLERANCE: f32 = 1e-4;
+pub(crate) const POSE_TOLERANCE: f32 = 1e-4;
 
 impl GraspProblem<'_> {
     /// Checks the poses and the gripper.

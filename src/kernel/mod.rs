@@ -9,40 +9,47 @@
 //! data), never each other and never a capability; everything above reaches a backend through
 //! the engine and field façade (`engine`, `field`).
 
-pub mod common;
-pub mod error;
-pub mod fps;
-pub mod fuse;
-pub mod goal_match;
-pub mod grasp;
-pub mod mpc;
-pub mod project_maps;
-pub mod push_net;
-pub mod rollout;
-pub mod track;
+pub(crate) mod common;
+pub(crate) mod error;
+pub(crate) mod fps;
+pub(crate) mod fuse;
+pub(crate) mod goal_match;
+pub(crate) mod grasp;
+pub(crate) mod mpc;
+pub(crate) mod project_maps;
+pub(crate) mod push_net;
+pub(crate) mod rollout;
+pub(crate) mod track;
 
 use glam::Vec3;
 
-pub use error::{ErrorKind, FieldError, GpuError, ParseError};
-pub use fps::FpsProblem;
-pub use fuse::{
-    FieldOutput, FieldParams, FrameInfo, Layers, Normalization, OutputSlices, Outputs, QueryTimings, References,
-    Upload, UploadTimings, DEFAULT_MU, EPS, FAR, MAX_REFERENCES,
+pub(crate) use error::{ErrorKind, FieldError, GpuError, ParseError};
+pub(crate) use fps::FpsProblem;
+pub(crate) use fuse::{
+    FieldOutput, FieldParams, FrameInfo, Normalization, OutputSlices, Outputs, QueryTimings, References, Upload, EPS,
 };
-pub use goal_match::{GoalMatch, GoalMatchProblem, MatchSettings};
-pub use project_maps::Projection;
-pub use rollout::{RolloutModel, RolloutProblem, RolloutTimings};
-pub use track::{TrackProblem, TrackSolution};
+pub(crate) use goal_match::{GoalMatch, GoalMatchProblem};
+pub(crate) use project_maps::Projection;
+pub(crate) use rollout::{RolloutModel, RolloutProblem, RolloutTimings};
+pub(crate) use track::{TrackProblem, TrackSolution};
 
 use crate::frame::Frame;
 
 /// Which frame on a backend a call is about: a backend holds any number of uploaded frames,
 /// one per field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct FrameKey(pub u64);
 
 /// Which prepared rollout problem a batch is costed against.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct RolloutKey(pub u64);
 
 /// Live objects on a GPU device (wgpu's internal counters).
@@ -82,6 +89,10 @@ pub enum BackendKind {
 
 /// The contract both backends implement. Every problem passed in has been checked by the
 /// façade (its kernel file's `check`); a backend still answers a bad key with an error.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub trait Backend: Send + 'static {
     /// Which backend this is.
     fn kind(&self) -> BackendKind;
@@ -126,7 +137,7 @@ pub trait Backend: Send + 'static {
     ) -> Result<QueryTimings, FieldError>;
     /// The fused descriptors as float16 (IEEE binary16 bits, `points × channels`): half the
     /// output memory and, on a GPU, half the device-to-host traffic. By default float32 queries
-    /// slab by slab, converted ([`fuse::features_f16_by_slabs`]).
+    /// slab by slab, converted (`fuse::features_f16_by_slabs`).
     fn query_features_f16(
         &mut self,
         key: FrameKey,

@@ -39,13 +39,13 @@ pub enum Optimizer {
 
 /// Most numbers per action the device kernel takes (the AR(1) state per dimension lives in
 /// registers).
-pub const MAX_ACTION_DIM: usize = 8;
+pub(crate) const MAX_ACTION_DIM: usize = 8;
 
 /// The multiplier that spreads sample indices over stream seeds.
 const SPREAD: u64 = 0x9E37_79B9_7F4A_7C15;
 
 /// The seed of sample `m`'s stream in an iteration drawn with `base`.
-pub fn sample_seed(base: u64, m: usize) -> u64 {
+pub(crate) fn sample_seed(base: u64, m: usize) -> u64 {
     base ^ (m as u64 + 1).wrapping_mul(SPREAD)
 }
 
@@ -143,7 +143,7 @@ pub struct MpcSolution {
 
 /// A batch of `samples` sequences around `nominal` (sample 0 is `nominal` itself) from streams
 /// seeded with `base`, noise scaled by `scale`.
-pub fn sample_batch(p: &MpcProblem<'_>, nominal: &[f32], base: u64, scale: f32) -> Vec<f32> {
+pub(crate) fn sample_batch(p: &MpcProblem<'_>, nominal: &[f32], base: u64, scale: f32) -> Vec<f32> {
     use rayon::prelude::*;
     let (t_len, a) = (p.horizon, p.action_dim());
     let per = t_len * a;
@@ -169,12 +169,12 @@ pub fn sample_batch(p: &MpcProblem<'_>, nominal: &[f32], base: u64, scale: f32) 
 }
 
 /// The lowest finite cost and its index (the first on ties); `(0, ∞)` when none is finite.
-pub fn best_of(costs: &[f32]) -> (usize, f32) {
+pub(crate) fn best_of(costs: &[f32]) -> (usize, f32) {
     costs.iter().enumerate().fold((0, f32::INFINITY), |b, (i, &c)| if c < b.1 { (i, c) } else { b })
 }
 
 /// Clamps each number of a sequence to its dimension's bounds.
-pub fn clip(seq: &mut [f32], lower: &[f32], upper: &[f32]) {
+pub(crate) fn clip(seq: &mut [f32], lower: &[f32], upper: &[f32]) {
     let a = lower.len();
     for (i, v) in seq.iter_mut().enumerate() {
         *v = v.clamp(lower[i % a], upper[i % a]);
@@ -182,7 +182,14 @@ pub fn clip(seq: &mut [f32], lower: &[f32], upper: &[f32]) {
 }
 
 /// Updates `nominal` from a batch and its costs.
-pub fn update(nominal: &mut [f32], batch: &[f32], costs: &[f32], lower: &[f32], upper: &[f32], optimizer: Optimizer) {
+pub(crate) fn update(
+    nominal: &mut [f32],
+    batch: &[f32],
+    costs: &[f32],
+    lower: &[f32],
+    upper: &[f32],
+    optimizer: Optimizer,
+) {
     let per = nominal.len();
     let (best, _) = best_of(costs);
     match optimizer {
@@ -213,7 +220,7 @@ pub fn update(nominal: &mut [f32], batch: &[f32], costs: &[f32], lower: &[f32], 
 
 /// The solve on the host around `evaluate` (costs of a batch and the backend's time), one
 /// round trip per iteration.
-pub fn solve<E>(
+pub(crate) fn solve<E>(
     p: &MpcProblem<'_>,
     mut evaluate: impl FnMut(&[f32]) -> Result<(Vec<f32>, RolloutTimings), E>,
 ) -> Result<MpcSolution, E> {

@@ -38,22 +38,22 @@ use glam::{Vec2, Vec3};
 
 /// Hidden width (the shader's `NET_HIDDEN`): small enough that a workgroup's 64 keypoints keep
 /// their states in workgroup memory.
-pub const HIDDEN: usize = 16;
+pub(crate) const HIDDEN: usize = 16;
 /// Inputs per keypoint: push-frame position, push length, offset from the centroid.
-pub const INPUTS: usize = 6;
+pub(crate) const INPUTS: usize = 6;
 /// Message-passing steps.
-pub const MESSAGE_STEPS: usize = 2;
+pub(crate) const MESSAGE_STEPS: usize = 2;
 /// Neighbour radius on the table plane, metres.
-pub const RADIUS: f32 = 0.04;
+pub(crate) const RADIUS: f32 = 0.04;
 /// Positions are fed in units of 10 cm.
-pub const POSITION_SCALE: f32 = 10.0;
+pub(crate) const POSITION_SCALE: f32 = 10.0;
 /// Push lengths are fed in units of 20 cm.
-pub const LENGTH_SCALE: f32 = 5.0;
+pub(crate) const LENGTH_SCALE: f32 = 5.0;
 /// Most keypoints the learned model rolls out (one workgroup thread each on the GPU).
-pub const MAX_POINTS: usize = 64;
+pub(crate) const MAX_POINTS: usize = 64;
 
 /// The tensors in order: name and shape.
-pub const TENSORS: [(&str, [usize; 2]); 13] = [
+pub(crate) const TENSORS: [(&str, [usize; 2]); 13] = [
     ("enc1.weight", [HIDDEN, INPUTS]),
     ("enc1.bias", [HIDDEN, 1]),
     ("enc2.weight", [HIDDEN, HIDDEN]),
@@ -70,7 +70,7 @@ pub const TENSORS: [(&str, [usize; 2]); 13] = [
 ];
 
 /// Offsets of the tensors in [`PushNet::weights`] (and the shader's `net` buffer).
-pub const fn offsets() -> [usize; 14] {
+pub(crate) const fn offsets() -> [usize; 14] {
     let mut o = [0usize; 14];
     let mut i = 0;
     while i < 13 {
@@ -82,6 +82,10 @@ pub const fn offsets() -> [usize; 14] {
 
 const OFFSETS: [usize; 14] = offsets();
 /// Weights in all.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub const WEIGHT_COUNT: usize = OFFSETS[13];
 
 /// Why weights are rejected.
@@ -132,7 +136,7 @@ fn dense(w: &[f32], b: Option<&[f32]>, x: &[f32], out: &mut [f32], relu: bool) {
 }
 
 impl PushNet {
-    /// The model from named tensors (name, shape, values), checked against [`TENSORS`]; a
+    /// The model from named tensors (name, shape, values), checked against `TENSORS`; a
     /// bias may be given as a vector (`[n]`) or a column (`[n, 1]`).
     pub fn from_tensors<'a>(
         mut get: impl FnMut(&str) -> Option<(&'a [usize], &'a [f32])>,
@@ -241,7 +245,7 @@ impl PushNet {
 
 /// The nearest planar rigid motion taking points `a` to `b` (2D Procrustes on the table
 /// plane): (rotation angle, centroid of `a`, centroid of `b`).
-pub fn procrustes(a: &[Vec2], b: &[Vec2]) -> (f32, Vec2, Vec2) {
+pub(crate) fn procrustes(a: &[Vec2], b: &[Vec2]) -> (f32, Vec2, Vec2) {
     let n = a.len().max(1) as f32;
     let ca = a.iter().copied().sum::<Vec2>() / n;
     let cb = b.iter().copied().sum::<Vec2>() / n;

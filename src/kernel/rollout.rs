@@ -19,13 +19,13 @@ use crate::camera::Camera;
 
 /// Squared pixel distance charged for a keypoint at or behind the reference camera's plane: it
 /// has no pixel, and a plan that puts it there is as bad as one 10⁴ px off.
-pub const BEHIND_PENALTY: f32 = 1e8;
+pub(crate) const BEHIND_PENALTY: f32 = 1e8;
 
 /// Pushes shorter than this (metres) do not move anything (no direction).
-pub const MIN_PUSH: f32 = 1e-6;
+pub(crate) const MIN_PUSH: f32 = 1e-6;
 
 /// The smallest gyration used, m² (a 1 mm object), so a point-like object still moves.
-pub const MIN_GYRATION: f32 = 1e-6;
+pub(crate) const MIN_GYRATION: f32 = 1e-6;
 
 /// A rigid planar motion of the object relative to where it is when the plan starts: rotation
 /// `yaw` about the vertical axis through the pivot (the keypoints' centroid), then translation
@@ -67,9 +67,9 @@ impl PlanarPose {
 /// The models `shaders/rollout.wgsl` implements.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RolloutModel {
-    /// Action `[x, y, yaw]`: the object's target pose ([`pick_place_step`]).
+    /// Action `[x, y, yaw]`: the object's target pose (`pick_place_step`).
     PickPlace,
-    /// Action `[x_start, y_start, x_end, y_end]` ([`push_step`]).
+    /// Action `[x_start, y_start, x_end, y_end]` (`push_step`).
     Push {
         /// Longest push, metres.
         max_length: f32,
@@ -77,7 +77,7 @@ pub enum RolloutModel {
         half_width: f32,
     },
     /// Action `[x_start, y_start, x_end, y_end]` through the learned push model
-    /// ([`learned_step`], weights in [`RolloutProblem::net`]).
+    /// (`learned_step`, weights in [`RolloutProblem::net`]).
     Learned {
         /// Longest push, metres.
         max_length: f32,
@@ -198,7 +198,7 @@ pub enum RolloutError {
 }
 
 impl RolloutProblem<'_> {
-    /// Checks the problem (not yet a batch: [`check_actions`]).
+    /// Checks the problem (not yet a batch: `check_actions`).
     pub fn check(&self) -> Result<(), RolloutError> {
         let c = &self.cost;
         let k = c.points.len();
@@ -242,7 +242,7 @@ impl RolloutProblem<'_> {
 }
 
 /// Checks a batch of actions for a model and horizon; the number of samples.
-pub fn check_actions(model: RolloutModel, horizon: usize, actions: &[f32]) -> Result<usize, RolloutError> {
+pub(crate) fn check_actions(model: RolloutModel, horizon: usize, actions: &[f32]) -> Result<usize, RolloutError> {
     let per = horizon.saturating_mul(model.action_dim()).max(1);
     if !actions.len().is_multiple_of(per) {
         return Err(RolloutError::Actions { values: actions.len(), horizon, per_action: model.action_dim() });
@@ -286,13 +286,13 @@ impl std::ops::AddAssign for RolloutTimings {
 /// Pick-and-place (`plan::dynamics::PickPlace`): the target pose `[x, y, yaw]` (the keypoints'
 /// centroid placed at (x, y), turned by yaw), whatever the pose before.
 #[inline]
-pub fn pick_place_step(pivot: Vec3, _pose: PlanarPose, action: &[f32]) -> PlanarPose {
+pub(crate) fn pick_place_step(pivot: Vec3, _pose: PlanarPose, action: &[f32]) -> PlanarPose {
     PlanarPose { t: Vec2::new(action[0] - pivot.x, action[1] - pivot.y), yaw: action[2] }
 }
 
 /// The push's start, unit direction and length (capped), `None` for a push too short to move.
 #[inline]
-pub fn push_geometry(action: &[f32], max_length: f32) -> Option<(Vec2, Vec2, f32)> {
+pub(crate) fn push_geometry(action: &[f32], max_length: f32) -> Option<(Vec2, Vec2, f32)> {
     let start = Vec2::new(action[0], action[1]);
     let d = Vec2::new(action[2], action[3]) - start;
     let len = d.length();
@@ -302,6 +302,10 @@ pub fn push_geometry(action: &[f32], max_length: f32) -> Option<(Vec2, Vec2, f32
 
 /// Squared radius of gyration of the keypoints about `pivot` on the table plane:
 /// `mean((x − c.x)² + (y − c.y)²)` (0 for a single point).
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn gyration(points: &[Vec3], pivot: Vec3) -> f32 {
     let sum: f32 = points.iter().map(|p| (p.x - pivot.x).powi(2) + (p.y - pivot.y).powi(2)).sum();
     sum / points.len().max(1) as f32
@@ -309,7 +313,7 @@ pub fn gyration(points: &[Vec3], pivot: Vec3) -> f32 {
 
 /// The push model's constants for one object.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PushParams {
+pub(crate) struct PushParams {
     /// Longest push, metres.
     pub max_length: f32,
     /// Half the pusher's width, metres.
@@ -321,7 +325,7 @@ pub struct PushParams {
 /// How far along the push the pusher meets `x` (negative when `x` lies behind the start point
 /// on the pusher's line); infinite when `x` is outside the pusher's band.
 #[inline]
-pub fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
+pub(crate) fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
     let r = Vec2::new(x.x, x.y) - start;
     let along = r.x * dir.x + r.y * dir.y;
     let across = r.x * dir.y - r.y * dir.x;
@@ -339,7 +343,13 @@ pub fn sweep(x: Vec3, start: Vec2, dir: Vec2, half_width: f32) -> f32 {
 /// across the push from the object's centroid, the object translates by `δ·ρ²/(ρ² + b²)` along
 /// the push and turns by `δ·b/(ρ² + b²)` about its centroid (`ρ²` = `gyration`, at least
 /// [`MIN_GYRATION`]).
-pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32], push: PushParams) -> PlanarPose {
+pub(crate) fn push_step(
+    points: &[Vec3],
+    pivot: Vec3,
+    pose: PlanarPose,
+    action: &[f32],
+    push: PushParams,
+) -> PlanarPose {
     let Some((start, dir, length)) = push_geometry(action, push.max_length) else {
         return pose;
     };
@@ -368,7 +378,7 @@ pub fn push_step(points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32],
 /// One learned push from `pose`: the keypoints where `pose` puts them, in the push's frame,
 /// through the network, back to the world, projected onto a planar rigid motion (module doc).
 /// A push too short to have a direction leaves the pose.
-pub fn learned_step(
+pub(crate) fn learned_step(
     net: &PushNet,
     points: &[Vec3],
     pivot: Vec3,
@@ -403,7 +413,7 @@ pub fn learned_step(
 /// the learned model's weights (a learned step without them leaves the pose; problems are
 /// checked to have them).
 #[inline]
-pub fn model_step(
+pub(crate) fn model_step(
     model: RolloutModel,
     net: Option<&PushNet>,
     points: &[Vec3],
@@ -425,6 +435,10 @@ pub fn model_step(
 }
 
 /// The task cost of the object at `pose`: Σ w_k ‖π(x_k) − u*_k‖² / Σ w_k.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
     let rows = problem.camera.rows();
     let intrinsics = problem.camera.intrinsics().to_array();
@@ -442,6 +456,10 @@ pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
 
 /// The final pose of one sample's action sequence (`horizon × action_dim` numbers); `gyration`
 /// is the keypoints' [`gyration`] about the pivot.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn roll_out(problem: &RolloutProblem<'_>, gyration: f32, actions: &[f32]) -> PlanarPose {
     let (c, a) = (&problem.cost, problem.model.action_dim());
     actions.chunks_exact(a).take(problem.horizon).fold(PlanarPose::default(), |pose, action| {

@@ -11,17 +11,17 @@ use glam::{Mat3, Vec3};
 
 /// Most views a tracking problem may have: the shader keeps each keypoint's taps (four per
 /// view) in a workgroup table of `4 · MAX_VIEWS` entries.
-pub const MAX_VIEWS: usize = 16;
+pub(crate) const MAX_VIEWS: usize = 16;
 
 /// A fused descriptor shorter than this fraction of its reference has cosine 0.
-pub const VANISHING: f32 = 1e-6;
+pub(crate) const VANISHING: f32 = 1e-6;
 
 /// Below this rotation angle (radians) the Rodrigues coefficients come from their series:
 /// the closed forms cancel catastrophically in float32 there.
 const SMALL_ANGLE: f32 = 0.1;
 
 /// Most Adam iterations one frame may ask for.
-pub const MAX_ITERATIONS: u32 = 100_000;
+pub(crate) const MAX_ITERATIONS: u32 = 100_000;
 
 /// Optimiser settings. Adam's are SPEC §4's; the two weights are not (SPEC §4 has 100 and 1)
 /// because those do not track the bundled sequence: a free-space weight of 100 makes sinking
@@ -129,7 +129,7 @@ pub enum TrackProblemError {
     TooManyViews {
         /// The frame's views.
         views: usize,
-        /// [`MAX_VIEWS`].
+        /// `MAX_VIEWS`.
         max: usize,
     },
     /// A reference buffer that is not `points × channels`.
@@ -232,7 +232,7 @@ impl TrackProblem<'_> {
 }
 
 impl TrackSettings {
-    /// Checks the settings: iterations at most [`MAX_ITERATIONS`], a positive learning rate
+    /// Checks the settings: iterations at most `MAX_ITERATIONS`, a positive learning rate
     /// and ε, β in [0, 1), non-negative finite weights.
     pub fn check(&self) -> Result<(), TrackProblemError> {
         let bad =
@@ -283,7 +283,7 @@ pub struct KeypointTerm {
     /// Views that see the point (0: not valid).
     pub views: u32,
     /// Cosine similarity of `f(x')` and `f⁰` (0 when unseen or when `f(x')` vanishes, shorter
-    /// than [`VANISHING`] of `f⁰`).
+    /// than `VANISHING` of `f⁰`).
     pub cosine: f32,
 }
 
@@ -356,7 +356,7 @@ fn rodrigues_coefficients(theta2: f32) -> (f32, f32, f32, f32) {
 
 /// `R(φ) y` for the axis-angle vector `φ`.
 #[inline]
-pub fn rotate(phi: Vec3, y: Vec3) -> Vec3 {
+pub(crate) fn rotate(phi: Vec3, y: Vec3) -> Vec3 {
     let (a, b, _, _) = rodrigues_coefficients(phi.length_squared());
     let c = phi.cross(y);
     y + a * c + b * phi.cross(c)
@@ -364,7 +364,7 @@ pub fn rotate(phi: Vec3, y: Vec3) -> Vec3 {
 
 /// `∂(R(φ) y) / ∂φ` (columns: derivatives along φ's components).
 #[inline]
-pub fn rotate_jacobian(phi: Vec3, y: Vec3) -> Mat3 {
+pub(crate) fn rotate_jacobian(phi: Vec3, y: Vec3) -> Mat3 {
     let (a, b, alpha, beta) = rodrigues_coefficients(phi.length_squared());
     let c = phi.cross(y);
     let cc = phi.cross(c);
@@ -378,7 +378,7 @@ pub fn rotate_jacobian(phi: Vec3, y: Vec3) -> Mat3 {
 /// The moved keypoint `x' = R(ω)ᵀ (x − c) + c + t` (SPEC §4 with the pivot `c`; `c = 0` is
 /// the world-origin form) and `∂x'/∂ω`.
 #[inline]
-pub fn apply_motion(motion: &Motion, pivot: Vec3, x: Vec3) -> (Vec3, Mat3) {
+pub(crate) fn apply_motion(motion: &Motion, pivot: Vec3, x: Vec3) -> (Vec3, Mat3) {
     let y = x - pivot;
     // R(ω)ᵀ = R(−ω), so ∂x'/∂ω = −(∂R(φ)y/∂φ at φ = −ω).
     (rotate(-motion.omega, y) + pivot + motion.t, rotate_jacobian(-motion.omega, y) * -1.0)

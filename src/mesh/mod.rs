@@ -10,7 +10,7 @@
 //! `camera`.
 
 pub mod evaluate;
-pub mod marching;
+pub(crate) mod marching;
 pub mod pipeline;
 pub mod render;
 
@@ -19,7 +19,7 @@ use std::path::Path;
 use glam::Vec3;
 
 pub use marching::{marching_cubes, LatticeError, Mesh, Unseen};
-pub use pipeline::{ColoredMesh, MeshError, MeshFiles, MeshRequest};
+pub(crate) use pipeline::MeshError;
 
 use crate::field::grid::depth_reach;
 use crate::field::{Field, FieldError, FieldOutput, Outputs, Projection, VoxelGrid, GRID_SLAB_POINTS};

@@ -6,7 +6,7 @@
 //! **May import:** `io` (the formats), `kernel` (the query outputs), `camera`. Capabilities and
 //! applications draw through here.
 
-pub mod image;
+pub(crate) mod image;
 
 use std::path::Path;
 

@@ -8,8 +8,7 @@
 
 use glam::Vec3;
 
-pub use crate::kernel::push_net::PushNet;
-use crate::kernel::push_net::PushNetError;
+pub use crate::kernel::push_net::{PushNet, PushNetError};
 use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, PushParams};
 pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
 use crate::workspace::Workspace;
@@ -146,7 +145,7 @@ impl Dynamics for Push {
     }
 }
 
-/// Pushing through the learned particle model ([`crate::kernel::push_net`]: a graph network over
+/// Pushing through the learned particle model (`crate::kernel::push_net`: a graph network over
 /// the keypoints and the pusher, trained on simulated push episodes by
 /// `python -m d3fields.sim learn-push`), with the same actions, bounds and noise as [`Push`].
 /// Its prediction is projected onto a planar rigid motion per push.
@@ -162,7 +161,7 @@ pub struct LearnedPush {
 pub const SHIPPED_PUSH_MODEL: &[u8] = include_bytes!("../../data/dynamics/push.safetensors");
 
 impl LearnedPush {
-    /// The model in `bytes` (a safetensors file's content, tensors as [`crate::kernel::push_net`]
+    /// The model in `bytes` (a safetensors file's content, tensors as `crate::kernel::push_net`
     /// lists them); `source` names it in errors.
     pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
         let tensors = crate::io::safetensors::read(bytes, source)?;

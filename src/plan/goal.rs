@@ -4,7 +4,7 @@
 //! A keypoint is matched against the goal descriptor map once per goal instance (the cells of
 //! its mask; the whole map without masks) by cosine similarity, refined by a soft-argmax
 //! around the best cell (`shaders/goal_match.wgsl`, one dispatch for all keypoints and
-//! instances; CPU twin [`crate::cpu::goal_match`]). Matching is multimodal, as two mugs'
+//! instances; CPU twin `crate::cpu::goal_match`). Matching is multimodal, as two mugs'
 //! keypoints match both goal mugs, so instances are assigned to goal instances jointly: an
 //! instance whose keypoints already lie on a goal instance's mask in the reference camera
 //! keeps it, and the rest take the free goal instances of their label at the lowest total
@@ -19,7 +19,7 @@ use crate::engine::Engine;
 use crate::goal::Goal;
 use crate::kernel::common::{map_pixel, nearest_index};
 pub use crate::kernel::goal_match::{
-    GoalMatch, GoalMatchProblem, MatchSettings, MAX_RADIUS, NO_CELL, NO_GROUP, NO_MATCH_COSINE,
+    GoalMatch, GoalMatchError, GoalMatchProblem, MatchSettings, MAX_RADIUS, NO_CELL, NO_GROUP, NO_MATCH_COSINE,
 };
 
 /// Fraction of an instance's keypoints on a goal instance's mask for it to count as already

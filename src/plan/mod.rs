@@ -17,8 +17,8 @@
 pub mod dynamics;
 pub mod goal;
 pub mod mpc;
-pub mod report;
-pub mod task;
+pub(crate) mod report;
+pub(crate) mod task;
 
 use std::time::{Duration, Instant};
 
@@ -29,13 +29,13 @@ use crate::engine::{Engine, Rollouts};
 use crate::field::Field;
 use crate::goal::Goal;
 use crate::kernel::rollout::task_cost;
-pub use crate::kernel::rollout::{RolloutProblem, RolloutTimings, TaskCost};
+pub use crate::kernel::rollout::{RolloutError, RolloutProblem, RolloutTimings, TaskCost};
 use crate::kernel::{ErrorKind, FieldError};
 use crate::workspace::Workspace;
 use dynamics::{Dynamics, PlanarPose};
 use goal::{Correspondences, MatchSettings};
 use mpc::{Mpc, MpcSettings, MpcTimings};
-pub use report::{GoalInstanceReport, PlanReport};
+pub use report::{current_costs, goal_instances, GoalInstanceReport, PlanReport};
 pub use task::{PushModel, Task};
 
 /// An object the planner knows: its keypoints now and their reference descriptors.

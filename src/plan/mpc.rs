@@ -11,16 +11,16 @@
 //! A seeded generator ([`crate::rng::Rng`]) makes every run reproducible.
 //!
 //! The per-iteration math (streams, update, best so far) is the kernel contract's,
-//! [`crate::kernel::mpc`]. With dynamics the kernels know, [`Mpc::optimize_prepared`] hands the
+//! `crate::kernel::mpc`. With dynamics the kernels know, [`Mpc::optimize_prepared`] hands the
 //! whole solve to the backend (on the GPU one submission for all iterations); otherwise
 //! [`Mpc::optimize`] drives it from the host around any batch evaluator.
 
 use super::PlanError;
 use crate::engine::Rollouts;
-use crate::kernel::mpc::{self as contract, MpcProblem, MpcSolution};
+use crate::kernel::mpc::{self as contract};
 use crate::rng::Rng;
 
-pub use crate::kernel::mpc::{MpcTimings, Optimizer};
+pub use crate::kernel::mpc::{MpcProblem, MpcSolution, MpcTimings, Optimizer};
 
 /// MPC settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -200,7 +200,7 @@ impl Mpc {
     }
 
     /// Runs the whole solve on the backend that holds `rollouts` (the GPU records every
-    /// iteration in one submission; the CPU runs [`crate::kernel::mpc::solve`]), with the
+    /// iteration in one submission; the CPU runs `crate::kernel::mpc::solve`), with the
     /// same streams as [`Self::optimize`].
     pub fn optimize_prepared(&mut self, rollouts: &Rollouts) -> Result<MpcResult, PlanError> {
         let (bases, scales) = self.schedule();

@@ -15,8 +15,7 @@
 use glam::{Mat3, Mat4, Vec3};
 
 use crate::field::Field;
-use crate::kernel::grasp::{GraspCode, GraspProblem, GraspScore};
-pub use crate::kernel::grasp::{GraspPose, Gripper};
+pub use crate::kernel::grasp::{GraspCode, GraspError, GraspPose, GraspProblem, GraspScore, Gripper};
 use crate::kernel::FieldError;
 use crate::plan::centroid;
 

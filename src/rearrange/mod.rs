@@ -57,7 +57,7 @@ use crate::plan::{self, centroid, GoalInstanceReport, Plan, PlanError, PlanInsta
 use crate::rng::Rng;
 use crate::tracking::{InstanceStep, TrackError, TrackParams, Tracker};
 use crate::workspace::Workspace;
-pub use grasp::{Grasp, GraspChoice, GraspPose, GraspSettings, Gripper, Reach};
+use grasp::{Grasp, GraspChoice, GraspSettings};
 
 /// When an object counts as placed, when a spot counts as taken, and how a blocker is set
 /// aside. The defaults are the ones the simulator's closed loop was measured with

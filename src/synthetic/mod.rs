@@ -15,7 +15,7 @@ use glam::{Vec2, Vec3};
 use crate::camera::{Camera, Intrinsics};
 use crate::frame::{AttributeMap, DepthImage, Frame, InstanceMask, MaskInstance, View};
 
-pub use crate::rng::Rng;
+use crate::rng::Rng;
 
 /// Lower corner of the synthetic workspace.
 pub const WORKSPACE_LO: Vec3 = Vec3::new(-0.3, -0.3, 0.0);

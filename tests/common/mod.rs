@@ -3,10 +3,13 @@
 #![allow(dead_code, reason = "each test file uses its own subset of the helpers")]
 #![allow(unreachable_pub, reason = "helpers shared by test crates, public within each")]
 
-use d3fields::gpu::{AdapterPreference, GpuBackend};
+use d3fields::gpu::GpuBackend;
+use d3fields::AdapterPreference;
 
 #[allow(unused_imports, reason = "each test file uses its own subset")]
-pub use d3fields::synthetic::{random_frame, random_points, Rng, SceneSpec};
+pub use d3fields::rng::Rng;
+#[allow(unused_imports, reason = "each test file uses its own subset")]
+pub use d3fields::synthetic::{random_frame, random_points, SceneSpec};
 
 /// A fresh seed per run (printed, so a failure can be replayed with `D3F_SEED`).
 pub fn seed(test: &str) -> u64 {

@@ -24,7 +24,7 @@ use crate::kernel::track::KeypointTerm;
 /// Cells one instance may cache before its terms fall back to the direct evaluation: the
 /// Gram matrix grows with the square of the cells, and an instance whose keypoints spread over
 /// this many cells of the maps shares too few of them for the cache to pay.
-pub const MAX_CACHED_CELLS: usize = 1024;
+pub(crate) const MAX_CACHED_CELLS: usize = 1024;
 
 /// Taps of one keypoint: four per view.
 const MAX_TAPS: usize = 4 * crate::kernel::track::MAX_VIEWS;
@@ -64,7 +64,7 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f64 {
 
 /// One instance's cached dot products for one frame.
 #[derive(Debug)]
-pub struct SpanCache {
+pub(crate) struct SpanCache {
     /// Per view, per map cell: its local index + 1 (0: not cached).
     index: Vec<Vec<u32>>,
     /// The cached cells (view, cell), in local index order.
@@ -82,7 +82,7 @@ pub struct SpanCache {
 
 impl SpanCache {
     /// An empty cache over `maps`.
-    pub fn new(maps: &[MapData]) -> Self {
+    pub(crate) fn new(maps: &[MapData]) -> Self {
         Self {
             index: maps.iter().map(|m| vec![0; m.width as usize * m.height as usize]).collect(),
             cells: Vec::new(),
@@ -95,7 +95,7 @@ impl SpanCache {
     }
 
     /// Whether the span's terms must be evaluated directly.
-    pub fn overflowed(&self) -> bool {
+    pub(crate) fn overflowed(&self) -> bool {
         self.overflow
     }
 
@@ -108,7 +108,7 @@ impl SpanCache {
     /// Caches every cell `taps` (one list per keypoint) read that is not cached yet, and the
     /// Gram entries of every pair of cells one keypoint taps together that are not known yet
     /// (a keypoint whose taps did not change is skipped).
-    pub fn add_cells(&mut self, taps: &[Vec<Tap>], maps: &[MapData], c: usize) {
+    pub(crate) fn add_cells(&mut self, taps: &[Vec<Tap>], maps: &[MapData], c: usize) {
         if self.overflow {
             return;
         }
@@ -174,7 +174,7 @@ impl SpanCache {
     /// The term of keypoint `j` of the span, at `x` with its taps and geometry, from the cache
     /// (the reference's dots with new cells computed here); `reference` is its row.
     #[expect(clippy::too_many_arguments, reason = "one term's inputs, as the direct evaluation's")]
-    pub fn term(
+    pub(crate) fn term(
         &self,
         refs: &mut (Vec<f64>, f64),
         x: Vec3,
@@ -214,12 +214,12 @@ impl SpanCache {
 
 /// Per reference row (`channels` wide): its dots with cached cells by local index (NaN until
 /// computed; filled by [`SpanCache::term`]) and its squared norm.
-pub fn reference_norms(references: &[f32], channels: usize) -> Vec<(Vec<f64>, f64)> {
+pub(crate) fn reference_norms(references: &[f32], channels: usize) -> Vec<(Vec<f64>, f64)> {
     references.chunks_exact(channels.max(1)).map(|r| (Vec::new(), dot(r, r))).collect()
 }
 
 /// The geometry and taps of every keypoint at its moved position, in parallel.
-pub fn geometries(
+pub(crate) fn geometries(
     positions: &[Vec3],
     views: &[ViewData],
     maps: &[MapData],

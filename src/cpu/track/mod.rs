@@ -8,7 +8,7 @@
 //! pixel edge or a view's visibility edge jumps; there the gradient is one-sided, as in the
 //! autograd of the public pipeline.
 
-pub mod gram;
+pub(crate) mod gram;
 
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;
@@ -23,6 +23,10 @@ use crate::kernel::track::{
 
 /// Buffers [`keypoint_term`] reuses between calls.
 #[derive(Debug, Clone, Default)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub struct TermScratch {
     taps: Vec<Tap>,
     row: Vec<f32>,
@@ -31,7 +35,7 @@ pub struct TermScratch {
 /// One bilinear tap of a keypoint: a cell of one view's map, its weight (view coefficient
 /// times bilinear weight) and the weight's gradient with respect to the point.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Tap {
+pub(crate) struct Tap {
     /// The view.
     pub view: u32,
     /// The cell (row · width + column) in that view's map.
@@ -45,7 +49,7 @@ pub struct Tap {
 /// The differentiable geometry of a point: fused distance and its gradient, the number of
 /// views that see it, and its taps (pushed to `taps`, view by view, corner by corner).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct TapGeometry {
+pub(crate) struct TapGeometry {
     /// Fused truncated distance (`far` when unseen).
     pub dist: f32,
     /// `∂dist / ∂x`.
@@ -65,7 +69,7 @@ struct ViewPart {
 }
 
 /// The fusion rule's geometry at `x` with derivatives (SPEC §2), the taps of `maps`.
-pub fn tap_geometry(
+pub(crate) fn tap_geometry(
     x: Vec3,
     views: &[ViewData],
     maps: &[MapData],
@@ -150,6 +154,10 @@ pub fn tap_geometry(
 /// no gradient. (SPEC §4 writes `valid · ‖f − f⁰‖`, which makes an unseen keypoint free: pushing
 /// keypoints behind a surface and out of every view is then the cheapest motion, and on the
 /// bundled scene the optimiser finds it. Costing them the reference's norm removes that.)
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn keypoint_term(
     x: Vec3,
     reference: &[f32],
@@ -166,7 +174,7 @@ pub fn keypoint_term(
 
 /// [`keypoint_term`] from the keypoint's geometry and taps: the fused descriptor summed over the
 /// channels (`row` holds it between calls).
-pub fn direct_term(
+pub(crate) fn direct_term(
     x: Vec3,
     geo: &TapGeometry,
     taps: &[Tap],
@@ -239,7 +247,7 @@ pub(crate) fn finish_term(
 
 /// Adam moments and step count of one instance's motion.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct AdamState {
+pub(crate) struct AdamState {
     /// First moments of (t, ω).
     pub m: [Vec3; 2],
     /// Second moments of (t, ω).
@@ -250,6 +258,10 @@ pub struct AdamState {
 
 /// An instance's loss (SPEC §4, per instance) and its gradient with respect to (t, ω), from
 /// its keypoints' terms: `mean(desc) + free_weight · mean(free) + reg · (‖t‖ + ‖ω‖)`.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn instance_loss(terms: &[KeypointTerm], motion: &Motion, settings: &TrackSettings) -> (f32, [Vec3; 2]) {
     let n = terms.len().max(1) as f32;
     let (mut desc, mut free, mut gt, mut gw) = (0.0f32, 0.0f32, Vec3::ZERO, Vec3::ZERO);
@@ -267,7 +279,7 @@ pub fn instance_loss(terms: &[KeypointTerm], motion: &Motion, settings: &TrackSe
 }
 
 /// One Adam step (PyTorch's form: bias-corrected moments, `eps` added to `√v̂`).
-pub fn adam_step(motion: &mut Motion, state: &mut AdamState, grad: [Vec3; 2], settings: &TrackSettings) {
+pub(crate) fn adam_step(motion: &mut Motion, state: &mut AdamState, grad: [Vec3; 2], settings: &TrackSettings) {
     state.step += 1;
     let (b1, b2) = (settings.beta1, settings.beta2);
     let c1 = 1.0 - b1.powf(state.step as f32);
@@ -306,12 +318,17 @@ fn span_terms(
 /// How the CPU backend evaluates the keypoint terms; both give the same terms (to float
 /// rounding, the cached one more accurately).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub enum TermMethod {
     /// Dot products of the tapped cells cached per instance for the frame ([`gram`]): the
     /// channels are read once per cell, not once per iteration.
     #[default]
     Cached,
     /// [`keypoint_term`] at every iteration: the shader's own evaluation, side by side.
+    #[cfg_attr(not(feature = "internals"), allow(dead_code, reason = "chosen by the parity tests and benches"))]
     Direct,
 }
 
@@ -319,6 +336,10 @@ pub enum TermMethod {
 /// `iterations` × (terms, Adam step), the loss after the last step, and the terms at each
 /// instance's best motion, the one of lowest loss among all iterates), with the terms evaluated
 /// by `method`.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
 pub fn solve(
     problem: &TrackProblem<'_>,
     views: &[ViewData],
@@ -368,14 +389,14 @@ struct SpanSolution {
 /// Whether an instance stops early: its loss has not improved by more than `tolerance` of its
 /// best for `patience` iterations (`patience` 0: never). Both backends apply this rule.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Convergence {
+pub(crate) struct Convergence {
     best: f32,
     stall: u32,
 }
 
 impl Convergence {
     /// Records the loss of iteration `it`; whether the instance has converged.
-    pub fn record(&mut self, it: usize, loss: f32, settings: &TrackSettings) -> bool {
+    pub(crate) fn record(&mut self, it: usize, loss: f32, settings: &TrackSettings) -> bool {
         if it == 0 || loss < self.best * (1.0 - settings.tolerance) {
             self.stall = 0;
         } else {
