@@ -239,7 +239,16 @@ class Rearranger:
         mu: float = 0.02,
         placed_m: Optional[float] = None,
         placed_deg: Optional[float] = None,
-    ) -> None: ...
+        grasps: bool = True,
+        reach: Optional[Tuple[Vec3, float]] = None,
+        reacquire: bool = True,
+        association_voxel: Optional[float] = None,
+        descriptors: str = "fused",
+    ) -> None:
+        """`association_voxel`: the association's voxel (metres, default 0.03); an instance needs
+        10 voxels of observed surface, so objects of about 5 cm want 0.015. `descriptors`: the
+        goal match's keypoint descriptors, "fused" (the field's) or "raw" (the RGBD+DINOv2
+        ablation: each keypoint's nearest view pixel's own descriptor)."""
     def observe(self, frame: Frame) -> Dict[str, Any]:
         """{"objects": [{"id", "label", "points", "confidence", "held", "lost", "goal_mask_id",
         "already_there", "cost"}], "time_ms"}; association on the first frame, tracking after."""
@@ -250,6 +259,14 @@ class Rearranger:
         """Outcome "executed" or "failed" of the latest action issued."""
     @property
     def attempts(self) -> List[Dict[str, Any]]: ...
+
+def precision_recall(
+    similarity: npt.NDArray[np.float32],
+    positive: npt.NDArray[np.bool_],
+    thresholds: Optional[List[float]] = None,
+) -> Dict[str, Any]:
+    """Precision and recall at similarity thresholds (supplement Eq. 3, `d3fields pr`'s curve):
+    {"thresholds", "precision", "recall" (T,), "auc"}; thresholds default to -1..1 by 0.01."""
 
 def match_goal(engine: Engine, tracker: Tracker, goal: Goal) -> List[GoalInstance]:
     """Goal correspondences and assignment of every tracked instance, with its current task loss."""

@@ -13,6 +13,7 @@ mod rearrange;
 use std::sync::{Arc, Mutex};
 
 use d3fields::association::{self, AssociationParams};
+use d3fields::correspond;
 use d3fields::Workspace;
 use d3fields::{AttributeMap, Camera, DepthImage, Frame as RustFrame, InstanceMask, Intrinsics, MaskInstance, View};
 use d3fields::{
@@ -809,6 +810,39 @@ fn associate<'py>(
     Ok((list, Frame { inner: Arc::new(a.apply(&frame.inner).map_err(raise)?) }))
 }
 
+/// Precision and recall of a correspondence query at similarity thresholds (supplement Eq. 3,
+/// `d3fields pr`'s curve): `similarity` (N,) per point, `positive` (N,) whether each point is
+/// within the positives' radius; `thresholds` ascending (default −1 to 1 by 0.01). Returns
+/// {"thresholds" (T,), "precision" (T,), "recall" (T,), "auc"}.
+#[pyfunction]
+#[pyo3(signature = (similarity, positive, thresholds = None))]
+fn precision_recall<'py>(
+    py: Python<'py>,
+    similarity: PyReadonlyArray1<'py, f32>,
+    positive: PyReadonlyArray1<'py, bool>,
+    thresholds: Option<Vec<f32>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let (s, p) = (similarity.as_slice()?, positive.as_slice()?);
+    if s.len() != p.len() {
+        return Err(PyValueError::new_err(format!(
+            "similarity has {} values but positive {}: one each per point",
+            s.len(),
+            p.len()
+        )));
+    }
+    let thresholds = thresholds.unwrap_or_else(correspond::default_thresholds);
+    if thresholds.iter().any(|t| !t.is_finite()) {
+        return Err(PyValueError::new_err("thresholds must be finite"));
+    }
+    let curve = correspond::precision_recall(s, p, &thresholds);
+    let d = PyDict::new(py);
+    d.set_item("thresholds", PyArray1::from_vec(py, curve.points.iter().map(|x| x.0).collect()))?;
+    d.set_item("precision", PyArray1::from_vec(py, curve.points.iter().map(|x| x.1).collect()))?;
+    d.set_item("recall", PyArray1::from_vec(py, curve.points.iter().map(|x| x.2).collect()))?;
+    d.set_item("auc", curve.auc)?;
+    Ok(d)
+}
+
 /// The d3fields engine.
 #[pymodule]
 #[pyo3(name = "d3fields")]
@@ -818,6 +852,7 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Frame>()?;
     m.add_class::<Scene>()?;
     m.add_function(wrap_pyfunction!(associate, m)?)?;
+    m.add_function(wrap_pyfunction!(precision_recall, m)?)?;
     m.add_class::<planning::Tracker>()?;
     m.add_class::<planning::Goal>()?;
     m.add_class::<rearrange::Rearranger>()?;

@@ -144,7 +144,7 @@ impl Rearranger {
     /// arm's shoulder and reach, to keep grasps and places within it; `reacquire`: look for an
     /// object again when tracking loses it.
     #[new]
-    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true))]
+    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused"))]
     #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn new(
         engine: &Engine,
@@ -163,6 +163,8 @@ impl Rearranger {
         grasps: bool,
         reach: Option<([f32; 3], f32)>,
         reacquire: bool,
+        association_voxel: Option<f32>,
+        descriptors: &str,
     ) -> PyResult<Self> {
         let task: Task = task.parse().map_err(raise)?;
         let push_model: PushModel = dynamics.parse().map_err(raise)?;
@@ -189,6 +191,10 @@ impl Rearranger {
             ..Default::default()
         };
         settings.keypoints.count = keypoints;
+        settings.goal_descriptors = descriptors.parse().map_err(raise)?;
+        if let Some(voxel) = association_voxel {
+            settings.association.voxel = voxel;
+        }
         settings.grasp = grasps.then(|| GraspSettings {
             reach: reach.map(|(base, radius)| Reach { base: Vec3::from(base), radius }),
             ..Default::default()

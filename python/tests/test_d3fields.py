@@ -258,3 +258,21 @@ def test_fortran_ordered_inputs_are_refused_not_misread(scene, points):
     with pytest.raises(ValueError, match="C-contiguous"):
         field.query(np.asfortranarray(points))
     np.testing.assert_array_equal(field.query(np.ascontiguousarray(points))["dist"], field.query(points)["dist"])
+
+
+def test_precision_recall_is_the_pr_command_s_curve():
+    # Four points, two positives; thresholds 0, 0.5: above 0 three points (two positives),
+    # above 0.5 one (a positive).
+    sim = np.array([0.9, 0.4, 0.2, -0.3], np.float32)
+    pos = np.array([True, True, False, False])
+    c = d3fields.precision_recall(sim, pos, thresholds=[0.5, 0.0])
+    np.testing.assert_allclose(c["thresholds"], [0.0, 0.5])
+    np.testing.assert_allclose(c["precision"], [2 / 3, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(c["recall"], [1.0, 0.5])
+    # Trapezoids over recall: (1 − 0.5) · (2/3 + 1) / 2.
+    assert c["auc"] == pytest.approx(0.5 * (2 / 3 + 1) / 2, rel=1e-6)
+    assert len(d3fields.precision_recall(sim, pos)["thresholds"]) == 201
+    with pytest.raises(ValueError, match="one each per point"):
+        d3fields.precision_recall(sim, pos[:3])
+    with pytest.raises(ValueError, match="finite"):
+        d3fields.precision_recall(sim, pos, thresholds=[float("nan")])

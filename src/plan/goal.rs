@@ -16,8 +16,9 @@ use glam::{Vec2, Vec3};
 use super::{PlanError, PlanInstance};
 use crate::camera::Camera;
 use crate::engine::Engine;
+use crate::frame::Frame;
 use crate::goal::Goal;
-use crate::kernel::common::{map_pixel, nearest_index};
+use crate::kernel::common::{bilinear_taps, map_coord, map_pixel, nearest_index};
 pub use crate::kernel::goal_match::{
     GoalMatch, GoalMatchError, GoalMatchProblem, MatchSettings, MAX_RADIUS, NO_CELL, NO_GROUP, NO_MATCH_COSINE,
 };
@@ -25,6 +26,85 @@ pub use crate::kernel::goal_match::{
 /// Fraction of an instance's keypoints on a goal instance's mask for it to count as already
 /// there.
 pub const ALREADY_THERE: f32 = 0.5;
+
+/// Where the keypoints' descriptors for the goal match come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DescriptorSource {
+    /// The fused field's, sampled when the keypoints were chosen (the engine's way).
+    #[default]
+    Field,
+    /// The supplement's RGBD+DINOv2 ablation (§2.5–2.6): each keypoint's nearest
+    /// back-projected pixel of any view in the current frame, with that view's own descriptor
+    /// ([`raw_descriptors`]): no fusion, no visibility weighting.
+    Views,
+}
+
+impl std::str::FromStr for DescriptorSource {
+    type Err = crate::kernel::error::ParseError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "fused" => Ok(Self::Field),
+            "raw" => Ok(Self::Views),
+            _ => Err(crate::kernel::error::ParseError {
+                what: "descriptor source",
+                value: s.to_string(),
+                expected: "fused or raw",
+            }),
+        }
+    }
+}
+
+/// How far around a point's projection (pixels, each way) [`raw_descriptors`] looks for the
+/// view pixel nearest to it: at the simulator's 1.3 mm per pixel at 0.5 m, 2 pixels reach past
+/// the depth noise.
+pub const RAW_WINDOW: i64 = 2;
+/// A view pixel farther than this from a point does not describe it (metres): the point is
+/// then unseen by the raw cloud and its descriptor is zero, as the field's is where no view
+/// sees a point.
+pub const RAW_MAX_M: f32 = 0.01;
+
+/// The RGBD+DINOv2 ablation's descriptors at `points` (`points.len() × C`, C the frame's
+/// descriptor width, empty without descriptors): for each point, the back-projected pixel
+/// nearest to it among every view's pixels within [`RAW_WINDOW`] of its projection, with that
+/// view's own descriptor there (bilinear, the engine's sampling), or zeros when no pixel is
+/// within [`RAW_MAX_M`].
+pub fn raw_descriptors(frame: &Frame, points: &[Vec3]) -> Vec<f32> {
+    let Some(c) = frame.feature_channels() else { return Vec::new() };
+    let mut out = vec![0.0f32; points.len() * c];
+    for (p, row) in points.iter().zip(out.chunks_exact_mut(c)) {
+        let mut best: Option<(f32, usize, Vec2)> = None;
+        for (vi, view) in frame.views().iter().enumerate() {
+            let Some((uv, _)) = view.camera.project(*p) else { continue };
+            let (u0, v0) = ((uv.x + 0.5).floor() as i64, (uv.y + 0.5).floor() as i64);
+            for dv in -RAW_WINDOW..=RAW_WINDOW {
+                for du in -RAW_WINDOW..=RAW_WINDOW {
+                    let (u, v) = (u0 + du, v0 + dv);
+                    let d = view.depth.at(u, v);
+                    if !d.is_finite() || d <= 0.0 {
+                        continue;
+                    }
+                    let pixel = Vec2::new(u as f32, v as f32);
+                    let dist = view.camera.back_project(pixel, d).distance(*p);
+                    if best.is_none_or(|(b, _, _)| dist < b) {
+                        best = Some((dist, vi, pixel));
+                    }
+                }
+            }
+        }
+        let Some((_, vi, pixel)) = best.filter(|b| b.0 <= RAW_MAX_M) else { continue };
+        let view = &frame.views()[vi];
+        let Some(map) = &view.features else { continue };
+        let image = (view.camera.width(), view.camera.height());
+        let cell = map_coord(pixel, image, (map.width, map.height));
+        for (tap, w) in bilinear_taps(cell, map.width, map.height) {
+            if let (Some(i), true) = (tap, w != 0.0) {
+                let src = &map.data[i * c..(i + 1) * c];
+                row.iter_mut().zip(src).for_each(|(o, &s)| *o += w * s);
+            }
+        }
+    }
+    out
+}
 
 /// A goal instance: a mask instance of the goal, or the whole goal image.
 #[derive(Debug, Clone, PartialEq)]
@@ -312,6 +392,43 @@ pub fn visible(camera: &Camera, points: &[Vec3]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn raw_descriptors_take_the_nearest_view_pixel_s_own_descriptor() {
+        use crate::camera::Intrinsics;
+        use crate::frame::{AttributeMap, DepthImage, View};
+        // Two views of a plane at 0.5 m in front of each, one map each (4 × 3 cells of 2
+        // channels with distinct values), the second camera shifted 1 m along x.
+        let intr = Intrinsics::new([40.0, 40.0, 15.5, 11.5]).unwrap();
+        let view = |x: f64, base: f32| {
+            let extr = [[1.0, 0.0, 0.0, -x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+            let camera = Camera::new(intr, extr, 32, 24).unwrap();
+            let data: Vec<f32> = (0..4 * 3 * 2).map(|i| base + i as f32).collect();
+            View {
+                camera,
+                depth: DepthImage::new(32, 24, vec![0.5; 32 * 24]),
+                color: None,
+                features: Some(AttributeMap::new(4, 3, 2, data)),
+                mask: None,
+            }
+        };
+        let frame = Frame::new(vec![view(0.0, 0.0), view(1.0, 100.0)]).unwrap();
+        let views = frame.views();
+        // A point on view 1's plane at its pixel (31, 23), the map's last cell: exactly that
+        // cell's descriptor, from view 1's own map.
+        let on = views[1].camera.back_project(Vec2::new(31.0, 23.0), 0.5);
+        // A point on view 0's plane at pixel (0, 0): view 0's first cell.
+        let first = views[0].camera.back_project(Vec2::new(0.0, 0.0), 0.5);
+        // A point 5 cm in front of the planes: no pixel within 1 cm, zeros.
+        let off = views[0].camera.back_project(Vec2::new(16.0, 12.0), 0.45);
+        let d = raw_descriptors(&frame, &[on, first, off]);
+        assert_eq!(d, vec![122.0, 123.0, 0.0, 1.0, 0.0, 0.0]);
+        assert!(
+            raw_descriptors(&Frame::new(vec![View { features: None, ..view(0.0, 0.0) }]).unwrap(), &[on]).is_empty()
+        );
+        assert_eq!("raw".parse::<DescriptorSource>().unwrap(), DescriptorSource::Views);
+        assert!("fusion".parse::<DescriptorSource>().is_err());
+    }
 
     #[test]
     fn assignment_keeps_objects_in_place_and_minimises_cost() {

@@ -151,6 +151,9 @@ pub struct RearrangeSettings {
     pub plan: PlanSettings,
     /// When objects are placed, waiting, or in the way.
     pub policy: Policy,
+    /// Where the goal match's keypoint descriptors come from: the fused field (default), or
+    /// the RGBD+DINOv2 ablation's raw views ([`goal_match::raw_descriptors`]).
+    pub goal_descriptors: goal_match::DescriptorSource,
 }
 
 impl Default for RearrangeSettings {
@@ -167,6 +170,7 @@ impl Default for RearrangeSettings {
             grasp: Some(GraspSettings::default()),
             plan: PlanSettings::default(),
             policy: Policy::default(),
+            goal_descriptors: goal_match::DescriptorSource::Field,
         }
     }
 }
@@ -725,7 +729,7 @@ impl Rearranger {
         let tracker = Tracker::new(&consistent, kps, self.settings.track)?;
         let steps = tracker.evaluate(&field)?;
         let labels: Vec<String> = wanted.iter().map(|i| i.label.clone()).collect();
-        let (instances, correspondences, goals) = self.match_goal(&field, &tracker, &steps, &labels)?;
+        let (instances, correspondences, goals) = self.match_goal(&field, frame, &tracker, &steps, &labels)?;
         Ok(Tracked { field, tracker, labels, steps, instances, correspondences, goals })
     }
 
@@ -758,7 +762,7 @@ impl Rearranger {
             self.reacquire(tracked, frame, &suspects)?
         };
         (tracked.instances, tracked.correspondences, tracked.goals) =
-            self.match_goal(&tracked.field, &tracked.tracker, &tracked.steps, &tracked.labels)?;
+            self.match_goal(&tracked.field, frame, &tracked.tracker, &tracked.steps, &tracked.labels)?;
         Ok((checked, reacquired))
     }
 
@@ -819,10 +823,12 @@ impl Rearranger {
         Ok(found)
     }
 
-    /// The planner's state and the one goal match of this observation.
+    /// The planner's state and the one goal match of this observation (`frame`'s views give
+    /// the descriptors when [`RearrangeSettings::goal_descriptors`] is the raw ablation).
     fn match_goal(
         &self,
         field: &Field,
+        frame: &Frame,
         tracker: &Tracker,
         steps: &[InstanceStep],
         labels: &[String],
@@ -833,14 +839,11 @@ impl Rearranger {
             .zip(steps)
             .zip(labels)
             .map(|((k, step), label)| {
-                PlanInstance::on_field(
-                    field,
-                    k.instance,
-                    label.clone(),
-                    step.points.clone(),
-                    k.descriptors.clone(),
-                    k.channels,
-                )
+                let descriptors = match self.settings.goal_descriptors {
+                    goal_match::DescriptorSource::Field => k.descriptors.clone(),
+                    goal_match::DescriptorSource::Views => goal_match::raw_descriptors(frame, &step.points),
+                };
+                PlanInstance::on_field(field, k.instance, label.clone(), step.points.clone(), descriptors, k.channels)
             })
             .collect::<Result<Vec<_>, _>>()?;
         let camera = self.goal.camera;
