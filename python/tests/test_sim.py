@@ -70,7 +70,12 @@ def test_every_task_rearranges_the_table(task):
     assert result["success_rate"] == 1.0
 
 
-@pytest.mark.parametrize("task", sorted(TASKS))
+# The arm runs this project's own tasks; on the Table 1 tasks (category instances of other
+# shapes: flat utensils, fruit) its grasps are not measured yet (docs/simulator.md).
+ARM_TASKS = ["mugs", "push", "tidy"]
+
+
+@pytest.mark.parametrize("task", ARM_TASKS)
 def test_the_arm_executes_every_task(task):
     # The Franka arm executes: each pick grasped from the field and checked by the arm (held
     # or failed, with the cause), the place measured by the simulator's truth. The arm meets the
@@ -139,3 +144,138 @@ def test_the_world_can_see_through_dinov2():
     p = subprocess.run([sys.executable, "-m", "d3fields.sim", "run", "--task", "push", "--seeds", "0..0", "--features",
                         "dinov3", "--out", tempfile.mkdtemp()], capture_output=True, text=True)
     assert p.returncode == 2 and "expected standin or dinov2:PATH" in p.stderr, p.stderr
+
+
+def test_categories_have_three_distinct_instances_with_ten_keypoints_on_them():
+    import numpy as np
+
+    from d3fields.sim.categories import CATEGORIES, instances
+
+    table_objects = {"shoe", "mug", "knife", "spoon", "fork", "bowl", "cupcake", "bread", "tomato", "lemon", "banana",
+                     "apple", "mouse", "pen"}
+    assert table_objects <= set(CATEGORIES)
+    for name in CATEGORIES:
+        insts = instances(name)
+        assert len(insts) == 3 and len({(i.scale, i.rgba) for i in insts}) == 3, name
+        for inst in insts:
+            kps = inst.keypoints()
+            assert kps.shape == (10, 3) and len({tuple(np.round(k, 4)) for k in kps}) == 10, inst.name
+            # Each keypoint is on (or within 1.5 cm of) one of the instance's parts: the labels
+            # are points of the object, not of the air beside it.
+            for k in kps:
+                d = min(_distance_to_part(k, part) for part in inst.parts())
+                assert d < 0.015, f"{inst.name}: keypoint {k} is {d * 100:.1f} cm from every part"
+
+
+def _distance_to_part(p, part):
+    import numpy as np
+
+    kind, c, size, axis, yaw = part
+    q = np.asarray(p) - np.asarray(c)
+    if kind == "box":
+        cs, sn = np.cos(-yaw), np.sin(-yaw)
+        q = np.array([cs * q[0] - sn * q[1], sn * q[0] + cs * q[1], q[2]])
+        return float(np.linalg.norm(np.maximum(np.abs(q) - np.asarray(size), 0)))
+    if kind == "sphere":
+        return max(float(np.linalg.norm(q)) - size[0], 0.0)
+    along = 0 if axis == "x" else 2
+    r, length = size
+    t = np.clip(q[along], -length / 2, length / 2)
+    radial = np.delete(q, along)
+    if kind == "capsule":
+        return max(float(np.hypot(np.linalg.norm(radial), q[along] - t)) - r, 0.0)
+    return float(np.hypot(max(np.linalg.norm(radial) - r, 0), abs(q[along]) - length / 2 if abs(q[along]) > length / 2 else 0))
+
+
+def test_goal_images_show_other_instances_of_the_same_categories():
+    import numpy as np
+
+    from d3fields.sim.tasks import TABLE, pick_instances
+    from d3fields.sim.world import label_of
+
+    rng = np.random.default_rng(0)
+    scene, goal = pick_instances(rng, ["knife", "spoon", "mug", "mug", "mug"])
+    assert [label_of(n) for n in scene] == [label_of(n) for n in goal] == ["knife", "spoon", "mug", "mug", "mug"]
+    assert scene[0] != goal[0] and scene[1] != goal[1], "a category with spare instances shows another"
+    assert sorted(scene[2:]) == sorted(goal[2:]) and scene[2:] != goal[2:], "all three mugs: each in another slot"
+    for task in TABLE:
+        names, start, goals, goal_names = TASKS[task].sample(3)
+        assert len(names) == len(start) == len(goals) == len(goal_names) and TASKS[task].row
+        assert [label_of(n) for n in names] == [label_of(n) for n in goal_names]
+
+
+def test_mask_iou_and_the_engine_s_bilinear_convention():
+    import numpy as np
+
+    import d3fields
+    from d3fields.sim import score
+
+    a = np.zeros((4, 4), bool)
+    b = np.zeros((4, 4), bool)
+    a[:2, :2] = True
+    b[:2, 1:3] = True
+    iou = score.mask_iou({"mug": a, "pen": np.zeros_like(a)}, {"mug": b, "pen": a})
+    # All objects: the final mug (4 pixels) inside the goal's mug and pen (6 pixels).
+    assert iou["mug"] == pytest.approx(2 / 6) and iou["pen"] == 0.0 and iou["all"] == pytest.approx(4 / 6)
+    # The goal's descriptors are sampled as the engine samples a map (Frame.pixel_descriptor).
+    rng = np.random.default_rng(1)
+    fmap = rng.normal(size=(9, 12, 5)).astype(np.float32)
+    view = {"depth": np.full((30, 40), 0.5, np.float32), "K": [40.0, 40.0, 20.0, 15.0], "world_to_camera": np.eye(4),
+            "features": fmap}
+    frame = d3fields.Frame.from_arrays([view])
+    uv = rng.uniform(0, [39, 29], size=(20, 2))
+    ours = score.bilinear(fmap, (40, 30), uv)
+    theirs = np.stack([frame.pixel_descriptor(0, float(u), float(v)) for u, v in uv])
+    np.testing.assert_allclose(ours, theirs, atol=1e-5)
+
+
+def test_the_table_scores_every_row_as_the_paper():
+    # One seed of two rows through the command line: the files, the rows' fields, and scores
+    # that fail when the matching breaks (the fused field finds most labelled keypoints).
+    with tempfile.TemporaryDirectory() as out:
+        sim("table", "--seeds", "0", "--tasks", "organize-mugs,push-shoes", "--out", out)
+        table = json.load(open(os.path.join(out, "table.json")))
+        md = open(os.path.join(out, "table.md")).read()
+        assert [r["task"] for r in table["rows"]] == ["organize-mugs", "push-shoes"]
+        for r in table["rows"]:
+            assert r["row"] in md and r["success"] == 1.0 and 0.4 < r["iou_mean"] <= 1.0
+            assert r["pairs"] > 0 and len(r["correspondence_fused"]) == len(r["correspondence_raw"]) == 5
+            assert r["correspondence_fused"] == sorted(r["correspondence_fused"]), "accuracy grows with the threshold"
+            assert r["correspondence_fused"][-1] >= 0.6, r
+            # The ablation ran the same seeds with the raw views' descriptors in the goal match.
+            assert 0 <= r["ablation_success"] <= 1 and 0.3 < r["ablation_iou_mean"] <= 1.0
+        ablation = json.load(open(os.path.join(out, "organize-mugs", "results_ablation.json")))
+        assert [e["descriptors"] for e in ablation["episodes"]] == ["raw"]
+        results = json.load(open(os.path.join(out, "organize-mugs", "results.json")))
+        assert [e["descriptors"] for e in results["episodes"]] == ["fused"]
+        e = results["episodes"][0]
+        assert sorted(e["objects_placed"]) == sorted(e["goal_objects"]) and e["objects_placed"] != e["goal_objects"]
+        assert not [f for f in os.listdir(out) if f.startswith(".")]
+    with pytest.raises(subprocess.CalledProcessError) as err:
+        sim("table", "--seeds", "0", "--tasks", "organize-nothing", "--out", "unused")
+    assert "unknown organize-nothing" in err.value.stderr
+
+
+def test_small_objects_need_the_finer_association_voxel():
+    # serve-food seed 7 puts the smallest tomato (5 cm) on the table: at the engine's 3 cm voxel
+    # it shows fewer than the 10 voxels an instance needs and is dropped; the Table 1 tasks'
+    # 1.5 cm keeps it (and the session is told so through `association_voxel`).
+    import d3fields
+    from d3fields.sim.loop import Episode
+    from d3fields.sim.world import WORKSPACE
+
+    ep = Episode("serve-food", 7, d3fields.Engine("cpu"), robot="ideal")
+    try:
+        assert "tomato/2" in ep.labels
+        frame, _ = ep.world.observe()
+        labels = sorted({n.split("/")[0] for n in ep.labels})
+        coarse, _ = d3fields.associate(frame, labels=labels, workspace=WORKSPACE)
+        fine, _ = d3fields.associate(frame, labels=labels, workspace=WORKSPACE, voxel=TASKS["serve-food"].association_voxel)
+        assert "tomato" not in [i["label"] for i in coarse] and sorted(i["label"] for i in fine) == labels
+        goal = ep.goal_view()["goal"]
+        with pytest.raises(d3fields.InputError, match="voxel"):
+            d3fields.Rearranger(d3fields.Engine("cpu"), goal, labels=labels, association_voxel=0.0).observe(frame)
+        with pytest.raises(d3fields.InputError, match="fused or raw"):
+            d3fields.Rearranger(d3fields.Engine("cpu"), goal, labels=labels, descriptors="fusion")
+    finally:
+        ep.world.close()

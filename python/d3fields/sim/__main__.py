@@ -1,11 +1,13 @@
 """`python -m d3fields.sim tasks` lists the tasks; `python -m d3fields.sim run --task TASK
 --seeds A..B --out DIR` runs the closed loop on each seed (inclusive) and writes
-DIR/results.json and per seed DIR/seed_{s}/step_{k}_{cameras,reference}.png."""
+DIR/results.json and per seed DIR/seed_{s}/step_{k}_{cameras,reference}.png;
+`python -m d3fields.sim table --seeds A..B --out DIR` runs every Table 1 task and writes
+DIR/table.md, DIR/table.json and DIR/TASK/results.json."""
 
 import argparse
 import sys
 
-from .tasks import TASKS
+from .tasks import TABLE, TASKS
 
 
 def seeds(text):
@@ -17,6 +19,17 @@ def seeds(text):
     if first > last or first < 0:
         raise argparse.ArgumentTypeError(f"seeds '{text}': need 0 <= A <= B")
     return range(first, last + 1)
+
+
+def feature_model(parser, spec):
+    """`--features`: None for the stand-in descriptors, else DINOv2's `features` on a weights file."""
+    if spec == "standin":
+        return None
+    if spec.startswith("dinov2:"):
+        import d3fields
+
+        return d3fields.Dinov2(spec.split(":", 1)[1]).features
+    parser.error(f"--features {spec}: expected standin or dinov2:PATH")
 
 
 def main(argv=None):
@@ -38,6 +51,16 @@ def main(argv=None):
                         "(DINOv2 on the rendered colour images)")
     r.add_argument("--robot", default="panda", choices=["panda", "ideal"],
                    help="panda: the simulated Franka arm grasps from the field; ideal: the planned motion exactly")
+    tb = sub.add_parser("table", help="the supplement's Table 1 tasks, scored as the paper (IoU, correspondence)")
+    tb.add_argument("--seeds", type=seeds, default=range(0, 20), help="A..B, inclusive (default 0..19)")
+    tb.add_argument("--out", required=True, help="folder for table.md, table.json and each task's results.json")
+    tb.add_argument("--tasks", default=",".join(TABLE), help="comma-separated (default: every Table 1 row)")
+    tb.add_argument("--robot", default="ideal", choices=["panda", "ideal"],
+                    help="ideal (default): the planned motion exactly, so the table scores perception and planning; "
+                         "panda: the simulated arm")
+    tb.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
+    tb.add_argument("--no-ablation", action="store_true", help="skip the RGBD+DINOv2 runs (half the time)")
+    tb.add_argument("--features", default="standin", help="descriptor maps: standin or dinov2:PATH, as for run")
     c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
     c.add_argument("--episodes", type=int, default=20)
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")
@@ -66,20 +89,24 @@ def main(argv=None):
 
         collect(args.episodes, args.seed, args.out, backend=args.backend)
         return 0
+    if args.command == "table":
+        from .table import table
+
+        tasks = [t for t in args.tasks.split(",") if t]
+        unknown = [t for t in tasks if t not in TASKS]
+        if unknown:
+            parser.error(f"--tasks: unknown {', '.join(unknown)} (tasks: {', '.join(sorted(TASKS))})")
+        table(args.seeds, args.out, tasks=tasks, robot=args.robot, backend=args.backend, ablation=not args.no_ablation,
+              features=feature_model(parser, args.features))
+        print(f"wrote {args.out}/table.md and {args.out}/table.json")
+        return 0
     if args.command == "tasks":
         for t in TASKS.values():
             print(f"{t.name}\t{t.description}")
         return 0
     from .loop import run
 
-    if args.features == "standin":
-        features = None
-    elif args.features.startswith("dinov2:"):
-        import d3fields
-
-        features = d3fields.Dinov2(args.features.split(":", 1)[1]).features
-    else:
-        parser.error(f"--features {args.features}: expected standin or dinov2:PATH")
+    features = feature_model(parser, args.features)
     result = run(args.task, args.seeds, out=args.out, backend=args.backend, keypoints=args.keypoints,
                  samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics,
                  robot=args.robot, features=features)

@@ -14,10 +14,10 @@ import numpy as np
 
 import d3fields
 
-from . import images
+from . import images, score
 from .tasks import TASKS, judge
 from .robot import Ideal, Panda
-from .world import WORKSPACE, World
+from .world import WORKSPACE, World, instance_of, label_of
 
 ROBOTS = {"panda": Panda, "ideal": Ideal}
 
@@ -25,7 +25,7 @@ class Episode:
     """One seeded episode of a task; `run()` returns its result dict."""
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
-                 dynamics="analytic", robot="panda", reacquire=True, features=None):
+                 dynamics="analytic", robot="panda", reacquire=True, features=None, descriptors="fused"):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -34,9 +34,14 @@ class Episode:
         self.samples, self.iterations = samples, iterations
         self.dynamics = dynamics
         self.reacquire = reacquire
-        self.labels, self.start, self.goal_poses = self.task.sample(seed)
+        # "fused": the goal match uses the field's descriptors; "raw": the RGBD+DINOv2 ablation's.
+        self.descriptors = descriptors
+        # `labels` are the objects' names (CATALOG keys or category instances); the goal image
+        # shows `goal_names` (other instances of the same categories for the Table 1 tasks).
+        self.labels, self.start, self.goal_poses, self.goal_names = self.task.sample(seed)
         # `features`: None for the stand-in descriptors, else a callable (rgb uint8) -> (h, w, C)
         # map, such as d3fields.Dinov2(path).features (`--features dinov2:PATH`).
+        self.features = features
         self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false, features=features)
         self.robot = ROBOTS[robot](self.world.client)
         self.log = []
@@ -44,6 +49,7 @@ class Episode:
     # --- perception -------------------------------------------------------------------------
     def perceive(self):
         frame, self.images = self.world.observe()
+        self.frame = frame
         seen = self.session.observe(frame)
         self.state = seen["objects"]
         return seen["time_ms"]
@@ -118,18 +124,42 @@ class Episode:
         images.write_png(os.path.join(self.out, f"step_{step}_reference.png"), ref)
 
     # --- the loop ---------------------------------------------------------------------------
+    def goal_view(self):
+        """The goal image: of the scene's own objects moved, or of the goal's instances in a world
+        of their own (the same categories, so the same stand-in descriptor classes)."""
+        if list(self.goal_names) == list(self.labels):
+            return self.world.goal_view(self.goal_poses)
+        other = World(self.goal_names, self.goal_poses, seed=self.seed, features=self.features)
+        try:
+            return other.goal_view(self.goal_poses)
+        finally:
+            other.close()
+
+    def correspondence(self, frame):
+        """The correspondence score on this observation (category instances only), fused field
+        against the RGBD+DINOv2 ablation (`score.correspondence`)."""
+        if any(instance_of(n) is None for n in self.labels):
+            return None
+        field = d3fields.Engine("cpu").fuse(frame)
+        keypoints = [self.world.keypoints(i) for i in range(len(self.labels))]
+        return score.correspondence(field, self.world.last_views, WORKSPACE, self.goal_info, self.world.reference,
+                                    [label_of(n) for n in self.labels], keypoints)
+
     def run(self):
         try:
-            self.goal, self.goal_rgb = self.world.goal(self.goal_poses)
+            self.goal_info = self.goal_view()
+            self.goal, self.goal_rgb = self.goal_info["goal"], self.goal_info["rgb"]
             push = self.task.skill == "push"
             reach = self.robot.reach()
             self.session = d3fields.Rearranger(
-                self.engine, self.goal, labels=sorted(set(self.labels)), task=self.task.skill,
+                self.engine, self.goal, labels=sorted(set(map(label_of, self.labels))), task=self.task.skill,
                 dynamics=self.dynamics if push else "analytic", keypoints=self.keypoints, samples=self.samples,
                 iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE,
-                grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire, **self.robot.placed)
+                grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire,
+                association_voxel=self.task.association_voxel, descriptors=self.descriptors, **self.robot.placed)
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
+            correspondence = self.correspondence(self.frame)
             steps = 0
             stuck = None
             while steps < budget:
@@ -165,9 +195,15 @@ class Episode:
                 entry["observed_error_deg"] = None if err_deg is None else round(err_deg, 1)
                 entry["reacquired"] = attempt["reacquired"]
             objects = judge(self.labels, [self.world.pose(i) for i in range(len(self.labels))], self.goal_poses)
+            iou = score.mask_iou(self.world.reference_masks(), self.goal_info["masks"])
             return {
                 "seed": self.seed,
                 "robot": self.robot.name,
+                "descriptors": self.descriptors,
+                "objects_placed": list(self.labels),
+                "goal_objects": list(self.goal_names),
+                "iou": {k: round(v, 4) for k, v in iou.items()},
+                "correspondence": correspondence,
                 "success": all(o["success"] for o in objects),
                 "steps": steps,
                 "stuck": stuck,

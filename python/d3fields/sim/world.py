@@ -13,6 +13,8 @@ import pybullet_data
 
 import d3fields
 
+from . import categories
+
 # Physics rate (PyBullet's default) and how long an object is left to settle after a place.
 HZ = 240
 SETTLE_S = 0.6
@@ -122,6 +124,29 @@ CATALOG = {
 }
 
 
+def instance_of(name):
+    """The category instance an object name (`category/k`) stands for, else None (a CATALOG
+    object)."""
+    return categories.instance(name) if "/" in name else None
+
+
+def label_of(name):
+    """The label detectors report for an object: its category (`mug` for `mug/2`)."""
+    return name.partition("/")[0]
+
+
+def symmetry_of(name):
+    """An object's rotational symmetry about z, degrees (360: none)."""
+    inst = instance_of(name)
+    return inst.symmetry if inst is not None else CATALOG[name]["symmetry"]
+
+
+def radius_of(name):
+    """An object's footprint radius (metres), for placing objects apart."""
+    inst = instance_of(name)
+    return inst.radius() if inst is not None else CATALOG[name]["radius"]
+
+
 # The mug's collision shape (metres, kilograms): the bundled mesh's 4.4 cm radius, 10 cm height.
 MUG_RADIUS, MUG_WALL, MUG_HEIGHT, MUG_MASS = 0.044, 0.006, 0.1, 0.35
 
@@ -166,13 +191,15 @@ class Descriptors:
         self.rng = np.random.default_rng(seed + 1)
 
     def of(self, local, labels):
-        """Descriptors (S, C) of surface points at object-frame coordinates `local` (S, 3)."""
+        """Descriptors (S, C) of surface points at canonical object-frame coordinates `local`
+        (S, 3): an instance's own coordinates divided by its scale, so the same part of two
+        instances of a category gets the same descriptor, as DINOv2's do."""
         e = np.stack([self.classes[label] for label in labels]) if len(labels) else np.zeros((0, self.channels))
         return self.CLASS_WEIGHT * e + self.WAVE_WEIGHT * np.sin(local @ self.waves.T + self.phases)
 
     def map(self, camera, depth, seg, bodies):
         """The descriptor map (H/PATCH, W/PATCH, C) of a rendered view; `bodies` maps body id ->
-        (label, world -> object 4×4)."""
+        (label, world -> canonical object frame 4×4)."""
         h, w = depth.shape
         mh, mw = h // PATCH, w // PATCH
         world = camera.back_project(depth.astype(np.float64))
@@ -219,8 +246,11 @@ class World:
                                    rgbaColor=[0.82, 0.74, 0.62, 1], physicsClientId=c)
         self.table = pb.createMultiBody(0, table, vis, [0, 0, -0.01], physicsClientId=c)
         pb.changeDynamics(self.table, -1, lateralFriction=0.5, physicsClientId=c)
-        self.labels = list(objects)
-        self.bodies = [self._load(label, pose) for label, pose in zip(objects, poses)]
+        # `names` are what is on the table (CATALOG keys or category instances `category/k`),
+        # `labels` what a detector calls them (the category).
+        self.names = list(objects)
+        self.labels = [label_of(n) for n in self.names]
+        self.bodies = [self._load(name, pose) for name, pose in zip(self.names, poses)]
         self.cameras = ring_cameras()
         self.reference = reference_camera()
         self.descriptors = Descriptors(self.labels, channels, seed=1000 + seed)
@@ -228,10 +258,15 @@ class World:
         self.settle()
 
     # --- the world -----------------------------------------------------------------------
-    def _load(self, label, pose):
-        spec = CATALOG[label]
+    def _load(self, name, pose):
         c = self.client
         orn = pb.getQuaternionFromEuler([0, 0, pose[2]])
+        inst = instance_of(name)
+        if inst is not None:
+            body = self._instance(inst, pose)
+            pb.changeDynamics(body, -1, lateralFriction=0.6, physicsClientId=c)
+            return body
+        spec = CATALOG[name]
         if "mug" in spec:
             body = self._mug(pose)
         elif "box" in spec:
@@ -278,6 +313,29 @@ class World:
         return pb.createMultiBody(MUG_MASS, col, vis, [pose[0], pose[1], 0.001], orn,
                                   baseInertialFramePosition=[0, 0, 0.04], physicsClientId=c)
 
+    def _instance(self, inst, pose):
+        """A category instance from its primitive parts, visual and collision alike."""
+        c = self.client
+        kinds = {"box": pb.GEOM_BOX, "sphere": pb.GEOM_SPHERE, "capsule": pb.GEOM_CAPSULE, "cylinder": pb.GEOM_CYLINDER}
+        types, radii, halves, lengths, positions, orientations = [], [], [], [], [], []
+        for kind, centre, size, axis, yaw in inst.parts():
+            types.append(kinds[kind])
+            radii.append(size[0] if kind != "box" else 0.0)
+            halves.append(list(size) if kind == "box" else [0.0, 0.0, 0.0])
+            lengths.append(size[1] if kind in ("capsule", "cylinder") else 0.0)
+            positions.append(list(centre))
+            orientations.append(pb.getQuaternionFromEuler([0, math.pi / 2 if axis == "x" else 0.0, yaw]))
+        col = pb.createCollisionShapeArray(types, radii=radii, halfExtents=halves, lengths=lengths,
+                                           collisionFramePositions=positions,
+                                           collisionFrameOrientations=orientations, physicsClientId=c)
+        vis = pb.createVisualShapeArray(types, radii=radii, halfExtents=halves, lengths=lengths,
+                                        visualFramePositions=positions, visualFrameOrientations=orientations,
+                                        physicsClientId=c)
+        orn = pb.getQuaternionFromEuler([0, 0, pose[2]])
+        body = pb.createMultiBody(inst.mass, col, vis, [pose[0], pose[1], 0.001], orn, physicsClientId=c)
+        pb.changeVisualShape(body, -1, rgbaColor=list(inst.rgba), physicsClientId=c)
+        return body
+
     def height(self, body):
         """Height of a body's base (metres)."""
         return pb.getBasePositionAndOrientation(body, physicsClientId=self.client)[0][2]
@@ -310,11 +368,25 @@ class World:
 
     # --- seeing ---------------------------------------------------------------------------
     def _bodies(self):
+        """Body id -> (label, world -> canonical object frame 4×4)."""
         out = {}
-        for body, label in zip(self.bodies, self.labels):
+        for body, name, label in zip(self.bodies, self.names, self.labels):
             pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
-            out[body] = (label, np.linalg.inv(pose_matrix(pos, orn)))
+            to_local = np.linalg.inv(pose_matrix(pos, orn))
+            inst = instance_of(name)
+            if inst is not None:
+                to_local = np.diag([*(1.0 / np.asarray(inst.scale)), 1.0]) @ to_local
+            out[body] = (label, to_local)
         return out
+
+    def keypoints(self, i):
+        """The ten labelled keypoints (10, 3) of object i (a category instance) in the world."""
+        inst = instance_of(self.names[i])
+        if inst is None:
+            raise ValueError(f"{self.names[i]} has no labelled keypoints (only category instances do)")
+        pos, orn = pb.getBasePositionAndOrientation(self.bodies[i], physicsClientId=self.client)
+        m = pose_matrix(pos, orn)
+        return inst.keypoints() @ m[:3, :3].T + m[:3, 3]
 
     def _features(self, cam, rgb, depth, seg, bodies):
         if self.features is not None:
@@ -365,15 +437,31 @@ class World:
                 "features": self._features(cam, rgb, z, seg, bodies), "masks": masks, "instances": instances,
             })
             images.append(rgb)
+        self.last_views = views  # the arrays of the last observation (the correspondence score reads them)
         return d3fields.Frame.from_arrays(views), images
 
     def render_reference(self):
         rgb, _, _ = self.reference.render(self.client)
         return rgb
 
+    def reference_masks(self):
+        """What the reference camera sees of each label now: {label: (H, W) bool}."""
+        _, _, seg = self.reference.render(self.client)
+        out = {}
+        for body, label in zip(self.bodies, self.labels):
+            out[label] = out.get(label, np.zeros(seg.shape, bool)) | (seg == body)
+        return out
+
     def goal(self, poses):
         """The goal image of the arrangement `poses`, as the reference camera sees it (the
         objects are put there, rendered, and put back): a d3fields.Goal and its colour image."""
+        view = self.goal_view(poses)
+        return view["goal"], view["rgb"]
+
+    def goal_view(self, poses):
+        """`goal()` with what scoring needs of it: {"goal", "rgb", "depth" (H, W) metres,
+        "features" (its descriptor map), "masks" {label: (H, W) bool}, "keypoints" (per object
+        its ten labelled points (10, 3), None for objects without), "labels" (per object)}."""
         saved = [pb.getBasePositionAndOrientation(b, physicsClientId=self.client) for b in self.bodies]
         self.set_poses(poses)
         bodies = self._bodies()
@@ -381,15 +469,19 @@ class World:
         rgb, z, seg = cam.render(self.client)
         masks = np.zeros(seg.shape, np.uint8)
         instances = []
+        by_label = {}
         for i, (body, label) in enumerate(zip(self.bodies, self.labels)):
             masks[seg == body] = i + 1
+            by_label[label] = by_label.get(label, np.zeros(seg.shape, bool)) | (seg == body)
             instances.append({"id": i + 1, "label": label, "confidence": 1.0})
-        goal = d3fields.Goal.from_arrays(rgb, self._features(cam, rgb, z, seg, bodies), cam.K, cam.world_to_camera,
-                                         masks=masks, instances=instances)
+        features = self._features(cam, rgb, z, seg, bodies)
+        goal = d3fields.Goal.from_arrays(rgb, features, cam.K, cam.world_to_camera, masks=masks, instances=instances)
+        keypoints = [self.keypoints(i) if instance_of(n) is not None else None for i, n in enumerate(self.names)]
         for body, (pos, orn) in zip(self.bodies, saved):
             pb.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
             pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
-        return goal, rgb
+        return {"goal": goal, "rgb": rgb, "depth": z, "features": features, "masks": by_label, "keypoints": keypoints,
+                "labels": list(self.labels)}
 
     # --- acting ---------------------------------------------------------------------------
     def pick_place(self, i, transform, release=0.01):
