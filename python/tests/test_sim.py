@@ -125,7 +125,7 @@ def test_the_world_can_see_through_dinov2():
     from helpers import ROOT
 
     model = d3fields.Dinov2(str(ROOT / "tests" / "data" / "dinov2" / "reg_d2_w96.safetensors"))
-    labels, start, goal_poses = TASKS["push"].sample(0)
+    labels, start, goal_poses, _ = TASKS["push"].sample(0)
     world = World(labels, start, seed=0, features=model.features)
     try:
         frame, images = world.observe()
