@@ -749,9 +749,25 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
         run_ok(cli(&[&cmd, &rgb, &"--out", &b]).args(extra).args(quick));
         assert_eq!(strip(a.join(file)), strip(b.join(file)), "{cmd}");
     }
-    // Commands that would mix recorded and computed maps, or ignore the flag, refuse it.
-    let err = run_fail(&mut cli(&[&"mesh", &scene0, &"--features", &model_arg, &"--out", &dir.path().join("m.ply")]));
-    assert!(err.contains("mesh does not compute --features"), "{err}");
+    // A mesh coloured by the descriptors' PCA with maps computed on the fly is the written
+    // scene's, byte for byte; other colourings do not compute maps but still check the flag.
+    let (m1, m2) = (dir.path().join("m1/m.ply"), dir.path().join("m2/m.ply"));
+    run_ok(&mut cli(&[&"mesh", &scene0, &"--color", &"pca", &"--features", &model_arg, &"--out", &m1]));
+    run_ok(&mut cli(&[&"mesh", &rgb, &"--color", &"pca", &"--out", &m2]));
+    assert_eq!(std::fs::read(&m1).unwrap(), std::fs::read(&m2).unwrap(), "mesh colours from maps on the fly");
+    let err = run_fail(&mut cli(&[&"mesh", &scene0, &"--features", &"dinov3", &"--out", &dir.path().join("m3.ply")]));
+    assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
+    // The demo with maps computed on the fly: every file it writes from descriptors is the
+    // written scene's.
+    let (d1, d2) = (dir.path().join("d1"), dir.path().join("d2"));
+    let demo = ["--backend", "cpu", "--step", "0.01"];
+    let text = run_ok(cli(&[&"demo", &"--scene", &scene0, &"--features", &model_arg, &"--out", &d1]).args(demo));
+    assert!(text.contains("96 descriptor channels"), "{text}");
+    run_ok(cli(&[&"demo", &"--scene", &rgb, &"--out", &d2]).args(demo));
+    for f in ["surface_pca.ply", "mesh_pca_camera_0.png", "tracking/keypoints.json"] {
+        assert_eq!(std::fs::read(d1.join(f)).unwrap(), std::fs::read(d2.join(f)).unwrap(), "demo {f}");
+    }
+    // Commands that would mix recorded and computed maps refuse it.
     let c = dir.path().join("c");
     let err = run_fail(&mut cli(&[
         &"correspond",

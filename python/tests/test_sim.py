@@ -70,8 +70,8 @@ def test_every_task_rearranges_the_table(task):
     assert result["success_rate"] == 1.0
 
 
-# The arm runs this project's own tasks; on the Table 1 tasks (category instances of other
-# shapes: flat utensils, fruit) its grasps are not measured yet (docs/simulator.md).
+# The arm runs this project's own tasks; on the Table 1 tasks it finds no feasible grasp of the
+# flat utensils, the pen or the apples yet (docs/simulator.md, measured on 5 seeds).
 ARM_TASKS = ["mugs", "push", "tidy"]
 
 

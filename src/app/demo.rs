@@ -29,6 +29,9 @@ pub struct DemoOptions {
     pub backend: BackendChoice,
     /// Grid step in metres.
     pub step: f32,
+    /// DINOv2 weights to compute every descriptor map with (frames and goal) from the colour
+    /// images, instead of the recorded maps.
+    pub features: Option<PathBuf>,
 }
 
 impl Default for DemoOptions {
@@ -39,6 +42,7 @@ impl Default for DemoOptions {
             out: PathBuf::from("out/demo"),
             backend: BackendChoice::Auto,
             step: 0.004,
+            features: None,
         }
     }
 }
@@ -135,7 +139,9 @@ impl std::fmt::Display for DemoReport {
 pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let scene = Scene::open(&options.scene)?;
-    let frame = scene.frame(options.frame)?;
+    let model = options.features.as_ref().map(crate::dinov2::Dinov2::load).transpose()?;
+    let frame =
+        crate::dinov2::with_maps(model.as_ref(), scene.frame(options.frame)?, crate::dinov2::ChannelOrder::Rgb)?;
     let load = t.elapsed();
     let workspace = scene.workspace();
     let engine = Engine::new(options.backend)?;
@@ -220,9 +226,10 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     drop(field);
     let (tracking, planning) =
         if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
-            let (lines, seq) = track_sequence(&scene, &engine, &options.out.join("tracking"), &mut files)?;
+            let m = model.as_ref();
+            let (lines, seq) = track_sequence(&scene, &engine, m, &options.out.join("tracking"), &mut files)?;
             let planning = match scene.goal()? {
-                Some(goal) => plan_goal(&scene, &engine, &seq, goal, &options.out.join("rearrange"), &mut files)?,
+                Some(goal) => plan_goal(&scene, &engine, &seq, (goal, m), &options.out.join("rearrange"), &mut files)?,
                 None => Vec::new(),
             };
             (lines, planning)
@@ -258,6 +265,7 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
 fn track_sequence(
     scene: &Scene,
     engine: &Engine,
+    model: Option<&crate::dinov2::Dinov2>,
     dir: &Path,
     files: &mut Vec<PathBuf>,
 ) -> Result<(Vec<String>, super::sequence::Sequence), AppError> {
@@ -269,7 +277,7 @@ fn track_sequence(
         source: crate::keypoints::CandidateSource::Cloud,
         track: crate::tracking::TrackParams::default(),
     };
-    let seq = super::sequence::track(scene, engine, &options, |_, _| {})?;
+    let seq = super::sequence::track_with(scene, engine, &options, model, |_, _| {})?;
     files.extend(super::sequence::write(scene, &seq, dir)?);
     let truth = crate::scene::truth::Truth::load(scene.root())?;
     let mut lines = vec![format!(
@@ -316,7 +324,7 @@ fn plan_goal(
     scene: &Scene,
     engine: &Engine,
     seq: &super::sequence::Sequence,
-    goal: crate::goal::Goal,
+    (goal, model): (crate::goal::Goal, Option<&crate::dinov2::Dinov2>),
     dir: &Path,
     files: &mut Vec<PathBuf>,
 ) -> Result<Vec<String>, AppError> {
@@ -326,7 +334,7 @@ fn plan_goal(
     let mut settings =
         RearrangeSettings { workspace: scene.workspace(), field: scene.field_params(), ..Default::default() };
     settings.keypoints = crate::keypoints::KeypointParams::default();
-    let run = super::rearrange::run(scene, engine, goal, &seq.frames, settings, |_| {})?;
+    let run = super::rearrange::run_with(scene, engine, goal, &seq.frames, settings, model, |_| {})?;
     files.extend(super::rearrange::write(&run, dir)?);
     let d = &run.decision;
     let t = *seq.frames.last().unwrap_or(&0);

@@ -458,6 +458,10 @@ enum Command {
         /// Which engine runs the work (default: $D3F_BACKEND, else auto).
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
+        /// Descriptor maps: `recording` (the scene's) or `dinov2:W.safetensors` (computed from
+        /// every colour image, the goal's too).
+        #[arg(long, default_value = "recording")]
+        features: String,
     },
 }
 
@@ -492,18 +496,26 @@ fn refuse_goal_with_features(surface: &SurfaceArgs, view: correspond::Source) ->
     Ok(())
 }
 
-/// The model `--features` names: none for `recording`, the DINOv2 weights of `dinov2:PATH`.
-fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
+/// The weights file `--features` names: none for `recording`, the path of `dinov2:PATH`.
+fn model_path(features: &str) -> AnyResult<Option<&str>> {
     if features == "recording" {
         return Ok(None);
     }
-    let Some(path) = features.strip_prefix("dinov2:") else {
-        return Err(d3fields::app::AppError::Usage(format!(
+    match features.strip_prefix("dinov2:") {
+        Some(path) => Ok(Some(path)),
+        None => Err(d3fields::app::AppError::Usage(format!(
             "--features {features}: expected `recording` or `dinov2:W.safetensors`"
         ))
-        .into());
-    };
-    Ok(Some(d3fields::dinov2::Dinov2::load(path)?))
+        .into()),
+    }
+}
+
+/// The model `--features` names: none for `recording`, the DINOv2 weights of `dinov2:PATH`.
+fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
+    Ok(match model_path(features)? {
+        None => None,
+        Some(path) => Some(d3fields::dinov2::Dinov2::load(path)?),
+    })
 }
 
 /// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
@@ -691,14 +703,15 @@ struct MeshJob<'a> {
 fn mesh_frame(
     scene: &Scene,
     field: &mut Field,
-    t: usize,
+    (t, read): (usize, &dyn Fn(usize) -> AnyResult<d3fields::Frame>),
     projection: Option<&d3fields::Projection>,
     out: &Path,
     job: &MeshJob<'_>,
 ) -> AnyResult<()> {
     let start = Instant::now();
     let bar = progress(0, "cells");
-    let (frame, m) = mesh::pipeline::mesh_scene_frame(scene, field, t, &job.request, projection, |done, total| {
+    let frame = read(t)?;
+    let (frame, m) = mesh::pipeline::mesh_frame(scene, field, &frame, &job.request, projection, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64)
     })?;
@@ -1081,13 +1094,6 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Mesh { scene, surface, color, pca, out, closed, instances, evaluate, frames, timings } => {
-            if surface.features != "recording" {
-                return Err(d3fields::app::AppError::Usage(
-                    "mesh does not compute --features on the fly yet: write the scene with `d3fields features` first"
-                        .into(),
-                )
-                .into());
-            }
             let scene = Scene::open(&scene)?;
             let engine = engine(surface.backend)?;
             let request = mesh::pipeline::MeshRequest {
@@ -1106,20 +1112,40 @@ fn run(cli: Cli) -> AnyResult<()> {
                     ts
                 }
             };
+            // Descriptor maps are read or computed only when the colouring uses them (PCA).
+            let model = match request.color {
+                ColorMode::Pca => model_of(&surface.features)?,
+                _ => model_path(&surface.features).map(|_| None)?,
+            };
+            let read = |t: usize| -> AnyResult<d3fields::Frame> {
+                Ok(match &model {
+                    None => scene.frame_with(t, request.layers())?,
+                    Some(m) => d3fields::dinov2::with_maps(
+                        Some(m),
+                        scene.frame_with(t, Layers { color: true, ..request.layers() })?,
+                        d3fields::dinov2::ChannelOrder::Rgb,
+                    )?,
+                })
+            };
             // One PCA for the whole sequence: loaded, or fitted on the first frame.
             let projection = match request.color {
-                ColorMode::Pca => {
-                    Some(mesh::pca_projection(&scene.frame_with(ts[0], Layers::FEATURES)?, pca.as_deref())?)
-                }
+                ColorMode::Pca => Some(mesh::pca_projection(&read(ts[0])?, pca.as_deref())?),
                 _ => None,
             };
             let mut field = Field::new(&engine, scene.field_params())?;
             if frames.is_none() {
-                return mesh_frame(&scene, &mut field, ts[0], projection.as_ref(), &out, &job);
+                return mesh_frame(&scene, &mut field, (ts[0], &read), projection.as_ref(), &out, &job);
             }
             let bar = progress(ts.len(), "frames");
             for (i, &t) in ts.iter().enumerate() {
-                mesh_frame(&scene, &mut field, t, projection.as_ref(), &out.join(format!("frame_{t}.ply")), &job)?;
+                mesh_frame(
+                    &scene,
+                    &mut field,
+                    (t, &read),
+                    projection.as_ref(),
+                    &out.join(format!("frame_{t}.ply")),
+                    &job,
+                )?;
                 bar.set_position(i as u64 + 1);
             }
             bar.finish_and_clear();
@@ -1205,9 +1231,10 @@ fn run(cli: Cli) -> AnyResult<()> {
             );
             Ok(())
         }
-        Command::Demo { scene, frame, out, step, backend } => {
+        Command::Demo { scene, frame, out, step, backend, features } => {
             let choice = backend_choice(backend)?;
-            let options = DemoOptions { scene, frame, out, step, backend: choice };
+            let features = model_path(&features)?.map(PathBuf::from);
+            let options = DemoOptions { scene, frame, out, step, backend: choice, features };
             let report = demo::run(&options)?;
             if let Some(note) = &report.note {
                 eprintln!("warning: {note}");

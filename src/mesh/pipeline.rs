@@ -183,9 +183,23 @@ pub fn mesh_scene_frame(
     pca: Option<&Projection>,
     progress: impl FnMut(usize, usize),
 ) -> Result<(Frame, ColoredMesh), MeshError> {
+    let frame = scene.frame_with(t, request.layers())?;
+    mesh_frame(scene, field, &frame, request, pca, progress)
+}
+
+/// [`mesh_scene_frame`] on a frame of `scene`'s cameras that the caller read (with descriptor
+/// maps it computed from the colour images, say): associated across views, uploaded with the
+/// layers the request needs, then [`build`] on the scene's workspace.
+pub fn mesh_frame(
+    scene: &Scene,
+    field: &mut Field,
+    frame: &Frame,
+    request: &MeshRequest,
+    pca: Option<&Projection>,
+    progress: impl FnMut(usize, usize),
+) -> Result<(Frame, ColoredMesh), MeshError> {
     let layers = request.layers();
-    let frame = scene.frame_with(t, layers)?;
-    let (association, frame) = association::consistent_frame(scene, &frame)?;
+    let (association, frame) = association::consistent_frame(scene, frame)?;
     field.upload_with(&frame, &Upload { projection: None, layers })?;
     let labels: Vec<(usize, String)> =
         association.map(|a| a.instances.iter().map(|i| (i.id as usize, i.label.clone())).collect()).unwrap_or_default();
