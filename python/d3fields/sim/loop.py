@@ -25,7 +25,8 @@ class Episode:
     """One seeded episode of a task; `run()` returns its result dict."""
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
-                 dynamics="analytic", robot="panda", reacquire=True, features=None, descriptors="fused"):
+                 dynamics="analytic", robot="panda", reacquire=True, features=None, descriptors="fused",
+                 correspondence=True):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -36,6 +37,7 @@ class Episode:
         self.reacquire = reacquire
         # "fused": the goal match uses the field's descriptors; "raw": the RGBD+DINOv2 ablation's.
         self.descriptors = descriptors
+        self.score_correspondence = correspondence  # off where another run of the seed scores it
         # `labels` are the objects' names (CATALOG keys or category instances); the goal image
         # shows `goal_names` (other instances of the same categories for the Table 1 tasks).
         self.labels, self.start, self.goal_poses, self.goal_names = self.task.sample(seed)
@@ -138,7 +140,7 @@ class Episode:
     def correspondence(self, frame):
         """The correspondence score on this observation (category instances only), fused field
         against the RGBD+DINOv2 ablation (`score.correspondence`)."""
-        if any(instance_of(n) is None for n in self.labels):
+        if not self.score_correspondence or any(instance_of(n) is None for n in self.labels):
             return None
         field = d3fields.Engine("cpu").fuse(frame)
         keypoints = [self.world.keypoints(i) for i in range(len(self.labels))]

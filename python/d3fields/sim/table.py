@@ -133,7 +133,9 @@ def table(seeds, out, tasks=TABLE, robot="ideal", backend="cpu", log=print, abla
         _write(os.path.join(out, task, "results.json"), json.dumps(result, indent=1))
         raw = []
         if ablation:
-            raw = run(task, seeds, out=None, backend=backend, robot=robot, log=None, descriptors="raw", **options)
+            # The ablation's first observation is the engine run's, which scored both.
+            raw = run(task, seeds, out=None, backend=backend, robot=robot, log=None, descriptors="raw",
+                      correspondence=False, **options)
             _write(os.path.join(out, task, "results_ablation.json"), json.dumps(raw, indent=1))
             raw = raw["episodes"]
         engine_episodes += result["episodes"]
