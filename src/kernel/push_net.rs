@@ -114,25 +114,58 @@ pub enum PushNetError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct PushNet {
     weights: Vec<f32>,
+    /// The CPU twin's copy of the dense layers, transposed (`in × out`), and the message
+    /// layer's `B` split by input: the layers then run over all outputs at once (one vector
+    /// register at H = 16) while each output still sums its inputs in order, so the results are
+    /// those of the row-major dot products bit for bit.
+    host: HostLayers,
 }
 
-/// A dense layer `W x + b` (W: `out × in`, row-major) written into `out`, with ReLU when `relu`.
-#[inline]
-fn dense(w: &[f32], b: Option<&[f32]>, x: &[f32], out: &mut [f32], relu: bool) {
-    let n_in = x.len();
-    for (o, row) in out.iter_mut().zip(w.chunks_exact(n_in)) {
-        let mut s = 0.0f32;
-        for (a, v) in row.iter().zip(x) {
-            s += a * v;
+#[derive(Debug, Clone, PartialEq)]
+struct HostLayers {
+    /// Per tensor index (`TENSORS`), the transposed weights of the dense ones, else empty.
+    transposed: Vec<Vec<f32>>,
+    bx: [f32; HIDDEN],
+    by: [f32; HIDDEN],
+}
+
+impl HostLayers {
+    fn of(weights: &[f32]) -> Self {
+        let tensor = |i: usize| &weights[OFFSETS[i]..OFFSETS[i + 1]];
+        let transposed = TENSORS
+            .iter()
+            .enumerate()
+            .map(|(i, (_, [rows, cols]))| {
+                if *cols == 1 || i == 5 {
+                    return Vec::new(); // biases, and msg.b (split below)
+                }
+                let w = tensor(i);
+                (0..rows * cols).map(|j| w[(j % rows) * cols + j / rows]).collect()
+            })
+            .collect();
+        let b = tensor(5);
+        Self { transposed, bx: std::array::from_fn(|k| b[2 * k]), by: std::array::from_fn(|k| b[2 * k + 1]) }
+    }
+}
+
+/// A dense layer `W x + b` from its transposed weights `wt` (`x.len() × O`), with ReLU when
+/// `relu`: each output sums `w·x` over the inputs in order from 0, then adds its bias, as a
+/// row-major dot product does.
+#[inline(always)]
+fn dense<const O: usize>(wt: &[f32], b: Option<&[f32]>, x: &[f32], relu: bool) -> [f32; O] {
+    let mut acc = [0.0f32; O];
+    for (xk, w) in x.iter().zip(wt.chunks_exact(O)) {
+        for o in 0..O {
+            acc[o] += w[o] * xk;
         }
-        *o = s;
     }
     if let Some(b) = b {
-        out.iter_mut().zip(b).for_each(|(o, b)| *o += b);
+        acc.iter_mut().zip(b).for_each(|(o, b)| *o += b);
     }
     if relu {
-        out.iter_mut().for_each(|o| *o = o.max(0.0));
+        acc.iter_mut().for_each(|o| *o = o.max(0.0));
     }
+    acc
 }
 
 impl PushNet {
@@ -157,7 +190,12 @@ impl PushNet {
             }
             weights.extend_from_slice(values);
         }
-        Ok(Self { weights })
+        Ok(Self::new(weights))
+    }
+
+    fn new(weights: Vec<f32>) -> Self {
+        let host = HostLayers::of(&weights);
+        Self { weights, host }
     }
 
     /// The model from the flat weights (layout in the module doc), checked.
@@ -168,7 +206,7 @@ impl PushNet {
         if weights.iter().any(|v| !v.is_finite()) {
             return Err(PushNetError::NonFinite("all"));
         }
-        Ok(Self { weights })
+        Ok(Self::new(weights))
     }
 
     /// The flat weights (the shader's `net` buffer).
@@ -183,63 +221,92 @@ impl PushNet {
     /// Displacements (push frame, metres) of keypoints at `points` (push frame, metres: x along
     /// the push from its start, y to its left, z up) for a push of `length` metres.
     pub fn forward(&self, points: &[Vec3], length: f32) -> Vec<Vec2> {
-        let n = points.len();
-        let t = |i| self.tensor(i);
-        let scaled: Vec<Vec3> = points.iter().map(|p| *p * POSITION_SCALE).collect();
-        let centroid = scaled.iter().map(|p| p.truncate()).sum::<Vec2>() / n.max(1) as f32;
-        let mut h = vec![[0.0f32; HIDDEN]; n];
-        let mut tmp = [0.0f32; HIDDEN];
-        for (hi, p) in h.iter_mut().zip(&scaled) {
-            let input = [p.x, p.y, p.z, length * LENGTH_SCALE, p.x - centroid.x, p.y - centroid.y];
-            dense(t(0), Some(t(1)), &input, &mut tmp, true);
-            dense(t(2), Some(t(3)), &tmp, hi, true);
+        // The same code with 256-bit vectors where the CPU has them (a layer's 16 outputs in
+        // two registers; AVX-512 measured no faster). No FMA: products and sums round as the
+        // plain build's, bit for bit.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[target_feature(enable = "avx2")]
+            unsafe fn wide(net: &PushNet, points: &[Vec3], length: f32) -> Vec<Vec2> {
+                net.forward_body(points, length)
+            }
+            // SAFETY: the CPU has AVX2 (checked), all `wide` needs.
+            return unsafe { wide(self, points, length) };
         }
+        self.forward_body(points, length)
+    }
+
+    /// The forward pass, written with plain loops: closures would be compiled apart from
+    /// `wide`'s target features, and they hold the work.
+    #[inline(always)]
+    fn forward_body(&self, points: &[Vec3], length: f32) -> Vec<Vec2> {
+        let n = points.len();
+        let t = |i: usize| self.tensor(i);
+        let wt = |i: usize| self.host.transposed[i].as_slice();
+        let mut scaled = Vec::with_capacity(n);
+        let mut centroid = Vec2::ZERO;
+        for p in points {
+            let q = *p * POSITION_SCALE;
+            centroid += q.truncate();
+            scaled.push(q);
+        }
+        centroid /= n.max(1) as f32;
+        let mut h: Vec<[f32; HIDDEN]> = Vec::with_capacity(n);
+        for p in &scaled {
+            let input = [p.x, p.y, p.z, length * LENGTH_SCALE, p.x - centroid.x, p.y - centroid.y];
+            let e = dense::<HIDDEN>(wt(0), Some(t(1)), &input, true);
+            h.push(dense::<HIDDEN>(wt(2), Some(t(3)), &e, true));
+        }
+        // The radius graph, the same for every message step: node i's neighbours (j, offset of j
+        // from i) are `edges[first[i]..first[i + 1]]`.
         let r2 = (RADIUS * POSITION_SCALE).powi(2);
+        let mut edges: Vec<(usize, Vec2)> = Vec::with_capacity(n * 8);
+        let mut first = Vec::with_capacity(n + 1);
+        for (i, pi) in scaled.iter().enumerate() {
+            first.push(edges.len());
+            for (j, pj) in scaled.iter().enumerate() {
+                let d = Vec2::new(pj.x - pi.x, pj.y - pi.y);
+                if j != i && d.length_squared() < r2 {
+                    edges.push((j, d));
+                }
+            }
+        }
+        first.push(edges.len());
+        let (bx, by, c) = (&self.host.bx, &self.host.by, t(6));
+        let mut a = vec![[0.0f32; HIDDEN]; n];
+        let mut next = vec![[0.0f32; HIDDEN]; n];
         for _ in 0..MESSAGE_STEPS {
-            let a: Vec<[f32; HIDDEN]> = h
-                .iter()
-                .map(|hj| {
-                    let mut o = [0.0f32; HIDDEN];
-                    dense(t(4), None, hj, &mut o, false);
-                    o
-                })
-                .collect();
-            let mut next = h.clone();
+            for j in 0..n {
+                a[j] = dense::<HIDDEN>(wt(4), None, &h[j], false);
+            }
             for i in 0..n {
                 let mut m = [0.0f32; HIDDEN];
-                let mut count = 0u32;
-                for j in 0..n {
-                    let d = Vec2::new(scaled[j].x - scaled[i].x, scaled[j].y - scaled[i].y);
-                    if j == i || d.length_squared() >= r2 {
-                        continue;
-                    }
-                    let (bw, c) = (t(5), t(6));
+                let mine = &edges[first[i]..first[i + 1]];
+                for &(j, d) in mine {
                     for k in 0..HIDDEN {
-                        m[k] += (a[j][k] + bw[2 * k] * d.x + bw[2 * k + 1] * d.y + c[k]).max(0.0);
+                        m[k] += (a[j][k] + bx[k] * d.x + by[k] * d.y + c[k]).max(0.0);
                     }
-                    count += 1;
                 }
-                let inv = 1.0 / count.max(1) as f32;
+                let inv = 1.0 / mine.len().max(1) as f32;
                 let mut cat = [0.0f32; 2 * HIDDEN];
                 cat[..HIDDEN].copy_from_slice(&h[i]);
                 for k in 0..HIDDEN {
                     cat[HIDDEN + k] = m[k] * inv;
                 }
-                dense(t(7), Some(t(8)), &cat, &mut tmp, true);
+                let u = dense::<HIDDEN>(wt(7), Some(t(8)), &cat, true);
                 for k in 0..HIDDEN {
-                    next[i][k] = h[i][k] + tmp[k];
+                    next[i][k] = h[i][k] + u[k];
                 }
             }
-            h = next;
+            std::mem::swap(&mut h, &mut next);
         }
-        h.iter()
-            .map(|hi| {
-                let mut o = [0.0f32; 2];
-                dense(t(9), Some(t(10)), hi, &mut tmp, true);
-                dense(t(11), Some(t(12)), &tmp, &mut o, false);
-                Vec2::new(o[0], o[1]) / POSITION_SCALE
-            })
-            .collect()
+        let mut out = Vec::with_capacity(n);
+        for hi in &h {
+            let d = dense::<HIDDEN>(wt(9), Some(t(10)), hi, true);
+            let o = dense::<2>(wt(11), Some(t(12)), &d, false);
+            out.push(Vec2::new(o[0], o[1]) / POSITION_SCALE);
+        }
+        out
     }
 }
 
@@ -269,6 +336,80 @@ mod tests {
         let mut w = vec![0.0; WEIGHT_COUNT];
         w[5] = f32::NAN;
         assert!(matches!(PushNet::from_flat(w), Err(PushNetError::NonFinite(_))));
+    }
+
+    /// The forward pass as the module doc writes it, row-major dot products one output at a
+    /// time (the shader's order): the vectorised twin must give these numbers bit for bit.
+    fn forward_row_major(net: &PushNet, points: &[Vec3], length: f32) -> Vec<Vec2> {
+        let t = |i| net.tensor(i);
+        let layer = |w: &[f32], b: Option<&[f32]>, x: &[f32], relu: bool| -> Vec<f32> {
+            w.chunks_exact(x.len())
+                .enumerate()
+                .map(|(o, row)| {
+                    let mut s = 0.0f32;
+                    for (a, v) in row.iter().zip(x) {
+                        s += a * v;
+                    }
+                    let s = s + b.map_or(0.0, |b| b[o]);
+                    if relu {
+                        s.max(0.0)
+                    } else {
+                        s
+                    }
+                })
+                .collect()
+        };
+        let p: Vec<Vec3> = points.iter().map(|p| *p * POSITION_SCALE).collect();
+        let cen = p.iter().map(|q| q.truncate()).sum::<Vec2>() / p.len() as f32;
+        let mut h: Vec<Vec<f32>> = p
+            .iter()
+            .map(|q| {
+                let x = [q.x, q.y, q.z, length * LENGTH_SCALE, q.x - cen.x, q.y - cen.y];
+                layer(t(2), Some(t(3)), &layer(t(0), Some(t(1)), &x, true), true)
+            })
+            .collect();
+        let r2 = (RADIUS * POSITION_SCALE).powi(2);
+        for _ in 0..MESSAGE_STEPS {
+            let a: Vec<Vec<f32>> = h.iter().map(|hj| layer(t(4), None, hj, false)).collect();
+            let mut next = h.clone();
+            for i in 0..p.len() {
+                let (mut m, mut count) = (vec![0.0f32; HIDDEN], 0);
+                for j in 0..p.len() {
+                    let d = Vec2::new(p[j].x - p[i].x, p[j].y - p[i].y);
+                    if j != i && d.length_squared() < r2 {
+                        for k in 0..HIDDEN {
+                            m[k] += (a[j][k] + t(5)[2 * k] * d.x + t(5)[2 * k + 1] * d.y + t(6)[k]).max(0.0);
+                        }
+                        count += 1;
+                    }
+                }
+                let inv = 1.0 / count.max(1) as f32;
+                let cat: Vec<f32> = h[i].iter().copied().chain(m.iter().map(|v| v * inv)).collect();
+                let u = layer(t(7), Some(t(8)), &cat, true);
+                next[i] = h[i].iter().zip(&u).map(|(a, b)| a + b).collect();
+            }
+            h = next;
+        }
+        h.iter()
+            .map(|hi| {
+                let o = layer(t(11), Some(t(12)), &layer(t(9), Some(t(10)), hi, true), false);
+                Vec2::new(o[0], o[1]) / POSITION_SCALE
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_vectorised_forward_is_the_row_major_one_bit_for_bit() {
+        let mut rng = crate::rng::Rng::new(20261218);
+        for (n, spread) in [(40, 0.06), (64, 0.1), (7, 0.02), (1, 0.0)] {
+            let net = PushNet::from_flat((0..WEIGHT_COUNT).map(|_| rng.range(-0.5, 0.5)).collect()).unwrap();
+            let pts: Vec<Vec3> = (0..n)
+                .map(|_| Vec3::new(rng.range(-spread, spread), rng.range(-spread, spread), rng.range(0.0, 0.05)))
+                .collect();
+            let (got, want) = (net.forward(&pts, 0.12), forward_row_major(&net, &pts, 0.12));
+            let bits = |v: &[Vec2]| v.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "{n} keypoints");
+        }
     }
 
     #[test]
