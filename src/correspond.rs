@@ -12,7 +12,7 @@
 use glam::{Vec2, Vec3};
 
 use crate::frame::{AttributeMap, Frame};
-use crate::kernel::common::{bilinear_taps, map_coord};
+use crate::kernel::common::sample_map_into;
 use crate::output::Image;
 use crate::scene::{Scene, SceneError};
 
@@ -57,14 +57,8 @@ pub fn pixel_descriptor(map: &AttributeMap, image: (u32, u32), uv: Vec2) -> Resu
     if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x <= image.0 as f32 - 1.0 && uv.y <= image.1 as f32 - 1.0) {
         return Err(CorrespondError::PixelOutside { u: uv.x, v: uv.y, width: image.0, height: image.1 });
     }
-    let c = map_coord(uv, image, (map.width, map.height));
     let mut out = vec![0.0f32; map.channels];
-    for (cell, w) in bilinear_taps(c, map.width, map.height) {
-        if let (Some(i), true) = (cell, w != 0.0) {
-            let row = &map.data[i * map.channels..(i + 1) * map.channels];
-            out.iter_mut().zip(row).for_each(|(o, &v)| *o += w * v);
-        }
-    }
+    sample_map_into(map, image, uv, &mut out);
     Ok(out)
 }
 

@@ -5,6 +5,7 @@
 use glam::{Vec2, Vec3, Vec4};
 
 pub(crate) use crate::camera::MIN_DEPTH;
+use crate::frame::AttributeMap;
 
 /// Camera coordinates of a world point: `p_i = row_i · (x, 1)`.
 #[inline]
@@ -67,6 +68,18 @@ pub(crate) fn bilinear_taps(c: Vec2, width: u32, height: u32) -> [(Option<usize>
         }
     }
     out
+}
+
+/// Adds the bilinear sample of `map` (the attribute map of an `image`-sized view) at image pixel
+/// `uv` into `out` (`map.channels` wide): [`map_coord`], then [`bilinear_taps`], taps of zero
+/// weight skipped. The host-side sampling of a map at a pixel, for every caller.
+pub(crate) fn sample_map_into(map: &AttributeMap, image: (u32, u32), uv: Vec2, out: &mut [f32]) {
+    let c = map.channels;
+    for (cell, w) in bilinear_taps(map_coord(uv, image, (map.width, map.height)), map.width, map.height) {
+        if let (Some(i), true) = (cell, w != 0.0) {
+            out.iter_mut().zip(&map.data[i * c..(i + 1) * c]).for_each(|(o, &v)| *o += w * v);
+        }
+    }
 }
 
 #[cfg(test)]

@@ -18,7 +18,7 @@ use crate::camera::Camera;
 use crate::engine::Engine;
 use crate::frame::Frame;
 use crate::goal::Goal;
-use crate::kernel::common::{bilinear_taps, map_coord, map_pixel, nearest_index};
+use crate::kernel::common::{map_pixel, nearest_index, sample_map_into};
 pub use crate::kernel::goal_match::{
     GoalMatch, GoalMatchError, GoalMatchProblem, MatchSettings, MAX_RADIUS, NO_CELL, NO_GROUP, NO_MATCH_COSINE,
 };
@@ -94,14 +94,7 @@ pub fn raw_descriptors(frame: &Frame, points: &[Vec3]) -> Vec<f32> {
         let Some((_, vi, pixel)) = best.filter(|b| b.0 <= RAW_MAX_M) else { continue };
         let view = &frame.views()[vi];
         let Some(map) = &view.features else { continue };
-        let image = (view.camera.width(), view.camera.height());
-        let cell = map_coord(pixel, image, (map.width, map.height));
-        for (tap, w) in bilinear_taps(cell, map.width, map.height) {
-            if let (Some(i), true) = (tap, w != 0.0) {
-                let src = &map.data[i * c..(i + 1) * c];
-                row.iter_mut().zip(src).for_each(|(o, &s)| *o += w * s);
-            }
-        }
+        sample_map_into(map, (view.camera.width(), view.camera.height()), pixel, row);
     }
     out
 }

@@ -42,6 +42,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 import d3fields
+from d3fields.files import write_atomic
 
 #: The outputs a job can write (``positions`` always is).
 OUTPUTS = ("positions", "dist", "similarity", "instance", "color")
@@ -219,17 +220,6 @@ def finished(out: Path, name: str) -> Optional[Dict[str, Any]]:
     """The record of an episode already in ``OUT/NAME/``, or None."""
     p = out / name / "episode.json"
     return json.loads(p.read_text()) if p.exists() else None
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Writes ``path`` through a temporary file beside it and a rename: readers see the old
-    file or the whole new one."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:

@@ -16,6 +16,7 @@ import os
 import numpy as np
 
 import d3fields
+from d3fields.files import write_atomic
 
 from .world import WORKSPACE, World
 
@@ -74,10 +75,6 @@ def collect(episodes, seed, out, backend="cpu", log=print):
     os.makedirs(out, exist_ok=True)
     for k in range(episodes):
         record = episode(engine, seed + k)
-        path = os.path.join(out, f"episode_{k:03}.json")
-        tmp = os.path.join(out, f".episode_{k:03}.json.partial-{os.getpid()}")
-        with open(tmp, "w") as f:
-            json.dump(record, f)
-        os.replace(tmp, path)
+        write_atomic(os.path.join(out, f"episode_{k:03}.json"), json.dumps(record))
         if log:
             log(f"episode {k} ({record['object']}, seed {seed + k}): {len(record['actions'])} pushes, lost {sum(record['lost'])}")

@@ -1,10 +1,11 @@
 """PNG writing and drawing for the simulator's step images, with numpy only."""
 
-import os
 import struct
 import zlib
 
 import numpy as np
+
+from d3fields.files import write_atomic
 
 
 def write_png(path, image):
@@ -18,10 +19,7 @@ def write_png(path, image):
 
     data = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
     data += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
-    tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.partial-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    write_atomic(path, data)
 
 
 def disc(image, uv, radius, color):

@@ -16,6 +16,8 @@ import struct
 
 import numpy as np
 
+from d3fields.files import write_atomic
+
 HIDDEN, MESSAGE_STEPS, RADIUS, POSITION_SCALE, LENGTH_SCALE, MAX_LENGTH = 16, 2, 0.04, 10.0, 5.0, 0.2
 TENSORS = [
     ("enc1.weight", (HIDDEN, 6)), ("enc1.bias", (HIDDEN,)), ("enc2.weight", (HIDDEN, HIDDEN)), ("enc2.bias", (HIDDEN,)),
@@ -79,10 +81,7 @@ def write_safetensors(path, tensors, metadata=None):
         header["__metadata__"] = {k: str(v) for k, v in metadata.items()}
     h = json.dumps(header).encode()
     h += b" " * ((8 - len(h) % 8) % 8)
-    tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.partial-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(struct.pack("<Q", len(h)) + h + data)
-    os.replace(tmp, path)
+    write_atomic(path, struct.pack("<Q", len(h)) + h + data)
 
 
 def push_frame(points, action):

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 import d3fields
+from d3fields.files import write_atomic
 
 from . import images, score
 from .tasks import TASKS, judge
@@ -142,10 +143,10 @@ class Episode:
         against the RGBD+DINOv2 ablation (`score.correspondence`)."""
         if not self.score_correspondence or any(instance_of(n) is None for n in self.labels):
             return None
-        field = d3fields.Engine("cpu").fuse(frame)
+        field = self.engine.fuse(frame)  # the engine's own field slot; the session keeps its own
         keypoints = [self.world.keypoints(i) for i in range(len(self.labels))]
-        return score.correspondence(field, self.world.last_views, WORKSPACE, self.goal_info, self.world.reference,
-                                    [label_of(n) for n in self.labels], keypoints)
+        return score.correspondence(field, self.world.last_views, self.world.cameras, WORKSPACE, self.goal_info,
+                                    self.world.reference, [label_of(n) for n in self.labels], keypoints)
 
     def run(self):
         try:
@@ -237,9 +238,5 @@ def run(task, seeds, out=None, backend="cpu", log=print, **options):
     }
     if out:
         os.makedirs(out, exist_ok=True)
-        path = os.path.join(out, "results.json")
-        tmp = os.path.join(out, f".results.json.partial-{os.getpid()}")
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(tmp, path)
+        write_atomic(os.path.join(out, "results.json"), json.dumps(result, indent=1))
     return result

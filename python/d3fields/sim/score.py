@@ -31,6 +31,9 @@ MAX_REFERENCES = 32
 # Precision-recall curves (`d3fields pr`'s, its default radius): a candidate is a positive when
 # it lies within this of a true keypoint of the category.
 PR_RADIUS_M = 0.01
+# Their similarity thresholds: `d3fields pr`'s, -1 to 1 by 0.01, in its float32 arithmetic
+# (`correspond::default_thresholds`: -1 + i · 0.01).
+PR_THRESHOLDS = (np.float32(-1.0) + np.arange(201, dtype=np.float32) * np.float32(0.01)).tolist()
 
 
 def mask_iou(final, goal):
@@ -70,14 +73,6 @@ def bilinear(fmap, image_size, uv):
             + (fmap[y1, x0] * (1 - fx) + fmap[y1, x1] * fx) * fy)
 
 
-def _project(K, world_to_camera, points):
-    pc = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-    fx, fy, cx, cy = K
-    z = pc[:, 2]
-    zs = np.where(z > 1e-6, z, 1.0)
-    return np.stack([fx * pc[:, 0] / zs + cx, fy * pc[:, 1] / zs + cy], -1), z
-
-
 def goal_references(view, camera):
     """The goal's labelled keypoints it shows: (labels, keypoint indices, descriptors (K, C)).
     `view` is `World.goal_view`'s dict, `camera` the reference camera."""
@@ -87,7 +82,7 @@ def goal_references(view, camera):
     for label, kps in zip(view["labels"], view["keypoints"]):
         if kps is None:
             continue
-        uv, z = _project(camera.K, camera.world_to_camera, kps)
+        uv, z = camera.project_depth(kps)
         for k in range(len(kps)):
             u, v = uv[k]
             if not (0 <= u <= W - 1 and 0 <= v <= H - 1 and z[k] > 0):
@@ -101,25 +96,21 @@ def goal_references(view, camera):
     return labels, index, np.asarray(refs, np.float32).reshape(len(refs), fmap.shape[2])
 
 
-def candidates(views, workspace):
-    """Every STRIDE-th pixel with depth of every view, back-projected, inside `workspace`:
-    (points (N, 3) float32, each point's own view's descriptor (N, C) float32)."""
+def candidates(views, cameras, workspace):
+    """Every STRIDE-th pixel with depth of every view (its `cameras`' `back_project`), inside
+    `workspace`: (points (N, 3) float32, each point's own view's descriptor (N, C) float32)."""
     lo, hi = np.asarray(workspace[0]), np.asarray(workspace[1])
     points, descs = [], []
-    for view in views:
+    for view, cam in zip(views, cameras):
         depth, fmap = view["depth"], view["features"]
         H, W = depth.shape
         v, u = np.mgrid[0:H:STRIDE, 0:W:STRIDE]
-        d = depth[v, u]
-        sel = d > 0
-        u, v, d = u[sel].astype(np.float64), v[sel].astype(np.float64), d[sel].astype(np.float64)
-        fx, fy, cx, cy = view["K"]
-        pc = np.stack([(u - cx) / fx * d, (v - cy) / fy * d, d], -1)
-        r, t = np.asarray(view["world_to_camera"])[:3, :3], np.asarray(view["world_to_camera"])[:3, 3]
-        p = (pc - t) @ r
+        sel = depth[v, u] > 0
+        p = cam.back_project(depth.astype(np.float64))[v, u][sel]
+        uv = np.stack([u[sel], v[sel]], -1).astype(np.float64)
         inside = np.all((p >= lo) & (p <= hi), axis=1)
         points.append(p[inside])
-        descs.append(bilinear(fmap, (W, H), np.stack([u, v], -1)[inside]))
+        descs.append(bilinear(fmap, (W, H), uv[inside]))
     return np.concatenate(points).astype(np.float32), np.concatenate(descs).astype(np.float32)
 
 
@@ -129,14 +120,15 @@ def _cosine(a, b):
     return a @ b.T
 
 
-def correspondence(field, views, workspace, goal, camera, scene_labels, scene_keypoints):
+def correspondence(field, views, cameras, workspace, goal, camera, scene_labels, scene_keypoints):
     """Correspondence accuracy of the fused field and of the ablation: {"pairs", "fused": [acc at
     each of THRESHOLDS_M], "raw": [...], "fused_error_m": median, "raw_error_m": median}.
-    `field` is the first observation fused; `scene_keypoints` per scene object (10, 3) or None."""
+    `field` is the first observation fused, `views` its arrays and `cameras` theirs;
+    `scene_keypoints` per scene object (10, 3) or None."""
     labels, index, refs = goal_references(goal, camera)
     if not labels:
         return {"pairs": 0, "fused": None, "raw": None, "fused_error_m": None, "raw_error_m": None}
-    points, own = candidates(views, workspace)
+    points, own = candidates(views, cameras, workspace)
     sim = np.concatenate([field.similarity(refs[i : i + MAX_REFERENCES], points)
                           for i in range(0, len(refs), MAX_REFERENCES)], axis=1)
     raw = _cosine(own, refs)
@@ -176,7 +168,8 @@ def precision_recall_by_category(points, fused, raw, labels, index, scene_labels
             continue
         out[label] = {}
         for name, s in (("fused", fused), ("raw", raw)):
-            c = d3fields.precision_recall(np.ascontiguousarray(s[:, cols].max(axis=1), np.float32), positive)
+            c = d3fields.precision_recall(np.ascontiguousarray(s[:, cols].max(axis=1), np.float32), positive,
+                                          thresholds=PR_THRESHOLDS)
             out[label][name] = {"precision": [round(float(x), 4) for x in c["precision"]],
                                 "recall": [round(float(x), 4) for x in c["recall"]], "auc": round(float(c["auc"]), 4)}
     return out

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 import d3fields
+from d3fields.files import write_atomic
 
 from . import score
 from .loop import run
@@ -24,13 +25,6 @@ from .tasks import SAMPLERS, TABLE, TASKS
 from .world import label_of
 
 STRICT_M = 0.01  # Ravens' position tolerance, reported beside the tasks' 2 cm
-
-
-def _write(path, text):
-    tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.partial-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def summarise(task, episodes, ablation=()):
@@ -57,14 +51,13 @@ def summarise(task, episodes, ablation=()):
         row["ablation_success"] = sum(e["success"] for e in ablation) / len(ablation)
         row["ablation_iou_mean"] = float(a_iou.mean())
         row["ablation_iou_sd"] = float(a_iou.std())
+    # Pooled over the pairs: each episode's accuracies weighted by its pair count.
+    scored = [e["correspondence"] for e in episodes if e["correspondence"] and e["correspondence"]["pairs"]]
+    row["pairs"] = total = sum(c["pairs"] for c in scored)
     for name in ("fused", "raw"):
-        pairs = [e["correspondence"]["pairs"] for e in episodes if e["correspondence"] and e["correspondence"][name]]
-        accs = [e["correspondence"][name] for e in episodes if e["correspondence"] and e["correspondence"][name]]
-        total = sum(pairs)
         row[f"correspondence_{name}"] = (
-            [float(sum(p * a[i] for p, a in zip(pairs, accs)) / total) for i in range(len(score.THRESHOLDS_M))]
+            [float(sum(c["pairs"] * c[name][i] for c in scored) / total) for i in range(len(score.THRESHOLDS_M))]
             if total else None)
-        row["pairs"] = total
     return row
 
 
@@ -130,13 +123,13 @@ def table(seeds, out, tasks=TABLE, robot="ideal", backend="cpu", log=print, abla
     for task in tasks:
         result = run(task, seeds, out=None, backend=backend, robot=robot, log=None, **options)
         os.makedirs(os.path.join(out, task), exist_ok=True)
-        _write(os.path.join(out, task, "results.json"), json.dumps(result, indent=1))
+        write_atomic(os.path.join(out, task, "results.json"), json.dumps(result, indent=1))
         raw = []
         if ablation:
             # The ablation's first observation is the engine run's, which scored both.
             raw = run(task, seeds, out=None, backend=backend, robot=robot, log=None, descriptors="raw",
                       correspondence=False, **options)
-            _write(os.path.join(out, task, "results_ablation.json"), json.dumps(raw, indent=1))
+            write_atomic(os.path.join(out, task, "results_ablation.json"), json.dumps(raw, indent=1))
             raw = raw["episodes"]
         engine_episodes += result["episodes"]
         row = summarise(task, result["episodes"], raw)
@@ -150,13 +143,13 @@ def table(seeds, out, tasks=TABLE, robot="ideal", backend="cpu", log=print, abla
             "wall_s": round(time.perf_counter() - t0, 1), "labels": sorted({label_of(c) for r in rows for c in r["objects"]})}
     pr = pooled_pr(engine_episodes)
     os.makedirs(os.path.join(out, "pr"), exist_ok=True)
-    thresholds = d3fields.precision_recall(np.zeros(1, np.float32), np.ones(1, bool))["thresholds"]
+    thresholds = score.PR_THRESHOLDS
     for label, c in pr.items():
         csv = "threshold,precision_engine,recall_engine,precision_ablation,recall_ablation\n" + "".join(
             f"{t:.2f},{a},{b},{x},{y}\n" for t, a, b, x, y in zip(thresholds, c["fused"]["precision"], c["fused"]["recall"],
                                                                  c["raw"]["precision"], c["raw"]["recall"]))
-        _write(os.path.join(out, "pr", f"{label}.csv"), csv)
+        write_atomic(os.path.join(out, "pr", f"{label}.csv"), csv)
     summary = {label: {k: (v["auc"] if isinstance(v, dict) else v) for k, v in c.items()} for label, c in pr.items()}
-    _write(os.path.join(out, "table.json"), json.dumps({"meta": meta, "rows": rows, "pr_auc": summary}, indent=1))
-    _write(os.path.join(out, "table.md"), markdown(rows, meta, pr))
+    write_atomic(os.path.join(out, "table.json"), json.dumps({"meta": meta, "rows": rows, "pr_auc": summary}, indent=1))
+    write_atomic(os.path.join(out, "table.md"), markdown(rows, meta, pr))
     return rows

@@ -26,9 +26,7 @@ class Task:
     skill: str  # "pick-place" or "push"
     budget: int  # steps (actions) allowed per object
     row: str = ""  # the supplement's Table 1 row it stands for, if any
-    # The association's voxel (metres): None for the engine's 3 cm. An instance needs 10 voxels of
-    # observed surface; a 5 cm tomato or cupcake shows about 6 at 3 cm (and was dropped, serve-food
-    # seed 7) and 40 at 1.5 cm, so the Table 1 tasks, whose smallest objects are that size, use 1.5 cm.
+    # The association's voxel (metres): None for the engine's 3 cm.
     association_voxel: float = None
 
     def sample(self, seed):
@@ -100,22 +98,16 @@ def push(rng):
 def pick_instances(rng, categories):
     """Scene and goal instance names for `categories` (a category may repeat): the goal avoids
     the scene's instance of each slot's category wherever the category has one to spare."""
-    scene, goal = [], []
+    picks = {}
     for cat in sorted(set(categories)):
         n = categories.count(cat)
         names = [i.name for i in instances(cat)]
         order = [names[k] for k in rng.permutation(len(names))]
-        chosen = order[:n]
-        spare = order[n:] or order
-        others = [spare[k % len(spare)] for k in range(n)]
-        if not order[n:]:  # all instances in the scene: the goal shows them, each in another slot
-            others = chosen[1:] + chosen[:1]
-        scene.append(chosen)
-        goal.append(others)
-    # Back to the order of `categories`.
-    it_s = {cat: iter(s) for cat, s in zip(sorted(set(categories)), scene)}
-    it_g = {cat: iter(g) for cat, g in zip(sorted(set(categories)), goal)}
-    return [next(it_s[c]) for c in categories], [next(it_g[c]) for c in categories]
+        chosen, spare = order[:n], order[n:]
+        # With no spare instance (all in the scene) the goal shows them, each in another slot.
+        others = [spare[k % len(spare)] for k in range(n)] if spare else chosen[1:] + chosen[:1]
+        picks[cat] = (iter(chosen), iter(others))
+    return [next(picks[c][0]) for c in categories], [next(picks[c][1]) for c in categories]
 
 
 def row_layout(rng, count, spacing, yaw_offset=0.0, offsets=None):
@@ -130,7 +122,7 @@ def row_layout(rng, count, spacing, yaw_offset=0.0, offsets=None):
     return [(float(cx + o * d[0]), float(cy + o * d[1]), wrap(heading + yaw_offset)) for o in offsets]
 
 
-def _table_task(categories, layout):
+def _layout_sampler(categories, layout):
     def sample(rng):
         names, goal_names = pick_instances(rng, categories)
         start = scatter(rng, names)
@@ -141,7 +133,7 @@ def _table_task(categories, layout):
 def serve_food(rng):
     """Three of cupcake, bread, tomato, lemon, banana served in a row."""
     cats = [str(c) for c in rng.choice(["cupcake", "bread", "tomato", "lemon", "banana"], size=3, replace=False)]
-    return _table_task(cats, lambda r, names: row_layout(r, 3, 0.13, math.pi / 2))(rng)
+    return _layout_sampler(cats, lambda r, names: row_layout(r, 3, 0.13, math.pi / 2))(rng)
 
 
 def push_shoe(rng):
@@ -153,37 +145,48 @@ def push_shoe(rng):
 SAMPLERS = {
     "mugs": mugs, "tidy": tidy, "push": push,
     "serve-food": serve_food,
-    "organize-mugs": _table_task(["mug"] * 3, lambda r, n: row_layout(r, 3, 0.15)),
-    "organize-shoes": _table_task(["shoe"] * 2, lambda r, n: row_layout(r, 2, 0.09, math.pi / 2)),
-    "organize-utensils": _table_task(["knife", "spoon", "fork"], lambda r, n: row_layout(r, 3, 0.05, math.pi / 2)),
-    "organize-office": _table_task(["mouse", "pen", "mug"], lambda r, n: row_layout(r, 3, 0.14, math.pi / 2)),
+    "organize-mugs": _layout_sampler(["mug"] * 3, lambda r, n: row_layout(r, 3, 0.15)),
+    "organize-shoes": _layout_sampler(["shoe"] * 2, lambda r, n: row_layout(r, 2, 0.09, math.pi / 2)),
+    "organize-utensils": _layout_sampler(["knife", "spoon", "fork"], lambda r, n: row_layout(r, 3, 0.05, math.pi / 2)),
+    "organize-office": _layout_sampler(["mouse", "pen", "mug"], lambda r, n: row_layout(r, 3, 0.14, math.pi / 2)),
     # The utensils 5 cm apart, the bowl 13 cm beyond the fork.
-    "organize-utensils-bowl": _table_task(["knife", "spoon", "fork", "bowl"],
+    "organize-utensils-bowl": _layout_sampler(["knife", "spoon", "fork", "bowl"],
                                           lambda r, n: row_layout(r, 4, 0, math.pi / 2, offsets=[-0.1, -0.05, 0.0, 0.13])),
-    "organize-fruits": _table_task(["apple", "apple", "banana"], lambda r, n: row_layout(r, 3, 0.12, math.pi / 2)),
+    "organize-fruits": _layout_sampler(["apple", "apple", "banana"], lambda r, n: row_layout(r, 3, 0.12, math.pi / 2)),
     "push-shoes": push_shoe,
 }
+# An instance needs 10 voxels of observed surface; a 5 cm tomato or cupcake shows about 6 at the
+# engine's 3 cm (and was dropped, serve-food seed 7) and 40 at 1.5 cm, so the Table 1 tasks, whose
+# smallest objects are that size, associate at 1.5 cm.
+TABLE_ASSOCIATION_VOXEL = 0.015
+
+
+def table_task(name, description, skill, budget, row):
+    """A Table 1 task: its row, and the association voxel its small objects need."""
+    return Task(name, description, skill, budget, row, association_voxel=TABLE_ASSOCIATION_VOXEL)
+
+
 TASKS = {
     "mugs": Task("mugs", "organise mugs: three same-class mugs into a row, handles one way (pick-and-place)", "pick-place", 3),
     "tidy": Task("tidy", "tidy mixed objects into a goal layout (pick-and-place)", "pick-place", 3),
     "push": Task("push", "push a shoe-sized box to a goal pose (pushing)", "push", 12),
     # Table 1: simulation rows.
-    "serve-food": Task("serve-food", "three of cupcake, bread, tomato, lemon, banana served in a row (pick-and-place)",
-                       "pick-place", 3, "Serve Food (sim)", association_voxel=0.015),
-    "organize-mugs": Task("organize-mugs", "three mugs of different shapes and colours into a row, handles one way "
-                          "(pick-and-place)", "pick-place", 3, "Organize Mugs (sim)", association_voxel=0.015),
-    "organize-shoes": Task("organize-shoes", "two shoes side by side, toes one way (pick-and-place)", "pick-place", 3,
-                           "Organize Shoes (sim, real)", association_voxel=0.015),
-    "organize-utensils": Task("organize-utensils", "knife, spoon and fork parallel in a row (pick-and-place)",
-                              "pick-place", 3, "Organize Utensils (sim)", association_voxel=0.015),
+    "serve-food": table_task("serve-food", "three of cupcake, bread, tomato, lemon, banana served in a row (pick-and-place)",
+                       "pick-place", 3, "Serve Food (sim)"),
+    "organize-mugs": table_task("organize-mugs", "three mugs of different shapes and colours into a row, handles one way "
+                          "(pick-and-place)", "pick-place", 3, "Organize Mugs (sim)"),
+    "organize-shoes": table_task("organize-shoes", "two shoes side by side, toes one way (pick-and-place)", "pick-place", 3,
+                           "Organize Shoes (sim, real)"),
+    "organize-utensils": table_task("organize-utensils", "knife, spoon and fork parallel in a row (pick-and-place)",
+                              "pick-place", 3, "Organize Utensils (sim)"),
     # Table 1: real-world rows, in simulation.
-    "organize-office": Task("organize-office", "mouse, pen and mug into a row (pick-and-place)", "pick-place", 3,
-                            "Organize Office Table (real)", association_voxel=0.015),
-    "organize-utensils-bowl": Task("organize-utensils-bowl", "knife, spoon, fork parallel and the bowl beside them "
-                                   "(pick-and-place)", "pick-place", 3, "Organize Utensils (real, with a bowl)", association_voxel=0.015),
-    "organize-fruits": Task("organize-fruits", "two apples and a banana into a row (pick-and-place)", "pick-place", 3,
-                            "Organize Fruits (real)", association_voxel=0.015),
-    "push-shoes": Task("push-shoes", "push a shoe to a goal pose (pushing)", "push", 12, "Push Shoes (real)", association_voxel=0.015),
+    "organize-office": table_task("organize-office", "mouse, pen and mug into a row (pick-and-place)", "pick-place", 3,
+                            "Organize Office Table (real)"),
+    "organize-utensils-bowl": table_task("organize-utensils-bowl", "knife, spoon, fork parallel and the bowl beside them "
+                                   "(pick-and-place)", "pick-place", 3, "Organize Utensils (real, with a bowl)"),
+    "organize-fruits": table_task("organize-fruits", "two apples and a banana into a row (pick-and-place)", "pick-place", 3,
+                            "Organize Fruits (real)"),
+    "push-shoes": table_task("push-shoes", "push a shoe to a goal pose (pushing)", "push", 12, "Push Shoes (real)"),
 }
 # The tasks `python -m d3fields.sim table` runs, in Table 1's order (Collect Debris, which needs
 # pile dynamics, is the learned-dynamics issue's).

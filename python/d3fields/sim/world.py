@@ -82,12 +82,17 @@ class Camera:
 
     def project(self, points):
         """Pixels (N, 2) of world points and whether each is in front of the camera."""
+        uv, z = self.project_depth(points)
+        return uv, z > 1e-6
+
+    def project_depth(self, points):
+        """Pixels (N, 2) of world points and their camera depths (N,) (pixels of points not in
+        front of the camera are meaningless)."""
         pc = points @ self.world_to_camera[:3, :3].T + self.world_to_camera[:3, 3]
         fx, fy, cx, cy = self.K
         z = pc[:, 2]
-        ok = z > 1e-6
-        zs = np.where(ok, z, 1.0)
-        return np.stack([fx * pc[:, 0] / zs + cx, fy * pc[:, 1] / zs + cy], -1), ok
+        zs = np.where(z > 1e-6, z, 1.0)
+        return np.stack([fx * pc[:, 0] / zs + cx, fy * pc[:, 1] / zs + cy], -1), z
 
 
 def ring_cameras(n=4, radius=0.55, height=0.5):
@@ -447,6 +452,10 @@ class World:
     def reference_masks(self):
         """What the reference camera sees of each label now: {label: (H, W) bool}."""
         _, _, seg = self.reference.render(self.client)
+        return self._label_masks(seg)
+
+    def _label_masks(self, seg):
+        """{label: (H, W) bool} of a segmentation image: the pixels of the label's objects."""
         out = {}
         for body, label in zip(self.bodies, self.labels):
             out[label] = out.get(label, np.zeros(seg.shape, bool)) | (seg == body)
@@ -469,11 +478,10 @@ class World:
         rgb, z, seg = cam.render(self.client)
         masks = np.zeros(seg.shape, np.uint8)
         instances = []
-        by_label = {}
         for i, (body, label) in enumerate(zip(self.bodies, self.labels)):
             masks[seg == body] = i + 1
-            by_label[label] = by_label.get(label, np.zeros(seg.shape, bool)) | (seg == body)
             instances.append({"id": i + 1, "label": label, "confidence": 1.0})
+        by_label = self._label_masks(seg)
         features = self._features(cam, rgb, z, seg, bodies)
         goal = d3fields.Goal.from_arrays(rgb, features, cam.K, cam.world_to_camera, masks=masks, instances=instances)
         keypoints = [self.keypoints(i) if instance_of(n) is not None else None for i, n in enumerate(self.names)]
