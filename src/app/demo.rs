@@ -140,8 +140,7 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let scene = Scene::open(&options.scene)?;
     let model = options.features.as_ref().map(crate::dinov2::Dinov2::load).transpose()?;
-    let frame =
-        crate::dinov2::with_maps(model.as_ref(), scene.frame(options.frame)?, crate::dinov2::ChannelOrder::Rgb)?;
+    let frame = super::scene_frame(&scene, options.frame, crate::field::Layers::ALL, model.as_ref())?;
     let load = t.elapsed();
     let workspace = scene.workspace();
     let engine = Engine::new(options.backend)?;

@@ -2,12 +2,14 @@
 //! images by DINOv2 (the goal image's too), in the layout the engine reads, so every other
 //! command runs on it unchanged.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use crate::dinov2::{ChannelOrder, Dinov2};
+use crate::field::Layers;
+use crate::frame::AttributeMap;
 use crate::io;
-use crate::scene::{Scene, SceneError};
+use crate::scene::Scene;
 
 use super::AppError;
 
@@ -36,9 +38,9 @@ fn copy(src: &Path, dst: &Path) -> Result<(), AppError> {
 
 /// Every file of `dir` (one level) except those under `skip` names, copied to `out`.
 fn copy_dir(dir: &Path, out: &Path, skip: &[&str]) -> Result<(), AppError> {
-    let entries = std::fs::read_dir(dir).map_err(|e| SceneError::io(dir, e))?;
+    let entries = std::fs::read_dir(dir).map_err(|e| io::FileError::io(dir, e))?;
     for e in entries {
-        let e = e.map_err(|e| SceneError::io(dir, e))?;
+        let e = e.map_err(|e| io::FileError::io(dir, e))?;
         let name = e.file_name();
         if skip.iter().any(|s| name.to_str() == Some(s)) {
             continue;
@@ -78,6 +80,14 @@ pub fn write_features(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &P
     }
 }
 
+/// A descriptor map as the scene layout stores it: `(h, w, C)` float32, its folder created.
+fn write_map(path: &Path, m: &AttributeMap) -> Result<(), AppError> {
+    if let Some(dir) = path.parent() {
+        io::create_dir(dir)?;
+    }
+    Ok(io::npy::write(path, &[m.height as usize, m.width as usize, m.channels], &m.data)?)
+}
+
 fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> Result<FeaturesRun, AppError> {
     let s = Scene::open(scene)?;
     if s.frames().is_empty() {
@@ -95,26 +105,24 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
         }
         io::write_json(&out.join("scene.json"), &v)?;
     }
-    for f in ["truth.json"] {
-        if scene.join(f).is_file() {
-            copy(&scene.join(f), &out.join(f))?;
-        }
+    if scene.join("truth.json").is_file() {
+        copy(&scene.join("truth.json"), &out.join("truth.json"))?;
     }
     let mut spent = Duration::ZERO;
     for i in 0..s.camera_count() {
         let name = format!("camera_{i}");
         copy_dir(&scene.join(&name), &out.join(&name), &["features"])?;
     }
+    // The model needs the colour images only (the recorded maps are replaced, masks copied).
+    let colour = Layers { features: false, instance: false, color: true };
     for &t in s.frames() {
-        let frame = s.frame(t)?;
+        let frame = s.frame_with(t, colour)?;
         let start = Instant::now();
         let seen = model.frame_features(&frame, order)?;
         spent += start.elapsed();
         for (i, v) in seen.views().iter().enumerate() {
             let m = v.features.as_ref().ok_or_else(|| AppError::Usage(format!("view {i}: no map computed")))?;
-            let path: PathBuf = out.join(format!("camera_{i}/features/{t}.npy"));
-            io::create_dir(path.parent().unwrap_or(out))?;
-            io::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
+            write_map(&out.join(format!("camera_{i}/features/{t}.npy")), m)?;
         }
     }
     let goal = scene.join("goal");
@@ -124,9 +132,7 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
     }
     if has_goal {
         let m = model.color_features(&crate::scene::read_color(&goal.join("color/0.png"))?, order)?;
-        let path = out.join("goal/features/0.npy");
-        io::create_dir(path.parent().unwrap_or(out))?;
-        io::npy::write(&path, &[m.height as usize, m.width as usize, m.channels], &m.data)?;
+        write_map(&out.join("goal/features/0.npy"), &m)?;
     }
     Ok(FeaturesRun {
         frames: s.frames().len(),

@@ -117,3 +117,22 @@ impl AppError {
         }
     }
 }
+
+/// Frame `t` of `scene` with the `layers` asked for, its descriptor maps computed from the
+/// colour images by `model` (DINOv2, RGB order) when one is given, and then the recorded maps
+/// are not decoded at all; else the recording's. The one frame reader of every run that takes
+/// `--features`.
+pub fn scene_frame(
+    scene: &crate::scene::Scene,
+    t: usize,
+    layers: crate::field::Layers,
+    model: Option<&crate::dinov2::Dinov2>,
+) -> Result<crate::frame::Frame, AppError> {
+    Ok(match model {
+        Some(m) if layers.features => {
+            let frame = scene.frame_with(t, crate::field::Layers { features: false, color: true, ..layers })?;
+            m.frame_features(&frame, crate::dinov2::ChannelOrder::Rgb)?
+        }
+        _ => scene.frame_with(t, layers)?,
+    })
+}

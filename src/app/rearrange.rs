@@ -64,7 +64,7 @@ pub fn run_with(
     let mut observation = None;
     let mut observe_times = Vec::with_capacity(frames.len());
     for (k, &t) in frames.iter().enumerate() {
-        let frame = crate::dinov2::with_maps(model, scene.frame(t)?, order)?;
+        let frame = super::scene_frame(scene, t, crate::field::Layers::ALL, model)?;
         let seen = session.observe(&frame).map_err(|e| AppError::AtFrame { frame: t, source: Box::new(e.into()) })?;
         observe_times.push(seen.time);
         observation = Some(seen);

@@ -88,7 +88,7 @@ pub fn instances_at_with(
     keypoints: &KeypointParams,
     model: Option<&crate::dinov2::Dinov2>,
 ) -> Result<Vec<PlanInstance>, AppError> {
-    let frame = crate::dinov2::with_maps(model, scene.frame(t)?, crate::dinov2::ChannelOrder::Rgb)?;
+    let frame = super::scene_frame(scene, t, crate::field::Layers::ALL, model)?;
     if frame.instance_channels().is_none() || frame.feature_channels().is_none() {
         return Err(AppError::Missing {
             scene: scene.root().to_path_buf(),

@@ -98,7 +98,7 @@ pub fn track_with(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Sequence, AppError> {
     let load = |t: usize| -> Result<crate::frame::Frame, AppError> {
-        Ok(crate::dinov2::with_maps(model, scene.frame(t)?, crate::dinov2::ChannelOrder::Rgb)?)
+        super::scene_frame(scene, t, crate::field::Layers::ALL, model)
     };
     let (first, last) = options.frames;
     let frames = frames_in(scene, first, last)?;

@@ -518,10 +518,10 @@ fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
     })
 }
 
-/// The frame with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
+/// Frame `t` with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
 /// the colour images (`dinov2:PATH`, RGB order).
-fn with_features(frame: d3fields::Frame, features: &str) -> AnyResult<d3fields::Frame> {
-    Ok(d3fields::dinov2::with_maps(model_of(features)?.as_ref(), frame, d3fields::dinov2::ChannelOrder::Rgb)?)
+fn frame_with_features(scene: &Scene, t: usize, features: &str) -> AnyResult<d3fields::Frame> {
+    Ok(d3fields::app::scene_frame(scene, t, Layers::ALL, model_of(features)?.as_ref())?)
 }
 
 #[derive(Args)]
@@ -635,7 +635,7 @@ fn progress(total: usize, unit: &str) -> indicatif::ProgressBar {
 fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64)> {
     let t = Instant::now();
     let scene = Scene::open(scene)?;
-    let frame = with_features(scene.frame(common.frame)?, &common.features)?;
+    let frame = frame_with_features(&scene, common.frame, &common.features)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     let (_, frame) = association::consistent_frame(&scene, &frame)?;
     let defaults = scene.field_params();
@@ -652,7 +652,7 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64
 /// Opens a scene's frame (consistent ids) in a field for surface work.
 fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::Frame, Field)> {
     let scene = Scene::open(path)?;
-    let frame = with_features(scene.frame(args.frame)?, &args.features)?;
+    let frame = frame_with_features(&scene, args.frame, &args.features)?;
     let (_, frame) = association::consistent_frame(&scene, &frame)?;
     let field = Field::fuse(&engine(args.backend)?, &frame, scene.field_params())?;
     Ok((scene, frame, field))
@@ -1118,14 +1118,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 _ => model_path(&surface.features).map(|_| None)?,
             };
             let read = |t: usize| -> AnyResult<d3fields::Frame> {
-                Ok(match &model {
-                    None => scene.frame_with(t, request.layers())?,
-                    Some(m) => d3fields::dinov2::with_maps(
-                        Some(m),
-                        scene.frame_with(t, Layers { color: true, ..request.layers() })?,
-                        d3fields::dinov2::ChannelOrder::Rgb,
-                    )?,
-                })
+                Ok(d3fields::app::scene_frame(&scene, t, request.layers(), model.as_ref())?)
             };
             // One PCA for the whole sequence: loaded, or fitted on the first frame.
             let projection = match request.color {

@@ -707,15 +707,6 @@ fn rgb8(color: &AttributeMap) -> Vec<u8> {
     color.data.iter().map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8).collect()
 }
 
-/// `frame` with its maps computed by `model` when there is one (`--features dinov2:PATH`), as it
-/// is otherwise: the one switch the commands and runs that take an optional model share.
-pub fn with_maps(model: Option<&Dinov2>, frame: Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
-    match model {
-        Some(m) => m.frame_features(&frame, order),
-        None => Ok(frame),
-    }
-}
-
 /// Where a forward pass's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timings {
