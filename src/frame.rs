@@ -101,6 +101,14 @@ impl<T> Shared<T> {
     pub fn ptr_eq(a: &Self, b: &Self) -> bool {
         std::sync::Arc::ptr_eq(&a.0, &b.0)
     }
+
+    /// The values as a `Vec`: moved out when this is the only handle, copied otherwise.
+    pub fn into_vec(self) -> Vec<T>
+    where
+        T: Clone,
+    {
+        std::sync::Arc::try_unwrap(self.0).unwrap_or_else(|shared| (*shared).clone())
+    }
 }
 
 impl<T> From<Vec<T>> for Shared<T> {

@@ -65,7 +65,10 @@ impl Dinov2 {
             .map_err(raise)?;
         let arrays = maps
             .into_iter()
-            .map(|m| to_numpy(py, m.data.to_vec(), &[m.height as usize, m.width as usize, m.channels]))
+            .map(|m| {
+                let shape = [m.height as usize, m.width as usize, m.channels];
+                to_numpy(py, m.data.into_vec(), &shape)
+            })
             .collect::<PyResult<Vec<_>>>()?;
         Ok((arrays, t))
     }
