@@ -1,7 +1,9 @@
 //! Scoring grasp candidates (`shaders/grasp.wgsl`, CPU twin `cpu::grasp`) on the bundled
 //! scene's frame 0: the 648 candidates the session proposes for one object (9 centres × 2
 //! depths × 12 yaws × 3 approaches), and 20 736 (32 objects' worth), on the CPU backend and the
-//! GPU backend on whatever adapter exists. `D3F_BENCH_GPU=0` skips the GPU.
+//! GPU backend on whatever adapter exists; and `choose` for that object (both batches: the
+//! candidates, then the feasible and the not antipodal ones moved and scored again).
+//! `D3F_BENCH_GPU=0` skips the GPU.
 #![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
 use std::time::Duration;
@@ -9,10 +11,10 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use d3fields::rearrange::grasp::GraspPose;
 use d3fields::rearrange::grasp::GraspProblem;
-use d3fields::rearrange::grasp::{candidates, GraspSettings};
+use d3fields::rearrange::grasp::{candidates, choose, GraspSettings};
 use d3fields::scene::Scene;
 use d3fields::{BackendChoice, Engine, Field};
-use glam::Vec3;
+use glam::{Mat4, Vec3};
 
 fn bench_grasps(c: &mut Criterion) {
     let scene = Scene::open(concat!(env!("CARGO_MANIFEST_DIR"), "/data/tabletop")).expect("bundled scene");
@@ -38,11 +40,19 @@ fn bench_grasps(c: &mut Criterion) {
     for (name, engine) in &engines {
         let field = Field::fuse(engine, &frame, scene.field_params()).expect("fuse");
         for poses in [&one, &many] {
-            let problem = GraspProblem { poses, gripper: settings.gripper, normal_step: settings.normal_step };
+            let problem = GraspProblem {
+                poses,
+                gripper: settings.gripper,
+                normal_step: settings.normal_step,
+                seen_free: settings.seen_free,
+            };
             group.bench_function(BenchmarkId::new(*name, poses.len()), |b| {
                 b.iter(|| field.score_grasps(&problem).expect("scores"))
             });
         }
+        group.bench_function(BenchmarkId::new(format!("{name}/choose"), one.len()), |b| {
+            b.iter(|| choose(&field, &ring, Mat4::IDENTITY, &settings, &[]).expect("choice"))
+        });
     }
     group.finish();
 }

@@ -21,7 +21,8 @@ struct GraspParams {
     // Half the opening: the line's ends.
     half_opening: f32,
     normal_step: f32,
-    _pad1: u32,
+    // A sample a view sees at least this far in front of its surface is free space.
+    seen_free: f32,
     _pad2: u32,
     _pad3: u32,
 }
@@ -42,8 +43,9 @@ struct GraspScore {
     cos_a: f32,
     cos_b: f32,
     clearance: f32,
-    _pad0: u32,
-    _pad1: u32,
+    // The contact normals' mean component along the gripper's y and its approach.
+    normal_side: f32,
+    normal_approach: f32,
 }
 
 const WG: u32 = 64u;
@@ -62,17 +64,20 @@ const NORMAL_TAPS: u32 = 12u;
 
 var<workgroup> line_d: array<f32, LINE>;
 var<workgroup> line_valid: array<u32, LINE>;
+var<workgroup> line_free: array<u32, LINE>;
 var<workgroup> tap_d: array<f32, NORMAL_TAPS>;
 var<workgroup> tap_valid: array<u32, NORMAL_TAPS>;
 // The contacts (x_a, x_b) and the code, from thread 0.
 var<workgroup> contact: vec2<f32>;
 var<workgroup> code: u32;
 
-// The fused distance at x and whether any view sees it (the CPU twin's `fuse::geometry`).
-fn fused(x: vec3<f32>) -> vec2<f32> {
+// The fused distance at x, whether any view sees it (the CPU twin's `fuse::geometry`) and
+// whether one sees it free (the twin's `seen_free`).
+fn fused(x: vec3<f32>) -> vec3<f32> {
     let mu = gparams.mu;
     var sum_v = 0.0;
     var sum_vd = 0.0;
+    var free = 0.0;
     for (var i = 0u; i < gparams.n_views; i++) {
         let cam = cameras[i];
         let p = to_camera(cam, x);
@@ -89,12 +94,15 @@ fn fused(x: vec3<f32>) -> vec2<f32> {
         if d > 0.0 && r > -mu {
             sum_v += 1.0;
             sum_vd += clamp(r, -mu, mu);
+            if r >= gparams.seen_free {
+                free = 1.0;
+            }
         }
     }
     if sum_v == 0.0 {
-        return vec2<f32>(gparams.far, 0.0);
+        return vec3<f32>(gparams.far, 0.0, 0.0);
     }
-    return vec2<f32>(sum_vd / (sum_v + gparams.eps), 1.0);
+    return vec3<f32>(sum_vd / (sum_v + gparams.eps), 1.0, free);
 }
 
 fn apply(pose: GraspPose, q: vec3<f32>) -> vec3<f32> {
@@ -110,7 +118,7 @@ fn line_offset(i: u32) -> f32 {
 }
 
 fn inside(i: u32) -> bool {
-    return line_valid[i] != 0u && line_d[i] <= 0.0;
+    return line_valid[i] != 0u && line_d[i] <= 0.0 && line_free[i] == 0u;
 }
 
 // The contract's `crossing`: sample `free` outside, `hit` inside.
@@ -118,7 +126,7 @@ fn crossing(free: u32, hit: u32) -> f32 {
     let x0 = line_offset(free);
     let x1 = line_offset(hit);
     var d0 = 0.0;
-    if line_valid[free] != 0u {
+    if line_valid[free] != 0u && line_d[free] > 0.0 {
         d0 = line_d[free];
     }
     var s = 1.0;
@@ -182,6 +190,7 @@ fn score_grasps(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         if k < LINE {
             line_d[k] = f.x;
             line_valid[k] = u32(f.y);
+            line_free[k] = u32(f.z);
         } else if f.y > 0.0 {
             low = min(low, f.x);
         }
@@ -208,12 +217,15 @@ fn score_grasps(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     s.contact_b = 0.0;
     s.cos_a = 0.0;
     s.cos_b = 0.0;
-    s._pad0 = 0u;
-    s._pad1 = 0u;
+    s.normal_side = 0.0;
+    s.normal_approach = 0.0;
     if found {
         s.contact_a = contact.x;
         s.contact_b = contact.y;
         var cosines = vec2<f32>(0.0);
+        var offset = vec2<f32>(0.0);
+        var known = 0.0;
+        let side = cross(pose.approach.xyz, pose.closing.xyz);
         for (var j = 0u; j < 2u; j++) {
             let o = 6u * j;
             var all = true;
@@ -229,11 +241,17 @@ fn score_grasps(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
                         push = -push;
                     }
                     cosines[j] = dot(g, push) / len;
+                    offset += vec2<f32>(dot(g, side), dot(g, pose.approach.xyz)) / len;
+                    known += 1.0;
                 }
             }
         }
         s.cos_a = cosines.x;
         s.cos_b = cosines.y;
+        if known > 0.0 {
+            s.normal_side = offset.x / known;
+            s.normal_approach = offset.y / known;
+        }
     }
     scores[n] = s;
 }

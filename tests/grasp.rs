@@ -1,6 +1,7 @@
 //! Grasps from the field on rendered tabletops whose shapes are known: a narrow box is grasped
-//! across its narrow side, a box wider than the hand's opening is not, and a neighbour where a
-//! finger would open rules out the grasp that would hit it. On every engine.
+//! across its narrow side near its middle, a box wider than the hand's opening is not, a
+//! neighbour where a finger would open rules out the grasp that would hit it, and a can is
+//! grasped through its axis. On every engine.
 
 mod common;
 
@@ -13,6 +14,12 @@ use glam::{Mat4, Vec2, Vec3};
 /// distances of the views that see a side at an angle, averaged), so a width measured from it
 /// is this much wider than the box at most.
 const WIDTH_TOLERANCE: f32 = 0.008;
+/// The candidates' centres are the keypoints' centroid and keypoints themselves; the centroid
+/// of [`box_points`] is the box's centre, so the best grasp is within rounding of it.
+const LEVER_TOLERANCE: f32 = 0.005;
+/// A closing line moved by the contact normals' offset lands on a cylinder's axis to the
+/// normals' accuracy: a few degrees on a 2.5 cm radius is a few millimetres.
+const AXIS_TOLERANCE: f32 = 0.005;
 
 fn table(objects: &[(Vec3, TablePose)]) -> (Tabletop, Vec<TablePose>) {
     let spec = TabletopSpec {
@@ -44,7 +51,7 @@ fn grasp_of(objects: &[(Vec3, TablePose)], engine: &d3fields::Engine) -> GraspCh
     let frame = t.render(&poses);
     let field = Field::fuse(engine, &frame, FieldParams::default()).unwrap();
     let (half, pose) = objects[0];
-    choose(&field, &box_points(half, pose), Mat4::IDENTITY, &GraspSettings::default()).unwrap()
+    choose(&field, &box_points(half, pose), Mat4::IDENTITY, &GraspSettings::default(), &[]).unwrap()
 }
 
 #[test]
@@ -56,14 +63,17 @@ fn grasps_close_across_what_fits_and_clear_what_is_near() {
         // Alone: grasped across its 5 cm side (within 15°: the yaws tried are 15° apart), near
         // its middle, its width the box's along the closing direction.
         let GraspChoice::Found(g) = grasp_of(&[(narrow, pose)], &engine) else {
-            panic!("{name}: no grasp of the narrow box")
+            panic!("{name}: no grasp of the narrow box: {:?}", grasp_of(&[(narrow, pose)], &engine))
         };
         eprintln!("{name}: {g:?}");
         let across = g.pose.closing.dot(long_axis).abs();
         assert!(across < 15f32.to_radians().sin(), "{name}: closes along {:?}", g.pose.closing);
         let true_width = 2.0 * narrow.y / (1.0 - across * across).sqrt();
         assert!((g.width - true_width).abs() < WIDTH_TOLERANCE, "{name}: width {} for {true_width}", g.width);
-        assert!((g.pose.centre.truncate() - pose.xy).length() < 0.06, "{name}: {:?}", g.pose.centre);
+        // Near its middle: the lever penalty keeps the pads across the centroid (a grasp 2 cm
+        // off it lets the box swing about the pads).
+        let lever = (g.pose.centre.truncate() - pose.xy).dot(long_axis.truncate()).abs();
+        assert!(lever < LEVER_TOLERANCE, "{name}: held {lever} m off the middle: {:?}", g.pose.centre);
         assert!(g.pose.centre.z > 0.02 && g.pose.centre.z < 0.06, "{name}: between the box's base and top");
 
         // 12 × 12 cm: wider than the 8 cm opening every way.
@@ -83,5 +93,79 @@ fn grasps_close_across_what_fits_and_clear_what_is_near() {
         // 6 cm away there is room for the finger again.
         let far = TablePose { xy: pose.xy + (side * (0.025 + 0.06 + 0.05)).truncate(), yaw: pose.yaw };
         assert!(matches!(grasp_of(&[(narrow, pose), (block, far)], &engine), GraspChoice::Found(_)), "{name}");
+    }
+}
+
+/// A round object whose keypoints all lie on one side of it, so that no proposed closing line
+/// crosses its axis: the lines that meet it off the axis meet its side at a slant (not
+/// antipodal), and the contact normals' offset moves them onto the axis, where the grasp is.
+#[test]
+fn a_round_object_is_grasped_through_its_axis_when_no_line_proposed_crosses_it() {
+    let (radius, height) = (0.025, 0.06);
+    let axis = Vec2::new(0.01, 0.02);
+    let spec = TabletopSpec {
+        cameras: 4,
+        image: (320, 240),
+        map: (32, 24),
+        channels: 8,
+        objects: vec![TableObject { label: "can".into(), shape: Shape::Cylinder { radius, height }, color: [0.5; 3] }],
+        seed: 3,
+    };
+    let t = Tabletop::new(spec);
+    let frame = t.render(&[TablePose { xy: axis, yaw: 0.0 }]);
+    // Keypoints on the +y half of the side and top rim only: their centroid is 1.5 cm off the
+    // axis, and the other proposed centres are on the surface.
+    let mut points = Vec::new();
+    for k in 0..8 {
+        let a = std::f32::consts::PI * (k as f32 + 0.5) / 8.0;
+        let rim = axis + Vec2::new(a.cos(), a.sin()) * radius;
+        points.push(rim.extend(height));
+        points.push(rim.extend(height / 2.0));
+    }
+    // No lever term: these one-sided keypoints' centroid is not the can's middle, and the test
+    // is of where the contacts put the grasp.
+    let settings = GraspSettings { centres: 4, lever_weight: 0.0, ..GraspSettings::default() };
+    for (name, engine) in common::engines() {
+        let field = Field::fuse(&engine, &frame, FieldParams::default()).unwrap();
+        let choice = choose(&field, &points, Mat4::IDENTITY, &settings, &[]).unwrap();
+        let GraspChoice::Found(g) = choice else { panic!("{name}: no grasp of the can: {choice:?}") };
+        let off = (g.pose.centre.truncate() - axis).length();
+        assert!(off < AXIS_TOLERANCE, "{name}: the grasp passes {off} m off the axis: {g:?}");
+        assert!((g.width - 2.0 * radius).abs() < WIDTH_TOLERANCE, "{name}: width {}", g.width);
+    }
+}
+
+/// A grasp the robot reported failed is not proposed again: the next choice is another grasp,
+/// and with every candidate ruled out so the failures say so.
+#[test]
+fn a_failed_grasp_is_not_chosen_again() {
+    let narrow = Vec3::new(0.06, 0.025, 0.03);
+    let pose = TablePose { xy: Vec2::new(0.02, -0.03), yaw: 0.4 };
+    let (t, poses) = table(&[(narrow, pose)]);
+    let frame = t.render(&poses);
+    let points = box_points(narrow, pose);
+    let settings = GraspSettings::default();
+    for (name, engine) in common::engines() {
+        let field = Field::fuse(&engine, &frame, FieldParams::default()).unwrap();
+        let GraspChoice::Found(first) = choose(&field, &points, Mat4::IDENTITY, &settings, &[]).unwrap() else {
+            panic!("{name}: no grasp")
+        };
+        let GraspChoice::Found(second) = choose(&field, &points, Mat4::IDENTITY, &settings, &[first.pose]).unwrap()
+        else {
+            panic!("{name}: no second grasp")
+        };
+        let moved = (second.pose.centre - first.pose.centre).length();
+        let turned = second.pose.closing.dot(first.pose.closing).abs().acos().to_degrees();
+        let tilted = second.pose.approach.dot(first.pose.approach).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!(
+            moved > 0.01 || turned > 10.0 || tilted > 10.0,
+            "{name}: the same grasp again: {first:?} then {second:?}"
+        );
+        // Every proposal ruled out: none, and the reason counted.
+        let all = d3fields::rearrange::grasp::candidates(&points, &settings);
+        let GraspChoice::None(why) = choose(&field, &points, Mat4::IDENTITY, &settings, &all).unwrap() else {
+            panic!("{name}: a grasp among failed ones")
+        };
+        assert_eq!(why, vec![("failed before", all.len())], "{name}");
     }
 }

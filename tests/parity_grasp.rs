@@ -51,7 +51,7 @@ fn grasp_scores_match_on_gpu_and_cpu() {
         // Edge cases: far from everything (nothing seen), and straight down onto the ground.
         poses.push(GraspPose { centre: Vec3::new(5.0, 5.0, 5.0), closing: Vec3::X, approach: -Vec3::Z });
         poses.push(GraspPose { centre: Vec3::new(0.0, 0.0, 0.01), closing: Vec3::Y, approach: -Vec3::Z });
-        let problem = GraspProblem { poses: &poses, gripper: Gripper::default(), normal_step: 0.004 };
+        let problem = GraspProblem { poses: &poses, gripper: Gripper::default(), normal_step: 0.004, seen_free: 0.005 };
         let (a, b) = (fc.score_grasps(&problem).unwrap(), fg.score_grasps(&problem).unwrap());
         assert_eq!(a.len(), poses.len());
         assert_eq!(b.len(), poses.len());
@@ -80,6 +80,7 @@ fn grasp_scores_match_on_gpu_and_cpu() {
                 }
                 for k in 0..2 {
                     assert!((c.cosines[k] - g.cosines[k]).abs() <= COSINE_TOLERANCE, "{i}: {c:?} vs {g:?}");
+                    assert!((c.normal_offset[k] - g.normal_offset[k]).abs() <= COSINE_TOLERANCE, "{i}: {c:?} vs {g:?}");
                 }
                 assert!(c.width() >= 0.0 && c.width() <= 0.08, "{c:?}");
             }
@@ -113,14 +114,19 @@ fn bad_grasp_problems_are_rejected() {
     ];
     for (k, pose) in bad.into_iter().enumerate() {
         let poses = [good, pose];
-        let e = field.score_grasps(&GraspProblem { poses: &poses, gripper: Gripper::default(), normal_step: 0.004 });
+        let e = field.score_grasps(&GraspProblem {
+            poses: &poses,
+            gripper: Gripper::default(),
+            normal_step: 0.004,
+            seen_free: 0.005,
+        });
         assert!(matches!(e, Err(FieldError::Grasp(GraspError::Pose { index: 1 }))), "{k}: {e:?}");
     }
     let gripper = Gripper { max_opening: 0.0, ..Gripper::default() };
-    let e = field.score_grasps(&GraspProblem { poses: &[good], gripper, normal_step: 0.004 });
+    let e = field.score_grasps(&GraspProblem { poses: &[good], gripper, normal_step: 0.004, seen_free: 0.005 });
     assert!(matches!(e, Err(FieldError::Grasp(GraspError::Gripper))), "{e:?}");
     assert!(field
-        .score_grasps(&GraspProblem { poses: &[], gripper: Gripper::default(), normal_step: 0.004 })
+        .score_grasps(&GraspProblem { poses: &[], gripper: Gripper::default(), normal_step: 0.004, seen_free: 0.005 })
         .unwrap()
         .is_empty());
 }

@@ -240,7 +240,7 @@ class Rearranger:
         placed_m: Optional[float] = None,
         placed_deg: Optional[float] = None,
         grasps: bool = True,
-        reach: Optional[Tuple[Vec3, float]] = None,
+        reach: Optional[Tuple[Vec3, float, float]] = None,
         reacquire: bool = True,
         association_voxel: Optional[float] = None,
         descriptors: str = "fused",

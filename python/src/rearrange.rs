@@ -140,8 +140,9 @@ impl Rearranger {
     /// "learned:PATH" (push); `keypoints` per object; `samples` and `iterations` of the MPC;
     /// `seed` (decision k plans with seed + k); `workspace` ((min), (max)) metres; `mu` the
     /// field's truncation; `placed_m` and `placed_deg`, when an object counts as placed;
-    /// `grasps`: plan a grasp for each pick from the field; `reach`: ((x, y, z), radius) of the
-    /// arm's shoulder and reach, to keep grasps and places within it; `reacquire`: look for an
+    /// `grasps`: plan a grasp for each pick from the field; `reach`: ((x, y, z), radius, wrist):
+    /// the arm's shoulder, how far its wrist gets from it and the wrist's distance back along
+    /// the approach from the grasp centre, to keep grasps and places within reach; `reacquire`: look for an
     /// object again when tracking loses it.
     #[new]
     #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused"))]
@@ -161,7 +162,7 @@ impl Rearranger {
         placed_m: Option<f32>,
         placed_deg: Option<f32>,
         grasps: bool,
-        reach: Option<([f32; 3], f32)>,
+        reach: Option<([f32; 3], f32, f32)>,
         reacquire: bool,
         association_voxel: Option<f32>,
         descriptors: &str,
@@ -196,7 +197,7 @@ impl Rearranger {
             settings.association.voxel = voxel;
         }
         settings.grasp = grasps.then(|| GraspSettings {
-            reach: reach.map(|(base, radius)| Reach { base: Vec3::from(base), radius }),
+            reach: reach.map(|(base, radius, wrist)| Reach { base: Vec3::from(base), radius, wrist }),
             ..Default::default()
         });
         let inner = RustRearranger::new(&engine.engine, goal.inner.clone(), settings).map_err(raise)?;

@@ -66,7 +66,7 @@ impl GraspKernel {
                     far: params.far,
                     half_opening: problem.gripper.max_opening / 2.0,
                     normal_step: problem.normal_step,
-                    _pad1: 0,
+                    seen_free: problem.seen_free,
                     _pad2: 0,
                     _pad3: 0,
                 };
@@ -116,6 +116,7 @@ impl GraspKernel {
                         contacts: [s.contact_a, s.contact_b],
                         cosines: [s.cos_a, s.cos_b],
                         clearance: s.clearance,
+                        normal_offset: [s.normal_side, s.normal_approach],
                     });
                 }
             }

@@ -378,8 +378,8 @@ pub(crate) struct GraspParams {
     pub(crate) half_opening: f32,
     /// Central-difference step of the contact normals.
     pub(crate) normal_step: f32,
-    /// Padding.
-    pub(crate) _pad1: u32,
+    /// Free-space margin.
+    pub(crate) seen_free: f32,
     /// Padding.
     pub(crate) _pad2: u32,
     /// Padding.
@@ -414,10 +414,10 @@ pub(crate) struct GpuGraspScore {
     pub(crate) cos_b: f32,
     /// Smallest distance over the fingers and palm.
     pub(crate) clearance: f32,
-    /// Padding.
-    pub(crate) _pad0: u32,
-    /// Padding.
-    pub(crate) _pad1: u32,
+    /// The contact normals' mean component along the gripper's y.
+    pub(crate) normal_side: f32,
+    /// ...and along its approach.
+    pub(crate) normal_approach: f32,
 }
 
 #[cfg(test)]
@@ -608,7 +608,7 @@ mod tests {
                     far,
                     half_opening,
                     normal_step,
-                    _pad1,
+                    seen_free,
                     _pad2,
                     _pad3
                 }),
@@ -617,7 +617,16 @@ mod tests {
             check::<GpuGraspScore>(
                 "grasp",
                 "GraspScore",
-                &members!(GpuGraspScore { code, contact_a, contact_b, cos_a, cos_b, clearance, _pad0, _pad1 }),
+                &members!(GpuGraspScore {
+                    code,
+                    contact_a,
+                    contact_b,
+                    cos_a,
+                    cos_b,
+                    clearance,
+                    normal_side,
+                    normal_approach
+                }),
             ),
             check::<MpcParams>(
                 "mpc",

@@ -57,7 +57,7 @@ use crate::plan::{self, centroid, GoalInstanceReport, Plan, PlanError, PlanInsta
 use crate::rng::Rng;
 use crate::tracking::{InstanceStep, TrackError, TrackParams, Tracker};
 use crate::workspace::Workspace;
-use grasp::{Grasp, GraspChoice, GraspSettings};
+use grasp::{Grasp, GraspChoice, GraspPose, GraspSettings};
 
 /// When an object counts as placed, when a spot counts as taken, and how a blocker is set
 /// aside. The defaults are the ones the simulator's closed loop was measured with
@@ -605,6 +605,8 @@ pub struct Rearranger {
     unchecked: Option<(ActionId, Option<Expected>)>,
     decisions: u64,
     attempts: Vec<Attempt>,
+    /// Grasps the robot reported failed, with the object: not proposed again for it.
+    failed_grasps: Vec<(usize, GraspPose)>,
 }
 
 impl Rearranger {
@@ -622,6 +624,7 @@ impl Rearranger {
             unchecked: None,
             decisions: 0,
             attempts: Vec::new(),
+            failed_grasps: Vec::new(),
         })
     }
 
@@ -1027,7 +1030,8 @@ impl Rearranger {
         transform: Mat4,
     ) -> Result<Result<Option<Grasp>, String>, RearrangeError> {
         let Some(settings) = &self.settings.grasp else { return Ok(Ok(None)) };
-        Ok(match grasp::choose(&state.field, &inst.points, transform, settings)? {
+        let avoid: Vec<GraspPose> = self.failed_grasps.iter().filter(|(o, _)| *o == inst.id).map(|(_, g)| *g).collect();
+        Ok(match grasp::choose(&state.field, &inst.points, transform, settings, &avoid)? {
             GraspChoice::Found(g) => Ok(Some(g)),
             GraspChoice::None(failures) => {
                 let n: usize = failures.iter().map(|f| f.1).sum();
@@ -1096,6 +1100,11 @@ impl Rearranger {
                 state.steps[index].points = state.tracker.positions()[index].clone();
             }
             expected = Some((index, state.tracker.positions()[index].clone()));
+        }
+        if let (Outcome::Failed, Action::PickPlace { object, grasp: Some(g), .. })
+        | (Outcome::Failed, Action::SetAside { object, grasp: Some(g), .. }) = (outcome, &action)
+        {
+            self.failed_grasps.push((*object, g.pose));
         }
         self.unchecked = Some((id, expected));
         self.issued = None;
