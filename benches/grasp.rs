@@ -45,6 +45,7 @@ fn bench_grasps(c: &mut Criterion) {
                 gripper: settings.gripper,
                 normal_step: settings.normal_step,
                 seen_free: settings.seen_free,
+                line_depth: 0.0,
             };
             group.bench_function(BenchmarkId::new(*name, poses.len()), |b| {
                 b.iter(|| field.score_grasps(&problem).expect("scores"))

@@ -23,7 +23,8 @@ struct GraspParams {
     normal_step: f32,
     // A sample a view sees at least this far in front of its surface is free space.
     seen_free: f32,
-    _pad2: u32,
+    // Where along the approach the closing line is (its points come in the template).
+    line_depth: f32,
     _pad3: u32,
 }
 
@@ -174,7 +175,7 @@ fn tap_point(pose: GraspPose, k: u32) -> vec3<f32> {
     if k % 2u == 1u {
         e = -e;
     }
-    return pose.centre.xyz + pose.closing.xyz * contact[j] + e;
+    return pose.centre.xyz + pose.closing.xyz * contact[j] + pose.approach.xyz * gparams.line_depth + e;
 }
 
 @compute @workgroup_size(64)

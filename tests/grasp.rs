@@ -169,3 +169,25 @@ fn a_failed_grasp_is_not_chosen_again() {
         assert_eq!(why, vec![("failed before", all.len())], "{name}");
     }
 }
+
+/// A flat object (1 cm tall) lies below any closing line through the grasp centre, which stays
+/// high enough to keep the fingertips off the table: the pads' tips hold it.
+#[test]
+fn a_flat_object_is_held_by_the_pads_tips() {
+    let flat = Vec3::new(0.05, 0.015, 0.005);
+    let pose = TablePose { xy: Vec2::new(0.0, 0.02), yaw: 0.3 };
+    let (t, poses) = table(&[(flat, pose)]);
+    let frame = t.render(&poses);
+    // Keypoints on the top face and along the sides just above the table.
+    let mut points = box_points(flat, pose);
+    points.iter_mut().filter(|p| p.z < 2.0 * flat.z - 1e-4).for_each(|p| p.z = 0.001);
+    let settings = GraspSettings::default();
+    for (name, engine) in common::engines() {
+        let field = Field::fuse(&engine, &frame, FieldParams::default()).unwrap();
+        let choice = choose(&field, &points, Mat4::IDENTITY, &settings, &[]).unwrap();
+        let GraspChoice::Found(g) = choice else { panic!("{name}: no grasp of the flat box: {choice:?}") };
+        let tips = g.pose.centre.z - settings.gripper.tip_past;
+        assert!(tips > 0.003 && tips < 2.0 * flat.z, "{name}: fingertips at {tips} m: {g:?}");
+        assert!((g.width - 2.0 * flat.y).abs() < WIDTH_TOLERANCE, "{name}: width {}", g.width);
+    }
+}

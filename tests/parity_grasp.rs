@@ -51,7 +51,15 @@ fn grasp_scores_match_on_gpu_and_cpu() {
         // Edge cases: far from everything (nothing seen), and straight down onto the ground.
         poses.push(GraspPose { centre: Vec3::new(5.0, 5.0, 5.0), closing: Vec3::X, approach: -Vec3::Z });
         poses.push(GraspPose { centre: Vec3::new(0.0, 0.0, 0.01), closing: Vec3::Y, approach: -Vec3::Z });
-        let problem = GraspProblem { poses: &poses, gripper: Gripper::default(), normal_step: 0.004, seen_free: 0.005 };
+        // The closing line through the centre, and (4 views) at the pads' tips.
+        let line_depth = if views == 4 { 0.005 } else { 0.0 };
+        let problem = GraspProblem {
+            poses: &poses,
+            gripper: Gripper::default(),
+            normal_step: 0.004,
+            seen_free: 0.005,
+            line_depth,
+        };
         let (a, b) = (fc.score_grasps(&problem).unwrap(), fg.score_grasps(&problem).unwrap());
         assert_eq!(a.len(), poses.len());
         assert_eq!(b.len(), poses.len());
@@ -119,14 +127,33 @@ fn bad_grasp_problems_are_rejected() {
             gripper: Gripper::default(),
             normal_step: 0.004,
             seen_free: 0.005,
+            line_depth: 0.0,
         });
         assert!(matches!(e, Err(FieldError::Grasp(GraspError::Pose { index: 1 }))), "{k}: {e:?}");
     }
     let gripper = Gripper { max_opening: 0.0, ..Gripper::default() };
-    let e = field.score_grasps(&GraspProblem { poses: &[good], gripper, normal_step: 0.004, seen_free: 0.005 });
+    let e = field.score_grasps(&GraspProblem {
+        poses: &[good],
+        gripper,
+        normal_step: 0.004,
+        seen_free: 0.005,
+        line_depth: 0.0,
+    });
     assert!(matches!(e, Err(FieldError::Grasp(GraspError::Gripper))), "{e:?}");
+    let gripper = Gripper::default();
+    for (seen_free, line_depth) in [(0.0, 0.0), (0.005, f32::NAN)] {
+        let e =
+            field.score_grasps(&GraspProblem { poses: &[good], gripper, normal_step: 0.004, seen_free, line_depth });
+        assert!(matches!(e, Err(FieldError::Grasp(GraspError::Gripper))), "{seen_free} {line_depth}: {e:?}");
+    }
     assert!(field
-        .score_grasps(&GraspProblem { poses: &[], gripper: Gripper::default(), normal_step: 0.004, seen_free: 0.005 })
+        .score_grasps(&GraspProblem {
+            poses: &[],
+            gripper: Gripper::default(),
+            normal_step: 0.004,
+            seen_free: 0.005,
+            line_depth: 0.0
+        })
         .unwrap()
         .is_empty());
 }

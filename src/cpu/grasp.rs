@@ -13,7 +13,7 @@ use crate::kernel::grasp::{self, GraspProblem, GraspScore, LINE, NORMAL_TAPS, TE
 
 /// Scores every candidate of `problem` against `views`.
 pub(crate) fn score(problem: &GraspProblem<'_>, views: &[ViewData], params: &FieldParams) -> Vec<GraspScore> {
-    let template = grasp::template(&problem.gripper);
+    let template = grasp::template(&problem.gripper, problem.line_depth);
     let h = problem.gripper.max_opening / 2.0;
     problem
         .poses
@@ -38,7 +38,10 @@ pub(crate) fn score(problem: &GraspProblem<'_>, views: &[ViewData], params: &Fie
                     Ok(contacts) => {
                         let mut nd = [0.0f32; NORMAL_TAPS];
                         let mut nv = [false; NORMAL_TAPS];
-                        for (i, x) in grasp::normal_taps(pose, contacts, problem.normal_step).iter().enumerate() {
+                        for (i, x) in grasp::normal_taps(pose, contacts, problem.normal_step, problem.line_depth)
+                            .iter()
+                            .enumerate()
+                        {
                             (nd[i], nv[i]) = fuse(*x);
                         }
                         grasp::finish(pose, contacts, &nd, &nv, clearance)

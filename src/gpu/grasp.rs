@@ -45,7 +45,8 @@ impl GraspKernel {
         params: &FieldParams,
     ) -> Result<Vec<GraspScore>, GpuError> {
         use wgpu::BufferUsages as U;
-        let template: Vec<[f32; 4]> = grasp::template(&problem.gripper).into_iter().map(vec4).collect();
+        let template: Vec<[f32; 4]> =
+            grasp::template(&problem.gripper, problem.line_depth).into_iter().map(vec4).collect();
         let per = std::mem::size_of::<GpuGraspPose>().max(std::mem::size_of::<GpuGraspScore>()) as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
         let chunk = ((ctx.max_binding() / per) as usize).clamp(1, max_dim * max_dim);
@@ -67,7 +68,7 @@ impl GraspKernel {
                     half_opening: problem.gripper.max_opening / 2.0,
                     normal_step: problem.normal_step,
                     seen_free: problem.seen_free,
-                    _pad2: 0,
+                    line_depth: problem.line_depth,
                     _pad3: 0,
                 };
                 ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&uniform));

@@ -380,8 +380,8 @@ pub(crate) struct GraspParams {
     pub(crate) normal_step: f32,
     /// Free-space margin.
     pub(crate) seen_free: f32,
-    /// Padding.
-    pub(crate) _pad2: u32,
+    /// Where along the approach the closing line is.
+    pub(crate) line_depth: f32,
     /// Padding.
     pub(crate) _pad3: u32,
 }
@@ -609,7 +609,7 @@ mod tests {
                     half_opening,
                     normal_step,
                     seen_free,
-                    _pad2,
+                    line_depth,
                     _pad3
                 }),
             ),

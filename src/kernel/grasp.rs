@@ -100,18 +100,18 @@ impl Default for Gripper {
 }
 
 /// The [`TEMPLATE`] points of `gripper` in its frame: the closing line from `−max_opening/2`
-/// to `+max_opening/2`, then the −x finger, the +x finger (2 × 2 × 8 samples each, open),
+/// to `+max_opening/2` at `line_depth` along the approach, then the −x finger, the +x finger (2 × 2 × 8 samples each, open),
 /// then the palm (4 × 2 × 4). The volumes are sampled on their faces and edges (the first and
 /// last samples of each axis on the box's sides), not at cell centres: a surface that touches
 /// a finger's inner face or the palm's underside is a collision, and cell centres left a band
 /// inside each face unchecked (in the simulator the hand's underside came down on a duck's
 /// head that the palm's lowest cell centres, 7.5 mm up, cleared; the palm was also modelled
 /// 5 mm higher than the Franka hand's is).
-pub(crate) fn template(gripper: &Gripper) -> Vec<Vec3> {
+pub(crate) fn template(gripper: &Gripper, line_depth: f32) -> Vec<Vec3> {
     let h = gripper.max_opening / 2.0;
     let mut out = Vec::with_capacity(TEMPLATE);
     for i in 0..LINE {
-        out.push(Vec3::new(line_offset(h, i), 0.0, 0.0));
+        out.push(Vec3::new(line_offset(h, i), 0.0, line_depth));
     }
     let w = gripper.finger_width;
     let tip = gripper.tip_past;
@@ -183,6 +183,10 @@ pub struct GraspProblem<'a> {
     /// A sample some view sees at least this far in front of its surface is free space
     /// (metres; module doc).
     pub seen_free: f32,
+    /// How far along the approach from the centre the closing line (and its contacts'
+    /// normals) is sampled (metres; 0 through the centre, positive towards the fingertips:
+    /// a flat object is held by the pads' tips).
+    pub line_depth: f32,
 }
 
 /// Why a candidate has no grasp (or that it has one).
@@ -257,12 +261,13 @@ pub(crate) fn contacts(d: &[f32], valid: &[bool], free: &[bool], h: f32) -> Resu
     }
 }
 
-/// The world points whose fused distances give the two contact normals: for contact `j` and
-/// axis `k`, `taps[6j + 2k]` at `+step` and `taps[6j + 2k + 1]` at `−step`.
-pub(crate) fn normal_taps(pose: &GraspPose, contacts: [f32; 2], step: f32) -> [Vec3; NORMAL_TAPS] {
+/// The world points whose fused distances give the two contact normals (on the closing line
+/// `depth` along the approach): for contact `j` and axis `k`, `taps[6j + 2k]` at `+step` and
+/// `taps[6j + 2k + 1]` at `−step`.
+pub(crate) fn normal_taps(pose: &GraspPose, contacts: [f32; 2], step: f32, depth: f32) -> [Vec3; NORMAL_TAPS] {
     let mut out = [Vec3::ZERO; NORMAL_TAPS];
     for (j, &x) in contacts.iter().enumerate() {
-        let p = pose.centre + pose.closing * x;
+        let p = pose.centre + pose.closing * x + pose.approach * depth;
         for k in 0..3 {
             let e = Vec3::AXES[k] * step;
             out[6 * j + 2 * k] = p + e;
@@ -340,6 +345,9 @@ impl GraspProblem<'_> {
             self.normal_step,
             self.seen_free,
         ];
+        if !self.line_depth.is_finite() {
+            return Err(GraspError::Gripper);
+        }
         if !(sizes.iter().all(|s| s.is_finite() && *s > 0.0) && g.palm.is_finite() && g.palm.min_element() > 0.0) {
             return Err(GraspError::Gripper);
         }
@@ -393,7 +401,7 @@ mod tests {
     #[test]
     fn the_template_samples_the_fingers_inner_faces_and_the_palms_underside() {
         let g = Gripper::default();
-        let t = template(&g);
+        let t = template(&g, 0.0);
         assert_eq!(t.len(), TEMPLATE);
         let h = g.max_opening / 2.0;
         let fingers = &t[LINE..LINE + 2 * FINGER_SAMPLES];

@@ -272,8 +272,10 @@ pub fn choose(
 ) -> Result<GraspChoice, FieldError> {
     let mass = centroid(points);
     let lowest = lowest_centre(points, settings);
+    let depth = line_depth(points, settings);
     let why_not = |pose: &GraspPose, score: &GraspScore| {
-        settings.infeasible(pose, score).or_else(|| {
+        let score = if depth > 0.0 { level(score) } else { *score };
+        settings.infeasible(pose, &score).or_else(|| {
             let place = moved(pose, transform);
             settings.reach.filter(|r| !r.reaches(&place)).map(|_| "place out of reach")
         })
@@ -285,7 +287,7 @@ pub fn choose(
     // (proposal, pose, score) of the feasible variants, and the second batch's poses.
     let mut options: Vec<(usize, GraspPose, GraspScore)> = Vec::new();
     let mut second: Vec<(usize, GraspPose)> = Vec::new();
-    for (k, (pose, score)) in proposed.iter().zip(score(field, &proposed, settings)?).enumerate() {
+    for (k, (pose, score)) in proposed.iter().zip(score(field, &proposed, settings, depth)?).enumerate() {
         match why_not(pose, &score) {
             None => {
                 options.push((k, *pose, score));
@@ -300,7 +302,7 @@ pub fn choose(
         }
     }
     let poses: Vec<GraspPose> = second.iter().map(|s| s.1).collect();
-    for ((k, pose), score) in second.into_iter().zip(score(field, &poses, settings)?) {
+    for ((k, pose), score) in second.into_iter().zip(score(field, &poses, settings, depth)?) {
         match why_not(&pose, &score) {
             None => options.push((k, pose, score)),
             Some(why) if reasons[k].is_some() => reasons[k] = Some(why),
@@ -312,7 +314,7 @@ pub fn choose(
         .iter()
         .flat_map(|(_, p, _)| ends.map(|z| GraspPose { centre: p.centre + p.approach * z, ..*p }))
         .collect();
-    let pad_scores = score(field, &shifted, settings)?;
+    let pad_scores = score(field, &shifted, settings, 0.0)?;
     let mut best: Option<(f32, GraspPose, GraspScore)> = None;
     let mut survived = vec![false; proposed.len()];
     for (n, (k, pose, score)) in options.into_iter().enumerate() {
@@ -328,6 +330,8 @@ pub fn choose(
             continue;
         }
         survived[k] = true;
+        // A flat object's antipodality as judged (`level`) ranks and reports it too.
+        let score = if depth > 0.0 { level(&score) } else { score };
         let q = settings.quality(&pose, &score, mass);
         if best.as_ref().is_none_or(|b| q > b.0) {
             best = Some((q, pose, score));
@@ -436,15 +440,54 @@ fn centre_on_contacts(pose: &GraspPose, score: &GraspScore, across: Option<f32>)
     GraspPose { centre, ..*pose }
 }
 
-/// `poses` scored on `field` with `settings`' gripper.
-fn score(field: &Field, poses: &[GraspPose], settings: &GraspSettings) -> Result<Vec<GraspScore>, FieldError> {
+/// `poses` scored on `field` with `settings`' gripper, the closing line `line_depth` along
+/// the approach.
+fn score(
+    field: &Field,
+    poses: &[GraspPose],
+    settings: &GraspSettings,
+    line_depth: f32,
+) -> Result<Vec<GraspScore>, FieldError> {
+    if poses.is_empty() {
+        return Ok(Vec::new());
+    }
     field.score_grasps(&GraspProblem {
         poses,
         gripper: settings.gripper,
         normal_step: settings.normal_step,
         seen_free: settings.seen_free,
+        line_depth,
     })
 }
+
+/// The closing line's depth for an object at `points` ([`choose`]): through the centre, or,
+/// for an object so flat that the lowest centre's line passes within [`FLAT_MARGIN`] of its
+/// top, at the pads' tip end (the pads' tips hold it; a 6 mm fork lies below any line through
+/// the centre, which stays 1.2 cm up to keep the fingertips off the table).
+fn line_depth(points: &[Vec3], settings: &GraspSettings) -> f32 {
+    let top = points.iter().map(|p| p.z).fold(f32::NEG_INFINITY, f32::max);
+    if top < lowest_centre(points, settings) + FLAT_MARGIN {
+        pad_ends(&settings.gripper)[0]
+    } else {
+        0.0
+    }
+}
+
+/// `score` with its antipodality measured in the plane across the approach (a flat object's):
+/// each contact's cosine over the length of its normal's part in that plane, with the mean
+/// side component of the two. Where the line passes a few millimetres under a flat object's
+/// top, the central differences straddle the top face and tilt the normals up by 30–45°
+/// (the field cannot resolve a 1 cm side at a 4 mm step); a pinch by the pads' tips pushes
+/// across, and the part of the normal along the approach takes no part in it.
+fn level(score: &GraspScore) -> GraspScore {
+    let side = score.normal_offset[0];
+    let cosines = score.cosines.map(|c| if c > 0.0 { c / (c * c + side * side).sqrt() } else { c });
+    GraspScore { cosines, ..*score }
+}
+
+/// An object whose top is less than this above the lowest centre's closing line is held by
+/// the pads' tips ([`line_depth`], metres): the line then meets no more than 5 mm of its side.
+pub const FLAT_MARGIN: f32 = 0.005;
 
 #[cfg(test)]
 mod tests {
