@@ -70,8 +70,8 @@ def test_every_task_rearranges_the_table(task):
     assert result["success_rate"] == 1.0
 
 
-# The arm runs this project's own tasks; on the Table 1 tasks it finds no feasible grasp of the
-# flat utensils, the pen or the apples yet (docs/simulator.md, measured on 5 seeds).
+# The arm runs this project's own tasks; on the Table 1 tasks the flat utensils and the pen slip
+# from the pads' tips (docs/simulator.md, measured on 5 seeds).
 ARM_TASKS = ["mugs", "push", "tidy"]
 
 
@@ -79,21 +79,20 @@ ARM_TASKS = ["mugs", "push", "tidy"]
 def test_the_arm_executes_every_task(task):
     # The Franka arm executes: each pick grasped from the field and checked by the arm (held
     # or failed, with the cause), the place measured by the simulator's truth. The arm meets the
-    # success target on pushing (docs/simulator.md); on the pick-and-place tasks it does not
-    # yet, so there the test holds the grasps and their records, not the outcome.
+    # 90 % target on every task over 20 seeds (docs/simulator.md); these two succeed.
     result = run_sim(task, "panda")
+    assert result["success_rate"] == 1.0, result["episodes"]
     picks = [a for e in result["episodes"] for a in e["actions"] if a["action"] != "push"]
     for a in picks:
         assert 0 < a["grasp_width_m"] < 0.08 and a["grasp_held"] == (a["outcome"] == "executed")
         assert a["place_error_m"] >= 0 and "others_moved_m" in a
         assert a["grasp_held"] or a["why"].startswith(("missed", "slipped"))
     if TASKS[task].skill == "push":
-        assert result["success_rate"] == 1.0, result["episodes"]
         pushes = [a for e in result["episodes"] for a in e["actions"]]
         assert pushes and all(a["push_error_m"] >= 0 and a["push_error_deg"] >= 0 for a in pushes)
     else:
         held = sum(a["grasp_held"] for a in picks)
-        # Two seeds are few attempts (3 to 6): two thirds held is far below the 85–97 % measured.
+        # Two seeds are few attempts (3 to 6): two thirds held is far below the 92-100 % measured.
         assert picks and held >= 2 / 3 * len(picks), f"{held} of {len(picks)} grasps held"
 
 

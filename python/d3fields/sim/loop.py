@@ -159,7 +159,8 @@ class Episode:
                 dynamics=self.dynamics if push else "analytic", keypoints=self.keypoints, samples=self.samples,
                 iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE,
                 grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire,
-                association_voxel=self.task.association_voxel, descriptors=self.descriptors, **self.robot.placed)
+                association_voxel=self.task.association_voxel, descriptors=self.descriptors,
+                **self.robot.placed[self.task.skill])
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
             correspondence = self.correspondence(self.frame)

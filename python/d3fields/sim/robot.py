@@ -19,11 +19,14 @@ import pybullet as pb
 from .world import HZ
 
 # The arm's base at the table's edge (the table spans ±0.45 m), its shoulder 0.333 m above it,
-# and the farthest the hand's grasp point reaches from the shoulder with the hand pointing down
-# (the Panda's 0.855 m less the hand's length and a margin for the wrist).
+# the farthest its wrist (the flange, panda_link8) gets from the shoulder, and the hand's length
+# from the flange to the grasp point. Measured by inverse kinematics with the hand pointing down
+# over the table: the flange reaches 0.828 m at full stretch, grasp points whose flange is
+# within 0.81 m are reached to 0.5 mm, and 0.815 m to 2 mm.
 BASE = (-0.56, 0.0, 0.0)
 SHOULDER = (BASE[0], BASE[1], BASE[2] + 0.333)
-REACH = 0.80
+REACH = 0.81
+WRIST = 0.105
 ARM = list(range(7))
 FINGERS = (9, 10)
 TCP = 11  # panda_grasptarget: z along the approach, fingers along its y
@@ -36,6 +39,13 @@ PARK = [0.0, -1.6, 0.0, -2.9, 0.0, 1.9, 0.785]
 ARM_FORCE = [87.0] * 4 + [12.0] * 3
 GRIP_FORCE = 40.0
 GRIP_S = 0.4  # how long the fingers are given to open or close
+# Letting go: the fingers open fully (where the grasp planner checked them clear of the object)
+# in steps over this long (about 5 cm/s). Opened at once, the position controller flings them
+# apart and the squeezed contacts kick the object as they part (a duck set down upright rolled
+# onto its side); opened only a little past the object's width, a finger dragged a duck's
+# wider head up on the retreat.
+RELEASE_S = 0.8
+RELEASE_STEPS = 16
 OPEN = 0.04  # each finger, metres
 # Cartesian paths are followed in steps of this (metres) at this speed (m/s).
 PATH_STEP = 0.01
@@ -93,11 +103,14 @@ class Panda:
     """The simulated arm (module doc). `execute(action, world)` returns (outcome, record)."""
 
     name = "panda"
-    # When the session counts an object placed: the arm sets an object down to about 1 cm and
-    # 8° of where it is asked to (mean over the 20 mug seeds), so the session's default (1 cm,
-    # 7.5°: half the success tolerances, for an executor that puts objects exactly) would only
-    # make it place again and again; three quarters of the tolerances leave room for that.
-    placed = {"placed_m": 0.015, "placed_deg": 11.0}
+    # When the session counts an object placed, per skill. Picked and placed: the arm sets a mug
+    # down a median 0.7 cm and 5° from where it is asked to (20 seeds), a quarter of them past
+    # 1 cm or 8°, so the session's default (1 cm, 7.5°: half the success tolerances, for an
+    # executor that puts objects exactly) would place them again and again; three quarters of
+    # the tolerances leave room for that. Pushed: the default, as for the ideal executor; the
+    # push is planned again from each observation, and three quarters let episodes stop at
+    # 15-17° of true yaw error (the goal match's yaw is good to about 5°).
+    placed = {"pick-place": {"placed_m": 0.015, "placed_deg": 11.0}, "push": {}}
 
     def __init__(self, client):
         self.client = c = client
@@ -112,8 +125,8 @@ class Panda:
         self.park(instant=True)
 
     def reach(self):
-        """(shoulder, radius): what the session keeps grasps and places within."""
-        return SHOULDER, REACH
+        """(shoulder, radius, wrist): what the session keeps grasps and places within."""
+        return SHOULDER, REACH, WRIST
 
     # --- motion -------------------------------------------------------------------------
     def _joints(self):
@@ -162,9 +175,11 @@ class Panda:
         self._settle_arm(pos, orn)
 
     def _settle_arm(self, pos, orn, tolerance=0.002, limit=HZ):
-        q = self._ik(pos, orn)
+        # The inverse kinematics is solved again from where the arm is each time: one solve
+        # from a pose far from the goal can stop short of it (a folded elbow near the base
+        # left the hand 3 cm above a grasp), and each solve from nearer gets closer.
         for _ in range(limit // 8):
-            self._command(q)
+            self._command(self._ik(pos, orn))
             self._step(8)
             if np.linalg.norm(self.tcp()[0] - pos) < tolerance:
                 return
@@ -183,6 +198,13 @@ class Panda:
         """Opens to `width` per finger (or closes, width 0) under the force limit."""
         self.fingers = width
         self._hold(self._joints(), GRIP_S)
+
+    def release(self):
+        """Opens the fingers gradually from the held width to fully open (RELEASE_S)."""
+        start = self.opening() / 2
+        for k in range(1, RELEASE_STEPS + 1):
+            self.fingers = start + (OPEN - start) * k / RELEASE_STEPS
+            self._hold(self._joints(), RELEASE_S / RELEASE_STEPS)
 
     def opening(self):
         return sum(s[0] for s in pb.getJointStates(self.arm, list(FINGERS), physicsClientId=self.client))
@@ -235,10 +257,11 @@ class Panda:
         {"grasp_held", "why"})."""
         pose, place = grasp["pose"], grasp["place"]
         orn, porn = self._wrist(pose, place)
-        width = min(OPEN, grasp["width_m"] / 2 + 0.015)
+        # Fully open, as the grasp planner checked the fingers clear of everything: a narrower
+        # opening puts the fingers where nothing was checked (an object wider above its
+        # contacts than the opening is, a duck's head, was knocked over so).
         self.grip(OPEN)
         self.move_to(grasp["pre_grasp"], orn)
-        self.grip(width)
         self.move_to(pose["centre"], orn, speed=SPEED / 2)
         self.grip(0.0)
         record = {"grasp_held": False}
@@ -263,7 +286,7 @@ class Panda:
         self.move_to(grasp["pre_place"], porn, speed=CARRY_SPEED)
         self._hold(self._ik(grasp["pre_place"], porn), PAUSE_S)  # let the object stop swinging
         self.move_to(np.asarray(place["centre"]) + np.array([0.0, 0.0, RELEASE]), porn, speed=SPEED / 4)
-        self.grip(OPEN)
+        self.release()
         self.move_to(grasp["pre_place"], porn, speed=SPEED / 2)
         self.move_to(self._transit(grasp["pre_place"]), porn)
         self.park()
@@ -295,7 +318,7 @@ class Ideal:
     """The planner's dynamics executed exactly (module doc)."""
 
     name = "ideal"
-    placed = {}
+    placed = {"pick-place": {}, "push": {}}
 
     def __init__(self, client):
         self.client = client
