@@ -191,29 +191,3 @@ fn a_flat_object_is_held_by_the_pads_tips() {
         assert!((g.width - 2.0 * flat.y).abs() < WIDTH_TOLERANCE, "{name}: width {}", g.width);
     }
 }
-
-/// The hand at the place is checked too: a neighbour 1.5 cm from where a long side of the box
-/// will be rules out every grasp that fits (the across ones hit it there, the along ones do not
-/// fit), while the same box with the same neighbour is grasped for a place away from it.
-#[test]
-fn a_place_whose_fingers_would_hit_a_neighbour_is_ruled_out() {
-    let narrow = Vec3::new(0.06, 0.025, 0.03);
-    let pose = TablePose { xy: Vec2::new(-0.12, -0.03), yaw: 0.4 };
-    let shift = Vec3::new(0.2, 0.0, 0.0);
-    let target = TablePose { xy: pose.xy + shift.truncate(), yaw: pose.yaw };
-    let side = Vec3::new(-pose.yaw.sin(), pose.yaw.cos(), 0.0);
-    let block = Vec3::new(0.08, 0.05, 0.04);
-    let near = TablePose { xy: target.xy + (side * (0.025 + 0.015 + 0.05)).truncate(), yaw: pose.yaw };
-    let (t, poses) = table(&[(narrow, pose), (block, near)]);
-    let frame = t.render(&poses);
-    let points = box_points(narrow, pose);
-    let settings = GraspSettings::default();
-    for (name, engine) in common::engines() {
-        let field = Field::fuse(&engine, &frame, FieldParams::default()).unwrap();
-        let there = choose(&field, &points, Mat4::from_translation(shift), &settings, &[]).unwrap();
-        let GraspChoice::None(why) = &there else { panic!("{name}: placed into the neighbour: {there:?}") };
-        assert!(why.iter().any(|(w, _)| *w == "the fingers or palm collide at the place"), "{name}: {why:?}");
-        let away = Mat4::from_translation(Vec3::new(0.0, -0.15, 0.0));
-        assert!(matches!(choose(&field, &points, away, &settings, &[]).unwrap(), GraspChoice::Found(_)), "{name}");
-    }
-}

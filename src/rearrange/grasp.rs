@@ -258,10 +258,8 @@ pub enum GraspChoice {
 ///    the centre's height (in the simulator a line across a duck's neck found a 4.7 cm grasp
 ///    and the pads closed on its 7.8 cm head, knocking it over).
 ///
-/// With them, the hand at each feasible one's place, when the place is farther than
-/// [`PLACE_CHECK_M`] from the object: its fingers and palm must clear what is there (a place
-/// beside a neighbour knocked it over). The best of the feasible ones is chosen as it was
-/// scored (the hand goes where its fingers were checked).
+/// The best of the feasible ones is chosen as it was scored (the hand goes where its fingers
+/// were checked).
 ///
 /// Candidates near a grasp in `avoid` (one the robot reported failed on this object: within
 /// [`AVOID_RADIUS`] and [`AVOID_TURN_DEG`]) are not proposed again.
@@ -317,23 +315,9 @@ pub fn choose(
         .flat_map(|(_, p, _)| ends.map(|z| GraspPose { centre: p.centre + p.approach * z, ..*p }))
         .collect();
     let pad_scores = score(field, &shifted, settings, 0.0)?;
-    // The hand at the place, for the options whose place is away from where the object is
-    // (nearer, the object's own surface would be in the way of its own place).
-    let places: Vec<GraspPose> = options
-        .iter()
-        .map(|(_, p, _)| moved(p, transform))
-        .filter(|q| ((q.centre - mass).truncate()).length() > PLACE_CHECK_M)
-        .collect();
-    let mut place_scores = score(field, &places, settings, 0.0)?.into_iter();
     let mut best: Option<(f32, GraspPose, GraspScore)> = None;
     let mut survived = vec![false; proposed.len()];
     for (n, (k, pose, score)) in options.into_iter().enumerate() {
-        let place = moved(&pose, transform);
-        let at_place = ((place.centre - mass).truncate()).length() > PLACE_CHECK_M;
-        if at_place && place_scores.next().is_some_and(|s| s.clearance < settings.min_clearance) {
-            reasons[k] = Some("the fingers or palm collide at the place");
-            continue;
-        }
         let score = match on_pads(&score, &pad_scores[2 * n..2 * n + 2]) {
             Ok(score) => score,
             Err(why) => {
@@ -409,12 +393,6 @@ pub fn on_pads(centre: &GraspScore, ends: &[GraspScore]) -> Result<GraspScore, &
     }
     Ok(s)
 }
-
-/// The hand at the place is checked against the field ([`choose`]) when the place is farther
-/// than this from the object's centroid (metres): nearer, the object itself, still where it
-/// was, would be in the hand's way at its own place (half the opening, a finger's root and the
-/// object's half width are about this).
-pub const PLACE_CHECK_M: f32 = 0.08;
 
 /// A candidate within this of a grasp the robot reported failed (metres, centre to centre)...
 pub const AVOID_RADIUS: f32 = 0.015;
