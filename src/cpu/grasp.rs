@@ -1,7 +1,7 @@
 //! CPU twin of `shaders/grasp.wgsl`: each candidate's template points fused one by one
-//! ([`super::fuse::geometry`]), the closing line's with their free-space evidence ([`seen_free`]), then the
-//! contract's reductions in the shader's order ([`crate::kernel::grasp`]). Candidates run in
-//! parallel.
+//! ([`super::fuse::geometry`]), the closing line's with their free-space evidence
+//! ([`seen_free`]), then the contract's reductions in the shader's order
+//! ([`crate::kernel::grasp`]). Candidates run in parallel.
 
 use glam::Vec3;
 use rayon::prelude::*;

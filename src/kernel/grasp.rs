@@ -321,8 +321,10 @@ pub enum GraspError {
         /// The candidate.
         index: usize,
     },
-    /// A gripper size, step or margin that is not positive.
-    #[error("the gripper's sizes, the normal step and the free-space margin must be positive and finite")]
+    /// A gripper size, step or margin that is not positive, or a line depth that is not finite.
+    #[error(
+        "the gripper's sizes, the normal step and the free-space margin must be positive and finite, the line depth finite"
+    )]
     Gripper,
 }
 

@@ -309,6 +309,8 @@ pub fn choose(
             Some(_) => {}
         }
     }
+    // Both ends in one batch: the options moved along their approach put the centre line at
+    // each end (a `line_depth` per end would be one dispatch and readback each).
     let ends = pad_ends(&settings.gripper);
     let shifted: Vec<GraspPose> = options
         .iter()

@@ -605,8 +605,6 @@ pub struct Rearranger {
     unchecked: Option<(ActionId, Option<Expected>)>,
     decisions: u64,
     attempts: Vec<Attempt>,
-    /// Grasps the robot reported failed, with the object: not proposed again for it.
-    failed_grasps: Vec<(usize, GraspPose)>,
 }
 
 impl Rearranger {
@@ -624,7 +622,6 @@ impl Rearranger {
             unchecked: None,
             decisions: 0,
             attempts: Vec::new(),
-            failed_grasps: Vec::new(),
         })
     }
 
@@ -1030,7 +1027,20 @@ impl Rearranger {
         transform: Mat4,
     ) -> Result<Result<Option<Grasp>, String>, RearrangeError> {
         let Some(settings) = &self.settings.grasp else { return Ok(Ok(None)) };
-        let avoid: Vec<GraspPose> = self.failed_grasps.iter().filter(|(o, _)| *o == inst.id).map(|(_, g)| *g).collect();
+        // The grasps of this object the robot reported failed are not proposed again.
+        let avoid: Vec<GraspPose> = self
+            .attempts
+            .iter()
+            .filter(|a| a.outcome == Outcome::Failed)
+            .filter_map(|a| match &a.action {
+                Action::PickPlace { object, grasp: Some(g), .. } | Action::SetAside { object, grasp: Some(g), .. }
+                    if *object == inst.id =>
+                {
+                    Some(g.pose)
+                }
+                _ => None,
+            })
+            .collect();
         Ok(match grasp::choose(&state.field, &inst.points, transform, settings, &avoid)? {
             GraspChoice::Found(g) => Ok(Some(g)),
             GraspChoice::None(failures) => {
@@ -1100,11 +1110,6 @@ impl Rearranger {
                 state.steps[index].points = state.tracker.positions()[index].clone();
             }
             expected = Some((index, state.tracker.positions()[index].clone()));
-        }
-        if let (Outcome::Failed, Action::PickPlace { object, grasp: Some(g), .. })
-        | (Outcome::Failed, Action::SetAside { object, grasp: Some(g), .. }) = (outcome, &action)
-        {
-            self.failed_grasps.push((*object, g.pose));
         }
         self.unchecked = Some((id, expected));
         self.issued = None;
