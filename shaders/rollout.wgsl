@@ -38,6 +38,10 @@ const NET_DEC1_W: u32 = 1216u;
 const NET_DEC1_B: u32 = 1472u;
 const NET_DEC2_W: u32 = 1488u;
 const NET_DEC2_B: u32 = 1520u;
+// Weights per ensemble member (`push_net::WEIGHT_COUNT`): member k's tensors start at k times it.
+const NET_WEIGHTS: u32 = 1522u;
+// `push_net::MAX_MEMBERS`.
+const MAX_MEMBERS: u32 = 8u;
 // `kernel::rollout::BEHIND_PENALTY`, `kernel::rollout::MIN_PUSH`.
 const BEHIND_PENALTY: f32 = 1e8;
 const MIN_PUSH: f32 = 1e-6;
@@ -58,9 +62,11 @@ struct RolloutParams {
     half_width: f32,
     // Squared radius of gyration of the keypoints about the pivot (`kernel::rollout::gyration`).
     gyration: f32,
+    // The learned model's ensemble members (1 otherwise), and the weight of their disagreement in
+    // the cost (`kernel::rollout::ensemble_cost`).
+    members: u32,
+    disagreement: f32,
     _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
     // xyz; w = 1 / Σ weights.
     pivot: vec4<f32>,
     camera: Camera,
@@ -72,7 +78,8 @@ struct RolloutParams {
 @group(0) @binding(2) var<storage, read> targets: array<vec2<f32>>;
 @group(0) @binding(3) var<storage, read> actions: array<f32>;
 @group(0) @binding(4) var<storage, read_write> costs: array<f32>;
-// The learned push model's weights (`kernel::push_net` layout); 4 unused floats otherwise.
+// The learned push model's weights (`kernel::push_net` layout, an ensemble's members one after
+// another); 4 unused floats otherwise.
 @group(0) @binding(5) var<storage, read> net: array<f32>;
 
 // The learned model's per-keypoint states: hidden vectors after A (a_j), push-frame positions.
@@ -113,10 +120,11 @@ fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
     return INF;
 }
 
-// One learned push from `pose` (`kernel::push_net::learned_step`): thread `lid` carries keypoint
-// `lid` (the learned model takes at most WG keypoints) through the graph network in the push's
-// frame, then four sum-reductions give the 2D Procrustes fit of the displaced keypoints.
-fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32) -> Pose {
+// One learned push from `pose` (`kernel::rollout::learned_step`) by the ensemble member whose
+// weights start at `net[w]`: thread `lid` carries keypoint `lid` (the learned model takes at most
+// WG keypoints) through the graph network in the push's frame, then four sum-reductions give the
+// 2D Procrustes fit of the displaced keypoints.
+fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32, w0: u32) -> Pose {
     let n = params.n_points;
     let live = lid < n;
     let left = vec2<f32>(-dir.y, dir.x);
@@ -145,16 +153,16 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     for (var o = 0u; o < NET_HIDDEN; o++) {
         var s = 0.0;
         for (var k = 0u; k < 6u; k++) {
-            s += net[NET_ENC1_W + o * 6u + k] * input[k];
+            s += net[w0 + NET_ENC1_W + o * 6u + k] * input[k];
         }
-        t[o] = max(s + net[NET_ENC1_B + o], 0.0);
+        t[o] = max(s + net[w0 + NET_ENC1_B + o], 0.0);
     }
     for (var o = 0u; o < NET_HIDDEN; o++) {
         var s = 0.0;
         for (var k = 0u; k < NET_HIDDEN; k++) {
-            s += net[NET_ENC2_W + o * NET_HIDDEN + k] * t[k];
+            s += net[w0 + NET_ENC2_W + o * NET_HIDDEN + k] * t[k];
         }
-        h[o] = max(s + net[NET_ENC2_B + o], 0.0);
+        h[o] = max(s + net[w0 + NET_ENC2_B + o], 0.0);
     }
     let r2 = (NET_RADIUS * NET_POSITION_SCALE) * (NET_RADIUS * NET_POSITION_SCALE);
     for (var step = 0u; step < NET_STEPS; step++) {
@@ -162,7 +170,7 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
             for (var o = 0u; o < NET_HIDDEN; o++) {
                 var s = 0.0;
                 for (var k = 0u; k < NET_HIDDEN; k++) {
-                    s += net[NET_MSG_A + o * NET_HIDDEN + k] * h[k];
+                    s += net[w0 + NET_MSG_A + o * NET_HIDDEN + k] * h[k];
                 }
                 net_a[lid * NET_HIDDEN + o] = s;
             }
@@ -178,8 +186,8 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
                 let d = net_p[j] - p;
                 if j != lid && dot(d, d) < r2 {
                     for (var o = 0u; o < NET_HIDDEN; o++) {
-                        let b = net[NET_MSG_B + 2u * o] * d.x + net[NET_MSG_B + 2u * o + 1u] * d.y;
-                        m[o] += max(net_a[j * NET_HIDDEN + o] + b + net[NET_MSG_C + o], 0.0);
+                        let b = net[w0 + NET_MSG_B + 2u * o] * d.x + net[w0 + NET_MSG_B + 2u * o + 1u] * d.y;
+                        m[o] += max(net_a[j * NET_HIDDEN + o] + b + net[w0 + NET_MSG_C + o], 0.0);
                     }
                     count++;
                 }
@@ -189,12 +197,12 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
         for (var o = 0u; o < NET_HIDDEN; o++) {
             var s = 0.0;
             for (var k = 0u; k < NET_HIDDEN; k++) {
-                s += net[NET_UPD_W + o * 2u * NET_HIDDEN + k] * h[k];
+                s += net[w0 + NET_UPD_W + o * 2u * NET_HIDDEN + k] * h[k];
             }
             for (var k = 0u; k < NET_HIDDEN; k++) {
-                s += net[NET_UPD_W + o * 2u * NET_HIDDEN + NET_HIDDEN + k] * (m[k] * inv);
+                s += net[w0 + NET_UPD_W + o * 2u * NET_HIDDEN + NET_HIDDEN + k] * (m[k] * inv);
             }
-            t[o] = max(s + net[NET_UPD_B + o], 0.0);
+            t[o] = max(s + net[w0 + NET_UPD_B + o], 0.0);
         }
         for (var o = 0u; o < NET_HIDDEN; o++) {
             h[o] += t[o];
@@ -205,17 +213,17 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     for (var o = 0u; o < NET_HIDDEN; o++) {
         var s = 0.0;
         for (var k = 0u; k < NET_HIDDEN; k++) {
-            s += net[NET_DEC1_W + o * NET_HIDDEN + k] * h[k];
+            s += net[w0 + NET_DEC1_W + o * NET_HIDDEN + k] * h[k];
         }
-        t[o] = max(s + net[NET_DEC1_B + o], 0.0);
+        t[o] = max(s + net[w0 + NET_DEC1_B + o], 0.0);
     }
     var dx = 0.0;
     var dy = 0.0;
     for (var k = 0u; k < NET_HIDDEN; k++) {
-        dx += net[NET_DEC2_W + k] * t[k];
-        dy += net[NET_DEC2_W + NET_HIDDEN + k] * t[k];
+        dx += net[w0 + NET_DEC2_W + k] * t[k];
+        dy += net[w0 + NET_DEC2_W + NET_HIDDEN + k] * t[k];
     }
-    let disp = vec2<f32>(dx + net[NET_DEC2_B], dy + net[NET_DEC2_B + 1u]) / NET_POSITION_SCALE;
+    let disp = vec2<f32>(dx + net[w0 + NET_DEC2_B], dy + net[w0 + NET_DEC2_B + 1u]) / NET_POSITION_SCALE;
     let moved = q + dir * disp.x + left * disp.y;
     let cq = vec2<f32>(reduce_sum(lid, q.x * w), reduce_sum(lid, q.y * w)) / count_all;
     let cm = vec2<f32>(reduce_sum(lid, moved.x * w), reduce_sum(lid, moved.y * w)) / count_all;
@@ -280,6 +288,43 @@ fn cost_sum(pose: Pose, first: u32, stride: u32) -> f32 {
     return sum;
 }
 
+// Σ of the weighted ensemble costs (`kernel::rollout::ensemble_cost`) of keypoints first,
+// first + stride, ... at the members' poses: the squared distance of the members' mean pixel
+// from the goal plus `disagreement` times the members' mean squared distance from that mean.
+fn ensemble_cost_sum(poses: array<Pose, MAX_MEMBERS>, first: u32, stride: u32) -> f32 {
+    let members = params.members;
+    var sc: array<vec2<f32>, MAX_MEMBERS>;
+    for (var k = 0u; k < members; k++) {
+        sc[k] = vec2<f32>(sin(poses[k].yaw), cos(poses[k].yaw));
+    }
+    var sum = 0.0;
+    var px: array<vec2<f32>, MAX_MEMBERS>;
+    for (var i = first; i < params.n_points; i += stride) {
+        let p = points[i];
+        var seen = true;
+        var mean = vec2<f32>(0.0);
+        for (var k = 0u; k < members; k++) {
+            let c = to_camera(params.camera, apply(poses[k], sc[k], p.xyz));
+            seen = seen && c.z > MIN_DEPTH;
+            px[k] = to_pixel(params.camera, c);
+            mean += px[k];
+        }
+        var d2 = BEHIND_PENALTY;
+        if seen {
+            mean = mean / f32(members);
+            var spread = 0.0;
+            for (var k = 0u; k < members; k++) {
+                let e = px[k] - mean;
+                spread += dot(e, e);
+            }
+            let e = mean - targets[i];
+            d2 = dot(e, e) + params.disagreement * (spread / f32(members));
+        }
+        sum += p.w * d2;
+    }
+    return sum;
+}
+
 // Keypoint k's weighted squared pixel distance at `pose`.
 fn keypoint_cost(pose: Pose, sc: vec2<f32>, k: u32) -> f32 {
     let p = points[k];
@@ -300,6 +345,29 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
     if m >= params.n_samples {
         return;
     }
+    if params.model == MODEL_LEARNED {
+        // Every member rolls the sample out; the cost weighs their mean and spread.
+        var poses: array<Pose, MAX_MEMBERS>;
+        for (var k = 0u; k < params.members; k++) {
+            var pose = Pose(vec2<f32>(0.0), 0.0);
+            for (var step = 0u; step < params.horizon; step++) {
+                let a = (m * params.horizon + step) * params.action_dim;
+                let start = vec2<f32>(actions[a], actions[a + 1u]);
+                let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
+                let len = length(d);
+                // Uniform: every thread reads the same action.
+                if len > MIN_PUSH {
+                    pose = learned_push(pose, lid, start, d / len, len, k * NET_WEIGHTS);
+                }
+            }
+            poses[k] = pose;
+        }
+        let sum = reduce_sum(lid, ensemble_cost_sum(poses, lid, WG));
+        if lid == 0u {
+            costs[m] = sum * params.pivot.w;
+        }
+        return;
+    }
     var pose = Pose(vec2<f32>(0.0), 0.0);
     for (var step = 0u; step < params.horizon; step++) {
         let a = (m * params.horizon + step) * params.action_dim;
@@ -312,13 +380,9 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             // Uniform: every thread reads the same action.
             if len > MIN_PUSH {
                 let dir = d / len;
-                if params.model == MODEL_LEARNED {
-                    pose = learned_push(pose, lid, start, dir, len);
-                } else {
-                    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                    let mine = nearest_swept(pose, sc, start, dir, lid, WG);
-                    pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index).index);
-                }
+                let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+                let mine = nearest_swept(pose, sc, start, dir, lid, WG);
+                pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index).index);
             }
         }
     }

@@ -50,6 +50,6 @@ pub mod kernel {
 
     /// Rollouts and their costs.
     pub mod rollout {
-        pub use crate::kernel::rollout::{gyration, roll_out, task_cost};
+        pub use crate::kernel::rollout::{ensemble_cost, gyration, roll_out, sample_cost, task_cost};
     }
 }

@@ -157,6 +157,7 @@ fn rollout_costs_match_on_gpu_and_cpu() {
                 let pose = d3fields::internals::kernel::rollout::roll_out(
                     &problem,
                     d3fields::internals::kernel::rollout::gyration(problem.cost.points, problem.cost.pivot),
+                    0,
                     seq,
                 );
                 task.points.iter().any(|&p| {
@@ -569,7 +570,7 @@ fn the_learned_push_model_equals_pytorchs_forward() {
         let length = t[&format!("case{case}.length")].values[0];
         let want = &t[&format!("case{case}.displacement")].values;
         let pts: Vec<Vec3> = points.values.chunks_exact(3).map(Vec3::from_slice).collect();
-        let got = net.forward(&pts, length);
+        let got = net.forward(0, &pts, length);
         assert_eq!(got.len() * 2, want.len());
         for (i, (g, w)) in got.iter().zip(want.chunks_exact(2)).enumerate() {
             assert!(
@@ -583,7 +584,8 @@ fn the_learned_push_model_equals_pytorchs_forward() {
 }
 
 /// Learned rollout costs, GPU against CPU: the network's float32 sums and the Procrustes fit's
-/// reductions run in another order (a tree on the GPU), compounded over a horizon of 3.
+/// reductions run in another order (a tree on the GPU), compounded over a horizon of 3; an
+/// ensemble's cost adds its members' spread, summed in the same member order on both.
 const LEARNED_REL: f32 = 2e-3;
 const LEARNED_ABS: f32 = 0.05;
 
@@ -596,18 +598,35 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
     let per_thread = layout_gpu_field(None, Some(RolloutLayout::Thread)).unwrap();
     let cpu = cpu_field();
     let mut rng = Rng::new(seed("learned_rollout_costs_match_on_gpu_and_cpu"));
-    let net = PushNet::from_flat((0..WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect()).unwrap();
-    let model = RolloutModel::Learned { max_length: 0.2 };
+    let nets: Vec<PushNet> = [1, 3, 8]
+        .iter()
+        .map(|members| PushNet::from_flat((0..WEIGHT_COUNT * members).map(|_| rng.range(-0.4, 0.4)).collect()).unwrap())
+        .collect();
+    let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0 };
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
-    // (samples, horizon, keypoints): one of each, a full workgroup of keypoints, many samples.
-    for (m, t, k) in [(1, 1, 1), (300, 3, 20), (1000, 1, 64), (64, 2, 7)] {
+    // (samples, horizon, keypoints, members, disagreement weight): one of each, a full
+    // workgroup of keypoints, many samples; ensembles of 3 and of the most members, weighted
+    // 0, 1 and 2.5.
+    let cases = [
+        (1, 1, 1, 0, 1.0),
+        (300, 3, 20, 0, 1.0),
+        (1000, 1, 64, 0, 1.0),
+        (64, 2, 7, 0, 1.0),
+        (1, 1, 1, 1, 1.0),
+        (100, 3, 20, 1, 2.5),
+        (150, 2, 64, 1, 0.0),
+        (40, 1, 40, 2, 1.0),
+    ];
+    for (m, t, k, which, disagreement) in cases {
+        let net = &nets[which];
+        let model = RolloutModel::Learned { max_length: 0.2, disagreement };
         let task = random_task(&mut rng, k);
         let mut weights = task.weights.clone();
         weights[0] = 1.0;
         let pivot = plan::centroid(&task.points);
         let cost =
             TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
-        let problem = RolloutProblem { cost, model, horizon: t, net: Some(&net) };
+        let problem = RolloutProblem { cost, model, horizon: t, net: Some(net) };
         let actions = random_actions(&mut rng, push, pivot, m * t);
         let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
         // Samples leaving a keypoint near the reference camera's plane are ill-conditioned on
@@ -615,10 +634,12 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         let near: Vec<bool> = actions
             .chunks_exact(t * 4)
             .map(|seq| {
-                let pose = d3fields::internals::kernel::rollout::roll_out(&problem, 0.0, seq);
-                task.points.iter().any(|&p| {
-                    let z = task.camera.to_camera(pose.apply(pivot, p)).z;
-                    z.abs() < NEAR_PLANE
+                (0..net.members()).any(|member| {
+                    let pose = d3fields::internals::kernel::rollout::roll_out(&problem, 0.0, member, seq);
+                    task.points.iter().any(|&p| {
+                        let z = task.camera.to_camera(pose.apply(pivot, p)).z;
+                        z.abs() < NEAR_PLANE
+                    })
                 })
             })
             .collect();
@@ -628,7 +649,8 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
                 let rel = if near[i] { NEAR_REL } else { LEARNED_REL };
                 assert!(
                     (g - w).abs() <= LEARNED_ABS + rel * w.abs(),
-                    "{layout} M={m} T={t} K={k} sample {i}: {g} vs {w}"
+                    "{layout} M={m} T={t} K={k} members {} sample {i}: {g} vs {w}",
+                    net.members()
                 );
             }
         }
@@ -638,9 +660,16 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
     let pivot = plan::centroid(&task.points);
     let cost =
         TaskCost { points: &task.points, targets: &task.targets, weights: &[1.0; 65], camera: &task.camera, pivot };
-    let err =
-        cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(&net) }, &[0.0; 4]).unwrap_err();
+    let net = &nets[0];
+    let err = cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(net) }, &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("at most 64"), "{err}");
+    let cost = TaskCost { points: &task.points[..5], targets: &task.targets[..5], weights: &[1.0; 5], ..cost };
+    for bad in [-1.0, f32::NAN] {
+        let model = RolloutModel::Learned { max_length: 0.2, disagreement: bad };
+        let err =
+            cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(net) }, &[0.0; 4]).unwrap_err();
+        assert!(err.to_string().contains("disagreement weight"), "{err}");
+    }
     let err = cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: None }, &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("needs its weights"), "{err}");
 }
@@ -678,10 +707,10 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
     ];
     // A small learned case too (the learned rollouts run a workgroup per sample, with binding 5).
     let net = d3fields::plan::dynamics::PushNet::from_flat(
-        (0..d3fields::internals::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
+        (0..2 * d3fields::internals::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
     )
     .unwrap();
-    let learned = RolloutModel::Learned { max_length: 0.2 };
+    let learned = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0 };
     let cases = cases.into_iter().chain([(64, 2, 2, learned, mppi)]);
     for (m, t, n, model, optimizer) in cases {
         let task = random_task(&mut rng, 40);

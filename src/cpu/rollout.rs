@@ -7,7 +7,7 @@ use rayon::prelude::*;
 
 use crate::camera::Camera;
 use crate::kernel::push_net::PushNet;
-use crate::kernel::rollout::{gyration, roll_out, task_cost, RolloutModel, RolloutProblem, TaskCost};
+use crate::kernel::rollout::{gyration, sample_cost, RolloutModel, RolloutProblem, TaskCost};
 
 /// A [`RolloutProblem`] the CPU backend keeps between batches.
 #[derive(Debug, Clone)]
@@ -60,9 +60,6 @@ impl RolloutData {
     pub(crate) fn costs(&self, actions: &[f32]) -> Vec<f32> {
         let problem = self.problem();
         let per_sample = problem.horizon * problem.model.action_dim();
-        actions
-            .par_chunks_exact(per_sample)
-            .map(|seq| task_cost(&problem.cost, roll_out(&problem, self.gyration, seq)))
-            .collect()
+        actions.par_chunks_exact(per_sample).map(|seq| sample_cost(&problem, self.gyration, seq)).collect()
     }
 }

@@ -294,12 +294,12 @@ pub(crate) struct RolloutParams {
     pub(crate) half_width: f32,
     /// Squared radius of gyration about the pivot.
     pub(crate) gyration: f32,
+    /// The learned model's ensemble members (1 otherwise).
+    pub(crate) members: u32,
+    /// The weight of their disagreement in the cost.
+    pub(crate) disagreement: f32,
     /// Padding.
     pub(crate) _pad0: u32,
-    /// Padding.
-    pub(crate) _pad1: u32,
-    /// Padding.
-    pub(crate) _pad2: u32,
     /// Pivot xyz, `1 / Σ weights` in w.
     pub(crate) pivot: [f32; 4],
     /// The reference camera.
@@ -565,9 +565,9 @@ mod tests {
                     max_length,
                     half_width,
                     gyration,
+                    members,
+                    disagreement,
                     _pad0,
-                    _pad1,
-                    _pad2,
                     pivot,
                     camera
                 }),

@@ -33,6 +33,12 @@
 //! `enc1.bias`, `enc2.weight` (H×H), `enc2.bias`, `msg.a` (H×H), `msg.b` (H×2), `msg.c` (H),
 //! `upd.weight` (H×2H), `upd.bias`, `dec1.weight` (H×H), `dec1.bias`, `dec2.weight` (2×H),
 //! `dec2.bias` (2), concatenated in that order into [`PushNet::weights`] for the shader.
+//!
+//! **Ensembles.** A model may hold up to [`MAX_MEMBERS`] such networks, trained apart (other
+//! seeds, other resamples of the data), their tensors named `member{k}.enc1.weight` and so on
+//! (a file with the plain names holds one). Every member rolls every sample out on its own; where
+//! the members disagree the model does not know, and the task cost charges it
+//! (`kernel::rollout::ensemble_cost`). The flat weights are the members' one after another.
 
 use glam::{Vec2, Vec3};
 
@@ -51,6 +57,8 @@ pub(crate) const POSITION_SCALE: f32 = 10.0;
 pub(crate) const LENGTH_SCALE: f32 = 5.0;
 /// Most keypoints the learned model rolls out (one workgroup thread each on the GPU).
 pub(crate) const MAX_POINTS: usize = 64;
+/// Most members of an ensemble (the shader keeps one pose per member in registers).
+pub(crate) const MAX_MEMBERS: usize = 8;
 
 /// The tensors in order: name and shape.
 pub(crate) const TENSORS: [(&str, [usize; 2]); 13] = [
@@ -81,7 +89,7 @@ pub(crate) const fn offsets() -> [usize; 14] {
 }
 
 const OFFSETS: [usize; 14] = offsets();
-/// Weights in all.
+/// Weights of one member.
 #[cfg_attr(
     not(feature = "internals"),
     allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
@@ -108,17 +116,21 @@ pub enum PushNetError {
     /// A weight is NaN or infinite.
     #[error("push model: tensor '{0}' holds a non-finite weight")]
     NonFinite(&'static str),
+    /// No member, or more than the kernel rolls out.
+    #[error("push model: {0} ensemble members, expected 1 to {MAX_MEMBERS} (tensors member0.*, member1.*, ...)")]
+    Members(usize),
 }
 
-/// The weights of the learned push model.
+/// The weights of the learned push model: one network or an ensemble of them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PushNet {
+    /// The members' flat weights, one after another.
     weights: Vec<f32>,
-    /// The CPU twin's copy of the dense layers, transposed (`in × out`), and the message
+    /// Per member, the CPU twin's copy of the dense layers, transposed (`in × out`), and the message
     /// layer's `B` split by input: the layers then run over all outputs at once (one vector
     /// register at H = 16) while each output still sums its inputs in order, so the results are
     /// those of the row-major dot products bit for bit.
-    host: HostLayers,
+    host: Vec<HostLayers>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -170,38 +182,58 @@ fn dense<const O: usize>(wt: &[f32], b: Option<&[f32]>, x: &[f32], relu: bool) -
 
 impl PushNet {
     /// The model from named tensors (name, shape, values), checked against `TENSORS`; a
-    /// bias may be given as a vector (`[n]`) or a column (`[n, 1]`).
+    /// bias may be given as a vector (`[n]`) or a column (`[n, 1]`). An ensemble's tensors
+    /// are named `member{k}.` and the plain name, for k = 0, 1, ... while `member{k}.enc1.weight`
+    /// exists; a model without `member0.enc1.weight` is one network with the plain names.
     pub fn from_tensors<'a>(
         mut get: impl FnMut(&str) -> Option<(&'a [usize], &'a [f32])>,
     ) -> Result<Self, PushNetError> {
-        let mut weights = Vec::with_capacity(WEIGHT_COUNT);
-        for (name, shape) in TENSORS {
-            let (got, values) = get(name).ok_or(PushNetError::Missing(name))?;
-            let as_vector = shape[1] == 1 && got == [shape[0]];
-            if !(got == shape || as_vector) || values.len() != shape[0] * shape[1] {
-                return Err(PushNetError::Shape {
-                    name,
-                    got: got.to_vec(),
-                    want: if shape[1] == 1 { vec![shape[0]] } else { shape.to_vec() },
-                });
+        let first = TENSORS[0].0;
+        let prefixes: Vec<String> = if get(&format!("member0.{first}")).is_some() {
+            (0..=MAX_MEMBERS)
+                .map(|k| format!("member{k}."))
+                .take_while(|p| get(&format!("{p}{first}")).is_some())
+                .collect()
+        } else {
+            vec![String::new()]
+        };
+        if prefixes.len() > MAX_MEMBERS {
+            return Err(PushNetError::Members(prefixes.len()));
+        }
+        let mut weights = Vec::with_capacity(WEIGHT_COUNT * prefixes.len());
+        for prefix in &prefixes {
+            for (name, shape) in TENSORS {
+                let (got, values) = get(&format!("{prefix}{name}")).ok_or(PushNetError::Missing(name))?;
+                let as_vector = shape[1] == 1 && got == [shape[0]];
+                if !(got == shape || as_vector) || values.len() != shape[0] * shape[1] {
+                    return Err(PushNetError::Shape {
+                        name,
+                        got: got.to_vec(),
+                        want: if shape[1] == 1 { vec![shape[0]] } else { shape.to_vec() },
+                    });
+                }
+                if values.iter().any(|v| !v.is_finite()) {
+                    return Err(PushNetError::NonFinite(name));
+                }
+                weights.extend_from_slice(values);
             }
-            if values.iter().any(|v| !v.is_finite()) {
-                return Err(PushNetError::NonFinite(name));
-            }
-            weights.extend_from_slice(values);
         }
         Ok(Self::new(weights))
     }
 
     fn new(weights: Vec<f32>) -> Self {
-        let host = HostLayers::of(&weights);
+        let host = weights.chunks_exact(WEIGHT_COUNT).map(HostLayers::of).collect();
         Self { weights, host }
     }
 
-    /// The model from the flat weights (layout in the module doc), checked.
+    /// The model from the flat weights (layout in the module doc; an ensemble's members one
+    /// after another), checked.
     pub fn from_flat(weights: Vec<f32>) -> Result<Self, PushNetError> {
-        if weights.len() != WEIGHT_COUNT {
+        if weights.is_empty() || !weights.len().is_multiple_of(WEIGHT_COUNT) {
             return Err(PushNetError::Shape { name: "all", got: vec![weights.len()], want: vec![WEIGHT_COUNT] });
+        }
+        if weights.len() / WEIGHT_COUNT > MAX_MEMBERS {
+            return Err(PushNetError::Members(weights.len() / WEIGHT_COUNT));
         }
         if weights.iter().any(|v| !v.is_finite()) {
             return Err(PushNetError::NonFinite("all"));
@@ -209,40 +241,48 @@ impl PushNet {
         Ok(Self::new(weights))
     }
 
-    /// The flat weights (the shader's `net` buffer).
+    /// The flat weights (the shader's `net` buffer): every member's, one after another.
     pub fn weights(&self) -> &[f32] {
         &self.weights
     }
 
-    fn tensor(&self, i: usize) -> &[f32] {
-        &self.weights[OFFSETS[i]..OFFSETS[i + 1]]
+    /// Members of the ensemble (1 for one network).
+    pub fn members(&self) -> usize {
+        self.host.len()
+    }
+
+    fn tensor(&self, member: usize, i: usize) -> &[f32] {
+        let base = member * WEIGHT_COUNT;
+        &self.weights[base + OFFSETS[i]..base + OFFSETS[i + 1]]
     }
 
     /// Displacements (push frame, metres) of keypoints at `points` (push frame, metres: x along
-    /// the push from its start, y to its left, z up) for a push of `length` metres.
-    pub fn forward(&self, points: &[Vec3], length: f32) -> Vec<Vec2> {
+    /// the push from its start, y to its left, z up) for a push of `length` metres, by
+    /// ensemble member `member` (less than [`Self::members`]).
+    pub fn forward(&self, member: usize, points: &[Vec3], length: f32) -> Vec<Vec2> {
         // The same code with 256-bit vectors where the CPU has them (a layer's 16 outputs in
         // two registers; AVX-512 measured no faster). No FMA: products and sums round as the
         // plain build's, bit for bit.
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             #[target_feature(enable = "avx2")]
-            unsafe fn wide(net: &PushNet, points: &[Vec3], length: f32) -> Vec<Vec2> {
-                net.forward_body(points, length)
+            unsafe fn wide(net: &PushNet, member: usize, points: &[Vec3], length: f32) -> Vec<Vec2> {
+                net.forward_body(member, points, length)
             }
             // SAFETY: the CPU has AVX2 (checked), all `wide` needs.
-            return unsafe { wide(self, points, length) };
+            return unsafe { wide(self, member, points, length) };
         }
-        self.forward_body(points, length)
+        self.forward_body(member, points, length)
     }
 
     /// The forward pass, written with plain loops: closures would be compiled apart from
     /// `wide`'s target features, and they hold the work.
     #[inline(always)]
-    fn forward_body(&self, points: &[Vec3], length: f32) -> Vec<Vec2> {
+    fn forward_body(&self, member: usize, points: &[Vec3], length: f32) -> Vec<Vec2> {
         let n = points.len();
-        let t = |i: usize| self.tensor(i);
-        let wt = |i: usize| self.host.transposed[i].as_slice();
+        let host = &self.host[member];
+        let t = |i: usize| self.tensor(member, i);
+        let wt = |i: usize| host.transposed[i].as_slice();
         let mut scaled = Vec::with_capacity(n);
         let mut centroid = Vec2::ZERO;
         for p in points {
@@ -272,7 +312,7 @@ impl PushNet {
             }
         }
         first.push(edges.len());
-        let (bx, by, c) = (&self.host.bx, &self.host.by, t(6));
+        let (bx, by, c) = (&host.bx, &host.by, t(6));
         let mut a = vec![[0.0f32; HIDDEN]; n];
         let mut next = vec![[0.0f32; HIDDEN]; n];
         for _ in 0..MESSAGE_STEPS {
@@ -336,12 +376,43 @@ mod tests {
         let mut w = vec![0.0; WEIGHT_COUNT];
         w[5] = f32::NAN;
         assert!(matches!(PushNet::from_flat(w), Err(PushNetError::NonFinite(_))));
+        assert!(matches!(
+            PushNet::from_flat(vec![0.0; WEIGHT_COUNT * (MAX_MEMBERS + 1)]),
+            Err(PushNetError::Members(9))
+        ));
+        assert!(matches!(PushNet::from_flat(vec![0.0; WEIGHT_COUNT + 1]), Err(PushNetError::Shape { .. })));
+    }
+
+    /// An ensemble's members are the networks of their weights, by flat layout and by the
+    /// `member{k}.` names; a member with a tensor missing is named.
+    #[test]
+    fn an_ensemble_is_its_members() {
+        let mut rng = crate::rng::Rng::new(7);
+        let w: Vec<f32> = (0..3 * WEIGHT_COUNT).map(|_| rng.range(-0.5, 0.5)).collect();
+        let ens = PushNet::from_flat(w.clone()).unwrap();
+        assert_eq!(ens.members(), 3);
+        let pts: Vec<Vec3> = (0..12).map(|i| Vec3::new(0.01 * i as f32, 0.005 * (i % 4) as f32, 0.02)).collect();
+        let shapes: Vec<Vec<usize>> =
+            TENSORS.iter().map(|(_, [r, c])| if *c == 1 { vec![*r] } else { vec![*r, *c] }).collect();
+        fn lookup<'a>(w: &'a [f32], shapes: &'a [Vec<usize>], name: &str) -> Option<(&'a [usize], &'a [f32])> {
+            let (k, rest) = name.strip_prefix("member")?.split_once('.')?;
+            let k: usize = k.parse().ok().filter(|k| *k < 3)?;
+            let i = TENSORS.iter().position(|(n, _)| *n == rest)?;
+            Some((shapes[i].as_slice(), &w[k * WEIGHT_COUNT + OFFSETS[i]..k * WEIGHT_COUNT + OFFSETS[i + 1]]))
+        }
+        let by_name = PushNet::from_tensors(|n| lookup(&w, &shapes, n)).unwrap();
+        assert_eq!(by_name, ens);
+        for k in 0..3 {
+            let one = PushNet::from_flat(w[k * WEIGHT_COUNT..(k + 1) * WEIGHT_COUNT].to_vec()).unwrap();
+            assert_eq!(ens.forward(k, &pts, 0.1), one.forward(0, &pts, 0.1), "member {k}");
+        }
+        assert_ne!(ens.forward(0, &pts, 0.1), ens.forward(1, &pts, 0.1));
     }
 
     /// The forward pass as the module doc writes it, row-major dot products one output at a
     /// time (the shader's order): the vectorised twin must give these numbers bit for bit.
     fn forward_row_major(net: &PushNet, points: &[Vec3], length: f32) -> Vec<Vec2> {
-        let t = |i| net.tensor(i);
+        let t = |i| net.tensor(0, i);
         let layer = |w: &[f32], b: Option<&[f32]>, x: &[f32], relu: bool| -> Vec<f32> {
             w.chunks_exact(x.len())
                 .enumerate()
@@ -406,7 +477,7 @@ mod tests {
             let pts: Vec<Vec3> = (0..n)
                 .map(|_| Vec3::new(rng.range(-spread, spread), rng.range(-spread, spread), rng.range(0.0, 0.05)))
                 .collect();
-            let (got, want) = (net.forward(&pts, 0.12), forward_row_major(&net, &pts, 0.12));
+            let (got, want) = (net.forward(0, &pts, 0.12), forward_row_major(&net, &pts, 0.12));
             let bits = |v: &[Vec2]| v.iter().flat_map(|p| [p.x.to_bits(), p.y.to_bits()]).collect::<Vec<_>>();
             assert_eq!(bits(&got), bits(&want), "{n} keypoints");
         }
@@ -445,6 +516,8 @@ mod shader_constants {
             assert_eq!(value(&format!("NET_{n}")), offsets[i], "NET_{n}");
         }
         assert_eq!(value("NET_HIDDEN"), super::HIDDEN);
+        assert_eq!(value("NET_WEIGHTS"), super::WEIGHT_COUNT);
+        assert_eq!(value("MAX_MEMBERS"), super::MAX_MEMBERS);
         assert_eq!(value("NET_STEPS"), super::MESSAGE_STEPS);
     }
 }

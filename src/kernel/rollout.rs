@@ -14,7 +14,7 @@ use std::time::Duration;
 use glam::{Vec2, Vec3};
 
 use super::common::{to_camera, to_pixel, MIN_DEPTH};
-use super::push_net::{procrustes, PushNet, MAX_POINTS};
+use super::push_net::{procrustes, PushNet, MAX_MEMBERS, MAX_POINTS};
 use crate::camera::Camera;
 
 /// Squared pixel distance charged for a keypoint at or behind the reference camera's plane: it
@@ -77,10 +77,15 @@ pub enum RolloutModel {
         half_width: f32,
     },
     /// Action `[x_start, y_start, x_end, y_end]` through the learned push model
-    /// (`learned_step`, weights in [`RolloutProblem::net`]).
+    /// (`learned_step`, weights in [`RolloutProblem::net`]); an ensemble's members each roll
+    /// the sample out and the cost is `kernel::rollout::ensemble_cost`.
     Learned {
         /// Longest push, metres.
         max_length: f32,
+        /// The weight of the members' disagreement in the cost (`kernel::rollout::ensemble_cost`:
+        /// 1 makes it the members' mean cost, 0 the cost of their mean prediction; no effect
+        /// with one member).
+        disagreement: f32,
     },
 }
 
@@ -162,6 +167,9 @@ pub enum RolloutError {
     /// Horizon 0.
     #[error("horizon 0: a rollout needs at least one step")]
     Horizon,
+    /// A disagreement weight that is negative or not finite.
+    #[error("ensemble disagreement weight {0}: must be finite and non-negative")]
+    Disagreement(f32),
     /// The learned model without weights.
     #[error("the learned push model needs its weights")]
     NoNet,
@@ -223,9 +231,12 @@ impl RolloutProblem<'_> {
                 return Err(RolloutError::Push { max_length, half_width });
             }
         }
-        if let RolloutModel::Learned { max_length } = self.model {
+        if let RolloutModel::Learned { max_length, disagreement } = self.model {
             if !(max_length > 0.0 && max_length.is_finite()) {
                 return Err(RolloutError::Push { max_length, half_width: 0.0 });
+            }
+            if !(disagreement >= 0.0 && disagreement.is_finite()) {
+                return Err(RolloutError::Disagreement(disagreement));
             }
             if self.net.is_none() {
                 return Err(RolloutError::NoNet);
@@ -375,11 +386,12 @@ pub(crate) fn push_step(
     PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom }
 }
 
-/// One learned push from `pose`: the keypoints where `pose` puts them, in the push's frame,
-/// through the network, back to the world, projected onto a planar rigid motion (module doc).
-/// A push too short to have a direction leaves the pose.
+/// One learned push from `pose` by ensemble member `member`: the keypoints where `pose` puts
+/// them, in the push's frame, through the network, back to the world, projected onto a planar
+/// rigid motion (module doc). A push too short to have a direction leaves the pose.
 pub(crate) fn learned_step(
     net: &PushNet,
+    member: usize,
     points: &[Vec3],
     pivot: Vec3,
     pose: PlanarPose,
@@ -401,7 +413,7 @@ pub(crate) fn learned_step(
         })
         .collect();
     let moved: Vec<Vec2> =
-        net.forward(&local, length).iter().zip(&now).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
+        net.forward(member, &local, length).iter().zip(&now).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
     let (theta, c_now, c_moved) = procrustes(&now, &moved);
     // New pose: x ↦ R(θ)(R(ψ)(x − p) + p + t − c) + c′ = R(ψ + θ)(x − p) + [R(θ)(p + t − c) + c′].
     let p = pivot.truncate();
@@ -410,12 +422,14 @@ pub(crate) fn learned_step(
 }
 
 /// One step of a built-in model; `gyration` is the keypoints' [`gyration`] about `pivot`, `net`
-/// the learned model's weights (a learned step without them leaves the pose; problems are
-/// checked to have them).
+/// the learned model's weights and `member` the ensemble member stepping (a learned step
+/// without them leaves the pose; problems are checked to have them).
 #[inline]
+#[expect(clippy::too_many_arguments, reason = "the step's inputs, each separate")]
 pub(crate) fn model_step(
     model: RolloutModel,
     net: Option<&PushNet>,
+    member: usize,
     points: &[Vec3],
     pivot: Vec3,
     gyration: f32,
@@ -427,8 +441,8 @@ pub(crate) fn model_step(
         RolloutModel::Push { max_length, half_width } => {
             push_step(points, pivot, pose, action, PushParams { max_length, half_width, gyration })
         }
-        RolloutModel::Learned { max_length } => match net {
-            Some(net) => learned_step(net, points, pivot, pose, action, max_length),
+        RolloutModel::Learned { max_length, .. } => match net {
+            Some(net) => learned_step(net, member, points, pivot, pose, action, max_length),
             None => pose,
         },
     }
@@ -440,31 +454,87 @@ pub(crate) fn model_step(
     allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
 )]
 pub fn task_cost(problem: &TaskCost<'_>, pose: PlanarPose) -> f32 {
+    ensemble_cost(problem, &[pose], 0.0)
+}
+
+/// The task cost of an ensemble's predictions `poses` (one per member, at least one), with
+/// `disagreement` weighting their spread: for each keypoint, `ū` the mean of its members'
+/// pixels `u_m`, the cost charges `‖ū − u*‖² + disagreement · mean_m ‖u_m − ū‖²` (weighted
+/// and averaged over the keypoints as [`task_cost`]). With weight 1 it is the members' mean
+/// cost (the expected cost were one of them right); a keypoint any member puts behind the
+/// camera costs [`BEHIND_PENALTY`]. Member sums run in member order, as the shader's.
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
+pub fn ensemble_cost(problem: &TaskCost<'_>, poses: &[PlanarPose], disagreement: f32) -> f32 {
     let rows = problem.camera.rows();
     let intrinsics = problem.camera.intrinsics().to_array();
+    let members = poses.len().clamp(1, MAX_MEMBERS);
+    let mut maps = [PlanarPose::default().mapping(problem.pivot); MAX_MEMBERS];
+    for (m, pose) in maps.iter_mut().zip(poses) {
+        *m = pose.mapping(problem.pivot);
+    }
     let mut sum = 0.0f32;
     let mut weight = 0.0f32;
-    let map = pose.mapping(problem.pivot);
+    let mut pixels = [Vec2::ZERO; MAX_MEMBERS];
     for ((&p, &target), &w) in problem.points.iter().zip(problem.targets).zip(problem.weights) {
-        let c = to_camera(&rows, map(p));
-        let d2 = if c.z > MIN_DEPTH { (to_pixel(intrinsics, c) - target).length_squared() } else { BEHIND_PENALTY };
+        let mut seen = true;
+        let mut mean = Vec2::ZERO;
+        for (px, map) in pixels.iter_mut().zip(&maps).take(members) {
+            let c = to_camera(&rows, map(p));
+            seen &= c.z > MIN_DEPTH;
+            *px = to_pixel(intrinsics, c);
+            mean += *px;
+        }
+        let d2 = if seen {
+            let mean = mean / members as f32;
+            let mut spread = 0.0f32;
+            for px in &pixels[..members] {
+                spread += (*px - mean).length_squared();
+            }
+            (mean - target).length_squared() + disagreement * (spread / members as f32)
+        } else {
+            BEHIND_PENALTY
+        };
         sum += w * d2;
         weight += w;
     }
     sum / weight
 }
 
-/// The final pose of one sample's action sequence (`horizon × action_dim` numbers); `gyration`
-/// is the keypoints' [`gyration`] about the pivot.
+/// The final pose of one sample's action sequence (`horizon × action_dim` numbers) by ensemble
+/// member `member` (0 for every model but an ensemble's); `gyration` is the keypoints'
+/// [`gyration`] about the pivot.
 #[cfg_attr(
     not(feature = "internals"),
     allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
 )]
-pub fn roll_out(problem: &RolloutProblem<'_>, gyration: f32, actions: &[f32]) -> PlanarPose {
+pub fn roll_out(problem: &RolloutProblem<'_>, gyration: f32, member: usize, actions: &[f32]) -> PlanarPose {
     let (c, a) = (&problem.cost, problem.model.action_dim());
     actions.chunks_exact(a).take(problem.horizon).fold(PlanarPose::default(), |pose, action| {
-        model_step(problem.model, problem.net, c.points, c.pivot, gyration, pose, action)
+        model_step(problem.model, problem.net, member, c.points, c.pivot, gyration, pose, action)
     })
+}
+
+/// One sample's cost: its rollout's [`task_cost`], or for the learned model every member's
+/// rollout and their [`ensemble_cost`].
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests and benches through `internals`")
+)]
+pub fn sample_cost(problem: &RolloutProblem<'_>, gyration: f32, actions: &[f32]) -> f32 {
+    match (problem.model, problem.net) {
+        (RolloutModel::Learned { disagreement, .. }, Some(net)) => {
+            let members = net.members().min(MAX_MEMBERS);
+            let mut poses = [PlanarPose::default(); MAX_MEMBERS];
+            for (m, pose) in poses.iter_mut().enumerate().take(members) {
+                *pose = roll_out(problem, gyration, m, actions);
+            }
+            ensemble_cost(&problem.cost, &poses[..members], disagreement)
+        }
+        _ => task_cost(&problem.cost, roll_out(problem, gyration, 0, actions)),
+    }
 }
 
 #[cfg(test)]
@@ -519,6 +589,31 @@ mod tests {
         let m = pose.matrix(pivot);
         assert!((m.transform_point3(x) - pose.apply(pivot, x)).length() < 1e-6);
     }
+    /// The ensemble cost with weight 1 is the members' mean cost, with weight 0 the cost of
+    /// their mean pixels; one member is the plain task cost.
+    #[test]
+    fn the_ensemble_cost_weighs_the_members_spread() {
+        use crate::camera::Intrinsics;
+        let intr = Intrinsics::new([300.0, 300.0, 160.0, 120.0]).unwrap();
+        let camera = Camera::look_at(Vec3::new(0.0, -0.5, 0.5), Vec3::ZERO, Vec3::Z, intr, 320, 240).unwrap();
+        let points = square();
+        let targets: Vec<Vec2> = (0..points.len()).map(|i| Vec2::new(150.0 + i as f32, 110.0)).collect();
+        let weights: Vec<f32> = (0..points.len()).map(|i| 0.5 + (i % 3) as f32).collect();
+        let cost =
+            TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot: Vec3::ZERO };
+        let poses = [
+            PlanarPose { t: Vec2::new(0.01, -0.02), yaw: 0.1 },
+            PlanarPose { t: Vec2::new(-0.03, 0.0), yaw: -0.2 },
+            PlanarPose { t: Vec2::new(0.0, 0.04), yaw: 0.3 },
+        ];
+        let mean_cost = poses.iter().map(|&p| task_cost(&cost, p)).sum::<f32>() / 3.0;
+        let got = ensemble_cost(&cost, &poses, 1.0);
+        assert!((got - mean_cost).abs() <= 1e-4 * mean_cost, "{got} vs {mean_cost}");
+        let of_mean = ensemble_cost(&cost, &poses, 0.0);
+        assert!(of_mean < got && ensemble_cost(&cost, &poses, 2.0) > got, "{of_mean} {got}");
+        assert_eq!(ensemble_cost(&cost, &poses[..1], 3.0), task_cost(&cost, poses[0]));
+    }
+
     #[test]
     fn a_net_that_predicts_a_constant_shift_translates_the_object() {
         // Zero weights but the last bias: every keypoint moves by (1 cm along, 0.5 cm left).
@@ -529,9 +624,9 @@ mod tests {
         let pts: Vec<Vec3> = (0..5).map(|i| Vec3::new(0.3 + 0.01 * i as f32, 0.1, 0.02)).collect();
         let pivot = pts.iter().copied().sum::<Vec3>() / 5.0;
         // Along +y: "along" is +y, "left" is −x.
-        let pose = learned_step(&net, &pts, pivot, PlanarPose::default(), &[0.3, 0.0, 0.3, 0.1], 0.2);
+        let pose = learned_step(&net, 0, &pts, pivot, PlanarPose::default(), &[0.3, 0.0, 0.3, 0.1], 0.2);
         assert!((pose.t - Vec2::new(-0.005, 0.01)).length() < 1e-6 && pose.yaw.abs() < 1e-6, "{pose:?}");
         // Too short: nothing.
-        assert_eq!(learned_step(&net, &pts, pivot, pose, &[0.3, 0.0, 0.3, 0.0], 0.2), pose);
+        assert_eq!(learned_step(&net, 0, &pts, pivot, pose, &[0.3, 0.0, 0.3, 0.0], 0.2), pose);
     }
 }

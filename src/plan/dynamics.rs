@@ -8,6 +8,7 @@
 
 use glam::Vec3;
 
+use crate::kernel::push_net::procrustes;
 pub use crate::kernel::push_net::{PushNet, PushNetError};
 use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, PushParams};
 pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
@@ -28,6 +29,14 @@ pub trait Dynamics: Send + Sync {
     fn initial(&self, pivot: Vec3) -> Vec<f32>;
     /// The next pose after `action`, from `pose`; `points` are the keypoints at the start.
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose;
+    /// The pose after the actions `actions` (whole actions, one after another) from the start:
+    /// [`Self::step`] applied in turn, unless the model predicts whole sequences otherwise (an
+    /// ensemble's members each roll them out, [`LearnedPush`]).
+    fn final_pose(&self, points: &[Vec3], pivot: Vec3, actions: &[f32]) -> PlanarPose {
+        actions
+            .chunks_exact(self.action_dim().max(1))
+            .fold(PlanarPose::default(), |pose, a| self.step(points, pivot, pose, a))
+    }
     /// The batched kernel's model for this dynamics, `None` to roll out on the CPU.
     fn model(&self) -> Option<RolloutModel>;
     /// The learned push model's weights, for [`RolloutModel::Learned`].
@@ -148,13 +157,18 @@ impl Dynamics for Push {
 /// Pushing through the learned particle model (`crate::kernel::push_net`: a graph network over
 /// the keypoints and the pusher, trained on simulated push episodes by
 /// `python -m d3fields.sim learn-push`), with the same actions, bounds and noise as [`Push`].
-/// Its prediction is projected onto a planar rigid motion per push.
+/// Its prediction is projected onto a planar rigid motion per push. An ensemble's members each
+/// roll a plan out; the planner's cost charges their disagreement ([`Self::disagreement`]), and
+/// the prediction ([`Dynamics::final_pose`]) is the rigid motion nearest their mean keypoints.
 #[derive(Debug, Clone)]
 pub struct LearnedPush {
     /// The weights.
     pub net: std::sync::Arc<PushNet>,
     /// Longest push, metres (default 0.2, as [`Push`]).
     pub max_length: f32,
+    /// The weight of the members' disagreement in the task cost
+    /// (`kernel::rollout::ensemble_cost`; default 1: the members' mean cost).
+    pub disagreement: f32,
 }
 
 /// The trained push model shipped with the crate (`data/dynamics/push.safetensors`).
@@ -167,7 +181,7 @@ impl LearnedPush {
         let tensors = crate::io::safetensors::read(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
             .map_err(|error| ModelError::Net { file: source.to_string(), error })?;
-        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length })
+        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement: 1.0 })
     }
 
     /// The shipped model ([`SHIPPED_PUSH_MODEL`]).
@@ -179,6 +193,28 @@ impl LearnedPush {
     pub fn open(path: &std::path::Path) -> Result<Self, ModelError> {
         let bytes = crate::io::read(path)?;
         Self::from_safetensors(&bytes, &path.display().to_string())
+    }
+}
+
+impl LearnedPush {
+    /// The members' poses `member(m)` combined: the one member's itself, else the planar rigid
+    /// motion nearest the mean of the keypoints they put.
+    fn combine(&self, points: &[Vec3], pivot: Vec3, member: impl Fn(usize) -> PlanarPose) -> PlanarPose {
+        let members = self.net.members();
+        if members == 1 {
+            return member(0);
+        }
+        let mut mean = vec![glam::Vec2::ZERO; points.len()];
+        for m in 0..members {
+            let map = member(m).mapping(pivot);
+            mean.iter_mut().zip(points).for_each(|(q, &p)| *q += map(p).truncate());
+        }
+        mean.iter_mut().for_each(|q| *q /= members as f32);
+        let start: Vec<glam::Vec2> = points.iter().map(|p| p.truncate()).collect();
+        let (theta, c_start, c_mean) = procrustes(&start, &mean);
+        // x ↦ R(θ)(x − c) + c′ as a pose about the pivot: yaw θ, t = R(θ)(p − c) + c′ − p.
+        let p = pivot.truncate();
+        PlanarPose { t: glam::Vec2::from_angle(theta).rotate(p - c_start) + c_mean - p, yaw: theta }
     }
 }
 
@@ -216,11 +252,21 @@ impl Dynamics for LearnedPush {
     fn initial(&self, pivot: Vec3) -> Vec<f32> {
         Push::default().initial(pivot)
     }
+    /// One push from `pose`: every member's step, combined as [`Dynamics::final_pose`].
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
-        learned_step(&self.net, points, pivot, pose, action, self.max_length)
+        self.combine(points, pivot, |m| learned_step(&self.net, m, points, pivot, pose, action, self.max_length))
+    }
+    /// Every member's rollout; with more than one, the planar rigid motion nearest the mean of
+    /// their final keypoints (2D Procrustes from the start).
+    fn final_pose(&self, points: &[Vec3], pivot: Vec3, actions: &[f32]) -> PlanarPose {
+        self.combine(points, pivot, |m| {
+            actions.chunks_exact(4).fold(PlanarPose::default(), |pose, a| {
+                learned_step(&self.net, m, points, pivot, pose, a, self.max_length)
+            })
+        })
     }
     fn model(&self) -> Option<RolloutModel> {
-        Some(RolloutModel::Learned { max_length: self.max_length })
+        Some(RolloutModel::Learned { max_length: self.max_length, disagreement: self.disagreement })
     }
     fn net(&self) -> Option<&PushNet> {
         Some(&self.net)
@@ -285,9 +331,8 @@ pub fn prediction_error(
                 }
                 let start = &ep.keypoints[first];
                 let pivot = super::centroid(start);
-                let pose = ep.actions[first..last]
-                    .iter()
-                    .fold(PlanarPose::default(), |pose, a| dynamics.step(start, pivot, pose, a));
+                let actions: Vec<f32> = ep.actions[first..last].iter().flatten().copied().collect();
+                let pose = dynamics.final_pose(start, pivot, &actions);
                 let err = start
                     .iter()
                     .zip(&ep.keypoints[last])

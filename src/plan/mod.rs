@@ -282,9 +282,7 @@ pub fn evaluator<'a>(
 
 /// The pose a sequence of actions leaves the object in.
 pub fn final_pose(dynamics: &dyn Dynamics, cost: &TaskCost<'_>, actions: &[f32]) -> PlanarPose {
-    actions
-        .chunks_exact(dynamics.action_dim())
-        .fold(PlanarPose::default(), |pose, a| dynamics.step(cost.points, cost.pivot, pose, a))
+    dynamics.final_pose(cost.points, cost.pivot, actions)
 }
 
 /// Plans actions that bring `instances[object]` to its goal (module doc). `camera` is the
