@@ -145,8 +145,27 @@ fn bench_solve(c: &mut Criterion) {
         // the analytic rule on the same 40 keypoints.
         let few = job::instances_at(&scene, &engine, 3, &KeypointParams { count: 40, ..Default::default() })
             .expect("instances");
+        // The shipped model is an ensemble: its first member alone too (what one network costs).
         let learned = LearnedPush::shipped().expect("the shipped push model");
-        for (label, dynamics) in [("push_K40", &Push::default() as &dyn Dynamics), ("push_learned_K40", &learned)] {
+        let one = d3fields::internals::kernel::push_net::WEIGHT_COUNT;
+        let first = LearnedPush {
+            net: std::sync::Arc::new(
+                d3fields::plan::dynamics::PushNet::from_flat(learned.net.weights()[..one].to_vec()).expect("member 0"),
+            ),
+            ..learned.clone()
+        };
+        let models = [
+            ("push_K40", &Push::default() as &dyn Dynamics),
+            ("push_learned_K40", &learned),
+            ("push_learned_one_member_K40", &first),
+        ];
+        for (label, dynamics) in models {
+            // On a software adapter one network's solve takes minutes (every workgroup barrier
+            // runs as host code) and the ensemble's members each take as long: the one member's
+            // single solve below is its figure.
+            if label == "push_learned_K40" && software {
+                continue;
+            }
             let solve = |engine: &Engine| {
                 plan::plan(engine, &goal, &goal.camera, &few, object, dynamics, &scene.workspace(), &settings)
                     .expect("plan")
@@ -157,9 +176,7 @@ fn bench_solve(c: &mut Criterion) {
                 ms(p.timings.total),
                 ms(p.timings.mpc.rollout.compute)
             );
-            // On a software adapter the learned solve takes minutes (every workgroup barrier
-            // runs as host code): the one solve above is its figure.
-            if label == "push_learned_K40" && software {
+            if label.starts_with("push_learned") && software {
                 continue;
             }
             group.bench_function(BenchmarkId::new(name, format!("{label}_M1024_T10_N20")), |b| {

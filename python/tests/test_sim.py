@@ -278,3 +278,24 @@ def test_small_objects_need_the_finer_association_voxel():
             d3fields.Rearranger(d3fields.Engine("cpu"), goal, labels=labels, descriptors="fusion")
     finally:
         ep.world.close()
+
+
+def test_the_planners_own_pushes_are_recorded_for_training():
+    """`collect-push --policy`: the push task's closed loop, each executed push with the tracked
+    keypoints before and after it, consecutive and in the format `learn-push` and `d3fields
+    dynamics eval` read."""
+    import numpy as np
+
+    with tempfile.TemporaryDirectory() as out:
+        sim("collect-push", "--episodes", "1", "--seed", "3", "--policy", "analytic", "--out", out)
+        e = json.load(open(os.path.join(out, "episode_000.json")))
+        assert e["object"] == "shoe" and e["policy"] == "analytic" and e["seed"] == 3
+        assert len(e["actions"]) >= 1 and len(e["keypoints"]) == len(e["actions"]) + 1 == len(e["lost"])
+        k = np.asarray(e["keypoints"])
+        assert k.shape[1:] == (40, 3) and all(len(a) == 4 for a in e["actions"])
+        # The planner pushed the box towards its goal: the keypoints moved with each push.
+        assert np.linalg.norm(k[-1].mean(0)[:2] - k[0].mean(0)[:2]) > 0.03
+        from d3fields.sim.learn import transitions_of, windows_of
+
+        assert len(transitions_of([e])) == len(e["actions"]) - sum(e["lost"][1:])
+        assert len(windows_of([e], 1)) >= len(transitions_of([e]))

@@ -66,18 +66,26 @@ def main(argv=None):
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")
     c.add_argument("--out", required=True, help="folder for episode_{k}.json")
     c.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
+    c.add_argument("--policy", default=None,
+                   help="record the push task's closed loop with this push model (analytic, learned, learned:PATH) "
+                        "instead of random pushes")
     learn = sub.add_parser("learn-push", help="train the push dynamics model on collected episodes (needs PyTorch)")
-    learn.add_argument("episodes", help="folder of episode_{k}.json")
+    learn.add_argument("episodes", nargs="+", help="folders of episode_{k}.json")
     learn.add_argument("--out", required=True, help="the model file (safetensors)")
-    learn.add_argument("--epochs", type=int, default=2000)
+    learn.add_argument("--epochs", type=int, default=300, help="passes over the pushes, in minibatches of 256")
     learn.add_argument("--seed", type=int, default=0)
+    learn.add_argument("--members", type=int, default=1,
+                       help="ensemble members, each on a resample of the episodes (the planner charges their disagreement)")
+    learn.add_argument("--rollout-steps", type=int, default=0,
+                       help="also train on rollouts of this many consecutive pushes (0: single pushes only)")
     fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
     fx.add_argument("out")
     args = parser.parse_args(argv)
     if args.command == "learn-push":
         from .learn import train
 
-        train(args.episodes, args.out, epochs=args.epochs, seed=args.seed)
+        train(args.episodes, args.out, epochs=args.epochs, seed=args.seed, members=args.members,
+              rollout_steps=args.rollout_steps)
         return 0
     if args.command == "push-net-fixture":
         from .learn import fixture
@@ -87,7 +95,7 @@ def main(argv=None):
     if args.command == "collect-push":
         from .collect import collect
 
-        collect(args.episodes, args.seed, args.out, backend=args.backend)
+        collect(args.episodes, args.seed, args.out, backend=args.backend, policy=args.policy)
         return 0
     if args.command == "table":
         from .table import table

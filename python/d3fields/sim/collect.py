@@ -2,6 +2,11 @@
 of one object, recorded as a real robot would record them: the engine's own tracked keypoints
 before and after each push (never the simulator's truth), and the push.
 
+`collect-push --policy MODEL` records instead the pushes the planner itself chooses: the push
+task's closed loop with that push model (`analytic`, `learned`, `learned:PATH`), each executed
+push with the session's tracked keypoints before and after it. Training on these covers the
+pushes the planner picks, where random pushes say little (model exploitation).
+
 Format: DIR/episode_{k:03}.json, one per episode,
 `{"object": label, "seed", "keypoints": [[[x, y, z] × N] × (P + 1)], "actions": [[x0, y0, x1, y1] × P],
 "lost": [bool × (P + 1)]}`: keypoints before the first push and after each; action p moved the
@@ -70,11 +75,38 @@ def episode(engine, seed, pushes=8, keypoints=20):
         world.close()
 
 
-def collect(episodes, seed, out, backend="cpu", log=print):
+def loop_episode(engine, seed, policy, robot="ideal"):
+    """The push task's closed loop on `seed` with push model `policy`, recorded in the episode
+    format: the planner's pushes and the session's keypoints around each; None when it pushed
+    nothing."""
+    from .loop import Episode
+
+    ep = Episode("push", seed, engine, dynamics=policy, robot=robot)
+    ep.run()
+    record = {"object": ep.labels[0], "seed": seed, "policy": policy, "keypoints": [], "actions": [], "lost": []}
+    for before, lost_before, start, end, after, lost_after in ep.pushes:
+        if record["keypoints"] and not np.allclose(record["keypoints"][-1], before.tolist()):
+            break  # not consecutive: a push whose object the session no longer reported was left out
+        if not record["keypoints"]:
+            record["keypoints"].append(before.tolist())
+            record["lost"].append(bool(lost_before))
+        record["actions"].append([float(v) for v in (*start, *end)])
+        record["keypoints"].append(after.tolist())
+        record["lost"].append(bool(lost_after))
+    return record if record["actions"] else None
+
+
+def collect(episodes, seed, out, backend="cpu", policy=None, log=print):
+    """`episodes` episodes from `seed` on: random pushes, or with `policy` the push task's closed
+    loop with that push model."""
     engine = d3fields.Engine(backend)
     os.makedirs(out, exist_ok=True)
     for k in range(episodes):
-        record = episode(engine, seed + k)
+        record = episode(engine, seed + k) if policy is None else loop_episode(engine, seed + k, policy)
+        if record is None:
+            if log:
+                log(f"episode {k} (seed {seed + k}): no push executed, not written")
+            continue
         write_atomic(os.path.join(out, f"episode_{k:03}.json"), json.dumps(record))
         if log:
             log(f"episode {k} ({record['object']}, seed {seed + k}): {len(record['actions'])} pushes, lost {sum(record['lost'])}")

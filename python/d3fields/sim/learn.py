@@ -94,12 +94,23 @@ def push_frame(points, action):
     return np.stack([r @ d, r @ left, points[:, 2]], -1), d, left, min(length, MAX_LENGTH)
 
 
-def transitions(folder):
-    """Every push of every episode in `folder`: (push-frame keypoints, length, displacement in
-    the push frame), skipping pushes whose tracking was lost."""
+def episodes_of(folders):
+    """Every episode (the parsed `episode_*.json`) in `folders` (a folder or a list of them)."""
+    folders = [folders] if isinstance(folders, str) else list(folders)
     out = []
-    for path in sorted(glob.glob(os.path.join(folder, "episode_*.json"))):
-        e = json.load(open(path))
+    for folder in folders:
+        paths = sorted(glob.glob(os.path.join(folder, "episode_*.json")))
+        if not paths:
+            raise SystemExit(f"{folder}: no push episodes (episode_*.json from collect-push)")
+        out += [json.load(open(path)) for path in paths]
+    return out
+
+
+def transitions_of(episodes):
+    """Every push of `episodes`: (push-frame keypoints, length, displacement in the push
+    frame), skipping pushes whose tracking was lost."""
+    out = []
+    for e in episodes:
         k = np.asarray(e["keypoints"], np.float64)
         for p, action in enumerate(e["actions"]):
             if e["lost"][p] or e["lost"][p + 1] or np.linalg.norm(np.subtract(action[2:], action[:2])) < 1e-6:
@@ -110,48 +121,147 @@ def transitions(folder):
     return out
 
 
-def train(folder, out, epochs=2000, seed=0, weight_decay=1e-2, drop=0.3, log=print):
+def windows_of(episodes, steps):
+    """Every run of `steps` consecutive pushes of `episodes` with no lost state: (start
+    keypoints (N, 3), the pushes (steps, 4), the keypoints after each (steps, N, 2))."""
+    out = []
+    for e in episodes:
+        k = np.asarray(e["keypoints"], np.float64)
+        for first in range(len(e["actions"]) - steps + 1):
+            if any(e["lost"][first:first + steps + 1]):
+                continue
+            out.append((k[first], np.asarray(e["actions"][first:first + steps], np.float64), k[first + 1:first + steps + 1, :, :2]))
+    return out
+
+
+def rigid_step(model, points, action, mask):
+    """One push through the network and the planar rigid projection, as the engine's rollout
+    step (`kernel::rollout::learned_step`), differentiable: points (B, N, 3) world, action
+    (B, 4), mask (B, N) -> the points after the push."""
+    import torch
+
+    start, end = action[:, :2], action[:, 2:]
+    d = end - start
+    length = d.norm(dim=-1).clamp(min=1e-9)
+    d = d / length[:, None]
+    left = torch.stack([-d[:, 1], d[:, 0]], -1)
+    r = points[..., :2] - start[:, None]
+    local = torch.stack([(r * d[:, None]).sum(-1), (r * left[:, None]).sum(-1), points[..., 2]], -1)
+    disp = model(local, length.clamp(max=MAX_LENGTH), mask)
+    q = points[..., :2]
+    moved = q + disp[..., :1] * d[:, None] + disp[..., 1:] * left[:, None]
+    w = mask[..., None].float()
+    n = w.sum(1, keepdim=True).clamp(min=1)
+    cq, cm = (q * w).sum(1, keepdim=True) / n, (moved * w).sum(1, keepdim=True) / n
+    u, v = q - cq, moved - cm
+    cross = ((u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]) * w[..., 0]).sum(1)
+    dot = ((u * v).sum(-1) * w[..., 0]).sum(1)
+    theta = torch.atan2(cross, dot)
+    c, s_ = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
+    new = torch.stack([c * u[..., 0] - s_ * u[..., 1], s_ * u[..., 0] + c * u[..., 1]], -1) + cm
+    return torch.cat([new, points[..., 2:]], -1)
+
+
+def batches_of(items, size, rng):
+    """`items` split into shuffled batches of at most `size`, each of one keypoint count (so
+    none is padded to another's)."""
+    by_n = {}
+    for it in items:
+        by_n.setdefault(it[0].shape[0], []).append(it)
+    out = []
+    for group in by_n.values():
+        order = rng.permutation(len(group))
+        out += [[group[k] for k in order[a:a + size]] for a in range(0, len(group), size)]
+    return [out[k] for k in rng.permutation(len(out))]
+
+
+def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weight, log, batch=256):
+    """One network on single pushes `data` and, with weight `rollout_weight`, on multi-push
+    `rollouts` (each rolled out through `rigid_step` from its start keypoints), in minibatches
+    of `batch` (AdamW, cosine learning rate over all steps)."""
     import torch
 
     torch.manual_seed(seed)
-    data = transitions(folder)
-    if not data:
-        raise SystemExit(f"{folder}: no push transitions (episode_*.json from collect-push)")
-    n = max(d[0].shape[0] for d in data)
-    pts = torch.zeros(len(data), n, 3)
-    tgt = torch.zeros(len(data), n, 2)
-    mask = torch.zeros(len(data), n, dtype=torch.bool)
-    for i, (local, _, move) in enumerate(data):
-        pts[i, : len(local)] = torch.tensor(local, dtype=torch.float32)
-        tgt[i, : len(local)] = torch.tensor(move, dtype=torch.float32)
-        mask[i, : len(local)] = True
-    length = torch.tensor([d[1] for d in data], dtype=torch.float32)
+    rng = np.random.default_rng(seed)
     # Augmentation, both exact symmetries of pushing physics on a set of keypoints: the mirror
-    # image about the push line (y -> -y: a mirrored object moves as the mirror image), and
-    # random subsets of the keypoints (the tracked keypoints are a sample of the surface).
-    flip = torch.tensor([1.0, -1.0, 1.0])
-    pts = torch.cat([pts, pts * flip])
-    tgt = torch.cat([tgt, tgt * flip[:2]])
-    mask = torch.cat([mask, mask])
-    length = torch.cat([length, length])
-    model = push_net()
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
-    for epoch in range(epochs):
-        opt.zero_grad()
+    # image about the push line (y -> -y: a mirrored object moves as the mirror image; for
+    # rollouts, about the world's x axis), and random subsets of the keypoints (the tracked
+    # keypoints are a sample of the surface).
+    flip = np.array([1.0, -1.0, 1.0])
+    data = data + [(p * flip, length, d * flip[:2]) for p, length, d in data]
+    rollouts = rollouts + [(x * flip, a * np.array([1.0, -1.0, 1.0, -1.0]), after * flip[:2]) for x, a, after in rollouts]
+    # Rollout batches as many as single-push ones, each a fraction of the windows.
+    per_epoch = len(batches_of(data, batch, rng))
+    roll_batch = max(1, -(-len(rollouts) // per_epoch)) if rollouts else 0
+
+    def keep_of(mask):
         keep = mask & (torch.rand(mask.shape) > drop)
         keep[:, 0] |= mask[:, 0]
-        pred = model(pts, length, keep)
-        loss = (((pred - tgt) * POSITION_SCALE) ** 2).sum(-1)[keep].mean()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if log and (epoch % 500 == 0 or epoch == epochs - 1):
+        return keep
+
+    model = push_net()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs * per_epoch)
+    for epoch in range(epochs):
+        singles = batches_of(data, batch, rng)
+        rolls = batches_of(rollouts, roll_batch, rng) if rollouts else []
+        total, err, count = 0.0, 0.0, 0
+        for k, group in enumerate(singles):
+            opt.zero_grad()
+            pts = torch.tensor(np.stack([g[0] for g in group]), dtype=torch.float32)
+            tgt = torch.tensor(np.stack([g[2] for g in group]), dtype=torch.float32)
+            length = torch.tensor([g[1] for g in group], dtype=torch.float32)
+            mask = torch.ones(pts.shape[:2], dtype=torch.bool)
+            keep = keep_of(mask)
+            pred = model(pts, length, keep)
+            loss = (((pred - tgt) * POSITION_SCALE) ** 2).sum(-1)[keep].mean()
+            if k < len(rolls):
+                win = rolls[k]
+                x = torch.tensor(np.stack([w[0] for w in win]), dtype=torch.float32)
+                actions = torch.tensor(np.stack([w[1] for w in win]), dtype=torch.float32)
+                after = torch.tensor(np.stack([w[2] for w in win]), dtype=torch.float32)  # (B, steps, N, 2)
+                keep_r = keep_of(torch.ones(x.shape[:2], dtype=torch.bool))
+                roll = 0.0
+                for t in range(actions.shape[1]):
+                    x = rigid_step(model, x, actions[:, t], keep_r)
+                    roll = roll + (((x[..., :2] - after[:, t]) * POSITION_SCALE) ** 2).sum(-1)[keep_r].mean()
+                loss = loss + rollout_weight * roll / actions.shape[1]
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += loss.item()
             with torch.no_grad():
-                err = ((pred - tgt) ** 2).sum(-1).sqrt()[mask].mean().item()
-            log(f"epoch {epoch}: loss {loss.item():.4f}, mean keypoint error {err * 1000:.1f} mm")
-    write_safetensors(out, tensors_of(model), {"transitions": len(data), "epochs": epochs, "seed": seed, "source": folder})
+                err += ((pred - tgt) ** 2).sum(-1).sqrt().sum().item()
+                count += pred.shape[0] * pred.shape[1]
+        if log and (epoch % 100 == 0 or epoch == epochs - 1):
+            log(f"seed {seed} epoch {epoch}: loss {total / len(singles):.4f}, mean keypoint error {err / count * 1000:.1f} mm")
     return model
+
+
+def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members=1, rollout_steps=0,
+          rollout_weight=1.0, log=print):
+    """Trains the push model on the episodes in `folders` and writes it to `out`: one network,
+    or with `members` > 1 an ensemble, each member on its own resample (with replacement) of the
+    episodes and its own seed; with `rollout_steps` > 1 each also learns from its own rollouts
+    of that many consecutive pushes."""
+    import torch
+
+    eps = episodes_of(folders)
+    rng = np.random.default_rng(seed)
+    tensors = {}
+    for m in range(members):
+        # Resampling whole episodes keeps a member's pushes and windows from the same draws.
+        pick = np.arange(len(eps)) if members == 1 else rng.integers(0, len(eps), len(eps))
+        chosen = [eps[i] for i in pick]
+        data, rolls = transitions_of(chosen), windows_of(chosen, rollout_steps) if rollout_steps > 1 else []
+        if not data:
+            raise SystemExit(f"{folders}: no push transitions (episode_*.json from collect-push)")
+        model = train_member(data, rolls, epochs, seed + m, weight_decay, drop, rollout_weight, log)
+        prefix = "" if members == 1 else f"member{m}."
+        tensors.update({prefix + k: v for k, v in tensors_of(model).items()})
+    write_safetensors(out, tensors, {"members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
+                                     "episodes": len(eps), "source": ",".join([folders] if isinstance(folders, str) else folders),
+                                     "torch": torch.__version__})
 
 
 def fixture(out, seed=0):

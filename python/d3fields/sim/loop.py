@@ -48,6 +48,9 @@ class Episode:
         self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false, features=features)
         self.robot = ROBOTS[robot](self.world.client)
         self.log = []
+        # Every push as the engine saw it (`collect.loop_episode` records them for training):
+        # (keypoints before, lost before, start, end, keypoints after, lost after).
+        self.pushes = []
 
     # --- perception -------------------------------------------------------------------------
     def perceive(self):
@@ -177,6 +180,7 @@ class Episode:
                 timings[-1] += action["decision_ms"]
                 chosen = next((c for c in action["candidates"] if c["status"] == "chosen"), None)
                 self.draw(steps, chosen)
+                seen = next(s for s in self.state if s["id"] == action["object"])
                 outcome, record = self.act(action)
                 self.session.report(action["id"], outcome)
                 entry = {"step": steps, "action": action["kind"], "instance": action["object"], "outcome": outcome,
@@ -192,6 +196,11 @@ class Episode:
                 self.log.append(entry)
                 steps += 1
                 timings.append(self.perceive())
+                if action["kind"] == "push":
+                    after = next((s for s in self.state if s["id"] == action["object"]), None)
+                    if after is not None:
+                        self.pushes.append((seen["points"].copy(), seen["lost"], list(action["start"]), list(action["end"]),
+                                            after["points"].copy(), after["lost"]))
             self.draw(steps)
             for entry, attempt in zip(self.log, self.session.attempts):
                 err_m, err_deg = attempt["observed_error_m"], attempt["observed_error_deg"]
