@@ -831,3 +831,28 @@ fn rollouts_and_solves_report_kernel_time_where_the_device_has_timestamps() {
         }
     }
 }
+
+/// A model file's `disagreement` metadata sets the ensemble's weight in the cost (default 1);
+/// a value that is no finite non-negative number is a typed error naming the file.
+#[test]
+fn a_model_file_carries_its_disagreement_weight() {
+    use d3fields::io::safetensors::{read, write_with_metadata};
+    use d3fields::plan::dynamics::{LearnedPush, ModelError, SHIPPED_PUSH_MODEL};
+    let tensors = read(SHIPPED_PUSH_MODEL, "shipped").unwrap();
+    let with = |value: &str| {
+        let meta = [("disagreement".to_string(), value.to_string())].into_iter().collect();
+        LearnedPush::from_safetensors(&write_with_metadata(&tensors, &meta), "m.safetensors")
+    };
+    assert_eq!(LearnedPush::shipped().unwrap().disagreement, 1.0);
+    let model = with("2.5").unwrap();
+    assert_eq!(model.disagreement, 2.5);
+    assert!(matches!(
+        d3fields::plan::dynamics::Dynamics::model(&model),
+        Some(RolloutModel::Learned { disagreement, .. }) if disagreement == 2.5
+    ));
+    for bad in ["-1", "NaN", "a lot"] {
+        let err = with(bad).unwrap_err();
+        assert!(matches!(err, ModelError::Disagreement { .. }), "{bad}: {err}");
+        assert!(err.to_string().contains("m.safetensors") && err.to_string().contains(bad), "{err}");
+    }
+}

@@ -177,11 +177,22 @@ pub const SHIPPED_PUSH_MODEL: &[u8] = include_bytes!("../../data/dynamics/push.s
 impl LearnedPush {
     /// The model in `bytes` (a safetensors file's content, tensors as `crate::kernel::push_net`
     /// lists them); `source` names it in errors.
+    /// The file's string metadata may set the disagreement weight (`disagreement`, default 1),
+    /// as the training that made the ensemble chose it.
     pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
-        let tensors = crate::io::safetensors::read(bytes, source)?;
+        let (tensors, metadata) = crate::io::safetensors::read_with_metadata(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
             .map_err(|error| ModelError::Net { file: source.to_string(), error })?;
-        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement: 1.0 })
+        let disagreement = match metadata.get("disagreement") {
+            None => 1.0,
+            Some(v) => v
+                .trim()
+                .parse::<f32>()
+                .ok()
+                .filter(|w| w.is_finite() && *w >= 0.0)
+                .ok_or_else(|| ModelError::Disagreement { file: source.to_string(), value: v.clone() })?,
+        };
+        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement })
     }
 
     /// The shipped model ([`SHIPPED_PUSH_MODEL`]).
@@ -233,6 +244,14 @@ pub enum ModelError {
         /// What is wrong with its tensors.
         #[source]
         error: PushNetError,
+    },
+    /// The file's `disagreement` metadata is no finite non-negative number.
+    #[error("{file}: metadata disagreement = '{value}': expected a finite, non-negative number")]
+    Disagreement {
+        /// The file.
+        file: String,
+        /// The value found.
+        value: String,
     },
 }
 

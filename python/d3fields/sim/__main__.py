@@ -78,6 +78,8 @@ def main(argv=None):
                        help="ensemble members, each on a resample of the episodes (the planner charges their disagreement)")
     learn.add_argument("--rollout-steps", type=int, default=0,
                        help="also train on rollouts of this many consecutive pushes (0: single pushes only)")
+    learn.add_argument("--disagreement", type=float, default=None,
+                       help="the weight of the members' disagreement in the planner's cost, stored in the file (default 1)")
     fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
     fx.add_argument("out")
     args = parser.parse_args(argv)
@@ -85,7 +87,7 @@ def main(argv=None):
         from .learn import train
 
         train(args.episodes, args.out, epochs=args.epochs, seed=args.seed, members=args.members,
-              rollout_steps=args.rollout_steps)
+              rollout_steps=args.rollout_steps, disagreement=args.disagreement)
         return 0
     if args.command == "push-net-fixture":
         from .learn import fixture

@@ -239,11 +239,12 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
 
 
 def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members=1, rollout_steps=0,
-          rollout_weight=1.0, log=print):
+          rollout_weight=1.0, disagreement=None, log=print):
     """Trains the push model on the episodes in `folders` and writes it to `out`: one network,
     or with `members` > 1 an ensemble, each member on its own resample (with replacement) of the
     episodes and its own seed; with `rollout_steps` > 1 each also learns from its own rollouts
-    of that many consecutive pushes."""
+    of that many consecutive pushes. `disagreement` (metadata the engine reads) weighs the
+    members' disagreement in the planner's cost (the engine's default: 1)."""
     import torch
 
     eps = episodes_of(folders)
@@ -259,7 +260,8 @@ def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members
         model = train_member(data, rolls, epochs, seed + m, weight_decay, drop, rollout_weight, log)
         prefix = "" if members == 1 else f"member{m}."
         tensors.update({prefix + k: v for k, v in tensors_of(model).items()})
-    write_safetensors(out, tensors, {"members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
+    extra = {} if disagreement is None else {"disagreement": float(disagreement)}
+    write_safetensors(out, tensors, {**extra, "members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
                                      "episodes": len(eps), "source": ",".join([folders] if isinstance(folders, str) else folders),
                                      "torch": torch.__version__})
 
