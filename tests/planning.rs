@@ -856,3 +856,35 @@ fn a_model_file_carries_its_disagreement_weight() {
         assert!(err.to_string().contains("m.safetensors") && err.to_string().contains(bad), "{err}");
     }
 }
+
+/// An ensemble's prediction is the rigid motion nearest its members' mean keypoints: members
+/// that move every keypoint by a constant (their last bias alone) predict the mean of their
+/// moves, for one push (`step`) and through `final_pose` over two pushes (each member rolled out
+/// on its own).
+#[test]
+fn an_ensembles_prediction_is_its_members_mean() {
+    use d3fields::internals::kernel::push_net::WEIGHT_COUNT;
+    use d3fields::plan::dynamics::{LearnedPush, PushNet};
+    // Displacements leave the network in units of 10 cm (`kernel::push_net::POSITION_SCALE`).
+    let member = |along: f32, left: f32| {
+        let mut w = vec![0.0; WEIGHT_COUNT];
+        w[WEIGHT_COUNT - 2] = along * 10.0;
+        w[WEIGHT_COUNT - 1] = left * 10.0;
+        w
+    };
+    let weights = [member(0.01, 0.0), member(0.03, 0.02)].concat();
+    let model = LearnedPush {
+        net: std::sync::Arc::new(PushNet::from_flat(weights).unwrap()),
+        max_length: 0.2,
+        disagreement: 1.0,
+    };
+    let pts: Vec<Vec3> = (0..6).map(|i| Vec3::new(0.3 + 0.01 * i as f32, 0.1 + 0.004 * (i % 2) as f32, 0.02)).collect();
+    let pivot = plan::centroid(&pts);
+    // A push along +y: "along" is +y and "left" is −x, so the members move the keypoints by
+    // (0, 1) cm and (−2, 3) cm.
+    let push = [0.32, 0.0, 0.32, 0.1];
+    let one = model.step(&pts, pivot, PlanarPose::default(), &push);
+    assert!((one.t - Vec2::new(-0.01, 0.02)).length() < 1e-6 && one.yaw.abs() < 1e-5, "{one:?}");
+    let two = model.final_pose(&pts, pivot, &[push, push].concat());
+    assert!((two.t - Vec2::new(-0.02, 0.04)).length() < 1e-6 && two.yaw.abs() < 1e-5, "{two:?}");
+}

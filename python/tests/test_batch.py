@@ -6,6 +6,7 @@ import json
 import os
 import pathlib
 import shutil
+import secrets
 import signal
 import socket
 import subprocess
@@ -183,6 +184,12 @@ def cluster(tmp_path_factory):
     ray_bin = str(pathlib.Path(sys.executable).with_name("ray"))
     port = free_port()
     tmp = tmp_path_factory.mktemp("ray")
+    # Ray 2.61 and later require token authentication for every cluster: one token for the
+    # nodes and the jobs that connect (they inherit this process's environment); older Rays
+    # honour the same variables since 2.52.
+    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    saved = {k: os.environ.get(k) for k in auth}
+    os.environ.update(auth)
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     common = ["--num-cpus=1", "--disable-usage-stats"]
     subprocess.run([ray_bin, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
@@ -195,6 +202,11 @@ def cluster(tmp_path_factory):
         yield address
     finally:
         subprocess.run([ray_bin, "stop", "--force"], env=env, capture_output=True)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def job(dataset, out, address, *extra):
