@@ -238,6 +238,21 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     return Pose(t_new, pose.yaw + theta);
 }
 
+// A push action at `a`: its start, unit direction and length (uncapped); a push of length at
+// most MIN_PUSH has no direction (zero) and moves nothing (`kernel::rollout::push_geometry`).
+struct PushAction {
+    start: vec2<f32>,
+    dir: vec2<f32>,
+    len: f32,
+}
+
+fn push_action(a: u32) -> PushAction {
+    let start = vec2<f32>(actions[a], actions[a + 1u]);
+    let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
+    let len = length(d);
+    return PushAction(start, select(vec2<f32>(0.0), d / len, len > MIN_PUSH), len);
+}
+
 // The pose a pick-and-place action at `a` sets.
 fn place(a: u32) -> Pose {
     return Pose(vec2<f32>(actions[a] - params.pivot.x, actions[a + 1u] - params.pivot.y), actions[a + 2u]);
@@ -345,48 +360,42 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
     if m >= params.n_samples {
         return;
     }
+    // This thread's share of the sample's cost (uniform branches: every thread reads the same
+    // model and actions, so the reductions' barriers are reached by all).
+    var mine_cost = 0.0;
     if params.model == MODEL_LEARNED {
         // Every member rolls the sample out; the cost weighs their mean and spread.
         var poses: array<Pose, MAX_MEMBERS>;
         for (var k = 0u; k < params.members; k++) {
             var pose = Pose(vec2<f32>(0.0), 0.0);
             for (var step = 0u; step < params.horizon; step++) {
-                let a = (m * params.horizon + step) * params.action_dim;
-                let start = vec2<f32>(actions[a], actions[a + 1u]);
-                let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
-                let len = length(d);
-                // Uniform: every thread reads the same action.
-                if len > MIN_PUSH {
-                    pose = learned_push(pose, lid, start, d / len, len, k * NET_WEIGHTS);
+                let p = push_action((m * params.horizon + step) * params.action_dim);
+                if p.len > MIN_PUSH {
+                    pose = learned_push(pose, lid, p.start, p.dir, p.len, k * NET_WEIGHTS);
                 }
             }
             poses[k] = pose;
         }
-        let sum = reduce_sum(lid, ensemble_cost_sum(poses, lid, WG));
-        if lid == 0u {
-            costs[m] = sum * params.pivot.w;
-        }
-        return;
-    }
-    var pose = Pose(vec2<f32>(0.0), 0.0);
-    for (var step = 0u; step < params.horizon; step++) {
-        let a = (m * params.horizon + step) * params.action_dim;
-        if params.model == MODEL_PICK_PLACE {
-            pose = place(a);
-        } else {
-            let start = vec2<f32>(actions[a], actions[a + 1u]);
-            let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
-            let len = length(d);
-            // Uniform: every thread reads the same action.
-            if len > MIN_PUSH {
-                let dir = d / len;
-                let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                let mine = nearest_swept(pose, sc, start, dir, lid, WG);
-                pose = pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index).index);
+        mine_cost = ensemble_cost_sum(poses, lid, WG);
+    } else {
+        var pose = Pose(vec2<f32>(0.0), 0.0);
+        for (var step = 0u; step < params.horizon; step++) {
+            let a = (m * params.horizon + step) * params.action_dim;
+            if params.model == MODEL_PICK_PLACE {
+                pose = place(a);
+            } else {
+                let p = push_action(a);
+                if p.len > MIN_PUSH {
+                    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
+                    let mine = nearest_swept(pose, sc, p.start, p.dir, lid, WG);
+                    let contact = reduce_argmin(lid, mine.along, mine.index).index;
+                    pose = pushed(pose, sc, p.start, p.dir, p.len, contact);
+                }
             }
         }
+        mine_cost = cost_sum(pose, lid, WG);
     }
-    let sum = reduce_sum(lid, cost_sum(pose, lid, WG));
+    let sum = reduce_sum(lid, mine_cost);
     if lid == 0u {
         costs[m] = sum * params.pivot.w;
     }
@@ -410,13 +419,10 @@ fn rollout_per_thread(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         if params.model == MODEL_PICK_PLACE {
             pose = place(a);
         } else {
-            let start = vec2<f32>(actions[a], actions[a + 1u]);
-            let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
-            let len = length(d);
-            if len > MIN_PUSH {
-                let dir = d / len;
+            let p = push_action(a);
+            if p.len > MIN_PUSH {
                 let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                pose = pushed(pose, sc, start, dir, len, nearest_swept(pose, sc, start, dir, 0u, 1u).index);
+                pose = pushed(pose, sc, p.start, p.dir, p.len, nearest_swept(pose, sc, p.start, p.dir, 0u, 1u).index);
             }
         }
     }

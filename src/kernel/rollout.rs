@@ -414,11 +414,17 @@ pub(crate) fn learned_step(
         .collect();
     let moved: Vec<Vec2> =
         net.forward(member, &local, length).iter().zip(&now).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
-    let (theta, c_now, c_moved) = procrustes(&now, &moved);
-    // New pose: x ↦ R(θ)(R(ψ)(x − p) + p + t − c) + c′ = R(ψ + θ)(x − p) + [R(θ)(p + t − c) + c′].
+    then_fitted(pose, pivot, &now, &moved)
+}
+
+/// `pose` followed by the planar rigid motion nearest taking `from` (the keypoints where `pose`
+/// puts them) to `to` (2D Procrustes), as one pose about `pivot`.
+pub(crate) fn then_fitted(pose: PlanarPose, pivot: Vec3, from: &[Vec2], to: &[Vec2]) -> PlanarPose {
+    let (theta, c_from, c_to) = procrustes(from, to);
+    // x ↦ R(θ)(R(ψ)(x − p) + p + t − c) + c′ = R(ψ + θ)(x − p) + [R(θ)(p + t − c) + c′].
     let p = pivot.truncate();
     let rot = Vec2::from_angle(theta);
-    PlanarPose { t: rot.rotate(p + pose.t - c_now) + c_moved - p, yaw: pose.yaw + theta }
+    PlanarPose { t: rot.rotate(p + pose.t - c_from) + c_to - p, yaw: pose.yaw + theta }
 }
 
 /// One step of a built-in model; `gyration` is the keypoints' [`gyration`] about `pivot`, `net`

@@ -8,9 +8,8 @@
 
 use glam::Vec3;
 
-use crate::kernel::push_net::procrustes;
 pub use crate::kernel::push_net::{PushNet, PushNetError};
-use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, PushParams};
+use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, then_fitted, PushParams};
 pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
 use crate::workspace::Workspace;
 
@@ -205,9 +204,7 @@ impl LearnedPush {
         let bytes = crate::io::read(path)?;
         Self::from_safetensors(&bytes, &path.display().to_string())
     }
-}
 
-impl LearnedPush {
     /// The members' poses `member(m)` combined: the one member's itself, else the planar rigid
     /// motion nearest the mean of the keypoints they put.
     fn combine(&self, points: &[Vec3], pivot: Vec3, member: impl Fn(usize) -> PlanarPose) -> PlanarPose {
@@ -222,10 +219,7 @@ impl LearnedPush {
         }
         mean.iter_mut().for_each(|q| *q /= members as f32);
         let start: Vec<glam::Vec2> = points.iter().map(|p| p.truncate()).collect();
-        let (theta, c_start, c_mean) = procrustes(&start, &mean);
-        // x ↦ R(θ)(x − c) + c′ as a pose about the pivot: yaw θ, t = R(θ)(p − c) + c′ − p.
-        let p = pivot.truncate();
-        PlanarPose { t: glam::Vec2::from_angle(theta).rotate(p - c_start) + c_mean - p, yaw: theta }
+        then_fitted(PlanarPose::default(), pivot, &start, &mean)
     }
 }
 
@@ -279,7 +273,7 @@ impl Dynamics for LearnedPush {
     /// their final keypoints (2D Procrustes from the start).
     fn final_pose(&self, points: &[Vec3], pivot: Vec3, actions: &[f32]) -> PlanarPose {
         self.combine(points, pivot, |m| {
-            actions.chunks_exact(4).fold(PlanarPose::default(), |pose, a| {
+            actions.chunks_exact(self.action_dim()).fold(PlanarPose::default(), |pose, a| {
                 learned_step(&self.net, m, points, pivot, pose, a, self.max_length)
             })
         })

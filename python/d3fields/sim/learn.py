@@ -247,6 +247,7 @@ def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members
     members' disagreement in the planner's cost (the engine's default: 1)."""
     import torch
 
+    folders = [folders] if isinstance(folders, str) else list(folders)
     eps = episodes_of(folders)
     rng = np.random.default_rng(seed)
     tensors = {}
@@ -262,7 +263,7 @@ def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members
         tensors.update({prefix + k: v for k, v in tensors_of(model).items()})
     extra = {} if disagreement is None else {"disagreement": float(disagreement)}
     write_safetensors(out, tensors, {**extra, "members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
-                                     "episodes": len(eps), "source": ",".join([folders] if isinstance(folders, str) else folders),
+                                     "episodes": len(eps), "source": ",".join(folders),
                                      "torch": torch.__version__})
 
 
