@@ -66,7 +66,9 @@ struct RolloutParams {
     // the cost (`kernel::rollout::ensemble_cost`).
     members: u32,
     disagreement: f32,
-    _pad0: u32,
+    // 1: the learned model's displacements start from where the analytic push (pusher
+    // `half_width`) puts the keypoints, a correction to the rule; 0: from where they are.
+    on_rule: u32,
     // xyz; w = 1 / Σ weights.
     pivot: vec4<f32>,
     camera: Camera,
@@ -123,7 +125,8 @@ fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
 // One learned push from `pose` (`kernel::rollout::learned_step`) by the ensemble member whose
 // weights start at `net[w]`: thread `lid` carries keypoint `lid` (the learned model takes at most
 // WG keypoints) through the graph network in the push's frame, then four sum-reductions give the
-// 2D Procrustes fit of the displaced keypoints.
+// 2D Procrustes fit of the displaced keypoints. With `on_rule` the displacements start from the
+// analytic push's keypoints (its contact found by one more reduction).
 fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32, w0: u32) -> Pose {
     let n = params.n_points;
     let live = lid < n;
@@ -224,7 +227,17 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
         dy += net[w0 + NET_DEC2_W + NET_HIDDEN + k] * t[k];
     }
     let disp = vec2<f32>(dx + net[w0 + NET_DEC2_B], dy + net[w0 + NET_DEC2_B + 1u]) / NET_POSITION_SCALE;
-    let moved = q + dir * disp.x + left * disp.y;
+    var base = q;
+    // Uniform: every thread reads the same parameter, so the reduction's barriers are reached by all.
+    if params.on_rule == 1u {
+        let mine = nearest_swept(pose, sc, start, dir, lid, WG);
+        let contact = reduce_argmin(lid, mine.along, mine.index).index;
+        let ruled = pushed(pose, sc, start, dir, len, contact);
+        if live {
+            base = apply(ruled, vec2<f32>(sin(ruled.yaw), cos(ruled.yaw)), points[lid].xyz).xy;
+        }
+    }
+    let moved = base + dir * disp.x + left * disp.y;
     let cq = vec2<f32>(reduce_sum(lid, q.x * w), reduce_sum(lid, q.y * w)) / count_all;
     let cm = vec2<f32>(reduce_sum(lid, moved.x * w), reduce_sum(lid, moved.y * w)) / count_all;
     let u = q - cq;

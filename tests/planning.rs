@@ -583,6 +583,49 @@ fn the_learned_push_model_equals_pytorchs_forward() {
     assert_eq!(cases, 4);
 }
 
+/// The training's analytic push and its correction (PyTorch, `learn.rule_push` and
+/// `rigid_step(base="rule")`) against the engine's on the fixture's blocks: the same closed
+/// form and fit in float32, summed in another order, on displacements up to about 0.5 m from
+/// the random weights.
+const TORCH_RULE_ABS: f32 = 2e-5;
+
+#[test]
+fn the_trainings_rule_and_its_correction_equal_the_engines() {
+    use d3fields::plan::dynamics::{LearnedPush, PushNet};
+    let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
+    let t = d3fields::io::safetensors::read(&bytes, "fixture").unwrap();
+    let net = PushNet::from_tensors(|n| t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))).unwrap();
+    let rule = Push::default();
+    let corrected = LearnedPush {
+        net: std::sync::Arc::new(net),
+        max_length: rule.max_length,
+        disagreement: 1.0,
+        on_rule: Some(rule.half_width),
+    };
+    let (mut cases, mut moved) = (0, 0);
+    for case in 0.. {
+        let Some(points) = t.get(&format!("rule{case}.points")) else { break };
+        let pts: Vec<Vec3> = points.values.chunks_exact(3).map(Vec3::from_slice).collect();
+        let action = &t[&format!("rule{case}.action")].values;
+        let pivot = plan::centroid(&pts);
+        for (name, model) in [("after", &rule as &dyn Dynamics), ("corrected", &corrected)] {
+            let pose = model.step(&pts, pivot, PlanarPose::default(), action);
+            let want = &t[&format!("rule{case}.{name}")].values;
+            for (i, (p, w)) in pts.iter().zip(want.chunks_exact(2)).enumerate() {
+                let g = pose.apply(pivot, *p);
+                assert!(
+                    (g.x - w[0]).abs() < TORCH_RULE_ABS && (g.y - w[1]).abs() < TORCH_RULE_ABS,
+                    "case {case} {name} keypoint {i}: {g} vs {w:?}"
+                );
+            }
+            moved += usize::from(name == "after" && pose != PlanarPose::default());
+        }
+        cases += 1;
+    }
+    // Some pushes move their block, some miss it or start inside it.
+    assert!(cases == 6 && moved >= 3 && moved < cases, "{cases} cases, {moved} moved by the rule");
+}
+
 /// Learned rollout costs, GPU against CPU: the network's float32 sums and the Procrustes fit's
 /// reductions run in another order (a tree on the GPU), compounded over a horizon of 3; an
 /// ensemble's cost adds its members' spread, summed in the same member order on both.
@@ -602,28 +645,32 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         .iter()
         .map(|members| PushNet::from_flat((0..WEIGHT_COUNT * members).map(|_| rng.range(-0.4, 0.4)).collect()).unwrap())
         .collect();
-    let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0 };
+    let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: None };
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
-    // (samples, horizon, keypoints, members, disagreement weight): one of each, a full
-    // workgroup of keypoints, many samples; ensembles of 3 and of the most members, weighted
-    // 0, 1 and 2.5.
+    // (samples, horizon, keypoints, members, disagreement weight, correcting the rule): one of
+    // each, a full workgroup of keypoints, many samples; ensembles of 3 and of the most members,
+    // weighted 0, 1 and 2.5; networks on their own and as corrections to the analytic push.
     let cases = [
-        (1, 1, 1, 0, 1.0),
-        (300, 3, 20, 0, 1.0),
-        (1000, 1, 64, 0, 1.0),
-        (64, 2, 7, 0, 1.0),
-        (1, 1, 1, 1, 1.0),
-        (100, 3, 20, 1, 2.5),
-        (150, 2, 64, 1, 0.0),
-        (40, 1, 40, 2, 1.0),
+        (1, 1, 1, 0, 1.0, false),
+        (300, 3, 20, 0, 1.0, false),
+        (1000, 1, 64, 0, 1.0, false),
+        (64, 2, 7, 0, 1.0, false),
+        (1, 1, 1, 1, 1.0, false),
+        (100, 3, 20, 1, 2.5, false),
+        (150, 2, 64, 1, 0.0, false),
+        (40, 1, 40, 2, 1.0, false),
+        (1, 1, 1, 0, 1.0, true),
+        (300, 3, 30, 0, 1.0, true),
+        (100, 2, 64, 1, 1.0, true),
     ];
-    for (m, t, k, which, disagreement) in cases {
+    for (m, t, k, which, disagreement, on_rule) in cases {
         let net = &nets[which];
-        let model = RolloutModel::Learned { max_length: 0.2, disagreement };
+        let model = RolloutModel::Learned { max_length: 0.2, disagreement, on_rule: on_rule.then_some(0.015) };
         let task = random_task(&mut rng, k);
         let mut weights = task.weights.clone();
         weights[0] = 1.0;
         let pivot = plan::centroid(&task.points);
+        let gyration = d3fields::internals::kernel::rollout::gyration(&task.points, pivot);
         let cost =
             TaskCost { points: &task.points, targets: &task.targets, weights: &weights, camera: &task.camera, pivot };
         let problem = RolloutProblem { cost, model, horizon: t, net: Some(net) };
@@ -635,7 +682,7 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
             .chunks_exact(t * 4)
             .map(|seq| {
                 (0..net.members()).any(|member| {
-                    let pose = d3fields::internals::kernel::rollout::roll_out(&problem, 0.0, member, seq);
+                    let pose = d3fields::internals::kernel::rollout::roll_out(&problem, gyration, member, seq);
                     task.points.iter().any(|&p| {
                         let z = task.camera.to_camera(pose.apply(pivot, p)).z;
                         z.abs() < NEAR_PLANE
@@ -643,16 +690,28 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
                 })
             })
             .collect();
+        // A correction to the rule inherits the rule's contact decisions: a keypoint within
+        // rounding of the pusher's band may be swept on one side only (`PUSH_AMBIGUOUS`).
+        let ambiguous = if on_rule { (m as f64 * PUSH_AMBIGUOUS).floor() as usize } else { 0 };
         for (layout, f) in [("workgroup", &gpu), ("thread", &per_thread)] {
             let (got, _) = f.engine().rollout(&problem, &actions).unwrap();
-            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                let rel = if near[i] { NEAR_REL } else { LEARNED_REL };
-                assert!(
-                    (g - w).abs() <= LEARNED_ABS + rel * w.abs(),
-                    "{layout} M={m} T={t} K={k} members {} sample {i}: {g} vs {w}",
-                    net.members()
-                );
-            }
+            let bad: Vec<(usize, f32, f32)> = got
+                .iter()
+                .zip(&want)
+                .enumerate()
+                .filter(|(i, (g, w))| {
+                    let rel = if near[*i] { NEAR_REL } else { LEARNED_REL };
+                    (*g - *w).abs() > LEARNED_ABS + rel * w.abs()
+                })
+                .map(|(i, (g, w))| (i, *g, *w))
+                .collect();
+            assert!(
+                bad.len() <= ambiguous,
+                "{layout} M={m} T={t} K={k} members {} on the rule {on_rule}: {} samples differ, e.g. {:?}",
+                net.members(),
+                bad.len(),
+                &bad[..bad.len().min(5)]
+            );
         }
     }
     // Too many keypoints, or no weights: typed errors.
@@ -665,7 +724,7 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
     assert!(err.to_string().contains("at most 64"), "{err}");
     let cost = TaskCost { points: &task.points[..5], targets: &task.targets[..5], weights: &[1.0; 5], ..cost };
     for bad in [-1.0, f32::NAN] {
-        let model = RolloutModel::Learned { max_length: 0.2, disagreement: bad };
+        let model = RolloutModel::Learned { max_length: 0.2, disagreement: bad, on_rule: None };
         let err =
             cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(net) }, &[0.0; 4]).unwrap_err();
         assert!(err.to_string().contains("disagreement weight"), "{err}");
@@ -710,7 +769,7 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         (0..2 * d3fields::internals::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
     )
     .unwrap();
-    let learned = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0 };
+    let learned = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(0.015) };
     let cases = cases.into_iter().chain([(64, 2, 2, learned, mppi)]);
     for (m, t, n, model, optimizer) in cases {
         let task = random_task(&mut rng, 40);
@@ -857,6 +916,48 @@ fn a_model_file_carries_its_disagreement_weight() {
     }
 }
 
+/// A model file's `base` metadata says whether its networks predict the whole motion (`none`,
+/// the default) or a correction to the analytic push (`rule`); a zero correction predicts the
+/// rule's pushes exactly.
+#[test]
+fn a_model_file_says_whether_it_corrects_the_rule() {
+    use d3fields::io::safetensors::{read, write_with_metadata};
+    use d3fields::plan::dynamics::{LearnedPush, ModelError, SHIPPED_PUSH_MODEL};
+    let tensors = read(SHIPPED_PUSH_MODEL, "shipped").unwrap();
+    let with = |value: &str| {
+        let meta = [("base".to_string(), value.to_string())].into_iter().collect();
+        LearnedPush::from_safetensors(&write_with_metadata(&tensors, &meta), "m.safetensors")
+    };
+    let rule = Push::default();
+    assert_eq!(with("none").unwrap().on_rule, None);
+    let model = with("rule").unwrap();
+    assert_eq!(model.on_rule, Some(rule.half_width));
+    assert!(matches!(model.model(), Some(RolloutModel::Learned { on_rule: Some(w), .. }) if w == rule.half_width));
+    let err = with("physics").unwrap_err();
+    assert!(matches!(err, ModelError::Base { .. }) && err.to_string().contains("m.safetensors"), "{err}");
+    // Zero networks on the rule: the rule's step and rollout.
+    let zero = LearnedPush {
+        net: std::sync::Arc::new(
+            d3fields::plan::dynamics::PushNet::from_flat(vec![
+                0.0;
+                2 * d3fields::internals::kernel::push_net::WEIGHT_COUNT
+            ])
+            .unwrap(),
+        ),
+        on_rule: Some(rule.half_width),
+        ..model
+    };
+    let pts: Vec<Vec3> =
+        (0..12).map(|i| Vec3::new(0.3 + 0.01 * (i % 4) as f32, 0.1 + 0.012 * (i / 4) as f32, 0.02)).collect();
+    let pivot = plan::centroid(&pts);
+    let actions = [0.25, 0.13, 0.4, 0.13, 0.43, 0.0, 0.43, 0.15];
+    let (want, got) = (rule.final_pose(&pts, pivot, &actions), zero.final_pose(&pts, pivot, &actions));
+    assert!(want.t.length() > 0.01 && want.yaw.abs() > 0.01, "the rule moves and turns the block: {want:?}");
+    // The same turn, up to whole turns (the fit's turn per push lies in (−π, π]).
+    let turn = Vec2::from_angle(got.yaw).angle_to(Vec2::from_angle(want.yaw));
+    assert!((got.t - want.t).length() < 1e-5 && turn.abs() < 1e-4, "{got:?} vs {want:?}");
+}
+
 /// An ensemble's prediction is the rigid motion nearest its members' mean keypoints: members
 /// that move every keypoint by a constant (their last bias alone) predict the mean of their
 /// moves, for one push (`step`) and through `final_pose` over two pushes (each member rolled out
@@ -877,6 +978,7 @@ fn an_ensembles_prediction_is_its_members_mean() {
         net: std::sync::Arc::new(PushNet::from_flat(weights).unwrap()),
         max_length: 0.2,
         disagreement: 1.0,
+        on_rule: None,
     };
     let pts: Vec<Vec3> = (0..6).map(|i| Vec3::new(0.3 + 0.01 * i as f32, 0.1 + 0.004 * (i % 2) as f32, 0.02)).collect();
     let pivot = plan::centroid(&pts);

@@ -92,7 +92,7 @@ fn every_kernel_runs_on_a_callers_device_opened_with_the_required_limits() {
     };
     let problem = d3fields::plan::RolloutProblem {
         cost,
-        model: d3fields::plan::dynamics::RolloutModel::Learned { max_length: 0.2, disagreement: 1.0 },
+        model: d3fields::plan::dynamics::RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: None },
         horizon: 2,
         net: Some(&net.net),
     };

@@ -298,8 +298,9 @@ pub(crate) struct RolloutParams {
     pub(crate) members: u32,
     /// The weight of their disagreement in the cost.
     pub(crate) disagreement: f32,
-    /// Padding.
-    pub(crate) _pad0: u32,
+    /// 1: the learned model corrects the analytic push (with `half_width`); 0: it predicts the
+    /// whole motion.
+    pub(crate) on_rule: u32,
     /// Pivot xyz, `1 / Σ weights` in w.
     pub(crate) pivot: [f32; 4],
     /// The reference camera.
@@ -567,7 +568,7 @@ mod tests {
                     gyration,
                     members,
                     disagreement,
-                    _pad0,
+                    on_rule,
                     pivot,
                     camera
                 }),

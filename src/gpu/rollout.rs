@@ -113,10 +113,12 @@ impl RolloutKernel {
                 old.map_or((None, None, None), |p| (Some(p.points), Some(p.targets), Some(p.net)));
             let points: Vec<[f32; 4]> = c.points.iter().zip(c.weights).map(|(p, &w)| [p.x, p.y, p.z, w]).collect();
             let targets: Vec<[f32; 2]> = c.targets.iter().map(|t| t.to_array()).collect();
-            let (model, max_length, half_width, disagreement) = match problem.model {
-                RolloutModel::PickPlace => (0, 0.0, 0.0, 0.0),
-                RolloutModel::Push { max_length, half_width } => (1, max_length, half_width, 0.0),
-                RolloutModel::Learned { max_length, disagreement } => (2, max_length, 0.0, disagreement),
+            let (model, max_length, half_width, disagreement, on_rule) = match problem.model {
+                RolloutModel::PickPlace => (0, 0.0, 0.0, 0.0, 0),
+                RolloutModel::Push { max_length, half_width } => (1, max_length, half_width, 0.0, 0),
+                RolloutModel::Learned { max_length, disagreement, on_rule } => {
+                    (2, max_length, on_rule.unwrap_or(0.0), disagreement, u32::from(on_rule.is_some()))
+                }
             };
             let placeholder = [0.0f32; 4];
             let weights = problem.net.map_or(&placeholder[..], |n| n.weights());
@@ -138,7 +140,7 @@ impl RolloutKernel {
                     gyration: gyration(c.points, c.pivot),
                     members: problem.net.map_or(1, |n| n.members() as u32),
                     disagreement,
-                    _pad0: 0,
+                    on_rule,
                     pivot: [c.pivot.x, c.pivot.y, c.pivot.z, 1.0 / total],
                     camera: GpuCamera::new(c.camera, 0),
                 },

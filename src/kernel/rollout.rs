@@ -86,6 +86,10 @@ pub enum RolloutModel {
         /// 1 makes it the members' mean cost, 0 the cost of their mean prediction; no effect
         /// with one member).
         disagreement: f32,
+        /// `Some(half_width)`: the network is a correction to the analytic rule: it predicts each
+        /// keypoint's displacement from where [`RolloutModel::Push`]'s step (a pusher of that
+        /// half width) puts it; `None`: from where the keypoint is.
+        on_rule: Option<f32>,
     },
 }
 
@@ -231,9 +235,10 @@ impl RolloutProblem<'_> {
                 return Err(RolloutError::Push { max_length, half_width });
             }
         }
-        if let RolloutModel::Learned { max_length, disagreement } = self.model {
-            if !(max_length > 0.0 && max_length.is_finite()) {
-                return Err(RolloutError::Push { max_length, half_width: 0.0 });
+        if let RolloutModel::Learned { max_length, disagreement, on_rule } = self.model {
+            let half_width = on_rule.unwrap_or(1.0);
+            if !(max_length > 0.0 && max_length.is_finite() && half_width > 0.0 && half_width.is_finite()) {
+                return Err(RolloutError::Push { max_length, half_width });
             }
             if !(disagreement >= 0.0 && disagreement.is_finite()) {
                 return Err(RolloutError::Disagreement(disagreement));
@@ -388,7 +393,10 @@ pub(crate) fn push_step(
 
 /// One learned push from `pose` by ensemble member `member`: the keypoints where `pose` puts
 /// them, in the push's frame, through the network, back to the world, projected onto a planar
-/// rigid motion (module doc). A push too short to have a direction leaves the pose.
+/// rigid motion (module doc). With `rule` the network's displacements start from where the
+/// analytic [`push_step`] puts the keypoints (a correction to the rule), else from where they
+/// are. A push too short to have a direction leaves the pose.
+#[expect(clippy::too_many_arguments, reason = "the step's inputs, each separate")]
 pub(crate) fn learned_step(
     net: &PushNet,
     member: usize,
@@ -397,6 +405,7 @@ pub(crate) fn learned_step(
     pose: PlanarPose,
     action: &[f32],
     max_length: f32,
+    rule: Option<PushParams>,
 ) -> PlanarPose {
     let Some((start, dir, length)) = push_geometry(action, max_length) else {
         return pose;
@@ -412,8 +421,15 @@ pub(crate) fn learned_step(
             Vec3::new(r.dot(dir), r.dot(left), p.z)
         })
         .collect();
+    let base: Vec<Vec2> = match rule {
+        Some(rule) => {
+            let ruled = push_step(points, pivot, pose, action, rule).mapping(pivot);
+            points.iter().map(|&p| ruled(p).truncate()).collect()
+        }
+        None => now.clone(),
+    };
     let moved: Vec<Vec2> =
-        net.forward(member, &local, length).iter().zip(&now).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
+        net.forward(member, &local, length).iter().zip(&base).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
     then_fitted(pose, pivot, &now, &moved)
 }
 
@@ -447,8 +463,11 @@ pub(crate) fn model_step(
         RolloutModel::Push { max_length, half_width } => {
             push_step(points, pivot, pose, action, PushParams { max_length, half_width, gyration })
         }
-        RolloutModel::Learned { max_length, .. } => match net {
-            Some(net) => learned_step(net, member, points, pivot, pose, action, max_length),
+        RolloutModel::Learned { max_length, on_rule, .. } => match net {
+            Some(net) => {
+                let rule = on_rule.map(|half_width| PushParams { max_length, half_width, gyration });
+                learned_step(net, member, points, pivot, pose, action, max_length, rule)
+            }
             None => pose,
         },
     }
@@ -630,9 +649,35 @@ mod tests {
         let pts: Vec<Vec3> = (0..5).map(|i| Vec3::new(0.3 + 0.01 * i as f32, 0.1, 0.02)).collect();
         let pivot = pts.iter().copied().sum::<Vec3>() / 5.0;
         // Along +y: "along" is +y, "left" is −x.
-        let pose = learned_step(&net, 0, &pts, pivot, PlanarPose::default(), &[0.3, 0.0, 0.3, 0.1], 0.2);
+        let pose = learned_step(&net, 0, &pts, pivot, PlanarPose::default(), &[0.3, 0.0, 0.3, 0.1], 0.2, None);
         assert!((pose.t - Vec2::new(-0.005, 0.01)).length() < 1e-6 && pose.yaw.abs() < 1e-6, "{pose:?}");
         // Too short: nothing.
-        assert_eq!(learned_step(&net, 0, &pts, pivot, pose, &[0.3, 0.0, 0.3, 0.0], 0.2), pose);
+        assert_eq!(learned_step(&net, 0, &pts, pivot, pose, &[0.3, 0.0, 0.3, 0.0], 0.2, None), pose);
+    }
+
+    #[test]
+    fn a_correction_to_the_rule_starts_from_the_rules_push() {
+        let pts = square();
+        let pivot = Vec3::ZERO;
+        let rule = PushParams { max_length: 0.2, half_width: 0.015, gyration: gyration(&pts, pivot) };
+        let zero =
+            crate::kernel::push_net::PushNet::from_flat(vec![0.0; crate::kernel::push_net::WEIGHT_COUNT]).unwrap();
+        // Off-centre, so the rule turns the square as well as moving it; then again from there.
+        let mut pose = PlanarPose::default();
+        for action in [[-0.05, 0.02, 0.08, 0.02], [0.085, -0.08, 0.085, 0.05]] {
+            let want = push_step(&pts, pivot, pose, &action, rule);
+            let got = learned_step(&zero, 0, &pts, pivot, pose, &action, 0.2, Some(rule));
+            assert!(want != pose, "the rule moves the square");
+            assert!((got.t - want.t).length() < 1e-6 && (got.yaw - want.yaw).abs() < 1e-5, "{got:?} vs {want:?}");
+            pose = want;
+        }
+        // A constant correction adds its shift to the rule's motion (1 cm along the push, +x).
+        let mut w = vec![0.0; crate::kernel::push_net::WEIGHT_COUNT];
+        w[crate::kernel::push_net::WEIGHT_COUNT - 2] = 0.01 * crate::kernel::push_net::POSITION_SCALE;
+        let shift = crate::kernel::push_net::PushNet::from_flat(w).unwrap();
+        let action = [-0.05, 0.0, 0.08, 0.0];
+        let want = push_step(&pts, pivot, PlanarPose::default(), &action, rule);
+        let got = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some(rule));
+        assert!((got.t - want.t - Vec2::new(0.01, 0.0)).length() < 1e-6 && (got.yaw - want.yaw).abs() < 1e-5);
     }
 }

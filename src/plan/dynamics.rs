@@ -168,6 +168,9 @@ pub struct LearnedPush {
     /// The weight of the members' disagreement in the task cost
     /// (`kernel::rollout::ensemble_cost`; default 1: the members' mean cost).
     pub disagreement: f32,
+    /// `Some(half_width)`: the networks correct the analytic rule's push ([`Push`] with that
+    /// pusher half width) instead of predicting the whole motion (file metadata `base = rule`).
+    pub on_rule: Option<f32>,
 }
 
 /// The trained push model shipped with the crate (`data/dynamics/push.safetensors`).
@@ -177,7 +180,9 @@ impl LearnedPush {
     /// The model in `bytes` (a safetensors file's content, tensors as `crate::kernel::push_net`
     /// lists them); `source` names it in errors.
     /// The file's string metadata may set the disagreement weight (`disagreement`, default 1),
-    /// as the training that made the ensemble chose it.
+    /// as the training that made the ensemble chose it, and what the networks predict (`base`:
+    /// `none`, the default, for the whole motion; `rule` for a correction to [`Push`]'s, with
+    /// its default pusher).
     pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
         let (tensors, metadata) = crate::io::safetensors::read_with_metadata(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
@@ -191,7 +196,12 @@ impl LearnedPush {
                 .filter(|w| w.is_finite() && *w >= 0.0)
                 .ok_or_else(|| ModelError::Disagreement { file: source.to_string(), value: v.clone() })?,
         };
-        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement })
+        let on_rule = match metadata.get("base").map(|v| v.trim()) {
+            None | Some("none") => None,
+            Some("rule") => Some(Push::default().half_width),
+            Some(other) => return Err(ModelError::Base { file: source.to_string(), value: other.to_string() }),
+        };
+        Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement, on_rule })
     }
 
     /// The shipped model ([`SHIPPED_PUSH_MODEL`]).
@@ -203,6 +213,15 @@ impl LearnedPush {
     pub fn open(path: &std::path::Path) -> Result<Self, ModelError> {
         let bytes = crate::io::read(path)?;
         Self::from_safetensors(&bytes, &path.display().to_string())
+    }
+
+    /// The analytic step the networks correct, for the object with keypoints `points`.
+    fn rule(&self, points: &[Vec3], pivot: Vec3) -> Option<PushParams> {
+        self.on_rule.map(|half_width| PushParams {
+            max_length: self.max_length,
+            half_width,
+            gyration: gyration(points, pivot),
+        })
     }
 
     /// The members' poses `member(m)` combined: the one member's itself, else the planar rigid
@@ -239,6 +258,14 @@ pub enum ModelError {
         #[source]
         error: PushNetError,
     },
+    /// The file's `base` metadata is neither `none` nor `rule`.
+    #[error("{file}: metadata base = '{value}': expected 'none' (the network predicts the motion) or 'rule' (a correction to the analytic push)")]
+    Base {
+        /// The file.
+        file: String,
+        /// The value found.
+        value: String,
+    },
     /// The file's `disagreement` metadata is no finite non-negative number.
     #[error("{file}: metadata disagreement = '{value}': expected a finite, non-negative number")]
     Disagreement {
@@ -267,19 +294,25 @@ impl Dynamics for LearnedPush {
     }
     /// One push from `pose`: every member's step, combined as [`Dynamics::final_pose`].
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
-        self.combine(points, pivot, |m| learned_step(&self.net, m, points, pivot, pose, action, self.max_length))
+        let rule = self.rule(points, pivot);
+        self.combine(points, pivot, |m| learned_step(&self.net, m, points, pivot, pose, action, self.max_length, rule))
     }
     /// Every member's rollout; with more than one, the planar rigid motion nearest the mean of
     /// their final keypoints (2D Procrustes from the start).
     fn final_pose(&self, points: &[Vec3], pivot: Vec3, actions: &[f32]) -> PlanarPose {
+        let rule = self.rule(points, pivot);
         self.combine(points, pivot, |m| {
             actions.chunks_exact(self.action_dim()).fold(PlanarPose::default(), |pose, a| {
-                learned_step(&self.net, m, points, pivot, pose, a, self.max_length)
+                learned_step(&self.net, m, points, pivot, pose, a, self.max_length, rule)
             })
         })
     }
     fn model(&self) -> Option<RolloutModel> {
-        Some(RolloutModel::Learned { max_length: self.max_length, disagreement: self.disagreement })
+        Some(RolloutModel::Learned {
+            max_length: self.max_length,
+            disagreement: self.disagreement,
+            on_rule: self.on_rule,
+        })
     }
     fn net(&self) -> Option<&PushNet> {
         Some(&self.net)

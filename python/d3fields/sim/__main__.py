@@ -80,6 +80,8 @@ def main(argv=None):
                        help="also train on rollouts of this many consecutive pushes (0: single pushes only)")
     learn.add_argument("--disagreement", type=float, default=None,
                        help="the weight of the members' disagreement in the planner's cost, stored in the file (default 1)")
+    learn.add_argument("--base", choices=("none", "rule"), default="none",
+                       help="what the network predicts: the whole motion (none) or a correction to the analytic push (rule)")
     fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
     fx.add_argument("out")
     args = parser.parse_args(argv)
@@ -87,7 +89,7 @@ def main(argv=None):
         from .learn import train
 
         train(args.episodes, args.out, epochs=args.epochs, seed=args.seed, members=args.members,
-              rollout_steps=args.rollout_steps, disagreement=args.disagreement)
+              rollout_steps=args.rollout_steps, disagreement=args.disagreement, base=args.base)
         return 0
     if args.command == "push-net-fixture":
         from .learn import fixture

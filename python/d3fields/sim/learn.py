@@ -19,6 +19,10 @@ import numpy as np
 from d3fields.files import write_atomic
 
 HIDDEN, MESSAGE_STEPS, RADIUS, POSITION_SCALE, LENGTH_SCALE, MAX_LENGTH = 16, 2, 0.04, 10.0, 5.0, 0.2
+# The analytic push a correction model (`base="rule"`) starts from: `plan::dynamics::Push`'s
+# default pusher half width and `kernel::rollout`'s shortest push and least gyration.
+HALF_WIDTH, MIN_PUSH, MIN_GYRATION = 0.015, 1e-6, 1e-6
+BASES = ("none", "rule")
 TENSORS = [
     ("enc1.weight", (HIDDEN, 6)), ("enc1.bias", (HIDDEN,)), ("enc2.weight", (HIDDEN, HIDDEN)), ("enc2.bias", (HIDDEN,)),
     ("msg.a", (HIDDEN, HIDDEN)), ("msg.b", (HIDDEN, 2)), ("msg.c", (HIDDEN,)), ("upd.weight", (HIDDEN, 2 * HIDDEN)),
@@ -134,10 +138,56 @@ def windows_of(episodes, steps):
     return out
 
 
-def rigid_step(model, points, action, mask):
+def rule_push(points, action, mask, half_width=HALF_WIDTH):
+    """The analytic push (`kernel::rollout::push_step`) in torch, batched: points (B, N, 3)
+    world, action (B, 4), mask (B, N) the keypoints the object has -> its points after the
+    push. The contact is the masked keypoint in the pusher's band least far along the push (the
+    first on ties); the object translates and turns about its centroid by the closed form."""
+    import torch
+
+    start, d = action[:, :2], action[:, 2:] - action[:, :2]
+    raw = d.norm(dim=-1)
+    length = raw.clamp(max=MAX_LENGTH)
+    d = d / raw.clamp(min=1e-12)[:, None]
+    q = points[..., :2]
+    r = q - start[:, None]
+    along = (r * d[:, None]).sum(-1)
+    across = r[..., 0] * d[:, None, 1] - r[..., 1] * d[:, None, 0]
+    swept = torch.where((across.abs() <= half_width) & mask, along, torch.full_like(along, math.inf))
+    contact, index = swept.min(dim=1)
+    advance = length - contact
+    moves = (raw > MIN_PUSH) & (contact >= 0) & (advance > 0)
+    w = mask.to(q.dtype)
+    n = w.sum(1).clamp(min=1)
+    c = (q * w[..., None]).sum(1) / n[:, None]
+    rho2 = ((((q - c[:, None]) ** 2).sum(-1) * w).sum(1) / n).clamp(min=MIN_GYRATION)
+    rc = c - start
+    b = across.gather(1, index[:, None])[:, 0] - (rc[:, 0] * d[:, 1] - rc[:, 1] * d[:, 0])
+    advance = torch.where(moves, advance, torch.zeros_like(advance))
+    denom = rho2 + b * b
+    shift = d * (advance * rho2 / denom)[:, None]
+    yaw = advance * b / denom
+    cs, sn = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+    u = q - c[:, None]
+    new = torch.stack([cs * u[..., 0] - sn * u[..., 1], sn * u[..., 0] + cs * u[..., 1]], -1) + (c + shift)[:, None]
+    return torch.cat([new, points[..., 2:]], -1)
+
+
+def rule_displacement(local, length, mask):
+    """The analytic push's displacement of push-frame keypoints `local` (B, N, 3) by pushes of
+    `length` (B,) along +x from the origin, in the push frame (B, N, 2)."""
+    import torch
+
+    zero = torch.zeros_like(length)
+    action = torch.stack([zero, zero, length, zero], -1)
+    return rule_push(local, action, mask)[..., :2] - local[..., :2]
+
+
+def rigid_step(model, points, action, mask, base="none"):
     """One push through the network and the planar rigid projection, as the engine's rollout
     step (`kernel::rollout::learned_step`), differentiable: points (B, N, 3) world, action
-    (B, 4), mask (B, N) -> the points after the push."""
+    (B, 4), mask (B, N) -> the points after the push. With `base="rule"` the network's
+    displacements start from the analytic push's points (a correction to the rule)."""
     import torch
 
     start, end = action[:, :2], action[:, 2:]
@@ -149,7 +199,8 @@ def rigid_step(model, points, action, mask):
     local = torch.stack([(r * d[:, None]).sum(-1), (r * left[:, None]).sum(-1), points[..., 2]], -1)
     disp = model(local, length.clamp(max=MAX_LENGTH), mask)
     q = points[..., :2]
-    moved = q + disp[..., :1] * d[:, None] + disp[..., 1:] * left[:, None]
+    origin = rule_push(points, action, mask)[..., :2] if base == "rule" else q
+    moved = origin + disp[..., :1] * d[:, None] + disp[..., 1:] * left[:, None]
     w = mask[..., None].float()
     n = w.sum(1, keepdim=True).clamp(min=1)
     cq, cm = (q * w).sum(1, keepdim=True) / n, (moved * w).sum(1, keepdim=True) / n
@@ -175,10 +226,11 @@ def batches_of(items, size, rng):
     return [out[k] for k in rng.permutation(len(out))]
 
 
-def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weight, log, batch=256):
+def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weight, log, batch=256, base="none"):
     """One network on single pushes `data` and, with weight `rollout_weight`, on multi-push
     `rollouts` (each rolled out through `rigid_step` from its start keypoints), in minibatches
-    of `batch` (AdamW, cosine learning rate over all steps)."""
+    of `batch` (AdamW, cosine learning rate over all steps). With `base="rule"` it learns the
+    correction to the analytic push, starting from none (its last layer zero: the rule)."""
     import torch
 
     torch.manual_seed(seed)
@@ -200,6 +252,10 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
         return keep
 
     model = push_net()
+    if base == "rule":
+        with torch.no_grad():
+            model.dec2.weight.zero_()
+            model.dec2.bias.zero_()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs * per_epoch)
     for epoch in range(epochs):
@@ -214,6 +270,8 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
             mask = torch.ones(pts.shape[:2], dtype=torch.bool)
             keep = keep_of(mask)
             pred = model(pts, length, keep)
+            if base == "rule":
+                pred = pred + rule_displacement(pts, length, keep)
             loss = (((pred - tgt) * POSITION_SCALE) ** 2).sum(-1)[keep].mean()
             if k < len(rolls):
                 win = rolls[k]
@@ -223,7 +281,7 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
                 keep_r = keep_of(torch.ones(x.shape[:2], dtype=torch.bool))
                 roll = 0.0
                 for t in range(actions.shape[1]):
-                    x = rigid_step(model, x, actions[:, t], keep_r)
+                    x = rigid_step(model, x, actions[:, t], keep_r, base)
                     roll = roll + (((x[..., :2] - after[:, t]) * POSITION_SCALE) ** 2).sum(-1)[keep_r].mean()
                 loss = loss + rollout_weight * roll / actions.shape[1]
             loss.backward()
@@ -239,13 +297,17 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
 
 
 def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members=1, rollout_steps=0,
-          rollout_weight=1.0, disagreement=None, log=print):
+          rollout_weight=1.0, disagreement=None, base="none", log=print):
     """Trains the push model on the episodes in `folders` and writes it to `out`: one network,
     or with `members` > 1 an ensemble, each member on its own resample (with replacement) of the
     episodes and its own seed; with `rollout_steps` > 1 each also learns from its own rollouts
     of that many consecutive pushes. `disagreement` (metadata the engine reads) weighs the
-    members' disagreement in the planner's cost (the engine's default: 1)."""
+    members' disagreement in the planner's cost (the engine's default: 1). `base="rule"` trains
+    corrections to the analytic push instead of the whole motion (metadata `base`)."""
     import torch
+
+    if base not in BASES:
+        raise SystemExit(f"learn-push: base '{base}': expected one of {', '.join(BASES)}")
 
     folders = [folders] if isinstance(folders, str) else list(folders)
     eps = episodes_of(folders)
@@ -258,11 +320,11 @@ def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members
         data, rolls = transitions_of(chosen), windows_of(chosen, rollout_steps) if rollout_steps > 1 else []
         if not data:
             raise SystemExit(f"{folders}: no push transitions (episode_*.json from collect-push)")
-        model = train_member(data, rolls, epochs, seed + m, weight_decay, drop, rollout_weight, log)
+        model = train_member(data, rolls, epochs, seed + m, weight_decay, drop, rollout_weight, log, base=base)
         prefix = "" if members == 1 else f"member{m}."
         tensors.update({prefix + k: v for k, v in tensors_of(model).items()})
     extra = {} if disagreement is None else {"disagreement": float(disagreement)}
-    write_safetensors(out, tensors, {**extra, "members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
+    write_safetensors(out, tensors, {**extra, "base": base, "members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
                                      "episodes": len(eps), "source": ",".join(folders),
                                      "torch": torch.__version__})
 
@@ -288,4 +350,23 @@ def fixture(out, seed=0):
         tensors[f"case{case}.points"] = pts
         tensors[f"case{case}.length"] = np.array([length], np.float32)
         tensors[f"case{case}.displacement"] = y.astype(np.float32)
+    # The analytic push and a correction to it (`rule_push`, `rigid_step(base="rule")`) on
+    # random blocks: pushes that hit off-centre, past the cap, that miss, and from inside.
+    for case, n in enumerate([1, 4, 12, 30, 30, 40]):
+        centre = rng.uniform([0.3, -0.1], [0.5, 0.1])
+        size = rng.uniform(0.02, 0.06, 2)
+        pts = np.concatenate([centre + rng.uniform(-size, size, (n, 2)), np.full((n, 1), 0.02)], 1).astype(np.float32)
+        angle = rng.uniform(-math.pi, math.pi)
+        d = np.array([math.cos(angle), math.sin(angle)])
+        offset = {4: 0.2, 5: 0.0}.get(case, rng.uniform(-0.02, 0.02))
+        back = 0.0 if case == 5 else 0.1
+        start = centre - d * back + np.array([-d[1], d[0]]) * offset
+        action = np.concatenate([start, start + d * rng.uniform(0.05, 0.3)]).astype(np.float32)
+        x, a = torch.tensor(pts)[None], torch.tensor(action)[None]
+        mask = torch.ones(1, n, dtype=torch.bool)
+        with torch.no_grad():
+            tensors[f"rule{case}.points"] = pts
+            tensors[f"rule{case}.action"] = action
+            tensors[f"rule{case}.after"] = rule_push(x, a, mask)[0, :, :2].numpy().astype(np.float32)
+            tensors[f"rule{case}.corrected"] = rigid_step(model, x, a, mask, "rule")[0, :, :2].numpy().astype(np.float32)
     write_safetensors(out, tensors, {"torch": torch.__version__, "seed": seed})
