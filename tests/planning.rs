@@ -556,14 +556,22 @@ fn keypoints_the_reference_camera_cannot_see_leave_the_task_loss() {
 /// order 0.01–1, so 1e-5 m is far above rounding and far below any effect.
 const TORCH_ABS: f32 = 1e-5;
 
-#[test]
-fn the_learned_push_model_equals_pytorchs_forward() {
-    use d3fields::plan::dynamics::PushNet;
-    // tests/data/push_net_fixture.safetensors: `python -m d3fields.sim push-net-fixture`
-    // (random weights, random keypoints, PyTorch's outputs).
+/// tests/data/push_net_fixture.safetensors (`python -m d3fields.sim push-net-fixture`: random
+/// weights, random keypoints and pushes, PyTorch's outputs): its tensors and its network.
+fn torch_fixture(
+) -> (std::collections::BTreeMap<String, d3fields::io::safetensors::Tensor>, d3fields::plan::dynamics::PushNet) {
     let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
     let t = d3fields::io::safetensors::read(&bytes, "fixture").unwrap();
-    let net = PushNet::from_tensors(|n| t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))).unwrap();
+    let net = d3fields::plan::dynamics::PushNet::from_tensors(|n| {
+        t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))
+    })
+    .unwrap();
+    (t, net)
+}
+
+#[test]
+fn the_learned_push_model_equals_pytorchs_forward() {
+    let (t, net) = torch_fixture();
     let mut cases = 0;
     for case in 0.. {
         let Some(points) = t.get(&format!("case{case}.points")) else { break };
@@ -591,10 +599,8 @@ const TORCH_RULE_ABS: f32 = 2e-5;
 
 #[test]
 fn the_trainings_rule_and_its_correction_equal_the_engines() {
-    use d3fields::plan::dynamics::{LearnedPush, PushNet};
-    let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
-    let t = d3fields::io::safetensors::read(&bytes, "fixture").unwrap();
-    let net = PushNet::from_tensors(|n| t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))).unwrap();
+    use d3fields::plan::dynamics::LearnedPush;
+    let (t, net) = torch_fixture();
     let rule = Push::default();
     let corrected = LearnedPush {
         net: std::sync::Arc::new(net),
@@ -891,18 +897,25 @@ fn rollouts_and_solves_report_kernel_time_where_the_device_has_timestamps() {
     }
 }
 
+/// The shipped model's tensors in a file "m.safetensors" whose only metadata is `key = value`.
+fn shipped_with(
+    key: &str,
+    value: &str,
+) -> Result<d3fields::plan::dynamics::LearnedPush, d3fields::plan::dynamics::ModelError> {
+    use d3fields::io::safetensors::{read, write_with_metadata};
+    let tensors = read(d3fields::plan::dynamics::SHIPPED_PUSH_MODEL, "shipped").unwrap();
+    let meta = [(key.to_string(), value.to_string())].into_iter().collect();
+    d3fields::plan::dynamics::LearnedPush::from_safetensors(&write_with_metadata(&tensors, &meta), "m.safetensors")
+}
+
 /// A model file's `disagreement` metadata sets the ensemble's weight in the cost (default 1);
 /// a value that is no finite non-negative number is a typed error naming the file.
 #[test]
 fn a_model_file_carries_its_disagreement_weight() {
-    use d3fields::io::safetensors::{read, write_with_metadata};
-    use d3fields::plan::dynamics::{LearnedPush, ModelError, SHIPPED_PUSH_MODEL};
-    let tensors = read(SHIPPED_PUSH_MODEL, "shipped").unwrap();
-    let with = |value: &str| {
-        let meta = [("disagreement".to_string(), value.to_string())].into_iter().collect();
-        LearnedPush::from_safetensors(&write_with_metadata(&tensors, &meta), "m.safetensors")
-    };
-    assert_eq!(LearnedPush::shipped().unwrap().disagreement, 1.0);
+    use d3fields::plan::dynamics::{LearnedPush, ModelError};
+    let with = |value: &str| shipped_with("disagreement", value);
+    // The shipped ensemble's weight was chosen in the closed loop (docs/simulator.md).
+    assert_eq!(LearnedPush::shipped().unwrap().disagreement, 2.0);
     let model = with("2.5").unwrap();
     assert_eq!(model.disagreement, 2.5);
     assert!(matches!(
@@ -921,15 +934,13 @@ fn a_model_file_carries_its_disagreement_weight() {
 /// rule's pushes exactly.
 #[test]
 fn a_model_file_says_whether_it_corrects_the_rule() {
-    use d3fields::io::safetensors::{read, write_with_metadata};
-    use d3fields::plan::dynamics::{LearnedPush, ModelError, SHIPPED_PUSH_MODEL};
-    let tensors = read(SHIPPED_PUSH_MODEL, "shipped").unwrap();
-    let with = |value: &str| {
-        let meta = [("base".to_string(), value.to_string())].into_iter().collect();
-        LearnedPush::from_safetensors(&write_with_metadata(&tensors, &meta), "m.safetensors")
-    };
+    use d3fields::plan::dynamics::{LearnedPush, ModelError};
+    let with = |value: &str| shipped_with("base", value);
     let rule = Push::default();
+    assert_eq!(LearnedPush::shipped().unwrap().on_rule, Some(rule.half_width));
     assert_eq!(with("none").unwrap().on_rule, None);
+    // Without `disagreement` metadata the weight is 1.
+    assert_eq!(with("none").unwrap().disagreement, 1.0);
     let model = with("rule").unwrap();
     assert_eq!(model.on_rule, Some(rule.half_width));
     assert!(matches!(model.model(), Some(RolloutModel::Learned { on_rule: Some(w), .. }) if w == rule.half_width));
