@@ -735,6 +735,13 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
             cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(net) }, &[0.0; 4]).unwrap_err();
         assert!(err.to_string().contains("disagreement weight"), "{err}");
     }
+    // A correction to a rule whose pusher has no width.
+    for bad in [-0.01, 0.0, f32::INFINITY] {
+        let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(bad) };
+        let err =
+            cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(net) }, &[0.0; 4]).unwrap_err();
+        assert!(err.to_string().contains(&format!("half-width {bad}")), "{err}");
+    }
     let err = cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: None }, &[0.0; 4]).unwrap_err();
     assert!(err.to_string().contains("needs its weights"), "{err}");
 }

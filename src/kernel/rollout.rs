@@ -236,9 +236,10 @@ impl RolloutProblem<'_> {
             }
         }
         if let RolloutModel::Learned { max_length, disagreement, on_rule } = self.model {
-            let half_width = on_rule.unwrap_or(1.0);
-            if !(max_length > 0.0 && max_length.is_finite() && half_width > 0.0 && half_width.is_finite()) {
-                return Err(RolloutError::Push { max_length, half_width });
+            // Without a rule there is no pusher width to check (0 in the message).
+            let width_ok = on_rule.is_none_or(|w| w > 0.0 && w.is_finite());
+            if !(max_length > 0.0 && max_length.is_finite() && width_ok) {
+                return Err(RolloutError::Push { max_length, half_width: on_rule.unwrap_or(0.0) });
             }
             if !(disagreement >= 0.0 && disagreement.is_finite()) {
                 return Err(RolloutError::Disagreement(disagreement));
