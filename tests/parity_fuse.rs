@@ -41,6 +41,12 @@ const PIXEL_MARGIN: f32 = 1e-4;
 const METRIC_MARGIN: f32 = 1e-6;
 /// Ambiguous points must stay rare, or the comparison would be vacuous.
 const MAX_AMBIGUOUS_FRACTION: f64 = 0.01;
+/// A point some view sees from closer than NEAR_DEPTH metres projects with its rounding
+/// amplified by f/z: a few 1e-7 m of camera-frame rounding move its pixel by ~1e-4 px at
+/// z = 0.07 m, and a bilinear tap of random maps (neighbouring cells differ by up to 2) by a
+/// few 1e-4. Its attributes are compared at NEAR_ABS (still far below any real error).
+const NEAR_DEPTH: f32 = 0.1;
+const NEAR_ABS: f32 = 1e-3;
 
 /// Outputs of one query, each pre-filled with the NaN sentinel (`valid` with `true`).
 struct Filled {
@@ -129,30 +135,28 @@ fn compare(
     assert!(mismatched_valid.is_empty(), "{label}: valid differs at points {mismatched_valid:?}");
     let n = points.len();
     assert_close(&format!("{label} dist"), &got.dist, &want.dist, 1, &skip, DIST_TOLERANCE, 0.0);
-    if !want.features.is_empty() {
-        assert_close(
-            &format!("{label} features"),
-            &got.features,
-            &want.features,
-            want.features.len() / n,
-            &skip,
-            abs,
-            rel,
-        );
-    }
-    if !want.instance.is_empty() {
-        assert_close(
-            &format!("{label} instance"),
-            &got.instance,
-            &want.instance,
-            want.instance.len() / n,
-            &skip,
-            abs,
-            rel,
-        );
-    }
-    if !want.color.is_empty() {
-        assert_close(&format!("{label} color"), &got.color, &want.color, 3, &skip, abs, rel);
+    let near: Vec<bool> = points
+        .iter()
+        .map(|&x| {
+            cpu.views.iter().any(|v| {
+                let z = v.rows[2].truncate().dot(x) + v.rows[2].w;
+                z > 0.0 && z < NEAR_DEPTH
+            })
+        })
+        .collect();
+    // Points far from every camera at the attribute tolerance, near ones at NEAR_ABS.
+    let far_only: Vec<bool> = skip.iter().zip(&near).map(|(&s, &c)| s || c).collect();
+    let near_only: Vec<bool> = skip.iter().zip(&near).map(|(&s, &c)| s || !c).collect();
+    for (name, g, w) in [
+        ("features", &got.features, &want.features),
+        ("instance", &got.instance, &want.instance),
+        ("color", &got.color, &want.color),
+    ] {
+        if w.is_empty() {
+            continue;
+        }
+        assert_close(&format!("{label} {name}"), g, w, w.len() / n, &far_only, abs, rel);
+        assert_close(&format!("{label} {name}, near a camera"), g, w, w.len() / n, &near_only, abs.max(NEAR_ABS), rel);
     }
     // The cases must exercise every branch: seen and unseen points both present.
     let seen = want.valid.iter().filter(|&&v| v).count();
