@@ -259,17 +259,18 @@ fn surface_keypoints(
 /// Random smooth scenes with a known 1.5 cm, 4.6° motion of the whole world, tracked from rest.
 /// Adam at its fixed rate misses the basin on about one random scene in thirty (the loss rises
 /// from the start, or overshoots: D3F_SEED=1797543912651491651 on the CPU backend), so each
-/// engine tracks three scenes and must recover the motion in at least two; a broken gradient,
-/// optimiser or kernel misses it in all of them.
+/// engine tracks five scenes and must recover the motion in at least three (two misses of three,
+/// about one run in 150 over both engines, happened: D3F_SEED=1797607251099862146; three of five,
+/// about one in 1 300); a broken gradient, optimiser or kernel misses it in all of them.
 #[test]
 fn a_known_rigid_motion_is_recovered() {
     let mut rng = common::Rng::new(common::seed("a_known_rigid_motion_is_recovered"));
-    let seeds: Vec<u64> = (0..3).map(|_| rng.next_u64()).collect();
+    let seeds: Vec<u64> = (0..5).map(|_| rng.next_u64()).collect();
     for (name, engine) in common::engines() {
         let errors: Vec<f32> = seeds.iter().map(|&s| rigid_motion_error(&engine, s)).collect();
         eprintln!("{name}: mean keypoint errors {errors:?} m");
         let recovered = errors.iter().filter(|&&e| e < 0.002).count();
-        assert!(recovered >= 2, "{name}: the motion was recovered in {recovered} of 3 scenes ({errors:?} m)");
+        assert!(recovered >= 3, "{name}: the motion was recovered in {recovered} of 5 scenes ({errors:?} m)");
     }
 }
 
