@@ -230,9 +230,7 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     var base = q;
     // Uniform: every thread reads the same parameter, so the reduction's barriers are reached by all.
     if params.on_rule == 1u {
-        let mine = nearest_swept(pose, sc, start, dir, lid, WG);
-        let contact = reduce_argmin(lid, mine.along, mine.index).index;
-        let ruled = pushed(pose, sc, start, dir, len, contact);
+        let ruled = pushed_by_group(pose, sc, start, dir, len, lid);
         if live {
             base = apply(ruled, vec2<f32>(sin(ruled.yaw), cos(ruled.yaw)), points[lid].xyz).xy;
         }
@@ -286,6 +284,13 @@ fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32,
     let rho2 = max(params.gyration, MIN_GYRATION);
     let denom = rho2 + b * b;
     return Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom);
+}
+
+// `pushed` with the contact searched by the whole workgroup (thread `lid` takes keypoints lid,
+// lid + WG, ...; one reduction). Every thread of the group must call it: it has barriers.
+fn pushed_by_group(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, lid: u32) -> Pose {
+    let mine = nearest_swept(pose, sc, start, dir, lid, WG);
+    return pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index).index);
 }
 
 // The keypoint in the band least far along the push among k = first, first + stride, ... (the lowest
@@ -399,10 +404,7 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             } else {
                 let p = push_action(a);
                 if p.len > MIN_PUSH {
-                    let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                    let mine = nearest_swept(pose, sc, p.start, p.dir, lid, WG);
-                    let contact = reduce_argmin(lid, mine.along, mine.index).index;
-                    pose = pushed(pose, sc, p.start, p.dir, p.len, contact);
+                    pose = pushed_by_group(pose, vec2<f32>(sin(pose.yaw), cos(pose.yaw)), p.start, p.dir, p.len, lid);
                 }
             }
         }

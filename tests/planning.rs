@@ -113,6 +113,17 @@ fn random_actions(rng: &mut Rng, model: RolloutModel, pivot: Vec3, n: usize) -> 
         .collect()
 }
 
+/// The samples (index, got, want) whose costs differ beyond `abs + rel·|want|`, the
+/// ill-conditioned ones (`near`) beyond `abs + NEAR_REL·|want|`.
+fn differing_costs(got: &[f32], want: &[f32], near: &[bool], abs: f32, rel: f32) -> Vec<(usize, f32, f32)> {
+    got.iter()
+        .zip(want)
+        .enumerate()
+        .filter(|&(i, (g, w))| (g - w).abs() > abs + if near[i] { NEAR_REL } else { rel } * w.abs())
+        .map(|(i, (g, w))| (i, *g, *w))
+        .collect()
+}
+
 #[test]
 fn rollout_costs_match_on_gpu_and_cpu() {
     // Both layouts (a workgroup per sample, a thread per sample), whatever the adapter.
@@ -168,17 +179,7 @@ fn rollout_costs_match_on_gpu_and_cpu() {
             .collect();
         for (layout, got) in [("workgroup", &got_wg), ("thread", &got_thread)] {
             assert_eq!(got.len(), m);
-            let bad: Vec<(usize, f32, f32)> = got
-                .iter()
-                .zip(&want)
-                .enumerate()
-                .filter(|(i, (g, w))| {
-                    let rel = if near[*i] { NEAR_REL } else { COST_REL };
-                    let close = (*g - *w).abs() <= COST_ABS + rel * w.abs();
-                    !close
-                })
-                .map(|(i, (g, w))| (i, *g, *w))
-                .collect();
+            let bad = differing_costs(got, &want, &near, COST_ABS, COST_REL);
             let allowed =
                 if matches!(model, RolloutModel::Push { .. }) { (PUSH_AMBIGUOUS * m as f64) as usize } else { 0 };
             assert!(
@@ -701,16 +702,7 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         let ambiguous = if on_rule { (m as f64 * PUSH_AMBIGUOUS).floor() as usize } else { 0 };
         for (layout, f) in [("workgroup", &gpu), ("thread", &per_thread)] {
             let (got, _) = f.engine().rollout(&problem, &actions).unwrap();
-            let bad: Vec<(usize, f32, f32)> = got
-                .iter()
-                .zip(&want)
-                .enumerate()
-                .filter(|(i, (g, w))| {
-                    let rel = if near[*i] { NEAR_REL } else { LEARNED_REL };
-                    (*g - *w).abs() > LEARNED_ABS + rel * w.abs()
-                })
-                .map(|(i, (g, w))| (i, *g, *w))
-                .collect();
+            let bad = differing_costs(&got, &want, &near, LEARNED_ABS, LEARNED_REL);
             assert!(
                 bad.len() <= ambiguous,
                 "{layout} M={m} T={t} K={k} members {} on the rule {on_rule}: {} samples differ, e.g. {:?}",

@@ -422,15 +422,18 @@ pub(crate) fn learned_step(
             Vec3::new(r.dot(dir), r.dot(left), p.z)
         })
         .collect();
-    let base: Vec<Vec2> = match rule {
+    // Where the displacements start: the rule's keypoints, or where they are now.
+    let ruled: Vec<Vec2>;
+    let base: &[Vec2] = match rule {
         Some(rule) => {
-            let ruled = push_step(points, pivot, pose, action, rule).mapping(pivot);
-            points.iter().map(|&p| ruled(p).truncate()).collect()
+            let map = push_step(points, pivot, pose, action, rule).mapping(pivot);
+            ruled = points.iter().map(|&p| map(p).truncate()).collect();
+            &ruled
         }
-        None => now.clone(),
+        None => &now,
     };
     let moved: Vec<Vec2> =
-        net.forward(member, &local, length).iter().zip(&base).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
+        net.forward(member, &local, length).iter().zip(base).map(|(d, q)| *q + dir * d.x + left * d.y).collect();
     then_fitted(pose, pivot, &now, &moved)
 }
 

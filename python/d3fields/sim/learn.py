@@ -167,10 +167,16 @@ def rule_push(points, action, mask, half_width=HALF_WIDTH):
     denom = rho2 + b * b
     shift = d * (advance * rho2 / denom)[:, None]
     yaw = advance * b / denom
-    cs, sn = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
-    u = q - c[:, None]
-    new = torch.stack([cs * u[..., 0] - sn * u[..., 1], sn * u[..., 0] + cs * u[..., 1]], -1) + (c + shift)[:, None]
+    new = rotated(q - c[:, None], yaw) + (c + shift)[:, None]
     return torch.cat([new, points[..., 2:]], -1)
+
+
+def rotated(u, angle):
+    """Planar vectors `u` (B, N, 2) turned by `angle` (B,)."""
+    import torch
+
+    c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]
+    return torch.stack([c * u[..., 0] - s * u[..., 1], s * u[..., 0] + c * u[..., 1]], -1)
 
 
 def rule_displacement(local, length, mask):
@@ -207,9 +213,7 @@ def rigid_step(model, points, action, mask, base="none"):
     u, v = q - cq, moved - cm
     cross = ((u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]) * w[..., 0]).sum(1)
     dot = ((u * v).sum(-1) * w[..., 0]).sum(1)
-    theta = torch.atan2(cross, dot)
-    c, s_ = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
-    new = torch.stack([c * u[..., 0] - s_ * u[..., 1], s_ * u[..., 0] + c * u[..., 1]], -1) + cm
+    new = rotated(u, torch.atan2(cross, dot)) + cm
     return torch.cat([new, points[..., 2:]], -1)
 
 
