@@ -47,8 +47,8 @@ ALLOWED = {
     "correspond": HOST | {"io", "kernel", "scene", "output"},
     "plan": HOST | {"io", "kernel", "engine", "field", "scene"},
     "semantic": HOST | {"kernel", "field", "engine"},
-    # pixels in: descriptor maps from colour (host data, the weights file, a scene's colour)
-    "dinov2": HOST | {"io", "scene"},
+    # pixels in: descriptor maps from colour (the weights file, a scene's colour, the engine's ViT kernel)
+    "dinov2": HOST | {"io", "scene", "kernel", "engine", "field"},
     # the closed loop as a session: composes the capabilities above
     "rearrange": HOST | {"kernel", "engine", "field", "association", "keypoints", "tracking", "plan"},
     # test and bench data

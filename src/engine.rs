@@ -20,10 +20,11 @@ use crate::gpu::GpuBackend;
 pub(crate) use crate::gpu::{DeviceLayout, DeviceQuery};
 pub use crate::kernel::fps::FpsError;
 use crate::kernel::rollout::check_actions;
+pub use crate::kernel::vit::{VitBatch, VitBlock, VitShape, VitTimings, VitWeights};
 pub use crate::kernel::DeviceObjects;
 use crate::kernel::{
     AdapterPreference, Backend, BackendChoice, BackendKind, FieldError, FpsProblem, FrameKey, GoalMatch,
-    GoalMatchProblem, RolloutKey, RolloutModel, RolloutProblem, RolloutTimings,
+    GoalMatchProblem, RolloutKey, RolloutModel, RolloutProblem, RolloutTimings, VitKey,
 };
 
 struct Inner {
@@ -157,6 +158,11 @@ impl Engine {
         gpu.query_resident(key, query, params)
     }
 
+    /// What tells engines apart: clones of one engine share it.
+    pub(crate) fn identity(&self) -> *const () {
+        Arc::as_ptr(&self.inner).cast()
+    }
+
     /// A fresh frame key.
     pub(crate) fn frame_key(&self) -> FrameKey {
         FrameKey(self.inner.next_key.fetch_add(1, Ordering::Relaxed))
@@ -207,6 +213,74 @@ impl Engine {
             return Ok(Vec::new());
         }
         self.backend()?.farthest_point_sampling(&problem)
+    }
+}
+
+/// A vision transformer prepared on an engine's backend (`kernel::vit`): its weights packed
+/// (CPU) or uploaded (GPU) once, kept until the handle is dropped; each batch brings only its
+/// views. `dinov2` builds on it.
+#[derive(Debug)]
+pub struct Vit {
+    engine: Engine,
+    key: VitKey,
+    shape: VitShape,
+}
+
+impl Engine {
+    /// Checks `weights` and keeps them on the backend for the batches that follow.
+    pub fn prepare_vit(&self, weights: &VitWeights) -> Result<Vit, FieldError> {
+        weights.check()?;
+        let key = VitKey(self.inner.next_key.fetch_add(1, Ordering::Relaxed));
+        self.backend()?.prepare_vit(key, weights)?;
+        Ok(Vit { engine: self.clone(), key, shape: weights.shape })
+    }
+}
+
+impl Vit {
+    /// The engine it runs on.
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    /// The model's shape.
+    pub fn shape(&self) -> &VitShape {
+        &self.shape
+    }
+
+    /// The patch tokens after the final norm of each view of `batch` (`patches × C` each), on
+    /// the host.
+    pub fn tokens(&self, batch: &VitBatch) -> Result<(Vec<Vec<f32>>, VitTimings), FieldError> {
+        batch.check(&self.shape)?;
+        self.engine.backend()?.vit_tokens(self.key, batch)
+    }
+
+    /// Checks batches for a frame of `views` views (each view in one batch): the key to run
+    /// them under (`Field::upload_vit`).
+    pub(crate) fn checked(&self, batches: &[(Vec<usize>, VitBatch)], views: usize) -> Result<VitKey, FieldError> {
+        let mut seen = vec![false; views];
+        for (vs, b) in batches {
+            b.check(&self.shape)?;
+            if vs.len() != b.views {
+                return Err(FieldError::BadVit(format!("a batch of {} views names {}", b.views, vs.len())));
+            }
+            for &v in vs {
+                if v >= views || std::mem::replace(&mut seen[v], true) {
+                    return Err(FieldError::BadVit(format!("view {v} is out of range or in two batches")));
+                }
+            }
+        }
+        if let Some(v) = seen.iter().position(|s| !s) {
+            return Err(FieldError::BadVit(format!("no batch holds view {v}")));
+        }
+        Ok(self.key)
+    }
+}
+
+impl Drop for Vit {
+    fn drop(&mut self) {
+        if let Ok(mut b) = self.engine.inner.backend.lock() {
+            b.release_vit(self.key);
+        }
     }
 }
 

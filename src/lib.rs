@@ -83,16 +83,20 @@ pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 pub use wgpu;
 
 pub use camera::{Camera, GeometryError, Intrinsics, MIN_DEPTH, RIGIDITY_TOLERANCE};
-pub use engine::{device_report, DeviceObjects, DeviceReport, Engine, FpsError, GpuSummary, Rollouts};
+pub use engine::{
+    device_report, DeviceObjects, DeviceReport, Engine, FpsError, GpuSummary, Rollouts, Vit, VitBatch, VitBlock,
+    VitShape, VitTimings, VitWeights,
+};
 pub use field::grid::VoxelGrid;
 pub use field::{
-    depth_reach, Field, FrameStorage, Layers, OutputSlices, QueryTimings, Upload, UploadTimings, DEFAULT_MU, EPS,
-    GRID_SLAB_POINTS,
+    depth_reach, BatchesOf, DescriptorSource, Field, FrameStorage, Layers, OutputSlices, QueryTimings, Upload,
+    UploadTimings, DEFAULT_MU, EPS, GRID_SLAB_POINTS,
 };
 pub use frame::{AttributeMap, DepthImage, Frame, FrameError, InstanceMask, MaskError, MaskInstance, Shared, View};
 pub use goal::{Goal, GoalError};
 pub use kernel::error::{ErrorKind, FieldError, GpuError, ParseError};
 pub use kernel::fuse::{FieldOutput, FieldParams, FrameInfo, Normalization, Outputs, FAR};
 pub use kernel::project_maps::Projection;
+pub use kernel::vit::PATCH_VALUES;
 pub use kernel::{AdapterPreference, BackendChoice, BackendKind};
 pub use workspace::{Workspace, DEFAULT_WORKSPACE};

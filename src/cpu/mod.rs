@@ -14,6 +14,7 @@ pub(crate) mod mpc;
 pub(crate) mod project_maps;
 pub(crate) mod rollout;
 pub(crate) mod track;
+pub(crate) mod vit;
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -366,6 +367,7 @@ impl<'a, T> ScatterRows<'a, T> {
 pub struct CpuBackend {
     frames: BTreeMap<FrameKey, CpuFrame>,
     rollouts: BTreeMap<RolloutKey, RolloutData>,
+    vits: BTreeMap<crate::kernel::VitKey, vit::PreparedVit>,
     terms: track::TermMethod,
 }
 
@@ -508,5 +510,26 @@ impl Backend for CpuBackend {
 
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError> {
         Ok(fps::farthest_point_sampling(problem)?)
+    }
+
+    fn prepare_vit(
+        &mut self,
+        key: crate::kernel::VitKey,
+        weights: &crate::kernel::vit::VitWeights,
+    ) -> Result<(), FieldError> {
+        self.vits.insert(key, vit::PreparedVit::new(weights));
+        Ok(())
+    }
+
+    fn vit_tokens(
+        &mut self,
+        key: crate::kernel::VitKey,
+        batch: &crate::kernel::vit::VitBatch,
+    ) -> Result<(Vec<Vec<f32>>, crate::kernel::vit::VitTimings), FieldError> {
+        Ok(self.vits.get(&key).ok_or(FieldError::NoVit)?.forward(batch))
+    }
+
+    fn release_vit(&mut self, key: crate::kernel::VitKey) {
+        self.vits.remove(&key);
     }
 }

@@ -11,26 +11,31 @@
 //! `layer_scale1.lambda1`, with the `config.json` beside it giving the head count). A missing or
 //! mismatched file is a [`Dinov2Error`] naming the file, the tensor and the shapes.
 //!
-//! This module runs the model on the host (the CPU path: a packed AVX-512 SGEMM, or
-//! `matrixmultiply`'s on CPUs without it, over the rayon pool). Running it on the engine's GPU device, with the maps fed to fusion without leaving the
-//! device, is not built yet: [`Dinov2::features`] computes on the host for every engine and the
-//! maps are uploaded with the frame as recorded maps are.
+//! The forward pass is the engine's vision-transformer kernel (`kernel::vit`, `shaders/vit.wgsl`
+//! and its CPU twin). [`Dinov2::features`] and the other methods of [`Dinov2`] run it on the host
+//! (the CPU backend: a packed AVX-512 SGEMM, or `matrixmultiply`'s on CPUs without it, over the
+//! rayon pool). [`Dinov2::prepare`] puts the model on any engine ([`OnEngine`]); on a GPU engine
+//! [`OnEngine::upload`] computes a frame's maps there and hands them to the fusion without
+//! leaving the device. The preprocessing (PIL's resize, which must match byte for byte, and the
+//! normalisation) and the positional embedding's interpolation run on the host.
 //!
-//! **May import:** `frame`, `goal`, `scene` (the safetensors reader).
+//! **May import:** `frame`, `goal`, `scene` (the safetensors reader), `kernel`, `engine` and
+//! `field` (the model runs through the engine's kernel).
 
-mod forward;
-mod gemm;
 pub mod resample;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::sync::{Arc, OnceLock};
 
+use crate::engine::{Engine, Vit, VitBatch, VitBlock, VitShape, VitWeights};
+use crate::field::{DescriptorSource, Field, Layers, Upload, UploadTimings};
 use crate::frame::{AttributeMap, Frame};
 use crate::goal::Goal;
 use crate::io::safetensors::{self, Tensor};
 use crate::io::FileError;
-use gemm::PackedWeight;
+use crate::kernel::vit::PATCH_VALUES;
+use crate::kernel::{FieldError, Projection};
 
 /// ImageNet's per-channel mean (RGB), as torchvision's `Normalize` takes it.
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -98,6 +103,19 @@ pub enum Dinov2Error {
     /// An image the model cannot take.
     #[error("image: {0}")]
     Image(String),
+    /// The engine could not run the model (a device error, a bad projection).
+    #[error(transparent)]
+    Engine(#[from] FieldError),
+}
+
+impl Dinov2Error {
+    /// Its [`crate::ErrorKind`]: the engine's for an engine error, else the caller's input.
+    pub fn kind(&self) -> crate::kernel::ErrorKind {
+        match self {
+            Self::Engine(e) => e.kind(),
+            _ => crate::kernel::ErrorKind::Input,
+        }
+    }
 }
 
 /// A model's configuration.
@@ -121,55 +139,27 @@ pub struct Config {
     pub interpolate_antialias: bool,
 }
 
-/// A `Linear`: its weight packed for the matrix kernel, and its bias.
-#[derive(Debug, Clone)]
-struct Linear {
-    w: PackedWeight,
-    b: Vec<f32>,
-}
-
-impl Linear {
-    /// From PyTorch's `n × k` weight and `n` bias.
-    fn new((w, b): (Vec<f32>, Vec<f32>), k: usize) -> Self {
-        let n = b.len();
-        Self { w: PackedWeight::new(w, n, k), b }
-    }
-
-    fn apply(&self, x: &[f32], rows: usize, k: usize) -> Vec<f32> {
-        forward::linear(x, rows, k, &self.w, &self.b)
-    }
-
-    fn apply_into(&self, x: &[f32], rows: usize, k: usize, out: &mut [f32]) {
-        forward::linear_into(x, rows, k, &self.w, &self.b, out)
-    }
-
-    fn values(&self) -> usize {
-        self.w.len() + self.b.len()
+impl Config {
+    /// The shape the engine's kernel checks the weights against.
+    pub fn shape(&self) -> VitShape {
+        VitShape { width: self.width, heads: self.heads, hidden: self.hidden, registers: self.registers }
     }
 }
 
-#[derive(Debug, Clone)]
-struct Block {
-    norm1: (Vec<f32>, Vec<f32>),
-    qkv: Linear,
-    proj: Linear,
-    ls1: Vec<f32>,
-    norm2: (Vec<f32>, Vec<f32>),
-    fc1: Linear,
-    fc2: Linear,
-    ls2: Vec<f32>,
-}
-
-/// A DINOv2 ViT/14 with its weights, ready to run.
+/// A DINOv2 ViT/14 with its weights, ready to run (cheap to clone: clones share the weights).
 #[derive(Debug, Clone)]
 pub struct Dinov2 {
+    inner: Arc<Model>,
+}
+
+#[derive(Debug)]
+struct Model {
     config: Config,
-    patch: Linear,
-    cls: Vec<f32>,
+    weights: VitWeights,
+    /// The trained positional embedding (`(grid² + 1) × C`: the class token's, then the grid).
     pos: Vec<f32>,
-    registers: Vec<f32>,
-    blocks: Vec<Block>,
-    norm: (Vec<f32>, Vec<f32>),
+    /// The model on a CPU engine, made at the first host call.
+    host: OnceLock<Arc<Vit>>,
 }
 
 /// The heads of the released models by width (head width 64).
@@ -340,10 +330,8 @@ impl Dinov2 {
         let (c, h) = (config.width, config.hidden);
         let hf = r.layout == Layout::HuggingFace;
         let n = |a: &str, b: &str| if hf { b.to_string() } else { a.to_string() };
-        let patch = Linear::new(
-            r.pair(&n("patch_embed.proj", "embeddings.patch_embeddings.projection"), &[c, 3, PATCH, PATCH], &[c])?,
-            3 * PATCH * PATCH,
-        );
+        let patch =
+            r.pair(&n("patch_embed.proj", "embeddings.patch_embeddings.projection"), &[c, 3, PATCH, PATCH], &[c])?;
         let cls = r.take(&n("cls_token", "embeddings.cls_token"), &[1, 1, c])?;
         let pos = r.take(&n("pos_embed", "embeddings.position_embeddings"), &[1, config.grid * config.grid + 1, c])?;
         let registers = if config.registers > 0 {
@@ -358,33 +346,33 @@ impl Dinov2 {
                 let (qw, qb) = r.pair(&format!("{p}attention.attention.query"), &[c, c], &[c])?;
                 let (kw, kb) = r.pair(&format!("{p}attention.attention.key"), &[c, c], &[c])?;
                 let (vw, vb) = r.pair(&format!("{p}attention.attention.value"), &[c, c], &[c])?;
-                Block {
+                VitBlock {
                     norm1: r.pair(&format!("{p}norm1"), &[c], &[c])?,
-                    qkv: Linear::new(([qw, kw, vw].concat(), [qb, kb, vb].concat()), c),
-                    proj: Linear::new(r.pair(&format!("{p}attention.output.dense"), &[c, c], &[c])?, c),
+                    qkv: ([qw, kw, vw].concat(), [qb, kb, vb].concat()),
+                    proj: r.pair(&format!("{p}attention.output.dense"), &[c, c], &[c])?,
                     ls1: r.take(&format!("{p}layer_scale1.lambda1"), &[c])?,
                     norm2: r.pair(&format!("{p}norm2"), &[c], &[c])?,
-                    fc1: Linear::new(r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?, c),
-                    fc2: Linear::new(r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?, h),
+                    fc1: r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?,
+                    fc2: r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?,
                     ls2: r.take(&format!("{p}layer_scale2.lambda1"), &[c])?,
                 }
             } else {
                 let p = format!("blocks.{i}.");
-                Block {
+                VitBlock {
                     norm1: r.pair(&format!("{p}norm1"), &[c], &[c])?,
-                    qkv: Linear::new(r.pair(&format!("{p}attn.qkv"), &[3 * c, c], &[3 * c])?, c),
-                    proj: Linear::new(r.pair(&format!("{p}attn.proj"), &[c, c], &[c])?, c),
+                    qkv: r.pair(&format!("{p}attn.qkv"), &[3 * c, c], &[3 * c])?,
+                    proj: r.pair(&format!("{p}attn.proj"), &[c, c], &[c])?,
                     ls1: r.take(&format!("{p}ls1.gamma"), &[c])?,
                     norm2: r.pair(&format!("{p}norm2"), &[c], &[c])?,
-                    fc1: Linear::new(r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?, c),
-                    fc2: Linear::new(r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?, h),
+                    fc1: r.pair(&format!("{p}mlp.fc1"), &[h, c], &[h])?,
+                    fc2: r.pair(&format!("{p}mlp.fc2"), &[c, h], &[c])?,
                     ls2: r.take(&format!("{p}ls2.gamma"), &[c])?,
                 }
             };
             blocks.push(block);
         }
         let norm = r.pair(&n("norm", "layernorm"), &[c], &[c])?;
-        Ok(Self { config, patch, cls, pos, registers, blocks, norm })
+        Ok(Self::assemble(config, VitWeights { shape: config.shape(), patch, cls, registers, blocks, norm }, pos))
     }
 
     /// A model of `config` with random weights (a seeded normal, the scale of trained ones):
@@ -410,26 +398,28 @@ impl Dinov2 {
         let ones = |n: usize| vec![1.0; n];
         let s = (c as f32).powf(-0.5);
         let blocks = (0..config.depth)
-            .map(|_| Block {
+            .map(|_| VitBlock {
                 norm1: (ones(c), vec![0.0; c]),
-                qkv: Linear::new((v(3 * c * c, s), v(3 * c, 0.02)), c),
-                proj: Linear::new((v(c * c, s), v(c, 0.02)), c),
+                qkv: (v(3 * c * c, s), v(3 * c, 0.02)),
+                proj: (v(c * c, s), v(c, 0.02)),
                 ls1: v(c, 0.1),
                 norm2: (ones(c), vec![0.0; c]),
-                fc1: Linear::new((v(h * c, s), v(h, 0.02)), c),
-                fc2: Linear::new((v(c * h, (h as f32).powf(-0.5)), v(c, 0.02)), h),
+                fc1: (v(h * c, s), v(h, 0.02)),
+                fc2: (v(c * h, (h as f32).powf(-0.5)), v(c, 0.02)),
                 ls2: v(c, 0.1),
             })
             .collect();
-        Self {
-            patch: Linear::new((v(c * 3 * PATCH * PATCH, 0.02), v(c, 0.02)), 3 * PATCH * PATCH),
-            cls: v(c, 0.02),
-            pos: v((config.grid * config.grid + 1) * c, 0.02),
-            registers: v(config.registers * c, 0.02),
-            blocks,
-            norm: (ones(c), vec![0.0; c]),
-            config,
-        }
+        let patch = (v(c * PATCH_VALUES, 0.02), v(c, 0.02));
+        let cls = v(c, 0.02);
+        let pos = v((config.grid * config.grid + 1) * c, 0.02);
+        let registers = v(config.registers * c, 0.02);
+        let weights =
+            VitWeights { shape: config.shape(), patch, cls, registers, blocks, norm: (ones(c), vec![0.0; c]) };
+        Self::assemble(config, weights, pos)
+    }
+
+    fn assemble(config: Config, weights: VitWeights, pos: Vec<f32>) -> Self {
+        Self { inner: Arc::new(Model { config, weights, pos, host: OnceLock::new() }) }
     }
 
     /// The configuration of a released model: `"vits14"`, `"vitb14"`, `"vitl14"`, each with
@@ -458,33 +448,31 @@ impl Dinov2 {
         })
     }
 
-    /// Bytes the weights take as held (float32; matrices packed for the kernel, padding
-    /// included).
+    /// Bytes the weights take as loaded (float32, unpacked). The host path holds a packed copy
+    /// besides (about as much again, from the first host call), a GPU engine one on the device.
     pub fn weight_bytes(&self) -> usize {
-        let blocks: usize = self
+        let w = &self.inner.weights;
+        let pair = |p: &(Vec<f32>, Vec<f32>)| p.0.len() + p.1.len();
+        let blocks: usize = w
             .blocks
             .iter()
             .map(|b| {
-                b.qkv.values()
-                    + b.proj.values()
-                    + b.fc1.values()
-                    + b.fc2.values()
-                    + 2 * (b.norm1.0.len() + b.norm2.0.len())
+                pair(&b.norm1)
+                    + pair(&b.qkv)
+                    + pair(&b.proj)
                     + b.ls1.len()
+                    + pair(&b.norm2)
+                    + pair(&b.fc1)
+                    + pair(&b.fc2)
                     + b.ls2.len()
             })
             .sum();
-        4 * (blocks
-            + self.patch.values()
-            + self.cls.len()
-            + self.pos.len()
-            + self.registers.len()
-            + 2 * self.norm.0.len())
+        4 * (blocks + pair(&w.patch) + w.cls.len() + w.registers.len() + pair(&w.norm) + self.inner.pos.len())
     }
 
     /// The configuration.
     pub fn config(&self) -> &Config {
-        &self.config
+        &self.inner.config
     }
 
     /// The model input size `(width, height)` for an image of `width × height` pixels, and the
@@ -527,7 +515,7 @@ impl Dinov2 {
     }
 
     /// The descriptor map of one `height × width × 3` RGB image: `(height / 10) × (width / 10)
-    /// × C`, the public implementation's.
+    /// × C`, the public implementation's (on the host).
     pub fn features(
         &self,
         image: &[u8],
@@ -539,38 +527,31 @@ impl Dinov2 {
         maps.pop().ok_or_else(|| Dinov2Error::Image("no map computed".into()))
     }
 
-    /// `frame` with every view's descriptor map computed from its colour image (replacing any
-    /// recorded map): the frame the public implementation fuses. Every view needs colour.
+    /// The descriptor maps of several `height × width × 3` RGB images of one size, computed as
+    /// one batch on the host, with where the time went.
+    pub fn features_batch(
+        &self,
+        images: &[&[u8]],
+        width: usize,
+        height: usize,
+        order: ChannelOrder,
+    ) -> Result<(Vec<AttributeMap>, Timings), Dinov2Error> {
+        self.host()?.features_batch(images, width, height, order)
+    }
+
+    /// `frame` with every view's descriptor map computed from its colour image on the host
+    /// (replacing any recorded map): the frame the public implementation fuses. Every view
+    /// needs colour.
     pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
-        let mut pixels = Vec::with_capacity(frame.views().len());
-        // Views of one size run as one batch.
-        let mut by_size: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
-        for (i, v) in frame.views().iter().enumerate() {
-            let color = v.color.as_ref().ok_or_else(|| {
-                Dinov2Error::Image(format!("view {i} has no colour image to compute descriptors from"))
-            })?;
-            pixels.push(rgb8(color));
-            by_size.entry((color.width as usize, color.height as usize)).or_default().push(i);
-        }
-        let mut maps: Vec<Option<AttributeMap>> = vec![None; pixels.len()];
-        for ((w, h), idx) in by_size {
-            let imgs: Vec<&[u8]> = idx.iter().map(|&i| pixels[i].as_slice()).collect();
-            let (batch, _) = self.features_batch(&imgs, w, h, order)?;
-            for (i, m) in idx.into_iter().zip(batch) {
-                maps[i] = Some(m);
+        let host = self.host()?;
+        let mut maps = vec![None; frame.views().len()];
+        for (views, batch) in self.frame_batches(frame, order)? {
+            let (tokens, _) = host.vit.tokens(&batch)?;
+            for (v, t) in views.into_iter().zip(tokens) {
+                maps[v] = Some(AttributeMap::new(batch.cols as u32, batch.rows as u32, self.config().width, t));
             }
         }
-        let views = frame
-            .views()
-            .iter()
-            .zip(maps)
-            .map(|(v, m)| {
-                let mut view = v.clone();
-                view.features = m;
-                view
-            })
-            .collect();
-        Frame::new(views).map_err(|e| Dinov2Error::Image(e.to_string()))
+        Ok(crate::kernel::vit::with_maps(frame, maps)?)
     }
 
     /// `goal` with its descriptor map computed from the goal image (replacing the recorded one),
@@ -586,17 +567,38 @@ impl Dinov2 {
         self.features(&rgb8(color), color.width as usize, color.height as usize, order)
     }
 
+    /// The model on `engine`: its weights packed (CPU) or uploaded (GPU) once, for every batch
+    /// and frame after.
+    pub fn prepare(&self, engine: &Engine) -> Result<OnEngine, Dinov2Error> {
+        Ok(OnEngine { model: self.clone(), vit: Arc::new(engine.prepare_vit(&self.inner.weights)?) })
+    }
+
+    /// The model on the CPU engine of the host path, prepared at the first call.
+    fn host(&self) -> Result<OnEngine, Dinov2Error> {
+        let vit = match self.inner.host.get() {
+            Some(v) => v,
+            None => {
+                let v = Arc::new(Engine::cpu().prepare_vit(&self.inner.weights)?);
+                // A racing thread's copy wins; this one is dropped.
+                let _ = self.inner.host.set(v);
+                self.inner.host.get().ok_or(FieldError::NoVit)?
+            }
+        };
+        Ok(OnEngine { model: self.clone(), vit: vit.clone() })
+    }
+
     /// The positional embedding of the class token and of a `rows × cols` patch grid (the
     /// authors' `interpolate_pos_encoding`).
     fn positions(&self, rows: usize, cols: usize) -> (Vec<f32>, Vec<f32>) {
-        let (c, m) = (self.config.width, self.config.grid);
-        let cls = self.pos[..c].to_vec();
-        let grid = &self.pos[c..];
+        let config = &self.inner.config;
+        let (c, m) = (config.width, config.grid);
+        let cls = self.inner.pos[..c].to_vec();
+        let grid = &self.inner.pos[c..];
         if rows == m && cols == m {
             return (cls, grid.to_vec());
         }
-        let off = self.config.interpolate_offset;
-        let patch = if self.config.interpolate_antialias {
+        let off = config.interpolate_offset;
+        let patch = if config.interpolate_antialias {
             resample::bicubic_antialiased(grid, (m, m, c), (rows, cols))
         } else {
             // The scale factor the authors pass (with offset 0 it is the plain size ratio).
@@ -606,27 +608,24 @@ impl Dinov2 {
         (cls, patch)
     }
 
-    /// `x_norm_patchtokens` of preprocessed `3 × ih × iw` inputs of one size, each `(ih / 14) ·
-    /// (iw / 14) × C` row-major over the patch grid, with where the time went. They run as one
-    /// batch, as PyTorch runs one: every product runs over all the inputs' tokens together
-    /// (attention stays per input), so the matrix kernel sees more rows per weight it streams.
-    pub fn batch_tokens_timed(&self, xs: &[&[f32]], iw: usize, ih: usize) -> (Vec<Vec<f32>>, Timings) {
-        let mut timings = Timings::default();
-        let start = Instant::now();
-        let cfg = &self.config;
-        let c = cfg.width;
-        let (rows, cols) = (ih / PATCH, iw / PATCH);
+    /// The kernel's batch of images of one size: each preprocessed, its 14 × 14 patches
+    /// unfolded (channel, row, column order of the convolution's weight), and the positional
+    /// embedding interpolated to the grid.
+    pub fn batch(
+        &self,
+        images: &[&[u8]],
+        width: usize,
+        height: usize,
+        order: ChannelOrder,
+    ) -> Result<VitBatch, Dinov2Error> {
+        let ((iw, ih), (cols, rows)) = Self::input_size(width, height);
         let n_patch = rows * cols;
-        let tokens = 1 + cfg.registers + n_patch;
-        let views = xs.len();
-        // Patch embedding: the 14 × 14 stride-14 convolution as one product (channel, row,
-        // column order of the weight).
-        let k = 3 * PATCH * PATCH;
-        let mut cols_buf = vec![0f32; views * n_patch * k];
-        for (v, x) in xs.iter().enumerate() {
+        let mut columns = vec![0f32; images.len() * n_patch * PATCH_VALUES];
+        for (v, img) in images.iter().enumerate() {
+            let (x, _, _) = Self::preprocess(img, width, height, order)?;
             for py in 0..rows {
                 for px in 0..cols {
-                    let dst = &mut cols_buf[((v * rows + py) * cols + px) * k..][..k];
+                    let dst = &mut columns[((v * rows + py) * cols + px) * PATCH_VALUES..][..PATCH_VALUES];
                     for ch in 0..3 {
                         for ky in 0..PATCH {
                             let src = &x[ch * iw * ih + (py * PATCH + ky) * iw + px * PATCH..][..PATCH];
@@ -636,53 +635,51 @@ impl Dinov2 {
                 }
             }
         }
-        let patches = self.patch.apply(&cols_buf, views * n_patch, k);
         let (cls_pos, pos) = self.positions(rows, cols);
-        let mut h = Vec::with_capacity(views * tokens * c);
-        for v in 0..views {
-            h.extend(self.cls.iter().zip(&cls_pos).map(|(a, b)| a + b));
-            h.extend_from_slice(&self.registers);
-            h.extend(patches[v * n_patch * c..(v + 1) * n_patch * c].iter().zip(&pos).map(|(a, b)| a + b));
+        Ok(VitBatch { views: images.len(), rows, cols, columns, cls_pos, pos })
+    }
+
+    /// A frame's views as batches of one image size each, with the views each holds.
+    fn frame_batches(&self, frame: &Frame, order: ChannelOrder) -> Result<Vec<(Vec<usize>, VitBatch)>, Dinov2Error> {
+        let mut pixels = Vec::with_capacity(frame.views().len());
+        let mut by_size: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
+        for (i, v) in frame.views().iter().enumerate() {
+            let color = v.color.as_ref().ok_or_else(|| {
+                Dinov2Error::Image(format!("view {i} has no colour image to compute descriptors from"))
+            })?;
+            pixels.push(rgb8(color));
+            by_size.entry((color.width as usize, color.height as usize)).or_default().push(i);
         }
-        let head_dim = c / cfg.heads;
-        let all = views * tokens;
-        timings.embed = start.elapsed();
-        // One set of buffers for every block: fresh ones per block cost page faults and zeroing.
-        let mut y = vec![0f32; all * c];
-        let mut qkv = vec![0f32; all * 3 * c];
-        let mut att = vec![0f32; all * c];
-        let mut proj = vec![0f32; all * c];
-        let mut mid = vec![0f32; all * cfg.hidden];
-        for b in &self.blocks {
-            let t = Instant::now();
-            forward::layer_norm_into(&h, c, &b.norm1.0, &b.norm1.1, EPS, &mut y);
-            b.qkv.apply_into(&y, all, c, &mut qkv);
-            for (q, o) in qkv.chunks_exact(tokens * 3 * c).zip(att.chunks_exact_mut(tokens * c)) {
-                forward::attention_into(q, tokens, cfg.heads, head_dim, o);
-            }
-            b.proj.apply_into(&att, all, c, &mut proj);
-            add_scaled(&mut h, &proj, &b.ls1, c);
-            timings.attention += t.elapsed();
-            let t = Instant::now();
-            forward::layer_norm_into(&h, c, &b.norm2.0, &b.norm2.1, EPS, &mut y);
-            b.fc1.apply_into(&y, all, c, &mut mid);
-            forward::gelu(&mut mid);
-            b.fc2.apply_into(&mid, all, cfg.hidden, &mut proj);
-            add_scaled(&mut h, &proj, &b.ls2, c);
-            timings.mlp += t.elapsed();
-        }
-        let t = Instant::now();
-        let skip = 1 + cfg.registers;
-        let out = h
-            .chunks_exact(tokens * c)
-            .map(|v| forward::layer_norm(&v[skip * c..], c, &self.norm.0, &self.norm.1, EPS))
-            .collect();
-        timings.norm = t.elapsed();
-        (out, timings)
+        by_size
+            .into_iter()
+            .map(|((w, h), views)| {
+                let imgs: Vec<&[u8]> = views.iter().map(|&i| pixels[i].as_slice()).collect();
+                Ok((views, self.batch(&imgs, w, h, order)?))
+            })
+            .collect()
+    }
+}
+
+/// A DINOv2 model prepared on an engine ([`Dinov2::prepare`]).
+#[derive(Debug)]
+pub struct OnEngine {
+    model: Dinov2,
+    vit: Arc<Vit>,
+}
+
+impl OnEngine {
+    /// The model.
+    pub fn model(&self) -> &Dinov2 {
+        &self.model
+    }
+
+    /// The engine it runs on.
+    pub fn engine(&self) -> &Engine {
+        self.vit.engine()
     }
 
     /// The descriptor maps of several `height × width × 3` RGB images of one size, computed as
-    /// one batch (see [`Self::batch_tokens_timed`]).
+    /// one batch on the engine and read back to the host.
     pub fn features_batch(
         &self,
         images: &[&[u8]],
@@ -690,15 +687,49 @@ impl Dinov2 {
         height: usize,
         order: ChannelOrder,
     ) -> Result<(Vec<AttributeMap>, Timings), Dinov2Error> {
-        let inputs =
-            images.iter().map(|img| Self::preprocess(img, width, height, order)).collect::<Result<Vec<_>, _>>()?;
-        let Some((iw, ih)) = inputs.first().map(|&(_, w, h)| (w, h)) else {
+        if images.is_empty() {
             return Ok((Vec::new(), Timings::default()));
-        };
-        let xs: Vec<&[f32]> = inputs.iter().map(|(x, _, _)| x.as_slice()).collect();
-        let (tokens, t) = self.batch_tokens_timed(&xs, iw, ih);
-        let ((_, _), (gw, gh)) = Self::input_size(width, height);
-        Ok((tokens.into_iter().map(|m| AttributeMap::new(gw as u32, gh as u32, self.config.width, m)).collect(), t))
+        }
+        let start = std::time::Instant::now();
+        let batch = self.model.batch(images, width, height, order)?;
+        let prepared = start.elapsed();
+        let (tokens, mut t) = self.vit.tokens(&batch)?;
+        t.embed += prepared;
+        t.total += prepared;
+        let c = self.model.config().width;
+        Ok((tokens.into_iter().map(|m| AttributeMap::new(batch.cols as u32, batch.rows as u32, c, m)).collect(), t))
+    }
+
+    /// A descriptor source for fields on this model's engine
+    /// ([`Field::set_descriptor_source`]): every upload then computes the frame's maps with this
+    /// model from its colour images, in `order`.
+    pub fn source(&self, order: ChannelOrder) -> DescriptorSource {
+        let model = self.model.clone();
+        DescriptorSource::new(
+            self.vit.clone(),
+            Arc::new(move |frame: &Frame| {
+                model.frame_batches(frame, order).map_err(|e| match e {
+                    Dinov2Error::Engine(e) => e,
+                    e => FieldError::BadVit(e.to_string()),
+                })
+            }),
+        )
+    }
+
+    /// Uploads `frame` to `field` (on this model's engine) with every view's descriptor map
+    /// computed from its colour image by this model, projected C → k first when a projection is
+    /// given; every layer the frame has is taken. On a GPU engine the maps are computed into the
+    /// frame's device buffers and never reach the host (the colour images go up, as they would
+    /// for the maps' upload; the maps do not come down or go up again).
+    pub fn upload(
+        &self,
+        field: &mut Field,
+        frame: &Frame,
+        order: ChannelOrder,
+        projection: Option<&Projection>,
+    ) -> Result<UploadTimings, Dinov2Error> {
+        let batches = self.model.frame_batches(frame, order)?;
+        Ok(field.upload_vit(frame, &Upload { projection, layers: Layers::ALL }, &self.vit, &batches)?)
     }
 }
 
@@ -708,23 +739,4 @@ fn rgb8(color: &AttributeMap) -> Vec<u8> {
 }
 
 /// Where a forward pass's time went.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Timings {
-    /// Patch embedding and positional embedding (with its interpolation).
-    pub embed: Duration,
-    /// Every block's attention half (norm, qkv, attention, projection, residual).
-    pub attention: Duration,
-    /// Every block's MLP half (norm, fc1, GELU, fc2, residual).
-    pub mlp: Duration,
-    /// The final LayerNorm.
-    pub norm: Duration,
-}
-
-/// `h += gamma ⊙ x` row by row (layer scale and the residual).
-fn add_scaled(h: &mut [f32], x: &[f32], gamma: &[f32], c: usize) {
-    for (hr, xr) in h.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
-        for ((h, &x), &g) in hr.iter_mut().zip(xr).zip(gamma) {
-            *h += g * x;
-        }
-    }
-}
+pub type Timings = crate::engine::VitTimings;

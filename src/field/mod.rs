@@ -29,12 +29,40 @@ use crate::kernel::{FrameKey, TrackProblem, TrackSolution};
 /// paces the progress callback).
 pub const GRID_SLAB_POINTS: usize = 1 << 18;
 
+/// How a frame's views become a vision transformer's batches (each with the views it holds).
+pub type BatchesOf = dyn Fn(&Frame) -> Result<Vec<(Vec<usize>, crate::engine::VitBatch)>, FieldError> + Send + Sync;
+
+/// Where a field's descriptor maps come from instead of the frames: a vision transformer
+/// prepared on the field's engine, and how it batches a frame's colour images (what
+/// `dinov2::OnEngine::source` makes). Every upload to a field with a source computes the maps
+/// with it ([`Field::upload_vit`]): on a GPU engine they never leave the device, whichever
+/// capability uploads (tracking's step, say).
+#[derive(Clone)]
+pub struct DescriptorSource {
+    vit: std::sync::Arc<crate::engine::Vit>,
+    batches: std::sync::Arc<BatchesOf>,
+}
+
+impl std::fmt::Debug for DescriptorSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DescriptorSource").field("vit", &self.vit).finish_non_exhaustive()
+    }
+}
+
+impl DescriptorSource {
+    /// A source from a prepared model and its batching.
+    pub fn new(vit: std::sync::Arc<crate::engine::Vit>, batches: std::sync::Arc<BatchesOf>) -> Self {
+        Self { vit, batches }
+    }
+}
+
 /// A fused field over one frame at a time, on an engine.
 pub struct Field {
     engine: Engine,
     key: FrameKey,
     params: FieldParams,
     info: Option<FrameInfo>,
+    source: Option<DescriptorSource>,
 }
 
 impl std::fmt::Debug for Field {
@@ -57,7 +85,7 @@ impl Field {
     /// An empty field on `engine` (upload a frame before querying).
     pub fn new(engine: &Engine, params: FieldParams) -> Result<Self, FieldError> {
         params.check()?;
-        Ok(Self { engine: engine.clone(), key: engine.frame_key(), params, info: None })
+        Ok(Self { engine: engine.clone(), key: engine.frame_key(), params, info: None, source: None })
     }
 
     /// A field holding `frame`.
@@ -118,9 +146,31 @@ impl Field {
         self.upload_with(frame, &Upload { projection, layers: Layers::ALL })
     }
 
+    /// Computes the descriptor maps of every later upload with `source` (on this field's
+    /// engine) instead of taking the frames'; `None` takes the frames' maps again.
+    pub fn set_descriptor_source(&mut self, source: Option<DescriptorSource>) -> Result<(), FieldError> {
+        if let Some(s) = &source {
+            if !std::ptr::eq(self.engine.identity(), s.vit.engine().identity()) {
+                return Err(FieldError::BadVit("the model was prepared on another engine".into()));
+            }
+        }
+        self.source = source;
+        Ok(())
+    }
+
+    /// Whether uploads compute the descriptor maps ([`Self::set_descriptor_source`]).
+    pub fn descriptor_source(&self) -> Option<&DescriptorSource> {
+        self.source.as_ref()
+    }
+
     /// Takes the layers of a frame `upload` names (projected when it has a projection): outputs
-    /// of layers left out are then unavailable.
+    /// of layers left out are then unavailable. With a descriptor source the maps are computed
+    /// by it from the frame's colour images.
     pub fn upload_with(&mut self, frame: &Frame, upload: &Upload<'_>) -> Result<UploadTimings, FieldError> {
+        if let Some(source) = self.source.clone().filter(|_| upload.layers.features) {
+            let batches = (source.batches)(frame)?;
+            return self.upload_vit(frame, upload, &source.vit, &batches);
+        }
         let projection = upload.projection.filter(|_| upload.layers.features);
         if let Some(p) = projection {
             let c = frame.feature_channels().ok_or(FieldError::NoFeatures)?;
@@ -138,6 +188,42 @@ impl Field {
         let upload = Upload { projection, layers: upload.layers };
         backend.upload(self.key, frame, &upload, &self.params)?;
         self.info = Some(FrameInfo::of(frame, &upload));
+        Ok(UploadTimings { upload: start.elapsed() })
+    }
+
+    /// Takes a frame whose descriptor maps the vision transformer `vit` computes, on this
+    /// field's engine, from `batches` (each batch paired with the frame's views it holds, every
+    /// view once; any maps the frame holds are ignored). On a GPU the maps are written into the
+    /// frame's device buffers (projected there when `upload` has a projection) and never reach
+    /// the host.
+    pub fn upload_vit(
+        &mut self,
+        frame: &Frame,
+        upload: &Upload<'_>,
+        vit: &crate::engine::Vit,
+        batches: &[(Vec<usize>, crate::engine::VitBatch)],
+    ) -> Result<UploadTimings, FieldError> {
+        if !std::ptr::eq(self.engine.identity(), vit.engine().identity()) {
+            return Err(FieldError::BadVit("the model was prepared on another engine".into()));
+        }
+        let key = vit.checked(batches, frame.views().len())?;
+        let width = vit.shape().width;
+        let projection = upload.projection.filter(|_| upload.layers.features);
+        if let Some(p) = projection.filter(|p| p.in_channels() != width) {
+            return Err(FieldError::BadProjection(format!(
+                "projection takes {} channels, the model gives {width}",
+                p.in_channels()
+            )));
+        }
+        let start = Instant::now();
+        self.info = None;
+        let mut backend = self.engine.backend()?;
+        backend.release(self.key);
+        let upload = Upload { projection, layers: upload.layers };
+        backend.upload_vit(self.key, frame, &upload, &self.params, key, batches)?;
+        let mut info = FrameInfo::of(frame, &upload);
+        info.feature_channels = upload.layers.features.then(|| projection.map_or(width, |p| p.out_channels()));
+        self.info = Some(info);
         Ok(UploadTimings { upload: start.elapsed() })
     }
 

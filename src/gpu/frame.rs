@@ -10,7 +10,7 @@ use wgpu::util::DeviceExt;
 
 use super::common::{uniform, GpuContext};
 use super::layout::{AttributeParams, GpuCamera, MapMeta};
-use super::project_maps::ProjectKernel;
+use super::project_maps::{Cells, ProjectKernel};
 use crate::frame::{AttributeMap, Frame};
 use crate::kernel::{FrameInfo, GpuError, Projection, Upload};
 
@@ -320,33 +320,51 @@ fn upload_set(
     Ok(GpuAttrSet { kind, channels, pairs: pairs as u32, f16, groups })
 }
 
+/// A descriptor set of `channels` float32 channels for maps of `dims` (width, height per
+/// view), its buffers allocated and grouped to fit one binding each but not yet written; with
+/// each view's place (its group's buffer and the byte offset of its first cell) for the kernel
+/// that writes them (the projection, or the vision transformer).
+pub(crate) fn allocate_features(
+    ctx: &GpuContext,
+    what: &'static str,
+    dims: &[(u32, u32)],
+    channels: usize,
+) -> Result<(GpuAttrSet, Vec<(usize, u64)>), GpuError> {
+    let pairs = channels.div_ceil(2);
+    let bytes: Vec<u64> = dims.iter().map(|&(w, h)| (w as u64 * h as u64) * (pairs * 8) as u64).collect();
+    let mut groups = Vec::new();
+    let mut places = vec![(0, 0); dims.len()];
+    for range in group_views(ctx, what, &bytes)? {
+        let total: u64 = range.clone().map(|i| bytes[i as usize]).sum();
+        let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(what),
+            size: total.max(16),
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut meta = vec![MapMeta::zeroed(); dims.len()];
+        let mut offset = 0u64;
+        for i in range.clone() {
+            let (width, height) = dims[i as usize];
+            meta[i as usize] = MapMeta { width, height, offset: (offset / 8) as u32, _pad0: 0 };
+            places[i as usize] = (groups.len(), offset);
+            offset += bytes[i as usize];
+        }
+        groups.push(group(ctx, range, buffer, &meta));
+    }
+    Ok((GpuAttrSet { kind: SetKind::Features, channels, pairs: pairs as u32, f16: false, groups }, places))
+}
+
 fn upload_projected(
     ctx: &GpuContext,
     project: &ProjectKernel,
     maps: &[&AttributeMap],
     p: &Projection,
 ) -> Result<GpuAttrSet, GpuError> {
-    let k = p.out_channels();
-    let pairs = k.div_ceil(2);
-    let bytes: Vec<u64> = maps.iter().map(|m| (m.width as u64 * m.height as u64) * (pairs * 8) as u64).collect();
-    let mut groups = Vec::new();
-    for range in group_views(ctx, "projected descriptor map", &bytes)? {
-        let total: u64 = range.clone().map(|i| bytes[i as usize]).sum();
-        let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("projected descriptor maps"),
-            size: total.max(16),
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut meta = vec![MapMeta::zeroed(); maps.len()];
-        let mut offset = 0u64;
-        for i in range.clone() {
-            let m = maps[i as usize];
-            meta[i as usize] = MapMeta { width: m.width, height: m.height, offset: (offset / 8) as u32, _pad0: 0 };
-            project.project_into(ctx, &m.data, p, &buffer, offset)?;
-            offset += bytes[i as usize];
-        }
-        groups.push(group(ctx, range, buffer, &meta));
+    let dims: Vec<(u32, u32)> = maps.iter().map(|m| (m.width, m.height)).collect();
+    let (set, places) = allocate_features(ctx, "projected descriptor maps", &dims, p.out_channels())?;
+    for (m, &(g, offset)) in maps.iter().zip(&places) {
+        project.project_into(ctx, Cells::Host(&m.data), p, &set.groups[g].maps, offset)?;
     }
-    Ok(GpuAttrSet { kind: SetKind::Features, channels: k, pairs: pairs as u32, f16: false, groups })
+    Ok(set)
 }

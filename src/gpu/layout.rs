@@ -124,6 +124,45 @@ pub(crate) struct FpsParams {
     pub(crate) _pad2: u32,
 }
 
+/// Must match `VitParams` in `shaders/vit.wgsl` (one struct for its four entry points; each
+/// member's use is stated there).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable, Default)]
+pub(crate) struct VitParams {
+    /// Rows (gemm, layer norm, assemble); tokens per view (attention).
+    pub(crate) m: u32,
+    /// Output columns (gemm); the width (the others).
+    pub(crate) n: u32,
+    /// The inner size (gemm); a head's width (attention).
+    pub(crate) k: u32,
+    /// The gemm's epilogue (0 bias, 1 GELU, 2 residual with layer scale).
+    pub(crate) mode: u32,
+    /// Layer norm: output rows per view; assemble: tokens per view.
+    pub(crate) per_view: u32,
+    /// Layer norm: input tokens per view.
+    pub(crate) in_tokens: u32,
+    /// Layer norm: tokens skipped per input view; assemble: head tokens.
+    pub(crate) skip: u32,
+    /// Layer norm: the first output element.
+    pub(crate) out_offset: u32,
+    /// Workgroups or threads per dispatch row.
+    pub(crate) row_threads: u32,
+    /// Layer norm: the input view of its first output row.
+    pub(crate) first_view: u32,
+    /// Attention: 1/√(head width).
+    pub(crate) scale: f32,
+    /// Attention: the first key of this dispatch's range.
+    pub(crate) key_begin: u32,
+    /// Attention: the end of this dispatch's range of keys.
+    pub(crate) key_end: u32,
+    /// Padding.
+    pub(crate) _pad0: u32,
+    /// Padding.
+    pub(crate) _pad1: u32,
+    /// Padding.
+    pub(crate) _pad2: u32,
+}
+
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Pod, Zeroable)]
@@ -506,6 +545,28 @@ mod tests {
                     out_channels,
                     out_stride,
                     row_threads,
+                    _pad0,
+                    _pad1,
+                    _pad2
+                }),
+            ),
+            check::<VitParams>(
+                "vit",
+                "VitParams",
+                &members!(VitParams {
+                    m,
+                    n,
+                    k,
+                    mode,
+                    per_view,
+                    in_tokens,
+                    skip,
+                    out_offset,
+                    row_threads,
+                    first_view,
+                    scale,
+                    key_begin,
+                    key_end,
                     _pad0,
                     _pad1,
                     _pad2

@@ -25,6 +25,7 @@ pub(crate) mod resident;
 mod rollout;
 mod shaders;
 mod track;
+mod vit;
 
 use std::collections::BTreeMap;
 
@@ -39,9 +40,10 @@ pub use resident::{DeviceLayout, DeviceQuery, DeviceSlice};
 pub use rollout::RolloutLayout;
 
 use crate::frame::Frame;
+use crate::kernel::vit::{VitBatch, VitTimings, VitWeights};
 use crate::kernel::{
     Backend, FieldError, FieldParams, FpsProblem, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem, OutputSlices,
-    QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload,
+    QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload, VitKey,
 };
 pub use common::required_limits;
 use common::{GpuContext, Scratch};
@@ -92,6 +94,8 @@ pub struct GpuBackend {
     mpc: mpc::MpcKernel,
     frames: BTreeMap<FrameKey, frame::GpuFrame>,
     rollouts: BTreeMap<RolloutKey, rollout::Prepared>,
+    vit: vit::VitKernel,
+    vits: BTreeMap<crate::kernel::VitKey, vit::GpuVit>,
     scratch: Scratch,
     options: GpuOptions,
 }
@@ -129,6 +133,8 @@ impl GpuBackend {
             grasp: grasp::GraspKernel::new(&ctx)?,
             rollout: rollout::RolloutKernel::new(&ctx)?,
             mpc: mpc::MpcKernel::new(&ctx)?,
+            vit: vit::VitKernel::new(&ctx)?,
+            vits: BTreeMap::new(),
             ctx,
             frames: BTreeMap::new(),
             rollouts: BTreeMap::new(),
@@ -230,16 +236,7 @@ impl Backend for GpuBackend {
         self.frames.remove(&key);
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
         let uploaded = frame::upload(&self.ctx, &self.project, frame, upload, store_f16)?;
-        if let Some(budget) = self.options.memory_budget {
-            // The engine's own buffers: its frames and its scratch pool.
-            let live = self.frames.values().map(|f| f.bytes()).sum::<u64>() + self.scratch.bytes();
-            let bytes = uploaded.bytes();
-            if live + bytes > budget {
-                return Err(GpuError::OverBudget { bytes, live, budget }.into());
-            }
-        }
-        self.frames.insert(key, uploaded);
-        Ok(())
+        self.insert_frame(key, uploaded)
     }
 
     fn health(&self) -> Result<(), FieldError> {
@@ -391,6 +388,133 @@ impl Backend for GpuBackend {
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError> {
         problem.check()?;
         Ok(self.fps.run(&self.ctx, &mut self.scratch, problem)?)
+    }
+
+    fn prepare_vit(&mut self, key: VitKey, weights: &VitWeights) -> Result<(), FieldError> {
+        self.vits.remove(&key);
+        let model = self.vit.prepare(&self.ctx, weights)?;
+        self.vits.insert(key, model);
+        Ok(())
+    }
+
+    fn vit_tokens(&mut self, key: VitKey, batch: &VitBatch) -> Result<(Vec<Vec<f32>>, VitTimings), FieldError> {
+        let start = std::time::Instant::now();
+        let model = self.vits.get(&key).ok_or(FieldError::NoVit)?;
+        let (ctx, scratch) = (&self.ctx, &mut self.scratch);
+        let per_view = batch.patches() * model.shape().width;
+        let bytes = (batch.views * per_view * 4) as u64;
+        use wgpu::BufferUsages as U;
+        let out = scratch.get(ctx, "vit out", bytes, U::STORAGE | U::COPY_SRC);
+        let dests: Vec<vit::Destination<'_>> =
+            (0..batch.views).map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64 }).collect();
+        self.vit.run(ctx, scratch, model, batch, &dests)?;
+        let staging = scratch.get(ctx, "vit staging", bytes, U::MAP_READ | U::COPY_DST);
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(&out, 0, &staging, 0, Some(bytes));
+        ctx.queue.submit([encoder.finish()]);
+        let data = ctx.read_back(&[(&staging, bytes)], "reading the vision transformer's tokens")?;
+        let values: &[f32] = bytemuck::cast_slice(&data[0]);
+        let tokens = values.chunks_exact(per_view).map(<[f32]>::to_vec).collect();
+        Ok((tokens, VitTimings { total: start.elapsed(), ..Default::default() }))
+    }
+
+    fn upload_vit(
+        &mut self,
+        key: FrameKey,
+        frame: &Frame,
+        upload: &Upload<'_>,
+        params: &FieldParams,
+        vit: VitKey,
+        batches: &[(Vec<usize>, VitBatch)],
+    ) -> Result<(), FieldError> {
+        self.frames.remove(&key);
+        let model = self.vits.get(&vit).ok_or(FieldError::NoVit)?;
+        let c = model.shape().width;
+        if let Some(p) = upload.projection.filter(|p| p.in_channels() != c) {
+            return Err(FieldError::BadProjection(format!(
+                "the projection takes {} channels, the model gives {c}",
+                p.in_channels()
+            )));
+        }
+        let store_f16 = params.store_f16 && self.ctx.f16_maps;
+        let rest =
+            Upload { projection: None, layers: crate::kernel::fuse::Layers { features: false, ..upload.layers } };
+        let mut uploaded = frame::upload(&self.ctx, &self.project, frame, &rest, store_f16)?;
+        if upload.layers.features {
+            let (ctx, scratch) = (&self.ctx, &mut self.scratch);
+            let mut dims = vec![(0, 0); frame.views().len()];
+            for (views, b) in batches {
+                for &v in views {
+                    dims[v] = (b.cols as u32, b.rows as u32);
+                }
+            }
+            let channels = upload.projection.map_or(c, |p| p.out_channels());
+            if upload.projection.is_none() && !c.is_multiple_of(2) {
+                return Err(GpuError::Unsupported {
+                    what: "descriptor maps computed on the device",
+                    message: format!("an odd width ({c}) does not fill the maps' channel pairs; project it"),
+                }
+                .into());
+            }
+            let (set, places) =
+                frame::allocate_features(ctx, "descriptor maps (computed on the device)", &dims, channels)?;
+            for (views, batch) in batches {
+                let maps = |v: usize| &set.groups[places[v].0].maps;
+                match upload.projection {
+                    None => {
+                        let dests: Vec<vit::Destination<'_>> = views
+                            .iter()
+                            .map(|&v| vit::Destination { buffer: maps(v), offset: places[v].1 / 4 })
+                            .collect();
+                        self.vit.run(ctx, scratch, model, batch, &dests)?;
+                    }
+                    Some(p) => {
+                        use wgpu::BufferUsages as U;
+                        let per_view = batch.patches() * c;
+                        let out =
+                            scratch.get(ctx, "vit out", (batch.views * per_view * 4) as u64, U::STORAGE | U::COPY_SRC);
+                        let dests: Vec<vit::Destination<'_>> = (0..batch.views)
+                            .map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64 })
+                            .collect();
+                        self.vit.run(ctx, scratch, model, batch, &dests)?;
+                        for (i, &v) in views.iter().enumerate() {
+                            let cells = project_maps::Cells::Device {
+                                buffer: &out,
+                                offset: (i * per_view * 4) as u64,
+                                n: batch.patches(),
+                            };
+                            self.project.project_into(ctx, cells, p, maps(v), places[v].1)?;
+                        }
+                    }
+                }
+            }
+            ctx.wait("computing descriptor maps on the device")?;
+            uploaded.sets.insert(0, set);
+            uploaded.info.feature_channels = Some(channels);
+        }
+        self.insert_frame(key, uploaded)
+    }
+
+    fn release_vit(&mut self, key: VitKey) {
+        self.vits.remove(&key);
+    }
+}
+
+impl GpuBackend {
+    /// Keeps an uploaded frame under `key`, unless it takes the engine past its memory budget.
+    fn insert_frame(&mut self, key: FrameKey, uploaded: frame::GpuFrame) -> Result<(), FieldError> {
+        if let Some(budget) = self.options.memory_budget {
+            // The engine's own buffers: its frames, its models and its scratch pool.
+            let live = self.frames.values().map(|f| f.bytes()).sum::<u64>()
+                + self.vits.values().map(|v| v.bytes()).sum::<u64>()
+                + self.scratch.bytes();
+            let bytes = uploaded.bytes();
+            if live + bytes > budget {
+                return Err(GpuError::OverBudget { bytes, live, budget }.into());
+            }
+        }
+        self.frames.insert(key, uploaded);
+        Ok(())
     }
 }
 

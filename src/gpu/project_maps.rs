@@ -8,6 +8,31 @@ use super::layout::ProjectParams;
 use super::shaders::{Pipeline, PROJECT_MAPS};
 use crate::kernel::{GpuError, Projection};
 
+/// Where the cells to project are.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Cells<'a> {
+    /// On the host, row-major `n × C`.
+    Host(&'a [f32]),
+    /// On the device: `n` rows of C floats from a byte offset of a buffer (`COPY_SRC` usage).
+    Device {
+        /// The buffer.
+        buffer: &'a wgpu::Buffer,
+        /// Byte offset of the first cell.
+        offset: u64,
+        /// Cells.
+        n: usize,
+    },
+}
+
+impl Cells<'_> {
+    fn len(&self, c: usize) -> usize {
+        match self {
+            Cells::Host(v) => v.len() / c,
+            Cells::Device { n, .. } => *n,
+        }
+    }
+}
+
 /// The projection pipeline.
 #[derive(Debug)]
 pub(crate) struct ProjectKernel {
@@ -28,20 +53,20 @@ impl ProjectKernel {
         Ok(Self { pipeline, params })
     }
 
-    /// Projects `cells` (row-major `n × C`) and writes `n × stride` floats (k rounded up to even,
+    /// Projects `cells` (`n × C`, on the host or the device) and writes `n × stride` floats (k rounded up to even,
     /// padding zero) into `dest` at byte offset `dest_offset`. Splits the cells into chunks that
     /// fit one binding and one dispatch; each chunk is one submission.
     pub(crate) fn project_into(
         &self,
         ctx: &GpuContext,
-        cells: &[f32],
+        cells: Cells<'_>,
         projection: &Projection,
         dest: &wgpu::Buffer,
         dest_offset: u64,
     ) -> Result<(), GpuError> {
         let (c, k) = (projection.in_channels(), projection.out_channels());
         let stride = k.next_multiple_of(2);
-        let n = cells.len() / c;
+        let n = cells.len(c);
         let wg = self.pipeline.width as u64;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         let binding = ctx.max_binding();
@@ -90,8 +115,19 @@ impl ProjectKernel {
                 _pad2: 0,
             };
             ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&p));
-            ctx.queue.write_buffer(&input, 0, bytemuck::cast_slice(&cells[start * c..(start + m) * c]));
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
+            match cells {
+                Cells::Host(v) => {
+                    ctx.queue.write_buffer(&input, 0, bytemuck::cast_slice(&v[start * c..(start + m) * c]))
+                }
+                Cells::Device { buffer, offset, .. } => encoder.copy_buffer_to_buffer(
+                    buffer,
+                    offset + (start * c * 4) as u64,
+                    &input,
+                    0,
+                    Some((m * c * 4) as u64),
+                ),
+            }
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
                 pass.set_pipeline(&self.pipeline);

@@ -32,6 +32,12 @@ pub enum FieldError {
     /// A bad projection.
     #[error("bad projection: {0}")]
     BadProjection(String),
+    /// Vision-transformer weights or a batch that do not agree with the model's shape.
+    #[error("vision transformer: {0}")]
+    BadVit(String),
+    /// A vision-transformer batch with no model prepared under its key.
+    #[error("no vision transformer prepared under this key")]
+    NoVit,
     /// A caller's output slice of the wrong length.
     #[error("output '{name}' has {len} values, the query needs {expected}")]
     OutputSize {
@@ -267,6 +273,8 @@ impl FieldError {
             | Self::NoFeatures
             | Self::BadGrid(_)
             | Self::BadProjection(_)
+            | Self::BadVit(_)
+            | Self::NoVit
             | Self::OutputSize { .. }
             | Self::BadReferences(_)
             | Self::BadPoint { .. }

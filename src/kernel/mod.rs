@@ -20,6 +20,7 @@ pub(crate) mod project_maps;
 pub(crate) mod push_net;
 pub(crate) mod rollout;
 pub(crate) mod track;
+pub(crate) mod vit;
 
 use glam::Vec3;
 
@@ -34,6 +35,7 @@ pub(crate) use rollout::{RolloutModel, RolloutProblem, RolloutTimings};
 pub(crate) use track::{TrackProblem, TrackSolution};
 
 use crate::frame::Frame;
+pub(crate) use vit::VitKey;
 
 /// Which frame on a backend a call is about: a backend holds any number of uploaded frames,
 /// one per field.
@@ -196,6 +198,43 @@ pub trait Backend: Send + 'static {
     /// Farthest point sampling (SPEC §4): the picked indices in order (the problem has at least
     /// one pick).
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError>;
+    /// Keeps a vision transformer's checked weights under `key` for the batches that follow
+    /// (`kernel::vit`): the CPU packs them for its matrix kernel, a GPU uploads them once.
+    fn prepare_vit(&mut self, key: VitKey, weights: &vit::VitWeights) -> Result<(), FieldError>;
+    /// The patch tokens after the final norm of each view of a checked batch (`patches × C`
+    /// each), run by the model under `key`, on the host.
+    fn vit_tokens(
+        &mut self,
+        key: VitKey,
+        batch: &vit::VitBatch,
+    ) -> Result<(Vec<Vec<f32>>, vit::VitTimings), FieldError>;
+    /// [`Backend::upload`] of `frame` with its descriptor maps computed by the model under
+    /// `vit`: `batches` pairs each checked batch with the frame's views it holds, in order,
+    /// covering every view once (any maps the frame holds are replaced). On a GPU the maps are
+    /// written into the frame's device buffers and never reach the host; by default they are
+    /// computed with [`Backend::vit_tokens`] and uploaded as recorded maps are.
+    fn upload_vit(
+        &mut self,
+        key: FrameKey,
+        frame: &Frame,
+        upload: &Upload<'_>,
+        params: &FieldParams,
+        vit: VitKey,
+        batches: &[(Vec<usize>, vit::VitBatch)],
+    ) -> Result<(), FieldError> {
+        let mut maps = vec![None; frame.views().len()];
+        for (views, batch) in batches {
+            let (tokens, _) = self.vit_tokens(vit, batch)?;
+            for (&v, t) in views.iter().zip(tokens) {
+                let channels = t.len() / batch.patches();
+                maps[v] = Some(crate::frame::AttributeMap::new(batch.cols as u32, batch.rows as u32, channels, t));
+            }
+        }
+        let frame = vit::with_maps(frame, maps)?;
+        self.upload(key, &frame, upload, params)
+    }
+    /// Frees the model under `key`.
+    fn release_vit(&mut self, key: VitKey);
 }
 
 /// Which backend to use.

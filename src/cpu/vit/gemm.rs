@@ -1,4 +1,4 @@
-//! Single-precision matrix products for the host forward pass: an AVX-512 kernel where the CPU
+//! Single-precision matrix products for the CPU twin of `shaders/vit.wgsl`: an AVX-512 kernel where the CPU
 //! has it, `matrixmultiply`'s (AVX2 at best) elsewhere.
 //!
 //! `matrixmultiply` stops at 8-wide AVX2 FMAs, half of what an AVX-512 core does per cycle; the
@@ -36,12 +36,12 @@ pub(super) struct PackedWeight {
 
 impl PackedWeight {
     /// Packs an `n × k` row-major weight, used as its transpose (PyTorch's `Linear`).
-    pub(super) fn new(w: Vec<f32>, n: usize, k: usize) -> Self {
+    pub(super) fn new(w: &[f32], n: usize, k: usize) -> Self {
         Self::new_for(w, n, k, avx512())
     }
 
     /// [`Self::new`] for the AVX-512 kernel (`panels`) or for `matrixmultiply`.
-    fn new_for(w: Vec<f32>, n: usize, k: usize, panels: bool) -> Self {
+    fn new_for(w: &[f32], n: usize, k: usize, panels: bool) -> Self {
         assert_eq!(w.len(), n * k, "packed weight: shape");
         if !panels {
             let mut dense = vec![0f32; k * n];
@@ -52,7 +52,7 @@ impl PackedWeight {
             }
             return Self { k, n, panels: false, data: dense };
         }
-        Self::pack(&w, k, n, 1, k, 1.0)
+        Self::pack(w, k, n, 1, k, 1.0)
     }
 
     /// Packs `scale · B`, `B[p][j] = b[p·rsb + j·csb]` for `k × n`.
@@ -97,11 +97,6 @@ impl PackedWeight {
             }
         }
         Self { k, n, panels: true, data }
-    }
-
-    /// Values held (padding included).
-    pub(super) fn len(&self) -> usize {
-        self.data.len()
     }
 }
 
@@ -324,7 +319,7 @@ mod tests {
             let bt: Vec<f32> = (0..n * k).map(|_| r()).collect();
             // Both paths where this CPU has AVX-512 (the panels and matrixmultiply's dense copy).
             for panels in [super::avx512(), false] {
-                let packed = super::PackedWeight::new_for(bt.clone(), n, k, panels);
+                let packed = super::PackedWeight::new_for(&bt, n, k, panels);
                 let mut c = vec![1f32; m * n];
                 super::matmul_packed(&a, m, &packed, &mut c);
                 for i in 0..m {
@@ -334,7 +329,7 @@ mod tests {
                     }
                 }
             }
-            let packed = super::PackedWeight::new(bt.clone(), n, k);
+            let packed = super::PackedWeight::new(&bt, n, k);
             // The same operand from a strided source (every other element of a wider buffer).
             let wide: Vec<f32> = bt.iter().flat_map(|&v| [v, 9.0]).collect();
             let strided = super::PackedWeight::from_strided(&wide, k, n, 2, 2 * k, 2.0);

@@ -1,13 +1,20 @@
-//! The ViT's forward pass on the host: matrix products through the packed SGEMM of `gemm.rs`
+//! CPU twin of `shaders/vit.wgsl`: the vision transformer's forward pass (`kernel::vit`) on the
+//! host, with its weights prepared once ([`PreparedVit`]: every `Linear` packed for the matrix
+//! kernel). Matrix products through the packed SGEMM of `gemm.rs`
 //! split over the rayon pool by rows, attention a block of query rows at a time (its scores
 //! never exceed `ROWS × tokens`), LayerNorm, exact GELU, layer scale. Float32 throughout, the
 //! operations in the authors' order; `exp` and `erf` are branch-free polynomials (PyTorch's own
 //! vectorised CPU kernels use such) so the softmax and GELU loops vectorise instead of calling
 //! the C library per element, which was a third of the model's time.
 
+mod gemm;
+
+use std::time::Instant;
+
 use rayon::prelude::*;
 
-use super::gemm::{avx512, matmul_packed, matmul_packed_strided, PackedWeight};
+use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitTimings, VitWeights, EPS, PATCH_VALUES};
+use gemm::{avx512, matmul_packed, matmul_packed_strided, PackedWeight};
 
 /// Rows per task of a `Linear`, of attention's queries and of a LayerNorm: enough rows that
 /// each task's products run at the packed kernel's speed (a task packs only its rows of the
@@ -16,15 +23,8 @@ use super::gemm::{avx512, matmul_packed, matmul_packed_strided, PackedWeight};
 const ROWS: usize = 128;
 
 /// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` a packed `n × k` weight (PyTorch's
-/// `Linear` layout).
-pub(super) fn linear(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32]) -> Vec<f32> {
-    let mut out = vec![0f32; m * bias.len()];
-    linear_into(a, m, k, w, bias, &mut out);
-    out
-}
-
-/// [`linear`] into the caller's `m × n` buffer (reused across blocks: no page faults).
-pub(super) fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32], out: &mut [f32]) {
+/// `Linear` layout), into the caller's buffer (reused across blocks: no page faults).
+fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32], out: &mut [f32]) {
     let n = bias.len();
     assert!(a.len() == m * k && out.len() == m * n, "linear: shapes disagree");
     out.par_chunks_mut(ROWS * n).enumerate().for_each(|(c, o)| {
@@ -35,14 +35,14 @@ pub(super) fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias:
 }
 
 /// LayerNorm of each `dim`-wide row (biased variance, `eps` inside the root).
-pub(super) fn layer_norm(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
+fn layer_norm(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
     layer_norm_into(x, dim, w, b, eps, &mut out);
     out
 }
 
 /// [`layer_norm`] into the caller's buffer.
-pub(super) fn layer_norm_into(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+fn layer_norm_into(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     assert_eq!(x.len(), out.len(), "layer norm: shapes disagree");
     out.par_chunks_mut(dim * ROWS).zip(x.par_chunks(dim * ROWS)).for_each(|(o, x)| {
         for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
@@ -61,7 +61,7 @@ pub(super) fn layer_norm_into(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: 
 /// relative on [−87, 87]; below −87.3 it returns ~2⁻¹²⁶ rather than subnormals, which softmax
 /// cannot tell apart. Its callers pass x ≤ 0 (softmax after the row maximum, GELU's e^(−x²)).
 #[inline(always)]
-pub(super) fn exp(x: f32) -> f32 {
+fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // Adding and subtracting 1.5·2²³ rounds to the nearest integer without a library call.
     const ROUND: f32 = 12_582_912.0;
@@ -109,7 +109,7 @@ macro_rules! dispatch {
 }
 
 /// Exact GELU, `x/2 · (1 + erf(x/√2))` (PyTorch's default `nn.GELU`, with its erf).
-pub(super) fn gelu(x: &mut [f32]) {
+fn gelu(x: &mut [f32]) {
     x.par_chunks_mut(1 << 14).for_each(gelu_chunk);
 }
 
@@ -161,7 +161,7 @@ fn softmax(row: &mut [f32]) {
 /// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written into `out` (`tokens ×
 /// heads·head_dim`, overwritten). Each head's scaled keys and its values are packed once (in
 /// parallel over heads) and shared by every row task.
-pub(super) fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out: &mut [f32]) {
+fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out: &mut [f32]) {
     let dim = heads * head_dim;
     assert!(qkv.len() == tokens * 3 * dim && out.len() == tokens * dim, "attention: shapes disagree");
     out.fill(0.0);
@@ -185,6 +185,140 @@ pub(super) fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim:
             matmul_packed_strided(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, scores, tokens);
             softmax_rows(scores, tokens);
             matmul_packed_strided(scores, tokens, rows, values, &mut o[h * head_dim..], dim);
+        }
+    });
+}
+
+/// A `Linear`: its weight packed for the matrix kernel, and its bias.
+#[derive(Debug, Clone)]
+struct Linear {
+    w: PackedWeight,
+    b: Vec<f32>,
+}
+
+impl Linear {
+    /// From PyTorch's `n × k` weight and `n` bias.
+    fn new((w, b): &(Vec<f32>, Vec<f32>), k: usize) -> Self {
+        Self { w: PackedWeight::new(w, b.len(), k), b: b.clone() }
+    }
+
+    fn apply_into(&self, x: &[f32], rows: usize, k: usize, out: &mut [f32]) {
+        linear_into(x, rows, k, &self.w, &self.b, out)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    norm1: (Vec<f32>, Vec<f32>),
+    qkv: Linear,
+    proj: Linear,
+    ls1: Vec<f32>,
+    norm2: (Vec<f32>, Vec<f32>),
+    fc1: Linear,
+    fc2: Linear,
+    ls2: Vec<f32>,
+}
+
+/// A model's weights as the CPU runs them: every matrix packed once.
+#[derive(Debug, Clone)]
+pub(crate) struct PreparedVit {
+    shape: VitShape,
+    patch: Linear,
+    head: (Vec<f32>, Vec<f32>),
+    blocks: Vec<Block>,
+    norm: (Vec<f32>, Vec<f32>),
+}
+
+impl PreparedVit {
+    /// Packs checked weights.
+    pub(crate) fn new(w: &VitWeights) -> Self {
+        let c = w.shape.width;
+        let blocks = w
+            .blocks
+            .iter()
+            .map(|b| Block {
+                norm1: b.norm1.clone(),
+                qkv: Linear::new(&b.qkv, c),
+                proj: Linear::new(&b.proj, c),
+                ls1: b.ls1.clone(),
+                norm2: b.norm2.clone(),
+                fc1: Linear::new(&b.fc1, c),
+                fc2: Linear::new(&b.fc2, w.shape.hidden),
+                ls2: b.ls2.clone(),
+            })
+            .collect();
+        Self {
+            shape: w.shape,
+            patch: Linear::new(&w.patch, PATCH_VALUES),
+            head: (w.cls.clone(), w.registers.clone()),
+            blocks,
+            norm: w.norm.clone(),
+        }
+    }
+
+    /// `x_norm_patchtokens` of each view of a checked batch (`patches × C`, row-major), with
+    /// where the time went. Every product runs over all the views' tokens together (attention
+    /// stays per view), so the matrix kernel sees more rows per weight it streams.
+    pub(crate) fn forward(&self, batch: &VitBatch) -> (Vec<Vec<f32>>, VitTimings) {
+        let mut timings = VitTimings::default();
+        let start = Instant::now();
+        let VitShape { width: c, heads, hidden, registers } = self.shape;
+        let (views, n_patch) = (batch.views, batch.patches());
+        let tokens = self.shape.tokens(n_patch);
+        let mut patches = vec![0f32; views * n_patch * c];
+        self.patch.apply_into(&batch.columns, views * n_patch, PATCH_VALUES, &mut patches);
+        let head = head_tokens(&self.head.0, &self.head.1, &batch.cls_pos);
+        let mut h = Vec::with_capacity(views * tokens * c);
+        for v in 0..views {
+            h.extend_from_slice(&head);
+            h.extend(patches[v * n_patch * c..(v + 1) * n_patch * c].iter().zip(&batch.pos).map(|(a, b)| a + b));
+        }
+        let head_dim = c / heads;
+        let all = views * tokens;
+        timings.embed = start.elapsed();
+        // One set of buffers for every block: fresh ones per block cost page faults and zeroing.
+        let mut y = vec![0f32; all * c];
+        let mut qkv = vec![0f32; all * 3 * c];
+        let mut att = vec![0f32; all * c];
+        let mut proj = vec![0f32; all * c];
+        let mut mid = vec![0f32; all * hidden];
+        for b in &self.blocks {
+            let t = Instant::now();
+            layer_norm_into(&h, c, &b.norm1.0, &b.norm1.1, EPS, &mut y);
+            b.qkv.apply_into(&y, all, c, &mut qkv);
+            for (q, o) in qkv.chunks_exact(tokens * 3 * c).zip(att.chunks_exact_mut(tokens * c)) {
+                attention_into(q, tokens, heads, head_dim, o);
+            }
+            b.proj.apply_into(&att, all, c, &mut proj);
+            add_scaled(&mut h, &proj, &b.ls1, c);
+            timings.attention += t.elapsed();
+            let t = Instant::now();
+            layer_norm_into(&h, c, &b.norm2.0, &b.norm2.1, EPS, &mut y);
+            b.fc1.apply_into(&y, all, c, &mut mid);
+            gelu(&mut mid);
+            b.fc2.apply_into(&mid, all, hidden, &mut proj);
+            add_scaled(&mut h, &proj, &b.ls2, c);
+            timings.mlp += t.elapsed();
+        }
+        let t = Instant::now();
+        let skip = 1 + registers;
+        let out = h
+            .chunks_exact(tokens * c)
+            .map(|v| layer_norm(&v[skip * c..], c, &self.norm.0, &self.norm.1, EPS))
+            .collect();
+        timings.norm = t.elapsed();
+        timings.total = start.elapsed();
+        (out, timings)
+    }
+}
+
+/// `h += gamma ⊙ x` row by row (layer scale and the residual).
+fn add_scaled(h: &mut [f32], x: &[f32], gamma: &[f32], c: usize) {
+    h.par_chunks_mut(c * ROWS).zip(x.par_chunks(c * ROWS)).for_each(|(h, x)| {
+        for (hr, xr) in h.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ((h, &x), &g) in hr.iter_mut().zip(xr).zip(gamma) {
+                *h += g * x;
+            }
         }
     });
 }

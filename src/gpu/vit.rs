@@ -1,0 +1,438 @@
+//! Host side of `shaders/vit.wgsl`: a vision transformer's weights uploaded once
+//! ([`GpuVit`]), and a batch's whole forward pass recorded as one submission per pass of views
+//! (patch product, token assembly, every block's seven dispatches, the final norm), its output
+//! written where the caller says: a readback buffer, or a frame's descriptor-map buffers, so that
+//! the maps the fusion reads never leave the device.
+//!
+//! A batch is split into passes of as many views as keep every activation within one storage
+//! binding (the MLP's hidden activations, `views · tokens × hidden` floats, are the largest:
+//! 50 MB a view for ViT-L/14 at 672 × 896).
+
+use wgpu::util::DeviceExt;
+
+use super::common::{dispatch_2d, entry, GpuContext, Scratch};
+use super::layout::VitParams;
+use super::shaders::{Pipeline, VIT};
+use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitWeights, PATCH_VALUES};
+use crate::kernel::GpuError;
+
+/// The widest head the attention kernel holds in registers (`HEAD4` vec4s in the shader).
+const HEAD_MAX: usize = 64;
+/// The gemm's output tile (`TILE`).
+const TILE: u32 = 64;
+/// Queries per attention workgroup (`QUERIES`).
+const QUERIES: u32 = 64;
+/// Keys per attention dispatch: the shader's loops then stay far below the ~65 000 iterations
+/// per invocation after which lavapipe stops a loop (8 blocks of 32 keys).
+const KEYS_PER_DISPATCH: u32 = 256;
+
+/// The gemm epilogues (`VitParams.mode`).
+const PLAIN: u32 = 0;
+const GELU: u32 = 1;
+const RESIDUAL: u32 = 2;
+
+/// The four pipelines.
+#[derive(Debug)]
+pub(crate) struct VitKernel {
+    gemm: Pipeline,
+    layer_norm: Pipeline,
+    attention: Pipeline,
+    assemble: Pipeline,
+}
+
+#[derive(Debug)]
+struct Linear {
+    w: wgpu::Buffer,
+    b: wgpu::Buffer,
+}
+
+#[derive(Debug)]
+struct Block {
+    norm1: Linear,
+    qkv: Linear,
+    proj: Linear,
+    ls1: wgpu::Buffer,
+    norm2: Linear,
+    fc1: Linear,
+    fc2: Linear,
+    ls2: wgpu::Buffer,
+}
+
+/// A model's weights on the device.
+#[derive(Debug)]
+pub(crate) struct GpuVit {
+    shape: VitShape,
+    patch: Linear,
+    cls: Vec<f32>,
+    registers: Vec<f32>,
+    blocks: Vec<Block>,
+    norm: Linear,
+    bytes: u64,
+}
+
+impl GpuVit {
+    /// The model's shape.
+    pub(crate) fn shape(&self) -> &VitShape {
+        &self.shape
+    }
+
+    /// Bytes of device memory the weights take.
+    pub(crate) fn bytes(&self) -> u64 {
+        self.bytes
+    }
+}
+
+/// Where the final norm writes one view's `patches × C` tokens: a buffer and the element
+/// offset of its first value.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Destination<'a> {
+    /// The buffer (storage usage).
+    pub(crate) buffer: &'a wgpu::Buffer,
+    /// Offset in f32 elements.
+    pub(crate) offset: u64,
+}
+
+/// One dispatch's bindings: the shader's `src`, `weight`, `bias`, `gamma`, `dst`, each where the
+/// entry point reads it.
+struct Binds<'a> {
+    src: &'a wgpu::Buffer,
+    weight: Option<&'a wgpu::Buffer>,
+    bias: Option<&'a wgpu::Buffer>,
+    gamma: Option<&'a wgpu::Buffer>,
+    dst: &'a wgpu::Buffer,
+    state: Option<&'a wgpu::Buffer>,
+}
+
+/// Uploads weights, counting their bytes.
+struct Uploader<'a> {
+    ctx: &'a GpuContext,
+    bytes: u64,
+}
+
+impl Uploader<'_> {
+    fn buffer(&mut self, label: &'static str, v: &[f32]) -> Result<wgpu::Buffer, GpuError> {
+        self.ctx.check_binding(label, v.len() as u64 * 4)?;
+        self.bytes += v.len() as u64 * 4;
+        Ok(init(self.ctx, label, v, wgpu::BufferUsages::STORAGE))
+    }
+
+    fn linear(&mut self, label: &'static str, (w, b): &(Vec<f32>, Vec<f32>)) -> Result<Linear, GpuError> {
+        Ok(Linear { w: self.buffer(label, w)?, b: self.buffer(label, b)? })
+    }
+}
+
+/// A buffer holding `v` (4 zero bytes when empty: a binding cannot be empty).
+fn init(ctx: &GpuContext, label: &'static str, v: &[f32], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+    ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: if v.is_empty() { &[0; 4] } else { bytemuck::cast_slice(v) },
+        usage,
+    })
+}
+
+/// A `Linear`'s weight and bias as the optional bindings of [`Binds`].
+fn linear(l: &Linear) -> (Option<&wgpu::Buffer>, Option<&wgpu::Buffer>) {
+    (Some(&l.w), Some(&l.b))
+}
+
+/// A recorded dispatch.
+struct Dispatch {
+    pipeline: usize,
+    bind: wgpu::BindGroup,
+    groups: (u32, u32, u32),
+}
+
+impl VitKernel {
+    /// Builds the pipelines.
+    pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
+        let [gemm, layer_norm, attention, assemble] =
+            VIT.pipelines(&ctx.device, ["gemm", "layer_norm", "attention", "assemble"])?;
+        Ok(Self { gemm, layer_norm, attention, assemble })
+    }
+
+    /// Uploads checked weights (a model whose heads are wider than 64 is refused: the attention
+    /// kernel holds a head in registers).
+    pub(crate) fn prepare(&self, ctx: &GpuContext, w: &VitWeights) -> Result<GpuVit, GpuError> {
+        let unsupported = |message: String| GpuError::Unsupported { what: "the vision transformer", message };
+        let hd = w.shape.head_dim();
+        if hd > HEAD_MAX || !hd.is_multiple_of(4) {
+            return Err(unsupported(format!(
+                "heads of width {hd} (the attention kernel holds a multiple of 4, at most {HEAD_MAX})"
+            )));
+        }
+        ctx.scoped("uploading the vision transformer", || {
+            let mut up = Uploader { ctx, bytes: 0 };
+            let patch = up.linear("vit patch embedding", &w.patch)?;
+            let norm = up.linear("vit final norm", &w.norm)?;
+            let mut blocks = Vec::with_capacity(w.blocks.len());
+            for b in &w.blocks {
+                blocks.push(Block {
+                    norm1: up.linear("vit norm1", &b.norm1)?,
+                    qkv: up.linear("vit qkv", &b.qkv)?,
+                    proj: up.linear("vit proj", &b.proj)?,
+                    ls1: up.buffer("vit ls1", &b.ls1)?,
+                    norm2: up.linear("vit norm2", &b.norm2)?,
+                    fc1: up.linear("vit fc1", &b.fc1)?,
+                    fc2: up.linear("vit fc2", &b.fc2)?,
+                    ls2: up.buffer("vit ls2", &b.ls2)?,
+                });
+            }
+            Ok(GpuVit {
+                shape: w.shape,
+                patch,
+                cls: w.cls.clone(),
+                registers: w.registers.clone(),
+                blocks,
+                norm,
+                bytes: up.bytes,
+            })
+        })
+    }
+
+    /// Views per pass: as many as keep every activation buffer within one binding (at least
+    /// one; an error when one view does not fit).
+    pub(crate) fn views_per_pass(ctx: &GpuContext, shape: &VitShape, batch: &VitBatch) -> Result<usize, GpuError> {
+        let tokens = shape.tokens(batch.patches()) as u64;
+        let widest = (3 * shape.width).max(shape.hidden).max(PATCH_VALUES) as u64;
+        let per_view = tokens * widest * 4;
+        ctx.check_binding("a vision transformer activation of one view", per_view)?;
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        // The gemm's rows are tiles of 64 in one dimension of the dispatch.
+        let by_dispatch = (max_dim * TILE as u64 / tokens).max(1);
+        Ok(((ctx.max_binding() / per_view).min(by_dispatch) as usize).clamp(1, batch.views))
+    }
+
+    /// Records and submits `batch`'s forward pass against `vit`, view `v`'s tokens after the
+    /// final norm written at `dests[v]`. Returns without waiting (the caller maps or waits).
+    pub(crate) fn run(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        vit: &GpuVit,
+        batch: &VitBatch,
+        dests: &[Destination<'_>],
+    ) -> Result<(), GpuError> {
+        assert_eq!(dests.len(), batch.views, "one destination per view");
+        let per_pass = Self::views_per_pass(ctx, &vit.shape, batch)?;
+        ctx.scoped("running the vision transformer", || {
+            let mut first = 0;
+            while first < batch.views {
+                let views = per_pass.min(batch.views - first);
+                self.pass(ctx, scratch, vit, batch, first..first + views, &dests[first..first + views])?;
+                first += views;
+            }
+            Ok(())
+        })
+    }
+
+    /// One pass over views `range` of the batch.
+    fn pass(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        vit: &GpuVit,
+        batch: &VitBatch,
+        range: std::ops::Range<usize>,
+        dests: &[Destination<'_>],
+    ) -> Result<(), GpuError> {
+        let (first, views) = (range.start, range.len());
+        let VitShape { width: c, heads, hidden, registers } = vit.shape;
+        let n_patch = batch.patches();
+        let tokens = vit.shape.tokens(n_patch);
+        let all = (views * tokens) as u32;
+        let rows_p = (views * n_patch) as u32;
+        let (c32, hd) = (c as u32, vit.shape.head_dim() as u32);
+        let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
+        use wgpu::BufferUsages as U;
+        let act = |scratch: &mut Scratch, label, floats: usize| scratch.get(ctx, label, floats as u64 * 4, U::STORAGE);
+        let h = act(scratch, "vit tokens", views * tokens * c);
+        let y = act(scratch, "vit normed", views * tokens * c);
+        let qkv = act(scratch, "vit qkv", views * tokens * 3 * c);
+        let att = act(scratch, "vit attention", views * tokens * c);
+        let mid = act(scratch, "vit hidden", views * tokens * hidden);
+        // Attention's running state between its dispatches: per query and head, 2 + d floats.
+        let state = act(scratch, "vit attention state", views * tokens * heads * (vit.shape.head_dim() + 2));
+        if dests.iter().any(|d| d.offset + (n_patch * c) as u64 > u32::MAX as u64) {
+            return Err(GpuError::Unsupported {
+                what: "the vision transformer",
+                message: "a destination offset past 2³² floats".into(),
+            });
+        }
+        let columns = &batch.columns[first * n_patch * PATCH_VALUES..][..views * n_patch * PATCH_VALUES];
+        let columns = init(ctx, "vit patches", columns, U::STORAGE);
+        let head = init(ctx, "vit head tokens", &head_tokens(&vit.cls, &vit.registers, &batch.cls_pos), U::STORAGE);
+        let pos = init(ctx, "vit positions", &batch.pos, U::STORAGE);
+        let params = |p: VitParams| {
+            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("vit params"),
+                contents: bytemuck::bytes_of(&p),
+                usage: U::UNIFORM,
+            })
+        };
+        let gemm_params = |m: u32, n: u32, k: u32, mode: u32| params(VitParams { m, n, k, mode, ..Default::default() });
+        let rows_2d = |rows: u32| dispatch_2d(rows as u64, 1, max_dim);
+        let (lx, ly) = rows_2d(all);
+        let block_norm = params(VitParams {
+            m: all,
+            n: c32,
+            per_view: tokens as u32,
+            in_tokens: tokens as u32,
+            row_threads: lx as u32,
+            ..Default::default()
+        });
+        let patch_p = gemm_params(rows_p, c32, PATCH_VALUES as u32, PLAIN);
+        let (ax, ay) = dispatch_2d(all as u64 * c as u64, 64, max_dim);
+        let assemble_p = params(VitParams {
+            m: all,
+            n: c32,
+            per_view: tokens as u32,
+            skip: (1 + registers) as u32,
+            row_threads: (ax * 64) as u32,
+            ..Default::default()
+        });
+        let qkv_p = gemm_params(all, 3 * c32, c32, PLAIN);
+        let attention_p: Vec<wgpu::Buffer> = (0..(tokens as u32).div_ceil(KEYS_PER_DISPATCH))
+            .map(|i| {
+                params(VitParams {
+                    m: tokens as u32,
+                    n: c32,
+                    k: hd,
+                    scale: (hd as f32).powf(-0.5),
+                    key_begin: i * KEYS_PER_DISPATCH,
+                    key_end: (i + 1) * KEYS_PER_DISPATCH,
+                    ..Default::default()
+                })
+            })
+            .collect();
+        let proj_p = gemm_params(all, c32, c32, RESIDUAL);
+        let fc1_p = gemm_params(all, hidden as u32, c32, GELU);
+        let fc2_p = gemm_params(all, c32, hidden as u32, RESIDUAL);
+        let (fx, fy) = rows_2d(n_patch as u32);
+        let final_p: Vec<wgpu::Buffer> = dests
+            .iter()
+            .enumerate()
+            .map(|(v, d)| {
+                params(VitParams {
+                    m: n_patch as u32,
+                    n: c32,
+                    per_view: n_patch as u32,
+                    in_tokens: tokens as u32,
+                    skip: (1 + registers) as u32,
+                    out_offset: d.offset as u32,
+                    row_threads: fx as u32,
+                    first_view: v as u32,
+                    ..Default::default()
+                })
+            })
+            .collect();
+        let tiles = |m: u32, n: u32| (n.div_ceil(TILE), m.div_ceil(TILE), 1);
+        let mut list: Vec<Dispatch> = Vec::new();
+        let mut push = |pipeline: usize, p: &wgpu::Buffer, b: Binds<'_>, groups: (u32, u32, u32)| {
+            let pl = [&self.gemm, &self.layer_norm, &self.attention, &self.assemble][pipeline];
+            let mut entries = vec![entry(0, p), entry(1, b.src)];
+            for (i, buf) in [(2, b.weight), (3, b.bias), (4, b.gamma)] {
+                if let Some(buf) = buf {
+                    entries.push(entry(i, buf));
+                }
+            }
+            entries.push(entry(5, b.dst));
+            if let Some(state) = b.state {
+                entries.push(entry(6, state));
+            }
+            let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("vit"),
+                layout: &pl.get_bind_group_layout(0),
+                entries: &entries,
+            });
+            list.push(Dispatch { pipeline, bind, groups });
+        };
+        let (gemm, norm, attention, assemble) = (0, 1, 2, 3);
+        // Patch embedding into `y` (free until the first block), then the tokens.
+        let (w, b) = linear(&vit.patch);
+        push(
+            gemm,
+            &patch_p,
+            Binds { src: &columns, weight: w, bias: b, gamma: b, dst: &y, state: None },
+            tiles(rows_p, c32),
+        );
+        push(
+            assemble,
+            &assemble_p,
+            Binds { src: &y, weight: Some(&head), bias: Some(&pos), gamma: None, dst: &h, state: None },
+            (ax as u32, ay as u32, 1),
+        );
+        for blk in &vit.blocks {
+            let (nw, nb) = linear(&blk.norm1);
+            push(
+                norm,
+                &block_norm,
+                Binds { src: &h, weight: nw, bias: nb, gamma: None, dst: &y, state: None },
+                (lx as u32, ly as u32, 1),
+            );
+            let (w, b) = linear(&blk.qkv);
+            push(
+                gemm,
+                &qkv_p,
+                Binds { src: &y, weight: w, bias: b, gamma: b, dst: &qkv, state: None },
+                tiles(all, 3 * c32),
+            );
+            for p in &attention_p {
+                push(
+                    attention,
+                    p,
+                    Binds { src: &qkv, weight: None, bias: None, gamma: None, dst: &att, state: Some(&state) },
+                    ((tokens as u32).div_ceil(QUERIES), heads as u32, views as u32),
+                );
+            }
+            let (w, b) = linear(&blk.proj);
+            push(
+                gemm,
+                &proj_p,
+                Binds { src: &att, weight: w, bias: b, gamma: Some(&blk.ls1), dst: &h, state: None },
+                tiles(all, c32),
+            );
+            let (nw, nb) = linear(&blk.norm2);
+            push(
+                norm,
+                &block_norm,
+                Binds { src: &h, weight: nw, bias: nb, gamma: None, dst: &y, state: None },
+                (lx as u32, ly as u32, 1),
+            );
+            let (w, b) = linear(&blk.fc1);
+            push(
+                gemm,
+                &fc1_p,
+                Binds { src: &y, weight: w, bias: b, gamma: b, dst: &mid, state: None },
+                tiles(all, hidden as u32),
+            );
+            let (w, b) = linear(&blk.fc2);
+            push(
+                gemm,
+                &fc2_p,
+                Binds { src: &mid, weight: w, bias: b, gamma: Some(&blk.ls2), dst: &h, state: None },
+                tiles(all, c32),
+            );
+        }
+        for (d, p) in dests.iter().zip(&final_p) {
+            let (nw, nb) = linear(&vit.norm);
+            push(
+                norm,
+                p,
+                Binds { src: &h, weight: nw, bias: nb, gamma: None, dst: d.buffer, state: None },
+                (fx as u32, fy as u32, 1),
+            );
+        }
+        let pipelines = [&self.gemm, &self.layer_norm, &self.attention, &self.assemble];
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("vit") });
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            for d in &list {
+                pass.set_pipeline(pipelines[d.pipeline]);
+                pass.set_bind_group(0, &d.bind, &[]);
+                pass.dispatch_workgroups(d.groups.0, d.groups.1, d.groups.2);
+            }
+        }
+        ctx.queue.submit([encoder.finish()]);
+        Ok(())
+    }
+}
