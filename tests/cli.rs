@@ -787,3 +787,52 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     assert!(err.contains("no/such.safetensors") && err.contains("convert-dinov2"), "{err}");
     assert!(!x.exists(), "nothing is written for a missing model");
 }
+
+#[test]
+fn dinov2_maps_on_a_gpu_engine_fuse_as_the_host_computes_them() {
+    // On a GPU engine `--features dinov2:PATH` computes the maps on the device and hands them
+    // to the fusion there (`app::device_field`); the fused descriptors equal the CPU backend's
+    // host-computed ones within the GPU kernel's rounding (tests/parity_vit.rs). One camera of
+    // the bundled scene keeps the software adapter's run short.
+    if common::gpu_backend().is_none() {
+        return;
+    }
+    let dir = common::copy_frame0("cli-dinov2-gpu", true);
+    for i in 1..4 {
+        std::fs::remove_dir_all(dir.path().join(format!("camera_{i}"))).unwrap();
+    }
+    let json = dir.path().join("scene.json");
+    let mut config: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    config["cameras"] = 1.into();
+    config["frames"] = 1.into();
+    std::fs::write(&json, serde_json::to_vec(&config).unwrap()).unwrap();
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dinov2/reg_d2_w96.safetensors");
+    let model_arg = format!("dinov2:{}", model.display());
+    let pts = dir.path().join("p.npy");
+    let points: Vec<f32> =
+        (0..50).flat_map(|i| [0.01 * (i % 10) as f32 - 0.05, 0.01 * (i / 10) as f32 - 0.02, 0.0]).collect();
+    npy::write(&pts, &[50, 3], &points).unwrap();
+    let mut got = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let out = dir.path().join(format!("q_{backend}"));
+        run_ok(&mut cli(&[
+            &"query",
+            &dir.path(),
+            &"--points",
+            &pts,
+            &"--features",
+            &model_arg,
+            &"--backend",
+            &backend,
+            &"--outputs",
+            &"features,valid",
+            &"--out",
+            &out,
+        ]));
+        got.push(NpyArray::read(&out.join("features.npy")).unwrap());
+        assert_eq!(got[got.len() - 1].shape, vec![50, 96], "{backend}");
+    }
+    let worst = got[0].to_f32().iter().zip(got[1].to_f32()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    // The maps' bound in tests/parity_vit.rs (1e-4), through a convex combination of taps.
+    assert!(worst < 2e-4, "GPU against CPU fused descriptors: max |Δ| {worst}");
+}

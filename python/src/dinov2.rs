@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use d3fields::dinov2::{ChannelOrder, Dinov2 as RustDinov2};
+use d3fields::dinov2::{ChannelOrder, Dinov2 as RustDinov2, OnEngine};
 use numpy::{PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
@@ -14,7 +14,7 @@ use crate::{contiguous, to_numpy, Frame};
 /// A DINOv2 ViT/14 with its weights (see `d3fields::dinov2`).
 #[pyclass(module = "d3fields")]
 pub(crate) struct Dinov2 {
-    inner: Arc<RustDinov2>,
+    pub(crate) inner: Arc<RustDinov2>,
 }
 
 /// {"embed", "attention", "mlp", "norm"} in seconds.
@@ -27,12 +27,74 @@ fn timings_dict<'py>(py: Python<'py>, t: &d3fields::dinov2::Timings) -> PyResult
     Ok(d)
 }
 
-fn order(bgr: bool) -> ChannelOrder {
+pub(crate) fn order(bgr: bool) -> ChannelOrder {
     if bgr {
         ChannelOrder::Bgr
     } else {
         ChannelOrder::Rgb
     }
+}
+
+/// The models prepared on one engine, each kept with the model it was made from (so the
+/// pointer that names it stays that model's).
+#[derive(Default)]
+pub(crate) struct Prepared {
+    models: std::sync::Mutex<Vec<(Arc<RustDinov2>, Arc<OnEngine>)>>,
+}
+
+impl Prepared {
+    /// `model` on `engine`, prepared at its first use there.
+    pub(crate) fn get(&self, py: Python<'_>, engine: &d3fields::Engine, model: &Dinov2) -> PyResult<Arc<OnEngine>> {
+        let mut models = self.models.lock().map_err(|_| raise("a call on this engine panicked"))?;
+        if let Some((_, on)) = models.iter().find(|(m, _)| Arc::ptr_eq(m, &model.inner)) {
+            return Ok(on.clone());
+        }
+        let inner = model.inner.clone();
+        let on = Arc::new(py.detach(|| inner.prepare(engine)).map_err(raise)?);
+        models.push((model.inner.clone(), on.clone()));
+        Ok(on)
+    }
+}
+
+/// The pixels of (H, W, 3) uint8 images of one size, and that size.
+fn pixels_of(images: &[PyReadonlyArray3<'_, u8>]) -> PyResult<(Vec<Vec<u8>>, [usize; 3])> {
+    let Some(first) = images.first() else { return Err(raise("features_batch needs at least one image")) };
+    let shape = [first.shape()[0], first.shape()[1], first.shape()[2]];
+    let mut pixels = Vec::with_capacity(images.len());
+    for (i, img) in images.iter().enumerate() {
+        if img.shape() != shape || shape[2] != 3 {
+            return Err(raise(format!("image {i} is {:?}: every image must be (H, W, 3) of one size", img.shape())));
+        }
+        pixels.push(contiguous(img, "image")?.to_vec());
+    }
+    Ok((pixels, shape))
+}
+
+fn arrays<'py>(py: Python<'py>, maps: Vec<d3fields::AttributeMap>) -> PyResult<Vec<Bound<'py, PyAny>>> {
+    maps.into_iter()
+        .map(|m| {
+            let shape = [m.height as usize, m.width as usize, m.channels];
+            to_numpy(py, m.data.into_vec(), &shape)
+        })
+        .collect()
+}
+
+/// The maps of `images` computed by a model on an engine, read back.
+pub(crate) fn maps_on<'py>(
+    py: Python<'py>,
+    on: &Arc<OnEngine>,
+    images: &[PyReadonlyArray3<'py, u8>],
+    bgr: bool,
+) -> PyResult<Vec<Bound<'py, PyAny>>> {
+    let (pixels, shape) = pixels_of(images)?;
+    let on = on.clone();
+    let (maps, _) = py
+        .detach(move || {
+            let refs: Vec<&[u8]> = pixels.iter().map(Vec::as_slice).collect();
+            on.features_batch(&refs, shape[1], shape[0], order(bgr))
+        })
+        .map_err(raise)?;
+    arrays(py, maps)
 }
 
 impl Dinov2 {
@@ -44,18 +106,7 @@ impl Dinov2 {
         images: &[PyReadonlyArray3<'py, u8>],
         bgr: bool,
     ) -> PyResult<(Vec<Bound<'py, PyAny>>, d3fields::dinov2::Timings)> {
-        let Some(first) = images.first() else { return Err(raise("features_batch needs at least one image")) };
-        let shape = [first.shape()[0], first.shape()[1], first.shape()[2]];
-        let mut pixels = Vec::with_capacity(images.len());
-        for (i, img) in images.iter().enumerate() {
-            if img.shape() != shape || shape[2] != 3 {
-                return Err(raise(format!(
-                    "image {i} is {:?}: every image must be (H, W, 3) of one size",
-                    img.shape()
-                )));
-            }
-            pixels.push(contiguous(img, "image")?.to_vec());
-        }
+        let (pixels, shape) = pixels_of(images)?;
         let model = self.inner.clone();
         let (maps, t) = py
             .detach(move || {
@@ -63,14 +114,7 @@ impl Dinov2 {
                 model.features_batch(&refs, shape[1], shape[0], order(bgr))
             })
             .map_err(raise)?;
-        let arrays = maps
-            .into_iter()
-            .map(|m| {
-                let shape = [m.height as usize, m.width as usize, m.channels];
-                to_numpy(py, m.data.into_vec(), &shape)
-            })
-            .collect::<PyResult<Vec<_>>>()?;
-        Ok((arrays, t))
+        Ok((arrays(py, maps)?, t))
     }
 }
 

@@ -43,6 +43,7 @@ kinded_by_method!(
     d3fields::mesh::pipeline::MeshError,
     d3fields::mesh::PcaError,
     d3fields::semantic::SemanticError,
+    d3fields::dinov2::Dinov2Error,
     d3fields::ParseError
 );
 
@@ -55,7 +56,6 @@ impl Kinded for d3fields::FrameError {}
 impl Kinded for d3fields::GeometryError {}
 impl Kinded for d3fields::association::AssociationError {}
 impl Kinded for d3fields::correspond::CorrespondError {}
-impl Kinded for d3fields::dinov2::Dinov2Error {}
 
 impl<E: Kinded> From<E> for Failure {
     fn from(e: E) -> Self {

@@ -61,6 +61,8 @@ struct Engine {
     /// The engine's field: a later `fuse` replaces the earlier one's frame.
     field: Arc<Mutex<RustField>>,
     generation: Arc<Mutex<u64>>,
+    /// DINOv2 models prepared on this engine (weights uploaded once), by model.
+    models: dinov2::Prepared,
 }
 
 #[pymethods]
@@ -71,7 +73,12 @@ impl Engine {
         let choice: BackendChoice = backend.parse().map_err(raise)?;
         let engine = py.detach(|| RustEngine::new(choice)).map_err(raise)?;
         let field = RustField::new(&engine, FieldParams::default()).map_err(raise)?;
-        Ok(Self { engine, field: Arc::new(Mutex::new(field)), generation: Arc::new(Mutex::new(0)) })
+        Ok(Self {
+            engine,
+            field: Arc::new(Mutex::new(field)),
+            generation: Arc::new(Mutex::new(0)),
+            models: dinov2::Prepared::default(),
+        })
     }
 
     /// The backend and adapter: {"name": ..., "kind": "cpu" | "gpu", "note": ...}.
@@ -105,8 +112,27 @@ impl Engine {
         Ok(Some(d))
     }
 
+    /// The descriptor maps of (H, W, 3) uint8 images of one size computed by `model` (a
+    /// `Dinov2`) on this engine (its weights uploaded once per engine), as (H/10, W/10, C)
+    /// arrays.
+    #[pyo3(signature = (images, model, bgr = false))]
+    fn features<'py>(
+        &self,
+        py: Python<'py>,
+        images: Vec<PyReadonlyArray3<'py, u8>>,
+        model: &dinov2::Dinov2,
+        bgr: bool,
+    ) -> PyResult<Bound<'py, PyList>> {
+        let on = self.models.get(py, &self.engine, model)?;
+        PyList::new(py, dinov2::maps_on(py, &on, &images, bgr)?)
+    }
+
     /// Uploads a frame and returns its field. A later `fuse` on the same engine replaces it.
-    #[pyo3(signature = (frame, mu = 0.02, projection = None, weighted = false, f16 = false))]
+    /// With `features` (a `Dinov2`), the frame's descriptor maps are computed from its colour
+    /// images by that model on this engine (on a GPU they never leave the device; projected
+    /// there with `projection`); the frame's own maps, if any, are not used.
+    #[pyo3(signature = (frame, mu = 0.02, projection = None, weighted = false, f16 = false, features = None, bgr = false))]
+    #[allow(clippy::too_many_arguments, reason = "Python keyword arguments")]
     fn fuse(
         &self,
         py: Python<'_>,
@@ -115,7 +141,10 @@ impl Engine {
         projection: Option<PyReadonlyArray2<'_, f32>>,
         weighted: bool,
         f16: bool,
+        features: Option<PyRef<'_, dinov2::Dinov2>>,
+        bgr: bool,
     ) -> PyResult<Field> {
+        let model = features.map(|m| self.models.get(py, &self.engine, &m)).transpose()?;
         let projection = match projection {
             Some(p) => {
                 let shape = p.shape().to_vec();
@@ -134,7 +163,14 @@ impl Engine {
         py.detach(move || -> Result<(), Failure> {
             let mut f = field.lock().map_err(Failure::device)?;
             f.set_params(params)?;
-            f.upload_projected(&inner, projection.as_ref())?;
+            match model {
+                Some(m) => {
+                    m.upload(&mut f, &inner, dinov2::order(bgr), projection.as_ref())?;
+                }
+                None => {
+                    f.upload_projected(&inner, projection.as_ref())?;
+                }
+            }
             Ok(())
         })
         .map_err(PyErr::from)?;
@@ -684,9 +720,17 @@ impl Frame {
     /// A frame from a list of per-view dicts: depth (H, W) float32 metres; K (3, 3) or
     /// [fx, fy, cx, cy]; world_to_camera (4, 4); optional color (H, W, 3) uint8, features
     /// (h, w, C) float16/float32, masks (H, W) uint8 with instances [{"id", "label",
-    /// "confidence"}].
+    /// "confidence"}]. With `features` (a `Dinov2`), every view's descriptor map is computed
+    /// from its colour image by that model on the host (`bgr`: in BGR order); to keep the maps on
+    /// a GPU, pass the model to `Engine.fuse` instead.
     #[staticmethod]
-    fn from_arrays(views: &Bound<'_, PyList>) -> PyResult<Self> {
+    #[pyo3(signature = (views, features = None, bgr = false))]
+    fn from_arrays(
+        py: Python<'_>,
+        views: &Bound<'_, PyList>,
+        features: Option<PyRef<'_, dinov2::Dinov2>>,
+        bgr: bool,
+    ) -> PyResult<Self> {
         let views = views
             .iter()
             .enumerate()
@@ -694,7 +738,15 @@ impl Frame {
                 view_of(v.cast::<PyDict>().map_err(|_| PyTypeError::new_err(format!("view {i} must be a dict")))?, i)
             })
             .collect::<PyResult<Vec<_>>>()?;
-        Ok(Self { inner: Arc::new(RustFrame::new(views).map_err(raise)?) })
+        let frame = RustFrame::new(views).map_err(raise)?;
+        let frame = match features {
+            Some(m) => {
+                let model = m.inner.clone();
+                py.detach(move || model.frame_features(&frame, dinov2::order(bgr))).map_err(raise)?
+            }
+            None => frame,
+        };
+        Ok(Self { inner: Arc::new(frame) })
     }
 
     /// Number of views.

@@ -3,6 +3,8 @@ scripts/make_dinov2_test_data.py) give the authors' maps, batched and framed ali
 foreign file is an InputError naming the conversion; the authors' .pth converts (where PyTorch is
 installed: it is not part of the test install)."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -88,3 +90,62 @@ def test_the_authors_checkpoint_converts(tmp_path):
     img = np.load(DATA / "image_random.npy")
     np.testing.assert_array_equal(d3fields.Dinov2(str(tmp_path / "m.safetensors")).features(img), m.features(img))
     assert main(["convert-dinov2", str(tmp_path / "missing.pth"), str(tmp_path / "n.safetensors")]) == 2
+
+
+def small_colour_frame(rng, views=2, w=120, h=80):
+    """Cameras 0.8 m above a plane, looking down, with random colour and one instance."""
+    out = []
+    for _ in range(views):
+        world_to_camera = np.diag([1.0, -1.0, -1.0, 1.0])
+        world_to_camera[:2, 3] = rng.uniform(-0.05, 0.05, 2)
+        world_to_camera[2, 3] = 0.8
+        m = np.zeros((h, w), np.uint8)
+        m[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4] = 1
+        out.append({
+            "depth": np.full((h, w), 0.8, np.float32),
+            "K": [w * 0.9, w * 0.9, (w - 1) / 2, (h - 1) / 2],
+            "world_to_camera": world_to_camera,
+            "color": rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+            "masks": m,
+            "instances": [{"id": 1, "label": "box", "confidence": 1.0}],
+        })
+    return out
+
+
+def engines():
+    """The CPU engine and the GPU one (any adapter; required when D3F_REQUIRE_GPU=1)."""
+    out = [d3fields.Engine("cpu")]
+    try:
+        out.append(d3fields.Engine("gpu"))
+    except d3fields.DeviceError:
+        if os.environ.get("D3F_REQUIRE_GPU") == "1":
+            raise
+    return out
+
+
+def test_the_engine_computes_maps_and_fuses_them_without_host_maps():
+    rng = np.random.default_rng(7)
+    model = d3fields.Dinov2(str(DATA / "reg_d2_w96.safetensors"))
+    views = small_colour_frame(rng)
+    plain = d3fields.Frame.from_arrays(views)
+    assert plain.feature_channels is None
+    host = d3fields.Frame.from_arrays(views, features=model)
+    assert host.feature_channels == 96
+    points = np.array([[x, y, 0.0] for x in (-0.05, 0.0, 0.04) for y in (-0.03, 0.0, 0.02)], np.float32)
+    img = views[0]["color"]
+    for engine in engines():
+        # Engine.features: the model on this engine (on a GPU the maps are read back).
+        (fmap,) = engine.features([img], model)
+        assert fmap.shape == (8, 12, 96)
+        np.testing.assert_allclose(fmap, model.features(img), atol=TOLERANCE)
+        want = engine.fuse(host).query(points, outputs=["features"])["features"]
+        # Engine.fuse(features=model): the maps computed on the engine (never on the host).
+        got = engine.fuse(plain, features=model).query(points, outputs=["features"])["features"]
+        assert got.shape == (9, 96)
+        np.testing.assert_allclose(got, want, atol=2 * TOLERANCE)
+        projection = rng.normal(size=(4, 96)).astype(np.float32)
+        got = engine.fuse(plain, features=model, projection=projection).query(points, outputs=["features"])
+        np.testing.assert_allclose(got["features"], want @ projection.T, atol=1e-3)
+        with pytest.raises(d3fields.InputError, match="no colour image"):
+            engine.fuse(d3fields.Frame.from_arrays([{k: v for k, v in views[0].items() if k != "color"}]),
+                        features=model)

@@ -112,16 +112,48 @@ impl AppError {
             Self::Pca(e) => e.kind(),
             Self::Mesh(e) => e.kind(),
             Self::Rearrange(e) => e.kind(),
+            Self::Dinov2(e) => e.kind(),
             Self::AtFrame { source, .. } => source.kind(),
             _ => ErrorKind::Input,
         }
     }
 }
 
+/// A field on `engine`, whose uploads compute the descriptor maps with `model` (DINOv2, RGB
+/// order) on the device when the engine is a GPU one and a model is given (on the CPU backend
+/// [`scene_frame`] computes them on the host, which is the same work). Load its frames with
+/// [`field_frame`].
+pub fn device_field(
+    engine: &crate::engine::Engine,
+    params: crate::field::FieldParams,
+    model: Option<&crate::dinov2::Dinov2>,
+) -> Result<crate::field::Field, AppError> {
+    let mut field = crate::field::Field::new(engine, params)?;
+    if let Some(m) = model.filter(|_| engine.is_gpu()) {
+        field.set_descriptor_source(Some(m.prepare(engine)?.source(crate::dinov2::ChannelOrder::Rgb)))?;
+    }
+    Ok(field)
+}
+
+/// Frame `t` for `field` ([`device_field`]): without descriptor maps but with colour when the
+/// field computes the maps itself, else [`scene_frame`]'s.
+pub fn field_frame(
+    scene: &crate::scene::Scene,
+    t: usize,
+    layers: crate::field::Layers,
+    model: Option<&crate::dinov2::Dinov2>,
+    field: &crate::field::Field,
+) -> Result<crate::frame::Frame, AppError> {
+    if field.descriptor_source().is_some() && layers.features {
+        return Ok(scene.frame_with(t, crate::field::Layers { features: false, color: true, ..layers })?);
+    }
+    scene_frame(scene, t, layers, model)
+}
+
 /// Frame `t` of `scene` with the `layers` asked for, its descriptor maps computed from the
 /// colour images by `model` (DINOv2, RGB order) when one is given, and then the recorded maps
 /// are not decoded at all; else the recording's. The one frame reader of every run that takes
-/// `--features`.
+/// `--features` (on the host; [`field_frame`] for a field that computes them).
 pub fn scene_frame(
     scene: &crate::scene::Scene,
     t: usize,

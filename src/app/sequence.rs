@@ -89,7 +89,8 @@ pub fn track(
 }
 
 /// [`track`] with every frame's descriptor maps computed from its colour images by `model`
-/// (DINOv2) instead of the recorded ones.
+/// (DINOv2) instead of the recorded ones: on a GPU engine on the device, never reaching the
+/// host ([`super::device_field`]).
 pub fn track_with(
     scene: &Scene,
     engine: &Engine,
@@ -97,20 +98,21 @@ pub fn track_with(
     model: Option<&crate::dinov2::Dinov2>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Sequence, AppError> {
-    let load = |t: usize| -> Result<crate::frame::Frame, AppError> {
-        super::scene_frame(scene, t, crate::field::Layers::ALL, model)
+    let mut field = super::device_field(engine, scene.field_params(), model)?;
+    let load = |t: usize, field: &Field| -> Result<crate::frame::Frame, AppError> {
+        super::field_frame(scene, t, crate::field::Layers::ALL, model, field)
     };
     let (first, last) = options.frames;
     let frames = frames_in(scene, first, last)?;
     let t0 = Instant::now();
-    let frame = load(first)?;
+    let frame = load(first, &field)?;
     let missing = |problem| AppError::Missing { scene: scene.root().to_path_buf(), frame: first, problem };
     if frame.instance_channels().is_none() {
         return Err(missing("has no instance masks to initialise keypoints from"));
     }
     let a = association::associate_in_scene(scene, &frame)?;
     let frame = a.apply(&frame)?;
-    let mut field = Field::fuse(engine, &frame, scene.field_params())?;
+    field.upload(&frame)?;
     let chosen = a.select(&options.instances)?;
     if chosen.is_empty() {
         return Err(missing("has no instances to track"));
@@ -135,7 +137,7 @@ pub fn track_with(
         .collect();
     let mut frame_times = Vec::new();
     for (done, &t) in frames.iter().enumerate().skip(1) {
-        let next = load(t)?;
+        let next = load(t, &field)?;
         let start = Instant::now();
         let steps =
             tracker.step(&mut field, &next).map_err(|e| AppError::AtFrame { frame: t, source: Box::new(e.into()) })?;

@@ -635,9 +635,6 @@ fn progress(total: usize, unit: &str) -> indicatif::ProgressBar {
 fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64)> {
     let t = Instant::now();
     let scene = Scene::open(scene)?;
-    let frame = frame_with_features(&scene, common.frame, &common.features)?;
-    let load_ms = t.elapsed().as_secs_f64() * 1e3;
-    let (_, frame) = association::consistent_frame(&scene, &frame)?;
     let defaults = scene.field_params();
     let params = FieldParams {
         mu: common.mu.unwrap_or(defaults.mu),
@@ -645,7 +642,12 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64
         store_f16: common.f16,
         ..defaults
     };
-    let field = Field::new(&engine(common.backend)?, params)?;
+    // With DINOv2 on a GPU engine the field computes the maps on the device at upload.
+    let model = model_of(&common.features)?;
+    let field = d3fields::app::device_field(&engine(common.backend)?, params, model.as_ref())?;
+    let frame = d3fields::app::field_frame(&scene, common.frame, Layers::ALL, model.as_ref(), &field)?;
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    let (_, frame) = association::consistent_frame(&scene, &frame)?;
     Ok((frame, field, load_ms))
 }
 
