@@ -9,8 +9,9 @@
 #   bash scripts/device-check.sh            # report in $OUT (the device tool's folder) or
 #                                           # out/device-check/report.md
 # Each phase has its own time limit (D3F_CHECK_TEST_S, D3F_CHECK_BENCH_S seconds) so the whole
-# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, DINOv2 40 s, 7 benches ×
-# 25 s: 595 s if every phase ran to its limit); a phase that
+# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, DINOv2 40 + 90 s, 7
+# benches × 25 s: 685 s if every phase ran to its limit, so D3F_CHECK_BENCH_S=12 when it must
+# fit 600 s); a phase that
 # runs out is reported as such, not hidden. The machine needs cargo and a Vulkan loader with the
 # GPU driver (libvulkan1; VK_DRIVER_FILES where the ICD is not found).
 # The fusion bench includes the similarity query (similarity/cpu, similarity/gpu rows).
@@ -69,16 +70,27 @@ phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; 
 phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
   --test planning --test keypoints --test mesh --test send_sync --test known_answers --test shared_device \
   --test device_faults --test embed --test correspond --test shader_build --test parity_grasp --test grasp \
-  --test rearrange --test semantic --test dinov2
+  --test rearrange --test semantic --test dinov2 --test parity_vit
 grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
 
 echo -e '\n## Embedding (the caller-device example on the bundled scene)' >>"$report"
 phase embed 60 cargo run --release --example embed -- data/tabletop 1000000
 sed 's/^/    /' "$out/embed.log" | grep -v Compiling | tail -6 >>"$report"
 
-echo -e '\n## DINOv2 ViT-L/14 on the host (4 views at 336 × 448; the GPU path is not built yet)' >>"$report"
+echo -e '\n## DINOv2 ViT-L/14 on the host (4 views at 336 × 448)' >>"$report"
 phase dinov2 40 cargo run --release --example dinov2_profile -- vitl14 4
 grep -E '^vitl14' "$out/dinov2.log" | sed 's/^/    /' >>"$report"
+# On the GPU: ViT-S/14 and ViT-L/14 at 336 × 448 and ViT-L/14 at 672 × 896, 4 views, float32
+# (the forward pass read back; the frame to a fused 10⁵-point query with the maps on the device
+# against the same maps read back and uploaded). PyTorch on the same GPU where it is installed
+# (the machine has no network to install it).
+echo -e '\n## DINOv2 on the GPU (benches/dinov2.rs, full sizes)' >>"$report"
+phase bench-dinov2 90 cargo bench --bench dinov2 -- --noplot
+awk '/^dinov2\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
+  "$out/bench-dinov2.log" >>"$report"
+grep -E 'MB' "$out/bench-dinov2.log" | sed 's/^/    /' >>"$report"
+python3 -c 'import torch; print("torch", torch.__version__, "cuda", torch.cuda.is_available())' >>"$report" 2>&1 \
+  || echo "    (no PyTorch on this machine: no same-GPU PyTorch figure)" >>"$report"
 
 echo -e '\n## Benches (median of criterion, one run; CPU and GPU rows side by side)' >>"$report"
 for bench in fusion tracking mesh keypoints planning grasp semantic; do
