@@ -475,6 +475,12 @@ impl Dinov2 {
         &self.inner.config
     }
 
+    /// The weights as the engine's kernel takes them (`Engine::prepare_vit`; the positional
+    /// embedding is a batch's, interpolated by [`Self::batch`]).
+    pub fn weights(&self) -> &VitWeights {
+        &self.inner.weights
+    }
+
     /// The model input size `(width, height)` for an image of `width × height` pixels, and the
     /// descriptor map's `(columns, rows)`.
     pub fn input_size(width: usize, height: usize) -> ((usize, usize), (usize, usize)) {

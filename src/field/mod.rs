@@ -181,13 +181,25 @@ impl Field {
                 )));
             }
         }
+        let upload = Upload { projection, layers: upload.layers };
+        self.replace_frame(FrameInfo::of(frame, &upload), |backend, key, params| {
+            backend.upload(key, frame, &upload, params)
+        })
+    }
+
+    /// Releases the frame held, then `upload`s the next under this field's key: `info`
+    /// describes it once the upload succeeded (none is held after a failure).
+    fn replace_frame(
+        &mut self,
+        info: FrameInfo,
+        upload: impl FnOnce(&mut dyn crate::kernel::Backend, FrameKey, &FieldParams) -> Result<(), FieldError>,
+    ) -> Result<UploadTimings, FieldError> {
         let start = Instant::now();
         self.info = None;
         let mut backend = self.engine.backend()?;
         backend.release(self.key);
-        let upload = Upload { projection, layers: upload.layers };
-        backend.upload(self.key, frame, &upload, &self.params)?;
-        self.info = Some(FrameInfo::of(frame, &upload));
+        upload(backend.as_mut(), self.key, &self.params)?;
+        self.info = Some(info);
         Ok(UploadTimings { upload: start.elapsed() })
     }
 
@@ -215,16 +227,12 @@ impl Field {
                 p.in_channels()
             )));
         }
-        let start = Instant::now();
-        self.info = None;
-        let mut backend = self.engine.backend()?;
-        backend.release(self.key);
         let upload = Upload { projection, layers: upload.layers };
-        backend.upload_vit(self.key, frame, &upload, &self.params, key, batches)?;
         let mut info = FrameInfo::of(frame, &upload);
         info.feature_channels = upload.layers.features.then(|| projection.map_or(width, |p| p.out_channels()));
-        self.info = Some(info);
-        Ok(UploadTimings { upload: start.elapsed() })
+        self.replace_frame(info, |backend, frame_key, params| {
+            backend.upload_vit(frame_key, frame, &upload, params, key, batches)
+        })
     }
 
     /// Unit surface normals at `points` (pointing out of the surface, into free space): the

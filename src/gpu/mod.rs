@@ -71,7 +71,8 @@ pub struct GpuOptions {
     /// element a kernel fails to write shows up in the results (a debugging aid: it costs a
     /// write of every output).
     pub sentinel_prefill: bool,
-    /// A budget for the engine's device memory (its frames' buffers and its scratch pool): an
+    /// A budget for the engine's device memory (its frames' buffers, its vision transformers'
+    /// weights and its scratch pool): an
     /// upload that would take it past the budget frees the new frame's buffers and returns
     /// `GpuError::OverBudget`, leaving the engine usable (the field's previous frame was
     /// released before the upload began, so that field holds no frame). For a GPU shared with

@@ -130,10 +130,8 @@ fn init(ctx: &GpuContext, label: &'static str, v: &[f32], usage: wgpu::BufferUsa
     })
 }
 
-/// A `Linear`'s weight and bias as the optional bindings of [`Binds`].
-fn linear(l: &Linear) -> (Option<&wgpu::Buffer>, Option<&wgpu::Buffer>) {
-    (Some(&l.w), Some(&l.b))
-}
+/// Records one dispatch: its pipeline, parameters, bindings and workgroups.
+type Record<'r> = dyn FnMut(usize, &wgpu::Buffer, Binds<'_>, (u32, u32, u32)) + 'r;
 
 /// A recorded dispatch.
 struct Dispatch {
@@ -348,13 +346,25 @@ impl VitKernel {
         };
         let (gemm, norm, attention, assemble) = (0, 1, 2, 3);
         // Patch embedding into `y` (free until the first block), then the tokens.
-        let (w, b) = linear(&vit.patch);
-        push(
-            gemm,
-            &patch_p,
-            Binds { src: &columns, weight: w, bias: b, gamma: b, dst: &y, state: None },
-            tiles(rows_p, c32),
-        );
+        // A product `dst (rows × n) = src · wᵀ + b` with its epilogue (the layer scale `gamma`
+        // for the residual), and a LayerNorm over every token.
+        let product = |push: &mut Record<'_>,
+                       p: &wgpu::Buffer,
+                       src: &wgpu::Buffer,
+                       l: &Linear,
+                       gamma: Option<&wgpu::Buffer>,
+                       dst: &wgpu::Buffer,
+                       (rows, n): (u32, u32)| {
+            let binds =
+                Binds { src, weight: Some(&l.w), bias: Some(&l.b), gamma: gamma.or(Some(&l.b)), dst, state: None };
+            push(gemm, p, binds, tiles(rows, n));
+        };
+        let normed = |push: &mut Record<'_>, l: &Linear| {
+            let binds = Binds { src: &h, weight: Some(&l.w), bias: Some(&l.b), gamma: None, dst: &y, state: None };
+            push(norm, &block_norm, binds, (lx as u32, ly as u32, 1));
+        };
+        // Patch embedding into `y` (free until the first block), then the tokens.
+        product(&mut push, &patch_p, &columns, &vit.patch, None, &y, (rows_p, c32));
         push(
             assemble,
             &assemble_p,
@@ -362,65 +372,27 @@ impl VitKernel {
             (ax as u32, ay as u32, 1),
         );
         for blk in &vit.blocks {
-            let (nw, nb) = linear(&blk.norm1);
-            push(
-                norm,
-                &block_norm,
-                Binds { src: &h, weight: nw, bias: nb, gamma: None, dst: &y, state: None },
-                (lx as u32, ly as u32, 1),
-            );
-            let (w, b) = linear(&blk.qkv);
-            push(
-                gemm,
-                &qkv_p,
-                Binds { src: &y, weight: w, bias: b, gamma: b, dst: &qkv, state: None },
-                tiles(all, 3 * c32),
-            );
+            normed(&mut push, &blk.norm1);
+            product(&mut push, &qkv_p, &y, &blk.qkv, None, &qkv, (all, 3 * c32));
             for p in &attention_p {
-                push(
-                    attention,
-                    p,
-                    Binds { src: &qkv, weight: None, bias: None, gamma: None, dst: &att, state: Some(&state) },
-                    ((tokens as u32).div_ceil(QUERIES), heads as u32, views as u32),
-                );
+                let binds = Binds { src: &qkv, weight: None, bias: None, gamma: None, dst: &att, state: Some(&state) };
+                push(attention, p, binds, ((tokens as u32).div_ceil(QUERIES), heads as u32, views as u32));
             }
-            let (w, b) = linear(&blk.proj);
-            push(
-                gemm,
-                &proj_p,
-                Binds { src: &att, weight: w, bias: b, gamma: Some(&blk.ls1), dst: &h, state: None },
-                tiles(all, c32),
-            );
-            let (nw, nb) = linear(&blk.norm2);
-            push(
-                norm,
-                &block_norm,
-                Binds { src: &h, weight: nw, bias: nb, gamma: None, dst: &y, state: None },
-                (lx as u32, ly as u32, 1),
-            );
-            let (w, b) = linear(&blk.fc1);
-            push(
-                gemm,
-                &fc1_p,
-                Binds { src: &y, weight: w, bias: b, gamma: b, dst: &mid, state: None },
-                tiles(all, hidden as u32),
-            );
-            let (w, b) = linear(&blk.fc2);
-            push(
-                gemm,
-                &fc2_p,
-                Binds { src: &mid, weight: w, bias: b, gamma: Some(&blk.ls2), dst: &h, state: None },
-                tiles(all, c32),
-            );
+            product(&mut push, &proj_p, &att, &blk.proj, Some(&blk.ls1), &h, (all, c32));
+            normed(&mut push, &blk.norm2);
+            product(&mut push, &fc1_p, &y, &blk.fc1, None, &mid, (all, hidden as u32));
+            product(&mut push, &fc2_p, &mid, &blk.fc2, Some(&blk.ls2), &h, (all, c32));
         }
         for (d, p) in dests.iter().zip(&final_p) {
-            let (nw, nb) = linear(&vit.norm);
-            push(
-                norm,
-                p,
-                Binds { src: &h, weight: nw, bias: nb, gamma: None, dst: d.buffer, state: None },
-                (fx as u32, fy as u32, 1),
-            );
+            let binds = Binds {
+                src: &h,
+                weight: Some(&vit.norm.w),
+                bias: Some(&vit.norm.b),
+                gamma: None,
+                dst: d.buffer,
+                state: None,
+            };
+            push(norm, p, binds, (fx as u32, fy as u32, 1));
         }
         let pipelines = [&self.gemm, &self.layer_norm, &self.attention, &self.assemble];
         let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("vit") });
