@@ -1,5 +1,5 @@
 //! DINOv2 on the engine (`kernel::vit`): the forward pass of 4 views on the CPU backend and on
-//! the GPU backend (whatever adapter exists), and a whole frame from colour images to a fused
+//! the GPU backend (whatever adapter exists; float32 and float16 matrices), and a whole frame from colour images to a fused
 //! 10⁵-point descriptor query three ways: the maps computed on the device and handed to fusion
 //! there (`frame_query_1e5/gpu`), computed on the device but read back and uploaded as recorded
 //! maps are (`gpu_host_copy`: the copy the device path saves), and computed on the host by the
@@ -18,7 +18,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use d3fields::dinov2::{ChannelOrder, Dinov2};
 use d3fields::rng::Rng;
 use d3fields::synthetic::{random_frame, random_points, SceneSpec};
-use d3fields::{BackendChoice, Engine, Field, FieldParams, Outputs};
+use d3fields::{BackendChoice, Engine, Field, FieldParams, Outputs, VitPrecision};
 
 /// (label, model, image width, height).
 fn cases() -> Vec<(String, Dinov2, usize, usize)> {
@@ -72,6 +72,13 @@ fn bench_dinov2(c: &mut Criterion) {
             group.bench_function(BenchmarkId::new("forward", name), |b| {
                 b.iter(|| on.features_batch(&refs, w, h, ChannelOrder::Rgb).expect("forward"))
             });
+            if engine.is_gpu() {
+                // Float16 matrices (half the weights' memory and traffic).
+                let half = model.prepare_with(engine, VitPrecision::F16Weights).expect("prepare");
+                group.bench_function(BenchmarkId::new("forward", "gpu_f16_weights"), |b| {
+                    b.iter(|| half.features_batch(&refs, w, h, ChannelOrder::Rgb).expect("forward"))
+                });
+            }
             let mut field = Field::new(engine, FieldParams::default()).expect("field");
             // The maps computed on the engine and fused there (on a GPU, never on the host).
             group.bench_function(BenchmarkId::new("frame_query_1e5", name), |b| {

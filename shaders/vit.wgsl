@@ -57,7 +57,8 @@ struct VitParams {
     // Attention: the keys `[key_begin, key_end)` this dispatch folds into each query's state.
     key_begin: u32,
     key_end: u32,
-    _pad0: u32,
+    // Gemm: 1 when the weight is float16 pairs (`weight_h`), else float32 (`weight`).
+    half: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -75,6 +76,9 @@ struct VitParams {
 @group(0) @binding(5) var<storage, read_write> dst: array<f32>;
 // Attention: each query's running maximum, sum and output between dispatches.
 @group(0) @binding(6) var<storage, read_write> state: array<f32>;
+// Gemm with `half`: the weight as float16 pairs, two consecutive k of a row in each word (k is
+// even, so no pair straddles rows); the unused one of `weight` and `weight_h` is a dummy.
+@group(0) @binding(7) var<storage, read> weight_h: array<u32>;
 
 const TILE: u32 = 64u;
 const DEPTH: u32 = 16u;
@@ -119,7 +123,13 @@ fn gemm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             tile_a[kk * TILE + r] = av;
             var wv = 0.0;
             if col0 + r < p.n && kg < p.k {
-                wv = weight[(col0 + r) * p.k + kg];
+                let at = (col0 + r) * p.k + kg;
+                if p.half == 1u {
+                    let pair = unpack2x16float(weight_h[at / 2u]);
+                    wv = select(pair.x, pair.y, (at & 1u) == 1u);
+                } else {
+                    wv = weight[at];
+                }
             }
             tile_w[kk * TILE + r] = wv;
         }

@@ -20,7 +20,7 @@ use crate::gpu::GpuBackend;
 pub(crate) use crate::gpu::{DeviceLayout, DeviceQuery};
 pub use crate::kernel::fps::FpsError;
 use crate::kernel::rollout::check_actions;
-pub use crate::kernel::vit::{VitBatch, VitBlock, VitShape, VitTimings, VitWeights};
+pub use crate::kernel::vit::{VitBatch, VitBlock, VitPrecision, VitShape, VitTimings, VitWeights};
 pub use crate::kernel::DeviceObjects;
 use crate::kernel::{
     AdapterPreference, Backend, BackendChoice, BackendKind, FieldError, FpsProblem, FrameKey, GoalMatch,
@@ -227,11 +227,16 @@ pub struct Vit {
 }
 
 impl Engine {
-    /// Checks `weights` and keeps them on the backend for the batches that follow.
+    /// Checks `weights` and keeps them on the backend (float32) for the batches that follow.
     pub fn prepare_vit(&self, weights: &VitWeights) -> Result<Vit, FieldError> {
+        self.prepare_vit_with(weights, VitPrecision::F32)
+    }
+
+    /// [`Self::prepare_vit`] at a precision (float16 matrices halve the weights' memory).
+    pub fn prepare_vit_with(&self, weights: &VitWeights, precision: VitPrecision) -> Result<Vit, FieldError> {
         weights.check()?;
         let key = VitKey(self.inner.next_key.fetch_add(1, Ordering::Relaxed));
-        self.backend()?.prepare_vit(key, weights)?;
+        self.backend()?.prepare_vit(key, weights, precision)?;
         Ok(Vit { engine: self.clone(), key, shape: weights.shape })
     }
 }

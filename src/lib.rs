@@ -85,7 +85,7 @@ pub use wgpu;
 pub use camera::{Camera, GeometryError, Intrinsics, MIN_DEPTH, RIGIDITY_TOLERANCE};
 pub use engine::{
     device_report, DeviceObjects, DeviceReport, Engine, FpsError, GpuSummary, Rollouts, Vit, VitBatch, VitBlock,
-    VitShape, VitTimings, VitWeights,
+    VitPrecision, VitShape, VitTimings, VitWeights,
 };
 pub use field::grid::VoxelGrid;
 pub use field::{

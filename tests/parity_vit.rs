@@ -12,7 +12,7 @@ use common::{assert_close, engines, gpu_backend, random_frame, random_points, se
 use d3fields::dinov2::{ChannelOrder, Config, Dinov2, Dinov2Error};
 use d3fields::gpu::GpuOptions;
 use d3fields::io::npy::NpyArray;
-use d3fields::{Engine, Field, FieldError, FieldParams, Layers, Outputs, Projection, Upload};
+use d3fields::{Engine, Field, FieldError, FieldParams, Layers, Outputs, Projection, Upload, VitPrecision};
 
 /// GPU tokens against the CPU twin's, after a few blocks and the final LayerNorm (outputs
 /// O(1)): the device sums its products in another order (64 × 64 tiles of 16-deep slices
@@ -122,6 +122,36 @@ fn gpu_tokens_match_the_cpu_twin_on_random_models() {
             let d = worst(&g.data, &c.data);
             eprintln!("{what}: max |Δ| {d:.2e}");
             assert!(d <= GPU_TOLERANCE, "{what}: max |Δ| {d}");
+        }
+    }
+}
+
+/// Float16 matrices on the GPU against the CPU twin holding the same rounded values: the same
+/// sums in another order, as above.
+const F16_TWIN_TOLERANCE: f32 = 1e-4;
+/// ... and against the float32 model: what rounding the matrices to float16 (relative 2⁻¹¹)
+/// costs after a few blocks and the final norm (measured: at most 1.1e-3 on these random models).
+const F16_TOLERANCE: f32 = 1e-2;
+
+#[test]
+fn float16_weights_give_the_twins_maps_and_nearly_the_float32_ones() {
+    let mut rng = Rng::new(seed("vit f16"));
+    let Some(gpu) = gpu_backend() else { return };
+    let engine = Engine::from_gpu(gpu);
+    for (width, heads, depth, registers, w, h) in [(64, 2, 2, 4, 170, 90), (96, 4, 3, 0, 100, 60)] {
+        let m = model(&mut rng, width, heads, depth, registers);
+        let images: Vec<Vec<u8>> = (0..2).map(|_| random_image(&mut rng, w, h)).collect();
+        let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
+        let run =
+            |engine: &Engine, p| m.prepare_with(engine, p).unwrap().features_batch(&refs, w, h, ChannelOrder::Rgb);
+        let (gpu16, _) = run(&engine, VitPrecision::F16Weights).unwrap();
+        let (cpu16, _) = run(&Engine::cpu(), VitPrecision::F16Weights).unwrap();
+        let (cpu32, _) = run(&Engine::cpu(), VitPrecision::F32).unwrap();
+        for v in 0..2 {
+            let (twin, full) = (worst(&gpu16[v].data, &cpu16[v].data), worst(&gpu16[v].data, &cpu32[v].data));
+            eprintln!("width {width}, view {v}: max |Δ| {twin:.2e} against the twin, {full:.2e} against float32");
+            assert!(twin <= F16_TWIN_TOLERANCE, "width {width}, view {v}: {twin} against the twin");
+            assert!(full <= F16_TOLERANCE && full > 0.0, "width {width}, view {v}: {full} against float32");
         }
     }
 }

@@ -516,8 +516,13 @@ impl Backend for CpuBackend {
         &mut self,
         key: crate::kernel::VitKey,
         weights: &crate::kernel::vit::VitWeights,
+        precision: crate::kernel::vit::VitPrecision,
     ) -> Result<(), FieldError> {
-        self.vits.insert(key, vit::PreparedVit::new(weights));
+        let prepared = match precision {
+            crate::kernel::vit::VitPrecision::F32 => vit::PreparedVit::new(weights),
+            crate::kernel::vit::VitPrecision::F16Weights => vit::PreparedVit::new(&weights.rounded_to_f16()),
+        };
+        self.vits.insert(key, prepared);
         Ok(())
     }
 

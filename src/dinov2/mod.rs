@@ -28,7 +28,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
-use crate::engine::{Engine, Vit, VitBatch, VitBlock, VitShape, VitWeights};
+use crate::engine::{Engine, Vit, VitBatch, VitBlock, VitPrecision, VitShape, VitWeights};
 use crate::field::{DescriptorSource, Field, Layers, Upload, UploadTimings};
 use crate::frame::{AttributeMap, Frame};
 use crate::goal::Goal;
@@ -576,7 +576,13 @@ impl Dinov2 {
     /// The model on `engine`: its weights packed (CPU) or uploaded (GPU) once, for every batch
     /// and frame after.
     pub fn prepare(&self, engine: &Engine) -> Result<OnEngine, Dinov2Error> {
-        Ok(OnEngine { model: self.clone(), vit: Arc::new(engine.prepare_vit(&self.inner.weights)?) })
+        self.prepare_with(engine, VitPrecision::F32)
+    }
+
+    /// [`Self::prepare`] at a precision: [`VitPrecision::F16Weights`] holds the matrices as
+    /// float16 (ViT-L/14's 1.2 GB of weights in 0.6 GB), on every engine the same rounded values.
+    pub fn prepare_with(&self, engine: &Engine, precision: VitPrecision) -> Result<OnEngine, Dinov2Error> {
+        Ok(OnEngine { model: self.clone(), vit: Arc::new(engine.prepare_vit_with(&self.inner.weights, precision)?) })
     }
 
     /// The model on the CPU engine of the host path, prepared at the first call.

@@ -155,8 +155,8 @@ pub(crate) struct VitParams {
     pub(crate) key_begin: u32,
     /// Attention: the end of this dispatch's range of keys.
     pub(crate) key_end: u32,
-    /// Padding.
-    pub(crate) _pad0: u32,
+    /// Gemm: 1 for a float16 weight.
+    pub(crate) half: u32,
     /// Padding.
     pub(crate) _pad1: u32,
     /// Padding.
@@ -567,7 +567,7 @@ mod tests {
                     scale,
                     key_begin,
                     key_end,
-                    _pad0,
+                    half,
                     _pad1,
                     _pad2
                 }),

@@ -40,7 +40,7 @@ pub use resident::{DeviceLayout, DeviceQuery, DeviceSlice};
 pub use rollout::RolloutLayout;
 
 use crate::frame::Frame;
-use crate::kernel::vit::{VitBatch, VitTimings, VitWeights};
+use crate::kernel::vit::{VitBatch, VitPrecision, VitTimings, VitWeights};
 use crate::kernel::{
     Backend, FieldError, FieldParams, FpsProblem, FrameKey, FrameStorage, GoalMatch, GoalMatchProblem, OutputSlices,
     QueryTimings, RolloutKey, RolloutProblem, RolloutTimings, TrackProblem, TrackSolution, Upload, VitKey,
@@ -391,9 +391,9 @@ impl Backend for GpuBackend {
         Ok(self.fps.run(&self.ctx, &mut self.scratch, problem)?)
     }
 
-    fn prepare_vit(&mut self, key: VitKey, weights: &VitWeights) -> Result<(), FieldError> {
+    fn prepare_vit(&mut self, key: VitKey, weights: &VitWeights, precision: VitPrecision) -> Result<(), FieldError> {
         self.vits.remove(&key);
-        let model = self.vit.prepare(&self.ctx, weights)?;
+        let model = self.vit.prepare(&self.ctx, weights, precision)?;
         self.vits.insert(key, model);
         Ok(())
     }

@@ -13,7 +13,7 @@ use wgpu::util::DeviceExt;
 use super::common::{dispatch_2d, entry, GpuContext, Scratch};
 use super::layout::VitParams;
 use super::shaders::{Pipeline, VIT};
-use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitWeights, PATCH_VALUES};
+use crate::kernel::vit::{head_tokens, VitBatch, VitPrecision, VitShape, VitWeights, PATCH_VALUES};
 use crate::kernel::GpuError;
 
 /// The widest head the attention kernel holds in registers (`HEAD4` vec4s in the shader).
@@ -46,6 +46,16 @@ struct Linear {
     b: wgpu::Buffer,
 }
 
+/// The two weight bindings of a gemm (`weight`, `weight_h`): the matrix in the one its
+/// precision reads, a dummy in the other.
+fn weight_bindings<'a>(vit: &'a GpuVit, l: &'a Linear) -> (&'a wgpu::Buffer, &'a wgpu::Buffer) {
+    if vit.half {
+        (&vit.dummy, &l.w)
+    } else {
+        (&l.w, &vit.dummy)
+    }
+}
+
 #[derive(Debug)]
 struct Block {
     norm1: Linear,
@@ -67,6 +77,10 @@ pub(crate) struct GpuVit {
     registers: Vec<f32>,
     blocks: Vec<Block>,
     norm: Linear,
+    /// Whether the matrices are float16 pairs ([`VitPrecision::F16Weights`]).
+    half: bool,
+    /// A 4-byte buffer for the gemm's unused weight binding.
+    dummy: wgpu::Buffer,
     bytes: u64,
 }
 
@@ -101,12 +115,15 @@ struct Binds<'a> {
     gamma: Option<&'a wgpu::Buffer>,
     dst: &'a wgpu::Buffer,
     state: Option<&'a wgpu::Buffer>,
+    weight_h: Option<&'a wgpu::Buffer>,
 }
 
 /// Uploads weights, counting their bytes.
 struct Uploader<'a> {
     ctx: &'a GpuContext,
     bytes: u64,
+    /// Matrices as float16 pairs.
+    half: bool,
 }
 
 impl Uploader<'_> {
@@ -118,6 +135,25 @@ impl Uploader<'_> {
 
     fn linear(&mut self, label: &'static str, (w, b): &(Vec<f32>, Vec<f32>)) -> Result<Linear, GpuError> {
         Ok(Linear { w: self.buffer(label, w)?, b: self.buffer(label, b)? })
+    }
+
+    /// A product's weight (float16 pairs when the uploader is half) and bias.
+    fn matrix(&mut self, label: &'static str, (w, b): &(Vec<f32>, Vec<f32>)) -> Result<Linear, GpuError> {
+        if !self.half {
+            return self.linear(label, &(w.clone(), b.clone()));
+        }
+        let words: Vec<u32> = w
+            .chunks_exact(2)
+            .map(|p| half::f16::from_f32(p[0]).to_bits() as u32 | ((half::f16::from_f32(p[1]).to_bits() as u32) << 16))
+            .collect();
+        self.ctx.check_binding(label, words.len() as u64 * 4)?;
+        self.bytes += words.len() as u64 * 4;
+        let w = self.ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: bytemuck::cast_slice(&words),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
+        Ok(Linear { w, b: self.buffer(label, b)? })
     }
 }
 
@@ -148,9 +184,16 @@ impl VitKernel {
         Ok(Self { gemm, layer_norm, attention, assemble })
     }
 
-    /// Uploads checked weights (a model whose heads are wider than 64 is refused: the attention
-    /// kernel holds a head in registers).
-    pub(crate) fn prepare(&self, ctx: &GpuContext, w: &VitWeights) -> Result<GpuVit, GpuError> {
+    /// (A model whose heads are wider than 64 is refused: the attention kernel holds a head in
+    /// registers.)
+    /// Uploads checked weights at `precision` (float16 matrices need `unpack2x16float` and an
+    /// even width and hidden width, so that no float16 pair straddles two rows).
+    pub(crate) fn prepare(
+        &self,
+        ctx: &GpuContext,
+        w: &VitWeights,
+        precision: VitPrecision,
+    ) -> Result<GpuVit, GpuError> {
         let unsupported = |message: String| GpuError::Unsupported { what: "the vision transformer", message };
         let hd = w.shape.head_dim();
         if hd > HEAD_MAX || !hd.is_multiple_of(4) {
@@ -158,20 +201,30 @@ impl VitKernel {
                 "heads of width {hd} (the attention kernel holds a multiple of 4, at most {HEAD_MAX})"
             )));
         }
+        let half = precision == VitPrecision::F16Weights;
+        if half && !ctx.f16_maps {
+            return Err(unsupported("float16 weights need unpack2x16float, which this adapter lacks".into()));
+        }
+        if half && !(w.shape.width.is_multiple_of(2) && w.shape.hidden.is_multiple_of(2)) {
+            return Err(unsupported(format!(
+                "float16 weights of a width {} and hidden width {}: both must be even",
+                w.shape.width, w.shape.hidden
+            )));
+        }
         ctx.scoped("uploading the vision transformer", || {
-            let mut up = Uploader { ctx, bytes: 0 };
-            let patch = up.linear("vit patch embedding", &w.patch)?;
+            let mut up = Uploader { ctx, bytes: 0, half };
+            let patch = up.matrix("vit patch embedding", &w.patch)?;
             let norm = up.linear("vit final norm", &w.norm)?;
             let mut blocks = Vec::with_capacity(w.blocks.len());
             for b in &w.blocks {
                 blocks.push(Block {
                     norm1: up.linear("vit norm1", &b.norm1)?,
-                    qkv: up.linear("vit qkv", &b.qkv)?,
-                    proj: up.linear("vit proj", &b.proj)?,
+                    qkv: up.matrix("vit qkv", &b.qkv)?,
+                    proj: up.matrix("vit proj", &b.proj)?,
                     ls1: up.buffer("vit ls1", &b.ls1)?,
                     norm2: up.linear("vit norm2", &b.norm2)?,
-                    fc1: up.linear("vit fc1", &b.fc1)?,
-                    fc2: up.linear("vit fc2", &b.fc2)?,
+                    fc1: up.matrix("vit fc1", &b.fc1)?,
+                    fc2: up.matrix("vit fc2", &b.fc2)?,
                     ls2: up.buffer("vit ls2", &b.ls2)?,
                 });
             }
@@ -182,6 +235,8 @@ impl VitKernel {
                 registers: w.registers.clone(),
                 blocks,
                 norm,
+                half,
+                dummy: init(ctx, "vit dummy weight", &[0.0], wgpu::BufferUsages::STORAGE),
                 bytes: up.bytes,
             })
         })
@@ -267,7 +322,9 @@ impl VitKernel {
                 usage: U::UNIFORM,
             })
         };
-        let gemm_params = |m: u32, n: u32, k: u32, mode: u32| params(VitParams { m, n, k, mode, ..Default::default() });
+        let half = vit.half as u32;
+        let gemm_params =
+            |m: u32, n: u32, k: u32, mode: u32| params(VitParams { m, n, k, mode, half, ..Default::default() });
         let rows_2d = |rows: u32| dispatch_2d(rows as u64, 1, max_dim);
         let (lx, ly) = rows_2d(all);
         let block_norm = params(VitParams {
@@ -337,6 +394,9 @@ impl VitKernel {
             if let Some(state) = b.state {
                 entries.push(entry(6, state));
             }
+            if let Some(weight_h) = b.weight_h {
+                entries.push(entry(7, weight_h));
+            }
             let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("vit"),
                 layout: &pl.get_bind_group_layout(0),
@@ -345,7 +405,6 @@ impl VitKernel {
             list.push(Dispatch { pipeline, bind, groups });
         };
         let (gemm, norm, attention, assemble) = (0, 1, 2, 3);
-        // Patch embedding into `y` (free until the first block), then the tokens.
         // A product `dst (rows × n) = src · wᵀ + b` with its epilogue (the layer scale `gamma`
         // for the residual), and a LayerNorm over every token.
         let product = |push: &mut Record<'_>,
@@ -355,12 +414,28 @@ impl VitKernel {
                        gamma: Option<&wgpu::Buffer>,
                        dst: &wgpu::Buffer,
                        (rows, n): (u32, u32)| {
-            let binds =
-                Binds { src, weight: Some(&l.w), bias: Some(&l.b), gamma: gamma.or(Some(&l.b)), dst, state: None };
+            let (weight, weight_h) = weight_bindings(vit, l);
+            let binds = Binds {
+                src,
+                weight: Some(weight),
+                bias: Some(&l.b),
+                gamma: gamma.or(Some(&l.b)),
+                dst,
+                state: None,
+                weight_h: Some(weight_h),
+            };
             push(gemm, p, binds, tiles(rows, n));
         };
         let normed = |push: &mut Record<'_>, l: &Linear| {
-            let binds = Binds { src: &h, weight: Some(&l.w), bias: Some(&l.b), gamma: None, dst: &y, state: None };
+            let binds = Binds {
+                src: &h,
+                weight: Some(&l.w),
+                bias: Some(&l.b),
+                gamma: None,
+                dst: &y,
+                state: None,
+                weight_h: None,
+            };
             push(norm, &block_norm, binds, (lx as u32, ly as u32, 1));
         };
         // Patch embedding into `y` (free until the first block), then the tokens.
@@ -368,14 +443,22 @@ impl VitKernel {
         push(
             assemble,
             &assemble_p,
-            Binds { src: &y, weight: Some(&head), bias: Some(&pos), gamma: None, dst: &h, state: None },
+            Binds { src: &y, weight: Some(&head), bias: Some(&pos), gamma: None, dst: &h, state: None, weight_h: None },
             (ax as u32, ay as u32, 1),
         );
         for blk in &vit.blocks {
             normed(&mut push, &blk.norm1);
             product(&mut push, &qkv_p, &y, &blk.qkv, None, &qkv, (all, 3 * c32));
             for p in &attention_p {
-                let binds = Binds { src: &qkv, weight: None, bias: None, gamma: None, dst: &att, state: Some(&state) };
+                let binds = Binds {
+                    src: &qkv,
+                    weight: None,
+                    bias: None,
+                    gamma: None,
+                    dst: &att,
+                    state: Some(&state),
+                    weight_h: None,
+                };
                 push(attention, p, binds, ((tokens as u32).div_ceil(QUERIES), heads as u32, views as u32));
             }
             product(&mut push, &proj_p, &att, &blk.proj, Some(&blk.ls1), &h, (all, c32));
@@ -391,6 +474,7 @@ impl VitKernel {
                 gamma: None,
                 dst: d.buffer,
                 state: None,
+                weight_h: None,
             };
             push(norm, p, binds, (fx as u32, fy as u32, 1));
         }

@@ -199,8 +199,14 @@ pub trait Backend: Send + 'static {
     /// one pick).
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError>;
     /// Keeps a vision transformer's checked weights under `key` for the batches that follow
-    /// (`kernel::vit`): the CPU packs them for its matrix kernel, a GPU uploads them once.
-    fn prepare_vit(&mut self, key: VitKey, weights: &vit::VitWeights) -> Result<(), FieldError>;
+    /// (`kernel::vit`) at `precision`: the CPU packs them for its matrix kernel, a GPU uploads
+    /// them once.
+    fn prepare_vit(
+        &mut self,
+        key: VitKey,
+        weights: &vit::VitWeights,
+        precision: vit::VitPrecision,
+    ) -> Result<(), FieldError>;
     /// The patch tokens after the final norm of each view of a checked batch (`patches × C`
     /// each), run by the model under `key`, on the host.
     fn vit_tokens(

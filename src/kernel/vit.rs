@@ -116,6 +116,19 @@ pub struct VitTimings {
     pub total: Duration,
 }
 
+/// How a backend holds a model's weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum VitPrecision {
+    /// Float32 throughout (the authors' precision).
+    #[default]
+    F32,
+    /// The matrices (patch embedding, q/k/v, projection, MLP) held as float16, half their
+    /// memory; biases, norms, layer scales and every activation stay float32, and the products
+    /// accumulate in float32. The CPU twin rounds the same matrices to float16 values, so both
+    /// backends compute with the same weights.
+    F16Weights,
+}
+
 /// Which prepared model a batch runs against.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 #[cfg_attr(
@@ -136,6 +149,22 @@ fn len(what: &str, v: &[f32], want: usize) -> Result<(), FieldError> {
 }
 
 impl VitWeights {
+    /// The weights with every matrix rounded to the nearest float16 value (what
+    /// [`VitPrecision::F16Weights`] holds).
+    pub fn rounded_to_f16(&self) -> Self {
+        let round =
+            |(w, b): &(Vec<f32>, Vec<f32>)| (w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect(), b.clone());
+        let mut out = self.clone();
+        out.patch = round(&self.patch);
+        for (o, b) in out.blocks.iter_mut().zip(&self.blocks) {
+            o.qkv = round(&b.qkv);
+            o.proj = round(&b.proj);
+            o.fc1 = round(&b.fc1);
+            o.fc2 = round(&b.fc2);
+        }
+        out
+    }
+
     /// Checks every tensor against the shape.
     pub fn check(&self) -> Result<(), FieldError> {
         let VitShape { width: c, heads, hidden: h, registers } = self.shape;
