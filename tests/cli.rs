@@ -789,7 +789,7 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
 }
 
 #[test]
-fn dinov2_maps_on_a_gpu_engine_fuse_as_the_host_computes_them() {
+fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
     // On a GPU engine `--features dinov2:PATH` computes the maps on the device and hands them
     // to the fusion there (`app::device_field`); the fused descriptors equal the CPU backend's
     // host-computed ones within the GPU kernel's rounding (tests/parity_vit.rs). One camera of
@@ -835,4 +835,38 @@ fn dinov2_maps_on_a_gpu_engine_fuse_as_the_host_computes_them() {
     let worst = got[0].to_f32().iter().zip(got[1].to_f32()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     // The maps' bound in tests/parity_vit.rs (1e-4), through a convex combination of taps.
     assert!(worst < 2e-4, "GPU against CPU fused descriptors: max |Δ| {worst}");
+    // Planning on the device's maps (keypoints, their descriptors and the goal match from the
+    // field the device fused; the goal image's map on the host): the CPU's plan, to rounding.
+    copy_dir(&bundled_scene().join("goal"), &dir.path().join("goal"));
+    let mut actions = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let out = dir.path().join(format!("plan_{backend}"));
+        let quick = ["--object", "3", "--samples", "64", "--iters", "3", "--backend", backend];
+        run_ok(cli(&[&"plan", &dir.path(), &"--features", &model_arg, &"--out", &out]).args(quick));
+        let plan: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("plan.json")).unwrap()).unwrap();
+        let flat: Vec<f64> = plan["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|a| a.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+            .collect();
+        actions.push(flat);
+    }
+    assert_eq!(actions[0].len(), actions[1].len());
+    let worst = actions[0].iter().zip(&actions[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(worst < 1e-4, "GPU against CPU planned actions: max |Δ| {worst} ({actions:?})");
+}
+
+/// Copies a folder of files (one level of subfolders deep is enough for a scene's goal).
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::create_dir_all(to).unwrap();
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
 }

@@ -135,16 +135,16 @@ pub fn device_field(
     Ok(field)
 }
 
-/// Frame `t` for `field` ([`device_field`]): without descriptor maps but with colour when the
-/// field computes the maps itself, else [`scene_frame`]'s.
+/// Frame `t` for a field that computes its maps (`on_device`: [`device_field`] with a source):
+/// without descriptor maps but with colour; else [`scene_frame`]'s.
 pub fn field_frame(
     scene: &crate::scene::Scene,
     t: usize,
     layers: crate::field::Layers,
     model: Option<&crate::dinov2::Dinov2>,
-    field: &crate::field::Field,
+    on_device: bool,
 ) -> Result<crate::frame::Frame, AppError> {
-    if field.descriptor_source().is_some() && layers.features {
+    if on_device && layers.features {
         return Ok(scene.frame_with(t, crate::field::Layers { features: false, color: true, ..layers })?);
     }
     scene_frame(scene, t, layers, model)

@@ -45,7 +45,7 @@ pub fn run(
 }
 
 /// [`run`] with the frames' and the goal image's descriptor maps computed by `model` (DINOv2)
-/// from their colour images.
+/// from their colour images (the frames' on the device on a GPU engine).
 pub fn run_with(
     scene: &Scene,
     engine: &Engine,
@@ -61,10 +61,18 @@ pub fn run_with(
         None => goal,
     };
     let mut session = Rearranger::new(engine, goal, settings)?;
+    // On a GPU engine the session computes the frames' maps on the device.
+    let on_device = match model.filter(|_| engine.is_gpu()) {
+        Some(m) => {
+            session.set_descriptor_source(Some(m.prepare(engine)?.source(order)))?;
+            true
+        }
+        None => false,
+    };
     let mut observation = None;
     let mut observe_times = Vec::with_capacity(frames.len());
     for (k, &t) in frames.iter().enumerate() {
-        let frame = super::scene_frame(scene, t, crate::field::Layers::ALL, model)?;
+        let frame = super::field_frame(scene, t, crate::field::Layers::ALL, model, on_device)?;
         let seen = session.observe(&frame).map_err(|e| AppError::AtFrame { frame: t, source: Box::new(e.into()) })?;
         observe_times.push(seen.time);
         observation = Some(seen);

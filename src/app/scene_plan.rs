@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use super::AppError;
 use crate::association;
 use crate::camera::Camera;
-use crate::field::{Engine, Field};
+use crate::field::Engine;
 use crate::goal::Goal;
 use crate::io;
 use crate::keypoints::{initialize_instances, CandidateSource, KeypointParams};
@@ -80,7 +80,8 @@ pub fn instances_at(
     instances_at_with(scene, engine, t, keypoints, None)
 }
 
-/// [`instances_at`] with the frame's descriptor maps computed from its colour by `model`.
+/// [`instances_at`] with the frame's descriptor maps computed from its colour by `model` (on a
+/// GPU engine on the device: [`super::device_field`]).
 pub fn instances_at_with(
     scene: &Scene,
     engine: &Engine,
@@ -88,8 +89,11 @@ pub fn instances_at_with(
     keypoints: &KeypointParams,
     model: Option<&crate::dinov2::Dinov2>,
 ) -> Result<Vec<PlanInstance>, AppError> {
-    let frame = super::scene_frame(scene, t, crate::field::Layers::ALL, model)?;
-    if frame.instance_channels().is_none() || frame.feature_channels().is_none() {
+    // On a GPU engine with a model the field computes the frame's maps on the device.
+    let mut field = super::device_field(engine, scene.field_params(), model)?;
+    let frame = super::field_frame(scene, t, crate::field::Layers::ALL, model, field.descriptor_source().is_some())?;
+    let maps = frame.feature_channels().is_some() || field.descriptor_source().is_some();
+    if frame.instance_channels().is_none() || !maps {
         return Err(AppError::Missing {
             scene: scene.root().to_path_buf(),
             frame: t,
@@ -98,7 +102,7 @@ pub fn instances_at_with(
     }
     let a = association::associate_in_scene(scene, &frame)?;
     let frame = a.apply(&frame)?;
-    let field = Field::fuse(engine, &frame, scene.field_params())?;
+    field.upload(&frame)?;
     let ids: Vec<usize> = a.instances.iter().map(|i| i.id as usize).collect();
     let kps = initialize_instances(&field, &frame, CandidateSource::Cloud, &ids, keypoints)?;
     a.instances

@@ -100,7 +100,7 @@ pub fn track_with(
 ) -> Result<Sequence, AppError> {
     let mut field = super::device_field(engine, scene.field_params(), model)?;
     let load = |t: usize, field: &Field| -> Result<crate::frame::Frame, AppError> {
-        super::field_frame(scene, t, crate::field::Layers::ALL, model, field)
+        super::field_frame(scene, t, crate::field::Layers::ALL, model, field.descriptor_source().is_some())
     };
     let (first, last) = options.frames;
     let frames = frames_in(scene, first, last)?;

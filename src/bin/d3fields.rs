@@ -645,7 +645,13 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64
     // With DINOv2 on a GPU engine the field computes the maps on the device at upload.
     let model = model_of(&common.features)?;
     let field = d3fields::app::device_field(&engine(common.backend)?, params, model.as_ref())?;
-    let frame = d3fields::app::field_frame(&scene, common.frame, Layers::ALL, model.as_ref(), &field)?;
+    let frame = d3fields::app::field_frame(
+        &scene,
+        common.frame,
+        Layers::ALL,
+        model.as_ref(),
+        field.descriptor_source().is_some(),
+    )?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     let (_, frame) = association::consistent_frame(&scene, &frame)?;
     Ok((frame, field, load_ms))

@@ -605,6 +605,9 @@ pub struct Rearranger {
     unchecked: Option<(ActionId, Option<Expected>)>,
     decisions: u64,
     attempts: Vec<Attempt>,
+    /// Where the frames' descriptor maps come from when the session computes them (on a GPU
+    /// engine, on the device): [`Rearranger::set_descriptor_source`].
+    descriptors: Option<crate::field::DescriptorSource>,
 }
 
 impl Rearranger {
@@ -622,7 +625,26 @@ impl Rearranger {
             unchecked: None,
             decisions: 0,
             attempts: Vec::new(),
+            descriptors: None,
         })
+    }
+
+    /// Computes every observed frame's descriptor maps with `source` (a vision transformer on
+    /// this session's engine, `dinov2::OnEngine::source`) instead of taking the frames': on a GPU
+    /// they never reach the host. Set it before the first observation. The ablation's
+    /// view-pixel goal descriptors read the frames' maps on the host, so that setting is refused
+    /// with a source.
+    pub fn set_descriptor_source(
+        &mut self,
+        source: Option<crate::field::DescriptorSource>,
+    ) -> Result<(), RearrangeError> {
+        if source.is_some() && self.settings.goal_descriptors == goal_match::DescriptorSource::Views {
+            return Err(RearrangeError::Field(crate::kernel::FieldError::BadVit(
+                "the view-pixel goal descriptors (the RGBD+DINOv2 ablation) read the frames' maps on the host".into(),
+            )));
+        }
+        self.descriptors = source;
+        Ok(())
     }
 
     /// The settings.
@@ -699,14 +721,16 @@ impl Rearranger {
         let params = AssociationParams { workspace: self.settings.workspace, ..self.settings.association.clone() };
         let a = association::associate(frame, labels, &params)?;
         let consistent = a.apply(frame)?;
-        let field = Field::fuse(&self.engine, &consistent, self.settings.field)?;
+        let mut field = Field::new(&self.engine, self.settings.field)?;
+        field.set_descriptor_source(self.descriptors.clone())?;
+        field.upload(&consistent)?;
         Ok((a, consistent, field))
     }
 
     /// The first frame: association, keypoints, the tracker, the goal match.
     fn first(&self, frame: &Frame) -> Result<Tracked, RearrangeError> {
         let labels = self.labels()?;
-        if frame.feature_channels().is_none() {
+        if frame.feature_channels().is_none() && self.descriptors.is_none() {
             return Err(RearrangeError::NoDescriptors);
         }
         let (a, consistent, field) = self.detect(frame, &labels)?;
