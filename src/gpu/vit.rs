@@ -252,7 +252,8 @@ impl VitKernel {
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         // The gemm's rows are tiles of 64 in one dimension of the dispatch.
         let by_dispatch = (max_dim * TILE as u64 / tokens).max(1);
-        Ok(((ctx.max_binding() / per_view).min(by_dispatch) as usize).clamp(1, batch.views))
+        // Attention's views are the third dimension of its dispatch.
+        Ok(((ctx.max_binding() / per_view).min(by_dispatch).min(max_dim) as usize).clamp(1, batch.views))
     }
 
     /// Records and submits `batch`'s forward pass against `vit`, view `v`'s tokens after the

@@ -228,6 +228,9 @@ pub trait Backend: Send + 'static {
         vit: VitKey,
         batches: &[(Vec<usize>, vit::VitBatch)],
     ) -> Result<(), FieldError> {
+        if !upload.layers.features {
+            return self.upload(key, frame, upload, params);
+        }
         let mut maps = vec![None; frame.views().len()];
         for (views, batch) in batches {
             let (tokens, _) = self.vit_tokens(vit, batch)?;
