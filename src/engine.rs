@@ -158,11 +158,6 @@ impl Engine {
         gpu.query_resident(key, query, params)
     }
 
-    /// What tells engines apart: clones of one engine share it.
-    pub(crate) fn identity(&self) -> *const () {
-        Arc::as_ptr(&self.inner).cast()
-    }
-
     /// A fresh frame key.
     pub(crate) fn frame_key(&self) -> FrameKey {
         FrameKey(self.inner.next_key.fetch_add(1, Ordering::Relaxed))
@@ -257,6 +252,14 @@ impl Vit {
     pub fn tokens(&self, batch: &VitBatch) -> Result<(Vec<Vec<f32>>, VitTimings), FieldError> {
         batch.check(&self.shape)?;
         self.engine.backend()?.vit_tokens(self.key, batch)
+    }
+
+    /// `Ok` when the model was prepared on `engine` (or a clone of it).
+    pub(crate) fn check_engine(&self, engine: &Engine) -> Result<(), FieldError> {
+        if !Arc::ptr_eq(&self.engine.inner, &engine.inner) {
+            return Err(FieldError::BadVit("the model was prepared on another engine".into()));
+        }
+        Ok(())
     }
 
     /// Checks batches for a frame of `views` views (each view in one batch): the key to run

@@ -152,6 +152,9 @@ pub struct Dinov2 {
     inner: Arc<Model>,
 }
 
+/// The class token's positional embedding and a grid's.
+type Positions = (Vec<f32>, Vec<f32>);
+
 #[derive(Debug)]
 struct Model {
     config: Config,
@@ -160,6 +163,9 @@ struct Model {
     pos: Vec<f32>,
     /// The model on a CPU engine, made at the first host call.
     host: OnceLock<Arc<Vit>>,
+    /// The positional embedding interpolated to each grid met so far (a camera's frames all
+    /// have one: it is interpolated once, not every frame).
+    grids: std::sync::Mutex<BTreeMap<(usize, usize), Arc<Positions>>>,
 }
 
 /// The heads of the released models by width (head width 64).
@@ -419,7 +425,7 @@ impl Dinov2 {
     }
 
     fn assemble(config: Config, weights: VitWeights, pos: Vec<f32>) -> Self {
-        Self { inner: Arc::new(Model { config, weights, pos, host: OnceLock::new() }) }
+        Self { inner: Arc::new(Model { config, weights, pos, host: OnceLock::new(), grids: Default::default() }) }
     }
 
     /// The configuration of a released model: `"vits14"`, `"vitb14"`, `"vitl14"`, each with
@@ -550,14 +556,8 @@ impl Dinov2 {
     /// needs colour.
     pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
         let host = self.host()?;
-        let mut maps = vec![None; frame.views().len()];
-        for (views, batch) in self.frame_batches(frame, order)? {
-            let (tokens, _) = host.vit.tokens(&batch)?;
-            for (v, t) in views.into_iter().zip(tokens) {
-                maps[v] = Some(AttributeMap::new(batch.cols as u32, batch.rows as u32, self.config().width, t));
-            }
-        }
-        Ok(crate::kernel::vit::with_maps(frame, maps)?)
+        let batches = self.frame_batches(frame, order)?;
+        Ok(crate::kernel::vit::frame_from_tokens(frame, &batches, |batch| Ok(host.vit.tokens(batch)?.0))?)
     }
 
     /// `goal` with its descriptor map computed from the goal image (replacing the recorded one),
@@ -599,9 +599,22 @@ impl Dinov2 {
         Ok(OnEngine { model: self.clone(), vit: vit.clone() })
     }
 
+    /// [`Self::interpolate`] for a grid, computed at its first use and kept.
+    fn positions(&self, rows: usize, cols: usize) -> Arc<Positions> {
+        // A poisoned lock only means another thread panicked mid-insert: recompute.
+        if let Some(p) = self.inner.grids.lock().ok().and_then(|g| g.get(&(rows, cols)).cloned()) {
+            return p;
+        }
+        let p = Arc::new(self.interpolate(rows, cols));
+        if let Ok(mut g) = self.inner.grids.lock() {
+            g.insert((rows, cols), p.clone());
+        }
+        p
+    }
+
     /// The positional embedding of the class token and of a `rows × cols` patch grid (the
     /// authors' `interpolate_pos_encoding`).
-    fn positions(&self, rows: usize, cols: usize) -> (Vec<f32>, Vec<f32>) {
+    fn interpolate(&self, rows: usize, cols: usize) -> Positions {
         let config = &self.inner.config;
         let (c, m) = (config.width, config.grid);
         let cls = self.inner.pos[..c].to_vec();
@@ -647,7 +660,8 @@ impl Dinov2 {
                 }
             }
         }
-        let (cls_pos, pos) = self.positions(rows, cols);
+        let positions = self.positions(rows, cols);
+        let (cls_pos, pos) = (positions.0.clone(), positions.1.clone());
         Ok(VitBatch { views: images.len(), rows, cols, columns, cls_pos, pos })
     }
 

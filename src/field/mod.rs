@@ -150,9 +150,7 @@ impl Field {
     /// engine) instead of taking the frames'; `None` takes the frames' maps again.
     pub fn set_descriptor_source(&mut self, source: Option<DescriptorSource>) -> Result<(), FieldError> {
         if let Some(s) = &source {
-            if !std::ptr::eq(self.engine.identity(), s.vit.engine().identity()) {
-                return Err(FieldError::BadVit("the model was prepared on another engine".into()));
-            }
+            s.vit.check_engine(&self.engine)?;
         }
         self.source = source;
         Ok(())
@@ -215,9 +213,7 @@ impl Field {
         vit: &crate::engine::Vit,
         batches: &[(Vec<usize>, crate::engine::VitBatch)],
     ) -> Result<UploadTimings, FieldError> {
-        if !std::ptr::eq(self.engine.identity(), vit.engine().identity()) {
-            return Err(FieldError::BadVit("the model was prepared on another engine".into()));
-        }
+        vit.check_engine(&self.engine)?;
         let key = vit.checked(batches, frame.views().len())?;
         let width = vit.shape().width;
         let projection = upload.projection.filter(|_| upload.layers.features);

@@ -278,6 +278,12 @@ pub(crate) fn dispatch_2d(threads: u64, wg: u64, max_dim: u64) -> (u64, u64) {
     (x, groups.div_ceil(x))
 }
 
+/// Two values as a float16 pair in one word, `a` in the low half (what `unpack2x16float`
+/// reads as `.x`).
+pub(crate) fn f16_pair(a: f32, b: f32) -> u32 {
+    half::f16::from_f32(a).to_bits() as u32 | ((half::f16::from_f32(b).to_bits() as u32) << 16)
+}
+
 /// A bind group entry covering a whole buffer.
 pub(crate) fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
     wgpu::BindGroupEntry { binding, resource: buffer.as_entire_binding() }

@@ -8,9 +8,9 @@ use std::ops::Range;
 use bytemuck::Zeroable;
 use wgpu::util::DeviceExt;
 
-use super::common::{uniform, GpuContext};
+use super::common::{f16_pair, uniform, GpuContext};
 use super::layout::{AttributeParams, GpuCamera, MapMeta};
-use super::project_maps::{Cells, ProjectKernel};
+use super::project_maps::{Cells, ProjectKernel, Projected};
 use crate::frame::{AttributeMap, Frame};
 use crate::kernel::{FrameInfo, GpuError, Projection, Upload};
 
@@ -186,9 +186,7 @@ fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
             let a = cell[2 * p];
             let b = if 2 * p + 1 < c { cell[2 * p + 1] } else { 0.0 };
             if f16 {
-                let lo = half::f16::from_f32(a).to_bits() as u32;
-                let hi = half::f16::from_f32(b).to_bits() as u32;
-                out.extend_from_slice(&(lo | (hi << 16)).to_le_bytes());
+                out.extend_from_slice(&f16_pair(a, b).to_le_bytes());
             } else {
                 out.extend_from_slice(&a.to_le_bytes());
                 out.extend_from_slice(&b.to_le_bytes());
@@ -363,8 +361,11 @@ fn upload_projected(
 ) -> Result<GpuAttrSet, GpuError> {
     let dims: Vec<(u32, u32)> = maps.iter().map(|m| (m.width, m.height)).collect();
     let (set, places) = allocate_features(ctx, "projected descriptor maps", &dims, p.out_channels())?;
-    for (m, &(g, offset)) in maps.iter().zip(&places) {
-        project.project_into(ctx, Cells::Host(&m.data), p, &set.groups[g].maps, offset)?;
-    }
+    let jobs: Vec<Projected<'_>> = maps
+        .iter()
+        .zip(&places)
+        .map(|(m, &(g, offset))| Projected { cells: Cells::Host(&m.data), dest: &set.groups[g].maps, offset })
+        .collect();
+    project.project(ctx, &jobs, p)?;
     Ok(set)
 }

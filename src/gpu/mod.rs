@@ -430,13 +430,8 @@ impl Backend for GpuBackend {
     ) -> Result<(), FieldError> {
         self.frames.remove(&key);
         let model = self.vits.get(&vit).ok_or(FieldError::NoVit)?;
+        // The façade checked the batches and the projection's width (`Field::upload_vit`).
         let c = model.shape().width;
-        if let Some(p) = upload.projection.filter(|p| p.in_channels() != c) {
-            return Err(FieldError::BadProjection(format!(
-                "the projection takes {} channels, the model gives {c}",
-                p.in_channels()
-            )));
-        }
         let store_f16 = params.store_f16 && self.ctx.f16_maps;
         let rest =
             Upload { projection: None, layers: crate::kernel::fuse::Layers { features: false, ..upload.layers } };
@@ -478,14 +473,20 @@ impl Backend for GpuBackend {
                             .map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64 })
                             .collect();
                         self.vit.run(ctx, scratch, model, batch, &dests)?;
-                        for (i, &v) in views.iter().enumerate() {
-                            let cells = project_maps::Cells::Device {
-                                buffer: &out,
-                                offset: (i * per_view * 4) as u64,
-                                n: batch.patches(),
-                            };
-                            self.project.project_into(ctx, cells, p, maps(v), places[v].1)?;
-                        }
+                        let jobs: Vec<project_maps::Projected<'_>> = views
+                            .iter()
+                            .enumerate()
+                            .map(|(i, &v)| project_maps::Projected {
+                                cells: project_maps::Cells::Device {
+                                    buffer: &out,
+                                    offset: (i * per_view * 4) as u64,
+                                    n: batch.patches(),
+                                },
+                                dest: maps(v),
+                                offset: places[v].1,
+                            })
+                            .collect();
+                        self.project.project(ctx, &jobs, p)?;
                     }
                 }
             }

@@ -10,7 +10,7 @@
 
 use wgpu::util::DeviceExt;
 
-use super::common::{dispatch_2d, entry, GpuContext, Scratch};
+use super::common::{dispatch_2d, entry, f16_pair, GpuContext, Scratch};
 use super::layout::VitParams;
 use super::shaders::{Pipeline, VIT};
 use crate::kernel::vit::{head_tokens, VitBatch, VitPrecision, VitShape, VitWeights, PATCH_VALUES};
@@ -140,12 +140,9 @@ impl Uploader<'_> {
     /// A product's weight (float16 pairs when the uploader is half) and bias.
     fn matrix(&mut self, label: &'static str, (w, b): &(Vec<f32>, Vec<f32>)) -> Result<Linear, GpuError> {
         if !self.half {
-            return self.linear(label, &(w.clone(), b.clone()));
+            return Ok(Linear { w: self.buffer(label, w)?, b: self.buffer(label, b)? });
         }
-        let words: Vec<u32> = w
-            .chunks_exact(2)
-            .map(|p| half::f16::from_f32(p[0]).to_bits() as u32 | ((half::f16::from_f32(p[1]).to_bits() as u32) << 16))
-            .collect();
+        let words: Vec<u32> = w.chunks_exact(2).map(|p| f16_pair(p[0], p[1])).collect();
         self.ctx.check_binding(label, words.len() as u64 * 4)?;
         self.bytes += words.len() as u64 * 4;
         let w = self.ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -166,8 +163,8 @@ fn init(ctx: &GpuContext, label: &'static str, v: &[f32], usage: wgpu::BufferUsa
     })
 }
 
-/// Records one dispatch: its pipeline, parameters, bindings and workgroups.
-type Record<'r> = dyn FnMut(usize, &wgpu::Buffer, Binds<'_>, (u32, u32, u32)) + 'r;
+/// Records one dispatch: its pipeline, its parameters' slot, bindings and workgroups.
+type Record<'r> = dyn FnMut(usize, usize, Binds<'_>, (u32, u32, u32)) + 'r;
 
 /// A recorded dispatch.
 struct Dispatch {
@@ -184,10 +181,9 @@ impl VitKernel {
         Ok(Self { gemm, layer_norm, attention, assemble })
     }
 
-    /// (A model whose heads are wider than 64 is refused: the attention kernel holds a head in
-    /// registers.)
     /// Uploads checked weights at `precision` (float16 matrices need `unpack2x16float` and an
-    /// even width and hidden width, so that no float16 pair straddles two rows).
+    /// even width and hidden width, so that no float16 pair straddles two rows). A model whose
+    /// heads are wider than 64 is refused: the attention kernel holds a head in registers.
     pub(crate) fn prepare(
         &self,
         ctx: &GpuContext,
@@ -244,7 +240,7 @@ impl VitKernel {
 
     /// Views per pass: as many as keep every activation buffer within one binding (at least
     /// one; an error when one view does not fit).
-    pub(crate) fn views_per_pass(ctx: &GpuContext, shape: &VitShape, batch: &VitBatch) -> Result<usize, GpuError> {
+    fn views_per_pass(ctx: &GpuContext, shape: &VitShape, batch: &VitBatch) -> Result<usize, GpuError> {
         let tokens = shape.tokens(batch.patches()) as u64;
         let widest = (3 * shape.width).max(shape.hidden).max(PATCH_VALUES) as u64;
         let per_view = tokens * widest * 4;
@@ -312,20 +308,24 @@ impl VitKernel {
                 message: "a destination offset past 2³² floats".into(),
             });
         }
+        // The batch's inputs into the scratch pool (written, not created, each pass).
+        let input = |scratch: &mut Scratch, label, v: &[f32]| {
+            let buffer = scratch.get(ctx, label, v.len() as u64 * 4, U::STORAGE | U::COPY_DST);
+            ctx.queue.write_buffer(&buffer, 0, bytemuck::cast_slice(v));
+            buffer
+        };
         let columns = &batch.columns[first * n_patch * PATCH_VALUES..][..views * n_patch * PATCH_VALUES];
-        let columns = init(ctx, "vit patches", columns, U::STORAGE);
-        let head = init(ctx, "vit head tokens", &head_tokens(&vit.cls, &vit.registers, &batch.cls_pos), U::STORAGE);
-        let pos = init(ctx, "vit positions", &batch.pos, U::STORAGE);
-        let params = |p: VitParams| {
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("vit params"),
-                contents: bytemuck::bytes_of(&p),
-                usage: U::UNIFORM,
-            })
+        let columns = input(scratch, "vit patches", columns);
+        let head = input(scratch, "vit head tokens", &head_tokens(&vit.cls, &vit.registers, &batch.cls_pos));
+        let pos = input(scratch, "vit positions", &batch.pos);
+        // Every dispatch's parameters in one uniform buffer, a slot each: `params` returns the
+        // slot.
+        let mut slots: Vec<VitParams> = Vec::new();
+        let mut params = |p: VitParams| {
+            slots.push(p);
+            slots.len() - 1
         };
         let half = vit.half as u32;
-        let gemm_params =
-            |m: u32, n: u32, k: u32, mode: u32| params(VitParams { m, n, k, mode, half, ..Default::default() });
         let rows_2d = |rows: u32| dispatch_2d(rows as u64, 1, max_dim);
         let (lx, ly) = rows_2d(all);
         let block_norm = params(VitParams {
@@ -336,7 +336,13 @@ impl VitKernel {
             row_threads: lx as u32,
             ..Default::default()
         });
+        let mut gemm_params =
+            |m: u32, n: u32, k: u32, mode: u32| params(VitParams { m, n, k, mode, half, ..Default::default() });
         let patch_p = gemm_params(rows_p, c32, PATCH_VALUES as u32, PLAIN);
+        let qkv_p = gemm_params(all, 3 * c32, c32, PLAIN);
+        let proj_p = gemm_params(all, c32, c32, RESIDUAL);
+        let fc1_p = gemm_params(all, hidden as u32, c32, GELU);
+        let fc2_p = gemm_params(all, c32, hidden as u32, RESIDUAL);
         let (ax, ay) = dispatch_2d(all as u64 * c as u64, 64, max_dim);
         let assemble_p = params(VitParams {
             m: all,
@@ -346,8 +352,7 @@ impl VitKernel {
             row_threads: (ax * 64) as u32,
             ..Default::default()
         });
-        let qkv_p = gemm_params(all, 3 * c32, c32, PLAIN);
-        let attention_p: Vec<wgpu::Buffer> = (0..(tokens as u32).div_ceil(KEYS_PER_DISPATCH))
+        let attention_p: Vec<usize> = (0..(tokens as u32).div_ceil(KEYS_PER_DISPATCH))
             .map(|i| {
                 params(VitParams {
                     m: tokens as u32,
@@ -360,11 +365,8 @@ impl VitKernel {
                 })
             })
             .collect();
-        let proj_p = gemm_params(all, c32, c32, RESIDUAL);
-        let fc1_p = gemm_params(all, hidden as u32, c32, GELU);
-        let fc2_p = gemm_params(all, c32, hidden as u32, RESIDUAL);
         let (fx, fy) = rows_2d(n_patch as u32);
-        let final_p: Vec<wgpu::Buffer> = dests
+        let final_p: Vec<usize> = dests
             .iter()
             .enumerate()
             .map(|(v, d)| {
@@ -381,11 +383,27 @@ impl VitKernel {
                 })
             })
             .collect();
+        let size = std::mem::size_of::<VitParams>() as u64;
+        let slot = size.next_multiple_of(ctx.limits.min_uniform_buffer_offset_alignment as u64);
+        let mut bytes = vec![0u8; slots.len() * slot as usize];
+        for (i, p) in slots.iter().enumerate() {
+            bytes[i * slot as usize..][..size as usize].copy_from_slice(bytemuck::bytes_of(p));
+        }
+        let uniforms = scratch.get(ctx, "vit params", bytes.len() as u64, U::UNIFORM | U::COPY_DST);
+        ctx.queue.write_buffer(&uniforms, 0, &bytes);
         let tiles = |m: u32, n: u32| (n.div_ceil(TILE), m.div_ceil(TILE), 1);
         let mut list: Vec<Dispatch> = Vec::new();
-        let mut push = |pipeline: usize, p: &wgpu::Buffer, b: Binds<'_>, groups: (u32, u32, u32)| {
+        let mut push = |pipeline: usize, p: usize, b: Binds<'_>, groups: (u32, u32, u32)| {
             let pl = [&self.gemm, &self.layer_norm, &self.attention, &self.assemble][pipeline];
-            let mut entries = vec![entry(0, p), entry(1, b.src)];
+            let params = wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &uniforms,
+                    offset: p as u64 * slot,
+                    size: std::num::NonZeroU64::new(size),
+                }),
+            };
+            let mut entries = vec![params, entry(1, b.src)];
             for (i, buf) in [(2, b.weight), (3, b.bias), (4, b.gamma)] {
                 if let Some(buf) = buf {
                     entries.push(entry(i, buf));
@@ -409,7 +427,7 @@ impl VitKernel {
         // A product `dst (rows × n) = src · wᵀ + b` with its epilogue (the layer scale `gamma`
         // for the residual), and a LayerNorm over every token.
         let product = |push: &mut Record<'_>,
-                       p: &wgpu::Buffer,
+                       p: usize,
                        src: &wgpu::Buffer,
                        l: &Linear,
                        gamma: Option<&wgpu::Buffer>,
@@ -437,20 +455,20 @@ impl VitKernel {
                 state: None,
                 weight_h: None,
             };
-            push(norm, &block_norm, binds, (lx as u32, ly as u32, 1));
+            push(norm, block_norm, binds, (lx as u32, ly as u32, 1));
         };
         // Patch embedding into `y` (free until the first block), then the tokens.
-        product(&mut push, &patch_p, &columns, &vit.patch, None, &y, (rows_p, c32));
+        product(&mut push, patch_p, &columns, &vit.patch, None, &y, (rows_p, c32));
         push(
             assemble,
-            &assemble_p,
+            assemble_p,
             Binds { src: &y, weight: Some(&head), bias: Some(&pos), gamma: None, dst: &h, state: None, weight_h: None },
             (ax as u32, ay as u32, 1),
         );
         for blk in &vit.blocks {
             normed(&mut push, &blk.norm1);
-            product(&mut push, &qkv_p, &y, &blk.qkv, None, &qkv, (all, 3 * c32));
-            for p in &attention_p {
+            product(&mut push, qkv_p, &y, &blk.qkv, None, &qkv, (all, 3 * c32));
+            for &p in &attention_p {
                 let binds = Binds {
                     src: &qkv,
                     weight: None,
@@ -462,12 +480,12 @@ impl VitKernel {
                 };
                 push(attention, p, binds, ((tokens as u32).div_ceil(QUERIES), heads as u32, views as u32));
             }
-            product(&mut push, &proj_p, &att, &blk.proj, Some(&blk.ls1), &h, (all, c32));
+            product(&mut push, proj_p, &att, &blk.proj, Some(&blk.ls1), &h, (all, c32));
             normed(&mut push, &blk.norm2);
-            product(&mut push, &fc1_p, &y, &blk.fc1, None, &mid, (all, hidden as u32));
-            product(&mut push, &fc2_p, &mid, &blk.fc2, Some(&blk.ls2), &h, (all, c32));
+            product(&mut push, fc1_p, &y, &blk.fc1, None, &mid, (all, hidden as u32));
+            product(&mut push, fc2_p, &mid, &blk.fc2, Some(&blk.ls2), &h, (all, c32));
         }
-        for (d, p) in dests.iter().zip(&final_p) {
+        for (d, &p) in dests.iter().zip(&final_p) {
             let binds = Binds {
                 src: &h,
                 weight: Some(&vit.norm.w),

@@ -231,15 +231,7 @@ pub trait Backend: Send + 'static {
         if !upload.layers.features {
             return self.upload(key, frame, upload, params);
         }
-        let mut maps = vec![None; frame.views().len()];
-        for (views, batch) in batches {
-            let (tokens, _) = self.vit_tokens(vit, batch)?;
-            for (&v, t) in views.iter().zip(tokens) {
-                let channels = t.len() / batch.patches();
-                maps[v] = Some(crate::frame::AttributeMap::new(batch.cols as u32, batch.rows as u32, channels, t));
-            }
-        }
-        let frame = vit::with_maps(frame, maps)?;
+        let frame = vit::frame_from_tokens(frame, batches, |batch| Ok(self.vit_tokens(vit, batch)?.0))?;
         self.upload(key, &frame, upload, params)
     }
     /// Frees the model under `key`.

@@ -231,11 +231,20 @@ pub(crate) fn head_tokens(cls: &[f32], registers: &[f32], cls_pos: &[f32]) -> Ve
     head
 }
 
-/// `frame` with view `i`'s descriptor map replaced by `maps[i]` (every view needs one).
-pub(crate) fn with_maps(
+/// `frame` with each view's descriptor map replaced by the patch tokens `tokens` gives for the
+/// batch holding it (`batches` cover every view once; any map the frame holds is replaced).
+pub(crate) fn frame_from_tokens(
     frame: &crate::frame::Frame,
-    maps: Vec<Option<crate::frame::AttributeMap>>,
+    batches: &[(Vec<usize>, VitBatch)],
+    mut tokens: impl FnMut(&VitBatch) -> Result<Vec<Vec<f32>>, FieldError>,
 ) -> Result<crate::frame::Frame, FieldError> {
+    let mut maps = vec![None; frame.views().len()];
+    for (views, batch) in batches {
+        for (&v, t) in views.iter().zip(tokens(batch)?) {
+            let channels = t.len() / batch.patches();
+            maps[v] = Some(crate::frame::AttributeMap::new(batch.cols as u32, batch.rows as u32, channels, t));
+        }
+    }
     let views = frame
         .views()
         .iter()
