@@ -40,7 +40,7 @@ pub mod kernel {
 
     /// Grasp scoring.
     pub mod grasp {
-        pub use crate::kernel::grasp::LINE;
+        pub use crate::kernel::grasp::{template, LINE};
     }
 
     /// The learned push model.

@@ -5,8 +5,11 @@
 mod common;
 
 use common::{gpu_backend, random_frame, seed, Rng, SceneSpec};
+use d3fields::internals::cpu::fuse::near_discontinuity;
+use d3fields::internals::cpu::CpuFrame;
+use d3fields::internals::kernel::grasp::{template, LINE};
 use d3fields::rearrange::grasp::{GraspCode, GraspError, GraspPose, GraspProblem, Gripper};
-use d3fields::{Engine, Field, FieldError, FieldParams, FAR};
+use d3fields::{Engine, Field, FieldError, FieldParams, Upload, FAR};
 use glam::Vec3;
 
 /// Distances agree to float rounding (the device may contract the pose's multiply-adds into
@@ -22,6 +25,13 @@ const COSINE_TOLERANCE: f32 = 2e-3;
 /// steps, and its normal with it); such candidates are rare (none in most runs), a few per
 /// thousand at most.
 const MAX_CODE_FLIPS: f64 = 0.005;
+/// A collision sample whose pixel lies within this of a pixel boundary, or whose depth is
+/// within `METRIC_MARGIN` of a truncation edge, may read another depth pixel on each backend
+/// (tests/parity_fuse.rs excludes such points the same way): its distance may then differ by
+/// millimetres, and the clearance with it. Measured: one candidate in 3002 over a dozen runs
+/// (D3F_SEED=1797618382476448121, 2.9 mm); counted with the flips.
+const PIXEL_MARGIN: f32 = 1e-4;
+const METRIC_MARGIN: f32 = 1e-6;
 /// How far (in closing-line sample steps) a crossing that moved to a neighbouring pair may take
 /// the contact: one step for the sample, one for the interpolation inside the new pair.
 const CROSSING_SHIFT: f32 = 2.0;
@@ -67,11 +77,17 @@ fn grasp_scores_match_on_gpu_and_cpu() {
         assert_eq!((far.code, far.clearance), (GraspCode::Empty, FAR), "nothing seen far away");
         let mut flips = 0;
         let mut contacts = 0;
+        let cpu_frame = CpuFrame::new(&frame, &Upload::ALL);
+        let samples = template(&problem.gripper, line_depth);
         for (i, (c, g)) in a.iter().zip(&b).enumerate() {
-            assert!(
-                (c.clearance - g.clearance).abs() <= CLEARANCE_TOLERANCE,
-                "{views} views, candidate {i}: {c:?} vs {g:?}"
-            );
+            if (c.clearance - g.clearance).abs() > CLEARANCE_TOLERANCE {
+                let ambiguous = samples[LINE..].iter().any(|&q| {
+                    near_discontinuity(poses[i].apply(q), &cpu_frame.views, &params, PIXEL_MARGIN, METRIC_MARGIN)
+                });
+                assert!(ambiguous, "{views} views, candidate {i}: {c:?} vs {g:?}");
+                flips += 1;
+                continue;
+            }
             if c.code != g.code {
                 flips += 1;
                 continue;
@@ -81,7 +97,7 @@ fn grasp_scores_match_on_gpu_and_cpu() {
                 let moved = (0..2).map(|k| (c.contacts[k] - g.contacts[k]).abs()).fold(0.0, f32::max);
                 if moved > CONTACT_TOLERANCE {
                     // A sample at d = 0 on one backend: the crossing moved to the next pair.
-                    let step = Gripper::default().max_opening / (d3fields::internals::kernel::grasp::LINE - 1) as f32;
+                    let step = Gripper::default().max_opening / (LINE - 1) as f32;
                     assert!(moved <= CROSSING_SHIFT * step + CONTACT_TOLERANCE, "{i}: {c:?} vs {g:?}");
                     flips += 1;
                     continue;

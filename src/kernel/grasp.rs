@@ -107,7 +107,11 @@ impl Default for Gripper {
 /// inside each face unchecked (in the simulator the hand's underside came down on a duck's
 /// head that the palm's lowest cell centres, 7.5 mm up, cleared; the palm was also modelled
 /// 5 mm higher than the Franka hand's is).
-pub(crate) fn template(gripper: &Gripper, line_depth: f32) -> Vec<Vec3> {
+#[cfg_attr(
+    not(feature = "internals"),
+    allow(unreachable_pub, reason = "public to the parity tests through `internals`")
+)]
+pub fn template(gripper: &Gripper, line_depth: f32) -> Vec<Vec3> {
     let h = gripper.max_opening / 2.0;
     let mut out = Vec::with_capacity(TEMPLATE);
     for i in 0..LINE {
