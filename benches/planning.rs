@@ -3,7 +3,8 @@
 //! keypoints, throughput in rollout-steps (M·T) per second; and one full MPC solve on the
 //! bundled goal (M = 1024, T = 10, N = 20, goal matching included), with its time breakdown
 //! printed once, and the same solve with the learned push model against the analytic one on 40
-//! keypoints; goal matching alone (`goal_match`). The CPU twin and the GPU kernel on whatever adapter exists;
+//! keypoints; goal matching alone (`goal_match`); the learned push model's forward pass alone
+//! (`push_net`). The CPU twin and the GPU kernel on whatever adapter exists;
 //! `D3F_BENCH_GPU=0` skips the GPU.
 #![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
@@ -232,5 +233,19 @@ fn bench_goal_match(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_rollout, bench_solve, bench_goal_match);
+/// One forward pass of the shipped learned push model's first member on 40 keypoints spread
+/// over an object's footprint (10 × 6 cm, up to 5 cm high: about a dozen neighbours each), the
+/// CPU twin's unit of work: a solve runs it M·T·N ≈ 2·10⁵ times per member.
+fn bench_push_net(c: &mut Criterion) {
+    let net = LearnedPush::shipped().expect("the shipped push model").net;
+    let mut rng = Rng::new(11);
+    let points: Vec<Vec3> =
+        (0..40).map(|_| Vec3::new(rng.range(0.02, 0.12), rng.range(-0.03, 0.03), rng.range(0.0, 0.05))).collect();
+    let mut group = c.benchmark_group("push_net");
+    group.sample_size(20).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_secs(1));
+    group.bench_function("forward_K40", |b| b.iter(|| net.forward(0, std::hint::black_box(&points), 0.1)));
+    group.finish();
+}
+
+criterion_group!(benches, bench_rollout, bench_solve, bench_goal_match, bench_push_net);
 criterion_main!(benches);

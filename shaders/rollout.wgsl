@@ -168,6 +168,12 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
         h[o] = max(s + net[w0 + NET_ENC2_B + o], 0.0);
     }
     let r2 = (NET_RADIUS * NET_POSITION_SCALE) * (NET_RADIUS * NET_POSITION_SCALE);
+    // The message σ(a_j + B (p_j − p_i) + c) as σ(a′_j − b_i): b = B p, a′ = (A h + c) + b, so
+    // an edge reads one neighbour's a′ and no weights (`PushNet::forward` computes the same).
+    var bp: array<f32, 16>;
+    for (var o = 0u; o < NET_HIDDEN; o++) {
+        bp[o] = net[w0 + NET_MSG_B + 2u * o] * p.x + net[w0 + NET_MSG_B + 2u * o + 1u] * p.y;
+    }
     for (var step = 0u; step < NET_STEPS; step++) {
         if live {
             for (var o = 0u; o < NET_HIDDEN; o++) {
@@ -175,7 +181,7 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
                 for (var k = 0u; k < NET_HIDDEN; k++) {
                     s += net[w0 + NET_MSG_A + o * NET_HIDDEN + k] * h[k];
                 }
-                net_a[lid * NET_HIDDEN + o] = s;
+                net_a[lid * NET_HIDDEN + o] = (s + net[w0 + NET_MSG_C + o]) + bp[o];
             }
             net_p[lid] = p;
         }
@@ -189,8 +195,7 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
                 let d = net_p[j] - p;
                 if j != lid && dot(d, d) < r2 {
                     for (var o = 0u; o < NET_HIDDEN; o++) {
-                        let b = net[w0 + NET_MSG_B + 2u * o] * d.x + net[w0 + NET_MSG_B + 2u * o + 1u] * d.y;
-                        m[o] += max(net_a[j * NET_HIDDEN + o] + b + net[w0 + NET_MSG_C + o], 0.0);
+                        m[o] += max(net_a[j * NET_HIDDEN + o] - bp[o], 0.0);
                     }
                     count++;
                 }

@@ -180,6 +180,49 @@ fn dense<const O: usize>(wt: &[f32], b: Option<&[f32]>, x: &[f32], relu: bool) -
     acc
 }
 
+/// [`dense`] over every row of `xs`, four rows at a time: the four rows' sums are independent
+/// chains the CPU overlaps (one row's 16 outputs are two vector registers whose sums each wait
+/// on the last), while each output still sums its inputs in order, so the results are
+/// [`dense`]'s bit for bit.
+#[inline(always)]
+fn dense_rows<const I: usize, const O: usize>(
+    wt: &[f32],
+    b: Option<&[f32]>,
+    xs: &[[f32; I]],
+    relu: bool,
+) -> Vec<[f32; O]> {
+    /// `acc += w · x`, one vector operation per register of outputs.
+    #[inline(always)]
+    fn axpy<const O: usize>(acc: &mut [f32; O], w: &[f32; O], x: f32) {
+        for o in 0..O {
+            acc[o] += w[o] * x;
+        }
+    }
+    let (rows, _) = wt[..I * O].as_chunks::<O>();
+    let mut out = Vec::with_capacity(xs.len());
+    let mut blocks = xs.as_chunks::<4>().0.iter();
+    for [x0, x1, x2, x3] in &mut blocks {
+        let (mut a0, mut a1, mut a2, mut a3) = ([0.0f32; O], [0.0f32; O], [0.0f32; O], [0.0f32; O]);
+        for (k, w) in rows.iter().enumerate() {
+            axpy(&mut a0, w, x0[k]);
+            axpy(&mut a1, w, x1[k]);
+            axpy(&mut a2, w, x2[k]);
+            axpy(&mut a3, w, x3[k]);
+        }
+        for mut acc in [a0, a1, a2, a3] {
+            if let Some(b) = b {
+                acc.iter_mut().zip(b).for_each(|(o, b)| *o += b);
+            }
+            if relu {
+                acc.iter_mut().for_each(|o| *o = o.max(0.0));
+            }
+            out.push(acc);
+        }
+    }
+    out.extend(xs[xs.len() / 4 * 4..].iter().map(|x| dense::<O>(wt, b, x, relu)));
+    out
+}
+
 impl PushNet {
     /// The model from named tensors (name, shape, values), checked against `TENSORS`; a
     /// bias may be given as a vector (`[n]`) or a column (`[n, 1]`). An ensemble's tensors
@@ -280,6 +323,9 @@ impl PushNet {
     #[inline(always)]
     fn forward_body(&self, member: usize, points: &[Vec3], length: f32) -> Vec<Vec2> {
         let n = points.len();
+        if n == 0 {
+            return Vec::new();
+        }
         let host = &self.host[member];
         let t = |i: usize| self.tensor(member, i);
         let wt = |i: usize| host.transposed[i].as_slice();
@@ -291,65 +337,75 @@ impl PushNet {
             scaled.push(q);
         }
         centroid /= n.max(1) as f32;
-        let mut h: Vec<[f32; HIDDEN]> = Vec::with_capacity(n);
-        for p in &scaled {
-            let input = [p.x, p.y, p.z, length * LENGTH_SCALE, p.x - centroid.x, p.y - centroid.y];
-            let e = dense::<HIDDEN>(wt(0), Some(t(1)), &input, true);
-            h.push(dense::<HIDDEN>(wt(2), Some(t(3)), &e, true));
-        }
-        // The radius graph, the same for every message step: node i's neighbours (j, offset of j
-        // from i) are `edges[first[i]..first[i + 1]]`.
+        let inputs: Vec<[f32; INPUTS]> =
+            scaled.iter().map(|p| [p.x, p.y, p.z, length * LENGTH_SCALE, p.x - centroid.x, p.y - centroid.y]).collect();
+        let e = dense_rows::<INPUTS, HIDDEN>(wt(0), Some(t(1)), &inputs, true);
+        let mut h = dense_rows::<HIDDEN, HIDDEN>(wt(2), Some(t(3)), &e, true);
+        // The radius graph, the same for every message step: node i's neighbours are the set
+        // bits of its row `near[i * words..]`, read in order of j, each row's tests a branchless
+        // loop over the coordinates (which vectorises).
         let r2 = (RADIUS * POSITION_SCALE).powi(2);
-        let mut edges: Vec<(usize, Vec2)> = Vec::with_capacity(n * 8);
-        let mut first = Vec::with_capacity(n + 1);
-        for (i, pi) in scaled.iter().enumerate() {
-            first.push(edges.len());
-            for (j, pj) in scaled.iter().enumerate() {
-                let d = Vec2::new(pj.x - pi.x, pj.y - pi.y);
-                if j != i && d.length_squared() < r2 {
-                    edges.push((j, d));
+        let words = n.div_ceil(64);
+        let (xs, ys): (Vec<f32>, Vec<f32>) = scaled.iter().map(|p| (p.x, p.y)).unzip();
+        let mut near = vec![0u64; n * words];
+        for (i, row) in near.chunks_exact_mut(words).enumerate() {
+            let (xi, yi) = (xs[i], ys[i]);
+            for (w, bits) in row.iter_mut().enumerate() {
+                let (xw, yw) = (&xs[w * 64..n.min(w * 64 + 64)], &ys[w * 64..n.min(w * 64 + 64)]);
+                for (k, (x, y)) in xw.iter().zip(yw).enumerate() {
+                    let (dx, dy) = (x - xi, y - yi);
+                    *bits |= ((dx * dx + dy * dy < r2) as u64) << k;
                 }
             }
+            row[i / 64] &= !(1u64 << (i % 64));
         }
-        first.push(edges.len());
+        // The message σ(a_j + B (p_j − p_i) + c) as σ(a′_j − b_i), with b_i = B p_i per node
+        // and a′_j = (a_j + c) + b_j per node and step: one subtraction per edge.
         let (bx, by, c) = (&host.bx, &host.by, t(6));
-        let mut a = vec![[0.0f32; HIDDEN]; n];
-        let mut next = vec![[0.0f32; HIDDEN]; n];
+        let bp: Vec<[f32; HIDDEN]> =
+            scaled.iter().map(|p| std::array::from_fn(|k| bx[k] * p.x + by[k] * p.y)).collect();
+        let mut cat = vec![[0.0f32; 2 * HIDDEN]; n];
         for _ in 0..MESSAGE_STEPS {
-            for j in 0..n {
-                a[j] = dense::<HIDDEN>(wt(4), None, &h[j], false);
+            let mut a = dense_rows::<HIDDEN, HIDDEN>(wt(4), None, &h, false);
+            for (aj, bj) in a.iter_mut().zip(&bp) {
+                for k in 0..HIDDEN {
+                    aj[k] = (aj[k] + c[k]) + bj[k];
+                }
             }
-            for i in 0..n {
+            for (i, row) in cat.iter_mut().enumerate() {
                 let mut m = [0.0f32; HIDDEN];
-                let mine = &edges[first[i]..first[i + 1]];
-                for &(j, d) in mine {
-                    for k in 0..HIDDEN {
-                        m[k] += (a[j][k] + bx[k] * d.x + by[k] * d.y + c[k]).max(0.0);
+                let mut count = 0u32;
+                for (w, &bits) in near[i * words..(i + 1) * words].iter().enumerate() {
+                    count += bits.count_ones();
+                    let mut bits = bits;
+                    while bits != 0 {
+                        let j = w * 64 + bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        for k in 0..HIDDEN {
+                            m[k] += (a[j][k] - bp[i][k]).max(0.0);
+                        }
                     }
                 }
-                let inv = 1.0 / mine.len().max(1) as f32;
-                let mut cat = [0.0f32; 2 * HIDDEN];
-                cat[..HIDDEN].copy_from_slice(&h[i]);
+                let inv = 1.0 / count.max(1) as f32;
+                row[..HIDDEN].copy_from_slice(&h[i]);
                 for k in 0..HIDDEN {
-                    cat[HIDDEN + k] = m[k] * inv;
-                }
-                let u = dense::<HIDDEN>(wt(7), Some(t(8)), &cat, true);
-                for k in 0..HIDDEN {
-                    next[i][k] = h[i][k] + u[k];
+                    row[HIDDEN + k] = m[k] * inv;
                 }
             }
-            std::mem::swap(&mut h, &mut next);
+            let u = dense_rows::<{ 2 * HIDDEN }, HIDDEN>(wt(7), Some(t(8)), &cat, true);
+            for (hi, ui) in h.iter_mut().zip(&u) {
+                for k in 0..HIDDEN {
+                    hi[k] += ui[k];
+                }
+            }
         }
-        let mut out = Vec::with_capacity(n);
-        for hi in &h {
-            let d = dense::<HIDDEN>(wt(9), Some(t(10)), hi, true);
-            let o = dense::<2>(wt(11), Some(t(12)), &d, false);
-            out.push(Vec2::new(o[0], o[1]) / POSITION_SCALE);
-        }
-        out
+        let d = dense_rows::<HIDDEN, HIDDEN>(wt(9), Some(t(10)), &h, true);
+        dense_rows::<HIDDEN, 2>(wt(11), Some(t(12)), &d, false)
+            .iter()
+            .map(|o| Vec2::new(o[0], o[1]) / POSITION_SCALE)
+            .collect()
     }
 }
-
 /// The nearest planar rigid motion taking points `a` to `b` (2D Procrustes on the table
 /// plane): (rotation angle, centroid of `a`, centroid of `b`).
 pub(crate) fn procrustes(a: &[Vec2], b: &[Vec2]) -> (f32, Vec2, Vec2) {
@@ -449,7 +505,8 @@ mod tests {
                     let d = Vec2::new(p[j].x - p[i].x, p[j].y - p[i].y);
                     if j != i && d.length_squared() < r2 {
                         for k in 0..HIDDEN {
-                            m[k] += (a[j][k] + t(5)[2 * k] * d.x + t(5)[2 * k + 1] * d.y + t(6)[k]).max(0.0);
+                            let b = |q: Vec3| t(5)[2 * k] * q.x + t(5)[2 * k + 1] * q.y;
+                            m[k] += ((a[j][k] + t(6)[k]) + b(p[j]) - b(p[i])).max(0.0);
                         }
                         count += 1;
                     }
@@ -472,7 +529,8 @@ mod tests {
     #[test]
     fn the_vectorised_forward_is_the_row_major_one_bit_for_bit() {
         let mut rng = crate::rng::Rng::new(20261218);
-        for (n, spread) in [(40, 0.06), (64, 0.1), (7, 0.02), (1, 0.0)] {
+        // 100 keypoints: two words of neighbour bits per keypoint.
+        for (n, spread) in [(40, 0.06), (64, 0.1), (100, 0.1), (7, 0.02), (1, 0.0), (0, 0.0)] {
             let net = PushNet::from_flat((0..WEIGHT_COUNT).map(|_| rng.range(-0.5, 0.5)).collect()).unwrap();
             let pts: Vec<Vec3> = (0..n)
                 .map(|_| Vec3::new(rng.range(-spread, spread), rng.range(-spread, spread), rng.range(0.0, 0.05)))
