@@ -4,7 +4,7 @@
 //! bundled goal (M = 1024, T = 10, N = 20, goal matching included), with its time breakdown
 //! printed once, and the same solve with the learned push model against the analytic one on 40
 //! keypoints; goal matching alone (`goal_match`); the learned push model's forward pass alone
-//! (`push_net`). The CPU twin and the GPU kernel on whatever adapter exists;
+//! (`push_net`); pile rollouts and a pile solve (`pile`). The CPU twin and the GPU kernel on whatever adapter exists;
 //! `D3F_BENCH_GPU=0` skips the GPU.
 #![expect(missing_docs, reason = "criterion's macros generate undocumented functions")]
 
@@ -247,5 +247,40 @@ fn bench_push_net(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_rollout, bench_solve, bench_goal_match, bench_push_net);
+/// Pile rollouts (`kernel::pile`: the sweep rule, the Chamfer cost): a batch of M = 1024 three-push
+/// sequences on piles of 100 and 1000 particles against goals of as many, on each backend; and
+/// a whole pile solve (M = 1024, T = 3, N = 20) on the 100-particle pile.
+fn bench_pile(c: &mut Criterion) {
+    use d3fields::plan::pile::{plan_pile, PileModel, PileProblem, PileSettings};
+    let mut rng = Rng::new(13);
+    let mut disc = |n: usize, centre: Vec2| -> Vec<Vec2> {
+        (0..n).map(|_| centre + Vec2::new(rng.range(-0.04, 0.04), rng.range(-0.04, 0.04))).collect()
+    };
+    let piles: Vec<(usize, Vec<Vec2>, Vec<Vec2>)> = [100usize, 1000]
+        .into_iter()
+        .map(|n| (n, disc(n, Vec2::new(-0.1, 0.0)), disc(n, Vec2::new(0.1, 0.05))))
+        .collect();
+    let model = PileModel::Sweep { max_length: 0.2, half_width: 0.03 };
+    let (m, t) = (1024usize, 3usize);
+    let actions: Vec<f32> = (0..m * t * 4).map(|_| rng.range(-0.2, 0.2)).collect();
+    let mut group = c.benchmark_group("pile");
+    group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
+    group.throughput(Throughput::Elements(m as u64));
+    for (name, engine) in engines(false) {
+        for (n, pile, goal) in &piles {
+            let problem = PileProblem { particles: pile, goal, model, horizon: t };
+            group.bench_function(BenchmarkId::new(name, format!("costs_M{m}_T{t}_P{n}_G{n}")), |b| {
+                b.iter(|| engine.pile_costs(&problem, &actions).expect("pile costs"))
+            });
+        }
+        let (_, pile, goal) = &piles[0];
+        let settings = PileSettings::default();
+        group.bench_function(BenchmarkId::new(name, "solve_M1024_T3_N20_P100"), |b| {
+            b.iter(|| plan_pile(&engine, pile, goal, &d3fields::DEFAULT_WORKSPACE, &settings).expect("pile plan"))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_rollout, bench_solve, bench_goal_match, bench_push_net, bench_pile);
 criterion_main!(benches);

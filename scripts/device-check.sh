@@ -70,7 +70,7 @@ phase build 200 cargo build --release --all-targets || { cat "$report"; exit 1; 
 phase tests "$test_s" cargo test --release --test parity_fuse --test parity_fps --test tracking \
   --test planning --test keypoints --test mesh --test send_sync --test known_answers --test shared_device \
   --test device_faults --test embed --test correspond --test shader_build --test parity_grasp --test grasp \
-  --test rearrange --test semantic --test dinov2 --test parity_vit
+  --test rearrange --test semantic --test dinov2 --test parity_vit --test parity_pile
 grep -E '^test result' "$out/tests.log" | sed 's/^/    /' >>"$report"
 
 echo -e '\n## Embedding (the caller-device example on the bundled scene)' >>"$report"

@@ -19,6 +19,7 @@ use crate::cpu::CpuBackend;
 use crate::gpu::GpuBackend;
 pub(crate) use crate::gpu::{DeviceLayout, DeviceQuery};
 pub use crate::kernel::fps::FpsError;
+use crate::kernel::pile::PileProblem;
 use crate::kernel::rollout::check_actions;
 pub use crate::kernel::vit::{VitBatch, VitBlock, VitPrecision, VitShape, VitTimings, VitWeights};
 pub use crate::kernel::DeviceObjects;
@@ -197,6 +198,18 @@ impl Engine {
         actions: &[f32],
     ) -> Result<(Vec<f32>, RolloutTimings), FieldError> {
         self.prepare_rollouts(problem)?.costs(actions)
+    }
+
+    /// Rolls out and costs a batch of push sequences on a pile (`kernel::pile`: the sweep rule,
+    /// the Chamfer cost against the goal particles): `actions` holds `samples × horizon × 4`
+    /// numbers, one cost per sample comes back.
+    pub fn pile_costs(&self, problem: &PileProblem<'_>, actions: &[f32]) -> Result<Vec<f32>, FieldError> {
+        problem.check()?;
+        let samples = problem.samples(actions)?;
+        if samples == 0 {
+            return Ok(Vec::new());
+        }
+        self.backend()?.pile_costs(problem, actions, samples)
     }
 
     /// Farthest point sampling (SPEC §4) of `k` of `points` from index `start` on the backend:

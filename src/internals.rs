@@ -43,6 +43,11 @@ pub mod kernel {
         pub use crate::kernel::grasp::{template, LINE};
     }
 
+    /// Pile rollouts.
+    pub mod pile {
+        pub use crate::kernel::pile::sample_cost;
+    }
+
     /// The learned push model.
     pub mod push_net {
         pub use crate::kernel::push_net::WEIGHT_COUNT;

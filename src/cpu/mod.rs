@@ -11,6 +11,7 @@ pub(crate) mod fuse;
 pub(crate) mod goal_match;
 pub(crate) mod grasp;
 pub(crate) mod mpc;
+pub(crate) mod pile;
 pub(crate) mod project_maps;
 pub(crate) mod rollout;
 pub(crate) mod track;
@@ -510,6 +511,15 @@ impl Backend for CpuBackend {
 
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError> {
         Ok(fps::farthest_point_sampling(problem)?)
+    }
+
+    fn pile_costs(
+        &mut self,
+        problem: &crate::kernel::pile::PileProblem<'_>,
+        actions: &[f32],
+        _samples: usize,
+    ) -> Result<Vec<f32>, FieldError> {
+        Ok(pile::costs(problem, actions))
     }
 
     fn prepare_vit(

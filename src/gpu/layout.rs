@@ -124,6 +124,27 @@ pub(crate) struct FpsParams {
     pub(crate) _pad2: u32,
 }
 
+/// Must match `PileParams` in `shaders/pile.wgsl`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub(crate) struct PileParams {
+    /// Particles.
+    pub(crate) n_particles: u32,
+    /// Goal particles.
+    pub(crate) n_goal: u32,
+    /// Pushes per sequence.
+    pub(crate) horizon: u32,
+    /// Samples in the batch.
+    pub(crate) n_samples: u32,
+    /// Longest push, metres.
+    pub(crate) max_length: f32,
+    /// Half the pusher's width, metres.
+    pub(crate) half_width: f32,
+    /// Workgroups per row of the dispatch.
+    pub(crate) row_groups: u32,
+    pub(crate) _pad0: u32,
+}
+
 /// Must match `VitParams` in `shaders/vit.wgsl` (one struct for its four entry points; each
 /// member's use is stated there).
 #[repr(C)]
@@ -570,6 +591,20 @@ mod tests {
                     half,
                     _pad1,
                     _pad2
+                }),
+            ),
+            check::<PileParams>(
+                "pile",
+                "PileParams",
+                &members!(PileParams {
+                    n_particles,
+                    n_goal,
+                    horizon,
+                    n_samples,
+                    max_length,
+                    half_width,
+                    row_groups,
+                    _pad0
                 }),
             ),
             check::<FpsParams>(

@@ -20,6 +20,7 @@ pub(crate) mod goal_match;
 mod grasp;
 mod layout;
 pub(crate) mod mpc;
+mod pile;
 mod project_maps;
 pub(crate) mod resident;
 mod rollout;
@@ -88,6 +89,7 @@ pub struct GpuBackend {
     fuse: fuse::FuseKernel,
     project: project_maps::ProjectKernel,
     fps: fps::FpsKernel,
+    pile: pile::PileKernel,
     track: track::TrackKernel,
     goal_match: goal_match::GoalMatchKernel,
     grasp: grasp::GraspKernel,
@@ -129,6 +131,7 @@ impl GpuBackend {
             fuse: fuse::FuseKernel::new(&ctx)?,
             project: project_maps::ProjectKernel::new(&ctx)?,
             fps: fps::FpsKernel::new(&ctx)?,
+            pile: pile::PileKernel::new(&ctx)?,
             track: track::TrackKernel::new(&ctx)?,
             goal_match: goal_match::GoalMatchKernel::new(&ctx)?,
             grasp: grasp::GraspKernel::new(&ctx)?,
@@ -389,6 +392,15 @@ impl Backend for GpuBackend {
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError> {
         problem.check()?;
         Ok(self.fps.run(&self.ctx, &mut self.scratch, problem)?)
+    }
+
+    fn pile_costs(
+        &mut self,
+        problem: &crate::kernel::pile::PileProblem<'_>,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<Vec<f32>, FieldError> {
+        Ok(self.pile.run(&self.ctx, &mut self.scratch, problem, actions, samples)?)
     }
 
     fn prepare_vit(&mut self, key: VitKey, weights: &VitWeights, precision: VitPrecision) -> Result<(), FieldError> {

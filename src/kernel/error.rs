@@ -6,6 +6,7 @@ use glam::Vec3;
 use super::fps::FpsError;
 use super::goal_match::GoalMatchError;
 use super::grasp::GraspError;
+use super::pile::PileError;
 use super::rollout::RolloutError;
 use super::track::TrackProblemError;
 use super::AdapterPreference;
@@ -94,6 +95,9 @@ pub enum FieldError {
     /// A sampling problem the kernel rejects.
     #[error(transparent)]
     Fps(#[from] FpsError),
+    /// A pile rollout problem or batch the kernel rejects.
+    #[error(transparent)]
+    Pile(#[from] PileError),
     /// The GPU backend failed.
     #[error(transparent)]
     Gpu(#[from] GpuError),
@@ -283,7 +287,8 @@ impl FieldError {
             | Self::GoalMatch(_)
             | Self::Rollout(_)
             | Self::Grasp(_)
-            | Self::Fps(_) => ErrorKind::Input,
+            | Self::Fps(_)
+            | Self::Pile(_) => ErrorKind::Input,
         }
     }
 }

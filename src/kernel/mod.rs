@@ -16,6 +16,7 @@ pub(crate) mod fuse;
 pub(crate) mod goal_match;
 pub(crate) mod grasp;
 pub(crate) mod mpc;
+pub(crate) mod pile;
 pub(crate) mod project_maps;
 pub(crate) mod push_net;
 pub(crate) mod rollout;
@@ -198,6 +199,14 @@ pub trait Backend: Send + 'static {
     /// Farthest point sampling (SPEC §4): the picked indices in order (the problem has at least
     /// one pick).
     fn farthest_point_sampling(&mut self, problem: &FpsProblem<'_>) -> Result<Vec<usize>, FieldError>;
+    /// Rolls out and costs a batch of `samples` push sequences on a pile (`kernel::pile`; the
+    /// problem and batch are checked): one cost per sample.
+    fn pile_costs(
+        &mut self,
+        problem: &pile::PileProblem<'_>,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<Vec<f32>, FieldError>;
     /// Keeps a vision transformer's checked weights under `key` for the batches that follow
     /// (`kernel::vit`) at `precision`: the CPU packs them for its matrix kernel, a GPU uploads
     /// them once.

@@ -17,6 +17,7 @@
 pub mod dynamics;
 pub mod goal;
 pub mod mpc;
+pub mod pile;
 pub(crate) mod report;
 pub(crate) mod task;
 

@@ -1,0 +1,109 @@
+//! Planning pushes for a pile of small pieces (issue 27's Collect Debris): the pile as particles
+//! on the table plane, the goal as the particles of the pile where it should end up, and an MPC
+//! solve over push sequences whose rollouts and Chamfer costs run on the engine's backend
+//! (`shaders/pile.wgsl` and its CPU twin; the model and cost in [`PileModel`] and
+//! [`chamfer`]).
+//!
+//! The model today is the closed-form sweep, the baseline a learned particle model is to beat;
+//! the pile's particles come from the caller (the simulator's pieces, or surface points of the
+//! fused field above the table).
+
+use std::time::Instant;
+
+use glam::Vec2;
+
+use super::mpc::{Mpc, MpcSettings, MpcTimings};
+use super::{PlanError, RolloutTimings};
+use crate::engine::Engine;
+use crate::workspace::Workspace;
+
+pub use crate::kernel::pile::{
+    chamfer, roll_out, sweep_step, PileError, PileModel, PileProblem, MAX_GOAL, MAX_PARTICLES,
+};
+
+/// A pile plan's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PileSettings {
+    /// The solve (its horizon is the pushes planned).
+    pub mpc: MpcSettings,
+    /// The pile's dynamics.
+    pub model: PileModel,
+}
+
+impl Default for PileSettings {
+    /// Three pushes, M = 1024, N = 20; the sweep with the push task's pusher (20 cm pushes,
+    /// 1.5 cm half width) widened to 3 cm, a spatula's width for gathering pieces.
+    fn default() -> Self {
+        Self {
+            mpc: MpcSettings { horizon: 3, ..MpcSettings::default() },
+            model: PileModel::Sweep { max_length: 0.2, half_width: 0.03 },
+        }
+    }
+}
+
+/// A planned push sequence for a pile.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PilePlan {
+    /// `horizon × 4` numbers: each push's start and end on the table.
+    pub actions: Vec<f32>,
+    /// The Chamfer cost the model predicts after them (m²).
+    pub cost: f32,
+    /// The cost of doing nothing.
+    pub start_cost: f32,
+    /// Where the model puts the particles after them.
+    pub predicted: Vec<Vec2>,
+    /// The best cost after each iteration.
+    pub history: Vec<f32>,
+    /// The solve's time.
+    pub timings: MpcTimings,
+}
+
+/// Plans `settings.mpc.horizon` pushes moving `particles` towards `goal` inside `workspace`
+/// (push starts and ends within its table rectangle) on `engine`'s backend. The first push
+/// tried runs from behind the pile's centroid through it towards the goal's.
+pub fn plan_pile(
+    engine: &Engine,
+    particles: &[Vec2],
+    goal: &[Vec2],
+    workspace: &Workspace,
+    settings: &PileSettings,
+) -> Result<PilePlan, PlanError> {
+    let problem = PileProblem { particles, goal, model: settings.model, horizon: settings.mpc.horizon };
+    problem.check().map_err(crate::kernel::FieldError::from)?;
+    let mean = |v: &[Vec2]| v.iter().copied().sum::<Vec2>() / v.len() as f32;
+    let (from, to) = (mean(particles), mean(goal));
+    let dir = (to - from).try_normalize().unwrap_or(Vec2::X);
+    let back = from - dir * 0.05;
+    let (lo, hi) = (workspace.min, workspace.max);
+    let mut mpc = Mpc::new(
+        settings.mpc.clone(),
+        vec![lo.x, lo.y, lo.x, lo.y],
+        vec![hi.x, hi.y, hi.x, hi.y],
+        vec![0.04; 4],
+        &[back.x, back.y, to.x, to.y],
+    )?;
+    let result = mpc.optimize(|batch| {
+        let t0 = Instant::now();
+        let costs = engine.pile_costs(&problem, batch)?;
+        Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
+    })?;
+    Ok(PilePlan {
+        predicted: roll_out(&problem, &result.actions),
+        start_cost: chamfer(particles, goal),
+        actions: result.actions,
+        cost: result.cost,
+        history: result.history,
+        timings: result.timings,
+    })
+}
+
+/// The fraction of `particles` within `radius` of some goal particle: the share of pieces
+/// inside the goal region, the region being the goal pile's particles grown by `radius`.
+pub fn fraction_inside(particles: &[Vec2], goal: &[Vec2], radius: f32) -> f32 {
+    if particles.is_empty() {
+        return 0.0;
+    }
+    let r2 = radius * radius;
+    let inside = particles.iter().filter(|p| goal.iter().any(|g| (**p - *g).length_squared() <= r2)).count();
+    inside as f32 / particles.len() as f32
+}

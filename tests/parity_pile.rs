@@ -1,0 +1,168 @@
+//! `shaders/pile.wgsl` against its CPU twin (`kernel::pile`): the costs of random push
+//! sequences on random piles, from one particle to the kernel's limit, a sample to more
+//! samples than one dispatch row holds; and the planner on every engine.
+
+mod common;
+
+use common::{engines, gpu_backend, seed, Rng};
+use d3fields::internals::kernel::pile::sample_cost;
+use d3fields::internals::Backend;
+use d3fields::plan::pile::{fraction_inside, plan_pile, sweep_step, PileError, PileModel, PileProblem, PileSettings};
+use d3fields::{FieldError, DEFAULT_WORKSPACE};
+use glam::Vec2;
+
+/// The costs are sums of up to 1024 squared distances each way, added in another order on the
+/// device (a tree over 64 threads) and perhaps with fused multiply-adds: a relative error of a
+/// few float32 roundings per term, well under this.
+const COST_REL: f32 = 1e-4;
+
+/// A particle within this (metres) of the swept rectangle's edge, or of its start or end line,
+/// may be carried on one backend and not the other: the device may contract the frame's
+/// products into fused multiply-adds and round the push's length another way, which moves a
+/// coordinate of up to 0.6 m by a few 1e-8 m; this is 30 times that.
+const EDGE: f32 = 1e-6;
+
+/// Whether any push of `actions` leaves a particle of `problem` within [`EDGE`] of its band's
+/// boundary (replayed with the twin's math).
+fn ambiguous(problem: &PileProblem<'_>, actions: &[f32]) -> bool {
+    let PileModel::Sweep { max_length, half_width } = problem.model;
+    let mut p = problem.particles.to_vec();
+    for a in actions.chunks_exact(4) {
+        let start = Vec2::new(a[0], a[1]);
+        let d = Vec2::new(a[2], a[3]) - start;
+        let len = d.length();
+        if len > 1e-6 {
+            let (dir, l) = (d / len, len.min(max_length));
+            for q in &p {
+                let r = *q - start;
+                let (along, across) = (r.dot(dir), r.x * dir.y - r.y * dir.x);
+                // Carried by a band shrunk by EDGE and by one grown by EDGE: if only by one,
+                // either backend may carry it.
+                let inside = |e: f32| across.abs() <= half_width + e && along >= -e && along < l + e;
+                if inside(-EDGE) != inside(EDGE) {
+                    return true;
+                }
+            }
+        } else if (len - 1e-6).abs() < 1e-7 {
+            return true;
+        }
+        sweep_step(&mut p, a, max_length, half_width);
+    }
+    false
+}
+
+fn disc(rng: &mut Rng, n: usize, centre: Vec2, radius: f32) -> Vec<Vec2> {
+    (0..n)
+        .map(|_| {
+            let (r, t) = (radius * rng.f32().sqrt(), rng.range(0.0, std::f32::consts::TAU));
+            centre + Vec2::from_angle(t) * r
+        })
+        .collect()
+}
+
+#[test]
+fn gpu_pile_costs_match_the_twin() {
+    let mut rng = Rng::new(seed("pile parity"));
+    let Some(mut gpu) = gpu_backend() else { return };
+    // (particles, goal particles, samples, horizon): one of each; a workgroup's 64 threads
+    // ± 1; many workgroups; the kernel's limits; more samples than a dispatch row (65 535).
+    let cases = [
+        (1usize, 1usize, 1usize, 1usize),
+        (63, 17, 300, 2),
+        (65, 200, 70, 3),
+        (700, 300, 130, 2),
+        (1024, 1024, 12, 1),
+        (8, 4, 66_000, 1),
+    ];
+    for (n, g, samples, horizon) in cases {
+        let at = Vec2::new(rng.range(-0.1, 0.1), rng.range(-0.1, 0.1));
+        let particles = disc(&mut rng, n, at, 0.06);
+        let at = Vec2::new(rng.range(-0.2, 0.2), rng.range(-0.2, 0.2));
+        let goal = disc(&mut rng, g, at, 0.05);
+        let model = PileModel::Sweep { max_length: rng.range(0.05, 0.25), half_width: rng.range(0.005, 0.05) };
+        let problem = PileProblem { particles: &particles, goal: &goal, model, horizon };
+        // Pushes through the pile, others anywhere, some of no length and some past the longest.
+        let actions: Vec<f32> = (0..samples * horizon)
+            .flat_map(|_| {
+                let start = Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
+                let end = match rng.below(5) {
+                    0 => start,
+                    1 => {
+                        let through = particles[rng.below(n)];
+                        start + (through - start) * 3.0
+                    }
+                    _ => Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
+                };
+                [start.x, start.y, end.x, end.y]
+            })
+            .collect();
+        let got = gpu.pile_costs(&problem, &actions, samples).unwrap();
+        assert_eq!(got.len(), samples);
+        let per = horizon * 4;
+        let mut skipped = 0;
+        let mut moved = 0;
+        for (s, seq) in actions.chunks_exact(per).enumerate() {
+            if ambiguous(&problem, seq) {
+                skipped += 1;
+                continue;
+            }
+            let want = sample_cost(&problem, seq);
+            moved += usize::from(want != d3fields::plan::pile::chamfer(&particles, &goal));
+            assert!(
+                (got[s] - want).abs() <= COST_REL * want.abs() + 1e-12,
+                "n {n}, goal {g}, sample {s}: GPU {} against the twin's {want}",
+                got[s]
+            );
+        }
+        // A 700-particle pile puts about one sample in 200 on an edge.
+        assert!(skipped * 50 <= samples.max(50), "n {n}: {skipped} of {samples} samples on a band's edge");
+        assert!(samples < 10 || moved > 0, "n {n}: no sample moved the pile, so nothing was compared");
+    }
+}
+
+#[test]
+fn bad_pile_problems_are_typed_errors_on_every_engine() {
+    let p = [Vec2::ZERO; 3];
+    let model = PileModel::Sweep { max_length: 0.2, half_width: 0.02 };
+    for (name, engine) in engines() {
+        let none = PileProblem { particles: &[], goal: &p, model, horizon: 1 };
+        let e = engine.pile_costs(&none, &[0.0; 4]).unwrap_err();
+        assert!(matches!(e, FieldError::Pile(PileError::Particles { .. })), "{name}: {e}");
+        let ok = PileProblem { particles: &p, goal: &p, model, horizon: 2 };
+        let e = engine.pile_costs(&ok, &[0.0; 6]).unwrap_err();
+        assert!(matches!(e, FieldError::Pile(PileError::Actions { values: 6, .. })), "{name}: {e}");
+        assert!(engine.pile_costs(&ok, &[]).unwrap().is_empty(), "{name}");
+    }
+}
+
+#[test]
+fn the_planner_gathers_a_pile_into_its_goal_on_every_engine() {
+    let mut rng = Rng::new(seed("pile planner"));
+    let pile = disc(&mut rng, 60, Vec2::new(-0.12, 0.0), 0.04);
+    let goal = disc(&mut rng, 60, Vec2::new(0.1, 0.06), 0.03);
+    let mut settings = PileSettings::default();
+    settings.mpc.samples = 256;
+    settings.mpc.iterations = 15;
+    let PileModel::Sweep { max_length, half_width } = settings.model;
+    for (name, engine) in engines() {
+        let plan = plan_pile(&engine, &pile, &goal, &DEFAULT_WORKSPACE, &settings).unwrap();
+        assert_eq!(plan.actions.len(), 3 * 4);
+        assert!(plan.history.windows(2).all(|w| w[1] <= w[0]), "{name}: {:?}", plan.history);
+        // Executed by the model it was planned with, the plan does what it predicts ...
+        let mut after = pile.clone();
+        for a in plan.actions.chunks_exact(4) {
+            sweep_step(&mut after, a, max_length, half_width);
+        }
+        assert_eq!(after, plan.predicted, "{name}");
+        // ... and most pieces end within 1.5 cm of the goal pile, at a fraction of the start cost.
+        let inside = fraction_inside(&after, &goal, 0.015);
+        let before = fraction_inside(&pile, &goal, 0.015);
+        assert!(
+            inside >= 0.8 && before == 0.0,
+            "{name}: {inside} of the pieces inside (cost {} from {})",
+            plan.cost,
+            plan.start_cost
+        );
+        assert!(plan.cost < 0.1 * plan.start_cost, "{name}: cost {} from {}", plan.cost, plan.start_cost);
+    }
+}
