@@ -286,3 +286,19 @@ def plan(
 ) -> Dict[str, Any]:
     """Sampling-MPC plan for tracked instance `object` ("pick-place" or "push"), as plan.json;
     `dynamics` "analytic", "learned" or "learned:PATH" (push only)."""
+
+def plan_pile(
+    engine: Engine,
+    particles: npt.NDArray[np.float32],
+    goal: npt.NDArray[np.float32],
+    samples: int = 1024,
+    horizon: int = 3,
+    iterations: int = 20,
+    seed: int = 0,
+    workspace: Optional[Tuple[Vec3, Vec3]] = None,
+    max_length: float = 0.2,
+    half_width: float = 0.03,
+) -> Dict[str, Any]:
+    """Pushes gathering a pile ((N, 2) table-plane particles) into the goal pile ((G, 2)) with
+    the sweep model and the Chamfer cost: {"actions" (horizon, 4), "cost", "start_cost",
+    "history", "predicted" (N, 2)}."""

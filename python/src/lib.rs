@@ -911,6 +911,7 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<dinov2::Dinov2>()?;
     m.add_function(wrap_pyfunction!(planning::match_goal, m)?)?;
     m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
+    m.add_function(wrap_pyfunction!(planning::plan_pile, m)?)?;
     m.add("FAR", d3fields::FAR)?;
     m.add("__version__", d3fields::VERSION)?;
     m.add("DEFAULT_SEMANTIC_COUNT", d3fields::semantic::DEFAULT_COUNT)?;

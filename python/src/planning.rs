@@ -394,3 +394,52 @@ pub(crate) fn plan<'py>(
     d.set_item("timings_ms", t)?;
     Ok(d)
 }
+
+fn table_points_of(points: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<glam::Vec2>> {
+    let a: PyReadonlyArray2<'_, f32> = points
+        .extract()
+        .map_err(|_| PyTypeError::new_err(format!("{what} must be a float32 array of shape (N, 2)")))?;
+    if a.shape()[1] != 2 {
+        return Err(PyValueError::new_err(format!("{what} must have shape (N, 2), got {:?}", a.shape())));
+    }
+    Ok(contiguous(&a, what)?.chunks_exact(2).map(glam::Vec2::from_slice).collect())
+}
+
+/// Plans `horizon` pushes gathering a pile (`particles`, (N, 2) float32 table-plane points) into
+/// the goal pile (`goal`, (G, 2)) with the sweep model and the Chamfer cost (`plan::pile`).
+/// Returns {"actions" (horizon, 4) float32: each push's start and end, "cost" (m², predicted
+/// after them), "start_cost", "history" (best cost per iteration), "predicted" (N, 2)}.
+#[pyfunction]
+#[pyo3(signature = (engine, particles, goal, samples = 1024, horizon = 3, iterations = 20, seed = 0, workspace = None, max_length = 0.2, half_width = 0.03))]
+#[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
+pub(crate) fn plan_pile<'py>(
+    py: Python<'py>,
+    engine: &Engine,
+    particles: &Bound<'py, PyAny>,
+    goal: &Bound<'py, PyAny>,
+    samples: usize,
+    horizon: usize,
+    iterations: usize,
+    seed: u64,
+    workspace: Option<([f32; 3], [f32; 3])>,
+    max_length: f32,
+    half_width: f32,
+) -> PyResult<Bound<'py, PyDict>> {
+    use d3fields::plan::pile::{self, PileModel, PileSettings};
+    let (particles, goal) = (table_points_of(particles, "particles")?, table_points_of(goal, "goal")?);
+    let workspace = workspace_of(workspace)?;
+    let mut settings = PileSettings { model: PileModel::Sweep { max_length, half_width }, ..PileSettings::default() };
+    settings.mpc.samples = samples;
+    settings.mpc.horizon = horizon;
+    settings.mpc.iterations = iterations;
+    settings.mpc.seed = seed;
+    let p = py.detach(|| pile::plan_pile(&engine.engine, &particles, &goal, &workspace, &settings)).map_err(raise)?;
+    let d = PyDict::new(py);
+    d.set_item("actions", to_numpy(py, p.actions.clone(), &[p.actions.len() / 4, 4])?)?;
+    d.set_item("cost", p.cost)?;
+    d.set_item("start_cost", p.start_cost)?;
+    d.set_item("history", to_numpy(py, p.history.clone(), &[p.history.len()])?)?;
+    let flat: Vec<f32> = p.predicted.iter().flat_map(|q| q.to_array()).collect();
+    d.set_item("predicted", to_numpy(py, flat, &[p.predicted.len(), 2])?)?;
+    Ok(d)
+}

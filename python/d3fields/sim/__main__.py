@@ -2,7 +2,9 @@
 --seeds A..B --out DIR` runs the closed loop on each seed (inclusive) and writes
 DIR/results.json and per seed DIR/seed_{s}/step_{k}_{cameras,reference}.png;
 `python -m d3fields.sim table --seeds A..B --out DIR` runs every Table 1 task and writes
-DIR/table.md, DIR/table.json and DIR/TASK/results.json."""
+DIR/table.md, DIR/table.json and DIR/TASK/results.json; `python -m d3fields.sim debris --seeds
+A..B --out DIR` runs Collect Debris (a pile pushed into a goal region) and writes
+DIR/debris.json."""
 
 import argparse
 import sys
@@ -61,6 +63,12 @@ def main(argv=None):
     tb.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
     tb.add_argument("--no-ablation", action="store_true", help="skip the RGBD+DINOv2 runs (half the time)")
     tb.add_argument("--features", default="standin", help="descriptor maps: standin or dinov2:PATH, as for run")
+    db = sub.add_parser("debris", help="Collect Debris: a pile of 30-100 pieces pushed into a goal region")
+    db.add_argument("--seeds", type=seeds, default=range(0, 20), help="A..B, inclusive (default 0..19)")
+    db.add_argument("--out", required=True, help="folder for debris.json")
+    db.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
+    db.add_argument("--budget", type=int, default=15, help="most pushes per episode")
+    db.add_argument("--samples", type=int, default=1024, help="MPC samples per iteration")
     c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
     c.add_argument("--episodes", type=int, default=20)
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")
@@ -111,6 +119,14 @@ def main(argv=None):
         table(args.seeds, args.out, tasks=tasks, robot=args.robot, backend=args.backend, ablation=not args.no_ablation,
               features=feature_model(parser, args.features))
         print(f"wrote {args.out}/table.md and {args.out}/table.json")
+        return 0
+    if args.command == "debris":
+        from .debris import run_debris
+
+        r = run_debris(args.seeds, out=args.out, backend=args.backend, budget=args.budget, samples=args.samples)
+        print(f"collect-debris (sweep model): success {r['success_rate']:.2f}, pieces inside {r['inside_mean']:.2f}, "
+              f"IoU {r['iou_mean']:.2f}, {r['pushes_mean']:.1f} pushes over {len(r['episodes'])} seeds; "
+              f"wrote {args.out}/debris.json")
         return 0
     if args.command == "tasks":
         for t in TASKS.values():

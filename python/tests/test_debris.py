@@ -1,0 +1,81 @@
+"""Collect Debris (d3fields.sim.debris, PyBullet): the pile's particles taken from the fused
+field lie on the pieces and cover them, the goal's lie in the goal disc, one planned push
+brings the pile towards its goal, and the command line writes debris.json."""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+import pytest
+
+if os.environ.get("D3F_REQUIRE_PYTHON") != "1":
+    pytest.importorskip("pybullet")  # an optional extra; CI installs it and requires it
+
+import d3fields  # noqa: E402
+from d3fields.sim import debris  # noqa: E402
+
+
+def nearest(a, b):
+    """Per row of `a`, the distance to the nearest row of `b`."""
+    return np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2), axis=1)
+
+
+def test_particles_from_the_field_lie_on_the_pieces_and_the_goal_in_its_disc():
+    world = debris.Debris(seed=5, pieces=40)
+    try:
+        engine = d3fields.Engine("cpu")
+        particles = world.particles(engine)
+        centres = world.centres()
+        assert 40 <= len(particles) <= debris.MAX_PARTICLES
+        # On the pieces (within a piece's length of a centre: the grid is 5 mm, the pieces 1.6 cm
+        # long, and an oblique camera's shadow of a piece reads as inside too) ...
+        assert np.mean(nearest(particles, centres) < 0.02) >= 0.95
+        # ... and every piece found.
+        assert np.mean(nearest(centres, particles) < 0.01) >= 0.95
+        mask, goal = world.goal()
+        assert mask.any() and len(goal) > 40
+        assert np.all(np.linalg.norm(goal - world.goal_centre, axis=1) <= world.radius + 0.015)
+        # The goal image did not move the pieces.
+        assert np.allclose(world.centres(), centres)
+    finally:
+        world.close()
+
+
+def test_a_planned_push_brings_the_pile_towards_its_goal():
+    world = debris.Debris(seed=7, pieces=40)
+    try:
+        engine = d3fields.Engine("cpu")
+        _, goal = world.goal()
+        before = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
+        plan = d3fields.plan_pile(engine, world.particles(engine), goal[: debris.MAX_PARTICLES], samples=256,
+                                  iterations=10, half_width=debris.HALF_WIDTH)
+        assert plan["actions"].shape == (3, 4) and plan["cost"] < plan["start_cost"]
+        a = plan["actions"][0]
+        world.world.push(a[:2], a[2:], half_width=debris.HALF_WIDTH)
+        after = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
+        assert after < before - 0.01, (before, after)
+    finally:
+        world.close()
+
+
+def test_plan_pile_rejects_bad_arrays_with_typed_errors():
+    engine = d3fields.Engine("cpu")
+    pile = np.zeros((3, 2), np.float32)
+    with pytest.raises(ValueError, match=r"\(N, 2\)"):
+        d3fields.plan_pile(engine, np.zeros((3, 3), np.float32), pile)
+    with pytest.raises(d3fields.InputError):
+        d3fields.plan_pile(engine, np.zeros((0, 2), np.float32), pile)
+
+
+def test_the_command_line_writes_debris_json():
+    with tempfile.TemporaryDirectory() as out:
+        subprocess.run([sys.executable, "-m", "d3fields.sim", "debris", "--seeds", "0", "--budget", "1",
+                        "--samples", "64", "--out", out], check=True, capture_output=True, text=True)
+        r = json.load(open(os.path.join(out, "debris.json")))
+        assert r["task"] == "collect-debris" and len(r["episodes"]) == 1
+        e = r["episodes"][0]
+        assert 30 <= e["pieces"] <= 100 and e["pushes"] <= 1
+        assert 0.0 <= e["inside"] <= 1.0 and 0.0 <= e["iou"] <= 1.0
