@@ -71,7 +71,7 @@ fn gpu_pile_costs_match_the_twin() {
         (63, 17, 300, 2),
         (65, 200, 70, 3),
         (700, 300, 130, 2),
-        (1024, 1024, 12, 1),
+        (1024, 1024, 40, 1),
         (8, 4, 66_000, 1),
     ];
     for (n, g, samples, horizon) in cases {
@@ -81,17 +81,26 @@ fn gpu_pile_costs_match_the_twin() {
         let goal = disc(&mut rng, g, at, 0.05);
         let model = PileModel::Sweep { max_length: rng.range(0.05, 0.25), half_width: rng.range(0.005, 0.05) };
         let problem = PileProblem { particles: &particles, goal: &goal, model, horizon };
-        // Pushes through the pile, others anywhere, some of no length and some past the longest.
+        // Pushes through the pile (from up to 0.8 of the longest push before one of its
+        // particles, some of them longer than the longest), others anywhere, some of no length.
+        let PileModel::Sweep { max_length, .. } = model;
         let actions: Vec<f32> = (0..samples * horizon)
             .flat_map(|_| {
-                let start = Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
-                let end = match rng.below(5) {
-                    0 => start,
-                    1 => {
-                        let through = particles[rng.below(n)];
-                        start + (through - start) * 3.0
+                let through = particles[rng.below(n)];
+                let dir = Vec2::from_angle(rng.range(0.0, std::f32::consts::TAU));
+                let (start, end) = match rng.below(5) {
+                    0 => {
+                        let start = Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
+                        (start, start)
                     }
-                    _ => Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
+                    1 | 2 => {
+                        let start = through - dir * rng.range(0.005, 0.8 * max_length);
+                        (start, start + dir * rng.range(0.5, 1.5) * max_length)
+                    }
+                    _ => (
+                        Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
+                        Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
+                    ),
                 };
                 [start.x, start.y, end.x, end.y]
             })
@@ -114,9 +123,12 @@ fn gpu_pile_costs_match_the_twin() {
                 got[s]
             );
         }
-        // A 700-particle pile puts about one sample in 200 on an edge.
-        assert!(skipped * 50 <= samples.max(50), "n {n}: {skipped} of {samples} samples on a band's edge");
-        assert!(samples < 10 || moved > 0, "n {n}: no sample moved the pile, so nothing was compared");
+        // A dense pile puts a few samples in a hundred on an edge (700 particles in a 6 cm disc,
+        // two pushes in five through it: about 6 %); a quarter would mean the test compares
+        // too little.
+        assert!(skipped * 4 <= samples, "n {n}: {skipped} of {samples} samples on a band's edge");
+        // Two in five pushes run into the pile: all but a few compared samples move it.
+        assert!(samples < 10 || moved * 5 >= samples, "n {n}: {moved} of {samples} samples moved the pile");
     }
 }
 
