@@ -28,8 +28,12 @@ use glam::Vec3;
 /// a truncated difference of at most mu = 0.02 m by a few 1e-9 m. 1e-6 m leaves margin.
 const DIST_TOLERANCE: f32 = 1e-6;
 /// Attributes with float32 maps: same order of summation; the weight `exp` differs by a few
-/// ulp, so a value built from ≤ 16 taps of |A| ≤ 1 differs by ~1e-6 relative.
-const F32_ABS: f32 = 2e-5;
+/// ulp, so a value built from ≤ 16 taps of |A| ≤ 1 differs by ~1e-6 relative. And the pixel
+/// coordinates differ by a few ulp (FMA contraction in the projection: an ulp is 7.6e-6 px at
+/// u ≈ 64), which moves a bilinear tap of random maps, whose neighbouring cells differ by up to
+/// 2, by up to ~4e-5 (D3F_SEED=1797627663924745428 had one value 2.2e-5 off; bugs are 1e-2 and
+/// more).
+const F32_ABS: f32 = 6e-5;
 const F32_REL: f32 = 1e-4;
 /// Attributes with float16 maps: each tap value is rounded to 11 significant bits (|error| ≤
 /// 2⁻¹² for |A| ≤ 1), and the coefficients of one point sum to at most 1.
