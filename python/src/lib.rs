@@ -264,12 +264,18 @@ fn output_dict<'py>(py: Python<'py>, out: d3fields::FieldOutput, lead: &[usize])
 }
 
 fn points_of(points: &Bound<'_, PyAny>) -> PyResult<Vec<Vec3>> {
-    let points: PyReadonlyArray2<'_, f32> =
-        points.extract().map_err(|_| PyTypeError::new_err("points must be a float32 array of shape (N, 3)"))?;
-    if points.shape()[1] != 3 {
-        return Err(PyValueError::new_err(format!("points must have shape (N, 3), got {:?}", points.shape())));
+    Ok(rows_of::<3>(points, "points")?.into_iter().map(Vec3::from).collect())
+}
+
+/// The rows of a float32 array of shape (N, D), or a TypeError / ValueError naming `what`.
+fn rows_of<const D: usize>(array: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<[f32; D]>> {
+    let a: PyReadonlyArray2<'_, f32> = array
+        .extract()
+        .map_err(|_| PyTypeError::new_err(format!("{what} must be a float32 array of shape (N, {D})")))?;
+    if a.shape()[1] != D {
+        return Err(PyValueError::new_err(format!("{what} must have shape (N, {D}), got {:?}", a.shape())));
     }
-    Ok(contiguous(&points, "points")?.chunks_exact(3).map(Vec3::from_slice).collect())
+    Ok(contiguous(&a, what)?.as_chunks::<D>().0.to_vec())
 }
 
 #[pymethods]

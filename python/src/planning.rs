@@ -396,13 +396,7 @@ pub(crate) fn plan<'py>(
 }
 
 fn table_points_of(points: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<glam::Vec2>> {
-    let a: PyReadonlyArray2<'_, f32> = points
-        .extract()
-        .map_err(|_| PyTypeError::new_err(format!("{what} must be a float32 array of shape (N, 2)")))?;
-    if a.shape()[1] != 2 {
-        return Err(PyValueError::new_err(format!("{what} must have shape (N, 2), got {:?}", a.shape())));
-    }
-    Ok(contiguous(&a, what)?.chunks_exact(2).map(glam::Vec2::from_slice).collect())
+    Ok(crate::rows_of::<2>(points, what)?.into_iter().map(glam::Vec2::from).collect())
 }
 
 /// Plans `horizon` pushes gathering a pile (`particles`, (N, 2) float32 table-plane points) into

@@ -127,9 +127,10 @@ struct Uploader<'a> {
 }
 
 impl Uploader<'_> {
-    fn buffer(&mut self, label: &'static str, v: &[f32]) -> Result<wgpu::Buffer, GpuError> {
-        self.ctx.check_binding(label, v.len() as u64 * 4)?;
-        self.bytes += v.len() as u64 * 4;
+    fn buffer<T: bytemuck::Pod>(&mut self, label: &'static str, v: &[T]) -> Result<wgpu::Buffer, GpuError> {
+        let bytes = std::mem::size_of_val(v) as u64;
+        self.ctx.check_binding(label, bytes)?;
+        self.bytes += bytes;
         Ok(init(self.ctx, label, v, wgpu::BufferUsages::STORAGE))
     }
 
@@ -138,24 +139,17 @@ impl Uploader<'_> {
     }
 
     /// A product's weight (float16 pairs when the uploader is half) and bias.
-    fn matrix(&mut self, label: &'static str, (w, b): &(Vec<f32>, Vec<f32>)) -> Result<Linear, GpuError> {
+    fn matrix(&mut self, label: &'static str, wb: &(Vec<f32>, Vec<f32>)) -> Result<Linear, GpuError> {
         if !self.half {
-            return Ok(Linear { w: self.buffer(label, w)?, b: self.buffer(label, b)? });
+            return self.linear(label, wb);
         }
-        let words: Vec<u32> = w.chunks_exact(2).map(|p| f16_pair(p[0], p[1])).collect();
-        self.ctx.check_binding(label, words.len() as u64 * 4)?;
-        self.bytes += words.len() as u64 * 4;
-        let w = self.ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(label),
-            contents: bytemuck::cast_slice(&words),
-            usage: wgpu::BufferUsages::STORAGE,
-        });
-        Ok(Linear { w, b: self.buffer(label, b)? })
+        let words: Vec<u32> = wb.0.chunks_exact(2).map(|p| f16_pair(p[0], p[1])).collect();
+        Ok(Linear { w: self.buffer(label, &words)?, b: self.buffer(label, &wb.1)? })
     }
 }
 
 /// A buffer holding `v` (4 zero bytes when empty: a binding cannot be empty).
-fn init(ctx: &GpuContext, label: &'static str, v: &[f32], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+fn init<T: bytemuck::Pod>(ctx: &GpuContext, label: &'static str, v: &[T], usage: wgpu::BufferUsages) -> wgpu::Buffer {
     ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
         contents: if v.is_empty() { &[0; 4] } else { bytemuck::cast_slice(v) },
@@ -232,7 +226,7 @@ impl VitKernel {
                 blocks,
                 norm,
                 half,
-                dummy: init(ctx, "vit dummy weight", &[0.0], wgpu::BufferUsages::STORAGE),
+                dummy: init(ctx, "vit dummy weight", &[0.0f32], wgpu::BufferUsages::STORAGE),
                 bytes: up.bytes,
             })
         })

@@ -10,8 +10,9 @@
 
 use std::time::Instant;
 
-use glam::Vec2;
+use glam::{Vec2, Vec3};
 
+use super::dynamics::{Dynamics, Push};
 use super::mpc::{Mpc, MpcSettings, MpcTimings};
 use super::{PlanError, RolloutTimings};
 use crate::engine::Engine;
@@ -74,14 +75,10 @@ pub fn plan_pile(
     let (from, to) = (mean(particles), mean(goal));
     let dir = (to - from).try_normalize().unwrap_or(Vec2::X);
     let back = from - dir * 0.05;
-    let (lo, hi) = (workspace.min, workspace.max);
-    let mut mpc = Mpc::new(
-        settings.mpc.clone(),
-        vec![lo.x, lo.y, lo.x, lo.y],
-        vec![hi.x, hi.y, hi.x, hi.y],
-        vec![0.04; 4],
-        &[back.x, back.y, to.x, to.y],
-    )?;
+    // A pile's pushes have the push task's actions: the same bounds and noise.
+    let push = Push::default();
+    let (lower, upper) = push.bounds(workspace, Vec3::ZERO);
+    let mut mpc = Mpc::new(settings.mpc.clone(), lower, upper, push.noise(), &[back.x, back.y, to.x, to.y])?;
     let result = mpc.optimize(|batch| {
         let t0 = Instant::now();
         let costs = engine.pile_costs(&problem, batch)?;
