@@ -247,20 +247,22 @@ fn bench_push_net(c: &mut Criterion) {
     group.finish();
 }
 
-/// Pile rollouts (`kernel::pile`: the sweep rule, the Chamfer cost): a batch of M = 1024 three-push
-/// sequences on piles of 100 and 1000 particles against goals of as many, on each backend; and
-/// a whole pile solve (M = 1024, T = 3, N = 20) on the 100-particle pile.
+/// Pile rollouts (`kernel::pile`: the sweep rule and the shipped learned model, the Chamfer
+/// cost): a batch of M = 1024 three-push sequences on piles of 100 and 1000 particles against
+/// goals of as many, on each backend, and with the learned model at the task's 400; and a whole
+/// pile solve (M = 1024, T = 3, N = 20) on the 100-particle pile with each model.
 fn bench_pile(c: &mut Criterion) {
-    use d3fields::plan::pile::{plan_pile, PileModel, PileProblem, PileSettings};
+    use d3fields::plan::pile::{plan_pile, shipped_model, PileModel, PileProblem, PileSettings};
     let mut rng = Rng::new(13);
     let mut disc = |n: usize, centre: Vec2| -> Vec<Vec2> {
         (0..n).map(|_| centre + Vec2::new(rng.range(-0.04, 0.04), rng.range(-0.04, 0.04))).collect()
     };
-    let piles: Vec<(usize, Vec<Vec2>, Vec<Vec2>)> = [100usize, 1000]
+    let piles: Vec<(usize, Vec<Vec2>, Vec<Vec2>)> = [100usize, 1000, 400]
         .into_iter()
         .map(|n| (n, disc(n, Vec2::new(-0.1, 0.0)), disc(n, Vec2::new(0.1, 0.05))))
         .collect();
     let model = PileModel::Sweep { max_length: 0.2, half_width: 0.03 };
+    let learned = shipped_model().expect("the shipped pile model");
     let (m, t) = (1024usize, 3usize);
     let actions: Vec<f32> = (0..m * t * 4).map(|_| rng.range(-0.2, 0.2)).collect();
     let mut group = c.benchmark_group("pile");
@@ -268,16 +270,24 @@ fn bench_pile(c: &mut Criterion) {
     group.throughput(Throughput::Elements(m as u64));
     for (name, engine) in engines(false) {
         for (n, pile, goal) in &piles {
-            let problem = PileProblem { particles: pile, goal, model, horizon: t };
-            group.bench_function(BenchmarkId::new(name, format!("costs_M{m}_T{t}_P{n}_G{n}")), |b| {
-                b.iter(|| engine.pile_costs(&problem, &actions).expect("pile costs"))
-            });
+            for (label, model) in [("sweep", &model), ("learned", &learned)] {
+                // The sweep at 100 and 1000 particles, the learned model at 100 and the task's 400.
+                if (label == "sweep") == (*n == 400) {
+                    continue;
+                }
+                let problem = PileProblem { particles: pile, goal, model, horizon: t };
+                group.bench_function(BenchmarkId::new(name, format!("{label}_costs_M{m}_T{t}_P{n}_G{n}")), |b| {
+                    b.iter(|| engine.pile_costs(&problem, &actions).expect("pile costs"))
+                });
+            }
         }
         let (_, pile, goal) = &piles[0];
-        let settings = PileSettings::default();
-        group.bench_function(BenchmarkId::new(name, "solve_M1024_T3_N20_P100"), |b| {
-            b.iter(|| plan_pile(&engine, pile, goal, &d3fields::DEFAULT_WORKSPACE, &settings).expect("pile plan"))
-        });
+        for (label, model) in [("sweep", &model), ("learned", &learned)] {
+            let settings = PileSettings { model: model.clone(), ..PileSettings::default() };
+            group.bench_function(BenchmarkId::new(name, format!("{label}_solve_M1024_T3_N20_P100")), |b| {
+                b.iter(|| plan_pile(&engine, pile, goal, &d3fields::DEFAULT_WORKSPACE, &settings).expect("pile plan"))
+            });
+        }
     }
     group.finish();
 }

@@ -6,6 +6,14 @@
 // one barrier before the goal-to-pile term, which reads them all. The goal particles are read
 // from storage by every workgroup (the same few KB: cache-resident on a GPU). Two reductions per
 // sample.
+//
+// The learned model (`kernel::pile::learned_step`) adds, per push, a correction of the
+// particles near the pusher from their neighbours after the sweep. The GPU layout: a thread
+// scans the whole pile in workgroup memory for its near particles' neighbours (at most 1024
+// reads from shared memory per particle, the cost of the Chamfer term's scan; a grid would
+// need its own workgroup memory, which the pile's 8 KB already half fills), keeps the corrected
+// positions in registers until every thread has read the pile, then writes them back. The
+// network's weights are read from storage, the same addresses by every thread at once.
 
 const WG: u32 = 64u;
 const REDUCE_WG: u32 = 64u;
@@ -13,6 +21,22 @@ const MAX_PARTICLES: u32 = 1024u;
 // `kernel::rollout::MIN_PUSH`: a push shorter than this has no direction.
 const MIN_PUSH: f32 = 1e-6;
 const BIG: f32 = 3.0e38;
+// Particles per thread at most: MAX_PARTICLES / WG.
+const PER_THREAD: u32 = 16u;
+// `kernel::pile`'s learned model.
+const NET_HIDDEN: u32 = 16u;
+const NET_INPUTS: u32 = 8u;
+const NET_RADIUS: f32 = 0.01;
+const NET_MARGIN: f32 = 0.03;
+const NET_SCALE: f32 = 20.0;
+const NET_COUNT_SCALE: f32 = 16.0;
+// Offsets of the tensors in `net`: l1.weight, l1.bias, l2.weight, l2.bias, l3.weight, l3.bias.
+const W1: u32 = 0u;
+const B1: u32 = 128u;
+const W2: u32 = 144u;
+const B2: u32 = 400u;
+const W3: u32 = 416u;
+const B3: u32 = 448u;
 
 struct PileParams {
     n_particles: u32,
@@ -23,7 +47,8 @@ struct PileParams {
     half_width: f32,
     // Workgroups per row of the dispatch: sample = x + y · row_groups.
     row_groups: u32,
-    _pad0: u32,
+    // 0: the sweep; 1: the learned model.
+    learned: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: PileParams;
@@ -31,11 +56,46 @@ struct PileParams {
 @group(0) @binding(2) var<storage, read> goal: array<vec2<f32>>;
 @group(0) @binding(3) var<storage, read> actions: array<f32>;
 @group(0) @binding(4) var<storage, read_write> costs: array<f32>;
+@group(0) @binding(5) var<storage, read> net: array<f32>;
 
 var<workgroup> pile: array<vec2<f32>, MAX_PARTICLES>;
 
 fn squared(d: vec2<f32>) -> f32 {
     return d.x * d.x + d.y * d.y;
+}
+
+// The learned model's correction for inputs `x`: each output sums its inputs in order, then
+// adds its bias (`PileNet::forward`).
+fn net_forward(x: array<f32, 8>) -> vec2<f32> {
+    var h1: array<f32, 16>;
+    for (var o = 0u; o < NET_HIDDEN; o++) {
+        var s = 0.0;
+        for (var k = 0u; k < NET_INPUTS; k++) {
+            s += net[W1 + o * NET_INPUTS + k] * x[k];
+        }
+        h1[o] = max(s + net[B1 + o], 0.0);
+    }
+    var h2: array<f32, 16>;
+    for (var o = 0u; o < NET_HIDDEN; o++) {
+        var s = 0.0;
+        for (var k = 0u; k < NET_HIDDEN; k++) {
+            s += net[W2 + o * NET_HIDDEN + k] * h1[k];
+        }
+        h2[o] = max(s + net[B2 + o], 0.0);
+    }
+    var out = vec2<f32>(0.0, 0.0);
+    for (var o = 0u; o < 2u; o++) {
+        var s = 0.0;
+        for (var k = 0u; k < NET_HIDDEN; k++) {
+            s += net[W3 + o * NET_HIDDEN + k] * h2[k];
+        }
+        out[o] = s + net[B3 + o];
+    }
+    return out;
+}
+
+fn is_near(u: f32, across: f32, l: f32, band: f32) -> bool {
+    return u >= -(l + NET_MARGIN) && u <= NET_MARGIN && abs(across) <= band;
 }
 
 @compute @workgroup_size(64)
@@ -51,21 +111,75 @@ fn pile_rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         pile[i] = particles[i];
     }
     let base = sample * params.horizon * 4u;
+    let learned = params.learned == 1u;
+    let band = params.half_width + NET_MARGIN;
     for (var t = 0u; t < params.horizon; t++) {
         let a = base + t * 4u;
         let start = vec2<f32>(actions[a], actions[a + 1u]);
         let d = vec2<f32>(actions[a + 2u], actions[a + 3u]) - start;
         let len = sqrt(squared(d));
-        if len > MIN_PUSH {
-            let dir = d / len;
-            let l = min(len, params.max_length);
+        let pushes = len > MIN_PUSH;
+        let dir = d / max(len, MIN_PUSH);
+        let l = min(len, params.max_length);
+        // This thread's particles in the push frame: u, across, along, swept.
+        var frame: array<vec4<f32>, PER_THREAD>;
+        if pushes {
             for (var i = lid; i < n; i += WG) {
                 let r = pile[i] - start;
                 let along = r.x * dir.x + r.y * dir.y;
                 let across = r.x * dir.y - r.y * dir.x;
-                if abs(across) <= params.half_width && along >= 0.0 && along < l {
+                let swept = abs(across) <= params.half_width && along >= 0.0 && along < l;
+                if swept {
                     pile[i] = pile[i] + dir * (l - along);
                 }
+                if learned {
+                    frame[i / WG] = vec4<f32>(select(along - l, 0.0, swept), across, along, select(0.0, 1.0, swept));
+                }
+            }
+        }
+        // Uniform: `learned` comes from the uniform buffer, so every thread reaches the barriers.
+        if learned {
+            // Every thread's sweep is done before any thread reads its neighbours.
+            workgroupBarrier();
+            var moved: array<vec2<f32>, PER_THREAD>;
+            let right = vec2<f32>(dir.y, -dir.x);
+            let r2 = NET_RADIUS * NET_RADIUS;
+            for (var i = lid; i < n; i += WG) {
+                let q = pile[i];
+                moved[i / WG] = q;
+                let f = frame[i / WG];
+                if !pushes || !is_near(f.x, f.y, l, band) {
+                    continue;
+                }
+                var count = 0.0;
+                var su = 0.0;
+                var sv = 0.0;
+                for (var j = 0u; j < n; j++) {
+                    let v = pile[j] - q;
+                    if j != i && v.x * v.x + v.y * v.y < r2 {
+                        count += 1.0;
+                        su += v.x * dir.x + v.y * dir.y;
+                        sv += v.x * dir.y - v.y * dir.x;
+                    }
+                }
+                let k = max(count, 1.0);
+                let x = array<f32, 8>(
+                    f.x * NET_SCALE,
+                    f.y * NET_SCALE,
+                    f.z * NET_SCALE,
+                    l * NET_SCALE,
+                    f.w,
+                    count / NET_COUNT_SCALE,
+                    su / k * NET_SCALE,
+                    sv / k * NET_SCALE,
+                );
+                let c = net_forward(x);
+                moved[i / WG] = q + (dir * c.x + right * c.y) / NET_SCALE;
+            }
+            // Every thread has read the pile before any thread moves its particles.
+            workgroupBarrier();
+            for (var i = lid; i < n; i += WG) {
+                pile[i] = moved[i / WG];
             }
         }
     }

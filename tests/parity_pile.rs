@@ -7,7 +7,10 @@ mod common;
 use common::{engines, gpu_backend, seed, Rng};
 use d3fields::internals::kernel::pile::sample_cost;
 use d3fields::internals::Backend;
-use d3fields::plan::pile::{fraction_inside, plan_pile, sweep_step, PileError, PileModel, PileProblem, PileSettings};
+use d3fields::plan::pile::{
+    chamfer, fraction_inside, learned_step, plan_pile, roll_out, sweep_step, PileError, PileModel, PileNet,
+    PileProblem, PileSettings, PileWork,
+};
 use d3fields::{FieldError, DEFAULT_WORKSPACE};
 use glam::Vec2;
 
@@ -23,9 +26,10 @@ const COST_REL: f32 = 1e-4;
 const EDGE: f32 = 1e-6;
 
 /// Whether any push of `actions` leaves a particle of `problem` within [`EDGE`] of its band's
-/// boundary (replayed with the twin's math).
+/// boundary (replayed with the twin's math and model).
 fn ambiguous(problem: &PileProblem<'_>, actions: &[f32]) -> bool {
-    let PileModel::Sweep { max_length, half_width } = problem.model;
+    let (max_length, half_width) = problem.model.pusher();
+    let mut work = PileWork::default();
     let mut p = problem.particles.to_vec();
     for a in actions.chunks_exact(4) {
         let start = Vec2::new(a[0], a[1]);
@@ -46,9 +50,56 @@ fn ambiguous(problem: &PileProblem<'_>, actions: &[f32]) -> bool {
         } else if (len - 1e-6).abs() < 1e-7 {
             return true;
         }
-        sweep_step(&mut p, a, max_length, half_width);
+        match problem.model.net() {
+            None => sweep_step(&mut p, a, max_length, half_width),
+            Some(net) => learned_step(&mut p, a, max_length, half_width, net, &mut work),
+        }
     }
     false
+}
+
+/// `count` pushes for a pile: through it (from up to 0.8 of the longest push before one of its
+/// particles, some of them longer than the longest), others anywhere, some of no length.
+fn pushes(rng: &mut Rng, particles: &[Vec2], max_length: f32, count: usize) -> Vec<f32> {
+    (0..count)
+        .flat_map(|_| {
+            let through = particles[rng.below(particles.len())];
+            let dir = Vec2::from_angle(rng.range(0.0, std::f32::consts::TAU));
+            let (start, end) = match rng.below(5) {
+                0 => {
+                    let start = Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
+                    (start, start)
+                }
+                1 | 2 => {
+                    let start = through - dir * rng.range(0.005, 0.8 * max_length);
+                    (start, start + dir * rng.range(0.5, 1.5) * max_length)
+                }
+                _ => (
+                    Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
+                    Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
+                ),
+            };
+            [start.x, start.y, end.x, end.y]
+        })
+        .collect()
+}
+
+/// A learned pile model with random weights whose corrections are centimetres: the size a
+/// trained one makes, large enough that a shader ignoring them fails the comparison.
+fn random_net(rng: &mut Rng) -> PileNet {
+    let shapes =
+        [("l1.weight", 128), ("l1.bias", 16), ("l2.weight", 256), ("l2.bias", 16), ("l3.weight", 32), ("l3.bias", 2)];
+    let values: Vec<(&str, [usize; 1], Vec<f32>)> =
+        shapes.iter().map(|&(name, n)| (name, [n], (0..n).map(|_| rng.range(-0.4, 0.4)).collect())).collect();
+    let shape_of = |name: &str, n: usize| match name {
+        "l1.weight" => vec![16, 8],
+        "l2.weight" => vec![16, 16],
+        "l3.weight" => vec![2, 16],
+        _ => vec![n],
+    };
+    let shaped: Vec<(&str, Vec<usize>, &[f32])> =
+        values.iter().map(|(name, [n], v)| (*name, shape_of(name, *n), v.as_slice())).collect();
+    PileNet::from_tensors(|name| shaped.iter().find(|(n, ..)| *n == name).map(|(_, s, v)| (s.as_slice(), *v))).unwrap()
 }
 
 fn disc(rng: &mut Rng, n: usize, centre: Vec2, radius: f32) -> Vec<Vec2> {
@@ -80,31 +131,8 @@ fn gpu_pile_costs_match_the_twin() {
         let at = Vec2::new(rng.range(-0.2, 0.2), rng.range(-0.2, 0.2));
         let goal = disc(&mut rng, g, at, 0.05);
         let model = PileModel::Sweep { max_length: rng.range(0.05, 0.25), half_width: rng.range(0.005, 0.05) };
-        let problem = PileProblem { particles: &particles, goal: &goal, model, horizon };
-        // Pushes through the pile (from up to 0.8 of the longest push before one of its
-        // particles, some of them longer than the longest), others anywhere, some of no length.
-        let PileModel::Sweep { max_length, .. } = model;
-        let actions: Vec<f32> = (0..samples * horizon)
-            .flat_map(|_| {
-                let through = particles[rng.below(n)];
-                let dir = Vec2::from_angle(rng.range(0.0, std::f32::consts::TAU));
-                let (start, end) = match rng.below(5) {
-                    0 => {
-                        let start = Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
-                        (start, start)
-                    }
-                    1 | 2 => {
-                        let start = through - dir * rng.range(0.005, 0.8 * max_length);
-                        (start, start + dir * rng.range(0.5, 1.5) * max_length)
-                    }
-                    _ => (
-                        Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
-                        Vec2::new(rng.range(-0.3, 0.3), rng.range(-0.3, 0.3)),
-                    ),
-                };
-                [start.x, start.y, end.x, end.y]
-            })
-            .collect();
+        let problem = PileProblem { particles: &particles, goal: &goal, model: &model, horizon };
+        let actions = pushes(&mut rng, &particles, model.pusher().0, samples * horizon);
         let got = gpu.pile_costs(&problem, &actions, samples).unwrap();
         assert_eq!(got.len(), samples);
         let per = horizon * 4;
@@ -132,15 +160,66 @@ fn gpu_pile_costs_match_the_twin() {
     }
 }
 
+/// Of the compared samples of the learned model, at most this share may differ from the twin's
+/// beyond [`COST_REL`]: a neighbour at the radius, or a particle at the corrected region's
+/// edge, after a push the device rounded another way (an ulp or two of a fused multiply-add
+/// in the sweep), is counted on one backend only; its correction then moves a few particles by
+/// millimetres. One in a few hundred samples at these densities; every sample of a wrong kernel.
+const LEARNED_MISMATCH: f32 = 0.05;
+
+#[test]
+fn gpu_learned_pile_costs_match_the_twin() {
+    let mut rng = Rng::new(seed("learned pile parity"));
+    let Some(mut gpu) = gpu_backend() else { return };
+    // One particle; a workgroup ± 1; the dense task size; the kernel's limit (16 particles a
+    // thread); two and three pushes (corrected particles swept again).
+    let cases = [(1usize, 3usize, 40usize, 1usize), (65, 50, 200, 2), (400, 300, 150, 3), (1024, 200, 30, 1)];
+    for (n, g, samples, horizon) in cases {
+        let at = Vec2::new(rng.range(-0.1, 0.1), rng.range(-0.1, 0.1));
+        let particles = disc(&mut rng, n, at, 0.06);
+        let at = Vec2::new(rng.range(-0.2, 0.2), rng.range(-0.2, 0.2));
+        let goal = disc(&mut rng, g, at, 0.05);
+        let net = std::sync::Arc::new(random_net(&mut rng));
+        let (max_length, half_width) = (rng.range(0.1, 0.25), rng.range(0.01, 0.04));
+        let model = PileModel::Learned { max_length, half_width, net };
+        let sweep = PileModel::Sweep { max_length, half_width };
+        let problem = PileProblem { particles: &particles, goal: &goal, model: &model, horizon };
+        let actions = pushes(&mut rng, &particles, max_length, samples * horizon);
+        let got = gpu.pile_costs(&problem, &actions, samples).unwrap();
+        assert_eq!(got.len(), samples);
+        let (mut compared, mut mismatched, mut corrected) = (0, 0, 0);
+        let start = chamfer(&particles, &goal);
+        for (s, seq) in actions.chunks_exact(horizon * 4).enumerate() {
+            if ambiguous(&problem, seq) {
+                continue;
+            }
+            compared += 1;
+            let want = sample_cost(&problem, seq);
+            let swept = chamfer(&roll_out(&PileProblem { model: &sweep, ..problem }, seq), &goal);
+            corrected += usize::from(want != swept && want != start);
+            if (got[s] - want).abs() > COST_REL * want.abs() + 1e-12 {
+                mismatched += 1;
+            }
+        }
+        assert!(compared * 4 >= samples * 3, "n {n}: {compared} of {samples} samples compared");
+        assert!(
+            mismatched as f32 <= LEARNED_MISMATCH * compared as f32,
+            "n {n}: {mismatched} of {compared} samples differ from the twin's cost"
+        );
+        // The network moves what the sweep leaves: the comparison sees its corrections.
+        assert!(n < 10 || corrected * 5 >= compared, "n {n}: {corrected} of {compared} samples corrected");
+    }
+}
+
 #[test]
 fn bad_pile_problems_are_typed_errors_on_every_engine() {
     let p = [Vec2::ZERO; 3];
     let model = PileModel::Sweep { max_length: 0.2, half_width: 0.02 };
     for (name, engine) in engines() {
-        let none = PileProblem { particles: &[], goal: &p, model, horizon: 1 };
+        let none = PileProblem { particles: &[], goal: &p, model: &model, horizon: 1 };
         let e = engine.pile_costs(&none, &[0.0; 4]).unwrap_err();
         assert!(matches!(e, FieldError::Pile(PileError::Particles { .. })), "{name}: {e}");
-        let ok = PileProblem { particles: &p, goal: &p, model, horizon: 2 };
+        let ok = PileProblem { particles: &p, goal: &p, model: &model, horizon: 2 };
         let e = engine.pile_costs(&ok, &[0.0; 6]).unwrap_err();
         assert!(matches!(e, FieldError::Pile(PileError::Actions { values: 6, .. })), "{name}: {e}");
         assert!(engine.pile_costs(&ok, &[]).unwrap().is_empty(), "{name}");
@@ -155,7 +234,7 @@ fn the_planner_gathers_a_pile_into_its_goal_on_every_engine() {
     let mut settings = PileSettings::default();
     settings.mpc.samples = 256;
     settings.mpc.iterations = 15;
-    let PileModel::Sweep { max_length, half_width } = settings.model;
+    let (max_length, half_width) = settings.model.pusher();
     for (name, engine) in engines() {
         let plan = plan_pile(&engine, &pile, &goal, &DEFAULT_WORKSPACE, &settings).unwrap();
         assert_eq!(plan.actions.len(), 3 * 4);
@@ -176,5 +255,63 @@ fn the_planner_gathers_a_pile_into_its_goal_on_every_engine() {
             plan.start_cost
         );
         assert!(plan.cost < 0.1 * plan.start_cost, "{name}: cost {} from {}", plan.cost, plan.start_cost);
+    }
+}
+
+/// The training's learned step (`python -m d3fields.sim pile-net-fixture`: numpy float32, its
+/// sums pairwise rather than in order) against the twin's on the same random weights: the
+/// sweep's positions are the same operations, the network's corrections of up to a few
+/// centimetres differ by float32 roundings of their sums, far under this (metres).
+const TRAINING_ABS: f32 = 2e-6;
+
+#[test]
+fn the_learned_pile_step_equals_the_trainings() {
+    let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pile_net_fixture.safetensors")).unwrap();
+    let t = d3fields::io::safetensors::read(&bytes, "fixture").unwrap();
+    let net = PileNet::from_tensors(|n| t.get(n).map(|x| (x.shape.as_slice(), x.values.as_slice()))).unwrap();
+    // The task's pusher (`d3fields.sim.debris`: 20 cm pushes, a 6 cm spatula).
+    let (max_length, half_width) = (0.2, 0.03);
+    let (mut cases, mut corrected) = (0, 0);
+    for case in 0.. {
+        let Some(points) = t.get(&format!("case{case}.particles")) else { break };
+        let mut p: Vec<Vec2> = points.values.chunks_exact(2).map(Vec2::from_slice).collect();
+        let action = &t[&format!("case{case}.action")].values;
+        let want = &t[&format!("case{case}.result")].values;
+        let mut swept = p.clone();
+        sweep_step(&mut swept, action, max_length, half_width);
+        learned_step(&mut p, action, max_length, half_width, &net, &mut PileWork::default());
+        for (i, (g, w)) in p.iter().zip(want.chunks_exact(2)).enumerate() {
+            assert!(
+                (g.x - w[0]).abs() < TRAINING_ABS && (g.y - w[1]).abs() < TRAINING_ABS,
+                "case {case} particle {i}: {g} vs {w:?}"
+            );
+        }
+        corrected += p.iter().zip(&swept).filter(|(a, b)| (**a - **b).length() > 1e-3).count();
+        cases += 1;
+    }
+    assert_eq!(cases, 4);
+    assert!(corrected > 50, "{corrected} particles corrected by a millimetre or more");
+}
+
+#[test]
+fn the_shipped_learned_model_plans_a_gathering_on_every_engine() {
+    let mut rng = Rng::new(seed("learned pile planner"));
+    let pile = disc(&mut rng, 80, Vec2::new(-0.12, 0.0), 0.04);
+    let goal = disc(&mut rng, 80, Vec2::new(0.1, 0.06), 0.03);
+    let model = d3fields::plan::pile::shipped_model().unwrap();
+    let mut settings = PileSettings { model, ..PileSettings::default() };
+    settings.mpc.samples = 256;
+    settings.mpc.iterations = 10;
+    for (name, engine) in engines() {
+        let plan = plan_pile(&engine, &pile, &goal, &DEFAULT_WORKSPACE, &settings).unwrap();
+        // The prediction is the twin's rollout of the plan with the learned model, which moves
+        // the pile otherwise than the sweep would.
+        let problem = PileProblem { particles: &pile, goal: &goal, model: &settings.model, horizon: 3 };
+        assert_eq!(roll_out(&problem, &plan.actions), plan.predicted, "{name}");
+        let (max_length, half_width) = settings.model.pusher();
+        let mut swept = pile.clone();
+        plan.actions.chunks_exact(4).for_each(|a| sweep_step(&mut swept, a, max_length, half_width));
+        assert_ne!(swept, plan.predicted, "{name}");
+        assert!(plan.cost < 0.2 * plan.start_cost, "{name}: cost {} from {}", plan.cost, plan.start_cost);
     }
 }

@@ -142,7 +142,8 @@ pub(crate) struct PileParams {
     pub(crate) half_width: f32,
     /// Workgroups per row of the dispatch.
     pub(crate) row_groups: u32,
-    pub(crate) _pad0: u32,
+    /// 0: the sweep; 1: the learned model (weights in the `net` buffer).
+    pub(crate) learned: u32,
 }
 
 /// Must match `VitParams` in `shaders/vit.wgsl` (one struct for its four entry points; each
@@ -604,7 +605,7 @@ mod tests {
                     max_length,
                     half_width,
                     row_groups,
-                    _pad0
+                    learned
                 }),
             ),
             check::<FpsParams>(

@@ -1,10 +1,11 @@
 //! Host side of `shaders/pile.wgsl`: a batch of pile rollouts and their costs in one dispatch,
-//! a workgroup per sample, and one readback (contract: `kernel::pile`).
+//! a workgroup per sample, and one readback (contract: `kernel::pile`), for the sweep and the
+//! learned model.
 
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::PileParams;
 use super::shaders::{Pipeline, PILE};
-use crate::kernel::pile::{PileModel, PileProblem};
+use crate::kernel::pile::PileProblem;
 use crate::kernel::GpuError;
 
 /// Most workgroups along a dispatch's x (WebGPU's default limit); more samples take rows.
@@ -40,7 +41,7 @@ impl PileKernel {
             return Ok(Vec::new());
         }
         ctx.check_binding("pile actions", actions.len() as u64 * 4)?;
-        let PileModel::Sweep { max_length, half_width } = problem.model;
+        let (max_length, half_width) = problem.model.pusher();
         let row_groups = (samples as u32).min(MAX_ROW);
         let rows = (samples as u32).div_ceil(row_groups);
         ctx.scoped("pile rollouts", || {
@@ -52,7 +53,7 @@ impl PileKernel {
                 max_length,
                 half_width,
                 row_groups,
-                _pad0: 0,
+                learned: u32::from(problem.model.net().is_some()),
             };
             ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
             let upload = |scratch: &mut Scratch, label, bytes: &[u8]| {
@@ -64,6 +65,9 @@ impl PileKernel {
             let particles = upload(scratch, "pile particles", bytemuck::cast_slice(&flat(problem.particles)));
             let goal = upload(scratch, "pile goal", bytemuck::cast_slice(&flat(problem.goal)));
             let batch = upload(scratch, "pile actions", bytemuck::cast_slice(actions));
+            // The sweep reads no weights; its binding still needs a buffer.
+            let weights = problem.model.net().map_or(&[0.0f32][..], |net| net.weights());
+            let net = upload(scratch, "pile net", bytemuck::cast_slice(weights));
             let size = samples as u64 * 4;
             let costs = scratch.get(ctx, "pile costs", size, U::STORAGE | U::COPY_SRC);
             let staging = scratch.get(ctx, "pile staging", size, U::MAP_READ | U::COPY_DST);
@@ -76,6 +80,7 @@ impl PileKernel {
                     entry(2, &goal),
                     entry(3, &batch),
                     entry(4, &costs),
+                    entry(5, &net),
                 ],
             });
             let mut encoder = ctx.device.create_command_encoder(&Default::default());

@@ -15,6 +15,28 @@
 //! `mean_{p∈P} min_{g∈G} |p − g|² + mean_{g∈G} min_{p∈P} |p − g|²` (m²): the first term
 //! brings every piece into the goal region, the second covers the region, so a plan cannot
 //! win by heaping the pile on one goal point.
+//!
+//! **The learned model** ([`PileModel::Learned`], [`learned_step`]): the sweep, then a small
+//! network that corrects the particles near the pusher, trained on simulated pile pushes
+//! (`python -m d3fields.sim learn-pile`). Where the sweep lines the pieces up at the face, real
+//! pieces heap into a ridge in front of it and spill round its ends; the network sees, per
+//! particle, where the sweep left it and how crowded it is there. For a push from `s` along `d`
+//! of capped length `L` with half width `w`, every particle's `along`, `across` as above,
+//! `swept` the sweep's test and `q` its position after the sweep:
+//! ```text
+//! u = swept ? 0 : along − L                     (along the push from its end face)
+//! near = −(L + MARGIN) ≤ u ≤ MARGIN and |across| ≤ w + MARGIN        (corrected particles)
+//! N(i) = { j ≠ i : |q_j − q_i|² < RADIUS² }     (neighbours after the sweep, on the table)
+//! x = S·[u, across, along, L] ++ [swept, |N|/COUNT_SCALE] ++ S·mean_{j∈N} frame(q_j − q_i)
+//! δ = W₃ σ(W₂ σ(W₁ x + b₁) + b₂) + b₃           (σ = ReLU; mean over no neighbours is 0)
+//! p ← q + (δ.x d + δ.y r) / S                   (near particles; r = (d.y, −d.x), the right)
+//! ```
+//! with `frame(v) = (v·d, v·r)`, `S` = [`NET_SCALE`]. A neighbour's sums run in index order;
+//! `MARGIN` = [`NET_MARGIN`], `RADIUS` = [`NET_RADIUS`]. Weights (safetensors, float32,
+//! PyTorch's `[out, in]` row-major): `l1.weight` (16×8), `l1.bias`, `l2.weight` (16×16),
+//! `l2.bias`, `l3.weight` (2×16), `l3.bias`, concatenated in that order ([`PileNet::weights`]).
+
+use std::sync::Arc;
 
 use glam::Vec2;
 
@@ -26,25 +48,206 @@ pub const MAX_PARTICLES: usize = 1024;
 /// runs correctly).
 pub const MAX_GOAL: usize = 1024;
 
-/// The pile models `shaders/pile.wgsl` implements.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Hidden width of the learned pile model (the shader's `NET_HIDDEN`).
+pub(crate) const NET_HIDDEN: usize = 16;
+/// Inputs per particle of the learned pile model (module doc).
+pub(crate) const NET_INPUTS: usize = 8;
+/// The learned model's neighbour radius on the table, metres: about a piece's length, so a
+/// particle's neighbours are its own piece's and those touching it (1.5 cm trained no better
+/// and scanned twice the neighbours in a heap).
+pub(crate) const NET_RADIUS: f32 = 0.01;
+/// How far beyond the swept band the learned model corrects particles, metres: a heap's
+/// depth in front of the face and the spill beside its ends.
+pub(crate) const NET_MARGIN: f32 = 0.03;
+/// Positions and lengths are fed in units of 5 cm.
+pub(crate) const NET_SCALE: f32 = 20.0;
+/// Neighbour counts are fed divided by this.
+pub(crate) const NET_COUNT_SCALE: f32 = 16.0;
+/// The learned model's tensors in order: name and shape (`[out, in]`; biases `[out, 1]`).
+pub(crate) const NET_TENSORS: [(&str, [usize; 2]); 6] = [
+    ("l1.weight", [NET_HIDDEN, NET_INPUTS]),
+    ("l1.bias", [NET_HIDDEN, 1]),
+    ("l2.weight", [NET_HIDDEN, NET_HIDDEN]),
+    ("l2.bias", [NET_HIDDEN, 1]),
+    ("l3.weight", [2, NET_HIDDEN]),
+    ("l3.bias", [2, 1]),
+];
+/// The learned model's weight count.
+pub(crate) const NET_WEIGHTS: usize = {
+    let mut n = 0;
+    let mut i = 0;
+    while i < NET_TENSORS.len() {
+        n += NET_TENSORS[i].1[0] * NET_TENSORS[i].1[1];
+        i += 1;
+    }
+    n
+};
+
+/// The pile models `shaders/pile.wgsl` implements. Both take the action `[x_start, y_start,
+/// x_end, y_end]`.
+#[derive(Debug, Clone, PartialEq)]
 pub enum PileModel {
-    /// Action `[x_start, y_start, x_end, y_end]` ([`sweep_step`]).
+    /// The closed-form sweep ([`sweep_step`]).
     Sweep {
         /// Longest push, metres.
         max_length: f32,
         /// Half the pusher's width, metres.
         half_width: f32,
     },
+    /// The sweep corrected by a learned network ([`learned_step`]): per particle near the
+    /// pusher, its place after the sweep in the push's frame, the push's length, whether it was
+    /// swept, and its neighbours' count and mean offset within 1 cm, through two ReLU layers of
+    /// 16 to a correction. Weights (float32, `[out, in]`): `l1.weight` (16×8), `l1.bias` (16),
+    /// `l2.weight` (16×16), `l2.bias` (16), `l3.weight` (2×16), `l3.bias` (2).
+    Learned {
+        /// Longest push, metres.
+        max_length: f32,
+        /// Half the pusher's width, metres.
+        half_width: f32,
+        /// The weights.
+        net: Arc<PileNet>,
+    },
 }
 
 impl PileModel {
     /// Action dimensions.
-    pub fn action_dim(self) -> usize {
+    pub fn action_dim(&self) -> usize {
+        4
+    }
+
+    /// The pusher: the longest push and half its width, metres.
+    pub fn pusher(&self) -> (f32, f32) {
         match self {
-            Self::Sweep { .. } => 4,
+            Self::Sweep { max_length, half_width } | Self::Learned { max_length, half_width, .. } => {
+                (*max_length, *half_width)
+            }
         }
     }
+
+    /// The learned model's weights, if it is one.
+    pub fn net(&self) -> Option<&PileNet> {
+        match self {
+            Self::Sweep { .. } => None,
+            Self::Learned { net, .. } => Some(net),
+        }
+    }
+}
+
+/// The learned pile model's weights (module doc), checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PileNet {
+    weights: Vec<f32>,
+    /// The CPU's copy of the three weight matrices, transposed (`in × out`): a layer then runs
+    /// over all its outputs at once (one vector register at 16) while each output still sums
+    /// its inputs in order, so the results are the row-major dot products' bit for bit.
+    transposed: [Vec<f32>; 3],
+}
+
+/// Why pile-model weights are rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum PileNetError {
+    /// A tensor is missing.
+    #[error("pile model: tensor '{0}' is missing")]
+    Missing(&'static str),
+    /// A tensor has another shape.
+    #[error("pile model: tensor '{name}' has shape {got:?}, expected {want:?} (hidden width {NET_HIDDEN})")]
+    Shape {
+        /// The tensor.
+        name: &'static str,
+        /// Its shape.
+        got: Vec<usize>,
+        /// The shape wanted.
+        want: Vec<usize>,
+    },
+    /// A weight is NaN or infinite.
+    #[error("pile model: tensor '{0}' holds a non-finite weight")]
+    NonFinite(&'static str),
+}
+
+impl PileNet {
+    /// The model from named tensors (name, shape, values), checked against those
+    /// [`PileModel::Learned`] lists; a bias may be given as a vector (`[n]`) or a column
+    /// (`[n, 1]`).
+    pub fn from_tensors<'a>(
+        mut get: impl FnMut(&str) -> Option<(&'a [usize], &'a [f32])>,
+    ) -> Result<Self, PileNetError> {
+        let mut weights = Vec::with_capacity(NET_WEIGHTS);
+        for (name, shape) in NET_TENSORS {
+            let (got, values) = get(name).ok_or(PileNetError::Missing(name))?;
+            let as_vector = shape[1] == 1 && got == [shape[0]];
+            if !(got == shape || as_vector) || values.len() != shape[0] * shape[1] {
+                let want = if shape[1] == 1 { vec![shape[0]] } else { shape.to_vec() };
+                return Err(PileNetError::Shape { name, got: got.to_vec(), want });
+            }
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(PileNetError::NonFinite(name));
+            }
+            weights.extend_from_slice(values);
+        }
+        let mut at = 0;
+        let mut transposed: [Vec<f32>; 3] = Default::default();
+        for (i, (_, [rows, cols])) in NET_TENSORS.iter().enumerate() {
+            if i % 2 == 0 {
+                let w = &weights[at..at + rows * cols];
+                transposed[i / 2] = (0..rows * cols).map(|j| w[(j % rows) * cols + j / rows]).collect();
+            }
+            at += rows * cols;
+        }
+        Ok(Self { weights, transposed })
+    }
+
+    /// The flat weights (the shader's `net` buffer): the tensors one after another.
+    pub fn weights(&self) -> &[f32] {
+        &self.weights
+    }
+
+    /// The correction `δ` (push frame, units of `1/NET_SCALE` m) for inputs `x` (module doc):
+    /// each output sums its inputs in order, then adds its bias, as the shader's loops do.
+    pub fn forward(&self, x: &[f32; NET_INPUTS]) -> [f32; 2] {
+        // The same code with 256-bit vectors where the CPU has them; no FMA, so the roundings
+        // are the plain build's.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[target_feature(enable = "avx2")]
+            unsafe fn wide(net: &PileNet, x: &[f32; NET_INPUTS]) -> [f32; 2] {
+                net.forward_body(x)
+            }
+            // SAFETY: the CPU has AVX2 (checked), all `wide` needs.
+            return unsafe { wide(self, x) };
+        }
+        self.forward_body(x)
+    }
+
+    #[inline(always)]
+    fn forward_body(&self, x: &[f32; NET_INPUTS]) -> [f32; 2] {
+        let b = |i: usize| {
+            let at: usize = NET_TENSORS[..i].iter().map(|(_, [r, c])| r * c).sum();
+            &self.weights[at..at + NET_TENSORS[i].1[0]]
+        };
+        let h1: [f32; NET_HIDDEN] = dense(&self.transposed[0], b(1), x, true);
+        let h2: [f32; NET_HIDDEN] = dense(&self.transposed[1], b(3), &h1, true);
+        dense(&self.transposed[2], b(5), &h2, false)
+    }
+}
+
+/// `W x + b` from the transposed weights `wt` (`I × O`), ReLU when `relu`: each output sums
+/// `w·x` over the inputs in order from 0, then adds its bias.
+#[inline(always)]
+fn dense<const I: usize, const O: usize>(wt: &[f32], b: &[f32], x: &[f32; I], relu: bool) -> [f32; O] {
+    let mut acc = [0.0f32; O];
+    for (xk, w) in x.iter().zip(wt.chunks_exact(O)) {
+        for o in 0..O {
+            acc[o] += w[o] * xk;
+        }
+    }
+    for (a, b) in acc.iter_mut().zip(b) {
+        *a += b;
+        if relu {
+            *a = a.max(0.0);
+        }
+    }
+    acc
 }
 
 /// A batch of pile rollouts for a backend.
@@ -55,7 +258,7 @@ pub struct PileProblem<'a> {
     /// The goal particles, table plane.
     pub goal: &'a [Vec2],
     /// The dynamics.
-    pub model: PileModel,
+    pub model: &'a PileModel,
     /// Pushes per sequence.
     pub horizon: usize,
 }
@@ -110,7 +313,7 @@ impl PileProblem<'_> {
         if self.particles.iter().chain(self.goal).any(|p| !p.is_finite()) {
             return Err(PileError::NonFinite);
         }
-        let PileModel::Sweep { max_length, half_width } = self.model;
+        let (max_length, half_width) = self.model.pusher();
         if !(max_length > 0.0 && max_length.is_finite() && half_width > 0.0 && half_width.is_finite()) {
             return Err(PileError::Push { max_length, half_width });
         }
@@ -149,6 +352,121 @@ pub fn sweep_step(particles: &mut [Vec2], action: &[f32], max_length: f32, half_
     }
 }
 
+/// Scratch a sample's learned steps reuse: per particle its push-frame numbers, the neighbour
+/// grid, the corrected positions.
+#[derive(Debug, Default)]
+pub struct PileWork {
+    /// Per particle: `u`, `across`, `along`, `swept` (module doc).
+    frame: Vec<[f32; 4]>,
+    /// Per particle its grid cell (row, column) and index, sorted.
+    cells: Vec<(i32, i32, u32)>,
+    /// Positions after the step, before they replace the pile's.
+    moved: Vec<Vec2>,
+}
+
+/// The grid cell of `p` for the neighbour search: cells of [`NET_RADIUS`], so a particle's
+/// neighbours lie in its own and the eight around it (casts saturate far away, where cells
+/// merge: candidates are still tested by distance).
+#[inline]
+fn cell(p: Vec2) -> (i32, i32) {
+    ((p.y / NET_RADIUS).floor() as i32, (p.x / NET_RADIUS).floor() as i32)
+}
+
+/// One push of [`PileModel::Learned`] on `particles` (module doc): the sweep, then the
+/// network's correction of the particles near the pusher. The CPU layout: neighbours from a
+/// grid of sorted cells of the particles near the corrected region (a particle scans the nine
+/// cells around it, not the pile); their sums run in the cells' order, the shader's in index
+/// order, so the two differ by float32 rounding.
+pub fn learned_step(
+    particles: &mut [Vec2],
+    action: &[f32],
+    max_length: f32,
+    half_width: f32,
+    net: &PileNet,
+    work: &mut PileWork,
+) {
+    let Some((start, dir, length)) = super::rollout::push_geometry(action, max_length) else {
+        return;
+    };
+    work.frame.clear();
+    work.cells.clear();
+    let mut any_near = false;
+    let band = half_width + NET_MARGIN;
+    // A neighbour of a corrected particle lies within the radius of the corrected region: only
+    // those particles enter the grid (a millimetre more, for the frame's rounding).
+    let reach = NET_RADIUS + 1e-3;
+    for (i, p) in particles.iter_mut().enumerate() {
+        let (along, across) = push_frame(*p, start, dir);
+        let swept = across.abs() <= half_width && along >= 0.0 && along < length;
+        if swept {
+            *p += dir * (length - along);
+        }
+        let u = if swept { 0.0 } else { along - length };
+        any_near |= near(u, across, length, band);
+        if u >= -(length + NET_MARGIN + reach) && u <= NET_MARGIN + reach && across.abs() <= band + reach {
+            let (r, c) = cell(*p);
+            work.cells.push((r, c, i as u32));
+        }
+        work.frame.push([u, across, along, if swept { 1.0 } else { 0.0 }]);
+    }
+    if !any_near {
+        return;
+    }
+    work.cells.sort_unstable();
+    work.moved.clear();
+    work.moved.extend_from_slice(particles);
+    let right = Vec2::new(dir.y, -dir.x);
+    let r2 = NET_RADIUS * NET_RADIUS;
+    for (i, &q) in particles.iter().enumerate() {
+        let [u, across, along, swept] = work.frame[i];
+        if !near(u, across, length, band) {
+            continue;
+        }
+        let (row, col) = cell(q);
+        let (mut n, mut su, mut sv) = (0.0f32, 0.0f32, 0.0f32);
+        // The rows above, at and below (once each where the cast saturated), and in each the
+        // cells left, at and right: one run of the sorted cells.
+        let (up, down) = (row.saturating_sub(1), row.saturating_add(1));
+        let rows = [Some(up), (row != up).then_some(row), (down != row).then_some(down)];
+        for r in rows.into_iter().flatten() {
+            let lo = work.cells.partition_point(|&(cr, cc, _)| (cr, cc) < (r, col.saturating_sub(1)));
+            let hi = work.cells.partition_point(|&(cr, cc, _)| (cr, cc) <= (r, col.saturating_add(1)));
+            for &(_, _, j) in &work.cells[lo..hi] {
+                let j = j as usize;
+                if j == i {
+                    continue;
+                }
+                let v = particles[j] - q;
+                if v.x * v.x + v.y * v.y < r2 {
+                    n += 1.0;
+                    su += v.x * dir.x + v.y * dir.y;
+                    sv += v.x * dir.y - v.y * dir.x;
+                }
+            }
+        }
+        let k = n.max(1.0);
+        let x = [
+            u * NET_SCALE,
+            across * NET_SCALE,
+            along * NET_SCALE,
+            length * NET_SCALE,
+            swept,
+            n / NET_COUNT_SCALE,
+            su / k * NET_SCALE,
+            sv / k * NET_SCALE,
+        ];
+        let [dx, dy] = net.forward(&x);
+        work.moved[i] = q + (dir * dx + right * dy) / NET_SCALE;
+    }
+    particles.copy_from_slice(&work.moved);
+}
+
+/// Whether the learned model corrects a particle at `u`, `across` (module doc).
+#[inline]
+fn near(u: f32, across: f32, length: f32, band: f32) -> bool {
+    u >= -(length + NET_MARGIN) && u <= NET_MARGIN && across.abs() <= band
+}
+
 /// `p` in the push's frame: how far along the push from `start`, and across it (positive to
 /// the right), as the shader computes them.
 #[inline]
@@ -175,9 +493,13 @@ pub fn chamfer(particles: &[Vec2], goal: &[Vec2]) -> f32 {
 /// Where one sample's sequence (`horizon × action_dim` numbers) leaves the particles.
 pub fn roll_out(problem: &PileProblem<'_>, actions: &[f32]) -> Vec<Vec2> {
     let mut particles = problem.particles.to_vec();
-    let PileModel::Sweep { max_length, half_width } = problem.model;
+    let (max_length, half_width) = problem.model.pusher();
+    let mut work = PileWork::default();
     for action in actions.chunks_exact(problem.model.action_dim()).take(problem.horizon) {
-        sweep_step(&mut particles, action, max_length, half_width);
+        match problem.model.net() {
+            None => sweep_step(&mut particles, action, max_length, half_width),
+            Some(net) => learned_step(&mut particles, action, max_length, half_width, net, &mut work),
+        }
     }
     particles
 }
@@ -230,11 +552,66 @@ mod tests {
         assert!((chamfer(&off, &goal) - (0.04 / 2.0 + 0.01 / 2.0)).abs() < 1e-7);
     }
 
+    /// Named tensors: name, shape, values.
+    type Tensors = Vec<(&'static str, Vec<usize>, Vec<f32>)>;
+
+    fn net_with(value: f32) -> PileNet {
+        let tensors: Tensors =
+            NET_TENSORS.iter().map(|(name, [r, c])| (*name, vec![*r, *c], vec![value; r * c])).collect();
+        PileNet::from_tensors(|n| tensors.iter().find(|t| t.0 == n).map(|t| (t.1.as_slice(), t.2.as_slice()))).unwrap()
+    }
+
+    #[test]
+    fn the_learned_step_is_the_sweep_plus_a_correction_near_the_pusher() {
+        let p: Vec<Vec2> = (0..35).map(|i| Vec2::new(-0.05 + 0.005 * i as f32, 0.002 * (i % 7) as f32)).collect();
+        let far = [Vec2::new(0.5, 0.5), Vec2::new(-0.4, 0.0)];
+        let all: Vec<Vec2> = p.iter().chain(&far).copied().collect();
+        let action = [-0.06, 0.0, 0.1, 0.0];
+        let mut swept = all.clone();
+        sweep_step(&mut swept, &action, 0.2, 0.03);
+        // Zero weights: no correction, the sweep exactly.
+        let mut learned = all.clone();
+        learned_step(&mut learned, &action, 0.2, 0.03, &net_with(0.0), &mut PileWork::default());
+        assert_eq!(learned, swept);
+        // Positive weights: every particle of the pile (all in the corrected region) moves
+        // forward and to the right by the same
+        // positive outputs; the far ones stay where the sweep left them.
+        let mut moved = all.clone();
+        learned_step(&mut moved, &action, 0.2, 0.03, &net_with(0.01), &mut PileWork::default());
+        for (i, (m, s)) in moved.iter().zip(&swept).enumerate() {
+            if i >= p.len() {
+                assert_eq!(m, s, "far particle {i}");
+            } else {
+                assert!(m.x > s.x && m.y < s.y, "particle {i}: {m} against the sweep's {s}");
+            }
+        }
+        // A push too short to have a direction moves nothing.
+        let mut still = all.clone();
+        learned_step(&mut still, &[0.0, 0.0, 0.0, 0.0], 0.2, 0.03, &net_with(0.01), &mut PileWork::default());
+        assert_eq!(still, all);
+    }
+
+    #[test]
+    fn pile_weights_are_checked() {
+        let good: Tensors = NET_TENSORS.iter().map(|(name, [r, c])| (*name, vec![*r, *c], vec![0.0; r * c])).collect();
+        let with = |edit: &dyn Fn(&mut Tensors)| {
+            let mut t = good.clone();
+            edit(&mut t);
+            PileNet::from_tensors(|n| t.iter().find(|x| x.0 == n).map(|x| (x.1.as_slice(), x.2.as_slice())))
+        };
+        assert!(with(&|_| {}).is_ok());
+        assert_eq!(with(&|t| t.retain(|x| x.0 != "l2.bias")), Err(PileNetError::Missing("l2.bias")));
+        assert!(matches!(with(&|t| t[0].1 = vec![8, 16]), Err(PileNetError::Shape { name: "l1.weight", .. })));
+        assert_eq!(with(&|t| t[4].2[3] = f32::NAN), Err(PileNetError::NonFinite("l3.weight")));
+        // A bias as a vector is accepted.
+        assert!(with(&|t| t[1].1 = vec![NET_HIDDEN]).is_ok());
+    }
+
     #[test]
     fn problems_and_batches_are_checked() {
         let p = [Vec2::ZERO];
         let model = PileModel::Sweep { max_length: 0.2, half_width: 0.02 };
-        let ok = PileProblem { particles: &p, goal: &p, model, horizon: 2 };
+        let ok = PileProblem { particles: &p, goal: &p, model: &model, horizon: 2 };
         assert!(ok.check().is_ok());
         assert_eq!(ok.samples(&[0.0; 16]), Ok(2));
         assert!(matches!(ok.samples(&[0.0; 6]), Err(PileError::Actions { .. })));
@@ -246,7 +623,7 @@ mod tests {
         let nan = [Vec2::new(f32::NAN, 0.0)];
         assert_eq!(PileProblem { goal: &nan, ..ok }.check(), Err(PileError::NonFinite));
         let flat = PileModel::Sweep { max_length: 0.2, half_width: 0.0 };
-        assert!(matches!(PileProblem { model: flat, ..ok }.check(), Err(PileError::Push { .. })));
+        assert!(matches!(PileProblem { model: &flat, ..ok }.check(), Err(PileError::Push { .. })));
         assert_eq!(PileProblem { horizon: 0, ..ok }.check(), Err(PileError::Horizon));
     }
 }

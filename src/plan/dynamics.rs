@@ -242,7 +242,7 @@ impl LearnedPush {
     }
 }
 
-/// Why a learned push model could not be had.
+/// Why a learned push or pile model could not be had.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum ModelError {
@@ -257,6 +257,15 @@ pub enum ModelError {
         /// What is wrong with its tensors.
         #[source]
         error: PushNetError,
+    },
+    /// The file's tensors are not a pile model's (`plan::pile`).
+    #[error("{file}: {error}")]
+    PileNet {
+        /// The file (or the built-in model's name).
+        file: String,
+        /// What is wrong with its tensors.
+        #[source]
+        error: crate::kernel::pile::PileNetError,
     },
     /// The file's `base` metadata is neither `none` nor `rule`.
     #[error("{file}: metadata base = '{value}': expected 'none' (the network predicts the motion) or 'rule' (a correction to the analytic push)")]

@@ -4,22 +4,26 @@
 //! (`shaders/pile.wgsl` and its CPU twin; the model and cost in [`PileModel`] and
 //! [`chamfer`]).
 //!
-//! The model today is the closed-form sweep, the baseline a learned particle model is to beat;
-//! the pile's particles come from the caller (the simulator's pieces, or surface points of the
-//! fused field above the table).
+//! Two models: the closed-form sweep, and the learned one, the sweep corrected by a network
+//! trained on simulated pile pushes ([`PileModel::Learned`]; [`learned_model`] reads its file, and
+//! [`SHIPPED_PILE_MODEL`] is the one trained for Collect Debris). The pile's particles come
+//! from the caller (the simulator's pieces, or points of the fused field above the table).
 
+use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use glam::{Vec2, Vec3};
 
-use super::dynamics::{Dynamics, Push};
+use super::dynamics::{Dynamics, ModelError, Push};
 use super::mpc::{Mpc, MpcSettings, MpcTimings};
 use super::{PlanError, RolloutTimings};
 use crate::engine::Engine;
 use crate::workspace::Workspace;
 
 pub use crate::kernel::pile::{
-    chamfer, roll_out, sweep_step, PileError, PileModel, PileProblem, MAX_GOAL, MAX_PARTICLES,
+    chamfer, learned_step, roll_out, sweep_step, PileError, PileModel, PileNet, PileNetError, PileProblem, PileWork,
+    MAX_GOAL, MAX_PARTICLES,
 };
 
 /// A pile plan's settings.
@@ -40,6 +44,58 @@ impl Default for PileSettings {
             model: PileModel::Sweep { max_length: 0.2, half_width: 0.03 },
         }
     }
+}
+
+/// The learned pile model shipped with the crate (`data/dynamics/pile.safetensors`, trained by
+/// `python -m d3fields.sim learn-pile` on recorded Collect Debris pushes).
+pub const SHIPPED_PILE_MODEL: &[u8] = include_bytes!("../../data/dynamics/pile.safetensors");
+
+/// The learned pile model in `bytes` (a safetensors file's content, tensors as
+/// [`PileModel::Learned`] documents them; `source` names it in errors) with the pusher of
+/// [`PileSettings::default`].
+pub fn learned_model(bytes: &[u8], source: &str) -> Result<PileModel, ModelError> {
+    let (max_length, half_width) = PileSettings::default().model.pusher();
+    Ok(PileModel::Learned { max_length, half_width, net: net_of(bytes, source)? })
+}
+
+fn net_of(bytes: &[u8], source: &str) -> Result<Arc<PileNet>, ModelError> {
+    let tensors = crate::io::safetensors::read(bytes, source)?;
+    let net = PileNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
+        .map_err(|error| ModelError::PileNet { file: source.to_string(), error })?;
+    Ok(Arc::new(net))
+}
+
+const SHIPPED_NAME: &str = "data/dynamics/pile.safetensors (built in)";
+
+/// The shipped learned pile model ([`SHIPPED_PILE_MODEL`]).
+pub fn shipped_model() -> Result<PileModel, ModelError> {
+    learned_model(SHIPPED_PILE_MODEL, SHIPPED_NAME)
+}
+
+/// The learned pile model in a safetensors file.
+pub fn open_model(path: &Path) -> Result<PileModel, ModelError> {
+    learned_model(&crate::io::read(path)?, &path.display().to_string())
+}
+
+/// The pile model `spec` names, `sweep`, `learned` (the shipped model) or `learned:PATH`, with
+/// the pusher `max_length`, `half_width` (metres; checked with the problem).
+pub fn model_named(spec: &str, max_length: f32, half_width: f32) -> Result<PileModel, PlanError> {
+    let net = match spec {
+        "sweep" => return Ok(PileModel::Sweep { max_length, half_width }),
+        "learned" => net_of(SHIPPED_PILE_MODEL, SHIPPED_NAME)?,
+        _ => match spec.strip_prefix("learned:") {
+            Some(path) if !path.is_empty() => {
+                let path = Path::new(path);
+                net_of(&crate::io::read(path).map_err(ModelError::File)?, &path.display().to_string())?
+            }
+            _ => {
+                return Err(PlanError::Settings(format!(
+                    "unknown pile model '{spec}', expected sweep, learned or learned:PATH"
+                )))
+            }
+        },
+    };
+    Ok(PileModel::Learned { max_length, half_width, net })
 }
 
 /// A planned push sequence for a pile.
@@ -69,7 +125,7 @@ pub fn plan_pile(
     workspace: &Workspace,
     settings: &PileSettings,
 ) -> Result<PilePlan, PlanError> {
-    let problem = PileProblem { particles, goal, model: settings.model, horizon: settings.mpc.horizon };
+    let problem = PileProblem { particles, goal, model: &settings.model, horizon: settings.mpc.horizon };
     problem.check().map_err(crate::kernel::FieldError::from)?;
     let mean = |v: &[Vec2]| v.iter().copied().sum::<Vec2>() / v.len() as f32;
     let (from, to) = (mean(particles), mean(goal));
