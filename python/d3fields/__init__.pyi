@@ -298,7 +298,8 @@ def plan_pile(
     workspace: Optional[Tuple[Vec3, Vec3]] = None,
     max_length: float = 0.2,
     half_width: float = 0.03,
+    model: str = "sweep",
 ) -> Dict[str, Any]:
     """Pushes gathering a pile ((N, 2) table-plane particles) into the goal pile ((G, 2)) with
-    the sweep model and the Chamfer cost: {"actions" (horizon, 4), "cost", "start_cost",
-    "history", "predicted" (N, 2)}."""
+    the Chamfer cost; `model` "sweep", "learned" (the shipped pile model) or "learned:PATH":
+    {"actions" (horizon, 4), "cost", "start_cost", "history", "predicted" (N, 2)}."""

@@ -400,11 +400,13 @@ fn table_points_of(points: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<glam::
 }
 
 /// Plans `horizon` pushes gathering a pile (`particles`, (N, 2) float32 table-plane points) into
-/// the goal pile (`goal`, (G, 2)) with the sweep model and the Chamfer cost (`plan::pile`).
-/// Returns {"actions" (horizon, 4) float32: each push's start and end, "cost" (m², predicted
-/// after them), "start_cost", "history" (best cost per iteration), "predicted" (N, 2)}.
+/// the goal pile (`goal`, (G, 2)) with the Chamfer cost (`plan::pile`); `model` "sweep" (the
+/// closed form), "learned" (the shipped pile model) or "learned:PATH", with the pusher
+/// `max_length`, `half_width`. Returns {"actions" (horizon, 4) float32: each push's start and
+/// end, "cost" (m², predicted after them), "start_cost", "history" (best cost per iteration),
+/// "predicted" (N, 2)}.
 #[pyfunction]
-#[pyo3(signature = (engine, particles, goal, samples = 1024, horizon = 3, iterations = 20, seed = 0, workspace = None, max_length = 0.2, half_width = 0.03))]
+#[pyo3(signature = (engine, particles, goal, samples = 1024, horizon = 3, iterations = 20, seed = 0, workspace = None, max_length = 0.2, half_width = 0.03, model = "sweep"))]
 #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
 pub(crate) fn plan_pile<'py>(
     py: Python<'py>,
@@ -418,11 +420,13 @@ pub(crate) fn plan_pile<'py>(
     workspace: Option<([f32; 3], [f32; 3])>,
     max_length: f32,
     half_width: f32,
+    model: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
-    use d3fields::plan::pile::{self, PileModel, PileSettings};
+    use d3fields::plan::pile::{self, PileSettings};
     let (particles, goal) = (table_points_of(particles, "particles")?, table_points_of(goal, "goal")?);
     let workspace = workspace_of(workspace)?;
-    let mut settings = PileSettings { model: PileModel::Sweep { max_length, half_width }, ..PileSettings::default() };
+    let model = pile::model_named(model, max_length, half_width).map_err(raise)?;
+    let mut settings = PileSettings { model, ..PileSettings::default() };
     settings.mpc.samples = samples;
     settings.mpc.horizon = horizon;
     settings.mpc.iterations = iterations;

@@ -15,7 +15,7 @@ if os.environ.get("D3F_REQUIRE_PYTHON") != "1":
     pytest.importorskip("pybullet")  # an optional extra; CI installs it and requires it
 
 import d3fields  # noqa: E402
-from d3fields.sim import debris  # noqa: E402
+from d3fields.sim import debris, learn  # noqa: E402
 
 
 def nearest(a, b):
@@ -68,6 +68,34 @@ def test_plan_pile_rejects_bad_arrays_with_typed_errors():
         d3fields.plan_pile(engine, np.zeros((3, 3), np.float32), pile)
     with pytest.raises(d3fields.InputError):
         d3fields.plan_pile(engine, np.zeros((0, 2), np.float32), pile)
+    with pytest.raises(d3fields.InputError, match="unknown pile model 'rule'"):
+        d3fields.plan_pile(engine, pile, pile, model="rule")
+    with tempfile.TemporaryDirectory() as d:
+        with pytest.raises(d3fields.InputError, match="missing.safetensors"):
+            d3fields.plan_pile(engine, pile, pile, model="learned:" + os.path.join(d, "missing.safetensors"))
+        bad = os.path.join(d, "bad.safetensors")
+        learn.write_safetensors(bad, {"l1.weight": np.zeros((16, 7), np.float32)})
+        with pytest.raises(d3fields.InputError, match=r"bad.safetensors: pile model: tensor 'l1.weight' has shape \[16, 7\]"):
+            d3fields.plan_pile(engine, pile, pile, model="learned:" + bad)
+
+
+def test_the_learned_model_plans_a_push_the_field_sees_done():
+    """The shipped learned model in the task: its plan's first push, executed by the simulator,
+    brings the pile closer to its goal."""
+    world = debris.Debris(seed=11, pieces=60)
+    try:
+        engine = d3fields.Engine("cpu")
+        _, goal = world.goal()
+        before = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
+        plan = d3fields.plan_pile(engine, world.particles(engine), goal[: debris.MAX_PARTICLES], samples=256,
+                                  iterations=10, model="learned")
+        assert plan["actions"].shape == (3, 4) and plan["cost"] < plan["start_cost"]
+        a = plan["actions"][0]
+        world.world.push(a[:2], a[2:], half_width=debris.HALF_WIDTH)
+        after = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
+        assert after < before - 0.01, (before, after)
+    finally:
+        world.close()
 
 
 def test_the_command_line_writes_debris_json():

@@ -69,6 +69,8 @@ def main(argv=None):
     db.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
     db.add_argument("--budget", type=int, default=15, help="most pushes per episode")
     db.add_argument("--samples", type=int, default=1024, help="MPC samples per iteration")
+    db.add_argument("--model", default="sweep", help="pile model: sweep, learned (the shipped one) or learned:PATH")
+    db.add_argument("--record", default=None, help="also save the executed pushes here (training data, as collect-pile)")
     c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
     c.add_argument("--episodes", type=int, default=20)
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")
@@ -90,6 +92,18 @@ def main(argv=None):
                        help="the weight of the members' disagreement in the planner's cost, stored in the file (default 1)")
     learn.add_argument("--base", choices=("none", "rule"), default="none",
                        help="what the network predicts: the whole motion (none) or a correction to the analytic push (rule)")
+    cp = sub.add_parser("collect-pile", help="record push episodes on random piles (the pieces' poses and the pushes)")
+    cp.add_argument("--episodes", type=int, default=20)
+    cp.add_argument("--seed", type=int, default=1000, help="seed of the first episode (then seed + 1, ...)")
+    cp.add_argument("--pushes", type=int, default=6, help="pushes per episode")
+    cp.add_argument("--out", required=True, help="folder for pile_{seed}.npz")
+    lp = sub.add_parser("learn-pile", help="train the learned pile model on recorded pile episodes (needs PyTorch)")
+    lp.add_argument("episodes", nargs="+", help="folders of pile_{seed}.npz")
+    lp.add_argument("--out", required=True, help="the model file (safetensors)")
+    lp.add_argument("--epochs", type=int, default=60)
+    lp.add_argument("--seed", type=int, default=0)
+    pf = sub.add_parser("pile-net-fixture", help="random pile-model weights, inputs and reference outputs for the parity test")
+    pf.add_argument("out")
     fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
     fx.add_argument("out")
     args = parser.parse_args(argv)
@@ -98,6 +112,21 @@ def main(argv=None):
 
         train(args.episodes, args.out, epochs=args.epochs, seed=args.seed, members=args.members,
               rollout_steps=args.rollout_steps, disagreement=args.disagreement, base=args.base)
+        return 0
+    if args.command == "collect-pile":
+        from .pile_learn import collect_pile
+
+        collect_pile(args.episodes, args.seed, args.out, pushes=args.pushes)
+        return 0
+    if args.command == "learn-pile":
+        from .pile_learn import train as train_pile
+
+        train_pile(args.episodes, args.out, epochs=args.epochs, seed=args.seed)
+        return 0
+    if args.command == "pile-net-fixture":
+        from .pile_learn import fixture as pile_fixture
+
+        pile_fixture(args.out)
         return 0
     if args.command == "push-net-fixture":
         from .learn import fixture
@@ -123,8 +152,9 @@ def main(argv=None):
     if args.command == "debris":
         from .debris import run_debris
 
-        r = run_debris(args.seeds, out=args.out, backend=args.backend, budget=args.budget, samples=args.samples)
-        print(f"collect-debris (sweep model): success {r['success_rate']:.2f}, pieces inside {r['inside_mean']:.2f}, "
+        r = run_debris(args.seeds, out=args.out, backend=args.backend, budget=args.budget, samples=args.samples,
+                       model=args.model, record=args.record)
+        print(f"collect-debris ({args.model} model): success {r['success_rate']:.2f}, pieces inside {r['inside_mean']:.2f}, "
               f"IoU {r['iou_mean']:.2f}, {r['pushes_mean']:.1f} pushes over {len(r['episodes'])} seeds; "
               f"wrote {args.out}/debris.json")
         return 0

@@ -1,7 +1,7 @@
 """Collect Debris (supplement Table 1; issue 27, part 2): a pile of 30-100 almond-sized pieces
 pushed into a goal region by pushes the MPC plans on the pile's particles
-(`d3fields.plan_pile`: the sweep model and the Chamfer cost; the learned particle model is not
-built yet, so the sweep is what runs).
+(`d3fields.plan_pile`: the Chamfer cost, and the sweep model or the learned one, the sweep
+corrected by a network trained on recorded pile pushes, `d3fields.sim.pile_learn`).
 
 Each step the four ring cameras' noisy depth is fused by the engine, and the pile's particles
 are the points of a 5 mm grid 3 mm above the table, inside the workspace, that the fused
@@ -168,11 +168,16 @@ class Debris:
         return inside, float(np.logical_and(now, goal).sum() / max(union, 1))
 
 
-def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None):
+def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None, model="sweep", record=None):
     """One Collect Debris episode: {"seed", "pieces", "pushes", "inside", "iou", "success",
     "steps": per push {"particles", "predicted_cost", "start_cost", "inside", "iou"},
-    "plan_ms" (mean)}."""
+    "plan_ms" (mean)}. `model` names the pile model (`d3fields.plan_pile`); with `record` (a
+    folder) the pushes executed are saved as `pile_learn` records them (record/pile_{seed}.npz),
+    so the planner's own pushes can train the model."""
+    from .pile_learn import poses, record as save_record
+
     world = Debris(seed, pieces)
+    before, after, executed = [], [], []
     try:
         goal_mask, goal = world.goal()
         if len(goal) > MAX_PARTICLES:
@@ -184,18 +189,24 @@ def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None):
                 break
             t0 = time.perf_counter()
             plan = d3fields.plan_pile(engine, particles, goal, samples=samples, iterations=iterations, seed=seed * 1000 + k,
-                                      max_length=MAX_PUSH, half_width=HALF_WIDTH)
+                                      max_length=MAX_PUSH, half_width=HALF_WIDTH, model=model)
             plan_ms.append((time.perf_counter() - t0) * 1e3)
             if not plan["cost"] < (1 - MIN_GAIN) * plan["start_cost"]:
                 break
             a = plan["actions"][0]
+            before.append(poses(world))
             world.world.push(a[:2], a[2:], half_width=HALF_WIDTH)
+            after.append(poses(world))
+            executed.append(a)
             inside, iou = world.score(goal_mask)
             steps.append({"particles": int(len(particles)), "predicted_cost": float(plan["cost"]),
                           "start_cost": float(plan["start_cost"]), "inside": inside, "iou": iou})
             if inside >= 0.95:
                 break
         inside, iou = world.score(goal_mask)
+        if record and executed:
+            os.makedirs(record, exist_ok=True)
+            save_record(os.path.join(record, f"pile_{seed}.npz"), before, after, executed)
         return {"seed": seed, "pieces": world.n, "pushes": len(steps), "inside": inside, "iou": iou,
                 "success": inside >= SUCCESS, "steps": steps,
                 "plan_ms": float(np.mean(plan_ms)) if plan_ms else 0.0}
@@ -203,13 +214,15 @@ def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None):
         world.close()
 
 
-def run_debris(seeds, out=None, backend="cpu", budget=15, samples=1024, iterations=20):
-    """Collect Debris over `seeds`; writes `out`/debris.json when `out` is given."""
+def run_debris(seeds, out=None, backend="cpu", budget=15, samples=1024, iterations=20, model="sweep", record=None):
+    """Collect Debris over `seeds` with the pile model `model`; writes `out`/debris.json when
+    `out` is given (and the executed pushes into `record`, as `episode`)."""
     engine = d3fields.Engine(backend)
-    episodes = [episode(s, engine, budget=budget, samples=samples, iterations=iterations) for s in seeds]
+    episodes = [episode(s, engine, budget=budget, samples=samples, iterations=iterations, model=model, record=record)
+                for s in seeds]
     result = {
         "task": "collect-debris",
-        "model": "sweep",
+        "model": model,
         "success_rate": float(np.mean([e["success"] for e in episodes])),
         "inside_mean": float(np.mean([e["inside"] for e in episodes])),
         "iou_mean": float(np.mean([e["iou"] for e in episodes])),
