@@ -44,14 +44,17 @@ def test_particles_from_the_field_lie_on_the_pieces_and_the_goal_in_its_disc():
         world.close()
 
 
-def test_a_planned_push_brings_the_pile_towards_its_goal():
-    world = debris.Debris(seed=7, pieces=40)
+@pytest.mark.parametrize("model,seed,pieces", [("sweep", 7, 40), ("learned", 11, 60)])
+def test_a_planned_push_brings_the_pile_towards_its_goal(model, seed, pieces):
+    """With either model (the learned one shipped), the plan's first push, executed by the
+    simulator, brings the pile at least 1 cm closer to its goal on average."""
+    world = debris.Debris(seed=seed, pieces=pieces)
     try:
         engine = d3fields.Engine("cpu")
         _, goal = world.goal()
         before = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
         plan = d3fields.plan_pile(engine, world.particles(engine), goal[: debris.MAX_PARTICLES], samples=256,
-                                  iterations=10, half_width=debris.HALF_WIDTH)
+                                  iterations=10, half_width=debris.HALF_WIDTH, model=model)
         assert plan["actions"].shape == (3, 4) and plan["cost"] < plan["start_cost"]
         a = plan["actions"][0]
         world.world.push(a[:2], a[2:], half_width=debris.HALF_WIDTH)
@@ -79,25 +82,6 @@ def test_plan_pile_rejects_bad_arrays_with_typed_errors():
             d3fields.plan_pile(engine, pile, pile, model="learned:" + bad)
 
 
-def test_the_learned_model_plans_a_push_the_field_sees_done():
-    """The shipped learned model in the task: its plan's first push, executed by the simulator,
-    brings the pile closer to its goal."""
-    world = debris.Debris(seed=11, pieces=60)
-    try:
-        engine = d3fields.Engine("cpu")
-        _, goal = world.goal()
-        before = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
-        plan = d3fields.plan_pile(engine, world.particles(engine), goal[: debris.MAX_PARTICLES], samples=256,
-                                  iterations=10, model="learned")
-        assert plan["actions"].shape == (3, 4) and plan["cost"] < plan["start_cost"]
-        a = plan["actions"][0]
-        world.world.push(a[:2], a[2:], half_width=debris.HALF_WIDTH)
-        after = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
-        assert after < before - 0.01, (before, after)
-    finally:
-        world.close()
-
-
 def test_the_command_line_writes_debris_json():
     with tempfile.TemporaryDirectory() as out:
         subprocess.run([sys.executable, "-m", "d3fields.sim", "debris", "--seeds", "0", "--budget", "1",
@@ -107,3 +91,29 @@ def test_the_command_line_writes_debris_json():
         e = r["episodes"][0]
         assert 30 <= e["pieces"] <= 100 and e["pushes"] <= 1
         assert 0.0 <= e["inside"] <= 1.0 and 0.0 <= e["iou"] <= 1.0
+
+
+def test_recorded_pile_pushes_give_particles_that_follow_their_pieces():
+    """collect-pile's records (d3fields.sim.pile_learn, the learned pile model's data): every
+    push's particles lie on the pieces before it and, moved with their pieces, on them after
+    it; the training rows are finite and the sweep's features mark the particles it moved."""
+    from d3fields.sim import pile_learn
+
+    with tempfile.TemporaryDirectory() as d:
+        pile_learn.collect_pile(1, 4242, d, pushes=2)
+        episodes = pile_learn.episodes_of([d])
+        assert len(episodes) == 1 and episodes[0]["actions"].shape == (2, 4)
+        e = episodes[0]
+        rng = np.random.default_rng(0)
+        transitions = pile_learn.transitions_of(episodes, rng)
+        assert len(transitions) == 2
+        for k, (s, t, a) in enumerate(transitions):
+            assert 0 < len(s) <= debris.MAX_PARTICLES and s.shape == t.shape
+            # Within a piece's half length of a piece centre, before and after.
+            assert np.all(nearest(s, e["before"][k][:, :2]) <= debris.PIECE_HALF[0] + 1e-6)
+            assert np.all(nearest(t, e["after"][k][:, :2]) <= debris.PIECE_HALF[0] + 1e-3)
+        x, y = pile_learn.examples_of(transitions)
+        assert x.shape[1] == pile_learn.INPUTS and len(x) == len(y) > 0
+        assert np.all(np.isfinite(x)) and np.all(np.isfinite(y))
+        moved = [np.linalg.norm(t - s, axis=1).max() for s, t, _ in transitions]
+        assert max(moved) > 0.02, moved

@@ -591,6 +591,33 @@ mod tests {
         assert_eq!(still, all);
     }
 
+    /// The shader's constants and tensor offsets are this contract's.
+    #[test]
+    fn the_shader_uses_the_contracts_constants() {
+        let wgsl = include_str!("../../shaders/pile.wgsl");
+        let value = |name: &str| -> &str {
+            let line =
+                wgsl.lines().find(|l| l.starts_with(&format!("const {name}: "))).unwrap_or_else(|| panic!("{name}"));
+            line.rsplit(' ').next().unwrap().trim_end_matches(';')
+        };
+        let int = |name: &str| value(name).trim_end_matches('u').parse::<usize>().unwrap();
+        let float = |name: &str| value(name).parse::<f32>().unwrap();
+        let mut at = 0;
+        for ((tensor, [rows, cols]), name) in NET_TENSORS.iter().zip(["W1", "B1", "W2", "B2", "W3", "B3"]) {
+            assert_eq!(int(name), at, "{name} ({tensor})");
+            at += rows * cols;
+        }
+        assert_eq!(at, NET_WEIGHTS);
+        assert_eq!(int("NET_HIDDEN"), NET_HIDDEN);
+        assert_eq!(int("NET_INPUTS"), NET_INPUTS);
+        assert_eq!(int("MAX_PARTICLES"), MAX_PARTICLES);
+        assert_eq!(int("PER_THREAD") * int("WG"), MAX_PARTICLES);
+        assert_eq!(float("NET_RADIUS"), NET_RADIUS);
+        assert_eq!(float("NET_MARGIN"), NET_MARGIN);
+        assert_eq!(float("NET_SCALE"), NET_SCALE);
+        assert_eq!(float("NET_COUNT_SCALE"), NET_COUNT_SCALE);
+    }
+
     #[test]
     fn pile_weights_are_checked() {
         let good: Tensors = NET_TENSORS.iter().map(|(name, [r, c])| (*name, vec![*r, *c], vec![0.0; r * c])).collect();
