@@ -248,9 +248,9 @@ fn bench_push_net(c: &mut Criterion) {
 }
 
 /// Pile rollouts (`kernel::pile`: the sweep rule and the shipped learned model, the Chamfer
-/// cost): a batch of M = 1024 three-push sequences on piles of 100 and 1000 particles against
-/// goals of as many, on each backend, and with the learned model at the task's 400; and a whole
-/// pile solve (M = 1024, T = 3, N = 20) on the 100-particle pile with each model.
+/// cost): a batch of M = 1024 three-push sequences on piles of 100 and the task's 400 particles
+/// (the sweep's also 1000) against goals of as many, on each backend; and a whole pile solve
+/// (M = 1024, T = 3, N = 20) on the 100-particle pile with each model.
 fn bench_pile(c: &mut Criterion) {
     use d3fields::plan::pile::{plan_pile, shipped_model, PileModel, PileProblem, PileSettings};
     let mut rng = Rng::new(13);
@@ -271,8 +271,8 @@ fn bench_pile(c: &mut Criterion) {
     for (name, engine) in engines(false) {
         for (n, pile, goal) in &piles {
             for (label, model) in [("sweep", &model), ("learned", &learned)] {
-                // The sweep at 100 and 1000 particles, the learned model at 100 and the task's 400.
-                if (label == "sweep") == (*n == 400) {
+                // Both at 100 and the task's 400 particles, the sweep at 1000 too.
+                if label == "learned" && *n == 1000 {
                     continue;
                 }
                 let problem = PileProblem { particles: pile, goal, model, horizon: t };
