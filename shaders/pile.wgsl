@@ -64,34 +64,31 @@ fn squared(d: vec2<f32>) -> f32 {
     return d.x * d.x + d.y * d.y;
 }
 
-// The learned model's correction for inputs `x`: each output sums its inputs in order, then
-// adds its bias (`PileNet::forward`).
+// One output of a dense layer: the `inputs` weights from `net[w]` times `x`, summed in order,
+// plus the bias `net[b]`.
+fn neuron(w: u32, b: u32, x: ptr<function, array<f32, 16>>, inputs: u32) -> f32 {
+    var s = 0.0;
+    for (var k = 0u; k < inputs; k++) {
+        s += net[w + k] * (*x)[k];
+    }
+    return s + net[b];
+}
+
+// The learned model's correction for inputs `x` (`PileNet::forward`).
 fn net_forward(x: array<f32, 8>) -> vec2<f32> {
+    var input: array<f32, 16>;
+    for (var k = 0u; k < NET_INPUTS; k++) {
+        input[k] = x[k];
+    }
     var h1: array<f32, 16>;
     for (var o = 0u; o < NET_HIDDEN; o++) {
-        var s = 0.0;
-        for (var k = 0u; k < NET_INPUTS; k++) {
-            s += net[W1 + o * NET_INPUTS + k] * x[k];
-        }
-        h1[o] = max(s + net[B1 + o], 0.0);
+        h1[o] = max(neuron(W1 + o * NET_INPUTS, B1 + o, &input, NET_INPUTS), 0.0);
     }
     var h2: array<f32, 16>;
     for (var o = 0u; o < NET_HIDDEN; o++) {
-        var s = 0.0;
-        for (var k = 0u; k < NET_HIDDEN; k++) {
-            s += net[W2 + o * NET_HIDDEN + k] * h1[k];
-        }
-        h2[o] = max(s + net[B2 + o], 0.0);
+        h2[o] = max(neuron(W2 + o * NET_HIDDEN, B2 + o, &h1, NET_HIDDEN), 0.0);
     }
-    var out = vec2<f32>(0.0, 0.0);
-    for (var o = 0u; o < 2u; o++) {
-        var s = 0.0;
-        for (var k = 0u; k < NET_HIDDEN; k++) {
-            s += net[W3 + o * NET_HIDDEN + k] * h2[k];
-        }
-        out[o] = s + net[B3 + o];
-    }
-    return out;
+    return vec2<f32>(neuron(W3, B3, &h2, NET_HIDDEN), neuron(W3 + NET_HIDDEN, B3 + 1u, &h2, NET_HIDDEN));
 }
 
 fn is_near(u: f32, across: f32, l: f32, band: f32) -> bool {

@@ -50,10 +50,7 @@ fn ambiguous(problem: &PileProblem<'_>, actions: &[f32]) -> bool {
         } else if (len - 1e-6).abs() < 1e-7 {
             return true;
         }
-        match problem.model.net() {
-            None => sweep_step(&mut p, a, max_length, half_width),
-            Some(net) => learned_step(&mut p, a, max_length, half_width, net, &mut work),
-        }
+        problem.model.step(&mut p, a, &mut work);
     }
     false
 }
@@ -87,19 +84,20 @@ fn pushes(rng: &mut Rng, particles: &[Vec2], max_length: f32, count: usize) -> V
 /// A learned pile model with random weights whose corrections are centimetres: the size a
 /// trained one makes, large enough that a shader ignoring them fails the comparison.
 fn random_net(rng: &mut Rng) -> PileNet {
-    let shapes =
-        [("l1.weight", 128), ("l1.bias", 16), ("l2.weight", 256), ("l2.bias", 16), ("l3.weight", 32), ("l3.bias", 2)];
-    let values: Vec<(&str, [usize; 1], Vec<f32>)> =
-        shapes.iter().map(|&(name, n)| (name, [n], (0..n).map(|_| rng.range(-0.4, 0.4)).collect())).collect();
-    let shape_of = |name: &str, n: usize| match name {
-        "l1.weight" => vec![16, 8],
-        "l2.weight" => vec![16, 16],
-        "l3.weight" => vec![2, 16],
-        _ => vec![n],
-    };
-    let shaped: Vec<(&str, Vec<usize>, &[f32])> =
-        values.iter().map(|(name, [n], v)| (*name, shape_of(name, *n), v.as_slice())).collect();
-    PileNet::from_tensors(|name| shaped.iter().find(|(n, ..)| *n == name).map(|(_, s, v)| (s.as_slice(), *v))).unwrap()
+    let layout: [(&str, &[usize]); 6] = [
+        ("l1.weight", &[16, 8]),
+        ("l1.bias", &[16]),
+        ("l2.weight", &[16, 16]),
+        ("l2.bias", &[16]),
+        ("l3.weight", &[2, 16]),
+        ("l3.bias", &[2]),
+    ];
+    let values: Vec<Vec<f32>> =
+        layout.iter().map(|(_, s)| (0..s.iter().product()).map(|_| rng.range(-0.4, 0.4)).collect()).collect();
+    PileNet::from_tensors(|name| {
+        layout.iter().zip(&values).find(|((n, _), _)| *n == name).map(|((_, s), v)| (*s, v.as_slice()))
+    })
+    .unwrap()
 }
 
 fn disc(rng: &mut Rng, n: usize, centre: Vec2, radius: f32) -> Vec<Vec2> {

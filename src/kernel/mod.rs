@@ -22,6 +22,7 @@ pub(crate) mod push_net;
 pub(crate) mod rollout;
 pub(crate) mod track;
 pub(crate) mod vit;
+pub(crate) mod weights;
 
 use glam::Vec3;
 

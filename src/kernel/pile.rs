@@ -72,16 +72,18 @@ pub(crate) const NET_TENSORS: [(&str, [usize; 2]); 6] = [
     ("l3.weight", [2, NET_HIDDEN]),
     ("l3.bias", [2, 1]),
 ];
-/// The learned model's weight count.
-pub(crate) const NET_WEIGHTS: usize = {
-    let mut n = 0;
+/// Where each of [`NET_TENSORS`] starts in the flat weights, and (last) their count.
+pub(crate) const NET_OFFSETS: [usize; 7] = {
+    let mut o = [0usize; 7];
     let mut i = 0;
     while i < NET_TENSORS.len() {
-        n += NET_TENSORS[i].1[0] * NET_TENSORS[i].1[1];
+        o[i + 1] = o[i] + NET_TENSORS[i].1[0] * NET_TENSORS[i].1[1];
         i += 1;
     }
-    n
+    o
 };
+/// The learned model's weight count.
+pub(crate) const NET_WEIGHTS: usize = NET_OFFSETS[6];
 
 /// The pile models `shaders/pile.wgsl` implements. Both take the action `[x_start, y_start,
 /// x_end, y_end]`.
@@ -120,6 +122,17 @@ impl PileModel {
         match self {
             Self::Sweep { max_length, half_width } | Self::Learned { max_length, half_width, .. } => {
                 (*max_length, *half_width)
+            }
+        }
+    }
+
+    /// One push of this model on `particles` ([`sweep_step`] or [`learned_step`]; `work` is the
+    /// learned step's scratch).
+    pub fn step(&self, particles: &mut [Vec2], action: &[f32], work: &mut PileWork) {
+        match self {
+            Self::Sweep { max_length, half_width } => sweep_step(particles, action, *max_length, *half_width),
+            Self::Learned { max_length, half_width, net } => {
+                learned_step(particles, action, *max_length, *half_width, net, work)
             }
         }
     }
@@ -165,6 +178,17 @@ pub enum PileNetError {
     NonFinite(&'static str),
 }
 
+impl PileNetError {
+    fn of(name: &'static str, fault: super::weights::TensorFault) -> Self {
+        use super::weights::TensorFault as F;
+        match fault {
+            F::Missing => Self::Missing(name),
+            F::Shape { got, want } => Self::Shape { name, got, want },
+            F::NonFinite => Self::NonFinite(name),
+        }
+    }
+}
+
 impl PileNet {
     /// The model from named tensors (name, shape, values), checked against those
     /// [`PileModel::Learned`] lists; a bias may be given as a vector (`[n]`) or a column
@@ -174,26 +198,15 @@ impl PileNet {
     ) -> Result<Self, PileNetError> {
         let mut weights = Vec::with_capacity(NET_WEIGHTS);
         for (name, shape) in NET_TENSORS {
-            let (got, values) = get(name).ok_or(PileNetError::Missing(name))?;
-            let as_vector = shape[1] == 1 && got == [shape[0]];
-            if !(got == shape || as_vector) || values.len() != shape[0] * shape[1] {
-                let want = if shape[1] == 1 { vec![shape[0]] } else { shape.to_vec() };
-                return Err(PileNetError::Shape { name, got: got.to_vec(), want });
-            }
-            if values.iter().any(|v| !v.is_finite()) {
-                return Err(PileNetError::NonFinite(name));
-            }
+            let values = super::weights::checked(get(name), shape).map_err(|fault| PileNetError::of(name, fault))?;
             weights.extend_from_slice(values);
         }
-        let mut at = 0;
-        let mut transposed: [Vec<f32>; 3] = Default::default();
-        for (i, (_, [rows, cols])) in NET_TENSORS.iter().enumerate() {
-            if i % 2 == 0 {
-                let w = &weights[at..at + rows * cols];
-                transposed[i / 2] = (0..rows * cols).map(|j| w[(j % rows) * cols + j / rows]).collect();
-            }
-            at += rows * cols;
-        }
+        // The weight matrices are the even tensors; the biases between them.
+        let transposed = [0, 2, 4].map(|i| {
+            let [rows, cols] = NET_TENSORS[i].1;
+            let w = &weights[NET_OFFSETS[i]..NET_OFFSETS[i + 1]];
+            (0..rows * cols).map(|j| w[(j % rows) * cols + j / rows]).collect()
+        });
         Ok(Self { weights, transposed })
     }
 
@@ -221,10 +234,7 @@ impl PileNet {
 
     #[inline(always)]
     fn forward_body(&self, x: &[f32; NET_INPUTS]) -> [f32; 2] {
-        let b = |i: usize| {
-            let at: usize = NET_TENSORS[..i].iter().map(|(_, [r, c])| r * c).sum();
-            &self.weights[at..at + NET_TENSORS[i].1[0]]
-        };
+        let b = |i: usize| &self.weights[NET_OFFSETS[i]..NET_OFFSETS[i + 1]];
         let h1: [f32; NET_HIDDEN] = dense(&self.transposed[0], b(1), x, true);
         let h2: [f32; NET_HIDDEN] = dense(&self.transposed[1], b(3), &h1, true);
         dense(&self.transposed[2], b(5), &h2, false)
@@ -402,8 +412,8 @@ pub fn learned_step(
             *p += dir * (length - along);
         }
         let u = if swept { 0.0 } else { along - length };
-        any_near |= near(u, across, length, band);
-        if u >= -(length + NET_MARGIN + reach) && u <= NET_MARGIN + reach && across.abs() <= band + reach {
+        any_near |= near(u, across, length, band, 0.0);
+        if near(u, across, length, band, reach) {
             let (r, c) = cell(*p);
             work.cells.push((r, c, i as u32));
         }
@@ -419,7 +429,7 @@ pub fn learned_step(
     let r2 = NET_RADIUS * NET_RADIUS;
     for (i, &q) in particles.iter().enumerate() {
         let [u, across, along, swept] = work.frame[i];
-        if !near(u, across, length, band) {
+        if !near(u, across, length, band, 0.0) {
             continue;
         }
         let (row, col) = cell(q);
@@ -461,10 +471,11 @@ pub fn learned_step(
     particles.copy_from_slice(&work.moved);
 }
 
-/// Whether the learned model corrects a particle at `u`, `across` (module doc).
+/// Whether the learned model corrects a particle at `u`, `across` (module doc), the region
+/// grown by `grow` metres on every side.
 #[inline]
-fn near(u: f32, across: f32, length: f32, band: f32) -> bool {
-    u >= -(length + NET_MARGIN) && u <= NET_MARGIN && across.abs() <= band
+fn near(u: f32, across: f32, length: f32, band: f32, grow: f32) -> bool {
+    u >= -(length + NET_MARGIN + grow) && u <= NET_MARGIN + grow && across.abs() <= band + grow
 }
 
 /// `p` in the push's frame: how far along the push from `start`, and across it (positive to
@@ -493,13 +504,9 @@ pub fn chamfer(particles: &[Vec2], goal: &[Vec2]) -> f32 {
 /// Where one sample's sequence (`horizon × action_dim` numbers) leaves the particles.
 pub fn roll_out(problem: &PileProblem<'_>, actions: &[f32]) -> Vec<Vec2> {
     let mut particles = problem.particles.to_vec();
-    let (max_length, half_width) = problem.model.pusher();
     let mut work = PileWork::default();
     for action in actions.chunks_exact(problem.model.action_dim()).take(problem.horizon) {
-        match problem.model.net() {
-            None => sweep_step(&mut particles, action, max_length, half_width),
-            Some(net) => learned_step(&mut particles, action, max_length, half_width, net, &mut work),
-        }
+        problem.model.step(&mut particles, action, &mut work);
     }
     particles
 }
@@ -574,8 +581,8 @@ mod tests {
         learned_step(&mut learned, &action, 0.2, 0.03, &net_with(0.0), &mut PileWork::default());
         assert_eq!(learned, swept);
         // Positive weights: every particle of the pile (all in the corrected region) moves
-        // forward and to the right by the same
-        // positive outputs; the far ones stay where the sweep left them.
+        // forward and to the right by the same positive outputs; the far ones stay where the
+        // sweep left them.
         let mut moved = all.clone();
         learned_step(&mut moved, &action, 0.2, 0.03, &net_with(0.01), &mut PileWork::default());
         for (i, (m, s)) in moved.iter().zip(&swept).enumerate() {
@@ -602,12 +609,9 @@ mod tests {
         };
         let int = |name: &str| value(name).trim_end_matches('u').parse::<usize>().unwrap();
         let float = |name: &str| value(name).parse::<f32>().unwrap();
-        let mut at = 0;
-        for ((tensor, [rows, cols]), name) in NET_TENSORS.iter().zip(["W1", "B1", "W2", "B2", "W3", "B3"]) {
-            assert_eq!(int(name), at, "{name} ({tensor})");
-            at += rows * cols;
+        for (i, name) in ["W1", "B1", "W2", "B2", "W3", "B3"].into_iter().enumerate() {
+            assert_eq!(int(name), NET_OFFSETS[i], "{name} ({})", NET_TENSORS[i].0);
         }
-        assert_eq!(at, NET_WEIGHTS);
         assert_eq!(int("NET_HIDDEN"), NET_HIDDEN);
         assert_eq!(int("NET_INPUTS"), NET_INPUTS);
         assert_eq!(int("MAX_PARTICLES"), MAX_PARTICLES);

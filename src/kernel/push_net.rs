@@ -121,6 +121,17 @@ pub enum PushNetError {
     Members(usize),
 }
 
+impl PushNetError {
+    fn of(name: &'static str, fault: super::weights::TensorFault) -> Self {
+        use super::weights::TensorFault as F;
+        match fault {
+            F::Missing => Self::Missing(name),
+            F::Shape { got, want } => Self::Shape { name, got, want },
+            F::NonFinite => Self::NonFinite(name),
+        }
+    }
+}
+
 /// The weights of the learned push model: one network or an ensemble of them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PushNet {
@@ -246,18 +257,8 @@ impl PushNet {
         let mut weights = Vec::with_capacity(WEIGHT_COUNT * prefixes.len());
         for prefix in &prefixes {
             for (name, shape) in TENSORS {
-                let (got, values) = get(&format!("{prefix}{name}")).ok_or(PushNetError::Missing(name))?;
-                let as_vector = shape[1] == 1 && got == [shape[0]];
-                if !(got == shape || as_vector) || values.len() != shape[0] * shape[1] {
-                    return Err(PushNetError::Shape {
-                        name,
-                        got: got.to_vec(),
-                        want: if shape[1] == 1 { vec![shape[0]] } else { shape.to_vec() },
-                    });
-                }
-                if values.iter().any(|v| !v.is_finite()) {
-                    return Err(PushNetError::NonFinite(name));
-                }
+                let values = super::weights::checked(get(&format!("{prefix}{name}")), shape)
+                    .map_err(|fault| PushNetError::of(name, fault))?;
                 weights.extend_from_slice(values);
             }
         }

@@ -74,7 +74,12 @@ pub fn shipped_model() -> Result<PileModel, ModelError> {
 
 /// The learned pile model in a safetensors file.
 pub fn open_model(path: &Path) -> Result<PileModel, ModelError> {
-    learned_model(&crate::io::read(path)?, &path.display().to_string())
+    let (max_length, half_width) = PileSettings::default().model.pusher();
+    Ok(PileModel::Learned { max_length, half_width, net: net_at(path)? })
+}
+
+fn net_at(path: &Path) -> Result<Arc<PileNet>, ModelError> {
+    net_of(&crate::io::read(path)?, &path.display().to_string())
 }
 
 /// The pile model `spec` names, `sweep`, `learned` (the shipped model) or `learned:PATH`, with
@@ -84,10 +89,7 @@ pub fn model_named(spec: &str, max_length: f32, half_width: f32) -> Result<PileM
         "sweep" => return Ok(PileModel::Sweep { max_length, half_width }),
         "learned" => net_of(SHIPPED_PILE_MODEL, SHIPPED_NAME)?,
         _ => match spec.strip_prefix("learned:") {
-            Some(path) if !path.is_empty() => {
-                let path = Path::new(path);
-                net_of(&crate::io::read(path).map_err(ModelError::File)?, &path.display().to_string())?
-            }
+            Some(path) if !path.is_empty() => net_at(Path::new(path))?,
             _ => {
                 return Err(PlanError::Settings(format!(
                     "unknown pile model '{spec}', expected sweep, learned or learned:PATH"
