@@ -855,6 +855,24 @@ fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
     assert_eq!(actions[0].len(), actions[1].len());
     let worst = actions[0].iter().zip(&actions[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
     assert!(worst < 1e-4, "GPU against CPU planned actions: max |Δ| {worst} ({actions:?})");
+    // A mesh coloured by the PCA of the device's maps (fitted on the fused descriptors at its
+    // vertices, the maps never on the host): the CPU's directions, to rounding.
+    let mut fits = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let (ply, pca) =
+            (dir.path().join(format!("mesh_{backend}.ply")), dir.path().join(format!("pca_{backend}.npy")));
+        let args = ["--color", "pca", "--step", "0.01", "--backend", backend];
+        run_ok(cli(&[&"mesh", &dir.path(), &"--features", &model_arg, &"--pca", &pca, &"--out", &ply]).args(args));
+        assert!(std::fs::metadata(&ply).unwrap().len() > 1000, "{backend}");
+        fits.push(NpyArray::read(&pca).unwrap().to_f32());
+    }
+    // Unit directions from descriptors within 2e-4 of each other; 1e-3 leaves the power
+    // iteration's own convergence room.
+    for k in 0..3 {
+        let dot: f32 =
+            fits[0][k * 96..(k + 1) * 96].iter().zip(&fits[1][k * 96..(k + 1) * 96]).map(|(a, b)| a * b).sum();
+        assert!(dot > 1.0 - 1e-3, "PCA component {k}: GPU · CPU = {dot}");
+    }
 }
 
 /// Copies a folder of files (one level of subfolders deep is enough for a scene's goal).

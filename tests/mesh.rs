@@ -311,7 +311,8 @@ fn the_mesh_pipeline_colours_splits_names_writes_and_scores_on_every_engine() {
     let mut triangles = Vec::new();
     for (name, engine) in common::engines() {
         let mut field = Field::new(&engine, scene.field_params()).unwrap();
-        let (frame, m) = pipeline::mesh_scene_frame(&scene, &mut field, 0, &request, None, |_, _| {}).unwrap();
+        let (frame, m) =
+            pipeline::mesh_scene_frame(&scene, &mut field, 0, &request, pipeline::MeshPca::Fit, |_, _| {}).unwrap();
         assert!(frame.feature_channels().is_none() && frame.instance_channels().is_some(), "{name}");
         assert_eq!(m.colors.len(), m.mesh.positions.len(), "{name}");
         assert!(m.evaluated_cells > 0 && m.evaluated_cells < m.cells, "{name}: {} of {}", m.evaluated_cells, m.cells);
@@ -347,4 +348,56 @@ fn the_mesh_pipeline_colours_splits_names_writes_and_scores_on_every_engine() {
     for (name, n) in &triangles {
         assert!(n.abs_diff(cpu) * 100 <= cpu, "{name}: {n} triangles against the CPU's {cpu}");
     }
+}
+
+/// The colouring PCA is fitted on the field's descriptors at the mesh's vertices, so a field
+/// whose maps a model computes at upload (a descriptor source: the frame itself holds none, as
+/// on a GPU where they stay on the device) colours its mesh as one given the host-computed maps;
+/// the fit is the principal directions of those vertices' descriptors, strongest first.
+#[test]
+fn the_colouring_pca_fits_the_meshs_descriptors_wherever_the_maps_live() {
+    use d3fields::dinov2::{ChannelOrder, Dinov2};
+    use d3fields::mesh::pipeline::{self, MeshPca, MeshRequest};
+    let scene = Scene::open(bundled_scene()).unwrap();
+    let model =
+        Dinov2::load(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dinov2/reg_d2_w96.safetensors"))
+            .unwrap();
+    let request = MeshRequest { step: 0.01, color: ColorMode::Pca, ..Default::default() };
+    let bare = scene.frame_with(0, d3fields::Layers { features: false, color: true, ..request.layers() }).unwrap();
+    let engine = d3fields::Engine::cpu();
+    let mut host = Field::new(&engine, scene.field_params()).unwrap();
+    let computed = model.frame_features(&bare, ChannelOrder::Rgb).unwrap();
+    let (_, a) = pipeline::mesh_frame(&scene, &mut host, &computed, &request, MeshPca::Fit, |_, _| {}).unwrap();
+    let mut sourced = Field::new(&engine, scene.field_params()).unwrap();
+    sourced.set_descriptor_source(Some(model.prepare(&engine).unwrap().source(ChannelOrder::Rgb))).unwrap();
+    assert!(bare.feature_channels().is_none());
+    let (_, b) = pipeline::mesh_frame(&scene, &mut sourced, &bare, &request, MeshPca::Fit, |_, _| {}).unwrap();
+    assert!(!a.mesh.positions.is_empty());
+    assert_eq!(a.mesh, b.mesh);
+    assert_eq!(a.colors, b.colors, "PCA colours from maps computed at upload");
+    let pca = b.pca.expect("the PCA that coloured it");
+    assert_eq!(Some(&pca), a.pca.as_ref());
+    assert_eq!((pca.out_channels(), pca.in_channels()), (3, 96));
+    // Variance of the vertices' descriptors along each direction: ordered, and the first no
+    // smaller than along any of the other channels' unit axes.
+    let out = sourced.query(&b.mesh.positions, d3fields::Outputs::FEATURES).unwrap();
+    let rows = out.features.unwrap();
+    let n = rows.len() / 96;
+    let mean: Vec<f32> = (0..96).map(|j| rows.iter().skip(j).step_by(96).sum::<f32>() / n as f32).collect();
+    let variance = |dir: &[f32]| -> f32 {
+        rows.chunks_exact(96)
+            .map(|r| r.iter().zip(&mean).zip(dir).map(|((v, m), d)| (v - m) * d).sum::<f32>().powi(2))
+            .sum::<f32>()
+            / n as f32
+    };
+    let m = pca.matrix();
+    let along: Vec<f32> = (0..3).map(|k| variance(&m[k * 96..(k + 1) * 96])).collect();
+    assert!(along[0] >= along[1] && along[1] >= along[2], "{along:?}");
+    let best_axis = (0..96)
+        .map(|j| variance(&(0..96).map(|i| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f32>>()))
+        .fold(0.0, f32::max);
+    assert!(along[0] >= best_axis, "first component {} against the best channel {best_axis}", along[0]);
+    // A sequence's later frames take the first's PCA as given.
+    let (_, c) = pipeline::mesh_frame(&scene, &mut sourced, &bare, &request, MeshPca::Given(&pca), |_, _| {}).unwrap();
+    assert_eq!(c.colors, b.colors);
 }

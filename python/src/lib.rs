@@ -215,7 +215,7 @@ fn outputs_of(names: Option<&[String]>, info: &d3fields::FrameInfo) -> Outputs {
 #[pyclass(module = "d3fields")]
 struct Field {
     field: Arc<Mutex<RustField>>,
-    /// The frame it fused (the mesh PCA is fitted on it, as everywhere else).
+    /// The frame it fused (the mesh is extracted near its depth).
     frame: Arc<RustFrame>,
     generation: Arc<Mutex<u64>>,
     mine: u64,
@@ -372,10 +372,18 @@ impl Field {
         // A bad box is refused by `build` before any work (an InputError).
         let workspace = Workspace { min: Vec3::from(lower), max: Vec3::from(upper) };
         let frame = self.frame.clone();
-        // The colouring PCA is fitted on the frame, as by the command line and the demo.
+        // The colouring PCA is fitted on the mesh, as by the command line and the demo.
         let colored = self.with(py, move |f| {
-            d3fields::mesh::pipeline::build(f, &frame, &workspace, &request, None, &[], |_, _| {})
-                .map_err(Failure::from)
+            d3fields::mesh::pipeline::build(
+                f,
+                &frame,
+                &workspace,
+                &request,
+                d3fields::mesh::pipeline::MeshPca::Fit,
+                &[],
+                |_, _| {},
+            )
+            .map_err(Failure::from)
         })?;
         let (m, colors, parts) = (colored.mesh, colored.colors, colored.parts);
         let d = mesh_dict(py, &m, colors)?;

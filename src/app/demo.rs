@@ -10,7 +10,7 @@ use glam::Vec3;
 
 use super::AppError;
 use crate::association;
-use crate::field::{BackendChoice, Engine, Field, Outputs, VoxelGrid};
+use crate::field::{BackendChoice, Engine, Outputs, VoxelGrid};
 use crate::io;
 use crate::mesh::{self, ColorMode};
 use crate::output;
@@ -140,10 +140,13 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let scene = Scene::open(&options.scene)?;
     let model = options.features.as_ref().map(crate::dinov2::Dinov2::load).transpose()?;
-    let frame = super::scene_frame(&scene, options.frame, crate::field::Layers::ALL, model.as_ref())?;
+    let engine = Engine::new(options.backend)?;
+    // With DINOv2 on a GPU engine the field computes the maps on the device at upload.
+    let mut field = super::device_field(&engine, scene.field_params(), model.as_ref())?;
+    let on_device = field.descriptor_source().is_some();
+    let frame = super::field_frame(&scene, options.frame, crate::field::Layers::ALL, model.as_ref(), on_device)?;
     let load = t.elapsed();
     let workspace = scene.workspace();
-    let engine = Engine::new(options.backend)?;
     // Consistent instance ids across views, so the instance field has one channel per object.
     let t = Instant::now();
     let association = match frame.instance_channels() {
@@ -155,8 +158,8 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
         Some(a) => a.apply(&frame)?,
         None => frame,
     };
-    let mut field = Field::new(&engine, scene.field_params())?;
     let upload = field.upload(&frame)?.upload;
+    let channels = field.info().and_then(|i| i.feature_channels);
 
     let grid = VoxelGrid::new(workspace.min, workspace.max, options.step)?;
     let want = Outputs { color: frame.has_color(), instance: association.is_some(), ..Outputs::GEOMETRY };
@@ -209,11 +212,12 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     }
     let mut surface_time = Duration::ZERO;
     let mut feature_channels = 0;
-    if let Some(c) = frame.feature_channels() {
+    if let Some(c) = channels {
         feature_channels = c;
-        // Fuse the descriptors projected to 3 PCA components (exact by linearity), then min-max
-        // normalise each component, over the surface points and over the mesh vertices.
-        let pca = mesh::pca_projection(&frame, None)?;
+        // Fuse the descriptors projected to 3 PCA components (exact by linearity; fitted on the
+        // mesh's vertices, as `mesh` does), then min-max normalise each component, over the
+        // surface points and over the mesh vertices.
+        let pca = mesh::pca_projection(&field, &mesh.positions, None)?;
         field.upload_projected(&frame, Some(&pca))?;
         let t = Instant::now();
         let f = field.query(&points, Outputs::FEATURES)?;
@@ -223,18 +227,17 @@ pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
         render(&mut files, "mesh_pca", &output::pca_colors(&v.features.unwrap_or_default(), 3))?;
     }
     drop(field);
-    let (tracking, planning) =
-        if scene.frames().len() > 1 && frame.feature_channels().is_some() && association.is_some() {
-            let m = model.as_ref();
-            let (lines, seq) = track_sequence(&scene, &engine, m, &options.out.join("tracking"), &mut files)?;
-            let planning = match scene.goal()? {
-                Some(goal) => plan_goal(&scene, &engine, &seq, (goal, m), &options.out.join("rearrange"), &mut files)?,
-                None => Vec::new(),
-            };
-            (lines, planning)
-        } else {
-            (Vec::new(), Vec::new())
+    let (tracking, planning) = if scene.frames().len() > 1 && channels.is_some() && association.is_some() {
+        let m = model.as_ref();
+        let (lines, seq) = track_sequence(&scene, &engine, m, &options.out.join("tracking"), &mut files)?;
+        let planning = match scene.goal()? {
+            Some(goal) => plan_goal(&scene, &engine, &seq, (goal, m), &options.out.join("rearrange"), &mut files)?,
+            None => Vec::new(),
         };
+        (lines, planning)
+    } else {
+        (Vec::new(), Vec::new())
+    };
     Ok(DemoReport {
         tracking,
         planning,

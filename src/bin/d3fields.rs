@@ -15,6 +15,7 @@ use d3fields::correspond::{self, Source};
 use d3fields::io;
 use d3fields::io::npy::{read_points, read_references};
 use d3fields::keypoints::{CandidateSource, KeypointParams};
+use d3fields::mesh::pipeline::MeshPca;
 use d3fields::mesh::{self, ColorMode};
 use d3fields::output;
 use d3fields::plan::Task;
@@ -707,19 +708,20 @@ struct MeshJob<'a> {
 }
 
 /// Meshes frame `t` of `scene` on `field` ([`mesh::pipeline::mesh_scene_frame`]), writes the PLY
-/// at `out` with its parts and renderings, and prints what it did.
+/// at `out` with its parts and renderings, and prints what it did; returns the PCA that
+/// coloured it, if one did.
 fn mesh_frame(
     scene: &Scene,
     field: &mut Field,
     (t, read): (usize, &dyn Fn(usize) -> AnyResult<d3fields::Frame>),
-    projection: Option<&d3fields::Projection>,
+    pca: MeshPca<'_>,
     out: &Path,
     job: &MeshJob<'_>,
-) -> AnyResult<()> {
+) -> AnyResult<Option<d3fields::Projection>> {
     let start = Instant::now();
     let bar = progress(0, "cells");
     let frame = read(t)?;
-    let (frame, m) = mesh::pipeline::mesh_frame(scene, field, &frame, &job.request, projection, |done, total| {
+    let (frame, m) = mesh::pipeline::mesh_frame(scene, field, &frame, &job.request, pca, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64)
     })?;
@@ -754,7 +756,7 @@ fn mesh_frame(
             serde_json::json!({ "frame": t, "backend": field.describe(), "cells": m.cells, "evaluated_cells": m.evaluated_cells, "load_upload_ms": load_upload_ms, "mesh_ms": ms(m.extract_time), "colors_ms": ms(m.color_time), "write_ms": ms(files.write_time), "render_ms": ms(files.render_time) })
         );
     }
-    Ok(())
+    Ok(m.pca)
 }
 
 /// `mesh --evaluate`'s completeness threshold: observed points within 5 mm of the mesh.
@@ -1120,33 +1122,32 @@ fn run(cli: Cli) -> AnyResult<()> {
                     ts
                 }
             };
-            // Descriptor maps are read or computed only when the colouring uses them (PCA).
+            // Descriptor maps are read or computed only when the colouring uses them (PCA); with
+            // DINOv2 on a GPU engine the field computes them on the device at upload.
             let model = match request.color {
                 ColorMode::Pca => model_of(&surface.features)?,
                 _ => model_path(&surface.features).map(|_| None)?,
             };
+            let mut field = d3fields::app::device_field(&engine, scene.field_params(), model.as_ref())?;
+            let on_device = field.descriptor_source().is_some();
             let read = |t: usize| -> AnyResult<d3fields::Frame> {
-                Ok(d3fields::app::scene_frame(&scene, t, request.layers(), model.as_ref())?)
+                Ok(d3fields::app::field_frame(&scene, t, request.layers(), model.as_ref(), on_device)?)
             };
-            // One PCA for the whole sequence: loaded, or fitted on the first frame.
-            let projection = match request.color {
-                ColorMode::Pca => Some(mesh::pca_projection(&read(ts[0])?, pca.as_deref())?),
-                _ => None,
+            // One PCA for the whole sequence: loaded, or fitted on the first frame's mesh.
+            let first = match pca.as_deref() {
+                Some(p) => MeshPca::File(p),
+                None => MeshPca::Fit,
             };
-            let mut field = Field::new(&engine, scene.field_params())?;
             if frames.is_none() {
-                return mesh_frame(&scene, &mut field, (ts[0], &read), projection.as_ref(), &out, &job);
+                return mesh_frame(&scene, &mut field, (ts[0], &read), first, &out, &job).map(drop);
             }
             let bar = progress(ts.len(), "frames");
+            let mut projection = None;
             for (i, &t) in ts.iter().enumerate() {
-                mesh_frame(
-                    &scene,
-                    &mut field,
-                    (t, &read),
-                    projection.as_ref(),
-                    &out.join(format!("frame_{t}.ply")),
-                    &job,
-                )?;
+                let which = projection.as_ref().map_or(first, MeshPca::Given);
+                let ply = out.join(format!("frame_{t}.ply"));
+                let used = mesh_frame(&scene, &mut field, (t, &read), which, &ply, &job)?;
+                projection = projection.or(used);
                 bar.set_position(i as u64 + 1);
             }
             bar.finish_and_clear();

@@ -148,16 +148,25 @@ pub fn from_grid(grid: &VoxelGrid, g: &FieldOutput, unseen: Unseen) -> Result<Me
         .map_err(|e| FieldError::BadGrid(e.to_string()))
 }
 
-/// The PCA that colours `frame`'s descriptors for [`ColorMode::Pca`], the one rule every
-/// command and binding uses: loaded from `path` when that file exists (so colours stay
-/// consistent across frames), else fitted on the frame's descriptor cells (3 components) and
-/// saved to `path` when one is given.
-pub fn pca_projection(frame: &Frame, path: Option<&Path>) -> Result<Projection, PcaError> {
-    let c = frame.feature_channels().ok_or(FieldError::NoFeatures)?;
+/// Mesh vertices a colouring PCA is fitted on, at most (a deterministic stride sample beyond):
+/// their descriptors are the only ones read back for the fit.
+pub const PCA_VERTICES: usize = 4096;
+
+/// The PCA that colours a mesh's descriptors for [`ColorMode::Pca`], the one rule every command
+/// and binding uses: loaded from `path` when that file exists (so colours stay consistent across
+/// frames), else fitted on the fused descriptors `field` gives at the mesh's `vertices` (at most
+/// [`PCA_VERTICES`] of them; 3 components) and saved to `path` when one is given. The fit reads
+/// the field, not the frame, so it works wherever the field's maps live: maps a model computed
+/// on a GPU stay there, and only the sample's descriptors come back.
+pub fn pca_projection(field: &Field, vertices: &[Vec3], path: Option<&Path>) -> Result<Projection, PcaError> {
+    let c = field.info().and_then(|i| i.feature_channels).ok_or(FieldError::NoFeatures)?;
     match path {
         Some(p) if p.exists() => Ok(Projection::load(p, c)?),
         _ => {
-            let pca = Projection::pca(frame, 3.min(c))?;
+            let stride = vertices.len().div_ceil(PCA_VERTICES).max(1);
+            let sample: Vec<Vec3> = vertices.iter().step_by(stride).copied().collect();
+            let rows = field.query(&sample, Outputs::FEATURES)?.features.unwrap_or_default();
+            let pca = Projection::pca_of_rows(rows, c, 3.min(c))?;
             if let Some(p) = path {
                 pca.save(p)?;
             }
@@ -199,6 +208,9 @@ pub fn vertex_colors(
     mode: ColorMode,
     pca: Option<&Projection>,
 ) -> Result<Vec<[u8; 3]>, FieldError> {
+    if points.is_empty() {
+        return Ok(Vec::new());
+    }
     Ok(match mode {
         ColorMode::Rgb => {
             let out = field.query(points, Outputs::COLOR)?;

@@ -51,6 +51,18 @@ impl MeshRequest {
     }
 }
 
+/// Which PCA colours a [`ColorMode::Pca`] mesh (other colourings ignore it).
+#[derive(Debug, Clone, Copy, Default)]
+pub enum MeshPca<'a> {
+    /// Fitted on the mesh ([`pca_projection`]).
+    #[default]
+    Fit,
+    /// This one (a sequence's first, so colours stay consistent across its frames).
+    Given(&'a Projection),
+    /// Loaded from this file when it exists, else fitted and saved there.
+    File(&'a Path),
+}
+
 /// A mesh with its vertex colours and, when asked for, its per-instance parts.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ColoredMesh {
@@ -60,6 +72,8 @@ pub struct ColoredMesh {
     pub colors: Vec<[u8; 3]>,
     /// The per-instance parts (ids ascending, 0 the background; empty unless asked for).
     pub parts: Vec<MeshPart>,
+    /// The PCA that coloured it ([`ColorMode::Pca`] on a mesh with vertices; else none).
+    pub pca: Option<Projection>,
     /// Cells of the grid.
     pub cells: usize,
     /// Cells evaluated (those near the observed depth).
@@ -133,15 +147,15 @@ pub fn extract(
 }
 
 /// Meshes the frame `field` holds (`frame`, with consistent instance ids when it has masks) on
-/// the `workspace` grid of the request's step, colours it (`pca` colours [`ColorMode::Pca`];
-/// `None` fits one on `frame`) and, when asked, splits it by instance, naming each part by
-/// `labels` (instance id, label). `progress(done, total)` counts evaluated cells.
+/// the `workspace` grid of the request's step, colours it (`pca` says which PCA colours
+/// [`ColorMode::Pca`]) and, when asked, splits it by instance, naming each part by `labels`
+/// (instance id, label). `progress(done, total)` counts evaluated cells.
 pub fn build(
     field: &Field,
     frame: &Frame,
     workspace: &Workspace,
     request: &MeshRequest,
-    pca: Option<&Projection>,
+    pca: MeshPca<'_>,
     labels: &[(usize, String)],
     progress: impl FnMut(usize, usize),
 ) -> Result<ColoredMesh, MeshError> {
@@ -155,21 +169,20 @@ pub fn build(
     })?;
     let extract_time = t.elapsed();
     let t = Instant::now();
-    let fitted;
     let pca = match (request.color, pca) {
-        (ColorMode::Pca, None) => {
-            fitted = pca_projection(frame, None)?;
-            Some(&fitted)
-        }
-        (_, pca) => pca,
+        (ColorMode::Pca, _) if mesh.positions.is_empty() => None,
+        (ColorMode::Pca, MeshPca::Given(p)) => Some(p.clone()),
+        (ColorMode::Pca, MeshPca::Fit) => Some(pca_projection(field, &mesh.positions, None)?),
+        (ColorMode::Pca, MeshPca::File(path)) => Some(pca_projection(field, &mesh.positions, Some(path))?),
+        _ => None,
     };
-    let colors = vertex_colors(field, &mesh.positions, request.color, pca)?;
+    let colors = vertex_colors(field, &mesh.positions, request.color, pca.as_ref())?;
     let parts = match request.instances {
         false => Vec::new(),
-        true => instance_parts(field, &mesh, request.color, pca, labels)?,
+        true => instance_parts(field, &mesh, request.color, pca.as_ref(), labels)?,
     };
     let color_time = t.elapsed();
-    Ok(ColoredMesh { mesh, colors, parts, cells: grid.len(), evaluated_cells, extract_time, color_time })
+    Ok(ColoredMesh { mesh, colors, parts, pca, cells: grid.len(), evaluated_cells, extract_time, color_time })
 }
 
 /// Frame `t` of `scene` meshed on `field`: only the layers the request needs are read and
@@ -180,7 +193,7 @@ pub fn mesh_scene_frame(
     field: &mut Field,
     t: usize,
     request: &MeshRequest,
-    pca: Option<&Projection>,
+    pca: MeshPca<'_>,
     progress: impl FnMut(usize, usize),
 ) -> Result<(Frame, ColoredMesh), MeshError> {
     let frame = scene.frame_with(t, request.layers())?;
@@ -195,7 +208,7 @@ pub fn mesh_frame(
     field: &mut Field,
     frame: &Frame,
     request: &MeshRequest,
-    pca: Option<&Projection>,
+    pca: MeshPca<'_>,
     progress: impl FnMut(usize, usize),
 ) -> Result<(Frame, ColoredMesh), MeshError> {
     let layers = request.layers();
