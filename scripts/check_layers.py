@@ -44,7 +44,7 @@ ALLOWED = {
     "keypoints": HOST | {"kernel", "field", "engine"},
     "tracking": HOST | {"kernel", "field", "engine", "keypoints"},
     "mesh": HOST | {"io", "kernel", "field", "engine", "scene", "output", "association"},
-    "correspond": HOST | {"io", "kernel", "scene", "output"},
+    "correspond": HOST | {"io", "kernel", "field", "scene", "output"},
     "plan": HOST | {"io", "kernel", "engine", "field", "scene"},
     "semantic": HOST | {"kernel", "field", "engine"},
     # pixels in: descriptor maps from colour (the weights file, a scene's colour, the engine's ViT kernel)

@@ -6,11 +6,12 @@
 //! matches are kept apart by a minimum separation instead of all landing on one peak.
 
 //!
-//! **May import:** `kernel::common` (the sampling convention), `frame`, `scene` (the goal's
-//! descriptor map), `output` (pictures).
+//! **May import:** `kernel::common` (the sampling convention), `field` (a view's pixel from the
+//! maps the field holds), `frame`, `scene` (the goal's descriptor map), `output` (pictures).
 
 use glam::{Vec2, Vec3};
 
+use crate::field::{Field, FieldError};
 use crate::frame::{AttributeMap, Frame};
 use crate::kernel::common::sample_map_into;
 use crate::output::Image;
@@ -49,17 +50,26 @@ pub enum CorrespondError {
     /// Reading the goal failed.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// The field could not give a view's pixel.
+    #[error(transparent)]
+    Field(#[from] FieldError),
 }
 
 /// The descriptor at image pixel `uv` of a map belonging to an image of `image` size: bilinear,
 /// corner-aligned, zero-padded (the fusion's own sampling).
 pub fn pixel_descriptor(map: &AttributeMap, image: (u32, u32), uv: Vec2) -> Result<Vec<f32>, CorrespondError> {
-    if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x <= image.0 as f32 - 1.0 && uv.y <= image.1 as f32 - 1.0) {
-        return Err(CorrespondError::PixelOutside { u: uv.x, v: uv.y, width: image.0, height: image.1 });
-    }
+    inside(uv, image)?;
     let mut out = vec![0.0f32; map.channels];
     sample_map_into(map, image, uv, &mut out);
     Ok(out)
+}
+
+/// `Ok` when pixel `uv` lies in an `image`-sized image.
+fn inside(uv: Vec2, image: (u32, u32)) -> Result<(), CorrespondError> {
+    if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x <= image.0 as f32 - 1.0 && uv.y <= image.1 as f32 - 1.0) {
+        return Err(CorrespondError::PixelOutside { u: uv.x, v: uv.y, width: image.0, height: image.1 });
+    }
+    Ok(())
 }
 
 /// Where a source pixel is taken from.
@@ -85,13 +95,24 @@ impl std::str::FromStr for Source {
     }
 }
 
-/// The descriptor at pixel `uv` of a source image of `scene`'s frame `frame`.
-pub fn source_descriptor(scene: &Scene, frame: &Frame, source: Source, uv: Vec2) -> Result<Vec<f32>, CorrespondError> {
+/// The descriptor at pixel `uv` of a source image: a view of `frame` (the frame `field` holds,
+/// sampled from the maps the field holds, so maps a model computed on a GPU stay there), or the
+/// goal image of `scene` (its recorded map).
+pub fn source_descriptor(
+    scene: &Scene,
+    frame: &Frame,
+    field: &Field,
+    source: Source,
+    uv: Vec2,
+) -> Result<Vec<f32>, CorrespondError> {
     match source {
         Source::View(i) => {
             let view = frame.views().get(i).ok_or(CorrespondError::NoView { view: i, views: frame.views().len() })?;
-            let map = view.features.as_ref().ok_or_else(|| CorrespondError::NoDescriptors(format!("view {i}")))?;
-            pixel_descriptor(map, (view.camera.width(), view.camera.height()), uv)
+            inside(uv, (view.camera.width(), view.camera.height()))?;
+            match field.pixel_descriptor(i, uv) {
+                Err(FieldError::NoFeatures) => Err(CorrespondError::NoDescriptors(format!("view {i}"))),
+                d => Ok(d?),
+            }
         }
         Source::Goal => {
             let camera = scene.goal_camera()?.ok_or(CorrespondError::NoGoal)?;

@@ -873,6 +873,17 @@ fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
             fits[0][k * 96..(k + 1) * 96].iter().zip(&fits[1][k * 96..(k + 1) * 96]).map(|(a, b)| a * b).sum();
         assert!(dot > 1.0 - 1e-3, "PCA component {k}: GPU · CPU = {dot}");
     }
+    // A correspondence query whose source pixel is sampled from the device's maps (only its
+    // four cells come back): the CPU's heat map, to the fused descriptors' rounding.
+    let mut best = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let out = dir.path().join(format!("corr_{backend}"));
+        let args = ["--view", "0", "--pixel", "320,200", "--step", "0.01", "--backend", backend];
+        run_ok(cli(&[&"correspond", &dir.path(), &"--features", &model_arg, &"--out", &out]).args(args));
+        let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("matches.json")).unwrap()).unwrap();
+        best.push(m["matches"][0]["similarity"].as_f64().unwrap());
+    }
+    assert!((best[0] - best[1]).abs() < 1e-3, "best similarity: CPU {} GPU {}", best[0], best[1]);
 }
 
 /// Copies a folder of files (one level of subfolders deep is enough for a scene's goal).

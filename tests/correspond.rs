@@ -89,7 +89,7 @@ fn handle_matches_on(engine: &d3fields::Engine, scene: &Scene, frame: &d3fields:
     let grid = VoxelGrid::new(ws.min, ws.max, 0.005).unwrap();
     let m = mesh::extract(&field, &grid, mesh::Surface::Observed, |_, _| {}).unwrap();
     let f = field.query(&m.positions, Outputs { features: true, ..Default::default() }).unwrap();
-    let q = correspond::source_descriptor(scene, frame, Source::View(best_view), pixel).unwrap();
+    let q = correspond::source_descriptor(scene, frame, &field, Source::View(best_view), pixel).unwrap();
     let sim = correspond::cosine_similarity(&q, f.features.as_ref().unwrap(), f.feature_channels);
     // Multimodal: matches kept 5 cm apart, so one object's neighbourhood does not fill the list.
     let top = correspond::top_matches(&m.positions, &sim, 8, 0.05);
@@ -109,15 +109,18 @@ fn handle_matches_on(engine: &d3fields::Engine, scene: &Scene, frame: &d3fields:
 fn pixel_outside_the_image_is_an_error() {
     let scene = Scene::open(bundled_scene()).unwrap();
     let frame = scene.frame(0).unwrap();
+    let field = Field::fuse(&d3fields::Engine::cpu(), &frame, scene.field_params()).unwrap();
     let err: Box<dyn std::error::Error> =
-        correspond::source_descriptor(&scene, &frame, Source::View(0), Vec2::new(700.0, 10.0)).unwrap_err().into();
+        correspond::source_descriptor(&scene, &frame, &field, Source::View(0), Vec2::new(700.0, 10.0))
+            .unwrap_err()
+            .into();
     assert!(
         err.downcast_ref::<CorrespondError>().is_some_and(|e| matches!(e, CorrespondError::PixelOutside { .. })),
         "{err}"
     );
-    let err = correspond::source_descriptor(&scene, &frame, Source::View(9), Vec2::ZERO).unwrap_err();
+    let err = correspond::source_descriptor(&scene, &frame, &field, Source::View(9), Vec2::ZERO).unwrap_err();
     assert!(err.to_string().contains("view 9"), "{err}");
     // The goal image is a source too.
-    let g = correspond::source_descriptor(&scene, &frame, Source::Goal, Vec2::new(320.0, 180.0)).unwrap();
+    let g = correspond::source_descriptor(&scene, &frame, &field, Source::Goal, Vec2::new(320.0, 180.0)).unwrap();
     assert_eq!(g.len(), 128);
 }

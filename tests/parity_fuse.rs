@@ -444,3 +444,88 @@ fn float16_descriptors_match_the_float32_query_rounded() {
         }
     }
 }
+
+/// `Field::pixel_descriptor` (the few cells a pixel's taps read, read back) against the host
+/// sampling of the same map (`correspond::pixel_descriptor`) on every engine: bit for bit from
+/// float32 maps, at corners, edges and interior pixels, odd channel counts (a padded last pair),
+/// maps split over several bindings; projected maps give the projected sample; float16 maps
+/// the sample of the map rounded to float16 (bit for bit where the device stores float16); pixels outside the image sample the zero padding; a
+/// view that does not exist and a frame without maps are typed errors.
+#[test]
+fn pixel_descriptors_match_the_host_sampling_on_every_engine() {
+    use d3fields::{correspond, Engine, Field, FieldError};
+    let mut rng = Rng::new(seed("pixel_descriptors"));
+    let mut engines = common::engines();
+    if let Some(mut capped) = gpu_backend() {
+        // 256 kB per binding: the float32 maps of the first two cases span several (163 and
+        // 147 kB a view), their depth images one.
+        capped.set_options(GpuOptions { binding_limit: Some(256 << 10), ..GpuOptions::default() });
+        engines.push(("gpu, 256 kB bindings".into(), Engine::with_backend(Box::new(capped))));
+    }
+    for (views, map, channels) in [(3, (40, 30), 33), (5, (32, 18), 64), (1, (7, 5), 1)] {
+        let spec = SceneSpec {
+            views,
+            width: 96,
+            height: 72,
+            features: Some((map.0, map.1, channels)),
+            masks: false,
+            color: false,
+        };
+        let frame = random_frame(&mut rng, spec);
+        let mut pixels =
+            vec![glam::Vec2::ZERO, glam::Vec2::new(95.0, 71.0), glam::Vec2::new(95.0, 0.0), glam::Vec2::new(0.0, 71.0)];
+        pixels.extend((0..20).map(|_| glam::Vec2::new(rng.range(0.0, 95.0), rng.range(0.0, 71.0))));
+        let k = 5.min(channels);
+        let p = Projection::new(k, channels, (0..k * channels).map(|_| rng.range(-0.3, 0.3)).collect()).unwrap();
+        for (name, engine) in &engines {
+            let mut field = Field::new(engine, FieldParams::default()).unwrap();
+            field.upload(&frame).unwrap();
+            let mut projected = Field::new(engine, FieldParams::default()).unwrap();
+            projected.upload_projected(&frame, Some(&p)).unwrap();
+            let mut half = Field::new(engine, FieldParams { store_f16: true, ..FieldParams::default() }).unwrap();
+            half.upload(&frame).unwrap();
+            if name.contains("256 kB") && views > 1 {
+                let bindings = field.storage().unwrap().and_then(|s| s.descriptor_bindings);
+                assert!(bindings > Some(1), "{name}: the maps in {bindings:?} bindings");
+            }
+            let stores_f16 = half.storage().unwrap().is_some_and(|s| s.bytes < field.storage().unwrap().unwrap().bytes);
+            for (v, view) in frame.views().iter().enumerate() {
+                let host_map = view.features.as_ref().unwrap();
+                let mut rounded = host_map.clone();
+                if stores_f16 {
+                    rounded.data.iter_mut().for_each(|x| *x = half::f16::from_f32(*x).to_f32());
+                }
+                for &uv in &pixels {
+                    let want = correspond::pixel_descriptor(host_map, (96, 72), uv).unwrap();
+                    let got = field.pixel_descriptor(v, uv).unwrap();
+                    assert_eq!(got, want, "{name}: view {v} pixel {uv}");
+                    let got = projected.pixel_descriptor(v, uv).unwrap();
+                    assert_close(
+                        &format!("{name}: projected, view {v}"),
+                        &got,
+                        &p.apply(&want).unwrap(),
+                        k,
+                        &[],
+                        1e-5,
+                        1e-4,
+                    );
+                    let got = half.pixel_descriptor(v, uv).unwrap();
+                    let want_f16 = correspond::pixel_descriptor(&rounded, (96, 72), uv).unwrap();
+                    assert_eq!(got, want_f16, "{name}: float16 maps, view {v} pixel {uv}");
+                }
+                let outside = field.pixel_descriptor(v, glam::Vec2::new(-5.0, 200.0)).unwrap();
+                assert!(outside.len() == channels && outside.iter().all(|&x| x == 0.0), "{name}: {outside:?}");
+            }
+            let err = field.pixel_descriptor(views, glam::Vec2::ZERO).unwrap_err();
+            assert!(matches!(err, FieldError::BadParameter { name: "view", .. }), "{name}: {err}");
+        }
+    }
+    let bare = random_frame(
+        &mut rng,
+        SceneSpec { views: 2, width: 32, height: 24, features: None, masks: false, color: false },
+    );
+    for (name, engine) in &engines {
+        let field = Field::fuse(engine, &bare, FieldParams::default()).unwrap();
+        assert!(matches!(field.pixel_descriptor(0, glam::Vec2::ZERO), Err(FieldError::NoFeatures)), "{name}");
+    }
+}

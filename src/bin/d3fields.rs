@@ -519,12 +519,6 @@ fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
     })
 }
 
-/// Frame `t` with its descriptor maps as `--features` asks: the recording's, or DINOv2's from
-/// the colour images (`dinov2:PATH`, RGB order).
-fn frame_with_features(scene: &Scene, t: usize, features: &str) -> AnyResult<d3fields::Frame> {
-    Ok(d3fields::app::scene_frame(scene, t, Layers::ALL, model_of(features)?.as_ref())?)
-}
-
 #[derive(Args)]
 struct Common {
     /// The frame number.
@@ -661,9 +655,13 @@ fn open(scene: &Path, common: &Common) -> AnyResult<(d3fields::Frame, Field, f64
 /// Opens a scene's frame (consistent ids) in a field for surface work.
 fn open_surface(path: &Path, args: &SurfaceArgs) -> AnyResult<(Scene, d3fields::Frame, Field)> {
     let scene = Scene::open(path)?;
-    let frame = frame_with_features(&scene, args.frame, &args.features)?;
+    // With DINOv2 on a GPU engine the field computes the maps on the device at upload.
+    let model = model_of(&args.features)?;
+    let mut field = d3fields::app::device_field(&engine(args.backend)?, scene.field_params(), model.as_ref())?;
+    let on_device = field.descriptor_source().is_some();
+    let frame = d3fields::app::field_frame(&scene, args.frame, Layers::ALL, model.as_ref(), on_device)?;
     let (_, frame) = association::consistent_frame(&scene, &frame)?;
-    let field = Field::fuse(&engine(args.backend)?, &frame, scene.field_params())?;
+    field.upload(&frame)?;
     Ok((scene, frame, field))
 }
 
@@ -1156,7 +1154,7 @@ fn run(cli: Cli) -> AnyResult<()> {
         Command::Correspond { scene, surface, view, pixel, top, out } => {
             refuse_goal_with_features(&surface, view)?;
             let (scene, frame, field) = open_surface(&scene, &surface)?;
-            let query = correspond::source_descriptor(&scene, &frame, view, pixel)?;
+            let query = correspond::source_descriptor(&scene, &frame, &field, view, pixel)?;
             let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
             // The heat map: the similarity query (descriptors fused and reduced, never written).
             let sim = field.similarity(&mesh.positions, &query)?;
@@ -1185,7 +1183,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             let targets = read_points(&targets)?;
             let queries: Vec<Vec<f32>> = pixels
                 .iter()
-                .map(|&p| correspond::source_descriptor(&scene, &frame, view, p))
+                .map(|&p| correspond::source_descriptor(&scene, &frame, &field, view, p))
                 .collect::<Result<_, _>>()?;
             let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
             let f = field.query(&mesh.positions, Outputs::FEATURES)?;

@@ -231,6 +231,24 @@ impl Field {
         })
     }
 
+    /// The descriptor at image pixel `uv` of view `view`'s descriptor map, as the field holds
+    /// the maps (projected when the frame was uploaded projected, computed by the descriptor
+    /// source when it has one): bilinear, corner-aligned, zero-padded, the fusion's own
+    /// sampling. On a GPU only the (at most four) cells it reads come back, so a correspondence
+    /// query's source pixel needs no map on the host.
+    pub fn pixel_descriptor(&self, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, FieldError> {
+        let info = self.info.as_ref().ok_or(FieldError::NoFrame)?;
+        info.feature_channels.ok_or(FieldError::NoFeatures)?;
+        if view >= info.views {
+            return Err(FieldError::BadParameter {
+                name: "view",
+                value: view as f32,
+                requirement: "must name a view of the frame",
+            });
+        }
+        self.engine.backend()?.pixel_descriptor(self.key, view, uv)
+    }
+
     /// Unit surface normals at `points` (pointing out of the surface, into free space): the
     /// normalised gradient of the fused distance by central differences `± h`, one query of
     /// `6 N` points. The projective distance of a flat surface has level sets parallel to it, so

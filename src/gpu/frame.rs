@@ -50,6 +50,8 @@ pub(crate) struct MapGroup {
     pub(crate) maps: wgpu::Buffer,
     /// Per-view `MapMeta`.
     pub(crate) meta: wgpu::Buffer,
+    /// The same, on the host (where a view's cells are, for reading a few back).
+    pub(crate) layout: Vec<MapMeta>,
     /// Parameters of this group's `taps` pass.
     pub(crate) tap_params: wgpu::Buffer,
     /// Parameters of this group's attribute pass.
@@ -104,6 +106,8 @@ pub(crate) struct GpuFrame {
     pub(crate) cameras: wgpu::Buffer,
     /// Depth of every view.
     pub(crate) depth: wgpu::Buffer,
+    /// Each view's image size (width, height).
+    pub(crate) images: Vec<(u32, u32)>,
     /// The attribute sets uploaded.
     pub(crate) sets: Vec<GpuAttrSet>,
     /// What the frame holds.
@@ -176,6 +180,60 @@ impl GpuFrame {
     }
 }
 
+impl GpuFrame {
+    /// The descriptor at image pixel `uv` of view `view`'s map (`Backend::pixel_descriptor`):
+    /// the at most four cells its taps read are copied into one small staging buffer and read
+    /// back, then summed in tap order on the host as the CPU twin sums them.
+    pub(crate) fn pixel_descriptor(&self, ctx: &GpuContext, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, GpuError> {
+        let unsupported = |message: String| GpuError::Unsupported { what: "a pixel's descriptor", message };
+        let set = self
+            .sets
+            .iter()
+            .find(|s| s.kind == SetKind::Features)
+            .ok_or_else(|| unsupported("the frame has no descriptor maps".into()))?;
+        let group = set
+            .groups
+            .iter()
+            .find(|g| g.views.contains(&(view as u32)))
+            .ok_or_else(|| unsupported(format!("the frame has no view {view}")))?;
+        let meta = group.layout[view];
+        let image = self.images[view];
+        let taps = crate::kernel::common::pixel_taps(uv, image, (meta.width, meta.height));
+        let pair_bytes: u64 = if set.f16 { 4 } else { 8 };
+        let cell_bytes = set.pairs as u64 * pair_bytes;
+        let bytes = (taps.len() as u64 * cell_bytes).max(4);
+        let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("pixel descriptor staging"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("pixel") });
+        for (k, &(cell, _)) in taps.iter().enumerate() {
+            let from = (meta.offset as u64 + cell as u64 * set.pairs as u64) * pair_bytes;
+            encoder.copy_buffer_to_buffer(&group.maps, from, &staging, k as u64 * cell_bytes, cell_bytes);
+        }
+        ctx.queue.submit([encoder.finish()]);
+        let raw = ctx.read_back(&[(&staging, bytes)], "reading a pixel's descriptor")?.remove(0);
+        let cells: Vec<Vec<f32>> = raw
+            .chunks_exact(cell_bytes as usize)
+            .map(|cell| {
+                let mut values: Vec<f32> = match set.f16 {
+                    false => bytemuck::pod_collect_to_vec(cell),
+                    true => cell
+                        .chunks_exact(2)
+                        .map(|h| half::f16::from_bits(u16::from_le_bytes([h[0], h[1]])).to_f32())
+                        .collect(),
+                };
+                values.truncate(set.channels);
+                values
+            })
+            .collect();
+        let c = set.channels;
+        Ok(crate::kernel::common::sum_taps(cells.iter().zip(&taps).map(|(cell, &(_, w))| (cell.as_slice(), w)), c))
+    }
+}
+
 /// Pair-packs one map: float32 pairs (8 bytes) or float16 pairs in a u32 (4 bytes), the last
 /// pair zero-padded when the channel count is odd.
 fn pack(map: &AttributeMap, f16: bool, out: &mut Vec<u8>) {
@@ -243,7 +301,8 @@ pub(crate) fn upload(
             sets.push(upload_set(ctx, SetKind::Color, &maps, 3, store_f16)?);
         }
         ctx.wait("uploading the frame")?;
-        Ok(GpuFrame { n_views: views.len() as u32, cameras: cameras_buf, depth: depth_buf, sets, info })
+        let images = views.iter().map(|v| (v.camera.width(), v.camera.height())).collect();
+        Ok(GpuFrame { n_views: views.len() as u32, cameras: cameras_buf, depth: depth_buf, images, sets, info })
     })
 }
 
@@ -266,10 +325,10 @@ fn group_views(ctx: &GpuContext, what: &'static str, bytes: &[u64]) -> Result<Ve
     Ok(groups)
 }
 
-fn group(ctx: &GpuContext, views: Range<u32>, maps: wgpu::Buffer, meta: &[MapMeta]) -> MapGroup {
+fn group(ctx: &GpuContext, views: Range<u32>, maps: wgpu::Buffer, layout: Vec<MapMeta>) -> MapGroup {
     let meta = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some("map meta"),
-        contents: bytemuck::cast_slice(meta),
+        contents: bytemuck::cast_slice(&layout),
         usage: wgpu::BufferUsages::STORAGE,
     });
     let size = std::mem::size_of::<AttributeParams>();
@@ -277,6 +336,7 @@ fn group(ctx: &GpuContext, views: Range<u32>, maps: wgpu::Buffer, meta: &[MapMet
         views,
         maps,
         meta,
+        layout,
         tap_params: uniform(ctx, "tap params", size),
         params: uniform(ctx, "attribute params", size),
     }
@@ -311,9 +371,10 @@ fn upload_set(
         let buffer = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(what),
             contents: &data,
-            usage: wgpu::BufferUsages::STORAGE,
+            // Copied from only to read a few cells back (`GpuFrame::pixel_descriptor`).
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
         });
-        groups.push(group(ctx, range, buffer, &meta));
+        groups.push(group(ctx, range, buffer, meta));
     }
     Ok(GpuAttrSet { kind, channels, pairs: pairs as u32, f16, groups })
 }
@@ -337,7 +398,7 @@ pub(crate) fn allocate_features(
         let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(what),
             size: total.max(16),
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
         });
         let mut meta = vec![MapMeta::zeroed(); dims.len()];
@@ -348,7 +409,7 @@ pub(crate) fn allocate_features(
             places[i as usize] = (groups.len(), offset);
             offset += bytes[i as usize];
         }
-        groups.push(group(ctx, range, buffer, &meta));
+        groups.push(group(ctx, range, buffer, meta));
     }
     Ok((GpuAttrSet { kind: SetKind::Features, channels, pairs: pairs as u32, f16: false, groups }, places))
 }

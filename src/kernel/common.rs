@@ -70,15 +70,34 @@ pub(crate) fn bilinear_taps(c: Vec2, width: u32, height: u32) -> [(Option<usize>
     out
 }
 
+/// The taps of the bilinear sample of a `map`-sized attribute map of an `image`-sized view at
+/// image pixel `uv`: [`map_coord`], then [`bilinear_taps`], taps outside the map or of zero
+/// weight left out, in tap order. Summing `w · cell` over them in this order, from zero, is the
+/// sample every backend gives ([`sample_map_into`] for a map in host memory).
+pub(crate) fn pixel_taps(uv: Vec2, image: (u32, u32), map: (u32, u32)) -> Vec<(usize, f32)> {
+    bilinear_taps(map_coord(uv, image, map), map.0, map.1)
+        .into_iter()
+        .filter_map(|(cell, w)| cell.filter(|_| w != 0.0).map(|i| (i, w)))
+        .collect()
+}
+
+/// `Σ w · cell` over `taps` (each a cell's `c` values and its weight), in order from zero: a
+/// [`pixel_taps`] sample from cells wherever they were read.
+pub(crate) fn sum_taps<'a>(taps: impl IntoIterator<Item = (&'a [f32], f32)>, c: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; c];
+    for (cell, w) in taps {
+        out.iter_mut().zip(cell).for_each(|(o, &v)| *o += w * v);
+    }
+    out
+}
+
 /// Adds the bilinear sample of `map` (the attribute map of an `image`-sized view) at image pixel
 /// `uv` into `out` (`map.channels` wide): [`map_coord`], then [`bilinear_taps`], taps of zero
 /// weight skipped. The host-side sampling of a map at a pixel, for every caller.
 pub(crate) fn sample_map_into(map: &AttributeMap, image: (u32, u32), uv: Vec2, out: &mut [f32]) {
     let c = map.channels;
-    for (cell, w) in bilinear_taps(map_coord(uv, image, (map.width, map.height)), map.width, map.height) {
-        if let (Some(i), true) = (cell, w != 0.0) {
-            out.iter_mut().zip(&map.data[i * c..(i + 1) * c]).for_each(|(o, &v)| *o += w * v);
-        }
+    for (i, w) in pixel_taps(uv, image, (map.width, map.height)) {
+        out.iter_mut().zip(&map.data[i * c..(i + 1) * c]).for_each(|(o, &v)| *o += w * v);
     }
 }
 
