@@ -1,15 +1,16 @@
-//! Single-precision matrix products for the CPU twin of `shaders/vit.wgsl`: an AVX-512 kernel where the CPU
-//! has it, `matrixmultiply`'s (AVX2 at best) elsewhere.
+//! Single-precision matrix products for the CPU twin of `shaders/vit.wgsl`: packed kernels for
+//! AVX-512 and for AVX2 with FMA where the CPU has them, `matrixmultiply`'s elsewhere.
 //!
 //! `matrixmultiply` stops at 8-wide AVX2 FMAs, half of what an AVX-512 core does per cycle; the
 //! ViT's products are nearly all of its time, so on such a CPU it ran 1.8× behind PyTorch
-//! (ViT-S/14, 4 views of 336 × 448, 2 threads). The kernel here is the classic packed layout
-//! (Goto's): B in panels of [`NR`] columns over [`KC`] rows, A in panels of [`MR`] rows, an
-//! `MR × NR` register tile of 24 zmm accumulators updated by 2·MR FMAs per step of k.
+//! (ViT-S/14, 4 views of 336 × 448, 2 threads). The kernels here share the classic packed layout
+//! (Goto's): B in panels of [`NR`] columns over [`KC`] rows, packed once; A in panels of a
+//! kernel's rows, packed per call. AVX-512: a 12 × 32 register tile of 24 zmm accumulators.
+//! AVX2: a 6 × 16 tile of 12 ymm accumulators, each half of a panel (16 KiB) run against every A
+//! panel while it is in a 32 KiB L1 (a CPU without AVX-512, such as AMD's Zen 3, otherwise ran
+//! `matrixmultiply`'s).
 
-/// Rows of the register tile.
-const MR: usize = 12;
-/// Columns of the register tile (two zmm registers).
+/// Columns of a packed panel (two zmm registers, four ymm).
 const NR: usize = 32;
 /// Depth of a packed block: a 32-column panel of it is 32 KiB, an L1's worth.
 const KC: usize = 256;
@@ -22,55 +23,84 @@ pub(super) fn avx512() -> bool {
     false
 }
 
+/// Whether this CPU has AVX2 and FMA (the 8-wide kernel and elementwise builds).
+pub(super) fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// A packed matrix kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Kernel {
+    /// 12 × 32 tiles of zmm FMAs.
+    Avx512,
+    /// 6 × 16 tiles of ymm FMAs.
+    Avx2,
+}
+
+/// The widest packed kernel this CPU runs, if any.
+pub(super) fn detected() -> Option<Kernel> {
+    if avx512() {
+        Some(Kernel::Avx512)
+    } else if avx2() {
+        Some(Kernel::Avx2)
+    } else {
+        None
+    }
+}
+
 /// The right operand of products run many times (a `Linear` weight, packed once at load; a
 /// head's keys or values, packed once per block for every row task): `k × n`, in [`KC`]-deep
-/// blocks of [`NR`]-column panels, zero-padded, for the AVX-512 kernel; on other CPUs a dense
+/// blocks of [`NR`]-column panels, zero-padded, for a packed kernel; on other CPUs a dense
 /// row-major copy for `matrixmultiply`.
 #[derive(Debug, Clone)]
 pub(super) struct PackedWeight {
     k: usize,
     n: usize,
-    panels: bool,
+    /// The kernel the panels are for (`None`: the dense copy).
+    kernel: Option<Kernel>,
     data: Vec<f32>,
 }
 
 impl PackedWeight {
     /// Packs an `n × k` row-major weight, used as its transpose (PyTorch's `Linear`).
     pub(super) fn new(w: &[f32], n: usize, k: usize) -> Self {
-        Self::new_for(w, n, k, avx512())
+        Self::new_for(w, n, k, detected())
     }
 
-    /// [`Self::new`] for the AVX-512 kernel (`panels`) or for `matrixmultiply`.
-    fn new_for(w: &[f32], n: usize, k: usize, panels: bool) -> Self {
+    /// [`Self::new`] for a packed kernel or (`None`) for `matrixmultiply`.
+    fn new_for(w: &[f32], n: usize, k: usize, kernel: Option<Kernel>) -> Self {
         assert_eq!(w.len(), n * k, "packed weight: shape");
-        if !panels {
+        let Some(kernel) = kernel else {
             let mut dense = vec![0f32; k * n];
             for j in 0..n {
                 for p in 0..k {
                     dense[p * n + j] = w[j * k + p];
                 }
             }
-            return Self { k, n, panels: false, data: dense };
-        }
-        Self::pack(w, k, n, 1, k, 1.0)
+            return Self { k, n, kernel: None, data: dense };
+        };
+        Self::pack(w, k, n, 1, k, 1.0, kernel)
     }
 
     /// Packs `scale · B`, `B[p][j] = b[p·rsb + j·csb]` for `k × n`.
     pub(super) fn from_strided(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32) -> Self {
         assert!(k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len(), "packed operand: out of range");
-        if !avx512() {
+        let Some(kernel) = detected() else {
             let mut dense = vec![0f32; k * n];
             for p in 0..k {
                 for j in 0..n {
                     dense[p * n + j] = scale * b[p * rsb + j * csb];
                 }
             }
-            return Self { k, n, panels: false, data: dense };
-        }
-        Self::pack(b, k, n, rsb, csb, scale)
+            return Self { k, n, kernel: None, data: dense };
+        };
+        Self::pack(b, k, n, rsb, csb, scale, kernel)
     }
 
-    fn pack(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32) -> Self {
+    fn pack(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32, kernel: Kernel) -> Self {
         let np = n.div_ceil(NR);
         let mut data = vec![0f32; k * np * NR];
         let mut at = 0;
@@ -96,7 +126,7 @@ impl PackedWeight {
                 at += kc * NR;
             }
         }
-        Self { k, n, panels: true, data }
+        Self { k, n, kernel: Some(kernel), data }
     }
 }
 
@@ -116,7 +146,7 @@ pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedW
         (m - 1) * rsa + k <= a.len() && (m - 1) * rsc + n <= c.len() && k <= rsa.max(k) && n <= rsc,
         "matmul: shapes disagree"
     );
-    if !w.panels {
+    let Some(kernel) = w.kernel else {
         // SAFETY: a is m × k at row stride rsa, w.data k × n row-major, c m × n at row stride
         // rsc; the extents were asserted above and c does not overlap the others.
         unsafe {
@@ -138,29 +168,40 @@ pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedW
             )
         };
         return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: the panels were packed for this CPU (AVX-512F detected) and shape; a and c's
-    // extents were asserted above.
-    unsafe {
-        avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc)
     };
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the panels were packed for this shape and for a kernel this CPU runs (its
+    // features detected); a and c's extents were asserted above.
+    unsafe {
+        match kernel {
+            Kernel::Avx512 => avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc),
+            Kernel::Avx2 => avx2::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc),
+        }
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = kernel;
 }
 
+/// Goto's loop over packed panels, for either kernel (inlined into each kernel's build).
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use super::{KC, MR, NR};
-    use std::arch::x86_64::*;
+mod driver {
+    use super::{KC, NR};
 
     thread_local! {
-        /// Each thread's packed-B scratch, kept between calls.
+        /// Each thread's packed-A scratch, kept between calls.
         static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
 
-    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
-    #[target_feature(enable = "avx512f")]
+    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]), A packed here in panels of `MR`
+    /// rows; `tile(kc, a_panel, b_strip, c, rsc, rows, cols)` adds one `MR × WIDE` tile's
+    /// product (`WIDE` columns of a panel, its rows `NR` apart).
+    ///
+    /// # Safety
+    /// `packed` holds B's panels for `k × n`; `a` and `c` hold `m` rows at their strides;
+    /// `tile` must stay inside the tile it is given.
+    #[inline(always)]
     #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
-    pub(super) unsafe fn matmul_packed(
+    pub(super) unsafe fn matmul_packed<const MR: usize, const WIDE: usize>(
         a: &[f32],
         rsa: usize,
         m: usize,
@@ -169,6 +210,7 @@ mod avx512 {
         packed: &[f32],
         c: &mut [f32],
         rsc: usize,
+        tile: impl Fn(usize, *const f32, *const f32, *mut f32, isize, usize, usize),
     ) {
         let np = n.div_ceil(NR);
         let mp = m.div_ceil(MR);
@@ -185,7 +227,7 @@ mod avx512 {
                 let panel = &mut pa[ip * kc * MR..(ip + 1) * kc * MR];
                 let rows = MR.min(m - ip * MR);
                 if rows == MR {
-                    // Twelve row streams read in step, the panel written in order (a row at a
+                    // MR row streams read in step, the panel written in order (a row at a
                     // time into its strided slots compiled to gathers and scatters).
                     let src: [&[f32]; MR] = std::array::from_fn(|r| &a[(ip * MR + r) * rsa + pc..][..kc]);
                     for (p, out) in panel.chunks_exact_mut(MR).enumerate() {
@@ -203,27 +245,64 @@ mod avx512 {
                 }
             }
             for jp in 0..np {
-                let cols = NR.min(n - jp * NR);
-                for ip in 0..mp {
-                    let rows = MR.min(m - ip * MR);
-                    // SAFETY: A panel ip is kc × MR values, B panel jp of this block kc × NR at
-                    // `at + jp·kc·NR`; the tile's real rows × cols lie in c (m × n).
-                    unsafe {
-                        kernel(
-                            kc,
-                            pa.as_ptr().add(ip * kc * MR),
-                            packed.as_ptr().add(at + jp * kc * NR),
-                            c.as_mut_ptr().add(ip * MR * rsc + jp * NR),
-                            rsc as isize,
-                            rows,
-                            cols,
-                        )
+                // Each WIDE-column strip of the panel against every A panel in turn, so the
+                // strip stays in L1 with the A panel beside it.
+                for strip in (0..NR).step_by(WIDE) {
+                    let Some(cols) = n.checked_sub(jp * NR + strip).filter(|&c| c > 0).map(|c| c.min(WIDE)) else {
+                        break;
                     };
+                    for ip in 0..mp {
+                        let rows = MR.min(m - ip * MR);
+                        // SAFETY: A panel ip is kc × MR values, B panel jp of this block kc × NR
+                        // at `at + jp·kc·NR`, the strip `strip` columns in; the tile's real rows
+                        // × cols lie in c (m × n).
+                        unsafe {
+                            tile(
+                                kc,
+                                pa.as_ptr().add(ip * kc * MR),
+                                packed.as_ptr().add(at + jp * kc * NR + strip),
+                                c.as_mut_ptr().add(ip * MR * rsc + jp * NR + strip),
+                                rsc as isize,
+                                rows,
+                                cols,
+                            )
+                        };
+                    }
                 }
             }
             at += kc * np * NR;
         }
         SCRATCH.with(|s| *s.borrow_mut() = pa);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::NR;
+    use std::arch::x86_64::*;
+
+    /// Rows of the register tile.
+    const MR: usize = 12;
+
+    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
+    pub(super) unsafe fn matmul_packed(
+        a: &[f32],
+        rsa: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+        packed: &[f32],
+        c: &mut [f32],
+        rsc: usize,
+    ) {
+        // SAFETY: the caller's contract; the tile is this CPU's kernel (AVX-512F detected).
+        unsafe {
+            super::driver::matmul_packed::<MR, NR>(a, rsa, m, k, n, packed, c, rsc, |kc, pa, pb, c, rsc, rows, cols| {
+                kernel(kc, pa, pb, c, rsc, rows, cols)
+            })
+        }
     }
 
     /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
@@ -302,6 +381,100 @@ mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::NR;
+    use std::arch::x86_64::*;
+
+    /// Rows of the register tile.
+    const MR: usize = 6;
+    /// Columns of the register tile (two ymm registers): half a panel.
+    const HALF: usize = 16;
+
+    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
+    pub(super) unsafe fn matmul_packed(
+        a: &[f32],
+        rsa: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+        packed: &[f32],
+        c: &mut [f32],
+        rsc: usize,
+    ) {
+        // SAFETY: the caller's contract; the kernel is this CPU's (AVX2 and FMA detected).
+        unsafe {
+            super::driver::matmul_packed::<MR, HALF>(
+                a,
+                rsa,
+                m,
+                k,
+                n,
+                packed,
+                c,
+                rsc,
+                |kc, pa, pb, c, rsc, rows, cols| kernel(kc, pa, pb, c, rsc, rows, cols),
+            )
+        }
+    }
+
+    /// The `MR × HALF` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the
+    /// product of the A panel and the half of a B panel at `pb` (rows [`NR`] apart).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn kernel(kc: usize, pa: *const f32, pb: *const f32, c: *mut f32, rsc: isize, rows: usize, cols: usize) {
+        // SAFETY: `pa` holds kc × MR values, `pb` kc rows of at least HALF values NR apart;
+        // the tile's real part is the caller's C.
+        unsafe {
+            // Twelve named accumulators, two B registers and a broadcast: 15 of the 16 ymm.
+            let z = _mm256_setzero_ps();
+            let (mut c00, mut c01, mut c10, mut c11, mut c20, mut c21) = (z, z, z, z, z, z);
+            let (mut c30, mut c31, mut c40, mut c41, mut c50, mut c51) = (z, z, z, z, z, z);
+            let (mut a, mut b) = (pa, pb);
+            for _ in 0..kc {
+                let b0 = _mm256_loadu_ps(b);
+                let b1 = _mm256_loadu_ps(b.add(8));
+                macro_rules! row {
+                    ($r:expr, $x:ident, $y:ident) => {
+                        let av = _mm256_broadcast_ss(&*a.add($r));
+                        $x = _mm256_fmadd_ps(av, b0, $x);
+                        $y = _mm256_fmadd_ps(av, b1, $y);
+                    };
+                }
+                row!(0, c00, c01);
+                row!(1, c10, c11);
+                row!(2, c20, c21);
+                row!(3, c30, c31);
+                row!(4, c40, c41);
+                row!(5, c50, c51);
+                a = a.add(MR);
+                b = b.add(NR);
+            }
+            let acc = [[c00, c01], [c10, c11], [c20, c21], [c30, c31], [c40, c41], [c50, c51]];
+            if rows == MR && cols == HALF {
+                for (r, row) in acc.iter().enumerate() {
+                    let dst = c.offset(r as isize * rsc);
+                    _mm256_storeu_ps(dst, _mm256_add_ps(_mm256_loadu_ps(dst), row[0]));
+                    _mm256_storeu_ps(dst.add(8), _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), row[1]));
+                }
+            } else {
+                let mut tile = [0f32; MR * HALF];
+                for (r, row) in acc.iter().enumerate() {
+                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * HALF), row[0]);
+                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * HALF + 8), row[1]);
+                }
+                for r in 0..rows {
+                    let dst = c.offset(r as isize * rsc);
+                    for j in 0..cols {
+                        *dst.add(j) += tile[r * HALF + j];
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     /// The kernel against a plain triple loop at edge sizes (tiles and blocks cut short),
@@ -313,19 +486,24 @@ mod tests {
             s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
             (s >> 8) as f32 / (1 << 24) as f32 - 0.5
         };
-        for &(m, k, n) in &[(1, 1, 1), (7, 3, 5), (8, 256, 32), (9, 257, 33), (70, 300, 1100), (3, 600, 2)] {
+        // Tiles cut short in rows (of 12 and of 6) and columns (in either half of a panel).
+        for &(m, k, n) in
+            &[(1, 1, 1), (7, 3, 5), (8, 256, 32), (9, 257, 33), (13, 40, 50), (70, 300, 1100), (3, 600, 2)]
+        {
             let a: Vec<f32> = (0..m * k).map(|_| r()).collect();
             // B stored transposed (n × k), as a Linear weight.
             let bt: Vec<f32> = (0..n * k).map(|_| r()).collect();
-            // Both paths where this CPU has AVX-512 (the panels and matrixmultiply's dense copy).
-            for panels in [super::avx512(), false] {
-                let packed = super::PackedWeight::new_for(&bt, n, k, panels);
+            // Every kernel this CPU runs, and matrixmultiply's dense copy.
+            let kernels =
+                [super::avx512().then_some(super::Kernel::Avx512), super::avx2().then_some(super::Kernel::Avx2)];
+            for kernel in kernels.into_iter().flatten().map(Some).chain([None]) {
+                let packed = super::PackedWeight::new_for(&bt, n, k, kernel);
                 let mut c = vec![1f32; m * n];
                 super::matmul_packed(&a, m, &packed, &mut c);
                 for i in 0..m {
                     for j in 0..n {
                         let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + 1.0;
-                        assert!((c[i * n + j] - want).abs() <= 1e-4 * (1.0 + want.abs()), "panels {panels}");
+                        assert!((c[i * n + j] - want).abs() <= 1e-4 * (1.0 + want.abs()), "{kernel:?} {m}×{k}×{n}");
                     }
                 }
             }

@@ -14,13 +14,14 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitTimings, VitWeights, EPS, PATCH_VALUES};
-use gemm::{avx512, matmul_packed, matmul_packed_strided, PackedWeight};
+use gemm::{avx2, avx512, matmul_packed, matmul_packed_strided, PackedWeight};
 
 /// Rows per task of a `Linear`, of attention's queries and of a LayerNorm: enough rows that
 /// each task's products run at the packed kernel's speed (a task packs only its rows of the
 /// input; weights, keys and values are packed once for all tasks), few enough that a 700-token
-/// image gives every core several tasks.
-const ROWS: usize = 128;
+/// image gives every core several tasks; a multiple of both kernels' tile rows (12 and 6), so
+/// only the last task of a batch (or of a view's queries) has a short tile.
+const ROWS: usize = 120;
 
 /// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` a packed `n × k` weight (PyTorch's
 /// `Linear` layout), into the caller's buffer (reused across blocks: no page faults).
@@ -91,7 +92,9 @@ fn erf(x: f32) -> f32 {
     (1.0 - r * t * exp(-x * x)).copysign(x)
 }
 
-/// Runs `f` compiled for AVX-512 where the CPU has it (the body is inlined into each).
+/// Runs `f` compiled for AVX-512 where the CPU has it, else for AVX2 with FMA where it has
+/// those (the body is inlined into each; no build fuses a multiply and an add the code does not,
+/// so every build gives the same numbers).
 macro_rules! dispatch {
     ($body:expr) => {{
         #[cfg(target_arch = "x86_64")]
@@ -100,9 +103,19 @@ macro_rules! dispatch {
             f()
         }
         #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn eight<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[cfg(target_arch = "x86_64")]
         if avx512() {
             // SAFETY: AVX-512F was detected on this CPU.
             return unsafe { wide(|| $body) };
+        }
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            // SAFETY: AVX2 and FMA were detected on this CPU.
+            return unsafe { eight(|| $body) };
         }
         $body
     }};
