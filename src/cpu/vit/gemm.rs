@@ -4,14 +4,11 @@
 //! `matrixmultiply` stops at 8-wide AVX2 FMAs, half of what an AVX-512 core does per cycle; the
 //! ViT's products are nearly all of its time, so on such a CPU it ran 1.8× behind PyTorch
 //! (ViT-S/14, 4 views of 336 × 448, 2 threads). The kernels here share the classic packed layout
-//! (Goto's): B in panels of [`NR`] columns over [`KC`] rows, packed once; A in panels of a
+//! (Goto's): B in panels of a kernel's columns over [`KC`] rows, packed once; A in panels of a
 //! kernel's rows, packed per call. AVX-512: a 12 × 32 register tile of 24 zmm accumulators.
-//! AVX2: a 6 × 16 tile of 12 ymm accumulators, each half of a panel (16 KiB) run against every A
-//! panel while it is in a 32 KiB L1 (a CPU without AVX-512, such as AMD's Zen 3, otherwise ran
-//! `matrixmultiply`'s).
-
-/// Columns of a packed panel (two zmm registers, four ymm).
-const NR: usize = 32;
+//! AVX2: a 6 × 16 tile of 12 ymm accumulators over 16-column panels, each (16 KiB, its rows
+//! contiguous so it spans every L1 set) run against every A panel while it is in a 32 KiB L1 (a
+//! CPU without AVX-512, such as AMD's Zen 3, otherwise ran `matrixmultiply`'s).
 /// Depth of a packed block: a 32-column panel of it is 32 KiB, an L1's worth.
 const KC: usize = 256;
 
@@ -40,6 +37,16 @@ pub(super) enum Kernel {
     Avx2,
 }
 
+impl Kernel {
+    /// Columns of its packed panels (its register tile's).
+    fn panel(self) -> usize {
+        match self {
+            Self::Avx512 => 32,
+            Self::Avx2 => 16,
+        }
+    }
+}
+
 /// The widest packed kernel this CPU runs, if any.
 pub(super) fn detected() -> Option<Kernel> {
     if avx512() {
@@ -53,7 +60,7 @@ pub(super) fn detected() -> Option<Kernel> {
 
 /// The right operand of products run many times (a `Linear` weight, packed once at load; a
 /// head's keys or values, packed once per block for every row task): `k × n`, in [`KC`]-deep
-/// blocks of [`NR`]-column panels, zero-padded, for a packed kernel; on other CPUs a dense
+/// blocks of panels of the kernel's columns, zero-padded, for a packed kernel; on other CPUs a dense
 /// row-major copy for `matrixmultiply`.
 #[derive(Debug, Clone)]
 pub(super) struct PackedWeight {
@@ -101,29 +108,30 @@ impl PackedWeight {
     }
 
     fn pack(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32, kernel: Kernel) -> Self {
-        let np = n.div_ceil(NR);
-        let mut data = vec![0f32; k * np * NR];
+        let nr = kernel.panel();
+        let np = n.div_ceil(nr);
+        let mut data = vec![0f32; k * np * nr];
         let mut at = 0;
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
             for jp in 0..np {
-                let panel = &mut data[at..at + kc * NR];
-                let real = NR.min(n - jp * NR);
+                let panel = &mut data[at..at + kc * nr];
+                let real = nr.min(n - jp * nr);
                 if csb == 1 {
                     // Rows of B are contiguous (a head's values): copy row pieces.
                     for p in 0..kc {
-                        let src = &b[(pc + p) * rsb + jp * NR..][..real];
-                        panel[p * NR..p * NR + real].iter_mut().zip(src).for_each(|(o, &v)| *o = scale * v);
+                        let src = &b[(pc + p) * rsb + jp * nr..][..real];
+                        panel[p * nr..p * nr + real].iter_mut().zip(src).for_each(|(o, &v)| *o = scale * v);
                     }
                 } else {
                     for j in 0..real {
-                        let col = (jp * NR + j) * csb;
+                        let col = (jp * nr + j) * csb;
                         for p in 0..kc {
-                            panel[p * NR + j] = scale * b[(pc + p) * rsb + col];
+                            panel[p * nr + j] = scale * b[(pc + p) * rsb + col];
                         }
                     }
                 }
-                at += kc * NR;
+                at += kc * nr;
             }
         }
         Self { k, n, kernel: Some(kernel), data }
@@ -185,7 +193,7 @@ pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedW
 /// Goto's loop over packed panels, for either kernel (inlined into each kernel's build).
 #[cfg(target_arch = "x86_64")]
 mod driver {
-    use super::{KC, NR};
+    use super::KC;
 
     thread_local! {
         /// Each thread's packed-A scratch, kept between calls.
@@ -193,15 +201,15 @@ mod driver {
     }
 
     /// `c += a · B` with B pre-packed ([`super::PackedWeight`]), A packed here in panels of `MR`
-    /// rows; `tile(kc, a_panel, b_strip, c, rsc, rows, cols)` adds one `MR × WIDE` tile's
-    /// product (`WIDE` columns of a panel, its rows `NR` apart).
+    /// rows, B in panels of `NR` columns; `tile(kc, a_panel, b_panel, c, rsc, rows, cols)` adds
+    /// one `MR × NR` tile's product.
     ///
     /// # Safety
     /// `packed` holds B's panels for `k × n`; `a` and `c` hold `m` rows at their strides;
     /// `tile` must stay inside the tile it is given.
     #[inline(always)]
     #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
-    pub(super) unsafe fn matmul_packed<const MR: usize, const WIDE: usize>(
+    pub(super) unsafe fn matmul_packed<const MR: usize, const NR: usize>(
         a: &[f32],
         rsa: usize,
         m: usize,
@@ -215,7 +223,8 @@ mod driver {
         let np = n.div_ceil(NR);
         let mp = m.div_ceil(MR);
         // Goto's order: the rows' A block (mp panels of kc × MR, L2-resident) packed once per
-        // depth block, then each B panel (kc × NR, 32 KiB: L1-resident) against every A panel.
+        // depth block, then each B panel (kc × NR: 32 KiB at 32 columns, 16 at 16; L1-resident)
+        // against every A panel.
         let mut pa = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
         if pa.len() < mp * KC * MR {
             pa.resize(mp * KC * MR, 0.0);
@@ -245,29 +254,22 @@ mod driver {
                 }
             }
             for jp in 0..np {
-                // Each WIDE-column strip of the panel against every A panel in turn, so the
-                // strip stays in L1 with the A panel beside it.
-                for strip in (0..NR).step_by(WIDE) {
-                    let Some(cols) = n.checked_sub(jp * NR + strip).filter(|&c| c > 0).map(|c| c.min(WIDE)) else {
-                        break;
+                let cols = NR.min(n - jp * NR);
+                for ip in 0..mp {
+                    let rows = MR.min(m - ip * MR);
+                    // SAFETY: A panel ip is kc × MR values, B panel jp of this block kc × NR at
+                    // `at + jp·kc·NR`; the tile's real rows × cols lie in c (m × n).
+                    unsafe {
+                        tile(
+                            kc,
+                            pa.as_ptr().add(ip * kc * MR),
+                            packed.as_ptr().add(at + jp * kc * NR),
+                            c.as_mut_ptr().add(ip * MR * rsc + jp * NR),
+                            rsc as isize,
+                            rows,
+                            cols,
+                        )
                     };
-                    for ip in 0..mp {
-                        let rows = MR.min(m - ip * MR);
-                        // SAFETY: A panel ip is kc × MR values, B panel jp of this block kc × NR
-                        // at `at + jp·kc·NR`, the strip `strip` columns in; the tile's real rows
-                        // × cols lie in c (m × n).
-                        unsafe {
-                            tile(
-                                kc,
-                                pa.as_ptr().add(ip * kc * MR),
-                                packed.as_ptr().add(at + jp * kc * NR + strip),
-                                c.as_mut_ptr().add(ip * MR * rsc + jp * NR + strip),
-                                rsc as isize,
-                                rows,
-                                cols,
-                            )
-                        };
-                    }
                 }
             }
             at += kc * np * NR;
@@ -278,11 +280,12 @@ mod driver {
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::NR;
     use std::arch::x86_64::*;
 
     /// Rows of the register tile.
     const MR: usize = 12;
+    /// Columns of the register tile and of its panels (two zmm registers).
+    const NR: usize = 32;
 
     /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
     #[target_feature(enable = "avx512f")]
@@ -383,13 +386,12 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::NR;
     use std::arch::x86_64::*;
 
     /// Rows of the register tile.
     const MR: usize = 6;
-    /// Columns of the register tile (two ymm registers): half a panel.
-    const HALF: usize = 16;
+    /// Columns of the register tile and of its panels (two ymm registers).
+    const NR: usize = 16;
 
     /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
     #[target_feature(enable = "avx2,fma")]
@@ -406,26 +408,18 @@ mod avx2 {
     ) {
         // SAFETY: the caller's contract; the kernel is this CPU's (AVX2 and FMA detected).
         unsafe {
-            super::driver::matmul_packed::<MR, HALF>(
-                a,
-                rsa,
-                m,
-                k,
-                n,
-                packed,
-                c,
-                rsc,
-                |kc, pa, pb, c, rsc, rows, cols| kernel(kc, pa, pb, c, rsc, rows, cols),
-            )
+            super::driver::matmul_packed::<MR, NR>(a, rsa, m, k, n, packed, c, rsc, |kc, pa, pb, c, rsc, rows, cols| {
+                kernel(kc, pa, pb, c, rsc, rows, cols)
+            })
         }
     }
 
-    /// The `MR × HALF` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the
-    /// product of the A panel and the half of a B panel at `pb` (rows [`NR`] apart).
+    /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
+    /// panels' product.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn kernel(kc: usize, pa: *const f32, pb: *const f32, c: *mut f32, rsc: isize, rows: usize, cols: usize) {
-        // SAFETY: `pa` holds kc × MR values, `pb` kc rows of at least HALF values NR apart;
-        // the tile's real part is the caller's C.
+        // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
+        // caller's C.
         unsafe {
             // Twelve named accumulators, two B registers and a broadcast: 15 of the 16 ymm.
             let z = _mm256_setzero_ps();
@@ -452,22 +446,22 @@ mod avx2 {
                 b = b.add(NR);
             }
             let acc = [[c00, c01], [c10, c11], [c20, c21], [c30, c31], [c40, c41], [c50, c51]];
-            if rows == MR && cols == HALF {
+            if rows == MR && cols == NR {
                 for (r, row) in acc.iter().enumerate() {
                     let dst = c.offset(r as isize * rsc);
                     _mm256_storeu_ps(dst, _mm256_add_ps(_mm256_loadu_ps(dst), row[0]));
                     _mm256_storeu_ps(dst.add(8), _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), row[1]));
                 }
             } else {
-                let mut tile = [0f32; MR * HALF];
+                let mut tile = [0f32; MR * NR];
                 for (r, row) in acc.iter().enumerate() {
-                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * HALF), row[0]);
-                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * HALF + 8), row[1]);
+                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
+                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR + 8), row[1]);
                 }
                 for r in 0..rows {
                     let dst = c.offset(r as isize * rsc);
                     for j in 0..cols {
-                        *dst.add(j) += tile[r * HALF + j];
+                        *dst.add(j) += tile[r * NR + j];
                     }
                 }
             }
