@@ -146,6 +146,17 @@ pub(super) fn matmul_packed(a: &[f32], m: usize, w: &PackedWeight, c: &mut [f32]
 /// `c += a · B` with `a`'s rows `rsa` apart and `c`'s rows `rsc` apart (both unit column
 /// stride): a head's queries inside the fused qkv rows, its output columns inside the block's.
 pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize) {
+    product(a, rsa, m, w, c, rsc, true)
+}
+
+/// `c = a · B`, strided as [`matmul_packed_strided`]: `c`'s old values are never read, so it
+/// needs no zeroing pass first (attention's scores, a head's output columns).
+pub(super) fn matmul_packed_strided_set(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize) {
+    product(a, rsa, m, w, c, rsc, false)
+}
+
+/// `c = a · B`, or `c += a · B` when `add`.
+fn product(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize, add: bool) {
     let (k, n) = (w.k, w.n);
     if m == 0 || n == 0 {
         return;
@@ -154,6 +165,13 @@ pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedW
         (m - 1) * rsa + k <= a.len() && (m - 1) * rsc + n <= c.len() && k <= rsa.max(k) && n <= rsc,
         "matmul: shapes disagree"
     );
+    if k == 0 {
+        // An empty sum: no depth block runs, so a product that writes writes zeros here.
+        if !add {
+            c.chunks_mut(rsc).take(m).for_each(|row| row[..n].fill(0.0));
+        }
+        return;
+    }
     let Some(kernel) = w.kernel else {
         // SAFETY: a is m × k at row stride rsa, w.data k × n row-major, c m × n at row stride
         // rsc; the extents were asserted above and c does not overlap the others.
@@ -169,7 +187,7 @@ pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedW
                 w.data.as_ptr(),
                 n as isize,
                 1,
-                1.0,
+                if add { 1.0 } else { 0.0 },
                 c.as_mut_ptr(),
                 rsc as isize,
                 1,
@@ -182,8 +200,8 @@ pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedW
     // features detected); a and c's extents were asserted above.
     unsafe {
         match kernel {
-            Kernel::Avx512 => avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc),
-            Kernel::Avx2 => avx2::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc),
+            Kernel::Avx512 => avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc, add),
+            Kernel::Avx2 => avx2::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc, add),
         }
     };
     #[cfg(not(target_arch = "x86_64"))]
@@ -201,8 +219,9 @@ mod driver {
     }
 
     /// `c += a · B` with B pre-packed ([`super::PackedWeight`]), A packed here in panels of `MR`
-    /// rows, B in panels of `NR` columns; `tile(kc, a_panel, b_panel, c, rsc, rows, cols)` adds
-    /// one `MR × NR` tile's product.
+    /// rows, B in panels of `NR` columns; `tile(kc, a_panel, b_panel, c, rsc, rows, cols, add)`
+    /// adds one `MR × NR` tile's product to the tile (`add`) or writes it there. With `add`
+    /// false, `c = a · B`: the first depth block writes, the others add.
     ///
     /// # Safety
     /// `packed` holds B's panels for `k × n`; `a` and `c` hold `m` rows at their strides;
@@ -218,7 +237,8 @@ mod driver {
         packed: &[f32],
         c: &mut [f32],
         rsc: usize,
-        tile: impl Fn(usize, *const f32, *const f32, *mut f32, isize, usize, usize),
+        add: bool,
+        tile: impl Fn(usize, *const f32, *const f32, *mut f32, isize, usize, usize, bool),
     ) {
         let np = n.div_ceil(NR);
         let mp = m.div_ceil(MR);
@@ -268,6 +288,7 @@ mod driver {
                             rsc as isize,
                             rows,
                             cols,
+                            add || pc > 0,
                         )
                     };
                 }
@@ -299,19 +320,39 @@ mod avx512 {
         packed: &[f32],
         c: &mut [f32],
         rsc: usize,
+        add: bool,
     ) {
         // SAFETY: the caller's contract; the tile is this CPU's kernel (AVX-512F detected).
         unsafe {
-            super::driver::matmul_packed::<MR, NR>(a, rsa, m, k, n, packed, c, rsc, |kc, pa, pb, c, rsc, rows, cols| {
-                kernel(kc, pa, pb, c, rsc, rows, cols)
-            })
+            super::driver::matmul_packed::<MR, NR>(
+                a,
+                rsa,
+                m,
+                k,
+                n,
+                packed,
+                c,
+                rsc,
+                add,
+                |kc, pa, pb, c, rsc, rows, cols, add| kernel(kc, pa, pb, c, rsc, rows, cols, add),
+            )
         }
     }
 
     /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
     /// panels' product.
     #[target_feature(enable = "avx512f")]
-    unsafe fn kernel(kc: usize, pa: *const f32, pb: *const f32, c: *mut f32, rsc: isize, rows: usize, cols: usize) {
+    #[allow(clippy::too_many_arguments, reason = "the tile's operands and shape")]
+    unsafe fn kernel(
+        kc: usize,
+        pa: *const f32,
+        pb: *const f32,
+        c: *mut f32,
+        rsc: isize,
+        rows: usize,
+        cols: usize,
+        add: bool,
+    ) {
         // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
         // caller's C.
         unsafe {
@@ -364,8 +405,15 @@ mod avx512 {
             if rows == MR && cols == NR {
                 for (r, row) in acc.iter().enumerate() {
                     let dst = c.offset(r as isize * rsc);
-                    _mm512_storeu_ps(dst, _mm512_add_ps(_mm512_loadu_ps(dst), row[0]));
-                    _mm512_storeu_ps(dst.add(16), _mm512_add_ps(_mm512_loadu_ps(dst.add(16)), row[1]));
+                    let (x, y) = match add {
+                        true => (
+                            _mm512_add_ps(_mm512_loadu_ps(dst), row[0]),
+                            _mm512_add_ps(_mm512_loadu_ps(dst.add(16)), row[1]),
+                        ),
+                        false => (row[0], row[1]),
+                    };
+                    _mm512_storeu_ps(dst, x);
+                    _mm512_storeu_ps(dst.add(16), y);
                 }
             } else {
                 let mut tile = [0f32; MR * NR];
@@ -376,7 +424,8 @@ mod avx512 {
                 for r in 0..rows {
                     let dst = c.offset(r as isize * rsc);
                     for j in 0..cols {
-                        *dst.add(j) += tile[r * NR + j];
+                        let v = tile[r * NR + j];
+                        *dst.add(j) = if add { *dst.add(j) + v } else { v };
                     }
                 }
             }
@@ -405,19 +454,39 @@ mod avx2 {
         packed: &[f32],
         c: &mut [f32],
         rsc: usize,
+        add: bool,
     ) {
         // SAFETY: the caller's contract; the kernel is this CPU's (AVX2 and FMA detected).
         unsafe {
-            super::driver::matmul_packed::<MR, NR>(a, rsa, m, k, n, packed, c, rsc, |kc, pa, pb, c, rsc, rows, cols| {
-                kernel(kc, pa, pb, c, rsc, rows, cols)
-            })
+            super::driver::matmul_packed::<MR, NR>(
+                a,
+                rsa,
+                m,
+                k,
+                n,
+                packed,
+                c,
+                rsc,
+                add,
+                |kc, pa, pb, c, rsc, rows, cols, add| kernel(kc, pa, pb, c, rsc, rows, cols, add),
+            )
         }
     }
 
     /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
     /// panels' product.
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn kernel(kc: usize, pa: *const f32, pb: *const f32, c: *mut f32, rsc: isize, rows: usize, cols: usize) {
+    #[allow(clippy::too_many_arguments, reason = "the tile's operands and shape")]
+    unsafe fn kernel(
+        kc: usize,
+        pa: *const f32,
+        pb: *const f32,
+        c: *mut f32,
+        rsc: isize,
+        rows: usize,
+        cols: usize,
+        add: bool,
+    ) {
         // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
         // caller's C.
         unsafe {
@@ -449,8 +518,15 @@ mod avx2 {
             if rows == MR && cols == NR {
                 for (r, row) in acc.iter().enumerate() {
                     let dst = c.offset(r as isize * rsc);
-                    _mm256_storeu_ps(dst, _mm256_add_ps(_mm256_loadu_ps(dst), row[0]));
-                    _mm256_storeu_ps(dst.add(8), _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), row[1]));
+                    let (x, y) = match add {
+                        true => (
+                            _mm256_add_ps(_mm256_loadu_ps(dst), row[0]),
+                            _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), row[1]),
+                        ),
+                        false => (row[0], row[1]),
+                    };
+                    _mm256_storeu_ps(dst, x);
+                    _mm256_storeu_ps(dst.add(8), y);
                 }
             } else {
                 let mut tile = [0f32; MR * NR];
@@ -461,7 +537,8 @@ mod avx2 {
                 for r in 0..rows {
                     let dst = c.offset(r as isize * rsc);
                     for j in 0..cols {
-                        *dst.add(j) += tile[r * NR + j];
+                        let v = tile[r * NR + j];
+                        *dst.add(j) = if add { *dst.add(j) + v } else { v };
                     }
                 }
             }
@@ -498,6 +575,16 @@ mod tests {
                     for j in 0..n {
                         let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + 1.0;
                         assert!((c[i * n + j] - want).abs() <= 1e-4 * (1.0 + want.abs()), "{kernel:?} {m}×{k}×{n}");
+                    }
+                }
+                // Written, not added to: old values (NaN here) never read.
+                let mut set = vec![f32::NAN; m * n];
+                super::matmul_packed_strided_set(&a, k, m, &packed, &mut set, n);
+                for i in 0..m {
+                    for j in 0..n {
+                        let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>();
+                        let got = set[i * n + j];
+                        assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "set, {kernel:?} {m}×{k}×{n}: {got}");
                     }
                 }
             }

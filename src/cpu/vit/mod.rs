@@ -14,7 +14,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitTimings, VitWeights, EPS, PATCH_VALUES};
-use gemm::{avx2, avx512, matmul_packed, matmul_packed_strided, PackedWeight};
+use gemm::{avx2, avx512, matmul_packed, matmul_packed_strided_set, PackedWeight};
 
 /// Rows per task of a `Linear`, of attention's queries and of a LayerNorm: enough rows that
 /// each task's products run at the packed kernel's speed (a task packs only its rows of the
@@ -172,12 +172,11 @@ fn softmax(row: &mut [f32]) {
 
 /// Multi-head self-attention of `tokens` rows of `qkv` (each `[q | k | v]`, `heads` heads of
 /// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written into `out` (`tokens ×
-/// heads·head_dim`, overwritten). Each head's scaled keys and its values are packed once (in
+/// heads·head_dim`, overwritten; every column is written, so its old values never matter). Each head's scaled keys and its values are packed once (in
 /// parallel over heads) and shared by every row task.
 fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out: &mut [f32]) {
     let dim = heads * head_dim;
     assert!(qkv.len() == tokens * 3 * dim && out.len() == tokens * dim, "attention: shapes disagree");
-    out.fill(0.0);
     let scale = (head_dim as f32).powf(-0.5);
     let packed: Vec<(PackedWeight, PackedWeight)> = (0..heads)
         .into_par_iter()
@@ -193,11 +192,11 @@ fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out
         let first = c * ROWS;
         scores.clear();
         scores.resize(rows * tokens, 0.0);
+        // Both products write their outputs (no zeroing pass over the scores or the output).
         for (h, (keys, values)) in packed.iter().enumerate() {
-            scores.fill(0.0);
-            matmul_packed_strided(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, scores, tokens);
+            matmul_packed_strided_set(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, scores, tokens);
             softmax_rows(scores, tokens);
-            matmul_packed_strided(scores, tokens, rows, values, &mut o[h * head_dim..], dim);
+            matmul_packed_strided_set(scores, tokens, rows, values, &mut o[h * head_dim..], dim);
         }
     });
 }
