@@ -283,7 +283,8 @@ fn bench_pile(c: &mut Criterion) {
         }
         let (_, pile, goal) = &piles[0];
         for (label, model) in [("sweep", &model), ("learned", &learned)] {
-            let settings = PileSettings { model: model.clone(), ..PileSettings::default() };
+            let mut settings = PileSettings { model: model.clone(), ..PileSettings::default() };
+            settings.mpc.horizon = t;
             group.bench_function(BenchmarkId::new(name, format!("{label}_solve_M1024_T3_N20_P100")), |b| {
                 b.iter(|| plan_pile(&engine, pile, goal, &d3fields::DEFAULT_WORKSPACE, &settings).expect("pile plan"))
             });

@@ -230,6 +230,7 @@ fn the_planner_gathers_a_pile_into_its_goal_on_every_engine() {
     let pile = disc(&mut rng, 60, Vec2::new(-0.12, 0.0), 0.04);
     let goal = disc(&mut rng, 60, Vec2::new(0.1, 0.06), 0.03);
     let mut settings = PileSettings::default();
+    settings.mpc.horizon = 3;
     settings.mpc.samples = 256;
     settings.mpc.iterations = 15;
     let (max_length, half_width) = settings.model.pusher();
@@ -298,6 +299,7 @@ fn the_shipped_learned_model_plans_a_gathering_on_every_engine() {
     let goal = disc(&mut rng, 80, Vec2::new(0.1, 0.06), 0.03);
     let model = d3fields::plan::pile::shipped_model().unwrap();
     let mut settings = PileSettings { model, ..PileSettings::default() };
+    settings.mpc.horizon = 3;
     settings.mpc.samples = 256;
     settings.mpc.iterations = 10;
     for (name, engine) in engines() {

@@ -399,14 +399,15 @@ fn table_points_of(points: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<glam::
     Ok(crate::rows_of::<2>(points, what)?.into_iter().map(glam::Vec2::from).collect())
 }
 
-/// Plans `horizon` pushes gathering a pile (`particles`, (N, 2) float32 table-plane points) into
+/// Plans `horizon` pushes (default: the library's, one, for a loop that plans again after each)
+/// gathering a pile (`particles`, (N, 2) float32 table-plane points) into
 /// the goal pile (`goal`, (G, 2)) with the Chamfer cost (`plan::pile`); `model` "sweep" (the
 /// closed form), "learned" (the shipped pile model) or "learned:PATH", with the pusher
 /// `max_length`, `half_width`. Returns {"actions" (horizon, 4) float32: each push's start and
 /// end, "cost" (m², predicted after them), "start_cost", "history" (best cost per iteration),
 /// "predicted" (N, 2)}.
 #[pyfunction]
-#[pyo3(signature = (engine, particles, goal, samples = 1024, horizon = 3, iterations = 20, seed = 0, workspace = None, max_length = 0.2, half_width = 0.03, model = "sweep"))]
+#[pyo3(signature = (engine, particles, goal, samples = 1024, horizon = None, iterations = 20, seed = 0, workspace = None, max_length = 0.2, half_width = 0.03, model = "sweep"))]
 #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
 pub(crate) fn plan_pile<'py>(
     py: Python<'py>,
@@ -414,7 +415,7 @@ pub(crate) fn plan_pile<'py>(
     particles: &Bound<'py, PyAny>,
     goal: &Bound<'py, PyAny>,
     samples: usize,
-    horizon: usize,
+    horizon: Option<usize>,
     iterations: usize,
     seed: u64,
     workspace: Option<([f32; 3], [f32; 3])>,
@@ -428,7 +429,7 @@ pub(crate) fn plan_pile<'py>(
     let model = pile::model_named(model, max_length, half_width).map_err(raise)?;
     let mut settings = PileSettings { model, ..PileSettings::default() };
     settings.mpc.samples = samples;
-    settings.mpc.horizon = horizon;
+    settings.mpc.horizon = horizon.unwrap_or(settings.mpc.horizon);
     settings.mpc.iterations = iterations;
     settings.mpc.seed = seed;
     let p = py.detach(|| pile::plan_pile(&engine.engine, &particles, &goal, &workspace, &settings)).map_err(raise)?;

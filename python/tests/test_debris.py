@@ -46,8 +46,9 @@ def test_particles_from_the_field_lie_on_the_pieces_and_the_goal_in_its_disc():
 
 @pytest.mark.parametrize("model,seed,pieces", [("sweep", 7, 40), ("learned", 11, 60)])
 def test_a_planned_push_brings_the_pile_towards_its_goal(model, seed, pieces):
-    """With either model (the learned one shipped), the plan's first push, executed by the
-    simulator, brings the pile at least 1 cm closer to its goal on average."""
+    """With either model (the learned one shipped), the planned push (one, the library's default
+    horizon), executed by the simulator, brings the pile at least 1 cm closer to its goal on
+    average."""
     world = debris.Debris(seed=seed, pieces=pieces)
     try:
         engine = d3fields.Engine("cpu")
@@ -55,7 +56,7 @@ def test_a_planned_push_brings_the_pile_towards_its_goal(model, seed, pieces):
         before = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
         plan = d3fields.plan_pile(engine, world.particles(engine), goal[: debris.MAX_PARTICLES], samples=256,
                                   iterations=10, half_width=debris.HALF_WIDTH, model=model)
-        assert plan["actions"].shape == (3, 4) and plan["cost"] < plan["start_cost"]
+        assert plan["actions"].shape == (1, 4) and plan["cost"] < plan["start_cost"]
         a = plan["actions"][0]
         world.world.push(a[:2], a[2:], half_width=debris.HALF_WIDTH)
         after = np.linalg.norm(world.centres() - world.goal_centre, axis=1).mean()
@@ -88,6 +89,8 @@ def test_the_command_line_writes_debris_json():
                         "--samples", "64", "--out", out], check=True, capture_output=True, text=True)
         r = json.load(open(os.path.join(out, "debris.json")))
         assert r["task"] == "collect-debris" and len(r["episodes"]) == 1
+        # The task's defaults: the shipped learned pile model, one push planned ahead.
+        assert (r["model"], r["horizon"]) == ("learned", 1)
         e = r["episodes"][0]
         assert 30 <= e["pieces"] <= 100 and e["pushes"] <= 1
         assert 0.0 <= e["inside"] <= 1.0 and 0.0 <= e["iou"] <= 1.0

@@ -36,11 +36,14 @@ pub struct PileSettings {
 }
 
 impl Default for PileSettings {
-    /// Three pushes, M = 1024, N = 20; the sweep with the push task's pusher (20 cm pushes,
-    /// 1.5 cm half width) widened to 3 cm, a spatula's width for gathering pieces.
+    /// One push, M = 1024, N = 20; the sweep with the push task's pusher (20 cm pushes,
+    /// 1.5 cm half width) widened to 3 cm, a spatula's width for gathering pieces. One push
+    /// ahead, because a loop that executes a plan's first push and plans again gathers better
+    /// that way than with three ahead: in the simulator's Collect Debris, 15/20 seeds against
+    /// 12/20 with the sweep and 19/20 against 8/20 with the learned model (README).
     fn default() -> Self {
         Self {
-            mpc: MpcSettings { horizon: 3, ..MpcSettings::default() },
+            mpc: MpcSettings { horizon: 1, ..MpcSettings::default() },
             model: PileModel::Sweep { max_length: 0.2, half_width: 0.03 },
         }
     }

@@ -69,7 +69,10 @@ def main(argv=None):
     db.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
     db.add_argument("--budget", type=int, default=15, help="most pushes per episode")
     db.add_argument("--samples", type=int, default=1024, help="MPC samples per iteration")
-    db.add_argument("--model", default="sweep", help="pile model: sweep, learned (the shipped one) or learned:PATH")
+    db.add_argument("--model", default=None,
+                    help="pile model: learned (the shipped one, the default), sweep (the closed form) or learned:PATH")
+    db.add_argument("--horizon", type=int, default=None,
+                    help="pushes each plan looks ahead; the first is executed, then the loop replans (default: the task's)")
     db.add_argument("--record", default=None, help="also save the executed pushes here (training data, as collect-pile)")
     c = sub.add_parser("collect-push", help="record random push episodes (tracked keypoints and pushes)")
     c.add_argument("--episodes", type=int, default=20)
@@ -150,11 +153,12 @@ def main(argv=None):
         print(f"wrote {args.out}/table.md and {args.out}/table.json")
         return 0
     if args.command == "debris":
-        from .debris import run_debris
+        from .debris import HORIZON, MODEL, run_debris
 
+        model = args.model or MODEL
         r = run_debris(args.seeds, out=args.out, backend=args.backend, budget=args.budget, samples=args.samples,
-                       model=args.model, record=args.record)
-        print(f"collect-debris ({args.model} model): success {r['success_rate']:.2f}, pieces inside {r['inside_mean']:.2f}, "
+                       model=model, record=args.record, horizon=args.horizon or HORIZON)
+        print(f"collect-debris ({model} model, horizon {r['horizon']}): success {r['success_rate']:.2f}, pieces inside {r['inside_mean']:.2f}, "
               f"IoU {r['iou_mean']:.2f}, {r['pushes_mean']:.1f} pushes over {len(r['episodes'])} seeds; "
               f"wrote {args.out}/debris.json")
         return 0

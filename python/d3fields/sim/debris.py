@@ -47,6 +47,12 @@ INSIDE = -0.002
 # their product per sample.
 MAX_PARTICLES = 400
 SUCCESS = 0.8
+# Pushes each plan looks ahead; the loop executes the first and replans. One gathers better than
+# three (seeds 0-19: 15/20 against 12/20 with the sweep, 19/20 against 8/20 learned).
+HORIZON = 1
+# The pile model the task plans with (`d3fields.plan_pile`): the shipped learned one, 36/40
+# seeds over 0-19 and 100-119 at one push ahead against the sweep's 32/40.
+MODEL = "learned"
 # The episode ends when the best plan predicts less than this share of the cost saved.
 MIN_GAIN = 0.02
 # The pile's footprint for the IoU: each mask grown by this many reference pixels (1 cm), so the
@@ -168,10 +174,12 @@ class Debris:
         return inside, float(np.logical_and(now, goal).sum() / max(union, 1))
 
 
-def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None, model="sweep", record=None):
+def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None, model=MODEL, record=None,
+            horizon=HORIZON):
     """One Collect Debris episode: {"seed", "pieces", "pushes", "inside", "iou", "success",
     "steps": per push {"particles", "predicted_cost", "start_cost", "inside", "iou"},
-    "plan_ms" (mean)}. `model` names the pile model (`d3fields.plan_pile`); with `record` (a
+    "plan_ms" (mean)}. `model` names the pile model (`d3fields.plan_pile`), `horizon` the pushes
+    each plan looks ahead (the first is executed, then the loop replans); with `record` (a
     folder) the pushes executed are saved as `pile_learn` records them (record/pile_{seed}.npz),
     so the planner's own pushes can train the model."""
     from .pile_learn import poses, record as save_record
@@ -188,8 +196,8 @@ def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None, m
             if len(particles) == 0:
                 break
             t0 = time.perf_counter()
-            plan = d3fields.plan_pile(engine, particles, goal, samples=samples, iterations=iterations, seed=seed * 1000 + k,
-                                      max_length=MAX_PUSH, half_width=HALF_WIDTH, model=model)
+            plan = d3fields.plan_pile(engine, particles, goal, samples=samples, horizon=horizon, iterations=iterations,
+                                      seed=seed * 1000 + k, max_length=MAX_PUSH, half_width=HALF_WIDTH, model=model)
             plan_ms.append((time.perf_counter() - t0) * 1e3)
             if not plan["cost"] < (1 - MIN_GAIN) * plan["start_cost"]:
                 break
@@ -214,15 +222,17 @@ def episode(seed, engine, budget=15, samples=1024, iterations=20, pieces=None, m
         world.close()
 
 
-def run_debris(seeds, out=None, backend="cpu", budget=15, samples=1024, iterations=20, model="sweep", record=None):
+def run_debris(seeds, out=None, backend="cpu", budget=15, samples=1024, iterations=20, model=MODEL, record=None,
+               horizon=HORIZON):
     """Collect Debris over `seeds` with the pile model `model`; writes `out`/debris.json when
     `out` is given (and the executed pushes into `record`, as `episode`)."""
     engine = d3fields.Engine(backend)
-    episodes = [episode(s, engine, budget=budget, samples=samples, iterations=iterations, model=model, record=record)
-                for s in seeds]
+    episodes = [episode(s, engine, budget=budget, samples=samples, iterations=iterations, model=model, record=record,
+                        horizon=horizon) for s in seeds]
     result = {
         "task": "collect-debris",
         "model": model,
+        "horizon": horizon,
         "success_rate": float(np.mean([e["success"] for e in episodes])),
         "inside_mean": float(np.mean([e["inside"] for e in episodes])),
         "iou_mean": float(np.mean([e["iou"] for e in episodes])),

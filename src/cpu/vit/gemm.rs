@@ -297,6 +297,70 @@ mod driver {
         }
         SCRATCH.with(|s| *s.borrow_mut() = pa);
     }
+
+    /// Adds (`add`) or writes the real `rows × cols` of a `tile` of rows `nr` apart into `c`
+    /// (row stride `rsc`): an edge tile's store, the same for every kernel.
+    ///
+    /// # Safety
+    /// The tile's real part lies in the caller's C.
+    #[inline(always)]
+    pub(super) unsafe fn store_edge(
+        tile: &[f32],
+        nr: usize,
+        c: *mut f32,
+        rsc: isize,
+        rows: usize,
+        cols: usize,
+        add: bool,
+    ) {
+        for r in 0..rows {
+            // SAFETY: row r of the real part is inside C.
+            let dst = unsafe { std::slice::from_raw_parts_mut(c.offset(r as isize * rsc), cols) };
+            for (d, &v) in dst.iter_mut().zip(&tile[r * nr..r * nr + cols]) {
+                *d = if add { *d + v } else { v };
+            }
+        }
+    }
+
+    /// A kernel module's `matmul_packed`: [`matmul_packed`] compiled with `$feature` (so the
+    /// packing loops are too), its tiles by the module's `kernel` of `MR × NR`.
+    macro_rules! entry {
+        ($feature:literal) => {
+            /// `c += a · B` (or `c = a · B` without `add`) with B pre-packed
+            /// ([`super::PackedWeight`]).
+            #[target_feature(enable = $feature)]
+            #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
+            pub(super) unsafe fn matmul_packed(
+                a: &[f32],
+                rsa: usize,
+                m: usize,
+                k: usize,
+                n: usize,
+                packed: &[f32],
+                c: &mut [f32],
+                rsc: usize,
+                add: bool,
+            ) {
+                // SAFETY: the caller's contract; the tile is this module's kernel, whose
+                // features the caller detected.
+                unsafe {
+                    super::driver::matmul_packed::<MR, NR>(
+                        a,
+                        rsa,
+                        m,
+                        k,
+                        n,
+                        packed,
+                        c,
+                        rsc,
+                        add,
+                        |kc, pa, pb, c, rsc, rows, cols, add| kernel(kc, pa, pb, c, rsc, rows, cols, add),
+                    )
+                }
+            }
+        };
+    }
+    pub(super) use entry;
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -308,36 +372,7 @@ mod avx512 {
     /// Columns of the register tile and of its panels (two zmm registers).
     const NR: usize = 32;
 
-    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
-    pub(super) unsafe fn matmul_packed(
-        a: &[f32],
-        rsa: usize,
-        m: usize,
-        k: usize,
-        n: usize,
-        packed: &[f32],
-        c: &mut [f32],
-        rsc: usize,
-        add: bool,
-    ) {
-        // SAFETY: the caller's contract; the tile is this CPU's kernel (AVX-512F detected).
-        unsafe {
-            super::driver::matmul_packed::<MR, NR>(
-                a,
-                rsa,
-                m,
-                k,
-                n,
-                packed,
-                c,
-                rsc,
-                add,
-                |kc, pa, pb, c, rsc, rows, cols, add| kernel(kc, pa, pb, c, rsc, rows, cols, add),
-            )
-        }
-    }
+    super::driver::entry!("avx512f");
 
     /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
     /// panels' product.
@@ -421,13 +456,7 @@ mod avx512 {
                     _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
                     _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR + 16), row[1]);
                 }
-                for r in 0..rows {
-                    let dst = c.offset(r as isize * rsc);
-                    for j in 0..cols {
-                        let v = tile[r * NR + j];
-                        *dst.add(j) = if add { *dst.add(j) + v } else { v };
-                    }
-                }
+                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, add);
             }
         }
     }
@@ -442,36 +471,7 @@ mod avx2 {
     /// Columns of the register tile and of its panels (two ymm registers).
     const NR: usize = 16;
 
-    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]).
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
-    pub(super) unsafe fn matmul_packed(
-        a: &[f32],
-        rsa: usize,
-        m: usize,
-        k: usize,
-        n: usize,
-        packed: &[f32],
-        c: &mut [f32],
-        rsc: usize,
-        add: bool,
-    ) {
-        // SAFETY: the caller's contract; the kernel is this CPU's (AVX2 and FMA detected).
-        unsafe {
-            super::driver::matmul_packed::<MR, NR>(
-                a,
-                rsa,
-                m,
-                k,
-                n,
-                packed,
-                c,
-                rsc,
-                add,
-                |kc, pa, pb, c, rsc, rows, cols, add| kernel(kc, pa, pb, c, rsc, rows, cols, add),
-            )
-        }
-    }
+    super::driver::entry!("avx2,fma");
 
     /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
     /// panels' product.
@@ -534,13 +534,7 @@ mod avx2 {
                     _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
                     _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR + 8), row[1]);
                 }
-                for r in 0..rows {
-                    let dst = c.offset(r as isize * rsc);
-                    for j in 0..cols {
-                        let v = tile[r * NR + j];
-                        *dst.add(j) = if add { *dst.add(j) + v } else { v };
-                    }
-                }
+                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, add);
             }
         }
     }
