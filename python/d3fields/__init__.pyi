@@ -85,6 +85,9 @@ class Field:
         """Marching cubes at level 0 over observed surfaces (watertight when `closed`):
         {"positions", "normals", "triangles" (uint32), "colors" (uint8)}; with `instances`, also
         "parts": one such dict per consistent instance and the background, each with its "id"."""
+    def pixel_descriptor(self, view: int, u: float, v: float) -> npt.NDArray[np.float32]:
+        """The descriptor (C,) at pixel (u, v) of a view's map as the field holds it (for maps a
+        model computed on a GPU, only the four cells read come back)."""
     def query_features_f16(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.float16]:
         """(N, 3) float32 points -> the fused descriptors (N, C) as float16 (half the memory and,
         on a GPU, half the readback of query(...)["features"])."""

@@ -399,6 +399,16 @@ impl Field {
         Ok(d)
     }
 
+    /// The descriptor at pixel (u, v) of view `view`'s map as this field holds the maps
+    /// (bilinear, the fusion's sampling): for maps a model computed on a GPU (`Engine.fuse(...,
+    /// features=model)`) only the four cells it reads come back, so a correspondence query's
+    /// source needs no map on the host. (C,) float32.
+    fn pixel_descriptor<'py>(&self, py: Python<'py>, view: usize, u: f32, v: f32) -> PyResult<Bound<'py, PyAny>> {
+        let d = self.with(py, |f| f.pixel_descriptor(view, Vec2::new(u, v)).map_err(Failure::from))?;
+        let n = d.len();
+        to_numpy(py, d, &[n])
+    }
+
     /// The fused descriptors at (N, 3) points as float16, (N, C): half the memory of the float32
     /// `query(...)["features"]` and, on a GPU, half the device-to-host traffic (summed in
     /// float32, rounded to nearest even).

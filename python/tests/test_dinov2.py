@@ -47,6 +47,12 @@ def test_a_frame_gets_descriptor_maps_from_its_colour():
     field = d3fields.Engine("cpu").fuse(seen, mu=scene.mu)
     out = field.query(np.array([[0.0, 0.0, 0.02]], np.float32), outputs=["features"])
     assert out["features"].shape == (1, 96)
+    # A field whose maps the model computes at upload samples them as the frame's are sampled.
+    computed = d3fields.Engine("cpu").fuse(frame, mu=scene.mu, features=model, bgr=True)
+    for u, v in [(0.0, 0.0), (639.0, 359.0), (123.25, 77.5)]:
+        np.testing.assert_array_equal(computed.pixel_descriptor(0, u, v), seen.pixel_descriptor(0, u, v))
+    with pytest.raises(d3fields.InputError, match="view"):
+        computed.pixel_descriptor(9, 0.0, 0.0)
 
 
 def test_missing_and_foreign_files_are_input_errors(tmp_path):
