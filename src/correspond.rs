@@ -105,11 +105,26 @@ pub fn source_descriptor(
     source: Source,
     uv: Vec2,
 ) -> Result<Vec<f32>, CorrespondError> {
+    let mut one = source_descriptors(scene, frame, field, source, &[uv])?;
+    Ok(one.pop().unwrap_or_default())
+}
+
+/// [`source_descriptor`] at each of `uvs`: a view's read back together (one round trip on a
+/// GPU), the goal's map read once.
+pub fn source_descriptors(
+    scene: &Scene,
+    frame: &Frame,
+    field: &Field,
+    source: Source,
+    uvs: &[Vec2],
+) -> Result<Vec<Vec<f32>>, CorrespondError> {
     match source {
         Source::View(i) => {
             let view = frame.views().get(i).ok_or(CorrespondError::NoView { view: i, views: frame.views().len() })?;
-            inside(uv, (view.camera.width(), view.camera.height()))?;
-            match field.pixel_descriptor(i, uv) {
+            for &uv in uvs {
+                inside(uv, (view.camera.width(), view.camera.height()))?;
+            }
+            match field.pixel_descriptors(i, uvs) {
                 Err(FieldError::NoFeatures) => Err(CorrespondError::NoDescriptors(format!("view {i}"))),
                 d => Ok(d?),
             }
@@ -117,7 +132,7 @@ pub fn source_descriptor(
         Source::Goal => {
             let camera = scene.goal_camera()?.ok_or(CorrespondError::NoGoal)?;
             let map = scene.goal_features()?.ok_or_else(|| CorrespondError::NoDescriptors("the goal".into()))?;
-            pixel_descriptor(&map, (camera.width(), camera.height()), uv)
+            uvs.iter().map(|&uv| pixel_descriptor(&map, (camera.width(), camera.height()), uv)).collect()
         }
     }
 }

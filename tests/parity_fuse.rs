@@ -515,6 +515,13 @@ fn pixel_descriptors_match_the_host_sampling_on_every_engine() {
                 }
                 let outside = field.pixel_descriptor(v, glam::Vec2::new(-5.0, 200.0)).unwrap();
                 assert!(outside.len() == channels && outside.iter().all(|&x| x == 0.0), "{name}: {outside:?}");
+                // All the pixels at once (one read-back on a GPU) give each pixel's own.
+                let mut batch = pixels.clone();
+                batch.push(glam::Vec2::new(-5.0, 200.0));
+                let one_by_one: Vec<Vec<f32>> =
+                    batch.iter().map(|&uv| field.pixel_descriptor(v, uv).unwrap()).collect();
+                assert_eq!(field.pixel_descriptors(v, &batch).unwrap(), one_by_one, "{name}: view {v}");
+                assert_eq!(half.pixel_descriptors(v, &[]).unwrap(), Vec::<Vec<f32>>::new(), "{name}");
             }
             let err = field.pixel_descriptor(views, glam::Vec2::ZERO).unwrap_err();
             assert!(matches!(err, FieldError::BadParameter { name: "view", .. }), "{name}: {err}");

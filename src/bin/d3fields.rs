@@ -1181,10 +1181,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 return Err("--pixels names no pixel".into());
             }
             let targets = read_points(&targets)?;
-            let queries: Vec<Vec<f32>> = pixels
-                .iter()
-                .map(|&p| correspond::source_descriptor(&scene, &frame, &field, view, p))
-                .collect::<Result<_, _>>()?;
+            let queries = correspond::source_descriptors(&scene, &frame, &field, view, &pixels)?;
             let mesh = build_mesh(&scene, &frame, &field, surface.step)?;
             let f = field.query(&mesh.positions, Outputs::FEATURES)?;
             let sim =

@@ -441,13 +441,25 @@ impl Backend for CpuBackend {
         Ok(QueryTimings { fuse: start.elapsed(), ..Default::default() })
     }
 
-    fn pixel_descriptor(&mut self, key: FrameKey, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, FieldError> {
+    fn pixel_descriptors(
+        &mut self,
+        key: FrameKey,
+        view: usize,
+        uvs: &[glam::Vec2],
+    ) -> Result<Vec<Vec<f32>>, FieldError> {
+        use crate::kernel::common::{pixel_taps, sum_taps};
         let frame = self.get(key)?;
         let maps = frame.features.as_ref().ok_or(FieldError::NoFeatures)?;
         let (v, map) = frame.views.get(view).zip(maps.get(view)).ok_or(FieldError::NoFrame)?;
         let c = map.data.len() / (map.width as usize * map.height as usize).max(1);
-        let taps = crate::kernel::common::pixel_taps(uv, (v.width, v.height), (map.width, map.height));
-        Ok(crate::kernel::common::sum_taps(taps.iter().map(|&(i, w)| (&map.data[i * c..(i + 1) * c], w)), c))
+        let cell = |i: usize| &map.data[i * c..(i + 1) * c];
+        Ok(uvs
+            .iter()
+            .map(|&uv| {
+                let taps = pixel_taps(uv, (v.width, v.height), (map.width, map.height));
+                sum_taps(taps.iter().map(|&(i, w)| (cell(i), w)), c)
+            })
+            .collect())
     }
 
     fn similarity(

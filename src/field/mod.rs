@@ -237,6 +237,13 @@ impl Field {
     /// sampling. On a GPU only the (at most four) cells it reads come back, so a correspondence
     /// query's source pixel needs no map on the host.
     pub fn pixel_descriptor(&self, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, FieldError> {
+        let mut one = self.pixel_descriptors(view, &[uv])?;
+        one.pop().ok_or(FieldError::NoFeatures)
+    }
+
+    /// [`Self::pixel_descriptor`] at each of `uvs`, read back together (one round trip on a
+    /// GPU, however many pixels).
+    pub fn pixel_descriptors(&self, view: usize, uvs: &[glam::Vec2]) -> Result<Vec<Vec<f32>>, FieldError> {
         let info = self.info.as_ref().ok_or(FieldError::NoFrame)?;
         info.feature_channels.ok_or(FieldError::NoFeatures)?;
         if view >= info.views {
@@ -246,7 +253,7 @@ impl Field {
                 requirement: "must name a view of the frame",
             });
         }
-        self.engine.backend()?.pixel_descriptor(self.key, view, uv)
+        self.engine.backend()?.pixel_descriptors(self.key, view, uvs)
     }
 
     /// Unit surface normals at `points` (pointing out of the surface, into free space): the

@@ -140,18 +140,21 @@ impl GpuFrame {
         self.cameras.size() + self.depth.size() + maps
     }
 
+    /// The descriptor maps' set, if the frame has one.
+    fn features(&self) -> Option<&GpuAttrSet> {
+        self.sets.iter().find(|s| s.kind == SetKind::Features)
+    }
+
     /// How many storage bindings (view groups) the descriptor maps span, `None` without maps.
     pub(crate) fn descriptor_bindings(&self) -> Option<usize> {
-        self.sets.iter().find(|s| s.kind == SetKind::Features).map(|s| s.groups.len())
+        self.features().map(|s| s.groups.len())
     }
 
     /// The descriptor set and its single map group when the maps sit in one binding (what the
     /// tracking, similarity and float16 kernels read), or why not (`what` names the work).
     pub(crate) fn one_binding_features(&self, what: &'static str) -> Result<(&GpuAttrSet, &MapGroup), GpuError> {
         let set = self
-            .sets
-            .iter()
-            .find(|s| s.kind == SetKind::Features)
+            .features()
             .ok_or(GpuError::Unsupported { what, message: "the frame has no descriptor maps".into() })?;
         match set.groups.as_slice() {
             [group] => Ok((set, group)),
@@ -178,30 +181,33 @@ impl GpuFrame {
             f16: set.f16,
         })
     }
-}
 
-impl GpuFrame {
-    /// The descriptor at image pixel `uv` of view `view`'s map (`Backend::pixel_descriptor`):
-    /// the at most four cells its taps read are copied into one small staging buffer and read
-    /// back, then summed in tap order on the host as the CPU twin sums them.
-    pub(crate) fn pixel_descriptor(&self, ctx: &GpuContext, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, GpuError> {
+    /// The descriptors at image pixels `uvs` of view `view`'s map (`Backend::pixel_descriptors`):
+    /// the at most four cells each pixel's taps read are copied into one small staging buffer,
+    /// read back in one round trip, then summed in tap order on the host as the CPU twin sums
+    /// them.
+    pub(crate) fn pixel_descriptors(
+        &self,
+        ctx: &GpuContext,
+        view: usize,
+        uvs: &[glam::Vec2],
+    ) -> Result<Vec<Vec<f32>>, GpuError> {
         let unsupported = |message: String| GpuError::Unsupported { what: "a pixel's descriptor", message };
-        let set = self
-            .sets
-            .iter()
-            .find(|s| s.kind == SetKind::Features)
-            .ok_or_else(|| unsupported("the frame has no descriptor maps".into()))?;
+        let set = self.features().ok_or_else(|| unsupported("the frame has no descriptor maps".into()))?;
         let group = set
             .groups
             .iter()
             .find(|g| g.views.contains(&(view as u32)))
             .ok_or_else(|| unsupported(format!("the frame has no view {view}")))?;
         let meta = group.layout[view];
-        let image = self.images[view];
-        let taps = crate::kernel::common::pixel_taps(uv, image, (meta.width, meta.height));
+        let taps: Vec<Vec<(usize, f32)>> = uvs
+            .iter()
+            .map(|&uv| crate::kernel::common::pixel_taps(uv, self.images[view], (meta.width, meta.height)))
+            .collect();
         let pair_bytes: u64 = if set.f16 { 4 } else { 8 };
         let cell_bytes = set.pairs as u64 * pair_bytes;
-        let bytes = (taps.len() as u64 * cell_bytes).max(4);
+        let cells = taps.iter().map(Vec::len).sum::<usize>() as u64;
+        let bytes = (cells * cell_bytes).max(4);
         let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("pixel descriptor staging"),
             size: bytes,
@@ -209,28 +215,32 @@ impl GpuFrame {
             mapped_at_creation: false,
         });
         let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("pixel") });
-        for (k, &(cell, _)) in taps.iter().enumerate() {
+        for (k, &(cell, _)) in taps.iter().flatten().enumerate() {
             let from = (meta.offset as u64 + cell as u64 * set.pairs as u64) * pair_bytes;
             encoder.copy_buffer_to_buffer(&group.maps, from, &staging, k as u64 * cell_bytes, cell_bytes);
         }
         ctx.queue.submit([encoder.finish()]);
-        let raw = ctx.read_back(&[(&staging, bytes)], "reading a pixel's descriptor")?.remove(0);
-        let cells: Vec<Vec<f32>> = raw
-            .chunks_exact(cell_bytes as usize)
-            .map(|cell| {
-                let mut values: Vec<f32> = match set.f16 {
-                    false => bytemuck::pod_collect_to_vec(cell),
-                    true => cell
-                        .chunks_exact(2)
-                        .map(|h| half::f16::from_bits(u16::from_le_bytes([h[0], h[1]])).to_f32())
-                        .collect(),
-                };
-                values.truncate(set.channels);
-                values
+        let raw = ctx.read_back(&[(&staging, bytes)], "reading pixels' descriptors")?.remove(0);
+        let mut values = raw.chunks_exact(cell_bytes as usize).map(|cell| {
+            let mut v: Vec<f32> = match set.f16 {
+                false => bytemuck::pod_collect_to_vec(cell),
+                true => {
+                    bytemuck::pod_collect_to_vec::<u8, half::f16>(cell).into_iter().map(half::f16::to_f32).collect()
+                }
+            };
+            v.truncate(set.channels);
+            v
+        });
+        Ok(taps
+            .iter()
+            .map(|t| {
+                let read: Vec<Vec<f32>> = values.by_ref().take(t.len()).collect();
+                crate::kernel::common::sum_taps(
+                    read.iter().zip(t).map(|(cell, &(_, w))| (cell.as_slice(), w)),
+                    set.channels,
+                )
             })
-            .collect();
-        let c = set.channels;
-        Ok(crate::kernel::common::sum_taps(cells.iter().zip(&taps).map(|(cell, &(_, w))| (cell.as_slice(), w)), c))
+            .collect())
     }
 }
 

@@ -272,9 +272,14 @@ impl Backend for GpuBackend {
         Some(FrameStorage { bytes: f.bytes(), descriptor_bindings: f.descriptor_bindings() })
     }
 
-    fn pixel_descriptor(&mut self, key: FrameKey, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, FieldError> {
+    fn pixel_descriptors(
+        &mut self,
+        key: FrameKey,
+        view: usize,
+        uvs: &[glam::Vec2],
+    ) -> Result<Vec<Vec<f32>>, FieldError> {
         let frame = self.frames.get(&key).ok_or(FieldError::NoFrame)?;
-        Ok(frame.pixel_descriptor(&self.ctx, view, uv)?)
+        Ok(frame.pixel_descriptors(&self.ctx, view, uvs)?)
     }
 
     fn query(

@@ -131,12 +131,17 @@ pub trait Backend: Send + 'static {
     }
     /// How the frame under `key` is stored.
     fn storage(&self, key: FrameKey) -> Option<FrameStorage>;
-    /// The descriptor at image pixel `uv` of view `view`'s map, as the frame under `key` holds
-    /// it (projected when it was uploaded projected): the taps of
-    /// [`common::pixel_taps`] summed in order, the fusion's own sampling. Reads at most four
-    /// cells, so a GPU whose maps a model computed sends back only those (the façade checks
-    /// the view; a pixel outside the image samples the zero padding).
-    fn pixel_descriptor(&mut self, key: FrameKey, view: usize, uv: glam::Vec2) -> Result<Vec<f32>, FieldError>;
+    /// The descriptors at image pixels `uvs` of view `view`'s map, as the frame under `key` holds
+    /// it (projected when it was uploaded projected): each the taps of [`common::pixel_taps`]
+    /// summed in order, the fusion's own sampling. Reads at most four cells a pixel, so a GPU
+    /// whose maps a model computed sends back only those, for all the pixels at once (the
+    /// façade checks the view; a pixel outside the image samples the zero padding).
+    fn pixel_descriptors(
+        &mut self,
+        key: FrameKey,
+        view: usize,
+        uvs: &[glam::Vec2],
+    ) -> Result<Vec<Vec<f32>>, FieldError>;
     /// Fuses `points` against the frame under `key` into the given slices (sized for `points`).
     fn query(
         &mut self,

@@ -178,16 +178,7 @@ pub enum PileNetError {
     NonFinite(&'static str),
 }
 
-impl PileNetError {
-    fn of(name: &'static str, fault: super::weights::TensorFault) -> Self {
-        use super::weights::TensorFault as F;
-        match fault {
-            F::Missing => Self::Missing(name),
-            F::Shape { got, want } => Self::Shape { name, got, want },
-            F::NonFinite => Self::NonFinite(name),
-        }
-    }
-}
+super::weights::tensor_fault_of!(PileNetError);
 
 impl PileNet {
     /// The model from named tensors (name, shape, values), checked against those

@@ -121,16 +121,7 @@ pub enum PushNetError {
     Members(usize),
 }
 
-impl PushNetError {
-    fn of(name: &'static str, fault: super::weights::TensorFault) -> Self {
-        use super::weights::TensorFault as F;
-        match fault {
-            F::Missing => Self::Missing(name),
-            F::Shape { got, want } => Self::Shape { name, got, want },
-            F::NonFinite => Self::NonFinite(name),
-        }
-    }
-}
+super::weights::tensor_fault_of!(PushNetError);
 
 /// The weights of the learned push model: one network or an ensemble of them.
 #[derive(Debug, Clone, PartialEq)]

@@ -17,6 +17,25 @@ pub(crate) enum TensorFault {
     NonFinite,
 }
 
+/// `impl $error { fn of(name, TensorFault) -> Self }` for a model's error enum with the
+/// variants `Missing(name)`, `Shape { name, got, want }` and `NonFinite(name)`: the fault of
+/// [`checked`] named by its tensor.
+macro_rules! tensor_fault_of {
+    ($error:ident) => {
+        impl $error {
+            fn of(name: &'static str, fault: super::weights::TensorFault) -> Self {
+                use super::weights::TensorFault as F;
+                match fault {
+                    F::Missing => Self::Missing(name),
+                    F::Shape { got, want } => Self::Shape { name, got, want },
+                    F::NonFinite => Self::NonFinite(name),
+                }
+            }
+        }
+    };
+}
+pub(crate) use tensor_fault_of;
+
 /// The values of `found` (shape, values) if it has `shape` (`[rows, cols]`; a bias `[n, 1]` may
 /// come as the vector `[n]`) and only finite values.
 pub(crate) fn checked<'a>(

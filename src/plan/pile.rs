@@ -57,8 +57,13 @@ pub const SHIPPED_PILE_MODEL: &[u8] = include_bytes!("../../data/dynamics/pile.s
 /// [`PileModel::Learned`] documents them; `source` names it in errors) with the pusher of
 /// [`PileSettings::default`].
 pub fn learned_model(bytes: &[u8], source: &str) -> Result<PileModel, ModelError> {
+    Ok(with_default_pusher(net_of(bytes, source)?))
+}
+
+/// The learned model of `net` with the pusher of [`PileSettings::default`].
+fn with_default_pusher(net: Arc<PileNet>) -> PileModel {
     let (max_length, half_width) = PileSettings::default().model.pusher();
-    Ok(PileModel::Learned { max_length, half_width, net: net_of(bytes, source)? })
+    PileModel::Learned { max_length, half_width, net }
 }
 
 fn net_of(bytes: &[u8], source: &str) -> Result<Arc<PileNet>, ModelError> {
@@ -77,8 +82,7 @@ pub fn shipped_model() -> Result<PileModel, ModelError> {
 
 /// The learned pile model in a safetensors file.
 pub fn open_model(path: &Path) -> Result<PileModel, ModelError> {
-    let (max_length, half_width) = PileSettings::default().model.pusher();
-    Ok(PileModel::Learned { max_length, half_width, net: net_at(path)? })
+    Ok(with_default_pusher(net_at(path)?))
 }
 
 fn net_at(path: &Path) -> Result<Arc<PileNet>, ModelError> {

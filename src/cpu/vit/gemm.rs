@@ -11,24 +11,28 @@
 //! CPU without AVX-512, such as AMD's Zen 3, otherwise ran `matrixmultiply`'s).
 /// Depth of a packed block: a 32-column panel of it is 32 KiB, an L1's worth.
 const KC: usize = 256;
+/// The AVX-512 kernel's register tile (rows, columns): its A and B panels' widths.
+const AVX512_TILE: (usize, usize) = (12, 32);
+/// The AVX2 kernel's register tile (rows, columns).
+const AVX2_TILE: (usize, usize) = (6, 16);
 
-/// Whether this CPU has AVX-512F (the matrix kernel and the elementwise loops' wide builds).
-pub(super) fn avx512() -> bool {
+/// Whether this CPU has AVX-512F.
+fn avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     return std::arch::is_x86_feature_detected!("avx512f");
     #[cfg(not(target_arch = "x86_64"))]
     false
 }
 
-/// Whether this CPU has AVX2 and FMA (the 8-wide kernel and elementwise builds).
-pub(super) fn avx2() -> bool {
+/// Whether this CPU has AVX2 and FMA.
+fn avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     return std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
     #[cfg(not(target_arch = "x86_64"))]
     false
 }
 
-/// A packed matrix kernel.
+/// A packed matrix kernel, and the build of the elementwise loops beside it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) enum Kernel {
     /// 12 × 32 tiles of zmm FMAs.
@@ -41,8 +45,8 @@ impl Kernel {
     /// Columns of its packed panels (its register tile's).
     fn panel(self) -> usize {
         match self {
-            Self::Avx512 => 32,
-            Self::Avx2 => 16,
+            Self::Avx512 => AVX512_TILE.1,
+            Self::Avx2 => AVX2_TILE.1,
         }
     }
 }
@@ -80,22 +84,18 @@ impl PackedWeight {
     /// [`Self::new`] for a packed kernel or (`None`) for `matrixmultiply`.
     fn new_for(w: &[f32], n: usize, k: usize, kernel: Option<Kernel>) -> Self {
         assert_eq!(w.len(), n * k, "packed weight: shape");
-        let Some(kernel) = kernel else {
-            let mut dense = vec![0f32; k * n];
-            for j in 0..n {
-                for p in 0..k {
-                    dense[p * n + j] = w[j * k + p];
-                }
-            }
-            return Self { k, n, kernel: None, data: dense };
-        };
-        Self::pack(w, k, n, 1, k, 1.0, kernel)
+        Self::strided_for(w, k, n, 1, k, 1.0, kernel)
     }
 
     /// Packs `scale · B`, `B[p][j] = b[p·rsb + j·csb]` for `k × n`.
     pub(super) fn from_strided(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32) -> Self {
+        Self::strided_for(b, k, n, rsb, csb, scale, detected())
+    }
+
+    /// [`Self::from_strided`] for a packed kernel or (`None`) for `matrixmultiply`.
+    fn strided_for(b: &[f32], k: usize, n: usize, rsb: usize, csb: usize, scale: f32, kernel: Option<Kernel>) -> Self {
         assert!(k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len(), "packed operand: out of range");
-        let Some(kernel) = detected() else {
+        let Some(kernel) = kernel else {
             let mut dense = vec![0f32; k * n];
             for p in 0..k {
                 for j in 0..n {
@@ -367,10 +367,9 @@ mod driver {
 mod avx512 {
     use std::arch::x86_64::*;
 
-    /// Rows of the register tile.
-    const MR: usize = 12;
-    /// Columns of the register tile and of its panels (two zmm registers).
-    const NR: usize = 32;
+    /// The register tile: 12 rows of two zmm registers.
+    const MR: usize = super::AVX512_TILE.0;
+    const NR: usize = super::AVX512_TILE.1;
 
     super::driver::entry!("avx512f");
 
@@ -466,10 +465,9 @@ mod avx512 {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    /// Rows of the register tile.
-    const MR: usize = 6;
-    /// Columns of the register tile and of its panels (two ymm registers).
-    const NR: usize = 16;
+    /// The register tile: 6 rows of two ymm registers.
+    const MR: usize = super::AVX2_TILE.0;
+    const NR: usize = super::AVX2_TILE.1;
 
     super::driver::entry!("avx2,fma");
 

@@ -14,7 +14,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitTimings, VitWeights, EPS, PATCH_VALUES};
-use gemm::{avx2, avx512, matmul_packed, matmul_packed_strided_set, PackedWeight};
+use gemm::{matmul_packed, matmul_packed_strided_set, Kernel, PackedWeight};
 
 /// Rows per task of a `Linear`, of attention's queries and of a LayerNorm: enough rows that
 /// each task's products run at the packed kernel's speed (a task packs only its rows of the
@@ -107,15 +107,14 @@ macro_rules! dispatch {
         unsafe fn eight<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
+        // The build of the packed kernel this CPU runs (`gemm::detected`).
         #[cfg(target_arch = "x86_64")]
-        if avx512() {
+        match gemm::detected() {
             // SAFETY: AVX-512F was detected on this CPU.
-            return unsafe { wide(|| $body) };
-        }
-        #[cfg(target_arch = "x86_64")]
-        if avx2() {
+            Some(Kernel::Avx512) => return unsafe { wide(|| $body) },
             // SAFETY: AVX2 and FMA were detected on this CPU.
-            return unsafe { eight(|| $body) };
+            Some(Kernel::Avx2) => return unsafe { eight(|| $body) },
+            None => {}
         }
         $body
     }};
@@ -172,8 +171,9 @@ fn softmax(row: &mut [f32]) {
 
 /// Multi-head self-attention of `tokens` rows of `qkv` (each `[q | k | v]`, `heads` heads of
 /// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written into `out` (`tokens ×
-/// heads·head_dim`, overwritten; every column is written, so its old values never matter). Each head's scaled keys and its values are packed once (in
-/// parallel over heads) and shared by every row task.
+/// heads·head_dim`, overwritten; every column is written, so its old values never matter).
+/// Each head's scaled keys and its values are packed once (in parallel over heads) and shared
+/// by every row task.
 fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out: &mut [f32]) {
     let dim = heads * head_dim;
     assert!(qkv.len() == tokens * 3 * dim && out.len() == tokens * dim, "attention: shapes disagree");
