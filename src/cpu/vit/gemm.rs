@@ -138,25 +138,31 @@ impl PackedWeight {
     }
 }
 
-/// `c (m × n) += a (m × k, row-major) · B`.
-pub(super) fn matmul_packed(a: &[f32], m: usize, w: &PackedWeight, c: &mut [f32]) {
-    matmul_packed_strided(a, w.k, m, w, c, w.n);
+/// What a product does with its output `c`.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Out<'a> {
+    /// `c = a · B`: `c`'s old values are never read, so it needs no zeroing pass first
+    /// (attention's scores, a head's output columns).
+    Set,
+    /// A `Linear`'s `c = bias + a · B` (`bias` one value per column): the first depth block
+    /// writes `bias + a·B` into each tile, instead of a pass filling the output with the bias
+    /// first (the same additions in the same order, so the same numbers).
+    Bias(&'a [f32]),
 }
 
-/// `c += a · B` with `a`'s rows `rsa` apart and `c`'s rows `rsc` apart (both unit column
-/// stride): a head's queries inside the fused qkv rows, its output columns inside the block's.
-pub(super) fn matmul_packed_strided(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize) {
-    product(a, rsa, m, w, c, rsc, true)
+/// How a tile's first depth block meets C (the other blocks add).
+#[derive(Debug, Clone, Copy)]
+enum Init {
+    Add,
+    Set,
+    /// `bias + tile`, the bias at the tile's first column.
+    Bias(*const f32),
 }
 
-/// `c = a · B`, strided as [`matmul_packed_strided`]: `c`'s old values are never read, so it
-/// needs no zeroing pass first (attention's scores, a head's output columns).
-pub(super) fn matmul_packed_strided_set(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize) {
-    product(a, rsa, m, w, c, rsc, false)
-}
-
-/// `c = a · B`, or `c += a · B` when `add`.
-fn product(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize, add: bool) {
+/// `c (m × n) ⟵ a (m × k) · B` as `out` says, with `a`'s rows `rsa` apart and `c`'s rows `rsc`
+/// apart (both unit column stride): a head's queries inside the fused qkv rows, its output
+/// columns inside the block's.
+pub(super) fn matmul(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc: usize, out: Out) {
     let (k, n) = (w.k, w.n);
     if m == 0 || n == 0 {
         return;
@@ -165,43 +171,53 @@ fn product(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc
         (m - 1) * rsa + k <= a.len() && (m - 1) * rsc + n <= c.len() && k <= rsa.max(k) && n <= rsc,
         "matmul: shapes disagree"
     );
-    if k == 0 {
-        // An empty sum: no depth block runs, so a product that writes writes zeros here.
-        if !add {
+    let bias = match out {
+        Out::Bias(bias) => {
+            assert_eq!(bias.len(), n, "matmul: one bias per column");
+            Some(bias)
+        }
+        Out::Set => None,
+    };
+    let Some(kernel) = w.kernel.filter(|_| k > 0) else {
+        // matrixmultiply's product, or an empty sum (no depth block runs): the bias as a pass
+        // over the rows first.
+        if let Some(bias) = bias {
+            c.chunks_mut(rsc).take(m).for_each(|row| row[..n].copy_from_slice(bias));
+        } else {
             c.chunks_mut(rsc).take(m).for_each(|row| row[..n].fill(0.0));
         }
-        return;
-    }
-    let Some(kernel) = w.kernel else {
-        // SAFETY: a is m × k at row stride rsa, w.data k × n row-major, c m × n at row stride
-        // rsc; the extents were asserted above and c does not overlap the others.
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                rsa as isize,
-                1,
-                w.data.as_ptr(),
-                n as isize,
-                1,
-                if add { 1.0 } else { 0.0 },
-                c.as_mut_ptr(),
-                rsc as isize,
-                1,
-            )
-        };
+        if k > 0 {
+            // SAFETY: a is m × k at row stride rsa, w.data k × n row-major (the dense copy:
+            // no kernel), c m × n at row stride rsc; the extents were asserted above and c
+            // does not overlap the others.
+            unsafe {
+                matrixmultiply::sgemm(
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    a.as_ptr(),
+                    rsa as isize,
+                    1,
+                    w.data.as_ptr(),
+                    n as isize,
+                    1,
+                    1.0,
+                    c.as_mut_ptr(),
+                    rsc as isize,
+                    1,
+                )
+            };
+        }
         return;
     };
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the panels were packed for this shape and for a kernel this CPU runs (its
-    // features detected); a and c's extents were asserted above.
+    // features detected); a and c's extents were asserted above, the bias's length too.
     unsafe {
         match kernel {
-            Kernel::Avx512 => avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc, add),
-            Kernel::Avx2 => avx2::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc, add),
+            Kernel::Avx512 => avx512::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc, out),
+            Kernel::Avx2 => avx2::matmul_packed(a, rsa, m, k, n, &w.data, c, rsc, out),
         }
     };
     #[cfg(not(target_arch = "x86_64"))]
@@ -211,17 +227,18 @@ fn product(a: &[f32], rsa: usize, m: usize, w: &PackedWeight, c: &mut [f32], rsc
 /// Goto's loop over packed panels, for either kernel (inlined into each kernel's build).
 #[cfg(target_arch = "x86_64")]
 mod driver {
-    use super::KC;
+    use super::{Init, Out, KC};
 
     thread_local! {
         /// Each thread's packed-A scratch, kept between calls.
         static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
 
-    /// `c += a · B` with B pre-packed ([`super::PackedWeight`]), A packed here in panels of `MR`
-    /// rows, B in panels of `NR` columns; `tile(kc, a_panel, b_panel, c, rsc, rows, cols, add)`
-    /// adds one `MR × NR` tile's product to the tile (`add`) or writes it there. With `add`
-    /// false, `c = a · B`: the first depth block writes, the others add.
+    /// `c ⟵ a · B` as `out` says, with B pre-packed ([`super::PackedWeight`]), A packed here in
+    /// panels of `MR` rows, B in panels of `NR` columns; `tile(kc, a_panel, b_panel, c, rsc,
+    /// rows, cols, init)` meets one `MR × NR` tile's product with the tile as `init` says. The
+    /// first depth block meets C as `out` says (writes the product, or the bias plus the
+    /// product), the others add.
     ///
     /// # Safety
     /// `packed` holds B's panels for `k × n`; `a` and `c` hold `m` rows at their strides;
@@ -237,8 +254,8 @@ mod driver {
         packed: &[f32],
         c: &mut [f32],
         rsc: usize,
-        add: bool,
-        tile: impl Fn(usize, *const f32, *const f32, *mut f32, isize, usize, usize, bool),
+        out: Out,
+        tile: impl Fn(usize, *const f32, *const f32, *mut f32, isize, usize, usize, Init),
     ) {
         let np = n.div_ceil(NR);
         let mp = m.div_ceil(MR);
@@ -275,6 +292,12 @@ mod driver {
             }
             for jp in 0..np {
                 let cols = NR.min(n - jp * NR);
+                let init = match out {
+                    _ if pc > 0 => Init::Add,
+                    Out::Set => Init::Set,
+                    // SAFETY: the bias has n values (asserted by the caller); jp·NR < n.
+                    Out::Bias(bias) => Init::Bias(unsafe { bias.as_ptr().add(jp * NR) }),
+                };
                 for ip in 0..mp {
                     let rows = MR.min(m - ip * MR);
                     // SAFETY: A panel ip is kc × MR values, B panel jp of this block kc × NR at
@@ -288,7 +311,7 @@ mod driver {
                             rsc as isize,
                             rows,
                             cols,
-                            add || pc > 0,
+                            init,
                         )
                     };
                 }
@@ -298,11 +321,11 @@ mod driver {
         SCRATCH.with(|s| *s.borrow_mut() = pa);
     }
 
-    /// Adds (`add`) or writes the real `rows × cols` of a `tile` of rows `nr` apart into `c`
-    /// (row stride `rsc`): an edge tile's store, the same for every kernel.
+    /// Meets the real `rows × cols` of a `tile` of rows `nr` apart with `c` (row stride `rsc`)
+    /// as `init` says: an edge tile's store, the same for every kernel.
     ///
     /// # Safety
-    /// The tile's real part lies in the caller's C.
+    /// The tile's real part lies in the caller's C; a bias holds the tile's `cols` values.
     #[inline(always)]
     pub(super) unsafe fn store_edge(
         tile: &[f32],
@@ -311,13 +334,20 @@ mod driver {
         rsc: isize,
         rows: usize,
         cols: usize,
-        add: bool,
+        init: Init,
     ) {
         for r in 0..rows {
             // SAFETY: row r of the real part is inside C.
             let dst = unsafe { std::slice::from_raw_parts_mut(c.offset(r as isize * rsc), cols) };
-            for (d, &v) in dst.iter_mut().zip(&tile[r * nr..r * nr + cols]) {
-                *d = if add { *d + v } else { v };
+            let src = &tile[r * nr..r * nr + cols];
+            match init {
+                Init::Add => dst.iter_mut().zip(src).for_each(|(d, &v)| *d += v),
+                Init::Set => dst.copy_from_slice(src),
+                Init::Bias(bias) => {
+                    // SAFETY: the bias holds the tile's cols values.
+                    let bias = unsafe { std::slice::from_raw_parts(bias, cols) };
+                    dst.iter_mut().zip(src).zip(bias).for_each(|((d, &v), &b)| *d = b + v);
+                }
             }
         }
     }
@@ -326,8 +356,7 @@ mod driver {
     /// packing loops are too), its tiles by the module's `kernel` of `MR × NR`.
     macro_rules! entry {
         ($feature:literal) => {
-            /// `c += a · B` (or `c = a · B` without `add`) with B pre-packed
-            /// ([`super::PackedWeight`]).
+            /// `c ⟵ a · B` as `out` says, with B pre-packed ([`super::PackedWeight`]).
             #[target_feature(enable = $feature)]
             #[allow(clippy::too_many_arguments, reason = "two strided operands and their shapes")]
             pub(super) unsafe fn matmul_packed(
@@ -339,7 +368,7 @@ mod driver {
                 packed: &[f32],
                 c: &mut [f32],
                 rsc: usize,
-                add: bool,
+                out: super::Out,
             ) {
                 // SAFETY: the caller's contract; the tile is this module's kernel, whose
                 // features the caller detected.
@@ -353,8 +382,8 @@ mod driver {
                         packed,
                         c,
                         rsc,
-                        add,
-                        |kc, pa, pb, c, rsc, rows, cols, add| kernel(kc, pa, pb, c, rsc, rows, cols, add),
+                        out,
+                        |kc, pa, pb, c, rsc, rows, cols, init| kernel(kc, pa, pb, c, rsc, rows, cols, init),
                     )
                 }
             }
@@ -373,8 +402,8 @@ mod avx512 {
 
     super::driver::entry!("avx512f");
 
-    /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
-    /// panels' product.
+    /// The packed panels' product met with the `MR × NR` tile at `c` (row stride `rsc`, `rows ×
+    /// cols` of it real) as `init` says.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments, reason = "the tile's operands and shape")]
     unsafe fn kernel(
@@ -385,10 +414,11 @@ mod avx512 {
         rsc: isize,
         rows: usize,
         cols: usize,
-        add: bool,
+        init: super::Init,
     ) {
+        use super::Init;
         // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
-        // caller's C.
+        // caller's C, a bias holds its cols values.
         unsafe {
             // Twenty-four named accumulators (of the 32 zmm registers; an array of them was kept
             // in memory by the compiler).
@@ -439,12 +469,16 @@ mod avx512 {
             if rows == MR && cols == NR {
                 for (r, row) in acc.iter().enumerate() {
                     let dst = c.offset(r as isize * rsc);
-                    let (x, y) = match add {
-                        true => (
+                    let (x, y) = match init {
+                        Init::Add => (
                             _mm512_add_ps(_mm512_loadu_ps(dst), row[0]),
                             _mm512_add_ps(_mm512_loadu_ps(dst.add(16)), row[1]),
                         ),
-                        false => (row[0], row[1]),
+                        Init::Set => (row[0], row[1]),
+                        Init::Bias(b) => (
+                            _mm512_add_ps(_mm512_loadu_ps(b), row[0]),
+                            _mm512_add_ps(_mm512_loadu_ps(b.add(16)), row[1]),
+                        ),
                     };
                     _mm512_storeu_ps(dst, x);
                     _mm512_storeu_ps(dst.add(16), y);
@@ -455,7 +489,7 @@ mod avx512 {
                     _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
                     _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR + 16), row[1]);
                 }
-                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, add);
+                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, init);
             }
         }
     }
@@ -471,8 +505,8 @@ mod avx2 {
 
     super::driver::entry!("avx2,fma");
 
-    /// The `MR × NR` tile at `c` (row stride `rsc`, `rows × cols` of it real) plus the packed
-    /// panels' product.
+    /// The packed panels' product met with the `MR × NR` tile at `c` (row stride `rsc`, `rows ×
+    /// cols` of it real) as `init` says.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments, reason = "the tile's operands and shape")]
     unsafe fn kernel(
@@ -483,10 +517,11 @@ mod avx2 {
         rsc: isize,
         rows: usize,
         cols: usize,
-        add: bool,
+        init: super::Init,
     ) {
+        use super::Init;
         // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
-        // caller's C.
+        // caller's C, a bias holds its cols values.
         unsafe {
             // Twelve named accumulators, two B registers and a broadcast: 15 of the 16 ymm.
             let z = _mm256_setzero_ps();
@@ -516,12 +551,16 @@ mod avx2 {
             if rows == MR && cols == NR {
                 for (r, row) in acc.iter().enumerate() {
                     let dst = c.offset(r as isize * rsc);
-                    let (x, y) = match add {
-                        true => (
+                    let (x, y) = match init {
+                        Init::Add => (
                             _mm256_add_ps(_mm256_loadu_ps(dst), row[0]),
                             _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), row[1]),
                         ),
-                        false => (row[0], row[1]),
+                        Init::Set => (row[0], row[1]),
+                        Init::Bias(b) => (
+                            _mm256_add_ps(_mm256_loadu_ps(b), row[0]),
+                            _mm256_add_ps(_mm256_loadu_ps(b.add(8)), row[1]),
+                        ),
                     };
                     _mm256_storeu_ps(dst, x);
                     _mm256_storeu_ps(dst.add(8), y);
@@ -532,7 +571,7 @@ mod avx2 {
                     _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
                     _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR + 8), row[1]);
                 }
-                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, add);
+                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, init);
             }
         }
     }
@@ -540,6 +579,22 @@ mod avx2 {
 
 #[cfg(test)]
 mod tests {
+    use super::Out;
+
+    /// An empty sum: a product writes zeros, a Linear its bias.
+    #[test]
+    fn an_empty_product_writes_the_bias_or_zeros() {
+        let bias = [0.5f32, -1.0, 2.0];
+        for kernel in [super::detected(), None] {
+            let packed = super::PackedWeight::new_for(&[], 3, 0, kernel);
+            let mut c = [f32::NAN; 6];
+            super::matmul(&[], 0, 2, &packed, &mut c, 3, Out::Set);
+            assert_eq!(c, [0.0; 6]);
+            super::matmul(&[], 0, 2, &packed, &mut c, 3, Out::Bias(&bias));
+            assert_eq!(c, [bias, bias].concat()[..], "{kernel:?}");
+        }
+    }
+
     /// The kernel against a plain triple loop at edge sizes (tiles and blocks cut short),
     /// packed weights and strided, scaled operands.
     #[test]
@@ -561,17 +616,9 @@ mod tests {
                 [super::avx512().then_some(super::Kernel::Avx512), super::avx2().then_some(super::Kernel::Avx2)];
             for kernel in kernels.into_iter().flatten().map(Some).chain([None]) {
                 let packed = super::PackedWeight::new_for(&bt, n, k, kernel);
-                let mut c = vec![1f32; m * n];
-                super::matmul_packed(&a, m, &packed, &mut c);
-                for i in 0..m {
-                    for j in 0..n {
-                        let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + 1.0;
-                        assert!((c[i * n + j] - want).abs() <= 1e-4 * (1.0 + want.abs()), "{kernel:?} {m}×{k}×{n}");
-                    }
-                }
                 // Written, not added to: old values (NaN here) never read.
                 let mut set = vec![f32::NAN; m * n];
-                super::matmul_packed_strided_set(&a, k, m, &packed, &mut set, n);
+                super::matmul(&a, k, m, &packed, &mut set, n, Out::Set);
                 for i in 0..m {
                     for j in 0..n {
                         let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>();
@@ -579,14 +626,24 @@ mod tests {
                         assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "set, {kernel:?} {m}×{k}×{n}: {got}");
                     }
                 }
+                // A Linear: the bias plus the product (old values never read).
+                let bias: Vec<f32> = (0..n).map(|_| r()).collect();
+                let mut linear = vec![f32::NAN; m * n];
+                super::matmul(&a, k, m, &packed, &mut linear, n, Out::Bias(&bias));
+                for i in 0..m {
+                    for j in 0..n {
+                        let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + bias[j];
+                        let got = linear[i * n + j];
+                        assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "bias, {kernel:?} {m}×{k}×{n}");
+                    }
+                }
             }
-            let packed = super::PackedWeight::new(&bt, n, k);
             // The same operand from a strided source (every other element of a wider buffer).
             let wide: Vec<f32> = bt.iter().flat_map(|&v| [v, 9.0]).collect();
             let strided = super::PackedWeight::from_strided(&wide, k, n, 2, 2 * k, 2.0);
             let mut c2 = vec![0f32; m * (n + 3)];
             let a2: Vec<f32> = a.chunks(k.max(1)).flat_map(|r| r.iter().copied().chain([7.0, 7.0])).collect();
-            super::matmul_packed_strided(&a2, k + 2, m, &strided, &mut c2, n + 3);
+            super::matmul(&a2, k + 2, m, &strided, &mut c2, n + 3, Out::Set);
             for i in 0..m {
                 for j in 0..n {
                     let want: f32 = 2.0 * (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>();
@@ -594,16 +651,6 @@ mod tests {
                     assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "strided {m}×{k}×{n} [{i},{j}]");
                 }
                 assert!(c2[i * (n + 3) + n..][..3].iter().all(|&v| v == 0.0), "beyond the row's n columns");
-            }
-            let init: Vec<f32> = (0..m * n).map(|_| r()).collect();
-            let mut c = init.clone();
-            super::matmul_packed(&a, m, &packed, &mut c);
-            for i in 0..m {
-                for j in 0..n {
-                    let want: f32 = (0..k).map(|p| a[i * k + p] * bt[j * k + p]).sum::<f32>() + init[i * n + j];
-                    let got = c[i * n + j];
-                    assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "packed {m}×{k}×{n} [{i},{j}]");
-                }
             }
         }
     }

@@ -14,7 +14,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::kernel::vit::{head_tokens, VitBatch, VitShape, VitTimings, VitWeights, EPS, PATCH_VALUES};
-use gemm::{matmul_packed, matmul_packed_strided_set, Kernel, PackedWeight};
+use gemm::{matmul, Kernel, Out, PackedWeight};
 
 /// Rows per task of a `Linear`, of attention's queries and of a LayerNorm: enough rows that
 /// each task's products run at the packed kernel's speed (a task packs only its rows of the
@@ -30,8 +30,7 @@ fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32], ou
     assert!(a.len() == m * k && out.len() == m * n, "linear: shapes disagree");
     out.par_chunks_mut(ROWS * n).enumerate().for_each(|(c, o)| {
         let rows = o.len() / n;
-        o.chunks_exact_mut(n).for_each(|r| r.copy_from_slice(bias));
-        matmul_packed(&a[c * ROWS * k..(c * ROWS + rows) * k], rows, w, o);
+        matmul(&a[c * ROWS * k..(c * ROWS + rows) * k], k, rows, w, o, n, Out::Bias(bias));
     });
 }
 
@@ -120,15 +119,22 @@ macro_rules! dispatch {
     }};
 }
 
-/// Exact GELU, `x/2 · (1 + erf(x/√2))` (PyTorch's default `nn.GELU`, with its erf).
+/// Exact GELU, `x/2 · (1 + erf(x/√2))` (PyTorch's default `nn.GELU`, with its erf), in place.
+/// (Applying it to each tile as the matrix kernel stores it measured no faster, on ViT-S or on
+/// ViT-L whose hidden layer outgrows the L3.)
 fn gelu(x: &mut [f32]) {
     x.par_chunks_mut(1 << 14).for_each(gelu_chunk);
 }
 
 fn gelu_chunk(c: &mut [f32]) {
     dispatch!(for v in c.iter_mut() {
-        *v = 0.5 * *v * (1.0 + erf(*v * std::f32::consts::FRAC_1_SQRT_2));
+        *v = gelu_one(*v);
     })
+}
+
+#[inline(always)]
+fn gelu_one(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 /// Softmax of each `tokens`-wide row of `scores` in place.
@@ -169,34 +175,43 @@ fn softmax(row: &mut [f32]) {
     row.iter_mut().for_each(|v| *v *= inv);
 }
 
-/// Multi-head self-attention of `tokens` rows of `qkv` (each `[q | k | v]`, `heads` heads of
-/// `head_dim`): `softmax(q kᵀ / √head_dim) v` per head, written into `out` (`tokens ×
-/// heads·head_dim`, overwritten; every column is written, so its old values never matter).
-/// Each head's scaled keys and its values are packed once (in parallel over heads) and shared
-/// by every row task.
+/// Multi-head self-attention of each view's `tokens` rows of `qkv` (each `[q | k | v]`,
+/// `heads` heads of `head_dim`; the views one after another): `softmax(q kᵀ / √head_dim) v` per
+/// view and head, written into `out` (`views·tokens × heads·head_dim`, overwritten; every column
+/// is written, so its old values never matter). Each view's heads' scaled keys and values are
+/// packed once (in parallel over views and heads) and shared by every row task of the view.
+/// The row tasks of all views run in one parallel pass: per view, a 769-token image's seven
+/// tasks (the last a short one) left one of two cores idle for a task's time in every view.
 fn attention_into(qkv: &[f32], tokens: usize, heads: usize, head_dim: usize, out: &mut [f32]) {
     let dim = heads * head_dim;
-    assert!(qkv.len() == tokens * 3 * dim && out.len() == tokens * dim, "attention: shapes disagree");
+    let views = if tokens == 0 { 0 } else { qkv.len() / (tokens * 3 * dim) };
+    assert!(qkv.len() == views * tokens * 3 * dim && out.len() == views * tokens * dim, "attention: shapes disagree");
     let scale = (head_dim as f32).powf(-0.5);
-    let packed: Vec<(PackedWeight, PackedWeight)> = (0..heads)
+    let packed: Vec<(PackedWeight, PackedWeight)> = (0..views * heads)
         .into_par_iter()
-        .map(|h| {
-            let keys = PackedWeight::from_strided(&qkv[dim + h * head_dim..], head_dim, tokens, 1, 3 * dim, scale);
-            let values = PackedWeight::from_strided(&qkv[2 * dim + h * head_dim..], tokens, head_dim, 3 * dim, 1, 1.0);
+        .map(|vh| {
+            let (v, h) = (vh / heads, vh % heads);
+            let q = &qkv[v * tokens * 3 * dim..];
+            let keys = PackedWeight::from_strided(&q[dim + h * head_dim..], head_dim, tokens, 1, 3 * dim, scale);
+            let values = PackedWeight::from_strided(&q[2 * dim + h * head_dim..], tokens, head_dim, 3 * dim, 1, 1.0);
             (keys, values)
         })
         .collect();
+    let tasks = out
+        .par_chunks_mut(tokens * dim)
+        .enumerate()
+        .flat_map(|(v, o)| o.par_chunks_mut(ROWS * dim).enumerate().map(move |(c, o)| (v, c * ROWS, o)));
     // One scores buffer per rayon split, reused by its tasks, rather than one per task.
-    out.par_chunks_mut(ROWS * dim).enumerate().for_each_init(Vec::new, |scores, (c, o)| {
+    tasks.for_each_init(Vec::new, |scores, (v, first, o)| {
         let rows = o.len() / dim;
-        let first = c * ROWS;
+        let q = &qkv[(v * tokens + first) * 3 * dim..];
         scores.clear();
         scores.resize(rows * tokens, 0.0);
         // Both products write their outputs (no zeroing pass over the scores or the output).
-        for (h, (keys, values)) in packed.iter().enumerate() {
-            matmul_packed_strided_set(&qkv[first * 3 * dim + h * head_dim..], 3 * dim, rows, keys, scores, tokens);
+        for (h, (keys, values)) in packed[v * heads..(v + 1) * heads].iter().enumerate() {
+            matmul(&q[h * head_dim..], 3 * dim, rows, keys, scores, tokens, Out::Set);
             softmax_rows(scores, tokens);
-            matmul_packed_strided_set(scores, tokens, rows, values, &mut o[h * head_dim..], dim);
+            matmul(scores, tokens, rows, values, &mut o[h * head_dim..], dim, Out::Set);
         }
     });
 }
@@ -298,9 +313,7 @@ impl PreparedVit {
             let t = Instant::now();
             layer_norm_into(&h, c, &b.norm1.0, &b.norm1.1, EPS, &mut y);
             b.qkv.apply_into(&y, all, c, &mut qkv);
-            for (q, o) in qkv.chunks_exact(tokens * 3 * c).zip(att.chunks_exact_mut(tokens * c)) {
-                attention_into(q, tokens, heads, head_dim, o);
-            }
+            attention_into(&qkv, tokens, heads, head_dim, &mut att);
             b.proj.apply_into(&att, all, c, &mut proj);
             add_scaled(&mut h, &proj, &b.ls1, c);
             timings.attention += t.elapsed();
@@ -348,10 +361,9 @@ mod tests {
         assert!(worst < 3e-7, "exp relative error {worst}");
         for i in -800..=800 {
             let x = i as f32 * 0.01;
-            let mut v = [x];
-            super::gelu(&mut v);
+            let got = super::gelu_one(x);
             let want = 0.5 * x * (1.0 + libm::erff(x * std::f32::consts::FRAC_1_SQRT_2));
-            assert!((v[0] - want).abs() < 1e-6, "gelu({x}) = {} vs {want}", v[0]);
+            assert!((got - want).abs() < 1e-6, "gelu({x}) = {got} vs {want}");
         }
     }
 }
