@@ -23,6 +23,34 @@ use gemm::{matmul, Kernel, Out, PackedWeight};
 /// only the last task of a batch (or of a view's queries) has a short tile.
 const ROWS: usize = 120;
 
+/// Runs `f` compiled for AVX-512 where the CPU has it, else for AVX2 with FMA where it has
+/// those (the body is inlined into each; no build fuses a multiply and an add the code does not
+/// write as one, so every build gives the same numbers).
+macro_rules! dispatch {
+    ($body:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn wide<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn eight<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        // The build of the packed kernel this CPU runs (`gemm::detected`).
+        #[cfg(target_arch = "x86_64")]
+        match gemm::detected() {
+            // SAFETY: AVX-512F was detected on this CPU.
+            Some(Kernel::Avx512) => return unsafe { wide(|| $body) },
+            // SAFETY: AVX2 and FMA were detected on this CPU.
+            Some(Kernel::Avx2) => return unsafe { eight(|| $body) },
+            None => {}
+        }
+        $body
+    }};
+}
+
 /// `out (m × n) = a (m × k) · wᵀ + bias`, with `w` a packed `n × k` weight (PyTorch's
 /// `Linear` layout), into the caller's buffer (reused across blocks: no page faults).
 fn linear_into(a: &[f32], m: usize, k: usize, w: &PackedWeight, bias: &[f32], out: &mut [f32]) {
@@ -45,15 +73,29 @@ fn layer_norm(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32) -> Vec<f32>
 fn layer_norm_into(x: &[f32], dim: usize, w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     assert_eq!(x.len(), out.len(), "layer norm: shapes disagree");
     out.par_chunks_mut(dim * ROWS).zip(x.par_chunks(dim * ROWS)).for_each(|(o, x)| {
-        for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
-            let mean = x.iter().sum::<f32>() / dim as f32;
-            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / dim as f32;
+        dispatch!(for (o, x) in o.chunks_exact_mut(dim).zip(x.chunks_exact(dim)) {
+            let mean = lane_sum(x, |v| v) / dim as f32;
+            let var = lane_sum(x, |v| (v - mean) * (v - mean)) / dim as f32;
             let inv = 1.0 / (var + eps).sqrt();
             for (((o, &v), &w), &b) in o.iter_mut().zip(x).zip(w).zip(b) {
                 *o = (v - mean) * inv * w + b;
             }
-        }
+        })
     });
+}
+
+/// `Σ f(v)` over `x` in eight running sums, so the loop vectorises (a single sum is a chain of
+/// dependent additions: the compiler may not reorder float addition).
+#[inline(always)]
+fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut sums = [0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for (s, &v) in sums.iter_mut().zip(c) {
+            *s += f(v);
+        }
+    }
+    chunks.remainder().iter().fold(sums.iter().sum::<f32>(), |s, &v| s + f(v))
 }
 
 /// `eˣ` without a library call, so loops over it vectorise: Cephes' `expf` (range reduction to
@@ -99,34 +141,6 @@ fn erf(x: f32) -> f32 {
     let r =
         1.061_405_4f32.mul_add(t, -1.453_152).mul_add(t, 1.421_413_8).mul_add(t, -0.284_496_74).mul_add(t, 0.254_829_6);
     (-(r * t)).mul_add(exp(-x * x), 1.0).copysign(x)
-}
-
-/// Runs `f` compiled for AVX-512 where the CPU has it, else for AVX2 with FMA where it has
-/// those (the body is inlined into each; no build fuses a multiply and an add the code does not
-/// write as one, so every build gives the same numbers).
-macro_rules! dispatch {
-    ($body:expr) => {{
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn wide<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn eight<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        // The build of the packed kernel this CPU runs (`gemm::detected`).
-        #[cfg(target_arch = "x86_64")]
-        match gemm::detected() {
-            // SAFETY: AVX-512F was detected on this CPU.
-            Some(Kernel::Avx512) => return unsafe { wide(|| $body) },
-            // SAFETY: AVX2 and FMA were detected on this CPU.
-            Some(Kernel::Avx2) => return unsafe { eight(|| $body) },
-            None => {}
-        }
-        $body
-    }};
 }
 
 /// Exact GELU, `x/2 · (1 + erf(x/√2))` (PyTorch's default `nn.GELU`, with its erf), in place.
