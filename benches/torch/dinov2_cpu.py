@@ -6,8 +6,9 @@ authors' own model, same random weights, float32, the same number of threads, 4 
     python benches/torch/dinov2_cpu.py --dinov2-src SRC [--arch vit_small] [--depth N] \
         [--size 336x448] [--threads 2]
 
-Prints the median of 3 runs of each (after a warm-up), the engine's breakdown (patch embedding,
-attention halves, MLP halves, final norm) and the largest difference between the two maps.
+Prints the median of 3 runs of each (after a warm-up), both breakdowns (patch embedding,
+attention halves, MLP halves, final norm; PyTorch's from one more run with hooks) and the
+largest difference between the two maps.
 """
 
 import argparse
@@ -91,8 +92,34 @@ def main():
     print(f"PyTorch: {statistics.median(tt) * 1e3:.0f} ms; engine: {statistics.median(te) * 1e3:.0f} ms "
           f"(engine / PyTorch {statistics.median(te) / statistics.median(tt):.2f}); max |diff| {diff:.2e}")
     last = parts[-1]
+    theirs = torch_breakdown(model, run_torch)
     for k in ("embed", "attention", "mlp", "norm"):
-        print(f"  engine {k}: {sum(t[k] for t in last) * 1e3:.1f} ms")
+        print(f"  {k}: engine {sum(t[k] for t in last) * 1e3:.1f} ms, PyTorch {theirs[k] * 1e3:.1f} ms")
+
+
+def torch_breakdown(model, run):
+    """PyTorch's time in the same parts as the engine's breakdown, from one more run with
+    hooks (not the timed runs): embed (up to the first block), attention (each block's first
+    half: norm1 to the residual), mlp (norm2 to the block's end), norm (after the last block)."""
+    marks = []
+
+    def mark(name):
+        return lambda *_: marks.append((name, time.perf_counter()))
+
+    handles = []
+    for b in model.blocks:
+        handles.append(b.register_forward_pre_hook(mark("attention")))
+        handles.append(b.norm2.register_forward_pre_hook(mark("mlp")))
+    handles.append(model.blocks[-1].register_forward_hook(mark("norm")))
+    t0 = time.perf_counter()
+    run()
+    end = time.perf_counter()
+    for h in handles:
+        h.remove()
+    out = {"embed": marks[0][1] - t0, "attention": 0.0, "mlp": 0.0, "norm": end - marks[-1][1]}
+    for (name, t), (_, t_next) in zip(marks, marks[1:]):
+        out[name] += t_next - t
+    return out
 
 
 if __name__ == "__main__":
