@@ -120,3 +120,22 @@ def test_recorded_pile_pushes_give_particles_that_follow_their_pieces():
         assert np.all(np.isfinite(x)) and np.all(np.isfinite(y))
         moved = [np.linalg.norm(t - s, axis=1).max() for s, t, _ in transitions]
         assert max(moved) > 0.02, moved
+        # The same particles followed through both pushes, the first step as particles_of's.
+        s, tracks = pile_learn.tracks_of(e["before"][0], e["after"], np.random.default_rng(3))
+        s1, t1 = pile_learn.particles_of(e["before"][0], e["after"][0], np.random.default_rng(3))
+        assert tracks.shape == (2, len(s), 2) and np.array_equal(s, s1) and np.array_equal(tracks[0], t1)
+        for k in range(2):
+            assert np.all(nearest(tracks[k], e["after"][k][:, :2]) <= debris.PIECE_HALF[0] + 1e-3)
+        # Rows from a rollout of the sweep (a network whose last layer is zero): each row's
+        # correction, applied to the sweep of the rolled-out particles, puts them where their
+        # pieces went.
+        rng = np.random.default_rng(0)
+        weights = {name: rng.standard_normal(shape).astype(np.float32) for name, shape in pile_learn.TENSORS}
+        weights["l3.weight"][:] = 0
+        weights["l3.bias"][:] = 0
+        rx, ry = pile_learn.rollout_examples(weights, episodes, np.random.default_rng(3))
+        p1 = pile_learn.rolled(None, s, e["actions"][:1])
+        q, x, near, d, right = pile_learn.sweep_features(p1, e["actions"][1])
+        assert np.array_equal(rx, x[near]) and len(ry) == near.sum() > 0
+        fixed = q[near] + (ry[:, :1] * d + ry[:, 1:] * right) / pile_learn.SCALE
+        assert np.allclose(fixed, tracks[1][near], atol=1e-5)

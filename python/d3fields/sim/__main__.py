@@ -105,6 +105,8 @@ def main(argv=None):
     lp.add_argument("--out", required=True, help="the model file (safetensors)")
     lp.add_argument("--epochs", type=int, default=60)
     lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--rounds", type=int, default=0,
+                    help="train again this many times, adding rows from the model's own multi-push rollouts")
     pf = sub.add_parser("pile-net-fixture", help="random pile-model weights, inputs and reference outputs for the parity test")
     pf.add_argument("out")
     fx = sub.add_parser("push-net-fixture", help="random weights, inputs and PyTorch outputs for the parity test")
@@ -124,7 +126,7 @@ def main(argv=None):
     if args.command == "learn-pile":
         from .pile_learn import train as train_pile
 
-        train_pile(args.episodes, args.out, epochs=args.epochs, seed=args.seed)
+        train_pile(args.episodes, args.out, epochs=args.epochs, seed=args.seed, rounds=args.rounds)
         return 0
     if args.command == "pile-net-fixture":
         from .pile_learn import fixture as pile_fixture

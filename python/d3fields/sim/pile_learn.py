@@ -61,25 +61,36 @@ def piece_points(position, orientation):
 def particles_of(before, after, rng, most=MAX_PARTICLES):
     """Particles before a push and where their pieces' rigid motions put them after it:
     two (P, 2) float32 arrays. `before`, `after`: (n, 7) piece poses (position, quaternion)."""
+    s, ends = tracks_of(before, [after], rng, most)
+    return s, ends[0]
+
+
+def tracks_of(before, afters, rng, most=MAX_PARTICLES):
+    """Particles on the pieces at poses `before` and where their pieces' rigid motions put them
+    at each of `afters` (T poses of the same pieces, such as an episode's after every push):
+    (P, 2) and (T, P, 2) float32 arrays, the same particles throughout."""
     import pybullet as pb
 
     starts, ends = [], []
-    for b, a in zip(before, after):
+    for k, b in enumerate(before):
         pts = piece_points(b[:3], b[3:])
         if len(pts) == 0:
             continue
         rb = np.array(pb.getMatrixFromQuaternion(b[3:])).reshape(3, 3)
-        ra = np.array(pb.getMatrixFromQuaternion(a[3:])).reshape(3, 3)
         p3 = np.concatenate([pts, np.full((len(pts), 1), GRID_HEIGHT)], 1)
-        moved = (p3 - b[:3]) @ rb @ ra.T + a[:3]
+        moved = []
+        for after in afters:
+            a = after[k]
+            ra = np.array(pb.getMatrixFromQuaternion(a[3:])).reshape(3, 3)
+            moved.append(((p3 - b[:3]) @ rb @ ra.T + a[:3])[:, :2])
         starts.append(pts)
-        ends.append(moved[:, :2])
+        ends.append(np.stack(moved) if moved else np.zeros((0, len(pts), 2)))
     if not starts:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
-    s, e = np.concatenate(starts), np.concatenate(ends)
+        return np.zeros((0, 2), np.float32), np.zeros((len(afters), 0, 2), np.float32)
+    s, e = np.concatenate(starts), np.concatenate(ends, axis=1)
     if len(s) > most:
         keep = rng.choice(len(s), most, replace=False)
-        s, e = s[keep], e[keep]
+        s, e = s[keep], e[:, keep]
     return s.astype(np.float32), e.astype(np.float32)
 
 
@@ -238,30 +249,79 @@ def examples_of(transitions):
     push frame (SCALE units), with the sweep's own error for comparison."""
     xs, ys = [], []
     for s, e, a in transitions:
-        f = sweep_features(s, a)
-        if f is None:
-            continue
-        q, x, near, d, right = f
-        err = e - q
-        ys.append(np.stack([err @ d, err @ right], 1)[near] * SCALE)
-        xs.append(x[near])
+        row = example_rows(s, e, a)
+        if row is not None:
+            xs.append(row[0])
+            ys.append(row[1])
     return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
 
 
-def train(folders, out, epochs=60, seed=0, held_out=0.15, log=print):
+def example_rows(particles, truth, action):
+    """The inputs of the particles a push corrects, from `particles`, and the corrections in the
+    push frame (SCALE units) that would put them at `truth`; None for a push too short."""
+    f = sweep_features(particles, action)
+    if f is None:
+        return None
+    q, x, near, d, right = f
+    err = truth - q
+    return x[near], np.stack([err @ d, err @ right], 1)[near] * SCALE
+
+
+def rollout_examples(weights, episodes, rng):
+    """Training rows from the model's own rollouts (Data as Demonstrator, Venkatraman et al.
+    2015): each episode's particles are moved push after push by the model (`weights`), and
+    at every push after the first the rows pair the inputs at the predicted particles with the
+    correction that puts them where their pieces truly went. A model trained on single pushes
+    only ever sees true states; in a plan it starts from its own predictions."""
+    xs, ys = [], []
+    for e in episodes:
+        s, truths = tracks_of(e["before"][0], e["after"], rng)
+        p = s
+        for t, a in enumerate(e["actions"]):
+            if t > 0 and len(p):
+                row = example_rows(p, truths[t], a)
+                if row is not None:
+                    xs.append(row[0])
+                    ys.append(row[1])
+            p = numpy_step(weights, p, a)
+    if not xs:
+        return np.zeros((0, INPUTS), np.float32), np.zeros((0, 2), np.float32)
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
+
+
+def train(folders, out, epochs=60, seed=0, held_out=0.15, rounds=0, log=print):
     """Trains the pile network on the recorded episodes in `folders` (a share `held_out` of the
     episodes kept apart), writes `out` (safetensors) and returns the held-out errors
-    (`held_out_errors`)."""
-    import torch
-
-    from .learn import write_safetensors
-
+    (`held_out_errors`). With `rounds`, the network is trained again that many times, each on
+    the single pushes plus the rows of every earlier round's rollouts (`rollout_examples`)."""
     episodes = episodes_of(folders)
     rng = np.random.default_rng(seed)
     order = rng.permutation(len(episodes))
     cut = max(1, int(len(episodes) * held_out))
     test, train_set = [episodes[i] for i in order[:cut]], [episodes[i] for i in order[cut:]]
     x, y = examples_of(transitions_of(train_set, rng))
+    weights = fit(x, y, epochs, seed, log)
+    for r in range(1, rounds + 1):
+        rx, ry = rollout_examples(weights, train_set, rng)
+        x, y = np.concatenate([x, rx]), np.concatenate([y, ry])
+        log(f"round {r}: {len(rx)} rows from the model's rollouts, {len(x)} in all")
+        weights = fit(x, y, epochs, seed, log)
+    errors = held_out_errors(weights, test, np.random.default_rng(seed + 1))
+    pushes = sum(len(e["actions"]) for e in train_set)
+    from .learn import write_safetensors
+
+    write_safetensors(out, weights, {"model": "pile-sweep-correction", "episodes": len(train_set), "pushes": pushes,
+                                     "epochs": epochs, "seed": seed, "rollout_rounds": rounds,
+                                     **{f"held_out_{k}": f"{v:.3f}" for k, v in errors.items()}})
+    log(f"trained on {pushes} pushes of {len(train_set)} episodes; held out ({len(test)} episodes): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in errors.items()))
+    return errors
+
+
+def fit(x, y, epochs, seed, log):
+    """A fresh network trained on rows `x`, `y` (Adam, cosine schedule, L1 loss): its tensors."""
+    import torch
+
     torch.manual_seed(seed)
     model = pile_net()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3, weight_decay=1e-5)
@@ -282,15 +342,7 @@ def train(folders, out, epochs=60, seed=0, held_out=0.15, log=print):
         sched.step()
         if epoch % 10 == 0 or epoch == epochs - 1:
             log(f"epoch {epoch}: L1 error of the corrected particles {total / len(xt) / SCALE * 1e3:.2f} mm")
-    weights = tensors_of(model)
-    errors = held_out_errors(weights, test, np.random.default_rng(seed + 1))
-    pushes = sum(len(e["actions"]) for e in train_set)
-    write_safetensors(out, weights, {"model": "pile-sweep-correction", "episodes": len(train_set), "pushes": pushes,
-                                     "epochs": epochs, "seed": seed,
-                                     **{f"held_out_{k}": f"{v:.3f}" for k, v in errors.items()}})
-    log(f"trained on {pushes} pushes of {len(train_set)} episodes; held out ({len(test)} episodes): "
-        + ", ".join(f"{k} {v:.2f}" for k, v in errors.items()))
-    return errors
+    return tensors_of(model)
 
 
 def rolled(weights, particles, actions):
