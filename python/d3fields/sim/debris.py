@@ -50,8 +50,9 @@ SUCCESS = 0.8
 # Pushes each plan looks ahead; the loop executes the first and replans. One gathers better than
 # three (seeds 0-19: 15/20 against 12/20 with the sweep, 19/20 against 8/20 learned).
 HORIZON = 1
-# The pile model the task plans with (`d3fields.plan_pile`): the shipped learned one, 36/40
-# seeds over 0-19 and 100-119 at one push ahead against the sweep's 32/40.
+# The pile model the task plans with (`d3fields.plan_pile`): the shipped learned one (trained
+# on single pushes and three rounds of its own rollouts), 39/40 seeds over 0-19 and 100-119 at
+# one push ahead against the sweep's 32/40.
 MODEL = "learned"
 # The episode ends when the best plan predicts less than this share of the cost saved.
 MIN_GAIN = 0.02
