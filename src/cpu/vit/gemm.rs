@@ -352,6 +352,36 @@ mod driver {
         }
     }
 
+    /// Stores a kernel's accumulators (`$acc`: `MR` rows of two vector registers, each half of
+    /// the module's `NR` columns) into the tile at `$c` as `$init` says, with the module's
+    /// vector load, add and store: a full tile straight from the registers, an edge tile through
+    /// [`store_edge`]. Expanded inside each kernel, so it compiles with the kernel's features.
+    macro_rules! store_tile {
+        ($acc:expr, $c:expr, $rsc:expr, $rows:expr, $cols:expr, $init:expr, $load:ident, $add:ident, $store:ident) => {{
+            const HALF: usize = NR / 2;
+            if $rows == MR && $cols == NR {
+                for (r, row) in $acc.iter().enumerate() {
+                    let dst = $c.offset(r as isize * $rsc);
+                    let (x, y) = match $init {
+                        super::Init::Add => ($add($load(dst), row[0]), $add($load(dst.add(HALF)), row[1])),
+                        super::Init::Set => (row[0], row[1]),
+                        super::Init::Bias(b) => ($add($load(b), row[0]), $add($load(b.add(HALF)), row[1])),
+                    };
+                    $store(dst, x);
+                    $store(dst.add(HALF), y);
+                }
+            } else {
+                let mut tile = [0f32; MR * NR];
+                for (r, row) in $acc.iter().enumerate() {
+                    $store(tile.as_mut_ptr().add(r * NR), row[0]);
+                    $store(tile.as_mut_ptr().add(r * NR + HALF), row[1]);
+                }
+                super::driver::store_edge(&tile, NR, $c, $rsc, $rows, $cols, $init);
+            }
+        }};
+    }
+    pub(super) use store_tile;
+
     /// A kernel module's `matmul_packed`: [`matmul_packed`] compiled with `$feature` (so the
     /// packing loops are too), its tiles by the module's `kernel` of `MR × NR`.
     macro_rules! entry {
@@ -416,7 +446,6 @@ mod avx512 {
         cols: usize,
         init: super::Init,
     ) {
-        use super::Init;
         // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
         // caller's C, a bias holds its cols values.
         unsafe {
@@ -466,31 +495,7 @@ mod avx512 {
                 [ca0, ca1],
                 [cb0, cb1],
             ];
-            if rows == MR && cols == NR {
-                for (r, row) in acc.iter().enumerate() {
-                    let dst = c.offset(r as isize * rsc);
-                    let (x, y) = match init {
-                        Init::Add => (
-                            _mm512_add_ps(_mm512_loadu_ps(dst), row[0]),
-                            _mm512_add_ps(_mm512_loadu_ps(dst.add(16)), row[1]),
-                        ),
-                        Init::Set => (row[0], row[1]),
-                        Init::Bias(b) => (
-                            _mm512_add_ps(_mm512_loadu_ps(b), row[0]),
-                            _mm512_add_ps(_mm512_loadu_ps(b.add(16)), row[1]),
-                        ),
-                    };
-                    _mm512_storeu_ps(dst, x);
-                    _mm512_storeu_ps(dst.add(16), y);
-                }
-            } else {
-                let mut tile = [0f32; MR * NR];
-                for (r, row) in acc.iter().enumerate() {
-                    _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
-                    _mm512_storeu_ps(tile.as_mut_ptr().add(r * NR + 16), row[1]);
-                }
-                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, init);
-            }
+            super::driver::store_tile!(acc, c, rsc, rows, cols, init, _mm512_loadu_ps, _mm512_add_ps, _mm512_storeu_ps);
         }
     }
 }
@@ -519,7 +524,6 @@ mod avx2 {
         cols: usize,
         init: super::Init,
     ) {
-        use super::Init;
         // SAFETY: `pa` holds kc × MR, `pb` kc × NR values; the tile's real part is the
         // caller's C, a bias holds its cols values.
         unsafe {
@@ -548,31 +552,7 @@ mod avx2 {
                 b = b.add(NR);
             }
             let acc = [[c00, c01], [c10, c11], [c20, c21], [c30, c31], [c40, c41], [c50, c51]];
-            if rows == MR && cols == NR {
-                for (r, row) in acc.iter().enumerate() {
-                    let dst = c.offset(r as isize * rsc);
-                    let (x, y) = match init {
-                        Init::Add => (
-                            _mm256_add_ps(_mm256_loadu_ps(dst), row[0]),
-                            _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), row[1]),
-                        ),
-                        Init::Set => (row[0], row[1]),
-                        Init::Bias(b) => (
-                            _mm256_add_ps(_mm256_loadu_ps(b), row[0]),
-                            _mm256_add_ps(_mm256_loadu_ps(b.add(8)), row[1]),
-                        ),
-                    };
-                    _mm256_storeu_ps(dst, x);
-                    _mm256_storeu_ps(dst.add(8), y);
-                }
-            } else {
-                let mut tile = [0f32; MR * NR];
-                for (r, row) in acc.iter().enumerate() {
-                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR), row[0]);
-                    _mm256_storeu_ps(tile.as_mut_ptr().add(r * NR + 8), row[1]);
-                }
-                super::driver::store_edge(&tile, NR, c, rsc, rows, cols, init);
-            }
+            super::driver::store_tile!(acc, c, rsc, rows, cols, init, _mm256_loadu_ps, _mm256_add_ps, _mm256_storeu_ps);
         }
     }
 }
