@@ -23,10 +23,17 @@ fn configure(gpu: &mut GpuBackend, max_chunk_points: Option<usize>, binding_limi
 }
 use glam::Vec3;
 
-/// Distance: both backends evaluate the same f32 expressions in the same order; they differ
-/// only by FMA contraction and by the device's `exp` (≤ 3 + 2|x| ulp in Vulkan), which moves
-/// a truncated difference of at most mu = 0.02 m by a few 1e-9 m. 1e-6 m leaves margin.
+/// Distance: both backends evaluate the same f32 expressions; they differ by FMA contraction
+/// and by the order in which the camera transform's dot product adds its four terms (glam's
+/// SIMD dot pairs them, the device adds left to right). Each order's result lies within
+/// 3ε·Σ|terms| of the exact one, so two orders differ by up to `DOT_ROUNDING`·ε·Σ|terms| in
+/// p.z, and the fused distance (a mean of the views' r = d − p.z) by as much. At metre scale
+/// that is ~1e-6 m; a grazing view reads depths of 17 to 75 m, where it is up to 5e-5 m
+/// (D3F_SEED=1797963334466006534 had six points 2⁻¹⁹ to 2⁻¹⁷ m apart, at p.z ≈ 17 to 75 m).
+/// DIST_TOLERANCE covers the rest: the truncation of a difference of at most mu = 0.03 m by a
+/// few ulp. A real error (a wrong pixel, view or weight) moves the distance by ~1e-3 m.
 const DIST_TOLERANCE: f32 = 1e-6;
+const DOT_ROUNDING: f32 = 6.0;
 /// Attributes with float32 maps: same order of summation; the weight `exp` differs by a few
 /// ulp, so a value built from ≤ 16 taps of |A| ≤ 1 differs by ~1e-6 relative. And the pixel
 /// coordinates differ by a few ulp (FMA contraction in the projection: an ulp is 7.6e-6 px at
@@ -80,6 +87,15 @@ impl Filled {
             color: info.has_color.then_some(&mut self.color[..]),
         }
     }
+}
+
+/// The distance tolerance at `x`: DIST_TOLERANCE plus the rounding of the camera transform's
+/// p.z in the view where it is largest (see DOT_ROUNDING); `z_rows` are the views' third rows
+/// of `[R | t]`.
+fn distance_tolerance(x: Vec3, z_rows: &[glam::Vec4]) -> f32 {
+    let terms = |r: &glam::Vec4| (r.truncate() * x).abs().element_sum() + r.w.abs();
+    let scale = z_rows.iter().map(terms).fold(0.0f32, f32::max);
+    DIST_TOLERANCE + DOT_ROUNDING * f32::EPSILON * scale
 }
 
 fn cpu_query(frame: &Frame, projection: Option<&Projection>, params: &FieldParams, points: &[Vec3]) -> Filled {
@@ -138,7 +154,13 @@ fn compare(
         (0..points.len()).filter(|&i| !skip[i] && got.valid[i] != want.valid[i]).take(5).collect();
     assert!(mismatched_valid.is_empty(), "{label}: valid differs at points {mismatched_valid:?}");
     let n = points.len();
-    assert_close(&format!("{label} dist"), &got.dist, &want.dist, 1, &skip, DIST_TOLERANCE, 0.0);
+    let z_rows: Vec<glam::Vec4> = cpu.views.iter().map(|v| v.rows[2]).collect();
+    let dist_tolerance: Vec<f32> = points.iter().map(|&x| distance_tolerance(x, &z_rows)).collect();
+    let bad: Vec<String> = (0..n)
+        .filter(|&i| !skip[i] && (got.dist[i] - want.dist[i]).abs() > dist_tolerance[i]) // NaN is checked above
+        .map(|i| format!("[point {i}] got {} want {} (tolerance {})", got.dist[i], want.dist[i], dist_tolerance[i]))
+        .collect();
+    assert!(bad.is_empty(), "{label} dist: {} of {n} differ: {}", bad.len(), bad[..bad.len().min(8)].join(", "));
     let near: Vec<bool> = points
         .iter()
         .map(|&x| {
