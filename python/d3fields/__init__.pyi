@@ -247,11 +247,16 @@ class Rearranger:
         reacquire: bool = True,
         association_voxel: Optional[float] = None,
         descriptors: str = "fused",
+        features: Optional["Dinov2"] = None,
+        bgr: bool = False,
     ) -> None:
         """`association_voxel`: the association's voxel (metres, default 0.03); an instance needs
         10 voxels of observed surface, so objects of about 5 cm want 0.015. `descriptors`: the
         goal match's keypoint descriptors, "fused" (the field's) or "raw" (the RGBD+DINOv2
-        ablation: each keypoint's nearest view pixel's own descriptor)."""
+        ablation: each keypoint's nearest view pixel's own descriptor). `features`: every
+        observed frame's descriptor maps computed from its colour images by this model on the
+        session's engine (on a GPU they never leave the device; `bgr`: BGR images); refused
+        with "raw", whose descriptors are read from the frames' maps on the host."""
     def observe(self, frame: Frame) -> Dict[str, Any]:
         """{"objects": [{"id", "label", "points", "confidence", "held", "lost", "goal_mask_id",
         "already_there", "cost"}], "time_ms"}; association on the first frame, tracking after."""

@@ -143,11 +143,15 @@ impl Rearranger {
     /// `grasps`: plan a grasp for each pick from the field; `reach`: ((x, y, z), radius, wrist):
     /// the arm's shoulder, how far its wrist gets from it and the wrist's distance back along
     /// the approach from the grasp centre, to keep grasps and places within reach; `reacquire`: look for an
-    /// object again when tracking loses it.
+    /// object again when tracking loses it; `features` (a `Dinov2`): every observed frame's
+    /// descriptor maps are computed from its colour images by that model on the session's
+    /// engine (on a GPU they never leave the device; `bgr`: the images are in BGR order), and
+    /// the frames' own maps are not used.
     #[new]
-    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused"))]
+    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused", features = None, bgr = false))]
     #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn new(
+        py: Python<'_>,
         engine: &Engine,
         goal: &Goal,
         labels: Option<Vec<String>>,
@@ -166,6 +170,8 @@ impl Rearranger {
         reacquire: bool,
         association_voxel: Option<f32>,
         descriptors: &str,
+        features: Option<PyRef<'_, crate::dinov2::Dinov2>>,
+        bgr: bool,
     ) -> PyResult<Self> {
         let task: Task = task.parse().map_err(raise)?;
         let push_model: PushModel = dynamics.parse().map_err(raise)?;
@@ -200,7 +206,11 @@ impl Rearranger {
             reach: reach.map(|(base, radius, wrist)| Reach { base: Vec3::from(base), radius, wrist }),
             ..Default::default()
         });
-        let inner = RustRearranger::new(&engine.engine, goal.inner.clone(), settings).map_err(raise)?;
+        let mut inner = RustRearranger::new(&engine.engine, goal.inner.clone(), settings).map_err(raise)?;
+        if let Some(model) = features {
+            let on = engine.models.get(py, &engine.engine, &model)?;
+            inner.set_descriptor_source(Some(on.source(crate::dinov2::order(bgr)))).map_err(raise)?;
+        }
         Ok(Self { inner: Mutex::new(inner) })
     }
 

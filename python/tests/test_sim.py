@@ -145,6 +145,43 @@ def test_the_world_can_see_through_dinov2():
     assert p.returncode == 2 and "expected standin or dinov2:PATH" in p.stderr, p.stderr
 
 
+def test_a_session_computes_the_maps_on_its_engine():
+    """`Rearranger(features=model)` (the simulator's `--features dinov2:PATH`): frames rendered
+    without maps (`World(maps=False)`) get theirs from the model on the session's engine, and the
+    session sees what one given the same model's maps on the host sees. The ablation, which reads
+    the frames' maps on the host, refuses a model."""
+    import numpy as np
+
+    import d3fields
+    from d3fields.sim.world import WORKSPACE, World, label_of
+
+    from helpers import ROOT
+
+    engine = d3fields.Engine("cpu")
+    model = d3fields.Dinov2(str(ROOT / "tests" / "data" / "dinov2" / "reg_d2_w96.safetensors"))
+    names, start, goal_poses, _ = TASKS["push"].sample(0)
+    host = World(names, start, seed=0, features=lambda rgb: engine.features([rgb], model)[0])
+    bare = World(names, start, seed=0, maps=False)
+    try:
+        goal, _ = host.goal(goal_poses)
+        with_maps, _ = host.observe()
+        without, _ = bare.observe()
+        assert with_maps.feature_channels == 96 and without.feature_channels is None
+        kw = dict(labels=sorted({label_of(n) for n in names}), task="push", workspace=WORKSPACE)
+        want = d3fields.Rearranger(engine, goal, **kw).observe(with_maps)["objects"]
+        got = d3fields.Rearranger(engine, goal, features=model, **kw).observe(without)["objects"]
+        assert len(got) == len(want) > 0
+        for g, w in zip(got, want):
+            assert (g["id"], g["label"], g["goal_mask_id"]) == (w["id"], w["label"], w["goal_mask_id"])
+            assert np.abs(g["points"] - w["points"]).max() < 1e-5
+            assert g["cost"] == pytest.approx(w["cost"], rel=1e-4)
+        with pytest.raises(d3fields.InputError, match="on the host"):
+            d3fields.Rearranger(engine, goal, descriptors="raw", features=model, **kw)
+    finally:
+        host.close()
+        bare.close()
+
+
 def test_categories_have_three_distinct_instances_with_ten_keypoints_on_them():
     import numpy as np
 

@@ -24,13 +24,14 @@ def seeds(text):
 
 
 def feature_model(parser, spec):
-    """`--features`: None for the stand-in descriptors, else DINOv2's `features` on a weights file."""
+    """`--features`: None for the stand-in descriptors, else a `d3fields.Dinov2` on a weights file
+    (the session computes the maps on its engine)."""
     if spec == "standin":
         return None
     if spec.startswith("dinov2:"):
         import d3fields
 
-        return d3fields.Dinov2(spec.split(":", 1)[1]).features
+        return d3fields.Dinov2(spec.split(":", 1)[1])
     parser.error(f"--features {spec}: expected standin or dinov2:PATH")
 
 

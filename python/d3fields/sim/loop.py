@@ -42,10 +42,18 @@ class Episode:
         # `labels` are the objects' names (CATALOG keys or category instances); the goal image
         # shows `goal_names` (other instances of the same categories for the Table 1 tasks).
         self.labels, self.start, self.goal_poses, self.goal_names = self.task.sample(seed)
-        # `features`: None for the stand-in descriptors, else a callable (rgb uint8) -> (h, w, C)
-        # map, such as d3fields.Dinov2(path).features (`--features dinov2:PATH`).
+        # `features`: None for the stand-in descriptors; a d3fields.Dinov2 (`--features
+        # dinov2:PATH`), whose maps the session computes from every observation on its engine
+        # (on a GPU they never leave the device); or any callable (rgb uint8) -> (h, w, C) map,
+        # computed here on the host. The goal image's map, and the views' maps that the
+        # correspondence score and the RGBD+DINOv2 ablation read, come to the host either way.
+        self.model = features if isinstance(features, d3fields.Dinov2) else None
+        if self.model is not None:
+            features = lambda rgb: engine.features([rgb], self.model)[0]  # noqa: E731
+        self.on_device = self.model is not None and descriptors == "fused"
         self.features = features
-        self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false, features=features)
+        self.world = World(self.labels, self.start, seed=seed, miss=miss, false=false, features=features,
+                           maps=not self.on_device)
         self.robot = ROBOTS[robot](self.world.client)
         self.log = []
         # Every push as the engine saw it (`collect.loop_episode` records them for training):
@@ -146,9 +154,13 @@ class Episode:
         against the RGBD+DINOv2 ablation (`score.correspondence`)."""
         if not self.score_correspondence or any(instance_of(n) is None for n in self.labels):
             return None
-        field = self.engine.fuse(frame)  # the engine's own field slot; the session keeps its own
+        # The engine's own field slot; the session keeps its own.
+        field = self.engine.fuse(frame, features=self.model if self.on_device else None)
+        views = self.world.last_views
+        if self.on_device:  # the ablation's per-view descriptors, read on the host
+            views = [dict(v, features=self.features(v["color"])) for v in views]
         keypoints = [self.world.keypoints(i) for i in range(len(self.labels))]
-        return score.correspondence(field, self.world.last_views, self.world.cameras, WORKSPACE, self.goal_info,
+        return score.correspondence(field, views, self.world.cameras, WORKSPACE, self.goal_info,
                                     self.world.reference, [label_of(n) for n in self.labels], keypoints)
 
     def run(self):
@@ -163,7 +175,7 @@ class Episode:
                 iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE,
                 grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire,
                 association_voxel=self.task.association_voxel, descriptors=self.descriptors,
-                **self.robot.placed[self.task.skill])
+                features=self.model if self.on_device else None, **self.robot.placed[self.task.skill])
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
             correspondence = self.correspondence(self.frame)

@@ -238,7 +238,7 @@ class World:
     `objects`: labels (keys of CATALOG); `poses`: (x, y, yaw) each. `miss` and `false` are the
     per-view probabilities that a detector misses an object or reports a false one."""
 
-    def __init__(self, objects, poses, seed=0, channels=64, miss=0.0, false=0.0, features=None):
+    def __init__(self, objects, poses, seed=0, channels=64, miss=0.0, false=0.0, features=None, maps=True):
         self.client = pb.connect(pb.DIRECT)
         c = self.client
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
@@ -260,6 +260,10 @@ class World:
         self.reference = reference_camera()
         self.descriptors = Descriptors(self.labels, channels, seed=1000 + seed)
         self.features = features
+        # maps=False: observed frames carry no descriptor maps (a session that computes them on
+        # its engine, `Rearranger(features=model)`, keeps them on the device); the goal image's
+        # map is still computed, by `features` or the stand-in.
+        self.maps = maps
         self.settle()
 
     # --- the world -----------------------------------------------------------------------
@@ -437,10 +441,11 @@ class World:
         for cam in self.cameras:
             rgb, z, seg = cam.render(self.client)
             masks, instances = self._detections(seg)
-            views.append({
-                "depth": self._noisy(z), "K": cam.K, "world_to_camera": cam.world_to_camera, "color": rgb,
-                "features": self._features(cam, rgb, z, seg, bodies), "masks": masks, "instances": instances,
-            })
+            view = {"depth": self._noisy(z), "K": cam.K, "world_to_camera": cam.world_to_camera, "color": rgb,
+                    "masks": masks, "instances": instances}
+            if self.maps:
+                view["features"] = self._features(cam, rgb, z, seg, bodies)
+            views.append(view)
             images.append(rgb)
         self.last_views = views  # the arrays of the last observation (the correspondence score reads them)
         return d3fields.Frame.from_arrays(views), images
