@@ -555,6 +555,9 @@ fn dynamics_eval_scores_the_shipped_model_on_held_out_episodes() {
     let (l, a) = (v["learned_mm"].as_f64().unwrap(), v["analytic_mm"].as_f64().unwrap());
     assert!(v["steps"].as_u64().unwrap() > 50, "{v}");
     assert!(l > 0.0 && l < a, "learned {l} mm vs analytic {a} mm");
+    // The recorded keypoints' own rigid motion, the floor of every planar-pose prediction.
+    let fit = v["rigid_fit_mm"].as_f64().unwrap();
+    assert!(fit > 0.0 && fit < l, "rigid fit {fit} mm vs learned {l} mm");
     assert!(
         v["by_object"]["duck"]["steps"].as_u64().unwrap() > 0 && v["by_object"]["shoe"]["steps"].as_u64().unwrap() > 0
     );

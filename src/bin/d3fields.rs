@@ -143,7 +143,8 @@ impl<E: ValueEnum + Clone + Send + Sync + 'static> clap::builder::TypedValuePars
 enum DynamicsCommand {
     /// Prediction errors of a learned push model and of the analytic rule on recorded push
     /// episodes: one JSON line {"learned_mm", "analytic_mm", "steps", ...} (mean keypoint error
-    /// one push ahead, and `horizon` pushes ahead).
+    /// one push ahead, and `horizon` pushes ahead), with "rigid_fit_mm": the error of the
+    /// recorded keypoints' own best planar motion, the floor of every model scored this way.
     Eval {
         /// The model (safetensors; the shipped one is data/dynamics/push.safetensors).
         model: PathBuf,
@@ -1209,7 +1210,8 @@ fn run(cli: Cli) -> AnyResult<()> {
                 .zip(&analytic_by)
                 .map(|((label, l), (_, a))| {
                     let v = serde_json::json!({"learned_mm": mm(l.one_step), "analytic_mm": mm(a.one_step), "steps": l.steps,
-                        "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step)});
+                        "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step),
+                        "rigid_fit_mm": mm(l.fit_one_step), "rigid_fit_multi_mm": mm(l.fit_multi_step)});
                     (label.clone(), v)
                 })
                 .collect();
@@ -1223,6 +1225,8 @@ fn run(cli: Cli) -> AnyResult<()> {
                     "learned_multi_mm": mm(l.multi_step),
                     "analytic_multi_mm": mm(a.multi_step),
                     "windows": l.windows,
+                    "rigid_fit_mm": mm(l.fit_one_step),
+                    "rigid_fit_multi_mm": mm(l.fit_multi_step),
                     "by_object": by_object,
                 })
             );

@@ -345,6 +345,15 @@ pub struct PredictionError {
     pub multi_step: f64,
     /// `horizon`-push windows counted.
     pub windows: usize,
+    /// The recorded keypoints' own planar rigid motion (2D Procrustes from each window's start
+    /// to its recorded end) scored the same way, one push ahead, metres: the reference no
+    /// model reaches, since every model is scored by the planar pose it predicts, and this is
+    /// the least-squares best such pose (the mean distance's own optimum can lie a little
+    /// lower). What remains is the recorded keypoints' non-rigid part: tracking noise and
+    /// drift, and the keypoints' height changes.
+    pub fit_one_step: f64,
+    /// The same, `horizon` pushes ahead.
+    pub fit_multi_step: f64,
 }
 
 /// [`prediction_error`] over every episode, then per object label (labels in order, each
@@ -374,7 +383,11 @@ pub fn prediction_error(
     horizon: usize,
 ) -> PredictionError {
     let mut e = PredictionError::default();
-    let (mut one, mut multi) = (0.0f64, 0.0f64);
+    let (mut one, mut multi, mut fit_one, mut fit_multi) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mean_error = |start: &[Vec3], end: &[Vec3], pivot: Vec3, pose: PlanarPose| {
+        start.iter().zip(end).map(|(&x, &y)| (pose.apply(pivot, x) - y).length() as f64).sum::<f64>()
+            / start.len() as f64
+    };
     let lens: &[usize] = if horizon > 1 { &[1, horizon] } else { &[1] };
     for ep in episodes {
         let p = ep.actions.len();
@@ -387,19 +400,19 @@ pub fn prediction_error(
                 let start = &ep.keypoints[first];
                 let pivot = super::centroid(start);
                 let actions: Vec<f32> = ep.actions[first..last].iter().flatten().copied().collect();
-                let pose = dynamics.final_pose(start, pivot, &actions);
-                let err = start
-                    .iter()
-                    .zip(&ep.keypoints[last])
-                    .map(|(&x, &y)| (pose.apply(pivot, x) - y).length() as f64)
-                    .sum::<f64>()
-                    / start.len() as f64;
+                let end = &ep.keypoints[last];
+                let err = mean_error(start, end, pivot, dynamics.final_pose(start, pivot, &actions));
+                let flat = |k: &[Vec3]| k.iter().map(|x| x.truncate()).collect::<Vec<_>>();
+                let fitted = then_fitted(PlanarPose::default(), pivot, &flat(start), &flat(end));
+                let fit = mean_error(start, end, pivot, fitted);
                 if len == 1 {
                     one += err;
+                    fit_one += fit;
                     e.steps += 1;
                 }
                 if len == horizon {
                     multi += err;
+                    fit_multi += fit;
                     e.windows += 1;
                 }
             }
@@ -407,5 +420,45 @@ pub fn prediction_error(
     }
     e.one_step = one / e.steps.max(1) as f64;
     e.multi_step = multi / e.windows.max(1) as f64;
+    e.fit_one_step = fit_one / e.steps.max(1) as f64;
+    e.fit_multi_step = fit_multi / e.windows.max(1) as f64;
     e
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::Vec2;
+
+    use super::*;
+    use crate::scene::episodes::PushEpisode;
+
+    /// An episode of one recorded push from `before` to `after`.
+    fn episode(before: Vec<Vec3>, after: Vec<Vec3>) -> PushEpisode {
+        PushEpisode {
+            path: "memory".into(),
+            object: "box".into(),
+            keypoints: vec![before, after],
+            actions: vec![[-0.2, 0.0, 0.0, 0.0]],
+            lost: vec![false, false],
+        }
+    }
+
+    #[test]
+    fn the_rigid_fit_is_exact_on_a_rigid_motion_and_keeps_what_is_not() {
+        let before: Vec<Vec3> =
+            (0..12).map(|i| Vec3::new(0.01 * (i % 4) as f32 - 0.02, 0.015 * (i / 4) as f32, 0.03)).collect();
+        let pivot = crate::plan::centroid(&before);
+        let motion = PlanarPose { t: Vec2::new(0.031, -0.012), yaw: 0.4 };
+        let after: Vec<Vec3> = before.iter().map(|&x| motion.apply(pivot, x)).collect();
+        let e = prediction_error(&Push::default(), &[episode(before.clone(), after.clone())], 1);
+        assert_eq!(e.steps, 1);
+        assert!(e.fit_one_step < 1e-6, "{e:?}");
+        assert!(e.one_step > 1e-3, "the rule does not turn a box pushed at its middle by 0.4 rad: {e:?}");
+        // One keypoint recorded 12 mm higher: no planar motion accounts for it, and it is
+        // 1 mm of the mean over 12 keypoints.
+        let mut raised = after;
+        raised[5].z += 0.012;
+        let e = prediction_error(&Push::default(), &[episode(before, raised)], 1);
+        assert!((e.fit_one_step - 0.001).abs() < 1e-5, "{e:?}");
+    }
 }
