@@ -558,6 +558,11 @@ fn dynamics_eval_scores_the_shipped_model_on_held_out_episodes() {
     // The recorded keypoints' own rigid motion, the floor of every planar-pose prediction.
     let fit = v["rigid_fit_mm"].as_f64().unwrap();
     assert!(fit > 0.0 && fit < l, "rigid fit {fit} mm vs learned {l} mm");
+    // The held-out episodes recorded the true poses: every push is scored against them too.
+    assert_eq!(v["truth_steps"], v["steps"], "{v}");
+    for key in ["learned_truth_mm", "analytic_truth_mm", "tracking_mm"] {
+        assert!(v[key].as_f64().unwrap() > 0.0, "{key}: {v}");
+    }
     assert!(
         v["by_object"]["duck"]["steps"].as_u64().unwrap() > 0 && v["by_object"]["shoe"]["steps"].as_u64().unwrap() > 0
     );

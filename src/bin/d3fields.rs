@@ -144,7 +144,9 @@ enum DynamicsCommand {
     /// Prediction errors of a learned push model and of the analytic rule on recorded push
     /// episodes: one JSON line {"learned_mm", "analytic_mm", "steps", ...} (mean keypoint error
     /// one push ahead, and `horizon` pushes ahead), with "rigid_fit_mm": the error of the
-    /// recorded keypoints' own best planar motion, the floor of every model scored this way.
+    /// recorded keypoints' own best planar motion, the floor of every model scored this way;
+    /// where the episodes recorded the object's true poses, the errors against the true
+    /// motion ("learned_truth_mm", "analytic_truth_mm") and tracking's own ("tracking_mm").
     Eval {
         /// The model (safetensors; the shipped one is data/dynamics/push.safetensors).
         model: PathBuf,
@@ -1211,7 +1213,9 @@ fn run(cli: Cli) -> AnyResult<()> {
                 .map(|((label, l), (_, a))| {
                     let v = serde_json::json!({"learned_mm": mm(l.one_step), "analytic_mm": mm(a.one_step), "steps": l.steps,
                         "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step),
-                        "rigid_fit_mm": mm(l.fit_one_step), "rigid_fit_multi_mm": mm(l.fit_multi_step)});
+                        "rigid_fit_mm": mm(l.fit_one_step), "rigid_fit_multi_mm": mm(l.fit_multi_step),
+                        "truth_steps": l.truth_steps, "learned_truth_mm": mm(l.truth_one_step),
+                        "analytic_truth_mm": mm(a.truth_one_step), "tracking_mm": mm(l.tracking_one_step)});
                     (label.clone(), v)
                 })
                 .collect();
@@ -1227,6 +1231,10 @@ fn run(cli: Cli) -> AnyResult<()> {
                     "windows": l.windows,
                     "rigid_fit_mm": mm(l.fit_one_step),
                     "rigid_fit_multi_mm": mm(l.fit_multi_step),
+                    "truth_steps": l.truth_steps,
+                    "learned_truth_mm": mm(l.truth_one_step),
+                    "analytic_truth_mm": mm(a.truth_one_step),
+                    "tracking_mm": mm(l.tracking_one_step),
                     "by_object": by_object,
                 })
             );

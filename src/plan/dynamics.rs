@@ -354,6 +354,25 @@ pub struct PredictionError {
     pub fit_one_step: f64,
     /// The same, `horizon` pushes ahead.
     pub fit_multi_step: f64,
+    /// One-push predictions whose episode recorded the object's true poses.
+    pub truth_steps: usize,
+    /// Of those, the mean distance between the predicted keypoints and the start keypoints
+    /// moved by the object's true motion, metres: the prediction against the physics, with
+    /// tracking's errors in the end state taken out.
+    pub truth_one_step: f64,
+    /// Of those, the mean distance between the recorded end keypoints and the start keypoints
+    /// moved by the true motion, metres: what tracking itself got wrong (the same for every
+    /// model).
+    pub tracking_one_step: f64,
+}
+
+/// The planar pose about `pivot` of an object's true motion from pose `a` to pose `b` (each
+/// `[x, y, yaw]`).
+fn true_motion(a: [f32; 3], b: [f32; 3], pivot: Vec3) -> PlanarPose {
+    let yaw = b[2] - a[2];
+    let p = pivot.truncate();
+    let (from, to) = (glam::Vec2::new(a[0], a[1]), glam::Vec2::new(b[0], b[1]));
+    PlanarPose { t: glam::Vec2::from_angle(yaw).rotate(p - from) + to - p, yaw }
 }
 
 /// [`prediction_error`] over every episode, then per object label (labels in order, each
@@ -384,6 +403,7 @@ pub fn prediction_error(
 ) -> PredictionError {
     let mut e = PredictionError::default();
     let (mut one, mut multi, mut fit_one, mut fit_multi) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut truth_one, mut tracking_one) = (0.0f64, 0.0f64);
     let mean_error = |start: &[Vec3], end: &[Vec3], pivot: Vec3, pose: PlanarPose| {
         start.iter().zip(end).map(|(&x, &y)| (pose.apply(pivot, x) - y).length() as f64).sum::<f64>()
             / start.len() as f64
@@ -401,7 +421,8 @@ pub fn prediction_error(
                 let pivot = super::centroid(start);
                 let actions: Vec<f32> = ep.actions[first..last].iter().flatten().copied().collect();
                 let end = &ep.keypoints[last];
-                let err = mean_error(start, end, pivot, dynamics.final_pose(start, pivot, &actions));
+                let predicted = dynamics.final_pose(start, pivot, &actions);
+                let err = mean_error(start, end, pivot, predicted);
                 let flat = |k: &[Vec3]| k.iter().map(|x| x.truncate()).collect::<Vec<_>>();
                 let fitted = then_fitted(PlanarPose::default(), pivot, &flat(start), &flat(end));
                 let fit = mean_error(start, end, pivot, fitted);
@@ -409,6 +430,13 @@ pub fn prediction_error(
                     one += err;
                     fit_one += fit;
                     e.steps += 1;
+                    if let Some(poses) = &ep.poses {
+                        let truth = true_motion(poses[first], poses[last], pivot);
+                        let moved: Vec<Vec3> = start.iter().map(|&x| truth.apply(pivot, x)).collect();
+                        truth_one += mean_error(start, &moved, pivot, predicted);
+                        tracking_one += mean_error(&moved, end, pivot, PlanarPose::default());
+                        e.truth_steps += 1;
+                    }
                 }
                 if len == horizon {
                     multi += err;
@@ -422,6 +450,8 @@ pub fn prediction_error(
     e.multi_step = multi / e.windows.max(1) as f64;
     e.fit_one_step = fit_one / e.steps.max(1) as f64;
     e.fit_multi_step = fit_multi / e.windows.max(1) as f64;
+    e.truth_one_step = truth_one / e.truth_steps.max(1) as f64;
+    e.tracking_one_step = tracking_one / e.truth_steps.max(1) as f64;
     e
 }
 
@@ -440,6 +470,7 @@ mod tests {
             keypoints: vec![before, after],
             actions: vec![[-0.2, 0.0, 0.0, 0.0]],
             lost: vec![false, false],
+            poses: None,
         }
     }
 
@@ -460,5 +491,29 @@ mod tests {
         raised[5].z += 0.012;
         let e = prediction_error(&Push::default(), &[episode(before, raised)], 1);
         assert!((e.fit_one_step - 0.001).abs() < 1e-5, "{e:?}");
+    }
+
+    #[test]
+    fn the_truth_scores_the_prediction_and_the_tracking_apart() {
+        let before: Vec<Vec3> = (0..8).map(|i| Vec3::new(0.01 * i as f32, 0.02 * (i % 2) as f32, 0.03)).collect();
+        // The object at (0.05, 0.01), turned 0.3 rad; it moves to (0.09, 0.0), turned 0.5.
+        let (a, b) = ([0.05, 0.01, 0.3], [0.09, 0.0, 0.5]);
+        let truth = |x: Vec3| {
+            let r = glam::Vec2::from_angle(b[2] - a[2]).rotate(x.truncate() - glam::Vec2::new(a[0], a[1]));
+            (r + glam::Vec2::new(b[0], b[1])).extend(x.z)
+        };
+        // Tracking recorded the end 4 mm off along y.
+        let after: Vec<Vec3> = before.iter().map(|&x| truth(x) + Vec3::new(0.0, 0.004, 0.0)).collect();
+        let mut ep = episode(before.clone(), after);
+        ep.poses = Some(vec![a, b]);
+        let e = prediction_error(&Push::default(), &[ep], 1);
+        assert_eq!(e.truth_steps, 1);
+        assert!((e.tracking_one_step - 0.004).abs() < 1e-5, "{e:?}");
+        // The truth itself, as a model, scores zero against the truth.
+        let pivot = crate::plan::centroid(&before);
+        let t = true_motion(a, b, pivot);
+        for &x in &before {
+            assert!((t.apply(pivot, x) - truth(x)).length() < 1e-6);
+        }
     }
 }

@@ -3,8 +3,12 @@
 //!
 //! ```text
 //! DIR/episode_{k}.json   {"object": label, "seed", "keypoints": [[[x, y, z] × N] × (P + 1)],
-//!                         "actions": [[x0, y0, x1, y1] × P], "lost": [bool × (P + 1)]}
+//!                         "actions": [[x0, y0, x1, y1] × P], "lost": [bool × (P + 1)],
+//!                         "poses": [[x, y, yaw] × (P + 1)] (optional)}
 //! ```
+//!
+//! `poses`, where a simulator recorded them, are the object's true planar poses at the same
+//! moments as the keypoints: for evaluation against the truth, never for training.
 
 use std::path::{Path, PathBuf};
 
@@ -30,6 +34,9 @@ pub struct PushEpisode {
     pub actions: Vec<[f32; 4]>,
     /// Per keypoint set: whether tracking had lost the object.
     pub lost: Vec<bool>,
+    /// Per keypoint set: the object's true pose `[x, y, yaw]` (metres, radians), where a
+    /// simulator recorded it.
+    pub poses: Option<Vec<[f32; 3]>>,
 }
 
 #[derive(serde::Deserialize)]
@@ -38,6 +45,8 @@ struct Raw {
     keypoints: Vec<Vec<[f32; 3]>>,
     actions: Vec<[f32; 4]>,
     lost: Vec<bool>,
+    #[serde(default)]
+    poses: Option<Vec<[f32; 3]>>,
 }
 
 impl PushEpisode {
@@ -61,12 +70,18 @@ impl PushEpisode {
         if raw.keypoints.iter().flatten().flatten().chain(raw.actions.iter().flatten()).any(|v| !v.is_finite()) {
             return Err(bad("keypoints and actions must be finite".into()));
         }
+        if let Some(poses) = &raw.poses {
+            if poses.len() != p + 1 || poses.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(bad(format!("{p} actions need {} finite poses, found {}", p + 1, poses.len())));
+            }
+        }
         Ok(Self {
             path: path.to_path_buf(),
             object: raw.object,
             keypoints: raw.keypoints.into_iter().map(|k| k.into_iter().map(Vec3::from).collect()).collect(),
             actions: raw.actions,
             lost: raw.lost,
+            poses: raw.poses,
         })
     }
 

@@ -9,9 +9,13 @@ pushes the planner picks, where random pushes say little (model exploitation).
 
 Format: DIR/episode_{k:03}.json, one per episode,
 `{"object": label, "seed", "keypoints": [[[x, y, z] × N] × (P + 1)], "actions": [[x0, y0, x1, y1] × P],
-"lost": [bool × (P + 1)]}`: keypoints before the first push and after each; action p moved the
-object from keypoints[p] to keypoints[p + 1]. The pusher is the simulator's (3 cm wide, lowered
-at the start point), each push at most 0.2 m (the planner's max_length).
+"lost": [bool × (P + 1)], "poses": [[x, y, yaw] × (P + 1)]}`: keypoints before the first push
+and after each; action p moved the object from keypoints[p] to keypoints[p + 1]. The pusher is
+the simulator's (3 cm wide, lowered at the start point), each push at most 0.2 m (the planner's
+max_length). `poses` are the simulator's true planar poses of the object at the same moments,
+for evaluation only (`d3fields dynamics eval` scores predictions against them as well): no
+training reads them, as a real robot has none (random pushes only; the loop's episodes have
+none).
 """
 
 import json
@@ -53,7 +57,8 @@ def episode(engine, seed, pushes=8, keypoints=20):
         instances, consistent = d3fields.associate(frame, [label], workspace=WORKSPACE)
         tracker = d3fields.Tracker(engine, consistent, instances, keypoints=keypoints)
         state = tracker.keypoints[0]
-        record = {"object": label, "seed": seed, "keypoints": [state["points"].tolist()], "actions": [], "lost": [state["lost"]]}
+        record = {"object": label, "seed": seed, "keypoints": [state["points"].tolist()], "actions": [], "lost": [state["lost"]],
+                  "poses": [list(world.pose(0))]}
         for _ in range(pushes):
             c = state["points"].mean(0)
             if not (abs(c[0]) < 0.2 and abs(c[1]) < 0.2):
@@ -70,6 +75,7 @@ def episode(engine, seed, pushes=8, keypoints=20):
             record["actions"].append(action.tolist())
             record["keypoints"].append(state["points"].tolist())
             record["lost"].append(state["lost"])
+            record["poses"].append(list(world.pose(0)))
         return record
     finally:
         world.close()
