@@ -101,20 +101,7 @@ fn bench_solve(c: &mut Criterion) {
         ..Default::default()
     };
     let mut engines = engines(false);
-    // The GPU solve driven by the other driver than the adapter's (host loop: one rollout
-    // submission per iteration; device: one submission per solve), for the comparison.
-    if engines.iter().any(|(n, _)| *n == "gpu") {
-        let mut g = GpuBackend::new(AdapterPreference::Any).expect("gpu");
-        let other = match MpcDriver::for_adapter(g.adapter_info()) {
-            MpcDriver::Host => MpcDriver::Device,
-            MpcDriver::Device => MpcDriver::Host,
-        };
-        g.set_options(GpuOptions { mpc_driver: Some(other), ..GpuOptions::default() });
-        engines.push((
-            if other == MpcDriver::Host { "gpu_host_loop" } else { "gpu_device_solve" },
-            Engine::with_backend(Box::new(g)),
-        ));
-    }
+    engines.extend(other_driver(&engines));
     for (name, engine) in engines {
         let software = engine.kind() == d3fields::BackendKind::SoftwareGpu;
         let instances = job::instances_at(&scene, &engine, 3, &Default::default()).expect("instances");
@@ -247,10 +234,28 @@ fn bench_push_net(c: &mut Criterion) {
     group.finish();
 }
 
+/// Where `engines` has the GPU: the GPU backend with the other MPC driver than its adapter's
+/// (host loop: one batch submission per iteration; device: one submission per solve), for the
+/// comparison of whole solves.
+fn other_driver(engines: &[(&'static str, Engine)]) -> Option<(&'static str, Engine)> {
+    if !engines.iter().any(|(n, _)| *n == "gpu") {
+        return None;
+    }
+    let mut g = GpuBackend::new(AdapterPreference::Any).expect("gpu");
+    let other = match MpcDriver::for_adapter(g.adapter_info()) {
+        MpcDriver::Host => MpcDriver::Device,
+        MpcDriver::Device => MpcDriver::Host,
+    };
+    g.set_options(GpuOptions { mpc_driver: Some(other), ..GpuOptions::default() });
+    let name = if other == MpcDriver::Host { "gpu_host_loop" } else { "gpu_device_solve" };
+    Some((name, Engine::with_backend(Box::new(g))))
+}
+
 /// Pile rollouts (`kernel::pile`: the sweep rule and the shipped learned model, the Chamfer
 /// cost): a batch of M = 1024 three-push sequences on piles of 100 and the task's 400 particles
 /// (the sweep's also 1000) against goals of as many, on each backend; and a whole pile solve
-/// (M = 1024, T = 3, N = 20) on the 100-particle pile with each model.
+/// (M = 1024, T = 3, N = 20) on the 100-particle pile with each model, the GPU's with both MPC
+/// drivers.
 fn bench_pile(c: &mut Criterion) {
     use d3fields::plan::pile::{plan_pile, shipped_model, PileModel, PileProblem, PileSettings};
     let mut rng = Rng::new(13);
@@ -268,7 +273,9 @@ fn bench_pile(c: &mut Criterion) {
     let mut group = c.benchmark_group("pile");
     group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
     group.throughput(Throughput::Elements(m as u64));
-    for (name, engine) in engines(false) {
+    let engines = engines(false);
+    for (name, engine) in &engines {
+        let name = *name;
         for (n, pile, goal) in &piles {
             for (label, model) in [("sweep", &model), ("learned", &learned)] {
                 // Both at 100 and the task's 400 particles, the sweep at 1000 too.
@@ -281,12 +288,15 @@ fn bench_pile(c: &mut Criterion) {
                 });
             }
         }
-        let (_, pile, goal) = &piles[0];
+    }
+    let other = other_driver(&engines);
+    for (name, engine) in engines.iter().chain(other.iter()) {
+        let (name, (_, pile, goal)) = (*name, &piles[0]);
         for (label, model) in [("sweep", &model), ("learned", &learned)] {
             let mut settings = PileSettings { model: model.clone(), ..PileSettings::default() };
             settings.mpc.horizon = t;
             group.bench_function(BenchmarkId::new(name, format!("{label}_solve_M1024_T3_N20_P100")), |b| {
-                b.iter(|| plan_pile(&engine, pile, goal, &d3fields::DEFAULT_WORKSPACE, &settings).expect("pile plan"))
+                b.iter(|| plan_pile(engine, pile, goal, &d3fields::DEFAULT_WORKSPACE, &settings).expect("pile plan"))
             });
         }
     }

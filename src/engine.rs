@@ -212,6 +212,27 @@ impl Engine {
         self.backend()?.pile_costs(problem, actions, samples)
     }
 
+    /// A whole MPC solve of push sequences on a pile (`kernel::mpc` over `kernel::pile`): on a
+    /// hardware GPU every iteration's sampling, rollouts, costs and update in one submission;
+    /// elsewhere the host loop, one batch of [`Self::pile_costs`] per iteration.
+    pub fn solve_pile(
+        &self,
+        problem: &PileProblem<'_>,
+        mpc: &crate::kernel::mpc::MpcProblem<'_>,
+    ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
+        problem.check()?;
+        mpc.check()?;
+        if mpc.horizon != problem.horizon || mpc.action_dim() != 4 {
+            return Err(FieldError::Rollout(crate::kernel::rollout::RolloutError::Solve(format!(
+                "a solve of {} steps × {} numbers on a pile of {}-push sequences (4 numbers each)",
+                mpc.horizon,
+                mpc.action_dim(),
+                problem.horizon
+            ))));
+        }
+        self.backend()?.solve_pile(problem, mpc)
+    }
+
     /// Farthest point sampling (SPEC §4) of `k` of `points` from index `start` on the backend:
     /// the picked indices in order (`k` clamped to the point count).
     pub fn farthest_point_sampling(&self, points: &[Vec3], k: usize, start: usize) -> Result<Vec<usize>, FieldError> {

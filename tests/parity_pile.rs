@@ -315,3 +315,110 @@ fn the_shipped_learned_model_plans_a_gathering_on_every_engine() {
         assert!(plan.cost < 0.2 * plan.start_cost, "{name}: cost {} from {}", plan.cost, plan.start_cost);
     }
 }
+
+/// A device solve's first batch is the host loop's up to float32 normals (a few ulps of each
+/// push), which move a cost by a few float32 roundings; a particle that an ulp carries across
+/// a band's edge (about 1e-8 m of the [`EDGE`] margin's 6 % of samples, so 0.06 % of bests)
+/// would move it by one particle's share, and does not at these seeds' odds.
+const FIRST_BATCH_REL: f32 = 1e-3;
+/// After several MPPI iterations the two paths' sequences drift apart by the float32-vs-float64
+/// means; both must still reach about the same cost.
+const SOLVE_REL: f32 = 0.1;
+
+#[test]
+fn device_pile_solves_match_the_host_loop() {
+    use d3fields::gpu::{GpuOptions, MpcDriver};
+    use d3fields::plan::mpc::{MpcProblem, Optimizer};
+    // The same adapter twice: the device driver and the host loop (CPU adapters default to the
+    // host loop), so both cost their batches with the same kernel.
+    let engine = |driver| {
+        gpu_backend().map(|mut g| {
+            g.set_options(GpuOptions { mpc_driver: Some(driver), ..GpuOptions::default() });
+            d3fields::Engine::with_backend(Box::new(g))
+        })
+    };
+    let (Some(device), Some(host)) = (engine(MpcDriver::Device), engine(MpcDriver::Host)) else { return };
+    let mut rng = Rng::new(seed("device pile solves"));
+    let mppi = Optimizer::Mppi { temperature: 0.02 };
+    let net = std::sync::Arc::new(random_net(&mut rng));
+    // (particles, samples, horizon, iterations, optimizer, learned): one sample; samples over
+    // several sampling workgroups and more than the update's 256 threads; horizons 1 to 3.
+    let cases = [
+        (30, 1, 1, 3, mppi, false),
+        (100, 300, 2, 4, mppi, false),
+        (64, 700, 1, 3, Optimizer::Best, false),
+        (80, 128, 3, 2, mppi, true),
+    ];
+    for (n, m, t, iterations, optimizer, learned) in cases {
+        let (from, to) =
+            (Vec2::new(rng.range(-0.12, 0.0), rng.range(-0.05, 0.05)), Vec2::new(rng.range(0.05, 0.12), 0.0));
+        let particles = disc(&mut rng, n, from, 0.04);
+        let goal = disc(&mut rng, n, to, 0.03);
+        let model = if learned {
+            PileModel::Learned { max_length: 0.2, half_width: 0.03, net: net.clone() }
+        } else {
+            PileModel::Sweep { max_length: 0.2, half_width: 0.03 }
+        };
+        let problem = PileProblem { particles: &particles, goal: &goal, model: &model, horizon: t };
+        let (lower, upper) = (vec![-0.3; 4], vec![0.3; 4]);
+        let noise = vec![0.04; 4];
+        let nominal: Vec<f32> = (0..t).flat_map(|_| [-0.2, 0.0, 0.1, 0.0]).collect();
+        let bases: Vec<u64> = (0..iterations).map(|_| rng.next_u64()).collect();
+        let scales: Vec<f32> = (0..iterations).map(|i| 0.85f32.powi(i as i32)).collect();
+        let mpc = MpcProblem {
+            samples: m,
+            horizon: t,
+            nominal: &nominal,
+            lower: &lower,
+            upper: &upper,
+            noise: &noise,
+            smoothing: 0.7,
+            bases: &bases,
+            scales: &scales,
+            optimizer,
+        };
+        let what = format!("P={n} M={m} T={t} N={iterations} {optimizer:?} learned {learned}");
+        let want = host.solve_pile(&problem, &mpc).unwrap();
+        let got = device.solve_pile(&problem, &mpc).unwrap();
+        assert_eq!((want.timings.round_trips, got.timings.round_trips), (iterations, 1), "{what}: round trips");
+        assert_eq!(got.history.len(), iterations, "{what}");
+        assert!(got.history.windows(2).all(|w| w[1] <= w[0]), "{what}: history {:?}", got.history);
+        let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= rel * b.abs();
+        assert!(
+            close(got.history[0], want.history[0], FIRST_BATCH_REL),
+            "{what}: first batch's best {} vs {}",
+            got.history[0],
+            want.history[0]
+        );
+        assert!(
+            close(got.best_cost, want.best_cost, SOLVE_REL),
+            "{what}: best {} vs {}",
+            got.best_cost,
+            want.best_cost
+        );
+        // The best sequence read back is the one that cost that much (the same kernel, so the
+        // same number), inside the bounds.
+        let again = device.pile_costs(&problem, &got.best).unwrap();
+        assert_eq!(again[0], got.best_cost, "{what}: the best sequence costs {} not {}", again[0], got.best_cost);
+        assert!(got.best.iter().all(|v| (-0.3..=0.3).contains(v)), "{what}: {:?}", got.best);
+    }
+    // A solve whose horizon is not the pile problem's is a typed error.
+    let particles = disc(&mut rng, 10, Vec2::ZERO, 0.03);
+    let model = PileModel::Sweep { max_length: 0.2, half_width: 0.03 };
+    let problem = PileProblem { particles: &particles, goal: &particles, model: &model, horizon: 2 };
+    let (bounds, nominal) = (vec![0.3; 4], vec![0.0; 4]);
+    let mpc = MpcProblem {
+        samples: 4,
+        horizon: 1,
+        nominal: &nominal,
+        lower: &bounds,
+        upper: &bounds,
+        noise: &bounds,
+        smoothing: 0.5,
+        bases: &[1],
+        scales: &[1.0],
+        optimizer: mppi,
+    };
+    let e = device.solve_pile(&problem, &mpc).unwrap_err();
+    assert!(matches!(e, FieldError::Rollout(_)) && e.to_string().contains("2-push"), "{e}");
+}

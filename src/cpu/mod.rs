@@ -543,6 +543,14 @@ impl Backend for CpuBackend {
         Ok(pile::costs(problem, actions))
     }
 
+    fn solve_pile(
+        &mut self,
+        problem: &crate::kernel::pile::PileProblem<'_>,
+        mpc: &crate::kernel::mpc::MpcProblem<'_>,
+    ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
+        mpc::solve_pile(problem, mpc)
+    }
+
     fn prepare_vit(
         &mut self,
         key: crate::kernel::VitKey,

@@ -386,7 +386,10 @@ impl Backend for GpuBackend {
         let prepared = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
         let (ctx, scratch, rollout) = (&self.ctx, &mut self.scratch, &self.rollout);
         if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, problem) {
-            return Ok(self.mpc.run(ctx, scratch, rollout, prepared, problem)?);
+            let m = problem.samples;
+            return Ok(self
+                .mpc
+                .run(ctx, scratch, problem, |batch, costs| rollout.bind_batch(ctx, prepared, batch, costs, m))?);
         }
         // A batch over one binding (or actions too wide for the kernel): the host drives the
         // loop, one rollout submission per iteration.
@@ -411,6 +414,28 @@ impl Backend for GpuBackend {
         samples: usize,
     ) -> Result<Vec<f32>, FieldError> {
         Ok(self.pile.run(&self.ctx, &mut self.scratch, problem, actions, samples)?)
+    }
+
+    fn solve_pile(
+        &mut self,
+        problem: &crate::kernel::pile::PileProblem<'_>,
+        mpc: &crate::kernel::mpc::MpcProblem<'_>,
+    ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
+        let (ctx, scratch, pile) = (&self.ctx, &mut self.scratch, &self.pile);
+        let m = mpc.samples;
+        if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, mpc) {
+            let inputs = pile.inputs(ctx, scratch, problem);
+            return Ok(self
+                .mpc
+                .run(ctx, scratch, mpc, |batch, costs| pile.bind_batch(ctx, &inputs, batch, costs, m))?);
+        }
+        // The host drives the loop, one pile submission per iteration (CPU adapters, or a batch
+        // over one binding).
+        crate::kernel::mpc::solve(mpc, |batch| {
+            let t0 = std::time::Instant::now();
+            let costs = pile.run(ctx, scratch, problem, batch, m)?;
+            Ok::<_, FieldError>((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
+        })
     }
 
     fn prepare_vit(&mut self, key: VitKey, weights: &VitWeights, precision: VitPrecision) -> Result<(), FieldError> {

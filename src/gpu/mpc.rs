@@ -1,14 +1,14 @@
 //! Host side of `shaders/mpc.wgsl`: a whole MPC solve (contract: `kernel::mpc`) recorded as one
-//! compute pass (per iteration `mpc_sample`, the rollout kernel over the batch, `mpc_update`)
-//! and submitted once; the best sequence, its cost and the history come back in one readback.
+//! compute pass (per iteration `mpc_sample`, a batch kernel over the batch, `mpc_update`) and
+//! submitted once; the best sequence, its cost and the history come back in one readback. The
+//! batch kernel is the rollout kernel (`gpu::rollout`) or the pile kernel (`gpu::pile`).
 
 use std::time::Instant;
 
 use super::adapter::ByAdapter;
 use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::MpcParams;
-use super::rollout::{Prepared, RolloutKernel};
-use super::shaders::{Pipeline, MPC};
+use super::shaders::{BatchDispatch, Pipeline, MPC};
 use crate::kernel::mpc::{sample_seed, MpcProblem, MpcSolution, MpcTimings, Optimizer, MAX_ACTION_DIM};
 use crate::kernel::{GpuError, RolloutTimings};
 
@@ -70,14 +70,15 @@ impl MpcKernel {
             && problem.samples <= max_dim
     }
 
-    /// Runs a checked problem that [`Self::fits`] against `prepared`.
-    pub(crate) fn run(
+    /// Runs a checked problem that [`Self::fits`]; `batch_kernel(batch, costs)` binds the
+    /// kernel that costs a batch of `problem.samples` sequences from the first buffer into the
+    /// second.
+    pub(crate) fn run<'k>(
         &self,
         ctx: &GpuContext,
         scratch: &mut Scratch,
-        rollout: &RolloutKernel,
-        prepared: &Prepared,
         problem: &MpcProblem<'_>,
+        batch_kernel: impl FnOnce(&wgpu::Buffer, &wgpu::Buffer) -> BatchDispatch<'k>,
     ) -> Result<MpcSolution, GpuError> {
         use wgpu::BufferUsages as U;
         let t0 = Instant::now();
@@ -158,7 +159,7 @@ impl MpcKernel {
                     entry(7, &weights),
                 ],
             });
-            let rollouts = rollout.bind_batch(ctx, prepared, &batch, &costs, m);
+            let rollouts = batch_kernel(&batch, &costs);
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 // Dispatches in one pass run in order, each seeing the previous one's writes.

@@ -4,12 +4,20 @@
 
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::PileParams;
-use super::shaders::{Pipeline, PILE};
+use super::shaders::{BatchDispatch, Pipeline, PILE};
 use crate::kernel::pile::PileProblem;
 use crate::kernel::GpuError;
 
 /// Most workgroups along a dispatch's x (WebGPU's default limit); more samples take rows.
 const MAX_ROW: u32 = 65_535;
+
+/// A problem's particles, goal and weights on the device, and the parameters every batch shares.
+pub(crate) struct PileInputs {
+    particles: wgpu::Buffer,
+    goal: wgpu::Buffer,
+    net: wgpu::Buffer,
+    params: PileParams,
+}
 
 /// The pile pipeline and its parameter buffer.
 #[derive(Debug)]
@@ -23,6 +31,65 @@ impl PileKernel {
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
         let [pipeline] = PILE.pipelines(&ctx.device, ["pile_rollout"])?;
         Ok(Self { pipeline, params: uniform(ctx, "pile params", std::mem::size_of::<PileParams>()) })
+    }
+
+    /// Uploads a checked problem's particles, goal and weights (buffers from `scratch`), for
+    /// any number of batches.
+    pub(crate) fn inputs(&self, ctx: &GpuContext, scratch: &mut Scratch, problem: &PileProblem<'_>) -> PileInputs {
+        use wgpu::BufferUsages as U;
+        let mut upload = |label, bytes: &[u8]| {
+            let b = scratch.get(ctx, label, bytes.len() as u64, U::STORAGE | U::COPY_DST);
+            ctx.queue.write_buffer(&b, 0, bytes);
+            b
+        };
+        let flat = |v: &[glam::Vec2]| v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>();
+        let particles = upload("pile particles", bytemuck::cast_slice(&flat(problem.particles)));
+        let goal = upload("pile goal", bytemuck::cast_slice(&flat(problem.goal)));
+        // The sweep reads no weights; its binding still needs a buffer.
+        let weights = problem.model.net().map_or(&[0.0f32][..], |net| net.weights());
+        let net = upload("pile net", bytemuck::cast_slice(weights));
+        let (max_length, half_width) = problem.model.pusher();
+        let params = PileParams {
+            n_particles: problem.particles.len() as u32,
+            n_goal: problem.goal.len() as u32,
+            horizon: problem.horizon as u32,
+            n_samples: 0,
+            max_length,
+            half_width,
+            row_groups: 0,
+            learned: u32::from(problem.model.net().is_some()),
+        };
+        PileInputs { particles, goal, net, params }
+    }
+
+    /// The dispatch of one batch of `samples` (at least one) sequences from `actions` into
+    /// `costs` (writes the parameter buffer: a pass may record it any number of times for
+    /// batches of `samples`).
+    pub(crate) fn bind_batch(
+        &self,
+        ctx: &GpuContext,
+        inputs: &PileInputs,
+        actions: &wgpu::Buffer,
+        costs: &wgpu::Buffer,
+        samples: usize,
+    ) -> BatchDispatch<'_> {
+        let row_groups = (samples as u32).clamp(1, MAX_ROW);
+        let rows = (samples as u32).div_ceil(row_groups);
+        let params = PileParams { n_samples: samples as u32, row_groups, ..inputs.params };
+        ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+        let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("pile"),
+            layout: &self.pipeline.get_bind_group_layout(0),
+            entries: &[
+                entry(0, &self.params),
+                entry(1, &inputs.particles),
+                entry(2, &inputs.goal),
+                entry(3, actions),
+                entry(4, costs),
+                entry(5, &inputs.net),
+            ],
+        });
+        BatchDispatch { pipeline: &self.pipeline, bind, x: row_groups, y: rows }
     }
 
     /// Costs `samples` sequences of a checked problem (`actions` whole sequences); the buffers
@@ -41,54 +108,18 @@ impl PileKernel {
             return Ok(Vec::new());
         }
         ctx.check_binding("pile actions", actions.len() as u64 * 4)?;
-        let (max_length, half_width) = problem.model.pusher();
-        let row_groups = (samples as u32).min(MAX_ROW);
-        let rows = (samples as u32).div_ceil(row_groups);
         ctx.scoped("pile rollouts", || {
-            let params = PileParams {
-                n_particles: problem.particles.len() as u32,
-                n_goal: problem.goal.len() as u32,
-                horizon: problem.horizon as u32,
-                n_samples: samples as u32,
-                max_length,
-                half_width,
-                row_groups,
-                learned: u32::from(problem.model.net().is_some()),
-            };
-            ctx.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
-            let upload = |scratch: &mut Scratch, label, bytes: &[u8]| {
-                let b = scratch.get(ctx, label, bytes.len() as u64, U::STORAGE | U::COPY_DST);
-                ctx.queue.write_buffer(&b, 0, bytes);
-                b
-            };
-            let flat = |v: &[glam::Vec2]| v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>();
-            let particles = upload(scratch, "pile particles", bytemuck::cast_slice(&flat(problem.particles)));
-            let goal = upload(scratch, "pile goal", bytemuck::cast_slice(&flat(problem.goal)));
-            let batch = upload(scratch, "pile actions", bytemuck::cast_slice(actions));
-            // The sweep reads no weights; its binding still needs a buffer.
-            let weights = problem.model.net().map_or(&[0.0f32][..], |net| net.weights());
-            let net = upload(scratch, "pile net", bytemuck::cast_slice(weights));
+            let inputs = self.inputs(ctx, scratch, problem);
+            let batch = scratch.get(ctx, "pile actions", actions.len() as u64 * 4, U::STORAGE | U::COPY_DST);
+            ctx.queue.write_buffer(&batch, 0, bytemuck::cast_slice(actions));
             let size = samples as u64 * 4;
             let costs = scratch.get(ctx, "pile costs", size, U::STORAGE | U::COPY_SRC);
             let staging = scratch.get(ctx, "pile staging", size, U::MAP_READ | U::COPY_DST);
-            let bind = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("pile"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[
-                    entry(0, &self.params),
-                    entry(1, &particles),
-                    entry(2, &goal),
-                    entry(3, &batch),
-                    entry(4, &costs),
-                    entry(5, &net),
-                ],
-            });
+            let dispatch = self.bind_batch(ctx, &inputs, &batch, &costs, samples);
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(row_groups, rows, 1);
+                dispatch.encode(&mut pass);
             }
             encoder.copy_buffer_to_buffer(&costs, 0, &staging, 0, Some(size));
             ctx.queue.submit([encoder.finish()]);

@@ -8,7 +8,7 @@ use std::time::Instant;
 use super::adapter::ByAdapter;
 use super::common::{entry, uniform, GpuContext, PassTimer, Scratch};
 use super::layout::{GpuCamera, RolloutParams};
-use super::shaders::{Pipeline, ROLLOUT};
+use super::shaders::{BatchDispatch, Pipeline, ROLLOUT};
 use crate::kernel::rollout::{gyration, RolloutModel, RolloutProblem, RolloutTimings};
 use crate::kernel::GpuError;
 
@@ -39,23 +39,6 @@ pub(crate) struct Prepared {
     learned: bool,
     /// Everything but the batch's sample count and dispatch shape.
     params: RolloutParams,
-}
-
-/// One batch's rollout dispatch, bound.
-pub(crate) struct BatchDispatch<'a> {
-    pipeline: &'a Pipeline,
-    bind: wgpu::BindGroup,
-    x: u32,
-    y: u32,
-}
-
-impl BatchDispatch<'_> {
-    /// Records the dispatch.
-    pub(crate) fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
-        pass.set_pipeline(self.pipeline);
-        pass.set_bind_group(0, &self.bind, &[]);
-        pass.dispatch_workgroups(self.x, self.y, 1);
-    }
 }
 
 /// The rollout pipelines and their parameter buffer.

@@ -66,6 +66,25 @@ impl std::ops::Deref for Pipeline {
     }
 }
 
+/// One batch kernel's dispatch, bound: what an MPC solve records between its sampling and its
+/// update (`gpu::mpc`), for the rollout kernel and the pile kernel alike.
+pub(crate) struct BatchDispatch<'a> {
+    pub(crate) pipeline: &'a Pipeline,
+    pub(crate) bind: wgpu::BindGroup,
+    /// Workgroups along x and y.
+    pub(crate) x: u32,
+    pub(crate) y: u32,
+}
+
+impl BatchDispatch<'_> {
+    /// Records the dispatch.
+    pub(crate) fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(self.pipeline);
+        pass.set_bind_group(0, &self.bind, &[]);
+        pass.dispatch_workgroups(self.x, self.y, 1);
+    }
+}
+
 impl Shader {
     /// The entry point named `entry`, or an error naming the kernel and the entry points it has.
     pub(crate) fn entry(&self, entry: &str) -> Result<EntryPoint, super::GpuError> {

@@ -219,6 +219,14 @@ pub trait Backend: Send + 'static {
         actions: &[f32],
         samples: usize,
     ) -> Result<Vec<f32>, FieldError>;
+    /// A whole MPC solve (`kernel::mpc`) over pile rollouts (`kernel::pile`): every iteration's
+    /// sampling, rollouts, Chamfer costs and update (both problems are checked, with the same
+    /// horizon and pushes of 4 numbers).
+    fn solve_pile(
+        &mut self,
+        problem: &pile::PileProblem<'_>,
+        mpc: &mpc::MpcProblem<'_>,
+    ) -> Result<mpc::MpcSolution, FieldError>;
     /// Keeps a vision transformer's checked weights under `key` for the batches that follow
     /// (`kernel::vit`) at `precision`: the CPU packs them for its matrix kernel, a GPU uploads
     /// them once.

@@ -208,6 +208,19 @@ impl Mpc {
         self.finish(solution)
     }
 
+    /// Runs the whole solve of pile pushes on `engine`'s backend ([`Engine::solve_pile`]: a
+    /// hardware GPU records every iteration in one submission), with the same streams as
+    /// [`Self::optimize`].
+    pub fn optimize_pile(
+        &mut self,
+        engine: &crate::Engine,
+        problem: &crate::kernel::pile::PileProblem<'_>,
+    ) -> Result<MpcResult, PlanError> {
+        let (bases, scales) = self.schedule();
+        let solution = engine.solve_pile(problem, &self.problem(&bases, &scales))?;
+        self.finish(solution)
+    }
+
     fn finish(&mut self, solution: MpcSolution) -> Result<MpcResult, PlanError> {
         if !solution.best_cost.is_finite() {
             return Err(PlanError::NoFiniteCost);

@@ -11,13 +11,12 @@
 
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Instant;
 
 use glam::{Vec2, Vec3};
 
 use super::dynamics::{Dynamics, ModelError, Push};
 use super::mpc::{Mpc, MpcSettings, MpcTimings};
-use super::{PlanError, RolloutTimings};
+use super::PlanError;
 use crate::engine::Engine;
 use crate::workspace::Workspace;
 
@@ -144,11 +143,7 @@ pub fn plan_pile(
     let push = Push::default();
     let (lower, upper) = push.bounds(workspace, Vec3::ZERO);
     let mut mpc = Mpc::new(settings.mpc.clone(), lower, upper, push.noise(), &[back.x, back.y, to.x, to.y])?;
-    let result = mpc.optimize(|batch| {
-        let t0 = Instant::now();
-        let costs = engine.pile_costs(&problem, batch)?;
-        Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
-    })?;
+    let result = mpc.optimize_pile(engine, &problem)?;
     Ok(PilePlan {
         predicted: roll_out(&problem, &result.actions),
         start_cost: chamfer(particles, goal),
