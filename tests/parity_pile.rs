@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{engines, gpu_backend, seed, Rng};
+use common::{assert_device_solve_matches, engines, gpu_backend, seed, Rng, SolveTolerance};
 use d3fields::internals::kernel::pile::sample_cost;
 use d3fields::internals::Backend;
 use d3fields::plan::pile::{
@@ -380,22 +380,8 @@ fn device_pile_solves_match_the_host_loop() {
         let what = format!("P={n} M={m} T={t} N={iterations} {optimizer:?} learned {learned}");
         let want = host.solve_pile(&problem, &mpc).unwrap();
         let got = device.solve_pile(&problem, &mpc).unwrap();
-        assert_eq!((want.timings.round_trips, got.timings.round_trips), (iterations, 1), "{what}: round trips");
-        assert_eq!(got.history.len(), iterations, "{what}");
-        assert!(got.history.windows(2).all(|w| w[1] <= w[0]), "{what}: history {:?}", got.history);
-        let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= rel * b.abs();
-        assert!(
-            close(got.history[0], want.history[0], FIRST_BATCH_REL),
-            "{what}: first batch's best {} vs {}",
-            got.history[0],
-            want.history[0]
-        );
-        assert!(
-            close(got.best_cost, want.best_cost, SOLVE_REL),
-            "{what}: best {} vs {}",
-            got.best_cost,
-            want.best_cost
-        );
+        let tolerance = SolveTolerance { abs: 0.0, first_batch: FIRST_BATCH_REL, solve: SOLVE_REL };
+        assert_device_solve_matches(&what, &want, &got, iterations, &tolerance);
         // The best sequence read back is the one that cost that much (the same kernel, so the
         // same number), inside the bounds.
         let again = device.pile_costs(&problem, &got.best).unwrap();

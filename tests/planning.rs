@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{bundled_scene, gpu_backend, seed, Rng, TempDir};
+use common::{assert_device_solve_matches, bundled_scene, gpu_backend, seed, Rng, SolveTolerance, TempDir};
 use d3fields::app::scene_plan::{self as job, PlanJob};
 use d3fields::gpu::{GoalMapLayout, GpuOptions, RolloutLayout};
 use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
@@ -819,22 +819,9 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         let what = format!("M={m} T={t} N={n} {model:?} {optimizer:?}");
         let want = cpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap();
         let got = gpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap();
-        assert_eq!((want.timings.round_trips, got.timings.round_trips), (n, 1), "{what}: round trips");
-        assert_eq!(got.history.len(), n);
-        assert!(got.history.windows(2).all(|w| w[1] <= w[0]), "{what}: history {:?}", got.history);
+        let tolerance = SolveTolerance { abs: COST_ABS, first_batch: FIRST_BATCH_REL, solve: SOLVE_REL };
+        assert_device_solve_matches(&what, &want, &got, n, &tolerance);
         let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= COST_ABS + rel * b.abs();
-        assert!(
-            close(got.history[0], want.history[0], FIRST_BATCH_REL),
-            "{what}: first batch's best {} vs {}",
-            got.history[0],
-            want.history[0]
-        );
-        assert!(
-            close(got.best_cost, want.best_cost, SOLVE_REL),
-            "{what}: best {} vs {}",
-            got.best_cost,
-            want.best_cost
-        );
         // The best sequence read back is the one that cost that much.
         let (again, _) = cpu.engine().rollout(&problem, &got.best).unwrap();
         assert!(

@@ -87,6 +87,44 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], row: usize, skip: &[b
     }
 }
 
+/// The tolerances a device MPC solve is held to against the host loop's (relative, with
+/// `abs` of slack for costs near zero).
+pub struct SolveTolerance {
+    pub abs: f32,
+    /// The first batch's best cost.
+    pub first_batch: f32,
+    /// The final best cost.
+    pub solve: f32,
+}
+
+/// A device MPC solve (`got`) against the host loop's (`want`) over `iterations`: one round
+/// trip against one per iteration, a history of that length that never rises, and the first
+/// batch's and the final best costs within `tolerance`.
+pub fn assert_device_solve_matches(
+    what: &str,
+    want: &d3fields::plan::mpc::MpcSolution,
+    got: &d3fields::plan::mpc::MpcSolution,
+    iterations: usize,
+    tolerance: &SolveTolerance,
+) {
+    assert_eq!((want.timings.round_trips, got.timings.round_trips), (iterations, 1), "{what}: round trips");
+    assert_eq!(got.history.len(), iterations, "{what}");
+    assert!(got.history.windows(2).all(|w| w[1] <= w[0]), "{what}: history {:?}", got.history);
+    let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= tolerance.abs + rel * b.abs();
+    assert!(
+        close(got.history[0], want.history[0], tolerance.first_batch),
+        "{what}: first batch's best {} vs {}",
+        got.history[0],
+        want.history[0]
+    );
+    assert!(
+        close(got.best_cost, want.best_cost, tolerance.solve),
+        "{what}: best {} vs {}",
+        got.best_cost,
+        want.best_cost
+    );
+}
+
 /// The bundled scene.
 pub fn bundled_scene() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/tabletop")
