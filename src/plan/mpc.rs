@@ -208,7 +208,7 @@ impl Mpc {
         self.finish(solution)
     }
 
-    /// Runs the whole solve of pile pushes on `engine`'s backend ([`Engine::solve_pile`]: a
+    /// Runs the whole solve of pile pushes on `engine`'s backend ([`crate::Engine::solve_pile`]: a
     /// hardware GPU records every iteration in one submission), with the same streams as
     /// [`Self::optimize`].
     pub fn optimize_pile(
