@@ -332,6 +332,12 @@ def test_the_planners_own_pushes_are_recorded_for_training():
         assert k.shape[1:] == (40, 3) and all(len(a) == 4 for a in e["actions"])
         # The planner pushed the box towards its goal: the keypoints moved with each push.
         assert np.linalg.norm(k[-1].mean(0)[:2] - k[0].mean(0)[:2]) > 0.03
+        # The box's true poses at the same moments (for evaluation): it moved as its keypoints
+        # did, to within tracking's error.
+        poses = np.asarray(e["poses"])
+        assert poses.shape == (len(e["keypoints"]), 3)
+        true_move = poses[-1, :2] - poses[0, :2]
+        assert np.linalg.norm(true_move - (k[-1].mean(0)[:2] - k[0].mean(0)[:2])) < 0.01
         from d3fields.sim.learn import transitions_of, windows_of
 
         assert len(transitions_of([e])) == len(e["actions"]) - sum(e["lost"][1:])

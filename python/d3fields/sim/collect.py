@@ -14,8 +14,8 @@ and after each; action p moved the object from keypoints[p] to keypoints[p + 1].
 the simulator's (3 cm wide, lowered at the start point), each push at most 0.2 m (the planner's
 max_length). `poses` are the simulator's true planar poses of the object at the same moments,
 for evaluation only (`d3fields dynamics eval` scores predictions against them as well): no
-training reads them, as a real robot has none (random pushes only; the loop's episodes have
-none).
+training reads them, as a real robot has none (a loop episode has them where the simulator
+knew which object every push moved).
 """
 
 import json
@@ -90,15 +90,20 @@ def loop_episode(engine, seed, policy, robot="ideal"):
     ep = Episode("push", seed, engine, dynamics=policy, robot=robot)
     ep.run()
     record = {"object": ep.labels[0], "seed": seed, "policy": policy, "keypoints": [], "actions": [], "lost": []}
-    for before, lost_before, start, end, after, lost_after in ep.pushes:
+    poses = []
+    for before, lost_before, start, end, after, lost_after, truth in ep.pushes:
         if record["keypoints"] and not np.allclose(record["keypoints"][-1], before.tolist()):
             break  # not consecutive: a push whose object the session no longer reported was left out
         if not record["keypoints"]:
             record["keypoints"].append(before.tolist())
             record["lost"].append(bool(lost_before))
+            poses.append(None if truth is None else list(truth[0]))
         record["actions"].append([float(v) for v in (*start, *end)])
         record["keypoints"].append(after.tolist())
         record["lost"].append(bool(lost_after))
+        poses.append(None if truth is None else list(truth[1]))
+    if poses and all(p is not None for p in poses):
+        record["poses"] = poses
     return record if record["actions"] else None
 
 

@@ -57,7 +57,8 @@ class Episode:
         self.robot = ROBOTS[robot](self.world.client)
         self.log = []
         # Every push as the engine saw it (`collect.loop_episode` records them for training):
-        # (keypoints before, lost before, start, end, keypoints after, lost after).
+        # (keypoints before, lost before, start, end, keypoints after, lost after, and the
+        # pushed object's true poses (x, y, yaw) before and after, for evaluation only).
         self.pushes = []
 
     # --- perception -------------------------------------------------------------------------
@@ -193,6 +194,8 @@ class Episode:
                 chosen = next((c for c in action["candidates"] if c["status"] == "chosen"), None)
                 self.draw(steps, chosen)
                 seen = next(s for s in self.state if s["id"] == action["object"])
+                body = self.grasped(action["object"])
+                pose_before = None if body is None else self.world.pose(body)
                 outcome, record = self.act(action)
                 self.session.report(action["id"], outcome)
                 entry = {"step": steps, "action": action["kind"], "instance": action["object"], "outcome": outcome,
@@ -211,8 +214,9 @@ class Episode:
                 if action["kind"] == "push":
                     after = next((s for s in self.state if s["id"] == action["object"]), None)
                     if after is not None:
+                        poses = None if body is None else (pose_before, self.world.pose(body))
                         self.pushes.append((seen["points"].copy(), seen["lost"], list(action["start"]), list(action["end"]),
-                                            after["points"].copy(), after["lost"]))
+                                            after["points"].copy(), after["lost"], poses))
             self.draw(steps)
             for entry, attempt in zip(self.log, self.session.attempts):
                 err_m, err_deg = attempt["observed_error_m"], attempt["observed_error_deg"]
