@@ -4,7 +4,10 @@ as `d3fields dynamics eval` scores a model (the mean distance between the keypoi
 predicted planar motion puts and the recorded ones). A reference for the learned push model's
 one-push error (docs/simulator.md, "What limits the one-push error"); needs numpy and PyTorch.
 
-    python scripts/push_predictability.py [EPISODES_DIR]   # default data/dynamics/episodes
+    python scripts/push_predictability.py [EPISODES_DIR [TRAIN_SETS [HELD_OUT_SET]]]
+
+EPISODES_DIR defaults to data/dynamics/episodes, TRAIN_SETS (comma-separated folders in it) to
+train,random and HELD_OUT_SET to eval; the planner's pushes: `... loop-rule,loop-learned,loop-correction eval-loop`.
 """
 
 import glob
@@ -83,13 +86,15 @@ def main():
     import torch
 
     root = sys.argv[1] if len(sys.argv) > 1 else "data/dynamics/episodes"
-    Xtr, Ytr, _ = samples(episodes(os.path.join(root, "train")) + episodes(os.path.join(root, "random")))
-    Xte, Yte, meta = samples(episodes(os.path.join(root, "eval")))
+    train = sys.argv[2].split(",") if len(sys.argv) > 2 else ["train", "random"]
+    held_out = sys.argv[3] if len(sys.argv) > 3 else "eval"
+    Xtr, Ytr, _ = samples([e for name in train for e in episodes(os.path.join(root, name))])
+    Xte, Yte, meta = samples(episodes(os.path.join(root, held_out)))
     lands = np.array([m[4] for m in meta])
     print(f"{len(Xtr)} training pushes, {len(Xte)} held out ({lands.sum()} lowered onto the object)")
     still = errors(meta, np.zeros_like(Yte))
-    print(f"no motion: {still.mean():.1f} mm (pushes lowered onto the object {still[lands].mean():.1f}, "
-          f"the others {still[~lands].mean():.1f})")
+    split = f" (pushes lowered onto the object {still[lands].mean():.1f}, the others {still[~lands].mean():.1f})"
+    print(f"no motion: {still.mean():.1f} mm{split if lands.any() else ''}")
     print(f"the recorded motion's own rigid fit: {errors(meta, Yte).mean():.1f} mm")
     mu, sd = Xtr.mean(0), Xtr.std(0) + 1e-9
     Z, Zte = (Xtr - mu) / sd, (Xte - mu) / sd
