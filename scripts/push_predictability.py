@@ -93,8 +93,10 @@ def main():
     lands = np.array([m[4] for m in meta])
     print(f"{len(Xtr)} training pushes, {len(Xte)} held out ({lands.sum()} lowered onto the object)")
     still = errors(meta, np.zeros_like(Yte))
-    split = f" (pushes lowered onto the object {still[lands].mean():.1f}, the others {still[~lands].mean():.1f})"
-    print(f"no motion: {still.mean():.1f} mm{split if lands.any() else ''}")
+    split = ""
+    if lands.any():
+        split = f" (pushes lowered onto the object {still[lands].mean():.1f}, the others {still[~lands].mean():.1f})"
+    print(f"no motion: {still.mean():.1f} mm{split}")
     print(f"the recorded motion's own rigid fit: {errors(meta, Yte).mean():.1f} mm")
     mu, sd = Xtr.mean(0), Xtr.std(0) + 1e-9
     Z, Zte = (Xtr - mu) / sd, (Xte - mu) / sd
