@@ -408,3 +408,52 @@ fn device_pile_solves_match_the_host_loop() {
     let e = device.solve_pile(&problem, &mpc).unwrap_err();
     assert!(matches!(e, FieldError::Rollout(_)) && e.to_string().contains("2-push"), "{e}");
 }
+
+/// Where the adapter caps a shader invocation's loop iterations (llvmpipe: 65 535, all loops
+/// together, then wrong numbers without an error), a pile whose invocations could run past it
+/// is a typed error naming the limit; elsewhere the same pile matches the twin.
+#[test]
+fn a_pile_past_the_adapters_loop_limit_is_refused_not_miscounted() {
+    let Some(mut gpu) = gpu_backend() else { return };
+    let mut rng = Rng::new(seed("pile loop limit"));
+    let limit = d3fields::gpu::adapter::loop_limit(gpu.adapter_info());
+    // The kernel's largest pile, a goal as large, three pushes straight through it with the
+    // learned model (every particle near the pusher): about 82 000 iterations per invocation.
+    let particles = disc(&mut rng, 1024, Vec2::ZERO, 0.03);
+    let goal = disc(&mut rng, 1024, Vec2::new(0.13, 0.0), 0.03);
+    let model =
+        PileModel::Learned { max_length: 0.2, half_width: 0.03, net: std::sync::Arc::new(random_net(&mut rng)) };
+    let problem = PileProblem { particles: &particles, goal: &goal, model: &model, horizon: 3 };
+    // Costs against the twin's: every compared sample within COST_REL but the rare ones at a
+    // neighbour's radius (LEARNED_MISMATCH), so a wrong kernel fails.
+    let matches = |problem: &PileProblem<'_>, actions: &[f32], got: &[f32]| {
+        let per = problem.horizon * 4;
+        let (mut compared, mut mismatched) = (0, 0);
+        for (s, seq) in actions.chunks_exact(per).enumerate() {
+            if ambiguous(problem, seq) {
+                continue;
+            }
+            compared += 1;
+            let want = sample_cost(problem, seq);
+            mismatched += usize::from((got[s] - want).abs() > COST_REL * want.abs() + 1e-12);
+        }
+        compared > 0 && mismatched as f32 <= LEARNED_MISMATCH * compared as f32
+    };
+    let samples = 40;
+    let actions: Vec<f32> = (0..samples * 3).flat_map(|i| [-0.06, 0.0004 * (i % 50) as f32 - 0.01, 0.1, 0.0]).collect();
+    match limit {
+        Some(limit) => {
+            let e = gpu.pile_costs(&problem, &actions, samples).unwrap_err();
+            assert!(e.to_string().contains(&format!("after {limit}")) && e.to_string().contains("CPU backend"), "{e}");
+            // One push fits the limit, and is costed as the twin costs it.
+            let one = PileProblem { horizon: 1, ..problem };
+            let first: Vec<f32> = actions.chunks_exact(12).flat_map(|a| a[..4].to_vec()).collect();
+            let got = gpu.pile_costs(&one, &first, samples).unwrap();
+            assert!(matches(&one, &first, &got), "one push through the largest pile");
+        }
+        None => {
+            let got = gpu.pile_costs(&problem, &actions, samples).unwrap();
+            assert!(matches(&problem, &actions, &got), "three pushes through the largest pile");
+        }
+    }
+}

@@ -66,6 +66,20 @@ pub fn is_cpu_adapter(info: &wgpu::AdapterInfo) -> bool {
     info.device_type == wgpu::DeviceType::Cpu
 }
 
+/// Mesa's llvmpipe (lavapipe) stops every loop of a shader invocation once all its loops
+/// together have run this many iterations (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS`), and
+/// returns what the invocation has by then, without an error: a pile kernel past it was
+/// measured to cost 1024 particles at 0.0013 against the twin's 0.0353.
+pub const LLVMPIPE_LOOP_LIMIT: u64 = 65_535;
+
+/// The most loop iterations one shader invocation may run on `info`'s adapter where it caps
+/// them ([`LLVMPIPE_LOOP_LIMIT`] on llvmpipe), `None` elsewhere. Kernels whose invocations
+/// could run more refuse the work there with a typed error rather than return wrong numbers.
+pub fn loop_limit(info: &wgpu::AdapterInfo) -> Option<u64> {
+    let llvmpipe = info.name.contains("llvmpipe") || info.driver.contains("llvmpipe");
+    llvmpipe.then_some(LLVMPIPE_LOOP_LIMIT)
+}
+
 /// A kernel's layout (or driver) chosen by adapter type: what a hardware GPU runs fastest, and
 /// what a CPU adapter does, where barriers, many dispatches or emulated 64-bit arithmetic run as
 /// host code. `GpuOptions` forces either; the parity tests run both.

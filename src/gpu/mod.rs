@@ -424,7 +424,7 @@ impl Backend for GpuBackend {
         let (ctx, scratch, pile) = (&self.ctx, &mut self.scratch, &self.pile);
         let m = mpc.samples;
         if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, mpc) {
-            let inputs = pile.inputs(ctx, scratch, problem);
+            let inputs = pile.inputs(ctx, scratch, problem)?;
             return Ok(self
                 .mpc
                 .run(ctx, scratch, mpc, |batch, costs| pile.bind_batch(ctx, &inputs, batch, costs, m))?);

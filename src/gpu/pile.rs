@@ -26,6 +26,18 @@ pub(crate) struct PileKernel {
     params: wgpu::Buffer,
 }
 
+/// The most loop iterations one invocation of `pile_rollout` runs on `problem` (every particle
+/// near the pusher in every push, for the learned model): its share of the particles loaded,
+/// swept, corrected (each scanning the pile) and written back per push, then its particles'
+/// scans of the goal, its goal particles' scans of the pile and the two reductions.
+fn loop_iterations(problem: &PileProblem<'_>) -> u64 {
+    let wg = 64u64;
+    let (n, g, t) = (problem.particles.len() as u64, problem.goal.len() as u64, problem.horizon as u64);
+    let (mine, goals) = (n.div_ceil(wg), g.div_ceil(wg));
+    let push = if problem.model.net().is_some() { mine + mine * (n + 1) + mine } else { mine };
+    mine + t * push + mine * (g + 1) + goals * (n + 1) + 2 * 6
+}
+
 impl PileKernel {
     /// Builds the pipeline.
     pub(crate) fn new(ctx: &GpuContext) -> Result<Self, GpuError> {
@@ -34,9 +46,31 @@ impl PileKernel {
     }
 
     /// Uploads a checked problem's particles, goal and weights (buffers from `scratch`), for
-    /// any number of batches.
-    pub(crate) fn inputs(&self, ctx: &GpuContext, scratch: &mut Scratch, problem: &PileProblem<'_>) -> PileInputs {
+    /// any number of batches. Refused where an invocation could run past the adapter's loop
+    /// limit ([`super::adapter::loop_limit`]), whose results would be wrong.
+    pub(crate) fn inputs(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        problem: &PileProblem<'_>,
+    ) -> Result<PileInputs, GpuError> {
         use wgpu::BufferUsages as U;
+        if let Some(limit) = super::adapter::loop_limit(&ctx.info) {
+            let needs = loop_iterations(problem);
+            if needs > limit {
+                return Err(GpuError::Unsupported {
+                    what: "pile rollouts",
+                    message: format!(
+                        "{} particles, {} goal particles and {} pushes ({}) need up to {needs} loop iterations in one shader invocation, and this adapter ({}) stops an invocation's loops after {limit} without an error; use the CPU backend, or fewer particles or pushes",
+                        problem.particles.len(),
+                        problem.goal.len(),
+                        problem.horizon,
+                        if problem.model.net().is_some() { "the learned model" } else { "the sweep" },
+                        ctx.info.name
+                    ),
+                });
+            }
+        }
         let mut upload = |label, bytes: &[u8]| {
             let b = scratch.get(ctx, label, bytes.len() as u64, U::STORAGE | U::COPY_DST);
             ctx.queue.write_buffer(&b, 0, bytes);
@@ -59,7 +93,7 @@ impl PileKernel {
             row_groups: 0,
             learned: u32::from(problem.model.net().is_some()),
         };
-        PileInputs { particles, goal, net, params }
+        Ok(PileInputs { particles, goal, net, params })
     }
 
     /// The dispatch of one batch of `samples` (at least one) sequences from `actions` into
@@ -109,7 +143,7 @@ impl PileKernel {
         }
         ctx.check_binding("pile actions", actions.len() as u64 * 4)?;
         ctx.scoped("pile rollouts", || {
-            let inputs = self.inputs(ctx, scratch, problem);
+            let inputs = self.inputs(ctx, scratch, problem)?;
             let batch = scratch.get(ctx, "pile actions", actions.len() as u64 * 4, U::STORAGE | U::COPY_DST);
             ctx.queue.write_buffer(&batch, 0, bytemuck::cast_slice(actions));
             let size = samples as u64 * 4;

@@ -44,8 +44,9 @@ use glam::Vec2;
 /// memory: 8 KB at this count).
 pub const MAX_PARTICLES: usize = 1024;
 /// Most goal particles (a thread's Chamfer loop is particles / 64 × goal particles long:
-/// 16 384 steps at the limits, under the ~65 000 one invocation of the software adapter
-/// runs correctly).
+/// 16 384 steps at the limits, under the 65 535 one invocation of the software adapter runs
+/// correctly; the learned model's neighbour scans add particles / 64 × particles per push,
+/// which at the largest piles passes it, so the GPU backend refuses those there).
 pub const MAX_GOAL: usize = 1024;
 
 /// Hidden width of the learned pile model (the shader's `NET_HIDDEN`).
