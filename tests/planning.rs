@@ -987,3 +987,44 @@ fn an_ensembles_prediction_is_its_members_mean() {
     let two = model.final_pose(&pts, pivot, &[push, push].concat());
     assert!((two.t - Vec2::new(-0.02, 0.04)).length() < 1e-6 && two.yaw.abs() < 1e-5, "{two:?}");
 }
+
+/// Where the adapter caps a shader invocation's loop iterations (llvmpipe: 65 535 in all, then
+/// wrong numbers without an error), rollouts too long for one thread per sample run the
+/// workgroup layout instead and cost what the CPU costs; rollouts too long for that too are a
+/// typed error. Elsewhere both sizes simply match the CPU.
+#[test]
+fn rollouts_past_the_adapters_loop_limit_switch_layout_or_are_refused() {
+    let Some(gpu) = layout_gpu_field(None, Some(RolloutLayout::Thread)) else { return };
+    let cpu = cpu_field();
+    let mut rng = Rng::new(seed("rollouts_past_the_adapters_loop_limit"));
+    let camera = random_camera(&mut rng);
+    let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
+    // 8000 keypoints over 10 pushes: about 88 000 iterations for one thread per sample, 1 400
+    // for a workgroup's thread.
+    let k = 8000;
+    let centre = Vec3::new(rng.range(-0.1, 0.1), rng.range(-0.1, 0.1), 0.0);
+    let points: Vec<Vec3> = (0..k)
+        .map(|_| centre + Vec3::new(rng.range(-0.05, 0.05), rng.range(-0.05, 0.05), rng.range(0.0, 0.08)))
+        .collect();
+    let targets: Vec<Vec2> = (0..k).map(|_| Vec2::new(rng.range(0.0, 640.0), rng.range(0.0, 360.0))).collect();
+    let weights: Vec<f32> = (0..k).map(|_| rng.range(0.1, 1.0)).collect();
+    let pivot = plan::centroid(&points);
+    let cost = TaskCost { points: &points, targets: &targets, weights: &weights, camera: &camera, pivot };
+    let problem = RolloutProblem { cost, model: push, horizon: 10, net: None };
+    let actions = random_actions(&mut rng, push, pivot, 64 * 10);
+    let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
+    let (got, _) = gpu.engine().rollout(&problem, &actions).unwrap();
+    for (s, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!((g - w).abs() <= COST_ABS + COST_REL * w.abs(), "sample {s}: GPU {g} against the CPU's {w}");
+    }
+    // A million keypoints over 20 pushes passes the limit in either layout.
+    let adapter = d3fields::gpu::GpuBackend::new(d3fields::AdapterPreference::from_env().unwrap()).unwrap();
+    if d3fields::gpu::adapter::loop_limit(adapter.adapter_info()).is_some() {
+        let many: Vec<Vec3> = (0..1_000_000).map(|i| points[i % k]).collect();
+        let (t, w) = (vec![Vec2::ZERO; many.len()], vec![1.0; many.len()]);
+        let cost = TaskCost { points: &many, targets: &t, weights: &w, camera: &camera, pivot };
+        let problem = RolloutProblem { cost, model: push, horizon: 20, net: None };
+        let e = gpu.engine().rollout(&problem, &random_actions(&mut rng, push, pivot, 20)).unwrap_err();
+        assert!(e.to_string().contains("loop iterations") && e.to_string().contains("CPU backend"), "{e}");
+    }
+}

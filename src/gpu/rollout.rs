@@ -37,6 +37,10 @@ pub(crate) struct Prepared {
     /// Whether the model is the learned one, which runs a workgroup per sample (a thread per
     /// keypoint, their states in workgroup memory) whatever the layout.
     learned: bool,
+    /// Whether a thread walking a whole sample (`rollout_per_thread`) stays within the
+    /// adapter's loop limit ([`super::adapter::loop_limit`]); where it does not, the batch runs
+    /// the workgroup layout, whose threads each walk a 64th of the keypoints.
+    thread_fits: bool,
     /// Everything but the batch's sample count and dispatch shape.
     params: RolloutParams,
 }
@@ -67,7 +71,8 @@ impl RolloutKernel {
     }
 
     /// Uploads a checked problem's keypoints (with their weights) and goal pixels for the
-    /// batches that follow, reusing `old`'s buffers when they are large enough.
+    /// batches that follow, reusing `old`'s buffers when they are large enough. Refused where
+    /// even the workgroup layout's invocations could loop past the adapter's limit.
     pub(crate) fn prepare(
         &self,
         ctx: &GpuContext,
@@ -78,6 +83,24 @@ impl RolloutKernel {
         let c = &problem.cost;
         let k = c.points.len();
         ctx.check_binding("rollout keypoints", k as u64 * 16)?;
+        // Loop iterations of one invocation with loop bounds from the problem (the network's
+        // fixed-size loops are unrolled by the compiler): per step a contact search over the
+        // thread's keypoints (and a 64-thread reduction in the workgroup layout), then the
+        // cost's sum over them.
+        let (t, k64) = (problem.horizon as u64, k as u64);
+        let per_thread = t * (k64 + 1) + k64;
+        let per_group = t * (k64.div_ceil(64) + 7) + k64.div_ceil(64) + 6;
+        let limit = super::adapter::loop_limit(&ctx.info);
+        if let Some(limit) = limit.filter(|&l| per_group > l) {
+            return Err(GpuError::Unsupported {
+                what: "rollouts",
+                message: format!(
+                    "{k} keypoints over {} steps need up to {per_group} loop iterations in one shader invocation, and this adapter ({}) stops an invocation's loops after {limit} without an error; use the CPU backend, or fewer keypoints or steps",
+                    problem.horizon, ctx.info.name
+                ),
+            });
+        }
+        let thread_fits = limit.is_none_or(|l| per_thread <= l);
         ctx.scoped("preparing rollouts", || {
             let buffer = |old: Option<wgpu::Buffer>, label, contents: &[u8]| {
                 let b = match old {
@@ -111,6 +134,7 @@ impl RolloutKernel {
                 targets: buffer(old_targets, "rollout targets", bytemuck::cast_slice(&targets)),
                 net: buffer(old_net, "rollout push model", bytemuck::cast_slice(weights)),
                 learned: model == 2,
+                thread_fits,
                 params: RolloutParams {
                     n_points: k as u32,
                     n_samples: 0,
@@ -144,9 +168,10 @@ impl RolloutKernel {
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
         // (pipeline, workgroups, bindings): the per-thread entry point has no learned model, so
         // its layout lacks binding 5.
-        let (pipeline, groups, bindings) = match (self.layout, prepared.learned) {
-            (RolloutLayout::Workgroup, _) | (_, true) => (&self.workgroup, n, 6),
-            (RolloutLayout::Thread, false) => (&self.thread, n.div_ceil(self.thread.width as usize), 5),
+        let thread = self.layout == RolloutLayout::Thread && !prepared.learned && prepared.thread_fits;
+        let (pipeline, groups, bindings) = match thread {
+            false => (&self.workgroup, n, 6),
+            true => (&self.thread, n.div_ceil(self.thread.width as usize), 5),
         };
         let row_groups = groups.clamp(1, max_dim);
         let params = RolloutParams { n_samples: n as u32, row_groups: row_groups as u32, ..prepared.params };
