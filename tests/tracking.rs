@@ -608,12 +608,12 @@ fn gpu_optimisation_matches_the_cpu_twin() {
 
 /// Cached and direct term evaluation (`cpu::track::TermMethod`) on the CPU: the same terms,
 /// to float32 rounding of the direct sums over the channels (the cached one accumulates exact
-/// products in float64): 1e-4 relative for values. The gradient `Σ_taps ∂w · ((f − f⁰)·A)` / ‖f − f⁰‖
-/// cancels across a view's taps (their ∂w sum to zero, and neighbouring cells' dot products
-/// are close), which amplifies the direct sums' float32 rounding: D3F_SEED=1798147741347758456
-/// had a keypoint 1.3e-3 off relative (‖∇‖ = 0.24, from dot products the size of ‖f − f⁰‖ = 14),
-/// so 3e-3. A wrong
-/// tap or weight moves a gradient by tens of percent.
+/// products in float64): 1e-4 relative for values. The gradient, `Σ_taps ∂w · ((f − f⁰)·A)`
+/// over ‖f − f⁰‖, cancels across a view's taps (their ∂w sum to zero, and neighbouring cells'
+/// dot products are close), which amplifies the direct sums' float32 rounding:
+/// D3F_SEED=1798147741347758456 had a keypoint 1.3e-3 off relative (‖∇‖ = 0.24, from dot
+/// products the size of ‖f − f⁰‖ = 14), so 3e-3. A wrong tap or weight moves a gradient by
+/// tens of percent.
 const CACHED_REL: f32 = 1e-4;
 const CACHED_GRAD_REL: f32 = 3e-3;
 
