@@ -2,6 +2,7 @@
 //! a workgroup per sample, and one readback (contract: `kernel::pile`), for the sweep and the
 //! learned model.
 
+use super::adapter::past_loop_limit;
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::PileParams;
 use super::shaders::{BatchDispatch, Pipeline, PILE};
@@ -58,17 +59,14 @@ impl PileKernel {
         if let Some(limit) = super::adapter::loop_limit(&ctx.info) {
             let needs = loop_iterations(problem);
             if needs > limit {
-                return Err(GpuError::Unsupported {
-                    what: "pile rollouts",
-                    message: format!(
-                        "{} particles, {} goal particles and {} pushes ({}) need up to {needs} loop iterations in one shader invocation, and this adapter ({}) stops an invocation's loops after {limit} without an error; use the CPU backend, or fewer particles or pushes",
-                        problem.particles.len(),
-                        problem.goal.len(),
-                        problem.horizon,
-                        if problem.model.net().is_some() { "the learned model" } else { "the sweep" },
-                        ctx.info.name
-                    ),
-                });
+                let model = if problem.model.net().is_some() { "the learned model" } else { "the sweep" };
+                let work = format!(
+                    "{} particles, {} goal particles and {} pushes ({model})",
+                    problem.particles.len(),
+                    problem.goal.len(),
+                    problem.horizon
+                );
+                return Err(past_loop_limit("pile rollouts", work, needs, limit, &ctx.info, "particles or pushes"));
             }
         }
         let mut upload = |label, bytes: &[u8]| {

@@ -92,13 +92,15 @@ impl RolloutKernel {
         let per_group = t * (k64.div_ceil(64) + 7) + k64.div_ceil(64) + 6;
         let limit = super::adapter::loop_limit(&ctx.info);
         if let Some(limit) = limit.filter(|&l| per_group > l) {
-            return Err(GpuError::Unsupported {
-                what: "rollouts",
-                message: format!(
-                    "{k} keypoints over {} steps need up to {per_group} loop iterations in one shader invocation, and this adapter ({}) stops an invocation's loops after {limit} without an error; use the CPU backend, or fewer keypoints or steps",
-                    problem.horizon, ctx.info.name
-                ),
-            });
+            let work = format!("{k} keypoints over {} steps", problem.horizon);
+            return Err(super::adapter::past_loop_limit(
+                "rollouts",
+                work,
+                per_group,
+                limit,
+                &ctx.info,
+                "keypoints or steps",
+            ));
         }
         let thread_fits = limit.is_none_or(|l| per_thread <= l);
         ctx.scoped("preparing rollouts", || {
