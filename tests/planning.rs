@@ -822,8 +822,10 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         let tolerance = SolveTolerance { abs: COST_ABS, first_batch: FIRST_BATCH_REL, solve: SOLVE_REL };
         assert_device_solve_matches(&what, &want, &got, n, &tolerance);
         let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= COST_ABS + rel * b.abs();
-        // The best sequence read back is the one that cost that much.
-        let (again, _) = cpu.engine().rollout(&problem, &got.best).unwrap();
+        // The best sequence read back is the one that cost that much, re-costed by the same
+        // kernel (a CPU re-cost would differ where a keypoint near the camera's plane makes the
+        // cost ill-conditioned: D3F_SEED=1798148244945157413, 1.66e10 px² 9e-4 apart).
+        let (again, _) = gpu.engine().rollout(&problem, &got.best).unwrap();
         assert!(
             close(again[0], got.best_cost, COST_REL),
             "{what}: best sequence costs {} not {}",
