@@ -196,7 +196,10 @@ fn rollout_costs_match_on_gpu_and_cpu() {
 #[test]
 fn goal_matches_agree_on_gpu_and_cpu() {
     // Both goal-map layouts (the adapter's and the other), each also with bindings capped so
-    // the map is bound in bands of rows.
+    // the map is bound in bands of rows. The last case, a 1280 × 960 goal image's map at 1024
+    // channels, walks 196 000 loop iterations per thread in one band: past llvmpipe's cap, so
+    // there the host splits it into bands that stay under it (unsplit, lavapipe matched an
+    // exact copy of a cell at cosine 0.075).
     let mut fields = Vec::new();
     for layout in [GoalMapLayout::RowMajor, GoalMapLayout::ChannelMajor] {
         for cap in [None, Some(256 << 10)] {
@@ -213,9 +216,18 @@ fn goal_matches_agree_on_gpu_and_cpu() {
         eprintln!("goal map layout {layout:?}, binding cap {cap:?}");
         let cpu = cpu_field();
         let mut rng = Rng::new(seed("goal_matches_agree_on_gpu_and_cpu"));
-        for (w, h, c, k, groups, radius) in
-            [(37, 23, 17, 150, 3, 1), (64, 36, 128, 300, 4, 2), (9, 5, 3, 70, 2, 3), (20, 10, 64, 1, 1, 0)]
-        {
+        for (w, h, c, k, groups, radius) in [
+            (37, 23, 17, 150, 3, 1),
+            (64, 36, 128, 300, 4, 2),
+            (9, 5, 3, 70, 2, 3),
+            (20, 10, 64, 1, 1, 0),
+            (128, 96, 1024, 8, 2, 1),
+        ] {
+            // A capped binding that cannot hold the rows one match needs (an error, tested
+            // elsewhere) skips the case.
+            if cap.is_some_and(|cap| u64::from(w) * c as u64 * 4 * (2 * u64::from(radius) + 1) > cap) {
+                continue;
+            }
             let map = AttributeMap {
                 width: w,
                 height: h,

@@ -94,6 +94,29 @@ impl GoalMatchKernel {
             });
         }
         let band = (band - 2 * r).min(h);
+        // Where the adapter caps an invocation's loop iterations, a band holds few enough cells
+        // that a thread's walk over its share of them (a C-channel cosine each), the
+        // soft-argmax's cosine and the reductions stay under the cap.
+        let band = match super::adapter::loop_limit(&ctx.info) {
+            Some(loops) => {
+                let (per_cell, fixed) = (c as u64 + 1, c as u64 + 128);
+                let rows = (loops.saturating_sub(fixed) / per_cell * 64 / w.max(1) as u64) as usize;
+                if rows == 0 {
+                    let needs = (w as u64).div_ceil(64) * per_cell + fixed;
+                    let work = format!("a descriptor map {w} cells wide with {c} channels");
+                    return Err(super::adapter::past_loop_limit(
+                        "goal matching",
+                        work,
+                        needs,
+                        loops,
+                        &ctx.info,
+                        "channels (project the descriptors) or cells",
+                    ));
+                }
+                band.min(rows)
+            }
+            None => band,
+        };
         let per_query = ((c * 4) as u64).max((g * std::mem::size_of::<GpuMatch>()) as u64);
         let kc = ((limit / per_query) as usize).clamp(1, max_dim * max_dim).min(k);
         if (kc as u64) * per_query > limit {
