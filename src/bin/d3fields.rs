@@ -1201,43 +1201,27 @@ fn run(cli: Cli) -> AnyResult<()> {
             Ok(())
         }
         Command::Dynamics { command: DynamicsCommand::Eval { model, episodes, horizon } } => {
-            use d3fields::plan::dynamics::{prediction_errors_by_object, LearnedPush, Push};
+            use d3fields::plan::dynamics::{prediction_errors_by_object, LearnedPush, PredictionError, Push};
             let learned = LearnedPush::open(&model)?;
             let episodes = d3fields::scene::episodes::PushEpisode::read_dir(&episodes)?;
             let (l, learned_by) = prediction_errors_by_object(&learned, &episodes, horizon);
             let (a, analytic_by) = prediction_errors_by_object(&Push::default(), &episodes, horizon);
-            let mm = |m: f64| (m * 1e4).round() / 10.0;
-            let by_object: serde_json::Map<String, serde_json::Value> = learned_by
-                .iter()
-                .zip(&analytic_by)
-                .map(|((label, l), (_, a))| {
-                    let v = serde_json::json!({"learned_mm": mm(l.one_step), "analytic_mm": mm(a.one_step), "steps": l.steps,
-                        "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step),
-                        "rigid_fit_mm": mm(l.fit_one_step), "rigid_fit_multi_mm": mm(l.fit_multi_step),
-                        "truth_steps": l.truth_steps, "learned_truth_mm": mm(l.truth_one_step),
-                        "analytic_truth_mm": mm(a.truth_one_step), "tracking_mm": mm(l.tracking_one_step)});
-                    (label.clone(), v)
-                })
-                .collect();
-            println!(
-                "{}",
-                serde_json::json!({
-                    "learned_mm": mm(l.one_step),
-                    "analytic_mm": mm(a.one_step),
-                    "steps": l.steps,
-                    "horizon": horizon,
-                    "learned_multi_mm": mm(l.multi_step),
-                    "analytic_multi_mm": mm(a.multi_step),
-                    "windows": l.windows,
-                    "rigid_fit_mm": mm(l.fit_one_step),
-                    "rigid_fit_multi_mm": mm(l.fit_multi_step),
-                    "truth_steps": l.truth_steps,
-                    "learned_truth_mm": mm(l.truth_one_step),
-                    "analytic_truth_mm": mm(a.truth_one_step),
-                    "tracking_mm": mm(l.tracking_one_step),
-                    "by_object": by_object,
-                })
-            );
+            // The errors of the learned model `l` and the rule `a` on one set of episodes, mm.
+            let errors = |l: &PredictionError, a: &PredictionError| {
+                let mm = |m: f64| (m * 1e4).round() / 10.0;
+                serde_json::json!({"learned_mm": mm(l.one_step), "analytic_mm": mm(a.one_step), "steps": l.steps,
+                    "learned_multi_mm": mm(l.multi_step), "analytic_multi_mm": mm(a.multi_step),
+                    "rigid_fit_mm": mm(l.fit_one_step), "rigid_fit_multi_mm": mm(l.fit_multi_step),
+                    "truth_steps": l.truth_steps, "learned_truth_mm": mm(l.truth_one_step),
+                    "analytic_truth_mm": mm(a.truth_one_step), "tracking_mm": mm(l.tracking_one_step)})
+            };
+            let by_object: serde_json::Map<String, serde_json::Value> =
+                learned_by.iter().zip(&analytic_by).map(|((label, l), (_, a))| (label.clone(), errors(l, a))).collect();
+            let mut all = errors(&l, &a);
+            all["horizon"] = horizon.into();
+            all["windows"] = l.windows.into();
+            all["by_object"] = by_object.into();
+            println!("{all}");
             Ok(())
         }
         Command::Demo { scene, frame, out, step, backend, features } => {

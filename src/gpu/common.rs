@@ -174,6 +174,29 @@ impl GpuContext {
     }
 
     /// Checks that a buffer of `bytes` fits one storage binding.
+    /// The most loop iterations one shader invocation may run on this adapter, where it caps
+    /// them ([`adapter::loop_limit`]).
+    pub(crate) fn loop_limit(&self) -> Option<u64> {
+        adapter::loop_limit(&self.info)
+    }
+
+    /// An error where invocations of up to `needs` loop iterations would pass the adapter's loop
+    /// limit (their results would be wrong): `work` describes the work, `fewer` what to cut.
+    pub(crate) fn check_loops(
+        &self,
+        what: &'static str,
+        needs: u64,
+        work: impl FnOnce() -> String,
+        fewer: &str,
+    ) -> Result<(), GpuError> {
+        match self.loop_limit() {
+            Some(limit) if needs > limit => {
+                Err(adapter::past_loop_limit(what, work(), needs, limit, &self.info, fewer))
+            }
+            _ => Ok(()),
+        }
+    }
+
     pub(crate) fn check_binding(&self, what: &'static str, bytes: u64) -> Result<(), GpuError> {
         let limit = self.max_binding();
         if bytes > limit {

@@ -97,7 +97,7 @@ impl GoalMatchKernel {
         // Where the adapter caps an invocation's loop iterations, a band holds few enough cells
         // that a thread's walk over its share of them (a C-channel cosine each), the
         // soft-argmax's cosine and the reductions stay under the cap.
-        let band = match super::adapter::loop_limit(&ctx.info) {
+        let band = match ctx.loop_limit() {
             Some(loops) => {
                 let (per_cell, fixed) = (c as u64 + 1, c as u64 + 128);
                 let rows = (loops.saturating_sub(fixed) / per_cell * 64 / w.max(1) as u64) as usize;

@@ -423,8 +423,9 @@ impl Backend for GpuBackend {
     ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
         let (ctx, scratch, pile) = (&self.ctx, &mut self.scratch, &self.pile);
         let m = mpc.samples;
+        // The particles, goal and weights uploaded once, whoever drives the iterations.
+        let inputs = ctx.scoped("pile rollouts", || pile.inputs(ctx, scratch, problem))?;
         if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, mpc) {
-            let inputs = pile.inputs(ctx, scratch, problem)?;
             return Ok(self
                 .mpc
                 .run(ctx, scratch, mpc, |batch, costs| pile.bind_batch(ctx, &inputs, batch, costs, m))?);
@@ -433,7 +434,7 @@ impl Backend for GpuBackend {
         // over one binding).
         crate::kernel::mpc::solve(mpc, |batch| {
             let t0 = std::time::Instant::now();
-            let costs = pile.run(ctx, scratch, problem, batch, m)?;
+            let costs = pile.costs(ctx, scratch, &inputs, batch, m)?;
             Ok::<_, FieldError>((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
         })
     }

@@ -2,7 +2,6 @@
 //! a workgroup per sample, and one readback (contract: `kernel::pile`), for the sweep and the
 //! learned model.
 
-use super::adapter::past_loop_limit;
 use super::common::{entry, uniform, GpuContext, Scratch};
 use super::layout::PileParams;
 use super::shaders::{BatchDispatch, Pipeline, PILE};
@@ -56,19 +55,16 @@ impl PileKernel {
         problem: &PileProblem<'_>,
     ) -> Result<PileInputs, GpuError> {
         use wgpu::BufferUsages as U;
-        if let Some(limit) = super::adapter::loop_limit(&ctx.info) {
-            let needs = loop_iterations(problem);
-            if needs > limit {
+        ctx.check_loops(
+            "pile rollouts",
+            loop_iterations(problem),
+            || {
                 let model = if problem.model.net().is_some() { "the learned model" } else { "the sweep" };
-                let work = format!(
-                    "{} particles, {} goal particles and {} pushes ({model})",
-                    problem.particles.len(),
-                    problem.goal.len(),
-                    problem.horizon
-                );
-                return Err(past_loop_limit("pile rollouts", work, needs, limit, &ctx.info, "particles or pushes"));
-            }
-        }
+                let (n, g, t) = (problem.particles.len(), problem.goal.len(), problem.horizon);
+                format!("{n} particles, {g} goal particles and {t} pushes ({model})")
+            },
+            "particles or pushes",
+        )?;
         let mut upload = |label, bytes: &[u8]| {
             let b = scratch.get(ctx, label, bytes.len() as u64, U::STORAGE | U::COPY_DST);
             ctx.queue.write_buffer(&b, 0, bytes);
@@ -135,19 +131,32 @@ impl PileKernel {
         actions: &[f32],
         samples: usize,
     ) -> Result<Vec<f32>, GpuError> {
-        use wgpu::BufferUsages as U;
         if samples == 0 {
             return Ok(Vec::new());
         }
+        let inputs = ctx.scoped("pile rollouts", || self.inputs(ctx, scratch, problem))?;
+        self.costs(ctx, scratch, &inputs, actions, samples)
+    }
+
+    /// [`Self::run`] on inputs already uploaded ([`Self::inputs`]): a host-driven solve costs
+    /// every iteration's batch against the same inputs. `samples` is at least one.
+    pub(crate) fn costs(
+        &self,
+        ctx: &GpuContext,
+        scratch: &mut Scratch,
+        inputs: &PileInputs,
+        actions: &[f32],
+        samples: usize,
+    ) -> Result<Vec<f32>, GpuError> {
+        use wgpu::BufferUsages as U;
         ctx.check_binding("pile actions", actions.len() as u64 * 4)?;
         ctx.scoped("pile rollouts", || {
-            let inputs = self.inputs(ctx, scratch, problem)?;
             let batch = scratch.get(ctx, "pile actions", actions.len() as u64 * 4, U::STORAGE | U::COPY_DST);
             ctx.queue.write_buffer(&batch, 0, bytemuck::cast_slice(actions));
             let size = samples as u64 * 4;
             let costs = scratch.get(ctx, "pile costs", size, U::STORAGE | U::COPY_SRC);
             let staging = scratch.get(ctx, "pile staging", size, U::MAP_READ | U::COPY_DST);
-            let dispatch = self.bind_batch(ctx, &inputs, &batch, &costs, samples);
+            let dispatch = self.bind_batch(ctx, inputs, &batch, &costs, samples);
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());

@@ -90,19 +90,9 @@ impl RolloutKernel {
         let (t, k64) = (problem.horizon as u64, k as u64);
         let per_thread = t * (k64 + 1) + k64;
         let per_group = t * (k64.div_ceil(64) + 7) + k64.div_ceil(64) + 6;
-        let limit = super::adapter::loop_limit(&ctx.info);
-        if let Some(limit) = limit.filter(|&l| per_group > l) {
-            let work = format!("{k} keypoints over {} steps", problem.horizon);
-            return Err(super::adapter::past_loop_limit(
-                "rollouts",
-                work,
-                per_group,
-                limit,
-                &ctx.info,
-                "keypoints or steps",
-            ));
-        }
-        let thread_fits = limit.is_none_or(|l| per_thread <= l);
+        let work = || format!("{k} keypoints over {} steps", problem.horizon);
+        ctx.check_loops("rollouts", per_group, work, "keypoints or steps")?;
+        let thread_fits = ctx.loop_limit().is_none_or(|l| per_thread <= l);
         ctx.scoped("preparing rollouts", || {
             let buffer = |old: Option<wgpu::Buffer>, label, contents: &[u8]| {
                 let b = match old {

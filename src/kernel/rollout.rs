@@ -441,6 +441,12 @@ pub(crate) fn learned_step(
 /// puts them) to `to` (2D Procrustes), as one pose about `pivot`.
 pub(crate) fn then_fitted(pose: PlanarPose, pivot: Vec3, from: &[Vec2], to: &[Vec2]) -> PlanarPose {
     let (theta, c_from, c_to) = procrustes(from, to);
+    then_rigid(pose, pivot, theta, c_from, c_to)
+}
+
+/// `pose` followed by the planar rigid motion that turns by `theta` about `c_from` and takes
+/// `c_from` to `c_to`, as one pose about `pivot`.
+pub(crate) fn then_rigid(pose: PlanarPose, pivot: Vec3, theta: f32, c_from: Vec2, c_to: Vec2) -> PlanarPose {
     // x ↦ R(θ)(R(ψ)(x − p) + p + t − c) + c′ = R(ψ + θ)(x − p) + [R(θ)(p + t − c) + c′].
     let p = pivot.truncate();
     let rot = Vec2::from_angle(theta);

@@ -9,7 +9,7 @@
 use glam::Vec3;
 
 pub use crate::kernel::push_net::{PushNet, PushNetError};
-use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, then_fitted, PushParams};
+use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, then_fitted, then_rigid, PushParams};
 pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
 use crate::workspace::Workspace;
 
@@ -369,10 +369,8 @@ pub struct PredictionError {
 /// The planar pose about `pivot` of an object's true motion from pose `a` to pose `b` (each
 /// `[x, y, yaw]`).
 fn true_motion(a: [f32; 3], b: [f32; 3], pivot: Vec3) -> PlanarPose {
-    let yaw = b[2] - a[2];
-    let p = pivot.truncate();
     let (from, to) = (glam::Vec2::new(a[0], a[1]), glam::Vec2::new(b[0], b[1]));
-    PlanarPose { t: glam::Vec2::from_angle(yaw).rotate(p - from) + to - p, yaw }
+    then_rigid(PlanarPose::default(), pivot, b[2] - a[2], from, to)
 }
 
 /// [`prediction_error`] over every episode, then per object label (labels in order, each

@@ -155,11 +155,14 @@ class Episode:
         against the RGBD+DINOv2 ablation (`score.correspondence`)."""
         if not self.score_correspondence or any(instance_of(n) is None for n in self.labels):
             return None
-        # The engine's own field slot; the session keeps its own.
-        field = self.engine.fuse(frame, features=self.model if self.on_device else None)
         views = self.world.last_views
-        if self.on_device:  # the ablation's per-view descriptors, read on the host
-            views = [dict(v, features=self.features(v["color"])) for v in views]
+        if self.on_device:
+            # The ablation reads each view's own descriptors on the host: the model runs once
+            # over the views as a batch, and the scored field fuses those same maps.
+            maps = self.engine.features([v["color"] for v in views], self.model)
+            views = [dict(v, features=m) for v, m in zip(views, maps)]
+            frame = d3fields.Frame.from_arrays(views)
+        field = self.engine.fuse(frame)  # the engine's own field slot; the session keeps its own
         keypoints = [self.world.keypoints(i) for i in range(len(self.labels))]
         return score.correspondence(field, views, self.world.cameras, WORKSPACE, self.goal_info,
                                     self.world.reference, [label_of(n) for n in self.labels], keypoints)
