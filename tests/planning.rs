@@ -762,9 +762,10 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
     use d3fields::plan::mpc::MpcProblem;
     use d3fields::plan::mpc::Optimizer;
     // The device driver whatever the adapter (CPU adapters default to the host loop).
-    let Some(gpu) = gpu_backend().map(|mut g| {
+    let Some((gpu, limited)) = gpu_backend().map(|mut g| {
         g.set_options(GpuOptions { mpc_driver: Some(d3fields::gpu::MpcDriver::Device), ..GpuOptions::default() });
-        Field::new(&d3fields::Engine::with_backend(Box::new(g)), FieldParams::default()).unwrap()
+        let limited = d3fields::gpu::adapter::loop_limit(g.adapter_info()).is_some();
+        (Field::new(&d3fields::Engine::with_backend(Box::new(g)), FieldParams::default()).unwrap(), limited)
     }) else {
         return;
     };
@@ -787,9 +788,13 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
     )
     .unwrap();
     let learned = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(0.015) };
-    let cases = cases.into_iter().chain([(64, 2, 2, learned, mppi)]);
+    // And an update whose threads loop past llvmpipe's loop limit (each averages two of the
+    // 280 numbers over 40 000 samples): there the host drives that solve (it came back from
+    // the device with its second iteration's update cut short, no better than the first).
+    let cases = cases.into_iter().chain([(64, 2, 2, learned, mppi), (40_000, 70, 2, push, mppi)]);
     for (m, t, n, model, optimizer) in cases {
-        let task = random_task(&mut rng, 40);
+        // Few keypoints for the large batch, whose rollouts would otherwise dominate the test.
+        let task = random_task(&mut rng, if m > 10_000 { 4 } else { 40 });
         let mut weights = task.weights.clone();
         weights[0] = 1.0;
         let pivot = plan::centroid(&task.points);
@@ -832,8 +837,18 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         let want = cpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap();
         let got = gpu.engine().prepare_rollouts(&problem).unwrap().solve(&mpc).unwrap();
         let tolerance = SolveTolerance { abs: COST_ABS, first_batch: FIRST_BATCH_REL, solve: SOLVE_REL };
-        assert_device_solve_matches(&what, &want, &got, n, &tolerance);
         let close = |a: f32, b: f32, rel: f32| (a - b).abs() <= COST_ABS + rel * b.abs();
+        if limited && m > 10_000 {
+            assert_eq!(got.timings.round_trips, n, "{what}: the host drives it");
+            assert!(
+                got.history.iter().zip(&want.history).all(|(g, w)| close(*g, *w, FIRST_BATCH_REL)),
+                "{what}: {:?} vs {:?}",
+                got.history,
+                want.history
+            );
+        } else {
+            assert_device_solve_matches(&what, &want, &got, n, &tolerance);
+        }
         // The best sequence read back is the one that cost that much, re-costed by the same
         // kernel (a CPU re-cost would differ where a keypoint near the camera's plane makes the
         // cost ill-conditioned: D3F_SEED=1798148244945157413, 1.66e10 px² 9e-4 apart).

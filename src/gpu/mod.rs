@@ -385,7 +385,7 @@ impl Backend for GpuBackend {
     ) -> Result<crate::kernel::mpc::MpcSolution, FieldError> {
         let prepared = self.rollouts.get(&key).ok_or(FieldError::NoRollouts)?;
         let (ctx, scratch, rollout) = (&self.ctx, &mut self.scratch, &self.rollout);
-        if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, problem) {
+        if self.mpc.driver == MpcDriver::Device && self.mpc.fits(ctx, problem) {
             let m = problem.samples;
             return Ok(self
                 .mpc
@@ -425,7 +425,7 @@ impl Backend for GpuBackend {
         let m = mpc.samples;
         // The particles, goal and weights uploaded once, whoever drives the iterations.
         let inputs = ctx.scoped("pile rollouts", || pile.inputs(ctx, scratch, problem))?;
-        if self.mpc.driver == MpcDriver::Device && mpc::MpcKernel::fits(ctx, mpc) {
+        if self.mpc.driver == MpcDriver::Device && self.mpc.fits(ctx, mpc) {
             return Ok(self
                 .mpc
                 .run(ctx, scratch, mpc, |batch, costs| pile.bind_batch(ctx, &inputs, batch, costs, m))?);

@@ -58,9 +58,10 @@ impl MpcKernel {
     }
 
     /// Whether the device can run `problem` in one submission: its batch in one binding and
-    /// dispatch, and at most [`MAX_ACTION_DIM`] numbers per action. Otherwise the backend
-    /// drives the solve from the host.
-    pub(crate) fn fits(ctx: &GpuContext, problem: &MpcProblem<'_>) -> bool {
+    /// dispatch, at most [`MAX_ACTION_DIM`] numbers per action, and the update's loops within
+    /// the adapter's loop limit ([`super::adapter::loop_limit`]). Otherwise the backend drives
+    /// the solve from the host, whose update runs on the CPU.
+    pub(crate) fn fits(&self, ctx: &GpuContext, problem: &MpcProblem<'_>) -> bool {
         let batch = (problem.samples * problem.per_sample()) as u64 * 4;
         let seeds = (problem.samples * problem.iterations()) as u64 * 8;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as usize;
@@ -68,6 +69,7 @@ impl MpcKernel {
             && batch.max(seeds) <= ctx.max_binding()
             && problem.samples.div_ceil(64) <= max_dim
             && problem.samples <= max_dim
+            && ctx.loop_limit().is_none_or(|limit| update_loops(problem, self.update.width as u64) <= limit)
     }
 
     /// Runs a checked problem that [`Self::fits`]; `batch_kernel(batch, costs)` binds the
@@ -207,4 +209,16 @@ impl MpcKernel {
             })
         })
     }
+}
+
+/// The most loop iterations one of `mpc_update`'s `wg` threads runs for `problem`: two walks over the
+/// samples' costs, then for each of its numbers of the sequence the MPPI average over every
+/// sample, and the workgroup reductions' halvings. `mpc_sample` loops over one sequence, fewer.
+fn update_loops(problem: &MpcProblem<'_>, wg: u64) -> u64 {
+    let (m, per) = (problem.samples as u64, problem.per_sample() as u64);
+    let average = match problem.optimizer {
+        Optimizer::Mppi { .. } => per.div_ceil(wg) * m,
+        Optimizer::Best => per.div_ceil(wg),
+    };
+    2 * m.div_ceil(wg) + average + 3 * wg.ilog2() as u64
 }
