@@ -78,6 +78,11 @@ fn bench_dinov2(c: &mut Criterion) {
                 group.bench_function(BenchmarkId::new("forward", "gpu_f16_weights"), |b| {
                     b.iter(|| half.features_batch(&refs, w, h, ChannelOrder::Rgb).expect("forward"))
                 });
+                // Float16 activations too (about half the activations' memory and traffic).
+                let f16 = model.prepare_with(engine, VitPrecision::F16).expect("prepare");
+                group.bench_function(BenchmarkId::new("forward", "gpu_f16"), |b| {
+                    b.iter(|| f16.features_batch(&refs, w, h, ChannelOrder::Rgb).expect("forward"))
+                });
             }
             let mut field = Field::new(engine, FieldParams::default()).expect("field");
             // The maps computed on the engine and fused there (on a GPU, never on the host).

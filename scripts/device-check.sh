@@ -80,7 +80,8 @@ sed 's/^/    /' "$out/embed.log" | grep -v Compiling | tail -6 >>"$report"
 echo -e '\n## DINOv2 ViT-L/14 on the host (4 views at 336 × 448)' >>"$report"
 phase dinov2 40 cargo run --release --example dinov2_profile -- vitl14 4
 grep -E '^vitl14' "$out/dinov2.log" | sed 's/^/    /' >>"$report"
-# On the GPU: ViT-S/14 and ViT-L/14 at 336 × 448 and ViT-L/14 at 672 × 896, 4 views, float32
+# On the GPU: ViT-S/14 and ViT-L/14 at 336 × 448 and ViT-L/14 at 672 × 896, 4 views, float32,
+# float16 weights and float16 weights and activations
 # (the forward pass read back; the frame to a fused 10⁵-point query with the maps on the device
 # against the same maps read back and uploaded). PyTorch on the same GPU where it is installed
 # (the machine has no network to install it).

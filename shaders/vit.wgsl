@@ -8,8 +8,14 @@
 //   (`dst += gamma ⊙ (…)`, attention's projection and the MLP's second layer). A 16 × 16
 //   workgroup computes a 64 × 64 tile of the output, 4 × 4 values a thread, over 16-deep slices
 //   of k held in workgroup memory: each value loaded from device memory is used 64 times. A
-//   thread's outputs are 16 rows and 16 columns apart, so consecutive threads of a row write
-//   consecutive columns (coalesced stores).
+//   thread's outputs are 16 rows apart and in two column pairs 32 apart, so consecutive threads
+//   of a row write consecutive pairs (coalesced stores) and a float16 pair is one thread's.
+//
+// Activations are float32, or (`VitPrecision::F16`) float16 pairs wherever a kernel's output
+// only feeds another kernel: the normed tokens, q/k/v, attention's output, the MLP's hidden
+// layer and the patch embedding. The residual stream (the tokens), attention's running state
+// and the final norm's maps stay float32, and all arithmetic is float32: float16 storage needs
+// only `pack2x16float`/`unpack2x16float`, not the `shader-f16` extension.
 // - `attention`: softmax(q kᵀ / √d) v per view, head and block of 64 queries, one query per
 //   thread, keys and values streamed through workgroup memory 32 at a time with the softmax
 //   computed online (running maximum and sum, the accumulator rescaled per block of keys): the
@@ -59,21 +65,25 @@ struct VitParams {
     key_end: u32,
     // Gemm: 1 when the weight is float16 pairs (`weight_h`), else float32 (`weight`).
     half: u32,
-    _pad1: u32,
-    _pad2: u32,
+    // 1 when `src` holds float16 pairs (gemm, attention, assemble), else float32.
+    src_half: u32,
+    // 1 when `dst` takes float16 pairs (gemm without the residual, block norms, attention).
+    dst_half: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: VitParams;
 // gemm: the left operand; layer norm: its input; attention: the `[q | k | v]` rows; assemble:
-// the embedded patches.
-@group(0) @binding(1) var<storage, read> src: array<f32>;
+// the embedded patches. Activations are words: float32 values (bitcast), or float16 pairs
+// where `src_half` (or, for `dst`, `dst_half`) says so, two consecutive values in a word;
+// only `load`, `load4`, `store` and `store2` touch them.
+@group(0) @binding(1) var<storage, read> src: array<u32>;
 // gemm: the weight (`n × k`); layer norm: its weight; assemble: the head tokens.
 @group(0) @binding(2) var<storage, read> weight: array<f32>;
 // gemm: the bias; layer norm: its bias; assemble: the positional embedding of the patches.
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 // gemm, mode 2: the layer scale.
 @group(0) @binding(4) var<storage, read> gamma: array<f32>;
-@group(0) @binding(5) var<storage, read_write> dst: array<f32>;
+@group(0) @binding(5) var<storage, read_write> dst: array<u32>;
 // Attention: each query's running maximum, sum and output between dispatches.
 @group(0) @binding(6) var<storage, read_write> state: array<f32>;
 // Gemm with `half`: the weight as float16 pairs, two consecutive k of a row in each word (k is
@@ -88,6 +98,39 @@ const KEYS: u32 = 32u;
 const HEAD4: u32 = 16u;
 const EPS: f32 = 1e-6;
 const NEG_BIG: f32 = -3.0e38;
+
+// Value `at` of `src`.
+fn load(at: u32) -> f32 {
+    if p.src_half == 1u {
+        let pair = unpack2x16float(src[at >> 1u]);
+        return select(pair.x, pair.y, (at & 1u) == 1u);
+    }
+    return bitcast<f32>(src[at]);
+}
+
+// Values `at .. at + 4` of `src` (`at` a multiple of 4).
+fn load4(at: u32) -> vec4<f32> {
+    if p.src_half == 1u {
+        let w = at >> 1u;
+        return vec4(unpack2x16float(src[w]), unpack2x16float(src[w + 1u]));
+    }
+    return bitcast<vec4<f32>>(vec4(src[at], src[at + 1u], src[at + 2u], src[at + 3u]));
+}
+
+// Value `at` of a float32 `dst`.
+fn store(at: u32, v: f32) {
+    dst[at] = bitcast<u32>(v);
+}
+
+// Values `at`, `at + 1` of `dst` (`at` even where `dst_half`), rounded to float16 there.
+fn store2(at: u32, v: vec2<f32>) {
+    if p.dst_half == 1u {
+        dst[at >> 1u] = pack2x16float(v);
+    } else {
+        dst[at] = bitcast<u32>(v.x);
+        dst[at + 1u] = bitcast<u32>(v.y);
+    }
+}
 
 // A 16-deep slice of k of the tile's 64 rows of `src` and 64 rows of `weight`, k-major.
 var<workgroup> tile_a: array<f32, 1024>;
@@ -107,7 +150,8 @@ fn gemm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
     let row0 = wg.y * TILE;
     let col0 = wg.x * TILE;
     let t = lid.y * 16u + lid.x;
-    // Row i of the thread's 4 × 4 outputs (rows 16 apart, columns 16 apart).
+    // Row i of the thread's 4 × 4 outputs: rows 16 apart, columns in two adjacent pairs 32
+    // apart (2·lid.x, 2·lid.x + 1, then 32 further), so a float16 pair is one thread's.
     var acc: array<vec4<f32>, 4>;
     for (var k0 = 0u; k0 < p.k; k0 += DEPTH) {
         for (var i = 0u; i < 4u; i++) {
@@ -118,7 +162,7 @@ fn gemm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             let kg = k0 + kk;
             var av = 0.0;
             if row0 + r < p.m && kg < p.k {
-                av = src[(row0 + r) * p.k + kg];
+                av = load((row0 + r) * p.k + kg);
             }
             tile_a[kk * TILE + r] = av;
             var wv = 0.0;
@@ -138,7 +182,8 @@ fn gemm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
         // iterations of one invocation, counting inner loops' iterations across outer ones).
         for (var kk = 0u; kk < DEPTH; kk++) {
             let at = kk * TILE;
-            let w4 = vec4(tile_w[at + lid.x], tile_w[at + lid.x + 16u], tile_w[at + lid.x + 32u], tile_w[at + lid.x + 48u]);
+            let c2 = at + 2u * lid.x;
+            let w4 = vec4(tile_w[c2], tile_w[c2 + 1u], tile_w[c2 + 32u], tile_w[c2 + 33u]);
             acc[0] = fma(vec4(tile_a[at + lid.y]), w4, acc[0]);
             acc[1] = fma(vec4(tile_a[at + lid.y + 16u]), w4, acc[1]);
             acc[2] = fma(vec4(tile_a[at + lid.y + 32u]), w4, acc[2]);
@@ -148,17 +193,27 @@ fn gemm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
     }
     for (var i = 0u; i < 4u; i++) {
         let row = row0 + lid.y + 16u * i;
-        for (var j = 0u; j < 4u; j++) {
-            let col = col0 + lid.x + 16u * j;
+        for (var j = 0u; j < 2u; j++) {
+            let col = col0 + 2u * lid.x + 32u * j;
             if row < p.m && col < p.n {
-                let v = acc[i][j] + bias[col];
+                // The pair's second column exists unless n is odd (never with float16 pairs).
+                let both = col + 1u < p.n;
+                var v = vec2(acc[i][2u * j], acc[i][2u * j + 1u]) + vec2(bias[col], select(0.0, bias[col + 1u], both));
                 let at = row * p.n + col;
+                if p.mode == 2u {
+                    store(at, bitcast<f32>(dst[at]) + gamma[col] * v.x);
+                    if both {
+                        store(at + 1u, bitcast<f32>(dst[at + 1u]) + gamma[col + 1u] * v.y);
+                    }
+                    continue;
+                }
                 if p.mode == 1u {
-                    dst[at] = 0.5 * v * (1.0 + erf(v * 0.70710678118654752));
-                } else if p.mode == 2u {
-                    dst[at] += gamma[col] * v;
+                    v = 0.5 * v * (1.0 + vec2(erf(v.x * 0.70710678118654752), erf(v.y * 0.70710678118654752)));
+                }
+                if both {
+                    store2(at, v);
                 } else {
-                    dst[at] = v;
+                    store(at, v.x);
                 }
             }
         }
@@ -193,18 +248,26 @@ fn layer_norm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_in
     let base = ((p.first_view + view) * p.in_tokens + p.skip + (r - view * p.per_view)) * c;
     var s = 0.0;
     for (var j = li; j < c; j += LN_WG) {
-        s += src[base + j];
+        s += load(base + j);
     }
     let mean = workgroup_sum(li, s) / f32(c);
     var q = 0.0;
     for (var j = li; j < c; j += LN_WG) {
-        let d = src[base + j] - mean;
+        let d = load(base + j) - mean;
         q += d * d;
     }
     let inv = 1.0 / sqrt(workgroup_sum(li, q) / f32(c) + EPS);
     let out = p.out_offset + r * c;
-    for (var j = li; j < c; j += LN_WG) {
-        dst[out + j] = (src[base + j] - mean) * inv * weight[j] + bias[j];
+    if p.dst_half == 1u {
+        // Float16 pairs (c is even): a pair a thread.
+        for (var j = 2u * li; j < c; j += 2u * LN_WG) {
+            let x = vec2(load(base + j), load(base + j + 1u));
+            store2(out + j, (x - mean) * inv * vec2(weight[j], weight[j + 1u]) + vec2(bias[j], bias[j + 1u]));
+        }
+    } else {
+        for (var j = li; j < c; j += LN_WG) {
+            store(out + j, (load(base + j) - mean) * inv * weight[j] + bias[j]);
+        }
     }
 }
 
@@ -232,8 +295,7 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
     if live {
         for (var d = 0u; d < HEAD4; d++) {
             if d < hd4 {
-                let at = (first + query) * stride + col + 4u * d;
-                q[d] = vec4(src[at], src[at + 1u], src[at + 2u], src[at + 3u]) * p.scale;
+                q[d] = load4((first + query) * stride + col + 4u * d) * p.scale;
             }
         }
         if p.key_begin > 0u {
@@ -256,9 +318,8 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
             var vv = vec4(0.0);
             if k0 + j < key_end && d < hd4 {
                 let at = (first + k0 + j) * stride + col + 4u * d;
-                kv = vec4(src[at + dim], src[at + dim + 1u], src[at + dim + 2u], src[at + dim + 3u]);
-                let av = at + 2u * dim;
-                vv = vec4(src[av], src[av + 1u], src[av + 2u], src[av + 3u]);
+                kv = load4(at + dim);
+                vv = load4(at + 2u * dim);
             }
             keys[e] = kv;
             values[e] = vv;
@@ -311,10 +372,8 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
                 if d < hd4 {
                     let at = (first + query) * dim + col + 4u * d;
                     let o = acc[d] * inv;
-                    dst[at] = o.x;
-                    dst[at + 1u] = o.y;
-                    dst[at + 2u] = o.z;
-                    dst[at + 3u] = o.w;
+                    store2(at, o.xy);
+                    store2(at + 2u, o.zw);
                 }
             }
         }
@@ -334,9 +393,9 @@ fn assemble(@builtin(global_invocation_id) gid: vec3<u32>) {
     let view = row / tokens;
     let t = row - view * tokens;
     if t < p.skip {
-        dst[flat] = weight[t * c + j];
+        store(flat, weight[t * c + j]);
     } else {
         let cell = t - p.skip;
-        dst[flat] = src[(view * (tokens - p.skip) + cell) * c + j] + bias[cell * c + j];
+        store(flat, load((view * (tokens - p.skip) + cell) * c + j) + bias[cell * c + j]);
     }
 }

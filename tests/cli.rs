@@ -734,7 +734,7 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     assert_eq!(a.to_f32(), b.to_f32(), "on the fly equals the written scene");
     let q4 = dir.path().join("q4");
     let err = run_fail(&mut cli(&[&"query", &scene0, &"--points", &pts, &"--features", &"dinov3", &"--out", &q4]));
-    assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
+    assert!(err.contains("expected `recording`, `dinov2:"), "{err}");
     // Tracking with maps computed on the fly follows the same keypoints as on the written scene.
     let (t1, t2) = (dir.path().join("t1"), dir.path().join("t2"));
     let short = ["--frames", "0..1", "--keypoints", "10"];
@@ -764,7 +764,7 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     run_ok(&mut cli(&[&"mesh", &rgb, &"--color", &"pca", &"--out", &m2]));
     assert_eq!(std::fs::read(&m1).unwrap(), std::fs::read(&m2).unwrap(), "mesh colours from maps on the fly");
     let err = run_fail(&mut cli(&[&"mesh", &scene0, &"--features", &"dinov3", &"--out", &dir.path().join("m3.ply")]));
-    assert!(err.contains("expected `recording` or `dinov2:"), "{err}");
+    assert!(err.contains("expected `recording`, `dinov2:"), "{err}");
     // The demo with maps computed on the fly: every file it writes from descriptors is the
     // written scene's.
     let (d1, d2) = (dir.path().join("d1"), dir.path().join("d2"));
@@ -821,15 +821,17 @@ fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
         (0..50).flat_map(|i| [0.01 * (i % 10) as f32 - 0.05, 0.01 * (i / 10) as f32 - 0.02, 0.0]).collect();
     npy::write(&pts, &[50, 3], &points).unwrap();
     let mut got = Vec::new();
-    for backend in ["cpu", "gpu"] {
-        let out = dir.path().join(format!("q_{backend}"));
+    // `dinov2-f16:` holds the model in float16 weights and activations on the GPU.
+    let f16_arg = format!("dinov2-f16:{}", model.display());
+    for (backend, features) in [("cpu", &model_arg), ("gpu", &model_arg), ("gpu", &f16_arg)] {
+        let out = dir.path().join(format!("q_{backend}_{}", got.len()));
         run_ok(&mut cli(&[
             &"query",
             &dir.path(),
             &"--points",
             &pts,
             &"--features",
-            &model_arg,
+            features,
             &"--backend",
             &backend,
             &"--outputs",
@@ -840,9 +842,14 @@ fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
         got.push(NpyArray::read(&out.join("features.npy")).unwrap());
         assert_eq!(got[got.len() - 1].shape, vec![50, 96], "{backend}");
     }
-    let worst = got[0].to_f32().iter().zip(got[1].to_f32()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let worst =
+        |a: &NpyArray, b: &NpyArray| a.to_f32().iter().zip(b.to_f32()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     // The maps' bound in tests/parity_vit.rs (1e-4), through a convex combination of taps.
-    assert!(worst < 2e-4, "GPU against CPU fused descriptors: max |Δ| {worst}");
+    let d = worst(&got[0], &got[1]);
+    assert!(d < 2e-4, "GPU against CPU fused descriptors: max |Δ| {d}");
+    // Float16's bound there against float32 (1e-2), the same way; not the float32 maps.
+    let d = worst(&got[0], &got[2]);
+    assert!(d < 2e-2 && d > 0.0, "float16 GPU against float32 CPU fused descriptors: max |Δ| {d}");
     // Planning on the device's maps (keypoints, their descriptors and the goal match from the
     // field the device fused; the goal image's map on the host): the CPU's plan, to rounding.
     copy_dir(&bundled_scene().join("goal"), &dir.path().join("goal"));

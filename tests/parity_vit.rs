@@ -133,27 +133,63 @@ const F16_TWIN_TOLERANCE: f32 = 1e-4;
 /// costs after a few blocks and the final norm (measured: at most 1.1e-3 on these random models).
 const F16_TOLERANCE: f32 = 1e-2;
 
+/// Float16 activations too (`VitPrecision::F16`) against the twin rounding the same
+/// activations: where the GPU's float32 sum and the twin's (another order) fall either side of
+/// a float16 rounding boundary, the stored values are a float16 step apart (relative 2⁻¹¹), and
+/// such steps flow on through the blocks (measured: at most 1.2e-3 on these random models, whose
+/// maps reach about 4: a float16 step there is 2e-3).
+const F16_ACT_TWIN_TOLERANCE: f32 = 5e-3;
+/// ... and against the float32 model (measured: at most 1.7e-3, the twin's own 1.7e-3).
+const F16_ACT_TOLERANCE: f32 = 1e-2;
+
 #[test]
 fn float16_weights_give_the_twins_maps_and_nearly_the_float32_ones() {
     let mut rng = Rng::new(seed("vit f16"));
     let Some(gpu) = gpu_backend() else { return };
     let engine = Engine::from_gpu(gpu);
-    for (width, heads, depth, registers, w, h) in [(64, 2, 2, 4, 170, 90), (96, 4, 3, 0, 100, 60)] {
+    // The second model's 232 tokens span several query and key blocks, and its width 96 leaves
+    // edge tiles in every product.
+    for (width, heads, depth, registers, w, h) in [(64, 2, 2, 4, 170, 90), (96, 4, 3, 0, 290, 80)] {
         let m = model(&mut rng, width, heads, depth, registers);
         let images: Vec<Vec<u8>> = (0..2).map(|_| random_image(&mut rng, w, h)).collect();
         let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
         let run =
             |engine: &Engine, p| m.prepare_with(engine, p).unwrap().features_batch(&refs, w, h, ChannelOrder::Rgb);
-        let (gpu16, _) = run(&engine, VitPrecision::F16Weights).unwrap();
-        let (cpu16, _) = run(&Engine::cpu(), VitPrecision::F16Weights).unwrap();
         let (cpu32, _) = run(&Engine::cpu(), VitPrecision::F32).unwrap();
-        for v in 0..2 {
-            let (twin, full) = (worst(&gpu16[v].data, &cpu16[v].data), worst(&gpu16[v].data, &cpu32[v].data));
-            eprintln!("width {width}, view {v}: max |Δ| {twin:.2e} against the twin, {full:.2e} against float32");
-            assert!(twin <= F16_TWIN_TOLERANCE, "width {width}, view {v}: {twin} against the twin");
-            assert!(full <= F16_TOLERANCE && full > 0.0, "width {width}, view {v}: {full} against float32");
+        for (precision, twin_tolerance, tolerance) in [
+            (VitPrecision::F16Weights, F16_TWIN_TOLERANCE, F16_TOLERANCE),
+            (VitPrecision::F16, F16_ACT_TWIN_TOLERANCE, F16_ACT_TOLERANCE),
+        ] {
+            let (gpu16, _) = run(&engine, precision).unwrap();
+            let (cpu16, _) = run(&Engine::cpu(), precision).unwrap();
+            for v in 0..2 {
+                let what = format!("{precision:?}, width {width}, view {v}");
+                let (twin, full) = (worst(&gpu16[v].data, &cpu16[v].data), worst(&gpu16[v].data, &cpu32[v].data));
+                let own = worst(&cpu16[v].data, &cpu32[v].data);
+                eprintln!("{what}: max |Δ| {twin:.2e} against the twin, {full:.2e} (twin {own:.2e}) against float32");
+                assert!(twin <= twin_tolerance, "{what}: {twin} against the twin");
+                assert!(full <= tolerance && full > 0.0, "{what}: {full} against float32");
+            }
         }
     }
+    // Float16 activations fit a view into a binding its float32 ones do not: width 256 (hidden
+    // 1024), 351 tokens, its widest activation the hidden layer (351 × 1024 × 4 B = 1.44 MB, in
+    // float16 0.72 MB, below the 351 × 588 × 4 B = 0.83 MB of its float32 patches). Under a
+    // 1.2 MB cap (its largest float32 weight is 1.05 MB) float32 is a typed error and float16
+    // runs a view a pass, giving what it gives uncapped.
+    let m = model(&mut rng, 256, 4, 1, 0);
+    let (w, h) = (250, 140);
+    let images: Vec<Vec<u8>> = (0..2).map(|_| random_image(&mut rng, w, h)).collect();
+    let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
+    let Some(mut capped) = gpu_backend() else { return };
+    capped.set_options(GpuOptions { binding_limit: Some(1200 << 10), ..GpuOptions::default() });
+    let capped = Engine::from_gpu(capped);
+    let run = |engine: &Engine, p| m.prepare_with(engine, p).unwrap().features_batch(&refs, w, h, ChannelOrder::Rgb);
+    let err = run(&capped, VitPrecision::F32).unwrap_err();
+    assert!(err.to_string().contains("activation of one view"), "{err}");
+    let (split, _) = run(&capped, VitPrecision::F16).unwrap();
+    let (whole, _) = run(&engine, VitPrecision::F16).unwrap();
+    assert!(split.iter().zip(&whole).all(|(a, b)| a.data == b.data), "a view a pass gives the batch's maps");
 }
 
 #[test]

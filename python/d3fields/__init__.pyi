@@ -126,10 +126,16 @@ class Dinov2:
     """A DINOv2 ViT/14 (the authors' or Hugging Face's safetensors layout; convert the authors'
     .pth with `python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors`), run on the host."""
 
-    def __init__(self, path: str) -> None: ...
+    def __init__(self, path: str, precision: str = "f32") -> None:
+        """`precision`: how engines hold the model ("f32"; "f16_weights": float16 matrices;
+        "f16": float16 weights and activations); the model's own host calls stay float32."""
     @staticmethod
-    def random(name: str, seed: int = 0) -> Dinov2:
+    def random(name: str, seed: int = 0, precision: str = "f32") -> Dinov2:
         """A released configuration ("vits14", "vitb14", "vitl14", each with "_reg") with random weights."""
+    def with_precision(self, precision: str) -> Dinov2:
+        """The same model (its weights shared) held by engines at another precision."""
+    @property
+    def precision(self) -> str: ...
     @property
     def config(self) -> Dict[str, int]: ...
     def features(self, image: npt.NDArray[np.uint8], bgr: bool = False, timings: bool = False) -> Any:

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use d3fields::dinov2::{ChannelOrder, Dinov2 as RustDinov2, OnEngine};
+use d3fields::VitPrecision;
 use numpy::{PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
@@ -25,6 +26,16 @@ fn timings_dict<'py>(py: Python<'py>, t: &d3fields::dinov2::Timings) -> PyResult
     d.set_item("mlp", t.mlp.as_secs_f64())?;
     d.set_item("norm", t.norm.as_secs_f64())?;
     Ok(d)
+}
+
+/// `precision` by its Python name: "f32", "f16_weights" or "f16".
+fn precision_of(precision: &str) -> PyResult<VitPrecision> {
+    match precision {
+        "f32" => Ok(VitPrecision::F32),
+        "f16_weights" => Ok(VitPrecision::F16Weights),
+        "f16" => Ok(VitPrecision::F16),
+        other => Err(raise(format!("precision '{other}': expected 'f32', 'f16_weights' or 'f16'"))),
+    }
 }
 
 pub(crate) fn order(bgr: bool) -> ChannelOrder {
@@ -120,20 +131,42 @@ impl Dinov2 {
 
 #[pymethods]
 impl Dinov2 {
-    /// Loads a safetensors file in the authors' or Hugging Face's layout.
+    /// Loads a safetensors file in the authors' or Hugging Face's layout; `precision` is how
+    /// engines hold it ("f32", "f16_weights": float16 matrices, "f16": float16 weights and
+    /// activations), where it is prepared for one (`engine.features`, `features=model`); the
+    /// model's own host calls stay float32.
     #[new]
-    fn new(py: Python<'_>, path: std::path::PathBuf) -> PyResult<Self> {
-        Ok(Self { inner: Arc::new(py.detach(|| RustDinov2::load(&path)).map_err(raise)?) })
+    #[pyo3(signature = (path, precision = "f32"))]
+    fn new(py: Python<'_>, path: std::path::PathBuf, precision: &str) -> PyResult<Self> {
+        let precision = precision_of(precision)?;
+        let model = py.detach(|| RustDinov2::load(&path)).map_err(raise)?;
+        Ok(Self { inner: Arc::new(model.with_precision(precision)) })
     }
 
     /// A released model's configuration ("vits14", "vitb14", "vitl14", "_reg" variants) with
     /// random weights: for benchmarks where no checkpoint ships.
     #[staticmethod]
-    #[pyo3(signature = (name, seed = 0))]
-    fn random(name: &str, seed: u64) -> PyResult<Self> {
+    #[pyo3(signature = (name, seed = 0, precision = "f32"))]
+    fn random(name: &str, seed: u64, precision: &str) -> PyResult<Self> {
+        let precision = precision_of(precision)?;
         let config = RustDinov2::released(name)
             .ok_or_else(|| raise(format!("unknown model '{name}': vits14, vitb14, vitl14 (each also _reg)")))?;
-        Ok(Self { inner: Arc::new(RustDinov2::random(config, seed)) })
+        Ok(Self { inner: Arc::new(RustDinov2::random(config, seed).with_precision(precision)) })
+    }
+
+    /// The same model (its weights shared) held by engines at another precision.
+    fn with_precision(&self, precision: &str) -> PyResult<Self> {
+        Ok(Self { inner: Arc::new(self.inner.with_precision(precision_of(precision)?)) })
+    }
+
+    /// "f32", "f16_weights" or "f16": how engines hold the model.
+    #[getter]
+    fn precision(&self) -> &'static str {
+        match self.inner.precision() {
+            VitPrecision::F32 => "f32",
+            VitPrecision::F16Weights => "f16_weights",
+            VitPrecision::F16 => "f16",
+        }
     }
 
     /// {"width", "depth", "heads", "registers", "weight_bytes"}.

@@ -155,3 +155,21 @@ def test_the_engine_computes_maps_and_fuses_them_without_host_maps():
         with pytest.raises(d3fields.InputError, match="no colour image"):
             engine.fuse(d3fields.Frame.from_arrays([{k: v for k, v in views[0].items() if k != "color"}]),
                         features=model)
+
+
+def test_a_model_at_float16_precision_gives_nearly_the_float32_maps_on_every_engine():
+    rng = np.random.default_rng(8)
+    model = d3fields.Dinov2(str(DATA / "reg_d2_w96.safetensors"))
+    assert model.precision == "f32"
+    half = model.with_precision("f16")
+    assert half.precision == "f16" and model.precision == "f32"
+    img = small_colour_frame(rng)[0]["color"]
+    for engine in engines():
+        (full,) = engine.features([img], model)
+        (got,) = engine.features([img], half)
+        # tests/parity_vit.rs: float16 weights and activations against float32, within 1e-2.
+        d = np.abs(got - full).max()
+        assert 0.0 < d < 1e-2, d
+        assert d3fields.Dinov2.random("vits14", precision="f16_weights").precision == "f16_weights"
+    with pytest.raises(d3fields.InputError, match="'f8'.*'f16'"):
+        d3fields.Dinov2(str(DATA / "reg_d2_w96.safetensors"), precision="f8")

@@ -32,6 +32,8 @@ pub struct DemoOptions {
     /// DINOv2 weights to compute every descriptor map with (frames and goal) from the colour
     /// images, instead of the recorded maps.
     pub features: Option<PathBuf>,
+    /// The precision the engine holds that model at.
+    pub precision: crate::engine::VitPrecision,
 }
 
 impl Default for DemoOptions {
@@ -43,6 +45,7 @@ impl Default for DemoOptions {
             backend: BackendChoice::Auto,
             step: 0.004,
             features: None,
+            precision: crate::engine::VitPrecision::F32,
         }
     }
 }
@@ -139,7 +142,10 @@ impl std::fmt::Display for DemoReport {
 pub fn run(options: &DemoOptions) -> Result<DemoReport, AppError> {
     let t = Instant::now();
     let scene = Scene::open(&options.scene)?;
-    let model = options.features.as_ref().map(crate::dinov2::Dinov2::load).transpose()?;
+    let model = match &options.features {
+        Some(path) => Some(crate::dinov2::Dinov2::load(path)?.with_precision(options.precision)),
+        None => None,
+    };
     let engine = Engine::new(options.backend)?;
     // With DINOv2 on a GPU engine the field computes the maps on the device at upload.
     let mut field = super::device_field(&engine, scene.field_params(), model.as_ref())?;

@@ -260,7 +260,7 @@ enum Command {
         /// Which engine runs the work (default: $D3F_BACKEND, else auto).
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
-        /// Descriptor maps: `recording` (the scene's, the default) or `dinov2:W.safetensors`
+        /// Descriptor maps: `recording` (the scene's, the default) or `dinov2[-f16]:W.safetensors`
         /// (every frame's computed from its colour images by DINOv2 on the host).
         #[arg(long, default_value = "recording")]
         features: String,
@@ -311,7 +311,7 @@ enum Command {
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
         /// Descriptor maps: `recording` (the scene's and the goal's, the default) or
-        /// `dinov2:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
+        /// `dinov2[-f16]:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
         #[arg(long, default_value = "recording")]
         features: String,
         /// Output folder.
@@ -352,7 +352,7 @@ enum Command {
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
         /// Descriptor maps: `recording` (the scene's and the goal's, the default) or
-        /// `dinov2:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
+        /// `dinov2[-f16]:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
         #[arg(long, default_value = "recording")]
         features: String,
         /// Output folder.
@@ -462,7 +462,7 @@ enum Command {
         /// Which engine runs the work (default: $D3F_BACKEND, else auto).
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
-        /// Descriptor maps: `recording` (the scene's) or `dinov2:W.safetensors` (computed from
+        /// Descriptor maps: `recording` (the scene's) or `dinov2[-f16]:W.safetensors` (computed from
         /// every colour image, the goal's too).
         #[arg(long, default_value = "recording")]
         features: String,
@@ -481,7 +481,8 @@ struct SurfaceArgs {
     #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
     backend: Option<BackendArg>,
     /// Descriptor maps: `recording` (the scene's, the default) or `dinov2:W.safetensors`
-    /// (computed from the colour images by DINOv2 on the host; see docs/dinov2.md).
+    /// (computed from the colour images by DINOv2 on the engine; `dinov2-f16:W.safetensors`
+    /// holds its weights and activations in float16; see docs/dinov2.md).
     #[arg(long, default_value = "recording")]
     features: String,
 }
@@ -500,25 +501,29 @@ fn refuse_goal_with_features(surface: &SurfaceArgs, view: correspond::Source) ->
     Ok(())
 }
 
-/// The weights file `--features` names: none for `recording`, the path of `dinov2:PATH`.
-fn model_path(features: &str) -> AnyResult<Option<&str>> {
+/// The weights file `--features` names and the precision engines hold it at: none for
+/// `recording`, the path of `dinov2:PATH` (float32) or `dinov2-f16:PATH` (float16 weights and
+/// activations, `VitPrecision::F16`).
+fn model_path(features: &str) -> AnyResult<Option<(&str, d3fields::VitPrecision)>> {
     if features == "recording" {
         return Ok(None);
     }
-    match features.strip_prefix("dinov2:") {
-        Some(path) => Ok(Some(path)),
+    let schemes = [("dinov2:", d3fields::VitPrecision::F32), ("dinov2-f16:", d3fields::VitPrecision::F16)];
+    match schemes.iter().find_map(|(scheme, p)| features.strip_prefix(scheme).map(|path| (path, *p))) {
+        Some(found) => Ok(Some(found)),
         None => Err(d3fields::app::AppError::Usage(format!(
-            "--features {features}: expected `recording` or `dinov2:W.safetensors`"
+            "--features {features}: expected `recording`, `dinov2:W.safetensors` or `dinov2-f16:W.safetensors`"
         ))
         .into()),
     }
 }
 
-/// The model `--features` names: none for `recording`, the DINOv2 weights of `dinov2:PATH`.
+/// The model `--features` names: none for `recording`, the DINOv2 weights of `dinov2:PATH` or
+/// `dinov2-f16:PATH` at their precision.
 fn model_of(features: &str) -> AnyResult<Option<d3fields::dinov2::Dinov2>> {
     Ok(match model_path(features)? {
         None => None,
-        Some(path) => Some(d3fields::dinov2::Dinov2::load(path)?),
+        Some((path, precision)) => Some(d3fields::dinov2::Dinov2::load(path)?.with_precision(precision)),
     })
 }
 
@@ -546,7 +551,8 @@ struct Common {
     #[arg(long, value_delimiter = ',', value_parser = closed::<OutputArg>("output"))]
     outputs: Option<Vec<OutputArg>>,
     /// Descriptor maps: `recording` (the scene's, the default) or `dinov2:W.safetensors`
-    /// (computed from the colour images by DINOv2 on the host; see docs/dinov2.md).
+    /// (computed from the colour images by DINOv2 on the engine; `dinov2-f16:W.safetensors`
+    /// holds its weights and activations in float16; see docs/dinov2.md).
     #[arg(long, default_value = "recording")]
     features: String,
 }
@@ -1226,8 +1232,11 @@ fn run(cli: Cli) -> AnyResult<()> {
         }
         Command::Demo { scene, frame, out, step, backend, features } => {
             let choice = backend_choice(backend)?;
-            let features = model_path(&features)?.map(PathBuf::from);
-            let options = DemoOptions { scene, frame, out, step, backend: choice, features };
+            let (features, precision) = match model_path(&features)? {
+                Some((path, precision)) => (Some(PathBuf::from(path)), precision),
+                None => (None, d3fields::VitPrecision::F32),
+            };
+            let options = DemoOptions { scene, frame, out, step, backend: choice, features, precision };
             let report = demo::run(&options)?;
             if let Some(note) = &report.note {
                 eprintln!("warning: {note}");

@@ -557,9 +557,10 @@ impl Backend for CpuBackend {
         weights: &crate::kernel::vit::VitWeights,
         precision: crate::kernel::vit::VitPrecision,
     ) -> Result<(), FieldError> {
-        let prepared = match precision {
-            crate::kernel::vit::VitPrecision::F32 => vit::PreparedVit::new(weights),
-            crate::kernel::vit::VitPrecision::F16Weights => vit::PreparedVit::new(&weights.rounded_to_f16()),
+        let prepared = if precision.f16_weights() {
+            vit::PreparedVit::new(&weights.rounded_to_f16(), precision.f16_activations())
+        } else {
+            vit::PreparedVit::new(weights, false)
         };
         self.vits.insert(key, prepared);
         Ok(())

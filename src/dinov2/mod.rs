@@ -146,10 +146,12 @@ impl Config {
     }
 }
 
-/// A DINOv2 ViT/14 with its weights, ready to run (cheap to clone: clones share the weights).
+/// A DINOv2 ViT/14 with its weights, ready to run (cheap to clone: clones share the weights),
+/// and the precision engines hold it at ([`Self::with_precision`]; float32 unless set).
 #[derive(Debug, Clone)]
 pub struct Dinov2 {
     inner: Arc<Model>,
+    precision: VitPrecision,
 }
 
 /// The class token's positional embedding and a grid's.
@@ -425,7 +427,10 @@ impl Dinov2 {
     }
 
     fn assemble(config: Config, weights: VitWeights, pos: Vec<f32>) -> Self {
-        Self { inner: Arc::new(Model { config, weights, pos, host: OnceLock::new(), grids: Default::default() }) }
+        Self {
+            inner: Arc::new(Model { config, weights, pos, host: OnceLock::new(), grids: Default::default() }),
+            precision: VitPrecision::F32,
+        }
     }
 
     /// The configuration of a released model: `"vits14"`, `"vitb14"`, `"vitl14"`, each with
@@ -573,14 +578,29 @@ impl Dinov2 {
         self.features(&rgb8(color), color.width as usize, color.height as usize, order)
     }
 
-    /// The model on `engine`: its weights packed (CPU) or uploaded (GPU) once, for every batch
-    /// and frame after.
+    /// The same model (the same weights, shared) held by engines at `precision`: what
+    /// [`Self::prepare`] and every call that prepares it for an engine (a field's descriptor
+    /// source, a rearrangement session, the command line's `dinov2-f16:PATH`) use. The model's
+    /// own host calls ([`Self::features_batch`] and the like) stay float32.
+    pub fn with_precision(&self, precision: VitPrecision) -> Self {
+        Self { inner: self.inner.clone(), precision }
+    }
+
+    /// The precision engines hold the model at ([`Self::with_precision`]).
+    pub fn precision(&self) -> VitPrecision {
+        self.precision
+    }
+
+    /// The model on `engine` at its precision ([`Self::with_precision`]): its weights packed
+    /// (CPU) or uploaded (GPU) once, for every batch and frame after.
     pub fn prepare(&self, engine: &Engine) -> Result<OnEngine, Dinov2Error> {
-        self.prepare_with(engine, VitPrecision::F32)
+        self.prepare_with(engine, self.precision)
     }
 
     /// [`Self::prepare`] at a precision: [`VitPrecision::F16Weights`] holds the matrices as
-    /// float16 (ViT-L/14's 1.2 GB of weights in 0.6 GB), on every engine the same rounded values.
+    /// float16 (ViT-L/14's 1.2 GB of weights in 0.6 GB), [`VitPrecision::F16`] the activations
+    /// between kernels too (ViT-L/14's at 4 views of 672 × 896 in 358 MB instead of 585 MB), on
+    /// every engine the same rounded values.
     pub fn prepare_with(&self, engine: &Engine, precision: VitPrecision) -> Result<OnEngine, Dinov2Error> {
         Ok(OnEngine { model: self.clone(), vit: Arc::new(engine.prepare_vit_with(&self.inner.weights, precision)?) })
     }

@@ -179,10 +179,10 @@ pub(crate) struct VitParams {
     pub(crate) key_end: u32,
     /// Gemm: 1 for a float16 weight.
     pub(crate) half: u32,
-    /// Padding.
-    pub(crate) _pad1: u32,
-    /// Padding.
-    pub(crate) _pad2: u32,
+    /// 1 when `src` holds float16 pairs.
+    pub(crate) src_half: u32,
+    /// 1 when `dst` takes float16 pairs.
+    pub(crate) dst_half: u32,
 }
 
 /// Must match `ProjectParams` in `shaders/project_maps.wgsl`.
@@ -590,8 +590,8 @@ mod tests {
                     key_begin,
                     key_end,
                     half,
-                    _pad1,
-                    _pad2
+                    src_half,
+                    dst_half
                 }),
             ),
             check::<PileParams>(

@@ -5,8 +5,9 @@
 //! the maps the fusion reads never leave the device.
 //!
 //! A batch is split into passes of as many views as keep every activation within one storage
-//! binding (the MLP's hidden activations, `views · tokens × hidden` floats, are the largest:
-//! 50 MB a view for ViT-L/14 at 672 × 896).
+//! binding (the MLP's hidden activations, `views · tokens × hidden` values, are the largest:
+//! 50 MB a view for ViT-L/14 at 672 × 896, 25 MB as float16 pairs with
+//! [`VitPrecision::F16`], which stores every activation that only feeds another kernel so).
 
 use wgpu::util::DeviceExt;
 
@@ -77,8 +78,11 @@ pub(crate) struct GpuVit {
     registers: Vec<f32>,
     blocks: Vec<Block>,
     norm: Linear,
-    /// Whether the matrices are float16 pairs ([`VitPrecision::F16Weights`]).
+    /// Whether the matrices are float16 pairs ([`VitPrecision::f16_weights`]).
     half: bool,
+    /// Whether the activations between kernels are float16 pairs
+    /// ([`VitPrecision::f16_activations`]).
+    half_act: bool,
     /// A 4-byte buffer for the gemm's unused weight binding.
     dummy: wgpu::Buffer,
     bytes: u64,
@@ -148,6 +152,15 @@ impl Uploader<'_> {
     }
 }
 
+/// Bytes a value of a float16-able activation takes on the device.
+fn act_bytes(vit: &GpuVit) -> u64 {
+    if vit.half_act {
+        2
+    } else {
+        4
+    }
+}
+
 /// A buffer holding `v` (4 zero bytes when empty: a binding cannot be empty).
 fn init<T: bytemuck::Pod>(ctx: &GpuContext, label: &'static str, v: &[T], usage: wgpu::BufferUsages) -> wgpu::Buffer {
     ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -191,13 +204,13 @@ impl VitKernel {
                 "heads of width {hd} (the attention kernel holds a multiple of 4, at most {HEAD_MAX})"
             )));
         }
-        let half = precision == VitPrecision::F16Weights;
+        let half = precision.f16_weights();
         if half && !ctx.f16_maps {
             return Err(unsupported("float16 weights need unpack2x16float, which this adapter lacks".into()));
         }
         if half && !(w.shape.width.is_multiple_of(2) && w.shape.hidden.is_multiple_of(2)) {
             return Err(unsupported(format!(
-                "float16 weights of a width {} and hidden width {}: both must be even",
+                "float16 weights and activations of a width {} and hidden width {}: both must be even",
                 w.shape.width, w.shape.hidden
             )));
         }
@@ -226,6 +239,7 @@ impl VitKernel {
                 blocks,
                 norm,
                 half,
+                half_act: precision.f16_activations(),
                 dummy: init(ctx, "vit dummy weight", &[0.0f32], wgpu::BufferUsages::STORAGE),
                 bytes: up.bytes,
             })
@@ -234,10 +248,14 @@ impl VitKernel {
 
     /// Views per pass: as many as keep every activation buffer within one binding (at least
     /// one; an error when one view does not fit).
-    fn views_per_pass(ctx: &GpuContext, shape: &VitShape, batch: &VitBatch) -> Result<usize, GpuError> {
+    fn views_per_pass(ctx: &GpuContext, vit: &GpuVit, batch: &VitBatch) -> Result<usize, GpuError> {
+        let shape = &vit.shape;
         let tokens = shape.tokens(batch.patches()) as u64;
-        let widest = (3 * shape.width).max(shape.hidden).max(PATCH_VALUES) as u64;
-        let per_view = tokens * widest * 4;
+        // Bytes per token of the widest buffer: the float16-able activations, the float32
+        // tokens, patches and attention state.
+        let act = (3 * shape.width).max(shape.hidden) as u64 * act_bytes(vit);
+        let f32s = shape.width.max(PATCH_VALUES).max(shape.heads * (shape.head_dim() + 2)) as u64 * 4;
+        let per_view = tokens * act.max(f32s);
         ctx.check_binding("a vision transformer activation of one view", per_view)?;
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         // The gemm's rows are tiles of 64 in one dimension of the dispatch.
@@ -257,7 +275,7 @@ impl VitKernel {
         dests: &[Destination<'_>],
     ) -> Result<(), GpuError> {
         assert_eq!(dests.len(), batch.views, "one destination per view");
-        let per_pass = Self::views_per_pass(ctx, &vit.shape, batch)?;
+        let per_pass = Self::views_per_pass(ctx, vit, batch)?;
         ctx.scoped("running the vision transformer", || {
             let mut first = 0;
             while first < batch.views {
@@ -288,14 +306,18 @@ impl VitKernel {
         let (c32, hd) = (c as u32, vit.shape.head_dim() as u32);
         let max_dim = ctx.limits.max_compute_workgroups_per_dimension as u64;
         use wgpu::BufferUsages as U;
-        let act = |scratch: &mut Scratch, label, floats: usize| scratch.get(ctx, label, floats as u64 * 4, U::STORAGE);
-        let h = act(scratch, "vit tokens", views * tokens * c);
+        let f32s = |scratch: &mut Scratch, label, n: usize| scratch.get(ctx, label, n as u64 * 4, U::STORAGE);
+        // The activations between kernels, float32 or float16 pairs (an even count: widths are
+        // even wherever they are float16).
+        let act =
+            |scratch: &mut Scratch, label, n: usize| scratch.get(ctx, label, n as u64 * act_bytes(vit), U::STORAGE);
+        let h = f32s(scratch, "vit tokens", views * tokens * c);
         let y = act(scratch, "vit normed", views * tokens * c);
         let qkv = act(scratch, "vit qkv", views * tokens * 3 * c);
         let att = act(scratch, "vit attention", views * tokens * c);
         let mid = act(scratch, "vit hidden", views * tokens * hidden);
         // Attention's running state between its dispatches: per query and head, 2 + d floats.
-        let state = act(scratch, "vit attention state", views * tokens * heads * (vit.shape.head_dim() + 2));
+        let state = f32s(scratch, "vit attention state", views * tokens * heads * (vit.shape.head_dim() + 2));
         if dests.iter().any(|d| d.offset + (n_patch * c) as u64 > u32::MAX as u64) {
             return Err(GpuError::Unsupported {
                 what: "the vision transformer",
@@ -320,6 +342,8 @@ impl VitKernel {
             slots.len() - 1
         };
         let half = vit.half as u32;
+        // `src_half`/`dst_half` of a kernel reading or writing a float16-able activation.
+        let a = vit.half_act as u32;
         let rows_2d = |rows: u32| dispatch_2d(rows as u64, 1, max_dim);
         let (lx, ly) = rows_2d(all);
         let block_norm = params(VitParams {
@@ -328,15 +352,19 @@ impl VitKernel {
             per_view: tokens as u32,
             in_tokens: tokens as u32,
             row_threads: lx as u32,
+            dst_half: a,
             ..Default::default()
         });
-        let mut gemm_params =
-            |m: u32, n: u32, k: u32, mode: u32| params(VitParams { m, n, k, mode, half, ..Default::default() });
-        let patch_p = gemm_params(rows_p, c32, PATCH_VALUES as u32, PLAIN);
-        let qkv_p = gemm_params(all, 3 * c32, c32, PLAIN);
-        let proj_p = gemm_params(all, c32, c32, RESIDUAL);
-        let fc1_p = gemm_params(all, hidden as u32, c32, GELU);
-        let fc2_p = gemm_params(all, c32, hidden as u32, RESIDUAL);
+        let mut gemm_params = |m: u32, n: u32, k: u32, mode: u32, src_half: u32| {
+            // The residual adds into the float32 tokens.
+            let dst_half = if mode == RESIDUAL { 0 } else { a };
+            params(VitParams { m, n, k, mode, half, src_half, dst_half, ..Default::default() })
+        };
+        let patch_p = gemm_params(rows_p, c32, PATCH_VALUES as u32, PLAIN, 0);
+        let qkv_p = gemm_params(all, 3 * c32, c32, PLAIN, a);
+        let proj_p = gemm_params(all, c32, c32, RESIDUAL, a);
+        let fc1_p = gemm_params(all, hidden as u32, c32, GELU, a);
+        let fc2_p = gemm_params(all, c32, hidden as u32, RESIDUAL, a);
         let (ax, ay) = dispatch_2d(all as u64 * c as u64, 64, max_dim);
         let assemble_p = params(VitParams {
             m: all,
@@ -344,6 +372,7 @@ impl VitKernel {
             per_view: tokens as u32,
             skip: (1 + registers) as u32,
             row_threads: (ax * 64) as u32,
+            src_half: a,
             ..Default::default()
         });
         let attention_p: Vec<usize> = (0..(tokens as u32).div_ceil(KEYS_PER_DISPATCH))
@@ -355,6 +384,8 @@ impl VitKernel {
                     scale: (hd as f32).powf(-0.5),
                     key_begin: i * KEYS_PER_DISPATCH,
                     key_end: (i + 1) * KEYS_PER_DISPATCH,
+                    src_half: a,
+                    dst_half: a,
                     ..Default::default()
                 })
             })

@@ -127,6 +127,24 @@ pub enum VitPrecision {
     /// accumulate in float32. The CPU twin rounds the same matrices to float16 values, so both
     /// backends compute with the same weights.
     F16Weights,
+    /// [`Self::F16Weights`], and the activations between kernels held as float16 too (the
+    /// normed tokens, q/k/v, attention's output, the MLP's hidden layer, the patch embedding):
+    /// about half the activations' memory. The residual stream, attention's running state and
+    /// the output maps stay float32, and all arithmetic is float32. The CPU twin rounds the
+    /// same activations to float16 values where the GPU stores them.
+    F16,
+}
+
+impl VitPrecision {
+    /// Whether the matrices are float16.
+    pub fn f16_weights(self) -> bool {
+        matches!(self, Self::F16Weights | Self::F16)
+    }
+
+    /// Whether the activations between kernels are float16.
+    pub fn f16_activations(self) -> bool {
+        self == Self::F16
+    }
 }
 
 /// Which prepared model a batch runs against.

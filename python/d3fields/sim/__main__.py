@@ -28,11 +28,12 @@ def feature_model(parser, spec):
     (the session computes the maps on its engine)."""
     if spec == "standin":
         return None
-    if spec.startswith("dinov2:"):
-        import d3fields
+    for scheme, precision in (("dinov2:", "f32"), ("dinov2-f16:", "f16")):
+        if spec.startswith(scheme):
+            import d3fields
 
-        return d3fields.Dinov2(spec.split(":", 1)[1])
-    parser.error(f"--features {spec}: expected standin or dinov2:PATH")
+            return d3fields.Dinov2(spec[len(scheme) :], precision=precision)
+    parser.error(f"--features {spec}: expected standin, dinov2:PATH or dinov2-f16:PATH")
 
 
 def main(argv=None):
@@ -51,7 +52,7 @@ def main(argv=None):
     r.add_argument("--dynamics", default="analytic", help="push model: analytic, learned or learned:PATH")
     r.add_argument("--features", default="standin",
                    help="descriptor maps: standin (the simulator's, the default: no weights ship) or dinov2:PATH "
-                        "(DINOv2 on the rendered colour images)")
+                        "(DINOv2 on the rendered colour images; dinov2-f16:PATH holds it in float16)")
     r.add_argument("--robot", default="panda", choices=["panda", "ideal"],
                    help="panda: the simulated Franka arm grasps from the field; ideal: the planned motion exactly")
     tb = sub.add_parser("table", help="the supplement's Table 1 tasks, scored as the paper (IoU, correspondence)")
@@ -63,7 +64,7 @@ def main(argv=None):
                          "panda: the simulated arm")
     tb.add_argument("--backend", default="cpu", choices=["auto", "gpu", "cpu"])
     tb.add_argument("--no-ablation", action="store_true", help="skip the RGBD+DINOv2 runs (half the time)")
-    tb.add_argument("--features", default="standin", help="descriptor maps: standin or dinov2:PATH, as for run")
+    tb.add_argument("--features", default="standin", help="descriptor maps: standin, dinov2:PATH or dinov2-f16:PATH, as for run")
     db = sub.add_parser("debris", help="Collect Debris: a pile of 30-100 pieces pushed into a goal region")
     db.add_argument("--seeds", type=seeds, default=range(0, 20), help="A..B, inclusive (default 0..19)")
     db.add_argument("--out", required=True, help="folder for debris.json")

@@ -280,11 +280,15 @@ pub(crate) struct PreparedVit {
     head: (Vec<f32>, Vec<f32>),
     blocks: Vec<Block>,
     norm: (Vec<f32>, Vec<f32>),
+    /// Whether the activations the GPU holds as float16 are rounded to float16 values
+    /// (`VitPrecision::F16`).
+    f16_activations: bool,
 }
 
 impl PreparedVit {
-    /// Packs checked weights.
-    pub(crate) fn new(w: &VitWeights) -> Self {
+    /// Packs checked weights; `f16_activations` rounds the activations between the GPU's
+    /// kernels to float16 as it stores them.
+    pub(crate) fn new(w: &VitWeights, f16_activations: bool) -> Self {
         let c = w.shape.width;
         let blocks = w
             .blocks
@@ -306,6 +310,7 @@ impl PreparedVit {
             head: (w.cls.clone(), w.registers.clone()),
             blocks,
             norm: w.norm.clone(),
+            f16_activations,
         }
     }
 
@@ -320,6 +325,13 @@ impl PreparedVit {
         let tokens = self.shape.tokens(n_patch);
         let mut patches = vec![0f32; views * n_patch * c];
         self.patch.apply_into(&batch.columns, views * n_patch, PATCH_VALUES, &mut patches);
+        // Where the GPU stores an activation as float16 (`VitPrecision::F16`), the same values.
+        let stored = |x: &mut [f32]| {
+            if self.f16_activations {
+                round_to_f16(x)
+            }
+        };
+        stored(&mut patches);
         let head = head_tokens(&self.head.0, &self.head.1, &batch.cls_pos);
         let mut h = Vec::with_capacity(views * tokens * c);
         for v in 0..views {
@@ -338,15 +350,20 @@ impl PreparedVit {
         for b in &self.blocks {
             let t = Instant::now();
             layer_norm_into(&h, c, &b.norm1.0, &b.norm1.1, EPS, &mut y);
+            stored(&mut y);
             b.qkv.apply_into(&y, all, c, &mut qkv);
+            stored(&mut qkv);
             attention_into(&qkv, tokens, heads, head_dim, &mut att);
+            stored(&mut att);
             b.proj.apply_into(&att, all, c, &mut proj);
             add_scaled(&mut h, &proj, &b.ls1, c);
             timings.attention += t.elapsed();
             let t = Instant::now();
             layer_norm_into(&h, c, &b.norm2.0, &b.norm2.1, EPS, &mut y);
+            stored(&mut y);
             b.fc1.apply_into(&y, all, c, &mut mid);
             gelu(&mut mid);
+            stored(&mut mid);
             b.fc2.apply_into(&mid, all, hidden, &mut proj);
             add_scaled(&mut h, &proj, &b.ls2, c);
             timings.mlp += t.elapsed();
@@ -361,6 +378,12 @@ impl PreparedVit {
         timings.total = start.elapsed();
         (out, timings)
     }
+}
+
+/// Each value rounded to the nearest float16 (ties to even, as `pack2x16float` rounds on the
+/// adapters here), in place.
+fn round_to_f16(x: &mut [f32]) {
+    x.par_chunks_mut(1 << 14).for_each(|c| c.iter_mut().for_each(|v| *v = half::f16::from_f32(*v).to_f32()));
 }
 
 /// `h += gamma ⊙ x` row by row (layer scale and the residual).
