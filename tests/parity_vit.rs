@@ -26,6 +26,11 @@ const TORCH_TOLERANCE: f32 = 1e-4;
 /// Fused descriptors of device-computed maps against the host-computed ones: the maps differ
 /// by at most `GPU_TOLERANCE`, and fusion is a convex combination of bilinear taps of them.
 const FUSED_TOLERANCE: f32 = 2e-4;
+/// ... with both stored as float16 maps: a map value the two paths compute one float32 rounding
+/// apart can round to neighbouring float16 values (a step of 2⁻¹¹ relative, 2·10⁻³ at these
+/// maps' largest values, about 4), and the fusion blends such steps (measured: 8.0e-4 on
+/// lavapipe).
+const FUSED_F16_TOLERANCE: f32 = 4e-3;
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dinov2").join(name)
@@ -203,28 +208,26 @@ fn a_frame_whose_maps_the_device_computes_fuses_as_host_maps_do() {
     let projection = Projection::new(5, 64, (0..5 * 64).map(|_| rng.range(-0.3, 0.3)).collect()).unwrap();
     for (name, engine) in engines() {
         let on = m.prepare(&engine).unwrap();
-        for p in [None, Some(&projection)] {
-            let mut want = Field::new(&engine, FieldParams::default()).unwrap();
+        // Float32 maps, and float16 ones where the field stores maps so (`store_f16`): the
+        // device's maps then are float16 too, rounded as the final norm writes them.
+        for (p, store_f16) in [(None, false), (Some(&projection), false), (None, true), (Some(&projection), true)] {
+            let params = FieldParams { store_f16, ..FieldParams::default() };
+            let mut want = Field::new(&engine, params).unwrap();
             want.upload_projected(&host, p).unwrap();
-            let mut got = Field::new(&engine, FieldParams::default()).unwrap();
+            let mut got = Field::new(&engine, params).unwrap();
             on.upload(&mut got, &frame, ChannelOrder::Rgb, p).unwrap();
-            assert_eq!(got.info(), want.info(), "{name}");
+            let what = format!("{name}, projection {}, store_f16 {store_f16}", p.is_some());
+            assert_eq!(got.info(), want.info(), "{what}");
+            assert_eq!(got.storage().unwrap(), want.storage().unwrap(), "{what}: the maps take what host maps take");
             let (a, b) = (got.query(&points, Outputs::ALL).unwrap(), want.query(&points, Outputs::ALL).unwrap());
-            assert_eq!(a.valid, b.valid, "{name}");
-            assert_eq!(a.dist, b.dist, "{name}: the distance does not depend on the maps");
+            assert_eq!(a.valid, b.valid, "{what}");
+            assert_eq!(a.dist, b.dist, "{what}: the distance does not depend on the maps");
             let c = a.feature_channels;
-            assert!(c == p.map_or(64, |p| p.out_channels()), "{name}: {c} channels");
-            let what = format!("{name}, projection {}", p.is_some());
-            assert_close(
-                &what,
-                a.features.as_ref().unwrap(),
-                b.features.as_ref().unwrap(),
-                c,
-                &[],
-                FUSED_TOLERANCE,
-                0.0,
-            );
-            assert_eq!(a.instance, b.instance, "{name}");
+            assert!(c == p.map_or(64, |p| p.out_channels()), "{what}: {c} channels");
+            let (fa, fb) = (a.features.as_ref().unwrap(), b.features.as_ref().unwrap());
+            let tolerance = if store_f16 && p.is_none() { FUSED_F16_TOLERANCE } else { FUSED_TOLERANCE };
+            assert_close(&what, fa, fb, c, &[], tolerance, 0.0);
+            assert_eq!(a.instance, b.instance, "{what}");
         }
         // A field with the model as its descriptor source computes the maps at every upload,
         // whichever layers the uploader asks for (tracking's step asks for the maps alone).

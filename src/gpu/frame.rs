@@ -389,8 +389,8 @@ fn upload_set(
     Ok(GpuAttrSet { kind, channels, pairs: pairs as u32, f16, groups })
 }
 
-/// A descriptor set of `channels` float32 channels for maps of `dims` (width, height per
-/// view), its buffers allocated and grouped to fit one binding each but not yet written; with
+/// A descriptor set of `channels` float32 channels (float16 pairs with `f16`) for maps of
+/// `dims` (width, height per view), its buffers allocated and grouped to fit one binding each but not yet written; with
 /// each view's place (its group's buffer and the byte offset of its first cell) for the kernel
 /// that writes them (the projection, or the vision transformer).
 pub(crate) fn allocate_features(
@@ -398,9 +398,11 @@ pub(crate) fn allocate_features(
     what: &'static str,
     dims: &[(u32, u32)],
     channels: usize,
+    f16: bool,
 ) -> Result<(GpuAttrSet, Vec<(usize, u64)>), GpuError> {
     let pairs = channels.div_ceil(2);
-    let bytes: Vec<u64> = dims.iter().map(|&(w, h)| (w as u64 * h as u64) * (pairs * 8) as u64).collect();
+    let pair_bytes: u64 = if f16 { 4 } else { 8 };
+    let bytes: Vec<u64> = dims.iter().map(|&(w, h)| (w as u64 * h as u64) * pairs as u64 * pair_bytes).collect();
     let mut groups = Vec::new();
     let mut places = vec![(0, 0); dims.len()];
     for range in group_views(ctx, what, &bytes)? {
@@ -415,13 +417,13 @@ pub(crate) fn allocate_features(
         let mut offset = 0u64;
         for i in range.clone() {
             let (width, height) = dims[i as usize];
-            meta[i as usize] = MapMeta { width, height, offset: (offset / 8) as u32, _pad0: 0 };
+            meta[i as usize] = MapMeta { width, height, offset: (offset / pair_bytes) as u32, _pad0: 0 };
             places[i as usize] = (groups.len(), offset);
             offset += bytes[i as usize];
         }
         groups.push(group(ctx, range, buffer, meta));
     }
-    Ok((GpuAttrSet { kind: SetKind::Features, channels, pairs: pairs as u32, f16: false, groups }, places))
+    Ok((GpuAttrSet { kind: SetKind::Features, channels, pairs: pairs as u32, f16, groups }, places))
 }
 
 fn upload_projected(
@@ -431,7 +433,7 @@ fn upload_projected(
     p: &Projection,
 ) -> Result<GpuAttrSet, GpuError> {
     let dims: Vec<(u32, u32)> = maps.iter().map(|m| (m.width, m.height)).collect();
-    let (set, places) = allocate_features(ctx, "projected descriptor maps", &dims, p.out_channels())?;
+    let (set, places) = allocate_features(ctx, "projected descriptor maps", &dims, p.out_channels(), false)?;
     let jobs: Vec<Projected<'_>> = maps
         .iter()
         .zip(&places)

@@ -454,8 +454,9 @@ impl Backend for GpuBackend {
         let bytes = (batch.views * per_view * 4) as u64;
         use wgpu::BufferUsages as U;
         let out = scratch.get(ctx, "vit out", bytes, U::STORAGE | U::COPY_SRC);
-        let dests: Vec<vit::Destination<'_>> =
-            (0..batch.views).map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64 }).collect();
+        let dests: Vec<vit::Destination<'_>> = (0..batch.views)
+            .map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64, half: false })
+            .collect();
         self.vit.run(ctx, scratch, model, batch, &dests)?;
         let staging = scratch.get(ctx, "vit staging", bytes, U::MAP_READ | U::COPY_DST);
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
@@ -500,15 +501,22 @@ impl Backend for GpuBackend {
                 }
                 .into());
             }
+            // Unprojected maps are float16 pairs where the field stores maps so: the final norm
+            // rounds them as it writes (a projection writes float32 maps).
+            let half = store_f16 && upload.projection.is_none();
             let (set, places) =
-                frame::allocate_features(ctx, "descriptor maps (computed on the device)", &dims, channels)?;
+                frame::allocate_features(ctx, "descriptor maps (computed on the device)", &dims, channels, half)?;
             for (views, batch) in batches {
                 let maps = |v: usize| &set.groups[places[v].0].maps;
                 match upload.projection {
                     None => {
                         let dests: Vec<vit::Destination<'_>> = views
                             .iter()
-                            .map(|&v| vit::Destination { buffer: maps(v), offset: places[v].1 / 4 })
+                            .map(|&v| vit::Destination {
+                                buffer: maps(v),
+                                offset: places[v].1 / if half { 2 } else { 4 },
+                                half,
+                            })
                             .collect();
                         self.vit.run(ctx, scratch, model, batch, &dests)?;
                     }
@@ -518,7 +526,7 @@ impl Backend for GpuBackend {
                         let out =
                             scratch.get(ctx, "vit out", (batch.views * per_view * 4) as u64, U::STORAGE | U::COPY_SRC);
                         let dests: Vec<vit::Destination<'_>> = (0..batch.views)
-                            .map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64 })
+                            .map(|v| vit::Destination { buffer: &out, offset: (v * per_view) as u64, half: false })
                             .collect();
                         self.vit.run(ctx, scratch, model, batch, &dests)?;
                         let jobs: Vec<project_maps::Projected<'_>> = views

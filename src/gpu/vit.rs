@@ -100,14 +100,16 @@ impl GpuVit {
     }
 }
 
-/// Where the final norm writes one view's `patches × C` tokens: a buffer and the element
-/// offset of its first value.
+/// Where the final norm writes one view's `patches × C` tokens: a buffer, the offset of its
+/// first value, and whether the values are float16 pairs (a float16 map set) or float32.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Destination<'a> {
     /// The buffer (storage usage).
     pub(crate) buffer: &'a wgpu::Buffer,
-    /// Offset in f32 elements.
+    /// Offset in values (float32, or float16 where `half`; even there).
     pub(crate) offset: u64,
+    /// Whether the buffer holds float16 pairs.
+    pub(crate) half: bool,
 }
 
 /// One dispatch's bindings: the shader's `src`, `weight`, `bias`, `gamma`, `dst`, each where the
@@ -404,6 +406,7 @@ impl VitKernel {
                     out_offset: d.offset as u32,
                     row_threads: fx as u32,
                     first_view: v as u32,
+                    dst_half: d.half as u32,
                     ..Default::default()
                 })
             })
