@@ -10,12 +10,6 @@
 //   of k held in workgroup memory: each value loaded from device memory is used 64 times. A
 //   thread's outputs are 16 rows apart and in two column pairs 32 apart, so consecutive threads
 //   of a row write consecutive pairs (coalesced stores) and a float16 pair is one thread's.
-//
-// Activations are float32, or (`VitPrecision::F16`) float16 pairs wherever a kernel's output
-// only feeds another kernel: the normed tokens, q/k/v, attention's output, the MLP's hidden
-// layer and the patch embedding. The residual stream (the tokens), attention's running state
-// and the final norm's maps stay float32, and all arithmetic is float32: float16 storage needs
-// only `pack2x16float`/`unpack2x16float`, not the `shader-f16` extension.
 // - `attention`: softmax(q kᵀ / √d) v per view, head and block of 64 queries, one query per
 //   thread, keys and values streamed through workgroup memory 32 at a time with the softmax
 //   computed online (running maximum and sum, the accumulator rescaled per block of keys): the
@@ -26,6 +20,12 @@
 //   tokens and write straight into a frame's descriptor-map buffer at any offset.
 // - `assemble`: the token matrix of each view: the class token (with its positional embedding)
 //   and the registers, then the embedded patches plus their positional embedding.
+//
+// Activations are float32, or (`VitPrecision::F16`) float16 pairs wherever a kernel's output
+// only feeds another kernel: the normed tokens, q/k/v, attention's output, the MLP's hidden
+// layer and the patch embedding. The residual stream (the tokens), attention's running state
+// and the final norm's maps stay float32, and all arithmetic is float32: float16 storage needs
+// only `pack2x16float`/`unpack2x16float`, not the `shader-f16` extension.
 //
 // A head is held as vec4s (released models have heads of exactly 64: 16 of them), its loops run
 // to that constant (narrower heads are zero-padded or guarded) so that a driver unrolls them and
@@ -198,7 +198,11 @@ fn gemm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             if row < p.m && col < p.n {
                 // The pair's second column exists unless n is odd (never with float16 pairs).
                 let both = col + 1u < p.n;
-                var v = vec2(acc[i][2u * j], acc[i][2u * j + 1u]) + vec2(bias[col], select(0.0, bias[col + 1u], both));
+                var b1 = 0.0;
+                if both {
+                    b1 = bias[col + 1u];
+                }
+                var v = vec2(acc[i][2u * j], acc[i][2u * j + 1u]) + vec2(bias[col], b1);
                 let at = row * p.n + col;
                 if p.mode == 2u {
                     store(at, bitcast<f32>(dst[at]) + gamma[col] * v.x);

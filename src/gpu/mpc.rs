@@ -211,9 +211,10 @@ impl MpcKernel {
     }
 }
 
-/// The most loop iterations one of `mpc_update`'s `wg` threads runs for `problem`: two walks over the
-/// samples' costs, then for each of its numbers of the sequence the MPPI average over every
-/// sample, and the workgroup reductions' halvings. `mpc_sample` loops over one sequence, fewer.
+/// The most loop iterations one of `mpc_update`'s `wg` threads runs for `problem`: two walks
+/// over the samples' costs, then for each of its numbers of the sequence the MPPI average over
+/// every sample, and the workgroup reductions' halvings. `mpc_sample` loops over one sequence,
+/// fewer.
 fn update_loops(problem: &MpcProblem<'_>, wg: u64) -> u64 {
     let (m, per) = (problem.samples as u64, problem.per_sample() as u64);
     let average = match problem.optimizer {
