@@ -81,11 +81,23 @@ fn device_maps_equal_the_authors_model() {
 
 /// A random model of a width, heads, depth and registers (hidden 4× the width).
 fn model(rng: &mut Rng, width: usize, heads: usize, depth: usize, registers: usize) -> Dinov2 {
+    model_with_hidden(rng, width, heads, depth, registers, 4 * width)
+}
+
+/// [`model`] with another hidden width.
+fn model_with_hidden(
+    rng: &mut Rng,
+    width: usize,
+    heads: usize,
+    depth: usize,
+    registers: usize,
+    hidden: usize,
+) -> Dinov2 {
     let config = Config {
         width,
         depth,
         heads,
-        hidden: 4 * width,
+        hidden,
         registers,
         grid: 5,
         interpolate_offset: if registers > 0 { 0.0 } else { 0.1 },
@@ -106,14 +118,16 @@ fn gpu_tokens_match_the_cpu_twin_on_random_models() {
     // 61 and 65 tokens (one query block and one over), 154 and 232 (several query and key
     // blocks), 773 (13 query blocks, the keys over 4 dispatches); widths 48 and 96 leave edge
     // tiles in every product; 128 fills them.
-    for (width, heads, depth, registers, w, h, views) in [
-        (128, 2, 2, 0, 100, 60, 3),
-        (96, 4, 2, 4, 100, 60, 2),
-        (48, 2, 3, 0, 170, 90, 5),
-        (96, 3, 1, 4, 290, 80, 5),
-        (64, 2, 1, 4, 320, 240, 1),
+    // The last has an odd hidden width: the MLP's first product ends in half a column pair.
+    for (width, heads, depth, registers, w, h, views, hidden) in [
+        (128, 2, 2, 0, 100, 60, 3, 512),
+        (96, 4, 2, 4, 100, 60, 2, 384),
+        (48, 2, 3, 0, 170, 90, 5, 192),
+        (96, 3, 1, 4, 290, 80, 5, 384),
+        (64, 2, 1, 4, 320, 240, 1, 256),
+        (48, 2, 2, 0, 100, 60, 2, 101),
     ] {
-        let m = model(&mut rng, width, heads, depth, registers);
+        let m = model_with_hidden(&mut rng, width, heads, depth, registers, hidden);
         let images: Vec<Vec<u8>> = (0..views).map(|_| random_image(&mut rng, w, h)).collect();
         let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
         let order = if rng.below(2) == 0 { ChannelOrder::Rgb } else { ChannelOrder::Bgr };
@@ -195,6 +209,13 @@ fn float16_weights_give_the_twins_maps_and_nearly_the_float32_ones() {
     let (split, _) = run(&capped, VitPrecision::F16).unwrap();
     let (whole, _) = run(&engine, VitPrecision::F16).unwrap();
     assert!(split.iter().zip(&whole).all(|(a, b)| a.data == b.data), "a view a pass gives the batch's maps");
+    // Float16 pairs need even widths on the GPU: an odd hidden width is a typed error there
+    // (float32 runs it, `gpu_tokens_match_the_cpu_twin_on_random_models`).
+    let odd = model_with_hidden(&mut rng, 48, 2, 1, 0, 101);
+    for precision in [VitPrecision::F16Weights, VitPrecision::F16] {
+        let err = odd.prepare_with(&engine, precision).unwrap_err();
+        assert!(err.to_string().contains("hidden width 101: both must be even"), "{precision:?}: {err}");
+    }
 }
 
 #[test]
