@@ -142,7 +142,7 @@ def test_the_world_can_see_through_dinov2():
         world.close()
     p = subprocess.run([sys.executable, "-m", "d3fields.sim", "run", "--task", "push", "--seeds", "0..0", "--features",
                         "dinov3", "--out", tempfile.mkdtemp()], capture_output=True, text=True)
-    assert p.returncode == 2 and "expected standin or dinov2:PATH" in p.stderr, p.stderr
+    assert p.returncode == 2 and "expected standin, dinov2:PATH or dinov2-f16:PATH" in p.stderr, p.stderr
 
 
 def test_a_session_computes_the_maps_on_its_engine():
