@@ -61,7 +61,15 @@ fn bench_dinov2(c: &mut Criterion) {
             2.0 * map_bytes as f64 / 1e6
         );
         let mut group = c.benchmark_group(format!("dinov2/{label}"));
-        group.sample_size(10).measurement_time(Duration::from_secs(10)).warm_up_time(Duration::from_secs(1));
+        // At full size (the device check: 17 rows in its 120 s phase) ten samples of each
+        // row and little more; ViT-L/14 at 672 × 896 alone is about half a second a pass on a
+        // hardware GPU (docs/performance.md).
+        let full = std::env::var("D3F_BENCH_FULL").as_deref() == Ok("1");
+        let (measure, warm) = if full { (2_000, 300) } else { (10_000, 1_000) };
+        group
+            .sample_size(10)
+            .measurement_time(Duration::from_millis(measure))
+            .warm_up_time(Duration::from_millis(warm));
         for (name, engine) in &engines {
             // The device check's full sizes: ViT-L/14 on the host is `examples/dinov2_profile`'s
             // row there (11 s and 67 s a run on this machine: too long for ten samples).

@@ -9,8 +9,8 @@
 #   bash scripts/device-check.sh            # report in $OUT (the device tool's folder) or
 #                                           # out/device-check/report.md
 # Each phase has its own time limit (D3F_CHECK_TEST_S, D3F_CHECK_BENCH_S seconds) so the whole
-# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, DINOv2 40 + 90 s, 7
-# benches × 25 s: 685 s if every phase ran to its limit, so D3F_CHECK_BENCH_S=12 when it must
+# run fits a 10-minute device call (build 200 s, tests 120 s, embed 60 s, DINOv2 40 + 120 s, 7
+# benches × 20 s: 680 s if every phase ran to its limit, so D3F_CHECK_BENCH_S=8 when it must
 # fit 600 s); a phase that
 # runs out is reported as such, not hidden. The machine needs cargo and a Vulkan loader with the
 # GPU driver (libvulkan1; VK_DRIVER_FILES where the ICD is not found).
@@ -21,7 +21,7 @@ out="${OUT:-out/device-check}"
 mkdir -p "$out"
 report="$out/report.md"
 test_s="${D3F_CHECK_TEST_S:-120}"
-bench_s="${D3F_CHECK_BENCH_S:-25}"
+bench_s="${D3F_CHECK_BENCH_S:-20}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime-$(id -u)}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
 export D3F_ADAPTER="${D3F_ADAPTER:-hardware}" D3F_REQUIRE_GPU=1 D3F_BENCH_FULL=1
@@ -86,7 +86,7 @@ grep -E '^vitl14' "$out/dinov2.log" | sed 's/^/    /' >>"$report"
 # against the same maps read back and uploaded). PyTorch on the same GPU where it is installed
 # (the machine has no network to install it).
 echo -e '\n## DINOv2 on the GPU (benches/dinov2.rs, full sizes)' >>"$report"
-phase bench-dinov2 90 cargo bench --bench dinov2 -- --noplot
+phase bench-dinov2 120 cargo bench --bench dinov2 -- --noplot
 awk '/^dinov2\/[^ ]+/ {name=$1} /time:/ {split($0, a, "["); split(a[2], t, " "); print "    " name ": " t[3] " " t[4]}' \
   "$out/bench-dinov2.log" >>"$report"
 grep -E 'MB' "$out/bench-dinov2.log" | sed 's/^/    /' >>"$report"
