@@ -701,7 +701,7 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dinov2/reg_d2_w96.safetensors");
     let (scene0, out) = (bundled_scene(), dir.path().join("scene"));
     let text = run_ok(&mut cli(&[&"features", &scene0, &"--model", &model, &"--bgr", &"--out", &out]));
-    assert!(text.contains("4 frames × 4 views: 96-channel maps"), "{text}");
+    assert!(text.contains("4 frames × 4 views: 96-channel float32 maps"), "{text}");
     let scene = d3fields::scene::Scene::open(&out).unwrap();
     assert_eq!(scene.frames(), &[0, 1, 2, 3]);
     let frame = scene.frame(2).unwrap();
@@ -716,6 +716,27 @@ fn features_writes_a_scene_with_dinov2_maps_and_rejects_a_missing_model() {
         .unwrap();
     assert_eq!(frame.views()[3].features.as_ref().unwrap().data, again.views()[3].features.as_ref().unwrap().data);
     assert_eq!(scene.goal_features().unwrap().unwrap().channels, 96);
+    // `--f16` writes the same maps rounded to float16 (`<f2`); on a GPU engine with the model in
+    // float16 (`--f16-model`) they are the GPU's, within parity_vit's float16 bound (1e-2).
+    let map = |dir: &std::path::Path| NpyArray::read(&dir.join("camera_3/features/2.npy")).unwrap();
+    let want = map(&out).to_f32();
+    let half = dir.path().join("half");
+    let args = ["--backend", "cpu", "--bgr", "--f16"];
+    let text = run_ok(cli(&[&"features", &scene0, &"--model", &model, &"--out", &half]).args(args));
+    assert!(text.contains("96-channel float16 maps"), "{text}");
+    let rounded: Vec<f32> = want.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+    assert_eq!(map(&half).to_f32(), rounded, "float16 maps are the float32 ones rounded");
+    if common::gpu_backend().is_some() {
+        // Frame 0 alone keeps the software adapter's run short.
+        let one = common::copy_frame0("cli-features-gpu", false);
+        let on_gpu = dir.path().join("gpu");
+        let args = ["--backend", "gpu", "--bgr", "--f16-model"];
+        run_ok(cli(&[&"features", &one.path(), &"--model", &model, &"--out", &on_gpu]).args(args));
+        let frame0 = |dir: &std::path::Path| NpyArray::read(&dir.join("camera_3/features/0.npy")).unwrap().to_f32();
+        let (got, want) = (frame0(&on_gpu), frame0(&out));
+        let d = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(d > 0.0 && d < 1e-2, "GPU float16 model against the CPU's float32 maps: max |Δ| {d}");
+    }
     // Every other command runs on it: a query fuses the new maps.
     let pts = dir.path().join("p.npy");
     d3fields::io::npy::write(&pts, &[1, 3], &[0.0f32, 0.0, 0.02]).unwrap();

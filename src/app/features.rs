@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use crate::dinov2::{ChannelOrder, Dinov2};
+use crate::dinov2::{ChannelOrder, OnEngine};
 use crate::field::Layers;
 use crate::frame::AttributeMap;
 use crate::io;
@@ -26,6 +26,8 @@ pub struct FeaturesRun {
     pub goal: bool,
     /// The model's time per frame (all views).
     pub per_frame: Duration,
+    /// Whether the maps were written as float16.
+    pub f16: bool,
 }
 
 fn copy(src: &Path, dst: &Path) -> Result<(), AppError> {
@@ -56,15 +58,22 @@ fn copy_dir(dir: &Path, out: &Path, skip: &[&str]) -> Result<(), AppError> {
 }
 
 /// Writes to `out` the scene at `scene` with every frame's descriptor maps computed by `model`
-/// from the colour images (fed in `order`): depth, colour, masks and cameras copied,
-/// `features/T.npy` (H/10, W/10, C) float32 written, `scene.json`'s `feature_dim` set. The
-/// scene is built beside `out` and renamed into place whole (replacing an `out` there before),
-/// so a failed or interrupted run leaves no half scene.
-pub fn write_features(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> Result<FeaturesRun, AppError> {
+/// on its engine from the colour images (fed in `order`): depth, colour, masks and cameras
+/// copied, `features/T.npy` (H/10, W/10, C) written (float16 with `f16`, rounded to nearest,
+/// else float32), `scene.json`'s `feature_dim` set. The scene is built beside `out` and renamed
+/// into place whole (replacing an `out` there before), so a failed or interrupted run leaves no
+/// half scene.
+pub fn write_features(
+    scene: &Path,
+    model: &OnEngine,
+    order: ChannelOrder,
+    f16: bool,
+    out: &Path,
+) -> Result<FeaturesRun, AppError> {
     let name = out.file_name().and_then(|n| n.to_str()).unwrap_or("scene");
     let partial = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&partial);
-    let result = write_into(scene, model, order, &partial);
+    let result = write_into(scene, model, order, f16, &partial);
     match result {
         Ok(run) => {
             if out.exists() {
@@ -80,21 +89,33 @@ pub fn write_features(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &P
     }
 }
 
-/// A descriptor map as the scene layout stores it: `(h, w, C)` float32, its folder created.
-fn write_map(path: &Path, m: &AttributeMap) -> Result<(), AppError> {
+/// A descriptor map as the scene layout stores it: `(h, w, C)` float32 (or float16 with
+/// `f16`), its folder created.
+fn write_map(path: &Path, m: &AttributeMap, f16: bool) -> Result<(), AppError> {
     if let Some(dir) = path.parent() {
         io::create_dir(dir)?;
     }
-    Ok(io::npy::write(path, &[m.height as usize, m.width as usize, m.channels], &m.data)?)
+    let shape = [m.height as usize, m.width as usize, m.channels];
+    if f16 {
+        let half: Vec<half::f16> = m.data.iter().map(|&v| half::f16::from_f32(v)).collect();
+        return Ok(io::npy::write(path, &shape, &half)?);
+    }
+    Ok(io::npy::write(path, &shape, &m.data)?)
 }
 
-fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> Result<FeaturesRun, AppError> {
+fn write_into(
+    scene: &Path,
+    model: &OnEngine,
+    order: ChannelOrder,
+    f16: bool,
+    out: &Path,
+) -> Result<FeaturesRun, AppError> {
     let s = Scene::open(scene)?;
     if s.frames().is_empty() {
         return Err(AppError::Usage(format!("{}: the scene has no frames", scene.display())));
     }
     io::create_dir(out)?;
-    let channels = model.config().width;
+    let channels = model.model().config().width;
     // scene.json, with the descriptor width the new maps have.
     let config = scene.join("scene.json");
     if config.is_file() {
@@ -122,7 +143,7 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
         spent += start.elapsed();
         for (i, v) in seen.views().iter().enumerate() {
             let m = v.features.as_ref().ok_or_else(|| AppError::Usage(format!("view {i}: no map computed")))?;
-            write_map(&out.join(format!("camera_{i}/features/{t}.npy")), m)?;
+            write_map(&out.join(format!("camera_{i}/features/{t}.npy")), m, f16)?;
         }
     }
     let goal = scene.join("goal");
@@ -132,7 +153,7 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
     }
     if has_goal {
         let m = model.color_features(&crate::scene::read_color(&goal.join("color/0.png"))?, order)?;
-        write_map(&out.join("goal/features/0.npy"), &m)?;
+        write_map(&out.join("goal/features/0.npy"), &m, f16)?;
     }
     Ok(FeaturesRun {
         frames: s.frames().len(),
@@ -140,5 +161,6 @@ fn write_into(scene: &Path, model: &Dinov2, order: ChannelOrder, out: &Path) -> 
         channels,
         goal: has_goal,
         per_frame: spent / s.frames().len() as u32,
+        f16,
     })
 }

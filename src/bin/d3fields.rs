@@ -227,6 +227,16 @@ enum Command {
         /// from OpenCV); the default is RGB, the order the model was trained on.
         #[arg(long)]
         bgr: bool,
+        /// Which engine runs the model (default: $D3F_BACKEND, else auto); on a GPU engine the
+        /// maps are computed there and read back to be written.
+        #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
+        backend: Option<BackendArg>,
+        /// The model's float16 weights and activations on the engine (`VitPrecision::F16`).
+        #[arg(long)]
+        f16_model: bool,
+        /// Write the maps as float16 (`<f2`, half the files; every command reads both).
+        #[arg(long)]
+        f16: bool,
         /// Output scene folder.
         #[arg(long)]
         out: PathBuf,
@@ -855,16 +865,21 @@ fn run(cli: Cli) -> AnyResult<()> {
             }
             Ok(())
         }
-        Command::Features { scene, model, bgr, out } => {
-            let model = d3fields::dinov2::Dinov2::load(&model)?;
+        Command::Features { scene, model, bgr, backend, f16_model, f16, out } => {
+            let precision = if f16_model { d3fields::VitPrecision::F16 } else { d3fields::VitPrecision::F32 };
+            let model = d3fields::dinov2::Dinov2::load(&model)?.with_precision(precision);
+            let engine = engine(backend)?;
             let order = if bgr { d3fields::dinov2::ChannelOrder::Bgr } else { d3fields::dinov2::ChannelOrder::Rgb };
-            let run = d3fields::app::features::write_features(&scene, &model, order, &out)?;
+            let on = model.prepare(&engine)?;
+            let run = d3fields::app::features::write_features(&scene, &on, order, f16, &out)?;
             println!(
-                "{} frames × {} views: {}-channel maps in {:.0} ms a frame (host){}; scene written to {}",
+                "{} frames × {} views: {}-channel {} maps in {:.0} ms a frame ({}){}; scene written to {}",
                 run.frames,
                 run.views,
                 run.channels,
+                if run.f16 { "float16" } else { "float32" },
                 run.per_frame.as_secs_f64() * 1e3,
+                engine.describe(),
                 if run.goal { ", and the goal image's" } else { "" },
                 out.display()
             );

@@ -560,9 +560,7 @@ impl Dinov2 {
     /// (replacing any recorded map): the frame the public implementation fuses. Every view
     /// needs colour.
     pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
-        let host = self.host()?;
-        let batches = self.frame_batches(frame, order)?;
-        Ok(crate::kernel::vit::frame_from_tokens(frame, &batches, |batch| Ok(host.vit.tokens(batch)?.0))?)
+        self.host()?.frame_features(frame, order)
     }
 
     /// `goal` with its descriptor map computed from the goal image (replacing the recorded one),
@@ -575,7 +573,7 @@ impl Dinov2 {
 
     /// The descriptor map of a colour map as frames and goals hold it (RGB in [0, 1]).
     pub fn color_features(&self, color: &AttributeMap, order: ChannelOrder) -> Result<AttributeMap, Dinov2Error> {
-        self.features(&rgb8(color), color.width as usize, color.height as usize, order)
+        self.host()?.color_features(color, order)
     }
 
     /// The same model (the same weights, shared) held by engines at `precision`: what
@@ -744,6 +742,22 @@ impl OnEngine {
         t.total += prepared;
         let c = self.model.config().width;
         Ok((tokens.into_iter().map(|m| AttributeMap::new(batch.cols as u32, batch.rows as u32, c, m)).collect(), t))
+    }
+
+    /// `frame` with every view's descriptor map computed from its colour image on the engine
+    /// and read back ([`Dinov2::frame_features`] on the host, at this preparation's
+    /// precision). Every view needs colour.
+    pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
+        let batches = self.model.frame_batches(frame, order)?;
+        Ok(crate::kernel::vit::frame_from_tokens(frame, &batches, |batch| Ok(self.vit.tokens(batch)?.0))?)
+    }
+
+    /// The descriptor map of a colour map as frames and goals hold it (RGB in [0, 1]),
+    /// computed on the engine ([`Dinov2::color_features`] on the host).
+    pub fn color_features(&self, color: &AttributeMap, order: ChannelOrder) -> Result<AttributeMap, Dinov2Error> {
+        let (w, h) = (color.width as usize, color.height as usize);
+        let (mut maps, _) = self.features_batch(&[&rgb8(color)], w, h, order)?;
+        maps.pop().ok_or_else(|| Dinov2Error::Image("no map computed".into()))
     }
 
     /// A descriptor source for fields on this model's engine
