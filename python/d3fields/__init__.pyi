@@ -52,8 +52,15 @@ class Engine:
         projection: Optional[npt.NDArray[np.float32]] = None,
         weighted: bool = False,
         f16: bool = False,
+        features: Optional[Dinov2] = None,
+        bgr: bool = False,
     ) -> Field:
-        """Uploads a frame; a later fuse on the same engine replaces the returned field."""
+        """Uploads a frame; a later fuse on the same engine replaces the returned field. With
+        `features`, the descriptor maps are computed from the colour images by that model on this
+        engine (on a GPU they never leave the device); the frame's own maps are not used."""
+    def features(self, images: List[npt.NDArray[np.uint8]], model: Dinov2, bgr: bool = False) -> List[Any]:
+        """The (H/10, W/10, C) float32 maps of (H, W, 3) uint8 images of one size, computed by
+        `model` on this engine (its weights uploaded once per engine) and read back."""
 
 class Field:
     """A frame uploaded to an engine."""

@@ -294,9 +294,9 @@ def process_episode(
                 nxt = g + i + 1
                 if nxt < len(frames):
                     pending = reader.submit(_read, scene, frames[nxt])
-                if model is not None:
-                    frame = model.frame(frame)
-                field = engine.fuse(frame, mu=scene.mu)
+                # With a model the engine computes the maps from the colour images (on a GPU
+                # engine on the device, where the fusion reads them).
+                field = engine.fuse(frame, mu=scene.mu, features=model)
                 rows.append(
                     field.semantic_points(
                         count=options.count,
