@@ -166,6 +166,18 @@ def test_descriptors_computed_from_colour(dataset, tmp_path):
         count=COUNT, workspace=scene.workspace, references=refs, outputs=["dist", "similarity"])
     z = np.load(tmp_path / "out" / "ep03" / e["files"][0]["file"])
     np.testing.assert_array_equal(z["similarity"][0], want["similarity"])
+    # dinov2-f16:PATH holds the model in float16 weights and activations on the worker's engine
+    # (the CPU twin here rounds as the GPU does): nearly the float32 similarities, not them.
+    opts16 = batch.Options(count=COUNT, outputs=("positions", "dist", "similarity"), group=1, backend="cpu",
+                           features=f"dinov2-f16:{model}")
+    m16 = batch.run([str(dataset["good"] / "ep03")], str(tmp_path / "out16"), opts16, str(tmp_path / "refs96.npy"))
+    assert not m16["failures"]
+    z16 = np.load(tmp_path / "out16" / "ep03" / m16["episodes"][0]["files"][0]["file"])
+    np.testing.assert_array_equal(z16["positions"], z["positions"])
+    d = np.abs(z16["similarity"] - z["similarity"]).max()
+    assert 0.0 < d < 1e-2, d
+    with pytest.raises(batch.JobError, match="dinov2-f16:PATH"):
+        batch.Options(features="dinov3:x").check(None)
 
 
 def free_port():

@@ -37,7 +37,8 @@ def main(argv=None) -> int:
     r.add_argument("--frames", help="A..B (inclusive) or T; default every frame")
     r.add_argument("--group", type=int, default=d.group, help=f"frames per file (default {d.group})")
     r.add_argument("--features", default=d.features,
-                   help="recording (the episodes' descriptor maps) or dinov2:PATH (DINOv2 weights, on colour)")
+                   help="recording (the episodes' descriptor maps), dinov2:PATH (DINOv2 weights, on colour) "
+                        "or dinov2-f16:PATH (the same in float16 weights and activations)")
     r.add_argument("--backend", default=d.backend, help="auto, cpu or gpu (default auto)")
     r.add_argument("--workspace", type=_workspace, help="x0,y0,z0,x1,y1,z1 (default: each scene.json's)")
     r.add_argument("--workers", type=int, default=0, help="Ray workers; 0 runs in this process (default)")

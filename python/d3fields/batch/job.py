@@ -47,8 +47,10 @@ from d3fields.files import write_atomic
 #: The outputs a job can write (``positions`` always is).
 OUTPUTS = ("positions", "dist", "similarity", "instance", "color")
 #: Descriptor sources: the recording's maps, or ``dinov2:PATH``, DINOv2 (``d3fields.Dinov2``)
-#: on each view's colour image.
-FEATURES = ("recording", "dinov2:PATH")
+#: on each view's colour image (``dinov2-f16:PATH``: in float16 weights and activations).
+FEATURES = ("recording", "dinov2:PATH", "dinov2-f16:PATH")
+#: The DINOv2 schemes of ``--features`` and the precision each holds the model at.
+MODEL_SCHEMES = (("dinov2:", "f32"), ("dinov2-f16:", "f16"))
 #: The fixed timestamp of every zip entry (the earliest a zip can hold), for identical bytes.
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 STAGING = ".staging"
@@ -94,9 +96,9 @@ class Options:
             raise JobError("the outputs must include positions")
         if ("similarity" in self.outputs) != (references is not None):
             raise JobError("the similarity output and --similarity R.npy go together: give both or neither")
-        if self.features != "recording" and not self.features.startswith("dinov2:"):
+        if self.features != "recording" and self.model_path() is None:
             raise JobError(f"--features must be one of {', '.join(FEATURES)}, not {self.features!r}")
-        if self.features.startswith("dinov2:") and not Path(self.model_path()).is_file():
+        if self.model_path() is not None and not Path(self.model_path()).is_file():
             raise JobError(
                 f"--features {self.features}: no weights file {self.model_path()} (a safetensors file; convert the "
                 "authors' .pth with python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors)"
@@ -105,8 +107,12 @@ class Options:
             raise JobError(f"--frames {self.frames[0]}..{self.frames[1]} is not a range")
 
     def model_path(self) -> Optional[str]:
-        """The DINOv2 weights of ``dinov2:PATH``, or None."""
-        return self.features.split(":", 1)[1] if self.features.startswith("dinov2:") else None
+        """The DINOv2 weights of ``dinov2:PATH`` or ``dinov2-f16:PATH``, or None."""
+        return next((self.features[len(s) :] for s, _ in MODEL_SCHEMES if self.features.startswith(s)), None)
+
+    def model_precision(self) -> str:
+        """The precision the worker's engine holds the model at ("f32" unless ``dinov2-f16:``)."""
+        return next((p for s, p in MODEL_SCHEMES if self.features.startswith(s)), "f32")
 
     def to_json(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -151,8 +157,9 @@ def model_digest(path: Optional[str]) -> Optional[str]:
 
 
 def load_model(options: "Options"):
-    """The DINOv2 model of ``--features dinov2:PATH`` (built once per worker), or None."""
-    return d3fields.Dinov2(options.model_path()) if options.model_path() else None
+    """The DINOv2 model of ``--features dinov2[-f16]:PATH`` (built once per worker), or None."""
+    path = options.model_path()
+    return d3fields.Dinov2(path, precision=options.model_precision()) if path else None
 
 
 def parse_frames(text: Optional[str]) -> Optional[Tuple[int, int]]:
