@@ -872,7 +872,7 @@ fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
     let d = worst(&got[0], &got[2]);
     assert!(d < 2e-2 && d > 0.0, "float16 GPU against float32 CPU fused descriptors: max |Δ| {d}");
     // Planning on the device's maps (keypoints, their descriptors and the goal match from the
-    // field the device fused; the goal image's map on the host): the CPU's plan, to rounding.
+    // field the device fused; the goal image's map computed on the device too): the CPU's plan, to rounding.
     copy_dir(&bundled_scene().join("goal"), &dir.path().join("goal"));
     let mut actions = Vec::new();
     for backend in ["cpu", "gpu"] {
@@ -891,6 +891,17 @@ fn dinov2_maps_on_a_gpu_engine_fuse_and_plan_as_the_host_computes_them() {
     assert_eq!(actions[0].len(), actions[1].len());
     let worst = actions[0].iter().zip(&actions[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
     assert!(worst < 1e-4, "GPU against CPU planned actions: max |Δ| {worst} ({actions:?})");
+    // A rearrangement decision the same way (the model prepared once on the GPU for the goal
+    // image and the session's frames): on one camera both backends stop with the same typed
+    // error.
+    let mut errors = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let out = dir.path().join(format!("rearrange_{backend}"));
+        let quick = ["--samples", "64", "--iters", "3", "--backend", backend];
+        let err = run_fail(cli(&[&"rearrange", &dir.path(), &"--features", &model_arg, &"--out", &out]).args(quick));
+        errors.push(err.lines().filter(|l| l.starts_with("error")).collect::<Vec<_>>().join("\n"));
+    }
+    assert!(!errors[0].is_empty() && errors[0] == errors[1], "{errors:?}");
     // A mesh coloured by the PCA of the device's maps (fitted on the fused descriptors at its
     // vertices, the maps never on the host): the CPU's directions, to rounding.
     let mut fits = Vec::new();

@@ -129,10 +129,36 @@ pub fn device_field(
     model: Option<&crate::dinov2::Dinov2>,
 ) -> Result<crate::field::Field, AppError> {
     let mut field = crate::field::Field::new(engine, params)?;
-    if let Some(m) = model.filter(|_| engine.is_gpu()) {
-        field.set_descriptor_source(Some(m.prepare(engine)?.source(crate::dinov2::ChannelOrder::Rgb)))?;
+    if let Some(on) = prepared_on_gpu(engine, model)? {
+        field.set_descriptor_source(Some(on.source(crate::dinov2::ChannelOrder::Rgb)))?;
     }
     Ok(field)
+}
+
+/// `model` prepared on `engine` when it is a GPU engine (the maps computed there never reach
+/// the host), else none: the CPU backend's maps are computed on the host, the same work.
+pub fn prepared_on_gpu(
+    engine: &crate::engine::Engine,
+    model: Option<&crate::dinov2::Dinov2>,
+) -> Result<Option<crate::dinov2::OnEngine>, AppError> {
+    Ok(model.filter(|_| engine.is_gpu()).map(|m| m.prepare(engine)).transpose()?)
+}
+
+/// `goal` with its descriptor map computed by `model` (DINOv2, RGB order) when one is given:
+/// by `on` (its [`prepared_on_gpu`] preparation: on the device, at the model's precision, as
+/// the frames' maps are; read back, since the goal matching takes it from the host), else on
+/// the host.
+pub fn goal_with_maps(
+    goal: crate::goal::Goal,
+    model: Option<&crate::dinov2::Dinov2>,
+    on: Option<&crate::dinov2::OnEngine>,
+) -> Result<crate::goal::Goal, AppError> {
+    let order = crate::dinov2::ChannelOrder::Rgb;
+    Ok(match (on, model) {
+        (Some(on), _) => on.goal_features(&goal, order)?,
+        (None, Some(m)) => m.goal_features(&goal, order)?,
+        (None, None) => goal,
+    })
 }
 
 /// Frame `t` for a field that computes its maps (`on_device`: [`device_field`] with a source):

@@ -56,19 +56,15 @@ pub fn run_with(
     mut progress: impl FnMut(usize),
 ) -> Result<RearrangeRun, AppError> {
     let order = crate::dinov2::ChannelOrder::Rgb;
-    let goal = match model {
-        Some(m) => m.goal_features(&goal, order)?,
-        None => goal,
-    };
+    // On a GPU engine the model is prepared there once: the goal image's map and (through the
+    // session) every frame's are computed on the device.
+    let on = super::prepared_on_gpu(engine, model)?;
+    let goal = super::goal_with_maps(goal, model, on.as_ref())?;
     let mut session = Rearranger::new(engine, goal, settings)?;
-    // On a GPU engine the session computes the frames' maps on the device.
-    let on_device = match model.filter(|_| engine.is_gpu()) {
-        Some(m) => {
-            session.set_descriptor_source(Some(m.prepare(engine)?.source(order)))?;
-            true
-        }
-        None => false,
-    };
+    let on_device = on.is_some();
+    if let Some(on) = &on {
+        session.set_descriptor_source(Some(on.source(order)))?;
+    }
     let mut observation = None;
     let mut observe_times = Vec::with_capacity(frames.len());
     for (k, &t) in frames.iter().enumerate() {

@@ -137,10 +137,10 @@ pub fn run_with(
         None => scene.last_frame()?,
     };
     let (goal, camera) = goal_and_camera(scene, job)?;
-    let goal = match model {
-        Some(m) => m.goal_features(&goal, crate::dinov2::ChannelOrder::Rgb)?,
-        None => goal,
-    };
+    // The goal image's map on the device on a GPU engine (`instances_at_with` prepares the
+    // model again for the frame's field: a second upload of the weights, against the host
+    // pass over the goal image it replaces).
+    let goal = super::goal_with_maps(goal, model, super::prepared_on_gpu(engine, model)?.as_ref())?;
     progress(1);
     let instances = instances_at_with(scene, engine, t, &job.keypoints, model)?;
     progress(2);

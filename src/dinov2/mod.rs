@@ -566,9 +566,7 @@ impl Dinov2 {
     /// `goal` with its descriptor map computed from the goal image (replacing the recorded one),
     /// so it matches frames whose maps this model computed.
     pub fn goal_features(&self, goal: &Goal, order: ChannelOrder) -> Result<Goal, Dinov2Error> {
-        let mut out = goal.clone();
-        out.features = self.color_features(&goal.color, order)?;
-        Ok(out)
+        self.host()?.goal_features(goal, order)
     }
 
     /// The descriptor map of a colour map as frames and goals hold it (RGB in [0, 1]).
@@ -750,6 +748,14 @@ impl OnEngine {
     pub fn frame_features(&self, frame: &Frame, order: ChannelOrder) -> Result<Frame, Dinov2Error> {
         let batches = self.model.frame_batches(frame, order)?;
         Ok(crate::kernel::vit::frame_from_tokens(frame, &batches, |batch| Ok(self.vit.tokens(batch)?.0))?)
+    }
+
+    /// `goal` with its descriptor map computed from the goal image on the engine
+    /// ([`Dinov2::goal_features`] on the host).
+    pub fn goal_features(&self, goal: &Goal, order: ChannelOrder) -> Result<Goal, Dinov2Error> {
+        let mut out = goal.clone();
+        out.features = self.color_features(&goal.color, order)?;
+        Ok(out)
     }
 
     /// The descriptor map of a colour map as frames and goals hold it (RGB in [0, 1]),
