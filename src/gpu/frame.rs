@@ -390,9 +390,9 @@ fn upload_set(
 }
 
 /// A descriptor set of `channels` float32 channels (float16 pairs with `f16`) for maps of
-/// `dims` (width, height per view), its buffers allocated and grouped to fit one binding each but not yet written; with
-/// each view's place (its group's buffer and the byte offset of its first cell) for the kernel
-/// that writes them (the projection, or the vision transformer).
+/// `dims` (width, height per view), its buffers allocated and grouped to fit one binding each
+/// but not yet written; with each view's place (its group's buffer and the byte offset of its
+/// first cell) for the kernel that writes them (the projection, or the vision transformer).
 pub(crate) fn allocate_features(
     ctx: &GpuContext,
     what: &'static str,
