@@ -80,25 +80,6 @@ pub fn loop_limit(info: &wgpu::AdapterInfo) -> Option<u64> {
     llvmpipe.then_some(LLVMPIPE_LOOP_LIMIT)
 }
 
-/// The error for `work` whose shader invocations could loop `needs` times, past the adapter's
-/// `limit` ([`loop_limit`]); `fewer` names what the caller could cut.
-pub(crate) fn past_loop_limit(
-    what: &'static str,
-    work: String,
-    needs: u64,
-    limit: u64,
-    info: &wgpu::AdapterInfo,
-    fewer: &str,
-) -> GpuError {
-    GpuError::Unsupported {
-        what,
-        message: format!(
-            "{work} need up to {needs} loop iterations in one shader invocation, and this adapter ({}) stops an invocation's loops after {limit} without an error; use the CPU backend, or fewer {fewer}",
-            info.name
-        ),
-    }
-}
-
 /// A kernel's layout (or driver) chosen by adapter type: what a hardware GPU runs fastest, and
 /// what a CPU adapter does, where barriers, many dispatches or emulated 64-bit arithmetic run as
 /// host code. `GpuOptions` forces either; the parity tests run both.

@@ -173,7 +173,6 @@ impl GpuContext {
         Ok(())
     }
 
-    /// Checks that a buffer of `bytes` fits one storage binding.
     /// The most loop iterations one shader invocation may run on this adapter, where it caps
     /// them ([`adapter::loop_limit`]).
     pub(crate) fn loop_limit(&self) -> Option<u64> {
@@ -190,13 +189,19 @@ impl GpuContext {
         fewer: &str,
     ) -> Result<(), GpuError> {
         match self.loop_limit() {
-            Some(limit) if needs > limit => {
-                Err(adapter::past_loop_limit(what, work(), needs, limit, &self.info, fewer))
-            }
+            Some(limit) if needs > limit => Err(GpuError::Unsupported {
+                what,
+                message: format!(
+                    "{} need up to {needs} loop iterations in one shader invocation, and this adapter ({}) stops an invocation's loops after {limit} without an error; use the CPU backend, or fewer {fewer}",
+                    work(),
+                    self.info.name
+                ),
+            }),
             _ => Ok(()),
         }
     }
 
+    /// Checks that a buffer of `bytes` fits one storage binding.
     pub(crate) fn check_binding(&self, what: &'static str, bytes: u64) -> Result<(), GpuError> {
         let limit = self.max_binding();
         if bytes > limit {

@@ -97,23 +97,15 @@ impl GoalMatchKernel {
         // Where the adapter caps an invocation's loop iterations, a band holds few enough cells
         // that a thread's walk over its share of them (a C-channel cosine each), the
         // soft-argmax's cosine and the reductions stay under the cap.
+        // A map too wide for even one row a band is refused.
         let band = match ctx.loop_limit() {
             Some(loops) => {
+                let wg = self.pipeline.width as u64;
                 let (per_cell, fixed) = (c as u64 + 1, c as u64 + 128);
-                let rows = (loops.saturating_sub(fixed) / per_cell * 64 / w.max(1) as u64) as usize;
-                if rows == 0 {
-                    let needs = (w as u64).div_ceil(64) * per_cell + fixed;
-                    let work = format!("a descriptor map {w} cells wide with {c} channels");
-                    return Err(super::adapter::past_loop_limit(
-                        "goal matching",
-                        work,
-                        needs,
-                        loops,
-                        &ctx.info,
-                        "channels (project the descriptors) or cells",
-                    ));
-                }
-                band.min(rows)
+                let one_row = (w as u64).div_ceil(wg) * per_cell + fixed;
+                let work = || format!("a descriptor map {w} cells wide with {c} channels");
+                ctx.check_loops("goal matching", one_row, work, "channels (project the descriptors) or cells")?;
+                band.min((loops.saturating_sub(fixed) / per_cell * wg / w.max(1) as u64) as usize)
             }
             None => band,
         };

@@ -432,11 +432,7 @@ impl Backend for GpuBackend {
         }
         // The host drives the loop, one pile submission per iteration (CPU adapters, or a batch
         // over one binding).
-        crate::kernel::mpc::solve(mpc, |batch| {
-            let t0 = std::time::Instant::now();
-            let costs = pile.costs(ctx, scratch, &inputs, batch, m)?;
-            Ok::<_, FieldError>((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
-        })
+        crate::kernel::mpc::solve_timed(mpc, |batch| Ok::<_, FieldError>(pile.costs(ctx, scratch, &inputs, batch, m)?))
     }
 
     fn prepare_vit(&mut self, key: VitKey, weights: &VitWeights, precision: VitPrecision) -> Result<(), FieldError> {

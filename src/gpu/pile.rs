@@ -30,12 +30,12 @@ pub(crate) struct PileKernel {
 /// near the pusher in every push, for the learned model): its share of the particles loaded,
 /// swept, corrected (each scanning the pile) and written back per push, then its particles'
 /// scans of the goal, its goal particles' scans of the pile and the two reductions.
-fn loop_iterations(problem: &PileProblem<'_>) -> u64 {
-    let wg = 64u64;
+/// `wg` is the pipeline's workgroup width.
+fn loop_iterations(problem: &PileProblem<'_>, wg: u64) -> u64 {
     let (n, g, t) = (problem.particles.len() as u64, problem.goal.len() as u64, problem.horizon as u64);
     let (mine, goals) = (n.div_ceil(wg), g.div_ceil(wg));
     let push = if problem.model.net().is_some() { mine + mine * (n + 1) + mine } else { mine };
-    mine + t * push + mine * (g + 1) + goals * (n + 1) + 2 * 6
+    mine + t * push + mine * (g + 1) + goals * (n + 1) + 2 * wg.ilog2() as u64
 }
 
 impl PileKernel {
@@ -57,7 +57,7 @@ impl PileKernel {
         use wgpu::BufferUsages as U;
         ctx.check_loops(
             "pile rollouts",
-            loop_iterations(problem),
+            loop_iterations(problem, self.pipeline.width as u64),
             || {
                 let model = if problem.model.net().is_some() { "the learned model" } else { "the sweep" };
                 let (n, g, t) = (problem.particles.len(), problem.goal.len(), problem.horizon);

@@ -87,9 +87,10 @@ impl RolloutKernel {
         // fixed-size loops are unrolled by the compiler): per step a contact search over the
         // thread's keypoints (and a 64-thread reduction in the workgroup layout), then the
         // cost's sum over them.
-        let (t, k64) = (problem.horizon as u64, k as u64);
+        let (t, k64, wg) = (problem.horizon as u64, k as u64, self.workgroup.width as u64);
         let per_thread = t * (k64 + 1) + k64;
-        let per_group = t * (k64.div_ceil(64) + 7) + k64.div_ceil(64) + 6;
+        let (mine, halvings) = (k64.div_ceil(wg), wg.ilog2() as u64);
+        let per_group = t * (mine + halvings + 1) + mine + halvings;
         let work = || format!("{k} keypoints over {} steps", problem.horizon);
         ctx.check_loops("rollouts", per_group, work, "keypoints or steps")?;
         let thread_fits = ctx.loop_limit().is_none_or(|l| per_thread <= l);

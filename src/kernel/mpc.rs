@@ -218,6 +218,19 @@ pub(crate) fn update(
     }
 }
 
+/// [`solve`] around `costs` of a batch, each batch's time counted as compute (for backends
+/// whose batches have no kernel or transfer times of their own).
+pub(crate) fn solve_timed<E>(
+    p: &MpcProblem<'_>,
+    mut costs: impl FnMut(&[f32]) -> Result<Vec<f32>, E>,
+) -> Result<MpcSolution, E> {
+    solve(p, |batch| {
+        let t0 = Instant::now();
+        let costs = costs(batch)?;
+        Ok((costs, RolloutTimings { compute: t0.elapsed(), ..Default::default() }))
+    })
+}
+
 /// The solve on the host around `evaluate` (costs of a batch and the backend's time), one
 /// round trip per iteration.
 pub(crate) fn solve<E>(
