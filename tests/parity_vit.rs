@@ -306,3 +306,29 @@ fn bad_batches_and_models_are_typed_errors() {
         }
     }
 }
+
+/// Preparing a model again on the same GPU engine (or a clone) at the same precision while an
+/// earlier preparation lives shares its weights (`Dinov2::prepare_with`): no new buffers.
+/// Another precision uploads its own.
+#[test]
+fn a_live_preparation_is_shared_not_uploaded_again() {
+    let mut rng = Rng::new(seed("vit shared preparation"));
+    let Some(gpu) = gpu_backend() else { return };
+    let engine = Engine::from_gpu(gpu);
+    let m = model(&mut rng, 64, 2, 2, 0);
+    let bytes = |e: &Engine| e.device_objects().unwrap().unwrap().buffer_bytes;
+    let before = bytes(&engine);
+    let first = m.prepare(&engine).unwrap();
+    let one = bytes(&engine);
+    assert!(one > before, "the first preparation uploads the weights");
+    let again = m.prepare(&engine.clone()).unwrap();
+    assert_eq!(bytes(&engine), one, "a second preparation while the first lives shares it");
+    let half = m.prepare_with(&engine, VitPrecision::F16Weights).unwrap();
+    assert!(bytes(&engine) > one, "another precision uploads its own");
+    // Both preparations run the one model.
+    let img = random_image(&mut rng, 100, 60);
+    let (a, _) = first.features_batch(&[&img], 100, 60, ChannelOrder::Rgb).unwrap();
+    let (b, _) = again.features_batch(&[&img], 100, 60, ChannelOrder::Rgb).unwrap();
+    assert_eq!(a[0].data, b[0].data);
+    drop(half);
+}

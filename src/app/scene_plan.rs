@@ -137,12 +137,13 @@ pub fn run_with(
         None => scene.last_frame()?,
     };
     let (goal, camera) = goal_and_camera(scene, job)?;
-    // The goal image's map on the device on a GPU engine (`instances_at_with` prepares the
-    // model again for the frame's field: a second upload of the weights, against the host
-    // pass over the goal image it replaces).
-    let goal = super::goal_with_maps(goal, model, super::prepared_on_gpu(engine, model)?.as_ref())?;
+    // The goal image's map on the device on a GPU engine; the frame's field then shares this
+    // preparation (`Dinov2::prepare_with`), so the weights are uploaded once.
+    let on = super::prepared_on_gpu(engine, model)?;
+    let goal = super::goal_with_maps(goal, model, on.as_ref())?;
     progress(1);
     let instances = instances_at_with(scene, engine, t, &job.keypoints, model)?;
+    drop(on);
     progress(2);
     let object = find_object(&instances, &job.object).map_err(plan::PlanError::from)?;
     progress(3);

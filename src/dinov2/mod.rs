@@ -165,6 +165,9 @@ struct Model {
     pos: Vec<f32>,
     /// The model on a CPU engine, made at the first host call.
     host: OnceLock<Arc<Vit>>,
+    /// Its preparations on engines ([`Dinov2::prepare_with`]) and their precisions, held weakly:
+    /// preparing again on the same engine at the same precision while one lives shares it.
+    prepared: std::sync::Mutex<Vec<(VitPrecision, std::sync::Weak<Vit>)>>,
     /// The positional embedding interpolated to each grid met so far (a camera's frames all
     /// have one: it is interpolated once, not every frame).
     grids: std::sync::Mutex<BTreeMap<(usize, usize), Arc<Positions>>>,
@@ -428,7 +431,14 @@ impl Dinov2 {
 
     fn assemble(config: Config, weights: VitWeights, pos: Vec<f32>) -> Self {
         Self {
-            inner: Arc::new(Model { config, weights, pos, host: OnceLock::new(), grids: Default::default() }),
+            inner: Arc::new(Model {
+                config,
+                weights,
+                pos,
+                host: OnceLock::new(),
+                prepared: Default::default(),
+                grids: Default::default(),
+            }),
             precision: VitPrecision::F32,
         }
     }
@@ -540,8 +550,7 @@ impl Dinov2 {
         height: usize,
         order: ChannelOrder,
     ) -> Result<AttributeMap, Dinov2Error> {
-        let (mut maps, _) = self.features_batch(&[image], width, height, order)?;
-        maps.pop().ok_or_else(|| Dinov2Error::Image("no map computed".into()))
+        self.host()?.features(image, width, height, order)
     }
 
     /// The descriptor maps of several `height × width × 3` RGB images of one size, computed as
@@ -596,9 +605,29 @@ impl Dinov2 {
     /// [`Self::prepare`] at a precision: [`VitPrecision::F16Weights`] holds the matrices as
     /// float16 (ViT-L/14's 1.2 GB of weights in 0.6 GB), [`VitPrecision::F16`] the activations
     /// between kernels too (ViT-L/14's at 4 views of 672 × 896 in 358 MB instead of 585 MB), on
-    /// every engine the same rounded values.
+    /// every engine the same rounded values. While an earlier preparation on the same engine
+    /// (or a clone of it) at the same precision lives, this one shares its weights: a command
+    /// that computes the goal image's map and then the frames' uploads them once.
     pub fn prepare_with(&self, engine: &Engine, precision: VitPrecision) -> Result<OnEngine, Dinov2Error> {
-        Ok(OnEngine { model: self.clone(), vit: Arc::new(engine.prepare_vit_with(&self.inner.weights, precision)?) })
+        // A poisoned lock only means another thread panicked: prepare afresh.
+        let live = self.inner.prepared.lock().ok().and_then(|mut list| {
+            list.retain(|(_, vit)| vit.strong_count() > 0);
+            list.iter()
+                .filter(|(p, _)| *p == precision)
+                .filter_map(|(_, vit)| vit.upgrade())
+                .find(|vit| vit.check_engine(engine).is_ok())
+        });
+        let vit = match live {
+            Some(vit) => vit,
+            None => {
+                let vit = Arc::new(engine.prepare_vit_with(&self.inner.weights, precision)?);
+                if let Ok(mut list) = self.inner.prepared.lock() {
+                    list.push((precision, Arc::downgrade(&vit)));
+                }
+                vit
+            }
+        };
+        Ok(OnEngine { model: self.clone(), vit })
     }
 
     /// The model on the CPU engine of the host path, prepared at the first call.
@@ -758,12 +787,23 @@ impl OnEngine {
         Ok(out)
     }
 
+    /// The descriptor map of one `height × width × 3` RGB image, computed on the engine and
+    /// read back ([`Dinov2::features`] on the host).
+    pub fn features(
+        &self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        order: ChannelOrder,
+    ) -> Result<AttributeMap, Dinov2Error> {
+        let (mut maps, _) = self.features_batch(&[image], width, height, order)?;
+        maps.pop().ok_or_else(|| Dinov2Error::Image("no map computed".into()))
+    }
+
     /// The descriptor map of a colour map as frames and goals hold it (RGB in [0, 1]),
     /// computed on the engine ([`Dinov2::color_features`] on the host).
     pub fn color_features(&self, color: &AttributeMap, order: ChannelOrder) -> Result<AttributeMap, Dinov2Error> {
-        let (w, h) = (color.width as usize, color.height as usize);
-        let (mut maps, _) = self.features_batch(&[&rgb8(color)], w, h, order)?;
-        maps.pop().ok_or_else(|| Dinov2Error::Image("no map computed".into()))
+        self.features(&rgb8(color), color.width as usize, color.height as usize, order)
     }
 
     /// A descriptor source for fields on this model's engine
