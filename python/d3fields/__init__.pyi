@@ -129,6 +129,10 @@ class Frame:
     def feature_channels(self) -> Optional[int]: ...
     def pixel_descriptor(self, view: int, u: float, v: float) -> npt.NDArray[np.float32]: ...
 
+def dinov2_spec(spec: str) -> Optional[Tuple[str, str]]:
+    """(weights path, precision name) of a ``dinov2:PATH`` or ``dinov2-f16:PATH`` descriptor
+    source, None for any other value."""
+
 class Dinov2:
     """A DINOv2 ViT/14 (the authors' or Hugging Face's safetensors layout; convert the authors'
     .pth with `python -m d3fields.tools convert-dinov2 IN.pth OUT.safetensors`), run on the host."""

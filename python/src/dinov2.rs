@@ -28,14 +28,21 @@ fn timings_dict<'py>(py: Python<'py>, t: &d3fields::dinov2::Timings) -> PyResult
     Ok(d)
 }
 
-/// `precision` by its Python name: "f32", "f16_weights" or "f16".
+/// `precision` by its name (`VitPrecision::NAMED`: "f32", "f16_weights" or "f16").
 fn precision_of(precision: &str) -> PyResult<VitPrecision> {
-    match precision {
-        "f32" => Ok(VitPrecision::F32),
-        "f16_weights" => Ok(VitPrecision::F16Weights),
-        "f16" => Ok(VitPrecision::F16),
-        other => Err(raise(format!("precision '{other}': expected 'f32', 'f16_weights' or 'f16'"))),
-    }
+    VitPrecision::from_name(precision).ok_or_else(|| {
+        let names: Vec<String> = VitPrecision::NAMED.iter().map(|(n, _)| format!("'{n}'")).collect();
+        let (last, rest) = names.split_last().expect("named precisions");
+        raise(format!("precision '{precision}': expected {} or {last}", rest.join(", ")))
+    })
+}
+
+/// The weights path and precision name of a `dinov2:PATH` or `dinov2-f16:PATH` descriptor
+/// source (`d3fields::dinov2::FEATURE_SCHEMES`), None for any other value: the simulator's and
+/// the dataset job's `--features`.
+#[pyfunction]
+pub(crate) fn dinov2_spec(spec: &str) -> Option<(String, &'static str)> {
+    d3fields::dinov2::feature_spec(spec).map(|(path, p)| (path.to_string(), p.name()))
 }
 
 pub(crate) fn order(bgr: bool) -> ChannelOrder {
@@ -162,11 +169,7 @@ impl Dinov2 {
     /// "f32", "f16_weights" or "f16": how engines hold the model.
     #[getter]
     fn precision(&self) -> &'static str {
-        match self.inner.precision() {
-            VitPrecision::F32 => "f32",
-            VitPrecision::F16Weights => "f16_weights",
-            VitPrecision::F16 => "f16",
-        }
+        self.inner.precision().name()
     }
 
     /// {"width", "depth", "heads", "registers", "weight_bytes"}.

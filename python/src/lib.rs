@@ -933,6 +933,7 @@ fn d3fields_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<planning::Goal>()?;
     m.add_class::<rearrange::Rearranger>()?;
     m.add_class::<dinov2::Dinov2>()?;
+    m.add_function(wrap_pyfunction!(dinov2::dinov2_spec, m)?)?;
     m.add_function(wrap_pyfunction!(planning::match_goal, m)?)?;
     m.add_function(wrap_pyfunction!(planning::plan, m)?)?;
     m.add_function(wrap_pyfunction!(planning::plan_pile, m)?)?;

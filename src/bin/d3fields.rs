@@ -271,7 +271,7 @@ enum Command {
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
         /// Descriptor maps: `recording` (the scene's, the default) or `dinov2[-f16]:W.safetensors`
-        /// (every frame's computed from its colour images by DINOv2 on the host).
+        /// (every frame's computed from its colour images by DINOv2 on the engine).
         #[arg(long, default_value = "recording")]
         features: String,
         /// Output folder.
@@ -321,7 +321,7 @@ enum Command {
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
         /// Descriptor maps: `recording` (the scene's and the goal's, the default) or
-        /// `dinov2[-f16]:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
+        /// `dinov2[-f16]:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the engine).
         #[arg(long, default_value = "recording")]
         features: String,
         /// Output folder.
@@ -362,7 +362,7 @@ enum Command {
         #[arg(long, value_parser = closed::<BackendArg>("--backend"))]
         backend: Option<BackendArg>,
         /// Descriptor maps: `recording` (the scene's and the goal's, the default) or
-        /// `dinov2[-f16]:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the host).
+        /// `dinov2[-f16]:W.safetensors` (the frames' and the goal image's computed by DINOv2 on the engine).
         #[arg(long, default_value = "recording")]
         features: String,
         /// Output folder.
@@ -518,8 +518,7 @@ fn model_path(features: &str) -> AnyResult<Option<(&str, d3fields::VitPrecision)
     if features == "recording" {
         return Ok(None);
     }
-    let schemes = [("dinov2:", d3fields::VitPrecision::F32), ("dinov2-f16:", d3fields::VitPrecision::F16)];
-    match schemes.iter().find_map(|(scheme, p)| features.strip_prefix(scheme).map(|path| (path, *p))) {
+    match d3fields::dinov2::feature_spec(features) {
         Some(found) => Ok(Some(found)),
         None => Err(d3fields::app::AppError::Usage(format!(
             "--features {features}: expected `recording`, `dinov2:W.safetensors` or `dinov2-f16:W.safetensors`"

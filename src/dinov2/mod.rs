@@ -146,6 +146,18 @@ impl Config {
     }
 }
 
+/// The DINOv2 schemes of a descriptor-source value (the command line's, the simulator's and the
+/// dataset job's `--features`) and the precision each holds the model at: `dinov2:PATH` float32,
+/// `dinov2-f16:PATH` float16 weights and activations.
+pub const FEATURE_SCHEMES: [(&str, VitPrecision); 2] =
+    [("dinov2:", VitPrecision::F32), ("dinov2-f16:", VitPrecision::F16)];
+
+/// The weights path and precision of a `dinov2:PATH` or `dinov2-f16:PATH` value
+/// ([`FEATURE_SCHEMES`]), none for any other value (each application names its own others).
+pub fn feature_spec(spec: &str) -> Option<(&str, VitPrecision)> {
+    FEATURE_SCHEMES.iter().find_map(|(scheme, p)| spec.strip_prefix(scheme).map(|path| (path, *p)))
+}
+
 /// A DINOv2 ViT/14 with its weights, ready to run (cheap to clone: clones share the weights),
 /// and the precision engines hold it at ([`Self::with_precision`]; float32 unless set).
 #[derive(Debug, Clone)]
@@ -846,3 +858,23 @@ fn rgb8(color: &AttributeMap) -> Vec<u8> {
 
 /// Where a forward pass's time went.
 pub type Timings = crate::engine::VitTimings;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every precision's name parses back to it, and each `--features` scheme gives its path
+    /// and precision; other values are none.
+    #[test]
+    fn names_and_schemes_round_trip() {
+        for (name, p) in VitPrecision::NAMED {
+            assert_eq!((p.name(), VitPrecision::from_name(name)), (name, Some(p)));
+        }
+        assert_eq!(VitPrecision::from_name("f8"), None);
+        assert_eq!(feature_spec("dinov2:a/b.st"), Some(("a/b.st", VitPrecision::F32)));
+        assert_eq!(feature_spec("dinov2-f16:c.st"), Some(("c.st", VitPrecision::F16)));
+        for other in ["recording", "standin", "dinov3:x", "dinov2"] {
+            assert_eq!(feature_spec(other), None, "{other}");
+        }
+    }
+}

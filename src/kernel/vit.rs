@@ -136,6 +136,20 @@ pub enum VitPrecision {
 }
 
 impl VitPrecision {
+    /// Every precision with its name (`"f32"`, `"f16_weights"`, `"f16"`: the Python API's).
+    pub const NAMED: [(&'static str, Self); 3] =
+        [("f32", Self::F32), ("f16_weights", Self::F16Weights), ("f16", Self::F16)];
+
+    /// The precision's name ([`Self::NAMED`]).
+    pub fn name(self) -> &'static str {
+        Self::NAMED.iter().find(|(_, p)| *p == self).map_or("f32", |(n, _)| n)
+    }
+
+    /// The precision of a name ([`Self::NAMED`]), none for another.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::NAMED.iter().find(|(n, _)| *n == name).map(|(_, p)| *p)
+    }
+
     /// Whether the matrices are float16.
     pub fn f16_weights(self) -> bool {
         matches!(self, Self::F16Weights | Self::F16)

@@ -49,8 +49,6 @@ OUTPUTS = ("positions", "dist", "similarity", "instance", "color")
 #: Descriptor sources: the recording's maps, or ``dinov2:PATH``, DINOv2 (``d3fields.Dinov2``)
 #: on each view's colour image (``dinov2-f16:PATH``: in float16 weights and activations).
 FEATURES = ("recording", "dinov2:PATH", "dinov2-f16:PATH")
-#: The DINOv2 schemes of ``--features`` and the precision each holds the model at.
-MODEL_SCHEMES = (("dinov2:", "f32"), ("dinov2-f16:", "f16"))
 #: The fixed timestamp of every zip entry (the earliest a zip can hold), for identical bytes.
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 STAGING = ".staging"
@@ -108,11 +106,13 @@ class Options:
 
     def model_path(self) -> Optional[str]:
         """The DINOv2 weights of ``dinov2:PATH`` or ``dinov2-f16:PATH``, or None."""
-        return next((self.features[len(s) :] for s, _ in MODEL_SCHEMES if self.features.startswith(s)), None)
+        found = d3fields.dinov2_spec(self.features)
+        return found[0] if found else None
 
     def model_precision(self) -> str:
         """The precision the worker's engine holds the model at ("f32" unless ``dinov2-f16:``)."""
-        return next((p for s, p in MODEL_SCHEMES if self.features.startswith(s)), "f32")
+        found = d3fields.dinov2_spec(self.features)
+        return found[1] if found else "f32"
 
     def to_json(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -28,12 +28,13 @@ def feature_model(parser, spec):
     (the session computes the maps on its engine)."""
     if spec == "standin":
         return None
-    for scheme, precision in (("dinov2:", "f32"), ("dinov2-f16:", "f16")):
-        if spec.startswith(scheme):
-            import d3fields
+    import d3fields
 
-            return d3fields.Dinov2(spec[len(scheme) :], precision=precision)
-    parser.error(f"--features {spec}: expected standin, dinov2:PATH or dinov2-f16:PATH")
+    found = d3fields.dinov2_spec(spec)
+    if found is None:
+        parser.error(f"--features {spec}: expected standin, dinov2:PATH or dinov2-f16:PATH")
+    path, precision = found
+    return d3fields.Dinov2(path, precision=precision)
 
 
 def main(argv=None):
