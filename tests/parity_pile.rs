@@ -363,8 +363,7 @@ fn device_pile_solves_match_the_host_loop() {
         let (lower, upper) = (vec![-0.3; 4], vec![0.3; 4]);
         let noise = vec![0.04; 4];
         let nominal: Vec<f32> = (0..t).flat_map(|_| [-0.2, 0.0, 0.1, 0.0]).collect();
-        let bases: Vec<u64> = (0..iterations).map(|_| rng.next_u64()).collect();
-        let scales: Vec<f32> = (0..iterations).map(|i| 0.85f32.powi(i as i32)).collect();
+        let (bases, scales) = common::random_schedule(&mut rng, iterations);
         let mpc = MpcProblem {
             samples: m,
             horizon: t,

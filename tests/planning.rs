@@ -819,8 +819,7 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
             .enumerate()
             .map(|(i, v)| v.clamp(lower[i % lower.len()], upper[i % lower.len()]))
             .collect();
-        let bases: Vec<u64> = (0..n).map(|_| rng.next_u64()).collect();
-        let scales: Vec<f32> = (0..n).map(|i| 0.85f32.powi(i as i32)).collect();
+        let (bases, scales) = common::random_schedule(&mut rng, n);
         let mpc = MpcProblem {
             samples: m,
             horizon: t,

@@ -87,6 +87,14 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], row: usize, skip: &[b
     }
 }
 
+/// A random MPC schedule of `iterations`: fresh stream bases and noise scales shrinking by
+/// 0.85 an iteration (the planner's default decay).
+pub fn random_schedule(rng: &mut Rng, iterations: usize) -> (Vec<u64>, Vec<f32>) {
+    let bases = (0..iterations).map(|_| rng.next_u64()).collect();
+    let scales = (0..iterations).map(|i| 0.85f32.powi(i as i32)).collect();
+    (bases, scales)
+}
+
 /// The tolerances a device MPC solve is held to against the host loop's (relative, with
 /// `abs` of slack for costs near zero).
 pub struct SolveTolerance {
