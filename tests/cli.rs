@@ -532,6 +532,26 @@ fn rearrange_writes_one_decision_and_rejects_bad_input() {
     .sqrt();
     let longest = f64::from(d3fields::plan::dynamics::Push::default().max_length);
     assert!(length <= longest + 1e-5, "a {length} m push, longer than the model's {longest} m");
+    let planned_with: Vec<&str> =
+        action["candidates"].as_array().unwrap().iter().filter_map(|c| c["planned_with"].as_str()).collect();
+    assert_eq!(planned_with, ["push"; 3], "{action}");
+    // The shipped learned model with --confirm-placed: every plan is the learned model's or,
+    // for an object it would leave, the rule's.
+    let confirm = dir.path().join("confirm");
+    run_ok(
+        d3fields()
+            .arg("rearrange")
+            .arg(bundled_scene())
+            .args(["--task", "push", "--dynamics", "learned", "--confirm-placed", "--frames", "3..3"])
+            .args(["--samples", "256", "--iters", "5", "--backend", "cpu", "--out"])
+            .arg(&confirm),
+    );
+    let action: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(confirm.join("action.json")).unwrap()).unwrap();
+    for c in action["candidates"].as_array().unwrap() {
+        let (with, status) = (c["planned_with"].as_str().unwrap(), c["status"].as_str().unwrap());
+        assert!(with == "push-learned" || (with == "push" && status != "placed"), "{action}");
+    }
 
     let bad = |args: &[&str]| {
         run_fail(d3fields().arg("rearrange").arg(bundled_scene()).args(args).arg("--out").arg(dir.path().join("bad")))

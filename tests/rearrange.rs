@@ -4,7 +4,7 @@
 
 mod common;
 
-use d3fields::rearrange::{Action, Outcome, RearrangeError, RearrangeSettings, Rearranger, Status};
+use d3fields::rearrange::{Action, Outcome, Policy, RearrangeError, RearrangeSettings, Rearranger, Status};
 use d3fields::scene::truth::Truth;
 use d3fields::scene::Scene;
 use d3fields::tracking::TrackError;
@@ -248,4 +248,121 @@ fn keypoints_left_behind_are_off_the_masks() {
         );
     }
     assert_eq!(on_masks(&frame, &[], "mug"), None);
+}
+
+/// A learned push model whose two members disagree by half of every push's length (each
+/// moves the keypoints that far forward or back from where the rule puts them), charged a
+/// million times over: its plans hardly push at all, so alone it counts every object placed.
+/// With `Policy::confirm_placed` the rule it corrects plans again, and the object the goal
+/// moved is pushed as the rule plans it.
+#[test]
+fn a_learned_models_placed_is_checked_with_the_rule() {
+    use d3fields::io::safetensors::{write_with_metadata, Tensor};
+    use d3fields::plan::{PushModel, Task};
+    use std::collections::BTreeMap;
+    let scene = bundled();
+    let goal = scene.goal().unwrap().unwrap();
+    let dir = common::TempDir::new("confirm-placed");
+    let model = dir.path().join("unsure.safetensors");
+    let shapes: [(&str, [usize; 2]); 13] = [
+        ("enc1.weight", [16, 6]),
+        ("enc1.bias", [16, 1]),
+        ("enc2.weight", [16, 16]),
+        ("enc2.bias", [16, 1]),
+        ("msg.a", [16, 16]),
+        ("msg.b", [16, 2]),
+        ("msg.c", [16, 1]),
+        ("upd.weight", [16, 32]),
+        ("upd.bias", [16, 1]),
+        ("dec1.weight", [16, 16]),
+        ("dec1.bias", [16, 1]),
+        ("dec2.weight", [2, 16]),
+        ("dec2.bias", [2, 1]),
+    ];
+    let mut tensors = BTreeMap::new();
+    for (member, sign) in [(0, 1.0f32), (1, -1.0)] {
+        for (name, [rows, cols]) in shapes {
+            let mut values = vec![0.0f32; rows * cols];
+            // Hidden unit 0 carries the push length (input 3, in units of 20 cm) to the
+            // decoder, whose x output (along the push, in units of 10 cm) is ± it: ±L/2.
+            match name {
+                "enc1.weight" => values[3] = 1.0,
+                "enc2.weight" | "dec1.weight" => values[0] = 1.0,
+                "dec2.weight" => values[0] = sign,
+                _ => {}
+            }
+            let shape = if cols == 1 { vec![rows] } else { vec![rows, cols] };
+            tensors.insert(format!("member{member}.{name}"), Tensor { shape, values });
+        }
+    }
+    let metadata =
+        BTreeMap::from([("base".to_string(), "rule".to_string()), ("disagreement".to_string(), "1e6".to_string())]);
+    std::fs::write(&model, write_with_metadata(&tensors, &metadata)).unwrap();
+    let engine = d3fields::Engine::cpu();
+    let decide = |push_model: PushModel, policy: Policy| {
+        let mut s = RearrangeSettings { task: Task::Push, push_model, policy, ..settings(&scene) };
+        (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
+        let mut session = Rearranger::new(&engine, goal.clone(), s).unwrap();
+        for &t in scene.frames() {
+            session.observe(&scene.frame(t).unwrap()).unwrap();
+        }
+        session.next_action().unwrap()
+    };
+    let learned = PushModel::Learned(Some(model.clone()));
+    let confirm = Policy { confirm_placed: true, ..Policy::default() };
+    let alone = decide(learned.clone(), Policy::default());
+    assert_eq!(alone.action, Action::Done, "{}", alone.reason);
+    assert!(alone.candidates.iter().all(|c| c.status == Status::Placed && c.moved_m < 0.01), "{:?}", alone.candidates);
+    let rule = decide(PushModel::Analytic, Policy::default());
+    let checked = decide(learned.clone(), confirm.clone());
+    let (Action::Push { object, .. }, Action::Push { object: by_rule, .. }) = (&checked.action, &rule.action) else {
+        panic!("expected pushes, got {:?} ({}) and {:?} ({})", checked.action, checked.reason, rule.action, rule.reason)
+    };
+    assert_eq!(object, by_rule, "the object the rule alone pushes: {}", checked.reason);
+    let chosen = checked.chosen().unwrap();
+    assert_eq!(chosen.plan.as_ref().unwrap().task, "push", "planned by the rule: {}", checked.reason);
+    assert!(checked.reason.contains("the plan (the rule's:"), "{}", checked.reason);
+    assert!(chosen.moved_m >= 0.01 || chosen.turned_deg >= 7.5, "{chosen:?}");
+    // Every object's decision is the rule's (its plan was made again with the same seed), and
+    // where the rule leaves it too the learned plan stands.
+    for (c, r) in checked.candidates.iter().zip(&rule.candidates) {
+        assert_eq!((c.id, &c.status), (r.id, &r.status), "{}", checked.reason);
+        let task = c.plan.as_ref().unwrap().task;
+        if c.status == Status::Placed {
+            assert_eq!(task, "push-learned", "object {}", c.id);
+        } else {
+            assert_eq!((task, c.moved_m, c.turned_deg), ("push", r.moved_m, r.turned_deg), "object {}", c.id);
+        }
+    }
+    // Where the rule's plan leaves the object too, it is placed.
+    let lenient = Policy { placed_m: chosen.moved_m + 0.01, placed_deg: chosen.turned_deg + 1.0, ..confirm };
+    let kept = decide(learned, lenient);
+    assert_eq!(kept.action, Action::Done, "{}", kept.reason);
+}
+
+/// A push the robot reported executed that the recording did not follow: the next
+/// observation finds the object off the prediction by the planned motion and moved by almost
+/// nothing (`Attempt::moved`, against `Attempt::error`).
+#[test]
+fn an_executed_push_the_object_did_not_follow_is_measured_as_no_move() {
+    use d3fields::plan::Task;
+    let scene = bundled();
+    let goal = scene.goal().unwrap().unwrap();
+    let engine = d3fields::Engine::cpu();
+    let mut s = RearrangeSettings { task: Task::Push, ..settings(&scene) };
+    (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
+    let mut session = Rearranger::new(&engine, goal, s).unwrap();
+    for &t in scene.frames() {
+        session.observe(&scene.frame(t).unwrap()).unwrap();
+    }
+    let first = session.next_action().unwrap();
+    assert!(matches!(first.action, Action::Push { .. }), "{:?} ({})", first.action, first.reason);
+    let planned = first.chosen().unwrap().moved_m;
+    session.report(first.id, Outcome::Executed).unwrap();
+    assert_eq!(session.attempts()[0].moved, None, "not observed yet");
+    session.observe(&scene.frame(*scene.frames().last().unwrap()).unwrap()).unwrap();
+    let attempt = &session.attempts()[0];
+    let ((moved, turned), (err, _)) = (attempt.moved.unwrap(), attempt.error.unwrap());
+    assert!(moved < 0.005 && turned < 5.0, "the recording's object stays: {moved} m, {turned}°");
+    assert!((err - planned).abs() < 0.01, "off the prediction by {err} m, the plan moved it {planned} m");
 }

@@ -266,6 +266,7 @@ class Rearranger:
         descriptors: str = "fused",
         features: Optional["Dinov2"] = None,
         bgr: bool = False,
+        confirm_placed: Optional[bool] = None,
     ) -> None:
         """`association_voxel`: the association's voxel (metres, default 0.03); an instance needs
         10 voxels of observed surface, so objects of about 5 cm want 0.015. `descriptors`: the
@@ -273,7 +274,10 @@ class Rearranger:
         ablation: each keypoint's nearest view pixel's own descriptor). `features`: every
         observed frame's descriptor maps computed from its colour images by this model on the
         session's engine (on a GPU they never leave the device; `bgr`: BGR images); refused
-        with "raw", whose descriptors are read from the frames' maps on the host."""
+        with "raw", whose descriptors are read from the frames' maps on the host.
+        `confirm_placed` (default: the library's): with a learned push model that corrects the
+        rule, an object counts as placed only when the rule's plan would leave it too, and is
+        otherwise pushed as the rule plans."""
     def observe(self, frame: Frame) -> Dict[str, Any]:
         """{"objects": [{"id", "label", "points", "confidence", "held", "lost", "goal_mask_id",
         "already_there", "cost"}], "time_ms"}; association on the first frame, tracking after."""
@@ -283,7 +287,10 @@ class Rearranger:
     def report(self, id: int, outcome: str) -> None:
         """Outcome "executed" or "failed" of the latest action issued."""
     @property
-    def attempts(self) -> List[Dict[str, Any]]: ...
+    def attempts(self) -> List[Dict[str, Any]]:
+        """[{"id", "kind", "object", ..., "outcome", "observed_error_m", "observed_error_deg",
+        "observed_move_m", "observed_turn_deg"}]: where the next observation found the object
+        against where the outcome should have left it, and against where it was."""
 
 def precision_recall(
     similarity: npt.NDArray[np.float32],

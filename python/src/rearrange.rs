@@ -113,6 +113,7 @@ fn decision_dict<'py>(py: Python<'py>, decision: &Decision) -> PyResult<Bound<'p
         }
         if let Some(p) = &c.plan {
             e.set_item("planned_cost", p.cost.last().copied())?;
+            e.set_item("planned_with", p.task)?;
             e.set_item("predicted_keypoints", points(py, &p.predicted)?)?;
             let px = &p.correspondences.pixels[p.object];
             e.set_item("goal_pixels", to_numpy(py, px.iter().flat_map(|v| v.to_array()).collect(), &[px.len(), 2])?)?;
@@ -129,6 +130,8 @@ fn attempt_dict<'py>(py: Python<'py>, a: &Attempt) -> PyResult<Bound<'py, PyDict
     d.set_item("outcome", a.outcome.name())?;
     d.set_item("observed_error_m", a.error.map(|e| e.0))?;
     d.set_item("observed_error_deg", a.error.map(|e| e.1))?;
+    d.set_item("observed_move_m", a.moved.map(|e| e.0))?;
+    d.set_item("observed_turn_deg", a.moved.map(|e| e.1))?;
     d.set_item("reacquired", a.reacquired)?;
     Ok(d)
 }
@@ -146,9 +149,11 @@ impl Rearranger {
     /// object again when tracking loses it; `features` (a `Dinov2`): every observed frame's
     /// descriptor maps are computed from its colour images by that model on the session's
     /// engine (on a GPU they never leave the device; `bgr`: the images are in BGR order), and
-    /// the frames' own maps are not used.
+    /// the frames' own maps are not used; `confirm_placed` (default: the library's): with a
+    /// learned push model that corrects the rule, an object counts as placed only when the
+    /// rule's plan would leave it too, and is otherwise pushed as the rule plans.
     #[new]
-    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused", features = None, bgr = false))]
+    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused", features = None, bgr = false, confirm_placed = None))]
     #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn new(
         py: Python<'_>,
@@ -172,6 +177,7 @@ impl Rearranger {
         descriptors: &str,
         features: Option<PyRef<'_, crate::dinov2::Dinov2>>,
         bgr: bool,
+        confirm_placed: Option<bool>,
     ) -> PyResult<Self> {
         let task: Task = task.parse().map_err(raise)?;
         let push_model: PushModel = dynamics.parse().map_err(raise)?;
@@ -185,6 +191,7 @@ impl Rearranger {
             placed_m: placed_m.unwrap_or(defaults.placed_m),
             placed_deg: placed_deg.unwrap_or(defaults.placed_deg),
             reacquire,
+            confirm_placed: confirm_placed.unwrap_or(defaults.confirm_placed),
             ..defaults
         };
         let mut settings = RearrangeSettings {
@@ -254,8 +261,9 @@ impl Rearranger {
     }
 
     /// Every reported action: [{"id", "kind", "object", ..., "outcome", "observed_error_m",
-    /// "observed_error_deg"}] (the errors: where the next observation found the object against
-    /// where the outcome should have left it; None until observed).
+    /// "observed_error_deg", "observed_move_m", "observed_turn_deg"}] (the errors: where the
+    /// next observation found the object against where the outcome should have left it; the
+    /// moves: against where it was; None until observed).
     #[getter]
     fn attempts<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
         let session = self.inner.lock().map_err(lock_error)?;

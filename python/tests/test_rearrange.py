@@ -46,6 +46,8 @@ def test_the_session_decides_as_the_command_line_does():
     s.observe(scene.frame(scene.frames[-1]))
     [attempt] = s.attempts
     assert attempt["outcome"] == "executed" and attempt["observed_error_m"] is not None
+    # The recording's object stayed where it was, which the action's own move measures.
+    assert attempt["observed_move_m"] < 0.01 < attempt["observed_error_m"]
 
 
 def test_bad_input_is_a_typed_error():
@@ -72,3 +74,40 @@ def test_bad_input_is_a_typed_error():
         s.observe(scene.frame(0))
     with pytest.raises(d3fields.InputError, match="nothing observed yet"):
         s.next_action()
+
+
+def test_with_confirm_placed_a_learned_models_placed_is_checked_with_the_rule():
+    """Two members that disagree by half of every push's length, charged a million times over,
+    plan no push: alone the session is done; with `confirm_placed` the rule it corrects plans
+    the push (the Rust test `a_learned_models_placed_is_checked_with_the_rule` has the model)."""
+    from d3fields.sim.learn import TENSORS, write_safetensors
+
+    tensors = {}
+    for member, sign in [(0, 1.0), (1, -1.0)]:
+        for name, shape in TENSORS:
+            a = np.zeros(shape, np.float32)
+            if name == "enc1.weight":
+                a[0, 3] = 1.0  # hidden unit 0: the push length
+            elif name in ("enc2.weight", "dec1.weight"):
+                a[0, 0] = 1.0
+            elif name == "dec2.weight":
+                a[0, 0] = sign  # along the push: ±L/2 from the rule
+            tensors[f"member{member}.{name}"] = a
+    engine = d3fields.Engine("cpu")
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "unsure.safetensors")
+        write_safetensors(path, tensors, {"base": "rule", "disagreement": "1e6"})
+        decisions = {}
+        for confirm in (False, True):
+            scene, s = session(engine, task="push", dynamics=f"learned:{path}", samples=256, iterations=8,
+                               confirm_placed=confirm)
+            for t in scene.frames:
+                s.observe(scene.frame(t))
+            decisions[confirm] = s.next_action()
+    alone, checked = decisions[False], decisions[True]
+    assert alone["kind"] == "done", alone["reason"]
+    assert {c["planned_with"] for c in alone["candidates"]} == {"push-learned"}
+    assert checked["kind"] == "push", checked["reason"]
+    chosen = next(c for c in checked["candidates"] if c["status"] == "chosen")
+    assert chosen["planned_with"] == "push" and chosen["id"] == checked["object"]
+    assert all(c["planned_with"] == "push-learned" for c in checked["candidates"] if c["status"] == "placed")

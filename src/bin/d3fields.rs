@@ -346,6 +346,10 @@ enum Command {
         /// The push model: analytic, learned or learned:PATH.
         #[arg(long, default_value = "analytic")]
         dynamics: d3fields::plan::PushModel,
+        /// With a learned push model that corrects the rule: an object counts as placed only when
+        /// the rule's plan would leave it too, and is otherwise pushed as the rule plans.
+        #[arg(long)]
+        confirm_placed: bool,
         /// Keypoints per object.
         #[arg(long, default_value_t = 40)]
         keypoints: usize,
@@ -904,6 +908,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             frames,
             task,
             dynamics,
+            confirm_placed,
             keypoints,
             samples,
             iters,
@@ -938,6 +943,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             settings.plan.mpc.samples = samples;
             settings.plan.mpc.iterations = iters;
             settings.plan.mpc.seed = seed;
+            settings.policy.confirm_placed = confirm_placed;
             let engine = engine(backend)?;
             let bar = progress(ts.len(), "frames");
             let run = rearrange::run_with(&scene, &engine, goal, &ts, settings, model.as_ref(), |k| {

@@ -48,6 +48,12 @@ pub trait Dynamics: Send + Sync {
     fn executable(&self, action: &[f32]) -> Vec<f32> {
         action.to_vec()
     }
+    /// The closed-form model this one corrects (a learned push model trained as a correction to
+    /// the rule: [`LearnedPush::on_rule`]), `None` for the closed forms themselves and for
+    /// models that predict the whole motion.
+    fn prior(&self) -> Option<Box<dyn Dynamics>> {
+        None
+    }
 }
 
 /// A push `[x0, y0, x1, y1]` shortened to `max_length` from its start.
@@ -328,6 +334,9 @@ impl Dynamics for LearnedPush {
     }
     fn executable(&self, action: &[f32]) -> Vec<f32> {
         capped_push(action, self.max_length)
+    }
+    fn prior(&self) -> Option<Box<dyn Dynamics>> {
+        self.on_rule.map(|half_width| Box::new(Push { max_length: self.max_length, half_width }) as Box<dyn Dynamics>)
     }
 }
 

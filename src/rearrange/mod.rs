@@ -21,8 +21,10 @@
 //! ([`Policy::clearance_m`]; a placed object never blocks, it sits on its own goal); when every
 //! remaining object waits, the first one's blocker is set aside to a free spot
 //! ([`Policy::aside_clearance_m`]). A push is executed as the push model predicts it
-//! ([`crate::plan::dynamics::Dynamics::executable`]). With nothing left to move the session
-//! answers [`Action::Done`].
+//! ([`crate::plan::dynamics::Dynamics::executable`]). With a learned push model that corrects
+//! the analytic rule and [`Policy::confirm_placed`], an object counts as placed only when the
+//! rule's plan would leave it too; otherwise the rule's plan is taken. With nothing left to
+//! move the session answers [`Action::Done`].
 //!
 //! **Recovery.** Each observation after a report checks the action: where tracking finds the
 //! object against where the reported outcome should have left it ([`Attempt::error`]). An
@@ -101,6 +103,12 @@ pub struct Policy {
     /// A mask instance whose keypoints' centroid comes within this of another tracked object's
     /// is that object, not the one looked for (metres; two objects' centres are farther apart).
     pub reacquire_clear_m: f32,
+    /// With a learned push model that corrects the analytic rule ([`Dynamics::prior`]): an
+    /// object whose learned plan would leave it placed is planned again with the rule, and
+    /// pushed as the rule plans when that plan would not leave it (module doc, "The policy").
+    /// The ensemble's disagreement charge can make no push pay for itself 20° short of the
+    /// goal (docs/simulator.md, "Learned push dynamics").
+    pub confirm_placed: bool,
 }
 
 impl Default for Policy {
@@ -117,6 +125,7 @@ impl Default for Policy {
             reacquire: true,
             min_on_masks: 0.3,
             reacquire_clear_m: 0.03,
+            confirm_placed: false,
         }
     }
 }
@@ -376,6 +385,7 @@ impl Decision {
                 });
                 if let Some(p) = &c.plan {
                     v["planned_cost"] = json!(finite(p.cost.last().copied().unwrap_or(f32::NAN)));
+                    v["planned_with"] = json!(p.task);
                 }
                 match &c.status {
                     Status::Waiting(b) => v["blocked_by"] = json!(b),
@@ -444,6 +454,9 @@ pub struct Attempt {
     /// Where the next observation tracked the object against where the outcome should have
     /// left it: (centroid distance on the table in metres, yaw in degrees); `None` until then.
     pub error: Option<(f32, f32)>,
+    /// How far the object moved: where the next observation tracked it against where it was
+    /// when the action was reported (the same measures); `None` until then.
+    pub moved: Option<(f32, f32)>,
     /// Whether that observation found the object again ([`Policy::lost_m`]).
     pub reacquired: bool,
 }
@@ -581,16 +594,17 @@ struct Issued {
     action: Action,
 }
 
-/// What tracking a later frame found: the last reported action's check (metres, degrees) and
-/// the ids of the objects found again.
-type Tracking = (Option<(f32, f32)>, Vec<usize>);
+/// What tracking a later frame found: the last reported action's check (its error and the
+/// object's motion, each metres and degrees) and the ids of the objects found again.
+type Tracking = (Option<((f32, f32), (f32, f32))>, Vec<usize>);
 
 /// One observation's goal match: the planner's view of the objects, their goal
 /// correspondences, and each object's goal instance and cost.
 type Matched = (Vec<PlanInstance>, Correspondences, Vec<GoalInstanceReport>);
 
-/// Where a reported action should have left its object: its index and keypoints.
-type Expected = (usize, Vec<Vec3>);
+/// Where a reported action should have left its object: its index, the keypoints there, and
+/// its keypoints when the action was reported.
+type Expected = (usize, Vec<Vec3>, Vec<Vec3>);
 
 /// A rearrangement session (module doc).
 pub struct Rearranger {
@@ -598,6 +612,8 @@ pub struct Rearranger {
     goal: Goal,
     settings: RearrangeSettings,
     dynamics: Box<dyn Dynamics>,
+    /// The rule that confirms a learned model's "placed" ([`Policy::confirm_placed`]).
+    prior: Option<Box<dyn Dynamics>>,
     state: Option<Tracked>,
     issued: Option<Issued>,
     /// The last reported action until an observation follows it: its id, and the index of
@@ -615,11 +631,13 @@ impl Rearranger {
     /// (a learned push model that does not load, a pick-and-place with a push model).
     pub fn new(engine: &Engine, goal: Goal, settings: RearrangeSettings) -> Result<Self, RearrangeError> {
         let dynamics = settings.task.dynamics_with(&settings.push_model)?;
+        let prior = if settings.policy.confirm_placed { dynamics.prior() } else { None };
         Ok(Self {
             engine: engine.clone(),
             goal,
             settings,
             dynamics,
+            prior,
             state: None,
             issued: None,
             unchecked: None,
@@ -700,7 +718,7 @@ impl Rearranger {
         let state = self.state.as_ref().ok_or(RearrangeError::NotObserved)?;
         if self.unchecked.take().is_some_and(|(_, e)| e.is_some()) {
             if let Some(last) = self.attempts.last_mut() {
-                last.error = checked;
+                (last.error, last.moved) = (checked.map(|c| c.0), checked.map(|c| c.1));
                 last.reacquired = reacquired.contains(&last.action.object().unwrap_or(usize::MAX));
             }
         }
@@ -773,9 +791,9 @@ impl Rearranger {
             })
             .collect();
         let mut checked = None;
-        if let Some((_, Some((index, expected)))) = &self.unchecked {
+        if let Some((_, Some((index, expected, before)))) = &self.unchecked {
             let (dp, da) = pose_error(expected, &tracked.steps[*index].points);
-            checked = Some((dp, da));
+            checked = Some(((dp, da), pose_error(before, &tracked.steps[*index].points)));
             if (dp > policy.lost_m || da > policy.lost_deg) && !suspects.contains(index) {
                 suspects.push(*index);
             }
@@ -909,26 +927,42 @@ impl Rearranger {
                 candidates.push(c);
                 continue;
             }
-            let planned = plan::plan_matched(
-                &self.engine,
-                state.correspondences.clone(),
-                &camera,
-                &state.instances,
-                i,
-                self.dynamics.as_ref(),
-                &self.settings.workspace,
-                &settings,
-            );
+            // The plan with `dynamics`, its first motion, and how far that moves and turns it.
+            let plan_with = |dynamics: &dyn Dynamics| {
+                plan::plan_matched(
+                    &self.engine,
+                    state.correspondences.clone(),
+                    &camera,
+                    &state.instances,
+                    i,
+                    dynamics,
+                    &self.settings.workspace,
+                    &settings,
+                )
+                .map(|p| {
+                    let motion = first_motion(dynamics, &p, inst);
+                    let (moved, turned) = motion_of(motion, &inst.points);
+                    (p, motion, moved, turned)
+                })
+            };
+            let leaves = |p: &(Plan, Mat4, f32, f32), m: f32, deg: f32| p.2 < m && p.3 < deg;
+            let mut planned = plan_with(self.dynamics.as_ref());
+            // A learned model's "placed" confirmed by the rule it corrects (`Policy::confirm_placed`).
+            let stopped = planned.as_ref().is_ok_and(|p| leaves(p, policy.placed_m, policy.placed_deg));
+            if let (true, Some(prior)) = (stopped, self.prior.as_deref()) {
+                match plan_with(prior) {
+                    Ok(r) if !leaves(&r, policy.placed_m, policy.placed_deg) => planned = Ok(r),
+                    Ok(_) => {}
+                    Err(e) if object_problem(&e) => {}
+                    Err(e) => return Err(e.into()),
+                }
+            }
             match planned {
                 Ok(p) => {
-                    c.motion = self.first_motion(&p, inst);
-                    (c.moved_m, c.turned_deg) = motion_of(c.motion, &inst.points);
-                    c.status = if c.moved_m < policy.placed_m && c.turned_deg < policy.placed_deg {
-                        Status::Placed
-                    } else {
-                        Status::Later
-                    };
-                    c.plan = Some(p);
+                    c.status =
+                        if leaves(&p, policy.placed_m, policy.placed_deg) { Status::Placed } else { Status::Later };
+                    (c.motion, c.moved_m, c.turned_deg) = (p.1, p.2, p.3);
+                    c.plan = Some(p.0);
                 }
                 Err(e) if object_problem(&e) => c.status = Status::Unplannable(e.to_string()),
                 Err(e) => return Err(e.into()),
@@ -984,8 +1018,13 @@ impl Rearranger {
                         }
                     }
                 };
+                let by = if p.task == self.dynamics.name() {
+                    ""
+                } else {
+                    " (the rule's: the learned model's would leave it)"
+                };
                 let reason = format!(
-                    "{} {} has the highest goal cost of the unplaced objects with a free spot ({:.1} px²); the plan moves it {:.1} cm and turns it {:.0}° for a cost of {:.1} px²",
+                    "{} {} has the highest goal cost of the unplaced objects with a free spot ({:.1} px²); the plan{by} moves it {:.1} cm and turns it {:.0}° for a cost of {:.1} px²",
                     c.label,
                     c.id,
                     c.goal_cost,
@@ -1075,15 +1114,6 @@ impl Rearranger {
         })
     }
 
-    /// The object's motion over the plan's first action (what one decision executes).
-    fn first_motion(&self, p: &Plan, inst: &PlanInstance) -> Mat4 {
-        let pivot = centroid(&inst.points);
-        match p.actions.first() {
-            Some(a) => self.dynamics.step(&inst.points, pivot, PlanarPose::default(), a).matrix(pivot),
-            None => Mat4::IDENTITY,
-        }
-    }
-
     /// A translation taking object `id` to a spot clear of every other object and of
     /// `keep_clear`, inside the workspace (module doc).
     fn free_spot(&self, state: &Tracked, id: usize, keep_clear: &[Vec3]) -> Result<Mat4, RearrangeError> {
@@ -1129,15 +1159,16 @@ impl Rearranger {
                 .iter()
                 .position(|k| k.instance == object)
                 .ok_or(TrackError::NoInstance { index: object, count: state.tracker.instances().len() })?;
+            let before = state.tracker.positions()[index].clone();
             if outcome == Outcome::Executed {
                 state.tracker.apply_motion(index, transform)?;
                 state.steps[index].points = state.tracker.positions()[index].clone();
             }
-            expected = Some((index, state.tracker.positions()[index].clone()));
+            expected = Some((index, state.tracker.positions()[index].clone(), before));
         }
         self.unchecked = Some((id, expected));
         self.issued = None;
-        self.attempts.push(Attempt { id, action, outcome, error: None, reacquired: false });
+        self.attempts.push(Attempt { id, action, outcome, error: None, moved: None, reacquired: false });
         Ok(())
     }
 }
@@ -1146,6 +1177,16 @@ impl Rearranger {
 /// or the settings' (the decision fails).
 fn object_problem(e: &PlanError) -> bool {
     !matches!(e, PlanError::Field(_) | PlanError::Settings(_)) && e.kind() == ErrorKind::Input
+}
+
+/// The object's motion over `p`'s first action under `dynamics`, the model that planned it
+/// (what one decision executes).
+fn first_motion(dynamics: &dyn Dynamics, p: &Plan, inst: &PlanInstance) -> Mat4 {
+    let pivot = centroid(&inst.points);
+    match p.actions.first() {
+        Some(a) => dynamics.step(&inst.points, pivot, PlanarPose::default(), a).matrix(pivot),
+        None => Mat4::IDENTITY,
+    }
 }
 
 /// (how far `transform` moves the centroid of `points` on the table in metres, |its yaw| in

@@ -27,7 +27,7 @@ class Episode:
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
                  dynamics="analytic", robot="panda", reacquire=True, features=None, descriptors="fused",
-                 correspondence=True):
+                 correspondence=True, confirm_placed=None):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -36,6 +36,7 @@ class Episode:
         self.samples, self.iterations = samples, iterations
         self.dynamics = dynamics
         self.reacquire = reacquire
+        self.confirm_placed = confirm_placed  # None: the library's default (`Policy::confirm_placed`)
         # "fused": the goal match uses the field's descriptors; "raw": the RGBD+DINOv2 ablation's.
         self.descriptors = descriptors
         self.score_correspondence = correspondence  # off where another run of the seed scores it
@@ -179,7 +180,8 @@ class Episode:
                 iterations=self.iterations, seed=self.seed * 1000, workspace=WORKSPACE,
                 grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire,
                 association_voxel=self.task.association_voxel, descriptors=self.descriptors,
-                features=self.model if self.on_device else None, **self.robot.placed[self.task.skill])
+                features=self.model if self.on_device else None, confirm_placed=self.confirm_placed,
+                **self.robot.placed[self.task.skill])
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
             correspondence = self.correspondence(self.frame)
@@ -210,7 +212,8 @@ class Episode:
                     entry.update(planned_move_m=round(chosen["planned_move_m"], 4),
                                  planned_turn_deg=round(chosen["planned_turn_deg"], 1),
                                  cost=round(float(chosen["goal_cost"]), 1),
-                                 planned_cost=round(float(chosen["planned_cost"]), 1))
+                                 planned_cost=round(float(chosen["planned_cost"]), 1),
+                                 planned_with=chosen["planned_with"])
                 self.log.append(entry)
                 steps += 1
                 timings.append(self.perceive())
@@ -225,6 +228,9 @@ class Episode:
                 err_m, err_deg = attempt["observed_error_m"], attempt["observed_error_deg"]
                 entry["observed_error_m"] = None if err_m is None else round(err_m, 4)
                 entry["observed_error_deg"] = None if err_deg is None else round(err_deg, 1)
+                move_m, turn_deg = attempt["observed_move_m"], attempt["observed_turn_deg"]
+                entry["observed_move_m"] = None if move_m is None else round(move_m, 4)
+                entry["observed_turn_deg"] = None if turn_deg is None else round(turn_deg, 1)
                 entry["reacquired"] = attempt["reacquired"]
             objects = judge(self.labels, [self.world.pose(i) for i in range(len(self.labels))], self.goal_poses)
             iou = score.mask_iou(self.world.reference_masks(), self.goal_info["masks"])
