@@ -50,7 +50,7 @@ pub mod kernel {
 
     /// The learned push model.
     pub mod push_net {
-        pub use crate::kernel::push_net::WEIGHT_COUNT;
+        pub use crate::kernel::push_net::{TENSORS, WEIGHT_COUNT};
     }
 
     /// Rollouts and their costs.

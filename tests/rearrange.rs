@@ -264,24 +264,9 @@ fn a_learned_models_placed_is_checked_with_the_rule() {
     let goal = scene.goal().unwrap().unwrap();
     let dir = common::TempDir::new("confirm-placed");
     let model = dir.path().join("unsure.safetensors");
-    let shapes: [(&str, [usize; 2]); 13] = [
-        ("enc1.weight", [16, 6]),
-        ("enc1.bias", [16, 1]),
-        ("enc2.weight", [16, 16]),
-        ("enc2.bias", [16, 1]),
-        ("msg.a", [16, 16]),
-        ("msg.b", [16, 2]),
-        ("msg.c", [16, 1]),
-        ("upd.weight", [16, 32]),
-        ("upd.bias", [16, 1]),
-        ("dec1.weight", [16, 16]),
-        ("dec1.bias", [16, 1]),
-        ("dec2.weight", [2, 16]),
-        ("dec2.bias", [2, 1]),
-    ];
     let mut tensors = BTreeMap::new();
     for (member, sign) in [(0, 1.0f32), (1, -1.0)] {
-        for (name, [rows, cols]) in shapes {
+        for (name, [rows, cols]) in d3fields::internals::kernel::push_net::TENSORS {
             let mut values = vec![0.0f32; rows * cols];
             // Hidden unit 0 carries the push length (input 3, in units of 20 cm) to the
             // decoder, whose x output (along the push, in units of 10 cm) is ± it: ±L/2.

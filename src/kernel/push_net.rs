@@ -61,7 +61,8 @@ pub(crate) const MAX_POINTS: usize = 64;
 pub(crate) const MAX_MEMBERS: usize = 8;
 
 /// The tensors in order: name and shape.
-pub(crate) const TENSORS: [(&str, [usize; 2]); 13] = [
+#[cfg_attr(not(feature = "internals"), allow(unreachable_pub, reason = "public to the tests through `internals`"))]
+pub const TENSORS: [(&str, [usize; 2]); 13] = [
     ("enc1.weight", [HIDDEN, INPUTS]),
     ("enc1.bias", [HIDDEN, 1]),
     ("enc2.weight", [HIDDEN, HIDDEN]),
