@@ -351,3 +351,32 @@ fn an_executed_push_the_object_did_not_follow_is_measured_as_no_move() {
     assert!(moved < 0.005 && turned < 5.0, "the recording's object stays: {moved} m, {turned}°");
     assert!((err - planned).abs() < 0.01, "off the prediction by {err} m, the plan moved it {planned} m");
 }
+
+/// With `Policy::reacquire_pushed` a pushed object is looked for again in the next frame
+/// whatever tracking finds; without it only a track far off the prediction is (here none is
+/// far enough: the thresholds are raised out of reach).
+#[test]
+fn a_pushed_object_is_looked_for_again_when_asked() {
+    use d3fields::plan::Task;
+    let scene = bundled();
+    let goal = scene.goal().unwrap().unwrap();
+    let engine = d3fields::Engine::cpu();
+    let last = scene.frame(*scene.frames().last().unwrap()).unwrap();
+    for again in [false, true] {
+        let policy = Policy { reacquire_pushed: again, lost_m: 10.0, lost_deg: 360.0, ..Policy::default() };
+        let mut s = RearrangeSettings { task: Task::Push, policy, ..settings(&scene) };
+        (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
+        let mut session = Rearranger::new(&engine, goal.clone(), s).unwrap();
+        for &t in scene.frames() {
+            session.observe(&scene.frame(t).unwrap()).unwrap();
+        }
+        let decision = session.next_action().unwrap();
+        let Action::Push { object, .. } = decision.action else {
+            panic!("{:?} ({})", decision.action, decision.reason)
+        };
+        session.report(decision.id, Outcome::Executed).unwrap();
+        let seen = session.observe(&last).unwrap();
+        assert_eq!(seen.reacquired, if again { vec![object] } else { vec![] }, "reacquire_pushed {again}");
+        assert_eq!(session.attempts()[0].reacquired, again);
+    }
+}

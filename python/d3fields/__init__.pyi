@@ -267,6 +267,7 @@ class Rearranger:
         features: Optional["Dinov2"] = None,
         bgr: bool = False,
         confirm_placed: Optional[bool] = None,
+        reacquire_pushed: Optional[bool] = None,
     ) -> None:
         """`association_voxel`: the association's voxel (metres, default 0.03); an instance needs
         10 voxels of observed surface, so objects of about 5 cm want 0.015. `descriptors`: the
@@ -277,7 +278,8 @@ class Rearranger:
         with "raw", whose descriptors are read from the frames' maps on the host.
         `confirm_placed` (default: the library's): with a learned push model that corrects the
         rule, an object counts as placed only when the rule's plan would leave it too, and is
-        otherwise pushed as the rule plans."""
+        otherwise pushed as the rule plans. `reacquire_pushed` (default: the library's): every
+        pushed object is looked for again in the next frame's masks."""
     def observe(self, frame: Frame) -> Dict[str, Any]:
         """{"objects": [{"id", "label", "points", "confidence", "held", "lost", "goal_mask_id",
         "already_there", "cost"}], "time_ms"}; association on the first frame, tracking after."""

@@ -151,9 +151,11 @@ impl Rearranger {
     /// engine (on a GPU they never leave the device; `bgr`: the images are in BGR order), and
     /// the frames' own maps are not used; `confirm_placed` (default: the library's): with a
     /// learned push model that corrects the rule, an object counts as placed only when the
-    /// rule's plan would leave it too, and is otherwise pushed as the rule plans.
+    /// rule's plan would leave it too, and is otherwise pushed as the rule plans;
+    /// `reacquire_pushed` (default: the library's): every pushed object is looked for again in
+    /// the next frame's masks.
     #[new]
-    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused", features = None, bgr = false, confirm_placed = None))]
+    #[pyo3(signature = (engine, goal, labels = None, task = "pick-place", dynamics = "analytic", keypoints = 40, samples = 1024, iterations = 20, seed = 0, workspace = None, mu = 0.02, placed_m = None, placed_deg = None, grasps = true, reach = None, reacquire = true, association_voxel = None, descriptors = "fused", features = None, bgr = false, confirm_placed = None, reacquire_pushed = None))]
     #[expect(clippy::too_many_arguments, reason = "the Python keyword arguments")]
     fn new(
         py: Python<'_>,
@@ -178,6 +180,7 @@ impl Rearranger {
         features: Option<PyRef<'_, crate::dinov2::Dinov2>>,
         bgr: bool,
         confirm_placed: Option<bool>,
+        reacquire_pushed: Option<bool>,
     ) -> PyResult<Self> {
         let task: Task = task.parse().map_err(raise)?;
         let push_model: PushModel = dynamics.parse().map_err(raise)?;
@@ -192,6 +195,7 @@ impl Rearranger {
             placed_deg: placed_deg.unwrap_or(defaults.placed_deg),
             reacquire,
             confirm_placed: confirm_placed.unwrap_or(defaults.confirm_placed),
+            reacquire_pushed: reacquire_pushed.unwrap_or(defaults.reacquire_pushed),
             ..defaults
         };
         let mut settings = RearrangeSettings {

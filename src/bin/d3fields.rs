@@ -350,6 +350,9 @@ enum Command {
         /// the rule's plan would leave it too, and is otherwise pushed as the rule plans.
         #[arg(long)]
         confirm_placed: bool,
+        /// Look for every pushed object again in the next frame's masks, whatever tracking finds.
+        #[arg(long)]
+        reacquire_pushed: bool,
         /// Keypoints per object.
         #[arg(long, default_value_t = 40)]
         keypoints: usize,
@@ -909,6 +912,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             task,
             dynamics,
             confirm_placed,
+            reacquire_pushed,
             keypoints,
             samples,
             iters,
@@ -944,6 +948,7 @@ fn run(cli: Cli) -> AnyResult<()> {
             settings.plan.mpc.iterations = iters;
             settings.plan.mpc.seed = seed;
             settings.policy.confirm_placed = confirm_placed;
+            settings.policy.reacquire_pushed = reacquire_pushed;
             let engine = engine(backend)?;
             let bar = progress(ts.len(), "frames");
             let run = rearrange::run_with(&scene, &engine, goal, &ts, settings, model.as_ref(), |k| {

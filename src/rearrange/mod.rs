@@ -31,7 +31,8 @@
 //! object tracking lost, or found off by more than [`Policy::lost_m`] or [`Policy::lost_deg`]
 //! (an object thrown or knocked away, a track caught on another object), is
 //! looked for again in the frame's masks and tracked afresh from there
-//! ([`Observation::reacquired`]); the next decision plans from where it really is.
+//! ([`Observation::reacquired`]); the next decision plans from where it really is. With
+//! [`Policy::reacquire_pushed`] every pushed object is.
 //!
 //! **Bad input** (a goal without an instance of a tracked label, a frame from other cameras,
 //! an outcome for an action the session did not issue) is a typed [`RearrangeError`] and
@@ -100,6 +101,12 @@ pub struct Policy {
     pub min_on_masks: f32,
     /// Whether objects are looked for again at all (module doc, "Recovery").
     pub reacquire: bool,
+    /// Whether an object just pushed is looked for again in the next frame whatever tracking
+    /// finds, its keypoints chosen afresh on its masks (module doc, "Recovery"; needs
+    /// [`Self::reacquire`]). Tracking starts at the push model's prediction; a prediction
+    /// centimetres off can leave the track settled there, off the object, and every push after
+    /// planned from it (docs/simulator.md, "Learned push dynamics").
+    pub reacquire_pushed: bool,
     /// A mask instance whose keypoints' centroid comes within this of another tracked object's
     /// is that object, not the one looked for (metres; two objects' centres are farther apart).
     pub reacquire_clear_m: f32,
@@ -123,6 +130,7 @@ impl Default for Policy {
             lost_m: 0.12,
             lost_deg: 90.0,
             reacquire: true,
+            reacquire_pushed: false,
             min_on_masks: 0.3,
             reacquire_clear_m: 0.03,
             confirm_placed: false,
@@ -794,7 +802,9 @@ impl Rearranger {
         if let Some((_, Some((index, expected, before)))) = &self.unchecked {
             let (dp, da) = pose_error(expected, &tracked.steps[*index].points);
             checked = Some(((dp, da), pose_error(before, &tracked.steps[*index].points)));
-            if (dp > policy.lost_m || da > policy.lost_deg) && !suspects.contains(index) {
+            let pushed = matches!(self.attempts.last().map(|a| &a.action), Some(Action::Push { .. }));
+            let far = dp > policy.lost_m || da > policy.lost_deg;
+            if (far || (pushed && policy.reacquire_pushed)) && !suspects.contains(index) {
                 suspects.push(*index);
             }
         }

@@ -54,6 +54,8 @@ def main(argv=None):
     r.add_argument("--confirm-placed", default=None, choices=["on", "off"],
                    help="with a learned push model that corrects the rule: placed only when the rule's plan would "
                         "leave the object too (default: the library's)")
+    r.add_argument("--reacquire-pushed", default=None, choices=["on", "off"],
+                   help="look for every pushed object again in the next frame's masks (default: the library's)")
     r.add_argument("--features", default="standin",
                    help="descriptor maps: standin (the simulator's, the default: no weights ship) or dinov2:PATH "
                         "(DINOv2 on the rendered colour images; dinov2-f16:PATH holds it in float16)")
@@ -180,7 +182,8 @@ def main(argv=None):
     result = run(args.task, args.seeds, out=args.out, backend=args.backend, keypoints=args.keypoints,
                  samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics,
                  robot=args.robot, features=features,
-                 confirm_placed=None if args.confirm_placed is None else args.confirm_placed == "on")
+                 confirm_placed=None if args.confirm_placed is None else args.confirm_placed == "on",
+                 reacquire_pushed=None if args.reacquire_pushed is None else args.reacquire_pushed == "on")
     print(f"{args.task}: success rate {result['success_rate']:.2f} over {len(result['episodes'])} seeds; wrote {args.out}/results.json")
     return 0
 

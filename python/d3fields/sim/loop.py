@@ -27,7 +27,7 @@ class Episode:
 
     def __init__(self, task, seed, engine, out=None, keypoints=40, samples=1024, iterations=20, miss=0.0, false=0.0,
                  dynamics="analytic", robot="panda", reacquire=True, features=None, descriptors="fused",
-                 correspondence=True, confirm_placed=None):
+                 correspondence=True, confirm_placed=None, reacquire_pushed=None):
         self.task = TASKS[task] if isinstance(task, str) else task
         self.seed = seed
         self.engine = engine
@@ -36,7 +36,8 @@ class Episode:
         self.samples, self.iterations = samples, iterations
         self.dynamics = dynamics
         self.reacquire = reacquire
-        self.confirm_placed = confirm_placed  # None: the library's default (`Policy::confirm_placed`)
+        # None: the library's defaults (`Policy::confirm_placed`, `Policy::reacquire_pushed`)
+        self.confirm_placed, self.reacquire_pushed = confirm_placed, reacquire_pushed
         # "fused": the goal match uses the field's descriptors; "raw": the RGBD+DINOv2 ablation's.
         self.descriptors = descriptors
         self.score_correspondence = correspondence  # off where another run of the seed scores it
@@ -181,6 +182,7 @@ class Episode:
                 grasps=self.robot.name == "panda", reach=reach, reacquire=self.reacquire,
                 association_voxel=self.task.association_voxel, descriptors=self.descriptors,
                 features=self.model if self.on_device else None, confirm_placed=self.confirm_placed,
+                reacquire_pushed=self.reacquire_pushed,
                 **self.robot.placed[self.task.skill])
             budget = self.task.budget * len(self.labels)
             timings = [self.perceive()]
