@@ -26,8 +26,6 @@ pub struct FeaturesRun {
     pub goal: bool,
     /// The model's time per frame (all views).
     pub per_frame: Duration,
-    /// Whether the maps were written as float16.
-    pub f16: bool,
 }
 
 fn copy(src: &Path, dst: &Path) -> Result<(), AppError> {
@@ -161,6 +159,5 @@ fn write_into(
         channels,
         goal: has_goal,
         per_frame: spent / s.frames().len() as u32,
-        f16,
     })
 }

@@ -883,7 +883,7 @@ fn run(cli: Cli) -> AnyResult<()> {
                 run.frames,
                 run.views,
                 run.channels,
-                if run.f16 { "float16" } else { "float32" },
+                if f16 { "float16" } else { "float32" },
                 run.per_frame.as_secs_f64() * 1e3,
                 engine.describe(),
                 if run.goal { ", and the goal image's" } else { "" },

@@ -610,6 +610,17 @@ type Tracking = (Option<((f32, f32), (f32, f32))>, Vec<usize>);
 /// correspondences, and each object's goal instance and cost.
 type Matched = (Vec<PlanInstance>, Correspondences, Vec<GoalInstanceReport>);
 
+/// One object's plan in a decision: its first action's motion, how far that moves the
+/// keypoints' centroid (metres) and turns them (degrees), and whether that leaves the object
+/// placed ([`Policy::placed_m`], [`Policy::placed_deg`]).
+struct Planned {
+    plan: Plan,
+    motion: Mat4,
+    moved_m: f32,
+    turned_deg: f32,
+    stays: bool,
+}
+
 /// Where a reported action should have left its object: its index, the keypoints there, and
 /// its keypoints when the action was reported.
 type Expected = (usize, Vec<Vec3>, Vec<Vec3>);
@@ -937,7 +948,6 @@ impl Rearranger {
                 candidates.push(c);
                 continue;
             }
-            // The plan with `dynamics`, its first motion, and how far that moves and turns it.
             let plan_with = |dynamics: &dyn Dynamics| {
                 plan::plan_matched(
                     &self.engine,
@@ -949,19 +959,19 @@ impl Rearranger {
                     &self.settings.workspace,
                     &settings,
                 )
-                .map(|p| {
-                    let motion = first_motion(dynamics, &p, inst);
-                    let (moved, turned) = motion_of(motion, &inst.points);
-                    (p, motion, moved, turned)
+                .map(|plan| {
+                    let motion = first_motion(dynamics, &plan, inst);
+                    let (moved_m, turned_deg) = motion_of(motion, &inst.points);
+                    let stays = moved_m < policy.placed_m && turned_deg < policy.placed_deg;
+                    Planned { plan, motion, moved_m, turned_deg, stays }
                 })
             };
-            let leaves = |p: &(Plan, Mat4, f32, f32), m: f32, deg: f32| p.2 < m && p.3 < deg;
             let mut planned = plan_with(self.dynamics.as_ref());
             // A learned model's "placed" confirmed by the rule it corrects (`Policy::confirm_placed`).
-            let stopped = planned.as_ref().is_ok_and(|p| leaves(p, policy.placed_m, policy.placed_deg));
+            let stopped = matches!(planned, Ok(Planned { stays: true, .. }));
             if let (true, Some(prior)) = (stopped, self.prior.as_deref()) {
                 match plan_with(prior) {
-                    Ok(r) if !leaves(&r, policy.placed_m, policy.placed_deg) => planned = Ok(r),
+                    Ok(r) if !r.stays => planned = Ok(r),
                     Ok(_) => {}
                     Err(e) if object_problem(&e) => {}
                     Err(e) => return Err(e.into()),
@@ -969,10 +979,8 @@ impl Rearranger {
             }
             match planned {
                 Ok(p) => {
-                    c.status =
-                        if leaves(&p, policy.placed_m, policy.placed_deg) { Status::Placed } else { Status::Later };
-                    (c.motion, c.moved_m, c.turned_deg) = (p.1, p.2, p.3);
-                    c.plan = Some(p.0);
+                    c.status = if p.stays { Status::Placed } else { Status::Later };
+                    (c.motion, c.moved_m, c.turned_deg, c.plan) = (p.motion, p.moved_m, p.turned_deg, Some(p.plan));
                 }
                 Err(e) if object_problem(&e) => c.status = Status::Unplannable(e.to_string()),
                 Err(e) => return Err(e.into()),

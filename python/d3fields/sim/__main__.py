@@ -37,6 +37,11 @@ def feature_model(parser, spec):
     return d3fields.Dinov2(path, precision=precision)
 
 
+def on_off(value):
+    """An "on"/"off" option as True/False; None (not given) leaves the library's default."""
+    return None if value is None else value == "on"
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m d3fields.sim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -182,8 +187,7 @@ def main(argv=None):
     result = run(args.task, args.seeds, out=args.out, backend=args.backend, keypoints=args.keypoints,
                  samples=args.samples, miss=args.miss, false=args.false, dynamics=args.dynamics,
                  robot=args.robot, features=features,
-                 confirm_placed=None if args.confirm_placed is None else args.confirm_placed == "on",
-                 reacquire_pushed=None if args.reacquire_pushed is None else args.reacquire_pushed == "on")
+                 confirm_placed=on_off(args.confirm_placed), reacquire_pushed=on_off(args.reacquire_pushed))
     print(f"{args.task}: success rate {result['success_rate']:.2f} over {len(result['episodes'])} seeds; wrote {args.out}/results.json")
     return 0
 
