@@ -49,6 +49,7 @@ def run_sim(task, robot, seeds=CI_SEEDS):
             for a in e["actions"]:
                 assert a["outcome"] in ("executed", "failed") and a["reason"]
                 assert a["observed_error_m"] is not None and a["observed_error_m"] >= 0
+                assert isinstance(a.get("lowered_onto"), bool) == (a["action"] == "push")
             # Each planning step (perception and decision) well under the 1 s the task allows.
             assert e["planning_step_ms"]["max"] < 1000
             folder = os.path.join(out, f"seed_{e['seed']}")
@@ -100,6 +101,29 @@ def test_bad_seeds_are_refused():
     with pytest.raises(subprocess.CalledProcessError) as e:
         sim("run", "--task", "mugs", "--seeds", "3..1", "--out", "unused")
     assert "need 0 <= A <= B" in e.value.stderr
+
+
+def test_a_push_lowered_onto_an_object_is_told_apart():
+    # The 14 × 6 cm box at the origin, long side along x; the pusher is 1 cm thick along the
+    # push and 3 cm wide. Telling it apart moves nothing.
+    from d3fields.sim.world import World
+
+    world = World(["shoe"], [(0.0, 0.0, 0.0)], seed=0)
+    try:
+        before = world.pose(0)
+        cases = [
+            ((0.0, 0.0), (0.1, 0.0), [0]),  # lowered on its middle
+            ((0.073, 0.0), (0.2, 0.0), [0]),  # the pusher's back half over its far end
+            ((-0.08, 0.0), (0.1, 0.0), []),  # 5 mm clear of its near end, pushing it
+            ((0.0, 0.05), (0.1, 0.05), []),  # 5 mm beside it (the pusher's half width 1.5 cm)
+            ((0.0, 0.036), (0.0, 0.1), []),  # turned, 1 mm clear of its long side
+            ((0.0, 0.032), (0.0, 0.1), [0]),  # turned, 3 mm over it
+        ]
+        for start, end, want in cases:
+            assert world.lowered_onto(start, end) == want, (start, end)
+        assert world.pose(0) == before
+    finally:
+        world.close()
 
 
 def test_judging_uses_symmetry_and_interchangeable_instances():

@@ -91,7 +91,11 @@ class Episode:
         moved = None if i is None else self.world.bodies[i]
         body = None if action["kind"] == "push" else moved
         before = [self.world.pose(i) for i in range(len(self.labels))]
+        # By the simulator's truth, before the push: did the pusher come down on an object?
+        onto = self.world.lowered_onto(action["start"], action["end"]) if action["kind"] == "push" else None
         outcome, record = self.robot.execute(action, self.world, body)
+        if onto is not None:
+            record["lowered_onto"] = bool(onto)
         if moved is not None:
             i = self.world.bodies.index(moved)
             t = np.asarray(action["object_transform"], np.float64)

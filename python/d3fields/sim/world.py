@@ -31,6 +31,9 @@ DROPOUT = 0.01
 # Where the robot may put things (the planner's workspace) and where objects start.
 WORKSPACE = ((-0.32, -0.32, -0.02), (0.32, 0.32, 0.25))
 TABLE_HALF = 0.45
+# The flat pusher (`World.push`): 1 cm thick along the push, 6 cm tall, driven 4 mm above the
+# table.
+PUSHER_HALF_THICKNESS, PUSHER_HALF_HEIGHT, PUSHER_CLEARANCE = 0.005, 0.03, 0.004
 
 
 def look_at(eye, target, up):
@@ -513,6 +516,27 @@ class World:
         pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
         self.settle()
 
+    def lowered_onto(self, start, end, half_width=0.015):
+        """The objects (indices) the pusher of `push` would overlap lowered at `start`, facing
+        `end`, at its driving height: a push "lowered onto" an object by the simulator's truth
+        (the push models say such a push moves nothing; it lands on the object instead). Nothing
+        is moved or stepped."""
+        c = self.client
+        start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+        d = end - start
+        if np.linalg.norm(d) < 1e-4:
+            return []
+        half = [PUSHER_HALF_THICKNESS, half_width, PUSHER_HALF_HEIGHT]
+        orn = pb.getQuaternionFromEuler([0, 0, math.atan2(d[1], d[0])])
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        probe = pb.createMultiBody(0.0, col, -1, [start[0], start[1], half[2] + PUSHER_CLEARANCE], orn, physicsClientId=c)
+        try:
+            return [i for i, body in enumerate(self.bodies)
+                    if any(p[8] < 0.0 for p in pb.getClosestPoints(probe, body, 0.0, physicsClientId=c))]
+        finally:
+            pb.removeBody(probe, physicsClientId=c)
+            pb.removeCollisionShape(col, physicsClientId=c)
+
     def push(self, start, end, half_width=0.015, speed=0.1, every=None, callback=None):
         """Drives a kinematic flat pusher (`2 · half_width` wide across the push) from `start`
         to `end` (x, y) a little above the table with physics stepping, then lifts it away.
@@ -525,11 +549,11 @@ class World:
             return
         d = (end - start) / length
         yaw = math.atan2(d[1], d[0])
-        half = [0.005, half_width, 0.03]
+        half = [PUSHER_HALF_THICKNESS, half_width, PUSHER_HALF_HEIGHT]
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.2, 0.2, 0.2, 1], physicsClientId=c)
         orn = pb.getQuaternionFromEuler([0, 0, yaw])
-        z = half[2] + 0.004
+        z = half[2] + PUSHER_CLEARANCE
         # Lowered at the start point from above: it sits on whatever is there, as a real one would.
         pusher = pb.createMultiBody(1.0, col, vis, [start[0], start[1], 0.2], orn, physicsClientId=c)
         hold = pb.createConstraint(pusher, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
