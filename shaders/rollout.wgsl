@@ -67,7 +67,9 @@ struct RolloutParams {
     members: u32,
     disagreement: f32,
     // 1: the learned model's displacements start from where the analytic push (pusher
-    // `half_width`) puts the keypoints, a correction to the rule; 0: from where they are.
+    // `half_width`) puts the keypoints, a correction to the rule; 2: the same, but a push the
+    // rule says misses the object moves nothing (`kernel::rollout::RuleBase::contact_only`);
+    // 0: from where they are.
     on_rule: u32,
     // xyz; w = 1 / Σ weights.
     pivot: vec4<f32>,
@@ -126,7 +128,8 @@ fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
 // weights start at `net[w]`: thread `lid` carries keypoint `lid` (the learned model takes at most
 // WG keypoints) through the graph network in the push's frame, then four sum-reductions give the
 // 2D Procrustes fit of the displaced keypoints. With `on_rule` the displacements start from the
-// analytic push's keypoints (its contact found by one more reduction).
+// analytic push's keypoints (its contact found by one more reduction); `on_rule` 2 leaves the
+// pose where the rule's pusher misses the object.
 fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32, w0: u32) -> Pose {
     let n = params.n_points;
     let live = lid < n;
@@ -233,11 +236,13 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     }
     let disp = vec2<f32>(dx + net[w0 + NET_DEC2_B], dy + net[w0 + NET_DEC2_B + 1u]) / NET_POSITION_SCALE;
     var base = q;
+    var misses = false;
     // Uniform: every thread reads the same parameter, so the reduction's barriers are reached by all.
-    if params.on_rule == 1u {
+    if params.on_rule != 0u {
         let ruled = pushed_by_group(pose, sc, start, dir, len, lid);
+        misses = !ruled.moves;
         if live {
-            base = apply(ruled, vec2<f32>(sin(ruled.yaw), cos(ruled.yaw)), points[lid].xyz).xy;
+            base = apply(ruled.pose, vec2<f32>(sin(ruled.pose.yaw), cos(ruled.pose.yaw)), points[lid].xyz).xy;
         }
     }
     let moved = base + dir * disp.x + left * disp.y;
@@ -251,7 +256,12 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     let rot = vec2<f32>(cos(theta), sin(theta));
     let a = params.pivot.xy + pose.t - cq;
     let t_new = vec2<f32>(rot.x * a.x - rot.y * a.y, rot.y * a.x + rot.x * a.y) + cm - params.pivot.xy;
-    return Pose(t_new, pose.yaw + theta);
+    // Chosen after every reduction, so that all threads reach each of them.
+    var out = Pose(t_new, pose.yaw + theta);
+    if params.on_rule == 2u && misses {
+        out = pose;
+    }
+    return out;
 }
 
 // A push action at `a`: its start, unit direction and length (uncapped); a push of length at
@@ -274,26 +284,33 @@ fn place(a: u32) -> Pose {
     return Pose(vec2<f32>(actions[a] - params.pivot.x, actions[a + 1u] - params.pivot.y), actions[a + 2u]);
 }
 
+// The pose after the analytic push and whether the pusher moves the object
+// (`kernel::rollout::push_moves`).
+struct Ruled {
+    pose: Pose,
+    moves: bool,
+}
+
 // The pose after a push of `len` (> MIN_PUSH) along `dir` from `start` whose contact candidate
 // is keypoint `index` (`kernel::rollout::push_step`).
-fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, index: u32) -> Pose {
+fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, index: u32) -> Ruled {
     let hit = apply(pose, sc, points[index].xyz);
     let along = sweep(hit, start, dir);
     let advance = min(len, params.max_length) - along;
     // A contact behind the start: the pusher is lowered onto (or behind) the object.
     if along < 0.0 || !(advance > 0.0) {
-        return pose;
+        return Ruled(pose, false);
     }
     let centre = params.pivot.xy + pose.t;
     let b = across(hit.xy, start, dir) - across(centre, start, dir);
     let rho2 = max(params.gyration, MIN_GYRATION);
     let denom = rho2 + b * b;
-    return Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom);
+    return Ruled(Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom), true);
 }
 
 // `pushed` with the contact searched by the whole workgroup (thread `lid` takes keypoints lid,
 // lid + WG, ...; one reduction). Every thread of the group must call it: it has barriers.
-fn pushed_by_group(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, lid: u32) -> Pose {
+fn pushed_by_group(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32, lid: u32) -> Ruled {
     let mine = nearest_swept(pose, sc, start, dir, lid, WG);
     return pushed(pose, sc, start, dir, len, reduce_argmin(lid, mine.along, mine.index).index);
 }
@@ -409,7 +426,7 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             } else {
                 let p = push_action(a);
                 if p.len > MIN_PUSH {
-                    pose = pushed_by_group(pose, vec2<f32>(sin(pose.yaw), cos(pose.yaw)), p.start, p.dir, p.len, lid);
+                    pose = pushed_by_group(pose, vec2<f32>(sin(pose.yaw), cos(pose.yaw)), p.start, p.dir, p.len, lid).pose;
                 }
             }
         }
@@ -442,7 +459,7 @@ fn rollout_per_thread(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
             let p = push_action(a);
             if p.len > MIN_PUSH {
                 let sc = vec2<f32>(sin(pose.yaw), cos(pose.yaw));
-                pose = pushed(pose, sc, p.start, p.dir, p.len, nearest_swept(pose, sc, p.start, p.dir, 0u, 1u).index);
+                pose = pushed(pose, sc, p.start, p.dir, p.len, nearest_swept(pose, sc, p.start, p.dir, 0u, 1u).index).pose;
             }
         }
     }

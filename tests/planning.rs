@@ -7,7 +7,7 @@ mod common;
 use common::{assert_device_solve_matches, bundled_scene, gpu_backend, seed, Rng, SolveTolerance, TempDir};
 use d3fields::app::scene_plan::{self as job, PlanJob};
 use d3fields::gpu::{GoalMapLayout, GpuOptions, RolloutLayout};
-use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel};
+use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel, RuleBase};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
 use d3fields::plan::mpc::{Mpc, MpcSettings};
 use d3fields::plan::Task;
@@ -619,7 +619,11 @@ fn the_trainings_rule_and_its_correction_equal_the_engines() {
         net: std::sync::Arc::new(net),
         max_length: rule.max_length,
         disagreement: 1.0,
-        on_rule: Some(rule.half_width),
+        on_rule: Some(RuleBase::everywhere(rule.half_width)),
+    };
+    let contact = LearnedPush {
+        on_rule: Some(RuleBase { half_width: rule.half_width, contact_only: true }),
+        ..corrected.clone()
     };
     let (mut cases, mut moved) = (0, 0);
     for case in 0.. {
@@ -627,7 +631,7 @@ fn the_trainings_rule_and_its_correction_equal_the_engines() {
         let pts: Vec<Vec3> = points.values.chunks_exact(3).map(Vec3::from_slice).collect();
         let action = &t[&format!("rule{case}.action")].values;
         let pivot = plan::centroid(&pts);
-        for (name, model) in [("after", &rule as &dyn Dynamics), ("corrected", &corrected)] {
+        for (name, model) in [("after", &rule as &dyn Dynamics), ("corrected", &corrected), ("contact", &contact)] {
             let pose = model.step(&pts, pivot, PlanarPose::default(), action);
             let want = &t[&format!("rule{case}.{name}")].values;
             for (i, (p, w)) in pts.iter().zip(want.chunks_exact(2)).enumerate() {
@@ -666,25 +670,31 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         .collect();
     let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: None };
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
-    // (samples, horizon, keypoints, members, disagreement weight, correcting the rule): one of
-    // each, a full workgroup of keypoints, many samples; ensembles of 3 and of the most members,
-    // weighted 0, 1 and 2.5; networks on their own and as corrections to the analytic push.
+    // (samples, horizon, keypoints, members, disagreement weight, correcting the rule (only on
+    // contact)): one of each, a full workgroup of keypoints, many samples; ensembles of 3 and of
+    // the most members, weighted 0, 1 and 2.5; networks on their own, as corrections to the
+    // analytic push, and as corrections only where the rule's pusher meets the object (the
+    // random pushes miss about half the time).
     let cases = [
-        (1, 1, 1, 0, 1.0, false),
-        (300, 3, 20, 0, 1.0, false),
-        (1000, 1, 64, 0, 1.0, false),
-        (64, 2, 7, 0, 1.0, false),
-        (1, 1, 1, 1, 1.0, false),
-        (100, 3, 20, 1, 2.5, false),
-        (150, 2, 64, 1, 0.0, false),
-        (40, 1, 40, 2, 1.0, false),
-        (1, 1, 1, 0, 1.0, true),
-        (300, 3, 30, 0, 1.0, true),
-        (100, 2, 64, 1, 1.0, true),
+        (1, 1, 1, 0, 1.0, None),
+        (300, 3, 20, 0, 1.0, None),
+        (1000, 1, 64, 0, 1.0, None),
+        (64, 2, 7, 0, 1.0, None),
+        (1, 1, 1, 1, 1.0, None),
+        (100, 3, 20, 1, 2.5, None),
+        (150, 2, 64, 1, 0.0, None),
+        (40, 1, 40, 2, 1.0, None),
+        (1, 1, 1, 0, 1.0, Some(false)),
+        (300, 3, 30, 0, 1.0, Some(false)),
+        (100, 2, 64, 1, 1.0, Some(false)),
+        (1, 1, 1, 0, 1.0, Some(true)),
+        (300, 3, 30, 0, 1.0, Some(true)),
+        (200, 2, 64, 1, 2.5, Some(true)),
     ];
-    for (m, t, k, which, disagreement, on_rule) in cases {
+    for (m, t, k, which, disagreement, contact_only) in cases {
         let net = &nets[which];
-        let model = RolloutModel::Learned { max_length: 0.2, disagreement, on_rule: on_rule.then_some(0.015) };
+        let on_rule = contact_only.map(|contact_only| RuleBase { half_width: 0.015, contact_only });
+        let model = RolloutModel::Learned { max_length: 0.2, disagreement, on_rule };
         let task = random_task(&mut rng, k);
         let mut weights = task.weights.clone();
         weights[0] = 1.0;
@@ -695,6 +705,14 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         let problem = RolloutProblem { cost, model, horizon: t, net: Some(net) };
         let actions = random_actions(&mut rng, push, pivot, m * t);
         let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
+        if contact_only == Some(true) && m > 1 {
+            // The gate is exercised: some samples cost otherwise with the correction everywhere.
+            let everywhere =
+                RolloutModel::Learned { max_length: 0.2, disagreement, on_rule: Some(RuleBase::everywhere(0.015)) };
+            let (other, _) = cpu.engine().rollout(&RolloutProblem { model: everywhere, ..problem }, &actions).unwrap();
+            let gated = want.iter().zip(&other).filter(|(a, b)| a != b).count();
+            assert!(gated > 0, "M={m}: no sample's pushes miss by the rule");
+        }
         // Samples leaving a keypoint near the reference camera's plane are ill-conditioned on
         // both sides (as in `rollout_costs_match_on_gpu_and_cpu`): compared at NEAR_REL.
         let near: Vec<bool> = actions
@@ -711,13 +729,13 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
             .collect();
         // A correction to the rule inherits the rule's contact decisions: a keypoint within
         // rounding of the pusher's band may be swept on one side only (`PUSH_AMBIGUOUS`).
-        let ambiguous = if on_rule { (m as f64 * PUSH_AMBIGUOUS).floor() as usize } else { 0 };
+        let ambiguous = if on_rule.is_some() { (m as f64 * PUSH_AMBIGUOUS).floor() as usize } else { 0 };
         for (layout, f) in [("workgroup", &gpu), ("thread", &per_thread)] {
             let (got, _) = f.engine().rollout(&problem, &actions).unwrap();
             let bad = differing_costs(&got, &want, &near, LEARNED_ABS, LEARNED_REL);
             assert!(
                 bad.len() <= ambiguous,
-                "{layout} M={m} T={t} K={k} members {} on the rule {on_rule}: {} samples differ, e.g. {:?}",
+                "{layout} M={m} T={t} K={k} members {} on the rule {on_rule:?}: {} samples differ, e.g. {:?}",
                 net.members(),
                 bad.len(),
                 &bad[..bad.len().min(5)]
@@ -741,7 +759,8 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
     }
     // A correction to a rule whose pusher has no width.
     for bad in [-0.01, 0.0, f32::INFINITY] {
-        let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(bad) };
+        let model =
+            RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(RuleBase::everywhere(bad)) };
         let err =
             cpu.engine().rollout(&RolloutProblem { cost, model, horizon: 1, net: Some(net) }, &[0.0; 4]).unwrap_err();
         assert!(err.to_string().contains(&format!("half-width {bad}")), "{err}");
@@ -787,7 +806,8 @@ fn mpc_solves_in_one_submission_match_the_host_loop() {
         (0..2 * d3fields::internals::kernel::push_net::WEIGHT_COUNT).map(|_| rng.range(-0.4, 0.4)).collect(),
     )
     .unwrap();
-    let learned = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(0.015) };
+    let learned =
+        RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: Some(RuleBase::everywhere(0.015)) };
     // And an update whose threads loop past llvmpipe's loop limit (each averages two of the
     // 280 numbers over 40 000 samples): there the host drives that solve (it came back from
     // the device with its second iteration's update cut short, no better than the first).
@@ -944,20 +964,26 @@ fn a_model_file_carries_its_disagreement_weight() {
 }
 
 /// A model file's `base` metadata says whether its networks predict the whole motion (`none`,
-/// the default) or a correction to the analytic push (`rule`); a zero correction predicts the
-/// rule's pushes exactly.
+/// the default), a correction to the analytic push (`rule`) or that correction only where the
+/// rule's pusher meets the object (`rule-contact`); a zero correction predicts the rule's pushes
+/// exactly.
 #[test]
 fn a_model_file_says_whether_it_corrects_the_rule() {
     use d3fields::plan::dynamics::{LearnedPush, ModelError};
     let with = |value: &str| shipped_with("base", value);
     let rule = Push::default();
-    assert_eq!(LearnedPush::shipped().unwrap().on_rule, Some(rule.half_width));
+    assert_eq!(LearnedPush::shipped().unwrap().on_rule, Some(RuleBase::everywhere(rule.half_width)));
     assert_eq!(with("none").unwrap().on_rule, None);
     // Without `disagreement` metadata the weight is 1.
     assert_eq!(with("none").unwrap().disagreement, 1.0);
     let model = with("rule").unwrap();
-    assert_eq!(model.on_rule, Some(rule.half_width));
-    assert!(matches!(model.model(), Some(RolloutModel::Learned { on_rule: Some(w), .. }) if w == rule.half_width));
+    assert_eq!(model.on_rule, Some(RuleBase::everywhere(rule.half_width)));
+    assert!(
+        matches!(model.model(), Some(RolloutModel::Learned { on_rule: Some(r), .. }) if r.half_width == rule.half_width)
+    );
+    let contact = with("rule-contact").unwrap();
+    assert_eq!(contact.on_rule, Some(RuleBase { half_width: rule.half_width, contact_only: true }));
+    assert!(matches!(contact.model(), Some(RolloutModel::Learned { on_rule: Some(r), .. }) if r.contact_only));
     let err = with("physics").unwrap_err();
     assert!(matches!(err, ModelError::Base { .. }) && err.to_string().contains("m.safetensors"), "{err}");
     // Zero networks on the rule: the rule's step and rollout.
@@ -969,7 +995,7 @@ fn a_model_file_says_whether_it_corrects_the_rule() {
             ])
             .unwrap(),
         ),
-        on_rule: Some(rule.half_width),
+        on_rule: Some(RuleBase::everywhere(rule.half_width)),
         ..model
     };
     let pts: Vec<Vec3> =

@@ -359,8 +359,8 @@ pub(crate) struct RolloutParams {
     pub(crate) members: u32,
     /// The weight of their disagreement in the cost.
     pub(crate) disagreement: f32,
-    /// 1: the learned model corrects the analytic push (with `half_width`); 0: it predicts the
-    /// whole motion.
+    /// 1: the learned model corrects the analytic push (with `half_width`); 2: the same, only
+    /// on pushes the rule says meet the object; 0: it predicts the whole motion.
     pub(crate) on_rule: u32,
     /// Pivot xyz, `1 / Σ weights` in w.
     pub(crate) pivot: [f32; 4],

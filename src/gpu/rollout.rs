@@ -115,9 +115,10 @@ impl RolloutKernel {
             let (model, max_length, half_width, disagreement, on_rule) = match problem.model {
                 RolloutModel::PickPlace => (0, 0.0, 0.0, 0.0, 0),
                 RolloutModel::Push { max_length, half_width } => (1, max_length, half_width, 0.0, 0),
-                RolloutModel::Learned { max_length, disagreement, on_rule } => {
-                    (2, max_length, on_rule.unwrap_or(0.0), disagreement, u32::from(on_rule.is_some()))
-                }
+                RolloutModel::Learned { max_length, disagreement, on_rule } => match on_rule {
+                    None => (2, max_length, 0.0, disagreement, 0),
+                    Some(r) => (2, max_length, r.half_width, disagreement, if r.contact_only { 2 } else { 1 }),
+                },
             };
             let placeholder = [0.0f32; 4];
             let weights = problem.net.map_or(&placeholder[..], |n| n.weights());

@@ -86,11 +86,29 @@ pub enum RolloutModel {
         /// 1 makes it the members' mean cost, 0 the cost of their mean prediction; no effect
         /// with one member).
         disagreement: f32,
-        /// `Some(half_width)`: the network is a correction to the analytic rule: it predicts each
-        /// keypoint's displacement from where [`RolloutModel::Push`]'s step (a pusher of that
-        /// half width) puts it; `None`: from where the keypoint is.
-        on_rule: Option<f32>,
+        /// `Some`: the network is a correction to the analytic rule: it predicts each
+        /// keypoint's displacement from where [`RolloutModel::Push`]'s step (a pusher of the
+        /// rule's half width) puts it; `None`: from where the keypoint is.
+        on_rule: Option<RuleBase>,
     },
+}
+
+/// The analytic rule a learned push model corrects ([`RolloutModel::Learned`]'s `on_rule`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RuleBase {
+    /// Half the rule's pusher width, metres.
+    pub half_width: f32,
+    /// The correction applies only to pushes whose pusher meets the object by the rule; a push
+    /// the rule says misses (no keypoint in the pusher's band ahead of its start within its
+    /// length) moves nothing, as in the rule. File metadata `base = rule-contact`.
+    pub contact_only: bool,
+}
+
+impl RuleBase {
+    /// A correction to every push (file metadata `base = rule`).
+    pub fn everywhere(half_width: f32) -> Self {
+        Self { half_width, contact_only: false }
+    }
 }
 
 impl RolloutModel {
@@ -237,9 +255,10 @@ impl RolloutProblem<'_> {
         }
         if let RolloutModel::Learned { max_length, disagreement, on_rule } = self.model {
             // Without a rule there is no pusher width to check (0 in the message).
-            let width_ok = on_rule.is_none_or(|w| w > 0.0 && w.is_finite());
+            let half_width = on_rule.map_or(0.0, |r| r.half_width);
+            let width_ok = on_rule.is_none_or(|r| r.half_width > 0.0 && r.half_width.is_finite());
             if !(max_length > 0.0 && max_length.is_finite() && width_ok) {
-                return Err(RolloutError::Push { max_length, half_width: on_rule.unwrap_or(0.0) });
+                return Err(RolloutError::Push { max_length, half_width });
             }
             if !(disagreement >= 0.0 && disagreement.is_finite()) {
                 return Err(RolloutError::Disagreement(disagreement));
@@ -367,9 +386,19 @@ pub(crate) fn push_step(
     action: &[f32],
     push: PushParams,
 ) -> PlanarPose {
-    let Some((start, dir, length)) = push_geometry(action, push.max_length) else {
-        return pose;
-    };
+    push_moves(points, pivot, pose, action, push).unwrap_or(pose)
+}
+
+/// [`push_step`]'s pose when its pusher moves the object, `None` when it does not (a push too
+/// short, no keypoint in the band, a contact behind the start or beyond the push's length).
+pub(crate) fn push_moves(
+    points: &[Vec3],
+    pivot: Vec3,
+    pose: PlanarPose,
+    action: &[f32],
+    push: PushParams,
+) -> Option<PlanarPose> {
+    let (start, dir, length) = push_geometry(action, push.max_length)?;
     let map = pose.mapping(pivot);
     let (contact, index) = points.iter().enumerate().fold((f32::INFINITY, 0usize), |best, (i, &p)| {
         let a = sweep(map(p), start, dir, push.half_width);
@@ -381,7 +410,7 @@ pub(crate) fn push_step(
     });
     let advance = length - contact;
     if contact < 0.0 || advance.is_nan() || advance <= 0.0 {
-        return pose;
+        return None;
     }
     let across = |x: Vec2| (x.x - start.x) * dir.y - (x.y - start.y) * dir.x;
     let hit = map(points[index]);
@@ -389,14 +418,15 @@ pub(crate) fn push_step(
     let b = across(Vec2::new(hit.x, hit.y)) - across(centre);
     let rho2 = push.gyration.max(MIN_GYRATION);
     let denom = rho2 + b * b;
-    PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom }
+    Some(PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom })
 }
 
 /// One learned push from `pose` by ensemble member `member`: the keypoints where `pose` puts
 /// them, in the push's frame, through the network, back to the world, projected onto a planar
 /// rigid motion (module doc). With `rule` the network's displacements start from where the
 /// analytic [`push_step`] puts the keypoints (a correction to the rule), else from where they
-/// are. A push too short to have a direction leaves the pose.
+/// are; with `rule` only on contact ([`RuleBase::contact_only`]) a push the rule says misses
+/// leaves the pose. A push too short to have a direction leaves the pose.
 #[expect(clippy::too_many_arguments, reason = "the step's inputs, each separate")]
 pub(crate) fn learned_step(
     net: &PushNet,
@@ -406,10 +436,17 @@ pub(crate) fn learned_step(
     pose: PlanarPose,
     action: &[f32],
     max_length: f32,
-    rule: Option<PushParams>,
+    rule: Option<(PushParams, bool)>,
 ) -> PlanarPose {
     let Some((start, dir, length)) = push_geometry(action, max_length) else {
         return pose;
+    };
+    let ruled_pose = match rule {
+        Some((rule, contact_only)) => match push_moves(points, pivot, pose, action, rule) {
+            None if contact_only => return pose,
+            ruled => Some(ruled.unwrap_or(pose)),
+        },
+        None => None,
     };
     let left = Vec2::new(-dir.y, dir.x);
     let map = pose.mapping(pivot);
@@ -424,9 +461,9 @@ pub(crate) fn learned_step(
         .collect();
     // Where the displacements start: the rule's keypoints, or where they are now.
     let ruled: Vec<Vec2>;
-    let base: &[Vec2] = match rule {
-        Some(rule) => {
-            let map = push_step(points, pivot, pose, action, rule).mapping(pivot);
+    let base: &[Vec2] = match ruled_pose {
+        Some(ruled_pose) => {
+            let map = ruled_pose.mapping(pivot);
             ruled = points.iter().map(|&p| map(p).truncate()).collect();
             &ruled
         }
@@ -475,7 +512,8 @@ pub(crate) fn model_step(
         }
         RolloutModel::Learned { max_length, on_rule, .. } => match net {
             Some(net) => {
-                let rule = on_rule.map(|half_width| PushParams { max_length, half_width, gyration });
+                let rule =
+                    on_rule.map(|r| (PushParams { max_length, half_width: r.half_width, gyration }, r.contact_only));
                 learned_step(net, member, points, pivot, pose, action, max_length, rule)
             }
             None => pose,
@@ -676,7 +714,7 @@ mod tests {
         let mut pose = PlanarPose::default();
         for action in [[-0.05, 0.02, 0.08, 0.02], [0.085, -0.08, 0.085, 0.05]] {
             let want = push_step(&pts, pivot, pose, &action, rule);
-            let got = learned_step(&zero, 0, &pts, pivot, pose, &action, 0.2, Some(rule));
+            let got = learned_step(&zero, 0, &pts, pivot, pose, &action, 0.2, Some((rule, false)));
             assert!(want != pose, "the rule moves the square");
             assert!((got.t - want.t).length() < 1e-6 && (got.yaw - want.yaw).abs() < 1e-5, "{got:?} vs {want:?}");
             pose = want;
@@ -687,7 +725,29 @@ mod tests {
         let shift = crate::kernel::push_net::PushNet::from_flat(w).unwrap();
         let action = [-0.05, 0.0, 0.08, 0.0];
         let want = push_step(&pts, pivot, PlanarPose::default(), &action, rule);
-        let got = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some(rule));
+        let got = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some((rule, false)));
         assert!((got.t - want.t - Vec2::new(0.01, 0.0)).length() < 1e-6 && (got.yaw - want.yaw).abs() < 1e-5);
+        // Only on contact: the same where the rule's pusher meets the square.
+        let on_contact = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some((rule, true)));
+        assert_eq!(on_contact, got);
+    }
+
+    #[test]
+    fn a_correction_only_on_contact_leaves_what_the_rule_misses() {
+        let pts = square();
+        let pivot = Vec3::ZERO;
+        let rule = PushParams { max_length: 0.2, half_width: 0.015, gyration: gyration(&pts, pivot) };
+        let mut w = vec![0.0; crate::kernel::push_net::WEIGHT_COUNT];
+        w[crate::kernel::push_net::WEIGHT_COUNT - 2] = 0.01 * crate::kernel::push_net::POSITION_SCALE;
+        let shift = crate::kernel::push_net::PushNet::from_flat(w).unwrap();
+        let pose = PlanarPose { t: Vec2::new(0.01, 0.0), yaw: 0.1 };
+        // Passing beside the square, stopping short of it, and starting inside it.
+        for action in [[-0.2, 0.3, 0.2, 0.3], [-0.2, 0.0, -0.15, 0.0], [0.0, 0.0, 0.1, 0.0]] {
+            assert_eq!(push_moves(&pts, pivot, pose, &action, rule), None, "{action:?}");
+            assert_eq!(learned_step(&shift, 0, &pts, pivot, pose, &action, 0.2, Some((rule, true))), pose);
+            // Everywhere, the correction still moves it.
+            let everywhere = learned_step(&shift, 0, &pts, pivot, pose, &action, 0.2, Some((rule, false)));
+            assert!((everywhere.t - pose.t).length() > 0.009, "{action:?}: {everywhere:?}");
+        }
     }
 }

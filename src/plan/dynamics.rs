@@ -10,7 +10,7 @@ use glam::Vec3;
 
 pub use crate::kernel::push_net::{PushNet, PushNetError};
 use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, then_fitted, then_rigid, PushParams};
-pub use crate::kernel::rollout::{PlanarPose, RolloutModel};
+pub use crate::kernel::rollout::{PlanarPose, RolloutModel, RuleBase};
 use crate::workspace::Workspace;
 
 /// A dynamics model `s_{t+1} = f(s_t, a_t)` over planar object poses.
@@ -179,9 +179,10 @@ pub struct LearnedPush {
     /// The weight of the members' disagreement in the task cost
     /// (`kernel::rollout::ensemble_cost`; default 1: the members' mean cost).
     pub disagreement: f32,
-    /// `Some(half_width)`: the networks correct the analytic rule's push ([`Push`] with that
-    /// pusher half width) instead of predicting the whole motion (file metadata `base = rule`).
-    pub on_rule: Option<f32>,
+    /// `Some`: the networks correct the analytic rule's push ([`Push`] with the rule's pusher
+    /// half width) instead of predicting the whole motion (file metadata `base = rule`, or
+    /// `base = rule-contact` for a correction only where the rule's pusher meets the object).
+    pub on_rule: Option<RuleBase>,
 }
 
 /// The trained push model shipped with the crate (`data/dynamics/push.safetensors`).
@@ -193,7 +194,8 @@ impl LearnedPush {
     /// The file's string metadata may set the disagreement weight (`disagreement`, default 1),
     /// as the training that made the ensemble chose it, and what the networks predict (`base`:
     /// `none`, the default, for the whole motion; `rule` for a correction to [`Push`]'s, with
-    /// its default pusher).
+    /// its default pusher; `rule-contact` for that correction only on pushes the rule says
+    /// meet the object, [`RuleBase::contact_only`]).
     pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
         let (tensors, metadata) = crate::io::safetensors::read_with_metadata(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
@@ -209,7 +211,8 @@ impl LearnedPush {
         };
         let on_rule = match metadata.get("base").map(|v| v.trim()) {
             None | Some("none") => None,
-            Some("rule") => Some(Push::default().half_width),
+            Some("rule") => Some(RuleBase::everywhere(Push::default().half_width)),
+            Some("rule-contact") => Some(RuleBase { half_width: Push::default().half_width, contact_only: true }),
             Some(other) => return Err(ModelError::Base { file: source.to_string(), value: other.to_string() }),
         };
         Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement, on_rule })
@@ -228,12 +231,14 @@ impl LearnedPush {
 
     /// The analytic rule the networks correct ([`Self::on_rule`]), none for whole motions.
     fn rule_push(&self) -> Option<Push> {
-        self.on_rule.map(|half_width| Push { max_length: self.max_length, half_width })
+        self.on_rule.map(|r| Push { max_length: self.max_length, half_width: r.half_width })
     }
 
-    /// The analytic step the networks correct, for the object with keypoints `points`.
-    fn rule(&self, points: &[Vec3], pivot: Vec3) -> Option<PushParams> {
-        self.rule_push().map(|rule| rule.params(points, pivot))
+    /// The analytic step the networks correct, for the object with keypoints `points`, and
+    /// whether only where it meets the object ([`RuleBase::contact_only`]).
+    fn rule(&self, points: &[Vec3], pivot: Vec3) -> Option<(PushParams, bool)> {
+        let contact_only = self.on_rule.is_some_and(|r| r.contact_only);
+        self.rule_push().map(|rule| (rule.params(points, pivot), contact_only))
     }
 
     /// The members' poses `member(m)` combined: the one member's itself, else the planar rigid
@@ -279,8 +284,8 @@ pub enum ModelError {
         #[source]
         error: crate::kernel::pile::PileNetError,
     },
-    /// The file's `base` metadata is neither `none` nor `rule`.
-    #[error("{file}: metadata base = '{value}': expected 'none' (the network predicts the motion) or 'rule' (a correction to the analytic push)")]
+    /// The file's `base` metadata is none of `none`, `rule` and `rule-contact`.
+    #[error("{file}: metadata base = '{value}': expected 'none' (the network predicts the motion), 'rule' (a correction to the analytic push) or 'rule-contact' (that correction only where the rule's pusher meets the object)")]
     Base {
         /// The file.
         file: String,

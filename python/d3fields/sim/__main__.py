@@ -106,8 +106,9 @@ def main(argv=None):
                        help="also train on rollouts of this many consecutive pushes (0: single pushes only)")
     learn.add_argument("--disagreement", type=float, default=None,
                        help="the weight of the members' disagreement in the planner's cost, stored in the file (default 1)")
-    learn.add_argument("--base", choices=("none", "rule"), default="none",
-                       help="what the network predicts: the whole motion (none) or a correction to the analytic push (rule)")
+    learn.add_argument("--base", choices=("none", "rule", "rule-contact"), default="none",
+                       help="what the network predicts: the whole motion (none), a correction to the analytic push (rule), "
+                            "or that correction only on pushes the rule says meet the object (rule-contact)")
     cp = sub.add_parser("collect-pile", help="record push episodes on random piles (the pieces' poses and the pushes)")
     cp.add_argument("--episodes", type=int, default=20)
     cp.add_argument("--seed", type=int, default=1000, help="seed of the first episode (then seed + 1, ...)")

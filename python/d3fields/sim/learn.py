@@ -22,7 +22,9 @@ HIDDEN, MESSAGE_STEPS, RADIUS, POSITION_SCALE, LENGTH_SCALE, MAX_LENGTH = 16, 2,
 # The analytic push a correction model (`base="rule"`) starts from: `plan::dynamics::Push`'s
 # default pusher half width and `kernel::rollout`'s shortest push and least gyration.
 HALF_WIDTH, MIN_PUSH, MIN_GYRATION = 0.015, 1e-6, 1e-6
-BASES = ("none", "rule")
+# What the network predicts: the whole motion, a correction to the analytic push, or that
+# correction only on pushes the rule says meet the object (`kernel::rollout::RuleBase`).
+BASES = ("none", "rule", "rule-contact")
 TENSORS = [
     ("enc1.weight", (HIDDEN, 6)), ("enc1.bias", (HIDDEN,)), ("enc2.weight", (HIDDEN, HIDDEN)), ("enc2.bias", (HIDDEN,)),
     ("msg.a", (HIDDEN, HIDDEN)), ("msg.b", (HIDDEN, 2)), ("msg.c", (HIDDEN,)), ("upd.weight", (HIDDEN, 2 * HIDDEN)),
@@ -143,6 +145,12 @@ def rule_push(points, action, mask, half_width=HALF_WIDTH):
     world, action (B, 4), mask (B, N) the keypoints the object has -> its points after the
     push. The contact is the masked keypoint in the pusher's band least far along the push (the
     first on ties); the object translates and turns about its centroid by the closed form."""
+    return rule_push_moves(points, action, mask, half_width)[0]
+
+
+def rule_push_moves(points, action, mask, half_width=HALF_WIDTH):
+    """`rule_push` and whether the rule's pusher moves the object (B,) bool
+    (`kernel::rollout::push_moves`)."""
     import torch
 
     start, d = action[:, :2], action[:, 2:] - action[:, :2]
@@ -168,7 +176,7 @@ def rule_push(points, action, mask, half_width=HALF_WIDTH):
     shift = d * (advance * rho2 / denom)[:, None]
     yaw = advance * b / denom
     new = rotated(q - c[:, None], yaw) + (c + shift)[:, None]
-    return torch.cat([new, points[..., 2:]], -1)
+    return torch.cat([new, points[..., 2:]], -1), moves
 
 
 def rotated(u, angle):
@@ -181,19 +189,22 @@ def rotated(u, angle):
 
 def rule_displacement(local, length, mask):
     """The analytic push's displacement of push-frame keypoints `local` (B, N, 3) by pushes of
-    `length` (B,) along +x from the origin, in the push frame (B, N, 2)."""
+    `length` (B,) along +x from the origin, in the push frame (B, N, 2), and whether it moves
+    the object (B,)."""
     import torch
 
     zero = torch.zeros_like(length)
     action = torch.stack([zero, zero, length, zero], -1)
-    return rule_push(local, action, mask)[..., :2] - local[..., :2]
+    after, moves = rule_push_moves(local, action, mask)
+    return after[..., :2] - local[..., :2], moves
 
 
 def rigid_step(model, points, action, mask, base="none"):
     """One push through the network and the planar rigid projection, as the engine's rollout
     step (`kernel::rollout::learned_step`), differentiable: points (B, N, 3) world, action
     (B, 4), mask (B, N) -> the points after the push. With `base="rule"` the network's
-    displacements start from the analytic push's points (a correction to the rule)."""
+    displacements start from the analytic push's points (a correction to the rule); with
+    `base="rule-contact"` too, but a push the rule says misses leaves the points."""
     import torch
 
     start, end = action[:, :2], action[:, 2:]
@@ -205,7 +216,11 @@ def rigid_step(model, points, action, mask, base="none"):
     local = torch.stack([(r * d[:, None]).sum(-1), (r * left[:, None]).sum(-1), points[..., 2]], -1)
     disp = model(local, length.clamp(max=MAX_LENGTH), mask)
     q = points[..., :2]
-    origin = rule_push(points, action, mask)[..., :2] if base == "rule" else q
+    if base == "none":
+        origin, moves = q, None
+    else:
+        ruled, moves = rule_push_moves(points, action, mask)
+        origin = ruled[..., :2]
     moved = origin + disp[..., :1] * d[:, None] + disp[..., 1:] * left[:, None]
     w = mask[..., None].float()
     n = w.sum(1, keepdim=True).clamp(min=1)
@@ -214,6 +229,8 @@ def rigid_step(model, points, action, mask, base="none"):
     cross = ((u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]) * w[..., 0]).sum(1)
     dot = ((u * v).sum(-1) * w[..., 0]).sum(1)
     new = rotated(u, torch.atan2(cross, dot)) + cm
+    if base == "rule-contact":
+        new = torch.where(moves[:, None, None], new, q)
     return torch.cat([new, points[..., 2:]], -1)
 
 
@@ -234,7 +251,9 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
     """One network on single pushes `data` and, with weight `rollout_weight`, on multi-push
     `rollouts` (each rolled out through `rigid_step` from its start keypoints), in minibatches
     of `batch` (AdamW, cosine learning rate over all steps). With `base="rule"` it learns the
-    correction to the analytic push, starting from none (its last layer zero: the rule)."""
+    correction to the analytic push, starting from none (its last layer zero: the rule); with
+    `base="rule-contact"` only on the pushes the rule says meet the object (the others' predicted
+    motion is none, as the rule's)."""
     import torch
 
     torch.manual_seed(seed)
@@ -256,7 +275,7 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
         return keep
 
     model = push_net()
-    if base == "rule":
+    if base != "none":
         with torch.no_grad():
             model.dec2.weight.zero_()
             model.dec2.bias.zero_()
@@ -274,8 +293,11 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
             mask = torch.ones(pts.shape[:2], dtype=torch.bool)
             keep = keep_of(mask)
             pred = model(pts, length, keep)
-            if base == "rule":
-                pred = pred + rule_displacement(pts, length, keep)
+            if base != "none":
+                ruled, moves = rule_displacement(pts, length, keep)
+                pred = pred + ruled
+                if base == "rule-contact":
+                    pred = torch.where(moves[:, None, None], pred, torch.zeros_like(pred))
             loss = (((pred - tgt) * POSITION_SCALE) ** 2).sum(-1)[keep].mean()
             if k < len(rolls):
                 win = rolls[k]
@@ -307,7 +329,8 @@ def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members
     episodes and its own seed; with `rollout_steps` > 1 each also learns from its own rollouts
     of that many consecutive pushes. `disagreement` (metadata the engine reads) weighs the
     members' disagreement in the planner's cost (the engine's default: 1). `base="rule"` trains
-    corrections to the analytic push instead of the whole motion (metadata `base`)."""
+    corrections to the analytic push instead of the whole motion, `base="rule-contact"` those
+    corrections only where the rule's pusher meets the object (metadata `base`)."""
     import torch
 
     if base not in BASES:
@@ -354,8 +377,9 @@ def fixture(out, seed=0):
         tensors[f"case{case}.points"] = pts
         tensors[f"case{case}.length"] = np.array([length], np.float32)
         tensors[f"case{case}.displacement"] = y.astype(np.float32)
-    # The analytic push and a correction to it (`rule_push`, `rigid_step(base="rule")`) on
-    # random blocks: pushes that hit off-centre, past the cap, that miss, and from inside.
+    # The analytic push and a correction to it (`rule_push`, `rigid_step(base="rule")`, and
+    # `"rule-contact"`) on random blocks: pushes that hit off-centre, past the cap, that miss,
+    # and from inside.
     for case, n in enumerate([1, 4, 12, 30, 30, 40]):
         centre = rng.uniform([0.3, -0.1], [0.5, 0.1])
         size = rng.uniform(0.02, 0.06, 2)
@@ -373,4 +397,5 @@ def fixture(out, seed=0):
             tensors[f"rule{case}.action"] = action
             tensors[f"rule{case}.after"] = rule_push(x, a, mask)[0, :, :2].numpy().astype(np.float32)
             tensors[f"rule{case}.corrected"] = rigid_step(model, x, a, mask, "rule")[0, :, :2].numpy().astype(np.float32)
+            tensors[f"rule{case}.contact"] = rigid_step(model, x, a, mask, "rule-contact")[0, :, :2].numpy().astype(np.float32)
     write_safetensors(out, tensors, {"torch": torch.__version__, "seed": seed})
