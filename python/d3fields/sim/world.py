@@ -534,8 +534,8 @@ class World:
             return [i for i, body in enumerate(self.bodies)
                     if any(p[8] < 0.0 for p in pb.getClosestPoints(probe, body, 0.0, physicsClientId=c))]
         finally:
+            # Its shape stays, as `push`'s does: PyBullet refuses to remove a shape a body used.
             pb.removeBody(probe, physicsClientId=c)
-            pb.removeCollisionShape(col, physicsClientId=c)
 
     def push(self, start, end, half_width=0.015, speed=0.1, every=None, callback=None):
         """Drives a kinematic flat pusher (`2 · half_width` wide across the push) from `start`
