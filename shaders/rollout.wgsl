@@ -68,9 +68,13 @@ struct RolloutParams {
     disagreement: f32,
     // 1: the learned model's displacements start from where the analytic push (pusher
     // `half_width`) puts the keypoints, a correction to the rule; 2: the same, but a push the
-    // rule says misses the object moves nothing (`kernel::rollout::RuleBase::contact_only`);
-    // 0: from where they are.
+    // rule says misses the object, or meets it less than `clearance` ahead of its start, moves
+    // nothing (`kernel::rollout::RuleBase::contact_clearance`); 0: from where they are.
     on_rule: u32,
+    clearance: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
     // xyz; w = 1 / Σ weights.
     pivot: vec4<f32>,
     camera: Camera,
@@ -129,7 +133,7 @@ fn sweep(x: vec3<f32>, start: vec2<f32>, dir: vec2<f32>) -> f32 {
 // WG keypoints) through the graph network in the push's frame, then four sum-reductions give the
 // 2D Procrustes fit of the displaced keypoints. With `on_rule` the displacements start from the
 // analytic push's keypoints (its contact found by one more reduction); `on_rule` 2 leaves the
-// pose where the rule's pusher misses the object.
+// pose where the rule's pusher misses the object or meets it within `clearance` of the start.
 fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32, w0: u32) -> Pose {
     let n = params.n_points;
     let live = lid < n;
@@ -240,7 +244,7 @@ fn learned_push(pose: Pose, lid: u32, start: vec2<f32>, dir: vec2<f32>, len: f32
     // Uniform: every thread reads the same parameter, so the reduction's barriers are reached by all.
     if params.on_rule != 0u {
         let ruled = pushed_by_group(pose, sc, start, dir, len, lid);
-        misses = !ruled.moves;
+        misses = !ruled.moves || ruled.contact < params.clearance;
         if live {
             base = apply(ruled.pose, vec2<f32>(sin(ruled.pose.yaw), cos(ruled.pose.yaw)), points[lid].xyz).xy;
         }
@@ -289,6 +293,8 @@ fn place(a: u32) -> Pose {
 struct Ruled {
     pose: Pose,
     moves: bool,
+    // How far along the push the contact lies (with `moves`).
+    contact: f32,
 }
 
 // The pose after a push of `len` (> MIN_PUSH) along `dir` from `start` whose contact candidate
@@ -299,13 +305,13 @@ fn pushed(pose: Pose, sc: vec2<f32>, start: vec2<f32>, dir: vec2<f32>, len: f32,
     let advance = min(len, params.max_length) - along;
     // A contact behind the start: the pusher is lowered onto (or behind) the object.
     if along < 0.0 || !(advance > 0.0) {
-        return Ruled(pose, false);
+        return Ruled(pose, false, along);
     }
     let centre = params.pivot.xy + pose.t;
     let b = across(hit.xy, start, dir) - across(centre, start, dir);
     let rho2 = max(params.gyration, MIN_GYRATION);
     let denom = rho2 + b * b;
-    return Ruled(Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom), true);
+    return Ruled(Pose(pose.t + dir * (advance * rho2 / denom), pose.yaw + advance * b / denom), true, along);
 }
 
 // `pushed` with the contact searched by the whole workgroup (thread `lid` takes keypoints lid,

@@ -7,7 +7,9 @@ mod common;
 use common::{assert_device_solve_matches, bundled_scene, gpu_backend, seed, Rng, SolveTolerance, TempDir};
 use d3fields::app::scene_plan::{self as job, PlanJob};
 use d3fields::gpu::{GoalMapLayout, GpuOptions, RolloutLayout};
-use d3fields::plan::dynamics::{Dynamics, PickPlace, PlanarPose, Push, RolloutModel, RuleBase};
+use d3fields::plan::dynamics::{
+    Dynamics, PickPlace, PlanarPose, Push, RolloutModel, RuleBase, DEFAULT_CONTACT_CLEARANCE,
+};
 use d3fields::plan::goal::{GoalMatchProblem, MatchSettings, NO_CELL, NO_GROUP};
 use d3fields::plan::mpc::{Mpc, MpcSettings};
 use d3fields::plan::Task;
@@ -621,17 +623,22 @@ fn the_trainings_rule_and_its_correction_equal_the_engines() {
         disagreement: 1.0,
         on_rule: Some(RuleBase::everywhere(rule.half_width)),
     };
-    let contact = LearnedPush {
-        on_rule: Some(RuleBase { half_width: rule.half_width, contact_only: true }),
-        ..corrected.clone()
-    };
-    let (mut cases, mut moved) = (0, 0);
+    // Only on contact, from the start and from the fixture's clearance (`learn.FIXTURE_CLEARANCE`,
+    // in its metadata) ahead of it.
+    let bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/push_net_fixture.safetensors")).unwrap();
+    let (_, metadata) = d3fields::io::safetensors::read_with_metadata(&bytes, "fixture").unwrap();
+    let clearance: f32 = metadata["clearance"].parse().unwrap();
+    let on_contact = |c| LearnedPush { on_rule: Some(RuleBase::on_contact(rule.half_width, c)), ..corrected.clone() };
+    let (contact, clear) = (on_contact(0.0), on_contact(clearance));
+    let (mut cases, mut moved, mut cleared) = (0, 0, 0);
     for case in 0.. {
         let Some(points) = t.get(&format!("rule{case}.points")) else { break };
         let pts: Vec<Vec3> = points.values.chunks_exact(3).map(Vec3::from_slice).collect();
         let action = &t[&format!("rule{case}.action")].values;
         let pivot = plan::centroid(&pts);
-        for (name, model) in [("after", &rule as &dyn Dynamics), ("corrected", &corrected), ("contact", &contact)] {
+        let models =
+            [("after", &rule as &dyn Dynamics), ("corrected", &corrected), ("contact", &contact), ("clear", &clear)];
+        for (name, model) in models {
             let pose = model.step(&pts, pivot, PlanarPose::default(), action);
             let want = &t[&format!("rule{case}.{name}")].values;
             for (i, (p, w)) in pts.iter().zip(want.chunks_exact(2)).enumerate() {
@@ -642,11 +649,14 @@ fn the_trainings_rule_and_its_correction_equal_the_engines() {
                 );
             }
             moved += usize::from(name == "after" && pose != PlanarPose::default());
+            cleared += usize::from(name == "clear" && pose == PlanarPose::default());
         }
         cases += 1;
     }
-    // Some pushes move their block, some miss it or start inside it.
+    // Some pushes move their block, some miss it or start inside it; the clearance leaves some
+    // the rule moves.
     assert!(cases == 6 && moved >= 3 && moved < cases, "{cases} cases, {moved} moved by the rule");
+    assert!(cleared > cases - moved, "{cleared} left with the clearance, {} by the rule", cases - moved);
 }
 
 /// Learned rollout costs, GPU against CPU: the network's float32 sums and the Procrustes fit's
@@ -671,10 +681,10 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
     let model = RolloutModel::Learned { max_length: 0.2, disagreement: 1.0, on_rule: None };
     let push = RolloutModel::Push { max_length: 0.2, half_width: 0.015 };
     // (samples, horizon, keypoints, members, disagreement weight, correcting the rule (only on
-    // contact)): one of each, a full workgroup of keypoints, many samples; ensembles of 3 and of
-    // the most members, weighted 0, 1 and 2.5; networks on their own, as corrections to the
-    // analytic push, and as corrections only where the rule's pusher meets the object (the
-    // random pushes miss about half the time).
+    // contact from a clearance)): one of each, a full workgroup of keypoints, many samples;
+    // ensembles of 3 and of the most members, weighted 0, 1 and 2.5; networks on their own, as
+    // corrections to the analytic push, and as corrections only where the rule's pusher meets
+    // the object from 0 and from 1 and 5 cm ahead of the start.
     let cases = [
         (1, 1, 1, 0, 1.0, None),
         (300, 3, 20, 0, 1.0, None),
@@ -684,16 +694,17 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         (100, 3, 20, 1, 2.5, None),
         (150, 2, 64, 1, 0.0, None),
         (40, 1, 40, 2, 1.0, None),
-        (1, 1, 1, 0, 1.0, Some(false)),
-        (300, 3, 30, 0, 1.0, Some(false)),
-        (100, 2, 64, 1, 1.0, Some(false)),
-        (1, 1, 1, 0, 1.0, Some(true)),
-        (300, 3, 30, 0, 1.0, Some(true)),
-        (200, 2, 64, 1, 2.5, Some(true)),
+        (1, 1, 1, 0, 1.0, Some(None)),
+        (300, 3, 30, 0, 1.0, Some(None)),
+        (100, 2, 64, 1, 1.0, Some(None)),
+        (1, 1, 1, 0, 1.0, Some(Some(0.0))),
+        (300, 3, 30, 0, 1.0, Some(Some(0.01))),
+        (200, 2, 64, 1, 2.5, Some(Some(0.0))),
+        (200, 2, 40, 2, 1.0, Some(Some(0.05))),
     ];
-    for (m, t, k, which, disagreement, contact_only) in cases {
+    for (m, t, k, which, disagreement, clearance) in cases {
         let net = &nets[which];
-        let on_rule = contact_only.map(|contact_only| RuleBase { half_width: 0.015, contact_only });
+        let on_rule = clearance.map(|contact_clearance| RuleBase { half_width: 0.015, contact_clearance });
         let model = RolloutModel::Learned { max_length: 0.2, disagreement, on_rule };
         let task = random_task(&mut rng, k);
         let mut weights = task.weights.clone();
@@ -705,7 +716,7 @@ fn learned_rollout_costs_match_on_gpu_and_cpu() {
         let problem = RolloutProblem { cost, model, horizon: t, net: Some(net) };
         let actions = random_actions(&mut rng, push, pivot, m * t);
         let (want, _) = cpu.engine().rollout(&problem, &actions).unwrap();
-        if contact_only == Some(true) && m > 1 {
+        if clearance.flatten().is_some() && m > 1 {
             // The gate is exercised: some samples cost otherwise with the correction everywhere.
             let everywhere =
                 RolloutModel::Learned { max_length: 0.2, disagreement, on_rule: Some(RuleBase::everywhere(0.015)) };
@@ -936,9 +947,15 @@ fn shipped_with(
     key: &str,
     value: &str,
 ) -> Result<d3fields::plan::dynamics::LearnedPush, d3fields::plan::dynamics::ModelError> {
+    with_metadata([(key.to_string(), value.to_string())].into_iter().collect())
+}
+
+/// The shipped model's tensors with `meta` as its only metadata.
+fn with_metadata(
+    meta: std::collections::BTreeMap<String, String>,
+) -> Result<d3fields::plan::dynamics::LearnedPush, d3fields::plan::dynamics::ModelError> {
     use d3fields::io::safetensors::{read, write_with_metadata};
     let tensors = read(d3fields::plan::dynamics::SHIPPED_PUSH_MODEL, "shipped").unwrap();
-    let meta = [(key.to_string(), value.to_string())].into_iter().collect();
     d3fields::plan::dynamics::LearnedPush::from_safetensors(&write_with_metadata(&tensors, &meta), "m.safetensors")
 }
 
@@ -972,7 +989,11 @@ fn a_model_file_says_whether_it_corrects_the_rule() {
     use d3fields::plan::dynamics::{LearnedPush, ModelError};
     let with = |value: &str| shipped_with("base", value);
     let rule = Push::default();
-    assert_eq!(LearnedPush::shipped().unwrap().on_rule, Some(RuleBase::everywhere(rule.half_width)));
+    // The shipped ensemble corrects the rule only on contact, from the default clearance.
+    assert_eq!(
+        LearnedPush::shipped().unwrap().on_rule,
+        Some(RuleBase::on_contact(rule.half_width, DEFAULT_CONTACT_CLEARANCE))
+    );
     assert_eq!(with("none").unwrap().on_rule, None);
     // Without `disagreement` metadata the weight is 1.
     assert_eq!(with("none").unwrap().disagreement, 1.0);
@@ -982,8 +1003,18 @@ fn a_model_file_says_whether_it_corrects_the_rule() {
         matches!(model.model(), Some(RolloutModel::Learned { on_rule: Some(r), .. }) if r.half_width == rule.half_width)
     );
     let contact = with("rule-contact").unwrap();
-    assert_eq!(contact.on_rule, Some(RuleBase { half_width: rule.half_width, contact_only: true }));
-    assert!(matches!(contact.model(), Some(RolloutModel::Learned { on_rule: Some(r), .. }) if r.contact_only));
+    assert_eq!(contact.on_rule, Some(RuleBase::on_contact(rule.half_width, DEFAULT_CONTACT_CLEARANCE)));
+    assert!(matches!(
+        contact.model(),
+        Some(RolloutModel::Learned { on_rule: Some(r), .. }) if r.contact_clearance == Some(DEFAULT_CONTACT_CLEARANCE)
+    ));
+    let metadata = |pairs: &[(&str, &str)]| pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    let clear = with_metadata(metadata(&[("base", "rule-contact"), ("clearance", "0.02")])).unwrap();
+    assert_eq!(clear.on_rule, Some(RuleBase::on_contact(rule.half_width, 0.02)));
+    for bad in ["-0.01", "inf", "a bit"] {
+        let err = with_metadata(metadata(&[("base", "rule-contact"), ("clearance", bad)])).unwrap_err();
+        assert!(matches!(err, ModelError::Clearance { .. }) && err.to_string().contains(bad), "{bad}: {err}");
+    }
     let err = with("physics").unwrap_err();
     assert!(matches!(err, ModelError::Base { .. }) && err.to_string().contains("m.safetensors"), "{err}");
     // Zero networks on the rule: the rule's step and rollout.

@@ -360,8 +360,14 @@ pub(crate) struct RolloutParams {
     /// The weight of their disagreement in the cost.
     pub(crate) disagreement: f32,
     /// 1: the learned model corrects the analytic push (with `half_width`); 2: the same, only
-    /// on pushes the rule says meet the object; 0: it predicts the whole motion.
+    /// on pushes the rule says meet the object from `clearance` ahead; 0: it predicts the whole
+    /// motion.
     pub(crate) on_rule: u32,
+    /// With `on_rule` 2: the least distance ahead of the start of the rule's contact, metres.
+    pub(crate) clearance: f32,
+    pub(crate) _pad0: u32,
+    pub(crate) _pad1: u32,
+    pub(crate) _pad2: u32,
     /// Pivot xyz, `1 / Σ weights` in w.
     pub(crate) pivot: [f32; 4],
     /// The reference camera.
@@ -666,6 +672,10 @@ mod tests {
                     members,
                     disagreement,
                     on_rule,
+                    clearance,
+                    _pad0,
+                    _pad1,
+                    _pad2,
                     pivot,
                     camera
                 }),

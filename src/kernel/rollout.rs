@@ -98,16 +98,32 @@ pub enum RolloutModel {
 pub struct RuleBase {
     /// Half the rule's pusher width, metres.
     pub half_width: f32,
-    /// The correction applies only to pushes whose pusher meets the object by the rule; a push
-    /// the rule says misses (no keypoint in the pusher's band ahead of its start within its
-    /// length) moves nothing, as in the rule. File metadata `base = rule-contact`.
-    pub contact_only: bool,
+    /// `Some(clearance)`: the correction applies only to pushes the rule says move the object
+    /// from a contact at least `clearance` (metres) ahead of the push's start; any other push
+    /// moves nothing: one that misses, as in the rule, and one whose pusher comes down on the
+    /// object or at its edge (file metadata `base = rule-contact`, `clearance`). `None`: the
+    /// correction applies to every push (`base = rule`).
+    pub contact_clearance: Option<f32>,
 }
+
+/// [`RuleBase::contact_clearance`] of a `base = rule-contact` file without `clearance`
+/// metadata: the simulator's pusher is 1 cm thick (its centre line is the push's start, so a
+/// contact less than 5 mm ahead lies under it) and the keypoints lie up to about 5 mm inside
+/// the object's outline. Every push the rule's own planner lowered onto the box in the push
+/// task (13 of 130, seeds 80-119) had its rule contact under 1.5 cm, 12 of them under 1 cm;
+/// 4 % of those that met it from off the box had.
+pub const DEFAULT_CONTACT_CLEARANCE: f32 = 0.01;
 
 impl RuleBase {
     /// A correction to every push (file metadata `base = rule`).
     pub fn everywhere(half_width: f32) -> Self {
-        Self { half_width, contact_only: false }
+        Self { half_width, contact_clearance: None }
+    }
+
+    /// A correction only where the rule's contact lies at least `clearance` ahead of the start
+    /// (file metadata `base = rule-contact`).
+    pub fn on_contact(half_width: f32, clearance: f32) -> Self {
+        Self { half_width, contact_clearance: Some(clearance) }
     }
 }
 
@@ -192,6 +208,9 @@ pub enum RolloutError {
     /// A disagreement weight that is negative or not finite.
     #[error("ensemble disagreement weight {0}: must be finite and non-negative")]
     Disagreement(f32),
+    /// A correction's contact clearance that is negative or not finite.
+    #[error("contact clearance {0} m: must be finite and non-negative")]
+    Clearance(f32),
     /// The learned model without weights.
     #[error("the learned push model needs its weights")]
     NoNet,
@@ -259,6 +278,9 @@ impl RolloutProblem<'_> {
             let width_ok = on_rule.is_none_or(|r| r.half_width > 0.0 && r.half_width.is_finite());
             if !(max_length > 0.0 && max_length.is_finite() && width_ok) {
                 return Err(RolloutError::Push { max_length, half_width });
+            }
+            if let Some(c) = on_rule.and_then(|r| r.contact_clearance).filter(|c| !(*c >= 0.0 && c.is_finite())) {
+                return Err(RolloutError::Clearance(c));
             }
             if !(disagreement >= 0.0 && disagreement.is_finite()) {
                 return Err(RolloutError::Disagreement(disagreement));
@@ -386,18 +408,19 @@ pub(crate) fn push_step(
     action: &[f32],
     push: PushParams,
 ) -> PlanarPose {
-    push_moves(points, pivot, pose, action, push).unwrap_or(pose)
+    push_moves(points, pivot, pose, action, push).map_or(pose, |(moved, _)| moved)
 }
 
-/// [`push_step`]'s pose when its pusher moves the object, `None` when it does not (a push too
-/// short, no keypoint in the band, a contact behind the start or beyond the push's length).
+/// [`push_step`]'s pose when its pusher moves the object and how far along the push the
+/// contact lies, `None` when it does not (a push too short, no keypoint in the band, a contact
+/// behind the start or beyond the push's length).
 pub(crate) fn push_moves(
     points: &[Vec3],
     pivot: Vec3,
     pose: PlanarPose,
     action: &[f32],
     push: PushParams,
-) -> Option<PlanarPose> {
+) -> Option<(PlanarPose, f32)> {
     let (start, dir, length) = push_geometry(action, push.max_length)?;
     let map = pose.mapping(pivot);
     let (contact, index) = points.iter().enumerate().fold((f32::INFINITY, 0usize), |best, (i, &p)| {
@@ -418,15 +441,16 @@ pub(crate) fn push_moves(
     let b = across(Vec2::new(hit.x, hit.y)) - across(centre);
     let rho2 = push.gyration.max(MIN_GYRATION);
     let denom = rho2 + b * b;
-    Some(PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom })
+    Some((PlanarPose { t: pose.t + dir * (advance * rho2 / denom), yaw: pose.yaw + advance * b / denom }, contact))
 }
 
 /// One learned push from `pose` by ensemble member `member`: the keypoints where `pose` puts
 /// them, in the push's frame, through the network, back to the world, projected onto a planar
 /// rigid motion (module doc). With `rule` the network's displacements start from where the
 /// analytic [`push_step`] puts the keypoints (a correction to the rule), else from where they
-/// are; with `rule` only on contact ([`RuleBase::contact_only`]) a push the rule says misses
-/// leaves the pose. A push too short to have a direction leaves the pose.
+/// are; with `rule` only on contact (a clearance, [`RuleBase::contact_clearance`]) a push the
+/// rule says misses, or meets less than the clearance ahead of its start, leaves the pose. A
+/// push too short to have a direction leaves the pose.
 #[expect(clippy::too_many_arguments, reason = "the step's inputs, each separate")]
 pub(crate) fn learned_step(
     net: &PushNet,
@@ -436,15 +460,16 @@ pub(crate) fn learned_step(
     pose: PlanarPose,
     action: &[f32],
     max_length: f32,
-    rule: Option<(PushParams, bool)>,
+    rule: Option<(PushParams, Option<f32>)>,
 ) -> PlanarPose {
     let Some((start, dir, length)) = push_geometry(action, max_length) else {
         return pose;
     };
     let ruled_pose = match rule {
-        Some((rule, contact_only)) => match push_moves(points, pivot, pose, action, rule) {
-            None if contact_only => return pose,
-            ruled => Some(ruled.unwrap_or(pose)),
+        Some((rule, clearance)) => match (push_moves(points, pivot, pose, action, rule), clearance) {
+            (Some((ruled, contact)), clearance) if clearance.is_none_or(|c| contact >= c) => Some(ruled),
+            (None, None) => Some(pose),
+            _ => return pose,
         },
         None => None,
     };
@@ -512,8 +537,8 @@ pub(crate) fn model_step(
         }
         RolloutModel::Learned { max_length, on_rule, .. } => match net {
             Some(net) => {
-                let rule =
-                    on_rule.map(|r| (PushParams { max_length, half_width: r.half_width, gyration }, r.contact_only));
+                let rule = on_rule
+                    .map(|r| (PushParams { max_length, half_width: r.half_width, gyration }, r.contact_clearance));
                 learned_step(net, member, points, pivot, pose, action, max_length, rule)
             }
             None => pose,
@@ -714,7 +739,7 @@ mod tests {
         let mut pose = PlanarPose::default();
         for action in [[-0.05, 0.02, 0.08, 0.02], [0.085, -0.08, 0.085, 0.05]] {
             let want = push_step(&pts, pivot, pose, &action, rule);
-            let got = learned_step(&zero, 0, &pts, pivot, pose, &action, 0.2, Some((rule, false)));
+            let got = learned_step(&zero, 0, &pts, pivot, pose, &action, 0.2, Some((rule, None)));
             assert!(want != pose, "the rule moves the square");
             assert!((got.t - want.t).length() < 1e-6 && (got.yaw - want.yaw).abs() < 1e-5, "{got:?} vs {want:?}");
             pose = want;
@@ -725,11 +750,17 @@ mod tests {
         let shift = crate::kernel::push_net::PushNet::from_flat(w).unwrap();
         let action = [-0.05, 0.0, 0.08, 0.0];
         let want = push_step(&pts, pivot, PlanarPose::default(), &action, rule);
-        let got = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some((rule, false)));
+        let got = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some((rule, None)));
         assert!((got.t - want.t - Vec2::new(0.01, 0.0)).length() < 1e-6 && (got.yaw - want.yaw).abs() < 1e-5);
-        // Only on contact: the same where the rule's pusher meets the square.
-        let on_contact = learned_step(&shift, 0, &pts, pivot, PlanarPose::default(), &action, 0.2, Some((rule, true)));
-        assert_eq!(on_contact, got);
+        // Only on contact: the same where the rule's pusher meets the square (3 cm ahead of
+        // the start), nothing where it meets it less than the clearance ahead.
+        let none = PlanarPose::default();
+        let contact = push_moves(&pts, pivot, none, &action, rule).map(|m| m.1);
+        assert!(contact.is_some_and(|c| (c - 0.03).abs() < 1e-6), "{contact:?}");
+        for clearance in [0.0, 0.02] {
+            assert_eq!(learned_step(&shift, 0, &pts, pivot, none, &action, 0.2, Some((rule, Some(clearance)))), got);
+        }
+        assert_eq!(learned_step(&shift, 0, &pts, pivot, none, &action, 0.2, Some((rule, Some(0.035)))), none);
     }
 
     #[test]
@@ -744,9 +775,9 @@ mod tests {
         // Passing beside the square, stopping short of it, and starting inside it.
         for action in [[-0.2, 0.3, 0.2, 0.3], [-0.2, 0.0, -0.15, 0.0], [0.0, 0.0, 0.1, 0.0]] {
             assert_eq!(push_moves(&pts, pivot, pose, &action, rule), None, "{action:?}");
-            assert_eq!(learned_step(&shift, 0, &pts, pivot, pose, &action, 0.2, Some((rule, true))), pose);
+            assert_eq!(learned_step(&shift, 0, &pts, pivot, pose, &action, 0.2, Some((rule, Some(0.0)))), pose);
             // Everywhere, the correction still moves it.
-            let everywhere = learned_step(&shift, 0, &pts, pivot, pose, &action, 0.2, Some((rule, false)));
+            let everywhere = learned_step(&shift, 0, &pts, pivot, pose, &action, 0.2, Some((rule, None)));
             assert!((everywhere.t - pose.t).length() > 0.009, "{action:?}: {everywhere:?}");
         }
     }

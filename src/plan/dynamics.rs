@@ -10,7 +10,7 @@ use glam::Vec3;
 
 pub use crate::kernel::push_net::{PushNet, PushNetError};
 use crate::kernel::rollout::{gyration, learned_step, pick_place_step, push_step, then_fitted, then_rigid, PushParams};
-pub use crate::kernel::rollout::{PlanarPose, RolloutModel, RuleBase};
+pub use crate::kernel::rollout::{PlanarPose, RolloutModel, RuleBase, DEFAULT_CONTACT_CLEARANCE};
 use crate::workspace::Workspace;
 
 /// A dynamics model `s_{t+1} = f(s_t, a_t)` over planar object poses.
@@ -195,7 +195,8 @@ impl LearnedPush {
     /// as the training that made the ensemble chose it, and what the networks predict (`base`:
     /// `none`, the default, for the whole motion; `rule` for a correction to [`Push`]'s, with
     /// its default pusher; `rule-contact` for that correction only on pushes the rule says
-    /// meet the object, [`RuleBase::contact_only`]).
+    /// meet the object from at least the file's `clearance` (metres, default
+    /// [`DEFAULT_CONTACT_CLEARANCE`]) ahead of their start, [`RuleBase::contact_clearance`]).
     pub fn from_safetensors(bytes: &[u8], source: &str) -> Result<Self, ModelError> {
         let (tensors, metadata) = crate::io::safetensors::read_with_metadata(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
@@ -212,7 +213,18 @@ impl LearnedPush {
         let on_rule = match metadata.get("base").map(|v| v.trim()) {
             None | Some("none") => None,
             Some("rule") => Some(RuleBase::everywhere(Push::default().half_width)),
-            Some("rule-contact") => Some(RuleBase { half_width: Push::default().half_width, contact_only: true }),
+            Some("rule-contact") => {
+                let clearance = match metadata.get("clearance") {
+                    None => DEFAULT_CONTACT_CLEARANCE,
+                    Some(v) => v
+                        .trim()
+                        .parse::<f32>()
+                        .ok()
+                        .filter(|c| c.is_finite() && *c >= 0.0)
+                        .ok_or_else(|| ModelError::Clearance { file: source.to_string(), value: v.clone() })?,
+                };
+                Some(RuleBase::on_contact(Push::default().half_width, clearance))
+            }
             Some(other) => return Err(ModelError::Base { file: source.to_string(), value: other.to_string() }),
         };
         Ok(Self { net: std::sync::Arc::new(net), max_length: Push::default().max_length, disagreement, on_rule })
@@ -235,10 +247,10 @@ impl LearnedPush {
     }
 
     /// The analytic step the networks correct, for the object with keypoints `points`, and
-    /// whether only where it meets the object ([`RuleBase::contact_only`]).
-    fn rule(&self, points: &[Vec3], pivot: Vec3) -> Option<(PushParams, bool)> {
-        let contact_only = self.on_rule.is_some_and(|r| r.contact_only);
-        self.rule_push().map(|rule| (rule.params(points, pivot), contact_only))
+    /// the clearance its correction needs ([`RuleBase::contact_clearance`]).
+    fn rule(&self, points: &[Vec3], pivot: Vec3) -> Option<(PushParams, Option<f32>)> {
+        let clearance = self.on_rule.and_then(|r| r.contact_clearance);
+        self.rule_push().map(|rule| (rule.params(points, pivot), clearance))
     }
 
     /// The members' poses `member(m)` combined: the one member's itself, else the planar rigid
@@ -287,6 +299,14 @@ pub enum ModelError {
     /// The file's `base` metadata is none of `none`, `rule` and `rule-contact`.
     #[error("{file}: metadata base = '{value}': expected 'none' (the network predicts the motion), 'rule' (a correction to the analytic push) or 'rule-contact' (that correction only where the rule's pusher meets the object)")]
     Base {
+        /// The file.
+        file: String,
+        /// The value found.
+        value: String,
+    },
+    /// The file's `clearance` metadata is no finite non-negative number of metres.
+    #[error("{file}: metadata clearance = '{value}': expected a finite, non-negative number of metres")]
+    Clearance {
         /// The file.
         file: String,
         /// The value found.

@@ -109,6 +109,9 @@ def main(argv=None):
     learn.add_argument("--base", choices=("none", "rule", "rule-contact"), default="none",
                        help="what the network predicts: the whole motion (none), a correction to the analytic push (rule), "
                             "or that correction only on pushes the rule says meet the object (rule-contact)")
+    learn.add_argument("--clearance", type=float, default=0.01,
+                       help="with --base rule-contact: how far ahead of the push's start (m) the rule's contact must lie "
+                            "for the correction to apply (nearer, the pusher comes down on the object)")
     cp = sub.add_parser("collect-pile", help="record push episodes on random piles (the pieces' poses and the pushes)")
     cp.add_argument("--episodes", type=int, default=20)
     cp.add_argument("--seed", type=int, default=1000, help="seed of the first episode (then seed + 1, ...)")
@@ -130,7 +133,8 @@ def main(argv=None):
         from .learn import train
 
         train(args.episodes, args.out, epochs=args.epochs, seed=args.seed, members=args.members,
-              rollout_steps=args.rollout_steps, disagreement=args.disagreement, base=args.base)
+              rollout_steps=args.rollout_steps, disagreement=args.disagreement, base=args.base,
+              clearance=args.clearance)
         return 0
     if args.command == "collect-pile":
         from .pile_learn import collect_pile

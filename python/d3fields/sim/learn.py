@@ -23,8 +23,10 @@ HIDDEN, MESSAGE_STEPS, RADIUS, POSITION_SCALE, LENGTH_SCALE, MAX_LENGTH = 16, 2,
 # default pusher half width and `kernel::rollout`'s shortest push and least gyration.
 HALF_WIDTH, MIN_PUSH, MIN_GYRATION = 0.015, 1e-6, 1e-6
 # What the network predicts: the whole motion, a correction to the analytic push, or that
-# correction only on pushes the rule says meet the object (`kernel::rollout::RuleBase`).
+# correction only on pushes the rule says meet the object from at least CLEARANCE ahead of their
+# start (`kernel::rollout::RuleBase`; CLEARANCE is `kernel::rollout::DEFAULT_CONTACT_CLEARANCE`).
 BASES = ("none", "rule", "rule-contact")
+CLEARANCE = 0.01
 TENSORS = [
     ("enc1.weight", (HIDDEN, 6)), ("enc1.bias", (HIDDEN,)), ("enc2.weight", (HIDDEN, HIDDEN)), ("enc2.bias", (HIDDEN,)),
     ("msg.a", (HIDDEN, HIDDEN)), ("msg.b", (HIDDEN, 2)), ("msg.c", (HIDDEN,)), ("upd.weight", (HIDDEN, 2 * HIDDEN)),
@@ -90,6 +92,26 @@ def write_safetensors(path, tensors, metadata=None):
     write_atomic(path, struct.pack("<Q", len(h)) + h + data)
 
 
+def read_safetensors(path):
+    """The tensors (name -> float32 array) and string metadata of a safetensors file."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    (size,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8:8 + size])
+    metadata = header.pop("__metadata__", {})
+    data = raw[8 + size:]
+    tensors = {name: np.frombuffer(data[t["data_offsets"][0]:t["data_offsets"][1]], "<f4").reshape(t["shape"])
+               for name, t in header.items()}
+    return tensors, metadata
+
+
+def set_metadata(path, out, **changes):
+    """Writes `path`'s model to `out` with its metadata changed (the tensors unchanged): how the
+    shipped ensemble became a correction only on contact (`base="rule-contact", clearance=0.01`)."""
+    tensors, metadata = read_safetensors(path)
+    write_safetensors(out, tensors, {**metadata, **changes})
+
+
 def push_frame(points, action):
     """Keypoints (N, 3) in the push's frame, its unit direction and left, the capped length."""
     start, end = np.asarray(action[:2]), np.asarray(action[2:])
@@ -148,9 +170,10 @@ def rule_push(points, action, mask, half_width=HALF_WIDTH):
     return rule_push_moves(points, action, mask, half_width)[0]
 
 
-def rule_push_moves(points, action, mask, half_width=HALF_WIDTH):
+def rule_push_moves(points, action, mask, half_width=HALF_WIDTH, clearance=None):
     """`rule_push` and whether the rule's pusher moves the object (B,) bool
-    (`kernel::rollout::push_moves`)."""
+    (`kernel::rollout::push_moves`); with `clearance`, from a contact at least that far ahead of
+    the push's start (where a `rule-contact` correction applies)."""
     import torch
 
     start, d = action[:, :2], action[:, 2:] - action[:, :2]
@@ -176,6 +199,8 @@ def rule_push_moves(points, action, mask, half_width=HALF_WIDTH):
     shift = d * (advance * rho2 / denom)[:, None]
     yaw = advance * b / denom
     new = rotated(q - c[:, None], yaw) + (c + shift)[:, None]
+    if clearance is not None:
+        moves = moves & (contact >= clearance)
     return torch.cat([new, points[..., 2:]], -1), moves
 
 
@@ -187,24 +212,25 @@ def rotated(u, angle):
     return torch.stack([c * u[..., 0] - s * u[..., 1], s * u[..., 0] + c * u[..., 1]], -1)
 
 
-def rule_displacement(local, length, mask):
+def rule_displacement(local, length, mask, clearance=None):
     """The analytic push's displacement of push-frame keypoints `local` (B, N, 3) by pushes of
     `length` (B,) along +x from the origin, in the push frame (B, N, 2), and whether it moves
-    the object (B,)."""
+    the object (B,; with `clearance`, as `rule_push_moves`)."""
     import torch
 
     zero = torch.zeros_like(length)
     action = torch.stack([zero, zero, length, zero], -1)
-    after, moves = rule_push_moves(local, action, mask)
+    after, moves = rule_push_moves(local, action, mask, clearance=clearance)
     return after[..., :2] - local[..., :2], moves
 
 
-def rigid_step(model, points, action, mask, base="none"):
+def rigid_step(model, points, action, mask, base="none", clearance=CLEARANCE):
     """One push through the network and the planar rigid projection, as the engine's rollout
     step (`kernel::rollout::learned_step`), differentiable: points (B, N, 3) world, action
     (B, 4), mask (B, N) -> the points after the push. With `base="rule"` the network's
     displacements start from the analytic push's points (a correction to the rule); with
-    `base="rule-contact"` too, but a push the rule says misses leaves the points."""
+    `base="rule-contact"` too, but a push the rule says misses, or meets less than `clearance`
+    ahead of its start, leaves the points."""
     import torch
 
     start, end = action[:, :2], action[:, 2:]
@@ -219,7 +245,7 @@ def rigid_step(model, points, action, mask, base="none"):
     if base == "none":
         origin, moves = q, None
     else:
-        ruled, moves = rule_push_moves(points, action, mask)
+        ruled, moves = rule_push_moves(points, action, mask, clearance=clearance if base == "rule-contact" else None)
         origin = ruled[..., :2]
     moved = origin + disp[..., :1] * d[:, None] + disp[..., 1:] * left[:, None]
     w = mask[..., None].float()
@@ -247,13 +273,14 @@ def batches_of(items, size, rng):
     return [out[k] for k in rng.permutation(len(out))]
 
 
-def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weight, log, batch=256, base="none"):
+def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weight, log, batch=256, base="none",
+                 clearance=CLEARANCE):
     """One network on single pushes `data` and, with weight `rollout_weight`, on multi-push
     `rollouts` (each rolled out through `rigid_step` from its start keypoints), in minibatches
     of `batch` (AdamW, cosine learning rate over all steps). With `base="rule"` it learns the
     correction to the analytic push, starting from none (its last layer zero: the rule); with
-    `base="rule-contact"` only on the pushes the rule says meet the object (the others' predicted
-    motion is none, as the rule's)."""
+    `base="rule-contact"` only on the pushes the rule says meet the object from `clearance` ahead
+    of their start (the others' predicted motion is none)."""
     import torch
 
     torch.manual_seed(seed)
@@ -294,7 +321,7 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
             keep = keep_of(mask)
             pred = model(pts, length, keep)
             if base != "none":
-                ruled, moves = rule_displacement(pts, length, keep)
+                ruled, moves = rule_displacement(pts, length, keep, clearance if base == "rule-contact" else None)
                 pred = pred + ruled
                 if base == "rule-contact":
                     pred = torch.where(moves[:, None, None], pred, torch.zeros_like(pred))
@@ -307,7 +334,7 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
                 keep_r = keep_of(torch.ones(x.shape[:2], dtype=torch.bool))
                 roll = 0.0
                 for t in range(actions.shape[1]):
-                    x = rigid_step(model, x, actions[:, t], keep_r, base)
+                    x = rigid_step(model, x, actions[:, t], keep_r, base, clearance)
                     roll = roll + (((x[..., :2] - after[:, t]) * POSITION_SCALE) ** 2).sum(-1)[keep_r].mean()
                 loss = loss + rollout_weight * roll / actions.shape[1]
             loss.backward()
@@ -323,14 +350,15 @@ def train_member(data, rollouts, epochs, seed, weight_decay, drop, rollout_weigh
 
 
 def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members=1, rollout_steps=0,
-          rollout_weight=1.0, disagreement=None, base="none", log=print):
+          rollout_weight=1.0, disagreement=None, base="none", clearance=CLEARANCE, log=print):
     """Trains the push model on the episodes in `folders` and writes it to `out`: one network,
     or with `members` > 1 an ensemble, each member on its own resample (with replacement) of the
     episodes and its own seed; with `rollout_steps` > 1 each also learns from its own rollouts
     of that many consecutive pushes. `disagreement` (metadata the engine reads) weighs the
     members' disagreement in the planner's cost (the engine's default: 1). `base="rule"` trains
     corrections to the analytic push instead of the whole motion, `base="rule-contact"` those
-    corrections only where the rule's pusher meets the object (metadata `base`)."""
+    corrections only where the rule's pusher meets the object from `clearance` (metres) ahead of
+    the push's start (metadata `base`, `clearance`)."""
     import torch
 
     if base not in BASES:
@@ -347,13 +375,20 @@ def train(folders, out, epochs=300, seed=0, weight_decay=1e-2, drop=0.3, members
         data, rolls = transitions_of(chosen), windows_of(chosen, rollout_steps) if rollout_steps > 1 else []
         if not data:
             raise SystemExit(f"{folders}: no push transitions (episode_*.json from collect-push)")
-        model = train_member(data, rolls, epochs, seed + m, weight_decay, drop, rollout_weight, log, base=base)
+        model = train_member(data, rolls, epochs, seed + m, weight_decay, drop, rollout_weight, log, base=base,
+                             clearance=clearance)
         prefix = "" if members == 1 else f"member{m}."
         tensors.update({prefix + k: v for k, v in tensors_of(model).items()})
     extra = {} if disagreement is None else {"disagreement": float(disagreement)}
+    if base == "rule-contact":
+        extra["clearance"] = float(clearance)
     write_safetensors(out, tensors, {**extra, "base": base, "members": members, "rollout_steps": rollout_steps, "epochs": epochs, "seed": seed,
                                      "episodes": len(eps), "source": ",".join(folders),
                                      "torch": torch.__version__})
+
+
+# The fixture's second clearance: some of its pushes meet their block less far ahead, some more.
+FIXTURE_CLEARANCE = 0.08
 
 
 def fixture(out, seed=0):
@@ -397,5 +432,7 @@ def fixture(out, seed=0):
             tensors[f"rule{case}.action"] = action
             tensors[f"rule{case}.after"] = rule_push(x, a, mask)[0, :, :2].numpy().astype(np.float32)
             tensors[f"rule{case}.corrected"] = rigid_step(model, x, a, mask, "rule")[0, :, :2].numpy().astype(np.float32)
-            tensors[f"rule{case}.contact"] = rigid_step(model, x, a, mask, "rule-contact")[0, :, :2].numpy().astype(np.float32)
-    write_safetensors(out, tensors, {"torch": torch.__version__, "seed": seed})
+            # Only on contact, from the start (clearance 0) and from FIXTURE_CLEARANCE ahead of it.
+            tensors[f"rule{case}.contact"] = rigid_step(model, x, a, mask, "rule-contact", 0.0)[0, :, :2].numpy().astype(np.float32)
+            tensors[f"rule{case}.clear"] = rigid_step(model, x, a, mask, "rule-contact", FIXTURE_CLEARANCE)[0, :, :2].numpy().astype(np.float32)
+    write_safetensors(out, tensors, {"torch": torch.__version__, "seed": seed, "clearance": FIXTURE_CLEARANCE})
