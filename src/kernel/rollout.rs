@@ -466,12 +466,16 @@ pub(crate) fn learned_step(
         return pose;
     };
     let ruled_pose = match rule {
-        Some((rule, clearance)) => match (push_moves(points, pivot, pose, action, rule), clearance) {
-            (Some((ruled, contact)), clearance) if clearance.is_none_or(|c| contact >= c) => Some(ruled),
-            (None, None) => Some(pose),
-            _ => return pose,
-        },
         None => None,
+        Some((rule, clearance)) => {
+            let moved = push_moves(points, pivot, pose, action, rule);
+            // Only on contact: a push the rule says misses, or meets nearer than the
+            // clearance, moves nothing.
+            if clearance.is_some_and(|c| !moved.is_some_and(|(_, contact)| contact >= c)) {
+                return pose;
+            }
+            Some(moved.map_or(pose, |(ruled, _)| ruled))
+        }
     };
     let left = Vec2::new(-dir.y, dir.x);
     let map = pose.mapping(pivot);

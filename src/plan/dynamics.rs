@@ -201,28 +201,24 @@ impl LearnedPush {
         let (tensors, metadata) = crate::io::safetensors::read_with_metadata(bytes, source)?;
         let net = PushNet::from_tensors(|name| tensors.get(name).map(|t| (t.shape.as_slice(), t.values.as_slice())))
             .map_err(|error| ModelError::Net { file: source.to_string(), error })?;
-        let disagreement = match metadata.get("disagreement") {
-            None => 1.0,
+        // A finite, non-negative number under `key`, `default` without it.
+        let non_negative = |key: &str, default: f32, error: fn(String, String) -> ModelError| match metadata.get(key) {
+            None => Ok(default),
             Some(v) => v
                 .trim()
                 .parse::<f32>()
                 .ok()
-                .filter(|w| w.is_finite() && *w >= 0.0)
-                .ok_or_else(|| ModelError::Disagreement { file: source.to_string(), value: v.clone() })?,
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .ok_or_else(|| error(source.to_string(), v.clone())),
         };
+        let disagreement = non_negative("disagreement", 1.0, |file, value| ModelError::Disagreement { file, value })?;
         let on_rule = match metadata.get("base").map(|v| v.trim()) {
             None | Some("none") => None,
             Some("rule") => Some(RuleBase::everywhere(Push::default().half_width)),
             Some("rule-contact") => {
-                let clearance = match metadata.get("clearance") {
-                    None => DEFAULT_CONTACT_CLEARANCE,
-                    Some(v) => v
-                        .trim()
-                        .parse::<f32>()
-                        .ok()
-                        .filter(|c| c.is_finite() && *c >= 0.0)
-                        .ok_or_else(|| ModelError::Clearance { file: source.to_string(), value: v.clone() })?,
-                };
+                let clearance = non_negative("clearance", DEFAULT_CONTACT_CLEARANCE, |file, value| {
+                    ModelError::Clearance { file, value }
+                })?;
                 Some(RuleBase::on_contact(Push::default().half_width, clearance))
             }
             Some(other) => return Err(ModelError::Base { file: source.to_string(), value: other.to_string() }),
