@@ -250,6 +250,24 @@ fn keypoints_left_behind_are_off_the_masks() {
     assert_eq!(on_masks(&frame, &[], "mug"), None);
 }
 
+/// A push session on the bundled scene (256 samples, 8 iterations) with `push_model` and
+/// `policy`, every frame of the recording observed.
+fn observed_push_session(
+    engine: &d3fields::Engine,
+    scene: &Scene,
+    push_model: d3fields::plan::PushModel,
+    policy: Policy,
+) -> Rearranger {
+    let goal = scene.goal().unwrap().unwrap();
+    let mut s = RearrangeSettings { task: d3fields::plan::Task::Push, push_model, policy, ..settings(scene) };
+    (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
+    let mut session = Rearranger::new(engine, goal, s).unwrap();
+    for &t in scene.frames() {
+        session.observe(&scene.frame(t).unwrap()).unwrap();
+    }
+    session
+}
+
 /// A learned push model whose two members disagree by half of every push's length (each
 /// moves the keypoints that far forward or back from where the rule puts them), charged a
 /// million times over: its plans hardly push at all, so alone it counts every object placed.
@@ -258,10 +276,9 @@ fn keypoints_left_behind_are_off_the_masks() {
 #[test]
 fn a_learned_models_placed_is_checked_with_the_rule() {
     use d3fields::io::safetensors::{write_with_metadata, Tensor};
-    use d3fields::plan::{PushModel, Task};
+    use d3fields::plan::PushModel;
     use std::collections::BTreeMap;
     let scene = bundled();
-    let goal = scene.goal().unwrap().unwrap();
     let dir = common::TempDir::new("confirm-placed");
     let model = dir.path().join("unsure.safetensors");
     let mut tensors = BTreeMap::new();
@@ -285,13 +302,7 @@ fn a_learned_models_placed_is_checked_with_the_rule() {
     std::fs::write(&model, write_with_metadata(&tensors, &metadata)).unwrap();
     let engine = d3fields::Engine::cpu();
     let decide = |push_model: PushModel, policy: Policy| {
-        let mut s = RearrangeSettings { task: Task::Push, push_model, policy, ..settings(&scene) };
-        (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
-        let mut session = Rearranger::new(&engine, goal.clone(), s).unwrap();
-        for &t in scene.frames() {
-            session.observe(&scene.frame(t).unwrap()).unwrap();
-        }
-        session.next_action().unwrap()
+        observed_push_session(&engine, &scene, push_model, policy).next_action().unwrap()
     };
     let learned = PushModel::Learned(Some(model.clone()));
     let confirm = Policy { confirm_placed: true, ..Policy::default() };
@@ -330,16 +341,9 @@ fn a_learned_models_placed_is_checked_with_the_rule() {
 /// nothing (`Attempt::moved`, against `Attempt::error`).
 #[test]
 fn an_executed_push_the_object_did_not_follow_is_measured_as_no_move() {
-    use d3fields::plan::Task;
     let scene = bundled();
-    let goal = scene.goal().unwrap().unwrap();
     let engine = d3fields::Engine::cpu();
-    let mut s = RearrangeSettings { task: Task::Push, ..settings(&scene) };
-    (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
-    let mut session = Rearranger::new(&engine, goal, s).unwrap();
-    for &t in scene.frames() {
-        session.observe(&scene.frame(t).unwrap()).unwrap();
-    }
+    let mut session = observed_push_session(&engine, &scene, d3fields::plan::PushModel::default(), Policy::default());
     let first = session.next_action().unwrap();
     assert!(matches!(first.action, Action::Push { .. }), "{:?} ({})", first.action, first.reason);
     let planned = first.chosen().unwrap().moved_m;
@@ -357,19 +361,12 @@ fn an_executed_push_the_object_did_not_follow_is_measured_as_no_move() {
 /// far enough: the thresholds are raised out of reach).
 #[test]
 fn a_pushed_object_is_looked_for_again_when_asked() {
-    use d3fields::plan::Task;
     let scene = bundled();
-    let goal = scene.goal().unwrap().unwrap();
     let engine = d3fields::Engine::cpu();
     let last = scene.frame(*scene.frames().last().unwrap()).unwrap();
     for again in [false, true] {
         let policy = Policy { reacquire_pushed: again, lost_m: 10.0, lost_deg: 360.0, ..Policy::default() };
-        let mut s = RearrangeSettings { task: Task::Push, policy, ..settings(&scene) };
-        (s.plan.mpc.samples, s.plan.mpc.iterations) = (256, 8);
-        let mut session = Rearranger::new(&engine, goal.clone(), s).unwrap();
-        for &t in scene.frames() {
-            session.observe(&scene.frame(t).unwrap()).unwrap();
-        }
+        let mut session = observed_push_session(&engine, &scene, d3fields::plan::PushModel::default(), policy);
         let decision = session.next_action().unwrap();
         let Action::Push { object, .. } = decision.action else {
             panic!("{:?} ({})", decision.action, decision.reason)

@@ -112,20 +112,18 @@ impl RolloutKernel {
                 old.map_or((None, None, None), |p| (Some(p.points), Some(p.targets), Some(p.net)));
             let points: Vec<[f32; 4]> = c.points.iter().zip(c.weights).map(|(p, &w)| [p.x, p.y, p.z, w]).collect();
             let targets: Vec<[f32; 2]> = c.targets.iter().map(|t| t.to_array()).collect();
-            let (model, max_length, half_width, disagreement) = match problem.model {
-                RolloutModel::PickPlace => (0, 0.0, 0.0, 0.0),
-                RolloutModel::Push { max_length, half_width } => (1, max_length, half_width, 0.0),
-                RolloutModel::Learned { max_length, disagreement, on_rule } => {
-                    (2, max_length, on_rule.map_or(0.0, |r| r.half_width), disagreement)
+            // The shader's `on_rule`: 0 no rule, 1 a correction everywhere, 2 only on contact
+            // (from `clearance` ahead).
+            let (model, max_length, half_width, disagreement, on_rule, clearance) = match problem.model {
+                RolloutModel::PickPlace => (0, 0.0, 0.0, 0.0, 0, 0.0),
+                RolloutModel::Push { max_length, half_width } => (1, max_length, half_width, 0.0, 0, 0.0),
+                RolloutModel::Learned { max_length, disagreement, on_rule: None } => {
+                    (2, max_length, 0.0, disagreement, 0, 0.0)
                 }
-            };
-            // The shader's `on_rule`: 0 no rule, 1 a correction everywhere, 2 only on contact.
-            let (on_rule, clearance) = match problem.model {
-                RolloutModel::Learned { on_rule: Some(r), .. } => match r.contact_clearance {
-                    None => (1, 0.0),
-                    Some(c) => (2, c),
+                RolloutModel::Learned { max_length, disagreement, on_rule: Some(r) } => match r.contact_clearance {
+                    None => (2, max_length, r.half_width, disagreement, 1, 0.0),
+                    Some(c) => (2, max_length, r.half_width, disagreement, 2, c),
                 },
-                _ => (0, 0.0),
             };
             let placeholder = [0.0f32; 4];
             let weights = problem.net.map_or(&placeholder[..], |n| n.weights());

@@ -125,6 +125,12 @@ impl RuleBase {
     pub fn on_contact(half_width: f32, clearance: f32) -> Self {
         Self { half_width, contact_clearance: Some(clearance) }
     }
+
+    /// What [`learned_step`] corrects: the rule's step for an object of `gyration` with pushes
+    /// of at most `max_length`, and the clearance its correction needs.
+    pub(crate) fn step(self, max_length: f32, gyration: f32) -> (PushParams, Option<f32>) {
+        (PushParams { max_length, half_width: self.half_width, gyration }, self.contact_clearance)
+    }
 }
 
 impl RolloutModel {
@@ -541,8 +547,7 @@ pub(crate) fn model_step(
         }
         RolloutModel::Learned { max_length, on_rule, .. } => match net {
             Some(net) => {
-                let rule = on_rule
-                    .map(|r| (PushParams { max_length, half_width: r.half_width, gyration }, r.contact_clearance));
+                let rule = on_rule.map(|r| r.step(max_length, gyration));
                 learned_step(net, member, points, pivot, pose, action, max_length, rule)
             }
             None => pose,

@@ -129,13 +129,6 @@ impl Default for Push {
     }
 }
 
-impl Push {
-    /// The closed form's parameters for the object with keypoints `points` about `pivot`.
-    fn params(&self, points: &[Vec3], pivot: Vec3) -> PushParams {
-        PushParams { max_length: self.max_length, half_width: self.half_width, gyration: gyration(points, pivot) }
-    }
-}
-
 impl Dynamics for Push {
     fn name(&self) -> &'static str {
         "push"
@@ -154,7 +147,9 @@ impl Dynamics for Push {
         vec![pivot.x, pivot.y, pivot.x, pivot.y]
     }
     fn step(&self, points: &[Vec3], pivot: Vec3, pose: PlanarPose, action: &[f32]) -> PlanarPose {
-        push_step(points, pivot, pose, action, self.params(points, pivot))
+        let params =
+            PushParams { max_length: self.max_length, half_width: self.half_width, gyration: gyration(points, pivot) };
+        push_step(points, pivot, pose, action, params)
     }
     fn model(&self) -> Option<RolloutModel> {
         Some(RolloutModel::Push { max_length: self.max_length, half_width: self.half_width })
@@ -237,16 +232,10 @@ impl LearnedPush {
         Self::from_safetensors(&bytes, &path.display().to_string())
     }
 
-    /// The analytic rule the networks correct ([`Self::on_rule`]), none for whole motions.
-    fn rule_push(&self) -> Option<Push> {
-        self.on_rule.map(|r| Push { max_length: self.max_length, half_width: r.half_width })
-    }
-
     /// The analytic step the networks correct, for the object with keypoints `points`, and
     /// the clearance its correction needs ([`RuleBase::contact_clearance`]).
     fn rule(&self, points: &[Vec3], pivot: Vec3) -> Option<(PushParams, Option<f32>)> {
-        let clearance = self.on_rule.and_then(|r| r.contact_clearance);
-        self.rule_push().map(|rule| (rule.params(points, pivot), clearance))
+        self.on_rule.map(|r| r.step(self.max_length, gyration(points, pivot)))
     }
 
     /// The members' poses `member(m)` combined: the one member's itself, else the planar rigid
@@ -363,7 +352,8 @@ impl Dynamics for LearnedPush {
         capped_push(action, self.max_length)
     }
     fn prior(&self) -> Option<Box<dyn Dynamics>> {
-        self.rule_push().map(|rule| Box::new(rule) as Box<dyn Dynamics>)
+        self.on_rule
+            .map(|r| Box::new(Push { max_length: self.max_length, half_width: r.half_width }) as Box<dyn Dynamics>)
     }
 }
 

@@ -602,9 +602,17 @@ struct Issued {
     action: Action,
 }
 
-/// What tracking a later frame found: the last reported action's check (its error and the
-/// object's motion, each metres and degrees) and the ids of the objects found again.
-type Tracking = (Option<((f32, f32), (f32, f32))>, Vec<usize>);
+/// The check of the last reported action by the next frame's tracking, each (metres, degrees):
+/// [`Attempt::error`] and [`Attempt::moved`].
+#[derive(Clone, Copy)]
+struct Check {
+    error: (f32, f32),
+    moved: (f32, f32),
+}
+
+/// What tracking a later frame found: the last reported action's check and the ids of the
+/// objects found again.
+type Tracking = (Option<Check>, Vec<usize>);
 
 /// One observation's goal match: the planner's view of the objects, their goal
 /// correspondences, and each object's goal instance and cost.
@@ -737,7 +745,7 @@ impl Rearranger {
         let state = self.state.as_ref().ok_or(RearrangeError::NotObserved)?;
         if self.unchecked.take().is_some_and(|(_, e)| e.is_some()) {
             if let Some(last) = self.attempts.last_mut() {
-                (last.error, last.moved) = (checked.map(|c| c.0), checked.map(|c| c.1));
+                (last.error, last.moved) = (checked.map(|c| c.error), checked.map(|c| c.moved));
                 last.reacquired = reacquired.contains(&last.action.object().unwrap_or(usize::MAX));
             }
         }
@@ -812,7 +820,7 @@ impl Rearranger {
         let mut checked = None;
         if let Some((_, Some((index, expected, before)))) = &self.unchecked {
             let (dp, da) = pose_error(expected, &tracked.steps[*index].points);
-            checked = Some(((dp, da), pose_error(before, &tracked.steps[*index].points)));
+            checked = Some(Check { error: (dp, da), moved: pose_error(before, &tracked.steps[*index].points) });
             let pushed = matches!(self.attempts.last().map(|a| &a.action), Some(Action::Push { .. }));
             let far = dp > policy.lost_m || da > policy.lost_deg;
             if (far || (pushed && policy.reacquire_pushed)) && !suspects.contains(index) {

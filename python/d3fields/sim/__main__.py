@@ -9,6 +9,7 @@ DIR/debris.json."""
 import argparse
 import sys
 
+from .learn import BASES, CLEARANCE
 from .tasks import TABLE, TASKS
 
 
@@ -106,10 +107,10 @@ def main(argv=None):
                        help="also train on rollouts of this many consecutive pushes (0: single pushes only)")
     learn.add_argument("--disagreement", type=float, default=None,
                        help="the weight of the members' disagreement in the planner's cost, stored in the file (default 1)")
-    learn.add_argument("--base", choices=("none", "rule", "rule-contact"), default="none",
+    learn.add_argument("--base", choices=BASES, default="none",
                        help="what the network predicts: the whole motion (none), a correction to the analytic push (rule), "
                             "or that correction only on pushes the rule says meet the object (rule-contact)")
-    learn.add_argument("--clearance", type=float, default=0.01,
+    learn.add_argument("--clearance", type=float, default=CLEARANCE,
                        help="with --base rule-contact: how far ahead of the push's start (m) the rule's contact must lie "
                             "for the correction to apply (nearer, the pusher comes down on the object)")
     cp = sub.add_parser("collect-pile", help="record push episodes on random piles (the pieces' poses and the pushes)")

@@ -231,12 +231,9 @@ class Episode:
                                             after["points"].copy(), after["lost"], poses))
             self.draw(steps)
             for entry, attempt in zip(self.log, self.session.attempts):
-                err_m, err_deg = attempt["observed_error_m"], attempt["observed_error_deg"]
-                entry["observed_error_m"] = None if err_m is None else round(err_m, 4)
-                entry["observed_error_deg"] = None if err_deg is None else round(err_deg, 1)
-                move_m, turn_deg = attempt["observed_move_m"], attempt["observed_turn_deg"]
-                entry["observed_move_m"] = None if move_m is None else round(move_m, 4)
-                entry["observed_turn_deg"] = None if turn_deg is None else round(turn_deg, 1)
+                for key, digits in [("observed_error_m", 4), ("observed_error_deg", 1), ("observed_move_m", 4),
+                                    ("observed_turn_deg", 1)]:
+                    entry[key] = None if attempt[key] is None else round(attempt[key], digits)
                 entry["reacquired"] = attempt["reacquired"]
             objects = judge(self.labels, [self.world.pose(i) for i in range(len(self.labels))], self.goal_poses)
             iou = score.mask_iou(self.world.reference_masks(), self.goal_info["masks"])
